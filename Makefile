@@ -1,0 +1,38 @@
+# sitelens: two commands for a new user.
+#   make demo   set everything up, synthesise a scene and run the whole job, write a report
+#   make test   set everything up and run the tests
+PYTHON ?= python3.11
+VENV   := .venv
+PY     := $(VENV)/bin/python
+DEBS   := libusb-1.0-0 chromium
+STAMP  := $(VENV)/.installed
+
+.PHONY: setup debs demo test bench clean
+
+setup: debs $(STAMP)
+
+debs:
+	@missing=""; for p in $(DEBS); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
+	if [ -n "$$missing" ]; then \
+	  echo "installing Debian packages:$$missing"; \
+	  SUDO=""; [ "$$(id -u)" = 0 ] || SUDO=sudo; \
+	  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq $$missing >/dev/null; \
+	fi
+
+$(STAMP): pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e '.[test,gabriel,realsense]'
+	touch $(STAMP)
+
+demo: setup
+	$(VENV)/bin/sitelens demo --out demo-output
+
+test: setup
+	$(PY) -m pytest -q -p no:cacheprovider
+
+bench: setup
+	$(PY) benchmarks/register.py
+
+clean:
+	rm -rf $(VENV) demo-output

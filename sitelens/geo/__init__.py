@@ -1,0 +1,1 @@
+"""Pure geometry on numpy: homographies, cameras, frames of reference, earth coordinates."""

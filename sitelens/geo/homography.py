@@ -1,0 +1,127 @@
+"""Homographies between image pixels and drawing metres.
+
+Every homography is named ``H_<to>_from_<from>`` and maps homogeneous points of the
+``from`` frame to the ``to`` frame: ``x_to ~ H_to_from_from @ x_from``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from sitelens.errors import InputError
+
+
+def apply_homography(H: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Map ``points: (N, 2)`` through ``H: (3, 3)``; returns ``(N, 2)`` (NaN where w≈0)."""
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    hom = np.hstack([pts, np.ones((len(pts), 1))]) @ np.asarray(H, dtype=np.float64).T
+    w = hom[:, 2:3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out = hom[:, :2] / w
+    out[np.abs(w[:, 0]) < 1e-12] = np.nan
+    return out
+
+
+def compose(*Hs: np.ndarray) -> np.ndarray:
+    """``compose(H_a_from_b, H_b_from_c) -> H_a_from_c``, normalised so that H[2, 2] = 1."""
+    out = np.eye(3)
+    for H in Hs:
+        out = out @ np.asarray(H, dtype=np.float64)
+    return normalize(out)
+
+
+def normalize(H: np.ndarray) -> np.ndarray:
+    """Scale ``H`` so that ``H[2, 2] == 1`` (or unit Frobenius norm when H[2, 2] ≈ 0)."""
+    H = np.asarray(H, dtype=np.float64)
+    if abs(H[2, 2]) > 1e-12:
+        return H / H[2, 2]
+    return H / np.linalg.norm(H)
+
+
+def pixel_to_drawing(px: np.ndarray, px_per_m: float, height_px: int) -> np.ndarray:
+    """Drawing-image pixels ``(N, 2)`` (u right, v down) → drawing metres (x right, y up, origin bottom-left)."""
+    px = np.asarray(px, dtype=np.float64).reshape(-1, 2)
+    return np.column_stack([px[:, 0] / px_per_m, (height_px - px[:, 1]) / px_per_m])
+
+
+def drawing_to_pixel(m: np.ndarray, px_per_m: float, height_px: int) -> np.ndarray:
+    """Drawing metres ``(N, 2)`` → drawing-image pixels ``(N, 2)``; inverse of :func:`pixel_to_drawing`."""
+    m = np.asarray(m, dtype=np.float64).reshape(-1, 2)
+    return np.column_stack([m[:, 0] * px_per_m, height_px - m[:, 1] * px_per_m])
+
+
+def H_drawingpx_from_drawing(px_per_m: float, height_px: int) -> np.ndarray:
+    """The homography (an affine flip-and-scale) from drawing metres to drawing-image pixels."""
+    return np.array([[px_per_m, 0, 0], [0, -px_per_m, height_px], [0, 0, 1]], dtype=np.float64)
+
+
+@dataclass(frozen=True)
+class HomographyFit:
+    """A homography fitted to point pairs with its per-pair residuals.
+
+    ``residuals`` are in the units of the ``to`` frame (metres for drawing targets).
+    """
+
+    H: np.ndarray
+    residuals: np.ndarray
+    inliers: np.ndarray  # (N,) bool
+
+
+def _check_pairs(src: np.ndarray, dst: np.ndarray, what: str) -> tuple[np.ndarray, np.ndarray]:
+    src = np.asarray(src, dtype=np.float64)
+    dst = np.asarray(dst, dtype=np.float64)
+    if src.ndim != 2 or src.shape[1] != 2 or dst.shape != src.shape:
+        raise InputError(f"{what}: point pairs must be two (N, 2) arrays of the same N, got {src.shape} and {dst.shape}")
+    if len(src) < 4:
+        raise InputError(f"{what}: a homography needs at least 4 point pairs, got {len(src)}")
+    if not (np.isfinite(src).all() and np.isfinite(dst).all()):
+        raise InputError(f"{what}: point pairs contain NaN or infinite coordinates")
+    for pts, name in ((src, "source"), (dst, "target")):
+        if is_degenerate(pts):
+            raise InputError(f"{what}: the {name} points are collinear or coincident; a homography needs 4 points with no 3 on a line")
+    return src, dst
+
+
+def is_degenerate(points: np.ndarray, rel_tol: float = 1e-3) -> bool:
+    """True when ``points: (N, 2)`` are (nearly) collinear: the smaller principal spread is tiny."""
+    pts = np.asarray(points, dtype=np.float64)
+    centred = pts - pts.mean(axis=0)
+    s = np.linalg.svd(centred, compute_uv=False)
+    if s[0] <= 1e-12:
+        return True
+    return bool(s[1] / s[0] < rel_tol)
+
+
+def fit_homography(src: np.ndarray, dst: np.ndarray, *, what: str = "pairs",
+                   max_residual: float | None = None) -> HomographyFit:
+    """Least-squares homography ``H_dst_from_src`` from ≥ 4 non-collinear pairs.
+
+    Uses OpenCV's normalised DLT with Levenberg–Marquardt refinement over all pairs. When
+    ``max_residual`` is given (units of ``dst``), a pair whose residual exceeds it makes the
+    pairs inconsistent and raises :class:`InputError` naming the worst pair.
+    """
+    src, dst = _check_pairs(src, dst, what)
+    H, _ = cv2.findHomography(src, dst, 0)
+    if H is None or not np.isfinite(H).all():
+        raise InputError(f"{what}: no homography fits these point pairs")
+    H = normalize(H)
+    res = np.linalg.norm(apply_homography(H, src) - dst, axis=1)
+    if not np.isfinite(res).all():
+        raise InputError(f"{what}: the fitted homography sends a point to infinity; check the pairs")
+    if max_residual is not None and res.max() > max_residual:
+        worst = int(np.argmax(res))
+        raise InputError(
+            f"{what}: pairs are inconsistent: pair {worst} is off by {res[worst]:.3g} "
+            f"(limit {max_residual:.3g}); check its pixel and drawing coordinates")
+    return HomographyFit(H=H, residuals=res, inliers=np.ones(len(src), dtype=bool))
+
+
+def polygon_is_convex(poly: np.ndarray) -> bool:
+    """True when the closed polygon ``(N, 2)`` is convex and non-degenerate (no sign change in turns)."""
+    p = np.asarray(poly, dtype=np.float64)
+    d1 = np.roll(p, -1, axis=0) - p
+    d2 = np.roll(p, -2, axis=0) - np.roll(p, -1, axis=0)
+    cross = d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]
+    return bool(np.all(cross > 0) or np.all(cross < 0))

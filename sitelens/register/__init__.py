@@ -1,0 +1,1 @@
+"""Pipeline 1: drone frames onto the drawing (gps, fiducial, features, track, evaluate)."""
