@@ -14,11 +14,13 @@ import sys
 from sitelens import __version__
 from sitelens.errors import SitelensError
 
-COMMAND_MODULES = ("site", "register", "synth_facade", "reconstruct", "volume", "serve")
+COMMAND_MODULES = ("site", "register", "synth_facade", "reconstruct", "volume", "serve", "demo")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="sitelens", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog="sitelens",
+        description="sitelens: drone frames on drawings, as-built models from photo logs, volumes from depth scans.")
     parser.add_argument("--version", action="version", version=f"sitelens {__version__}")
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output on stderr")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)

@@ -1,0 +1,24 @@
+"""Verb ``demo``: the whole job on an embedded default, written to a report."""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from sitelens.demo import run_demo
+
+    report, ok = run_demo(Path(args.out), frames=args.frames, seed=args.seed, live=not args.no_live,
+                          extras=not args.no_extras)
+    print(f"report: {report.resolve()}")
+    return 0 if ok else 1
+
+
+def add_commands(sub: argparse._SubParsersAction, synth_sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("demo", help="synthesise a scene, register it with every method, write a report")
+    p.add_argument("--out", default="demo-output")
+    p.add_argument("--frames", type=int, default=120)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-live", action="store_true", help="skip the live server stage")
+    p.add_argument("--no-extras", action="store_true", help="skip reconstruction and volume stages")
+    p.set_defaults(func=cmd_demo)

@@ -1,0 +1,142 @@
+"""Verbs ``register`` (frames onto the drawing) and ``eval register`` (against a synthetic truth)."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from sitelens.errors import FormatError, InputError, SitelensError
+
+
+def register_frames(args: argparse.Namespace) -> int:
+    from sitelens.register.pipeline import RegisterConf, Registrar, read_image
+    from sitelens.register.result import failed
+    from sitelens.site import Site
+    from sitelens.store import FlightRow, RegistrationRow
+
+    site = Site.open(args.site)
+    conf = RegisterConf(method=args.method)
+    intr = None
+    if args.camera:
+        from sitelens.geo.camera import Intrinsics
+
+        intr = Intrinsics.from_json(args.camera)
+    telemetry = None
+    if args.telemetry:
+        from sitelens.io.telemetry import read_telemetry
+
+        telemetry = read_telemetry(args.telemetry)
+    if args.fps <= 0:
+        raise InputError(f"--fps: must be positive, got {args.fps}")
+    for f in args.frames:
+        if not Path(f).is_file():
+            raise InputError(f"{f}: frame file does not exist")
+    registrar = Registrar(site, conf, intrinsics=intr)
+    registrar.warm_up()
+    results, bad = [], []
+    out_tmp = Path(args.out + ".tmp") if args.out else None
+    out_f = open(out_tmp, "w") if out_tmp else None
+    try:
+        for i, f in enumerate(args.frames):
+            rec = telemetry.for_frame(i, args.fps) if telemetry is not None else None
+            try:
+                img = read_image(f)
+            except FormatError as e:
+                bad.append(str(e))
+                r = failed(f, args.method, "unreadable", str(e))
+            else:
+                r = registrar.register(img, name=f, telemetry=rec)
+            d = r.to_json()
+            results.append(d)
+            if out_f:
+                out_f.write(json.dumps(d) + "\n")
+            if not args.json:
+                if r.ok:
+                    c = d["center_drawing_m"]
+                    print(f"{f}: {r.method} ok, centre ({c[0]:.2f}, {c[1]:.2f}) m, {r.inliers} inliers, "
+                          f"est. error {r.error_estimate_cm:.1f} cm, {r.latency_ms:.0f} ms")
+                else:
+                    print(f"{f}: {r.method} not registered: {d['reason']}")
+        if out_f:
+            out_f.close()
+            out_tmp.replace(args.out)
+            out_f = None
+    finally:
+        if out_f:
+            out_f.close()
+            out_tmp.unlink(missing_ok=True)
+    with site.store.session() as s:
+        flight = FlightRow(name=args.flight or Path(args.frames[0]).parent.name or "flight", source="register")
+        s.add(flight)
+        s.flush()
+        for i, d in enumerate(results):
+            s.add(RegistrationRow(flight_id=flight.id, index=i, frame=d["frame"], ok=d["ok"], result=d))
+    if args.json:
+        json.dump(results, sys.stdout)
+        print()
+    else:
+        n_ok = sum(d["ok"] for d in results)
+        print(f"{n_ok}/{len(results)} frames registered", file=sys.stderr)
+    if bad:
+        print(f"sitelens: error: {bad[0]}" + (f" (and {len(bad) - 1} more unreadable frames)" if len(bad) > 1 else ""),
+              file=sys.stderr)
+        return 2
+    return 0
+
+
+def eval_register(args: argparse.Namespace) -> int:
+    from sitelens.register.evaluate import evaluate_scene, plot_cdf
+
+    methods = [m.strip() for m in args.method.split(",")]
+    results = [evaluate_scene(args.scene, m, max_frames=args.max_frames) for m in methods]
+    if args.plot:
+        plot_cdf(results, args.plot)
+    if args.json:
+        doc = results[0].to_json(detail=args.detail) if len(results) == 1 else {r.method: r.to_json(detail=args.detail) for r in results}
+        json.dump(doc, sys.stdout, indent=1)
+        print()
+        return 0
+    for r in results:
+        print(format_eval(r))
+    if args.plot:
+        print(f"CDF plot: {args.plot}")
+    return 0
+
+
+def format_eval(r) -> str:
+    lines = [f"{r.method}: {r.registered}/{r.frames} frames registered ({100 * r.registered_fraction:.1f}%), "
+             f"{r.total.n} test points",
+             f"  error cm     p50 {r.total.p50_cm:7.2f}  p90 {r.total.p90_cm:7.2f}  p95 {r.total.p95_cm:7.2f}  max {r.total.max_cm:7.2f}",
+             f"  horizontal   p50 {r.horizontal.p50_cm:7.2f}  p90 {r.horizontal.p90_cm:7.2f}  p95 {r.horizontal.p95_cm:7.2f}  max {r.horizontal.max_cm:7.2f}",
+             f"  vertical     p50 {r.vertical.p50_cm:7.2f}  p90 {r.vertical.p90_cm:7.2f}  p95 {r.vertical.p95_cm:7.2f}  max {r.vertical.max_cm:7.2f}",
+             f"  < 1 cm {100 * r.fraction_below_1cm:.1f}%   < 10 cm {100 * r.fraction_below_10cm:.1f}%",
+             f"  ms/frame median {r.ms_per_frame_median:.1f}  p95 {r.ms_per_frame_p95:.1f}  "
+             + "  ".join(f"{k} {v:.1f}" for k, v in r.breakdown_ms_median.items()),
+             f"  error estimate vs true error: Spearman {r.error_estimate_spearman if r.error_estimate_spearman is not None else float('nan'):.2f}"]
+    return "\n".join(lines)
+
+
+def add_commands(sub: argparse._SubParsersAction, synth_sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("register", help="register drone frames onto the site's drawing")
+    p.add_argument("site")
+    p.add_argument("frames", nargs="+", metavar="FRAME")
+    p.add_argument("--method", default="auto", choices=["gps", "fiducial", "features", "auto"])
+    p.add_argument("--telemetry", help="DJI .SRT or CSV telemetry of the flight")
+    p.add_argument("--camera", help='camera intrinsics JSON {"width","height","fx","fy","cx","cy"} (gps method)')
+    p.add_argument("--fps", type=float, default=30.0, help="frame rate, to match frames to telemetry by time")
+    p.add_argument("--flight", help="flight name in the store")
+    p.add_argument("--out", help="write one JSON object per frame (JSON lines) here")
+    p.add_argument("--json", action="store_true", help="print one JSON list of the per-frame results")
+    p.set_defaults(func=register_frames)
+
+    p = sub.add_parser("eval", help="measure a pipeline against a synthetic scene's ground truth")
+    ps = p.add_subparsers(dest="eval_kind", metavar="KIND", required=True)
+    q = ps.add_parser("register", help="drawing error of a registration method")
+    q.add_argument("scene")
+    q.add_argument("--method", default="features", help="gps|fiducial|features|auto, or several comma-separated")
+    q.add_argument("--max-frames", type=int)
+    q.add_argument("--plot", help="write the error CDF (PNG)")
+    q.add_argument("--detail", action="store_true", help="with --json: per-frame detail")
+    q.add_argument("--json", action="store_true")
+    q.set_defaults(func=eval_register)

@@ -1,0 +1,194 @@
+"""``sitelens demo``: the whole job on an embedded default, with nothing to download.
+
+1. synthesise a facade scene with exact ground truth (``sitelens synth facade``),
+2. set up its site (drawing, georeference, references, marker map),
+3. register the flight with each method and measure it (error CDFs, footprints on the drawing),
+4. the live loop: server on loopback, the flight replayed through ``sitelens stream``, a
+   screenshot of the live page,
+5. a reconstruction of a small photo set and a volume measurement of a synthetic scan,
+
+and write ``OUT/report.html`` that shows it all. Each stage's failure is reported in the
+report and makes the command exit non-zero; it never hides behind a made-up figure.
+"""
+from __future__ import annotations
+
+import html
+import json
+import logging
+import shutil
+import sys
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass
+class Stage:
+    name: str
+    ok: bool
+    seconds: float
+    summary: dict[str, Any] = field(default_factory=dict)
+    error: str | None = None
+
+
+def _say(msg: str) -> None:
+    print(f"[demo] {msg}", file=sys.stderr, flush=True)
+
+
+def _run(stages: list[Stage], name: str, fn: Callable[[], dict[str, Any]]) -> dict[str, Any] | None:
+    _say(f"{name} ...")
+    t0 = time.perf_counter()
+    try:
+        summary = fn() or {}
+    except Exception as e:  # reported in the report and in the exit code
+        logger.debug("stage %s failed", name, exc_info=True)
+        stages.append(Stage(name, False, time.perf_counter() - t0, error=f"{type(e).__name__}: {e}"))
+        _say(f"{name} FAILED: {type(e).__name__}: {e}")
+        if logger.isEnabledFor(logging.INFO):
+            traceback.print_exc()
+        return None
+    dt = time.perf_counter() - t0
+    stages.append(Stage(name, True, dt, summary))
+    _say(f"{name} done in {dt:.1f} s")
+    return summary
+
+
+def run_demo(out: Path, *, frames: int = 120, seed: int = 0, live: bool = True, extras: bool = True) -> tuple[Path, bool]:
+    """Run the demo into ``out``; returns (report path, all stages ok)."""
+    import cv2
+
+    out = Path(out)
+    if out.exists():
+        shutil.rmtree(out)
+    out.mkdir(parents=True)
+    scene = out / "scene"
+    stages: list[Stage] = []
+    results: dict[str, Any] = {}
+
+    def synth() -> dict[str, Any]:
+        from sitelens.synth.facade import synth_facade
+
+        synth_facade(scene, seed=seed, frames=frames)
+        return {"scene": str(scene), "frames": frames}
+
+    if _run(stages, "synthesise facade scene", synth) is None:
+        return _write_report(out, stages, results), False
+
+    def setup() -> dict[str, Any]:
+        from sitelens.synth.to_site import scene_site
+        from sitelens.store import MarkerRow, ReferenceRow
+
+        site = scene_site(scene)
+        with site.store.session() as s:
+            n_ref, n_mk = s.query(ReferenceRow).count(), s.query(MarkerRow).count()
+        return {"site": str(site.root), "references": n_ref, "markers": n_mk}
+
+    _run(stages, "set up the site", setup)
+
+    from sitelens.register.evaluate import plot_cdf
+    from sitelens.register.footprints import write_footprints
+
+    evals = []
+    for method in ("gps", "fiducial", "features", "auto"):
+        def ev(method: str = method) -> dict[str, Any]:
+            from sitelens.register.evaluate import evaluate_scene
+            from sitelens.synth.to_site import scene_site
+
+            r = evaluate_scene(scene, method)
+            evals.append(r)
+            site = scene_site(scene)
+            fp = write_footprints(out / f"footprints-{method}.png", site.drawing(), site.config.px_per_m,
+                                  [g for g in r.registrations if g.ok])
+            results[method] = r.to_json()
+            results[method]["footprints"] = fp.name
+            return {"registered": f"{r.registered}/{r.frames}", "p95_cm": round(r.total.p95_cm, 2),
+                    "ms_per_frame": round(r.ms_per_frame_median, 1)}
+        _run(stages, f"register the flight: {method}", ev)
+    if evals:
+        plot_cdf([e for e in evals if e.method != "auto"], out / "cdf.png")
+        for e in evals:
+            plot_cdf([e], out / f"cdf-{e.method}.png", title=f"{e.method}: drawing error CDF")
+
+    if live:
+        def live_demo() -> dict[str, Any]:
+            from sitelens.server.demo import run_live_demo
+
+            return run_live_demo(scene / "site", scene, out / "live")
+        results["live"] = _run(stages, "live server + stream replay + screenshot", live_demo)
+
+    if extras:
+        def recon() -> dict[str, Any]:
+            from sitelens.reconstruct.demo import run_demo as recon_demo
+
+            return recon_demo(out / "reconstruction")
+        results["reconstruction"] = _run(stages, "reconstruct a small photo set", recon)
+
+        def vol() -> dict[str, Any]:
+            from sitelens.volume.demo import run_demo as vol_demo
+
+            return vol_demo(out / "volume")
+        results["volume"] = _run(stages, "measure a synthetic scan's volumes", vol)
+
+    (out / "results.json").write_text(json.dumps({"stages": [s.__dict__ for s in stages], "results": results},
+                                                 indent=1, default=str))
+    report = _write_report(out, stages, results)
+    return report, all(s.ok for s in stages)
+
+
+def _img(out: Path, rel: str | None, alt: str, width: int = 640) -> str:
+    if not rel or not (out / rel).is_file():
+        return ""
+    return f'<figure><img src="{html.escape(rel)}" alt="{html.escape(alt)}" width="{width}"><figcaption>{html.escape(alt)}</figcaption></figure>'
+
+
+def _find_images(out: Path, sub: str) -> list[str]:
+    d = out / sub
+    if not d.is_dir():
+        return []
+    return sorted(str(p.relative_to(out)) for p in d.rglob("*.png"))
+
+
+def _write_report(out: Path, stages: list[Stage], results: dict[str, Any]) -> Path:
+    rows = "".join(
+        f"<tr class={'ok' if s.ok else 'fail'}><td>{html.escape(s.name)}</td><td>{'ok' if s.ok else 'FAILED'}</td>"
+        f"<td>{s.seconds:.1f}</td><td>{html.escape(json.dumps(s.summary, default=str) if s.ok else (s.error or ''))}</td></tr>"
+        for s in stages)
+    reg_rows = ""
+    for m in ("gps", "fiducial", "features", "auto"):
+        r = results.get(m)
+        if not r:
+            continue
+        t = r["total"]
+        reg_rows += (f"<tr><td>{m}</td><td>{r['registered']}/{r['frames']}</td><td>{t['p50_cm']}</td><td>{t['p90_cm']}</td>"
+                     f"<td>{t['p95_cm']}</td><td>{t['max_cm']}</td><td>{r['fraction_below_1cm']}</td>"
+                     f"<td>{r['ms_per_frame_median']}</td></tr>")
+    figs = _img(out, "cdf.png", "Error CDF of every method (drawing cm, log scale)")
+    for m in ("gps", "fiducial", "features", "auto"):
+        if results.get(m):
+            figs += _img(out, results[m].get("footprints"), f"{m}: frame footprints on the drawing")
+    extra = ""
+    for sub, title in (("live", "Live page"), ("reconstruction", "As-built reconstruction"), ("volume", "Volumes")):
+        imgs = _find_images(out, sub)
+        summ = results.get(sub)
+        if imgs or summ:
+            extra += f"<h2>{title}</h2><pre>{html.escape(json.dumps(summ, indent=1, default=str)) if summ else ''}</pre>"
+            extra += "".join(_img(out, p, p, 800) for p in imgs[:6])
+    doc = f"""<!doctype html><html><head><meta charset="utf-8"><title>sitelens demo report</title>
+<style>body{{font-family:sans-serif;max-width:1100px;margin:2em auto}}table{{border-collapse:collapse}}
+td,th{{border:1px solid #ccc;padding:4px 8px}}tr.fail td{{background:#fdd}}figure{{display:inline-block;margin:8px}}
+figcaption{{font-size:90%;color:#555}}</style></head><body>
+<h1>sitelens demo</h1>
+<p>A synthetic facade scene with exact ground truth, registered onto its drawing by each method.</p>
+<h2>Stages</h2><table><tr><th>stage</th><th>status</th><th>s</th><th>summary</th></tr>{rows}</table>
+<h2>Registration accuracy (cm on the drawing)</h2>
+<table><tr><th>method</th><th>registered</th><th>p50</th><th>p90</th><th>p95</th><th>max</th><th>&lt;1 cm</th><th>ms/frame</th></tr>{reg_rows}</table>
+{figs}
+{extra}
+</body></html>"""
+    p = out / "report.html"
+    p.write_text(doc)
+    return p

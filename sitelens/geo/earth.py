@@ -1,0 +1,60 @@
+"""Earth coordinates: WGS84 geodetic ↔ local East-North-Up metres around a site origin.
+
+The conversion is PROJ's exact pipeline (geodetic → ECEF with ``cart``, then ECEF → ENU with
+``topocentric``), so a round trip is exact to well below a millimetre anywhere on a site; no
+flat-earth or small-angle approximation is made.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+from pyproj import Transformer
+from pyproj.enums import TransformDirection
+
+from sitelens.errors import InputError
+
+logger = logging.getLogger(__name__)
+
+
+def _check_origin(lat0: float, lon0: float, alt0: float) -> None:
+    vals = {"lat0": lat0, "lon0": lon0, "alt0": alt0}
+    for name, v in vals.items():
+        if not np.isfinite(v):
+            raise InputError(f"EnuFrame: {name} must be a finite number, got {v}")
+    if abs(lat0) > 90:
+        raise InputError(f"EnuFrame: lat0 must lie in [-90, 90] degrees, got {lat0}")
+    if abs(lon0) > 180:
+        raise InputError(f"EnuFrame: lon0 must lie in [-180, 180] degrees, got {lon0}")
+
+
+@dataclass(frozen=True)
+class EnuFrame:
+    """A local ENU frame with its origin at (``lat0``, ``lon0`` degrees WGS84, ``alt0`` m above the ellipsoid).
+
+    Axes: x east, y north, z up (metres), tangent to the ellipsoid at the origin.
+    """
+
+    lat0: float
+    lon0: float
+    alt0: float
+    _tr: Transformer = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        _check_origin(self.lat0, self.lon0, self.alt0)
+        pipeline = ("+proj=pipeline +step +proj=cart +ellps=WGS84 "
+                    f"+step +proj=topocentric +ellps=WGS84 +lat_0={self.lat0!r} +lon_0={self.lon0!r} +h_0={self.alt0!r}")
+        object.__setattr__(self, "_tr", Transformer.from_pipeline(pipeline))
+
+    def to_enu(self, lat: np.ndarray | float, lon: np.ndarray | float, alt: np.ndarray | float) -> np.ndarray:
+        """Geodetic degrees/metres (broadcastable, N values) → ENU metres, ``(N, 3)``."""
+        lat_a, lon_a, alt_a = np.broadcast_arrays(*(np.atleast_1d(np.asarray(v, dtype=np.float64)) for v in (lat, lon, alt)))
+        e, n, u = self._tr.transform(lon_a.ravel(), lat_a.ravel(), alt_a.ravel())
+        return np.column_stack([np.asarray(e, float), np.asarray(n, float), np.asarray(u, float)])
+
+    def to_geodetic(self, enu: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """ENU metres ``(N, 3)`` (or ``(3,)``) → ``(lat, lon, alt)``, each ``(N,)``, degrees and metres."""
+        p = np.asarray(enu, dtype=np.float64).reshape(-1, 3)
+        lon, lat, alt = self._tr.transform(p[:, 0], p[:, 1], p[:, 2], direction=TransformDirection.INVERSE)
+        return np.asarray(lat, float), np.asarray(lon, float), np.asarray(alt, float)

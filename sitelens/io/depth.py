@@ -1,0 +1,218 @@
+"""Depth-scan files: ``intrinsics.json``, TUM ``poses.txt``, 16-bit depth PNGs, sensor CSVs.
+
+The scan folder (see ``sitelens synth scan``)::
+
+    depth/<timestamp>.png   16-bit depth, value × depth_scale = metres along the camera z axis
+    color/<timestamp>.jpg   optional
+    intrinsics.json         {"width", "height", "fx", "fy", "cx", "cy", "depth_scale"} (pixels; m/unit)
+    poses.txt               TUM: "timestamp tx ty tz qx qy qz qw", camera-to-world (world_from_cam),
+                            OpenCV camera axes (x right, y down, z forward)
+    imu.csv, gnss.csv, tracking.csv   optional raw sensors (see :mod:`sitelens.volume.ekf`)
+
+Pixel centres are at integer coordinates: pixel (u, v) looks along K⁻¹ [u, v, 1].
+"""
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from sitelens.errors import FormatError, InputError
+
+logger = logging.getLogger(__name__)
+
+INTRINSICS_FIELDS = ("width", "height", "fx", "fy", "cx", "cy", "depth_scale")
+
+
+@dataclass(frozen=True)
+class Intrinsics:
+    """Pinhole depth camera. Pixels; ``depth_scale`` in metres per depth unit (RealSense: 0.001)."""
+
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    depth_scale: float
+
+    @property
+    def K(self) -> np.ndarray:
+        """(3, 3) camera matrix."""
+        return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1.0]])
+
+    def to_json(self) -> dict:
+        return {k: getattr(self, k) for k in INTRINSICS_FIELDS}
+
+    def scaled(self, width: int, height: int) -> "Intrinsics":
+        """The same camera at another resolution (pixel centres at integers stay consistent)."""
+        sx, sy = width / self.width, height / self.height
+        return Intrinsics(width, height, self.fx * sx, self.fy * sy,
+                          (self.cx + 0.5) * sx - 0.5, (self.cy + 0.5) * sy - 0.5, self.depth_scale)
+
+
+def read_intrinsics(path: Path) -> Intrinsics:
+    """Read and check ``intrinsics.json``; InputError naming the file and field on a problem."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: missing intrinsics (a JSON with {', '.join(INTRINSICS_FIELDS)})")
+    try:
+        data = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise FormatError(f"{path}: not valid JSON ({e})") from None
+    if not isinstance(data, dict):
+        raise FormatError(f"{path}: expected a JSON object")
+    vals = {}
+    for k in INTRINSICS_FIELDS:
+        if k not in data:
+            raise InputError(f"{path}: field '{k}' is missing")
+        v = data[k]
+        if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
+            raise InputError(f"{path}: field '{k}' must be a finite number, got {v!r}")
+        vals[k] = v
+    unknown = sorted(set(data) - set(INTRINSICS_FIELDS))
+    if unknown:
+        raise InputError(f"{path}: unknown field(s) {', '.join(unknown)}")
+    for k in ("width", "height"):
+        if int(vals[k]) != vals[k] or vals[k] <= 0:
+            raise InputError(f"{path}: field '{k}' must be a positive integer, got {vals[k]!r}")
+    for k in ("fx", "fy", "depth_scale"):
+        if vals[k] <= 0:
+            raise InputError(f"{path}: field '{k}' must be positive, got {vals[k]!r}")
+    if not (1e-5 <= vals["depth_scale"] <= 0.1):
+        raise InputError(f"{path}: field 'depth_scale' = {vals['depth_scale']} m/unit is implausible "
+                         "(expected about 0.001 for millimetre depth; 0.0002 for TUM's 1/5000)")
+    return Intrinsics(int(vals["width"]), int(vals["height"]), float(vals["fx"]), float(vals["fy"]),
+                      float(vals["cx"]), float(vals["cy"]), float(vals["depth_scale"]))
+
+
+def write_json_atomic(path: Path, data: object) -> None:
+    """Write JSON to ``path`` through a temporary file and a rename."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2))
+    os.replace(tmp, path)
+
+
+def read_tum_poses(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Read a TUM trajectory: returns (timestamps (N,) s, world_from_cam (N, 4, 4)).
+
+    Checks: 8 numbers a line, all finite, timestamps strictly increasing, unit-ish quaternions.
+    """
+    from scipy.spatial.transform import Rotation
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: missing poses file")
+    rows = []
+    for lineno, line in enumerate(path.read_text().splitlines(), 1):
+        s = line.strip()
+        if not s or s.startswith("#"):
+            continue
+        parts = s.split()
+        if len(parts) != 8:
+            raise FormatError(f"{path}:{lineno}: expected 8 numbers 'timestamp tx ty tz qx qy qz qw', got {len(parts)}")
+        try:
+            vals = [float(p) for p in parts]
+        except ValueError:
+            raise FormatError(f"{path}:{lineno}: not a number in {s!r}") from None
+        if not all(math.isfinite(v) for v in vals):
+            raise InputError(f"{path}:{lineno}: pose contains NaN or infinity")
+        rows.append(vals)
+    if not rows:
+        raise InputError(f"{path}: no poses")
+    a = np.asarray(rows)
+    t = a[:, 0]
+    bad = np.nonzero(np.diff(t) <= 0)[0]
+    if bad.size:
+        i = int(bad[0])
+        raise InputError(f"{path}: timestamps out of order at pose {i + 2} ({t[i + 1]} after {t[i]})")
+    qn = np.linalg.norm(a[:, 4:8], axis=1)
+    if np.any(np.abs(qn - 1) > 1e-2):
+        i = int(np.argmax(np.abs(qn - 1)))
+        raise InputError(f"{path}: pose {i + 1} quaternion is not unit length (|q| = {qn[i]:.4f})")
+    T = np.tile(np.eye(4), (len(a), 1, 1))
+    T[:, :3, :3] = Rotation.from_quat(a[:, 4:8] / qn[:, None]).as_matrix()
+    T[:, :3, 3] = a[:, 1:4]
+    return t, T
+
+
+def write_tum_poses(path: Path, timestamps: np.ndarray, world_from_cam: np.ndarray) -> None:
+    """Write (N,) timestamps and (N, 4, 4) camera-to-world poses as a TUM trajectory."""
+    from scipy.spatial.transform import Rotation
+
+    q = Rotation.from_matrix(world_from_cam[:, :3, :3]).as_quat()
+    lines = ["# timestamp tx ty tz qx qy qz qw (camera-to-world, OpenCV camera axes)"]
+    for t, T, qq in zip(timestamps, world_from_cam, q):
+        lines.append(f"{t:.6f} {T[0, 3]:.6f} {T[1, 3]:.6f} {T[2, 3]:.6f} "
+                     f"{qq[0]:.9f} {qq[1]:.9f} {qq[2]:.9f} {qq[3]:.9f}")
+    Path(path).write_text("\n".join(lines) + "\n")
+
+
+def read_depth_png(path: Path) -> np.ndarray:
+    """Read a 16-bit single-channel depth PNG → (H, W) uint16; FormatError if it is not one."""
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise FormatError(f"{path}: not a readable image")
+    if img.dtype != np.uint16 or img.ndim != 2:
+        raise FormatError(f"{path}: depth must be a 16-bit single-channel PNG, got {img.dtype} with shape {img.shape}")
+    return img
+
+
+def write_depth_png(path: Path, depth_units: np.ndarray) -> None:
+    """Write (H, W) uint16 depth units as a PNG."""
+    if not cv2.imwrite(str(path), depth_units.astype(np.uint16)):
+        raise FormatError(f"{path}: could not write depth PNG")
+
+
+def frame_timestamp(path: Path) -> float | None:
+    """The timestamp in a depth file's name (``000012.345678.png`` → 12.345678), or None."""
+    try:
+        return float(Path(path).stem)
+    except ValueError:
+        return None
+
+
+def read_csv_table(path: Path, columns: tuple[str, ...]) -> np.ndarray:
+    """Read a numeric CSV with a header naming ``columns`` (in any order) → (N, len(columns)).
+
+    Checks the header names every column, rows are finite, and column ``t`` increases.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: missing sensor file")
+    lines = [ln for ln in path.read_text().splitlines() if ln.strip()]
+    if not lines:
+        raise FormatError(f"{path}: empty file")
+    header = [h.strip() for h in lines[0].split(",")]
+    missing = [c for c in columns if c not in header]
+    if missing:
+        raise FormatError(f"{path}: header lacks column(s) {', '.join(missing)} (has {', '.join(header)})")
+    idx = [header.index(c) for c in columns]
+    try:
+        a = np.array([[float(x) for x in ln.split(",")] for ln in lines[1:]], dtype=float)
+    except ValueError as e:
+        raise FormatError(f"{path}: a value is not a number ({e})") from None
+    if a.ndim != 2 or a.shape[0] == 0 or a.shape[1] != len(header):
+        raise FormatError(f"{path}: rows must have {len(header)} numbers each")
+    a = a[:, idx]
+    if not np.all(np.isfinite(a)):
+        r = int(np.nonzero(~np.isfinite(a).all(1))[0][0])
+        raise InputError(f"{path}: row {r + 2} contains NaN or infinity")
+    if "t" in columns:
+        t = a[:, columns.index("t")]
+        bad = np.nonzero(np.diff(t) <= 0)[0]
+        if bad.size:
+            raise InputError(f"{path}: timestamps out of order at row {int(bad[0]) + 3}")
+    return a
+
+
+def write_csv_table(path: Path, columns: tuple[str, ...], data: np.ndarray, fmt: str = "%.6f") -> None:
+    """Write (N, len(columns)) numbers as a CSV with a header."""
+    np.savetxt(path, data, delimiter=",", header=",".join(columns), comments="", fmt=fmt)

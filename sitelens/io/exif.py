@@ -1,0 +1,195 @@
+"""Photo metadata from EXIF: size, focal length prior, GPS fix, capture time.
+
+Read with exifread (tags) and Pillow (size, and a full decode to catch corrupt files).
+Frames: GPS is WGS84 (degrees, metres above the ellipsoid/sea level as the camera writes it);
+the focal prior is in pixels of the stored image (max side convention, as COLMAP uses).
+"""
+from __future__ import annotations
+
+import json
+import logging
+import math
+from dataclasses import dataclass
+from datetime import datetime
+from fractions import Fraction
+from pathlib import Path
+
+import exifread
+from PIL import Image, UnidentifiedImageError
+
+from sitelens.errors import FormatError
+
+logger = logging.getLogger(__name__)
+
+IMAGE_SUFFIXES = frozenset({".jpg", ".jpeg", ".png", ".tif", ".tiff"})
+
+#: Sensor width in millimetres of common site cameras (phones, drones), keyed by
+#: lower-case "make model". Used with EXIF FocalLength when FocalLengthIn35mmFilm is absent.
+SENSOR_WIDTH_MM: dict[str, float] = {
+    "apple iphone 4s": 4.54,
+    "apple iphone 5": 4.54,
+    "apple iphone 6": 4.80,
+    "apple iphone 7": 4.80,
+    "apple iphone 8": 4.80,
+    "apple iphone x": 4.80,
+    "apple iphone 11": 5.76,
+    "apple iphone 12": 5.76,
+    "apple iphone 13": 7.01,
+    "samsung sm-g950f": 5.76,
+    "samsung sm-g991b": 7.30,
+    "google pixel 3": 5.76,
+    "google pixel 6": 8.20,
+    "dji fc300s": 6.17,   # Phantom 3 Advanced/Professional
+    "dji fc300x": 6.17,
+    "dji fc330": 6.17,    # Phantom 4
+    "dji fc220": 6.17,    # Mavic Pro
+    "dji fc6310": 13.2,   # Phantom 4 Pro
+    "dji fc6310s": 13.2,
+    "dji fc3170": 6.40,   # Mavic Air 2
+    "dji fc7303": 6.17,   # Mini 2
+    "dji fc3411": 13.2,   # Air 2S
+    "hasselblad l1d-20c": 13.2,  # Mavic 2 Pro
+    "hasselblad l2d-20c": 17.3,  # Mavic 3
+    "dji zenmuse p1": 35.9,
+    "gopro hero4 black": 6.17,
+    "gopro hero7 black": 6.17,
+}
+
+#: COLMAP's default when nothing is known: f = 1.2 * max(width, height).
+DEFAULT_FOCAL_FACTOR = 1.2
+
+
+@dataclass(frozen=True)
+class PhotoMeta:
+    """What sitelens needs of one photo.
+
+    focal_px: focal length prior in pixels of this image (None when EXIF gives nothing);
+    focal_source: "exif_35mm" | "exif_sensor_table" | "none";
+    lat_deg/lon_deg/alt_m: WGS84 GPS fix (alt may be None), None without GPS;
+    capture_time: ISO 8601 string or None.
+    """
+
+    path: Path
+    width: int
+    height: int
+    make: str | None
+    model: str | None
+    focal_mm: float | None
+    focal_35mm: float | None
+    focal_px: float | None
+    focal_source: str
+    lat_deg: float | None
+    lon_deg: float | None
+    alt_m: float | None
+    capture_time: str | None
+    has_exif: bool
+
+    @property
+    def has_gps(self) -> bool:
+        return self.lat_deg is not None and self.lon_deg is not None
+
+    @property
+    def focal_px_or_default(self) -> float:
+        """The prior, or COLMAP's default 1.2 * max side when EXIF has none (pixels)."""
+        return self.focal_px if self.focal_px is not None else DEFAULT_FOCAL_FACTOR * max(self.width, self.height)
+
+
+def _ratio(value) -> float:
+    """An exifread Ratio / int / list of one → float."""
+    if isinstance(value, list):
+        value = value[0]
+    if hasattr(value, "num") and hasattr(value, "den"):
+        return float(Fraction(value.num, value.den)) if value.den else float("nan")
+    return float(value)
+
+
+def _tag(tags: dict, name: str):
+    t = tags.get(name)
+    return None if t is None else t.values
+
+
+def _dms(values, ref: str | None) -> float:
+    deg = sum(_ratio(v) / 60.0**i for i, v in enumerate(values[:3]))
+    return -deg if (ref or "").upper() in ("S", "W") else deg
+
+
+def _capture_time(tags: dict) -> str | None:
+    for name in ("EXIF DateTimeOriginal", "EXIF DateTimeDigitized", "Image DateTime"):
+        v = _tag(tags, name)
+        if v:
+            try:
+                return datetime.strptime(str(v).strip(), "%Y:%m:%d %H:%M:%S").isoformat()
+            except ValueError:
+                continue
+    desc = _tag(tags, "Image ImageDescription")  # Mapillary app: JSON with MAPCaptureTime
+    if desc and str(desc).lstrip().startswith("{"):
+        try:
+            t = json.loads(str(desc)).get("MAPCaptureTime")
+            if t:
+                return datetime.strptime(t, "%Y_%m_%d_%H_%M_%S_%f").isoformat(timespec="milliseconds")
+        except (ValueError, AttributeError):
+            pass
+    return None
+
+
+def focal_prior_px(width: int, height: int, make: str | None, model: str | None,
+                   focal_mm: float | None, focal_35mm: float | None) -> tuple[float | None, str]:
+    """Focal length prior in pixels and where it came from.
+
+    A known sensor width (table) with FocalLength wins; else FocalLengthIn35mmFilm by the
+    diagonal definition of the 35 mm equivalent (f_px = f35 / 43.27 mm · diagonal_px).
+    """
+    key = f"{(make or '').strip()} {(model or '').strip()}".lower().strip()
+    sensor = SENSOR_WIDTH_MM.get(key)
+    if sensor and focal_mm and focal_mm > 0:
+        return focal_mm / sensor * max(width, height), "exif_sensor_table"
+    if focal_35mm and focal_35mm > 0:
+        return focal_35mm / math.hypot(36.0, 24.0) * math.hypot(width, height), "exif_35mm"
+    return None, "none"
+
+
+def read_photo_meta(path: Path) -> PhotoMeta:
+    """Decode the image fully (a corrupt or truncated file raises FormatError) and read its EXIF."""
+    path = Path(path)
+    try:
+        with Image.open(path) as im:
+            im.load()
+            width, height = im.size
+    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as e:
+        raise FormatError(f"{path}: not a readable image ({e})") from e
+    with open(path, "rb") as f:
+        try:
+            tags = exifread.process_file(f, details=False)
+        except Exception as e:  # exifread raises assorted errors on broken EXIF blocks
+            logger.warning("%s: EXIF block unreadable (%s); treated as no EXIF", path, e)
+            tags = {}
+    make = str(_tag(tags, "Image Make")).strip() if _tag(tags, "Image Make") else None
+    model = str(_tag(tags, "Image Model")).strip() if _tag(tags, "Image Model") else None
+    fl = _tag(tags, "EXIF FocalLength")
+    focal_mm = _ratio(fl) if fl else None
+    f35 = _tag(tags, "EXIF FocalLengthIn35mmFilm")
+    focal_35 = _ratio(f35) if f35 else None
+    focal_px, source = focal_prior_px(width, height, make, model, focal_mm, focal_35)
+
+    lat = lon = alt = None
+    la, lo = _tag(tags, "GPS GPSLatitude"), _tag(tags, "GPS GPSLongitude")
+    if la and lo:
+        try:
+            lat = _dms(la, str(_tag(tags, "GPS GPSLatitudeRef") or "N"))
+            lon = _dms(lo, str(_tag(tags, "GPS GPSLongitudeRef") or "E"))
+            a = _tag(tags, "GPS GPSAltitude")
+            if a:
+                alt = _ratio(a)
+                ref = _tag(tags, "GPS GPSAltitudeRef")
+                if ref and int(ref[0] if isinstance(ref, list) else ref) == 1:
+                    alt = -alt
+            if not (-90 <= lat <= 90 and -180 <= lon <= 180) or (lat == 0 and lon == 0):
+                logger.warning("%s: GPS GPSLatitude/GPSLongitude out of range or 0,0; ignored", path)
+                lat = lon = alt = None
+        except (ValueError, ZeroDivisionError, TypeError, IndexError):
+            logger.warning("%s: GPS tags unreadable; ignored", path)
+            lat = lon = alt = None
+    return PhotoMeta(path=path, width=width, height=height, make=make, model=model,
+                     focal_mm=focal_mm, focal_35mm=focal_35, focal_px=focal_px, focal_source=source,
+                     lat_deg=lat, lon_deg=lon, alt_m=alt, capture_time=_capture_time(tags),
+                     has_exif=bool(tags))

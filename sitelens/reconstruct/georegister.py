@@ -1,0 +1,205 @@
+"""Geo-registration: WGS84 ↔ local ENU metres, and a robust similarity model → ENU.
+
+Frames: "model" is the arbitrary SfM frame; "enu" is local east-north-up metres around a
+site origin (lat, lon, alt; WGS84 ellipsoidal height as the photos give it).
+A similarity maps x_enu = scale · R · x_model + t (``enu_from_model``, a 4×4 matrix).
+"""
+from __future__ import annotations
+
+import itertools
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+import pycolmap
+from pyproj import Transformer
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class EnuOrigin:
+    """Site origin; ``to_enu``/``to_wgs84`` convert (N, 3) arrays (deg, deg, m) ↔ (N, 3) metres."""
+
+    lat_deg: float
+    lon_deg: float
+    alt_m: float
+
+    def _pipeline(self) -> Transformer:
+        return Transformer.from_pipeline(
+            "+proj=pipeline +step +proj=axisswap +order=2,1 +step +proj=unitconvert +xy_in=deg +xy_out=rad "
+            "+step +proj=cart +ellps=WGS84 "
+            f"+step +proj=topocentric +ellps=WGS84 +lat_0={self.lat_deg!r} +lon_0={self.lon_deg!r} +h_0={self.alt_m!r}")
+
+    def to_enu(self, lat_lon_alt: np.ndarray) -> np.ndarray:
+        """(N, 3) latitude°, longitude°, altitude m → (N, 3) east, north, up metres."""
+        a = np.atleast_2d(np.asarray(lat_lon_alt, dtype=float))
+        e, n, u = self._pipeline().transform(a[:, 0], a[:, 1], a[:, 2])
+        return np.column_stack([e, n, u])
+
+    def to_wgs84(self, enu: np.ndarray) -> np.ndarray:
+        """(N, 3) east, north, up metres → (N, 3) latitude°, longitude°, altitude m."""
+        a = np.atleast_2d(np.asarray(enu, dtype=float))
+        lat, lon, h = self._pipeline().transform(a[:, 0], a[:, 1], a[:, 2], direction="INVERSE")
+        return np.column_stack([lat, lon, h])
+
+    def to_dict(self) -> dict:
+        return {"lat_deg": self.lat_deg, "lon_deg": self.lon_deg, "alt_m": self.alt_m}
+
+
+def origin_from_fixes(lat_lon_alt: np.ndarray) -> EnuOrigin:
+    """Site origin = per-axis median of the GPS fixes (robust to a stray photo)."""
+    m = np.median(np.asarray(lat_lon_alt, dtype=float), axis=0)
+    return EnuOrigin(float(m[0]), float(m[1]), float(m[2]))
+
+
+@dataclass(frozen=True)
+class Alignment:
+    """A similarity enu_from_model fitted to point pairs, with its residuals.
+
+    enu_from_model: (4, 4) homogeneous similarity; residuals_m: (N,) metres per pair (all
+    pairs, inliers or not); inliers: (N,) bool; method: "sim3_ransac" (7 DOF) or
+    "levelled_4dof" (model first levelled by the cameras' up vectors, then scale, heading and
+    shift: used when the cameras stand on a line, where 7 DOF are not determined).
+    """
+
+    enu_from_model: np.ndarray
+    residuals_m: np.ndarray
+    inliers: np.ndarray
+    method: str
+    notes: tuple[str, ...] = field(default_factory=tuple)
+
+    @property
+    def scale(self) -> float:
+        return float(np.cbrt(np.linalg.det(self.enu_from_model[:3, :3])))
+
+    @property
+    def residual_median_m(self) -> float:
+        return float(np.median(self.residuals_m[self.inliers])) if self.inliers.any() else float("nan")
+
+    def apply(self, x_model: np.ndarray) -> np.ndarray:
+        """(N, 3) model → (N, 3) ENU metres."""
+        x = np.atleast_2d(x_model)
+        return x @ self.enu_from_model[:3, :3].T + self.enu_from_model[:3, 3]
+
+    def as_sim3d(self) -> pycolmap.Sim3d:
+        s = self.scale
+        return pycolmap.Sim3d(s, pycolmap.Rotation3d(self.enu_from_model[:3, :3] / s), self.enu_from_model[:3, 3])
+
+
+def _umeyama(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """Least-squares similarity dst ≈ s R src + t for (N, d) arrays; returns (d+1, d+1)."""
+    d = src.shape[1]
+    mu_s, mu_d = src.mean(0), dst.mean(0)
+    xs, xd = src - mu_s, dst - mu_d
+    cov = xd.T @ xs / len(src)
+    U, S, Vt = np.linalg.svd(cov)
+    D = np.eye(d)
+    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
+        D[-1, -1] = -1
+    R = U @ D @ Vt
+    var_s = (xs**2).sum() / len(src)
+    s = float(np.trace(np.diag(S) @ D) / var_s) if var_s > 0 else 1.0
+    T = np.eye(d + 1)
+    T[:d, :d] = s * R
+    T[:d, d] = mu_d - s * R @ mu_s
+    return T
+
+
+def _rotation_to(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Rotation taking unit vector a to unit vector b (3×3)."""
+    a, b = a / np.linalg.norm(a), b / np.linalg.norm(b)
+    v, c = np.cross(a, b), float(a @ b)
+    if np.linalg.norm(v) < 1e-12:
+        if c > 0:
+            return np.eye(3)
+        p = np.array([1.0, 0, 0]) if abs(a[0]) < 0.9 else np.array([0, 1.0, 0])
+        axis = np.cross(a, p)
+        axis /= np.linalg.norm(axis)
+        return 2 * np.outer(axis, axis) - np.eye(3)
+    vx = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+    return np.eye(3) + vx + vx @ vx / (1 + c)
+
+
+def _residuals(T: np.ndarray, src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    return np.linalg.norm(src @ T[:3, :3].T + T[:3, 3] - dst, axis=1)
+
+
+def _levelled_4dof(src: np.ndarray, dst: np.ndarray, up_model: np.ndarray, threshold_m: float,
+                   rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Level the model (up_model → +z), then RANSAC a 2-D similarity on east/north and a height shift."""
+    R_level = _rotation_to(up_model, np.array([0.0, 0.0, 1.0]))
+    lev = src @ R_level.T
+    n = len(src)
+    pairs = list(itertools.combinations(range(n), 2))
+    if len(pairs) > 2000:
+        pairs = [tuple(rng.choice(n, 2, replace=False)) for _ in range(2000)]
+    best, best_count, best_err = None, -1, np.inf
+    for i, j in pairs:
+        if np.linalg.norm(lev[i, :2] - lev[j, :2]) < 1e-9:
+            continue
+        T2 = _umeyama(lev[[i, j], :2], dst[[i, j], :2])
+        err = np.linalg.norm(lev[:, :2] @ T2[:2, :2].T + T2[:2, 2] - dst[:, :2], axis=1)
+        inl = err < threshold_m
+        c, e = int(inl.sum()), float(np.median(err))
+        if c > best_count or (c == best_count and e < best_err):
+            best, best_count, best_err = inl, c, e
+    if best is None or best_count < 2:
+        raise ValueError("no two distinct camera positions to align")
+    T2 = _umeyama(lev[best, :2], dst[best, :2])
+    s = float(np.sqrt(abs(np.linalg.det(T2[:2, :2]))))
+    T = np.eye(4)
+    T[:2, :2] = T2[:2, :2]
+    T[2, 2] = s
+    T[:2, 3] = T2[:2, 2]
+    T[2, 3] = float(np.median(dst[best, 2] - s * lev[best, 2]))
+    T[:3, :3] = T[:3, :3] @ R_level
+    return T, _residuals(T, src, dst) < threshold_m
+
+
+def align_similarity(points_model: np.ndarray, points_enu: np.ndarray, *, threshold_m: float,
+                     up_model: np.ndarray | None = None, seed: int = 0) -> Alignment:
+    """Robust similarity enu_from_model from (N, 3) model points to (N, 3) ENU metres (N ≥ 3).
+
+    threshold_m: inlier distance (≈ 3 × the positions' noise). Uses pycolmap's LO-RANSAC
+    (``estimate_sim3d_robust``) then a least-squares refit on the inliers; falls back to the
+    levelled 4-DOF fit when the points are nearly collinear and ``up_model`` is given.
+    """
+    src = np.asarray(points_model, dtype=float)
+    dst = np.asarray(points_enu, dtype=float)
+    if len(src) != len(dst) or len(src) < 3:
+        raise ValueError(f"need at least 3 point pairs, got {len(src)}")
+    rng = np.random.default_rng(seed)
+    sv = np.linalg.svd(dst - dst.mean(0), compute_uv=False)
+    collinear = sv[0] <= 0 or sv[1] / sv[0] < 0.1
+    notes: list[str] = []
+    if collinear and up_model is not None:
+        T, inl = _levelled_4dof(src, dst, up_model, threshold_m, rng)
+        method = "levelled_4dof"
+        notes.append("camera positions nearly collinear: model levelled by the cameras' up direction")
+    else:
+        if collinear:
+            notes.append("camera positions nearly collinear and no up direction: rotation about the line is weak")
+        opts = pycolmap.RANSACOptions()
+        opts.max_error = float(threshold_m)
+        opts.random_seed = seed
+        sim = pycolmap.estimate_sim3d_robust(src, dst, opts)
+        if sim is None:
+            T = _umeyama(src, dst)
+        else:
+            T = np.eye(4)
+            T[:3, :] = sim.matrix()
+        inl = _residuals(T, src, dst) < threshold_m
+        if inl.sum() >= 3:
+            T = _umeyama(src[inl], dst[inl])
+            inl = _residuals(T, src, dst) < threshold_m
+        method = "sim3_ransac"
+    res = _residuals(T, src, dst)
+    return Alignment(enu_from_model=T, residuals_m=res, inliers=inl, method=method, notes=tuple(notes))
+
+
+def cameras_up_model(cam_from_world_rotations: list[np.ndarray]) -> np.ndarray:
+    """Mean 'up' direction (−y camera axis) of upright photos in the model frame, unit (3,)."""
+    ups = np.array([-R[1, :] for R in cam_from_world_rotations])  # row 1 of R = camera y-axis in world
+    u = ups.sum(0)
+    return u / np.linalg.norm(u)

@@ -1,0 +1,378 @@
+"""The ``features`` registration method: RootSIFT of the frame against a reference database.
+
+A frame is registered onto the drawing through a reference photo that was registered to the
+drawing once (``H_drawing_from_ref``):
+
+1. RootSIFT on the frame, detected on a downscaled copy (``FeatureConf.detect_scale``) and
+   capped to the ``n_features`` strongest keypoints; keypoints come back in full-resolution
+   frame pixels.
+2. One FLANN k-nearest-neighbour query against every reference's descriptors at once
+   (:class:`sitelens.register.refdb.ReferenceDB` stacks them, each tagged with its reference),
+   then Lowe's ratio test *within each reference* (the two nearest neighbours of the same
+   reference), so that overlapping references do not cancel each other's matches.
+3. The ratio-test matches vote for their reference; GPS (a drawing position and a radius)
+   narrows the references that may be voted for; the ``top_k`` references by votes are tried.
+4. Per candidate, a USAC_MAGSAC homography ``H_ref_from_frame``; it is accepted with at least
+   ``min_inliers`` inliers and a plausible shape (the frame quad maps to a convex,
+   orientation-keeping quad of plausible area). The best accepted one gives
+   ``H_drawing_from_frame = H_drawing_from_ref · H_ref_from_frame``.
+
+Frames of reference: frame pixels (u right, v down, origin top-left, pixel centres at integer
+coordinates, OpenCV's convention); reference pixels likewise; drawing metres (x right, y up).
+"""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import cv2
+import numpy as np
+
+from sitelens.errors import InputError
+from sitelens.geo.homography import apply_homography, compose, polygon_is_convex
+from sitelens.register.result import Registration, error_estimate_cm, failed
+
+if TYPE_CHECKING:
+    from sitelens.register.refdb import ReferenceDB
+
+logger = logging.getLogger(__name__)
+
+METHOD = "features"
+
+
+@dataclass(frozen=True)
+class FeatureConf:
+    """Settings of the features method. ``name`` encodes those that the reference cache depends on.
+
+    Frame side (per frame, no cache): ``n_features`` strongest SIFT keypoints detected on the frame
+    scaled by ``detect_scale``. Reference side (cached): ``ref_n_features`` keypoints on each
+    reference scaled so that its long side is at most ``ref_max_px``. Lengths in pixels are full
+    resolution frame or reference pixels; ``gps_radius_m`` is drawing metres.
+    """
+
+    n_features: int = 2000            # keypoints kept on the frame (strongest by response)
+    detect_scale: float = 0.5         # the frame is detected at this scale (0 < s ≤ 1)
+    ref_n_features: int = 4000        # keypoints kept per reference
+    ref_max_px: int = 1600            # references are detected with their long side at most this
+    contrast_threshold: float = 0.02  # SIFT contrastThreshold (OpenCV's default 0.04 finds few on smooth walls)
+    ratio: float = 0.8                # Lowe's ratio test, within one reference
+    knn: int = 6                      # neighbours fetched over the stacked database
+    flann_trees: int = 4              # randomized KD-trees of the index
+    flann_checks: int = 32            # leaves visited per query
+    min_keypoints: int = 30           # fewer on the frame: "no_texture"
+    min_inliers: int = 20             # RANSAC inliers needed to accept a homography
+    top_k: int = 4                    # candidate references tried by RANSAC
+    ransac_px: float = 4.0            # MAGSAC threshold, reference pixels
+    ransac_iters: int = 2000
+    ransac_confidence: float = 0.999
+    gps_radius_m: float = 15.0        # default narrowing radius (drawing metres) when a position is given
+    min_area_ratio: float = 1e-3      # frame quad area in the reference / reference area: plausible band
+    max_area_ratio: float = 100.0
+    max_w_ratio: float = 10.0         # largest/smallest homogeneous w over the frame corners ("wildly non-affine")
+    eval_grid: int = 5                # eval_grid × eval_grid frame points for error_estimate_cm
+
+    def __post_init__(self) -> None:
+        checks = [
+            ("n_features", self.n_features >= 10), ("detect_scale", 0.0 < self.detect_scale <= 1.0),
+            ("ref_n_features", self.ref_n_features >= 10), ("ref_max_px", self.ref_max_px >= 64),
+            ("contrast_threshold", self.contrast_threshold > 0), ("ratio", 0.0 < self.ratio < 1.0),
+            ("knn", self.knn >= 2), ("flann_trees", self.flann_trees >= 1), ("flann_checks", self.flann_checks >= 1),
+            ("min_keypoints", self.min_keypoints >= 4), ("min_inliers", self.min_inliers >= 4),
+            ("top_k", self.top_k >= 1), ("ransac_px", self.ransac_px > 0), ("ransac_iters", self.ransac_iters >= 10),
+            ("ransac_confidence", 0.0 < self.ransac_confidence < 1.0), ("gps_radius_m", self.gps_radius_m > 0),
+            ("min_area_ratio", 0 < self.min_area_ratio < self.max_area_ratio), ("max_w_ratio", self.max_w_ratio > 1),
+            ("eval_grid", self.eval_grid >= 2),
+        ]
+        for key, ok in checks:
+            if not ok:
+                raise InputError(f"FeatureConf.{key}: invalid value {getattr(self, key)!r}")
+
+    @property
+    def name(self) -> str:
+        """Name of the reference-side settings, used in cache file names (``rootsift-n4000-m1600-c0.02-t4``)."""
+        return (f"rootsift-n{self.ref_n_features}-m{self.ref_max_px}-c{self.contrast_threshold:g}"
+                f"-t{self.flann_trees}")
+
+    @property
+    def frame_name(self) -> str:
+        """Name of the frame-side settings, for reports (``rootsift-n2000-s0.5``)."""
+        return f"rootsift-n{self.n_features}-s{self.detect_scale:g}"
+
+
+@dataclass(frozen=True)
+class Features:
+    """Keypoints and RootSIFT descriptors of one image.
+
+    ``keypoints_px``: (N, 2) float32, full-resolution pixels of the image (pixel centres at integers).
+    ``descriptors``: (N, 128) float32, RootSIFT (unit L2 norm, non-negative).
+    ``width``/``height``: the full-resolution image size in pixels.
+    """
+
+    keypoints_px: np.ndarray
+    descriptors: np.ndarray
+    width: int
+    height: int
+
+    def __len__(self) -> int:
+        return int(len(self.keypoints_px))
+
+
+def rootsift(descriptors: np.ndarray, eps: float = 1e-12) -> np.ndarray:
+    """RootSIFT (Arandjelović & Zisserman 2012): L1-normalise each SIFT descriptor, then square-root.
+
+    ``descriptors``: (N, D) non-negative. Returns (N, D) float32 with unit L2 norm per row, so
+    that the Euclidean distance between RootSIFT vectors is the Hellinger distance between the SIFT
+    histograms. An all-zero row stays zero.
+    """
+    d = np.asarray(descriptors, dtype=np.float32)
+    if d.ndim != 2:
+        raise InputError(f"descriptors: expected an (N, D) array, got shape {d.shape}")
+    if d.size and d.min() < 0:
+        raise InputError("descriptors: SIFT descriptors are non-negative; got negative values")
+    l1 = d.sum(axis=1, keepdims=True)
+    return np.sqrt(d / np.maximum(l1, eps)).astype(np.float32)
+
+
+def to_gray(image: np.ndarray, what: str = "image") -> np.ndarray:
+    """(H, W) or (H, W, 3|4) uint8 → (H, W) uint8 grey."""
+    img = np.asarray(image)
+    if img.ndim == 3 and img.shape[2] == 1:
+        img = img[:, :, 0]
+    if img.ndim == 3 and img.shape[2] in (3, 4):
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY if img.shape[2] == 3 else cv2.COLOR_BGRA2GRAY)
+    if img.ndim != 2 or img.size == 0:
+        raise InputError(f"{what}: expected an (H, W) or (H, W, 3) image, got shape {np.asarray(image).shape}")
+    if img.dtype != np.uint8:
+        raise InputError(f"{what}: expected uint8 pixels, got {img.dtype}")
+    return img
+
+
+def _detect(gray: np.ndarray, scale: float, n_features: int, contrast: float) -> Features:
+    h, w = gray.shape
+    small = gray if scale == 1.0 else cv2.resize(gray, (max(1, round(w * scale)), max(1, round(h * scale))),
+                                                  interpolation=cv2.INTER_AREA)
+    sift = cv2.SIFT_create(nfeatures=n_features, contrastThreshold=contrast)
+    kps, desc = sift.detectAndCompute(small, None)
+    if desc is None or len(kps) == 0:
+        return Features(np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32), w, h)
+    pts = np.array([k.pt for k in kps], dtype=np.float64)
+    if scale != 1.0:  # pixel centres: full = (small + 0.5) / s - 0.5, per axis with the true ratio
+        sx, sy = small.shape[1] / w, small.shape[0] / h
+        pts = (pts + 0.5) / np.array([sx, sy]) - 0.5
+    if len(kps) > n_features:  # SIFT keeps ties at the cut; keep exactly the strongest n
+        keep = np.argsort([-k.response for k in kps], kind="stable")[:n_features]
+        pts, desc = pts[keep], desc[keep]
+    return Features(pts.astype(np.float32), rootsift(desc), w, h)
+
+
+def extract(image: np.ndarray, conf: FeatureConf = FeatureConf()) -> Features:
+    """RootSIFT of a *frame*: detected at ``conf.detect_scale``, ``conf.n_features`` strongest kept.
+
+    ``image``: (H, W[, 3]) uint8 (BGR or grey). Keypoints are returned in full-resolution pixels.
+    """
+    gray = to_gray(image, "frame")
+    return _detect(gray, conf.detect_scale, conf.n_features, conf.contrast_threshold)
+
+
+def extract_reference(image: np.ndarray, conf: FeatureConf = FeatureConf()) -> Features:
+    """RootSIFT of a *reference* photo: long side scaled to at most ``conf.ref_max_px``, ``conf.ref_n_features`` kept."""
+    gray = to_gray(image, "reference")
+    scale = min(1.0, conf.ref_max_px / max(gray.shape))
+    return _detect(gray, scale, conf.ref_n_features, conf.contrast_threshold)
+
+
+# -- localisation -------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Matches:
+    """Ratio-test matches of a frame against the database: ``frame_idx``/``db_idx`` (K,), ``ref`` (K,) reference index."""
+
+    frame_idx: np.ndarray
+    db_idx: np.ndarray
+    ref: np.ndarray
+
+
+def ratio_matches(idx: np.ndarray, dist2: np.ndarray, ref_of: np.ndarray, ratio: float) -> Matches:
+    """Lowe's ratio test within each reference, from a k-NN result over the stacked database.
+
+    ``idx``/``dist2``: (Q, k) neighbour indices into the database and squared L2 distances (FLANN's
+    order: nearest first); ``ref_of``: (M,) the reference of each database descriptor. For every
+    query and every reference among its k neighbours, the nearest neighbour of that reference is
+    a match when it is closer than ``ratio`` × the second nearest of the *same* reference (or, if
+    that one is not among the k, the k-th neighbour's distance, a lower bound of it).
+    """
+    q, k = idx.shape
+    valid = idx >= 0
+    refs = np.where(valid, ref_of[np.clip(idx, 0, None)], -1)
+    r2 = ratio * ratio
+    fi, di, rr = [], [], []
+    last = dist2[:, k - 1]
+    for j in range(k - 1):
+        rj = refs[:, j]
+        first = valid[:, j].copy()
+        for jj in range(j):
+            first &= refs[:, jj] != rj
+        second = last.copy()
+        found = np.zeros(q, dtype=bool)
+        for jj in range(j + 1, k):
+            hit = (refs[:, jj] == rj) & ~found
+            second = np.where(hit, dist2[:, jj], second)
+            found |= hit
+        ok = first & (dist2[:, j] < r2 * second)
+        sel = np.nonzero(ok)[0]
+        fi.append(sel)
+        di.append(idx[sel, j])
+        rr.append(rj[sel])
+    return Matches(np.concatenate(fi).astype(np.int64), np.concatenate(di).astype(np.int64),
+                   np.concatenate(rr).astype(np.int64))
+
+
+def frame_grid_px(width: int, height: int, n: int) -> np.ndarray:
+    """An n × n grid of frame pixels spanning the frame (5% inside its borders), (n², 2)."""
+    us = np.linspace(0.05 * width, 0.95 * width, n)
+    vs = np.linspace(0.05 * height, 0.95 * height, n)
+    return np.array([(u, v) for v in vs for u in us], dtype=np.float64)
+
+
+def _shape_problem(H_ref_from_frame: np.ndarray, width: int, height: int, ref_size: tuple[int, int],
+                   conf: FeatureConf) -> str | None:
+    """Why ``H_ref_from_frame`` is implausible, or None. The frame quad must stay in front (w > 0),
+    keep its orientation, be convex, of plausible area in the reference, and not wildly projective."""
+    if not np.isfinite(H_ref_from_frame).all():
+        return "homography is not finite"
+    corners = np.array([[0, 0], [width, 0], [width, height], [0, height]], dtype=np.float64)
+    w = np.column_stack([corners, np.ones(4)]) @ H_ref_from_frame[2]
+    if not (np.all(w > 0) or np.all(w < 0)):
+        return "the frame's horizon line crosses the frame (points map to infinity)"
+    w = np.abs(w)
+    if w.max() / w.min() > conf.max_w_ratio:
+        return f"wildly non-affine (corner scale ratio {w.max() / w.min():.1f} > {conf.max_w_ratio:g})"
+    quad = apply_homography(H_ref_from_frame, corners)
+    if not polygon_is_convex(quad):
+        return "the frame maps to a non-convex quadrilateral"
+    x, y = quad[:, 0], quad[:, 1]
+    signed = 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
+    if signed <= 0:  # TL, TR, BR, BL is clockwise on screen = positive area with v down
+        return "the homography mirrors the frame"
+    ratio = signed / float(ref_size[0] * ref_size[1])
+    if not conf.min_area_ratio <= ratio <= conf.max_area_ratio:
+        return f"implausible area (frame covers {ratio:.3g}× the reference)"
+    return None
+
+
+def localize_features(image: np.ndarray, db: "ReferenceDB", *, name: str, conf: FeatureConf = FeatureConf(),
+                      near_drawing_m: tuple[float, float] | None = None,
+                      near_radius_m: float | None = None) -> Registration:
+    """Register one frame onto the drawing through the reference database.
+
+    ``image``: (H, W[, 3]) uint8 frame. ``near_drawing_m``: an approximate drawing position (metres)
+    of the frame centre, e.g. from the gps method; then only references whose drawing footprint lies
+    within ``near_radius_m`` (default ``conf.gps_radius_m``) are candidates, or all of them if none is
+    (logged). Returns a :class:`Registration` with method ``"features"``; statuses ``ok``,
+    ``no_texture``, ``no_candidates``, ``too_few_inliers``, ``degenerate``, each with a reason.
+    ``timings_ms`` holds ``detect``, ``match``, ``ransac``; ``references`` the candidates tried,
+    the chosen one first. Never raises for image content; raises :class:`InputError` for a
+    malformed image array.
+    """
+    t0 = time.perf_counter()
+    timings: dict[str, float] = {}
+    gray = to_gray(image, name)
+    height, width = gray.shape
+
+    def fail(status: Any, reason: str) -> Registration:
+        return failed(name, METHOD, status, reason, width=width, height=height,
+                      latency_ms=(time.perf_counter() - t0) * 1e3, timings_ms=dict(timings))
+
+    feats = _detect(gray, conf.detect_scale, conf.n_features, conf.contrast_threshold)
+    t1 = time.perf_counter()
+    timings["detect"] = (t1 - t0) * 1e3
+    if len(feats) < conf.min_keypoints:
+        return fail("no_texture", f"only {len(feats)} keypoints on the frame (need {conf.min_keypoints})")
+    if db.n_references == 0 or db.n_descriptors == 0:
+        return fail("no_candidates", "the reference database is empty")
+
+    allowed = np.ones(db.n_references, dtype=bool)
+    if near_drawing_m is not None:
+        radius = conf.gps_radius_m if near_radius_m is None else float(near_radius_m)
+        near = db.references_near(near_drawing_m, radius)
+        if len(near):
+            allowed[:] = False
+            allowed[near] = True
+        else:
+            logger.info("%s: no reference footprint within %.1f m of drawing (%.2f, %.2f); trying all %d",
+                        name, radius, near_drawing_m[0], near_drawing_m[1], db.n_references)
+
+    idx, dist2 = db.knn(feats.descriptors, conf.knn, conf.flann_checks)
+    m = ratio_matches(idx, dist2, db.ref_of, conf.ratio)
+    keep = allowed[m.ref]
+    m = Matches(m.frame_idx[keep], m.db_idx[keep], m.ref[keep])
+    votes = np.bincount(m.ref, minlength=db.n_references)
+    order = [int(r) for r in np.argsort(-votes, kind="stable")[:conf.top_k] if votes[r] > 0]
+    t2 = time.perf_counter()
+    timings["match"] = (t2 - t1) * 1e3
+    if not order:
+        timings["ransac"] = 0.0
+        return fail("no_candidates", f"no ratio-test match with any of {int(allowed.sum())} candidate references")
+
+    best: tuple[int, int, np.ndarray, np.ndarray] | None = None   # (ref, inliers, H_ref_from_frame, mask)
+    best_count, best_count_ref = 0, order[0]
+    problems: list[str] = []
+    for r in order:
+        if votes[r] < conf.min_inliers:  # cannot reach min_inliers; sorted, so neither can the rest
+            break
+        sel = m.ref == r
+        src = feats.keypoints_px[m.frame_idx[sel]].astype(np.float64)
+        dst = db.keypoints_px[m.db_idx[sel]].astype(np.float64)
+        H, mask = cv2.findHomography(src, dst, cv2.USAC_MAGSAC, conf.ransac_px,
+                                     maxIters=conf.ransac_iters, confidence=conf.ransac_confidence)
+        if H is None or mask is None:
+            continue
+        mask = mask.ravel().astype(bool)
+        n_in = int(mask.sum())
+        if n_in > best_count:
+            best_count, best_count_ref = n_in, r
+        if n_in < conf.min_inliers:
+            continue
+        problem = _shape_problem(H, width, height, db.ref_size(r), conf)
+        if problem is not None:
+            problems.append(f"{db.ids[r]}: {problem}")
+            continue
+        if best is None or n_in > best[1]:
+            best = (r, n_in, H, mask)
+    t3 = time.perf_counter()
+    timings["ransac"] = (t3 - t2) * 1e3
+
+    if best is None:
+        if problems:
+            return fail("degenerate", "; ".join(problems))
+        return fail("too_few_inliers",
+                    f"best reference {db.ids[best_count_ref]} had {best_count} inliers "
+                    f"({int(votes[best_count_ref])} matches; need {conf.min_inliers})")
+
+    r, n_in, H_ref_from_frame, mask = best
+    H_drawing_from_ref = db.H_drawing_from_ref[r]
+    H_drawing_from_frame = compose(H_drawing_from_ref, H_ref_from_frame)
+    corners = np.array([[0, 0], [width, 0], [width, height], [0, height]], dtype=np.float64)
+    quad_m = apply_homography(H_drawing_from_frame, corners)
+    if not (np.isfinite(quad_m).all() and polygon_is_convex(quad_m)):
+        return fail("degenerate", f"{db.ids[r]}: the frame maps to a non-convex drawing quadrilateral")
+    sel = np.nonzero(m.ref == r)[0][mask]
+    src_px = feats.keypoints_px[m.frame_idx[sel]].astype(np.float64)
+    dst_m = apply_homography(H_drawing_from_ref, db.keypoints_px[m.db_idx[sel]])
+    est = error_estimate_cm(H_drawing_from_frame, src_px, dst_m, frame_grid_px(width, height, conf.eval_grid))
+    refs = (db.ids[r],) + tuple(db.ids[o] for o in order if o != r)
+    timings["error_estimate"] = (time.perf_counter() - t3) * 1e3
+    return Registration(frame=name, method=METHOD, status="ok", width=width, height=height,
+                        H_drawing_from_frame=H_drawing_from_frame, inliers=n_in, references=refs,
+                        latency_ms=(time.perf_counter() - t0) * 1e3,
+                        error_estimate_cm=est if np.isfinite(est) else None, timings_ms=timings)
+
+
+def __getattr__(attr: str) -> Any:  # re-export the database without an import cycle (PEP 562)
+    if attr in ("ReferenceDB", "extract_reference_features"):
+        from sitelens.register import refdb
+
+        return getattr(refdb, attr)
+    raise AttributeError(f"module {__name__!r} has no attribute {attr!r}")

@@ -1,0 +1,56 @@
+"""Pictures of registrations: frame footprints drawn on the drawing."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Iterable
+
+import cv2
+import numpy as np
+
+from sitelens.geo.homography import drawing_to_pixel
+from sitelens.register.result import Registration
+
+#: BGR colour per method.
+METHOD_COLOURS = {"fiducial": (40, 160, 40), "features": (200, 90, 20), "gps": (30, 30, 220),
+                  "track": (160, 60, 160), "auto": (200, 90, 20)}
+
+
+def draw_footprints(drawing_bgr: np.ndarray, px_per_m: float, regs: Iterable[Registration], *,
+                    true_corners_m: Iterable[np.ndarray] | None = None, thickness: int = 2) -> np.ndarray:
+    """The drawing with each registered frame's footprint (its 4 corners mapped to drawing metres).
+
+    ``true_corners_m``: optional (4, 2) true footprints in metres, drawn thin in grey beneath.
+    Footprints that reach far outside the drawing are clipped by OpenCV's line drawing.
+    """
+    img = drawing_bgr.copy()
+    if img.ndim == 2:
+        img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+    img = cv2.addWeighted(img, 0.6, np.full_like(img, 255), 0.4, 0)
+    h = img.shape[0]
+    if true_corners_m is not None:
+        for c in true_corners_m:
+            if c is None:
+                continue
+            px = drawing_to_pixel(np.asarray(c), px_per_m, h)
+            if np.isfinite(px).all():
+                cv2.polylines(img, [np.round(px * 4).astype(np.int32)], True, (150, 150, 150), 1, cv2.LINE_AA, shift=2)
+    for r in regs:
+        c = r.corners_drawing_m()
+        if c is None or not np.isfinite(c).all():
+            continue
+        px = drawing_to_pixel(c, px_per_m, h)
+        if np.abs(px).max() > 1e5:
+            continue
+        col = METHOD_COLOURS.get(r.method, (0, 0, 0))
+        cv2.polylines(img, [np.round(px * 4).astype(np.int32)], True, col, thickness, cv2.LINE_AA, shift=2)
+        ctr = drawing_to_pixel(r.center_drawing_m()[None], px_per_m, h)[0]
+        cv2.circle(img, (int(round(ctr[0])), int(round(ctr[1]))), 3, col, -1, cv2.LINE_AA)
+    return img
+
+
+def write_footprints(path: str | Path, drawing_bgr: np.ndarray, px_per_m: float, regs: Iterable[Registration],
+                     **kw) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(path), draw_footprints(drawing_bgr, px_per_m, regs, **kw))
+    return path

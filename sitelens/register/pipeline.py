@@ -1,0 +1,210 @@
+"""One entry point for every registration method: the :class:`Registrar`.
+
+A Registrar belongs to one site and holds what the methods need, loaded once: the
+reference database (features), the marker map (fiducial), the facade georeference and
+camera intrinsics (gps). It is not thread-safe: use one per worker thread.
+
+``auto`` tries the fiducial method where the map's markers are seen and the features method
+otherwise; the GPS position (when telemetry is given) narrows the features candidates.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+
+from sitelens.errors import FormatError, InputError
+from sitelens.register.result import Registration, failed
+from sitelens.site import Site
+
+logger = logging.getLogger(__name__)
+
+METHODS = ("gps", "fiducial", "features", "auto")
+
+
+def decode_image(data: bytes, *, what: str) -> np.ndarray:
+    """JPEG/PNG bytes → BGR uint8 (H, W, 3). Raises :class:`FormatError` naming ``what``.
+
+    A JPEG whose end-of-image marker is missing is truncated: OpenCV would decode its top
+    rows and grey the rest, so it is refused here rather than registered half-grey.
+    """
+    if not data:
+        raise FormatError(f"{what}: empty image data")
+    if data[:2] == b"\xff\xd8" and b"\xff\xd9" not in data[-64:]:
+        raise FormatError(f"{what}: truncated JPEG (no end-of-image marker)")
+    arr = np.frombuffer(data, dtype=np.uint8)
+    img = cv2.imdecode(arr, cv2.IMREAD_COLOR)
+    if img is None or img.size == 0:
+        raise FormatError(f"{what}: not a readable image")
+    return img
+
+
+def read_image(path: str) -> np.ndarray:
+    """Read an image file as BGR uint8, refusing unreadable or truncated files (FormatError)."""
+    try:
+        with open(path, "rb") as f:
+            data = f.read()
+    except OSError as e:
+        raise FormatError(f"{path}: cannot read: {e.strerror}") from None
+    return decode_image(data, what=str(path))
+
+
+@dataclass(frozen=True)
+class RegisterConf:
+    """Settings of the registration pipeline. ``features``/``fiducial`` hold the methods' own confs."""
+
+    method: str = "auto"
+    features: Any = None       # sitelens.register.features.FeatureConf; None → its defaults
+    fiducial: Any = None       # sitelens.register.fiducial.FiducialConf; None → its defaults
+    gps_narrowing: bool = True  # let telemetry narrow the features candidates
+    gps_radius_m: float = 6.0
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise InputError(f"--method: must be one of {', '.join(METHODS)}, got {self.method!r}")
+
+
+class Registrar:
+    """Registers frames of one site with the configured method."""
+
+    def __init__(self, site: Site, conf: RegisterConf = RegisterConf(), intrinsics: Any = None) -> None:
+        self.site = site
+        self.conf = conf
+        self.intrinsics = intrinsics
+        self._db = None
+        self._markers = None
+        self._markers_loaded = False
+
+    # -- lazily loaded method state -------------------------------------------------------
+    def feature_conf(self):
+        from sitelens.register.features import FeatureConf
+
+        return self.conf.features or FeatureConf()
+
+    def fiducial_conf(self):
+        from sitelens.register.fiducial import FiducialConf
+
+        return self.conf.fiducial or FiducialConf()
+
+    @property
+    def db(self):
+        if self._db is None:
+            from sitelens.register.features import ReferenceDB
+
+            self._db = ReferenceDB.build(self.site, self.feature_conf())
+        return self._db
+
+    @property
+    def marker_map(self):
+        if not self._markers_loaded:
+            from sitelens.register.site_setup import load_site_marker_map
+
+            self._markers = load_site_marker_map(self.site)
+            self._markers_loaded = True
+        return self._markers
+
+    def warm_up(self) -> None:
+        """Load everything the configured method needs now, not on the first frame."""
+        if self.conf.method in ("features", "auto") and self._has_references():
+            _ = self.db
+        if self.conf.method in ("fiducial", "auto"):
+            _ = self.marker_map
+
+    def _has_references(self) -> bool:
+        from sitelens.store import ReferenceRow
+
+        with self.site.store.session() as s:
+            return s.query(ReferenceRow).count() > 0
+
+    # -- registration --------------------------------------------------------------------
+    def register(self, image: np.ndarray, *, name: str, telemetry: Any = None,
+                 method: str | None = None) -> Registration:
+        """Register one frame (BGR or grey uint8). A frame that cannot be registered is a
+        not-ok :class:`Registration` with its reason, never an exception."""
+        method = method or self.conf.method
+        t0 = time.perf_counter()
+        h, w = image.shape[:2]
+        try:
+            if method == "gps":
+                reg = self._gps(image, name, telemetry)
+            elif method == "fiducial":
+                reg = self._fiducial(image, name)
+            elif method == "features":
+                reg = self._features(image, name, telemetry)
+            elif method == "auto":
+                reg = self._auto(image, name, telemetry)
+            else:
+                raise InputError(f"method: unknown registration method {method!r}")
+        except InputError:
+            raise
+        except Exception as e:  # a frame never kills a flight: report it
+            logger.exception("registering %s failed", name)
+            reg = failed(name, method, "error", f"{type(e).__name__}: {e}", width=w, height=h)
+        total = 1000.0 * (time.perf_counter() - t0)
+        return _with(reg, latency_ms=total, width=w, height=h)
+
+    def _gps(self, image: np.ndarray, name: str, telemetry: Any) -> Registration:
+        from sitelens.register.gps import localize_gps
+
+        h, w = image.shape[:2]
+        geo = self.site.config.geo
+        if geo is None:
+            return failed(name, "gps", "no_telemetry", "the site has no facade georeference (site init --geo/--azimuth)", width=w, height=h)
+        if self.intrinsics is None:
+            return failed(name, "gps", "no_telemetry", "no camera intrinsics given (--camera)", width=w, height=h)
+        intr = self.intrinsics
+        if (intr.width, intr.height) != (w, h):
+            intr = intr.scaled(w, h)
+        return localize_gps(telemetry, intr, geo, name=name)
+
+    def _fiducial(self, image: np.ndarray, name: str) -> Registration:
+        from sitelens.register.fiducial import localize_fiducial
+
+        h, w = image.shape[:2]
+        if self.marker_map is None:
+            return failed(name, "fiducial", "no_markers", "the site has no marker map (sitelens markers add)", width=w, height=h)
+        return localize_fiducial(image, self.marker_map, name=name, conf=self.fiducial_conf())
+
+    def _near(self, telemetry: Any) -> tuple[tuple[float, float] | None, float | None]:
+        if telemetry is None or not self.conf.gps_narrowing or self.site.config.geo is None:
+            return None, None
+        try:
+            from sitelens.register.gps import gps_drawing_position
+
+            x, y, _dist = gps_drawing_position(telemetry, self.site.config.geo)
+        except Exception as e:  # narrowing is an optimisation only
+            logger.debug("no GPS narrowing: %s", e)
+            return None, None
+        if not (np.isfinite(x) and np.isfinite(y)):
+            return None, None
+        return (float(x), float(y)), self.conf.gps_radius_m
+
+    def _features(self, image: np.ndarray, name: str, telemetry: Any) -> Registration:
+        from sitelens.register.features import localize_features
+
+        h, w = image.shape[:2]
+        if not self._has_references():
+            return failed(name, "features", "no_candidates", "the site has no reference images (sitelens reference add)", width=w, height=h)
+        near, radius = self._near(telemetry)
+        return localize_features(image, self.db, name=name, conf=self.feature_conf(),
+                                 near_drawing_m=near, near_radius_m=radius)
+
+    def _auto(self, image: np.ndarray, name: str, telemetry: Any) -> Registration:
+        if self.marker_map is not None:
+            reg = self._fiducial(image, name)
+            if reg.ok:
+                return reg
+        return self._features(image, name, telemetry)
+
+
+def _with(reg: Registration, **changes: Any) -> Registration:
+    from dataclasses import replace
+
+    if reg.width and reg.height:
+        changes.pop("width", None)
+        changes.pop("height", None)
+    return replace(reg, **changes)

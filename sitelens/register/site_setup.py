@@ -1,0 +1,143 @@
+"""Registering a site's references and marker map once, so that frames can be registered live.
+
+``add_reference`` fits ``H_drawing_from_ref`` (reference pixels → drawing metres) to a
+surveyor's pixel↔drawing pairs, copies the photo into the site and stores the result;
+``add_markers`` stores an ArUco marker map (corners in drawing metres).
+"""
+from __future__ import annotations
+
+import json
+import logging
+import re
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from sitelens.errors import FormatError, InputError
+from sitelens.geo.homography import fit_homography
+from sitelens.register.pipeline import read_image
+from sitelens.site import Site
+from sitelens.store import MarkerRow, ReferenceRow
+
+logger = logging.getLogger(__name__)
+
+#: A pair whose residual exceeds this (metres) after the fit means the pairs disagree.
+MAX_PAIR_RESIDUAL_M = 0.25
+
+
+@dataclass(frozen=True)
+class ReferenceResult:
+    """A registered reference: its id, the fitted homography and each pair's residual in cm."""
+
+    id: str
+    H_drawing_from_ref: np.ndarray
+    residuals_cm: np.ndarray
+    width: int
+    height: int
+
+
+def load_pairs(path: str | Path) -> tuple[np.ndarray, np.ndarray, list[dict]]:
+    """Read a pairs file ``[{"px": [u, v], "drawing_m": [x, y]}, ...]`` → (px (N,2), drawing_m (N,2), raw)."""
+    path = Path(path)
+    try:
+        raw = json.loads(path.read_text())
+    except OSError as e:
+        raise InputError(f"{path}: cannot read pairs file: {e.strerror}") from None
+    except json.JSONDecodeError as e:
+        raise FormatError(f"{path}: not valid JSON: {e.msg} (line {e.lineno})") from None
+    if not isinstance(raw, list):
+        raise InputError(f"{path}: expected a JSON list of {{\"px\": [u, v], \"drawing_m\": [x, y]}} objects")
+    px, dm = [], []
+    for i, item in enumerate(raw):
+        if not isinstance(item, dict) or set(item) - {"px", "drawing_m", "label"}:
+            raise InputError(f"{path}: pair {i}: expected keys 'px' and 'drawing_m'")
+        for key in ("px", "drawing_m"):
+            v = item.get(key)
+            if (not isinstance(v, list) or len(v) != 2
+                    or not all(isinstance(c, (int, float)) and not isinstance(c, bool) for c in v)):
+                raise InputError(f"{path}: pair {i}: field '{key}' must be a list of two numbers")
+            if not all(np.isfinite(c) for c in v):
+                raise InputError(f"{path}: pair {i}: field '{key}' is NaN or infinite")
+        px.append(item["px"])
+        dm.append(item["drawing_m"])
+    return np.asarray(px, float).reshape(-1, 2), np.asarray(dm, float).reshape(-1, 2), raw
+
+
+def _ref_id(site: Site, image: Path, wanted: str | None) -> str:
+    rid = wanted or re.sub(r"[^A-Za-z0-9_.-]+", "_", image.stem)[:60] or "ref"
+    if not re.fullmatch(r"[A-Za-z0-9_.-]{1,64}", rid):
+        raise InputError(f"--id: {rid!r} may only hold letters, digits, '_', '.', '-'")
+    return rid
+
+
+def add_reference(site: Site, image_path: str | Path, pairs_path: str | Path, *, ref_id: str | None = None,
+                  lat: float | None = None, lon: float | None = None, extract: bool = True) -> ReferenceResult:
+    """Register a reference photo onto the site's drawing from ≥ 4 pixel↔drawing pairs.
+
+    Refuses fewer than 4 pairs, collinear pairs, pixels outside the image and pairs that
+    disagree (a residual over :data:`MAX_PAIR_RESIDUAL_M`). The photo is copied into
+    ``SITE/references/`` and the row is committed only after everything succeeded.
+    """
+    image_path = Path(image_path)
+    img = read_image(str(image_path))
+    h, w = img.shape[:2]
+    px, dm, raw = load_pairs(pairs_path)
+    if len(px) and ((px < -0.5).any() or (px[:, 0] > w - 0.5).any() or (px[:, 1] > h - 0.5).any()):
+        bad = int(np.where((px < -0.5).any(1) | (px[:, 0] > w - 0.5) | (px[:, 1] > h - 0.5))[0][0])
+        raise InputError(f"{pairs_path}: pair {bad}: px {px[bad].tolist()} lies outside the {w}x{h} image")
+    fit = fit_homography(px, dm, what=str(pairs_path), max_residual=MAX_PAIR_RESIDUAL_M)
+    rid = _ref_id(site, image_path, ref_id)
+    with site.store.session() as s:
+        if s.get(ReferenceRow, rid) is not None:
+            raise InputError(f"{image_path}: a reference with id {rid!r} already exists in {site.root}")
+    dest_rel = f"references/{rid}{image_path.suffix.lower() or '.jpg'}"
+    dest = site.root / dest_rel
+    tmp = dest.with_name(dest.name + ".tmp")
+    shutil.copyfile(image_path, tmp)
+    try:
+        with site.store.session() as s:
+            s.add(ReferenceRow(id=rid, image=dest_rel, width=w, height=h,
+                               H_drawing_from_ref=fit.H.tolist(), pairs=raw,
+                               residuals_cm=(fit.residuals * 100).round(3).tolist(), lat=lat, lon=lon))
+            s.flush()
+            tmp.replace(dest)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        dest.unlink(missing_ok=True)
+        raise
+    if extract:
+        try:
+            from sitelens.register.features import FeatureConf, extract_reference_features
+        except ImportError:
+            logger.warning("features module not available: reference features not cached")
+        else:
+            extract_reference_features(site, rid, FeatureConf())
+    return ReferenceResult(id=rid, H_drawing_from_ref=fit.H, residuals_cm=fit.residuals * 100, width=w, height=h)
+
+
+def add_markers(site: Site, map_path: str | Path) -> int:
+    """Store (or replace) the site's marker map from a JSON file; returns the number of markers."""
+    from sitelens.io.markers import load_marker_map
+
+    mm = load_marker_map(map_path)
+    with site.store.session() as s:
+        s.query(MarkerRow).delete()
+        for mid, corners in sorted(mm.corners_drawing_m.items()):
+            s.add(MarkerRow(dictionary=mm.dictionary, marker_id=int(mid),
+                            corners_drawing_m=np.asarray(corners, float).tolist()))
+    return len(mm.corners_drawing_m)
+
+
+def load_site_marker_map(site: Site):
+    """The site's :class:`~sitelens.io.markers.MarkerMap`, or None when it has none."""
+    from sitelens.io.markers import marker_map_from_json
+
+    with site.store.session() as s:
+        rows = s.query(MarkerRow).all()
+        if not rows:
+            return None
+        obj = {"dictionary": rows[0].dictionary,
+               "markers": [{"id": r.marker_id, "corners_drawing_m": r.corners_drawing_m} for r in rows]}
+    return marker_map_from_json(obj, source=f"{site.root}/store.sqlite")

@@ -1,0 +1,63 @@
+import numpy as np
+import pytest
+
+from sitelens.errors import InputError
+from sitelens.geo.homography import (H_drawingpx_from_drawing, apply_homography, compose, drawing_to_pixel,
+                                     fit_homography, is_degenerate, pixel_to_drawing, polygon_is_convex)
+
+H_TRUE = np.array([[0.012, 0.0015, 2.0], [-0.0008, -0.011, 9.0], [2e-6, -4e-6, 1.0]])
+
+
+def grid(n=5, w=1280, h=720):
+    u, v = np.meshgrid(np.linspace(0, w, n), np.linspace(0, h, n))
+    return np.column_stack([u.ravel(), v.ravel()])
+
+
+def test_fit_recovers_exact_homography():
+    src = grid()
+    fit = fit_homography(src, apply_homography(H_TRUE, src))
+    np.testing.assert_allclose(apply_homography(fit.H, grid(9)), apply_homography(H_TRUE, grid(9)), atol=1e-6)
+    assert fit.residuals.max() < 1e-6
+
+
+def test_chain_matches_composition():
+    H_ref_from_frame = np.array([[0.9, 0.05, 30], [-0.02, 1.1, -12], [1e-5, 2e-5, 1]])
+    chained = compose(H_TRUE, H_ref_from_frame)
+    pts = grid()
+    np.testing.assert_allclose(apply_homography(chained, pts),
+                               apply_homography(H_TRUE, apply_homography(H_ref_from_frame, pts)), atol=1e-9)
+    assert chained[2, 2] == pytest.approx(1.0)
+
+
+def test_drawing_pixel_convention_bottom_left_origin():
+    S, h = 50.0, 700
+    assert pixel_to_drawing(np.array([[0, h]]), S, h).tolist() == [[0.0, 0.0]]
+    assert pixel_to_drawing(np.array([[100, 0]]), S, h).tolist() == [[2.0, 14.0]]
+    m = np.array([[1.5, 3.25], [10, 0.5]])
+    np.testing.assert_allclose(pixel_to_drawing(drawing_to_pixel(m, S, h), S, h), m)
+    np.testing.assert_allclose(apply_homography(H_drawingpx_from_drawing(S, h), m), drawing_to_pixel(m, S, h))
+
+
+@pytest.mark.parametrize("src,msg", [
+    (np.array([[0, 0], [1, 0], [0, 1.0]]), "at least 4"),
+    (np.array([[0, 0], [1, 1], [2, 2], [3, 3.0]]), "collinear"),
+    (np.array([[0, 0], [1, 0], [0, 1], [np.nan, 1.0]]), "NaN"),
+])
+def test_bad_pairs_are_refused(src, msg):
+    with pytest.raises(InputError, match=msg):
+        fit_homography(src, src * 2)
+
+
+def test_inconsistent_pairs_name_the_worst_pair():
+    src = grid(3)
+    dst = apply_homography(H_TRUE, src)
+    dst[4] += [1.0, -2.0]     # a mistyped drawing coordinate
+    with pytest.raises(InputError, match="pair 4"):
+        fit_homography(src, dst, max_residual=0.25)
+
+
+def test_degeneracy_and_convexity():
+    assert is_degenerate(np.array([[0, 0], [1, 1e-6], [2, 0], [3, 1e-6]]))
+    assert not is_degenerate(grid(2))
+    assert polygon_is_convex(np.array([[0, 0], [1, 0], [1, 1], [0, 1.0]]))
+    assert not polygon_is_convex(np.array([[0, 0], [1, 1], [1, 0], [0, 1.0]]))  # bow-tie

@@ -1,0 +1,122 @@
+import json
+
+import numpy as np
+import pytest
+
+from conftest import H_DRAWING_FROM_REF, write_pairs
+from sitelens.errors import InputError, SiteError, SitelensError
+from sitelens.geo.homography import apply_homography
+from sitelens.register.site_setup import add_markers, add_reference, load_site_marker_map
+from sitelens.site import FacadeGeo, Site
+from sitelens.store import ReferenceRow
+
+PX = np.array([[40, 30], [600, 50], [610, 450], [30, 440], [320, 240], [200, 100]], float)
+
+
+@pytest.fixture
+def site(tmp_path, blank_drawing):
+    return Site.init(tmp_path / "s", blank_drawing, 50.0, geo=FacadeGeo(55.7, 13.19, 60.0, 67.0))
+
+
+def test_init_and_open(site):
+    s2 = Site.open(site.root)
+    assert s2.config.px_per_m == 50.0 and s2.config.width_px == 1000 and s2.config.height_px == 500
+    assert s2.drawing_size_m == (20.0, 10.0)
+    assert s2.config.geo.azimuth_deg == 67.0
+    assert s2.drawing().shape == (500, 1000, 3)
+
+
+def test_open_errors(tmp_path):
+    with pytest.raises(SiteError, match="does not exist"):
+        Site.open(tmp_path / "nope")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(SiteError, match="not a site folder"):
+        Site.open(tmp_path / "empty")
+    (tmp_path / "bad").mkdir()
+    (tmp_path / "bad" / "site.json").write_text(json.dumps({"name": "x", "colour": 1}))
+    with pytest.raises(SiteError, match="unknown key"):
+        Site.open(tmp_path / "bad")
+
+
+def test_init_refuses_nonempty_and_bad_scale(tmp_path, blank_drawing):
+    (tmp_path / "full").mkdir()
+    (tmp_path / "full" / "x").write_text("x")
+    with pytest.raises(SiteError, match="not empty"):
+        Site.init(tmp_path / "full", blank_drawing, 50.0)
+    with pytest.raises(InputError, match="px-per-m"):
+        Site.init(tmp_path / "neg", blank_drawing, -1.0)
+    assert not (tmp_path / "neg").exists()
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]   # no temp folder left
+
+
+def test_reference_add_fits_homography(site, textured_photo, tmp_path):
+    pairs = write_pairs(tmp_path / "p.json", PX)
+    res = add_reference(site, textured_photo, pairs, extract=False)
+    assert res.residuals_cm.max() < 1e-3
+    np.testing.assert_allclose(apply_homography(res.H_drawing_from_ref, PX), apply_homography(H_DRAWING_FROM_REF, PX), atol=1e-6)
+    with site.store.session() as s:
+        row = s.get(ReferenceRow, res.id)
+        assert row.width == 640 and row.height == 480
+        assert (site.root / row.image).is_file()
+
+
+def _nothing_written(site):
+    with site.store.session() as s:
+        assert s.query(ReferenceRow).count() == 0
+    assert list((site.root / "references").iterdir()) == []
+
+
+@pytest.mark.parametrize("px,msg", [
+    (PX[:3], "at least 4"),
+    (np.array([[10, 10], [20, 20], [30, 30], [40, 40], [50, 50]], float), "collinear"),
+    (np.vstack([PX[:5], [[700, 10]]]), "outside"),
+])
+def test_reference_add_refuses_bad_pairs(site, textured_photo, tmp_path, px, msg):
+    with pytest.raises(InputError, match=msg):
+        add_reference(site, textured_photo, write_pairs(tmp_path / "p.json", px), extract=False)
+    _nothing_written(site)
+
+
+def test_reference_add_refuses_inconsistent_pairs(site, textured_photo, tmp_path):
+    noise = np.zeros((len(PX), 2))
+    noise[2] = [0.0, 1.5]       # one drawing coordinate off by 1.5 m
+    with pytest.raises(InputError, match="inconsistent.*pair"):
+        add_reference(site, textured_photo, write_pairs(tmp_path / "p.json", PX, noise_m=noise), extract=False)
+    _nothing_written(site)
+
+
+@pytest.mark.parametrize("text,msg", [
+    ("not json", "not valid JSON"),
+    ('{"px": [1, 2]}', "JSON list"),
+    ('[{"px": [1, 2], "drawing_m": [1, "a"]}]', "drawing_m"),
+    ('[{"px": [1, NaN], "drawing_m": [1, 2]}]', "NaN"),
+])
+def test_reference_add_refuses_bad_files(site, textured_photo, tmp_path, text, msg):
+    p = tmp_path / "p.json"
+    p.write_text(text)
+    with pytest.raises(SitelensError, match=msg) as e:
+        add_reference(site, textured_photo, p, extract=False)
+    assert str(p) in str(e.value)
+    _nothing_written(site)
+
+
+def test_reference_add_refuses_truncated_image(site, textured_photo, tmp_path):
+    data = textured_photo.read_bytes()
+    bad = tmp_path / "trunc.jpg"
+    bad.write_bytes(data[: len(data) // 2])
+    with pytest.raises(Exception, match="truncated"):
+        add_reference(site, bad, write_pairs(tmp_path / "p.json", PX), extract=False)
+    _nothing_written(site)
+
+
+def test_markers_roundtrip(site, tmp_path):
+    m = {"dictionary": "DICT_4X4_50", "markers": [
+        {"id": 3, "corners_drawing_m": [[1, 2], [1.4, 2], [1.4, 1.6], [1, 1.6]]},
+        {"id": 9, "corners_drawing_m": [[5, 2], [5.4, 2], [5.4, 1.6], [5, 1.6]]}]}
+    p = tmp_path / "m.json"
+    p.write_text(json.dumps(m))
+    assert add_markers(site, p) == 2
+    mm = load_site_marker_map(site)
+    assert set(mm.corners_drawing_m) == {3, 9}
+    np.testing.assert_allclose(mm.corners_drawing_m[9], m["markers"][1]["corners_drawing_m"])
+    assert add_markers(site, p) == 2            # replaces, no duplicates
