@@ -1,0 +1,390 @@
+"""Video-rate registration: KLT tracking between keyframes localised by features.
+
+A :class:`Tracker` holds one keyframe: its corner points (keyframe pixels) and
+``H_drawing_from_keyframe``. Each new frame's points are found with pyramidal Lucas–Kanade
+(``cv2.calcOpticalFlowPyrLK``) from the previous frame, kept only when the backward flow
+returns within ``fb_max_px`` (forward–backward check), and ``H_frame_from_keyframe`` is fitted
+by RANSAC (MAGSAC) between the keyframe points and where they are now. Then::
+
+    H_drawing_from_frame = H_drawing_from_keyframe · H_keyframe_from_frame
+
+Fitting against the keyframe's own points (not chaining frame-to-frame homographies) keeps the
+drift to that of the point tracks.
+
+:class:`LiveRegistrar` decides when to localise: the first frame, when tracking degrades (too
+few tracked points, too high a reprojection error) and every ``keyframe_interval`` frames.
+The interval re-localisation runs in a background thread while tracking goes on (the frame
+handed to the base registrar becomes the new keyframe once it is localised, its points having
+been tracked meanwhile), so a tracked frame never waits for feature matching; a lost track is
+re-localised synchronously on the frame at hand.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass, replace
+from typing import Any, Protocol
+
+import cv2
+import numpy as np
+
+from sitelens.geo.homography import apply_homography, normalize
+from sitelens.register.result import Registration, error_estimate_cm, failed
+
+logger = logging.getLogger(__name__)
+
+
+class FrameRegistrar(Protocol):
+    """Anything that registers one frame (BGR ``(H, W, 3)`` uint8) onto the drawing."""
+
+    def register(self, image: np.ndarray, *, name: str, telemetry: Any = None) -> Registration: ...
+
+
+@dataclass(frozen=True)
+class TrackConf:
+    """Tracking settings. Pixels are frame pixels at full resolution.
+
+    ``max_points``/``quality``/``min_distance_px``: Shi–Tomasi corners per keyframe;
+    ``win_px``/``levels``: the LK window and pyramid depth; ``fb_max_px``: forward–backward
+    tolerance; ``ransac_px``: RANSAC inlier threshold; ``min_points``: fewer inliers than this
+    is a lost track; ``max_rms_px``: inlier RMS reprojection error above this is a lost track;
+    ``min_fraction``: inliers below this share of the keyframe's points is a lost track;
+    ``keyframe_interval``: re-localise every this many frames; ``background``: re-localise on
+    the interval in a background thread (False: on the frame itself, synchronously).
+    """
+
+    max_points: int = 500
+    quality: float = 0.01
+    min_distance_px: int = 12
+    win_px: int = 21
+    levels: int = 3
+    fb_max_px: float = 1.0
+    ransac_px: float = 2.0
+    min_points: int = 40
+    max_rms_px: float = 1.5
+    min_fraction: float = 0.25
+    keyframe_interval: int = 30
+    background: bool = True
+
+
+@dataclass(frozen=True)
+class TrackStep:
+    """One frame tracked from the keyframe.
+
+    ``H_frame_from_keyframe``: (3, 3) or None; ``tracked``: points that passed the FB check;
+    ``inliers``: RANSAC inliers; ``rms_px``: their reprojection RMS in frame pixels;
+    ``status``: ``ok`` or why the track is lost.
+    """
+
+    status: str
+    H_frame_from_keyframe: np.ndarray | None = None
+    tracked: int = 0
+    inliers: int = 0
+    rms_px: float = float("nan")
+    reason: str | None = None
+
+    @property
+    def ok(self) -> bool:
+        return self.status == "ok"
+
+
+def to_gray(image: np.ndarray) -> np.ndarray:
+    """BGR or gray ``(H, W[, 3])`` uint8 → gray ``(H, W)`` uint8."""
+    return image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+
+
+class Tracker:
+    """KLT tracking of one keyframe's points through the following frames."""
+
+    def __init__(self, conf: TrackConf = TrackConf(), drawing_size_m: tuple[float, float] | None = None) -> None:
+        self.conf = conf
+        self.drawing_size_m = drawing_size_m
+        self.keyframe: str | None = None
+        self.H_drawing_from_keyframe: np.ndarray | None = None
+        self.keyframe_error_cm: float = 0.0
+        self.keyframe_references: tuple[str, ...] = ()
+        self._kf_pts: np.ndarray | None = None     # (N, 2) float32, keyframe pixels
+        self._cur_pts: np.ndarray | None = None    # (N, 2) float32, previous frame pixels
+        self._prev: np.ndarray | None = None       # previous gray frame
+        self.n_start = 0
+        self.frames = 0
+        self.last: TrackStep | None = None
+
+    @property
+    def active(self) -> bool:
+        return self._kf_pts is not None and len(self._kf_pts) > 0
+
+    @property
+    def anchored(self) -> bool:
+        return self.active and self.H_drawing_from_keyframe is not None
+
+    def reset(self) -> None:
+        self.__init__(self.conf, self.drawing_size_m)  # type: ignore[misc]
+
+    def start(self, gray: np.ndarray, name: str, H_drawing_from_keyframe: np.ndarray | None = None,
+              *, error_cm: float | None = None, references: tuple[str, ...] = ()) -> int:
+        """Make ``gray`` (H, W) the keyframe: detect corners (inside the drawing when H is known).
+
+        Returns the number of points; 0 leaves the tracker inactive.
+        """
+        mask = None
+        if H_drawing_from_keyframe is not None:
+            mask = self._drawing_mask(gray.shape, H_drawing_from_keyframe)
+        c = self.conf
+        pts = cv2.goodFeaturesToTrack(gray, maxCorners=c.max_points, qualityLevel=c.quality,
+                                      minDistance=c.min_distance_px, mask=mask, blockSize=7)
+        self.keyframe = name
+        self.frames = 0
+        self.last = None
+        self._prev = gray
+        if pts is None or len(pts) < c.min_points:
+            self._kf_pts = self._cur_pts = None
+            self.n_start = 0 if pts is None else len(pts)
+            return 0
+        self._kf_pts = pts.reshape(-1, 2).astype(np.float32)
+        self._cur_pts = self._kf_pts.copy()
+        self.n_start = len(self._kf_pts)
+        if H_drawing_from_keyframe is not None:
+            self.anchor(H_drawing_from_keyframe, error_cm=error_cm, references=references)
+        return self.n_start
+
+    def anchor(self, H_drawing_from_keyframe: np.ndarray, *, error_cm: float | None = None,
+               references: tuple[str, ...] = ()) -> None:
+        """Give the keyframe its registration (once it is known, e.g. from a background job)."""
+        self.H_drawing_from_keyframe = normalize(np.asarray(H_drawing_from_keyframe, float))
+        self.keyframe_error_cm = float(error_cm) if error_cm is not None and np.isfinite(error_cm) else 0.0
+        self.keyframe_references = tuple(references)
+
+    def _drawing_mask(self, shape: tuple[int, ...], H_drawing_from_frame: np.ndarray) -> np.ndarray | None:
+        """A uint8 mask of the frame pixels that fall on the drawing, or None when unknown."""
+        if self.drawing_size_m is None:
+            return None
+        w_m, h_m = self.drawing_size_m
+        try:
+            H_frame_from_drawing = np.linalg.inv(H_drawing_from_frame)
+        except np.linalg.LinAlgError:
+            return None
+        corners_m = np.array([[0, 0], [w_m, 0], [w_m, h_m], [0, h_m]], float)
+        hom = np.column_stack([corners_m, np.ones(4)]) @ H_frame_from_drawing.T
+        mask = np.zeros(shape[:2], np.uint8)
+        if np.all(hom[:, 2] > 0):
+            poly = (hom[:, :2] / hom[:, 2:3]).round().astype(np.int32)
+            cv2.fillConvexPoly(mask, poly, 255)
+        else:  # the drawing crosses the horizon of this frame: keep the whole frame
+            mask[:] = 255
+        return mask if mask.any() else None
+
+    def track(self, gray: np.ndarray) -> TrackStep:
+        """Track the keyframe's points into ``gray`` and fit ``H_frame_from_keyframe``."""
+        c = self.conf
+        if not self.active or self._prev is None:
+            return TrackStep(status="no_keyframe", reason="no keyframe to track from")
+        if gray.shape != self._prev.shape:
+            self._kf_pts = None
+            return TrackStep(status="degenerate", reason=f"frame size changed from {self._prev.shape} to {gray.shape}")
+        lk = dict(winSize=(c.win_px, c.win_px), maxLevel=c.levels,
+                  criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
+        p0 = self._cur_pts.reshape(-1, 1, 2)
+        p1, st1, _ = cv2.calcOpticalFlowPyrLK(self._prev, gray, p0, None, **lk)
+        p0b, st2, _ = cv2.calcOpticalFlowPyrLK(gray, self._prev, p1, None, **lk)
+        fb = np.linalg.norm((p0b - p0).reshape(-1, 2), axis=1)
+        good = (st1.ravel() == 1) & (st2.ravel() == 1) & (fb < c.fb_max_px)
+        h, w = gray.shape[:2]
+        p1 = p1.reshape(-1, 2)
+        good &= (p1[:, 0] >= 0) & (p1[:, 0] < w) & (p1[:, 1] >= 0) & (p1[:, 1] < h)
+        self._prev = gray
+        self.frames += 1
+        n_good = int(good.sum())
+        if n_good < max(c.min_points, 8):
+            self._kf_pts = self._cur_pts = None
+            self.last = TrackStep(status="too_few_inliers", tracked=n_good,
+                                  reason=f"only {n_good} points tracked (need {c.min_points})")
+            return self.last
+        kf, cur = self._kf_pts[good], p1[good]
+        H, inl = cv2.findHomography(kf, cur, cv2.USAC_MAGSAC, c.ransac_px, maxIters=2000, confidence=0.999)
+        if H is None or not np.isfinite(H).all():
+            self._kf_pts = self._cur_pts = None
+            self.last = TrackStep(status="degenerate", tracked=n_good, reason="no homography fits the tracked points")
+            return self.last
+        inl = inl.ravel().astype(bool)
+        H = normalize(H)
+        res = np.linalg.norm(apply_homography(H, kf[inl]) - cur[inl], axis=1)
+        rms = float(np.sqrt(np.mean(res ** 2))) if len(res) else float("inf")
+        self._kf_pts, self._cur_pts = kf[inl], cur[inl]
+        n_inl = int(inl.sum())
+        status, reason = "ok", None
+        if n_inl < c.min_points:
+            status, reason = "too_few_inliers", f"only {n_inl} tracked points fit one homography (need {c.min_points})"
+        elif n_inl < c.min_fraction * self.n_start:
+            status, reason = "too_few_inliers", f"{n_inl} of the keyframe's {self.n_start} points left (< {c.min_fraction:.0%})"
+        elif rms > c.max_rms_px:
+            status, reason = "degenerate", f"tracked points fit with {rms:.2f} px RMS (limit {c.max_rms_px})"
+        self.last = TrackStep(status=status, H_frame_from_keyframe=H, tracked=n_good, inliers=n_inl,
+                              rms_px=rms, reason=reason)
+        if status != "ok":
+            self._kf_pts = self._cur_pts = None
+        return self.last
+
+    def registration(self, step: TrackStep, name: str, width: int, height: int) -> Registration:
+        """The tracked frame's :class:`Registration` (method ``track``), from an ok ``step``."""
+        assert step.ok and self.H_drawing_from_keyframe is not None
+        H_keyframe_from_frame = np.linalg.inv(step.H_frame_from_keyframe)
+        H = normalize(self.H_drawing_from_keyframe @ H_keyframe_from_frame)
+        dst_m = apply_homography(self.H_drawing_from_keyframe, self._kf_pts)
+        gx, gy = np.meshgrid(np.linspace(0, width, 5), np.linspace(0, height, 5))
+        grid = np.column_stack([gx.ravel(), gy.ravel()])
+        track_cm = error_estimate_cm(H, self._cur_pts, dst_m, grid)
+        err = float(np.hypot(track_cm, self.keyframe_error_cm))
+        return Registration(frame=name, method="track", status="ok", width=width, height=height,
+                            H_drawing_from_frame=H, inliers=step.inliers,
+                            references=(f"keyframe:{self.keyframe}",) + self.keyframe_references,
+                            error_estimate_cm=err if np.isfinite(err) else None)
+
+
+class LiveRegistrar:
+    """Registers a continuous flight at video rate: features on keyframes, KLT in between.
+
+    ``base``: the keyframe registrar (e.g. :class:`sitelens.register.pipeline.Registrar`),
+    used by one thread at a time; ``drawing_size_m``: (width, height) of the drawing, so that
+    only corners on the drawing are tracked. Not thread-safe: one per stream.
+    """
+
+    def __init__(self, base: FrameRegistrar, conf: TrackConf = TrackConf(),
+                 drawing_size_m: tuple[float, float] | None = None) -> None:
+        self.base = base
+        self.conf = conf
+        self.drawing_size_m = drawing_size_m
+        self.tracker = Tracker(conf, drawing_size_m)
+        self._candidate: Tracker | None = None
+        self._pending: Future[Registration] | None = None
+        self._pool: ThreadPoolExecutor | None = None
+        self._since_keyframe = 0
+        self.stats = {"keyframes": 0, "background_keyframes": 0, "relocalisations": 0, "tracked": 0,
+                      "keyframe_failures": 0}
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+        close = getattr(self.base, "close", None)
+        if callable(close):
+            close()
+
+    # -- keyframes --------------------------------------------------------------------------
+    def _localise(self, image: np.ndarray, name: str, telemetry: Any) -> Registration:
+        return self.base.register(image, name=name, telemetry=telemetry)
+
+    def _start_keyframe(self, gray: np.ndarray, reg: Registration) -> None:
+        self.tracker.reset()
+        self.tracker.start(gray, reg.frame, reg.H_drawing_from_frame, error_cm=reg.error_estimate_cm,
+                           references=reg.references)
+        self._since_keyframe = 0
+        self.stats["keyframes"] += 1
+
+    def _submit_background(self, image: np.ndarray, gray: np.ndarray, name: str, telemetry: Any) -> None:
+        cand = Tracker(self.conf, self.drawing_size_m)
+        if cand.start(gray, name) == 0:
+            return
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="keyframe")
+        self._candidate = cand
+        self._pending = self._pool.submit(self._localise, image, name, telemetry)
+
+    def _adopt(self, wait: bool) -> bool:
+        """Take the background keyframe when it is done (or ``wait`` for it); True when adopted."""
+        fut = self._pending
+        if fut is None or (not wait and not fut.done()):
+            return False
+        self._pending = None
+        cand, self._candidate = self._candidate, None
+        try:
+            reg = fut.result()
+        except Exception as e:  # a failing base registrar is a failed keyframe, not a dead stream
+            logger.warning("background keyframe failed: %s", e)
+            reg = None
+        if reg is None or not reg.ok or cand is None or not cand.active:
+            self.stats["keyframe_failures"] += 1
+            self._since_keyframe = max(0, self.conf.keyframe_interval - 5)  # try again soon
+            return False
+        cand.anchor(reg.H_drawing_from_frame, error_cm=reg.error_estimate_cm, references=reg.references)
+        self.tracker = cand
+        self._since_keyframe = cand.frames
+        self.stats["keyframes"] += 1
+        self.stats["background_keyframes"] += 1
+        return True
+
+    # -- one frame ------------------------------------------------------------------------------
+    def register(self, image: np.ndarray, *, name: str, telemetry: Any = None) -> Registration:
+        """Register one frame (BGR ``(H, W, 3)`` uint8) of the flight, in order."""
+        t0 = time.perf_counter()
+        gray = to_gray(image)
+        h, w = gray.shape[:2]
+        timings: dict[str, float] = {}
+        self._adopt(wait=False)
+        step = None
+        if self.tracker.anchored:
+            t = time.perf_counter()
+            step = self.tracker.track(gray)
+            if self._candidate is not None:
+                self._candidate.track(gray)
+                if not self._candidate.active and self._pending is not None and not self._pending.done():
+                    pass  # the candidate lost its points; its result will be discarded
+            timings["track_ms"] = (time.perf_counter() - t) * 1e3
+            if not step.ok and self._pending is not None:
+                if self._adopt(wait=True) and self.tracker.last is not None and self.tracker.last.ok:
+                    step = self.tracker.last
+        if step is not None and step.ok:
+            reg = self.tracker.registration(step, name, w, h)
+            self._since_keyframe += 1
+            self.stats["tracked"] += 1
+            if self._since_keyframe >= self.conf.keyframe_interval and self._pending is None:
+                if self.conf.background:
+                    self._submit_background(image, gray, name, telemetry)
+                else:
+                    t = time.perf_counter()
+                    kf = self._localise(image, name, telemetry)
+                    timings["keyframe_ms"] = (time.perf_counter() - t) * 1e3
+                    if kf.ok:
+                        self._start_keyframe(gray, kf)
+                        reg = kf
+                    else:
+                        self.stats["keyframe_failures"] += 1
+                        self._since_keyframe = max(0, self.conf.keyframe_interval - 5)
+            timings["total_ms"] = (time.perf_counter() - t0) * 1e3
+            return replace(reg, latency_ms=timings["total_ms"], timings_ms={**reg.timings_ms, **timings})
+        # No track (first frame, or lost): localise this frame now.
+        lost_reason = None if step is None else step.reason
+        if step is not None:
+            self.stats["relocalisations"] += 1
+        t = time.perf_counter()
+        reg = self._localise(image, name, telemetry)
+        timings["keyframe_ms"] = (time.perf_counter() - t) * 1e3
+        if reg.ok:
+            self._start_keyframe(gray, reg)
+        else:
+            self.tracker.reset()
+            if lost_reason:
+                reg = replace(reg, reason=f"tracking lost ({lost_reason}); {reg.reason or reg.status}")
+        timings["total_ms"] = (time.perf_counter() - t0) * 1e3
+        return replace(reg, latency_ms=timings["total_ms"], timings_ms={**reg.timings_ms, **timings})
+
+
+class EveryFrameRegistrar:
+    """The paper's way, for comparison: the base method on every frame (no tracking)."""
+
+    def __init__(self, base: FrameRegistrar) -> None:
+        self.base = base
+
+    def register(self, image: np.ndarray, *, name: str, telemetry: Any = None) -> Registration:
+        t0 = time.perf_counter()
+        try:
+            reg = self.base.register(image, name=name, telemetry=telemetry)
+        except Exception as e:
+            reg = failed(name, "features", "error", f"{type(e).__name__}: {e}")
+        return replace(reg, latency_ms=(time.perf_counter() - t0) * 1e3)
+
+    def close(self) -> None:
+        close = getattr(self.base, "close", None)
+        if callable(close):
+            close()
