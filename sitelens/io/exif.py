@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 from dataclasses import dataclass
 from datetime import datetime
 from fractions import Fraction
@@ -136,15 +135,16 @@ def focal_prior_px(width: int, height: int, make: str | None, model: str | None,
                    focal_mm: float | None, focal_35mm: float | None) -> tuple[float | None, str]:
     """Focal length prior in pixels and where it came from.
 
-    A known sensor width (table) with FocalLength wins; else FocalLengthIn35mmFilm by the
-    diagonal definition of the 35 mm equivalent (f_px = f35 / 43.27 mm · diagonal_px).
+    A known sensor width (table) with FocalLength wins; else FocalLengthIn35mmFilm read against
+    the 36 mm frame width (f_px = f35 / 36 mm · max side px, as OpenSfM does; the diagonal reading
+    gives 1035 px for the Lund iPhone 4S where its calibration is ≈ 890 px, the width reading 995 px).
     """
     key = f"{(make or '').strip()} {(model or '').strip()}".lower().strip()
     sensor = SENSOR_WIDTH_MM.get(key)
     if sensor and focal_mm and focal_mm > 0:
         return focal_mm / sensor * max(width, height), "exif_sensor_table"
     if focal_35mm and focal_35mm > 0:
-        return focal_35mm / math.hypot(36.0, 24.0) * math.hypot(width, height), "exif_35mm"
+        return focal_35mm / 36.0 * max(width, height), "exif_35mm"
     return None, "none"
 
 

@@ -188,7 +188,7 @@ def align_similarity(points_model: np.ndarray, points_enu: np.ndarray, *, thresh
             T = _umeyama(src, dst)
         else:
             T = np.eye(4)
-            T[:3, :] = sim.matrix()
+            T[:3, :] = sim["tgt_from_src"].matrix()
         inl = _residuals(T, src, dst) < threshold_m
         if inl.sum() >= 3:
             T = _umeyama(src[inl], dst[inl])
@@ -203,3 +203,93 @@ def cameras_up_model(cam_from_world_rotations: list[np.ndarray]) -> np.ndarray:
     ups = np.array([-R[1, :] for R in cam_from_world_rotations])  # row 1 of R = camera y-axis in world
     u = ups.sum(0)
     return u / np.linalg.norm(u)
+
+
+@dataclass(frozen=True)
+class GeoRegistration:
+    """Result of geo-registering a model.
+
+    method: "gps" | "gcp" | "none"; origin: the site origin of the ENU frame (None for "none");
+    alignment: the fitted similarity (None for "none"); per_image_residual_m: image name →
+    distance (m) between its aligned camera centre and its GPS fix (gps) or control point name
+    → distance between triangulated and surveyed position (gcp); reason: why "none".
+    """
+
+    method: str
+    origin: EnuOrigin | None
+    alignment: Alignment | None
+    per_item_residual_m: dict[str, float]
+    outliers: tuple[str, ...] = ()
+    reason: str | None = None
+    gps_noise_hint_m: float | None = None
+    fixes_enu: dict[str, np.ndarray] = field(default_factory=dict)   # name → (3,) ENU of its GPS fix
+
+    def to_dict(self) -> dict:
+        a = self.alignment
+        return {
+            "method": self.method,
+            "residual_median_m": (a.residual_median_m if a is not None else None),
+            "residual_max_inlier_m": (float(a.residuals_m[a.inliers].max()) if a is not None and a.inliers.any() else None),
+            "inliers": (int(a.inliers.sum()) if a is not None else 0),
+            "pairs": (len(a.residuals_m) if a is not None else 0),
+            "fit": (a.method if a is not None else None),
+            "scale": (a.scale if a is not None else None),
+            "enu_from_sfm": (a.enu_from_model.tolist() if a is not None else None),
+            "origin": (self.origin.to_dict() if self.origin else None),
+            "per_item_residual_m": self.per_item_residual_m,
+            "outliers": list(self.outliers),
+            "notes": list(a.notes) if a is not None else [],
+            "reason": self.reason,
+            "gps_noise_hint_m": self.gps_noise_hint_m,
+        }
+
+
+def none_registration(reason: str) -> GeoRegistration:
+    logger.warning("no geo-registration: %s", reason)
+    return GeoRegistration("none", None, None, {}, reason=reason)
+
+
+def register_to_gps(rec: pycolmap.Reconstruction, fixes: dict[str, tuple[float, float, float | None]], *,
+                    threshold_m: float = 15.0, min_pairs: int = 3, seed: int = 0,
+                    gps_sigma_m: float = 5.0) -> GeoRegistration:
+    """Fit enu_from_model between registered camera centres and their EXIF GPS fixes.
+
+    fixes: image name → (lat°, lon°, alt m or None). A photo more than 5 km from the fixes'
+    median is "another place": listed in outliers and not used. Identical fixes on every photo
+    (spread < 1 m) give method "none" with that reason. Does not modify ``rec``.
+    """
+    names = [rec.images[i].name for i in sorted(rec.reg_image_ids())]
+    have = [n for n in names if n in fixes]
+    if len(have) < min_pairs:
+        return none_registration(f"only {len(have)} registered photos carry GPS (need {min_pairs})")
+    lla = np.array([[fixes[n][0], fixes[n][1], np.nan if fixes[n][2] is None else fixes[n][2]] for n in have])
+    if np.isnan(lla[:, 2]).all():
+        lla[:, 2] = 0.0
+    else:
+        lla[np.isnan(lla[:, 2]), 2] = np.nanmedian(lla[:, 2])
+    origin = origin_from_fixes(lla)
+    enu = origin.to_enu(lla)
+    far = np.linalg.norm(enu[:, :2], axis=1) > 5000.0
+    outliers = [n for n, f in zip(have, far) if f]
+    if outliers:
+        logger.warning("GPS of %d photos is > 5 km from the others (another place?): %s", len(outliers), ", ".join(outliers))
+    keep = ~far
+    have = [n for n, k in zip(have, keep) if k]
+    enu = enu[keep]
+    if len(have) < min_pairs:
+        return none_registration(f"only {len(have)} registered photos carry usable GPS (need {min_pairs})")
+    spread = float(np.linalg.norm(enu[:, :2] - np.median(enu[:, :2], axis=0), axis=1).max())
+    if spread < 1.0:
+        return none_registration(f"all {len(have)} GPS fixes coincide (spread {spread:.2f} m): "
+                                 "no scale or heading can be taken from them")
+    by_name = {rec.images[i].name: rec.images[i] for i in rec.reg_image_ids()}
+    centres = np.array([by_name[n].projection_center() for n in have])
+    up = cameras_up_model([by_name[n].cam_from_world().rotation.matrix() for n in have])
+    a = align_similarity(centres, enu, threshold_m=threshold_m, up_model=up, seed=seed)
+    if a.inliers.sum() < min_pairs:
+        return none_registration(f"GPS alignment found only {int(a.inliers.sum())} consistent photos "
+                                 f"within {threshold_m} m")
+    res = {n: float(r) for n, r in zip(have, a.residuals_m)}
+    outliers += [n for n, i in zip(have, a.inliers) if not i]
+    return GeoRegistration("gps", origin, a, res, tuple(outliers), fixes_enu=dict(zip(have, enu)),
+                           gps_noise_hint_m=gps_sigma_m)

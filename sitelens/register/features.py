@@ -15,7 +15,10 @@ drawing once (``H_drawing_from_ref``):
 4. Per candidate, a USAC_MAGSAC homography ``H_ref_from_frame``; it is accepted with at least
    ``min_inliers`` inliers and a plausible shape (the frame quad maps to a convex,
    orientation-keeping quad of plausible area). The best accepted one gives
-   ``H_drawing_from_frame = H_drawing_from_ref · H_ref_from_frame``.
+   ``H_drawing_from_frame = H_drawing_from_ref · H_ref_from_frame``; with ``fuse_references`` the
+   inliers of the other accepted references that agree with it (mapped to drawing metres through their
+   own ``H_drawing_from_ref``) join in one least-squares fit, which averages the references' own
+   registration errors.
 
 Frames of reference: frame pixels (u right, v down, origin top-left, pixel centres at integer
 coordinates, OpenCV's convention); reference pixels likewise; drawing metres (x right, y up).
@@ -71,7 +74,11 @@ class FeatureConf:
     min_area_ratio: float = 1e-3      # frame quad area in the reference / reference area: plausible band
     max_area_ratio: float = 100.0
     max_w_ratio: float = 10.0         # largest/smallest homogeneous w over the frame corners ("wildly non-affine")
-    eval_grid: int = 5                # eval_grid × eval_grid frame points for error_estimate_cm
+    eval_grid: int = 8                # eval_grid × eval_grid frame points for error_estimate_cm
+    estimate_in_hull: bool = True     # estimate at the grid points inside the inliers' convex hull (the seen facade)
+    reference_error: bool = True
+    fuse_references: bool = True      # fit one H to the inliers of every accepted reference that agrees with the best
+    fuse_max_m: float = 0.25          # agreement: median drawing residual (m) under the best reference's H      # add the reference's own registration error (from its pairs) to the estimate
 
     def __post_init__(self) -> None:
         checks = [
@@ -82,7 +89,7 @@ class FeatureConf:
             ("min_keypoints", self.min_keypoints >= 4), ("min_inliers", self.min_inliers >= 4),
             ("top_k", self.top_k >= 1), ("ransac_px", self.ransac_px > 0), ("ransac_iters", self.ransac_iters >= 10),
             ("ransac_confidence", 0.0 < self.ransac_confidence < 1.0), ("gps_radius_m", self.gps_radius_m > 0),
-            ("min_area_ratio", 0 < self.min_area_ratio < self.max_area_ratio), ("max_w_ratio", self.max_w_ratio > 1),
+            ("min_area_ratio", 0 < self.min_area_ratio < self.max_area_ratio), ("max_w_ratio", self.max_w_ratio > 1), ("fuse_max_m", self.fuse_max_m > 0),
             ("eval_grid", self.eval_grid >= 2),
         ]
         for key, ok in checks:
@@ -242,7 +249,7 @@ def _shape_problem(H_ref_from_frame: np.ndarray, width: int, height: int, ref_si
     keep its orientation, be convex, of plausible area in the reference, and not wildly projective."""
     if not np.isfinite(H_ref_from_frame).all():
         return "homography is not finite"
-    corners = np.array([[0, 0], [width, 0], [width, height], [0, height]], dtype=np.float64)
+    corners = _corners(width, height)
     w = np.column_stack([corners, np.ones(4)]) @ H_ref_from_frame[2]
     if not (np.all(w > 0) or np.all(w < 0)):
         return "the frame's horizon line crosses the frame (points map to infinity)"
@@ -260,6 +267,80 @@ def _shape_problem(H_ref_from_frame: np.ndarray, width: int, height: int, ref_si
     if not conf.min_area_ratio <= ratio <= conf.max_area_ratio:
         return f"implausible area (frame covers {ratio:.3g}× the reference)"
     return None
+
+
+def _inside_hull(grid_px: np.ndarray, points_px: np.ndarray, min_keep: int = 4) -> np.ndarray:
+    """The grid points (M, 2) inside the convex hull of ``points_px`` (N, 2): the part of the frame where the
+    matched facade is seen. Falls back to the hull's own vertices when fewer than ``min_keep`` grid points are in."""
+    hull = cv2.convexHull(points_px.astype(np.float32))
+    inside = np.array([cv2.pointPolygonTest(hull, (float(u), float(v)), False) >= 0 for u, v in grid_px])
+    if inside.sum() >= min_keep:
+        return grid_px[inside]
+    return hull.reshape(-1, 2).astype(np.float64)
+
+
+def _corners(width: int, height: int) -> np.ndarray:
+    """The frame's corners TL, TR, BR, BL in pixels, (4, 2)."""
+    return np.array([[0, 0], [width, 0], [width, height], [0, height]], dtype=np.float64)
+
+
+@dataclass(frozen=True)
+class _Candidate:
+    """A reference whose homography was accepted: its RANSAC inliers in frame pixels and drawing metres."""
+
+    ref: int
+    H_ref_from_frame: np.ndarray
+    H_drawing_from_frame: np.ndarray
+    src_px: np.ndarray   # (K, 2) frame pixels
+    dst_m: np.ndarray    # (K, 2) drawing metres (reference pixels through H_drawing_from_ref)
+
+
+def _fuse(best: _Candidate, accepted: list[_Candidate], width: int, height: int,
+          conf: FeatureConf) -> tuple[np.ndarray, list[_Candidate]]:
+    """One ``H_drawing_from_frame`` fitted (least squares) to the inliers of every accepted reference that
+    agrees with the best one (median drawing residual under ``conf.fuse_max_m``). Averaging over several
+    references averages their registration errors and spreads the points over more of the frame.
+    Returns the best reference's own homography when no other agrees or the fused one is implausible."""
+    used = [best]
+    for c in accepted:
+        if c is best:
+            continue
+        res = np.linalg.norm(apply_homography(best.H_drawing_from_frame, c.src_px) - c.dst_m, axis=1)
+        if np.median(res) < conf.fuse_max_m:
+            used.append(c)
+    if len(used) == 1:
+        return best.H_drawing_from_frame, used
+    src = np.concatenate([c.src_px for c in used])
+    dst = np.concatenate([c.dst_m for c in used])
+    H, _ = cv2.findHomography(src, dst, 0)
+    if H is None or not np.isfinite(H).all():
+        return best.H_drawing_from_frame, [best]
+    H = H / H[2, 2]
+    quad = apply_homography(H, _corners(width, height))
+    if not (np.isfinite(quad).all() and polygon_is_convex(quad)):
+        return best.H_drawing_from_frame, [best]
+    return H, used
+
+
+def _with_reference_error(est_cm: float, db: "ReferenceDB", used: list[_Candidate], grid_px: np.ndarray) -> float:
+    """Add, in quadrature, the error of the references' own registrations at the frame's grid.
+
+    The frame's inliers only measure how well the frame fits the references; each reference's
+    ``H_drawing_from_ref`` (fitted once to a surveyor's clicked pairs) carries its own error into every
+    frame registered through it. It is estimated with the same covariance propagation from the
+    reference's pairs, at the frame grid mapped into the reference; with several references the
+    independent errors are averaged with the share of inliers each contributes. References with < 5
+    pairs add nothing (unknown)."""
+    n_total = sum(len(c.src_px) for c in used)
+    var = 0.0
+    for c in used:
+        ppx, pm = db.reference_pairs(c.ref)
+        if len(ppx) < 5:
+            continue
+        e = error_estimate_cm(db.H_drawing_from_ref[c.ref], ppx, pm, apply_homography(c.H_ref_from_frame, grid_px))
+        if np.isfinite(e):
+            var += (len(c.src_px) / n_total * e) ** 2
+    return float(np.sqrt(est_cm ** 2 + var))
 
 
 def localize_features(image: np.ndarray, db: "ReferenceDB", *, name: str, conf: FeatureConf = FeatureConf(),
@@ -316,13 +397,14 @@ def localize_features(image: np.ndarray, db: "ReferenceDB", *, name: str, conf: 
         timings["ransac"] = 0.0
         return fail("no_candidates", f"no ratio-test match with any of {int(allowed.sum())} candidate references")
 
-    best: tuple[int, int, np.ndarray, np.ndarray] | None = None   # (ref, inliers, H_ref_from_frame, mask)
-    best_count, best_count_ref = 0, order[0]
+    accepted: list[_Candidate] = []
+    best_count, best_count_ref, tried = 0, order[0], 0
     problems: list[str] = []
     for r in order:
         if votes[r] < conf.min_inliers:  # cannot reach min_inliers; sorted, so neither can the rest
             break
-        sel = m.ref == r
+        tried += 1
+        sel = np.nonzero(m.ref == r)[0]
         src = feats.keypoints_px[m.frame_idx[sel]].astype(np.float64)
         dst = db.keypoints_px[m.db_idx[sel]].astype(np.float64)
         H, mask = cv2.findHomography(src, dst, cv2.USAC_MAGSAC, conf.ransac_px,
@@ -339,33 +421,45 @@ def localize_features(image: np.ndarray, db: "ReferenceDB", *, name: str, conf: 
         if problem is not None:
             problems.append(f"{db.ids[r]}: {problem}")
             continue
-        if best is None or n_in > best[1]:
-            best = (r, n_in, H, mask)
+        H_drawing_from_frame = compose(db.H_drawing_from_ref[r], H)
+        quad_m = apply_homography(H_drawing_from_frame, _corners(width, height))
+        if not (np.isfinite(quad_m).all() and polygon_is_convex(quad_m)):
+            problems.append(f"{db.ids[r]}: the frame maps to a non-convex drawing quadrilateral")
+            continue
+        accepted.append(_Candidate(r, H, H_drawing_from_frame, src[mask],
+                                   apply_homography(db.H_drawing_from_ref[r], dst[mask])))
     t3 = time.perf_counter()
     timings["ransac"] = (t3 - t2) * 1e3
 
-    if best is None:
+    if not accepted:
         if problems:
             return fail("degenerate", "; ".join(problems))
+        if not tried:
+            return fail("too_few_inliers",
+                        f"best reference {db.ids[order[0]]} had only {int(votes[order[0]])} ratio-test matches "
+                        f"(need {conf.min_inliers} inliers)")
         return fail("too_few_inliers",
                     f"best reference {db.ids[best_count_ref]} had {best_count} inliers "
                     f"({int(votes[best_count_ref])} matches; need {conf.min_inliers})")
 
-    r, n_in, H_ref_from_frame, mask = best
-    H_drawing_from_ref = db.H_drawing_from_ref[r]
-    H_drawing_from_frame = compose(H_drawing_from_ref, H_ref_from_frame)
-    corners = np.array([[0, 0], [width, 0], [width, height], [0, height]], dtype=np.float64)
-    quad_m = apply_homography(H_drawing_from_frame, corners)
-    if not (np.isfinite(quad_m).all() and polygon_is_convex(quad_m)):
-        return fail("degenerate", f"{db.ids[r]}: the frame maps to a non-convex drawing quadrilateral")
-    sel = np.nonzero(m.ref == r)[0][mask]
-    src_px = feats.keypoints_px[m.frame_idx[sel]].astype(np.float64)
-    dst_m = apply_homography(H_drawing_from_ref, db.keypoints_px[m.db_idx[sel]])
-    est = error_estimate_cm(H_drawing_from_frame, src_px, dst_m, frame_grid_px(width, height, conf.eval_grid))
-    refs = (db.ids[r],) + tuple(db.ids[o] for o in order if o != r)
+    best = max(accepted, key=lambda c: len(c.src_px))
+    used = [best]
+    H_drawing_from_frame = best.H_drawing_from_frame
+    if conf.fuse_references and len(accepted) > 1:
+        H_drawing_from_frame, used = _fuse(best, accepted, width, height, conf)
+    src_px = np.concatenate([c.src_px for c in used])
+    dst_m = np.concatenate([c.dst_m for c in used])
+    grid = frame_grid_px(width, height, conf.eval_grid)
+    if conf.estimate_in_hull:
+        grid = _inside_hull(grid, src_px)
+    est = error_estimate_cm(H_drawing_from_frame, src_px, dst_m, grid)
+    if conf.reference_error:
+        est = _with_reference_error(est, db, used, grid)
+    refs = tuple(db.ids[c.ref] for c in used)
+    refs += tuple(db.ids[o] for o in order if db.ids[o] not in refs)
     timings["error_estimate"] = (time.perf_counter() - t3) * 1e3
     return Registration(frame=name, method=METHOD, status="ok", width=width, height=height,
-                        H_drawing_from_frame=H_drawing_from_frame, inliers=n_in, references=refs,
+                        H_drawing_from_frame=H_drawing_from_frame, inliers=int(len(src_px)), references=refs,
                         latency_ms=(time.perf_counter() - t0) * 1e3,
                         error_estimate_cm=est if np.isfinite(est) else None, timings_ms=timings)
 

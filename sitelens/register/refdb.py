@@ -39,7 +39,7 @@ if TYPE_CHECKING:
 logger = logging.getLogger(__name__)
 
 FLANN_INDEX_KDTREE = 1
-CACHE_VERSION = 1
+CACHE_VERSION = 2
 
 
 @dataclass(frozen=True)
@@ -53,6 +53,22 @@ class ReferenceInfo:
     H_drawing_from_ref: np.ndarray
     lat: float | None = None
     lon: float | None = None
+    pairs_px: np.ndarray | None = None      # (P, 2) reference pixels of the surveyed pairs, if known
+    pairs_m: np.ndarray | None = None       # (P, 2) their drawing metres
+
+
+def _pairs_arrays(pairs: Any, what: str) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """``[{"px": [u, v], "drawing_m": [x, y]}, ...]`` → two (P, 2) arrays (None, None when empty)."""
+    if not pairs:
+        return None, None
+    try:
+        px = np.array([p["px"] for p in pairs], dtype=np.float64).reshape(-1, 2)
+        m = np.array([p["drawing_m"] for p in pairs], dtype=np.float64).reshape(-1, 2)
+    except (KeyError, TypeError, ValueError):
+        raise InputError(f"{what}: pairs must be a list of {{\"px\": [u, v], \"drawing_m\": [x, y]}}") from None
+    if len(px) != len(m) or not (np.isfinite(px).all() and np.isfinite(m).all()):
+        raise InputError(f"{what}: pairs contain NaN, infinite or mismatched coordinates")
+    return px, m
 
 
 @dataclass(frozen=True)
@@ -62,8 +78,10 @@ class ReferenceDB:
     ``ids``: (R,) reference ids; ``H_drawing_from_ref``: (R, 3, 3); ``sizes_px``: (R, 2) width, height;
     ``latlon``: (R, 2) WGS84 degrees, NaN where unknown; ``keypoints_px``: (M, 2) float32 reference
     pixels; ``descriptors``: (M, 128) float32 RootSIFT; ``ref_of``: (M,) int32 reference index of each
-    descriptor. ``from_cache``: the database was loaded, not built; ``extracted``: ids whose features
-    were (re)extracted by this build.
+    descriptor. ``pairs_px``/``pairs_m``: (P, 2) the references' surveyed pairs (reference pixels,
+    drawing metres) and ``pair_ref``: (P,) their reference, used to estimate how much a reference's
+    own registration adds to a frame's error. ``from_cache``: the database was loaded, not built;
+    ``extracted``: ids whose features were (re)extracted by this build.
     """
 
     conf_name: str
@@ -75,6 +93,9 @@ class ReferenceDB:
     descriptors: np.ndarray
     ref_of: np.ndarray
     fingerprint: str
+    pairs_px: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    pairs_m: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    pair_ref: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
     index: Any = field(repr=False, compare=False, default=None)
     from_cache: bool = False
     extracted: tuple[str, ...] = ()
@@ -90,6 +111,11 @@ class ReferenceDB:
     def ref_size(self, r: int) -> tuple[int, int]:
         """(width, height) of reference ``r`` in pixels."""
         return int(self.sizes_px[r, 0]), int(self.sizes_px[r, 1])
+
+    def reference_pairs(self, r: int) -> tuple[np.ndarray, np.ndarray]:
+        """Reference ``r``'s surveyed pairs: (P, 2) reference pixels and (P, 2) drawing metres (P may be 0)."""
+        sel = self.pair_ref == r
+        return self.pairs_px[sel], self.pairs_m[sel]
 
     def footprints_drawing_m(self) -> np.ndarray:
         """Each reference's image corners (TL, TR, BR, BL) in drawing metres, (R, 4, 2)."""
@@ -137,6 +163,11 @@ class ReferenceDB:
         kp = [f.keypoints_px for f in feats]
         de = [f.descriptors for f in feats]
         ref_of = np.concatenate([np.full(len(f), i, np.int32) for i, f in enumerate(feats)]) if feats else np.zeros(0, np.int32)
+        with_pairs = [(i, r) for i, r in enumerate(refs) if r.pairs_px is not None and r.pairs_m is not None]
+        pairs_px = np.concatenate([r.pairs_px for _, r in with_pairs]) if with_pairs else np.zeros((0, 2))
+        pairs_m = np.concatenate([r.pairs_m for _, r in with_pairs]) if with_pairs else np.zeros((0, 2))
+        pair_ref = (np.concatenate([np.full(len(r.pairs_px), i, np.int32) for i, r in with_pairs])
+                    if with_pairs else np.zeros(0, np.int32))
         db = ReferenceDB(
             conf_name=conf.name, ids=ids,
             H_drawing_from_ref=np.array([np.asarray(r.H_drawing_from_ref, float) for r in refs]).reshape(-1, 3, 3),
@@ -145,16 +176,19 @@ class ReferenceDB:
                             dtype=np.float64).reshape(-1, 2),
             keypoints_px=np.ascontiguousarray(np.concatenate(kp) if kp else np.zeros((0, 2)), dtype=np.float32),
             descriptors=np.ascontiguousarray(np.concatenate(de) if de else np.zeros((0, 128)), dtype=np.float32),
-            ref_of=ref_of, fingerprint=fingerprint, extracted=tuple(extracted))
+            ref_of=ref_of, fingerprint=fingerprint, pairs_px=np.asarray(pairs_px, np.float64),
+            pairs_m=np.asarray(pairs_m, np.float64), pair_ref=pair_ref, extracted=tuple(extracted))
         return _with_index(db, _build_index(db.descriptors, conf))
 
     @staticmethod
     def from_arrays(ids: Sequence[str], images: Sequence[np.ndarray], H_drawing_from_ref: Sequence[np.ndarray],
                     conf: FeatureConf = FeatureConf(), *,
-                    latlon: Sequence[tuple[float, float] | None] | None = None) -> "ReferenceDB":
+                    latlon: Sequence[tuple[float, float] | None] | None = None,
+                    pairs: Sequence[Any] | None = None) -> "ReferenceDB":
         """A database from in-memory reference images (no site, no cache), e.g. for tests.
 
-        ``images``: (H, W[, 3]) uint8 each; ``H_drawing_from_ref``: (3, 3) each, ref px → drawing m.
+        ``images``: (H, W[, 3]) uint8 each; ``H_drawing_from_ref``: (3, 3) each, ref px → drawing m;
+        ``pairs``: optional, per reference the surveyed pairs ``[{"px": [u, v], "drawing_m": [x, y]}, ...]``.
         """
         if not (len(ids) == len(images) == len(H_drawing_from_ref)):
             raise InputError("references: ids, images and H_drawing_from_ref must have the same length")
@@ -163,8 +197,10 @@ class ReferenceDB:
             H = _check_H(H, f"reference {rid}")
             ll = None if latlon is None else latlon[i]
             f = extract_reference(img, conf)
+            ppx, pm = _pairs_arrays(None if pairs is None else pairs[i], f"reference {rid}")
             refs.append(ReferenceInfo(str(rid), "", f.width, f.height, H,
-                                      None if ll is None else float(ll[0]), None if ll is None else float(ll[1])))
+                                      None if ll is None else float(ll[0]), None if ll is None else float(ll[1]),
+                                      pairs_px=ppx, pairs_m=pm))
             feats.append(f)
         return ReferenceDB.from_features(refs, feats, conf, extracted=[r.id for r in refs])
 
@@ -228,9 +264,12 @@ def site_references(site: "Site") -> list[ReferenceInfo]:
     try:
         with site.store.session() as s:
             rows = s.scalars(select(ReferenceRow).order_by(ReferenceRow.id)).all()
-            out = [ReferenceInfo(id=row.id, image=row.image, width=int(row.width), height=int(row.height),
-                                 H_drawing_from_ref=_check_H(row.H_drawing_from_ref, f"reference {row.id}"),
-                                 lat=row.lat, lon=row.lon) for row in rows]
+            out = []
+            for row in rows:
+                ppx, pm = _pairs_arrays(row.pairs, f"reference {row.id}")
+                out.append(ReferenceInfo(id=row.id, image=row.image, width=int(row.width), height=int(row.height),
+                                         H_drawing_from_ref=_check_H(row.H_drawing_from_ref, f"reference {row.id}"),
+                                         lat=row.lat, lon=row.lon, pairs_px=ppx, pairs_m=pm))
     except SiteError:
         raise
     except Exception as e:  # sqlalchemy errors: a store without tables, a locked file, ...
@@ -255,7 +294,8 @@ def _ref_stamp(site: "Site", ref: ReferenceInfo) -> dict[str, Any]:
 def fingerprint(site: "Site", refs: Sequence[ReferenceInfo], conf: FeatureConf) -> str:
     """SHA-256 over the settings and every reference (id, image, size, H, image file size + mtime)."""
     items = [{**_ref_stamp(site, r), "w": r.width, "h": r.height,
-              "H": np.asarray(r.H_drawing_from_ref, float).round(12).tolist(), "lat": r.lat, "lon": r.lon}
+              "H": np.asarray(r.H_drawing_from_ref, float).round(12).tolist(), "lat": r.lat, "lon": r.lon,
+              "pairs": None if r.pairs_px is None else np.hstack([r.pairs_px, r.pairs_m]).round(9).tolist()}
              for r in refs]
     blob = json.dumps({"v": CACHE_VERSION, "conf": conf.name, "refs": items}, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()
@@ -342,7 +382,8 @@ def _save_db(db: ReferenceDB, npz_path: Path, flann_path: Path) -> None:
     _atomic_savez(npz_path, fingerprint=np.array(db.fingerprint), conf_name=np.array(db.conf_name),
                   ids=np.array(db.ids, dtype=str), H_drawing_from_ref=db.H_drawing_from_ref,
                   sizes_px=db.sizes_px, latlon=db.latlon, keypoints_px=db.keypoints_px,
-                  descriptors=db.descriptors, ref_of=db.ref_of,
+                  descriptors=db.descriptors, ref_of=db.ref_of, pairs_px=db.pairs_px, pairs_m=db.pairs_m,
+                  pair_ref=db.pair_ref,
                   flann_size=np.int64(flann_path.stat().st_size if flann_path.is_file() else -1))
 
 
@@ -359,7 +400,9 @@ def _load_db(npz_path: Path, flann_path: Path, fp: str, conf: FeatureConf) -> Re
                              sizes_px=z["sizes_px"].astype(np.int64), latlon=z["latlon"].astype(np.float64),
                              keypoints_px=np.ascontiguousarray(z["keypoints_px"], dtype=np.float32),
                              descriptors=np.ascontiguousarray(z["descriptors"], dtype=np.float32),
-                             ref_of=z["ref_of"].astype(np.int32), fingerprint=fp, from_cache=True)
+                             ref_of=z["ref_of"].astype(np.int32), fingerprint=fp,
+                             pairs_px=z["pairs_px"].astype(np.float64), pairs_m=z["pairs_m"].astype(np.float64),
+                             pair_ref=z["pair_ref"].astype(np.int32), from_cache=True)
             flann_size = int(z["flann_size"])
     except (OSError, KeyError, ValueError) as e:
         logger.warning("%s: unreadable database cache (%s); rebuilding", npz_path, e)

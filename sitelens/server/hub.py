@@ -17,7 +17,8 @@ import logging
 from dataclasses import dataclass, field
 from typing import Any, AsyncIterator
 
-from fastapi import APIRouter, Depends, WebSocket, WebSocketDisconnect
+import anyio
+from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 
 logger = logging.getLogger(__name__)
 
@@ -105,23 +106,26 @@ def build_router() -> APIRouter:
         await websocket.send_json({"type": "hello", "site": site, "role": access.role,
                                    "px_per_m": cfg.px_per_m, "width_px": cfg.width_px,
                                    "height_px": cfg.height_px})
-        reader = asyncio.create_task(_drain_client(websocket))
-        try:
+        async def pump() -> None:
             while True:
-                getter = asyncio.create_task(sub.get())
-                done, _ = await asyncio.wait({getter, reader}, return_when=asyncio.FIRST_COMPLETED)
-                if reader in done:
-                    getter.cancel()
-                    break
-                event = getter.result()
+                event = await sub.get()
                 if sub.overflowed or event.get("type") == "overflow":
                     await websocket.close(code=1013, reason="viewer too slow: events overflowed; reconnect")
-                    break
+                    return
                 await websocket.send_json(event)
-        except (WebSocketDisconnect, RuntimeError):
-            pass
+
+        async def run_one(coro) -> None:
+            try:
+                await coro
+            except (WebSocketDisconnect, RuntimeError, OSError):
+                pass
+            tg.cancel_scope.cancel()
+
+        try:
+            async with anyio.create_task_group() as tg:
+                tg.start_soon(run_one, _drain_client(websocket))
+                tg.start_soon(run_one, pump())
         finally:
-            reader.cancel()
             hub.unsubscribe(sub)
 
     return router

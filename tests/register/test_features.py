@@ -80,7 +80,7 @@ def test_rootsift_rejects_bad_input() -> None:
 
 def test_extract_returns_full_resolution_keypoints(lund: np.ndarray) -> None:
     """Detecting at scale 0.5 gives the keypoints of the half-size image, mapped back to full-size pixels."""
-    big = cv2.resize(lund, (1280, 960), interpolation=cv2.INTER_CUBIC)
+    big = cv2.resize(cv2.cvtColor(lund, cv2.COLOR_BGR2GRAY), (1280, 960), interpolation=cv2.INTER_CUBIC)
     half = cv2.resize(big, (640, 480), interpolation=cv2.INTER_AREA)
     f_half = extract(big, FeatureConf(detect_scale=0.5, n_features=800))
     f_ref = extract(half, FeatureConf(detect_scale=1.0, n_features=800))
@@ -195,3 +195,25 @@ def test_shape_checks_reject_mirrors_and_wild_projections() -> None:
 def test_localize_empty_database_is_no_candidates(frame: np.ndarray) -> None:
     empty = ReferenceDB.from_arrays([], [], [])
     assert localize_features(frame, empty, name="f").status == "no_candidates"
+
+
+def test_localize_fuses_agreeing_references(lund: np.ndarray, frame: np.ndarray) -> None:
+    """Two references of the same wall (the photo and its right half, registered consistently) both
+    contribute inliers to one fitted homography; with fusion off, only the best one does."""
+    crop = np.ascontiguousarray(lund[:, 320:])
+    H_crop = H_DRAWING_FROM_LUND @ np.array([[1, 0, 320.0], [0, 1, 0], [0, 0, 1]])
+    two = ReferenceDB.from_arrays(["full", "half"], [lund, crop], [H_DRAWING_FROM_LUND, H_crop])
+    fused = localize_features(frame, two, name="f")
+    single = localize_features(frame, two, name="f", conf=FeatureConf(fuse_references=False))
+    assert fused.ok and single.ok
+    assert set(fused.references[:2]) == {"full", "half"}
+    assert fused.inliers > single.inliers
+    H_true = H_DRAWING_FROM_LUND @ np.linalg.inv(H_FRAME_FROM_LUND)
+    assert grid_error_m(fused.H_drawing_from_frame, H_true).max() < 0.02
+    # a reference registered 1 m off does not agree, so it is not fused in
+    H_off = H_crop.copy()
+    H_off[0, 2] += 1.0
+    wrong = ReferenceDB.from_arrays(["full", "half"], [lund, crop], [H_DRAWING_FROM_LUND, H_off])
+    reg = localize_features(frame, wrong, name="f")
+    assert reg.ok and reg.references[0] == "full"
+    assert grid_error_m(reg.H_drawing_from_frame, H_true).max() < 0.02

@@ -1,0 +1,90 @@
+"""CLI verbs ``reconstruct``, ``add-photos`` and ``synth photos``."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def _print(report: dict, as_json: bool, lines: list[str]) -> None:
+    if as_json:
+        json.dump(report, sys.stdout, indent=1, default=str)
+        sys.stdout.write("\n")
+    else:
+        print("\n".join(lines))
+
+
+def _reconstruct(args: argparse.Namespace) -> int:
+    from sitelens.reconstruct.pipeline import reconstruct
+    from sitelens.reconstruct.sfm import SfmOptions
+
+    opts = SfmOptions(matcher=args.matcher, max_num_features=args.max_features, camera_model=args.camera_model,
+                      num_threads=args.threads)
+    res = reconstruct(Path(args.photos), Path(args.out), opts, gcp_path=Path(args.gcp) if args.gcp else None,
+                      gps_threshold_m=args.gps_threshold_m)
+    r = res.report
+    g = r["georegistration"]
+    lines = [f"model: {res.model_dir}",
+             f"registered {r['images_registered']}/{r['images_total']} photos, {r['points']} points, "
+             f"mean reprojection error {r['mean_reprojection_error_px']:.2f} px, track length {r['mean_track_length']:.2f}",
+             f"georegistration: {g['method']}" + (f", residual median {g['residual_median_m']:.2f} m "
+                                                  f"({g['inliers']}/{g['pairs']} inliers)" if g['method'] != 'none'
+                                                  else f" ({g['reason']})"),
+             "seconds: " + ", ".join(f"{k} {v:.1f}" for k, v in r["seconds_per_stage"].items())]
+    lines += [f"not registered: {u['image']}: {u['reason']}" for u in r["unregistered"]]
+    _print(r, args.json, lines)
+    return 0
+
+
+def _add_photos(args: argparse.Namespace) -> int:
+    from sitelens.reconstruct.extend import add_photos
+
+    res = add_photos(Path(args.model), [Path(p) for p in args.photos], neighbors=args.neighbors)
+    r = res.report
+    lines = [f"added {len(r['added'])}/{len(r['added']) + len(r['not_added'])} photos in {r['seconds_total']:.1f} s"]
+    lines += [f"added: {a['image']}" for a in r["added"]]
+    lines += [f"not added: {a['image']}: {a['reason']}" for a in r["not_added"]]
+    _print(r, args.json, lines)
+    return 0
+
+
+def _synth_photos(args: argparse.Namespace) -> int:
+    from sitelens.synth.photos import write_photo_site
+
+    summary = write_photo_site(Path(args.out), seed=args.seed, n_views=args.views, width=args.width,
+                               height=args.height, gps_sigma_m=args.gps_sigma_m)
+    _print(summary, args.json, [f"wrote {summary['views']} photos of a synthetic site to {args.out}",
+                                f"scene extent {summary['scene_extent_m']:.1f} m, truth in {summary['truth']}"])
+    return 0
+
+
+def add_commands(sub, synth_sub) -> None:
+    p = sub.add_parser("reconstruct", help="structure from motion: a folder of photos → geo-registered 3D model")
+    p.add_argument("photos", metavar="PHOTOS_DIR")
+    p.add_argument("--out", required=True, metavar="MODEL", help="model folder (replaced only when the run succeeds)")
+    p.add_argument("--matcher", default="auto", choices=["auto", "exhaustive", "sequential", "spatial"])
+    p.add_argument("--gcp", metavar="GCP_JSON", help="control points: align to them instead of GPS")
+    p.add_argument("--max-features", type=int, default=8192)
+    p.add_argument("--camera-model", default="SIMPLE_RADIAL", choices=["SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV"])
+    p.add_argument("--gps-threshold-m", type=float, default=15.0, help="RANSAC inlier distance for GPS alignment")
+    p.add_argument("--threads", type=int, default=-1)
+    p.add_argument("--json", action="store_true", help="print report.json on stdout")
+    p.set_defaults(func=_reconstruct)
+
+    a = sub.add_parser("add-photos", help="register new photos into an existing model without rebuilding it")
+    a.add_argument("model", metavar="MODEL")
+    a.add_argument("photos", metavar="NEW_PHOTO", nargs="+")
+    a.add_argument("--neighbors", type=int, default=10, help="registered photos each new one is matched against")
+    a.add_argument("--json", action="store_true")
+    a.set_defaults(func=_add_photos)
+
+    s = synth_sub.add_parser("photos", help="a textured synthetic site seen from many camera poses (JPEG + EXIF)")
+    s.add_argument("out", metavar="OUT")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--views", type=int, default=36)
+    s.add_argument("--width", type=int, default=1024)
+    s.add_argument("--height", type=int, default=768)
+    s.add_argument("--gps-sigma-m", type=float, default=2.0)
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(func=_synth_photos)

@@ -1,0 +1,103 @@
+"""CLI verbs of the edge server: ``serve``, ``stream``, ``token create``."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def add_commands(sub: argparse._SubParsersAction, synth_sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("serve", help="run the edge server (live streams, REST API, live pages) for sites")
+    p.add_argument("sites", nargs="+", type=Path, metavar="SITE", help="site folder(s) to serve")
+    p.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=8000, help="port (default 8000; 0 picks a free one)")
+    p.add_argument("--method", default="auto", choices=("auto", "features", "fiducial", "gps"),
+                   help="registration method on keyframes (default auto)")
+    p.add_argument("--every-frame", action="store_true",
+                   help="run the keyframe method on every frame instead of tracking between keyframes")
+    p.add_argument("--keyframe-interval", type=int, default=30, help="re-localise every N frames (default 30)")
+    p.add_argument("--no-auth", action="store_true", help="no tokens needed (local experiments only)")
+    p.set_defaults(func=_serve)
+
+    p = sub.add_parser("stream", help="replay a video or frame folder to a server's stream endpoint, as a drone would")
+    p.add_argument("url", metavar="URL", help="ws://HOST:PORT/api/sites/SITE/stream (or http://HOST:PORT/sites/SITE)")
+    p.add_argument("source", type=Path, metavar="SOURCE", help="an MP4, a folder of frames, or a synthetic scene folder")
+    p.add_argument("--telemetry", type=Path, help="telemetry for the frames (DJI .SRT or CSV), matched by time")
+    p.add_argument("--fps", type=float, help="frames per second to offer (default: the video's, or 30)")
+    p.add_argument("--token", help="an operator token of the site")
+    p.add_argument("--max-frames", type=int, help="replay only the first N frames")
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON document")
+    p.set_defaults(func=_stream)
+
+    p = sub.add_parser("token", help="manage a site's access tokens")
+    tsub = p.add_subparsers(dest="token_command", metavar="ACTION", required=True)
+    c = tsub.add_parser("create", help="create a token (printed once; only its hash is stored)")
+    c.add_argument("site", type=Path, metavar="SITE", help="the site folder")
+    c.add_argument("--role", required=True, choices=("operator", "viewer"),
+                   help="operator: stream and annotate; viewer: read only")
+    c.add_argument("--label", default="", help="a note on who holds it")
+    c.add_argument("--json", action="store_true", help="print {site, role, token} as JSON")
+    c.set_defaults(func=_token_create)
+
+
+def _serve(args: argparse.Namespace) -> int:
+    from sitelens.errors import InputError
+    from sitelens.server.runner import serve
+    from sitelens.server.settings import Settings
+
+    if not 0 <= args.port <= 65535:
+        raise InputError(f"--port: must be 0..65535, got {args.port}")
+    settings = Settings(site_dirs=tuple(args.sites), auth=not args.no_auth, registration=args.method,
+                        live_mode="every" if args.every_frame else "track",
+                        keyframe_interval=args.keyframe_interval)
+    serve(args.sites, args.host, args.port, settings=settings)
+    return 0
+
+
+def stream_url(url: str) -> str:
+    """Accept ``ws://…/api/sites/S/stream`` as is, and turn ``http://host/sites/S[...]`` into it."""
+    import re
+
+    from sitelens.errors import InputError
+
+    if url.startswith(("ws://", "wss://")):
+        return url
+    m = re.match(r"^(https?)://([^/]+)/(?:api/)?sites/([^/?#]+)", url)
+    if not m:
+        raise InputError(f"URL: expected ws://HOST:PORT/api/sites/SITE/stream, got {url!r}")
+    scheme = "wss" if m.group(1) == "https" else "ws"
+    return f"{scheme}://{m.group(2)}/api/sites/{m.group(3)}/stream"
+
+
+def _stream(args: argparse.Namespace) -> int:
+    from sitelens.errors import InputError
+    from sitelens.stream_client import format_summary, stream
+
+    if args.fps is not None and not args.fps > 0:
+        raise InputError(f"--fps: must be positive, got {args.fps}")
+    summary = stream(stream_url(args.url), args.source, telemetry=args.telemetry, fps=args.fps,
+                     token=args.token, progress=True, max_frames=args.max_frames)
+    if args.json:
+        print(json.dumps(summary.to_json(), indent=2))
+    else:
+        print(format_summary(summary))
+    return 0 if summary.answered > 0 and summary.closed_reason is None else 1
+
+
+def _token_create(args: argparse.Namespace) -> int:
+    from sitelens.server.auth import create_token
+    from sitelens.site import Site
+
+    site = Site.open(args.site)
+    try:
+        token = create_token(site, args.role, label=args.label)
+    finally:
+        site.close()
+    if args.json:
+        print(json.dumps({"site": site.config.name, "role": args.role, "token": token}))
+    else:
+        print(token)
+        print(f"({args.role} token for site {site.config.name!r}; shown once, only its SHA-256 is stored)",
+              file=sys.stderr)
+    return 0

@@ -1,0 +1,304 @@
+"""BIM Collaboration Format (BCF) 2.1 and 3.0 archives (``.bcfzip``), written by sitelens.
+
+The XML is written here with :mod:`xml.etree.ElementTree` (the ``bcf-client`` package is GPLv3);
+the files follow buildingSMART's published schemas (``tests/fixtures/bcf_schemas``):
+
+``bcf.version``                        ``Version`` (2.1: with ``DetailedVersion``)
+``project.bcfp``                       2.1 ``ProjectExtension`` / 3.0 ``ProjectInfo``
+``extensions.xml`` (3.0)               the topic types, statuses, labels and users used
+``documents.xml`` + ``documents/`` (3.0) the drawing raster, referenced by every topic
+``<topic guid>/markup.bcf``            one topic: title, label, author, note, its viewpoint
+``<topic guid>/viewpoint.bcfv``        an orthogonal camera looking square at the drawing point
+``<topic guid>/snapshot.png``          the snapshot (a crop of the frame, or of the drawing)
+
+Frames of reference: a BCF viewpoint lives in the model's world coordinates, metres. For a
+drawing (a facade elevation) sitelens uses the world frame in which drawing point ``(x, y)``
+lies at ``x·a + y·up`` — ``a`` the horizontal unit vector along the facade's compass bearing
+(``FacadeGeo.azimuth_deg``; east when the site has no georeference), ``up`` = +Z — i.e. the local
+ENU frame at the drawing origin. The camera stands on the facade's outward side (normal
+``n = a × up``), looks along ``-n`` with +Z up, so the drawing reads as it does on paper.
+"""
+from __future__ import annotations
+
+import io
+import logging
+import math
+import uuid
+import zipfile
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from typing import Iterable, Literal
+from xml.etree import ElementTree as ET
+
+import numpy as np
+
+from sitelens.errors import InputError
+
+logger = logging.getLogger(__name__)
+
+BcfVersion = Literal["2.1", "3.0"]
+VERSIONS: tuple[str, ...] = ("2.1", "3.0")
+#: sitelens' namespace for deterministic GUIDs (uuid5 of site name + annotation id).
+GUID_NAMESPACE = uuid.UUID("6f1d3c52-8a57-4bd0-9a43-5b7f0c1e2d11")
+TOPIC_TYPE = "Issue"
+TOPIC_STATUS = "Open"
+
+
+@dataclass(frozen=True)
+class OrthoView:
+    """An orthogonal camera square on the drawing plane.
+
+    ``target_drawing_m``: (x, y) metres, the point the camera looks at; ``height_m``: the
+    visible height of the view in metres (BCF ``ViewToWorldScale``); ``aspect``: width/height
+    of the view (3.0 ``AspectRatio``); ``azimuth_deg``: compass bearing of the drawing's +x
+    axis (90 = east); ``standoff_m``: how far in front of the plane the camera stands.
+    """
+
+    target_drawing_m: tuple[float, float]
+    height_m: float
+    aspect: float = 4 / 3
+    azimuth_deg: float = 90.0
+    standoff_m: float = 10.0
+
+    def axes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(a, up, n): drawing +x, drawing +y and the outward normal in world coordinates, (3,) each."""
+        az = math.radians(self.azimuth_deg)
+        a = np.array([math.sin(az), math.cos(az), 0.0])
+        up = np.array([0.0, 0.0, 1.0])
+        return a, up, np.cross(a, up)
+
+    def world(self, xy: tuple[float, float] | np.ndarray) -> np.ndarray:
+        """Drawing metres (2,) → world metres (3,)."""
+        a, up, _ = self.axes()
+        return float(xy[0]) * a + float(xy[1]) * up
+
+    def camera(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(viewpoint, direction, up_vector) of the camera in world coordinates, (3,) each."""
+        _, up, n = self.axes()
+        p = self.world(self.target_drawing_m)
+        return p + self.standoff_m * n, -n, up
+
+
+@dataclass(frozen=True)
+class BcfTopic:
+    """One topic (one annotation). ``key``: a stable id (e.g. the annotation id) for the GUIDs.
+
+    ``snapshot_png``: PNG bytes or None; ``marker_drawing_m``: where to draw a small cross
+    (the annotated point) as viewpoint ``Lines``, metres; ``marker_size_m``: its arm length.
+    """
+
+    key: str
+    title: str
+    created: datetime
+    author: str
+    view: OrthoView
+    description: str = ""
+    labels: tuple[str, ...] = ()
+    comment: str = ""
+    snapshot_png: bytes | None = None
+    marker_drawing_m: tuple[float, float] | None = None
+    marker_size_m: float = 0.25
+    index: int | None = None
+
+
+@dataclass(frozen=True)
+class BcfProject:
+    """The project the topics belong to. ``drawing_png``: the drawing raster, attached in 3.0."""
+
+    name: str
+    drawing_name: str = "drawing.png"
+    drawing_png: bytes | None = None
+    extra_labels: tuple[str, ...] = field(default_factory=tuple)
+
+
+def guid(project: str, key: str, kind: str) -> str:
+    """A deterministic lowercase GUID (both schemas' ``Guid`` pattern) for ``kind`` of ``key``."""
+    return str(uuid.uuid5(GUID_NAMESPACE, f"{project}\x00{kind}\x00{key}"))
+
+
+def _dt(d: datetime) -> str:
+    if d.tzinfo is None:
+        d = d.replace(tzinfo=timezone.utc)
+    return d.isoformat(timespec="seconds")
+
+
+def _sub(parent: ET.Element, tag: str, text: str | None = None, **attrib: str) -> ET.Element:
+    el = ET.SubElement(parent, tag, attrib)
+    if text is not None:
+        el.text = text
+    return el
+
+
+def _xyz(parent: ET.Element, tag: str, v: np.ndarray) -> None:
+    el = _sub(parent, tag)
+    for name, val in zip("XYZ", v):
+        _sub(el, name, repr(float(round(val, 9)) + 0.0))
+
+
+def _bytes(root: ET.Element) -> bytes:
+    ET.indent(root, space="  ")
+    return ET.tostring(root, encoding="utf-8", xml_declaration=True)
+
+
+def _nonblank(s: str, what: str) -> str:
+    s = " ".join(str(s).split())
+    if not s:
+        raise InputError(f"{what}: must not be empty or blank")
+    return s
+
+
+# -- the files -------------------------------------------------------------------------------
+def version_xml(version: BcfVersion) -> bytes:
+    root = ET.Element("Version", VersionId=version)
+    if version == "2.1":
+        _sub(root, "DetailedVersion", "2.1")
+    return _bytes(root)
+
+
+def project_xml(project: BcfProject, version: BcfVersion) -> bytes:
+    pid = guid(project.name, "project", "project")
+    if version == "2.1":
+        root = ET.Element("ProjectExtension")
+        p = _sub(root, "Project", ProjectId=pid)
+        _sub(p, "Name", project.name)
+        _sub(root, "ExtensionSchema", "")
+    else:
+        root = ET.Element("ProjectInfo")
+        p = _sub(root, "Project", ProjectId=pid)
+        _sub(p, "Name", project.name)
+    return _bytes(root)
+
+
+def extensions_xml(topics: list[BcfTopic], project: BcfProject) -> bytes:
+    """BCF 3.0 ``extensions.xml``: the vocabularies the topics use."""
+    root = ET.Element("Extensions")
+    _sub(_sub(root, "TopicTypes"), "TopicType", TOPIC_TYPE)
+    _sub(_sub(root, "TopicStatuses"), "TopicStatus", TOPIC_STATUS)
+    labels = sorted({" ".join(lb.split()) for t in topics for lb in t.labels if lb.strip()} | set(project.extra_labels))
+    if labels:
+        el = _sub(root, "TopicLabels")
+        for lb in labels:
+            _sub(el, "TopicLabel", lb)
+    users = sorted({_nonblank(t.author, "author") for t in topics})
+    if users:
+        el = _sub(root, "Users")
+        for u in users:
+            _sub(el, "User", u)
+    return _bytes(root)
+
+
+def documents_xml(project: BcfProject) -> bytes:
+    """BCF 3.0 ``documents.xml`` listing the drawing (stored as ``documents/<guid>``)."""
+    root = ET.Element("DocumentInfo")
+    if project.drawing_png is not None:
+        docs = _sub(root, "Documents")
+        d = _sub(docs, "Document", Guid=guid(project.name, "drawing", "document"))
+        _sub(d, "Filename", project.drawing_name)
+        _sub(d, "Description", "the site drawing (sitelens drawing metres: origin bottom-left, x right, y up)")
+    return _bytes(root)
+
+
+def markup_xml(topic: BcfTopic, project: BcfProject, version: BcfVersion) -> bytes:
+    """``markup.bcf`` of one topic, in the element order the schema's sequences demand."""
+    tg = guid(project.name, topic.key, "topic")
+    vg = guid(project.name, topic.key, "viewpoint")
+    cg = guid(project.name, topic.key, "comment")
+    author = _nonblank(topic.author, "author")
+    title = _nonblank(topic.title, "title")
+    labels = [" ".join(lb.split()) for lb in topic.labels if lb.strip()]
+    root = ET.Element("Markup")
+    header = _sub(root, "Header")
+    if version == "2.1":
+        f = _sub(header, "File", isExternal="true")
+    else:
+        f = _sub(_sub(header, "Files"), "File", IsExternal="true")
+    _sub(f, "Filename", project.drawing_name)
+    t = _sub(root, "Topic", Guid=tg, TopicType=TOPIC_TYPE, TopicStatus=TOPIC_STATUS)
+    _sub(t, "Title", title)
+    if topic.index is not None:
+        _sub(t, "Index", str(int(topic.index)))
+    if version == "2.1":
+        for lb in labels:
+            _sub(t, "Labels", lb)
+    elif labels:
+        el = _sub(t, "Labels")
+        for lb in labels:
+            _sub(el, "Label", lb)
+    _sub(t, "CreationDate", _dt(topic.created))
+    _sub(t, "CreationAuthor", author)
+    if topic.description.strip():
+        _sub(t, "Description", topic.description)
+    comment = topic.comment.strip()
+    if version == "3.0" and project.drawing_png is not None:
+        refs = _sub(t, "DocumentReferences")
+        dr = _sub(refs, "DocumentReference", Guid=guid(project.name, topic.key, "docref"))
+        _sub(dr, "DocumentGuid", guid(project.name, "drawing", "document"))
+        _sub(dr, "Description", "the site drawing")
+    # 2.1: Comment and Viewpoints follow the Topic in Markup; 3.0: they are lists inside the Topic.
+    if comment:
+        parent = root if version == "2.1" else _sub(t, "Comments")
+        c = _sub(parent, "Comment", Guid=cg)
+        _sub(c, "Date", _dt(topic.created))
+        _sub(c, "Author", author)
+        _sub(c, "Comment", comment)
+        _sub(c, "Viewpoint", Guid=vg)
+    if version == "2.1":
+        vp = _sub(root, "Viewpoints", Guid=vg)
+    else:
+        vp = _sub(_sub(t, "Viewpoints"), "ViewPoint", Guid=vg)
+    _sub(vp, "Viewpoint", "viewpoint.bcfv")
+    if topic.snapshot_png is not None:
+        _sub(vp, "Snapshot", "snapshot.png")
+    return _bytes(root)
+
+
+def viewpoint_xml(topic: BcfTopic, project: BcfProject, version: BcfVersion) -> bytes:
+    """``viewpoint.bcfv``: the orthogonal camera and, as ``Lines``, a cross at the annotated point."""
+    view = topic.view
+    if not (view.height_m > 0 and math.isfinite(view.height_m)):
+        raise InputError(f"viewpoint height: must be a positive number of metres, got {view.height_m}")
+    root = ET.Element("VisualizationInfo", Guid=guid(project.name, topic.key, "viewpoint"))
+    cam = _sub(root, "OrthogonalCamera")
+    p, d, up = view.camera()
+    _xyz(cam, "CameraViewPoint", p)
+    _xyz(cam, "CameraDirection", d)
+    _xyz(cam, "CameraUpVector", up)
+    _sub(cam, "ViewToWorldScale", repr(float(view.height_m)))
+    if version == "3.0":
+        _sub(cam, "AspectRatio", repr(float(view.aspect)))
+    if topic.marker_drawing_m is not None:
+        x, y = topic.marker_drawing_m
+        s = topic.marker_size_m
+        lines = _sub(root, "Lines")
+        for (x0, y0), (x1, y1) in (((x - s, y), (x + s, y)), ((x, y - s), (x, y + s))):
+            ln = _sub(lines, "Line")
+            _xyz(ln, "StartPoint", view.world((x0, y0)))
+            _xyz(ln, "EndPoint", view.world((x1, y1)))
+    return _bytes(root)
+
+
+def bcfzip_bytes(topics: Iterable[BcfTopic], project: BcfProject, version: str = "2.1") -> bytes:
+    """The whole ``.bcfzip`` archive, in memory (one folder per topic, named by its GUID)."""
+    if version not in VERSIONS:
+        raise InputError(f"version: BCF version must be one of {', '.join(VERSIONS)}, got {version!r}")
+    topics = list(topics)
+    _nonblank(project.name, "project name")
+    keys = [t.key for t in topics]
+    if len(set(keys)) != len(keys):
+        raise InputError("topics: two topics have the same key")
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED) as z:
+        z.writestr("bcf.version", version_xml(version))  # type: ignore[arg-type]
+        z.writestr("project.bcfp", project_xml(project, version))  # type: ignore[arg-type]
+        if version == "3.0":
+            z.writestr("extensions.xml", extensions_xml(topics, project))
+            z.writestr("documents.xml", documents_xml(project))
+            if project.drawing_png is not None:
+                z.writestr(f"documents/{guid(project.name, 'drawing', 'document')}", project.drawing_png)
+        for t in topics:
+            folder = guid(project.name, t.key, "topic")
+            z.writestr(f"{folder}/markup.bcf", markup_xml(t, project, version))  # type: ignore[arg-type]
+            z.writestr(f"{folder}/viewpoint.bcfv", viewpoint_xml(t, project, version))  # type: ignore[arg-type]
+            if t.snapshot_png is not None:
+                z.writestr(f"{folder}/snapshot.png", t.snapshot_png)
+    return buf.getvalue()

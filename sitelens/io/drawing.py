@@ -1,0 +1,191 @@
+"""Architectural drawings in: raster images, DXF (rendered with ezdxf) and PDF (rendered with pypdfium2).
+
+Every loader returns a :class:`DrawingRaster`: a BGR uint8 image whose pixels relate to drawing
+metres by ``px_per_m`` (see :func:`sitelens.geo.homography.pixel_to_drawing`: origin bottom-left,
+x right, y up).
+
+* Raster (PNG/JPEG/TIFF/...): read with OpenCV; ``px_per_m`` is the caller's.
+* DXF: the modelspace rendered with ezdxf's drawing add-on and its matplotlib backend (no
+  PyMuPDF), black lines on white, at exactly ``px_per_m`` pixels per metre. Drawing units come
+  from ``$INSUNITS`` (unitless drawings are taken as metres, with a warning). The raster's
+  bottom-left corner is the drawing extents' minimum corner, reported in ``origin_m``.
+* PDF: one page (``page``, default the first) rendered at ``dpi`` (default 150); ``px_per_m`` is
+  the caller's statement of how many rendered pixels make one drawing metre (it depends on the
+  sheet's scale, which a PDF does not record).
+"""
+from __future__ import annotations
+
+import logging
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from sitelens.errors import FormatError, InputError
+
+logger = logging.getLogger(__name__)
+
+MAX_SIDE_PX = 20000
+RASTER_SUFFIXES = {".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".webp"}
+
+
+@dataclass(frozen=True)
+class DrawingRaster:
+    """A drawing as pixels.
+
+    ``image``: (H, W, 3) uint8 BGR; ``px_per_m``: pixels per drawing metre; ``source``: the file;
+    ``origin_m``: (x, y) in the source's own coordinates (metres) of the raster's bottom-left
+    corner — the DXF extents' minimum corner, (0, 0) for rasters and PDFs.
+    """
+
+    image: np.ndarray
+    px_per_m: float
+    source: str
+    origin_m: tuple[float, float] = (0.0, 0.0)
+
+    @property
+    def size_m(self) -> tuple[float, float]:
+        """(width, height) of the raster in drawing metres."""
+        h, w = self.image.shape[:2]
+        return w / self.px_per_m, h / self.px_per_m
+
+
+def _kind(p: Path) -> str:
+    with p.open("rb") as f:
+        head = f.read(2048)
+    if head.startswith(b"%PDF"):
+        return "pdf"
+    suffix = p.suffix.lower()
+    if suffix == ".dxf":
+        return "dxf"
+    if suffix == ".pdf":
+        return "pdf"
+    text = head.lstrip().decode("latin-1", errors="replace")
+    if text.startswith("0") and "SECTION" in text[:64]:
+        return "dxf"
+    if head.startswith(b"AutoCAD Binary DXF"):
+        return "dxf"
+    return "raster"
+
+
+def load_drawing(path: str | os.PathLike[str], px_per_m: float, *, page: int = 0, dpi: float = 150.0) -> DrawingRaster:
+    """Load a raster, DXF or PDF drawing (decided by content, then suffix) as a :class:`DrawingRaster`.
+
+    ``px_per_m``: pixels per drawing metre (the DXF is rendered at it; for rasters and PDFs it is
+    the caller's scale). ``page`` (0-based) and ``dpi`` apply to PDFs. Raises :class:`InputError`
+    for a bad ``px_per_m``/``page``/``dpi`` and :class:`FormatError` for an unreadable file.
+    """
+    p = Path(path)
+    if not (isinstance(px_per_m, (int, float)) and math.isfinite(px_per_m) and px_per_m > 0):
+        raise InputError(f"--px-per-m: must be a positive number, got {px_per_m}")
+    if not p.is_file():
+        raise FormatError(f"{p}: drawing file does not exist")
+    try:
+        kind = _kind(p)
+    except OSError as e:
+        raise FormatError(f"{p}: cannot read drawing: {e.strerror or e}") from None
+    if kind == "dxf":
+        return _load_dxf(p, float(px_per_m))
+    if kind == "pdf":
+        return _load_pdf(p, float(px_per_m), page, dpi)
+    img = cv2.imread(str(p), cv2.IMREAD_COLOR)
+    if img is None or img.size == 0:
+        raise FormatError(f"{p}: not a readable image (PNG, JPEG, TIFF, ...), DXF or PDF drawing")
+    return DrawingRaster(image=img, px_per_m=float(px_per_m), source=str(p))
+
+
+def _load_dxf(p: Path, px_per_m: float) -> DrawingRaster:
+    import ezdxf
+    import ezdxf.bbox
+    import ezdxf.units
+
+    try:
+        doc = ezdxf.readfile(str(p))
+    except (OSError, ezdxf.DXFError, UnicodeDecodeError, ValueError) as e:
+        raise FormatError(f"{p}: not a readable DXF drawing: {e}") from None
+    msp = doc.modelspace()
+    units = int(doc.header.get("$INSUNITS", 0) or 0)
+    if units == 0:
+        logger.warning("%s: the drawing has no units ($INSUNITS unset or 0); taking drawing units as metres", p)
+        to_m = 1.0
+    else:
+        try:
+            to_m = float(ezdxf.units.conversion_factor(units, ezdxf.units.M))
+        except (KeyError, ValueError, TypeError):
+            raise FormatError(f"{p}: field '$INSUNITS': unknown drawing unit code {units}") from None
+        if not (math.isfinite(to_m) and to_m > 0):  # e.g. angular or parsec-like codes
+            raise FormatError(f"{p}: field '$INSUNITS': unit code {units} is not a length unit")
+    ext = ezdxf.bbox.extents(msp)
+    if not ext.has_data:
+        raise FormatError(f"{p}: the DXF modelspace is empty (no entities with extents)")
+    x0, y0 = float(ext.extmin.x), float(ext.extmin.y)
+    w_m, h_m = (float(ext.extmax.x) - x0) * to_m, (float(ext.extmax.y) - y0) * to_m
+    # one pixel more than the extents so that lines on the max edges land inside the last pixel
+    W, H = math.floor(w_m * px_per_m + 1e-9) + 1, math.floor(h_m * px_per_m + 1e-9) + 1
+    if max(W, H) > MAX_SIDE_PX:
+        raise InputError(f"{p}: at {px_per_m} px/m the {w_m:.1f} × {h_m:.1f} m drawing would be {W} × {H} px "
+                         f"(limit {MAX_SIDE_PX}); lower --px-per-m")
+    import matplotlib
+
+    with matplotlib.rc_context({"path.snap": False}):  # no snapping to pixel centres: keep the exact scale
+        img = _render_dxf(doc, msp, x0, y0, W, H, px_per_m * to_m)
+    if img.shape[:2] != (H, W):
+        raise FormatError(f"{p}: the DXF renderer produced {img.shape[1]} × {img.shape[0]} px, expected {W} × {H}")
+    logger.info("%s: DXF %s, units ×%g m, %.2f × %.2f m → %d × %d px", p, doc.dxfversion, to_m, w_m, h_m, W, H)
+    return DrawingRaster(image=img, px_per_m=px_per_m, source=str(p), origin_m=(x0 * to_m, y0 * to_m))
+
+
+def _render_dxf(doc, msp, x0: float, y0: float, W: int, H: int, px_per_unit: float) -> np.ndarray:
+    """Render the modelspace so that pixel column 0 starts at x0 and the bottom row ends at y0 (drawing units)."""
+    from ezdxf.addons.drawing import Frontend, RenderContext
+    from ezdxf.addons.drawing.config import BackgroundPolicy, ColorPolicy, Configuration
+    from ezdxf.addons.drawing.matplotlib import MatplotlibBackend
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    dpi = 100.0
+    fig = Figure(figsize=(W / dpi, H / dpi), dpi=dpi)
+    canvas = FigureCanvasAgg(fig)
+    ax = fig.add_axes((0.0, 0.0, 1.0, 1.0))
+    cfg = Configuration(background_policy=BackgroundPolicy.WHITE, color_policy=ColorPolicy.BLACK)
+    backend = MatplotlibBackend(ax, adjust_figure=False)
+    Frontend(RenderContext(doc), backend, config=cfg).draw_layout(msp, finalize=True)
+    # exact scale: W px span W / px_per_m metres of drawing, starting at the extents' min corner
+    ax.set_aspect("auto")
+    ax.set_xlim(x0, x0 + W / px_per_unit)
+    ax.set_ylim(y0, y0 + H / px_per_unit)
+    ax.set_axis_off()
+    fig.set_facecolor("white")
+    ax.set_facecolor("white")
+    canvas.draw()
+    rgba = np.asarray(canvas.buffer_rgba())
+    return np.ascontiguousarray(rgba[:, :, 2::-1])
+
+
+def _load_pdf(p: Path, px_per_m: float, page: int, dpi: float) -> DrawingRaster:
+    import pypdfium2 as pdfium
+
+    if not (math.isfinite(dpi) and 10 <= dpi <= 1200):
+        raise InputError(f"--dpi: must lie in [10, 1200], got {dpi}")
+    try:
+        pdf = pdfium.PdfDocument(str(p))
+    except pdfium.PdfiumError as e:
+        raise FormatError(f"{p}: not a readable PDF: {e}") from None
+    try:
+        n = len(pdf)
+        if not 0 <= page < n:
+            raise InputError(f"{p}: --page {page} does not exist (the PDF has {n} page(s), numbered from 0)")
+        pg = pdf[page]
+        w_pt, h_pt = pg.get_size()
+        scale = dpi / 72.0
+        if max(w_pt, h_pt) * scale > MAX_SIDE_PX:
+            raise InputError(f"{p}: page {page} at {dpi} dpi would exceed {MAX_SIDE_PX} px; lower --dpi")
+        pil = pg.render(scale=scale).to_pil().convert("RGB")
+    finally:
+        pdf.close()
+    img = np.ascontiguousarray(np.asarray(pil)[:, :, ::-1])
+    logger.info("%s: PDF page %d rendered at %g dpi → %d × %d px", p, page, dpi, img.shape[1], img.shape[0])
+    return DrawingRaster(image=img, px_per_m=px_per_m, source=str(p))

@@ -1,0 +1,124 @@
+"""Artefacts of a model folder: coloured PLY, LAS (ENU metres), cameras.json, thumbnails, report.json.
+
+All writers take a pycolmap Reconstruction whose world frame is already the one to export
+(ENU metres around ``origin`` after geo-registration, or the arbitrary SfM frame when none).
+"""
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+
+import laspy
+import numpy as np
+import open3d as o3d
+import pycolmap
+from PIL import Image
+
+from sitelens.io.exif import PhotoMeta
+
+logger = logging.getLogger(__name__)
+
+
+def point_arrays(rec: pycolmap.Reconstruction) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(N, 3) xyz in the model's world frame, (N, 3) uint8 RGB, (N,) reprojection error px."""
+    pts = list(rec.points3D.values())
+    if not pts:
+        return np.zeros((0, 3)), np.zeros((0, 3), np.uint8), np.zeros(0)
+    xyz = np.array([p.xyz for p in pts], dtype=float)
+    rgb = np.array([p.color for p in pts], dtype=np.uint8)
+    err = np.array([p.error for p in pts], dtype=float)
+    return xyz, rgb, err
+
+
+def write_ply(path: Path, xyz: np.ndarray, rgb: np.ndarray) -> None:
+    """Binary PLY with float positions and colours, via Open3D."""
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz))
+    pc.colors = o3d.utility.Vector3dVector(rgb.astype(float) / 255.0)
+    if not o3d.io.write_point_cloud(str(path), pc, write_ascii=False):
+        raise OSError(f"{path}: Open3D could not write the PLY")
+
+
+def write_las(path: Path, xyz_enu: np.ndarray, rgb: np.ndarray) -> None:
+    """LAS 1.4 point format 7 (RGB), coordinates in local ENU metres at 1 mm resolution."""
+    header = laspy.LasHeader(point_format=7, version="1.4")
+    header.scales = np.array([0.001, 0.001, 0.001])
+    header.offsets = np.floor(xyz_enu.min(axis=0)) if len(xyz_enu) else np.zeros(3)
+    las = laspy.LasData(header)
+    las.x, las.y, las.z = xyz_enu[:, 0], xyz_enu[:, 1], xyz_enu[:, 2]
+    rgb16 = rgb.astype(np.uint16) * 257
+    las.red, las.green, las.blue = rgb16[:, 0], rgb16[:, 1], rgb16[:, 2]
+    las.write(str(path))
+
+
+def write_thumbnail(src: Path, dst: Path, max_side: int = 256) -> None:
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    with Image.open(src) as im:
+        im = im.convert("RGB")
+        im.thumbnail((max_side, max_side))
+        im.save(dst, quality=80)
+
+
+def camera_entries(rec: pycolmap.Reconstruction, metas: dict[str, PhotoMeta], *, frame: str,
+                   thumbs_dir: Path | None, model_dir: Path) -> list[dict]:
+    """One dict per registered image for the viewer: file, date, pose (camera-to-world), intrinsics."""
+    out = []
+    for iid in sorted(rec.reg_image_ids()):
+        im = rec.images[iid]
+        cam = rec.cameras[im.camera_id]
+        cfw = im.cam_from_world()
+        R_cam_from_world = cfw.rotation.matrix()
+        center = im.projection_center()
+        m = metas.get(im.name)
+        thumb = None
+        if thumbs_dir is not None and m is not None:
+            t = thumbs_dir / (im.name.replace("/", "__") + ".jpg")
+            try:
+                write_thumbnail(m.path, t)
+                thumb = t.relative_to(model_dir).as_posix()
+            except OSError as e:
+                logger.warning("%s: thumbnail not written (%s)", m.path, e)
+        out.append({
+            "image": im.name,
+            "file": str(m.path) if m else None,
+            "capture_time": m.capture_time if m else None,
+            "frame": frame,
+            "center_m": center.tolist(),
+            "R_world_from_cam": R_cam_from_world.T.tolist(),
+            "R_cam_from_world": R_cam_from_world.tolist(),
+            "t_cam_from_world": np.asarray(cfw.translation).tolist(),
+            "intrinsics": {"model": cam.model_name, "width": cam.width, "height": cam.height,
+                           "params": np.asarray(cam.params).tolist(),
+                           "K": cam.calibration_matrix().tolist()},
+            "gps": ({"lat_deg": m.lat_deg, "lon_deg": m.lon_deg, "alt_m": m.alt_m} if m and m.has_gps else None),
+            "points_observed": im.num_points3D,
+            "thumbnail": thumb,
+        })
+    return out
+
+
+def model_stats(rec: pycolmap.Reconstruction | None) -> dict:
+    if rec is None or rec.num_reg_images() == 0:
+        return {"images_registered": 0, "points": 0, "mean_track_length": 0.0, "mean_reprojection_error_px": None}
+    return {
+        "images_registered": int(rec.num_reg_images()),
+        "points": int(rec.num_points3D()),
+        "mean_track_length": float(rec.compute_mean_track_length()) if rec.num_points3D() else 0.0,
+        "mean_reprojection_error_px": float(rec.compute_mean_reprojection_error()) if rec.num_points3D() else None,
+    }
+
+
+def write_json(path: Path, obj) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=1, default=_default))
+    tmp.replace(path)
+
+
+def _default(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON serialisable: {type(o)}")

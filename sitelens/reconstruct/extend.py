@@ -1,0 +1,296 @@
+"""``add_photos``: register new photos into an existing model without rebuilding it.
+
+New photos get SIFT into the model's database (same camera as a matching device when one
+exists), are matched only against their nearest registered photos (by GPS in the model's ENU
+frame when both have it, else by a small visual-word retrieval), and are then registered by
+pycolmap's incremental mapper continuing from the existing model (``input_path``) with the
+existing frames held fixed: absolute pose with RANSAC, triangulation of new points, local and
+global bundle adjustment that cannot move the old cameras, so the georeference is kept.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pycolmap
+
+from sitelens.errors import FormatError, InputError, SiteError
+from sitelens.io.exif import IMAGE_SUFFIXES, PhotoMeta, read_photo_meta
+from sitelens.reconstruct import export, sfm
+from sitelens.reconstruct.georegister import EnuOrigin
+from sitelens.reconstruct.pipeline import peak_memory_mb, replace_dir
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class AddPhotosResult:
+    """report: added / not_added (with reasons), counts, seconds; also merged into MODEL/report.json."""
+
+    model_dir: Path
+    report: dict
+
+
+def open_model(model_dir: Path) -> tuple[dict, dict]:
+    """(report.json, georef.json) of a model folder; SiteError when it is not one."""
+    model_dir = Path(model_dir)
+    need = ["report.json", "georef.json", "database.db", "sparse/images.bin"]
+    missing = [n for n in need if not (model_dir / n).exists()]
+    if missing:
+        raise SiteError(f"{model_dir}: not a sitelens model folder (missing {', '.join(missing)})")
+    return json.loads((model_dir / "report.json").read_text()), json.loads((model_dir / "georef.json").read_text())
+
+
+def _db_descriptor_sample(db: pycolmap.Database, image_id: int, n: int = 300) -> np.ndarray:
+    d = np.asarray(db.read_descriptors(image_id).data if hasattr(db.read_descriptors(image_id), "data")
+                   else db.read_descriptors(image_id), dtype=np.float32)
+    return d[:n]
+
+
+def retrieval_neighbours(db_path: Path, new_ids: list[int], reg_ids: list[int], k: int,
+                         n_words: int = 128, seed: int = 0) -> dict[int, list[int]]:
+    """Visual-word retrieval (k-means words on the database's SIFT, tf-idf cosine): new id → k registered ids."""
+    db = pycolmap.Database.open(str(db_path))
+    try:
+        desc = {i: _db_descriptor_sample(db, i) for i in set(new_ids) | set(reg_ids)}
+    finally:
+        db.close()
+    sample = np.concatenate([d[:100] for d in desc.values() if len(d)])
+    n_words = min(n_words, max(2, len(sample) // 10))
+    cv2.setRNGSeed(seed)
+    _, _, centres = cv2.kmeans(sample, n_words, None,
+                               (cv2.TERM_CRITERIA_MAX_ITER + cv2.TERM_CRITERIA_EPS, 20, 1.0), 1, cv2.KMEANS_PP_CENTERS)
+    def hist(d: np.ndarray) -> np.ndarray:
+        if not len(d):
+            return np.zeros(n_words)
+        w = np.argmin(((d[:, None, :] - centres[None]) ** 2).sum(-1), axis=1)
+        return np.bincount(w, minlength=n_words).astype(float)
+    H = {i: hist(d) for i, d in desc.items()}
+    df = (np.array([H[i] for i in reg_ids]) > 0).sum(0) + 1
+    idf = np.log((len(reg_ids) + 1) / df)
+    def vec(i: int) -> np.ndarray:
+        v = H[i] * idf
+        return v / (np.linalg.norm(v) + 1e-12)
+    R = np.array([vec(i) for i in reg_ids])
+    return {n: [reg_ids[j] for j in np.argsort(-(R @ vec(n)))[:k]] for n in new_ids}
+
+
+def _unique_name(name: str, taken: set[str], batch: str) -> str:
+    return name if name not in taken else f"added-{batch}/{name}"
+
+
+def _camera_for(meta: PhotoMeta, db: pycolmap.Database) -> int | None:
+    """An existing camera of the same size whose images share make/model/focal prior, else None."""
+    for cam in db.read_all_cameras():
+        if cam.width == meta.width and cam.height == meta.height and cam.has_prior_focal_length == (meta.focal_px is not None):
+            if meta.focal_px is None or abs(cam.params[0] - meta.focal_px) / meta.focal_px < 0.15:
+                return int(cam.camera_id)
+    return None
+
+
+def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 10, seed: int = 0,
+               gps_check_m: float = 50.0) -> AddPhotosResult:
+    """Register ``photos`` into the model at model_dir; the folder is replaced only on success.
+
+    neighbors: registered photos each new one is matched against. A new photo whose registered
+    camera lies more than ``gps_check_m`` from its own GPS fix (georeferenced models) is taken
+    out again as a mis-registration. Raises SiteError for a folder that is not a model and
+    InputError when no new photo is readable.
+    """
+    t0 = time.perf_counter()
+    model_dir = Path(model_dir)
+    report, georef = open_model(model_dir)
+    seconds: dict[str, float] = {}
+    work = Path(tempfile.mkdtemp(prefix=f".{model_dir.name}.add-", dir=model_dir.parent))
+    try:
+        t = time.perf_counter()
+        for item in model_dir.iterdir():   # copy everything; images/ holds symlinks (kept as links)
+            dst = work / item.name
+            if item.is_dir():
+                shutil.copytree(item, dst, symlinks=True)
+            else:
+                shutil.copy2(item, dst)
+        seconds["copy"] = round(time.perf_counter() - t, 3)
+        db_path, image_dir = work / "database.db", work / "images"
+
+        t = time.perf_counter()
+        db = pycolmap.Database.open(str(db_path))
+        taken = {i.name for i in db.read_all_images()}
+        db.close()
+        batch = time.strftime("%Y%m%d-%H%M%S")
+        not_added: list[dict] = []
+        metas: dict[str, PhotoMeta] = {}
+        for p in photos:
+            p = Path(p)
+            if not p.is_file():
+                not_added.append({"image": str(p), "reason": "no such file"})
+                continue
+            if p.suffix.lower() not in IMAGE_SUFFIXES:
+                not_added.append({"image": str(p), "reason": f"not an image file (suffix {p.suffix or 'none'})"})
+                continue
+            try:
+                m = read_photo_meta(p)
+            except FormatError as e:
+                not_added.append({"image": str(p), "reason": str(e).split(": ", 1)[-1]})
+                continue
+            name = _unique_name(p.name, taken | set(metas), batch)
+            metas[name] = m
+        if not metas:
+            raise InputError("add-photos: none of the new photos is readable: "
+                             + "; ".join(f"{a['image']}: {a['reason']}" for a in not_added[:3]))
+        for name, m in metas.items():
+            dst = image_dir / name
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            if dst.is_symlink() or dst.exists():
+                dst.unlink()
+            dst.symlink_to(m.path.resolve())
+        opts = sfm.SfmOptions(seed=seed)
+        db = pycolmap.Database.open(str(db_path))
+        cam_of = {n: _camera_for(m, db) for n, m in metas.items()}
+        db.close()
+        for cam_id in set(cam_of.values()):
+            group = [n for n, c in cam_of.items() if c == cam_id]
+            if cam_id is None:
+                scan = sfm.PhotoScan(image_dir, tuple(metas[n] for n in group), tuple(group), (), ())
+                sfm.extract(db_path, image_dir, scan, group, opts)
+            else:
+                ro = pycolmap.ImageReaderOptions()
+                ro.existing_camera_id = cam_id
+                eo = pycolmap.FeatureExtractionOptions()
+                eo.max_image_size = opts.max_image_size
+                eo.sift.max_num_features = opts.max_num_features
+                pycolmap.extract_features(db_path, image_dir, image_names=group, camera_mode=pycolmap.CameraMode.SINGLE,
+                                          reader_options=ro, extraction_options=eo)
+        seconds["extract"] = round(time.perf_counter() - t, 3)
+
+        t = time.perf_counter()
+        rec = pycolmap.Reconstruction(str(work / "sparse"))
+        db = pycolmap.Database.open(str(db_path))
+        ids = {i.name: i.image_id for i in db.read_all_images()}
+        db.close()
+        reg_ids = sorted(rec.reg_image_ids())
+        new_ids = [ids[n] for n in metas if n in ids]
+        centre = {i: rec.images[i].projection_center() for i in reg_ids}
+        origin = EnuOrigin(**georef["origin"]) if georef.get("method") in ("gps", "gcp") and georef.get("origin") else None
+        need_retrieval = []
+        pairs: set[tuple[str, str]] = set()
+        how: dict[str, str] = {}
+        for n, m in metas.items():
+            if n not in ids:
+                continue
+            if origin is not None and m.has_gps:
+                e = origin.to_enu([[m.lat_deg, m.lon_deg, m.alt_m if m.alt_m is not None else origin.alt_m]])[0]
+                d = sorted(reg_ids, key=lambda i: float(np.linalg.norm(centre[i][:2] - e[:2])))
+                nearest = d[:neighbors]
+                how[n] = "gps"
+                if np.linalg.norm(centre[nearest[0]][:2] - e[:2]) > 5000:
+                    not_added.append({"image": n, "reason": "GPS fix is more than 5 km from every registered photo "
+                                                            "(another place?)"})
+                    continue
+                pairs |= {(n, rec.images[i].name) for i in nearest}
+            else:
+                need_retrieval.append(ids[n])
+        if need_retrieval:
+            nb = retrieval_neighbours(db_path, need_retrieval, reg_ids, neighbors, seed=seed)
+            inv = {v: k for k, v in ids.items()}
+            for q, lst in nb.items():
+                how[inv[q]] = "retrieval"
+                pairs |= {(inv[q], rec.images[i].name) for i in lst}
+        # new photos taken together also see each other
+        names_new = [n for n in metas if n in ids]
+        for a, b in zip(names_new, names_new[1:]):
+            pairs.add((a, b))
+        pair_file = work / "pairs-added.txt"
+        pair_file.write_text("".join(f"{a} {b}\n" for a, b in sorted(pairs)))
+        mo = pycolmap.FeatureMatchingOptions()
+        po = pycolmap.ImportedPairingOptions()
+        po.match_list_path = str(pair_file)
+        pycolmap.match_image_pairs(db_path, matching_options=mo, pairing_options=po)
+        pair_file.unlink()
+        seconds["match"] = round(time.perf_counter() - t, 3)
+
+        t = time.perf_counter()
+        mopts = sfm.mapper_options(opts, refine_focal=False)
+        mopts.fix_existing_frames = True
+        mopts.mapper.fix_existing_frames = True
+        mopts.multiple_models = False
+        recs = sfm.map_incremental(db_path, image_dir, work / "mapper", mopts, n_images=len(metas),
+                                   input_path=work / "sparse")
+        if not recs:
+            raise InputError(f"{model_dir}: the mapper could not continue the model")
+        new_rec = max(recs.values(), key=lambda r: r.num_reg_images())
+        shutil.rmtree(work / "mapper", ignore_errors=True)
+        seconds["map"] = round(time.perf_counter() - t, 3)
+
+        t = time.perf_counter()
+        reg_names = {new_rec.images[i].name: i for i in new_rec.reg_image_ids()}
+        added = []
+        for n, m in metas.items():
+            if any(a["image"] == n for a in not_added):
+                continue
+            if n not in reg_names:
+                continue
+            img = new_rec.images[reg_names[n]]
+            if origin is not None and m.has_gps:
+                e = origin.to_enu([[m.lat_deg, m.lon_deg, m.alt_m if m.alt_m is not None else origin.alt_m]])[0]
+                err = float(np.linalg.norm(img.projection_center()[:2] - e[:2]))
+                if err > gps_check_m:
+                    new_rec.deregister_frame(img.frame_id)
+                    not_added.append({"image": n, "reason": f"registered {err:.0f} m from its GPS fix: "
+                                                            "taken as a mis-registration and removed"})
+                    continue
+            added.append({"image": n, "file": str(m.path), "neighbours_by": how.get(n), "points_observed": img.num_points3D})
+        added_names = {a["image"] for a in added}
+        left = [n for n in metas if n not in added_names and not any(a["image"] == n for a in not_added)]
+        if left:
+            for n, r in sfm.explain_unregistered(db_path, new_rec, left, []):
+                not_added.append({"image": n, "reason": r})
+        # photos of the original run that the continued mapper registered as well
+        old_unreg = {u["image"] for u in report.get("unregistered", [])}
+        also = sorted(old_unreg & set(reg_names))
+        sparse = work / "sparse"
+        shutil.rmtree(sparse)
+        sparse.mkdir()
+        new_rec.write_binary(str(sparse))
+        xyz, rgb, _ = export.point_arrays(new_rec)
+        export.write_ply(work / "points.ply", xyz, rgb)
+        if origin is not None:
+            export.write_las(work / "points.las", xyz, rgb)
+        all_metas = {}
+        for i in new_rec.reg_image_ids():
+            nm = new_rec.images[i].name
+            if nm in metas:
+                all_metas[nm] = metas[nm]
+            else:
+                p = image_dir / nm
+                try:
+                    all_metas[nm] = read_photo_meta(p.resolve())
+                except FormatError:
+                    pass
+        frame = "enu" if origin is not None else "sfm"
+        cams = export.camera_entries(new_rec, all_metas, frame=frame, thumbs_dir=work / "thumbs", model_dir=work)
+        export.write_json(work / "cameras.json", {"frame": frame, "origin": georef.get("origin"), "images": cams})
+        seconds["export"] = round(time.perf_counter() - t, 3)
+        seconds_total = round(time.perf_counter() - t0, 3)
+        add_report = {"added": added, "not_added": not_added, "also_registered_from_before": also,
+                      "seconds_per_stage": seconds, "seconds_total": seconds_total,
+                      "peak_memory_mb": round(peak_memory_mb(), 1), **export.model_stats(new_rec)}
+        report.update(export.model_stats(new_rec))
+        report["images_total"] = int(report.get("images_total", 0)) + len(photos)
+        report["unregistered"] = [u for u in report.get("unregistered", []) if u["image"] not in reg_names] + [
+            {"image": a["image"], "reason": a["reason"]} for a in not_added]
+        report.setdefault("additions", []).append({"batch": batch, "added": [a["image"] for a in added],
+                                                   "not_added": len(not_added), "seconds_total": seconds_total})
+        export.write_json(work / "report.json", report)
+        replace_dir(work, model_dir)
+    except BaseException:
+        shutil.rmtree(work, ignore_errors=True)
+        raise
+    return AddPhotosResult(model_dir, add_report)

@@ -1,0 +1,269 @@
+"""``reconstruct``: a folder of photos → a geo-registered model folder, built in a temp folder.
+
+MODEL/ layout (docs in sitelens/reconstruct/__init__.py):
+  sparse/        COLMAP binary model (cameras.bin, images.bin, points3D.bin) in ENU metres
+                 when geo-registered, else in the SfM frame; opens in COLMAP's GUI
+  database.db    the COLMAP database (features, matches): add-photos continues from it
+  images/        symlinks to the photos under their relative names
+  points.ply     coloured points (same frame as sparse/); points.las (ENU metres; only when geo-registered)
+  cameras.json   per registered image: file, capture time, pose, intrinsics, thumbnail
+  georef.json    site origin (WGS84) and the similarity enu_from_sfm with residuals
+  report.json    counts, errors, georegistration, seconds per stage, unregistered photos + reasons
+"""
+from __future__ import annotations
+
+import dataclasses
+import logging
+import os
+import resource
+import shutil
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+from tqdm import tqdm
+
+from sitelens.errors import InputError
+from sitelens.reconstruct import export, sfm
+from sitelens.reconstruct.georegister import GeoRegistration, none_registration, register_to_gps
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class ReconstructResult:
+    """What a run produced. report: the dict written to MODEL/report.json."""
+
+    model_dir: Path
+    report: dict
+    seconds: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def images_registered(self) -> int:
+        return int(self.report["images_registered"])
+
+
+class _Stages:
+    """Times stages and shows one progress bar over them (stderr)."""
+
+    def __init__(self, names: list[str]):
+        self.bar = tqdm(total=len(names), desc="reconstruct", unit="stage", disable=None)
+        self.seconds: dict[str, float] = {}
+        self._t = 0.0
+        self._name = ""
+
+    def start(self, name: str) -> None:
+        self.bar.set_description(f"reconstruct: {name}")
+        logger.info("stage %s", name)
+        self._name, self._t = name, time.perf_counter()
+
+    def done(self) -> None:
+        self.seconds[self._name] = round(time.perf_counter() - self._t, 3)
+        self.bar.update(1)
+
+    def close(self) -> None:
+        self.bar.close()
+
+
+def peak_memory_mb() -> float:
+    """Peak resident memory of this process (MiB; Linux ru_maxrss is KiB)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def replace_dir(tmp: Path, final: Path) -> None:
+    """Move a finished temp folder into place; a previous model is removed only after."""
+    final = Path(final)
+    old = None
+    if final.exists():
+        old = final.with_name(f".{final.name}.old-{os.getpid()}")
+        final.rename(old)
+    tmp.rename(final)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+def _georegister(rec: pycolmap.Reconstruction, scan: sfm.PhotoScan, gcp_path: Path | None,
+                 gps_threshold_m: float) -> GeoRegistration:
+    if gcp_path is not None:
+        from sitelens.reconstruct.gcp import load_gcp, register_to_gcp
+        return register_to_gcp(rec, load_gcp(gcp_path))
+    fixes = {n: (m.lat_deg, m.lon_deg, m.alt_m) for n, m in zip(scan.names, scan.photos) if m.has_gps}
+    if not fixes:
+        return none_registration("no photo carries EXIF GPS and no gcp.json was given")
+    return register_to_gps(rec, fixes, threshold_m=gps_threshold_m)
+
+
+def _recheck_gps(work: Path, db: Path, image_dir: Path, rec: pycolmap.Reconstruction, geo: GeoRegistration,
+                 options: sfm.SfmOptions, max_error_m: float = 50.0
+                 ) -> tuple[pycolmap.Reconstruction, GeoRegistration, list[tuple[str, str]]]:
+    """Photos whose aligned camera is > max_error_m from their GPS fix are mis-registrations:
+    take them out, let the mapper try them once more with every other camera fixed, and drop
+    them (with that reason) if they land far from their fix again. Model frame is unchanged."""
+    if geo.method != "gps" or geo.alignment is None:
+        return rec, geo, []
+    bad = sorted(n for n, r in geo.per_item_residual_m.items() if r > max_error_m)
+    if not bad:
+        return rec, geo, []
+    first = {n: geo.per_item_residual_m[n] for n in bad}
+    logger.warning("%d photos registered far from their GPS fix (%s): trying them again", len(bad),
+                   ", ".join(f"{n} {first[n]:.0f} m" for n in bad))
+    by_name = {rec.images[i].name: rec.images[i] for i in rec.reg_image_ids()}
+    for n in bad:
+        rec.deregister_frame(by_name[n].frame_id)
+    src = work / "recheck-in"
+    src.mkdir()
+    rec.write_binary(str(src))
+    mopts = sfm.mapper_options(options, refine_focal=False)
+    mopts.fix_existing_frames = True
+    mopts.mapper.fix_existing_frames = True
+    mopts.multiple_models = False
+    mopts.image_names = [rec.images[i].name for i in rec.reg_image_ids()] + bad
+    recs = sfm.map_incremental(db, image_dir, work / "recheck-out", mopts, n_images=len(bad), input_path=src)
+    if recs:
+        rec = max(recs.values(), key=lambda r: r.num_reg_images())
+    shutil.rmtree(src, ignore_errors=True)
+    shutil.rmtree(work / "recheck-out", ignore_errors=True)
+    res = dict(geo.per_item_residual_m)
+    removed = []
+    by_name = {rec.images[i].name: rec.images[i] for i in rec.reg_image_ids()}
+    again = _gps_residuals(rec, geo, [n for n in bad if n in by_name])
+    for n in bad:
+        if n not in again:
+            removed.append((n, f"registered {first[n]:.0f} m from its GPS fix (mis-registration), "
+                               "and could not be registered again"))
+            res.pop(n, None)
+        elif again[n] > max_error_m:
+            rec.deregister_frame(by_name[n].frame_id)
+            removed.append((n, f"registered {first[n]:.0f} m and then {again[n]:.0f} m from its GPS fix "
+                               "(mis-registration): removed"))
+            res.pop(n, None)
+        else:
+            res[n] = again[n]
+            logger.info("%s registered again, %.1f m from its GPS fix", n, again[n])
+    geo = dataclasses.replace(geo, per_item_residual_m=res, outliers=tuple(o for o in geo.outliers if o in res))
+    return rec, geo, removed
+
+
+def _gps_residuals(rec: pycolmap.Reconstruction, geo: GeoRegistration, names: list[str]) -> dict[str, float]:
+    fixes = geo.fixes_enu
+    by_name = {rec.images[i].name: rec.images[i] for i in rec.reg_image_ids()}
+    out = {}
+    for n in names:
+        c = geo.alignment.apply(by_name[n].projection_center()[None])[0]
+        out[n] = float(np.linalg.norm(c - fixes[n]))
+    return out
+
+
+def write_model(work: Path, rec: pycolmap.Reconstruction, scan: sfm.PhotoScan, geo: GeoRegistration,
+                report: dict) -> None:
+    """Apply the georeference to rec (in place) and write sparse/, PLY, LAS, cameras.json, georef.json."""
+    if geo.alignment is not None:
+        rec.transform(geo.alignment.as_sim3d())
+    sparse = work / "sparse"
+    sparse.mkdir(exist_ok=True)
+    rec.write_binary(str(sparse))
+    xyz, rgb, _ = export.point_arrays(rec)
+    export.write_ply(work / "points.ply", xyz, rgb)
+    if geo.method != "none":
+        export.write_las(work / "points.las", xyz, rgb)
+    metas = dict(zip(scan.names, scan.photos))
+    frame = "enu" if geo.method != "none" else "sfm"
+    cams = export.camera_entries(rec, metas, frame=frame, thumbs_dir=work / "thumbs", model_dir=work)
+    export.write_json(work / "cameras.json", {"frame": frame, "origin": geo.origin.to_dict() if geo.origin else None,
+                                             "images": cams})
+    export.write_json(work / "georef.json", geo.to_dict())
+    report.update(export.model_stats(rec))
+
+
+def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm.SfmOptions(), *,
+                gcp_path: Path | None = None, gps_threshold_m: float = 15.0) -> ReconstructResult:
+    """Run SfM on every photo under photos_dir and write MODEL (see module docstring).
+
+    Built in a sibling temp folder and renamed into place at the end: a failed run leaves an
+    existing model_dir untouched. Raises InputError for an unusable folder; a run that
+    registers fewer than 2 photos raises InputError naming why, with nothing written.
+    """
+    photos_dir, model_dir = Path(photos_dir), Path(model_dir)
+    if model_dir.resolve() == photos_dir.resolve() or photos_dir.resolve() in model_dir.resolve().parents:
+        raise InputError(f"{model_dir}: the model folder must not lie inside the photo folder {photos_dir}")
+    model_dir.parent.mkdir(parents=True, exist_ok=True)
+    stages = _Stages(["scan", "extract", "match", "map", "georegister", "verify", "export"])
+    work = Path(tempfile.mkdtemp(prefix=f".{model_dir.name}.tmp-", dir=model_dir.parent))
+    t_all = time.perf_counter()
+    try:
+        stages.start("scan")
+        scan = sfm.scan_photos(photos_dir)
+        names = sfm.capture_order(scan)
+        image_dir = work / "images"
+        sfm.link_images(scan, image_dir, names)
+        stages.done()
+
+        db = work / "database.db"
+        stages.start("extract")
+        sfm.extract(db, image_dir, scan, names, options)
+        stages.done()
+
+        stages.start("match")
+        matcher = sfm.match(db, scan, options)
+        stages.done()
+
+        stages.start("map")
+        refine = options.refine_focal
+        if refine is None:
+            refine = any(m.focal_px is None for m in scan.photos)
+        gps_prior = options.use_gps_prior if options.use_gps_prior is not None else (
+            gcp_path is None and sfm.gps_prior_usable(scan))
+        recs = sfm.map_incremental(db, image_dir, work / "mapper", sfm.mapper_options(options, refine, gps_prior),
+                                   n_images=len(names))
+        outcome = sfm.keep_largest(db, recs, names)
+        shutil.rmtree(work / "mapper", ignore_errors=True)
+        stages.done()
+        rec = outcome.reconstruction
+        if rec is None or rec.num_reg_images() < 2:
+            reasons = "; ".join(f"{n}: {r}" for n, r in outcome.unregistered[:4])
+            raise InputError(f"{photos_dir}: no model could be built from {len(names)} photos ({reasons})")
+
+        stages.start("georegister")
+        geo = _georegister(rec, scan, gcp_path, gps_threshold_m)
+        stages.done()
+
+        stages.start("verify")
+        rec, geo, removed = _recheck_gps(work, db, image_dir, rec, geo, options)
+        stages.done()
+
+        stages.start("export")
+        unregistered = [{"image": n, "reason": r} for n, r in outcome.unregistered]
+        unregistered += [{"image": n, "reason": r} for n, r in removed]
+        unregistered += [{"image": n, "reason": r} for n, r in scan.rejected]
+        report = {
+            "photos_dir": str(photos_dir.resolve()),
+            "images_total": len(names) + len(scan.rejected),
+            "matcher": matcher,
+            "camera_model": options.camera_model,
+            "refine_focal": refine,
+            "gps_prior_in_ba": gps_prior,
+            "other_models_sizes": list(outcome.other_models),
+            "unregistered": unregistered,
+            "ignored_files": [{"file": n, "reason": r} for n, r in scan.ignored],
+            "photos_without_exif": [n for n, m in zip(scan.names, scan.photos) if not m.has_exif],
+            "photos_without_gps": [n for n, m in zip(scan.names, scan.photos) if not m.has_gps],
+            "georegistration": geo.to_dict(),
+        }
+        write_model(work, rec, scan, geo, report)
+        stages.done()
+        report["seconds_per_stage"] = stages.seconds
+        report["seconds_total"] = round(time.perf_counter() - t_all, 3)
+        n = max(len(names), 1)
+        report["seconds_per_image_per_stage"] = {k: round(v / n, 4) for k, v in stages.seconds.items()}
+        report["peak_memory_mb"] = round(peak_memory_mb(), 1)
+        export.write_json(work / "report.json", report)
+        replace_dir(work, model_dir)
+    except BaseException:
+        shutil.rmtree(work, ignore_errors=True)
+        raise
+    finally:
+        stages.close()
+    return ReconstructResult(model_dir, report, stages.seconds)

@@ -1,0 +1,327 @@
+"""Structure from motion through pycolmap's database pipeline.
+
+Stages (each a function, all writing into one COLMAP database):
+``scan_photos`` → ``extract`` (SIFT, one camera per (make, model, size, focal prior) group with
+the EXIF focal length as prior) → ``match`` (exhaustive | sequential | spatial, ratio test +
+geometric verification) → ``map_incremental`` (incremental mapping + bundle adjustment).
+
+Why the defaults differ from pycolmap's: on the Lund street walk (29 iPhone photos, forward
+motion, 1024×768) pycolmap's defaults register 12/29 in the largest model. Forward motion gives
+small triangulation angles, so the default initial pair (≥ 16° and ≥ 100 inliers) is found only
+between far-apart photos with few matches, and with one camera per image and free focal lengths
+the models break up. One shared camera per device with the EXIF focal held fixed during
+mapping, an initial pair at ≥ 4° with ≥ 50 inliers and registration from ≥ 15 inliers give one
+model of 29/29 (see benchmarks/reconstruct.py).
+"""
+from __future__ import annotations
+
+import logging
+import os
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+from tqdm import tqdm
+
+from sitelens.errors import FormatError, InputError
+from sitelens.io.exif import IMAGE_SUFFIXES, PhotoMeta, read_photo_meta
+
+logger = logging.getLogger(__name__)
+
+MATCHERS = ("auto", "exhaustive", "sequential", "spatial")
+GPS_SIGMA_H_M = 5.0
+GPS_SIGMA_V_M = 10.0
+
+
+@dataclass(frozen=True)
+class SfmOptions:
+    """Typed settings of the SfM stages; unknown keys are an error (dataclass)."""
+
+    matcher: str = "auto"
+    max_num_features: int = 8192
+    max_image_size: int = 3200
+    camera_model: str = "SIMPLE_RADIAL"
+    refine_focal: bool | None = None          # None: refine only when EXIF gave no focal prior
+    init_min_tri_angle_deg: float = 4.0
+    init_min_num_inliers: int = 50
+    abs_pose_min_num_inliers: int = 15
+    min_num_matches: int = 15
+    exhaustive_max_images: int = 60           # auto: above this, spatial (GPS) or sequential
+    sequential_overlap: int = 10
+    spatial_max_neighbors: int = 20
+    spatial_max_distance_m: float = 150.0
+    guided_matching: bool = False
+    use_gps_prior: bool | None = None         # None: when ≥ 3 photos carry distinct GPS fixes
+    num_threads: int = -1
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.matcher not in MATCHERS:
+            raise InputError(f"--matcher: expected one of {', '.join(MATCHERS)}, got {self.matcher!r}")
+
+
+@dataclass(frozen=True)
+class PhotoScan:
+    """Photos found under a folder. names are paths relative to root (posix)."""
+
+    root: Path
+    photos: tuple[PhotoMeta, ...]
+    names: tuple[str, ...]
+    rejected: tuple[tuple[str, str], ...]     # (name, reason): image suffix but unreadable
+    ignored: tuple[tuple[str, str], ...]      # (name, reason): not an image file
+
+    def meta(self, name: str) -> PhotoMeta:
+        return self.photos[self.names.index(name)]
+
+
+def scan_photos(root: Path, *, min_photos: int = 2) -> PhotoScan:
+    """Every image under root (recursively, so several days' folders may be mixed), with EXIF.
+
+    Raises InputError when root is missing or holds fewer than ``min_photos`` readable photos.
+    """
+    root = Path(root)
+    if not root.is_dir():
+        raise InputError(f"{root}: not a folder of photos")
+    photos, names, rejected, ignored = [], [], [], []
+    for p in sorted(x for x in root.rglob("*") if x.is_file()):
+        rel = p.relative_to(root).as_posix()
+        if any(part.startswith(".") for part in p.relative_to(root).parts):
+            continue
+        if p.suffix.lower() not in IMAGE_SUFFIXES:
+            ignored.append((rel, f"not an image file (suffix {p.suffix or 'none'})"))
+            continue
+        try:
+            m = read_photo_meta(p)
+        except FormatError as e:
+            rejected.append((rel, str(e).split(": ", 1)[-1]))
+            logger.warning("%s", e)
+            continue
+        photos.append(m)
+        names.append(rel)
+    for rel, why in ignored:
+        logger.info("%s/%s: skipped, %s", root, rel, why)
+    if len(photos) < min_photos:
+        bad = "; ".join(f"{n}: {r}" for n, r in rejected[:3])
+        raise InputError(f"{root}: structure from motion needs at least {min_photos} readable photos, "
+                         f"found {len(photos)}" + (f" ({bad})" if bad else ""))
+    no_exif = [n for n, m in zip(names, photos) if not m.has_exif]
+    if no_exif:
+        logger.warning("%d photos carry no EXIF (no focal prior, no GPS): %s", len(no_exif), ", ".join(no_exif[:5]))
+    return PhotoScan(root, tuple(photos), tuple(names), tuple(rejected), tuple(ignored))
+
+
+def capture_order(scan: PhotoScan) -> list[str]:
+    """Names ordered by capture time (photos without one after, by name)."""
+    return sorted(scan.names, key=lambda n: (scan.meta(n).capture_time is None, scan.meta(n).capture_time or "", n))
+
+
+def _camera_groups(scan: PhotoScan, names: list[str]) -> dict[tuple, list[str]]:
+    groups: dict[tuple, list[str]] = defaultdict(list)
+    for n in names:
+        m = scan.meta(n)
+        key = (m.make, m.model, m.width, m.height, round(m.focal_px_or_default, 1), m.focal_source)
+        groups[key].append(n)
+    return groups
+
+
+def extract(db_path: Path, image_dir: Path, scan: PhotoScan, names: list[str], opts: SfmOptions) -> None:
+    """SIFT into the database; one pycolmap camera per device group, focal prior from EXIF (pixels)."""
+    for (make, model, w, h, f, source), group in _camera_groups(scan, names).items():
+        ro = pycolmap.ImageReaderOptions()
+        ro.camera_model = opts.camera_model
+        extra = {"SIMPLE_RADIAL": ",0", "RADIAL": ",0,0", "SIMPLE_PINHOLE": "", "OPENCV": ",0,0,0,0"}
+        if opts.camera_model not in extra:
+            raise InputError(f"camera_model: expected one of {', '.join(extra)}, got {opts.camera_model!r}")
+        if opts.camera_model == "OPENCV":
+            ro.camera_params = f"{f},{f},{w / 2},{h / 2}" + extra["OPENCV"]
+        else:
+            ro.camera_params = f"{f},{w / 2},{h / 2}" + extra[opts.camera_model]
+        eo = pycolmap.FeatureExtractionOptions()
+        eo.num_threads = opts.num_threads
+        eo.max_image_size = opts.max_image_size
+        eo.sift.max_num_features = opts.max_num_features
+        logger.info("camera %s %s %dx%d f=%.1f px (%s): %d photos", make, model, w, h, f, source, len(group))
+        pycolmap.extract_features(db_path, image_dir, image_names=group, camera_mode=pycolmap.CameraMode.SINGLE,
+                                  reader_options=ro, extraction_options=eo)
+    # a prior from EXIF is a prior; the default guess is not. GPS priors get a consumer-grade
+    # covariance (σ 5 m horizontal, 10 m vertical) so the prior-position BA can weigh them.
+    db = pycolmap.Database.open(str(db_path))
+    try:
+        for prior in db.read_all_pose_priors():
+            if prior.has_position and not prior.is_covariance_valid():
+                prior.position_covariance = np.diag([GPS_SIGMA_H_M**2, GPS_SIGMA_H_M**2, GPS_SIGMA_V_M**2])
+                db.update_pose_prior(prior)
+        for cam in db.read_all_cameras():
+            img = next(i for i in db.read_all_images() if i.camera_id == cam.camera_id)
+            cam.has_prior_focal_length = scan.meta(img.name).focal_px is not None
+            db.update_camera(cam)
+    finally:
+        db.close()
+
+
+def gps_spread_m(scan: PhotoScan) -> float:
+    """Largest distance (m, horizontal, approx.) of a GPS fix from the fixes' median; 0 without GPS."""
+    ll = np.array([[m.lat_deg, m.lon_deg] for m in scan.photos if m.has_gps])
+    if len(ll) < 2:
+        return 0.0
+    med = np.median(ll, axis=0)
+    d = (ll - med) * [111_320.0, 111_320.0 * np.cos(np.radians(med[0]))]
+    return float(np.linalg.norm(d, axis=1).max())
+
+
+def choose_matcher(scan: PhotoScan, opts: SfmOptions) -> str:
+    """auto: exhaustive up to ``exhaustive_max_images``, then spatial with GPS, else sequential."""
+    if opts.matcher != "auto":
+        return opts.matcher
+    if len(scan.names) <= opts.exhaustive_max_images:
+        return "exhaustive"
+    with_gps = sum(m.has_gps for m in scan.photos)
+    if with_gps >= 0.8 * len(scan.photos) and gps_spread_m(scan) > 1.0:
+        return "spatial"
+    return "sequential"
+
+
+def gps_prior_usable(scan: PhotoScan) -> bool:
+    """At least 3 photos with GPS, and the fixes spread over more than 1 m."""
+    return sum(m.has_gps for m in scan.photos) >= 3 and gps_spread_m(scan) > 1.0
+
+
+def match(db_path: Path, scan: PhotoScan, opts: SfmOptions) -> str:
+    """Match and verify pairs; returns the matcher used."""
+    kind = choose_matcher(scan, opts)
+    mo = pycolmap.FeatureMatchingOptions()
+    mo.num_threads = opts.num_threads
+    mo.guided_matching = opts.guided_matching
+    vo = pycolmap.TwoViewGeometryOptions()
+    vo.ransac.random_seed = opts.seed
+    if kind == "spatial":
+        if gps_spread_m(scan) <= 1.0:
+            raise InputError(f"{scan.root}: --matcher spatial needs GPS fixes that differ; "
+                             "the photos carry none or all share one fix")
+        po = pycolmap.SpatialPairingOptions()
+        po.max_num_neighbors = opts.spatial_max_neighbors
+        po.max_distance = opts.spatial_max_distance_m
+        po.ignore_z = True
+        pycolmap.match_spatial(db_path, matching_options=mo, pairing_options=po, verification_options=vo)
+    elif kind == "sequential":
+        # COLMAP pairs each image with the next `overlap` images in name order
+        po = pycolmap.SequentialPairingOptions()
+        po.overlap = opts.sequential_overlap
+        po.quadratic_overlap = True
+        pycolmap.match_sequential(db_path, matching_options=mo, pairing_options=po, verification_options=vo)
+    else:
+        pycolmap.match_exhaustive(db_path, matching_options=mo, verification_options=vo)
+    return kind
+
+
+def mapper_options(opts: SfmOptions, refine_focal: bool, gps_prior: bool = False) -> pycolmap.IncrementalPipelineOptions:
+    """Mapper settings; gps_prior: EXIF GPS (pose priors in the database) as a robust position
+    prior in bundle adjustment, which keeps a long street walk from bending or breaking."""
+    o = pycolmap.IncrementalPipelineOptions()
+    o.use_prior_position = gps_prior
+    o.use_robust_loss_on_prior_position = True
+    o.num_threads = opts.num_threads
+    o.random_seed = opts.seed
+    o.min_num_matches = opts.min_num_matches
+    o.min_model_size = 3
+    o.mapper.init_min_tri_angle = opts.init_min_tri_angle_deg
+    o.mapper.init_min_num_inliers = opts.init_min_num_inliers
+    o.mapper.abs_pose_min_num_inliers = opts.abs_pose_min_num_inliers
+    o.ba_refine_focal_length = refine_focal
+    o.mapper.abs_pose_refine_focal_length = refine_focal
+    return o
+
+
+def map_incremental(db_path: Path, image_dir: Path, out_dir: Path, options: pycolmap.IncrementalPipelineOptions,
+                    *, n_images: int, input_path: Path | None = None) -> dict[int, pycolmap.Reconstruction]:
+    """Incremental mapping; a progress bar counts registered images. Returns pycolmap's models."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    bar = tqdm(total=n_images, desc="map (images registered)", unit="img", disable=None, leave=False)
+    def _next() -> None:
+        bar.update(1)
+    try:
+        kwargs = {"input_path": str(input_path)} if input_path else {}
+        recs = pycolmap.incremental_mapping(db_path, image_dir, out_dir, options, next_image_callback=_next, **kwargs)
+    finally:
+        bar.close()
+    return recs
+
+
+@dataclass(frozen=True)
+class MappingOutcome:
+    """The largest model and why each other photo is not in it."""
+
+    reconstruction: pycolmap.Reconstruction | None
+    unregistered: tuple[tuple[str, str], ...]
+    other_models: tuple[int, ...] = field(default_factory=tuple)   # sizes of the models not kept
+
+
+def explain_unregistered(db_path: Path, rec: pycolmap.Reconstruction | None, names: list[str],
+                         others: list[pycolmap.Reconstruction]) -> list[tuple[str, str]]:
+    """A reason for every photo in ``names`` that ``rec`` does not hold."""
+    db = pycolmap.Database.open(str(db_path))
+    try:
+        images = {i.name: i for i in db.read_all_images()}
+        id_to_name = {i.image_id: n for n, i in images.items()}
+        pair_ids, inliers = db.read_two_view_geometry_num_inliers()
+        best: dict[int, list[tuple[int, int]]] = defaultdict(list)
+        for pid, k in zip(pair_ids, inliers):
+            a, b = pycolmap.pair_id_to_image_pair(pid)
+            best[a].append((k, b))
+            best[b].append((k, a))
+        nkp = {i.image_id: db.num_keypoints_for_image(i.image_id) for i in images.values()}
+    finally:
+        db.close()
+    reg = {rec.images[i].name for i in rec.reg_image_ids()} if rec else set()
+    other_of = {}
+    for r in others:
+        for i in r.reg_image_ids():
+            other_of[r.images[i].name] = r.num_reg_images()
+    out = []
+    for n in names:
+        if n in reg:
+            continue
+        img = images.get(n)
+        if img is None:
+            out.append((n, "not in the database (feature extraction failed)"))
+            continue
+        if nkp.get(img.image_id, 0) < 50:
+            out.append((n, f"too few SIFT features ({nkp.get(img.image_id, 0)}): blank, blurred or tiny image"))
+            continue
+        if n in other_of:
+            out.append((n, f"registered only in a separate model of {other_of[n]} photos with no verified link "
+                           "to the main model"))
+            continue
+        links = sorted(best.get(img.image_id, []), reverse=True)
+        links_reg = [(k, b) for k, b in links if id_to_name.get(b) in reg]
+        if not links:
+            out.append((n, "no verified matches with any other photo (another place, or too little overlap)"))
+        elif not links_reg:
+            out.append((n, f"verified matches only with photos that are not registered either "
+                           f"(best {links[0][0]} inliers with {id_to_name.get(links[0][1])})"))
+        else:
+            k, b = links_reg[0]
+            out.append((n, f"pose could not be estimated (best link: {k} verified matches with "
+                           f"{id_to_name.get(b)}; too few of them triangulated)"))
+    return out
+
+
+def keep_largest(db_path: Path, recs: dict[int, pycolmap.Reconstruction], names: list[str]) -> MappingOutcome:
+    if not recs:
+        return MappingOutcome(None, tuple(explain_unregistered(db_path, None, names, [])))
+    order = sorted(recs.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()), reverse=True)
+    main, others = order[0], order[1:]
+    return MappingOutcome(main, tuple(explain_unregistered(db_path, main, names, others)),
+                          tuple(r.num_reg_images() for r in others))
+
+
+def link_images(scan: PhotoScan, image_dir: Path, names: list[str]) -> None:
+    """Symlink the photos into image_dir under their relative names (one root for pycolmap)."""
+    for n in names:
+        dst = image_dir / n
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        if dst.exists() or dst.is_symlink():
+            dst.unlink()
+        os.symlink(scan.meta(n).path.resolve(), dst)

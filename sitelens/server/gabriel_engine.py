@@ -1,0 +1,238 @@
+"""sitelens registration as a Gabriel 5.x cognitive engine (optional extra ``sitelens[gabriel]``).
+
+A drone that already speaks Gabriel (cmusatyalab/gabriel, as in the paper and CMU's SteelEagle)
+can send its frames to :class:`RegistrationEngine` and get back the same registration JSON as
+``sitelens register`` / the sitelens stream endpoint.
+
+Messages (``gabriel_protocol.v1``): the client sends ``FromClient.registration`` once, then
+``FromClient.input`` with an ``InputFrame``:
+
+* ``payload_type = IMAGE``, ``byte_payload`` = JPEG/PNG bytes (no telemetry), or
+* ``payload_type = OTHER``, ``byte_payload`` = one line of compact JSON, ``\\n``, then the
+  JPEG/PNG bytes. The JSON object may hold ``"name"`` (the frame's name) and ``"telemetry"``
+  (the fields of :class:`~sitelens.io.telemetry.TelemetryRecord`: ``t_s``, ``lat``, ``lon``,
+  ``abs_alt_m``, ``gimbal_yaw_deg``, …).
+
+The engine answers ``Result.string_result`` = the registration JSON (``status`` says whether it
+registered; a frame that does not register is still a SUCCESS of the engine), or a
+``WRONG_INPUT_FORMAT`` status naming what is wrong with the input. Gabriel's token flow control
+(``num_tokens``) and its bounded input queue (``input_queue_maxsize``: a full queue answers
+``SERVER_DROPPED_FRAME``) keep the latency bounded.
+
+Run it with ``python -m sitelens.server.gabriel_engine SITE --port 9099``. Traps: Gabriel's
+WebSocket server binds ``localhost`` only; never install ``gabriel-client`` in the sitelens venv
+(it pulls in ``opencv-python``, which overwrites the contrib ``cv2``).
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+from sitelens.errors import FormatError, InputError, SitelensError
+
+logger = logging.getLogger(__name__)
+
+ENGINE_ID = "sitelens-register"
+MAX_HEADER_BYTES = 16 * 1024
+
+
+def _gabriel():
+    try:
+        from gabriel_protocol.v1 import gabriel_pb2
+        from gabriel_server import cognitive_engine
+    except ImportError as e:  # pragma: no cover - the extra is installed in this venv
+        raise SitelensError("the Gabriel adapter needs the optional extra: pip install 'sitelens[gabriel]'") from e
+    return gabriel_pb2, cognitive_engine
+
+
+def parse_telemetry(d: Any, what: str) -> Any:
+    """A :class:`TelemetryRecord` from a JSON object; :class:`FormatError` naming the bad field."""
+    from sitelens.io.telemetry import TelemetryRecord
+
+    if d is None:
+        return None
+    if not isinstance(d, dict):
+        raise FormatError(f"{what}: telemetry must be a JSON object")
+    fields = {f.name for f in dataclasses.fields(TelemetryRecord)} - {"timestamp"}
+    unknown = sorted(set(d) - fields)
+    if unknown:
+        raise FormatError(f"{what}: unknown telemetry field(s) {unknown}")
+    kw: dict[str, Any] = {}
+    for k, v in d.items():
+        if v is None:
+            continue
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise FormatError(f"{what}: telemetry field '{k}' must be a finite number, got {v!r}")
+        kw[k] = int(v) if k == "frame" else float(v)
+    if "t_s" not in kw:
+        kw["t_s"] = 0.0
+    if "lat" in kw and not -90 <= kw["lat"] <= 90:
+        raise FormatError(f"{what}: telemetry field 'lat' out of range: {kw['lat']}")
+    if "lon" in kw and not -180 <= kw["lon"] <= 180:
+        raise FormatError(f"{what}: telemetry field 'lon' out of range: {kw['lon']}")
+    return TelemetryRecord(**kw)
+
+
+def split_payload(data: bytes, what: str) -> tuple[dict[str, Any], bytes]:
+    """``JSON line + \\n + image`` → (header dict, image bytes); FormatError when malformed."""
+    nl = data.find(b"\n", 0, MAX_HEADER_BYTES + 1)
+    if nl < 0:
+        raise FormatError(f"{what}: an OTHER payload must start with one line of JSON (≤ {MAX_HEADER_BYTES} bytes) and '\\n'")
+    try:
+        header = json.loads(data[:nl].decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise FormatError(f"{what}: the header line is not JSON: {e}") from None
+    if not isinstance(header, dict):
+        raise FormatError(f"{what}: the header line must be a JSON object")
+    return header, data[nl + 1:]
+
+
+class RegistrationEngine:
+    """A Gabriel cognitive engine around a frame registrar (one per engine process).
+
+    ``registrar``: anything with ``register(image, *, name, telemetry) -> Registration``
+    (:class:`sitelens.register.pipeline.Registrar`, or a
+    :class:`~sitelens.register.track.LiveRegistrar` for video-rate tracking).
+    """
+
+    def __init__(self, registrar: Any, *, max_frame_bytes: int = 8 * 1024 * 1024) -> None:
+        self.registrar = registrar
+        self.max_frame_bytes = max_frame_bytes
+        self.frames = 0
+
+    def handle(self, input_frame: Any, client_info: Any) -> Any:
+        """Gabriel's ``Engine.handle``: one ``InputFrame`` → ``cognitive_engine.Result``."""
+        gabriel_pb2, cognitive_engine = _gabriel()
+        t0 = time.perf_counter()
+        self.frames += 1
+        what = f"gabriel frame {self.frames}"
+
+        def status(code: int, msg: str = "") -> Any:
+            return gabriel_pb2.Status(code=code, message=msg)
+
+        try:
+            body = self._decode(input_frame, what, gabriel_pb2)
+        except SitelensError as e:
+            logger.info("%s", e)
+            return cognitive_engine.Result(status(gabriel_pb2.StatusCode.WRONG_INPUT_FORMAT, str(e)), None)
+        image, name, telemetry = body
+        try:
+            reg = self.registrar.register(image, name=name, telemetry=telemetry)
+        except SitelensError as e:
+            return cognitive_engine.Result(status(gabriel_pb2.StatusCode.WRONG_INPUT_FORMAT, str(e)), None)
+        except Exception as e:  # an engine that raises would kill Gabriel's engine process
+            logger.exception("registering %s failed", name)
+            return cognitive_engine.Result(status(gabriel_pb2.StatusCode.ENGINE_ERROR, f"{type(e).__name__}: {e}"), None)
+        out = reg.to_json()
+        out["engine_ms"] = round((time.perf_counter() - t0) * 1e3, 3)
+        return cognitive_engine.Result(status(gabriel_pb2.StatusCode.SUCCESS), json.dumps(out, allow_nan=False))
+
+    def _decode(self, input_frame: Any, what: str, gabriel_pb2: Any) -> tuple[Any, str, Any]:
+        from sitelens.register.pipeline import decode_image
+
+        kind = input_frame.WhichOneof("payload")
+        if kind != "byte_payload":
+            raise FormatError(f"{what}: expected byte_payload (JPEG/PNG), got {kind or 'no payload'}")
+        data = input_frame.byte_payload
+        if len(data) > self.max_frame_bytes:
+            raise FormatError(f"{what}: {len(data)} bytes is over the {self.max_frame_bytes}-byte frame limit")
+        name, telemetry = f"gabriel_{self.frames:06d}", None
+        if input_frame.payload_type == gabriel_pb2.PayloadType.OTHER:
+            header, data = split_payload(data, what)
+            unknown = sorted(set(header) - {"name", "telemetry"})
+            if unknown:
+                raise FormatError(f"{what}: unknown header field(s) {unknown}")
+            if "name" in header:
+                name = str(header["name"])[:256]
+            telemetry = parse_telemetry(header.get("telemetry"), what)
+        elif input_frame.payload_type != gabriel_pb2.PayloadType.IMAGE:
+            raise FormatError(f"{what}: payload_type must be IMAGE or OTHER")
+        return decode_image(data, what=what), name, telemetry
+
+
+def engine_class() -> type:
+    """:class:`RegistrationEngine` as a subclass of ``gabriel_server.cognitive_engine.Engine``."""
+    _pb2, cognitive_engine = _gabriel()
+
+    class SitelensEngine(RegistrationEngine, cognitive_engine.Engine):
+        pass
+
+    return SitelensEngine
+
+
+def site_engine_factory(site_dir: str | Path, method: str = "auto", *, track: bool = False,
+                        camera: str | Path | None = None) -> Callable[[], Any]:
+    """A factory (called in Gabriel's engine process) building the engine for ``site_dir``."""
+    site_dir = Path(site_dir)
+
+    def factory() -> Any:
+        from sitelens.register.pipeline import Registrar, RegisterConf
+        from sitelens.site import Site
+
+        site = Site.open(site_dir)
+        intr = None
+        if camera is not None:
+            from sitelens.geo.camera import Intrinsics
+
+            intr = Intrinsics.from_json(camera)
+        base = Registrar(site, RegisterConf(method=method), intrinsics=intr)
+        base.warm_up()
+        registrar: Any = base
+        if track:
+            from sitelens.register.track import LiveRegistrar
+
+            registrar = LiveRegistrar(base, drawing_size_m=site.drawing_size_m)
+        return engine_class()(registrar)
+
+    return factory
+
+
+def run_engine(site_dir: str | Path, port: int, *, method: str = "auto", track: bool = False,
+               camera: str | Path | None = None, num_tokens: int = 2, input_queue_maxsize: int = 2,
+               message_max_size: int = 16 * 1024 * 1024) -> None:
+    """Serve ``site_dir``'s registration with Gabriel's ``LocalEngine`` on ``ws://localhost:port`` (blocks)."""
+    from sitelens.site import Site
+
+    Site.open(site_dir).close()  # fail here, with one clear line, not in the engine process
+    if not 0 < port < 65536:
+        raise InputError(f"--port: must lie in 1..65535, got {port}")
+    _gabriel()
+    from gabriel_server.local_engine import LocalEngine
+
+    LocalEngine(site_engine_factory(site_dir, method, track=track, camera=camera),
+                input_queue_maxsize=input_queue_maxsize, port=port, num_tokens=num_tokens,
+                engine_id=ENGINE_ID, message_max_size=message_max_size).run()
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m sitelens.server.gabriel_engine",
+                                description="serve sitelens registration as a Gabriel cognitive engine (localhost)")
+    p.add_argument("site", help="site folder")
+    p.add_argument("--port", type=int, default=9099)
+    p.add_argument("--method", default="auto", choices=("auto", "features", "fiducial", "gps"))
+    p.add_argument("--track", action="store_true", help="KLT tracking between keyframes (one ordered stream)")
+    p.add_argument("--camera", help="camera.json intrinsics (for the gps method)")
+    p.add_argument("--tokens", type=int, default=2, help="Gabriel flow-control tokens per producer")
+    p.add_argument("-v", "--verbose", action="count", default=0)
+    a = p.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING - 10 * min(a.verbose, 2), stream=sys.stderr,
+                        format="%(levelname)s %(name)s: %(message)s")
+    try:
+        run_engine(a.site, a.port, method=a.method, track=a.track, camera=a.camera, num_tokens=a.tokens)
+    except SitelensError as e:
+        print(f"sitelens: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,334 @@
+"""``sitelens stream``: replay a flight to the edge server as a drone would.
+
+Reads an MP4 (OpenCV ``VideoCapture``), a folder of frames, or a synthetic scene folder, pairs
+each frame with its telemetry by time (``Telemetry.for_frame(index, fps)``), and offers the
+frames at ``fps`` in real time. Flow control as Gabriel's clients do it: a frame is sent only
+while the client holds a token (the server returns one per answered frame); a frame that is
+superseded by a newer one before a token comes is dropped here (freshest wins) and counted.
+
+Protocol: ``docs/STREAM_PROTOCOL.md``.
+"""
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import math
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterator
+
+import cv2
+import numpy as np
+
+from sitelens.errors import FormatError, InputError
+
+logger = logging.getLogger(__name__)
+
+VIDEO_SUFFIXES = {".mp4", ".mov", ".avi", ".mkv", ".m4v"}
+IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png"}
+HEADER_FIELDS = ("t_s", "lat", "lon", "abs_alt_m", "rel_alt_m", "gimbal_yaw_deg", "gimbal_pitch_deg",
+                 "gimbal_roll_deg")
+
+
+def pack_frame(header: dict[str, Any], jpeg: bytes) -> bytes:
+    """One stream message: 4-byte big-endian header length, UTF-8 JSON header, JPEG bytes."""
+    h = json.dumps(header, separators=(",", ":"), allow_nan=False).encode("utf-8")
+    return len(h).to_bytes(4, "big") + h + jpeg
+
+
+def telemetry_header(index: int, name: str, t_s: float, rec: Any) -> dict[str, Any]:
+    """The JSON header of frame ``index``: counter, name, time and the telemetry fields known."""
+    out: dict[str, Any] = {"frame": int(index), "name": name, "t_s": round(float(t_s), 6)}
+    if rec is not None:
+        for k in HEADER_FIELDS[1:]:
+            v = getattr(rec, k, None)
+            if v is not None and math.isfinite(v):
+                out[k] = float(v)
+    return out
+
+
+@dataclass(frozen=True)
+class SourceFrame:
+    index: int
+    name: str
+    t_s: float
+    load: Callable[[], bytes]       # the JPEG bytes (loaded when the frame is offered)
+    telemetry: Any = None
+
+
+def _jpeg(img: np.ndarray, quality: int = 90) -> bytes:
+    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, quality])
+    if not ok:
+        raise FormatError("could not encode a frame as JPEG")
+    return buf.tobytes()
+
+
+def open_source(source: Path, telemetry: Path | None = None, fps: float | None = None,
+                max_frames: int | None = None) -> tuple[list[SourceFrame], float]:
+    """The frames of ``source`` (video, frame folder, or scene folder) with their telemetry, and the fps.
+
+    A scene folder (with ``scene.json``) uses its frame list, fps and ``flight.csv``/``flight.srt``.
+    """
+    source = Path(source)
+    if not source.exists():
+        raise InputError(f"{source}: no such video, frame folder or scene")
+    names: list[tuple[str, Callable[[], bytes]]] = []
+    if source.is_dir() and (source / "scene.json").is_file():
+        sc = json.loads((source / "scene.json").read_text())
+        fps = fps or float(sc.get("fps", 30))
+        if telemetry is None:
+            for t in sc.get("telemetry", []):
+                if (source / t).is_file():
+                    telemetry = source / t
+                    break
+        for rel in sc["frames"][:max_frames]:
+            p = source / rel
+            names.append((rel, lambda p=p: p.read_bytes()))
+    elif source.is_dir():
+        files = sorted(p for p in source.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+        if not files:
+            raise InputError(f"{source}: no .jpg/.jpeg/.png frames in this folder")
+        fps = fps or 30.0
+        for p in files[:max_frames]:
+            if p.suffix.lower() == ".png":
+                names.append((p.name, lambda p=p: _jpeg(cv2.imread(str(p), cv2.IMREAD_COLOR))))
+            else:
+                names.append((p.name, lambda p=p: p.read_bytes()))
+    elif source.suffix.lower() in VIDEO_SUFFIXES:
+        cap = cv2.VideoCapture(str(source))
+        if not cap.isOpened():
+            raise FormatError(f"{source}: OpenCV cannot open this video")
+        fps = fps or (cap.get(cv2.CAP_PROP_FPS) or 30.0)
+        frames = []
+        while max_frames is None or len(frames) < max_frames:
+            ok, img = cap.read()
+            if not ok:
+                break
+            frames.append(_jpeg(img))
+        cap.release()
+        if not frames:
+            raise FormatError(f"{source}: no frames could be read from this video")
+        names = [(f"{source.stem}_{i:06d}", lambda b=b: b) for i, b in enumerate(frames)]
+    else:
+        raise InputError(f"{source}: expected a video ({', '.join(sorted(VIDEO_SUFFIXES))}), a frame folder or a scene")
+    if not (fps and fps > 0 and math.isfinite(fps)):
+        raise InputError(f"--fps: must be a positive number, got {fps}")
+    tel = None
+    if telemetry is not None:
+        from sitelens.io.telemetry import read_telemetry
+
+        tel = read_telemetry(telemetry, fps=fps)
+    out = [SourceFrame(index=i, name=n, t_s=i / fps, load=load,
+                       telemetry=None if tel is None else tel.for_frame(i, fps))
+           for i, (n, load) in enumerate(names)]
+    return out, float(fps)
+
+
+def _pct(xs: list[float], q: float) -> float | None:
+    return None if not xs else round(float(np.percentile(xs, q)), 3)
+
+
+@dataclass(frozen=True)
+class StreamSummary:
+    """What one replay measured. Latencies in ms: ``rtt`` as the client saw it (send → answer),
+    ``server`` as the server reports it (message received → answer sent)."""
+
+    url: str
+    frames_offered: int
+    frames_sent: int
+    answered: int
+    registered: int
+    registered_fraction: float
+    registered_per_s: float
+    fps_offered: float
+    duration_s: float
+    dropped_client: int
+    dropped_server: int
+    errors: int
+    rtt_latency_ms_p50: float | None
+    rtt_latency_ms_p95: float | None
+    server_latency_ms_p50: float | None
+    server_latency_ms_p95: float | None
+    methods: dict[str, int]
+    followups: list[dict[str, Any]] = field(default_factory=list)
+    closed_reason: str | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass
+class _State:
+    tokens: int = 0
+    latest: SourceFrame | None = None
+    sent_at: dict[int, float] = field(default_factory=dict)
+    rtt: list[float] = field(default_factory=list)
+    server: list[float] = field(default_factory=list)
+    answered: int = 0
+    registered: int = 0
+    dropped_client: int = 0
+    dropped_server: int = 0
+    errors: int = 0
+    sent: int = 0
+    methods: dict[str, int] = field(default_factory=dict)
+    followups: list[dict[str, Any]] = field(default_factory=list)
+    results: list[dict[str, Any]] = field(default_factory=list)
+
+
+async def replay(url: str, frames: list[SourceFrame], fps: float, *, token: str | None = None,
+                 on_message: Callable[[dict[str, Any]], None] | None = None, keep_results: bool = False,
+                 progress: bool = False, drain_timeout_s: float = 15.0) -> tuple[StreamSummary, list[dict[str, Any]]]:
+    """Offer ``frames`` at ``fps`` to the stream WebSocket ``url``; returns the summary (and results)."""
+    from websockets.asyncio.client import connect
+    from websockets.exceptions import ConnectionClosed
+
+    if token:
+        url = url + ("&" if "?" in url else "?") + f"token={token}"
+    st = _State()
+    can_send = asyncio.Event()
+    done_offering = asyncio.Event()
+    closed_reason: str | None = None
+    t_start = time.perf_counter()
+    last_print = [t_start]
+
+    def report(now: float) -> None:
+        if not progress or now - last_print[0] < 1.0:
+            return
+        last_print[0] = now
+        el = now - t_start
+        print(f"[{el:6.1f} s] sent {st.sent}, answered {st.answered}, registered "
+              f"{st.registered / max(st.answered, 1):.0%} ({st.registered / el:.1f}/s), rtt p50 "
+              f"{_pct(st.rtt[-60:], 50)} ms p95 {_pct(st.rtt[-60:], 95)} ms, drops {st.dropped_client}+"
+              f"{st.dropped_server}, errors {st.errors}", file=sys.stderr, flush=True)
+
+    async with connect(url, max_size=2 ** 24, open_timeout=30, ping_interval=None) as ws:
+        async def receive() -> None:
+            async for raw in ws:
+                now = time.perf_counter()
+                msg = json.loads(raw)
+                typ = msg.get("type")
+                if typ == "token":
+                    st.tokens += int(msg.get("count", 1))
+                    can_send.set()
+                elif typ == "result":
+                    st.answered += 1
+                    t = st.sent_at.pop(msg["frame"], None)
+                    if t is not None:
+                        st.rtt.append((now - t) * 1e3)
+                    st.server.append(float(msg.get("latency_ms", 0.0)))
+                    reg = msg.get("registration", {})
+                    if reg.get("ok"):
+                        st.registered += 1
+                    m = reg.get("method", "?")
+                    st.methods[m] = st.methods.get(m, 0) + 1
+                    if keep_results:
+                        st.results.append({**msg, "rtt_ms": None if t is None else (now - t) * 1e3})
+                elif typ == "dropped":
+                    st.dropped_server += len(msg.get("frames", []))
+                    for f in msg.get("frames", []):
+                        st.sent_at.pop(f, None)
+                elif typ == "error":
+                    st.errors += 1
+                    st.sent_at.pop(msg.get("frame"), None)
+                    logger.warning("frame %s: %s", msg.get("frame"), msg.get("reason"))
+                elif typ == "followup":
+                    st.followups.append(msg)
+                    if progress:
+                        print(f"follow-up {msg.get('action', '')}: {json.dumps(msg.get('followup'))}",
+                              file=sys.stderr, flush=True)
+                if on_message is not None:
+                    on_message(msg)
+                report(now)
+                if done_offering.is_set() and not st.sent_at and st.latest is None:
+                    return
+
+        async def send() -> None:
+            while True:
+                await can_send.wait()
+                can_send.clear()
+                while st.tokens > 0 and st.latest is not None:
+                    f, st.latest = st.latest, None
+                    data = await asyncio.to_thread(f.load)
+                    header = telemetry_header(f.index, f.name, f.t_s, f.telemetry)
+                    st.tokens -= 1
+                    st.sent += 1
+                    st.sent_at[f.index] = time.perf_counter()
+                    await ws.send(pack_frame(header, data))
+
+        async def offer() -> None:
+            t0 = time.perf_counter()
+            for i, f in enumerate(frames):
+                delay = t0 + i / fps - time.perf_counter()
+                if delay > 0:
+                    await asyncio.sleep(delay)
+                if st.latest is not None:
+                    st.dropped_client += 1
+                st.latest = f
+                can_send.set()
+            done_offering.set()
+
+        recv_task = asyncio.create_task(receive())
+        send_task = asyncio.create_task(send())
+        await offer()
+        # wait for the last offered frame to be sent and every sent frame to be answered
+        deadline = time.perf_counter() + drain_timeout_s
+        while (st.latest is not None or st.sent_at) and not recv_task.done() and time.perf_counter() < deadline:
+            await asyncio.sleep(0.01)
+        send_task.cancel()
+        if not recv_task.done():
+            recv_task.cancel()
+        for t in (recv_task, send_task):
+            try:
+                await t
+            except (asyncio.CancelledError, ConnectionClosed):
+                pass
+        if ws.close_reason:
+            closed_reason = ws.close_reason
+    dur = time.perf_counter() - t_start
+    summary = StreamSummary(
+        url=url.split("?")[0], frames_offered=len(frames), frames_sent=st.sent, answered=st.answered,
+        registered=st.registered, registered_fraction=round(st.registered / max(len(frames), 1), 4),
+        registered_per_s=round(st.registered / dur, 3) if dur > 0 else 0.0, fps_offered=fps,
+        duration_s=round(dur, 3), dropped_client=st.dropped_client, dropped_server=st.dropped_server,
+        errors=st.errors, rtt_latency_ms_p50=_pct(st.rtt, 50), rtt_latency_ms_p95=_pct(st.rtt, 95),
+        server_latency_ms_p50=_pct(st.server, 50), server_latency_ms_p95=_pct(st.server, 95),
+        methods=dict(st.methods), followups=st.followups, closed_reason=closed_reason)
+    return summary, st.results
+
+
+def stream(url: str, source: Path, *, telemetry: Path | None = None, fps: float | None = None,
+           token: str | None = None, progress: bool = True, max_frames: int | None = None) -> StreamSummary:
+    """Replay ``source`` to ``url`` (``ws://host:port/api/sites/SITE/stream``); blocking."""
+    if not url.startswith(("ws://", "wss://")):
+        raise InputError(f"URL: expected ws://HOST:PORT/api/sites/SITE/stream, got {url!r}")
+    frames, fps = open_source(source, telemetry, fps, max_frames)
+    try:
+        summary, _ = asyncio.run(replay(url, frames, fps, token=token, progress=progress))
+    except OSError as e:
+        raise InputError(f"{url}: cannot connect: {e}") from None
+    except Exception as e:
+        from websockets.exceptions import InvalidStatus
+
+        if isinstance(e, InvalidStatus):
+            raise InputError(f"{url}: the server refused the stream (HTTP {e.response.status_code}); "
+                             "check the site name and the --token") from None
+        raise
+    return summary
+
+
+def format_summary(s: StreamSummary) -> str:
+    lines = [f"stream to {s.url}",
+             f"  frames offered {s.frames_offered} at {s.fps_offered:g} fps, sent {s.frames_sent}, answered {s.answered}",
+             f"  registered {s.registered} ({s.registered_fraction:.1%} of offered, {s.registered_per_s:.1f} frames/s)",
+             f"  methods {', '.join(f'{k}: {v}' for k, v in sorted(s.methods.items())) or '-'}",
+             f"  latency (client round trip) p50 {s.rtt_latency_ms_p50} ms, p95 {s.rtt_latency_ms_p95} ms",
+             f"  latency (server) p50 {s.server_latency_ms_p50} ms, p95 {s.server_latency_ms_p95} ms",
+             f"  dropped {s.dropped_client} here (stale, no token) + {s.dropped_server} by the server; errors {s.errors}"]
+    if s.followups:
+        lines.append(f"  follow-ups received: {len(s.followups)}")
+    if s.closed_reason:
+        lines.append(f"  closed by the server: {s.closed_reason}")
+    return "\n".join(lines)

@@ -1,0 +1,187 @@
+"""Depth frames placed in the world by their poses, ICP between neighbouring frames, fused on a grid.
+
+Frames of reference: camera (OpenCV: x right, y down, z forward) → world by ``world_from_cam``;
+ICP corrections ``C_i`` are world-frame rigid transforms applied on the left
+(``world_from_cam' = C_i · world_from_cam``).
+"""
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from sitelens.errors import InputError
+from sitelens.io.depth import Intrinsics, read_depth_png
+from sitelens.volume.grid import GridAccumulator, HeightGrid
+from sitelens.volume.scan import Scan
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class FusionConfig:
+    """``grid_m``: cell size; ``stride``: pixel decimation (None: from the grid size); ``icp``:
+    refine neighbouring frames; ``min_normal_z``: points on surfaces steeper than this (walls)
+    do not vote for the height of their cell; ``min/max_depth_m``: valid depth range."""
+
+    grid_m: float = 0.10
+    stride: int | None = None
+    frame_step: int = 1
+    icp: bool = True
+    icp_stride: int = 8
+    icp_voxel_m: float = 0.15
+    icp_max_dist_m: float = 0.3
+    icp_max_correction_m: float = 0.3
+    icp_max_correction_deg: float = 3.0
+    min_depth_m: float = 0.2
+    max_depth_m: float = 10.0
+    min_normal_z: float = 0.5
+    weight_power: float = 0.0
+
+
+@dataclass(frozen=True)
+class Fused:
+    """Fusion result: the grid, the corrected poses (N, 4, 4), per-frame ICP statistics, seconds."""
+
+    grid: HeightGrid
+    world_from_cam: np.ndarray
+    frames_used: int
+    frames_empty: int
+    icp_accepted: int
+    icp_rejected: int
+    seconds: dict = field(default_factory=dict)
+
+
+def auto_stride(intr: Intrinsics, grid_m: float, typical_depth_m: float) -> int:
+    """Pixel step giving about two points per grid cell width at ``typical_depth_m``."""
+    px_m = typical_depth_m / max(intr.fx, intr.fy)  # ground footprint of one pixel
+    return int(max(1, min(16, math.floor(grid_m / (2 * px_m)))))
+
+
+def _rays(intr: Intrinsics, stride: int) -> np.ndarray:
+    u, v = np.meshgrid(np.arange(0, intr.width, stride), np.arange(0, intr.height, stride))
+    return np.stack([(u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy, np.ones(u.shape)], -1)
+
+
+def _normal_z(P: np.ndarray, valid: np.ndarray, R: np.ndarray, blur: int = 3, k: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """World-up component of surface normals of an organised cloud ``P`` (h, w, 3) camera frame,
+    from ``blur``×``blur`` smoothed central differences ``k`` cells apart (1 where it cannot be
+    computed), and the smoothed depth (h, w) in metres (noise-free enough to weight by)."""
+    vf = valid.astype(np.float32)
+    den = np.maximum(cv2.blur(vf, (blur, blur)), 1e-6)
+    Ps = np.stack([cv2.blur((P[..., i] * vf).astype(np.float32), (blur, blur)) for i in range(3)], -1) / den[..., None]
+    du = np.zeros_like(Ps)
+    dv = np.zeros_like(Ps)
+    du[:, k:-k] = Ps[:, 2 * k:] - Ps[:, :-2 * k]
+    dv[k:-k] = Ps[2 * k:] - Ps[:-2 * k]
+    n = np.cross(du, dv) @ R.T.astype(np.float32)
+    norm = np.linalg.norm(n, axis=-1)
+    nz = np.where(norm > 1e-9, np.abs(n[..., 2]) / np.maximum(norm, 1e-12), 1.0)
+    return nz, Ps[..., 2]
+
+
+def _icp(src: np.ndarray, target_pcd, cfg: FusionConfig):
+    import open3d as o3d
+
+    s = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(src))
+    s = s.voxel_down_sample(cfg.icp_voxel_m)
+    reg = o3d.pipelines.registration
+    res = reg.registration_icp(s, target_pcd, cfg.icp_max_dist_m, np.eye(4),
+                               reg.TransformationEstimationPointToPlane(),
+                               reg.ICPConvergenceCriteria(max_iteration=15))
+    return res
+
+
+def _target(points: list[np.ndarray], cfg: FusionConfig):
+    import open3d as o3d
+
+    t = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.concatenate(points)))
+    t = t.voxel_down_sample(cfg.icp_voxel_m)
+    t.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3 * cfg.icp_voxel_m, max_nn=20))
+    t.orient_normals_to_align_with_direction((0, 0, 1))
+    return t
+
+
+def fuse_frames(scan: Scan, cfg: FusionConfig = FusionConfig()) -> Fused:
+    """Back-project every ``frame_step``-th frame (decimated by ``stride``), correct neighbours by
+    point-to-plane ICP (against the last 3 corrected frames), and fuse into a HeightGrid of
+    weighted mean heights. Weight z^``weight_power``: 2 (default) weighs each point by the ground
+    area its pixel covers, so a cell straddling an edge gets its area-weighted height (the
+    sampling density falls as 1/z²); −4 would be inverse-variance (σ ∝ z²) but biases such cells
+    towards the nearer surface."""
+    if scan.world_from_cam is None:
+        raise InputError(f"{scan.root}: no poses (give poses.txt or use --fuse)")
+    intr = scan.intrinsics
+    secs = {"read_s": 0.0, "backproject_s": 0.0, "icp_s": 0.0, "accumulate_s": 0.0}
+    idx = list(range(0, scan.frames, max(1, cfg.frame_step)))
+    acc = GridAccumulator(cfg.grid_m)
+    stride = cfg.stride
+    rays = rays_icp = None
+    C = np.eye(4)
+    history: list[np.ndarray] = []
+    poses = scan.world_from_cam.copy()
+    used = empty = acc_ok = acc_bad = 0
+    for i in tqdm(idx, desc="fuse frames", unit="frame", disable=None):
+        t0 = time.perf_counter()
+        d = read_depth_png(scan.depth_paths[i])
+        if d.shape != (intr.height, intr.width):
+            raise InputError(f"{scan.depth_paths[i]}: frame is {d.shape[1]}×{d.shape[0]}, other frames and "
+                             f"intrinsics.json are {intr.width}×{intr.height}")
+        t1 = time.perf_counter()
+        secs["read_s"] += t1 - t0
+        if not np.any(d):
+            empty += 1
+            continue
+        if stride is None:
+            stride = auto_stride(intr, cfg.grid_m, float(np.median(d[d > 0])) * intr.depth_scale)
+            logger.info("pixel stride %d for grid %.3f m", stride, cfg.grid_m)
+        if rays is None:
+            rays = _rays(intr, stride)
+            rays_icp = _rays(intr, cfg.icp_stride)
+        T = poses[i]
+        R, t = T[:3, :3], T[:3, 3]
+        z = d[::stride, ::stride].astype(np.float64) * intr.depth_scale
+        valid = (z > cfg.min_depth_m) & (z < cfg.max_depth_m)
+        P = rays * z[..., None]
+        nz, zs = _normal_z(P, valid, R)
+        keep = valid & (nz >= cfg.min_normal_z)
+        pts = P[keep] @ R.T + t
+        # weights from the smoothed depth: a weight that depends on each point's own noise biases the mean
+        w = np.maximum(zs[keep], 0.3) ** cfg.weight_power
+        t2 = time.perf_counter()
+        secs["backproject_s"] += t2 - t1
+        if cfg.icp:
+            zi = d[::cfg.icp_stride, ::cfg.icp_stride].astype(np.float64) * intr.depth_scale
+            vi = (zi > cfg.min_depth_m) & (zi < cfg.max_depth_m)
+            pi = (rays_icp[vi] * zi[vi, None]) @ R.T + t
+            pi = pi @ C[:3, :3].T + C[:3, 3]
+            if history:
+                res = _icp(pi, _target(history, cfg), cfg)
+                dT = np.asarray(res.transformation)
+                ang = math.degrees(math.acos(np.clip((np.trace(dT[:3, :3]) - 1) / 2, -1, 1)))
+                if (res.fitness > 0.5 and np.linalg.norm(dT[:3, 3]) < cfg.icp_max_correction_m
+                        and ang < cfg.icp_max_correction_deg):
+                    C = dT @ C
+                    pi = pi @ dT[:3, :3].T + dT[:3, 3]
+                    acc_ok += 1
+                else:
+                    acc_bad += 1
+            history = (history + [pi])[-3:]
+            pts = pts @ C[:3, :3].T + C[:3, 3]
+            poses[i] = C @ T
+        t3 = time.perf_counter()
+        secs["icp_s"] += t3 - t2
+        acc.add(pts, w)
+        used += 1
+        secs["accumulate_s"] += time.perf_counter() - t3
+    if used == 0:
+        raise InputError(f"{scan.root / 'depth'}: every depth frame is all zero")
+    t4 = time.perf_counter()
+    grid = acc.result()
+    secs["accumulate_s"] += time.perf_counter() - t4
+    return Fused(grid, poses, used, empty, acc_ok, acc_bad, secs)

@@ -1,0 +1,147 @@
+"""Per-object measurements on the fused height grid.
+
+``volume_m3``: 2.5D integration of the surface height above a base surface under the object
+(a quadratic fitted to the ground in a ring around it, as survey tools fit a base to a
+stockpile's toe), signed, over the object grown by ``margin_m`` (so thin toes below the
+segmentation threshold count, and noise on the ground around it averages out); holes were filled beforehand by
+interpolation. ``volume_hull_m3``: the convex hull (``scipy.spatial.ConvexHull``) of the object's
+surface points and their base points, as the seed measured. World metres.
+"""
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+from scipy.spatial import ConvexHull, QhullError
+
+from sitelens.volume.grid import HeightGrid
+from sitelens.volume.segment import Segmentation, dilate
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class VolumeObject:
+    """One measured object. Units in the names; ``centroid_m`` [x, y, z] world frame (volume
+    centroid); ``volume_error_m3``: 1σ estimate from cell noise, base-surface uncertainty and
+    the grid's edge discretisation; ``filled_fraction``: footprint share that was interpolated;
+    ``complete``: False if the object touches the edge of the scanned area."""
+
+    id: int
+    volume_m3: float
+    volume_hull_m3: float
+    footprint_m2: float
+    height_m: float
+    centroid_m: tuple[float, float, float]
+    volume_error_m3: float
+    filled_fraction: float
+    complete: bool
+    bbox_m: tuple[float, float, float, float]
+
+    def to_json(self) -> dict:
+        return {"id": self.id, "volume_m3": round(self.volume_m3, 4), "volume_hull_m3": round(self.volume_hull_m3, 4),
+                "footprint_m2": round(self.footprint_m2, 4), "height_m": round(self.height_m, 4),
+                "centroid_m": [round(c, 4) for c in self.centroid_m],
+                "volume_error_m3": round(self.volume_error_m3, 4),
+                "volume_error_pct": round(100 * self.volume_error_m3 / self.volume_m3, 2) if self.volume_m3 > 0 else None,
+                "filled_fraction": round(self.filled_fraction, 4), "complete": self.complete,
+                "bbox_m": [round(b, 3) for b in self.bbox_m]}
+
+
+def _quad_design(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    return np.column_stack([np.ones_like(x), x, y, x * x, x * y, y * y])
+
+
+def fit_base(X: np.ndarray, Y: np.ndarray, Z: np.ndarray, cx: float, cy: float) -> tuple[np.ndarray, float, int]:
+    """Least-squares quadratic z(x, y) around (cx, cy) with 2 rounds of 3σ rejection.
+    Returns (coefficients (6,), residual RMS m, cells used)."""
+    x, y = X - cx, Y - cy
+    keep = np.ones(len(Z), bool)
+    coef = np.zeros(6)
+    rms = float("nan")
+    for _ in range(3):
+        A = _quad_design(x[keep], y[keep])
+        if len(A) < 12:
+            A = A[:, :3]
+        c, *_ = np.linalg.lstsq(A, Z[keep], rcond=None)
+        coef = np.zeros(6)
+        coef[:len(c)] = c
+        r = Z - _quad_design(x, y) @ coef
+        rms = float(np.sqrt(np.mean(r[keep] ** 2)))
+        keep = np.abs(r) < max(3 * rms, 1e-3)
+    return coef, rms, int(keep.sum())
+
+
+def measure_objects(grid: HeightGrid, seg: Segmentation, ring_m: float = 1.5, margin_m: float = 0.6,
+                    footprint_m: float = 0.05) -> list[VolumeObject]:
+    """Measure every labelled object (see module docstring). ``footprint_m``: height above the
+    base that counts as the object's footprint."""
+    X, Y = grid.centres()
+    z = grid.z
+    valid = np.isfinite(z)
+    cell2 = grid.cell ** 2
+    out: list[VolumeObject] = []
+    others_all = seg.labels > 0
+    scanned = valid
+    edge = ~scanned
+    edge[0, :] = edge[-1, :] = edge[:, 0] = edge[:, -1] = True
+    slices = ndimage.find_objects(seg.labels)
+    pad = int(math.ceil((ring_m + margin_m) / grid.cell)) + 3
+    for k, sl in enumerate(slices, 1):
+        if sl is None:
+            continue
+        ys = slice(max(0, sl[0].start - pad), min(z.shape[0], sl[0].stop + pad))
+        xs = slice(max(0, sl[1].start - pad), min(z.shape[1], sl[1].stop + pad))
+        lab = seg.labels[ys, xs]
+        obj = lab == k
+        others = (lab > 0) & ~obj
+        zz, vv, Xs, Ys = z[ys, xs], valid[ys, xs], X[ys, xs], Y[ys, xs]
+        near = dilate(obj, margin_m / grid.cell)
+        ring = dilate(obj, (margin_m + ring_m) / grid.cell) & ~near & vv & ~dilate(others, margin_m / grid.cell)
+        ring &= ~grid.filled[ys, xs]
+        w_obj = obj.sum()
+        cx, cy = float(Xs[obj].mean()), float(Ys[obj].mean())
+        if ring.sum() >= 6:
+            coef, rms, n_ring = fit_base(Xs[ring], Ys[ring], zz[ring], cx, cy)
+            base = _quad_design((Xs - cx).ravel(), (Ys - cy).ravel()) @ coef
+            base = base.reshape(zz.shape)
+        else:
+            base, rms, n_ring = seg.ground_z[ys, xs], float("nan"), 0
+        region = near & vv & ~others
+        h = np.where(region, zz - base, 0.0)
+        vol = float(h.sum() * cell2)
+        fp = region & (h > footprint_m)
+        area = float(fp.sum() * cell2)
+        hs = ndimage.median_filter(np.where(obj, h, 0.0), 3)
+        height = float(hs[obj].max()) if w_obj else 0.0
+        hp = np.clip(h, 0, None)
+        sw = hp.sum()
+        if sw > 0:
+            cen = (float((Xs * hp).sum() / sw), float((Ys * hp).sum() / sw),
+                   float(((base + hp / 2) * hp).sum() / sw))
+        else:
+            cen = (cx, cy, float(np.nanmean(zz[obj])))
+        # convex hull of the surface points and their base points
+        pts_top = np.column_stack([Xs[fp], Ys[fp], zz[fp]])
+        pts_bot = np.column_stack([Xs[fp], Ys[fp], base[fp]])
+        try:
+            hull = float(ConvexHull(np.concatenate([pts_top, pts_bot])).volume) if len(pts_top) >= 4 else 0.0
+        except QhullError:
+            hull = 0.0
+        # error estimate (1σ): cell noise, base uncertainty over the footprint, edge discretisation
+        var = grid.var[ys, xs]
+        noise = math.sqrt(float(np.nansum(np.where(region, var, 0.0)))) * cell2
+        base_err = (rms / math.sqrt(max(n_ring / 6.0, 1.0))) * area if math.isfinite(rms) else 0.1 * area
+        perim = float((ndimage.binary_erosion(fp) ^ fp).sum()) * grid.cell if fp.any() else 0.0
+        edge_h = float(np.median(h[fp & ~ndimage.binary_erosion(fp)])) if fp.any() else 0.0
+        disc = 0.25 * perim * grid.cell * max(edge_h, 0.0)
+        err = math.sqrt(noise ** 2 + base_err ** 2 + disc ** 2)
+        filled = float((grid.filled[ys, xs] & fp).sum() / max(fp.sum(), 1))
+        complete = not bool((dilate(obj, 2) & edge[ys, xs]).any())
+        bbox = (float(Xs[fp].min() - grid.cell / 2), float(Ys[fp].min() - grid.cell / 2),
+                float(Xs[fp].max() + grid.cell / 2), float(Ys[fp].max() + grid.cell / 2)) if fp.any() else (cx, cy, cx, cy)
+        out.append(VolumeObject(k, vol, hull, area, height, cen, err, filled, complete, bbox))
+    return out

@@ -1,0 +1,120 @@
+"""``measure_scan(...) -> VolumeResult``: a scan folder (or point cloud) to per-object volumes.
+
+Stages and their seconds: read + place frames (fusion.py), ICP, fuse on the grid, fill holes,
+ground plane (ground.py), segment (segment.py), measure (measure.py).
+"""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from sitelens.volume.fusion import FusionConfig, fuse_frames
+from sitelens.volume.grid import HeightGrid, grid_from_points
+from sitelens.volume.ground import GroundPlane, fit_ground_plane
+from sitelens.volume.measure import VolumeObject, measure_objects
+from sitelens.volume.scan import open_scan
+from sitelens.volume.segment import SegmentConfig, Segmentation, fill_holes, segment_objects
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class VolumeResult:
+    """Objects (largest first), the ground plane [a, b, c, d] (world, unit normal up), frames
+    used, per-stage seconds, and the grid/segmentation for the pictures."""
+
+    objects: tuple[VolumeObject, ...]
+    ground: GroundPlane
+    frames: int
+    seconds: dict
+    grid: HeightGrid
+    segmentation: Segmentation
+    source: str
+    extra: dict = field(default_factory=dict)
+
+    def to_json(self) -> dict:
+        return {"source": self.source, "objects": [o.to_json() for o in self.objects],
+                "ground_plane": [round(float(v), 6) for v in self.ground.plane],
+                "ground_inlier_fraction": round(self.ground.inliers, 4),
+                "ground_rms_m": round(self.ground.rms_m, 4),
+                "frames": self.frames, "grid_m": self.grid.cell,
+                "seconds": {k: round(v, 3) for k, v in self.seconds.items()}, **self.extra}
+
+
+def measure_grid(grid: HeightGrid, seg_cfg: SegmentConfig = SegmentConfig(), ground_method: str = "mlesac",
+                 ground_threshold_m: float = 0.15) -> tuple[HeightGrid, GroundPlane, Segmentation, list[VolumeObject], dict]:
+    """The stages after fusion: hole filling, ground plane, segmentation, measurement."""
+    secs = {}
+    t0 = time.perf_counter()
+    grid = fill_holes(grid, seg_cfg.max_hole_m)
+    t1 = time.perf_counter()
+    secs["fill_s"] = t1 - t0
+    X, Y = grid.centres()
+    ok = np.isfinite(grid.z) & ~grid.filled
+    plane = fit_ground_plane(np.column_stack([X[ok], Y[ok], grid.z[ok]]), ground_threshold_m, ground_method)
+    t2 = time.perf_counter()
+    secs["ground_s"] = t2 - t1
+    seg = segment_objects(grid, plane, seg_cfg)
+    t3 = time.perf_counter()
+    secs["segment_s"] = t3 - t2
+    objs = measure_objects(grid, seg)
+    objs.sort(key=lambda o: -o.volume_m3)
+    secs["measure_s"] = time.perf_counter() - t3
+    return grid, plane, seg, objs, secs
+
+
+def measure_scan(scan_dir: Path, *, grid_m: float = 0.10, fuse: bool = False, icp: bool = True,
+                 fusion: FusionConfig | None = None, seg_cfg: SegmentConfig | None = None,
+                 ground_method: str = "mlesac") -> VolumeResult:
+    """Measure every object in a depth scan folder. ``fuse``: poses from the raw sensors by the
+    EKF (:func:`sitelens.volume.ekf.fuse_scan_poses`) instead of ``poses.txt``. ``grid_m`` and
+    ``icp`` override the fields of ``fusion`` (the other fusion settings)."""
+    t0 = time.perf_counter()
+    scan = open_scan(scan_dir, need_poses=not fuse)
+    secs = {"open_s": time.perf_counter() - t0}
+    extra = {}
+    if fuse:
+        from sitelens.volume.ekf import fuse_scan_poses
+
+        t1 = time.perf_counter()
+        poses, info = fuse_scan_poses(scan)
+        scan = scan.with_poses(poses)
+        secs["ekf_s"] = time.perf_counter() - t1
+        extra["ekf"] = info
+    fused = fuse_frames(scan, replace(fusion or FusionConfig(), grid_m=grid_m, icp=icp))
+    secs.update(fused.seconds)
+    grid, plane, seg, objs, s2 = measure_grid(fused.grid, seg_cfg or SegmentConfig(), ground_method)
+    secs.update(s2)
+    secs["total_s"] = time.perf_counter() - t0
+    extra.update({"frames_empty": fused.frames_empty, "icp_accepted": fused.icp_accepted,
+                  "icp_rejected": fused.icp_rejected, "poses": "fused (EKF)" if fuse else "poses.txt"})
+    return VolumeResult(tuple(objs), plane, fused.frames_used, secs, grid, seg, str(scan_dir), extra)
+
+
+def measure_point_cloud(path: Path, *, grid_m: float = 0.10, seg_cfg: SegmentConfig | None = None,
+                        ground_method: str = "mlesac") -> VolumeResult:
+    """Measure objects in a LAS/LAZ/PLY point cloud (converted to metres, local origin kept in
+    ``extra['origin_m']``; centroids are reported in the cloud's own coordinates, metres)."""
+    from sitelens.io.pointcloud import read_point_cloud
+
+    t0 = time.perf_counter()
+    cloud = read_point_cloud(path)
+    t1 = time.perf_counter()
+    grid = grid_from_points(cloud.xyz_m - cloud.origin_m, grid_m)
+    t2 = time.perf_counter()
+    grid, plane, seg, objs, s2 = measure_grid(grid, seg_cfg or SegmentConfig(), ground_method)
+    o = cloud.origin_m
+    objs = [VolumeObject(b.id, b.volume_m3, b.volume_hull_m3, b.footprint_m2, b.height_m,
+                         (b.centroid_m[0] + o[0], b.centroid_m[1] + o[1], b.centroid_m[2] + o[2]),
+                         b.volume_error_m3, b.filled_fraction, b.complete,
+                         (b.bbox_m[0] + o[0], b.bbox_m[1] + o[1], b.bbox_m[2] + o[0], b.bbox_m[3] + o[1]))
+            for b in objs]
+    secs = {"read_s": t1 - t0, "accumulate_s": t2 - t1, **s2, "total_s": time.perf_counter() - t0}
+    extra = {"points": int(len(cloud.xyz_m)), "crs": cloud.crs, "unit_to_m": cloud.unit_to_m,
+             "origin_m": [float(v) for v in o],
+             "note": "ground_plane is in the local frame x - origin_m"}
+    return VolumeResult(tuple(objs), plane, 0, secs, grid, seg, str(path), extra)

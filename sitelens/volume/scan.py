@@ -1,0 +1,107 @@
+"""A depth scan folder opened and checked (see :mod:`sitelens.io.depth` for the layout)."""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
+
+from sitelens.errors import InputError
+from sitelens.io.depth import Intrinsics, frame_timestamp, read_depth_png, read_intrinsics, read_tum_poses
+
+logger = logging.getLogger(__name__)
+
+PLAUSIBLE_DEPTH_M = (0.15, 20.0)  # median valid depth of a depth camera frame, metres
+
+
+@dataclass(frozen=True)
+class Scan:
+    """An opened scan. ``world_from_cam``: (N, 4, 4) camera-to-world per frame, or None without poses.
+
+    ``timestamps``: (N,) seconds per depth frame (from the file names, else from ``poses.txt``).
+    """
+
+    root: Path
+    intrinsics: Intrinsics
+    depth_paths: tuple[Path, ...]
+    timestamps: np.ndarray
+    world_from_cam: np.ndarray | None
+
+    @property
+    def frames(self) -> int:
+        return len(self.depth_paths)
+
+    def with_poses(self, world_from_cam: np.ndarray) -> "Scan":
+        return Scan(self.root, self.intrinsics, self.depth_paths, self.timestamps, world_from_cam)
+
+
+def interpolate_poses(t_src: np.ndarray, T_src: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Camera-to-world poses at times ``t`` (M,) from a trajectory (N,), (N, 4, 4): lerp + slerp."""
+    slerp = Slerp(t_src, Rotation.from_matrix(T_src[:, :3, :3]))
+    out = np.tile(np.eye(4), (len(t), 1, 1))
+    out[:, :3, :3] = slerp(t).as_matrix()
+    for k in range(3):
+        out[:, k, 3] = np.interp(t, t_src, T_src[:, k, 3])
+    return out
+
+
+def open_scan(path: Path, *, need_poses: bool = True, check_frames: int = 3) -> Scan:
+    """Open a scan folder: intrinsics, depth frames, poses matched to frames; plausibility checks.
+
+    Checks (each an InputError naming the file and field): the folder and ``intrinsics.json``
+    exist; ``depth/`` holds PNGs; poses are finite and in time order and cover every frame;
+    the first ``check_frames`` frames match the intrinsics' size and give a plausible depth
+    (an implausible ``depth_scale`` is named); not every checked frame is all zero.
+    """
+    root = Path(path)
+    if not root.is_dir():
+        raise InputError(f"{root}: scan folder does not exist")
+    intr = read_intrinsics(root / "intrinsics.json")
+    ddir = root / "depth"
+    paths = sorted(ddir.glob("*.png")) if ddir.is_dir() else []
+    if not paths:
+        raise InputError(f"{ddir}: no depth frames (expected depth/*.png, 16-bit)")
+    stamps = [frame_timestamp(p) for p in paths]
+    named = all(s is not None for s in stamps)
+    if named:
+        order = np.argsort(stamps, kind="stable")
+        paths = [paths[i] for i in order]
+        stamps = [stamps[i] for i in order]
+    poses = None
+    ts = np.array(stamps, float) if named else np.arange(len(paths), dtype=float)
+    pfile = root / "poses.txt"
+    if pfile.exists() or need_poses:
+        tp, Tp = read_tum_poses(pfile)
+        if named:
+            lo, hi = tp[0] - 0.05, tp[-1] + 0.05
+            out = [(p, s) for p, s in zip(paths, stamps) if not lo <= s <= hi]
+            if out:
+                raise InputError(f"{pfile}: no pose covers depth frame {out[0][0].name} "
+                                 f"(poses span {tp[0]:.3f}–{tp[-1]:.3f} s)")
+            poses = interpolate_poses(tp, Tp, np.clip(ts, tp[0], tp[-1])) if len(tp) > 1 else np.repeat(Tp, len(ts), 0)
+        else:
+            if len(tp) != len(paths):
+                raise InputError(f"{pfile}: {len(tp)} poses for {len(paths)} depth frames "
+                                 "(depth file names are not timestamps, so the counts must match)")
+            poses, ts = Tp, tp
+    n_zero = 0
+    for p in paths[:max(1, check_frames)]:
+        d = read_depth_png(p)
+        if d.shape != (intr.height, intr.width):
+            raise InputError(f"{p}: frame is {d.shape[1]}×{d.shape[0]} but intrinsics.json says "
+                             f"{intr.width}×{intr.height}")
+        v = d[d > 0]
+        if v.size == 0:
+            n_zero += 1
+            continue
+        med = float(np.median(v)) * intr.depth_scale
+        if not PLAUSIBLE_DEPTH_M[0] <= med <= PLAUSIBLE_DEPTH_M[1]:
+            raise InputError(f"{root / 'intrinsics.json'}: field 'depth_scale' = {intr.depth_scale} gives a median "
+                             f"depth of {med:.4g} m in {p.name}: implausible (expected "
+                             f"{PLAUSIBLE_DEPTH_M[0]}–{PLAUSIBLE_DEPTH_M[1]} m); is the depth in other units?")
+    if n_zero == min(len(paths), max(1, check_frames)):
+        raise InputError(f"{ddir}: depth frames are all zero (no valid depth in {paths[0].name}"
+                         f"{' and the next ' + str(n_zero - 1) if n_zero > 1 else ''})")
+    return Scan(root, intr, tuple(paths), ts, poses)

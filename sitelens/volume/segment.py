@@ -1,0 +1,144 @@
+"""Objects above the ground: hole filling on the grid, a smooth ground surface, region growing.
+
+All on a :class:`~sitelens.volume.grid.HeightGrid` (metres, world frame). Regions are grown
+from cells standing clearly above the ground (seeds) through connected cells above a lower
+threshold (8-connected components, ``scipy.ndimage.label``).
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, replace
+
+import numpy as np
+from scipy import ndimage
+
+from sitelens.volume.grid import HeightGrid
+from sitelens.volume.ground import GroundPlane
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class SegmentConfig:
+    """Thresholds in metres: ``seed_m`` above the plane starts an object; ``grow_m`` above the
+    ground surface grows it; objects under ``min_area_m2`` or lower than ``min_height_m`` are
+    dropped; ``margin_m`` around objects is excluded from the ground surface; ``block_m`` is the
+    ground surface's smoothing scale; holes larger than ``max_hole_m`` across stay empty."""
+
+    seed_m: float = 0.3
+    grow_m: float = 0.08
+    min_area_m2: float = 0.25
+    min_height_m: float = 0.2
+    margin_m: float = 0.4
+    block_m: float = 1.0
+    max_hole_m: float = 3.0
+
+
+def dilate(mask: np.ndarray, radius_cells: float) -> np.ndarray:
+    """Disc dilation by a Euclidean distance transform (fast for large radii)."""
+    if radius_cells <= 0 or not mask.any():
+        return mask.copy()
+    return ndimage.distance_transform_edt(~mask) <= radius_cells
+
+
+def fill_holes(grid: HeightGrid, max_hole_m: float = 3.0) -> HeightGrid:
+    """Fill empty cells enclosed by data (holes narrower than ``max_hole_m``) by pyramid
+    interpolation (each level averages the valid cells 2×2; holes take the coarser value,
+    then one smoothing pass keeps them continuous). Cells outside the scanned area stay NaN."""
+    z = grid.z
+    valid = np.isfinite(z)
+    r = max(1, int(round(max_hole_m / grid.cell / 2)))
+    closed = ndimage.binary_closing(valid, structure=np.ones((3, 3), bool), iterations=r, border_value=0)
+    interior = ndimage.binary_fill_holes(valid) | closed
+    holes = interior & ~valid
+    if not holes.any():
+        return grid
+    filled = _pyramid_fill(np.where(valid, z, 0.0), valid.astype(float))
+    zf = np.where(holes, filled, z)
+    var = np.where(holes, np.nanmedian(grid.var) * 4 if np.isfinite(grid.var).any() else 0.0, grid.var)
+    return replace(grid, z=zf, var=var, filled=grid.filled | holes)
+
+
+def _pyramid_fill(zw: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Values at every cell from weighted values ``zw`` (0 where w == 0) by push-pull."""
+    if min(zw.shape) <= 1 or w.all():
+        with np.errstate(invalid="ignore", divide="ignore"):
+            out = np.where(w > 0, zw / np.where(w > 0, w, 1), np.nan)
+        if np.isnan(out).all():
+            return np.zeros_like(zw)
+        return np.where(np.isnan(out), np.nanmean(out), out)
+    h, wd = zw.shape
+    H2, W2 = (h + 1) // 2 * 2, (wd + 1) // 2 * 2
+    zp = np.zeros((H2, W2))
+    wp = np.zeros((H2, W2))
+    zp[:h, :wd] = zw
+    wp[:h, :wd] = w
+    zwc = zp.reshape(H2 // 2, 2, W2 // 2, 2).sum((1, 3))
+    wc = wp.reshape(H2 // 2, 2, W2 // 2, 2).sum((1, 3))
+    coarse = _pyramid_fill(zwc, wc)
+    up = np.repeat(np.repeat(coarse, 2, 0), 2, 1)[:h, :wd]
+    up = ndimage.uniform_filter(up, 3, mode="nearest")
+    with np.errstate(invalid="ignore", divide="ignore"):
+        here = zw / np.where(w > 0, w, 1)
+    return np.where(w > 0, here, up)
+
+
+def ground_surface(grid: HeightGrid, ground_mask: np.ndarray, block_m: float) -> np.ndarray:
+    """A smooth ground height (ny, nx) from the cells in ``ground_mask``: block means at
+    ``block_m`` filled by push-pull across objects, bilinearly resampled to the grid."""
+    b = max(1, int(round(block_m / grid.cell)))
+    z = np.where(ground_mask, grid.z, 0.0)
+    w = ground_mask.astype(float)
+    ny, nx = z.shape
+    NY, NX = -(-ny // b) * b, -(-nx // b) * b
+    zp = np.zeros((NY, NX))
+    wp = np.zeros((NY, NX))
+    zp[:ny, :nx], wp[:ny, :nx] = z, w
+    zs = zp.reshape(NY // b, b, NX // b, b).sum((1, 3))
+    ws = wp.reshape(NY // b, b, NX // b, b).sum((1, 3))
+    coarse = _pyramid_fill(zs, ws)
+    # block centres at (k + 0.5) b - 0.5 in cell units: map cells to block coordinates
+    yy = (np.arange(ny) + 0.5) / b - 0.5
+    xx = (np.arange(nx) + 0.5) / b - 0.5
+    Y, X = np.meshgrid(yy, xx, indexing="ij")
+    return ndimage.map_coordinates(coarse, [Y, X], order=1, mode="nearest")
+
+
+@dataclass(frozen=True)
+class Segmentation:
+    """``labels``: (ny, nx) int, 0 = ground/none, k = object k; ``ground_z``: (ny, nx) smooth
+    ground surface (m); ``ground_mask``: cells used as ground."""
+
+    labels: np.ndarray
+    n_objects: int
+    ground_z: np.ndarray
+    ground_mask: np.ndarray
+
+
+def segment_objects(grid: HeightGrid, plane: GroundPlane, cfg: SegmentConfig = SegmentConfig()) -> Segmentation:
+    """Label objects standing on the ground (see module docstring). Two rounds: a ground surface
+    from cells away from seed regions, then objects grown above that surface."""
+    X, Y = grid.centres()
+    valid = np.isfinite(grid.z)
+    hp = np.where(valid, plane.height(X, Y, np.where(valid, grid.z, 0)), 0.0)
+    margin = cfg.margin_m / grid.cell
+    objects = valid & (hp > cfg.seed_m)
+    gz = None
+    for _round in range(2):
+        gmask = valid & ~dilate(objects, margin) & ~grid.filled
+        if gz is not None:
+            gmask &= np.abs(grid.z - gz) < max(cfg.seed_m, 3 * cfg.grow_m)
+        gz = ground_surface(grid, gmask, cfg.block_m)
+        h = np.where(valid, grid.z - gz, 0.0)
+        objects = valid & (h > cfg.grow_m)
+    seeds = valid & (h > cfg.seed_m)
+    lab, n = ndimage.label(objects, structure=np.ones((3, 3), int))
+    keep = np.zeros(n + 1, bool)
+    if n:
+        has_seed = ndimage.maximum(seeds, lab, np.arange(1, n + 1)).astype(bool)
+        area = ndimage.sum(np.ones_like(h), lab, np.arange(1, n + 1)) * grid.cell ** 2
+        hmax = ndimage.maximum(h, lab, np.arange(1, n + 1))
+        keep[1:] = has_seed & (area >= cfg.min_area_m2) & (hmax >= cfg.min_height_m)
+    order = np.cumsum(keep) * keep
+    labels = order[lab]
+    return Segmentation(labels.astype(np.int32), int(keep.sum()), gz, gmask)

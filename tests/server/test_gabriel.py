@@ -1,0 +1,151 @@
+"""The Gabriel adapter: one loopback round trip speaking gabriel-protocol over the engine's WebSocket.
+
+Gabriel's own client (``gabriel-client``) is deliberately not installed (it would replace the
+contrib cv2); the test speaks the protocol with ``websockets`` and the protobuf messages.
+"""
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from sitelens.geo.homography import H_drawingpx_from_drawing, apply_homography, normalize
+from sitelens.site import Site
+
+gabriel_pb2 = pytest.importorskip("gabriel_protocol.v1.gabriel_pb2")
+from websockets.asyncio.client import connect  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[2]
+PX_PER_M = 60.0
+
+
+def _texture(w: int, h: int, seed: int = 5) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    img = np.zeros((h, w), np.float32)
+    for scale, amp in ((3, 40), (12, 50), (48, 60)):
+        n = rng.normal(0, 1, (h // scale + 2, w // scale + 2)).astype(np.float32)
+        img += amp * cv2.resize(n, (w, h), interpolation=cv2.INTER_CUBIC)[:h, :w]
+    g = np.clip(img + 128, 0, 255).astype(np.uint8)
+    return cv2.merge([g, g, g])
+
+
+def _view(drawing: np.ndarray, corners_m: np.ndarray, size=(640, 360)) -> tuple[np.ndarray, np.ndarray]:
+    """A frame looking at the drawing quadrilateral ``corners_m`` (TL, TR, BR, BL): (image, H_drawing_from_frame)."""
+    w, h = size
+    px = np.array([[0, 0], [w, 0], [w, h], [0, h]], np.float32)
+    H = normalize(cv2.getPerspectiveTransform(px, corners_m.astype(np.float32)))
+    A = H_drawingpx_from_drawing(PX_PER_M, drawing.shape[0])
+    img = cv2.warpPerspective(drawing, np.linalg.inv(A @ H), (w, h), flags=cv2.INTER_LINEAR)
+    return img, H
+
+
+@pytest.fixture(scope="module")
+def gabriel_site(tmp_path_factory):
+    from sitelens.register.site_setup import add_reference
+
+    root = tmp_path_factory.mktemp("gabriel")
+    drawing = _texture(int(16 * PX_PER_M), int(9 * PX_PER_M))
+    site = Site.init(root / "site", drawing, PX_PER_M, name="gab")
+    ref, H_ref = _view(drawing, np.array([[3, 7.5], [11, 7.5], [11, 3], [3, 3]], float))
+    cv2.imwrite(str(root / "ref.jpg"), ref, [cv2.IMWRITE_JPEG_QUALITY, 95])
+    gx, gy = np.meshgrid(np.linspace(40, 600, 4), np.linspace(30, 330, 3))
+    px = np.column_stack([gx.ravel(), gy.ravel()])
+    pairs = [{"px": p.tolist(), "drawing_m": d.tolist()} for p, d in zip(px, apply_homography(H_ref, px))]
+    (root / "ref.pairs.json").write_text(json.dumps(pairs))
+    add_reference(site, root / "ref.jpg", root / "ref.pairs.json")
+    site.close()
+    query, H_true = _view(drawing, np.array([[4.2, 7.0], [11.5, 7.3], [11.8, 3.2], [4.0, 3.0]], float))
+    ok, jpeg = cv2.imencode(".jpg", query, [cv2.IMWRITE_JPEG_QUALITY, 90])
+    return root / "site", jpeg.tobytes(), H_true
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        return s.getsockname()[1]
+
+
+def _input(frame_id: int, payload: bytes, kind) -> bytes:
+    m = gabriel_pb2.FromClient()
+    m.input.frame_id = frame_id
+    m.input.producer_id = "drone"
+    m.input.target_engine_ids.append("sitelens-register")
+    m.input.input_frame.payload_type = kind
+    m.input.input_frame.byte_payload = payload
+    return m.SerializeToString()
+
+
+async def _round_trips(port: int, jpeg: bytes) -> list:
+    deadline = time.monotonic() + 40
+    while True:
+        try:
+            ws = await connect(f"ws://localhost:{port}", max_size=None, open_timeout=2)
+            break
+        except OSError:
+            if time.monotonic() > deadline:
+                raise
+            await asyncio.sleep(0.2)
+    async with ws:
+        reg = gabriel_pb2.FromClient()
+        reg.registration.client_info.Pack(gabriel_pb2.Status(message="sitelens test client"))
+        await ws.send(reg.SerializeToString())
+        hello = gabriel_pb2.ToClient.FromString(await asyncio.wait_for(ws.recv(), 30))
+        assert hello.WhichOneof("message_type") == "registered"
+        assert "sitelens-register" in hello.registered.engine_ids
+        header = json.dumps({"name": "frames/q.jpg", "telemetry": {"t_s": 1.5, "lat": 40.0, "lon": -79.9}}).encode()
+        sends = [
+            _input(1, jpeg, gabriel_pb2.PayloadType.IMAGE),
+            _input(2, jpeg[: len(jpeg) // 2], gabriel_pb2.PayloadType.IMAGE),  # truncated JPEG
+            _input(3, header + b"\n" + jpeg, gabriel_pb2.PayloadType.OTHER),
+            _input(4, b'{"telemetry": {"lat": 123}}\n' + jpeg, gabriel_pb2.PayloadType.OTHER),
+        ]
+        results = []
+        for msg in sends:  # one at a time: each waits for its token back
+            await ws.send(msg)
+            while True:
+                to = gabriel_pb2.ToClient.FromString(await asyncio.wait_for(ws.recv(), 60))
+                if to.WhichOneof("message_type") == "result_wrapper":
+                    break
+            assert to.result_wrapper.return_token
+            results.append(to.result_wrapper.result)
+        return results
+
+
+def test_gabriel_round_trip(gabriel_site):
+    site_dir, jpeg, H_true = gabriel_site
+    port = _free_port()
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    proc = subprocess.Popen([sys.executable, "-m", "sitelens.server.gabriel_engine", str(site_dir),
+                             "--port", str(port), "--method", "features"],
+                            cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    try:
+        results = asyncio.run(_round_trips(port, jpeg))
+    finally:
+        proc.terminate()
+        try:
+            out, _ = proc.communicate(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            out, _ = proc.communicate()
+    ok, truncated, with_tel, bad_tel = results
+    S = gabriel_pb2.StatusCode
+    assert ok.status.code == S.SUCCESS, (ok.status.message, out.decode(errors="replace")[-2000:])
+    reg = json.loads(ok.string_result)
+    assert reg["ok"] and reg["method"] == "features", reg
+    grid = np.array([[x, y] for x in (0, 320, 640) for y in (0, 180, 360)], float)
+    err_cm = 100 * np.linalg.norm(apply_homography(np.array(reg["H_drawing_from_frame"]), grid)
+                                  - apply_homography(H_true, grid), axis=1).max()
+    assert err_cm < 5.0, err_cm
+    assert truncated.status.code == S.WRONG_INPUT_FORMAT and "truncated" in truncated.status.message
+    assert with_tel.status.code == S.SUCCESS and json.loads(with_tel.string_result)["frame"] == "frames/q.jpg"
+    assert bad_tel.status.code == S.WRONG_INPUT_FORMAT and "lat" in bad_tel.status.message
+    assert [r.frame_id for r in results] == [1, 2, 3, 4]

@@ -1,0 +1,240 @@
+"""The stream endpoint through FastAPI's TestClient: protocol, flow control, bad input."""
+from __future__ import annotations
+
+import json
+import time
+
+import numpy as np
+import pytest
+from starlette.testclient import WebSocketDenialResponse
+
+from synthetic import drawing_error_cm
+from sitelens.geo.homography import apply_homography
+from sitelens.stream_client import pack_frame
+
+W, H = 640, 360
+
+
+def frame_msg(i, jpeg, **tel):
+    return pack_frame({"frame": i, "name": f"f{i}", "t_s": i / 30, **tel}, jpeg)
+
+
+class Conn:
+    """A stream socket with the token bookkeeping of a well-behaved client."""
+
+    def __init__(self, ws):
+        self.ws = ws
+        self.tokens = 0
+        self.hello = None
+        while self.tokens == 0:
+            self._take(ws.receive_json())
+
+    def _take(self, m):
+        if m["type"] == "hello":
+            self.hello = m
+        elif m["type"] == "token":
+            self.tokens += m["count"]
+        return m
+
+    def next(self, kinds=("result", "error", "dropped")):
+        """The next message of one of ``kinds`` (tokens are counted on the way)."""
+        while True:
+            m = self._take(self.ws.receive_json())
+            if m["type"] in kinds:
+                return m
+
+    def send_bytes(self, data):
+        assert self.tokens > 0, "a well-behaved client sends only with a token"
+        self.tokens -= 1
+        self.ws.send_bytes(data)
+
+
+def stream_url(tokens, role="operator"):
+    return f"/api/sites/demo/stream?token={tokens[role]}&flight=test-flight"
+
+
+def test_stream_needs_an_operator_token(client, tokens):
+    for url, status in (("/api/sites/demo/stream", 401), (stream_url(tokens, "viewer"), 403),
+                        ("/api/sites/demo/stream?token=slt_nope", 403), ("/api/sites/other/stream", 404)):
+        with pytest.raises(WebSocketDenialResponse) as e:
+            with client.websocket_connect(url):
+                pass
+        assert e.value.status_code == status, url
+
+
+def test_flight_is_registered_tracked_stored_and_viewers_see_it(client, tokens, jpegs, flight):
+    with client.websocket_connect(f"/api/sites/demo/live?token={tokens['viewer']}") as viewer, \
+            client.websocket_connect(stream_url(tokens)) as ws:
+        assert viewer.receive_json()["type"] == "hello"
+        c = Conn(ws)
+        assert c.hello["tokens"] == 2 and c.tokens == 2
+        results = []
+        for i, jpeg in enumerate(jpegs):
+            c.send_bytes(frame_msg(i, jpeg, lat=47.0, lon=8.0, rel_alt_m=12.0, gimbal_pitch_deg=-5.0))
+            m = c.next()
+            assert m["type"] == "result", m
+            results.append(m)
+        events = [viewer.receive_json() for _ in jpegs]
+    assert [m["frame"] for m in results] == list(range(len(jpegs)))
+    methods = [m["registration"]["method"] for m in results]
+    assert methods[0] == "features" and methods.count("track") >= len(jpegs) - 4
+    errs = [drawing_error_cm(np.array(m["registration"]["H_drawing_from_frame"]), flight.H_drawing_from_frame[i], W, H)
+            for i, m in enumerate(results)]
+    assert max(errs) < 3.0, errs   # 80 px/m drawing, 640x360 frames: tracking keeps within a few cm
+    assert all(m["latency_ms"] > 0 and m["dropped_total"] == 0 for m in results)
+    assert [e["type"] for e in events] == ["registration"] * len(jpegs)
+    assert events[5]["registration"] == results[5]["registration"]
+    fid = results[0]["flight_id"]
+    # the frame image is served while buffered
+    img = client.get(events[-1]["frame_url"], params={"token": tokens["viewer"]})
+    assert img.status_code == 200 and img.content == jpegs[-1]
+    # registrations reach the store (batched, within a second)
+    deadline = time.monotonic() + 5
+    while True:
+        fl = client.get(f"/api/sites/demo/flights/{fid}", params={"token": tokens["viewer"]}).json()
+        if fl["frames"] == len(jpegs) or time.monotonic() > deadline:
+            break
+        time.sleep(0.1)
+    assert fl["name"] == "test-flight" and fl["source"] == "stream"
+    assert fl["frames"] == len(jpegs) and fl["registered"] == len(jpegs)
+    assert fl["registrations"][3]["result"]["telemetry"]["lat"] == 47.0
+
+
+def test_annotation_at_frame_pixel_maps_through_its_homography(client, tokens, jpegs, flight):
+    with client.websocket_connect(f"/api/sites/demo/live?token={tokens['viewer']}") as viewer, \
+            client.websocket_connect(stream_url(tokens)) as ws:
+        viewer.receive_json()
+        c = Conn(ws)
+        for i in range(6):
+            c.send_bytes(frame_msg(i, jpegs[i]))
+            res = c.next()
+        fid = res["flight_id"]
+        r = client.post("/api/sites/demo/annotations", headers={"Authorization": f"Bearer {tokens['operator']}"},
+                        json={"label": "spalling", "flight_id": fid, "frame_index": 5, "px": [320.0, 180.0]})
+        assert r.status_code == 201, r.text
+        a = r.json()
+        evs = [viewer.receive_json() for _ in range(7)]
+    truth = apply_homography(flight.H_drawing_from_frame[5], np.array([[320.0, 180.0]]))[0]
+    assert np.hypot(a["x_m"] - truth[0], a["y_m"] - truth[1]) < 0.03
+    assert a["frame"] == "f5" and a["frame_px"] == [320.0, 180.0]
+    assert [e for e in evs if e["type"] == "annotation"][0]["annotation"]["id"] == a["id"]
+    snap = client.get(a["snapshot_url"], params={"token": tokens["viewer"]})
+    assert snap.status_code == 200 and snap.content[:2] == b"\xff\xd8"
+    # outside the frame → 422
+    r = client.post("/api/sites/demo/annotations", headers={"Authorization": f"Bearer {tokens['operator']}"},
+                    json={"label": "x", "flight_id": fid, "frame_index": 5, "px": [900.0, 10.0]})
+    assert r.status_code == 422
+
+
+def _bad_cases(jpeg):
+    big = b"\xff\xd8" + b"\0" * (300_000) + b"\xff\xd9"
+    return {
+        "corrupt_jpeg": (frame_msg(1, b"\xff\xd8\xff\xe0garbage-garbage\xff\xd9"), "not a readable image"),
+        "truncated_jpeg": (frame_msg(2, jpeg[: len(jpeg) // 2]), "truncated JPEG"),
+        "over_size_limit": (frame_msg(3, big), "over the limit"),
+        "non_json_header": (len(b"{nope").to_bytes(4, "big") + b"{nope" + jpeg, "not UTF-8 JSON"),
+        "header_length_past_end": ((10_000).to_bytes(4, "big") + b"{}", "runs past the end"),
+        "header_length_too_big": ((1 << 30).to_bytes(4, "big") + b"{}", "out of range"),
+        "lat_out_of_range": (frame_msg(4, jpeg, lat=123.0, lon=8.0), "header.lat"),
+        "alt_not_a_number": (pack_frame({"frame": 5, "abs_alt_m": "high"}, jpeg), "header.abs_alt_m"),
+        "negative_counter": (pack_frame({"frame": -1}, jpeg), "header.frame"),
+        "unknown_header_key": (pack_frame({"frame": 6, "speed": 3}, jpeg), "unknown key"),
+        "no_image": (pack_frame({"frame": 7}, b""), "no image bytes"),
+    }
+
+
+@pytest.mark.parametrize("case", list(_bad_cases(b"\xff\xd8x\xff\xd9")))
+def test_bad_frame_gets_an_error_and_the_stream_goes_on(client, tokens, jpegs, site, flight, case):
+    from fastapi.testclient import TestClient
+
+    from sitelens.server.app import create_app
+    from sitelens.server.settings import Settings
+    from conftest import live_factory
+
+    settings = Settings(site_dirs=(site.root,), max_frame_bytes=200_000, registrar_factory=live_factory(flight))
+    msg, reason = _bad_cases(jpegs[0])[case]
+    with TestClient(create_app(settings)) as tc, tc.websocket_connect(stream_url(tokens)) as ws:
+        c = Conn(ws)
+        c.send_bytes(msg)
+        err = c.next()
+        assert err["type"] == "error" and reason in err["reason"], err
+        assert ws.receive_json() == {"type": "token", "count": 1}   # the token comes back
+        c.send_bytes(frame_msg(10, jpegs[10]))
+        ok = c.next()
+        assert ok["type"] == "result" and ok["registration"]["ok"]
+
+
+def test_text_message_is_the_wrong_type(client, tokens, jpegs):
+    with client.websocket_connect(stream_url(tokens)) as ws:
+        c = Conn(ws)
+        c.tokens -= 1
+        ws.send_text(json.dumps({"frame": 0}))
+        err = c.next()
+        assert err["type"] == "error" and "wrong message type" in err["reason"]
+        c.send_bytes(frame_msg(0, jpegs[0]))
+        assert c.next()["registration"]["ok"]
+
+
+def test_freshest_frame_wins_when_a_client_ignores_its_tokens(client, tokens, jpegs):
+    with client.websocket_connect(stream_url(tokens)) as ws:
+        c = Conn(ws)
+        for i in range(12):        # a burst, far beyond the 2 tokens it holds
+            ws.send_bytes(frame_msg(i, jpegs[i]))
+        seen_results, seen_dropped, last = [], [], None
+        while len(seen_results) + len(seen_dropped) < 12:
+            m = c.next()
+            if m["type"] == "result":
+                seen_results.append(m["frame"])
+                last = m
+            elif m["type"] == "dropped":
+                seen_dropped += m["frames"]
+    assert sorted(seen_results + seen_dropped) == list(range(12))
+    assert seen_dropped, "a burst must drop stale frames"
+    assert 11 in seen_results, "the freshest frame is never the one dropped"
+    assert last["dropped_total"] == len(seen_dropped)
+
+
+def test_worker_exception_is_a_per_frame_error(site, tokens, jpegs, flight):
+    from fastapi.testclient import TestClient
+
+    from sitelens.server.app import create_app
+    from sitelens.server.settings import Settings
+    from conftest import live_factory
+
+    inner = live_factory(flight)
+
+    class Flaky:
+        def __init__(self, s):
+            self.r = inner(s)
+
+        def register(self, image, *, name, telemetry=None):
+            if name == "f2":
+                raise ZeroDivisionError("boom")
+            return self.r.register(image, name=name, telemetry=telemetry)
+
+    settings = Settings(site_dirs=(site.root,), registrar_factory=Flaky)
+    with TestClient(create_app(settings)) as tc, tc.websocket_connect(stream_url(tokens)) as ws:
+        c = Conn(ws)
+        out = []
+        for i in range(5):
+            c.send_bytes(frame_msg(i, jpegs[i]))
+            out.append(c.next())
+    assert [m["type"] for m in out] == ["result", "result", "error", "result", "result"]
+    assert "ZeroDivisionError: boom" in out[2]["reason"]
+    assert all(m["registration"]["ok"] for m in out if m["type"] == "result")
+
+
+def test_site_without_references_answers_each_frame_with_its_reason(site, tokens, jpegs):
+    """The default registrar (features + tracking) on a site with no references: not ok, with a reason."""
+    from fastapi.testclient import TestClient
+
+    from sitelens.server.app import create_app
+    from sitelens.server.settings import Settings
+
+    with TestClient(create_app(Settings(site_dirs=(site.root,), registration="features"))) as tc, \
+            tc.websocket_connect(stream_url(tokens)) as ws:
+        c = Conn(ws)
+        c.send_bytes(frame_msg(0, jpegs[0]))
+        m = c.next()
+    assert m["type"] == "result" and not m["registration"]["ok"]
+    assert "reference" in m["registration"]["reason"]

@@ -1,0 +1,72 @@
+"""Every set-up verb end to end through ``sitelens.cli.main``; bad input → one line, exit 2."""
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from conftest import write_pairs
+from sitelens.cli import main
+from sitelens.site import Site
+
+PX = np.array([[40, 30], [600, 50], [610, 450], [30, 440], [320, 240]], float)
+
+
+@pytest.fixture
+def drawing_png(tmp_path, blank_drawing):
+    p = tmp_path / "elev.png"
+    cv2.imwrite(str(p), blank_drawing)
+    return p
+
+
+def one_error_line(capsys, *needles):
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("sitelens: error:"), err
+    for n in needles:
+        assert n in err[0], err[0]
+
+
+def test_site_init_reference_markers(tmp_path, drawing_png, textured_photo, capsys):
+    site = tmp_path / "site"
+    assert main(["site", "init", str(site), "--drawing", str(drawing_png), "--px-per-m", "50",
+                 "--geo", "55.7,13.19,60", "--azimuth", "67"]) == 0
+    cfg = Site.open(site).config
+    assert cfg.geo.lat == 55.7 and cfg.width_px == 1000
+    pairs = write_pairs(tmp_path / "pairs.json", PX)
+    capsys.readouterr()
+    assert main(["reference", "add", str(site), str(textured_photo), "--pairs", str(pairs), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["id"] == "ref" and len(out["residuals_cm"]) == 5 and out["residual_max_cm"] < 0.01
+    mp = tmp_path / "markers.json"
+    mp.write_text(json.dumps({"dictionary": "DICT_4X4_50", "markers": [
+        {"id": 1, "corners_drawing_m": [[1, 2], [1.4, 2], [1.4, 1.6], [1, 1.6]]}]}))
+    assert main(["markers", "add", str(site), str(mp)]) == 0
+
+
+def test_missing_site_is_one_line_exit_2(tmp_path, textured_photo, capsys):
+    assert main(["reference", "add", str(tmp_path / "nosite"), str(textured_photo), "--pairs", "x.json"]) == 2
+    one_error_line(capsys, "nosite", "does not exist")
+
+
+def test_bad_geo_is_refused(tmp_path, drawing_png, capsys):
+    assert main(["site", "init", str(tmp_path / "s"), "--drawing", str(drawing_png), "--px-per-m", "50",
+                 "--geo", "95,13,60", "--azimuth", "10"]) == 2
+    one_error_line(capsys, "--geo")
+    assert not (tmp_path / "s").exists()
+
+
+def test_unreadable_drawing(tmp_path, capsys):
+    bad = tmp_path / "bad.png"
+    bad.write_bytes(b"\x89PNG garbage")
+    assert main(["site", "init", str(tmp_path / "s"), "--drawing", str(bad), "--px-per-m", "50"]) == 2
+    one_error_line(capsys, "bad.png")
+    assert not (tmp_path / "s").exists()
+
+
+def test_too_few_pairs_exit_2(tmp_path, drawing_png, textured_photo, capsys):
+    site = tmp_path / "site"
+    assert main(["site", "init", str(site), "--drawing", str(drawing_png), "--px-per-m", "50"]) == 0
+    capsys.readouterr()
+    pairs = write_pairs(tmp_path / "pairs.json", PX[:3])
+    assert main(["reference", "add", str(site), str(textured_photo), "--pairs", str(pairs)]) == 2
+    one_error_line(capsys, "pairs.json", "at least 4")
