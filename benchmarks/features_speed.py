@@ -33,11 +33,17 @@ logger = logging.getLogger("features_speed")
 
 # Settings compared by --sweep: (label, overrides of FeatureConf)
 SWEEP: list[tuple[str, dict[str, Any]]] = [
-    ("paper-like: full res, 8000 kp", dict(detect_scale=1.0, n_features=8000, contrast_threshold=0.04)),
+    ("default", dict()),
+    ("paper-like: full res, 8000 kp, no fusion", dict(detect_scale=1.0, n_features=8000, fuse_references=False)),
     ("s0.75 n3000", dict(detect_scale=0.75, n_features=3000)),
-    ("s0.5 n2000 (default)", dict()),
-    ("s0.5 n1500", dict(n_features=1500)),
-    ("s0.5 n1000", dict(n_features=1000)),
+    ("n1500", dict(n_features=1500)),
+    ("n1000", dict(n_features=1000)),
+    ("checks 16", dict(flann_checks=16)),
+    ("knn 4", dict(knn=4)),
+    ("ransac 2 px", dict(ransac_px=2.0)),
+    ("ransac 6 px", dict(ransac_px=6.0)),
+    ("no fusion", dict(fuse_references=False)),
+    ("ref n3000", dict(ref_n_features=3000)),
 ]
 
 
@@ -65,13 +71,24 @@ def corr(a: np.ndarray, b: np.ndarray) -> tuple[float | None, float | None]:
     return float(np.corrcoef(a, b)[0, 1]), float(spearmanr(a, b).statistic)
 
 
+_DBS: dict[tuple[str, str], tuple[ReferenceDB, float]] = {}
+
+
+def scene_db(scene: Path, refs: list, conf: FeatureConf) -> tuple[ReferenceDB, float]:
+    """The scene's reference database for ``conf`` (built once per reference-side settings), and its build seconds."""
+    key = (str(scene), conf.name)
+    if key not in _DBS:
+        t = time.perf_counter()
+        db = ReferenceDB.from_arrays([r[0] for r in refs], [r[1] for r in refs], [r[2] for r in refs], conf,
+                                     pairs=[r[3] for r in refs])
+        _DBS[key] = (db, time.perf_counter() - t)
+    return _DBS[key]
+
+
 def run_scene(scene: Path, conf: FeatureConf, *, gps_noise_m: float | None, seed: int,
               limit: int | None) -> dict[str, Any]:
     sc, frames, refs = load_scene(scene)
-    t = time.perf_counter()
-    db = ReferenceDB.from_arrays([r[0] for r in refs], [r[1] for r in refs], [r[2] for r in refs], conf,
-                                 pairs=[r[3] for r in refs])
-    build_s = time.perf_counter() - t
+    db, build_s = scene_db(scene, refs, conf)
     rng = np.random.default_rng(seed)
     frames = frames[:limit] if limit else frames
     per_frame, pooled, statuses = [], [], {}

@@ -43,3 +43,13 @@ def write_pairs(path: Path, px: np.ndarray, H: np.ndarray = H_DRAWING_FROM_REF, 
         dm = dm + noise_m
     path.write_text(json.dumps([{"px": p.tolist(), "drawing_m": d.tolist()} for p, d in zip(px, dm)]))
     return path
+
+
+@pytest.fixture(scope="session")
+def small_scene(tmp_path_factory) -> Path:
+    """A 16-frame 1280x720 synthetic facade scene with exact truth, made once per test session."""
+    from sitelens.synth.facade import synth_facade
+
+    out = tmp_path_factory.mktemp("scene") / "scene"
+    synth_facade(out, seed=1, frames=16, size=(1280, 720), progress=False)
+    return out

@@ -52,6 +52,7 @@ SENSOR_WIDTH_MM: dict[str, float] = {
     "dji zenmuse p1": 35.9,
     "gopro hero4 black": 6.17,
     "gopro hero7 black": 6.17,
+    "sitelens synthcam": 6.4,   # sitelens.synth.photos
 }
 
 #: COLMAP's default when nothing is known: f = 1.2 * max(width, height).

@@ -2,13 +2,15 @@
 
 On disk (JSON)::
 
-    {"dictionary": "DICT_4X4_50",
+    {"dictionary": "DICT_4X4_50", "marker_size_m": 0.4,
      "markers": [{"id": 7, "corners_drawing_m": [[x, y], [x, y], [x, y], [x, y]]}, ...]}
 
 ``dictionary`` names one of OpenCV's predefined ``cv2.aruco.DICT_*`` dictionaries.
 ``corners_drawing_m`` are the printed marker's outer corners in OpenCV's order — top-left,
 top-right, bottom-right, bottom-left of the marker as it reads upright — in drawing metres
 (origin bottom-left, x right, y up). Seen on the drawing they go clockwise.
+``marker_size_m`` (optional) is the printed side of the black square; when given, every
+marker's mean side on the drawing must agree with it to 2 %.
 """
 from __future__ import annotations
 
@@ -26,7 +28,9 @@ from sitelens.errors import FormatError, InputError
 
 logger = logging.getLogger(__name__)
 
-_MAP_KEYS = {"dictionary", "markers"}
+_MAP_KEYS = {"dictionary", "markers", "marker_size_m"}
+_REQUIRED_MAP_KEYS = ("dictionary", "markers")
+SIZE_TOL = 0.02
 _MARKER_KEYS = {"id", "corners_drawing_m"}
 
 
@@ -54,10 +58,12 @@ class MarkerMap:
 
     ``dictionary``: a ``cv2.aruco.DICT_*`` name. ``corners_drawing_m``: id → (4, 2) float64,
     drawing metres, corners TL, TR, BR, BL of the printed marker (read-only arrays).
+    ``marker_size_m``: the printed side of the black square, metres, when the map states it.
     """
 
     dictionary: str
     corners_drawing_m: dict[int, np.ndarray]
+    marker_size_m: float | None = None
 
     @property
     def ids(self) -> list[int]:
@@ -67,13 +73,17 @@ class MarkerMap:
     def subset(self, ids: set[int] | list[int]) -> "MarkerMap":
         """A map with only the given ids (ids not in this map are ignored)."""
         keep = set(int(i) for i in ids)
-        return MarkerMap(self.dictionary, {i: c for i, c in self.corners_drawing_m.items() if i in keep})
+        return MarkerMap(self.dictionary, {i: c for i, c in self.corners_drawing_m.items() if i in keep},
+                         self.marker_size_m)
 
     def to_json(self) -> dict[str, Any]:
         """The JSON object of this map (the on-disk format above), markers by ascending id."""
-        return {"dictionary": self.dictionary,
-                "markers": [{"id": int(i), "corners_drawing_m": np.asarray(self.corners_drawing_m[i], float).tolist()}
-                            for i in self.ids]}
+        out: dict[str, Any] = {"dictionary": self.dictionary}
+        if self.marker_size_m is not None:
+            out["marker_size_m"] = float(self.marker_size_m)
+        out["markers"] = [{"id": int(i), "corners_drawing_m": np.asarray(self.corners_drawing_m[i], float).tolist()}
+                          for i in self.ids]
+        return out
 
     def save(self, path: str | Path) -> Path:
         """Write this map as JSON to ``path`` atomically (temp file + rename); returns the path."""
@@ -138,8 +148,8 @@ def marker_map_from_json(obj: Any, source: str) -> MarkerMap:
     unknown = sorted(set(obj) - _MAP_KEYS)
     if unknown:
         raise InputError(f"{source}: unknown key(s) {', '.join(map(repr, unknown))}; "
-                         f"a marker map has only 'dictionary' and 'markers'")
-    for key in sorted(_MAP_KEYS):
+                         f"a marker map has only 'dictionary', 'markers' and optionally 'marker_size_m'")
+    for key in _REQUIRED_MAP_KEYS:
         if key not in obj:
             raise InputError(f"{source}: missing key {key!r}")
     name = obj["dictionary"]
@@ -148,6 +158,9 @@ def marker_map_from_json(obj: Any, source: str) -> MarkerMap:
     except InputError as e:
         raise InputError(f"{source}: dictionary: {e}") from None
     n_ids = dictionary_size(dictionary)
+    size = obj.get("marker_size_m")
+    if size is not None and (not _is_number(size) or not math.isfinite(size) or size <= 0):
+        raise InputError(f"{source}: marker_size_m: must be a positive number of metres, got {size!r}")
     markers = obj["markers"]
     if not isinstance(markers, list):
         raise InputError(f"{source}: markers: must be a list of {{'id', 'corners_drawing_m'}} objects")
@@ -181,11 +194,17 @@ def marker_map_from_json(obj: Any, source: str) -> MarkerMap:
         if not np.isfinite(q).all():
             raise InputError(f"{where}.corners_drawing_m: NaN or infinite coordinate")
         _check_quad(q, f"{where}.corners_drawing_m")
+        if size is not None:
+            side = float(np.mean(np.linalg.norm(np.roll(q, -1, axis=0) - q, axis=1)))
+            if abs(side - size) > SIZE_TOL * size:
+                raise InputError(f"{where}.corners_drawing_m: sides average {side:.4g} m but marker_size_m is "
+                                 f"{size:g} m")
         q.setflags(write=False)
         corners[mid] = q
     if not corners:
         raise InputError(f"{source}: markers: the map lists no markers")
-    return MarkerMap(dictionary=name, corners_drawing_m=corners)
+    return MarkerMap(dictionary=name, corners_drawing_m=corners,
+                     marker_size_m=None if size is None else float(size))
 
 
 def load_marker_map(path: str | Path) -> MarkerMap:

@@ -71,6 +71,7 @@ class FeatureConf:
     ransac_iters: int = 2000
     ransac_confidence: float = 0.999
     gps_radius_m: float = 15.0        # default narrowing radius (drawing metres) when a position is given
+    gps_max_offset_m: float = 5.0     # with a position: the registered frame centre must lie this close to it
     min_area_ratio: float = 1e-3      # frame quad area in the reference / reference area: plausible band
     max_area_ratio: float = 100.0
     max_w_ratio: float = 10.0         # largest/smallest homogeneous w over the frame corners ("wildly non-affine")
@@ -89,6 +90,7 @@ class FeatureConf:
             ("min_keypoints", self.min_keypoints >= 4), ("min_inliers", self.min_inliers >= 4),
             ("top_k", self.top_k >= 1), ("ransac_px", self.ransac_px > 0), ("ransac_iters", self.ransac_iters >= 10),
             ("ransac_confidence", 0.0 < self.ransac_confidence < 1.0), ("gps_radius_m", self.gps_radius_m > 0),
+            ("gps_max_offset_m", self.gps_max_offset_m > 0),
             ("min_area_ratio", 0 < self.min_area_ratio < self.max_area_ratio), ("max_w_ratio", self.max_w_ratio > 1), ("fuse_max_m", self.fuse_max_m > 0),
             ("eval_grid", self.eval_grid >= 2),
         ]
@@ -351,7 +353,8 @@ def localize_features(image: np.ndarray, db: "ReferenceDB", *, name: str, conf: 
     ``image``: (H, W[, 3]) uint8 frame. ``near_drawing_m``: an approximate drawing position (metres)
     of the frame centre, e.g. from the gps method; then only references whose drawing footprint lies
     within ``near_radius_m`` (default ``conf.gps_radius_m``) are candidates, or all of them if none is
-    (logged). Returns a :class:`Registration` with method ``"features"``; statuses ``ok``,
+    (logged); when some are, a homography that puts the frame centre more than ``conf.gps_max_offset_m``
+    from that position is rejected (a repetitive facade matched at the wrong place). Returns a :class:`Registration` with method ``"features"``; statuses ``ok``,
     ``no_texture``, ``no_candidates``, ``too_few_inliers``, ``degenerate``, each with a reason.
     ``timings_ms`` holds ``detect``, ``match``, ``ransac``; ``references`` the candidates tried,
     the chosen one first. Never raises for image content; raises :class:`InputError` for a
@@ -375,12 +378,14 @@ def localize_features(image: np.ndarray, db: "ReferenceDB", *, name: str, conf: 
         return fail("no_candidates", "the reference database is empty")
 
     allowed = np.ones(db.n_references, dtype=bool)
+    check_centre = False
     if near_drawing_m is not None:
         radius = conf.gps_radius_m if near_radius_m is None else float(near_radius_m)
         near = db.references_near(near_drawing_m, radius)
         if len(near):
             allowed[:] = False
             allowed[near] = True
+            check_centre = True
         else:
             logger.info("%s: no reference footprint within %.1f m of drawing (%.2f, %.2f); trying all %d",
                         name, radius, near_drawing_m[0], near_drawing_m[1], db.n_references)
@@ -400,6 +405,7 @@ def localize_features(image: np.ndarray, db: "ReferenceDB", *, name: str, conf: 
     accepted: list[_Candidate] = []
     best_count, best_count_ref, tried = 0, order[0], 0
     problems: list[str] = []
+    conflicts: list[str] = []   # matched a similar-looking place that GPS rules out (repetitive facades)
     for r in order:
         if votes[r] < conf.min_inliers:  # cannot reach min_inliers; sorted, so neither can the rest
             break
@@ -426,6 +432,13 @@ def localize_features(image: np.ndarray, db: "ReferenceDB", *, name: str, conf: 
         if not (np.isfinite(quad_m).all() and polygon_is_convex(quad_m)):
             problems.append(f"{db.ids[r]}: the frame maps to a non-convex drawing quadrilateral")
             continue
+        if check_centre:
+            centre = apply_homography(H_drawing_from_frame, np.array([[width / 2, height / 2]]))[0]
+            off = float(np.hypot(centre[0] - near_drawing_m[0], centre[1] - near_drawing_m[1]))
+            if off > conf.gps_max_offset_m:
+                conflicts.append(f"{db.ids[r]}: frame centre {off:.1f} m from the GPS position "
+                                 f"(limit {conf.gps_max_offset_m:g} m)")
+                continue
         accepted.append(_Candidate(r, H, H_drawing_from_frame, src[mask],
                                    apply_homography(db.H_drawing_from_ref[r], dst[mask])))
     t3 = time.perf_counter()
@@ -433,7 +446,9 @@ def localize_features(image: np.ndarray, db: "ReferenceDB", *, name: str, conf: 
 
     if not accepted:
         if problems:
-            return fail("degenerate", "; ".join(problems))
+            return fail("degenerate", "; ".join(problems + conflicts))
+        if conflicts:
+            return fail("no_candidates", "no candidate agrees with the GPS position: " + "; ".join(conflicts))
         if not tried:
             return fail("too_few_inliers",
                         f"best reference {db.ids[order[0]]} had only {int(votes[order[0]])} ratio-test matches "

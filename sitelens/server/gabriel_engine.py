@@ -30,6 +30,7 @@ import dataclasses
 import json
 import logging
 import math
+import signal
 import sys
 import time
 from pathlib import Path
@@ -224,6 +225,10 @@ def main(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING - 10 * min(a.verbose, 2), stream=sys.stderr,
                         format="%(levelname)s %(name)s: %(message)s")
+    def _stop(signum: int, _frame: Any) -> None:  # SIGTERM: stop like Ctrl-C, so Gabriel ends its engine process
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, _stop)
     try:
         run_engine(a.site, a.port, method=a.method, track=a.track, camera=a.camera, num_tokens=a.tokens)
     except SitelensError as e:

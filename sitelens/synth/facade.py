@@ -29,7 +29,7 @@ from sitelens.synth.drawing import render_drawing
 from sitelens.synth.flight import (FlightPath, TelemetryRow, attitude_from_R, enu_to_geodetic, format_csv,
                                    format_srt, gauss_markov, look_at, make_path, telemetry_errors)
 from sitelens.synth.render import (FacadeWorld, PinholeCamera, Pose, finish_exposure, motion_blur,
-                                   render_sharp)
+                                   render_sharp, rotate)
 from sitelens.synth.texture_atlas import build_textures
 
 logger = logging.getLogger(__name__)
@@ -67,9 +67,9 @@ def _camera(size: tuple[int, int]) -> PinholeCamera:
 
 
 def _check_args(out: Path, frames: int, size: tuple[int, int], duration_s: float) -> None:
-    if not isinstance(frames, int) or frames < 2:
+    if not isinstance(frames, (int, np.integer)) or frames < 2:
         raise InputError(f"--frames: need at least 2 frames, got {frames}")
-    if (len(size) != 2 or not all(isinstance(v, (int, np.integer)) for v in size)
+    if (not isinstance(size, (tuple, list)) or len(size) != 2 or not all(isinstance(v, (int, np.integer)) for v in size)
             or size[0] < 64 or size[1] < 64 or size[0] > 8192 or size[1] > 8192):
         raise InputError(f"--size: width and height must be whole numbers in 64..8192, got {size}")
     if not (np.isfinite(duration_s) and duration_s > 0):
@@ -102,7 +102,7 @@ def _l(a: np.ndarray, nd: int = 9) -> list:
 def plane_hits(pose: Pose, cam: PinholeCamera, px: np.ndarray) -> np.ndarray:
     """Exact (float64) intersection of the rays of pixels ``px`` (N, 2) with the main plane z = 0
     of F: (N, 3) points, NaN where the ray is parallel or points away."""
-    d = cam.rays_cam(px[:, 0], px[:, 1]) @ pose.R_cam_from_F
+    d = rotate(cam.rays_cam(px[:, 0], px[:, 1]), pose.R_cam_from_F.T)
     with np.errstate(divide="ignore", invalid="ignore"):
         t = -pose.C_F[2] / d[:, 2]
     p = pose.C_F + t[:, None] * d
@@ -117,7 +117,7 @@ def eval_points(world: FacadeWorld, cam: PinholeCamera, pose: Pose, t_frac: floa
     v = (np.arange(ny) + 0.5) * cam.height / ny - 0.5
     uu, vv = np.meshgrid(u, v)
     px = np.column_stack([uu.ravel(), vv.ravel()])
-    d = cam.rays_cam(px[:, 0], px[:, 1]) @ pose.R_cam_from_F
+    d = rotate(cam.rays_cam(px[:, 0], px[:, 1]), pose.R_cam_from_F.T)
     hits = world.cast(np.broadcast_to(pose.C_F, d.shape), d, t_frac)
     exact = plane_hits(pose, cam, px)
     out = []
@@ -212,8 +212,8 @@ def synth_facade(out: Path, *, seed: int = 0, frames: int = 120, size: tuple[int
     into place, so a failure leaves nothing half-written.
     """
     out = Path(out)
-    size = (int(size[0]), int(size[1])) if all(float(v).is_integer() for v in size) else size
     _check_args(out, frames, size, duration_s)
+    size = (int(size[0]), int(size[1]))
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}-", dir=out.parent))
     try:

@@ -337,10 +337,14 @@ def _crane_mast(mb: MeshBuilder) -> None:
 
 
 def crane_hook(t_frac: float) -> np.ndarray:
-    """Hook position (facade frame) at flight fraction ``t_frac`` ∈ [0, 1]: it carries a load
-    across the front of the facade, 3 m out, at the top storey."""
-    x = -3.0 + 30.0 * t_frac
-    return np.array([x, 11.2 + 0.4 * np.sin(6.0 * t_frac), 3.0])
+    """Hook position (facade frame) at flight fraction ``t_frac``: the load waits above the left
+    bay, is carried across the front of the facade (2.6 m out, at the top storey) between
+    t = 0.2 and 0.6, then waits above the right bay. ``t_frac`` > 1 parks it far away."""
+    if t_frac > 1.0:
+        return np.array([60.0, 11.0, 30.0])
+    k = float(np.clip((t_frac - 0.2) / 0.4, 0.0, 1.0))
+    k = k * k * (3 - 2 * k)
+    return np.array([4.0 + 16.0 * k, 10.9 + 0.3 * np.sin(9.0 * t_frac), 2.6])
 
 
 def build_dynamic_mesh(t_frac: float) -> MeshBuilder:

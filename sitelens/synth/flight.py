@@ -20,19 +20,20 @@ from scipy.interpolate import CubicSpline
 from sitelens.synth.render import Pose
 
 # (time fraction, camera (x, y, z) in F, looked-at drawing point (x, y)); the flight visits each
-# marker cluster at 3.5–5 m, views the facade up to ±40° out of plane, low (ground) and high (sky).
+# marker cluster at 3.5–5 m, views the facade up to ±40° out of plane, low (ground) and high (sky);
+# from t ≈ 0.4–0.5 and t ≥ 0.7 it sees no marker.
 WAYPOINTS = (
-    (0.00, (-2.0, 2.3, 9.5), (4.0, 2.2)),
-    (0.09, (1.8, 2.5, 6.0), (4.1, 2.3)),
+    (0.00, (-6.5, 2.6, 12.5), (4.0, 2.2)),
+    (0.10, (1.8, 2.5, 6.0), (4.1, 2.3)),
     (0.17, (4.2, 2.25, 3.6), (4.15, 2.2)),
     (0.26, (7.5, 4.6, 7.0), (9.5, 5.5)),
     (0.35, (11.7, 9.3, 4.2), (12.0, 9.3)),
     (0.45, (14.5, 12.0, 8.0), (16.5, 14.8)),
     (0.55, (20.2, 9.4, 4.6), (20.0, 9.3)),
     (0.65, (27.0, 7.0, 9.0), (19.5, 7.0)),
-    (0.76, (20.0, 1.5, 11.0), (15.0, 0.6)),
-    (0.88, (12.0, 3.2, 14.5), (11.5, 5.0)),
-    (1.00, (5.0, 6.0, 13.0), (9.0, 7.0)),
+    (0.76, (20.0, 2.0, 11.0), (15.0, 0.3)),
+    (0.88, (14.0, 2.2, 7.5), (16.0, 1.5)),
+    (1.00, (8.0, 5.8, 5.0), (8.0, 5.8)),
 )
 
 

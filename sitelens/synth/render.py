@@ -56,9 +56,9 @@ class Pose:
         """Pixels (N, 2) and depth (N,) of points ``p_F`` (N, 3); ``w = 0`` rows are directions."""
         p = np.asarray(p_F, float).reshape(-1, 3)
         if w is None:
-            x = (p - self.C_F) @ self.R_cam_from_F.T
+            x = rotate(p - self.C_F, self.R_cam_from_F)
         else:
-            x = (p - self.C_F * w[:, None]) @ self.R_cam_from_F.T
+            x = rotate(p - self.C_F * w[:, None], self.R_cam_from_F)
         z = x[:, 2]
         with np.errstate(divide="ignore", invalid="ignore"):
             uv = np.column_stack([cam.fx * x[:, 0] / z + cam.cx, cam.fy * x[:, 1] / z + cam.cy])
@@ -115,7 +115,7 @@ class FacadeWorld:
         mat = np.full(len(t), -1, np.int32)
         mat[hit] = materials[prim[hit]]
         n = r["primitive_normals"].numpy()
-        flip = (n * rays[:, 3:]).sum(axis=1) > 0
+        flip = (n[:, 0] * dirs[:, 0] + n[:, 1] * dirs[:, 1] + n[:, 2] * dirs[:, 2]) > 0
         n[flip] *= -1
         point = rays[:, :3] + t[:, None] * rays[:, 3:]
         point[~hit] = np.nan
@@ -166,7 +166,8 @@ class FacadeWorld:
                 col = np.tile(np.float32([30, 185, 235]), (len(idx), 1))
             else:  # pragma: no cover - every material is listed above
                 raise AssertionError(f"material {mat}")
-            lam = np.clip(nrm[idx] @ SUN_F, 0.0, 1.0)
+            nn = nrm[idx]
+            lam = np.clip(nn[:, 0] * SUN_F[0] + nn[:, 1] * SUN_F[1] + nn[:, 2] * SUN_F[2], 0.0, 1.0)
             if shadowed is not None:
                 lam = np.where(shadowed[idx], 0.0, lam)
             out[idx] = col * (0.50 + 0.62 * lam)[:, None].astype(np.float32)
@@ -246,52 +247,83 @@ def _triplanar(tex, q: np.ndarray, nrm: np.ndarray, fp: np.ndarray) -> np.ndarra
 
 
 def render_sharp(world: FacadeWorld, cam: PinholeCamera, pose: Pose, t_frac: float, *,
-                 supersample: int = 2, shadows: bool = True) -> tuple[np.ndarray, np.ndarray]:
+                 supersample: int = 3, shadows: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Render one instant: ``(image (H, W, 3) float32 BGR, points (H, W, 3) F-frame, NaN for sky)``.
 
-    Each pixel averages ``supersample²`` rays on a regular sub-pixel grid (box filter over the
-    pixel's footprint [u−½, u+½] × [v−½, v+½]); ``points`` are the hits of the first sub-ray of each
-    pixel, whose hits also cast the sun shadows (once per pixel).
+    Adaptive anti-aliasing: one ray through each pixel centre first; every pixel next to a
+    change of surface, depth, normal, shadow or a strong colour edge (marker cells, window
+    frames) is then re-rendered as the mean of ``supersample²`` rays on a regular sub-pixel grid
+    (a box filter over [u−½, u+½] × [v−½, v+½]), so edges and marker corners are area-sampled.
+    ``points`` are the hits of the centre rays; sun shadows are cast once per pixel.
     """
     H, W, s = cam.height, cam.width, supersample
-    offs = (np.arange(s) + 0.5) / s - 0.5
     R = pose.R_cam_from_F.astype(np.float32)
     C = pose.C_F.astype(np.float32)
     vv, uu = np.mgrid[0:H, 0:W].astype(np.float32)
-    acc = np.zeros((H * W, 3), np.float32)
-    first = None
-    shadowed = None
-    for oy in offs:
-        for ox in offs:
-            d = _pixel_dirs(cam, uu + np.float32(ox), vv + np.float32(oy), R)
-            hits = world.cast(np.broadcast_to(C, d.shape), d, t_frac)
-            if first is None:
-                first = hits
-                shadowed = np.zeros(H * W, bool)
-                if shadows:
-                    hit = np.flatnonzero(np.isfinite(hits.t))
-                    if len(hit):
-                        o2 = hits.point[hit] + hits.normal[hit] * np.float32(2e-3)
-                        h2 = world.cast(o2, np.broadcast_to(SUN_F.astype(np.float32), o2.shape), t_frac)
-                        shadowed[hit] = np.isfinite(h2.t)
-            acc += world.shade(hits, d, _footprint(hits, d, cam.fx * s), shadowed)
-    img = (acc / (s * s)).reshape(H, W, 3)
-    return img, first.point.reshape(H, W, 3)
+    d0 = _pixel_dirs(cam, uu, vv, R)
+    h0 = world.cast(np.broadcast_to(C, d0.shape), d0, t_frac)
+    shadowed = np.zeros(H * W, bool)
+    if shadows:
+        hit = np.flatnonzero(np.isfinite(h0.t))
+        if len(hit):
+            o2 = h0.point[hit] + h0.normal[hit] * np.float32(2e-3)
+            h2 = world.cast(o2, np.broadcast_to(SUN_F.astype(np.float32), o2.shape), t_frac)
+            shadowed[hit] = np.isfinite(h2.t)
+    col = world.shade(h0, d0, _footprint(h0, d0, cam.fx), shadowed)
+    if s > 1:
+        idx = np.flatnonzero(_needs_antialiasing(h0, shadowed, col, H, W))
+        if len(idx):
+            acc = np.zeros((len(idx), 3), np.float32)
+            offs = (np.arange(s) + 0.5) / s - 0.5
+            for oy in offs:
+                for ox in offs:
+                    d = _pixel_dirs(cam, uu.ravel()[idx] + np.float32(ox), vv.ravel()[idx] + np.float32(oy), R)
+                    hs = world.cast(np.broadcast_to(C, d.shape), d, t_frac)
+                    acc += world.shade(hs, d, _footprint(hs, d, cam.fx * s), shadowed[idx])
+            col[idx] = acc / (s * s)
+    return col.reshape(H, W, 3), h0.point.reshape(H, W, 3)
+
+
+def _needs_antialiasing(h: Hits, shadowed: np.ndarray, col: np.ndarray, H: int, W: int) -> np.ndarray:
+    """(H·W,) bool: pixels at a discontinuity of material, depth, normal, shadow or colour, dilated by one."""
+    mat = h.material.reshape(H, W)
+    t = np.where(np.isfinite(h.t), h.t, 1e6).reshape(H, W)
+    n = h.normal.reshape(H, W, 3)
+    sh = shadowed.reshape(H, W)
+    c = col.reshape(H, W, 3)
+    edge = np.zeros((H, W), bool)
+    for ax in (0, 1):
+        sl_a = (slice(None, -1), slice(None)) if ax == 0 else (slice(None), slice(None, -1))
+        sl_b = (slice(1, None), slice(None)) if ax == 0 else (slice(None), slice(1, None))
+        e = (mat[sl_a] != mat[sl_b]) | (sh[sl_a] != sh[sl_b])
+        e |= np.abs(t[sl_a] - t[sl_b]) > 0.01 * np.minimum(t[sl_a], t[sl_b])
+        e |= (n[sl_a] * n[sl_b]).sum(axis=-1) < 0.995
+        e |= np.abs(c[sl_a] - c[sl_b]).max(axis=-1) > 90.0
+        edge[sl_a] |= e
+        edge[sl_b] |= e
+    edge = cv2.dilate(edge.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+    return edge.ravel()
 
 
 def _pixel_dirs(cam: PinholeCamera, u: np.ndarray, v: np.ndarray, R_cam_from_F: np.ndarray) -> np.ndarray:
     """Ray directions (N, 3) float32 in F through pixels ``(u, v)`` (unnormalised, z_cam = 1)."""
-    d = np.empty((u.size, 3), np.float32)
-    d[:, 0] = ((u.ravel() - cam.cx) / cam.fx)
-    d[:, 1] = ((v.ravel() - cam.cy) / cam.fy)
-    d[:, 2] = 1.0
-    return d @ R_cam_from_F
+    x = ((u.ravel() - np.float32(cam.cx)) / np.float32(cam.fx))[:, None]
+    y = ((v.ravel() - np.float32(cam.cy)) / np.float32(cam.fy))[:, None]
+    R = R_cam_from_F.astype(np.float32)
+    return x * R[0] + y * R[1] + R[2]   # = [x, y, 1] @ R_cam_from_F, without BLAS
+
+
+def rotate(p: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """``p @ R.T`` for (N, 3) points by broadcasting (BLAS threads crawl on a shared CPU)."""
+    R = R.astype(p.dtype, copy=False)
+    return p[:, 0:1] * R[:, 0] + p[:, 1:2] * R[:, 1] + p[:, 2:3] * R[:, 2]
 
 
 def _footprint(hits: Hits, d: np.ndarray, f_px: float) -> np.ndarray:
     """Size (N,) in metres of one sample on the surface it hits, for mip-level selection."""
-    dn = np.sqrt((d * d).sum(axis=1))
-    cosang = np.abs((hits.normal * d).sum(axis=1)) / dn
+    dn = np.sqrt(d[:, 0] ** 2 + d[:, 1] ** 2 + d[:, 2] ** 2)
+    n = hits.normal
+    cosang = np.abs(n[:, 0] * d[:, 0] + n[:, 1] * d[:, 1] + n[:, 2] * d[:, 2]) / dn
     fp = hits.t * dn / f_px / np.maximum(cosang, 0.2)
     return np.where(np.isfinite(fp), fp, 0.0).astype(np.float32)
 
@@ -307,7 +339,7 @@ def motion_blur(img: np.ndarray, points_F: np.ndarray, cam: PinholeCamera, pose:
     sky = ~np.isfinite(p[:, 0])
     if sky.any():
         vv, uu = np.mgrid[0:H, 0:W]
-        d = cam.rays_cam(uu.ravel()[sky].astype(float), vv.ravel()[sky].astype(float)) @ pose.R_cam_from_F
+        d = rotate(cam.rays_cam(uu.ravel()[sky].astype(float), vv.ravel()[sky].astype(float)), pose.R_cam_from_F.T)
         p[sky] = d
         w[sky] = 0.0
     a, _ = pose_open.project(cam, p, w)

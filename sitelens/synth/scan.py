@@ -6,7 +6,8 @@ mounds, irregular mounds, frustums, boxes and upright hay-bale cylinders — who
 *above the ground surface* is known in closed form (boxes and cylinders: closed form plus a
 Gauss–Legendre quadrature of the smooth ground under their flat top).
 
-A drone flies a lawnmower path over the site with a forward-tilted depth camera; Open3D's
+A drone flies a lawnmower path over the site at ~3 m/s with a forward-tilted depth camera
+(frames spread evenly over the flight); Open3D's
 ``RaycastingScene`` renders each frame through the integer pixel centres of the scan format
 (rays K⁻¹ [u, v, 1], not ``create_rays_pinhole``'s u + 0.5). Depth gets a D435-like error
 model: noise σ = 0.005 z² (2 % at 4 m, partly spatially correlated), holes at depth edges and
@@ -190,18 +191,24 @@ def make_scene(seed: int, site_m: tuple[float, float] = (20.0, 14.0), kinds: tup
                       float(rng.uniform(0, 2 * np.pi))))
     ground = Ground(float(rng.uniform(-0.03, 0.03)), float(rng.uniform(-0.03, 0.03)), tuple(waves))
     W, Hh = site_m
-    piles: list[Pile] = []
-    for i, kind in enumerate(kinds):
-        for _attempt in range(2000):
-            c = (float(rng.uniform(0, W)), float(rng.uniform(0, Hh)))
-            p = make_pile(rng, i, kind, c, ground, scale)
-            inside = p.radius_m <= c[0] <= W - p.radius_m and p.radius_m <= c[1] <= Hh - p.radius_m
-            if inside and all(math.hypot(c[0] - q.center_m[0], c[1] - q.center_m[1]) > p.radius_m + q.radius_m + gap_m
-                              for q in piles):
-                piles.append(p)
+    for _restart in range(50):
+        piles: list[Pile] = []
+        for i, kind in enumerate(kinds):
+            for _attempt in range(300):
+                c = (float(rng.uniform(0, W)), float(rng.uniform(0, Hh)))
+                p = make_pile(rng, i, kind, c, ground, scale)
+                inside = p.radius_m <= c[0] <= W - p.radius_m and p.radius_m <= c[1] <= Hh - p.radius_m
+                if inside and all(math.hypot(c[0] - q.center_m[0], c[1] - q.center_m[1])
+                                  > p.radius_m + q.radius_m + gap_m for q in piles):
+                    piles.append(p)
+                    break
+            else:
                 break
-        else:
-            raise InputError(f"could not place a {kind} on a {W}×{Hh} m site; make the site larger")
+        if len(piles) == len(kinds):
+            break
+    else:
+        raise InputError(f"could not place {len(kinds)} piles ({', '.join(kinds)}) on a {W}×{Hh} m site; "
+                         "make the site larger")
     spots = tuple((float(rng.uniform(0, W)), float(rng.uniform(0, Hh)), float(rng.uniform(0.3, 0.6)))
                   for _ in range(max(2, int(W * Hh / 40))))
     return ScanScene(ground, tuple(piles), (0.0, 0.0, float(W), float(Hh)), spots)
@@ -291,9 +298,10 @@ class Trajectory:
         return T
 
 
-def make_trajectory(scene: ScanScene, rng: np.random.Generator, duration_s: float, altitude_m: float,
+def make_trajectory(scene: ScanScene, rng: np.random.Generator, speed_m_s: float, altitude_m: float,
                     footprint_m: float) -> Trajectory:
-    """A lawnmower path over the site at ``altitude_m`` above z = 0, lines ``0.45·footprint_m`` apart."""
+    """A lawnmower path over the site at ``altitude_m`` above z = 0, lines ``0.45·footprint_m``
+    apart, flown at about ``speed_m_s`` (its duration follows from the path length)."""
     x0, y0, x1, y1 = scene.extent_m
     spacing = max(0.45 * footprint_m, 0.5)
     nlines = max(2, int(math.ceil((y1 - y0) / spacing)) + 1)
@@ -305,6 +313,7 @@ def make_trajectory(scene: ScanScene, rng: np.random.Generator, duration_s: floa
     pts = np.array(pts)
     pts = np.column_stack([pts, altitude_m + 0.2 * np.sin(np.arange(len(pts)))])
     seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    duration_s = float(seg.sum() / speed_m_s)
     knots = np.concatenate([[0], np.cumsum(seg)]) / seg.sum() * duration_s
     pos = CubicSpline(knots, pts, bc_type="clamped")
     wob = tuple((float(rng.uniform(0.01, 0.03)), float(rng.uniform(0.1, 0.4)), float(rng.uniform(0, 6.28)))
@@ -368,7 +377,7 @@ class SynthScanConfig:
     height: int = 480
     site_m: tuple[float, float] = (20.0, 14.0)
     altitude_m: float = 4.5
-    fps: float = 6.0
+    speed_m_s: float = 3.0
     kinds: tuple[str, ...] = KINDS
     pile_scale: float = 1.0
     pile_res_m: float = 0.02
@@ -391,9 +400,9 @@ def synth_scan(out: Path, seed: int, config: SynthScanConfig = SynthScanConfig()
     fx = config.width / 2 / math.tan(math.radians(87 / 2))
     fy = config.height / 2 / math.tan(math.radians(58 / 2))
     intr = Intrinsics(config.width, config.height, fx, fy, (config.width - 1) / 2, (config.height - 1) / 2, 0.001)
-    duration = config.frames / config.fps
-    traj = make_trajectory(scene, rng, duration, config.altitude_m,
+    traj = make_trajectory(scene, rng, config.speed_m_s, config.altitude_m,
                            footprint_m=2 * config.altitude_m * math.tan(math.radians(58 / 2)))
+    duration = traj.t1
     rs = build_raycasting_scene(scene, pile_res_m=config.pile_res_m)
     rays = camera_rays(intr)
 
@@ -401,7 +410,7 @@ def synth_scan(out: Path, seed: int, config: SynthScanConfig = SynthScanConfig()
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
     try:
         (tmp / "depth").mkdir()
-        times = np.arange(config.frames) / config.fps
+        times = np.linspace(0.0, duration, config.frames)
         poses = traj.world_from_cam(times)
         for t, T in tqdm(list(zip(times, poses)), desc="render depth", unit="frame", disable=None):
             z, xy = render_depth(rs, rays, T)

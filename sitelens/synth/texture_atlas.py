@@ -74,12 +74,15 @@ def _tex(img: np.ndarray, px_per_m: float, wrap: bool, levels: int = 3) -> Textu
     return Texture(levels=_pyramid(img, levels), px_per_m=px_per_m, wrap=wrap)
 
 
-def _stone_tint(crop: np.ndarray, rng: np.random.Generator, tint: np.ndarray) -> np.ndarray:
+def _stone_tint(crop: np.ndarray, rng: np.random.Generator, tint: np.ndarray, level: float = 150.0) -> np.ndarray:
+    """A crop as one stone: mostly desaturated, its mean pulled to ``level`` (± 8 %) in the
+    ``tint`` colour, its own detail kept (contrast 0.75–1.05)."""
     f = crop.astype(np.float32)
     gray = f.mean(axis=2, keepdims=True)
-    f = 0.45 * f + 0.55 * gray
-    f = f * tint * rng.uniform(0.86, 1.10)
-    return f
+    f = 0.4 * f + 0.6 * gray
+    mean = f.reshape(-1, 3).mean(axis=0)
+    f = (f - mean) * rng.uniform(0.75, 1.05) + level * rng.uniform(0.92, 1.08)
+    return f * tint
 
 
 def _ashlar(sources: list[np.ndarray], width_m: float, height_m: float, px_per_m: float,
@@ -105,7 +108,7 @@ def _ashlar(sources: list[np.ndarray], width_m: float, height_m: float, px_per_m
             crop = src[sy:sy + sh, sx:sx + sw]
             if rng.random() < 0.5:
                 crop = crop[:, ::-1]
-            block = cv2.resize(_stone_tint(crop, rng, tint), (bw, ch), interpolation=cv2.INTER_AREA)
+            block = _stone_tint(cv2.resize(crop, (bw, ch), interpolation=cv2.INTER_AREA), rng, tint)
             x0, x1 = max(x, 0), min(x + bw, W)
             y1 = min(y + ch, H)
             if x1 > x0:

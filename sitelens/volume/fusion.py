@@ -33,11 +33,13 @@ class FusionConfig:
     stride: int | None = None
     frame_step: int = 1
     icp: bool = True
-    icp_stride: int = 8
-    icp_voxel_m: float = 0.15
+    icp_stride: int = 10
+    icp_voxel_m: float = 0.2
     icp_max_dist_m: float = 0.3
-    icp_max_correction_m: float = 0.3
-    icp_max_correction_deg: float = 3.0
+    icp_max_correction_m: float = 0.15
+    icp_max_correction_deg: float = 1.5
+    icp_damping: float = 0.9
+    icp_every: int = 3
     min_depth_m: float = 0.2
     max_depth_m: float = 10.0
     min_normal_z: float = 0.5
@@ -68,6 +70,18 @@ def _rays(intr: Intrinsics, stride: int) -> np.ndarray:
     return np.stack([(u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy, np.ones(u.shape)], -1)
 
 
+def backproject(depth_units: np.ndarray, intr: Intrinsics, world_from_cam: np.ndarray | None = None,
+                stride: int = 1, min_depth_m: float = 0.0, max_depth_m: float = float("inf")) -> np.ndarray:
+    """(H, W) depth units → (N, 3) points in metres (world frame if ``world_from_cam`` is given,
+    else camera frame); pixel (u, v) at integer centres, every ``stride``-th pixel, valid range only."""
+    z = depth_units[::stride, ::stride].astype(np.float64) * intr.depth_scale
+    ok = (z > min_depth_m) & (z < max_depth_m) & (z > 0)
+    P = _rays(intr, stride)[ok] * z[ok, None]
+    if world_from_cam is not None:
+        P = P @ world_from_cam[:3, :3].T + world_from_cam[:3, 3]
+    return P
+
+
 def _normal_z(P: np.ndarray, valid: np.ndarray, R: np.ndarray, blur: int = 3, k: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """World-up component of surface normals of an organised cloud ``P`` (h, w, 3) camera frame,
     from ``blur``×``blur`` smoothed central differences ``k`` cells apart (1 where it cannot be
@@ -85,31 +99,52 @@ def _normal_z(P: np.ndarray, valid: np.ndarray, R: np.ndarray, blur: int = 3, k:
     return nz, Ps[..., 2]
 
 
-def _icp(src: np.ndarray, target_pcd, cfg: FusionConfig):
+def _cloud(points: np.ndarray, voxel: float, normals: bool):
     import open3d as o3d
 
-    s = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(src))
-    s = s.voxel_down_sample(cfg.icp_voxel_m)
+    c = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points)).voxel_down_sample(voxel)
+    if normals:
+        c.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3 * voxel, max_nn=16))
+        c.orient_normals_to_align_with_direction((0, 0, 1))
+    return c
+
+
+def icp_correction(src: np.ndarray, target, cfg: FusionConfig) -> np.ndarray | None:
+    """Point-to-plane ICP (Open3D legacy, Tukey-robust) of (N, 3) world points onto ``target``
+    (an Open3D cloud with normals). Returns the world-frame correction (4, 4), or None when it
+    is not trusted: low overlap, no RMS improvement, or larger than the configured limits."""
+    import open3d as o3d
+
     reg = o3d.pipelines.registration
-    res = reg.registration_icp(s, target_pcd, cfg.icp_max_dist_m, np.eye(4),
-                               reg.TransformationEstimationPointToPlane(),
-                               reg.ICPConvergenceCriteria(max_iteration=15))
-    return res
+    s = _cloud(src, cfg.icp_voxel_m, normals=False)
+    if len(s.points) < 50:
+        return None
+    before = reg.evaluate_registration(s, target, cfg.icp_max_dist_m, np.eye(4))
+    est = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=cfg.icp_max_dist_m / 2))
+    res = reg.registration_icp(s, target, cfg.icp_max_dist_m, np.eye(4), est,
+                               reg.ICPConvergenceCriteria(max_iteration=20))
+    dT = np.asarray(res.transformation)
+    ang = math.degrees(math.acos(np.clip((np.trace(dT[:3, :3]) - 1) / 2, -1, 1)))
+    ok = (res.fitness >= 0.6 and res.inlier_rmse < 0.95 * before.inlier_rmse
+          and np.linalg.norm(dT[:3, 3]) < cfg.icp_max_correction_m and ang < cfg.icp_max_correction_deg)
+    return dT if ok else None
 
 
-def _target(points: list[np.ndarray], cfg: FusionConfig):
-    import open3d as o3d
+def _damp(C: np.ndarray, lam: float) -> np.ndarray:
+    """C^λ for a small rigid transform (rotation vector and translation scaled by λ)."""
+    from scipy.spatial.transform import Rotation
 
-    t = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.concatenate(points)))
-    t = t.voxel_down_sample(cfg.icp_voxel_m)
-    t.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3 * cfg.icp_voxel_m, max_nn=20))
-    t.orient_normals_to_align_with_direction((0, 0, 1))
-    return t
+    out = np.eye(4)
+    out[:3, :3] = Rotation.from_rotvec(lam * Rotation.from_matrix(C[:3, :3]).as_rotvec()).as_matrix()
+    out[:3, 3] = lam * C[:3, 3]
+    return out
 
 
 def fuse_frames(scan: Scan, cfg: FusionConfig = FusionConfig()) -> Fused:
     """Back-project every ``frame_step``-th frame (decimated by ``stride``), correct neighbours by
-    point-to-plane ICP (against the last 3 corrected frames), and fuse into a HeightGrid of
+    point-to-plane ICP (every ``icp_every``-th frame onto the previous such frame, corrected; a correction is kept only
+    when it improves the overlap RMS, and decays by ``icp_damping`` per frame so that the given
+    poses anchor the map and ICP cannot drift), and fuse into a HeightGrid of
     weighted mean heights. Weight z^``weight_power``: 2 (default) weighs each point by the ground
     area its pixel covers, so a cell straddling an edge gets its area-weighted height (the
     sampling density falls as 1/z²); −4 would be inverse-variance (σ ∝ z²) but biases such cells
@@ -123,7 +158,7 @@ def fuse_frames(scan: Scan, cfg: FusionConfig = FusionConfig()) -> Fused:
     stride = cfg.stride
     rays = rays_icp = None
     C = np.eye(4)
-    history: list[np.ndarray] = []
+    target = None
     poses = scan.world_from_cam.copy()
     used = empty = acc_ok = acc_bad = 0
     for i in tqdm(idx, desc="fuse frames", unit="frame", disable=None):
@@ -159,19 +194,18 @@ def fuse_frames(scan: Scan, cfg: FusionConfig = FusionConfig()) -> Fused:
             zi = d[::cfg.icp_stride, ::cfg.icp_stride].astype(np.float64) * intr.depth_scale
             vi = (zi > cfg.min_depth_m) & (zi < cfg.max_depth_m)
             pi = (rays_icp[vi] * zi[vi, None]) @ R.T + t
+            C = _damp(C, cfg.icp_damping)  # corrections decay back to the given poses
             pi = pi @ C[:3, :3].T + C[:3, 3]
-            if history:
-                res = _icp(pi, _target(history, cfg), cfg)
-                dT = np.asarray(res.transformation)
-                ang = math.degrees(math.acos(np.clip((np.trace(dT[:3, :3]) - 1) / 2, -1, 1)))
-                if (res.fitness > 0.5 and np.linalg.norm(dT[:3, 3]) < cfg.icp_max_correction_m
-                        and ang < cfg.icp_max_correction_deg):
+            if target is not None and used % max(1, cfg.icp_every) == 0:
+                dT = icp_correction(pi, target, cfg)
+                if dT is not None:
                     C = dT @ C
                     pi = pi @ dT[:3, :3].T + dT[:3, 3]
                     acc_ok += 1
                 else:
                     acc_bad += 1
-            history = (history + [pi])[-3:]
+            if target is None or used % max(1, cfg.icp_every) == 0:
+                target = _cloud(pi, cfg.icp_voxel_m, normals=True)
             pts = pts @ C[:3, :3].T + C[:3, 3]
             poses[i] = C @ T
         t3 = time.perf_counter()

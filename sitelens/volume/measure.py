@@ -113,7 +113,9 @@ def measure_objects(grid: HeightGrid, seg: Segmentation, ring_m: float = 1.5, ma
         region = near & vv & ~others
         h = np.where(region, zz - base, 0.0)
         vol = float(h.sum() * cell2)
-        fp = region & (h > footprint_m)
+        above, _n = ndimage.label(region & (h > footprint_m), structure=np.ones((3, 3), int))
+        touching = np.unique(above[obj & (above > 0)])
+        fp = np.isin(above, touching[touching > 0])  # the footprint connected to the object
         area = float(fp.sum() * cell2)
         hs = ndimage.median_filter(np.where(obj, h, 0.0), 3)
         height = float(hs[obj].max()) if w_obj else 0.0

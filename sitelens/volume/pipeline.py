@@ -46,7 +46,7 @@ class VolumeResult:
 
 
 def measure_grid(grid: HeightGrid, seg_cfg: SegmentConfig = SegmentConfig(), ground_method: str = "mlesac",
-                 ground_threshold_m: float = 0.15) -> tuple[HeightGrid, GroundPlane, Segmentation, list[VolumeObject], dict]:
+                 ground_threshold_m: float = 0.15, keep_partial: bool = False) -> tuple[HeightGrid, GroundPlane, Segmentation, list[VolumeObject], dict]:
     """The stages after fusion: hole filling, ground plane, segmentation, measurement."""
     secs = {}
     t0 = time.perf_counter()
@@ -62,6 +62,10 @@ def measure_grid(grid: HeightGrid, seg_cfg: SegmentConfig = SegmentConfig(), gro
     t3 = time.perf_counter()
     secs["segment_s"] = t3 - t2
     objs = measure_objects(grid, seg)
+    if not keep_partial:  # objects cut by the edge of the scanned area have no meaningful volume
+        objs = [o for o in objs if o.complete]
+    # what is left of a seed once measured on its own base: too low, or not above its own noise
+    objs = [o for o in objs if o.height_m >= seg_cfg.min_height_m and o.volume_m3 > 2 * o.volume_error_m3]
     objs.sort(key=lambda o: -o.volume_m3)
     secs["measure_s"] = time.perf_counter() - t3
     return grid, plane, seg, objs, secs
@@ -69,7 +73,7 @@ def measure_grid(grid: HeightGrid, seg_cfg: SegmentConfig = SegmentConfig(), gro
 
 def measure_scan(scan_dir: Path, *, grid_m: float = 0.10, fuse: bool = False, icp: bool = True,
                  fusion: FusionConfig | None = None, seg_cfg: SegmentConfig | None = None,
-                 ground_method: str = "mlesac") -> VolumeResult:
+                 ground_method: str = "mlesac", keep_partial: bool = False) -> VolumeResult:
     """Measure every object in a depth scan folder. ``fuse``: poses from the raw sensors by the
     EKF (:func:`sitelens.volume.ekf.fuse_scan_poses`) instead of ``poses.txt``. ``grid_m`` and
     ``icp`` override the fields of ``fusion`` (the other fusion settings)."""
@@ -87,7 +91,8 @@ def measure_scan(scan_dir: Path, *, grid_m: float = 0.10, fuse: bool = False, ic
         extra["ekf"] = info
     fused = fuse_frames(scan, replace(fusion or FusionConfig(), grid_m=grid_m, icp=icp))
     secs.update(fused.seconds)
-    grid, plane, seg, objs, s2 = measure_grid(fused.grid, seg_cfg or SegmentConfig(), ground_method)
+    grid, plane, seg, objs, s2 = measure_grid(fused.grid, seg_cfg or SegmentConfig(), ground_method,
+                                              keep_partial=keep_partial)
     secs.update(s2)
     secs["total_s"] = time.perf_counter() - t0
     extra.update({"frames_empty": fused.frames_empty, "icp_accepted": fused.icp_accepted,
@@ -96,7 +101,7 @@ def measure_scan(scan_dir: Path, *, grid_m: float = 0.10, fuse: bool = False, ic
 
 
 def measure_point_cloud(path: Path, *, grid_m: float = 0.10, seg_cfg: SegmentConfig | None = None,
-                        ground_method: str = "mlesac") -> VolumeResult:
+                        ground_method: str = "mlesac", keep_partial: bool = False) -> VolumeResult:
     """Measure objects in a LAS/LAZ/PLY point cloud (converted to metres, local origin kept in
     ``extra['origin_m']``; centroids are reported in the cloud's own coordinates, metres)."""
     from sitelens.io.pointcloud import read_point_cloud
@@ -106,7 +111,8 @@ def measure_point_cloud(path: Path, *, grid_m: float = 0.10, seg_cfg: SegmentCon
     t1 = time.perf_counter()
     grid = grid_from_points(cloud.xyz_m - cloud.origin_m, grid_m)
     t2 = time.perf_counter()
-    grid, plane, seg, objs, s2 = measure_grid(grid, seg_cfg or SegmentConfig(), ground_method)
+    grid, plane, seg, objs, s2 = measure_grid(grid, seg_cfg or SegmentConfig(), ground_method,
+                                              keep_partial=keep_partial)
     o = cloud.origin_m
     objs = [VolumeObject(b.id, b.volume_m3, b.volume_hull_m3, b.footprint_m2, b.height_m,
                          (b.centroid_m[0] + o[0], b.centroid_m[1] + o[1], b.centroid_m[2] + o[2]),

@@ -63,6 +63,16 @@ def test_mavic3_per_frame_timing_and_m2_focal_units():
     assert read_telemetry(SRT / "m2zoom.SRT")[3].abs_alt_m == pytest.approx(213.977005)
 
 
+def test_gimbal_block_of_newer_bracket_firmware(tmp_path):
+    # newer Mavic 3 / Mini 3 firmware append the gimbal attitude in one bracket
+    p = tmp_path / "gb.srt"
+    p.write_text((SRT / "MAVIC3.srt").read_text().replace(
+        "abs_alt: 0.401] </font>", "abs_alt: 0.401] [gb_yaw: -147.3 gb_pitch: -89.9 gb_roll: 0.0] </font>"))
+    r = read_telemetry(p)[2]
+    assert (r.gimbal_yaw_deg, r.gimbal_pitch_deg, r.gimbal_roll_deg) == (-147.3, -89.9, 0.0)
+    assert r.abs_alt_m == 0.401 and r.rel_alt_m == -2.4
+
+
 def test_mixed_layouts_in_one_file():
     tel = read_telemetry(SRT / "mix_p4rtk_mavic2pro.srt")
     r = tel[6]  # first Mavic 2 Pro block: bracketed fields, FrameCnt restarts

@@ -217,3 +217,12 @@ def test_localize_fuses_agreeing_references(lund: np.ndarray, frame: np.ndarray)
     reg = localize_features(frame, wrong, name="f")
     assert reg.ok and reg.references[0] == "full"
     assert grid_error_m(reg.H_drawing_from_frame, H_true).max() < 0.02
+
+
+def test_localize_rejects_a_match_that_gps_rules_out(db: ReferenceDB, frame: np.ndarray) -> None:
+    """The frame's centre lies at about (7.2, 4.0) m; a GPS position 8 m away (but near the Lund footprint)
+    means the match is at the wrong place, e.g. a repeated facade bay."""
+    reg = localize_features(frame, db, name="f", near_drawing_m=(7.2, 12.0), near_radius_m=3.0)
+    assert reg.status == "no_candidates" and "GPS" in reg.reason
+    assert localize_features(frame, db, name="f", near_drawing_m=(7.2, 12.0), near_radius_m=3.0,
+                             conf=FeatureConf(gps_max_offset_m=10.0)).ok

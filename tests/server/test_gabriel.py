@@ -8,6 +8,7 @@ from __future__ import annotations
 import asyncio
 import json
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -124,18 +125,26 @@ def test_gabriel_round_trip(gabriel_site):
     site_dir, jpeg, H_true = gabriel_site
     port = _free_port()
     env = {**os.environ, "PYTHONPATH": str(REPO)}
-    proc = subprocess.Popen([sys.executable, "-m", "sitelens.server.gabriel_engine", str(site_dir),
-                             "--port", str(port), "--method", "features"],
-                            cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    log = site_dir.parent / "engine.log"
+    with open(log, "wb") as logf:
+        # its own process group: Gabriel forks the engine into a second process
+        proc = subprocess.Popen([sys.executable, "-m", "sitelens.server.gabriel_engine", str(site_dir),
+                                 "--port", str(port), "--method", "features"],
+                                cwd=REPO, env=env, stdout=logf, stderr=subprocess.STDOUT, start_new_session=True)
     try:
         results = asyncio.run(_round_trips(port, jpeg))
     finally:
         proc.terminate()
         try:
-            out, _ = proc.communicate(timeout=10)
+            proc.wait(timeout=10)
         except subprocess.TimeoutExpired:
-            proc.kill()
-            out, _ = proc.communicate()
+            pass
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)  # whatever is left of the group this test started
+        except ProcessLookupError:
+            pass
+        proc.wait(timeout=10)
+    out = log.read_bytes()
     ok, truncated, with_tel, bad_tel = results
     S = gabriel_pb2.StatusCode
     assert ok.status.code == S.SUCCESS, (ok.status.message, out.decode(errors="replace")[-2000:])

@@ -1,0 +1,99 @@
+"""CLI verbs ``sitelens volume SCAN`` and ``sitelens synth scan OUT``."""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+from sitelens.errors import InputError
+
+logger = logging.getLogger(__name__)
+
+POINT_CLOUD_SUFFIXES = (".las", ".laz", ".ply")
+BAG_SUFFIXES = (".bag", ".db3")
+
+
+def _size(s: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in s.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"size must be WIDTHxHEIGHT, got {s!r}") from None
+    return w, h
+
+
+def add_commands(sub, synth_sub) -> None:
+    p = sub.add_parser("volume", help="stockpile/object volumes from a depth scan folder, RealSense bag or point cloud")
+    p.add_argument("scan", type=Path, help="scan folder, .bag/.db3 recording, or .las/.laz/.ply point cloud")
+    p.add_argument("--grid", type=float, default=0.10, help="grid cell size in metres (default 0.10)")
+    p.add_argument("--fuse", action="store_true", help="poses from imu/gnss/tracking by the EKF instead of poses.txt")
+    p.add_argument("--no-icp", action="store_true", help="do not refine neighbouring frames by ICP")
+    p.add_argument("--ground", choices=("mlesac", "ransac"), default="mlesac", help="ground plane estimator")
+    p.add_argument("--keep-partial", action="store_true", help="also report objects cut by the scan's edge")
+    p.add_argument("--out", type=Path, help="write volume.json, height_map.png, segmented.ply here")
+    p.add_argument("--json", action="store_true", help="print one JSON document on stdout")
+    p.set_defaults(func=cmd_volume)
+
+    s = synth_sub.add_parser("scan", help="synthetic depth scan of piles with exact volumes")
+    s.add_argument("out", type=Path)
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--frames", type=int, default=300)
+    s.add_argument("--size", type=_size, default=(848, 480), help="WIDTHxHEIGHT (default 848x480)")
+    s.add_argument("--site", type=_size, default=None, help="site size in metres WxH (default 20x14)")
+    s.add_argument("--kinds", default=None,
+                   help="comma-separated pile kinds (default: cone,gaussian,irregular,frustum,box,cylinder)")
+    s.set_defaults(func=cmd_synth_scan)
+
+
+def cmd_volume(args: argparse.Namespace) -> int:
+    from sitelens.volume.pipeline import measure_point_cloud, measure_scan
+
+    if args.grid <= 0 or args.grid > 5:
+        raise InputError(f"--grid must be in (0, 5] metres, got {args.grid}")
+    src: Path = args.scan
+    if src.suffix.lower() in POINT_CLOUD_SUFFIXES:
+        result = measure_point_cloud(src, grid_m=args.grid, ground_method=args.ground, keep_partial=args.keep_partial)
+    else:
+        if src.suffix.lower() in BAG_SUFFIXES or (src.is_dir() and any(src.glob("*.db3")) and not (src / "depth").is_dir()):
+            from sitelens.io.realsense import bag_to_scan
+            import tempfile
+
+            tmp = Path(tempfile.mkdtemp(prefix="sitelens-bag-"))
+            src = bag_to_scan(src, tmp / "scan")
+        result = measure_scan(src, grid_m=args.grid, fuse=args.fuse, icp=not args.no_icp,
+                              ground_method=args.ground, keep_partial=args.keep_partial)
+    doc = result.to_json()
+    if args.out:
+        from sitelens.volume.report import write_outputs
+
+        paths = write_outputs(result, args.out)
+        doc["outputs"] = {k: str(v) for k, v in paths.items()}
+    if args.json:
+        json.dump(doc, sys.stdout, indent=2)
+        sys.stdout.write("\n")
+    else:
+        print(f"{len(result.objects)} objects, ground plane {doc['ground_plane']}, {result.frames} frames, "
+              f"{doc['seconds'].get('total_s', 0):.1f} s")
+        for o in result.objects:
+            print(f"  #{o.id}: {o.volume_m3:.3f} ± {o.volume_error_m3:.3f} m³ (hull {o.volume_hull_m3:.3f} m³), "
+                  f"footprint {o.footprint_m2:.2f} m², height {o.height_m:.2f} m, centroid "
+                  f"[{o.centroid_m[0]:.2f}, {o.centroid_m[1]:.2f}, {o.centroid_m[2]:.2f}] m")
+        if args.out:
+            print(f"wrote {', '.join(doc['outputs'].values())}")
+    return 0
+
+
+def cmd_synth_scan(args: argparse.Namespace) -> int:
+    from sitelens.synth.scan import SynthScanConfig, synth_scan
+
+    w, h = args.size
+    kw = {}
+    if args.site:
+        kw["site_m"] = (float(args.site[0]), float(args.site[1]))
+    if args.kinds:
+        kw["kinds"] = tuple(k.strip() for k in args.kinds.split(",") if k.strip())
+    truth = synth_scan(args.out, args.seed, SynthScanConfig(frames=args.frames, width=w, height=h, **kw))
+    print(f"wrote {args.frames} frames ({w}×{h}) and {len(truth['piles'])} piles to {args.out}: "
+          + ", ".join(f"{p['kind']} {p['volume_m3']:.3f} m³" for p in truth["piles"]))
+    return 0

@@ -1,0 +1,360 @@
+"""``sitelens synth photos``: a textured synthetic building site seen from many camera poses.
+
+Buildings (boxes whose walls carry crops of real photographs, ``photo_textures/``), a
+cobbled ground and a scaffold of thin poles, ray-cast headless with Open3D's
+``RaycastingScene`` and a bilinear texture lookup. Each view is a JPEG with EXIF (make/model,
+focal length, capture time, GPS with consumer-grade noise); ``truth.json`` holds the exact
+poses, ``gcp.json`` control points (surveyed corners with their pixel positions).
+
+World frame: local ENU metres around ``origin`` (WGS84). Cameras: OpenCV axes (x right,
+y down, z forward), pinhole, principal point at the image centre, pixel centres at
+(u + 0.5, v + 0.5) as in COLMAP. x_cam = R_cam_from_world · x_world + t_cam_from_world.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import math
+import shutil
+import tempfile
+from dataclasses import dataclass
+from datetime import datetime, timedelta
+from fractions import Fraction
+from pathlib import Path
+
+import cv2
+import numpy as np
+import open3d as o3d
+import piexif
+from PIL import Image
+from tqdm import tqdm
+
+from sitelens.errors import InputError
+
+logger = logging.getLogger(__name__)
+
+TEXTURE_DIR = Path(__file__).with_name("photo_textures")
+SYNTH_MAKE, SYNTH_MODEL = "sitelens", "synthcam"   # sensor 6.4 mm wide in sitelens.io.exif.SENSOR_WIDTH_MM
+SENSOR_WIDTH_MM = 6.4
+FOCAL_OVER_WIDTH = 0.85                            # f_px = 0.85 · width (≈ 61° horizontal field of view)
+ORIGIN = (55.7040, 13.1910, 40.0)                  # a made-up site origin (lat°, lon°, ellipsoidal alt m)
+
+
+@dataclass(frozen=True)
+class Quad:
+    """A textured rectangle: corners (4, 3) ENU metres p0..p3 (counter-clockwise seen from outside),
+    texture file name (None: plain colour), uv (4, 2) texture coordinates of the corners."""
+
+    corners: np.ndarray
+    texture: str | None
+    uv: np.ndarray
+    colour: tuple[float, float, float] = (0.6, 0.6, 0.6)
+
+
+def _box_quads(x0: float, y0: float, w: float, d: float, h: float, textures: list[str], flip: int,
+               roof: str | None = None, z0: float = 0.0) -> list[Quad]:
+    p = [np.array(v, float) for v in [(x0, y0, z0), (x0 + w, y0, z0), (x0 + w, y0 + d, z0), (x0, y0 + d, z0)]]
+    up = np.array([0, 0, h], float)
+    quads = []
+    for k in range(4):
+        a, b = p[k], p[(k + 1) % 4]
+        uv = np.array([[0, 1], [1, 1], [1, 0], [0, 0]], float)
+        if (k + flip) % 2:
+            uv[:, 0] = 1 - uv[:, 0]
+        quads.append(Quad(np.array([a, b, b + up, a + up]), textures[k % len(textures)], uv))
+    if roof is not None:
+        quads.append(Quad(np.array([q + up for q in p]), roof, np.array([[0, 0], [2, 0], [2, 2], [0, 2]], float)))
+    return quads
+
+
+def _pole(a: np.ndarray, b: np.ndarray, r: float, colour) -> list[Quad]:
+    """A square tube of half-width r from a to b (solid colour)."""
+    axis = (b - a) / np.linalg.norm(b - a)
+    t = np.cross(axis, [0, 0, 1.0]) if abs(axis[2]) < 0.9 else np.cross(axis, [1.0, 0, 0])
+    t /= np.linalg.norm(t)
+    s = np.cross(axis, t)
+    offs = [r * (t + s), r * (-t + s), r * (-t - s), r * (t - s)]
+    uv = np.zeros((4, 2))
+    return [Quad(np.array([a + offs[k], a + offs[(k + 1) % 4], b + offs[(k + 1) % 4], b + offs[k]]), None, uv, colour)
+            for k in range(4)]
+
+
+def site_quads(rng: np.random.Generator) -> list[Quad]:
+    """Three buildings, ground, and a scaffold in front of the tallest building (ENU metres)."""
+    q: list[Quad] = []
+    g = 40.0
+    q.append(Quad(np.array([[-g, -g, 0], [g, -g, 0], [g, g, 0], [-g, g, 0]], float), "ground_cobbles_lund12.jpg",
+                  np.array([[0, 0], [20, 0], [20, 50], [0, 50]], float)))
+    jitter = rng.uniform(-0.5, 0.5, size=6)
+    q += _box_quads(-14 + jitter[0], 3 + jitter[1], 12, 8, 9,
+                    ["facade_brick_lund12.jpg", "facade_yellow_lund03.jpg", "facade_white_lund20.jpg",
+                     "facade_redbrick_lund26.jpg"], 0, roof="facade_redbrick_lund26.jpg")
+    q += _box_quads(4 + jitter[2], 4 + jitter[3], 10, 10, 12,
+                    ["facade_dom_berlin01.jpg", "facade_white_lund20.jpg", "facade_dom_berlin02.jpg",
+                     "facade_brick_lund12.jpg"], 1, roof="facade_dom_berlin02.jpg")
+    q += _box_quads(-6 + jitter[4], -14 + jitter[5], 14, 6, 7,
+                    ["facade_yellow_lund03.jpg", "facade_redbrick_lund26.jpg", "facade_dom_berlin02.jpg",
+                     "facade_dom_berlin01.jpg"], 1, roof="facade_white_lund20.jpg")
+    # scaffold: standards and ledgers 1.2 m in front of building 2's south wall
+    y = 4 + jitter[3] - 1.2
+    x0 = 4 + jitter[2]
+    steel, wood = (0.75, 0.72, 0.65), (0.55, 0.38, 0.2)
+    for i in range(5):
+        x = x0 + 0.5 + i * 2.25
+        q += _pole(np.array([x, y, 0.0]), np.array([x, y, 10.5]), 0.05, steel)
+    for k in range(1, 6):
+        z = 2.0 * k
+        q += _pole(np.array([x0 + 0.4, y, z]), np.array([x0 + 9.6, y, z]), 0.04, steel)
+        q += _pole(np.array([x0 + 0.4, y + 0.3, z - 0.05]), np.array([x0 + 9.6, y + 0.3, z - 0.05]), 0.12, wood)
+    return q
+
+
+def _load_textures(names: set[str]) -> dict[str, np.ndarray]:
+    out = {}
+    for n in names:
+        p = TEXTURE_DIR / n
+        if not p.is_file():
+            raise InputError(f"{p}: texture missing from the package")
+        out[n] = np.asarray(Image.open(p).convert("RGB"), dtype=np.float32) / 255.0
+    return out
+
+
+def _sample(tex: np.ndarray, uu: np.ndarray, vv: np.ndarray) -> np.ndarray:
+    """Bilinear texture lookup (cv2.remap) at (N,) pixel coordinates; maps laid out in rows of 4096."""
+    n = len(uu)
+    cols = 4096
+    rows = -(-n // cols)
+    mx = np.zeros(rows * cols, np.float32)
+    my = np.zeros(rows * cols, np.float32)
+    mx[:n], my[:n] = uu, vv
+    out = cv2.remap(tex, mx.reshape(rows, cols), my.reshape(rows, cols), cv2.INTER_LINEAR,
+                    borderMode=cv2.BORDER_WRAP)
+    return out.reshape(-1, 3)[:n]
+
+
+class SiteRenderer:
+    """Ray-casts the quads; ``render(K, R_cam_from_world, t, w, h)`` → (h, w, 3) uint8 RGB and (h, w) depth m."""
+
+    def __init__(self, quads: list[Quad], seed: int):
+        self.quads = quads
+        verts, tris, uvs = [], [], []
+        for i, qd in enumerate(quads):
+            verts.append(qd.corners)
+            tris += [[4 * i, 4 * i + 1, 4 * i + 2], [4 * i, 4 * i + 2, 4 * i + 3]]
+            uvs += [qd.uv[[0, 1, 2]], qd.uv[[0, 2, 3]]]
+        self.vertices = np.concatenate(verts).astype(np.float32)
+        self.triangles = np.array(tris, dtype=np.uint32)
+        self.tri_uv = np.array(uvs, dtype=np.float32)                          # (T, 3, 2)
+        self.tri_quad = np.repeat(np.arange(len(quads)), 2)
+        self.scene = o3d.t.geometry.RaycastingScene()
+        self.scene.add_triangles(o3d.core.Tensor(self.vertices), o3d.core.Tensor(self.triangles))
+        self.textures = _load_textures({qd.texture for qd in quads if qd.texture})
+        self.tex_names = sorted(self.textures)
+        # a smooth world-space brightness field makes repeated texture tiles distinguishable
+        rng = np.random.default_rng(seed + 7)
+        self.noise_k = rng.normal(size=(8, 3)) * 0.25
+        self.noise_p = rng.uniform(0, 2 * np.pi, size=8)
+        normals = []
+        for qd in quads:
+            n = np.cross(qd.corners[1] - qd.corners[0], qd.corners[3] - qd.corners[0])
+            normals.append(n / (np.linalg.norm(n) + 1e-12))
+        sun = np.array([0.4, -0.5, 0.77])
+        sun /= np.linalg.norm(sun)
+        self.shade = np.array([0.55 + 0.45 * abs(float(n @ sun)) for n in normals], dtype=np.float32)
+
+    def _brightness(self, x: np.ndarray) -> np.ndarray:
+        return 1.0 + 0.12 * np.sin(x @ self.noise_k.T + self.noise_p).mean(axis=1) * 2
+
+    def render(self, K: np.ndarray, R_cam_from_world: np.ndarray, t_cam_from_world: np.ndarray,
+               width: int, height: int, sky: tuple[float, float, float] = (0.62, 0.75, 0.92)
+               ) -> tuple[np.ndarray, np.ndarray]:
+        u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
+        pix = np.stack([u, v, np.ones_like(u)], -1).reshape(-1, 3)
+        d_cam = pix @ np.linalg.inv(K).T
+        d_world = d_cam @ R_cam_from_world          # = (R^T d_cam^T)^T
+        centre = -R_cam_from_world.T @ t_cam_from_world
+        rays = np.concatenate([np.broadcast_to(centre, d_world.shape), d_world], 1).astype(np.float32)
+        ans = self.scene.cast_rays(o3d.core.Tensor(rays))
+        t_hit = ans["t_hit"].numpy()
+        prim = ans["primitive_ids"].numpy().astype(np.int64)
+        buv = ans["primitive_uvs"].numpy()
+        hit = np.isfinite(t_hit)
+        img = np.empty((len(rays), 3), np.float32)
+        sky_v = np.array(sky, np.float32)
+        img[:] = sky_v * (0.9 + 0.1 * (v.reshape(-1) / height))[:, None]
+        idx = np.nonzero(hit)[0]
+        pr = prim[idx]
+        b1, b2 = buv[idx, 0], buv[idx, 1]
+        tuv = self.tri_uv[pr]
+        uvh = tuv[:, 0] * (1 - b1 - b2)[:, None] + tuv[:, 1] * b1[:, None] + tuv[:, 2] * b2[:, None]
+        qidx = self.tri_quad[pr]
+        col = np.empty((len(idx), 3), np.float32)
+        for qi in np.unique(qidx):
+            sel = qidx == qi
+            qd = self.quads[qi]
+            if qd.texture is None:
+                col[sel] = qd.colour
+                continue
+            tex = self.textures[qd.texture]
+            th, tw = tex.shape[:2]
+            uu = np.mod(uvh[sel, 0], 1.0) * (tw - 1)
+            vv = np.mod(uvh[sel, 1], 1.0) * (th - 1)
+            col[sel] = _sample(tex, uu, vv)
+        xw = centre + d_world[idx] * t_hit[idx, None]
+        img[idx] = col * (self.shade[qidx] * self._brightness(xw))[:, None]
+        depth = np.where(hit, t_hit * np.linalg.norm(d_cam, axis=1) / np.abs(d_cam[:, 2]), np.inf)
+        rgb = (np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8).reshape(height, width, 3)
+        return rgb, depth.reshape(height, width)
+
+    def visible(self, centre: np.ndarray, x: np.ndarray) -> bool:
+        """Is world point x (3,) seen from centre without occlusion?"""
+        d = x - centre
+        ans = self.scene.cast_rays(o3d.core.Tensor(np.concatenate([centre, d])[None].astype(np.float32)))
+        return bool(ans["t_hit"].numpy()[0] > 0.999)
+
+
+def look_at(centre: np.ndarray, target: np.ndarray, roll_deg: float = 0.0) -> np.ndarray:
+    """R_cam_from_world (3, 3) of an OpenCV camera at centre looking at target, world up = +z."""
+    z = target - centre
+    z /= np.linalg.norm(z)
+    x = np.cross(z, [0, 0, 1.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    R = np.stack([x, y, z])
+    c, s = math.cos(math.radians(roll_deg)), math.sin(math.radians(roll_deg))
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ R
+
+
+def camera_poses(n: int, rng: np.random.Generator) -> list[tuple[np.ndarray, np.ndarray]]:
+    """n (centre, R_cam_from_world) on a loop around the site: handheld (1.6 m) and mast/drone (5–9 m) heights."""
+    poses = []
+    for i in range(n):
+        a = 2 * np.pi * i / n + rng.uniform(-0.03, 0.03)
+        r = 27.0 + rng.uniform(-2, 2)
+        h = 1.6 + rng.uniform(-0.1, 0.1) if i % 3 else rng.uniform(5.0, 9.0)
+        c = np.array([r * math.cos(a), r * math.sin(a), h])
+        target = np.array([rng.uniform(-4, 4), rng.uniform(-4, 4), rng.uniform(3, 5)])
+        poses.append((c, look_at(c, target, rng.uniform(-3, 3))))
+    return poses
+
+
+def _rational(x: float, den: int = 10000) -> tuple[int, int]:
+    f = Fraction(x).limit_denominator(den)
+    return f.numerator, f.denominator
+
+
+def _dms(deg: float) -> tuple[tuple[int, int], ...]:
+    deg = abs(deg)
+    d = int(deg)
+    m = int((deg - d) * 60)
+    s = (deg - d - m / 60) * 3600
+    return (d, 1), (m, 1), (int(round(s * 1e6)), 1_000_000)
+
+
+def exif_bytes(width: int, height: int, focal_mm: float, when: datetime, lat: float, lon: float, alt: float) -> bytes:
+    """EXIF (piexif) with make/model, focal length, capture time and GPS (lat°, lon°, alt m)."""
+    zeroth = {piexif.ImageIFD.Make: SYNTH_MAKE, piexif.ImageIFD.Model: SYNTH_MODEL}
+    exif = {piexif.ExifIFD.FocalLength: _rational(focal_mm),
+            piexif.ExifIFD.FocalLengthIn35mmFilm: int(round(focal_mm / SENSOR_WIDTH_MM * 36)),
+            piexif.ExifIFD.DateTimeOriginal: when.strftime("%Y:%m:%d %H:%M:%S"),
+            piexif.ExifIFD.PixelXDimension: width, piexif.ExifIFD.PixelYDimension: height}
+    gps = {piexif.GPSIFD.GPSLatitudeRef: "N" if lat >= 0 else "S", piexif.GPSIFD.GPSLatitude: _dms(lat),
+           piexif.GPSIFD.GPSLongitudeRef: "E" if lon >= 0 else "W", piexif.GPSIFD.GPSLongitude: _dms(lon),
+           piexif.GPSIFD.GPSAltitudeRef: 0 if alt >= 0 else 1, piexif.GPSIFD.GPSAltitude: _rational(abs(alt), 1000)}
+    return piexif.dump({"0th": zeroth, "Exif": exif, "GPS": gps, "1st": {}, "thumbnail": None})
+
+
+def control_points(renderer: SiteRenderer, quads: list[Quad]) -> list[np.ndarray]:
+    """Surveyed points: the top and bottom corners of every building wall, (3,) ENU metres each."""
+    pts = []
+    for qd in quads[1:]:
+        if qd.texture is None or abs(qd.corners[0, 2] - qd.corners[1, 2]) > 1e-6 or qd.corners[2, 2] <= 0.1:
+            continue
+        if abs(qd.corners[0, 2] - qd.corners[2, 2]) < 1e-6:
+            continue  # roof
+        pts += [qd.corners[0] + [0, 0, 0.5], qd.corners[3] - [0, 0, 0.5]]
+    uniq = []
+    for p in pts:
+        if all(np.linalg.norm(p - u) > 0.5 for u in uniq):
+            uniq.append(p)
+    return uniq
+
+
+def write_photo_site(out: Path, *, seed: int = 0, n_views: int = 36, width: int = 1024, height: int = 768,
+                     gps_sigma_m: float = 2.0, gps_sigma_v_m: float | None = None, gcp_px_sigma: float = 0.5,
+                     quality: int = 92) -> dict:
+    """Render the site into out/ (images/view_NNN.jpg, truth.json, gcp.json); returns a summary dict.
+
+    gps_sigma_m: horizontal GPS noise (m, per axis, independent per photo); vertical noise is
+    gps_sigma_v_m (default 1.5 × horizontal). Written to a temp folder, renamed at the end.
+    """
+    from sitelens.reconstruct.georegister import EnuOrigin
+
+    if n_views < 3:
+        raise InputError(f"--views: need at least 3 views, got {n_views}")
+    if width < 64 or height < 48:
+        raise InputError(f"--width/--height: too small ({width}×{height})")
+    sv = 1.5 * gps_sigma_m if gps_sigma_v_m is None else gps_sigma_v_m
+    out = Path(out)
+    rng = np.random.default_rng(seed)
+    quads = site_quads(rng)
+    renderer = SiteRenderer(quads, seed)
+    f_px = FOCAL_OVER_WIDTH * width
+    K = np.array([[f_px, 0, width / 2], [0, f_px, height / 2], [0, 0, 1.0]])
+    focal_mm = f_px / width * SENSOR_WIDTH_MM
+    origin = EnuOrigin(*ORIGIN)
+    poses = camera_poses(n_views, rng)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    work = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    try:
+        (work / "images").mkdir()
+        t0 = datetime(2026, 5, 4, 9, 0, 0)
+        views = []
+        centres = np.array([c for c, _ in poses])
+        noise = np.column_stack([rng.normal(0, gps_sigma_m, (n_views, 2)), rng.normal(0, sv, n_views)])
+        gps_lla = origin.to_wgs84(centres + noise)
+        true_lla = origin.to_wgs84(centres)
+        for i, (c, R) in enumerate(tqdm(poses, desc="render photos", unit="view", disable=None)):
+            t = -R @ c
+            rgb, _ = renderer.render(K, R, t, width, height)
+            name = f"images/view_{i:03d}.jpg"
+            lat, lon, alt = gps_lla[i]
+            Image.fromarray(rgb).save(work / name, quality=quality,
+                                      exif=exif_bytes(width, height, focal_mm, t0 + timedelta(seconds=20 * i), lat, lon, alt))
+            views.append({"image": name.split("/", 1)[1], "R_cam_from_world": R.tolist(), "t_cam_from_world": t.tolist(),
+                          "center_enu_m": c.tolist(), "lat": true_lla[i, 0], "lon": true_lla[i, 1], "alt": true_lla[i, 2],
+                          "gps_lat": lat, "gps_lon": lon, "gps_alt": alt,
+                          "gps_error_m": float(np.linalg.norm(noise[i]))})
+        # control points seen (unoccluded, inside the frame) in at least 3 views
+        gcps = []
+        for k, X in enumerate(control_points(renderer, quads)):
+            obs = []
+            for v, (c, R) in zip(views, poses):
+                xc = R @ X + np.array(v["t_cam_from_world"])
+                if xc[2] <= 0.5:
+                    continue
+                uv = (K @ xc)[:2] / xc[2]
+                if not (5 <= uv[0] < width - 5 and 5 <= uv[1] < height - 5) or not renderer.visible(c, X):
+                    continue
+                obs.append({"image": v["image"], "px": (uv + rng.normal(0, gcp_px_sigma, 2)).tolist()})
+            if len(obs) >= 3:
+                gcps.append({"name": f"GCP{k:02d}", "enu_m": X.tolist(), "observations": obs})
+        struct = np.concatenate([qd.corners for qd in quads[1:]])
+        allp = np.concatenate([struct, centres])
+        extent = float(np.linalg.norm(allp.max(0) - allp.min(0)))
+        truth = {"origin": origin.to_dict(), "frame": "enu", "width": width, "height": height, "K": K.tolist(),
+                 "camera": {"model": "PINHOLE", "fx": f_px, "fy": f_px, "cx": width / 2, "cy": height / 2},
+                 "scene_extent_m": extent, "scene_extent_definition":
+                     "diagonal of the bounding box of the buildings, scaffold and camera centres",
+                 "gps_sigma_m": gps_sigma_m, "gps_sigma_v_m": sv, "seed": seed, "views": views}
+        (work / "truth.json").write_text(json.dumps(truth, indent=1))
+        (work / "gcp.json").write_text(json.dumps({"crs": "enu", "origin": origin.to_dict(), "points": gcps}, indent=1))
+        if out.exists():
+            shutil.rmtree(out)
+        work.rename(out)
+    except BaseException:
+        shutil.rmtree(work, ignore_errors=True)
+        raise
+    return {"out": str(out), "images": str(out / "images"), "truth": str(out / "truth.json"),
+            "gcp": str(out / "gcp.json"), "views": n_views, "control_points": len(gcps),
+            "scene_extent_m": extent, "focal_px": f_px}

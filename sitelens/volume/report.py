@@ -1,0 +1,89 @@
+"""Pictures and files of a volume result: top-view height map PNG, segmented PLY, JSON.
+
+All written atomically (temporary file, then rename).
+"""
+from __future__ import annotations
+
+import logging
+import os
+from pathlib import Path
+
+import numpy as np
+
+from sitelens.io.depth import write_json_atomic
+from sitelens.volume.pipeline import VolumeResult
+
+logger = logging.getLogger(__name__)
+
+
+def write_height_map_png(result: VolumeResult, path: Path, dpi: int = 110) -> Path:
+    """Top view (north up) of the height above ground (m) with each object's outline and volume."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    g, seg = result.grid, result.segmentation
+    h = np.where(np.isfinite(g.z), g.z - seg.ground_z, np.nan)
+    ny, nx = h.shape
+    ext = (g.x0, g.x0 + nx * g.cell, g.y0, g.y0 + ny * g.cell)
+    fig, ax = plt.subplots(figsize=(9, 9 * ny / max(nx, 1) + 0.8))
+    vmax = max([0.5] + [o.height_m for o in result.objects])
+    im = ax.imshow(h, origin="lower", extent=ext, cmap="terrain", vmin=-0.2, vmax=vmax, interpolation="nearest")
+    fig.colorbar(im, ax=ax, shrink=0.8, label="height above ground (m)")
+    X, Y = g.centres()
+    by_id = {o.id: o for o in result.objects}
+    for k in range(1, seg.n_objects + 1):
+        if k not in by_id:
+            continue
+        o = by_id[k]
+        ax.contour(X, Y, (seg.labels == k).astype(float), levels=[0.5], colors="red", linewidths=1.2)
+        ax.annotate(f"#{k}\n{o.volume_m3:.2f} m³\n±{o.volume_error_m3:.2f}", (o.centroid_m[0], o.centroid_m[1]),
+                    ha="center", va="center", fontsize=8, color="black",
+                    bbox=dict(boxstyle="round,pad=0.2", fc="white", alpha=0.75, lw=0))
+    ax.set_xlabel("x (m, east)")
+    ax.set_ylabel("y (m, north)")
+    ax.set_title(f"{len(result.objects)} objects, {sum(o.volume_m3 for o in result.objects):.2f} m³ total, grid {g.cell:g} m")
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp.png")
+    fig.savefig(tmp, dpi=dpi, bbox_inches="tight")
+    plt.close(fig)
+    os.replace(tmp, path)
+    return path
+
+
+def write_segmented_ply(result: VolumeResult, path: Path, max_points: int = 2_000_000) -> Path:
+    """The fused surface (cell centres, world metres) coloured by object: ground grey, objects
+    in distinct colours; filled cells darker. Decimated to at most ``max_points``."""
+    import open3d as o3d
+
+    g, seg = result.grid, result.segmentation
+    X, Y = g.centres()
+    ok = np.isfinite(g.z)
+    step = int(np.ceil(np.sqrt(ok.sum() / max_points))) if ok.sum() > max_points else 1
+    sl = (slice(None, None, step), slice(None, None, step))
+    ok, lab, filled = ok[sl], seg.labels[sl], g.filled[sl]
+    pts = np.column_stack([X[sl][ok], Y[sl][ok], g.z[sl][ok]])
+    rng = np.random.default_rng(0)
+    palette = np.vstack([[0.6, 0.6, 0.6], rng.uniform(0.15, 1.0, (max(seg.n_objects, 1), 3))])
+    col = palette[lab[ok]]
+    col[filled[ok]] *= 0.6
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    pcd.colors = o3d.utility.Vector3dVector(col)
+    path = Path(path)
+    tmp = path.with_name(path.stem + ".tmp.ply")
+    if not o3d.io.write_point_cloud(str(tmp), pcd, write_ascii=False):
+        raise OSError(f"{path}: could not write PLY")
+    os.replace(tmp, path)
+    return path
+
+
+def write_outputs(result: VolumeResult, out_dir: Path) -> dict[str, Path]:
+    """``volume.json``, ``height_map.png`` and ``segmented.ply`` into ``out_dir``."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = {"json": out_dir / "volume.json", "png": out_dir / "height_map.png", "ply": out_dir / "segmented.ply"}
+    write_height_map_png(result, paths["png"])
+    write_segmented_ply(result, paths["ply"])
+    write_json_atomic(paths["json"], result.to_json())
+    return paths

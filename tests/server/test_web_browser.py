@@ -1,0 +1,142 @@
+"""A real browser on the live page while a replayed stream runs (Playwright driving Debian's chromium).
+
+Two pages at once — an operator's and a viewer's — must both see the footprints arrive, the
+frame warped onto the drawing, an annotation made on the other page, and a follow-up that a
+later frame of the flight closes.
+"""
+from __future__ import annotations
+
+import asyncio
+import os
+import shutil
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sitelens.geo.homography import apply_homography
+
+CHROMIUM = Path("/usr/bin/chromium")
+ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+        "--disable-component-update", "--disable-sync", "--no-first-run"]
+
+pytestmark = pytest.mark.skipif(not CHROMIUM.exists(), reason="Debian's chromium is not installed (make setup)")
+
+
+def _replay(url: str, jpegs: list[bytes], fps: float, token: str, out: dict) -> None:
+    from sitelens.stream_client import SourceFrame, replay
+
+    frames = [SourceFrame(index=i, name=f"frames/f{i:04d}.jpg", t_s=i / fps, load=lambda b=b: b)
+              for i, b in enumerate(jpegs)]
+    try:
+        out["summary"], _ = asyncio.run(replay(url, frames, fps, token=token))
+    except Exception as e:  # reported by the test, not swallowed
+        out["error"] = e
+
+
+def _drawing_point(page, x_m: float, y_m: float, info: dict) -> tuple[float, float]:
+    """Screen position of a drawing point (metres) on the page's overlay."""
+    box = page.locator("#overlay").bounding_box()
+    u = x_m * info["px_per_m"] / info["width_px"]
+    v = (info["height_px"] - y_m * info["px_per_m"]) / info["height_px"]
+    return box["x"] + u * box["width"], box["y"] + v * box["height"]
+
+
+def test_two_viewers_see_footprints_annotations_and_followups(site, tokens, flight, jpegs, settings, tmp_path):
+    from playwright.sync_api import sync_playwright
+
+    from sitelens.server.runner import serve_in_background
+
+    url, stop = serve_in_background([site.root], settings=settings)
+    ws_url = url.replace("http://", "ws://") + "/api/sites/demo/stream"
+    info = {"px_per_m": site.config.px_per_m, "width_px": site.config.width_px, "height_px": site.config.height_px}
+    replay_out: dict = {}
+    try:
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=ARGS)
+            ctx_op = browser.new_context(viewport={"width": 1400, "height": 900})
+            ctx_view = browser.new_context(viewport={"width": 1200, "height": 800})
+            op, viewer = ctx_op.new_page(), ctx_view.new_page()
+            errors: list[str] = []
+            for pg in (op, viewer):
+                pg.on("pageerror", lambda e: errors.append(str(e)))
+            op.goto(f"{url}/sites/demo/live?token={tokens['operator']}")
+            viewer.goto(f"{url}/sites/demo/live?token={tokens['viewer']}")
+            for pg in (op, viewer):
+                pg.wait_for_selector("body[data-ready='1']", timeout=15000)
+                pg.wait_for_selector("#conn.live", timeout=15000)
+
+            t = threading.Thread(target=_replay, args=(ws_url, jpegs, 6.0, tokens["operator"], replay_out))
+            t.start()
+            # footprints arrive on both pages
+            for pg in (op, viewer):
+                pg.wait_for_function("document.querySelectorAll('#trail polygon').length >= 3", timeout=20000)
+            # ask for a close-up of a region the end of the flight sees at ~1.3 cm/px (asked: 2 cm/px)
+            op.check("input[name=mode][value=followup]")
+            op.fill("#gsd", "2")
+            x0, y0 = _drawing_point(op, 11.2, 7.4, info)
+            x1, y1 = _drawing_point(op, 12.2, 6.5, info)
+            op.mouse.move(x0, y0)
+            op.mouse.down()
+            op.mouse.move((x0 + x1) / 2, (y0 + y1) / 2)
+            op.mouse.move(x1, y1)
+            op.mouse.up()
+            viewer.wait_for_selector("#followups rect.followup", timeout=10000)
+            # annotate a drawing point on the operator's page: the viewer's page shows it too
+            op.check("input[name=mode][value=point]")
+            op.fill("#label", "crack")
+            op.fill("#note", "hairline, by the window sill")
+            cx, cy = _drawing_point(op, 5.0, 4.0, info)
+            op.mouse.click(cx, cy)
+            viewer.wait_for_function("document.body.dataset.annotations === '1'", timeout=10000)
+            assert viewer.locator("#ann-list li b").first.inner_text() == "crack"
+            # annotate on the frame panel at a frame pixel: mapped through that frame's homography
+            op.wait_for_function("state.frameShown && state.frameShown.ok", timeout=10000)
+            shown = op.evaluate("state.frameShown")
+            fbox = op.locator("#frame").bounding_box()
+            op.mouse.click(fbox["x"] + fbox["width"] * 0.5, fbox["y"] + fbox["height"] * 0.5)
+            viewer.wait_for_function("document.body.dataset.annotations === '2'", timeout=10000)
+            # a viewer may not annotate: the page says why
+            viewer.fill("#label", "not allowed")
+            vx, vy = _drawing_point(viewer, 8.0, 8.0, info)
+            viewer.mouse.click(vx, vy)
+            viewer.wait_for_selector("#message.error", timeout=10000)
+            assert "403" in viewer.locator("#message").inner_text()
+
+            t.join(timeout=60)
+            assert not t.is_alive() and "error" not in replay_out, replay_out
+            summary = replay_out["summary"]
+            assert summary.registered >= 0.8 * len(jpegs), summary
+            # the follow-up was closed by a later frame, and both pages show it closed
+            for pg in (op, viewer):
+                pg.wait_for_selector("#followups rect.followup.closed", timeout=10000)
+            n_trail = op.evaluate("document.querySelectorAll('#trail polygon').length")
+            assert n_trail >= 10
+            assert op.evaluate("getComputedStyle(document.getElementById('warped')).visibility") == "visible"
+            assert op.evaluate("document.getElementById('warped').style.transform").startswith("matrix3d(")
+            assert int(op.evaluate("document.body.dataset.registrations")) >= summary.registered * 0.8
+            shot = tmp_path / "live.png"
+            op.screenshot(path=str(shot), full_page=True)
+            if os.environ.get("SITELENS_SCREENSHOT_DIR"):
+                shutil.copy(shot, Path(os.environ["SITELENS_SCREENSHOT_DIR"]) / "live.png")
+            assert shot.stat().st_size > 20000
+            assert not errors, errors
+            browser.close()
+    finally:
+        stop()
+
+    from sitelens.store import AnnotationRow, FollowupRow
+
+    with site.store.session() as s:
+        anns = s.query(AnnotationRow).order_by(AnnotationRow.id).all()
+        fu = s.query(FollowupRow).one()
+        assert len(anns) == 2 and fu.status == "closed" and fu.closed_by_frame
+        # the click on the drawing landed where it was aimed (one display pixel ≈ 3 cm here)
+        assert abs(anns[0].x_m - 5.0) < 0.06 and abs(anns[0].y_m - 4.0) < 0.06
+        # the click on the frame: its pixel mapped through the frame's registration, checked against truth
+        a = anns[1]
+        assert a.frame == shown["name"] and a.frame_px is not None
+        truth = apply_homography(flight.H_drawing_from_frame[shown["index"]], np.array([a.frame_px]))[0]
+        assert np.hypot(a.x_m - truth[0], a.y_m - truth[1]) < 0.05
+        assert a.snapshot  # the frame crop kept as the annotation's snapshot

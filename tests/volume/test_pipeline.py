@@ -1,0 +1,86 @@
+"""End to end: a small synthetic scan measured with poses given, through the library and the CLI."""
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from sitelens.cli import main
+from sitelens.volume.pipeline import measure_scan
+
+
+def _errors(result, truth):
+    errs = []
+    for p in truth["piles"]:
+        o = min(result.objects, key=lambda o: math.dist(o.centroid_m[:2], p["center_m"]))
+        assert math.dist(o.centroid_m[:2], p["center_m"]) < 0.3, p["kind"]
+        errs.append((o.volume_m3 - p["volume_m3"]) / p["volume_m3"])
+    return np.array(errs)
+
+
+def test_end_to_end_volumes_with_poses_given(small_scan):
+    scan, truth = small_scan
+    r = measure_scan(scan, grid_m=0.10)
+    assert len(r.objects) == len(truth["piles"])  # every pile found, none merged, no false ones
+    errs = _errors(r, truth)
+    # 30 frames at 212×120 with D435-like noise: a coarse scan; the benchmark measures 848×480
+    assert np.all(np.abs(errs) < 0.12), errs
+    assert np.mean(np.abs(errs)) < 0.06, errs
+    for o in r.objects:
+        assert o.volume_hull_m3 > o.volume_m3  # the hull of noisy points over-estimates
+        assert 0 < o.volume_error_m3 < 0.2 * o.volume_m3
+        assert o.complete and o.footprint_m2 > 0.5
+    a, b, c, d = r.ground.plane
+    assert c > 0.99 and math.isclose(a * a + b * b + c * c, 1.0, rel_tol=1e-9)
+    assert r.frames == 30 and set(r.seconds) >= {"read_s", "icp_s", "ground_s", "segment_s", "measure_s", "total_s"}
+
+
+def test_ransac_and_no_icp_give_the_same_objects(small_scan):
+    scan, truth = small_scan
+    r1 = measure_scan(scan, grid_m=0.10, icp=False, ground_method="ransac")
+    r2 = measure_scan(scan, grid_m=0.10)
+    assert len(r1.objects) == len(r2.objects) == len(truth["piles"])
+    v1 = sorted(o.volume_m3 for o in r1.objects)
+    v2 = sorted(o.volume_m3 for o in r2.objects)
+    assert np.allclose(v1, v2, rtol=0.05)
+
+
+def test_cli_volume_json_and_outputs(small_scan, tmp_path, capsys):
+    scan, truth = small_scan
+    out = tmp_path / "out"
+    assert main(["volume", str(scan), "--grid", "0.1", "--json", "--out", str(out)]) == 0
+    doc = json.loads(capsys.readouterr().out)  # stdout is exactly one JSON document
+    assert set(doc) >= {"objects", "ground_plane", "frames", "seconds"}
+    assert len(doc["objects"]) == len(truth["piles"]) and len(doc["ground_plane"]) == 4
+    o = doc["objects"][0]
+    assert set(o) >= {"volume_m3", "volume_hull_m3", "footprint_m2", "height_m", "centroid_m", "volume_error_m3"}
+    assert len(o["centroid_m"]) == 3
+    for name in ("volume.json", "height_map.png", "segmented.ply"):
+        assert (out / name).stat().st_size > 100
+    assert json.loads((out / "volume.json").read_text())["objects"] == doc["objects"]
+    import open3d as o3d
+
+    pcd = o3d.io.read_point_cloud(str(out / "segmented.ply"))
+    cols = np.asarray(pcd.colors)
+    assert len(pcd.points) > 1000 and len(np.unique(cols.round(3), axis=0)) >= len(truth["piles"]) + 1
+    from PIL import Image
+
+    assert Image.open(out / "height_map.png").size[0] > 300
+
+
+def test_cli_synth_scan(tmp_path, capsys):
+    out = tmp_path / "s"
+    assert main(["synth", "scan", str(out), "--seed", "2", "--frames", "4", "--size", "64x48", "--site", "9x7", "--kinds", "cone,box"]) == 0
+    assert len(list((out / "depth").glob("*.png"))) == 4
+    assert "m³" in capsys.readouterr().out
+    assert main(["synth", "scan", str(out), "--seed", "2", "--frames", "4", "--size", "64x48"]) == 2  # not empty
+
+
+def test_demo_runs(tmp_path):
+    from sitelens.volume.demo import run_demo
+
+    s = run_demo(tmp_path)
+    assert s["objects"] == 4 and all(abs(r["error_pct"]) < 8 for r in s["piles"])
+    assert (tmp_path / "height_map.png").exists()
