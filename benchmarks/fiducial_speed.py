@@ -9,6 +9,10 @@ Also the detected corners against the truth's exact ``corners_px`` (px), ms per 
 with the detect/refine/homography breakdown, and ``localize_fiducial`` with all map markers
 (latency median/p90).
 
+Wall times inflate when other work shares the CPU; ``cpu_ms`` (process time of the call, all
+OpenCV threads summed) is what the call itself costs, and ``load_avg_1min`` says how busy the
+machine was. ``--set FIELD=VALUE`` overrides a :class:`FiducialConf` field.
+
 Without a scene (``--render N``), N 1280×720 frames of a 24-marker board rendered here with exact
 corners (4× supersampled ``cv2.warpPerspective``, area-downsampled, blurred, noised) give the
 corner errors and timings.
@@ -19,8 +23,10 @@ corner errors and timings.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
+import os
 import sys
 import time
 from pathlib import Path
@@ -44,7 +50,7 @@ def _q(a: list[float] | np.ndarray, qs=(50, 90, 95)) -> dict[str, float | None]:
     return {f"p{q}": round(float(np.percentile(a, q)), 4) for q in qs} | {"max": round(float(a.max()), 4), "n": int(a.size)}
 
 
-def evaluate_scene(scene: Path, modes: list[str], max_frames: int | None) -> dict[str, Any]:
+def evaluate_scene(scene: Path, modes: list[str], max_frames: int | None, overrides: dict[str, Any]) -> dict[str, Any]:
     """The paper's reference/test-marker protocol on every frame of ``scene``, per refinement mode."""
     sc = json.loads((scene / "scene.json").read_text())
     truth = json.loads((scene / "truth.json").read_text())
@@ -56,8 +62,8 @@ def evaluate_scene(scene: Path, modes: list[str], max_frames: int | None) -> dic
     out: dict[str, Any] = {"scene": str(scene), "frames": len(images), "reference_ids": sorted(ref_ids),
                            "width": int(images[0][1].shape[1]), "height": int(images[0][1].shape[0]), "modes": {}}
     for mode in modes:
-        conf = FiducialConf(refinement=mode)
-        err_cm, err_px, ms, t_det, t_ref, t_h, lat = [], [], [], [], [], [], []
+        conf = FiducialConf(**(overrides | {"refinement": mode}))
+        err_cm, err_px, ms, t_det, t_ref, t_h, lat, cpu = [], [], [], [], [], [], [], []
         no_ref = 0
         for f, img in tqdm(images, desc=f"fiducial {mode}", disable=None, file=sys.stderr):
             t0 = time.perf_counter()
@@ -81,7 +87,9 @@ def evaluate_scene(scene: Path, modes: list[str], max_frames: int | None) -> dic
                 for i, q in det.items():
                     if i not in ref_ids:
                         err_cm.extend(100 * np.linalg.norm(apply_homography(H, q) - mm.corners_drawing_m[i], axis=1))
+            c0 = time.process_time()
             reg = localize_fiducial(img, mm, name=f, conf=conf)  # all map markers, as served
+            cpu.append((time.process_time() - c0) * 1000)
             lat.append(reg.latency_ms)
         e = np.asarray(err_cm)
         out["modes"][mode] = {
@@ -93,7 +101,11 @@ def evaluate_scene(scene: Path, modes: list[str], max_frames: int | None) -> dic
             "timings_ms_median": {"detect": round(float(np.median(t_det)), 2), "refine": round(float(np.median(t_ref)), 2),
                                   "homography": round(float(np.median(t_h)), 2)},
             "localize_fiducial_latency_ms": {"median": round(float(np.median(lat)), 2),
-                                             "p90": round(float(np.percentile(lat, 90)), 2)},
+                                             "p90": round(float(np.percentile(lat, 90)), 2),
+                                             "max": round(float(np.max(lat)), 2)},
+            "localize_fiducial_cpu_ms": {"median": round(float(np.median(cpu)), 2),
+                                         "p90": round(float(np.percentile(cpu, 90)), 2),
+                                         "max": round(float(np.max(cpu)), 2)},
         }
     return out
 
@@ -134,7 +146,7 @@ def render(mm: MarkerMap, H_frame_from_drawing: np.ndarray, rng: np.random.Gener
     return cv2.cvtColor(np.clip(lo, 0, 255).round().astype(np.uint8), cv2.COLOR_GRAY2BGR), truth
 
 
-def evaluate_rendered(n: int, modes: list[str], seed: int = 0) -> dict[str, Any]:
+def evaluate_rendered(n: int, modes: list[str], overrides: dict[str, Any], seed: int = 0) -> dict[str, Any]:
     rng = np.random.default_rng(seed)
     mm = board()
     frames = []
@@ -146,14 +158,16 @@ def evaluate_rendered(n: int, modes: list[str], seed: int = 0) -> dict[str, Any]
         frames.append(render(mm, H, rng) + (H,))
     out: dict[str, Any] = {"rendered_frames": n, "width": 1280, "height": 720, "markers_per_frame": len(mm.ids), "modes": {}}
     for mode in modes:
-        conf = FiducialConf(refinement=mode)
-        err_px, err_cm, lat, t_det, t_ref, t_h, found = [], [], [], [], [], [], 0
+        conf = FiducialConf(**(overrides | {"refinement": mode}))
+        err_px, err_cm, lat, cpu, t_det, t_ref, t_h, found = [], [], [], [], [], [], [], 0
         for img, truth, H_f_d in frames:
             det = detect_markers(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY), mm.dictionary, conf)
             found += len(det)
             for i, q in det.items():
                 err_px.extend(np.linalg.norm(q - truth[i], axis=1))
+            c0 = time.process_time()
             reg = localize_fiducial(img, mm, name="rendered", conf=conf)
+            cpu.append((time.process_time() - c0) * 1000)
             lat.append(reg.latency_ms)
             t_det.append(reg.timings_ms["detect"]), t_ref.append(reg.timings_ms["refine"]), t_h.append(reg.timings_ms["homography"])
             if reg.ok:
@@ -162,6 +176,7 @@ def evaluate_rendered(n: int, modes: list[str], seed: int = 0) -> dict[str, Any]
                 err_cm.extend(100 * np.linalg.norm(apply_homography(reg.H_drawing_from_frame, grid) - true_m, axis=1))
         out["modes"][mode] = {"markers_found": found, "corner_error_px": _q(err_px), "frame_grid_error_cm": _q(err_cm),
                               "latency_ms": {"median": round(float(np.median(lat)), 2), "p90": round(float(np.percentile(lat, 90)), 2)},
+                              "cpu_ms": {"median": round(float(np.median(cpu)), 2), "p90": round(float(np.percentile(cpu, 90)), 2)},
                               "timings_ms_median": {"detect": round(float(np.median(t_det)), 2),
                                                     "refine": round(float(np.median(t_ref)), 2),
                                                     "homography": round(float(np.median(t_h)), 2)}}
@@ -174,8 +189,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--render", type=int, default=0, metavar="N", help="render N frames instead of reading a scene")
     ap.add_argument("--modes", default=",".join(REFINEMENTS), help=f"refinement modes, comma-separated ({', '.join(REFINEMENTS)})")
     ap.add_argument("--frames", type=int, default=None, help="at most this many scene frames")
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="override a FiducialConf field, e.g. --set adaptive_thresh_win_step=20 (repeatable)")
+    ap.add_argument("--threads", type=int, default=None, help="cv2.setNumThreads (default: OpenCV's)")
     ap.add_argument("--json", action="store_true", help="print one JSON document on stdout")
     args = ap.parse_args(argv)
+    if args.threads is not None:
+        cv2.setNumThreads(args.threads)
+    fields = {f.name: f for f in dataclasses.fields(FiducialConf)}
+    overrides: dict[str, Any] = {}
+    for item in args.set:
+        key, _, value = item.partition("=")
+        if key not in fields or key == "refinement":
+            ap.error(f"--set {item}: not a FiducialConf field (one of {', '.join(k for k in fields if k != 'refinement')})")
+        overrides[key] = json.loads(value) if value not in ("True", "False") else value == "True"
     logging.basicConfig(level=logging.WARNING, stream=sys.stderr)
     modes = [m.strip() for m in args.modes.split(",") if m.strip()]
     bad = [m for m in modes if m not in REFINEMENTS]
@@ -184,10 +211,12 @@ def main(argv: list[str] | None = None) -> int:
     if args.scene is not None:
         if not (args.scene / "scene.json").is_file():
             ap.error(f"{args.scene}: not a synthetic scene (no scene.json)")
-        res = evaluate_scene(args.scene, modes, args.frames)
+        res = evaluate_scene(args.scene, modes, args.frames, overrides)
     else:
-        res = evaluate_rendered(args.render or 10, modes)
+        res = evaluate_rendered(args.render or 10, modes, overrides)
     res["cpu_threads"] = cv2.getNumThreads()
+    res["conf_overrides"] = overrides
+    res["load_avg_1min"] = round(os.getloadavg()[0], 2)  # wall times inflate when the CPU is shared
     if args.json:
         print(json.dumps(res, indent=1))
     else:
@@ -198,7 +227,8 @@ def main(argv: list[str] | None = None) -> int:
 def print_table(res: dict[str, Any]) -> None:
     """One line per refinement mode."""
     what = res.get("scene") or f"{res['rendered_frames']} rendered frames"
-    print(f"fiducial registration on {what} ({res['width']}x{res['height']}, {res['cpu_threads']} threads)")
+    print(f"fiducial registration on {what} ({res['width']}x{res['height']}, {res['cpu_threads']} threads, "
+          f"load average {res['load_avg_1min']}, overrides {res['conf_overrides']})")
     for mode, r in res["modes"].items():
         px = r["corner_error_px"]
         t = r["timings_ms_median"]
@@ -206,11 +236,12 @@ def print_table(res: dict[str, Any]) -> None:
             cm = r["test_corner_error_cm"]
             acc = (f"test corners cm p50 {cm['p50']} p90 {cm['p90']} p95 {cm['p95']} max {cm['max']} "
                    f"<1cm {r['fraction_below_1cm']} | ")
-            ms = f"{r['ms_per_frame_median']} ms/frame, localize {r['localize_fiducial_latency_ms']['median']} ms"
+            ms = (f"{r['ms_per_frame_median']} ms/frame, localize {r['localize_fiducial_latency_ms']['median']} ms "
+                  f"(cpu {r['localize_fiducial_cpu_ms']['median']} ms)")
         else:
             cm = r["frame_grid_error_cm"]
             acc = f"frame grid cm p95 {cm['p95']} max {cm['max']} | "
-            ms = f"localize {r['latency_ms']['median']} ms (p90 {r['latency_ms']['p90']})"
+            ms = f"localize {r['latency_ms']['median']} ms (p90 {r['latency_ms']['p90']}, cpu {r['cpu_ms']['median']} ms)"
         print(f"{mode:9s} {acc}corner px p50 {px['p50']} p95 {px['p95']} max {px['max']} | {ms} "
               f"[detect {t['detect']}, refine {t['refine']}, homography {t['homography']}]")
 

@@ -29,7 +29,9 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 DATA = Path(os.environ.get("SITELENS_DATA", REPO.parent / "shared" / "data"))
-CLOUDS = {"drone_brighton_beach": "drone_brighton_beach/model.laz", "lidar_autzen": "lidar_autzen/autzen_trim.laz"}
+# (file, grid m): the ODM cloud is dense (~90 pts/m²), the LiDAR tile sparse (~2 pts/m², in feet)
+CLOUDS = {"drone_brighton_beach": ("drone_brighton_beach/model.laz", 0.25),
+          "lidar_autzen": ("lidar_autzen/autzen_trim.laz", 1.0)}
 
 
 def _child(kind: str, path: str, kw: dict, q) -> None:
@@ -132,12 +134,11 @@ def main(argv: list[str] | None = None) -> int:
             runs.append(row)
     clouds = []
     if not args.no_clouds:
-        for name, rel in CLOUDS.items():
+        for name, (rel, grid) in CLOUDS.items():
             path = DATA / rel
             if not path.exists():
                 clouds.append({"cloud": name, "skipped": f"{path} not present"})
                 continue
-            grid = max(args.grids[0], 0.25)
             print(f"cloud {name} grid {grid} …", file=sys.stderr)
             doc = run_isolated("cloud", path, grid_m=grid)
             if "error" in doc:

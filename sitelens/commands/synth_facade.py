@@ -18,14 +18,15 @@ def _size(text: str) -> tuple[int, int]:
 
 def add_commands(sub: argparse._SubParsersAction, synth_sub: argparse._SubParsersAction) -> None:
     p = synth_sub.add_parser("facade", help="a facade, its drawing, reference photos, markers and a drone flight with exact truth",
-                             description=__doc__.splitlines()[0])
+                             description="Write a synthetic facade scene with exact ground truth (layout: docs/SCENE_FORMAT.md).")
     p.add_argument("out", type=Path, help="output folder (must not exist or be empty)")
     p.add_argument("--seed", type=int, default=0, help="random seed; the same seed writes the same scene (default 0)")
     p.add_argument("--frames", type=int, default=120, help="frames of the flight (default 120)")
     p.add_argument("--size", type=_size, default=(1280, 720), help="frame size WIDTHxHEIGHT (default 1280x720)")
     p.add_argument("--texture", default="default",
                    help="'default' (photos shipped with sitelens) or a folder of facade photos to texture the wall with")
-    p.add_argument("--duration", type=float, default=30.0, help="flight duration in seconds (default 30; fps = frames / duration)")
+    p.add_argument("--duration", type=float, default=30.0, help="seconds of flight recorded (default 30 = the whole route; fps = frames / duration; "
+                        "a shorter duration records the start of the route, e.g. --frames 150 --duration 5 is a 30 fps clip)")
     p.add_argument("--json", action="store_true", help="print the written paths as one JSON document on stdout")
     p.set_defaults(func=run)
 

@@ -54,13 +54,16 @@ def cmd_volume(args: argparse.Namespace) -> int:
     src: Path = args.scan
     if src.suffix.lower() in POINT_CLOUD_SUFFIXES:
         result = measure_point_cloud(src, grid_m=args.grid, ground_method=args.ground, keep_partial=args.keep_partial)
-    else:
-        if src.suffix.lower() in BAG_SUFFIXES or (src.is_dir() and any(src.glob("*.db3")) and not (src / "depth").is_dir()):
-            from sitelens.io.realsense import bag_to_scan
-            import tempfile
+    elif src.suffix.lower() in BAG_SUFFIXES:
+        import tempfile
 
-            tmp = Path(tempfile.mkdtemp(prefix="sitelens-bag-"))
-            src = bag_to_scan(src, tmp / "scan")
+        from sitelens.io.realsense import bag_to_scan
+
+        with tempfile.TemporaryDirectory(prefix="sitelens-bag-") as tmp:
+            scan = bag_to_scan(src, Path(tmp) / "scan")
+            result = measure_scan(scan, grid_m=args.grid, fuse=args.fuse, icp=not args.no_icp,
+                                  ground_method=args.ground, keep_partial=args.keep_partial)
+    else:
         result = measure_scan(src, grid_m=args.grid, fuse=args.fuse, icp=not args.no_icp,
                               ground_method=args.ground, keep_partial=args.keep_partial)
     doc = result.to_json()

@@ -135,17 +135,21 @@ def to_csv(records: Iterable[AnnotationRecord], geo: FacadeGeo | None) -> str:
 
 # -- BCF -----------------------------------------------------------------------------------
 def drawing_crop_png(site: Site, xy_m: tuple[float, float], *, half_size_m: float = 2.0,
-                     out_px: int = 400) -> bytes:
-    """A square crop of the drawing around ``xy_m`` with a red cross on the point, as PNG bytes."""
-    img = site.drawing()
+                     out_px: int = 400, drawing: np.ndarray | None = None) -> bytes:
+    """A square crop of the drawing around ``xy_m`` with a red cross on the point, as PNG bytes.
+
+    ``drawing``: the site's drawing raster when the caller has it already (read once per export).
+    """
+    img = site.drawing() if drawing is None else drawing
     ppm = site.config.px_per_m
     u, v = drawing_to_pixel(np.array([xy_m]), ppm, img.shape[0])[0]
     r = max(int(round(half_size_m * ppm)), 8)
-    pad = cv2.copyMakeBorder(img, r, r, r, r, cv2.BORDER_CONSTANT, value=(235, 235, 235))
-    cu, cv_ = int(round(u)) + r, int(round(v)) + r
-    cu = int(np.clip(cu, r, pad.shape[1] - r))
-    cv_ = int(np.clip(cv_, r, pad.shape[0] - r))
-    crop = pad[cv_ - r:cv_ + r, cu - r:cu + r]
+    cu, cv_ = int(round(u)), int(round(v))
+    crop = np.full((2 * r, 2 * r, 3), 235, np.uint8)  # beyond the drawing's edge: light grey
+    h, w = img.shape[:2]
+    x0, y0, x1, y1 = max(cu - r, 0), max(cv_ - r, 0), min(cu + r, w), min(cv_ + r, h)
+    if x1 > x0 and y1 > y0:
+        crop[y0 - (cv_ - r):y1 - (cv_ - r), x0 - (cu - r):x1 - (cu - r)] = img[y0:y1, x0:x1]
     crop = cv2.resize(crop, (out_px, out_px), interpolation=cv2.INTER_AREA)
     c = out_px // 2
     cv2.drawMarker(crop, (c, c), (0, 0, 255), cv2.MARKER_CROSS, out_px // 8, 2, cv2.LINE_AA)
@@ -155,7 +159,7 @@ def drawing_crop_png(site: Site, xy_m: tuple[float, float], *, half_size_m: floa
     return png.tobytes()
 
 
-def snapshot_png(site: Site, r: AnnotationRecord) -> bytes:
+def snapshot_png(site: Site, r: AnnotationRecord, drawing: np.ndarray | None = None) -> bytes:
     """The annotation's snapshot as PNG: its stored frame crop when there is one, else a drawing crop."""
     if r.snapshot:
         try:
@@ -170,7 +174,7 @@ def snapshot_png(site: Site, r: AnnotationRecord) -> bytes:
                 if ok:
                     return png.tobytes()
             logger.warning("annotation %s: snapshot %s is unreadable; using a drawing crop", r.id, p)
-    return drawing_crop_png(site, (r.x_m, r.y_m))
+    return drawing_crop_png(site, (r.x_m, r.y_m), drawing=drawing)
 
 
 def to_bcfzip(site: Site, records: Iterable[AnnotationRecord], version: str = "2.1", *,
@@ -180,7 +184,8 @@ def to_bcfzip(site: Site, records: Iterable[AnnotationRecord], version: str = "2
 
     geo = site.config.geo
     az = 90.0 if geo is None else float(geo.azimuth_deg)
-    ok, drawing_png = cv2.imencode(".png", site.drawing())
+    drawing = site.drawing()
+    ok, drawing_png = cv2.imencode(".png", drawing)
     if not ok:
         raise SiteError(f"{site.drawing_path()}: could not encode the drawing")
     project = BcfProject(name=site.config.name, drawing_name=site.config.drawing, drawing_png=drawing_png.tobytes())
@@ -194,7 +199,7 @@ def to_bcfzip(site: Site, records: Iterable[AnnotationRecord], version: str = "2
         topics.append(BcfTopic(
             key=str(r.id), title=r.label.strip() or f"annotation {r.id}", created=r.created,
             author=r.author.strip() or "sitelens", description=f"{r.label} {where}.",
-            labels=(r.label,) if r.label.strip() else (), comment=r.note, snapshot_png=snapshot_png(site, r),
+            labels=(r.label,) if r.label.strip() else (), comment=r.note, snapshot_png=snapshot_png(site, r, drawing),
             view=OrthoView(target_drawing_m=(r.x_m, r.y_m), height_m=view_height_m, aspect=1.0, azimuth_deg=az),
             marker_drawing_m=(r.x_m, r.y_m), index=r.id))
     return bcfzip_bytes(topics, project, version)

@@ -294,11 +294,12 @@ def bcfzip_bytes(topics: Iterable[BcfTopic], project: BcfProject, version: str =
             z.writestr("extensions.xml", extensions_xml(topics, project))
             z.writestr("documents.xml", documents_xml(project))
             if project.drawing_png is not None:
-                z.writestr(f"documents/{guid(project.name, 'drawing', 'document')}", project.drawing_png)
+                z.writestr(f"documents/{guid(project.name, 'drawing', 'document')}", project.drawing_png,
+                           compress_type=zipfile.ZIP_STORED)
         for t in topics:
             folder = guid(project.name, t.key, "topic")
             z.writestr(f"{folder}/markup.bcf", markup_xml(t, project, version))  # type: ignore[arg-type]
             z.writestr(f"{folder}/viewpoint.bcfv", viewpoint_xml(t, project, version))  # type: ignore[arg-type]
             if t.snapshot_png is not None:
-                z.writestr(f"{folder}/snapshot.png", t.snapshot_png)
+                z.writestr(f"{folder}/snapshot.png", t.snapshot_png, compress_type=zipfile.ZIP_STORED)  # PNG: compressed already
     return buf.getvalue()

@@ -28,6 +28,7 @@ from tqdm import tqdm
 
 from sitelens.errors import InputError
 from sitelens.reconstruct import export, sfm
+from sitelens.reconstruct.gcp import GcpSet, check_images, load_gcp, register_to_gcp
 from sitelens.reconstruct.georegister import GeoRegistration, none_registration, register_to_gps
 
 logger = logging.getLogger(__name__)
@@ -85,11 +86,10 @@ def replace_dir(tmp: Path, final: Path) -> None:
         shutil.rmtree(old, ignore_errors=True)
 
 
-def _georegister(rec: pycolmap.Reconstruction, scan: sfm.PhotoScan, gcp_path: Path | None,
+def _georegister(rec: pycolmap.Reconstruction, scan: sfm.PhotoScan, gcp: GcpSet | None,
                  gps_threshold_m: float) -> GeoRegistration:
-    if gcp_path is not None:
-        from sitelens.reconstruct.gcp import load_gcp, register_to_gcp
-        return register_to_gcp(rec, load_gcp(gcp_path))
+    if gcp is not None:
+        return register_to_gcp(rec, gcp, known_images=set(scan.names))
     fixes = {n: (m.lat_deg, m.lon_deg, m.alt_m) for n, m in zip(scan.names, scan.photos) if m.has_gps}
     if not fixes:
         return none_registration("no photo carries EXIF GPS and no gcp.json was given")
@@ -197,6 +197,10 @@ def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm
         stages.start("scan")
         scan = sfm.scan_photos(photos_dir)
         names = sfm.capture_order(scan)
+        gcp = None
+        if gcp_path is not None:   # checked before the long stages
+            gcp = load_gcp(gcp_path)
+            check_images(gcp, set(scan.names))
         image_dir = work / "images"
         sfm.link_images(scan, image_dir, names)
         stages.done()
@@ -227,7 +231,7 @@ def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm
             raise InputError(f"{photos_dir}: no model could be built from {len(names)} photos ({reasons})")
 
         stages.start("georegister")
-        geo = _georegister(rec, scan, gcp_path, gps_threshold_m)
+        geo = _georegister(rec, scan, gcp, gps_threshold_m)
         stages.done()
 
         stages.start("verify")

@@ -150,7 +150,7 @@ def extract(db_path: Path, image_dir: Path, scan: PhotoScan, names: list[str], o
     db = pycolmap.Database.open(str(db_path))
     try:
         for prior in db.read_all_pose_priors():
-            if prior.has_position and not prior.is_covariance_valid():
+            if prior.has_position and not prior.has_position_cov():
                 prior.position_covariance = np.diag([GPS_SIGMA_H_M**2, GPS_SIGMA_H_M**2, GPS_SIGMA_V_M**2])
                 db.update_pose_prior(prior)
         for cam in db.read_all_cameras():

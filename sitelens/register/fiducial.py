@@ -3,16 +3,22 @@
 Detection runs OpenCV 5's :class:`cv2.aruco.ArucoDetector` without corner refinement (fast);
 the corners are then refined only in small windows around each detected marker:
 
-- ``"edges"`` (default): the marker's four outer edges are located to sub-pixel precision along
-  their normals (centroid of the dark→light gradient of profiles sampled across the edge), a line
-  is fitted to each edge (``cv2.fitLine``, Huber), and adjacent lines are intersected. Two to
-  three passes, each re-centred on the previous fit.
-- ``"apriltag"``: the detector with ``CORNER_REFINE_APRILTAG`` run on a crop around each marker,
-  mapped back and shifted by ``-apriltag_offset_px`` (OpenCV's AprilTag path reports corners with
-  pixel centres at +0.5; measured against exact synthetic truth, +0.46 px on both axes).
-- ``"subpix"``: ``cv2.cornerSubPix`` on the coarse corners (the fastest).
+- ``"edges"`` (default, the most accurate): each of the marker's four outer edges is located to
+  sub-pixel precision on profiles across it (the centroid of the dark→light gradient over a
+  window centred on the previous estimate), a Huber-weighted total-least-squares line (what
+  ``cv2.fitLine(DIST_HUBER)`` fits, vectorised over all edges) goes through those points, and
+  adjacent lines are intersected; three passes.
+- ``"apriltag"``: the detector with ``CORNER_REFINE_APRILTAG`` run on a crop around each marker
+  (not on the whole frame), mapped back and shifted by ``-apriltag_offset_px``: OpenCV's AprilTag
+  path reports corners +0.5 px right and down of OpenCV's own convention (measured against exact
+  synthetic truth: +0.45…+0.50 px on both axes).
+- ``"subpix"``: ``cv2.cornerSubPix`` on the coarse corners (the fastest refinement).
 - ``"contour"``: the detector's own ``CORNER_REFINE_CONTOUR``.
 - ``"none"``: the coarse polygon corners.
+
+Measured corner errors against exact truth (``benchmarks/fiducial_speed.py``), median px:
+rendered boards edges 0.012, apriltag 0.21, subpix 0.23, none 0.72; the synthetic facade scene
+edges 0.13–0.15, apriltag 0.22, subpix 0.33, none 0.68.
 
 Frames of reference: frame pixels (u right, v down, origin top-left, pixel centres at integer
 coordinates — OpenCV's convention); drawing metres (x right, y up, origin bottom-left).
@@ -47,9 +53,12 @@ class FiducialConf:
     ``min_ransac_markers``: from this many markers on, outlier corners are rejected with RANSAC
     at ``ransac_px`` pixels; below it, a plain least-squares fit of all corners.
     ``detect_scale``: detect on the frame resized by this factor (≤ 1), refine at full resolution.
-    ``adaptive_thresh_win_step`` / ``min_marker_perimeter_rate`` / ``use_aruco3``: passed to
-    ``cv2.aruco.DetectorParameters`` (``adaptiveThreshWinSizeStep``, ``minMarkerPerimeterRate``,
-    ``useAruco3Detection``).
+    ``adaptive_thresh_win_step`` / ``min_marker_perimeter_rate`` / ``pixels_per_cell`` /
+    ``use_aruco3``: passed to ``cv2.aruco.DetectorParameters`` (``adaptiveThreshWinSizeStep``,
+    ``minMarkerPerimeterRate``, ``perspectiveRemovePixelPerCell``, ``useAruco3Detection``);
+    8 pixels per cell (OpenCV's default is 4) reads the bits of 12–20 px markers more often; a
+    window step of 20 (threshold windows 3 and 23 px, OpenCV's default 10 adds 13) costs a third
+    less CPU and lost 2 of 310 visible markers on the synthetic facade.
     ``edge_passes``: passes of the edge fit. ``apriltag_offset_px``: subtracted from AprilTag corners.
     ``grid``: (columns, rows) of the frame grid on which ``error_estimate_cm`` is evaluated.
     """
@@ -59,8 +68,9 @@ class FiducialConf:
     min_ransac_markers: int = 3
     ransac_px: float = 3.0
     detect_scale: float = 1.0
-    adaptive_thresh_win_step: int = 10
+    adaptive_thresh_win_step: int = 20
     min_marker_perimeter_rate: float = 0.02
+    pixels_per_cell: int = 8
     use_aruco3: bool = False
     edge_passes: int = 3
     apriltag_offset_px: float = 0.5
@@ -84,6 +94,7 @@ def _detector(dictionary: cv2.aruco.Dictionary, conf: FiducialConf, method: int)
     p.cornerRefinementMethod = method
     p.adaptiveThreshWinSizeStep = int(conf.adaptive_thresh_win_step)
     p.minMarkerPerimeterRate = float(conf.min_marker_perimeter_rate)
+    p.perspectiveRemovePixelPerCell = int(conf.pixels_per_cell)
     p.useAruco3Detection = bool(conf.use_aruco3)
     return cv2.aruco.ArucoDetector(dictionary, p)
 
@@ -171,7 +182,7 @@ def _intersect_all(c: np.ndarray, n: np.ndarray) -> np.ndarray:
 
 
 def refine_edges(gray: np.ndarray, corners: dict[int, np.ndarray], marker_bits: int, *,
-                 passes: int = 3, samples: int = 32, trim: float = 0.1, step_px: float = 0.5) -> dict[int, np.ndarray]:
+                 passes: int = 3, samples: int = 32, trim: float = 0.05, step_px: float = 0.5) -> dict[int, np.ndarray]:
     """Sub-pixel corners from line fits to each marker's four outer (dark→light) edges.
 
     ``corners``: id → (4, 2) coarse corners in frame pixels. Along each edge (its middle

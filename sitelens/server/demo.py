@@ -40,6 +40,21 @@ def _post(url: str, token: str, body: dict[str, Any]) -> dict[str, Any]:
         return json.loads(r.read())
 
 
+def _spot_in_view(reg: dict[str, Any], info: dict[str, float]) -> tuple[float, float] | None:
+    """A drawing point (metres) that the frame of ``reg`` shows and the drawing contains, or None."""
+    from shapely.geometry import Polygon, box
+
+    corners = reg.get("corners_drawing_m")
+    if not reg.get("ok") or not corners:
+        return None
+    w_m, h_m = info["width_px"] / info["px_per_m"], info["height_px"] / info["px_per_m"]
+    seen = Polygon(corners).buffer(0).intersection(box(0.6, 0.5, w_m - 0.6, h_m - 0.5))
+    if seen.is_empty or seen.area < 0.5:
+        return None
+    p = seen.representative_point()
+    return float(p.x), float(p.y)
+
+
 def _open_site(site_dir: Path, scene_dir: Path):
     from sitelens.site import Site
 
@@ -51,11 +66,13 @@ def _open_site(site_dir: Path, scene_dir: Path):
 
 
 def run_live_demo(site_dir: str | Path, scene_dir: str | Path, out_dir: str | Path, *,
-                  fps: float | None = None, max_frames: int | None = None, screenshot: bool = True) -> dict[str, Any]:
+                  fps: float | None = None, max_frames: int | None = None, screenshot: bool = True,
+                  max_duration_s: float = 40.0) -> dict[str, Any]:
     """Run the live loop on ``scene_dir``'s flight against ``site_dir`` (made from the scene if absent).
 
-    ``fps``: the replay rate (default: the scene's, at most 10 frames/s); ``max_frames``: replay
-    only the first frames. Writes into ``out_dir``: ``live.png`` (the page), ``stream.json`` (the
+    ``fps``: the replay rate (default: the scene's, at most 10 frames/s, and fast enough that the
+    replay lasts at most ``max_duration_s``; the server's flow control drops what it cannot take);
+    ``max_frames``: replay only the first frames. Writes into ``out_dir``: ``live.png`` (the page), ``stream.json`` (the
     replay's summary), ``annotations.bcfzip`` (2.1), ``annotations-bcf30.bcfzip``,
     ``annotations.geojson``. Returns those paths and the measured figures.
     """
@@ -73,7 +90,7 @@ def run_live_demo(site_dir: str | Path, scene_dir: str | Path, out_dir: str | Pa
     site.close()
 
     frames, scene_fps = open_source(scene_dir, None, None, max_frames)
-    fps = float(fps or min(scene_fps, 10.0))
+    fps = float(fps or max(min(scene_fps, 10.0), len(frames) / max_duration_s))
     url, stop = serve_in_background([site_dir])
     ws_url = url.replace("http://", "ws://") + f"/api/sites/{name}/stream"
     result: dict[str, Any] = {"url": url, "site": name, "frames": len(frames), "fps_offered": fps, "notes": []}
@@ -90,28 +107,31 @@ def run_live_demo(site_dir: str | Path, scene_dir: str | Path, out_dir: str | Pa
         if screenshot and Path(CHROMIUM).exists():
             from playwright.sync_api import sync_playwright
 
-            pw = sync_playwright().start()
-            browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
-            page = browser.new_page(viewport={"width": 1500, "height": 950})
-            page.goto(f"{url}/sites/{name}/live?token={operator}")
-            page.wait_for_selector("body[data-ready='1']", timeout=30000)
-            page.wait_for_selector("#conn.live", timeout=30000)
+            try:
+                pw = sync_playwright().start()
+                browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
+                page = browser.new_page(viewport={"width": 1500, "height": 950})
+                page.goto(f"{url}/sites/{name}/live?token={operator}")
+                page.wait_for_selector("body[data-ready='1']", timeout=30000)
+                page.wait_for_selector("#conn.live", timeout=30000)
+            except Exception as e:  # no picture, said so; the stream is still measured
+                logger.warning("the live page could not be opened in chromium: %s", e)
+                result["notes"].append(f"the live page could not be opened in chromium: {type(e).__name__}: {e}")
+                page = None
         elif screenshot:
             result["notes"].append(f"{CHROMIUM} not found: no screenshot of the live page")
         t0 = time.perf_counter()
         th = threading.Thread(target=run_replay, name="demo-replay", daemon=True)
         th.start()
-        annotated = False
-        while th.is_alive():
-            th.join(timeout=0.25)
-            if annotated or time.perf_counter() - t0 < 0.5 * len(frames) / fps:
-                continue
+        def annotate() -> bool:
+            """Annotate where the drone looks now, and ask for a close-up there; False when nothing is seen yet."""
             latest = json.loads(_get(f"{url}/api/sites/{name}/live/latest", viewer)).get("latest")
-            if not latest:
-                continue
-            reg = latest["registration"]
-            x, y = reg["center_drawing_m"]
+            spot = None if not latest else _spot_in_view(latest["registration"], info)
+            if spot is None:
+                return False
+            x, y = spot
             if page is not None:  # as an engineer would: a click on the drawing where the drone looks
+                page.check("input[name=mode][value=point]")
                 page.fill("#label", "crack")
                 page.fill("#note", "hairline crack seen live; re-image closer")
                 box = page.locator("#overlay").bounding_box()
@@ -124,7 +144,15 @@ def run_live_demo(site_dir: str | Path, scene_dir: str | Path, out_dir: str | Pa
                        {"region_drawing_m": [x - 0.5, y - 0.4, x + 0.5, y + 0.4], "gsd_cm_per_px": 0.2,
                         "note": "close-up of the crack"})
             result["followup"] = {k: fu.get(k) for k in ("id", "region_drawing_m", "gsd_cm_per_px", "status", "plan")}
-            annotated = True
+            return True
+
+        annotated = False
+        while th.is_alive():
+            th.join(timeout=0.25)
+            if not annotated and time.perf_counter() - t0 >= 0.5 * len(frames) / fps:
+                annotated = annotate()
+        if not annotated and "error" not in replay_out and not annotate():
+            result["notes"].append("no frame of the flight registered onto the drawing: nothing to annotate")
         if "error" in replay_out:
             raise RuntimeError(f"stream replay failed: {replay_out['error']}")
         summary = replay_out["summary"]

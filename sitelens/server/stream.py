@@ -314,17 +314,27 @@ class StreamSession:
                 raise SlowClient(f"client is not reading: a send blocked for {self.settings.send_timeout_s:g} s") from None
 
     # the worker thread
+    def _ensure_registrar(self) -> None:
+        """Make this stream's registrar (in the worker thread) and load what it needs, once."""
+        if self.registrar is not None or self.registrar_error is not None:
+            return
+        try:
+            factory = self.settings.registrar_factory
+            self.registrar = factory(self.rt.site) if factory else default_registrar(self.rt.site, self.settings)
+            base = getattr(self.registrar, "base", self.registrar)
+            warm = getattr(base, "warm_up", None)
+            if callable(warm):
+                warm()
+        except Exception as e:  # no registrar: every frame says why, the stream stays up
+            self.registrar = None
+            self.registrar_error = f"no registrar for site {self.site_name!r}: {type(e).__name__}: {e}"
+            logger.error(self.registrar_error)
+
     def _process(self, frame: Frame) -> tuple[Registration | None, list[dict[str, Any]], str | None]:
         """Decode and register one frame: (registration, follow-ups it closed, error reason)."""
         what = f"frame {frame.index}"
         try:
-            if self.registrar is None and self.registrar_error is None:
-                try:
-                    factory = self.settings.registrar_factory
-                    self.registrar = factory(self.rt.site) if factory else default_registrar(self.rt.site, self.settings)
-                except Exception as e:  # no registrar: every frame says why, the stream stays up
-                    self.registrar_error = f"no registrar for site {self.site_name!r}: {type(e).__name__}: {e}"
-                    logger.error(self.registrar_error)
+            self._ensure_registrar()
             image = decode_jpeg(frame.jpeg, what=what)
             if self.registrar is None:
                 return None, [], self.registrar_error or "no registrar"
@@ -445,6 +455,7 @@ class StreamSession:
                    "tokens": s.tokens_per_stream, "max_frame_bytes": s.max_frame_bytes,
                    "max_queued_frames": s.max_queued_frames})
         self.give_token(s.tokens_per_stream)
+        self.pool.submit(self._ensure_registrar)
         outcome: list[BaseException | None] = []
 
         async def run_one(coro) -> None:

@@ -40,6 +40,7 @@ HOME_F = np.array([12.0, 0.0, 18.0])            # take-off point on the ground, 
 EVAL_GRID = (16, 9)
 CLICK_NOISE_PX = 0.7
 GPS_TAU_S = 20.0
+ROUTE_S = 30.0                                  # the route's duration at its natural speed
 REFERENCE_T_FRAC = 2.0                          # the crane's load is far away on the survey day
 
 
@@ -207,7 +208,9 @@ def synth_facade(out: Path, *, seed: int = 0, frames: int = 120, size: tuple[int
     """Write a synthetic facade scene to ``out`` (docs/SCENE_FORMAT.md) and return its paths.
 
     ``frames`` frames of a ``duration_s`` flight (fps = frames / duration_s), each ``size`` =
-    (width, height) pixels; ``texture``: ``"default"`` (shipped photographs) or a folder of photos.
+    (width, height) pixels. The drone flies one route that takes ``ROUTE_S`` = 30 s at 2–3 m/s; a
+    shorter ``duration_s`` records only its first ``duration_s`` seconds (e.g. 150 frames over 5 s:
+    a 30 fps clip), a longer one flies it more slowly. ``texture``: ``"default"`` (shipped photographs) or a folder of photos.
     The same arguments give the same scene. Writes into a temporary sibling folder and renames it
     into place, so a failure leaves nothing half-written.
     """
@@ -272,7 +275,8 @@ def _write_scene(root: Path, *, seed: int, frames: int, size: tuple[int, int], t
         bar.update(1)
 
     # the flight
-    path = make_path(_rng(seed, 3), duration_s, R_world_from_F)
+    route_s = max(duration_s, ROUTE_S)
+    path = make_path(_rng(seed, 3), route_s, R_world_from_F)
     t = np.arange(frames) / fps
     erng = _rng(seed, 4)
     ev_err = 0.28 * gauss_markov(erng, t, 3.0, 1)[:, 0]
@@ -283,7 +287,7 @@ def _write_scene(root: Path, *, seed: int, frames: int, size: tuple[int, int], t
     poses = []
     frame_names = []
     for i in range(frames):
-        t_frac = float(t[i] / duration_s)
+        t_frac = float(t[i] / route_s)          # fraction of the route (the crane moves with it)
         pose = path.pose(float(t[i]))
         poses.append(pose)
         _check_clear(layout, pose, t_frac)

@@ -275,9 +275,8 @@ def build_static_mesh(layout: FacadeLayout) -> MeshBuilder:
     mb.box(-16.0, 0.0, 0.0, 9.0, -12.0, -0.6, NEIGHBOUR_L)
     mb.box(W, W + 15.0, 0.0, 11.0, -12.0, -1.1, NEIGHBOUR_R)
     # ground
-    mb.quad((-80, 0, 0.0), (-80, 0, 90), (104, 0, 90), (104, 0, 0.0), GROUND)
-    mb.quad((-80, 0, -30), (-80, 0, 0.0), (-16, 0, 0.0), (-16, 0, -30), GROUND)
-    mb.quad((W + 15, 0, -30), (W + 15, 0, 0.0), (104, 0, 0.0), (104, 0, -30), GROUND)
+    # ground: one plane 1 mm below the facade's foot (so the door's threshold does not z-fight with it)
+    mb.quad((-80, -1e-3, -30.0), (-80, -1e-3, 90), (104, -1e-3, 90), (104, -1e-3, -30.0), GROUND)
     _scaffold(mb)
     _crane_mast(mb)
     return mb

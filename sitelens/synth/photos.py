@@ -82,9 +82,18 @@ def _pole(a: np.ndarray, b: np.ndarray, r: float, colour) -> list[Quad]:
 def site_quads(rng: np.random.Generator) -> list[Quad]:
     """Three buildings, ground, and a scaffold in front of the tallest building (ENU metres)."""
     q: list[Quad] = []
-    g = 40.0
-    q.append(Quad(np.array([[-g, -g, 0], [g, -g, 0], [g, g, 0], [-g, g, 0]], float), "ground_cobbles_lund12.jpg",
-                  np.array([[0, 0], [20, 0], [20, 50], [0, 50]], float)))
+    # ground: 10 m patches, each with its own texture offset, flip and quarter turn, so the cobble
+    # tiles do not repeat in a grid that SIFT would match across the site
+    g, step = 40.0, 10.0
+    base = np.array([[0, 0], [3, 0], [3, 5], [0, 5]], float)   # a tile ≈ 3.3 m × 2 m
+    for x in np.arange(-g, g, step):
+        for y in np.arange(-g, g, step):
+            uv = np.roll(base, int(rng.integers(4)), axis=0)
+            if rng.random() < 0.5:
+                uv[:, 0] = 3 - uv[:, 0]
+            uv = uv + rng.uniform(0, 1, 2)
+            q.append(Quad(np.array([[x, y, 0], [x + step, y, 0], [x + step, y + step, 0], [x, y + step, 0]], float),
+                          "ground_cobbles_lund12.jpg", uv))
     jitter = rng.uniform(-0.5, 0.5, size=6)
     q += _box_quads(-14 + jitter[0], 3 + jitter[1], 12, 8, 9,
                     ["facade_brick_lund12.jpg", "facade_yellow_lund03.jpg", "facade_white_lund20.jpg",
@@ -152,6 +161,7 @@ class SiteRenderer:
         self.tex_names = sorted(self.textures)
         # a smooth world-space brightness field makes repeated texture tiles distinguishable
         rng = np.random.default_rng(seed + 7)
+        self.ground_field = rng.uniform(0.65, 1.35, (97, 97)).astype(np.float32)   # 1 m cells over ±48 m
         self.noise_k = rng.normal(size=(8, 3)) * 0.25
         self.noise_p = rng.uniform(0, 2 * np.pi, size=8)
         normals = []
@@ -163,7 +173,13 @@ class SiteRenderer:
         self.shade = np.array([0.55 + 0.45 * abs(float(n @ sun)) for n in normals], dtype=np.float32)
 
     def _brightness(self, x: np.ndarray) -> np.ndarray:
-        return 1.0 + 0.12 * np.sin(x @ self.noise_k.T + self.noise_p).mean(axis=1) * 2
+        b = 1.0 + 0.12 * np.sin(x @ self.noise_k.T + self.noise_p).mean(axis=1) * 2
+        ground = x[:, 2] < 0.01
+        if ground.any():
+            gx = np.clip(x[ground, 0] + 48, 0, 96).astype(np.float32)
+            gy = np.clip(x[ground, 1] + 48, 0, 96).astype(np.float32)
+            b[ground] *= _sample(np.repeat(self.ground_field[..., None], 3, 2), gx, gy)[:, 0]
+        return b
 
     def render(self, K: np.ndarray, R_cam_from_world: np.ndarray, t_cam_from_world: np.ndarray,
                width: int, height: int, sky: tuple[float, float, float] = (0.62, 0.75, 0.92)
@@ -267,8 +283,8 @@ def exif_bytes(width: int, height: int, focal_mm: float, when: datetime, lat: fl
 def control_points(renderer: SiteRenderer, quads: list[Quad]) -> list[np.ndarray]:
     """Surveyed points: the top and bottom corners of every building wall, (3,) ENU metres each."""
     pts = []
-    for qd in quads[1:]:
-        if qd.texture is None or abs(qd.corners[0, 2] - qd.corners[1, 2]) > 1e-6 or qd.corners[2, 2] <= 0.1:
+    for qd in quads:
+        if qd.texture is None or qd.texture.startswith("ground") or abs(qd.corners[0, 2] - qd.corners[1, 2]) > 1e-6 or qd.corners[2, 2] <= 0.1:
             continue
         if abs(qd.corners[0, 2] - qd.corners[2, 2]) < 1e-6:
             continue  # roof
@@ -339,7 +355,7 @@ def write_photo_site(out: Path, *, seed: int = 0, n_views: int = 36, width: int 
                 obs.append({"image": v["image"], "px": (uv + rng.normal(0, gcp_px_sigma, 2)).tolist()})
             if len(obs) >= 3:
                 gcps.append({"name": f"GCP{k:02d}", "enu_m": X.tolist(), "observations": obs})
-        struct = np.concatenate([qd.corners for qd in quads[1:]])
+        struct = np.concatenate([qd.corners for qd in quads if not (qd.texture or "").startswith("ground")])
         allp = np.concatenate([struct, centres])
         extent = float(np.linalg.norm(allp.max(0) - allp.min(0)))
         truth = {"origin": origin.to_dict(), "frame": "enu", "width": width, "height": height, "K": K.tolist(),

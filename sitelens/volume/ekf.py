@@ -45,6 +45,7 @@ class EkfConfig:
     vel_sigma_m_s: float = 0.05
     att_sigma_deg: float = 0.5
     p0_sigma_m: float = 0.5
+    imu_decimate: int = 1         # >1: predict with block-averaged samples (faster, less accurate)
 
 
 def _skew(v: np.ndarray) -> np.ndarray:
@@ -52,7 +53,30 @@ def _skew(v: np.ndarray) -> np.ndarray:
 
 
 def _exp(w: np.ndarray) -> np.ndarray:
-    return Rotation.from_rotvec(w).as_matrix()
+    """Rodrigues: rotation vector (3,) → (3, 3)."""
+    th = float(np.sqrt(w @ w))
+    K = _skew(w)
+    if th < 1e-8:
+        return np.eye(3) + K
+    return np.eye(3) + (np.sin(th) / th) * K + ((1 - np.cos(th)) / (th * th)) * (K @ K)
+
+
+def _log(R: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation → rotation vector (3,) (angles below π)."""
+    c = np.clip((R[0, 0] + R[1, 1] + R[2, 2] - 1) / 2, -1.0, 1.0)
+    th = float(np.arccos(c))
+    v = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    if th < 1e-8:
+        return v / 2
+    return v * (th / (2 * np.sin(th)))
+
+
+def decimate_imu(imu: np.ndarray, factor: int) -> np.ndarray:
+    """Average (N, 7) IMU samples in blocks of ``factor`` (the last partial block dropped)."""
+    if factor <= 1:
+        return imu
+    m = len(imu) // factor * factor
+    return imu[:m].reshape(-1, factor, imu.shape[1]).mean(1)
 
 
 @dataclass(frozen=True)
@@ -79,9 +103,13 @@ class EkfTrack:
 
 
 def run_ekf(imu: np.ndarray, gnss: np.ndarray | None, vel: np.ndarray | None, att: np.ndarray | None,
-            p0: np.ndarray, v0: np.ndarray, R0: np.ndarray, cfg: EkfConfig = EkfConfig()) -> EkfTrack:
-    """Filter. ``imu`` (N, 7) [t, f(3), ω(3)]; ``gnss`` (G, 4) [t, p]; ``vel`` (V, 4) [t, v_world];
-    ``att`` list-like (A,) of (t, R_world_from_body (3, 3)) as an object array or None."""
+            p0: np.ndarray, v0: np.ndarray, R0: np.ndarray, cfg: EkfConfig = EkfConfig(),
+            smooth: bool = True) -> EkfTrack:
+    """Filter (and, with ``smooth``, a Rauch–Tung–Striebel backward pass over the error state,
+    so that a scan recorded offline gets poses without the filter's GNSS jitter).
+
+    ``imu`` (N, 7) [t, f(3), ω(3)]; ``gnss`` (G, 4) [t, p]; ``vel`` (V, 4) [t, v_world];
+    ``att`` (A,) pairs (t, R_world_from_body (3, 3)) or None."""
     n = len(imu)
     if n < 2:
         raise InputError("EKF: need at least 2 IMU samples")
@@ -119,8 +147,15 @@ def run_ekf(imu: np.ndarray, gnss: np.ndarray | None, vel: np.ndarray | None, at
     Hp = np.zeros((3, 15)); Hp[:, 0:3] = np.eye(3)
     Hv = np.zeros((3, 15)); Hv[:, 3:6] = np.eye(3)
     Ht = np.zeros((3, 15)); Ht[:, 6:9] = np.eye(3)
+    Pf = np.zeros((n, 15, 15)) if smooth else None
+    Fs = np.zeros((n, 15, 15)) if smooth else None
+    Pp = np.zeros((n, 15, 15)) if smooth else None
+    pred = [None] * n if smooth else None  # nominal state predicted to k (before k's updates)
     for k in range(n):
         t = imu[k, 0]
+        if smooth:
+            pred[k] = (p.copy(), v.copy(), R.copy(), ba.copy(), bg.copy())
+            Pp[k] = P
         # corrections up to this time
         while ei < len(events) and events[ei][0] <= t:
             _, src, i = events[ei]
@@ -130,9 +165,11 @@ def run_ekf(imu: np.ndarray, gnss: np.ndarray | None, vel: np.ndarray | None, at
             elif src == "vel":
                 update(Hv, vel[i, 1:4] - v, Rv)
             else:
-                update(Ht, Rotation.from_matrix(R.T @ att[i][1]).as_rotvec(), Ra)
+                update(Ht, _log(R.T @ att[i][1]), Ra)
         out_p[k], out_v[k], out_R[k], out_ba[k], out_bg[k] = p, v, R, ba, bg
         out_s[k] = np.sqrt(np.diag(P)[0:3])
+        if smooth:
+            Pf[k] = P
         if k + 1 == n:
             break
         dt = imu[k + 1, 0] - t
@@ -155,6 +192,21 @@ def run_ekf(imu: np.ndarray, gnss: np.ndarray | None, vel: np.ndarray | None, at
         Q[9:12] = cfg.acc_bias_walk ** 2 * dt
         Q[12:15] = cfg.gyro_bias_walk ** 2 * dt
         P = F @ P @ F.T + np.diag(Q)
+        if smooth:
+            Fs[k] = F
+    if smooth:
+        for k in range(n - 2, -1, -1):
+            pp, pv, pR, pba, pbg = pred[k + 1]
+            d = np.concatenate([out_p[k + 1] - pp, out_v[k + 1] - pv,
+                                _log(pR.T @ out_R[k + 1]),
+                                out_ba[k + 1] - pba, out_bg[k + 1] - pbg])
+            C = np.linalg.solve(Pp[k + 1].T, Fs[k] @ Pf[k].T).T  # Pf Fᵀ Pp⁻¹
+            dx = C @ d
+            out_p[k] += dx[0:3]
+            out_v[k] += dx[3:6]
+            out_R[k] = out_R[k] @ _exp(dx[6:9])
+            out_ba[k] += dx[9:12]
+            out_bg[k] += dx[12:15]
     return EkfTrack(imu[:, 0].copy(), out_p, out_v, out_R, out_ba, out_bg, out_s)
 
 
@@ -177,7 +229,8 @@ def fuse_scan_poses(scan, cfg: EkfConfig = EkfConfig()) -> tuple[np.ndarray, dic
     vel = trk[:, [0, 8, 9, 10]]
     i0 = int(np.searchsorted(trk[:, 0], imu[0, 0]))
     i0 = min(i0, len(trk) - 1)
-    track = run_ekf(imu, gnss, vel, att, trk[i0, 1:4], trk[i0, 8:11], R_w_cam[i0], cfg)
+    track = run_ekf(decimate_imu(imu, cfg.imu_decimate), gnss, vel, att, trk[i0, 1:4], trk[i0, 8:11],
+                    R_w_cam[i0], cfg)
     if scan.timestamps[0] < imu[0, 0] - 0.05 or scan.timestamps[-1] > imu[-1, 0] + 0.05:
         raise InputError(f"{root / 'imu.csv'}: IMU data ({imu[0, 0]:.2f}–{imu[-1, 0]:.2f} s) does not cover the "
                          f"depth frames ({scan.timestamps[0]:.2f}–{scan.timestamps[-1]:.2f} s)")

@@ -30,6 +30,15 @@ def test_parse_and_round_trip(tmp_path):
     assert back.to_json() == mm.to_json()
     assert json.loads(p.read_text())["markers"][0]["id"] == 3
     assert mm.subset({7, 99}).ids == [7]
+    assert mm.marker_size_m is None and "marker_size_m" not in mm.to_json()
+
+
+def test_marker_size_is_kept(tmp_path):
+    obj = good()
+    obj["marker_size_m"] = 0.5
+    mm = marker_map_from_json(obj, "m.json")
+    assert mm.marker_size_m == 0.5 and mm.subset({3}).marker_size_m == 0.5
+    assert load_marker_map(mm.save(tmp_path / "m.json")).to_json() == mm.to_json()
 
 
 def test_rotated_marker_is_accepted():
@@ -54,6 +63,9 @@ def _mutate(f):
 BAD = [
     ("not_object", lambda o: None, "must be a JSON object"),
     ("unknown_key", lambda o: o.update(units="m"), "unknown key(s) 'units'"),
+    ("size_negative", lambda o: o.update(marker_size_m=-0.5), "marker_size_m: must be a positive number"),
+    ("size_string", lambda o: o.update(marker_size_m="0.5"), "marker_size_m: must be a positive number"),
+    ("size_mismatch", lambda o: o.update(marker_size_m=0.4), "markers[0].corners_drawing_m: sides average 0.5 m but marker_size_m is 0.4 m"),
     ("missing_markers", lambda o: o.pop("markers"), "missing key 'markers'"),
     ("unknown_dict", lambda o: o.update(dictionary="DICT_9X9_7"), "dictionary: unknown ArUco dictionary 'DICT_9X9_7'"),
     ("dict_not_str", lambda o: o.update(dictionary=5), "dictionary: unknown ArUco dictionary 5"),

@@ -9,7 +9,6 @@ import zipfile
 from datetime import datetime, timezone
 from types import SimpleNamespace
 
-import cv2
 import numpy as np
 import pytest
 from fastapi import FastAPI

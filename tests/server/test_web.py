@@ -29,6 +29,9 @@ def test_live_page_needs_a_token_and_sets_the_cookie(web_client, tokens):
     c.cookies.set("sitelens_token", tokens["viewer"])
     assert c.get("/sites/demo/live").status_code == 200
     assert c.get("/api/sites/demo/drawing").status_code == 200
+    # the app serves the export routes too
+    r = c.get("/api/sites/demo/annotations.csv")
+    assert r.status_code == 200 and r.text.startswith("id,created,label")
 
 
 def test_static_files_and_no_path_escapes(web_client):

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import asyncio
 import os
+import re
 import shutil
 import threading
 from pathlib import Path
@@ -136,7 +137,10 @@ def test_two_viewers_see_footprints_annotations_and_followups(site, tokens, flig
         assert abs(anns[0].x_m - 5.0) < 0.06 and abs(anns[0].y_m - 4.0) < 0.06
         # the click on the frame: its pixel mapped through the frame's registration, checked against truth
         a = anns[1]
-        assert a.frame == shown["name"] and a.frame_px is not None
-        truth = apply_homography(flight.H_drawing_from_frame[shown["index"]], np.array([a.frame_px]))[0]
+        # (the frame shown may have moved on between reading it and the click: take the one posted)
+        assert a.frame.startswith("frames/f") and a.frame_px is not None
+        index = int(re.findall(r"\d+", a.frame)[-1])
+        assert abs(index - shown["index"]) <= 3
+        truth = apply_homography(flight.H_drawing_from_frame[index], np.array([a.frame_px]))[0]
         assert np.hypot(a.x_m - truth[0], a.y_m - truth[1]) < 0.05
         assert a.snapshot  # the frame crop kept as the annotation's snapshot

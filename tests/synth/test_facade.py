@@ -175,16 +175,14 @@ def _digest(root: Path) -> str:
     return h.hexdigest()
 
 
-def test_deterministic_and_cli(scene: FacadeScene, tmp_path: Path, capsys):
-    out = tmp_path / "again"
-    rc = main(["synth", "facade", str(out), "--seed", "3", "--frames", str(FRAMES), "--size", f"{SIZE[0]}x{SIZE[1]}", "--json"])
+def test_deterministic_and_cli(tmp_path: Path, capsys):
+    a = synth_facade(tmp_path / "api", seed=5, frames=3, size=(320, 180), progress=False)
+    rc = main(["synth", "facade", str(tmp_path / "cli"), "--seed", "5", "--frames", "3", "--size", "320x180", "--json"])
     assert rc == 0
     printed = json.loads(capsys.readouterr().out)
-    assert printed["frames"] == FRAMES
-    a = _load(scene.scene)
-    b = _load(out / "scene.json")
-    assert a == b
-    assert _digest(scene.root) == _digest(out)
+    assert printed["frames"] == 3 and Path(printed["root"]) == (tmp_path / "cli").resolve()
+    assert _load(a.scene) == _load(tmp_path / "cli" / "scene.json")
+    assert _digest(a.root) == _digest(tmp_path / "cli")
 
 
 def test_bad_input(tmp_path: Path, capsys):

@@ -1,0 +1,102 @@
+"""Point clouds in: LAS/LAZ (laspy; LAZ through lazrs) and PLY (Open3D), converted to metres.
+
+Coordinates keep their CRS (e.g. UTM, state plane) but are scaled to metres: the horizontal
+unit comes from the file's CRS (``header.parse_crs()``; US survey feet → 1200/3937 m), the
+vertical unit from its vertical CRS when there is one, else the horizontal unit. A file
+without a CRS is taken to be in metres. ``origin_m`` is a round local origin that callers
+subtract to keep float precision.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from sitelens.errors import FormatError, InputError
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class PointCloud:
+    """``xyz_m``: (N, 3) metres in the file's CRS axes; ``crs``: its name or None;
+    ``unit_to_m``: (horizontal, vertical) metres per file unit; ``origin_m``: (3,) local origin;
+    ``classification``: (N,) LAS classes or None."""
+
+    xyz_m: np.ndarray
+    origin_m: np.ndarray
+    crs: str | None
+    unit_to_m: tuple[float, float]
+    classification: np.ndarray | None = None
+
+
+def _units(crs) -> tuple[float, float]:
+    h = v = 1.0
+    try:
+        horiz = crs.sub_crs_list[0] if crs.is_compound else crs
+        h = float(horiz.axis_info[0].unit_conversion_factor)
+        v = h
+        if crs.is_compound and len(crs.sub_crs_list) > 1:
+            v = float(crs.sub_crs_list[1].axis_info[0].unit_conversion_factor)
+    except (IndexError, AttributeError):
+        pass
+    return h, v
+
+
+def read_las(path: Path) -> PointCloud:
+    import laspy
+
+    try:
+        las = laspy.read(str(path))
+    except (laspy.errors.LaspyException, OSError, ValueError) as e:
+        raise FormatError(f"{path}: not a readable LAS/LAZ file ({e})") from None
+    if len(las.points) == 0:
+        raise InputError(f"{path}: the point cloud is empty")
+    crs = None
+    try:
+        crs = las.header.parse_crs()
+    except Exception as e:  # laspy raises several types for odd VLRs; the cloud is still usable
+        logger.warning("%s: CRS not readable (%s); assuming metres", path, e)
+    h, v = _units(crs) if crs is not None else (1.0, 1.0)
+    if crs is None:
+        logger.warning("%s: no CRS; assuming metres", path)
+    xyz = np.column_stack([np.asarray(las.x) * h, np.asarray(las.y) * h, np.asarray(las.z) * v])
+    cls = np.asarray(las.classification) if "classification" in las.point_format.dimension_names else None
+    return PointCloud(xyz, np.floor(xyz.min(0)), crs.name if crs is not None else None, (h, v), cls)
+
+
+def read_ply(path: Path) -> PointCloud:
+    import open3d as o3d
+
+    pcd = o3d.io.read_point_cloud(str(path))
+    xyz = np.asarray(pcd.points, float)
+    if len(xyz) == 0:
+        raise FormatError(f"{path}: no points read (not a PLY point cloud, or empty)")
+    return PointCloud(xyz, np.floor(xyz.min(0)), None, (1.0, 1.0))
+
+
+def read_point_cloud(path: Path) -> PointCloud:
+    """Read a .las/.laz/.ply cloud (see module docstring)."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: point cloud does not exist")
+    suf = path.suffix.lower()
+    if suf in (".las", ".laz"):
+        pc = read_las(path)
+    elif suf == ".ply":
+        pc = read_ply(path)
+    else:
+        raise InputError(f"{path}: unknown point cloud type {suf!r} (.las, .laz or .ply)")
+    if not np.all(np.isfinite(pc.xyz_m)):
+        raise InputError(f"{path}: the point cloud has NaN or infinite coordinates")
+    return pc
+
+
+def write_ply(path: Path, xyz: np.ndarray) -> None:
+    """(N, 3) points to a binary PLY."""
+    import open3d as o3d
+
+    if not o3d.io.write_point_cloud(str(path), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz))):
+        raise FormatError(f"{path}: could not write PLY")

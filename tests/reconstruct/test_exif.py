@@ -1,0 +1,61 @@
+"""EXIF parsing: GPS, focal prior, capture time, bad files."""
+from __future__ import annotations
+
+from datetime import datetime
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from sitelens.errors import FormatError
+from sitelens.io.exif import focal_prior_px, read_photo_meta
+from sitelens.synth.photos import exif_bytes
+
+FIX = Path(__file__).resolve().parents[1] / "fixtures" / "photos_small"
+
+
+def test_lund_fixture_exif():
+    m = read_photo_meta(FIX / "05.jpg")
+    assert (m.width, m.height) == (640, 480)
+    assert m.has_gps and abs(m.lat_deg - 55.698) < 0.01 and abs(m.lon_deg - 13.195) < 0.01
+    assert m.focal_mm == pytest.approx(4.3) and m.focal_35mm == 35
+    assert m.focal_source == "exif_35mm"
+    assert m.focal_px == pytest.approx(35 / 36 * 640)
+    assert m.capture_time is not None and m.capture_time.startswith("2014-06-07")  # Mapillary JSON
+
+
+def test_written_exif_round_trip(tmp_path):
+    lat, lon, alt = -33.8567844, 151.2152967, 12.345
+    p = tmp_path / "a.jpg"
+    Image.new("RGB", (320, 240), (90, 120, 40)).save(
+        p, exif=exif_bytes(320, 240, 5.44, datetime(2026, 5, 4, 9, 30), lat, lon, alt))
+    m = read_photo_meta(p)
+    assert m.lat_deg == pytest.approx(lat, abs=1e-8) and m.lon_deg == pytest.approx(lon, abs=1e-8)
+    assert m.alt_m == pytest.approx(alt, abs=1e-3)
+    assert m.focal_source == "exif_sensor_table"          # sitelens synthcam, 6.4 mm sensor
+    assert m.focal_px == pytest.approx(5.44 / 6.4 * 320)
+    assert m.capture_time == "2026-05-04T09:30:00"
+
+
+def test_no_exif_and_corrupt(tmp_path):
+    p = tmp_path / "plain.jpg"
+    Image.new("RGB", (100, 80)).save(p)
+    m = read_photo_meta(p)
+    assert not m.has_exif and not m.has_gps and m.focal_px is None
+    assert m.focal_px_or_default == pytest.approx(120.0)
+    bad = tmp_path / "cut.jpg"
+    bad.write_bytes((FIX / "06.jpg").read_bytes()[:5000])
+    with pytest.raises(FormatError, match="cut.jpg"):
+        read_photo_meta(bad)
+    txt = tmp_path / "notes.jpg"
+    txt.write_text("not a photo")
+    with pytest.raises(FormatError, match="notes.jpg"):
+        read_photo_meta(txt)
+
+
+def test_focal_prior_table_beats_35mm():
+    f, src = focal_prior_px(4000, 2250, "DJI", "FC300S", 3.61, 20)
+    assert src == "exif_sensor_table" and f == pytest.approx(3.61 / 6.17 * 4000)
+    assert focal_prior_px(100, 100, None, None, None, None) == (None, "none")
+    assert np.isclose(focal_prior_px(1024, 768, "x", "y", 4.3, 35)[0], 995.5555, atol=1e-3)

@@ -1,0 +1,101 @@
+"""End to end on 8 real Lund photos (tests/fixtures/photos_small): reconstruct, outputs, add-photos, bad input."""
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import laspy
+import numpy as np
+import pycolmap
+import pytest
+
+from sitelens.cli import main
+from sitelens.errors import InputError
+from sitelens.reconstruct.extend import add_photos
+from sitelens.reconstruct.pipeline import reconstruct
+from sitelens.reconstruct.sfm import SfmOptions
+
+FIX = Path(__file__).resolve().parents[1] / "fixtures" / "photos_small"
+OPTS = SfmOptions(max_num_features=1500, max_image_size=640)
+FIRST = ["05.jpg", "06.jpg", "07.jpg", "08.jpg", "09.jpg", "10.jpg"]
+
+
+@pytest.fixture(scope="module")
+def model(tmp_path_factory):
+    root = tmp_path_factory.mktemp("lund")
+    photos = root / "photos"
+    photos.mkdir()
+    for n in FIRST:
+        shutil.copy(FIX / n, photos / n)
+    (photos / "README.txt").write_text("site notes, not a photo")
+    (photos / "broken.jpg").write_bytes((FIX / "11.jpg").read_bytes()[:4000])
+    res = reconstruct(photos, root / "model", OPTS)
+    return root, res
+
+
+def test_registers_all_and_writes_outputs(model):
+    root, res = model
+    r = res.report
+    m = root / "model"
+    assert r["images_registered"] == 6 and r["images_total"] == 7
+    assert r["points"] > 50 and 0 < r["mean_reprojection_error_px"] < 1.5 and r["mean_track_length"] >= 2
+    assert [u["image"] for u in r["unregistered"]] == ["broken.jpg"]
+    assert "readable" in r["unregistered"][0]["reason"]
+    assert r["ignored_files"][0]["file"] == "README.txt"
+    assert set(r["seconds_per_stage"]) >= {"extract", "match", "map", "georegister", "export"}
+    g = r["georegistration"]
+    assert g["method"] == "gps" and g["residual_median_m"] < 15          # phone GPS, ±10 m
+    rec = pycolmap.Reconstruction(str(m / "sparse"))
+    assert rec.num_reg_images() == 6
+    # the model is in ENU metres: camera centres lie within GPS error of their fixes, ~1.6 m apart per step
+    cams = json.loads((m / "cameras.json").read_text())
+    assert cams["frame"] == "enu" and len(cams["images"]) == 6
+    c = np.array([e["center_m"] for e in sorted(cams["images"], key=lambda e: e["image"])])
+    step = np.linalg.norm(np.diff(c, axis=0), axis=1)
+    assert 1.0 < np.median(step) < 12.0
+    assert all((m / e["thumbnail"]).is_file() for e in cams["images"])
+    las = laspy.read(m / "points.las")
+    assert len(las.points) == r["points"]
+    xyz = np.column_stack([las.x, las.y, las.z])
+    assert np.abs(np.median(xyz, axis=0)).max() < 200                   # near the site origin, metres
+    assert (m / "points.ply").stat().st_size > 1000
+    assert json.loads((m / "georef.json").read_text())["origin"]["lat_deg"] == pytest.approx(55.698, abs=0.01)
+
+
+def test_add_photos_keeps_georeference(model):
+    root, _ = model
+    m = root / "model"
+    before = {e["image"]: e["center_m"] for e in json.loads((m / "cameras.json").read_text())["images"]}
+    res = add_photos(m, [FIX / "11.jpg", FIX / "12.jpg", root / "photos" / "README.txt"])
+    r = res.report
+    assert sorted(a["image"] for a in r["added"]) == ["11.jpg", "12.jpg"]
+    assert [a["reason"] for a in r["not_added"]][0].startswith("not an image")
+    after = {e["image"]: e["center_m"] for e in json.loads((m / "cameras.json").read_text())["images"]}
+    assert len(after) == 8
+    moved = max(np.linalg.norm(np.subtract(after[k], before[k])) for k in before)
+    assert moved < 1e-6                                                  # old cameras held fixed
+    rep = json.loads((m / "report.json").read_text())
+    assert rep["images_registered"] == 8 and rep["additions"][0]["added"] == ["11.jpg", "12.jpg"]
+
+
+def test_one_photo_is_an_error_and_leaves_model(model, tmp_path):
+    root, _ = model
+    one = tmp_path / "one"
+    one.mkdir()
+    shutil.copy(FIX / "05.jpg", one / "05.jpg")
+    target = root / "model"
+    before = (target / "report.json").read_text()
+    with pytest.raises(InputError, match="at least 2"):
+        reconstruct(one, target, OPTS)
+    assert (target / "report.json").read_text() == before               # the good model stays
+    assert not [p for p in target.parent.iterdir() if p.name.startswith(".model.tmp")]
+
+
+def test_cli_errors_are_one_line(tmp_path, capsys):
+    (tmp_path / "empty").mkdir()
+    assert main(["reconstruct", str(tmp_path / "empty"), "--out", str(tmp_path / "m")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "at least 2 readable photos" in err[0]
+    assert main(["add-photos", str(tmp_path / "nomodel"), str(FIX / "05.jpg")]) == 2
+    assert "not a sitelens model folder" in capsys.readouterr().err

@@ -1,0 +1,81 @@
+"""Point-cloud input (LAS/LAZ with CRS units, PLY) through the same ground/segment/volume stages."""
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sitelens.cli import main
+from sitelens.errors import FormatError, InputError
+from sitelens.io.pointcloud import read_point_cloud, write_ply
+from sitelens.volume.pipeline import measure_point_cloud
+
+DATA = Path(os.environ.get("SITELENS_DATA", Path(__file__).resolve().parents[3] / "shared" / "data"))
+
+
+def _cone_cloud(rng, R=3.0, H=2.0, c=(500010.0, 4000010.0), density=400):
+    """A cone on a gently tilted plane, sampled as a survey cloud would be (metres)."""
+    n = int(30 * 30 * density / 4)
+    xy = rng.uniform(0, 30, (n, 2)) + np.array(c) - 15
+    r = np.hypot(xy[:, 0] - c[0], xy[:, 1] - c[1])
+    z = 100 + 0.02 * (xy[:, 0] - c[0]) + H * np.clip(1 - r / R, 0, None) + rng.normal(0, 0.01, n)
+    return np.column_stack([xy, z]), math.pi * R * R * H / 3
+
+
+def test_ply_cloud_cone_volume(tmp_path):
+    xyz, vol = _cone_cloud(np.random.default_rng(0))
+    write_ply(tmp_path / "c.ply", xyz)
+    r = measure_point_cloud(tmp_path / "c.ply", grid_m=0.1)
+    assert len(r.objects) == 1
+    o = r.objects[0]
+    assert o.volume_m3 == pytest.approx(vol, rel=0.02)
+    assert o.centroid_m[0] == pytest.approx(500010.0, abs=0.1) and o.centroid_m[1] == pytest.approx(4000010.0, abs=0.1)
+
+
+def _write_las(path: Path, xyz_units: np.ndarray, epsg: int | None) -> None:
+    import laspy
+    import pyproj
+
+    h = laspy.LasHeader(point_format=3, version="1.4")
+    h.offsets = np.floor(xyz_units.min(0))
+    h.scales = [0.001] * 3
+    if epsg:
+        h.add_crs(pyproj.CRS.from_epsg(epsg))
+    las = laspy.LasData(h)
+    las.x, las.y, las.z = xyz_units.T
+    las.write(str(path))
+
+
+def test_las_in_us_feet_is_converted_to_metres(tmp_path):
+    xyz, vol = _cone_cloud(np.random.default_rng(1), c=(1000.0, 2000.0), density=150)
+    ft = 1200 / 3937  # US survey foot
+    _write_las(tmp_path / "ft.laz", xyz / ft, 2227)  # NAD83 / California zone 3 (ftUS)
+    pc = read_point_cloud(tmp_path / "ft.laz")
+    assert pc.unit_to_m[0] == pytest.approx(ft, rel=1e-6)
+    assert np.abs(pc.xyz_m - xyz).max() < 0.002
+    r = measure_point_cloud(tmp_path / "ft.laz", grid_m=0.15)
+    assert len(r.objects) == 1 and r.objects[0].volume_m3 == pytest.approx(vol, rel=0.03)
+
+
+def test_bad_point_clouds(tmp_path, capsys):
+    (tmp_path / "x.laz").write_bytes(b"not a las file at all")
+    with pytest.raises(FormatError, match="x.laz"):
+        read_point_cloud(tmp_path / "x.laz")
+    with pytest.raises(InputError, match="does not exist"):
+        read_point_cloud(tmp_path / "none.ply")
+    (tmp_path / "e.ply").write_text("ply\nformat ascii 1.0\nelement vertex 0\nproperty float x\nend_header\n")
+    assert main(["volume", str(tmp_path / "e.ply")]) == 2
+    assert "e.ply" in capsys.readouterr().err
+
+
+@pytest.mark.skipif(not (DATA / "lidar_autzen" / "autzen_trim.laz").exists(), reason="shared data not present")
+def test_real_lidar_tile_in_feet():
+    pc = read_point_cloud(DATA / "lidar_autzen" / "autzen_trim.laz")
+    assert pc.unit_to_m[0] == pytest.approx(0.3048, rel=1e-5)  # its CRS is in feet
+    span = pc.xyz_m.max(0) - pc.xyz_m.min(0)
+    assert 300 < span[0] < 400 and 150 < span[1] < 200  # metres, not feet
+    r = measure_point_cloud(DATA / "lidar_autzen" / "autzen_trim.laz", grid_m=1.0)
+    assert r.ground.plane[2] > 0.99 and len(r.objects) >= 3  # houses and trees stand on flat ground
