@@ -36,7 +36,7 @@ SWEEP: list[tuple[str, dict[str, Any]]] = [
     ("default", dict()),
     ("paper-like: full res, 8000 kp, no fusion", dict(detect_scale=1.0, n_features=8000, fuse_references=False)),
     ("s0.75 n3000", dict(detect_scale=0.75, n_features=3000)),
-    ("n1500", dict(n_features=1500)),
+    ("n2000", dict(n_features=2000)),
     ("n1000", dict(n_features=1000)),
     ("checks 16", dict(flann_checks=16)),
     ("knn 4", dict(knn=4)),

@@ -61,6 +61,9 @@ def cmd_volume(args: argparse.Namespace) -> int:
 
         with tempfile.TemporaryDirectory(prefix="sitelens-bag-") as tmp:
             scan = bag_to_scan(src, Path(tmp) / "scan")
+            if not (scan / "poses.txt").exists():
+                raise InputError(f"{src}: the recording has no pose stream, so its depth frames cannot be placed "
+                                 "(record the tracking camera's pose stream too)")
             result = measure_scan(scan, grid_m=args.grid, fuse=args.fuse, icp=not args.no_icp,
                                   ground_method=args.ground, keep_partial=args.keep_partial)
     else:

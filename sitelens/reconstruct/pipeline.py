@@ -220,10 +220,24 @@ def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm
             refine = any(m.focal_px is None for m in scan.photos)
         gps_prior = options.use_gps_prior if options.use_gps_prior is not None else (
             gcp_path is None and sfm.gps_prior_usable(scan))
-        recs = sfm.map_incremental(db, image_dir, work / "mapper", sfm.mapper_options(options, refine, gps_prior),
-                                   n_images=len(names))
-        outcome = sfm.keep_largest(db, recs, names)
-        shutil.rmtree(work / "mapper", ignore_errors=True)
+        # forward-moving or low-resolution sets may offer no initial pair at the default angle:
+        # relax the initial pair step by step until (nearly) every photo is in one model
+        outcome, attempts = None, []
+        for tri, inl in ((options.init_min_tri_angle_deg, options.init_min_num_inliers), (2.0, 30), (1.0, 15)):
+            o = sfm.mapper_options(dataclasses.replace(options, init_min_tri_angle_deg=min(tri, options.init_min_tri_angle_deg),
+                                                       init_min_num_inliers=min(inl, options.init_min_num_inliers)),
+                                   refine, gps_prior)
+            recs = sfm.map_incremental(db, image_dir, work / "mapper", o, n_images=len(names))
+            shutil.rmtree(work / "mapper", ignore_errors=True)
+            got = sfm.keep_largest(db, recs, names)
+            n_reg = got.reconstruction.num_reg_images() if got.reconstruction else 0
+            attempts.append({"init_min_tri_angle_deg": o.mapper.init_min_tri_angle,
+                             "init_min_num_inliers": o.mapper.init_min_num_inliers, "images_registered": n_reg})
+            if outcome is None or n_reg > (outcome.reconstruction.num_reg_images() if outcome.reconstruction else 0):
+                outcome = got
+            if n_reg >= 0.95 * len(names):
+                break
+            logger.warning("mapping registered %d/%d photos; retrying with a looser initial pair", n_reg, len(names))
         stages.done()
         rec = outcome.reconstruction
         if rec is None or rec.num_reg_images() < 2:
@@ -249,6 +263,7 @@ def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm
             "camera_model": options.camera_model,
             "refine_focal": refine,
             "gps_prior_in_ba": gps_prior,
+            "mapping_attempts": attempts,
             "other_models_sizes": list(outcome.other_models),
             "unregistered": unregistered,
             "ignored_files": [{"file": n, "reason": r} for n, r in scan.ignored],

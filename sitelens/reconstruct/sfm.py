@@ -145,14 +145,23 @@ def extract(db_path: Path, image_dir: Path, scan: PhotoScan, names: list[str], o
         logger.info("camera %s %s %dx%d f=%.1f px (%s): %d photos", make, model, w, h, f, source, len(group))
         pycolmap.extract_features(db_path, image_dir, image_names=group, camera_mode=pycolmap.CameraMode.SINGLE,
                                   reader_options=ro, extraction_options=eo)
-    # a prior from EXIF is a prior; the default guess is not. GPS priors get a consumer-grade
-    # covariance (σ 5 m horizontal, 10 m vertical) so the prior-position BA can weigh them.
+    # a prior from EXIF is a prior; the default guess is not. GPS pose priors are rewritten as
+    # CARTESIAN local ENU metres around the fixes' median (the mapper's prior-position BA then
+    # works in metres, not degrees) with a consumer-grade covariance (σ 5 m horizontal, 10 m vertical).
     db = pycolmap.Database.open(str(db_path))
     try:
-        for prior in db.read_all_pose_priors():
-            if prior.has_position and not prior.has_position_cov():
-                prior.position_covariance = np.diag([GPS_SIGMA_H_M**2, GPS_SIGMA_H_M**2, GPS_SIGMA_V_M**2])
-                db.update_pose_prior(prior)
+        priors = [p for p in db.read_all_pose_priors() if p.has_position and
+                  p.coordinate_system == pycolmap.PosePriorCoordinateSystem.WGS84]
+        if priors:
+            from sitelens.reconstruct.georegister import origin_from_fixes
+            lla = np.array([np.asarray(p.position, float) for p in priors])
+            origin = origin_from_fixes(lla)
+            enu = origin.to_enu(lla)
+            for p, e in zip(priors, enu):
+                p.position = e
+                p.coordinate_system = pycolmap.PosePriorCoordinateSystem.CARTESIAN
+                p.position_covariance = np.diag([GPS_SIGMA_H_M**2, GPS_SIGMA_H_M**2, GPS_SIGMA_V_M**2])
+                db.update_pose_prior(p)
         for cam in db.read_all_cameras():
             img = next(i for i in db.read_all_images() if i.camera_id == cam.camera_id)
             cam.has_prior_focal_length = scan.meta(img.name).focal_px is not None

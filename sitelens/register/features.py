@@ -14,10 +14,12 @@ drawing once (``H_drawing_from_ref``):
    narrows the references that may be voted for; the ``top_k`` references by votes are tried.
 4. Per candidate, a USAC_MAGSAC homography ``H_ref_from_frame``; it is accepted with at least
    ``min_inliers`` inliers and a plausible shape (the frame quad maps to a convex,
-   orientation-keeping quad of plausible area). The best accepted one gives
+   orientation-keeping quad of plausible area) and, given a GPS position, a frame centre near it.
+   Accepted references are grouped by agreement; the group with the most inliers wins (a close second
+   group at another place is "ambiguous", a repetitive facade). Its best reference gives
    ``H_drawing_from_frame = H_drawing_from_ref · H_ref_from_frame``; with ``fuse_references`` the
-   inliers of the other accepted references that agree with it (mapped to drawing metres through their
-   own ``H_drawing_from_ref``) join in one least-squares fit, which averages the references' own
+   inliers of every reference of the group (mapped to drawing metres through their own
+   ``H_drawing_from_ref``) join in one least-squares fit, which averages the references' own
    registration errors.
 
 Frames of reference: frame pixels (u right, v down, origin top-left, pixel centres at integer
@@ -55,7 +57,7 @@ class FeatureConf:
     resolution frame or reference pixels; ``gps_radius_m`` is drawing metres.
     """
 
-    n_features: int = 2000            # keypoints kept on the frame (strongest by response)
+    n_features: int = 1500            # keypoints kept on the frame (strongest by response)
     detect_scale: float = 0.5         # the frame is detected at this scale (0 < s ≤ 1)
     ref_n_features: int = 4000        # keypoints kept per reference
     ref_max_px: int = 1600            # references are detected with their long side at most this
@@ -79,7 +81,8 @@ class FeatureConf:
     estimate_in_hull: bool = True     # estimate at the grid points inside the inliers' convex hull (the seen facade)
     reference_error: bool = True
     fuse_references: bool = True      # fit one H to the inliers of every accepted reference that agrees with the best
-    fuse_max_m: float = 0.25          # agreement: median drawing residual (m) under the best reference's H      # add the reference's own registration error (from its pairs) to the estimate
+    fuse_max_m: float = 0.25          # agreement: median drawing residual (m) of one reference's inliers under another's H
+    ambiguity_ratio: float = 0.8      # a disagreeing group of references with this share of the best's inliers: ambiguous      # add the reference's own registration error (from its pairs) to the estimate
 
     def __post_init__(self) -> None:
         checks = [
@@ -92,6 +95,7 @@ class FeatureConf:
             ("ransac_confidence", 0.0 < self.ransac_confidence < 1.0), ("gps_radius_m", self.gps_radius_m > 0),
             ("gps_max_offset_m", self.gps_max_offset_m > 0),
             ("min_area_ratio", 0 < self.min_area_ratio < self.max_area_ratio), ("max_w_ratio", self.max_w_ratio > 1), ("fuse_max_m", self.fuse_max_m > 0),
+            ("ambiguity_ratio", self.ambiguity_ratio > 0),
             ("eval_grid", self.eval_grid >= 2),
         ]
         for key, ok in checks:
@@ -106,7 +110,7 @@ class FeatureConf:
 
     @property
     def frame_name(self) -> str:
-        """Name of the frame-side settings, for reports (``rootsift-n2000-s0.5``)."""
+        """Name of the frame-side settings, for reports (``rootsift-n1500-s0.5``)."""
         return f"rootsift-n{self.n_features}-s{self.detect_scale:g}"
 
 
@@ -297,31 +301,41 @@ class _Candidate:
     dst_m: np.ndarray    # (K, 2) drawing metres (reference pixels through H_drawing_from_ref)
 
 
-def _fuse(best: _Candidate, accepted: list[_Candidate], width: int, height: int,
-          conf: FeatureConf) -> tuple[np.ndarray, list[_Candidate]]:
-    """One ``H_drawing_from_frame`` fitted (least squares) to the inliers of every accepted reference that
-    agrees with the best one (median drawing residual under ``conf.fuse_max_m``). Averaging over several
-    references averages their registration errors and spreads the points over more of the frame.
-    Returns the best reference's own homography when no other agrees or the fused one is implausible."""
-    used = [best]
-    for c in accepted:
-        if c is best:
-            continue
-        res = np.linalg.norm(apply_homography(best.H_drawing_from_frame, c.src_px) - c.dst_m, axis=1)
-        if np.median(res) < conf.fuse_max_m:
-            used.append(c)
-    if len(used) == 1:
-        return best.H_drawing_from_frame, used
+def _agrees(seed: _Candidate, c: _Candidate, max_m: float) -> bool:
+    """True when ``c``'s inliers lie where ``seed``'s homography puts them (median drawing residual < max_m)."""
+    res = np.linalg.norm(apply_homography(seed.H_drawing_from_frame, c.src_px) - c.dst_m, axis=1)
+    return bool(np.median(res) < max_m)
+
+
+def _clusters(accepted: list[_Candidate], conf: FeatureConf) -> list[list[_Candidate]]:
+    """Group the accepted references by agreement, strongest first; each group is seeded by its
+    reference with the most inliers. Two groups mean the frame matched two different places (a
+    repetitive facade); the group with the most inliers in all wins. Sorted by total inliers."""
+    groups: list[list[_Candidate]] = []
+    for c in sorted(accepted, key=lambda c: -len(c.src_px)):
+        for g in groups:
+            if _agrees(g[0], c, conf.fuse_max_m):
+                g.append(c)
+                break
+        else:
+            groups.append([c])
+    return sorted(groups, key=lambda g: -sum(len(c.src_px) for c in g))
+
+
+def _fuse(used: list[_Candidate], width: int, height: int) -> np.ndarray | None:
+    """One ``H_drawing_from_frame`` fitted (least squares) to the inliers of agreeing references, each mapped
+    to drawing metres through its own ``H_drawing_from_ref``: averages the references' registration errors
+    and spreads the points over more of the frame. None when the fit is implausible."""
     src = np.concatenate([c.src_px for c in used])
     dst = np.concatenate([c.dst_m for c in used])
     H, _ = cv2.findHomography(src, dst, 0)
-    if H is None or not np.isfinite(H).all():
-        return best.H_drawing_from_frame, [best]
+    if H is None or not np.isfinite(H).all() or abs(H[2, 2]) < 1e-12:
+        return None
     H = H / H[2, 2]
     quad = apply_homography(H, _corners(width, height))
     if not (np.isfinite(quad).all() and polygon_is_convex(quad)):
-        return best.H_drawing_from_frame, [best]
-    return H, used
+        return None
+    return H
 
 
 def _with_reference_error(est_cm: float, db: "ReferenceDB", used: list[_Candidate], grid_px: np.ndarray) -> float:
@@ -419,6 +433,7 @@ def localize_features(image: np.ndarray, db: "ReferenceDB", *, name: str, conf: 
             continue
         mask = mask.ravel().astype(bool)
         n_in = int(mask.sum())
+        logger.debug("%s: candidate %s: %d votes, %d inliers", name, db.ids[r], int(votes[r]), n_in)
         if n_in > best_count:
             best_count, best_count_ref = n_in, r
         if n_in < conf.min_inliers:
@@ -457,11 +472,22 @@ def localize_features(image: np.ndarray, db: "ReferenceDB", *, name: str, conf: 
                     f"best reference {db.ids[best_count_ref]} had {best_count} inliers "
                     f"({int(votes[best_count_ref])} matches; need {conf.min_inliers})")
 
-    best = max(accepted, key=lambda c: len(c.src_px))
-    used = [best]
-    H_drawing_from_frame = best.H_drawing_from_frame
-    if conf.fuse_references and len(accepted) > 1:
-        H_drawing_from_frame, used = _fuse(best, accepted, width, height, conf)
+    groups = _clusters(accepted, conf)
+    support = [sum(len(c.src_px) for c in g) for g in groups]
+    if len(groups) > 1 and support[1] >= conf.ambiguity_ratio * support[0]:
+        where = [apply_homography(g[0].H_drawing_from_frame, np.array([[width / 2, height / 2]]))[0] for g in groups[:2]]
+        return fail("degenerate",
+                    f"ambiguous: {db.ids[groups[0][0].ref]} ({support[0]} inliers) and {db.ids[groups[1][0].ref]} "
+                    f"({support[1]} inliers) put the frame centre {np.linalg.norm(where[0] - where[1]):.1f} m apart "
+                    "(a repetitive facade; GPS would tell them apart)")
+    used = groups[0] if conf.fuse_references else groups[0][:1]
+    H_drawing_from_frame = used[0].H_drawing_from_frame
+    if len(used) > 1:
+        H_fused = _fuse(used, width, height)
+        if H_fused is None:
+            used = used[:1]
+        else:
+            H_drawing_from_frame = H_fused
     src_px = np.concatenate([c.src_px for c in used])
     dst_m = np.concatenate([c.dst_m for c in used])
     grid = frame_grid_px(width, height, conf.eval_grid)

@@ -50,8 +50,8 @@ class FiducialConf:
 
     ``refinement``: how detected corners are refined (see the module docstring).
     ``min_markers``: fewer map markers seen than this → status ``no_markers``.
-    ``min_ransac_markers``: from this many markers on, outlier corners are rejected with RANSAC
-    at ``ransac_px`` pixels; below it, a plain least-squares fit of all corners.
+    ``min_ransac_markers``: from this many markers on, outlier corners are rejected with USAC
+    (MAGSAC++) at ``ransac_px`` pixels; below it, a plain least-squares fit of all corners.
     ``detect_scale``: detect on the frame resized by this factor (≤ 1), refine at full resolution.
     ``adaptive_thresh_win_step`` / ``min_marker_perimeter_rate`` / ``pixels_per_cell`` /
     ``use_aruco3``: passed to ``cv2.aruco.DetectorParameters`` (``adaptiveThreshWinSizeStep``,
@@ -342,8 +342,9 @@ def fit_marker_homography(detected: dict[int, np.ndarray], marker_map: MarkerMap
 
     Returns (H (3, 3), src_px (N, 2) inlier corners, dst_m (N, 2) their drawing positions,
     marker ids with at least one inlier corner), or None when the corners are degenerate.
-    With ≥ ``conf.min_ransac_markers`` markers, RANSAC on ``H_frame_from_drawing`` at
-    ``conf.ransac_px`` pixels rejects outlier corners first; the final fit is OpenCV's least squares
+    With ≥ ``conf.min_ransac_markers`` markers, USAC/MAGSAC++ on ``H_frame_from_drawing`` at
+    ``conf.ransac_px`` pixels rejects outlier corners first (when it finds no model, all corners
+    are kept and the residuals show in ``error_estimate_cm``); the final fit is OpenCV's least squares
     (DLT + Levenberg–Marquardt, error measured in drawing metres) over the inliers.
     """
     ids = sorted(detected)
@@ -354,11 +355,15 @@ def fit_marker_homography(detected: dict[int, np.ndarray], marker_map: MarkerMap
         return None
     keep = np.ones(len(src), bool)
     if len(ids) >= conf.min_ransac_markers:
-        # cv2.RANSAC, not USAC: in opencv-contrib-python-headless 5.1.0.95 every USAC_* homography
-        # returns None, even on clean synthetic pairs. A few hundred corners take RANSAC ~1 ms.
-        H_f_d, mask = cv2.findHomography(dst, src, cv2.RANSAC, conf.ransac_px, maxIters=2000, confidence=0.999)
+        # USAC refuses orientation-reversing models (it returns None), and drawing metres (y up) →
+        # frame pixels (y down) is one: fit from the drawing mirrored to y down; the mask is all we use.
+        mirrored = dst * np.array([1.0, -1.0])
+        H_f_d, mask = cv2.findHomography(mirrored, src, cv2.USAC_MAGSAC, conf.ransac_px, maxIters=2000,
+                                         confidence=0.999)
         if H_f_d is not None and mask is not None and int(mask.sum()) >= 4:
             keep = mask.ravel().astype(bool)
+        else:
+            logger.debug("USAC found no homography for markers %s; fitting all corners", ids)
     if keep.sum() < 4 or is_degenerate(src[keep]):
         return None
     H, _ = cv2.findHomography(src[keep], dst[keep], 0)

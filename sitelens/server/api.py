@@ -313,11 +313,13 @@ def _create_followup(request: Request, access: Access, body: FollowupIn) -> Foll
     plan = None
     fm = followups_module()
     last = request.app.state.runtime[access.site_name].last_registration
-    if fm is not None and hasattr(fm, "plan_followup") and last is not None:
+    if fm is not None and hasattr(fm, "plan_followup"):
         from sitelens.server.stream import telemetry_record
         try:
-            reg = Registration.from_json(last["registration"])
-            tel = telemetry_record({"frame": int(last.get("index") or 0), **last.get("telemetry", {})})
+            reg = tel = None
+            if last is not None:
+                reg = Registration.from_json(last["registration"])
+                tel = telemetry_record({"frame": int(last.get("index") or 0), **last.get("telemetry", {})})
             plan = fm.plan_followup(tuple(body.region_drawing_m), body.gsd_cm_per_px, reg, tel, None,
                                     access.site.config.geo)
         except Exception as e:  # the request stands without a plan; say why

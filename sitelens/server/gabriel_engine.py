@@ -30,6 +30,7 @@ import dataclasses
 import json
 import logging
 import math
+import os
 import signal
 import sys
 import time
@@ -225,7 +226,13 @@ def main(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING - 10 * min(a.verbose, 2), stream=sys.stderr,
                         format="%(levelname)s %(name)s: %(message)s")
-    def _stop(signum: int, _frame: Any) -> None:  # SIGTERM: stop like Ctrl-C, so Gabriel ends its engine process
+    main_pid = os.getpid()
+
+    def _stop(signum: int, _frame: Any) -> None:
+        # SIGTERM: the server process stops like Ctrl-C, so Gabriel ends its engine process; that
+        # forked engine process inherits this handler and, told to stop by Gabriel, just exits.
+        if os.getpid() != main_pid:
+            os._exit(128 + signum)
         raise KeyboardInterrupt
 
     signal.signal(signal.SIGTERM, _stop)

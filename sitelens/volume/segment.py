@@ -47,9 +47,9 @@ def fill_holes(grid: HeightGrid, max_hole_m: float = 3.0) -> HeightGrid:
     then one smoothing pass keeps them continuous). Cells outside the scanned area stay NaN."""
     z = grid.z
     valid = np.isfinite(z)
-    r = max(1, int(round(max_hole_m / grid.cell / 2)))
-    closed = ndimage.binary_closing(valid, structure=np.ones((3, 3), bool), iterations=r, border_value=0)
-    interior = ndimage.binary_fill_holes(valid) | closed
+    r = max(1.0, max_hole_m / grid.cell / 2)
+    closed = ndimage.distance_transform_edt(dilate(valid, r)) > r  # disc closing, O(N) at any radius
+    interior = ndimage.binary_fill_holes(valid) | (closed & ~_touches_border(closed & ~valid))
     holes = interior & ~valid
     if not holes.any():
         return grid
@@ -57,6 +57,15 @@ def fill_holes(grid: HeightGrid, max_hole_m: float = 3.0) -> HeightGrid:
     zf = np.where(holes, filled, z)
     var = np.where(holes, np.nanmedian(grid.var) * 4 if np.isfinite(grid.var).any() else 0.0, grid.var)
     return replace(grid, z=zf, var=var, filled=grid.filled | holes)
+
+
+def _touches_border(mask: np.ndarray) -> np.ndarray:
+    """Cells of ``mask`` in components that touch the array border (open to the outside)."""
+    lab, n = ndimage.label(mask)
+    if n == 0:
+        return np.zeros_like(mask)
+    edge = np.unique(np.concatenate([lab[0], lab[-1], lab[:, 0], lab[:, -1]]))
+    return np.isin(lab, edge[edge > 0])
 
 
 def _pyramid_fill(zw: np.ndarray, w: np.ndarray) -> np.ndarray:

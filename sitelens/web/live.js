@@ -112,7 +112,7 @@ function renderAnnotations() {
   g.replaceChildren();
   const list = $("ann-list");
   list.replaceChildren();
-  const r = Math.max(4, state.info.width_px / 180);
+  const r = Math.max(4, state.info.width_px / 130);
   for (const a of [...state.annotations.values()].sort((p, q) => p.id - q.id)) {
     const [u, v] = mToPx([a.x_m, a.y_m]);
     const grp = el("g", { class: "annotation", "data-id": a.id }, g);

@@ -17,7 +17,7 @@ from sitelens.reconstruct.pipeline import reconstruct
 from sitelens.reconstruct.sfm import SfmOptions
 
 FIX = Path(__file__).resolve().parents[1] / "fixtures" / "photos_small"
-OPTS = SfmOptions(max_num_features=1500, max_image_size=640)
+OPTS = SfmOptions(max_num_features=2500, max_image_size=640, seed=1)
 FIRST = ["05.jpg", "06.jpg", "07.jpg", "08.jpg", "09.jpg", "10.jpg"]
 
 

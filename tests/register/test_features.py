@@ -226,3 +226,18 @@ def test_localize_rejects_a_match_that_gps_rules_out(db: ReferenceDB, frame: np.
     assert reg.status == "no_candidates" and "GPS" in reg.reason
     assert localize_features(frame, db, name="f", near_drawing_m=(7.2, 12.0), near_radius_m=3.0,
                              conf=FeatureConf(gps_max_offset_m=10.0)).ok
+
+
+def test_repeated_facade_is_ambiguous_without_gps(lund: np.ndarray, frame: np.ndarray) -> None:
+    """The same wall at two places of the drawing (identical bays): without GPS the match is ambiguous and
+    the frame is not registered; with a GPS position the right place wins."""
+    H_far = H_DRAWING_FROM_LUND @ np.eye(3)
+    H_far = H_far.copy()
+    H_far[0, 2] += 30.0
+    twin = ReferenceDB.from_arrays(["here", "there"], [lund, lund], [H_DRAWING_FROM_LUND, H_far])
+    reg = localize_features(frame, twin, name="f")
+    assert reg.status == "degenerate" and "ambiguous" in reg.reason
+    reg = localize_features(frame, twin, name="f", near_drawing_m=(37.0, 4.5), near_radius_m=2.0)
+    assert reg.ok and reg.references[0] == "there"
+    H_true = H_far @ np.linalg.inv(H_FRAME_FROM_LUND)
+    assert grid_error_m(reg.H_drawing_from_frame, H_true).max() < 0.02

@@ -6,6 +6,7 @@ import json
 import numpy as np
 
 from sitelens.geo.homography import apply_homography
+from test_stream import Conn
 from sitelens.server.auth import create_token
 from sitelens.server.settings import Settings
 from sitelens.stream_client import open_source, telemetry_header, pack_frame
@@ -25,21 +26,11 @@ def test_scene_frames_are_registered_onto_the_drawing_within_10_cm(small_scene, 
     truth = {f["frame"]: f for f in json.loads((small_scene / "truth.json").read_text())["frames"]}
     with TestClient(create_app(Settings(site_dirs=(site.root,)))) as tc, \
             tc.websocket_connect(f"/api/sites/{name}/stream?token={token}") as ws:
+        c = Conn(ws)
         got = []
         for f in frames:
-            msgs = []
-            while not any(m["type"] == "token" for m in msgs) or not msgs:
-                msgs.append(ws.receive_json())
-                if msgs[-1]["type"] == "token" and not got and len(msgs) < 3:
-                    continue
-                if msgs[-1]["type"] == "token":
-                    break
-            ws.send_bytes(pack_frame(telemetry_header(f.index, f.name, f.t_s, f.telemetry), f.load()))
-            while True:
-                m = ws.receive_json()
-                if m["type"] in ("result", "error"):
-                    got.append(m)
-                    break
+            c.send_bytes(pack_frame(telemetry_header(f.index, f.name, f.t_s, f.telemetry), f.load()))
+            got.append(c.next())
     site.close()
     for m in got:
         assert m["type"] == "result", m

@@ -68,12 +68,7 @@ def test_two_viewers_see_footprints_annotations_and_followups(site, tokens, flig
                 pg.wait_for_selector("body[data-ready='1']", timeout=15000)
                 pg.wait_for_selector("#conn.live", timeout=15000)
 
-            t = threading.Thread(target=_replay, args=(ws_url, jpegs, 6.0, tokens["operator"], replay_out))
-            t.start()
-            # footprints arrive on both pages
-            for pg in (op, viewer):
-                pg.wait_for_function("document.querySelectorAll('#trail polygon').length >= 3", timeout=20000)
-            # ask for a close-up of a region the end of the flight sees at ~1.3 cm/px (asked: 2 cm/px)
+            # before the flight: ask for a close-up of a region that later frames see at ~1.3 cm/px (asked: 2 cm/px)
             op.check("input[name=mode][value=followup]")
             op.fill("#gsd", "2")
             x0, y0 = _drawing_point(op, 11.2, 7.4, info)
@@ -84,6 +79,11 @@ def test_two_viewers_see_footprints_annotations_and_followups(site, tokens, flig
             op.mouse.move(x1, y1)
             op.mouse.up()
             viewer.wait_for_selector("#followups rect.followup", timeout=10000)
+            t = threading.Thread(target=_replay, args=(ws_url, jpegs, 6.0, tokens["operator"], replay_out))
+            t.start()
+            # footprints arrive on both pages
+            for pg in (op, viewer):
+                pg.wait_for_function("document.querySelectorAll('#trail polygon').length >= 3", timeout=20000)
             # annotate a drawing point on the operator's page: the viewer's page shows it too
             op.check("input[name=mode][value=point]")
             op.fill("#label", "crack")

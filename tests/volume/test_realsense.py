@@ -78,3 +78,14 @@ def test_not_a_recording(tmp_path):
     f.write_bytes(b"\x00garbage" * 50)
     with pytest.raises(FormatError, match="x.bag"):
         bag_to_scan(f, tmp_path / "scan")
+
+
+def test_cli_on_recordings(tmp_path, capsys):
+    from sitelens.cli import main
+
+    rec = _record(tmp_path / "rec.db3", depth=True)
+    assert main(["volume", str(rec)]) == 2
+    assert "no pose stream" in capsys.readouterr().err
+    rec2 = _record(tmp_path / "color.db3", depth=False)
+    assert main(["volume", str(rec2)]) == 2
+    assert "no depth stream" in capsys.readouterr().err

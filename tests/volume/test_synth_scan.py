@@ -34,8 +34,10 @@ def test_closed_form_volumes_match_numeric_integration():
     scene = make_scene(11)
     assert {p.kind for p in scene.piles} == {"cone", "gaussian", "irregular", "frustum", "box", "cylinder"}
     for p in scene.piles:
-        num = _numeric_volume(scene, p)
-        assert abs(num - p.volume_m3) / p.volume_m3 < 2e-4, (p.kind, num, p.volume_m3)
+        num = _numeric_volume(scene, p, h=0.004)
+        # smooth heightfields converge fast; flat-topped solids have a 4 mm staircase rim
+        tol = 1e-5 if p.kind not in ("box", "cylinder") else 1e-3
+        assert abs(num - p.volume_m3) / p.volume_m3 < tol, (p.kind, num, p.volume_m3)
 
 
 def test_piles_are_separated():

@@ -1,0 +1,206 @@
+"""Benchmark of as-built reconstruction (issue 4). Prints figures; ``--json`` prints one JSON document.
+
+Sections (``--only`` picks some):
+  lund   pycolmap 4.2.1 with its defaults (extract_features, match_exhaustive, incremental_mapping)
+         beside ``sitelens reconstruct`` on the 29 Lund photos (../shared/data/opensfm_lund)
+  add    ``add-photos`` of Lund 20–29 into a model of 01–19, beside a full rebuild of all 29
+  synth  a synthetic site (``synth photos``): camera-centre error after GPS alignment and with
+         control points, in metres and as a fraction of the scene extent
+
+Data: ``$SITELENS_DATA`` or the repository's sibling ``../shared/data``; sections whose data is
+missing are reported as skipped. Times are wall seconds on this machine (shared 2-core CPU).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from sitelens.reconstruct.extend import add_photos  # noqa: E402
+from sitelens.reconstruct.georegister import EnuOrigin  # noqa: E402
+from sitelens.reconstruct.pipeline import peak_memory_mb, reconstruct  # noqa: E402
+from sitelens.reconstruct.sfm import SfmOptions  # noqa: E402
+
+DATA = Path(os.environ.get("SITELENS_DATA", REPO.parent / "shared" / "data"))
+LUND = DATA / "opensfm_lund" / "images"
+
+
+def pycolmap_defaults(images: Path, work: Path) -> dict:
+    """pycolmap's own defaults, as the issue ran them."""
+    import pycolmap
+    db = work / "default.db"
+    out = work / "default-sparse"
+    out.mkdir()
+    t0 = time.perf_counter()
+    pycolmap.extract_features(db, images)
+    pycolmap.match_exhaustive(db)
+    recs = pycolmap.incremental_mapping(db, images, out)
+    secs = time.perf_counter() - t0
+    sizes = sorted((r.num_reg_images() for r in recs.values()), reverse=True)
+    best = max(recs.values(), key=lambda r: r.num_reg_images()) if recs else None
+    return {"models": len(recs), "model_sizes": sizes,
+            "images_registered_largest": best.num_reg_images() if best else 0,
+            "points": best.num_points3D() if best else 0,
+            "mean_reprojection_error_px": best.compute_mean_reprojection_error() if best else None,
+            "seconds_total": round(secs, 1)}
+
+
+def sitelens_summary(rep: dict) -> dict:
+    g = rep["georegistration"]
+    return {"images_total": rep["images_total"], "images_registered": rep["images_registered"],
+            "points": rep["points"], "mean_track_length": rep["mean_track_length"],
+            "mean_reprojection_error_px": rep["mean_reprojection_error_px"],
+            "georegistration": g["method"], "gps_residual_median_m": g["residual_median_m"],
+            "gps_inliers": g["inliers"], "gps_sigma_assumed_m": g.get("gps_noise_hint_m"),
+            "matcher": rep["matcher"], "other_models_sizes": rep["other_models_sizes"],
+            "unregistered": rep["unregistered"], "seconds_per_stage": rep["seconds_per_stage"],
+            "seconds_per_image_per_stage": rep["seconds_per_image_per_stage"],
+            "seconds_total": rep["seconds_total"], "peak_memory_mb": rep["peak_memory_mb"]}
+
+
+def bench_lund(work: Path, with_default: bool) -> dict:
+    out: dict = {}
+    if with_default:
+        out["pycolmap_defaults"] = pycolmap_defaults(LUND, work)
+    res = reconstruct(LUND, work / "lund-model", SfmOptions())
+    out["sitelens"] = sitelens_summary(res.report)
+    out["target_images_registered"] = 28
+    return out
+
+
+def bench_add(work: Path, full_rebuild_s: float | None) -> dict:
+    photos = sorted(LUND.glob("*.jpg"))
+    base, new = photos[:19], photos[19:]
+    d = work / "lund19"
+    d.mkdir()
+    for p in base:
+        (d / p.name).symlink_to(p)
+    t = time.perf_counter()
+    reconstruct(d, work / "lund19-model", SfmOptions())
+    base_s = time.perf_counter() - t
+    if full_rebuild_s is None:
+        t = time.perf_counter()
+        reconstruct(LUND, work / "lund29-model", SfmOptions())
+        full_rebuild_s = time.perf_counter() - t
+    t = time.perf_counter()
+    a = add_photos(work / "lund19-model", new)
+    add_s = time.perf_counter() - t
+    r = a.report
+    return {"base_images": len(base), "new_images": len(new), "added": len(r["added"]),
+            "registered_fraction": len(r["added"]) / len(new), "not_added": r["not_added"],
+            "add_seconds": round(add_s, 1), "add_seconds_per_stage": r["seconds_per_stage"],
+            "full_rebuild_seconds": round(full_rebuild_s, 1), "base_model_seconds": round(base_s, 1),
+            "add_over_rebuild": round(add_s / full_rebuild_s, 3),
+            "targets": {"registered_fraction": 0.9, "add_over_rebuild": 0.15}}
+
+
+def _centre_errors(model: Path, truth: dict) -> dict:
+    cams = json.loads((model / "cameras.json").read_text())
+    if cams["frame"] != "enu":
+        return {"error": "model not geo-registered"}
+    mo, to = EnuOrigin(**cams["origin"]), EnuOrigin(**truth["origin"])
+    tc = {v["image"]: np.array(v["center_enu_m"]) for v in truth["views"]}
+    names = [e["image"] for e in cams["images"]]
+    c = np.array([e["center_m"] for e in cams["images"]])
+    c_truth_frame = to.to_enu(mo.to_wgs84(c))
+    err = np.linalg.norm(c_truth_frame - np.array([tc[n] for n in names]), axis=1)
+    ext = truth["scene_extent_m"]
+    return {"images_registered": len(names), "images_total": len(truth["views"]),
+            "centre_error_mean_m": float(err.mean()), "centre_error_median_m": float(np.median(err)),
+            "centre_error_max_m": float(err.max()), "centre_error_mean_fraction_of_extent": float(err.mean() / ext),
+            "centre_error_max_fraction_of_extent": float(err.max() / ext)}
+
+
+def bench_synth(work: Path, views: int, width: int, height: int, seed: int) -> dict:
+    from sitelens.synth.photos import write_photo_site
+    t = time.perf_counter()
+    s = write_photo_site(work / "synth", seed=seed, n_views=views, width=width, height=height)
+    render_s = time.perf_counter() - t
+    truth = json.loads(Path(s["truth"]).read_text())
+    opts = SfmOptions(max_num_features=4000)
+    g = reconstruct(Path(s["images"]), work / "synth-gps", opts)
+    gps = _centre_errors(work / "synth-gps", truth) | {"gps_residual_median_m": g.report["georegistration"]["residual_median_m"],
+                                                     "mean_reprojection_error_px": g.report["mean_reprojection_error_px"],
+                                                     "seconds_total": g.report["seconds_total"]}
+    c = reconstruct(Path(s["images"]), work / "synth-gcp", opts, gcp_path=Path(s["gcp"]))
+    gcp = _centre_errors(work / "synth-gcp", truth) | {"gcp_residual_median_m": c.report["georegistration"]["residual_median_m"],
+                                                     "control_points": s["control_points"],
+                                                     "seconds_total": c.report["seconds_total"]}
+    return {"views": views, "size_px": [width, height], "seed": seed, "scene_extent_m": s["scene_extent_m"],
+            "gps_sigma_m": truth["gps_sigma_m"], "gps_sigma_v_m": truth["gps_sigma_v_m"], "render_seconds": round(render_s, 1),
+            "gps": gps, "gcp": gcp, "targets": {"gps_fraction": 0.01, "gcp_fraction": 0.002, "registered": 0.95}}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--only", nargs="+", choices=["lund", "add", "synth"], default=["lund", "add", "synth"])
+    ap.add_argument("--no-default", action="store_true", help="skip the pycolmap-defaults run (≈ 2 min)")
+    ap.add_argument("--synth-views", type=int, default=36)
+    ap.add_argument("--synth-size", type=int, nargs=2, default=[800, 600])
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args()
+    logging.basicConfig(level=logging.WARNING, stream=sys.stderr)
+    out: dict = {"machine_cpus": os.cpu_count()}
+    work = Path(tempfile.mkdtemp(prefix="sitelens-bench-reconstruct-"))
+    try:
+        have_lund = LUND.is_dir() and len(list(LUND.glob("*.jpg"))) == 29
+        full_s = None
+        if "lund" in args.only:
+            if have_lund:
+                out["lund"] = bench_lund(work, not args.no_default)
+                full_s = out["lund"]["sitelens"]["seconds_total"]
+            else:
+                out["lund"] = {"skipped": f"{LUND} not found"}
+        if "add" in args.only:
+            out["add_photos"] = bench_add(work, full_s) if have_lund else {"skipped": f"{LUND} not found"}
+        if "synth" in args.only:
+            out["synth"] = bench_synth(work, args.synth_views, *args.synth_size, args.seed)
+        out["peak_memory_mb"] = round(peak_memory_mb(), 1)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    if args.json:
+        print(json.dumps(out, indent=1, default=str))
+        return 0
+    if "lund" in out and "sitelens" in out["lund"]:
+        d, s = out["lund"].get("pycolmap_defaults"), out["lund"]["sitelens"]
+        print("Lund, 29 iPhone photos (1024x768)")
+        if d:
+            print(f"  pycolmap defaults: {d['models']} models {d['model_sizes']}, largest {d['images_registered_largest']}/29, "
+                  f"{d['points']} points, {d['mean_reprojection_error_px']:.2f} px, {d['seconds_total']:.0f} s")
+        print(f"  sitelens:          {s['images_registered']}/29 in one model, {s['points']} points, "
+              f"{s['mean_reprojection_error_px']:.2f} px, GPS residual median {s['gps_residual_median_m']:.1f} m "
+              f"(assumed GPS sigma {s['gps_sigma_assumed_m']} m), {s['seconds_total']:.0f} s")
+        print("  seconds per image per stage: " + ", ".join(f"{k} {v:.2f}" for k, v in s["seconds_per_image_per_stage"].items()))
+    if "add_photos" in out and "added" in out["add_photos"]:
+        a = out["add_photos"]
+        print(f"add-photos: {a['added']}/{a['new_images']} added in {a['add_seconds']:.1f} s; full rebuild "
+              f"{a['full_rebuild_seconds']:.1f} s; ratio {a['add_over_rebuild']:.2f} (target <= 0.15)")
+    if "synth" in out:
+        s = out["synth"]
+        for k in ("gps", "gcp"):
+            e = s[k]
+            if "centre_error_mean_m" in e:
+                print(f"synthetic ({s['views']} views, extent {s['scene_extent_m']:.1f} m) {k}: {e['images_registered']}/"
+                      f"{e['images_total']} registered, centre error mean {e['centre_error_mean_m']:.3f} m = "
+                      f"{100 * e['centre_error_mean_fraction_of_extent']:.2f}% of extent (max "
+                      f"{100 * e['centre_error_max_fraction_of_extent']:.2f}%)")
+            else:
+                print(f"synthetic {k}: {e}")
+    print(f"peak memory {out['peak_memory_mb']:.0f} MiB")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
