@@ -86,7 +86,7 @@ def scene_db(scene: Path, refs: list, conf: FeatureConf) -> tuple[ReferenceDB, f
 
 
 def run_scene(scene: Path, conf: FeatureConf, *, gps_noise_m: float | None, seed: int,
-              limit: int | None) -> dict[str, Any]:
+              limit: int | None, repeat: int = 1) -> dict[str, Any]:
     sc, frames, refs = load_scene(scene)
     db, build_s = scene_db(scene, refs, conf)
     rng = np.random.default_rng(seed)
@@ -103,12 +103,20 @@ def run_scene(scene: Path, conf: FeatureConf, *, gps_noise_m: float | None, seed
             near = tuple(c + rng.normal(0, gps_noise_m, 2))
         c0 = time.process_time()
         r = localize_features(img, db, name=fr["frame"], conf=conf, near_drawing_m=near)
-        cpu.append((time.process_time() - c0) * 1e3)
+        cpu_ms = (time.process_time() - c0) * 1e3
+        timed = r
+        for _ in range(repeat - 1):  # best of `repeat` runs: the least disturbed by other work on the machine
+            c0 = time.process_time()
+            again = localize_features(img, db, name=fr["frame"], conf=conf, near_drawing_m=near)
+            cpu_ms = min(cpu_ms, (time.process_time() - c0) * 1e3)
+            if again.latency_ms < timed.latency_ms:
+                timed = again
+        cpu.append(cpu_ms)
         statuses[r.status] = statuses.get(r.status, 0) + 1
-        lat.append(r.latency_ms)
-        det.append(r.timings_ms.get("detect", 0.0))
-        mat.append(r.timings_ms.get("match", 0.0))
-        ran.append(r.timings_ms.get("ransac", 0.0))
+        lat.append(timed.latency_ms)
+        det.append(timed.timings_ms.get("detect", 0.0))
+        mat.append(timed.timings_ms.get("match", 0.0))
+        ran.append(timed.timings_ms.get("ransac", 0.0))
         row: dict[str, Any] = {"frame": fr["frame"], "status": r.status, "inliers": r.inliers,
                                "latency_ms": r.latency_ms, "reason": r.reason,
                                "references": list(r.references[:1])}
@@ -153,7 +161,8 @@ def print_summary(label: str, res: dict[str, Any]) -> None:
     print(f"  registered {100 * res['registered_fraction']:.1f}%  statuses {res['statuses']}", file=sys.stderr)
     print(f"  error (main plane eval points) p50 {f(res['error_p50_cm'], '.2f')} cm  p95 {f(res['error_p95_cm'], '.2f')} cm"
           f"  max {f(res['error_max_cm'], '.2f')} cm", file=sys.stderr)
-    print(f"  latency median {f(res['latency_median_ms'])} ms (p95 {f(res['latency_p95_ms'])}): detect "
+    rep = f" (best of {res['timing_repeat']} per frame)" if res.get("timing_repeat", 1) > 1 else ""
+    print(f"  latency{rep} median {f(res['latency_median_ms'])} ms (p95 {f(res['latency_p95_ms'])}): detect "
           f"{f(res['detect_median_ms'])}  match {f(res['match_median_ms'])}  ransac {f(res['ransac_median_ms'])} ms"
           f"  (process CPU {f(res['cpu_median_ms'])} ms)",
           file=sys.stderr)
@@ -172,6 +181,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=None, help="cv2.setNumThreads before running")
     ap.add_argument("--limit", type=int, default=None, help="only the first N frames of each scene")
     ap.add_argument("--per-frame", action="store_true", help="keep per-frame rows in the JSON")
+    ap.add_argument("--repeat", type=int, default=1,
+                    help="time each frame this many times and keep the fastest (accuracy from the first run)")
     for fld in dataclasses.fields(FeatureConf):
         kind = type(fld.default)
         parse = (lambda v: v.lower() in ("1", "true", "yes", "on")) if kind is bool else kind
@@ -195,7 +206,9 @@ def main(argv: list[str] | None = None) -> int:
             continue
         for label, o in configs:
             conf = FeatureConf(**o)
-            res = run_scene(scene, conf, gps_noise_m=args.gps_noise_m, seed=0, limit=args.limit)
+            res = run_scene(scene, conf, gps_noise_m=args.gps_noise_m, seed=0, limit=args.limit,
+                            repeat=max(1, args.repeat))
+            res["timing_repeat"] = max(1, args.repeat)
             res["label"], res["conf"] = label, dataclasses.asdict(conf)
             print_summary(label, res)
             if not args.per_frame:

@@ -64,6 +64,7 @@ def evaluate_scene(scene: Path, modes: list[str], max_frames: int | None, overri
     for mode in modes:
         conf = FiducialConf(**(overrides | {"refinement": mode}))
         err_cm, err_px, ms, t_det, t_ref, t_h, lat, cpu = [], [], [], [], [], [], [], []
+        err_cm_2 = []  # frames whose fit had at least 2 reference markers
         no_ref = 0
         for f, img in tqdm(images, desc=f"fiducial {mode}", disable=None, file=sys.stderr):
             t0 = time.perf_counter()
@@ -86,7 +87,10 @@ def evaluate_scene(scene: Path, modes: list[str], max_frames: int | None, overri
                 H = fit[0]
                 for i, q in det.items():
                     if i not in ref_ids:
-                        err_cm.extend(100 * np.linalg.norm(apply_homography(H, q) - mm.corners_drawing_m[i], axis=1))
+                        e_i = 100 * np.linalg.norm(apply_homography(H, q) - mm.corners_drawing_m[i], axis=1)
+                        err_cm.extend(e_i)
+                        if len(fit[3]) >= 2:
+                            err_cm_2.extend(e_i)
             c0 = time.process_time()
             reg = localize_fiducial(img, mm, name=f, conf=conf)  # all map markers, as served
             cpu.append((time.process_time() - c0) * 1000)
@@ -95,6 +99,7 @@ def evaluate_scene(scene: Path, modes: list[str], max_frames: int | None, overri
         out["modes"][mode] = {
             "test_corner_error_cm": _q(e),
             "fraction_below_1cm": None if e.size == 0 else round(float(np.mean(e < 1.0)), 4),
+            "test_corner_error_cm_2plus_reference_markers": _q(err_cm_2),
             "corner_error_px": _q(err_px),
             "frames_without_reference_markers": no_ref,
             "ms_per_frame_median": round(float(np.median(ms)), 2),
@@ -235,7 +240,8 @@ def print_table(res: dict[str, Any]) -> None:
         if "test_corner_error_cm" in r:
             cm = r["test_corner_error_cm"]
             acc = (f"test corners cm p50 {cm['p50']} p90 {cm['p90']} p95 {cm['p95']} max {cm['max']} "
-                   f"<1cm {r['fraction_below_1cm']} | ")
+                   f"<1cm {r['fraction_below_1cm']} (≥2 ref markers: max "
+                   f"{r['test_corner_error_cm_2plus_reference_markers']['max']}) | ")
             ms = (f"{r['ms_per_frame_median']} ms/frame, localize {r['localize_fiducial_latency_ms']['median']} ms "
                   f"(cpu {r['localize_fiducial_cpu_ms']['median']} ms)")
         else:

@@ -2,7 +2,8 @@
 
 Runs, each against ``sitelens serve`` started as a subprocess on 127.0.0.1:
 
-1. one stream, keyframes by features + KLT tracking between them (the server's default);
+1. one stream, keyframes by the site's registration (``--method``, default ``auto``: fiducial
+   markers where seen, else features) + KLT tracking between them (the server's default);
 2. ``--streams`` (4) concurrent streams of the same flight, per-stream p50/p95 latency and drops;
 3. one stream with the features method on every frame (``--every-frame``, the paper's way).
 
@@ -127,12 +128,14 @@ SITE = [""]
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scene", type=Path, help="a synthetic scene (default: write one into --work)")
-    ap.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "sitelens-bench-live")
-    ap.add_argument("--frames", type=int, default=150)
+    ap.add_argument("--work", type=Path, default=REPO / "benchmarks" / ".cache")
+    ap.add_argument("--frames", type=int, default=120)
     ap.add_argument("--fps", type=float, default=30.0)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--streams", type=int, default=4)
-    ap.add_argument("--keyframe-interval", type=int, default=30)
+    ap.add_argument("--keyframe-interval", type=int, default=10)
+    ap.add_argument("--method", default="auto", choices=("auto", "features", "fiducial"),
+                    help="keyframe method of the tracking runs (default auto: fiducial where markers are seen)")
     ap.add_argument("--skip-every", action="store_true", help="skip the features-on-every-frame run")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
@@ -141,7 +144,7 @@ def main(argv: list[str] | None = None) -> int:
     from sitelens.synth.to_site import site_from_scene
 
     args.work.mkdir(parents=True, exist_ok=True)
-    scene = args.scene or make_scene(args.work / f"scene-{args.frames}-{args.fps:g}-s{args.seed}", args.frames,
+    scene = args.scene or make_scene(args.work / f"live-scene-{args.frames}-{args.fps:g}-s{args.seed}", args.frames,
                                      args.fps, args.seed)
     truth = json.loads((scene / "truth.json").read_text())
     site_dir = Path(tempfile.mkdtemp(prefix="site-", dir=args.work)) / "site"
@@ -154,10 +157,11 @@ def main(argv: list[str] | None = None) -> int:
     frames, fps = open_source(scene, fps=args.fps, max_frames=args.frames)
     warm = frames[:8]
     report: dict = {"scene": str(scene), "frames": len(frames), "fps_offered": fps, "cpu_count": os.cpu_count(),
-                    "keyframe_interval": args.keyframe_interval,
+                    "keyframe_interval": args.keyframe_interval, "keyframe_method": args.method,
+                    "every_frame_method": "features",
                     "size": f"{truth['frames'][0]['K'][0][2] * 2:.0f}x{truth['frames'][0]['K'][1][2] * 2:.0f}"}
 
-    proc, url = start_server(site_dir, ["--keyframe-interval", str(args.keyframe_interval)])
+    proc, url = start_server(site_dir, ["--keyframe-interval", str(args.keyframe_interval), "--method", args.method])
     try:
         log("warm-up ...")
         run_streams(url, token, warm, fps, 1, truth)
@@ -168,7 +172,7 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         stop_server(proc)
     if not args.skip_every:
-        proc, url = start_server(site_dir, ["--every-frame"])
+        proc, url = start_server(site_dir, ["--every-frame", "--method", "features"])
         try:
             log("one stream, features on every frame ...")
             run_streams(url, token, warm, fps, 1, truth)
@@ -190,7 +194,7 @@ def main(argv: list[str] | None = None) -> int:
     if "every_frame" in report:
         rows.append(("one stream (features every frame)", report["every_frame"]))
     print(f"live benchmark: {report['frames']} frames {report['size']} offered at {fps:g} fps, "
-          f"{report['cpu_count']} CPUs, keyframe interval {args.keyframe_interval}")
+          f"{report['cpu_count']} CPUs, keyframes by {args.method} every {args.keyframe_interval} frames")
     print(f"{'run':36s} {'reg/s':>6s} {'reg%':>6s} {'lat p50':>8s} {'lat p95':>8s} {'rtt p95':>8s} "
           f"{'err p50':>8s} {'err p95':>8s} {'drop c+s':>9s} methods")
     for name, r in rows:

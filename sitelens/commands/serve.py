@@ -16,7 +16,7 @@ def add_commands(sub: argparse._SubParsersAction, synth_sub: argparse._SubParser
                    help="registration method on keyframes (default auto)")
     p.add_argument("--every-frame", action="store_true",
                    help="run the keyframe method on every frame instead of tracking between keyframes")
-    p.add_argument("--keyframe-interval", type=int, default=30, help="re-localise every N frames (default 30)")
+    p.add_argument("--keyframe-interval", type=int, default=10, help="re-localise every N frames (default 10)")
     p.add_argument("--no-auth", action="store_true", help="no tokens needed (local experiments only)")
     p.set_defaults(func=_serve)
 

@@ -235,7 +235,7 @@ def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm
                              "init_min_num_inliers": o.mapper.init_min_num_inliers, "images_registered": n_reg})
             if outcome is None or n_reg > (outcome.reconstruction.num_reg_images() if outcome.reconstruction else 0):
                 outcome = got
-            if n_reg >= 0.95 * len(names):
+            if n_reg >= 0.5 * len(names):   # the initial pair was not the problem
                 break
             logger.warning("mapping registered %d/%d photos; retrying with a looser initial pair", n_reg, len(names))
         stages.done()

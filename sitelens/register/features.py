@@ -79,10 +79,10 @@ class FeatureConf:
     max_w_ratio: float = 10.0         # largest/smallest homogeneous w over the frame corners ("wildly non-affine")
     eval_grid: int = 8                # eval_grid × eval_grid frame points for error_estimate_cm
     estimate_in_hull: bool = True     # estimate at the grid points inside the inliers' convex hull (the seen facade)
-    reference_error: bool = True
+    reference_error: bool = True      # single-reference fits: add that reference's own registration error (its pairs)
     fuse_references: bool = True      # fit one H to the inliers of every accepted reference that agrees with the best
     fuse_max_m: float = 0.25          # agreement: median drawing residual (m) of one reference's inliers under another's H
-    ambiguity_ratio: float = 0.8      # a disagreeing group of references with this share of the best's inliers: ambiguous      # add the reference's own registration error (from its pairs) to the estimate
+    ambiguity_ratio: float = 0.8      # a disagreeing group with this share of the best group's inliers: ambiguous
 
     def __post_init__(self) -> None:
         checks = [
@@ -94,8 +94,8 @@ class FeatureConf:
             ("top_k", self.top_k >= 1), ("ransac_px", self.ransac_px > 0), ("ransac_iters", self.ransac_iters >= 10),
             ("ransac_confidence", 0.0 < self.ransac_confidence < 1.0), ("gps_radius_m", self.gps_radius_m > 0),
             ("gps_max_offset_m", self.gps_max_offset_m > 0),
-            ("min_area_ratio", 0 < self.min_area_ratio < self.max_area_ratio), ("max_w_ratio", self.max_w_ratio > 1), ("fuse_max_m", self.fuse_max_m > 0),
-            ("ambiguity_ratio", self.ambiguity_ratio > 0),
+            ("min_area_ratio", 0 < self.min_area_ratio < self.max_area_ratio), ("max_w_ratio", self.max_w_ratio > 1),
+            ("fuse_max_m", self.fuse_max_m > 0), ("ambiguity_ratio", self.ambiguity_ratio > 0),
             ("eval_grid", self.eval_grid >= 2),
         ]
         for key, ok in checks:
@@ -494,7 +494,7 @@ def localize_features(image: np.ndarray, db: "ReferenceDB", *, name: str, conf: 
     if conf.estimate_in_hull:
         grid = _inside_hull(grid, src_px)
     est = error_estimate_cm(H_drawing_from_frame, src_px, dst_m, grid)
-    if conf.reference_error:
+    if conf.reference_error and len(used) == 1:
         est = _with_reference_error(est, db, used, grid)
     refs = tuple(db.ids[c.ref] for c in used)
     refs += tuple(db.ids[o] for o in order if db.ids[o] not in refs)

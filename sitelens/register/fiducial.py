@@ -59,7 +59,12 @@ class FiducialConf:
     8 pixels per cell (OpenCV's default is 4) reads the bits of 12–20 px markers more often; a
     window step of 20 (threshold windows 3 and 23 px, OpenCV's default 10 adds 13) costs a third
     less CPU and lost 2 of 310 visible markers on the synthetic facade.
-    ``edge_passes``: passes of the edge fit. ``apriltag_offset_px``: subtracted from AprilTag corners.
+    ``edge_passes``: passes of the edge fit; ``edge_min_good_fraction``: see :func:`refine_edges`
+    (markers failing it are dropped as partly hidden); markers whose shortest side spans fewer than
+    ``edge_min_px_per_cell`` pixels per cell (9 px for a 4×4 marker) are dropped: at that size
+    their corners are off by up to 1.3 px, several cm at the distance where they look that small
+    (with ``cornerSubPix`` instead, worse still).
+    ``apriltag_offset_px``: subtracted from AprilTag corners.
     ``grid``: (columns, rows) of the frame grid on which ``error_estimate_cm`` is evaluated.
     """
 
@@ -73,6 +78,8 @@ class FiducialConf:
     pixels_per_cell: int = 8
     use_aruco3: bool = False
     edge_passes: int = 3
+    edge_min_good_fraction: float = 0.7
+    edge_min_px_per_cell: float = 1.5
     apriltag_offset_px: float = 0.5
     grid: tuple[int, int] = (9, 5)
 
@@ -144,6 +151,10 @@ def _coarse(gray: np.ndarray, dictionary: cv2.aruco.Dictionary, conf: FiducialCo
     return out
 
 
+def _min_side_px(q: np.ndarray) -> float:
+    return float(np.linalg.norm(np.roll(q, -1, axis=0) - q, axis=1).min())
+
+
 def _cell_px(q: np.ndarray, marker_bits: int) -> float:
     side = float(np.mean(np.linalg.norm(np.roll(q, -1, axis=0) - q, axis=1)))
     return side / (marker_bits + 2)
@@ -182,7 +193,8 @@ def _intersect_all(c: np.ndarray, n: np.ndarray) -> np.ndarray:
 
 
 def refine_edges(gray: np.ndarray, corners: dict[int, np.ndarray], marker_bits: int, *,
-                 passes: int = 3, samples: int = 32, trim: float = 0.05, step_px: float = 0.5) -> dict[int, np.ndarray]:
+                 passes: int = 3, samples: int = 32, trim: float = 0.05, step_px: float = 0.5,
+                 min_good_fraction: float = 0.7, step_ratio: float = 0.35) -> dict[int, np.ndarray]:
     """Sub-pixel corners from line fits to each marker's four outer (dark→light) edges.
 
     ``corners``: id → (4, 2) coarse corners in frame pixels. Along each edge (its middle
@@ -191,8 +203,11 @@ def refine_edges(gray: np.ndarray, corners: dict[int, np.ndarray], marker_bits: 
     the edge point on each is the centroid of the positive outward gradient along it. The
     profile half-length is 0.8 cell (≤ 6 px) on the first pass and 0.6 cell (1.5–3 px) after,
     so it never reaches the marker's inner bits. A Huber-weighted line is fitted to each edge's
-    points, weighted by edge strength, and adjacent lines are intersected. Markers whose edges
-    cannot be fitted (too few edge points, a corner moving more than 4 px) are left out.
+    points, weighted by the rise, and adjacent lines are intersected. A marker is left out when an
+    edge has under ``min_good_fraction`` of its profiles rising by more than ``step_ratio`` of the
+    marker's 90th-percentile rise: an occluder or a dark background along part of the edge, which
+    makes the detector's own corners wrong too (a cast shadow, at about half the light, passes);
+    or when a corner would move more than 4 px from the coarse one.
     Returns id → (4, 2) refined corners, float64.
     """
     if not corners:
@@ -207,7 +222,10 @@ def refine_edges(gray: np.ndarray, corners: dict[int, np.ndarray], marker_bits: 
     shift = np.array([x0, y0], np.float64)
     Q0 = Q.copy()
     M = len(ids)
-    cells = np.array([_cell_px(q, marker_bits) for q in Q])
+    # Cell size across each edge (M, 4): the marker's extent along that edge's normal is the
+    # length of its two neighbouring edges, which foreshortening can make far from the mean side.
+    lengths = np.linalg.norm(np.roll(Q, -1, axis=1) - Q, axis=2)
+    cells = (np.roll(lengths, 1, axis=1) + np.roll(lengths, -1, axis=1)) / 2 / (marker_bits + 2)
     alive = np.ones(M, bool)
     s = np.linspace(trim, 1 - trim, samples)
     for it in range(passes):
@@ -229,17 +247,18 @@ def refine_edges(gray: np.ndarray, corners: dict[int, np.ndarray], marker_bits: 
         prof = prof.reshape(M, 4, samples, len(t))
         grad = np.clip(np.diff(prof, axis=-1), 0.0, None)  # dark (inside) → light (outside)
         tm = (t[:-1] + t[1:]) / 2
-        inside = np.abs(tm)[None, :] <= R[:, None]  # (M, T-1)
-        grad = grad * inside[:, None, None, :]
+        inside = np.abs(tm)[None, None, :] <= R[:, :, None]  # (M, 4, T-1)
+        grad = grad * inside[:, :, None, :]
         # Centroid of the gradient over the whole window, which is centred on the previous fit:
         # exact for a box-filtered step, and free of the truncation bias that a window around the
         # (noisy) gradient peak has (measured: median corner error 0.12 px → 0.02 px).
         off = (grad * tm).sum(-1) / np.maximum(grad.sum(-1), 1e-9)  # (M, 4, S)
-        strength = grad.max(-1)  # (M, 4, S)
-        good = strength > np.maximum(2.0, 0.25 * np.median(strength, axis=-1, keepdims=True))
-        alive &= (good.sum(-1) >= max(4, samples // 3)).all(-1)
+        step = grad.sum(-1)  # (M, 4, S): the dark→light rise across each profile, grey levels
+        ref = np.percentile(step.reshape(M, -1), 90, axis=1)[:, None, None]
+        good = step > np.maximum(4.0, step_ratio * ref)
+        alive &= (good.mean(-1) >= min_good_fraction).all(-1)
         pts = base + off[..., None] * nrm[:, :, None, :]
-        c, n = _fit_lines(pts.reshape(M * 4, samples, 2), (good * strength).reshape(M * 4, samples))
+        c, n = _fit_lines(pts.reshape(M * 4, samples, 2), (good * step).reshape(M * 4, samples))
         newQ = _intersect_all(c.reshape(M, 4, 2), n.reshape(M, 4, 2))
         ok = np.isfinite(newQ).all(axis=(1, 2)) & (np.abs(np.nan_to_num(newQ - Q0, nan=1e9)).max(axis=(1, 2)) <= 4.0)
         alive &= ok
@@ -293,15 +312,17 @@ def refine_apriltag(gray: np.ndarray, corners: dict[int, np.ndarray], dictionary
 
 
 def detect_markers(gray: np.ndarray, dictionary: str | cv2.aruco.Dictionary, conf: FiducialConf = FiducialConf(),
-                   *, timings_ms: dict[str, float] | None = None) -> dict[int, np.ndarray]:
+                   *, timings_ms: dict[str, float] | None = None,
+                   rejected: list[int] | None = None) -> dict[int, np.ndarray]:
     """Detect ArUco markers and refine their corners as ``conf.refinement`` says.
 
     ``gray``: (H, W) uint8. ``dictionary``: a ``cv2.aruco.DICT_*`` name or a Dictionary.
     Returns id → (4, 2) float64 corners in frame pixels, OpenCV order (TL, TR, BR, BL of the
     marker), pixel centres at integer coordinates. Ids detected twice are dropped. With
-    ``"edges"``, a marker whose edges cannot be fitted gets ``cornerSubPix`` corners; with
-    ``"apriltag"``, a marker not re-detected in its crop is dropped. When
-    ``timings_ms`` is given, ``detect`` and ``refine`` milliseconds are written into it.
+    ``"edges"``, markers too small for edge fits and markers whose edges are partly hidden are
+    dropped; with ``"apriltag"``, a marker not re-detected in its crop is dropped. The ids of
+    detected but dropped markers are appended to ``rejected`` when given; ``detect`` and
+    ``refine`` milliseconds are written into ``timings_ms`` when given.
     """
     gray = to_gray(gray)
     d = _as_dictionary(dictionary)
@@ -311,11 +332,14 @@ def detect_markers(gray: np.ndarray, dictionary: str | cv2.aruco.Dictionary, con
     coarse = _coarse(gray, d, conf, method)
     t1 = time.perf_counter()
     if conf.refinement == "edges":
-        out = refine_edges(gray, coarse, bits, passes=conf.edge_passes)
-        lost = {i: q for i, q in coarse.items() if i not in out}
-        if lost:  # edges too weak to fit (no light margin, occluded side): corner refinement instead
-            logger.debug("markers %s: edge fit failed, cornerSubPix used", sorted(lost))
-            out.update(refine_subpix(gray, lost, bits))
+        small = {i: q for i, q in coarse.items() if _min_side_px(q) < conf.edge_min_px_per_cell * (bits + 2)}
+        out = refine_edges(gray, {i: q for i, q in coarse.items() if i not in small}, bits,
+                           passes=conf.edge_passes, min_good_fraction=conf.edge_min_good_fraction)
+        dropped = sorted(set(coarse) - set(out) - set(small))
+        if dropped:
+            logger.debug("markers %s dropped: their edges are partly hidden or unfit", dropped)
+        if small:
+            logger.debug("markers %s dropped: under %.3g px per cell", sorted(small), conf.edge_min_px_per_cell)
     elif conf.refinement == "apriltag":
         out = refine_apriltag(gray, coarse, d, conf)
     elif conf.refinement == "subpix":
@@ -323,6 +347,8 @@ def detect_markers(gray: np.ndarray, dictionary: str | cv2.aruco.Dictionary, con
     else:
         out = coarse
     t2 = time.perf_counter()
+    if rejected is not None:
+        rejected.extend(sorted(set(coarse) - set(out)))
     if timings_ms is not None:
         timings_ms["detect"] = (t1 - t0) * 1000
         timings_ms["refine"] = (t2 - t1) * 1000
@@ -402,7 +428,8 @@ def localize_fiducial(image_bgr_or_gray: np.ndarray, marker_map: MarkerMap, *, n
     if any(i >= n_ids for i in allowed):
         raise InputError(f"marker map: ids {sorted(i for i in allowed if i >= n_ids)} are out of range "
                          f"for the dictionary ({n_ids} ids)")
-    found = detect_markers(gray, d, conf, timings_ms=timings)
+    rejected: list[int] = []
+    found = detect_markers(gray, d, conf, timings_ms=timings, rejected=rejected)
     seen = {i: q for i, q in found.items() if i in allowed}
 
     def total() -> float:
@@ -411,8 +438,10 @@ def localize_fiducial(image_bgr_or_gray: np.ndarray, marker_map: MarkerMap, *, n
     if len(seen) < conf.min_markers:
         timings["homography"] = 0.0
         other = sorted(set(found) - allowed)
+        unusable = sorted(set(rejected) & allowed)
         reason = (f"saw {len(seen)} of the map's markers, need {conf.min_markers}"
-                  + (f" (ignored ids not in use: {other[:10]})" if other else ""))
+                  + (f"; dropped {unusable[:10]} as too small or partly hidden" if unusable else "")
+                  + (f"; ignored ids not in use: {other[:10]}" if other else ""))
         return failed(name, "fiducial", "no_markers", reason, width=w, height=h,
                       latency_ms=total(), timings_ms=timings)
     t1 = time.perf_counter()

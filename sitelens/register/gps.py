@@ -17,6 +17,7 @@ finite differences instead of quoting a fit residual (there is none).
 """
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import time
@@ -70,6 +71,7 @@ class GpsPose:
         return self.R_world_from_cam.T
 
 
+@functools.lru_cache(maxsize=16)
 def _frame(geo: FacadeGeo) -> EnuFrame:
     return EnuFrame(geo.lat, geo.lon, geo.alt)
 
@@ -126,10 +128,17 @@ def _grid(width: int, height: int, n: int = 5) -> np.ndarray:
     return np.array([[u, v] for v in vs for u in us], dtype=float)
 
 
-def _footprint(pose: GpsPose, K: np.ndarray, geo: FacadeGeo, px: np.ndarray) -> np.ndarray:
-    """Drawing metres (N, 2) where the pixels' rays meet the facade plane (NaN where they miss in front)."""
+def _footprint(pose: GpsPose, K: np.ndarray, geo: FacadeGeo, px: np.ndarray,
+               rays_cam: np.ndarray | None = None) -> np.ndarray:
+    """Drawing metres (N, 2) where the pixels' rays meet the facade plane (NaN where they miss in front).
+
+    ``rays_cam``: (N, 3) the pixels' rays in the camera frame (``K⁻¹ [u v 1]ᵀ``), when already known.
+    """
     o, a, up, n = facade_axes(geo)
-    d = _rays(K, pose.R_world_from_cam, px)
+    if rays_cam is None:
+        d = _rays(K, pose.R_world_from_cam, px)
+    else:
+        d = rays_cam @ pose.R_world_from_cam.T
     denom = d @ n
     with np.errstate(divide="ignore", invalid="ignore"):
         t = ((o - pose.center_enu_m) @ n) / denom
@@ -155,6 +164,7 @@ def error_estimate_cm(pose: GpsPose, intrinsics: Intrinsics, geo: FacadeGeo,
     if not keep.any():
         return float("inf")
     px = px[keep]
+    rays_cam = np.column_stack([px, np.ones(len(px))]) @ np.linalg.inv(K).T
     sig = [uncertainty.horizontal_m / math.sqrt(2.0), uncertainty.horizontal_m / math.sqrt(2.0), uncertainty.vertical_m]
     var = np.zeros(len(px))
     for k in range(6):
@@ -167,7 +177,7 @@ def error_estimate_cm(pose: GpsPose, intrinsics: Intrinsics, geo: FacadeGeo,
             else:
                 ang[k - 3] += sgn * uncertainty.attitude_deg
             p = GpsPose(c, ang[0], ang[1], ang[2], pose.attitude_source)
-            shifted.append(_footprint(p, K, geo, px))
+            shifted.append(_footprint(p, K, geo, px, rays_cam))
         delta = (shifted[0] - shifted[1]) / 2.0
         # a ±1σ move that sends a point past the horizon: that point is unbounded
         var += np.where(np.isfinite(delta).all(axis=1), (delta ** 2).sum(axis=1), np.inf)

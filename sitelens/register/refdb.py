@@ -258,6 +258,7 @@ def _check_H(H: Any, what: str) -> np.ndarray:
 def site_references(site: "Site") -> list[ReferenceInfo]:
     """The site's registered references from its store, ordered by id."""
     from sqlalchemy import select
+    from sqlalchemy.exc import SQLAlchemyError
 
     from sitelens.store import ReferenceRow
 
@@ -270,12 +271,9 @@ def site_references(site: "Site") -> list[ReferenceInfo]:
                 out.append(ReferenceInfo(id=row.id, image=row.image, width=int(row.width), height=int(row.height),
                                          H_drawing_from_ref=_check_H(row.H_drawing_from_ref, f"reference {row.id}"),
                                          lat=row.lat, lon=row.lon, pairs_px=ppx, pairs_m=pm))
-    except SiteError:
-        raise
-    except Exception as e:  # sqlalchemy errors: a store without tables, a locked file, ...
-        if isinstance(e, InputError):
-            raise
-        raise SiteError(f"{site.root}: cannot read the references from the store: {e}") from None
+    except SQLAlchemyError as e:  # a store without tables, a locked file, ...
+        raise SiteError(f"{site.root}: cannot read the references from the store: {e.__class__.__name__}: "
+                        f"{str(e).splitlines()[0]}") from None
     return out
 
 

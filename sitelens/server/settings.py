@@ -44,7 +44,7 @@ class Settings:
     send_timeout_s: float = 10.0
     registration: str = "auto"
     live_mode: str = "track"
-    keyframe_interval: int = 30
+    keyframe_interval: int = 10
     store_registrations: bool = True
     registrar_factory: Callable[["Site"], "FrameRegistrar"] | None = field(default=None, compare=False)
 

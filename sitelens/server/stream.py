@@ -298,7 +298,11 @@ class StreamSession:
         if self.closing:
             return
         try:
-            self.out.put_nowait(json.dumps(obj, allow_nan=False))
+            text = json.dumps(obj, allow_nan=False)
+        except ValueError:   # a NaN/inf somewhere (e.g. an unbounded error estimate): JSON has no such numbers
+            text = json.dumps(_finite(obj), allow_nan=False)
+        try:
+            self.out.put_nowait(text)
         except asyncio.QueueFull:
             raise SlowClient(f"client is not reading: {self.out.qsize()} messages unsent") from None
 
@@ -498,6 +502,17 @@ async def _close(ws: WebSocket, code: int, reason: str) -> None:
         await ws.close(code=code, reason=reason[:120])
     except (RuntimeError, OSError, WebSocketDisconnect):
         pass
+
+
+def _finite(obj: Any) -> Any:
+    """``obj`` with every non-finite float replaced by None (JSON cannot carry NaN or infinity)."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite(v) for v in obj]
+    return obj
 
 
 def _frame_number(data: bytes) -> int | None:

@@ -138,7 +138,8 @@ def eval_points(world: FacadeWorld, cam: PinholeCamera, pose: Pose, t_frac: floa
 
 def visible_markers(world: FacadeWorld, cam: PinholeCamera, pose: Pose, t_frac: float,
                     margin_px: float = 2.0, samples: int = 7) -> list[dict]:
-    """Markers entirely inside the frame and unoccluded (a grid of rays over each sheet reaches it)."""
+    """Markers entirely inside the frame and unoccluded: a 7×7 grid of rays over the black square
+    (grown by 1 cm) all reach the wall. The rest of the white quiet border may be occluded."""
     out = []
     g = np.linspace(0.0, 1.0, samples)
     gx, gy = np.meshgrid(g, g)
@@ -148,9 +149,8 @@ def visible_markers(world: FacadeWorld, cam: PinholeCamera, pose: Pose, t_frac: 
         if not (np.all(z > 0.05) and np.all(uv[:, 0] >= margin_px) and np.all(uv[:, 1] >= margin_px)
                 and np.all(uv[:, 0] <= cam.width - 1 - margin_px) and np.all(uv[:, 1] <= cam.height - 1 - margin_px)):
             continue
-        s = m.sheet
-        pts = np.column_stack([s.x0 + 1e-3 + gx.ravel() * (s.x1 - s.x0 - 2e-3),
-                               s.y0 + 1e-3 + gy.ravel() * (s.y1 - s.y0 - 2e-3), np.zeros(gx.size)])
+        s = m.rect.grow(0.01)           # the black square and 1 cm of its white border
+        pts = np.column_stack([s.x0 + gx.ravel() * (s.x1 - s.x0), s.y0 + gy.ravel() * (s.y1 - s.y0), np.zeros(gx.size)])
         d = pts - pose.C_F
         hits = world.cast(np.broadcast_to(pose.C_F, d.shape), d, t_frac)
         if np.all(hits.material == fg.WALL) and np.all(hits.t > 1.0 - 1e-4):

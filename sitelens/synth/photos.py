@@ -51,19 +51,21 @@ class Quad:
     colour: tuple[float, float, float] = (0.6, 0.6, 0.6)
 
 
-def _box_quads(x0: float, y0: float, w: float, d: float, h: float, textures: list[str], flip: int,
-               roof: str | None = None, z0: float = 0.0) -> list[Quad]:
+def _box_quads(x0: float, y0: float, w: float, d: float, h: float, walls: list[tuple[str, bool]],
+               roof_colour: tuple[float, float, float] | None = None, z0: float = 0.0) -> list[Quad]:
+    """Four walls (texture, mirrored) and a flat plain roof."""
     p = [np.array(v, float) for v in [(x0, y0, z0), (x0 + w, y0, z0), (x0 + w, y0 + d, z0), (x0, y0 + d, z0)]]
     up = np.array([0, 0, h], float)
     quads = []
     for k in range(4):
         a, b = p[k], p[(k + 1) % 4]
         uv = np.array([[0, 1], [1, 1], [1, 0], [0, 0]], float)
-        if (k + flip) % 2:
+        tex, mirrored = walls[k]
+        if mirrored:
             uv[:, 0] = 1 - uv[:, 0]
-        quads.append(Quad(np.array([a, b, b + up, a + up]), textures[k % len(textures)], uv))
-    if roof is not None:
-        quads.append(Quad(np.array([q + up for q in p]), roof, np.array([[0, 0], [2, 0], [2, 2], [0, 2]], float)))
+        quads.append(Quad(np.array([a, b, b + up, a + up]), tex, uv))
+    if roof_colour is not None:
+        quads.append(Quad(np.array([q + up for q in p]), None, np.zeros((4, 2)), roof_colour))
     return quads
 
 
@@ -82,28 +84,22 @@ def _pole(a: np.ndarray, b: np.ndarray, r: float, colour) -> list[Quad]:
 def site_quads(rng: np.random.Generator) -> list[Quad]:
     """Three buildings, ground, and a scaffold in front of the tallest building (ENU metres)."""
     q: list[Quad] = []
-    # ground: 10 m patches, each with its own texture offset, flip and quarter turn, so the cobble
-    # tiles do not repeat in a grid that SIFT would match across the site
-    g, step = 40.0, 10.0
-    base = np.array([[0, 0], [3, 0], [3, 5], [0, 5]], float)   # a tile ≈ 3.3 m × 2 m
-    for x in np.arange(-g, g, step):
-        for y in np.arange(-g, g, step):
-            uv = np.roll(base, int(rng.integers(4)), axis=0)
-            if rng.random() < 0.5:
-                uv[:, 0] = 3 - uv[:, 0]
-            uv = uv + rng.uniform(0, 1, 2)
-            q.append(Quad(np.array([[x, y, 0], [x + step, y, 0], [x + step, y + step, 0], [x, y + step, 0]], float),
-                          "ground_cobbles_lund12.jpg", uv))
+    # ground: plain gravel colour; the renderer multiplies it by a seeded multi-scale noise field,
+    # unique everywhere (a tiled photo would repeat, and SIFT matches rotated copies of a tile)
+    g = 40.0
+    q.append(Quad(np.array([[-g, -g, 0], [g, -g, 0], [g, g, 0], [-g, g, 0]], float), None, np.zeros((4, 2)),
+                  (0.58, 0.53, 0.46)))
     jitter = rng.uniform(-0.5, 0.5, size=6)
-    q += _box_quads(-14 + jitter[0], 3 + jitter[1], 12, 8, 9,
-                    ["facade_brick_lund12.jpg", "facade_yellow_lund03.jpg", "facade_white_lund20.jpg",
-                     "facade_redbrick_lund26.jpg"], 0, roof="facade_redbrick_lund26.jpg")
-    q += _box_quads(4 + jitter[2], 4 + jitter[3], 10, 10, 12,
-                    ["facade_dom_berlin01.jpg", "facade_white_lund20.jpg", "facade_dom_berlin02.jpg",
-                     "facade_brick_lund12.jpg"], 1, roof="facade_dom_berlin02.jpg")
-    q += _box_quads(-6 + jitter[4], -14 + jitter[5], 14, 6, 7,
-                    ["facade_yellow_lund03.jpg", "facade_redbrick_lund26.jpg", "facade_dom_berlin02.jpg",
-                     "facade_dom_berlin01.jpg"], 1, roof="facade_white_lund20.jpg")
+    # every wall shows a different (photo, mirrored) pair: a repeated texture would be matched
+    # across buildings and fold the reconstruction
+    tex = ["facade_brick_lund12.jpg", "facade_yellow_lund03.jpg", "facade_white_lund20.jpg",
+           "facade_redbrick_lund26.jpg", "facade_dom_berlin01.jpg", "facade_dom_berlin02.jpg"]
+    walls = [(t, m) for m in (False, True) for t in tex]
+    order = [4, 1, 2, 3, 0, 8, 5, 9, 7, 10, 11, 6]
+    w = [walls[i] for i in order]
+    q += _box_quads(-14 + jitter[0], 3 + jitter[1], 12, 8, 9, w[0:4], roof_colour=(0.35, 0.2, 0.18))
+    q += _box_quads(4 + jitter[2], 4 + jitter[3], 10, 10, 12, w[4:8], roof_colour=(0.4, 0.4, 0.42))
+    q += _box_quads(-6 + jitter[4], -14 + jitter[5], 14, 6, 7, w[8:12], roof_colour=(0.3, 0.3, 0.3))
     # scaffold: standards and ledgers 1.2 m in front of building 2's south wall
     y = 4 + jitter[3] - 1.2
     x0 = 4 + jitter[2]
@@ -161,7 +157,9 @@ class SiteRenderer:
         self.tex_names = sorted(self.textures)
         # a smooth world-space brightness field makes repeated texture tiles distinguishable
         rng = np.random.default_rng(seed + 7)
-        self.ground_field = rng.uniform(0.65, 1.35, (97, 97)).astype(np.float32)   # 1 m cells over ±48 m
+        # gravel: octaves of 4 m, 1 m and 0.25 m cells over ±48 m
+        self.ground_fields = [(rng.uniform(-1, 1, (int(96 / c) + 1,) * 2).astype(np.float32), c, a)
+                              for c, a in ((4.0, 0.25), (1.0, 0.2), (0.25, 0.3))]
         self.noise_k = rng.normal(size=(8, 3)) * 0.25
         self.noise_p = rng.uniform(0, 2 * np.pi, size=8)
         normals = []
@@ -176,9 +174,12 @@ class SiteRenderer:
         b = 1.0 + 0.12 * np.sin(x @ self.noise_k.T + self.noise_p).mean(axis=1) * 2
         ground = x[:, 2] < 0.01
         if ground.any():
-            gx = np.clip(x[ground, 0] + 48, 0, 96).astype(np.float32)
-            gy = np.clip(x[ground, 1] + 48, 0, 96).astype(np.float32)
-            b[ground] *= _sample(np.repeat(self.ground_field[..., None], 3, 2), gx, gy)[:, 0]
+            f = np.ones(int(ground.sum()), np.float32)
+            for field, cell, amp in self.ground_fields:
+                gx = (np.clip(x[ground, 0] + 48, 0, 96) / cell).astype(np.float32)
+                gy = (np.clip(x[ground, 1] + 48, 0, 96) / cell).astype(np.float32)
+                f += amp * _sample(np.repeat(field[..., None], 3, 2), gx, gy)[:, 0]
+            b[ground] *= f
         return b
 
     def render(self, K: np.ndarray, R_cam_from_world: np.ndarray, t_cam_from_world: np.ndarray,
@@ -284,7 +285,7 @@ def control_points(renderer: SiteRenderer, quads: list[Quad]) -> list[np.ndarray
     """Surveyed points: the top and bottom corners of every building wall, (3,) ENU metres each."""
     pts = []
     for qd in quads:
-        if qd.texture is None or qd.texture.startswith("ground") or abs(qd.corners[0, 2] - qd.corners[1, 2]) > 1e-6 or qd.corners[2, 2] <= 0.1:
+        if qd.texture is None or abs(qd.corners[0, 2] - qd.corners[1, 2]) > 1e-6 or qd.corners[2, 2] <= 0.1:
             continue
         if abs(qd.corners[0, 2] - qd.corners[2, 2]) < 1e-6:
             continue  # roof
@@ -355,7 +356,7 @@ def write_photo_site(out: Path, *, seed: int = 0, n_views: int = 36, width: int 
                 obs.append({"image": v["image"], "px": (uv + rng.normal(0, gcp_px_sigma, 2)).tolist()})
             if len(obs) >= 3:
                 gcps.append({"name": f"GCP{k:02d}", "enu_m": X.tolist(), "observations": obs})
-        struct = np.concatenate([qd.corners for qd in quads if not (qd.texture or "").startswith("ground")])
+        struct = np.concatenate([qd.corners for qd in quads[1:]])   # quads[0] is the ground
         allp = np.concatenate([struct, centres])
         extent = float(np.linalg.norm(allp.max(0) - allp.min(0)))
         truth = {"origin": origin.to_dict(), "frame": "enu", "width": width, "height": height, "K": K.tolist(),

@@ -252,7 +252,7 @@ def render_sharp(world: FacadeWorld, cam: PinholeCamera, pose: Pose, t_frac: flo
 
     Adaptive anti-aliasing: one ray through each pixel centre first; every pixel next to a
     change of surface, depth, normal, shadow or a strong colour edge (marker cells, window
-    frames) is then re-rendered as the mean of ``supersample²`` rays on a regular sub-pixel grid
+    frames) — both pixels of the pair — is then re-rendered as the mean of ``supersample²`` rays on a regular sub-pixel grid
     (a box filter over [u−½, u+½] × [v−½, v+½]), so edges and marker corners are area-sampled.
     ``points`` are the hits of the centre rays; sun shadows are cast once per pixel.
     """
@@ -285,23 +285,24 @@ def render_sharp(world: FacadeWorld, cam: PinholeCamera, pose: Pose, t_frac: flo
 
 
 def _needs_antialiasing(h: Hits, shadowed: np.ndarray, col: np.ndarray, H: int, W: int) -> np.ndarray:
-    """(H·W,) bool: pixels at a discontinuity of material, depth, normal, shadow or colour, dilated by one."""
+    """(H·W,) bool: both pixels of every neighbouring pair that differ in material, shadow, depth
+    (> 1 %), normal or strongly in colour (> 90 grey levels: marker cells, window frames)."""
     mat = h.material.reshape(H, W)
-    t = np.where(np.isfinite(h.t), h.t, 1e6).reshape(H, W)
+    hit = mat >= 0
+    t = np.where(hit.ravel(), h.t, 1e6).reshape(H, W)
     n = h.normal.reshape(H, W, 3)
     sh = shadowed.reshape(H, W)
     c = col.reshape(H, W, 3)
     edge = np.zeros((H, W), bool)
-    for ax in (0, 1):
-        sl_a = (slice(None, -1), slice(None)) if ax == 0 else (slice(None), slice(None, -1))
-        sl_b = (slice(1, None), slice(None)) if ax == 0 else (slice(None), slice(1, None))
+    for sl_a, sl_b in (((slice(None, -1), slice(None)), (slice(1, None), slice(None))),
+                       ((slice(None), slice(None, -1)), (slice(None), slice(1, None)))):
+        both = hit[sl_a] & hit[sl_b]
         e = (mat[sl_a] != mat[sl_b]) | (sh[sl_a] != sh[sl_b])
-        e |= np.abs(t[sl_a] - t[sl_b]) > 0.01 * np.minimum(t[sl_a], t[sl_b])
-        e |= (n[sl_a] * n[sl_b]).sum(axis=-1) < 0.995
+        e |= both & (np.abs(t[sl_a] - t[sl_b]) > 0.01 * np.minimum(t[sl_a], t[sl_b]))
+        e |= both & ((n[sl_a] * n[sl_b]).sum(axis=-1) < 0.995)
         e |= np.abs(c[sl_a] - c[sl_b]).max(axis=-1) > 90.0
         edge[sl_a] |= e
         edge[sl_b] |= e
-    edge = cv2.dilate(edge.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
     return edge.ravel()
 
 

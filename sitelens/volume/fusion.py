@@ -161,58 +161,68 @@ def fuse_frames(scan: Scan, cfg: FusionConfig = FusionConfig()) -> Fused:
     target = None
     poses = scan.world_from_cam.copy()
     used = empty = acc_ok = acc_bad = 0
-    for i in tqdm(idx, desc="fuse frames", unit="frame", disable=None):
-        t0 = time.perf_counter()
-        d = read_depth_png(scan.depth_paths[i])
-        if d.shape != (intr.height, intr.width):
-            raise InputError(f"{scan.depth_paths[i]}: frame is {d.shape[1]}×{d.shape[0]}, other frames and "
-                             f"intrinsics.json are {intr.width}×{intr.height}")
-        t1 = time.perf_counter()
-        secs["read_s"] += t1 - t0
-        if not np.any(d):
-            empty += 1
-            continue
-        if stride is None:
-            stride = auto_stride(intr, cfg.grid_m, float(np.median(d[d > 0])) * intr.depth_scale)
-            logger.info("pixel stride %d for grid %.3f m", stride, cfg.grid_m)
-        if rays is None:
-            rays = _rays(intr, stride)
-            rays_icp = _rays(intr, cfg.icp_stride)
-        T = poses[i]
-        R, t = T[:3, :3], T[:3, 3]
-        z = d[::stride, ::stride].astype(np.float64) * intr.depth_scale
-        valid = (z > cfg.min_depth_m) & (z < cfg.max_depth_m)
-        P = rays * z[..., None]
-        nz, zs = _normal_z(P, valid, R)
-        keep = valid & (nz >= cfg.min_normal_z)
-        pts = P[keep] @ R.T + t
-        # weights from the smoothed depth: a weight that depends on each point's own noise biases the mean
-        w = np.maximum(zs[keep], 0.3) ** cfg.weight_power
-        t2 = time.perf_counter()
-        secs["backproject_s"] += t2 - t1
-        if cfg.icp:
-            zi = d[::cfg.icp_stride, ::cfg.icp_stride].astype(np.float64) * intr.depth_scale
-            vi = (zi > cfg.min_depth_m) & (zi < cfg.max_depth_m)
-            pi = (rays_icp[vi] * zi[vi, None]) @ R.T + t
-            C = _damp(C, cfg.icp_damping)  # corrections decay back to the given poses
-            pi = pi @ C[:3, :3].T + C[:3, 3]
-            if target is not None and used % max(1, cfg.icp_every) == 0:
-                dT = icp_correction(pi, target, cfg)
-                if dT is not None:
-                    C = dT @ C
-                    pi = pi @ dT[:3, :3].T + dT[:3, 3]
-                    acc_ok += 1
-                else:
-                    acc_bad += 1
-            if target is None or used % max(1, cfg.icp_every) == 0:
-                target = _cloud(pi, cfg.icp_voxel_m, normals=True)
-            pts = pts @ C[:3, :3].T + C[:3, 3]
-            poses[i] = C @ T
-        t3 = time.perf_counter()
-        secs["icp_s"] += t3 - t2
-        acc.add(pts, w)
-        used += 1
-        secs["accumulate_s"] += time.perf_counter() - t3
+    from concurrent.futures import ThreadPoolExecutor
+
+    pool = ThreadPoolExecutor(max_workers=2)  # PNG decoding releases the GIL: read ahead
+    ahead = 6
+    futures = {j: pool.submit(read_depth_png, scan.depth_paths[i]) for j, i in enumerate(idx[:ahead])}
+    try:
+        for j, i in enumerate(tqdm(idx, desc="fuse frames", unit="frame", disable=None)):
+            t0 = time.perf_counter()
+            if j + ahead < len(idx):
+                futures[j + ahead] = pool.submit(read_depth_png, scan.depth_paths[idx[j + ahead]])
+            d = futures.pop(j).result()
+            if d.shape != (intr.height, intr.width):
+                raise InputError(f"{scan.depth_paths[i]}: frame is {d.shape[1]}×{d.shape[0]}, other frames and "
+                                 f"intrinsics.json are {intr.width}×{intr.height}")
+            t1 = time.perf_counter()
+            secs["read_s"] += t1 - t0
+            if not np.any(d):
+                empty += 1
+                continue
+            if stride is None:
+                stride = auto_stride(intr, cfg.grid_m, float(np.median(d[d > 0])) * intr.depth_scale)
+                logger.info("pixel stride %d for grid %.3f m", stride, cfg.grid_m)
+            if rays is None:
+                rays = _rays(intr, stride)
+                rays_icp = _rays(intr, cfg.icp_stride)
+            T = poses[i]
+            R, t = T[:3, :3], T[:3, 3]
+            z = d[::stride, ::stride].astype(np.float64) * intr.depth_scale
+            valid = (z > cfg.min_depth_m) & (z < cfg.max_depth_m)
+            P = rays * z[..., None]
+            nz, zs = _normal_z(P, valid, R)
+            keep = valid & (nz >= cfg.min_normal_z)
+            pts = P[keep] @ R.T + t
+            # weights from the smoothed depth: a weight that depends on each point's own noise biases the mean
+            w = np.maximum(zs[keep], 0.3) ** cfg.weight_power
+            t2 = time.perf_counter()
+            secs["backproject_s"] += t2 - t1
+            if cfg.icp:
+                zi = d[::cfg.icp_stride, ::cfg.icp_stride].astype(np.float64) * intr.depth_scale
+                vi = (zi > cfg.min_depth_m) & (zi < cfg.max_depth_m)
+                pi = (rays_icp[vi] * zi[vi, None]) @ R.T + t
+                C = _damp(C, cfg.icp_damping)  # corrections decay back to the given poses
+                pi = pi @ C[:3, :3].T + C[:3, 3]
+                if target is not None and used % max(1, cfg.icp_every) == 0:
+                    dT = icp_correction(pi, target, cfg)
+                    if dT is not None:
+                        C = dT @ C
+                        pi = pi @ dT[:3, :3].T + dT[:3, 3]
+                        acc_ok += 1
+                    else:
+                        acc_bad += 1
+                if target is None or used % max(1, cfg.icp_every) == 0:
+                    target = _cloud(pi, cfg.icp_voxel_m, normals=True)
+                pts = pts @ C[:3, :3].T + C[:3, 3]
+                poses[i] = C @ T
+            t3 = time.perf_counter()
+            secs["icp_s"] += t3 - t2
+            acc.add(pts, w)
+            used += 1
+            secs["accumulate_s"] += time.perf_counter() - t3
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
     if used == 0:
         raise InputError(f"{scan.root / 'depth'}: every depth frame is all zero")
     t4 = time.perf_counter()

@@ -84,9 +84,9 @@ def measure_objects(grid: HeightGrid, seg: Segmentation, ring_m: float = 1.5, ma
     valid = np.isfinite(z)
     cell2 = grid.cell ** 2
     out: list[VolumeObject] = []
-    others_all = seg.labels > 0
-    scanned = valid
-    edge = ~scanned
+    # outside the scanned area: cells beyond the closed coverage (small unfilled gaps inside do not count)
+    coverage = ndimage.binary_fill_holes(dilate(valid, max(2.0, 0.2 / grid.cell)))
+    edge = ~coverage
     edge[0, :] = edge[-1, :] = edge[:, 0] = edge[:, -1] = True
     slices = ndimage.find_objects(seg.labels)
     pad = int(math.ceil((ring_m + margin_m) / grid.cell)) + 3
@@ -142,7 +142,7 @@ def measure_objects(grid: HeightGrid, seg: Segmentation, ring_m: float = 1.5, ma
         disc = 0.25 * perim * grid.cell * max(edge_h, 0.0)
         err = math.sqrt(noise ** 2 + base_err ** 2 + disc ** 2)
         filled = float((grid.filled[ys, xs] & fp).sum() / max(fp.sum(), 1))
-        complete = not bool((dilate(obj, 2) & edge[ys, xs]).any())
+        complete = not bool((dilate(obj, max(2.0, 0.2 / grid.cell)) & edge[ys, xs]).any())
         bbox = (float(Xs[fp].min() - grid.cell / 2), float(Ys[fp].min() - grid.cell / 2),
                 float(Xs[fp].max() + grid.cell / 2), float(Ys[fp].max() + grid.cell / 2)) if fp.any() else (cx, cy, cx, cy)
         out.append(VolumeObject(k, vol, hull, area, height, cen, err, filled, complete, bbox))

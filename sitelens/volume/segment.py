@@ -23,7 +23,9 @@ class SegmentConfig:
     """Thresholds in metres: ``seed_m`` above the plane starts an object; ``grow_m`` above the
     ground surface grows it; objects under ``min_area_m2`` or lower than ``min_height_m`` are
     dropped; ``margin_m`` around objects is excluded from the ground surface; ``block_m`` is the
-    ground surface's smoothing scale; holes larger than ``max_hole_m`` across stay empty."""
+    ground surface's smoothing scale; holes larger than ``max_hole_m`` across stay empty; on grids
+    finer than ``decide_m`` the thresholds apply to heights averaged over ``decide_m``; seed cells
+    need at least ``seed_min_count_frac`` of the median number of points per cell."""
 
     seed_m: float = 0.3
     grow_m: float = 0.08
@@ -32,6 +34,8 @@ class SegmentConfig:
     margin_m: float = 0.4
     block_m: float = 1.0
     max_hole_m: float = 3.0
+    decide_m: float = 0.05
+    seed_min_count_frac: float = 0.3
 
 
 def dilate(mask: np.ndarray, radius_cells: float) -> np.ndarray:
@@ -124,12 +128,23 @@ class Segmentation:
     ground_mask: np.ndarray
 
 
+def _masked_mean(a: np.ndarray, valid: np.ndarray, k: int) -> np.ndarray:
+    """Mean of ``a`` over the valid cells of a k×k window (the cell itself where none)."""
+    w = ndimage.uniform_filter(valid.astype(np.float32), k, mode="constant")
+    s = ndimage.uniform_filter(np.where(valid, a, 0.0).astype(np.float32), k, mode="constant")
+    return np.where(w > 0, s / np.maximum(w, 1e-6), a)
+
+
 def segment_objects(grid: HeightGrid, plane: GroundPlane, cfg: SegmentConfig = SegmentConfig()) -> Segmentation:
     """Label objects standing on the ground (see module docstring). Two rounds: a ground surface
     from cells away from seed regions, then objects grown above that surface."""
     X, Y = grid.centres()
     valid = np.isfinite(grid.z)
     hp = np.where(valid, plane.height(X, Y, np.where(valid, grid.z, 0)), 0.0)
+    # on grids finer than the noise scale, decide "object or not" on heights averaged over ~5 cm
+    k = int(round(cfg.decide_m / grid.cell))
+    smooth = (lambda a: _masked_mean(a, valid, k)) if k > 1 else (lambda a: a)
+    hp = smooth(hp)
     margin = cfg.margin_m / grid.cell
     objects = valid & (hp > cfg.seed_m)
     gz = None
@@ -138,9 +153,11 @@ def segment_objects(grid: HeightGrid, plane: GroundPlane, cfg: SegmentConfig = S
         if gz is not None:
             gmask &= np.abs(grid.z - gz) < max(cfg.seed_m, 3 * cfg.grow_m)
         gz = ground_surface(grid, gmask, cfg.block_m)
-        h = np.where(valid, grid.z - gz, 0.0)
+        h = smooth(np.where(valid, grid.z - gz, 0.0))
         objects = valid & (h > cfg.grow_m)
-    seeds = valid & (h > cfg.seed_m)
+    # seeds only where the surface is well sampled (the far fringe of a scan is seen by few, noisy rays)
+    well = grid.count >= max(1.0, cfg.seed_min_count_frac * float(np.median(grid.count[valid & ~grid.filled])))
+    seeds = valid & (h > cfg.seed_m) & well & ~grid.filled
     lab, n = ndimage.label(objects, structure=np.ones((3, 3), int))
     keep = np.zeros(n + 1, bool)
     if n:

@@ -224,7 +224,10 @@ def test_real_grid_board_half_predicts_the_other_half(refinement):
     H_frame_from_drawing = np.linalg.inv(reg.H_drawing_from_frame)
     err = np.concatenate([np.linalg.norm(apply_homography(H_frame_from_drawing, mm.corners_drawing_m[i]) - q, axis=1)
                           for i, q in found.items() if i not in ref])
-    # A real lens (mild distortion, uncorrected): about 1 px typical, under 2 px at worst here.
+    # About 1 px typical, under 2 px at worst: a real lens (mild distortion, uncorrected), and the
+    # printed markers measure ~0.85 px larger at their corners than the tutorial's nominal
+    # 4 cm / 1 cm layout says (edges, subpix and apriltag agree on that; contour and none, which
+    # sit inside the black border, hide it).
     assert np.median(err) < 1.5 and err.max() < 3.0, (np.median(err), err.max())
     assert reg.error_estimate_cm < 0.3  # a 0.34 m board seen at ~1 px/mm
 
@@ -243,3 +246,52 @@ def test_edge_fit_refuses_edges_that_are_not_there(scene):
     assert refine_edges(flat, {3: truth[3]}, 4) == {}
     got = refine_edges(img, {3: truth[3] + 0.8}, 4)  # a coarse guess 1.1 px off converges
     assert np.linalg.norm(got[3] - truth[3], axis=1).max() < 0.2
+
+
+def _quad_mask(shape, quad: np.ndarray) -> np.ndarray:
+    m = np.zeros(shape, np.uint8)
+    cv2.fillConvexPoly(m, np.round(quad).astype(np.int32), 1)
+    return m.astype(bool)
+
+
+def test_partly_hidden_marker_is_dropped_but_shadowed_one_kept(scene):
+    from sitelens.register.fiducial import refine_edges
+
+    _, _, img, truth = scene
+    q = truth[5]
+    side = np.linalg.norm(q[1] - q[0])
+    # An occluder as dark as the border over the left half of the top edge and beyond it.
+    hidden = img.copy()
+    tl, tr = q[0], q[1]
+    up = np.array([0.0, -1.0])
+    occ = np.array([tl + up * side * 0.3 - (tr - tl) * 0.1, tl + (tr - tl) * 0.5 + up * side * 0.3,
+                    tl + (tr - tl) * 0.5 + up * 1.0, tl - (tr - tl) * 0.1 + up * 1.0])
+    hidden[_quad_mask(img.shape, occ)] = 30
+    assert 5 not in refine_edges(hidden, {5: q}, 4)
+    # A cast shadow at 45 % light over the same half of the marker and its surroundings.
+    shadowed = img.astype(np.float32)
+    left = -(tr - tl) * 0.5
+    half = np.array([tl + up * side + left, tl + (tr - tl) * 0.5 + up * side,
+                     q[3] + (q[2] - q[3]) * 0.5 - up * side, q[3] - up * side + left])
+    m = _quad_mask(img.shape, half)
+    shadowed[m] *= 0.45
+    got = refine_edges(shadowed.round().astype(np.uint8), {5: q + 0.4}, 4)
+    assert 5 in got and np.linalg.norm(got[5] - q, axis=1).max() < 0.3
+
+
+def test_markers_below_the_size_gate_are_dropped(scene):
+    mm, _, img, truth = scene
+    assert set(detect_markers(img, DICT, FiducialConf(edge_min_px_per_cell=0))) == set(truth)
+    side_px = min(np.linalg.norm(np.roll(q, -1, axis=0) - q, axis=1).min() for q in truth.values())
+    assert detect_markers(img, DICT, FiducialConf(edge_min_px_per_cell=side_px / 6 + 0.5)) == {}
+    reg = localize_fiducial(img, mm, name="f", conf=FiducialConf(edge_min_px_per_cell=side_px / 6 + 0.5))
+    assert reg.status == "no_markers" and "dropped [0, 1, 2" in reg.reason and "too small" in reg.reason
+
+
+def test_apriltag_corners_sit_half_a_pixel_right_and_down(scene):
+    # OpenCV's AprilTag refinement reports corners with pixel centres at +0.5; the default
+    # apriltag_offset_px = 0.5 takes that out (measured here against exact corners).
+    _, _, img, truth = scene
+    raw = detect_markers(img, DICT, FiducialConf(refinement="apriltag", apriltag_offset_px=0.0))
+    mean = np.concatenate([raw[i] - truth[i] for i in raw]).mean(axis=0)
+    assert np.all(np.abs(mean - 0.5) < 0.1), mean

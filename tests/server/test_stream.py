@@ -238,3 +238,29 @@ def test_site_without_references_answers_each_frame_with_its_reason(site, tokens
         m = c.next()
     assert m["type"] == "result" and not m["registration"]["ok"]
     assert "reference" in m["registration"]["reason"]
+
+
+def test_non_finite_numbers_in_a_registration_do_not_break_the_stream(site, tokens, jpegs):
+
+    from fastapi.testclient import TestClient
+
+    from sitelens.register.result import Registration
+    from sitelens.server.app import create_app
+    from sitelens.server.settings import Settings
+
+    class Unbounded:
+        def __init__(self, s):
+            pass
+
+        def register(self, image, *, name, telemetry=None):
+            return Registration(frame=name, method="features", status="ok", width=image.shape[1],
+                                height=image.shape[0], H_drawing_from_frame=np.eye(3), inliers=4,
+                                error_estimate_cm=float("inf"))
+
+    with TestClient(create_app(Settings(site_dirs=(site.root,), registrar_factory=Unbounded))) as tc, \
+            tc.websocket_connect(stream_url(tokens)) as ws:
+        c = Conn(ws)
+        for i in range(2):
+            c.send_bytes(frame_msg(i, jpegs[i]))
+            m = c.next()
+            assert m["type"] == "result" and m["registration"]["error_estimate_cm"] is None

@@ -1,0 +1,84 @@
+"""Synthetic photo site: renderer geometry, EXIF/truth files, and SfM accuracy against the truth."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from sitelens.errors import InputError
+from sitelens.io.exif import read_photo_meta
+from sitelens.reconstruct.georegister import EnuOrigin
+from sitelens.reconstruct.pipeline import reconstruct
+from sitelens.reconstruct.sfm import SfmOptions
+from sitelens.synth.photos import SiteRenderer, look_at, site_quads, write_photo_site
+
+
+def test_renderer_depth_matches_projection():
+    rng = np.random.default_rng(0)
+    quads = site_quads(rng)
+    r = SiteRenderer(quads, 0)
+    K = np.array([[300.0, 0, 160], [0, 300.0, 120], [0, 0, 1]])
+    wall = next(q for q in quads if q.texture == "facade_brick_lund12.jpg" and q.uv[0, 0] == 0)
+    X = wall.corners[0] + 0.3 * (wall.corners[1] - wall.corners[0]) + [0, 0, 5.0]   # building 2's south wall
+    c = np.array([X[0] + 3.0, -25.0, 2.0])          # east of building 3, which would hide it
+    R = look_at(c, X + [0.0, 0.0, 0.3])
+    t = -R @ c
+    rgb, depth = r.render(K, R, t, 320, 240)
+    assert rgb.shape == (240, 320, 3) and rgb.dtype == np.uint8
+    xc = R @ X + t
+    u, v = (K @ xc)[:2] / xc[2]
+    assert 0 <= u < 320 and 0 <= v < 240
+    # the pixel whose centre is nearest the projection sees the wall at the projected depth
+    d = depth[int(v), int(u)]
+    assert d == pytest.approx(xc[2], rel=0.03)
+
+
+def test_bad_arguments(tmp_path):
+    with pytest.raises(InputError, match="views"):
+        write_photo_site(tmp_path / "x", n_views=2)
+
+
+@pytest.fixture(scope="module")
+def site(tmp_path_factory):
+    out = tmp_path_factory.mktemp("synth") / "site"
+    s = write_photo_site(out, seed=3, n_views=30, width=400, height=300, gps_sigma_m=2.0)
+    return s
+
+
+def test_files_and_exif(site):
+    truth = json.loads(open(site["truth"]).read())
+    assert len(truth["views"]) == 30 and site["control_points"] >= 3
+    v = truth["views"][5]
+    m = read_photo_meta(site["images"] + "/" + v["image"])
+    assert m.focal_px == pytest.approx(truth["K"][0][0]) and m.focal_source == "exif_sensor_table"
+    assert m.lat_deg == pytest.approx(v["gps_lat"], abs=1e-8) and m.capture_time.startswith("2026-05-04")
+    o = EnuOrigin(**truth["origin"])
+    gps = o.to_enu([[m.lat_deg, m.lon_deg, m.alt_m]])[0]
+    assert np.linalg.norm(gps - v["center_enu_m"]) == pytest.approx(v["gps_error_m"], abs=0.01)
+    R = np.array(v["R_cam_from_world"])
+    assert np.allclose(R @ R.T, np.eye(3), atol=1e-9)
+
+
+def _centre_error(model, truth) -> np.ndarray:
+    cams = json.loads((model / "cameras.json").read_text())
+    mo, to = EnuOrigin(**cams["origin"]), EnuOrigin(**truth["origin"])
+    tc = {v["image"]: np.array(v["center_enu_m"]) for v in truth["views"]}
+    c = to.to_enu(mo.to_wgs84(np.array([e["center_m"] for e in cams["images"]])))
+    return np.linalg.norm(c - np.array([tc[e["image"]] for e in cams["images"]]), axis=1)
+
+
+def test_reconstruct_accuracy_gps_and_gcp(site, tmp_path):
+    from pathlib import Path
+    truth = json.loads(open(site["truth"]).read())
+    ext = truth["scene_extent_m"]
+    opts = SfmOptions(max_num_features=2000, seed=1)
+    g = reconstruct(Path(site["images"]), tmp_path / "gps", opts)
+    assert g.report["images_registered"] >= 27                       # ≥ 90 % of 30
+    assert g.report["georegistration"]["method"] == "gps"
+    err = _centre_error(tmp_path / "gps", truth)
+    assert err.mean() / ext < 0.02                                     # 2 m GPS noise, 30 photos
+    c = reconstruct(Path(site["images"]), tmp_path / "gcp", opts, gcp_path=Path(site["gcp"]))
+    assert c.report["georegistration"]["method"] == "gcp"
+    err_c = _centre_error(tmp_path / "gcp", truth)
+    assert err_c.mean() / ext < 0.005 and err_c.mean() < err.mean()
