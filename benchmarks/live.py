@@ -159,7 +159,7 @@ def main(argv: list[str] | None = None) -> int:
     report: dict = {"scene": str(scene), "frames": len(frames), "fps_offered": fps, "cpu_count": os.cpu_count(),
                     "keyframe_interval": args.keyframe_interval, "keyframe_method": args.method,
                     "every_frame_method": "features",
-                    "size": f"{truth['frames'][0]['K'][0][2] * 2:.0f}x{truth['frames'][0]['K'][1][2] * 2:.0f}"}
+                    "size": "{width}x{height}".format(**json.loads((scene / "camera.json").read_text()))}
 
     proc, url = start_server(site_dir, ["--keyframe-interval", str(args.keyframe_interval), "--method", args.method])
     try:

@@ -55,72 +55,94 @@ def bag_to_scan(bag: Path, out: Path, max_frames: int | None = None, timeout_ms:
     bag = Path(bag)
     if not bag.exists():
         raise InputError(f"{bag}: recording does not exist")
-    pipe = rs.pipeline()
-    cfg = rs.config()
     try:
-        cfg.enable_device_from_file(str(bag), repeat_playback=False)
-        profile = pipe.start(cfg)
+        dev = rs.context().load_device(str(bag))
     except RuntimeError as e:
         raise FormatError(f"{bag}: librealsense cannot play this file as a RealSense recording "
                           f"(ROS1 .bag or ROS2 .db3): {e}") from None
+    pb = dev.as_playback()
+    pb.set_real_time(False)  # before any sensor starts, so that no frame is dropped
     out = Path(out)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent if out.parent.exists() else None))
+    started = []
     try:
-        streams = {s.stream_type() for s in profile.get_streams()}
+        profiles = {}
+        for sensor in dev.query_sensors():
+            for prof in sensor.get_stream_profiles():
+                if prof.stream_type() in (rs.stream.depth, rs.stream.pose):
+                    profiles.setdefault(sensor, []).append(prof)
+        streams = {p.stream_type() for ps in profiles.values() for p in ps}
         if rs.stream.depth not in streams:
-            names = ", ".join(sorted(str(s).split(".")[-1] for s in streams)) or "none"
-            raise InputError(f"{bag}: the recording has no depth stream (streams: {names})")
-        dev = profile.get_device()
-        pb = dev.as_playback()
-        pb.set_real_time(False)
-        vsp = profile.get_stream(rs.stream.depth).as_video_stream_profile()
+            names = sorted({str(p.stream_type()).split(".")[-1] for s_ in dev.query_sensors()
+                            for p in s_.get_stream_profiles()}) or ["none"]
+            raise InputError(f"{bag}: the recording has no depth stream (streams: {', '.join(names)})")
+        depth_sensor = next(s_ for s_, ps in profiles.items() if any(p.stream_type() == rs.stream.depth for p in ps))
+        vsp = next(p for p in profiles[depth_sensor] if p.stream_type() == rs.stream.depth).as_video_stream_profile()
         ki = vsp.get_intrinsics()
-        scale = float(dev.first_depth_sensor().get_depth_scale())
+        scale = float(depth_sensor.as_depth_sensor().get_depth_scale())
         intr = Intrinsics(ki.width, ki.height, ki.fx, ki.fy, ki.ppx, ki.ppy, scale)
         has_pose = rs.stream.pose in streams
+        queue = rs.frame_queue(1024, keep_frames=True)
+        for sensor, ps in profiles.items():
+            sensor.open(ps)
+            sensor.start(queue)
+            started.append(sensor)
         (tmp / "depth").mkdir()
-        t0 = None
-        stamps, poses = [], []
-        last_pose = None
-        n = 0
-        while max_frames is None or n < max_frames:
-            ok, frames = pipe.try_wait_for_frames(timeout_ms)
+        got: dict[int, tuple[float, np.ndarray]] = {}
+        pose_t, pose_T = [], []
+        idle = 0
+        while max_frames is None or len(got) < max_frames:
+            ok, f = queue.try_wait_for_frame(timeout_ms // 10)
             if not ok:
-                break
-            pf = frames.get_pose_frame() if has_pose else None
-            if pf:
-                pd = pf.get_pose_data()
-                last_pose = _pose_matrix(pd.translation, pd.rotation)
-            d = frames.get_depth_frame()
-            if not d:
+                idle += 1
+                if pb.current_status() == rs.playback_status.stopped or idle > 50:
+                    break
                 continue
-            ts = d.get_timestamp() / 1000.0
-            t0 = ts if t0 is None else t0
+            idle = 0
+            st = f.get_profile().stream_type()
+            if st == rs.stream.pose:
+                pd = f.as_pose_frame().get_pose_data()
+                pose_t.append(f.get_timestamp() / 1000.0)
+                pose_T.append(_pose_matrix(pd.translation, pd.rotation))
+            elif st == rs.stream.depth and f.get_frame_number() not in got:
+                got[f.get_frame_number()] = (f.get_timestamp() / 1000.0,
+                                             np.asanyarray(f.as_depth_frame().get_data()).astype(np.uint16))
+        if not got:
+            raise InputError(f"{bag}: the depth stream holds no frames")
+        items = sorted(got.values(), key=lambda x: x[0])
+        t0 = items[0][0]
+        stamps = []
+        for ts, img in items:
             if stamps and ts - t0 <= stamps[-1]:
-                continue  # playback repeats a frame
-            img = np.asanyarray(d.get_data()).astype(np.uint16)
+                continue  # two frames with one timestamp
             write_depth_png(tmp / "depth" / f"{ts - t0:013.6f}.png", img)
             stamps.append(ts - t0)
-            if has_pose:
-                poses.append(last_pose if last_pose is not None else np.eye(4))
-            n += 1
-        if not stamps:
-            raise InputError(f"{bag}: the depth stream holds no frames")
+        poses = None
+        if has_pose and pose_t:
+            from sitelens.volume.scan import interpolate_poses
+
+            order = np.argsort(pose_t)
+            tp, Tp = np.array(pose_t)[order] - t0, np.array(pose_T)[order]
+            keep = np.concatenate([[True], np.diff(tp) > 0])
+            poses = interpolate_poses(tp[keep], Tp[keep], np.clip(stamps, tp[0], tp[-1])) if keep.sum() > 1 \
+                else np.repeat(Tp[:1], len(stamps), 0)
         write_json_atomic(tmp / "intrinsics.json", intr.to_json())
-        if has_pose:
-            write_tum_poses(tmp / "poses.txt", np.array(stamps), np.array(poses))
+        if poses is not None:
+            write_tum_poses(tmp / "poses.txt", np.array(stamps), poses)
         if out.exists():
             if any(out.iterdir()):
                 raise InputError(f"{out}: output folder exists and is not empty")
             out.rmdir()
         shutil.move(str(tmp), str(out))
-        logger.info("%s: %d depth frames%s → %s", bag, len(stamps), " with poses" if has_pose else "", out)
+        logger.info("%s: %d depth frames%s → %s", bag, len(stamps), " with poses" if poses is not None else "", out)
         return out
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     finally:
-        try:
-            pipe.stop()
-        except RuntimeError:
-            pass
+        for sensor in started:
+            try:
+                sensor.stop()
+                sensor.close()
+            except RuntimeError:
+                pass

@@ -57,15 +57,15 @@ class FeatureConf:
     resolution frame or reference pixels; ``gps_radius_m`` is drawing metres.
     """
 
-    n_features: int = 1500            # keypoints kept on the frame (strongest by response)
+    n_features: int = 1000            # keypoints kept on the frame (strongest by response)
     detect_scale: float = 0.5         # the frame is detected at this scale (0 < s ≤ 1)
     ref_n_features: int = 4000        # keypoints kept per reference
     ref_max_px: int = 1600            # references are detected with their long side at most this
     contrast_threshold: float = 0.02  # SIFT contrastThreshold (OpenCV's default 0.04 finds few on smooth walls)
     ratio: float = 0.8                # Lowe's ratio test, within one reference
-    knn: int = 6                      # neighbours fetched over the stacked database
+    knn: int = 4                      # neighbours fetched over the stacked database
     flann_trees: int = 4              # randomized KD-trees of the index
-    flann_checks: int = 32            # leaves visited per query
+    flann_checks: int = 24            # leaves visited per query
     min_keypoints: int = 30           # fewer on the frame: "no_texture"
     min_inliers: int = 20             # RANSAC inliers needed to accept a homography
     top_k: int = 4                    # candidate references tried by RANSAC
@@ -110,7 +110,7 @@ class FeatureConf:
 
     @property
     def frame_name(self) -> str:
-        """Name of the frame-side settings, for reports (``rootsift-n1500-s0.5``)."""
+        """Name of the frame-side settings, for reports (``rootsift-n1000-s0.5``)."""
         return f"rootsift-n{self.n_features}-s{self.detect_scale:g}"
 
 

@@ -71,7 +71,9 @@ class Registration:
             "inliers": int(self.inliers),
             "references": list(self.references),
             "latency_ms": round(float(self.latency_ms), 3),
-            "error_estimate_cm": None if self.error_estimate_cm is None else round(float(self.error_estimate_cm), 3),
+            # None where no finite estimate exists (e.g. one marker: 4 corners fix the 8 dof exactly)
+            "error_estimate_cm": (round(float(self.error_estimate_cm), 3)
+                                  if self.error_estimate_cm is not None and np.isfinite(self.error_estimate_cm) else None),
             "timings_ms": {k: round(float(v), 3) for k, v in self.timings_ms.items()},
             "width": self.width,
             "height": self.height,

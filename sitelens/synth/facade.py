@@ -10,11 +10,14 @@ World frame: local ENU metres, origin at the drawing origin; the facade frame F 
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import shutil
+import signal
 import sys
 import tempfile
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -219,15 +222,16 @@ def synth_facade(out: Path, *, seed: int = 0, frames: int = 120, size: tuple[int
     size = (int(size[0]), int(size[1]))
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}-", dir=out.parent))
-    try:
-        _write_scene(tmp, seed=seed, frames=frames, size=size, texture=texture, progress=progress,
-                     duration_s=duration_s)
-        if out.exists():
-            out.rmdir()
-        tmp.rename(out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+    with _sigterm_as_exit():
+        try:
+            _write_scene(tmp, seed=seed, frames=frames, size=size, texture=texture, progress=progress,
+                         duration_s=duration_s)
+            if out.exists():
+                out.rmdir()
+            tmp.rename(out)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
     root = out.resolve()
     scene = json.loads((root / "scene.json").read_text())
     return FacadeScene(
@@ -235,6 +239,23 @@ def synth_facade(out: Path, *, seed: int = 0, frames: int = 120, size: tuple[int
         frames=tuple(root / f for f in scene["frames"]),
         references=tuple((root / r["image"], root / r["pairs"]) for r in scene["references"]),
         markers=root / scene["markers"], srt=root / "flight.srt", csv=root / "flight.csv", truth=root / "truth.json")
+
+
+@contextlib.contextmanager
+def _sigterm_as_exit():
+    """While writing (main thread only), SIGTERM raises SystemExit so the temporary folder is removed."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def _exit(signum, frame):
+        raise SystemExit(128 + signum)
+
+    previous = signal.signal(signal.SIGTERM, _exit)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def _write_scene(root: Path, *, seed: int, frames: int, size: tuple[int, int], texture: str | Path,

@@ -1,7 +1,7 @@
 """``sitelens synth photos``: a textured synthetic building site seen from many camera poses.
 
 Buildings (boxes whose walls carry crops of real photographs, ``photo_textures/``), a
-cobbled ground and a scaffold of thin poles, ray-cast headless with Open3D's
+ground and plain walls of seeded noise, a scaffold of thin poles, ray-cast headless with Open3D's
 ``RaycastingScene`` and a bilinear texture lookup. Each view is a JPEG with EXIF (make/model,
 focal length, capture time, GPS with consumer-grade noise); ``truth.json`` holds the exact
 poses, ``gcp.json`` control points (surveyed corners with their pixel positions).
@@ -49,23 +49,23 @@ class Quad:
     texture: str | None
     uv: np.ndarray
     colour: tuple[float, float, float] = (0.6, 0.6, 0.6)
+    noise: bool = False          # plain colour × a seeded multi-scale noise in the quad's own plane
 
 
-def _box_quads(x0: float, y0: float, w: float, d: float, h: float, walls: list[tuple[str, bool]],
-               roof_colour: tuple[float, float, float] | None = None, z0: float = 0.0) -> list[Quad]:
-    """Four walls (texture, mirrored) and a flat plain roof."""
+def _box_quads(x0: float, y0: float, w: float, d: float, h: float, walls: list[str | tuple[float, float, float]],
+               roof_colour: tuple[float, float, float], z0: float = 0.0) -> list[Quad]:
+    """Four walls (a photo texture name, or a render colour for noisy plaster) and a flat roof."""
     p = [np.array(v, float) for v in [(x0, y0, z0), (x0 + w, y0, z0), (x0 + w, y0 + d, z0), (x0, y0 + d, z0)]]
     up = np.array([0, 0, h], float)
     quads = []
     for k in range(4):
         a, b = p[k], p[(k + 1) % 4]
-        uv = np.array([[0, 1], [1, 1], [1, 0], [0, 0]], float)
-        tex, mirrored = walls[k]
-        if mirrored:
-            uv[:, 0] = 1 - uv[:, 0]
-        quads.append(Quad(np.array([a, b, b + up, a + up]), tex, uv))
-    if roof_colour is not None:
-        quads.append(Quad(np.array([q + up for q in p]), None, np.zeros((4, 2)), roof_colour))
+        corners = np.array([a, b, b + up, a + up])
+        if isinstance(walls[k], str):
+            quads.append(Quad(corners, walls[k], np.array([[0, 1], [1, 1], [1, 0], [0, 0]], float)))
+        else:
+            quads.append(Quad(corners, None, np.zeros((4, 2)), walls[k], noise=True))
+    quads.append(Quad(np.array([q + up for q in p]), None, np.zeros((4, 2)), roof_colour, noise=True))
     return quads
 
 
@@ -84,22 +84,20 @@ def _pole(a: np.ndarray, b: np.ndarray, r: float, colour) -> list[Quad]:
 def site_quads(rng: np.random.Generator) -> list[Quad]:
     """Three buildings, ground, and a scaffold in front of the tallest building (ENU metres)."""
     q: list[Quad] = []
-    # ground: plain gravel colour; the renderer multiplies it by a seeded multi-scale noise field,
-    # unique everywhere (a tiled photo would repeat, and SIFT matches rotated copies of a tile)
+    # ground and plain walls: colour × a seeded multi-scale noise, unique everywhere. Each photo
+    # is used once: a repeated (even mirrored) facade would be matched across buildings and
+    # fold the reconstruction (facades are nearly mirror-symmetric).
     g = 40.0
     q.append(Quad(np.array([[-g, -g, 0], [g, -g, 0], [g, g, 0], [-g, g, 0]], float), None, np.zeros((4, 2)),
-                  (0.58, 0.53, 0.46)))
+                  (0.58, 0.53, 0.46), noise=True))
     jitter = rng.uniform(-0.5, 0.5, size=6)
-    # every wall shows a different (photo, mirrored) pair: a repeated texture would be matched
-    # across buildings and fold the reconstruction
-    tex = ["facade_brick_lund12.jpg", "facade_yellow_lund03.jpg", "facade_white_lund20.jpg",
-           "facade_redbrick_lund26.jpg", "facade_dom_berlin01.jpg", "facade_dom_berlin02.jpg"]
-    walls = [(t, m) for m in (False, True) for t in tex]
-    order = [4, 1, 2, 3, 0, 8, 5, 9, 7, 10, 11, 6]
-    w = [walls[i] for i in order]
-    q += _box_quads(-14 + jitter[0], 3 + jitter[1], 12, 8, 9, w[0:4], roof_colour=(0.35, 0.2, 0.18))
-    q += _box_quads(4 + jitter[2], 4 + jitter[3], 10, 10, 12, w[4:8], roof_colour=(0.4, 0.4, 0.42))
-    q += _box_quads(-6 + jitter[4], -14 + jitter[5], 14, 6, 7, w[8:12], roof_colour=(0.3, 0.3, 0.3))
+    plaster = [(0.85, 0.8, 0.7), (0.7, 0.72, 0.75), (0.8, 0.65, 0.5), (0.75, 0.75, 0.65)]
+    q += _box_quads(-14 + jitter[0], 3 + jitter[1], 12, 8, 9,
+                    ["facade_dom_berlin01.jpg", plaster[0], "facade_white_lund20.jpg", plaster[1]], (0.35, 0.2, 0.18))
+    q += _box_quads(4 + jitter[2], 4 + jitter[3], 10, 10, 12,
+                    ["facade_brick_lund12.jpg", "facade_yellow_lund03.jpg", plaster[2], plaster[3]], (0.4, 0.4, 0.42))
+    q += _box_quads(-6 + jitter[4], -14 + jitter[5], 14, 6, 7,
+                    ["facade_redbrick_lund26.jpg", plaster[1], plaster[2], plaster[0]], (0.3, 0.3, 0.3))
     # scaffold: standards and ledgers 1.2 m in front of building 2's south wall
     y = 4 + jitter[3] - 1.2
     x0 = 4 + jitter[2]
@@ -172,15 +170,19 @@ class SiteRenderer:
 
     def _brightness(self, x: np.ndarray) -> np.ndarray:
         b = 1.0 + 0.12 * np.sin(x @ self.noise_k.T + self.noise_p).mean(axis=1) * 2
-        ground = x[:, 2] < 0.01
-        if ground.any():
-            f = np.ones(int(ground.sum()), np.float32)
-            for field, cell, amp in self.ground_fields:
-                gx = (np.clip(x[ground, 0] + 48, 0, 96) / cell).astype(np.float32)
-                gy = (np.clip(x[ground, 1] + 48, 0, 96) / cell).astype(np.float32)
-                f += amp * _sample(np.repeat(field[..., None], 3, 2), gx, gy)[:, 0]
-            b[ground] *= f
         return b
+
+    def _plane_noise(self, qi: int, x: np.ndarray) -> np.ndarray:
+        """Multi-scale noise (mean 1) at world points x (N, 3) on quad qi, in its own 2-D coordinates."""
+        c = self.quads[qi].corners
+        e1 = (c[1] - c[0]) / np.linalg.norm(c[1] - c[0])
+        e2 = (c[3] - c[0]) / np.linalg.norm(c[3] - c[0])
+        s_ = np.mod((x - c[0]) @ e1 + 48 + 17.0 * qi, 96.0).astype(np.float32)
+        t_ = np.mod((x - c[0]) @ e2 + 48 + 11.0 * qi, 96.0).astype(np.float32)
+        f = np.ones(len(x), np.float32)
+        for field, cell, amp in self.ground_fields:
+            f += amp * _sample(np.repeat(field[..., None], 3, 2), s_ / cell, t_ / cell)[:, 0]
+        return f
 
     def render(self, K: np.ndarray, R_cam_from_world: np.ndarray, t_cam_from_world: np.ndarray,
                width: int, height: int, sky: tuple[float, float, float] = (0.62, 0.75, 0.92)
@@ -218,7 +220,12 @@ class SiteRenderer:
             vv = np.mod(uvh[sel, 1], 1.0) * (th - 1)
             col[sel] = _sample(tex, uu, vv)
         xw = centre + d_world[idx] * t_hit[idx, None]
-        img[idx] = col * (self.shade[qidx] * self._brightness(xw))[:, None]
+        bright = self._brightness(xw)
+        for qi in np.unique(qidx):
+            if self.quads[qi].noise:
+                sel = qidx == qi
+                bright[sel] *= self._plane_noise(int(qi), xw[sel])
+        img[idx] = col * (self.shade[qidx] * bright)[:, None]
         depth = np.where(hit, t_hit * np.linalg.norm(d_cam, axis=1) / np.abs(d_cam[:, 2]), np.inf)
         rgb = (np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8).reshape(height, width, 3)
         return rgb, depth.reshape(height, width)
@@ -285,7 +292,7 @@ def control_points(renderer: SiteRenderer, quads: list[Quad]) -> list[np.ndarray
     """Surveyed points: the top and bottom corners of every building wall, (3,) ENU metres each."""
     pts = []
     for qd in quads:
-        if qd.texture is None or abs(qd.corners[0, 2] - qd.corners[1, 2]) > 1e-6 or qd.corners[2, 2] <= 0.1:
+        if (qd.texture is None and not qd.noise) or abs(qd.corners[0, 2] - qd.corners[1, 2]) > 1e-6 or qd.corners[2, 2] <= 0.1:
             continue
         if abs(qd.corners[0, 2] - qd.corners[2, 2]) < 1e-6:
             continue  # roof

@@ -85,7 +85,8 @@ def measure_objects(grid: HeightGrid, seg: Segmentation, ring_m: float = 1.5, ma
     cell2 = grid.cell ** 2
     out: list[VolumeObject] = []
     # outside the scanned area: cells beyond the closed coverage (small unfilled gaps inside do not count)
-    coverage = ndimage.binary_fill_holes(dilate(valid, max(2.0, 0.2 / grid.cell)))
+    r = max(1.0, 0.03 / grid.cell)
+    coverage = ndimage.binary_fill_holes(ndimage.distance_transform_edt(dilate(valid, r)) > r)
     edge = ~coverage
     edge[0, :] = edge[-1, :] = edge[:, 0] = edge[:, -1] = True
     slices = ndimage.find_objects(seg.labels)

@@ -99,3 +99,20 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
     assert len(err) == 1 and "at least 2 readable photos" in err[0]
     assert main(["add-photos", str(tmp_path / "nomodel"), str(FIX / "05.jpg")]) == 2
     assert "not a sitelens model folder" in capsys.readouterr().err
+
+
+def test_gps_degenerate_cases(model):
+    from sitelens.reconstruct.georegister import register_to_gps
+
+    root, _ = model
+    rec = pycolmap.Reconstruction(str(root / "model" / "sparse"))
+    names = [rec.images[i].name for i in rec.reg_image_ids()]
+    same = register_to_gps(rec, {n: (55.7, 13.2, 30.0) for n in names})
+    assert same.method == "none" and "coincide" in same.reason
+    # one photo claims to be in another city: left out of the fit and listed
+    cams = {e["image"]: e for e in json.loads((root / "model" / "cameras.json").read_text())["images"]}
+    fixes = {n: (cams[n]["gps"]["lat_deg"], cams[n]["gps"]["lon_deg"], cams[n]["gps"]["alt_m"]) for n in names if n in cams}
+    odd = sorted(fixes)[0]
+    fixes[odd] = (48.85, 2.35, 35.0)
+    far = register_to_gps(rec, fixes)
+    assert far.method == "gps" and odd in far.outliers and odd not in far.per_item_residual_m

@@ -19,9 +19,9 @@ def test_renderer_depth_matches_projection():
     quads = site_quads(rng)
     r = SiteRenderer(quads, 0)
     K = np.array([[300.0, 0, 160], [0, 300.0, 120], [0, 0, 1]])
-    wall = next(q for q in quads if q.texture == "facade_brick_lund12.jpg" and q.uv[0, 0] == 0)
+    wall = next(q for q in quads if q.texture == "facade_brick_lund12.jpg")
     X = wall.corners[0] + 0.3 * (wall.corners[1] - wall.corners[0]) + [0, 0, 5.0]   # building 2's south wall
-    c = np.array([X[0] + 3.0, -25.0, 2.0])          # east of building 3, which would hide it
+    c = np.array([X[0] + 8.0, -25.0, 2.0])          # east of building 3, which would hide it
     R = look_at(c, X + [0.0, 0.0, 0.3])
     t = -R @ c
     rgb, depth = r.render(K, R, t, 320, 240)
@@ -70,15 +70,42 @@ def _centre_error(model, truth) -> np.ndarray:
 
 def test_reconstruct_accuracy_gps_and_gcp(site, tmp_path):
     from pathlib import Path
+
+    import pycolmap
+
+    from sitelens.reconstruct.gcp import load_gcp, register_to_gcp
+
     truth = json.loads(open(site["truth"]).read())
     ext = truth["scene_extent_m"]
     opts = SfmOptions(max_num_features=2000, seed=1)
     g = reconstruct(Path(site["images"]), tmp_path / "gps", opts)
     assert g.report["images_registered"] >= 27                       # ≥ 90 % of 30
     assert g.report["georegistration"]["method"] == "gps"
+    assert g.report["mean_reprojection_error_px"] < 1.0
     err = _centre_error(tmp_path / "gps", truth)
-    assert err.mean() / ext < 0.02                                     # 2 m GPS noise, 30 photos
-    c = reconstruct(Path(site["images"]), tmp_path / "gcp", opts, gcp_path=Path(site["gcp"]))
-    assert c.report["georegistration"]["method"] == "gcp"
-    err_c = _centre_error(tmp_path / "gcp", truth)
-    assert err_c.mean() / ext < 0.005 and err_c.mean() < err.mean()
+    assert err.mean() / ext < 0.02         # σ 2 m / 3 m GPS, 30 photos: ≈ 1.3 % measured (benchmark: 36 views)
+    # control points: triangulated in the (GPS-aligned) model, then a similarity onto the survey
+    rec = pycolmap.Reconstruction(str(tmp_path / "gps" / "sparse"))
+    gcp = load_gcp(Path(site["gcp"]))
+    reg = register_to_gcp(rec, gcp, known_images={v["image"] for v in truth["views"]})
+    assert reg.method == "gcp" and reg.alignment.inliers.sum() >= 3
+    assert reg.alignment.residual_median_m < 0.1
+    cams = json.loads((tmp_path / "gps" / "cameras.json").read_text())
+    mo = EnuOrigin(**cams["origin"])
+    to = EnuOrigin(**truth["origin"])
+    tc = {v["image"]: np.array(v["center_enu_m"]) for v in truth["views"]}
+    names = [rec.images[i].name for i in rec.reg_image_ids()]
+    c_model = np.array([rec.images[i].projection_center() for i in rec.reg_image_ids()])
+    c = to.to_enu(gcp.origin.to_wgs84(reg.alignment.apply(c_model)))
+    err_c = np.linalg.norm(c - np.array([tc[n] for n in names]), axis=1)
+    assert err_c.mean() / ext < 0.002 and err_c.mean() < err.mean()
+    assert mo.lat_deg == pytest.approx(to.lat_deg, abs=1e-3)
+
+
+def test_cli_synth_photos_json(tmp_path, capsys):
+    from sitelens.cli import main
+
+    assert main(["synth", "photos", str(tmp_path / "s"), "--seed", "2", "--views", "3", "--width", "96",
+                 "--height", "72", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["views"] == 3 and len(list((tmp_path / "s" / "images").glob("*.jpg"))) == 3

@@ -43,6 +43,17 @@ def _record(path: Path, depth: bool, frames: int = 5) -> Path:
     s.close()
     del rec
     gc.collect()
+    # librealsense's ROS2 writer finishes the file on its own thread: wait until it stops changing
+    import time
+
+    last, stable = -1, 0
+    for _ in range(100):
+        size = sum(f.stat().st_size for f in path.parent.glob(path.name + "*"))
+        stable = stable + 1 if size == last else 0
+        if stable >= 5:
+            break
+        last = size
+        time.sleep(0.05)
     return path
 
 
