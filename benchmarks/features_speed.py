@@ -96,6 +96,8 @@ def run_scene(scene: Path, conf: FeatureConf, *, gps_noise_m: float | None, seed
     est, true_rms = [], []
     for fr in tqdm(frames, desc=scene.name, unit="frame", disable=None):
         img = cv2.imread(str(scene / fr["frame"]), cv2.IMREAD_COLOR)
+        if img is None:
+            raise SystemExit(f"{scene / fr['frame']}: cannot read the frame")
         near = None
         if gps_noise_m is not None:
             H_true = np.asarray(fr["H_drawing_from_frame"], float)
@@ -120,8 +122,8 @@ def run_scene(scene: Path, conf: FeatureConf, *, gps_noise_m: float | None, seed
         row: dict[str, Any] = {"frame": fr["frame"], "status": r.status, "inliers": r.inliers,
                                "latency_ms": r.latency_ms, "reason": r.reason,
                                "references": list(r.references[:1])}
-        if r.ok:
-            pts = [p for p in fr["eval_points"] if p.get("on_main_plane", True)]
+        pts = [p for p in fr["eval_points"] if p.get("on_main_plane", True)]
+        if r.ok and pts:
             px = np.array([p["px"] for p in pts], float)
             dm = np.array([p["drawing_m"] for p in pts], float)
             e = np.linalg.norm(apply_homography(r.H_drawing_from_frame, px) - dm, axis=1) * 100

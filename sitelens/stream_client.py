@@ -18,7 +18,7 @@ import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any, Callable
 
 import cv2
 import numpy as np
@@ -194,8 +194,8 @@ async def replay(url: str, frames: list[SourceFrame], fps: float, *, token: str 
     t_start = time.perf_counter()
     last_print = [t_start]
 
-    def report(now: float) -> None:
-        if not progress or now - last_print[0] < 1.0:
+    def report(now: float, force: bool = False) -> None:
+        if not progress or (now - last_print[0] < 1.0 and not force):
             return
         last_print[0] = now
         el = now - t_start
@@ -287,6 +287,7 @@ async def replay(url: str, frames: list[SourceFrame], fps: float, *, token: str 
                 pass
         if ws.close_reason:
             closed_reason = ws.close_reason
+        report(time.perf_counter(), force=True)
     dur = time.perf_counter() - t_start
     summary = StreamSummary(
         url=url.split("?")[0], frames_offered=len(frames), frames_sent=st.sent, answered=st.answered,

@@ -198,10 +198,13 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 10, seed
             else:
                 need_retrieval.append(ids[n])
         if need_retrieval:
-            nb = retrieval_neighbours(db_path, need_retrieval, reg_ids, neighbors, seed=seed)
             inv = {v: k for k, v in ids.items()}
+            if len(reg_ids) <= 3 * neighbors:   # small model: matching against all of it is cheap and surest
+                nb, label = {q: reg_ids for q in need_retrieval}, "all_registered"
+            else:
+                nb, label = retrieval_neighbours(db_path, need_retrieval, reg_ids, neighbors, seed=seed), "retrieval"
             for q, lst in nb.items():
-                how[inv[q]] = "retrieval"
+                how[inv[q]] = label
                 pairs |= {(inv[q], rec.images[i].name) for i in lst}
         # new photos taken together also see each other
         names_new = [n for n in metas if n in ids]

@@ -24,6 +24,12 @@ drawing once (``H_drawing_from_ref``):
 
 Frames of reference: frame pixels (u right, v down, origin top-left, pixel centres at integer
 coordinates, OpenCV's convention); reference pixels likewise; drawing metres (x right, y up).
+
+Speed (``benchmarks/features_speed.py``): SIFT dominates; at 1280×720 and the defaults a frame costs
+about 110–120 ms of CPU (detect ≈ 75 %, FLANN ≈ 20 %, MAGSAC ≈ 2 %). OpenCV parallelises SIFT
+and FLANN over ``cv2.getNumThreads()`` threads; this module never changes that process-wide
+setting. A server that registers several frames at once in worker threads should call
+``cv2.setNumThreads(1)`` itself so that the workers do not oversubscribe the cores.
 """
 from __future__ import annotations
 
@@ -370,8 +376,11 @@ def localize_features(image: np.ndarray, db: "ReferenceDB", *, name: str, conf: 
     (logged); when some are, a homography that puts the frame centre more than ``conf.gps_max_offset_m``
     from that position is rejected (a repetitive facade matched at the wrong place). Returns a :class:`Registration` with method ``"features"``; statuses ``ok``,
     ``no_texture``, ``no_candidates``, ``too_few_inliers``, ``degenerate``, each with a reason.
-    ``timings_ms`` holds ``detect``, ``match``, ``ransac``; ``references`` the candidates tried,
-    the chosen one first. Never raises for image content; raises :class:`InputError` for a
+    ``timings_ms`` holds ``detect``, ``match``, ``ransac`` (and ``error_estimate``); ``references`` the
+    references used (the best first, then those fused with it), then the other candidates tried;
+    ``inliers`` counts the RANSAC inliers of the references used. An ambiguous match (two groups of
+    references put the frame at different places with similar support) is ``degenerate`` with a
+    reason starting "ambiguous". Never raises for image content; raises :class:`InputError` for a
     malformed image array.
     """
     t0 = time.perf_counter()

@@ -2,7 +2,8 @@
 
 State (world frame: local ENU metres, z up; body = the depth camera's axes, in which
 ``imu.csv`` is given): nominal p (3), v (3), R_world_from_body, b_a (3) m/s², b_g (3) rad/s;
-error state δx (15) = [δp, δv, δθ (body frame), δb_a, δb_g] (Solà, "Quaternion kinematics for
+error state δx (16) = [δp, δv, δθ (body frame), δb_a, δb_g, δs] with s the tracking camera's
+velocity scale error (odometry scale drifts by a fraction of a percent) (Solà, "Quaternion kinematics for
 the error-state Kalman filter", 2017). Prediction integrates the IMU (specific force and body
 rate at ~200 Hz). Corrections: tracking-camera velocity (world frame), tracking-camera
 orientation (through the IMU-to-tracking rotation from :mod:`.calibrate`), GNSS position.
@@ -45,6 +46,8 @@ class EkfConfig:
     vel_sigma_m_s: float = 0.05
     att_sigma_deg: float = 0.5
     p0_sigma_m: float = 0.5
+    vel_scale_sigma: float = 0.02  # prior on the tracking velocity scale error
+    vel_scale_walk: float = 1e-4    # its random walk, 1/√s
     imu_decimate: int = 1         # >1: predict with block-averaged samples (faster, less accurate)
 
 
@@ -91,6 +94,7 @@ class EkfTrack:
     b_a: np.ndarray
     b_g: np.ndarray
     sigma_p: np.ndarray
+    vel_scale: np.ndarray | None = None
 
     def world_from_body(self, t: np.ndarray) -> np.ndarray:
         """(M, 4, 4) poses at times ``t`` (clipped to the track), lerp + slerp."""
@@ -115,8 +119,10 @@ def run_ekf(imu: np.ndarray, gnss: np.ndarray | None, vel: np.ndarray | None, at
         raise InputError("EKF: need at least 2 IMU samples")
     p, v, R = p0.astype(float).copy(), v0.astype(float).copy(), R0.copy()
     ba, bg = np.zeros(3), np.zeros(3)
-    P = np.diag([cfg.p0_sigma_m ** 2] * 3 + [0.2 ** 2] * 3 + [np.radians(2) ** 2] * 3 + [0.1 ** 2] * 3 + [0.01 ** 2] * 3)
-    I15 = np.eye(15)
+    P = np.diag([cfg.p0_sigma_m ** 2] * 3 + [0.2 ** 2] * 3 + [np.radians(2) ** 2] * 3 + [0.1 ** 2] * 3 + [0.01 ** 2] * 3
+                + [cfg.vel_scale_sigma ** 2])
+    sc = 0.0
+    I15 = np.eye(16)
     events = []
     for src, arr in (("gnss", gnss), ("vel", vel)):
         if arr is not None:
@@ -132,7 +138,7 @@ def run_ekf(imu: np.ndarray, gnss: np.ndarray | None, vel: np.ndarray | None, at
     Ra = np.eye(3) * np.radians(cfg.att_sigma_deg) ** 2
 
     def update(H: np.ndarray, r: np.ndarray, Rm: np.ndarray) -> None:
-        nonlocal p, v, R, ba, bg, P
+        nonlocal p, v, R, ba, bg, P, sc
         S = H @ P @ H.T + Rm
         K = np.linalg.solve(S, H @ P).T
         dx = K @ r
@@ -141,20 +147,21 @@ def run_ekf(imu: np.ndarray, gnss: np.ndarray | None, vel: np.ndarray | None, at
         R = R @ _exp(dx[6:9])
         ba = ba + dx[9:12]
         bg = bg + dx[12:15]
+        sc = sc + dx[15]
         IKH = I15 - K @ H
         P = IKH @ P @ IKH.T + K @ Rm @ K.T
 
-    Hp = np.zeros((3, 15)); Hp[:, 0:3] = np.eye(3)
-    Hv = np.zeros((3, 15)); Hv[:, 3:6] = np.eye(3)
-    Ht = np.zeros((3, 15)); Ht[:, 6:9] = np.eye(3)
-    Pf = np.zeros((n, 15, 15)) if smooth else None
-    Fs = np.zeros((n, 15, 15)) if smooth else None
-    Pp = np.zeros((n, 15, 15)) if smooth else None
+    Hp = np.zeros((3, 16)); Hp[:, 0:3] = np.eye(3)
+    Ht = np.zeros((3, 16)); Ht[:, 6:9] = np.eye(3)
+    Pf = np.zeros((n, 16, 16)) if smooth else None
+    Fs = np.zeros((n, 16, 16)) if smooth else None
+    Pp = np.zeros((n, 16, 16)) if smooth else None
+    out_sc = np.zeros(n)
     pred = [None] * n if smooth else None  # nominal state predicted to k (before k's updates)
     for k in range(n):
         t = imu[k, 0]
         if smooth:
-            pred[k] = (p.copy(), v.copy(), R.copy(), ba.copy(), bg.copy())
+            pred[k] = (p.copy(), v.copy(), R.copy(), ba.copy(), bg.copy(), sc)
             Pp[k] = P
         # corrections up to this time
         while ei < len(events) and events[ei][0] <= t:
@@ -163,10 +170,13 @@ def run_ekf(imu: np.ndarray, gnss: np.ndarray | None, vel: np.ndarray | None, at
             if src == "gnss":
                 update(Hp, gnss[i, 1:4] - p, Rg)
             elif src == "vel":
-                update(Hv, vel[i, 1:4] - v, Rv)
+                Hv = np.zeros((3, 16))
+                Hv[:, 3:6] = np.eye(3) * (1 + sc)
+                Hv[:, 15] = v
+                update(Hv, vel[i, 1:4] - (1 + sc) * v, Rv)
             else:
                 update(Ht, _log(R.T @ att[i][1]), Ra)
-        out_p[k], out_v[k], out_R[k], out_ba[k], out_bg[k] = p, v, R, ba, bg
+        out_p[k], out_v[k], out_R[k], out_ba[k], out_bg[k], out_sc[k] = p, v, R, ba, bg, sc
         out_s[k] = np.sqrt(np.diag(P)[0:3])
         if smooth:
             Pf[k] = P
@@ -186,20 +196,21 @@ def run_ekf(imu: np.ndarray, gnss: np.ndarray | None, vel: np.ndarray | None, at
         F[3:6, 9:12] = -R * dt
         F[6:9, 6:9] = dR.T
         F[6:9, 12:15] = -np.eye(3) * dt
-        Q = np.zeros(15)
+        Q = np.zeros(16)
         Q[3:6] = (cfg.acc_noise * dt) ** 2
         Q[6:9] = (cfg.gyro_noise * dt) ** 2
         Q[9:12] = cfg.acc_bias_walk ** 2 * dt
         Q[12:15] = cfg.gyro_bias_walk ** 2 * dt
+        Q[15] = cfg.vel_scale_walk ** 2 * dt
         P = F @ P @ F.T + np.diag(Q)
         if smooth:
             Fs[k] = F
     if smooth:
         for k in range(n - 2, -1, -1):
-            pp, pv, pR, pba, pbg = pred[k + 1]
+            pp, pv, pR, pba, pbg, psc = pred[k + 1]
             d = np.concatenate([out_p[k + 1] - pp, out_v[k + 1] - pv,
                                 _log(pR.T @ out_R[k + 1]),
-                                out_ba[k + 1] - pba, out_bg[k + 1] - pbg])
+                                out_ba[k + 1] - pba, out_bg[k + 1] - pbg, [out_sc[k + 1] - psc]])
             C = np.linalg.solve(Pp[k + 1].T, Fs[k] @ Pf[k].T).T  # Pf Fᵀ Pp⁻¹
             dx = C @ d
             out_p[k] += dx[0:3]
@@ -207,7 +218,8 @@ def run_ekf(imu: np.ndarray, gnss: np.ndarray | None, vel: np.ndarray | None, at
             out_R[k] = out_R[k] @ _exp(dx[6:9])
             out_ba[k] += dx[9:12]
             out_bg[k] += dx[12:15]
-    return EkfTrack(imu[:, 0].copy(), out_p, out_v, out_R, out_ba, out_bg, out_s)
+            out_sc[k] += dx[15]
+    return EkfTrack(imu[:, 0].copy(), out_p, out_v, out_R, out_ba, out_bg, out_s, out_sc)
 
 
 def fuse_scan_poses(scan, cfg: EkfConfig = EkfConfig()) -> tuple[np.ndarray, dict]:
@@ -242,5 +254,6 @@ def fuse_scan_poses(scan, cfg: EkfConfig = EkfConfig()) -> tuple[np.ndarray, dic
             "R_cam_from_trk": np.round(R_cam_from_trk, 6).tolist(),
             "position_sigma_m": round(float(np.median(track.sigma_p)), 4),
             "gyro_bias_rad_s": np.round(track.b_g[-1], 5).tolist(),
-            "acc_bias_m_s2": np.round(track.b_a[-1], 4).tolist()}
+            "acc_bias_m_s2": np.round(track.b_a[-1], 4).tolist(),
+            "tracking_velocity_scale_error": round(float(np.median(track.vel_scale)), 5)}
     return poses, info

@@ -67,9 +67,16 @@ def test_add_photos_keeps_georeference(model):
     root, _ = model
     m = root / "model"
     before = {e["image"]: e["center_m"] for e in json.loads((m / "cameras.json").read_text())["images"]}
-    res = add_photos(m, [FIX / "11.jpg", FIX / "12.jpg", root / "photos" / "README.txt"])
+    import piexif
+    nogps = root / "nogps"
+    nogps.mkdir()
+    ex = piexif.load(str(FIX / "12.jpg"))
+    ex["GPS"] = {}
+    piexif.insert(piexif.dump(ex), (FIX / "12.jpg").read_bytes(), str(nogps / "12.jpg"))
+    res = add_photos(m, [FIX / "11.jpg", nogps / "12.jpg", root / "photos" / "README.txt"])
     r = res.report
     assert sorted(a["image"] for a in r["added"]) == ["11.jpg", "12.jpg"]
+    assert {a["image"]: a["neighbours_by"] for a in r["added"]} == {"11.jpg": "gps", "12.jpg": "all_registered"}
     assert [a["reason"] for a in r["not_added"]][0].startswith("not an image")
     after = {e["image"]: e["center_m"] for e in json.loads((m / "cameras.json").read_text())["images"]}
     assert len(after) == 8
@@ -111,7 +118,7 @@ def test_gps_degenerate_cases(model):
     assert same.method == "none" and "coincide" in same.reason
     # one photo claims to be in another city: left out of the fit and listed
     cams = {e["image"]: e for e in json.loads((root / "model" / "cameras.json").read_text())["images"]}
-    fixes = {n: (cams[n]["gps"]["lat_deg"], cams[n]["gps"]["lon_deg"], cams[n]["gps"]["alt_m"]) for n in names if n in cams}
+    fixes = {n: (cams[n]["gps"]["lat_deg"], cams[n]["gps"]["lon_deg"], cams[n]["gps"]["alt_m"]) for n in names if n in cams and cams[n]["gps"]}
     odd = sorted(fixes)[0]
     fixes[odd] = (48.85, 2.35, 35.0)
     far = register_to_gps(rec, fixes)

@@ -130,3 +130,16 @@ def test_footprints_and_references_near() -> None:
     assert db.references_near((14.0, 5.0), 1.5).tolist() == [0]         # 1.2 m right of a
     assert db.references_near((14.0, 5.0), 1.0).tolist() == []
     assert db.references_near((21.4, 5.0), 10.0).tolist() == [0, 1]
+
+
+def test_site_without_references(tmp_path: Path) -> None:
+    s = Site.init(tmp_path / "empty", np.full((100, 100, 3), 255, np.uint8), px_per_m=50.0)
+    try:
+        db = ReferenceDB.build(s, CONF)
+        assert db.n_references == 0 and db.index is None
+        again = ReferenceDB.build(s, CONF)
+        assert again.from_cache and again.n_references == 0
+        frame = cv2.imread(str(FIX / "lund_05_640.jpg"))
+        assert localize_features(frame, again, name="f").status == "no_candidates"
+    finally:
+        s.close()
