@@ -213,8 +213,8 @@ def synth_facade(out: Path, *, seed: int = 0, frames: int = 120, size: tuple[int
     ``frames`` frames of a ``duration_s`` flight (fps = frames / duration_s), each ``size`` =
     (width, height) pixels. The drone flies one route that takes ``ROUTE_S`` = 30 s at 2–3 m/s; a
     shorter ``duration_s`` records only its first ``duration_s`` seconds (e.g. 150 frames over 5 s:
-    a 30 fps clip), a longer one flies it more slowly. ``texture``: ``"default"`` (shipped photographs) or a folder of photos.
-    The same arguments give the same scene. Writes into a temporary sibling folder and renames it
+    a 30 fps clip), a longer one flies it more slowly. ``texture``: ``"default"`` (shipped
+    photographs) or a folder of photos. The same arguments give the same scene. Writes into a temporary sibling folder and renames it
     into place, so a failure leaves nothing half-written.
     """
     out = Path(out)

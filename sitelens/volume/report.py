@@ -17,7 +17,8 @@ logger = logging.getLogger(__name__)
 
 
 def write_height_map_png(result: VolumeResult, path: Path, dpi: int = 110) -> Path:
-    """Top view (north up) of the height above ground (m) with each object's outline and volume."""
+    """Top view (north up) of the height above ground (m) with each object's outline and the
+    volumes of the ten largest."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -33,16 +34,22 @@ def write_height_map_png(result: VolumeResult, path: Path, dpi: int = 110) -> Pa
     fig.colorbar(im, ax=ax, shrink=0.8, label="height above ground (m)")
     X, Y = g.centres()
     by_id = {o.id: o for o in result.objects}
+    labelled = {o.id for o in sorted(result.objects, key=lambda o: -o.volume_m3)[:10]}  # keep the picture legible
     for k in range(1, seg.n_objects + 1):
         if k not in by_id:
             continue
         o = by_id[k]
         ax.contour(X, Y, (seg.labels == k).astype(float), levels=[0.5], colors="red", linewidths=1.2)
-        ax.annotate(f"#{k}\n{o.volume_m3:.2f} m³\n±{o.volume_error_m3:.2f}", (o.centroid_m[0], o.centroid_m[1]),
+        if k not in labelled:
+            continue
+        org = result.extra.get("origin_m") or (0.0, 0.0)
+        ax.annotate(f"#{k}\n{o.volume_m3:.2f} m³\n±{o.volume_error_m3:.2f}",
+                    (o.centroid_m[0] - org[0], o.centroid_m[1] - org[1]),
                     ha="center", va="center", fontsize=8, color="black",
                     bbox=dict(boxstyle="round,pad=0.2", fc="white", alpha=0.75, lw=0))
-    ax.set_xlabel("x (m, east)")
-    ax.set_ylabel("y (m, north)")
+    o = result.extra.get("origin_m")
+    ax.set_xlabel(f"x − {o[0]:.0f} (m, east)" if o else "x (m, east)")
+    ax.set_ylabel(f"y − {o[1]:.0f} (m, north)" if o else "y (m, north)")
     ax.set_title(f"{len(result.objects)} objects, {sum(o.volume_m3 for o in result.objects):.2f} m³ total, grid {g.cell:g} m")
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp.png")
