@@ -62,7 +62,7 @@ def sitelens_summary(rep: dict) -> dict:
             "points": rep["points"], "mean_track_length": rep["mean_track_length"],
             "mean_reprojection_error_px": rep["mean_reprojection_error_px"],
             "georegistration": g["method"], "gps_residual_median_m": g["residual_median_m"],
-            "gps_inliers": g["inliers"], "gps_sigma_assumed_m": g.get("gps_noise_hint_m"),
+            "gps_inliers": g["inliers"], "gps_sigma_assumed_m": g.get("gps_sigma_assumed_m"),
             "matcher": rep["matcher"], "other_models_sizes": rep["other_models_sizes"],
             "unregistered": rep["unregistered"], "seconds_per_stage": rep["seconds_per_stage"],
             "seconds_per_image_per_stage": rep["seconds_per_image_per_stage"],

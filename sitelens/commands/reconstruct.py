@@ -75,7 +75,7 @@ def add_commands(sub, synth_sub) -> None:
     a = sub.add_parser("add-photos", help="register new photos into an existing model without rebuilding it")
     a.add_argument("model", metavar="MODEL")
     a.add_argument("photos", metavar="NEW_PHOTO", nargs="+")
-    a.add_argument("--neighbors", type=int, default=10, help="registered photos each new one is matched against")
+    a.add_argument("--neighbors", type=int, default=6, help="registered photos each new one is matched against")
     a.add_argument("--json", action="store_true")
     a.set_defaults(func=_add_photos)
 

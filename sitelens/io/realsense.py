@@ -15,7 +15,6 @@ tracking body axes with y and z flipped (OpenCV: x right, y down, z forward).
 from __future__ import annotations
 
 import logging
-import os
 import shutil
 import tempfile
 from pathlib import Path

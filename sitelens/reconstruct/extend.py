@@ -95,7 +95,7 @@ def _camera_for(meta: PhotoMeta, db: pycolmap.Database) -> int | None:
     return None
 
 
-def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 10, seed: int = 0,
+def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, seed: int = 0,
                gps_check_m: float = 50.0) -> AddPhotosResult:
     """Register ``photos`` into the model at model_dir; the folder is replaced only on success.
 
@@ -206,10 +206,17 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 10, seed
             for q, lst in nb.items():
                 how[inv[q]] = label
                 pairs |= {(inv[q], rec.images[i].name) for i in lst}
-        # new photos taken together also see each other
+        # new photos taken together see each other: the new part of the site is triangulated
+        # from them. Each is paired with its nearest new photos by GPS, else with the next ones
+        # in name (capture) order.
         names_new = [n for n in metas if n in ids]
-        for a, b in zip(names_new, names_new[1:]):
-            pairs.add((a, b))
+        pos = {n: origin.to_enu([[metas[n].lat_deg, metas[n].lon_deg, origin.alt_m]])[0] for n in names_new
+               if origin is not None and metas[n].has_gps}
+        for i, a in enumerate(names_new):
+            if a in pos:
+                near = sorted((b for b in pos if b != a), key=lambda b: float(np.linalg.norm(pos[a] - pos[b])))
+                pairs |= {tuple(sorted((a, b))) for b in near[:neighbors]}
+            pairs |= {(a, b) for b in names_new[i + 1:i + 1 + neighbors]}
         pair_file = work / "pairs-added.txt"
         pair_file.write_text("".join(f"{a} {b}\n" for a, b in sorted(pairs)))
         mo = pycolmap.FeatureMatchingOptions()
@@ -224,6 +231,11 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 10, seed
         mopts.fix_existing_frames = True
         mopts.mapper.fix_existing_frames = True
         mopts.multiple_models = False
+        # old cameras are fixed: no periodic global BA over the whole model, only the final one
+        mopts.ba_global_frames_ratio = 1e6
+        mopts.ba_global_points_ratio = 1e6
+        mopts.ba_global_frames_freq = 1_000_000
+        mopts.ba_global_points_freq = 1_000_000_000
         recs = sfm.map_incremental(db_path, image_dir, work / "mapper", mopts, n_images=len(metas),
                                    input_path=work / "sparse")
         if not recs:

@@ -240,7 +240,7 @@ class GeoRegistration:
             "outliers": list(self.outliers),
             "notes": list(a.notes) if a is not None else [],
             "reason": self.reason,
-            "gps_noise_hint_m": self.gps_noise_hint_m,
+            "gps_sigma_assumed_m": self.gps_noise_hint_m,
         }
 
 

@@ -20,7 +20,6 @@ ground, the tracking camera's mounting rotation) and the raw sensor CSVs.
 """
 from __future__ import annotations
 
-import json
 import logging
 import math
 import os

@@ -24,7 +24,7 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from sitelens.errors import InputError
 from sitelens.io.depth import read_csv_table
-from sitelens.volume.calibrate import calibrate_imus, rotation_angle_deg
+from sitelens.volume.calibrate import calibrate_imus
 
 logger = logging.getLogger(__name__)
 
@@ -232,6 +232,9 @@ def fuse_scan_poses(scan, cfg: EkfConfig = EkfConfig()) -> tuple[np.ndarray, dic
     imu = read_csv_table(root / "imu.csv", IMU_COLUMNS)
     trk = read_csv_table(root / "tracking.csv", TRACKING_COLUMNS)
     gnss = read_csv_table(root / "gnss.csv", GNSS_COLUMNS) if (root / "gnss.csv").exists() else None
+    if scan.timestamps[0] < imu[0, 0] - 0.05 or scan.timestamps[-1] > imu[-1, 0] + 0.05:
+        raise InputError(f"{root / 'imu.csv'}: IMU data ({imu[0, 0]:.2f}–{imu[-1, 0]:.2f} s) does not cover the "
+                         f"depth frames ({scan.timestamps[0]:.2f}–{scan.timestamps[-1]:.2f} s)")
     calib = calibrate_imus(trk[:, 0], trk[:, 11:14], imu[:, 0], imu[:, 1:4])  # R_cam_from_trk
     R_cam_from_trk = calib.R_b_from_a
     q = trk[:, 4:8] / np.linalg.norm(trk[:, 4:8], axis=1, keepdims=True)
@@ -243,9 +246,6 @@ def fuse_scan_poses(scan, cfg: EkfConfig = EkfConfig()) -> tuple[np.ndarray, dic
     i0 = min(i0, len(trk) - 1)
     track = run_ekf(decimate_imu(imu, cfg.imu_decimate), gnss, vel, att, trk[i0, 1:4], trk[i0, 8:11],
                     R_w_cam[i0], cfg)
-    if scan.timestamps[0] < imu[0, 0] - 0.05 or scan.timestamps[-1] > imu[-1, 0] + 0.05:
-        raise InputError(f"{root / 'imu.csv'}: IMU data ({imu[0, 0]:.2f}–{imu[-1, 0]:.2f} s) does not cover the "
-                         f"depth frames ({scan.timestamps[0]:.2f}–{scan.timestamps[-1]:.2f} s)")
     poses = track.world_from_body(scan.timestamps)
     info = {"imu_samples": int(len(imu)), "tracking_samples": int(len(trk)),
             "gnss_fixes": int(len(gnss)) if gnss is not None else 0,

@@ -86,6 +86,9 @@ def open_scan(path: Path, *, need_poses: bool = True, check_frames: int = 3) -> 
                 raise InputError(f"{pfile}: {len(tp)} poses for {len(paths)} depth frames "
                                  "(depth file names are not timestamps, so the counts must match)")
             poses, ts = Tp, tp
+    if poses is None and not named:
+        raise InputError(f"{ddir}: without poses.txt the depth file names must be their timestamps "
+                         f"(seconds, e.g. 000012.345678.png), got {paths[0].name}")
     n_zero = 0
     for p in paths[:max(1, check_frames)]:
         d = read_depth_png(p)

@@ -1,7 +1,6 @@
 """Small synthetic scans shared by the volume tests (30 frames at 212×120: ~1 s each)."""
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import pytest
@@ -17,14 +16,3 @@ def small_scan(tmp_path_factory) -> tuple[Path, dict]:
     out = tmp_path_factory.mktemp("scan") / "scan"
     truth = synth_scan(out, 1, SMALL)
     return out, truth
-
-
-def copy_scan(src: Path, dst: Path) -> Path:
-    import shutil
-
-    shutil.copytree(src, dst)
-    return dst
-
-
-def load_truth(scan: Path) -> dict:
-    return json.loads((scan / "truth.json").read_text())

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from sitelens.cli import main
-from sitelens.io.depth import read_depth_png, write_depth_png
+from sitelens.io.depth import write_depth_png
 
 
 @pytest.fixture()
@@ -103,3 +103,25 @@ def test_outputs_not_half_written_on_error(scan, tmp_path, capsys):
     (scan / "intrinsics.json").unlink()
     _fails(capsys, ["volume", str(scan), "--out", str(tmp_path / "o")])
     assert not (tmp_path / "o").exists()
+
+
+def test_fuse_with_nan_in_imu(scan, capsys):
+    lines = (scan / "imu.csv").read_text().splitlines()
+    parts = lines[40].split(",")
+    parts[3] = "nan"
+    lines[40] = ",".join(parts)
+    (scan / "imu.csv").write_text("\n".join(lines) + "\n")
+    _fails(capsys, ["volume", str(scan), "--fuse"], "imu.csv", "row 41", "NaN")
+
+
+def test_fuse_with_imu_not_covering_frames(scan, capsys):
+    lines = (scan / "imu.csv").read_text().splitlines()
+    (scan / "imu.csv").write_text("\n".join(lines[: len(lines) // 2]) + "\n")
+    _fails(capsys, ["volume", str(scan), "--fuse"], "imu.csv", "does not cover")
+
+
+def test_frames_without_timestamps_or_poses(scan, capsys):
+    (scan / "poses.txt").unlink()
+    for i, f in enumerate(sorted((scan / "depth").glob("*.png"))):
+        f.rename(f.with_name(f"frame_{i:04d}.png"))
+    _fails(capsys, ["volume", str(scan), "--fuse"], "timestamps")

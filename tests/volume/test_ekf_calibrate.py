@@ -1,7 +1,6 @@
 """Pose fusion: the Kabsch IMU cross-calibration and the EKF on a synthetic trajectory."""
 from __future__ import annotations
 
-import json
 import math
 
 import numpy as np

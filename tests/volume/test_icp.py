@@ -1,7 +1,6 @@
 """ICP between neighbouring frames: a known misalignment of one frame is found and removed."""
 from __future__ import annotations
 
-import math
 
 import numpy as np
 from scipy.spatial.transform import Rotation

@@ -5,7 +5,6 @@ import json
 import math
 
 import numpy as np
-import pytest
 
 from sitelens.cli import main
 from sitelens.volume.pipeline import measure_scan
