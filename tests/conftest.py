@@ -5,7 +5,6 @@ import cv2
 import numpy as np
 import pytest
 
-from sitelens.geo.homography import apply_homography
 
 REPO = Path(__file__).resolve().parents[1]
 FIXTURES = Path(__file__).resolve().parent / "fixtures"
@@ -32,17 +31,6 @@ def blank_drawing() -> np.ndarray:
     d = np.full((500, 1000, 3), 255, np.uint8)
     cv2.rectangle(d, (50, 50), (950, 450), (0, 0, 0), 2)
     return d
-
-
-H_DRAWING_FROM_REF = np.array([[0.02, 0.001, 1.0], [0.0005, -0.02, 9.0], [1e-6, 2e-6, 1.0]])
-
-
-def write_pairs(path: Path, px: np.ndarray, H: np.ndarray = H_DRAWING_FROM_REF, noise_m: np.ndarray | None = None) -> Path:
-    dm = apply_homography(H, px)
-    if noise_m is not None:
-        dm = dm + noise_m
-    path.write_text(json.dumps([{"px": p.tolist(), "drawing_m": d.tolist()} for p, d in zip(px, dm)]))
-    return path
 
 
 @pytest.fixture(scope="session")

@@ -5,7 +5,7 @@ import cv2
 import numpy as np
 import pytest
 
-from conftest import write_pairs
+from testutil import write_pairs
 from sitelens.cli import main
 from sitelens.site import Site
 

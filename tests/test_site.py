@@ -3,7 +3,7 @@ import json
 import numpy as np
 import pytest
 
-from conftest import H_DRAWING_FROM_REF, write_pairs
+from testutil import H_DRAWING_FROM_REF, write_pairs
 from sitelens.errors import InputError, SiteError, SitelensError
 from sitelens.geo.homography import apply_homography
 from sitelens.register.site_setup import add_markers, add_reference, load_site_marker_map

@@ -197,6 +197,9 @@ def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm
         stages.start("scan")
         scan = sfm.scan_photos(photos_dir)
         names = sfm.capture_order(scan)
+        if options.matcher == "spatial" and sfm.gps_spread_m(scan) <= 1.0:
+            raise InputError(f"{photos_dir}: --matcher spatial needs GPS fixes that differ; "
+                             "the photos carry none or all share one fix")
         gcp = None
         if gcp_path is not None:   # checked before the long stages
             gcp = load_gcp(gcp_path)

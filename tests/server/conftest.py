@@ -9,7 +9,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from synthetic import DRAWING_M, PX_PER_M, KnownKeyframes, make_flight  # noqa: E402
+from synthetic import DRAWING_M, PX_PER_M, KnownKeyframes, live_factory, make_flight  # noqa: E402
 
 from sitelens.register.track import LiveRegistrar, TrackConf  # noqa: E402
 from sitelens.server.auth import create_token  # noqa: E402
@@ -38,12 +38,6 @@ def site(tmp_path, flight):
 @pytest.fixture
 def tokens(site):
     return {"operator": create_token(site, "operator"), "viewer": create_token(site, "viewer")}
-
-
-def live_factory(flight, interval: int = 8):
-    def factory(site):
-        return LiveRegistrar(KnownKeyframes(flight), TrackConf(keyframe_interval=interval), DRAWING_M)
-    return factory
 
 
 @pytest.fixture

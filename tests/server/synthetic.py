@@ -96,3 +96,12 @@ class KnownKeyframes:
         H = self.flight.H_drawing_from_frame[int(re.findall(r"\d+", name)[-1])]
         return Registration(frame=name, method="features", status="ok", width=w, height=h,
                             H_drawing_from_frame=H, inliers=500, error_estimate_cm=0.5)
+
+
+def live_factory(flight, interval: int = 8):
+    """A registrar factory for the server: tracking with keyframes from the flight's exact truth."""
+    from sitelens.register.track import LiveRegistrar, TrackConf
+
+    def factory(site):
+        return LiveRegistrar(KnownKeyframes(flight), TrackConf(keyframe_interval=interval), DRAWING_M)
+    return factory

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import live_factory
+from synthetic import live_factory
 from sitelens.server.runner import serve_in_background
 from sitelens.server.settings import Settings
 from sitelens.stream_client import open_source, pack_frame, replay

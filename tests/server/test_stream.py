@@ -149,7 +149,7 @@ def test_bad_frame_gets_an_error_and_the_stream_goes_on(client, tokens, jpegs, s
 
     from sitelens.server.app import create_app
     from sitelens.server.settings import Settings
-    from conftest import live_factory
+    from synthetic import live_factory
 
     settings = Settings(site_dirs=(site.root,), max_frame_bytes=200_000, registrar_factory=live_factory(flight))
     msg, reason = _bad_cases(jpegs[0])[case]
@@ -199,7 +199,7 @@ def test_worker_exception_is_a_per_frame_error(site, tokens, jpegs, flight):
 
     from sitelens.server.app import create_app
     from sitelens.server.settings import Settings
-    from conftest import live_factory
+    from synthetic import live_factory
 
     inner = live_factory(flight)
 

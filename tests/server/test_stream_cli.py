@@ -9,7 +9,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from conftest import live_factory
+from synthetic import live_factory
 from test_live_server import write_frames
 from test_stream import Conn, frame_msg, stream_url
 from sitelens.server.runner import serve_in_background
