@@ -33,6 +33,9 @@ test: setup
 
 bench: setup
 	$(PY) benchmarks/register.py
+	$(PY) benchmarks/live.py
+	$(PY) benchmarks/volume.py
+	$(PY) benchmarks/reconstruct.py
 
 clean:
 	rm -rf $(VENV) demo-output
