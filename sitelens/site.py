@@ -7,6 +7,7 @@ Layout of a site folder::
     SITE/store.sqlite     the SQLAlchemy store (references, markers, flights, annotations, ...)
     SITE/references/      reference photos, copied in
     SITE/cache/           derived artefacts whose names encode their settings
+    SITE/camera.json      optional drone camera intrinsics (gps method, follow-up plans)
 """
 from __future__ import annotations
 
@@ -161,6 +162,17 @@ class Site:
         """(width, height) of the drawing in metres."""
         c = self.config
         return c.width_px / c.px_per_m, c.height_px / c.px_per_m
+
+    def camera_path(self) -> Path:
+        """``SITE/camera.json``: the drone camera's intrinsics, when the site knows them."""
+        return self.root / "camera.json"
+
+    def intrinsics(self):
+        """The site's camera :class:`~sitelens.geo.camera.Intrinsics`, or None without ``camera.json``."""
+        from sitelens.geo.camera import Intrinsics
+
+        p = self.camera_path()
+        return Intrinsics.from_json(p) if p.is_file() else None
 
     def cache_path(self, name: str) -> Path:
         p = self.root / "cache" / name

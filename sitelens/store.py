@@ -108,6 +108,7 @@ class FollowupRow(Base):
     region_drawing_m: Mapped[Any] = mapped_column(JSON)      # [xmin, ymin, xmax, ymax]
     gsd_cm_per_px: Mapped[float] = mapped_column(Float)
     note: Mapped[str] = mapped_column(Text, default="")
+    plan: Mapped[Any] = mapped_column(JSON, nullable=True)    # where the drone would look at it (followups.plan_followup)
     status: Mapped[str] = mapped_column(String(16), default="open")   # open | closed
     closed_by_frame: Mapped[str | None] = mapped_column(String(512), nullable=True)
     created: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=_now)

@@ -28,10 +28,13 @@ def one_error_line(capsys, *needles):
 
 def test_site_init_reference_markers(tmp_path, drawing_png, textured_photo, capsys):
     site = tmp_path / "site"
+    cam = tmp_path / "camera.json"
+    cam.write_text(json.dumps({"width": 1280, "height": 720, "fx": 900.0, "fy": 900.0, "cx": 639.5, "cy": 359.5}))
     assert main(["site", "init", str(site), "--drawing", str(drawing_png), "--px-per-m", "50",
-                 "--geo", "55.7,13.19,60", "--azimuth", "67"]) == 0
+                 "--geo", "55.7,13.19,60", "--azimuth", "67", "--camera", str(cam)]) == 0
     cfg = Site.open(site).config
     assert cfg.geo.lat == 55.7 and cfg.width_px == 1000
+    assert Site.open(site).intrinsics().fx == 900.0
     pairs = write_pairs(tmp_path / "pairs.json", PX)
     capsys.readouterr()
     assert main(["reference", "add", str(site), str(textured_photo), "--pairs", str(pairs), "--json"]) == 0
@@ -70,3 +73,12 @@ def test_too_few_pairs_exit_2(tmp_path, drawing_png, textured_photo, capsys):
     pairs = write_pairs(tmp_path / "pairs.json", PX[:3])
     assert main(["reference", "add", str(site), str(textured_photo), "--pairs", str(pairs)]) == 2
     one_error_line(capsys, "pairs.json", "at least 4")
+
+
+def test_bad_camera_file_is_refused_before_anything_is_written(tmp_path, drawing_png, capsys):
+    cam = tmp_path / "camera.json"
+    cam.write_text(json.dumps({"width": 1280, "height": 720, "fx": 900.0}))
+    assert main(["site", "init", str(tmp_path / "s"), "--drawing", str(drawing_png), "--px-per-m", "50",
+                 "--camera", str(cam)]) == 2
+    one_error_line(capsys, "camera.json")
+    assert not (tmp_path / "s").exists()

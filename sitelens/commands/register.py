@@ -22,6 +22,8 @@ def register_frames(args: argparse.Namespace) -> int:
         from sitelens.geo.camera import Intrinsics
 
         intr = Intrinsics.from_json(args.camera)
+    else:
+        intr = site.intrinsics()
     telemetry = None
     if args.telemetry:
         from sitelens.io.telemetry import read_telemetry
@@ -123,7 +125,7 @@ def add_commands(sub: argparse._SubParsersAction, synth_sub: argparse._SubParser
     p.add_argument("frames", nargs="+", metavar="FRAME")
     p.add_argument("--method", default="auto", choices=["gps", "fiducial", "features", "auto"])
     p.add_argument("--telemetry", help="DJI .SRT or CSV telemetry of the flight")
-    p.add_argument("--camera", help='camera intrinsics JSON {"width","height","fx","fy","cx","cy"} (gps method)')
+    p.add_argument("--camera", help='camera intrinsics JSON {"width","height","fx","fy","cx","cy"} (gps method; default SITE/camera.json)')
     p.add_argument("--fps", type=float, default=30.0, help="frame rate, to match frames to telemetry by time")
     p.add_argument("--flight", help="flight name in the store")
     p.add_argument("--out", help="write one JSON object per frame (JSON lines) here")

@@ -34,8 +34,17 @@ def cmd_site_init(args: argparse.Namespace) -> int:
         if not math.isfinite(args.azimuth):
             raise InputError("--azimuth: must be a finite number of degrees")
         geo = FacadeGeo(lat=lat, lon=lon, alt=alt, azimuth_deg=float(args.azimuth) % 360.0)
+    intr = None
+    if args.camera:
+        from sitelens.geo.camera import Intrinsics
+
+        intr = Intrinsics.from_json(args.camera)      # validated before anything is written
     raster = load_drawing(args.drawing, args.px_per_m)
     site = Site.init(args.site, raster.image, raster.px_per_m, name=args.name, geo=geo)
+    if intr is not None:
+        import shutil
+
+        shutil.copyfile(args.camera, site.camera_path())
     w_m, h_m = site.drawing_size_m
     print(f"site {site.root}: drawing {site.config.width_px}x{site.config.height_px} px "
           f"= {w_m:.2f} x {h_m:.2f} m at {site.config.px_per_m:g} px/m"
@@ -82,6 +91,7 @@ def add_commands(sub: argparse._SubParsersAction, synth_sub: argparse._SubParser
     q.add_argument("--geo", metavar="LAT,LON,ALT", help="WGS84 position of the drawing origin (bottom-left), alt in m")
     q.add_argument("--azimuth", type=float, metavar="DEG", help="compass bearing of the drawing's +x axis, degrees")
     q.add_argument("--name", help="site name (default: folder name)")
+    q.add_argument("--camera", help='drone camera intrinsics JSON {"width","height","fx","fy","cx","cy"}')
     q.set_defaults(func=cmd_site_init)
 
     p = sub.add_parser("reference", help="register reference photos onto the drawing")

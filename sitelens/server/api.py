@@ -295,7 +295,7 @@ def build_router() -> APIRouter:
         plans = request.app.state.followup_plans
         with access.site.store.session() as s:
             rows = s.scalars(select(FollowupRow).order_by(FollowupRow.id)).all()
-        return [_followup_out(r, plans.get((access.site_name, r.id))) for r in rows]
+        return [_followup_out(r, plans.get((access.site_name, r.id)) or r.plan) for r in rows]
 
     @router.post("/sites/{site}/followups", response_model=FollowupOut, status_code=201,
                  summary="Ask the drone to re-image a drawing region closer")
@@ -320,14 +320,14 @@ def _create_followup(request: Request, access: Access, body: FollowupIn) -> Foll
             if last is not None:
                 reg = Registration.from_json(last["registration"])
                 tel = telemetry_record({"frame": int(last.get("index") or 0), **last.get("telemetry", {})})
-            plan = fm.plan_followup(tuple(body.region_drawing_m), body.gsd_cm_per_px, reg, tel, None,
-                                    access.site.config.geo)
+            plan = fm.plan_followup(tuple(body.region_drawing_m), body.gsd_cm_per_px, reg, tel,
+                                    access.site.intrinsics(), access.site.config.geo)
         except Exception as e:  # the request stands without a plan; say why
             logger.warning("follow-up plan failed: %s", e)
             plan = {"error": f"{type(e).__name__}: {e}"}
     with access.site.store.session() as s:
         row = FollowupRow(region_drawing_m=list(body.region_drawing_m), gsd_cm_per_px=body.gsd_cm_per_px,
-                          note=body.note)
+                          note=body.note, plan=plan)
         s.add(row)
         s.flush()
     if plan is not None:

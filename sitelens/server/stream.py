@@ -158,7 +158,7 @@ def default_registrar(site: Site, settings: Settings) -> Any:
     from sitelens.register.pipeline import RegisterConf, Registrar
     from sitelens.register.track import EveryFrameRegistrar, LiveRegistrar, TrackConf
 
-    base = Registrar(site, RegisterConf(method=settings.registration))
+    base = Registrar(site, RegisterConf(method=settings.registration), intrinsics=site.intrinsics())
     if settings.live_mode == "every":
         return EveryFrameRegistrar(base)
     return LiveRegistrar(base, TrackConf(keyframe_interval=settings.keyframe_interval), site.drawing_size_m)

@@ -37,6 +37,10 @@ def site_from_scene(scene_dir: str | Path, site_dir: str | Path, *, references: 
     geo = FacadeGeo(lat=g["lat"], lon=g["lon"], alt=g["alt"], azimuth_deg=g["azimuth_deg"]) if g else None
     site = Site.init(site_dir, img, float(sc["px_per_m"]), name=f"synthetic-{sc.get('seed', 0)}", geo=geo)
     try:
+        if sc.get("camera"):
+            import shutil
+
+            shutil.copyfile(scene_dir / sc["camera"], site.camera_path())
         if references:
             for ref in sc.get("references", []):
                 add_reference(site, scene_dir / ref["image"], scene_dir / ref["pairs"])
