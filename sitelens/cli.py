@@ -27,13 +27,7 @@ def build_parser() -> argparse.ArgumentParser:
     synth = sub.add_parser("synth", help="write synthetic scenes with exact ground truth")
     synth_sub = synth.add_subparsers(dest="synth_kind", metavar="KIND", required=True)
     for name in COMMAND_MODULES:
-        try:
-            mod = importlib.import_module(f"sitelens.commands.{name}")
-        except ModuleNotFoundError as e:
-            if e.name == f"sitelens.commands.{name}":
-                continue  # that area is not built yet
-            raise
-        mod.add_commands(sub, synth_sub)
+        importlib.import_module(f"sitelens.commands.{name}").add_commands(sub, synth_sub)
     return parser
 
 
@@ -46,6 +40,10 @@ def main(argv: list[str] | None = None) -> int:
         return int(args.func(args) or 0)
     except SitelensError as e:
         print(f"sitelens: error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:  # a file that cannot be read or written: name it, no traceback
+        where = e.filename or ""
+        print(f"sitelens: error: {where}{': ' if where else ''}{e.strerror or e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("sitelens: interrupted", file=sys.stderr)

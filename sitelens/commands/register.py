@@ -31,6 +31,8 @@ def register_frames(args: argparse.Namespace) -> int:
         telemetry = read_telemetry(args.telemetry)
     if args.fps <= 0:
         raise InputError(f"--fps: must be positive, got {args.fps}")
+    if args.out and not Path(args.out).resolve().parent.is_dir():
+        raise InputError(f"--out: folder {Path(args.out).resolve().parent} does not exist")
     for f in args.frames:
         if not Path(f).is_file():
             raise InputError(f"{f}: frame file does not exist")

@@ -111,7 +111,7 @@ class Tracker:
         self.drawing_size_m = drawing_size_m
         self.keyframe: str | None = None
         self.H_drawing_from_keyframe: np.ndarray | None = None
-        self.keyframe_error_cm: float = 0.0
+        self.keyframe_error_cm: float | None = None   # None: the keyframe's own error is unknown
         self.keyframe_references: tuple[str, ...] = ()
         self._kf_pts: np.ndarray | None = None     # (N, 2) float32, keyframe pixels (tracking scale)
         self._cur_pts: np.ndarray | None = None    # (N, 2) float32, previous frame pixels (tracking scale)
@@ -182,7 +182,9 @@ class Tracker:
                references: tuple[str, ...] = ()) -> None:
         """Give the keyframe its registration (once it is known, e.g. from a background job)."""
         self.H_drawing_from_keyframe = normalize(np.asarray(H_drawing_from_keyframe, float))
-        self.keyframe_error_cm = float(error_cm) if error_cm is not None and np.isfinite(error_cm) else 0.0
+        # An unknown or infinite keyframe error stays unknown: a tracked frame never claims to
+        # be better anchored than its keyframe was.
+        self.keyframe_error_cm = float(error_cm) if error_cm is not None and np.isfinite(error_cm) else None
         self.keyframe_references = tuple(references)
 
     def _drawing_mask(self, shape: tuple[int, ...], H_drawing_from_frame: np.ndarray) -> np.ndarray | None:
@@ -269,7 +271,7 @@ class Tracker:
         gx, gy = np.meshgrid(np.linspace(0, width, 5), np.linspace(0, height, 5))
         grid = np.column_stack([gx.ravel(), gy.ravel()])
         track_cm = error_estimate_cm(H, self._cur_pts / sc, dst_m, grid)
-        err = float(np.hypot(track_cm, self.keyframe_error_cm))
+        err = float(np.hypot(track_cm, self.keyframe_error_cm)) if self.keyframe_error_cm is not None else float("nan")
         return Registration(frame=name, method="track", status="ok", width=width, height=height,
                             H_drawing_from_frame=H, inliers=step.inliers,
                             references=(f"keyframe:{self.keyframe}",) + self.keyframe_references,

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from sitelens.errors import InputError
 from sitelens.volume.fusion import FusionConfig, fuse_frames
 from sitelens.volume.grid import HeightGrid, grid_from_points
 from sitelens.volume.ground import GroundPlane, fit_ground_plane
@@ -100,6 +101,10 @@ def measure_scan(scan_dir: Path, *, grid_m: float = 0.10, fuse: bool = False, ic
     return VolumeResult(tuple(objs), plane, fused.frames_used, secs, grid, seg, str(scan_dir), extra)
 
 
+#: Fewer points than this cannot give a ground plane and objects worth a number.
+MIN_CLOUD_POINTS = 1000
+
+
 def measure_point_cloud(path: Path, *, grid_m: float = 0.10, seg_cfg: SegmentConfig | None = None,
                         ground_method: str = "mlesac", keep_partial: bool = False) -> VolumeResult:
     """Measure objects in a LAS/LAZ/PLY point cloud (converted to metres, local origin kept in
@@ -108,6 +113,9 @@ def measure_point_cloud(path: Path, *, grid_m: float = 0.10, seg_cfg: SegmentCon
 
     t0 = time.perf_counter()
     cloud = read_point_cloud(path)
+    if len(cloud.xyz_m) < MIN_CLOUD_POINTS:
+        raise InputError(f"{path}: only {len(cloud.xyz_m)} points; measuring a ground plane and objects "
+                         f"needs a surveyed surface of at least {MIN_CLOUD_POINTS} points")
     t1 = time.perf_counter()
     grid = grid_from_points(cloud.xyz_m - cloud.origin_m, grid_m)
     t2 = time.perf_counter()

@@ -87,10 +87,26 @@ def write_segmented_ply(result: VolumeResult, path: Path, max_points: int = 2_00
 
 def write_outputs(result: VolumeResult, out_dir: Path) -> dict[str, Path]:
     """``volume.json``, ``height_map.png`` and ``segmented.ply`` into ``out_dir``."""
+    import shutil
+    import tempfile
+
+    from sitelens.errors import InputError
+
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    paths = {"json": out_dir / "volume.json", "png": out_dir / "height_map.png", "ply": out_dir / "segmented.ply"}
-    write_height_map_png(result, paths["png"])
-    write_segmented_ply(result, paths["ply"])
-    write_json_atomic(paths["json"], result.to_json())
-    return paths
+    names = {"json": "volume.json", "png": "height_map.png", "ply": "segmented.ply"}
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=".volume-", dir=out_dir))
+    except OSError as e:
+        raise InputError(f"--out: cannot write to {out_dir}: {e.strerror or e}") from None
+    try:
+        # Everything is written into a temporary folder first, then moved into place, so a
+        # failure midway never leaves a height map beside a stale volume.json.
+        write_height_map_png(result, tmp / names["png"])
+        write_segmented_ply(result, tmp / names["ply"])
+        write_json_atomic(tmp / names["json"], result.to_json())
+        for n in names.values():
+            (tmp / n).replace(out_dir / n)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return {k: out_dir / n for k, n in names.items()}

@@ -17,7 +17,7 @@ def fl():
 
 def test_tracker_recovers_frame_from_keyframe_homography(fl):
     t = Tracker(TrackConf(), DRAWING_M)
-    n = t.start(to_gray(fl.frames[0]), "f0", fl.H_drawing_from_frame[0])
+    n = t.start(to_gray(fl.frames[0]), "f0", fl.H_drawing_from_frame[0], error_cm=0.0)  # exact keyframe
     assert n > 200
     for i in range(1, 10):
         step = t.track(to_gray(fl.frames[i]))
@@ -28,6 +28,14 @@ def test_tracker_recovers_frame_from_keyframe_homography(fl):
         assert step.rms_px < 0.5
         # the estimate is honest: a few cm at most, not zero
         assert 0 < reg.error_estimate_cm < 5
+
+
+def test_unknown_keyframe_error_is_not_reported_as_exact(fl):
+    t = Tracker(TrackConf(), DRAWING_M)
+    t.start(to_gray(fl.frames[0]), "f0", fl.H_drawing_from_frame[0], error_cm=float("inf"))
+    step = t.track(to_gray(fl.frames[1]))
+    assert step.ok
+    assert t.registration(step, "f1", W, H).error_estimate_cm is None
 
 
 @pytest.mark.parametrize("background", [False, True])

@@ -79,3 +79,11 @@ def test_real_lidar_tile_in_feet():
     assert 300 < span[0] < 400 and 150 < span[1] < 200  # metres, not feet
     r = measure_point_cloud(DATA / "lidar_autzen" / "autzen_trim.laz", grid_m=1.0)
     assert r.ground.plane[2] > 0.99 and len(r.objects) >= 3  # houses and trees stand on flat ground
+
+
+def test_too_few_points_is_refused(tmp_path):
+    from sitelens.errors import InputError
+
+    write_ply(tmp_path / "tiny.ply", np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0.0]]))
+    with pytest.raises(InputError, match="tiny.ply: only 3 points"):
+        measure_point_cloud(tmp_path / "tiny.ply", grid_m=0.1)
