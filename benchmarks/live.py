@@ -141,7 +141,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
 
     from sitelens.server.auth import create_token
-    from sitelens.synth.to_site import site_from_scene
+    from sitelens.register.scene import site_from_scene
 
     args.work.mkdir(parents=True, exist_ok=True)
     scene = args.scene or make_scene(args.work / f"live-scene-{args.frames}-{args.fps:g}-s{args.seed}", args.frames,

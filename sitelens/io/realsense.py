@@ -118,7 +118,7 @@ def bag_to_scan(bag: Path, out: Path, max_frames: int | None = None, timeout_ms:
             stamps.append(ts - t0)
         poses = None
         if has_pose and pose_t:
-            from sitelens.volume.scan import interpolate_poses
+            from sitelens.geo.poses import interpolate_poses
 
             order = np.argsort(pose_t)
             tp, Tp = np.array(pose_t)[order] - t0, np.array(pose_T)[order]

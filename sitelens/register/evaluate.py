@@ -26,7 +26,7 @@ from tqdm import tqdm
 from sitelens.geo.homography import apply_homography
 from sitelens.register.pipeline import RegisterConf, Registrar, read_image
 from sitelens.register.result import Registration
-from sitelens.synth.to_site import read_scene_json, scene_site
+from sitelens.register.scene import read_scene_json, scene_site
 
 logger = logging.getLogger(__name__)
 

@@ -60,7 +60,7 @@ def _open_site(site_dir: Path, scene_dir: Path):
 
     if (site_dir / "site.json").is_file():
         return Site.open(site_dir)
-    from sitelens.synth.to_site import site_from_scene
+    from sitelens.register.scene import site_from_scene
 
     return site_from_scene(scene_dir, site_dir)
 

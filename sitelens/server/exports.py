@@ -16,7 +16,7 @@ from fastapi import APIRouter, Depends, HTTPException, Query
 from fastapi.responses import Response
 
 from sitelens.errors import SitelensError
-from sitelens.io.annotations_export import geojson_bytes, load_annotations, to_bcfzip, to_csv
+from sitelens.annotations import geojson_bytes, load_annotations, to_bcfzip, to_csv
 from sitelens.server.auth import Access, require_viewer
 
 logger = logging.getLogger(__name__)

@@ -6,9 +6,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial.transform import Rotation, Slerp
 
 from sitelens.errors import InputError
+from sitelens.geo.poses import interpolate_poses
 from sitelens.io.depth import Intrinsics, frame_timestamp, read_depth_png, read_intrinsics, read_tum_poses
 
 logger = logging.getLogger(__name__)
@@ -35,16 +35,6 @@ class Scan:
 
     def with_poses(self, world_from_cam: np.ndarray) -> "Scan":
         return Scan(self.root, self.intrinsics, self.depth_paths, self.timestamps, world_from_cam)
-
-
-def interpolate_poses(t_src: np.ndarray, T_src: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """Camera-to-world poses at times ``t`` (M,) from a trajectory (N,), (N, 4, 4): lerp + slerp."""
-    slerp = Slerp(t_src, Rotation.from_matrix(T_src[:, :3, :3]))
-    out = np.tile(np.eye(4), (len(t), 1, 1))
-    out[:, :3, :3] = slerp(t).as_matrix()
-    for k in range(3):
-        out[:, k, 3] = np.interp(t, t_src, T_src[:, k, 3])
-    return out
 
 
 def open_scan(path: Path, *, need_poses: bool = True, check_frames: int = 3) -> Scan:

@@ -7,7 +7,7 @@ import pytest
 
 from sitelens.cli import main
 from sitelens.register.evaluate import evaluate_scene
-from sitelens.synth.to_site import scene_site
+from sitelens.register.scene import scene_site
 
 
 @pytest.fixture(scope="module")

@@ -13,7 +13,7 @@ import pytest
 import xmlschema
 
 from sitelens.errors import InputError
-from sitelens.io.annotations_export import load_annotations, to_bcfzip
+from sitelens.annotations import load_annotations, to_bcfzip
 from sitelens.io.bcf import BcfProject, BcfTopic, OrthoView, bcfzip_bytes, guid
 from sitelens.site import FacadeGeo, Site
 from sitelens.store import AnnotationRow

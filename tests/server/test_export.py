@@ -16,7 +16,7 @@ from fastapi.testclient import TestClient
 
 from sitelens.errors import InputError
 from sitelens.geo.earth import EnuFrame
-from sitelens.io.annotations_export import CSV_COLUMNS, load_annotations, to_csv, to_geojson
+from sitelens.annotations import CSV_COLUMNS, load_annotations, to_csv, to_geojson
 from sitelens.server.auth import create_token
 from sitelens.site import FacadeGeo, Site
 from sitelens.store import AnnotationRow

@@ -16,7 +16,7 @@ def test_scene_frames_are_registered_onto_the_drawing_within_10_cm(small_scene, 
     from fastapi.testclient import TestClient
 
     from sitelens.server.app import create_app
-    from sitelens.synth.to_site import site_from_scene
+    from sitelens.register.scene import site_from_scene
 
     site = site_from_scene(small_scene, tmp_path / "site")
     token = create_token(site, "operator")

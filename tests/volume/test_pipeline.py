@@ -78,7 +78,7 @@ def test_cli_synth_scan(tmp_path, capsys):
 
 
 def test_demo_runs(tmp_path):
-    from sitelens.volume.demo import run_demo
+    from sitelens.demo.volume import run_demo
 
     s = run_demo(tmp_path)
     assert s["objects"] == 4 and all(abs(r["error_pct"]) < 8 for r in s["piles"])

@@ -79,7 +79,7 @@ def run_demo(out: Path, *, frames: int = 120, seed: int = 0, live: bool = True, 
         return _write_report(out, stages, results), False
 
     def setup() -> dict[str, Any]:
-        from sitelens.synth.to_site import scene_site
+        from sitelens.register.scene import scene_site
         from sitelens.store import MarkerRow, ReferenceRow
 
         site = scene_site(scene)
@@ -96,13 +96,13 @@ def run_demo(out: Path, *, frames: int = 120, seed: int = 0, live: bool = True, 
     for method in ("gps", "fiducial", "features", "auto"):
         def ev(method: str = method) -> dict[str, Any]:
             from sitelens.register.evaluate import evaluate_scene
-            from sitelens.synth.to_site import scene_site
+            from sitelens.register.scene import scene_site
 
             r = evaluate_scene(scene, method)
             evals.append(r)
             site = scene_site(scene)
             fp = write_footprints(out / f"footprints-{method}.png", site.drawing(), site.config.px_per_m,
-                                  [g for g in r.registrations if g.ok])
+                                  _thin([g for g in r.registrations if g.ok], 30))
             results[method] = r.to_json()
             results[method]["footprints"] = fp.name
             return {"registered": f"{r.registered}/{r.frames}", "p95_cm": round(r.total.p95_cm, 2),
@@ -122,13 +122,13 @@ def run_demo(out: Path, *, frames: int = 120, seed: int = 0, live: bool = True, 
 
     if extras:
         def recon() -> dict[str, Any]:
-            from sitelens.reconstruct.demo import run_demo as recon_demo
+            from sitelens.demo.reconstruct import run_demo as recon_demo
 
             return recon_demo(out / "reconstruction")
         results["reconstruction"] = _run(stages, "reconstruct a small photo set", recon)
 
         def vol() -> dict[str, Any]:
-            from sitelens.volume.demo import run_demo as vol_demo
+            from sitelens.demo.volume import run_demo as vol_demo
 
             return vol_demo(out / "volume")
         results["volume"] = _run(stages, "measure a synthetic scan's volumes", vol)
@@ -137,6 +137,11 @@ def run_demo(out: Path, *, frames: int = 120, seed: int = 0, live: bool = True, 
                                                  indent=1, default=str))
     report = _write_report(out, stages, results)
     return report, all(s.ok for s in stages)
+
+
+def _thin(items: list, n: int) -> list:
+    """At most about ``n`` items, evenly spread, so a footprint picture stays readable."""
+    return items[:: max(1, len(items) // n)]
 
 
 def _img(out: Path, rel: str | None, alt: str, width: int = 640) -> str:

@@ -1,4 +1,7 @@
-"""Set a site up from a synthetic facade scene (see docs/SCENE_FORMAT.md)."""
+"""A scene folder (docs/SCENE_FORMAT.md) read, and a site set up from it.
+
+The format is written by :mod:`sitelens.synth.facade`; reading it lives here, in the
+registration layer, so that evaluation never imports the synthesiser."""
 from __future__ import annotations
 
 import json
