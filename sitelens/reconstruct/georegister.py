@@ -12,7 +12,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import pycolmap
-from pyproj import Transformer
 
 logger = logging.getLogger(__name__)
 
@@ -25,22 +24,19 @@ class EnuOrigin:
     lon_deg: float
     alt_m: float
 
-    def _pipeline(self) -> Transformer:
-        return Transformer.from_pipeline(
-            "+proj=pipeline +step +proj=axisswap +order=2,1 +step +proj=unitconvert +xy_in=deg +xy_out=rad "
-            "+step +proj=cart +ellps=WGS84 "
-            f"+step +proj=topocentric +ellps=WGS84 +lat_0={self.lat_deg!r} +lon_0={self.lon_deg!r} +h_0={self.alt_m!r}")
+    def _frame(self):
+        from sitelens.geo.earth import EnuFrame
+
+        return EnuFrame(self.lat_deg, self.lon_deg, self.alt_m)
 
     def to_enu(self, lat_lon_alt: np.ndarray) -> np.ndarray:
         """(N, 3) latitude°, longitude°, altitude m → (N, 3) east, north, up metres."""
         a = np.atleast_2d(np.asarray(lat_lon_alt, dtype=float))
-        e, n, u = self._pipeline().transform(a[:, 0], a[:, 1], a[:, 2])
-        return np.column_stack([e, n, u])
+        return self._frame().to_enu(a[:, 0], a[:, 1], a[:, 2])
 
     def to_wgs84(self, enu: np.ndarray) -> np.ndarray:
         """(N, 3) east, north, up metres → (N, 3) latitude°, longitude°, altitude m."""
-        a = np.atleast_2d(np.asarray(enu, dtype=float))
-        lat, lon, h = self._pipeline().transform(a[:, 0], a[:, 1], a[:, 2], direction="INVERSE")
+        lat, lon, h = self._frame().to_geodetic(np.atleast_2d(np.asarray(enu, dtype=float)))
         return np.column_stack([lat, lon, h])
 
     def to_dict(self) -> dict:

@@ -14,7 +14,6 @@ from dataclasses import dataclass
 from datetime import datetime, timedelta
 
 import numpy as np
-from pyproj import Transformer
 from scipy.interpolate import CubicSpline
 
 from sitelens.synth.render import Pose
@@ -112,35 +111,22 @@ def make_path(rng: np.random.Generator, duration_s: float, R_world_from_F: np.nd
 
 
 # ---------------------------------------------------------------------------------------------
-# Earth coordinates (a small private helper; sitelens.geo.earth is the shared one)
+# Earth coordinates: thin wrappers over sitelens.geo.earth
 # ---------------------------------------------------------------------------------------------
-_TO_ECEF = Transformer.from_crs("EPSG:4979", "EPSG:4978", always_xy=True)
-_FROM_ECEF = Transformer.from_crs("EPSG:4978", "EPSG:4979", always_xy=True)
-
-
-def _R_ecef_from_enu(lat: float, lon: float) -> np.ndarray:
-    la, lo = np.radians(lat), np.radians(lon)
-    e = np.array([-np.sin(lo), np.cos(lo), 0.0])
-    n = np.array([-np.sin(la) * np.cos(lo), -np.sin(la) * np.sin(lo), np.cos(la)])
-    u = np.array([np.cos(la) * np.cos(lo), np.cos(la) * np.sin(lo), np.sin(la)])
-    return np.column_stack([e, n, u])
-
-
 def enu_to_geodetic(enu: np.ndarray, lat0: float, lon0: float, alt0: float) -> np.ndarray:
     """ENU metres (N, 3) around (lat0, lon0, alt0 ellipsoidal) → (N, 3) lat°, lon°, alt m (WGS84)."""
-    enu = np.asarray(enu, float).reshape(-1, 3)
-    x0 = np.array(_TO_ECEF.transform(lon0, lat0, alt0))
-    ecef = x0 + enu @ _R_ecef_from_enu(lat0, lon0).T
-    lon, lat, alt = _FROM_ECEF.transform(ecef[:, 0], ecef[:, 1], ecef[:, 2])
+    from sitelens.geo.earth import EnuFrame
+
+    lat, lon, alt = EnuFrame(lat0, lon0, alt0).to_geodetic(np.asarray(enu, float).reshape(-1, 3))
     return np.column_stack([lat, lon, alt])
 
 
 def geodetic_to_enu(lla: np.ndarray, lat0: float, lon0: float, alt0: float) -> np.ndarray:
     """Inverse of :func:`enu_to_geodetic`: (N, 3) lat°, lon°, alt → ENU metres (N, 3)."""
+    from sitelens.geo.earth import EnuFrame
+
     lla = np.asarray(lla, float).reshape(-1, 3)
-    x0 = np.array(_TO_ECEF.transform(lon0, lat0, alt0))
-    ecef = np.column_stack(_TO_ECEF.transform(lla[:, 1], lla[:, 0], lla[:, 2]))
-    return (ecef - x0) @ _R_ecef_from_enu(lat0, lon0)
+    return EnuFrame(lat0, lon0, alt0).to_enu(lla[:, 0], lla[:, 1], lla[:, 2])
 
 
 # ---------------------------------------------------------------------------------------------
