@@ -6,11 +6,12 @@ import json
 import sys
 from pathlib import Path
 
-from sitelens.errors import FormatError, InputError, SitelensError
+from sitelens.errors import FormatError, InputError
 
 
 def register_frames(args: argparse.Namespace) -> int:
-    from sitelens.register.pipeline import RegisterConf, Registrar, read_image
+    from sitelens.io.images import read_image
+    from sitelens.register.pipeline import RegisterConf, Registrar
     from sitelens.register.result import failed
     from sitelens.site import Site
     from sitelens.store import FlightRow, RegistrationRow

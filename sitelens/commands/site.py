@@ -5,7 +5,6 @@ import argparse
 import json
 import math
 import sys
-from pathlib import Path
 
 from sitelens.errors import InputError
 

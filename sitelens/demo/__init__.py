@@ -59,7 +59,6 @@ def _run(stages: list[Stage], name: str, fn: Callable[[], dict[str, Any]]) -> di
 
 def run_demo(out: Path, *, frames: int = 120, seed: int = 0, live: bool = True, extras: bool = True) -> tuple[Path, bool]:
     """Run the demo into ``out``; returns (report path, all stages ok)."""
-    import cv2
 
     out = Path(out)
     if out.exists():

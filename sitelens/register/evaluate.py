@@ -24,7 +24,8 @@ import numpy as np
 from tqdm import tqdm
 
 from sitelens.geo.homography import apply_homography
-from sitelens.register.pipeline import RegisterConf, Registrar, read_image
+from sitelens.io.images import read_image
+from sitelens.register.pipeline import RegisterConf, Registrar
 from sitelens.register.result import Registration
 from sitelens.register.scene import read_scene_json, scene_site
 

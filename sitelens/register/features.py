@@ -43,6 +43,7 @@ import numpy as np
 
 from sitelens.errors import InputError
 from sitelens.geo.homography import apply_homography, compose, polygon_is_convex
+from sitelens.io.images import to_gray
 from sitelens.register.result import Registration, error_estimate_cm, failed
 
 if TYPE_CHECKING:
@@ -152,20 +153,6 @@ def rootsift(descriptors: np.ndarray, eps: float = 1e-12) -> np.ndarray:
         raise InputError("descriptors: SIFT descriptors are non-negative; got negative values")
     l1 = d.sum(axis=1, keepdims=True)
     return np.sqrt(d / np.maximum(l1, eps)).astype(np.float32)
-
-
-def to_gray(image: np.ndarray, what: str = "image") -> np.ndarray:
-    """(H, W) or (H, W, 3|4) uint8 → (H, W) uint8 grey."""
-    img = np.asarray(image)
-    if img.ndim == 3 and img.shape[2] == 1:
-        img = img[:, :, 0]
-    if img.ndim == 3 and img.shape[2] in (3, 4):
-        img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY if img.shape[2] == 3 else cv2.COLOR_BGRA2GRAY)
-    if img.ndim != 2 or img.size == 0:
-        raise InputError(f"{what}: expected an (H, W) or (H, W, 3) image, got shape {np.asarray(image).shape}")
-    if img.dtype != np.uint8:
-        raise InputError(f"{what}: expected uint8 pixels, got {img.dtype}")
-    return img
 
 
 def _detect(gray: np.ndarray, scale: float, n_features: int, contrast: float) -> Features:

@@ -35,6 +35,7 @@ import numpy as np
 
 from sitelens.errors import InputError
 from sitelens.geo.homography import apply_homography, is_degenerate, normalize
+from sitelens.io.images import to_gray
 from sitelens.io.markers import MarkerMap, dictionary_size, get_dictionary
 from sitelens.register.result import Registration, error_estimate_cm, failed
 
@@ -108,23 +109,6 @@ def _detector(dictionary: cv2.aruco.Dictionary, conf: FiducialConf, method: int)
 
 def _as_dictionary(dictionary: str | cv2.aruco.Dictionary) -> cv2.aruco.Dictionary:
     return get_dictionary(dictionary) if isinstance(dictionary, str) else dictionary
-
-
-def to_gray(image: np.ndarray, what: str = "frame") -> np.ndarray:
-    """A uint8 grayscale view of ``image`` ((H, W) gray, (H, W, 3) BGR or (H, W, 4) BGRA)."""
-    if not isinstance(image, np.ndarray) or image.size == 0:
-        raise InputError(f"{what}: expected an image array, got {type(image).__name__}")
-    if image.dtype != np.uint8:
-        raise InputError(f"{what}: expected an 8-bit image, got dtype {image.dtype}")
-    if image.ndim == 2:
-        return image
-    if image.ndim == 3 and image.shape[2] == 3:
-        return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
-    if image.ndim == 3 and image.shape[2] == 4:
-        return cv2.cvtColor(image, cv2.COLOR_BGRA2GRAY)
-    if image.ndim == 3 and image.shape[2] == 1:
-        return image[:, :, 0]
-    raise InputError(f"{what}: expected a gray or BGR image, got shape {image.shape}")
 
 
 def _coarse(gray: np.ndarray, dictionary: cv2.aruco.Dictionary, conf: FiducialConf, method: int) -> dict[int, np.ndarray]:

@@ -11,46 +11,19 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
-import cv2
 import numpy as np
 
-from sitelens.errors import FormatError, InputError
+from sitelens.errors import InputError
+from sitelens.io.images import decode_image, read_image  # noqa: F401  (re-exported: the pipeline's image entry points)
 from sitelens.register.result import Registration, failed
 from sitelens.site import Site
 
 logger = logging.getLogger(__name__)
 
 METHODS = ("gps", "fiducial", "features", "auto")
-
-
-def decode_image(data: bytes, *, what: str) -> np.ndarray:
-    """JPEG/PNG bytes → BGR uint8 (H, W, 3). Raises :class:`FormatError` naming ``what``.
-
-    A JPEG whose end-of-image marker is missing is truncated: OpenCV would decode its top
-    rows and grey the rest, so it is refused here rather than registered half-grey.
-    """
-    if not data:
-        raise FormatError(f"{what}: empty image data")
-    if data[:2] == b"\xff\xd8" and b"\xff\xd9" not in data[-64:]:
-        raise FormatError(f"{what}: truncated JPEG (no end-of-image marker)")
-    arr = np.frombuffer(data, dtype=np.uint8)
-    img = cv2.imdecode(arr, cv2.IMREAD_COLOR)
-    if img is None or img.size == 0:
-        raise FormatError(f"{what}: not a readable image")
-    return img
-
-
-def read_image(path: str) -> np.ndarray:
-    """Read an image file as BGR uint8, refusing unreadable or truncated files (FormatError)."""
-    try:
-        with open(path, "rb") as f:
-            data = f.read()
-    except OSError as e:
-        raise FormatError(f"{path}: cannot read: {e.strerror}") from None
-    return decode_image(data, what=str(path))
 
 
 @dataclass(frozen=True)

@@ -17,7 +17,7 @@ import numpy as np
 
 from sitelens.errors import FormatError, InputError
 from sitelens.geo.homography import fit_homography
-from sitelens.register.pipeline import read_image
+from sitelens.io.images import read_image
 from sitelens.site import Site
 from sitelens.store import MarkerRow, ReferenceRow
 

@@ -29,6 +29,7 @@ import cv2
 import numpy as np
 
 from sitelens.geo.homography import apply_homography, normalize
+from sitelens.io.images import to_gray
 from sitelens.register.result import Registration, error_estimate_cm, failed
 
 logger = logging.getLogger(__name__)
@@ -96,11 +97,6 @@ class TrackStep:
     @property
     def ok(self) -> bool:
         return self.status == "ok"
-
-
-def to_gray(image: np.ndarray) -> np.ndarray:
-    """BGR or gray ``(H, W[, 3])`` uint8 → gray ``(H, W)`` uint8."""
-    return image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
 
 
 class Tracker:

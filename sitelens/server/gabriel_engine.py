@@ -137,7 +137,7 @@ class RegistrationEngine:
         return cognitive_engine.Result(status(gabriel_pb2.StatusCode.SUCCESS), json.dumps(out, allow_nan=False))
 
     def _decode(self, input_frame: Any, what: str, gabriel_pb2: Any) -> tuple[Any, str, Any]:
-        from sitelens.register.pipeline import decode_image
+        from sitelens.io.images import decode_image
 
         kind = input_frame.WhichOneof("payload")
         if kind != "byte_payload":

@@ -30,7 +30,6 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import anyio
-import cv2
 import numpy as np
 from fastapi import APIRouter, HTTPException, WebSocket, WebSocketDisconnect
 
@@ -118,18 +117,9 @@ def check_header(header: Any) -> dict[str, Any]:
 
 def decode_jpeg(data: bytes, *, what: str) -> np.ndarray:
     """JPEG/PNG bytes → BGR (H, W, 3) uint8; FormatError on corrupt or truncated data."""
-    try:
-        from sitelens.register.pipeline import decode_image
-    except ImportError:
-        decode_image = None
-    if decode_image is not None:
-        return decode_image(data, what=what)
-    if data[:2] == b"\xff\xd8" and b"\xff\xd9" not in data[-64:]:
-        raise FormatError(f"{what}: truncated JPEG (no end-of-image marker)")
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
-    if img is None or img.size == 0:
-        raise FormatError(f"{what}: not a decodable JPEG/PNG image")
-    return img
+    from sitelens.io.images import decode_image
+
+    return decode_image(data, what=what)
 
 
 def telemetry_record(header: dict[str, Any]) -> Any:
