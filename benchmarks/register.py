@@ -62,7 +62,7 @@ def paper_conf():
 
     fc = FeatureConf()
     kw = {}
-    for k, v in (("detect_scale", 1.0), ("n_features", 0), ("top_k", 1000)):
+    for k, v in (("detect_scale", 1.0), ("n_features", 8000), ("top_k", 1000), ("fuse_references", False)):
         if hasattr(fc, k):
             kw[k] = v
     return RegisterConf(method="features", features=replace(fc, **kw), gps_narrowing=False)
