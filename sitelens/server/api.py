@@ -265,7 +265,9 @@ def build_router() -> APIRouter:
     @router.get("/sites/{site}/streams", summary="Live streams of the site and the last ones that ended")
     def streams(request: Request, access: Access = Depends(require_viewer)) -> dict[str, Any]:
         rt = request.app.state.runtime[access.site_name]
-        return {"live": [s.stats() for s in list(rt.live.values())], "ended": list(rt.ended)}
+        w = rt.writer
+        return {"live": [s.stats() for s in list(rt.live.values())], "ended": list(rt.ended),
+                "registrations_stored": w.written if w else 0, "registrations_not_stored": w.failed if w else 0}
 
     @router.get("/sites/{site}/annotations", response_model=list[AnnotationOut])
     def annotations(access: Access = Depends(require_viewer)) -> list[AnnotationOut]:

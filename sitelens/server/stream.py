@@ -197,6 +197,7 @@ class RegistrationWriter:
         self._thread = threading.Thread(target=self._run, name=f"regwriter-{name}", daemon=True)
         self._thread.start()
         self.written = 0
+        self.failed = 0          # registrations that could not be stored, even after a retry
 
     def put(self, row: RegistrationRow) -> None:
         self._q.put(row)
@@ -218,16 +219,28 @@ class RegistrationWriter:
                 else:
                     batch.append(item)
             if batch:
-                try:
-                    with self.site.store.session() as s:
-                        s.add_all(batch)
-                    self.written += len(batch)
-                except Exception:
-                    logger.exception("could not store %d registrations", len(batch))
+                for attempt in (1, 2):      # one retry: SQLite may be busy for a moment
+                    try:
+                        with self.site.store.session() as s:
+                            s.add_all(batch)
+                        self.written += len(batch)
+                        break
+                    except Exception:
+                        if attempt == 2:
+                            self.failed += len(batch)
+                            logger.exception("could not store %d registrations", len(batch))
+                        else:
+                            time.sleep(0.2)
+                            batch = [_copy_row(r) for r in batch]
 
     def close(self, timeout: float = 5.0) -> None:
         self._q.put(None)
         self._thread.join(timeout)
+
+
+def _copy_row(r: RegistrationRow) -> RegistrationRow:
+    """A fresh, unattached copy of a row whose session was rolled back."""
+    return RegistrationRow(flight_id=r.flight_id, index=r.index, frame=r.frame, ok=r.ok, result=r.result)
 
 
 @dataclass

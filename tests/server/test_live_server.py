@@ -103,6 +103,14 @@ def test_replay_through_a_real_server(server, tokens, jpegs, tmp_path):
     assert summary.registered == summary.answered and summary.registered_fraction > 0.5
     assert summary.methods.get("track", 0) >= summary.answered - 4
     assert results[2]["registration"]["frame"] == results[2]["name"]
+    # every answered registration reaches the store (batched, at most ~0.5 s late), none is lost
+    deadline = time.monotonic() + 10
+    while True:
+        doc = get_json(server + "/api/sites/demo/streams", tokens["viewer"])
+        if doc["registrations_stored"] >= summary.answered or time.monotonic() > deadline:
+            break
+        time.sleep(0.2)
+    assert doc["registrations_not_stored"] == 0 and doc["registrations_stored"] >= summary.answered
 
 
 def test_disconnect_mid_frame_and_a_slow_reader_do_not_hurt_other_streams(server, tokens, jpegs, tmp_path):
