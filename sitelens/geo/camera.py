@@ -105,9 +105,11 @@ class Intrinsics:
 
     def scaled(self, width: int, height: int) -> "Intrinsics":
         """The same camera for the image resized to ``width × height`` (pixel-centre convention kept)."""
+        from dataclasses import replace
+
         sx, sy = width / self.width, height / self.height
-        return Intrinsics(int(width), int(height), self.fx * sx, self.fy * sy,
-                          (self.cx + 0.5) * sx - 0.5, (self.cy + 0.5) * sy - 0.5)
+        return replace(self, width=int(width), height=int(height), fx=self.fx * sx, fy=self.fy * sy,
+                       cx=(self.cx + 0.5) * sx - 0.5, cy=(self.cy + 0.5) * sy - 0.5)
 
 
 def R_world_from_cam_dji(yaw_deg: float, pitch_deg: float, roll_deg: float) -> np.ndarray:

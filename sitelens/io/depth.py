@@ -24,6 +24,7 @@ import cv2
 import numpy as np
 
 from sitelens.errors import FormatError, InputError
+from sitelens.geo.camera import Intrinsics as PinholeIntrinsics
 
 logger = logging.getLogger(__name__)
 
@@ -31,30 +32,14 @@ INTRINSICS_FIELDS = ("width", "height", "fx", "fy", "cx", "cy", "depth_scale")
 
 
 @dataclass(frozen=True)
-class Intrinsics:
-    """Pinhole depth camera. Pixels; ``depth_scale`` in metres per depth unit (RealSense: 0.001)."""
+class Intrinsics(PinholeIntrinsics):
+    """Pinhole depth camera (pixels, OpenCV convention) plus ``depth_scale``, metres per depth
+    unit (RealSense: 0.001). ``K`` and ``scaled`` come from :class:`sitelens.geo.camera.Intrinsics`."""
 
-    width: int
-    height: int
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-    depth_scale: float
-
-    @property
-    def K(self) -> np.ndarray:
-        """(3, 3) camera matrix."""
-        return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1.0]])
+    depth_scale: float = 0.001
 
     def to_json(self) -> dict:
         return {k: getattr(self, k) for k in INTRINSICS_FIELDS}
-
-    def scaled(self, width: int, height: int) -> "Intrinsics":
-        """The same camera at another resolution (pixel centres at integers stay consistent)."""
-        sx, sy = width / self.width, height / self.height
-        return Intrinsics(width, height, self.fx * sx, self.fy * sy,
-                          (self.cx + 0.5) * sx - 0.5, (self.cy + 0.5) * sy - 0.5, self.depth_scale)
 
 
 def read_intrinsics(path: Path) -> Intrinsics:

@@ -13,6 +13,8 @@ import cv2
 import numpy as np
 import open3d as o3d
 
+from sitelens.geo.camera import Intrinsics
+
 from sitelens.synth import facade_geometry as fg
 from sitelens.synth.texture_atlas import FacadeTextures, remap_points, sample
 
@@ -23,22 +25,9 @@ MAIN_PLANE_TOL_M = 1e-3
 
 
 @dataclass(frozen=True)
-class PinholeCamera:
-    """Pinhole intrinsics in pixels (OpenCV convention: pixel centres at integers)."""
-
-    width: int
-    height: int
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-
-    @property
-    def K(self) -> np.ndarray:
-        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
-
-    def to_json(self) -> dict:
-        return {"width": self.width, "height": self.height, "fx": self.fx, "fy": self.fy, "cx": self.cx, "cy": self.cy}
+class PinholeCamera(Intrinsics):
+    """Pinhole intrinsics in pixels (OpenCV convention: pixel centres at integers), with the rays
+    the renderer casts."""
 
     def rays_cam(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
         """Unnormalised ray directions (N, 3), camera frame, through pixels ``(u, v)``."""
