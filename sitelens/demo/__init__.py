@@ -143,6 +143,13 @@ def _thin(items: list, n: int) -> list:
     return items[:: max(1, len(items) // n)]
 
 
+def _short(summary: dict[str, Any]) -> str:
+    """The scalar entries of a stage summary, for the stage table (the full one is below it)."""
+    keep = {k: v for k, v in summary.items()
+            if isinstance(v, (int, float, bool)) or (isinstance(v, str) and len(v) <= 80)}
+    return ", ".join(f"{k}: {v}" for k, v in keep.items())
+
+
 def _img(out: Path, rel: str | None, alt: str, width: int = 640) -> str:
     if not rel or not (out / rel).is_file():
         return ""
@@ -159,7 +166,7 @@ def _find_images(out: Path, sub: str) -> list[str]:
 def _write_report(out: Path, stages: list[Stage], results: dict[str, Any]) -> Path:
     rows = "".join(
         f"<tr class={'ok' if s.ok else 'fail'}><td>{html.escape(s.name)}</td><td>{'ok' if s.ok else 'FAILED'}</td>"
-        f"<td>{s.seconds:.1f}</td><td>{html.escape(json.dumps(s.summary, default=str) if s.ok else (s.error or ''))}</td></tr>"
+        f"<td>{s.seconds:.1f}</td><td>{html.escape(_short(s.summary) if s.ok else (s.error or ''))}</td></tr>"
         for s in stages)
     reg_rows = ""
     for m in ("gps", "fiducial", "features", "auto"):
@@ -167,9 +174,11 @@ def _write_report(out: Path, stages: list[Stage], results: dict[str, Any]) -> Pa
         if not r:
             continue
         t = r["total"]
-        reg_rows += (f"<tr><td>{m}</td><td>{r['registered']}/{r['frames']}</td><td>{t['p50_cm']}</td><td>{t['p90_cm']}</td>"
-                     f"<td>{t['p95_cm']}</td><td>{t['max_cm']}</td><td>{r['fraction_below_1cm']}</td>"
-                     f"<td>{r['ms_per_frame_median']}</td></tr>")
+        def f(v: Any, fmt: str = ".2f") -> str:
+            return "–" if v is None else format(v, fmt)
+        reg_rows += (f"<tr><td>{m}</td><td>{r['registered']}/{r['frames']}</td><td>{f(t['p50_cm'])}</td><td>{f(t['p90_cm'])}</td>"
+                     f"<td>{f(t['p95_cm'])}</td><td>{f(t['max_cm'])}</td><td>{f(r['fraction_below_1cm'], '.1%')}</td>"
+                     f"<td>{f(r['ms_per_frame_median'], '.1f')}</td></tr>")
     figs = _img(out, "cdf.png", "Error CDF of every method (drawing cm, log scale)")
     for m in ("gps", "fiducial", "features", "auto"):
         if results.get(m):
@@ -187,11 +196,11 @@ td,th{{border:1px solid #ccc;padding:4px 8px}}tr.fail td{{background:#fdd}}figur
 figcaption{{font-size:90%;color:#555}}</style></head><body>
 <h1>sitelens demo</h1>
 <p>A synthetic facade scene with exact ground truth, registered onto its drawing by each method.</p>
-<h2>Stages</h2><table><tr><th>stage</th><th>status</th><th>s</th><th>summary</th></tr>{rows}</table>
 <h2>Registration accuracy (cm on the drawing)</h2>
 <table><tr><th>method</th><th>registered</th><th>p50</th><th>p90</th><th>p95</th><th>max</th><th>&lt;1 cm</th><th>ms/frame</th></tr>{reg_rows}</table>
 {figs}
 {extra}
+<h2>Stages</h2><table><tr><th>stage</th><th>status</th><th>s</th><th>summary</th></tr>{rows}</table>
 </body></html>"""
     p = out / "report.html"
     p.write_text(doc)
