@@ -34,7 +34,7 @@ class RegisterConf:
     features: Any = None       # sitelens.register.features.FeatureConf; None → its defaults
     fiducial: Any = None       # sitelens.register.fiducial.FiducialConf; None → its defaults
     gps_narrowing: bool = True  # let telemetry narrow the features candidates
-    gps_radius_m: float = 6.0
+    gps_radius_m: float = 6.0  # drawing metres; overrides FeatureConf.gps_radius_m (the benchmarks ran with 6)
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
