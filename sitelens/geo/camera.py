@@ -14,7 +14,6 @@ positive clockwise as seen from behind the camera.
 """
 from __future__ import annotations
 
-import json
 import math
 import numbers
 import os
@@ -63,13 +62,10 @@ class Intrinsics:
 
         Raises :class:`FormatError` naming the file and the missing, unknown or bad field.
         """
+        from sitelens.jsonio import read_json
+
         p = Path(path)
-        try:
-            d: Any = json.loads(p.read_text())
-        except OSError as e:
-            raise FormatError(f"{p}: cannot read camera intrinsics: {e.strerror or e}") from None
-        except (json.JSONDecodeError, UnicodeDecodeError) as e:
-            raise FormatError(f"{p}: not valid JSON: {e}") from None
+        d: Any = read_json(p, "camera intrinsics")
         if not isinstance(d, dict):
             raise FormatError(f"{p}: expected a JSON object with fields {list(INTRINSICS_KEYS)}")
         unknown = sorted(set(d) - set(INTRINSICS_KEYS))

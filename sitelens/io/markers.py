@@ -24,7 +24,8 @@ from typing import Any
 import cv2
 import numpy as np
 
-from sitelens.errors import FormatError, InputError
+from sitelens.errors import InputError
+from sitelens.jsonio import read_json
 
 logger = logging.getLogger(__name__)
 
@@ -213,12 +214,5 @@ def load_marker_map(path: str | Path) -> MarkerMap:
     FormatError when the file cannot be read or is not JSON; InputError for a bad field.
     """
     path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as e:
-        raise FormatError(f"{path}: cannot read the marker map: {e.strerror or e}") from None
-    try:
-        obj = json.loads(text)
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise FormatError(f"{path}: not valid JSON: {e}") from None
+    obj = read_json(path, "the marker map")
     return marker_map_from_json(obj, str(path))

@@ -17,7 +17,6 @@ terms of the bundle adjustment itself.
 """
 from __future__ import annotations
 
-import json
 import logging
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,6 +25,7 @@ import numpy as np
 import pycolmap
 
 from sitelens.errors import FormatError, InputError
+from sitelens.jsonio import read_json
 from sitelens.reconstruct.georegister import (EnuOrigin, GeoRegistration, align_similarity, none_registration,
                                               origin_from_fixes)
 
@@ -57,12 +57,9 @@ def _num(v, where: str) -> float:
 def load_gcp(path: Path) -> GcpSet:
     """Parse and check gcp.json; FormatError/InputError name the file and the field."""
     path = Path(path)
-    try:
-        doc = json.loads(path.read_text())
-    except FileNotFoundError as e:
-        raise InputError(f"{path}: no such control-point file") from e
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise FormatError(f"{path}: not JSON ({e})") from e
+    if not path.exists():
+        raise InputError(f"{path}: no such control-point file")
+    doc = read_json(path, "the control-point file")
     if not isinstance(doc, dict):
         raise FormatError(f"{path}: expected an object with 'crs' and 'points'")
     unknown = set(doc) - {"crs", "origin", "points"}

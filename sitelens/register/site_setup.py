@@ -6,7 +6,6 @@ surveyor's pixel↔drawing pairs, copies the photo into the site and stores the 
 """
 from __future__ import annotations
 
-import json
 import logging
 import re
 import shutil
@@ -15,7 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from sitelens.errors import FormatError, InputError
+from sitelens.errors import InputError
+from sitelens.jsonio import read_json
 from sitelens.geo.homography import fit_homography
 from sitelens.io.images import read_image
 from sitelens.site import Site
@@ -41,12 +41,7 @@ class ReferenceResult:
 def load_pairs(path: str | Path) -> tuple[np.ndarray, np.ndarray, list[dict]]:
     """Read a pairs file ``[{"px": [u, v], "drawing_m": [x, y]}, ...]`` → (px (N,2), drawing_m (N,2), raw)."""
     path = Path(path)
-    try:
-        raw = json.loads(path.read_text())
-    except OSError as e:
-        raise InputError(f"{path}: cannot read pairs file: {e.strerror}") from None
-    except json.JSONDecodeError as e:
-        raise FormatError(f"{path}: not valid JSON: {e.msg} (line {e.lineno})") from None
+    raw = read_json(path, "the pairs file")
     if not isinstance(raw, list):
         raise InputError(f"{path}: expected a JSON list of {{\"px\": [u, v], \"drawing_m\": [x, y]}} objects")
     px, dm = [], []

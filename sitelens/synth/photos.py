@@ -30,6 +30,7 @@ from PIL import Image
 from tqdm import tqdm
 
 from sitelens.errors import InputError
+from sitelens.synth.texture_atlas import remap_points
 
 logger = logging.getLogger(__name__)
 
@@ -123,16 +124,8 @@ def _load_textures(names: set[str]) -> dict[str, np.ndarray]:
 
 
 def _sample(tex: np.ndarray, uu: np.ndarray, vv: np.ndarray) -> np.ndarray:
-    """Bilinear texture lookup (cv2.remap) at (N,) pixel coordinates; maps laid out in rows of 4096."""
-    n = len(uu)
-    cols = 4096
-    rows = -(-n // cols)
-    mx = np.zeros(rows * cols, np.float32)
-    my = np.zeros(rows * cols, np.float32)
-    mx[:n], my[:n] = uu, vv
-    out = cv2.remap(tex, mx.reshape(rows, cols), my.reshape(rows, cols), cv2.INTER_LINEAR,
-                    borderMode=cv2.BORDER_WRAP)
-    return out.reshape(-1, 3)[:n]
+    """Bilinear texture lookup at (N,) pixel coordinates, the texture tiled beyond its edges."""
+    return remap_points(tex, uu, vv, border=cv2.BORDER_WRAP)
 
 
 class SiteRenderer:

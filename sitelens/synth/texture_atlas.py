@@ -238,8 +238,11 @@ def sample(tex: Texture, x_m: np.ndarray, y_m: np.ndarray, footprint_m: np.ndarr
     return out
 
 
-def remap_points(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Bilinear samples of ``img`` (H, W, 3) at pixel coordinates ``(u, v)`` (N,) → (N, 3)."""
+def remap_points(img: np.ndarray, u: np.ndarray, v: np.ndarray, *,
+                 border: int = cv2.BORDER_REFLECT_101) -> np.ndarray:
+    """Bilinear samples of ``img`` (H, W, 3) at pixel coordinates ``(u, v)`` (N,) → (N, 3).
+
+    ``border``: OpenCV border mode outside the image (``cv2.BORDER_WRAP`` tiles it)."""
     n = len(u)
     cols = 1024
     rows = -(-n // cols)
@@ -248,5 +251,5 @@ def remap_points(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     mu[:n] = u
     mv[:n] = v
     res = cv2.remap(img, mu.reshape(rows, cols), mv.reshape(rows, cols), cv2.INTER_LINEAR,
-                    borderMode=cv2.BORDER_REFLECT_101)
+                    borderMode=border)
     return res.reshape(-1, 3)[:n]
