@@ -4,6 +4,8 @@ Sections (``--only`` picks some):
   lund   pycolmap 4.2.1 with its defaults (extract_features, match_exhaustive, incremental_mapping)
          beside ``sitelens reconstruct`` on the 29 Lund photos (../shared/data/opensfm_lund)
   add    ``add-photos`` of Lund 20–29 into a model of 01–19, beside a full rebuild of all 29
+  add_synth  ``add-photos`` of a day's 10 photos into a 60-photo synthetic model (a daily
+         addition to a larger log), beside a full rebuild of all 70
   synth  a synthetic site (``synth photos``): camera-centre error after GPS alignment and with
          control points, in metres and as a fraction of the scene extent
 
@@ -105,6 +107,37 @@ def bench_add(work: Path, full_rebuild_s: float | None) -> dict:
             "targets": {"registered_fraction": 0.9, "add_over_rebuild": 0.15}}
 
 
+def bench_add_synth(work: Path, base_views: int, new_views: int, seed: int) -> dict:
+    """A synthetic log of base+new photos round the site; the last ``new_views`` (one arc of the
+    loop, 'today') are added to a model of the others, beside a full rebuild of all."""
+    from sitelens.synth.photos import write_photo_site
+    n = base_views + new_views
+    s = write_photo_site(work / "synth-log", seed=seed, n_views=n, width=1024, height=768)
+    photos = sorted(Path(s["images"]).glob("*.jpg"))
+    base, new = photos[:base_views], photos[base_views:]
+    d = work / "synth-base"
+    d.mkdir()
+    for p in base:
+        (d / p.name).symlink_to(p)
+    t = time.perf_counter()
+    b = reconstruct(d, work / "synth-base-model", SfmOptions())
+    base_s = time.perf_counter() - t
+    t = time.perf_counter()
+    full = reconstruct(Path(s["images"]), work / "synth-full-model", SfmOptions())
+    full_s = time.perf_counter() - t
+    t = time.perf_counter()
+    a = add_photos(work / "synth-base-model", new)
+    add_s = time.perf_counter() - t
+    r = a.report
+    return {"base_images": len(base), "new_images": len(new), "base_registered": b.images_registered,
+            "full_rebuild_registered": full.images_registered, "full_rebuild_matcher": full.report["matcher"],
+            "added": len(r["added"]), "registered_fraction": len(r["added"]) / len(new), "not_added": r["not_added"],
+            "add_seconds": round(add_s, 1), "add_seconds_per_stage": r["seconds_per_stage"],
+            "full_rebuild_seconds": round(full_s, 1), "full_rebuild_seconds_per_stage": full.report["seconds_per_stage"],
+            "base_model_seconds": round(base_s, 1), "add_over_rebuild": round(add_s / full_s, 3),
+            "targets": {"registered_fraction": 0.9, "add_over_rebuild": 0.15}}
+
+
 def _centre_errors(model: Path, truth: dict) -> dict:
     cams = json.loads((model / "cameras.json").read_text())
     if cams["frame"] != "enu":
@@ -122,8 +155,40 @@ def _centre_errors(model: Path, truth: dict) -> dict:
             "centre_error_max_fraction_of_extent": float(err.max() / ext)}
 
 
+def exact_sfm_floor(truth: dict) -> dict:
+    """What GPS alignment gives when the SfM is exact: the true centres (and x-axes) aligned to
+    the same noisy fixes. Mean centre error as a fraction of extent; the statistical limit of
+    GPS alignment for this draw of GPS noise (its mean alone cannot be removed by any fit)."""
+    from sitelens.reconstruct.georegister import align_similarity
+    o = EnuOrigin(**truth["origin"])
+    c = np.array([v["center_enu_m"] for v in truth["views"]])
+    g = o.to_enu(np.array([[v["gps_lat"], v["gps_lon"], v["gps_alt"]] for v in truth["views"]]))
+    x = np.array([np.array(v["R_cam_from_world"])[0] for v in truth["views"]])
+    ext = truth["scene_extent_m"]
+    out = {}
+    for k, xa in (("similarity", None), ("upright", x)):
+        a = align_similarity(c, g, threshold_m=15.0, x_axes_model=xa)
+        out[f"{k}_fraction"] = float(np.linalg.norm(a.apply(c) - c, axis=1).mean() / ext)
+    out["gps_noise_mean_m"] = float(np.linalg.norm((g - c).mean(0)))
+    out["gps_noise_mean_fraction"] = out["gps_noise_mean_m"] / ext
+    return out
+
+
+def bench_synth_seeds(work: Path, views: int, width: int, height: int, seeds: list[int]) -> dict:
+    """``bench_synth`` for each seed (each its own site and GPS noise), and the means over seeds."""
+    runs = [bench_synth(work / f"seed{sd}", views, width, height, sd) for sd in seeds]
+    out: dict = {"seeds": seeds, "runs": runs, "targets": runs[0]["targets"]}
+    for k in ("gps", "gcp"):
+        fr = [r[k].get("centre_error_mean_fraction_of_extent") for r in runs]
+        if all(f is not None for f in fr):
+            out[f"{k}_centre_error_fraction_mean_over_seeds"] = float(np.mean(fr))
+            out[f"{k}_centre_error_fraction_worst_seed"] = float(np.max(fr))
+    return out
+
+
 def bench_synth(work: Path, views: int, width: int, height: int, seed: int) -> dict:
     from sitelens.synth.photos import write_photo_site
+    work.mkdir(parents=True, exist_ok=True)
     t = time.perf_counter()
     s = write_photo_site(work / "synth", seed=seed, n_views=views, width=width, height=height)
     render_s = time.perf_counter() - t
@@ -137,6 +202,7 @@ def bench_synth(work: Path, views: int, width: int, height: int, seed: int) -> d
     gcp = _centre_errors(work / "synth-gcp", truth) | {"gcp_residual_median_m": c.report["georegistration"]["residual_median_m"],
                                                      "control_points": s["control_points"],
                                                      "seconds_total": c.report["seconds_total"]}
+    gps["exact_sfm_floor"] = exact_sfm_floor(truth)
     return {"views": views, "size_px": [width, height], "seed": seed, "scene_extent_m": s["scene_extent_m"],
             "gps_sigma_m": truth["gps_sigma_m"], "gps_sigma_v_m": truth["gps_sigma_v_m"], "render_seconds": round(render_s, 1),
             "gps": gps, "gcp": gcp, "targets": {"gps_fraction": 0.01, "gcp_fraction": 0.002, "registered": 0.95}}
@@ -144,11 +210,14 @@ def bench_synth(work: Path, views: int, width: int, height: int, seed: int) -> d
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--only", nargs="+", choices=["lund", "add", "synth"], default=["lund", "add", "synth"])
+    ap.add_argument("--only", nargs="+", choices=["lund", "add", "add_synth", "synth"],
+                    default=["lund", "add", "add_synth", "synth"])
     ap.add_argument("--no-default", action="store_true", help="skip the pycolmap-defaults run (≈ 2 min)")
     ap.add_argument("--synth-views", type=int, default=36)
     ap.add_argument("--synth-size", type=int, nargs=2, default=[800, 600])
-    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--seed", type=int, default=1, help="seed of the synthetic log (add_synth)")
+    ap.add_argument("--synth-seeds", type=int, nargs="+", default=[1, 2, 3],
+                    help="seeds of the synthetic accuracy runs (synth): figures per seed and their mean")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING, stream=sys.stderr)
@@ -165,8 +234,10 @@ def main() -> int:
                 out["lund"] = {"skipped": f"{LUND} not found"}
         if "add" in args.only:
             out["add_photos"] = bench_add(work, full_s) if have_lund else {"skipped": f"{LUND} not found"}
+        if "add_synth" in args.only:
+            out["add_photos_synthetic"] = bench_add_synth(work, 60, 10, args.seed)
         if "synth" in args.only:
-            out["synth"] = bench_synth(work, args.synth_views, *args.synth_size, args.seed)
+            out["synth"] = bench_synth_seeds(work, args.synth_views, *args.synth_size, args.synth_seeds)
         out["peak_memory_mb"] = round(peak_memory_mb(), 1)
     finally:
         shutil.rmtree(work, ignore_errors=True)
@@ -187,17 +258,31 @@ def main() -> int:
         a = out["add_photos"]
         print(f"add-photos: {a['added']}/{a['new_images']} added in {a['add_seconds']:.1f} s; full rebuild "
               f"{a['full_rebuild_seconds']:.1f} s; ratio {a['add_over_rebuild']:.2f} (target <= 0.15)")
+    if "add_photos_synthetic" in out:
+        a = out["add_photos_synthetic"]
+        print(f"add-photos, synthetic log: {a['added']}/{a['new_images']} added to {a['base_registered']}/"
+              f"{a['base_images']} in {a['add_seconds']:.1f} s; full rebuild ({a['full_rebuild_registered']}/"
+              f"{a['base_images'] + a['new_images']}, {a['full_rebuild_matcher']}) {a['full_rebuild_seconds']:.1f} s; "
+              f"ratio {a['add_over_rebuild']:.2f} (target <= 0.15)")
     if "synth" in out:
-        s = out["synth"]
-        for k in ("gps", "gcp"):
-            e = s[k]
-            if "centre_error_mean_m" in e:
-                print(f"synthetic ({s['views']} views, extent {s['scene_extent_m']:.1f} m) {k}: {e['images_registered']}/"
-                      f"{e['images_total']} registered, centre error mean {e['centre_error_mean_m']:.3f} m = "
-                      f"{100 * e['centre_error_mean_fraction_of_extent']:.2f}% of extent (max "
-                      f"{100 * e['centre_error_max_fraction_of_extent']:.2f}%)")
-            else:
-                print(f"synthetic {k}: {e}")
+        for s in out["synth"]["runs"]:
+            for k in ("gps", "gcp"):
+                e = s[k]
+                if "centre_error_mean_m" in e:
+                    print(f"synthetic seed {s['seed']} ({s['views']} views, extent {s['scene_extent_m']:.1f} m) {k}: "
+                          f"{e['images_registered']}/{e['images_total']} registered, centre error mean "
+                          f"{e['centre_error_mean_m']:.3f} m = {100 * e['centre_error_mean_fraction_of_extent']:.2f}% "
+                          f"of extent (max {100 * e['centre_error_max_fraction_of_extent']:.2f}%)"
+                          + (f"; exact SfM would give {100 * e['exact_sfm_floor']['upright_fraction']:.2f}% (mean GPS "
+                             f"error alone {100 * e['exact_sfm_floor']['gps_noise_mean_fraction']:.2f}%)"
+                             if "exact_sfm_floor" in e else ""))
+                else:
+                    print(f"synthetic seed {s['seed']} {k}: {e}")
+        for k, target in (("gps", 1.0), ("gcp", 0.2)):
+            m = out["synth"].get(f"{k}_centre_error_fraction_mean_over_seeds")
+            if m is not None:
+                print(f"synthetic {k}: mean over seeds {100 * m:.2f}% of extent, worst seed "
+                      f"{100 * out['synth'][f'{k}_centre_error_fraction_worst_seed']:.2f}% (target {target}%)")
     print(f"peak memory {out['peak_memory_mb']:.0f} MiB")
     return 0
 

@@ -40,7 +40,8 @@ def _reconstruct(args: argparse.Namespace) -> int:
 def _add_photos(args: argparse.Namespace) -> int:
     from sitelens.reconstruct.extend import add_photos
 
-    res = add_photos(Path(args.model), [Path(p) for p in args.photos], neighbors=args.neighbors)
+    res = add_photos(Path(args.model), [Path(p) for p in args.photos], neighbors=args.neighbors,
+                     new_neighbors=args.new_neighbors)
     r = res.report
     lines = [f"added {len(r['added'])}/{len(r['added']) + len(r['not_added'])} photos in {r['seconds_total']:.1f} s"]
     lines += [f"added: {a['image']}" for a in r["added"]]
@@ -76,6 +77,8 @@ def add_commands(sub, synth_sub) -> None:
     a.add_argument("model", metavar="MODEL")
     a.add_argument("photos", metavar="NEW_PHOTO", nargs="+")
     a.add_argument("--neighbors", type=int, default=6, help="registered photos each new one is matched against")
+    a.add_argument("--new-neighbors", type=int, default=3,
+                   help="other new photos each new one is matched against (nearest by GPS, and next by name)")
     a.add_argument("--json", action="store_true")
     a.set_defaults(func=_add_photos)
 

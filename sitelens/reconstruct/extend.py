@@ -95,15 +95,19 @@ def _camera_for(meta: PhotoMeta, db: pycolmap.Database) -> int | None:
     return None
 
 
-def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, seed: int = 0,
+def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_neighbors: int = 3, seed: int = 0,
                gps_check_m: float = 50.0) -> AddPhotosResult:
     """Register ``photos`` into the model at model_dir; the folder is replaced only on success.
 
-    neighbors: registered photos each new one is matched against. A new photo whose registered
+    neighbors: registered photos each new one is matched against; new_neighbors: other new
+    photos each is matched against (its nearest by GPS, and as many next ones in name order),
+    which is what triangulates the part of the site only the new photos see. A new photo whose registered
     camera lies more than ``gps_check_m`` from its own GPS fix (georeferenced models) is taken
     out again as a mis-registration. Raises SiteError for a folder that is not a model and
     InputError when no new photo is readable.
     """
+    if neighbors < 1 or new_neighbors < 0:
+        raise InputError(f"--neighbors must be ≥ 1 and --new-neighbors ≥ 0, got {neighbors} and {new_neighbors}")
     t0 = time.perf_counter()
     model_dir = Path(model_dir)
     report, georef = open_model(model_dir)
@@ -215,8 +219,8 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, seed:
         for i, a in enumerate(names_new):
             if a in pos:
                 near = sorted((b for b in pos if b != a), key=lambda b: float(np.linalg.norm(pos[a] - pos[b])))
-                pairs |= {tuple(sorted((a, b))) for b in near[:neighbors]}
-            pairs |= {(a, b) for b in names_new[i + 1:i + 1 + neighbors]}
+                pairs |= {tuple(sorted((a, b))) for b in near[:new_neighbors]}
+            pairs |= {tuple(sorted((a, b))) for b in names_new[i + 1:i + 1 + new_neighbors]}
         pair_file = work / "pairs-added.txt"
         pair_file.write_text("".join(f"{a} {b}\n" for a, b in sorted(pairs)))
         mo = pycolmap.FeatureMatchingOptions()

@@ -153,13 +153,111 @@ def _levelled_4dof(src: np.ndarray, dst: np.ndarray, up_model: np.ndarray, thres
     return T, _residuals(T, src, dst) < threshold_m
 
 
+@dataclass(frozen=True)
+class UprightFit:
+    """Result of ``refine_upright``: the refined similarity and what the prior did.
+
+    enu_from_model: (4, 4); used: (M,) bool, which cameras' x-axes were held horizontal;
+    roll_sigma_deg: the spread of those cameras' horizon tilt (robust σ, degrees) after the fit;
+    sigma_h_m / sigma_v_m: per-axis GPS noise (m) estimated from the residuals and used as weights.
+    """
+
+    enu_from_model: np.ndarray
+    used: np.ndarray
+    roll_sigma_deg: float
+    sigma_h_m: float
+    sigma_v_m: float
+
+
+def _params_from(T: np.ndarray) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    s = float(np.cbrt(np.linalg.det(T[:3, :3])))
+    return np.r_[Rotation.from_matrix(T[:3, :3] / s).as_rotvec(), np.log(s), T[:3, 3]]
+
+
+def _matrix_from(p: np.ndarray) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    T = np.eye(4)
+    T[:3, :3] = np.exp(p[3]) * Rotation.from_rotvec(p[:3]).as_matrix()
+    T[:3, 3] = p[4:]
+    return T
+
+
+def refine_upright(T0: np.ndarray, src: np.ndarray, dst: np.ndarray, x_axes_model: np.ndarray, *,
+                   max_roll_deg: float = 10.0, min_cameras: int = 5, min_roll_sigma_deg: float = 0.5,
+                   max_roll_sigma_deg: float = 5.0) -> UprightFit | None:
+    """Refine a similarity with the gravity cue of upright photos (OpenSfM's "horizontal" prior).
+
+    A photo held upright has its image x-axis level, whatever its pitch; so each camera's
+    x-axis (row 0 of R_cam_from_world, a unit vector in the model frame) should have no up
+    component once in ENU. Jointly with the GPS pairs (src model points → dst ENU metres,
+    inliers only), this least-squares fit minimises
+    Σ |W (s R c_i + t − g_i)|² + Σ ((R x_j)_up / σ_roll)², with W = diag(1/σ_h, 1/σ_h, 1/σ_v)
+    and σ_h, σ_v, σ_roll estimated from the residuals (two rounds). Cameras tilted more than
+    ``max_roll_deg`` (portrait photos, deliberately rolled shots) are left out. Returns None when
+    fewer than ``min_cameras`` look upright or their horizons spread more than
+    ``max_roll_sigma_deg`` (no usable gravity cue): the 7-DOF fit then stands.
+    """
+    from scipy.optimize import least_squares
+
+    x_axes = np.asarray(x_axes_model, float)
+    x_axes = x_axes / np.linalg.norm(x_axes, axis=1, keepdims=True)
+
+    def tilts_deg(T: np.ndarray) -> np.ndarray:
+        R = T[:3, :3] / np.cbrt(np.linalg.det(T[:3, :3]))
+        return np.degrees(np.arcsin(np.clip((x_axes @ R.T)[:, 2], -1, 1)))
+
+    def sigmas(T: np.ndarray) -> tuple[float, float]:
+        r = src @ T[:3, :3].T + T[:3, 3] - dst
+        dof = max(len(src) - 7 / 3, 1.0)       # 7 parameters shared by 3 axes
+        sh = float(np.sqrt((r[:, :2] ** 2).sum() / (2 * dof)))
+        sv = float(np.sqrt((r[:, 2] ** 2).sum() / dof))
+        return max(sh, 1e-3), max(sv, 1e-3)
+
+    T = T0
+    used = np.abs(tilts_deg(T)) < max_roll_deg
+    if used.sum() < min_cameras:
+        return None
+    sigma_roll = 2.0
+    sh, sv = sigmas(T)
+    for _ in range(2):
+        w = np.array([1 / sh, 1 / sh, 1 / sv])
+        xs = x_axes[used]
+        k = 1.0 / np.radians(sigma_roll)
+
+        def residuals(p: np.ndarray) -> np.ndarray:
+            M = _matrix_from(p)
+            R = M[:3, :3] / np.exp(p[3])
+            return np.r_[((src @ M[:3, :3].T + M[:3, 3] - dst) * w).ravel(), k * (xs @ R.T)[:, 2]]
+
+        T = _matrix_from(least_squares(residuals, _params_from(T), loss="soft_l1", f_scale=3.0).x)
+        tilt = tilts_deg(T)
+        used = np.abs(tilt) < max_roll_deg
+        if used.sum() < min_cameras:
+            return None
+        mad = float(np.median(np.abs(tilt[used] - np.median(tilt[used]))))
+        sigma_roll = max(1.4826 * mad, min_roll_sigma_deg)
+        used &= np.abs(tilt) < 4 * sigma_roll + min_roll_sigma_deg
+        sh, sv = sigmas(T)
+    if sigma_roll > max_roll_sigma_deg:
+        return None
+    return UprightFit(T, used, sigma_roll, sh, sv)
+
+
 def align_similarity(points_model: np.ndarray, points_enu: np.ndarray, *, threshold_m: float,
-                     up_model: np.ndarray | None = None, seed: int = 0) -> Alignment:
+                     up_model: np.ndarray | None = None, x_axes_model: np.ndarray | None = None,
+                     seed: int = 0) -> Alignment:
     """Robust similarity enu_from_model from (N, 3) model points to (N, 3) ENU metres (N ≥ 3).
 
     threshold_m: inlier distance (≈ 3 × the positions' noise). Uses pycolmap's LO-RANSAC
     (``estimate_sim3d_robust``) then a least-squares refit on the inliers; falls back to the
     levelled 4-DOF fit when the points are nearly collinear and ``up_model`` is given.
+    x_axes_model: (N, 3) camera x-axes in the model frame (row 0 of R_cam_from_world), one per
+    point, when the points are camera centres: the fit is then refined with the horizon prior
+    of upright photos (``refine_upright``), which pins the model's tilt far better than noisy
+    GPS heights can.
     """
     src = np.asarray(points_model, dtype=float)
     dst = np.asarray(points_enu, dtype=float)
@@ -190,6 +288,16 @@ def align_similarity(points_model: np.ndarray, points_enu: np.ndarray, *, thresh
             T = _umeyama(src[inl], dst[inl])
             inl = _residuals(T, src, dst) < threshold_m
         method = "sim3_ransac"
+        if x_axes_model is not None and inl.sum() >= 3:
+            up = refine_upright(T, src[inl], dst[inl], np.asarray(x_axes_model, float)[inl])
+            if up is None:
+                notes.append("photos not held upright (horizons spread or tilted): no gravity prior")
+            else:
+                T, method = up.enu_from_model, "sim3_upright"
+                inl = _residuals(T, src, dst) < threshold_m
+                notes.append(f"horizon of {int(up.used.sum())} upright photos held level "
+                             f"(tilt σ {up.roll_sigma_deg:.2f}°); GPS weights σ_h {up.sigma_h_m:.2f} m, "
+                             f"σ_v {up.sigma_v_m:.2f} m")
     res = _residuals(T, src, dst)
     return Alignment(enu_from_model=T, residuals_m=res, inliers=inl, method=method, notes=tuple(notes))
 
@@ -247,12 +355,13 @@ def none_registration(reason: str) -> GeoRegistration:
 
 def register_to_gps(rec: pycolmap.Reconstruction, fixes: dict[str, tuple[float, float, float | None]], *,
                     threshold_m: float = 15.0, min_pairs: int = 3, seed: int = 0,
-                    gps_sigma_m: float = 5.0) -> GeoRegistration:
+                    gps_sigma_m: float = 5.0, upright_prior: bool = True) -> GeoRegistration:
     """Fit enu_from_model between registered camera centres and their EXIF GPS fixes.
 
     fixes: image name → (lat°, lon°, alt m or None). A photo more than 5 km from the fixes'
     median is "another place": listed in outliers and not used. Identical fixes on every photo
-    (spread < 1 m) give method "none" with that reason. Does not modify ``rec``.
+    (spread < 1 m) give method "none" with that reason. upright_prior: refine with the
+    horizon of upright photos (``refine_upright``) where they are upright. Does not modify ``rec``.
     """
     names = [rec.images[i].name for i in sorted(rec.reg_image_ids())]
     have = [n for n in names if n in fixes]
@@ -280,8 +389,10 @@ def register_to_gps(rec: pycolmap.Reconstruction, fixes: dict[str, tuple[float, 
                                  "no scale or heading can be taken from them")
     by_name = {rec.images[i].name: rec.images[i] for i in rec.reg_image_ids()}
     centres = np.array([by_name[n].projection_center() for n in have])
-    up = cameras_up_model([by_name[n].cam_from_world().rotation.matrix() for n in have])
-    a = align_similarity(centres, enu, threshold_m=threshold_m, up_model=up, seed=seed)
+    rots = [by_name[n].cam_from_world().rotation.matrix() for n in have]
+    up = cameras_up_model(rots)
+    a = align_similarity(centres, enu, threshold_m=threshold_m, up_model=up,
+                         x_axes_model=np.array([R[0] for R in rots]) if upright_prior else None, seed=seed)
     if a.inliers.sum() < min_pairs:
         return none_registration(f"GPS alignment found only {int(a.inliers.sum())} consistent photos "
                                  f"within {threshold_m} m")

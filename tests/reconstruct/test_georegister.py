@@ -50,3 +50,47 @@ def test_collinear_cameras_use_levelled_fit():
     assert a.method == "levelled_4dof"
     assert np.abs(a.apply(src) - line).max() < 0.6
     assert a.scale == pytest.approx(4.0, rel=0.02)
+
+
+def _ring(rng, n=36, roll_deg=3.0, portrait=()):
+    """Cameras on a ring looking inwards, x-axes level up to a random roll (ENU)."""
+    from sitelens.synth.photos import look_at
+
+    c, x = [], []
+    for i in range(n):
+        a = 2 * np.pi * i / n
+        ci = np.array([27 * np.cos(a), 27 * np.sin(a), 1.6 + 6 * (i % 3 == 0)])
+        R = look_at(ci, np.array([0, 0, 4.0]), rng.uniform(-roll_deg, roll_deg) + (90 if i in portrait else 0))
+        c.append(ci)
+        x.append(R[0])
+    return np.array(c), np.array(x)
+
+
+def test_upright_prior_levels_the_model_better_than_gps_alone():
+    errs_sim, errs_up, tilt_sim, tilt_up = [], [], [], []
+    for seed in range(12):
+        rng = np.random.default_rng(seed)
+        c, x = _ring(rng, portrait=(4, 17))
+        gps = c + np.column_stack([rng.normal(0, 2, (len(c), 2)), rng.normal(0, 3, len(c))])
+        M = Rotation.random(random_state=seed).as_matrix()
+        src, xm = 0.25 * c @ M.T + [3, -1, 2], x @ M.T                # the SfM frame
+        a = align_similarity(src, gps, threshold_m=15.0)
+        b = align_similarity(src, gps, threshold_m=15.0, x_axes_model=xm)
+        assert a.method == "sim3_ransac" and b.method == "sim3_upright"
+        for al, e, tl in ((a, errs_sim, tilt_sim), (b, errs_up, tilt_up)):
+            e.append(np.linalg.norm(al.apply(src) - c, axis=1).mean())
+            up = al.enu_from_model[:3, :3] @ (M @ [0, 0, 1.0])        # the true up, carried through
+            tl.append(np.degrees(np.arccos(up[2] / np.linalg.norm(up))))
+    # two portrait photos (x-axis vertical) are rejected, not averaged in: tilt stays small
+    assert np.mean(tilt_up) < 0.5 * np.mean(tilt_sim)
+    assert np.mean(tilt_up) < 1.0
+    assert np.mean(errs_up) < 0.9 * np.mean(errs_sim)
+
+
+def test_upright_prior_declined_for_rolled_photos():
+    rng = np.random.default_rng(5)
+    c, x = _ring(rng, roll_deg=40.0)                                  # horizons anywhere: no cue
+    gps = c + rng.normal(0, 1.0, c.shape)
+    b = align_similarity(c, gps, threshold_m=10.0, x_axes_model=x)
+    assert b.method == "sim3_ransac"
+    assert any("no gravity prior" in n for n in b.notes)

@@ -106,6 +106,8 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
     assert len(err) == 1 and "at least 2 readable photos" in err[0]
     assert main(["add-photos", str(tmp_path / "nomodel"), str(FIX / "05.jpg")]) == 2
     assert "not a sitelens model folder" in capsys.readouterr().err
+    assert main(["add-photos", str(tmp_path / "nomodel"), str(FIX / "05.jpg"), "--neighbors", "0"]) == 2
+    assert "--neighbors must be" in capsys.readouterr().err
 
 
 def test_gps_degenerate_cases(model):

@@ -83,7 +83,17 @@ def test_reconstruct_accuracy_gps_and_gcp(site, tmp_path):
     assert g.report["georegistration"]["method"] == "gps"
     assert g.report["mean_reprojection_error_px"] < 1.0
     err = _centre_error(tmp_path / "gps", truth)
-    assert err.mean() / ext < 0.02         # σ 2 m / 3 m GPS, 30 photos: ≈ 1.3 % measured (benchmark: 36 views)
+    assert err.mean() / ext < 0.02         # σ 2 m / 3 m GPS, 30 photos: 1.32 % measured (benchmark: 36 views)
+    assert g.report["georegistration"]["fit"] == "sim3_upright"
+    # against the limit of GPS alignment itself: the true centres aligned to the same noisy fixes
+    from sitelens.reconstruct.georegister import align_similarity
+    o = EnuOrigin(**truth["origin"])
+    tc = np.array([v["center_enu_m"] for v in truth["views"]])
+    fixes = o.to_enu(np.array([[v["gps_lat"], v["gps_lon"], v["gps_alt"]] for v in truth["views"]]))
+    exact = align_similarity(tc, fixes, threshold_m=15.0,
+                             x_axes_model=np.array([np.array(v["R_cam_from_world"])[0] for v in truth["views"]]))
+    floor = np.linalg.norm(exact.apply(tc) - tc, axis=1).mean()
+    assert err.mean() < 1.15 * floor + 0.05    # the SfM adds (almost) nothing to the GPS-limited error
     # control points: triangulated in the (GPS-aligned) model, then a similarity onto the survey
     rec = pycolmap.Reconstruction(str(tmp_path / "gps" / "sparse"))
     gcp = load_gcp(Path(site["gcp"]))
