@@ -11,13 +11,32 @@ gcp.json (lengths in metres, pixels with origin top-left, pixel centres at +0.5 
 
 Image names are the photos' paths relative to PHOTOS_DIR. A point needs observations in at
 least 2 registered photos to be triangulated, and the alignment at least 3 such points.
-The control points are used in a similarity fit after bundle adjustment; pycolmap 4.2 has no
-public cost for 2-D observations of fixed 3-D points outside its own tracks, so they are not
-terms of the bundle adjustment itself.
+
+How the control points are used (``register_to_gcp`` then ``adjust_to_gcps``):
+
+1. Each point is triangulated in the SfM model from its observations, and a robust similarity
+   model → ENU is fitted to the surveyed positions (the inlier points).
+2. With the model transformed into ENU by that similarity, every inlier control point becomes
+   a *constant* 3-D point of the reconstruction at its surveyed ENU position
+   (``Reconstruction.add_point3D``), observed by extra 2-D points appended to the images that
+   see it. An observation whose reprojection error (surveyed point projected into the aligned
+   camera) exceeds ``max_reproj_px`` is a mis-click or a wrong photo: it is left out, counted
+   and listed. A full bundle adjustment then runs (``pycolmap.BundleAdjustmentConfig`` with all
+   registered images, the control points in ``add_constant_point``, gauge
+   ``BundleAdjustmentGauge.UNSPECIFIED`` since the constant points fix position, rotation and
+   scale; ``create_default_bundle_adjuster(...).solve()``): tie points and poses are variable,
+   intrinsics as the mapper held them (focal constant when EXIF gave it, principal point
+   constant, distortion refined); soft-L1 loss of scale 1 px on every observation. The model
+   may so bend onto the survey where a similarity cannot.
+3. The control points and the appended 2-D points are removed again, so each image keeps
+   exactly its database keypoints as points2D (``add-photos`` continues from the database).
+   If the adjustment fails or raises the median control-point residual, the similarity-only
+   model is kept and the report says why.
 """
 from __future__ import annotations
 
 import logging
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -160,3 +179,252 @@ def register_to_gcp(rec: pycolmap.Reconstruction, gcp: GcpSet, *, threshold_m: f
     res = {n: float(r) for n, r in zip(names, a.residuals_m)}
     return GeoRegistration("gcp", gcp.origin, a, res, tuple(n for n, i in zip(names, a.inliers) if not i),
                            reason=None)
+
+
+@dataclass(frozen=True)
+class GcpObservation:
+    """One control-point observation: point and image names, (u, v) px as in gcp.json, and the
+    reprojection error (px) of the surveyed ENU position in the similarity-aligned camera
+    (inf: the point lies behind the camera)."""
+
+    point: str
+    image: str
+    uv_px: tuple[float, float]
+    error_px: float
+
+    def to_dict(self) -> dict:
+        return {"point": self.point, "image": self.image, "px": list(self.uv_px),
+                "error_px": (round(self.error_px, 2) if np.isfinite(self.error_px) else None)}
+
+
+@dataclass(frozen=True)
+class GcpAdjustment:
+    """Outcome of the control-point bundle adjustment (lengths ENU metres, image errors px).
+
+    reconstruction: the adjusted copy of the model with the control points removed again (None
+    when not used); used: it replaces the similarity-only model; reason: why not (None when
+    used); residual_{before,after}_m: control point → |re-triangulated − surveyed| (m) after
+    the similarity only / after the adjustment, both from the kept observations;
+    reproj_{before,after}_px: control point → mean reprojection error (px) of the surveyed
+    position in its kept observations; n_observations: control point → kept observations;
+    rejected: observations left out (error > max_reproj_px, or behind the camera);
+    tie_reproj_{before,after}_px: mean reprojection error of the tie points (px; after is None
+    when the adjustment did not run); ba_report: Ceres' one-line report; seconds: wall time.
+    """
+
+    reconstruction: pycolmap.Reconstruction | None
+    used: bool
+    reason: str | None
+    residual_before_m: dict[str, float]
+    residual_after_m: dict[str, float]
+    reproj_before_px: dict[str, float]
+    reproj_after_px: dict[str, float]
+    n_observations: dict[str, int]
+    rejected: tuple[GcpObservation, ...]
+    max_reproj_px: float
+    tie_reproj_before_px: float
+    tie_reproj_after_px: float | None
+    ba_report: str = ""
+    seconds: float = 0.0
+
+    @property
+    def residual_median_before_m(self) -> float:
+        return _median(self.residual_before_m)
+
+    @property
+    def residual_median_after_m(self) -> float:
+        return _median(self.residual_after_m)
+
+    def to_dict(self) -> dict:
+        """The ``gcp_ba`` entry of georef.json / report.json georegistration."""
+        per = {n: {"residual_before_m": _or_none(self.residual_before_m.get(n)),
+                   "residual_after_m": _or_none(self.residual_after_m.get(n)),
+                   "reproj_before_px": _or_none(self.reproj_before_px.get(n)),
+                   "reproj_after_px": _or_none(self.reproj_after_px.get(n)),
+                   "observations": k} for n, k in self.n_observations.items()}
+        return {"used": self.used, "reason": self.reason,
+                "residual_median_before_m": _or_none(self.residual_median_before_m),
+                "residual_median_after_m": _or_none(self.residual_median_after_m),
+                "observations_used": int(sum(self.n_observations.values())),
+                "observations_rejected": len(self.rejected), "max_reproj_px": self.max_reproj_px,
+                "rejected": [o.to_dict() for o in self.rejected],
+                "tie_reproj_before_px": _or_none(self.tie_reproj_before_px),
+                "tie_reproj_after_px": _or_none(self.tie_reproj_after_px),
+                "per_point": per, "ba_report": self.ba_report, "seconds": round(self.seconds, 3)}
+
+
+def _median(d: dict[str, float]) -> float:
+    return float(np.median(list(d.values()))) if d else float("nan")
+
+
+def _or_none(x: float | None) -> float | None:
+    return None if x is None or not np.isfinite(x) else float(x)
+
+
+def inlier_points(gcp: GcpSet, geo: GeoRegistration) -> list[ControlPoint]:
+    """The control points the similarity fit kept (triangulated and within its threshold)."""
+    return [p for p in gcp.points if p.name in geo.per_item_residual_m and p.name not in geo.outliers]
+
+
+def _reproj_px(image: pycolmap.Image, xyz: np.ndarray, uv: tuple[float, float]) -> float:
+    q = image.project_point(np.asarray(xyz, float))
+    return float("inf") if q is None else float(np.linalg.norm(np.asarray(q) - uv))
+
+
+def select_observations(rec: pycolmap.Reconstruction, point: ControlPoint, max_reproj_px: float
+                        ) -> tuple[ControlPoint, list[GcpObservation]]:
+    """Split a point's observations in registered images of rec (already in ENU) by the
+    reprojection error of its surveyed position: (point with the kept ones, rejected ones).
+    A photo named twice keeps its observation with the smaller error."""
+    by_name = {rec.images[i].name: rec.images[i] for i in rec.reg_image_ids()}
+    best: dict[str, tuple[float, tuple[float, float]]] = {}
+    rejected = []
+    for name, uv in point.observations:
+        if name not in by_name:
+            continue
+        e = _reproj_px(by_name[name], point.world_enu_m, uv)
+        if not e <= max_reproj_px:
+            rejected.append(GcpObservation(point.name, name, uv, e))
+        elif name not in best or e < best[name][0]:
+            best[name] = (e, uv)
+    kept = tuple((n, best[n][1]) for n in dict.fromkeys(n for n, _ in point.observations) if n in best)
+    return ControlPoint(point.name, point.world_enu_m, kept), rejected
+
+
+def _mean_reproj_px(rec: pycolmap.Reconstruction, point: ControlPoint) -> float:
+    by_name = {rec.images[i].name: rec.images[i] for i in rec.reg_image_ids()}
+    return float(np.mean([_reproj_px(by_name[n], point.world_enu_m, uv) for n, uv in point.observations]))
+
+
+def _residuals_m(rec: pycolmap.Reconstruction, points: list[ControlPoint]) -> dict[str, float]:
+    """Control point → |triangulated in rec − surveyed| (m; rec in ENU); untriangulable ones left out."""
+    out = {}
+    for p in points:
+        x = triangulate(rec, p)
+        if x is not None:
+            out[p.name] = float(np.linalg.norm(x - p.world_enu_m))
+    return out
+
+
+def _tie_reproj_px(rec: pycolmap.Reconstruction) -> float:
+    rec.update_point_3d_errors()
+    return float(rec.compute_mean_reprojection_error())
+
+
+def _add_control_points(rec: pycolmap.Reconstruction, points: list[ControlPoint]) -> list[int]:
+    """Add each point as a 3-D point at its surveyed ENU position, observed by 2-D points appended
+    to the images that see it; returns the new point3D ids."""
+    by_name = {rec.images[i].name: i for i in rec.reg_image_ids()}
+    ids = []
+    for p in points:
+        track = pycolmap.Track()
+        for name, uv in p.observations:
+            iid = by_name[name]
+            pts = rec.images[iid].points2D
+            pts.append(pycolmap.Point2D(np.asarray(uv, float)))
+            track.add_element(iid, len(pts) - 1)
+        ids.append(rec.add_point3D(np.asarray(p.world_enu_m, float), track))
+    return ids
+
+
+def _remove_control_points(rec: pycolmap.Reconstruction, point_ids: list[int], n_points2d: dict[int, int]) -> None:
+    """Delete the control points and truncate each image's points2D to its original count."""
+    for pid in point_ids:
+        rec.delete_point3D(pid)
+    for iid, n in n_points2d.items():
+        pts = rec.images[iid].points2D
+        del pts[n:]
+        if rec.images[iid].num_points2D() != n:
+            raise RuntimeError(f"image {rec.images[iid].name}: points2D could not be restored to {n}")
+
+
+def bundle_adjust(rec: pycolmap.Reconstruction, constant_point_ids: list[int], *, refine_focal: bool
+                  ) -> pycolmap.BundleAdjustmentSummary:
+    """Full bundle adjustment of rec in place: every registered image, its tie points variable,
+    the given points constant (they fix the gauge), intrinsics as the mapper holds them."""
+    cfg = pycolmap.BundleAdjustmentConfig()
+    for iid in rec.reg_image_ids():
+        cfg.add_image(iid)
+    for pid in constant_point_ids:
+        cfg.add_constant_point(pid)
+    cfg.fix_gauge(pycolmap.BundleAdjustmentGauge.UNSPECIFIED)
+    opts = pycolmap.BundleAdjustmentOptions()
+    opts.refine_focal_length = refine_focal
+    opts.refine_principal_point = False
+    opts.refine_extra_params = True
+    opts.print_summary = False
+    opts.ceres.loss_function_type = pycolmap.LossFunctionType.SOFT_L1
+    opts.ceres.loss_function_scale = 1.0
+    return pycolmap.create_default_bundle_adjuster(opts, cfg, rec).solve()
+
+
+def adjust_to_gcps(rec: pycolmap.Reconstruction, gcp: GcpSet, geo: GeoRegistration, *, refine_focal: bool,
+                   max_reproj_px: float = 10.0, min_points: int = 3) -> GcpAdjustment:
+    """Bundle-adjust a copy of rec (already transformed into ENU by geo's similarity) with the
+    inlier control points as constant 3-D points (see the module docstring); rec is not changed.
+
+    max_reproj_px: observations whose surveyed point reprojects farther than this (px) in the
+    aligned camera are left out and listed. The copy is used (``used``) only when the solver
+    gives a usable solution, the median control-point residual does not rise (by more than
+    1 % + 1 mm, which a converged model may show from rounding alone) and the tie
+    points' mean reprojection error stays within max(2 ×, +1 px) of before; otherwise
+    ``reason`` says why and ``reconstruction`` is None.
+    """
+    t0 = time.perf_counter()
+    if geo.method != "gcp" or geo.alignment is None:
+        raise InputError(f"{gcp.path}: the model is not aligned to the control points (method {geo.method!r})")
+    points, rejected = [], []
+    for p in inlier_points(gcp, geo):
+        kept, rej = select_observations(rec, p, max_reproj_px)
+        rejected += rej
+        if kept.observations:
+            points.append(kept)
+    if rejected:
+        logger.warning("%s: %d control-point observations reproject > %.0f px after the similarity, left out: %s",
+                       gcp.path, len(rejected), max_reproj_px,
+                       ", ".join(f"{o.point}@{o.image} {o.error_px:.0f} px" for o in rejected))
+    work = pycolmap.Reconstruction(rec)
+    tie_before = _tie_reproj_px(work)
+    before = _residuals_m(rec, points)
+    result = dict(residual_before_m=before, reproj_before_px={p.name: _mean_reproj_px(rec, p) for p in points},
+                  n_observations={p.name: len(p.observations) for p in points}, rejected=tuple(rejected),
+                  max_reproj_px=max_reproj_px, tie_reproj_before_px=tie_before)
+    n_seen = sum(len(p.observations) >= 2 for p in points)
+    if n_seen < min_points:
+        return _not_used(f"only {n_seen} control points keep 2 observations within {max_reproj_px} px "
+                         f"(need {min_points})", result, t0)
+    n_points2d = {i: work.images[i].num_points2D() for i in work.reg_image_ids()}
+    try:
+        ids = _add_control_points(work, points)
+        summary = bundle_adjust(work, ids, refine_focal=refine_focal)
+        reproj_after = {p.name: _mean_reproj_px(work, p) for p in points}
+        _remove_control_points(work, ids, n_points2d)
+    except (RuntimeError, ValueError) as e:   # pycolmap's failed checks
+        return _not_used(f"bundle adjustment failed: {e}", result, t0)
+    after = _residuals_m(work, points)
+    tie_after = _tie_reproj_px(work)
+    result |= dict(residual_after_m=after, reproj_after_px=reproj_after, tie_reproj_after_px=tie_after,
+                   ba_report=summary.brief_report().strip())
+    reason = _worse(summary, before, after, tie_before, tie_after)
+    if reason is not None:
+        return _not_used(reason, result, t0)
+    return GcpAdjustment(reconstruction=work, used=True, reason=None, seconds=time.perf_counter() - t0, **result)
+
+
+def _worse(summary: pycolmap.BundleAdjustmentSummary, before: dict[str, float], after: dict[str, float],
+           tie_before: float, tie_after: float) -> str | None:
+    """Why the adjusted model must not replace the similarity-only one (None: it may)."""
+    if not summary.is_solution_usable():
+        return f"bundle adjustment gave no usable solution ({summary.termination_type})"
+    if _median(after) > 1.01 * _median(before) + 1e-3 or len(after) < len(before):   # 1 % + 1 mm: rounding
+        return (f"bundle adjustment raised the median control-point residual "
+                f"({_median(before):.3f} → {_median(after):.3f} m)")
+    if tie_after > max(2.0 * tie_before, tie_before + 1.0):
+        return f"bundle adjustment raised the tie points' reprojection error ({tie_before:.2f} → {tie_after:.2f} px)"
+    return None
+
+
+def _not_used(reason: str, result: dict, t0: float) -> GcpAdjustment:
+    logger.warning("control points not used in the bundle adjustment: %s; keeping the similarity-only model", reason)
+    fields = dict(residual_after_m={}, reproj_after_px={}, tie_reproj_after_px=None) | result
+    return GcpAdjustment(reconstruction=None, used=False, reason=reason, seconds=time.perf_counter() - t0, **fields)

@@ -7,7 +7,8 @@ MODEL/ layout (docs in sitelens/reconstruct/__init__.py):
   images/        symlinks to the photos under their relative names
   points.ply     coloured points (same frame as sparse/); points.las (ENU metres; only when geo-registered)
   cameras.json   per registered image: file, capture time, pose, intrinsics, thumbnail
-  georef.json    site origin (WGS84) and the similarity enu_from_sfm with residuals
+  georef.json    site origin (WGS84) and the similarity enu_from_sfm with residuals; with --gcp
+                 also the control points' bundle adjustment (gcp_in_ba, gcp_ba: residuals before/after)
   report.json    counts, errors, georegistration, seconds per stage, unregistered photos + reasons
 """
 from __future__ import annotations
@@ -28,7 +29,7 @@ from tqdm import tqdm
 
 from sitelens.errors import InputError
 from sitelens.reconstruct import export, sfm
-from sitelens.reconstruct.gcp import GcpSet, check_images, load_gcp, register_to_gcp
+from sitelens.reconstruct.gcp import GcpSet, adjust_to_gcps, check_images, load_gcp, register_to_gcp
 from sitelens.reconstruct.georegister import GeoRegistration, none_registration, register_to_gps
 
 logger = logging.getLogger(__name__)
@@ -157,11 +158,39 @@ def _gps_residuals(rec: pycolmap.Reconstruction, geo: GeoRegistration, names: li
     return out
 
 
+def _gcp_bundle_adjust(rec: pycolmap.Reconstruction, gcp: GcpSet | None, geo: GeoRegistration, geo_doc: dict,
+                       refine_focal: bool) -> tuple[pycolmap.Reconstruction, dict]:
+    """rec in ENU after the similarity → (model to write, georegistration dict). With control
+    points, their bundle adjustment replaces rec when it is used (``gcp_in_ba``), and
+    ``residual_median_m``/``per_item_residual_m`` become the after-adjustment residuals;
+    otherwise rec and the similarity's residuals stay, with the reason."""
+    if geo.method != "gcp":
+        return rec, geo_doc
+    if gcp is None:
+        return rec, geo_doc | {"gcp_in_ba": False, "gcp_ba": {"used": False, "reason": "not asked (gcp_in_ba=False)"}}
+    adj = adjust_to_gcps(rec, gcp, geo, refine_focal=refine_focal)
+    doc = geo_doc | {"gcp_in_ba": adj.used, "gcp_ba": adj.to_dict()}
+    if not adj.used:
+        return rec, doc
+    after = adj.residual_after_m
+    doc |= {"residual_median_m": adj.residual_median_after_m, "residual_max_inlier_m": max(after.values()),
+            "per_item_residual_m": after, "per_item_residual_similarity_m": geo_doc["per_item_residual_m"],
+            "residual_median_similarity_m": geo_doc["residual_median_m"],
+            "notes": list(geo_doc.get("notes", [])) + [
+                "control points in the bundle adjustment: the model was adjusted onto them after the "
+                "similarity enu_from_sfm, which maps the SfM frame only approximately"]}
+    return adj.reconstruction, doc
+
+
 def write_model(work: Path, rec: pycolmap.Reconstruction, scan: sfm.PhotoScan, geo: GeoRegistration,
-                report: dict) -> None:
-    """Apply the georeference to rec (in place) and write sparse/, PLY, LAS, cameras.json, georef.json."""
+                report: dict, *, gcp: GcpSet | None = None, refine_focal: bool = False) -> None:
+    """Apply the georeference to rec (in place) — with control points (``gcp``), then their bundle
+    adjustment on a copy, which is written instead when used — and write sparse/, PLY, LAS,
+    cameras.json, georef.json; report["georegistration"] is set to georef.json's content."""
     if geo.alignment is not None:
         rec.transform(geo.alignment.as_sim3d())
+    rec, geo_doc = _gcp_bundle_adjust(rec, gcp, geo, geo.to_dict(), refine_focal)
+    report["georegistration"] = geo_doc
     sparse = work / "sparse"
     sparse.mkdir(exist_ok=True)
     rec.write_binary(str(sparse))
@@ -174,17 +203,20 @@ def write_model(work: Path, rec: pycolmap.Reconstruction, scan: sfm.PhotoScan, g
     cams = export.camera_entries(rec, metas, frame=frame, thumbs_dir=work / "thumbs", model_dir=work)
     export.write_json(work / "cameras.json", {"frame": frame, "origin": geo.origin.to_dict() if geo.origin else None,
                                              "images": cams})
-    export.write_json(work / "georef.json", geo.to_dict())
+    export.write_json(work / "georef.json", geo_doc)
     report.update(export.model_stats(rec))
 
 
 def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm.SfmOptions(), *,
-                gcp_path: Path | None = None, gps_threshold_m: float = 15.0) -> ReconstructResult:
+                gcp_path: Path | None = None, gps_threshold_m: float = 15.0, gcp_in_ba: bool = True
+                ) -> ReconstructResult:
     """Run SfM on every photo under photos_dir and write MODEL (see module docstring).
 
     Built in a sibling temp folder and renamed into place at the end: a failed run leaves an
     existing model_dir untouched. Raises InputError for an unusable folder; a run that
     registers fewer than 2 photos raises InputError naming why, with nothing written.
+    gcp_in_ba: with gcp_path, put the control points in a bundle adjustment after the
+    similarity (False: similarity only, for comparison).
     """
     photos_dir, model_dir = Path(photos_dir), Path(model_dir)
     if model_dir.resolve() == photos_dir.resolve() or photos_dir.resolve() in model_dir.resolve().parents:
@@ -274,7 +306,7 @@ def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm
             "photos_without_gps": [n for n, m in zip(scan.names, scan.photos) if not m.has_gps],
             "georegistration": geo.to_dict(),
         }
-        write_model(work, rec, scan, geo, report)
+        write_model(work, rec, scan, geo, report, gcp=gcp if gcp_in_ba else None, refine_focal=refine)
         stages.done()
         report["seconds_per_stage"] = stages.seconds
         report["seconds_total"] = round(time.perf_counter() - t_all, 3)

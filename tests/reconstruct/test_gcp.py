@@ -50,3 +50,167 @@ def test_unknown_photo_and_missing_file(tmp_path):
         check_images(g, {"a.jpg"})
     with pytest.raises(InputError, match="no such"):
         load_gcp(tmp_path / "none.json")
+
+
+# --- control points in the bundle adjustment (synthetic site, pycolmap) ---------------------------
+
+N_BASE = 27      # photos in the gcp model; the other 3 of 30 are added with add-photos
+
+
+@pytest.fixture(scope="module")
+def site(tmp_path_factory):
+    from sitelens.synth.photos import write_photo_site
+
+    root = tmp_path_factory.mktemp("gcp-ba")
+    write_photo_site(root / "site", seed=3, n_views=30, width=400, height=300)
+    photos = sorted((root / "site" / "images").glob("*.jpg"))
+    base = root / "base"
+    base.mkdir()
+    for p in photos[:N_BASE]:
+        (base / p.name).symlink_to(p)
+    doc = json.loads((root / "site" / "gcp.json").read_text())
+    keep = {p.name for p in photos[:N_BASE]}
+    for p in doc["points"]:
+        p["observations"] = [o for o in p["observations"] if o["image"] in keep]
+    (root / "gcp.json").write_text(json.dumps(doc))
+    return {"root": root, "base": base, "gcp": root / "gcp.json", "new": photos[N_BASE:],
+            "truth": json.loads((root / "site" / "truth.json").read_text())}
+
+
+@pytest.fixture(scope="module")
+def gcp_model(site):
+    from sitelens.reconstruct.pipeline import reconstruct
+    from sitelens.reconstruct.sfm import SfmOptions
+
+    return reconstruct(site["base"], site["root"] / "model", SfmOptions(max_num_features=2000, seed=1),
+                       gcp_path=site["gcp"])
+
+
+def _centres(rec) -> dict:
+    return {rec.images[i].name: rec.images[i].projection_center() for i in rec.reg_image_ids()}
+
+
+def _assert_points2d_match_database(model_dir) -> None:
+    import pycolmap
+
+    rec = pycolmap.Reconstruction(str(model_dir / "sparse"))
+    db = pycolmap.Database.open(str(model_dir / "database.db"))
+    try:
+        for i in rec.reg_image_ids():
+            assert rec.images[i].num_points2D() == db.num_keypoints_for_image(i), rec.images[i].name
+    finally:
+        db.close()
+
+
+def test_gcp_in_bundle_adjustment_places_cameras(site, gcp_model):
+    from sitelens.reconstruct.georegister import EnuOrigin
+
+    truth, rep = site["truth"], gcp_model.report
+    g = rep["georegistration"]
+    assert rep["images_registered"] >= N_BASE - 1
+    assert g["method"] == "gcp" and g["gcp_in_ba"] is True and g["gcp_ba"]["used"] is True
+    ba = g["gcp_ba"]
+    assert g["residual_median_m"] == pytest.approx(ba["residual_median_after_m"])
+    assert ba["residual_median_after_m"] <= ba["residual_median_before_m"]
+    assert g["residual_median_similarity_m"] == pytest.approx(ba["residual_median_before_m"], rel=0.05)
+    assert ba["observations_rejected"] == 0 and ba["observations_used"] > 3 * 3
+    assert ba["tie_reproj_after_px"] < 1.0
+    assert all(v["reproj_after_px"] < 2.0 for v in ba["per_point"].values())
+    assert json.loads((gcp_model.model_dir / "georef.json").read_text()) == json.loads(json.dumps(g))
+    cams = json.loads((gcp_model.model_dir / "cameras.json").read_text())
+    mo, to = EnuOrigin(**cams["origin"]), EnuOrigin(**truth["origin"])
+    tc = {v["image"]: np.array(v["center_enu_m"]) for v in truth["views"]}
+    c = to.to_enu(mo.to_wgs84(np.array([e["center_m"] for e in cams["images"]])))
+    err = np.linalg.norm(c - np.array([tc[e["image"]] for e in cams["images"]]), axis=1)
+    assert err.mean() / truth["scene_extent_m"] < 0.002
+
+
+def test_gcp_model_keeps_database_keypoints_and_add_photos_runs(site, gcp_model, tmp_path):
+    import shutil
+
+    from sitelens.reconstruct.extend import add_photos
+
+    _assert_points2d_match_database(gcp_model.model_dir)
+    m = tmp_path / "model"
+    shutil.copytree(gcp_model.model_dir, m, symlinks=True)
+    res = add_photos(m, site["new"])
+    assert len(res.report["added"]) >= 2
+    _assert_points2d_match_database(m)
+
+
+def _edited(gcp, name: str, image: str, du_px: float | None):
+    """gcp with point ``name``'s observation in ``image`` moved du_px to the right (None: dropped)."""
+    from sitelens.reconstruct.gcp import ControlPoint, GcpSet
+
+    pts = []
+    for p in gcp.points:
+        obs = p.observations
+        if p.name == name:
+            obs = tuple((n, uv if n != image else (uv[0] + du_px, uv[1])) for n, uv in obs
+                        if n != image or du_px is not None)
+        pts.append(ControlPoint(p.name, p.world_enu_m, obs))
+    return GcpSet(gcp.path, gcp.origin, tuple(pts))
+
+
+def test_wrong_observation_is_rejected_not_bending_the_model(site, gcp_model):
+    import pycolmap
+
+    from sitelens.reconstruct.gcp import adjust_to_gcps, register_to_gcp
+
+    rec = pycolmap.Reconstruction(str(gcp_model.model_dir / "sparse"))      # in ENU
+    gcp = load_gcp(site["gcp"])
+    reg = {rec.images[i].name for i in rec.reg_image_ids()}
+    p = max(gcp.points, key=lambda q: sum(n in reg for n, _ in q.observations))
+    image = next(n for n, _ in p.observations if n in reg)
+
+    def adjust(g, **kw):
+        return adjust_to_gcps(rec, g, register_to_gcp(rec, g), refine_focal=gcp_model.report["refine_focal"], **kw)
+
+    bad, dropped = _edited(gcp, p.name, image, 200.0), _edited(gcp, p.name, image, None)
+    adj, ref = adjust(bad), adjust(dropped)
+    assert adj.used and ref.used
+    assert [(o.point, o.image) for o in adj.rejected] == [(p.name, image)] and not ref.rejected
+    assert 190 < adj.rejected[0].error_px < 210
+    d = adj.to_dict()
+    assert d["observations_rejected"] == 1 and d["rejected"][0]["image"] == image
+    assert d["per_point"][p.name]["observations"] == ref.to_dict()["per_point"][p.name]["observations"]
+    a, b = _centres(adj.reconstruction), _centres(ref.reconstruction)
+    assert max(np.linalg.norm(a[n] - b[n]) for n in a) < 1e-6          # as if it had not been there
+    # accepted, the same observation pulls its camera (≈ 4 cm here, soft-L1 loss) and stays 10+ px off
+    forced = adjust(bad, max_reproj_px=1e4)
+    assert not forced.rejected and forced.reproj_after_px[p.name] > 10.0
+    assert np.linalg.norm(_centres(forced.reconstruction)[image] - b[image]) > 0.01
+
+
+def test_too_few_observations_keep_the_similarity_model(site, gcp_model):
+    import pycolmap
+
+    from sitelens.reconstruct.gcp import adjust_to_gcps, register_to_gcp
+
+    rec = pycolmap.Reconstruction(str(gcp_model.model_dir / "sparse"))
+    gcp = load_gcp(site["gcp"])
+    adj = adjust_to_gcps(rec, gcp, register_to_gcp(rec, gcp), refine_focal=False, max_reproj_px=1e-3)
+    assert not adj.used and adj.reconstruction is None and "control points keep" in adj.reason
+    d = adj.to_dict()
+    assert d["used"] is False and d["observations_used"] == 0 and d["observations_rejected"] > 10
+
+
+def test_pipeline_keeps_similarity_model_when_ba_is_not_used(site, gcp_model, monkeypatch):
+    import dataclasses
+
+    import pycolmap
+
+    from sitelens.reconstruct import pipeline
+    from sitelens.reconstruct.gcp import adjust_to_gcps, register_to_gcp
+
+    rec = pycolmap.Reconstruction(str(gcp_model.model_dir / "sparse"))
+    gcp = load_gcp(site["gcp"])
+    geo = register_to_gcp(rec, gcp)
+
+    def refuse(*a, **k):
+        return dataclasses.replace(adjust_to_gcps(*a, **k), used=False, reconstruction=None, reason="worse")
+
+    monkeypatch.setattr(pipeline, "adjust_to_gcps", refuse)
+    out, doc = pipeline._gcp_bundle_adjust(rec, gcp, geo, geo.to_dict(), False)
+    assert out is rec and doc["gcp_in_ba"] is False and doc["gcp_ba"]["reason"] == "worse"
+    assert doc["residual_median_m"] == geo.to_dict()["residual_median_m"]
