@@ -95,13 +95,28 @@ def _camera_for(meta: PhotoMeta, db: pycolmap.Database) -> int | None:
     return None
 
 
+def extraction_options(report: dict, *, seed: int) -> sfm.SfmOptions:
+    """SIFT settings for new photos: the model's own (report.json "extraction"), so that new and
+    old keypoints are alike; sitelens' defaults for models written before it was recorded.
+
+    (Extracting new photos without SIFT's 2×-upsampled first octave was tried to make adding
+    cheaper: 3.5× faster extraction, but only 2 of Lund's 10 photos were added, against 10.)
+    """
+    ex = report.get("extraction") or {}
+    d = sfm.SfmOptions()
+    return sfm.SfmOptions(seed=seed, max_num_features=int(ex.get("max_num_features", d.max_num_features)),
+                          max_image_size=int(ex.get("max_image_size", d.max_image_size)),
+                          first_octave=int(ex.get("first_octave", d.first_octave)))
+
+
 def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_neighbors: int = 3, seed: int = 0,
                gps_check_m: float = 50.0) -> AddPhotosResult:
     """Register ``photos`` into the model at model_dir; the folder is replaced only on success.
 
     neighbors: registered photos each new one is matched against; new_neighbors: other new
     photos each is matched against (its nearest by GPS, and as many next ones in name order),
-    which is what triangulates the part of the site only the new photos see. A new photo whose registered
+    which is what triangulates the part of the site only the new photos see. New photos are
+    extracted with the model's own SIFT settings (``extraction_options``). A new photo whose registered
     camera lies more than ``gps_check_m`` from its own GPS fix (georeferenced models) is taken
     out again as a mis-registration. Raises SiteError for a folder that is not a model and
     InputError when no new photo is readable.
@@ -155,7 +170,7 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
             if dst.is_symlink() or dst.exists():
                 dst.unlink()
             dst.symlink_to(m.path.resolve())
-        opts = sfm.SfmOptions(seed=seed)
+        opts = extraction_options(report, seed=seed)
         db = pycolmap.Database.open(str(db_path))
         cam_of = {n: _camera_for(m, db) for n, m in metas.items()}
         db.close()
@@ -170,6 +185,7 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
                 eo = pycolmap.FeatureExtractionOptions()
                 eo.max_image_size = opts.max_image_size
                 eo.sift.max_num_features = opts.max_num_features
+                eo.sift.first_octave = opts.first_octave
                 pycolmap.extract_features(db_path, image_dir, image_names=group, camera_mode=pycolmap.CameraMode.SINGLE,
                                           reader_options=ro, extraction_options=eo)
         seconds["extract"] = round(time.perf_counter() - t, 3)
@@ -299,6 +315,8 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         seconds["export"] = round(time.perf_counter() - t, 3)
         seconds_total = round(time.perf_counter() - t0, 3)
         add_report = {"added": added, "not_added": not_added, "also_registered_from_before": also,
+                      "extraction": {"max_num_features": opts.max_num_features, "max_image_size": opts.max_image_size,
+                                     "first_octave": opts.first_octave},
                       "seconds_per_stage": seconds, "seconds_total": seconds_total,
                       "peak_memory_mb": round(peak_memory_mb(), 1), **export.model_stats(new_rec)}
         report.update(export.model_stats(new_rec))

@@ -296,6 +296,8 @@ def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm
             "images_total": len(names) + len(scan.rejected),
             "matcher": matcher,
             "camera_model": options.camera_model,
+            "extraction": {"max_num_features": options.max_num_features, "max_image_size": options.max_image_size,
+                           "first_octave": options.first_octave},
             "refine_focal": refine,
             "gps_prior_in_ba": gps_prior,
             "mapping_attempts": attempts,

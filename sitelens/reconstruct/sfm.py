@@ -42,6 +42,7 @@ class SfmOptions:
     matcher: str = "auto"
     max_num_features: int = 8192
     max_image_size: int = 3200
+    first_octave: int = -1                    # SIFT's first octave: -1 upsamples 2× (COLMAP's default)
     camera_model: str = "SIMPLE_RADIAL"
     refine_focal: bool | None = None          # None: refine only when EXIF gave no focal prior
     init_min_tri_angle_deg: float = 4.0
@@ -142,6 +143,7 @@ def extract(db_path: Path, image_dir: Path, scan: PhotoScan, names: list[str], o
         eo.num_threads = opts.num_threads
         eo.max_image_size = opts.max_image_size
         eo.sift.max_num_features = opts.max_num_features
+        eo.sift.first_octave = opts.first_octave
         logger.info("camera %s %s %dx%d f=%.1f px (%s): %d photos", make, model, w, h, f, source, len(group))
         pycolmap.extract_features(db_path, image_dir, image_names=group, camera_mode=pycolmap.CameraMode.SINGLE,
                                   reader_options=ro, extraction_options=eo)

@@ -78,6 +78,9 @@ def test_add_photos_keeps_georeference(model):
     assert sorted(a["image"] for a in r["added"]) == ["11.jpg", "12.jpg"]
     assert {a["image"]: a["neighbours_by"] for a in r["added"]} == {"11.jpg": "gps", "12.jpg": "all_registered"}
     assert [a["reason"] for a in r["not_added"]][0].startswith("not an image")
+    # new photos get the model's own SIFT settings, not the defaults
+    assert r["extraction"] == {"max_num_features": OPTS.max_num_features, "max_image_size": OPTS.max_image_size,
+                               "first_octave": OPTS.first_octave}
     after = {e["image"]: e["center_m"] for e in json.loads((m / "cameras.json").read_text())["images"]}
     assert len(after) == 8
     moved = max(np.linalg.norm(np.subtract(after[k], before[k])) for k in before)

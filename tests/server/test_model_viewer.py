@@ -1,0 +1,230 @@
+"""The model viewer (``sitelens view``): what it serves and refuses, its errors, and a real browser on a real model."""
+from __future__ import annotations
+
+import json
+import re
+import shutil
+import struct
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from sitelens.cli import main
+from sitelens.errors import FormatError, InputError
+from sitelens.server.model_viewer import CHROMIUM, CHROMIUM_ARGS, create_model_app
+from sitelens.server.web import WEB_ROOT
+
+ROOT = Path(__file__).resolve().parents[2]
+FIX = ROOT / "tests" / "fixtures" / "photos_small"
+VENDOR = WEB_ROOT / "vendor" / "three"
+
+
+def write_ply(path: Path, xyz: np.ndarray, rgb: np.ndarray) -> None:
+    """Binary little-endian PLY as Open3D writes it: double x y z, uchar red green blue."""
+    head = (f"ply\nformat binary_little_endian 1.0\nelement vertex {len(xyz)}\n"
+            "property double x\nproperty double y\nproperty double z\n"
+            "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n").encode()
+    body = b"".join(struct.pack("<dddBBB", *p, *c) for p, c in zip(xyz.tolist(), rgb.tolist()))
+    path.write_bytes(head + body)
+
+
+def ply_vertex_count(path: Path) -> int:
+    head = path.read_bytes()[:2000].split(b"end_header")[0].decode("ascii", "replace")
+    return int(re.search(r"element vertex (\d+)", head).group(1))
+
+
+def _camera(name: str, centre: list[float]) -> dict:
+    K = [[500.0, 0.0, 320.0], [0.0, 500.0, 240.0], [0.0, 0.0, 1.0]]
+    R = [[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]]      # looking north, image up = ENU up
+    return {"image": name, "file": f"/photos/{name}", "capture_time": "2024-05-03T10:00:00", "frame": "enu",
+            "center_m": centre, "R_world_from_cam": R, "R_cam_from_world": np.array(R).T.tolist(),
+            "t_cam_from_world": [0.0, 0.0, 0.0],
+            "intrinsics": {"model": "SIMPLE_RADIAL", "width": 640, "height": 480, "params": [500, 320, 240, 0], "K": K},
+            "gps": None, "points_observed": 10, "thumbnail": f"thumbs/{name}.jpg"}
+
+
+@pytest.fixture
+def fake_model(tmp_path) -> Path:
+    """A hand-made model folder: 50 points, 2 cameras with thumbnails, a report with a NaN, a secret next to it."""
+    m = tmp_path / "model"
+    (m / "thumbs").mkdir(parents=True)
+    (m / "sparse").mkdir()
+    rng = np.random.default_rng(0)
+    write_ply(m / "points.ply", rng.uniform(-5, 5, (50, 3)) + [0, 10, 0], rng.integers(0, 255, (50, 3)))
+    cams = [_camera("a.jpg", [0.0, 0.0, 1.5]), _camera("b.jpg", [2.0, 0.0, 1.5])]
+    (m / "cameras.json").write_text(json.dumps({"frame": "enu", "origin": None, "images": cams}))
+    (m / "report.json").write_text('{"images_registered": 2, "images_total": 3, "points": 50, '
+                                   '"mean_reprojection_error_px": NaN, "georegistration": {"method": "none"}}')
+    for n in ("a.jpg", "b.jpg"):
+        shutil.copy(FIX / "05.jpg", m / "thumbs" / f"{n}.jpg")
+    (m / "database.db").write_bytes(b"sqlite")
+    (m / "sparse" / "images.bin").write_bytes(b"bin")
+    (tmp_path / "secret.txt").write_text("not yours")
+    (m / "thumbs" / "link.jpg").symlink_to(tmp_path / "secret.txt")
+    return m
+
+
+@pytest.fixture
+def client(fake_model):
+    with TestClient(create_model_app(fake_model)) as c:
+        yield c
+
+
+def test_serves_the_page_assets_and_model_files(client, fake_model):
+    r = client.get("/")
+    assert r.status_code == 200 and r.headers["content-type"].startswith("text/html")
+    assert "<title>sitelens model · model</title>" in r.text and "/static/model.js" in r.text
+    imports = json.loads(re.search(r'<script type="importmap">(.*?)</script>', r.text, re.S).group(1))["imports"]
+    assert client.get(imports["three"]).headers["content-type"].startswith("text/javascript")
+    for rel in ("controls/OrbitControls.js", "loaders/PLYLoader.js"):
+        assert client.get(imports["three/addons/"] + rel).status_code == 200, rel
+    assert client.get("/static/vendor/three/build/three.core.js").status_code == 200   # imported by three.module.js
+    assert client.get("/static/model.js").headers["content-type"].startswith("text/javascript")
+    assert client.get("/static/model.css").headers["content-type"].startswith("text/css")
+    assert client.get("/model/points.ply").content == (fake_model / "points.ply").read_bytes()
+    cams = client.get("/model/cameras.json").json()
+    assert [e["image"] for e in cams["images"]] == ["a.jpg", "b.jpg"]
+    r = client.get("/model/report.json")
+    assert r.status_code == 200 and r.json()["mean_reprojection_error_px"] is None   # NaN → null
+    r = client.get("/model/" + cams["images"][0]["thumbnail"])
+    assert r.status_code == 200 and r.headers["content-type"] == "image/jpeg"
+
+
+def test_nothing_else_is_served(client):
+    for bad in ("/model/database.db", "/model/sparse/images.bin", "/model/georef.json", "/model/",
+                "/model/thumbs/..%2fcameras.json", "/model/thumbs/%2e%2e/%2e%2e/secret.txt",
+                "/model/thumbs/link.jpg", "/model/thumbs/%2fetc%2fpasswd", "/model/thumbs/", "/model/..%2f..%2fsecret.txt",
+                "/static/live.html", "/static/live.js", "/static/vendor/..%2flive.js", "/static/..%2fserver%2fapp.py",
+                "/static/vendor/three/%2e%2e/%2e%2e/%2e%2e/server/app.py", "/static/vendor/", "/static/%00model.js",
+                "/sites/demo/live", "/api/health", "/docs", "/etc/passwd"):
+        assert client.get(bad).status_code == 404, bad
+    assert client.post("/model/cameras.json").status_code == 405
+
+
+def test_a_missing_file_is_a_404_naming_it(client, fake_model):
+    (fake_model / "report.json").unlink()
+    (fake_model / "thumbs" / "b.jpg.jpg").unlink()
+    r = client.get("/model/report.json")
+    assert r.status_code == 404 and r.json()["detail"] == "report.json is not in the model folder"
+    r = client.get("/model/thumbs/b.jpg.jpg")
+    assert r.status_code == 404 and r.json()["detail"] == "thumbs/b.jpg.jpg is not in the model folder"
+    assert client.get("/").status_code == 200                  # the page copes without report.json
+
+
+def test_not_a_model_folder(tmp_path, fake_model, capsys):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(InputError, match=r"empty: not a model folder: points\.ply and cameras\.json missing"):
+        create_model_app(empty)
+    (fake_model / "cameras.json").write_text("{not json")
+    with pytest.raises(FormatError, match=r"cameras\.json: not valid JSON"):
+        create_model_app(fake_model)
+    for argv, what in ((["view", str(empty)], "points.ply and cameras.json missing"),
+                       (["view", str(tmp_path / "nowhere"), "--screenshot", str(tmp_path / "x.png")], "no such model folder"),
+                       (["view", str(fake_model)], "not valid JSON")):
+        assert main(argv) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.count("\n") == 0 and err.startswith("sitelens: error: ") and what in err, err
+    assert not (tmp_path / "x.png").exists()
+
+
+def test_vendored_three_is_package_data_and_nothing_is_fetched_from_outside():
+    globs = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]["sitelens"]
+    pkg = ROOT / "sitelens"
+    shipped = {p for g in globs for p in pkg.glob(g) if p.is_file()}
+    vendored = [p for p in VENDOR.rglob("*") if p.is_file()]
+    assert {"LICENSE", "SOURCE.md", "three.module.js", "three.core.js", "OrbitControls.js", "PLYLoader.js"} <= \
+        {p.name for p in vendored}
+    assert set(vendored) <= shipped and (WEB_ROOT / "model.js") in shipped
+    assert "0.187.0" in (VENDOR / "SOURCE.md").read_text() and "MIT License" in (VENDOR / "LICENSE").read_text()
+    for page in ("model.html", "model.js", "model.css"):
+        assert not re.search(r"(?<![\w/])(https?:)?//[a-z0-9.-]+\.[a-z]{2,}/", (WEB_ROOT / page).read_text()), page
+
+
+# ---------- a real browser on a model of the 8 Lund photos ----------
+
+@pytest.fixture(scope="module")
+def real_model(tmp_path_factory) -> Path:
+    from sitelens.reconstruct.pipeline import reconstruct
+    from sitelens.reconstruct.sfm import SfmOptions
+
+    out = tmp_path_factory.mktemp("viewer") / "model"
+    reconstruct(FIX, out, SfmOptions(max_num_features=2500, max_image_size=640, seed=1))
+    return out
+
+
+@pytest.mark.skipif(not CHROMIUM.exists(), reason="Debian's chromium is not installed (make setup)")
+def test_browser_shows_points_frustums_and_photos(real_model, tmp_path):
+    from PIL import Image
+    from playwright.sync_api import sync_playwright
+
+    from sitelens.server.model_viewer import serve_model_in_background
+
+    cams = json.loads((real_model / "cameras.json").read_text())["images"]
+    names = [e["image"] for e in cams]
+    n_points = ply_vertex_count(real_model / "points.ply")
+    assert len(names) >= 6 and n_points > 50
+    url, stop = serve_model_in_background(real_model)
+    try:
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS)
+            page = browser.new_page(viewport={"width": 1200, "height": 760})
+            errors: list[str] = []
+            page.on("pageerror", lambda e: errors.append(str(e)))
+            page.goto(url + "/")
+            page.wait_for_function("window.sitelensViewer && (sitelensViewer.ready || sitelensViewer.error)",
+                                   timeout=30000)
+            assert page.evaluate("sitelensViewer.error") is None
+            assert page.evaluate("sitelensViewer.frustums") == len(names)
+            assert page.evaluate("sitelensViewer.points") == n_points
+            assert page.locator("#photos li").count() == len(names)
+            stats = page.locator("#stats").inner_text()
+            assert f"{len(names)}/8 photos registered" in stats and "gps" in stats, stats
+            shot = tmp_path / "scene.png"
+            page.locator("#canvas").screenshot(path=str(shot))
+            px = np.asarray(Image.open(shot).convert("RGB"), dtype=float)
+            assert px.std() > 8 and len(np.unique(px.reshape(-1, 3), axis=0)) > 200   # not a blank canvas
+
+            name = names[len(names) // 2]
+            assert page.evaluate("(n) => sitelensViewer.select(n)", name) is True
+            assert page.locator("#photo").is_visible()
+            assert page.locator("#photo-name").inner_text() == name
+            entry = next(e for e in cams if e["image"] == name)
+            assert page.locator("#photo-img").get_attribute("src") == "/model/" + entry["thumbnail"]
+            assert "m · N" in page.locator("#photo-info").inner_text()              # ENU position shown
+            assert page.locator("#photos li.selected").get_attribute("data-image") == name
+            page.wait_for_function("!sitelensViewer.animating", timeout=10000)
+            assert page.evaluate("(n) => sitelensViewer.select(n)", "no-such.jpg") is False
+
+            other = names[0]                                       # a list entry selects too
+            page.locator(f"#photos li[data-image='{other}']").click()
+            assert page.evaluate("sitelensViewer.selected") == other
+            page.wait_for_function("!sitelensViewer.animating", timeout=10000)
+            page.keyboard.press("Escape")                            # back to the whole scene, then click a frustum
+            page.wait_for_function("!sitelensViewer.animating && !sitelensViewer.selected", timeout=10000)
+            pt = page.evaluate("(n) => sitelensViewer.screenOf(n)", name)
+            box = page.locator("#canvas").bounding_box()
+            page.mouse.click(box["x"] + pt["x"], box["y"] + pt["y"])
+            assert page.evaluate("sitelensViewer.selected") in names
+            assert errors == []
+            browser.close()
+    finally:
+        stop()
+
+
+@pytest.mark.skipif(not CHROMIUM.exists(), reason="Debian's chromium is not installed (make setup)")
+def test_cli_screenshot(real_model, tmp_path, capsys):
+    from PIL import Image
+
+    png = tmp_path / "viewer.png"
+    name = json.loads((real_model / "cameras.json").read_text())["images"][0]["image"]
+    assert main(["view", str(real_model), "--screenshot", str(png), "--size", "800x500", "--select", name,
+                 "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["selected"] == name and res["frustums"] >= 6
+    assert Image.open(png).size == (800, 500)
+    assert main(["view", str(real_model), "--screenshot", str(png), "--select", "nope.jpg"]) == 2
+    assert "nope.jpg" in capsys.readouterr().err
