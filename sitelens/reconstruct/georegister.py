@@ -246,6 +246,56 @@ def refine_upright(T0: np.ndarray, src: np.ndarray, dst: np.ndarray, x_axes_mode
     return UprightFit(T, used, sigma_roll, sh, sv)
 
 
+def _mean_up_z(T: np.ndarray, up_model: np.ndarray) -> float:
+    """Up component (ENU) of the cameras' mean up direction under T."""
+    u = T[:3, :3] @ up_model
+    return float(u[2] / np.linalg.norm(u))
+
+
+def _with_gravity(T: np.ndarray, inl: np.ndarray, src: np.ndarray, dst: np.ndarray, x_axes: np.ndarray,
+                  up_model: np.ndarray | None, threshold_m: float, rng: np.random.Generator,
+                  notes: list[str]) -> tuple[np.ndarray, np.ndarray, str]:
+    """The 7-DOF GPS fit T, refined by the horizon of upright photos (``refine_upright``).
+
+    GPS fixes along a street barely fix the rotation about it: the 7-DOF fit can come out
+    turned, even upside down, where the photos' horizons cannot be level. The levelled 4-DOF
+    fit (cameras' mean up → ENU up) is then tried as a second start; the refined fit that
+    keeps more photos upright and more GPS fixes within threshold wins (the 7-DOF one on a tie).
+    Without an upright cue, a 7-DOF fit that leaves the cameras' mean up pointing down is
+    replaced by the levelled fit. Returns (T, inliers, method) and appends to notes.
+    """
+    starts = [("sim3", T, inl)]
+    if up_model is not None:
+        try:
+            T_l, inl_l = _levelled_4dof(src, dst, up_model, threshold_m, rng)
+            starts.append(("levelled", T_l, inl_l))
+        except ValueError:
+            pass
+    best = None
+    for label, T0, inl0 in starts:
+        if inl0.sum() < 3:
+            continue
+        up = refine_upright(T0, src[inl0], dst[inl0], x_axes[inl0])
+        if up is None:
+            continue
+        inl_up = _residuals(up.enu_from_model, src, dst) < threshold_m
+        score = int(up.used.sum()) + int(inl_up.sum())
+        if best is None or score > best[0]:
+            best = (score, label, up, inl_up)
+    if best is not None:
+        _, label, up, inl_up = best
+        notes.append(f"horizon of {int(up.used.sum())} upright photos held level (tilt σ {up.roll_sigma_deg:.2f}°); "
+                     f"GPS weights σ_h {up.sigma_h_m:.2f} m, σ_v {up.sigma_v_m:.2f} m"
+                     + ("; started from the levelled fit (the 7-DOF fit left the photos tilted)"
+                        if label == "levelled" else ""))
+        return up.enu_from_model, inl_up, "sim3_upright"
+    notes.append("photos not held upright (horizons spread or tilted): no gravity prior")
+    if up_model is not None and len(starts) > 1 and _mean_up_z(T, up_model) < 0 and starts[1][2].sum() >= 3:
+        notes.append("the 7-DOF fit turned the cameras upside down: levelled by the cameras' up direction instead")
+        return starts[1][1], starts[1][2], "levelled_4dof"
+    return T, inl, "sim3_ransac"
+
+
 def align_similarity(points_model: np.ndarray, points_enu: np.ndarray, *, threshold_m: float,
                      up_model: np.ndarray | None = None, x_axes_model: np.ndarray | None = None,
                      seed: int = 0) -> Alignment:
@@ -289,15 +339,8 @@ def align_similarity(points_model: np.ndarray, points_enu: np.ndarray, *, thresh
             inl = _residuals(T, src, dst) < threshold_m
         method = "sim3_ransac"
         if x_axes_model is not None and inl.sum() >= 3:
-            up = refine_upright(T, src[inl], dst[inl], np.asarray(x_axes_model, float)[inl])
-            if up is None:
-                notes.append("photos not held upright (horizons spread or tilted): no gravity prior")
-            else:
-                T, method = up.enu_from_model, "sim3_upright"
-                inl = _residuals(T, src, dst) < threshold_m
-                notes.append(f"horizon of {int(up.used.sum())} upright photos held level "
-                             f"(tilt σ {up.roll_sigma_deg:.2f}°); GPS weights σ_h {up.sigma_h_m:.2f} m, "
-                             f"σ_v {up.sigma_v_m:.2f} m")
+            T, inl, method = _with_gravity(T, inl, src, dst, np.asarray(x_axes_model, float), up_model,
+                                           threshold_m, rng, notes)
     res = _residuals(T, src, dst)
     return Alignment(enu_from_model=T, residuals_m=res, inliers=inl, method=method, notes=tuple(notes))
 

@@ -48,6 +48,11 @@ def test_registers_all_and_writes_outputs(model):
     assert g["method"] == "gps" and g["residual_median_m"] < 15          # phone GPS, ±10 m
     rec = pycolmap.Reconstruction(str(m / "sparse"))
     assert rec.num_reg_images() == 6
+    # upright phone photos come out upright in ENU (the camera's −y axis points up): GPS along a
+    # street alone leaves the roll about it free, and once turned the model upside down
+    ups = np.array([-rec.images[i].cam_from_world().rotation.matrix()[1] for i in rec.reg_image_ids()])
+    assert ups[:, 2].min() > 0.9, ups[:, 2]
+    assert g["fit"] in ("sim3_upright", "levelled_4dof")
     # the model is in ENU metres: camera centres lie within GPS error of their fixes, ~1.6 m apart per step
     cams = json.loads((m / "cameras.json").read_text())
     assert cams["frame"] == "enu" and len(cams["images"]) == 6
