@@ -1,7 +1,8 @@
 """``run_demo``: the reconstruction part of ``make demo`` (≈ 30–90 s on 2 cores).
 
 Reconstructs 6 of the 8 real Lund photos in tests/fixtures/photos_small (or, when the
-fixtures are not shipped, a small synthetic site), then adds the last 2 with ``add_photos``.
+fixtures are not shipped, a small synthetic site), then adds the last 2 with ``add_photos``,
+and takes a picture of the model in the 3D viewer (``sitelens view``).
 """
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ import logging
 import shutil
 from pathlib import Path
 
+from sitelens.errors import InputError
 from sitelens.reconstruct.extend import add_photos
 from sitelens.reconstruct.pipeline import reconstruct
 from sitelens.reconstruct.sfm import SfmOptions
@@ -40,6 +42,14 @@ def run_demo(out_dir: Path) -> dict:
     res = reconstruct(photos, out / "model", opts)
     add = add_photos(out / "model", list(later))
     r, a = res.report, add.report
+    viewer: dict = {}
+    try:   # the 3D viewer, as a picture for the report (chromium + Playwright, installed by make)
+        from sitelens.server.model_viewer import screenshot
+        shot = screenshot(out / "model", out / "viewer.png", width=1280, height=760)
+        viewer = {"viewer_png": shot["png"], "viewer_frustums": shot["frustums"], "viewer_points": shot["points"]}
+    except InputError as e:
+        logger.warning("no picture of the 3D viewer: %s", e)
+        viewer = {"viewer_note": f"no picture of the 3D viewer: {e}"}
     return {
         "source": source,
         "model": str(out / "model"),
@@ -54,4 +64,6 @@ def run_demo(out_dir: Path) -> dict:
         "reconstruct_s": r["seconds_total"],
         "add_photos_added": len(a["added"]),
         "add_photos_s": a["seconds_total"],
+        "view_it_with": f"sitelens view {out / 'model'}",
+        **viewer,
     }
