@@ -178,7 +178,8 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
             group = [n for n, c in cam_of.items() if c == cam_id]
             if cam_id is None:
                 scan = sfm.PhotoScan(image_dir, tuple(metas[n] for n in group), tuple(group), (), ())
-                sfm.extract(db_path, image_dir, scan, group, opts)
+                og = report.get("pose_prior_origin") or georef.get("origin")
+                sfm.extract(db_path, image_dir, scan, group, opts, prior_origin=EnuOrigin(**og) if og else None)
             else:
                 ro = pycolmap.ImageReaderOptions()
                 ro.existing_camera_id = cam_id

@@ -242,7 +242,7 @@ def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm
 
         db = work / "database.db"
         stages.start("extract")
-        sfm.extract(db, image_dir, scan, names, options)
+        prior_origin = sfm.extract(db, image_dir, scan, names, options)
         stages.done()
 
         stages.start("match")
@@ -296,6 +296,7 @@ def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm
             "images_total": len(names) + len(scan.rejected),
             "matcher": matcher,
             "camera_model": options.camera_model,
+            "pose_prior_origin": prior_origin.to_dict() if prior_origin else None,
             "extraction": {"max_num_features": options.max_num_features, "max_image_size": options.max_image_size,
                            "first_octave": options.first_octave},
             "refine_focal": refine,

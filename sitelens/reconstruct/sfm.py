@@ -20,6 +20,7 @@ import os
 from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pycolmap
@@ -27,6 +28,9 @@ from tqdm import tqdm
 
 from sitelens.errors import FormatError, InputError
 from sitelens.io.exif import IMAGE_SUFFIXES, PhotoMeta, read_photo_meta
+
+if TYPE_CHECKING:
+    from sitelens.reconstruct.georegister import EnuOrigin
 
 logger = logging.getLogger(__name__)
 
@@ -127,8 +131,16 @@ def _camera_groups(scan: PhotoScan, names: list[str]) -> dict[tuple, list[str]]:
     return groups
 
 
-def extract(db_path: Path, image_dir: Path, scan: PhotoScan, names: list[str], opts: SfmOptions) -> None:
-    """SIFT into the database; one pycolmap camera per device group, focal prior from EXIF (pixels)."""
+def extract(db_path: Path, image_dir: Path, scan: PhotoScan, names: list[str], opts: SfmOptions,
+            prior_origin: EnuOrigin | None = None) -> EnuOrigin | None:
+    """SIFT into the database; one pycolmap camera per device group, focal prior from EXIF (pixels).
+
+    GPS pose priors of the photos in ``names`` are rewritten as local ENU metres around
+    ``prior_origin`` (default: the median of their fixes), so the mapper's prior-position bundle
+    adjustment works in metres; returns the origin used (None when no photo carries GPS).
+    Only cameras and priors of these photos are touched (add-photos extracts into a database
+    that already holds a model's).
+    """
     for (make, model, w, h, f, source), group in _camera_groups(scan, names).items():
         ro = pycolmap.ImageReaderOptions()
         ro.camera_model = opts.camera_model
@@ -147,29 +159,32 @@ def extract(db_path: Path, image_dir: Path, scan: PhotoScan, names: list[str], o
         logger.info("camera %s %s %dx%d f=%.1f px (%s): %d photos", make, model, w, h, f, source, len(group))
         pycolmap.extract_features(db_path, image_dir, image_names=group, camera_mode=pycolmap.CameraMode.SINGLE,
                                   reader_options=ro, extraction_options=eo)
-    # a prior from EXIF is a prior; the default guess is not. GPS pose priors are rewritten as
-    # CARTESIAN local ENU metres around the fixes' median (the mapper's prior-position BA then
-    # works in metres, not degrees) with a consumer-grade covariance (σ 5 m horizontal, 10 m vertical).
+    # a prior from EXIF is a prior; the default guess is not. GPS priors get a consumer-grade
+    # covariance (σ 5 m horizontal, 10 m vertical).
     db = pycolmap.Database.open(str(db_path))
+    origin = prior_origin
     try:
-        priors = [p for p in db.read_all_pose_priors() if p.has_position and
+        mine = {i.image_id: i for i in db.read_all_images() if i.name in set(names)}
+        priors = [p for p in db.read_all_pose_priors() if p.has_position and p.corr_data_id.id in mine and
                   p.coordinate_system == pycolmap.PosePriorCoordinateSystem.WGS84]
         if priors:
             from sitelens.reconstruct.georegister import origin_from_fixes
             lla = np.array([np.asarray(p.position, float) for p in priors])
-            origin = origin_from_fixes(lla)
+            origin = origin or origin_from_fixes(lla)
             enu = origin.to_enu(lla)
             for p, e in zip(priors, enu):
                 p.position = e
                 p.coordinate_system = pycolmap.PosePriorCoordinateSystem.CARTESIAN
                 p.position_covariance = np.diag([GPS_SIGMA_H_M**2, GPS_SIGMA_H_M**2, GPS_SIGMA_V_M**2])
                 db.update_pose_prior(p)
-        for cam in db.read_all_cameras():
-            img = next(i for i in db.read_all_images() if i.camera_id == cam.camera_id)
+        for cam_id in {i.camera_id for i in mine.values()}:
+            cam = db.read_camera(cam_id)
+            img = next(i for i in mine.values() if i.camera_id == cam_id)
             cam.has_prior_focal_length = scan.meta(img.name).focal_px is not None
             db.update_camera(cam)
     finally:
         db.close()
+    return origin
 
 
 def gps_spread_m(scan: PhotoScan) -> float:

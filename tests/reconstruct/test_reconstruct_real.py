@@ -133,3 +133,17 @@ def test_gps_degenerate_cases(model):
     fixes[odd] = (48.85, 2.35, 35.0)
     far = register_to_gps(rec, fixes)
     assert far.method == "gps" and odd in far.outliers and odd not in far.per_item_residual_m
+
+
+def test_photo_of_another_place_is_listed_with_its_reason(model, tmp_path):
+    root, _ = model
+    m = tmp_path / "model"
+    shutil.copytree(root / "model", m, symlinks=True)
+    berlin = Path(__file__).resolve().parents[1] / "fixtures" / "features" / "berlin_01_640.jpg"
+    res = add_photos(m, [berlin])
+    assert res.report["added"] == []
+    [why] = res.report["not_added"]
+    assert why["image"] == "berlin_01_640.jpg"
+    assert why["reason"].startswith("no verified matches with any other photo (another place"), why
+    rep = json.loads((m / "report.json").read_text())
+    assert any(u["image"] == "berlin_01_640.jpg" for u in rep["unregistered"])
