@@ -289,12 +289,14 @@ class StreamSession:
         self.processed = 0
         self.dropped_total = 0
         self.errors = 0
+        self.last_index: int | None = None
+        self.skipped_by_client = 0      # gaps in the client's frame numbers: frames it never sent
 
     def stats(self, ended: str | None = None) -> dict[str, Any]:
         """Counters of this stream (and why it ended, once it has)."""
         return {"flight_id": self.flight_id, "received": self.received, "answered": self.processed,
-                "dropped_total": self.dropped_total, "errors": self.errors, "queued_out": self.out.qsize(),
-                "ended": ended}
+                "dropped_total": self.dropped_total, "skipped_by_client": self.skipped_by_client,
+                "errors": self.errors, "queued_out": self.out.qsize(), "ended": ended}
 
     # messages out
     def send(self, obj: dict[str, Any]) -> None:
@@ -406,6 +408,8 @@ class StreamSession:
         await self.hub.publish(self.site_name, {
             "type": "registration", "site": self.site_name, "flight_id": self.flight_id, "index": frame.index,
             "registration": reg_json, "latency_ms": round(latency_ms, 3), "telemetry": telemetry,
+            "stream": {"received": self.received, "answered": self.processed, "dropped_by_server": self.dropped_total,
+                       "skipped_by_client": self.skipped_by_client},
             "frame_url": f"/api/sites/{self.site_name}/flights/{self.flight_id}/frames/{frame.index}.jpg"})
         for ev in closed:
             await self.hub.publish(self.site_name, ev)
@@ -429,6 +433,9 @@ class StreamSession:
             self.send({"type": "error", "frame": _frame_number(data), "reason": str(e)})
             self.give_token()
             return
+        if self.last_index is not None and frame.index > self.last_index + 1:
+            self.skipped_by_client += frame.index - self.last_index - 1
+        self.last_index = frame.index if self.last_index is None else max(self.last_index, frame.index)
         self.waiting.append(frame)
         dropped = []
         while len(self.waiting) > self.settings.max_queued_frames:

@@ -201,6 +201,11 @@ function onRegistration(ev) {
   $("rate").textContent = state.eventTimes.length > 1 && span > 0 ? ((state.eventTimes.length - 1) / span).toFixed(1) : "–";
   $("latency").textContent = ev.latency_ms != null ? ev.latency_ms.toFixed(0) : "–";
   $("errcm").textContent = reg.error_estimate_cm != null ? reg.error_estimate_cm.toFixed(1) : "–";
+  if (ev.stream) {  // frames of this flight the drone side never sent (flow control) or the server dropped
+    $("ndropped").textContent = ev.stream.skipped_by_client + ev.stream.dropped_by_server;
+    $("ndropped").title = `${ev.stream.skipped_by_client} skipped by the sender (stale, no token) + ` +
+      `${ev.stream.dropped_by_server} dropped by the server; ${ev.stream.received} received`;
+  }
   const st = $("status");
   if (reg.ok) {
     st.className = "pill ok";

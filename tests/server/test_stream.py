@@ -84,6 +84,8 @@ def test_flight_is_registered_tracked_stored_and_viewers_see_it(client, tokens, 
     assert all(m["latency_ms"] > 0 and m["dropped_total"] == 0 for m in results)
     assert [e["type"] for e in events] == ["registration"] * len(jpegs)
     assert events[5]["registration"] == results[5]["registration"]
+    assert events[-1]["stream"] == {"received": len(jpegs), "answered": len(jpegs), "dropped_by_server": 0,
+                                    "skipped_by_client": 0}
     fid = results[0]["flight_id"]
     # the frame image is served while buffered
     img = client.get(events[-1]["frame_url"], params={"token": tokens["viewer"]})
@@ -98,6 +100,21 @@ def test_flight_is_registered_tracked_stored_and_viewers_see_it(client, tokens, 
     assert fl["name"] == "test-flight" and fl["source"] == "stream"
     assert fl["frames"] == len(jpegs) and fl["registered"] == len(jpegs)
     assert fl["registrations"][3]["result"]["telemetry"]["lat"] == 47.0
+
+
+def test_frames_the_sender_skipped_are_counted_for_viewers(client, tokens, jpegs):
+    """A sender that skips stale frames (token flow control) leaves gaps in its frame numbers;
+    viewers are told how many frames of the flight they did not get."""
+    with client.websocket_connect(f"/api/sites/demo/live?token={tokens['viewer']}") as viewer, \
+            client.websocket_connect(stream_url(tokens)) as ws:
+        assert viewer.receive_json()["type"] == "hello"
+        c = Conn(ws)
+        for k, i in enumerate([0, 3, 4, 9]):
+            c.send_bytes(frame_msg(i, jpegs[k]))
+            assert c.next()["type"] == "result"
+        events = [viewer.receive_json() for _ in range(4)]
+    assert [e["stream"]["skipped_by_client"] for e in events] == [0, 2, 2, 6]
+    assert events[-1]["stream"]["received"] == 4
 
 
 def test_annotation_at_frame_pixel_maps_through_its_homography(client, tokens, jpegs, flight):
