@@ -6,17 +6,22 @@
 // mean of the cameras' up directions. Camera axes are COLMAP's: x right, y down, z forward;
 // centre_m is the projection centre, R_world_from_cam its rotation (rows), K in pixels.
 // Tests drive window.sitelensViewer = {ready, points, frustums, selected, error, animating, select(name),
-// screenOf(name) → CSS px of that image plane's centre}. ?select=NAME opens looking through NAME.
+// screenOf(name) → CSS px of that image plane's centre, days: [{day, photos, colour}], showDay(day, on)}.
+// ?select=NAME opens looking through NAME. Photos of several capture days get one colour a day.
 import * as THREE from 'three';
 import { OrbitControls } from 'three/addons/controls/OrbitControls.js';
 import { PLYLoader } from 'three/addons/loaders/PLYLoader.js';
 
-const viewer = { ready: false, error: null, points: 0, frustums: 0, selected: null, animating: false,
-                 select: (name) => select(name, true), screenOf: (name) => screenOf(name) };
+const viewer = { ready: false, error: null, points: 0, frustums: 0, selected: null, animating: false, days: [],
+                 select: (name) => select(name, true), screenOf: (name) => screenOf(name),
+                 showDay: (day, on) => showDay(day, on) };
 window.sitelensViewer = viewer;
 
 const $ = (id) => document.getElementById(id);
 const COLOR = { wire: 0xff6a3d, selected: 0x2ec4ff };
+// one wire colour per capture day (the first day keeps the single-day orange)
+const DAY_COLOURS = [0xff6a3d, 0xffd23f, 0x3bceac, 0x9b5de5, 0xf15bb5, 0x8ac926, 0xff924c, 0x4d96ff];
+const dayOf = (e) => (e.capture_time ? String(e.capture_time).slice(0, 10) : 'no date');
 const state = { cams: null, report: null, entries: [], byName: new Map(), up: new THREE.Vector3(0, 0, 1),
                 box: null, centre: new THREE.Vector3(), radius: 1, baseDepth: 1, depth: 1, frame: 'sfm' };
 let renderer, scene, camera, controls, points, pickables = [];
@@ -302,7 +307,7 @@ function select(name, animate) {
   const en = state.byName.get(name);
   if (!en) return false;
   const prev = viewer.selected && state.byName.get(viewer.selected);
-  if (prev) { prev.f.wire.material.color.setHex(COLOR.wire); prev.li.classList.remove('selected'); }
+  if (prev) { prev.f.wire.material.color.setHex(prev.colour); prev.li.classList.remove('selected'); }
   en.f.wire.material.color.setHex(COLOR.selected);
   en.li.classList.add('selected');
   en.li.scrollIntoView({ block: 'nearest' });
@@ -322,12 +327,56 @@ function step(delta) {
 
 function clearSelection() {
   const prev = viewer.selected && state.byName.get(viewer.selected);
-  if (prev) { prev.f.wire.material.color.setHex(COLOR.wire); prev.li.classList.remove('selected'); }
+  if (prev) { prev.f.wire.material.color.setHex(prev.colour); prev.li.classList.remove('selected'); }
   viewer.selected = null;
   delete document.body.dataset.selected;
   $('photo').hidden = true;
   $('photo-none').hidden = false;
   homeView(true);
+}
+
+/** Show or hide the photos of one capture day (frustums and list entries); false for an unknown day. */
+function showDay(day, on) {
+  const d = viewer.days.find((x) => x.day === day);
+  if (!d) return false;
+  d.shown = !!on;
+  for (const en of state.entries) {
+    if (en.day !== day) continue;
+    en.f.group.visible = d.shown;
+    en.li.hidden = !d.shown;
+  }
+  const box = document.querySelector(`#days input[data-day="${day}"]`);
+  if (box) box.checked = d.shown;
+  render();
+  return true;
+}
+
+/** The capture days of the photos: a colour each, and a legend with a check box each (shown when > 1 day). */
+function buildDays(entries) {
+  const counts = new Map();
+  for (const en of entries) counts.set(en.day, (counts.get(en.day) || 0) + 1);
+  const days = [...counts.keys()].sort();
+  viewer.days = days.map((day, i) => ({ day, photos: counts.get(day), shown: true,
+                                        colour: '#' + DAY_COLOURS[i % DAY_COLOURS.length].toString(16).padStart(6, '0') }));
+  const colourOf = new Map(days.map((day, i) => [day, DAY_COLOURS[i % DAY_COLOURS.length]]));
+  for (const en of entries) {
+    en.colour = colourOf.get(en.day);
+    en.f.wire.material.color.setHex(en.colour);
+    en.li.style.borderLeft = `4px solid #${en.colour.toString(16).padStart(6, '0')}`;
+  }
+  const box = $('days');
+  if (days.length < 2) { box.hidden = true; return; }
+  box.hidden = false;
+  for (const d of viewer.days) {
+    const label = document.createElement('label');
+    const cb = document.createElement('input');
+    cb.type = 'checkbox'; cb.checked = true; cb.dataset.day = d.day;
+    cb.addEventListener('change', () => showDay(d.day, cb.checked));
+    const sw = document.createElement('span');
+    sw.className = 'swatch'; sw.style.background = d.colour;
+    label.append(cb, sw, document.createTextNode(`${d.day} (${d.photos})`));
+    box.append(label);
+  }
 }
 
 function listEntry(e) {
@@ -415,7 +464,8 @@ function wireControls() {
     const r = canvas.getBoundingClientRect();
     const ndc = new THREE.Vector2(((ev.clientX - r.left) / r.width) * 2 - 1, -((ev.clientY - r.top) / r.height) * 2 + 1);
     ray.setFromCamera(ndc, camera);
-    const hit = ray.intersectObjects(pickables, false).find((h) => h.object.userData.name !== viewer.selected);
+    const hit = ray.intersectObjects(pickables, false).find((h) => h.object.userData.name !== viewer.selected &&
+                                                                  state.byName.get(h.object.userData.name).f.group.visible);
     if (hit) select(hit.object.userData.name, true);
   });
 }
@@ -469,7 +519,7 @@ async function main() {
   const list = $('photos');
   const textures = [];
   images.forEach((e, i) => {
-    const en = { e, centre: centres[i], f: buildFrustum(e, opacity), li: listEntry(e) };
+    const en = { e, centre: centres[i], f: buildFrustum(e, opacity), li: listEntry(e), day: dayOf(e), colour: COLOR.wire };
     placeFrustum(en, state.depth);
     scene.add(en.f.group);
     pickables.push(en.f.pick);
@@ -484,6 +534,7 @@ async function main() {
       }, (err) => console.warn(`${e.thumbnail}: not loaded`, err)));
     }
   });
+  buildDays(state.entries);
   viewer.frustums = state.entries.length;
   $('n-photos').textContent = String(state.entries.length);
   showStats(report, viewer.points);

@@ -228,3 +228,42 @@ def test_cli_screenshot(real_model, tmp_path, capsys):
     assert Image.open(png).size == (800, 500)
     assert main(["view", str(real_model), "--screenshot", str(png), "--select", "nope.jpg"]) == 2
     assert "nope.jpg" in capsys.readouterr().err
+
+
+@pytest.mark.skipif(not CHROMIUM.exists(), reason="Debian's chromium is not installed (make setup)")
+def test_photos_of_several_days_get_a_colour_a_day_and_can_be_hidden(real_model, tmp_path):
+    import shutil
+
+    from playwright.sync_api import sync_playwright
+
+    from sitelens.server.model_viewer import serve_model_in_background
+
+    m = tmp_path / "model"
+    shutil.copytree(real_model, m, symlinks=True)
+    doc = json.loads((m / "cameras.json").read_text())
+    later = sorted(e["image"] for e in doc["images"])[-3:]
+    for e in doc["images"]:                                  # the last three photos: taken the day after
+        if e["image"] in later:
+            e["capture_time"] = "2014-06-08" + e["capture_time"][10:]
+    (m / "cameras.json").write_text(json.dumps(doc))
+    url, stop = serve_model_in_background(m)
+    try:
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS)
+            page = browser.new_page(viewport={"width": 1200, "height": 760})
+            page.goto(url + "/")
+            page.wait_for_function("window.sitelensViewer && (sitelensViewer.ready || sitelensViewer.error)",
+                                   timeout=30000)
+            days = page.evaluate("sitelensViewer.days")
+            assert [(d["day"], d["photos"]) for d in days] == [("2014-06-07", len(doc["images"]) - 3),
+                                                               ("2014-06-08", 3)]
+            assert days[0]["colour"] != days[1]["colour"] and page.locator("#days").is_visible()
+            assert page.evaluate("(d) => sitelensViewer.showDay(d, false)", "2014-06-08") is True
+            assert page.locator("#photos li:not([hidden])").count() == len(doc["images"]) - 3
+            assert page.locator(f"#photos li[data-image='{later[0]}']").is_hidden()
+            assert not page.locator("#days input[data-day='2014-06-08']").is_checked()
+            page.locator("#days input[data-day='2014-06-08']").check()   # the legend's box shows them again
+            assert page.locator("#photos li:not([hidden])").count() == len(doc["images"])
+            browser.close()
+    finally:
+        stop()
