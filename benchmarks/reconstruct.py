@@ -6,6 +6,10 @@ Sections (``--only`` picks some):
   add    ``add-photos`` of Lund 20–29 into a model of 01–19, beside a full rebuild of all 29
   add_synth  ``add-photos`` of a day's 10 photos into a 60-photo synthetic model (a daily
          addition to a larger log), beside a full rebuild of all 70
+  drone  the 12 nadir DJI photos of Brighton Beach (../shared/data/drone_brighton_beach): registered,
+         reprojection error, and the geo-registered points against OpenDroneMap's model.laz of
+         the same flight (UTM 15N; itself georeferenced from the same camera GPS, so this checks
+         agreement with ODM, not absolute accuracy)
   synth  a synthetic site (``synth photos``): camera-centre error after GPS alignment and with
          control points, in metres and as a fraction of the scene extent
 
@@ -36,6 +40,7 @@ from sitelens.reconstruct.sfm import SfmOptions  # noqa: E402
 
 DATA = Path(os.environ.get("SITELENS_DATA", REPO.parent / "shared" / "data"))
 LUND = DATA / "opensfm_lund" / "images"
+BRIGHTON = DATA / "drone_brighton_beach"
 
 
 def pycolmap_defaults(images: Path, work: Path) -> dict:
@@ -105,6 +110,42 @@ def bench_add(work: Path, full_rebuild_s: float | None) -> dict:
             "full_rebuild_seconds": round(full_rebuild_s, 1), "base_model_seconds": round(base_s, 1),
             "add_over_rebuild": round(add_s / full_rebuild_s, 3),
             "targets": {"registered_fraction": 0.9, "add_over_rebuild": 0.15}}
+
+
+def bench_drone(work: Path) -> dict:
+    """Reconstruct Brighton Beach (4000x2250 photos read at 2000 px) and compare with ODM's cloud."""
+    import laspy
+    from pyproj import Transformer
+    from scipy.spatial import cKDTree
+
+    res = reconstruct(BRIGHTON / "images", work / "brighton-model", SfmOptions(max_image_size=2000))
+    rep = res.report
+    out = {"images_total": rep["images_total"], "images_registered": rep["images_registered"],
+           "points": rep["points"], "mean_reprojection_error_px": rep["mean_reprojection_error_px"],
+           "georegistration": rep["georegistration"]["method"], "fit": rep["georegistration"].get("fit"),
+           "gps_residual_median_m": rep["georegistration"]["residual_median_m"],
+           "seconds_total": rep["seconds_total"], "max_image_size": 2000}
+    if rep["georegistration"]["method"] != "gps":
+        return out
+    ours = laspy.read(work / "brighton-model" / "points.las")
+    enu = np.column_stack([ours.x, ours.y, ours.z])
+    origin = EnuOrigin(**json.loads((work / "brighton-model" / "georef.json").read_text())["origin"])
+    lla = origin.to_wgs84(enu)
+    e, n = Transformer.from_crs("EPSG:4326", "EPSG:32615", always_xy=True).transform(lla[:, 1], lla[:, 0])
+    xyz = np.column_stack([e, n, lla[:, 2]])
+    odm = laspy.read(BRIGHTON / "model.laz")
+    ref = np.column_stack([odm.x, odm.y, odm.z])
+    inside = ((xyz[:, 0] >= ref[:, 0].min()) & (xyz[:, 0] <= ref[:, 0].max()) &
+              (xyz[:, 1] >= ref[:, 1].min()) & (xyz[:, 1] <= ref[:, 1].max()))
+    d3, _ = cKDTree(ref).query(xyz[inside])
+    _, j = cKDTree(ref[:, :2]).query(xyz[inside, :2])
+    dz = xyz[inside, 2] - ref[j, 2]
+    out |= {"points_inside_odm_extent": int(inside.sum()),
+            "odm_nearest_distance_median_m": float(np.median(d3)),
+            "odm_nearest_distance_p90_m": float(np.percentile(d3, 90)),
+            "odm_fraction_within_0_5_m": float((d3 < 0.5).mean()),
+            "odm_height_offset_median_m": float(np.median(dz))}
+    return out
 
 
 def bench_add_synth(work: Path, base_views: int, new_views: int, seed: int) -> dict:
@@ -210,8 +251,8 @@ def bench_synth(work: Path, views: int, width: int, height: int, seed: int) -> d
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--only", nargs="+", choices=["lund", "add", "add_synth", "synth"],
-                    default=["lund", "add", "add_synth", "synth"])
+    ap.add_argument("--only", nargs="+", choices=["lund", "add", "add_synth", "drone", "synth"],
+                    default=["lund", "add", "add_synth", "drone", "synth"])
     ap.add_argument("--no-default", action="store_true", help="skip the pycolmap-defaults run (≈ 2 min)")
     ap.add_argument("--synth-views", type=int, default=36)
     ap.add_argument("--synth-size", type=int, nargs=2, default=[800, 600])
@@ -234,6 +275,9 @@ def main() -> int:
                 out["lund"] = {"skipped": f"{LUND} not found"}
         if "add" in args.only:
             out["add_photos"] = bench_add(work, full_s) if have_lund else {"skipped": f"{LUND} not found"}
+        if "drone" in args.only:
+            have = (BRIGHTON / "model.laz").is_file() and len(list((BRIGHTON / "images").glob("*.JPG"))) >= 12
+            out["drone"] = bench_drone(work) if have else {"skipped": f"{BRIGHTON} not found"}
         if "add_synth" in args.only:
             out["add_photos_synthetic"] = bench_add_synth(work, 60, 10, args.seed)
         if "synth" in args.only:
@@ -258,6 +302,15 @@ def main() -> int:
         a = out["add_photos"]
         print(f"add-photos: {a['added']}/{a['new_images']} added in {a['add_seconds']:.1f} s; full rebuild "
               f"{a['full_rebuild_seconds']:.1f} s; ratio {a['add_over_rebuild']:.2f} (target <= 0.15)")
+    if "drone" in out and "images_registered" in out["drone"]:
+        d = out["drone"]
+        print(f"Brighton Beach drone, 12 nadir photos: {d['images_registered']}/{d['images_total']} registered, "
+              f"{d['points']} points, {d['mean_reprojection_error_px']:.2f} px, GPS residual median "
+              f"{d['gps_residual_median_m']:.2f} m, {d['seconds_total']:.0f} s")
+        if "odm_nearest_distance_median_m" in d:
+            print(f"  against ODM's model.laz: nearest-point distance median {d['odm_nearest_distance_median_m']:.2f} m, "
+                  f"p90 {d['odm_nearest_distance_p90_m']:.2f} m, {100 * d['odm_fraction_within_0_5_m']:.0f}% within "
+                  f"0.5 m, height offset median {d['odm_height_offset_median_m']:+.2f} m")
     if "add_photos_synthetic" in out:
         a = out["add_photos_synthetic"]
         print(f"add-photos, synthetic log: {a['added']}/{a['new_images']} added to {a['base_registered']}/"
