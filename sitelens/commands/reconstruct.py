@@ -32,6 +32,13 @@ def _reconstruct(args: argparse.Namespace) -> int:
                                                   f"({g['inliers']}/{g['pairs']} inliers)" if g['method'] != 'none'
                                                   else f" ({g['reason']})"),
              "seconds: " + ", ".join(f"{k} {v:.1f}" for k, v in r["seconds_per_stage"].items())]
+    if g.get("gcp_in_ba") is not None:
+        lines.insert(3, "control points in the bundle adjustment" if g["gcp_in_ba"]
+                     else f"control points not in the bundle adjustment: {g['gcp_ba'].get('reason')}")
+    cp = g.get("check_points")
+    if cp and cp.get("median_m") is not None:
+        lines.insert(4, f"check points: {len(cp['residual_m'])}, residual median {cp['median_m']:.3f} m, "
+                        f"RMSE {cp['rmse_m']:.3f} m")
     lines += [f"not registered: {u['image']}: {u['reason']}" for u in r["unregistered"]]
     _print(r, args.json, lines)
     return 0

@@ -7,7 +7,12 @@ gcp.json (lengths in metres, pixels with origin top-left, pixel centres at +0.5 
      "points": [{"name": "GCP01",
                  "enu_m": [e, n, u],                          # crs "enu"
                  # or "lat_deg": .., "lon_deg": .., "alt_m": ..   (crs "wgs84")
-                 "observations": [{"image": "day1/IMG_0001.jpg", "px": [u, v]}, ...]}, ...]}
+                 "observations": [{"image": "day1/IMG_0001.jpg", "px": [u, v]}, ...],
+                 "check": false, "description": ".."}, ...]}  # both optional; check: true = check point
+
+A point with ``"check": true`` is a *check point*, as surveyors use them: it takes no part in the
+alignment or the bundle adjustment, and its residual (triangulated in the final model vs
+surveyed) is reported apart (``georegistration.check_points``): an independent accuracy figure.
 
 Image names are the photos' paths relative to PHOTOS_DIR. A point needs observations in at
 least 2 registered photos to be triangulated, and the alignment at least 3 such points.
@@ -53,11 +58,13 @@ logger = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class ControlPoint:
-    """name; world_enu_m: (3,) ENU metres; observations: ((image name, (u, v) px), ...)."""
+    """name; world_enu_m: (3,) ENU metres; observations: ((image name, (u, v) px), ...);
+    check: a check point (reported, never fitted)."""
 
     name: str
     world_enu_m: np.ndarray
     observations: tuple[tuple[str, tuple[float, float]], ...]
+    check: bool = False
 
 
 @dataclass(frozen=True)
@@ -65,6 +72,15 @@ class GcpSet:
     path: Path
     origin: EnuOrigin
     points: tuple[ControlPoint, ...]
+
+    @property
+    def control(self) -> tuple[ControlPoint, ...]:
+        """The points used for the alignment and the bundle adjustment."""
+        return tuple(p for p in self.points if not p.check)
+
+    @property
+    def checks(self) -> tuple[ControlPoint, ...]:
+        return tuple(p for p in self.points if p.check)
 
 
 def _num(v, where: str) -> float:
@@ -112,7 +128,13 @@ def load_gcp(path: Path) -> GcpSet:
                     isinstance(ob.get("px"), list) and len(ob["px"]) == 2):
                 raise FormatError(f"{where} observations[{j}]: needs 'image' (string) and 'px' ([u, v])")
             o.append((ob["image"], (_num(ob["px"][0], f"{where} px"), _num(ob["px"][1], f"{where} px"))))
-        raw.append((p["name"], world, tuple(o)))
+        check = p.get("check", False)
+        if not isinstance(check, bool):
+            raise FormatError(f"{where}: 'check' must be true or false, got {check!r}")
+        unknown = set(p) - {"name", "enu_m", "lat_deg", "lon_deg", "alt_m", "observations", "check", "description"}
+        if unknown:
+            raise FormatError(f"{where}: unknown keys {sorted(unknown)}")
+        raw.append((p["name"], world, tuple(o), check))
     names = [r[0] for r in raw]
     if len(set(names)) != len(names):
         raise FormatError(f"{path}: control point names repeat")
@@ -121,12 +143,12 @@ def load_gcp(path: Path) -> GcpSet:
         if not isinstance(og, dict):
             raise FormatError(f"{path}: crs 'enu' needs 'origin' {{lat_deg, lon_deg, alt_m}}")
         origin = EnuOrigin(*(_num(og.get(k), f"{path}: origin {k}") for k in ("lat_deg", "lon_deg", "alt_m")))
-        points = tuple(ControlPoint(n, np.array(w), o) for n, w, o in raw)
+        points = tuple(ControlPoint(n, np.array(w), o, c) for n, w, o, c in raw)
     else:
-        lla = np.array([w for _, w, _ in raw])
+        lla = np.array([w for _, w, _, _ in raw])
         origin = origin_from_fixes(lla)
         enu = origin.to_enu(lla)
-        points = tuple(ControlPoint(n, enu[i], o) for i, (n, _, o) in enumerate(raw))
+        points = tuple(ControlPoint(n, enu[i], o, c) for i, (n, _, o, c) in enumerate(raw))
     return GcpSet(path, origin, points)
 
 
@@ -159,7 +181,7 @@ def register_to_gcp(rec: pycolmap.Reconstruction, gcp: GcpSet, *, threshold_m: f
     if known_images is not None:
         check_images(gcp, known_images)
     model, world, names, skipped = [], [], [], []
-    for p in gcp.points:
+    for p in gcp.control:
         x = triangulate(rec, p)
         if x is None:
             skipped.append(p.name)
@@ -171,7 +193,9 @@ def register_to_gcp(rec: pycolmap.Reconstruction, gcp: GcpSet, *, threshold_m: f
         logger.warning("%s: %d control points not seen in 2 registered photos: %s", gcp.path, len(skipped),
                        ", ".join(skipped))
     if len(names) < 3:
-        return none_registration(f"{gcp.path}: only {len(names)} control points could be triangulated (need 3)")
+        return none_registration(f"{gcp.path}: only {len(names)} control points could be triangulated (need 3"
+                                 + (f"; {len(gcp.checks)} more are check points, never fitted" if gcp.checks else "")
+                                 + ")")
     a = align_similarity(np.array(model), np.array(world), threshold_m=threshold_m)
     if a.inliers.sum() < 3:
         return none_registration(f"{gcp.path}: control points disagree (only {int(a.inliers.sum())} within "
@@ -263,7 +287,25 @@ def _or_none(x: float | None) -> float | None:
 
 def inlier_points(gcp: GcpSet, geo: GeoRegistration) -> list[ControlPoint]:
     """The control points the similarity fit kept (triangulated and within its threshold)."""
-    return [p for p in gcp.points if p.name in geo.per_item_residual_m and p.name not in geo.outliers]
+    return [p for p in gcp.control if p.name in geo.per_item_residual_m and p.name not in geo.outliers]
+
+
+def check_point_residuals(rec: pycolmap.Reconstruction, gcp: GcpSet) -> dict:
+    """Check points triangulated in rec (already in ENU metres) against their surveyed positions.
+
+    Returns {"residual_m": {name: m}, "median_m", "rmse_m", "not_triangulated": [names]}; the
+    residuals are independent of the fit, since check points take no part in it.
+    """
+    res, missing = {}, []
+    for p in gcp.checks:
+        x = triangulate(rec, p)
+        if x is None:
+            missing.append(p.name)
+        else:
+            res[p.name] = float(np.linalg.norm(x - p.world_enu_m))
+    v = np.array(list(res.values()))
+    return {"residual_m": res, "median_m": float(np.median(v)) if len(v) else None,
+            "rmse_m": float(np.sqrt((v**2).mean())) if len(v) else None, "not_triangulated": missing}
 
 
 def _reproj_px(image: pycolmap.Image, xyz: np.ndarray, uv: tuple[float, float]) -> float:

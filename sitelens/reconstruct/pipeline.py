@@ -29,7 +29,8 @@ from tqdm import tqdm
 
 from sitelens.errors import InputError
 from sitelens.reconstruct import export, sfm
-from sitelens.reconstruct.gcp import GcpSet, adjust_to_gcps, check_images, load_gcp, register_to_gcp
+from sitelens.reconstruct.gcp import (GcpSet, adjust_to_gcps, check_images, check_point_residuals, load_gcp,
+                                     register_to_gcp)
 from sitelens.reconstruct.georegister import GeoRegistration, none_registration, register_to_gps
 
 logger = logging.getLogger(__name__)
@@ -159,19 +160,23 @@ def _gps_residuals(rec: pycolmap.Reconstruction, geo: GeoRegistration, names: li
 
 
 def _gcp_bundle_adjust(rec: pycolmap.Reconstruction, gcp: GcpSet | None, geo: GeoRegistration, geo_doc: dict,
-                       refine_focal: bool) -> tuple[pycolmap.Reconstruction, dict]:
+                       refine_focal: bool, in_ba: bool = True) -> tuple[pycolmap.Reconstruction, dict]:
     """rec in ENU after the similarity → (model to write, georegistration dict). With control
     points, their bundle adjustment replaces rec when it is used (``gcp_in_ba``), and
     ``residual_median_m``/``per_item_residual_m`` become the after-adjustment residuals;
-    otherwise rec and the similarity's residuals stay, with the reason."""
-    if geo.method != "gcp":
+    otherwise rec and the similarity's residuals stay, with the reason. Check points
+    (``"check": true``) are triangulated in the model that is written: ``check_points``."""
+    if geo.method != "gcp" or gcp is None:
         return rec, geo_doc
-    if gcp is None:
-        return rec, geo_doc | {"gcp_in_ba": False, "gcp_ba": {"used": False, "reason": "not asked (gcp_in_ba=False)"}}
+    if not in_ba:
+        return rec, geo_doc | {"gcp_in_ba": False, "gcp_ba": {"used": False, "reason": "not asked (gcp_in_ba=False)"},
+                               "check_points": check_point_residuals(rec, gcp)}
     adj = adjust_to_gcps(rec, gcp, geo, refine_focal=refine_focal)
     doc = geo_doc | {"gcp_in_ba": adj.used, "gcp_ba": adj.to_dict()}
     if not adj.used:
-        return rec, doc
+        return rec, doc | {"check_points": check_point_residuals(rec, gcp)}
+    doc["check_points"] = check_point_residuals(adj.reconstruction, gcp) | {
+        "median_similarity_m": check_point_residuals(rec, gcp)["median_m"]}
     after = adj.residual_after_m
     doc |= {"residual_median_m": adj.residual_median_after_m, "residual_max_inlier_m": max(after.values()),
             "per_item_residual_m": after, "per_item_residual_similarity_m": geo_doc["per_item_residual_m"],
@@ -183,13 +188,13 @@ def _gcp_bundle_adjust(rec: pycolmap.Reconstruction, gcp: GcpSet | None, geo: Ge
 
 
 def write_model(work: Path, rec: pycolmap.Reconstruction, scan: sfm.PhotoScan, geo: GeoRegistration,
-                report: dict, *, gcp: GcpSet | None = None, refine_focal: bool = False) -> None:
+                report: dict, *, gcp: GcpSet | None = None, refine_focal: bool = False, gcp_in_ba: bool = True) -> None:
     """Apply the georeference to rec (in place) — with control points (``gcp``), then their bundle
     adjustment on a copy, which is written instead when used — and write sparse/, PLY, LAS,
     cameras.json, georef.json; report["georegistration"] is set to georef.json's content."""
     if geo.alignment is not None:
         rec.transform(geo.alignment.as_sim3d())
-    rec, geo_doc = _gcp_bundle_adjust(rec, gcp, geo, geo.to_dict(), refine_focal)
+    rec, geo_doc = _gcp_bundle_adjust(rec, gcp, geo, geo.to_dict(), refine_focal, gcp_in_ba)
     report["georegistration"] = geo_doc
     sparse = work / "sparse"
     sparse.mkdir(exist_ok=True)
@@ -309,7 +314,7 @@ def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm
             "photos_without_gps": [n for n, m in zip(scan.names, scan.photos) if not m.has_gps],
             "georegistration": geo.to_dict(),
         }
-        write_model(work, rec, scan, geo, report, gcp=gcp if gcp_in_ba else None, refine_focal=refine)
+        write_model(work, rec, scan, geo, report, gcp=gcp, refine_focal=refine, gcp_in_ba=gcp_in_ba)
         stages.done()
         report["seconds_per_stage"] = stages.seconds
         report["seconds_total"] = round(time.perf_counter() - t_all, 3)

@@ -37,6 +37,10 @@ def test_enu_and_wgs84_forms(tmp_path):
     ({"crs": "wgs84", "points": [{"name": "A", "lat_deg": "x", "lon_deg": 2, "alt_m": 3, "observations": []}]},
      "lat_deg"),
     ({"crs": "enu", "extra": 1, "points": []}, "unknown keys"),
+    ({"crs": "enu", "origin": {"lat_deg": 1, "lon_deg": 2, "alt_m": 3},
+      "points": [{"name": "A", "enu_m": [1, 2, 3], "observations": [], "check": "yes"}]}, "'check' must be true or false"),
+    ({"crs": "enu", "origin": {"lat_deg": 1, "lon_deg": 2, "alt_m": 3},
+      "points": [{"name": "A", "enu_m": [1, 2, 3], "observations": [], "chek": True}]}, r"point 'A': unknown keys \['chek'\]"),
 ])
 def test_bad_files_name_the_field(tmp_path, doc, match):
     with pytest.raises(FormatError, match=match):
@@ -214,3 +218,29 @@ def test_pipeline_keeps_similarity_model_when_ba_is_not_used(site, gcp_model, mo
     out, doc = pipeline._gcp_bundle_adjust(rec, gcp, geo, geo.to_dict(), False)
     assert out is rec and doc["gcp_in_ba"] is False and doc["gcp_ba"]["reason"] == "worse"
     assert doc["residual_median_m"] == geo.to_dict()["residual_median_m"]
+
+
+def test_check_points_are_reported_apart_and_never_fitted(site, tmp_path, capsys):
+    from sitelens.cli import main
+
+    doc = json.loads(site["gcp"].read_text())
+    checks = [p["name"] for p in doc["points"][::3]]
+    for p in doc["points"]:
+        p["check"] = p["name"] in checks
+    (tmp_path / "gcp.json").write_text(json.dumps(doc))
+    g = load_gcp(tmp_path / "gcp.json")
+    assert [p.name for p in g.checks] == checks and len(g.control) == len(doc["points"]) - len(checks)
+    assert main(["reconstruct", str(site["base"]), "--out", str(tmp_path / "model"), "--max-features", "2000",
+                 "--gcp", str(tmp_path / "gcp.json")]) == 0
+    out = capsys.readouterr().out
+    assert "control points in the bundle adjustment" in out and "check points: " in out, out
+    geo = json.loads((tmp_path / "model" / "report.json").read_text())["georegistration"]
+    assert geo["gcp_in_ba"] is True
+    assert not set(checks) & set(geo["per_item_residual_m"]) and not set(checks) & set(geo["gcp_ba"]["per_point"])
+    cp = geo["check_points"]
+    seen = set(cp["residual_m"]) | set(cp["not_triangulated"])
+    assert seen == set(checks) and len(cp["residual_m"]) >= 3
+    # independent of the fit, and centimetre-level on this synthetic site (corners surveyed exactly,
+    # clicked with 0.5 px noise)
+    assert cp["median_m"] < 0.05 and cp["rmse_m"] < 0.05             # measured 2.0 cm and 2.0 cm
+    assert cp["median_m"] < 1.2 * cp["median_similarity_m"]          # similarity alone: 3.0 cm
