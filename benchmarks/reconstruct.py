@@ -69,7 +69,7 @@ def sitelens_summary(rep: dict) -> dict:
             "points": rep["points"], "mean_track_length": rep["mean_track_length"],
             "mean_reprojection_error_px": rep["mean_reprojection_error_px"],
             "georegistration": g["method"], "gps_residual_median_m": g["residual_median_m"],
-            "gps_inliers": g["inliers"], "gps_sigma_assumed_m": g.get("gps_sigma_assumed_m"),
+            "gps_inliers": g["inliers"], "gps_sigma_m": g.get("gps_sigma_m"), "gps_sigma_source": g.get("gps_sigma_source"),
             "matcher": rep["matcher"], "other_models_sizes": rep["other_models_sizes"],
             "unregistered": rep["unregistered"], "seconds_per_stage": rep["seconds_per_stage"],
             "seconds_per_image_per_stage": rep["seconds_per_image_per_stage"],
@@ -296,7 +296,7 @@ def main() -> int:
                   f"{d['points']} points, {d['mean_reprojection_error_px']:.2f} px, {d['seconds_total']:.0f} s")
         print(f"  sitelens:          {s['images_registered']}/29 in one model, {s['points']} points, "
               f"{s['mean_reprojection_error_px']:.2f} px, GPS residual median {s['gps_residual_median_m']:.1f} m "
-              f"(assumed GPS sigma {s['gps_sigma_assumed_m']} m), {s['seconds_total']:.0f} s")
+              f"(GPS sigma {s['gps_sigma_m']} m, {s['gps_sigma_source']}), {s['seconds_total']:.0f} s")
         print("  seconds per image per stage: " + ", ".join(f"{k} {v:.2f}" for k, v in s["seconds_per_image_per_stage"].items()))
     if "add_photos" in out and "added" in out["add_photos"]:
         a = out["add_photos"]

@@ -21,8 +21,8 @@ FIXTURE = Path(__file__).resolve().parents[2] / "tests" / "fixtures" / "photos_s
 
 
 def run_demo(out_dir: Path) -> dict:
-    """Write out_dir/reconstruction/{photos,model}; return paths and figures of the run."""
-    out = Path(out_dir) / "reconstruction"
+    """Write out_dir/{photos,model,viewer.png}; return paths and figures of the run."""
+    out = Path(out_dir)
     photos = out / "photos"
     if photos.exists():
         shutil.rmtree(photos)

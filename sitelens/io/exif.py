@@ -66,7 +66,9 @@ class PhotoMeta:
     focal_px: focal length prior in pixels of this image (None when EXIF gives nothing);
     focal_source: "exif_35mm" | "exif_sensor_table" | "none";
     lat_deg/lon_deg/alt_m: WGS84 GPS fix (alt may be None), None without GPS;
-    capture_time: ISO 8601 string or None.
+    capture_time: ISO 8601 string or None; gps_accuracy_m: the fix's stated horizontal accuracy
+    in metres: GPSHPositioningError, else GPSDOP read as metres (OpenSfM's convention); None
+    when the photo states neither.
     """
 
     path: Path
@@ -83,6 +85,7 @@ class PhotoMeta:
     alt_m: float | None
     capture_time: str | None
     has_exif: bool
+    gps_accuracy_m: float | None = None
 
     @property
     def has_gps(self) -> bool:
@@ -172,7 +175,7 @@ def read_photo_meta(path: Path) -> PhotoMeta:
     focal_35 = _ratio(f35) if f35 else None
     focal_px, source = focal_prior_px(width, height, make, model, focal_mm, focal_35)
 
-    lat = lon = alt = None
+    lat = lon = alt = acc = None
     la, lo = _tag(tags, "GPS GPSLatitude"), _tag(tags, "GPS GPSLongitude")
     if la and lo:
         try:
@@ -184,13 +187,20 @@ def read_photo_meta(path: Path) -> PhotoMeta:
                 ref = _tag(tags, "GPS GPSAltitudeRef")
                 if ref and int(ref[0] if isinstance(ref, list) else ref) == 1:
                     alt = -alt
+            for key in ("GPS GPSHPositioningError", "GPS Tag 0x001F", "GPS GPSDOP"):
+                v = _tag(tags, key)
+                if v:
+                    acc = _ratio(v)
+                    break
+            if acc is not None and not (0 < acc < 1e4):
+                acc = None
             if not (-90 <= lat <= 90 and -180 <= lon <= 180) or (lat == 0 and lon == 0):
                 logger.warning("%s: GPS GPSLatitude/GPSLongitude out of range or 0,0; ignored", path)
-                lat = lon = alt = None
+                lat = lon = alt = acc = None
         except (ValueError, ZeroDivisionError, TypeError, IndexError):
             logger.warning("%s: GPS tags unreadable; ignored", path)
-            lat = lon = alt = None
+            lat = lon = alt = acc = None
     return PhotoMeta(path=path, width=width, height=height, make=make, model=model,
                      focal_mm=focal_mm, focal_35mm=focal_35, focal_px=focal_px, focal_source=source,
                      lat_deg=lat, lon_deg=lon, alt_m=alt, capture_time=_capture_time(tags),
-                     has_exif=bool(tags))
+                     has_exif=bool(tags), gps_accuracy_m=acc)

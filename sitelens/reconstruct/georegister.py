@@ -368,7 +368,8 @@ class GeoRegistration:
     per_item_residual_m: dict[str, float]
     outliers: tuple[str, ...] = ()
     reason: str | None = None
-    gps_noise_hint_m: float | None = None
+    gps_noise_hint_m: float | None = None       # σ (m) of the GPS fixes: stated in EXIF, or assumed
+    gps_noise_source: str | None = None          # "exif" (median of the photos' stated accuracy) | "assumed"
     fixes_enu: dict[str, np.ndarray] = field(default_factory=dict)   # name → (3,) ENU of its GPS fix
 
     def to_dict(self) -> dict:
@@ -387,7 +388,8 @@ class GeoRegistration:
             "outliers": list(self.outliers),
             "notes": list(a.notes) if a is not None else [],
             "reason": self.reason,
-            "gps_sigma_assumed_m": self.gps_noise_hint_m,
+            "gps_sigma_m": self.gps_noise_hint_m,
+            "gps_sigma_source": self.gps_noise_source,
         }
 
 

@@ -95,7 +95,10 @@ def _georegister(rec: pycolmap.Reconstruction, scan: sfm.PhotoScan, gcp: GcpSet 
     fixes = {n: (m.lat_deg, m.lon_deg, m.alt_m) for n, m in zip(scan.names, scan.photos) if m.has_gps}
     if not fixes:
         return none_registration("no photo carries EXIF GPS and no gcp.json was given")
-    return register_to_gps(rec, fixes, threshold_m=gps_threshold_m)
+    stated = [m.gps_accuracy_m for m in scan.photos if m.has_gps and m.gps_accuracy_m is not None]
+    geo = register_to_gps(rec, fixes, threshold_m=gps_threshold_m,
+                          gps_sigma_m=float(np.median(stated)) if stated else sfm.GPS_SIGMA_H_M)
+    return dataclasses.replace(geo, gps_noise_source="exif" if stated else "assumed")
 
 
 def _recheck_gps(work: Path, db: Path, image_dir: Path, rec: pycolmap.Reconstruction, geo: GeoRegistration,

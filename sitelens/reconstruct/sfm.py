@@ -159,8 +159,8 @@ def extract(db_path: Path, image_dir: Path, scan: PhotoScan, names: list[str], o
         logger.info("camera %s %s %dx%d f=%.1f px (%s): %d photos", make, model, w, h, f, source, len(group))
         pycolmap.extract_features(db_path, image_dir, image_names=group, camera_mode=pycolmap.CameraMode.SINGLE,
                                   reader_options=ro, extraction_options=eo)
-    # a prior from EXIF is a prior; the default guess is not. GPS priors get a consumer-grade
-    # covariance (σ 5 m horizontal, 10 m vertical).
+    # a prior from EXIF is a prior; the default guess is not. GPS priors get the photo's stated
+    # accuracy as σ, else a consumer-grade one (``gps_sigmas_m``).
     db = pycolmap.Database.open(str(db_path))
     origin = prior_origin
     try:
@@ -173,9 +173,10 @@ def extract(db_path: Path, image_dir: Path, scan: PhotoScan, names: list[str], o
             origin = origin or origin_from_fixes(lla)
             enu = origin.to_enu(lla)
             for p, e in zip(priors, enu):
+                sh, sv = gps_sigmas_m(scan.meta(mine[p.corr_data_id.id].name))
                 p.position = e
                 p.coordinate_system = pycolmap.PosePriorCoordinateSystem.CARTESIAN
-                p.position_covariance = np.diag([GPS_SIGMA_H_M**2, GPS_SIGMA_H_M**2, GPS_SIGMA_V_M**2])
+                p.position_covariance = np.diag([sh**2, sh**2, sv**2])
                 db.update_pose_prior(p)
         for cam_id in {i.camera_id for i in mine.values()}:
             cam = db.read_camera(cam_id)
@@ -185,6 +186,15 @@ def extract(db_path: Path, image_dir: Path, scan: PhotoScan, names: list[str], o
     finally:
         db.close()
     return origin
+
+
+def gps_sigmas_m(meta: PhotoMeta) -> tuple[float, float]:
+    """(horizontal, vertical) σ in metres of a photo's GPS fix: its stated accuracy (clamped to
+    1–50 m), vertical twice that; without one σ 5 m / 10 m (consumer-grade)."""
+    if meta.gps_accuracy_m is None:
+        return GPS_SIGMA_H_M, GPS_SIGMA_V_M
+    sh = float(np.clip(meta.gps_accuracy_m, 1.0, 50.0))
+    return sh, 2.0 * sh
 
 
 def gps_spread_m(scan: PhotoScan) -> float:

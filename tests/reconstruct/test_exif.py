@@ -23,6 +23,19 @@ def test_lund_fixture_exif():
     assert m.focal_source == "exif_35mm"
     assert m.focal_px == pytest.approx(35 / 36 * 640)
     assert m.capture_time is not None and m.capture_time.startswith("2014-06-07")  # Mapillary JSON
+    assert m.gps_accuracy_m == 5.0                                   # GPSDOP 5, read as metres (OpenSfM)
+
+
+def test_gps_sigma_from_the_stated_accuracy():
+    import dataclasses
+
+    from sitelens.reconstruct.sfm import GPS_SIGMA_H_M, GPS_SIGMA_V_M, gps_sigmas_m
+
+    m = read_photo_meta(FIX / "05.jpg")
+    assert gps_sigmas_m(m) == (5.0, 10.0)
+    assert gps_sigmas_m(dataclasses.replace(m, gps_accuracy_m=12.0)) == (12.0, 24.0)
+    assert gps_sigmas_m(dataclasses.replace(m, gps_accuracy_m=None)) == (GPS_SIGMA_H_M, GPS_SIGMA_V_M)
+    assert gps_sigmas_m(dataclasses.replace(m, gps_accuracy_m=0.01)) == (1.0, 2.0)     # RTK claims: clamped
 
 
 def test_written_exif_round_trip(tmp_path):
