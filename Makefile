@@ -38,6 +38,7 @@ bench: setup
 	$(PY) benchmarks/register.py
 	$(PY) benchmarks/live.py
 	$(PY) benchmarks/volume.py
+	$(PY) benchmarks/batch.py
 	$(PY) benchmarks/reconstruct.py
 
 clean:

@@ -10,21 +10,14 @@ from sitelens.errors import FormatError, InputError
 
 
 def register_frames(args: argparse.Namespace) -> int:
-    from sitelens.io.images import read_image
-    from sitelens.register.pipeline import RegisterConf, Registrar
-    from sitelens.register.result import failed
     from sitelens.site import Site
     from sitelens.store import FlightRow, RegistrationRow
 
     site = Site.open(args.site)
-    conf = RegisterConf(method=args.method)
-    intr = None
     if args.camera:
         from sitelens.geo.camera import Intrinsics
 
-        intr = Intrinsics.from_json(args.camera)
-    else:
-        intr = site.intrinsics()
+        Intrinsics.from_json(args.camera)          # a bad camera file fails here, before any work
     telemetry = None
     if args.telemetry:
         from sitelens.io.telemetry import read_telemetry
@@ -37,39 +30,30 @@ def register_frames(args: argparse.Namespace) -> int:
     for f in args.frames:
         if not Path(f).is_file():
             raise InputError(f"{f}: frame file does not exist")
-    registrar = Registrar(site, conf, intrinsics=intr)
-    registrar.warm_up()
-    results, bad = [], []
-    out_tmp = Path(args.out + ".tmp") if args.out else None
-    out_f = open(out_tmp, "w") if out_tmp else None
-    try:
-        for i, f in enumerate(args.frames):
-            rec = telemetry.for_frame(i, args.fps) if telemetry is not None else None
-            try:
-                img = read_image(f)
-            except FormatError as e:
-                bad.append(str(e))
-                r = failed(f, args.method, "unreadable", str(e))
+    if args.workers < 1:
+        raise InputError(f"--workers: must be ≥ 1, got {args.workers}")
+    from sitelens.register.batch import register_batch
+
+    recs = [telemetry.for_frame(i, args.fps) for i in range(len(args.frames))] if telemetry is not None else None
+    batch = register_batch(args.site, list(args.frames), method=args.method, telemetry=recs, camera=args.camera,
+                           scheduler=args.scheduler, workers=args.workers)
+    results, bad = batch.results, batch.unreadable
+    if args.scheduler:
+        print(f"Dask ({batch.scheduler}): {batch.workers} workers, {batch.frames_per_s:.1f} frames/s", file=sys.stderr)
+    if not args.json:
+        for d in results:
+            if d["ok"]:
+                c = d["center_drawing_m"]
+                print(f"{d['frame']}: {d['method']} ok, centre ({c[0]:.2f}, {c[1]:.2f}) m, {d['inliers']} inliers, "
+                      f"est. error {d['error_estimate_cm']:.1f} cm, {d['latency_ms']:.0f} ms")
             else:
-                r = registrar.register(img, name=f, telemetry=rec)
-            d = r.to_json()
-            results.append(d)
-            if out_f:
-                out_f.write(json.dumps(d) + "\n")
-            if not args.json:
-                if r.ok:
-                    c = d["center_drawing_m"]
-                    print(f"{f}: {r.method} ok, centre ({c[0]:.2f}, {c[1]:.2f}) m, {r.inliers} inliers, "
-                          f"est. error {r.error_estimate_cm:.1f} cm, {r.latency_ms:.0f} ms")
-                else:
-                    print(f"{f}: {r.method} not registered: {d['reason']}")
-        if out_f:
-            out_f.close()
+                print(f"{d['frame']}: {d['method']} not registered: {d['reason']}")
+    if args.out:   # written whole, then renamed into place: never half-written
+        out_tmp = Path(args.out + ".tmp")
+        try:
+            out_tmp.write_text("".join(json.dumps(d) + "\n" for d in results))
             out_tmp.replace(args.out)
-            out_f = None
-    finally:
-        if out_f:
-            out_f.close()
+        finally:
             out_tmp.unlink(missing_ok=True)
     with site.store.session() as s:
         flight = FlightRow(name=args.flight or Path(args.frames[0]).parent.name or "flight", source="register")
@@ -133,6 +117,9 @@ def add_commands(sub: argparse._SubParsersAction, synth_sub: argparse._SubParser
     p.add_argument("--flight", help="flight name in the store")
     p.add_argument("--out", help="write one JSON object per frame (JSON lines) here")
     p.add_argument("--json", action="store_true", help="print one JSON list of the per-frame results")
+    p.add_argument("--scheduler", help='register on Dask: "local" (worker processes on this machine) or a '
+                                       "scheduler address (tcp://host:8786; workers must see the same files)")
+    p.add_argument("--workers", type=int, default=2, help="worker processes with --scheduler local")
     p.set_defaults(func=register_frames)
 
     p = sub.add_parser("eval", help="measure a pipeline against a synthetic scene's ground truth")

@@ -1,0 +1,171 @@
+"""Batch registration of a recorded flight: in this process, or spread over a Dask cluster.
+
+This is the design's scale-out (docs/DESIGN.md, "Scale"): the same per-frame function runs in
+process or on Dask workers. Every frame is registered on its own (``gps``, ``fiducial``,
+``features`` or ``auto``); tracking between keyframes, which is sequential by nature, belongs
+to the live server. A worker process opens the site and loads its reference database once
+(cached per site, method and camera file) and then takes chunks of frames. Frames travel as
+paths, so the workers must see the same files (the site folder and the frames on shared
+storage, as on one machine). Results come back in input order whatever the scheduling.
+
+``scheduler``: ``None`` (in this process), ``"local"`` (a ``LocalCluster`` of ``workers``
+single-threaded processes on this machine) or the address of a running scheduler
+(``tcp://host:8786``).
+"""
+from __future__ import annotations
+
+import logging
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from tqdm import tqdm
+
+from sitelens.errors import FormatError, InputError
+from sitelens.io.telemetry import TelemetryRecord
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class FrameJob:
+    """One frame to register: its position in the input, its path, its telemetry (or None)."""
+
+    index: int
+    path: str
+    telemetry: TelemetryRecord | None = None
+
+
+@dataclass(frozen=True)
+class BatchResult:
+    """results: one ``Registration.to_json()`` dict per frame, in input order; unreadable: the
+    one-line error of each frame that could not be read (it also has a not-ok result);
+    seconds: wall time of the registration itself; workers: processes that took part (1 in
+    process); scheduler: what ran it."""
+
+    results: list[dict]
+    unreadable: list[str]
+    seconds: float
+    workers: int
+    scheduler: str
+
+    @property
+    def frames_per_s(self) -> float:
+        return len(self.results) / self.seconds if self.seconds > 0 else float("nan")
+
+
+_REGISTRARS: dict[tuple[str, str, str | None], Any] = {}   # per process: (site, method, camera) → Registrar
+
+
+def _registrar(site_dir: str, method: str, camera: str | None):
+    key = (site_dir, method, camera)
+    if key not in _REGISTRARS:
+        from sitelens.geo.camera import Intrinsics
+        from sitelens.register.pipeline import RegisterConf, Registrar
+        from sitelens.site import Site
+
+        site = Site.open(site_dir)
+        intr = Intrinsics.from_json(camera) if camera else site.intrinsics()
+        reg = Registrar(site, RegisterConf(method=method), intrinsics=intr)
+        reg.warm_up()
+        _REGISTRARS[key] = reg
+    return _REGISTRARS[key]
+
+
+def _warm(site_dir: str, method: str, camera: str | None) -> bool:
+    _registrar(site_dir, method, camera)
+    return True
+
+
+def register_chunk(site_dir: str, method: str, camera: str | None, jobs: list[FrameJob]
+                   ) -> list[tuple[int, dict, str | None]]:
+    """Register jobs in this process: (index, result dict, unreadable-frame error or None) each."""
+    from sitelens.io.images import read_image
+    from sitelens.register.result import failed
+
+    reg = _registrar(site_dir, method, camera)
+    out = []
+    for job in jobs:
+        try:
+            img = read_image(job.path)
+        except FormatError as e:
+            out.append((job.index, failed(job.path, method, "unreadable", str(e)).to_json(), str(e)))
+            continue
+        out.append((job.index, reg.register(img, name=job.path, telemetry=job.telemetry).to_json(), None))
+    return out
+
+
+def _client(scheduler: str, workers: int):
+    """(dask.distributed Client, cluster or None) for "local" or a scheduler address."""
+    from dask.distributed import Client, LocalCluster
+
+    if scheduler == "local":
+        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None)
+        return Client(cluster), cluster
+    try:
+        return Client(scheduler, timeout="5s"), None
+    except (OSError, TimeoutError) as e:
+        raise InputError(f"--scheduler: no Dask scheduler answers at {scheduler} ({e})") from None
+
+
+def register_batch(site_dir: str | os.PathLike[str], frames: list[str], *, method: str = "auto",
+                   telemetry: list[TelemetryRecord | None] | None = None, camera: str | None = None,
+                   scheduler: str | None = None, workers: int = 2, chunk: int = 8,
+                   progress: bool = True) -> BatchResult:
+    """Register every frame of ``frames`` (paths) onto the site's drawing; see the module docstring.
+
+    telemetry: one record (or None) per frame; camera: an intrinsics JSON file (default the
+    site's camera.json); chunk: frames per task (each task pays one round trip, each worker
+    one database load). Raises InputError for a missing frame file or a scheduler that does
+    not answer.
+    """
+    if workers < 1 or chunk < 1:
+        raise InputError(f"--workers and chunk must be ≥ 1, got {workers} and {chunk}")
+    if telemetry is not None and len(telemetry) != len(frames):
+        raise InputError(f"telemetry: {len(telemetry)} records for {len(frames)} frames")
+    for f in frames:
+        if not Path(f).is_file():
+            raise InputError(f"{f}: frame file does not exist")
+    site_dir = str(Path(site_dir).resolve())
+    camera = str(Path(camera).resolve()) if camera else None
+    jobs = [FrameJob(i, str(f), telemetry[i] if telemetry else None) for i, f in enumerate(frames)]
+    chunks = [jobs[k:k + chunk] for k in range(0, len(jobs), chunk)]
+    done: dict[int, tuple[dict, str | None]] = {}
+    bar = tqdm(total=len(jobs), desc=f"register ({scheduler or 'in process'})", unit="frame",
+               disable=None if progress else True)
+    try:
+        if scheduler is None:
+            _registrar(site_dir, method, camera)                    # load before the clock starts
+            t0 = time.perf_counter()
+            for c in chunks:
+                for i, d, err in register_chunk(site_dir, method, camera, c):
+                    done[i] = (d, err)
+                bar.update(len(c))
+            n_workers = 1
+        else:
+            from dask.distributed import as_completed
+
+            client, cluster = _client(scheduler, workers)
+            try:
+                n_workers = max(len(client.scheduler_info().get("workers", {})), 1)
+                # one warm-up task per worker, so the clock measures registration only
+                client.run(_warm, site_dir, method, camera)
+                t0 = time.perf_counter()
+                futures = [client.submit(register_chunk, site_dir, method, camera, c, pure=False) for c in chunks]
+                for fut in as_completed(futures):
+                    part = fut.result()
+                    for i, d, err in part:
+                        done[i] = (d, err)
+                    bar.update(len(part))
+            finally:
+                client.close()
+                if cluster is not None:
+                    cluster.close()
+        seconds = time.perf_counter() - t0
+    finally:
+        bar.close()
+    results = [done[i][0] for i in range(len(jobs))]
+    unreadable = [done[i][1] for i in range(len(jobs)) if done[i][1]]
+    return BatchResult(results, unreadable, seconds, n_workers, scheduler or "in process")

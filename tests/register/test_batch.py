@@ -1,0 +1,62 @@
+"""Batch registration in process and on a local Dask cluster: the same results, in input order."""
+import json
+
+import numpy as np
+import pytest
+
+from sitelens.cli import main
+from sitelens.errors import InputError
+from sitelens.io.telemetry import read_telemetry
+from sitelens.register.batch import register_batch
+from sitelens.register.scene import scene_site
+
+
+@pytest.fixture(scope="module")
+def flight(small_scene):
+    scene_site(small_scene)
+    sc = json.loads((small_scene / "scene.json").read_text())
+    frames = [str(small_scene / f) for f in sc["frames"][:8]]
+    tel = read_telemetry(small_scene / "flight.srt")
+    return small_scene / "site", frames, [tel.for_frame(i, sc["fps"]) for i in range(len(frames))]
+
+
+def test_dask_gives_the_in_process_results_in_input_order(flight, tmp_path):
+    site, frames, recs = flight
+    bad = tmp_path / "broken.jpg"
+    bad.write_bytes(b"\xff\xd8 not a jpeg")
+    frames = frames[:3] + [str(bad)] + frames[3:]
+    recs = recs[:3] + [None] + recs[3:]
+    a = register_batch(site, frames, method="auto", telemetry=recs, progress=False)
+    b = register_batch(site, frames, method="auto", telemetry=recs, scheduler="local", workers=2, chunk=2,
+                       progress=False)
+    assert b.workers == 2 and a.workers == 1
+    assert [d["frame"] for d in a.results] == frames == [d["frame"] for d in b.results]
+    assert len(a.unreadable) == len(b.unreadable) == 1 and "broken.jpg" in b.unreadable[0]
+    assert not a.results[3]["ok"] and a.results[3]["status"] == "unreadable"
+    assert sum(d["ok"] for d in b.results) >= 6
+    for x, y in zip(a.results, b.results):
+        assert x["ok"] == y["ok"] and x["method"] == y["method"]
+        if x["ok"]:   # the same frame gives the same homography on any worker
+            Hx, Hy = np.array(x["H_drawing_from_frame"]), np.array(y["H_drawing_from_frame"])
+            assert np.allclose(Hx / Hx[2, 2], Hy / Hy[2, 2], atol=1e-6)
+
+
+def test_bad_arguments(flight):
+    site, frames, recs = flight
+    with pytest.raises(InputError, match="does not exist"):
+        register_batch(site, frames + ["/nonexistent/frame.jpg"], progress=False)
+    with pytest.raises(InputError, match="records for"):
+        register_batch(site, frames, telemetry=recs[:2], progress=False)
+    with pytest.raises(InputError, match="no Dask scheduler"):
+        register_batch(site, frames[:1], scheduler="tcp://127.0.0.1:9", progress=False)
+
+
+def test_cli_scheduler_local(flight, tmp_path, capsys):
+    site, frames, _ = flight
+    out = tmp_path / "res.jsonl"
+    assert main(["register", str(site), *frames[:4], "--method", "fiducial", "--scheduler", "local",
+                 "--workers", "2", "--out", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert "2 workers" in err and "frames registered" in err
+    assert [json.loads(line)["frame"] for line in out.read_text().splitlines()] == frames[:4]
+    assert main(["register", str(site), frames[0], "--workers", "0"]) == 2
