@@ -74,7 +74,13 @@ def _registrar(site_dir: str, method: str, camera: str | None):
     return _REGISTRARS[key]
 
 
-def _warm(site_dir: str, method: str, camera: str | None) -> bool:
+def _warm(site_dir: str, method: str, camera: str | None, cv_threads: int | None = None) -> bool:
+    """Load the site in this (worker) process; cv_threads: OpenCV's thread count here (local
+    workers share this machine's cores: one each, or they fight over them)."""
+    if cv_threads is not None:
+        import cv2
+
+        cv2.setNumThreads(cv_threads)
     _registrar(site_dir, method, camera)
     return True
 
@@ -151,7 +157,7 @@ def register_batch(site_dir: str | os.PathLike[str], frames: list[str], *, metho
             try:
                 n_workers = max(len(client.scheduler_info().get("workers", {})), 1)
                 # one warm-up task per worker, so the clock measures registration only
-                client.run(_warm, site_dir, method, camera)
+                client.run(_warm, site_dir, method, camera, 1 if scheduler == "local" else None)
                 t0 = time.perf_counter()
                 futures = [client.submit(register_chunk, site_dir, method, camera, c, pure=False) for c in chunks]
                 for fut in as_completed(futures):
