@@ -117,6 +117,12 @@ def test_two_viewers_see_footprints_annotations_and_followups(site, tokens, flig
             assert op.evaluate("getComputedStyle(document.getElementById('warped')).visibility") == "visible"
             assert op.evaluate("document.getElementById('warped').style.transform").startswith("matrix3d(")
             assert int(op.evaluate("document.body.dataset.registrations")) >= summary.registered * 0.8
+            # frames the sender skipped (stale, no token) or the server dropped: the page counts them
+            dropped = summary.dropped_client + summary.dropped_server
+            op.wait_for_function(f"Number(document.getElementById('ndropped').textContent) === {dropped}",
+                                 timeout=10000)
+            # ... from the flight's counters in the events (the tooltip exists only once they came)
+            assert re.search(r"by the server; \d+ received$", op.locator("#ndropped").get_attribute("title"))
             shot = tmp_path / "live.png"
             op.screenshot(path=str(shot), full_page=True)
             if os.environ.get("SITELENS_SCREENSHOT_DIR"):
