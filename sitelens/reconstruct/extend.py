@@ -176,10 +176,11 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         db.close()
         for cam_id in set(cam_of.values()):
             group = [n for n, c in cam_of.items() if c == cam_id]
+            scan = sfm.PhotoScan(image_dir, tuple(metas[n] for n in group), tuple(group), (), ())
+            og = report.get("pose_prior_origin") or georef.get("origin")
+            prior_origin = EnuOrigin(**og) if og else None
             if cam_id is None:
-                scan = sfm.PhotoScan(image_dir, tuple(metas[n] for n in group), tuple(group), (), ())
-                og = report.get("pose_prior_origin") or georef.get("origin")
-                sfm.extract(db_path, image_dir, scan, group, opts, prior_origin=EnuOrigin(**og) if og else None)
+                sfm.extract(db_path, image_dir, scan, group, opts, prior_origin=prior_origin)
             else:
                 ro = pycolmap.ImageReaderOptions()
                 ro.existing_camera_id = cam_id
@@ -189,6 +190,7 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
                 eo.sift.first_octave = opts.first_octave
                 pycolmap.extract_features(db_path, image_dir, image_names=group, camera_mode=pycolmap.CameraMode.SINGLE,
                                           reader_options=ro, extraction_options=eo)
+                sfm.set_priors(db_path, scan, group, prior_origin)
         seconds["extract"] = round(time.perf_counter() - t, 3)
 
         t = time.perf_counter()

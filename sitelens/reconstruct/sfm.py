@@ -159,13 +159,23 @@ def extract(db_path: Path, image_dir: Path, scan: PhotoScan, names: list[str], o
         logger.info("camera %s %s %dx%d f=%.1f px (%s): %d photos", make, model, w, h, f, source, len(group))
         pycolmap.extract_features(db_path, image_dir, image_names=group, camera_mode=pycolmap.CameraMode.SINGLE,
                                   reader_options=ro, extraction_options=eo)
-    # a prior from EXIF is a prior; the default guess is not. GPS priors get the photo's stated
-    # accuracy as σ, else a consumer-grade one (``gps_sigmas_m``).
+    return set_priors(db_path, scan, names, prior_origin)
+
+
+def set_priors(db_path: Path, scan: PhotoScan, names: list[str], prior_origin: EnuOrigin | None = None
+               ) -> EnuOrigin | None:
+    """After extraction of ``names``: their cameras' focal prior flag and their GPS pose priors.
+
+    A focal from EXIF is a prior; the default guess is not. WGS84 GPS priors become local ENU
+    metres around ``prior_origin`` (default: the median of their fixes) with the photo's stated
+    accuracy as σ, else a consumer-grade one (``gps_sigmas_m``). Returns the origin used.
+    """
     db = pycolmap.Database.open(str(db_path))
     origin = prior_origin
     try:
-        mine = {i.image_id: i for i in db.read_all_images() if i.name in set(names)}
-        priors = [p for p in db.read_all_pose_priors() if p.has_position and p.corr_data_id.id in mine and
+        wanted = set(names)
+        mine = {i.image_id: i for i in db.read_all_images() if i.name in wanted}
+        priors = [p for p in db.read_all_pose_priors() if p.has_position() and p.corr_data_id.id in mine and
                   p.coordinate_system == pycolmap.PosePriorCoordinateSystem.WGS84]
         if priors:
             from sitelens.reconstruct.georegister import origin_from_fixes

@@ -92,6 +92,16 @@ def test_add_photos_keeps_georeference(model):
     assert moved < 1e-6                                                  # old cameras held fixed
     rep = json.loads((m / "report.json").read_text())
     assert rep["images_registered"] == 8 and rep["additions"][0]["added"] == ["11.jpg", "12.jpg"]
+    # the new photo's GPS prior is in the model's ENU frame, like the others (metres, not degrees)
+    db = pycolmap.Database.open(str(m / "database.db"))
+    try:
+        priors = [p for p in db.read_all_pose_priors() if p.has_position()]
+        names = {i.image_id: i.name for i in db.read_all_images()}
+    finally:
+        db.close()
+    assert {p.coordinate_system for p in priors} == {pycolmap.PosePriorCoordinateSystem.CARTESIAN}
+    prior = {names[p.corr_data_id.id]: np.asarray(p.position) for p in priors}
+    assert "11.jpg" in prior and np.linalg.norm(prior["11.jpg"][:2]) < 200       # near the site origin
 
 
 def test_one_photo_is_an_error_and_leaves_model(model, tmp_path):
