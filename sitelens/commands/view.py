@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 
@@ -26,6 +27,9 @@ def _view(args: argparse.Namespace) -> int:
     if args.screenshot is None:
         if not 0 <= args.port <= 65535:
             raise InputError(f"--port: must be 0..65535, got {args.port}")
+        if args.host not in ("127.0.0.1", "localhost", "::1"):
+            print(f"sitelens: warning: the viewer has no login; anyone who reaches {args.host}:{args.port} "
+                  "sees the model and its photo thumbnails", file=sys.stderr)
         serve_model(args.model, args.host, args.port)
         return 0
     w, h = args.size
@@ -41,7 +45,9 @@ def _view(args: argparse.Namespace) -> int:
 def add_commands(sub: argparse._SubParsersAction, synth_sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("view", help="3D viewer of a model folder: points, camera frustums with their photos")
     p.add_argument("model", type=Path, metavar="MODEL", help="a folder written by `sitelens reconstruct`")
-    p.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
+    p.add_argument("--host", default="127.0.0.1",
+                   help="address to listen on (default 127.0.0.1; the viewer has no login, so other "
+                        "addresses expose the model to everyone who reaches them)")
     p.add_argument("--port", type=int, default=8766, help="port (default 8766; 0 picks a free one)")
     p.add_argument("--screenshot", type=Path, metavar="PNG",
                    help="render the page in headless chromium, write PNG and exit (no server left running)")
