@@ -1,7 +1,9 @@
-"""Reading a JSON input file with the one-line errors every boundary of sitelens gives."""
+"""JSON at sitelens' boundaries: reading input files with one-line errors, and writing values
+that JSON can carry."""
 from __future__ import annotations
 
 import json
+import math
 import os
 from pathlib import Path
 from typing import Any
@@ -26,3 +28,15 @@ def read_json(path: str | os.PathLike[str], what: str) -> Any:
         return json.loads(text)
     except json.JSONDecodeError as e:
         raise FormatError(f"{p}: not valid JSON: {e.msg} (line {e.lineno})") from None
+
+
+def finite(obj: Any) -> Any:
+    """``obj`` with every non-finite float replaced by None, through dicts, lists and tuples
+    (JSON has no NaN or infinity; Python writes ``NaN``, which browsers reject)."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [finite(v) for v in obj]
+    return obj

@@ -6,7 +6,7 @@ import json
 import sys
 from pathlib import Path
 
-from sitelens.errors import FormatError, InputError
+from sitelens.errors import InputError
 
 
 def register_frames(args: argparse.Namespace) -> int:
@@ -27,12 +27,7 @@ def register_frames(args: argparse.Namespace) -> int:
         raise InputError(f"--fps: must be positive, got {args.fps}")
     if args.out and not Path(args.out).resolve().parent.is_dir():
         raise InputError(f"--out: folder {Path(args.out).resolve().parent} does not exist")
-    for f in args.frames:
-        if not Path(f).is_file():
-            raise InputError(f"{f}: frame file does not exist")
-    if args.workers < 1:
-        raise InputError(f"--workers: must be ≥ 1, got {args.workers}")
-    from sitelens.register.batch import register_batch
+    from sitelens.register.batch import register_batch   # checks the frames and --workers
 
     recs = [telemetry.for_frame(i, args.fps) for i in range(len(args.frames))] if telemetry is not None else None
     batch = register_batch(args.site, list(args.frames), method=args.method, telemetry=recs, camera=args.camera,

@@ -199,7 +199,6 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         ids = {i.name: i.image_id for i in db.read_all_images()}
         db.close()
         reg_ids = sorted(rec.reg_image_ids())
-        new_ids = [ids[n] for n in metas if n in ids]
         centre = {i: rec.images[i].projection_center() for i in reg_ids}
         origin = EnuOrigin(**georef["origin"]) if georef.get("method") in ("gps", "gcp") and georef.get("origin") else None
         need_retrieval = []

@@ -296,13 +296,8 @@ def check_point_residuals(rec: pycolmap.Reconstruction, gcp: GcpSet) -> dict:
     Returns {"residual_m": {name: m}, "median_m", "rmse_m", "not_triangulated": [names]}; the
     residuals are independent of the fit, since check points take no part in it.
     """
-    res, missing = {}, []
-    for p in gcp.checks:
-        x = triangulate(rec, p)
-        if x is None:
-            missing.append(p.name)
-        else:
-            res[p.name] = float(np.linalg.norm(x - p.world_enu_m))
+    res = _residuals_m(rec, list(gcp.checks))
+    missing = [p.name for p in gcp.checks if p.name not in res]
     v = np.array(list(res.values()))
     return {"residual_m": res, "median_m": float(np.median(v)) if len(v) else None,
             "rmse_m": float(np.sqrt((v**2).mean())) if len(v) else None, "not_triangulated": missing}

@@ -20,11 +20,10 @@ import urllib.request
 from pathlib import Path
 from typing import Any
 
+from sitelens.server.browser import CHROMIUM, CHROMIUM_ARGS
+
 logger = logging.getLogger(__name__)
 
-CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-                 "--disable-component-update", "--disable-sync", "--no-first-run"]
 
 
 def _get(url: str, token: str) -> bytes:
@@ -104,12 +103,12 @@ def run_live_demo(site_dir: str | Path, scene_dir: str | Path, out_dir: str | Pa
 
     pw = browser = page = None
     try:
-        if screenshot and Path(CHROMIUM).exists():
+        if screenshot and CHROMIUM.exists():
             from playwright.sync_api import sync_playwright
 
             try:
                 pw = sync_playwright().start()
-                browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
+                browser = pw.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS)
                 page = browser.new_page(viewport={"width": 1500, "height": 950})
                 page.goto(f"{url}/sites/{name}/live?token={operator}")
                 page.wait_for_selector("body[data-ready='1']", timeout=30000)

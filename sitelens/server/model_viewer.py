@@ -24,7 +24,6 @@ from __future__ import annotations
 import html
 import json
 import logging
-import math
 import threading
 import time
 import urllib.parse
@@ -37,7 +36,8 @@ from fastapi.responses import FileResponse, HTMLResponse, JSONResponse
 
 from sitelens import __version__
 from sitelens.errors import FormatError, InputError
-from sitelens.jsonio import read_json
+from sitelens.jsonio import finite, read_json
+from sitelens.server.browser import CHROMIUM, CHROMIUM_ARGS
 from sitelens.server.web import WEB_ROOT, static_path
 
 logger = logging.getLogger(__name__)
@@ -46,9 +46,6 @@ REQUIRED = ("points.ply", "cameras.json")
 MODEL_FILES = ("points.ply", "cameras.json", "report.json")
 PAGE_ASSETS = ("model.js", "model.css")
 VENDOR_ROOT = (WEB_ROOT / "vendor").resolve()
-CHROMIUM = Path("/usr/bin/chromium")
-CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-                 "--disable-component-update", "--disable-sync", "--no-first-run"]
 NO_CACHE = {"Cache-Control": "no-cache"}
 
 
@@ -69,15 +66,6 @@ def check_model_dir(model_dir: Path) -> Path:
     return model_dir.resolve()
 
 
-def _finite(obj: Any) -> Any:
-    """obj with every NaN/inf float replaced by None (JSON has no NaN)."""
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _finite(v) for k, v in obj.items()}
-    if isinstance(obj, list):
-        return [_finite(v) for v in obj]
-    return obj
 
 
 def _missing(name: str) -> HTTPException:
@@ -131,7 +119,7 @@ def create_model_app(model_dir: Path) -> FastAPI:
             doc = json.loads(p.read_text(encoding="utf-8"))
         except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
             raise HTTPException(status_code=500, detail=f"{name}: cannot be read: {e}") from None
-        return JSONResponse(_finite(doc), headers=NO_CACHE)
+        return JSONResponse(finite(doc), headers=NO_CACHE)
 
     @app.get("/model/thumbs/{path:path}")
     def thumb(path: str) -> FileResponse:

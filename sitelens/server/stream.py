@@ -34,6 +34,7 @@ import numpy as np
 from fastapi import APIRouter, HTTPException, WebSocket, WebSocketDisconnect
 
 from sitelens.errors import FormatError, InputError, SitelensError
+from sitelens.jsonio import finite
 from sitelens.register.result import Registration
 from sitelens.server.auth import check_access
 from sitelens.server.hub import Hub, _deny
@@ -305,7 +306,7 @@ class StreamSession:
         try:
             text = json.dumps(obj, allow_nan=False)
         except ValueError:   # a NaN/inf somewhere (e.g. an unbounded error estimate): JSON has no such numbers
-            text = json.dumps(_finite(obj), allow_nan=False)
+            text = json.dumps(finite(obj), allow_nan=False)
         try:
             self.out.put_nowait(text)
         except asyncio.QueueFull:
@@ -514,15 +515,6 @@ async def _close(ws: WebSocket, code: int, reason: str) -> None:
         pass
 
 
-def _finite(obj: Any) -> Any:
-    """``obj`` with every non-finite float replaced by None (JSON cannot carry NaN or infinity)."""
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _finite(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_finite(v) for v in obj]
-    return obj
 
 
 def _frame_number(data: bytes) -> int | None:
