@@ -107,7 +107,7 @@ def bench_add(work: Path, full_rebuild_s: float | None) -> dict:
     return {"base_images": len(base), "new_images": len(new), "added": len(r["added"]),
             "registered_fraction": len(r["added"]) / len(new), "not_added": r["not_added"],
             "add_seconds": round(add_s, 1), "add_seconds_per_stage": r["seconds_per_stage"],
-            "full_rebuild_seconds": round(full_rebuild_s, 1), "base_model_seconds": round(base_s, 1),
+            "pairs_matched": r["pairs_matched"], "full_rebuild_seconds": round(full_rebuild_s, 1), "base_model_seconds": round(base_s, 1),
             "add_over_rebuild": round(add_s / full_rebuild_s, 3),
             "targets": {"registered_fraction": 0.9, "add_over_rebuild": 0.15}}
 
@@ -174,7 +174,7 @@ def bench_add_synth(work: Path, base_views: int, new_views: int, seed: int) -> d
             "full_rebuild_registered": full.images_registered, "full_rebuild_matcher": full.report["matcher"],
             "added": len(r["added"]), "registered_fraction": len(r["added"]) / len(new), "not_added": r["not_added"],
             "add_seconds": round(add_s, 1), "add_seconds_per_stage": r["seconds_per_stage"],
-            "full_rebuild_seconds": round(full_s, 1), "full_rebuild_seconds_per_stage": full.report["seconds_per_stage"],
+            "pairs_matched": r["pairs_matched"], "full_rebuild_seconds": round(full_s, 1), "full_rebuild_seconds_per_stage": full.report["seconds_per_stage"],
             "base_model_seconds": round(base_s, 1), "add_over_rebuild": round(add_s / full_s, 3),
             "targets": {"registered_fraction": 0.9, "add_over_rebuild": 0.15}}
 

@@ -109,11 +109,32 @@ def extraction_options(report: dict, *, seed: int) -> sfm.SfmOptions:
                           first_octave=int(ex.get("first_octave", d.first_octave)))
 
 
+def _match_pairs(db_path: Path, pairs: set[tuple[str, str]], pair_file: Path) -> None:
+    """SIFT matching + geometric verification (pycolmap) of the named image pairs into the database."""
+    if not pairs:
+        return
+    pair_file.write_text("".join(f"{a} {b}\n" for a, b in sorted(pairs)))
+    po = pycolmap.ImportedPairingOptions()
+    po.match_list_path = str(pair_file)
+    try:
+        pycolmap.match_image_pairs(db_path, matching_options=pycolmap.FeatureMatchingOptions(), pairing_options=po)
+    finally:
+        pair_file.unlink()
+
+
+def _num_inliers(db: pycolmap.Database, a: int, b: int) -> int:
+    """Verified (two-view geometry) matches between images a and b; 0 when the pair has none."""
+    if not db.exists_two_view_geometry(a, b):
+        return 0
+    return len(db.read_two_view_geometry(a, b).inlier_matches)
+
+
 def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_neighbors: int = 3, seed: int = 0,
-               gps_check_m: float = 50.0) -> AddPhotosResult:
+               gps_check_m: float = 50.0, widen_min_inliers: int = 30) -> AddPhotosResult:
     """Register ``photos`` into the model at model_dir; the folder is replaced only on success.
 
-    neighbors: registered photos each new one is matched against; new_neighbors: other new
+    neighbors: registered photos each new one is matched against at most (nearest half first,
+    the rest where that half all overlaps with ≥ widen_min_inliers verified matches); new_neighbors: other new
     photos each is matched against (its nearest by GPS, and as many next ones in name order),
     which is what triangulates the part of the site only the new photos see. New photos are
     extracted with the model's own SIFT settings (``extraction_options``). A new photo whose registered
@@ -202,7 +223,7 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         centre = {i: rec.images[i].projection_center() for i in reg_ids}
         origin = EnuOrigin(**georef["origin"]) if georef.get("method") in ("gps", "gcp") and georef.get("origin") else None
         need_retrieval = []
-        pairs: set[tuple[str, str]] = set()
+        ranked: dict[str, list[str]] = {}    # new photo → registered photos, nearest / most alike first
         how: dict[str, str] = {}
         for n, m in metas.items():
             if n not in ids:
@@ -210,15 +231,16 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
             if origin is not None and m.has_gps:
                 e = origin.to_enu([[m.lat_deg, m.lon_deg, m.alt_m if m.alt_m is not None else origin.alt_m]])[0]
                 d = sorted(reg_ids, key=lambda i: float(np.linalg.norm(centre[i][:2] - e[:2])))
-                nearest = d[:neighbors]
                 how[n] = "gps"
-                if np.linalg.norm(centre[nearest[0]][:2] - e[:2]) > 5000:
+                if np.linalg.norm(centre[d[0]][:2] - e[:2]) > 5000:
                     not_added.append({"image": n, "reason": "GPS fix is more than 5 km from every registered photo "
                                                             "(another place?)"})
                     continue
-                pairs |= {(n, rec.images[i].name) for i in nearest}
+                ranked[n] = [rec.images[i].name for i in d[:neighbors]]
             else:
                 need_retrieval.append(ids[n])
+        half = max(1, (neighbors + 1) // 2)
+        first = {n: half for n in ranked}       # how many of each list are matched at once
         if need_retrieval:
             inv = {v: k for k, v in ids.items()}
             if len(reg_ids) <= 3 * neighbors:   # small model: matching against all of it is cheap and surest
@@ -227,25 +249,35 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
                 nb, label = retrieval_neighbours(db_path, need_retrieval, reg_ids, neighbors, seed=seed), "retrieval"
             for q, lst in nb.items():
                 how[inv[q]] = label
-                pairs |= {(inv[q], rec.images[i].name) for i in lst}
+                ranked[inv[q]] = [rec.images[i].name for i in lst]
+                first[inv[q]] = len(lst) if label == "all_registered" else half
         # new photos taken together see each other: the new part of the site is triangulated
         # from them. Each is paired with its nearest new photos by GPS, else with the next ones
         # in name (capture) order.
         names_new = [n for n in metas if n in ids]
         pos = {n: origin.to_enu([[metas[n].lat_deg, metas[n].lon_deg, origin.alt_m]])[0] for n in names_new
                if origin is not None and metas[n].has_gps}
+        pairs: set[tuple[str, str]] = set()
         for i, a in enumerate(names_new):
             if a in pos:
                 near = sorted((b for b in pos if b != a), key=lambda b: float(np.linalg.norm(pos[a] - pos[b])))
                 pairs |= {tuple(sorted((a, b))) for b in near[:new_neighbors]}
             pairs |= {tuple(sorted((a, b))) for b in names_new[i + 1:i + 1 + new_neighbors]}
-        pair_file = work / "pairs-added.txt"
-        pair_file.write_text("".join(f"{a} {b}\n" for a, b in sorted(pairs)))
-        mo = pycolmap.FeatureMatchingOptions()
-        po = pycolmap.ImportedPairingOptions()
-        po.match_list_path = str(pair_file)
-        pycolmap.match_image_pairs(db_path, matching_options=mo, pairing_options=po)
-        pair_file.unlink()
+        # registered photos nearest first: the first half of each list now, the rest only where
+        # all of the first half still overlaps (≥ widen_min_inliers verified matches each). On a
+        # walk that leaves the modelled part of the site, farther old photos share nothing and
+        # matching them is wasted (Lund: 84 → 57 pairs, same 10/10 added).
+        pairs |= {(n, o) for n, lst in ranked.items() for o in lst[:first[n]]}
+        _match_pairs(db_path, pairs, work / "pairs-added.txt")
+        db = pycolmap.Database.open(str(db_path))
+        try:
+            wide = {n for n, lst in ranked.items() if len(lst) > first[n]
+                    and all(_num_inliers(db, ids[n], ids[o]) >= widen_min_inliers for o in lst[:first[n]])}
+        finally:
+            db.close()
+        widened = {(n, o) for n in wide for o in ranked[n][first[n]:]}
+        _match_pairs(db_path, widened, work / "pairs-added.txt")
+        pairs_matched = {"first": len(pairs), "widened": len(widened), "photos_widened": len(wide)}
         seconds["match"] = round(time.perf_counter() - t, 3)
 
         t = time.perf_counter()
@@ -317,6 +349,7 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         seconds["export"] = round(time.perf_counter() - t, 3)
         seconds_total = round(time.perf_counter() - t0, 3)
         add_report = {"added": added, "not_added": not_added, "also_registered_from_before": also,
+                      "pairs_matched": pairs_matched,
                       "extraction": {"max_num_features": opts.max_num_features, "max_image_size": opts.max_image_size,
                                      "first_octave": opts.first_octave},
                       "seconds_per_stage": seconds, "seconds_total": seconds_total,
