@@ -14,7 +14,7 @@ import sys
 from sitelens import __version__
 from sitelens.errors import SitelensError
 
-COMMAND_MODULES = ("site", "register", "synth_facade", "reconstruct", "volume", "serve", "view", "gabriel", "demo")
+COMMAND_MODULES = ("site", "register", "synth_facade", "reconstruct", "progress", "volume", "serve", "view", "gabriel", "demo")
 
 
 def build_parser() -> argparse.ArgumentParser:

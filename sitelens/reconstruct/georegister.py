@@ -13,6 +13,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import pycolmap
 
+from sitelens.geo.similarity import umeyama
+
 logger = logging.getLogger(__name__)
 
 
@@ -83,25 +85,6 @@ class Alignment:
         return pycolmap.Sim3d(s, pycolmap.Rotation3d(self.enu_from_model[:3, :3] / s), self.enu_from_model[:3, 3])
 
 
-def _umeyama(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
-    """Least-squares similarity dst ≈ s R src + t for (N, d) arrays; returns (d+1, d+1)."""
-    d = src.shape[1]
-    mu_s, mu_d = src.mean(0), dst.mean(0)
-    xs, xd = src - mu_s, dst - mu_d
-    cov = xd.T @ xs / len(src)
-    U, S, Vt = np.linalg.svd(cov)
-    D = np.eye(d)
-    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
-        D[-1, -1] = -1
-    R = U @ D @ Vt
-    var_s = (xs**2).sum() / len(src)
-    s = float(np.trace(np.diag(S) @ D) / var_s) if var_s > 0 else 1.0
-    T = np.eye(d + 1)
-    T[:d, :d] = s * R
-    T[:d, d] = mu_d - s * R @ mu_s
-    return T
-
-
 def _rotation_to(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Rotation taking unit vector a to unit vector b (3×3)."""
     a, b = a / np.linalg.norm(a), b / np.linalg.norm(b)
@@ -134,7 +117,7 @@ def _levelled_4dof(src: np.ndarray, dst: np.ndarray, up_model: np.ndarray, thres
     for i, j in pairs:
         if np.linalg.norm(lev[i, :2] - lev[j, :2]) < 1e-9:
             continue
-        T2 = _umeyama(lev[[i, j], :2], dst[[i, j], :2])
+        T2 = umeyama(lev[[i, j], :2], dst[[i, j], :2])
         err = np.linalg.norm(lev[:, :2] @ T2[:2, :2].T + T2[:2, 2] - dst[:, :2], axis=1)
         inl = err < threshold_m
         c, e = int(inl.sum()), float(np.median(err))
@@ -142,7 +125,7 @@ def _levelled_4dof(src: np.ndarray, dst: np.ndarray, up_model: np.ndarray, thres
             best, best_count, best_err = inl, c, e
     if best is None or best_count < 2:
         raise ValueError("no two distinct camera positions to align")
-    T2 = _umeyama(lev[best, :2], dst[best, :2])
+    T2 = umeyama(lev[best, :2], dst[best, :2])
     s = float(np.sqrt(abs(np.linalg.det(T2[:2, :2]))))
     T = np.eye(4)
     T[:2, :2] = T2[:2, :2]
@@ -329,13 +312,13 @@ def align_similarity(points_model: np.ndarray, points_enu: np.ndarray, *, thresh
         opts.random_seed = seed
         sim = pycolmap.estimate_sim3d_robust(src, dst, opts)
         if sim is None:
-            T = _umeyama(src, dst)
+            T = umeyama(src, dst)
         else:
             T = np.eye(4)
             T[:3, :] = sim["tgt_from_src"].matrix()
         inl = _residuals(T, src, dst) < threshold_m
         if inl.sum() >= 3:
-            T = _umeyama(src[inl], dst[inl])
+            T = umeyama(src[inl], dst[inl])
             inl = _residuals(T, src, dst) < threshold_m
         method = "sim3_ransac"
         if x_axes_model is not None and inl.sum() >= 3:

@@ -82,8 +82,27 @@ def _pole(a: np.ndarray, b: np.ndarray, r: float, colour) -> list[Quad]:
             for k in range(4)]
 
 
-def site_quads(rng: np.random.Generator) -> list[Quad]:
-    """Three buildings, ground, and a scaffold in front of the tallest building (ENU metres)."""
+@dataclass(frozen=True)
+class Box:
+    """A building's footprint corner (x0, y0), size w × d and height h (ENU metres, on z = 0)."""
+
+    x0: float
+    y0: float
+    w: float
+    d: float
+    h: float
+
+
+def site_boxes(rng: np.random.Generator) -> list[Box]:
+    """The three buildings of the synthetic site (their position jittered by ±0.5 m)."""
+    jitter = rng.uniform(-0.5, 0.5, size=6)
+    return [Box(-14 + jitter[0], 3 + jitter[1], 12, 8, 9), Box(4 + jitter[2], 4 + jitter[3], 10, 10, 12),
+            Box(-6 + jitter[4], -14 + jitter[5], 14, 6, 7)]
+
+
+def site_quads(rng: np.random.Generator, boxes: list[Box] | None = None) -> list[Quad]:
+    """Three buildings (``boxes``, else drawn from rng), ground, and a scaffold in front of the
+    tallest building (ENU metres)."""
     q: list[Quad] = []
     # ground and plain walls: colour × a seeded multi-scale noise, unique everywhere. Each photo
     # is used once: a repeated (even mirrored) facade would be matched across buildings and
@@ -91,17 +110,17 @@ def site_quads(rng: np.random.Generator) -> list[Quad]:
     g = 40.0
     q.append(Quad(np.array([[-g, -g, 0], [g, -g, 0], [g, g, 0], [-g, g, 0]], float), None, np.zeros((4, 2)),
                   (0.58, 0.53, 0.46), noise=True))
-    jitter = rng.uniform(-0.5, 0.5, size=6)
+    b1, b2, b3 = boxes if boxes is not None else site_boxes(rng)
     plaster = [(0.85, 0.8, 0.7), (0.7, 0.72, 0.75), (0.8, 0.65, 0.5), (0.75, 0.75, 0.65)]
-    q += _box_quads(-14 + jitter[0], 3 + jitter[1], 12, 8, 9,
+    q += _box_quads(b1.x0, b1.y0, b1.w, b1.d, b1.h,
                     ["facade_dom_berlin01.jpg", plaster[0], "facade_white_lund20.jpg", plaster[1]], (0.35, 0.2, 0.18))
-    q += _box_quads(4 + jitter[2], 4 + jitter[3], 10, 10, 12,
+    q += _box_quads(b2.x0, b2.y0, b2.w, b2.d, b2.h,
                     ["facade_brick_lund12.jpg", "facade_yellow_lund03.jpg", plaster[2], plaster[3]], (0.4, 0.4, 0.42))
-    q += _box_quads(-6 + jitter[4], -14 + jitter[5], 14, 6, 7,
+    q += _box_quads(b3.x0, b3.y0, b3.w, b3.d, b3.h,
                     ["facade_redbrick_lund26.jpg", plaster[1], plaster[2], plaster[0]], (0.3, 0.3, 0.3))
     # scaffold: standards and ledgers 1.2 m in front of building 2's south wall
-    y = 4 + jitter[3] - 1.2
-    x0 = 4 + jitter[2]
+    y = b2.y0 - 1.2
+    x0 = b2.x0
     steel, wood = (0.75, 0.72, 0.65), (0.55, 0.38, 0.2)
     for i in range(5):
         x = x0 + 0.5 + i * 2.25
@@ -314,7 +333,8 @@ def write_photo_site(out: Path, *, seed: int = 0, n_views: int = 36, width: int 
     sv = 1.5 * gps_sigma_m if gps_sigma_v_m is None else gps_sigma_v_m
     out = Path(out)
     rng = np.random.default_rng(seed)
-    quads = site_quads(rng)
+    boxes = site_boxes(rng)
+    quads = site_quads(rng, boxes)
     renderer = SiteRenderer(quads, seed)
     f_px = FOCAL_OVER_WIDTH * width
     K = np.array([[f_px, 0, width / 2], [0, f_px, height / 2], [0, 0, 1.0]])
@@ -364,6 +384,10 @@ def write_photo_site(out: Path, *, seed: int = 0, n_views: int = 36, width: int 
                  "scene_extent_m": extent, "scene_extent_definition":
                      "diagonal of the bounding box of the buildings, scaffold and camera centres",
                  "gps_sigma_m": gps_sigma_m, "gps_sigma_v_m": sv, "seed": seed, "views": views}
+        from sitelens.synth.plan import write_plan_ifc, write_schedule
+        planned = write_plan_ifc(work / "plan.ifc", boxes, ORIGIN)
+        write_schedule(work / "schedule.csv", planned)
+        truth["plan"] = {"file": "plan.ifc", "schedule": "schedule.csv", "elements": planned}
         (work / "truth.json").write_text(json.dumps(truth, indent=1))
         (work / "gcp.json").write_text(json.dumps({"crs": "enu", "origin": origin.to_dict(), "points": gcps}, indent=1))
         if out.exists():
@@ -373,5 +397,6 @@ def write_photo_site(out: Path, *, seed: int = 0, n_views: int = 36, width: int 
         shutil.rmtree(work, ignore_errors=True)
         raise
     return {"out": str(out), "images": str(out / "images"), "truth": str(out / "truth.json"),
-            "gcp": str(out / "gcp.json"), "views": n_views, "control_points": len(gcps),
+            "gcp": str(out / "gcp.json"), "plan": str(out / "plan.ifc"), "schedule": str(out / "schedule.csv"),
+            "views": n_views, "control_points": len(gcps),
             "scene_extent_m": extent, "focal_px": f_px}

@@ -1,0 +1,73 @@
+"""CLI verb ``progress``: the as-planned IFC model against an as-built model (D4AR)."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from datetime import date
+from pathlib import Path
+
+
+def _date(text: str) -> date:
+    try:
+        return date.fromisoformat(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a date YYYY-MM-DD, got {text!r}") from None
+
+
+def _progress(args: argparse.Namespace) -> int:
+    from sitelens.errors import InputError
+    from sitelens.progress.pipeline import run_progress
+    from sitelens.progress.status import StatusOptions
+
+    if not args.tolerance_m > 0:
+        raise InputError(f"--tolerance-m: must be > 0, got {args.tolerance_m}")
+    if args.overlays < 0:
+        raise InputError(f"--overlays: must be ≥ 0, got {args.overlays}")
+    classes = tuple(c.strip() for c in args.classes.split(",") if c.strip()) if args.classes else None
+    res = run_progress(args.model, args.plan, out_dir=args.out, transform=args.transform, schedule=args.schedule,
+                       as_of=args.as_of, classes=classes, options=StatusOptions(tolerance_m=args.tolerance_m),
+                       overlays=args.overlays, refine=args.refine)
+    r = res.report
+    if args.json:
+        json.dump(r, sys.stdout, indent=1)
+        sys.stdout.write("\n")
+        return 0
+    a = r["alignment"]
+    icp = a.get("icp")
+    lines = [f"progress: {res.out_dir}",
+             f"plan: {Path(r['plan']).name} ({r['schema']}), {len(r['elements'])} elements; placed by {a['method']}"
+             + (f" (ICP {icp['shift_m']:.2f} m, {icp['rotation_deg']:.2f}°, rms {icp['rms_before_m']:.3f} → "
+                f"{icp['rms_after_m']:.3f} m)" if icp and icp["accepted"] else "")
+             + (f" — {icp['note']}" if icp and not icp["accepted"] else ""),
+             "status: " + ", ".join(f"{k.replace('_', ' ')} {v}" for k, v in r["counts"].items()),
+             f"as-built points: {r['points_total']}, on the plan {r['points_on_plan']}, unplanned {r['points_unplanned']}"]
+    if r["schedule"]:
+        lines.append(f"against the schedule on {r['as_of']}: "
+                     + ", ".join(f"{k.replace('_', ' ')} {v}" for k, v in r["states"].items()))
+    if r["picture"]:
+        lines.append(f"picture: {res.out_dir / r['picture']}")
+    print("\n".join(lines))
+    return 0
+
+
+def add_commands(sub: argparse._SubParsersAction, synth_sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("progress", help="as-planned IFC against the as-built model: per-element status, "
+                                        "schedule states, overlays on the photos")
+    p.add_argument("model", type=Path, metavar="MODEL", help="a folder written by `sitelens reconstruct`")
+    p.add_argument("plan", type=Path, metavar="PLAN_IFC", help="the as-planned IFC file")
+    p.add_argument("--out", type=Path, help="output folder (default MODEL/progress; replaced only on success)")
+    p.add_argument("--transform", type=Path, metavar="JSON",
+                   help="place the plan by {enu_from_plan: 4x4} or {pairs: [{plan_m, enu_m}, …]} instead of "
+                        "the IFC's georeference")
+    p.add_argument("--schedule", type=Path, metavar="CSV", help="planned finish per element: guid or name, planned_finish")
+    p.add_argument("--as-of", type=_date, help="date to read the schedule against (default: the photos' latest date)")
+    p.add_argument("--classes", help="IFC classes to assess, comma-separated (default: every physical element)")
+    p.add_argument("--tolerance-m", type=float, default=0.2, help="as-built point to plan surface distance (m)")
+    p.add_argument("--overlays", type=int, default=6, help="photos to draw the plan over")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--refine", dest="refine", action="store_true", default=None,
+                   help="correct the plan's placement by ICP (default: unless the model is aligned to control points)")
+    g.add_argument("--no-refine", dest="refine", action="store_false")
+    p.add_argument("--json", action="store_true", help="print progress.json on stdout")
+    p.set_defaults(func=_progress)

@@ -1,0 +1,220 @@
+"""IFC building models (ifcopenshell): physical elements as triangle meshes, and the model's
+georeference.
+
+``read_ifc(path)`` → :class:`IfcPlan`: one :class:`IfcElement` per physical element with a body
+representation (walls, slabs, columns, beams, windows, doors, …; not spaces, openings, virtual
+or furnishing elements), its GlobalId, IFC class, name and storey, and its mesh in the file's
+**project frame** (metres, ``use-world-coords``: every placement applied). The georeference is
+read as IFC states it:
+
+- IFC4+: ``IfcMapConversion`` (project frame → map grid: eastings, northings, orthogonal height,
+  x-axis abscissa/ordinate, scale) with its ``IfcProjectedCRS`` name (``EPSG:…``);
+- any schema: ``IfcSite`` ``RefLatitude``/``RefLongitude``/``RefElevation`` (the site's local
+  origin, as Revit and ArchiCAD write it) and the model context's ``TrueNorth`` (the direction of
+  true north in the project's xy plane; +y when absent).
+
+Turning either into a transform to a site's ENU frame is ``sitelens.progress.align``'s job.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import multiprocessing
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from sitelens.errors import FormatError, InputError
+
+logger = logging.getLogger(__name__)
+
+#: IFC classes that are not built things (or not a progress item) and are left out.
+SKIP_CLASSES = ("IfcOpeningElement", "IfcVirtualElement", "IfcFurnishingElement", "IfcSpatialElement",
+                "IfcFeatureElement", "IfcAnnotation", "IfcGrid")
+
+
+@dataclass(frozen=True)
+class IfcElement:
+    """One element: vertices (V, 3) metres in the project frame, faces (F, 3) vertex indices."""
+
+    guid: str
+    ifc_class: str
+    name: str
+    storey: str | None
+    vertices: np.ndarray
+    faces: np.ndarray
+
+    def area_m2(self) -> float:
+        """Surface area of the mesh (m²)."""
+        v = self.vertices[self.faces]
+        return float(0.5 * np.linalg.norm(np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]), axis=1).sum())
+
+
+@dataclass(frozen=True)
+class MapConversion:
+    """IfcMapConversion: map = (E0, N0, H0) + scale · Rz(x axis) · project (metres)."""
+
+    crs: str
+    eastings: float
+    northings: float
+    orthogonal_height: float
+    x_axis_abscissa: float
+    x_axis_ordinate: float
+    scale: float
+
+
+@dataclass(frozen=True)
+class SiteReference:
+    """IfcSite's reference point (WGS84 degrees, elevation in metres) and the true-north direction
+    (unit 2-vector in the project's xy plane). ``placement`` (4, 4): project frame from site frame."""
+
+    lat_deg: float
+    lon_deg: float
+    elevation_m: float
+    true_north_xy: tuple[float, float]
+    placement: np.ndarray
+
+
+@dataclass(frozen=True)
+class IfcPlan:
+    """The as-planned model: its elements and what it states about its georeference."""
+
+    path: Path
+    schema: str
+    project: str
+    elements: tuple[IfcElement, ...]
+    map_conversion: MapConversion | None
+    site: SiteReference | None
+    skipped: dict[str, int]          # IFC class → elements left out (class filter, or no body geometry)
+    length_unit_m: float = 1.0       # the file's length unit in metres (meshes are already in metres)
+
+    def element(self, guid: str) -> IfcElement:
+        for e in self.elements:
+            if e.guid == guid:
+                return e
+        raise KeyError(guid)
+
+
+def _dms(v) -> float | None:
+    """IfcCompoundPlaneAngleMeasure (deg, min, s, millionths of s; all of one sign) → degrees."""
+    if v is None:
+        return None
+    parts = list(v) + [0] * (4 - len(v))
+    return float(parts[0] + parts[1] / 60.0 + parts[2] / 3600.0 + parts[3] / 3.6e9)
+
+
+def _site_reference(f, unit_scale: float) -> SiteReference | None:
+    import ifcopenshell.util.placement
+
+    for site in f.by_type("IfcSite"):
+        lat, lon = _dms(site.RefLatitude), _dms(site.RefLongitude)
+        if lat is None or lon is None:
+            continue
+        north = (0.0, 1.0)
+        for c in f.by_type("IfcGeometricRepresentationContext"):
+            if not c.is_a("IfcGeometricRepresentationSubContext") and getattr(c, "TrueNorth", None) is not None:
+                r = c.TrueNorth.DirectionRatios
+                n = math.hypot(r[0], r[1])
+                if n > 0:
+                    north = (r[0] / n, r[1] / n)
+                break
+        placement = np.eye(4)
+        if site.ObjectPlacement is not None:
+            placement = np.asarray(ifcopenshell.util.placement.get_local_placement(site.ObjectPlacement), float)
+            placement[:3, 3] *= unit_scale
+        return SiteReference(lat, lon, float(site.RefElevation or 0.0) * unit_scale, north, placement)
+    return None
+
+
+def _map_conversion(f) -> MapConversion | None:
+    if f.schema == "IFC2X3":
+        return None
+    for m in f.by_type("IfcMapConversion"):
+        crs = m.TargetCRS
+        name = getattr(crs, "Name", None) if crs is not None else None
+        if not name:
+            continue
+        return MapConversion(str(name), float(m.Eastings), float(m.Northings), float(m.OrthogonalHeight or 0.0),
+                             float(m.XAxisAbscissa if m.XAxisAbscissa is not None else 1.0),
+                             float(m.XAxisOrdinate if m.XAxisOrdinate is not None else 0.0),
+                             float(m.Scale if m.Scale is not None else 1.0))
+    return None
+
+
+def _storey(e) -> str | None:
+    import ifcopenshell.util.element
+
+    c = ifcopenshell.util.element.get_container(e)
+    while c is not None and not c.is_a("IfcBuildingStorey"):
+        c = ifcopenshell.util.element.get_aggregate(c) if not c.is_a("IfcSite") else None
+    return str(c.Name) if c is not None and c.Name else None
+
+
+def read_ifc(path: Path, *, classes: tuple[str, ...] | None = None, threads: int | None = None) -> IfcPlan:
+    """Read an IFC file's physical elements as meshes (project frame, metres).
+
+    classes: IFC classes to keep (subtypes included), e.g. ``("IfcWall", "IfcSlab")``; default
+    every physical element except ``SKIP_CLASSES``. Raises FormatError for a file that is not IFC
+    (or that ifcopenshell cannot read) and InputError when no element has body geometry.
+    """
+    import ifcopenshell
+    import ifcopenshell.geom
+    import ifcopenshell.util.unit
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: no such IFC file")
+    head = path.read_bytes()[:64]
+    if b"ISO-10303-21" not in head:
+        raise FormatError(f"{path}: not an IFC (STEP ISO-10303-21) file")
+    try:
+        f = ifcopenshell.open(str(path))
+    except Exception as e:   # ifcopenshell raises its own error types, or RuntimeError
+        raise FormatError(f"{path}: ifcopenshell cannot read it ({e})") from e
+    skipped: dict[str, int] = {}
+    wanted = []
+    for e in f.by_type("IfcProduct"):
+        if not e.is_a("IfcElement"):
+            continue
+        if classes is not None:
+            keep = any(e.is_a(c) for c in classes)
+        else:
+            keep = not any(e.is_a(c) for c in SKIP_CLASSES)
+        if keep and e.Representation is not None:
+            wanted.append(e)
+        else:
+            skipped[e.is_a()] = skipped.get(e.is_a(), 0) + 1
+    if not wanted:
+        raise InputError(f"{path}: no physical element with geometry"
+                         + (f" of class {', '.join(classes)}" if classes else ""))
+    s = ifcopenshell.geom.settings()
+    s.set("use-world-coords", True)
+    try:
+        s.set("context-types", ["Model"])
+    except Exception:   # older settings names: every context is iterated
+        pass
+    it = ifcopenshell.geom.iterator(s, f, threads or max(1, multiprocessing.cpu_count()), include=wanted)
+    meshes: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+    if it.initialize():
+        while True:
+            sh = it.get()
+            v = np.asarray(sh.geometry.verts, float).reshape(-1, 3)
+            fc = np.asarray(sh.geometry.faces, np.int64).reshape(-1, 3)
+            if len(fc):
+                meshes[int(sh.id)] = (v, fc)
+            if not it.next():
+                break
+    elements = []
+    for e in wanted:
+        if e.id() not in meshes:
+            skipped[e.is_a()] = skipped.get(e.is_a(), 0) + 1
+            continue
+        v, fc = meshes[e.id()]
+        elements.append(IfcElement(str(e.GlobalId), e.is_a(), str(e.Name or ""), _storey(e), v, fc))
+    if not elements:
+        raise InputError(f"{path}: none of its {len(wanted)} elements has triangulable body geometry")
+    unit = float(ifcopenshell.util.unit.calculate_unit_scale(f))
+    proj = f.by_type("IfcProject")
+    return IfcPlan(path, f.schema, str(proj[0].Name or "") if proj else "", tuple(elements), _map_conversion(f),
+                   _site_reference(f, unit), skipped, unit)

@@ -1,0 +1,216 @@
+"""Place the as-planned IFC model in the as-built model's frame: ``enu_from_plan`` (4 × 4).
+
+Ways, in the order ``align_plan`` tries them when no transform file is given:
+
+1. ``map_conversion``: the IFC's ``IfcMapConversion`` (project → map grid of a projected CRS)
+   → WGS84 (pyproj) → the model's ENU frame.
+2. ``site_reference``: ``IfcSite`` reference latitude/longitude/elevation with the context's true
+   north (what most authoring tools write) → the model's ENU frame.
+3. ``transform``: a file ``{"enu_from_plan": 4×4}`` or ``{"pairs": [{"plan_m": [x, y, z],
+   "enu_m": [e, n, u]}, …]}`` (≥ 3 non-collinear pairs; rigid fit, IFC being metric, unless
+   ``"scale": true``), e.g. surveyed corners of built elements.
+
+Both georeferenced ways are exact chains through pyproj; the result is the rigid
+transform fitted to the chain over the plan's bounding box, whose largest deviation from the
+chain is reported (``linearisation_m``, millimetres on a building site). Heights: the IFC's
+elevations and the model origin's altitude are taken to be in the same vertical datum (EXIF
+GPS altitude is above sea level, like an IFC's orthometric height).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from itertools import product
+from pathlib import Path
+
+import numpy as np
+
+from sitelens.errors import FormatError, InputError
+from sitelens.geo.similarity import umeyama
+from sitelens.io.ifc import IfcPlan
+from sitelens.jsonio import read_json
+from sitelens.reconstruct.georegister import EnuOrigin
+
+
+@dataclass(frozen=True)
+class PlanAlignment:
+    """enu_from_plan (4, 4): plan project-frame metres → the as-built model's ENU metres.
+
+    method: map_conversion | site_reference | transform | pairs; residuals_m: per pair (pairs
+    only); linearisation_m: largest gap between the georeference chain and the 4 × 4 over the
+    plan's bounding box (georeferenced methods only)."""
+
+    enu_from_plan: np.ndarray
+    method: str
+    residuals_m: tuple[float, ...] = ()
+    linearisation_m: float | None = None
+    note: str = ""
+
+    def apply(self, xyz: np.ndarray) -> np.ndarray:
+        """(N, 3) plan metres → (N, 3) ENU metres."""
+        x = np.asarray(xyz, float)
+        return x @ self.enu_from_plan[:3, :3].T + self.enu_from_plan[:3, 3]
+
+    def to_dict(self) -> dict:
+        return {"method": self.method, "enu_from_plan": self.enu_from_plan.tolist(),
+                "residuals_m": list(self.residuals_m), "linearisation_m": self.linearisation_m, "note": self.note}
+
+
+def _bbox_samples(plan: IfcPlan) -> np.ndarray:
+    v = np.concatenate([e.vertices for e in plan.elements])
+    lo, hi = v.min(0), v.max(0)
+    return np.array([lo + (hi - lo) * np.array(t) for t in product((0, 0.5, 1), repeat=3)])
+
+
+def _fit_chain(plan: IfcPlan, chain, method: str, note: str) -> PlanAlignment:
+    src = _bbox_samples(plan)
+    dst = chain(src)
+    T = umeyama(src, dst, with_scale=False)   # the plan is metric: rigid
+    lin = float(np.linalg.norm(src @ T[:3, :3].T + T[:3, 3] - dst, axis=1).max())
+    return PlanAlignment(T, method, (), lin, note)
+
+
+def _map_conversion_chain(plan: IfcPlan, origin: EnuOrigin):
+    from pyproj import CRS, Transformer
+    from pyproj.exceptions import CRSError
+
+    mc = plan.map_conversion
+    try:
+        to_wgs = Transformer.from_crs(CRS.from_user_input(mc.crs), "EPSG:4326", always_xy=True)
+    except CRSError as e:
+        raise InputError(f"{plan.path}: IfcMapConversion names a CRS pyproj does not know ({mc.crs!r})") from e
+    n = np.hypot(mc.x_axis_abscissa, mc.x_axis_ordinate)
+    c, s = mc.x_axis_abscissa / n, mc.x_axis_ordinate / n
+    k = mc.scale / plan.length_unit_m      # meshes are in metres, the conversion is in file units
+
+    def chain(p: np.ndarray) -> np.ndarray:
+        e = mc.eastings + k * (c * p[:, 0] - s * p[:, 1])
+        nn = mc.northings + k * (s * p[:, 0] + c * p[:, 1])
+        h = mc.orthogonal_height + p[:, 2]   # the grid scale factor is horizontal
+        lon, lat = to_wgs.transform(e, nn)
+        return origin.to_enu(np.column_stack([lat, lon, h]))
+    return chain
+
+
+def _site_reference_chain(plan: IfcPlan, origin: EnuOrigin):
+    sr = plan.site
+    a, b = sr.true_north_xy
+    north, east = np.array([a, b]), np.array([b, -a])
+    site_from_project = np.linalg.inv(sr.placement)
+    local = EnuOrigin(sr.lat_deg, sr.lon_deg, sr.elevation_m)
+
+    def chain(p: np.ndarray) -> np.ndarray:
+        q = p @ site_from_project[:3, :3].T + site_from_project[:3, 3]
+        enu_site = np.column_stack([q[:, :2] @ east, q[:, :2] @ north, q[:, 2]])
+        return origin.to_enu(local.to_wgs84(enu_site))
+    return chain
+
+
+def _from_file(path: Path) -> PlanAlignment:
+    d = read_json(path, "a plan transform")
+    if not isinstance(d, dict):
+        raise FormatError(f"{path}: expected a JSON object with 'enu_from_plan' or 'pairs'")
+    if "enu_from_plan" in d:
+        T = np.asarray(d["enu_from_plan"], float)
+        if T.shape != (4, 4) or not np.isfinite(T).all() or abs(np.linalg.det(T[:3, :3])) < 1e-9:
+            raise FormatError(f"{path}: 'enu_from_plan' must be an invertible 4×4 matrix of numbers")
+        return PlanAlignment(T, "transform")
+    pairs = d.get("pairs")
+    if not isinstance(pairs, list) or len(pairs) < 3:
+        raise FormatError(f"{path}: 'pairs' must list at least 3 {{plan_m, enu_m}} pairs")
+    try:
+        src = np.array([p["plan_m"] for p in pairs], float)
+        dst = np.array([p["enu_m"] for p in pairs], float)
+    except (KeyError, TypeError, ValueError) as e:
+        raise FormatError(f"{path}: every pair needs 'plan_m' and 'enu_m' as [x, y, z] metres ({e})") from e
+    if src.shape[1:] != (3,) or dst.shape[1:] != (3,):
+        raise FormatError(f"{path}: 'plan_m' and 'enu_m' must be [x, y, z]")
+    sv = np.linalg.svd(src - src.mean(0), compute_uv=False)
+    if sv[0] <= 0 or sv[1] / sv[0] < 1e-3:
+        raise InputError(f"{path}: the plan points are collinear; the rotation about their line is not determined")
+    T = umeyama(src, dst, with_scale=bool(d.get("scale", False)))
+    res = np.linalg.norm(src @ T[:3, :3].T + T[:3, 3] - dst, axis=1)
+    return PlanAlignment(T, "pairs", tuple(float(r) for r in res))
+
+
+def align_plan(plan: IfcPlan, origin: EnuOrigin | None, *, transform: Path | None = None) -> PlanAlignment:
+    """enu_from_plan for the model whose ENU origin is ``origin`` (None: model not georeferenced).
+
+    Raises InputError when neither a transform file nor (with a georeferenced model) the IFC's
+    georeference gives one.
+    """
+    if transform is not None:
+        return _from_file(Path(transform))
+    if origin is None:
+        raise InputError("the as-built model is not georeferenced: give --transform "
+                         "(a 4×4 enu_from_plan, or plan/model point pairs)")
+    if plan.map_conversion is not None:
+        return _fit_chain(plan, _map_conversion_chain(plan, origin), "map_conversion",
+                          f"IfcMapConversion to {plan.map_conversion.crs}")
+    if plan.site is not None:
+        return _fit_chain(plan, _site_reference_chain(plan, origin), "site_reference",
+                          "IfcSite reference point and true north")
+    raise InputError(f"{plan.path}: the IFC states no georeference (no IfcMapConversion, no IfcSite "
+                     "latitude/longitude): give --transform")
+
+
+@dataclass(frozen=True)
+class IcpRefinement:
+    """A similarity correction ``plan_fix`` (4, 4, model frame → model frame) applied to the placed
+    plan, from ICP of the as-built points onto the plan's surfaces; rms of the point-to-surface
+    distance (metres, points within the last correspondence distance) before and after; ``scale``
+    is the as-built model's scale relative to the plan (a GPS-aligned model's scale is only as
+    good as its GPS)."""
+
+    plan_fix: np.ndarray
+    accepted: bool
+    rms_before_m: float
+    rms_after_m: float
+    fitness: float
+    shift_m: float
+    rotation_deg: float
+    scale: float
+    note: str = ""
+
+    def to_dict(self) -> dict:
+        return {"accepted": self.accepted, "plan_fix": self.plan_fix.tolist(), "rms_before_m": self.rms_before_m,
+                "rms_after_m": self.rms_after_m, "fitness": self.fitness, "shift_m": self.shift_m,
+                "rotation_deg": self.rotation_deg, "scale": self.scale, "note": self.note}
+
+
+def refine_icp(surface_xyz: np.ndarray, surface_normals: np.ndarray, points: np.ndarray, *,
+               coarse_m: tuple[float, ...] = (2.0, 1.0), fine_m: tuple[float, ...] = (1.0, 0.5, 0.25),
+               max_shift_m: float = 5.0, max_rotation_deg: float = 10.0, max_scale_change: float = 0.1
+               ) -> IcpRefinement:
+    """ICP (Open3D) of the as-built points onto samples of the plan's surfaces, both in the model
+    frame: rigid point-to-plane with a Tukey loss over ``coarse_m`` correspondence distances,
+    then point-to-point with scale over ``fine_m``. What the photos' GPS leaves (a metre of
+    shift, a degree or two, a few per cent of scale) is taken out; a correction beyond the
+    limits is refused (the plan or the model is placed wrongly, not just loosely)."""
+    import open3d as o3d
+
+    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, float)))
+    tgt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(surface_xyz, float)))
+    tgt.normals = o3d.utility.Vector3dVector(np.asarray(surface_normals, float))
+    reg = o3d.pipelines.registration
+    last = fine_m[-1]
+    before = reg.evaluate_registration(src, tgt, last, np.eye(4))
+    T = np.eye(4)
+    crit = reg.ICPConvergenceCriteria(max_iteration=40)
+    for d in coarse_m:
+        T = reg.registration_icp(src, tgt, d, T, reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=d)),
+                                 crit).transformation
+    for d in fine_m:
+        T = reg.registration_icp(src, tgt, d, T, reg.TransformationEstimationPointToPoint(with_scaling=True),
+                                 crit).transformation
+    after = reg.evaluate_registration(src, tgt, last, T)
+    scale = float(np.cbrt(np.linalg.det(T[:3, :3])))
+    R = T[:3, :3] / scale
+    shift = float(np.linalg.norm(T[:3, 3]))
+    rot = float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
+    fix = np.linalg.inv(T)            # ICP moved the points onto the plan: move the plan instead
+    ok = (shift <= max_shift_m and rot <= max_rotation_deg and abs(scale - 1) <= max_scale_change
+          and after.fitness >= before.fitness * 0.9)
+    note = "" if ok else (f"ICP correction refused ({shift:.2f} m, {rot:.1f}°, scale {scale:.3f}, fitness "
+                          f"{before.fitness:.2f} → {after.fitness:.2f}): the plan is kept where its georeference put it")
+    return IcpRefinement(fix if ok else np.eye(4), ok, float(before.inlier_rmse), float(after.inlier_rmse),
+                         float(after.fitness), shift, rot, scale, note)

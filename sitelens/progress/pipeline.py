@@ -1,0 +1,247 @@
+"""``sitelens progress MODEL PLAN.ifc``: the as-planned IFC model against the as-built model.
+
+Reads a model folder written by ``sitelens reconstruct`` (``cameras.json``, ``points.ply``, in
+ENU metres when it is georeferenced), reads the IFC (``sitelens.io.ifc``), places it in the
+model's frame (``align``), computes each element's status (``status``) and, with a schedule, its
+D4AR state (``schedule``), and writes into OUT (default ``MODEL/progress``; replaced only when
+the run succeeds):
+
+``progress.json``   every figure: alignment, options, density, counts, one entry per element
+``progress.csv``    one row per element (GlobalId, class, name, storey, status, state, …)
+``plan.ply``        the plan's meshes in the model's frame, coloured by state
+``unplanned.ply``   as-built points on no planned element (temporary works, or misalignment)
+``overlays/*.jpg``  the plan over the photos that together show most elements
+``progress.png``    those overlays side by side with the colour legend
+"""
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import shutil
+import tempfile
+import time
+from dataclasses import asdict, dataclass
+from datetime import date, datetime
+from pathlib import Path
+
+import cv2
+import numpy as np
+import open3d as o3d
+
+from sitelens.errors import FormatError, InputError, SiteError
+from sitelens.io.ifc import read_ifc
+from sitelens.progress import overlay
+from sitelens.progress.align import PlanAlignment, align_plan, refine_icp
+from sitelens.progress.schedule import COLOURS, progress_state, read_schedule
+from sitelens.progress.status import (PlanMesh, StatusOptions, ViewCamera, element_status, plan_scene,
+                                      surface_samples)
+from sitelens.reconstruct.georegister import EnuOrigin
+from sitelens.reconstruct.pipeline import replace_dir
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class ProgressResult:
+    """out_dir: where the outputs are; report: the contents of progress.json."""
+
+    out_dir: Path
+    report: dict
+
+
+@dataclass(frozen=True)
+class AsBuilt:
+    """A model folder's points (N, 3) and cameras, in its frame ("enu" or "sfm")."""
+
+    frame: str
+    origin: EnuOrigin | None
+    points: np.ndarray
+    cameras: tuple[ViewCamera, ...]
+    entries: tuple[dict, ...]          # cameras.json's image entries, in the cameras' order
+    captured_on: date | None           # the latest capture date of the photos
+    georegistration: str               # the model's georeference: gps | gcp | none
+
+
+def read_model(model_dir: Path) -> AsBuilt:
+    """The as-built model of a reconstruct folder. SiteError when it is not one."""
+    model_dir = Path(model_dir)
+    cj, ply = model_dir / "cameras.json", model_dir / "points.ply"
+    if not cj.is_file() or not ply.is_file():
+        raise SiteError(f"{model_dir}: not a sitelens model folder (needs cameras.json and points.ply)")
+    try:
+        cams = json.loads(cj.read_text())
+        entries = cams["images"]
+        frame = cams["frame"]
+    except (ValueError, KeyError, TypeError) as e:
+        raise FormatError(f"{cj}: not a sitelens cameras.json ({e})") from None
+    pcd = o3d.io.read_point_cloud(str(ply))
+    pts = np.asarray(pcd.points, float)
+    if not len(pts):
+        raise FormatError(f"{ply}: no points")
+    out, dates = [], []
+    for e in entries:
+        intr = e["intrinsics"]
+        out.append(ViewCamera(e["image"], np.asarray(intr["K"], float), int(intr["width"]), int(intr["height"]),
+                              np.asarray(e["R_cam_from_world"], float), np.asarray(e["t_cam_from_world"], float)))
+        if e.get("capture_time"):
+            try:
+                dates.append(datetime.fromisoformat(e["capture_time"]).date())
+            except ValueError:
+                pass
+    if not out:
+        raise SiteError(f"{cj}: the model has no registered photo")
+    origin = EnuOrigin(**cams["origin"]) if frame == "enu" and cams.get("origin") else None
+    method = "none"
+    if (model_dir / "georef.json").is_file():
+        try:
+            method = str(json.loads((model_dir / "georef.json").read_text()).get("method", "none"))
+        except ValueError:
+            raise FormatError(f"{model_dir / 'georef.json'}: not valid JSON") from None
+    return AsBuilt(frame, origin, pts, tuple(out), tuple(entries), max(dates) if dates else None, method)
+
+
+def _photo(model_dir: Path, entry: dict) -> np.ndarray | None:
+    for p in (model_dir / "images" / entry["image"], Path(entry.get("file") or "")):
+        if p.is_file():
+            img = cv2.imread(str(p), cv2.IMREAD_COLOR)
+            if img is not None:
+                return img
+    return None
+
+
+def _write_mesh(path: Path, meshes: list[PlanMesh], colours: np.ndarray) -> None:
+    m = o3d.geometry.TriangleMesh()
+    vs, fs, cs, off = [], [], [], 0
+    for el, c in zip(meshes, colours):
+        vs.append(el.vertices)
+        fs.append(el.faces + off)
+        cs.append(np.repeat(c[None] / 255.0, len(el.vertices), 0))
+        off += len(el.vertices)
+    m.vertices = o3d.utility.Vector3dVector(np.concatenate(vs))
+    m.triangles = o3d.utility.Vector3iVector(np.concatenate(fs).astype(np.int32))
+    m.vertex_colors = o3d.utility.Vector3dVector(np.concatenate(cs))
+    m.compute_vertex_normals()
+    if not o3d.io.write_triangle_mesh(str(path), m):
+        raise OSError(f"{path}: could not be written")
+
+
+def run_progress(model_dir: Path, ifc_path: Path, *, out_dir: Path | None = None, transform: Path | None = None,
+                 schedule: Path | None = None, as_of: date | None = None, classes: tuple[str, ...] | None = None,
+                 options: StatusOptions = StatusOptions(), overlays: int = 6, refine: bool | None = None
+                 ) -> ProgressResult:
+    """Compare the plan at ifc_path with the as-built model at model_dir; see the module doc.
+
+    refine: correct the plan's placement by ICP of the as-built points onto its surfaces (None:
+    unless the model was aligned to control points, which place it to centimetres; photo GPS
+    leaves metres).
+
+    as_of: the date the schedule is read against (default: the photos' latest capture date).
+    Raises InputError / FormatError / SiteError naming the file at fault; nothing is written
+    then.
+    """
+    t0 = time.perf_counter()
+    model_dir = Path(model_dir)
+    out_dir = Path(out_dir) if out_dir is not None else model_dir / "progress"
+    seconds: dict[str, float] = {}
+    t = time.perf_counter()
+    model = read_model(model_dir)
+    plan = read_ifc(Path(ifc_path), classes=classes)
+    seconds["read"] = round(time.perf_counter() - t, 3)
+    al = align_plan(plan, model.origin, transform=transform)
+    icp = None
+    if refine if refine is not None else (model.georegistration != "gcp" and transform is None):
+        t = time.perf_counter()
+        rng = np.random.default_rng(0)
+        smp = [surface_samples(PlanMesh(e.guid, e.ifc_class, e.name, e.storey, al.apply(e.vertices), e.faces),
+                               0.1, rng) for e in plan.elements]
+        icp = refine_icp(np.concatenate([a for a, _, _ in smp]), np.concatenate([b for _, b, _ in smp]), model.points)
+        if icp.accepted:
+            al = PlanAlignment(icp.plan_fix @ al.enu_from_plan, al.method + "+icp", al.residuals_m,
+                               al.linearisation_m, (al.note + "; " if al.note else "") + "refined by ICP")
+        seconds["icp"] = round(time.perf_counter() - t, 3)
+    meshes = [PlanMesh(e.guid, e.ifc_class, e.name, e.storey, al.apply(e.vertices), e.faces) for e in plan.elements]
+    due = read_schedule(Path(schedule), plan) if schedule is not None else {}
+    as_of = as_of or model.captured_on
+    if due and as_of is None:
+        raise InputError("the photos carry no capture date: give --as-of to read the schedule against")
+    t = time.perf_counter()
+    st = element_status(meshes, model.points, list(model.cameras), options)
+    seconds["status"] = round(time.perf_counter() - t, 3)
+    states = [progress_state(e.status, due.get(e.guid), as_of) for e in st.elements]
+    colours = np.array([COLOURS[s] for s in states], np.uint8)
+
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    work = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.tmp-", dir=out_dir.parent))
+    try:
+        t = time.perf_counter()
+        _write_mesh(work / "plan.ply", meshes, colours)
+        un = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(model.points[st.unplanned]))
+        o3d.io.write_point_cloud(str(work / "unplanned.ply"), un)
+        scene, lut = plan_scene(meshes)
+        picked = overlay.pick_views(scene, lut, list(model.cameras), overlays) if overlays > 0 else []
+        shown = sorted(set(states))
+        bar_items = [(s.replace("_", " "), COLOURS[s]) for s in shown]
+        written, tiles = [], []
+        (work / "overlays").mkdir()
+        for i in picked:
+            cam, entry = model.cameras[i], model.entries[i]
+            img = _photo(model_dir, entry)
+            if img is None:
+                logger.warning("%s: photo not found, no overlay", entry["image"])
+                continue
+            if img.shape[:2] != (cam.height, cam.width):
+                img = cv2.resize(img, (cam.width, cam.height), interpolation=cv2.INTER_AREA)
+            intr = entry["intrinsics"]
+            img = overlay.undistort(img, cam.K, intr.get("model", ""), list(intr.get("params", [])))
+            g = overlay.id_buffer(scene, cam)
+            el = np.where(g >= 0, lut[np.clip(g, 0, len(lut) - 1)], -1)
+            ov = overlay.draw_overlay(img, el, colours)
+            name = Path(entry["image"]).name.rsplit(".", 1)[0] + ".jpg"
+            cv2.imwrite(str(work / "overlays" / name), ov, [cv2.IMWRITE_JPEG_QUALITY, 88])
+            written.append(f"overlays/{name}")
+            tiles.append(cv2.resize(ov, (480, int(round(480 * ov.shape[0] / ov.shape[1])))))
+        if tiles:
+            h = max(x.shape[0] for x in tiles)
+            tiles = [cv2.copyMakeBorder(x, 0, h - x.shape[0], 0, 0, cv2.BORDER_CONSTANT, value=(255, 255, 255))
+                     for x in tiles]
+            while len(tiles) % 3 and len(tiles) > 3:
+                tiles.append(np.full_like(tiles[0], 255))
+            rows = [np.hstack(tiles[k:k + 3]) for k in range(0, len(tiles), 3)]
+            sheet = np.vstack(rows + [overlay.legend(rows[0].shape[1], bar_items)])
+            cv2.imwrite(str(work / "progress.png"), sheet)
+        seconds["outputs"] = round(time.perf_counter() - t, 3)
+
+        elements = []
+        for e, s, c in zip(st.elements, states, colours):
+            d = e.to_dict()
+            d.update(state=s, colour=[int(x) for x in c],
+                     planned_finish=due[e.guid].isoformat() if e.guid in due else None)
+            elements.append(d)
+        report = {
+            "plan": str(Path(ifc_path).resolve()), "schema": plan.schema, "project": plan.project,
+            "model": str(model_dir.resolve()), "frame": model.frame,
+            "alignment": al.to_dict() | {"icp": icp.to_dict() if icp is not None else None},
+            "schedule": str(Path(schedule).resolve()) if schedule is not None else None,
+            "as_of": as_of.isoformat() if as_of else None, "options": asdict(options),
+            "density_points_per_m2": st.density_points_per_m2, "counts": st.counts(),
+            "states": {s: states.count(s) for s in sorted(set(states))},
+            "points_total": st.points_total, "points_on_plan": int((st.point_element >= 0).sum()),
+            "points_unplanned": int(len(st.unplanned)), "elements_skipped": plan.skipped,
+            "overlays": written, "picture": "progress.png" if tiles else None, "elements": elements,
+        }
+        seconds["total"] = round(time.perf_counter() - t0, 3)
+        report["seconds"] = seconds
+        (work / "progress.json").write_text(json.dumps(report, indent=1))
+        cols = ["guid", "ifc_class", "name", "storey", "status", "state", "planned_finish", "points",
+                "expected_points", "evidence", "visible_area_m2", "area_m2"]
+        with open(work / "progress.csv", "w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=cols, extrasaction="ignore")
+            w.writeheader()
+            for d in elements:
+                w.writerow({k: (round(v, 3) if isinstance(v, float) else v) for k, v in d.items()})
+        replace_dir(work, out_dir)
+    except BaseException:
+        shutil.rmtree(work, ignore_errors=True)
+        raise
+    return ProgressResult(out_dir, report)

@@ -1,0 +1,82 @@
+"""The 4D part: a construction schedule (planned finish date per element) against the date the
+photos were taken, and the D4AR progress states and colours.
+
+Schedule CSV: a header with ``planned_finish`` (ISO date, YYYY-MM-DD) and ``guid`` (the IFC
+GlobalId) or ``name`` (the element's IFC Name; every element of that name); elements not listed
+have no date. States:
+
+==============  ===================================  =========
+state           meaning                              colour
+==============  ===================================  =========
+on_schedule     built, due by the photos' date       green
+ahead           built, not due yet                   blue
+behind          not built, due                       red
+not_due         not built, not due yet               grey
+not_built       not built (no schedule date)         orange
+built           built (no schedule date)             green
+not_observed    too little of it seen to tell        yellow
+==============  ===================================  =========
+"""
+from __future__ import annotations
+
+import csv
+from datetime import date
+from pathlib import Path
+
+from sitelens.errors import FormatError
+from sitelens.io.ifc import IfcPlan
+
+COLOURS: dict[str, tuple[int, int, int]] = {
+    "on_schedule": (46, 157, 79), "built": (46, 157, 79), "ahead": (49, 130, 189), "behind": (215, 48, 31),
+    "not_due": (150, 150, 150), "not_built": (253, 141, 60), "not_observed": (255, 214, 64)}
+
+
+def read_schedule(path: Path, plan: IfcPlan) -> dict[str, date]:
+    """GlobalId → planned finish date. FormatError naming the file and line for a bad row or
+    an element the plan does not have."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+    except (OSError, UnicodeDecodeError) as e:
+        raise FormatError(f"{path}: cannot read the schedule ({e})") from None
+    rows = csv.DictReader(text.splitlines())
+    cols = set(rows.fieldnames or [])
+    if "planned_finish" not in cols or not ({"guid", "name"} & cols):
+        raise FormatError(f"{path}: the schedule needs a header with planned_finish and guid or name, "
+                          f"got {', '.join(sorted(cols)) or 'none'}")
+    guids = {e.guid for e in plan.elements}
+    by_name: dict[str, list[str]] = {}
+    for e in plan.elements:
+        by_name.setdefault(e.name, []).append(e.guid)
+    out: dict[str, date] = {}
+    for line, row in enumerate(rows, start=2):
+        try:
+            d = date.fromisoformat((row.get("planned_finish") or "").strip())
+        except ValueError:
+            raise FormatError(f"{path}:{line}: planned_finish {row.get('planned_finish')!r} is not a date "
+                              "(YYYY-MM-DD)") from None
+        g, n = (row.get("guid") or "").strip(), (row.get("name") or "").strip()
+        if g:
+            if g not in guids:
+                raise FormatError(f"{path}:{line}: no element with GlobalId {g!r} in {plan.path.name}")
+            out[g] = d
+        elif n:
+            if n not in by_name:
+                raise FormatError(f"{path}:{line}: no element named {n!r} in {plan.path.name}")
+            for g in by_name[n]:
+                out[g] = d
+        else:
+            raise FormatError(f"{path}:{line}: the row names no guid and no name")
+    return out
+
+
+def progress_state(status: str, planned_finish: date | None, as_of: date | None) -> str:
+    """The D4AR state of an element from its status and its schedule date (see the table)."""
+    if status == "not_observed":
+        return "not_observed"
+    if planned_finish is None or as_of is None:
+        return status
+    due = planned_finish <= as_of
+    if status == "built":
+        return "on_schedule" if due else "ahead"
+    return "behind" if due else "not_due"

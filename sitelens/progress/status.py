@@ -1,0 +1,249 @@
+"""Per-element progress from an as-built point cloud and the cameras that made it (D4AR-style).
+
+For each planned element (mesh in the as-built model's frame, metres):
+
+- **points**: as-built points within ``tolerance_m`` of the plan whose nearest planned surface
+  is this element's (Open3D ``RaycastingScene.compute_closest_points`` over all elements) and
+  lies on a face the cameras see (not the underside of a wall on the ground, where the ground's
+  own points are);
+- **visible area**: surface samples (one per ``sample_spacing_m``²) seen by at least ``min_views``
+  cameras: in front of the camera and inside its image, within ``max_range_m``, facing it at
+  no more than ``max_incidence_deg``, and not hidden behind another planned element (a ray cast
+  from the camera centre). Elements found not built are taken out of the occluders and the
+  visibility is computed once more: what is not there hides nothing;
+- **expected points** = the site's own density (median points per visible m² over the
+  elements that clearly have points) × the element's visible area.
+
+Status: ``built`` when points ≥ ``min_points`` and ≥ ``built_fraction`` × expected;
+``not_built`` when it is not built by that rule although ≥ ``min_expected`` points were expected
+(it was well seen, and nothing stood there); ``not_observed`` otherwise (too little of it was
+seen to tell). Built elements are told by points lying on their surfaces at all, not by a full
+cover: a sparse SfM cloud is uneven (texture, occlusion by unplanned things such as scaffolds),
+while an element that is not there gets next to none (on the synthetic site: evidence ≤ 0.03 for
+elements not built, ≥ 0.15 for built ones, hence ``built_fraction`` 0.05). A blank built wall
+can still read as not built; the evidence ratio (points / expected) is reported beside the status.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import open3d as o3d
+
+STATUSES = ("built", "not_built", "not_observed")
+
+
+@dataclass(frozen=True)
+class PlanMesh:
+    """One planned element in the as-built frame: vertices (V, 3) metres, faces (F, 3)."""
+
+    guid: str
+    ifc_class: str
+    name: str
+    storey: str | None
+    vertices: np.ndarray
+    faces: np.ndarray
+
+
+@dataclass(frozen=True)
+class ViewCamera:
+    """A registered photo: pinhole K (3, 3) pixels, image size, R_cam_from_world (3, 3) and
+    t_cam_from_world (3,) in the as-built frame (OpenCV axes: x right, y down, z forward)."""
+
+    name: str
+    K: np.ndarray
+    width: int
+    height: int
+    R: np.ndarray
+    t: np.ndarray
+
+    @property
+    def centre(self) -> np.ndarray:
+        return -self.R.T @ self.t
+
+
+@dataclass(frozen=True)
+class StatusOptions:
+    """Thresholds of the status rule (metres, degrees, counts)."""
+
+    tolerance_m: float = 0.2
+    sample_spacing_m: float = 0.25
+    min_views: int = 2
+    max_range_m: float = 80.0
+    max_incidence_deg: float = 75.0
+    min_points: int = 5
+    built_fraction: float = 0.05
+    min_expected: float = 20.0
+
+
+@dataclass(frozen=True)
+class ElementStatus:
+    """Status of one element; areas in m², counts of as-built points."""
+
+    guid: str
+    ifc_class: str
+    name: str
+    storey: str | None
+    status: str
+    points: int
+    area_m2: float
+    visible_area_m2: float
+    expected_points: float | None
+    evidence: float | None          # points / expected (None when the density is unknown)
+
+    def to_dict(self) -> dict:
+        return {k: getattr(self, k) for k in self.__dataclass_fields__}
+
+
+@dataclass(frozen=True)
+class ProgressStatus:
+    """All elements' statuses, the density that set the expectation (points per visible m²),
+    and which as-built points lie on no planned element (``unplanned``: indices)."""
+
+    elements: tuple[ElementStatus, ...]
+    density_points_per_m2: float | None
+    options: StatusOptions
+    points_total: int
+    point_element: np.ndarray = field(repr=False)    # (N,) element index per point, -1: on none
+
+    @property
+    def unplanned(self) -> np.ndarray:
+        return np.nonzero(self.point_element < 0)[0]
+
+    def counts(self) -> dict[str, int]:
+        return {s: sum(e.status == s for e in self.elements) for s in STATUSES}
+
+
+def plan_scene(meshes: list[PlanMesh], keep: np.ndarray | None = None
+               ) -> tuple[o3d.t.geometry.RaycastingScene, np.ndarray]:
+    """A ray-casting scene of the elements (those with ``keep`` True) and a lookup array from
+    Open3D geometry id to element index (-1 for ids of no element)."""
+    scene = o3d.t.geometry.RaycastingScene()
+    ids = []
+    for i, m in enumerate(meshes):
+        if keep is None or keep[i]:
+            ids.append((int(scene.add_triangles(o3d.core.Tensor(m.vertices.astype(np.float32)),
+                                                o3d.core.Tensor(m.faces.astype(np.uint32)))), i))
+    lut = np.full(max((g for g, _ in ids), default=0) + 1, -1, np.int64)
+    for g, i in ids:
+        lut[g] = i
+    return scene, lut
+
+
+def mesh_area(v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """Area (m²) of each triangle."""
+    t = v[f]
+    return 0.5 * np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1)
+
+
+def surface_samples(m: PlanMesh, spacing_m: float, rng: np.random.Generator
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """About area / spacing² points spread uniformly over the mesh, with their faces' unit normals
+    (the mesh winding's outward side) and face indices."""
+    a = mesh_area(m.vertices, m.faces)
+    n = max(4, int(math.ceil(a.sum() / spacing_m**2)))
+    tri = rng.choice(len(a), size=n, p=a / a.sum()) if a.sum() > 0 else np.zeros(n, int)
+    r1, r2 = rng.random(n), rng.random(n)
+    s = np.sqrt(r1)
+    t = m.vertices[m.faces[tri]]
+    p = (1 - s)[:, None] * t[:, 0] + (s * (1 - r2))[:, None] * t[:, 1] + (s * r2)[:, None] * t[:, 2]
+    nrm = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+    nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
+    return p, nrm, tri
+
+
+def _views_per_sample(samples: np.ndarray, normals: np.ndarray, cams: list[ViewCamera],
+                      scene: o3d.t.geometry.RaycastingScene, opts: StatusOptions) -> np.ndarray:
+    """(S,) how many cameras see each sample (unoccluded by the scene's surfaces)."""
+    seen = np.zeros(len(samples), np.int32)
+    cos_max = math.cos(math.radians(opts.max_incidence_deg))
+    for c in cams:
+        C = c.centre
+        xc = samples @ c.R.T + c.t
+        z = xc[:, 2]
+        ok = z > 0.1
+        uv = np.full((len(samples), 2), -1.0)
+        uv[ok] = (xc[ok, :2] / z[ok, None]) @ c.K[:2, :2].T + c.K[:2, 2]
+        ok &= (uv[:, 0] >= 0) & (uv[:, 0] < c.width) & (uv[:, 1] >= 0) & (uv[:, 1] < c.height)
+        d = C[None] - samples
+        dist = np.linalg.norm(d, axis=1)
+        ok &= (dist > 0.05) & (dist <= opts.max_range_m)
+        ok &= np.einsum("ij,ij->i", d, normals) >= cos_max * dist     # facing the camera, not grazing
+        idx = np.nonzero(ok)[0]
+        if not len(idx):
+            continue
+        dirs = -d[idx] / dist[idx, None]
+        rays = np.hstack([np.repeat(C[None], len(idx), 0), dirs]).astype(np.float32)
+        hit = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+        vis = hit >= dist[idx] - (0.05 + 0.002 * dist[idx])
+        seen[idx[vis]] += 1
+    return seen
+
+
+def element_status(meshes: list[PlanMesh], points: np.ndarray, cams: list[ViewCamera],
+                   opts: StatusOptions = StatusOptions(), *, seed: int = 0) -> ProgressStatus:
+    """Status of every planned element from as-built points (N, 3) and cameras, all in one frame."""
+    if not meshes:
+        raise ValueError("no planned elements")
+    pts = np.asarray(points, float).reshape(-1, 3)
+    rng = np.random.default_rng(seed)
+    everything = np.ones(len(meshes), bool)
+    scene, lut = plan_scene(meshes)
+    # points → nearest planned surface (element, and which of its faces)
+    point_el = np.full(len(pts), -1, np.int64)
+    point_face = np.full(len(pts), -1, np.int64)
+    first_face = np.concatenate([[0], np.cumsum([len(m.faces) for m in meshes])])
+    if len(pts):
+        cp = scene.compute_closest_points(o3d.core.Tensor(pts.astype(np.float32)))
+        d = np.linalg.norm(cp["points"].numpy() - pts, axis=1)
+        gids = cp["geometry_ids"].numpy().astype(np.int64)
+        near = d <= opts.tolerance_m
+        point_el[near] = lut[gids[near]]
+        point_face[near] = first_face[point_el[near]] + cp["primitive_ids"].numpy().astype(np.int64)[near]
+    samples = [surface_samples(m, opts.sample_spacing_m, rng) for m in meshes]
+    S = np.concatenate([s for s, _, _ in samples])
+    N = np.concatenate([n for _, n, _ in samples])
+    owner = np.concatenate([np.full(len(s), i) for i, (s, _, _) in enumerate(samples)])
+    sample_face = np.concatenate([first_face[i] + f for i, (_, _, f) in enumerate(samples)])
+    sampled = np.zeros(first_face[-1], bool)
+    sampled[sample_face] = True
+    areas = np.array([mesh_area(m.vertices, m.faces).sum() for m in meshes])
+
+    def classify(occluders: np.ndarray) -> tuple[list[str], np.ndarray, np.ndarray, np.ndarray, float | None]:
+        sc = scene if occluders.all() else plan_scene(meshes, occluders)[0]
+        views = _views_per_sample(S, N, cams, sc, opts)
+        frac = np.bincount(owner, weights=(views >= opts.min_views).astype(float), minlength=len(meshes))
+        frac /= np.maximum(np.bincount(owner, minlength=len(meshes)), 1)
+        vis_area = frac * areas
+        # a point counts for its element only on a face some cameras see: not on the underside
+        # of a wall standing on the ground, where the ground's own points lie
+        seen_face = ~sampled
+        seen_face[sample_face[views >= opts.min_views]] = True
+        on = (point_el >= 0) & seen_face[np.maximum(point_face, 0)]
+        n_pts = np.bincount(point_el[on], minlength=len(meshes))
+        dens = [n_pts[i] / vis_area[i] for i in range(len(meshes))
+                if vis_area[i] >= 1.0 and n_pts[i] >= 2 * opts.min_points]
+        rho = float(np.median(dens)) if dens else None
+        expected = vis_area * rho if rho is not None else np.full(len(meshes), np.nan)
+        st = []
+        for i in range(len(meshes)):
+            built = n_pts[i] >= opts.min_points and (rho is None or n_pts[i] >= opts.built_fraction * expected[i])
+            if built:
+                st.append("built")
+            elif rho is not None and expected[i] >= opts.min_expected:
+                st.append("not_built")
+            else:
+                st.append("not_observed")
+        return st, n_pts, vis_area, expected, rho
+
+    st, n_pts, vis_area, expected, rho = classify(everything)
+    absent = np.array([s == "not_built" for s in st])
+    if absent.any() and not absent.all():
+        st, n_pts, vis_area, expected, rho = classify(~absent)
+    out = []
+    for i, m in enumerate(meshes):
+        e = None if rho is None else float(expected[i])
+        out.append(ElementStatus(m.guid, m.ifc_class, m.name, m.storey, st[i], int(n_pts[i]), float(areas[i]),
+                                 float(vis_area[i]), e, None if not e else float(n_pts[i] / e)))
+    return ProgressStatus(tuple(out), rho, opts, len(pts), point_el)
