@@ -165,9 +165,14 @@ def read_ifc(path: Path, *, classes: tuple[str, ...] | None = None, threads: int
     path = Path(path)
     if not path.is_file():
         raise InputError(f"{path}: no such IFC file")
-    head = path.read_bytes()[:64]
+    with open(path, "rb") as fh:
+        head = fh.read(64)
+        fh.seek(max(0, path.stat().st_size - 256))
+        tail = fh.read()
     if b"ISO-10303-21" not in head:
         raise FormatError(f"{path}: not an IFC (STEP ISO-10303-21) file")
+    if b"END-ISO-10303-21" not in tail:
+        raise FormatError(f"{path}: truncated IFC file (no END-ISO-10303-21 at its end)")
     try:
         f = ifcopenshell.open(str(path))
     except Exception as e:   # ifcopenshell raises its own error types, or RuntimeError

@@ -157,9 +157,8 @@ def align_plan(plan: IfcPlan, origin: EnuOrigin | None, *, transform: Path | Non
 class IcpRefinement:
     """A similarity correction ``plan_fix`` (4, 4, model frame → model frame) applied to the placed
     plan, from ICP of the as-built points onto the plan's surfaces; rms of the point-to-surface
-    distance (metres, points within the last correspondence distance) before and after; ``scale``
-    is the as-built model's scale relative to the plan (a GPS-aligned model's scale is only as
-    good as its GPS)."""
+    distance (metres, points within the last correspondence distance) before and after; ``scale``:
+    plan size / as-built size (a GPS-aligned model's scale is only as good as its GPS)."""
 
     plan_fix: np.ndarray
     accepted: bool

@@ -34,8 +34,8 @@ from sitelens.io.ifc import read_ifc
 from sitelens.progress import overlay
 from sitelens.progress.align import PlanAlignment, align_plan, refine_icp
 from sitelens.progress.schedule import COLOURS, progress_state, read_schedule
-from sitelens.progress.status import (PlanMesh, StatusOptions, ViewCamera, element_status, plan_scene,
-                                      surface_samples)
+from sitelens.progress.status import (PlanMesh, StatusOptions, ViewCamera, element_status, observed_surface,
+                                      plan_scene)
 from sitelens.reconstruct.georegister import EnuOrigin
 from sitelens.reconstruct.pipeline import replace_dir
 
@@ -152,10 +152,8 @@ def run_progress(model_dir: Path, ifc_path: Path, *, out_dir: Path | None = None
     icp = None
     if refine if refine is not None else (model.georegistration != "gcp" and transform is None):
         t = time.perf_counter()
-        rng = np.random.default_rng(0)
-        smp = [surface_samples(PlanMesh(e.guid, e.ifc_class, e.name, e.storey, al.apply(e.vertices), e.faces),
-                               0.1, rng) for e in plan.elements]
-        icp = refine_icp(np.concatenate([a for a, _, _ in smp]), np.concatenate([b for _, b, _ in smp]), model.points)
+        placed = [PlanMesh(e.guid, e.ifc_class, e.name, e.storey, al.apply(e.vertices), e.faces) for e in plan.elements]
+        icp = refine_icp(*observed_surface(placed, list(model.cameras), options), model.points)
         if icp.accepted:
             al = PlanAlignment(icp.plan_fix @ al.enu_from_plan, al.method + "+icp", al.residuals_m,
                                al.linearisation_m, (al.note + "; " if al.note else "") + "refined by ICP")

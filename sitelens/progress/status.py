@@ -4,8 +4,9 @@ For each planned element (mesh in the as-built model's frame, metres):
 
 - **points**: as-built points within ``tolerance_m`` of the plan whose nearest planned surface
   is this element's (Open3D ``RaycastingScene.compute_closest_points`` over all elements) and
-  lies on a face the cameras see (not the underside of a wall on the ground, where the ground's
-  own points are);
+  lies on a face the cameras see, above the element's bottom band (``tolerance_m``, or a quarter
+  of a thin element's height): not the underside or the foot of a wall on the ground, where the
+  ground's own points are;
 - **visible area**: surface samples (one per ``sample_spacing_m``²) seen by at least ``min_views``
   cameras: in front of the camera and inside its image, within ``max_range_m``, facing it at
   no more than ``max_incidence_deg``, and not hidden behind another planned element (a ray cast
@@ -153,7 +154,7 @@ def surface_samples(m: PlanMesh, spacing_m: float, rng: np.random.Generator
     return p, nrm, tri
 
 
-def _views_per_sample(samples: np.ndarray, normals: np.ndarray, cams: list[ViewCamera],
+def views_per_sample(samples: np.ndarray, normals: np.ndarray, cams: list[ViewCamera],
                       scene: o3d.t.geometry.RaycastingScene, opts: StatusOptions) -> np.ndarray:
     """(S,) how many cameras see each sample (unoccluded by the scene's surfaces)."""
     seen = np.zeros(len(samples), np.int32)
@@ -181,6 +182,27 @@ def _views_per_sample(samples: np.ndarray, normals: np.ndarray, cams: list[ViewC
     return seen
 
 
+def observed_surface(meshes: list[PlanMesh], cams: list[ViewCamera], opts: StatusOptions = StatusOptions(), *,
+                     spacing_m: float = 0.15, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Samples (S, 3) and unit normals (S, 3) of the plan's surfaces that at least ``min_views``
+    cameras see, every ``spacing_m``: what as-built points can lie on (ICP's target). The
+    bottom bands stay in: without them only the ground's points would fix the plan's height."""
+    rng = np.random.default_rng(seed)
+    smp = [surface_samples(m, spacing_m, rng) for m in meshes]
+    S = np.concatenate([a for a, _, _ in smp])
+    N = np.concatenate([b for _, b, _ in smp])
+    keep = views_per_sample(S, N, cams, plan_scene(meshes)[0], opts) >= opts.min_views
+    return S[keep], N[keep]
+
+
+def _bottom_band(meshes: list[PlanMesh], opts: StatusOptions) -> np.ndarray:
+    """Per element, the height (m) below which it touches what it stands on: its lowest z plus
+    tolerance_m, or a quarter of its height for a thin element such as a slab."""
+    zmin = np.array([m.vertices[:, 2].min() for m in meshes])
+    zmax = np.array([m.vertices[:, 2].max() for m in meshes])
+    return zmin + np.minimum(opts.tolerance_m, 0.25 * (zmax - zmin))
+
+
 def element_status(meshes: list[PlanMesh], points: np.ndarray, cams: list[ViewCamera],
                    opts: StatusOptions = StatusOptions(), *, seed: int = 0) -> ProgressStatus:
     """Status of every planned element from as-built points (N, 3) and cameras, all in one frame."""
@@ -193,6 +215,7 @@ def element_status(meshes: list[PlanMesh], points: np.ndarray, cams: list[ViewCa
     # points → nearest planned surface (element, and which of its faces)
     point_el = np.full(len(pts), -1, np.int64)
     point_face = np.full(len(pts), -1, np.int64)
+    contact = np.zeros(len(pts), bool)
     first_face = np.concatenate([[0], np.cumsum([len(m.faces) for m in meshes])])
     if len(pts):
         cp = scene.compute_closest_points(o3d.core.Tensor(pts.astype(np.float32)))
@@ -200,6 +223,9 @@ def element_status(meshes: list[PlanMesh], points: np.ndarray, cams: list[ViewCa
         gids = cp["geometry_ids"].numpy().astype(np.int64)
         near = d <= opts.tolerance_m
         point_el[near] = lut[gids[near]]
+        # the band where an element stands on the ground or a slab holds the support's points too
+        contact = near.copy()
+        contact[near] = cp["points"].numpy()[near, 2] <= _bottom_band(meshes, opts)[point_el[near]]
         point_face[near] = first_face[point_el[near]] + cp["primitive_ids"].numpy().astype(np.int64)[near]
     samples = [surface_samples(m, opts.sample_spacing_m, rng) for m in meshes]
     S = np.concatenate([s for s, _, _ in samples])
@@ -212,7 +238,7 @@ def element_status(meshes: list[PlanMesh], points: np.ndarray, cams: list[ViewCa
 
     def classify(occluders: np.ndarray) -> tuple[list[str], np.ndarray, np.ndarray, np.ndarray, float | None]:
         sc = scene if occluders.all() else plan_scene(meshes, occluders)[0]
-        views = _views_per_sample(S, N, cams, sc, opts)
+        views = views_per_sample(S, N, cams, sc, opts)
         frac = np.bincount(owner, weights=(views >= opts.min_views).astype(float), minlength=len(meshes))
         frac /= np.maximum(np.bincount(owner, minlength=len(meshes)), 1)
         vis_area = frac * areas
@@ -220,7 +246,7 @@ def element_status(meshes: list[PlanMesh], points: np.ndarray, cams: list[ViewCa
         # of a wall standing on the ground, where the ground's own points lie
         seen_face = ~sampled
         seen_face[sample_face[views >= opts.min_views]] = True
-        on = (point_el >= 0) & seen_face[np.maximum(point_face, 0)]
+        on = (point_el >= 0) & seen_face[np.maximum(point_face, 0)] & ~contact
         n_pts = np.bincount(point_el[on], minlength=len(meshes))
         dens = [n_pts[i] / vis_area[i] for i in range(len(meshes))
                 if vis_area[i] >= 1.0 and n_pts[i] >= 2 * opts.min_points]

@@ -1,0 +1,75 @@
+"""IFC reading (ifcopenshell): elements as meshes, georeference, bad files."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from conftest import shared_data
+from sitelens.errors import FormatError, InputError
+from sitelens.io.ifc import read_ifc
+from sitelens.synth.photos import site_boxes
+from sitelens.synth.plan import SLAB_T, WALL_T, write_plan_ifc
+
+ORIGIN = (55.704, 13.191, 40.0)
+
+
+@pytest.fixture(scope="module")
+def plan_file(tmp_path_factory):
+    p = tmp_path_factory.mktemp("ifc") / "plan.ifc"
+    boxes = site_boxes(np.random.default_rng(1))
+    return p, boxes, write_plan_ifc(p, boxes, ORIGIN)
+
+
+def test_synthetic_plan_reads_back_with_geometry_and_georeference(plan_file):
+    path, boxes, written = plan_file
+    plan = read_ifc(path)
+    assert plan.schema == "IFC4" and len(plan.elements) == len(written) == 26
+    assert {e.guid for e in plan.elements} == {w["guid"] for w in written}
+    by = {e.name: e for e in plan.elements}
+    b1 = boxes[0]
+    south = by["B1 south wall"]
+    lo, hi = south.vertices.min(0), south.vertices.max(0)
+    # outer face on the facade, thickness inward, up to the underside of the roof slab
+    assert lo == pytest.approx([b1.x0, b1.y0, 0], abs=1e-6)
+    assert hi == pytest.approx([b1.x0 + b1.w, b1.y0 + WALL_T, b1.h - SLAB_T], abs=1e-6)
+    roof = by["B1 roof"]
+    assert roof.ifc_class == "IfcSlab" and roof.vertices[:, 2].max() == pytest.approx(b1.h)
+    assert roof.area_m2() == pytest.approx(2 * b1.w * b1.d + 2 * (b1.w + b1.d) * SLAB_T, rel=1e-6)
+    assert by["B3 level 2 north wall"].storey == "Level 1" and south.storey == "Level 0"
+    mc = plan.map_conversion
+    assert mc is not None and mc.crs == "EPSG:32633" and mc.orthogonal_height == pytest.approx(40.0)
+    assert plan.site.lat_deg == pytest.approx(ORIGIN[0], abs=1e-6) and plan.site.elevation_m == pytest.approx(40.0)
+
+
+def test_class_filter_and_bad_files(plan_file, tmp_path):
+    path = plan_file[0]
+    slabs = read_ifc(path, classes=("IfcSlab",))
+    assert len(slabs.elements) == 5 and slabs.skipped == {"IfcWall": 21}
+    with pytest.raises(InputError, match="IfcColumn"):
+        read_ifc(path, classes=("IfcColumn",))
+    bad = tmp_path / "x.ifc"
+    bad.write_text("not a step file")
+    with pytest.raises(FormatError, match="x.ifc: not an IFC"):
+        read_ifc(bad)
+    cut = tmp_path / "cut.ifc"
+    cut.write_bytes(path.read_bytes()[:3000])
+    with pytest.raises(FormatError, match="cut.ifc: truncated"):
+        read_ifc(cut)
+    with pytest.raises(InputError, match="no such IFC"):
+        read_ifc(tmp_path / "none.ifc")
+
+
+def test_duplex_model_elements():
+    p = shared_data() / "ifc_models" / "duplex.ifc"
+    if not p.is_file():
+        pytest.skip(f"{p} not found")
+    plan = read_ifc(p)
+    n = {}
+    for e in plan.elements:
+        n[e.ifc_class] = n.get(e.ifc_class, 0) + 1
+    # data README: 56 walls, 21 slabs, 24 windows, 14 doors; spaces and openings are left out
+    assert n["IfcWallStandardCase"] == 56 and n["IfcSlab"] == 21 and n["IfcWindow"] == 24 and n["IfcDoor"] == 14
+    assert plan.skipped["IfcOpeningElement"] == 50 and "IfcSpace" not in n and "IfcFurnishingElement" not in n
+    assert plan.schema == "IFC2X3" and plan.map_conversion is None
+    assert plan.site is not None and 41 < plan.site.lat_deg < 42 and -88 < plan.site.lon_deg < -87
+    assert all(e.area_m2() > 0 for e in plan.elements)

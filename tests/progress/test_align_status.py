@@ -1,0 +1,167 @@
+"""Placing the plan (georeference chains, transform files, ICP) and the per-element status rule,
+on the synthetic site's plan with exact as-built points."""
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from sitelens.errors import FormatError, InputError
+from sitelens.io.ifc import read_ifc
+from sitelens.progress.align import align_plan, refine_icp
+from sitelens.progress.schedule import progress_state, read_schedule
+from sitelens.progress.status import PlanMesh, StatusOptions, ViewCamera, element_status, observed_surface
+from sitelens.reconstruct.georegister import EnuOrigin
+from sitelens.synth.photos import FOCAL_OVER_WIDTH, camera_poses, site_boxes, site_quads
+from sitelens.synth.plan import write_plan_ifc, write_schedule
+
+ORIGIN = (55.704, 13.191, 40.0)
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    """The plan, its truth, 36 cameras round the site and as-built points sampled on what the
+    photos show (buildings, ground, scaffold), 3 per m², 3 cm noise."""
+    rng = np.random.default_rng(1)
+    boxes = site_boxes(rng)
+    quads = site_quads(rng, boxes)
+    root = tmp_path_factory.mktemp("plan")
+    written = write_plan_ifc(root / "plan.ifc", boxes, ORIGIN)
+    write_schedule(root / "schedule.csv", written)
+    poses = camera_poses(36, rng)
+    w, h = 800, 600
+    f = FOCAL_OVER_WIDTH * w
+    K = np.array([[f, 0, w / 2], [0, f, h / 2], [0, 0, 1]])
+    cams = [ViewCamera(f"v{i}", K, w, h, R, -R @ c) for i, (c, R) in enumerate(poses)]
+    pts, scaffold = [], []
+    for k, q in enumerate(quads):
+        a, b, _, d = q.corners
+        n = rng.poisson(np.linalg.norm(np.cross(b - a, d - a)) * 3.0)
+        u, v = rng.random(n), rng.random(n)
+        pts.append(a + u[:, None] * (b - a) + v[:, None] * (d - a))
+        scaffold.append(np.full(n, k >= 16))         # quads: ground, 3 × (4 walls + roof), then the scaffold
+    pts = np.concatenate(pts) + rng.normal(0, 0.03, (sum(len(p) for p in pts), 3))
+    plan = read_ifc(root / "plan.ifc")
+    return {"root": root, "plan": plan, "truth": {e["guid"]: e["built"] for e in written}, "cams": cams,
+            "points": pts, "scaffold": np.concatenate(scaffold)}
+
+
+def _meshes(plan, T=np.eye(4)):
+    return [PlanMesh(e.guid, e.ifc_class, e.name, e.storey, e.vertices @ T[:3, :3].T + T[:3, 3], e.faces)
+            for e in plan.elements]
+
+
+def test_georeference_chains_agree_with_pyproj(world):
+    plan = world["plan"]
+    o = EnuOrigin(*ORIGIN)
+    for p in (plan, dataclasses.replace(plan, map_conversion=None)):
+        a = align_plan(p, o)
+        assert a.method == ("map_conversion" if p.map_conversion else "site_reference")
+        assert np.allclose(a.enu_from_plan, np.eye(4), atol=2e-4) and a.linearisation_m < 1e-3
+    # another model origin 20 m away: the plan lands where pyproj puts the site origin in that frame
+    o2 = EnuOrigin(55.7042, 13.1913, 37.0)
+    expect = o2.to_enu(o.to_wgs84(np.zeros((1, 3))))[0]
+    for p in (plan, dataclasses.replace(plan, map_conversion=None)):
+        a = align_plan(p, o2)
+        assert a.apply(np.zeros((1, 3)))[0] == pytest.approx(expect, abs=0.01)
+    with pytest.raises(InputError, match="not georeferenced"):
+        align_plan(plan, None)
+    with pytest.raises(InputError, match="no georeference"):
+        align_plan(dataclasses.replace(plan, map_conversion=None, site=None), o)
+
+
+def test_transform_files(world, tmp_path):
+    plan = world["plan"]
+    c, s = np.cos(0.3), np.sin(0.3)
+    T = np.array([[c, -s, 0, 5], [s, c, 0, -2], [0, 0, 1, 1.5], [0, 0, 0, 1]])
+    src = np.array([[0, 0, 0], [10, 0, 0], [0, 8, 0], [3, 3, 6.0]])
+    dst = src @ T[:3, :3].T + T[:3, 3]
+    f = tmp_path / "t.json"
+    f.write_text(json.dumps({"pairs": [{"plan_m": a.tolist(), "enu_m": b.tolist()} for a, b in zip(src, dst)]}))
+    a = align_plan(plan, None, transform=f)
+    assert a.method == "pairs" and np.allclose(a.enu_from_plan, T, atol=1e-9) and max(a.residuals_m) < 1e-9
+    f.write_text(json.dumps({"enu_from_plan": T.tolist()}))
+    assert np.allclose(align_plan(plan, None, transform=f).enu_from_plan, T)
+    for doc, err, match in [({"enu_from_plan": [[1, 0], [0, 1]]}, FormatError, "4×4"),
+                            ({"pairs": [{"plan_m": [0, 0, 0], "enu_m": [0, 0, 0]}]}, FormatError, "at least 3"),
+                            ({"pairs": [{"plan_m": [i, 0, 0], "enu_m": [i, 0, 0]} for i in range(3)]}, InputError,
+                             "collinear"),
+                            ({"pairs": [{"plan": [0, 0, 0]}] * 3}, FormatError, "plan_m")]:
+        f.write_text(json.dumps(doc))
+        with pytest.raises(err, match=match):
+            align_plan(plan, None, transform=f)
+
+
+def test_status_tells_built_from_not_built(world):
+    r = element_status(_meshes(world["plan"]), world["points"], world["cams"])
+    truth = world["truth"]
+    wrong = [e.name for e in r.elements if (e.status == "built") != truth[e.guid]]
+    assert wrong == []
+    assert r.counts() == {"built": 15, "not_built": 11, "not_observed": 0}
+    built_ev = [e.evidence for e in r.elements if truth[e.guid]]
+    absent_ev = [e.evidence for e in r.elements if not truth[e.guid]]
+    assert min(built_ev) > 0.3 and max(absent_ev) < 0.02
+    # the scaffold is in no plan: its points are "unplanned" (all but those touching a wall)
+    un = np.zeros(len(world["points"]), bool)
+    un[r.unplanned] = True
+    assert un[world["scaffold"]].mean() > 0.8
+
+
+def test_status_follows_the_evidence(world):
+    plan, pts = world["plan"], world["points"]
+    meshes = _meshes(plan)
+    wall = next(m for m in meshes if m.name == "B1 south wall")
+    lo, hi = wall.vertices.min(0) - 0.5, wall.vertices.max(0) + 0.5
+    inside = np.all((pts >= lo) & (pts <= hi), axis=1)
+    r = element_status(meshes, pts[~inside], world["cams"])          # the wall was taken down
+    assert next(e for e in r.elements if e.guid == wall.guid).status == "not_built"
+    # cameras that all look away see nothing: nothing can be told not built
+    far = [ViewCamera(c.name, c.K, c.width, c.height, c.R, c.R @ np.array([0, 0, 500.0]) + c.t) for c in world["cams"]]
+    r = element_status(meshes, pts[~inside], far, StatusOptions(max_range_m=60))
+    assert {e.status for e in r.elements} <= {"built", "not_observed"}
+    assert next(e for e in r.elements if e.guid == wall.guid).status == "not_observed"
+
+
+def test_icp_takes_out_a_gps_like_misplacement(world):
+    plan, pts = world["plan"], world["points"]
+    a = np.radians(1.0)
+    T = np.array([[np.cos(a), -np.sin(a), 0, 0.6], [np.sin(a), np.cos(a), 0, -0.4], [0, 0, 1, 0.3], [0, 0, 0, 1]])
+    T[:3, :3] *= 1.02
+    icp = refine_icp(*observed_surface(_meshes(plan, T), world["cams"]), pts)
+    assert icp.accepted and icp.scale == pytest.approx(1.02, abs=0.005)
+    fixed = icp.plan_fix @ T                        # should be the identity again
+    probe = np.array([[-14, 3, 0], [14, 14, 12], [8, -14, 7.0]])
+    before = np.abs(probe @ T[:3, :3].T + T[:3, 3] - probe).max()
+    after = np.abs(probe @ fixed[:3, :3].T + fixed[:3, 3] - probe).max()
+    # 80 % of these points are ground, in no plan, pulling at the walls' feet: a decimetre is left
+    assert before > 0.6 and after < 0.12
+    far = np.eye(4)
+    far[:3, 3] = [30, 0, 0]
+    bad = refine_icp(*observed_surface(_meshes(plan, far), world["cams"]), pts)
+    assert not bad.accepted and np.allclose(bad.plan_fix, np.eye(4)) and "refused" in bad.note
+
+
+def test_schedule_file_and_states(world, tmp_path):
+    from datetime import date
+
+    plan = world["plan"]
+    due = read_schedule(world["root"] / "schedule.csv", plan)
+    assert len(due) == 26
+    byname = {e.name: e.guid for e in plan.elements}
+    assert due[byname["B2 roof"]] == date(2026, 6, 15) and due[byname["B2 south wall"]] == date(2026, 4, 10)
+    f = tmp_path / "s.csv"
+    f.write_text("name,planned_finish\nB1 roof,2026-01-02\n")
+    assert read_schedule(f, plan) == {byname["B1 roof"]: date(2026, 1, 2)}
+    for text, match in [("guid,planned_finish\nnope,2026-01-01\n", r"s.csv:2: no element with GlobalId"),
+                        ("name,planned_finish\nB1 roof,soon\n", r"s.csv:2: planned_finish 'soon' is not a date"),
+                        ("what,when\n", "needs a header")]:
+        f.write_text(text)
+        with pytest.raises(FormatError, match=match):
+            read_schedule(f, plan)
+    d = date(2026, 5, 4)
+    assert [progress_state("built", date(2026, 5, 1), d), progress_state("built", date(2026, 6, 1), d),
+            progress_state("not_built", date(2026, 5, 1), d), progress_state("not_built", date(2026, 6, 1), d),
+            progress_state("not_observed", date(2026, 5, 1), d), progress_state("not_built", None, d)] == [
+        "on_schedule", "ahead", "behind", "not_due", "not_observed", "not_built"]
