@@ -1,0 +1,88 @@
+"""``sitelens progress`` end to end: a synthetic photo log reconstructed with GPS only, its plan
+and schedule, against the ground truth of which elements were built."""
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from sitelens.cli import main
+
+
+@pytest.fixture(scope="module")
+def site(tmp_path_factory):
+    from sitelens.reconstruct.pipeline import reconstruct
+    from sitelens.reconstruct.sfm import SfmOptions
+    from sitelens.synth.photos import write_photo_site
+
+    root = tmp_path_factory.mktemp("progress")
+    s = write_photo_site(root / "site", seed=2, n_views=30, width=640, height=480)
+    m = reconstruct(root / "site" / "images", root / "model", SfmOptions(max_num_features=2000, seed=1))
+    assert m.report["georegistration"]["method"] == "gps"
+    return {"root": root, "plan": root / "site" / "plan.ifc", "schedule": root / "site" / "schedule.csv",
+            "model": root / "model", "truth": json.loads((root / "site" / "truth.json").read_text())}
+
+
+def test_progress_against_truth(site, capsys):
+    rc = main(["progress", str(site["model"]), str(site["plan"]), "--schedule", str(site["schedule"])])
+    out = capsys.readouterr().out
+    assert rc == 0 and "placed by map_conversion+icp" in out and "against the schedule on 2026-05-04" in out
+    d = site["model"] / "progress"
+    rep = json.loads((d / "progress.json").read_text())
+    truth = {e["guid"]: e["built"] for e in site["truth"]["plan"]["elements"]}
+    decided = [e for e in rep["elements"] if e["status"] != "not_observed"]
+    assert len(decided) >= 24
+    assert all((e["status"] == "built") == truth[e["guid"]] for e in decided)
+    states = {e["name"]: e["state"] for e in rep["elements"]}
+    assert states["B2 roof"] == "ahead" and states["B3 level 2 south wall"] == "behind"
+    assert states["B1 south wall"] == "on_schedule" and states["B4 south wall"] in ("not_due", "not_observed")
+    icp = rep["alignment"]["icp"]
+    assert icp["accepted"] and icp["rms_after_m"] < icp["rms_before_m"]
+    # the plan's placement against the truth (plan frame = the truth's ENU frame): the true camera
+    # centres placed like the plan should land on the model's cameras, much closer than by the
+    # georeference alone (what the GPS-aligned model is off by)
+    from sitelens.io.ifc import read_ifc
+    from sitelens.progress.align import align_plan
+    from sitelens.reconstruct.georegister import EnuOrigin
+
+    cams = json.loads((site["model"] / "cameras.json").read_text())
+    tc = {v["image"]: np.array(v["center_enu_m"]) for v in site["truth"]["views"]}
+    c_true = np.array([tc[e["image"]] for e in cams["images"]])
+    c_model = np.array([e["center_m"] for e in cams["images"]])
+    T = np.array(rep["alignment"]["enu_from_plan"])
+    T0 = align_plan(read_ifc(site["plan"]), EnuOrigin(**cams["origin"])).enu_from_plan
+    err = np.linalg.norm(c_true @ T[:3, :3].T + T[:3, 3] - c_model, axis=1).mean()
+    err0 = np.linalg.norm(c_true @ T0[:3, :3].T + T0[:3, 3] - c_model, axis=1).mean()
+    assert err < 0.5 * err0 and err < 0.3
+    rows = list(csv.DictReader((d / "progress.csv").read_text().splitlines()))
+    assert len(rows) == 26 and {r["state"] for r in rows} == set(states.values())
+    import open3d as o3d
+
+    mesh = o3d.io.read_triangle_mesh(str(d / "plan.ply"))
+    assert len(mesh.triangles) > 26 * 8 and mesh.has_vertex_colors()
+    assert rep["overlays"] and all((d / o).is_file() for o in rep["overlays"])
+    import cv2
+
+    pic = cv2.imread(str(d / "progress.png"))
+    assert pic is not None and pic.shape[1] >= 960
+
+
+def test_bad_input_leaves_outputs_alone(site, tmp_path, capsys):
+    out = tmp_path / "p"
+    notifc = tmp_path / "plan.ifc"
+    notifc.write_text("hello")
+    assert main(["progress", str(site["model"]), str(notifc), "--out", str(out)]) == 2
+    assert "plan.ifc: not an IFC" in capsys.readouterr().err and not out.exists()
+    assert main(["progress", str(site["model"]), str(site["plan"]), "--out", str(out), "--overlays", "0"]) == 0
+    before = (out / "progress.json").read_bytes()
+    bad = tmp_path / "s.csv"
+    bad.write_text("guid,planned_finish\nnot-a-guid,2026-01-01\n")
+    capsys.readouterr()
+    assert main(["progress", str(site["model"]), str(site["plan"]), "--out", str(out), "--schedule", str(bad)]) == 2
+    assert "s.csv:2: no element with GlobalId 'not-a-guid'" in capsys.readouterr().err
+    assert (out / "progress.json").read_bytes() == before
+    assert main(["progress", str(tmp_path), str(site["plan"])]) == 2
+    assert "not a sitelens model folder" in capsys.readouterr().err
+    assert main(["progress", str(site["model"]), str(site["plan"]), "--out", str(out), "--tolerance-m", "0"]) == 2
