@@ -40,6 +40,7 @@ bench: setup
 	$(PY) benchmarks/volume.py
 	$(PY) benchmarks/batch.py
 	$(PY) benchmarks/reconstruct.py
+	$(PY) benchmarks/progress.py
 
 clean:
 	rm -rf $(VENV) demo-output

@@ -44,6 +44,7 @@ logger = logging.getLogger(__name__)
 
 REQUIRED = ("points.ply", "cameras.json")
 MODEL_FILES = ("points.ply", "cameras.json", "report.json")
+PROGRESS_FILES = ("plan.ply", "progress.json")       # MODEL/progress/, written by `sitelens progress`
 PAGE_ASSETS = ("model.js", "model.css")
 VENDOR_ROOT = (WEB_ROOT / "vendor").resolve()
 NO_CACHE = {"Cache-Control": "no-cache"}
@@ -77,6 +78,13 @@ def _file(p: Path) -> FileResponse:
         ".css": "text/css", ".ply": "application/octet-stream", ".jpg": "image/jpeg", ".jpeg": "image/jpeg",
         ".png": "image/png", ".md": "text/markdown"}.get(p.suffix.lower(), "application/octet-stream")
     return FileResponse(p, media_type=media, headers=NO_CACHE)
+
+
+def _read_json(p: Path, name: str):
+    try:
+        return json.loads(p.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise HTTPException(status_code=500, detail=f"{name}: cannot be read: {e}") from None
 
 
 def create_model_app(model_dir: Path) -> FastAPI:
@@ -113,12 +121,24 @@ def create_model_app(model_dir: Path) -> FastAPI:
         p = static_path(name, root)
         if p is None:
             raise _missing(name)
+        return _file(p) if p.suffix != ".json" else JSONResponse(finite(_read_json(p, name)), headers=NO_CACHE)
+
+    @app.get("/model/progress/{name}", response_model=None)
+    def progress_file(name: str) -> FileResponse | JSONResponse:
+        if name not in PROGRESS_FILES:
+            raise HTTPException(status_code=404, detail="not found")
+        prog = root / "progress"
+        p = static_path(name, prog.resolve()) if prog.is_dir() else None
+        if p is None:
+            raise _missing(f"progress/{name}")
         if p.suffix != ".json":
             return _file(p)
-        try:
-            doc = json.loads(p.read_text(encoding="utf-8"))
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-            raise HTTPException(status_code=500, detail=f"{name}: cannot be read: {e}") from None
+        doc = _read_json(p, f"progress/{name}")
+        # the viewer needs the figures and each element's state, not the file's paths
+        keep = ("counts", "states", "as_of", "alignment", "points_unplanned", "elements")
+        doc = {k: doc.get(k) for k in keep}
+        doc["elements"] = [{k: e.get(k) for k in ("guid", "ifc_class", "name", "status", "state", "colour")}
+                           for e in doc.get("elements") or []]
         return JSONResponse(finite(doc), headers=NO_CACHE)
 
     @app.get("/model/thumbs/{path:path}")

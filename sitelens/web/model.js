@@ -8,13 +8,16 @@
 // Tests drive window.sitelensViewer = {ready, points, frustums, selected, error, animating, select(name),
 // screenOf(name) → CSS px of that image plane's centre, days: [{day, photos, colour}], showDay(day, on)}.
 // ?select=NAME opens looking through NAME. Photos of several capture days get one colour a day.
+// When MODEL/progress/ holds `sitelens progress` output, the as-planned IFC model is drawn too
+// (/model/progress/plan.ply, coloured by state; /model/progress/progress.json for the legend):
+// viewer.plan = {elements, states, shown}, viewer.showPlan(on).
 import * as THREE from 'three';
 import { OrbitControls } from 'three/addons/controls/OrbitControls.js';
 import { PLYLoader } from 'three/addons/loaders/PLYLoader.js';
 
 const viewer = { ready: false, error: null, points: 0, frustums: 0, selected: null, animating: false, days: [],
                  select: (name) => select(name, true), screenOf: (name) => screenOf(name),
-                 showDay: (day, on) => showDay(day, on) };
+                 showDay: (day, on) => showDay(day, on), plan: null, showPlan: (on) => showPlan(on) };
 window.sitelensViewer = viewer;
 
 const $ = (id) => document.getElementById(id);
@@ -482,6 +485,57 @@ function fail(err) {
   console.error(err);
 }
 
+// ---------- the as-planned model (sitelens progress) ----------
+
+const STATE_LABEL = { on_schedule: 'on schedule', ahead: 'ahead', behind: 'behind', not_due: 'not due',
+                      built: 'built', not_built: 'not built', not_observed: 'not observed' };
+
+function showPlan(on) {
+  if (!state.plan) return false;
+  state.plan.visible = !!on;
+  $('plan-show').checked = !!on;
+  viewer.plan.shown = !!on;
+  render();
+  return true;
+}
+
+/** The plan's mesh (colours per state) and its legend, when the model folder has progress output. */
+async function loadPlan() {
+  const prog = await getJSON('/model/progress/progress.json', true);
+  if (!prog) return;
+  const geometry = await loadPLY('/model/progress/plan.ply');
+  if (!geometry.getAttribute('normal')) geometry.computeVertexNormals();
+  const mat = new THREE.MeshLambertMaterial({ vertexColors: true, transparent: true, side: THREE.DoubleSide,
+                                              opacity: parseFloat($('plan-opacity').value), depthWrite: false });
+  state.plan = new THREE.Mesh(geometry, mat);
+  scene.add(state.plan);
+  scene.add(new THREE.AmbientLight(0xffffff, 1.5));
+  const sun = new THREE.DirectionalLight(0xffffff, 1.5);
+  sun.position.copy(state.up).multiplyScalar(state.radius * 3).add(new THREE.Vector3(state.radius, state.radius * 0.5, 0));
+  scene.add(sun);
+  const colourOf = {};
+  for (const e of prog.elements || []) if (e.colour && !(e.state in colourOf)) colourOf[e.state] = e.colour;
+  const ul = $('plan-states');
+  for (const [st, n] of Object.entries(prog.states || {})) {
+    const li = document.createElement('li');
+    const c = colourOf[st] || [128, 128, 128];
+    li.innerHTML = `<span class="swatch" style="background: rgb(${c.join(',')})"></span>${escapeHtml(STATE_LABEL[st] || st)} <b>${n}</b>`;
+    li.dataset.state = st;
+    ul.append(li);
+  }
+  const a = prog.alignment || {};
+  $('plan-note').textContent = `${(prog.elements || []).length} elements, placed by ${a.method || '?'}` +
+    (prog.as_of ? `, schedule read on ${prog.as_of}` : '');
+  $('plan').hidden = false;
+  $('plan-show').addEventListener('change', (ev) => showPlan(ev.target.checked));
+  $('plan-opacity').addEventListener('input', (ev) => {
+    mat.opacity = parseFloat(ev.target.value);
+    $('plan-opacity-out').textContent = mat.opacity.toFixed(2);
+    render();
+  });
+  viewer.plan = { elements: (prog.elements || []).length, states: prog.states || {}, shown: true };
+}
+
 async function main() {
   renderer = new THREE.WebGLRenderer({ canvas: $('canvas'), antialias: true });
   renderer.setPixelRatio(window.devicePixelRatio || 1);
@@ -542,7 +596,7 @@ async function main() {
   new ResizeObserver(resize).observe($('view'));
   resize();
   homeView(false);
-  await Promise.all(textures);
+  await Promise.all([...textures, loadPlan()]);
   const wanted = new URLSearchParams(location.search).get('select');
   if (wanted && !select(wanted, false)) console.warn(`select=${wanted}: no such registered photo`);
   renderNow();

@@ -267,3 +267,72 @@ def test_photos_of_several_days_get_a_colour_a_day_and_can_be_hidden(real_model,
             browser.close()
     finally:
         stop()
+
+
+def _write_progress(m: Path) -> dict:
+    """A hand-made `sitelens progress` output: two boxes (built, behind) in front of the cameras."""
+    import open3d as o3d
+
+    prog = m / "progress"
+    prog.mkdir()
+    mesh = o3d.geometry.TriangleMesh()
+    for k, (x, rgb) in enumerate(((-2.0, (46, 157, 79)), (2.0, (215, 48, 31)))):
+        b = o3d.geometry.TriangleMesh.create_box(2, 0.3, 3).translate((x, 8.0, 0.0))
+        b.paint_uniform_color(np.array(rgb) / 255.0)
+        mesh += b
+    mesh.compute_vertex_normals()
+    o3d.io.write_triangle_mesh(str(prog / "plan.ply"), mesh)
+    doc = {"plan": "/secret/path/plan.ifc", "model": str(m), "counts": {"built": 1, "not_built": 1, "not_observed": 0},
+           "states": {"on_schedule": 1, "behind": 1}, "as_of": "2024-05-03", "alignment": {"method": "transform"},
+           "points_unplanned": 3,
+           "elements": [{"guid": "g1", "ifc_class": "IfcWall", "name": "wall A", "status": "built",
+                         "state": "on_schedule", "colour": [46, 157, 79], "points": 40},
+                        {"guid": "g2", "ifc_class": "IfcWall", "name": "wall B", "status": "not_built",
+                         "state": "behind", "colour": [215, 48, 31], "points": 0}]}
+    (prog / "progress.json").write_text(json.dumps(doc))
+    return doc
+
+
+def test_progress_files_are_served_without_paths(client, fake_model):
+    assert client.get("/model/progress/progress.json").status_code == 404    # none yet: the page goes without
+    _write_progress(fake_model)
+    (fake_model / "progress" / "progress.csv").write_text("guid\n")
+    r = client.get("/model/progress/progress.json").json()
+    assert r["states"] == {"on_schedule": 1, "behind": 1} and "plan" not in r and "model" not in r
+    assert [e["state"] for e in r["elements"]] == ["on_schedule", "behind"] and "points" not in r["elements"][0]
+    assert client.get("/model/progress/plan.ply").content == (fake_model / "progress" / "plan.ply").read_bytes()
+    for bad in ("/model/progress/progress.csv", "/model/progress/..%2fcameras.json", "/model/progress/"):
+        assert client.get(bad).status_code == 404, bad
+
+
+@pytest.mark.skipif(not CHROMIUM.exists(), reason="Debian's chromium is not installed (make setup)")
+def test_browser_draws_the_plan_with_its_legend(fake_model):
+    from playwright.sync_api import sync_playwright
+
+    from sitelens.server.model_viewer import serve_model_in_background
+
+    _write_progress(fake_model)
+    url, stop = serve_model_in_background(fake_model)
+    try:
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS)
+            page = browser.new_page(viewport={"width": 1200, "height": 760})
+            errors: list[str] = []
+            page.on("pageerror", lambda e: errors.append(str(e)))
+            page.goto(url + "/")
+            page.wait_for_function("window.sitelensViewer && (sitelensViewer.ready || sitelensViewer.error)",
+                                   timeout=30000)
+            assert page.evaluate("sitelensViewer.error") is None
+            assert page.evaluate("sitelensViewer.plan") == {"elements": 2, "states": {"on_schedule": 1, "behind": 1},
+                                                            "shown": True}
+            assert page.locator("#plan").is_visible()
+            legend = page.locator("#plan-states li")
+            assert legend.count() == 2 and "behind 1" in legend.nth(1).inner_text()
+            assert "placed by transform" in page.locator("#plan-note").inner_text()
+            page.locator("#plan-show").uncheck()
+            assert page.evaluate("sitelensViewer.plan.shown") is False
+            assert page.evaluate("sitelensViewer.showPlan(true)") is True
+            assert errors == []
+            browser.close()
+    finally:
+        stop()
