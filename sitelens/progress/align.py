@@ -182,7 +182,9 @@ def refine_icp(surface_xyz: np.ndarray, surface_normals: np.ndarray, points: np.
                ) -> IcpRefinement:
     """ICP (Open3D) of the as-built points onto samples of the plan's surfaces, both in the model
     frame: rigid point-to-plane with a Tukey loss over ``coarse_m`` correspondence distances,
-    then point-to-point with scale over ``fine_m``. What the photos' GPS leaves (a metre of
+    then point-to-point with scale over ``fine_m`` (it holds on to edges and corners; a last
+    point-to-plane stage let the plan slide up and down its walls, 0.43 against 0.29 m of height
+    error on a GPS-aligned synthetic model). What the photos' GPS leaves (a metre of
     shift, a degree or two, a few per cent of scale) is taken out; a correction beyond the
     limits is refused (the plan or the model is placed wrongly, not just loosely)."""
     import open3d as o3d

@@ -185,8 +185,11 @@ def views_per_sample(samples: np.ndarray, normals: np.ndarray, cams: list[ViewCa
 def observed_surface(meshes: list[PlanMesh], cams: list[ViewCamera], opts: StatusOptions = StatusOptions(), *,
                      spacing_m: float = 0.15, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """Samples (S, 3) and unit normals (S, 3) of the plan's surfaces that at least ``min_views``
-    cameras see, every ``spacing_m``: what as-built points can lie on (ICP's target). The
-    bottom bands stay in: without them only the ground's points would fix the plan's height."""
+    cameras see, every ``spacing_m``: what as-built points can lie on (ICP's target).
+
+    (A strip of ground round the elements' feet was tried as a height reference: on the
+    synthetic site, whose ground yields no SfM points, it only drew the walls' lowest points
+    down, 0.18 m of bias on a control-point model; left out.)"""
     rng = np.random.default_rng(seed)
     smp = [surface_samples(m, spacing_m, rng) for m in meshes]
     S = np.concatenate([a for a, _, _ in smp])
