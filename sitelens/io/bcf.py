@@ -8,7 +8,9 @@ the files follow buildingSMART's published schemas (``tests/fixtures/bcf_schemas
 ``extensions.xml`` (3.0)               the topic types, statuses, labels and users used
 ``documents.xml`` + ``documents/`` (3.0) the drawing raster, referenced by every topic
 ``<topic guid>/markup.bcf``            one topic: title, label, author, note, its viewpoint
-``<topic guid>/viewpoint.bcfv``        an orthogonal camera looking square at the drawing point
+``<topic guid>/viewpoint.bcfv``        an orthogonal camera looking square at the drawing point, or
+                                       (progress issues) a perspective camera where a photo was
+                                       taken, with the IFC elements selected and coloured
 ``<topic guid>/snapshot.png``          the snapshot (a crop of the frame, or of the drawing)
 
 Frames of reference: a BCF viewpoint lives in the model's world coordinates, metres. For a
@@ -80,18 +82,36 @@ class OrthoView:
 
 
 @dataclass(frozen=True)
+class PerspectiveView:
+    """A perspective camera in the BIM model's world coordinates (metres): ``position``, unit
+    view ``direction`` and ``up`` vectors, vertical field of view in degrees, aspect w/h."""
+
+    position: tuple[float, float, float]
+    direction: tuple[float, float, float]
+    up: tuple[float, float, float]
+    fov_deg: float
+    aspect: float = 4 / 3
+
+    def camera(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(viewpoint, direction, up_vector), (3,) each; the vectors normalised."""
+        d, u = np.asarray(self.direction, float), np.asarray(self.up, float)
+        return np.asarray(self.position, float), d / np.linalg.norm(d), u / np.linalg.norm(u)
+
+
+@dataclass(frozen=True)
 class BcfTopic:
     """One topic (one annotation). ``key``: a stable id (e.g. the annotation id) for the GUIDs.
 
     ``snapshot_png``: PNG bytes or None; ``marker_drawing_m``: where to draw a small cross
     (the annotated point) as viewpoint ``Lines``, metres; ``marker_size_m``: its arm length.
+    ``components``: IFC GlobalIds the viewpoint selects (and colours ``colour_hex``, "RRGGBB").
     """
 
     key: str
     title: str
     created: datetime
     author: str
-    view: OrthoView
+    view: OrthoView | PerspectiveView
     description: str = ""
     labels: tuple[str, ...] = ()
     comment: str = ""
@@ -99,11 +119,14 @@ class BcfTopic:
     marker_drawing_m: tuple[float, float] | None = None
     marker_size_m: float = 0.25
     index: int | None = None
+    components: tuple[str, ...] = ()
+    colour_hex: str | None = None
 
 
 @dataclass(frozen=True)
 class BcfProject:
-    """The project the topics belong to. ``drawing_png``: the drawing raster, attached in 3.0."""
+    """The project the topics belong to. ``drawing_name``: the file the topics are about (a
+    drawing raster, or the IFC for progress issues); ``drawing_png``: the raster, attached in 3.0."""
 
     name: str
     drawing_name: str = "drawing.png"
@@ -252,12 +275,41 @@ def markup_xml(topic: BcfTopic, project: BcfProject, version: BcfVersion) -> byt
     return _bytes(root)
 
 
+def _components(root: ET.Element, topic: BcfTopic, version: BcfVersion) -> None:
+    """``Components``: the topic's IFC elements selected, everything visible, them coloured."""
+    comps = _sub(root, "Components")
+    sel = _sub(comps, "Selection")
+    for g in topic.components:
+        _sub(sel, "Component", IfcGuid=g)
+    _sub(comps, "Visibility", DefaultVisibility="true")
+    if topic.colour_hex:
+        col = _sub(_sub(comps, "Coloring"), "Color", Color=topic.colour_hex)
+        holder = col if version == "2.1" else _sub(col, "Components")
+        for g in topic.components:
+            _sub(holder, "Component", IfcGuid=g)
+
+
 def viewpoint_xml(topic: BcfTopic, project: BcfProject, version: BcfVersion) -> bytes:
-    """``viewpoint.bcfv``: the orthogonal camera and, as ``Lines``, a cross at the annotated point."""
+    """``viewpoint.bcfv``: the camera (orthogonal on the drawing, or perspective), the selected
+    components and, as ``Lines``, a cross at an annotated drawing point."""
     view = topic.view
+    root = ET.Element("VisualizationInfo", Guid=guid(project.name, topic.key, "viewpoint"))
+    if topic.components:
+        _components(root, topic, version)
+    if isinstance(view, PerspectiveView):
+        if not (0 < view.fov_deg < 180 and view.aspect > 0):
+            raise InputError(f"viewpoint: field of view must be in (0, 180)°, got {view.fov_deg}")
+        cam = _sub(root, "PerspectiveCamera")
+        p, d, up = view.camera()
+        _xyz(cam, "CameraViewPoint", p)
+        _xyz(cam, "CameraDirection", d)
+        _xyz(cam, "CameraUpVector", up)
+        _sub(cam, "FieldOfView", repr(float(view.fov_deg)))
+        if version == "3.0":
+            _sub(cam, "AspectRatio", repr(float(view.aspect)))
+        return _bytes(root)
     if not (view.height_m > 0 and math.isfinite(view.height_m)):
         raise InputError(f"viewpoint height: must be a positive number of metres, got {view.height_m}")
-    root = ET.Element("VisualizationInfo", Guid=guid(project.name, topic.key, "viewpoint"))
     cam = _sub(root, "OrthogonalCamera")
     p, d, up = view.camera()
     _xyz(cam, "CameraViewPoint", p)

@@ -76,21 +76,29 @@ def legend(width: int, items: list[tuple[str, tuple[int, int, int]]], height: in
     return bar
 
 
-def pick_views(scene: o3d.t.geometry.RaycastingScene, lut: np.ndarray, cams: list[ViewCamera], n: int) -> list[int]:
-    """Up to n cameras that together show the most elements (greedy on small id buffers; ties
-    by the plan's share of the image)."""
-    seen = []
-    for c in cams:
-        g = id_buffer(scene, c, scale=min(1.0, 160 / max(c.width, 1)))
+def element_pixels(scene: o3d.t.geometry.RaycastingScene, lut: np.ndarray, cams: list[ViewCamera],
+                   n_elements: int, width_px: int = 160) -> np.ndarray:
+    """(cameras, elements) pixel count of each element in a small (width_px wide) id buffer of
+    each camera: which photos show which elements, and how large."""
+    out = np.zeros((len(cams), n_elements), np.int64)
+    for k, c in enumerate(cams):
+        g = id_buffer(scene, c, scale=min(1.0, width_px / max(c.width, 1)))
         el = lut[g[g >= 0]]
-        seen.append((set(np.unique(el).tolist()), float((g >= 0).mean())))
+        out[k] = np.bincount(el[el >= 0], minlength=n_elements)
+    return out
+
+
+def pick_views(pixels: np.ndarray, n: int) -> list[int]:
+    """Up to n cameras that together show the most elements (greedy over element_pixels; ties
+    by the plan's share of the image)."""
+    seen = [set(np.nonzero(row)[0].tolist()) for row in pixels]
     chosen: list[int] = []
     covered: set[int] = set()
-    while len(chosen) < min(n, len(cams)):
-        best = max((i for i in range(len(cams)) if i not in chosen),
-                   key=lambda i: (len(seen[i][0] - covered), seen[i][1]))
-        if not seen[best][0]:
+    while len(chosen) < min(n, len(pixels)):
+        best = max((i for i in range(len(pixels)) if i not in chosen),
+                   key=lambda i: (len(seen[i] - covered), int(pixels[i].sum())))
+        if not seen[best]:
             break
         chosen.append(best)
-        covered |= seen[best][0]
+        covered |= seen[best]
     return chosen

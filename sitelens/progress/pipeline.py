@@ -12,6 +12,8 @@ the run succeeds):
 ``unplanned.ply``   as-built points on no planned element (temporary works, or misalignment)
 ``overlays/*.jpg``  the plan over the photos that together show most elements
 ``progress.png``    those overlays side by side with the colour legend
+``issues.bcfzip``   BCF 2.1, one topic per element behind schedule (or not built, without a
+                    schedule): the photo that shows it as viewpoint, the element selected
 """
 from __future__ import annotations
 
@@ -32,6 +34,7 @@ import open3d as o3d
 from sitelens.errors import FormatError, InputError, SiteError
 from sitelens.io.ifc import read_ifc
 from sitelens.progress import overlay
+from sitelens.progress.issues import ISSUE_STATES, issues_bcfzip, png_snapshot, progress_topics
 from sitelens.progress.align import PlanAlignment, align_plan, refine_icp
 from sitelens.progress.schedule import COLOURS, progress_state, read_schedule
 from sitelens.progress.status import (PlanMesh, StatusOptions, ViewCamera, element_status, observed_surface,
@@ -177,13 +180,17 @@ def run_progress(model_dir: Path, ifc_path: Path, *, out_dir: Path | None = None
         un = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(model.points[st.unplanned]))
         o3d.io.write_point_cloud(str(work / "unplanned.ply"), un)
         scene, lut = plan_scene(meshes)
-        picked = overlay.pick_views(scene, lut, list(model.cameras), overlays) if overlays > 0 else []
+        cams = list(model.cameras)
+        pixels = overlay.element_pixels(scene, lut, cams, len(meshes))
+        picked = overlay.pick_views(pixels, overlays) if overlays > 0 else []
+        best_view = {i: int(np.argmax(pixels[:, i])) for i, s in enumerate(states)
+                     if s in ISSUE_STATES and pixels[:, i].max() > 0}
         shown = sorted(set(states))
         bar_items = [(s.replace("_", " "), COLOURS[s]) for s in shown]
-        written, tiles = [], []
+        written, tiles, snapshots = [], [], {}
         (work / "overlays").mkdir()
-        for i in picked:
-            cam, entry = model.cameras[i], model.entries[i]
+        for i in picked + sorted(set(best_view.values()) - set(picked)):
+            cam, entry = cams[i], model.entries[i]
             img = _photo(model_dir, entry)
             if img is None:
                 logger.warning("%s: photo not found, no overlay", entry["image"])
@@ -195,10 +202,19 @@ def run_progress(model_dir: Path, ifc_path: Path, *, out_dir: Path | None = None
             g = overlay.id_buffer(scene, cam)
             el = np.where(g >= 0, lut[np.clip(g, 0, len(lut) - 1)], -1)
             ov = overlay.draw_overlay(img, el, colours)
+            if i in best_view.values():
+                snapshots[i] = png_snapshot(ov)
+            if i not in picked:
+                continue
             name = Path(entry["image"]).name.rsplit(".", 1)[0] + ".jpg"
             cv2.imwrite(str(work / "overlays" / name), ov, [cv2.IMWRITE_JPEG_QUALITY, 88])
             written.append(f"overlays/{name}")
             tiles.append(cv2.resize(ov, (480, int(round(480 * ov.shape[0] / ov.shape[1])))))
+        topics = progress_topics(list(st.elements), states, best_view, cams, np.linalg.inv(al.enu_from_plan),
+                                 snapshots, colours, {g: d.isoformat() for g, d in due.items()})
+        if topics:
+            (work / "issues.bcfzip").write_bytes(issues_bcfzip(topics, plan.project or plan.path.stem,
+                                                               plan.path.name))
         if tiles:
             h = max(x.shape[0] for x in tiles)
             tiles = [cv2.copyMakeBorder(x, 0, h - x.shape[0], 0, 0, cv2.BORDER_CONSTANT, value=(255, 255, 255))
@@ -226,7 +242,11 @@ def run_progress(model_dir: Path, ifc_path: Path, *, out_dir: Path | None = None
             "states": {s: states.count(s) for s in sorted(set(states))},
             "points_total": st.points_total, "points_on_plan": int((st.point_element >= 0).sum()),
             "points_unplanned": int(len(st.unplanned)), "elements_skipped": plan.skipped,
-            "overlays": written, "picture": "progress.png" if tiles else None, "elements": elements,
+            "overlays": written, "picture": "progress.png" if tiles else None,
+            "issues": {"file": "issues.bcfzip" if topics else None, "topics": len(topics),
+                       "elements_behind_unseen": sum(1 for i, s in enumerate(states)
+                                                     if s in ISSUE_STATES and i not in best_view)},
+            "elements": elements,
         }
         seconds["total"] = round(time.perf_counter() - t0, 3)
         report["seconds"] = seconds

@@ -67,6 +67,19 @@ def test_progress_against_truth(site, capsys):
 
     pic = cv2.imread(str(d / "progress.png"))
     assert pic is not None and pic.shape[1] >= 960
+    # one BCF topic per element behind schedule, seen from the photo that shows it, in plan coordinates
+    import zipfile
+    from xml.etree import ElementTree as ET
+
+    behind = {e["guid"] for e in rep["elements"] if e["state"] == "behind"}
+    z = zipfile.ZipFile(d / "issues.bcfzip")
+    vps = [ET.fromstring(z.read(n)) for n in z.namelist() if n.endswith("viewpoint.bcfv")]
+    assert rep["issues"]["topics"] == len(vps) == len(behind) - rep["issues"]["elements_behind_unseen"] > 0
+    assert {vp.find("Components/Selection/Component").get("IfcGuid") for vp in vps} <= behind
+    true_centres = np.array([v["center_enu_m"] for v in site["truth"]["views"]])
+    for vp in vps:                                   # plan frame = truth frame: at a true camera centre
+        p = np.array([float(vp.find(f"PerspectiveCamera/CameraViewPoint/{a}").text) for a in "XYZ"])
+        assert np.linalg.norm(true_centres - p, axis=1).min() < 1.0
 
 
 def test_bad_input_leaves_outputs_alone(site, tmp_path, capsys):

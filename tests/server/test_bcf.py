@@ -130,3 +130,25 @@ def test_bad_input():
         bcfzip_bytes([topic], BcfProject(name="p"), "2.1")
     with pytest.raises(InputError, match="version"):
         bcfzip_bytes([], BcfProject(name="p"), "2.0")
+
+
+@pytest.mark.parametrize("version", ["2.1", "3.0"])
+def test_perspective_viewpoint_with_selected_ifc_elements_validates(schemas, version):
+    from sitelens.io.bcf import PerspectiveView
+
+    t = BcfTopic(key="3vB2YO$MX4xv5uCqZZG05x", title="B4 south wall: behind schedule (due 2026-04-30)",
+                 created=datetime(2026, 5, 4, 9, tzinfo=timezone.utc), author="sitelens progress",
+                 view=PerspectiveView((1.0, -20.0, 1.6), (0.0, 2.0, 0.0), (0.0, 0.0, 1.0), 47.6, 4 / 3),
+                 labels=("progress", "behind"), snapshot_png=cv2.imencode(".png", np.zeros((8, 8, 3), np.uint8))[1].tobytes(),
+                 components=("3vB2YO$MX4xv5uCqZZG05x", "0K7w7JJkr2Gu7hGcHFqQ$a"), colour_hex="D7301F")
+    files = _validate_archive(bcfzip_bytes([t], BcfProject("site", drawing_name="plan.ifc"), version), version, schemas)
+    vp = ET.fromstring(next(v for k, v in files.items() if k.endswith("viewpoint.bcfv")))
+    cam = vp.find("PerspectiveCamera")
+    assert [float(cam.find(f"CameraDirection/{a}").text) for a in "XYZ"] == [0.0, 1.0, 0.0]   # normalised
+    assert float(cam.find("FieldOfView").text) == pytest.approx(47.6)
+    assert [c.get("IfcGuid") for c in vp.find("Components/Selection")] == list(t.components)
+    mk = ET.fromstring(next(v for k, v in files.items() if k.endswith("markup.bcf")))
+    assert mk.find(".//Filename").text == "plan.ifc"
+    with pytest.raises(InputError, match="field of view"):
+        bcfzip_bytes([BcfTopic(key="k", title="t", created=t.created, author="a",
+                               view=PerspectiveView((0, 0, 0), (0, 1, 0), (0, 0, 1), 0.0))], BcfProject("site"))
