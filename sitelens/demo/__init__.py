@@ -5,7 +5,8 @@
 3. register the flight with each method and measure it (error CDFs, footprints on the drawing),
 4. the live loop: server on loopback, the flight replayed through ``sitelens stream``, a
    screenshot of the live page,
-5. a reconstruction of a small photo set and a volume measurement of a synthetic scan,
+5. a reconstruction of a small photo set, a volume measurement of a synthetic scan, and a
+   synthetic photo log against its IFC plan and schedule (``sitelens progress``),
 
 and write ``OUT/report.html`` that shows it all. Each stage's failure is reported in the
 report and makes the command exit non-zero; it never hides behind a made-up figure.
@@ -132,6 +133,12 @@ def run_demo(out: Path, *, frames: int = 120, seed: int = 0, live: bool = True, 
             return vol_demo(out / "volume")
         results["volume"] = _run(stages, "measure a synthetic scan's volumes", vol)
 
+        def prog() -> dict[str, Any]:
+            from sitelens.demo.progress import run_demo as progress_demo
+
+            return progress_demo(out / "progress")
+        results["progress"] = _run(stages, "as-planned IFC against a GPS-aligned photo log", prog)
+
     (out / "results.json").write_text(json.dumps({"stages": [s.__dict__ for s in stages], "results": results},
                                                  indent=1, default=str))
     report = _write_report(out, stages, results)
@@ -184,7 +191,8 @@ def _write_report(out: Path, stages: list[Stage], results: dict[str, Any]) -> Pa
         if results.get(m):
             figs += _img(out, results[m].get("footprints"), f"{m}: frame footprints on the drawing")
     extra = ""
-    for sub, title in (("live", "Live page"), ("reconstruction", "As-built reconstruction"), ("volume", "Volumes")):
+    for sub, title in (("live", "Live page"), ("reconstruction", "As-built reconstruction"), ("volume", "Volumes"),
+                       ("progress", "Progress against the IFC plan (D4AR)")):
         imgs = _find_images(out, sub)
         summ = results.get(sub)
         if imgs or summ:
