@@ -63,7 +63,8 @@ def _synth_photos(args: argparse.Namespace) -> int:
     summary = write_photo_site(Path(args.out), seed=args.seed, n_views=args.views, width=args.width,
                                height=args.height, gps_sigma_m=args.gps_sigma_m)
     _print(summary, args.json, [f"wrote {summary['views']} photos of a synthetic site to {args.out}",
-                                f"scene extent {summary['scene_extent_m']:.1f} m, truth in {summary['truth']}"])
+                                f"scene extent {summary['scene_extent_m']:.1f} m, truth in {summary['truth']}",
+                                f"as-planned IFC {summary['plan']}, schedule {summary['schedule']}"])
     return 0
 
 

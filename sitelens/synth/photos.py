@@ -4,7 +4,9 @@ Buildings (boxes whose walls carry crops of real photographs, ``photo_textures/`
 ground and plain walls of seeded noise, a scaffold of thin poles, ray-cast headless with Open3D's
 ``RaycastingScene`` and a bilinear texture lookup. Each view is a JPEG with EXIF (make/model,
 focal length, capture time, GPS with consumer-grade noise); ``truth.json`` holds the exact
-poses, ``gcp.json`` control points (surveyed corners with their pixel positions).
+poses, ``gcp.json`` control points (surveyed corners with their pixel positions), ``plan.ifc``
+and ``schedule.csv`` the as-planned model and its schedule (truth.json ``plan``: which elements
+were built).
 
 World frame: local ENU metres around ``origin`` (WGS84). Cameras: OpenCV axes (x right,
 y down, z forward), pinhole, principal point at the image centre, pixel centres at
@@ -319,7 +321,8 @@ def control_points(renderer: SiteRenderer, quads: list[Quad]) -> list[np.ndarray
 def write_photo_site(out: Path, *, seed: int = 0, n_views: int = 36, width: int = 1024, height: int = 768,
                      gps_sigma_m: float = 2.0, gps_sigma_v_m: float | None = None, gcp_px_sigma: float = 0.5,
                      quality: int = 92) -> dict:
-    """Render the site into out/ (images/view_NNN.jpg, truth.json, gcp.json); returns a summary dict.
+    """Render the site into out/ (images/view_NNN.jpg, truth.json, gcp.json, and the as-planned
+    plan.ifc with its schedule.csv: ``sitelens.synth.plan``); returns a summary dict.
 
     gps_sigma_m: horizontal GPS noise (m, per axis, independent per photo); vertical noise is
     gps_sigma_v_m (default 1.5 × horizontal). Written to a temp folder, renamed at the end.
