@@ -150,6 +150,10 @@ def run_progress(model_dir: Path, ifc_path: Path, *, out_dir: Path | None = None
     t = time.perf_counter()
     model = read_model(model_dir)
     plan = read_ifc(Path(ifc_path), classes=classes)
+    due = read_schedule(Path(schedule), plan) if schedule is not None else {}
+    as_of = as_of or model.captured_on
+    if due and as_of is None:
+        raise InputError("the photos carry no capture date: give --as-of to read the schedule against")
     seconds["read"] = round(time.perf_counter() - t, 3)
     al = align_plan(plan, model.origin, transform=transform)
     icp = None
@@ -162,10 +166,6 @@ def run_progress(model_dir: Path, ifc_path: Path, *, out_dir: Path | None = None
                                al.linearisation_m, (al.note + "; " if al.note else "") + "refined by ICP")
         seconds["icp"] = round(time.perf_counter() - t, 3)
     meshes = [PlanMesh(e.guid, e.ifc_class, e.name, e.storey, al.apply(e.vertices), e.faces) for e in plan.elements]
-    due = read_schedule(Path(schedule), plan) if schedule is not None else {}
-    as_of = as_of or model.captured_on
-    if due and as_of is None:
-        raise InputError("the photos carry no capture date: give --as-of to read the schedule against")
     t = time.perf_counter()
     st = element_status(meshes, model.points, list(model.cameras), options)
     seconds["status"] = round(time.perf_counter() - t, 3)
