@@ -296,28 +296,22 @@ def viewpoint_xml(topic: BcfTopic, project: BcfProject, version: BcfVersion) -> 
     root = ET.Element("VisualizationInfo", Guid=guid(project.name, topic.key, "viewpoint"))
     if topic.components:
         _components(root, topic, version)
-    if isinstance(view, PerspectiveView):
-        if not (0 < view.fov_deg < 180 and view.aspect > 0):
-            raise InputError(f"viewpoint: field of view must be in (0, 180)°, got {view.fov_deg}")
-        cam = _sub(root, "PerspectiveCamera")
-        p, d, up = view.camera()
-        _xyz(cam, "CameraViewPoint", p)
-        _xyz(cam, "CameraDirection", d)
-        _xyz(cam, "CameraUpVector", up)
-        _sub(cam, "FieldOfView", repr(float(view.fov_deg)))
-        if version == "3.0":
-            _sub(cam, "AspectRatio", repr(float(view.aspect)))
-        return _bytes(root)
-    if not (view.height_m > 0 and math.isfinite(view.height_m)):
+    perspective = isinstance(view, PerspectiveView)
+    if perspective and not (0 < view.fov_deg < 180 and view.aspect > 0):
+        raise InputError(f"viewpoint: field of view must be in (0, 180)°, got {view.fov_deg}")
+    if not perspective and not (view.height_m > 0 and math.isfinite(view.height_m)):
         raise InputError(f"viewpoint height: must be a positive number of metres, got {view.height_m}")
-    cam = _sub(root, "OrthogonalCamera")
-    p, d, up = view.camera()
-    _xyz(cam, "CameraViewPoint", p)
-    _xyz(cam, "CameraDirection", d)
-    _xyz(cam, "CameraUpVector", up)
-    _sub(cam, "ViewToWorldScale", repr(float(view.height_m)))
+    cam = _sub(root, "PerspectiveCamera" if perspective else "OrthogonalCamera")
+    for tag, v in zip(("CameraViewPoint", "CameraDirection", "CameraUpVector"), view.camera()):
+        _xyz(cam, tag, v)
+    if perspective:
+        _sub(cam, "FieldOfView", repr(float(view.fov_deg)))
+    else:
+        _sub(cam, "ViewToWorldScale", repr(float(view.height_m)))
     if version == "3.0":
         _sub(cam, "AspectRatio", repr(float(view.aspect)))
+    if perspective:
+        return _bytes(root)
     if topic.marker_drawing_m is not None:
         x, y = topic.marker_drawing_m
         s = topic.marker_size_m

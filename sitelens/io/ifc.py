@@ -45,10 +45,14 @@ class IfcElement:
     vertices: np.ndarray
     faces: np.ndarray
 
+    def face_areas(self) -> np.ndarray:
+        """(F,) area of each triangle (m²)."""
+        v = self.vertices[self.faces]
+        return 0.5 * np.linalg.norm(np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]), axis=1)
+
     def area_m2(self) -> float:
         """Surface area of the mesh (m²)."""
-        v = self.vertices[self.faces]
-        return float(0.5 * np.linalg.norm(np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]), axis=1).sum())
+        return float(self.face_areas().sum())
 
 
 @dataclass(frozen=True)

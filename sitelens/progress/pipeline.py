@@ -18,6 +18,7 @@ the run succeeds):
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import logging
 import shutil
@@ -32,13 +33,12 @@ import numpy as np
 import open3d as o3d
 
 from sitelens.errors import FormatError, InputError, SiteError
-from sitelens.io.ifc import read_ifc
+from sitelens.io.ifc import IfcElement, read_ifc
 from sitelens.progress import overlay
 from sitelens.progress.issues import ISSUE_STATES, issues_bcfzip, png_snapshot, progress_topics
 from sitelens.progress.align import PlanAlignment, align_plan, refine_icp
 from sitelens.progress.schedule import COLOURS, progress_state, read_schedule
-from sitelens.progress.status import (PlanMesh, StatusOptions, ViewCamera, element_status, observed_surface,
-                                      plan_scene)
+from sitelens.progress.status import StatusOptions, ViewCamera, element_status, observed_surface, plan_scene
 from sitelens.reconstruct.georegister import EnuOrigin
 from sitelens.reconstruct.pipeline import replace_dir
 
@@ -113,7 +113,7 @@ def _photo(model_dir: Path, entry: dict) -> np.ndarray | None:
     return None
 
 
-def _write_mesh(path: Path, meshes: list[PlanMesh], colours: np.ndarray) -> None:
+def _write_mesh(path: Path, meshes: list[IfcElement], colours: np.ndarray) -> None:
     m = o3d.geometry.TriangleMesh()
     vs, fs, cs, off = [], [], [], 0
     for el, c in zip(meshes, colours):
@@ -159,13 +159,13 @@ def run_progress(model_dir: Path, ifc_path: Path, *, out_dir: Path | None = None
     icp = None
     if refine if refine is not None else (model.georegistration != "gcp" and transform is None):
         t = time.perf_counter()
-        placed = [PlanMesh(e.guid, e.ifc_class, e.name, e.storey, al.apply(e.vertices), e.faces) for e in plan.elements]
+        placed = [dataclasses.replace(e, vertices=al.apply(e.vertices)) for e in plan.elements]
         icp = refine_icp(*observed_surface(placed, list(model.cameras), options), model.points)
         if icp.accepted:
             al = PlanAlignment(icp.plan_fix @ al.enu_from_plan, al.method + "+icp", al.residuals_m,
                                al.linearisation_m, (al.note + "; " if al.note else "") + "refined by ICP")
         seconds["icp"] = round(time.perf_counter() - t, 3)
-    meshes = [PlanMesh(e.guid, e.ifc_class, e.name, e.storey, al.apply(e.vertices), e.faces) for e in plan.elements]
+    meshes = [dataclasses.replace(e, vertices=al.apply(e.vertices)) for e in plan.elements]
     t = time.perf_counter()
     st = element_status(meshes, model.points, list(model.cameras), options)
     seconds["status"] = round(time.perf_counter() - t, 3)

@@ -1,6 +1,7 @@
 """Per-element progress from an as-built point cloud and the cameras that made it (D4AR-style).
 
-For each planned element (mesh in the as-built model's frame, metres):
+For each planned element (an :class:`~sitelens.io.ifc.IfcElement` whose mesh has been placed in
+the as-built model's frame, metres):
 
 - **points**: as-built points within ``tolerance_m`` of the plan whose nearest planned surface
   is this element's (Open3D ``RaycastingScene.compute_closest_points`` over all elements) and
@@ -32,19 +33,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import open3d as o3d
 
+from sitelens.io.ifc import IfcElement
+
 STATUSES = ("built", "not_built", "not_observed")
-
-
-@dataclass(frozen=True)
-class PlanMesh:
-    """One planned element in the as-built frame: vertices (V, 3) metres, faces (F, 3)."""
-
-    guid: str
-    ifc_class: str
-    name: str
-    storey: str | None
-    vertices: np.ndarray
-    faces: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -116,7 +107,7 @@ class ProgressStatus:
         return {s: sum(e.status == s for e in self.elements) for s in STATUSES}
 
 
-def plan_scene(meshes: list[PlanMesh], keep: np.ndarray | None = None
+def plan_scene(meshes: list[IfcElement], keep: np.ndarray | None = None
                ) -> tuple[o3d.t.geometry.RaycastingScene, np.ndarray]:
     """A ray-casting scene of the elements (those with ``keep`` True) and a lookup array from
     Open3D geometry id to element index (-1 for ids of no element)."""
@@ -132,17 +123,11 @@ def plan_scene(meshes: list[PlanMesh], keep: np.ndarray | None = None
     return scene, lut
 
 
-def mesh_area(v: np.ndarray, f: np.ndarray) -> np.ndarray:
-    """Area (m²) of each triangle."""
-    t = v[f]
-    return 0.5 * np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1)
-
-
-def surface_samples(m: PlanMesh, spacing_m: float, rng: np.random.Generator
+def surface_samples(m: IfcElement, spacing_m: float, rng: np.random.Generator
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """About area / spacing² points spread uniformly over the mesh, with their faces' unit normals
     (the mesh winding's outward side) and face indices."""
-    a = mesh_area(m.vertices, m.faces)
+    a = m.face_areas()
     n = max(4, int(math.ceil(a.sum() / spacing_m**2)))
     tri = rng.choice(len(a), size=n, p=a / a.sum()) if a.sum() > 0 else np.zeros(n, int)
     r1, r2 = rng.random(n), rng.random(n)
@@ -182,7 +167,7 @@ def views_per_sample(samples: np.ndarray, normals: np.ndarray, cams: list[ViewCa
     return seen
 
 
-def observed_surface(meshes: list[PlanMesh], cams: list[ViewCamera], opts: StatusOptions = StatusOptions(), *,
+def observed_surface(meshes: list[IfcElement], cams: list[ViewCamera], opts: StatusOptions = StatusOptions(), *,
                      spacing_m: float = 0.15, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """Samples (S, 3) and unit normals (S, 3) of the plan's surfaces that at least ``min_views``
     cameras see, every ``spacing_m``: what as-built points can lie on (ICP's target).
@@ -198,7 +183,7 @@ def observed_surface(meshes: list[PlanMesh], cams: list[ViewCamera], opts: Statu
     return S[keep], N[keep]
 
 
-def _bottom_band(meshes: list[PlanMesh], opts: StatusOptions) -> np.ndarray:
+def _bottom_band(meshes: list[IfcElement], opts: StatusOptions) -> np.ndarray:
     """Per element, the height (m) below which it touches what it stands on: its lowest z plus
     tolerance_m, or a quarter of its height for a thin element such as a slab."""
     zmin = np.array([m.vertices[:, 2].min() for m in meshes])
@@ -206,7 +191,7 @@ def _bottom_band(meshes: list[PlanMesh], opts: StatusOptions) -> np.ndarray:
     return zmin + np.minimum(opts.tolerance_m, 0.25 * (zmax - zmin))
 
 
-def element_status(meshes: list[PlanMesh], points: np.ndarray, cams: list[ViewCamera],
+def element_status(meshes: list[IfcElement], points: np.ndarray, cams: list[ViewCamera],
                    opts: StatusOptions = StatusOptions(), *, seed: int = 0) -> ProgressStatus:
     """Status of every planned element from as-built points (N, 3) and cameras, all in one frame."""
     if not meshes:
@@ -237,7 +222,7 @@ def element_status(meshes: list[PlanMesh], points: np.ndarray, cams: list[ViewCa
     sample_face = np.concatenate([first_face[i] + f for i, (_, _, f) in enumerate(samples)])
     sampled = np.zeros(first_face[-1], bool)
     sampled[sample_face] = True
-    areas = np.array([mesh_area(m.vertices, m.faces).sum() for m in meshes])
+    areas = np.array([m.area_m2() for m in meshes])
 
     def classify(occluders: np.ndarray) -> tuple[list[str], np.ndarray, np.ndarray, np.ndarray, float | None]:
         sc = scene if occluders.all() else plan_scene(meshes, occluders)[0]

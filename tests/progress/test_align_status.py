@@ -12,7 +12,7 @@ from sitelens.errors import FormatError, InputError
 from sitelens.io.ifc import read_ifc
 from sitelens.progress.align import align_plan, refine_icp
 from sitelens.progress.schedule import progress_state, read_schedule
-from sitelens.progress.status import PlanMesh, StatusOptions, ViewCamera, element_status, observed_surface
+from sitelens.progress.status import StatusOptions, ViewCamera, element_status, observed_surface
 from sitelens.reconstruct.georegister import EnuOrigin
 from sitelens.synth.photos import FOCAL_OVER_WIDTH, camera_poses, site_boxes, site_quads
 from sitelens.synth.plan import write_plan_ifc, write_schedule
@@ -49,8 +49,7 @@ def world(tmp_path_factory):
 
 
 def _meshes(plan, T=np.eye(4)):
-    return [PlanMesh(e.guid, e.ifc_class, e.name, e.storey, e.vertices @ T[:3, :3].T + T[:3, 3], e.faces)
-            for e in plan.elements]
+    return [dataclasses.replace(e, vertices=e.vertices @ T[:3, :3].T + T[:3, 3]) for e in plan.elements]
 
 
 def test_georeference_chains_agree_with_pyproj(world):
