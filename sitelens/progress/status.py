@@ -11,8 +11,9 @@ the as-built model's frame, metres):
 - **visible area**: surface samples (one per ``sample_spacing_m``²) seen by at least ``min_views``
   cameras: in front of the camera and inside its image, within ``max_range_m``, facing it at
   no more than ``max_incidence_deg``, and not hidden behind another planned element (a ray cast
-  from the camera centre). Elements found not built are taken out of the occluders and the
-  visibility is computed once more: what is not there hides nothing;
+  from the camera centre). Elements clearly absent (evidence under half the built threshold) are
+  taken out of the occluders and the visibility is computed once more: what is not there hides
+  nothing;
 - **expected points** = the site's own density (median points per visible m² over the
   elements that clearly have points) × the element's visible area.
 
@@ -21,8 +22,12 @@ Status: ``built`` when points ≥ ``min_points`` and ≥ ``built_fraction`` × e
 (it was well seen, and nothing stood there); ``not_observed`` otherwise (too little of it was
 seen to tell). Built elements are told by points lying on their surfaces at all, not by a full
 cover: a sparse SfM cloud is uneven (texture, occlusion by unplanned things such as scaffolds),
-while an element that is not there gets next to none (on the synthetic site: evidence ≤ 0.03 for
-elements not built, ≥ 0.15 for built ones, hence ``built_fraction`` 0.05). A blank built wall
+while an element that is not there gets next to none. On the synthetic site (two seeds at two
+sizes, GPS only and with control points) the evidence was ≥ 0.09 for built elements (the lowest:
+a wall behind the scaffold) and ≤ 0.02 for elements not built, but 0.085 on a GPS-only model
+whose plan still stood 0.28 m too low after ICP (a storey not built, right above built walls).
+Hence ``built_fraction`` 0.05: where the plan is only loosely placed it errs towards built, not
+where temporary works hide what is there. A blank built wall
 can still read as not built; the evidence ratio (points / expected) is reported beside the status.
 """
 from __future__ import annotations
@@ -251,10 +256,15 @@ def element_status(meshes: list[IfcElement], points: np.ndarray, cams: list[View
                 st.append("not_observed")
         return st, n_pts, vis_area, expected, rho
 
+    # what is not there hides nothing: classify once more without the elements that are clearly
+    # absent (evidence under half the built threshold). Taking out a wall that is only doubtful
+    # (hidden behind a scaffold, say) would open the building's inside to the cameras.
     st, n_pts, vis_area, expected, rho = classify(everything)
-    absent = np.array([s == "not_built" for s in st])
-    if absent.any() and not absent.all():
-        st, n_pts, vis_area, expected, rho = classify(~absent)
+    if rho is not None:
+        gone = np.array([s == "not_built" and n_pts[i] < 0.5 * opts.built_fraction * expected[i]
+                         for i, s in enumerate(st)])
+        if gone.any() and not gone.all():
+            st, n_pts, vis_area, expected, rho = classify(~gone)
     out = []
     for i, m in enumerate(meshes):
         e = None if rho is None else float(expected[i])
