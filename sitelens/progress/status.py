@@ -24,8 +24,8 @@ seen to tell). Built elements are told by points lying on their surfaces at all,
 cover: a sparse SfM cloud is uneven (texture, occlusion by unplanned things such as scaffolds),
 while an element that is not there gets next to none. On the synthetic site (two seeds at two
 sizes, GPS only and with control points) the evidence was ≥ 0.09 for built elements (the lowest:
-a wall behind the scaffold) and ≤ 0.02 for elements not built, but 0.085 on a GPS-only model
-whose plan still stood 0.28 m too low after ICP (a storey not built, right above built walls).
+a wall behind the scaffold) and ≤ 0.02 for elements not built, but up to 0.13 on a GPS-only
+model whose plan still stood 0.28 m too low after ICP (a storey not built, right above built walls).
 Hence ``built_fraction`` 0.05: where the plan is only loosely placed it errs towards built, not
 where temporary works hide what is there. A blank built wall
 can still read as not built; the evidence ratio (points / expected) is reported beside the status.
