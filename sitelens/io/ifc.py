@@ -44,6 +44,12 @@ class IfcElement:
     storey: str | None
     vertices: np.ndarray
     faces: np.ndarray
+    types: tuple[str, ...] = ()     # ifc_class and its supertypes (IfcWallStandardCase, IfcWall, …)
+
+    def is_a(self, ifc_class: str) -> bool:
+        """Whether the element is of that IFC class or a subtype (case-insensitive)."""
+        c = ifc_class.lower()
+        return any(t.lower() == c for t in (self.types or (self.ifc_class,)))
 
     def face_areas(self) -> np.ndarray:
         """(F,) area of each triangle (m²)."""
@@ -92,6 +98,12 @@ class IfcPlan:
     site: SiteReference | None
     skipped: dict[str, int]          # IFC class → elements left out (class filter, or no body geometry)
     length_unit_m: float = 1.0       # the file's length unit in metres (meshes are already in metres)
+
+    def select(self, classes: tuple[str, ...] | None) -> np.ndarray:
+        """(E,) bool: the elements of any of those IFC classes (subtypes included); all when None."""
+        if not classes:
+            return np.ones(len(self.elements), bool)
+        return np.array([any(e.is_a(c) for c in classes) for e in self.elements], bool)
 
     def element(self, guid: str) -> IfcElement:
         for e in self.elements:
@@ -214,13 +226,27 @@ def read_ifc(path: Path, *, classes: tuple[str, ...] | None = None, threads: int
                 meshes[int(sh.id)] = (v, fc)
             if not it.next():
                 break
+    import ifcopenshell.ifcopenshell_wrapper as wrapper
+
+    decl = wrapper.schema_by_name(f.schema)
+    ancestry: dict[str, tuple[str, ...]] = {}
+
+    def types_of(cls: str) -> tuple[str, ...]:
+        if cls not in ancestry:
+            chain, t = [], decl.declaration_by_name(cls)
+            while t is not None:
+                chain.append(t.name())
+                t = t.supertype()
+            ancestry[cls] = tuple(chain)
+        return ancestry[cls]
+
     elements = []
     for e in wanted:
         if e.id() not in meshes:
             skipped[e.is_a()] = skipped.get(e.is_a(), 0) + 1
             continue
         v, fc = meshes[e.id()]
-        elements.append(IfcElement(str(e.GlobalId), e.is_a(), str(e.Name or ""), _storey(e), v, fc))
+        elements.append(IfcElement(str(e.GlobalId), e.is_a(), str(e.Name or ""), _storey(e), v, fc, types_of(e.is_a())))
     if not elements:
         raise InputError(f"{path}: none of its {len(wanted)} elements has triangulable body geometry")
     unit = float(ifcopenshell.util.unit.calculate_unit_scale(f))

@@ -38,7 +38,8 @@ from sitelens.progress import overlay
 from sitelens.progress.issues import ISSUE_STATES, issues_bcfzip, png_snapshot, progress_topics
 from sitelens.progress.align import PlanAlignment, align_plan, refine_icp
 from sitelens.progress.schedule import COLOURS, progress_state, read_schedule
-from sitelens.progress.status import StatusOptions, ViewCamera, element_status, observed_surface, plan_scene
+from sitelens.progress.status import (STATUSES, StatusOptions, ViewCamera, element_status, observed_surface,
+                                      plan_scene)
 from sitelens.reconstruct.georegister import EnuOrigin
 from sitelens.reconstruct.pipeline import replace_dir
 
@@ -139,6 +140,8 @@ def run_progress(model_dir: Path, ifc_path: Path, *, out_dir: Path | None = None
     unless the model was aligned to control points, which place it to centimetres; photo GPS
     leaves metres).
 
+    classes: IFC classes to assess (subtypes included; default all). The rest of the plan still
+    places the plan, hides what is behind it and holds its own points; it is just not reported.
     as_of: the date the schedule is read against (default: the photos' latest capture date).
     Raises InputError / FormatError / SiteError naming the file at fault; nothing is written
     then.
@@ -149,7 +152,10 @@ def run_progress(model_dir: Path, ifc_path: Path, *, out_dir: Path | None = None
     seconds: dict[str, float] = {}
     t = time.perf_counter()
     model = read_model(model_dir)
-    plan = read_ifc(Path(ifc_path), classes=classes)
+    plan = read_ifc(Path(ifc_path))        # all of it: what is not assessed still hides and holds points
+    sel = plan.select(classes)
+    if not sel.any():
+        raise InputError(f"{ifc_path}: no element of class {', '.join(classes or ())}")
     due = read_schedule(Path(schedule), plan) if schedule is not None else {}
     as_of = as_of or model.captured_on
     if due and as_of is None:
@@ -169,23 +175,25 @@ def run_progress(model_dir: Path, ifc_path: Path, *, out_dir: Path | None = None
     t = time.perf_counter()
     st = element_status(meshes, model.points, list(model.cameras), options)
     seconds["status"] = round(time.perf_counter() - t, 3)
-    states = [progress_state(e.status, due.get(e.guid), as_of) for e in st.elements]
-    colours = np.array([COLOURS[s] for s in states], np.uint8)
+    states = [progress_state(e.status, due.get(e.guid), as_of) if sel[i] else "not_assessed"
+              for i, e in enumerate(st.elements)]
+    colours = np.array([COLOURS.get(s, (160, 160, 160)) for s in states], np.uint8)
+    idx = np.nonzero(sel)[0]
 
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     work = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.tmp-", dir=out_dir.parent))
     try:
         t = time.perf_counter()
-        _write_mesh(work / "plan.ply", meshes, colours)
+        _write_mesh(work / "plan.ply", [meshes[i] for i in idx], colours[idx])
         un = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(model.points[st.unplanned]))
         o3d.io.write_point_cloud(str(work / "unplanned.ply"), un)
         scene, lut = plan_scene(meshes)
         cams = list(model.cameras)
         pixels = overlay.element_pixels(scene, lut, cams, len(meshes))
-        picked = overlay.pick_views(pixels, overlays) if overlays > 0 else []
+        picked = overlay.pick_views(pixels[:, idx], overlays) if overlays > 0 else []
         best_view = {i: int(np.argmax(pixels[:, i])) for i, s in enumerate(states)
                      if s in ISSUE_STATES and pixels[:, i].max() > 0}
-        shown = sorted(set(states))
+        shown = sorted({states[i] for i in idx})
         bar_items = [(s.replace("_", " "), COLOURS[s]) for s in shown]
         written, tiles, snapshots = [], [], {}
         (work / "overlays").mkdir()
@@ -201,6 +209,7 @@ def run_progress(model_dir: Path, ifc_path: Path, *, out_dir: Path | None = None
             img = overlay.undistort(img, cam.K, intr.get("model", ""), list(intr.get("params", [])))
             g = overlay.id_buffer(scene, cam)
             el = np.where(g >= 0, lut[np.clip(g, 0, len(lut) - 1)], -1)
+            el[(el >= 0) & ~sel[np.maximum(el, 0)]] = -1        # elements not assessed are not drawn
             ov = overlay.draw_overlay(img, el, colours)
             if i in best_view.values():
                 snapshots[i] = png_snapshot(ov)
@@ -227,7 +236,7 @@ def run_progress(model_dir: Path, ifc_path: Path, *, out_dir: Path | None = None
         seconds["outputs"] = round(time.perf_counter() - t, 3)
 
         elements = []
-        for e, s, c in zip(st.elements, states, colours):
+        for e, s, c in ((st.elements[i], states[i], colours[i]) for i in idx):
             d = e.to_dict()
             d.update(state=s, colour=[int(x) for x in c],
                      planned_finish=due[e.guid].isoformat() if e.guid in due else None)
@@ -238,10 +247,11 @@ def run_progress(model_dir: Path, ifc_path: Path, *, out_dir: Path | None = None
             "alignment": al.to_dict() | {"icp": icp.to_dict() if icp is not None else None},
             "schedule": str(Path(schedule).resolve()) if schedule is not None else None,
             "as_of": as_of.isoformat() if as_of else None, "options": asdict(options),
-            "density_points_per_m2": st.density_points_per_m2, "counts": st.counts(),
-            "states": {s: states.count(s) for s in sorted(set(states))},
+            "density_points_per_m2": st.density_points_per_m2, "counts": {k: sum(st.elements[i].status == k for i in idx) for k in STATUSES},
+            "states": {k: [states[i] for i in idx].count(k) for k in sorted({states[i] for i in idx})},
             "points_total": st.points_total, "points_on_plan": int((st.point_element >= 0).sum()),
             "points_unplanned": int(len(st.unplanned)), "elements_skipped": plan.skipped,
+            "classes": list(classes) if classes else None, "elements_not_assessed": int((~sel).sum()),
             "overlays": written, "picture": "progress.png" if tiles else None,
             "issues": {"file": "issues.bcfzip" if topics else None, "topics": len(topics),
                        "elements_behind_unseen": sum(1 for i, s in enumerate(states)

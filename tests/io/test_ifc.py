@@ -45,6 +45,9 @@ def test_class_filter_and_bad_files(plan_file, tmp_path):
     path = plan_file[0]
     slabs = read_ifc(path, classes=("IfcSlab",))
     assert len(slabs.elements) == 5 and slabs.skipped == {"IfcWall": 21}
+    plan = read_ifc(path)
+    assert plan.select(("IfcWall",)).sum() == 21 and plan.select(("ifcbuildingelement",)).all()
+    assert plan.elements[0].types[-1] == "IfcRoot" and plan.select(None).all()
     with pytest.raises(InputError, match="IfcColumn"):
         read_ifc(path, classes=("IfcColumn",))
     bad = tmp_path / "x.ifc"

@@ -99,3 +99,20 @@ def test_bad_input_leaves_outputs_alone(site, tmp_path, capsys):
     assert main(["progress", str(tmp_path), str(site["plan"])]) == 2
     assert "not a sitelens model folder" in capsys.readouterr().err
     assert main(["progress", str(site["model"]), str(site["plan"]), "--out", str(out), "--tolerance-m", "0"]) == 2
+
+
+def test_classes_pick_what_is_reported_not_what_the_plan_is(site, tmp_path):
+    """--classes IfcWall: only walls are reported, but the slabs still place the plan (the height),
+    hide what is behind them and keep their own points off the walls."""
+    out = tmp_path / "walls"
+    assert main(["progress", str(site["model"]), str(site["plan"]), "--classes", "IfcWall", "--out", str(out),
+                 "--overlays", "1"]) == 0
+    rep = json.loads((out / "progress.json").read_text())
+    truth = {e["guid"]: e["built"] for e in site["truth"]["plan"]["elements"]}
+    assert len(rep["elements"]) == 21 and rep["elements_not_assessed"] == 5
+    assert {e["ifc_class"] for e in rep["elements"]} == {"IfcWall"}
+    decided = [e for e in rep["elements"] if e["status"] != "not_observed"]
+    assert len(decided) >= 19 and all((e["status"] == "built") == truth[e["guid"]] for e in decided)
+    assert rep["alignment"]["icp"]["shift_m"] < 2.0
+    assert main(["progress", str(site["model"]), str(site["plan"]), "--classes", "IfcColumn", "--out", str(out)]) == 2
+    assert (out / "progress.json").read_text() == json.dumps(rep, indent=1)       # left as it was
