@@ -61,7 +61,8 @@ def add_commands(sub: argparse._SubParsersAction, synth_sub: argparse._SubParser
                    help="place the plan by {enu_from_plan: 4x4} or {pairs: [{plan_m, enu_m}, …]} instead of "
                         "the IFC's georeference")
     p.add_argument("--schedule", type=Path, metavar="CSV", help="planned finish per element: guid or name, planned_finish")
-    p.add_argument("--as-of", type=_date, help="date to read the schedule against (default: the photos' latest date)")
+    p.add_argument("--as-of", type=_date, help="the day to report: the schedule is read against it and photos taken "
+                                              "after it are left out (default: the photos' latest date)")
     p.add_argument("--classes", help="IFC classes to assess, comma-separated (default: every physical element)")
     p.add_argument("--tolerance-m", type=float, default=0.2, help="as-built point to plan surface distance (m)")
     p.add_argument("--overlays", type=int, default=6, help="photos to draw the plan over")

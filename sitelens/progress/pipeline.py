@@ -65,10 +65,36 @@ class AsBuilt:
     entries: tuple[dict, ...]          # cameras.json's image entries, in the cameras' order
     captured_on: date | None           # the latest capture date of the photos
     georegistration: str               # the model's georeference: gps | gcp | none
+    photos_after: int = 0              # photos left out, taken after the as_of day
 
 
-def read_model(model_dir: Path) -> AsBuilt:
-    """The as-built model of a reconstruct folder. SiteError when it is not one."""
+def _day(entry: dict) -> date | None:
+    try:
+        return datetime.fromisoformat(entry["capture_time"]).date() if entry.get("capture_time") else None
+    except ValueError:
+        return None
+
+
+def _points_seen_by(model_dir: Path, names: set[str], min_views: int = 2) -> np.ndarray:
+    """(N, 3) points of the model's COLMAP reconstruction (``sparse/``, the model's frame) seen by
+    at least min_views of the named photos: what those photos alone would have reconstructed."""
+    import pycolmap
+
+    sparse = model_dir / "sparse"
+    try:
+        rec = pycolmap.Reconstruction(str(sparse))
+    except Exception as e:   # pycolmap raises its own error types for unreadable models
+        raise FormatError(f"{sparse}: cannot read the COLMAP model ({e})") from None
+    keep_ids = {i for i, im in rec.images.items() if im.name in names}
+    xyz = [p.xyz for p in rec.points3D.values()
+           if len({el.image_id for el in p.track.elements} & keep_ids) >= min_views]
+    return np.array(xyz, float).reshape(-1, 3)
+
+
+def read_model(model_dir: Path, as_of: date | None = None) -> AsBuilt:
+    """The as-built model of a reconstruct folder; with ``as_of``, as the photos taken on or
+    before that day saw it (its cameras, and the points at least two of them observe; photos
+    without a date are kept). SiteError when it is not a model folder or no photo is that old."""
     model_dir = Path(model_dir)
     cj, ply = model_dir / "cameras.json", model_dir / "points.ply"
     if not cj.is_file() or not ply.is_file():
@@ -79,22 +105,23 @@ def read_model(model_dir: Path) -> AsBuilt:
         frame = cams["frame"]
     except (ValueError, KeyError, TypeError) as e:
         raise FormatError(f"{cj}: not a sitelens cameras.json ({e})") from None
-    pcd = o3d.io.read_point_cloud(str(ply))
-    pts = np.asarray(pcd.points, float)
-    if not len(pts):
-        raise FormatError(f"{ply}: no points")
-    out, dates = [], []
-    for e in entries:
-        intr = e["intrinsics"]
-        out.append(ViewCamera(e["image"], np.asarray(intr["K"], float), int(intr["width"]), int(intr["height"]),
-                              np.asarray(e["R_cam_from_world"], float), np.asarray(e["t_cam_from_world"], float)))
-        if e.get("capture_time"):
-            try:
-                dates.append(datetime.fromisoformat(e["capture_time"]).date())
-            except ValueError:
-                pass
-    if not out:
+    if not entries:
         raise SiteError(f"{cj}: the model has no registered photo")
+    later = [e for e in entries if as_of is not None and _day(e) is not None and _day(e) > as_of]
+    if later:
+        entries = [e for e in entries if e not in later]
+        if not entries:
+            raise SiteError(f"{model_dir}: no photo of the model was taken on or before {as_of}")
+        pts = _points_seen_by(model_dir, {e["image"] for e in entries})
+    else:
+        pts = np.asarray(o3d.io.read_point_cloud(str(ply)).points, float)
+    if not len(pts):
+        raise FormatError(f"{ply}: no points" if not later else
+                          f"{model_dir}: the photos up to {as_of} see no point together")
+    out = [ViewCamera(e["image"], np.asarray(e["intrinsics"]["K"], float), int(e["intrinsics"]["width"]),
+                      int(e["intrinsics"]["height"]), np.asarray(e["R_cam_from_world"], float),
+                      np.asarray(e["t_cam_from_world"], float)) for e in entries]
+    dates = [d for d in map(_day, entries) if d is not None]
     origin = EnuOrigin(**cams["origin"]) if frame == "enu" and cams.get("origin") else None
     method = "none"
     if (model_dir / "georef.json").is_file():
@@ -102,7 +129,8 @@ def read_model(model_dir: Path) -> AsBuilt:
             method = str(json.loads((model_dir / "georef.json").read_text()).get("method", "none"))
         except ValueError:
             raise FormatError(f"{model_dir / 'georef.json'}: not valid JSON") from None
-    return AsBuilt(frame, origin, pts, tuple(out), tuple(entries), max(dates) if dates else None, method)
+    return AsBuilt(frame, origin, pts, tuple(out), tuple(entries), max(dates) if dates else None, method,
+                   len(later))
 
 
 def _photo(model_dir: Path, entry: dict) -> np.ndarray | None:
@@ -142,7 +170,8 @@ def run_progress(model_dir: Path, ifc_path: Path, *, out_dir: Path | None = None
 
     classes: IFC classes to assess (subtypes included; default all). The rest of the plan still
     places the plan, hides what is behind it and holds its own points; it is just not reported.
-    as_of: the date the schedule is read against (default: the photos' latest capture date).
+    as_of: the day to report (default: the photos' latest capture date): the schedule is read
+    against it, and photos taken after it, with the points only they see, are left out.
     Raises InputError / FormatError / SiteError naming the file at fault; nothing is written
     then.
     """
@@ -151,7 +180,7 @@ def run_progress(model_dir: Path, ifc_path: Path, *, out_dir: Path | None = None
     out_dir = Path(out_dir) if out_dir is not None else model_dir / "progress"
     seconds: dict[str, float] = {}
     t = time.perf_counter()
-    model = read_model(model_dir)
+    model = read_model(model_dir, as_of)
     plan = read_ifc(Path(ifc_path))        # all of it: what is not assessed still hides and holds points
     sel = plan.select(classes)
     if not sel.any():
@@ -246,7 +275,8 @@ def run_progress(model_dir: Path, ifc_path: Path, *, out_dir: Path | None = None
             "model": str(model_dir.resolve()), "frame": model.frame,
             "alignment": al.to_dict() | {"icp": icp.to_dict() if icp is not None else None},
             "schedule": str(Path(schedule).resolve()) if schedule is not None else None,
-            "as_of": as_of.isoformat() if as_of else None, "options": asdict(options),
+            "as_of": as_of.isoformat() if as_of else None, "photos_used": len(model.cameras),
+            "photos_after_as_of": model.photos_after, "options": asdict(options),
             "density_points_per_m2": st.density_points_per_m2, "counts": {k: sum(st.elements[i].status == k for i in idx) for k in STATUSES},
             "states": {k: [states[i] for i in idx].count(k) for k in sorted({states[i] for i in idx})},
             "points_total": st.points_total, "points_on_plan": int((st.point_element >= 0).sum()),

@@ -116,3 +116,30 @@ def test_classes_pick_what_is_reported_not_what_the_plan_is(site, tmp_path):
     assert rep["alignment"]["icp"]["shift_m"] < 2.0
     assert main(["progress", str(site["model"]), str(site["plan"]), "--classes", "IfcColumn", "--out", str(out)]) == 2
     assert (out / "progress.json").read_text() == json.dumps(rep, indent=1)       # left as it was
+
+
+def test_as_of_leaves_out_later_photos_and_their_points(site, tmp_path):
+    """A log of two days: reported as of the first, only its photos and the points they see count."""
+    import shutil
+
+    m = tmp_path / "model"
+    shutil.copytree(site["model"], m, symlinks=True)
+    doc = json.loads((m / "cameras.json").read_text())
+    later = sorted(e["image"] for e in doc["images"])[::2]            # every other photo: the next day
+    for e in doc["images"]:
+        if e["image"] in later:
+            e["capture_time"] = "2026-05-05" + e["capture_time"][10:]
+    (m / "cameras.json").write_text(json.dumps(doc))
+    assert main(["progress", str(m), str(site["plan"]), "--as-of", "2026-05-04", "--overlays", "0"]) == 0
+    rep = json.loads((m / "progress" / "progress.json").read_text())
+    assert rep["photos_used"] == len(doc["images"]) - len(later) and rep["photos_after_as_of"] == len(later)
+    import open3d as o3d
+
+    n_all = len(o3d.io.read_point_cloud(str(m / "points.ply")).points)
+    assert 0.2 * n_all < rep["points_total"] < n_all
+    truth = {e["guid"]: e["built"] for e in site["truth"]["plan"]["elements"]}
+    decided = [e for e in rep["elements"] if e["status"] != "not_observed"]
+    assert len(decided) >= 20 and all((e["status"] == "built") == truth[e["guid"]] for e in decided)
+    assert main(["progress", str(m), str(site["plan"]), "--as-of", "2026-05-05", "--overlays", "0"]) == 0
+    assert json.loads((m / "progress" / "progress.json").read_text())["photos_after_as_of"] == 0
+    assert main(["progress", str(m), str(site["plan"]), "--as-of", "2026-05-01"]) == 2     # no photo that old
