@@ -192,7 +192,9 @@ def run_progress(model_dir: Path, ifc_path: Path, *, out_dir: Path | None = None
     seconds["read"] = round(time.perf_counter() - t, 3)
     al = align_plan(plan, model.origin, transform=transform)
     icp = None
-    if refine if refine is not None else (model.georegistration != "gcp" and transform is None):
+    if refine is None:     # control points place a model to centimetres; photo GPS leaves metres
+        refine = model.georegistration != "gcp" and transform is None
+    if refine:
         t = time.perf_counter()
         placed = [dataclasses.replace(e, vertices=al.apply(e.vertices)) for e in plan.elements]
         icp = refine_icp(*observed_surface(placed, list(model.cameras), options), model.points)

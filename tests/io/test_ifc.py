@@ -1,16 +1,19 @@
 """IFC reading (ifcopenshell): elements as meshes, georeference, bad files."""
 from __future__ import annotations
 
+import os
+from pathlib import Path
+
 import numpy as np
 import pytest
 
-from conftest import shared_data
 from sitelens.errors import FormatError, InputError
 from sitelens.io.ifc import read_ifc
 from sitelens.synth.photos import site_boxes
 from sitelens.synth.plan import SLAB_T, WALL_T, write_plan_ifc
 
 ORIGIN = (55.704, 13.191, 40.0)
+DATA = Path(os.environ.get("SITELENS_DATA", Path(__file__).resolve().parents[3] / "shared" / "data"))
 
 
 @pytest.fixture(scope="module")
@@ -63,7 +66,7 @@ def test_class_filter_and_bad_files(plan_file, tmp_path):
 
 
 def test_duplex_model_elements():
-    p = shared_data() / "ifc_models" / "duplex.ifc"
+    p = DATA / "ifc_models" / "duplex.ifc"
     if not p.is_file():
         pytest.skip(f"{p} not found")
     plan = read_ifc(p)
