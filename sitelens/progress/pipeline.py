@@ -142,7 +142,9 @@ def _photo(model_dir: Path, entry: dict) -> np.ndarray | None:
     return None
 
 
-def _write_mesh(path: Path, meshes: list[IfcElement], colours: np.ndarray) -> None:
+def _write_mesh(path: Path, meshes: list[IfcElement], colours: np.ndarray) -> list[list[int]]:
+    """plan.ply: the meshes one after the other, coloured; returns each one's [first, end) vertex
+    range in it (the viewer tells the elements apart by them)."""
     m = o3d.geometry.TriangleMesh()
     vs, fs, cs, off = [], [], [], 0
     for el, c in zip(meshes, colours):
@@ -156,6 +158,8 @@ def _write_mesh(path: Path, meshes: list[IfcElement], colours: np.ndarray) -> No
     m.compute_vertex_normals()
     if not o3d.io.write_triangle_mesh(str(path), m):
         raise OSError(f"{path}: could not be written")
+    ends = np.cumsum([len(e.vertices) for e in meshes])
+    return [[int(a), int(b)] for a, b in zip(np.concatenate([[0], ends[:-1]]), ends)]
 
 
 def run_progress(model_dir: Path, ifc_path: Path, *, out_dir: Path | None = None, transform: Path | None = None,
@@ -215,7 +219,7 @@ def run_progress(model_dir: Path, ifc_path: Path, *, out_dir: Path | None = None
     work = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.tmp-", dir=out_dir.parent))
     try:
         t = time.perf_counter()
-        _write_mesh(work / "plan.ply", [meshes[i] for i in idx], colours[idx])
+        ranges = _write_mesh(work / "plan.ply", [meshes[i] for i in idx], colours[idx])
         un = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(model.points[st.unplanned]))
         o3d.io.write_point_cloud(str(work / "unplanned.ply"), un)
         scene, lut = plan_scene(meshes)
@@ -267,9 +271,9 @@ def run_progress(model_dir: Path, ifc_path: Path, *, out_dir: Path | None = None
         seconds["outputs"] = round(time.perf_counter() - t, 3)
 
         elements = []
-        for e, s, c in ((st.elements[i], states[i], colours[i]) for i in idx):
+        for (e, s, c), vr in zip(((st.elements[i], states[i], colours[i]) for i in idx), ranges):
             d = e.to_dict()
-            d.update(state=s, colour=[int(x) for x in c],
+            d.update(state=s, colour=[int(x) for x in c], plan_ply_vertices=vr,
                      planned_finish=due[e.guid].isoformat() if e.guid in due else None)
             elements.append(d)
         report = {

@@ -137,7 +137,8 @@ def create_model_app(model_dir: Path) -> FastAPI:
         # the viewer needs the figures and each element's state, not the file's paths
         keep = ("counts", "states", "as_of", "alignment", "points_unplanned", "elements")
         doc = {k: doc.get(k) for k in keep}
-        doc["elements"] = [{k: e.get(k) for k in ("guid", "ifc_class", "name", "status", "state", "colour")}
+        doc["elements"] = [{k: e.get(k) for k in ("guid", "ifc_class", "name", "storey", "status", "state", "colour",
+                                                  "points", "expected_points", "planned_finish", "plan_ply_vertices")}
                            for e in doc.get("elements") or []]
         return JSONResponse(finite(doc), headers=NO_CACHE)
 

@@ -10,14 +10,16 @@
 // ?select=NAME opens looking through NAME. Photos of several capture days get one colour a day.
 // When MODEL/progress/ holds `sitelens progress` output, the as-planned IFC model is drawn too
 // (/model/progress/plan.ply, coloured by state; /model/progress/progress.json for the legend):
-// viewer.plan = {elements, states, shown}, viewer.showPlan(on).
+// viewer.plan = {elements, states, shown, selected}, viewer.showPlan(on); a click on the plan shows
+// that element (viewer.screenOfElement(guid) → CSS px of its centre, for tests).
 import * as THREE from 'three';
 import { OrbitControls } from 'three/addons/controls/OrbitControls.js';
 import { PLYLoader } from 'three/addons/loaders/PLYLoader.js';
 
 const viewer = { ready: false, error: null, points: 0, frustums: 0, selected: null, animating: false, days: [],
                  select: (name) => select(name, true), screenOf: (name) => screenOf(name),
-                 showDay: (day, on) => showDay(day, on), plan: null, showPlan: (on) => showPlan(on) };
+                 showDay: (day, on) => showDay(day, on), plan: null, showPlan: (on) => showPlan(on),
+                 screenOfElement: (guid) => screenOfElement(guid) };
 window.sitelensViewer = viewer;
 
 const $ = (id) => document.getElementById(id);
@@ -469,7 +471,11 @@ function wireControls() {
     ray.setFromCamera(ndc, camera);
     const hit = ray.intersectObjects(pickables, false).find((h) => h.object.userData.name !== viewer.selected &&
                                                                   state.byName.get(h.object.userData.name).f.group.visible);
-    if (hit) select(hit.object.userData.name, true);
+    if (hit) { select(hit.object.userData.name, true); return; }
+    if (state.plan && state.plan.visible) {     // else an element of the plan: show what it is
+      const h = ray.intersectObject(state.plan, false)[0];
+      showElement(h ? elementOfVertex(h.face.a) : null);
+    }
   });
 }
 
@@ -497,6 +503,36 @@ function showPlan(on) {
   viewer.plan.shown = !!on;
   render();
   return true;
+}
+
+/** The element whose vertex range in plan.ply holds vertex v. */
+function elementOfVertex(v) {
+  return (state.planElements || []).find((e) => e.plan_ply_vertices && v >= e.plan_ply_vertices[0] && v < e.plan_ply_vertices[1]);
+}
+
+function showElement(e) {
+  const dl = $('plan-element');
+  if (!e) { dl.hidden = true; viewer.plan.selected = null; return; }
+  const rows = [['element', e.name || e.guid], ['class', e.ifc_class], ['storey', e.storey],
+                ['state', STATE_LABEL[e.state] || e.state],
+                ['as-built points', e.expected_points ? `${e.points} of ${Math.round(e.expected_points)} expected` : e.points],
+                ['planned finish', e.planned_finish], ['GlobalId', e.guid]];
+  dl.innerHTML = rows.filter(([, v]) => v !== null && v !== undefined && v !== '')
+    .map(([k, v]) => `<dt>${escapeHtml(k)}</dt><dd>${escapeHtml(v)}</dd>`).join('');
+  dl.hidden = false;
+  viewer.plan.selected = e.guid;
+}
+
+/** CSS px of an element's centre (mean of its vertices), or null when it is behind the camera. */
+function screenOfElement(guid) {
+  const e = (state.planElements || []).find((x) => x.guid === guid);
+  if (!e || !state.plan) return null;
+  const pos = state.plan.geometry.getAttribute('position'), c = new THREE.Vector3();
+  for (let i = e.plan_ply_vertices[0]; i < e.plan_ply_vertices[1]; i++) c.add(new THREE.Vector3().fromBufferAttribute(pos, i));
+  c.divideScalar(Math.max(1, e.plan_ply_vertices[1] - e.plan_ply_vertices[0])).project(camera);
+  if (c.z < -1 || c.z > 1) return null;
+  const r = renderer.domElement.getBoundingClientRect();
+  return { x: (c.x + 1) / 2 * r.width, y: (1 - c.y) / 2 * r.height };
 }
 
 /** The plan's mesh (colours per state) and its legend, when the model folder has progress output. */
@@ -533,7 +569,8 @@ async function loadPlan() {
     $('plan-opacity-out').textContent = mat.opacity.toFixed(2);
     render();
   });
-  viewer.plan = { elements: (prog.elements || []).length, states: prog.states || {}, shown: true };
+  state.planElements = prog.elements || [];
+  viewer.plan = { elements: state.planElements.length, states: prog.states || {}, shown: true, selected: null };
 }
 
 async function main() {

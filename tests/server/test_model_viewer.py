@@ -286,9 +286,11 @@ def _write_progress(m: Path) -> dict:
            "states": {"on_schedule": 1, "behind": 1}, "as_of": "2024-05-03", "alignment": {"method": "transform"},
            "points_unplanned": 3,
            "elements": [{"guid": "g1", "ifc_class": "IfcWall", "name": "wall A", "status": "built",
-                         "state": "on_schedule", "colour": [46, 157, 79], "points": 40},
+                         "state": "on_schedule", "colour": [46, 157, 79], "points": 40, "area_m2": 13.0,
+                         "plan_ply_vertices": [0, 8]},
                         {"guid": "g2", "ifc_class": "IfcWall", "name": "wall B", "status": "not_built",
-                         "state": "behind", "colour": [215, 48, 31], "points": 0}]}
+                         "state": "behind", "colour": [215, 48, 31], "points": 0, "expected_points": 120.0,
+                         "planned_finish": "2024-04-30", "area_m2": 13.0, "plan_ply_vertices": [8, 16]}]}
     (prog / "progress.json").write_text(json.dumps(doc))
     return doc
 
@@ -299,7 +301,8 @@ def test_progress_files_are_served_without_paths(client, fake_model):
     (fake_model / "progress" / "progress.csv").write_text("guid\n")
     r = client.get("/model/progress/progress.json").json()
     assert r["states"] == {"on_schedule": 1, "behind": 1} and "plan" not in r and "model" not in r
-    assert [e["state"] for e in r["elements"]] == ["on_schedule", "behind"] and "points" not in r["elements"][0]
+    assert [e["state"] for e in r["elements"]] == ["on_schedule", "behind"] and "area_m2" not in r["elements"][0]
+    assert r["elements"][1]["plan_ply_vertices"] == [8, 16] and r["elements"][1]["planned_finish"] == "2024-04-30"
     assert client.get("/model/progress/plan.ply").content == (fake_model / "progress" / "plan.ply").read_bytes()
     for bad in ("/model/progress/progress.csv", "/model/progress/..%2fcameras.json", "/model/progress/"):
         assert client.get(bad).status_code == 404, bad
@@ -324,11 +327,19 @@ def test_browser_draws_the_plan_with_its_legend(fake_model):
                                    timeout=30000)
             assert page.evaluate("sitelensViewer.error") is None
             assert page.evaluate("sitelensViewer.plan") == {"elements": 2, "states": {"on_schedule": 1, "behind": 1},
-                                                            "shown": True}
+                                                            "shown": True, "selected": None}
             assert page.locator("#plan").is_visible()
             legend = page.locator("#plan-states li")
             assert legend.count() == 2 and "behind 1" in legend.nth(1).inner_text()
             assert "placed by transform" in page.locator("#plan-note").inner_text()
+            # a click on an element shows what it is (the frustums hidden, so that they are not hit)
+            assert page.evaluate("sitelensViewer.showDay('2024-05-03', false)") is True
+            box = page.locator("#canvas").bounding_box()
+            pt = page.evaluate("sitelensViewer.screenOfElement('g2')")
+            page.mouse.click(box["x"] + pt["x"], box["y"] + pt["y"])
+            assert page.evaluate("sitelensViewer.plan.selected") == "g2"
+            info = page.locator("#plan-element").inner_text()
+            assert "wall B" in info and "behind" in info and "0 of 120 expected" in info and "2024-04-30" in info
             page.locator("#plan-show").uncheck()
             assert page.evaluate("sitelensViewer.plan.shown") is False
             assert page.evaluate("sitelensViewer.showPlan(true)") is True
