@@ -84,8 +84,9 @@ def add_commands(sub, synth_sub) -> None:
     a = sub.add_parser("add-photos", help="register new photos into an existing model without rebuilding it")
     a.add_argument("model", metavar="MODEL")
     a.add_argument("photos", metavar="NEW_PHOTO", nargs="+")
-    a.add_argument("--neighbors", type=int, default=6, help="registered photos each new one is matched against at most: the nearest half first, "
-                   "the rest only where all of those overlap")
+    a.add_argument("--neighbors", type=int, default=6,
+                   help="registered photos each new one is matched against at most: the nearest half first, "
+                        "the rest only where all of those overlap")
     a.add_argument("--new-neighbors", type=int, default=3,
                    help="other new photos each new one is matched against (nearest by GPS, and next by name)")
     a.add_argument("--json", action="store_true")

@@ -15,9 +15,11 @@ import open3d as o3d
 from sitelens.progress.status import ViewCamera
 
 
-def id_buffer(scene: o3d.t.geometry.RaycastingScene, cam: ViewCamera, scale: float = 1.0) -> np.ndarray:
-    """(H, W) geometry id of the first planned surface seen through each pixel (-1: none);
-    ``scale`` < 1 renders a smaller buffer with the same view."""
+def element_buffer(scene: o3d.t.geometry.RaycastingScene, lut: np.ndarray, cam: ViewCamera,
+                   scale: float = 1.0) -> np.ndarray:
+    """(H, W) index of the element first seen through each pixel (-1: none). lut maps the scene's
+    geometry ids to element indices (``status.plan_scene``); ``scale`` < 1 renders a smaller
+    buffer with the same view."""
     w, h = max(1, int(round(cam.width * scale))), max(1, int(round(cam.height * scale)))
     K = cam.K.copy()
     K[:2] *= np.array([[w / cam.width], [h / cam.height]])
@@ -25,8 +27,10 @@ def id_buffer(scene: o3d.t.geometry.RaycastingScene, cam: ViewCamera, scale: flo
     E[:3, :3], E[:3, 3] = cam.R, cam.t
     rays = o3d.t.geometry.RaycastingScene.create_rays_pinhole(o3d.core.Tensor(K), o3d.core.Tensor(E), w, h)
     g = scene.cast_rays(rays)["geometry_ids"].numpy().astype(np.int64)
-    g[g == o3d.t.geometry.RaycastingScene.INVALID_ID] = -1
-    return g
+    hit = (g != o3d.t.geometry.RaycastingScene.INVALID_ID) & (g >= 0) & (g < len(lut))
+    out = np.full(g.shape, -1, np.int64)
+    out[hit] = lut[g[hit]]
+    return out
 
 
 def undistort(photo_bgr: np.ndarray, K: np.ndarray, model: str, params: list[float]) -> np.ndarray:
@@ -82,8 +86,7 @@ def element_pixels(scene: o3d.t.geometry.RaycastingScene, lut: np.ndarray, cams:
     each camera: which photos show which elements, and how large."""
     out = np.zeros((len(cams), n_elements), np.int64)
     for k, c in enumerate(cams):
-        g = id_buffer(scene, c, scale=min(1.0, width_px / max(c.width, 1)))
-        el = lut[g[g >= 0]]
+        el = element_buffer(scene, lut, c, scale=min(1.0, width_px / max(c.width, 1)))
         out[k] = np.bincount(el[el >= 0], minlength=n_elements)
     return out
 

@@ -242,8 +242,7 @@ def run_progress(model_dir: Path, ifc_path: Path, *, out_dir: Path | None = None
                 img = cv2.resize(img, (cam.width, cam.height), interpolation=cv2.INTER_AREA)
             intr = entry["intrinsics"]
             img = overlay.undistort(img, cam.K, intr.get("model", ""), list(intr.get("params", [])))
-            g = overlay.id_buffer(scene, cam)
-            el = np.where(g >= 0, lut[np.clip(g, 0, len(lut) - 1)], -1)
+            el = overlay.element_buffer(scene, lut, cam)
             el[(el >= 0) & ~sel[np.maximum(el, 0)]] = -1        # elements not assessed are not drawn
             ov = overlay.draw_overlay(img, el, colours)
             if i in best_view.values():

@@ -134,13 +134,13 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
     """Register ``photos`` into the model at model_dir; the folder is replaced only on success.
 
     neighbors: registered photos each new one is matched against at most (nearest half first,
-    the rest where that half all overlaps with ≥ widen_min_inliers verified matches); new_neighbors: other new
-    photos each is matched against (its nearest by GPS, and as many next ones in name order),
-    which is what triangulates the part of the site only the new photos see. New photos are
-    extracted with the model's own SIFT settings (``extraction_options``). A new photo whose registered
-    camera lies more than ``gps_check_m`` from its own GPS fix (georeferenced models) is taken
-    out again as a mis-registration. Raises SiteError for a folder that is not a model and
-    InputError when no new photo is readable.
+    the rest where that half all overlaps with ≥ widen_min_inliers verified matches);
+    new_neighbors: other new photos each is matched against (its nearest by GPS, and as many next
+    ones in name order), which is what triangulates the part of the site only the new photos see.
+    New photos are extracted with the model's own SIFT settings (``extraction_options``). A new
+    photo whose registered camera lies more than ``gps_check_m`` from its own GPS fix
+    (georeferenced models) is taken out again as a mis-registration. Raises SiteError for a
+    folder that is not a model and InputError when no new photo is readable.
     """
     if neighbors < 1 or new_neighbors < 0:
         raise InputError(f"--neighbors must be ≥ 1 and --new-neighbors ≥ 0, got {neighbors} and {new_neighbors}")
@@ -266,7 +266,7 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         # registered photos nearest first: the first half of each list now, the rest only where
         # all of the first half still overlaps (≥ widen_min_inliers verified matches each). On a
         # walk that leaves the modelled part of the site, farther old photos share nothing and
-        # matching them is wasted (Lund: 84 → 57 pairs, same 10/10 added).
+        # matching them is wasted (Lund 19+10: 84 → 60 pairs, same 10/10 added).
         pairs |= {(n, o) for n, lst in ranked.items() for o in lst[:first[n]]}
         _match_pairs(db_path, pairs, work / "pairs-added.txt")
         db = pycolmap.Database.open(str(db_path))

@@ -6,6 +6,7 @@ import re
 import shutil
 import struct
 import tomllib
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -146,6 +147,30 @@ def test_vendored_three_is_package_data_and_nothing_is_fetched_from_outside():
 
 # ---------- a real browser on a model of the 8 Lund photos ----------
 
+@contextmanager
+def open_viewer(model_dir: Path):
+    """The viewer of model_dir served on loopback and open in headless chromium, loaded (ready or
+    failed): yields (page, page errors so far)."""
+    from playwright.sync_api import sync_playwright
+
+    from sitelens.server.model_viewer import serve_model_in_background
+
+    url, stop = serve_model_in_background(model_dir)
+    try:
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS)
+            page = browser.new_page(viewport={"width": 1200, "height": 760})
+            errors: list[str] = []
+            page.on("pageerror", lambda e: errors.append(str(e)))
+            page.goto(url + "/")
+            page.wait_for_function("window.sitelensViewer && (sitelensViewer.ready || sitelensViewer.error)",
+                                   timeout=30000)
+            yield page, errors
+            browser.close()
+    finally:
+        stop()
+
+
 @pytest.fixture(scope="module")
 def real_model(tmp_path_factory) -> Path:
     from sitelens.reconstruct.pipeline import reconstruct
@@ -159,60 +184,45 @@ def real_model(tmp_path_factory) -> Path:
 @pytest.mark.skipif(not CHROMIUM.exists(), reason="Debian's chromium is not installed (make setup)")
 def test_browser_shows_points_frustums_and_photos(real_model, tmp_path):
     from PIL import Image
-    from playwright.sync_api import sync_playwright
-
-    from sitelens.server.model_viewer import serve_model_in_background
 
     cams = json.loads((real_model / "cameras.json").read_text())["images"]
     names = [e["image"] for e in cams]
     n_points = ply_vertex_count(real_model / "points.ply")
     assert len(names) >= 6 and n_points > 50
-    url, stop = serve_model_in_background(real_model)
-    try:
-        with sync_playwright() as p:
-            browser = p.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS)
-            page = browser.new_page(viewport={"width": 1200, "height": 760})
-            errors: list[str] = []
-            page.on("pageerror", lambda e: errors.append(str(e)))
-            page.goto(url + "/")
-            page.wait_for_function("window.sitelensViewer && (sitelensViewer.ready || sitelensViewer.error)",
-                                   timeout=30000)
-            assert page.evaluate("sitelensViewer.error") is None
-            assert page.evaluate("sitelensViewer.frustums") == len(names)
-            assert page.evaluate("sitelensViewer.points") == n_points
-            assert page.locator("#photos li").count() == len(names)
-            stats = page.locator("#stats").inner_text()
-            assert f"{len(names)}/8 photos registered" in stats and "gps" in stats, stats
-            shot = tmp_path / "scene.png"
-            page.locator("#canvas").screenshot(path=str(shot))
-            px = np.asarray(Image.open(shot).convert("RGB"), dtype=float)
-            assert px.std() > 8 and len(np.unique(px.reshape(-1, 3), axis=0)) > 200   # not a blank canvas
+    with open_viewer(real_model) as (page, errors):
+        assert page.evaluate("sitelensViewer.error") is None
+        assert page.evaluate("sitelensViewer.frustums") == len(names)
+        assert page.evaluate("sitelensViewer.points") == n_points
+        assert page.locator("#photos li").count() == len(names)
+        stats = page.locator("#stats").inner_text()
+        assert f"{len(names)}/8 photos registered" in stats and "gps" in stats, stats
+        shot = tmp_path / "scene.png"
+        page.locator("#canvas").screenshot(path=str(shot))
+        px = np.asarray(Image.open(shot).convert("RGB"), dtype=float)
+        assert px.std() > 8 and len(np.unique(px.reshape(-1, 3), axis=0)) > 200   # not a blank canvas
 
-            name = names[len(names) // 2]
-            assert page.evaluate("(n) => sitelensViewer.select(n)", name) is True
-            assert page.locator("#photo").is_visible()
-            assert page.locator("#photo-name").inner_text() == name
-            entry = next(e for e in cams if e["image"] == name)
-            assert page.locator("#photo-img").get_attribute("src") == "/model/" + entry["thumbnail"]
-            assert "m · N" in page.locator("#photo-info").inner_text()              # ENU position shown
-            assert page.locator("#photos li.selected").get_attribute("data-image") == name
-            page.wait_for_function("!sitelensViewer.animating", timeout=10000)
-            assert page.evaluate("(n) => sitelensViewer.select(n)", "no-such.jpg") is False
+        name = names[len(names) // 2]
+        assert page.evaluate("(n) => sitelensViewer.select(n)", name) is True
+        assert page.locator("#photo").is_visible()
+        assert page.locator("#photo-name").inner_text() == name
+        entry = next(e for e in cams if e["image"] == name)
+        assert page.locator("#photo-img").get_attribute("src") == "/model/" + entry["thumbnail"]
+        assert "m · N" in page.locator("#photo-info").inner_text()              # ENU position shown
+        assert page.locator("#photos li.selected").get_attribute("data-image") == name
+        page.wait_for_function("!sitelensViewer.animating", timeout=10000)
+        assert page.evaluate("(n) => sitelensViewer.select(n)", "no-such.jpg") is False
 
-            other = names[0]                                       # a list entry selects too
-            page.locator(f"#photos li[data-image='{other}']").click()
-            assert page.evaluate("sitelensViewer.selected") == other
-            page.wait_for_function("!sitelensViewer.animating", timeout=10000)
-            page.keyboard.press("Escape")                            # back to the whole scene, then click a frustum
-            page.wait_for_function("!sitelensViewer.animating && !sitelensViewer.selected", timeout=10000)
-            pt = page.evaluate("(n) => sitelensViewer.screenOf(n)", name)
-            box = page.locator("#canvas").bounding_box()
-            page.mouse.click(box["x"] + pt["x"], box["y"] + pt["y"])
-            assert page.evaluate("sitelensViewer.selected") in names
-            assert errors == []
-            browser.close()
-    finally:
-        stop()
+        other = names[0]                                       # a list entry selects too
+        page.locator(f"#photos li[data-image='{other}']").click()
+        assert page.evaluate("sitelensViewer.selected") == other
+        page.wait_for_function("!sitelensViewer.animating", timeout=10000)
+        page.keyboard.press("Escape")                            # back to the whole scene, then click a frustum
+        page.wait_for_function("!sitelensViewer.animating && !sitelensViewer.selected", timeout=10000)
+        pt = page.evaluate("(n) => sitelensViewer.screenOf(n)", name)
+        box = page.locator("#canvas").bounding_box()
+        page.mouse.click(box["x"] + pt["x"], box["y"] + pt["y"])
+        assert page.evaluate("sitelensViewer.selected") in names
+        assert errors == []
 
 
 @pytest.mark.skipif(not CHROMIUM.exists(), reason="Debian's chromium is not installed (make setup)")
@@ -232,12 +242,6 @@ def test_cli_screenshot(real_model, tmp_path, capsys):
 
 @pytest.mark.skipif(not CHROMIUM.exists(), reason="Debian's chromium is not installed (make setup)")
 def test_photos_of_several_days_get_a_colour_a_day_and_can_be_hidden(real_model, tmp_path):
-    import shutil
-
-    from playwright.sync_api import sync_playwright
-
-    from sitelens.server.model_viewer import serve_model_in_background
-
     m = tmp_path / "model"
     shutil.copytree(real_model, m, symlinks=True)
     doc = json.loads((m / "cameras.json").read_text())
@@ -246,27 +250,17 @@ def test_photos_of_several_days_get_a_colour_a_day_and_can_be_hidden(real_model,
         if e["image"] in later:
             e["capture_time"] = "2014-06-08" + e["capture_time"][10:]
     (m / "cameras.json").write_text(json.dumps(doc))
-    url, stop = serve_model_in_background(m)
-    try:
-        with sync_playwright() as p:
-            browser = p.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS)
-            page = browser.new_page(viewport={"width": 1200, "height": 760})
-            page.goto(url + "/")
-            page.wait_for_function("window.sitelensViewer && (sitelensViewer.ready || sitelensViewer.error)",
-                                   timeout=30000)
-            days = page.evaluate("sitelensViewer.days")
-            assert [(d["day"], d["photos"]) for d in days] == [("2014-06-07", len(doc["images"]) - 3),
-                                                               ("2014-06-08", 3)]
-            assert days[0]["colour"] != days[1]["colour"] and page.locator("#days").is_visible()
-            assert page.evaluate("(d) => sitelensViewer.showDay(d, false)", "2014-06-08") is True
-            assert page.locator("#photos li:not([hidden])").count() == len(doc["images"]) - 3
-            assert page.locator(f"#photos li[data-image='{later[0]}']").is_hidden()
-            assert not page.locator("#days input[data-day='2014-06-08']").is_checked()
-            page.locator("#days input[data-day='2014-06-08']").check()   # the legend's box shows them again
-            assert page.locator("#photos li:not([hidden])").count() == len(doc["images"])
-            browser.close()
-    finally:
-        stop()
+    with open_viewer(m) as (page, errors):
+        days = page.evaluate("sitelensViewer.days")
+        assert [(d["day"], d["photos"]) for d in days] == [("2014-06-07", len(doc["images"]) - 3),
+                                                           ("2014-06-08", 3)]
+        assert days[0]["colour"] != days[1]["colour"] and page.locator("#days").is_visible()
+        assert page.evaluate("(d) => sitelensViewer.showDay(d, false)", "2014-06-08") is True
+        assert page.locator("#photos li:not([hidden])").count() == len(doc["images"]) - 3
+        assert page.locator(f"#photos li[data-image='{later[0]}']").is_hidden()
+        assert not page.locator("#days input[data-day='2014-06-08']").is_checked()
+        page.locator("#days input[data-day='2014-06-08']").check()   # the legend's box shows them again
+        assert page.locator("#photos li:not([hidden])").count() == len(doc["images"])
 
 
 def _write_progress(m: Path) -> dict:
@@ -310,40 +304,24 @@ def test_progress_files_are_served_without_paths(client, fake_model):
 
 @pytest.mark.skipif(not CHROMIUM.exists(), reason="Debian's chromium is not installed (make setup)")
 def test_browser_draws_the_plan_with_its_legend(fake_model):
-    from playwright.sync_api import sync_playwright
-
-    from sitelens.server.model_viewer import serve_model_in_background
-
     _write_progress(fake_model)
-    url, stop = serve_model_in_background(fake_model)
-    try:
-        with sync_playwright() as p:
-            browser = p.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS)
-            page = browser.new_page(viewport={"width": 1200, "height": 760})
-            errors: list[str] = []
-            page.on("pageerror", lambda e: errors.append(str(e)))
-            page.goto(url + "/")
-            page.wait_for_function("window.sitelensViewer && (sitelensViewer.ready || sitelensViewer.error)",
-                                   timeout=30000)
-            assert page.evaluate("sitelensViewer.error") is None
-            assert page.evaluate("sitelensViewer.plan") == {"elements": 2, "states": {"on_schedule": 1, "behind": 1},
-                                                            "shown": True, "selected": None}
-            assert page.locator("#plan").is_visible()
-            legend = page.locator("#plan-states li")
-            assert legend.count() == 2 and "behind 1" in legend.nth(1).inner_text()
-            assert "placed by transform" in page.locator("#plan-note").inner_text()
-            # a click on an element shows what it is (the frustums hidden, so that they are not hit)
-            assert page.evaluate("sitelensViewer.showDay('2024-05-03', false)") is True
-            box = page.locator("#canvas").bounding_box()
-            pt = page.evaluate("sitelensViewer.screenOfElement('g2')")
-            page.mouse.click(box["x"] + pt["x"], box["y"] + pt["y"])
-            assert page.evaluate("sitelensViewer.plan.selected") == "g2"
-            info = page.locator("#plan-element").inner_text()
-            assert "wall B" in info and "behind" in info and "0 of 120 expected" in info and "2024-04-30" in info
-            page.locator("#plan-show").uncheck()
-            assert page.evaluate("sitelensViewer.plan.shown") is False
-            assert page.evaluate("sitelensViewer.showPlan(true)") is True
-            assert errors == []
-            browser.close()
-    finally:
-        stop()
+    with open_viewer(fake_model) as (page, errors):
+        assert page.evaluate("sitelensViewer.error") is None
+        assert page.evaluate("sitelensViewer.plan") == {"elements": 2, "states": {"on_schedule": 1, "behind": 1},
+                                                        "shown": True, "selected": None}
+        assert page.locator("#plan").is_visible()
+        legend = page.locator("#plan-states li")
+        assert legend.count() == 2 and "behind 1" in legend.nth(1).inner_text()
+        assert "placed by transform" in page.locator("#plan-note").inner_text()
+        # a click on an element shows what it is (the frustums hidden, so that they are not hit)
+        assert page.evaluate("sitelensViewer.showDay('2024-05-03', false)") is True
+        box = page.locator("#canvas").bounding_box()
+        pt = page.evaluate("sitelensViewer.screenOfElement('g2')")
+        page.mouse.click(box["x"] + pt["x"], box["y"] + pt["y"])
+        assert page.evaluate("sitelensViewer.plan.selected") == "g2"
+        info = page.locator("#plan-element").inner_text()
+        assert "wall B" in info and "behind" in info and "0 of 120 expected" in info and "2024-04-30" in info
+        page.locator("#plan-show").uncheck()
+        assert page.evaluate("sitelensViewer.plan.shown") is False
+        assert page.evaluate("sitelensViewer.showPlan(true)") is True
+        assert errors == []
