@@ -109,6 +109,7 @@ def bench_add(work: Path, full_rebuild_s: float | None) -> dict:
             "add_seconds": round(add_s, 1), "add_seconds_per_stage": r["seconds_per_stage"],
             "pairs_matched": r["pairs_matched"], "full_rebuild_seconds": round(full_rebuild_s, 1), "base_model_seconds": round(base_s, 1),
             "add_over_rebuild": round(add_s / full_rebuild_s, 3),
+            "new_extraction_over_rebuild": round(r["seconds_per_stage"]["extract"] / full_rebuild_s, 3),
             "targets": {"registered_fraction": 0.9, "add_over_rebuild": 0.15}}
 
 
@@ -176,6 +177,7 @@ def bench_add_synth(work: Path, base_views: int, new_views: int, seed: int) -> d
             "add_seconds": round(add_s, 1), "add_seconds_per_stage": r["seconds_per_stage"],
             "pairs_matched": r["pairs_matched"], "full_rebuild_seconds": round(full_s, 1), "full_rebuild_seconds_per_stage": full.report["seconds_per_stage"],
             "base_model_seconds": round(base_s, 1), "add_over_rebuild": round(add_s / full_s, 3),
+            "new_extraction_over_rebuild": round(r["seconds_per_stage"]["extract"] / full_s, 3),
             "targets": {"registered_fraction": 0.9, "add_over_rebuild": 0.15}}
 
 
@@ -301,7 +303,9 @@ def main() -> int:
     if "add_photos" in out and "added" in out["add_photos"]:
         a = out["add_photos"]
         print(f"add-photos: {a['added']}/{a['new_images']} added in {a['add_seconds']:.1f} s; full rebuild "
-              f"{a['full_rebuild_seconds']:.1f} s; ratio {a['add_over_rebuild']:.2f} (target <= 0.15)")
+              f"{a['full_rebuild_seconds']:.1f} s; ratio {a['add_over_rebuild']:.2f} (target <= 0.15); SIFT of the "
+              f"new photos alone {a['new_extraction_over_rebuild']:.2f} of the rebuild; pairs matched "
+              f"{a['pairs_matched']['first']} + {a['pairs_matched']['widened']} widened")
     if "drone" in out and "images_registered" in out["drone"]:
         d = out["drone"]
         print(f"Brighton Beach drone, 12 nadir photos: {d['images_registered']}/{d['images_total']} registered, "
@@ -316,7 +320,8 @@ def main() -> int:
         print(f"add-photos, synthetic log: {a['added']}/{a['new_images']} added to {a['base_registered']}/"
               f"{a['base_images']} in {a['add_seconds']:.1f} s; full rebuild ({a['full_rebuild_registered']}/"
               f"{a['base_images'] + a['new_images']}, {a['full_rebuild_matcher']}) {a['full_rebuild_seconds']:.1f} s; "
-              f"ratio {a['add_over_rebuild']:.2f} (target <= 0.15)")
+              f"ratio {a['add_over_rebuild']:.2f} (target <= 0.15); SIFT of the new photos alone "
+              f"{a['new_extraction_over_rebuild']:.2f} of the rebuild")
     if "synth" in out:
         for s in out["synth"]["runs"]:
             for k in ("gps", "gcp"):

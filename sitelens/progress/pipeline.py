@@ -22,7 +22,6 @@ import dataclasses
 import json
 import logging
 import shutil
-import tempfile
 import time
 from dataclasses import asdict, dataclass
 from datetime import date, datetime
@@ -41,7 +40,7 @@ from sitelens.progress.schedule import COLOURS, progress_state, read_schedule
 from sitelens.progress.status import (STATUSES, StatusOptions, ViewCamera, element_status, observed_surface,
                                       plan_scene)
 from sitelens.reconstruct.georegister import EnuOrigin
-from sitelens.reconstruct.pipeline import replace_dir
+from sitelens.reconstruct.pipeline import check_out_dir, replace_dir, work_dir
 
 logger = logging.getLogger(__name__)
 
@@ -182,6 +181,7 @@ def run_progress(model_dir: Path, ifc_path: Path, *, out_dir: Path | None = None
     t0 = time.perf_counter()
     model_dir = Path(model_dir)
     out_dir = Path(out_dir) if out_dir is not None else model_dir / "progress"
+    check_out_dir(out_dir, lambda d: (d / "progress.json").is_file(), "sitelens progress")
     seconds: dict[str, float] = {}
     t = time.perf_counter()
     model = read_model(model_dir, as_of)
@@ -215,8 +215,7 @@ def run_progress(model_dir: Path, ifc_path: Path, *, out_dir: Path | None = None
     colours = np.array([COLOURS.get(s, (160, 160, 160)) for s in states], np.uint8)
     idx = np.nonzero(sel)[0]
 
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    work = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.tmp-", dir=out_dir.parent))
+    work = work_dir(out_dir)
     try:
         t = time.perf_counter()
         ranges = _write_mesh(work / "plan.ply", [meshes[i] for i in idx], colours[idx])

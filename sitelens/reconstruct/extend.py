@@ -9,10 +9,10 @@ global bundle adjustment that cannot move the old cameras, so the georeference i
 """
 from __future__ import annotations
 
-import json
+import filecmp
 import logging
+import os
 import shutil
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,7 +25,8 @@ from sitelens.errors import FormatError, InputError, SiteError
 from sitelens.io.exif import IMAGE_SUFFIXES, PhotoMeta, read_photo_meta
 from sitelens.reconstruct import export, sfm
 from sitelens.reconstruct.georegister import EnuOrigin
-from sitelens.reconstruct.pipeline import peak_memory_mb, replace_dir
+from sitelens.jsonio import read_json
+from sitelens.reconstruct.pipeline import MODEL_FILES, peak_memory_mb, replace_dir, work_dir
 
 logger = logging.getLogger(__name__)
 
@@ -39,13 +40,27 @@ class AddPhotosResult:
 
 
 def open_model(model_dir: Path) -> tuple[dict, dict]:
-    """(report.json, georef.json) of a model folder; SiteError when it is not one."""
+    """(report.json, georef.json) of a model folder; SiteError when it is not one, FormatError
+    naming the file when one of them is not valid JSON."""
     model_dir = Path(model_dir)
-    need = ["report.json", "georef.json", "database.db", "sparse/images.bin"]
-    missing = [n for n in need if not (model_dir / n).exists()]
+    missing = [n for n in MODEL_FILES if not (model_dir / n).exists()]
     if missing:
         raise SiteError(f"{model_dir}: not a sitelens model folder (missing {', '.join(missing)})")
-    return json.loads((model_dir / "report.json").read_text()), json.loads((model_dir / "georef.json").read_text())
+    report, georef = read_json(model_dir / "report.json", "model report"), read_json(model_dir / "georef.json", "georeference")
+    if not isinstance(report, dict) or not isinstance(georef, dict):
+        raise FormatError(f"{model_dir}: report.json and georef.json must each hold a JSON object")
+    return report, georef
+
+
+def _read_sparse(model_dir: Path, sparse: Path) -> pycolmap.Reconstruction:
+    """The COLMAP model in sparse/; FormatError (not a C++ exception) when it cannot be read."""
+    try:
+        rec = pycolmap.Reconstruction(str(sparse))
+    except (RuntimeError, ValueError, IndexError) as e:
+        raise FormatError(f"{model_dir}/sparse: not a readable COLMAP model ({e})") from None
+    if rec.num_reg_images() == 0:
+        raise FormatError(f"{model_dir}/sparse: the COLMAP model holds no registered photo")
+    return rec
 
 
 def _db_descriptor_sample(db: pycolmap.Database, image_id: int, n: int = 300) -> np.ndarray:
@@ -148,7 +163,7 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
     model_dir = Path(model_dir)
     report, georef = open_model(model_dir)
     seconds: dict[str, float] = {}
-    work = Path(tempfile.mkdtemp(prefix=f".{model_dir.name}.add-", dir=model_dir.parent))
+    work = work_dir(model_dir, "add")
     try:
         t = time.perf_counter()
         for item in model_dir.iterdir():   # copy everything; images/ holds symlinks (kept as links)
@@ -161,12 +176,16 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         db_path, image_dir = work / "database.db", work / "images"
 
         t = time.perf_counter()
+        _read_sparse(model_dir, work / "sparse")
         db = pycolmap.Database.open(str(db_path))
         taken = {i.name for i in db.read_all_images()}
         db.close()
+        in_model = {os.path.realpath(image_dir / n): n for n in taken if (image_dir / n).is_symlink()}
         batch = time.strftime("%Y%m%d-%H%M%S")
         not_added: list[dict] = []
         metas: dict[str, PhotoMeta] = {}
+        given: dict[str, str] = {}           # real path → name, this batch
+        n_images = 0                          # image files considered (not missing, not duplicates)
         for p in photos:
             p = Path(p)
             if not p.is_file():
@@ -175,15 +194,28 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
             if p.suffix.lower() not in IMAGE_SUFFIXES:
                 not_added.append({"image": str(p), "reason": f"not an image file (suffix {p.suffix or 'none'})"})
                 continue
+            real = os.path.realpath(p)
+            same = in_model.get(real)
+            plain = sfm.model_image_name(p.name)
+            if same is None and plain in taken and (image_dir / plain).exists() and filecmp.cmp(p, image_dir / plain, shallow=False):
+                same = plain
+            if same is not None:
+                not_added.append({"image": str(p), "reason": f"already in the model as {same}"})
+                continue
+            if real in given:
+                not_added.append({"image": str(p), "reason": f"given twice (also as {given[real]})"})
+                continue
+            n_images += 1
             try:
-                m = read_photo_meta(p)
+                m = read_photo_meta(p.absolute())
             except FormatError as e:
                 not_added.append({"image": str(p), "reason": str(e).split(": ", 1)[-1]})
                 continue
-            name = _unique_name(p.name, taken | set(metas), batch)
+            name = _unique_name(plain, taken | set(metas), batch)
             metas[name] = m
+            given[real] = name
         if not metas:
-            raise InputError("add-photos: none of the new photos is readable: "
+            raise InputError("add-photos: none of the new photos can be added: "
                              + "; ".join(f"{a['image']}: {a['reason']}" for a in not_added[:3]))
         for name, m in metas.items():
             dst = image_dir / name
@@ -215,7 +247,7 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         seconds["extract"] = round(time.perf_counter() - t, 3)
 
         t = time.perf_counter()
-        rec = pycolmap.Reconstruction(str(work / "sparse"))
+        rec = _read_sparse(model_dir, work / "sparse")
         db = pycolmap.Database.open(str(db_path))
         ids = {i.name: i.image_id for i in db.read_all_images()}
         db.close()
@@ -332,19 +364,24 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         export.write_ply(work / "points.ply", xyz, rgb)
         if origin is not None:
             export.write_las(work / "points.las", xyz, rgb)
+        # old photos keep their entries' file, date, GPS and thumbnail (their files may have
+        # moved since); photos of the first run registered only now are read again
+        before = {e["image"]: e for e in read_json(work / "cameras.json", "camera list").get("images", [])}
         all_metas = {}
         for i in new_rec.reg_image_ids():
             nm = new_rec.images[i].name
             if nm in metas:
                 all_metas[nm] = metas[nm]
-            else:
-                p = image_dir / nm
+            elif nm not in before:
                 try:
-                    all_metas[nm] = read_photo_meta(p.resolve())
+                    all_metas[nm] = read_photo_meta(Path(os.path.realpath(image_dir / nm)))
                 except FormatError:
                     pass
         frame = "enu" if origin is not None else "sfm"
         cams = export.camera_entries(new_rec, all_metas, frame=frame, thumbs_dir=work / "thumbs", model_dir=work)
+        for e in cams:
+            if e["image"] in before and e["image"] not in metas:
+                e.update({k: before[e["image"]].get(k) for k in ("file", "capture_time", "gps", "thumbnail")})
         export.write_json(work / "cameras.json", {"frame": frame, "origin": georef.get("origin"), "images": cams})
         seconds["export"] = round(time.perf_counter() - t, 3)
         seconds_total = round(time.perf_counter() - t0, 3)
@@ -355,7 +392,7 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
                       "seconds_per_stage": seconds, "seconds_total": seconds_total,
                       "peak_memory_mb": round(peak_memory_mb(), 1), **export.model_stats(new_rec)}
         report.update(export.model_stats(new_rec))
-        report["images_total"] = int(report.get("images_total", 0)) + len(photos)
+        report["images_total"] = int(report.get("images_total", 0)) + n_images
         report["unregistered"] = [u for u in report.get("unregistered", []) if u["image"] not in reg_names] + [
             {"image": a["image"], "reason": a["reason"]} for a in not_added]
         report.setdefault("additions", []).append({"batch": batch, "added": [a["image"] for a in added],

@@ -50,6 +50,7 @@ import pycolmap
 
 from sitelens.errors import FormatError, InputError
 from sitelens.jsonio import read_json
+from sitelens.reconstruct.sfm import model_image_name
 from sitelens.reconstruct.georegister import (EnuOrigin, GeoRegistration, align_similarity, none_registration,
                                               origin_from_fixes)
 
@@ -127,7 +128,7 @@ def load_gcp(path: Path) -> GcpSet:
             if not isinstance(ob, dict) or not isinstance(ob.get("image"), str) or not (
                     isinstance(ob.get("px"), list) and len(ob["px"]) == 2):
                 raise FormatError(f"{where} observations[{j}]: needs 'image' (string) and 'px' ([u, v])")
-            o.append((ob["image"], (_num(ob["px"][0], f"{where} px"), _num(ob["px"][1], f"{where} px"))))
+            o.append((model_image_name(ob["image"]), (_num(ob["px"][0], f"{where} px"), _num(ob["px"][1], f"{where} px"))))
         check = p.get("check", False)
         if not isinstance(check, bool):
             raise FormatError(f"{where}: 'check' must be true or false, got {check!r}")
@@ -180,18 +181,22 @@ def register_to_gcp(rec: pycolmap.Reconstruction, gcp: GcpSet, *, threshold_m: f
     """Similarity enu_from_model from triangulated control points to their surveyed positions."""
     if known_images is not None:
         check_images(gcp, known_images)
-    model, world, names, skipped = [], [], [], []
+    model, world, names, unseen, failed = [], [], [], [], []
+    reg = {rec.images[i].name for i in rec.reg_image_ids()}
     for p in gcp.control:
         x = triangulate(rec, p)
         if x is None:
-            skipped.append(p.name)
+            (unseen if sum(n in reg for n, _ in p.observations) < 2 else failed).append(p.name)
             continue
         model.append(x)
         world.append(p.world_enu_m)
         names.append(p.name)
-    if skipped:
-        logger.warning("%s: %d control points not seen in 2 registered photos: %s", gcp.path, len(skipped),
-                       ", ".join(skipped))
+    if unseen:
+        logger.warning("%s: %d control points not seen in 2 registered photos: %s", gcp.path, len(unseen),
+                       ", ".join(unseen))
+    if failed:
+        logger.warning("%s: %d control points whose observations do not meet in one point (rays more than "
+                       "1° apart): %s", gcp.path, len(failed), ", ".join(failed))
     if len(names) < 3:
         return none_registration(f"{gcp.path}: only {len(names)} control points could be triangulated (need 3"
                                  + (f"; {len(gcp.checks)} more are check points, never fitted" if gcp.checks else "")

@@ -20,6 +20,7 @@ import resource
 import shutil
 import tempfile
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -76,9 +77,74 @@ def peak_memory_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def replace_dir(tmp: Path, final: Path) -> None:
-    """Move a finished temp folder into place; a previous model is removed only after."""
+MODEL_FILES = ("report.json", "georef.json", "database.db", "sparse/images.bin")
+
+
+def is_model_dir(path: Path) -> bool:
+    """Whether path is a sitelens model folder (the files ``reconstruct`` writes)."""
+    return Path(path).is_dir() and all((Path(path) / n).exists() for n in MODEL_FILES)
+
+
+def check_out_dir(out: Path, is_ours: Callable[[Path], bool] = is_model_dir, kind: str = "sitelens model") -> None:
+    """An output folder about to be replaced must be new, empty, or one this tool wrote
+    (``is_ours``: a model folder by default); anything else is the user's and is left alone."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"{out}: exists and is a file, not a {kind} folder: choose another output path")
+    if out.is_dir() and any(out.iterdir()) and not is_ours(out):
+        raise InputError(f"{out}: exists and is not a {kind} folder: not replacing it; "
+                         "choose a new output folder or empty this one")
+
+
+def work_dir(final: Path, tag: str = "tmp") -> Path:
+    """A temp folder beside ``final`` to build it in (``.NAME.TAG-PID-XXXX``), after sweeping
+    away those that runs killed outright (SIGKILL, power loss) left behind: their PID is gone."""
     final = Path(final)
+    _sigterm_as_exit()
+    final.parent.mkdir(parents=True, exist_ok=True)
+    for old in final.parent.glob(f".{final.name}.{tag}-*-*"):
+        try:
+            pid = int(old.name[len(final.name) + len(tag) + 3:].split("-", 1)[0])
+        except ValueError:
+            continue
+        if pid != os.getpid() and not _alive(pid) and old.is_dir():
+            logger.info("removing %s, left by an interrupted run", old)
+            shutil.rmtree(old, ignore_errors=True)
+    return Path(tempfile.mkdtemp(prefix=f".{final.name}.{tag}-{os.getpid()}-", dir=final.parent))
+
+
+def _sigterm_as_exit() -> None:
+    """Make SIGTERM (``kill``, systemd, CI timeouts) raise SystemExit in the main thread, so that
+    a run's ``except BaseException`` removes its temp folder. pycolmap's glog installs a handler
+    on import that aborts with a stack trace instead; a handler set in Python (a server's) is kept."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return
+    if signal.getsignal(signal.SIGTERM) in (signal.SIG_DFL, None):
+        def _exit(signum, frame):
+            raise SystemExit(128 + signum)
+        signal.signal(signal.SIGTERM, _exit)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def replace_dir(tmp: Path, final: Path) -> None:
+    """Move a finished temp folder into place; a previous model is removed only after.
+    The folder gets the usual permissions (0777 less the umask; mkdtemp made it 0700)."""
+    final = Path(final)
+    mask = os.umask(0)
+    os.umask(mask)
+    os.chmod(tmp, 0o777 & ~mask)
     old = None
     if final.exists():
         old = final.with_name(f".{final.name}.old-{os.getpid()}")
@@ -91,7 +157,10 @@ def replace_dir(tmp: Path, final: Path) -> None:
 def _georegister(rec: pycolmap.Reconstruction, scan: sfm.PhotoScan, gcp: GcpSet | None,
                  gps_threshold_m: float) -> GeoRegistration:
     if gcp is not None:
-        return register_to_gcp(rec, gcp, known_images=set(scan.names))
+        geo = register_to_gcp(rec, gcp, known_images=set(scan.names))
+        if geo.method == "none":   # asked for control points: never fall back quietly
+            raise InputError(f"{geo.reason}; no model written (without --gcp the photos' GPS would be used)")
+        return geo
     fixes = {n: (m.lat_deg, m.lon_deg, m.alt_m) for n, m in zip(scan.names, scan.photos) if m.has_gps}
     if not fixes:
         return none_registration("no photo carries EXIF GPS and no gcp.json was given")
@@ -229,9 +298,12 @@ def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm
     photos_dir, model_dir = Path(photos_dir), Path(model_dir)
     if model_dir.resolve() == photos_dir.resolve() or photos_dir.resolve() in model_dir.resolve().parents:
         raise InputError(f"{model_dir}: the model folder must not lie inside the photo folder {photos_dir}")
-    model_dir.parent.mkdir(parents=True, exist_ok=True)
+    if model_dir.resolve() in photos_dir.resolve().parents:
+        raise InputError(f"{photos_dir}: the photo folder lies inside the model folder {model_dir}, "
+                         "which a new model replaces: move the photos out first")
+    check_out_dir(model_dir)
     stages = _Stages(["scan", "extract", "match", "map", "georegister", "verify", "export"])
-    work = Path(tempfile.mkdtemp(prefix=f".{model_dir.name}.tmp-", dir=model_dir.parent))
+    work = work_dir(model_dir)
     t_all = time.perf_counter()
     try:
         stages.start("scan")

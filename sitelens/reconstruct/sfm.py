@@ -81,8 +81,22 @@ class PhotoScan:
         return self.photos[self.names.index(name)]
 
 
+def model_image_name(rel: str, taken: set[str] | frozenset[str] = frozenset()) -> str:
+    """The name a photo gets in the model (COLMAP's image name, images/NAME): its path relative
+    to the photo folder with whitespace made "_" (COLMAP's pair lists are split at spaces), and
+    "-2", "-3"… before the suffix when that name is taken."""
+    name = "_".join(rel.split()) if any(c.isspace() for c in rel) else rel
+    stem, dot, ext = name.rpartition(".")
+    k, out = 2, name
+    while out in taken:
+        out = f"{stem}-{k}.{ext}" if dot else f"{name}-{k}"
+        k += 1
+    return out
+
+
 def scan_photos(root: Path, *, min_photos: int = 2) -> PhotoScan:
-    """Every image under root (recursively, so several days' folders may be mixed), with EXIF.
+    """Every image under root (recursively, so several days' folders may be mixed), with EXIF;
+    names are ``model_image_name``s.
 
     Raises InputError when root is missing or holds fewer than ``min_photos`` readable photos.
     """
@@ -104,13 +118,16 @@ def scan_photos(root: Path, *, min_photos: int = 2) -> PhotoScan:
             logger.warning("%s", e)
             continue
         photos.append(m)
-        names.append(rel)
-    for rel, why in ignored:
-        logger.info("%s/%s: skipped, %s", root, rel, why)
+        names.append(model_image_name(rel, set(names)))
+    if ignored:
+        logger.warning("%s: %d files skipped, not images sitelens reads (%s): %s", root, len(ignored),
+                       ", ".join(sorted(IMAGE_SUFFIXES)), ", ".join(n for n, _ in ignored[:5])
+                       + (" …" if len(ignored) > 5 else ""))
     if len(photos) < min_photos:
         bad = "; ".join(f"{n}: {r}" for n, r in rejected[:3])
+        skipped = f"; {len(ignored)} other files skipped as not images (e.g. {ignored[0][0]})" if ignored else ""
         raise InputError(f"{root}: structure from motion needs at least {min_photos} readable photos, "
-                         f"found {len(photos)}" + (f" ({bad})" if bad else ""))
+                         f"found {len(photos)}" + (f" ({bad})" if bad else "") + skipped)
     no_exif = [n for n, m in zip(names, photos) if not m.has_exif]
     if no_exif:
         logger.warning("%d photos carry no EXIF (no focal prior, no GPS): %s", len(no_exif), ", ".join(no_exif[:5]))

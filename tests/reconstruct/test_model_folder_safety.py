@@ -1,0 +1,184 @@
+"""What reconstruct and add-photos do with a user's folders: never replace what is not a model,
+never delete photos, never leave a model half-changed; duplicates, odd names, moved photos."""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from sitelens.cli import main
+from sitelens.errors import FormatError, InputError
+from sitelens.reconstruct.extend import add_photos
+from sitelens.reconstruct.pipeline import reconstruct, work_dir
+from sitelens.reconstruct.sfm import SfmOptions, model_image_name, scan_photos
+
+FIX = Path(__file__).resolve().parents[1] / "fixtures" / "photos_small"
+OPTS = SfmOptions(max_num_features=2500, max_image_size=640, seed=1)
+FIRST = ["05.jpg", "06.jpg", "07.jpg", "08.jpg", "09.jpg", "10.jpg"]
+
+
+def _photos(folder: Path, names=FIRST) -> Path:
+    folder.mkdir(parents=True)
+    for n in names:
+        shutil.copy(FIX / n, folder / n)
+    return folder
+
+
+def _digest(folder: Path) -> dict[str, str]:
+    return {p.relative_to(folder).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    root = tmp_path_factory.mktemp("safety")
+    photos = _photos(root / "photos")
+    reconstruct(photos, root / "model", OPTS)
+    return root
+
+
+def _copy_model(built: Path, dst: Path) -> Path:
+    shutil.copytree(built / "model", dst, symlinks=True)
+    return dst
+
+
+def test_out_that_is_not_a_model_is_never_replaced(built, tmp_path):
+    notes = tmp_path / "docs"
+    notes.mkdir()
+    (notes / "thesis.txt").write_text("precious")
+    with pytest.raises(InputError, match="is not a sitelens model folder"):
+        reconstruct(built / "photos", notes, OPTS)
+    assert (notes / "thesis.txt").read_text() == "precious"
+    a_file = tmp_path / "out.txt"
+    a_file.write_text("also precious")
+    with pytest.raises(InputError, match="is a file"):
+        reconstruct(built / "photos", a_file, OPTS)
+    assert a_file.read_text() == "also precious"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["docs", "out.txt"]      # nothing left beside
+
+
+def test_photo_folder_inside_the_model_folder_is_refused(built, tmp_path):
+    m = _copy_model(built, tmp_path / "m")
+    photos = _photos(m / "photos", FIRST[:3])
+    with pytest.raises(InputError, match="lies inside the model folder"):
+        reconstruct(photos, m, OPTS)
+    assert sorted(p.name for p in photos.iterdir()) == FIRST[:3]
+
+
+def test_control_points_that_cannot_be_used_fail_and_keep_the_model(built, tmp_path):
+    m = _copy_model(built, tmp_path / "m")
+    before = _digest(m)
+    gcp = tmp_path / "gcp.json"
+    gcp.write_text(json.dumps({"crs": "enu", "origin": {"lat_deg": 55.7, "lon_deg": 13.19, "alt_m": 30.0},
+                               "points": [{"name": f"G{k}", "enu_m": [k, 0, 0],
+                                           "observations": [{"image": FIRST[k], "px": [100, 100]}]}
+                                          for k in range(3)]}))
+    with pytest.raises(InputError, match=r"only 0 control points could be triangulated.*no model written"):
+        reconstruct(built / "photos", m, OPTS, gcp_path=gcp)
+    assert _digest(m) == before
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".m.")]
+
+
+def test_a_photo_already_in_the_model_is_not_added_twice(built, tmp_path):
+    m = _copy_model(built, tmp_path / "m")
+    before = _digest(m)
+    copy = tmp_path / "again"
+    copy.mkdir()
+    shutil.copy(FIX / "06.jpg", copy / "06.jpg")          # same bytes, another folder
+    with pytest.raises(InputError, match="none of the new photos can be added") as e:
+        add_photos(m, [built / "photos" / "05.jpg", copy / "06.jpg"])
+    assert "already in the model as 05.jpg" in str(e.value) and "already in the model as 06.jpg" in str(e.value)
+    assert _digest(m) == before
+    res = add_photos(m, [FIX / "11.jpg", FIX / "11.jpg", built / "photos" / "05.jpg"])
+    assert [a["image"] for a in res.report["added"]] == ["11.jpg"]
+    reasons = sorted(a["reason"] for a in res.report["not_added"])
+    assert reasons[0] == "already in the model as 05.jpg" and reasons[1].startswith("given twice")
+    rep = json.loads((m / "report.json").read_text())
+    assert rep["images_total"] == 7 and rep["images_registered"] == 7
+
+
+def test_names_with_spaces_are_added_under_a_model_name(built, tmp_path):
+    m = _copy_model(built, tmp_path / "m")
+    odd = tmp_path / "new photos"
+    odd.mkdir()
+    shutil.copy(FIX / "11.jpg", odd / "IMG 11.jpg")
+    res = add_photos(m, [odd / "IMG 11.jpg"])
+    assert [a["image"] for a in res.report["added"]] == ["IMG_11.jpg"], res.report["not_added"]
+    cams = {e["image"]: e for e in json.loads((m / "cameras.json").read_text())["images"]}
+    assert cams["IMG_11.jpg"]["file"] == str((odd / "IMG 11.jpg").absolute())
+    assert model_image_name("day 1/IMG 11.jpg", {"day_1/IMG_11.jpg"}) == "day_1/IMG_11-2.jpg"
+
+
+def test_old_photos_keep_their_entries_when_their_files_moved(tmp_path):
+    photos = _photos(tmp_path / "photos")
+    reconstruct(photos, tmp_path / "model", OPTS)
+    before = {e["image"]: e for e in json.loads((tmp_path / "model" / "cameras.json").read_text())["images"]}
+    photos.rename(tmp_path / "moved")
+    add_photos(tmp_path / "model", [FIX / "11.jpg"])
+    after = {e["image"]: e for e in json.loads((tmp_path / "model" / "cameras.json").read_text())["images"]}
+    assert "11.jpg" in after
+    for n, e in before.items():
+        assert {k: after[n][k] for k in ("file", "capture_time", "gps", "thumbnail")} == \
+               {k: e[k] for k in ("file", "capture_time", "gps", "thumbnail")}
+        assert (tmp_path / "model" / e["thumbnail"]).is_file()
+
+
+def test_a_corrupt_model_is_a_one_line_error(built, tmp_path, capsys):
+    m = _copy_model(built, tmp_path / "m")
+    (m / "report.json").write_text("{not json")
+    assert main(["add-photos", str(m), str(FIX / "11.jpg")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "report.json" in err[0] and "not valid JSON" in err[0], err
+    m2 = _copy_model(built, tmp_path / "m2")
+    (m2 / "sparse" / "images.bin").write_bytes(b"\x07" * 40)
+    with pytest.raises(FormatError, match="sparse: not a readable COLMAP model"):
+        add_photos(m2, [FIX / "11.jpg"])
+    assert not [p for p in tmp_path.iterdir() if ".add-" in p.name]
+
+
+def test_new_model_folders_get_the_usual_permissions(built):
+    mask = os.umask(0)
+    os.umask(mask)
+    assert (built / "model").stat().st_mode & 0o777 == 0o777 & ~mask
+
+
+def test_files_that_are_not_photos_are_said_to_be_skipped(tmp_path, caplog):
+    d = _photos(tmp_path / "p", FIRST[:2])
+    (d / "a.heic").write_bytes(b"\x00" * 10)
+    with caplog.at_level("WARNING"):
+        scan = scan_photos(d)
+    assert scan.names == ("05.jpg", "06.jpg") and "1 files skipped" in caplog.text and "a.heic" in caplog.text
+    (d / "05.jpg").unlink()
+    with pytest.raises(InputError, match=r"found 1; 1 other files skipped as not images \(e.g. a.heic\)"):
+        scan_photos(d)
+
+
+def test_temp_folders_of_killed_runs_are_swept(tmp_path):
+    dead = tmp_path / ".model.tmp-4194999-abcd"     # above Linux's largest pid: no such process
+    dead.mkdir()
+    mine = tmp_path / f".model.tmp-{os.getpid()}-efgh"
+    mine.mkdir()
+    w = work_dir(tmp_path / "model")
+    assert not dead.exists() and mine.exists() and w.is_dir() and w.name.startswith(f".model.tmp-{os.getpid()}-")
+
+
+def test_sigterm_leaves_no_temp_folder(built, tmp_path):
+    out = tmp_path / "m"
+    proc = subprocess.Popen([sys.executable, "-m", "sitelens", "reconstruct", str(built / "photos"), "--out", str(out),
+                             "--max-features", "2500"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    t0 = time.time()
+    while not list(tmp_path.glob(".m.tmp-*")) and time.time() - t0 < 60 and proc.poll() is None:
+        time.sleep(0.05)
+    assert proc.poll() is None, "the run ended before it could be interrupted"
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=120) == 128 + signal.SIGTERM
+    assert list(tmp_path.iterdir()) == []
