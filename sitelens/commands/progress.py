@@ -68,7 +68,8 @@ def add_commands(sub: argparse._SubParsersAction, synth_sub: argparse._SubParser
     p.add_argument("--overlays", type=int, default=6, help="photos to draw the plan over")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--refine", dest="refine", action="store_true", default=None,
-                   help="correct the plan's placement by ICP (default: unless the model is aligned to control points)")
+                   help="correct the plan's placement by ICP (default: unless the model is aligned to control "
+                        "points or --transform places the plan)")
     g.add_argument("--no-refine", dest="refine", action="store_false")
     p.add_argument("--json", action="store_true", help="print progress.json on stdout")
     p.set_defaults(func=_progress)

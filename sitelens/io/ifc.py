@@ -228,7 +228,7 @@ def read_ifc(path: Path, *, classes: tuple[str, ...] | None = None, threads: int
                 break
     import ifcopenshell.ifcopenshell_wrapper as wrapper
 
-    decl = wrapper.schema_by_name(f.schema)
+    decl = wrapper.schema_by_name(f.schema_identifier)   # IFC4X3_ADD2, not IFC4X3
     ancestry: dict[str, tuple[str, ...]] = {}
 
     def types_of(cls: str) -> tuple[str, ...]:

@@ -81,11 +81,15 @@ def _map_conversion_chain(plan: IfcPlan, origin: EnuOrigin):
     n = np.hypot(mc.x_axis_abscissa, mc.x_axis_ordinate)
     c, s = mc.x_axis_abscissa / n, mc.x_axis_ordinate / n
     k = mc.scale / plan.length_unit_m      # meshes are in metres, the conversion is in file units
+    axes = CRS.from_user_input(mc.crs).axis_info
+    map_unit_m = float(axes[0].unit_conversion_factor) if axes else 1.0   # e.g. 0.3048006 for US survey feet
 
     def chain(p: np.ndarray) -> np.ndarray:
         e = mc.eastings + k * (c * p[:, 0] - s * p[:, 1])
         nn = mc.northings + k * (s * p[:, 0] + c * p[:, 1])
-        h = mc.orthogonal_height + p[:, 2]   # the grid scale factor is horizontal
+        # heights: the orthogonal height is in map units; Scale is left out of z, because a
+        # grid scale factor is horizontal (IFC4X3 gives it its own FactorZ for that reason)
+        h = mc.orthogonal_height * map_unit_m + p[:, 2]
         lon, lat = to_wgs.transform(e, nn)
         return origin.to_enu(np.column_stack([lat, lon, h]))
     return chain
@@ -93,14 +97,14 @@ def _map_conversion_chain(plan: IfcPlan, origin: EnuOrigin):
 
 def _site_reference_chain(plan: IfcPlan, origin: EnuOrigin):
     sr = plan.site
-    a, b = sr.true_north_xy
+    a, b = sr.true_north_xy              # in the project frame (the context's TrueNorth)
     north, east = np.array([a, b]), np.array([b, -a])
-    site_from_project = np.linalg.inv(sr.placement)
+    site_origin = sr.placement[:3, 3]    # where RefLatitude/RefLongitude are, in the project frame
     local = EnuOrigin(sr.lat_deg, sr.lon_deg, sr.elevation_m)
 
     def chain(p: np.ndarray) -> np.ndarray:
-        q = p @ site_from_project[:3, :3].T + site_from_project[:3, 3]
-        enu_site = np.column_stack([q[:, :2] @ east, q[:, :2] @ north, q[:, 2]])
+        d = p - site_origin
+        enu_site = np.column_stack([d[:, :2] @ east, d[:, :2] @ north, d[:, 2]])
         return origin.to_enu(local.to_wgs84(enu_site))
     return chain
 
@@ -110,9 +114,14 @@ def _from_file(path: Path) -> PlanAlignment:
     if not isinstance(d, dict):
         raise FormatError(f"{path}: expected a JSON object with 'enu_from_plan' or 'pairs'")
     if "enu_from_plan" in d:
-        T = np.asarray(d["enu_from_plan"], float)
-        if T.shape != (4, 4) or not np.isfinite(T).all() or abs(np.linalg.det(T[:3, :3])) < 1e-9:
-            raise FormatError(f"{path}: 'enu_from_plan' must be an invertible 4×4 matrix of numbers")
+        try:
+            T = np.asarray(d["enu_from_plan"], float)
+        except (TypeError, ValueError):
+            T = np.zeros(0)
+        if (T.shape != (4, 4) or not np.isfinite(T).all() or abs(np.linalg.det(T[:3, :3])) < 1e-9
+                or not np.allclose(T[3], [0, 0, 0, 1])):
+            raise FormatError(f"{path}: 'enu_from_plan' must be an invertible 4×4 matrix of numbers "
+                              "with last row [0, 0, 0, 1]")
         return PlanAlignment(T, "transform")
     pairs = d.get("pairs")
     if not isinstance(pairs, list) or len(pairs) < 3:
@@ -171,24 +180,31 @@ class IcpRefinement:
     note: str = ""
 
     def to_dict(self) -> dict:
-        return {"accepted": self.accepted, "plan_fix": self.plan_fix.tolist(), "rms_before_m": self.rms_before_m,
-                "rms_after_m": self.rms_after_m, "fitness": self.fitness, "shift_m": self.shift_m,
+        def num(x: float) -> float | None:
+            return None if not np.isfinite(x) else x
+        return {"accepted": self.accepted, "plan_fix": self.plan_fix.tolist(), "rms_before_m": num(self.rms_before_m),
+                "rms_after_m": num(self.rms_after_m), "fitness": self.fitness, "shift_m": self.shift_m,
                 "rotation_deg": self.rotation_deg, "scale": self.scale, "note": self.note}
 
 
 def refine_icp(surface_xyz: np.ndarray, surface_normals: np.ndarray, points: np.ndarray, *,
                coarse_m: tuple[float, ...] = (2.0, 1.0), fine_m: tuple[float, ...] = (1.0, 0.5, 0.25),
-               max_shift_m: float = 5.0, max_rotation_deg: float = 10.0, max_scale_change: float = 0.1
-               ) -> IcpRefinement:
+               max_shift_m: float = 5.0, max_rotation_deg: float = 10.0, max_scale_change: float = 0.1,
+               min_samples: int = 50) -> IcpRefinement:
     """ICP (Open3D) of the as-built points onto samples of the plan's surfaces, both in the model
     frame: rigid point-to-plane with a Tukey loss over ``coarse_m`` correspondence distances,
     then point-to-point with scale over ``fine_m`` (it holds on to edges and corners; a last
     point-to-plane stage let the plan slide up and down its walls, 0.43 against 0.29 m of height
     error on a GPS-aligned synthetic model). What the photos' GPS leaves (a metre of
     shift, a degree or two, a few per cent of scale) is taken out; a correction beyond the
-    limits is refused (the plan or the model is placed wrongly, not just loosely)."""
+    limits is refused (the plan or the model is placed wrongly, not just loosely); with fewer than
+    ``min_samples`` seen surface samples or as-built points, ICP is not tried (not accepted)."""
     import open3d as o3d
 
+    if len(surface_xyz) < min_samples or len(points) < min_samples:
+        return IcpRefinement(np.eye(4), False, float("nan"), float("nan"), 0.0, 0.0, 0.0, 1.0,
+                             f"ICP not tried: the photos see {len(surface_xyz)} samples of the plan's surfaces "
+                             f"(need {min_samples}); the plan is kept where its georeference put it")
     src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, float)))
     tgt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(surface_xyz, float)))
     tgt.normals = o3d.utility.Vector3dVector(np.asarray(surface_normals, float))

@@ -117,11 +117,16 @@ def read_model(model_dir: Path, as_of: date | None = None) -> AsBuilt:
     if not len(pts):
         raise FormatError(f"{ply}: no points" if not later else
                           f"{model_dir}: the photos up to {as_of} see no point together")
-    out = [ViewCamera(e["image"], np.asarray(e["intrinsics"]["K"], float), int(e["intrinsics"]["width"]),
-                      int(e["intrinsics"]["height"]), np.asarray(e["R_cam_from_world"], float),
-                      np.asarray(e["t_cam_from_world"], float)) for e in entries]
+    try:
+        out = [ViewCamera(e["image"], np.asarray(e["intrinsics"]["K"], float).reshape(3, 3), int(e["intrinsics"]["width"]),
+                          int(e["intrinsics"]["height"]), np.asarray(e["R_cam_from_world"], float).reshape(3, 3),
+                          np.asarray(e["t_cam_from_world"], float).reshape(3)) for e in entries]
+        origin = EnuOrigin(**{k: float(cams["origin"][k]) for k in ("lat_deg", "lon_deg", "alt_m")}) \
+            if frame == "enu" and cams.get("origin") else None
+    except (KeyError, TypeError, ValueError) as e:
+        raise FormatError(f"{cj}: a camera entry or the origin lacks a field or holds a wrong value "
+                          f"({type(e).__name__}: {e})") from None
     dates = [d for d in map(_day, entries) if d is not None]
-    origin = EnuOrigin(**cams["origin"]) if frame == "enu" and cams.get("origin") else None
     method = "none"
     if (model_dir / "georef.json").is_file():
         try:
@@ -135,10 +140,35 @@ def read_model(model_dir: Path, as_of: date | None = None) -> AsBuilt:
 def _photo(model_dir: Path, entry: dict) -> np.ndarray | None:
     for p in (model_dir / "images" / entry["image"], Path(entry.get("file") or "")):
         if p.is_file():
-            img = cv2.imread(str(p), cv2.IMREAD_COLOR)
+            # COLMAP's cameras are the stored pixels: an EXIF orientation is not applied
+            img = cv2.imread(str(p), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
             if img is not None:
                 return img
     return None
+
+
+def _write_points(path: Path, xyz: np.ndarray) -> None:
+    """A PLY of points (Open3D), or a valid empty one (Open3D writes none for 0 points)."""
+    if not len(xyz):
+        path.write_text("ply\nformat ascii 1.0\nelement vertex 0\nproperty double x\nproperty double y\n"
+                        "property double z\nend_header\n")
+        return
+    if not o3d.io.write_point_cloud(str(path), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz))):
+        raise OSError(f"{path}: could not be written")
+
+
+def _check_plan_near_photos(plan, al: PlanAlignment, model: AsBuilt, ifc_path: Path, max_m: float) -> None:
+    """InputError when the placed plan's bounding box is more than max_m from every camera."""
+    v = al.apply(np.concatenate([e.vertices for e in plan.elements]))
+    lo, hi = v.min(0), v.max(0)
+    centres = np.array([c.centre for c in model.cameras])
+    d = float(np.linalg.norm(np.maximum(np.maximum(lo - centres, centres - hi), 0), axis=1).min())
+    if d > max_m:
+        if al.method in ("transform", "pairs"):
+            raise InputError(f"{ifc_path}: the --transform file puts the plan {d / 1000:.1f} km from the nearest "
+                             "photo: check its matrix or point pairs")
+        raise InputError(f"{ifc_path}: its georeference ({al.method}) puts the plan {d / 1000:.1f} km from the "
+                         "nearest photo: give --transform (a 4×4 enu_from_plan, or plan/model point pairs)")
 
 
 def _write_mesh(path: Path, meshes: list[IfcElement], colours: np.ndarray) -> list[list[int]]:
@@ -163,13 +193,16 @@ def _write_mesh(path: Path, meshes: list[IfcElement], colours: np.ndarray) -> li
 
 def run_progress(model_dir: Path, ifc_path: Path, *, out_dir: Path | None = None, transform: Path | None = None,
                  schedule: Path | None = None, as_of: date | None = None, classes: tuple[str, ...] | None = None,
-                 options: StatusOptions = StatusOptions(), overlays: int = 6, refine: bool | None = None
-                 ) -> ProgressResult:
+                 options: StatusOptions = StatusOptions(), overlays: int = 6, refine: bool | None = None,
+                 max_plan_distance_m: float = 1000.0) -> ProgressResult:
     """Compare the plan at ifc_path with the as-built model at model_dir; see the module doc.
 
     refine: correct the plan's placement by ICP of the as-built points onto its surfaces (None:
-    unless the model was aligned to control points, which place it to centimetres; photo GPS
-    leaves metres).
+    unless the model was aligned to control points, which place it to centimetres, or
+    ``transform`` places the plan; photo GPS leaves metres).
+
+    A plan that its georeference puts more than ``max_plan_distance_m`` from every photo is an
+    InputError (a default site location, a wrong CRS): give ``transform`` then.
 
     classes: IFC classes to assess (subtypes included; default all). The rest of the plan still
     places the plan, hides what is behind it and holds its own points; it is just not reported.
@@ -195,6 +228,7 @@ def run_progress(model_dir: Path, ifc_path: Path, *, out_dir: Path | None = None
         raise InputError("the photos carry no capture date: give --as-of to read the schedule against")
     seconds["read"] = round(time.perf_counter() - t, 3)
     al = align_plan(plan, model.origin, transform=transform)
+    _check_plan_near_photos(plan, al, model, ifc_path, max_plan_distance_m)
     icp = None
     if refine is None:     # control points place a model to centimetres; photo GPS leaves metres
         refine = model.georegistration != "gcp" and transform is None
@@ -219,8 +253,7 @@ def run_progress(model_dir: Path, ifc_path: Path, *, out_dir: Path | None = None
     try:
         t = time.perf_counter()
         ranges = _write_mesh(work / "plan.ply", [meshes[i] for i in idx], colours[idx])
-        un = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(model.points[st.unplanned]))
-        o3d.io.write_point_cloud(str(work / "unplanned.ply"), un)
+        _write_points(work / "unplanned.ply", model.points[st.unplanned])
         scene, lut = plan_scene(meshes)
         cams = list(model.cameras)
         pixels = overlay.element_pixels(scene, lut, cams, len(meshes))
@@ -238,6 +271,10 @@ def run_progress(model_dir: Path, ifc_path: Path, *, out_dir: Path | None = None
                 logger.warning("%s: photo not found, no overlay", entry["image"])
                 continue
             if img.shape[:2] != (cam.height, cam.width):
+                if abs(img.shape[1] / img.shape[0] - cam.width / cam.height) > 0.01:
+                    logger.warning("%s: the photo is %d×%d but its camera %d×%d: no overlay", entry["image"],
+                                   img.shape[1], img.shape[0], cam.width, cam.height)
+                    continue
                 img = cv2.resize(img, (cam.width, cam.height), interpolation=cv2.INTER_AREA)
             intr = entry["intrinsics"]
             img = overlay.undistort(img, cam.K, intr.get("model", ""), list(intr.get("params", [])))
@@ -248,8 +285,9 @@ def run_progress(model_dir: Path, ifc_path: Path, *, out_dir: Path | None = None
                 snapshots[i] = png_snapshot(ov)
             if i not in picked:
                 continue
-            name = Path(entry["image"]).name.rsplit(".", 1)[0] + ".jpg"
-            cv2.imwrite(str(work / "overlays" / name), ov, [cv2.IMWRITE_JPEG_QUALITY, 88])
+            name = entry["image"].replace("/", "__").rsplit(".", 1)[0] + ".jpg"   # day1/P.jpg ≠ day2/P.jpg
+            if not cv2.imwrite(str(work / "overlays" / name), ov, [cv2.IMWRITE_JPEG_QUALITY, 88]):
+                raise OSError(f"{work / 'overlays' / name}: could not be written")
             written.append(f"overlays/{name}")
             tiles.append(cv2.resize(ov, (480, int(round(480 * ov.shape[0] / ov.shape[1])))))
         topics = progress_topics(list(st.elements), states, best_view, cams, np.linalg.inv(al.enu_from_plan),

@@ -20,6 +20,7 @@ not_observed    too little of it seen to tell        yellow
 from __future__ import annotations
 
 import csv
+import io
 from datetime import date
 from pathlib import Path
 
@@ -39,7 +40,7 @@ def read_schedule(path: Path, plan: IfcPlan) -> dict[str, date]:
         text = path.read_text(encoding="utf-8-sig")
     except (OSError, UnicodeDecodeError) as e:
         raise FormatError(f"{path}: cannot read the schedule ({e})") from None
-    rows = csv.DictReader(text.splitlines())
+    rows = csv.DictReader(io.StringIO(text))
     cols = set(rows.fieldnames or [])
     if "planned_finish" not in cols or not ({"guid", "name"} & cols):
         raise FormatError(f"{path}: the schedule needs a header with planned_finish and guid or name, "
@@ -49,7 +50,8 @@ def read_schedule(path: Path, plan: IfcPlan) -> dict[str, date]:
     for e in plan.elements:
         by_name.setdefault(e.name, []).append(e.guid)
     out: dict[str, date] = {}
-    for line, row in enumerate(rows, start=2):
+    for row in rows:
+        line = rows.line_num
         try:
             d = date.fromisoformat((row.get("planned_finish") or "").strip())
         except ValueError:

@@ -79,3 +79,29 @@ def test_duplex_model_elements():
     assert plan.schema == "IFC2X3" and plan.map_conversion is None
     assert plan.site is not None and 41 < plan.site.lat_deg < 42 and -88 < plan.site.lon_deg < -87
     assert all(e.area_m2() > 0 for e in plan.elements)
+
+
+def test_ifc4x3_file_reads(tmp_path):
+    """IFC4X3 files name their schema IFC4X3_ADD2 inside: one wall written by ifcopenshell.api."""
+    import ifcopenshell.api as api
+
+    f = api.run("project.create_file", version="IFC4X3")
+    proj = api.run("root.create_entity", f, ifc_class="IfcProject", name="p")
+    api.run("unit.assign_unit", f)
+    ctx = api.run("context.add_context", f, context_type="Model")
+    body = api.run("context.add_context", f, context_type="Model", context_identifier="Body",
+                   target_view="MODEL_VIEW", parent=ctx)
+    site = api.run("root.create_entity", f, ifc_class="IfcSite", name="s")
+    api.run("aggregate.assign_object", f, relating_object=proj, products=[site])
+    storey = api.run("root.create_entity", f, ifc_class="IfcBuildingStorey", name="L0")
+    api.run("aggregate.assign_object", f, relating_object=site, products=[storey])
+    wall = api.run("root.create_entity", f, ifc_class="IfcWall", name="W")
+    api.run("spatial.assign_container", f, relating_structure=storey, products=[wall])
+    rep = api.run("geometry.add_wall_representation", f, context=body, length=5, height=3, thickness=0.2)
+    api.run("geometry.assign_representation", f, product=wall, representation=rep)
+    api.run("geometry.edit_object_placement", f, product=wall)
+    f.write(str(tmp_path / "w.ifc"))
+    plan = read_ifc(tmp_path / "w.ifc")
+    [w] = plan.elements
+    assert plan.schema == "IFC4X3" and w.is_a("IfcWall") and w.storey == "L0"
+    assert np.allclose(w.vertices.max(0) - w.vertices.min(0), [5, 0.2, 3], atol=1e-6)

@@ -87,6 +87,10 @@ def test_transform_files(world, tmp_path):
                             ({"pairs": [{"plan_m": [0, 0, 0], "enu_m": [0, 0, 0]}]}, FormatError, "at least 3"),
                             ({"pairs": [{"plan_m": [i, 0, 0], "enu_m": [i, 0, 0]} for i in range(3)]}, InputError,
                              "collinear"),
+                            ({"enu_from_plan": "identity"}, FormatError, "4×4"),
+                            ({"enu_from_plan": [[1, 0, 0, 0], [0, 1, 0], [0, 0, 1, 0], [0, 0, 0, 1]]}, FormatError, "4×4"),
+                            ({"enu_from_plan": [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0.1, 0, 0, 2]]},
+                             FormatError, r"last row \[0, 0, 0, 1\]"),
                             ({"pairs": [{"plan": [0, 0, 0]}] * 3}, FormatError, "plan_m")]:
         f.write_text(json.dumps(doc))
         with pytest.raises(err, match=match):
@@ -154,6 +158,8 @@ def test_schedule_file_and_states(world, tmp_path):
     f.write_text("name,planned_finish\nB1 roof,2026-01-02\n")
     assert read_schedule(f, plan) == {byname["B1 roof"]: date(2026, 1, 2)}
     for text, match in [("guid,planned_finish\nnope,2026-01-01\n", r"s.csv:2: no element with GlobalId"),
+                        (f"guid,planned_finish\n\n{byname['B1 roof']},2026-01-01\n\nnope,2026-01-01\n",
+                         r"s.csv:5: no element"),          # the file's own line, blank lines counted
                         ("name,planned_finish\nB1 roof,soon\n", r"s.csv:2: planned_finish 'soon' is not a date"),
                         ("what,when\n", "needs a header")]:
         f.write_text(text)
@@ -164,3 +170,22 @@ def test_schedule_file_and_states(world, tmp_path):
             progress_state("not_built", date(2026, 5, 1), d), progress_state("not_built", date(2026, 6, 1), d),
             progress_state("not_observed", date(2026, 5, 1), d), progress_state("not_built", None, d)] == [
         "on_schedule", "ahead", "behind", "not_due", "not_observed", "not_built"]
+
+
+def test_site_reference_is_read_in_the_project_frame(world):
+    """RefLatitude/RefLongitude sit at the site's placement origin; TrueNorth is a project-frame
+    direction, so a rotated site placement must not turn the plan."""
+    plan = dataclasses.replace(world["plan"], map_conversion=None)
+    o = EnuOrigin(*ORIGIN)
+    c, s = np.cos(np.radians(30)), np.sin(np.radians(30))
+    P = np.array([[c, -s, 0, 4.0], [s, c, 0, -3.0], [0, 0, 1, 0], [0, 0, 0, 1]])   # project from site
+    rotated = dataclasses.replace(plan, site=dataclasses.replace(plan.site, placement=P))
+    a0, a1 = align_plan(plan, o), align_plan(rotated, o)
+    # the same project point is 10 m east of the reference point in both, wherever the site sits
+    assert np.allclose(a1.apply(np.array([[14.0, -3.0, 0.0]])), a0.apply(np.array([[10.0, 0.0, 0.0]])), atol=1e-3)
+
+
+def test_icp_is_not_tried_on_a_plan_nobody_sees(world):
+    r = refine_icp(np.zeros((0, 3)), np.zeros((0, 3)), world["points"])
+    assert not r.accepted and np.allclose(r.plan_fix, np.eye(4)) and "not tried" in r.note
+    assert r.to_dict()["rms_before_m"] is None

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import re
 
 import numpy as np
 import pytest
@@ -99,6 +100,18 @@ def test_bad_input_leaves_outputs_alone(site, tmp_path, capsys):
     assert main(["progress", str(tmp_path), str(site["plan"])]) == 2
     assert "not a sitelens model folder" in capsys.readouterr().err
     assert main(["progress", str(site["model"]), str(site["plan"]), "--out", str(out), "--tolerance-m", "0"]) == 2
+    # --out that is not a progress folder (the model itself, a file) is never replaced
+    capsys.readouterr()
+    assert main(["progress", str(site["model"]), str(site["plan"]), "--out", str(site["model"])]) == 2
+    assert "is not a sitelens progress folder" in capsys.readouterr().err
+    assert (site["model"] / "sparse" / "images.bin").is_file()
+    # a plan its placement puts far from every photo: told so, not assessed as 'not observed'
+    far = tmp_path / "far.json"
+    far.write_text(json.dumps({"enu_from_plan": [[1, 0, 0, 5000], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]}))
+    assert main(["progress", str(site["model"]), str(site["plan"]), "--out", str(tmp_path / "q"),
+                 "--transform", str(far), "--refine"]) == 2
+    assert re.search(r"the --transform file puts the plan \d+\.\d km from the nearest photo", capsys.readouterr().err)
+    assert not (tmp_path / "q").exists()
 
 
 def test_classes_pick_what_is_reported_not_what_the_plan_is(site, tmp_path):
