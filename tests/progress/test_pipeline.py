@@ -19,7 +19,7 @@ def site(tmp_path_factory):
     from sitelens.synth.photos import write_photo_site
 
     root = tmp_path_factory.mktemp("progress")
-    s = write_photo_site(root / "site", seed=2, n_views=30, width=640, height=480)
+    write_photo_site(root / "site", seed=2, n_views=30, width=640, height=480)
     m = reconstruct(root / "site" / "images", root / "model", SfmOptions(max_num_features=2000, seed=1))
     assert m.report["georegistration"]["method"] == "gps"
     return {"root": root, "plan": root / "site" / "plan.ifc", "schedule": root / "site" / "schedule.csv",
