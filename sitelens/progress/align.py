@@ -164,8 +164,9 @@ def align_plan(plan: IfcPlan, origin: EnuOrigin | None, *, transform: Path | Non
 
 @dataclass(frozen=True)
 class IcpRefinement:
-    """A similarity correction ``plan_fix`` (4, 4, model frame → model frame) applied to the placed
-    plan, from ICP of the as-built points onto the plan's surfaces; rms of the point-to-surface
+    """A similarity correction ``plan_fix`` (4, 4, plan frame → plan frame: model_from_plan
+    becomes model_from_plan @ plan_fix), from ICP of the as-built points, taken into the plan's
+    frame, onto the plan's surfaces; rms of the point-to-surface
     distance (metres, points within the last correspondence distance) before and after; ``scale``:
     plan size / as-built size (a GPS-aligned model's scale is only as good as its GPS)."""
 
@@ -191,8 +192,8 @@ def refine_icp(surface_xyz: np.ndarray, surface_normals: np.ndarray, points: np.
                coarse_m: tuple[float, ...] = (2.0, 1.0), fine_m: tuple[float, ...] = (1.0, 0.5, 0.25),
                max_shift_m: float = 5.0, max_rotation_deg: float = 10.0, max_scale_change: float = 0.1,
                min_samples: int = 50) -> IcpRefinement:
-    """ICP (Open3D) of the as-built points onto samples of the plan's surfaces, both in the model
-    frame: rigid point-to-plane with a Tukey loss over ``coarse_m`` correspondence distances,
+    """ICP (Open3D) of the as-built points onto samples of the plan's surfaces, both in the plan's
+    frame (metres, z up): rigid point-to-plane with a Tukey loss over ``coarse_m`` correspondence distances,
     then point-to-point with scale over ``fine_m`` (it holds on to edges and corners; a last
     point-to-plane stage let the plan slide up and down its walls, 0.43 against 0.29 m of height
     error on a GPS-aligned synthetic model). What the photos' GPS leaves (a metre of

@@ -20,7 +20,7 @@ ISSUE_STATES = ("behind", "not_built")     # not_built: no schedule date, and no
 
 def perspective_in_plan(cam: ViewCamera, plan_from_model: np.ndarray) -> PerspectiveView:
     """A photo's camera as a BCF perspective view in the plan's frame (plan_from_model: 4 × 4
-    similarity from the as-built frame)."""
+    similarity from the camera's frame; the identity when the camera is in the plan's frame)."""
     A = plan_from_model[:3, :3]
     Rw = cam.R.T                                  # world from camera: columns are the camera axes
     pos = A @ cam.centre + plan_from_model[:3, 3]

@@ -2,7 +2,7 @@
 ray-cast (Open3D) through a registered photo's camera, filled with its progress colour at
 ``alpha`` over the undistorted photo, with its outline.
 
-Cameras are :class:`sitelens.progress.status.ViewCamera` (pinhole, as-built frame); the photo is
+Cameras are :class:`sitelens.progress.status.ViewCamera` (pinhole, in the plan meshes' frame); the photo is
 undistorted first with the model's radial coefficients (COLMAP SIMPLE_RADIAL / RADIAL / OPENCV),
 so that the pinhole projection and the photo agree.
 """

@@ -157,17 +157,29 @@ def _write_points(path: Path, xyz: np.ndarray) -> None:
         raise OSError(f"{path}: could not be written")
 
 
-def _check_plan_near_photos(plan, al: PlanAlignment, model: AsBuilt, ifc_path: Path, max_m: float) -> None:
-    """InputError when the placed plan's bounding box is more than max_m from every camera."""
-    v = al.apply(np.concatenate([e.vertices for e in plan.elements]))
+def in_plan_frame(model: AsBuilt, model_from_plan: np.ndarray) -> tuple[np.ndarray, list[ViewCamera]]:
+    """The as-built points (N, 3) and cameras mapped into the plan's frame by the inverse of
+    the similarity model_from_plan (4, 4; a scale is allowed). A camera keeps its intrinsics:
+    x_cam = R (s Q x_plan + u) + t is the same ray as R Q x_plan + (R u + t) / s."""
+    P = np.linalg.inv(model_from_plan)
+    pts = model.points @ P[:3, :3].T + P[:3, 3]
+    s = float(np.cbrt(np.linalg.det(model_from_plan[:3, :3])))
+    Q, u = model_from_plan[:3, :3] / s, model_from_plan[:3, 3]
+    cams = [dataclasses.replace(c, R=c.R @ Q, t=(c.R @ u + c.t) / s) for c in model.cameras]
+    return pts, cams
+
+
+def _check_plan_near_photos(plan, cams: list[ViewCamera], ifc_path: Path, method: str, max_m: float) -> None:
+    """InputError when the plan's bounding box is more than max_m from every camera (plan frame)."""
+    v = np.concatenate([e.vertices for e in plan.elements])
     lo, hi = v.min(0), v.max(0)
-    centres = np.array([c.centre for c in model.cameras])
+    centres = np.array([c.centre for c in cams])
     d = float(np.linalg.norm(np.maximum(np.maximum(lo - centres, centres - hi), 0), axis=1).min())
     if d > max_m:
-        if al.method in ("transform", "pairs"):
+        if method in ("transform", "pairs"):
             raise InputError(f"{ifc_path}: the --transform file puts the plan {d / 1000:.1f} km from the nearest "
                              "photo: check its matrix or point pairs")
-        raise InputError(f"{ifc_path}: its georeference ({al.method}) puts the plan {d / 1000:.1f} km from the "
+        raise InputError(f"{ifc_path}: its georeference ({method}) puts the plan {d / 1000:.1f} km from the "
                          "nearest photo: give --transform (a 4×4 enu_from_plan, or plan/model point pairs)")
 
 
@@ -228,21 +240,24 @@ def run_progress(model_dir: Path, ifc_path: Path, *, out_dir: Path | None = None
         raise InputError("the photos carry no capture date: give --as-of to read the schedule against")
     seconds["read"] = round(time.perf_counter() - t, 3)
     al = align_plan(plan, model.origin, transform=transform)
-    _check_plan_near_photos(plan, al, model, ifc_path, max_plan_distance_m)
+    # the comparison runs in the plan's frame (metres, z up), whatever the model's frame is (an
+    # SfM frame placed by --transform has neither): the as-built points and cameras go to it
+    points, cams = in_plan_frame(model, al.enu_from_plan)
+    _check_plan_near_photos(plan, cams, ifc_path, al.method, max_plan_distance_m)
     icp = None
     if refine is None:     # control points place a model to centimetres; photo GPS leaves metres
         refine = model.georegistration != "gcp" and transform is None
     if refine:
         t = time.perf_counter()
-        placed = [dataclasses.replace(e, vertices=al.apply(e.vertices)) for e in plan.elements]
-        icp = refine_icp(*observed_surface(placed, list(model.cameras), options), model.points)
+        icp = refine_icp(*observed_surface(list(plan.elements), cams, options), points)
         if icp.accepted:
-            al = PlanAlignment(icp.plan_fix @ al.enu_from_plan, al.method + "+icp", al.residuals_m,
+            al = PlanAlignment(al.enu_from_plan @ icp.plan_fix, al.method + "+icp", al.residuals_m,
                                al.linearisation_m, (al.note + "; " if al.note else "") + "refined by ICP")
+            points, cams = in_plan_frame(model, al.enu_from_plan)
         seconds["icp"] = round(time.perf_counter() - t, 3)
-    meshes = [dataclasses.replace(e, vertices=al.apply(e.vertices)) for e in plan.elements]
+    meshes = list(plan.elements)
     t = time.perf_counter()
-    st = element_status(meshes, model.points, list(model.cameras), options)
+    st = element_status(meshes, points, cams, options)
     seconds["status"] = round(time.perf_counter() - t, 3)
     states = [progress_state(e.status, due.get(e.guid), as_of) if sel[i] else "not_assessed"
               for i, e in enumerate(st.elements)]
@@ -252,10 +267,11 @@ def run_progress(model_dir: Path, ifc_path: Path, *, out_dir: Path | None = None
     work = work_dir(out_dir)
     try:
         t = time.perf_counter()
-        ranges = _write_mesh(work / "plan.ply", [meshes[i] for i in idx], colours[idx])
+        # plan.ply lies in the model's frame, beside points.ply, for the viewer
+        ranges = _write_mesh(work / "plan.ply", [dataclasses.replace(meshes[i], vertices=al.apply(meshes[i].vertices))
+                                                 for i in idx], colours[idx])
         _write_points(work / "unplanned.ply", model.points[st.unplanned])
         scene, lut = plan_scene(meshes)
-        cams = list(model.cameras)
         pixels = overlay.element_pixels(scene, lut, cams, len(meshes))
         picked = overlay.pick_views(pixels[:, idx], overlays) if overlays > 0 else []
         best_view = {i: int(np.argmax(pixels[:, i])) for i, s in enumerate(states)
@@ -290,7 +306,7 @@ def run_progress(model_dir: Path, ifc_path: Path, *, out_dir: Path | None = None
                 raise OSError(f"{work / 'overlays' / name}: could not be written")
             written.append(f"overlays/{name}")
             tiles.append(cv2.resize(ov, (480, int(round(480 * ov.shape[0] / ov.shape[1])))))
-        topics = progress_topics(list(st.elements), states, best_view, cams, np.linalg.inv(al.enu_from_plan),
+        topics = progress_topics(list(st.elements), states, best_view, cams, np.eye(4),
                                  snapshots, colours, {g: d.isoformat() for g, d in due.items()})
         if topics:
             (work / "issues.bcfzip").write_bytes(issues_bcfzip(topics, plan.project or plan.path.stem,

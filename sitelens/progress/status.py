@@ -1,7 +1,7 @@
 """Per-element progress from an as-built point cloud and the cameras that made it (D4AR-style).
 
-For each planned element (an :class:`~sitelens.io.ifc.IfcElement` whose mesh has been placed in
-the as-built model's frame, metres):
+For each planned element (an :class:`~sitelens.io.ifc.IfcElement`), with the as-built points and
+cameras in one metric, z-up frame (the pipeline uses the plan's own, ``pipeline.in_plan_frame``):
 
 - **points**: as-built points within ``tolerance_m`` of the plan whose nearest planned surface
   is this element's (Open3D ``RaycastingScene.compute_closest_points`` over all elements) and
@@ -46,7 +46,7 @@ STATUSES = ("built", "not_built", "not_observed")
 @dataclass(frozen=True)
 class ViewCamera:
     """A registered photo: pinhole K (3, 3) pixels, image size, R_cam_from_world (3, 3) and
-    t_cam_from_world (3,) in the as-built frame (OpenCV axes: x right, y down, z forward)."""
+    t_cam_from_world (3,) in the frame of the comparison (OpenCV axes: x right, y down, z forward)."""
 
     name: str
     K: np.ndarray

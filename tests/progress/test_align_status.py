@@ -189,3 +189,26 @@ def test_icp_is_not_tried_on_a_plan_nobody_sees(world):
     r = refine_icp(np.zeros((0, 3)), np.zeros((0, 3)), world["points"])
     assert not r.accepted and np.allclose(r.plan_fix, np.eye(4)) and "not tried" in r.note
     assert r.to_dict()["rms_before_m"] is None
+
+
+def test_status_is_the_same_in_any_model_frame(world):
+    """An SfM-frame model (scaled ×0.1, turned on its side, moved) placed by its similarity gives
+    the statuses of the metric, z-up one: the comparison runs in the plan's frame."""
+    import dataclasses as dc
+
+    from sitelens.progress.pipeline import AsBuilt, in_plan_frame
+    from scipy.spatial.transform import Rotation
+
+    ref = element_status(_meshes(world["plan"]), world["points"], world["cams"])
+    s, Q, u = 0.1, Rotation.from_euler("xz", [90, 40], degrees=True).as_matrix(), np.array([3.0, -7.0, 2.0])
+    model_from_plan = np.eye(4)
+    model_from_plan[:3, :3], model_from_plan[:3, 3] = s * Q, u
+    pts = world["points"] @ (s * Q).T + u
+    # cameras of the same photos in the model frame: x_cam ∝ R x_plan + t  ⇒  R Qᵀ, s t − R Qᵀ u
+    cams = [dc.replace(c, R=c.R @ Q.T, t=s * c.t - c.R @ Q.T @ u) for c in world["cams"]]
+    m = AsBuilt("sfm", None, pts, tuple(cams), (), None, "none")
+    p2, c2 = in_plan_frame(m, model_from_plan)
+    assert np.allclose(p2, world["points"], atol=1e-9)
+    assert max(np.abs(a.R - b.R).max() + np.abs(a.t - b.t).max() for a, b in zip(c2, world["cams"])) < 1e-9
+    r = element_status(_meshes(world["plan"]), p2, c2)
+    assert [e.status for e in r.elements] == [e.status for e in ref.elements]
