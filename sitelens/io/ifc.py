@@ -20,7 +20,7 @@ from __future__ import annotations
 import logging
 import math
 import multiprocessing
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -98,6 +98,8 @@ class IfcPlan:
     site: SiteReference | None
     skipped: dict[str, int]          # IFC class → elements left out (class filter, or no body geometry)
     length_unit_m: float = 1.0       # the file's length unit in metres (meshes are already in metres)
+    parts: dict[str, tuple[str, ...]] = field(default_factory=dict)   # aggregate GlobalId → its parts' (a roof → its slabs)
+    without_geometry: dict[str, str] = field(default_factory=dict)    # GlobalId → class, elements not read
 
     def select(self, classes: tuple[str, ...] | None) -> np.ndarray:
         """(E,) bool: the elements of any of those IFC classes (subtypes included); all when None."""
@@ -249,7 +251,23 @@ def read_ifc(path: Path, *, classes: tuple[str, ...] | None = None, threads: int
         elements.append(IfcElement(str(e.GlobalId), e.is_a(), str(e.Name or ""), _storey(e), v, fc, types_of(e.is_a())))
     if not elements:
         raise InputError(f"{path}: none of its {len(wanted)} elements has triangulable body geometry")
+    # aggregates (IfcRoof, IfcStair, IfcCurtainWall…) often carry no body of their own: a 4D
+    # schedule that names one means its parts
+    import ifcopenshell.util.element as ue
+
+    have = {e.guid for e in elements}
+    parts: dict[str, tuple[str, ...]] = {}
+    without: dict[str, str] = {}
+    for e in f.by_type("IfcElement"):
+        g = str(e.GlobalId)
+        if g in have:
+            continue
+        kids = tuple(str(k.GlobalId) for k in ue.get_decomposition(e) if str(k.GlobalId) in have)
+        if kids:
+            parts[g] = kids
+        else:
+            without[g] = e.is_a()
     unit = float(ifcopenshell.util.unit.calculate_unit_scale(f))
     proj = f.by_type("IfcProject")
     return IfcPlan(path, f.schema, str(proj[0].Name or "") if proj else "", tuple(elements), _map_conversion(f),
-                   _site_reference(f, unit), skipped, unit)
+                   _site_reference(f, unit), skipped, unit, parts, without)

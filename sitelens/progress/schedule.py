@@ -59,7 +59,13 @@ def read_schedule(path: Path, plan: IfcPlan) -> dict[str, date]:
                               "(YYYY-MM-DD)") from None
         g, n = (row.get("guid") or "").strip(), (row.get("name") or "").strip()
         if g:
+            if g in plan.parts:                 # an aggregate (a roof, a stair): its parts
+                out.update({p: d for p in plan.parts[g]})
+                continue
             if g not in guids:
+                if g in plan.without_geometry:
+                    raise FormatError(f"{path}:{line}: GlobalId {g!r} is an {plan.without_geometry[g]} with no body "
+                                      f"geometry and no parts in {plan.path.name}: nothing to compare")
                 raise FormatError(f"{path}:{line}: no element with GlobalId {g!r} in {plan.path.name}")
             out[g] = d
         elif n:

@@ -65,7 +65,7 @@ def test_class_filter_and_bad_files(plan_file, tmp_path):
         read_ifc(tmp_path / "none.ifc")
 
 
-def test_duplex_model_elements():
+def test_duplex_model_elements(tmp_path):
     p = DATA / "ifc_models" / "duplex.ifc"
     if not p.is_file():
         pytest.skip(f"{p} not found")
@@ -79,6 +79,18 @@ def test_duplex_model_elements():
     assert plan.schema == "IFC2X3" and plan.map_conversion is None
     assert plan.site is not None and 41 < plan.site.lat_deg < 42 and -88 < plan.site.lon_deg < -87
     assert all(e.area_m2() > 0 for e in plan.elements)
+    # the roof is an IfcRoof aggregate without a body of its own: a schedule row naming it means its slabs
+    from sitelens.progress.schedule import read_schedule
+
+    roof = "0jf0rYHfX3RAB3bSIRjmxl"
+    assert roof in plan.parts and all(g in {e.guid for e in plan.elements} for g in plan.parts[roof])
+    sched = tmp_path / "s.csv"
+    sched.write_text(f"guid,planned_finish\n{roof},2026-03-01\n")
+    assert set(read_schedule(sched, plan)) == set(plan.parts[roof])
+    opening = next(g for g, c in plan.without_geometry.items() if c == "IfcOpeningElement")
+    sched.write_text(f"guid,planned_finish\n{opening},2026-03-01\n")
+    with pytest.raises(FormatError, match="s.csv:2: GlobalId .* is an IfcOpeningElement with no body geometry"):
+        read_schedule(sched, plan)
 
 
 def test_ifc4x3_file_reads(tmp_path):
