@@ -24,9 +24,12 @@ def _progress(args: argparse.Namespace) -> int:
         raise InputError(f"--tolerance-m: must be > 0, got {args.tolerance_m}")
     if args.overlays < 0:
         raise InputError(f"--overlays: must be ≥ 0, got {args.overlays}")
+    if not args.max_range_m > 0:
+        raise InputError(f"--max-range-m: must be > 0, got {args.max_range_m}")
     classes = tuple(c.strip() for c in args.classes.split(",") if c.strip()) if args.classes else None
     res = run_progress(args.model, args.plan, out_dir=args.out, transform=args.transform, schedule=args.schedule,
-                       as_of=args.as_of, classes=classes, options=StatusOptions(tolerance_m=args.tolerance_m),
+                       as_of=args.as_of, classes=classes, options=StatusOptions(tolerance_m=args.tolerance_m,
+                                                                                 max_range_m=args.max_range_m),
                        overlays=args.overlays, refine=args.refine)
     r = res.report
     if args.json:
@@ -66,6 +69,8 @@ def add_commands(sub: argparse._SubParsersAction, synth_sub: argparse._SubParser
     p.add_argument("--classes", help="IFC classes to assess, comma-separated (default: every physical element)")
     p.add_argument("--tolerance-m", type=float, default=0.2, help="as-built point to plan surface distance (m)")
     p.add_argument("--overlays", type=int, default=6, help="photos to draw the plan over")
+    p.add_argument("--max-range-m", type=float, default=80.0,
+                   help="farthest a photo counts as seeing a surface (m, plan frame; raise it for drone photos)")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--refine", dest="refine", action="store_true", default=None,
                    help="correct the plan's placement by ICP (default: unless the model is aligned to control "

@@ -107,19 +107,17 @@ class IfcPlan:
             return np.ones(len(self.elements), bool)
         return np.array([any(e.is_a(c) for c in classes) for e in self.elements], bool)
 
-    def element(self, guid: str) -> IfcElement:
-        for e in self.elements:
-            if e.guid == guid:
-                return e
-        raise KeyError(guid)
-
 
 def _dms(v) -> float | None:
-    """IfcCompoundPlaneAngleMeasure (deg, min, s, millionths of s; all of one sign) → degrees."""
+    """IfcCompoundPlaneAngleMeasure (deg, min, s, millionths of s) → degrees. The parts should
+    share one sign; where an exporter signs only the first non-zero one (−87, 38, 21), that sign
+    is the whole angle's."""
     if v is None:
         return None
-    parts = list(v) + [0] * (4 - len(v))
-    return float(parts[0] + parts[1] / 60.0 + parts[2] / 3600.0 + parts[3] / 3.6e9)
+    parts = [float(x) for x in list(v) + [0] * (4 - len(v))]
+    sign = next((-1.0 if x < 0 else 1.0 for x in parts if x != 0), 1.0)
+    a = [abs(x) for x in parts]
+    return sign * (a[0] + a[1] / 60.0 + a[2] / 3600.0 + a[3] / 3.6e9)
 
 
 def _site_reference(f, unit_scale: float) -> SiteReference | None:
@@ -185,7 +183,7 @@ def read_ifc(path: Path, *, classes: tuple[str, ...] | None = None, threads: int
         raise InputError(f"{path}: no such IFC file")
     with open(path, "rb") as fh:
         head = fh.read(64)
-        fh.seek(max(0, path.stat().st_size - 256))
+        fh.seek(max(0, path.stat().st_size - 65536))   # trailing comments or blank lines may follow
         tail = fh.read()
     if b"ISO-10303-21" not in head:
         raise FormatError(f"{path}: not an IFC (STEP ISO-10303-21) file")

@@ -166,8 +166,8 @@ def align_plan(plan: IfcPlan, origin: EnuOrigin | None, *, transform: Path | Non
 class IcpRefinement:
     """A similarity correction ``plan_fix`` (4, 4, plan frame → plan frame: model_from_plan
     becomes model_from_plan @ plan_fix), from ICP of the as-built points, taken into the plan's
-    frame, onto the plan's surfaces; rms of the point-to-surface
-    distance (metres, points within the last correspondence distance) before and after; ``scale``:
+    frame, onto the plan's surfaces; rms of the distance from the points to the nearest surface
+    sample (Open3D's evaluation; metres, points within the last correspondence distance) before and after; ``scale``:
     plan size / as-built size (a GPS-aligned model's scale is only as good as its GPS)."""
 
     plan_fix: np.ndarray

@@ -108,7 +108,8 @@ def read_model(model_dir: Path, as_of: date | None = None) -> AsBuilt:
         raise SiteError(f"{cj}: the model has no registered photo")
     later = [e for e in entries if as_of is not None and _day(e) is not None and _day(e) > as_of]
     if later:
-        entries = [e for e in entries if e not in later]
+        late = {e["image"] for e in later}
+        entries = [e for e in entries if e["image"] not in late]
         if not entries:
             raise SiteError(f"{model_dir}: no photo of the model was taken on or before {as_of}")
         pts = _points_seen_by(model_dir, {e["image"] for e in entries})
@@ -319,7 +320,8 @@ def run_progress(model_dir: Path, ifc_path: Path, *, out_dir: Path | None = None
                 tiles.append(np.full_like(tiles[0], 255))
             rows = [np.hstack(tiles[k:k + 3]) for k in range(0, len(tiles), 3)]
             sheet = np.vstack(rows + [overlay.legend(rows[0].shape[1], bar_items)])
-            cv2.imwrite(str(work / "progress.png"), sheet)
+            if not cv2.imwrite(str(work / "progress.png"), sheet):
+                raise OSError(f"{work / 'progress.png'}: could not be written")
         seconds["outputs"] = round(time.perf_counter() - t, 3)
 
         elements = []

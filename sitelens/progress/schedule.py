@@ -33,8 +33,9 @@ COLOURS: dict[str, tuple[int, int, int]] = {
 
 
 def read_schedule(path: Path, plan: IfcPlan) -> dict[str, date]:
-    """GlobalId → planned finish date. FormatError naming the file and line for a bad row or
-    an element the plan does not have."""
+    """GlobalId → planned finish date. A row may name an aggregate (an IfcRoof): its parts get
+    the date. FormatError naming the file and line for a bad row or an element the plan does not
+    have, and for a schedule that lists nothing."""
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8-sig")
@@ -75,6 +76,8 @@ def read_schedule(path: Path, plan: IfcPlan) -> dict[str, date]:
                 out[g] = d
         else:
             raise FormatError(f"{path}:{line}: the row names no guid and no name")
+    if not out:
+        raise FormatError(f"{path}: the schedule lists no element")
     return out
 
 

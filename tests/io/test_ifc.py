@@ -117,3 +117,11 @@ def test_ifc4x3_file_reads(tmp_path):
     [w] = plan.elements
     assert plan.schema == "IFC4X3" and w.is_a("IfcWall") and w.storey == "L0"
     assert np.allclose(w.vertices.max(0) - w.vertices.min(0), [5, 0.2, 3], atol=1e-6)
+
+
+def test_compound_angles_take_the_sign_of_the_first_part():
+    from sitelens.io.ifc import _dms
+
+    assert _dms((-87, -38, -21)) == pytest.approx(-(87 + 38 / 60 + 21 / 3600))
+    assert _dms((-87, 38, 21)) == pytest.approx(-(87 + 38 / 60 + 21 / 3600))    # exporters that sign only the degrees
+    assert _dms((0, -30, 0)) == pytest.approx(-0.5) and _dms(None) is None

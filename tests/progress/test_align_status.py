@@ -161,7 +161,8 @@ def test_schedule_file_and_states(world, tmp_path):
                         (f"guid,planned_finish\n\n{byname['B1 roof']},2026-01-01\n\nnope,2026-01-01\n",
                          r"s.csv:5: no element"),          # the file's own line, blank lines counted
                         ("name,planned_finish\nB1 roof,soon\n", r"s.csv:2: planned_finish 'soon' is not a date"),
-                        ("what,when\n", "needs a header")]:
+                        ("what,when\n", "needs a header"),
+                        ("guid,planned_finish\n", "lists no element")]:
         f.write_text(text)
         with pytest.raises(FormatError, match=match):
             read_schedule(f, plan)
