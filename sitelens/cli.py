@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
 import sys
 
 from sitelens import __version__
@@ -35,6 +36,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     level = logging.WARNING - 10 * min(args.verbose, 2)
+    # COLMAP's own log (glog, read when pycolmap loads): errors only by default, its warnings
+    # with -v, everything with -vv; GLOG_minloglevel set by the user wins
+    os.environ.setdefault("GLOG_minloglevel", str(max(0, 2 - args.verbose)))
     logging.basicConfig(level=level, stream=sys.stderr, format="%(levelname)s %(name)s: %(message)s")
     try:
         return int(args.func(args) or 0)
