@@ -23,9 +23,9 @@ import pycolmap
 
 from sitelens.errors import FormatError, InputError, SiteError
 from sitelens.io.exif import IMAGE_SUFFIXES, PhotoMeta, read_photo_meta
+from sitelens.jsonio import read_json
 from sitelens.reconstruct import export, sfm
 from sitelens.reconstruct.georegister import EnuOrigin
-from sitelens.jsonio import read_json
 from sitelens.reconstruct.pipeline import MODEL_FILES, peak_memory_mb, replace_dir, work_dir
 
 logger = logging.getLogger(__name__)
@@ -176,7 +176,7 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         db_path, image_dir = work / "database.db", work / "images"
 
         t = time.perf_counter()
-        _read_sparse(model_dir, work / "sparse")
+        rec = _read_sparse(model_dir, work / "sparse")
         db = pycolmap.Database.open(str(db_path))
         taken = {i.name for i in db.read_all_images()}
         db.close()
@@ -247,7 +247,6 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         seconds["extract"] = round(time.perf_counter() - t, 3)
 
         t = time.perf_counter()
-        rec = _read_sparse(model_dir, work / "sparse")
         db = pycolmap.Database.open(str(db_path))
         ids = {i.name: i.image_id for i in db.read_all_images()}
         db.close()

@@ -50,9 +50,9 @@ import pycolmap
 
 from sitelens.errors import FormatError, InputError
 from sitelens.jsonio import read_json
-from sitelens.reconstruct.sfm import model_image_name
 from sitelens.reconstruct.georegister import (EnuOrigin, GeoRegistration, align_similarity, none_registration,
                                               origin_from_fixes)
+from sitelens.reconstruct.sfm import model_image_name
 
 logger = logging.getLogger(__name__)
 
