@@ -17,7 +17,11 @@ cameras in one metric, z-up frame (the pipeline uses the plan's own, ``pipeline.
 - **expected points** = the site's own density (median points per visible m² over the
   elements that clearly have points) × the element's visible area.
 
-Status: ``built`` when points ≥ ``min_points`` and ≥ ``built_fraction`` × expected;
+- **height reach** (elements at least ``tall_m`` tall: walls, columns): how high its points
+  reach over how high it is seen (90th percentiles of the height above its foot).
+
+Status: ``built`` when points ≥ ``min_points`` and ≥ ``built_fraction`` × expected, and, for a
+tall element, its points reach ≥ ``min_height_reach`` of its seen height;
 ``not_built`` when it is not built by that rule although ≥ ``min_expected`` points were expected
 (it was well seen, and nothing stood there); ``not_observed`` otherwise (too little of it was
 seen to tell). Built elements are told by points lying on their surfaces at all, not by a full
@@ -26,8 +30,10 @@ while an element that is not there gets next to none. On the synthetic site (two
 sizes, GPS only and with control points) the evidence was ≥ 0.09 for built elements (the lowest:
 a wall behind the scaffold) and ≤ 0.02 for elements not built, but up to 0.13 on a GPS-only
 model whose plan still stood 0.28 m too low after ICP (a storey not built, right above built walls).
-Hence ``built_fraction`` 0.05: where the plan is only loosely placed it errs towards built, not
-where temporary works hide what is there. A blank built wall
+Hence ``built_fraction`` 0.05: where temporary works hide what is there it still says built.
+The storey that was not built right above built walls is told by the height reach instead:
+its few points all lie in its lowest fifth (reach ≤ 0.19 on that model), while every built wall
+of three synthetic seeds, GPS only, reached ≥ 0.75 (``benchmarks/progress.py``); hence 0.35. A blank built wall
 can still read as not built; the evidence ratio (points / expected) is reported beside the status.
 """
 from __future__ import annotations
@@ -72,6 +78,8 @@ class StatusOptions:
     min_points: int = 5
     built_fraction: float = 0.05
     min_expected: float = 20.0
+    min_height_reach: float = 0.35     # tall elements: points must reach this share of the seen height
+    tall_m: float = 1.0                # elements at least this tall are held to min_height_reach
 
 
 @dataclass(frozen=True)
@@ -88,6 +96,7 @@ class ElementStatus:
     visible_area_m2: float
     expected_points: float | None
     evidence: float | None          # points / expected (None when the density is unknown)
+    height_reach: float | None = None   # tall elements: how high its points reach / how high it is seen
 
     def to_dict(self) -> dict:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
@@ -229,6 +238,24 @@ def element_status(meshes: list[IfcElement], points: np.ndarray, cams: list[View
     sampled[sample_face] = True
     areas = np.array([m.area_m2() for m in meshes])
 
+    zmin = np.array([m.vertices[:, 2].min() for m in meshes])
+    height = np.array([m.vertices[:, 2].max() for m in meshes]) - zmin
+
+    def _height_reach(on: np.ndarray, seen: np.ndarray) -> list[float | None]:
+        """Tall elements (≥ tall_m): the 90th percentile of its points' height above its foot over
+        that of its seen surface samples. A wall whose points all lie in its lowest part (the top of
+        the built storey below, when the plan sits a few decimetres low) did not rise."""
+        out: list[float | None] = [None] * len(meshes)
+        for i in np.nonzero(height >= opts.tall_m)[0]:
+            zp = pts[on & (point_el == i), 2]
+            zs = S[(owner == i) & seen, 2]
+            if len(zp) < opts.min_points or len(zs) < opts.min_points:
+                continue
+            hs = float(np.percentile(zs, 90)) - zmin[i]
+            if hs > 0:
+                out[i] = float(np.clip((np.percentile(zp, 90) - zmin[i]) / hs, 0.0, 1.5))
+        return out
+
     def classify(occluders: np.ndarray) -> tuple[list[str], np.ndarray, np.ndarray, np.ndarray, float | None]:
         sc = scene if occluders.all() else plan_scene(meshes, occluders)[0]
         views = views_per_sample(S, N, cams, sc, opts)
@@ -245,29 +272,32 @@ def element_status(meshes: list[IfcElement], points: np.ndarray, cams: list[View
                 if vis_area[i] >= 1.0 and n_pts[i] >= 2 * opts.min_points]
         rho = float(np.median(dens)) if dens else None
         expected = vis_area * rho if rho is not None else np.full(len(meshes), np.nan)
+        reach = _height_reach(on, views >= opts.min_views)
         st = []
         for i in range(len(meshes)):
             built = n_pts[i] >= opts.min_points and (rho is None or n_pts[i] >= opts.built_fraction * expected[i])
+            built &= not (reach[i] is not None and reach[i] < opts.min_height_reach)
             if built:
                 st.append("built")
             elif rho is not None and expected[i] >= opts.min_expected:
                 st.append("not_built")
             else:
                 st.append("not_observed")
-        return st, n_pts, vis_area, expected, rho
+        return st, n_pts, vis_area, expected, rho, reach
+
 
     # what is not there hides nothing: classify once more without the elements that are clearly
     # absent (evidence under half the built threshold). Taking out a wall that is only doubtful
     # (hidden behind a scaffold, say) would open the building's inside to the cameras.
-    st, n_pts, vis_area, expected, rho = classify(everything)
+    st, n_pts, vis_area, expected, rho, reach = classify(everything)
     if rho is not None:
         gone = np.array([s == "not_built" and n_pts[i] < 0.5 * opts.built_fraction * expected[i]
                          for i, s in enumerate(st)])
         if gone.any() and not gone.all():
-            st, n_pts, vis_area, expected, rho = classify(~gone)
+            st, n_pts, vis_area, expected, rho, reach = classify(~gone)
     out = []
     for i, m in enumerate(meshes):
         e = None if rho is None else float(expected[i])
         out.append(ElementStatus(m.guid, m.ifc_class, m.name, m.storey, st[i], int(n_pts[i]), float(areas[i]),
-                                 float(vis_area[i]), e, None if not e else float(n_pts[i] / e)))
+                                 float(vis_area[i]), e, None if not e else float(n_pts[i] / e), reach[i]))
     return ProgressStatus(tuple(out), rho, opts, len(pts), point_el)

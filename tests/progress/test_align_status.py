@@ -213,3 +213,22 @@ def test_status_is_the_same_in_any_model_frame(world):
     assert max(np.abs(a.R - b.R).max() + np.abs(a.t - b.t).max() for a, b in zip(c2, world["cams"])) < 1e-9
     r = element_status(_meshes(world["plan"]), p2, c2)
     assert [e.status for e in r.elements] == [e.status for e in ref.elements]
+
+
+def test_a_storey_not_built_reads_not_built_when_the_plan_sits_low(world):
+    """With the plan 0.3 m too low (what GPS-only placement left on one seed), the top of the built
+    storey lies on the foot of the storey above, which was not built: its points reach no higher
+    than that band, and it reads not built; the built walls reach most of their height."""
+    T = np.eye(4)
+    T[2, 3] = -0.3
+    r = element_status(_meshes(world["plan"], T), world["points"], world["cams"])
+    truth = world["truth"]
+    assert [e.name for e in r.elements if e.status != "not_observed" and (e.status == "built") != truth[e.guid]] == []
+    upper = [e for e in r.elements if "level 2" in e.name and "wall" in e.name]
+    assert upper and all(e.status == "not_built" for e in upper)
+    assert any(e.points >= 5 for e in upper)                     # it has points: the reach decides
+    assert all(e.height_reach is None or e.height_reach < 0.35 for e in upper)
+    assert min(e.height_reach for e in r.elements if truth[e.guid] and e.height_reach is not None) > 0.6
+    # the rule off: the same plan reads the storey above as built
+    loose = element_status(_meshes(world["plan"], T), world["points"], world["cams"], StatusOptions(min_height_reach=0))
+    assert any(e.status == "built" for e in loose.elements if "level 2" in e.name and "wall" in e.name)
