@@ -153,10 +153,14 @@ def load_gcp(path: Path) -> GcpSet:
     return GcpSet(path, origin, points)
 
 
-def check_images(gcp: GcpSet, known_images: set[str]) -> None:
-    """InputError when a control point names a photo that is not in the set."""
+def check_images(gcp: GcpSet, known_images: set[str], unreadable: dict[str, str] | None = None) -> None:
+    """InputError when a control point names a photo that is not in the set (unreadable: name →
+    why, for photos of the folder that could not be read)."""
     for p in gcp.points:
         for name, _ in p.observations:
+            if name in (unreadable or {}):
+                raise InputError(f"{gcp.path}: point {p.name!r} names photo {name!r}, which cannot be read "
+                                 f"({unreadable[name]})")
             if name not in known_images:
                 raise InputError(f"{gcp.path}: point {p.name!r} names photo {name!r}, which is not among the photos")
 

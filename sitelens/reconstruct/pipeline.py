@@ -315,7 +315,7 @@ def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm
         gcp = None
         if gcp_path is not None:   # checked before the long stages
             gcp = load_gcp(gcp_path)
-            check_images(gcp, set(scan.names))
+            check_images(gcp, set(scan.names), {sfm.model_image_name(n): r for n, r in scan.rejected})
         image_dir = work / "images"
         sfm.link_images(scan, image_dir, names)
         stages.done()

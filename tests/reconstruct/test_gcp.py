@@ -50,8 +50,10 @@ def test_bad_files_name_the_field(tmp_path, doc, match):
 def test_unknown_photo_and_missing_file(tmp_path):
     g = load_gcp(_write(tmp_path, {"crs": "enu", "origin": {"lat_deg": 1, "lon_deg": 2, "alt_m": 3}, "points": [
         {"name": "A", "enu_m": [1, 2, 3], "observations": [{"image": "ghost.jpg", "px": [1, 2]}]}]}))
-    with pytest.raises(InputError, match="ghost.jpg"):
+    with pytest.raises(InputError, match="ghost.jpg.*not among the photos"):
         check_images(g, {"a.jpg"})
+    with pytest.raises(InputError, match=r"ghost.jpg', which cannot be read \(truncated\)"):
+        check_images(g, {"a.jpg"}, {"ghost.jpg": "truncated"})
     with pytest.raises(InputError, match="no such"):
         load_gcp(tmp_path / "none.json")
 
