@@ -67,6 +67,8 @@ def bench_seed(work: Path, seed: int, views: int, size: tuple[int, int]) -> dict
                                            truth)
         ev_b = [e["evidence"] for e in r["elements"] if built[e["guid"]] and e["evidence"] is not None]
         ev_n = [e["evidence"] for e in r["elements"] if not built[e["guid"]] and e["evidence"] is not None]
+        hr_b = [e["height_reach"] for e in r["elements"] if built[e["guid"]] and e.get("height_reach") is not None]
+        hr_n = [e["height_reach"] for e in r["elements"] if not built[e["guid"]] and e.get("height_reach") is not None]
         icp = r["alignment"]["icp"]
         out[kind] = {"images_registered": m.images_registered, "points": r["points_total"],
                      "placed_by": r["alignment"]["method"], "decided": len(decided), "wrong": wrong,
@@ -76,6 +78,8 @@ def bench_seed(work: Path, seed: int, views: int, size: tuple[int, int]) -> dict
                      "icp_scale": icp["scale"] if icp else None,
                      "evidence_built_min": round(min(ev_b), 3) if ev_b else None,
                      "evidence_not_built_max": round(max(ev_n), 3) if ev_n else None,
+                     "height_reach_built_min": round(min(hr_b), 3) if hr_b else None,
+                     "height_reach_not_built_max": round(max(hr_n), 3) if hr_n else None,
                      "sfm_seconds": round(sfm_s, 1), "progress_seconds": r["seconds"]}
     return out
 
@@ -122,7 +126,8 @@ def main() -> int:
                   f"{100 * r['correct_fraction_of_decided']:.0f}% right{' (wrong: ' + ', '.join(r['wrong']) + ')' if r['wrong'] else ''}; "
                   f"placed by {r['placed_by']}: plan {r['placement_error_georeference_m']:.2f} m off by the "
                   f"georeference, {r['placement_error_m']:.2f} m after; evidence built >= {r['evidence_built_min']}, "
-                  f"not built <= {r['evidence_not_built_max']}; progress {r['progress_seconds']['total']:.1f} s")
+                  f"not built <= {r['evidence_not_built_max']}; height reach built >= {r['height_reach_built_min']}, "
+                  f"not built <= {r['height_reach_not_built_max']}; progress {r['progress_seconds']['total']:.1f} s")
     return 0
 
 
