@@ -10,7 +10,7 @@ import pytest
 PKG = Path(__file__).resolve().parents[1] / "sitelens"
 
 LAYERS = [
-    {"errors", "jsonio", "geo"},
+    {"errors", "jsonio", "outdir", "geo"},
     {"io"},
     {"site", "store", "annotations"},
     {"register", "reconstruct", "progress", "volume"},

@@ -24,6 +24,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
+from sitelens.outdir import check_out_dir
+
+MARKER = ".sitelens-demo"   # marks a demo output folder, which a later run may replace
+
 logger = logging.getLogger(__name__)
 
 
@@ -62,9 +66,11 @@ def run_demo(out: Path, *, frames: int = 120, seed: int = 0, live: bool = True, 
     """Run the demo into ``out``; returns (report path, all stages ok)."""
 
     out = Path(out)
+    check_out_dir(out, lambda d: (d / MARKER).is_file() or (d / "report.html").is_file(), "sitelens demo")
     if out.exists():
         shutil.rmtree(out)
     out.mkdir(parents=True)
+    (out / MARKER).write_text("written by `sitelens demo`; the next demo run replaces this folder\n")
     scene = out / "scene"
     stages: list[Stage] = []
     results: dict[str, Any] = {}

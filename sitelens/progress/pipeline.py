@@ -40,7 +40,7 @@ from sitelens.progress.schedule import COLOURS, progress_state, read_schedule
 from sitelens.progress.status import (STATUSES, StatusOptions, ViewCamera, element_status, observed_surface,
                                       plan_scene)
 from sitelens.reconstruct.georegister import EnuOrigin
-from sitelens.reconstruct.pipeline import check_out_dir, replace_dir, work_dir
+from sitelens.outdir import check_out_dir, replace_dir, work_dir
 
 logger = logging.getLogger(__name__)
 

@@ -26,7 +26,8 @@ from sitelens.io.exif import IMAGE_SUFFIXES, PhotoMeta, read_photo_meta
 from sitelens.jsonio import read_json
 from sitelens.reconstruct import export, sfm
 from sitelens.reconstruct.georegister import EnuOrigin
-from sitelens.reconstruct.pipeline import MODEL_FILES, peak_memory_mb, replace_dir, work_dir
+from sitelens.outdir import replace_dir, work_dir
+from sitelens.reconstruct.pipeline import MODEL_FILES, peak_memory_mb
 
 logger = logging.getLogger(__name__)
 

@@ -15,12 +15,9 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import os
 import resource
 import shutil
-import tempfile
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -29,6 +26,7 @@ import pycolmap
 from tqdm import tqdm
 
 from sitelens.errors import InputError
+from sitelens.outdir import check_out_dir, replace_dir, work_dir
 from sitelens.reconstruct import export, sfm
 from sitelens.reconstruct.gcp import (GcpSet, adjust_to_gcps, check_images, check_point_residuals, load_gcp,
                                      register_to_gcp)
@@ -83,75 +81,6 @@ MODEL_FILES = ("report.json", "georef.json", "database.db", "sparse/images.bin")
 def is_model_dir(path: Path) -> bool:
     """Whether path is a sitelens model folder (the files ``reconstruct`` writes)."""
     return Path(path).is_dir() and all((Path(path) / n).exists() for n in MODEL_FILES)
-
-
-def check_out_dir(out: Path, is_ours: Callable[[Path], bool] = is_model_dir, kind: str = "sitelens model") -> None:
-    """An output folder about to be replaced must be new, empty, or one this tool wrote
-    (``is_ours``: a model folder by default); anything else is the user's and is left alone."""
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise InputError(f"{out}: exists and is a file, not a {kind} folder: choose another output path")
-    if out.is_dir() and any(out.iterdir()) and not is_ours(out):
-        raise InputError(f"{out}: exists and is not a {kind} folder: not replacing it; "
-                         "choose a new output folder or empty this one")
-
-
-def work_dir(final: Path, tag: str = "tmp") -> Path:
-    """A temp folder beside ``final`` to build it in (``.NAME.TAG-PID-XXXX``), after sweeping
-    away those that runs killed outright (SIGKILL, power loss) left behind: their PID is gone."""
-    final = Path(final)
-    _sigterm_as_exit()
-    final.parent.mkdir(parents=True, exist_ok=True)
-    for old in final.parent.glob(f".{final.name}.{tag}-*-*"):
-        try:
-            pid = int(old.name[len(final.name) + len(tag) + 3:].split("-", 1)[0])
-        except ValueError:
-            continue
-        if pid != os.getpid() and not _alive(pid) and old.is_dir():
-            logger.info("removing %s, left by an interrupted run", old)
-            shutil.rmtree(old, ignore_errors=True)
-    return Path(tempfile.mkdtemp(prefix=f".{final.name}.{tag}-{os.getpid()}-", dir=final.parent))
-
-
-def _sigterm_as_exit() -> None:
-    """Make SIGTERM (``kill``, systemd, CI timeouts) raise SystemExit in the main thread, so that
-    a run's ``except BaseException`` removes its temp folder. pycolmap's glog installs a handler
-    on import that aborts with a stack trace instead; a handler set in Python (a server's) is kept."""
-    import signal
-    import threading
-
-    if threading.current_thread() is not threading.main_thread():
-        return
-    if signal.getsignal(signal.SIGTERM) in (signal.SIG_DFL, None):
-        def _exit(signum, frame):
-            raise SystemExit(128 + signum)
-        signal.signal(signal.SIGTERM, _exit)
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
-def replace_dir(tmp: Path, final: Path) -> None:
-    """Move a finished temp folder into place; a previous model is removed only after.
-    The folder gets the usual permissions (0777 less the umask; mkdtemp made it 0700)."""
-    final = Path(final)
-    mask = os.umask(0)
-    os.umask(mask)
-    os.chmod(tmp, 0o777 & ~mask)
-    old = None
-    if final.exists():
-        old = final.with_name(f".{final.name}.old-{os.getpid()}")
-        final.rename(old)
-    tmp.rename(final)
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
 
 
 def _georegister(rec: pycolmap.Reconstruction, scan: sfm.PhotoScan, gcp: GcpSet | None,
@@ -301,7 +230,7 @@ def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm
     if model_dir.resolve() in photos_dir.resolve().parents:
         raise InputError(f"{photos_dir}: the photo folder lies inside the model folder {model_dir}, "
                          "which a new model replaces: move the photos out first")
-    check_out_dir(model_dir)
+    check_out_dir(model_dir, is_model_dir, "sitelens model")
     stages = _Stages(["scan", "extract", "match", "map", "georegister", "verify", "export"])
     work = work_dir(model_dir)
     t_all = time.perf_counter()

@@ -32,6 +32,7 @@ from PIL import Image
 from tqdm import tqdm
 
 from sitelens.errors import InputError
+from sitelens.outdir import check_out_dir
 from sitelens.synth.texture_atlas import remap_points
 
 logger = logging.getLogger(__name__)
@@ -335,6 +336,7 @@ def write_photo_site(out: Path, *, seed: int = 0, n_views: int = 36, width: int 
         raise InputError(f"--width/--height: too small ({width}×{height})")
     sv = 1.5 * gps_sigma_m if gps_sigma_v_m is None else gps_sigma_v_m
     out = Path(out)
+    check_out_dir(out, lambda d: (d / "truth.json").is_file() and (d / "images").is_dir(), "synthetic photo site")
     rng = np.random.default_rng(seed)
     boxes = site_boxes(rng)
     quads = site_quads(rng, boxes)

@@ -17,7 +17,8 @@ import pytest
 from sitelens.cli import main
 from sitelens.errors import FormatError, InputError
 from sitelens.reconstruct.extend import add_photos
-from sitelens.reconstruct.pipeline import reconstruct, work_dir
+from sitelens.outdir import work_dir
+from sitelens.reconstruct.pipeline import reconstruct
 from sitelens.reconstruct.sfm import SfmOptions, model_image_name, scan_photos
 
 FIX = Path(__file__).resolve().parents[1] / "fixtures" / "photos_small"
@@ -182,3 +183,17 @@ def test_sigterm_leaves_no_temp_folder(built, tmp_path):
     proc.send_signal(signal.SIGTERM)
     assert proc.wait(timeout=120) == 128 + signal.SIGTERM
     assert list(tmp_path.iterdir()) == []
+
+
+def test_synth_and_demo_never_replace_a_folder_of_the_users(tmp_path):
+    from sitelens.demo import run_demo
+    from sitelens.synth.photos import write_photo_site
+
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "keep.txt").write_text("precious")
+    with pytest.raises(InputError, match="is not a synthetic photo site folder"):
+        write_photo_site(mine, n_views=3, width=64, height=48)
+    with pytest.raises(InputError, match="is not a sitelens demo folder"):
+        run_demo(mine)
+    assert (mine / "keep.txt").read_text() == "precious" and len(list(mine.iterdir())) == 1
