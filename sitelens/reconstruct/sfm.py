@@ -112,7 +112,7 @@ def scan_photos(root: Path, *, min_photos: int = 2) -> PhotoScan:
             ignored.append((rel, f"not an image file (suffix {p.suffix or 'none'})"))
             continue
         try:
-            m = read_photo_meta(p)
+            m = read_photo_meta(p.absolute())     # cameras.json names the file whatever the cwd
         except FormatError as e:
             rejected.append((rel, str(e).split(": ", 1)[-1]))
             logger.warning("%s", e)

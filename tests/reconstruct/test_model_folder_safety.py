@@ -197,3 +197,11 @@ def test_synth_and_demo_never_replace_a_folder_of_the_users(tmp_path):
     with pytest.raises(InputError, match="is not a sitelens demo folder"):
         run_demo(mine)
     assert (mine / "keep.txt").read_text() == "precious" and len(list(mine.iterdir())) == 1
+
+
+def test_cameras_json_names_files_absolutely(tmp_path, monkeypatch):
+    _photos(tmp_path / "p", FIRST[:4])
+    monkeypatch.chdir(tmp_path)
+    reconstruct(Path("p"), Path("m"), OPTS)
+    files = [e["file"] for e in json.loads((tmp_path / "m" / "cameras.json").read_text())["images"]]
+    assert files and all(Path(f).is_absolute() and Path(f).is_file() for f in files)
