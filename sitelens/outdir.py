@@ -1,15 +1,19 @@
 """Output folders: built in a temp folder beside, swapped in whole, never over what is not ours.
 
 ``check_out_dir`` refuses an existing folder (or file) that a command did not write;
-``work_dir`` makes the temp folder (``.NAME.TAG-PID-XXXX``) after sweeping those that killed
-runs left, and makes SIGTERM clean up; ``replace_dir`` swaps the finished folder in.
+``work_dir`` makes the temp folder (``.NAME.TAG-PID-XXXX``) after tidying what killed runs
+left; ``replace_dir`` swaps the finished folder in. Signals are not caught: a run stops at once
+(pycolmap's C++ would hold a Python handler off until its call returns, for minutes), and the
+next run into the same place tidies up after it.
 """
 from __future__ import annotations
 
 import logging
 import os
+import re
 import shutil
 import tempfile
+import uuid
 from collections.abc import Callable
 from pathlib import Path
 
@@ -31,35 +35,24 @@ def check_out_dir(out: Path, is_ours: Callable[[Path], bool], kind: str) -> None
 
 
 def work_dir(final: Path, tag: str = "tmp") -> Path:
-    """A temp folder beside ``final`` to build it in (``.NAME.TAG-PID-XXXX``), after sweeping
-    away those that runs killed outright (SIGKILL, power loss) left behind: their PID is gone."""
+    """A temp folder beside ``final`` to build it in (``.NAME.TAG-PID-XXXX``), after tidying what
+    runs that were killed (SIGTERM, SIGKILL, power loss) left beside it: their temp folders are
+    removed, and a previous folder a swap left hidden (``.NAME.old-PID-XXXX``, ``final`` gone) is
+    put back. Only names of exactly that form whose process is gone are touched."""
     final = Path(final)
-    _sigterm_as_exit()
     final.parent.mkdir(parents=True, exist_ok=True)
-    for old in final.parent.glob(f".{final.name}.{tag}-*-*"):
-        try:
-            pid = int(old.name[len(final.name) + len(tag) + 3:].split("-", 1)[0])
-        except ValueError:
+    form = re.compile(rf"^\.{re.escape(final.name)}\.({re.escape(tag)}|old)-(\d+)-[^/]+$")
+    for old in sorted(final.parent.iterdir()):
+        m = form.match(old.name)
+        if not m or not old.is_dir() or int(m.group(2)) == os.getpid() or _alive(int(m.group(2))):
             continue
-        if pid != os.getpid() and not _alive(pid) and old.is_dir():
+        if m.group(1) == "old" and not final.exists():
+            logger.warning("%s: putting back the previous folder, which an interrupted run left as %s", final, old.name)
+            old.rename(final)
+        else:
             logger.info("removing %s, left by an interrupted run", old)
             shutil.rmtree(old, ignore_errors=True)
     return Path(tempfile.mkdtemp(prefix=f".{final.name}.{tag}-{os.getpid()}-", dir=final.parent))
-
-
-def _sigterm_as_exit() -> None:
-    """Make SIGTERM (``kill``, systemd, CI timeouts) raise SystemExit in the main thread, so that
-    a run's ``except BaseException`` removes its temp folder. pycolmap's glog installs a handler
-    on import that aborts with a stack trace instead; a handler set in Python (a server's) is kept."""
-    import signal
-    import threading
-
-    if threading.current_thread() is not threading.main_thread():
-        return
-    if signal.getsignal(signal.SIGTERM) in (signal.SIG_DFL, None):
-        def _exit(signum, frame):
-            raise SystemExit(128 + signum)
-        signal.signal(signal.SIGTERM, _exit)
 
 
 def _alive(pid: int) -> bool:
@@ -72,17 +65,35 @@ def _alive(pid: int) -> bool:
     return True
 
 
+def _umask() -> int:
+    """The process umask, read without changing it (Linux /proc), else by setting it back at once."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 def replace_dir(tmp: Path, final: Path) -> None:
-    """Move a finished temp folder into place; a previous model is removed only after.
+    """Move a finished temp folder into place. A previous folder is first renamed aside
+    (``.NAME.old-PID-XXXX``) and removed only after; should the swap fail, it is renamed back,
+    and should the process die between the two renames, the next ``work_dir`` puts it back.
     The folder gets the usual permissions (0777 less the umask; mkdtemp made it 0700)."""
     final = Path(final)
-    mask = os.umask(0)
-    os.umask(mask)
-    os.chmod(tmp, 0o777 & ~mask)
+    os.chmod(tmp, 0o777 & ~_umask())
     old = None
     if final.exists():
-        old = final.with_name(f".{final.name}.old-{os.getpid()}")
+        old = final.with_name(f".{final.name}.old-{os.getpid()}-{uuid.uuid4().hex[:8]}")
         final.rename(old)
-    tmp.rename(final)
+    try:
+        tmp.rename(final)
+    except BaseException:
+        if old is not None and not final.exists():
+            old.rename(final)
+        raise
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)

@@ -167,22 +167,42 @@ def test_temp_folders_of_killed_runs_are_swept(tmp_path):
     dead.mkdir()
     mine = tmp_path / f".model.tmp-{os.getpid()}-efgh"
     mine.mkdir()
+    other = tmp_path / ".model1.tmp-4194999-abcd"   # another output's: not matched by 'model[1]'
+    other.mkdir()
     w = work_dir(tmp_path / "model")
     assert not dead.exists() and mine.exists() and w.is_dir() and w.name.startswith(f".model.tmp-{os.getpid()}-")
+    work_dir(tmp_path / "model[1]")
+    assert other.exists()
 
 
-def test_sigterm_leaves_no_temp_folder(built, tmp_path):
+def test_a_swap_cut_short_is_put_back(tmp_path):
+    """Killed between the two renames of a swap: the previous folder lies hidden, the output gone."""
+    hidden = tmp_path / ".model.old-4194999-abcd1234"
+    hidden.mkdir()
+    (hidden / "report.json").write_text("{}")
+    work_dir(tmp_path / "model")
+    assert (tmp_path / "model" / "report.json").is_file() and not hidden.exists()
+    again = tmp_path / ".model.old-4194999-ffff0000"  # once the output exists, a stale one just goes
+    again.mkdir()
+    work_dir(tmp_path / "model")
+    assert not again.exists() and (tmp_path / "model" / "report.json").is_file()
+
+
+def test_sigterm_stops_a_run_at_once_and_the_next_run_tidies_up(built, tmp_path):
     out = tmp_path / "m"
     proc = subprocess.Popen([sys.executable, "-m", "sitelens", "reconstruct", str(built / "photos"), "--out", str(out),
-                             "--max-features", "2500"],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                             "--max-features", "2500"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     t0 = time.time()
-    while not list(tmp_path.glob(".m.tmp-*")) and time.time() - t0 < 60 and proc.poll() is None:
-        time.sleep(0.05)
+    while not list(tmp_path.glob(".m.tmp-*/database.db")) and time.time() - t0 < 60 and proc.poll() is None:
+        time.sleep(0.02)
     assert proc.poll() is None, "the run ended before it could be interrupted"
-    proc.send_signal(signal.SIGTERM)
-    assert proc.wait(timeout=120) == 128 + signal.SIGTERM
-    assert list(tmp_path.iterdir()) == []
+    proc.send_signal(signal.SIGTERM)                   # inside pycolmap's feature extraction
+    t1 = time.time()
+    rc = proc.wait(timeout=60)
+    assert rc < 0 and time.time() - t1 < 5                # killed by the signal, promptly
+    [left] = list(tmp_path.glob(".m.tmp-*"))
+    work_dir(out)
+    assert not left.exists() and not out.exists()
 
 
 def test_synth_and_demo_never_replace_a_folder_of_the_users(tmp_path):
