@@ -164,9 +164,9 @@ def align_plan(plan: IfcPlan, origin: EnuOrigin | None, *, transform: Path | Non
 
 @dataclass(frozen=True)
 class IcpRefinement:
-    """A similarity correction ``plan_fix`` (4, 4, plan frame → plan frame: model_from_plan
-    becomes model_from_plan @ plan_fix), from ICP of the as-built points, taken into the plan's
-    frame, onto the plan's surfaces; rms of the distance from the points to the nearest surface
+    """A similarity correction ``plan_fix`` (4, 4) in the frame ICP ran in (the pipeline's: the
+    plan's, shifted to its centre ``local_origin_m``; model_from_local becomes
+    model_from_local @ plan_fix), from ICP of the as-built points onto the plan's surfaces; rms of the distance from the points to the nearest surface
     sample (Open3D's evaluation; metres, points within the last correspondence distance) before and after; ``scale``:
     plan size / as-built size (a GPS-aligned model's scale is only as good as its GPS)."""
 

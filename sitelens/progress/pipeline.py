@@ -170,9 +170,10 @@ def in_plan_frame(model: AsBuilt, model_from_plan: np.ndarray) -> tuple[np.ndarr
     return pts, cams
 
 
-def _check_plan_near_photos(plan, cams: list[ViewCamera], ifc_path: Path, method: str, max_m: float) -> None:
-    """InputError when the plan's bounding box is more than max_m from every camera (plan frame)."""
-    v = np.concatenate([e.vertices for e in plan.elements])
+def _check_plan_near_photos(meshes: list[IfcElement], cams: list[ViewCamera], ifc_path: Path, method: str,
+                            max_m: float) -> None:
+    """InputError when the plan's bounding box is more than max_m from every camera (one frame)."""
+    v = np.concatenate([e.vertices for e in meshes])
     lo, hi = v.min(0), v.max(0)
     centres = np.array([c.centre for c in cams])
     d = float(np.linalg.norm(np.maximum(np.maximum(lo - centres, centres - hi), 0), axis=1).min())
@@ -242,21 +243,28 @@ def run_progress(model_dir: Path, ifc_path: Path, *, out_dir: Path | None = None
     seconds["read"] = round(time.perf_counter() - t, 3)
     al = align_plan(plan, model.origin, transform=transform)
     # the comparison runs in the plan's frame (metres, z up), whatever the model's frame is (an
-    # SfM frame placed by --transform has neither): the as-built points and cameras go to it
-    points, cams = in_plan_frame(model, al.enu_from_plan)
-    _check_plan_near_photos(plan, cams, ifc_path, al.method, max_plan_distance_m)
+    # SfM frame placed by --transform has neither), shifted to the plan's centre: a plan drawn
+    # in national-grid coordinates (millions of metres) would lose its decimetres in Open3D's
+    # float32 and put ICP's pivot a thousand kilometres away. Points and cameras go to it.
+    v = np.concatenate([e.vertices for e in plan.elements])
+    centre = np.round((v.min(0) + v.max(0)) / 2)
+    plan_from_local = np.eye(4)
+    plan_from_local[:3, 3] = centre
+    meshes = [dataclasses.replace(e, vertices=e.vertices - centre) for e in plan.elements]
+    points, cams = in_plan_frame(model, al.enu_from_plan @ plan_from_local)
+    _check_plan_near_photos(meshes, cams, ifc_path, al.method, max_plan_distance_m)
     icp = None
     if refine is None:     # control points place a model to centimetres; photo GPS leaves metres
         refine = model.georegistration != "gcp" and transform is None
     if refine:
         t = time.perf_counter()
-        icp = refine_icp(*observed_surface(list(plan.elements), cams, options), points)
+        icp = refine_icp(*observed_surface(meshes, cams, options), points)
         if icp.accepted:
-            al = PlanAlignment(al.enu_from_plan @ icp.plan_fix, al.method + "+icp", al.residuals_m,
+            fixed = al.enu_from_plan @ plan_from_local @ icp.plan_fix @ np.linalg.inv(plan_from_local)
+            al = PlanAlignment(fixed, al.method + "+icp", al.residuals_m,
                                al.linearisation_m, (al.note + "; " if al.note else "") + "refined by ICP")
-            points, cams = in_plan_frame(model, al.enu_from_plan)
+            points, cams = in_plan_frame(model, al.enu_from_plan @ plan_from_local)
         seconds["icp"] = round(time.perf_counter() - t, 3)
-    meshes = list(plan.elements)
     t = time.perf_counter()
     st = element_status(meshes, points, cams, options)
     seconds["status"] = round(time.perf_counter() - t, 3)
@@ -307,7 +315,7 @@ def run_progress(model_dir: Path, ifc_path: Path, *, out_dir: Path | None = None
                 raise OSError(f"{work / 'overlays' / name}: could not be written")
             written.append(f"overlays/{name}")
             tiles.append(cv2.resize(ov, (480, int(round(480 * ov.shape[0] / ov.shape[1])))))
-        topics = progress_topics(list(st.elements), states, best_view, cams, np.eye(4),
+        topics = progress_topics(list(st.elements), states, best_view, cams, plan_from_local,
                                  snapshots, colours, {g: d.isoformat() for g, d in due.items()})
         if topics:
             (work / "issues.bcfzip").write_bytes(issues_bcfzip(topics, plan.project or plan.path.stem,
@@ -333,7 +341,8 @@ def run_progress(model_dir: Path, ifc_path: Path, *, out_dir: Path | None = None
         report = {
             "plan": str(Path(ifc_path).resolve()), "schema": plan.schema, "project": plan.project,
             "model": str(model_dir.resolve()), "frame": model.frame,
-            "alignment": al.to_dict() | {"icp": icp.to_dict() if icp is not None else None},
+            "alignment": al.to_dict() | {"icp": icp.to_dict() if icp is not None else None,
+                                         "local_origin_m": centre.tolist()},
             "schedule": str(Path(schedule).resolve()) if schedule is not None else None,
             "as_of": as_of.isoformat() if as_of else None, "photos_used": len(model.cameras),
             "photos_after_as_of": model.photos_after, "options": asdict(options),

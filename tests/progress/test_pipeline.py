@@ -156,3 +156,40 @@ def test_as_of_leaves_out_later_photos_and_their_points(site, tmp_path):
     assert main(["progress", str(m), str(site["plan"]), "--as-of", "2026-05-05", "--overlays", "0"]) == 0
     assert json.loads((m / "progress" / "progress.json").read_text())["photos_after_as_of"] == 0
     assert main(["progress", str(m), str(site["plan"]), "--as-of", "2026-05-01"]) == 2     # no photo that old
+
+
+def test_a_plan_in_national_grid_coordinates_reads_the_same(site, tmp_path, monkeypatch):
+    """The same plan drawn 2 600 km out (as IFCs in national-grid coordinates are), placed by the
+    matching transform: the same statuses and an accepted ICP (float32 ray casting and ICP's
+    pivot work near the plan, not near the IFC's origin)."""
+    import dataclasses
+
+    import sitelens.progress.pipeline as pp
+    from sitelens.io.ifc import read_ifc
+    from sitelens.progress.align import align_plan
+    from sitelens.reconstruct.georegister import EnuOrigin
+
+    cams = json.loads((site["model"] / "cameras.json").read_text())
+    T0 = align_plan(read_ifc(site["plan"]), EnuOrigin(**cams["origin"])).enu_from_plan
+    D = np.array([2.6e6, 1.2e6, 400.0])
+    back = np.eye(4)
+    back[:3, 3] = -D
+    for name, M in (("near.json", T0), ("far.json", T0 @ back)):
+        (tmp_path / name).write_text(json.dumps({"enu_from_plan": M.tolist()}))
+    near = pp.run_progress(site["model"], site["plan"], out_dir=tmp_path / "a", transform=tmp_path / "near.json",
+                           refine=True, overlays=0).report
+    real = pp.read_ifc
+    monkeypatch.setattr(pp, "read_ifc", lambda p: dataclasses.replace(
+        real(p), elements=tuple(dataclasses.replace(e, vertices=e.vertices + D) for e in real(p).elements)))
+    far = pp.run_progress(site["model"], site["plan"], out_dir=tmp_path / "b", transform=tmp_path / "far.json",
+                          refine=True, overlays=0).report
+    assert near["alignment"]["icp"]["accepted"] and far["alignment"]["icp"]["accepted"]
+    assert np.allclose(far["alignment"]["local_origin_m"], np.add(near["alignment"]["local_origin_m"], D))
+    assert [e["status"] for e in far["elements"]] == [e["status"] for e in near["elements"]]
+    # the same placement, to ICP's own sensitivity on a GPS-only model: moving its input by 1e-7 m
+    # moves the result by up to 0.3 m (the height and the scale are barely held by walls seen
+    # from the ground), which the statuses above do not feel
+    pts = np.array([e.vertices.mean(0) for e in read_ifc(site["plan"]).elements])
+    F, N = np.array(far["alignment"]["enu_from_plan"]) @ np.linalg.inv(back), np.array(near["alignment"]["enu_from_plan"])
+    gap = np.linalg.norm(pts @ F[:3, :3].T + F[:3, 3] - (pts @ N[:3, :3].T + N[:3, 3]), axis=1).max()
+    assert gap < 0.5, gap
