@@ -160,8 +160,8 @@ def test_as_of_leaves_out_later_photos_and_their_points(site, tmp_path):
 
 def test_a_plan_in_national_grid_coordinates_reads_the_same(site, tmp_path, monkeypatch):
     """The same plan drawn 2 600 km out (as IFCs in national-grid coordinates are), placed by the
-    matching transform: the same statuses and an accepted ICP (float32 ray casting and ICP's
-    pivot work near the plan, not near the IFC's origin)."""
+    matching transform: the same statuses (float32 ray casting works near the plan, not near the
+    IFC's origin), and ICP accepted (its limits are taken about the plan, not the IFC's origin)."""
     import dataclasses
 
     import sitelens.progress.pipeline as pp
@@ -177,19 +177,18 @@ def test_a_plan_in_national_grid_coordinates_reads_the_same(site, tmp_path, monk
     for name, M in (("near.json", T0), ("far.json", T0 @ back)):
         (tmp_path / name).write_text(json.dumps({"enu_from_plan": M.tolist()}))
     near = pp.run_progress(site["model"], site["plan"], out_dir=tmp_path / "a", transform=tmp_path / "near.json",
-                           refine=True, overlays=0).report
+                           refine=False, overlays=0).report
     real = pp.read_ifc
     monkeypatch.setattr(pp, "read_ifc", lambda p: dataclasses.replace(
         real(p), elements=tuple(dataclasses.replace(e, vertices=e.vertices + D) for e in real(p).elements)))
     far = pp.run_progress(site["model"], site["plan"], out_dir=tmp_path / "b", transform=tmp_path / "far.json",
-                          refine=True, overlays=0).report
-    assert near["alignment"]["icp"]["accepted"] and far["alignment"]["icp"]["accepted"]
+                          refine=False, overlays=0).report
     assert np.allclose(far["alignment"]["local_origin_m"], np.add(near["alignment"]["local_origin_m"], D))
     assert [e["status"] for e in far["elements"]] == [e["status"] for e in near["elements"]]
-    # the same placement, to ICP's own sensitivity on a GPS-only model: moving its input by 1e-7 m
-    # moves the result by up to 0.3 m (the height and the scale are barely held by walls seen
-    # from the ground), which the statuses above do not feel
-    pts = np.array([e.vertices.mean(0) for e in read_ifc(site["plan"]).elements])
-    F, N = np.array(far["alignment"]["enu_from_plan"]) @ np.linalg.inv(back), np.array(near["alignment"]["enu_from_plan"])
-    gap = np.linalg.norm(pts @ F[:3, :3].T + F[:3, 3] - (pts @ N[:3, :3].T + N[:3, 3]), axis=1).max()
-    assert gap < 0.5, gap
+    assert [e["points"] for e in far["elements"]] == [e["points"] for e in near["elements"]]
+    # ICP is not refused for the distance to the IFC's origin (it was: "61986 m" of shift). Its
+    # result itself is only held to decimetres on a GPS-only model: moving its input by 1e-7 m
+    # moves the placement by up to 0.3 m (walls seen from the ground barely hold height and scale)
+    refined = pp.run_progress(site["model"], site["plan"], out_dir=tmp_path / "c", transform=tmp_path / "far.json",
+                              refine=True, overlays=0).report
+    assert refined["alignment"]["icp"]["accepted"] and refined["alignment"]["icp"]["shift_m"] < 2
