@@ -181,7 +181,10 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         db = pycolmap.Database.open(str(db_path))
         taken = {i.name for i in db.read_all_images()}
         db.close()
-        in_model = {os.path.realpath(image_dir / n): n for n in taken if (image_dir / n).is_symlink()}
+        # a photo already registered is not added again; one that failed to register before may be
+        # given again (it gets a name of its own), with new photos that now bridge to it
+        registered = {rec.images[i].name for i in rec.reg_image_ids()}
+        in_model = {os.path.realpath(image_dir / n): n for n in registered if (image_dir / n).is_symlink()}
         batch = time.strftime("%Y%m%d-%H%M%S")
         not_added: list[dict] = []
         metas: dict[str, PhotoMeta] = {}
@@ -190,21 +193,23 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         for p in photos:
             p = Path(p)
             if not p.is_file():
-                not_added.append({"image": str(p), "reason": "no such file"})
+                not_added.append({"image": str(p), "reason": "no such file", "skipped": True})
                 continue
             if p.suffix.lower() not in IMAGE_SUFFIXES:
-                not_added.append({"image": str(p), "reason": f"not an image file (suffix {p.suffix or 'none'})"})
+                not_added.append({"image": str(p), "reason": f"not an image file (suffix {p.suffix or 'none'})",
+                                  "skipped": True})
                 continue
             real = os.path.realpath(p)
             same = in_model.get(real)
             plain = sfm.model_image_name(p.name)
-            if same is None and plain in taken and (image_dir / plain).exists() and filecmp.cmp(p, image_dir / plain, shallow=False):
-                same = plain
+            for n in dict.fromkeys((p.name, plain)):        # models written before names lost their spaces
+                if same is None and n in registered and (image_dir / n).exists() and filecmp.cmp(p, image_dir / n, shallow=False):
+                    same = n
             if same is not None:
-                not_added.append({"image": str(p), "reason": f"already in the model as {same}"})
+                not_added.append({"image": str(p), "reason": f"already in the model as {same}", "skipped": True})
                 continue
             if real in given:
-                not_added.append({"image": str(p), "reason": f"given twice (also as {given[real]})"})
+                not_added.append({"image": str(p), "reason": f"given twice (also as {given[real]})", "skipped": True})
                 continue
             n_images += 1
             try:
@@ -366,7 +371,13 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
             export.write_las(work / "points.las", xyz, rgb)
         # old photos keep their entries' file, date, GPS and thumbnail (their files may have
         # moved since); photos of the first run registered only now are read again
-        before = {e["image"]: e for e in read_json(work / "cameras.json", "camera list").get("images", [])}
+        try:
+            doc = read_json(work / "cameras.json", "camera list")
+        except FormatError:           # missing or unreadable: written anew, from the photos alone
+            logger.warning("%s/cameras.json: missing or unreadable; written anew", model_dir)
+            doc = {}
+        before = {e["image"]: e for e in (doc.get("images") if isinstance(doc, dict) else None) or []
+                  if isinstance(e, dict) and "image" in e}
         all_metas = {}
         for i in new_rec.reg_image_ids():
             nm = new_rec.images[i].name
@@ -393,8 +404,10 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
                       "peak_memory_mb": round(peak_memory_mb(), 1), **export.model_stats(new_rec)}
         report.update(export.model_stats(new_rec))
         report["images_total"] = int(report.get("images_total", 0)) + n_images
+        # photos of this batch that were tried and not added; files that are no photo, or photos
+        # the model already has, stay in this batch's not_added only
         report["unregistered"] = [u for u in report.get("unregistered", []) if u["image"] not in reg_names] + [
-            {"image": a["image"], "reason": a["reason"]} for a in not_added]
+            {"image": a["image"], "reason": a["reason"]} for a in not_added if not a.get("skipped")]
         report.setdefault("additions", []).append({"batch": batch, "added": [a["image"] for a in added],
                                                    "not_added": len(not_added), "seconds_total": seconds_total})
         export.write_json(work / "report.json", report)

@@ -104,6 +104,12 @@ def test_a_photo_already_in_the_model_is_not_added_twice(built, tmp_path):
     assert reasons[0] == "already in the model as 05.jpg" and reasons[1].startswith("given twice")
     rep = json.loads((m / "report.json").read_text())
     assert rep["images_total"] == 7 and rep["images_registered"] == 7
+    assert rep["unregistered"] == []          # a duplicate is no unregistered photo
+    # a model without its cameras.json (deleted, or written by hand) is still extended
+    (m / "cameras.json").unlink()
+    res = add_photos(m, [FIX / "12.jpg"])
+    assert [a["image"] for a in res.report["added"]] == ["12.jpg"]
+    assert len(json.loads((m / "cameras.json").read_text())["images"]) == 8
 
 
 def test_names_with_spaces_are_added_under_a_model_name(built, tmp_path):
