@@ -40,6 +40,7 @@ How the control points are used (``register_to_gcp`` then ``adjust_to_gcps``):
 """
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from dataclasses import dataclass
@@ -52,7 +53,6 @@ from sitelens.errors import FormatError, InputError
 from sitelens.jsonio import read_json
 from sitelens.reconstruct.georegister import (EnuOrigin, GeoRegistration, align_similarity, none_registration,
                                               origin_from_fixes)
-from sitelens.reconstruct.sfm import model_image_name
 
 logger = logging.getLogger(__name__)
 
@@ -128,7 +128,7 @@ def load_gcp(path: Path) -> GcpSet:
             if not isinstance(ob, dict) or not isinstance(ob.get("image"), str) or not (
                     isinstance(ob.get("px"), list) and len(ob["px"]) == 2):
                 raise FormatError(f"{where} observations[{j}]: needs 'image' (string) and 'px' ([u, v])")
-            o.append((model_image_name(ob["image"]), (_num(ob["px"][0], f"{where} px"), _num(ob["px"][1], f"{where} px"))))
+            o.append((ob["image"], (_num(ob["px"][0], f"{where} px"), _num(ob["px"][1], f"{where} px"))))
         check = p.get("check", False)
         if not isinstance(check, bool):
             raise FormatError(f"{where}: 'check' must be true or false, got {check!r}")
@@ -151,6 +151,14 @@ def load_gcp(path: Path) -> GcpSet:
         enu = origin.to_enu(lla)
         points = tuple(ControlPoint(n, enu[i], o, c) for i, (n, _, o, c) in enumerate(raw))
     return GcpSet(path, origin, points)
+
+
+def with_image_names(gcp: GcpSet, name_of_file: dict[str, str]) -> GcpSet:
+    """The set with each observation's photo (a file name relative to the photo folder, as in
+    gcp.json) renamed to what the model calls it (``sfm.PhotoScan.name_of_file``)."""
+    pts = tuple(dataclasses.replace(p, observations=tuple((name_of_file.get(n, n), uv) for n, uv in p.observations))
+                for p in gcp.points)
+    return dataclasses.replace(gcp, points=pts)
 
 
 def check_images(gcp: GcpSet, known_images: set[str], unreadable: dict[str, str] | None = None) -> None:

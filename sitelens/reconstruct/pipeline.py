@@ -29,7 +29,7 @@ from sitelens.errors import InputError
 from sitelens.outdir import check_out_dir, replace_dir, work_dir
 from sitelens.reconstruct import export, sfm
 from sitelens.reconstruct.gcp import (GcpSet, adjust_to_gcps, check_images, check_point_residuals, load_gcp,
-                                     register_to_gcp)
+                                     register_to_gcp, with_image_names)
 from sitelens.reconstruct.georegister import GeoRegistration, none_registration, register_to_gps
 
 logger = logging.getLogger(__name__)
@@ -244,7 +244,8 @@ def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm
         gcp = None
         if gcp_path is not None:   # checked before the long stages
             gcp = load_gcp(gcp_path)
-            check_images(gcp, set(scan.names), {sfm.model_image_name(n): r for n, r in scan.rejected})
+            check_images(gcp, set(scan.name_of_file), dict(scan.rejected))
+            gcp = with_image_names(gcp, scan.name_of_file)
         image_dir = work / "images"
         sfm.link_images(scan, image_dir, names)
         stages.done()

@@ -69,13 +69,19 @@ class SfmOptions:
 
 @dataclass(frozen=True)
 class PhotoScan:
-    """Photos found under a folder. names are paths relative to root (posix)."""
+    """Photos found under a folder. files: their paths relative to root (posix); names: what
+    each is called in the model (``model_image_name``: the same unless it holds whitespace)."""
 
     root: Path
     photos: tuple[PhotoMeta, ...]
     names: tuple[str, ...]
-    rejected: tuple[tuple[str, str], ...]     # (name, reason): image suffix but unreadable
-    ignored: tuple[tuple[str, str], ...]      # (name, reason): not an image file
+    rejected: tuple[tuple[str, str], ...]     # (file, reason): image suffix but unreadable
+    ignored: tuple[tuple[str, str], ...]      # (file, reason): not an image file
+    files: tuple[str, ...] = ()
+
+    @property
+    def name_of_file(self) -> dict[str, str]:
+        return dict(zip(self.files or self.names, self.names))
 
     def meta(self, name: str) -> PhotoMeta:
         return self.photos[self.names.index(name)]
@@ -118,7 +124,15 @@ def scan_photos(root: Path, *, min_photos: int = 2) -> PhotoScan:
             logger.warning("%s", e)
             continue
         photos.append(m)
-        names.append(model_image_name(rel, set(names)))
+        names.append(rel)
+    files = list(names)
+    # names without whitespace keep theirs; the others take the next free space-free name
+    plain = {n for n in files if not any(c.isspace() for c in n)}
+    taken = set(plain)
+    for k, n in enumerate(files):
+        if n not in plain:
+            names[k] = model_image_name(n, taken)
+            taken.add(names[k])
     if ignored:
         logger.warning("%s: %d files skipped, not images sitelens reads (%s): %s", root, len(ignored),
                        ", ".join(sorted(IMAGE_SUFFIXES)), ", ".join(n for n, _ in ignored[:5])
@@ -131,7 +145,7 @@ def scan_photos(root: Path, *, min_photos: int = 2) -> PhotoScan:
     no_exif = [n for n, m in zip(names, photos) if not m.has_exif]
     if no_exif:
         logger.warning("%d photos carry no EXIF (no focal prior, no GPS): %s", len(no_exif), ", ".join(no_exif[:5]))
-    return PhotoScan(root, tuple(photos), tuple(names), tuple(rejected), tuple(ignored))
+    return PhotoScan(root, tuple(photos), tuple(names), tuple(rejected), tuple(ignored), tuple(files))
 
 
 def capture_order(scan: PhotoScan) -> list[str]:

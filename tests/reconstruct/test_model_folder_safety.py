@@ -231,3 +231,22 @@ def test_cameras_json_names_files_absolutely(tmp_path, monkeypatch):
     reconstruct(Path("p"), Path("m"), OPTS)
     files = [e["file"] for e in json.loads((tmp_path / "m" / "cameras.json").read_text())["images"]]
     assert files and all(Path(f).is_absolute() and Path(f).is_file() for f in files)
+
+
+def test_renamed_photos_keep_their_own_control_points(tmp_path):
+    """'a b.jpg' and 'a_b.jpg' side by side: the real a_b.jpg keeps its name, the other becomes
+    a_b-2.jpg, and each control-point observation follows its own file."""
+    from sitelens.reconstruct.gcp import load_gcp, with_image_names
+
+    d = tmp_path / "p"
+    d.mkdir()
+    shutil.copy(FIX / "05.jpg", d / "a b.jpg")
+    shutil.copy(FIX / "06.jpg", d / "a_b.jpg")
+    scan = scan_photos(d)
+    assert scan.name_of_file == {"a b.jpg": "a_b-2.jpg", "a_b.jpg": "a_b.jpg"}
+    f = tmp_path / "gcp.json"
+    f.write_text(json.dumps({"crs": "enu", "origin": {"lat_deg": 55.7, "lon_deg": 13.19, "alt_m": 30.0},
+                             "points": [{"name": "G", "enu_m": [0, 0, 0], "observations": [
+                                 {"image": "a b.jpg", "px": [1, 2]}, {"image": "a_b.jpg", "px": [3, 4]}]}]}))
+    g = with_image_names(load_gcp(f), scan.name_of_file)
+    assert [n for n, _ in g.points[0].observations] == ["a_b-2.jpg", "a_b.jpg"]
