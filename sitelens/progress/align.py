@@ -122,6 +122,11 @@ def _from_file(path: Path) -> PlanAlignment:
                 or not np.allclose(T[3], [0, 0, 0, 1])):
             raise FormatError(f"{path}: 'enu_from_plan' must be an invertible 4×4 matrix of numbers "
                               "with last row [0, 0, 0, 1]")
+        M = T[:3, :3]
+        det = float(np.linalg.det(M))
+        if det < 0 or not np.allclose(M.T @ M, np.cbrt(det) ** 2 * np.eye(3), rtol=1e-3, atol=1e-6 * np.cbrt(det) ** 2):
+            raise FormatError(f"{path}: 'enu_from_plan' must be a similarity (rotation, one scale, shift): "
+                              "no mirroring, shear or per-axis scale")
         return PlanAlignment(T, "transform")
     pairs = d.get("pairs")
     if not isinstance(pairs, list) or len(pairs) < 3:

@@ -225,6 +225,8 @@ def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm
     similarity (False: similarity only, for comparison).
     """
     photos_dir, model_dir = Path(photos_dir), Path(model_dir)
+    if model_dir.name in ("", ".", ".."):     # name the folder itself
+        model_dir = model_dir.resolve()
     if model_dir.resolve() == photos_dir.resolve() or photos_dir.resolve() in model_dir.resolve().parents:
         raise InputError(f"{model_dir}: the model folder must not lie inside the photo folder {photos_dir}")
     if model_dir.resolve() in photos_dir.resolve().parents:

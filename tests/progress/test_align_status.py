@@ -91,6 +91,10 @@ def test_transform_files(world, tmp_path):
                             ({"enu_from_plan": [[1, 0, 0, 0], [0, 1, 0], [0, 0, 1, 0], [0, 0, 0, 1]]}, FormatError, "4×4"),
                             ({"enu_from_plan": [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0.1, 0, 0, 2]]},
                              FormatError, r"last row \[0, 0, 0, 1\]"),
+                            ({"enu_from_plan": [[-1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]},
+                             FormatError, "similarity"),
+                            ({"enu_from_plan": [[1, 0.3, 0, 0], [0, 1, 0, 0], [0, 0, 2, 0], [0, 0, 0, 1]]},
+                             FormatError, "similarity"),
                             ({"pairs": [{"plan": [0, 0, 0]}] * 3}, FormatError, "plan_m")]:
         f.write_text(json.dumps(doc))
         with pytest.raises(err, match=match):
