@@ -34,8 +34,9 @@ COLOURS: dict[str, tuple[int, int, int]] = {
 
 def read_schedule(path: Path, plan: IfcPlan) -> dict[str, date]:
     """GlobalId → planned finish date. A row may name an aggregate (an IfcRoof): its parts get
-    the date. FormatError naming the file and line for a bad row or an element the plan does not
-    have, and for a schedule that lists nothing."""
+    the date, unless a row of the part itself gives one. FormatError naming the file and line for
+    a bad row, an element the plan does not have or one listed twice with two dates, and for a
+    schedule that lists nothing."""
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8-sig")
@@ -51,6 +52,16 @@ def read_schedule(path: Path, plan: IfcPlan) -> dict[str, date]:
     for e in plan.elements:
         by_name.setdefault(e.name, []).append(e.guid)
     out: dict[str, date] = {}
+    from_aggregate: dict[str, date] = {}     # a row of the element itself wins over its aggregate's
+    seen: dict[str, tuple[int, date]] = {}   # guid → (line, date) of its own row
+
+    def own(g: str, d: date, line: int) -> None:
+        if g in seen and seen[g][1] != d:
+            raise FormatError(f"{path}:{line}: {g!r} is also on line {seen[g][0]} with another date "
+                              f"({seen[g][1]} against {d})")
+        seen[g] = (line, d)
+        out[g] = d
+
     for row in rows:
         line = rows.line_num
         try:
@@ -61,21 +72,22 @@ def read_schedule(path: Path, plan: IfcPlan) -> dict[str, date]:
         g, n = (row.get("guid") or "").strip(), (row.get("name") or "").strip()
         if g:
             if g in plan.parts:                 # an aggregate (a roof, a stair): its parts
-                out.update({p: d for p in plan.parts[g]})
+                from_aggregate.update({p: d for p in plan.parts[g]})
                 continue
             if g not in guids:
                 if g in plan.without_geometry:
                     raise FormatError(f"{path}:{line}: GlobalId {g!r} is an {plan.without_geometry[g]} with no body "
                                       f"geometry and no parts in {plan.path.name}: nothing to compare")
                 raise FormatError(f"{path}:{line}: no element with GlobalId {g!r} in {plan.path.name}")
-            out[g] = d
+            own(g, d, line)
         elif n:
             if n not in by_name:
                 raise FormatError(f"{path}:{line}: no element named {n!r} in {plan.path.name}")
             for g in by_name[n]:
-                out[g] = d
+                own(g, d, line)
         else:
             raise FormatError(f"{path}:{line}: the row names no guid and no name")
+    out = from_aggregate | out
     if not out:
         raise FormatError(f"{path}: the schedule lists no element")
     return out

@@ -166,7 +166,9 @@ def test_schedule_file_and_states(world, tmp_path):
                          r"s.csv:5: no element"),          # the file's own line, blank lines counted
                         ("name,planned_finish\nB1 roof,soon\n", r"s.csv:2: planned_finish 'soon' is not a date"),
                         ("what,when\n", "needs a header"),
-                        ("guid,planned_finish\n", "lists no element")]:
+                        ("guid,planned_finish\n", "lists no element"),
+                        ("name,planned_finish\nB1 roof,2026-01-02\nB1 roof,2026-01-03\n",
+                         r"s.csv:3: .* is also on line 2 with another date")]:
         f.write_text(text)
         with pytest.raises(FormatError, match=match):
             read_schedule(f, plan)
