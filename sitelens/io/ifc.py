@@ -99,7 +99,8 @@ class IfcPlan:
     skipped: dict[str, int]          # IFC class → elements left out (class filter, or no body geometry)
     length_unit_m: float = 1.0       # the file's length unit in metres (meshes are already in metres)
     parts: dict[str, tuple[str, ...]] = field(default_factory=dict)   # aggregate GlobalId → its parts' (a roof → its slabs)
-    without_geometry: dict[str, str] = field(default_factory=dict)    # GlobalId → class, elements not read
+    without_geometry: dict[str, str] = field(default_factory=dict)    # GlobalId → class, elements with no body
+    left_out: dict[str, str] = field(default_factory=dict)            # GlobalId → class, elements of classes not read
 
     def select(self, classes: tuple[str, ...] | None) -> np.ndarray:
         """(E,) bool: the elements of any of those IFC classes (subtypes included); all when None."""
@@ -194,6 +195,7 @@ def read_ifc(path: Path, *, classes: tuple[str, ...] | None = None, threads: int
     except Exception as e:   # ifcopenshell raises its own error types, or RuntimeError
         raise FormatError(f"{path}: ifcopenshell cannot read it ({e})") from e
     skipped: dict[str, int] = {}
+    left_out: dict[str, str] = {}
     wanted = []
     for e in f.by_type("IfcProduct"):
         if not e.is_a("IfcElement"):
@@ -206,6 +208,8 @@ def read_ifc(path: Path, *, classes: tuple[str, ...] | None = None, threads: int
             wanted.append(e)
         else:
             skipped[e.is_a()] = skipped.get(e.is_a(), 0) + 1
+            if not keep:
+                left_out[str(e.GlobalId)] = e.is_a()
     if not wanted:
         raise InputError(f"{path}: no physical element with geometry"
                          + (f" of class {', '.join(classes)}" if classes else ""))
@@ -258,7 +262,7 @@ def read_ifc(path: Path, *, classes: tuple[str, ...] | None = None, threads: int
     without: dict[str, str] = {}
     for e in f.by_type("IfcElement"):
         g = str(e.GlobalId)
-        if g in have:
+        if g in have or g in left_out:
             continue
         kids = tuple(str(k.GlobalId) for k in ue.get_decomposition(e) if str(k.GlobalId) in have)
         if kids:
@@ -268,4 +272,4 @@ def read_ifc(path: Path, *, classes: tuple[str, ...] | None = None, threads: int
     unit = float(ifcopenshell.util.unit.calculate_unit_scale(f))
     proj = f.by_type("IfcProject")
     return IfcPlan(path, f.schema, str(proj[0].Name or "") if proj else "", tuple(elements), _map_conversion(f),
-                   _site_reference(f, unit), skipped, unit, parts, without)
+                   _site_reference(f, unit), skipped, unit, parts, without, left_out)

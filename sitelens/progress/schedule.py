@@ -75,6 +75,9 @@ def read_schedule(path: Path, plan: IfcPlan) -> dict[str, date]:
                 from_aggregate.update({p: d for p in plan.parts[g]})
                 continue
             if g not in guids:
+                if g in plan.left_out:
+                    raise FormatError(f"{path}:{line}: GlobalId {g!r} is an {plan.left_out[g]}, a class not "
+                                      f"compared (spaces, openings, furnishings, or left out by --classes)")
                 if g in plan.without_geometry:
                     raise FormatError(f"{path}:{line}: GlobalId {g!r} is an {plan.without_geometry[g]} with no body "
                                       f"geometry and no parts in {plan.path.name}: nothing to compare")

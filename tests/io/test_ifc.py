@@ -91,9 +91,9 @@ def test_duplex_model_elements(tmp_path):
     sched.write_text(f"guid,planned_finish\n{part},2026-05-01\n{roof},2026-03-01\n")
     due = read_schedule(sched, plan)
     assert str(due[part]) == "2026-05-01" and all(str(due[g]) == "2026-03-01" for g in plan.parts[roof][1:])
-    opening = next(g for g, c in plan.without_geometry.items() if c == "IfcOpeningElement")
+    opening = next(g for g, c in plan.left_out.items() if c == "IfcOpeningElement")
     sched.write_text(f"guid,planned_finish\n{opening},2026-03-01\n")
-    with pytest.raises(FormatError, match="s.csv:2: GlobalId .* is an IfcOpeningElement with no body geometry"):
+    with pytest.raises(FormatError, match="s.csv:2: GlobalId .* is an IfcOpeningElement, a class not compared"):
         read_schedule(sched, plan)
 
 
