@@ -277,7 +277,8 @@ def run_progress(model_dir: Path, ifc_path: Path, *, out_dir: Path | None = None
     try:
         t = time.perf_counter()
         # plan.ply lies in the model's frame, beside points.ply, for the viewer
-        ranges = _write_mesh(work / "plan.ply", [dataclasses.replace(meshes[i], vertices=al.apply(meshes[i].vertices))
+        ranges = _write_mesh(work / "plan.ply", [dataclasses.replace(plan.elements[i],
+                                                                     vertices=al.apply(plan.elements[i].vertices))
                                                  for i in idx], colours[idx])
         _write_points(work / "unplanned.ply", model.points[st.unplanned])
         scene, lut = plan_scene(meshes)

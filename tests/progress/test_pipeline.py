@@ -57,6 +57,15 @@ def test_progress_against_truth(site, capsys):
     err = np.linalg.norm(c_true @ T[:3, :3].T + T[:3, 3] - c_model, axis=1).mean()
     err0 = np.linalg.norm(c_true @ T0[:3, :3].T + T0[:3, 3] - c_model, axis=1).mean()
     assert err < 0.5 * err0 and err < 0.3
+    # plan.ply lies in the model's frame: each element's vertices are the plan's, placed by T
+    import open3d as o3d
+
+    v = np.asarray(o3d.io.read_triangle_mesh(str(d / "plan.ply")).vertices)
+    plan_el = {e.guid: e for e in read_ifc(site["plan"]).elements}
+    for e in rep["elements"][:5]:
+        a, b = e["plan_ply_vertices"]
+        want = plan_el[e["guid"]].vertices @ T[:3, :3].T + T[:3, 3]
+        assert np.allclose(v[a:b], want, atol=1e-4)
     rows = list(csv.DictReader((d / "progress.csv").read_text().splitlines()))
     assert len(rows) == 26 and {r["state"] for r in rows} == set(states.values())
     import open3d as o3d
