@@ -1,7 +1,7 @@
 """Per-element progress from an as-built point cloud and the cameras that made it (D4AR-style).
 
 For each planned element (an :class:`~sitelens.io.ifc.IfcElement`), with the as-built points and
-cameras in one metric, z-up frame (the pipeline uses the plan's own, ``pipeline.in_plan_frame``):
+cameras in one metric, z-up frame (the pipeline uses the plan's, shifted to its centre: ``pipeline.in_plan_frame``):
 
 - **points**: as-built points within ``tolerance_m`` of the plan whose nearest planned surface
   is this element's (Open3D ``RaycastingScene.compute_closest_points`` over all elements) and

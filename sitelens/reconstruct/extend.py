@@ -235,7 +235,7 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         db.close()
         for cam_id in set(cam_of.values()):
             group = [n for n, c in cam_of.items() if c == cam_id]
-            scan = sfm.PhotoScan(image_dir, tuple(metas[n] for n in group), tuple(group), (), ())
+            scan = sfm.PhotoScan(image_dir, tuple(metas[n] for n in group), tuple(group), (), (), tuple(group))
             og = report.get("pose_prior_origin") or georef.get("origin")
             prior_origin = EnuOrigin(**og) if og else None
             if cam_id is None:

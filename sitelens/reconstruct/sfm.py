@@ -77,11 +77,11 @@ class PhotoScan:
     names: tuple[str, ...]
     rejected: tuple[tuple[str, str], ...]     # (file, reason): image suffix but unreadable
     ignored: tuple[tuple[str, str], ...]      # (file, reason): not an image file
-    files: tuple[str, ...] = ()
+    files: tuple[str, ...]
 
     @property
     def name_of_file(self) -> dict[str, str]:
-        return dict(zip(self.files or self.names, self.names))
+        return dict(zip(self.files, self.names))
 
     def meta(self, name: str) -> PhotoMeta:
         return self.photos[self.names.index(name)]
