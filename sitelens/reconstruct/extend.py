@@ -116,7 +116,11 @@ def extraction_options(report: dict, *, seed: int) -> sfm.SfmOptions:
     old keypoints are alike; sitelens' defaults for models written before it was recorded.
 
     (Extracting new photos without SIFT's 2×-upsampled first octave was tried to make adding
-    cheaper: 3.5× faster extraction, but only 2 of Lund's 10 photos were added, against 10.)
+    cheaper: 3.5× faster extraction, but only 2 of Lund's 10 photos were added, against 10.
+    Extracting them at ¾ size added all 10 in about 30 % less time, but each new photo observed
+    about 20 % fewer points, and on the synthetic log the new cameras were 1.4× less precise
+    (8.4 mm against 5.9 mm mean centre error relative to the old cameras). The new photos would be
+    weaker than the old ones, so that was not done either.)
     """
     ex = report.get("extraction") or {}
     d = sfm.SfmOptions()
