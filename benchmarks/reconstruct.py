@@ -4,6 +4,7 @@ Sections (``--only`` picks some):
   lund   pycolmap 4.2.1 with its defaults (extract_features, match_exhaustive, incremental_mapping)
          beside ``sitelens reconstruct`` on the 29 Lund photos (../shared/data/opensfm_lund)
   add    ``add-photos`` of Lund 20–29 into a model of 01–19, beside a full rebuild of all 29
+         (``--add-variants``: also with fewer pairs matched, 2/2 and 2/1 neighbours)
   add_synth  ``add-photos`` of a day's 10 photos into a 60-photo synthetic model (a daily
          addition to a larger log), beside a full rebuild of all 70
   drone  the 12 nadir DJI photos of Brighton Beach (../shared/data/drone_brighton_beach): registered,
@@ -86,7 +87,11 @@ def bench_lund(work: Path, with_default: bool) -> dict:
     return out
 
 
-def bench_add(work: Path, full_rebuild_s: float | None) -> dict:
+def bench_add(work: Path, full_rebuild_s: float | None,
+              variants: tuple[tuple[int, int], ...] = ()) -> dict:
+    """add-photos of Lund 20–29 into a model of 01–19, beside a full rebuild; ``variants``:
+    (neighbors, new_neighbors) settings also timed, each on a fresh copy of the 19-photo model
+    (fewer pairs: how far matching can shrink before photos stop being added)."""
     photos = sorted(LUND.glob("*.jpg"))
     base, new = photos[:19], photos[19:]
     d = work / "lund19"
@@ -100,11 +105,25 @@ def bench_add(work: Path, full_rebuild_s: float | None) -> dict:
         t = time.perf_counter()
         reconstruct(LUND, work / "lund29-model", SfmOptions())
         full_rebuild_s = time.perf_counter() - t
+    if variants:
+        shutil.copytree(work / "lund19-model", work / "lund19-pristine", symlinks=True)
     t = time.perf_counter()
     a = add_photos(work / "lund19-model", new)
     add_s = time.perf_counter() - t
     r = a.report
+    tried = []
+    for nb, nn in variants:
+        m = work / f"lund19-n{nb}-{nn}"
+        shutil.copytree(work / "lund19-pristine", m, symlinks=True)
+        t = time.perf_counter()
+        v = add_photos(m, new, neighbors=nb, new_neighbors=nn).report
+        secs = time.perf_counter() - t
+        tried.append({"neighbors": nb, "new_neighbors": nn, "added": len(v["added"]), "add_seconds": round(secs, 1),
+                      "add_over_rebuild": round(secs / full_rebuild_s, 3), "pairs_matched": v["pairs_matched"],
+                      "points_observed_by_new": sum(x["points_observed"] for x in v["added"])})
+        shutil.rmtree(m)
     return {"base_images": len(base), "new_images": len(new), "added": len(r["added"]),
+            "points_observed_by_new": sum(x["points_observed"] for x in r["added"]), "variants": tried,
             "registered_fraction": len(r["added"]) / len(new), "not_added": r["not_added"],
             "add_seconds": round(add_s, 1), "add_seconds_per_stage": r["seconds_per_stage"],
             "pairs_matched": r["pairs_matched"], "full_rebuild_seconds": round(full_rebuild_s, 1), "base_model_seconds": round(base_s, 1),
@@ -261,6 +280,8 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=1, help="seed of the synthetic log (add_synth)")
     ap.add_argument("--synth-seeds", type=int, nargs="+", default=[1, 2, 3],
                     help="seeds of the synthetic accuracy runs (synth): figures per seed and their mean")
+    ap.add_argument("--add-variants", action="store_true",
+                    help="add: also time add-photos with fewer pairs (neighbors/new-neighbors 2/2 and 2/1)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING, stream=sys.stderr)
@@ -276,7 +297,7 @@ def main() -> int:
             else:
                 out["lund"] = {"skipped": f"{LUND} not found"}
         if "add" in args.only:
-            out["add_photos"] = bench_add(work, full_s) if have_lund else {"skipped": f"{LUND} not found"}
+            out["add_photos"] = bench_add(work, full_s, ((2, 2), (2, 1)) if args.add_variants else ()) if have_lund else {"skipped": f"{LUND} not found"}
         if "drone" in args.only:
             have = (BRIGHTON / "model.laz").is_file() and len(list((BRIGHTON / "images").glob("*.JPG"))) >= 12
             out["drone"] = bench_drone(work) if have else {"skipped": f"{BRIGHTON} not found"}
@@ -306,6 +327,11 @@ def main() -> int:
               f"{a['full_rebuild_seconds']:.1f} s; ratio {a['add_over_rebuild']:.2f} (target <= 0.15); SIFT of the "
               f"new photos alone {a['new_extraction_over_rebuild']:.2f} of the rebuild; pairs matched "
               f"{a['pairs_matched']['first']} + {a['pairs_matched']['widened']} widened")
+        for v in a.get("variants", []):
+            print(f"  with --neighbors {v['neighbors']} --new-neighbors {v['new_neighbors']}: {v['added']}/{a['new_images']} "
+                  f"added in {v['add_seconds']:.1f} s, ratio {v['add_over_rebuild']:.2f}; pairs "
+                  f"{v['pairs_matched']['first']} + {v['pairs_matched']['widened']}; points observed by the new photos "
+                  f"{v['points_observed_by_new']} (default {a['points_observed_by_new']})")
     if "drone" in out and "images_registered" in out["drone"]:
         d = out["drone"]
         print(f"Brighton Beach drone, 12 nadir photos: {d['images_registered']}/{d['images_total']} registered, "
