@@ -297,7 +297,8 @@ def main() -> int:
             else:
                 out["lund"] = {"skipped": f"{LUND} not found"}
         if "add" in args.only:
-            out["add_photos"] = bench_add(work, full_s, ((2, 2), (2, 1)) if args.add_variants else ()) if have_lund else {"skipped": f"{LUND} not found"}
+            variants = ((2, 2), (2, 1)) if args.add_variants else ()
+            out["add_photos"] = bench_add(work, full_s, variants) if have_lund else {"skipped": f"{LUND} not found"}
         if "drone" in args.only:
             have = (BRIGHTON / "model.laz").is_file() and len(list((BRIGHTON / "images").glob("*.JPG"))) >= 12
             out["drone"] = bench_drone(work) if have else {"skipped": f"{BRIGHTON} not found"}
