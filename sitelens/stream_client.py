@@ -164,6 +164,7 @@ class StreamSummary:
 class _State:
     tokens: int = 0
     latest: SourceFrame | None = None
+    loading: SourceFrame | None = None     # taken by the sender, being read, not yet sent
     sent_at: dict[int, float] = field(default_factory=dict)
     rtt: list[float] = field(default_factory=list)
     server: list[float] = field(default_factory=list)
@@ -242,7 +243,7 @@ async def replay(url: str, frames: list[SourceFrame], fps: float, *, token: str 
                 if on_message is not None:
                     on_message(msg)
                 report(now)
-                if done_offering.is_set() and not st.sent_at and st.latest is None:
+                if done_offering.is_set() and not st.sent_at and st.latest is None and st.loading is None:
                     return
 
         async def send() -> None:
@@ -251,11 +252,13 @@ async def replay(url: str, frames: list[SourceFrame], fps: float, *, token: str 
                 can_send.clear()
                 while st.tokens > 0 and st.latest is not None:
                     f, st.latest = st.latest, None
+                    st.loading = f
                     data = await asyncio.to_thread(f.load)
                     header = telemetry_header(f.index, f.name, f.t_s, f.telemetry)
                     st.tokens -= 1
                     st.sent += 1
                     st.sent_at[f.index] = time.perf_counter()
+                    st.loading = None
                     await ws.send(pack_frame(header, data))
 
         async def offer() -> None:
@@ -273,9 +276,11 @@ async def replay(url: str, frames: list[SourceFrame], fps: float, *, token: str 
         recv_task = asyncio.create_task(receive())
         send_task = asyncio.create_task(send())
         await offer()
-        # wait for the last offered frame to be sent and every sent frame to be answered
+        # wait for the last offered frame to be sent and every sent frame to be answered (a frame
+        # the sender is still reading counts as waiting: before, the last one could be abandoned)
         deadline = time.perf_counter() + drain_timeout_s
-        while (st.latest is not None or st.sent_at) and not recv_task.done() and time.perf_counter() < deadline:
+        while ((st.latest is not None or st.loading is not None or st.sent_at) and not recv_task.done()
+               and time.perf_counter() < deadline):
             await asyncio.sleep(0.01)
         send_task.cancel()
         if not recv_task.done():
@@ -285,6 +290,10 @@ async def replay(url: str, frames: list[SourceFrame], fps: float, *, token: str 
                 await t
             except (asyncio.CancelledError, ConnectionClosed):
                 pass
+        # a frame never sent (no token came before the drain deadline, or the stream closed) is
+        # dropped here: every offered frame is either sent or dropped
+        st.dropped_client += (st.latest is not None) + (st.loading is not None)
+        st.latest = st.loading = None
         if ws.close_reason:
             closed_reason = ws.close_reason
         report(time.perf_counter(), force=True)

@@ -145,7 +145,8 @@ def test_disconnect_mid_frame_and_a_slow_reader_do_not_hurt_other_streams(server
     ws_url = server.replace("http://", "ws://") + "/api/sites/demo/stream"
     summary, _ = asyncio.run(replay(ws_url, frames, fps, token=tokens["operator"]))
     # served, and every answer a registration; on 2 cores beside the flood some frames go stale on
-    # the client (live: dropped, not queued), so at least half of the 16 are asked of it (10 seen)
+    # the client (live: dropped, not queued), so at least half of them are asked of it; every
+    # frame is sent or dropped (tests/server/test_stream_client_drain.py pins that down)
     assert summary.errors == 0 and summary.closed_reason is None and summary.registered == summary.answered
     assert summary.frames_sent + summary.dropped_client == len(jpegs) and summary.answered >= len(jpegs) // 2
     deadline = time.monotonic() + 20
