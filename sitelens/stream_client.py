@@ -280,7 +280,7 @@ async def replay(url: str, frames: list[SourceFrame], fps: float, *, token: str 
         # the sender is still reading counts as waiting: before, the last one could be abandoned)
         deadline = time.perf_counter() + drain_timeout_s
         while ((st.latest is not None or st.loading is not None or st.sent_at) and not recv_task.done()
-               and time.perf_counter() < deadline):
+               and not send_task.done() and time.perf_counter() < deadline):   # done: it failed
             await asyncio.sleep(0.01)
         send_task.cancel()
         if not recv_task.done():

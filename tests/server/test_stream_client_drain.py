@@ -82,3 +82,17 @@ def test_a_frame_never_sent_by_the_drain_deadline_is_counted_dropped():
                       drain_timeout_s=0.3)
     assert s.frames_sent + s.dropped_client == 2 and s.dropped_client >= 1, s
     assert 1 not in [r["frame"] for r in results], s
+
+
+def test_a_frame_that_cannot_be_read_fails_the_replay_at_once():
+    def broken() -> bytes:
+        raise OSError("frame file gone")
+    frames = [_frame(0, 0.0), SourceFrame(index=1, name="f1.jpg", t_s=0.05, load=broken)]
+    t = time.perf_counter()
+    try:
+        _run(frames, token_first=True, fps=20.0, answer_delay_s=0.2)
+    except OSError as e:
+        assert "frame file gone" in str(e)
+    else:
+        raise AssertionError("the unreadable frame was not reported")
+    assert time.perf_counter() - t < 5.0        # not after the 10 s drain timeout
