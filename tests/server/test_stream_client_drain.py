@@ -11,25 +11,31 @@ from __future__ import annotations
 import asyncio
 import json
 import time
+from pathlib import Path
 
+import pytest
+
+from sitelens.server.settings import Settings
+from sitelens.server.stream import parse_message
 from sitelens.stream_client import SourceFrame, replay
 
 
 def _frame(i: int, load_s: float) -> SourceFrame:
     def load() -> bytes:
         time.sleep(load_s)
-        return b"\xff\xd8 not decoded by this server \xff\xd9"
+        return b"\xff\xd8 not decoded by this server \xff\xd9"     # the server's parser checks the header only
     return SourceFrame(index=i, name=f"f{i}.jpg", t_s=i / 100, load=load)
 
 
 async def _scripted_server(answer_delay_s: float, token_first: bool):
     from websockets.asyncio.server import serve
 
+    settings = Settings(site_dirs=(Path("no-site"),))   # the parser reads only its size limits
+
     async def handler(ws):
         await ws.send(json.dumps({"type": "token", "count": 1}))
         async for raw in ws:
-            n = int.from_bytes(raw[:4], "big")
-            frame = json.loads(raw[4:4 + n])["frame"]
+            frame = parse_message(raw, settings, time.monotonic()).index
             result = json.dumps({"type": "result", "frame": frame, "latency_ms": 1.0,
                                  "registration": {"ok": True, "method": "scripted"}})
             token = json.dumps({"type": "token", "count": 1})
@@ -89,10 +95,6 @@ def test_a_frame_that_cannot_be_read_fails_the_replay_at_once():
         raise OSError("frame file gone")
     frames = [_frame(0, 0.0), SourceFrame(index=1, name="f1.jpg", t_s=0.05, load=broken)]
     t = time.perf_counter()
-    try:
+    with pytest.raises(OSError, match="frame file gone"):
         _run(frames, token_first=True, fps=20.0, answer_delay_s=0.2)
-    except OSError as e:
-        assert "frame file gone" in str(e)
-    else:
-        raise AssertionError("the unreadable frame was not reported")
     assert time.perf_counter() - t < 5.0        # not after the 10 s drain timeout
