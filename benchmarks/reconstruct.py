@@ -147,13 +147,13 @@ def bench_drone(work: Path) -> dict:
            "seconds_total": rep["seconds_total"], "max_image_size": 2000}
     if rep["georegistration"]["method"] != "gps":
         return out
+    # both clouds are georeferenced LAS: ours in the site's UTM zone, ODM's in its header's CRS
     ours = laspy.read(work / "brighton-model" / "points.las")
-    enu = np.column_stack([ours.x, ours.y, ours.z])
-    origin = EnuOrigin(**json.loads((work / "brighton-model" / "georef.json").read_text())["origin"])
-    lla = origin.to_wgs84(enu)
-    e, n = Transformer.from_crs("EPSG:4326", "EPSG:32615", always_xy=True).transform(lla[:, 1], lla[:, 0])
-    xyz = np.column_stack([e, n, lla[:, 2]])
     odm = laspy.read(BRIGHTON / "model.laz")
+    ours_crs, odm_crs = ours.header.parse_crs(), odm.header.parse_crs() or "EPSG:32615"
+    e, n = Transformer.from_crs(ours_crs, odm_crs, always_xy=True).transform(np.asarray(ours.x), np.asarray(ours.y))
+    xyz = np.column_stack([e, n, np.asarray(ours.z)])
+    out["las_crs"] = ours_crs.name
     ref = np.column_stack([odm.x, odm.y, odm.z])
     inside = ((xyz[:, 0] >= ref[:, 0].min()) & (xyz[:, 0] <= ref[:, 0].max()) &
               (xyz[:, 1] >= ref[:, 1].min()) & (xyz[:, 1] <= ref[:, 1].max()))

@@ -55,6 +55,7 @@ def run_demo(out_dir: Path) -> dict:
         "model": str(out / "model"),
         "cameras_json": str(out / "model" / "cameras.json"),
         "points_las": str(out / "model" / "points.las") if (out / "model" / "points.las").exists() else None,
+        "points_las_crs": (r.get("las_crs") or {}).get("name"),
         "images_total": r["images_total"] + len(later),
         "images_registered": a["images_registered"],
         "points": a["points"],

@@ -2,7 +2,8 @@
 
 The conversion is PROJ's exact pipeline (geodetic → ECEF with ``cart``, then ECEF → ENU with
 ``topocentric``), so a round trip is exact to well below a millimetre anywhere on a site; no
-flat-earth or small-angle approximation is made.
+flat-earth or small-angle approximation is made. For export to GIS tools, ``utm_crs`` picks the
+site's WGS 84 / UTM zone and ``EnuFrame.to_crs`` takes ENU points into it.
 """
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ import logging
 from dataclasses import dataclass, field
 
 import numpy as np
-from pyproj import Transformer
+from pyproj import CRS, Transformer
 from pyproj.enums import TransformDirection
 
 from sitelens.errors import InputError
@@ -58,3 +59,21 @@ class EnuFrame:
         p = np.asarray(enu, dtype=np.float64).reshape(-1, 3)
         lon, lat, alt = self._tr.transform(p[:, 0], p[:, 1], p[:, 2], direction=TransformDirection.INVERSE)
         return np.asarray(lat, float), np.asarray(lon, float), np.asarray(alt, float)
+
+    def to_crs(self, enu: np.ndarray, crs: CRS) -> np.ndarray:
+        """ENU metres ``(N, 3)`` → ``(N, 3)``: x, y in the 2-D ``crs`` (e.g. UTM easting, northing)
+        and z the height above the WGS84 ellipsoid (m), unchanged by the map projection."""
+        lat, lon, alt = self.to_geodetic(enu)
+        x, y = Transformer.from_crs("EPSG:4326", crs, always_xy=True).transform(lon, lat)
+        return np.column_stack([np.asarray(x, float), np.asarray(y, float), alt])
+
+
+def utm_crs(lat_deg: float, lon_deg: float) -> CRS:
+    """The WGS 84 / UTM zone CRS (EPSG:326zz north, 327zz south) holding (lat°, lon°): the
+    regular 6° zones, without the Norway and Svalbard exceptions (as OpenDroneMap picks them);
+    beyond the UTM latitudes (≥ 84° N, < 80° S) WGS 84 / UPS North or South (E, N)."""
+    _check_origin(lat_deg, lon_deg, 0.0)
+    if lat_deg >= 84.0 or lat_deg < -80.0:
+        return CRS.from_epsg(5041 if lat_deg > 0 else 5042)
+    zone = min(int((lon_deg + 180.0) // 6.0) + 1, 60)
+    return CRS.from_epsg((32600 if lat_deg >= 0 else 32700) + zone)

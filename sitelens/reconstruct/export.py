@@ -1,13 +1,16 @@
-"""Artefacts of a model folder: coloured PLY, LAS (ENU metres), cameras.json, thumbnails, report.json.
+"""Artefacts of a model folder: coloured PLY, LAS (UTM), cameras.json, thumbnails, report.json.
 
 All writers take a pycolmap Reconstruction whose world frame is already the one to export
-(ENU metres around ``origin`` after geo-registration, or the arbitrary SfM frame when none).
+(ENU metres around ``origin`` after geo-registration, or the arbitrary SfM frame when none);
+only the LAS leaves it, for the site's UTM zone, so that it opens in place in QGIS, PDAL or
+CloudCompare beside other survey data (as OpenDroneMap's georeferenced cloud does).
 """
 from __future__ import annotations
 
 import json
 import logging
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import laspy
 import numpy as np
@@ -16,6 +19,9 @@ import pycolmap
 from PIL import Image
 
 from sitelens.io.exif import PhotoMeta
+
+if TYPE_CHECKING:
+    from sitelens.reconstruct.georegister import EnuOrigin
 
 logger = logging.getLogger(__name__)
 
@@ -39,16 +45,24 @@ def write_ply(path: Path, xyz: np.ndarray, rgb: np.ndarray) -> None:
         raise OSError(f"{path}: Open3D could not write the PLY")
 
 
-def write_las(path: Path, xyz_enu: np.ndarray, rgb: np.ndarray) -> None:
-    """LAS 1.4 point format 7 (RGB), coordinates in local ENU metres at 1 mm resolution."""
+def write_las(path: Path, xyz_enu: np.ndarray, rgb: np.ndarray, origin: "EnuOrigin") -> dict:
+    """LAS 1.4, point format 7 (RGB), georeferenced as GIS tools read it: x, y in the site's
+    WGS 84 / UTM zone (``origin.utm_crs()``, its WKT in the header's CRS record), z the height
+    above the WGS84 ellipsoid as the photos' GPS gives it, all in metres at 1 mm resolution.
+    xyz_enu: (N, 3) local ENU metres around ``origin``. Returns the CRS as report.json states it
+    (``las_crs``: EPSG code, name, what z is)."""
+    crs = origin.utm_crs()
+    xyz = origin.to_crs(xyz_enu, crs) if len(xyz_enu) else np.zeros((0, 3))
     header = laspy.LasHeader(point_format=7, version="1.4")
     header.scales = np.array([0.001, 0.001, 0.001])
-    header.offsets = np.floor(xyz_enu.min(axis=0)) if len(xyz_enu) else np.zeros(3)
+    header.offsets = np.floor(xyz.min(axis=0)) if len(xyz) else np.zeros(3)
+    header.add_crs(crs)
     las = laspy.LasData(header)
-    las.x, las.y, las.z = xyz_enu[:, 0], xyz_enu[:, 1], xyz_enu[:, 2]
+    las.x, las.y, las.z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
     rgb16 = rgb.astype(np.uint16) * 257
     las.red, las.green, las.blue = rgb16[:, 0], rgb16[:, 1], rgb16[:, 2]
     las.write(str(path))
+    return {"epsg": crs.to_epsg(), "name": crs.name, "z": "height above the WGS84 ellipsoid (m), as the GPS gives it"}
 
 
 def write_thumbnail(src: Path, dst: Path, max_side: int = 256) -> None:

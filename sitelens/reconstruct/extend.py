@@ -372,7 +372,7 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         xyz, rgb, _ = export.point_arrays(new_rec)
         export.write_ply(work / "points.ply", xyz, rgb)
         if origin is not None:
-            export.write_las(work / "points.las", xyz, rgb)
+            report["las_crs"] = export.write_las(work / "points.las", xyz, rgb, origin)
         # old photos keep their entries' file, date, GPS and thumbnail (their files may have
         # moved since); photos of the first run registered only now are read again
         try:

@@ -41,6 +41,16 @@ class EnuOrigin:
         lat, lon, h = self._frame().to_geodetic(np.atleast_2d(np.asarray(enu, dtype=float)))
         return np.column_stack([lat, lon, h])
 
+    def to_crs(self, enu: np.ndarray, crs) -> np.ndarray:
+        """(N, 3) east, north, up metres → (N, 3) x, y in the 2-D pyproj ``crs``, ellipsoidal height m."""
+        return self._frame().to_crs(np.atleast_2d(np.asarray(enu, dtype=float)), crs)
+
+    def utm_crs(self):
+        """The WGS 84 / UTM zone of the origin (pyproj CRS; ``sitelens.geo.earth.utm_crs``)."""
+        from sitelens.geo.earth import utm_crs
+
+        return utm_crs(self.lat_deg, self.lon_deg)
+
     def to_dict(self) -> dict:
         return {"lat_deg": self.lat_deg, "lon_deg": self.lon_deg, "alt_m": self.alt_m}
 

@@ -5,7 +5,8 @@ MODEL/ layout (docs in sitelens/reconstruct/__init__.py):
                  when geo-registered, else in the SfM frame; opens in COLMAP's GUI
   database.db    the COLMAP database (features, matches): add-photos continues from it
   images/        symlinks to the photos under their relative names
-  points.ply     coloured points (same frame as sparse/); points.las (ENU metres; only when geo-registered)
+  points.ply     coloured points (same frame as sparse/); points.las (only when geo-registered:
+                 WGS 84 / UTM easting, northing and ellipsoidal height, CRS in its header)
   cameras.json   per registered image: file, capture time, pose, intrinsics, thumbnail
   georef.json    site origin (WGS84) and the similarity enu_from_sfm with residuals; with --gcp
                  also the control points' bundle adjustment (gcp_in_ba, gcp_ba: residuals before/after)
@@ -203,7 +204,7 @@ def write_model(work: Path, rec: pycolmap.Reconstruction, scan: sfm.PhotoScan, g
     xyz, rgb, _ = export.point_arrays(rec)
     export.write_ply(work / "points.ply", xyz, rgb)
     if geo.method != "none":
-        export.write_las(work / "points.las", xyz, rgb)
+        report["las_crs"] = export.write_las(work / "points.las", xyz, rgb, geo.origin)
     metas = dict(zip(scan.names, scan.photos))
     frame = "enu" if geo.method != "none" else "sfm"
     cams = export.camera_entries(rec, metas, frame=frame, thumbs_dir=work / "thumbs", model_dir=work)

@@ -40,3 +40,38 @@ def test_vectorised_and_bad_origin():
         EnuFrame(91.0, 0.0, 0.0)
     with pytest.raises(InputError, match="alt0"):
         EnuFrame(1.0, 0.0, float("nan"))
+
+
+@pytest.mark.parametrize("lat, lon, epsg", [
+    (55.698, 13.194, 32633),     # Lund
+    (-34.24, -58.85, 32721),     # south of the equator: 327zz
+    (60.0, 4.0, 32631),          # regular zones: no Norway exception (as OpenDroneMap)
+    (10.0, 180.0, 32660),        # the antimeridian is in zone 60
+    (-10.0, -180.0, 32701),
+    (85.0, 20.0, 5041),          # beyond UTM: UPS North and South
+    (-81.0, 20.0, 5042),
+])
+def test_utm_crs_is_the_regular_zone_of_the_point(lat, lon, epsg):
+    from sitelens.geo.earth import utm_crs
+
+    assert utm_crs(lat, lon).to_epsg() == epsg
+
+
+def test_to_crs_agrees_with_proj_and_keeps_ellipsoidal_height():
+    from pyproj import Transformer
+
+    from sitelens.geo.earth import utm_crs
+
+    f = EnuFrame(55.698, 13.194, 60.0)
+    rng = np.random.default_rng(1)
+    enu = rng.uniform([-800, -800, -20], [800, 800, 80], size=(50, 3))
+    crs = utm_crs(55.698, 13.194)
+    xyz = f.to_crs(enu, crs)
+    lat, lon, alt = f.to_geodetic(enu)
+    lon2, lat2 = Transformer.from_crs(crs, "EPSG:4326", always_xy=True).transform(xyz[:, 0], xyz[:, 1])
+    assert np.allclose(lat2, lat, atol=1e-8) and np.allclose(lon2, lon, atol=1e-8)
+    assert np.allclose(xyz[:, 2], alt, atol=1e-9)
+    # UTM is conformal, scale ≈ 0.9996–1.0004 here: distances within 0.1 % of ENU's near the origin
+    d_enu = np.linalg.norm(enu[1:, :2] - enu[:-1, :2], axis=1)
+    d_utm = np.linalg.norm(xyz[1:, :2] - xyz[:-1, :2], axis=1)
+    assert np.allclose(d_utm / d_enu, 1.0, atol=1e-3)

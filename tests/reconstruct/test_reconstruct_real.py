@@ -60,12 +60,21 @@ def test_registers_all_and_writes_outputs(model):
     step = np.linalg.norm(np.diff(c, axis=0), axis=1)
     assert 1.0 < np.median(step) < 12.0
     assert all((m / e["thumbnail"]).is_file() for e in cams["images"])
+    # the LAS is georeferenced for GIS tools: Lund's UTM zone 33N in its header, and its points
+    # are the PLY's ENU points, there to LAS's 1 mm resolution
     las = laspy.read(m / "points.las")
     assert len(las.points) == r["points"]
-    xyz = np.column_stack([las.x, las.y, las.z])
-    assert np.abs(np.median(xyz, axis=0)).max() < 200                   # near the site origin, metres
-    assert (m / "points.ply").stat().st_size > 1000
-    assert json.loads((m / "georef.json").read_text())["origin"]["lat_deg"] == pytest.approx(55.698, abs=0.01)
+    assert las.header.parse_crs().to_epsg() == 32633 and r["las_crs"]["epsg"] == 32633
+    from pyproj import Transformer
+    from sitelens.geo.earth import EnuFrame
+    o = json.loads((m / "georef.json").read_text())["origin"]
+    assert o["lat_deg"] == pytest.approx(55.698, abs=0.01)
+    lon, lat = Transformer.from_crs(32633, 4326, always_xy=True).transform(np.asarray(las.x), np.asarray(las.y))
+    enu_las = EnuFrame(o["lat_deg"], o["lon_deg"], o["alt_m"]).to_enu(lat, lon, np.asarray(las.z))
+    import open3d as o3d
+    enu_ply = np.asarray(o3d.io.read_point_cloud(str(m / "points.ply")).points)
+    assert np.abs(enu_las - enu_ply).max() < 2e-3
+    assert np.abs(np.median(enu_ply, axis=0)).max() < 200                # near the site origin, metres
 
 
 def test_add_photos_keeps_georeference(model):
@@ -92,6 +101,8 @@ def test_add_photos_keeps_georeference(model):
     assert moved < 1e-6                                                  # old cameras held fixed
     rep = json.loads((m / "report.json").read_text())
     assert rep["images_registered"] == 8 and rep["additions"][0]["added"] == ["11.jpg", "12.jpg"]
+    las = laspy.read(m / "points.las")                                   # rewritten, still in UTM 33N
+    assert len(las.points) == rep["points"] and las.header.parse_crs().to_epsg() == 32633
     # the new photo's GPS prior is in the model's ENU frame, like the others (metres, not degrees)
     db = pycolmap.Database.open(str(m / "database.db"))
     try:
