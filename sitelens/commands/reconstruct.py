@@ -73,7 +73,9 @@ def add_commands(sub, synth_sub) -> None:
     p.add_argument("photos", metavar="PHOTOS_DIR")
     p.add_argument("--out", required=True, metavar="MODEL", help="model folder (replaced only when the run succeeds)")
     p.add_argument("--matcher", default="auto", choices=["auto", "exhaustive", "sequential", "spatial"])
-    p.add_argument("--gcp", metavar="GCP_JSON", help="control points: align to them instead of GPS")
+    p.add_argument("--gcp", metavar="GCP_FILE",
+                   help="control points (gcp.json, or OpenDroneMap's gcp_list.txt in any CRS PROJ knows): "
+                        "align to them instead of GPS")
     p.add_argument("--max-features", type=int, default=8192)
     p.add_argument("--camera-model", default="SIMPLE_RADIAL", choices=["SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV"])
     p.add_argument("--gps-threshold-m", type=float, default=15.0, help="RANSAC inlier distance for GPS alignment")

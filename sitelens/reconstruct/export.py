@@ -45,12 +45,16 @@ def write_ply(path: Path, xyz: np.ndarray, rgb: np.ndarray) -> None:
         raise OSError(f"{path}: Open3D could not write the PLY")
 
 
-def write_las(path: Path, xyz_enu: np.ndarray, rgb: np.ndarray, origin: "EnuOrigin") -> dict:
+GPS_HEIGHT = "height above the WGS84 ellipsoid (m), as the photos' GPS gives it"
+GCP_HEIGHT = "height (m) in the control points' vertical datum"
+
+
+def write_las(path: Path, xyz_enu: np.ndarray, rgb: np.ndarray, origin: "EnuOrigin", z: str = GPS_HEIGHT) -> dict:
     """LAS 1.4, point format 7 (RGB), georeferenced as GIS tools read it: x, y in the site's
     WGS 84 / UTM zone (``origin.utm_crs()``, its WKT in the header's CRS record), z the height
-    above the WGS84 ellipsoid as the photos' GPS gives it, all in metres at 1 mm resolution.
-    xyz_enu: (N, 3) local ENU metres around ``origin``. Returns the CRS as report.json states it
-    (``las_crs``: EPSG code, name, what z is)."""
+    of the frame the model was aligned to (``z``: GPS_HEIGHT or GCP_HEIGHT), all in metres at
+    1 mm resolution. xyz_enu: (N, 3) local ENU metres around ``origin``. Returns the CRS as
+    report.json states it (``las_crs``: EPSG code, name, what z is)."""
     crs = origin.utm_crs()
     xyz = origin.to_crs(xyz_enu, crs) if len(xyz_enu) else np.zeros((0, 3))
     header = laspy.LasHeader(point_format=7, version="1.4")
@@ -62,7 +66,7 @@ def write_las(path: Path, xyz_enu: np.ndarray, rgb: np.ndarray, origin: "EnuOrig
     rgb16 = rgb.astype(np.uint16) * 257
     las.red, las.green, las.blue = rgb16[:, 0], rgb16[:, 1], rgb16[:, 2]
     las.write(str(path))
-    return {"epsg": crs.to_epsg(), "name": crs.name, "z": "height above the WGS84 ellipsoid (m), as the GPS gives it"}
+    return {"epsg": crs.to_epsg(), "name": crs.name, "z": z}
 
 
 def write_thumbnail(src: Path, dst: Path, max_side: int = 256) -> None:

@@ -295,7 +295,10 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         # new photos taken together see each other: the new part of the site is triangulated
         # from them. Each is paired with its nearest new photos by GPS, else with the next ones
         # in name (capture) order.
-        names_new = [n for n in metas if n in ids]
+        # a photo already turned away (GPS of another place) is matched with nothing, so the
+        # mapper cannot take it in behind the report's back
+        turned_away = {a["image"] for a in not_added}
+        names_new = [n for n in metas if n in ids and n not in turned_away]
         pos = {n: origin.to_enu([[metas[n].lat_deg, metas[n].lon_deg, origin.alt_m]])[0] for n in names_new
                if origin is not None and metas[n].has_gps}
         pairs: set[tuple[str, str]] = set()
@@ -322,7 +325,14 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         seconds["match"] = round(time.perf_counter() - t, 3)
 
         t = time.perf_counter()
-        mopts = sfm.mapper_options(opts, refine_focal=False)
+        # the model's cameras keep their calibration (focal, distortion) as the model has them; a
+        # new camera without an EXIF focal starts from a guess, and only then is the focal refined
+        # (as ``reconstruct`` does), on the new cameras alone
+        guessed = any(cam_of[n] is None and m.focal_px is None for n, m in metas.items())
+        mopts = sfm.mapper_options(opts, refine_focal=guessed)
+        old_cameras = {int(c) for c in rec.cameras}
+        mopts.constant_cameras = old_cameras
+        mopts.mapper.constant_cameras = old_cameras
         mopts.fix_existing_frames = True
         mopts.mapper.fix_existing_frames = True
         mopts.multiple_models = False
@@ -343,6 +353,8 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         reg_names = {new_rec.images[i].name: i for i in new_rec.reg_image_ids()}
         added = []
         for n, m in metas.items():
+            if n in reg_names and n in turned_away:     # never matched; should it come in anyway, out
+                new_rec.deregister_frame(new_rec.images[reg_names.pop(n)].frame_id)
             if any(a["image"] == n for a in not_added):
                 continue
             if n not in reg_names:
@@ -372,7 +384,8 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         xyz, rgb, _ = export.point_arrays(new_rec)
         export.write_ply(work / "points.ply", xyz, rgb)
         if origin is not None:
-            report["las_crs"] = export.write_las(work / "points.las", xyz, rgb, origin)
+            report["las_crs"] = export.write_las(work / "points.las", xyz, rgb, origin,
+                                                 export.GCP_HEIGHT if georef.get("method") == "gcp" else export.GPS_HEIGHT)
         # old photos keep their entries' file, date, GPS and thumbnail (their files may have
         # moved since); photos of the first run registered only now are read again
         try:

@@ -2,13 +2,19 @@
 
 gcp.json (lengths in metres, pixels with origin top-left, pixel centres at +0.5 as COLMAP)::
 
-    {"crs": "enu",                      # or "wgs84"
+    {"crs": "enu",                      # or "wgs84", or a survey CRS PROJ knows ("EPSG:3006", …)
      "origin": {"lat_deg": .., "lon_deg": .., "alt_m": ..},   # required for "enu"
      "points": [{"name": "GCP01",
                  "enu_m": [e, n, u],                          # crs "enu"
                  # or "lat_deg": .., "lon_deg": .., "alt_m": ..   (crs "wgs84")
+                 # or "xyz": [x, y, z]   (a survey CRS: easting, northing, height in its units)
                  "observations": [{"image": "day1/IMG_0001.jpg", "px": [u, v]}, ...],
                  "check": false, "description": ".."}, ...]}  # both optional; check: true = check point
+
+OpenDroneMap's ``gcp_list.txt`` (``sitelens.io.gcp_list``) is read as well, so a survey
+prepared for ODM or WebODM's GCP editor needs no conversion. Survey coordinates become WGS84
+through PROJ (horizontal) with the height taken as given, in metres (US feet and others
+converted by the CRS's units): the model's heights are then in the survey's vertical datum.
 
 A point with ``"check": true`` is a *check point*, as surveyors use them: it takes no part in the
 alignment or the bundle adjustment, and its residual (triangulated in the final model vs
@@ -70,9 +76,13 @@ class ControlPoint:
 
 @dataclass(frozen=True)
 class GcpSet:
+    """path: the file read; origin: the ENU frame of ``world_enu_m``; crs: the coordinates'
+    system as the file gave it ("enu", "wgs84", or a survey CRS's name)."""
+
     path: Path
     origin: EnuOrigin
     points: tuple[ControlPoint, ...]
+    crs: str = "enu"
 
     @property
     def control(self) -> tuple[ControlPoint, ...]:
@@ -90,11 +100,74 @@ def _num(v, where: str) -> float:
     return float(v)
 
 
+def _lat_lon(lat: float, lon: float, where: str) -> None:
+    if abs(lat) > 90:
+        raise FormatError(f"{where} lat_deg: must lie in [-90, 90] degrees, got {lat}")
+    if abs(lon) > 180:
+        raise FormatError(f"{where} lon_deg: must lie in [-180, 180] degrees, got {lon}")
+
+
+def lla_from_crs(crs, xyz: np.ndarray, where: str) -> np.ndarray:
+    """(N, 3) x, y, z in a pyproj CRS → (N, 3) latitude°, longitude°, height m.
+
+    x, y: easting, northing (longitude, latitude for a geographic CRS; ECEF x, y, z for a
+    geocentric one, whose height is then ellipsoidal). z: the height in the CRS's vertical unit
+    (a compound CRS), else its horizontal linear unit, else metres; its datum is kept as given.
+    FormatError naming ``where`` for a CRS that is none of these or points outside its area.
+    """
+    from pyproj import Transformer
+
+    xyz = np.asarray(xyz, float)
+    if crs.is_geocentric:
+        lon, lat, h = Transformer.from_crs(crs, "EPSG:4979", always_xy=True).transform(*xyz.T)
+    else:
+        horiz = crs.sub_crs_list[0] if crs.is_compound else crs
+        if not (horiz.is_projected or horiz.is_geographic):
+            raise FormatError(f"{where}: coordinate system {crs.name!r} is neither projected nor geographic")
+        if crs.is_compound and len(crs.sub_crs_list) > 1:
+            zf = float(crs.sub_crs_list[1].axis_info[0].unit_conversion_factor)
+        elif horiz.is_projected:
+            zf = float(horiz.axis_info[0].unit_conversion_factor)
+        else:
+            zf = 1.0
+        lon, lat = Transformer.from_crs(horiz, "EPSG:4326", always_xy=True).transform(xyz[:, 0], xyz[:, 1])
+        h = xyz[:, 2] * zf
+    out = np.column_stack([lat, lon, h]).astype(float)
+    bad = ~np.isfinite(out).all(axis=1) | (np.abs(out[:, 0]) > 90)
+    if bad.any():
+        raise FormatError(f"{where}: {int(bad.sum())} control points fall outside {crs.name!r} "
+                          "(x, y swapped, or another coordinate system?)")
+    return out
+
+
+def _gcp_set(path: Path, crs_name: str, raw: list, lla: np.ndarray) -> GcpSet:
+    """GcpSet of raw (name, _, observations, check) rows whose positions are ``lla`` (N, 3)."""
+    names = [r[0] for r in raw]
+    if len(set(names)) != len(names):
+        raise FormatError(f"{path}: control point names repeat")
+    origin = origin_from_fixes(lla)
+    enu = origin.to_enu(lla)
+    return GcpSet(path, origin, tuple(ControlPoint(n, enu[i], o, c) for i, (n, _, o, c) in enumerate(raw)), crs_name)
+
+
+def load_gcp_list(path: Path) -> GcpSet:
+    """OpenDroneMap's gcp_list.txt (``sitelens.io.gcp_list``) as a GcpSet (no check points:
+    ODM's format has none)."""
+    from sitelens.io.gcp_list import read_gcp_list
+
+    crs, pts = read_gcp_list(path)
+    lla = lla_from_crs(crs, np.array([p.xyz for p in pts]), str(path))
+    return _gcp_set(Path(path), crs.name, [(p.name, None, p.observations, False) for p in pts], lla)
+
+
 def load_gcp(path: Path) -> GcpSet:
-    """Parse and check gcp.json; FormatError/InputError name the file and the field."""
+    """Parse and check gcp.json, or ODM's gcp_list.txt (a ``.txt`` file); FormatError/InputError
+    name the file and the field."""
     path = Path(path)
     if not path.exists():
         raise InputError(f"{path}: no such control-point file")
+    if path.suffix.lower() == ".txt":
+        return load_gcp_list(path)
     doc = read_json(path, "the control-point file")
     if not isinstance(doc, dict):
         raise FormatError(f"{path}: expected an object with 'crs' and 'points'")
@@ -102,8 +175,13 @@ def load_gcp(path: Path) -> GcpSet:
     if unknown:
         raise FormatError(f"{path}: unknown keys {sorted(unknown)}")
     crs = doc.get("crs")
+    if not isinstance(crs, str) or not crs.strip():
+        raise FormatError(f"{path}: 'crs' must be 'enu', 'wgs84' or a coordinate system PROJ knows, got {crs!r}")
+    survey = None
     if crs not in ("enu", "wgs84"):
-        raise FormatError(f"{path}: 'crs' must be 'enu' or 'wgs84', got {crs!r}")
+        from sitelens.io.gcp_list import parse_crs
+
+        survey = parse_crs(crs, f"{path}: crs")
     pts = doc.get("points")
     if not isinstance(pts, list) or not pts:
         raise FormatError(f"{path}: 'points' must be a non-empty list")
@@ -113,13 +191,16 @@ def load_gcp(path: Path) -> GcpSet:
         if not isinstance(p, dict) or not isinstance(p.get("name"), str):
             raise FormatError(f"{where}: each point needs a 'name' string")
         where = f"{path}: point {p['name']!r}"
-        if crs == "enu":
-            xyz = p.get("enu_m")
+        if crs == "enu" or survey is not None:
+            key = "enu_m" if survey is None else "xyz"
+            xyz = p.get(key)
             if not isinstance(xyz, list) or len(xyz) != 3:
-                raise FormatError(f"{where}: 'enu_m' must be [e, n, u] in metres")
-            world = [_num(v, f"{where} enu_m") for v in xyz]
+                raise FormatError(f"{where}: {key!r} must be " + ("[e, n, u] in metres" if survey is None else
+                                  f"[x, y, z] in {survey.name}"))
+            world = [_num(v, f"{where} {key}") for v in xyz]
         else:
             world = [_num(p.get(key), f"{where} {key}") for key in ("lat_deg", "lon_deg", "alt_m")]
+            _lat_lon(world[0], world[1], where)
         obs = p.get("observations")
         if not isinstance(obs, list):
             raise FormatError(f"{where}: 'observations' must be a list")
@@ -132,25 +213,23 @@ def load_gcp(path: Path) -> GcpSet:
         check = p.get("check", False)
         if not isinstance(check, bool):
             raise FormatError(f"{where}: 'check' must be true or false, got {check!r}")
-        unknown = set(p) - {"name", "enu_m", "lat_deg", "lon_deg", "alt_m", "observations", "check", "description"}
+        unknown = set(p) - {"name", "enu_m", "xyz", "lat_deg", "lon_deg", "alt_m", "observations", "check", "description"}
         if unknown:
             raise FormatError(f"{where}: unknown keys {sorted(unknown)}")
         raw.append((p["name"], world, tuple(o), check))
-    names = [r[0] for r in raw]
-    if len(set(names)) != len(names):
-        raise FormatError(f"{path}: control point names repeat")
     if crs == "enu":
+        names = [r[0] for r in raw]
+        if len(set(names)) != len(names):
+            raise FormatError(f"{path}: control point names repeat")
         og = doc.get("origin")
         if not isinstance(og, dict):
             raise FormatError(f"{path}: crs 'enu' needs 'origin' {{lat_deg, lon_deg, alt_m}}")
         origin = EnuOrigin(*(_num(og.get(k), f"{path}: origin {k}") for k in ("lat_deg", "lon_deg", "alt_m")))
-        points = tuple(ControlPoint(n, np.array(w), o, c) for n, w, o, c in raw)
-    else:
-        lla = np.array([w for _, w, _, _ in raw])
-        origin = origin_from_fixes(lla)
-        enu = origin.to_enu(lla)
-        points = tuple(ControlPoint(n, enu[i], o, c) for i, (n, _, o, c) in enumerate(raw))
-    return GcpSet(path, origin, points)
+        _lat_lon(origin.lat_deg, origin.lon_deg, f"{path}: origin")
+        return GcpSet(path, origin, tuple(ControlPoint(n, np.array(w), o, c) for n, w, o, c in raw), "enu")
+    world = np.array([w for _, w, _, _ in raw])
+    lla = world if survey is None else lla_from_crs(survey, world, str(path))
+    return _gcp_set(path, "wgs84" if survey is None else survey.name, raw, lla)
 
 
 def with_image_names(gcp: GcpSet, name_of_file: dict[str, str]) -> GcpSet:
@@ -209,17 +288,22 @@ def register_to_gcp(rec: pycolmap.Reconstruction, gcp: GcpSet, *, threshold_m: f
     if failed:
         logger.warning("%s: %d control points whose observations do not meet in one point (rays more than "
                        "1° apart): %s", gcp.path, len(failed), ", ".join(failed))
+    seen = {p.name: sum(m in reg for m, _ in p.observations) for p in gcp.control}
+    not_used = {n: f"seen in {seen[n]} registered photo{'' if seen[n] == 1 else 's'} (needs 2)" for n in unseen}
+    not_used |= {n: "its observations do not meet in one point (rays more than 1° apart)" for n in failed}
     if len(names) < 3:
         return none_registration(f"{gcp.path}: only {len(names)} control points could be triangulated (need 3"
                                  + (f"; {len(gcp.checks)} more are check points, never fitted" if gcp.checks else "")
-                                 + ")")
+                                 + ")", not_used)
     a = align_similarity(np.array(model), np.array(world), threshold_m=threshold_m)
     if a.inliers.sum() < 3:
         return none_registration(f"{gcp.path}: control points disagree (only {int(a.inliers.sum())} within "
-                                 f"{threshold_m} m of one similarity)")
+                                 f"{threshold_m} m of one similarity)", not_used)
     res = {n: float(r) for n, r in zip(names, a.residuals_m)}
+    not_used |= {n: f"{r:.2f} m off the similarity that the others agree on (threshold {threshold_m} m)"
+                 for n, r, i in zip(names, a.residuals_m, a.inliers) if not i}
     return GeoRegistration("gcp", gcp.origin, a, res, tuple(n for n, i in zip(names, a.inliers) if not i),
-                           reason=None)
+                           reason=None, not_used=not_used)
 
 
 @dataclass(frozen=True)

@@ -364,6 +364,7 @@ class GeoRegistration:
     gps_noise_hint_m: float | None = None       # σ (m) of the GPS fixes: stated in EXIF, or assumed
     gps_noise_source: str | None = None          # "exif" (median of the photos' stated accuracy) | "assumed"
     fixes_enu: dict[str, np.ndarray] = field(default_factory=dict)   # name → (3,) ENU of its GPS fix
+    not_used: dict[str, str] = field(default_factory=dict)           # control point → why it is not in the fit
 
     def to_dict(self) -> dict:
         a = self.alignment
@@ -379,6 +380,7 @@ class GeoRegistration:
             "origin": (self.origin.to_dict() if self.origin else None),
             "per_item_residual_m": self.per_item_residual_m,
             "outliers": list(self.outliers),
+            "not_used": dict(self.not_used),
             "notes": list(a.notes) if a is not None else [],
             "reason": self.reason,
             "gps_sigma_m": self.gps_noise_hint_m,
@@ -386,9 +388,9 @@ class GeoRegistration:
         }
 
 
-def none_registration(reason: str) -> GeoRegistration:
+def none_registration(reason: str, not_used: dict[str, str] | None = None) -> GeoRegistration:
     logger.warning("no geo-registration: %s", reason)
-    return GeoRegistration("none", None, None, {}, reason=reason)
+    return GeoRegistration("none", None, None, {}, reason=reason, not_used=dict(not_used or {}))
 
 
 def register_to_gps(rec: pycolmap.Reconstruction, fixes: dict[str, tuple[float, float, float | None]], *,

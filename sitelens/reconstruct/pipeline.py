@@ -86,12 +86,16 @@ def is_model_dir(path: Path) -> bool:
 
 def _georegister(rec: pycolmap.Reconstruction, scan: sfm.PhotoScan, gcp: GcpSet | None,
                  gps_threshold_m: float) -> GeoRegistration:
+    fixes = {n: (m.lat_deg, m.lon_deg, m.alt_m) for n, m in zip(scan.names, scan.photos) if m.has_gps}
     if gcp is not None:
         geo = register_to_gcp(rec, gcp, known_images=set(scan.names))
         if geo.method == "none":   # asked for control points: never fall back quietly
             raise InputError(f"{geo.reason}; no model written (without --gcp the photos' GPS would be used)")
-        return geo
-    fixes = {n: (m.lat_deg, m.lon_deg, m.alt_m) for n, m in zip(scan.names, scan.photos) if m.has_gps}
+        # the photos' GPS, in the control points' ENU frame, still tells a mis-registered photo
+        # (``_recheck_gps``); heights missing from EXIF are taken at the site origin's
+        enu = {n: geo.origin.to_enu([[la, lo, geo.origin.alt_m if al is None else al]])[0]
+               for n, (la, lo, al) in fixes.items()}
+        return dataclasses.replace(geo, fixes_enu=enu)
     if not fixes:
         return none_registration("no photo carries EXIF GPS and no gcp.json was given")
     stated = [m.gps_accuracy_m for m in scan.photos if m.has_gps and m.gps_accuracy_m is not None]
@@ -105,16 +109,19 @@ def _recheck_gps(work: Path, db: Path, image_dir: Path, rec: pycolmap.Reconstruc
                  ) -> tuple[pycolmap.Reconstruction, GeoRegistration, list[tuple[str, str]]]:
     """Photos whose aligned camera is > max_error_m from their GPS fix are mis-registrations:
     take them out, let the mapper try them once more with every other camera fixed, and drop
-    them (with that reason) if they land far from their fix again. Model frame is unchanged."""
-    if geo.method != "gps" or geo.alignment is None:
+    them (with that reason) if they land far from their fix again. Model frame is unchanged.
+    With control points (method "gcp") the photos' GPS is checked the same way, in the control
+    points' frame; their residuals (``per_item_residual_m``) stay the control points'."""
+    if geo.alignment is None or not geo.fixes_enu:
         return rec, geo, []
-    bad = sorted(n for n, r in geo.per_item_residual_m.items() if r > max_error_m)
+    by_name = {rec.images[i].name: rec.images[i] for i in rec.reg_image_ids()}
+    dist = _gps_residuals(rec, geo, [n for n in geo.fixes_enu if n in by_name])
+    bad = sorted(n for n, r in dist.items() if r > max_error_m)
     if not bad:
         return rec, geo, []
-    first = {n: geo.per_item_residual_m[n] for n in bad}
+    first = {n: dist[n] for n in bad}
     logger.warning("%d photos registered far from their GPS fix (%s): trying them again", len(bad),
                    ", ".join(f"{n} {first[n]:.0f} m" for n in bad))
-    by_name = {rec.images[i].name: rec.images[i] for i in rec.reg_image_ids()}
     for n in bad:
         rec.deregister_frame(by_name[n].frame_id)
     src = work / "recheck-in"
@@ -147,6 +154,8 @@ def _recheck_gps(work: Path, db: Path, image_dir: Path, rec: pycolmap.Reconstruc
         else:
             res[n] = again[n]
             logger.info("%s registered again, %.1f m from its GPS fix", n, again[n])
+    if geo.method != "gps":            # per_item_residual_m holds the control points' residuals
+        return rec, geo, removed
     geo = dataclasses.replace(geo, per_item_residual_m=res, outliers=tuple(o for o in geo.outliers if o in res))
     return rec, geo, removed
 
@@ -197,6 +206,8 @@ def write_model(work: Path, rec: pycolmap.Reconstruction, scan: sfm.PhotoScan, g
     if geo.alignment is not None:
         rec.transform(geo.alignment.as_sim3d())
     rec, geo_doc = _gcp_bundle_adjust(rec, gcp, geo, geo.to_dict(), refine_focal, gcp_in_ba)
+    if gcp is not None:
+        geo_doc["gcp_crs"] = gcp.crs
     report["georegistration"] = geo_doc
     sparse = work / "sparse"
     sparse.mkdir(exist_ok=True)
@@ -204,7 +215,8 @@ def write_model(work: Path, rec: pycolmap.Reconstruction, scan: sfm.PhotoScan, g
     xyz, rgb, _ = export.point_arrays(rec)
     export.write_ply(work / "points.ply", xyz, rgb)
     if geo.method != "none":
-        report["las_crs"] = export.write_las(work / "points.las", xyz, rgb, geo.origin)
+        report["las_crs"] = export.write_las(work / "points.las", xyz, rgb, geo.origin,
+                                             export.GCP_HEIGHT if geo.method == "gcp" else export.GPS_HEIGHT)
     metas = dict(zip(scan.names, scan.photos))
     frame = "enu" if geo.method != "none" else "sfm"
     cams = export.camera_entries(rec, metas, frame=frame, thumbs_dir=work / "thumbs", model_dir=work)
@@ -266,8 +278,10 @@ def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm
         refine = options.refine_focal
         if refine is None:
             refine = any(m.focal_px is None for m in scan.photos)
-        gps_prior = options.use_gps_prior if options.use_gps_prior is not None else (
-            gcp_path is None and sfm.gps_prior_usable(scan))
+        # the photos' GPS holds the mapping together with control points too (as in OpenSfM and
+        # ODM); without it a photo can register tens of metres off and the control points,
+        # aligned afterwards, would not tell
+        gps_prior = options.use_gps_prior if options.use_gps_prior is not None else sfm.gps_prior_usable(scan)
         # forward-moving or low-resolution sets may offer no initial pair at the default angle:
         # relax the initial pair step by step until (nearly) every photo is in one model
         outcome, attempts = None, []

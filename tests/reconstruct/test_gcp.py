@@ -30,7 +30,7 @@ def test_enu_and_wgs84_forms(tmp_path):
 
 
 @pytest.mark.parametrize("doc, match", [
-    ({"crs": "utm", "points": []}, "crs"),
+    ({"crs": 7, "points": []}, "crs"),
     ({"crs": "enu", "points": [{"name": "A", "enu_m": [1, 2], "observations": []}],
       "origin": {"lat_deg": 1, "lon_deg": 2, "alt_m": 3}}, "enu_m"),
     ({"crs": "enu", "points": [{"name": "A", "enu_m": [1, 2, 3], "observations": []}]}, "origin"),
@@ -56,6 +56,96 @@ def test_unknown_photo_and_missing_file(tmp_path):
         check_images(g, {"a.jpg"}, {"ghost.jpg": "truncated"})
     with pytest.raises(InputError, match="no such"):
         load_gcp(tmp_path / "none.json")
+
+
+def _lla(g) -> np.ndarray:
+    return g.origin.to_wgs84(np.array([p.world_enu_m for p in g.points]))
+
+
+def test_odm_gcp_list_in_utm_gives_the_same_points_as_gcp_json(tmp_path):
+    """A survey in UTM 33N as ODM's gcp_list.txt: the same WGS84 positions as the gcp.json it was
+    written from; one line per observation, grouped by name; ODM's pixels get COLMAP's +0.5."""
+    from pyproj import Transformer
+
+    doc = {"crs": "enu", "origin": {"lat_deg": 55.7, "lon_deg": 13.19, "alt_m": 30.0}, "points": [
+        {"name": "A", "enu_m": [0.0, 0.0, 0.0], "observations": [{"image": "a.jpg", "px": [10.5, 20.5]},
+                                                                  {"image": "b.jpg", "px": [30.5, 40.5]}]},
+        {"name": "B", "enu_m": [120.0, -35.5, 4.25], "observations": [{"image": "a.jpg", "px": [300.5, 200.5]}]},
+        {"name": "C", "enu_m": [-60.0, 80.0, -2.0], "observations": [{"image": "b.jpg", "px": [5.5, 6.5]}]}]}
+    g_json = load_gcp(_write(tmp_path, doc))
+    lla = _lla(g_json)
+    e, n = Transformer.from_crs(4326, 32633, always_xy=True).transform(lla[:, 1], lla[:, 0])
+    lines = ["WGS84 UTM 33N", "# surveyed 2026-05-04"]
+    for k, p in enumerate(doc["points"]):
+        for o in p["observations"]:
+            lines.append(f"{e[k]:.4f} {n[k]:.4f} {lla[k, 2]:.4f} {o['px'][0] - 0.5:g} {o['px'][1] - 0.5:g} "
+                         f"{o['image']} {p['name']} extra")
+    txt = tmp_path / "gcp_list.txt"
+    txt.write_text("\n".join(lines) + "\n")
+    g = load_gcp(txt)
+    assert g.crs == "WGS 84 / UTM zone 33N" and [p.name for p in g.points] == ["A", "B", "C"]
+    assert [p.observations for p in g.points] == [p.observations for p in g_json.points]
+    d_json = g_json.origin.to_enu(lla)
+    d_txt = g_json.origin.to_enu(_lla(g))
+    assert np.abs(d_txt - d_json).max() < 2e-3          # 0.1 mm in the file, PROJ both ways
+
+
+def test_odm_gcp_list_unnamed_points_group_by_coordinates_and_wgs84_is_lon_lat(tmp_path):
+    txt = tmp_path / "gcp_list.txt"
+    txt.write_text("EPSG:4326\n13.19 55.70 30 100 200 a.jpg\n13.19 55.70 30 110 210 b.jpg\n"
+                   "13.191 55.70 31 10 20 a.jpg\n")
+    g = load_gcp(txt)
+    assert [(p.name, len(p.observations)) for p in g.points] == [("GCP01", 2), ("GCP02", 1)]
+    assert np.allclose(_lla(g)[0], [55.70, 13.19, 30.0], atol=1e-9)
+    assert g.points[0].observations[1] == ("b.jpg", (110.5, 210.5))
+    # 0.001° of longitude east at 55.7° N ≈ 62.8 m, 1 m up
+    assert np.allclose(g.points[1].world_enu_m - g.points[0].world_enu_m, [62.8, 0.0, 1.0], atol=0.1)
+
+
+def test_survey_crs_in_gcp_json_converts_feet(tmp_path):
+    """A state-plane survey in US feet (EPSG:2227): positions and heights become metres."""
+    doc = {"crs": "EPSG:2227", "points": [
+        {"name": "A", "xyz": [6_000_000.0, 2_100_000.0, 100.0], "observations": []},
+        {"name": "B", "xyz": [6_000_328.0, 2_100_000.0, 200.0], "observations": []}]}
+    g = load_gcp(_write(tmp_path, doc))
+    d = g.points[1].world_enu_m - g.points[0].world_enu_m
+    ft = 1200 / 3937
+    assert d[2] == pytest.approx(100 * ft, abs=1e-3)
+    assert np.hypot(d[0], d[1]) == pytest.approx(328 * ft, rel=2e-4)     # grid scale factor ≈ 1
+    assert g.crs.startswith("NAD83 / California zone 3")
+
+
+@pytest.mark.parametrize("text, match", [
+    ("", "empty"),
+    ("EPSG:99999999\n1 2 3 4 5 a.jpg\n", "not a coordinate system PROJ knows"),
+    ("WGS84 UTM 61N\n1 2 3 4 5 a.jpg\n", "UTM zone must be 1–60"),
+    ("EPSG:32633\n1 2 3 4 a.jpg\n", "line 2: expected"),
+    ("EPSG:32633\n1 2 x 4 5 a.jpg\n", "line 2: the first five fields must be numbers"),
+    ("EPSG:32633\n375000 6174000 5 4 5 a.jpg G1\n375001 6174000 5 4 5 b.jpg G1\n", "'G1' has other coordinates"),
+    ("EPSG:32633\n", "no control point lines"),
+    ("EPSG:4326\n55.7 13.19 30 1 2 a.jpg\n13.19 95.0 30 1 2 b.jpg\n", "fall outside"),
+])
+def test_bad_gcp_list_names_the_line(tmp_path, text, match):
+    txt = tmp_path / "gcp_list.txt"
+    txt.write_text(text)
+    with pytest.raises(FormatError, match=match):
+        load_gcp(txt)
+
+
+@pytest.mark.parametrize("doc, match", [
+    ({"crs": "enu", "origin": {"lat_deg": 255, "lon_deg": 2, "alt_m": 3}, "points": [
+        {"name": "A", "enu_m": [1, 2, 3], "observations": []}]}, "origin lat_deg: must lie in"),
+    ({"crs": "wgs84", "points": [{"name": "A", "lat_deg": 200, "lon_deg": 2, "alt_m": 3, "observations": []}]},
+     "point 'A' lat_deg: must lie in"),
+    ({"crs": "wgs84", "points": [{"name": "A", "lat_deg": 20, "lon_deg": 200, "alt_m": 3, "observations": []}]},
+     "point 'A' lon_deg: must lie in"),
+    ({"crs": "EPSG:32633", "points": [{"name": "A", "enu_m": [1, 2, 3], "observations": []}]}, "'xyz' must be"),
+    ({"crs": "no such crs", "points": [{"name": "A", "xyz": [1, 2, 3], "observations": []}]}, "crs: 'no such crs'"),
+])
+def test_coordinates_out_of_range_name_the_file_and_field(tmp_path, doc, match):
+    with pytest.raises(FormatError, match=match) as e:
+        load_gcp(_write(tmp_path, doc))
+    assert "gcp.json" in str(e.value)
 
 
 # --- control points in the bundle adjustment (synthetic site, pycolmap) ---------------------------
@@ -115,6 +205,7 @@ def test_gcp_in_bundle_adjustment_places_cameras(site, gcp_model):
     g = rep["georegistration"]
     assert rep["images_registered"] >= N_BASE - 1
     assert g["method"] == "gcp" and g["gcp_in_ba"] is True and g["gcp_ba"]["used"] is True
+    assert g["gcp_crs"] == "enu" and "control points" in rep["las_crs"]["z"]
     ba = g["gcp_ba"]
     assert g["residual_median_m"] == pytest.approx(ba["residual_median_after_m"])
     assert ba["residual_median_after_m"] <= ba["residual_median_before_m"]

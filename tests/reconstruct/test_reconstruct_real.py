@@ -1,6 +1,7 @@
 """End to end on 8 real Lund photos (tests/fixtures/photos_small): reconstruct, outputs, add-photos, bad input."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 from pathlib import Path
@@ -13,6 +14,7 @@ import pytest
 from sitelens.cli import main
 from sitelens.errors import InputError
 from sitelens.reconstruct.extend import add_photos
+from sitelens.reconstruct.georegister import EnuOrigin
 from sitelens.reconstruct.pipeline import reconstruct
 from sitelens.reconstruct.sfm import SfmOptions
 
@@ -75,6 +77,96 @@ def test_registers_all_and_writes_outputs(model):
     enu_ply = np.asarray(o3d.io.read_point_cloud(str(m / "points.ply")).points)
     assert np.abs(enu_las - enu_ply).max() < 2e-3
     assert np.abs(np.median(enu_ply, axis=0)).max() < 200                # near the site origin, metres
+
+
+def _gcp_from_model(m: Path, path: Path, n: int = 5) -> Path:
+    """gcp.json of the n longest tracks of a GPS model (ENU), observed where the model saw them."""
+    rec = pycolmap.Reconstruction(str(m / "sparse"))
+    pts = sorted(rec.points3D.values(), key=lambda p: -p.track.length())[:n]
+    doc = {"crs": "enu", "origin": json.loads((m / "georef.json").read_text())["origin"], "points": [
+        {"name": f"G{k}", "enu_m": list(map(float, p.xyz)),
+         "observations": [{"image": rec.images[e.image_id].name,
+                           "px": list(map(float, rec.images[e.image_id].points2D[e.point2D_idx].xy))}
+                          for e in p.track.elements]} for k, p in enumerate(pts)]}
+    path.write_text(json.dumps(doc))
+    return path
+
+
+def test_gcp_run_keeps_the_photos_gps_in_mapping_and_checks_it(model, tmp_path):
+    """With control points the photos' GPS still holds the mapping together and still tells a
+    mis-registered photo: every camera lands within phone-GPS error of its fix, as in the GPS
+    run (with the GPS prior left out of a --gcp run, 05.jpg registered 33 m off, in front of
+    10.jpg, and the control points, aligned afterwards, did not tell)."""
+    root, _ = model
+    gcp = _gcp_from_model(root / "model", tmp_path / "gcp.json")
+    doc = json.loads(gcp.read_text())          # and one point seen in one photo only: listed, not lost
+    doc["points"].append(dict(doc["points"][0], name="ONE", observations=doc["points"][0]["observations"][:1]))
+    gcp.write_text(json.dumps(doc))
+    r = reconstruct(root / "photos", tmp_path / "g", dataclasses.replace(OPTS, seed=0, num_threads=1), gcp_path=gcp).report
+    assert r["georegistration"]["method"] == "gcp" and r["gps_prior_in_ba"] is True
+    assert r["georegistration"]["not_used"] == {"ONE": "seen in 1 registered photo (needs 2)"}
+    cams = json.loads((tmp_path / "g" / "cameras.json").read_text())
+    o = EnuOrigin(**cams["origin"])
+    off = {e["image"]: float(np.linalg.norm(np.subtract(e["center_m"], o.to_enu(
+        [[e["gps"]["lat_deg"], e["gps"]["lon_deg"], e["gps"]["alt_m"]]])[0])[:2])) for e in cams["images"]}
+    assert len(off) == 6 and max(off.values()) < 10.0, off
+
+
+def _with_gps(src: Path, dst: Path, lat: float, lon: float) -> Path:
+    import piexif
+
+    ex = piexif.load(str(src))
+    ex["GPS"][piexif.GPSIFD.GPSLatitude] = ((int(lat), 1), (int(lat % 1 * 60), 1), (0, 1))
+    ex["GPS"][piexif.GPSIFD.GPSLatitudeRef] = b"N"
+    ex["GPS"][piexif.GPSIFD.GPSLongitude] = ((int(lon), 1), (int(lon % 1 * 60), 1), (0, 1))
+    ex["GPS"][piexif.GPSIFD.GPSLongitudeRef] = b"E"
+    piexif.insert(piexif.dump(ex), src.read_bytes(), str(dst))
+    return dst
+
+
+def test_add_photos_leaves_a_photo_of_another_place_out_everywhere(model, tmp_path):
+    """A new photo whose GPS is in Paris is reported not added, and it is not in the model
+    either (it was matched with the other new photos and registered behind the report's back)."""
+    root, _ = model
+    m = tmp_path / "model"
+    shutil.copytree(root / "model", m, symlinks=True)
+    paris = _with_gps(FIX / "12.jpg", tmp_path / "12_paris.jpg", 48.8566, 2.3522)
+    r = add_photos(m, [FIX / "11.jpg", paris]).report
+    assert [a["image"] for a in r["added"]] == ["11.jpg"]
+    assert [(a["image"], "5 km" in a["reason"]) for a in r["not_added"]] == [("12_paris.jpg", True)]
+    rec = pycolmap.Reconstruction(str(m / "sparse"))
+    assert sorted(rec.images[i].name for i in rec.reg_image_ids()) == sorted(FIRST + ["11.jpg"])
+    cams = json.loads((m / "cameras.json").read_text())
+    assert "12_paris.jpg" not in {e["image"] for e in cams["images"]}
+    rep = json.loads((m / "report.json").read_text())
+    assert rep["images_registered"] == 7 and [u["image"] for u in rep["unregistered"]] == ["broken.jpg", "12_paris.jpg"]
+
+
+def test_add_photos_without_exif_refines_only_the_new_cameras_focal(model, tmp_path):
+    """Photos with no EXIF get a camera of their own with a guessed focal (1.2 × the larger
+    side): it is refined while they are added, and the model's own cameras stay as they were.
+    (With the guess held fixed, 12.jpg was not added and 11.jpg landed 3.7 m off.)"""
+    import piexif
+
+    root, _ = model
+    m = tmp_path / "model"
+    shutil.copytree(root / "model", m, symlinks=True)
+    before = {c: np.asarray(cam.params).copy() for c, cam in pycolmap.Reconstruction(str(m / "sparse")).cameras.items()}
+    bare = []
+    for n in ("11.jpg", "12.jpg"):
+        piexif.remove(str(FIX / n), str(tmp_path / n.replace(".jpg", "_noexif.jpg")))
+        bare.append(tmp_path / n.replace(".jpg", "_noexif.jpg"))
+    r = add_photos(m, bare).report
+    assert sorted(a["image"] for a in r["added"]) == ["11_noexif.jpg", "12_noexif.jpg"], r["not_added"]
+    rec = pycolmap.Reconstruction(str(m / "sparse"))
+    for c, p in before.items():
+        assert np.array_equal(np.asarray(rec.cameras[c].params), p)          # held, focal and distortion
+    new = {rec.images[i].camera_id for i in rec.reg_image_ids() if "noexif" in rec.images[i].name}
+    assert not new & set(before)
+    exif_f = before[rec.images[next(i for i in rec.reg_image_ids() if rec.images[i].name == "10.jpg")].camera_id][0]
+    for c in new:
+        f = rec.cameras[c].params[0]
+        assert abs(f - exif_f) / exif_f < 0.1, (f, exif_f)                 # the guess was 23 % too long
 
 
 def test_add_photos_keeps_georeference(model):
