@@ -289,6 +289,9 @@ def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm
             o = sfm.mapper_options(dataclasses.replace(options, init_min_tri_angle_deg=min(tri, options.init_min_tri_angle_deg),
                                                        init_min_num_inliers=min(inl, options.init_min_num_inliers)),
                                    refine, gps_prior)
+            if len(names) == 2:     # two photos make a two-view model, of two-view tracks only
+                o.min_model_size = 2
+                o.triangulation.ignore_two_view_tracks = False
             recs = sfm.map_incremental(db, image_dir, work / "mapper", o, n_images=len(names))
             shutil.rmtree(work / "mapper", ignore_errors=True)
             got = sfm.keep_largest(db, recs, names)

@@ -375,6 +375,11 @@ def explain_unregistered(db_path: Path, rec: pycolmap.Reconstruction | None, nam
         links_reg = [(k, b) for k, b in links if id_to_name.get(b) in reg]
         if not links:
             out.append((n, "no verified matches with any other photo (another place, or too little overlap)"))
+        elif not reg:
+            why = ("too few to start from" if links[0][0] < 15 else "with too little parallax to triangulate "
+                   "(taken from one spot, or walking straight at the scene)")
+            out.append((n, f"no model could be started: its best link is {links[0][0]} verified matches with "
+                           f"{id_to_name.get(links[0][1])}, {why}"))
         elif not links_reg:
             out.append((n, f"verified matches only with photos that are not registered either "
                            f"(best {links[0][0]} inliers with {id_to_name.get(links[0][1])})"))

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import os
 
 import numpy as np
 import pytest
@@ -119,3 +120,15 @@ def test_cli_synth_photos_json(tmp_path, capsys):
                  "--height", "72", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["views"] == 3 and len(list((tmp_path / "s" / "images").glob("*.jpg"))) == 3
+
+
+def test_two_photos_make_a_two_view_model(site, tmp_path):
+    """Two photos 12° apart round the site: a model of both (every track is a two-view track,
+    which COLMAP's triangulator leaves out by default), not "no model"; too few for a GPS fit."""
+    two = tmp_path / "two"
+    two.mkdir()
+    for n in ("view_000.jpg", "view_001.jpg"):
+        (two / n).symlink_to(os.path.join(site["images"], n))
+    r = reconstruct(two, tmp_path / "model", SfmOptions(max_num_features=2000, seed=1)).report
+    assert r["images_registered"] == 2 and r["points"] > 30 and r["mean_track_length"] == 2.0
+    assert r["georegistration"]["method"] == "none" and "need 3" in r["georegistration"]["reason"]
