@@ -27,7 +27,7 @@ from sitelens.jsonio import read_json
 from sitelens.reconstruct import export, sfm
 from sitelens.reconstruct.georegister import EnuOrigin
 from sitelens.outdir import replace_dir, work_dir
-from sitelens.reconstruct.pipeline import MODEL_FILES, peak_memory_mb
+from sitelens.reconstruct.pipeline import MODEL_FILES, Stages, peak_memory_mb
 
 logger = logging.getLogger(__name__)
 
@@ -167,20 +167,21 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
     t0 = time.perf_counter()
     model_dir = Path(model_dir)
     report, georef = open_model(model_dir)
-    seconds: dict[str, float] = {}
+    stages = Stages(["copy", "extract", "match", "map", "export"], label="add-photos")
+    seconds = stages.seconds
     work = work_dir(model_dir, "add")
     try:
-        t = time.perf_counter()
+        stages.start("copy")
         for item in model_dir.iterdir():   # copy everything; images/ holds symlinks (kept as links)
             dst = work / item.name
             if item.is_dir():
                 shutil.copytree(item, dst, symlinks=True)
             else:
                 shutil.copy2(item, dst)
-        seconds["copy"] = round(time.perf_counter() - t, 3)
+        stages.done()
         db_path, image_dir = work / "database.db", work / "images"
 
-        t = time.perf_counter()
+        stages.start("extract")
         rec = _read_sparse(model_dir, work / "sparse")
         db = pycolmap.Database.open(str(db_path))
         taken = {i.name for i in db.read_all_images()}
@@ -251,12 +252,13 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
                 eo.max_image_size = opts.max_image_size
                 eo.sift.max_num_features = opts.max_num_features
                 eo.sift.first_octave = opts.first_octave
-                pycolmap.extract_features(db_path, image_dir, image_names=group, camera_mode=pycolmap.CameraMode.SINGLE,
-                                          reader_options=ro, extraction_options=eo)
+                with sfm.rows_progress(db_path, "descriptors", len(group), "extract (SIFT)", "img"):
+                    pycolmap.extract_features(db_path, image_dir, image_names=group, camera_mode=pycolmap.CameraMode.SINGLE,
+                                              reader_options=ro, extraction_options=eo)
                 sfm.set_priors(db_path, scan, group, prior_origin)
-        seconds["extract"] = round(time.perf_counter() - t, 3)
+        stages.done()
 
-        t = time.perf_counter()
+        stages.start("match")
         db = pycolmap.Database.open(str(db_path))
         ids = {i.name: i.image_id for i in db.read_all_images()}
         db.close()
@@ -322,9 +324,9 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         widened = {(n, o) for n in wide for o in ranked[n][first[n]:]}
         _match_pairs(db_path, widened, work / "pairs-added.txt")
         pairs_matched = {"first": len(pairs), "widened": len(widened), "photos_widened": len(wide)}
-        seconds["match"] = round(time.perf_counter() - t, 3)
+        stages.done()
 
-        t = time.perf_counter()
+        stages.start("map")
         # the model's cameras keep their calibration (focal, distortion) as the model has them; a
         # new camera without an EXIF focal starts from a guess, and only then is the focal refined
         # (as ``reconstruct`` does), on the new cameras alone
@@ -347,9 +349,9 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
             raise InputError(f"{model_dir}: the mapper could not continue the model")
         new_rec = max(recs.values(), key=lambda r: r.num_reg_images())
         shutil.rmtree(work / "mapper", ignore_errors=True)
-        seconds["map"] = round(time.perf_counter() - t, 3)
+        stages.done()
 
-        t = time.perf_counter()
+        stages.start("export")
         reg_names = {new_rec.images[i].name: i for i in new_rec.reg_image_ids()}
         added = []
         for n, m in metas.items():
@@ -411,7 +413,7 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
             if e["image"] in before and e["image"] not in metas:
                 e.update({k: before[e["image"]].get(k) for k in ("file", "capture_time", "gps", "thumbnail")})
         export.write_json(work / "cameras.json", {"frame": frame, "origin": georef.get("origin"), "images": cams})
-        seconds["export"] = round(time.perf_counter() - t, 3)
+        stages.done()
         seconds_total = round(time.perf_counter() - t0, 3)
         add_report = {"added": added, "not_added": not_added, "also_registered_from_before": also,
                       "pairs_matched": pairs_matched,
@@ -432,4 +434,6 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
     except BaseException:
         shutil.rmtree(work, ignore_errors=True)
         raise
+    finally:
+        stages.close()
     return AddPhotosResult(model_dir, add_report)

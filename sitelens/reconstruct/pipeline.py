@@ -49,17 +49,18 @@ class ReconstructResult:
         return int(self.report["images_registered"])
 
 
-class _Stages:
-    """Times stages and shows one progress bar over them (stderr)."""
+class Stages:
+    """Times stages and shows one progress bar over them (stderr), labelled with the command."""
 
-    def __init__(self, names: list[str]):
-        self.bar = tqdm(total=len(names), desc="reconstruct", unit="stage", disable=None)
+    def __init__(self, names: list[str], label: str = "reconstruct"):
+        self.bar = tqdm(total=len(names), desc=label, unit="stage", disable=None)
+        self.label = label
         self.seconds: dict[str, float] = {}
         self._t = 0.0
         self._name = ""
 
     def start(self, name: str) -> None:
-        self.bar.set_description(f"reconstruct: {name}")
+        self.bar.set_description(f"{self.label}: {name}")
         logger.info("stage %s", name)
         self._name, self._t = name, time.perf_counter()
 
@@ -246,7 +247,7 @@ def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm
         raise InputError(f"{photos_dir}: the photo folder lies inside the model folder {model_dir}, "
                          "which a new model replaces: move the photos out first")
     check_out_dir(model_dir, is_model_dir, "sitelens model")
-    stages = _Stages(["scan", "extract", "match", "map", "georegister", "verify", "export"])
+    stages = Stages(["scan", "extract", "match", "map", "georegister", "verify", "export"])
     work = work_dir(model_dir)
     t_all = time.perf_counter()
     try:
