@@ -78,6 +78,7 @@ def peak_memory_mb() -> float:
 
 
 MODEL_FILES = ("report.json", "georef.json", "database.db", "sparse/images.bin")
+MIN_MODEL_POINTS = 10      # fewer 3-D points than this: a degenerate start, not a model
 
 
 def is_model_dir(path: Path) -> bool:
@@ -285,7 +286,7 @@ def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm
         gps_prior = options.use_gps_prior if options.use_gps_prior is not None else sfm.gps_prior_usable(scan)
         # forward-moving or low-resolution sets may offer no initial pair at the default angle:
         # relax the initial pair step by step until (nearly) every photo is in one model
-        outcome, attempts = None, []
+        outcome, attempts, best_reg = None, [], 0
         for tri, inl in ((options.init_min_tri_angle_deg, options.init_min_num_inliers), (2.0, 30), (1.0, 15)):
             o = sfm.mapper_options(dataclasses.replace(options, init_min_tri_angle_deg=min(tri, options.init_min_tri_angle_deg),
                                                        init_min_num_inliers=min(inl, options.init_min_num_inliers)),
@@ -296,16 +297,22 @@ def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm
             recs = sfm.map_incremental(db, image_dir, work / "mapper", o, n_images=len(names))
             shutil.rmtree(work / "mapper", ignore_errors=True)
             got = sfm.keep_largest(db, recs, names)
-            n_reg = got.reconstruction.num_reg_images() if got.reconstruction else 0
+            # a model of a few cameras and a handful of points is a failed start, not a model
+            n_reg = (got.reconstruction.num_reg_images() if got.reconstruction
+                     and got.reconstruction.num_points3D() >= MIN_MODEL_POINTS else 0)
             attempts.append({"init_min_tri_angle_deg": o.mapper.init_min_tri_angle,
                              "init_min_num_inliers": o.mapper.init_min_num_inliers, "images_registered": n_reg})
-            if outcome is None or n_reg > (outcome.reconstruction.num_reg_images() if outcome.reconstruction else 0):
-                outcome = got
+            if outcome is None or n_reg > best_reg:
+                outcome, best_reg = got, n_reg
             if n_reg >= 0.5 * len(names):   # the initial pair was not the problem
                 break
             logger.warning("mapping registered %d/%d photos; retrying with a looser initial pair", n_reg, len(names))
         stages.done()
         rec = outcome.reconstruction
+        if rec is not None and rec.num_points3D() < MIN_MODEL_POINTS:
+            raise InputError(f"{photos_dir}: no usable model from {len(names)} photos: the best attempt registered "
+                             f"{rec.num_reg_images()} with only {rec.num_points3D()} 3-D points (too little overlap "
+                             "or parallax between the photos)")
         if rec is None or rec.num_reg_images() < 2:
             reasons = "; ".join(f"{n}: {r}" for n, r in outcome.unregistered[:4])
             raise InputError(f"{photos_dir}: no model could be built from {len(names)} photos ({reasons})")

@@ -317,6 +317,18 @@ def gps_prior_usable(scan: PhotoScan) -> bool:
     return sum(m.has_gps for m in scan.photos) >= 3 and gps_spread_m(scan) > 1.0
 
 
+def sequential_pairs(names: list[str], overlap: int) -> list[tuple[str, str]]:
+    """Pairs of a sequence as COLMAP's sequential matcher with ``quadratic_overlap`` makes them:
+    each name with the next ``overlap`` names and with those 2^k further on (k < overlap)."""
+    out: dict[tuple[str, str], None] = {}
+    for i, a in enumerate(names):
+        steps = list(range(1, overlap + 1)) + [2 ** k for k in range(overlap)]
+        for d in sorted(set(steps)):
+            if i + d < len(names):
+                out[(a, names[i + d])] = None
+    return list(out)
+
+
 def match(db_path: Path, scan: PhotoScan, opts: SfmOptions) -> str:
     """Match and verify pairs; returns the matcher used."""
     kind = choose_matcher(scan, opts)
@@ -335,11 +347,18 @@ def match(db_path: Path, scan: PhotoScan, opts: SfmOptions) -> str:
         po.ignore_z = True
         pycolmap.match_spatial(db_path, matching_options=mo, pairing_options=po, verification_options=vo)
     elif kind == "sequential":
-        # COLMAP pairs each image with the next `overlap` images in name order
-        po = pycolmap.SequentialPairingOptions()
-        po.overlap = opts.sequential_overlap
-        po.quadratic_overlap = True
-        pycolmap.match_sequential(db_path, matching_options=mo, pairing_options=po, verification_options=vo)
+        # each photo with the next ``overlap`` ones and those 2, 4, 8 … further on, in capture
+        # order (COLMAP's sequential matcher goes by name, which for a log of several devices —
+        # IMG_…, DSC_… — is not the order they were taken in)
+        pair_file = Path(db_path).with_name("pairs-sequential.txt")
+        pair_file.write_text("".join(f"{a} {b}\n" for a, b in sequential_pairs(capture_order(scan),
+                                                                               opts.sequential_overlap)))
+        po = pycolmap.ImportedPairingOptions()
+        po.match_list_path = str(pair_file)
+        try:
+            pycolmap.match_image_pairs(db_path, matching_options=mo, pairing_options=po, verification_options=vo)
+        finally:
+            pair_file.unlink()
     else:
         pycolmap.match_exhaustive(db_path, matching_options=mo, verification_options=vo)
     return kind

@@ -260,3 +260,14 @@ def test_photo_of_another_place_is_listed_with_its_reason(model, tmp_path):
     assert why["reason"].startswith("no verified matches with any other photo (another place"), why
     rep = json.loads((m / "report.json").read_text())
     assert any(u["image"] == "berlin_01_640.jpg" for u in rep["unregistered"])
+
+
+def test_sequential_pairs_follow_quadratic_overlap():
+    from sitelens.reconstruct.sfm import sequential_pairs
+
+    names = [f"{k}.jpg" for k in range(10)]
+    pairs = sequential_pairs(names, 2)
+    assert pairs[:3] == [("0.jpg", "1.jpg"), ("0.jpg", "2.jpg"), ("1.jpg", "2.jpg")]   # 1, 2 and 2^0, 2^1
+    assert len(pairs) == 9 + 8 and len(set(pairs)) == len(pairs)
+    assert len(sequential_pairs(names, 4)) == len({(a, b) for a, b in sequential_pairs(names, 4)})
+    assert ("0.jpg", "8.jpg") in sequential_pairs(names, 4)                               # 2^3 further on

@@ -132,3 +132,31 @@ def test_two_photos_make_a_two_view_model(site, tmp_path):
     r = reconstruct(two, tmp_path / "model", SfmOptions(max_num_features=2000, seed=1)).report
     assert r["images_registered"] == 2 and r["points"] > 30 and r["mean_track_length"] == 2.0
     assert r["georegistration"]["method"] == "none" and "need 3" in r["georegistration"]["reason"]
+
+
+def test_sequential_matching_goes_by_capture_time_not_name(site, tmp_path):
+    """Two devices' names interleave the loop (cam_a_00, cam_a_02, …, cam_b_01, …): each photo
+    is matched with the next five *taken* (12° to 60° on round the site) and the 8th and 16th,
+    never with its name neighbours, and the loop registers."""
+    import pycolmap
+
+    from sitelens.reconstruct.sfm import sequential_pairs
+
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    views = sorted(os.listdir(site["images"]))
+    names = [f"cam_{'ab'[k % 2]}_{k:02d}.jpg" for k in range(len(views))]
+    for v, n in zip(views, names):
+        (photos / n).symlink_to(os.path.join(site["images"], v))
+    opts = SfmOptions(max_num_features=2000, seed=1, matcher="sequential", sequential_overlap=5)
+    r = reconstruct(photos, tmp_path / "model", opts).report
+    assert r["matcher"] == "sequential" and r["images_registered"] >= 0.95 * len(names), r["unregistered"]
+    db = pycolmap.Database.open(str(tmp_path / "model" / "database.db"))
+    try:
+        name = {i.image_id: i.name for i in db.read_all_images()}
+        pair_ids, _ = db.read_two_view_geometry_num_inliers()
+    finally:
+        db.close()
+    matched = {frozenset(name[i] for i in pycolmap.pair_id_to_image_pair(p)) for p in pair_ids}
+    assert matched <= {frozenset(p) for p in sequential_pairs(names, 5)} and len(matched) >= len(names)
+    assert frozenset(("cam_a_00.jpg", "cam_a_06.jpg")) not in matched       # name neighbours, 6 taken apart
