@@ -240,16 +240,22 @@ def with_image_names(gcp: GcpSet, name_of_file: dict[str, str]) -> GcpSet:
     return dataclasses.replace(gcp, points=pts)
 
 
-def check_images(gcp: GcpSet, known_images: set[str], unreadable: dict[str, str] | None = None) -> None:
+def check_images(gcp: GcpSet, known_images: set[str], unreadable: dict[str, str] | None = None,
+                 sizes: dict[str, tuple[int, int]] | None = None) -> None:
     """InputError when a control point names a photo that is not in the set (unreadable: name →
-    why, for photos of the folder that could not be read)."""
+    why, for photos of the folder that could not be read) or, given the photos' sizes (name →
+    (width, height) px), an observation that falls outside its photo."""
     for p in gcp.points:
-        for name, _ in p.observations:
+        for name, (u, v) in p.observations:
             if name in (unreadable or {}):
                 raise InputError(f"{gcp.path}: point {p.name!r} names photo {name!r}, which cannot be read "
                                  f"({unreadable[name]})")
             if name not in known_images:
                 raise InputError(f"{gcp.path}: point {p.name!r} names photo {name!r}, which is not among the photos")
+            if sizes and name in sizes and not (0 <= u <= sizes[name][0] and 0 <= v <= sizes[name][1]):
+                w, h = sizes[name]
+                raise InputError(f"{gcp.path}: point {p.name!r} in photo {name!r}: px [{u:g}, {v:g}] lies outside "
+                                 f"the {w}×{h} photo")
 
 
 def triangulate(rec: pycolmap.Reconstruction, point: ControlPoint, max_angle_error_deg: float = 1.0

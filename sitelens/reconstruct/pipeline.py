@@ -261,7 +261,8 @@ def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm
         gcp = None
         if gcp_path is not None:   # checked before the long stages
             gcp = load_gcp(gcp_path)
-            check_images(gcp, set(scan.name_of_file), dict(scan.rejected))
+            check_images(gcp, set(scan.name_of_file), dict(scan.rejected),
+                         {f: (m.width, m.height) for f, m in zip(scan.files, scan.photos)})
             gcp = with_image_names(gcp, scan.name_of_file)
         image_dir = work / "images"
         sfm.link_images(scan, image_dir, names)

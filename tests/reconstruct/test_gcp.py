@@ -56,6 +56,11 @@ def test_unknown_photo_and_missing_file(tmp_path):
         check_images(g, {"a.jpg"}, {"ghost.jpg": "truncated"})
     with pytest.raises(InputError, match="no such"):
         load_gcp(tmp_path / "none.json")
+    g = load_gcp(_write(tmp_path, {"crs": "enu", "origin": {"lat_deg": 1, "lon_deg": 2, "alt_m": 3}, "points": [
+        {"name": "A", "enu_m": [1, 2, 3], "observations": [{"image": "a.jpg", "px": [-5000, 99999]}]}]}))
+    check_images(g, {"a.jpg"})                                            # sizes unknown: not judged
+    with pytest.raises(InputError, match=r"point 'A' in photo 'a.jpg': px \[-5000, 99999\] lies outside the 640×480"):
+        check_images(g, {"a.jpg"}, sizes={"a.jpg": (640, 480)})
 
 
 def _lla(g) -> np.ndarray:
