@@ -6,7 +6,8 @@ MODEL/ layout (docs in sitelens/reconstruct/__init__.py):
   database.db    the COLMAP database (features, matches): add-photos continues from it
   images/        symlinks to the photos under their relative names
   points.ply     coloured points (same frame as sparse/); points.las (only when geo-registered:
-                 WGS 84 / UTM easting, northing and ellipsoidal height, CRS in its header)
+                 WGS 84 / UTM easting, northing and height, CRS in its header; report.json
+                 las_crs says which, and which height)
   cameras.json   per registered image: file, capture time, pose, intrinsics, thumbnail
   georef.json    site origin (WGS84) and the similarity enu_from_sfm with residuals; with --gcp
                  also the control points' bundle adjustment (gcp_in_ba, gcp_ba: residuals before/after)
