@@ -10,7 +10,10 @@ Format (as ODM and WebODM's GCP editor write it)::
 geo_x, geo_y are the CRS's easting and northing (longitude and latitude in degrees for a
 geographic CRS such as EPSG:4326), geo_z the height; im_x, im_y pixels with the origin at the
 top-left pixel's centre (OpenSfM's convention). Lines of one control point share its name, or,
-without names, its coordinates (as ODM groups them). Blank lines and ``#`` comments are skipped.
+without names, its coordinates (as ODM groups them). Blank lines and lines starting with ``#``
+are skipped. image_name is the photo's file name; lines naming photos that are not in the
+folder are skipped (``sitelens.reconstruct.gcp.resolve_odm_images``), as ODM does, so one list
+serves a whole flight and any part of it.
 """
 from __future__ import annotations
 
@@ -40,7 +43,7 @@ def parse_crs(text: str, where: str):
     from pyproj import CRS
     from pyproj.exceptions import CRSError
 
-    t = text.strip()
+    t = text.strip().strip("'\"").strip()          # ODM takes the header quoted or not
     m = _UTM.match(t)
     if m:
         zone = int(m.group(1))
@@ -61,8 +64,8 @@ def read_gcp_list(path: Path):
         lines = path.read_text(encoding="utf-8-sig").splitlines()
     except UnicodeDecodeError:
         raise FormatError(f"{path}: not a text file (expected ODM's gcp_list.txt)") from None
-    rows = [(k + 1, ln.split("#", 1)[0].strip()) for k, ln in enumerate(lines)]
-    rows = [(k, ln) for k, ln in rows if ln]
+    rows = [(k + 1, ln.strip()) for k, ln in enumerate(lines)]
+    rows = [(k, ln) for k, ln in rows if ln and not ln.startswith("#")]      # "#" lines are comments, as ODM
     if not rows:
         raise FormatError(f"{path}: empty (the first line must name the coordinate system)")
     crs = parse_crs(rows[0][1], f"{path}: line {rows[0][0]}")

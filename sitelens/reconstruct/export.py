@@ -45,7 +45,7 @@ def write_ply(path: Path, xyz: np.ndarray, rgb: np.ndarray) -> None:
         raise OSError(f"{path}: Open3D could not write the PLY")
 
 
-GPS_HEIGHT = "height above the WGS84 ellipsoid (m), as the photos' GPS gives it"
+GPS_HEIGHT = "the photos' GPS altitude (m) as their EXIF gives it (above sea level by the EXIF standard; many receivers write ellipsoidal height)"
 GCP_HEIGHT = "height (m) in the control points' vertical datum"
 
 

@@ -252,9 +252,8 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
                 eo.max_image_size = opts.max_image_size
                 eo.sift.max_num_features = opts.max_num_features
                 eo.sift.first_octave = opts.first_octave
-                with sfm.rows_progress(db_path, "descriptors", len(group), "extract (SIFT)", "img"):
-                    pycolmap.extract_features(db_path, image_dir, image_names=group, camera_mode=pycolmap.CameraMode.SINGLE,
-                                              reader_options=ro, extraction_options=eo)
+                pycolmap.extract_features(db_path, image_dir, image_names=group, camera_mode=pycolmap.CameraMode.SINGLE,
+                                          reader_options=ro, extraction_options=eo)
                 sfm.set_priors(db_path, scan, group, prior_origin)
         stages.done()
 
@@ -268,6 +267,7 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         need_retrieval = []
         ranked: dict[str, list[str]] = {}    # new photo → registered photos, nearest / most alike first
         how: dict[str, str] = {}
+        turned_away: set[str] = set()        # new photos whose GPS is of another place
         for n, m in metas.items():
             if n not in ids:
                 continue
@@ -278,6 +278,7 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
                 if np.linalg.norm(centre[d[0]][:2] - e[:2]) > 5000:
                     not_added.append({"image": n, "reason": "GPS fix is more than 5 km from every registered photo "
                                                             "(another place?)"})
+                    turned_away.add(n)
                     continue
                 ranked[n] = [rec.images[i].name for i in d[:neighbors]]
             else:
@@ -297,9 +298,8 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         # new photos taken together see each other: the new part of the site is triangulated
         # from them. Each is paired with its nearest new photos by GPS, else with the next ones
         # in name (capture) order.
-        # a photo already turned away (GPS of another place) is matched with nothing, so the
-        # mapper cannot take it in behind the report's back
-        turned_away = {a["image"] for a in not_added}
+        # a photo turned away (GPS of another place) is matched with nothing, so the mapper
+        # cannot take it in behind the report's back
         names_new = [n for n in metas if n in ids and n not in turned_away]
         pos = {n: origin.to_enu([[metas[n].lat_deg, metas[n].lon_deg, origin.alt_m]])[0] for n in names_new
                if origin is not None and metas[n].has_gps}

@@ -83,6 +83,7 @@ class GcpSet:
     origin: EnuOrigin
     points: tuple[ControlPoint, ...]
     crs: str = "enu"
+    odm: bool = False         # read from ODM's gcp_list.txt: photos named by file name, unknown ones skipped
 
     @property
     def control(self) -> tuple[ControlPoint, ...]:
@@ -107,13 +108,16 @@ def _lat_lon(lat: float, lon: float, where: str) -> None:
         raise FormatError(f"{where} lon_deg: must lie in [-180, 180] degrees, got {lon}")
 
 
-def lla_from_crs(crs, xyz: np.ndarray, where: str) -> np.ndarray:
+def lla_from_crs(crs, xyz: np.ndarray, where: str, names: list[str] | None = None,
+                 margin_deg: float = 2.0) -> np.ndarray:
     """(N, 3) x, y, z in a pyproj CRS → (N, 3) latitude°, longitude°, height m.
 
     x, y: easting, northing (longitude, latitude for a geographic CRS; ECEF x, y, z for a
     geocentric one, whose height is then ellipsoidal). z: the height in the CRS's vertical unit
     (a compound CRS), else its horizontal linear unit, else metres; its datum is kept as given.
-    FormatError naming ``where`` for a CRS that is none of these or points outside its area.
+    FormatError naming ``where`` (and the points, given ``names``) for a CRS that is none of
+    these, or points more than ``margin_deg`` outside the CRS's area of use (x and y swapped,
+    or coordinates of another system).
     """
     from pyproj import Transformer
 
@@ -134,17 +138,30 @@ def lla_from_crs(crs, xyz: np.ndarray, where: str) -> np.ndarray:
         h = xyz[:, 2] * zf
     out = np.column_stack([lat, lon, h]).astype(float)
     bad = ~np.isfinite(out).all(axis=1) | (np.abs(out[:, 0]) > 90)
+    area = crs.area_of_use
+    if area is not None:
+        m = margin_deg
+        inside_lon = ((out[:, 1] >= area.west - m) & (out[:, 1] <= area.east + m)) if area.west <= area.east else (
+            (out[:, 1] >= area.west - m) | (out[:, 1] <= area.east + m))         # an area across the antimeridian
+        bad |= ~inside_lon | (out[:, 0] < area.south - m) | (out[:, 0] > area.north + m)
     if bad.any():
-        raise FormatError(f"{where}: {int(bad.sum())} control points fall outside {crs.name!r} "
-                          "(x, y swapped, or another coordinate system?)")
+        which = [n for n, b in zip(names or [], bad) if b]
+        raise FormatError(f"{where}: {int(bad.sum())} control point{'s' if bad.sum() > 1 else ''}"
+                          + (f" ({', '.join(which[:5])}{' …' if len(which) > 5 else ''})" if which else "")
+                          + f" fall outside the area of {crs.name!r} (x and y swapped, or another coordinate system?)")
     return out
+
+
+def _unique_names(path: Path, names: list[str]) -> None:
+    seen: set[str] = set()
+    twice = [n for n in names if n in seen or seen.add(n)]
+    if twice:
+        raise FormatError(f"{path}: control point names repeat: {', '.join(sorted(set(twice))[:5])}")
 
 
 def _gcp_set(path: Path, crs_name: str, raw: list, lla: np.ndarray) -> GcpSet:
     """GcpSet of raw (name, _, observations, check) rows whose positions are ``lla`` (N, 3)."""
-    names = [r[0] for r in raw]
-    if len(set(names)) != len(names):
-        raise FormatError(f"{path}: control point names repeat")
+    _unique_names(path, [r[0] for r in raw])
     origin = origin_from_fixes(lla)
     enu = origin.to_enu(lla)
     return GcpSet(path, origin, tuple(ControlPoint(n, enu[i], o, c) for i, (n, _, o, c) in enumerate(raw)), crs_name)
@@ -156,8 +173,34 @@ def load_gcp_list(path: Path) -> GcpSet:
     from sitelens.io.gcp_list import read_gcp_list
 
     crs, pts = read_gcp_list(path)
-    lla = lla_from_crs(crs, np.array([p.xyz for p in pts]), str(path))
-    return _gcp_set(Path(path), crs.name, [(p.name, None, p.observations, False) for p in pts], lla)
+    lla = lla_from_crs(crs, np.array([p.xyz for p in pts]), str(path), [p.name for p in pts])
+    g = _gcp_set(Path(path), crs.name, [(p.name, None, p.observations, False) for p in pts], lla)
+    return dataclasses.replace(g, odm=True)
+
+
+def resolve_odm_images(gcp: GcpSet, files: list[str]) -> GcpSet:
+    """An ODM list's photo names → the folder's files (paths relative to PHOTOS_DIR): the same
+    name, else the one file of that name in a subfolder. Observations of photos the folder does
+    not hold are dropped with a warning, as ODM and OpenSfM do (one list for a whole flight)."""
+    by_base: dict[str, list[str]] = {}
+    for f in files:
+        by_base.setdefault(f.rsplit("/", 1)[-1], []).append(f)
+    known, dropped, pts = set(files), [], []
+    for p in gcp.points:
+        obs = []
+        for name, uv in p.observations:
+            same_name = by_base.get(name, [])
+            hit = name if name in known else (same_name[0] if len(same_name) == 1 else None)
+            if hit is None:
+                dropped.append(name)
+            else:
+                obs.append((hit, uv))
+        pts.append(dataclasses.replace(p, observations=tuple(obs)))
+    if dropped:
+        names = sorted(set(dropped))
+        logger.warning("%s: %d observations name photos not in the folder, skipped as ODM does: %s", gcp.path,
+                       len(dropped), ", ".join(names[:5]) + (" …" if len(names) > 5 else ""))
+    return dataclasses.replace(gcp, points=tuple(pts))
 
 
 def load_gcp(path: Path) -> GcpSet:
@@ -218,9 +261,7 @@ def load_gcp(path: Path) -> GcpSet:
             raise FormatError(f"{where}: unknown keys {sorted(unknown)}")
         raw.append((p["name"], world, tuple(o), check))
     if crs == "enu":
-        names = [r[0] for r in raw]
-        if len(set(names)) != len(names):
-            raise FormatError(f"{path}: control point names repeat")
+        _unique_names(path, [r[0] for r in raw])
         og = doc.get("origin")
         if not isinstance(og, dict):
             raise FormatError(f"{path}: crs 'enu' needs 'origin' {{lat_deg, lon_deg, alt_m}}")
@@ -228,7 +269,7 @@ def load_gcp(path: Path) -> GcpSet:
         _lat_lon(origin.lat_deg, origin.lon_deg, f"{path}: origin")
         return GcpSet(path, origin, tuple(ControlPoint(n, np.array(w), o, c) for n, w, o, c in raw), "enu")
     world = np.array([w for _, w, _, _ in raw])
-    lla = world if survey is None else lla_from_crs(survey, world, str(path))
+    lla = world if survey is None else lla_from_crs(survey, world, str(path), [r[0] for r in raw])
     return _gcp_set(path, "wgs84" if survey is None else survey.name, raw, lla)
 
 
@@ -256,6 +297,22 @@ def check_images(gcp: GcpSet, known_images: set[str], unreadable: dict[str, str]
                 w, h = sizes[name]
                 raise InputError(f"{gcp.path}: point {p.name!r} in photo {name!r}: px [{u:g}, {v:g}] lies outside "
                                  f"the {w}×{h} photo")
+
+
+def check_near_photos(gcp: GcpSet, photo_lat_lon: list[tuple[float, float]], max_km: float = 5.0) -> None:
+    """InputError when the control points lie more than ``max_km`` (horizontally) from the
+    median of the photos' GPS fixes: a survey in another coordinate system than the file says,
+    or with x and y swapped. Nothing is checked without GPS on the photos."""
+    if not photo_lat_lon:
+        return
+    lat, lon = np.median(np.asarray(photo_lat_lon, float), axis=0)
+    e = gcp.origin.to_enu([[lat, lon, gcp.origin.alt_m]])[0]
+    d = np.array([np.linalg.norm(p.world_enu_m[:2] - e[:2]) for p in gcp.points]) / 1000.0
+    far = [p.name for p, k in zip(gcp.points, d) if k > max_km]
+    if far:
+        raise InputError(f"{gcp.path}: control point{'s' if len(far) > 1 else ''} {', '.join(far[:5])}"
+                         f"{' …' if len(far) > 5 else ''} lie {np.median(d):.0f} km from the photos' GPS fixes "
+                         f"(crs {gcp.crs!r}: x and y swapped, or another coordinate system?)")
 
 
 def triangulate(rec: pycolmap.Reconstruction, point: ControlPoint, max_angle_error_deg: float = 1.0

@@ -6,7 +6,7 @@ MODEL/ layout (docs in sitelens/reconstruct/__init__.py):
   database.db    the COLMAP database (features, matches): add-photos continues from it
   images/        symlinks to the photos under their relative names
   points.ply     coloured points (same frame as sparse/); points.las (only when geo-registered:
-                 WGS 84 / UTM easting, northing and height, CRS in its header; report.json
+                 WGS 84 / UTM easting, northing and height, 2-D CRS in its header; report.json
                  las_crs says which, and which height)
   cameras.json   per registered image: file, capture time, pose, intrinsics, thumbnail
   georef.json    site origin (WGS84) and the similarity enu_from_sfm with residuals; with --gcp
@@ -30,8 +30,8 @@ from tqdm import tqdm
 from sitelens.errors import InputError
 from sitelens.outdir import check_out_dir, replace_dir, work_dir
 from sitelens.reconstruct import export, sfm
-from sitelens.reconstruct.gcp import (GcpSet, adjust_to_gcps, check_images, check_point_residuals, load_gcp,
-                                     register_to_gcp, with_image_names)
+from sitelens.reconstruct.gcp import (GcpSet, adjust_to_gcps, check_images, check_near_photos, check_point_residuals,
+                                     load_gcp, register_to_gcp, resolve_odm_images, with_image_names)
 from sitelens.reconstruct.georegister import GeoRegistration, none_registration, register_to_gps
 
 logger = logging.getLogger(__name__)
@@ -122,6 +122,11 @@ def _recheck_gps(work: Path, db: Path, image_dir: Path, rec: pycolmap.Reconstruc
     bad = sorted(n for n, r in dist.items() if r > max_error_m)
     if not bad:
         return rec, geo, []
+    if geo.method == "gcp" and len(bad) > len(dist) / 2:
+        # most photos "far off" is the GPS disagreeing with the survey, not mis-registrations
+        logger.warning("%d of %d photos lie more than %.0f m (horizontally) from their GPS fix after alignment "
+                       "to the control points: the GPS is not checked against them", len(bad), len(dist), max_error_m)
+        return rec, geo, []
     first = {n: dist[n] for n in bad}
     logger.warning("%d photos registered far from their GPS fix (%s): trying them again", len(bad),
                    ", ".join(f"{n} {first[n]:.0f} m" for n in bad))
@@ -164,12 +169,16 @@ def _recheck_gps(work: Path, db: Path, image_dir: Path, rec: pycolmap.Reconstruc
 
 
 def _gps_residuals(rec: pycolmap.Reconstruction, geo: GeoRegistration, names: list[str]) -> dict[str, float]:
+    """Distance (m) of each aligned camera from its GPS fix: 3-D when the model was aligned to
+    the GPS itself, horizontal when aligned to control points (GPS heights and the survey's
+    need not share a datum: orthometric heights, a drone's take-off altitude)."""
     fixes = geo.fixes_enu
     by_name = {rec.images[i].name: rec.images[i] for i in rec.reg_image_ids()}
+    axes = slice(0, 3) if geo.method == "gps" else slice(0, 2)
     out = {}
     for n in names:
         c = geo.alignment.apply(by_name[n].projection_center()[None])[0]
-        out[n] = float(np.linalg.norm(c - fixes[n]))
+        out[n] = float(np.linalg.norm((c - fixes[n])[axes]))
     return out
 
 
@@ -262,6 +271,9 @@ def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm
         gcp = None
         if gcp_path is not None:   # checked before the long stages
             gcp = load_gcp(gcp_path)
+            if gcp.odm:
+                gcp = resolve_odm_images(gcp, list(scan.files))
+            check_near_photos(gcp, [(m.lat_deg, m.lon_deg) for m in scan.photos if m.has_gps])
             check_images(gcp, set(scan.name_of_file), dict(scan.rejected),
                          {f: (m.width, m.height) for f, m in zip(scan.files, scan.photos)})
             gcp = with_image_names(gcp, scan.name_of_file)
@@ -325,6 +337,9 @@ def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm
 
         stages.start("verify")
         rec, geo, removed = _recheck_gps(work, db, image_dir, rec, geo, options)
+        if removed and (rec.num_reg_images() < 2 or rec.num_points3D() < MIN_MODEL_POINTS):
+            raise InputError(f"{photos_dir}: no usable model is left after taking out {len(removed)} photos "
+                             f"registered far from their GPS fix ({removed[0][0]}: {removed[0][1]})")
         stages.done()
 
         stages.start("export")

@@ -17,11 +17,7 @@ from __future__ import annotations
 
 import logging
 import os
-import sqlite3
-import threading
 from collections import defaultdict
-from collections.abc import Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -166,49 +162,6 @@ def _camera_groups(scan: PhotoScan, names: list[str]) -> dict[tuple, list[str]]:
     return groups
 
 
-def _count_rows(db_path: Path, table: str) -> int | None:
-    """Rows of a table, read without taking a lock (SQLite ``immutable``): never blocks the
-    writer; None when the file is missing, mid-write or the table not made yet."""
-    try:
-        con = sqlite3.connect(f"file:{Path(db_path).resolve()}?mode=ro&immutable=1", uri=True, timeout=0)
-        try:
-            return int(con.execute(f"SELECT COUNT(*) FROM {table}").fetchone()[0])
-        finally:
-            con.close()
-    except sqlite3.Error:
-        return None
-
-
-@contextmanager
-def rows_progress(db_path: Path, table: str, total: int, desc: str, unit: str,
-                  interval_s: float = 0.5) -> Iterator[tqdm]:
-    """A progress bar (stderr) of rows pycolmap adds to ``table`` of the COLMAP database while
-    the block runs, e.g. ``descriptors`` during extraction (one row per image, written a few
-    at a time). Polled from a thread through ``_count_rows``; rows there before do not count.
-    Yields the bar; when the block ends it shows what was written."""
-    base = _count_rows(db_path, table) or 0
-    bar = tqdm(total=total, desc=desc, unit=unit, disable=None, leave=False)
-    stop = threading.Event()
-
-    def poll() -> None:
-        while not stop.wait(interval_s):
-            n = _count_rows(db_path, table)
-            if n is not None and base <= n and n - base > bar.n:
-                bar.update(min(n - base, total) - bar.n)
-
-    th = threading.Thread(target=poll, name=f"progress-{table}", daemon=True)
-    th.start()
-    try:
-        yield bar
-    finally:
-        stop.set()
-        th.join()
-        n = _count_rows(db_path, table)
-        if n is not None and n - base > bar.n:
-            bar.update(min(n - base, total) - bar.n)
-        bar.close()
-
-
 def extract(db_path: Path, image_dir: Path, scan: PhotoScan, names: list[str], opts: SfmOptions,
             prior_origin: EnuOrigin | None = None) -> EnuOrigin | None:
     """SIFT into the database; one pycolmap camera per device group, focal prior from EXIF (pixels).
@@ -219,8 +172,7 @@ def extract(db_path: Path, image_dir: Path, scan: PhotoScan, names: list[str], o
     Only cameras and priors of these photos are touched (add-photos extracts into a database
     that already holds a model's).
     """
-    with rows_progress(db_path, "descriptors", len(names), "extract (SIFT)", "img"):
-        _extract_groups(db_path, image_dir, scan, names, opts)
+    _extract_groups(db_path, image_dir, scan, names, opts)
     return set_priors(db_path, scan, names, prior_origin)
 
 

@@ -137,6 +137,47 @@ def test_bad_gcp_list_names_the_line(tmp_path, text, match):
         load_gcp(txt)
 
 
+def test_odm_gcp_list_swapped_axes_and_far_surveys_are_refused(tmp_path):
+    """Easting and northing swapped fall outside UTM 33N's area; a lat-first EPSG:4326 list is
+    inside the world but 4000 km from the photos: both named before any work is done."""
+    from sitelens.reconstruct.gcp import check_near_photos
+
+    txt = tmp_path / "gcp_list.txt"
+    txt.write_text("EPSG:32633\n6174436.8 375012.3 55.1 10 20 a.jpg P1\n6174500.0 375100.0 55.3 30 40 a.jpg P2\n")
+    with pytest.raises(FormatError, match=r"2 control points \(P1, P2\) fall outside the area of 'WGS 84 / UTM zone 33N'"):
+        load_gcp(txt)
+    txt.write_text("EPSG:4326\n55.70 13.19 30 10 20 a.jpg P1\n55.70 13.191 30 30 40 a.jpg P2\n")
+    g = load_gcp(txt)                              # lon 55.70, lat 13.19: in the Arabian Sea
+    with pytest.raises(InputError, match=r"P1, P2 lie \d+ km from the photos' GPS fixes .*swapped"):
+        check_near_photos(g, [(55.6985, 13.195), (55.6990, 13.196)])
+    check_near_photos(g, [])                                                # photos without GPS: not judged
+    txt.write_text("EPSG:4326\n13.19 55.70 30 10 20 a.jpg P1\n")
+    check_near_photos(load_gcp(txt), [(55.6985, 13.195)])
+
+
+def test_odm_gcp_list_photos_resolve_as_odm_does(tmp_path):
+    """Names as ODM writes them (file names): a photo in a subfolder is found by its name, one
+    not in the folder (the list covers the whole flight) is skipped; "#" starts a comment only
+    at the start of a line; the header may be quoted."""
+    from sitelens.reconstruct.gcp import resolve_odm_images
+
+    txt = tmp_path / "gcp_list.txt"
+    txt.write_text('"EPSG:32633"\n# a comment\n375012.3 6174436.8 55.1 10 20 IMG_1.jpg CP#1\n'
+                   "375012.3 6174436.8 55.1 30 40 IMG_9.jpg CP#1\n375100.0 6174500.0 55.3 5 6 IMG_2.jpg CP#2\n")
+    g = resolve_odm_images(load_gcp(txt), ["day1/IMG_1.jpg", "IMG_2.jpg", "day2/IMG_3.jpg"])
+    assert [(p.name, p.observations) for p in g.points] == [
+        ("CP#1", (("day1/IMG_1.jpg", (10.5, 20.5)),)), ("CP#2", (("IMG_2.jpg", (5.5, 6.5)),))]
+    same = resolve_odm_images(load_gcp(txt), ["day1/IMG_1.jpg", "day2/IMG_1.jpg", "IMG_2.jpg"])
+    assert same.points[0].observations == ()              # two photos of that name: which one is unknown
+
+
+def test_repeated_names_are_named(tmp_path):
+    doc = {"crs": "wgs84", "points": [{"name": n, "lat_deg": 55.7, "lon_deg": 13.2, "alt_m": 3, "observations": []}
+                                      for n in ("A", "B", "A")]}
+    with pytest.raises(FormatError, match="control point names repeat: A$"):
+        load_gcp(_write(tmp_path, doc))
+
+
 @pytest.mark.parametrize("doc, match", [
     ({"crs": "enu", "origin": {"lat_deg": 255, "lon_deg": 2, "alt_m": 3}, "points": [
         {"name": "A", "enu_m": [1, 2, 3], "observations": []}]}, "origin lat_deg: must lie in"),

@@ -79,12 +79,13 @@ def test_registers_all_and_writes_outputs(model):
     assert np.abs(np.median(enu_ply, axis=0)).max() < 200                # near the site origin, metres
 
 
-def _gcp_from_model(m: Path, path: Path, n: int = 5) -> Path:
-    """gcp.json of the n longest tracks of a GPS model (ENU), observed where the model saw them."""
+def _gcp_from_model(m: Path, path: Path, n: int = 5, dz: float = 0.0) -> Path:
+    """gcp.json of the n longest tracks of a GPS model (ENU, heights shifted by dz m), observed
+    where the model saw them."""
     rec = pycolmap.Reconstruction(str(m / "sparse"))
     pts = sorted(rec.points3D.values(), key=lambda p: -p.track.length())[:n]
     doc = {"crs": "enu", "origin": json.loads((m / "georef.json").read_text())["origin"], "points": [
-        {"name": f"G{k}", "enu_m": list(map(float, p.xyz)),
+        {"name": f"G{k}", "enu_m": [float(p.xyz[0]), float(p.xyz[1]), float(p.xyz[2]) + dz],
          "observations": [{"image": rec.images[e.image_id].name,
                            "px": list(map(float, rec.images[e.image_id].points2D[e.point2D_idx].xy))}
                           for e in p.track.elements]} for k, p in enumerate(pts)]}
@@ -92,13 +93,15 @@ def _gcp_from_model(m: Path, path: Path, n: int = 5) -> Path:
     return path
 
 
-def test_gcp_run_keeps_the_photos_gps_in_mapping_and_checks_it(model, tmp_path):
+@pytest.mark.parametrize("dz", [0.0, 60.0])
+def test_gcp_run_keeps_the_photos_gps_in_mapping_and_checks_it(model, tmp_path, dz):
     """With control points the photos' GPS still holds the mapping together and still tells a
     mis-registered photo: every camera lands within phone-GPS error of its fix, as in the GPS
     run (with the GPS prior left out of a --gcp run, 05.jpg registered 33 m off, in front of
-    10.jpg, and the control points, aligned afterwards, did not tell)."""
+    10.jpg, and the control points, aligned afterwards, did not tell). The check is horizontal:
+    survey heights 60 m off the GPS's (another vertical datum) flag no photo."""
     root, _ = model
-    gcp = _gcp_from_model(root / "model", tmp_path / "gcp.json")
+    gcp = _gcp_from_model(root / "model", tmp_path / "gcp.json", dz=dz)
     doc = json.loads(gcp.read_text())          # and one point seen in one photo only: listed, not lost
     doc["points"].append(dict(doc["points"][0], name="ONE", observations=doc["points"][0]["observations"][:1]))
     gcp.write_text(json.dumps(doc))
