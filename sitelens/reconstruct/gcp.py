@@ -153,10 +153,11 @@ def lla_from_crs(crs, xyz: np.ndarray, where: str, names: list[str] | None = Non
 
 
 def _unique_names(path: Path, names: list[str]) -> None:
-    seen: set[str] = set()
-    twice = [n for n in names if n in seen or seen.add(n)]
+    from collections import Counter
+
+    twice = sorted(n for n, k in Counter(names).items() if k > 1)
     if twice:
-        raise FormatError(f"{path}: control point names repeat: {', '.join(sorted(set(twice))[:5])}")
+        raise FormatError(f"{path}: control point names repeat: {', '.join(twice[:5])}")
 
 
 def _gcp_set(path: Path, crs_name: str, raw: list, lla: np.ndarray) -> GcpSet:
