@@ -61,11 +61,30 @@ class EnuFrame:
         return np.asarray(lat, float), np.asarray(lon, float), np.asarray(alt, float)
 
     def to_crs(self, enu: np.ndarray, crs: CRS) -> np.ndarray:
-        """ENU metres ``(N, 3)`` → ``(N, 3)``: x, y in the 2-D ``crs`` (e.g. UTM easting, northing)
-        and z the height above the WGS84 ellipsoid (m), unchanged by the map projection."""
+        """ENU metres ``(N, 3)`` → ``(N, 3)`` in a projected ``crs`` (e.g. UTM, a state plane):
+        x, y its easting and northing, in its units; z the frame's height, unchanged by the map
+        projection, in the CRS's vertical unit (``vertical_unit_m``; US feet for a feet CRS)."""
         lat, lon, alt = self.to_geodetic(enu)
-        x, y = Transformer.from_crs("EPSG:4326", crs, always_xy=True).transform(lon, lat)
-        return np.column_stack([np.asarray(x, float), np.asarray(y, float), alt])
+        x, y = Transformer.from_crs("EPSG:4326", horizontal_crs(crs), always_xy=True).transform(lon, lat)
+        return np.column_stack([np.asarray(x, float), np.asarray(y, float), alt / vertical_unit_m(crs)])
+
+
+def horizontal_crs(crs: CRS) -> CRS:
+    """The horizontal part of a compound CRS (e.g. "SWEREF99 TM + RH2000 height"), else crs."""
+    return crs.sub_crs_list[0] if crs.is_compound else crs
+
+
+def vertical_unit_m(crs: CRS) -> float:
+    """Metres per height unit of a CRS: its vertical part's unit (compound CRS), else its own
+    linear unit (a projected CRS in US feet has its heights in US feet), else 1."""
+    try:
+        if crs.is_compound and len(crs.sub_crs_list) > 1:
+            return float(crs.sub_crs_list[1].axis_info[0].unit_conversion_factor)
+        if crs.is_projected:
+            return float(crs.axis_info[0].unit_conversion_factor)
+    except (IndexError, AttributeError):
+        pass
+    return 1.0
 
 
 def utm_crs(lat_deg: float, lon_deg: float) -> CRS:

@@ -46,16 +46,33 @@ def write_ply(path: Path, xyz: np.ndarray, rgb: np.ndarray) -> None:
 
 
 GPS_HEIGHT = "the photos' GPS altitude (m) as their EXIF gives it (above sea level by the EXIF standard; many receivers write ellipsoidal height)"
-GCP_HEIGHT = "height (m) in the control points' vertical datum"
+GCP_HEIGHT = "height in the control points' vertical datum, in their CRS's height unit"
 
 
-def write_las(path: Path, xyz_enu: np.ndarray, rgb: np.ndarray, origin: "EnuOrigin", z: str = GPS_HEIGHT) -> dict:
-    """LAS 1.4, point format 7 (RGB), georeferenced as GIS tools read it: x, y in the site's
-    WGS 84 / UTM zone (``origin.utm_crs()``, its WKT in the header's CRS record), z the height
-    of the frame the model was aligned to (``z``: GPS_HEIGHT or GCP_HEIGHT), all in metres at
-    1 mm resolution. xyz_enu: (N, 3) local ENU metres around ``origin``. Returns the CRS as
-    report.json states it (``las_crs``: EPSG code, name, what z is)."""
-    crs = origin.utm_crs()
+def las_crs_for(origin: "EnuOrigin", survey_srs: str | None = None):
+    """The CRS a model's LAS is written in: the control points' survey CRS when they came in a
+    projected one (the surveyor's grid, as OpenDroneMap writes its outputs in the GCPs' CRS),
+    else the site's WGS 84 / UTM zone."""
+    if survey_srs:
+        from pyproj import CRS
+
+        from sitelens.geo.earth import horizontal_crs
+
+        crs = CRS.from_user_input(survey_srs)
+        if horizontal_crs(crs).is_projected:
+            return crs
+    return origin.utm_crs()
+
+
+def write_las(path: Path, xyz_enu: np.ndarray, rgb: np.ndarray, origin: "EnuOrigin", z: str = GPS_HEIGHT,
+              crs=None) -> dict:
+    """LAS 1.4, point format 7 (RGB), georeferenced as GIS tools read it: x, y in ``crs`` (a
+    projected pyproj CRS, default the site's WGS 84 / UTM zone; ``las_crs_for``) with its WKT in
+    the header's CRS record, z the height of the frame the model was aligned to (``z``:
+    GPS_HEIGHT or GCP_HEIGHT), in the CRS's units at 1 mm (or 1/1000 of its unit). xyz_enu:
+    (N, 3) local ENU metres around ``origin``. Returns the CRS as report.json states it
+    (``las_crs``: EPSG code or None, name, srs to build it again, what z is)."""
+    crs = crs if crs is not None else origin.utm_crs()
     xyz = origin.to_crs(xyz_enu, crs) if len(xyz_enu) else np.zeros((0, 3))
     header = laspy.LasHeader(point_format=7, version="1.4")
     header.scales = np.array([0.001, 0.001, 0.001])
@@ -66,7 +83,7 @@ def write_las(path: Path, xyz_enu: np.ndarray, rgb: np.ndarray, origin: "EnuOrig
     rgb16 = rgb.astype(np.uint16) * 257
     las.red, las.green, las.blue = rgb16[:, 0], rgb16[:, 1], rgb16[:, 2]
     las.write(str(path))
-    return {"epsg": crs.to_epsg(), "name": crs.name, "z": z}
+    return {"epsg": crs.to_epsg(), "name": crs.name, "srs": crs.srs, "z": z}
 
 
 def write_thumbnail(src: Path, dst: Path, max_side: int = 256) -> None:

@@ -84,6 +84,7 @@ class GcpSet:
     points: tuple[ControlPoint, ...]
     crs: str = "enu"
     odm: bool = False         # read from ODM's gcp_list.txt: photos named by file name, unknown ones skipped
+    survey_srs: str | None = None   # the survey CRS as given (EPSG code, PROJ string), None for enu/wgs84
 
     @property
     def control(self) -> tuple[ControlPoint, ...]:
@@ -121,21 +122,17 @@ def lla_from_crs(crs, xyz: np.ndarray, where: str, names: list[str] | None = Non
     """
     from pyproj import Transformer
 
+    from sitelens.geo.earth import horizontal_crs, vertical_unit_m
+
     xyz = np.asarray(xyz, float)
     if crs.is_geocentric:
         lon, lat, h = Transformer.from_crs(crs, "EPSG:4979", always_xy=True).transform(*xyz.T)
     else:
-        horiz = crs.sub_crs_list[0] if crs.is_compound else crs
+        horiz = horizontal_crs(crs)
         if not (horiz.is_projected or horiz.is_geographic):
             raise FormatError(f"{where}: coordinate system {crs.name!r} is neither projected nor geographic")
-        if crs.is_compound and len(crs.sub_crs_list) > 1:
-            zf = float(crs.sub_crs_list[1].axis_info[0].unit_conversion_factor)
-        elif horiz.is_projected:
-            zf = float(horiz.axis_info[0].unit_conversion_factor)
-        else:
-            zf = 1.0
         lon, lat = Transformer.from_crs(horiz, "EPSG:4326", always_xy=True).transform(xyz[:, 0], xyz[:, 1])
-        h = xyz[:, 2] * zf
+        h = xyz[:, 2] * vertical_unit_m(crs)
     out = np.column_stack([lat, lon, h]).astype(float)
     bad = ~np.isfinite(out).all(axis=1) | (np.abs(out[:, 0]) > 90)
     area = crs.area_of_use
@@ -176,7 +173,7 @@ def load_gcp_list(path: Path) -> GcpSet:
     crs, pts = read_gcp_list(path)
     lla = lla_from_crs(crs, np.array([p.xyz for p in pts]), str(path), [p.name for p in pts])
     g = _gcp_set(Path(path), crs.name, [(p.name, None, p.observations, False) for p in pts], lla)
-    return dataclasses.replace(g, odm=True)
+    return dataclasses.replace(g, odm=True, survey_srs=crs.srs)
 
 
 def resolve_odm_images(gcp: GcpSet, files: list[str]) -> GcpSet:
@@ -271,7 +268,8 @@ def load_gcp(path: Path) -> GcpSet:
         return GcpSet(path, origin, tuple(ControlPoint(n, np.array(w), o, c) for n, w, o, c in raw), "enu")
     world = np.array([w for _, w, _, _ in raw])
     lla = world if survey is None else lla_from_crs(survey, world, str(path), [r[0] for r in raw])
-    return _gcp_set(path, "wgs84" if survey is None else survey.name, raw, lla)
+    g = _gcp_set(path, "wgs84" if survey is None else survey.name, raw, lla)
+    return g if survey is None else dataclasses.replace(g, survey_srs=survey.srs)
 
 
 def with_image_names(gcp: GcpSet, name_of_file: dict[str, str]) -> GcpSet:

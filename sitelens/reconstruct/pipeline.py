@@ -6,8 +6,8 @@ MODEL/ layout (docs in sitelens/reconstruct/__init__.py):
   database.db    the COLMAP database (features, matches): add-photos continues from it
   images/        symlinks to the photos under their relative names
   points.ply     coloured points (same frame as sparse/); points.las (only when geo-registered:
-                 WGS 84 / UTM easting, northing and height, 2-D CRS in its header; report.json
-                 las_crs says which, and which height)
+                 WGS 84 / UTM, or the control points' projected survey CRS, its CRS in the
+                 header; report.json las_crs says which, and which height)
   cameras.json   per registered image: file, capture time, pose, intrinsics, thumbnail
   georef.json    site origin (WGS84) and the similarity enu_from_sfm with residuals; with --gcp
                  also the control points' bundle adjustment (gcp_in_ba, gcp_ba: residuals before/after)
@@ -227,8 +227,10 @@ def write_model(work: Path, rec: pycolmap.Reconstruction, scan: sfm.PhotoScan, g
     xyz, rgb, _ = export.point_arrays(rec)
     export.write_ply(work / "points.ply", xyz, rgb)
     if geo.method != "none":
+        survey = gcp.survey_srs if gcp is not None and geo.method == "gcp" else None
         report["las_crs"] = export.write_las(work / "points.las", xyz, rgb, geo.origin,
-                                             export.GCP_HEIGHT if geo.method == "gcp" else export.GPS_HEIGHT)
+                                             export.GCP_HEIGHT if geo.method == "gcp" else export.GPS_HEIGHT,
+                                             export.las_crs_for(geo.origin, survey))
     metas = dict(zip(scan.names, scan.photos))
     frame = "enu" if geo.method != "none" else "sfm"
     cams = export.camera_entries(rec, metas, frame=frame, thumbs_dir=work / "thumbs", model_dir=work)

@@ -75,3 +75,24 @@ def test_to_crs_agrees_with_proj_and_keeps_ellipsoidal_height():
     d_enu = np.linalg.norm(enu[1:, :2] - enu[:-1, :2], axis=1)
     d_utm = np.linalg.norm(xyz[1:, :2] - xyz[:-1, :2], axis=1)
     assert np.allclose(d_utm / d_enu, 1.0, atol=1e-3)
+
+
+def test_to_crs_in_us_feet_gives_feet_and_reads_back_in_metres(tmp_path):
+    """A LAS in a state plane in US feet (EPSG:2227): x, y, z in feet in the file, and
+    sitelens' own reader (by the header's CRS) gives back the ENU distances and heights."""
+    from pyproj import CRS
+
+    from sitelens.io.pointcloud import read_point_cloud
+    from sitelens.reconstruct.export import write_las
+    from sitelens.reconstruct.georegister import EnuOrigin
+
+    origin = EnuOrigin(37.77, -122.42, 20.0)                       # San Francisco
+    enu = np.array([[0.0, 0.0, 0.0], [100.0, 0.0, 0.0], [0.0, 50.0, 10.0]])
+    doc = write_las(tmp_path / "p.las", enu, np.zeros((3, 3), np.uint8), origin, crs=CRS.from_epsg(2227))
+    assert doc["epsg"] == 2227 and doc["srs"] == "EPSG:2227"
+    pc = read_point_cloud(tmp_path / "p.las")
+    ft = 1200 / 3937
+    assert pc.unit_to_m == pytest.approx((ft, ft))
+    d = pc.xyz_m - pc.xyz_m[0]
+    assert np.hypot(d[1, 0], d[1, 1]) == pytest.approx(100.0, rel=2e-4)        # grid scale ≈ 1
+    assert d[2, 2] == pytest.approx(10.0, abs=2e-3)                           # 1/1000 ft resolution

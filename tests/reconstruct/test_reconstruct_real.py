@@ -115,6 +115,42 @@ def test_gcp_run_keeps_the_photos_gps_in_mapping_and_checks_it(model, tmp_path, 
     assert len(off) == 6 and max(off.values()) < 10.0, off
 
 
+def test_odm_gcp_list_in_a_national_grid_gives_a_las_in_that_grid(model, tmp_path):
+    """Control points surveyed in SWEREF 99 TM (EPSG:3006, Sweden's grid) as ODM's gcp_list.txt:
+    the model is aligned to them and its LAS comes out in SWEREF 99 TM, as ODM writes its
+    outputs in the GCPs' CRS; its points are the PLY's ENU points there (to a few mm)."""
+    from pyproj import Transformer
+
+    from sitelens.geo.earth import EnuFrame
+
+    root, _ = model
+    doc = json.loads(_gcp_from_model(root / "model", tmp_path / "gcp.json").read_text())
+    o = doc["origin"]
+    frame = EnuFrame(o["lat_deg"], o["lon_deg"], o["alt_m"])
+    to_grid = Transformer.from_crs(4326, 3006, always_xy=True)
+    lines = ["EPSG:3006"]
+    for p in doc["points"]:
+        lat, lon, h = (float(v[0]) for v in frame.to_geodetic(np.array(p["enu_m"])))
+        e, n = to_grid.transform(lon, lat)
+        lines += [f"{e:.4f} {n:.4f} {h:.4f} {ob['px'][0] - 0.5:.3f} {ob['px'][1] - 0.5:.3f} {ob['image']} {p['name']}"
+                  for ob in p["observations"]]
+    txt = tmp_path / "gcp_list.txt"
+    txt.write_text("\n".join(lines) + "\n")
+    r = reconstruct(root / "photos", tmp_path / "g", OPTS, gcp_path=txt).report
+    g = r["georegistration"]
+    assert g["method"] == "gcp" and g["gcp_crs"] == "SWEREF99 TM" and g["residual_median_m"] < 0.05
+    assert r["las_crs"]["epsg"] == 3006
+    las = laspy.read(tmp_path / "g" / "points.las")
+    assert las.header.parse_crs().to_epsg() == 3006
+    cams = json.loads((tmp_path / "g" / "cameras.json").read_text())
+    lon, lat = Transformer.from_crs(3006, 4326, always_xy=True).transform(np.asarray(las.x), np.asarray(las.y))
+    o2 = cams["origin"]
+    enu_las = EnuFrame(o2["lat_deg"], o2["lon_deg"], o2["alt_m"]).to_enu(lat, lon, np.asarray(las.z))
+    import open3d as o3d
+    enu_ply = np.asarray(o3d.io.read_point_cloud(str(tmp_path / "g" / "points.ply")).points)
+    assert np.abs(enu_las - enu_ply).max() < 3e-3
+
+
 def _with_gps(src: Path, dst: Path, lat: float, lon: float) -> Path:
     import piexif
 
