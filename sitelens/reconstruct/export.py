@@ -2,8 +2,9 @@
 
 All writers take a pycolmap Reconstruction whose world frame is already the one to export
 (ENU metres around ``origin`` after geo-registration, or the arbitrary SfM frame when none);
-only the LAS leaves it, for the site's UTM zone, so that it opens in place in QGIS, PDAL or
-CloudCompare beside other survey data (as OpenDroneMap's georeferenced cloud does).
+only the LAS leaves it, for the site's UTM zone or the control points' survey grid, so that
+it opens in place in QGIS, PDAL or CloudCompare beside other survey data (as OpenDroneMap's
+georeferenced cloud does).
 """
 from __future__ import annotations
 

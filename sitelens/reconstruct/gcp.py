@@ -15,6 +15,7 @@ OpenDroneMap's ``gcp_list.txt`` (``sitelens.io.gcp_list``) is read as well, so a
 prepared for ODM or WebODM's GCP editor needs no conversion. Survey coordinates become WGS84
 through PROJ (horizontal) with the height taken as given, in metres (US feet and others
 converted by the CRS's units): the model's heights are then in the survey's vertical datum.
+The model's points.las is then written back in that survey CRS when it is a projected one.
 
 A point with ``"check": true`` is a *check point*, as surveyors use them: it takes no part in the
 alignment or the bundle adjustment, and its residual (triangulated in the final model vs
