@@ -299,20 +299,27 @@ def check_images(gcp: GcpSet, known_images: set[str], unreadable: dict[str, str]
                                  f"the {w}×{h} photo")
 
 
-def check_near_photos(gcp: GcpSet, photo_lat_lon: list[tuple[float, float]], max_km: float = 5.0) -> None:
-    """InputError when the control points lie more than ``max_km`` (horizontally) from the
-    median of the photos' GPS fixes: a survey in another coordinate system than the file says,
-    or with x and y swapped. Nothing is checked without GPS on the photos."""
-    if not photo_lat_lon:
-        return
-    lat, lon = np.median(np.asarray(photo_lat_lon, float), axis=0)
-    e = gcp.origin.to_enu([[lat, lon, gcp.origin.alt_m]])[0]
-    d = np.array([np.linalg.norm(p.world_enu_m[:2] - e[:2]) for p in gcp.points]) / 1000.0
-    far = [p.name for p, k in zip(gcp.points, d) if k > max_km]
+def check_near_photos(gcp: GcpSet, photo_fix: dict[str, tuple[float, float]], max_km: float = 5.0) -> None:
+    """InputError when a control point lies more than ``max_km`` (horizontally) from the GPS
+    fixes (their median) of the photos it is observed in: a survey in another coordinate system
+    than the file says, or with x and y swapped. photo_fix: photo name (as the file names them)
+    → (lat°, lon°). Points seen in no photo with GPS are not judged (a corridor survey may
+    reach far beyond today's photos)."""
+    far, dist = [], []
+    for p in gcp.points:
+        ll = [photo_fix[n] for n, _ in p.observations if n in photo_fix]
+        if not ll:
+            continue
+        lat, lon = np.median(np.asarray(ll, float), axis=0)
+        e = gcp.origin.to_enu([[lat, lon, gcp.origin.alt_m]])[0]
+        d = float(np.linalg.norm(p.world_enu_m[:2] - e[:2])) / 1000.0
+        if d > max_km:
+            far.append(p.name)
+            dist.append(d)
     if far:
         raise InputError(f"{gcp.path}: control point{'s' if len(far) > 1 else ''} {', '.join(far[:5])}"
-                         f"{' …' if len(far) > 5 else ''} lie {np.median(d):.0f} km from the photos' GPS fixes "
-                         f"(crs {gcp.crs!r}: x and y swapped, or another coordinate system?)")
+                         f"{' …' if len(far) > 5 else ''} lie {np.median(dist):.0f} km from the GPS of the photos "
+                         f"they are seen in (crs {gcp.crs!r}: x and y swapped, or another coordinate system?)")
 
 
 def triangulate(rec: pycolmap.Reconstruction, point: ControlPoint, max_angle_error_deg: float = 1.0

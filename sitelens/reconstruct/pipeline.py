@@ -275,7 +275,7 @@ def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm
             gcp = load_gcp(gcp_path)
             if gcp.odm:
                 gcp = resolve_odm_images(gcp, list(scan.files))
-            check_near_photos(gcp, [(m.lat_deg, m.lon_deg) for m in scan.photos if m.has_gps])
+            check_near_photos(gcp, {f: (m.lat_deg, m.lon_deg) for f, m in zip(scan.files, scan.photos) if m.has_gps})
             check_images(gcp, set(scan.name_of_file), dict(scan.rejected),
                          {f: (m.width, m.height) for f, m in zip(scan.files, scan.photos)})
             gcp = with_image_names(gcp, scan.name_of_file)

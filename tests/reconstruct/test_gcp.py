@@ -148,11 +148,12 @@ def test_odm_gcp_list_swapped_axes_and_far_surveys_are_refused(tmp_path):
         load_gcp(txt)
     txt.write_text("EPSG:4326\n55.70 13.19 30 10 20 a.jpg P1\n55.70 13.191 30 30 40 a.jpg P2\n")
     g = load_gcp(txt)                              # lon 55.70, lat 13.19: in the Arabian Sea
-    with pytest.raises(InputError, match=r"P1, P2 lie \d+ km from the photos' GPS fixes .*swapped"):
-        check_near_photos(g, [(55.6985, 13.195), (55.6990, 13.196)])
-    check_near_photos(g, [])                                                # photos without GPS: not judged
+    with pytest.raises(InputError, match=r"P1, P2 lie \d+ km from the GPS of the photos .*swapped"):
+        check_near_photos(g, {"a.jpg": (55.6985, 13.195)})
+    check_near_photos(g, {})                                                # photos without GPS: not judged
+    check_near_photos(g, {"b.jpg": (55.6985, 13.195)})                      # nor points seen in none of them
     txt.write_text("EPSG:4326\n13.19 55.70 30 10 20 a.jpg P1\n")
-    check_near_photos(load_gcp(txt), [(55.6985, 13.195)])
+    check_near_photos(load_gcp(txt), {"a.jpg": (55.6985, 13.195)})
 
 
 def test_odm_gcp_list_photos_resolve_as_odm_does(tmp_path):
