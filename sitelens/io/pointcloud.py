@@ -2,7 +2,8 @@
 
 Coordinates keep their CRS (e.g. UTM, state plane) but are scaled to metres: the horizontal
 unit comes from the file's CRS (``header.parse_crs()``; US survey feet → 1200/3937 m), the
-vertical unit from its vertical CRS when there is one, else the horizontal unit. A file
+vertical unit from its vertical CRS when there is one, else the horizontal linear unit
+(metres for a geographic CRS). A file
 without a CRS is taken to be in metres. ``origin_m`` is a round local origin that callers
 subtract to keep float precision.
 """
@@ -33,16 +34,14 @@ class PointCloud:
 
 
 def _units(crs) -> tuple[float, float]:
-    h = v = 1.0
+    """(horizontal, vertical) metres per unit of a LAS file's CRS (``sitelens.geo.earth``)."""
+    from sitelens.geo.earth import horizontal_crs, vertical_unit_m
+
     try:
-        horiz = crs.sub_crs_list[0] if crs.is_compound else crs
-        h = float(horiz.axis_info[0].unit_conversion_factor)
-        v = h
-        if crs.is_compound and len(crs.sub_crs_list) > 1:
-            v = float(crs.sub_crs_list[1].axis_info[0].unit_conversion_factor)
+        h = float(horizontal_crs(crs).axis_info[0].unit_conversion_factor)
     except (IndexError, AttributeError):
-        pass
-    return h, v
+        h = 1.0
+    return h, vertical_unit_m(crs)
 
 
 def read_las(path: Path) -> PointCloud:

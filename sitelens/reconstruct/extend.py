@@ -129,19 +129,6 @@ def extraction_options(report: dict, *, seed: int) -> sfm.SfmOptions:
                           first_octave=int(ex.get("first_octave", d.first_octave)))
 
 
-def _match_pairs(db_path: Path, pairs: set[tuple[str, str]], pair_file: Path) -> None:
-    """SIFT matching + geometric verification (pycolmap) of the named image pairs into the database."""
-    if not pairs:
-        return
-    pair_file.write_text("".join(f"{a} {b}\n" for a, b in sorted(pairs)))
-    po = pycolmap.ImportedPairingOptions()
-    po.match_list_path = str(pair_file)
-    try:
-        pycolmap.match_image_pairs(db_path, matching_options=pycolmap.FeatureMatchingOptions(), pairing_options=po)
-    finally:
-        pair_file.unlink()
-
-
 def _num_inliers(db: pycolmap.Database, a: int, b: int) -> int:
     """Verified (two-view geometry) matches between images a and b; 0 when the pair has none."""
     if not db.exists_two_view_geometry(a, b):
@@ -314,7 +301,7 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         # walk that leaves the modelled part of the site, farther old photos share nothing and
         # matching them is wasted (Lund 19+10: 84 → 60 pairs, same 10/10 added).
         pairs |= {(n, o) for n, lst in ranked.items() for o in lst[:first[n]]}
-        _match_pairs(db_path, pairs, work / "pairs-added.txt")
+        sfm.match_pairs(db_path, sorted(pairs), work / "pairs-added.txt")
         db = pycolmap.Database.open(str(db_path))
         try:
             wide = {n for n, lst in ranked.items() if len(lst) > first[n]
@@ -322,7 +309,7 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         finally:
             db.close()
         widened = {(n, o) for n in wide for o in ranked[n][first[n]:]}
-        _match_pairs(db_path, widened, work / "pairs-added.txt")
+        sfm.match_pairs(db_path, sorted(widened), work / "pairs-added.txt")
         pairs_matched = {"first": len(pairs), "widened": len(widened), "photos_widened": len(wide)}
         stages.done()
 

@@ -172,11 +172,6 @@ def extract(db_path: Path, image_dir: Path, scan: PhotoScan, names: list[str], o
     Only cameras and priors of these photos are touched (add-photos extracts into a database
     that already holds a model's).
     """
-    _extract_groups(db_path, image_dir, scan, names, opts)
-    return set_priors(db_path, scan, names, prior_origin)
-
-
-def _extract_groups(db_path: Path, image_dir: Path, scan: PhotoScan, names: list[str], opts: SfmOptions) -> None:
     for (make, model, w, h, f, source), group in _camera_groups(scan, names).items():
         ro = pycolmap.ImageReaderOptions()
         ro.camera_model = opts.camera_model
@@ -195,6 +190,7 @@ def _extract_groups(db_path: Path, image_dir: Path, scan: PhotoScan, names: list
         logger.info("camera %s %s %dx%d f=%.1f px (%s): %d photos", make, model, w, h, f, source, len(group))
         pycolmap.extract_features(db_path, image_dir, image_names=group, camera_mode=pycolmap.CameraMode.SINGLE,
                                   reader_options=ro, extraction_options=eo)
+    return set_priors(db_path, scan, names, prior_origin)
 
 
 def set_priors(db_path: Path, scan: PhotoScan, names: list[str], prior_origin: EnuOrigin | None = None
@@ -272,13 +268,26 @@ def gps_prior_usable(scan: PhotoScan) -> bool:
 def sequential_pairs(names: list[str], overlap: int) -> list[tuple[str, str]]:
     """Pairs of a sequence as COLMAP's sequential matcher with ``quadratic_overlap`` makes them:
     each name with the next ``overlap`` names and with those 2^k further on (k < overlap)."""
-    out: dict[tuple[str, str], None] = {}
-    for i, a in enumerate(names):
-        steps = list(range(1, overlap + 1)) + [2 ** k for k in range(overlap)]
-        for d in sorted(set(steps)):
-            if i + d < len(names):
-                out[(a, names[i + d])] = None
-    return list(out)
+    steps = sorted(set(range(1, overlap + 1)) | {2 ** k for k in range(overlap)})
+    return [(a, names[i + d]) for i, a in enumerate(names) for d in steps if i + d < len(names)]
+
+
+def match_pairs(db_path: Path, pairs, pair_file: Path,
+                matching_options: pycolmap.FeatureMatchingOptions | None = None,
+                verification_options: pycolmap.TwoViewGeometryOptions | None = None) -> None:
+    """SIFT matching + geometric verification (pycolmap) of the named image pairs (model image
+    names) into the database, through a pair list written to pair_file and removed after."""
+    if not pairs:
+        return
+    pair_file.write_text("".join(f"{a} {b}\n" for a, b in pairs))
+    po = pycolmap.ImportedPairingOptions()
+    po.match_list_path = str(pair_file)
+    try:
+        pycolmap.match_image_pairs(db_path, matching_options=matching_options or pycolmap.FeatureMatchingOptions(),
+                                   pairing_options=po,
+                                   verification_options=verification_options or pycolmap.TwoViewGeometryOptions())
+    finally:
+        pair_file.unlink()
 
 
 def match(db_path: Path, scan: PhotoScan, opts: SfmOptions) -> str:
@@ -302,15 +311,8 @@ def match(db_path: Path, scan: PhotoScan, opts: SfmOptions) -> str:
         # each photo with the next ``overlap`` ones and those 2, 4, 8 … further on, in capture
         # order (COLMAP's sequential matcher goes by name, which for a log of several devices —
         # IMG_…, DSC_… — is not the order they were taken in)
-        pair_file = Path(db_path).with_name("pairs-sequential.txt")
-        pair_file.write_text("".join(f"{a} {b}\n" for a, b in sequential_pairs(capture_order(scan),
-                                                                               opts.sequential_overlap)))
-        po = pycolmap.ImportedPairingOptions()
-        po.match_list_path = str(pair_file)
-        try:
-            pycolmap.match_image_pairs(db_path, matching_options=mo, pairing_options=po, verification_options=vo)
-        finally:
-            pair_file.unlink()
+        match_pairs(db_path, sequential_pairs(capture_order(scan), opts.sequential_overlap),
+                    Path(db_path).with_name("pairs-sequential.txt"), mo, vo)
     else:
         pycolmap.match_exhaustive(db_path, matching_options=mo, verification_options=vo)
     return kind
