@@ -3,9 +3,8 @@
 Coordinates keep their CRS (e.g. UTM, state plane) but are scaled to metres: the horizontal
 unit comes from the file's CRS (``header.parse_crs()``; US survey feet → 1200/3937 m), the
 vertical unit from its vertical CRS when there is one, else the horizontal linear unit
-(metres for a geographic CRS). A file
-without a CRS is taken to be in metres. ``origin_m`` is a round local origin that callers
-subtract to keep float precision.
+(metres for a geographic CRS). A file without a CRS is taken to be in metres. ``origin_m`` is
+a round local origin that callers subtract to keep float precision.
 """
 from __future__ import annotations
 

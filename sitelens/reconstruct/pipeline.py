@@ -96,9 +96,9 @@ def _georegister(rec: pycolmap.Reconstruction, scan: sfm.PhotoScan, gcp: GcpSet 
             raise InputError(f"{geo.reason}; no model written (without --gcp the photos' GPS would be used)")
         # the photos' GPS, in the control points' ENU frame, still tells a mis-registered photo
         # (``_recheck_gps``); heights missing from EXIF are taken at the site origin's
-        enu = {n: geo.origin.to_enu([[la, lo, geo.origin.alt_m if al is None else al]])[0]
-               for n, (la, lo, al) in fixes.items()}
-        return dataclasses.replace(geo, fixes_enu=enu)
+        lla = [[la, lo, geo.origin.alt_m if al is None else al] for la, lo, al in fixes.values()]
+        enu = geo.origin.to_enu(np.array(lla)) if lla else []
+        return dataclasses.replace(geo, fixes_enu=dict(zip(fixes, enu)))
     if not fixes:
         return none_registration("no photo carries EXIF GPS and no gcp.json was given")
     stated = [m.gps_accuracy_m for m in scan.photos if m.has_gps and m.gps_accuracy_m is not None]
