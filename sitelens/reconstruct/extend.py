@@ -25,6 +25,7 @@ from sitelens.errors import FormatError, InputError, SiteError
 from sitelens.io.exif import IMAGE_SUFFIXES, PhotoMeta, read_photo_meta
 from sitelens.jsonio import read_json
 from sitelens.reconstruct import export, sfm
+from sitelens.reconstruct.colmap_log import colmap_progress
 from sitelens.reconstruct.georegister import EnuOrigin
 from sitelens.outdir import replace_dir, work_dir
 from sitelens.reconstruct.pipeline import MODEL_FILES, Stages, peak_memory_mb
@@ -239,8 +240,10 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
                 eo.max_image_size = opts.max_image_size
                 eo.sift.max_num_features = opts.max_num_features
                 eo.sift.first_octave = opts.first_octave
-                pycolmap.extract_features(db_path, image_dir, image_names=group, camera_mode=pycolmap.CameraMode.SINGLE,
-                                          reader_options=ro, extraction_options=eo)
+                with colmap_progress("extract (photos)", kind="extract", total=len(group), work=work):
+                    pycolmap.extract_features(db_path, image_dir, image_names=group,
+                                              camera_mode=pycolmap.CameraMode.SINGLE, reader_options=ro,
+                                              extraction_options=eo)
                 sfm.set_priors(db_path, scan, group, prior_origin)
         stages.done()
 

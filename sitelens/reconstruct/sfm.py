@@ -28,6 +28,7 @@ from tqdm import tqdm
 
 from sitelens.errors import FormatError, InputError
 from sitelens.io.exif import IMAGE_SUFFIXES, PhotoMeta, read_photo_meta
+from sitelens.reconstruct.colmap_log import colmap_progress
 
 if TYPE_CHECKING:
     from sitelens.reconstruct.georegister import EnuOrigin
@@ -172,25 +173,32 @@ def extract(db_path: Path, image_dir: Path, scan: PhotoScan, names: list[str], o
     Only cameras and priors of these photos are touched (add-photos extracts into a database
     that already holds a model's).
     """
-    for (make, model, w, h, f, source), group in _camera_groups(scan, names).items():
-        ro = pycolmap.ImageReaderOptions()
-        ro.camera_model = opts.camera_model
-        extra = {"SIMPLE_RADIAL": ",0", "RADIAL": ",0,0", "SIMPLE_PINHOLE": "", "OPENCV": ",0,0,0,0"}
-        if opts.camera_model not in extra:
-            raise InputError(f"camera_model: expected one of {', '.join(extra)}, got {opts.camera_model!r}")
-        if opts.camera_model == "OPENCV":
-            ro.camera_params = f"{f},{f},{w / 2},{h / 2}" + extra["OPENCV"]
-        else:
-            ro.camera_params = f"{f},{w / 2},{h / 2}" + extra[opts.camera_model]
-        eo = pycolmap.FeatureExtractionOptions()
-        eo.num_threads = opts.num_threads
-        eo.max_image_size = opts.max_image_size
-        eo.sift.max_num_features = opts.max_num_features
-        eo.sift.first_octave = opts.first_octave
-        logger.info("camera %s %s %dx%d f=%.1f px (%s): %d photos", make, model, w, h, f, source, len(group))
-        pycolmap.extract_features(db_path, image_dir, image_names=group, camera_mode=pycolmap.CameraMode.SINGLE,
-                                  reader_options=ro, extraction_options=eo)
+    with colmap_progress("extract (photos)", kind="extract", total=len(names), work=Path(db_path).parent):
+        for (make, model, w, h, f, source), group in _camera_groups(scan, names).items():
+            _extract_group(db_path, image_dir, group, opts, make, model, w, h, f, source)
     return set_priors(db_path, scan, names, prior_origin)
+
+
+def _extract_group(db_path: Path, image_dir: Path, group: list[str], opts: SfmOptions,
+                   make: str | None, model: str | None, w: int, h: int, f: float, source: str) -> None:
+    """SIFT of one device group's photos, with one shared camera whose focal is f pixels."""
+    ro = pycolmap.ImageReaderOptions()
+    ro.camera_model = opts.camera_model
+    extra = {"SIMPLE_RADIAL": ",0", "RADIAL": ",0,0", "SIMPLE_PINHOLE": "", "OPENCV": ",0,0,0,0"}
+    if opts.camera_model not in extra:
+        raise InputError(f"camera_model: expected one of {', '.join(extra)}, got {opts.camera_model!r}")
+    if opts.camera_model == "OPENCV":
+        ro.camera_params = f"{f},{f},{w / 2},{h / 2}" + extra["OPENCV"]
+    else:
+        ro.camera_params = f"{f},{w / 2},{h / 2}" + extra[opts.camera_model]
+    eo = pycolmap.FeatureExtractionOptions()
+    eo.num_threads = opts.num_threads
+    eo.max_image_size = opts.max_image_size
+    eo.sift.max_num_features = opts.max_num_features
+    eo.sift.first_octave = opts.first_octave
+    logger.info("camera %s %s %dx%d f=%.1f px (%s): %d photos", make, model, w, h, f, source, len(group))
+    pycolmap.extract_features(db_path, image_dir, image_names=group, camera_mode=pycolmap.CameraMode.SINGLE,
+                              reader_options=ro, extraction_options=eo)
 
 
 def set_priors(db_path: Path, scan: PhotoScan, names: list[str], prior_origin: EnuOrigin | None = None
@@ -283,9 +291,11 @@ def match_pairs(db_path: Path, pairs, pair_file: Path,
     po = pycolmap.ImportedPairingOptions()
     po.match_list_path = str(pair_file)
     try:
-        pycolmap.match_image_pairs(db_path, matching_options=matching_options or pycolmap.FeatureMatchingOptions(),
-                                   pairing_options=po,
-                                   verification_options=verification_options or pycolmap.TwoViewGeometryOptions())
+        with colmap_progress(f"match ({len(pairs)} pairs)", kind="match", total=-(-len(pairs) // po.block_size),
+                             work=pair_file.parent, unit="block"):
+            pycolmap.match_image_pairs(db_path, matching_options=matching_options or pycolmap.FeatureMatchingOptions(),
+                                       pairing_options=po,
+                                       verification_options=verification_options or pycolmap.TwoViewGeometryOptions())
     finally:
         pair_file.unlink()
 
@@ -306,7 +316,9 @@ def match(db_path: Path, scan: PhotoScan, opts: SfmOptions) -> str:
         po.max_num_neighbors = opts.spatial_max_neighbors
         po.max_distance = opts.spatial_max_distance_m
         po.ignore_z = True
-        pycolmap.match_spatial(db_path, matching_options=mo, pairing_options=po, verification_options=vo)
+        with colmap_progress("match (spatial, photos)", kind="match", total=len(scan.names),
+                             work=Path(db_path).parent):
+            pycolmap.match_spatial(db_path, matching_options=mo, pairing_options=po, verification_options=vo)
     elif kind == "sequential":
         # each photo with the next ``overlap`` ones and those 2, 4, 8 … further on, in capture
         # order (COLMAP's sequential matcher goes by name, which for a log of several devices —
@@ -314,7 +326,12 @@ def match(db_path: Path, scan: PhotoScan, opts: SfmOptions) -> str:
         match_pairs(db_path, sequential_pairs(capture_order(scan), opts.sequential_overlap),
                     Path(db_path).with_name("pairs-sequential.txt"), mo, vo)
     else:
-        pycolmap.match_exhaustive(db_path, matching_options=mo, verification_options=vo)
+        # COLMAP reports exhaustive matching per block of 50 × 50 photos: a set of up to 50 is one
+        # step (smaller blocks would show more, at 20–30 % more matching time)
+        n, po = len(scan.names), pycolmap.ExhaustivePairingOptions()
+        with colmap_progress(f"match (exhaustive, {n * (n - 1) // 2} pairs)", kind="match",
+                             total=(-(-n // po.block_size)) ** 2, work=Path(db_path).parent, unit="block"):
+            pycolmap.match_exhaustive(db_path, matching_options=mo, pairing_options=po, verification_options=vo)
     return kind
 
 
