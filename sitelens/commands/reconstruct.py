@@ -19,8 +19,8 @@ def _reconstruct(args: argparse.Namespace) -> int:
     from sitelens.reconstruct.pipeline import reconstruct
     from sitelens.reconstruct.sfm import SfmOptions
 
-    opts = SfmOptions(matcher=args.matcher, max_num_features=args.max_features, camera_model=args.camera_model,
-                      num_threads=args.threads)
+    opts = SfmOptions(matcher=args.matcher, max_num_features=args.max_features, max_image_size=args.max_image_size,
+                      camera_model=args.camera_model, num_threads=args.threads)
     res = reconstruct(Path(args.photos), Path(args.out), opts, gcp_path=Path(args.gcp) if args.gcp else None,
                       gps_threshold_m=args.gps_threshold_m)
     r = res.report
@@ -76,7 +76,10 @@ def add_commands(sub, synth_sub) -> None:
     p.add_argument("--gcp", metavar="GCP_FILE",
                    help="control points (gcp.json, or OpenDroneMap's gcp_list.txt in any CRS PROJ knows): "
                         "align to them instead of GPS")
-    p.add_argument("--max-features", type=int, default=8192)
+    p.add_argument("--max-features", type=int, default=8192, help="SIFT features per photo at most")
+    p.add_argument("--max-image-size", type=int, default=3200, metavar="PX",
+                   help="photos are read at most this many pixels on their longer side (COLMAP's "
+                        "max_image_size); 2000 is ample for 12 MP drone photos and about 2.5× faster")
     p.add_argument("--camera-model", default="SIMPLE_RADIAL", choices=["SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV"])
     p.add_argument("--gps-threshold-m", type=float, default=15.0, help="RANSAC inlier distance for GPS alignment")
     p.add_argument("--threads", type=int, default=-1)

@@ -46,7 +46,7 @@ class SfmOptions:
 
     matcher: str = "auto"
     max_num_features: int = 8192
-    max_image_size: int = 3200
+    max_image_size: int = 3200                # photos are read at most this long side (px), as COLMAP's default
     first_octave: int = -1                    # SIFT's first octave: -1 upsamples 2× (COLMAP's default)
     camera_model: str = "SIMPLE_RADIAL"
     refine_focal: bool | None = None          # None: refine only when EXIF gave no focal prior
@@ -66,6 +66,10 @@ class SfmOptions:
     def __post_init__(self) -> None:
         if self.matcher not in MATCHERS:
             raise InputError(f"--matcher: expected one of {', '.join(MATCHERS)}, got {self.matcher!r}")
+        if self.max_num_features < 64:
+            raise InputError(f"--max-features: at least 64 SIFT features per photo, got {self.max_num_features}")
+        if self.max_image_size < 200:
+            raise InputError(f"--max-image-size: at least 200 pixels, got {self.max_image_size}")
 
 
 @dataclass(frozen=True)

@@ -268,6 +268,21 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
     assert "not a sitelens model folder" in capsys.readouterr().err
     assert main(["add-photos", str(tmp_path / "nomodel"), str(FIX / "05.jpg"), "--neighbors", "0"]) == 2
     assert "--neighbors must be" in capsys.readouterr().err
+    for flag, value in (("--max-image-size", "50"), ("--max-features", "0")):
+        assert main(["reconstruct", str(FIX), "--out", str(tmp_path / "m"), flag, value]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith(f"sitelens: error: {flag}: at least"), err
+    assert not (tmp_path / "m").exists()
+
+
+def test_cli_reads_photos_at_the_size_asked(model, tmp_path, capsys):
+    root, _ = model
+    out = tmp_path / "m"
+    assert main(["reconstruct", str(root / "photos"), "--out", str(out), "--max-image-size", "640",
+                 "--max-features", "2500", "--json"]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    assert rep["extraction"]["max_image_size"] == 640 and rep["images_registered"] == len(FIRST)
+    assert json.loads((out / "report.json").read_text())["extraction"]["max_image_size"] == 640
 
 
 def test_gps_degenerate_cases(model):
