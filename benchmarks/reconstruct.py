@@ -11,6 +11,9 @@ Sections (``--only`` picks some):
          reprojection error, and the geo-registered points against OpenDroneMap's model.laz of
          the same flight (UTM 15N; itself georeferenced from the same camera GPS, so this checks
          agreement with ODM, not absolute accuracy)
+  berlin the 3 Berliner Dom photos of ../shared/data/opensfm_berlin (3264x2448, read at sitelens'
+         defaults: up to 3200 px): registered, reprojection error, and each pair's relative rotation
+         and baseline direction against OpenSfM's reconstruction of them (reconstruction_example.json)
   synth  a synthetic site (``synth photos``): camera-centre error after GPS alignment and with
          control points, in metres and as a fraction of the scene extent
 
@@ -42,6 +45,7 @@ from sitelens.reconstruct.sfm import SfmOptions  # noqa: E402
 DATA = Path(os.environ.get("SITELENS_DATA", REPO.parent / "shared" / "data"))
 LUND = DATA / "opensfm_lund" / "images"
 BRIGHTON = DATA / "drone_brighton_beach"
+BERLIN = DATA / "opensfm_berlin"
 
 
 def pycolmap_defaults(images: Path, work: Path) -> dict:
@@ -168,6 +172,42 @@ def bench_drone(work: Path) -> dict:
     return out
 
 
+def bench_berlin(work: Path) -> dict:
+    """Reconstruct the 3 Berliner Dom photos (3264x2448, sitelens' defaults) and compare the
+    cameras with OpenSfM's own reconstruction shipped with them (reconstruction_example.json):
+    relative rotation and baseline direction of each pair, which no similarity changes."""
+    import cv2
+    import pycolmap
+    res = reconstruct(BERLIN / "images", work / "berlin-model", SfmOptions())
+    rep = res.report
+    out = {"images_total": rep["images_total"], "images_registered": rep["images_registered"],
+           "points": rep["points"], "mean_reprojection_error_px": rep["mean_reprojection_error_px"],
+           "georegistration": rep["georegistration"]["method"],
+           "gps_residual_median_m": rep["georegistration"]["residual_median_m"],
+           "seconds_total": rep["seconds_total"], "seconds_per_stage": rep["seconds_per_stage"]}
+    ref = json.loads((BERLIN / "reconstruction_example.json").read_text())[0]["shots"]
+    rec = pycolmap.Reconstruction(str(work / "berlin-model" / "sparse"))
+    ours = {rec.images[i].name: rec.images[i] for i in rec.reg_image_ids()}
+    theirs = {}
+    for n, shot in ref.items():
+        R = cv2.Rodrigues(np.array(shot["rotation"], float))[0]
+        theirs[n] = (R, -R.T @ np.array(shot["translation"], float))
+    pairs = []
+    names = sorted(set(ours) & set(theirs))
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            Ra, Rb = ours[a].cam_from_world().rotation.matrix(), ours[b].cam_from_world().rotation.matrix()
+            d = (Ra @ Rb.T) @ (theirs[a][0] @ theirs[b][0].T).T
+            rot = np.degrees(np.arccos(np.clip((np.trace(d) - 1) / 2, -1, 1)))
+            bo = Ra @ (ours[b].projection_center() - ours[a].projection_center())
+            bt = theirs[a][0] @ (theirs[b][1] - theirs[a][1])
+            cosb = bo @ bt / (np.linalg.norm(bo) * np.linalg.norm(bt))
+            pairs.append({"pair": [a, b], "relative_rotation_error_deg": round(float(rot), 3),
+                          "baseline_direction_error_deg": round(float(np.degrees(np.arccos(np.clip(cosb, -1, 1)))), 3)})
+    out["against_opensfm"] = pairs
+    return out
+
+
 def bench_add_synth(work: Path, base_views: int, new_views: int, seed: int) -> dict:
     """A synthetic log of base+new photos round the site; the last ``new_views`` (one arc of the
     loop, 'today') are added to a model of the others, beside a full rebuild of all."""
@@ -272,8 +312,8 @@ def bench_synth(work: Path, views: int, width: int, height: int, seed: int) -> d
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--only", nargs="+", choices=["lund", "add", "add_synth", "drone", "synth"],
-                    default=["lund", "add", "add_synth", "drone", "synth"])
+    ap.add_argument("--only", nargs="+", choices=["lund", "add", "add_synth", "drone", "berlin", "synth"],
+                    default=["lund", "add", "add_synth", "drone", "berlin", "synth"])
     ap.add_argument("--no-default", action="store_true", help="skip the pycolmap-defaults run (≈ 2 min)")
     ap.add_argument("--synth-views", type=int, default=36)
     ap.add_argument("--synth-size", type=int, nargs=2, default=[800, 600])
@@ -302,6 +342,9 @@ def main() -> int:
         if "drone" in args.only:
             have = (BRIGHTON / "model.laz").is_file() and len(list((BRIGHTON / "images").glob("*.JPG"))) >= 12
             out["drone"] = bench_drone(work) if have else {"skipped": f"{BRIGHTON} not found"}
+        if "berlin" in args.only:
+            have = (BERLIN / "reconstruction_example.json").is_file() and len(list((BERLIN / "images").glob("*.jpg"))) == 3
+            out["berlin"] = bench_berlin(work) if have else {"skipped": f"{BERLIN} not found"}
         if "add_synth" in args.only:
             out["add_photos_synthetic"] = bench_add_synth(work, 60, 10, args.seed)
         if "synth" in args.only:
@@ -342,6 +385,14 @@ def main() -> int:
             print(f"  against ODM's model.laz: nearest-point distance median {d['odm_nearest_distance_median_m']:.2f} m, "
                   f"p90 {d['odm_nearest_distance_p90_m']:.2f} m, {100 * d['odm_fraction_within_0_5_m']:.0f}% within "
                   f"0.5 m, height offset median {d['odm_height_offset_median_m']:+.2f} m")
+    if "berlin" in out and "images_registered" in out["berlin"]:
+        b = out["berlin"]
+        print(f"Berliner Dom, 3 iPhone photos (3264x2448): {b['images_registered']}/{b['images_total']} registered, "
+              f"{b['points']} points, {b['mean_reprojection_error_px']:.2f} px, GPS residual median "
+              f"{b['gps_residual_median_m']:.2f} m, {b['seconds_total']:.0f} s")
+        for p in b["against_opensfm"]:
+            print(f"  {p['pair'][0]}-{p['pair'][1]} against OpenSfM's reconstruction: relative rotation "
+                  f"{p['relative_rotation_error_deg']:.2f} deg, baseline direction {p['baseline_direction_error_deg']:.2f} deg")
     if "add_photos_synthetic" in out:
         a = out["add_photos_synthetic"]
         print(f"add-photos, synthetic log: {a['added']}/{a['new_images']} added to {a['base_registered']}/"

@@ -78,8 +78,8 @@ def add_commands(sub, synth_sub) -> None:
                         "align to them instead of GPS")
     p.add_argument("--max-features", type=int, default=8192, help="SIFT features per photo at most")
     p.add_argument("--max-image-size", type=int, default=3200, metavar="PX",
-                   help="photos are read at most this many pixels on their longer side (COLMAP's "
-                        "max_image_size); 2000 is ample for 12 MP drone photos and about 2.5× faster")
+                   help="photos are read at most this many pixels on their longer side (default 3200, "
+                        "COLMAP's); 2000 on 12 MP photos: SIFT about 2.4× faster in under half the memory")
     p.add_argument("--camera-model", default="SIMPLE_RADIAL", choices=["SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV"])
     p.add_argument("--gps-threshold-m", type=float, default=15.0, help="RANSAC inlier distance for GPS alignment")
     p.add_argument("--threads", type=int, default=-1)
