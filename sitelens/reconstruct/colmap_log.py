@@ -24,6 +24,7 @@ from typing import Callable, Iterator
 import pycolmap
 from tqdm import tqdm
 
+_GLOG = threading.Lock()
 EXTRACTED = re.compile(r"Processed file \[(\d+)/(\d+)\]")
 MATCHED = re.compile(r"Processing (?:block|image) \[(\d+)/(\d+)(?:, (\d+)/(\d+))?\]")
 
@@ -85,15 +86,22 @@ def colmap_progress(desc: str, *, kind: str, total: int | None, work: Path, unit
     """A tqdm bar (stderr unless ``file``) moved by COLMAP's log while the body runs pycolmap.
 
     kind: "extract" (one step per photo; ``total`` photos) or "match" (the units COLMAP reports:
-    blocks or photos; ``total`` is the expected count, and the log's own count wins). enabled: None shows the bar on a terminal only
-    (tqdm's rule); when it is not shown, glog is left as it is. The log file lives in ``work``
-    and is removed after.
+    blocks or photos; ``total`` is the expected count, and the log's own count wins).
+    enabled: None shows the bar on a terminal only (tqdm's rule); when it is not shown, glog is
+    left as it is. The log file lives in ``work`` and is removed after.
     """
     if kind not in ("extract", "match"):
         raise ValueError(f"kind: expected extract or match, got {kind!r}")
+    # glog's settings are the process's: one bar reads the log at a time; a run in another
+    # thread meanwhile goes without (its stage bar still moves)
+    mine = _GLOG.acquire(blocking=False)
+    if not mine:
+        enabled = False
     bar = tqdm(total=total, desc=desc, unit=unit, disable=None if enabled is None else not enabled,
                leave=False, file=file)
     if bar.disable:
+        if mine:
+            _GLOG.release()
         try:
             yield bar
         finally:
@@ -140,5 +148,6 @@ def colmap_progress(desc: str, *, kind: str, total: int | None, work: Path, unit
             bar.n = bar.total
             bar.refresh()
         bar.close()
+        _GLOG.release()
         for f in Path(work).glob(base.name + "*"):
             f.unlink(missing_ok=True)

@@ -87,3 +87,17 @@ def test_an_error_inside_restores_glog(tmp_path):
     with pytest.raises(ValueError, match="kind"):
         with colmap_progress("x", kind="mapping", total=1, work=tmp_path):
             pass
+
+
+def test_a_second_bar_at_once_goes_without_the_log(tmp_path):
+    """glog is one per process: while one bar reads it, another (another thread's run) is hidden."""
+    before = _glog_state()
+    with colmap_progress("a", kind="extract", total=1, work=tmp_path, enabled=True, file=io.StringIO()) as a:
+        inside = _glog_state()
+        with colmap_progress("b", kind="extract", total=1, work=tmp_path, enabled=True, file=io.StringIO()) as b:
+            assert b.disable and not a.disable
+            assert _glog_state() == inside
+        assert _glog_state() == inside
+    assert _glog_state() == before
+    with colmap_progress("c", kind="extract", total=1, work=tmp_path, enabled=True, file=io.StringIO()) as c:
+        assert not c.disable                       # the lock was given back
