@@ -12,7 +12,7 @@ Sections (``--only`` picks some):
          the same flight (UTM 15N; itself georeferenced from the same camera GPS, so this checks
          agreement with ODM, not absolute accuracy)
   berlin the 3 Berliner Dom photos of ../shared/data/opensfm_berlin (3264x2448, read at sitelens'
-         defaults: up to 3200 px): registered, reprojection error, and each pair's relative rotation
+         defaults: up to 3200 px; with the set's masks of the people in front): registered, reprojection error, and each pair's relative rotation
          and baseline direction against OpenSfM's reconstruction of them (reconstruction_example.json)
   synth  a synthetic site (``synth photos``): camera-centre error after GPS alignment and with
          control points, in metres and as a fraction of the scene extent
@@ -178,13 +178,15 @@ def bench_berlin(work: Path) -> dict:
     relative rotation and baseline direction of each pair, which no similarity changes."""
     import cv2
     import pycolmap
-    res = reconstruct(BERLIN / "images", work / "berlin-model", SfmOptions())
+    masks = BERLIN / "masks" if (BERLIN / "masks").is_dir() else None    # people on the steps, as OpenSfM ran it
+    res = reconstruct(BERLIN / "images", work / "berlin-model", SfmOptions(), mask_dir=masks)
     rep = res.report
     out = {"images_total": rep["images_total"], "images_registered": rep["images_registered"],
            "points": rep["points"], "mean_reprojection_error_px": rep["mean_reprojection_error_px"],
            "georegistration": rep["georegistration"]["method"],
            "gps_residual_median_m": rep["georegistration"]["residual_median_m"],
-           "seconds_total": rep["seconds_total"], "seconds_per_stage": rep["seconds_per_stage"]}
+           "seconds_total": rep["seconds_total"], "seconds_per_stage": rep["seconds_per_stage"],
+           "masked_photos": len(rep["masked_photos"])}
     ref = json.loads((BERLIN / "reconstruction_example.json").read_text())[0]["shots"]
     rec = pycolmap.Reconstruction(str(work / "berlin-model" / "sparse"))
     ours = {rec.images[i].name: rec.images[i] for i in rec.reg_image_ids()}
@@ -387,7 +389,8 @@ def main() -> int:
                   f"0.5 m, height offset median {d['odm_height_offset_median_m']:+.2f} m")
     if "berlin" in out and "images_registered" in out["berlin"]:
         b = out["berlin"]
-        print(f"Berliner Dom, 3 iPhone photos (3264x2448): {b['images_registered']}/{b['images_total']} registered, "
+        print(f"Berliner Dom, 3 iPhone photos (3264x2448, {b['masked_photos']} masked): "
+              f"{b['images_registered']}/{b['images_total']} registered, "
               f"{b['points']} points, {b['mean_reprojection_error_px']:.2f} px, GPS residual median "
               f"{b['gps_residual_median_m']:.2f} m, {b['seconds_total']:.0f} s")
         for p in b["against_opensfm"]:

@@ -22,7 +22,7 @@ def _reconstruct(args: argparse.Namespace) -> int:
     opts = SfmOptions(matcher=args.matcher, max_num_features=args.max_features, max_image_size=args.max_image_size,
                       camera_model=args.camera_model, num_threads=args.threads)
     res = reconstruct(Path(args.photos), Path(args.out), opts, gcp_path=Path(args.gcp) if args.gcp else None,
-                      gps_threshold_m=args.gps_threshold_m)
+                      gps_threshold_m=args.gps_threshold_m, mask_dir=Path(args.masks) if args.masks else None)
     r = res.report
     g = r["georegistration"]
     lines = [f"model: {res.model_dir}",
@@ -32,6 +32,8 @@ def _reconstruct(args: argparse.Namespace) -> int:
                                                   f"({g['inliers']}/{g['pairs']} inliers)" if g['method'] != 'none'
                                                   else f" ({g['reason']})"),
              "seconds: " + ", ".join(f"{k} {v:.1f}" for k, v in r["seconds_per_stage"].items())]
+    if r.get("masked_photos"):
+        lines.insert(2, f"masks: {len(r['masked_photos'])} photos masked")
     if g.get("gcp_in_ba") is not None:
         lines.insert(3, "control points in the bundle adjustment" if g["gcp_in_ba"]
                      else f"control points not in the bundle adjustment: {g['gcp_ba'].get('reason')}")
@@ -48,7 +50,7 @@ def _add_photos(args: argparse.Namespace) -> int:
     from sitelens.reconstruct.extend import add_photos
 
     res = add_photos(Path(args.model), [Path(p) for p in args.photos], neighbors=args.neighbors,
-                     new_neighbors=args.new_neighbors)
+                     new_neighbors=args.new_neighbors, mask_dir=Path(args.masks) if args.masks else None)
     r = res.report
     lines = [f"added {len(r['added'])}/{len(r['added']) + len(r['not_added'])} photos in {r['seconds_total']:.1f} s"]
     lines += [f"added: {a['image']}" for a in r["added"]]
@@ -77,6 +79,10 @@ def add_commands(sub, synth_sub) -> None:
                    help="control points (gcp.json, or OpenDroneMap's gcp_list.txt in any CRS PROJ knows): "
                         "align to them instead of GPS")
     p.add_argument("--max-features", type=int, default=8192, help="SIFT features per photo at most")
+    p.add_argument("--masks", metavar="DIR",
+                   help="masks as COLMAP and OpenSfM read them: DIR/PHOTO.png (e.g. DIR/day1/IMG_1.JPG.png), "
+                        "black where no features are to be taken (sky, people, machines); without it, "
+                        "OpenDroneMap's NAME_mask.EXT beside a photo NAME.EXT is used")
     p.add_argument("--max-image-size", type=int, default=3200, metavar="PX",
                    help="photos are read at most this many pixels on their longer side (default 3200, "
                         "COLMAP's); 2000 on 12 MP photos: SIFT about 2.4× faster in under half the memory")
@@ -94,6 +100,8 @@ def add_commands(sub, synth_sub) -> None:
                         "the rest only where all of those overlap")
     a.add_argument("--new-neighbors", type=int, default=3,
                    help="other new photos each new one is matched against (nearest by GPS, and next by name)")
+    a.add_argument("--masks", metavar="DIR", help="masks of the new photos: DIR/PHOTO.png (PHOTO its file name); "
+                                                  "without it, NAME_mask.EXT beside a photo NAME.EXT")
     a.add_argument("--json", action="store_true")
     a.set_defaults(func=_add_photos)
 

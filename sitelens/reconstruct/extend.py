@@ -138,7 +138,8 @@ def _num_inliers(db: pycolmap.Database, a: int, b: int) -> int:
 
 
 def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_neighbors: int = 3, seed: int = 0,
-               gps_check_m: float = 50.0, widen_min_inliers: int = 30) -> AddPhotosResult:
+               gps_check_m: float = 50.0, widen_min_inliers: int = 30, mask_dir: Path | None = None
+               ) -> AddPhotosResult:
     """Register ``photos`` into the model at model_dir; the folder is replaced only on success.
 
     neighbors: registered photos each new one is matched against at most (nearest half first,
@@ -147,11 +148,15 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
     ones in name order), which is what triangulates the part of the site only the new photos see.
     New photos are extracted with the model's own SIFT settings (``extraction_options``). A new
     photo whose registered camera lies more than ``gps_check_m`` from its own GPS fix
-    (georeferenced models) is taken out again as a mis-registration. Raises SiteError for a
-    folder that is not a model and InputError when no new photo is readable.
+    (georeferenced models) is taken out again as a mis-registration. Masks as ``reconstruct``
+    reads them: ``mask_dir/PHOTO.png`` (the photo's file name), else OpenDroneMap's
+    ``NAME_mask.EXT`` beside it. Raises SiteError for a folder that is not a model and
+    InputError when no new photo is readable or mask_dir is not a folder.
     """
     if neighbors < 1 or new_neighbors < 0:
         raise InputError(f"--neighbors must be ≥ 1 and --new-neighbors ≥ 0, got {neighbors} and {new_neighbors}")
+    if mask_dir is not None and not Path(mask_dir).is_dir():
+        raise InputError(f"--masks {mask_dir}: not a folder")
     t0 = time.perf_counter()
     model_dir = Path(model_dir)
     report, georef = open_model(model_dir)
@@ -182,6 +187,7 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         not_added: list[dict] = []
         metas: dict[str, PhotoMeta] = {}
         given: dict[str, str] = {}           # real path → name, this batch
+        masks: dict[str, Path] = {}          # real path → its mask
         n_images = 0                          # image files considered (not missing, not duplicates)
         for p in photos:
             p = Path(p)
@@ -204,12 +210,24 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
             if real in given:
                 not_added.append({"image": str(p), "reason": f"given twice (also as {given[real]})", "skipped": True})
                 continue
+            if p.stem.endswith(sfm.MASK_TAG) and any(
+                    Path(q).parent == p.parent and Path(q).stem == p.stem[:-len(sfm.MASK_TAG)] for q in photos):
+                not_added.append({"image": str(p), "reason": "a mask (OpenDroneMap's NAME_mask.EXT) of a photo "
+                                                            "given with it", "skipped": True})
+                continue
             n_images += 1
             try:
                 m = read_photo_meta(p.absolute())
             except FormatError as e:
                 not_added.append({"image": str(p), "reason": str(e).split(": ", 1)[-1]})
                 continue
+            mask = Path(mask_dir) / f"{p.name}.png" if mask_dir is not None else sfm.odm_mask_beside(p)
+            if mask is not None and mask.is_file():
+                try:
+                    masks[real] = sfm.check_mask(mask, m)
+                except InputError as e:          # names the mask file
+                    not_added.append({"image": str(p), "reason": str(e)})
+                    continue
             name = _unique_name(plain, taken | set(metas), batch)
             metas[name] = m
             given[real] = name
@@ -228,7 +246,10 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         db.close()
         for cam_id in set(cam_of.values()):
             group = [n for n, c in cam_of.items() if c == cam_id]
-            scan = sfm.PhotoScan(image_dir, tuple(metas[n] for n in group), tuple(group), (), (), tuple(group))
+            mask_of = {n: masks[os.path.realpath(metas[n].path)] for n in group
+                       if os.path.realpath(metas[n].path) in masks}
+            scan = sfm.PhotoScan(image_dir, tuple(metas[n] for n in group), tuple(group), (), (), tuple(group),
+                                 tuple(mask_of.items()))
             og = report.get("pose_prior_origin") or georef.get("origin")
             prior_origin = EnuOrigin(**og) if og else None
             if cam_id is None:
@@ -236,6 +257,9 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
             else:
                 ro = pycolmap.ImageReaderOptions()
                 ro.existing_camera_id = cam_id
+                mask_root = sfm.link_masks(scan, group, work)
+                if mask_root is not None:
+                    ro.mask_path = str(mask_root)
                 eo = pycolmap.FeatureExtractionOptions()
                 eo.max_image_size = opts.max_image_size
                 eo.sift.max_num_features = opts.max_num_features
@@ -408,6 +432,7 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         stages.done()
         seconds_total = round(time.perf_counter() - t0, 3)
         add_report = {"added": added, "not_added": not_added, "also_registered_from_before": also,
+                      "masked_photos": sorted(n for n, m in metas.items() if os.path.realpath(m.path) in masks),
                       "pairs_matched": pairs_matched,
                       "extraction": {"max_num_features": opts.max_num_features, "max_image_size": opts.max_image_size,
                                      "first_octave": opts.first_octave},

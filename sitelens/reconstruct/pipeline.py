@@ -241,15 +241,17 @@ def write_model(work: Path, rec: pycolmap.Reconstruction, scan: sfm.PhotoScan, g
 
 
 def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm.SfmOptions(), *,
-                gcp_path: Path | None = None, gps_threshold_m: float = 15.0, gcp_in_ba: bool = True
-                ) -> ReconstructResult:
+                gcp_path: Path | None = None, gps_threshold_m: float = 15.0, gcp_in_ba: bool = True,
+                mask_dir: Path | None = None) -> ReconstructResult:
     """Run SfM on every photo under photos_dir and write MODEL (see module docstring).
 
     Built in a sibling temp folder and renamed into place at the end: a failed run leaves an
     existing model_dir untouched. Raises InputError for an unusable folder; a run that
     registers fewer than 2 photos raises InputError naming why, with nothing written.
     gcp_in_ba: with gcp_path, put the control points in a bundle adjustment after the
-    similarity (False: similarity only, for comparison).
+    similarity (False: similarity only, for comparison). mask_dir: COLMAP-style masks
+    (``mask_dir/FILE.png``); without it, ODM-style ``NAME_mask.EXT`` beside the photos are used
+    (``sfm.scan_photos``).
     """
     photos_dir, model_dir = Path(photos_dir), Path(model_dir)
     if model_dir.name in ("", ".", ".."):     # name the folder itself
@@ -265,7 +267,7 @@ def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm
     t_all = time.perf_counter()
     try:
         stages.start("scan")
-        scan = sfm.scan_photos(photos_dir)
+        scan = sfm.scan_photos(photos_dir, mask_dir=mask_dir)
         names = sfm.capture_order(scan)
         if options.matcher == "spatial" and sfm.gps_spread_m(scan) <= 1.0:
             raise InputError(f"{photos_dir}: --matcher spatial needs GPS fixes that differ; "
@@ -356,6 +358,7 @@ def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm
             "pose_prior_origin": prior_origin.to_dict() if prior_origin else None,
             "extraction": {"max_num_features": options.max_num_features, "max_image_size": options.max_image_size,
                            "first_octave": options.first_octave},
+            "masked_photos": sorted(scan.mask_of),
             "refine_focal": refine,
             "gps_prior_in_ba": gps_prior,
             "mapping_attempts": attempts,

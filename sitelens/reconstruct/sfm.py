@@ -36,6 +36,7 @@ if TYPE_CHECKING:
 logger = logging.getLogger(__name__)
 
 MATCHERS = ("auto", "exhaustive", "sequential", "spatial")
+MASK_TAG = "_mask"                            # ODM: IMG_0001_mask.png is the mask of IMG_0001.JPG
 GPS_SIGMA_H_M = 5.0
 GPS_SIGMA_V_M = 10.0
 
@@ -46,7 +47,7 @@ class SfmOptions:
 
     matcher: str = "auto"
     max_num_features: int = 8192
-    max_image_size: int = 3200                # photos are read at most this long side (px), as COLMAP's default
+    max_image_size: int = 3200                # longest side (px) a photo is read at; COLMAP's default
     first_octave: int = -1                    # SIFT's first octave: -1 upsamples 2× (COLMAP's default)
     camera_model: str = "SIMPLE_RADIAL"
     refine_focal: bool | None = None          # None: refine only when EXIF gave no focal prior
@@ -83,10 +84,15 @@ class PhotoScan:
     rejected: tuple[tuple[str, str], ...]     # (file, reason): image suffix but unreadable
     ignored: tuple[tuple[str, str], ...]      # (file, reason): not an image file
     files: tuple[str, ...]
+    masks: tuple[tuple[str, Path], ...] = ()  # (name, mask image): where SIFT looks (black: nowhere)
 
     @property
     def name_of_file(self) -> dict[str, str]:
         return dict(zip(self.files, self.names))
+
+    @property
+    def mask_of(self) -> dict[str, Path]:
+        return dict(self.masks)
 
     def meta(self, name: str) -> PhotoMeta:
         return self.photos[self.names.index(name)]
@@ -105,23 +111,59 @@ def model_image_name(rel: str, taken: set[str] | frozenset[str] = frozenset()) -
     return out
 
 
-def scan_photos(root: Path, *, min_photos: int = 2) -> PhotoScan:
+def odm_mask_beside(photo: Path) -> Path | None:
+    """OpenDroneMap's mask of a photo: ``NAME_mask.EXT`` beside ``NAME.EXT`` (any image suffix)."""
+    for suffix in sorted(IMAGE_SUFFIXES) + sorted(x.upper() for x in IMAGE_SUFFIXES):
+        m = photo.with_name(f"{photo.stem}{MASK_TAG}{suffix}")
+        if m.is_file():
+            return m
+    return None
+
+
+def check_mask(mask: Path, meta: PhotoMeta) -> Path:
+    """mask, when it is an image of its photo's size; InputError naming it otherwise (COLMAP
+    would apply a mask of another size unscaled, silently losing features)."""
+    from PIL import Image, UnidentifiedImageError
+    try:
+        with Image.open(mask) as im:
+            size = im.size
+    except (OSError, UnidentifiedImageError) as e:
+        raise InputError(f"{mask}: not a readable mask image ({e})") from None
+    if size != (meta.width, meta.height):
+        raise InputError(f"{mask}: mask is {size[0]}x{size[1]} px, its photo {meta.path.name} is "
+                         f"{meta.width}x{meta.height}")
+    return mask
+
+
+def scan_photos(root: Path, *, min_photos: int = 2, mask_dir: Path | None = None) -> PhotoScan:
     """Every image under root (recursively, so several days' folders may be mixed), with EXIF;
     names are ``model_image_name``s.
 
-    Raises InputError when root is missing or holds fewer than ``min_photos`` readable photos.
+    Masks (black: no features there; COLMAP's, OpenSfM's and ODM's convention): ``NAME_mask.EXT``
+    beside a photo ``NAME.EXT`` (ODM's), which is then no photo itself, or with ``mask_dir``
+    ``mask_dir/FILE.png`` for the photo FILE (its path under root; COLMAP's and OpenSfM's).
+    Raises InputError when root is missing or holds fewer than ``min_photos`` readable photos,
+    when mask_dir is not a folder or holds no mask of any photo, and for a mask that is not an
+    image of its photo's size.
     """
     root = Path(root)
     if not root.is_dir():
         raise InputError(f"{root}: not a folder of photos")
+    if mask_dir is not None and not Path(mask_dir).is_dir():
+        raise InputError(f"--masks {mask_dir}: not a folder")
     photos, names, rejected, ignored = [], [], [], []
-    for p in sorted(x for x in root.rglob("*") if x.is_file()):
+    candidates = sorted(x for x in root.rglob("*") if x.is_file())
+    stems = {(x.parent, x.stem) for x in candidates if x.suffix.lower() in IMAGE_SUFFIXES}
+    beside: dict[str, Path] = {}             # photo file → its ODM mask
+    for p in candidates:
         rel = p.relative_to(root).as_posix()
         if any(part.startswith(".") for part in p.relative_to(root).parts):
             continue
         if p.suffix.lower() not in IMAGE_SUFFIXES:
             ignored.append((rel, f"not an image file (suffix {p.suffix or 'none'})"))
             continue
+        if p.stem.endswith(MASK_TAG) and (p.parent, p.stem[:-len(MASK_TAG)]) in stems:
+            continue                          # a mask, found again below through its photo
         try:
             m = read_photo_meta(p.absolute())     # cameras.json names the file whatever the cwd
         except FormatError as e:
@@ -130,6 +172,9 @@ def scan_photos(root: Path, *, min_photos: int = 2) -> PhotoScan:
             continue
         photos.append(m)
         names.append(rel)
+        odm = odm_mask_beside(p)
+        if odm is not None:
+            beside[rel] = odm
     files = list(names)
     # names without whitespace keep theirs; the others take the next free space-free name
     plain = {n for n in files if not any(c.isspace() for c in n)}
@@ -150,7 +195,44 @@ def scan_photos(root: Path, *, min_photos: int = 2) -> PhotoScan:
     no_exif = [n for n, m in zip(names, photos) if not m.has_exif]
     if no_exif:
         logger.warning("%d photos carry no EXIF (no focal prior, no GPS): %s", len(no_exif), ", ".join(no_exif[:5]))
-    return PhotoScan(root, tuple(photos), tuple(names), tuple(rejected), tuple(ignored), tuple(files))
+    masks = []
+    for f, n, m in zip(files, names, photos):
+        mask = Path(mask_dir) / f"{f}.png" if mask_dir is not None else beside.get(f)
+        if mask is not None and mask.is_file():
+            masks.append((n, check_mask(mask, m)))
+    if mask_dir is not None and not masks:
+        raise InputError(f"--masks {mask_dir}: no mask of any photo (the mask of {files[0]} is "
+                         f"{Path(mask_dir) / (files[0] + '.png')})")
+    if masks:
+        logger.info("%d of %d photos masked", len(masks), len(files))
+    return PhotoScan(root, tuple(photos), tuple(names), tuple(rejected), tuple(ignored), tuple(files), tuple(masks))
+
+
+def link_masks(scan: PhotoScan, names: list[str], work: Path) -> Path | None:
+    """The masks of ``names`` linked as COLMAP reads them (``work/masks/NAME.png``, NAME the
+    model name); the folder, or None when none of them is masked. COLMAP skips a photo whose
+    mask is missing once a mask folder is given, so the unmasked ones get an all-white mask
+    (one file per photo size, linked)."""
+    mask_of = scan.mask_of
+    if not any(n in mask_of for n in names):
+        return None
+    root = Path(work) / "masks"
+    root.mkdir(parents=True, exist_ok=True)
+    for n in names:
+        if n in mask_of:
+            src = Path(mask_of[n]).resolve()
+        else:
+            m = scan.meta(n)
+            src = root / f".all-{m.width}x{m.height}.png"
+            if not src.exists():
+                from PIL import Image
+                Image.new("L", (m.width, m.height), 255).save(src)
+        dst = root / f"{n}.png"
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        if dst.exists() or dst.is_symlink():
+            dst.unlink()
+        os.symlink(src, dst)
+    return root
 
 
 def capture_order(scan: PhotoScan) -> list[str]:
@@ -177,16 +259,21 @@ def extract(db_path: Path, image_dir: Path, scan: PhotoScan, names: list[str], o
     Only cameras and priors of these photos are touched (add-photos extracts into a database
     that already holds a model's).
     """
+    masks = link_masks(scan, names, Path(db_path).parent)
     with colmap_progress("extract (photos)", kind="extract", total=len(names), work=Path(db_path).parent):
         for (make, model, w, h, f, source), group in _camera_groups(scan, names).items():
-            _extract_group(db_path, image_dir, group, opts, make, model, w, h, f, source)
+            _extract_group(db_path, image_dir, group, opts, make, model, w, h, f, source, masks)
     return set_priors(db_path, scan, names, prior_origin)
 
 
 def _extract_group(db_path: Path, image_dir: Path, group: list[str], opts: SfmOptions,
-                   make: str | None, model: str | None, w: int, h: int, f: float, source: str) -> None:
-    """SIFT of one device group's photos, with one shared camera whose focal is f pixels."""
+                   make: str | None, model: str | None, w: int, h: int, f: float, source: str,
+                   masks: Path | None = None) -> None:
+    """SIFT of one device group's photos, with one shared camera whose focal is f pixels;
+    masks: COLMAP's mask folder (``NAME.png`` per masked photo)."""
     ro = pycolmap.ImageReaderOptions()
+    if masks is not None:
+        ro.mask_path = str(masks)
     ro.camera_model = opts.camera_model
     extra = {"SIMPLE_RADIAL": ",0", "RADIAL": ",0,0", "SIMPLE_PINHOLE": "", "OPENCV": ",0,0,0,0"}
     if opts.camera_model not in extra:
