@@ -18,7 +18,7 @@ from sitelens.reconstruct.pipeline import reconstruct
 from sitelens.reconstruct.sfm import SfmOptions
 
 FIX = Path(__file__).resolve().parents[1] / "fixtures" / "photos_small"
-OPTS = SfmOptions(max_num_features=2500, max_image_size=640, seed=1)
+OPTS = SfmOptions(max_num_features=2500, max_image_size=640, seed=1, num_threads=1)   # one thread: the same model every run
 
 
 def _right_half_black(path: Path, size: tuple[int, int]) -> Path:
