@@ -216,22 +216,22 @@ def link_masks(scan: PhotoScan, names: list[str], work: Path) -> Path | None:
     mask_of = scan.mask_of
     if not any(n in mask_of for n in names):
         return None
-    root = Path(work) / "masks"
+    root = (Path(work) / "masks").absolute()
     root.mkdir(parents=True, exist_ok=True)
     for n in names:
-        if n in mask_of:
-            src = Path(mask_of[n]).resolve()
-        else:
-            m = scan.meta(n)
-            src = root / f".all-{m.width}x{m.height}.png"
-            if not src.exists():
-                from PIL import Image
-                Image.new("L", (m.width, m.height), 255).save(src)
         dst = root / f"{n}.png"
         dst.parent.mkdir(parents=True, exist_ok=True)
         if dst.exists() or dst.is_symlink():
             dst.unlink()
-        os.symlink(src, dst)
+        if n in mask_of:
+            os.symlink(Path(mask_of[n]).resolve(), dst)
+            continue
+        m = scan.meta(n)
+        white = root / f".all-{m.width}x{m.height}.png"
+        if not white.exists():
+            from PIL import Image
+            Image.new("L", (m.width, m.height), 255).save(white)
+        os.symlink(os.path.relpath(white, dst.parent), dst)   # relative: the model folder is renamed
     return root
 
 

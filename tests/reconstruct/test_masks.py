@@ -67,15 +67,19 @@ def test_an_odm_mask_beside_a_photo_keeps_features_out_and_is_no_photo(odm_model
     assert len(x7) > 200 and x7.max() < w / 2           # none in the black half
     assert x5.max() > w / 2                             # an unmasked photo has features there
     assert (root / "model" / "masks" / "07.jpg.png").exists()
+    for link in (root / "model" / "masks").glob("*.png"):   # the unmasked photos' white masks resolve too
+        assert link.exists(), link
 
 
-def test_colmap_style_masks_folder_follows_the_photos_subfolders(tmp_path):
-    photos = _photos(tmp_path, ["05.jpg", "06.jpg", "07.jpg", "08.jpg"], sub="day1")
+def test_colmap_style_masks_folder_follows_the_photos_subfolders(tmp_path, monkeypatch):
+    photos = _photos(tmp_path, ["05.jpg", "06.jpg", "07.jpg", "08.jpg", "09.jpg", "10.jpg"], sub="day1")
     w, h = Image.open(photos / "day1" / "07.jpg").size
     _right_half_black(tmp_path / "masks" / "day1" / "07.jpg.png", (w, h))
-    res = reconstruct(photos, tmp_path / "model", OPTS, mask_dir=tmp_path / "masks")
-    assert res.report["masked_photos"] == ["day1/07.jpg"]
-    assert _keypoints_x(tmp_path / "model", "day1/07.jpg").max() < w / 2
+    monkeypatch.chdir(tmp_path)            # a relative model folder, as from the command line
+    res = reconstruct(Path("photos"), Path("out/model"), OPTS, mask_dir=Path("masks"))
+    assert res.report["masked_photos"] == ["day1/07.jpg"] and res.report["images_registered"] >= 5
+    assert (tmp_path / "out" / "model" / "masks" / "day1" / "05.jpg.png").exists()
+    assert _keypoints_x(tmp_path / "out" / "model", "day1/07.jpg").max() < w / 2
 
 
 def test_bad_masks_are_refused_naming_the_file_and_nothing_is_written(tmp_path, capsys):
