@@ -64,7 +64,7 @@ class PhotoMeta:
     """What sitelens needs of one photo.
 
     focal_px: focal length prior in pixels of this image (None when EXIF gives nothing);
-    focal_source: "exif_35mm" | "exif_sensor_table" | "none";
+    focal_source: "exif_35mm" | "exif_sensor_table" | "none" | "implausible" (a broken tag: no prior);
     lat_deg/lon_deg/alt_m: WGS84 GPS fix (alt may be None), None without GPS;
     capture_time: ISO 8601 string or None; gps_accuracy_m: the fix's stated horizontal accuracy
     in metres: GPSHPositioningError, else GPSDOP read as metres (OpenSfM's convention); None
@@ -135,6 +135,16 @@ def _capture_time(tags: dict) -> str | None:
     return None
 
 
+#: 35 mm-equivalent focal lengths a photo can have (fisheye to long telephoto); an EXIF focal
+#: outside is a broken tag, and is no prior
+PLAUSIBLE_FOCAL_35MM = (6.0, 2000.0)
+#: GPS altitudes (m) a site photo can have: below the Dead Sea shore to far above any drone
+PLAUSIBLE_ALTITUDE_M = (-1000.0, 20000.0)
+#: the smallest side (px) and the longest aspect a photo for SfM may have (COLMAP's resize
+#: crashes on a 20000×10 strip; a thumbnail holds too few features)
+MIN_PHOTO_SIDE_PX, MAX_PHOTO_ASPECT = 64, 20.0
+
+
 def focal_prior_px(width: int, height: int, make: str | None, model: str | None,
                    focal_mm: float | None, focal_35mm: float | None) -> tuple[float | None, str]:
     """Focal length prior in pixels and where it came from.
@@ -146,10 +156,14 @@ def focal_prior_px(width: int, height: int, make: str | None, model: str | None,
     key = f"{(make or '').strip()} {(model or '').strip()}".lower().strip()
     sensor = SENSOR_WIDTH_MM.get(key)
     if sensor and focal_mm and focal_mm > 0:
-        return focal_mm / sensor * max(width, height), "exif_sensor_table"
-    if focal_35mm and focal_35mm > 0:
-        return focal_35mm / 36.0 * max(width, height), "exif_35mm"
-    return None, "none"
+        f, source = focal_mm / sensor * max(width, height), "exif_sensor_table"
+    elif focal_35mm and focal_35mm > 0:
+        f, source = focal_35mm / 36.0 * max(width, height), "exif_35mm"
+    else:
+        return None, "none"
+    if not PLAUSIBLE_FOCAL_35MM[0] <= 36.0 * f / max(width, height) <= PLAUSIBLE_FOCAL_35MM[1]:
+        return None, "implausible"
+    return f, source
 
 
 def read_photo_meta(path: Path) -> PhotoMeta:
@@ -161,6 +175,9 @@ def read_photo_meta(path: Path) -> PhotoMeta:
             width, height = im.size
     except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as e:
         raise FormatError(f"{path}: not a readable image ({e})") from e
+    if min(width, height) < MIN_PHOTO_SIDE_PX or max(width, height) > MAX_PHOTO_ASPECT * min(width, height):
+        raise FormatError(f"{path}: {width}x{height} px is no photo for structure from motion "
+                          f"(sides of at least {MIN_PHOTO_SIDE_PX} px, aspect at most {MAX_PHOTO_ASPECT:.0f}:1)")
     with open(path, "rb") as f:
         try:
             tags = exifread.process_file(f, details=False)
@@ -174,6 +191,9 @@ def read_photo_meta(path: Path) -> PhotoMeta:
     f35 = _tag(tags, "EXIF FocalLengthIn35mmFilm")
     focal_35 = _ratio(f35) if f35 else None
     focal_px, source = focal_prior_px(width, height, make, model, focal_mm, focal_35)
+    if source == "implausible":
+        logger.warning("%s: EXIF focal length %s mm (35 mm equivalent %s mm) is implausible; no focal prior",
+                       path, focal_mm, focal_35)
 
     lat = lon = alt = acc = None
     la, lo = _tag(tags, "GPS GPSLatitude"), _tag(tags, "GPS GPSLongitude")
@@ -197,6 +217,9 @@ def read_photo_meta(path: Path) -> PhotoMeta:
             if not (-90 <= lat <= 90 and -180 <= lon <= 180) or (lat == 0 and lon == 0):
                 logger.warning("%s: GPS GPSLatitude/GPSLongitude out of range or 0,0; ignored", path)
                 lat = lon = alt = acc = None
+            elif alt is not None and not PLAUSIBLE_ALTITUDE_M[0] <= alt <= PLAUSIBLE_ALTITUDE_M[1]:  # NaN too
+                logger.warning("%s: GPS GPSAltitude %s m is unreadable or implausible; altitude ignored", path, alt)
+                alt = None
         except (ValueError, ZeroDivisionError, TypeError, IndexError):
             logger.warning("%s: GPS tags unreadable; ignored", path)
             lat = lon = alt = acc = None

@@ -39,6 +39,7 @@ MATCHERS = ("auto", "exhaustive", "sequential", "spatial")
 MASK_TAG = "_mask"                            # ODM: IMG_0001_mask.png is the mask of IMG_0001.JPG
 GPS_SIGMA_H_M = 5.0
 GPS_SIGMA_V_M = 10.0
+NO_ALTITUDE_SIGMA_M = 1000.0                  # a fix without altitude: held horizontally only
 
 
 @dataclass(frozen=True)
@@ -305,19 +306,34 @@ def set_priors(db_path: Path, scan: PhotoScan, names: list[str], prior_origin: E
     try:
         wanted = set(names)
         mine = {i.image_id: i for i in db.read_all_images() if i.name in wanted}
-        priors = [p for p in db.read_all_pose_priors() if p.has_position() and p.corr_data_id.id in mine and
-                  p.coordinate_system == pycolmap.PosePriorCoordinateSystem.WGS84]
-        if priors:
+        # COLMAP wrote a WGS84 prior from its own reading of each photo's EXIF GPS; sitelens'
+        # reading (which drops broken or implausible tags) decides: a fix it keeps becomes ENU
+        # metres, one it drops becomes no prior (a prior COLMAP read differently would otherwise
+        # stay WGS84 beside the ENU ones, and the mapper refuses mixed coordinate systems)
+        priors = [p for p in db.read_all_pose_priors() if p.corr_data_id.id in mine]
+        metas = {p.corr_data_id.id: scan.meta(mine[p.corr_data_id.id].name) for p in priors}
+        fixed = [p for p in priors if metas[p.corr_data_id.id].has_gps]
+        if fixed:
             from sitelens.reconstruct.georegister import origin_from_fixes
-            lla = np.array([np.asarray(p.position, float) for p in priors])
-            origin = origin or origin_from_fixes(lla)
-            enu = origin.to_enu(lla)
-            for p, e in zip(priors, enu):
-                sh, sv = gps_sigmas_m(scan.meta(mine[p.corr_data_id.id].name))
-                p.position = e
-                p.coordinate_system = pycolmap.PosePriorCoordinateSystem.CARTESIAN
+            lla = np.array([[m.lat_deg, m.lon_deg, np.nan if m.alt_m is None else m.alt_m]
+                            for m in (metas[p.corr_data_id.id] for p in fixed)])
+            if origin is None:
+                with_alt = lla[np.isfinite(lla[:, 2])]
+                origin = origin_from_fixes(with_alt if len(with_alt) else np.column_stack([lla[:, :2], np.zeros(len(lla))]))
+            lla[~np.isfinite(lla[:, 2]), 2] = origin.alt_m    # no altitude: at the site's, held loosely
+            enu_of = dict(zip((p.corr_data_id.id for p in fixed), origin.to_enu(lla)))
+        for p in priors:
+            m = metas[p.corr_data_id.id]
+            p.coordinate_system = pycolmap.PosePriorCoordinateSystem.CARTESIAN
+            if m.has_gps:
+                sh, sv = gps_sigmas_m(m)
+                if m.alt_m is None:
+                    sv = NO_ALTITUDE_SIGMA_M
+                p.position = enu_of[p.corr_data_id.id]
                 p.position_covariance = np.diag([sh**2, sh**2, sv**2])
-                db.update_pose_prior(p)
+            else:
+                p.position = np.full(3, np.nan)
+            db.update_pose_prior(p)
         for cam_id in {i.camera_id for i in mine.values()}:
             cam = db.read_camera(cam_id)
             img = next(i for i in mine.values() if i.camera_id == cam_id)

@@ -72,3 +72,46 @@ def test_focal_prior_table_beats_35mm():
     assert src == "exif_sensor_table" and f == pytest.approx(3.61 / 6.17 * 4000)
     assert focal_prior_px(100, 100, None, None, None, None) == (None, "none")
     assert np.isclose(focal_prior_px(1024, 768, "x", "y", 4.3, 35)[0], 995.5555, atol=1e-3)
+
+
+def _with_exif(src: Path, dst: Path, edit) -> Path:
+    """A copy of src with its EXIF edited losslessly (piexif), so the pixels stay the same."""
+    import piexif
+    dst.write_bytes(src.read_bytes())
+    e = piexif.load(str(dst))
+    edit(e)
+    piexif.insert(piexif.dump(e), str(dst))
+    return dst
+
+
+def test_broken_or_implausible_tags_are_dropped_with_a_warning(tmp_path, caplog):
+    import piexif
+    src = FIX / "05.jpg"
+    zero_den = _with_exif(src, tmp_path / "a.jpg", lambda e: e["GPS"].__setitem__(
+        piexif.GPSIFD.GPSAltitude, (37, 0)))
+    m = read_photo_meta(zero_den)
+    assert m.has_gps and m.alt_m is None                  # NaN altitude: no altitude, the fix stays
+    huge = _with_exif(src, tmp_path / "b.jpg", lambda e: e["GPS"].__setitem__(
+        piexif.GPSIFD.GPSAltitude, (4_000_000_000, 1)))
+    assert read_photo_meta(huge).alt_m is None
+    lat0 = _with_exif(src, tmp_path / "c.jpg", lambda e: e["GPS"].__setitem__(
+        piexif.GPSIFD.GPSLatitude, ((55, 0), (41, 1), (5390, 100))))
+    assert not read_photo_meta(lat0).has_gps
+    for f35 in (10000, 1):
+        def edit(e, f35=f35):
+            e["Exif"][piexif.ExifIFD.FocalLengthIn35mmFilm] = f35
+            e["Exif"].pop(piexif.ExifIFD.FocalLength, None)
+        m = read_photo_meta(_with_exif(src, tmp_path / f"f{f35}.jpg", edit))
+        assert m.focal_px is None and m.focal_source == "implausible"
+    assert "GPSAltitude 4000000000.0 m" in caplog.text and "implausible; no focal prior" in caplog.text
+
+
+def test_strips_and_thumbnails_are_no_photos(tmp_path):
+    for w, h in ((20000, 10), (40, 30), (2100, 100)):
+        p = tmp_path / f"s{w}.jpg"
+        Image.new("RGB", (w, h), (90, 90, 90)).save(p)
+        with pytest.raises(FormatError, match=rf"s{w}\.jpg: {w}x{h} px is no photo"):
+            read_photo_meta(p)
+    ok = tmp_path / "pano.jpg"
+    Image.new("RGB", (4000, 500), (90, 90, 90)).save(ok)   # 8:1 panorama strip: still read
+    assert read_photo_meta(ok).width == 4000

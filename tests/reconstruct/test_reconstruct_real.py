@@ -325,3 +325,20 @@ def test_sequential_pairs_follow_quadratic_overlap():
     assert len(pairs) == 9 + 8 and len(set(pairs)) == len(pairs)
     assert len(sequential_pairs(names, 4)) == len({(a, b) for a, b in sequential_pairs(names, 4)})
     assert ("0.jpg", "8.jpg") in sequential_pairs(names, 4)                               # 2^3 further on
+
+
+def test_a_photo_whose_gps_only_colmap_reads_holds_no_prior(tmp_path):
+    """05.jpg's latitude has a zero denominator: sitelens drops the fix, COLMAP reads one; its
+    pose prior must not stay WGS84 beside the others' ENU ones (the mapper refused mixed
+    coordinate systems with a traceback)."""
+    import piexif
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    for n in FIRST:
+        shutil.copy(FIX / n, photos / n)
+    e = piexif.load(str(photos / "05.jpg"))
+    e["GPS"][piexif.GPSIFD.GPSLatitude] = ((55, 0), (41, 1), (5390, 100))
+    piexif.insert(piexif.dump(e), str(photos / "05.jpg"))
+    rep = reconstruct(photos, tmp_path / "model", OPTS).report
+    assert "05.jpg" in rep["photos_without_gps"]
+    assert rep["images_registered"] >= 5 and rep["georegistration"]["method"] == "gps"
