@@ -365,7 +365,14 @@ def register_to_gcp(rec: pycolmap.Reconstruction, gcp: GcpSet, *, threshold_m: f
         return none_registration(f"{gcp.path}: only {len(names)} control points could be triangulated (need 3"
                                  + (f"; {len(gcp.checks)} more are check points, never fitted" if gcp.checks else "")
                                  + ")", not_used)
-    a = align_similarity(np.array(model), np.array(world), threshold_m=threshold_m)
+    w = np.array(world)
+    spread = float(np.linalg.norm(w - w.mean(0), axis=1).max())
+    if spread < 0.01:
+        return none_registration(f"{gcp.path}: the control points' surveyed positions coincide (spread "
+                                 f"{spread:.3f} m): they fix no scale or orientation", not_used)
+    a = align_similarity(np.array(model), w, threshold_m=threshold_m)
+    if not (np.isfinite(a.scale) and a.scale > 0):
+        return none_registration(f"{gcp.path}: no similarity fits the control points (scale {a.scale})", not_used)
     if a.inliers.sum() < 3:
         return none_registration(f"{gcp.path}: control points disagree (only {int(a.inliers.sum())} within "
                                  f"{threshold_m} m of one similarity)", not_used)
@@ -581,12 +588,17 @@ def adjust_to_gcps(rec: pycolmap.Reconstruction, gcp: GcpSet, geo: GeoRegistrati
     t0 = time.perf_counter()
     if geo.method != "gcp" or geo.alignment is None:
         raise InputError(f"{gcp.path}: the model is not aligned to the control points (method {geo.method!r})")
-    points, rejected = [], []
+    points, rejected, single = [], [], []
     for p in inlier_points(gcp, geo):
         kept, rej = select_observations(rec, p, max_reproj_px)
         rejected += rej
-        if kept.observations:
+        if len(kept.observations) >= 2:
             points.append(kept)
+        elif kept.observations:      # COLMAP's bundle adjustment takes no point seen once, constant or not
+            single.append(kept.name)
+    if single:
+        logger.info("%s: control points seen in one photo only, not in the bundle adjustment: %s",
+                    gcp.path, ", ".join(single))
     if rejected:
         logger.warning("%s: %d control-point observations reproject > %.0f px after the similarity, left out: %s",
                        gcp.path, len(rejected), max_reproj_px,
@@ -597,7 +609,7 @@ def adjust_to_gcps(rec: pycolmap.Reconstruction, gcp: GcpSet, geo: GeoRegistrati
     result = dict(residual_before_m=before, reproj_before_px={p.name: _mean_reproj_px(rec, p) for p in points},
                   n_observations={p.name: len(p.observations) for p in points}, rejected=tuple(rejected),
                   max_reproj_px=max_reproj_px, tie_reproj_before_px=tie_before)
-    n_seen = sum(len(p.observations) >= 2 for p in points)
+    n_seen = len(points)
     if n_seen < min_points:
         return _not_used(f"only {n_seen} control points keep 2 observations within {max_reproj_px} px "
                          f"(need {min_points})", result, t0)

@@ -384,3 +384,38 @@ def test_check_points_are_reported_apart_and_never_fitted(site, tmp_path, capsys
     # clicked with 0.5 px noise)
     assert cp["median_m"] < 0.05 and cp["rmse_m"] < 0.05             # measured 2.0 cm and 2.0 cm
     assert cp["median_m"] < 1.2 * cp["median_similarity_m"]          # similarity alone: 3.0 cm
+
+
+def test_a_control_point_left_with_one_observation_stays_out_of_the_adjustment(site, gcp_model):
+    """COLMAP's bundle adjustment takes no point seen once: such a control point is left out,
+    and the others still adjust the model (before, the whole adjustment failed on it)."""
+    import pycolmap
+
+    from sitelens.reconstruct.gcp import adjust_to_gcps, register_to_gcp
+
+    rec = pycolmap.Reconstruction(str(gcp_model.model_dir / "sparse"))
+    gcp = load_gcp(site["gcp"])
+    reg = {rec.images[i].name for i in rec.reg_image_ids()}
+    p = max(gcp.points, key=lambda q: sum(n in reg for n, _ in q.observations))
+    seen = [n for n, _ in p.observations if n in reg]
+    geo = register_to_gcp(rec, gcp)                # aligned with all observations as they are
+    one = gcp
+    for image in seen[2:]:                         # two observations left, one of them 60 px off:
+        one = _edited(one, p.name, image, None)    # rejected, which leaves the point seen once
+    one = _edited(one, p.name, seen[1], 60.0)
+    adj = adjust_to_gcps(rec, one, geo, refine_focal=gcp_model.report["refine_focal"])
+    assert [(o.point, o.image) for o in adj.rejected] == [(p.name, seen[1])]
+    assert adj.used, adj.reason
+    assert p.name not in adj.reproj_after_px and len(adj.reproj_after_px) >= 3
+
+
+def test_control_points_surveyed_at_one_spot_are_refused(site, gcp_model):
+    import pycolmap
+
+    from sitelens.reconstruct.gcp import register_to_gcp
+
+    rec = pycolmap.Reconstruction(str(gcp_model.model_dir / "sparse"))
+    gcp = load_gcp(site["gcp"])
+    same = GcpSet(gcp.path, gcp.origin, tuple(ControlPoint(p.name, np.zeros(3), p.observations) for p in gcp.points))
+    geo = register_to_gcp(rec, same)
+    assert geo.method == "none" and "coincide" in geo.reason       # was: scale 0, a NaN model
