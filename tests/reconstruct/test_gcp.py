@@ -412,7 +412,7 @@ def test_a_control_point_left_with_one_observation_stays_out_of_the_adjustment(s
 def test_control_points_surveyed_at_one_spot_are_refused(site, gcp_model):
     import pycolmap
 
-    from sitelens.reconstruct.gcp import register_to_gcp
+    from sitelens.reconstruct.gcp import ControlPoint, GcpSet, register_to_gcp
 
     rec = pycolmap.Reconstruction(str(gcp_model.model_dir / "sparse"))
     gcp = load_gcp(site["gcp"])
