@@ -10,6 +10,7 @@ import argparse
 import importlib
 import logging
 import os
+import signal
 import sys
 
 from sitelens import __version__
@@ -32,13 +33,29 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class Terminated(BaseException):
+    """SIGTERM, raised where Python next runs (pycolmap looks for signals between photos and
+    pairs), so that a run's temp folder is removed as on Ctrl-C."""
+
+
+def _raise_terminated(signum, frame) -> None:
+    raise Terminated()
+
+
+def handle_sigterm() -> None:
+    """SIGTERM raises Terminated; called once pycolmap is loaded, since glog (through pycolmap)
+    puts its own handler in place, which dumps a stack and leaves the temp folder."""
+    signal.signal(signal.SIGTERM, _raise_terminated)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     level = logging.WARNING - 10 * min(args.verbose, 2)
-    # COLMAP's own log (glog, read when pycolmap loads): errors only by default, its warnings
-    # with -v, everything with -vv; GLOG_minloglevel set by the user wins
-    os.environ.setdefault("GLOG_minloglevel", str(max(0, 2 - args.verbose)))
+    # COLMAP's own log (glog, read when pycolmap loads): nothing but fatal errors by default
+    # (sitelens says what failed, in one line), its warnings and errors with -v, everything
+    # with -vv; GLOG_minloglevel set by the user wins
+    os.environ.setdefault("GLOG_minloglevel", {0: "3", 1: "1"}.get(args.verbose, "0"))
     logging.basicConfig(level=level, stream=sys.stderr, format="%(levelname)s %(name)s: %(message)s")
     try:
         return int(args.func(args) or 0)
@@ -52,6 +69,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("sitelens: interrupted", file=sys.stderr)
         return 130
+    except Terminated:
+        print("sitelens: terminated", file=sys.stderr)
+        return 143
 
 
 if __name__ == "__main__":

@@ -2,9 +2,11 @@
 
 ``check_out_dir`` refuses an existing folder (or file) that a command did not write;
 ``work_dir`` makes the temp folder (``.NAME.TAG-PID-XXXX``) after tidying what killed runs
-left; ``replace_dir`` swaps the finished folder in. Signals are not caught: a run stops at once
-(pycolmap's C++ would hold a Python handler off until its call returns, for minutes), and the
-next run into the same place tidies up after it.
+left; ``replace_dir`` swaps the finished folder in. Ctrl-C and SIGTERM (``cli.handle_sigterm``)
+become exceptions where Python next runs (pycolmap looks for them between photos and pairs:
+within a second or two), so the temp folder goes with them; after SIGKILL or a power loss the
+next run into the same place tidies up. A symlinked output folder is written through: the
+link stays and its target is replaced.
 """
 from __future__ import annotations
 
@@ -34,12 +36,18 @@ def check_out_dir(out: Path, is_ours: Callable[[Path], bool], kind: str) -> None
                          "choose a new output folder or empty this one")
 
 
+def _through_link(path: Path) -> Path:
+    """The folder a symlinked output path names (the temp folder must lie beside it, on its disk)."""
+    path = Path(path)
+    return Path(os.path.realpath(path)) if path.is_symlink() else path
+
+
 def work_dir(final: Path, tag: str = "tmp") -> Path:
     """A temp folder beside ``final`` to build it in (``.NAME.TAG-PID-XXXX``), after tidying what
     runs that were killed (SIGTERM, SIGKILL, power loss) left beside it: their temp folders are
     removed, and a previous folder a swap left hidden (``.NAME.old-PID-XXXX``, ``final`` gone) is
     put back. Only names of exactly that form whose process is gone are touched."""
-    final = Path(final)
+    final = _through_link(final)
     final.parent.mkdir(parents=True, exist_ok=True)
     form = re.compile(rf"^\.{re.escape(final.name)}\.({re.escape(tag)}|old)-(\d+)-[^/]+$")
     for old in sorted(final.parent.iterdir()):
@@ -83,7 +91,7 @@ def replace_dir(tmp: Path, final: Path) -> None:
     (``.NAME.old-PID-XXXX``) and removed only after; should the swap fail, it is renamed back,
     and should the process die between the two renames, the next ``work_dir`` puts it back.
     The folder gets the usual permissions (0777 less the umask; mkdtemp made it 0700)."""
-    final = Path(final)
+    final = _through_link(final)
     os.chmod(tmp, 0o777 & ~_umask())
     old = None
     if final.exists():

@@ -16,8 +16,11 @@ def _print(report: dict, as_json: bool, lines: list[str]) -> None:
 
 
 def _reconstruct(args: argparse.Namespace) -> int:
+    from sitelens.cli import handle_sigterm
     from sitelens.reconstruct.pipeline import reconstruct
     from sitelens.reconstruct.sfm import SfmOptions
+
+    handle_sigterm()
 
     opts = SfmOptions(matcher=args.matcher, max_num_features=args.max_features, max_image_size=args.max_image_size,
                       camera_model=args.camera_model, num_threads=args.threads)
@@ -47,16 +50,19 @@ def _reconstruct(args: argparse.Namespace) -> int:
 
 
 def _add_photos(args: argparse.Namespace) -> int:
+    from sitelens.cli import handle_sigterm
     from sitelens.reconstruct.extend import add_photos
+
+    handle_sigterm()
 
     res = add_photos(Path(args.model), [Path(p) for p in args.photos], neighbors=args.neighbors,
                      new_neighbors=args.new_neighbors, mask_dir=Path(args.masks) if args.masks else None)
     r = res.report
     lines = [f"added {len(r['added'])}/{len(r['added']) + len(r['not_added'])} photos in {r['seconds_total']:.1f} s"]
     lines += [f"added: {a['image']}" for a in r["added"]]
-    lines += [f"not added: {a['image']}: {a['reason']}" for a in r["not_added"]]
+    lines += [f"not added: {a.get('file', a['image'])}: {a['reason']}" for a in r["not_added"]]
     _print(r, args.json, lines)
-    return 0
+    return 0 if r["added"] else 1        # the model is unchanged but for the tries listed
 
 
 def _synth_photos(args: argparse.Namespace) -> int:

@@ -192,7 +192,8 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         for p in photos:
             p = Path(p)
             if not p.is_file():
-                not_added.append({"image": str(p), "reason": "no such file", "skipped": True})
+                why = "a folder, not a photo (give its photos: FOLDER/*.jpg)" if p.is_dir() else "no such file"
+                not_added.append({"image": str(p), "reason": why, "skipped": True})
                 continue
             if p.suffix.lower() not in IMAGE_SUFFIXES:
                 not_added.append({"image": str(p), "reason": f"not an image file (suffix {p.suffix or 'none'})",
@@ -430,6 +431,9 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
                 e.update({k: before[e["image"]].get(k) for k in ("file", "capture_time", "gps", "thumbnail")})
         export.write_json(work / "cameras.json", {"frame": frame, "origin": georef.get("origin"), "images": cams})
         stages.done()
+        for a in not_added:              # photos that got a name in the model: their file too
+            if a["image"] in metas:
+                a["file"] = str(metas[a["image"]].path)
         seconds_total = round(time.perf_counter() - t0, 3)
         add_report = {"added": added, "not_added": not_added, "also_registered_from_before": also,
                       "masked_photos": sorted(n for n, m in metas.items() if os.path.realpath(m.path) in masks),

@@ -254,6 +254,8 @@ def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm
     (``sfm.scan_photos``).
     """
     photos_dir, model_dir = Path(photos_dir), Path(model_dir)
+    if not (np.isfinite(gps_threshold_m) and gps_threshold_m > 0):
+        raise InputError(f"--gps-threshold-m: a distance above 0 m, got {gps_threshold_m}")
     if model_dir.name in ("", ".", ".."):     # name the folder itself
         model_dir = model_dir.resolve()
     if model_dir.resolve() == photos_dir.resolve() or photos_dir.resolve() in model_dir.resolve().parents:

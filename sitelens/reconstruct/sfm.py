@@ -72,6 +72,8 @@ class SfmOptions:
             raise InputError(f"--max-features: at least 64 SIFT features per photo, got {self.max_num_features}")
         if self.max_image_size < 200:
             raise InputError(f"--max-image-size: at least 200 pixels, got {self.max_image_size}")
+        if self.num_threads != -1 and self.num_threads < 1:
+            raise InputError(f"--threads: -1 (all cores) or at least 1, got {self.num_threads}")
 
 
 @dataclass(frozen=True)

@@ -194,21 +194,35 @@ def test_a_swap_cut_short_is_put_back(tmp_path):
     assert not again.exists() and (tmp_path / "model" / "report.json").is_file()
 
 
-def test_sigterm_stops_a_run_at_once_and_the_next_run_tidies_up(built, tmp_path):
+def _start_and_signal(built: Path, tmp_path: Path, sig: int) -> tuple[subprocess.Popen, float]:
+    """A reconstruct run signalled inside pycolmap's feature extraction; (process, seconds to exit)."""
     out = tmp_path / "m"
     proc = subprocess.Popen([sys.executable, "-m", "sitelens", "reconstruct", str(built / "photos"), "--out", str(out),
-                             "--max-features", "2500"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                             "--max-features", "2500"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     t0 = time.time()
     while not list(tmp_path.glob(".m.tmp-*/database.db")) and time.time() - t0 < 60 and proc.poll() is None:
         time.sleep(0.02)
     assert proc.poll() is None, "the run ended before it could be interrupted"
-    proc.send_signal(signal.SIGTERM)                   # inside pycolmap's feature extraction
+    proc.send_signal(sig)
     t1 = time.time()
-    rc = proc.wait(timeout=60)
-    assert rc < 0 and time.time() - t1 < 5                # killed by the signal, promptly
+    proc.wait(timeout=60)
+    return proc, time.time() - t1
+
+
+def test_sigterm_stops_a_run_promptly_and_leaves_nothing(built, tmp_path):
+    proc, secs = _start_and_signal(built, tmp_path, signal.SIGTERM)
+    err = proc.stderr.read()
+    assert proc.returncode == 143 and secs < 10, (proc.returncode, secs)
+    assert "sitelens: terminated" in err and "stack trace" not in err.lower()   # not glog's crash dump
+    assert not list(tmp_path.glob(".m.*")) and not (tmp_path / "m").exists()
+
+
+def test_a_killed_run_is_tidied_up_by_the_next(built, tmp_path):
+    proc, _ = _start_and_signal(built, tmp_path, signal.SIGKILL)
+    assert proc.returncode == -signal.SIGKILL
     [left] = list(tmp_path.glob(".m.tmp-*"))
-    work_dir(out)
-    assert not left.exists() and not out.exists()
+    work_dir(tmp_path / "m")
+    assert not left.exists() and not (tmp_path / "m").exists()
 
 
 def test_synth_and_demo_never_replace_a_folder_of_the_users(tmp_path):
@@ -250,3 +264,15 @@ def test_renamed_photos_keep_their_own_control_points(tmp_path):
                                  {"image": "a b.jpg", "px": [1, 2]}, {"image": "a_b.jpg", "px": [3, 4]}]}]}))
     g = with_image_names(load_gcp(f), scan.name_of_file)
     assert [n for n, _ in g.points[0].observations] == ["a_b-2.jpg", "a_b.jpg"]
+
+
+def test_a_symlinked_model_folder_is_written_through(tmp_path):
+    _photos(tmp_path / "p", FIRST[:4])
+    reconstruct(tmp_path / "p", tmp_path / "disk" / "model", OPTS)
+    link = tmp_path / "model"
+    link.symlink_to(tmp_path / "disk" / "model")
+    before = (tmp_path / "disk" / "model" / "report.json").stat().st_mtime_ns
+    reconstruct(tmp_path / "p", link, OPTS)
+    assert link.is_symlink() and (link / "report.json").stat().st_mtime_ns != before
+    assert not [p.name for p in tmp_path.iterdir() if p.name.startswith(".")]       # nothing hidden left
+    assert [p.name for p in (tmp_path / "disk").iterdir()] == ["model"]

@@ -268,10 +268,11 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
     assert "not a sitelens model folder" in capsys.readouterr().err
     assert main(["add-photos", str(tmp_path / "nomodel"), str(FIX / "05.jpg"), "--neighbors", "0"]) == 2
     assert "--neighbors must be" in capsys.readouterr().err
-    for flag, value in (("--max-image-size", "50"), ("--max-features", "0")):
+    for flag, value in (("--max-image-size", "50"), ("--max-features", "0"), ("--threads", "-7"),
+                        ("--gps-threshold-m", "0"), ("--gps-threshold-m", "nan")):
         assert main(["reconstruct", str(FIX), "--out", str(tmp_path / "m"), flag, value]) == 2
         err = capsys.readouterr().err.strip().splitlines()
-        assert len(err) == 1 and err[0].startswith(f"sitelens: error: {flag}: at least"), err
+        assert len(err) == 1 and err[0].startswith(f"sitelens: error: {flag}: "), err
     assert not (tmp_path / "m").exists()
 
 
@@ -342,3 +343,14 @@ def test_a_photo_whose_gps_only_colmap_reads_holds_no_prior(tmp_path):
     rep = reconstruct(photos, tmp_path / "model", OPTS).report
     assert "05.jpg" in rep["photos_without_gps"]
     assert rep["images_registered"] >= 5 and rep["georegistration"]["method"] == "gps"
+
+
+def test_cli_add_photos_exit_code_says_whether_any_was_added(model, tmp_path, capsys):
+    root, _ = model
+    m = tmp_path / "model"
+    shutil.copytree(root / "model", m, symlinks=True)
+    berlin = Path(__file__).resolve().parents[1] / "fixtures" / "features" / "berlin_01_640.jpg"
+    assert main(["add-photos", str(m), str(berlin), str(FIX)]) == 1          # nothing added: not a success
+    out = capsys.readouterr().out
+    assert f"not added: {FIX}: a folder, not a photo" in out
+    assert f"not added: {berlin}: no verified matches" in out                # the file as given
