@@ -176,12 +176,20 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
 
         stages.start("extract")
         rec = _read_sparse(model_dir, work / "sparse")
-        db = pycolmap.Database.open(str(db_path))
-        taken = {i.name for i in db.read_all_images()}
-        db.close()
+        try:
+            db = pycolmap.Database.open(str(db_path))
+        except RuntimeError as e:
+            raise FormatError(f"{model_dir}/database.db: not a COLMAP database ({e})") from None
+        try:
+            taken = {i.name for i in db.read_all_images()}
+        finally:
+            db.close()
         # a photo already registered is not added again; one that failed to register before may be
         # given again (it gets a name of its own), with new photos that now bridge to it
         registered = {rec.images[i].name for i in rec.reg_image_ids()}
+        if not registered <= taken:
+            raise FormatError(f"{model_dir}/database.db: holds {len(registered & taken)} of the model's "
+                              f"{len(registered)} photos: not this model's database")
         in_model = {os.path.realpath(image_dir / n): n for n in registered if (image_dir / n).is_symlink()}
         batch = time.strftime("%Y%m%d-%H%M%S")
         not_added: list[dict] = []

@@ -299,7 +299,10 @@ def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm
         stages.start("map")
         refine = options.refine_focal
         if refine is None:
-            refine = any(m.focal_px is None for m in scan.photos)
+            # COLMAP refines every camera's focal or none: refined when most photos have no EXIF
+            # focal; a few without one (a stray screenshot) keep their guess rather than free
+            # the focal of all (one featureless photo without EXIF broke an 8-photo set so)
+            refine = sum(m.focal_px is None for m in scan.photos) >= 0.5 * len(scan.photos)
         # the photos' GPS holds the mapping together with control points too (as in OpenSfM and
         # ODM); without it a photo can register tens of metres off and the control points,
         # aligned afterwards, would not tell

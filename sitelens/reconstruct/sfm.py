@@ -51,7 +51,7 @@ class SfmOptions:
     max_image_size: int = 3200                # longest side (px) a photo is read at; COLMAP's default
     first_octave: int = -1                    # SIFT's first octave: -1 upsamples 2× (COLMAP's default)
     camera_model: str = "SIMPLE_RADIAL"
-    refine_focal: bool | None = None          # None: refine only when EXIF gave no focal prior
+    refine_focal: bool | None = None          # None: refine when most photos have no EXIF focal prior
     init_min_tri_angle_deg: float = 4.0
     init_min_num_inliers: int = 50
     abs_pose_min_num_inliers: int = 15

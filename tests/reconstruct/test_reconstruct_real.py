@@ -354,3 +354,31 @@ def test_cli_add_photos_exit_code_says_whether_any_was_added(model, tmp_path, ca
     out = capsys.readouterr().out
     assert f"not added: {FIX}: a folder, not a photo" in out
     assert f"not added: {berlin}: no verified matches" in out                # the file as given
+
+
+@pytest.mark.parametrize("content", [b"garbage, not SQLite", b""])
+def test_add_photos_to_a_model_with_a_broken_database_names_it(model, tmp_path, content):
+    from sitelens.errors import FormatError
+
+    root, _ = model
+    m = tmp_path / "model"
+    shutil.copytree(root / "model", m, symlinks=True)
+    (m / "database.db").write_bytes(content)
+    with pytest.raises(FormatError, match=r"database\.db: (not a COLMAP database|holds 0 of the model's)"):
+        add_photos(m, [FIX / "11.jpg"])
+    assert (m / "database.db").read_bytes() == content and not list(tmp_path.glob(".model.*"))
+
+
+def test_one_blank_photo_without_exif_does_not_free_every_focal(tmp_path):
+    """Focal refinement is all cameras or none in COLMAP: one featureless photo without EXIF
+    among photos with it keeps its guess, and the set still registers (it failed whole)."""
+    from PIL import Image
+
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    for n in FIRST:
+        shutil.copy(FIX / n, photos / n)
+    Image.new("RGB", (640, 480), (128, 128, 128)).save(photos / "blank.jpg")
+    rep = reconstruct(photos, tmp_path / "model", OPTS).report
+    assert rep["refine_focal"] is False and rep["images_registered"] >= 5
+    assert any(u["image"] == "blank.jpg" and "too few SIFT features" in u["reason"] for u in rep["unregistered"])
