@@ -196,6 +196,10 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         metas: dict[str, PhotoMeta] = {}
         given: dict[str, str] = {}           # real path → name, this batch
         masks: dict[str, Path] = {}          # real path → its mask
+        given_sha1: dict[str, str] = {}      # sha1 → name, this batch
+        # the model's registered photos by their bytes (models written before this was recorded: none)
+        known_sha1 = report.get("photo_sha1") if isinstance(report.get("photo_sha1"), dict) else {}
+        sha1_registered = {d: n for n, d in known_sha1.items() if n in registered}
         n_images = 0                          # image files considered (not missing, not duplicates)
         for p in photos:
             p = Path(p)
@@ -213,11 +217,15 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
             for n in dict.fromkeys((p.name, plain)):        # models written before names lost their spaces
                 if same is None and n in registered and (image_dir / n).exists() and filecmp.cmp(p, image_dir / n, shallow=False):
                     same = n
+            digest = sfm.file_sha1(p)
+            if same is None and digest in sha1_registered:        # a copy under another name
+                same = sha1_registered[digest]
             if same is not None:
                 not_added.append({"image": str(p), "reason": f"already in the model as {same}", "skipped": True})
                 continue
-            if real in given:
-                not_added.append({"image": str(p), "reason": f"given twice (also as {given[real]})", "skipped": True})
+            if real in given or digest in given_sha1:
+                also = given.get(real) or given_sha1[digest]
+                not_added.append({"image": str(p), "reason": f"given twice (also as {also})", "skipped": True})
                 continue
             if p.stem.endswith(sfm.MASK_TAG) and any(
                     Path(q).parent == p.parent and Path(q).stem == p.stem[:-len(sfm.MASK_TAG)] for q in photos):
@@ -240,6 +248,7 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
             name = _unique_name(plain, taken | set(metas), batch)
             metas[name] = m
             given[real] = name
+            given_sha1[digest] = name
         if not metas:
             raise InputError("add-photos: none of the new photos can be added: "
                              + "; ".join(f"{a['image']}: {a['reason']}" for a in not_added[:3]))
@@ -452,6 +461,7 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
                       "peak_memory_mb": round(peak_memory_mb(), 1), **export.model_stats(new_rec)}
         report.update(export.model_stats(new_rec))
         report["images_total"] = int(report.get("images_total", 0)) + n_images
+        report["photo_sha1"] = known_sha1 | {n: d for d, n in given_sha1.items()}
         # photos of this batch that were tried and not added; files that are no photo, or photos
         # the model already has, stay in this batch's not_added only
         report["unregistered"] = [u for u in report.get("unregistered", []) if u["image"] not in reg_names] + [

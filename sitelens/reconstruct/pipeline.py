@@ -364,6 +364,7 @@ def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm
             "extraction": {"max_num_features": options.max_num_features, "max_image_size": options.max_image_size,
                            "first_octave": options.first_octave},
             "masked_photos": sorted(scan.mask_of),
+            "photo_sha1": dict(zip(scan.names, scan.sha1)),    # add-photos tells copies of these
             "refine_focal": refine,
             "gps_prior_in_ba": gps_prior,
             "mapping_attempts": attempts,

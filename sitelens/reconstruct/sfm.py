@@ -15,6 +15,7 @@ model of 29/29 (see benchmarks/reconstruct.py).
 """
 from __future__ import annotations
 
+import hashlib
 import logging
 import os
 from collections import defaultdict
@@ -85,9 +86,10 @@ class PhotoScan:
     photos: tuple[PhotoMeta, ...]
     names: tuple[str, ...]
     rejected: tuple[tuple[str, str], ...]     # (file, reason): image suffix but unreadable
-    ignored: tuple[tuple[str, str], ...]      # (file, reason): not an image file
+    ignored: tuple[tuple[str, str], ...]      # (file, reason): not an image file, or hidden
     files: tuple[str, ...]
     masks: tuple[tuple[str, Path], ...] = ()  # (name, mask image): where SIFT looks (black: nowhere)
+    sha1: tuple[str, ...] = ()                # of each photo's bytes, as names (copies are left out)
 
     @property
     def name_of_file(self) -> dict[str, str]:
@@ -138,6 +140,24 @@ def check_mask(mask: Path, meta: PhotoMeta) -> Path:
     return mask
 
 
+def _walk(root: Path) -> tuple[list[Path], list[str]]:
+    """Files under root, sorted, through symlinked folders too (each real folder once); and the
+    hidden entries (name starting with ".") left out, as paths relative to root."""
+    files, hidden, seen = [], [], set()
+    for top, dirs, names in os.walk(root, followlinks=True):
+        st = os.stat(top)
+        if (st.st_dev, st.st_ino) in seen:     # a link back up: walked already
+            dirs[:] = []
+            continue
+        seen.add((st.st_dev, st.st_ino))
+        rel = Path(top).relative_to(root)
+        hidden += [(rel / d).as_posix() + "/" for d in dirs if d.startswith(".")]
+        hidden += [(rel / n).as_posix() for n in names if n.startswith(".")]
+        dirs[:] = sorted(d for d in dirs if not d.startswith("."))
+        files += [Path(top) / n for n in names if not n.startswith(".") and (Path(top) / n).is_file()]
+    return sorted(files), sorted(hidden)
+
+
 def scan_photos(root: Path, *, min_photos: int = 2, mask_dir: Path | None = None) -> PhotoScan:
     """Every image under root (recursively, so several days' folders may be mixed), with EXIF;
     names are ``model_image_name``s.
@@ -155,13 +175,14 @@ def scan_photos(root: Path, *, min_photos: int = 2, mask_dir: Path | None = None
     if mask_dir is not None and not Path(mask_dir).is_dir():
         raise InputError(f"--masks {mask_dir}: not a folder")
     photos, names, rejected, ignored = [], [], [], []
-    candidates = sorted(x for x in root.rglob("*") if x.is_file())
+    candidates, hidden = _walk(root)
+    ignored += [(h, "hidden (its name starts with '.'): not searched") for h in hidden]
     stems = {(x.parent, x.stem) for x in candidates if x.suffix.lower() in IMAGE_SUFFIXES}
     beside: dict[str, Path] = {}             # photo file → its ODM mask
+    digests: list[str] = []
+    first_of: dict[str, str] = {}            # sha1 → the first file with those bytes
     for p in candidates:
         rel = p.relative_to(root).as_posix()
-        if any(part.startswith(".") for part in p.relative_to(root).parts):
-            continue
         if p.suffix.lower() not in IMAGE_SUFFIXES:
             ignored.append((rel, f"not an image file (suffix {p.suffix or 'none'})"))
             continue
@@ -173,6 +194,12 @@ def scan_photos(root: Path, *, min_photos: int = 2, mask_dir: Path | None = None
             rejected.append((rel, str(e).split(": ", 1)[-1]))
             logger.warning("%s", e)
             continue
+        digest = file_sha1(p)
+        if digest in first_of:                # the same photo twice would be two cameras at one spot
+            ignored.append((rel, f"a copy of {first_of[digest]} (the same bytes)"))
+            continue
+        first_of[digest] = rel
+        digests.append(digest)
         photos.append(m)
         names.append(rel)
         odm = odm_mask_beside(p)
@@ -187,7 +214,7 @@ def scan_photos(root: Path, *, min_photos: int = 2, mask_dir: Path | None = None
             names[k] = model_image_name(n, taken)
             taken.add(names[k])
     if ignored:
-        logger.warning("%s: %d files skipped, not images sitelens reads (%s): %s", root, len(ignored),
+        logger.warning("%s: %d files skipped, hidden or not images sitelens reads (%s): %s", root, len(ignored),
                        ", ".join(sorted(IMAGE_SUFFIXES)), ", ".join(n for n, _ in ignored[:5])
                        + (" …" if len(ignored) > 5 else ""))
     if len(photos) < min_photos:
@@ -208,7 +235,17 @@ def scan_photos(root: Path, *, min_photos: int = 2, mask_dir: Path | None = None
                          f"{Path(mask_dir) / (files[0] + '.png')})")
     if masks:
         logger.info("%d of %d photos masked", len(masks), len(files))
-    return PhotoScan(root, tuple(photos), tuple(names), tuple(rejected), tuple(ignored), tuple(files), tuple(masks))
+    return PhotoScan(root, tuple(photos), tuple(names), tuple(rejected), tuple(ignored), tuple(files), tuple(masks),
+                     tuple(digests))
+
+
+def file_sha1(path: Path) -> str:
+    """SHA-1 of a file's bytes (hex): tells a copy of a photo under another name."""
+    h = hashlib.sha1()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
 
 
 def link_masks(scan: PhotoScan, names: list[str], work: Path) -> Path | None:

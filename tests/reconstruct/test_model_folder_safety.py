@@ -276,3 +276,15 @@ def test_a_symlinked_model_folder_is_written_through(tmp_path):
     assert link.is_symlink() and (link / "report.json").stat().st_mtime_ns != before
     assert not [p.name for p in tmp_path.iterdir() if p.name.startswith(".")]       # nothing hidden left
     assert [p.name for p in (tmp_path / "disk").iterdir()] == ["model"]
+
+
+def test_symlinked_day_folders_are_read_and_hidden_entries_listed(tmp_path):
+    _photos(tmp_path / "store" / "day1", FIRST[:3])
+    _photos(tmp_path / "p" / "day0", FIRST[3:5])
+    (tmp_path / "p" / "day1").symlink_to(tmp_path / "store" / "day1")     # a day kept on another disk
+    (tmp_path / "p" / "loop").symlink_to(tmp_path / "p")                   # a link back up: read once
+    _photos(tmp_path / "p" / ".thumbs", FIRST[:1])
+    shutil.copy(FIX / FIRST[5], tmp_path / "p" / ".hidden.jpg")
+    scan = scan_photos(tmp_path / "p")
+    assert sorted(scan.files) == sorted([f"day0/{n}" for n in FIRST[3:5]] + [f"day1/{n}" for n in FIRST[:3]])
+    assert dict(scan.ignored).keys() >= {".thumbs/", ".hidden.jpg"}

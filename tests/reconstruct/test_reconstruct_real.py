@@ -382,3 +382,28 @@ def test_one_blank_photo_without_exif_does_not_free_every_focal(tmp_path):
     rep = reconstruct(photos, tmp_path / "model", OPTS).report
     assert rep["refine_focal"] is False and rep["images_registered"] >= 5
     assert any(u["image"] == "blank.jpg" and "too few SIFT features" in u["reason"] for u in rep["unregistered"])
+
+
+def test_copies_of_a_photo_under_other_names_are_one_photo(model, tmp_path):
+    root, res = model
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    for n in FIRST:
+        shutil.copy(FIX / n, photos / n)
+    shutil.copy(FIX / "07.jpg", photos / "IMG_0007 copy.jpg")
+    from sitelens.reconstruct.sfm import file_sha1, scan_photos
+
+    scan = scan_photos(photos)
+    assert "IMG_0007 copy.jpg" not in scan.files
+    assert dict(scan.ignored)["IMG_0007 copy.jpg"] == "a copy of 07.jpg (the same bytes)"
+    # add-photos: a copy of a registered photo, and one photo given twice under two names
+    m = tmp_path / "model"
+    shutil.copytree(root / "model", m, symlinks=True)
+    shutil.copy(FIX / "11.jpg", tmp_path / "a.jpg")
+    shutil.copy(FIX / "11.jpg", tmp_path / "b.jpg")
+    r = add_photos(m, [photos / "IMG_0007 copy.jpg", tmp_path / "a.jpg", tmp_path / "b.jpg"]).report
+    why = {Path(a["image"]).name: a["reason"] for a in r["not_added"]}
+    assert why["IMG_0007 copy.jpg"] == "already in the model as 07.jpg"
+    assert why["b.jpg"] == "given twice (also as a.jpg)" and [a["image"] for a in r["added"]] == ["a.jpg"]
+    sha1 = json.loads((m / "report.json").read_text())["photo_sha1"]
+    assert sha1["a.jpg"] == file_sha1(FIX / "11.jpg") and sha1["07.jpg"] == res.report["photo_sha1"]["07.jpg"]
