@@ -337,6 +337,21 @@ def triangulate(rec: pycolmap.Reconstruction, point: ControlPoint, max_angle_err
     return None if r is None else np.asarray(r["xyz"], float)
 
 
+def upside_down(rec: pycolmap.Reconstruction, enu_from_model_rotation: np.ndarray) -> bool:
+    """Whether a rotation into ENU (z up) turns the model over: on average its photos would
+    look up and have their tops towards the ground. Handheld photos look level with their tops
+    up, nadir drone photos look down: either way, the mean of (top · up) − (view · up) is
+    positive; a mirrored planar survey (all points at one height, east and north swapped) can
+    fit a similarity only by flipping the model over."""
+    R = np.asarray(enu_from_model_rotation)
+    score = []
+    for i in rec.reg_image_ids():
+        Rc = rec.images[i].cam_from_world().rotation.matrix()      # rows: camera axes in the model
+        top, view = R @ -Rc[1], R @ Rc[2]
+        score.append(top[2] - view[2])
+    return bool(score) and float(np.mean(score)) < 0
+
+
 def register_to_gcp(rec: pycolmap.Reconstruction, gcp: GcpSet, *, threshold_m: float = 0.5,
                     known_images: set[str] | None = None) -> GeoRegistration:
     """Similarity enu_from_model from triangulated control points to their surveyed positions."""
@@ -373,9 +388,14 @@ def register_to_gcp(rec: pycolmap.Reconstruction, gcp: GcpSet, *, threshold_m: f
     a = align_similarity(np.array(model), w, threshold_m=threshold_m)
     if not (np.isfinite(a.scale) and a.scale > 0):
         return none_registration(f"{gcp.path}: no similarity fits the control points (scale {a.scale})", not_used)
-    if a.inliers.sum() < 3:
-        return none_registration(f"{gcp.path}: control points disagree (only {int(a.inliers.sum())} within "
-                                 f"{threshold_m} m of one similarity)", not_used)
+    if a.inliers.sum() < 3 or a.inliers.sum() < 0.5 * len(names):
+        return none_registration(f"{gcp.path}: control points disagree (only {int(a.inliers.sum())} of "
+                                 f"{len(names)} within {threshold_m} m of one similarity: a wrong CRS, swapped "
+                                 "axes or mislabelled points?)", not_used)
+    if upside_down(rec, a.enu_from_model[:3, :3] / a.scale):
+        return none_registration(f"{gcp.path}: the control points that agree ({int(a.inliers.sum())} of "
+                                 f"{len(names)}) would turn the model upside down (the photos looking up, "
+                                 "their tops to the ground): swapped axes or a mirrored survey?", not_used)
     res = {n: float(r) for n, r in zip(names, a.residuals_m)}
     not_used |= {n: f"{r:.2f} m off the similarity that the others agree on (threshold {threshold_m} m)"
                  for n, r, i in zip(names, a.residuals_m, a.inliers) if not i}

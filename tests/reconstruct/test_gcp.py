@@ -419,3 +419,18 @@ def test_control_points_surveyed_at_one_spot_are_refused(site, gcp_model):
     same = GcpSet(gcp.path, gcp.origin, tuple(ControlPoint(p.name, np.zeros(3), p.observations) for p in gcp.points))
     geo = register_to_gcp(rec, same)
     assert geo.method == "none" and "coincide" in geo.reason       # was: scale 0, a NaN model
+
+
+def test_a_survey_with_east_and_north_swapped_is_refused(site, gcp_model):
+    """A mirrored survey fits no similarity: a few points agreeing by chance (7 of 18 in the
+    bad-input test) must not georeference the model."""
+    import pycolmap
+
+    from sitelens.reconstruct.gcp import ControlPoint, GcpSet, register_to_gcp
+
+    rec = pycolmap.Reconstruction(str(gcp_model.model_dir / "sparse"))
+    gcp = load_gcp(site["gcp"])
+    swapped = GcpSet(gcp.path, gcp.origin, tuple(ControlPoint(p.name, np.asarray(p.world_enu_m)[[1, 0, 2]],
+                                                              p.observations) for p in gcp.points))
+    geo = register_to_gcp(rec, swapped)
+    assert geo.method == "none" and "swapped axes" in geo.reason, geo.reason
