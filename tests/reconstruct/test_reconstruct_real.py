@@ -384,8 +384,7 @@ def test_one_blank_photo_without_exif_does_not_free_every_focal(tmp_path):
     assert any(u["image"] == "blank.jpg" and "too few SIFT features" in u["reason"] for u in rep["unregistered"])
 
 
-def test_copies_of_a_photo_under_other_names_are_one_photo(model, tmp_path):
-    root, res = model
+def test_copies_of_a_photo_under_other_names_are_one_photo(tmp_path):
     photos = tmp_path / "photos"
     photos.mkdir()
     for n in FIRST:
@@ -398,7 +397,8 @@ def test_copies_of_a_photo_under_other_names_are_one_photo(model, tmp_path):
     assert dict(scan.ignored)["IMG_0007 copy.jpg"] == "a copy of 07.jpg (the same bytes)"
     # add-photos: a copy of a registered photo, and one photo given twice under two names
     m = tmp_path / "model"
-    shutil.copytree(root / "model", m, symlinks=True)
+    res = reconstruct(photos, m, SfmOptions(max_num_features=2500, max_image_size=640, seed=1, num_threads=1))
+    assert res.report["images_total"] == len(FIRST) and "07.jpg" in res.report["photo_sha1"]
     shutil.copy(FIX / "11.jpg", tmp_path / "a.jpg")
     shutil.copy(FIX / "11.jpg", tmp_path / "b.jpg")
     r = add_photos(m, [photos / "IMG_0007 copy.jpg", tmp_path / "a.jpg", tmp_path / "b.jpg"]).report
