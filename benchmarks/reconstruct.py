@@ -312,6 +312,13 @@ def bench_synth(work: Path, views: int, width: int, height: int, seed: int) -> d
             "gps": gps, "gcp": gcp, "targets": {"gps_fraction": 0.01, "gcp_fraction": 0.002, "registered": 0.95}}
 
 
+def _model_line(d: dict) -> str:
+    """A real set's result in one line: registered, points, reprojection error, GPS residual, seconds."""
+    return (f"{d['images_registered']}/{d['images_total']} registered, {d['points']} points, "
+            f"{d['mean_reprojection_error_px']:.2f} px, GPS residual median {d['gps_residual_median_m']:.2f} m, "
+            f"{d['seconds_total']:.0f} s")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--only", nargs="+", choices=["lund", "add", "add_synth", "drone", "berlin", "synth"],
@@ -380,19 +387,14 @@ def main() -> int:
                   f"{v['points_observed_by_new']} (default {a['points_observed_by_new']})")
     if "drone" in out and "images_registered" in out["drone"]:
         d = out["drone"]
-        print(f"Brighton Beach drone, 12 nadir photos: {d['images_registered']}/{d['images_total']} registered, "
-              f"{d['points']} points, {d['mean_reprojection_error_px']:.2f} px, GPS residual median "
-              f"{d['gps_residual_median_m']:.2f} m, {d['seconds_total']:.0f} s")
+        print(f"Brighton Beach drone, 12 nadir photos: {_model_line(d)}")
         if "odm_nearest_distance_median_m" in d:
             print(f"  against ODM's model.laz: nearest-point distance median {d['odm_nearest_distance_median_m']:.2f} m, "
                   f"p90 {d['odm_nearest_distance_p90_m']:.2f} m, {100 * d['odm_fraction_within_0_5_m']:.0f}% within "
                   f"0.5 m, height offset median {d['odm_height_offset_median_m']:+.2f} m")
     if "berlin" in out and "images_registered" in out["berlin"]:
         b = out["berlin"]
-        print(f"Berliner Dom, 3 iPhone photos (3264x2448, {b['masked_photos']} masked): "
-              f"{b['images_registered']}/{b['images_total']} registered, "
-              f"{b['points']} points, {b['mean_reprojection_error_px']:.2f} px, GPS residual median "
-              f"{b['gps_residual_median_m']:.2f} m, {b['seconds_total']:.0f} s")
+        print(f"Berliner Dom, 3 iPhone photos (3264x2448, {b['masked_photos']} masked): {_model_line(b)}")
         for p in b["against_opensfm"]:
             print(f"  {p['pair'][0]}-{p['pair'][1]} against OpenSfM's reconstruction: relative rotation "
                   f"{p['relative_rotation_error_deg']:.2f} deg, baseline direction {p['baseline_direction_error_deg']:.2f} deg")
