@@ -36,6 +36,15 @@ def check_out_dir(out: Path, is_ours: Callable[[Path], bool], kind: str) -> None
                          "choose a new output folder or empty this one")
 
 
+def check_free_space(folder: Path, need_bytes: float, what: str) -> None:
+    """InputError when the disk holding ``folder`` has less than ``need_bytes`` free: COLMAP
+    aborts the whole process on a full disk, with no message of its own worth reading."""
+    free = shutil.disk_usage(folder).free
+    if free < need_bytes:
+        raise InputError(f"{folder}: {free / 1e6:.0f} MB free on its disk, {what} needs about "
+                         f"{need_bytes / 1e6:.0f} MB")
+
+
 def _through_link(path: Path) -> Path:
     """The folder a symlinked output path names (the temp folder must lie beside it, on its disk)."""
     path = Path(path)

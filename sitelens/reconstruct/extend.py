@@ -27,7 +27,7 @@ from sitelens.jsonio import read_json
 from sitelens.reconstruct import export, sfm
 from sitelens.reconstruct.colmap_log import colmap_progress
 from sitelens.reconstruct.georegister import EnuOrigin
-from sitelens.outdir import replace_dir, work_dir
+from sitelens.outdir import check_free_space, replace_dir, work_dir
 from sitelens.reconstruct.pipeline import MODEL_FILES, Stages, peak_memory_mb
 
 logger = logging.getLogger(__name__)
@@ -164,6 +164,10 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
     seconds = stages.seconds
     work = work_dir(model_dir, "add")
     try:
+        model_bytes = sum(f.stat().st_size for f in model_dir.rglob("*") if f.is_file() and not f.is_symlink())
+        features = int((report.get("extraction") or {}).get("max_num_features", sfm.SfmOptions.max_num_features))
+        new_bytes = sfm.database_bytes(len(photos), len(photos) * (neighbors + new_neighbors), features)
+        check_free_space(work.parent, model_bytes + new_bytes, f"adding {len(photos)} photos to a copy of {model_dir}")
         stages.start("copy")
         for item in model_dir.iterdir():   # copy everything; images/ holds symlinks (kept as links)
             dst = work / item.name

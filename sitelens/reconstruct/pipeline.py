@@ -28,7 +28,7 @@ import pycolmap
 from tqdm import tqdm
 
 from sitelens.errors import InputError
-from sitelens.outdir import check_out_dir, replace_dir, work_dir
+from sitelens.outdir import check_free_space, check_out_dir, replace_dir, work_dir
 from sitelens.reconstruct import export, sfm
 from sitelens.reconstruct.gcp import (GcpSet, adjust_to_gcps, check_images, check_near_photos, check_point_residuals,
                                      load_gcp, register_to_gcp, resolve_odm_images, with_image_names)
@@ -283,6 +283,10 @@ def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm
             check_images(gcp, set(scan.name_of_file), dict(scan.rejected),
                          {f: (m.width, m.height) for f, m in zip(scan.files, scan.photos)})
             gcp = with_image_names(gcp, scan.name_of_file)
+        n_photos = len(names)
+        pairs = n_photos * (n_photos - 1) // 2 if sfm.choose_matcher(scan, options) == "exhaustive" else n_photos * 30
+        check_free_space(work.parent, sfm.database_bytes(n_photos, pairs, options.max_num_features),
+                         f"a model of {n_photos} photos")
         image_dir = work / "images"
         sfm.link_images(scan, image_dir, names)
         stages.done()

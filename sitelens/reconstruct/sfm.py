@@ -383,6 +383,13 @@ def set_priors(db_path: Path, scan: PhotoScan, names: list[str], prior_origin: E
     return origin
 
 
+def database_bytes(n_photos: int, n_pairs: int, max_features: int) -> float:
+    """About how large COLMAP's database grows (bytes): keypoints (6 floats) and descriptors
+    (128 bytes) of every feature, and matches plus verified matches of every pair (≈ 1000
+    each, 8 bytes a match), and 20 MB besides (thumbnails, model, point clouds)."""
+    return n_photos * max_features * (6 * 4 + 128) + n_pairs * 2 * 1000 * 8 + 20e6
+
+
 def gps_sigmas_m(meta: PhotoMeta) -> tuple[float, float]:
     """(horizontal, vertical) σ in metres of a photo's GPS fix: its stated accuracy (clamped to
     1–50 m), vertical twice that; without one σ 5 m / 10 m (consumer-grade)."""

@@ -288,3 +288,18 @@ def test_symlinked_day_folders_are_read_and_hidden_entries_listed(tmp_path):
     scan = scan_photos(tmp_path / "p")
     assert sorted(scan.files) == sorted([f"day0/{n}" for n in FIRST[3:5]] + [f"day1/{n}" for n in FIRST[:3]])
     assert dict(scan.ignored).keys() >= {".thumbs/", ".hidden.jpg"}
+
+
+def test_a_disk_too_full_for_the_database_is_refused_before_colmap_runs(tmp_path, monkeypatch):
+    """COLMAP aborts the whole process (SIGABRT, a stack dump, the temp folder left) when the
+    disk fills; the estimate refuses first, naming the folder."""
+    import collections
+
+    import sitelens.outdir as outdir
+
+    _photos(tmp_path / "p", FIRST[:4])
+    usage = collections.namedtuple("usage", "total used free")
+    monkeypatch.setattr(outdir.shutil, "disk_usage", lambda p: usage(10**9, 10**9 - 10**6, 10**6))
+    with pytest.raises(InputError, match=rf"{tmp_path}: 1 MB free on its disk, a model of 4 photos needs about"):
+        reconstruct(tmp_path / "p", tmp_path / "m", OPTS)
+    assert not (tmp_path / "m").exists() and not list(tmp_path.glob(".m.*"))
