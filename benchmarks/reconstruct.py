@@ -314,9 +314,11 @@ def bench_synth(work: Path, views: int, width: int, height: int, seed: int) -> d
 
 def _model_line(d: dict) -> str:
     """A real set's result in one line: registered, points, reprojection error, GPS residual, seconds."""
+    gps = d.get("gps_residual_median_m")
     return (f"{d['images_registered']}/{d['images_total']} registered, {d['points']} points, "
-            f"{d['mean_reprojection_error_px']:.2f} px, GPS residual median {d['gps_residual_median_m']:.2f} m, "
-            f"{d['seconds_total']:.0f} s")
+            f"{d['mean_reprojection_error_px']:.2f} px, "
+            + (f"GPS residual median {gps:.2f} m, " if gps is not None else "not geo-registered, ")
+            + f"{d['seconds_total']:.0f} s")
 
 
 def main() -> int:

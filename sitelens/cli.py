@@ -12,9 +12,11 @@ import logging
 import os
 import signal
 import sys
+from contextlib import contextmanager
+from typing import Iterator
 
 from sitelens import __version__
-from sitelens.errors import SitelensError
+from sitelens.errors import SitelensError, Terminated
 
 COMMAND_MODULES = ("site", "register", "synth_facade", "reconstruct", "progress", "volume", "serve", "view", "gabriel", "demo")
 
@@ -33,19 +35,20 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-class Terminated(BaseException):
-    """SIGTERM, raised where Python next runs (pycolmap looks for signals between photos and
-    pairs), so that a run's temp folder is removed as on Ctrl-C."""
-
-
 def _raise_terminated(signum, frame) -> None:
     raise Terminated()
 
 
-def handle_sigterm() -> None:
-    """SIGTERM raises Terminated; called once pycolmap is loaded, since glog (through pycolmap)
-    puts its own handler in place, which dumps a stack and leaves the temp folder."""
-    signal.signal(signal.SIGTERM, _raise_terminated)
+@contextmanager
+def sigterm_raises() -> Iterator[None]:
+    """Within: SIGTERM raises Terminated. Entered once pycolmap is loaded, since glog (through
+    pycolmap) puts its own handler in place, which dumps a stack and leaves the temp folder;
+    the handler before is put back after."""
+    before = signal.signal(signal.SIGTERM, _raise_terminated)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, before)
 
 
 def main(argv: list[str] | None = None) -> int:

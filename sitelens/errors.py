@@ -10,6 +10,11 @@ class SitelensError(Exception):
     """Base of every error that sitelens raises on purpose (bad input, bad state)."""
 
 
+class Terminated(BaseException):
+    """SIGTERM, raised where Python next runs (pycolmap looks for signals between photos and
+    pairs), so that a run's temp folder is removed as on Ctrl-C (``cli.sigterm_raises``)."""
+
+
 class InputError(SitelensError, ValueError):
     """User input is wrong: a value, a count, a shape. The message names the file and field."""
 

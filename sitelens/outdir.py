@@ -2,7 +2,7 @@
 
 ``check_out_dir`` refuses an existing folder (or file) that a command did not write;
 ``work_dir`` makes the temp folder (``.NAME.TAG-PID-XXXX``) after tidying what killed runs
-left; ``replace_dir`` swaps the finished folder in. Ctrl-C and SIGTERM (``cli.handle_sigterm``)
+left; ``replace_dir`` swaps the finished folder in. Ctrl-C and SIGTERM (``cli.sigterm_raises``)
 become exceptions where Python next runs (pycolmap looks for them between photos and pairs:
 within a second or two), so the temp folder goes with them; after SIGKILL or a power loss the
 next run into the same place tidies up. A symlinked output folder is written through: the

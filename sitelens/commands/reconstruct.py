@@ -16,16 +16,15 @@ def _print(report: dict, as_json: bool, lines: list[str]) -> None:
 
 
 def _reconstruct(args: argparse.Namespace) -> int:
-    from sitelens.cli import handle_sigterm
+    from sitelens.cli import sigterm_raises
     from sitelens.reconstruct.pipeline import reconstruct
     from sitelens.reconstruct.sfm import SfmOptions
 
-    handle_sigterm()
-
     opts = SfmOptions(matcher=args.matcher, max_num_features=args.max_features, max_image_size=args.max_image_size,
                       camera_model=args.camera_model, num_threads=args.threads)
-    res = reconstruct(Path(args.photos), Path(args.out), opts, gcp_path=Path(args.gcp) if args.gcp else None,
-                      gps_threshold_m=args.gps_threshold_m, mask_dir=Path(args.masks) if args.masks else None)
+    with sigterm_raises():
+        res = reconstruct(Path(args.photos), Path(args.out), opts, gcp_path=Path(args.gcp) if args.gcp else None,
+                          gps_threshold_m=args.gps_threshold_m, mask_dir=Path(args.masks) if args.masks else None)
     r = res.report
     g = r["georegistration"]
     lines = [f"model: {res.model_dir}",
@@ -35,8 +34,6 @@ def _reconstruct(args: argparse.Namespace) -> int:
                                                   f"({g['inliers']}/{g['pairs']} inliers)" if g['method'] != 'none'
                                                   else f" ({g['reason']})"),
              "seconds: " + ", ".join(f"{k} {v:.1f}" for k, v in r["seconds_per_stage"].items())]
-    if r.get("masked_photos"):
-        lines.insert(2, f"masks: {len(r['masked_photos'])} photos masked")
     if g.get("gcp_in_ba") is not None:
         lines.insert(3, "control points in the bundle adjustment" if g["gcp_in_ba"]
                      else f"control points not in the bundle adjustment: {g['gcp_ba'].get('reason')}")
@@ -44,19 +41,20 @@ def _reconstruct(args: argparse.Namespace) -> int:
     if cp and cp.get("median_m") is not None:
         lines.insert(4, f"check points: {len(cp['residual_m'])}, residual median {cp['median_m']:.3f} m, "
                         f"RMSE {cp['rmse_m']:.3f} m")
+    if r.get("masked_photos"):         # after the control-point lines' inserts: their places hold
+        lines.insert(2, f"masks: {len(r['masked_photos'])} photos masked")
     lines += [f"not registered: {u['image']}: {u['reason']}" for u in r["unregistered"]]
     _print(r, args.json, lines)
     return 0
 
 
 def _add_photos(args: argparse.Namespace) -> int:
-    from sitelens.cli import handle_sigterm
+    from sitelens.cli import sigterm_raises
     from sitelens.reconstruct.extend import add_photos
 
-    handle_sigterm()
-
-    res = add_photos(Path(args.model), [Path(p) for p in args.photos], neighbors=args.neighbors,
-                     new_neighbors=args.new_neighbors, mask_dir=Path(args.masks) if args.masks else None)
+    with sigterm_raises():
+        res = add_photos(Path(args.model), [Path(p) for p in args.photos], neighbors=args.neighbors,
+                         new_neighbors=args.new_neighbors, mask_dir=Path(args.masks) if args.masks else None)
     r = res.report
     lines = [f"added {len(r['added'])}/{len(r['added']) + len(r['not_added'])} photos in {r['seconds_total']:.1f} s"]
     lines += [f"added: {a['image']}" for a in r["added"]]

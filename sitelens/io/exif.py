@@ -155,15 +155,15 @@ def focal_prior_px(width: int, height: int, make: str | None, model: str | None,
     """
     key = f"{(make or '').strip()} {(model or '').strip()}".lower().strip()
     sensor = SENSOR_WIDTH_MM.get(key)
+    found = []
     if sensor and focal_mm and focal_mm > 0:
-        f, source = focal_mm / sensor * max(width, height), "exif_sensor_table"
-    elif focal_35mm and focal_35mm > 0:
-        f, source = focal_35mm / 36.0 * max(width, height), "exif_35mm"
-    else:
-        return None, "none"
-    if not PLAUSIBLE_FOCAL_35MM[0] <= 36.0 * f / max(width, height) <= PLAUSIBLE_FOCAL_35MM[1]:
-        return None, "implausible"
-    return f, source
+        found.append((focal_mm / sensor * max(width, height), "exif_sensor_table"))
+    if focal_35mm and focal_35mm > 0:
+        found.append((focal_35mm / 36.0 * max(width, height), "exif_35mm"))
+    for f, source in found:         # the first that is plausible; a broken tag gives way to the next
+        if PLAUSIBLE_FOCAL_35MM[0] <= 36.0 * f / max(width, height) <= PLAUSIBLE_FOCAL_35MM[1]:
+            return f, source
+    return (None, "implausible") if found else (None, "none")
 
 
 def read_photo_meta(path: Path) -> PhotoMeta:

@@ -6,7 +6,9 @@ pycolmap's ``extract_features`` and ``match_*`` take no progress callback (the m
 ``Processing block [a/A, b/B]`` (exhaustive) or ``Processing image [i/N]`` (spatial) per unit of
 matching. While a bar is shown, ``colmap_progress`` points glog's INFO file at a file in a work
 folder, tails it from a thread and moves the bar; what reached stderr before still does (same
-severities), nothing else changes. Asking COLMAP for finer units (smaller exhaustive blocks)
+severities), and glog's WARNING and ERROR files are left alone. After a bar glog writes no INFO
+file of its own (pycolmap gives no way to put its default one back; with sitelens' command
+line glog logs no INFO at all). Asking COLMAP for finer units (smaller exhaustive blocks)
 was measured and not done: 4 blocks instead of 1 made matching Lund's 29 photos 20–30 % slower.
 
 glog flushes its files every ``GLOG_logbufsecs`` seconds (30 by default), read when pycolmap
@@ -74,7 +76,8 @@ class _Tail(threading.Thread):
 
     def finish(self) -> None:
         self.stop.set()
-        self.join()
+        if self.ident is not None:   # started
+            self.join()
         self._read()                 # what glog flushed when its file was closed
         if self._fh is not None:
             self._fh.close()
@@ -130,24 +133,24 @@ def colmap_progress(desc: str, *, kind: str, total: int | None, work: Path, unit
     tail = _Tail(base, on_line)
     finished = False
     try:
-        L.stderrthreshold = stderr_from
-        L.logtostderr = False
-        L.alsologtostderr = False
-        L.set_log_destination(L.INFO, str(base))
-        for level in (L.WARNING, L.ERROR, L.FATAL):
-            L.set_log_destination(level, "")
-        L.minloglevel = 0
-        tail.start()
-        yield bar
-        finished = True
+        try:
+            L.stderrthreshold = stderr_from
+            L.logtostderr = False
+            L.alsologtostderr = False
+            L.set_log_destination(L.INFO, str(base))
+            L.minloglevel = 0
+            tail.start()
+            yield bar
+            finished = True
+        finally:
+            L.minloglevel, L.logtostderr, L.alsologtostderr, L.stderrthreshold = saved
+            L.set_log_destination(L.INFO, "")       # closes (and flushes) the file
+            tail.finish()
+            if finished and kind == "match" and bar.total:   # the last unit is done when the call returns
+                bar.n = bar.total
+                bar.refresh()
+            bar.close()
     finally:
-        L.minloglevel, L.logtostderr, L.alsologtostderr, L.stderrthreshold = saved
-        L.set_log_destination(L.INFO, "")       # closes (and flushes) the file
-        tail.finish()
-        if finished and kind == "match" and bar.total:   # the last unit is done when the call returns
-            bar.n = bar.total
-            bar.refresh()
-        bar.close()
         _GLOG.release()
         for f in Path(work).glob(base.name + "*"):
             f.unlink(missing_ok=True)

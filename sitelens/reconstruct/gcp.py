@@ -339,17 +339,13 @@ def triangulate(rec: pycolmap.Reconstruction, point: ControlPoint, max_angle_err
 
 def upside_down(rec: pycolmap.Reconstruction, enu_from_model_rotation: np.ndarray) -> bool:
     """Whether a rotation into ENU (z up) turns the model over: on average its photos would
-    look up and have their tops towards the ground. Handheld photos look level with their tops
-    up, nadir drone photos look down: either way, the mean of (top · up) − (view · up) is
-    positive; a mirrored planar survey (all points at one height, east and north swapped) can
-    fit a similarity only by flipping the model over."""
+    have their tops towards the ground (mean of top · up below −0.3). Photos taken level or
+    obliquely have their tops up; nadir and zenith photos (a drone survey, a soffit inspection)
+    have them level and are never judged so. A mirrored survey whose points lie at one height
+    (east and north swapped) can fit a similarity only by flipping the model over."""
     R = np.asarray(enu_from_model_rotation)
-    score = []
-    for i in rec.reg_image_ids():
-        Rc = rec.images[i].cam_from_world().rotation.matrix()      # rows: camera axes in the model
-        top, view = R @ -Rc[1], R @ Rc[2]
-        score.append(top[2] - view[2])
-    return bool(score) and float(np.mean(score)) < 0
+    tops = [(R @ -rec.images[i].cam_from_world().rotation.matrix()[1])[2] for i in rec.reg_image_ids()]
+    return bool(tops) and float(np.mean(tops)) < -0.3
 
 
 def register_to_gcp(rec: pycolmap.Reconstruction, gcp: GcpSet, *, threshold_m: float = 0.5,

@@ -5,6 +5,8 @@ MODEL/ layout (docs in sitelens/reconstruct/__init__.py):
                  when geo-registered, else in the SfM frame; opens in COLMAP's GUI
   database.db    the COLMAP database (features, matches): add-photos continues from it
   images/        symlinks to the photos under their relative names
+  masks/         (only with masks) COLMAP's NAME.png per photo: links to the masks given, all
+                 white for the photos without one
   points.ply     coloured points (same frame as sparse/); points.las (only when geo-registered:
                  WGS 84 / UTM, or the control points' projected survey CRS, its CRS in the
                  header; report.json las_crs says which, and which height)
@@ -303,7 +305,7 @@ def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm
         stages.start("map")
         refine = options.refine_focal
         if refine is None:
-            # COLMAP refines every camera's focal or none: refined when most photos have no EXIF
+            # COLMAP refines every camera's focal or none: refined when half or more have no EXIF
             # focal; a few without one (a stray screenshot) keep their guess rather than free
             # the focal of all (one featureless photo without EXIF broke an 8-photo set so)
             refine = sum(m.focal_px is None for m in scan.photos) >= 0.5 * len(scan.photos)

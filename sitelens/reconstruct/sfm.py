@@ -52,7 +52,7 @@ class SfmOptions:
     max_image_size: int = 3200                # longest side (px) a photo is read at; COLMAP's default
     first_octave: int = -1                    # SIFT's first octave: -1 upsamples 2× (COLMAP's default)
     camera_model: str = "SIMPLE_RADIAL"
-    refine_focal: bool | None = None          # None: refine when most photos have no EXIF focal prior
+    refine_focal: bool | None = None          # None: refine when half or more have no EXIF focal prior
     init_min_tri_angle_deg: float = 4.0
     init_min_num_inliers: int = 50
     abs_pose_min_num_inliers: int = 15
@@ -140,22 +140,37 @@ def check_mask(mask: Path, meta: PhotoMeta) -> Path:
     return mask
 
 
-def _walk(root: Path) -> tuple[list[Path], list[str]]:
-    """Files under root, sorted, through symlinked folders too (each real folder once); and the
-    hidden entries (name starting with ".") left out, as paths relative to root."""
-    files, hidden, seen = [], [], set()
+def _walk(root: Path, skip: Path | None = None) -> tuple[list[Path], list[tuple[str, str]]]:
+    """Files under root, sorted, through symlinked folders too (each real folder once), and the
+    entries left out with why, as paths relative to root: hidden ones (name starting with "."),
+    links to a folder holding root (they would walk out of it), and ``skip`` (a mask folder)."""
+    files, left_out, seen = [], [], set()
+    real_root = os.path.realpath(root)
+    real_skip = os.path.realpath(skip) if skip is not None else None
     for top, dirs, names in os.walk(root, followlinks=True):
         st = os.stat(top)
-        if (st.st_dev, st.st_ino) in seen:     # a link back up: walked already
+        if (st.st_dev, st.st_ino) in seen:     # a link back to a folder walked already
             dirs[:] = []
             continue
         seen.add((st.st_dev, st.st_ino))
         rel = Path(top).relative_to(root)
-        hidden += [(rel / d).as_posix() + "/" for d in dirs if d.startswith(".")]
-        hidden += [(rel / n).as_posix() for n in names if n.startswith(".")]
-        dirs[:] = sorted(d for d in dirs if not d.startswith("."))
+        keep = []
+        for d in sorted(dirs):
+            real = os.path.realpath(Path(top) / d)
+            if d.startswith("."):
+                left_out.append(((rel / d).as_posix() + "/", "hidden (its name starts with '.'): not searched"))
+            elif real_root == real or real_root.startswith(real + os.sep):
+                left_out.append(((rel / d).as_posix() + "/", "a link to a folder holding the photo folder: "
+                                                             "not followed"))
+            elif real == real_skip:
+                left_out.append(((rel / d).as_posix() + "/", "the --masks folder"))
+            else:
+                keep.append(d)
+        dirs[:] = keep
+        left_out += [((rel / n).as_posix(), "hidden (its name starts with '.'): not searched")
+                     for n in names if n.startswith(".")]
         files += [Path(top) / n for n in names if not n.startswith(".") and (Path(top) / n).is_file()]
-    return sorted(files), sorted(hidden)
+    return sorted(files), sorted(left_out)
 
 
 def scan_photos(root: Path, *, min_photos: int = 2, mask_dir: Path | None = None) -> PhotoScan:
@@ -175,12 +190,16 @@ def scan_photos(root: Path, *, min_photos: int = 2, mask_dir: Path | None = None
     if mask_dir is not None and not Path(mask_dir).is_dir():
         raise InputError(f"--masks {mask_dir}: not a folder")
     photos, names, rejected, ignored = [], [], [], []
-    candidates, hidden = _walk(root)
-    ignored += [(h, "hidden (its name starts with '.'): not searched") for h in hidden]
+    candidates, left_out = _walk(root, skip=mask_dir)
+    ignored += left_out
     stems = {(x.parent, x.stem) for x in candidates if x.suffix.lower() in IMAGE_SUFFIXES}
     beside: dict[str, Path] = {}             # photo file → its ODM mask
     digests: list[str] = []
-    first_of: dict[str, str] = {}            # sha1 → the first file with those bytes
+    # of byte-identical copies the shortest name is the photo ("IMG_1.JPG", not "IMG_1 (1).JPG")
+    digest_of = {p: file_sha1(p) for p in candidates if p.suffix.lower() in IMAGE_SUFFIXES}
+    keeper: dict[str, str] = {}              # sha1 → the file kept with those bytes
+    for p in sorted(digest_of, key=lambda q: (len(q.relative_to(root).as_posix()), q.relative_to(root).as_posix())):
+        keeper.setdefault(digest_of[p], p.relative_to(root).as_posix())
     for p in candidates:
         rel = p.relative_to(root).as_posix()
         if p.suffix.lower() not in IMAGE_SUFFIXES:
@@ -194,11 +213,10 @@ def scan_photos(root: Path, *, min_photos: int = 2, mask_dir: Path | None = None
             rejected.append((rel, str(e).split(": ", 1)[-1]))
             logger.warning("%s", e)
             continue
-        digest = file_sha1(p)
-        if digest in first_of:                # the same photo twice would be two cameras at one spot
-            ignored.append((rel, f"a copy of {first_of[digest]} (the same bytes)"))
+        digest = digest_of[p]
+        if keeper[digest] != rel:    # the same photo twice would be two cameras at one spot
+            ignored.append((rel, f"a copy of {keeper[digest]} (the same bytes)"))
             continue
-        first_of[digest] = rel
         digests.append(digest)
         photos.append(m)
         names.append(rel)
@@ -214,7 +232,7 @@ def scan_photos(root: Path, *, min_photos: int = 2, mask_dir: Path | None = None
             names[k] = model_image_name(n, taken)
             taken.add(names[k])
     if ignored:
-        logger.warning("%s: %d files skipped, hidden or not images sitelens reads (%s): %s", root, len(ignored),
+        logger.warning("%s: %d files skipped (hidden, copies, or not images sitelens reads: %s): %s", root, len(ignored),
                        ", ".join(sorted(IMAGE_SUFFIXES)), ", ".join(n for n, _ in ignored[:5])
                        + (" …" if len(ignored) > 5 else ""))
     if len(photos) < min_photos:

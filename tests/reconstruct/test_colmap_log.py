@@ -101,3 +101,21 @@ def test_a_second_bar_at_once_goes_without_the_log(tmp_path):
     assert _glog_state() == before
     with colmap_progress("c", kind="extract", total=1, work=tmp_path, enabled=True, file=io.StringIO()) as c:
         assert not c.disable                       # the lock was given back
+
+
+def test_an_interrupt_before_the_body_gives_the_lock_back(tmp_path, monkeypatch):
+    """Ctrl-C while the bar sets glog up must stay a KeyboardInterrupt (not a RuntimeError from
+    joining a thread never started), and later bars must still be shown."""
+    import sitelens.reconstruct.colmap_log as cl
+
+    def interrupted(self):
+        raise KeyboardInterrupt
+    monkeypatch.setattr(cl._Tail, "start", interrupted)
+    before = _glog_state()
+    with pytest.raises(KeyboardInterrupt):
+        with colmap_progress("a", kind="extract", total=1, work=tmp_path, enabled=True, file=io.StringIO()):
+            pass
+    assert _glog_state() == before
+    monkeypatch.undo()
+    with colmap_progress("b", kind="extract", total=1, work=tmp_path, enabled=True, file=io.StringIO()) as b:
+        assert not b.disable

@@ -115,3 +115,9 @@ def test_strips_and_thumbnails_are_no_photos(tmp_path):
     ok = tmp_path / "pano.jpg"
     Image.new("RGB", (4000, 500), (90, 90, 90)).save(ok)   # 8:1 panorama strip: still read
     assert read_photo_meta(ok).width == 4000
+
+
+def test_a_broken_sensor_table_focal_gives_way_to_the_35mm_tag():
+    f, src = focal_prior_px(4000, 2250, "DJI", "FC300S", 3610.0, 20)     # FocalLength in µm by mistake
+    assert src == "exif_35mm" and f == pytest.approx(20 / 36 * 4000)
+    assert focal_prior_px(4000, 2250, "DJI", "FC300S", 3610.0, None) == (None, "implausible")

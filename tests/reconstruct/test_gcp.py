@@ -433,4 +433,4 @@ def test_a_survey_with_east_and_north_swapped_is_refused(site, gcp_model):
     swapped = GcpSet(gcp.path, gcp.origin, tuple(ControlPoint(p.name, np.asarray(p.world_enu_m)[[1, 0, 2]],
                                                               p.observations) for p in gcp.points))
     geo = register_to_gcp(rec, swapped)
-    assert geo.method == "none" and "swapped axes" in geo.reason, geo.reason
+    assert geo.method == "none" and "upside down" in geo.reason, geo.reason

@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 
 import pytest
+from PIL import Image
 
 from sitelens.cli import main
 from sitelens.errors import FormatError, InputError
@@ -303,3 +304,18 @@ def test_a_disk_too_full_for_the_database_is_refused_before_colmap_runs(tmp_path
     with pytest.raises(InputError, match=rf"{tmp_path}: 1 MB free on its disk, a model of 4 photos needs about"):
         reconstruct(tmp_path / "p", tmp_path / "m", OPTS)
     assert not (tmp_path / "m").exists() and not list(tmp_path.glob(".m.*"))
+
+
+def test_the_walk_stays_in_the_photo_folder_and_keeps_the_plain_name_of_copies(tmp_path):
+    _photos(tmp_path / "p", FIRST[:3])
+    _photos(tmp_path / "sibling", FIRST[3:5])                    # beside the photo folder: not a photo of it
+    (tmp_path / "p" / "up").symlink_to(tmp_path)                 # a link to a folder holding it
+    shutil.copy(FIX / FIRST[0], tmp_path / "p" / f"{FIRST[0][:-4]} (1).jpg")
+    (tmp_path / "p" / "masks").mkdir()
+    Image.new("L", (640, 480), 255).save(tmp_path / "p" / "masks" / f"{FIRST[1]}.png")
+    scan = scan_photos(tmp_path / "p", mask_dir=tmp_path / "p" / "masks")
+    assert sorted(scan.files) == sorted(FIRST[:3])               # the plain name kept, no sibling, no mask
+    why = dict(scan.ignored)
+    assert why["up/"].startswith("a link to a folder holding") and why["masks/"] == "the --masks folder"
+    assert why[f"{FIRST[0][:-4]} (1).jpg"] == f"a copy of {FIRST[0]} (the same bytes)"
+    assert list(scan.mask_of) == [FIRST[1]]
