@@ -239,6 +239,17 @@ def refine_upright(T0: np.ndarray, src: np.ndarray, dst: np.ndarray, x_axes_mode
     return UprightFit(T, used, sigma_roll, sh, sv)
 
 
+def _upright_cost(T: np.ndarray, src: np.ndarray, dst: np.ndarray, x_axes: np.ndarray,
+                  sigma_h_m: float, sigma_v_m: float, sigma_roll_deg: float) -> float:
+    """``refine_upright``'s robust cost (soft-L1, scale 3σ) of T over all pairs and cameras at
+    the given weights: GPS residuals in σ_h / σ_v, horizon tilts in σ_roll."""
+    R = T[:3, :3] / np.cbrt(np.linalg.det(T[:3, :3]))
+    xs = x_axes / np.linalg.norm(x_axes, axis=1, keepdims=True)
+    r = np.r_[((src @ T[:3, :3].T + T[:3, 3] - dst) / [sigma_h_m, sigma_h_m, sigma_v_m]).ravel(),
+              (xs @ R.T)[:, 2] / np.radians(sigma_roll_deg)]
+    return float((2 * 9.0 * (np.sqrt(1 + r**2 / 9.0) - 1)).sum())
+
+
 def _mean_up_z(T: np.ndarray, up_model: np.ndarray) -> float:
     """Up component (ENU) of the cameras' mean up direction under T."""
     u = T[:3, :3] @ up_model
@@ -264,7 +275,7 @@ def _with_gravity(T: np.ndarray, inl: np.ndarray, src: np.ndarray, dst: np.ndarr
             starts.append(("levelled", T_l, inl_l))
         except ValueError:
             pass
-    best = None
+    found = []
     for label, T0, inl0 in starts:
         if inl0.sum() < 3:
             continue
@@ -272,14 +283,25 @@ def _with_gravity(T: np.ndarray, inl: np.ndarray, src: np.ndarray, dst: np.ndarr
         if up is None:
             continue
         inl_up = _residuals(up.enu_from_model, src, dst) < threshold_m
-        score = int(up.used.sum()) + int(inl_up.sum())
-        if best is None or score > best[0]:
-            best = (score, label, up, inl_up)
-    if best is not None:
-        _, label, up, inl_up = best
+        found.append((int(up.used.sum()) + int(inl_up.sum()), label, up, inl_up))
+    if found:
+        # most photos upright and GPS fixes within threshold; between refinements that tie, the
+        # one that fits better under common weights (each refinement weighs by its own σ's, so
+        # its own cost is no measure: on synthetic seed 1 the 7-DOF start stopped at σ_roll
+        # 1.58° with a higher common cost than the levelled start's 1.95°, and 0.22 % of the
+        # extent farther from the truth)
+        top = max(f[0] for f in found)
+        tied = [f for f in found if f[0] == top]
+        if len(tied) > 1:
+            sh, sv, sr = (float(np.mean([getattr(f[2], k) for f in tied]))
+                          for k in ("sigma_h_m", "sigma_v_m", "roll_sigma_deg"))
+            tied.sort(key=lambda f: _upright_cost(f[2].enu_from_model, src, dst, x_axes, sh, sv, sr))
+        _, label, up, inl_up = tied[0]
+        by_score = len(tied) == 1 and len(found) > 1
         notes.append(f"horizon of {int(up.used.sum())} upright photos held level (tilt σ {up.roll_sigma_deg:.2f}°); "
                      f"GPS weights σ_h {up.sigma_h_m:.2f} m, σ_v {up.sigma_v_m:.2f} m"
-                     + ("; started from the levelled fit (the 7-DOF fit left the photos tilted)"
+                     + (("; started from the levelled fit (the 7-DOF fit left the photos tilted)" if by_score else
+                         "; started from the levelled fit (it fits better than from the 7-DOF start)")
                         if label == "levelled" else ""))
         return up.enu_from_model, inl_up, "sim3_upright"
     notes.append("photos not held upright (horizons spread or tilted): no gravity prior")

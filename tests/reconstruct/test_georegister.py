@@ -94,3 +94,27 @@ def test_upright_prior_declined_for_rolled_photos():
     b = align_similarity(c, gps, threshold_m=10.0, x_axes_model=x)
     assert b.method == "sim3_ransac"
     assert any("no gravity prior" in n for n in b.notes)
+
+
+def test_refinements_that_tie_are_told_apart_by_their_cost_under_common_weights(monkeypatch):
+    """Each upright refinement weighs by its own σ's; two that keep as many photos and fixes
+    are compared under the same weights, and the better fit wins whichever start it came from
+    (the 7-DOF start used to win every tie: 0.22 % of the extent off on synthetic seed 1)."""
+    import sitelens.reconstruct.georegister as G
+
+    rng = np.random.default_rng(3)
+    src = rng.uniform(-30, 30, (30, 3))
+    src[:, 2] *= 0.1
+    dst = src + rng.normal(0, [1.5, 1.5, 2.5], src.shape)
+    x_axes = np.c_[np.cos(np.linspace(0, 6, 30)), np.sin(np.linspace(0, 6, 30)), np.zeros(30)]
+    good, bad = np.eye(4), np.eye(4)
+    bad[:3, :3] = Rotation.from_euler("x", 2.0, degrees=True).as_matrix()       # tilted by 2°
+    fits = iter([G.UprightFit(bad, np.ones(30, bool), 1.6, 1.5, 2.5),          # the 7-DOF start's
+                 G.UprightFit(good, np.ones(30, bool), 2.0, 1.5, 2.5)])        # the levelled start's
+    monkeypatch.setattr(G, "refine_upright", lambda *a, **k: next(fits))
+    notes: list[str] = []
+    T, _, method = G._with_gravity(np.eye(4), np.ones(30, bool), src, dst, x_axes, np.array([0, 0, 1.0]),
+                                   15.0, np.random.default_rng(0), notes)
+    assert method == "sim3_upright" and np.allclose(T, good), notes
+    assert "it fits better than from the 7-DOF start" in notes[0]
+    assert G._upright_cost(good, src, dst, x_axes, 1.5, 2.5, 1.8) < G._upright_cost(bad, src, dst, x_axes, 1.5, 2.5, 1.8)
