@@ -205,6 +205,7 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         known_sha1 = report.get("photo_sha1") if isinstance(report.get("photo_sha1"), dict) else {}
         sha1_registered = {d: n for n, d in known_sha1.items() if n in registered}
         n_images = 0                          # image files considered (not missing, not duplicates)
+        given_stems = {(Path(q).parent, Path(q).stem) for q in photos}
         for p in photos:
             p = Path(p)
             if not p.is_file():
@@ -231,8 +232,7 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
                 also = given.get(real) or given_sha1[digest]
                 not_added.append({"image": str(p), "reason": f"given twice (also as {also})", "skipped": True})
                 continue
-            if p.stem.endswith(sfm.MASK_TAG) and any(
-                    Path(q).parent == p.parent and Path(q).stem == p.stem[:-len(sfm.MASK_TAG)] for q in photos):
+            if sfm.is_odm_mask(p, given_stems):
                 not_added.append({"image": str(p), "reason": "a mask (OpenDroneMap's NAME_mask.EXT) of a photo "
                                                             "given with it", "skipped": True})
                 continue
@@ -242,8 +242,8 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
             except FormatError as e:
                 not_added.append({"image": str(p), "reason": str(e).split(": ", 1)[-1]})
                 continue
-            mask = Path(mask_dir) / f"{p.name}.png" if mask_dir is not None else sfm.odm_mask_beside(p)
-            if mask is not None and mask.is_file():
+            mask = sfm.mask_file(p, p.name, mask_dir)
+            if mask is not None:
                 try:
                     masks[real] = sfm.check_mask(mask, m)
                 except InputError as e:          # names the mask file

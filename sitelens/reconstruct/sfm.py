@@ -125,6 +125,19 @@ def odm_mask_beside(photo: Path) -> Path | None:
     return None
 
 
+def is_odm_mask(path: Path, stems: set[tuple[Path, str]]) -> bool:
+    """Whether ``path`` is ODM's mask (``NAME_mask.EXT``) of a photo among ``stems``
+    ((folder, stem) of the photos beside it): then it is no photo itself."""
+    return path.stem.endswith(MASK_TAG) and (path.parent, path.stem[:-len(MASK_TAG)]) in stems
+
+
+def mask_file(photo: Path, key: str, mask_dir: Path | None) -> Path | None:
+    """A photo's mask: ``mask_dir/KEY.png`` when a mask folder is given (KEY: the photo's path
+    under its folder, as COLMAP and OpenSfM name masks), else ODM's beside it; None without one."""
+    mask = Path(mask_dir) / f"{key}.png" if mask_dir is not None else odm_mask_beside(photo)
+    return mask if mask is not None and mask.is_file() else None
+
+
 def check_mask(mask: Path, meta: PhotoMeta) -> Path:
     """mask, when it is an image of its photo's size; InputError naming it otherwise (COLMAP
     would apply a mask of another size unscaled, silently losing features)."""
@@ -193,7 +206,6 @@ def scan_photos(root: Path, *, min_photos: int = 2, mask_dir: Path | None = None
     candidates, left_out = _walk(root, skip=mask_dir)
     ignored += left_out
     stems = {(x.parent, x.stem) for x in candidates if x.suffix.lower() in IMAGE_SUFFIXES}
-    beside: dict[str, Path] = {}             # photo file → its ODM mask
     digests: list[str] = []
     # of byte-identical copies the shortest name is the photo ("IMG_1.JPG", not "IMG_1 (1).JPG")
     digest_of = {p: file_sha1(p) for p in candidates if p.suffix.lower() in IMAGE_SUFFIXES}
@@ -205,7 +217,7 @@ def scan_photos(root: Path, *, min_photos: int = 2, mask_dir: Path | None = None
         if p.suffix.lower() not in IMAGE_SUFFIXES:
             ignored.append((rel, f"not an image file (suffix {p.suffix or 'none'})"))
             continue
-        if p.stem.endswith(MASK_TAG) and (p.parent, p.stem[:-len(MASK_TAG)]) in stems:
+        if is_odm_mask(p, stems):
             continue                          # a mask, found again below through its photo
         try:
             m = read_photo_meta(p.absolute())     # cameras.json names the file whatever the cwd
@@ -220,9 +232,6 @@ def scan_photos(root: Path, *, min_photos: int = 2, mask_dir: Path | None = None
         digests.append(digest)
         photos.append(m)
         names.append(rel)
-        odm = odm_mask_beside(p)
-        if odm is not None:
-            beside[rel] = odm
     files = list(names)
     # names without whitespace keep theirs; the others take the next free space-free name
     plain = {n for n in files if not any(c.isspace() for c in n)}
@@ -245,8 +254,8 @@ def scan_photos(root: Path, *, min_photos: int = 2, mask_dir: Path | None = None
         logger.warning("%d photos carry no EXIF (no focal prior, no GPS): %s", len(no_exif), ", ".join(no_exif[:5]))
     masks = []
     for f, n, m in zip(files, names, photos):
-        mask = Path(mask_dir) / f"{f}.png" if mask_dir is not None else beside.get(f)
-        if mask is not None and mask.is_file():
+        mask = mask_file(m.path, f, mask_dir)
+        if mask is not None:
             masks.append((n, check_mask(mask, m)))
     if mask_dir is not None and not masks:
         raise InputError(f"--masks {mask_dir}: no mask of any photo (the mask of {files[0]} is "
