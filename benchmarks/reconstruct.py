@@ -259,10 +259,33 @@ def _centre_errors(model: Path, truth: dict) -> dict:
             "centre_error_max_fraction_of_extent": float(err.max() / ext)}
 
 
+def _ml_known_sigma(c: np.ndarray, g: np.ndarray, x: np.ndarray, truth: dict):
+    """The Gaussian maximum-likelihood similarity of true centres c to GPS fixes g with the
+    horizon prior of the true x-axes x, knowing the true noise: σ_h, σ_v of the synthetic GPS
+    and the spread of the true horizon tilts (the statistically efficient fit; sitelens must
+    estimate those σ's from the residuals)."""
+    from scipy.optimize import least_squares
+
+    from sitelens.geo.similarity import umeyama
+    from sitelens.reconstruct.georegister import Alignment, _matrix_from, _params_from
+    w = 1 / np.array([truth["gps_sigma_m"], truth["gps_sigma_m"], truth["gps_sigma_v_m"]])
+    k = 1 / float(np.std(x[:, 2]))                   # x[:, 2] ≈ sin(tilt): the tilts' σ in radians
+
+    def res(p: np.ndarray) -> np.ndarray:
+        M = _matrix_from(p)
+        return np.r_[((c @ M[:3, :3].T + M[:3, 3] - g) * w).ravel(), k * (x @ (M[:3, :3] / np.exp(p[3])).T)[:, 2]]
+
+    T = _matrix_from(least_squares(res, _params_from(umeyama(c, g))).x)
+    return Alignment(enu_from_model=T, residuals_m=np.linalg.norm(c @ T[:3, :3].T + T[:3, 3] - g, axis=1),
+                     inliers=np.ones(len(c), bool), method="ml_known_sigma", notes=())
+
+
 def exact_sfm_floor(truth: dict) -> dict:
     """What GPS alignment gives when the SfM is exact: the true centres (and x-axes) aligned to
     the same noisy fixes. Mean centre error as a fraction of extent; the statistical limit of
-    GPS alignment for this draw of GPS noise (its mean alone cannot be removed by any fit)."""
+    GPS alignment for this draw of GPS noise (its mean alone cannot be removed by any fit);
+    ``ml_known_sigma_fraction``: the same with the maximum-likelihood fit that knows the true
+    noise σ's (``_ml_known_sigma``): what an optimal fit reaches on this draw."""
     from sitelens.reconstruct.georegister import align_similarity
     o = EnuOrigin(**truth["origin"])
     c = np.array([v["center_enu_m"] for v in truth["views"]])
@@ -273,6 +296,7 @@ def exact_sfm_floor(truth: dict) -> dict:
     for k, xa in (("similarity", None), ("upright", x)):
         a = align_similarity(c, g, threshold_m=15.0, x_axes_model=xa)
         out[f"{k}_fraction"] = float(np.linalg.norm(a.apply(c) - c, axis=1).mean() / ext)
+    out["ml_known_sigma_fraction"] = float(np.linalg.norm(_ml_known_sigma(c, g, x, truth).apply(c) - c, axis=1).mean() / ext)
     out["gps_noise_mean_m"] = float(np.linalg.norm((g - c).mean(0)))
     out["gps_noise_mean_fraction"] = out["gps_noise_mean_m"] / ext
     return out

@@ -41,9 +41,11 @@ def _raise_terminated(signum, frame) -> None:
 
 @contextmanager
 def sigterm_raises() -> Iterator[None]:
-    """Within: SIGTERM raises Terminated. Entered once pycolmap is loaded, since glog (through
-    pycolmap) puts its own handler in place, which dumps a stack and leaves the temp folder;
-    the handler before is put back after."""
+    """Within: SIGTERM raises Terminated, so that a run's temp folder goes as on Ctrl-C. pycolmap
+    is loaded first: glog (through pycolmap) puts its own handler in place when it loads, which
+    dumps a stack and leaves the temp folder. The handler before is put back after."""
+    import pycolmap  # noqa: F401  (glog's handler in place before ours)
+
     before = signal.signal(signal.SIGTERM, _raise_terminated)
     try:
         yield

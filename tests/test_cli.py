@@ -82,3 +82,26 @@ def test_bad_camera_file_is_refused_before_anything_is_written(tmp_path, drawing
                  "--camera", str(cam)]) == 2
     one_error_line(capsys, "camera.json")
     assert not (tmp_path / "s").exists()
+
+
+def test_sigterm_raises_terminated_within_and_puts_the_handler_back():
+    """Within ``sigterm_raises`` SIGTERM is an exception (the run's temp folder then goes as on
+    Ctrl-C), whatever pycolmap's glog installed when it loaded; after it, the handler before."""
+    import os
+    import signal
+    import time
+
+    from sitelens.cli import sigterm_raises
+    from sitelens.errors import Terminated
+
+    def before(signum, frame):
+        raise AssertionError("the handler from before ran inside the block")
+    old = signal.signal(signal.SIGTERM, before)
+    try:
+        with pytest.raises(Terminated):
+            with sigterm_raises():
+                os.kill(os.getpid(), signal.SIGTERM)
+                time.sleep(2)                     # the handler raises at once, within this
+        assert signal.getsignal(signal.SIGTERM) is before
+    finally:
+        signal.signal(signal.SIGTERM, old)

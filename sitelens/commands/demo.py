@@ -6,10 +6,12 @@ from pathlib import Path
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
+    from sitelens.cli import sigterm_raises
     from sitelens.demo import run_demo
 
-    report, ok = run_demo(Path(args.out), frames=args.frames, seed=args.seed, live=not args.no_live,
-                          extras=not args.no_extras)
+    with sigterm_raises():
+        report, ok = run_demo(Path(args.out), frames=args.frames, seed=args.seed, live=not args.no_live,
+                              extras=not args.no_extras)
     print(f"report: {report.resolve()}")
     return 0 if ok else 1
 

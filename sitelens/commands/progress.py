@@ -16,6 +16,7 @@ def _date(text: str) -> date:
 
 
 def _progress(args: argparse.Namespace) -> int:
+    from sitelens.cli import sigterm_raises
     from sitelens.errors import InputError
     from sitelens.progress.pipeline import run_progress
     from sitelens.progress.status import StatusOptions
@@ -27,10 +28,11 @@ def _progress(args: argparse.Namespace) -> int:
     if not args.max_range_m > 0:
         raise InputError(f"--max-range-m: must be > 0, got {args.max_range_m}")
     classes = tuple(c.strip() for c in args.classes.split(",") if c.strip()) if args.classes else None
-    res = run_progress(args.model, args.plan, out_dir=args.out, transform=args.transform, schedule=args.schedule,
-                       as_of=args.as_of, classes=classes, options=StatusOptions(tolerance_m=args.tolerance_m,
-                                                                                 max_range_m=args.max_range_m),
-                       overlays=args.overlays, refine=args.refine)
+    with sigterm_raises():
+        res = run_progress(args.model, args.plan, out_dir=args.out, transform=args.transform, schedule=args.schedule,
+                           as_of=args.as_of, classes=classes, options=StatusOptions(tolerance_m=args.tolerance_m,
+                                                                                     max_range_m=args.max_range_m),
+                           overlays=args.overlays, refine=args.refine)
     r = res.report
     if args.json:
         json.dump(r, sys.stdout, indent=1)

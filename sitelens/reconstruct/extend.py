@@ -151,7 +151,8 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
     (georeferenced models) is taken out again as a mis-registration. Masks as ``reconstruct``
     reads them: ``mask_dir/PHOTO.png`` (the photo's file name), else OpenDroneMap's
     ``NAME_mask.EXT`` beside it. Raises SiteError for a folder that is not a model and
-    InputError when no new photo is readable or mask_dir is not a folder.
+    InputError when no new photo is readable, or mask_dir is not a folder or holds no mask of any
+    new photo.
     """
     if neighbors < 1 or new_neighbors < 0:
         raise InputError(f"--neighbors must be ≥ 1 and --new-neighbors ≥ 0, got {neighbors} and {new_neighbors}")
@@ -205,6 +206,7 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         known_sha1 = report.get("photo_sha1") if isinstance(report.get("photo_sha1"), dict) else {}
         sha1_registered = {d: n for n, d in known_sha1.items() if n in registered}
         n_images = 0                          # image files considered (not missing, not duplicates)
+        any_mask = False                      # a mask found for some photo (readable or not)
         given_stems = {(Path(q).parent, Path(q).stem) for q in photos}
         for p in photos:
             p = Path(p)
@@ -243,6 +245,7 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
                 not_added.append({"image": str(p), "reason": str(e).split(": ", 1)[-1]})
                 continue
             mask = sfm.mask_file(p, p.name, mask_dir)
+            any_mask |= mask is not None
             if mask is not None:
                 try:
                     masks[real] = sfm.check_mask(mask, m)
@@ -256,6 +259,10 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         if not metas:
             raise InputError("add-photos: none of the new photos can be added: "
                              + "; ".join(f"{a['image']}: {a['reason']}" for a in not_added[:3]))
+        if mask_dir is not None and not any_mask:
+            first = next(iter(metas.values())).path.name
+            raise InputError(f"--masks {mask_dir}: no mask of any new photo (the mask of {first} is "
+                             f"{Path(mask_dir) / (first + '.png')})")
         for name, m in metas.items():
             dst = image_dir / name
             dst.parent.mkdir(parents=True, exist_ok=True)

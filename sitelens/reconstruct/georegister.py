@@ -15,6 +15,8 @@ import pycolmap
 
 from sitelens.geo.similarity import umeyama
 
+HUBER_SCALE = 3.0     # refine_upright: residuals (in σ) beyond which the loss grows linearly
+
 logger = logging.getLogger(__name__)
 
 
@@ -188,7 +190,11 @@ def refine_upright(T0: np.ndarray, src: np.ndarray, dst: np.ndarray, x_axes_mode
     component once in ENU. Jointly with the GPS pairs (src model points → dst ENU metres,
     inliers only), this least-squares fit minimises
     Σ |W (s R c_i + t − g_i)|² + Σ ((R x_j)_up / σ_roll)², with W = diag(1/σ_h, 1/σ_h, 1/σ_v)
-    and σ_h, σ_v, σ_roll estimated from the residuals (two rounds). Cameras tilted more than
+    and σ_h, σ_v, σ_roll estimated from the residuals (two rounds), each residual under a Huber
+    loss at ``HUBER_SCALE`` σ: least squares (the Gaussian maximum likelihood) within 3σ, and
+    only linear growth beyond. (Soft-L1 at 3σ, used before, down-weights residuals from 1σ
+    already: with exact SfM on the synthetic seeds 1/2/3 it left the centres 0.884 / 1.105 /
+    0.777 % of the extent off, Huber 0.879 / 1.040 / 0.751 %.) Cameras tilted more than
     ``max_roll_deg`` (portrait photos, deliberately rolled shots) are left out. Returns None when
     fewer than ``min_cameras`` look upright or their horizons spread more than
     ``max_roll_sigma_deg`` (no usable gravity cue): the 7-DOF fit then stands.
@@ -225,7 +231,7 @@ def refine_upright(T0: np.ndarray, src: np.ndarray, dst: np.ndarray, x_axes_mode
             R = M[:3, :3] / np.exp(p[3])
             return np.r_[((src @ M[:3, :3].T + M[:3, 3] - dst) * w).ravel(), k * (xs @ R.T)[:, 2]]
 
-        T = _matrix_from(least_squares(residuals, _params_from(T), loss="soft_l1", f_scale=3.0).x)
+        T = _matrix_from(least_squares(residuals, _params_from(T), loss="huber", f_scale=HUBER_SCALE).x)
         tilt = tilts_deg(T)
         used = np.abs(tilt) < max_roll_deg
         if used.sum() < min_cameras:
@@ -241,13 +247,14 @@ def refine_upright(T0: np.ndarray, src: np.ndarray, dst: np.ndarray, x_axes_mode
 
 def _upright_cost(T: np.ndarray, src: np.ndarray, dst: np.ndarray, x_axes: np.ndarray,
                   sigma_h_m: float, sigma_v_m: float, sigma_roll_deg: float) -> float:
-    """``refine_upright``'s robust cost (soft-L1, scale 3σ) of T over all pairs and cameras at
-    the given weights: GPS residuals in σ_h / σ_v, horizon tilts in σ_roll."""
+    """``refine_upright``'s robust cost (Huber, ``HUBER_SCALE`` σ) of T over all pairs and
+    cameras at the given weights: GPS residuals in σ_h / σ_v, horizon tilts in σ_roll."""
     R = T[:3, :3] / np.cbrt(np.linalg.det(T[:3, :3]))
     xs = x_axes / np.linalg.norm(x_axes, axis=1, keepdims=True)
-    r = np.r_[((src @ T[:3, :3].T + T[:3, 3] - dst) / [sigma_h_m, sigma_h_m, sigma_v_m]).ravel(),
-              (xs @ R.T)[:, 2] / np.radians(sigma_roll_deg)]
-    return float((2 * 9.0 * (np.sqrt(1 + r**2 / 9.0) - 1)).sum())
+    r = np.abs(np.r_[((src @ T[:3, :3].T + T[:3, 3] - dst) / [sigma_h_m, sigma_h_m, sigma_v_m]).ravel(),
+                     (xs @ R.T)[:, 2] / np.radians(sigma_roll_deg)])
+    k = HUBER_SCALE
+    return float(np.where(r <= k, r**2, 2 * k * r - k**2).sum())
 
 
 def _mean_up_z(T: np.ndarray, up_model: np.ndarray) -> float:

@@ -375,8 +375,13 @@ def set_priors(db_path: Path, scan: PhotoScan, names: list[str], prior_origin: E
         # COLMAP wrote a WGS84 prior from its own reading of each photo's EXIF GPS; sitelens'
         # reading (which drops broken or implausible tags) decides: a fix it keeps becomes ENU
         # metres, one it drops becomes no prior (a prior COLMAP read differently would otherwise
-        # stay WGS84 beside the ENU ones, and the mapper refuses mixed coordinate systems)
+        # stay WGS84 beside the ENU ones, and the mapper refuses mixed coordinate systems), and a
+        # photo whose GPS only sitelens reads gets a prior of its own
         priors = [p for p in db.read_all_pose_priors() if p.corr_data_id.id in mine]
+        with_prior = {p.corr_data_id.id for p in priors}
+        for i, img in mine.items():
+            if i not in with_prior and scan.meta(img.name).has_gps:
+                priors.append(pycolmap.PosePrior(corr_data_id=img.data_id))
         metas = {p.corr_data_id.id: scan.meta(mine[p.corr_data_id.id].name) for p in priors}
         fixed = [p for p in priors if metas[p.corr_data_id.id].has_gps]
         if fixed:
@@ -399,7 +404,10 @@ def set_priors(db_path: Path, scan: PhotoScan, names: list[str], prior_origin: E
                 p.position_covariance = np.diag([sh**2, sh**2, sv**2])
             else:
                 p.position = np.full(3, np.nan)
-            db.update_pose_prior(p)
+            if p.corr_data_id.id in with_prior:
+                db.update_pose_prior(p)
+            else:
+                db.write_pose_prior(p)
         for cam_id in {i.camera_id for i in mine.values()}:
             cam = db.read_camera(cam_id)
             img = next(i for i in mine.values() if i.camera_id == cam_id)

@@ -118,3 +118,43 @@ def test_refinements_that_tie_are_told_apart_by_their_cost_under_common_weights(
     assert method == "sim3_upright" and np.allclose(T, good), notes
     assert "it fits better than from the 7-DOF start" in notes[0]
     assert G._upright_cost(good, src, dst, x_axes, 1.5, 2.5, 1.8) < G._upright_cost(bad, src, dst, x_axes, 1.5, 2.5, 1.8)
+
+
+def test_upright_refinement_is_least_squares_within_three_sigma_and_robust_beyond():
+    """Huber at 3σ: where every residual is within 3σ the refinement is the weighted least-squares
+    (Gaussian maximum-likelihood) fit at its own σ's, exactly (soft-L1 down-weighted residuals
+    from 1σ already); a fix 10σ off moves the fit far less than it would move least squares."""
+    from scipy.optimize import least_squares
+
+    import sitelens.reconstruct.georegister as G
+
+    rng = np.random.default_rng(7)
+    c, x = _ring(rng, roll_deg=2.0)
+    noise = np.clip(rng.normal(0, 1, c.shape), -1.5, 1.5) * [2.0, 2.0, 3.0]    # all well within 3σ
+    gps = c + noise
+    fit = G.refine_upright(np.eye(4), c, gps, x)
+    assert fit is not None and fit.used.all()
+    def least_squares_fit(fixes, f, **kw):
+        """The plain weighted least-squares fit of c to fixes at f's σ's, and its residuals (in σ)."""
+        w = 1 / np.array([f.sigma_h_m, f.sigma_h_m, f.sigma_v_m])
+        k = 1 / np.radians(f.roll_sigma_deg)
+
+        def res(p):
+            M = G._matrix_from(p)
+            return np.r_[((c @ M[:3, :3].T + M[:3, 3] - fixes) * w).ravel(), k * (x @ (M[:3, :3] / np.exp(p[3])).T)[:, 2]]
+        return G._matrix_from(least_squares(res, G._params_from(f.enu_from_model), **kw).x), res
+
+    ls, res = least_squares_fit(gps, fit, xtol=1e-12, ftol=1e-12)
+    assert np.abs(res(G._params_from(fit.enu_from_model))).max() < G.HUBER_SCALE
+    assert np.abs(ls[:3, 3] - fit.enu_from_model[:3, 3]).max() < 1e-3          # metres
+    assert np.abs(ls[:3, :3] - fit.enu_from_model[:3, :3]).max() < 1e-5
+
+    bad = gps.copy()
+    bad[0] += [20.0, 0, 0]                                                       # 10σ east
+    moved = G.refine_upright(np.eye(4), c, bad, x)
+    ls_bad, _ = least_squares_fit(bad, moved)                  # the same fixes, the same σ's
+
+    def shift(T):
+        return np.linalg.norm(c @ T[:3, :3].T + T[:3, 3] - (c @ fit.enu_from_model[:3, :3].T + fit.enu_from_model[:3, 3]),
+                              axis=1).mean()
+    assert shift(moved.enu_from_model) < 0.6 * shift(ls_bad)

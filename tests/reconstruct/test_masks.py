@@ -120,3 +120,18 @@ def test_add_photos_uses_the_new_photos_masks(odm_model, tmp_path):
     assert reasons["11_mask.png"].startswith("a mask")
     assert _keypoints_x(m, "11.jpg").max() < w / 2
     assert json.loads((m / "report.json").read_text())["images_total"] == 6 + 2   # the mask is no photo
+
+
+def test_add_photos_refuses_a_masks_folder_without_a_mask_of_any_new_photo(odm_model, tmp_path):
+    """As reconstruct does: a --masks folder that holds no mask of any new photo is a mistake
+    (the wrong folder, or masks named otherwise), said before anything is extracted; the model
+    stays as it was."""
+    root, _, _ = odm_model
+    m = tmp_path / "model"
+    shutil.copytree(root / "model", m, symlinks=True)
+    before = (m / "report.json").read_text()
+    (tmp_path / "masks").mkdir()
+    (tmp_path / "masks" / "11.png").write_bytes(b"")       # a mask named without the suffix: not 11.jpg's
+    with pytest.raises(InputError, match=r"--masks .*masks: no mask of any new photo \(the mask of 11\.jpg is .*11\.jpg\.png\)"):
+        add_photos(m, [FIX / "11.jpg"], mask_dir=tmp_path / "masks")
+    assert (m / "report.json").read_text() == before and not list(tmp_path.glob(".model.*"))

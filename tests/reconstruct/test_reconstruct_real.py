@@ -345,6 +345,42 @@ def test_a_photo_whose_gps_only_colmap_reads_holds_no_prior(tmp_path):
     assert rep["images_registered"] >= 5 and rep["georegistration"]["method"] == "gps"
 
 
+def test_a_photo_whose_gps_only_sitelens_reads_gets_a_prior(tmp_path):
+    """Priors follow sitelens' reading of the GPS: where COLMAP wrote none (here all are
+    cleared, as for a tag only sitelens parses), each photo with a fix gets an ENU prior of its
+    own, at its fix, with its σ's; a photo without a fix gets none."""
+    import piexif
+
+    from sitelens.reconstruct import sfm
+
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    for n in FIRST[:3]:
+        shutil.copy(FIX / n, photos / n)
+    e = piexif.load(str(photos / "07.jpg"))
+    e["GPS"] = {}
+    piexif.insert(piexif.dump(e), str(photos / "07.jpg"))
+    scan = sfm.scan_photos(photos)
+    db_path = tmp_path / "database.db"
+    sfm.extract(db_path, photos, scan, list(scan.names), dataclasses.replace(OPTS, max_num_features=200))
+    db = pycolmap.Database.open(str(db_path))
+    db.clear_pose_priors()
+    db.close()
+    origin = sfm.set_priors(db_path, scan, list(scan.names))
+    db = pycolmap.Database.open(str(db_path))
+    try:
+        names = {i.image_id: i.name for i in db.read_all_images()}
+        priors = {names[p.corr_data_id.id]: p for p in db.read_all_pose_priors()}
+    finally:
+        db.close()
+    assert sorted(priors) == ["05.jpg", "06.jpg"]
+    for n, p in priors.items():
+        m = scan.meta(n)
+        assert p.coordinate_system == pycolmap.PosePriorCoordinateSystem.CARTESIAN
+        assert np.allclose(p.position, origin.to_enu([[m.lat_deg, m.lon_deg, m.alt_m]])[0], atol=1e-6)
+        assert np.allclose(np.diag(p.position_covariance), np.square(np.repeat(sfm.gps_sigmas_m(m), [2, 1])))
+
+
 def test_cli_add_photos_exit_code_says_whether_any_was_added(model, tmp_path, capsys):
     root, _ = model
     m = tmp_path / "model"
