@@ -16,6 +16,9 @@ Sections (``--only`` picks some):
          and baseline direction against OpenSfM's reconstruction of them (reconstruction_example.json)
   synth  a synthetic site (``synth photos``): camera-centre error after GPS alignment and with
          control points, in metres and as a fraction of the scene extent
+  gps_limit  GPS alignment with exact SfM over 200 synthetic sites per view count (36, 48, 60):
+         sitelens' fit beside the maximum-likelihood fit that knows the true noise, mean and
+         share of sites over 1 % of the extent (what any GPS fit can reach at this GPS noise)
 
 Data: ``$SITELENS_DATA`` or the repository's sibling ``../shared/data``; sections whose data is
 missing are reported as skipped. Times are wall seconds on this machine (shared 2-core CPU).
@@ -336,6 +339,34 @@ def bench_synth(work: Path, views: int, width: int, height: int, seed: int) -> d
             "gps": gps, "gcp": gcp, "targets": {"gps_fraction": 0.01, "gcp_fraction": 0.002, "registered": 0.95}}
 
 
+def bench_gps_limit(n_seeds: int, views: tuple[int, ...], sigma_h_m: float = 2.0, sigma_v_m: float = 3.0) -> dict:
+    """How close GPS alignment can come at all: for ``n_seeds`` synthetic sites per view count,
+    drawn as ``synth photos`` draws them (``draw_site``, no rendering), the true cameras (exact
+    SfM) aligned to their noisy fixes by sitelens' fit and by the known-σ maximum-likelihood fit.
+    Mean centre error (% of extent) over the seeds, and the share of seeds above the 1 % target."""
+    from sitelens.reconstruct.georegister import align_similarity
+    from sitelens.synth.photos import draw_site
+    out: dict = {"seeds": n_seeds, "gps_sigma_m": sigma_h_m, "gps_sigma_v_m": sigma_v_m, "by_views": []}
+    for n in views:
+        fits: dict[str, list[float]] = {"sitelens": [], "ml_known_sigma": []}
+        for seed in range(1, n_seeds + 1):
+            site = draw_site(np.random.default_rng(seed), n, sigma_h_m, sigma_v_m)
+            c = np.array([ci for ci, _ in site.poses])
+            x = np.array([R[0] for _, R in site.poses])
+            g = c + site.gps_noise_m
+            a = align_similarity(c, g, threshold_m=15.0, x_axes_model=x)
+            ml = _ml_known_sigma(c, g, x, {"gps_sigma_m": sigma_h_m, "gps_sigma_v_m": sigma_v_m})
+            for k, al in (("sitelens", a), ("ml_known_sigma", ml)):
+                fits[k].append(100 * float(np.linalg.norm(al.apply(c) - c, axis=1).mean()) / site.extent_m)
+        row: dict = {"views": n}
+        for k, v in fits.items():
+            row[f"{k}_mean_pct"] = round(float(np.mean(v)), 3)
+            row[f"{k}_p90_pct"] = round(float(np.percentile(v, 90)), 3)
+            row[f"{k}_share_over_1pct"] = round(float(np.mean(np.array(v) > 1.0)), 3)
+        out["by_views"].append(row)
+    return out
+
+
 def _model_line(d: dict) -> str:
     """A real set's result in one line: registered, points, reprojection error, GPS residual, seconds."""
     gps = d.get("gps_residual_median_m")
@@ -347,8 +378,8 @@ def _model_line(d: dict) -> str:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--only", nargs="+", choices=["lund", "add", "add_synth", "drone", "berlin", "synth"],
-                    default=["lund", "add", "add_synth", "drone", "berlin", "synth"])
+    sections = ["lund", "add", "add_synth", "drone", "berlin", "synth", "gps_limit"]
+    ap.add_argument("--only", nargs="+", choices=sections, default=sections)
     ap.add_argument("--no-default", action="store_true", help="skip the pycolmap-defaults run (≈ 2 min)")
     ap.add_argument("--synth-views", type=int, default=36)
     ap.add_argument("--synth-size", type=int, nargs=2, default=[800, 600])
@@ -357,6 +388,7 @@ def main() -> int:
                     help="seeds of the synthetic accuracy runs (synth): figures per seed and their mean")
     ap.add_argument("--add-variants", action="store_true",
                     help="add: also time add-photos with fewer pairs (neighbors/new-neighbors 2/2 and 2/1)")
+    ap.add_argument("--gps-limit-seeds", type=int, default=200, help="gps_limit: synthetic sites per view count")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING, stream=sys.stderr)
@@ -384,6 +416,8 @@ def main() -> int:
             out["add_photos_synthetic"] = bench_add_synth(work, 60, 10, args.seed)
         if "synth" in args.only:
             out["synth"] = bench_synth_seeds(work, args.synth_views, *args.synth_size, args.synth_seeds)
+        if "gps_limit" in args.only:
+            out["gps_limit"] = bench_gps_limit(args.gps_limit_seeds, (36, 48, 60))
         out["peak_memory_mb"] = round(peak_memory_mb(), 1)
     finally:
         shutil.rmtree(work, ignore_errors=True)
@@ -450,6 +484,15 @@ def main() -> int:
             if m is not None:
                 print(f"synthetic {k}: mean over seeds {100 * m:.2f}% of extent, worst seed "
                       f"{100 * out['synth'][f'{k}_centre_error_fraction_worst_seed']:.2f}% (target {target}%)")
+    if "gps_limit" in out:
+        g = out["gps_limit"]
+        print(f"GPS alignment with exact SfM, {g['seeds']} synthetic sites per row (GPS sigma {g['gps_sigma_m']} m "
+              f"horizontal, {g['gps_sigma_v_m']} m vertical): mean / p90 centre error, share of sites over 1%")
+        for r in g["by_views"]:
+            print(f"  {r['views']} views: sitelens {r['sitelens_mean_pct']:.2f}% / {r['sitelens_p90_pct']:.2f}% / "
+                  f"{100 * r['sitelens_share_over_1pct']:.0f}%; known-sigma maximum likelihood "
+                  f"{r['ml_known_sigma_mean_pct']:.2f}% / {r['ml_known_sigma_p90_pct']:.2f}% / "
+                  f"{100 * r['ml_known_sigma_share_over_1pct']:.0f}%")
     print(f"peak memory {out['peak_memory_mb']:.0f} MiB")
     return 0
 

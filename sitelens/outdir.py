@@ -55,7 +55,8 @@ def work_dir(final: Path, tag: str = "tmp") -> Path:
     """A temp folder beside ``final`` to build it in (``.NAME.TAG-PID-XXXX``), after tidying what
     runs that were killed (SIGTERM, SIGKILL, power loss) left beside it: their temp folders are
     removed, and a previous folder a swap left hidden (``.NAME.old-PID-XXXX``, ``final`` gone) is
-    put back. Only names of exactly that form whose process is gone are touched."""
+    put back. Only names of exactly that form whose process is gone are touched. InputError
+    naming ``final`` where no folder can be made beside it."""
     final = _through_link(final)
     final.parent.mkdir(parents=True, exist_ok=True)
     form = re.compile(rf"^\.{re.escape(final.name)}\.({re.escape(tag)}|old)-(\d+)-[^/]+$")
@@ -69,7 +70,10 @@ def work_dir(final: Path, tag: str = "tmp") -> Path:
         else:
             logger.info("removing %s, left by an interrupted run", old)
             shutil.rmtree(old, ignore_errors=True)
-    return Path(tempfile.mkdtemp(prefix=f".{final.name}.{tag}-{os.getpid()}-", dir=final.parent))
+    try:
+        return Path(tempfile.mkdtemp(prefix=f".{final.name}.{tag}-{os.getpid()}-", dir=final.parent))
+    except OSError as e:       # the message would name the temp folder, which the user never gave
+        raise InputError(f"{final}: cannot write a folder there ({e.strerror or e})") from None
 
 
 def _alive(pid: int) -> bool:

@@ -1,6 +1,7 @@
 """Photo metadata from EXIF: size, focal length prior, GPS fix, capture time.
 
-Read with exifread (tags) and Pillow (size, and a full decode to catch corrupt files).
+Read with exifread (tags), Pillow (size) and a full decode to catch corrupt files (libjpeg-turbo
+through simplejpeg for JPEGs, which reports damaged data that Pillow decodes without a word).
 Frames: GPS is WGS84 (degrees, metres above the ellipsoid/sea level as the camera writes it);
 the focal prior is in pixels of the stored image (max side convention, as COLMAP uses).
 """
@@ -8,6 +9,7 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 from dataclasses import dataclass
 from datetime import datetime
 from fractions import Fraction
@@ -21,6 +23,10 @@ from sitelens.errors import FormatError
 logger = logging.getLogger(__name__)
 
 IMAGE_SUFFIXES = frozenset({".jpg", ".jpeg", ".png", ".tif", ".tiff"})
+#: libjpeg's warnings about the data themselves (jerror.h: JWRN_HIT_MARKER, JWRN_MUST_RESYNC,
+#: JWRN_HUFF_BAD_CODE, JWRN_ARITH_BAD_CODE, JWRN_EXTRANEOUS_DATA, JWRN_JPEG_EOF)
+JPEG_DAMAGE_WARNINGS = ("Corrupt JPEG data", "Premature end of JPEG file")
+MAX_PADDING_BYTES = 16      # extraneous bytes before a marker still taken for a camera's padding
 
 #: Sensor width in millimetres of common site cameras (phones, drones), keyed by
 #: lower-case "make model". Used with EXIF FocalLength when FocalLengthIn35mmFilm is absent.
@@ -166,13 +172,41 @@ def focal_prior_px(width: int, height: int, make: str | None, model: str | None,
     return (None, "implausible") if found else (None, "none")
 
 
+def check_jpeg_data(path: Path, data: bytes) -> bool:
+    """Decode a JPEG's whole entropy-coded data with libjpeg-turbo (simplejpeg), stopping at its
+    first warning, which Pillow and OpenCV only print or ignore: FormatError for damaged data
+    (bytes lost or overwritten mid-stream: part of the picture is garbage; a truncated file).
+    A few extraneous bytes before a marker (up to ``MAX_PADDING_BYTES``: some cameras pad so)
+    keep the photo, with a warning; more mean that a scan decoded short of its data, as damage
+    in a progressive JPEG shows itself. Returns False where libjpeg-turbo cannot judge the file (a JPEG flavour it does not
+    decode to grey), True when the data are whole."""
+    import simplejpeg
+
+    try:
+        simplejpeg.decode_jpeg(data, colorspace="GRAY", min_factor=8, min_height=1, min_width=1, strict=True)
+    except ValueError as e:
+        msg = str(e)
+        if not msg.startswith(JPEG_DAMAGE_WARNINGS):
+            return False
+        extra = re.search(r"(\d+) extraneous bytes", msg)
+        if extra and int(extra.group(1)) <= MAX_PADDING_BYTES:
+            logger.warning("%s: %s (bytes between the JPEG's segments); the photo is used", path, msg)
+            return True
+        raise FormatError(f"{path}: corrupt JPEG ({msg}): part of the picture is lost") from None
+    return True
+
+
 def read_photo_meta(path: Path) -> PhotoMeta:
-    """Decode the image fully (a corrupt or truncated file raises FormatError) and read its EXIF."""
+    """Decode the image fully (a corrupt or truncated file raises FormatError: ``check_jpeg_data``
+    for JPEGs, Pillow for other files) and read its EXIF."""
     path = Path(path)
     try:
         with Image.open(path) as im:
-            im.load()
             width, height = im.size
+            if im.format not in ("JPEG", "MPO") or not check_jpeg_data(path, path.read_bytes()):
+                im.load()
+    except FormatError:
+        raise
     except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as e:
         raise FormatError(f"{path}: not a readable image ({e})") from e
     if min(width, height) < MIN_PHOTO_SIDE_PX or max(width, height) > MAX_PHOTO_ASPECT * min(width, height):

@@ -55,11 +55,13 @@ def open_model(model_dir: Path) -> tuple[dict, dict]:
 
 
 def _read_sparse(model_dir: Path, sparse: Path) -> pycolmap.Reconstruction:
-    """The COLMAP model in sparse/; FormatError (not a C++ exception) when it cannot be read."""
+    """The COLMAP model in sparse/ (of model_dir's working copy); FormatError naming model_dir
+    (not a C++ exception, nor the copy) when it cannot be read."""
     try:
         rec = pycolmap.Reconstruction(str(sparse))
     except (RuntimeError, ValueError, IndexError) as e:
-        raise FormatError(f"{model_dir}/sparse: not a readable COLMAP model ({e})") from None
+        why = str(e).replace(str(sparse.parent), str(model_dir))
+        raise FormatError(f"{model_dir}/sparse: not a readable COLMAP model ({why})") from None
     if rec.num_reg_images() == 0:
         raise FormatError(f"{model_dir}/sparse: the COLMAP model holds no registered photo")
     return rec

@@ -319,6 +319,32 @@ def control_points(renderer: SiteRenderer, quads: list[Quad]) -> list[np.ndarray
     return uniq
 
 
+@dataclass(frozen=True)
+class SiteDraw:
+    """What one seed of ``write_photo_site`` draws before rendering: the site's boxes and quads,
+    the camera poses ((centre ENU m, R_cam_from_world) each), the GPS error of each photo (ENU m,
+    (N, 3)) and the scene extent (m: diagonal of the bounding box of the structures and cameras)."""
+
+    boxes: list
+    quads: list
+    poses: list[tuple[np.ndarray, np.ndarray]]
+    gps_noise_m: np.ndarray
+    extent_m: float
+
+
+def draw_site(rng: np.random.Generator, n_views: int, gps_sigma_m: float, gps_sigma_v_m: float) -> SiteDraw:
+    """The site, camera poses and GPS errors ``write_photo_site`` renders, from ``rng`` (the
+    rest of its draws, the control points' pixel noise, follow from the same generator). Cheap:
+    GPS alignment can be studied over many seeds without rendering a photo."""
+    boxes = site_boxes(rng)
+    quads = site_quads(rng, boxes)
+    poses = camera_poses(n_views, rng)
+    noise = np.column_stack([rng.normal(0, gps_sigma_m, (n_views, 2)), rng.normal(0, gps_sigma_v_m, n_views)])
+    struct = np.concatenate([qd.corners for qd in quads[1:]])   # quads[0] is the ground
+    allp = np.concatenate([struct, np.array([c for c, _ in poses])])
+    return SiteDraw(boxes, quads, poses, noise, float(np.linalg.norm(allp.max(0) - allp.min(0))))
+
+
 def write_photo_site(out: Path, *, seed: int = 0, n_views: int = 36, width: int = 1024, height: int = 768,
                      gps_sigma_m: float = 2.0, gps_sigma_v_m: float | None = None, gcp_px_sigma: float = 0.5,
                      quality: int = 92) -> dict:
@@ -338,14 +364,13 @@ def write_photo_site(out: Path, *, seed: int = 0, n_views: int = 36, width: int 
     out = Path(out)
     check_out_dir(out, lambda d: (d / "truth.json").is_file() and (d / "images").is_dir(), "synthetic photo site")
     rng = np.random.default_rng(seed)
-    boxes = site_boxes(rng)
-    quads = site_quads(rng, boxes)
+    site = draw_site(rng, n_views, gps_sigma_m, sv)
+    boxes, quads, poses, noise, extent = site.boxes, site.quads, site.poses, site.gps_noise_m, site.extent_m
     renderer = SiteRenderer(quads, seed)
     f_px = FOCAL_OVER_WIDTH * width
     K = np.array([[f_px, 0, width / 2], [0, f_px, height / 2], [0, 0, 1.0]])
     focal_mm = f_px / width * SENSOR_WIDTH_MM
     origin = EnuOrigin(*ORIGIN)
-    poses = camera_poses(n_views, rng)
     out.parent.mkdir(parents=True, exist_ok=True)
     work = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
     try:
@@ -353,7 +378,6 @@ def write_photo_site(out: Path, *, seed: int = 0, n_views: int = 36, width: int 
         t0 = datetime(2026, 5, 4, 9, 0, 0)
         views = []
         centres = np.array([c for c, _ in poses])
-        noise = np.column_stack([rng.normal(0, gps_sigma_m, (n_views, 2)), rng.normal(0, sv, n_views)])
         gps_lla = origin.to_wgs84(centres + noise)
         true_lla = origin.to_wgs84(centres)
         for i, (c, R) in enumerate(tqdm(poses, desc="render photos", unit="view", disable=None)):
@@ -381,9 +405,6 @@ def write_photo_site(out: Path, *, seed: int = 0, n_views: int = 36, width: int 
                 obs.append({"image": v["image"], "px": (uv + rng.normal(0, gcp_px_sigma, 2)).tolist()})
             if len(obs) >= 3:
                 gcps.append({"name": f"GCP{k:02d}", "enu_m": X.tolist(), "observations": obs})
-        struct = np.concatenate([qd.corners for qd in quads[1:]])   # quads[0] is the ground
-        allp = np.concatenate([struct, centres])
-        extent = float(np.linalg.norm(allp.max(0) - allp.min(0)))
         truth = {"origin": origin.to_dict(), "frame": "enu", "width": width, "height": height, "K": K.tolist(),
                  "camera": {"model": "PINHOLE", "fx": f_px, "fy": f_px, "cx": width / 2, "cy": height / 2},
                  "scene_extent_m": extent, "scene_extent_definition":

@@ -121,3 +121,61 @@ def test_a_broken_sensor_table_focal_gives_way_to_the_35mm_tag():
     f, src = focal_prior_px(4000, 2250, "DJI", "FC300S", 3610.0, 20)     # FocalLength in µm by mistake
     assert src == "exif_35mm" and f == pytest.approx(20 / 36 * 4000)
     assert focal_prior_px(4000, 2250, "DJI", "FC300S", 3610.0, None) == (None, "implausible")
+
+
+def _segments_end(data: bytes) -> int:
+    """Offset of the first SOS marker (where the entropy-coded data begin)."""
+    return data.index(b"\xff\xda")
+
+
+def test_a_jpeg_damaged_mid_stream_is_refused_naming_it(tmp_path):
+    """Bytes overwritten in the entropy-coded data decode "fine" in Pillow (grey garbage for half
+    the rows); libjpeg-turbo's warning makes it an error naming the file."""
+    data = bytearray((FIX / "12.jpg").read_bytes())
+    mid = (_segments_end(data) + len(data)) // 2
+    data[mid:mid + 6000] = bytes(6000)
+    bad = tmp_path / "garbled.jpg"
+    bad.write_bytes(bytes(data))
+    with Image.open(bad) as im:
+        im.load()                                       # Pillow says nothing
+    with pytest.raises(FormatError, match=r"garbled\.jpg: corrupt JPEG \(Corrupt JPEG data: premature end of data segment\)"):
+        read_photo_meta(bad)
+
+
+def test_a_progressive_jpeg_damaged_mid_stream_is_refused(tmp_path):
+    """In a progressive JPEG the same damage shows as thousands of "extraneous bytes" before the
+    next scan: more than a camera's padding, so corrupt too."""
+    prog = tmp_path / "prog.jpg"
+    with Image.open(FIX / "12.jpg") as im:
+        im.save(prog, progressive=True, quality=90)
+    assert read_photo_meta(prog).width == 640
+    data = bytearray(prog.read_bytes())
+    mid = len(data) // 2
+    data[mid:mid + 3000] = bytes(3000)
+    prog.write_bytes(bytes(data))
+    with pytest.raises(FormatError, match=r"prog\.jpg: corrupt JPEG \(Corrupt JPEG data: \d{3,} extraneous bytes"):
+        read_photo_meta(prog)
+
+
+def test_a_jpeg_with_bytes_between_segments_is_kept_with_a_warning(tmp_path, caplog):
+    data = (FIX / "12.jpg").read_bytes()
+    at = data.index(b"\xff\xdb")                      # the first quantisation table: padding before it
+    padded = tmp_path / "padded.jpg"
+    padded.write_bytes(data[:at] + b"\x00\x00\x00" + data[at:])
+    with caplog.at_level("WARNING"):
+        m = read_photo_meta(padded)
+    assert (m.width, m.height) == (640, 480) and m.has_gps
+    assert "padded.jpg: Corrupt JPEG data: 3 extraneous bytes before marker 0xdb" in caplog.text
+
+
+def test_scan_lists_a_damaged_photo_with_its_reason(tmp_path):
+    from sitelens.reconstruct.sfm import scan_photos
+
+    for n in ("05.jpg", "06.jpg"):
+        (tmp_path / n).write_bytes((FIX / n).read_bytes())
+    data = bytearray((FIX / "07.jpg").read_bytes())
+    data[-3000:-2] = bytes(2998)
+    (tmp_path / "07.jpg").write_bytes(bytes(data))
+    scan = scan_photos(tmp_path)
+    assert scan.names == ("05.jpg", "06.jpg")
+    assert [(f, r.split(" (")[0]) for f, r in scan.rejected] == [("07.jpg", "corrupt JPEG")]

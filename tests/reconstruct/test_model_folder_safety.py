@@ -150,6 +150,19 @@ def test_a_corrupt_model_is_a_one_line_error(built, tmp_path, capsys):
     with pytest.raises(FormatError, match="sparse: not a readable COLMAP model"):
         add_photos(m2, [FIX / "11.jpg"])
     assert not [p for p in tmp_path.iterdir() if ".add-" in p.name]
+    m3 = _copy_model(built, tmp_path / "m3")
+    (m3 / "sparse" / "points3D.bin").unlink()
+    with pytest.raises(FormatError) as e:
+        add_photos(m3, [FIX / "11.jpg"])
+    assert f"{m3}/sparse: not a readable COLMAP model" in str(e.value) and ".add-" not in str(e.value)   # not the copy
+
+
+def test_an_output_folder_that_cannot_be_made_is_named_as_given(capsys):
+    """--out where no folder can be made: the error names --out, not the temp folder beside it."""
+    assert main(["reconstruct", str(FIX), "--out", "/proc/sitelens-model"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("sitelens: error: /proc/sitelens-model: cannot write a folder there"), err
+    assert ".sitelens-model." not in err[0]
 
 
 def test_new_model_folders_get_the_usual_permissions(built):

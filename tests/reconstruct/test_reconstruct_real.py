@@ -43,7 +43,7 @@ def test_registers_all_and_writes_outputs(model):
     assert r["images_registered"] == 6 and r["images_total"] == 7
     assert r["points"] > 50 and 0 < r["mean_reprojection_error_px"] < 1.5 and r["mean_track_length"] >= 2
     assert [u["image"] for u in r["unregistered"]] == ["broken.jpg"]
-    assert "readable" in r["unregistered"][0]["reason"]
+    assert r["unregistered"][0]["reason"].startswith("corrupt JPEG (Premature end of JPEG file)")   # truncated
     assert r["ignored_files"][0]["file"] == "README.txt"
     assert set(r["seconds_per_stage"]) >= {"extract", "match", "map", "georegister", "export"}
     g = r["georegistration"]
