@@ -18,7 +18,7 @@ Sections (``--only`` picks some):
          control points, in metres and as a fraction of the scene extent
   gps_limit  GPS alignment with exact SfM over 200 synthetic sites per view count (36, 48, 60):
          sitelens' fit beside the maximum-likelihood fit that knows the true noise, mean and
-         share of sites over 1 % of the extent (what any GPS fit can reach at this GPS noise)
+         share of sites over 1 % of the extent (what the statistically efficient fit reaches at this noise)
 
 Data: ``$SITELENS_DATA`` or the repository's sibling ``../shared/data``; sections whose data is
 missing are reported as skipped. Times are wall seconds on this machine (shared 2-core CPU).
@@ -265,8 +265,9 @@ def _centre_errors(model: Path, truth: dict) -> dict:
 def _ml_known_sigma(c: np.ndarray, g: np.ndarray, x: np.ndarray, truth: dict):
     """The Gaussian maximum-likelihood similarity of true centres c to GPS fixes g with the
     horizon prior of the true x-axes x, knowing the true noise: σ_h, σ_v of the synthetic GPS
-    and the spread of the true horizon tilts (the statistically efficient fit; sitelens must
-    estimate those σ's from the residuals)."""
+    and the spread of the true horizon tilts (Gaussian models of both; the synthetic tilts are
+    uniform within ±3°): the statistically efficient fit on average, where sitelens must
+    estimate those σ's from the residuals."""
     from scipy.optimize import least_squares
 
     from sitelens.geo.similarity import umeyama
@@ -288,7 +289,7 @@ def exact_sfm_floor(truth: dict) -> dict:
     the same noisy fixes. Mean centre error as a fraction of extent; the statistical limit of
     GPS alignment for this draw of GPS noise (its mean alone cannot be removed by any fit);
     ``ml_known_sigma_fraction``: the same with the maximum-likelihood fit that knows the true
-    noise σ's (``_ml_known_sigma``): what an optimal fit reaches on this draw."""
+    noise σ's (``_ml_known_sigma``): what the efficient fit gives on this draw."""
     from sitelens.reconstruct.georegister import align_similarity
     o = EnuOrigin(**truth["origin"])
     c = np.array([v["center_enu_m"] for v in truth["views"]])

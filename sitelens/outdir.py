@@ -57,8 +57,11 @@ def work_dir(final: Path, tag: str = "tmp") -> Path:
     removed, and a previous folder a swap left hidden (``.NAME.old-PID-XXXX``, ``final`` gone) is
     put back. Only names of exactly that form whose process is gone are touched. InputError
     naming ``final`` where no folder can be made beside it."""
-    final = _through_link(final)
-    final.parent.mkdir(parents=True, exist_ok=True)
+    given, final = Path(final), _through_link(final)
+    try:
+        final.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:       # named as given, not as the temp folder or the link's target
+        raise InputError(f"{given}: cannot write a folder there ({e.strerror or e})") from None
     form = re.compile(rf"^\.{re.escape(final.name)}\.({re.escape(tag)}|old)-(\d+)-[^/]+$")
     for old in sorted(final.parent.iterdir()):
         m = form.match(old.name)
@@ -73,7 +76,7 @@ def work_dir(final: Path, tag: str = "tmp") -> Path:
     try:
         return Path(tempfile.mkdtemp(prefix=f".{final.name}.{tag}-{os.getpid()}-", dir=final.parent))
     except OSError as e:       # the message would name the temp folder, which the user never gave
-        raise InputError(f"{final}: cannot write a folder there ({e.strerror or e})") from None
+        raise InputError(f"{given}: cannot write a folder there ({e.strerror or e})") from None
 
 
 def _alive(pid: int) -> bool:

@@ -23,9 +23,11 @@ from sitelens.errors import FormatError
 logger = logging.getLogger(__name__)
 
 IMAGE_SUFFIXES = frozenset({".jpg", ".jpeg", ".png", ".tif", ".tiff"})
-#: libjpeg's warnings about the data themselves (jerror.h: JWRN_HIT_MARKER, JWRN_MUST_RESYNC,
-#: JWRN_HUFF_BAD_CODE, JWRN_ARITH_BAD_CODE, JWRN_EXTRANEOUS_DATA, JWRN_JPEG_EOF)
-JPEG_DAMAGE_WARNINGS = ("Corrupt JPEG data", "Premature end of JPEG file")
+#: libjpeg's warnings about the picture's data (jerror.h: JWRN_HIT_MARKER, JWRN_MUST_RESYNC,
+#: JWRN_HUFF_BAD_CODE, JWRN_ARITH_BAD_CODE, JWRN_EXTRANEOUS_DATA, JWRN_JPEG_EOF); not, e.g.,
+#: JWRN_BOGUS_ICC ("Corrupt JPEG data: bad ICC marker"), whose pixels are whole
+JPEG_DAMAGE_WARNINGS = ("premature end of data segment", "instead of RST", "bad Huffman code",
+                        "bad arithmetic code", "extraneous bytes before marker", "Premature end of JPEG file")
 MAX_PADDING_BYTES = 16      # extraneous bytes before a marker still taken for a camera's padding
 
 #: Sensor width in millimetres of common site cameras (phones, drones), keyed by
@@ -172,28 +174,64 @@ def focal_prior_px(width: int, height: int, make: str | None, model: str | None,
     return (None, "implausible") if found else (None, "none")
 
 
+def _without_header_padding(data: bytes) -> bytes:
+    """data with any bytes between the header segments (SOI up to the first SOS) removed: the
+    padding some cameras write there. Unchanged where the header cannot be walked."""
+    if not data.startswith(b"\xff\xd8"):
+        return data
+    out, i = bytearray(data[:2]), 2
+    while i + 4 <= len(data):
+        j = data.find(b"\xff", i)
+        if j < 0:
+            return data
+        i = j
+        while i < len(data) and data[i] == 0xFF:      # fill bytes before a marker
+            i += 1
+        if i >= len(data):
+            return data
+        marker = data[i]
+        seg_len = int.from_bytes(data[i + 1:i + 3], "big")
+        if seg_len < 2:
+            return data
+        out += b"\xff" + data[i:i + 1 + seg_len]
+        i += 1 + seg_len
+        if marker == 0xDA:                            # start of scan: the rest is the picture
+            return bytes(out + data[i:])
+    return data
+
+
 def check_jpeg_data(path: Path, data: bytes) -> bool:
-    """Decode a JPEG's whole entropy-coded data with libjpeg-turbo (simplejpeg), stopping at its
-    first warning, which Pillow and OpenCV only print or ignore: FormatError for damaged data
+    """Decode a JPEG's entropy-coded data with libjpeg-turbo (simplejpeg), which stops at its
+    first warning, where Pillow and OpenCV only print or ignore it: FormatError for damaged data
     (bytes lost or overwritten mid-stream: part of the picture is garbage; a truncated file).
+
     A few extraneous bytes before a marker (up to ``MAX_PADDING_BYTES``: some cameras pad so)
-    keep the photo, with a warning; more mean that a scan decoded short of its data, as damage
-    in a progressive JPEG shows itself. Returns False where libjpeg-turbo cannot judge the file (a JPEG flavour it does not
-    decode to grey), True when the data are whole."""
+    are no damage: between header segments they are taken out and the data decoded again;
+    before the end-of-image marker the picture was whole. More are damage: a scan decoded short
+    of its data (bytes changed, inserted or zeroed mid-stream gave ≥ 78 extraneous bytes in all
+    230 trials on ten Lund photos). Returns False where libjpeg-turbo does not judge the file (a
+    JPEG flavour it does not decode to grey, a warning that is not about the data, a few
+    extraneous bytes between the scans of a progressive JPEG): Pillow's full decode decides
+    then. True when the data are whole."""
     import simplejpeg
 
-    try:
-        simplejpeg.decode_jpeg(data, colorspace="GRAY", min_factor=8, min_height=1, min_width=1, strict=True)
-    except ValueError as e:
-        msg = str(e)
-        if not msg.startswith(JPEG_DAMAGE_WARNINGS):
-            return False
-        extra = re.search(r"(\d+) extraneous bytes", msg)
-        if extra and int(extra.group(1)) <= MAX_PADDING_BYTES:
-            logger.warning("%s: %s (bytes between the JPEG's segments); the photo is used", path, msg)
+    for attempt in (data, _without_header_padding(data)):
+        try:
+            simplejpeg.decode_jpeg(attempt, colorspace="GRAY", min_factor=8, min_height=1, min_width=1, strict=True)
             return True
-        raise FormatError(f"{path}: corrupt JPEG ({msg}): part of the picture is lost") from None
-    return True
+        except ValueError as e:
+            msg = str(e)
+        if not any(w in msg for w in JPEG_DAMAGE_WARNINGS):
+            return False
+        extra = re.search(r"(\d+) extraneous bytes before marker 0x([0-9a-f]{2})", msg)
+        if not extra or int(extra.group(1)) > MAX_PADDING_BYTES:
+            raise FormatError(f"{path}: corrupt JPEG ({msg}): part of the picture is lost")
+        logger.warning("%s: %s (padding); the photo is used", path, msg)
+        if extra.group(2) == "d9":                    # the end-of-image marker: the picture was whole
+            return True
+        if attempt is not data:                       # padding between scans: Pillow decides
+            return False
+    return False
 
 
 def read_photo_meta(path: Path) -> PhotoMeta:
@@ -207,6 +245,8 @@ def read_photo_meta(path: Path) -> PhotoMeta:
                 im.load()
     except FormatError:
         raise
+    except Image.DecompressionBombError as e:
+        raise FormatError(f"{path}: too large a picture to read ({e})") from None
     except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as e:
         raise FormatError(f"{path}: not a readable image ({e})") from e
     if min(width, height) < MIN_PHOTO_SIDE_PX or max(width, height) > MAX_PHOTO_ASPECT * min(width, height):

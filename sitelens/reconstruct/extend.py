@@ -275,16 +275,18 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         db = pycolmap.Database.open(str(db_path))
         cam_of = {n: _camera_for(m, db) for n, m in metas.items()}
         db.close()
+        # GPS pose priors in the frame the model's own are in; a model without any gets one origin
+        # for all new photos (the first group's), kept for the next additions
+        og = report.get("pose_prior_origin") or georef.get("origin")
+        prior_origin = EnuOrigin(**og) if og else None
         for cam_id in set(cam_of.values()):
             group = [n for n, c in cam_of.items() if c == cam_id]
             mask_of = {n: masks[os.path.realpath(metas[n].path)] for n in group
                        if os.path.realpath(metas[n].path) in masks}
             scan = sfm.PhotoScan(image_dir, tuple(metas[n] for n in group), tuple(group), (), (), tuple(group),
                                  tuple(mask_of.items()))
-            og = report.get("pose_prior_origin") or georef.get("origin")
-            prior_origin = EnuOrigin(**og) if og else None
             if cam_id is None:
-                sfm.extract(db_path, image_dir, scan, group, opts, prior_origin=prior_origin)
+                prior_origin = sfm.extract(db_path, image_dir, scan, group, opts, prior_origin=prior_origin) or prior_origin
             else:
                 ro = pycolmap.ImageReaderOptions()
                 ro.existing_camera_id = cam_id
@@ -299,7 +301,9 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
                     pycolmap.extract_features(db_path, image_dir, image_names=group,
                                               camera_mode=pycolmap.CameraMode.SINGLE, reader_options=ro,
                                               extraction_options=eo)
-                sfm.set_priors(db_path, scan, group, prior_origin)
+                prior_origin = sfm.set_priors(db_path, scan, group, prior_origin) or prior_origin
+        if prior_origin is not None and not og:
+            report["pose_prior_origin"] = prior_origin.to_dict()
         stages.done()
 
         stages.start("match")

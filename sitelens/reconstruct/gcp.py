@@ -50,7 +50,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -427,7 +427,10 @@ class GcpAdjustment:
     position in its kept observations; n_observations: control point → kept observations;
     rejected: observations left out (error > max_reproj_px, or behind the camera);
     tie_reproj_{before,after}_px: mean reprojection error of the tie points (px; after is None
-    when the adjustment did not run); ba_report: Ceres' one-line report; seconds: wall time.
+    when the adjustment did not run); ba_report: Ceres' one-line report; seconds: wall time;
+    left_out: control point → why it is not in the adjustment (seen in one photo only, or in
+    none within max_reproj_px); its similarity residual stays in the georegistration's
+    ``per_item_residual_similarity_m``.
     """
 
     reconstruction: pycolmap.Reconstruction | None
@@ -444,6 +447,7 @@ class GcpAdjustment:
     tie_reproj_after_px: float | None
     ba_report: str = ""
     seconds: float = 0.0
+    left_out: dict[str, str] = field(default_factory=dict)
 
     @property
     def residual_median_before_m(self) -> float:
@@ -468,7 +472,8 @@ class GcpAdjustment:
                 "rejected": [o.to_dict() for o in self.rejected],
                 "tie_reproj_before_px": _or_none(self.tie_reproj_before_px),
                 "tie_reproj_after_px": _or_none(self.tie_reproj_after_px),
-                "per_point": per, "ba_report": self.ba_report, "seconds": round(self.seconds, 3)}
+                "per_point": per, "left_out": dict(self.left_out), "ba_report": self.ba_report,
+                "seconds": round(self.seconds, 3)}
 
 
 def _median(d: dict[str, float]) -> float:
@@ -604,17 +609,19 @@ def adjust_to_gcps(rec: pycolmap.Reconstruction, gcp: GcpSet, geo: GeoRegistrati
     t0 = time.perf_counter()
     if geo.method != "gcp" or geo.alignment is None:
         raise InputError(f"{gcp.path}: the model is not aligned to the control points (method {geo.method!r})")
-    points, rejected, single = [], [], []
+    points, rejected, left_out = [], [], {}
     for p in inlier_points(gcp, geo):
         kept, rej = select_observations(rec, p, max_reproj_px)
         rejected += rej
         if len(kept.observations) >= 2:
             points.append(kept)
         elif kept.observations:      # COLMAP's bundle adjustment takes no point seen once, constant or not
-            single.append(kept.name)
-    if single:
-        logger.info("%s: control points seen in one photo only, not in the bundle adjustment: %s",
-                    gcp.path, ", ".join(single))
+            left_out[kept.name] = "seen in one photo only (the bundle adjustment takes no point seen once)"
+        else:
+            left_out[kept.name] = f"no observation within {max_reproj_px:.0f} px after the similarity"
+    if left_out:
+        logger.info("%s: control points not in the bundle adjustment: %s", gcp.path,
+                    "; ".join(f"{n}: {why}" for n, why in left_out.items()))
     if rejected:
         logger.warning("%s: %d control-point observations reproject > %.0f px after the similarity, left out: %s",
                        gcp.path, len(rejected), max_reproj_px,
@@ -624,7 +631,7 @@ def adjust_to_gcps(rec: pycolmap.Reconstruction, gcp: GcpSet, geo: GeoRegistrati
     before = _residuals_m(rec, points)
     result = dict(residual_before_m=before, reproj_before_px={p.name: _mean_reproj_px(rec, p) for p in points},
                   n_observations={p.name: len(p.observations) for p in points}, rejected=tuple(rejected),
-                  max_reproj_px=max_reproj_px, tie_reproj_before_px=tie_before)
+                  max_reproj_px=max_reproj_px, tie_reproj_before_px=tie_before, left_out=left_out)
     n_seen = len(points)
     if n_seen < min_points:
         return _not_used(f"only {n_seen} control points keep 2 observations within {max_reproj_px} px "

@@ -179,3 +179,51 @@ def test_scan_lists_a_damaged_photo_with_its_reason(tmp_path):
     scan = scan_photos(tmp_path)
     assert scan.names == ("05.jpg", "06.jpg")
     assert [(f, r.split(" (")[0]) for f, r in scan.rejected] == [("07.jpg", "corrupt JPEG")]
+
+
+def _with_header_padding(data: bytes, n: int = 3) -> bytes:
+    at = data.index(b"\xff\xdb")                   # before the first quantisation table
+    return data[:at] + bytes(n) + data[at:]
+
+
+def test_padding_in_the_header_does_not_stop_the_check_of_the_picture(tmp_path):
+    """libjpeg-turbo stops at its first warning: a camera's padding between header segments
+    came first and hid damage (or a cut) further on. The padding is taken out and the picture
+    checked again."""
+    data = _with_header_padding((FIX / "12.jpg").read_bytes())
+    cut = tmp_path / "padded_cut.jpg"
+    cut.write_bytes(data[:len(data) // 2])
+    with pytest.raises(FormatError, match=r"padded_cut\.jpg: corrupt JPEG \(Premature end of JPEG file\)"):
+        read_photo_meta(cut)
+    garbled = bytearray(data)
+    mid = (_segments_end(data) + len(data)) // 2
+    garbled[mid:mid + 6000] = bytes(6000)
+    (tmp_path / "padded_garbled.jpg").write_bytes(bytes(garbled))
+    with pytest.raises(FormatError, match=r"padded_garbled\.jpg: corrupt JPEG"):
+        read_photo_meta(tmp_path / "padded_garbled.jpg")
+
+
+def test_a_few_bytes_before_the_end_marker_and_a_bad_icc_marker_keep_the_photo(tmp_path):
+    """Padding before EOI (the picture was whole) and a broken ICC profile segment (a warning
+    about colour metadata, not the pixels) are no damage."""
+    data = (FIX / "12.jpg").read_bytes()
+    (tmp_path / "eoi.jpg").write_bytes(data[:-2] + bytes(2) + data[-2:])
+    icc = b"ICC_PROFILE\x00" + bytes([2, 1]) + b"x" * 20             # chunk 2 of 1: bogus
+    app2 = b"\xff\xe2" + (len(icc) + 2).to_bytes(2, "big") + icc
+    (tmp_path / "icc.jpg").write_bytes(data[:2] + app2 + data[2:])
+    import simplejpeg
+    with pytest.raises(ValueError, match="bad ICC marker"):
+        simplejpeg.decode_jpeg((tmp_path / "icc.jpg").read_bytes(), colorspace="GRAY", strict=True)
+    assert read_photo_meta(tmp_path / "eoi.jpg").width == 640
+    assert read_photo_meta(tmp_path / "icc.jpg").width == 640
+
+
+def test_a_picture_too_large_to_read_is_a_format_error(tmp_path):
+    """Pillow refuses pictures over ~179 MP with DecompressionBombError, which is no OSError:
+    it escaped as a traceback."""
+    data = bytearray((FIX / "12.jpg").read_bytes())
+    sof = data.index(b"\xff\xc0")
+    data[sof + 5:sof + 9] = (14000).to_bytes(2, "big") * 2        # height, width: 196 MP
+    (tmp_path / "huge.jpg").write_bytes(bytes(data))
+    with pytest.raises(FormatError, match=r"huge\.jpg: too large a picture to read"):
+        read_photo_meta(tmp_path / "huge.jpg")

@@ -407,6 +407,8 @@ def test_a_control_point_left_with_one_observation_stays_out_of_the_adjustment(s
     assert [(o.point, o.image) for o in adj.rejected] == [(p.name, seen[1])]
     assert adj.used, adj.reason
     assert p.name not in adj.reproj_after_px and len(adj.reproj_after_px) >= 3
+    assert adj.to_dict()["left_out"] == {p.name: "seen in one photo only (the bundle adjustment takes no point "
+                                                 "seen once)"}                        # listed, not dropped
 
 
 def test_control_points_surveyed_at_one_spot_are_refused(site, gcp_model):

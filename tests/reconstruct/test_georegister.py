@@ -122,8 +122,10 @@ def test_refinements_that_tie_are_told_apart_by_their_cost_under_common_weights(
 
 def test_upright_refinement_is_least_squares_within_three_sigma_and_robust_beyond():
     """Huber at 3σ: where every residual is within 3σ the refinement is the weighted least-squares
-    (Gaussian maximum-likelihood) fit at its own σ's, exactly (soft-L1 down-weighted residuals
-    from 1σ already); a fix 10σ off moves the fit far less than it would move least squares."""
+    (Gaussian maximum-likelihood) fit (to a millimetre here; the σ's it reports are re-estimated
+    after its last solve; soft-L1, which down-weights residuals from 1σ already, is 14 mm off);
+    a fix 20 m off (about 7σ once σ_h grows with it) moves the fit far less than it would move
+    least squares."""
     from scipy.optimize import least_squares
 
     import sitelens.reconstruct.georegister as G
@@ -147,10 +149,10 @@ def test_upright_refinement_is_least_squares_within_three_sigma_and_robust_beyon
     ls, res = least_squares_fit(gps, fit, xtol=1e-12, ftol=1e-12)
     assert np.abs(res(G._params_from(fit.enu_from_model))).max() < G.HUBER_SCALE
     assert np.abs(ls[:3, 3] - fit.enu_from_model[:3, 3]).max() < 1e-3          # metres
-    assert np.abs(ls[:3, :3] - fit.enu_from_model[:3, :3]).max() < 1e-5
+    assert np.abs(ls[:3, :3] - fit.enu_from_model[:3, :3]).max() < 1e-3
 
     bad = gps.copy()
-    bad[0] += [20.0, 0, 0]                                                       # 10σ east
+    bad[0] += [20.0, 0, 0]                                                       # 20 m east
     moved = G.refine_upright(np.eye(4), c, bad, x)
     ls_bad, _ = least_squares_fit(bad, moved)                  # the same fixes, the same σ's
 

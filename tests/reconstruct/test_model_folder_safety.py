@@ -163,6 +163,9 @@ def test_an_output_folder_that_cannot_be_made_is_named_as_given(capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("sitelens: error: /proc/sitelens-model: cannot write a folder there"), err
     assert ".sitelens-model." not in err[0]
+    assert main(["reconstruct", str(FIX), "--out", "/proc/sitelens-no/model"]) == 2     # its parent cannot be made
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("sitelens: error: /proc/sitelens-no/model: cannot write a folder there"), err
 
 
 def test_new_model_folders_get_the_usual_permissions(built):

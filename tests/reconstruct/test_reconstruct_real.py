@@ -381,6 +381,47 @@ def test_a_photo_whose_gps_only_sitelens_reads_gets_a_prior(tmp_path):
         assert np.allclose(np.diag(p.position_covariance), np.square(np.repeat(sfm.gps_sigmas_m(m), [2, 1])))
 
 
+def test_new_photos_of_two_cameras_get_priors_in_one_frame_in_a_model_without_gps(tmp_path):
+    """A model whose photos carry no GPS has no prior origin: new photos of two cameras (two
+    extraction groups) used to get an origin each, every group's priors around its own median.
+    Now they share one (kept in report.json for the next additions), so the priors lie as far
+    apart as the photos' fixes."""
+    import piexif
+    from PIL import Image
+
+    from sitelens.reconstruct.georegister import EnuOrigin
+
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    for n in FIRST:
+        e = piexif.load(str(FIX / n))
+        e["GPS"] = {}
+        piexif.insert(piexif.dump(e), (FIX / n).read_bytes(), str(photos / n))
+    model = tmp_path / "model"
+    reconstruct(photos, model, OPTS)
+    new = tmp_path / "new"
+    new.mkdir()
+    shutil.copy(FIX / "11.jpg", new / "11.jpg")
+    with Image.open(FIX / "12.jpg") as im:                 # another size: another camera
+        im.resize((600, 450)).save(new / "12.jpg", quality=95, exif=im.info["exif"])
+    add_photos(model, [new / "11.jpg", new / "12.jpg"])
+    db = pycolmap.Database.open(str(model / "database.db"))
+    try:
+        names = {i.image_id: i.name for i in db.read_all_images()}
+        prior = {names[p.corr_data_id.id]: np.asarray(p.position) for p in db.read_all_pose_priors() if p.has_position()}
+    finally:
+        db.close()
+    assert sorted(prior) == ["11.jpg", "12.jpg"]
+    from sitelens.io.exif import read_photo_meta
+    fix = {n: (lambda m: [m.lat_deg, m.lon_deg, m.alt_m])(read_photo_meta(new / n)) for n in prior}
+    enu = EnuOrigin(*fix["11.jpg"]).to_enu(np.array([fix["11.jpg"], fix["12.jpg"]]))
+    apart = float(np.linalg.norm(enu[1] - enu[0]))
+    assert apart > 1.0 and np.linalg.norm(prior["11.jpg"] - prior["12.jpg"]) == pytest.approx(apart, abs=0.01)
+    origin = EnuOrigin(**json.loads((model / "report.json").read_text())["pose_prior_origin"])
+    for n in prior:
+        assert np.allclose(prior[n], origin.to_enu([fix[n]])[0], atol=1e-6)
+
+
 def test_cli_add_photos_exit_code_says_whether_any_was_added(model, tmp_path, capsys):
     root, _ = model
     m = tmp_path / "model"
