@@ -127,8 +127,11 @@ def test_names_with_spaces_are_added_under_a_model_name(built, tmp_path):
 
 def test_old_photos_keep_their_entries_when_their_files_moved(tmp_path):
     photos = _photos(tmp_path / "photos")
-    reconstruct(photos, tmp_path / "model", OPTS)
+    # one thread: the same (georeferenced) model every run; with two, the 6-photo model came out
+    # unregistered to GPS once under a loaded machine and 11.jpg was not added
+    reconstruct(photos, tmp_path / "model", SfmOptions(max_num_features=2500, max_image_size=640, seed=1, num_threads=1))
     before = {e["image"]: e for e in json.loads((tmp_path / "model" / "cameras.json").read_text())["images"]}
+    assert {e["frame"] for e in before.values()} == {"enu"}
     photos.rename(tmp_path / "moved")
     add_photos(tmp_path / "model", [FIX / "11.jpg"])
     after = {e["image"]: e for e in json.loads((tmp_path / "model" / "cameras.json").read_text())["images"]}
