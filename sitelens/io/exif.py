@@ -215,7 +215,8 @@ def check_jpeg_data(path: Path, data: bytes) -> bool:
     then. True when the data are whole."""
     import simplejpeg
 
-    for attempt in (data, _without_header_padding(data)):
+    attempt, stripped = data, False
+    while True:
         try:
             simplejpeg.decode_jpeg(attempt, colorspace="GRAY", min_factor=8, min_height=1, min_width=1, strict=True)
             return True
@@ -226,12 +227,14 @@ def check_jpeg_data(path: Path, data: bytes) -> bool:
         extra = re.search(r"(\d+) extraneous bytes before marker 0x([0-9a-f]{2})", msg)
         if not extra or int(extra.group(1)) > MAX_PADDING_BYTES:
             raise FormatError(f"{path}: corrupt JPEG ({msg}): part of the picture is lost")
-        logger.warning("%s: %s (padding); the photo is used", path, msg)
+        if not stripped:
+            logger.warning("%s: %s (padding); the photo is used", path, msg)
         if extra.group(2) == "d9":                    # the end-of-image marker: the picture was whole
             return True
-        if attempt is not data:                       # padding between scans: Pillow decides
+        without = _without_header_padding(attempt)
+        if stripped or without == attempt:            # padding between scans: Pillow decides
             return False
-    return False
+        attempt, stripped = without, True
 
 
 def read_photo_meta(path: Path) -> PhotoMeta:
