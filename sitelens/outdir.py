@@ -6,17 +6,22 @@ left; ``replace_dir`` swaps the finished folder in. Ctrl-C and SIGTERM (``cli.si
 become exceptions where Python next runs (pycolmap looks for them between photos and pairs:
 within a second or two), so the temp folder goes with them; after SIGKILL or a power loss the
 next run into the same place tidies up. A symlinked output folder is written through: the
-link stays and its target is replaced.
+link stays and its target is replaced. ``writes_folder`` / ``folder_lock``: one run at a time
+writes a folder; a second is refused at once.
 """
 from __future__ import annotations
 
+import fcntl
+import functools
+import inspect
 import logging
 import os
 import re
 import shutil
 import tempfile
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 from sitelens.errors import InputError
@@ -79,6 +84,60 @@ def work_dir(final: Path, tag: str = "tmp") -> Path:
         raise InputError(f"{given}: cannot write a folder there ({e.strerror or e})") from None
 
 
+@contextmanager
+def folder_lock(final: Path) -> Iterator[None]:
+    """Within: this process alone writes ``final`` (an flock on ``.NAME.lock`` beside it, removed
+    after). InputError at once when another run holds it: two runs into one model would each
+    swap in their own copy, and the first one's photos would be lost. Where final's parent does
+    not exist yet there is nothing to lock."""
+    given = Path(final)
+    final = _through_link(given.resolve() if given.name in ("", ".", "..") else given)
+    if not final.parent.is_dir():         # nothing there to write over yet (or to lock beside)
+        yield
+        return
+    path = final.parent / f".{final.name}.lock"
+    while True:
+        try:
+            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as e:
+            raise InputError(f"{given}: cannot write a folder there ({e.strerror or e})") from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            raise InputError(f"{given}: another sitelens run is writing this folder now; run again once it "
+                             "has finished") from None
+        try:
+            same = os.fstat(fd).st_ino == os.stat(path).st_ino
+        except FileNotFoundError:         # the run before removed it as we opened it
+            same = False
+        if same:
+            break
+        os.close(fd)
+    try:
+        yield
+    finally:
+        try:
+            path.unlink()
+        except OSError:
+            pass
+        os.close(fd)
+
+
+def writes_folder(arg: str) -> Callable:
+    """Decorator: the function runs under ``folder_lock`` of its argument ``arg`` (a folder it
+    replaces)."""
+    def wrap(fn: Callable) -> Callable:
+        sig = inspect.signature(fn)
+
+        @functools.wraps(fn)
+        def locked(*a, **k):
+            with folder_lock(Path(sig.bind(*a, **k).arguments[arg])):
+                return fn(*a, **k)
+        return locked
+    return wrap
+
+
 def _alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)
@@ -121,3 +180,6 @@ def replace_dir(tmp: Path, final: Path) -> None:
         raise
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)
+        if old.exists():           # files in it another user owns, say: the user is told, not left guessing
+            logger.warning("%s: the previous folder could not be removed entirely; it is left as %s "
+                           "(remove it by hand)", final, old)

@@ -13,6 +13,7 @@ import filecmp
 import logging
 import os
 import shutil
+import stat
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,7 +28,7 @@ from sitelens.jsonio import read_json
 from sitelens.reconstruct import export, sfm
 from sitelens.reconstruct.colmap_log import colmap_progress
 from sitelens.reconstruct.georegister import EnuOrigin
-from sitelens.outdir import check_free_space, replace_dir, work_dir
+from sitelens.outdir import check_free_space, replace_dir, work_dir, writes_folder
 from sitelens.reconstruct.pipeline import MODEL_FILES, Stages, peak_memory_mb
 
 logger = logging.getLogger(__name__)
@@ -102,7 +103,12 @@ def retrieval_neighbours(db_path: Path, new_ids: list[int], reg_ids: list[int], 
 
 
 def _unique_name(name: str, taken: set[str], batch: str) -> str:
-    return name if name not in taken else f"added-{batch}/{name}"
+    """name, else ``added-BATCH/name``, else ``added-BATCH-2/name``… : the first one not taken."""
+    out, k = name, 1
+    while out in taken:
+        out = f"added-{batch}{'' if k == 1 else f'-{k}'}/{name}"
+        k += 1
+    return out
 
 
 def _camera_for(meta: PhotoMeta, db: pycolmap.Database) -> int | None:
@@ -139,6 +145,7 @@ def _num_inliers(db: pycolmap.Database, a: int, b: int) -> int:
     return len(db.read_two_view_geometry(a, b).inlier_matches)
 
 
+@writes_folder("model_dir")
 def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_neighbors: int = 3, seed: int = 0,
                gps_check_m: float = 50.0, widen_min_inliers: int = 30, mask_dir: Path | None = None
                ) -> AddPhotosResult:
@@ -178,6 +185,9 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
                 shutil.copytree(item, dst, symlinks=True)
             else:
                 shutil.copy2(item, dst)
+        for f in work.rglob("*"):         # the copy is written in place: read-only modes would stop that
+            if f.is_file() and not f.is_symlink() and not f.stat().st_mode & stat.S_IWUSR:
+                f.chmod(f.stat().st_mode | stat.S_IWUSR)
         stages.done()
         db_path, image_dir = work / "database.db", work / "images"
 
@@ -204,8 +214,14 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         given: dict[str, str] = {}           # real path → name, this batch
         masks: dict[str, Path] = {}          # real path → its mask
         given_sha1: dict[str, str] = {}      # sha1 → name, this batch
-        # the model's registered photos by their bytes (models written before this was recorded: none)
+        # the model's registered photos by their bytes
         known_sha1 = report.get("photo_sha1") if isinstance(report.get("photo_sha1"), dict) else {}
+        if not known_sha1:                    # a model written before they were recorded: its photos read now
+            for n in registered:
+                try:
+                    known_sha1[n] = sfm.file_sha1(Path(os.path.realpath(image_dir / n)))
+                except OSError:               # moved or unreadable: not known by its bytes
+                    pass
         sha1_registered = {d: n for n, d in known_sha1.items() if n in registered}
         n_images = 0                          # image files considered (not missing, not duplicates)
         any_mask = False                      # a mask found for some photo (readable or not)
@@ -220,13 +236,21 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
                 not_added.append({"image": str(p), "reason": f"not an image file (suffix {p.suffix or 'none'})",
                                   "skipped": True})
                 continue
+            if not sfm.is_utf8(p.name):
+                not_added.append({"image": sfm.shown_name(str(p)),
+                                  "reason": "its name is not valid UTF-8, which COLMAP needs: rename it"})
+                continue
+            try:
+                digest = sfm.file_sha1(p)
+            except OSError as e:
+                not_added.append({"image": str(p), "reason": f"cannot be read ({e.strerror or e})"})
+                continue
             real = os.path.realpath(p)
             same = in_model.get(real)
             plain = sfm.model_image_name(p.name)
             for n in dict.fromkeys((p.name, plain)):        # models written before names lost their spaces
                 if same is None and n in registered and (image_dir / n).exists() and filecmp.cmp(p, image_dir / n, shallow=False):
                     same = n
-            digest = sfm.file_sha1(p)
             if same is None and digest in sha1_registered:        # a copy under another name
                 same = sha1_registered[digest]
             if same is not None:

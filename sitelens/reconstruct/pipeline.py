@@ -30,7 +30,7 @@ import pycolmap
 from tqdm import tqdm
 
 from sitelens.errors import InputError
-from sitelens.outdir import check_free_space, check_out_dir, replace_dir, work_dir
+from sitelens.outdir import check_free_space, check_out_dir, replace_dir, work_dir, writes_folder
 from sitelens.reconstruct import export, sfm
 from sitelens.reconstruct.gcp import (GcpSet, adjust_to_gcps, check_images, check_near_photos, check_point_residuals,
                                      load_gcp, register_to_gcp, resolve_odm_images, with_image_names)
@@ -242,6 +242,7 @@ def write_model(work: Path, rec: pycolmap.Reconstruction, scan: sfm.PhotoScan, g
     report.update(export.model_stats(rec))
 
 
+@writes_folder("model_dir")
 def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm.SfmOptions(), *,
                 gcp_path: Path | None = None, gps_threshold_m: float = 15.0, gcp_in_ba: bool = True,
                 mask_dir: Path | None = None) -> ReconstructResult:
@@ -271,7 +272,7 @@ def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm
     t_all = time.perf_counter()
     try:
         stages.start("scan")
-        scan = sfm.scan_photos(photos_dir, mask_dir=mask_dir)
+        scan = sfm.scan_photos(photos_dir, mask_dir=mask_dir, out_dir=model_dir)
         names = sfm.capture_order(scan)
         if options.matcher == "spatial" and sfm.gps_spread_m(scan) <= 1.0:
             raise InputError(f"{photos_dir}: --matcher spatial needs GPS fixes that differ; "

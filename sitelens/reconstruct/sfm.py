@@ -145,7 +145,8 @@ def check_mask(mask: Path, meta: PhotoMeta) -> Path:
     try:
         with Image.open(mask) as im:
             size = im.size
-    except (OSError, UnidentifiedImageError) as e:
+            im.load()                         # a truncated mask would mask nothing, silently
+    except (OSError, UnidentifiedImageError, SyntaxError, ValueError) as e:
         raise InputError(f"{mask}: not a readable mask image ({e})") from None
     if size != (meta.width, meta.height):
         raise InputError(f"{mask}: mask is {size[0]}x{size[1]} px, its photo {meta.path.name} is "
@@ -153,14 +154,21 @@ def check_mask(mask: Path, meta: PhotoMeta) -> Path:
     return mask
 
 
-def _walk(root: Path, skip: Path | None = None) -> tuple[list[Path], list[tuple[str, str]]]:
+def _walk(root: Path, skip: dict[Path, str] | None = None) -> tuple[list[Path], list[tuple[str, str]]]:
     """Files under root, sorted, through symlinked folders too (each real folder once), and the
     entries left out with why, as paths relative to root: hidden ones (name starting with "."),
-    links to a folder holding root (they would walk out of it), and ``skip`` (a mask folder)."""
+    links to a folder holding root (they would walk out of it), the folders in ``skip`` (folder
+    → why: the --masks folder, the --out model), folders that cannot be read, broken links and
+    entries that are no regular file (a FIFO, a device)."""
     files, left_out, seen = [], [], set()
     real_root = os.path.realpath(root)
-    real_skip = os.path.realpath(skip) if skip is not None else None
-    for top, dirs, names in os.walk(root, followlinks=True):
+    real_skip = {os.path.realpath(k): why for k, why in (skip or {}).items()}
+
+    def unreadable(e: OSError) -> None:
+        rel = Path(e.filename).relative_to(root) if e.filename and Path(e.filename).is_relative_to(root) else e.filename
+        left_out.append((f"{Path(rel).as_posix()}/", f"a folder that cannot be read ({e.strerror or e}): not searched"))
+
+    for top, dirs, names in os.walk(root, followlinks=True, onerror=unreadable):
         st = os.stat(top)
         if (st.st_dev, st.st_ino) in seen:     # a link back to a folder walked already
             dirs[:] = []
@@ -175,24 +183,50 @@ def _walk(root: Path, skip: Path | None = None) -> tuple[list[Path], list[tuple[
             elif real_root == real or real_root.startswith(real + os.sep):
                 left_out.append(((rel / d).as_posix() + "/", "a link to a folder holding the photo folder: "
                                                              "not followed"))
-            elif real == real_skip:
-                left_out.append(((rel / d).as_posix() + "/", "the --masks folder"))
+            elif real in real_skip:
+                left_out.append(((rel / d).as_posix() + "/", real_skip[real]))
+            elif not os.path.exists(Path(top) / d):
+                left_out.append(((rel / d).as_posix() + "/", "a broken link"))
             else:
                 keep.append(d)
         dirs[:] = keep
-        left_out += [((rel / n).as_posix(), "hidden (its name starts with '.'): not searched")
-                     for n in names if n.startswith(".")]
-        files += [Path(top) / n for n in names if not n.startswith(".") and (Path(top) / n).is_file()]
+        for n in names:
+            f = Path(top) / n
+            if n.startswith("."):
+                left_out.append(((rel / n).as_posix(), "hidden (its name starts with '.'): not searched"))
+            elif f.is_file():
+                files.append(f)
+            elif not os.path.exists(f):
+                left_out.append(((rel / n).as_posix(), "a broken link"))
+            else:
+                left_out.append(((rel / n).as_posix(), "not a regular file"))
     return sorted(files), sorted(left_out)
 
 
-def scan_photos(root: Path, *, min_photos: int = 2, mask_dir: Path | None = None) -> PhotoScan:
+def is_utf8(name: str) -> bool:
+    """Whether a file name (as Python decodes the file system's bytes) is valid UTF-8."""
+    try:
+        name.encode("utf-8")
+    except UnicodeEncodeError:
+        return False
+    return True
+
+
+def shown_name(name: str) -> str:
+    """A file name fit to print: bytes that are no UTF-8 shown as \\xNN."""
+    return name.encode("utf-8", "surrogateescape").decode("utf-8", "backslashreplace")
+
+
+def scan_photos(root: Path, *, min_photos: int = 2, mask_dir: Path | None = None,
+                out_dir: Path | None = None) -> PhotoScan:
     """Every image under root (recursively, so several days' folders may be mixed), with EXIF;
     names are ``model_image_name``s.
 
     Masks (black: no features there; COLMAP's, OpenSfM's and ODM's convention): ``NAME_mask.EXT``
     beside a photo ``NAME.EXT`` (ODM's), which is then no photo itself, or with ``mask_dir``
     ``mask_dir/FILE.png`` for the photo FILE (its path under root; COLMAP's and OpenSfM's).
+    ``out_dir``: the model folder being written, not searched where a link in root leads to it.
+    Files that cannot be read, or whose names are not UTF-8, are rejected with the reason.
     Raises InputError when root is missing or holds fewer than ``min_photos`` readable photos,
     when mask_dir is not a folder or holds no mask of any photo, and for a mask that is not an
     image of its photo's size.
@@ -203,22 +237,39 @@ def scan_photos(root: Path, *, min_photos: int = 2, mask_dir: Path | None = None
     if mask_dir is not None and not Path(mask_dir).is_dir():
         raise InputError(f"--masks {mask_dir}: not a folder")
     photos, names, rejected, ignored = [], [], [], []
-    candidates, left_out = _walk(root, skip=mask_dir)
+    skip = {Path(mask_dir): "the --masks folder"} if mask_dir is not None else {}
+    if out_dir is not None:
+        skip[Path(out_dir)] = "the --out model folder (a link to it): not searched"
+    candidates, left_out = _walk(root, skip=skip)
     ignored += left_out
     stems = {(x.parent, x.stem) for x in candidates if x.suffix.lower() in IMAGE_SUFFIXES}
+    rels = {x.relative_to(root).as_posix() for x in candidates}
+    masks_here = mask_dir is not None and os.path.realpath(mask_dir) == os.path.realpath(root)
     digests: list[str] = []
     # of byte-identical copies the shortest name is the photo ("IMG_1.JPG", not "IMG_1 (1).JPG")
-    digest_of = {p: file_sha1(p) for p in candidates if p.suffix.lower() in IMAGE_SUFFIXES}
+    digest_of: dict[Path, str] = {}
+    for p in candidates:
+        if p.suffix.lower() in IMAGE_SUFFIXES:
+            try:
+                digest_of[p] = file_sha1(p)
+            except OSError as e:              # listed below with the photos that cannot be read
+                digest_of[p] = f"unreadable: {e.strerror or e}"
     keeper: dict[str, str] = {}              # sha1 → the file kept with those bytes
     for p in sorted(digest_of, key=lambda q: (len(q.relative_to(root).as_posix()), q.relative_to(root).as_posix())):
         keeper.setdefault(digest_of[p], p.relative_to(root).as_posix())
     for p in candidates:
         rel = p.relative_to(root).as_posix()
+        if not is_utf8(rel):
+            rejected.append((shown_name(rel), "its name is not valid UTF-8, which COLMAP needs: rename it"))
+            continue
         if p.suffix.lower() not in IMAGE_SUFFIXES:
             ignored.append((rel, f"not an image file (suffix {p.suffix or 'none'})"))
             continue
-        if is_odm_mask(p, stems):
+        if is_odm_mask(p, stems) or (masks_here and rel.lower().endswith(".png") and rel[:-4] in rels):
             continue                          # a mask, found again below through its photo
+        if digest_of[p].startswith("unreadable: "):
+            rejected.append((rel, f"cannot be read ({digest_of[p].split(': ', 1)[1]})"))
+            continue
         try:
             m = read_photo_meta(p.absolute())     # cameras.json names the file whatever the cwd
         except FormatError as e:

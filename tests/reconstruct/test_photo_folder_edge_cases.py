@@ -1,0 +1,159 @@
+"""Bad input found by a second bad-input campaign: photo names, odd folder entries, two runs
+at once, masks in the photo folder, old models, read-only model files."""
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+import stat
+from pathlib import Path
+
+import pytest
+from PIL import Image
+
+from sitelens.errors import InputError
+from sitelens.outdir import folder_lock, replace_dir, work_dir
+from sitelens.reconstruct import sfm
+from sitelens.reconstruct.extend import add_photos
+from sitelens.reconstruct.pipeline import reconstruct
+from sitelens.reconstruct.sfm import SfmOptions, scan_photos
+
+FIX = Path(__file__).resolve().parents[1] / "fixtures" / "photos_small"
+FIRST = ["05.jpg", "06.jpg", "07.jpg", "08.jpg", "09.jpg", "10.jpg"]
+OPTS = SfmOptions(max_num_features=2500, max_image_size=640, seed=1, num_threads=1)   # the same model every run
+
+
+def _photos(folder: Path, names=FIRST) -> Path:
+    folder.mkdir(parents=True)
+    for n in names:
+        shutil.copy(FIX / n, folder / n)
+    return folder
+
+
+@pytest.fixture(scope="module")
+def model6(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("edge")
+    reconstruct(_photos(root / "photos"), root / "model", OPTS)
+    return root / "model"
+
+
+def _copy(model: Path, to: Path) -> Path:
+    shutil.copytree(model, to, symlinks=True)
+    return to
+
+
+def test_three_new_photos_of_one_name_each_get_a_name_of_their_own(model6, tmp_path):
+    """x.jpg from three folders: the third took the second's name and was lost from the report."""
+    m = _copy(model6, tmp_path / "m")
+    given = []
+    for d, src in (("a", "11.jpg"), ("b", "12.jpg"), ("c", "05.jpg")):
+        (tmp_path / d).mkdir()
+        with Image.open(FIX / src) as im:           # re-encoded: not a byte copy of a model photo
+            im.save(tmp_path / d / "x.jpg", quality=90, exif=im.info["exif"])
+        given.append(tmp_path / d / "x.jpg")
+    r = add_photos(m, given).report
+    files = {a["file"] for a in r["added"]} | {a.get("file") for a in r["not_added"]}
+    assert files == {str(g) for g in given}, r                  # every one added or listed
+    names = [a["image"] for a in r["added"]] + [a["image"] for a in r["not_added"]]
+    assert len(set(names)) == 3 and "x.jpg" in names
+
+
+def test_a_second_run_into_a_folder_being_written_is_refused_at_once(model6, tmp_path):
+    m = _copy(model6, tmp_path / "m")
+    before = (m / "report.json").read_text()
+    with folder_lock(m):                                           # another run holds it
+        with pytest.raises(InputError, match="another sitelens run is writing this folder now"):
+            add_photos(m, [FIX / "11.jpg"])
+        with pytest.raises(InputError, match="another sitelens run is writing this folder now"):
+            reconstruct(FIX, m, OPTS)
+        assert (m.parent / ".m.lock").exists()
+    assert (m / "report.json").read_text() == before and not (m.parent / ".m.lock").exists()
+
+
+def test_names_that_are_not_utf8_are_listed_not_a_traceback(model6, tmp_path):
+    photos = _photos(tmp_path / "photos", FIRST[:3])
+    bad = os.fsdecode(b"\xff\xfe05.jpg")
+    shutil.copy(FIX / "11.jpg", photos / bad)
+    scan = scan_photos(photos)
+    assert sorted(scan.names) == FIRST[:3]
+    assert scan.rejected == (("\\xff\\xfe05.jpg", "its name is not valid UTF-8, which COLMAP needs: rename it"),)
+    m = _copy(model6, tmp_path / "m")
+    with pytest.raises(InputError, match=r"\\xff\\xfe05\.jpg: its name is not valid UTF-8"):
+        add_photos(m, [photos / bad])
+
+
+def test_odd_entries_in_the_photo_folder_are_listed(tmp_path):
+    """A broken link and a FIFO were dropped without a word; a link to the --out model made
+    its thumbnails photos; with --masks the photo folder itself, the masks were photos."""
+    photos = _photos(tmp_path / "photos", FIRST[:3])
+    (photos / "13.jpg").symlink_to(tmp_path / "gone.jpg")
+    os.mkfifo(photos / "14.jpg")
+    (tmp_path / "model" / "thumbs").mkdir(parents=True)
+    shutil.copy(FIX / "11.jpg", tmp_path / "model" / "thumbs" / "11.jpg.jpg")
+    (photos / "prev").symlink_to(tmp_path / "model")
+    for n in FIRST[:2]:
+        Image.new("L", (640, 480), 255).save(photos / f"{n}.png")          # COLMAP-style masks, here
+    scan = scan_photos(photos, mask_dir=photos, out_dir=tmp_path / "model")
+    assert sorted(scan.names) == FIRST[:3] and sorted(n for n, _ in scan.masks) == FIRST[:2]
+    ignored = dict(scan.ignored)
+    assert ignored["13.jpg"] == "a broken link" and ignored["14.jpg"] == "not a regular file"
+    assert ignored["prev/"].startswith("the --out model folder")
+
+
+def test_a_photo_that_cannot_be_read_is_listed_and_the_run_goes_on(tmp_path, monkeypatch):
+    photos = _photos(tmp_path / "photos", FIRST[:3])
+    real = sfm.file_sha1
+
+    def sha1(path):
+        if Path(path).name == "06.jpg":
+            raise PermissionError(13, "Permission denied", str(path))
+        return real(path)
+    monkeypatch.setattr(sfm, "file_sha1", sha1)
+    scan = scan_photos(photos)
+    assert sorted(scan.names) == ["05.jpg", "07.jpg"]
+    assert scan.rejected == (("06.jpg", "cannot be read (Permission denied)"),)
+
+
+def test_a_truncated_mask_is_refused_naming_it(tmp_path):
+    photos = _photos(tmp_path / "photos", FIRST[:3])
+    masks = tmp_path / "masks"
+    masks.mkdir()
+    Image.new("L", (640, 480), 255).save(masks / "05.jpg.png")
+    data = (masks / "05.jpg.png").read_bytes()
+    Image.effect_noise((640, 480), 60).save(masks / "06.jpg.png")
+    noisy = (masks / "06.jpg.png").read_bytes()
+    (masks / "06.jpg.png").write_bytes(noisy[:len(noisy) // 2])
+    assert data
+    with pytest.raises(InputError, match=r"06\.jpg\.png: not a readable mask image"):
+        scan_photos(photos, mask_dir=masks)
+
+
+def test_an_old_model_without_photo_digests_still_knows_its_photos_by_their_bytes(model6, tmp_path):
+    m = _copy(model6, tmp_path / "m")
+    rep = json.loads((m / "report.json").read_text())
+    del rep["photo_sha1"]                                          # as written before that key
+    (m / "report.json").write_text(json.dumps(rep))
+    shutil.copy(FIX / "05.jpg", tmp_path / "copy_of_05.jpg")
+    with pytest.raises(InputError, match=r"copy_of_05\.jpg: already in the model as 05\.jpg"):
+        add_photos(m, [tmp_path / "copy_of_05.jpg"])
+
+
+def test_read_only_files_in_a_model_do_not_stop_add_photos(model6, tmp_path):
+    m = _copy(model6, tmp_path / "m")
+    for n in ("database.db", "points.ply", "points.las", "report.json"):
+        (m / n).chmod(0o444)
+    r = add_photos(m, [FIX / "11.jpg"]).report
+    assert [a["image"] for a in r["added"]] == ["11.jpg"]
+    assert all((m / n).stat().st_mode & stat.S_IWUSR for n in ("database.db", "points.ply", "points.las"))
+
+
+def test_a_previous_folder_that_cannot_be_removed_is_named(tmp_path, monkeypatch, caplog):
+    final = tmp_path / "out"
+    final.mkdir()
+    work = work_dir(final)
+    monkeypatch.setattr(shutil, "rmtree", lambda *a, **k: None)     # e.g. files another user owns
+    with caplog.at_level(logging.WARNING):
+        replace_dir(work, final)
+    left = [p for p in tmp_path.iterdir() if p.name.startswith(".out.old-")]
+    assert len(left) == 1 and f"it is left as {left[0]} (remove it by hand)" in caplog.text
