@@ -87,10 +87,24 @@ def write_las(path: Path, xyz_enu: np.ndarray, rgb: np.ndarray, origin: "EnuOrig
     return {"epsg": crs.to_epsg(), "name": crs.name, "srs": crs.srs, "z": z}
 
 
+def _as_8bit(im: Image.Image) -> Image.Image:
+    """An image in 8-bit RGB for a thumbnail: 16-bit grey scaled down (Pillow's convert clips it
+    to white), 32-bit integer or float grey stretched between its 0.5 and 99.5 percentiles."""
+    if im.mode.startswith("I;16"):
+        return Image.fromarray((np.asarray(im, dtype=np.float64) / 257.0).round().astype(np.uint8)).convert("RGB")
+    if im.mode in ("I", "F"):
+        a = np.asarray(im, dtype=np.float64)
+        lo, hi = np.nanpercentile(a, [0.5, 99.5]) if np.isfinite(a).any() else (0.0, 1.0)
+        a = np.clip((np.nan_to_num(a, nan=lo) - lo) / max(hi - lo, 1e-12), 0, 1)
+        return Image.fromarray((255 * a).round().astype(np.uint8)).convert("RGB")
+    return im.convert("RGB")
+
+
 def write_thumbnail(src: Path, dst: Path, max_side: int = 256) -> None:
+    """A JPEG of the photo at most max_side px across (8-bit RGB whatever the photo's depth)."""
     dst.parent.mkdir(parents=True, exist_ok=True)
     with Image.open(src) as im:
-        im = im.convert("RGB")
+        im = _as_8bit(im)
         im.thumbnail((max_side, max_side))
         im.save(dst, quality=80)
 

@@ -177,6 +177,25 @@ def load_gcp_list(path: Path) -> GcpSet:
     return dataclasses.replace(g, odm=True, survey_srs=crs.srs)
 
 
+def with_folder_spelling(gcp: GcpSet, files: list[str]) -> GcpSet:
+    """Observations' photo names spelt as the folder spells them where they differ only in
+    Unicode normalisation ("é" as one code point or as e + accent: macOS writes the second, most
+    editors the first; they print alike)."""
+    import unicodedata
+
+    known = set(files)
+    by_nfc: dict[str, list[str]] = {}
+    for f in files:
+        by_nfc.setdefault(unicodedata.normalize("NFC", f), []).append(f)
+
+    def spelt(name: str) -> str:
+        same = by_nfc.get(unicodedata.normalize("NFC", name), [])
+        return same[0] if name not in known and len(same) == 1 else name
+    pts = tuple(dataclasses.replace(p, observations=tuple((spelt(n), uv) for n, uv in p.observations))
+                for p in gcp.points)
+    return dataclasses.replace(gcp, points=pts)
+
+
 def resolve_odm_images(gcp: GcpSet, files: list[str]) -> GcpSet:
     """An ODM list's photo names → the folder's files (paths relative to PHOTOS_DIR): the same
     name, else the one file of that name in a subfolder. Observations of photos the folder does

@@ -33,7 +33,8 @@ from sitelens.errors import InputError
 from sitelens.outdir import check_free_space, check_out_dir, replace_dir, work_dir, writes_folder
 from sitelens.reconstruct import export, sfm
 from sitelens.reconstruct.gcp import (GcpSet, adjust_to_gcps, check_images, check_near_photos, check_point_residuals,
-                                     load_gcp, register_to_gcp, resolve_odm_images, with_image_names)
+                                     load_gcp, register_to_gcp, resolve_odm_images, with_folder_spelling,
+                                     with_image_names)
 from sitelens.reconstruct.georegister import GeoRegistration, none_registration, register_to_gps
 
 logger = logging.getLogger(__name__)
@@ -279,7 +280,7 @@ def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm
                              "the photos carry none or all share one fix")
         gcp = None
         if gcp_path is not None:   # checked before the long stages
-            gcp = load_gcp(gcp_path)
+            gcp = with_folder_spelling(load_gcp(gcp_path), list(scan.files))
             if gcp.odm:
                 gcp = resolve_odm_images(gcp, list(scan.files))
             check_near_photos(gcp, {f: (m.lat_deg, m.lon_deg) for f, m in zip(scan.files, scan.photos) if m.has_gps})

@@ -139,15 +139,21 @@ def mask_file(photo: Path, key: str, mask_dir: Path | None) -> Path | None:
 
 
 def check_mask(mask: Path, meta: PhotoMeta) -> Path:
-    """mask, when it is an image of its photo's size; InputError naming it otherwise (COLMAP
-    would apply a mask of another size unscaled, silently losing features)."""
+    """mask, when it is a whole image of its photo's size without transparency; InputError
+    naming it otherwise (COLMAP would apply a mask of another size unscaled, silently losing
+    features, read a truncated one as no mask, and ignore transparency)."""
     from PIL import Image, UnidentifiedImageError
     try:
         with Image.open(mask) as im:
             size = im.size
             im.load()                         # a truncated mask would mask nothing, silently
+            see_through = (im.mode in ("RGBA", "LA", "PA") or "transparency" in im.info) and \
+                im.convert("RGBA").getchannel("A").getextrema()[0] < 255
     except (OSError, UnidentifiedImageError, SyntaxError, ValueError) as e:
         raise InputError(f"{mask}: not a readable mask image ({e})") from None
+    if see_through:
+        raise InputError(f"{mask}: the mask has transparent pixels, which COLMAP reads by their colour, not as "
+                         "masked: paint what is masked black")
     if size != (meta.width, meta.height):
         raise InputError(f"{mask}: mask is {size[0]}x{size[1]} px, its photo {meta.path.name} is "
                          f"{meta.width}x{meta.height}")
@@ -292,7 +298,7 @@ def scan_photos(root: Path, *, min_photos: int = 2, mask_dir: Path | None = None
             names[k] = model_image_name(n, taken)
             taken.add(names[k])
     if ignored:
-        logger.warning("%s: %d files skipped (hidden, copies, or not images sitelens reads: %s): %s", root, len(ignored),
+        logger.warning("%s: %d entries skipped (hidden, copies, unreadable, or not images sitelens reads: %s): %s", root, len(ignored),
                        ", ".join(sorted(IMAGE_SUFFIXES)), ", ".join(n for n, _ in ignored[:5])
                        + (" …" if len(ignored) > 5 else ""))
     if len(photos) < min_photos:

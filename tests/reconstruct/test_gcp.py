@@ -172,6 +172,22 @@ def test_odm_gcp_list_photos_resolve_as_odm_does(tmp_path):
     assert same.points[0].observations == ()              # two photos of that name: which one is unknown
 
 
+def test_photo_names_spelt_in_another_unicode_form_are_the_folder_photos(tmp_path):
+    """"é08.jpg" as one code point in the list, as e + accent on disk (macOS): they print alike,
+    and the observations were dropped as naming photos not in the folder."""
+    import unicodedata
+
+    from sitelens.reconstruct.gcp import resolve_odm_images, with_folder_spelling
+
+    nfc, nfd = unicodedata.normalize("NFC", "é08.jpg"), unicodedata.normalize("NFD", "é08.jpg")
+    assert nfc != nfd
+    txt = tmp_path / "gcp_list.txt"
+    txt.write_text(f"EPSG:32633\n375012.3 6174436.8 55.1 10 20 {nfc} CP1\n", encoding="utf-8")
+    g = resolve_odm_images(with_folder_spelling(load_gcp(txt), [nfd, "09.jpg"]), [nfd, "09.jpg"])
+    assert g.points[0].observations == ((nfd, (10.5, 20.5)),)
+    check_images(g, {nfd, "09.jpg"})
+
+
 def test_repeated_names_are_named(tmp_path):
     doc = {"crs": "wgs84", "points": [{"name": n, "lat_deg": 55.7, "lon_deg": 13.2, "alt_m": 3, "observations": []}
                                       for n in ("A", "B", "A")]}

@@ -182,7 +182,7 @@ def test_files_that_are_not_photos_are_said_to_be_skipped(tmp_path, caplog):
     (d / "a.heic").write_bytes(b"\x00" * 10)
     with caplog.at_level("WARNING"):
         scan = scan_photos(d)
-    assert scan.names == ("05.jpg", "06.jpg") and "1 files skipped" in caplog.text and "a.heic" in caplog.text
+    assert scan.names == ("05.jpg", "06.jpg") and "1 entries skipped" in caplog.text and "a.heic" in caplog.text
     (d / "05.jpg").unlink()
     with pytest.raises(InputError, match=r"found 1; 1 other files skipped as not images \(e.g. a.heic\)"):
         scan_photos(d)

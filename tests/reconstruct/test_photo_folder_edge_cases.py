@@ -157,3 +157,42 @@ def test_a_previous_folder_that_cannot_be_removed_is_named(tmp_path, monkeypatch
         replace_dir(work, final)
     left = [p for p in tmp_path.iterdir() if p.name.startswith(".out.old-")]
     assert len(left) == 1 and f"it is left as {left[0]} (remove it by hand)" in caplog.text
+
+
+@pytest.mark.parametrize("mode", ["I;16", "F"])
+def test_thumbnails_of_deep_photos_show_the_picture(tmp_path, mode):
+    """A 16-bit PNG's thumbnail was all white, a float TIFF's all black."""
+    import numpy as np
+
+    from sitelens.reconstruct.export import write_thumbnail
+    with Image.open(FIX / "05.jpg") as im:
+        grey = np.asarray(im.convert("L"), dtype=np.float64)
+    if mode == "I;16":
+        src = tmp_path / "deep.png"
+        Image.fromarray((grey * 257).astype(np.uint16)).save(src)
+    else:
+        src = tmp_path / "deep.tif"
+        Image.fromarray((grey / 255).astype(np.float32)).save(src)
+    with Image.open(src) as im:
+        assert im.mode == mode
+    write_thumbnail(src, tmp_path / "t.jpg")
+    with Image.open(tmp_path / "t.jpg") as t:
+        small = np.asarray(t.convert("L"), dtype=np.float64)
+        ref = np.asarray(Image.fromarray(grey.astype(np.uint8)).resize(t.size), dtype=np.float64)
+    assert 20 < small.std() and abs(small.mean() - ref.mean()) < 0.2 * ref.mean() + 5
+
+
+def test_a_mask_that_masks_by_transparency_is_refused(tmp_path):
+    """COLMAP reads a mask's colour: white with alpha 0 masked nothing, and the photo counted as
+    masked. An opaque RGBA mask is fine."""
+    import numpy as np
+    photos = _photos(tmp_path / "photos", FIRST[:3])
+    masks = tmp_path / "masks"
+    masks.mkdir()
+    rgba = np.full((480, 640, 4), 255, np.uint8)
+    Image.fromarray(rgba).save(masks / "05.jpg.png")
+    assert dict(scan_photos(photos, mask_dir=masks).masks) == {"05.jpg": masks / "05.jpg.png"}
+    rgba[:60, :, 3] = 0
+    Image.fromarray(rgba).save(masks / "05.jpg.png")
+    with pytest.raises(InputError, match=r"05\.jpg\.png: the mask has transparent pixels"):
+        scan_photos(photos, mask_dir=masks)
