@@ -75,6 +75,11 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("sitelens: interrupted", file=sys.stderr)
         return 130
+    except ImportError as e:   # Ctrl-C while a compiled module loads (open3d) comes out as this
+        if isinstance(e.__cause__ or e.__context__, KeyboardInterrupt):
+            print("sitelens: interrupted", file=sys.stderr)
+            return 130
+        raise
     except Terminated:
         print("sitelens: terminated", file=sys.stderr)
         return 143

@@ -105,3 +105,22 @@ def test_sigterm_raises_terminated_within_and_puts_the_handler_back():
         assert signal.getsignal(signal.SIGTERM) is before
     finally:
         signal.signal(signal.SIGTERM, old)
+
+
+def test_ctrl_c_while_a_module_loads_is_an_interruption_not_a_traceback(monkeypatch, capsys):
+    """Ctrl-C in the first half second, while open3d loads, came out as ImportError
+    ("initialization failed") and a traceback, exit 1."""
+    import argparse
+
+    import sitelens.cli as cli
+
+    def loading(args):
+        try:
+            raise KeyboardInterrupt
+        except KeyboardInterrupt:
+            raise ImportError("initialization failed")
+    parser = argparse.ArgumentParser()
+    parser.set_defaults(func=loading, verbose=0)
+    monkeypatch.setattr(cli, "build_parser", lambda: parser)
+    assert cli.main([]) == 130
+    assert capsys.readouterr().err.strip() == "sitelens: interrupted"
