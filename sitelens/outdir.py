@@ -56,6 +56,12 @@ def _through_link(path: Path) -> Path:
     return Path(os.path.realpath(path)) if path.is_symlink() else path
 
 
+def _cannot_write(given: Path, e: OSError) -> InputError:
+    """The error for a folder that cannot be made or locked beside ``given``: named as the user
+    gave it, not as the temp folder or a link's target (which the OSError would name)."""
+    return InputError(f"{given}: cannot write a folder there ({e.strerror or e})")
+
+
 def work_dir(final: Path, tag: str = "tmp") -> Path:
     """A temp folder beside ``final`` to build it in (``.NAME.TAG-PID-XXXX``), after tidying what
     runs that were killed (SIGTERM, SIGKILL, power loss) left beside it: their temp folders are
@@ -65,8 +71,8 @@ def work_dir(final: Path, tag: str = "tmp") -> Path:
     given, final = Path(final), _through_link(final)
     try:
         final.parent.mkdir(parents=True, exist_ok=True)
-    except OSError as e:       # named as given, not as the temp folder or the link's target
-        raise InputError(f"{given}: cannot write a folder there ({e.strerror or e})") from None
+    except OSError as e:
+        raise _cannot_write(given, e) from None
     form = re.compile(rf"^\.{re.escape(final.name)}\.({re.escape(tag)}|old)-(\d+)-[^/]+$")
     for old in sorted(final.parent.iterdir()):
         m = form.match(old.name)
@@ -80,8 +86,8 @@ def work_dir(final: Path, tag: str = "tmp") -> Path:
             shutil.rmtree(old, ignore_errors=True)
     try:
         return Path(tempfile.mkdtemp(prefix=f".{final.name}.{tag}-{os.getpid()}-", dir=final.parent))
-    except OSError as e:       # the message would name the temp folder, which the user never gave
-        raise InputError(f"{given}: cannot write a folder there ({e.strerror or e})") from None
+    except OSError as e:
+        raise _cannot_write(given, e) from None
 
 
 @contextmanager
@@ -100,7 +106,7 @@ def folder_lock(final: Path) -> Iterator[None]:
         try:
             fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
         except OSError as e:
-            raise InputError(f"{given}: cannot write a folder there ({e.strerror or e})") from None
+            raise _cannot_write(given, e) from None
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:

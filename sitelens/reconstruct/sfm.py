@@ -254,27 +254,28 @@ def scan_photos(root: Path, *, min_photos: int = 2, mask_dir: Path | None = None
     digests: list[str] = []
     # of byte-identical copies the shortest name is the photo ("IMG_1.JPG", not "IMG_1 (1).JPG")
     digest_of: dict[Path, str] = {}
+    unreadable: dict[Path, str] = {}         # photo → why it cannot be read (listed below)
     for p in candidates:
         if p.suffix.lower() in IMAGE_SUFFIXES:
             try:
                 digest_of[p] = file_sha1(p)
-            except OSError as e:              # listed below with the photos that cannot be read
-                digest_of[p] = f"unreadable: {e.strerror or e}"
+            except OSError as e:
+                unreadable[p] = str(e.strerror or e)
     keeper: dict[str, str] = {}              # sha1 → the file kept with those bytes
     for p in sorted(digest_of, key=lambda q: (len(q.relative_to(root).as_posix()), q.relative_to(root).as_posix())):
         keeper.setdefault(digest_of[p], p.relative_to(root).as_posix())
     for p in candidates:
         rel = p.relative_to(root).as_posix()
+        if p.suffix.lower() not in IMAGE_SUFFIXES:
+            ignored.append((shown_name(rel), f"not an image file (suffix {p.suffix or 'none'})"))
+            continue
         if not is_utf8(rel):
             rejected.append((shown_name(rel), "its name is not valid UTF-8, which COLMAP needs: rename it"))
             continue
-        if p.suffix.lower() not in IMAGE_SUFFIXES:
-            ignored.append((rel, f"not an image file (suffix {p.suffix or 'none'})"))
-            continue
         if is_odm_mask(p, stems) or (masks_here and rel.lower().endswith(".png") and rel[:-4] in rels):
             continue                          # a mask, found again below through its photo
-        if digest_of[p].startswith("unreadable: "):
-            rejected.append((rel, f"cannot be read ({digest_of[p].split(': ', 1)[1]})"))
+        if p in unreadable:
+            rejected.append((rel, f"cannot be read ({unreadable[p]})"))
             continue
         try:
             m = read_photo_meta(p.absolute())     # cameras.json names the file whatever the cwd
