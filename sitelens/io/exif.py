@@ -76,7 +76,10 @@ class PhotoMeta:
     lat_deg/lon_deg/alt_m: WGS84 GPS fix (alt may be None), None without GPS;
     capture_time: ISO 8601 string or None; gps_accuracy_m: the fix's stated horizontal accuracy
     in metres: GPSHPositioningError, else GPSDOP read as metres (OpenSfM's convention); None
-    when the photo states neither.
+    when the photo states neither; orientation: the EXIF Orientation tag (1–8; 1 when absent or
+    invalid): how the stored pixels are turned for display. width/height and COLMAP's camera are
+    the stored pixels (6 and 8: a portrait photo stored sideways); ``visual_up_camera`` gives its
+    upward direction in that camera frame.
     """
 
     path: Path
@@ -94,6 +97,7 @@ class PhotoMeta:
     capture_time: str | None
     has_exif: bool
     gps_accuracy_m: float | None = None
+    orientation: int = 1
 
     @property
     def has_gps(self) -> bool:
@@ -303,4 +307,39 @@ def read_photo_meta(path: Path) -> PhotoMeta:
     return PhotoMeta(path=path, width=width, height=height, make=make, model=model,
                      focal_mm=focal_mm, focal_35mm=focal_35, focal_px=focal_px, focal_source=source,
                      lat_deg=lat, lon_deg=lon, alt_m=alt, capture_time=_capture_time(tags),
-                     has_exif=bool(tags), gps_accuracy_m=acc)
+                     has_exif=bool(tags), gps_accuracy_m=acc, orientation=_orientation(tags, path))
+
+
+def _orientation(tags: dict, path: Path) -> int:
+    """The EXIF Orientation tag, 1 when absent; an invalid value is 1, with a warning."""
+    v = _tag(tags, "Image Orientation")
+    if v is None:
+        return 1
+    try:
+        o = int(v[0] if isinstance(v, list) else v)
+    except (TypeError, ValueError, IndexError):
+        o = 0
+    if not 1 <= o <= 8:
+        logger.warning("%s: EXIF Orientation %s is not 1–8; the pixels are taken as stored", path, v)
+        return 1
+    return o
+
+
+# the visual up and right of a photo in its camera frame (COLMAP: x right, y down, z forward, of the
+# stored pixels), by EXIF Orientation (TIFF 6.0: where the 0th row and 0th column are shown)
+_UP_RIGHT = {1: ((0, -1, 0), (1, 0, 0)), 2: ((0, -1, 0), (-1, 0, 0)), 3: ((0, 1, 0), (-1, 0, 0)),
+             4: ((0, 1, 0), (1, 0, 0)), 5: ((-1, 0, 0), (0, 1, 0)), 6: ((-1, 0, 0), (0, -1, 0)),
+             7: ((1, 0, 0), (0, -1, 0)), 8: ((1, 0, 0), (0, 1, 0))}
+
+
+def visual_up_camera(orientation: int) -> tuple[float, float, float]:
+    """Unit vector, in the camera frame of the stored pixels, pointing to the top of the photo
+    as shown: (0, −1, 0) for orientation 1, (−1, 0, 0) for 6 (a portrait photo turned 90° clockwise
+    for display), (1, 0, 0) for 8. Unknown values are taken as 1."""
+    return _UP_RIGHT.get(orientation, _UP_RIGHT[1])[0]
+
+
+def visual_right_camera(orientation: int) -> tuple[float, float, float]:
+    """Unit vector, in the camera frame of the stored pixels, pointing to the right of the photo
+    as shown (the horizon's direction in an upright photo)."""
+    return _UP_RIGHT.get(orientation, _UP_RIGHT[1])[1]

@@ -39,6 +39,7 @@ from sitelens.progress.align import PlanAlignment, align_plan, refine_icp
 from sitelens.progress.schedule import COLOURS, progress_state, read_schedule
 from sitelens.progress.status import (STATUSES, StatusOptions, ViewCamera, element_status, observed_surface,
                                       plan_scene)
+from sitelens.reconstruct.export import flat_file_name
 from sitelens.reconstruct.georegister import EnuOrigin
 from sitelens.outdir import check_out_dir, replace_dir, work_dir
 
@@ -311,7 +312,7 @@ def run_progress(model_dir: Path, ifc_path: Path, *, out_dir: Path | None = None
                 snapshots[i] = png_snapshot(ov)
             if i not in picked:
                 continue
-            name = entry["image"].replace("/", "__").rsplit(".", 1)[0] + ".jpg"   # day1/P.jpg ≠ day2/P.jpg
+            name = flat_file_name(entry["image"])           # day1/P.jpg ≠ day2/P.jpg ≠ day1__P.jpg
             if not cv2.imwrite(str(work / "overlays" / name), ov, [cv2.IMWRITE_JPEG_QUALITY, 88]):
                 raise OSError(f"{work / 'overlays' / name}: could not be written")
             written.append(f"overlays/{name}")

@@ -8,16 +8,18 @@ georeferenced cloud does).
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
-from pathlib import Path
+import re
+from pathlib import Path, PurePosixPath
 from typing import TYPE_CHECKING
 
 import laspy
 import numpy as np
 import open3d as o3d
 import pycolmap
-from PIL import Image
+from PIL import Image, ImageOps
 
 from sitelens.io.exif import PhotoMeta
 
@@ -100,18 +102,51 @@ def _as_8bit(im: Image.Image) -> Image.Image:
     return im.convert("RGB")
 
 
-def write_thumbnail(src: Path, dst: Path, max_side: int = 256) -> None:
-    """A JPEG of the photo at most max_side px across (8-bit RGB whatever the photo's depth)."""
+def flat_file_name(image: str, ext: str = ".jpg") -> str:
+    """A file name of its own, in one flat folder, for the model image name ``image`` (which may
+    hold folders: ``day1/IMG_1.JPG``): its stem in URL-safe characters, then 8 hex digits of the
+    SHA-1 of the whole name, so that ``day1/IMG_1.JPG``, ``day2/IMG_1.JPG``, ``day1__IMG_1.JPG``
+    and ``day1/IMG_1.png`` never share one."""
+    stem = re.sub(r"[^A-Za-z0-9._-]", "_", PurePosixPath(image).stem)[:80]
+    digest = hashlib.sha1(image.encode("utf-8", "surrogateescape")).hexdigest()[:8]
+    return f"{stem}-{digest}{ext}"
+
+
+def write_thumbnail(src: Path, dst: Path, max_side: int = 256, *, as_shown: bool = False) -> None:
+    """A JPEG of the photo at most max_side px across (8-bit RGB whatever the photo's depth), of
+    the stored pixels (as COLMAP's camera sees them: the frustum's texture), or with
+    ``as_shown`` turned as its EXIF Orientation says (for a person to look at)."""
     dst.parent.mkdir(parents=True, exist_ok=True)
     with Image.open(src) as im:
+        if as_shown:
+            im = ImageOps.exif_transpose(im)
         im = _as_8bit(im)
         im.thumbnail((max_side, max_side))
         im.save(dst, quality=80)
 
 
+def gps_residuals_m(rec: pycolmap.Reconstruction, fixes_enu: dict[str, np.ndarray], *, horizontal: bool
+                    ) -> dict[str, float]:
+    """Image name → distance (m) of its camera centre from its GPS fix, both in the ENU frame rec
+    is in: 3-D, or east/north only with ``horizontal`` (a model on control points, whose heights
+    need not share the GPS's datum). Photos not registered or without a fix are left out."""
+    axes = slice(0, 2) if horizontal else slice(0, 3)
+    out = {}
+    for i in rec.reg_image_ids():
+        im = rec.images[i]
+        if im.name in fixes_enu:
+            out[im.name] = float(np.linalg.norm((im.projection_center() - np.asarray(fixes_enu[im.name]))[axes]))
+    return out
+
+
 def camera_entries(rec: pycolmap.Reconstruction, metas: dict[str, PhotoMeta], *, frame: str,
-                   thumbs_dir: Path | None, model_dir: Path) -> list[dict]:
-    """One dict per registered image for the viewer: file, date, pose (camera-to-world), intrinsics."""
+                   thumbs_dir: Path | None, model_dir: Path,
+                   gps_residual_m: dict[str, float] | None = None) -> list[dict]:
+    """One dict per registered image for the viewer: file, date, pose (camera-to-world), intrinsics,
+    thumbnails in thumbs_dir (``flat_file_name``): ``thumbnail`` of the stored pixels (the frame
+    of the camera and its intrinsics) and ``thumbnail_shown`` turned as the photo's EXIF
+    Orientation says (the same file when it is 1); ``gps_residual_m`` (``gps_residuals_m``) where
+    given, else null."""
     out = []
     for iid in sorted(rec.reg_image_ids()):
         im = rec.images[iid]
@@ -120,12 +155,16 @@ def camera_entries(rec: pycolmap.Reconstruction, metas: dict[str, PhotoMeta], *,
         R_cam_from_world = cfw.rotation.matrix()
         center = im.projection_center()
         m = metas.get(im.name)
-        thumb = None
+        thumb = shown = None
         if thumbs_dir is not None and m is not None:
-            t = thumbs_dir / (im.name.replace("/", "__") + ".jpg")
+            t = thumbs_dir / flat_file_name(im.name)
             try:
                 write_thumbnail(m.path, t)
-                thumb = t.relative_to(model_dir).as_posix()
+                thumb = shown = t.relative_to(model_dir).as_posix()
+                if m.orientation != 1:      # stored sideways or upside down: one turned for the eye
+                    ts = t.with_name(t.stem + ".shown.jpg")
+                    write_thumbnail(m.path, ts, as_shown=True)
+                    shown = ts.relative_to(model_dir).as_posix()
             except OSError as e:
                 logger.warning("%s: thumbnail not written (%s)", m.path, e)
         out.append({
@@ -141,8 +180,11 @@ def camera_entries(rec: pycolmap.Reconstruction, metas: dict[str, PhotoMeta], *,
                            "params": np.asarray(cam.params).tolist(),
                            "K": cam.calibration_matrix().tolist()},
             "gps": ({"lat_deg": m.lat_deg, "lon_deg": m.lon_deg, "alt_m": m.alt_m} if m and m.has_gps else None),
+            "gps_residual_m": (gps_residual_m or {}).get(im.name),
             "points_observed": im.num_points3D,
-            "thumbnail": thumb,
+            "thumbnail": thumb,                 # the stored pixels, as the camera's image plane
+            "thumbnail_shown": shown,           # turned by its EXIF Orientation, as the photo is shown
+            "exif_orientation": m.orientation if m else None,
         })
     return out
 

@@ -483,11 +483,28 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
                 except FormatError:
                     pass
         frame = "enu" if origin is not None else "sfm"
-        cams = export.camera_entries(new_rec, all_metas, frame=frame, thumbs_dir=work / "thumbs", model_dir=work)
+        # each photo's distance from its GPS fix, as reconstruct gives it (horizontal on control
+        # points); the old cameras did not move, so theirs stand
+        horizontal = georef.get("method") == "gcp"
+        gps_res = {}
+        if origin is not None:
+            fixes = {n: origin.to_enu([[m.lat_deg, m.lon_deg, m.alt_m if m.alt_m is not None else origin.alt_m]])[0]
+                     for n, m in all_metas.items() if m.has_gps}
+            gps_res = export.gps_residuals_m(new_rec, fixes, horizontal=horizontal)
+            gps_res |= {n: export.gps_residuals_m(new_rec, {n: fixes[n]}, horizontal=True)[n]   # no GPS height
+                        for n in gps_res if all_metas[n].alt_m is None}
+        for a in added:
+            a["gps_residual_m"] = gps_res.get(a["image"])
+        cams = export.camera_entries(new_rec, all_metas, frame=frame, thumbs_dir=work / "thumbs", model_dir=work,
+                                     gps_residual_m=gps_res)
         for e in cams:
             if e["image"] in before and e["image"] not in metas:
-                e.update({k: before[e["image"]].get(k) for k in ("file", "capture_time", "gps", "thumbnail")})
-        export.write_json(work / "cameras.json", {"frame": frame, "origin": georef.get("origin"), "images": cams})
+                e.update({k: before[e["image"]].get(k) for k in ("file", "capture_time", "gps", "thumbnail",
+                                                                  "thumbnail_shown", "exif_orientation",
+                                                                  "gps_residual_m")})
+        export.write_json(work / "cameras.json", {"frame": frame, "origin": georef.get("origin"),
+                                                  "gps_residual": ("horizontal" if horizontal else "3d") if gps_res else None,
+                                                  "images": cams})
         stages.done()
         for a in not_added:              # photos that got a name in the model: their file too
             if a["image"] in metas:
@@ -508,7 +525,8 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         report["unregistered"] = [u for u in report.get("unregistered", []) if u["image"] not in reg_names] + [
             {"image": a["image"], "reason": a["reason"]} for a in not_added if not a.get("skipped")]
         report.setdefault("additions", []).append({"batch": batch, "added": [a["image"] for a in added],
-                                                   "not_added": len(not_added), "seconds_total": seconds_total})
+                                                   "not_added": len(not_added), "seconds_per_stage": dict(seconds),
+                                                   "seconds_total": seconds_total})
         export.write_json(work / "report.json", report)
         replace_dir(work, model_dir)
     except BaseException:

@@ -14,6 +14,7 @@ import numpy as np
 import pycolmap
 
 from sitelens.geo.similarity import umeyama
+from sitelens.io.exif import visual_right_camera, visual_up_camera
 
 HUBER_SCALE = 3.0     # refine_upright: residuals (in σ) beyond which the loss grows linearly
 
@@ -326,8 +327,9 @@ def align_similarity(points_model: np.ndarray, points_enu: np.ndarray, *, thresh
     threshold_m: inlier distance (≈ 3 × the positions' noise). Uses pycolmap's LO-RANSAC
     (``estimate_sim3d_robust``) then a least-squares refit on the inliers; falls back to the
     levelled 4-DOF fit when the points are nearly collinear and ``up_model`` is given.
-    x_axes_model: (N, 3) camera x-axes in the model frame (row 0 of R_cam_from_world), one per
-    point, when the points are camera centres: the fit is then refined with the horizon prior
+    x_axes_model: (N, 3) the photos' horizontal image axes in the model frame (row 0 of
+    R_cam_from_world for a photo stored upright; ``cameras_horizon_model``), one per point,
+    when the points are camera centres: the fit is then refined with the horizon prior
     of upright photos (``refine_upright``), which pins the model's tilt far better than noisy
     GPS heights can.
     """
@@ -367,11 +369,21 @@ def align_similarity(points_model: np.ndarray, points_enu: np.ndarray, *, thresh
     return Alignment(enu_from_model=T, residuals_m=res, inliers=inl, method=method, notes=tuple(notes))
 
 
-def cameras_up_model(cam_from_world_rotations: list[np.ndarray]) -> np.ndarray:
-    """Mean 'up' direction (−y camera axis) of upright photos in the model frame, unit (3,)."""
-    ups = np.array([-R[1, :] for R in cam_from_world_rotations])  # row 1 of R = camera y-axis in world
+def cameras_up_model(cam_from_world_rotations: list[np.ndarray], orientations: list[int] | None = None) -> np.ndarray:
+    """Mean 'up' direction of the photos as shown, in the model frame, unit (3,): the −y camera
+    axis of a photo stored upright, the −x axis of one stored turned (EXIF Orientation 6)…
+    (``visual_up_camera``); orientations: each photo's EXIF Orientation, all 1 when None."""
+    o = orientations or [1] * len(cam_from_world_rotations)
+    ups = np.array([R.T @ np.asarray(visual_up_camera(k), float) for R, k in zip(cam_from_world_rotations, o)])
     u = ups.sum(0)
     return u / np.linalg.norm(u)
+
+
+def cameras_horizon_model(cam_from_world_rotations: list[np.ndarray], orientations: list[int] | None = None) -> np.ndarray:
+    """(N, 3) each photo's horizontal image axis as shown (its x-axis, or y for a photo stored
+    turned), in the model frame: the horizon of an upright photo, for ``refine_upright``."""
+    o = orientations or [1] * len(cam_from_world_rotations)
+    return np.array([R.T @ np.asarray(visual_right_camera(k), float) for R, k in zip(cam_from_world_rotations, o)])
 
 
 @dataclass(frozen=True)
@@ -424,13 +436,16 @@ def none_registration(reason: str, not_used: dict[str, str] | None = None) -> Ge
 
 def register_to_gps(rec: pycolmap.Reconstruction, fixes: dict[str, tuple[float, float, float | None]], *,
                     threshold_m: float = 15.0, min_pairs: int = 3, seed: int = 0,
-                    gps_sigma_m: float = 5.0, upright_prior: bool = True) -> GeoRegistration:
+                    gps_sigma_m: float = 5.0, upright_prior: bool = True,
+                    orientations: dict[str, int] | None = None) -> GeoRegistration:
     """Fit enu_from_model between registered camera centres and their EXIF GPS fixes.
 
     fixes: image name → (lat°, lon°, alt m or None). A photo more than 5 km from the fixes'
     median is "another place": listed in outliers and not used. Identical fixes on every photo
     (spread < 1 m) give method "none" with that reason. upright_prior: refine with the
-    horizon of upright photos (``refine_upright``) where they are upright. Does not modify ``rec``.
+    horizon of upright photos (``refine_upright``) where they are upright. orientations: image
+    name → EXIF Orientation (1 when not given): a portrait photo stored sideways has its up and
+    horizon along the camera's x and y axes, not y and x. Does not modify ``rec``.
     """
     names = [rec.images[i].name for i in sorted(rec.reg_image_ids())]
     have = [n for n in names if n in fixes]
@@ -459,9 +474,10 @@ def register_to_gps(rec: pycolmap.Reconstruction, fixes: dict[str, tuple[float, 
     by_name = {rec.images[i].name: rec.images[i] for i in rec.reg_image_ids()}
     centres = np.array([by_name[n].projection_center() for n in have])
     rots = [by_name[n].cam_from_world().rotation.matrix() for n in have]
-    up = cameras_up_model(rots)
+    turns = [(orientations or {}).get(n, 1) for n in have]
+    up = cameras_up_model(rots, turns)
     a = align_similarity(centres, enu, threshold_m=threshold_m, up_model=up,
-                         x_axes_model=np.array([R[0] for R in rots]) if upright_prior else None, seed=seed)
+                         x_axes_model=cameras_horizon_model(rots, turns) if upright_prior else None, seed=seed)
     if a.inliers.sum() < min_pairs:
         return none_registration(f"GPS alignment found only {int(a.inliers.sum())} consistent photos "
                                  f"within {threshold_m} m")

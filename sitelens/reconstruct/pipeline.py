@@ -106,7 +106,8 @@ def _georegister(rec: pycolmap.Reconstruction, scan: sfm.PhotoScan, gcp: GcpSet 
         return none_registration("no photo carries EXIF GPS and no gcp.json was given")
     stated = [m.gps_accuracy_m for m in scan.photos if m.has_gps and m.gps_accuracy_m is not None]
     geo = register_to_gps(rec, fixes, threshold_m=gps_threshold_m,
-                          gps_sigma_m=float(np.median(stated)) if stated else sfm.GPS_SIGMA_H_M)
+                          gps_sigma_m=float(np.median(stated)) if stated else sfm.GPS_SIGMA_H_M,
+                          orientations={n: m.orientation for n, m in zip(scan.names, scan.photos)})
     return dataclasses.replace(geo, gps_noise_source="exif" if stated else "assumed")
 
 
@@ -236,8 +237,12 @@ def write_model(work: Path, rec: pycolmap.Reconstruction, scan: sfm.PhotoScan, g
                                              export.las_crs_for(geo.origin, survey))
     metas = dict(zip(scan.names, scan.photos))
     frame = "enu" if geo.method != "none" else "sfm"
-    cams = export.camera_entries(rec, metas, frame=frame, thumbs_dir=work / "thumbs", model_dir=work)
+    horizontal = geo.method == "gcp"
+    res = export.gps_residuals_m(rec, geo.fixes_enu, horizontal=horizontal) if geo.method != "none" else {}
+    cams = export.camera_entries(rec, metas, frame=frame, thumbs_dir=work / "thumbs", model_dir=work,
+                                 gps_residual_m=res)
     export.write_json(work / "cameras.json", {"frame": frame, "origin": geo.origin.to_dict() if geo.origin else None,
+                                             "gps_residual": ("horizontal" if horizontal else "3d") if res else None,
                                              "images": cams})
     export.write_json(work / "georef.json", geo_doc)
     report.update(export.model_stats(rec))

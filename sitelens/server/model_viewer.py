@@ -99,7 +99,9 @@ def create_model_app(model_dir: Path) -> FastAPI:
         p = static_path("model.html")
         if p is None:
             raise HTTPException(status_code=500, detail="the page model.html is missing from the installation")
-        text = p.read_text(encoding="utf-8").replace("{{MODEL}}", html.escape(root.name, quote=True))
+        has_progress = (root / "progress" / "progress.json").is_file()   # else the page asks for none (no 404)
+        text = (p.read_text(encoding="utf-8").replace("{{MODEL}}", html.escape(root.name, quote=True))
+                .replace("{{PROGRESS}}", "1" if has_progress else "0"))
         return HTMLResponse(text, headers={"Cache-Control": "no-store"})
 
     @app.get("/static/{path:path}")

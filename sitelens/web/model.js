@@ -66,11 +66,20 @@ function loadTexture(url) {
 
 // ---------- geometry of the scene ----------
 
-/** Scene "up": ENU z, else the normalised mean of the cameras' up axes (−y of each camera in world). */
+// the top of a photo as shown, in its camera frame (x right, y down of the stored pixels), by
+// EXIF Orientation: a portrait photo stored sideways (6, 8) has it along ∓x (sitelens.io.exif)
+const SHOWN_UP = { 1: [0, -1, 0], 2: [0, -1, 0], 3: [0, 1, 0], 4: [0, 1, 0],
+                   5: [-1, 0, 0], 6: [-1, 0, 0], 7: [1, 0, 0], 8: [1, 0, 0] };
+
+/** Scene "up": ENU z, else the normalised mean of the cameras' up axes (the top of each photo as
+ *  shown: −y of a camera, −x of one stored turned, …, in world). */
 function sceneUp(cams) {
   if (cams.frame === 'enu') return new THREE.Vector3(0, 0, 1);
   const up = new THREE.Vector3();
-  for (const e of cams.images) up.add(new THREE.Vector3(-e.R_world_from_cam[0][1], -e.R_world_from_cam[1][1], -e.R_world_from_cam[2][1]));
+  for (const e of cams.images) {
+    const v = SHOWN_UP[e.exif_orientation] || SHOWN_UP[1], R = e.R_world_from_cam;
+    up.add(new THREE.Vector3(R[0][0] * v[0] + R[0][1] * v[1], R[1][0] * v[0] + R[1][1] * v[1], R[2][0] * v[0] + R[2][1] * v[1]));
+  }
   return up.lengthSq() > 1e-12 ? up.normalize() : new THREE.Vector3(0, -1, 0);
 }
 
@@ -286,7 +295,8 @@ function showPanel(en) {
   $('photo').hidden = false;
   $('photo-none').hidden = true;
   const img = $('photo-img');
-  if (e.thumbnail) { img.src = '/model/' + e.thumbnail; img.hidden = false; } else { img.removeAttribute('src'); img.hidden = true; }
+  const shown = e.thumbnail_shown || e.thumbnail;   // turned as the photo is shown (EXIF Orientation)
+  if (shown) { img.src = '/model/' + shown; img.hidden = false; } else { img.removeAttribute('src'); img.hidden = true; }
   $('photo-name').textContent = e.image;
   const c = e.center_m, K = e.intrinsics.K;
   const rows = [['captured', e.capture_time || 'unknown'],
@@ -294,8 +304,12 @@ function showPanel(en) {
                   ? `E ${fmt(c[0])} m · N ${fmt(c[1])} m · U ${fmt(c[2])} m`
                   : `x ${fmt(c[0], 3)} · y ${fmt(c[1], 3)} · z ${fmt(c[2], 3)} (SfM units)`]];
   if (e.gps) rows.push(['GPS', `${fmt(e.gps.lat_deg, 6)}°, ${fmt(e.gps.lon_deg, 6)}°` + (e.gps.alt_m !== null && e.gps.alt_m !== undefined ? `, ${fmt(e.gps.alt_m, 1)} m` : '')]);
-  const res = state.report && state.report.georegistration && (state.report.georegistration.per_item_residual_m || {})[e.image];
-  if (res !== undefined && res !== null) rows.push(['GPS residual', `${fmt(res)} m`]);
+  // the camera's distance from its own GPS fix (cameras.json; older models: the GPS fit's residuals)
+  const res = e.gps_residual_m ?? (state.report && state.report.georegistration && state.report.georegistration.method === 'gps'
+    ? (state.report.georegistration.per_item_residual_m || {})[e.image] : undefined);
+  if (res !== undefined && res !== null) {
+    rows.push(['GPS residual', `${fmt(res)} m` + (state.cams.gps_residual === 'horizontal' ? ' (horizontal)' : '')]);
+  }
   rows.push(['camera', `${e.intrinsics.model} ${e.intrinsics.width}×${e.intrinsics.height} px, f ${fmt(K[0][0], 0)} px`]);
   if (e.points_observed !== undefined) rows.push(['points seen', String(e.points_observed)]);
   const dl = $('photo-info');
@@ -391,7 +405,7 @@ function listEntry(e) {
   const img = document.createElement('img');
   img.alt = '';
   if (state.cams.images.length > 200) img.loading = 'lazy';   // long logs: list thumbnails load as they scroll in
-  if (e.thumbnail) img.src = '/model/' + e.thumbnail;
+  if (e.thumbnail_shown || e.thumbnail) img.src = '/model/' + (e.thumbnail_shown || e.thumbnail);
   const txt = document.createElement('div');
   const name = document.createElement('div'), time = document.createElement('div');
   name.className = 'name'; name.textContent = e.image;
@@ -537,6 +551,7 @@ function screenOfElement(guid) {
 
 /** The plan's mesh (colours per state) and its legend, when the model folder has progress output. */
 async function loadPlan() {
+  if (document.body.dataset.progress !== '1') return;   // the page says whether `sitelens progress` ran
   const prog = await getJSON('/model/progress/progress.json', true);
   if (!prog) return;
   const geometry = await loadPLY('/model/progress/plan.ply');

@@ -227,3 +227,52 @@ def test_a_picture_too_large_to_read_is_a_format_error(tmp_path):
     (tmp_path / "huge.jpg").write_bytes(bytes(data))
     with pytest.raises(FormatError, match=r"huge\.jpg: too large a picture to read"):
         read_photo_meta(tmp_path / "huge.jpg")
+
+
+def test_exif_orientation_is_read_and_a_bad_one_is_taken_as_stored(tmp_path, caplog):
+    import piexif
+    src = FIX / "05.jpg"
+    assert read_photo_meta(src).orientation == 1                       # no tag
+    for o in (6, 8, 3):
+        m = read_photo_meta(_with_exif(src, tmp_path / f"o{o}.jpg",
+                                       lambda e, o=o: e["0th"].__setitem__(piexif.ImageIFD.Orientation, o)))
+        assert m.orientation == o and (m.width, m.height) == (640, 480)   # the stored pixels' size
+    bad = _with_exif(src, tmp_path / "o9.jpg", lambda e: e["0th"].__setitem__(piexif.ImageIFD.Orientation, 9))
+    assert read_photo_meta(bad).orientation == 1
+    assert "EXIF Orientation" in caplog.text and "o9.jpg" in caplog.text
+
+
+@pytest.mark.parametrize("orientation", range(1, 9))
+def test_visual_up_and_right_of_each_exif_orientation(orientation):
+    """Where the top and right of the photo as shown (Pillow's exif_transpose) lie in the
+    stored pixels: x right, y down, as COLMAP's camera frame."""
+    import io
+
+    from PIL import ImageOps
+
+    from sitelens.io.exif import visual_right_camera, visual_up_camera
+    shown = np.zeros((60, 80, 3), np.uint8)
+    shown[:8, 20:60, 0] = 255                      # red band at the top, green at the right
+    shown[20:40, -8:, 1] = 255
+    shown_im = Image.fromarray(shown)
+    for op in [None, *Image.Transpose]:            # the stored pixels that display as `shown`
+        stored = shown_im if op is None else shown_im.transpose(op)
+        ex = Image.Exif()
+        ex[0x0112] = orientation
+        buf = io.BytesIO()
+        stored.save(buf, "PNG", exif=ex.tobytes())
+        buf.seek(0)
+        if np.array_equal(np.asarray(ImageOps.exif_transpose(Image.open(buf))), shown):
+            break
+    else:
+        pytest.fail("no transpose displays as shown")
+    a = np.asarray(stored).astype(int)
+    h, w = a.shape[:2]
+
+    def towards(channel: int) -> tuple[int, int]:
+        ys, xs = np.nonzero(a[:, :, channel] > 128)
+        v = np.array([xs.mean() - (w - 1) / 2, ys.mean() - (h - 1) / 2])
+        return tuple(int(round(c)) for c in v / np.abs(v).max())
+
+    assert towards(0) == visual_up_camera(orientation)[:2] and visual_up_camera(orientation)[2] == 0
+    assert towards(1) == visual_right_camera(orientation)[:2]

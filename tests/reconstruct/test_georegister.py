@@ -160,3 +160,47 @@ def test_upright_refinement_is_least_squares_within_three_sigma_and_robust_beyon
         return np.linalg.norm(c @ T[:3, :3].T + T[:3, 3] - (c @ fit.enu_from_model[:3, :3].T + fit.enu_from_model[:3, 3]),
                               axis=1).mean()
     assert shift(moved.enu_from_model) < 0.6 * shift(ls_bad)
+
+
+def _street(rng, n=12, turn=()):
+    """cam_from_world rotations of photos walking north on a straight street, looking north and
+    held level, in a rotated and scaled SfM frame; the photos in ``turn`` are portrait shots
+    stored as a phone stores them (pixels sideways, EXIF Orientation 6 or 8: the camera frame of
+    the stored pixels is rolled ∓90° about the optical axis)."""
+    C = np.c_[rng.normal(0, 0.3, n), np.linspace(0, 45, n), np.full(n, 1.6)]
+    R_land = np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0]], float)    # x east, y down, z north
+    roll = {6: Rotation.from_euler("z", -90, degrees=True).as_matrix(),  # stored from shown: x = down
+            8: Rotation.from_euler("z", 90, degrees=True).as_matrix()}   # x = up
+    M = Rotation.from_euler("zx", [40, -90], degrees=True).as_matrix()  # model from ENU
+    rots, orient = [], []
+    for i in range(n):
+        o = turn[i % len(turn)] if turn else 1
+        R = (roll[o] if o != 1 else np.eye(3)) @ R_land
+        rots.append(R @ M.T)
+        orient.append(o)
+    return 0.5 * C @ M.T, C, rots, orient, M
+
+
+@pytest.mark.parametrize("turn", [(6,), (8,), (1, 6, 8)])
+def test_portrait_photos_stored_sideways_keep_a_collinear_walk_upright(turn):
+    """A straight walk (GPS nearly collinear) is levelled by the photos' up direction; photos
+    stored sideways (EXIF Orientation 6/8, which COLMAP does not apply) have that up along their
+    camera x-axis. Taken as −y, the model came out tipped 90°."""
+    from sitelens.io.exif import visual_up_camera
+    from sitelens.reconstruct.georegister import cameras_horizon_model, cameras_up_model
+
+    rng = np.random.default_rng(2)
+    src, C, rots, orient, M = _street(rng, turn=turn)
+    gps = C + np.c_[rng.normal(0, 0.5, (len(C), 2)), rng.normal(0, 1, len(C))]
+    for o, R in zip(orient, rots):   # the stored frame really is rolled: its shown-up is world up
+        assert (R.T @ np.asarray(visual_up_camera(o))) @ (M @ [0, 0, 1.0]) == pytest.approx(1.0)
+    a = align_similarity(src, gps, threshold_m=15, up_model=cameras_up_model(rots, orient),
+                         x_axes_model=cameras_horizon_model(rots, orient))
+    up = a.enu_from_model[:3, :3] @ (M @ [0, 0, 1.0]) / a.scale
+    assert np.degrees(np.arccos(np.clip(up[2], -1, 1))) < 3.0
+    assert np.linalg.norm(a.apply(src) - C, axis=1).mean() < 1.5
+    if len(turn) == 1:               # read as stored upright, all-portrait photos tip the model
+        b = align_similarity(src, gps, threshold_m=15, up_model=cameras_up_model(rots),
+                             x_axes_model=cameras_horizon_model(rots))
+        up_b = b.enu_from_model[:3, :3] @ (M @ [0, 0, 1.0]) / b.scale
+        assert np.degrees(np.arccos(np.clip(up_b[2], -1, 1))) > 30.0

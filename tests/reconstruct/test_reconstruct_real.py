@@ -232,6 +232,15 @@ def test_add_photos_keeps_georeference(model):
     assert moved < 1e-6                                                  # old cameras held fixed
     rep = json.loads((m / "report.json").read_text())
     assert rep["images_registered"] == 8 and rep["additions"][0]["added"] == ["11.jpg", "12.jpg"]
+    assert set(rep["additions"][0]["seconds_per_stage"]) == {"copy", "extract", "match", "map", "export"}
+    # the viewer's "GPS residual": each camera's distance from its fix, the new photo's too
+    doc = json.loads((m / "cameras.json").read_text())
+    res = {e["image"]: e["gps_residual_m"] for e in doc["images"]}
+    assert doc["gps_residual"] == "3d" and res["12.jpg"] is None              # its GPS taken out
+    assert 0 < res["11.jpg"] < 50 and res["11.jpg"] == pytest.approx(
+        next(a["gps_residual_m"] for a in r["added"] if a["image"] == "11.jpg"))
+    fit = rep["georegistration"]["per_item_residual_m"]
+    assert all(res[n] == pytest.approx(fit[n], abs=1e-6) for n in before)      # the fit's, for the old ones
     las = laspy.read(m / "points.las")                                   # rewritten, still in UTM 33N
     assert len(las.points) == rep["points"] and las.header.parse_crs().to_epsg() == 32633
     # the new photo's GPS prior is in the model's ENU frame, like the others (metres, not degrees)
@@ -484,3 +493,79 @@ def test_copies_of_a_photo_under_other_names_are_one_photo(tmp_path):
     assert why["b.jpg"] == "given twice (also as a.jpg)" and [a["image"] for a in r["added"]] == ["a.jpg"]
     sha1 = json.loads((m / "report.json").read_text())["photo_sha1"]
     assert sha1["a.jpg"] == file_sha1(FIX / "11.jpg") and sha1["07.jpg"] == res.report["photo_sha1"]["07.jpg"]
+
+
+def _stored_sideways(src: Path, dst: Path) -> Path:
+    """src as a phone stores a portrait photo: pixels turned 90° anticlockwise, EXIF Orientation 6
+    (turn them 90° clockwise to show), the rest of its EXIF kept."""
+    import piexif
+    from PIL import Image
+    ex = piexif.load(str(src))
+    ex["0th"][piexif.ImageIFD.Orientation] = 6
+    ex["1st"], ex["thumbnail"] = {}, None
+    with Image.open(src) as im:
+        im.transpose(Image.Transpose.ROTATE_90).save(dst, quality=95, exif=piexif.dump(ex))
+    return dst
+
+
+def test_portrait_photos_stored_sideways_are_levelled_as_shown(model):
+    """COLMAP does not apply EXIF Orientation: a photo stored sideways (6) has a camera frame
+    rolled 90° from the photo as shown, whose up is then the camera's −x axis, not −y. The same
+    model with every camera so rolled must be geo-registered as the upright one is."""
+    from scipy.spatial.transform import Rotation
+
+    from sitelens.io.exif import read_photo_meta, visual_up_camera
+    from sitelens.reconstruct.georegister import register_to_gps
+    root, _ = model
+    rec = pycolmap.Reconstruction(str(root / "model" / "sparse"))
+    metas = {n: read_photo_meta(FIX / n) for n in FIRST}
+    fixes = {n: (m.lat_deg, m.lon_deg, m.alt_m) for n, m in metas.items()}
+    upright = register_to_gps(rec, fixes)
+    roll = Rotation.from_euler("z", -90, degrees=True).as_matrix()       # stored from shown, for 6
+    for i in rec.reg_image_ids():
+        cw = rec.images[i].cam_from_world()
+        rec.frames[rec.images[i].frame_id].rig_from_world = pycolmap.Rigid3d(
+            pycolmap.Rotation3d(roll @ cw.rotation.matrix()), roll @ np.asarray(cw.translation))
+    turned = register_to_gps(rec, fixes, orientations={n: 6 for n in FIRST})
+    assert turned.alignment.method == upright.alignment.method
+    assert np.allclose(turned.alignment.enu_from_model, upright.alignment.enu_from_model, atol=1e-6)
+
+    def shown_up_z(geo) -> np.ndarray:      # each photo's top as shown, after the alignment, ENU z
+        R = geo.alignment.enu_from_model[:3, :3] / geo.alignment.scale
+        return np.array([(R @ rec.images[i].cam_from_world().rotation.matrix().T @ visual_up_camera(6))[2]
+                         for i in rec.reg_image_ids()])
+    assert shown_up_z(turned).min() > 0.9
+    assert shown_up_z(register_to_gps(rec, fixes)).min() < 0.5               # read as stored upright
+
+
+def test_a_photo_stored_sideways_gets_a_thumbnail_as_shown(model, tmp_path):
+    from PIL import Image
+
+    from sitelens.io.exif import read_photo_meta
+    from sitelens.reconstruct.export import camera_entries
+    root, _ = model
+    rec = pycolmap.Reconstruction(str(root / "model" / "sparse"))
+    meta = read_photo_meta(_stored_sideways(FIX / "05.jpg", tmp_path / "05.jpg"))
+    assert meta.orientation == 6 and (meta.width, meta.height) == (480, 640)
+    e = next(e for e in camera_entries(rec, {"05.jpg": meta}, frame="enu", thumbs_dir=tmp_path / "thumbs",
+                                       model_dir=tmp_path) if e["image"] == "05.jpg")
+    assert e["exif_orientation"] == 6 and e["thumbnail"] != e["thumbnail_shown"]
+    with Image.open(tmp_path / e["thumbnail"]) as t, Image.open(tmp_path / e["thumbnail_shown"]) as ts, \
+            Image.open(FIX / "05.jpg") as orig:
+        assert t.size == (192, 256) and ts.size == (256, 192)     # the stored pixels (frustum), as shown
+        want = np.asarray(orig.convert("L").resize(ts.size), float)
+        assert np.corrcoef(np.asarray(ts.convert("L"), float).ravel(), want.ravel())[0, 1] > 0.95
+    plain = next(e for e in camera_entries(rec, {"06.jpg": read_photo_meta(FIX / "06.jpg")}, frame="enu",
+                                           thumbs_dir=tmp_path / "thumbs", model_dir=tmp_path) if e["image"] == "06.jpg")
+    assert plain["exif_orientation"] == 1 and plain["thumbnail_shown"] == plain["thumbnail"]
+
+
+def test_thumbnail_file_names_of_photos_in_folders_do_not_collide():
+    from sitelens.reconstruct.export import flat_file_name
+    names = ["day1/IMG_1.JPG", "day2/IMG_1.JPG", "day1__IMG_1.JPG", "day1/IMG_1.png", "IMG_1.JPG", "a b/c#?.jpg"]
+    files = [flat_file_name(n) for n in names]
+    assert len(set(files)) == len(names)
+    assert all(f.endswith(".jpg") and "/" not in f for f in files)
+    assert files[0].startswith("IMG_1-") and flat_file_name(names[0]) == files[0]      # readable, stable
+    import re
+    assert re.fullmatch(r"[A-Za-z0-9._-]+", files[-1])                              # nothing to URL-encode

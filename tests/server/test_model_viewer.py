@@ -226,6 +226,31 @@ def test_browser_shows_points_frustums_and_photos(real_model, tmp_path):
 
 
 @pytest.mark.skipif(not CHROMIUM.exists(), reason="Debian's chromium is not installed (make setup)")
+def test_photos_stored_sideways_are_listed_as_shown_and_no_progress_is_asked_for(real_model, tmp_path):
+    """The panel and the list show ``thumbnail_shown`` (turned by EXIF Orientation), the frustum
+    the stored pixels; a model without ``sitelens progress`` output makes no request for it
+    (its 404 was a console error on every page)."""
+    from PIL import Image
+    m = tmp_path / "model"
+    shutil.copytree(real_model, m, symlinks=True)
+    doc = json.loads((m / "cameras.json").read_text())
+    e = doc["images"][0]
+    shown = e["thumbnail"].removesuffix(".jpg") + ".shown.jpg"
+    Image.open(m / e["thumbnail"]).transpose(Image.Transpose.ROTATE_270).save(m / shown)
+    e["thumbnail_shown"], e["exif_orientation"] = shown, 6
+    (m / "cameras.json").write_text(json.dumps(doc))
+    with open_viewer(m) as (page, errors):
+        assert page.evaluate("sitelensViewer.error") is None
+        urls = page.evaluate("performance.getEntriesByType('resource').map((r) => r.name)")
+        assert any(u.endswith("/model/cameras.json") for u in urls)
+        assert not any("/model/progress/" in u for u in urls), urls
+        assert page.locator(f"#photos li[data-image='{e['image']}'] img").get_attribute("src") == "/model/" + shown
+        assert page.evaluate("(n) => sitelensViewer.select(n)", e["image"]) is True
+        assert page.locator("#photo-img").get_attribute("src") == "/model/" + shown
+        assert errors == []
+
+
+@pytest.mark.skipif(not CHROMIUM.exists(), reason="Debian's chromium is not installed (make setup)")
 def test_cli_screenshot(real_model, tmp_path, capsys):
     from PIL import Image
 
