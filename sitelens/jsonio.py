@@ -19,15 +19,19 @@ def read_json(path: str | os.PathLike[str], what: str) -> Any:
     """
     p = Path(path)
     try:
-        text = p.read_text()
+        text = p.read_text(encoding="utf-8-sig")      # a byte-order mark, as some editors write, is fine
     except OSError as e:
         raise FormatError(f"{p}: cannot read {what}: {e.strerror or e}") from None
     except UnicodeDecodeError as e:
-        raise FormatError(f"{p}: not valid JSON: {e}") from None
+        raise FormatError(f"{p}: not valid JSON: not UTF-8 ({e.reason} at byte {e.start})") from None
     try:
         return json.loads(text)
     except json.JSONDecodeError as e:
         raise FormatError(f"{p}: not valid JSON: {e.msg} (line {e.lineno})") from None
+    except RecursionError:
+        raise FormatError(f"{p}: not valid JSON for {what}: nested too deep") from None
+    except ValueError as e:            # an integer of more digits than Python converts
+        raise FormatError(f"{p}: not valid JSON for {what}: {e}") from None
 
 
 def finite(obj: Any) -> Any:

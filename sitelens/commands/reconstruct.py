@@ -15,6 +15,17 @@ def _print(report: dict, as_json: bool, lines: list[str]) -> None:
         print("\n".join(lines))
 
 
+def _path_arg(flag: str, value: str | None) -> Path | None:
+    """An optional path option: None when not given; an empty one (an unset shell variable) is
+    an error, not a silent "not given"."""
+    if value is None:
+        return None
+    if not value.strip():
+        from sitelens.errors import InputError
+        raise InputError(f"{flag}: an empty path (an unset variable?)")
+    return Path(value)
+
+
 def _reconstruct(args: argparse.Namespace) -> int:
     from sitelens.cli import sigterm_raises
     from sitelens.reconstruct.pipeline import reconstruct
@@ -23,8 +34,9 @@ def _reconstruct(args: argparse.Namespace) -> int:
     opts = SfmOptions(matcher=args.matcher, max_num_features=args.max_features, max_image_size=args.max_image_size,
                       camera_model=args.camera_model, num_threads=args.threads)
     with sigterm_raises():
-        res = reconstruct(Path(args.photos), Path(args.out), opts, gcp_path=Path(args.gcp) if args.gcp else None,
-                          gps_threshold_m=args.gps_threshold_m, mask_dir=Path(args.masks) if args.masks else None)
+        res = reconstruct(_path_arg("PHOTOS_DIR", args.photos), _path_arg("--out", args.out), opts,
+                          gcp_path=_path_arg("--gcp", args.gcp),
+                          gps_threshold_m=args.gps_threshold_m, mask_dir=_path_arg("--masks", args.masks))
     r = res.report
     g = r["georegistration"]
     lines = [f"model: {res.model_dir}",
@@ -54,7 +66,7 @@ def _add_photos(args: argparse.Namespace) -> int:
 
     with sigterm_raises():
         res = add_photos(Path(args.model), [Path(p) for p in args.photos], neighbors=args.neighbors,
-                         new_neighbors=args.new_neighbors, mask_dir=Path(args.masks) if args.masks else None)
+                         new_neighbors=args.new_neighbors, mask_dir=_path_arg("--masks", args.masks))
     r = res.report
     lines = [f"added {len(r['added'])}/{len(r['added']) + len(r['not_added'])} photos in {r['seconds_total']:.1f} s"]
     lines += [f"added: {a['image']}" for a in r["added"]]

@@ -140,9 +140,9 @@ def _capture_time(tags: dict) -> str | None:
     if desc and str(desc).lstrip().startswith("{"):
         try:
             t = json.loads(str(desc)).get("MAPCaptureTime")
-            if t:
+            if isinstance(t, str) and t:
                 return datetime.strptime(t, "%Y_%m_%d_%H_%M_%S_%f").isoformat(timespec="milliseconds")
-        except (ValueError, AttributeError):
+        except (ValueError, AttributeError, RecursionError):   # not JSON, no object, nested too deep
             pass
     return None
 

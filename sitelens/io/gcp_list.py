@@ -62,8 +62,8 @@ def read_gcp_list(path: Path):
     path = Path(path)
     try:
         lines = path.read_text(encoding="utf-8-sig").splitlines()
-    except UnicodeDecodeError:
-        raise FormatError(f"{path}: not a text file (expected ODM's gcp_list.txt)") from None
+    except UnicodeDecodeError as e:
+        raise FormatError(f"{path}: not UTF-8 text (byte {e.start}; save ODM's gcp_list.txt as UTF-8)") from None
     rows = [(k + 1, ln.strip()) for k, ln in enumerate(lines)]
     rows = [(k, ln) for k, ln in rows if ln and not ln.startswith("#")]      # "#" lines are comments, as ODM
     if not rows:

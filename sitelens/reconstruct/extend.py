@@ -198,15 +198,18 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         except RuntimeError as e:
             raise FormatError(f"{model_dir}/database.db: not a COLMAP database ({e})") from None
         try:
-            taken = {i.name for i in db.read_all_images()}
+            id_of = {i.name: i.image_id for i in db.read_all_images()}
         finally:
             db.close()
+        taken = set(id_of)
         # a photo already registered is not added again; one that failed to register before may be
         # given again (it gets a name of its own), with new photos that now bridge to it
         registered = {rec.images[i].name for i in rec.reg_image_ids()}
-        if not registered <= taken:
-            raise FormatError(f"{model_dir}/database.db: holds {len(registered & taken)} of the model's "
-                              f"{len(registered)} photos: not this model's database")
+        # the mapper continues from sparse/ by image id: the database must number them alike
+        same_ids = sum(id_of.get(rec.images[i].name) == i for i in rec.reg_image_ids())
+        if not registered <= taken or same_ids < len(registered):
+            raise FormatError(f"{model_dir}/database.db: holds {same_ids} of the model's {len(registered)} "
+                              "photos under their ids in sparse/: not this model's database")
         in_model = {os.path.realpath(image_dir / n): n for n in registered if (image_dir / n).is_symlink()}
         batch = time.strftime("%Y%m%d-%H%M%S")
         not_added: list[dict] = []

@@ -98,8 +98,13 @@ class GcpSet:
 
 
 def _num(v, where: str) -> float:
-    if not isinstance(v, (int, float)) or isinstance(v, bool) or not np.isfinite(v):
-        raise FormatError(f"{where}: expected a number, got {v!r}")
+    try:
+        ok = isinstance(v, (int, float)) and not isinstance(v, bool) and bool(np.isfinite(float(v)))
+    except OverflowError:               # a JSON integer beyond any float (10**400)
+        ok = False
+    if not ok:
+        shown = repr(v) if len(repr(v)) <= 40 else repr(v)[:37] + "…"
+        raise FormatError(f"{where}: expected a number, got {shown}")
     return float(v)
 
 
@@ -158,9 +163,29 @@ def _unique_names(path: Path, names: list[str]) -> None:
         raise FormatError(f"{path}: control point names repeat: {', '.join(twice[:5])}")
 
 
+def _one_per_photo(path: Path, raw: list) -> list:
+    """raw (name, world, observations, check) rows with each point observed once per photo: a
+    repeated observation (a line given twice) is dropped with a warning; two different pixels
+    for one point in one photo are a FormatError naming both."""
+    out = []
+    for name, world, obs, check in raw:
+        first: dict[str, tuple[float, float]] = {}
+        for img, uv in obs:
+            if img not in first:
+                first[img] = uv
+            elif max(abs(uv[0] - first[img][0]), abs(uv[1] - first[img][1])) > 0.5:
+                raise FormatError(f"{path}: control point {name} is observed twice in {img}, at "
+                                  f"{first[img][0]:g}, {first[img][1]:g} and {uv[0]:g}, {uv[1]:g} px: keep one")
+            else:
+                logger.warning("%s: control point %s is given twice in %s; counted once", path, name, img)
+        out.append((name, world, tuple(first.items()), check))
+    return out
+
+
 def _gcp_set(path: Path, crs_name: str, raw: list, lla: np.ndarray) -> GcpSet:
     """GcpSet of raw (name, _, observations, check) rows whose positions are ``lla`` (N, 3)."""
     _unique_names(path, [r[0] for r in raw])
+    raw = _one_per_photo(path, raw)
     origin = origin_from_fixes(lla)
     enu = origin.to_enu(lla)
     return GcpSet(path, origin, tuple(ControlPoint(n, enu[i], o, c) for i, (n, _, o, c) in enumerate(raw)), crs_name)
@@ -280,6 +305,7 @@ def load_gcp(path: Path) -> GcpSet:
         raw.append((p["name"], world, tuple(o), check))
     if crs == "enu":
         _unique_names(path, [r[0] for r in raw])
+        raw = _one_per_photo(path, raw)
         og = doc.get("origin")
         if not isinstance(og, dict):
             raise FormatError(f"{path}: crs 'enu' needs 'origin' {{lat_deg, lon_deg, alt_m}}")

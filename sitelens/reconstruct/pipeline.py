@@ -81,13 +81,53 @@ def peak_memory_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-MODEL_FILES = ("report.json", "georef.json", "database.db", "sparse/images.bin")
+MODEL_FILES = sfm.MODEL_FILES
 MIN_MODEL_POINTS = 10      # fewer 3-D points than this: a degenerate start, not a model
 
 
-def is_model_dir(path: Path) -> bool:
-    """Whether path is a sitelens model folder (the files ``reconstruct`` writes)."""
-    return Path(path).is_dir() and all((Path(path) / n).exists() for n in MODEL_FILES)
+is_model_dir = sfm.is_model_dir
+
+
+def check_better_than_nothing(report: dict, model_dir: Path, n_photos: int) -> None:
+    """A model that registered fewer than half of ``n_photos`` does not replace a model already
+    at model_dir (a run gone wrong, e.g. on a weak start, must not cost a good model):
+    InputError with the first reasons; with no model there it is written, with a warning."""
+    n_reg = int(report["images_registered"])
+    if n_reg >= 0.5 * n_photos:
+        return
+    why = "; ".join(f"{u['image']}: {u['reason']}" for u in report.get("unregistered", [])[:2])
+    if is_model_dir(model_dir):
+        raise InputError(f"only {n_reg} of {n_photos} photos registered ({why}); the model already in "
+                         f"{model_dir} is kept as it was: give another --out to keep this result")
+    logger.warning("only %d of %d photos registered (%s)", n_reg, n_photos, why)
+
+
+# what a model folder holds that sitelens wrote: reconstruct and add-photos, and `sitelens progress`
+MODEL_ENTRIES = frozenset({"report.json", "georef.json", "database.db", "sparse", "images", "masks", "thumbs",
+                           "points.ply", "points.las", "cameras.json", "progress"})
+
+
+def check_replaceable_model(model_dir: Path, inputs: dict[str, Path | None]) -> None:
+    """A model folder that a new model is to replace must hold nothing else of the user's:
+    InputError naming the inputs (``--gcp``, ``--masks``) that lie inside it, or the entries
+    sitelens did not write, which the swap would delete. Its ``progress/`` (the old model's)
+    goes with it, with a warning."""
+    model_dir = Path(model_dir)
+    if not is_model_dir(model_dir):
+        return
+    real = model_dir.resolve()
+    for flag, path in inputs.items():
+        if path is not None and (Path(path).resolve() == real or real in Path(path).resolve().parents):
+            raise InputError(f"{flag} {path}: lies inside the model folder {model_dir}, which the new model "
+                             "replaces: move it out first")
+    foreign = sorted(e.name for e in model_dir.iterdir() if e.name not in MODEL_ENTRIES)
+    if foreign:
+        shown = ", ".join(foreign[:4]) + (f" and {len(foreign) - 4} more" if len(foreign) > 4 else "")
+        raise InputError(f"{model_dir}: holds {shown}, which sitelens did not write and the new model would "
+                         "delete: move them out, or give another --out")
+    if (model_dir / "progress").exists():
+        logger.warning("%s/progress: the old model's progress results go with it when the new model replaces "
+                       "it; run `sitelens progress` again then", model_dir)
 
 
 def _georegister(rec: pycolmap.Reconstruction, scan: sfm.PhotoScan, gcp: GcpSet | None,
@@ -114,7 +154,9 @@ def _georegister(rec: pycolmap.Reconstruction, scan: sfm.PhotoScan, gcp: GcpSet 
 def _recheck_gps(work: Path, db: Path, image_dir: Path, rec: pycolmap.Reconstruction, geo: GeoRegistration,
                  options: sfm.SfmOptions, max_error_m: float = 50.0
                  ) -> tuple[pycolmap.Reconstruction, GeoRegistration, list[tuple[str, str]]]:
-    """Photos whose aligned camera is > max_error_m from their GPS fix are mis-registrations:
+    """Photos whose aligned camera is > max_error_m from their GPS fix, horizontally, are
+    mis-registrations (a GPS height is often wrong alone: 0 from a phone without a vertical
+    fix, a sign lost; that photo stays, an outlier of the GPS fit):
     take them out, let the mapper try them once more with every other camera fixed, and drop
     them (with that reason) if they land far from their fix again. Model frame is unchanged.
     With control points (method "gcp") the photos' GPS is checked the same way, in the control
@@ -122,7 +164,7 @@ def _recheck_gps(work: Path, db: Path, image_dir: Path, rec: pycolmap.Reconstruc
     if geo.alignment is None or not geo.fixes_enu:
         return rec, geo, []
     by_name = {rec.images[i].name: rec.images[i] for i in rec.reg_image_ids()}
-    dist = _gps_residuals(rec, geo, [n for n in geo.fixes_enu if n in by_name])
+    dist = _gps_residuals(rec, geo, [n for n in geo.fixes_enu if n in by_name], horizontal=True)
     bad = sorted(n for n, r in dist.items() if r > max_error_m)
     if not bad:
         return rec, geo, []
@@ -152,7 +194,7 @@ def _recheck_gps(work: Path, db: Path, image_dir: Path, rec: pycolmap.Reconstruc
     res = dict(geo.per_item_residual_m)
     removed = []
     by_name = {rec.images[i].name: rec.images[i] for i in rec.reg_image_ids()}
-    again = _gps_residuals(rec, geo, [n for n in bad if n in by_name])
+    again = _gps_residuals(rec, geo, [n for n in bad if n in by_name], horizontal=True)
     for n in bad:
         if n not in again:
             removed.append((n, f"registered {first[n]:.0f} m from its GPS fix (mis-registration), "
@@ -164,21 +206,22 @@ def _recheck_gps(work: Path, db: Path, image_dir: Path, rec: pycolmap.Reconstruc
                                "(mis-registration): removed"))
             res.pop(n, None)
         else:
-            res[n] = again[n]
-            logger.info("%s registered again, %.1f m from its GPS fix", n, again[n])
+            res[n] = _gps_residuals(rec, geo, [n])[n]
+            logger.info("%s registered again, %.1f m from its GPS fix (horizontally)", n, again[n])
     if geo.method != "gps":            # per_item_residual_m holds the control points' residuals
         return rec, geo, removed
     geo = dataclasses.replace(geo, per_item_residual_m=res, outliers=tuple(o for o in geo.outliers if o in res))
     return rec, geo, removed
 
 
-def _gps_residuals(rec: pycolmap.Reconstruction, geo: GeoRegistration, names: list[str]) -> dict[str, float]:
+def _gps_residuals(rec: pycolmap.Reconstruction, geo: GeoRegistration, names: list[str],
+                   horizontal: bool | None = None) -> dict[str, float]:
     """Distance (m) of each aligned camera from its GPS fix: 3-D when the model was aligned to
     the GPS itself, horizontal when aligned to control points (GPS heights and the survey's
-    need not share a datum: orthometric heights, a drone's take-off altitude)."""
+    need not share a datum: orthometric heights, a drone's take-off altitude) or ``horizontal``."""
     fixes = geo.fixes_enu
     by_name = {rec.images[i].name: rec.images[i] for i in rec.reg_image_ids()}
-    axes = slice(0, 3) if geo.method == "gps" else slice(0, 2)
+    axes = slice(0, 2) if horizontal or (horizontal is None and geo.method != "gps") else slice(0, 3)
     out = {}
     for n in names:
         c = geo.alignment.apply(by_name[n].projection_center()[None])[0]
@@ -273,6 +316,7 @@ def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm
         raise InputError(f"{photos_dir}: the photo folder lies inside the model folder {model_dir}, "
                          "which a new model replaces: move the photos out first")
     check_out_dir(model_dir, is_model_dir, "sitelens model")
+    check_replaceable_model(model_dir, {"--gcp": gcp_path, "--masks": mask_dir})
     stages = Stages(["scan", "extract", "match", "map", "georegister", "verify", "export"])
     work = work_dir(model_dir)
     t_all = time.perf_counter()
@@ -396,6 +440,7 @@ def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm
         report["seconds_per_image_per_stage"] = {k: round(v / n, 4) for k, v in stages.seconds.items()}
         report["peak_memory_mb"] = round(peak_memory_mb(), 1)
         export.write_json(work / "report.json", report)
+        check_better_than_nothing(report, model_dir, len(names))
         replace_dir(work, model_dir)
     except BaseException:
         shutil.rmtree(work, ignore_errors=True)

@@ -160,11 +160,20 @@ def check_mask(mask: Path, meta: PhotoMeta) -> Path:
     return mask
 
 
+MODEL_FILES = ("report.json", "georef.json", "database.db", "sparse/images.bin")
+
+
+def is_model_dir(path: Path) -> bool:
+    """Whether path is a sitelens model folder (the files ``reconstruct`` writes)."""
+    return Path(path).is_dir() and all((Path(path) / n).exists() for n in MODEL_FILES)
+
+
 def _walk(root: Path, skip: dict[Path, str] | None = None) -> tuple[list[Path], list[tuple[str, str]]]:
     """Files under root, sorted, through symlinked folders too (each real folder once), and the
     entries left out with why, as paths relative to root: hidden ones (name starting with "."),
     links to a folder holding root (they would walk out of it), the folders in ``skip`` (folder
-    → why: the --masks folder, the --out model), folders that cannot be read, broken links and
+    → why: the --masks folder, the --out model), sitelens model folders (their thumbnails are no
+    photos), folders that cannot be read, broken links and
     entries that are no regular file (a FIFO, a device)."""
     files, left_out, seen = [], [], set()
     real_root = os.path.realpath(root)
@@ -193,6 +202,8 @@ def _walk(root: Path, skip: dict[Path, str] | None = None) -> tuple[list[Path], 
                 left_out.append(((rel / d).as_posix() + "/", real_skip[real]))
             elif not os.path.exists(Path(top) / d):
                 left_out.append(((rel / d).as_posix() + "/", "a broken link"))
+            elif is_model_dir(Path(top) / d):   # its thumbs/ and images/ are the old model's photos
+                left_out.append(((rel / d).as_posix() + "/", "a sitelens model folder: not searched"))
             else:
                 keep.append(d)
         dirs[:] = keep
@@ -233,13 +244,16 @@ def scan_photos(root: Path, *, min_photos: int = 2, mask_dir: Path | None = None
     ``mask_dir/FILE.png`` for the photo FILE (its path under root; COLMAP's and OpenSfM's).
     ``out_dir``: the model folder being written, not searched where a link in root leads to it.
     Files that cannot be read, or whose names are not UTF-8, are rejected with the reason.
-    Raises InputError when root is missing or holds fewer than ``min_photos`` readable photos,
+    Raises InputError when root is missing, is a model folder, or holds fewer than ``min_photos`` readable photos,
     when mask_dir is not a folder or holds no mask of any photo, and for a mask that is not an
     image of its photo's size.
     """
     root = Path(root)
     if not root.is_dir():
         raise InputError(f"{root}: not a folder of photos")
+    if is_model_dir(root):
+        raise InputError(f"{root}: a sitelens model folder, not a folder of photos (give the folder its "
+                         "photos came from; `sitelens add-photos` adds new ones to it)")
     if mask_dir is not None and not Path(mask_dir).is_dir():
         raise InputError(f"--masks {mask_dir}: not a folder")
     photos, names, rejected, ignored = [], [], [], []
@@ -526,6 +540,16 @@ def sequential_pairs(names: list[str], overlap: int) -> list[tuple[str, str]]:
     return [(a, names[i + d]) for i, a in enumerate(names) for d in steps if i + d < len(names)]
 
 
+def no_gps_pairs(scan: PhotoScan, overlap: int) -> list[tuple[str, str]]:
+    """Each photo without GPS with the ``overlap`` photos before and after it in capture order
+    (the pairs a spatial matcher cannot make for it), each pair once."""
+    order = capture_order(scan)
+    gps = {n for n, m in zip(scan.names, scan.photos) if m.has_gps}
+    pairs = {tuple(sorted((a, order[j]))) for i, a in enumerate(order) if a not in gps
+             for j in range(max(0, i - overlap), min(len(order), i + overlap + 1)) if j != i}
+    return sorted(pairs)
+
+
 def match_pairs(db_path: Path, pairs, pair_file: Path,
                 matching_options: pycolmap.FeatureMatchingOptions | None = None,
                 verification_options: pycolmap.TwoViewGeometryOptions | None = None) -> None:
@@ -565,6 +589,10 @@ def match(db_path: Path, scan: PhotoScan, opts: SfmOptions) -> str:
         with colmap_progress("match (spatial, photos)", kind="match", total=len(scan.names),
                              work=Path(db_path).parent):
             pycolmap.match_spatial(db_path, matching_options=mo, pairing_options=po, verification_options=vo)
+        # COLMAP pairs photos by their GPS priors only: one without GPS would get no pair at all;
+        # it is paired with its neighbours in capture order instead
+        match_pairs(db_path, no_gps_pairs(scan, opts.sequential_overlap), Path(db_path).with_name("pairs-no-gps.txt"),
+                    mo, vo)
     elif kind == "sequential":
         # each photo with the next ``overlap`` ones and those 2, 4, 8 … further on, in capture
         # order (COLMAP's sequential matcher goes by name, which for a log of several devices —

@@ -46,6 +46,7 @@ REQUIRED = ("points.ply", "cameras.json")
 MODEL_FILES = ("points.ply", "cameras.json", "report.json")
 PROGRESS_FILES = ("plan.ply", "progress.json")       # MODEL/progress/, written by `sitelens progress`
 PAGE_ASSETS = ("model.js", "model.css")
+SCREENSHOT_SUFFIXES = (".png", ".jpg", ".jpeg")      # what chromium writes (Playwright: png, jpeg)
 VENDOR_ROOT = (WEB_ROOT / "vendor").resolve()
 NO_CACHE = {"Cache-Control": "no-cache"}
 
@@ -55,6 +56,8 @@ def check_model_dir(model_dir: Path) -> Path:
     (``points.ply``, ``cameras.json``), :class:`FormatError` for a ``cameras.json`` without an
     ``images`` list."""
     model_dir = Path(model_dir)
+    if model_dir.exists() and not model_dir.is_dir():
+        raise InputError(f"{model_dir}: a file, not a model folder")
     if not model_dir.is_dir():
         raise InputError(f"{model_dir}: no such model folder")
     missing = [n for n in REQUIRED if not (model_dir / n).is_file()]
@@ -218,6 +221,10 @@ def screenshot(model_dir: Path, png: Path, *, width: int = 1280, height: int = 8
     if not CHROMIUM.exists():
         raise InputError(f"--screenshot needs chromium at {CHROMIUM} (Debian: apt-get install chromium)")
     png = Path(png)
+    if png.is_dir():
+        raise InputError(f"--screenshot {png}: a folder; give a file name ending .png or .jpg")
+    if png.suffix.lower() not in SCREENSHOT_SUFFIXES:
+        raise InputError(f"--screenshot {png}: give a file name ending .png or .jpg (the picture's format)")
     png.parent.mkdir(parents=True, exist_ok=True)
     url, stop = serve_model_in_background(model_dir)
     errors: list[str] = []
