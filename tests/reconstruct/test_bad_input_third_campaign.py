@@ -200,3 +200,14 @@ def test_a_screenshot_needs_a_picture_file_name(model6, tmp_path):
     f.write_text("x")
     with pytest.raises(InputError, match="a file, not a model folder"):
         check_model_dir(f)
+
+
+def test_a_photo_without_gps_is_registered_under_the_spatial_matcher(tmp_path):
+    import piexif
+    photos = _photos(tmp_path / "photos")
+    ex = piexif.load(str(photos / "07.jpg"))
+    ex["GPS"] = {}
+    piexif.insert(piexif.dump(ex), str(photos / "07.jpg"))
+    r = reconstruct(photos, tmp_path / "m", SfmOptions(**{**OPTS.__dict__, "matcher": "spatial"})).report
+    assert r["matcher"] == "spatial" and r["photos_without_gps"] == ["07.jpg"]
+    assert r["images_registered"] == 6, r["unregistered"]
