@@ -65,7 +65,8 @@ def _add_photos(args: argparse.Namespace) -> int:
     from sitelens.reconstruct.extend import add_photos
 
     with sigterm_raises():
-        res = add_photos(Path(args.model), [Path(p) for p in args.photos], neighbors=args.neighbors,
+        res = add_photos(_path_arg("MODEL", args.model), [_path_arg("NEW_PHOTO", p) for p in args.photos],
+                         neighbors=args.neighbors,
                          new_neighbors=args.new_neighbors, mask_dir=_path_arg("--masks", args.masks))
     r = res.report
     lines = [f"added {len(r['added'])}/{len(r['added']) + len(r['not_added'])} photos in {r['seconds_total']:.1f} s"]

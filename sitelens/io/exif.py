@@ -16,6 +16,7 @@ from fractions import Fraction
 from pathlib import Path
 
 import exifread
+import numpy as np
 from PIL import Image, UnidentifiedImageError
 
 from sitelens.errors import FormatError
@@ -337,6 +338,22 @@ def visual_up_camera(orientation: int) -> tuple[float, float, float]:
     as shown: (0, −1, 0) for orientation 1, (−1, 0, 0) for 6 (a portrait photo turned 90° clockwise
     for display), (1, 0, 0) for 8. Unknown values are taken as 1."""
     return _UP_RIGHT.get(orientation, _UP_RIGHT[1])[0]
+
+
+def as_shown(pixels: np.ndarray, orientation: int) -> np.ndarray:
+    """An (H, W, …) image of the stored pixels turned (and mirrored) as its EXIF Orientation says
+    it is shown (Pillow's ``ImageOps.exif_transpose``); unknown values leave it as stored."""
+    ops = {2: lambda a: a[:, ::-1], 3: lambda a: a[::-1, ::-1], 4: lambda a: a[::-1],
+           5: lambda a: np.swapaxes(a, 0, 1), 6: lambda a: np.rot90(a, -1), 7: lambda a: np.rot90(a, -1)[::-1],
+           8: lambda a: np.rot90(a, 1)}
+    op = ops.get(orientation)
+    return pixels if op is None else np.ascontiguousarray(op(pixels))
+
+
+def is_turned(orientation: int) -> bool:
+    """Whether a photo of this EXIF Orientation is shown a quarter turn from its stored pixels
+    (5–8: its shown width is the stored height)."""
+    return orientation in (5, 6, 7, 8)
 
 
 def visual_right_camera(orientation: int) -> tuple[float, float, float]:

@@ -13,6 +13,7 @@ import cv2
 import numpy as np
 
 from sitelens.io.bcf import BcfProject, BcfTopic, PerspectiveView, bcfzip_bytes
+from sitelens.io.exif import is_turned, visual_up_camera
 from sitelens.progress.status import ElementStatus, ViewCamera
 
 ISSUE_STATES = ("behind", "not_built")     # not_built: no schedule date, and not there
@@ -24,10 +25,13 @@ def perspective_in_plan(cam: ViewCamera, plan_from_model: np.ndarray) -> Perspec
     A = plan_from_model[:3, :3]
     Rw = cam.R.T                                  # world from camera: columns are the camera axes
     pos = A @ cam.centre + plan_from_model[:3, 3]
-    d, up = A @ Rw[:, 2], A @ -Rw[:, 1]           # forward = +z, image up = −y
-    fov = math.degrees(2 * math.atan(cam.height / 2 / cam.K[1, 1]))
-    return PerspectiveView(tuple(pos), tuple(d / np.linalg.norm(d)), tuple(up / np.linalg.norm(up)), fov,
-                           cam.width / cam.height)
+    # forward = +z; up = the photo's top as shown (−y, unless EXIF Orientation turns it), and
+    # the field of view and aspect of the photo as shown (its snapshot is turned alike)
+    d, up = A @ Rw[:, 2], A @ Rw @ np.asarray(visual_up_camera(cam.orientation), float)
+    turned = is_turned(cam.orientation)
+    fov = math.degrees(2 * math.atan((cam.width / 2 / cam.K[0, 0]) if turned else (cam.height / 2 / cam.K[1, 1])))
+    aspect = cam.height / cam.width if turned else cam.width / cam.height
+    return PerspectiveView(tuple(pos), tuple(d / np.linalg.norm(d)), tuple(up / np.linalg.norm(up)), fov, aspect)
 
 
 def progress_topics(elements: list[ElementStatus], states: list[str], best_view: dict[int, int],

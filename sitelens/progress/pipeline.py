@@ -32,6 +32,7 @@ import numpy as np
 import open3d as o3d
 
 from sitelens.errors import FormatError, InputError, SiteError
+from sitelens.io.exif import as_shown
 from sitelens.io.ifc import IfcElement, read_ifc
 from sitelens.progress import overlay
 from sitelens.progress.issues import ISSUE_STATES, issues_bcfzip, png_snapshot, progress_topics
@@ -122,7 +123,8 @@ def read_model(model_dir: Path, as_of: date | None = None) -> AsBuilt:
     try:
         out = [ViewCamera(e["image"], np.asarray(e["intrinsics"]["K"], float).reshape(3, 3), int(e["intrinsics"]["width"]),
                           int(e["intrinsics"]["height"]), np.asarray(e["R_cam_from_world"], float).reshape(3, 3),
-                          np.asarray(e["t_cam_from_world"], float).reshape(3)) for e in entries]
+                          np.asarray(e["t_cam_from_world"], float).reshape(3), int(e.get("exif_orientation") or 1))
+               for e in entries]
         origin = EnuOrigin(**{k: float(cams["origin"][k]) for k in ("lat_deg", "lon_deg", "alt_m")}) \
             if frame == "enu" and cams.get("origin") else None
     except (KeyError, TypeError, ValueError) as e:
@@ -307,7 +309,7 @@ def run_progress(model_dir: Path, ifc_path: Path, *, out_dir: Path | None = None
             img = overlay.undistort(img, cam.K, intr.get("model", ""), list(intr.get("params", [])))
             el = overlay.element_buffer(scene, lut, cam)
             el[(el >= 0) & ~sel[np.maximum(el, 0)]] = -1        # elements not assessed are not drawn
-            ov = overlay.draw_overlay(img, el, colours)
+            ov = as_shown(overlay.draw_overlay(img, el, colours), cam.orientation)   # for the eye (and BCF)
             if i in best_view.values():
                 snapshots[i] = png_snapshot(ov)
             if i not in picked:

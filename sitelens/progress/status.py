@@ -52,7 +52,8 @@ STATUSES = ("built", "not_built", "not_observed")
 @dataclass(frozen=True)
 class ViewCamera:
     """A registered photo: pinhole K (3, 3) pixels, image size, R_cam_from_world (3, 3) and
-    t_cam_from_world (3,) in the frame of the comparison (OpenCV axes: x right, y down, z forward)."""
+    t_cam_from_world (3,) in the frame of the comparison (OpenCV axes: x right, y down, z forward),
+    all of the stored pixels; orientation: its EXIF Orientation (how it is turned to be shown)."""
 
     name: str
     K: np.ndarray
@@ -60,6 +61,7 @@ class ViewCamera:
     height: int
     R: np.ndarray
     t: np.ndarray
+    orientation: int = 1
 
     @property
     def centre(self) -> np.ndarray:

@@ -125,17 +125,21 @@ def write_thumbnail(src: Path, dst: Path, max_side: int = 256, *, as_shown: bool
         im.save(dst, quality=80)
 
 
-def gps_residuals_m(rec: pycolmap.Reconstruction, fixes_enu: dict[str, np.ndarray], *, horizontal: bool
-                    ) -> dict[str, float]:
-    """Image name → distance (m) of its camera centre from its GPS fix, both in the ENU frame rec
-    is in: 3-D, or east/north only with ``horizontal`` (a model on control points, whose heights
-    need not share the GPS's datum). Photos not registered or without a fix are left out."""
-    axes = slice(0, 2) if horizontal else slice(0, 3)
+def gps_residuals_m(rec: pycolmap.Reconstruction, metas: dict[str, PhotoMeta], origin: EnuOrigin, *,
+                    horizontal: bool) -> dict[str, float]:
+    """Image name → distance (m) of its camera centre from its photo's GPS fix, both in the ENU
+    frame of ``origin`` that rec is in: 3-D, or east/north only with ``horizontal`` (a model on
+    control points, whose heights need not share the GPS's datum) and for a fix without a
+    height. Photos not registered or without GPS are left out."""
     out = {}
     for i in rec.reg_image_ids():
         im = rec.images[i]
-        if im.name in fixes_enu:
-            out[im.name] = float(np.linalg.norm((im.projection_center() - np.asarray(fixes_enu[im.name]))[axes]))
+        m = metas.get(im.name)
+        if m is None or not m.has_gps:
+            continue
+        fix = origin.to_enu([[m.lat_deg, m.lon_deg, m.alt_m if m.alt_m is not None else origin.alt_m]])[0]
+        d = im.projection_center() - fix
+        out[im.name] = float(np.linalg.norm(d[:2] if horizontal or m.alt_m is None else d))
     return out
 
 

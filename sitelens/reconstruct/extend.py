@@ -489,13 +489,7 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         # each photo's distance from its GPS fix, as reconstruct gives it (horizontal on control
         # points); the old cameras did not move, so theirs stand
         horizontal = georef.get("method") == "gcp"
-        gps_res = {}
-        if origin is not None:
-            fixes = {n: origin.to_enu([[m.lat_deg, m.lon_deg, m.alt_m if m.alt_m is not None else origin.alt_m]])[0]
-                     for n, m in all_metas.items() if m.has_gps}
-            gps_res = export.gps_residuals_m(new_rec, fixes, horizontal=horizontal)
-            gps_res |= {n: export.gps_residuals_m(new_rec, {n: fixes[n]}, horizontal=True)[n]   # no GPS height
-                        for n in gps_res if all_metas[n].alt_m is None}
+        gps_res = export.gps_residuals_m(new_rec, all_metas, origin, horizontal=horizontal) if origin else {}
         for a in added:
             a["gps_residual_m"] = gps_res.get(a["image"])
         cams = export.camera_entries(new_rec, all_metas, frame=frame, thumbs_dir=work / "thumbs", model_dir=work,

@@ -57,6 +57,7 @@ import numpy as np
 import pycolmap
 
 from sitelens.errors import FormatError, InputError
+from sitelens.io.exif import visual_up_camera
 from sitelens.jsonio import read_json
 from sitelens.reconstruct.georegister import (EnuOrigin, GeoRegistration, align_similarity, none_registration,
                                               origin_from_fixes)
@@ -382,20 +383,26 @@ def triangulate(rec: pycolmap.Reconstruction, point: ControlPoint, max_angle_err
     return None if r is None else np.asarray(r["xyz"], float)
 
 
-def upside_down(rec: pycolmap.Reconstruction, enu_from_model_rotation: np.ndarray) -> bool:
+def upside_down(rec: pycolmap.Reconstruction, enu_from_model_rotation: np.ndarray,
+                orientations: dict[str, int] | None = None) -> bool:
     """Whether a rotation into ENU (z up) turns the model over: on average its photos would
     have their tops towards the ground (mean of top · up below −0.3). Photos taken level or
     obliquely have their tops up; nadir and zenith photos (a drone survey, a soffit inspection)
     have them level and are never judged so. A mirrored survey whose points lie at one height
-    (east and north swapped) can fit a similarity only by flipping the model over."""
+    (east and north swapped) can fit a similarity only by flipping the model over. A photo's top
+    is as shown (``visual_up_camera`` of its EXIF Orientation in ``orientations``, 1 if absent)."""
     R = np.asarray(enu_from_model_rotation)
-    tops = [(R @ -rec.images[i].cam_from_world().rotation.matrix()[1])[2] for i in rec.reg_image_ids()]
+    o = orientations or {}
+    tops = [(R @ rec.images[i].cam_from_world().rotation.matrix().T
+             @ np.asarray(visual_up_camera(o.get(rec.images[i].name, 1)), float))[2] for i in rec.reg_image_ids()]
     return bool(tops) and float(np.mean(tops)) < -0.3
 
 
 def register_to_gcp(rec: pycolmap.Reconstruction, gcp: GcpSet, *, threshold_m: float = 0.5,
-                    known_images: set[str] | None = None) -> GeoRegistration:
-    """Similarity enu_from_model from triangulated control points to their surveyed positions."""
+                    known_images: set[str] | None = None, orientations: dict[str, int] | None = None
+                    ) -> GeoRegistration:
+    """Similarity enu_from_model from triangulated control points to their surveyed positions;
+    orientations: image name → EXIF Orientation, for which way each photo's top is (``upside_down``)."""
     if known_images is not None:
         check_images(gcp, known_images)
     model, world, names, unseen, failed = [], [], [], [], []
@@ -433,7 +440,7 @@ def register_to_gcp(rec: pycolmap.Reconstruction, gcp: GcpSet, *, threshold_m: f
         return none_registration(f"{gcp.path}: control points disagree (only {int(a.inliers.sum())} of "
                                  f"{len(names)} within {threshold_m} m of one similarity: a wrong CRS, swapped "
                                  "axes or mislabelled points?)", not_used)
-    if upside_down(rec, a.enu_from_model[:3, :3] / a.scale):
+    if upside_down(rec, a.enu_from_model[:3, :3] / a.scale, orientations):
         return none_registration(f"{gcp.path}: the control points that agree ({int(a.inliers.sum())} of "
                                  f"{len(names)}) would turn the model upside down (the photos looking up, "
                                  "their tops to the ground): swapped axes or a mirrored survey?", not_used)

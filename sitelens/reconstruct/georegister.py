@@ -186,9 +186,10 @@ def refine_upright(T0: np.ndarray, src: np.ndarray, dst: np.ndarray, x_axes_mode
                    max_roll_sigma_deg: float = 5.0) -> UprightFit | None:
     """Refine a similarity with the gravity cue of upright photos (OpenSfM's "horizontal" prior).
 
-    A photo held upright has its image x-axis level, whatever its pitch; so each camera's
-    x-axis (row 0 of R_cam_from_world, a unit vector in the model frame) should have no up
-    component once in ENU. Jointly with the GPS pairs (src model points → dst ENU metres,
+    A photo held upright has its horizontal image axis level, whatever its pitch; so each
+    camera's such axis (``x_axes_model``: row 0 of R_cam_from_world for a photo stored upright,
+    the stored y-axis for a portrait photo stored sideways, ``cameras_horizon_model``; unit
+    vectors in the model frame) should have no up component once in ENU. Jointly with the GPS pairs (src model points → dst ENU metres,
     inliers only), this least-squares fit minimises
     Σ |W (s R c_i + t − g_i)|² + Σ ((R x_j)_up / σ_roll)², with W = diag(1/σ_h, 1/σ_h, 1/σ_v)
     and σ_h, σ_v, σ_roll estimated from the residuals (two rounds), each residual under a Huber
@@ -196,7 +197,8 @@ def refine_upright(T0: np.ndarray, src: np.ndarray, dst: np.ndarray, x_axes_mode
     only linear growth beyond. (Soft-L1 at 3σ, used before, down-weights residuals from 1σ
     already: with exact SfM on the synthetic seeds 1/2/3 it left the centres 0.884 / 1.105 /
     0.777 % of the extent off, Huber 0.879 / 1.040 / 0.751 %.) Cameras tilted more than
-    ``max_roll_deg`` (portrait photos, deliberately rolled shots) are left out. Returns None when
+    ``max_roll_deg`` (deliberately rolled shots; portrait photos whose pixels were turned
+    without an EXIF Orientation to say so) are left out. Returns None when
     fewer than ``min_cameras`` look upright or their horizons spread more than
     ``max_roll_sigma_deg`` (no usable gravity cue): the 7-DOF fit then stands.
     """

@@ -29,7 +29,8 @@ import numpy as np
 import pycolmap
 from tqdm import tqdm
 
-from sitelens.errors import InputError
+from sitelens.errors import FormatError, InputError
+from sitelens.jsonio import read_json
 from sitelens.outdir import check_free_space, check_out_dir, replace_dir, work_dir, writes_folder
 from sitelens.reconstruct import export, sfm
 from sitelens.reconstruct.gcp import (GcpSet, adjust_to_gcps, check_images, check_near_photos, check_point_residuals,
@@ -90,28 +91,40 @@ is_model_dir = sfm.is_model_dir
 
 def check_better_than_nothing(report: dict, model_dir: Path, n_photos: int) -> None:
     """A model that registered fewer than half of ``n_photos`` does not replace a model already
-    at model_dir (a run gone wrong, e.g. on a weak start, must not cost a good model):
-    InputError with the first reasons; with no model there it is written, with a warning."""
+    at model_dir that registered more (a run gone wrong, e.g. on a weak start, must not cost a
+    good model): InputError with the first reasons; with no model there, or a poorer one, it is
+    written, with a warning."""
     n_reg = int(report["images_registered"])
     if n_reg >= 0.5 * n_photos:
         return
     why = "; ".join(f"{u['image']}: {u['reason']}" for u in report.get("unregistered", [])[:2])
     if is_model_dir(model_dir):
-        raise InputError(f"only {n_reg} of {n_photos} photos registered ({why}); the model already in "
-                         f"{model_dir} is kept as it was: give another --out to keep this result")
+        try:
+            before = int(read_json(model_dir / "report.json", "model report").get("images_registered", 0))
+        except (FormatError, AttributeError, TypeError, ValueError):
+            before = 0                    # unreadable: no good model to keep
+        if n_reg < before:
+            raise InputError(f"only {n_reg} of {n_photos} photos registered ({why}); the model already in "
+                             f"{model_dir} ({before} photos) is kept as it was: run again with another --out "
+                             "to keep such a result")
     logger.warning("only %d of %d photos registered (%s)", n_reg, n_photos, why)
 
 
 # what a model folder holds that sitelens wrote: reconstruct and add-photos, and `sitelens progress`
 MODEL_ENTRIES = frozenset({"report.json", "georef.json", "database.db", "sparse", "images", "masks", "thumbs",
-                           "points.ply", "points.las", "cameras.json", "progress"})
+                           "points.ply", "points.las", "cameras.json", "progress",
+                           "database.db-wal", "database.db-shm", "database.db-journal"})   # SQLite's, when opened
 
 
-def check_replaceable_model(model_dir: Path, inputs: dict[str, Path | None]) -> None:
+OS_LITTER = frozenset({".DS_Store", "Thumbs.db", "desktop.ini", ".directory", ".localized", "Icon\r"})
+#: ^ and macOS's ._NAME, NFS's .nfsXXXX: a file browser's or file system's, not the user's work
+
+
+def check_replaceable_model(model_dir: Path, inputs: dict[str, Path | None], *, warn: bool = True) -> None:
     """A model folder that a new model is to replace must hold nothing else of the user's:
     InputError naming the inputs (``--gcp``, ``--masks``) that lie inside it, or the entries
-    sitelens did not write, which the swap would delete. Its ``progress/`` (the old model's)
-    goes with it, with a warning."""
+    sitelens did not write, which the swap would delete (a file browser's litter aside:
+    ``OS_LITTER``). Its ``progress/`` (the old model's) goes with it, with a warning."""
     model_dir = Path(model_dir)
     if not is_model_dir(model_dir):
         return
@@ -120,12 +133,14 @@ def check_replaceable_model(model_dir: Path, inputs: dict[str, Path | None]) -> 
         if path is not None and (Path(path).resolve() == real or real in Path(path).resolve().parents):
             raise InputError(f"{flag} {path}: lies inside the model folder {model_dir}, which the new model "
                              "replaces: move it out first")
-    foreign = sorted(e.name for e in model_dir.iterdir() if e.name not in MODEL_ENTRIES)
+    foreign = sorted(e.name for e in model_dir.iterdir()
+                     if e.name not in MODEL_ENTRIES and e.name not in OS_LITTER
+                     and not e.name.startswith(("._", ".nfs")))
     if foreign:
         shown = ", ".join(foreign[:4]) + (f" and {len(foreign) - 4} more" if len(foreign) > 4 else "")
         raise InputError(f"{model_dir}: holds {shown}, which sitelens did not write and the new model would "
                          "delete: move them out, or give another --out")
-    if (model_dir / "progress").exists():
+    if warn and (model_dir / "progress").exists():
         logger.warning("%s/progress: the old model's progress results go with it when the new model replaces "
                        "it; run `sitelens progress` again then", model_dir)
 
@@ -133,8 +148,9 @@ def check_replaceable_model(model_dir: Path, inputs: dict[str, Path | None]) -> 
 def _georegister(rec: pycolmap.Reconstruction, scan: sfm.PhotoScan, gcp: GcpSet | None,
                  gps_threshold_m: float) -> GeoRegistration:
     fixes = {n: (m.lat_deg, m.lon_deg, m.alt_m) for n, m in zip(scan.names, scan.photos) if m.has_gps}
+    turns = {n: m.orientation for n, m in zip(scan.names, scan.photos)}
     if gcp is not None:
-        geo = register_to_gcp(rec, gcp, known_images=set(scan.names))
+        geo = register_to_gcp(rec, gcp, known_images=set(scan.names), orientations=turns)
         if geo.method == "none":   # asked for control points: never fall back quietly
             raise InputError(f"{geo.reason}; no model written (without --gcp the photos' GPS would be used)")
         # the photos' GPS, in the control points' ENU frame, still tells a mis-registered photo
@@ -147,16 +163,18 @@ def _georegister(rec: pycolmap.Reconstruction, scan: sfm.PhotoScan, gcp: GcpSet 
     stated = [m.gps_accuracy_m for m in scan.photos if m.has_gps and m.gps_accuracy_m is not None]
     geo = register_to_gps(rec, fixes, threshold_m=gps_threshold_m,
                           gps_sigma_m=float(np.median(stated)) if stated else sfm.GPS_SIGMA_H_M,
-                          orientations={n: m.orientation for n, m in zip(scan.names, scan.photos)})
+                          orientations=turns)
     return dataclasses.replace(geo, gps_noise_source="exif" if stated else "assumed")
 
 
 def _recheck_gps(work: Path, db: Path, image_dir: Path, rec: pycolmap.Reconstruction, geo: GeoRegistration,
                  options: sfm.SfmOptions, max_error_m: float = 50.0
                  ) -> tuple[pycolmap.Reconstruction, GeoRegistration, list[tuple[str, str]]]:
-    """Photos whose aligned camera is > max_error_m from their GPS fix, horizontally, are
-    mis-registrations (a GPS height is often wrong alone: 0 from a phone without a vertical
-    fix, a sign lost; that photo stays, an outlier of the GPS fit):
+    """Photos whose aligned camera is > max_error_m from their GPS fix are mis-registrations,
+    measured in 3-D where the fix's height agrees with the others' (median, within max_error_m:
+    a nadir photo misplaced along its view is caught), else horizontally (a GPS height is often
+    wrong alone: 0 from a phone without a vertical fix, a sign lost; that photo stays, an outlier
+    of the GPS fit):
     take them out, let the mapper try them once more with every other camera fixed, and drop
     them (with that reason) if they land far from their fix again. Model frame is unchanged.
     With control points (method "gcp") the photos' GPS is checked the same way, in the control
@@ -164,7 +182,8 @@ def _recheck_gps(work: Path, db: Path, image_dir: Path, rec: pycolmap.Reconstruc
     if geo.alignment is None or not geo.fixes_enu:
         return rec, geo, []
     by_name = {rec.images[i].name: rec.images[i] for i in rec.reg_image_ids()}
-    dist = _gps_residuals(rec, geo, [n for n in geo.fixes_enu if n in by_name], horizontal=True)
+    flat = _doubtful_heights(geo, max_error_m)
+    dist = _gps_residuals(rec, geo, [n for n in geo.fixes_enu if n in by_name], horizontal=flat)
     bad = sorted(n for n, r in dist.items() if r > max_error_m)
     if not bad:
         return rec, geo, []
@@ -194,7 +213,7 @@ def _recheck_gps(work: Path, db: Path, image_dir: Path, rec: pycolmap.Reconstruc
     res = dict(geo.per_item_residual_m)
     removed = []
     by_name = {rec.images[i].name: rec.images[i] for i in rec.reg_image_ids()}
-    again = _gps_residuals(rec, geo, [n for n in bad if n in by_name], horizontal=True)
+    again = _gps_residuals(rec, geo, [n for n in bad if n in by_name], horizontal=flat)
     for n in bad:
         if n not in again:
             removed.append((n, f"registered {first[n]:.0f} m from its GPS fix (mis-registration), "
@@ -207,25 +226,35 @@ def _recheck_gps(work: Path, db: Path, image_dir: Path, rec: pycolmap.Reconstruc
             res.pop(n, None)
         else:
             res[n] = _gps_residuals(rec, geo, [n])[n]
-            logger.info("%s registered again, %.1f m from its GPS fix (horizontally)", n, again[n])
+            logger.info("%s registered again, %.1f m from its GPS fix", n, again[n])
     if geo.method != "gps":            # per_item_residual_m holds the control points' residuals
         return rec, geo, removed
     geo = dataclasses.replace(geo, per_item_residual_m=res, outliers=tuple(o for o in geo.outliers if o in res))
     return rec, geo, removed
 
 
+def _doubtful_heights(geo: GeoRegistration, tol_m: float) -> set[str]:
+    """Photos whose GPS height lies more than tol_m from the median of all the fixes' heights;
+    every photo on control points (whose heights the GPS's need not share)."""
+    if geo.method != "gps":
+        return set(geo.fixes_enu)
+    med = float(np.median([f[2] for f in geo.fixes_enu.values()]))
+    return {n for n, f in geo.fixes_enu.items() if abs(f[2] - med) > tol_m}
+
+
 def _gps_residuals(rec: pycolmap.Reconstruction, geo: GeoRegistration, names: list[str],
-                   horizontal: bool | None = None) -> dict[str, float]:
+                   horizontal: set[str] | None = None) -> dict[str, float]:
     """Distance (m) of each aligned camera from its GPS fix: 3-D when the model was aligned to
     the GPS itself, horizontal when aligned to control points (GPS heights and the survey's
-    need not share a datum: orthometric heights, a drone's take-off altitude) or ``horizontal``."""
+    need not share a datum: orthometric heights, a drone's take-off altitude); given
+    ``horizontal``, horizontal for the photos in it and 3-D for the others."""
     fixes = geo.fixes_enu
     by_name = {rec.images[i].name: rec.images[i] for i in rec.reg_image_ids()}
-    axes = slice(0, 2) if horizontal or (horizontal is None and geo.method != "gps") else slice(0, 3)
     out = {}
     for n in names:
+        flat = n in horizontal if horizontal is not None else geo.method != "gps"
         c = geo.alignment.apply(by_name[n].projection_center()[None])[0]
-        out[n] = float(np.linalg.norm((c - fixes[n])[axes]))
+        out[n] = float(np.linalg.norm((c - fixes[n])[:2 if flat else 3]))
     return out
 
 
@@ -281,7 +310,7 @@ def write_model(work: Path, rec: pycolmap.Reconstruction, scan: sfm.PhotoScan, g
     metas = dict(zip(scan.names, scan.photos))
     frame = "enu" if geo.method != "none" else "sfm"
     horizontal = geo.method == "gcp"
-    res = export.gps_residuals_m(rec, geo.fixes_enu, horizontal=horizontal) if geo.method != "none" else {}
+    res = export.gps_residuals_m(rec, metas, geo.origin, horizontal=horizontal) if geo.method != "none" else {}
     cams = export.camera_entries(rec, metas, frame=frame, thumbs_dir=work / "thumbs", model_dir=work,
                                  gps_residual_m=res)
     export.write_json(work / "cameras.json", {"frame": frame, "origin": geo.origin.to_dict() if geo.origin else None,
@@ -441,6 +470,7 @@ def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm
         report["peak_memory_mb"] = round(peak_memory_mb(), 1)
         export.write_json(work / "report.json", report)
         check_better_than_nothing(report, model_dir, len(names))
+        check_replaceable_model(model_dir, {}, warn=False)     # again: files put there while this ran
         replace_dir(work, model_dir)
     except BaseException:
         shutil.rmtree(work, ignore_errors=True)

@@ -6,7 +6,8 @@
 // mean of the cameras' up directions. Camera axes are COLMAP's: x right, y down, z forward;
 // centre_m is the projection centre, R_world_from_cam its rotation (rows), K in pixels.
 // Tests drive window.sitelensViewer = {ready, points, frustums, selected, error, animating, select(name),
-// screenOf(name) → CSS px of that image plane's centre, days: [{day, photos, colour}], showDay(day, on)}.
+// screenOf(name) → CSS px of that image plane's centre, up() → the scene's up [x, y, z],
+// days: [{day, photos, colour}], showDay(day, on)}.
 // ?select=NAME opens looking through NAME. Photos of several capture days get one colour a day.
 // When MODEL/progress/ holds `sitelens progress` output, the as-planned IFC model is drawn too
 // (/model/progress/plan.ply, coloured by state; /model/progress/progress.json for the legend):
@@ -18,6 +19,7 @@ import { PLYLoader } from 'three/addons/loaders/PLYLoader.js';
 
 const viewer = { ready: false, error: null, points: 0, frustums: 0, selected: null, animating: false, days: [],
                  select: (name) => select(name, true), screenOf: (name) => screenOf(name),
+                 up: () => state.up.toArray(),
                  showDay: (day, on) => showDay(day, on), plan: null, showPlan: (on) => showPlan(on),
                  screenOfElement: (guid) => screenOfElement(guid) };
 window.sitelensViewer = viewer;
@@ -134,9 +136,14 @@ function unitCorners(e) {
 function buildFrustum(e, opacity) {
   const c = unitCorners(e);
   const o = new THREE.Vector3();
-  const top = c[0].clone().lerp(c[1], 0.5), tw = c[1].x - c[0].x, th = c[3].y - c[0].y;
-  const tri = [new THREE.Vector3(top.x - 0.12 * tw, top.y, 1), new THREE.Vector3(top.x + 0.12 * tw, top.y, 1),
-               new THREE.Vector3(top.x, top.y - 0.12 * th, 1)];   // "up" marker above the image's top edge
+  // "up" marker outside the edge that is the photo's top as shown (the stored top, unless EXIF
+  // Orientation turns it: a portrait photo stored sideways has its top at the left or right)
+  const tw = c[1].x - c[0].x, th = c[3].y - c[0].y, v = SHOWN_UP[e.exif_orientation] || SHOWN_UP[1];
+  const mid = new THREE.Vector3(v[0] > 0 ? c[1].x : v[0] < 0 ? c[0].x : (c[0].x + c[1].x) / 2,
+                                v[1] > 0 ? c[3].y : v[1] < 0 ? c[0].y : (c[0].y + c[3].y) / 2, 1);
+  const side = v[0] !== 0, along = side ? new THREE.Vector3(0, 0.12 * th, 0) : new THREE.Vector3(0.12 * tw, 0, 0);
+  const outward = new THREE.Vector3(v[0], v[1], 0).multiplyScalar(0.12 * (side ? tw : th));
+  const tri = [mid.clone().sub(along), mid.clone().add(along), mid.clone().add(outward)];
   const wirePts = [o, c[0], o, c[1], o, c[2], o, c[3], c[0], c[1], c[1], c[2], c[2], c[3], c[3], c[0],
                    tri[0], tri[1], tri[1], tri[2], tri[2], tri[0]];
   const wire = new THREE.LineSegments(new THREE.BufferGeometry().setFromPoints(wirePts),
@@ -308,7 +315,8 @@ function showPanel(en) {
   const res = e.gps_residual_m ?? (state.report && state.report.georegistration && state.report.georegistration.method === 'gps'
     ? (state.report.georegistration.per_item_residual_m || {})[e.image] : undefined);
   if (res !== undefined && res !== null) {
-    rows.push(['GPS residual', `${fmt(res)} m` + (state.cams.gps_residual === 'horizontal' ? ' (horizontal)' : '')]);
+    const flat = state.cams.gps_residual === 'horizontal' || (e.gps && (e.gps.alt_m === null || e.gps.alt_m === undefined));
+    rows.push(['GPS residual', `${fmt(res)} m` + (flat ? ' (horizontal)' : '')]);
   }
   rows.push(['camera', `${e.intrinsics.model} ${e.intrinsics.width}×${e.intrinsics.height} px, f ${fmt(K[0][0], 0)} px`]);
   if (e.points_observed !== undefined) rows.push(['points seen', String(e.points_observed)]);

@@ -46,27 +46,33 @@ def _tree(folder: Path) -> dict[str, bytes]:
             if p.is_file() and not p.is_symlink()}
 
 
-def test_a_run_registering_under_half_does_not_replace_a_model(model6, tmp_path):
-    """A run gone wrong (here: 7 photos of nothing beside the 6) wrote a 2- or 6-of-13 model over
-    a good one with exit 0; it is refused there and written, with a warning, into a new folder."""
+def test_a_run_registering_under_half_does_not_replace_a_better_model(model6, tmp_path):
+    """A run gone wrong (here: 7 photos of nothing beside 6) wrote a 6-of-13 model over a good
+    one of 8 with exit 0; it is refused there, and written (with a warning) into a new folder or
+    over a model that registered no more."""
     photos = _photos(tmp_path / "photos")
     rng = np.random.default_rng(0)
     for k in range(7):
         Image.fromarray(rng.integers(0, 255, (120, 160, 3), dtype=np.uint8)).resize((640, 480)).save(
             photos / f"noise{k}.jpg")
-    m = _copy(model6, tmp_path / "m")
+    all8 = sorted(p.name for p in FIX.glob("*.jpg"))
+    m = tmp_path / "m"
+    assert reconstruct(_photos(tmp_path / "photos8", all8), m, OPTS).report["images_registered"] == 8
     before = _tree(m)
-    with pytest.raises(InputError, match=r"only \d of 13 photos registered .*is kept as it was"):
+    with pytest.raises(InputError, match=r"only 6 of 13 photos registered .*\(8 photos\) is kept as it was"):
         reconstruct(photos, m, OPTS)
     assert _tree(m) == before
     r = reconstruct(photos, tmp_path / "new", OPTS).report           # nothing to lose: written
-    assert r["images_registered"] < 7 and len(r["unregistered"]) >= 7
+    assert r["images_registered"] == 6 and len(r["unregistered"]) == 7
+    m6 = _copy(model6, tmp_path / "m6")                               # as good a model: replaced
+    assert reconstruct(photos, m6, OPTS).report["images_total"] == 13
 
 
 def test_a_model_folder_holding_the_users_files_is_not_replaced(model6, tmp_path):
     """reconstruct --out MODEL deleted notes.txt and the --gcp file inside MODEL with it."""
     m = _copy(model6, tmp_path / "m")
     (m / "notes.txt").write_text("mine")
+    (m / ".DS_Store").write_bytes(b"\0")                 # a file browser's: not the user's work
     photos = _photos(tmp_path / "photos")
     with pytest.raises(InputError, match=r"holds notes.txt, which sitelens did not write"):
         reconstruct(photos, m, OPTS)
@@ -211,3 +217,15 @@ def test_a_photo_without_gps_is_registered_under_the_spatial_matcher(tmp_path):
     r = reconstruct(photos, tmp_path / "m", SfmOptions(**{**OPTS.__dict__, "matcher": "spatial"})).report
     assert r["matcher"] == "spatial" and r["photos_without_gps"] == ["07.jpg"]
     assert r["images_registered"] == 6, r["unregistered"]
+
+
+def test_a_photos_gps_height_far_from_the_others_is_judged_horizontally():
+    import dataclasses
+
+    from sitelens.reconstruct.georegister import none_registration
+    from sitelens.reconstruct.pipeline import _doubtful_heights
+    fixes = {"a": np.array([0.0, 0, 35]), "b": np.array([5.0, 0, 36]), "c": np.array([9.0, 0, 34]),
+             "d": np.array([14.0, 0, -265])}                        # a phone's altitude 0 under a 300 m site
+    geo = dataclasses.replace(none_registration("x"), method="gps", fixes_enu=fixes)
+    assert _doubtful_heights(geo, 50.0) == {"d"}
+    assert _doubtful_heights(dataclasses.replace(geo, method="gcp"), 50.0) == set(fixes)

@@ -569,3 +569,21 @@ def test_thumbnail_file_names_of_photos_in_folders_do_not_collide():
     assert files[0].startswith("IMG_1-") and flat_file_name(names[0]) == files[0]      # readable, stable
     import re
     assert re.fullmatch(r"[A-Za-z0-9._-]+", files[-1])                              # nothing to URL-encode
+
+
+def test_control_points_judge_upside_down_by_the_photos_top_as_shown(model):
+    """A camera mounted upside down (EXIF Orientation 3) has its top along +y: read as −y, a
+    correct control-point fit was refused as turning the model over."""
+    from scipy.spatial.transform import Rotation
+
+    from sitelens.reconstruct.gcp import upside_down
+    root, _ = model
+    rec = pycolmap.Reconstruction(str(root / "model" / "sparse"))      # in ENU: the identity is right
+    assert not upside_down(rec, np.eye(3))
+    flip = Rotation.from_euler("z", 180, degrees=True).as_matrix()   # stored from shown, for 3
+    for i in rec.reg_image_ids():
+        cw = rec.images[i].cam_from_world()
+        rec.frames[rec.images[i].frame_id].rig_from_world = pycolmap.Rigid3d(
+            pycolmap.Rotation3d(flip @ cw.rotation.matrix()), flip @ np.asarray(cw.translation))
+    assert upside_down(rec, np.eye(3))
+    assert not upside_down(rec, np.eye(3), {rec.images[i].name: 3 for i in rec.reg_image_ids()})

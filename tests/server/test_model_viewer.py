@@ -250,6 +250,33 @@ def test_photos_stored_sideways_are_listed_as_shown_and_no_progress_is_asked_for
         assert errors == []
 
 
+def test_the_viewers_shown_up_table_is_sitelens_exif_table():
+    from sitelens.io.exif import visual_up_camera
+    js = (WEB_ROOT / "model.js").read_text()
+    table = re.search(r"const SHOWN_UP = \{(.*?)\};", js, re.S).group(1)
+    got = {int(k): tuple(int(c) for c in v.split(",")) for k, v in re.findall(r"(\d):\s*\[([-\d,\s]+)\]", table)}
+    assert got == {o: visual_up_camera(o) for o in range(1, 9)}
+
+
+@pytest.mark.skipif(not CHROMIUM.exists(), reason="Debian's chromium is not installed (make setup)")
+def test_a_model_without_georeference_takes_up_from_the_photos_as_shown(real_model, tmp_path):
+    """In the SfM frame the scene's up is the mean of the photos' tops: for photos stored
+    sideways (EXIF Orientation 6) the cameras' −x, not −y."""
+    m = tmp_path / "model"
+    shutil.copytree(real_model, m, symlinks=True)
+    doc = json.loads((m / "cameras.json").read_text())
+    roll_t = np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]])      # (stored from shown)ᵀ for 6: Rz(−90°)ᵀ
+    doc["frame"] = "sfm"                                          # the ENU model's numbers, as if unknown
+    for e in doc["images"]:
+        e["R_world_from_cam"] = (np.array(e["R_world_from_cam"]) @ roll_t).tolist()
+        e["exif_orientation"] = 6
+    (m / "cameras.json").write_text(json.dumps(doc))
+    with open_viewer(m) as (page, errors):
+        assert page.evaluate("sitelensViewer.error") is None
+        assert page.evaluate("sitelensViewer.up()")[2] > 0.95
+        assert errors == []
+
+
 @pytest.mark.skipif(not CHROMIUM.exists(), reason="Debian's chromium is not installed (make setup)")
 def test_cli_screenshot(real_model, tmp_path, capsys):
     from PIL import Image
