@@ -16,3 +16,29 @@ def write_pairs(path: Path, px: np.ndarray, H: np.ndarray = H_DRAWING_FROM_REF, 
         dm = dm + noise_m
     path.write_text(json.dumps([{"px": p.tolist(), "drawing_m": d.tolist()} for p, d in zip(px, dm)]))
     return path
+
+
+def photos_folder(folder: Path, names, source: Path) -> Path:
+    """folder made and filled with copies of the photos ``names`` from ``source``."""
+    import shutil
+    folder.mkdir(parents=True)
+    for n in names:
+        shutil.copy(source / n, folder / n)
+    return folder
+
+
+def copy_model(model: Path, to: Path) -> Path:
+    """A copy of a model folder (its images/ links kept as links), to change without harm."""
+    import shutil
+    shutil.copytree(model, to, symlinks=True)
+    return to
+
+
+PHOTOS_SMALL = Path(__file__).resolve().parent / "fixtures" / "photos_small"   # 8 Lund photos, 640×480
+FIRST6 = ["05.jpg", "06.jpg", "07.jpg", "08.jpg", "09.jpg", "10.jpg"]
+
+
+def one_model_opts():
+    """SfM settings that give the same model of the small photos every run (one thread)."""
+    from sitelens.reconstruct.sfm import SfmOptions
+    return SfmOptions(max_num_features=2500, max_image_size=640, seed=1, num_threads=1)

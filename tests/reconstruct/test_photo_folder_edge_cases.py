@@ -17,30 +17,18 @@ from sitelens.outdir import folder_lock, replace_dir, work_dir
 from sitelens.reconstruct import sfm
 from sitelens.reconstruct.extend import add_photos
 from sitelens.reconstruct.pipeline import reconstruct
-from sitelens.reconstruct.sfm import SfmOptions, scan_photos
+from sitelens.reconstruct.sfm import scan_photos
 
-FIX = Path(__file__).resolve().parents[1] / "fixtures" / "photos_small"
-FIRST = ["05.jpg", "06.jpg", "07.jpg", "08.jpg", "09.jpg", "10.jpg"]
-OPTS = SfmOptions(max_num_features=2500, max_image_size=640, seed=1, num_threads=1)   # the same model every run
+from testutil import FIRST6 as FIRST
+from testutil import PHOTOS_SMALL as FIX
+from testutil import copy_model as _copy
+from testutil import one_model_opts, photos_folder
+
+OPTS = one_model_opts()                 # the same model every run
 
 
 def _photos(folder: Path, names=FIRST) -> Path:
-    folder.mkdir(parents=True)
-    for n in names:
-        shutil.copy(FIX / n, folder / n)
-    return folder
-
-
-@pytest.fixture(scope="module")
-def model6(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("edge")
-    reconstruct(_photos(root / "photos"), root / "model", OPTS)
-    return root / "model"
-
-
-def _copy(model: Path, to: Path) -> Path:
-    shutil.copytree(model, to, symlinks=True)
-    return to
+    return photos_folder(folder, names, FIX)
 
 
 def test_three_new_photos_of_one_name_each_get_a_name_of_their_own(model6, tmp_path):
