@@ -116,8 +116,8 @@ MODEL_ENTRIES = frozenset({"report.json", "georef.json", "database.db", "sparse"
                            "database.db-wal", "database.db-shm", "database.db-journal"})   # SQLite's, when opened
 
 
+#: a file browser's or file system's entries, not the user's work (and macOS's ._NAME, NFS's .nfsXXXX)
 OS_LITTER = frozenset({".DS_Store", "Thumbs.db", "desktop.ini", ".directory", ".localized", "Icon\r"})
-#: ^ and macOS's ._NAME, NFS's .nfsXXXX: a file browser's or file system's, not the user's work
 
 
 def check_replaceable_model(model_dir: Path, inputs: dict[str, Path | None], *, warn: bool = True) -> None:
@@ -328,7 +328,10 @@ def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm
 
     Built in a sibling temp folder and renamed into place at the end: a failed run leaves an
     existing model_dir untouched. Raises InputError for an unusable folder; a run that
-    registers fewer than 2 photos raises InputError naming why, with nothing written.
+    registers fewer than 2 photos raises InputError naming why, with nothing written; so does
+    one registering fewer than half of them where model_dir holds a model that registered more
+    (``check_better_than_nothing``), and a model_dir holding files sitelens did not write, or
+    the gcp or mask files given (``check_replaceable_model``), is not replaced.
     gcp_in_ba: with gcp_path, put the control points in a bundle adjustment after the
     similarity (False: similarity only, for comparison). mask_dir: COLMAP-style masks
     (``mask_dir/FILE.png``); without it, ODM-style ``NAME_mask.EXT`` beside the photos are used

@@ -244,9 +244,9 @@ def scan_photos(root: Path, *, min_photos: int = 2, mask_dir: Path | None = None
     ``mask_dir/FILE.png`` for the photo FILE (its path under root; COLMAP's and OpenSfM's).
     ``out_dir``: the model folder being written, not searched where a link in root leads to it.
     Files that cannot be read, or whose names are not UTF-8, are rejected with the reason.
-    Raises InputError when root is missing, is a model folder, or holds fewer than ``min_photos`` readable photos,
-    when mask_dir is not a folder or holds no mask of any photo, and for a mask that is not an
-    image of its photo's size.
+    Raises InputError when root is missing, is a model folder, or holds fewer than
+    ``min_photos`` readable photos, when mask_dir is not a folder or holds no mask of any photo,
+    and for a mask that is not an image of its photo's size.
     """
     root = Path(root)
     if not root.is_dir():
