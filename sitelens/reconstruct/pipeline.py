@@ -396,13 +396,18 @@ def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm
         # ODM); without it a photo can register tens of metres off and the control points,
         # aligned afterwards, would not tell
         gps_prior = options.use_gps_prior if options.use_gps_prior is not None else sfm.gps_prior_usable(scan)
-        # forward-moving or low-resolution sets may offer no initial pair at the default angle:
-        # relax the initial pair step by step until (nearly) every photo is in one model
+        # forward-moving or low-resolution sets may offer no good initial pair: a street walked
+        # along, photographed ahead, has only pairs that COLMAP's forward-motion limit (0.95)
+        # turns away, and a poor pair it does take registers 2–4 of 12 (Lund 01–12, 3 of 5
+        # seeds). Let such pairs start the model, then relax the initial pair step by step
+        # until (nearly) every photo is in one model
         outcome, attempts, best_reg = None, [], 0
-        for tri, inl in ((options.init_min_tri_angle_deg, options.init_min_num_inliers), (2.0, 30), (1.0, 15)):
-            o = sfm.mapper_options(dataclasses.replace(options, init_min_tri_angle_deg=min(tri, options.init_min_tri_angle_deg),
-                                                       init_min_num_inliers=min(inl, options.init_min_num_inliers)),
-                                   refine, gps_prior)
+        tri0, inl0 = options.init_min_tri_angle_deg, options.init_min_num_inliers
+        tries = dict.fromkeys([(tri0, inl0, options.init_max_forward_motion), (tri0, inl0, 1.0),
+                               (min(2.0, tri0), min(30, inl0), 1.0), (min(1.0, tri0), min(15, inl0), 1.0)])
+        for tri, inl, fwd in tries:
+            o = sfm.mapper_options(dataclasses.replace(options, init_min_tri_angle_deg=tri, init_min_num_inliers=inl,
+                                                       init_max_forward_motion=fwd), refine, gps_prior)
             if len(names) == 2:     # two photos make a two-view model, of two-view tracks only
                 o.min_model_size = 2
                 o.triangulation.ignore_two_view_tracks = False
@@ -413,12 +418,14 @@ def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm
             n_reg = (got.reconstruction.num_reg_images() if got.reconstruction
                      and got.reconstruction.num_points3D() >= MIN_MODEL_POINTS else 0)
             attempts.append({"init_min_tri_angle_deg": o.mapper.init_min_tri_angle,
-                             "init_min_num_inliers": o.mapper.init_min_num_inliers, "images_registered": n_reg})
+                             "init_min_num_inliers": o.mapper.init_min_num_inliers,
+                             "init_max_forward_motion": o.mapper.init_max_forward_motion, "images_registered": n_reg})
             if outcome is None or n_reg > best_reg:
                 outcome, best_reg = got, n_reg
             if n_reg >= 0.5 * len(names):   # the initial pair was not the problem
                 break
-            logger.warning("mapping registered %d/%d photos; retrying with a looser initial pair", n_reg, len(names))
+            logger.warning("mapping registered %d/%d photos; retrying with a looser initial pair (forward motion "
+                           "allowed)", n_reg, len(names))
         stages.done()
         rec = outcome.reconstruction
         if rec is not None and rec.num_points3D() < MIN_MODEL_POINTS:

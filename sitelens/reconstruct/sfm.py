@@ -55,6 +55,7 @@ class SfmOptions:
     refine_focal: bool | None = None          # None: refine when half or more have no EXIF focal prior
     init_min_tri_angle_deg: float = 4.0
     init_min_num_inliers: int = 50
+    init_max_forward_motion: float = 0.95     # COLMAP's; a poor first model is mapped again at 1.0
     abs_pose_min_num_inliers: int = 15
     min_num_matches: int = 15
     exhaustive_max_images: int = 60           # auto: above this, spatial (GPS) or sequential
@@ -621,6 +622,7 @@ def mapper_options(opts: SfmOptions, refine_focal: bool, gps_prior: bool = False
     o.min_model_size = 3
     o.mapper.init_min_tri_angle = opts.init_min_tri_angle_deg
     o.mapper.init_min_num_inliers = opts.init_min_num_inliers
+    o.mapper.init_max_forward_motion = opts.init_max_forward_motion
     o.mapper.abs_pose_min_num_inliers = opts.abs_pose_min_num_inliers
     o.ba_refine_focal_length = refine_focal
     o.mapper.abs_pose_refine_focal_length = refine_focal

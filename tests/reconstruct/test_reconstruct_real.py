@@ -587,3 +587,16 @@ def test_control_points_judge_upside_down_by_the_photos_top_as_shown(model):
             pycolmap.Rotation3d(flip @ cw.rotation.matrix()), flip @ np.asarray(cw.translation))
     assert upside_down(rec, np.eye(3))
     assert not upside_down(rec, np.eye(3), {rec.images[i].name: 3 for i in rec.reg_image_ids()})
+
+
+def test_a_street_walked_along_is_mapped_from_a_forward_moving_pair(tmp_path):
+    """Photos taken walking along a street, looking ahead, offer only initial pairs that COLMAP's
+    forward-motion limit (0.95) turns away: with this seed the first model held 2 of 8 photos
+    and relaxing the initial pair's angle did not help. A poor first model is mapped again with
+    forward-moving pairs allowed."""
+    opts = SfmOptions(max_num_features=2500, max_image_size=640, seed=3, num_threads=1)
+    r = reconstruct(FIX, tmp_path / "m", opts).report
+    assert r["images_registered"] == 8, r["mapping_attempts"]
+    first, second = r["mapping_attempts"][:2]
+    assert first["init_max_forward_motion"] == pytest.approx(0.95) and first["images_registered"] < 4
+    assert second["init_max_forward_motion"] == 1.0 and second["images_registered"] == 8
