@@ -75,10 +75,14 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("sitelens: interrupted", file=sys.stderr)
         return 130
-    except ImportError as e:   # Ctrl-C while a compiled module loads (open3d) comes out as this
-        if isinstance(e.__cause__ or e.__context__, KeyboardInterrupt):
+    except ImportError as e:   # Ctrl-C or SIGTERM while a compiled module loads (open3d) comes out as this
+        why = e.__cause__ or e.__context__
+        if isinstance(why, KeyboardInterrupt):
             print("sitelens: interrupted", file=sys.stderr)
             return 130
+        if isinstance(why, Terminated):
+            print("sitelens: terminated", file=sys.stderr)
+            return 143
         raise
     except Terminated:
         print("sitelens: terminated", file=sys.stderr)

@@ -1,5 +1,7 @@
 """Every set-up verb end to end through ``sitelens.cli.main``; bad input → one line, exit 2."""
 import json
+import os
+import signal
 
 import cv2
 import numpy as np
@@ -124,3 +126,41 @@ def test_ctrl_c_while_a_module_loads_is_an_interruption_not_a_traceback(monkeypa
     monkeypatch.setattr(cli, "build_parser", lambda: parser)
     assert cli.main([]) == 130
     assert capsys.readouterr().err.strip() == "sitelens: interrupted"
+
+
+def test_sigterm_while_a_module_loads_is_a_termination_not_a_traceback(monkeypatch, capsys):
+    """The heavy imports now load inside ``sigterm_raises`` (so that glog's handler, which dumps
+    a stack, is replaced at once): a SIGTERM during one comes out as ImportError too."""
+    import argparse
+
+    import sitelens.cli as cli
+    from sitelens.errors import Terminated
+
+    def loading(args):
+        try:
+            raise Terminated
+        except Terminated:
+            raise ImportError("initialization failed")
+    parser = argparse.ArgumentParser()
+    parser.set_defaults(func=loading, verbose=0)
+    monkeypatch.setattr(cli, "build_parser", lambda: parser)
+    assert cli.main([]) == 143
+    assert capsys.readouterr().err.strip() == "sitelens: terminated"
+
+
+def test_a_sigterm_soon_after_start_ends_without_a_stack_dump(tmp_path):
+    """SIGTERM within the first second (while pycolmap, cv2 and open3d load) printed glog's
+    35-line "*** SIGTERM (@…) received by PID …; stack trace" dump: the handler was installed
+    after those imports."""
+    import subprocess
+    import sys
+    import time
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    for delay in (0.3, 0.45, 0.6, 0.8, 1.2):
+        p = subprocess.Popen([sys.executable, "-m", "sitelens", "add-photos", str(tmp_path / "none"),
+                              str(tmp_path / "x.jpg")], stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, env=env)
+        time.sleep(delay)
+        p.send_signal(signal.SIGTERM)
+        err = p.communicate(timeout=60)[1].decode(errors="replace")
+        assert "*** SIGTERM" not in err and "stack trace" not in err and "Traceback" not in err, (delay, err[-800:])
+        assert p.returncode != 0

@@ -7,9 +7,10 @@ from pathlib import Path
 
 def cmd_demo(args: argparse.Namespace) -> int:
     from sitelens.cli import sigterm_raises
-    from sitelens.demo import run_demo
 
-    with sigterm_raises():
+    with sigterm_raises():   # before the heavy imports: glog's SIGTERM handler (a stack dump) goes at once
+        from sitelens.demo import run_demo
+
         report, ok = run_demo(Path(args.out), frames=args.frames, seed=args.seed, live=not args.no_live,
                               extras=not args.no_extras)
     print(f"report: {report.resolve()}")

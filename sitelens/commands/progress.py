@@ -18,8 +18,6 @@ def _date(text: str) -> date:
 def _progress(args: argparse.Namespace) -> int:
     from sitelens.cli import sigterm_raises
     from sitelens.errors import InputError
-    from sitelens.progress.pipeline import run_progress
-    from sitelens.progress.status import StatusOptions
 
     if not args.tolerance_m > 0:
         raise InputError(f"--tolerance-m: must be > 0, got {args.tolerance_m}")
@@ -28,7 +26,10 @@ def _progress(args: argparse.Namespace) -> int:
     if not args.max_range_m > 0:
         raise InputError(f"--max-range-m: must be > 0, got {args.max_range_m}")
     classes = tuple(c.strip() for c in args.classes.split(",") if c.strip()) if args.classes else None
-    with sigterm_raises():
+    with sigterm_raises():   # before the heavy imports: glog's SIGTERM handler (a stack dump) goes at once
+        from sitelens.progress.pipeline import run_progress
+        from sitelens.progress.status import StatusOptions
+
         res = run_progress(args.model, args.plan, out_dir=args.out, transform=args.transform, schedule=args.schedule,
                            as_of=args.as_of, classes=classes, options=StatusOptions(tolerance_m=args.tolerance_m,
                                                                                      max_range_m=args.max_range_m),

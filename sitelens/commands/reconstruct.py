@@ -28,12 +28,13 @@ def _path_arg(flag: str, value: str | None) -> Path | None:
 
 def _reconstruct(args: argparse.Namespace) -> int:
     from sitelens.cli import sigterm_raises
-    from sitelens.reconstruct.pipeline import reconstruct
-    from sitelens.reconstruct.sfm import SfmOptions
 
-    opts = SfmOptions(matcher=args.matcher, max_num_features=args.max_features, max_image_size=args.max_image_size,
-                      camera_model=args.camera_model, num_threads=args.threads)
-    with sigterm_raises():
+    with sigterm_raises():   # before the heavy imports: glog's SIGTERM handler (a stack dump) goes at once
+        from sitelens.reconstruct.pipeline import reconstruct
+        from sitelens.reconstruct.sfm import SfmOptions
+
+        opts = SfmOptions(matcher=args.matcher, max_num_features=args.max_features, max_image_size=args.max_image_size,
+                          camera_model=args.camera_model, num_threads=args.threads)
         res = reconstruct(_path_arg("PHOTOS_DIR", args.photos), _path_arg("--out", args.out), opts,
                           gcp_path=_path_arg("--gcp", args.gcp),
                           gps_threshold_m=args.gps_threshold_m, mask_dir=_path_arg("--masks", args.masks))
@@ -62,9 +63,10 @@ def _reconstruct(args: argparse.Namespace) -> int:
 
 def _add_photos(args: argparse.Namespace) -> int:
     from sitelens.cli import sigterm_raises
-    from sitelens.reconstruct.extend import add_photos
 
-    with sigterm_raises():
+    with sigterm_raises():   # before the heavy imports (see _reconstruct)
+        from sitelens.reconstruct.extend import add_photos
+
         res = add_photos(_path_arg("MODEL", args.model), [_path_arg("NEW_PHOTO", p) for p in args.photos],
                          neighbors=args.neighbors,
                          new_neighbors=args.new_neighbors, mask_dir=_path_arg("--masks", args.masks))
