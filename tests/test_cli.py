@@ -109,43 +109,30 @@ def test_sigterm_raises_terminated_within_and_puts_the_handler_back():
         signal.signal(signal.SIGTERM, old)
 
 
-def test_ctrl_c_while_a_module_loads_is_an_interruption_not_a_traceback(monkeypatch, capsys):
+@pytest.mark.parametrize("signal_name, code, said", [("KeyboardInterrupt", 130, "interrupted"),
+                                                      ("Terminated", 143, "terminated")])
+def test_ctrl_c_or_sigterm_while_a_module_loads_ends_the_run_not_a_traceback(monkeypatch, capsys, signal_name,
+                                                                             code, said):
     """Ctrl-C in the first half second, while open3d loads, came out as ImportError
-    ("initialization failed") and a traceback, exit 1."""
-    import argparse
-
-    import sitelens.cli as cli
-
-    def loading(args):
-        try:
-            raise KeyboardInterrupt
-        except KeyboardInterrupt:
-            raise ImportError("initialization failed")
-    parser = argparse.ArgumentParser()
-    parser.set_defaults(func=loading, verbose=0)
-    monkeypatch.setattr(cli, "build_parser", lambda: parser)
-    assert cli.main([]) == 130
-    assert capsys.readouterr().err.strip() == "sitelens: interrupted"
-
-
-def test_sigterm_while_a_module_loads_is_a_termination_not_a_traceback(monkeypatch, capsys):
-    """The heavy imports now load inside ``sigterm_raises`` (so that glog's handler, which dumps
-    a stack, is replaced at once): a SIGTERM during one comes out as ImportError too."""
+    ("initialization failed") and a traceback, exit 1; so does a SIGTERM there, now that the heavy
+    imports load inside ``sigterm_raises`` (so that glog's handler, which dumps a stack, is
+    replaced at once)."""
     import argparse
 
     import sitelens.cli as cli
     from sitelens.errors import Terminated
+    raised = {"KeyboardInterrupt": KeyboardInterrupt, "Terminated": Terminated}[signal_name]
 
     def loading(args):
         try:
-            raise Terminated
-        except Terminated:
+            raise raised
+        except raised:
             raise ImportError("initialization failed")
     parser = argparse.ArgumentParser()
     parser.set_defaults(func=loading, verbose=0)
     monkeypatch.setattr(cli, "build_parser", lambda: parser)
-    assert cli.main([]) == 143
-    assert capsys.readouterr().err.strip() == "sitelens: terminated"
+    assert cli.main([]) == code
+    assert capsys.readouterr().err.strip() == f"sitelens: {said}"
 
 
 def test_a_sigterm_soon_after_start_ends_without_a_stack_dump(tmp_path):
