@@ -44,7 +44,9 @@ def sigterm_raises() -> Iterator[None]:
     """Within: SIGTERM raises Terminated, so that a run's temp folder goes as on Ctrl-C. pycolmap
     is loaded first: glog (through pycolmap) puts its own handler in place when it loads, which
     dumps a stack and leaves the temp folder. The handler Python had before is put back after
-    (where that was glog's, Python knows it as the default: SIGTERM then ends the process)."""
+    (where that was glog's, Python knows it as the default: SIGTERM then ends the process).
+    A command enters it before importing its heavy modules (pycolmap, cv2, open3d), so that a
+    SIGTERM while they load is a termination too, not glog's stack dump."""
     import pycolmap  # noqa: F401  (glog's handler in place before ours)
 
     before = signal.signal(signal.SIGTERM, _raise_terminated)

@@ -8,7 +8,7 @@ from pathlib import Path
 def cmd_demo(args: argparse.Namespace) -> int:
     from sitelens.cli import sigterm_raises
 
-    with sigterm_raises():   # before the heavy imports: glog's SIGTERM handler (a stack dump) goes at once
+    with sigterm_raises():   # before the heavy imports (see sigterm_raises)
         from sitelens.demo import run_demo
 
         report, ok = run_demo(Path(args.out), frames=args.frames, seed=args.seed, live=not args.no_live,

@@ -26,7 +26,7 @@ def _progress(args: argparse.Namespace) -> int:
     if not args.max_range_m > 0:
         raise InputError(f"--max-range-m: must be > 0, got {args.max_range_m}")
     classes = tuple(c.strip() for c in args.classes.split(",") if c.strip()) if args.classes else None
-    with sigterm_raises():   # before the heavy imports: glog's SIGTERM handler (a stack dump) goes at once
+    with sigterm_raises():   # before the heavy imports (see sigterm_raises)
         from sitelens.progress.pipeline import run_progress
         from sitelens.progress.status import StatusOptions
 

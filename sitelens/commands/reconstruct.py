@@ -29,7 +29,7 @@ def _path_arg(flag: str, value: str | None) -> Path | None:
 def _reconstruct(args: argparse.Namespace) -> int:
     from sitelens.cli import sigterm_raises
 
-    with sigterm_raises():   # before the heavy imports: glog's SIGTERM handler (a stack dump) goes at once
+    with sigterm_raises():   # before the heavy imports (see sigterm_raises)
         from sitelens.reconstruct.pipeline import reconstruct
         from sitelens.reconstruct.sfm import SfmOptions
 
@@ -64,7 +64,7 @@ def _reconstruct(args: argparse.Namespace) -> int:
 def _add_photos(args: argparse.Namespace) -> int:
     from sitelens.cli import sigterm_raises
 
-    with sigterm_raises():   # before the heavy imports (see _reconstruct)
+    with sigterm_raises():   # before the heavy imports (see sigterm_raises)
         from sitelens.reconstruct.extend import add_photos
 
         res = add_photos(_path_arg("MODEL", args.model), [_path_arg("NEW_PHOTO", p) for p in args.photos],

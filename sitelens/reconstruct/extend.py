@@ -29,7 +29,7 @@ from sitelens.reconstruct import export, sfm
 from sitelens.reconstruct.colmap_log import colmap_progress
 from sitelens.reconstruct.georegister import EnuOrigin
 from sitelens.outdir import check_free_space, replace_dir, work_dir, writes_folder
-from sitelens.reconstruct.pipeline import MODEL_FILES, Stages, peak_memory_mb
+from sitelens.reconstruct.pipeline import Stages, peak_memory_mb
 
 logger = logging.getLogger(__name__)
 
@@ -46,7 +46,7 @@ def open_model(model_dir: Path) -> tuple[dict, dict]:
     """(report.json, georef.json) of a model folder; SiteError when it is not one, FormatError
     naming the file when one of them is not valid JSON."""
     model_dir = Path(model_dir)
-    missing = [n for n in MODEL_FILES if not (model_dir / n).exists()]
+    missing = [n for n in sfm.MODEL_FILES if not (model_dir / n).exists()]
     if missing:
         raise SiteError(f"{model_dir}: not a sitelens model folder (missing {', '.join(missing)})")
     report, georef = read_json(model_dir / "report.json", "model report"), read_json(model_dir / "georef.json", "georeference")

@@ -82,11 +82,8 @@ def peak_memory_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-MODEL_FILES = sfm.MODEL_FILES
 MIN_MODEL_POINTS = 10      # fewer 3-D points than this: a degenerate start, not a model
 
-
-is_model_dir = sfm.is_model_dir
 
 
 def check_better_than_nothing(report: dict, model_dir: Path, n_photos: int) -> None:
@@ -98,7 +95,7 @@ def check_better_than_nothing(report: dict, model_dir: Path, n_photos: int) -> N
     if n_reg >= 0.5 * n_photos:
         return
     why = "; ".join(f"{u['image']}: {u['reason']}" for u in report.get("unregistered", [])[:2])
-    if is_model_dir(model_dir):
+    if sfm.is_model_dir(model_dir):
         try:
             before = int(read_json(model_dir / "report.json", "model report").get("images_registered", 0))
         except (FormatError, AttributeError, TypeError, ValueError):
@@ -126,7 +123,7 @@ def check_replaceable_model(model_dir: Path, inputs: dict[str, Path | None], *, 
     sitelens did not write, which the swap would delete (a file browser's litter aside:
     ``OS_LITTER``). Its ``progress/`` (the old model's) goes with it, with a warning."""
     model_dir = Path(model_dir)
-    if not is_model_dir(model_dir):
+    if not sfm.is_model_dir(model_dir):
         return
     real = model_dir.resolve()
     for flag, path in inputs.items():
@@ -347,7 +344,7 @@ def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm
     if model_dir.resolve() in photos_dir.resolve().parents:
         raise InputError(f"{photos_dir}: the photo folder lies inside the model folder {model_dir}, "
                          "which a new model replaces: move the photos out first")
-    check_out_dir(model_dir, is_model_dir, "sitelens model")
+    check_out_dir(model_dir, sfm.is_model_dir, "sitelens model")
     check_replaceable_model(model_dir, {"--gcp": gcp_path, "--masks": mask_dir})
     stages = Stages(["scan", "extract", "match", "map", "georegister", "verify", "export"])
     work = work_dir(model_dir)
