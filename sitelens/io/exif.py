@@ -32,7 +32,9 @@ JPEG_DAMAGE_WARNINGS = ("premature end of data segment", "instead of RST", "bad 
 MAX_PADDING_BYTES = 16      # extraneous bytes before a marker still taken for a camera's padding
 
 #: Sensor width in millimetres of common site cameras (phones, drones), keyed by
-#: lower-case "make model". Used with EXIF FocalLength when FocalLengthIn35mmFilm is absent.
+#: lower-case "make model": nominal widths of the sensor's size class. Used with EXIF
+#: FocalLength where it agrees with the maker's FocalLengthIn35mmFilm or that tag is absent
+#: (``focal_prior_px``).
 SENSOR_WIDTH_MM: dict[str, float] = {
     "apple iphone 4s": 4.54,
     "apple iphone 5": 4.54,
@@ -153,6 +155,9 @@ def _capture_time(tags: dict) -> str | None:
 PLAUSIBLE_FOCAL_35MM = (6.0, 2000.0)
 #: GPS altitudes (m) a site photo can have: below the Dead Sea shore to far above any drone
 PLAUSIBLE_ALTITUDE_M = (-1000.0, 20000.0)
+#: how far (mm) a table focal's 35 mm equivalent may be from the camera's FocalLengthIn35mmFilm
+#: and still agree with it: that tag is a whole number of mm, rounded
+F35_ROUNDING_MM = 0.6
 #: the smallest side (px) and the longest aspect a photo for SfM may have (COLMAP's resize
 #: crashes on a 20000×10 strip; a thumbnail holds too few features)
 MIN_PHOTO_SIDE_PX, MAX_PHOTO_ASPECT = 64, 20.0
@@ -160,23 +165,39 @@ MIN_PHOTO_SIDE_PX, MAX_PHOTO_ASPECT = 64, 20.0
 
 def focal_prior_px(width: int, height: int, make: str | None, model: str | None,
                    focal_mm: float | None, focal_35mm: float | None) -> tuple[float | None, str]:
-    """Focal length prior in pixels and where it came from.
+    """Focal length prior in pixels of the stored image and where it came from.
 
-    A known sensor width (table) with FocalLength wins; else FocalLengthIn35mmFilm read against
-    the 36 mm frame width (f_px = f35 / 36 mm · max side px, as OpenSfM does; the diagonal reading
-    gives 1035 px for the Lund iPhone 4S where its calibration is ≈ 890 px, the width reading 995 px).
+    FocalLengthIn35mmFilm is read against the 36 mm frame width (f_px = f35 / 36 mm · max side
+    px, as OpenSfM and COLMAP read it). A sensor width from the table with FocalLength is more
+    precise (EXIF writes the 35 mm figure as a whole number of mm) and wins where the two agree
+    to that rounding (``F35_ROUNDING_MM``); where they disagree the table's nominal width is not
+    this camera's, and the maker's 35 mm figure is taken. Evidence: on the DJI FC300S
+    (Brighton Beach, 4000×2250, 40 m above take-off by its XMP RelativeAltitude) the table's
+    6.17 mm gives 2340 px, the maker's 20 mm 2222 px. With the focal held fixed in mapping the
+    depth below the cameras scales with it: at 2340 px the ground came out 2.75 m below
+    OpenDroneMap's model of the flight (cameras 42.8 m above it), at 2222 px 0.76 m below
+    (40.8 m). On the Lund iPhone 4S (calibration ≈ 890 px) both readings are long: 965 px from
+    the table, 995 px from the 35 mm figure (the diagonal reading: 1035). A broken tag (an
+    implausible focal) gives way to the other.
     """
     key = f"{(make or '').strip()} {(model or '').strip()}".lower().strip()
     sensor = SENSOR_WIDTH_MM.get(key)
-    found = []
-    if sensor and focal_mm and focal_mm > 0:
-        found.append((focal_mm / sensor * max(width, height), "exif_sensor_table"))
-    if focal_35mm and focal_35mm > 0:
-        found.append((focal_35mm / 36.0 * max(width, height), "exif_35mm"))
-    for f, source in found:         # the first that is plausible; a broken tag gives way to the next
-        if PLAUSIBLE_FOCAL_35MM[0] <= 36.0 * f / max(width, height) <= PLAUSIBLE_FOCAL_35MM[1]:
-            return f, source
-    return (None, "implausible") if found else (None, "none")
+    longest = max(width, height)
+
+    def plausible(f_px: float) -> bool:
+        return PLAUSIBLE_FOCAL_35MM[0] <= 36.0 * f_px / longest <= PLAUSIBLE_FOCAL_35MM[1]
+
+    table = focal_mm / sensor * longest if sensor and focal_mm and focal_mm > 0 else None
+    f35 = focal_35mm / 36.0 * longest if focal_35mm and focal_35mm > 0 else None
+    table = table if table is not None and plausible(table) else None
+    if f35 is not None and plausible(f35):
+        if table is not None and abs(36.0 * table / longest - focal_35mm) <= F35_ROUNDING_MM:
+            return table, "exif_sensor_table"
+        return f35, "exif_35mm"
+    if table is not None:
+        return table, "exif_sensor_table"
+    return (None, "implausible") if (sensor and focal_mm and focal_mm > 0) or (focal_35mm and focal_35mm > 0) \
+        else (None, "none")
 
 
 def _without_header_padding(data: bytes) -> bytes:

@@ -67,8 +67,20 @@ def test_no_exif_and_corrupt(tmp_path):
         read_photo_meta(txt)
 
 
-def test_focal_prior_table_beats_35mm():
+def test_focal_prior_table_where_it_agrees_with_the_35mm_tag_else_the_35mm_tag():
+    # the synthetic camera: 5.44 mm on 6.4 mm is 30.6 mm equivalent, written as 31: the table's
+    # precise figure stands
+    f, src = focal_prior_px(800, 600, "sitelens", "synthcam", 5.44, 31)
+    assert src == "exif_sensor_table" and f == pytest.approx(5.44 / 6.4 * 800)
+    # DJI's FC300S: 3.61 mm on the table's 6.17 mm would be 21.1 mm equivalent; DJI writes 20,
+    # which is what the flight's relative altitude bears out (exif.focal_prior_px)
     f, src = focal_prior_px(4000, 2250, "DJI", "FC300S", 3.61, 20)
+    assert src == "exif_35mm" and f == pytest.approx(20 / 36 * 4000)
+    # without the 35 mm tag the table is all there is
+    f, src = focal_prior_px(4000, 2250, "DJI", "FC300S", 3.61, None)
+    assert src == "exif_sensor_table" and f == pytest.approx(3.61 / 6.17 * 4000)
+    # a broken 35 mm tag gives way to the table
+    f, src = focal_prior_px(4000, 2250, "DJI", "FC300S", 3.61, 2)
     assert src == "exif_sensor_table" and f == pytest.approx(3.61 / 6.17 * 4000)
     assert focal_prior_px(100, 100, None, None, None, None) == (None, "none")
     assert np.isclose(focal_prior_px(1024, 768, "x", "y", 4.3, 35)[0], 995.5555, atol=1e-3)
