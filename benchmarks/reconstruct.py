@@ -16,6 +16,8 @@ Sections (``--only`` picks some):
          and baseline direction against OpenSfM's reconstruction of them (reconstruction_example.json)
   synth  a synthetic site (``synth photos``): camera-centre error after GPS alignment and with
          control points, in metres and as a fraction of the scene extent
+  synth_rtk  the same sites photographed by an RTK drone (σ 2 cm / 3 cm, stated in DJI's XMP):
+         camera-centre error after GPS alignment, beside what exact SfM would give
   gps_limit  GPS alignment with exact SfM over 200 synthetic sites per view count (36, 48, 60):
          sitelens' fit beside the maximum-likelihood fit that knows the true noise, mean and
          share of sites over 1 % of the extent (what the statistically efficient fit reaches at this noise)
@@ -340,6 +342,30 @@ def bench_synth(work: Path, views: int, width: int, height: int, seed: int) -> d
             "gps": gps, "gcp": gcp, "targets": {"gps_fraction": 0.01, "gcp_fraction": 0.002, "registered": 0.95}}
 
 
+def bench_synth_rtk(work: Path, views: int, width: int, height: int, seeds: list[int],
+                    sigma_h_m: float = 0.02, sigma_v_m: float = 0.03) -> dict:
+    """The synthetic site photographed by an RTK drone: fixes with σ 2 cm / 3 cm, stated in
+    DJI's XMP (RtkFlag 50, RtkStd*): camera-centre error after GPS alignment per seed."""
+    from sitelens.synth.photos import write_photo_site
+    runs = []
+    for sd in seeds:
+        w = work / f"rtk{sd}"
+        w.mkdir(parents=True, exist_ok=True)
+        s = write_photo_site(w / "synth", seed=sd, n_views=views, width=width, height=height,
+                             gps_sigma_m=sigma_h_m, gps_sigma_v_m=sigma_v_m, rtk=True)
+        truth = json.loads(Path(s["truth"]).read_text())
+        r = reconstruct(Path(s["images"]), w / "model", SfmOptions(max_num_features=4000))
+        g = r.report["georegistration"]
+        runs.append({"seed": sd, "scene_extent_m": s["scene_extent_m"], **_centre_errors(w / "model", truth),
+                     "gps_sigma_source": g.get("gps_sigma_source"), "gps_threshold_m": g.get("gps_threshold_m"),
+                     "gps_residual_median_m": g["residual_median_m"],
+                     "exact_sfm_floor_fraction": exact_sfm_floor(truth)["upright_fraction"]})
+        shutil.rmtree(w)
+    fr = [r["centre_error_mean_fraction_of_extent"] for r in runs if "centre_error_mean_fraction_of_extent" in r]
+    return {"views": views, "size_px": [width, height], "gps_sigma_m": sigma_h_m, "gps_sigma_v_m": sigma_v_m,
+            "runs": runs, "centre_error_fraction_mean_over_seeds": float(np.mean(fr)) if fr else None}
+
+
 def bench_gps_limit(n_seeds: int, views: tuple[int, ...], sigma_h_m: float = 2.0, sigma_v_m: float = 3.0) -> dict:
     """How close GPS alignment can come at all: for ``n_seeds`` synthetic sites per view count,
     drawn as ``synth photos`` draws them (``draw_site``, no rendering), the true cameras (exact
@@ -379,7 +405,7 @@ def _model_line(d: dict) -> str:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    sections = ["lund", "add", "add_synth", "drone", "berlin", "synth", "gps_limit"]
+    sections = ["lund", "add", "add_synth", "drone", "berlin", "synth", "synth_rtk", "gps_limit"]
     ap.add_argument("--only", nargs="+", choices=sections, default=sections)
     ap.add_argument("--no-default", action="store_true", help="skip the pycolmap-defaults run (≈ 2 min)")
     ap.add_argument("--synth-views", type=int, default=36)
@@ -417,6 +443,8 @@ def main() -> int:
             out["add_photos_synthetic"] = bench_add_synth(work, 60, 10, args.seed)
         if "synth" in args.only:
             out["synth"] = bench_synth_seeds(work, args.synth_views, *args.synth_size, args.synth_seeds)
+        if "synth_rtk" in args.only:
+            out["synth_rtk"] = bench_synth_rtk(work, args.synth_views, *args.synth_size, args.synth_seeds)
         if "gps_limit" in args.only:
             out["gps_limit"] = bench_gps_limit(args.gps_limit_seeds, (36, 48, 60))
         out["peak_memory_mb"] = round(peak_memory_mb(), 1)
@@ -485,6 +513,16 @@ def main() -> int:
             if m is not None:
                 print(f"synthetic {k}: mean over seeds {100 * m:.2f}% of extent, worst seed "
                       f"{100 * out['synth'][f'{k}_centre_error_fraction_worst_seed']:.2f}% (target {target}%)")
+    if "synth_rtk" in out:
+        for r in out["synth_rtk"]["runs"]:
+            if "centre_error_mean_m" in r:
+                print(f"synthetic seed {r['seed']}, RTK drone fixes (sigma {out['synth_rtk']['gps_sigma_m']} m / "
+                      f"{out['synth_rtk']['gps_sigma_v_m']} m, {r['gps_sigma_source']}, inlier distance "
+                      f"{r['gps_threshold_m']} m): {r['images_registered']}/{r['images_total']} registered, centre error "
+                      f"mean {100 * r['centre_error_mean_m']:.1f} cm = {100 * r['centre_error_mean_fraction_of_extent']:.3f}% "
+                      f"of extent (exact SfM would give {100 * r['exact_sfm_floor_fraction']:.3f}%)")
+            else:
+                print(f"synthetic seed {r['seed']}, RTK: {r}")
     if "gps_limit" in out:
         g = out["gps_limit"]
         print(f"GPS alignment with exact SfM, {g['seeds']} synthetic sites per row (GPS sigma {g['gps_sigma_m']} m "

@@ -82,7 +82,8 @@ def _synth_photos(args: argparse.Namespace) -> int:
     from sitelens.synth.photos import write_photo_site
 
     summary = write_photo_site(Path(args.out), seed=args.seed, n_views=args.views, width=args.width,
-                               height=args.height, gps_sigma_m=args.gps_sigma_m)
+                               height=args.height, rtk=args.rtk,
+                               gps_sigma_m=args.gps_sigma_m if args.gps_sigma_m is not None else 0.02 if args.rtk else 2.0)
     _print(summary, args.json, [f"wrote {summary['views']} photos of a synthetic site to {args.out}",
                                 f"scene extent {summary['scene_extent_m']:.1f} m, truth in {summary['truth']}",
                                 f"as-planned IFC {summary['plan']}, schedule {summary['schedule']}"])
@@ -106,7 +107,9 @@ def add_commands(sub, synth_sub) -> None:
                    help="photos are read at most this many pixels on their longer side (default 3200, "
                         "COLMAP's); 2000 on 12 MP photos: SIFT about 2.4× faster in under half the memory")
     p.add_argument("--camera-model", default="SIMPLE_RADIAL", choices=["SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV"])
-    p.add_argument("--gps-threshold-m", type=float, default=15.0, help="RANSAC inlier distance for GPS alignment")
+    p.add_argument("--gps-threshold-m", type=float, default=None,
+                   help="RANSAC inlier distance for GPS alignment (default 15 m; for an RTK drone's photos "
+                        "ten times their stated accuracy, at least 0.5 m)")
     p.add_argument("--threads", type=int, default=-1)
     p.add_argument("--json", action="store_true", help="print report.json on stdout")
     p.set_defaults(func=_reconstruct)
@@ -130,6 +133,9 @@ def add_commands(sub, synth_sub) -> None:
     s.add_argument("--views", type=int, default=36)
     s.add_argument("--width", type=int, default=1024)
     s.add_argument("--height", type=int, default=768)
-    s.add_argument("--gps-sigma-m", type=float, default=2.0)
+    s.add_argument("--gps-sigma-m", type=float, default=None,
+                   help="GPS noise σ per horizontal axis (m; vertical 1.5×): default 2 m, 0.02 m with --rtk")
+    s.add_argument("--rtk", action="store_true",
+                   help="fixes of an RTK drone: DJI's XMP RtkFlag and RtkStd* written with the σ's")
     s.add_argument("--json", action="store_true")
     s.set_defaults(func=_synth_photos)

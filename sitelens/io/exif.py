@@ -75,11 +75,15 @@ class PhotoMeta:
     """What sitelens needs of one photo.
 
     focal_px: focal length prior in pixels of this image (None when EXIF gives nothing);
-    focal_source: "exif_35mm" | "exif_sensor_table" | "none" | "implausible" (a broken tag: no prior);
+    focal_source: "xmp_calibrated" (DJI's factory CalibratedFocalLength) | "exif_35mm" |
+    "exif_sensor_table" | "none" | "implausible" (a broken tag: no prior);
     lat_deg/lon_deg/alt_m: WGS84 GPS fix (alt may be None), None without GPS;
     capture_time: ISO 8601 string or None; gps_accuracy_m: the fix's stated horizontal accuracy
     in metres: GPSHPositioningError, else GPSDOP read as metres (OpenSfM's convention); None
-    when the photo states neither; orientation: the EXIF Orientation tag (1–8; 1 when absent or
+    when the photo states neither (an RTK drone's XMP RtkStdLon/RtkStdLat wins over both);
+    gps_accuracy_v_m: the stated vertical accuracy (XMP RtkStdHgt), None when not stated;
+    gps_rtk: the GNSS solution DJI's XMP RtkFlag names ("fixed", "float", "single", "none"), None
+    without one; orientation: the EXIF Orientation tag (1–8; 1 when absent or
     invalid): how the stored pixels are turned for display. width/height and COLMAP's camera are
     the stored pixels (6 and 8: a portrait photo stored sideways); ``visual_up_camera`` gives its
     upward direction in that camera frame.
@@ -101,6 +105,8 @@ class PhotoMeta:
     has_exif: bool
     gps_accuracy_m: float | None = None
     orientation: int = 1
+    gps_accuracy_v_m: float | None = None
+    gps_rtk: str | None = None
 
     @property
     def has_gps(self) -> bool:
@@ -263,6 +269,82 @@ def check_jpeg_data(path: Path, data: bytes) -> bool:
         attempt, stripped = without, True
 
 
+#: DJI's XMP RtkFlag: the GNSS solution of the photo's fix (Phantom 4 RTK, Matrice, Mavic 3 Enterprise)
+DJI_RTK_FLAGS = {0: "none", 16: "single", 34: "float", 50: "fixed"}
+#: (horizontal, vertical) σ in metres of an RTK-fixed photo whose XMP states none
+RTK_FIXED_SIGMA_M = (0.05, 0.10)
+_XMP_PACKET = re.compile(rb"<x:xmpmeta.*?</x:xmpmeta>", re.S)
+_DJI_FIELD = re.compile(r'drone-dji:(\w+)\s*=\s*"([^"]*)"|<drone-dji:(\w+)>([^<]*)</drone-dji:\3>')
+XMP_SEARCH_BYTES = 1 << 20                    # the XMP packet sits in the header (APP1), near the start
+
+
+def dji_xmp(data: bytes) -> dict[str, str]:
+    """The drone-dji fields of the first XMP packet in ``data`` (a photo's first bytes): name →
+    text, from attributes (``drone-dji:Name="v"``, as DJI writes them) and elements; {} without
+    a packet or such fields."""
+    m = _XMP_PACKET.search(data[:XMP_SEARCH_BYTES])
+    if m is None:
+        return {}
+    text = m.group(0).decode("utf-8", errors="replace")
+    out: dict[str, str] = {}
+    for a_name, a_val, e_name, e_val in _DJI_FIELD.findall(text):
+        out.setdefault(a_name or e_name, (a_val if a_name else e_val).strip())
+    return out
+
+
+def _xmp_num(xmp: dict[str, str], key: str, lo: float, hi: float) -> float | None:
+    """xmp[key] as a number within (lo, hi); None when absent, unreadable or outside."""
+    try:
+        v = float(xmp[key])
+    except (KeyError, ValueError):
+        return None
+    return v if lo < v < hi else None
+
+
+def xmp_rtk(xmp: dict[str, str], path: Path) -> tuple[str | None, float | None, float | None]:
+    """(solution, σ horizontal m, σ vertical m) of an RTK drone's fix from its DJI XMP: the
+    solution RtkFlag names, and for a float or fixed one the stated RtkStdLon/RtkStdLat (the
+    larger) and RtkStdHgt, or ``RTK_FIXED_SIGMA_M`` for a fixed one that states none; σ's None
+    otherwise (the EXIF accuracy, if any, then stands)."""
+    flag = _xmp_num(xmp, "RtkFlag", -1, 1000)
+    if flag is None:
+        if "RtkFlag" in xmp:
+            logger.warning("%s: XMP drone-dji:RtkFlag %r unreadable; ignored", path, xmp["RtkFlag"])
+        return None, None, None
+    solution = DJI_RTK_FLAGS.get(int(flag), "none")
+    if solution not in ("fixed", "float"):
+        return solution, None, None
+    lon, lat = _xmp_num(xmp, "RtkStdLon", 0, 1e4), _xmp_num(xmp, "RtkStdLat", 0, 1e4)
+    hgt = _xmp_num(xmp, "RtkStdHgt", 0, 1e4)
+    if lon is None or lat is None:
+        return (solution, *RTK_FIXED_SIGMA_M) if solution == "fixed" else (solution, None, None)
+    return solution, max(lon, lat), hgt
+
+
+def xmp_focal_px(xmp: dict[str, str], width: int, height: int, path: Path) -> float | None:
+    """DJI's factory calibration (XMP CalibratedFocalLength, pixels of the full-size photo) in
+    pixels of this image: scaled by the image's size against the calibration's optical centre
+    (CalibratedOpticalCenterX/Y, about half the full size) when the photo was resized; None
+    without it, or when the centre does not fit this image's shape (a crop)."""
+    f = _xmp_num(xmp, "CalibratedFocalLength", 0, 1e6)
+    if f is None:
+        return None
+    cx, cy = _xmp_num(xmp, "CalibratedOpticalCenterX", 0, 1e6), _xmp_num(xmp, "CalibratedOpticalCenterY", 0, 1e6)
+    scale = 1.0
+    if cx is not None and cy is not None:
+        sx, sy = width / (2 * cx), height / (2 * cy)
+        if abs(sx - sy) > 0.05 * max(sx, sy) or not 0.05 < sx < 20:
+            logger.warning("%s: XMP CalibratedOpticalCenter %.0f,%.0f does not fit a %dx%d photo; "
+                           "its CalibratedFocalLength is not used", path, cx, cy, width, height)
+            return None
+        scale = 1.0 if abs(sx - 1) < 0.05 else (sx + sy) / 2
+    f *= scale
+    if not PLAUSIBLE_FOCAL_35MM[0] <= 36.0 * f / max(width, height) <= PLAUSIBLE_FOCAL_35MM[1]:
+        logger.warning("%s: XMP CalibratedFocalLength %s px is implausible; not used", path, xmp["CalibratedFocalLength"])
+        return None
+    return f
+
+
 def read_photo_meta(path: Path) -> PhotoMeta:
     """Decode the image fully (a corrupt or truncated file raises FormatError: ``check_jpeg_data``
     for JPEGs, Pillow for other files) and read its EXIF."""
@@ -294,7 +376,12 @@ def read_photo_meta(path: Path) -> PhotoMeta:
     f35 = _tag(tags, "EXIF FocalLengthIn35mmFilm")
     focal_35 = _ratio(f35) if f35 else None
     focal_px, source = focal_prior_px(width, height, make, model, focal_mm, focal_35)
-    if source == "implausible":
+    with open(path, "rb") as f:
+        xmp = dji_xmp(f.read(XMP_SEARCH_BYTES))
+    calibrated = xmp_focal_px(xmp, width, height, path) if xmp else None
+    if calibrated is not None:
+        focal_px, source = calibrated, "xmp_calibrated"
+    elif source == "implausible":
         logger.warning("%s: EXIF focal length %s mm (35 mm equivalent %s mm) is implausible; no focal prior",
                        path, focal_mm, focal_35)
 
@@ -326,10 +413,16 @@ def read_photo_meta(path: Path) -> PhotoMeta:
         except (ValueError, ZeroDivisionError, TypeError, IndexError):
             logger.warning("%s: GPS tags unreadable; ignored", path)
             lat = lon = alt = acc = None
+    rtk, acc_v = None, None
+    if lat is not None and xmp:
+        rtk, rtk_h, rtk_v = xmp_rtk(xmp, path)
+        if rtk_h is not None:
+            acc, acc_v = rtk_h, rtk_v
     return PhotoMeta(path=path, width=width, height=height, make=make, model=model,
                      focal_mm=focal_mm, focal_35mm=focal_35, focal_px=focal_px, focal_source=source,
                      lat_deg=lat, lon_deg=lon, alt_m=alt, capture_time=_capture_time(tags),
-                     has_exif=bool(tags), gps_accuracy_m=acc, orientation=_orientation(tags, path))
+                     has_exif=bool(tags), gps_accuracy_m=acc, orientation=_orientation(tags, path),
+                     gps_accuracy_v_m=acc_v, gps_rtk=rtk)
 
 
 def _orientation(tags: dict, path: Path) -> int:

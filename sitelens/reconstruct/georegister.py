@@ -405,9 +405,11 @@ class GeoRegistration:
     outliers: tuple[str, ...] = ()
     reason: str | None = None
     gps_noise_hint_m: float | None = None       # σ (m) of the GPS fixes: stated in EXIF, or assumed
-    gps_noise_source: str | None = None          # "exif" (median of the photos' stated accuracy) | "assumed"
+    gps_noise_source: str | None = None          # "exif" (median of the photos' stated accuracy) | "rtk" (the
+                                                 # same, of an RTK drone's XMP) | "assumed"
     fixes_enu: dict[str, np.ndarray] = field(default_factory=dict)   # name → (3,) ENU of its GPS fix
     not_used: dict[str, str] = field(default_factory=dict)           # control point → why it is not in the fit
+    threshold_m: float | None = None              # the GPS fit's RANSAC inlier distance (m)
 
     def to_dict(self) -> dict:
         a = self.alignment
@@ -428,6 +430,7 @@ class GeoRegistration:
             "reason": self.reason,
             "gps_sigma_m": self.gps_noise_hint_m,
             "gps_sigma_source": self.gps_noise_source,
+            "gps_threshold_m": self.threshold_m,
         }
 
 
@@ -486,4 +489,4 @@ def register_to_gps(rec: pycolmap.Reconstruction, fixes: dict[str, tuple[float, 
     res = {n: float(r) for n, r in zip(have, a.residuals_m)}
     outliers += [n for n, i in zip(have, a.inliers) if not i]
     return GeoRegistration("gps", origin, a, res, tuple(outliers), fixes_enu=dict(zip(have, enu)),
-                           gps_noise_hint_m=gps_sigma_m)
+                           gps_noise_hint_m=gps_sigma_m, threshold_m=threshold_m)

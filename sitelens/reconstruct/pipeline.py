@@ -82,6 +82,8 @@ def peak_memory_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
+GPS_THRESHOLD_M = 15.0     # GPS alignment's RANSAC inlier distance for consumer GPS (m)
+RTK_MIN_THRESHOLD_M = 0.5  # ... and the least for an RTK drone's fixes (m): the model's own error stays below it
 MIN_MODEL_POINTS = 10      # fewer 3-D points than this: a degenerate start, not a model
 
 
@@ -142,8 +144,25 @@ def check_replaceable_model(model_dir: Path, inputs: dict[str, Path | None], *, 
                        "it; run `sitelens progress` again then", model_dir)
 
 
+def rtk_sigmas_h_m(scan: sfm.PhotoScan) -> list[float]:
+    """The horizontal σ's (m) of the RTK drone fixes (fixed or float solution, stated σ) when
+    they are most of the set's GPS fixes; [] otherwise."""
+    rtk = [sfm.gps_sigmas_m(m)[0] for m in scan.photos if m.has_gps and m.gps_rtk in ("fixed", "float")
+           and m.gps_accuracy_m is not None]
+    return rtk if len(rtk) * 2 > sum(m.has_gps for m in scan.photos) else []
+
+
+def gps_threshold_for(scan: sfm.PhotoScan) -> float:
+    """The GPS alignment's RANSAC inlier distance (m) when none is given: 15 m for consumer
+    GPS; for a set whose fixes are mostly an RTK drone's (``rtk_sigmas_h_m``) ten times their
+    median σ, at least ``RTK_MIN_THRESHOLD_M`` (a wrong fix metres off would otherwise be taken
+    in among centimetre ones)."""
+    rtk = rtk_sigmas_h_m(scan)
+    return float(np.clip(10.0 * np.median(rtk), RTK_MIN_THRESHOLD_M, GPS_THRESHOLD_M)) if rtk else GPS_THRESHOLD_M
+
+
 def _georegister(rec: pycolmap.Reconstruction, scan: sfm.PhotoScan, gcp: GcpSet | None,
-                 gps_threshold_m: float) -> GeoRegistration:
+                 gps_threshold_m: float | None) -> GeoRegistration:
     fixes = {n: (m.lat_deg, m.lon_deg, m.alt_m) for n, m in zip(scan.names, scan.photos) if m.has_gps}
     turns = {n: m.orientation for n, m in zip(scan.names, scan.photos)}
     if gcp is not None:
@@ -158,10 +177,10 @@ def _georegister(rec: pycolmap.Reconstruction, scan: sfm.PhotoScan, gcp: GcpSet 
     if not fixes:
         return none_registration("no photo carries EXIF GPS and no gcp.json was given")
     stated = [m.gps_accuracy_m for m in scan.photos if m.has_gps and m.gps_accuracy_m is not None]
-    geo = register_to_gps(rec, fixes, threshold_m=gps_threshold_m,
+    geo = register_to_gps(rec, fixes, threshold_m=gps_threshold_for(scan) if gps_threshold_m is None else gps_threshold_m,
                           gps_sigma_m=float(np.median(stated)) if stated else sfm.GPS_SIGMA_H_M,
                           orientations=turns)
-    return dataclasses.replace(geo, gps_noise_source="exif" if stated else "assumed")
+    return dataclasses.replace(geo, gps_noise_source="rtk" if rtk_sigmas_h_m(scan) else "exif" if stated else "assumed")
 
 
 def _recheck_gps(work: Path, db: Path, image_dir: Path, rec: pycolmap.Reconstruction, geo: GeoRegistration,
@@ -319,7 +338,7 @@ def write_model(work: Path, rec: pycolmap.Reconstruction, scan: sfm.PhotoScan, g
 
 @writes_folder("model_dir")
 def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm.SfmOptions(), *,
-                gcp_path: Path | None = None, gps_threshold_m: float = 15.0, gcp_in_ba: bool = True,
+                gcp_path: Path | None = None, gps_threshold_m: float | None = None, gcp_in_ba: bool = True,
                 mask_dir: Path | None = None) -> ReconstructResult:
     """Run SfM on every photo under photos_dir and write MODEL (see module docstring).
 
@@ -335,7 +354,7 @@ def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm
     (``sfm.scan_photos``).
     """
     photos_dir, model_dir = Path(photos_dir), Path(model_dir)
-    if not (np.isfinite(gps_threshold_m) and gps_threshold_m > 0):
+    if gps_threshold_m is not None and not (np.isfinite(gps_threshold_m) and gps_threshold_m > 0):
         raise InputError(f"--gps-threshold-m: a distance above 0 m, got {gps_threshold_m}")
     if model_dir.name in ("", ".", ".."):     # name the folder itself
         model_dir = model_dir.resolve()

@@ -40,6 +40,7 @@ MATCHERS = ("auto", "exhaustive", "sequential", "spatial")
 MASK_TAG = "_mask"                            # ODM: IMG_0001_mask.png is the mask of IMG_0001.JPG
 GPS_SIGMA_H_M = 5.0
 GPS_SIGMA_V_M = 10.0
+RTK_MIN_SIGMA_M = 0.01                        # an RTK fix is taken as no better than 1 cm
 NO_ALTITUDE_SIGMA_M = 1000.0                  # a fix without altitude: held horizontally only
 
 
@@ -499,12 +500,16 @@ def database_bytes(n_photos: int, n_pairs: int, max_features: int) -> float:
 
 
 def gps_sigmas_m(meta: PhotoMeta) -> tuple[float, float]:
-    """(horizontal, vertical) σ in metres of a photo's GPS fix: its stated accuracy (clamped to
-    1–50 m), vertical twice that; without one σ 5 m / 10 m (consumer-grade)."""
+    """(horizontal, vertical) σ in metres of a photo's GPS fix: its stated accuracy, vertical the
+    stated one or twice the horizontal; without one σ 5 m / 10 m (consumer-grade). Clamped to
+    1–50 m (a phone's stated accuracy is optimistic), to ``RTK_MIN_SIGMA_M``–50 m for an RTK
+    drone's fixed or float solution (DJI XMP RtkFlag with RtkStdLon/Lat/Hgt)."""
     if meta.gps_accuracy_m is None:
         return GPS_SIGMA_H_M, GPS_SIGMA_V_M
-    sh = float(np.clip(meta.gps_accuracy_m, 1.0, 50.0))
-    return sh, 2.0 * sh
+    lo = RTK_MIN_SIGMA_M if meta.gps_rtk in ("fixed", "float") else 1.0
+    sh = float(np.clip(meta.gps_accuracy_m, lo, 50.0))
+    sv = float(np.clip(meta.gps_accuracy_v_m, lo, 50.0)) if meta.gps_accuracy_v_m is not None else 2.0 * sh
+    return sh, sv
 
 
 def gps_spread_m(scan: PhotoScan) -> float:

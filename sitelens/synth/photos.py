@@ -345,14 +345,25 @@ def draw_site(rng: np.random.Generator, n_views: int, gps_sigma_m: float, gps_si
     return SiteDraw(boxes, quads, poses, noise, float(np.linalg.norm(allp.max(0) - allp.min(0))))
 
 
+def dji_rtk_xmp(sigma_h_m: float, sigma_v_m: float) -> bytes:
+    """An XMP packet as an RTK drone writes it (DJI's drone-dji namespace): a fixed solution
+    (RtkFlag 50) with its stated σ's (RtkStdLon, RtkStdLat, RtkStdHgt, metres)."""
+    return ('<x:xmpmeta xmlns:x="adobe:ns:meta/"><rdf:RDF xmlns:rdf="http://www.w3.org/1999/02/22-rdf-syntax-ns#">'
+            '<rdf:Description rdf:about="" xmlns:drone-dji="http://www.dji.com/drone-dji/1.0/" '
+            f'drone-dji:RtkFlag="50" drone-dji:RtkStdLon="{sigma_h_m:.5f}" drone-dji:RtkStdLat="{sigma_h_m:.5f}" '
+            f'drone-dji:RtkStdHgt="{sigma_v_m:.5f}"/></rdf:RDF></x:xmpmeta>').encode()
+
+
 def write_photo_site(out: Path, *, seed: int = 0, n_views: int = 36, width: int = 1024, height: int = 768,
                      gps_sigma_m: float = 2.0, gps_sigma_v_m: float | None = None, gcp_px_sigma: float = 0.5,
-                     quality: int = 92) -> dict:
+                     quality: int = 92, rtk: bool = False) -> dict:
     """Render the site into out/ (images/view_NNN.jpg, truth.json, gcp.json, and the as-planned
     plan.ifc with its schedule.csv: ``sitelens.synth.plan``); returns a summary dict.
 
     gps_sigma_m: horizontal GPS noise (m, per axis, independent per photo); vertical noise is
-    gps_sigma_v_m (default 1.5 × horizontal). Written to a temp folder, renamed at the end.
+    gps_sigma_v_m (default 1.5 × horizontal). rtk: the photos also carry an RTK drone's XMP
+    (``dji_rtk_xmp``) stating a fixed solution with those σ's (give σ's of centimetres then).
+    Written to a temp folder, renamed at the end.
     """
     from sitelens.reconstruct.georegister import EnuOrigin
 
@@ -386,7 +397,8 @@ def write_photo_site(out: Path, *, seed: int = 0, n_views: int = 36, width: int 
             name = f"images/view_{i:03d}.jpg"
             lat, lon, alt = gps_lla[i]
             Image.fromarray(rgb).save(work / name, quality=quality,
-                                      exif=exif_bytes(width, height, focal_mm, t0 + timedelta(seconds=20 * i), lat, lon, alt))
+                                      exif=exif_bytes(width, height, focal_mm, t0 + timedelta(seconds=20 * i), lat, lon, alt),
+                                      **({"xmp": dji_rtk_xmp(gps_sigma_m, sv)} if rtk else {}))
             views.append({"image": name.split("/", 1)[1], "R_cam_from_world": R.tolist(), "t_cam_from_world": t.tolist(),
                           "center_enu_m": c.tolist(), "lat": true_lla[i, 0], "lon": true_lla[i, 1], "alt": true_lla[i, 2],
                           "gps_lat": lat, "gps_lon": lon, "gps_alt": alt,
@@ -409,7 +421,7 @@ def write_photo_site(out: Path, *, seed: int = 0, n_views: int = 36, width: int 
                  "camera": {"model": "PINHOLE", "fx": f_px, "fy": f_px, "cx": width / 2, "cy": height / 2},
                  "scene_extent_m": extent, "scene_extent_definition":
                      "diagonal of the bounding box of the buildings, scaffold and camera centres",
-                 "gps_sigma_m": gps_sigma_m, "gps_sigma_v_m": sv, "seed": seed, "views": views}
+                 "gps_sigma_m": gps_sigma_m, "gps_sigma_v_m": sv, "gps_rtk": rtk, "seed": seed, "views": views}
         from sitelens.synth.plan import write_plan_ifc, write_schedule
         planned = write_plan_ifc(work / "plan.ifc", boxes, ORIGIN)
         write_schedule(work / "schedule.csv", planned)
