@@ -12,6 +12,7 @@ import logging
 import os
 import signal
 import sys
+import threading
 from contextlib import contextmanager
 from typing import Iterator
 
@@ -42,15 +43,24 @@ def _raise_terminated(signum, frame) -> None:
 @contextmanager
 def sigterm_raises() -> Iterator[None]:
     """Within: SIGTERM raises Terminated, so that a run's temp folder goes as on Ctrl-C. pycolmap
-    is loaded first: glog (through pycolmap) puts its own handler in place when it loads, which
-    dumps a stack and leaves the temp folder. The handler Python had before is put back after
+    is loaded first: glog (through pycolmap) puts its own handler in place while it loads, which
+    dumps a stack and leaves the temp folder. SIGTERM is held back (blocked in the main thread,
+    and so in every thread the import starts) from before that import until ours is in place;
+    one that came meanwhile lands then, in ours. The handler Python had before is put back after
     (where that was glog's, Python knows it as the default: SIGTERM then ends the process).
     A command enters it before importing its heavy modules (pycolmap, cv2, open3d), so that a
     SIGTERM while they load is a termination too, not glog's stack dump."""
-    import pycolmap  # noqa: F401  (glog's handler in place before ours)
-
-    before = signal.signal(signal.SIGTERM, _raise_terminated)
+    before = signal.getsignal(signal.SIGTERM)
+    hold = threading.current_thread() is threading.main_thread()
+    if hold:
+        signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM})
     try:
+        try:
+            import pycolmap  # noqa: F401  (glog's handler in place before ours)
+            signal.signal(signal.SIGTERM, _raise_terminated)
+        finally:
+            if hold:
+                signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGTERM})
         yield
     finally:
         signal.signal(signal.SIGTERM, before)

@@ -138,12 +138,14 @@ def test_ctrl_c_or_sigterm_while_a_module_loads_ends_the_run_not_a_traceback(mon
 def test_a_sigterm_soon_after_start_ends_without_a_stack_dump(tmp_path):
     """SIGTERM within the first second (while pycolmap, cv2 and open3d load) printed glog's
     35-line "*** SIGTERM (@…) received by PID …; stack trace" dump: the handler was installed
-    after those imports."""
+    after those imports; and still, on a slower machine, at 0.3 s: between glog putting its
+    handler in place during pycolmap's import and ours replacing it (SIGTERM is now held back
+    over that import)."""
     import subprocess
     import sys
     import time
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    for delay in (0.3, 0.45, 0.6, 0.8, 1.2):
+    for delay in (0.15, 0.2, 0.25, 0.3, 0.35, 0.45, 0.6, 0.8, 1.2):
         p = subprocess.Popen([sys.executable, "-m", "sitelens", "add-photos", str(tmp_path / "none"),
                               str(tmp_path / "x.jpg")], stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, env=env)
         time.sleep(delay)
