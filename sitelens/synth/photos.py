@@ -371,6 +371,9 @@ def write_photo_site(out: Path, *, seed: int = 0, n_views: int = 36, width: int 
         raise InputError(f"--views: need at least 3 views, got {n_views}")
     if width < 64 or height < 48:
         raise InputError(f"--width/--height: too small ({width}×{height})")
+    for name, v in (("--gps-sigma-m", gps_sigma_m), ("gps_sigma_v_m", gps_sigma_v_m)):
+        if v is not None and not (np.isfinite(v) and v >= 0):
+            raise InputError(f"{name}: a GPS noise σ of 0 m or more, got {v}")
     sv = 1.5 * gps_sigma_m if gps_sigma_v_m is None else gps_sigma_v_m
     out = Path(out)
     check_out_dir(out, lambda d: (d / "truth.json").is_file() and (d / "images").is_dir(), "synthetic photo site")

@@ -38,6 +38,9 @@ def test_renderer_depth_matches_projection():
 def test_bad_arguments(tmp_path):
     with pytest.raises(InputError, match="views"):
         write_photo_site(tmp_path / "x", n_views=2)
+    for sigma in (-1.0, float("nan")):
+        with pytest.raises(InputError, match="--gps-sigma-m: a GPS noise σ of 0 m or more"):
+            write_photo_site(tmp_path / "x", gps_sigma_m=sigma)
 
 
 @pytest.fixture(scope="module")
