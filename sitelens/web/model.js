@@ -310,7 +310,15 @@ function showPanel(en) {
                 ['position', state.frame === 'enu'
                   ? `E ${fmt(c[0])} m · N ${fmt(c[1])} m · U ${fmt(c[2])} m`
                   : `x ${fmt(c[0], 3)} · y ${fmt(c[1], 3)} · z ${fmt(c[2], 3)} (SfM units)`]];
-  if (e.gps) rows.push(['GPS', `${fmt(e.gps.lat_deg, 6)}°, ${fmt(e.gps.lon_deg, 6)}°` + (e.gps.alt_m !== null && e.gps.alt_m !== undefined ? `, ${fmt(e.gps.alt_m, 1)} m` : '')]);
+  if (e.gps) {
+    rows.push(['GPS', `${fmt(e.gps.lat_deg, 6)}°, ${fmt(e.gps.lon_deg, 6)}°` + (e.gps.alt_m !== null && e.gps.alt_m !== undefined ? `, ${fmt(e.gps.alt_m, 1)} m` : '')]);
+    // the fix's stated accuracy (EXIF, or an RTK drone's XMP) and its RTK solution
+    const acc = e.gps.accuracy_m, rtk = e.gps.rtk;
+    if ((acc !== null && acc !== undefined) || rtk) {
+      rows.push(['GPS accuracy', (rtk ? `RTK ${rtk}` : '') + (acc !== null && acc !== undefined
+        ? `${rtk ? ', ' : ''}± ${acc < 1 ? `${fmt(100 * acc, 1)} cm` : `${fmt(acc, 1)} m`}` : '')]);
+    }
+  }
   // the camera's distance from its own GPS fix (cameras.json; older models: the GPS fit's residuals)
   const res = e.gps_residual_m ?? (state.report && state.report.georegistration && state.report.georegistration.method === 'gps'
     ? (state.report.georegistration.per_item_residual_m || {})[e.image] : undefined);

@@ -250,6 +250,27 @@ def test_photos_stored_sideways_are_listed_as_shown_and_no_progress_is_asked_for
         assert errors == []
 
 
+@pytest.mark.skipif(not CHROMIUM.exists(), reason="Debian's chromium is not installed (make setup)")
+def test_the_panel_tells_a_fixs_stated_accuracy_and_rtk_solution(real_model, tmp_path):
+    """cameras.json's gps carries the fix's stated accuracy and an RTK drone's solution (DJI
+    XMP RtkFlag): the panel shows "RTK fixed, ± 2.0 cm"; a phone's fix without either, no row."""
+    m = tmp_path / "model"
+    shutil.copytree(real_model, m, symlinks=True)
+    doc = json.loads((m / "cameras.json").read_text())
+    a, b = doc["images"][0], doc["images"][1]
+    assert set(a["gps"]) >= {"accuracy_m", "accuracy_v_m", "rtk"} and a["gps"]["rtk"] is None
+    a["gps"].update(accuracy_m=0.02, accuracy_v_m=0.03, rtk="fixed")
+    b["gps"].update(accuracy_m=None, rtk=None)
+    (m / "cameras.json").write_text(json.dumps(doc))
+    with open_viewer(m) as (page, errors):
+        assert page.evaluate("(n) => sitelensViewer.select(n)", a["image"]) is True
+        assert "RTK fixed, ± 2.0 cm" in page.locator("#photo-info").inner_text()
+        page.wait_for_function("!sitelensViewer.animating", timeout=10000)
+        assert page.evaluate("(n) => sitelensViewer.select(n)", b["image"]) is True
+        assert "GPS accuracy" not in page.locator("#photo-info").inner_text()
+        assert errors == []
+
+
 def test_the_viewers_shown_up_table_is_sitelens_exif_table():
     from sitelens.io.exif import visual_up_camera
     js = (WEB_ROOT / "model.js").read_text()
