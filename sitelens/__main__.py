@@ -1,5 +1,3 @@
-import sys
+from sitelens.cli import run
 
-from sitelens.cli import main
-
-sys.exit(main())
+run()

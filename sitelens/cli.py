@@ -89,6 +89,8 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     except ImportError as e:   # Ctrl-C or SIGTERM while a compiled module loads (open3d) comes out as this
         why = e.__cause__ or e.__context__
+        if isinstance(why, (KeyboardInterrupt, Terminated)):
+            _stopped_in_import.append(e.name or "?")
         if isinstance(why, KeyboardInterrupt):
             print("sitelens: interrupted", file=sys.stderr)
             return 130
@@ -101,5 +103,22 @@ def main(argv: list[str] | None = None) -> int:
         return 143
 
 
+#: modules whose import a Ctrl-C or SIGTERM stopped, in this process (``run``)
+_stopped_in_import: list[str] = []
+
+
+def run() -> None:
+    """The ``sitelens`` command: exit with ``main``'s code. A run stopped while a compiled module
+    was loading ends at once (``os._exit``, after flushing): the interpreter's teardown of the
+    half-loaded module (open3d) otherwise turned exit 143 or 130 into 1, on about a third of the
+    SIGTERMs sent 1.1–1.5 s after start. The run's own clean-up has happened by then."""
+    code = main()
+    if _stopped_in_import:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    sys.exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    run()

@@ -140,16 +140,19 @@ def test_a_sigterm_soon_after_start_ends_without_a_stack_dump(tmp_path):
     35-line "*** SIGTERM (@…) received by PID …; stack trace" dump: the handler was installed
     after those imports; and still, on a slower machine, at 0.3 s: between glog putting its
     handler in place during pycolmap's import and ours replacing it (SIGTERM is now held back
-    over that import)."""
+    over that import). Stopped while open3d loaded, the process said "terminated" and then
+    exited 1 on about a third of tries from 1.1 s (``cli.run`` now ends it at once)."""
     import subprocess
     import sys
     import time
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    for delay in (0.15, 0.2, 0.25, 0.3, 0.35, 0.45, 0.6, 0.8, 1.2):
+    for delay in (0.15, 0.2, 0.25, 0.3, 0.35, 0.45, 0.6, 0.8, 1.1, 1.2, 1.3):
         p = subprocess.Popen([sys.executable, "-m", "sitelens", "add-photos", str(tmp_path / "none"),
                               str(tmp_path / "x.jpg")], stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, env=env)
         time.sleep(delay)
         p.send_signal(signal.SIGTERM)
         err = p.communicate(timeout=60)[1].decode(errors="replace")
         assert "*** SIGTERM" not in err and "stack trace" not in err and "Traceback" not in err, (delay, err[-800:])
-        assert p.returncode != 0
+        # terminated (143), killed outside the handler (-15), or done before the signal came (2,
+        # the model is missing); not 1: the teardown of a half-loaded open3d after "terminated"
+        assert p.returncode in (143, -signal.SIGTERM, 2), (delay, p.returncode, err[-300:])
