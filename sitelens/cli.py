@@ -112,6 +112,7 @@ def run() -> None:
     was loading ends at once (``os._exit``, after flushing): the interpreter's teardown of the
     half-loaded module (open3d) otherwise turned exit 143 or 130 into 1, on about a third of the
     SIGTERMs sent 1.1–1.5 s after start. The run's own clean-up has happened by then."""
+    _stopped_in_import.clear()
     code = main()
     if _stopped_in_import:
         sys.stdout.flush()
