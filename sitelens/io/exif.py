@@ -169,6 +169,12 @@ F35_ROUNDING_MM = 0.6
 MIN_PHOTO_SIDE_PX, MAX_PHOTO_ASPECT = 64, 20.0
 
 
+def _plausible_focal(f_px: float, longest: int) -> bool:
+    """Whether a focal (px) on a photo whose longer side is ``longest`` px is a lens's
+    (``PLAUSIBLE_FOCAL_35MM`` as 35 mm equivalent), not a broken tag."""
+    return PLAUSIBLE_FOCAL_35MM[0] <= 36.0 * f_px / longest <= PLAUSIBLE_FOCAL_35MM[1]
+
+
 def focal_prior_px(width: int, height: int, make: str | None, model: str | None,
                    focal_mm: float | None, focal_35mm: float | None) -> tuple[float | None, str]:
     """Focal length prior in pixels of the stored image and where it came from.
@@ -189,21 +195,16 @@ def focal_prior_px(width: int, height: int, make: str | None, model: str | None,
     key = f"{(make or '').strip()} {(model or '').strip()}".lower().strip()
     sensor = SENSOR_WIDTH_MM.get(key)
     longest = max(width, height)
-
-    def plausible(f_px: float) -> bool:
-        return PLAUSIBLE_FOCAL_35MM[0] <= 36.0 * f_px / longest <= PLAUSIBLE_FOCAL_35MM[1]
-
     table = focal_mm / sensor * longest if sensor and focal_mm and focal_mm > 0 else None
     f35 = focal_35mm / 36.0 * longest if focal_35mm and focal_35mm > 0 else None
-    table = table if table is not None and plausible(table) else None
-    if f35 is not None and plausible(f35):
+    if table is None and f35 is None:
+        return None, "none"
+    table = table if table is not None and _plausible_focal(table, longest) else None
+    if f35 is not None and _plausible_focal(f35, longest):
         if table is not None and abs(36.0 * table / longest - focal_35mm) <= F35_ROUNDING_MM:
             return table, "exif_sensor_table"
         return f35, "exif_35mm"
-    if table is not None:
-        return table, "exif_sensor_table"
-    return (None, "implausible") if (sensor and focal_mm and focal_mm > 0) or (focal_35mm and focal_35mm > 0) \
-        else (None, "none")
+    return (table, "exif_sensor_table") if table is not None else (None, "implausible")
 
 
 def _without_header_padding(data: bytes) -> bytes:
@@ -339,7 +340,7 @@ def xmp_focal_px(xmp: dict[str, str], width: int, height: int, path: Path) -> fl
             return None
         scale = 1.0 if abs(sx - 1) < 0.05 else (sx + sy) / 2
     f *= scale
-    if not PLAUSIBLE_FOCAL_35MM[0] <= 36.0 * f / max(width, height) <= PLAUSIBLE_FOCAL_35MM[1]:
+    if not _plausible_focal(f, max(width, height)):
         logger.warning("%s: XMP CalibratedFocalLength %s px is implausible; not used", path, xmp["CalibratedFocalLength"])
         return None
     return f
@@ -349,10 +350,13 @@ def read_photo_meta(path: Path) -> PhotoMeta:
     """Decode the image fully (a corrupt or truncated file raises FormatError: ``check_jpeg_data``
     for JPEGs, Pillow for other files) and read its EXIF."""
     path = Path(path)
+    data = b""
     try:
         with Image.open(path) as im:
             width, height = im.size
-            if im.format not in ("JPEG", "MPO") or not check_jpeg_data(path, path.read_bytes()):
+            if im.format in ("JPEG", "MPO"):
+                data = path.read_bytes()
+            if not data or not check_jpeg_data(path, data):
                 im.load()
     except FormatError:
         raise
@@ -376,8 +380,10 @@ def read_photo_meta(path: Path) -> PhotoMeta:
     f35 = _tag(tags, "EXIF FocalLengthIn35mmFilm")
     focal_35 = _ratio(f35) if f35 else None
     focal_px, source = focal_prior_px(width, height, make, model, focal_mm, focal_35)
-    with open(path, "rb") as f:
-        xmp = dji_xmp(f.read(XMP_SEARCH_BYTES))
+    if not data:                                   # not a JPEG: its first bytes, for the XMP
+        with open(path, "rb") as f:
+            data = f.read(XMP_SEARCH_BYTES)
+    xmp = dji_xmp(data)
     calibrated = xmp_focal_px(xmp, width, height, path) if xmp else None
     if calibrated is not None:
         focal_px, source = calibrated, "xmp_calibrated"

@@ -152,12 +152,11 @@ def rtk_sigmas_h_m(scan: sfm.PhotoScan) -> list[float]:
     return rtk if len(rtk) * 2 > sum(m.has_gps for m in scan.photos) else []
 
 
-def gps_threshold_for(scan: sfm.PhotoScan) -> float:
+def gps_threshold_for(rtk: list[float]) -> float:
     """The GPS alignment's RANSAC inlier distance (m) when none is given: 15 m for consumer
-    GPS; for a set whose fixes are mostly an RTK drone's (``rtk_sigmas_h_m``) ten times their
-    median σ, at least ``RTK_MIN_THRESHOLD_M`` (a wrong fix metres off would otherwise be taken
-    in among centimetre ones)."""
-    rtk = rtk_sigmas_h_m(scan)
+    GPS; for a set whose fixes are mostly an RTK drone's (``rtk``: ``rtk_sigmas_h_m``) ten
+    times their median σ, at least ``RTK_MIN_THRESHOLD_M`` (a wrong fix metres off would
+    otherwise be taken in among centimetre ones)."""
     return float(np.clip(10.0 * np.median(rtk), RTK_MIN_THRESHOLD_M, GPS_THRESHOLD_M)) if rtk else GPS_THRESHOLD_M
 
 
@@ -177,10 +176,11 @@ def _georegister(rec: pycolmap.Reconstruction, scan: sfm.PhotoScan, gcp: GcpSet 
     if not fixes:
         return none_registration("no photo carries EXIF GPS and no gcp.json was given")
     stated = [m.gps_accuracy_m for m in scan.photos if m.has_gps and m.gps_accuracy_m is not None]
-    geo = register_to_gps(rec, fixes, threshold_m=gps_threshold_for(scan) if gps_threshold_m is None else gps_threshold_m,
+    rtk = rtk_sigmas_h_m(scan)
+    geo = register_to_gps(rec, fixes, threshold_m=gps_threshold_for(rtk) if gps_threshold_m is None else gps_threshold_m,
                           gps_sigma_m=float(np.median(stated)) if stated else sfm.GPS_SIGMA_H_M,
                           orientations=turns)
-    return dataclasses.replace(geo, gps_noise_source="rtk" if rtk_sigmas_h_m(scan) else "exif" if stated else "assumed")
+    return dataclasses.replace(geo, gps_noise_source="rtk" if rtk else "exif" if stated else "assumed")
 
 
 def _recheck_gps(work: Path, db: Path, image_dir: Path, rec: pycolmap.Reconstruction, geo: GeoRegistration,

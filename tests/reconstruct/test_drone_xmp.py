@@ -88,14 +88,18 @@ def _scan(metas) -> sfm.PhotoScan:
     return sfm.PhotoScan(Path("."), tuple(metas), names, (), (), names)
 
 
+def _threshold(scan: sfm.PhotoScan) -> float:
+    return pipeline.gps_threshold_for(pipeline.rtk_sigmas_h_m(scan))
+
+
 def test_the_gps_inlier_distance_follows_rtk_sigmas(tmp_path):
     rtk = read_photo_meta(_photo(tmp_path / "r.jpg", dji_rtk_xmp(0.02, 0.03)))
     phone = read_photo_meta(_photo(tmp_path / "p.jpg", None))
     loose = read_photo_meta(_photo(tmp_path / "l.jpg", dji_rtk_xmp(0.3, 0.5)))
-    assert pipeline.gps_threshold_for(_scan([rtk] * 3 + [phone])) == pytest.approx(pipeline.RTK_MIN_THRESHOLD_M)
-    assert pipeline.gps_threshold_for(_scan([loose] * 3)) == pytest.approx(3.0)
-    assert pipeline.gps_threshold_for(_scan([rtk] * 2 + [phone] * 2)) == pipeline.GPS_THRESHOLD_M
-    assert pipeline.gps_threshold_for(_scan([phone] * 4)) == pipeline.GPS_THRESHOLD_M
+    assert _threshold(_scan([rtk] * 3 + [phone])) == pytest.approx(pipeline.RTK_MIN_THRESHOLD_M)
+    assert _threshold(_scan([loose] * 3)) == pytest.approx(3.0)
+    assert _threshold(_scan([rtk] * 2 + [phone] * 2)) == pipeline.GPS_THRESHOLD_M
+    assert _threshold(_scan([phone] * 4)) == pipeline.GPS_THRESHOLD_M
 
 
 def test_synthetic_rtk_site_is_aligned_to_centimetres(tmp_path):
