@@ -17,7 +17,9 @@ Sections (``--only`` picks some):
   synth  a synthetic site (``synth photos``): camera-centre error after GPS alignment and with
          control points, in metres and as a fraction of the scene extent
   synth_rtk  the same sites photographed by an RTK drone (σ 2 cm / 3 cm, stated in DJI's XMP):
-         camera-centre error after GPS alignment, beside what exact SfM would give
+         camera-centre error after GPS alignment, beside what exact SfM would give; and again
+         with 6 photos that lost the fix and 2 with a false fix 1–3 m off (how many of those
+         report.json names as suspect, and how many good fixes it names wrongly)
   gps_limit  GPS alignment with exact SfM over 200 synthetic sites per view count (36, 48, 60):
          sitelens' fit beside the maximum-likelihood fit that knows the true noise, mean and
          share of sites over 1 % of the extent (what the statistically efficient fit reaches at this noise)
@@ -286,9 +288,10 @@ def _ml_known_sigma(c: np.ndarray, g: np.ndarray, x: np.ndarray, truth: dict):
                      inliers=np.ones(len(c), bool), method="ml_known_sigma", notes=())
 
 
-def exact_sfm_floor(truth: dict) -> dict:
+def exact_sfm_floor(truth: dict, threshold_m: float = 15.0) -> dict:
     """What GPS alignment gives when the SfM is exact: the true centres (and x-axes) aligned to
-    the same noisy fixes. Mean centre error as a fraction of extent; the statistical limit of
+    the same noisy fixes, with the RANSAC inlier distance ``threshold_m`` (the model's: an RTK
+    flight's false fixes stay out). Mean centre error as a fraction of extent; the statistical limit of
     GPS alignment for this draw of GPS noise (its mean alone cannot be removed by any fit);
     ``ml_known_sigma_fraction``: the same with the maximum-likelihood fit that knows the true
     noise σ's (``_ml_known_sigma``): what the efficient fit gives on this draw."""
@@ -300,7 +303,7 @@ def exact_sfm_floor(truth: dict) -> dict:
     ext = truth["scene_extent_m"]
     out = {}
     for k, xa in (("similarity", None), ("upright", x)):
-        a = align_similarity(c, g, threshold_m=15.0, x_axes_model=xa)
+        a = align_similarity(c, g, threshold_m=threshold_m, x_axes_model=xa)
         out[f"{k}_fraction"] = float(np.linalg.norm(a.apply(c) - c, axis=1).mean() / ext)
     out["ml_known_sigma_fraction"] = float(np.linalg.norm(_ml_known_sigma(c, g, x, truth).apply(c) - c, axis=1).mean() / ext)
     out["gps_noise_mean_m"] = float(np.linalg.norm((g - c).mean(0)))
@@ -343,27 +346,42 @@ def bench_synth(work: Path, views: int, width: int, height: int, seed: int) -> d
 
 
 def bench_synth_rtk(work: Path, views: int, width: int, height: int, seeds: list[int],
-                    sigma_h_m: float = 0.02, sigma_v_m: float = 0.03) -> dict:
+                    sigma_h_m: float = 0.02, sigma_v_m: float = 0.03, faults: tuple[int, int] = (6, 2)) -> dict:
     """The synthetic site photographed by an RTK drone: fixes with σ 2 cm / 3 cm, stated in
-    DJI's XMP (RtkFlag 50, RtkStd*): camera-centre error after GPS alignment per seed."""
+    DJI's XMP (RtkFlag 50, RtkStd*): camera-centre error after GPS alignment per seed; then the
+    same flights with ``faults`` = (photos that lost the fix, photos with a false fix 1–3 m off)
+    (``synth photos --rtk-single/--rtk-false-fix``): centre error, and which false fixes
+    report.json names as suspect."""
     from sitelens.synth.photos import write_photo_site
     runs = []
     for sd in seeds:
-        w = work / f"rtk{sd}"
-        w.mkdir(parents=True, exist_ok=True)
-        s = write_photo_site(w / "synth", seed=sd, n_views=views, width=width, height=height,
-                             gps_sigma_m=sigma_h_m, gps_sigma_v_m=sigma_v_m, rtk=True)
-        truth = json.loads(Path(s["truth"]).read_text())
-        r = reconstruct(Path(s["images"]), w / "model", SfmOptions(max_num_features=4000))
-        g = r.report["georegistration"]
-        runs.append({"seed": sd, "scene_extent_m": s["scene_extent_m"], **_centre_errors(w / "model", truth),
-                     "gps_sigma_source": g.get("gps_sigma_source"), "gps_threshold_m": g.get("gps_threshold_m"),
-                     "gps_residual_median_m": g["residual_median_m"],
-                     "exact_sfm_floor_fraction": exact_sfm_floor(truth)["upright_fraction"]})
-        shutil.rmtree(w)
-    fr = [r["centre_error_mean_fraction_of_extent"] for r in runs if "centre_error_mean_fraction_of_extent" in r]
-    return {"views": views, "size_px": [width, height], "gps_sigma_m": sigma_h_m, "gps_sigma_v_m": sigma_v_m,
-            "runs": runs, "centre_error_fraction_mean_over_seeds": float(np.mean(fr)) if fr else None}
+        for single, false in ((0, 0), faults):
+            w = work / f"rtk{sd}-{single}-{false}"
+            w.mkdir(parents=True, exist_ok=True)
+            s = write_photo_site(w / "synth", seed=sd, n_views=views, width=width, height=height,
+                                 gps_sigma_m=sigma_h_m, gps_sigma_v_m=sigma_v_m, rtk=True,
+                                 rtk_single=single, rtk_false_fix=false)
+            truth = json.loads(Path(s["truth"]).read_text())
+            r = reconstruct(Path(s["images"]), w / "model", SfmOptions(max_num_features=4000))
+            g = r.report["georegistration"]
+            run = {"seed": sd, "lost_fixes": single, "false_fixes": false, "scene_extent_m": s["scene_extent_m"],
+                   **_centre_errors(w / "model", truth),
+                   "gps_sigma_source": g.get("gps_sigma_source"), "gps_threshold_m": g.get("gps_threshold_m"),
+                   "gps_residual_median_m": g["residual_median_m"],
+                   "exact_sfm_floor_fraction": exact_sfm_floor(truth, g.get("gps_threshold_m") or 15.0)["upright_fraction"]}
+            if false or single:
+                named = {x["image"] for x in (r.report.get("gps_rtk") or {}).get("suspect_fixes", [])}
+                bad = {v["image"] for v in truth["views"] if v.get("gps_fault") == "false_fix"}
+                run |= {"false_fixes_named": len(named & bad), "good_fixes_named": len(named - bad)}
+            runs.append(run)
+            shutil.rmtree(w)
+    out = {"views": views, "size_px": [width, height], "gps_sigma_m": sigma_h_m, "gps_sigma_v_m": sigma_v_m,
+           "runs": runs}
+    for key, pick in (("", lambda r: not r["false_fixes"] and not r["lost_fixes"]),
+                      ("_with_faults", lambda r: r["false_fixes"] or r["lost_fixes"])):
+        fr = [r["centre_error_mean_fraction_of_extent"] for r in runs if pick(r) and "centre_error_mean_fraction_of_extent" in r]
+        out[f"centre_error_fraction_mean_over_seeds{key}"] = float(np.mean(fr)) if fr else None
+    return out
 
 
 def bench_gps_limit(n_seeds: int, views: tuple[int, ...], sigma_h_m: float = 2.0, sigma_v_m: float = 3.0) -> dict:
@@ -515,8 +533,11 @@ def main() -> int:
                       f"{100 * out['synth'][f'{k}_centre_error_fraction_worst_seed']:.2f}% (target {target}%)")
     if "synth_rtk" in out:
         for r in out["synth_rtk"]["runs"]:
+            faults = (f", {r['lost_fixes']} fixes lost and {r['false_fixes']} false ({r.get('false_fixes_named')} "
+                      f"named suspect, {r.get('good_fixes_named')} good ones wrongly)"
+                      if r["lost_fixes"] or r["false_fixes"] else "")
             if "centre_error_mean_m" in r:
-                print(f"synthetic seed {r['seed']}, RTK drone fixes (sigma {out['synth_rtk']['gps_sigma_m']} m / "
+                print(f"synthetic seed {r['seed']}{faults}, RTK drone fixes (sigma {out['synth_rtk']['gps_sigma_m']} m / "
                       f"{out['synth_rtk']['gps_sigma_v_m']} m, {r['gps_sigma_source']}, inlier distance "
                       f"{r['gps_threshold_m']} m): {r['images_registered']}/{r['images_total']} registered, centre error "
                       f"mean {100 * r['centre_error_mean_m']:.1f} cm = {100 * r['centre_error_mean_fraction_of_extent']:.3f}% "

@@ -29,14 +29,23 @@ from sitelens.errors import InputError
 logger = logging.getLogger(__name__)
 
 
+#: a file browser's or file system's entries, not the user's work (and macOS's ._NAME, NFS's .nfsXXXX)
+OS_LITTER = frozenset({".DS_Store", "Thumbs.db", "desktop.ini", ".directory", ".localized", "Icon\r"})
+
+
+def is_os_litter(name: str) -> bool:
+    """Whether a folder entry is a file browser's or file system's (``OS_LITTER``, ``._*``, ``.nfs*``)."""
+    return name in OS_LITTER or name.startswith(("._", ".nfs"))
+
+
 def check_out_dir(out: Path, is_ours: Callable[[Path], bool], kind: str) -> None:
-    """An output folder about to be replaced must be new, empty, or one of ours (``is_ours``,
-    e.g. a model folder; ``kind`` names it in the message); anything else is the user's and is
-    left alone: InputError."""
+    """An output folder about to be replaced must be new, empty (a file browser's litter aside:
+    ``is_os_litter``), or one of ours (``is_ours``, e.g. a model folder; ``kind`` names it in the
+    message); anything else is the user's and is left alone: InputError."""
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise InputError(f"{out}: exists and is a file, not a {kind} folder: choose another output path")
-    if out.is_dir() and any(out.iterdir()) and not is_ours(out):
+    if out.is_dir() and any(not is_os_litter(e.name) for e in out.iterdir()) and not is_ours(out):
         raise InputError(f"{out}: exists and is not a {kind} folder: not replacing it; "
                          "choose a new output folder or empty this one")
 

@@ -82,7 +82,8 @@ def _synth_photos(args: argparse.Namespace) -> int:
     from sitelens.synth.photos import write_photo_site
 
     summary = write_photo_site(Path(args.out), seed=args.seed, n_views=args.views, width=args.width,
-                               height=args.height, rtk=args.rtk,
+                               height=args.height, rtk=args.rtk, rtk_single=args.rtk_single,
+                               rtk_false_fix=args.rtk_false_fix,
                                gps_sigma_m=args.gps_sigma_m if args.gps_sigma_m is not None else 0.02 if args.rtk else 2.0)
     _print(summary, args.json, [f"wrote {summary['views']} photos of a synthetic site to {args.out}",
                                 f"scene extent {summary['scene_extent_m']:.1f} m, truth in {summary['truth']}",
@@ -137,5 +138,9 @@ def add_commands(sub, synth_sub) -> None:
                    help="GPS noise σ per horizontal axis (m; vertical 1.5×): default 2 m, 0.02 m with --rtk")
     s.add_argument("--rtk", action="store_true",
                    help="fixes of an RTK drone: DJI's XMP RtkFlag and RtkStd* written with the σ's")
+    s.add_argument("--rtk-single", type=int, default=0, metavar="N",
+                   help="with --rtk: N photos lose the fix (single solution, metre noise, stated so)")
+    s.add_argument("--rtk-false-fix", type=int, default=0, metavar="N",
+                   help="with --rtk: N photos state a fixed solution but lie 1–3 m off (a wrong fix)")
     s.add_argument("--json", action="store_true")
     s.set_defaults(func=_synth_photos)

@@ -29,7 +29,7 @@ from sitelens.reconstruct import export, sfm
 from sitelens.reconstruct.colmap_log import colmap_progress
 from sitelens.reconstruct.georegister import EnuOrigin
 from sitelens.outdir import check_free_space, replace_dir, work_dir, writes_folder
-from sitelens.reconstruct.pipeline import Stages, peak_memory_mb
+from sitelens.reconstruct.pipeline import Stages, peak_memory_mb, rtk_summary
 
 logger = logging.getLogger(__name__)
 
@@ -492,6 +492,12 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         gps_res = export.gps_residuals_m(new_rec, all_metas, origin, horizontal=horizontal) if origin else {}
         for a in added:
             a["gps_residual_m"] = gps_res.get(a["image"])
+        # the new photos' RTK solutions, and their fixes far from their camera, join the model's
+        rtk = rtk_summary(metas, {a["image"]: a["gps_residual_m"] for a in added},
+                          georef.get("gps_threshold_m") if georef.get("method") == "gps" else None,
+                          report.get("gps_rtk"))
+        if rtk is not None:
+            report["gps_rtk"] = rtk
         cams = export.camera_entries(new_rec, all_metas, frame=frame, thumbs_dir=work / "thumbs", model_dir=work,
                                      gps_residual_m=gps_res)
         for e in cams:

@@ -87,6 +87,7 @@ class GcpSet:
     crs: str = "enu"
     odm: bool = False         # read from ODM's gcp_list.txt: photos named by file name, unknown ones skipped
     survey_srs: str | None = None   # the survey CRS as given (EPSG code, PROJ string), None for enu/wgs84
+    skipped_photos: tuple[str, ...] = ()   # photos an ODM list names that the folder does not hold
 
     @property
     def control(self) -> tuple[ControlPoint, ...]:
@@ -244,7 +245,23 @@ def resolve_odm_images(gcp: GcpSet, files: list[str]) -> GcpSet:
         names = sorted(set(dropped))
         logger.warning("%s: %d observations name photos not in the folder, skipped as ODM does: %s", gcp.path,
                        len(dropped), ", ".join(names[:5]) + (" …" if len(names) > 5 else ""))
-    return dataclasses.replace(gcp, points=tuple(pts))
+    return dataclasses.replace(gcp, points=tuple(pts), skipped_photos=tuple(sorted(set(dropped))))
+
+
+def check_enough_seen(gcp: GcpSet, min_points: int = 3) -> None:
+    """InputError, before any SfM, when fewer than ``min_points`` control points (check points
+    aside) are observed in 2 or more of the photos: the alignment could never be made (an ODM
+    list of another flight, whose photos this folder does not hold, said so only at the end)."""
+    seen = sum(len({n for n, _ in p.observations}) >= 2 for p in gcp.control)
+    if seen >= min_points:
+        return
+    why = ""
+    if gcp.skipped_photos:
+        sk = gcp.skipped_photos
+        why = (f"; its observations of {len(sk)} photos not in the folder were skipped: "
+               + ", ".join(sk[:3]) + (" …" if len(sk) > 3 else ""))
+    raise InputError(f"{gcp.path}: only {seen} control points are seen in 2 or more of the photos "
+                     f"(need {min_points} to align the model{why})")
 
 
 def load_gcp(path: Path) -> GcpSet:

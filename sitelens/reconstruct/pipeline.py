@@ -22,6 +22,7 @@ import logging
 import resource
 import shutil
 import time
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -30,12 +31,13 @@ import pycolmap
 from tqdm import tqdm
 
 from sitelens.errors import FormatError, InputError
+from sitelens.io.exif import PhotoMeta
 from sitelens.jsonio import read_json
-from sitelens.outdir import check_free_space, check_out_dir, replace_dir, work_dir, writes_folder
+from sitelens.outdir import check_free_space, check_out_dir, is_os_litter, replace_dir, work_dir, writes_folder
 from sitelens.reconstruct import export, sfm
-from sitelens.reconstruct.gcp import (GcpSet, adjust_to_gcps, check_images, check_near_photos, check_point_residuals,
-                                     load_gcp, register_to_gcp, resolve_odm_images, with_folder_spelling,
-                                     with_image_names)
+from sitelens.reconstruct.gcp import (GcpSet, adjust_to_gcps, check_enough_seen, check_images, check_near_photos,
+                                     check_point_residuals, load_gcp, register_to_gcp, resolve_odm_images,
+                                     with_folder_spelling, with_image_names)
 from sitelens.reconstruct.georegister import GeoRegistration, none_registration, register_to_gps
 
 logger = logging.getLogger(__name__)
@@ -115,15 +117,11 @@ MODEL_ENTRIES = frozenset({"report.json", "georef.json", "database.db", "sparse"
                            "database.db-wal", "database.db-shm", "database.db-journal"})   # SQLite's, when opened
 
 
-#: a file browser's or file system's entries, not the user's work (and macOS's ._NAME, NFS's .nfsXXXX)
-OS_LITTER = frozenset({".DS_Store", "Thumbs.db", "desktop.ini", ".directory", ".localized", "Icon\r"})
-
-
 def check_replaceable_model(model_dir: Path, inputs: dict[str, Path | None], *, warn: bool = True) -> None:
     """A model folder that a new model is to replace must hold nothing else of the user's:
     InputError naming the inputs (``--gcp``, ``--masks``) that lie inside it, or the entries
     sitelens did not write, which the swap would delete (a file browser's litter aside:
-    ``OS_LITTER``). Its ``progress/`` (the old model's) goes with it, with a warning."""
+    ``outdir.is_os_litter``). Its ``progress/`` (the old model's) goes with it, with a warning."""
     model_dir = Path(model_dir)
     if not sfm.is_model_dir(model_dir):
         return
@@ -133,8 +131,7 @@ def check_replaceable_model(model_dir: Path, inputs: dict[str, Path | None], *, 
             raise InputError(f"{flag} {path}: lies inside the model folder {model_dir}, which the new model "
                              "replaces: move it out first")
     foreign = sorted(e.name for e in model_dir.iterdir()
-                     if e.name not in MODEL_ENTRIES and e.name not in OS_LITTER
-                     and not e.name.startswith(("._", ".nfs")))
+                     if e.name not in MODEL_ENTRIES and not is_os_litter(e.name))
     if foreign:
         shown = ", ".join(foreign[:4]) + (f" and {len(foreign) - 4} more" if len(foreign) > 4 else "")
         raise InputError(f"{model_dir}: holds {shown}, which sitelens did not write and the new model would "
@@ -158,6 +155,35 @@ def gps_threshold_for(rtk: list[float]) -> float:
     times their median σ, at least ``RTK_MIN_THRESHOLD_M`` (a wrong fix metres off would
     otherwise be taken in among centimetre ones)."""
     return float(np.clip(10.0 * np.median(rtk), RTK_MIN_THRESHOLD_M, GPS_THRESHOLD_M)) if rtk else GPS_THRESHOLD_M
+
+
+def rtk_summary(metas: dict[str, PhotoMeta], residuals_m: dict[str, float], threshold_m: float | None,
+                before: dict | None = None) -> dict | None:
+    """An RTK drone's fixes in the model (report.json "gps_rtk"): how many photos of ``metas``
+    (name → meta) had each solution (DJI XMP RtkFlag: fixed, float, single, none), and the fixed
+    or float ones lying farther than ``threshold_m`` (the GPS fit's inlier distance; None: not
+    checked, as on control points) from their aligned camera (``residuals_m``, m) as
+    ``suspect_fixes`` (image, solution, distance m, stated σ m): a false fix (multipath near
+    structures) or a bad registration; they took no part in the fit. ``before``: the model's
+    summary so far (add-photos), which these photos are added to. None when no photo states an
+    RTK solution."""
+    solutions = Counter((before or {}).get("solutions") or {})
+    solutions.update(m.gps_rtk for m in metas.values() if m.has_gps and m.gps_rtk)
+    if not solutions:
+        return None
+    suspect = list((before or {}).get("suspect_fixes") or [])
+    new = []
+    if threshold_m is not None:
+        for n, r in sorted(residuals_m.items()):
+            m = metas.get(n)
+            if m is not None and m.gps_rtk in ("fixed", "float") and r is not None and r > threshold_m:
+                new.append({"image": n, "solution": m.gps_rtk, "distance_m": round(float(r), 3),
+                            "stated_sigma_m": m.gps_accuracy_m})
+    if new:
+        logger.warning("%d RTK %s fixes lie more than %.2f m from their camera (false fixes?): %s", len(new),
+                       "/".join(sorted({x["solution"] for x in new})), threshold_m,
+                       ", ".join(f"{x['image']} {x['distance_m']:.2f} m" for x in new[:5]))
+    return {"solutions": dict(sorted(solutions.items())), "suspect_fixes": suspect + new}
 
 
 def _georegister(rec: pycolmap.Reconstruction, scan: sfm.PhotoScan, gcp: GcpSet | None,
@@ -383,6 +409,7 @@ def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm
             check_near_photos(gcp, {f: (m.lat_deg, m.lon_deg) for f, m in zip(scan.files, scan.photos) if m.has_gps})
             check_images(gcp, set(scan.name_of_file), dict(scan.rejected),
                          {f: (m.width, m.height) for f, m in zip(scan.files, scan.photos)})
+            check_enough_seen(gcp)
             gcp = with_image_names(gcp, scan.name_of_file)
         n_photos = len(names)
         pairs = n_photos * (n_photos - 1) // 2 if sfm.choose_matcher(scan, options) == "exhaustive" else n_photos * 30
@@ -486,6 +513,8 @@ def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm
             "photos_without_exif": [n for n, m in zip(scan.names, scan.photos) if not m.has_exif],
             "photos_without_gps": [n for n, m in zip(scan.names, scan.photos) if not m.has_gps],
             "georegistration": geo.to_dict(),
+            "gps_rtk": rtk_summary(dict(zip(scan.names, scan.photos)), geo.per_item_residual_m,
+                                   geo.threshold_m if geo.method == "gps" else None),
         }
         write_model(work, rec, scan, geo, report, gcp=gcp, refine_focal=refine, gcp_in_ba=gcp_in_ba)
         stages.done()

@@ -166,8 +166,12 @@ MODEL_FILES = ("report.json", "georef.json", "database.db", "sparse/images.bin")
 
 
 def is_model_dir(path: Path) -> bool:
-    """Whether path is a sitelens model folder (the files ``reconstruct`` writes)."""
-    return Path(path).is_dir() and all((Path(path) / n).exists() for n in MODEL_FILES)
+    """Whether path is a sitelens model folder (the files ``reconstruct`` writes); False for a
+    folder that cannot be searched (Path.exists raises on EACCES there)."""
+    try:
+        return Path(path).is_dir() and all((Path(path) / n).exists() for n in MODEL_FILES)
+    except OSError:
+        return False
 
 
 def _walk(root: Path, skip: dict[Path, str] | None = None) -> tuple[list[Path], list[tuple[str, str]]]:
@@ -253,6 +257,10 @@ def scan_photos(root: Path, *, min_photos: int = 2, mask_dir: Path | None = None
     root = Path(root)
     if not root.is_dir():
         raise InputError(f"{root}: not a folder of photos")
+    try:
+        os.listdir(root)
+    except OSError as e:
+        raise InputError(f"{root}: the photo folder cannot be read ({e.strerror or e})") from None
     if is_model_dir(root):
         raise InputError(f"{root}: a sitelens model folder, not a folder of photos (give the folder its "
                          "photos came from; `sitelens add-photos` adds new ones to it)")
@@ -320,7 +328,8 @@ def scan_photos(root: Path, *, min_photos: int = 2, mask_dir: Path | None = None
                        + (" …" if len(ignored) > 5 else ""))
     if len(photos) < min_photos:
         bad = "; ".join(f"{n}: {r}" for n, r in rejected[:3])
-        skipped = f"; {len(ignored)} other files skipped as not images (e.g. {ignored[0][0]})" if ignored else ""
+        skipped = (f"; {len(ignored)} other entries skipped (e.g. {ignored[0][0]}: {ignored[0][1]})"
+                   if ignored else "")
         raise InputError(f"{root}: structure from motion needs at least {min_photos} readable photos, "
                          f"found {len(photos)}" + (f" ({bad})" if bad else "") + skipped)
     no_exif = [n for n, m in zip(names, photos) if not m.has_exif]

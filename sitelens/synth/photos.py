@@ -19,7 +19,7 @@ import logging
 import math
 import shutil
 import tempfile
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import datetime, timedelta
 from fractions import Fraction
 from pathlib import Path
@@ -42,6 +42,8 @@ SYNTH_MAKE, SYNTH_MODEL = "sitelens", "synthcam"   # sensor 6.4 mm wide in sitel
 SENSOR_WIDTH_MM = 6.4
 FOCAL_OVER_WIDTH = 0.85                            # f_px = 0.85 · width (≈ 61° horizontal field of view)
 ORIGIN = (55.7040, 13.1910, 40.0)                  # a made-up site origin (lat°, lon°, ellipsoidal alt m)
+RTK_SINGLE_SIGMA_M = 1.5       # an RTK drone's fix without corrections (single solution): σ per horizontal axis (m)
+RTK_FALSE_FIX_M = (1.0, 3.0)   # a false fix's horizontal error (m, drawn uniformly in this range)
 
 
 @dataclass(frozen=True)
@@ -195,8 +197,8 @@ class SiteRenderer:
         s_ = np.mod((x - c[0]) @ e1 + 48 + 17.0 * qi, 96.0).astype(np.float32)
         t_ = np.mod((x - c[0]) @ e2 + 48 + 11.0 * qi, 96.0).astype(np.float32)
         f = np.ones(len(x), np.float32)
-        for field, cell, amp in self.ground_fields:
-            f += amp * _sample(np.repeat(field[..., None], 3, 2), s_ / cell, t_ / cell)[:, 0]
+        for grid, cell, amp in self.ground_fields:
+            f += amp * _sample(np.repeat(grid[..., None], 3, 2), s_ / cell, t_ / cell)[:, 0]
         return f
 
     def render(self, K: np.ndarray, R_cam_from_world: np.ndarray, t_cam_from_world: np.ndarray,
@@ -345,24 +347,55 @@ def draw_site(rng: np.random.Generator, n_views: int, gps_sigma_m: float, gps_si
     return SiteDraw(boxes, quads, poses, noise, float(np.linalg.norm(allp.max(0) - allp.min(0))))
 
 
-def dji_rtk_xmp(sigma_h_m: float, sigma_v_m: float) -> bytes:
-    """An XMP packet as an RTK drone writes it (DJI's drone-dji namespace): a fixed solution
-    (RtkFlag 50) with its stated σ's (RtkStdLon, RtkStdLat, RtkStdHgt, metres)."""
+def dji_rtk_xmp(sigma_h_m: float, sigma_v_m: float, flag: int = 50) -> bytes:
+    """An XMP packet as an RTK drone writes it (DJI's drone-dji namespace): the solution RtkFlag
+    (50 fixed, 34 float, 16 single) with its stated σ's (RtkStdLon, RtkStdLat, RtkStdHgt, metres)."""
     return ('<x:xmpmeta xmlns:x="adobe:ns:meta/"><rdf:RDF xmlns:rdf="http://www.w3.org/1999/02/22-rdf-syntax-ns#">'
             '<rdf:Description rdf:about="" xmlns:drone-dji="http://www.dji.com/drone-dji/1.0/" '
-            f'drone-dji:RtkFlag="50" drone-dji:RtkStdLon="{sigma_h_m:.5f}" drone-dji:RtkStdLat="{sigma_h_m:.5f}" '
+            f'drone-dji:RtkFlag="{flag}" drone-dji:RtkStdLon="{sigma_h_m:.5f}" drone-dji:RtkStdLat="{sigma_h_m:.5f}" '
             f'drone-dji:RtkStdHgt="{sigma_v_m:.5f}"/></rdf:RDF></x:xmpmeta>').encode()
+
+
+@dataclass(frozen=True)
+class RtkFaults:
+    """Which photos of an RTK flight ``rtk_faults`` spoils, and how: ``single`` lost the RTK fix
+    (a single-point solution, consumer-grade noise, stated as such); ``false_fix`` state a fixed
+    solution with centimetre σ's but lie metres off (a wrong fix, as multipath near structures
+    gives). ``noise_m``: the replacement GPS errors (ENU m) of those photos."""
+
+    single: tuple[int, ...] = ()
+    false_fix: tuple[int, ...] = ()
+    noise_m: dict[int, np.ndarray] = field(default_factory=dict)
+
+
+def rtk_faults(seed: int, n_views: int, n_single: int, n_false: int) -> RtkFaults:
+    """Draw ``n_single`` photos that lose the fix (horizontal σ ``RTK_SINGLE_SIGMA_M`` per axis,
+    vertical twice that) and ``n_false`` with a false fix (an error of ``RTK_FALSE_FIX_M`` metres
+    horizontally in a random direction, up to ±1 m vertically), from a generator of their own:
+    the site and every other photo's noise are those of the same seed without faults."""
+    if n_single < 0 or n_false < 0 or n_single + n_false > n_views:
+        raise InputError(f"--rtk-single/--rtk-false-fix: 0 to {n_views} photos in all, got {n_single} and {n_false}")
+    rng = np.random.default_rng([seed, 4242])
+    pick = rng.permutation(n_views)
+    single, false = tuple(sorted(int(i) for i in pick[:n_single])), tuple(sorted(int(i) for i in pick[n_single:n_single + n_false]))
+    noise = {i: np.r_[rng.normal(0, RTK_SINGLE_SIGMA_M, 2), rng.normal(0, 2 * RTK_SINGLE_SIGMA_M)] for i in single}
+    for i in false:
+        a, r = rng.uniform(0, 2 * np.pi), rng.uniform(*RTK_FALSE_FIX_M)
+        noise[i] = np.array([r * np.cos(a), r * np.sin(a), rng.uniform(-1.0, 1.0)])
+    return RtkFaults(single, false, noise)
 
 
 def write_photo_site(out: Path, *, seed: int = 0, n_views: int = 36, width: int = 1024, height: int = 768,
                      gps_sigma_m: float = 2.0, gps_sigma_v_m: float | None = None, gcp_px_sigma: float = 0.5,
-                     quality: int = 92, rtk: bool = False) -> dict:
+                     quality: int = 92, rtk: bool = False, rtk_single: int = 0, rtk_false_fix: int = 0) -> dict:
     """Render the site into out/ (images/view_NNN.jpg, truth.json, gcp.json, and the as-planned
     plan.ifc with its schedule.csv: ``sitelens.synth.plan``); returns a summary dict.
 
     gps_sigma_m: horizontal GPS noise (m, per axis, independent per photo); vertical noise is
     gps_sigma_v_m (default 1.5 × horizontal). rtk: the photos also carry an RTK drone's XMP
-    (``dji_rtk_xmp``) stating a fixed solution with those σ's (give σ's of centimetres then).
+    (``dji_rtk_xmp``) stating a fixed solution with those σ's (give σ's of centimetres then);
+    rtk_single / rtk_false_fix photos of them are spoilt as ``rtk_faults`` draws (truth.json
+    names them per view: "gps_rtk" single, "gps_fault" false_fix).
     Written to a temp folder, renamed at the end.
     """
     from sitelens.reconstruct.georegister import EnuOrigin
@@ -375,11 +408,16 @@ def write_photo_site(out: Path, *, seed: int = 0, n_views: int = 36, width: int 
         if v is not None and not (np.isfinite(v) and v >= 0):
             raise InputError(f"{name}: a GPS noise σ of 0 m or more, got {v}")
     sv = 1.5 * gps_sigma_m if gps_sigma_v_m is None else gps_sigma_v_m
+    if (rtk_single or rtk_false_fix) and not rtk:
+        raise InputError("--rtk-single/--rtk-false-fix: spoil an RTK flight's fixes; give --rtk too")
+    faults = rtk_faults(seed, n_views, rtk_single, rtk_false_fix)
     out = Path(out)
     check_out_dir(out, lambda d: (d / "truth.json").is_file() and (d / "images").is_dir(), "synthetic photo site")
     rng = np.random.default_rng(seed)
     site = draw_site(rng, n_views, gps_sigma_m, sv)
-    boxes, quads, poses, noise, extent = site.boxes, site.quads, site.poses, site.gps_noise_m, site.extent_m
+    boxes, quads, poses, noise, extent = site.boxes, site.quads, site.poses, site.gps_noise_m.copy(), site.extent_m
+    for i, e in faults.noise_m.items():
+        noise[i] = e
     renderer = SiteRenderer(quads, seed)
     f_px = FOCAL_OVER_WIDTH * width
     K = np.array([[f_px, 0, width / 2], [0, f_px, height / 2], [0, 0, 1.0]])
@@ -399,13 +437,18 @@ def write_photo_site(out: Path, *, seed: int = 0, n_views: int = 36, width: int 
             rgb, _ = renderer.render(K, R, t, width, height)
             name = f"images/view_{i:03d}.jpg"
             lat, lon, alt = gps_lla[i]
+            single = i in faults.single
+            xmp = (dji_rtk_xmp(RTK_SINGLE_SIGMA_M, 2 * RTK_SINGLE_SIGMA_M, flag=16) if single
+                   else dji_rtk_xmp(gps_sigma_m, sv))
             Image.fromarray(rgb).save(work / name, quality=quality,
                                       exif=exif_bytes(width, height, focal_mm, t0 + timedelta(seconds=20 * i), lat, lon, alt),
-                                      **({"xmp": dji_rtk_xmp(gps_sigma_m, sv)} if rtk else {}))
+                                      **({"xmp": xmp} if rtk else {}))
+            fault = ({"gps_rtk": "single" if single else "fixed"} if rtk else {}) | (
+                {"gps_fault": "false_fix"} if i in faults.false_fix else {})
             views.append({"image": name.split("/", 1)[1], "R_cam_from_world": R.tolist(), "t_cam_from_world": t.tolist(),
                           "center_enu_m": c.tolist(), "lat": true_lla[i, 0], "lon": true_lla[i, 1], "alt": true_lla[i, 2],
                           "gps_lat": lat, "gps_lon": lon, "gps_alt": alt,
-                          "gps_error_m": float(np.linalg.norm(noise[i]))})
+                          "gps_error_m": float(np.linalg.norm(noise[i])), **fault})
         # control points seen (unoccluded, inside the frame) in at least 3 views
         gcps = []
         for k, X in enumerate(control_points(renderer, quads)):

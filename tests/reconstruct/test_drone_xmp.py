@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from sitelens.errors import InputError
 from sitelens.io.exif import RTK_FIXED_SIGMA_M, dji_xmp, read_photo_meta
 from sitelens.reconstruct import pipeline, sfm
 from sitelens.synth.photos import dji_rtk_xmp, exif_bytes
@@ -102,19 +103,77 @@ def test_the_gps_inlier_distance_follows_rtk_sigmas(tmp_path):
     assert _threshold(_scan([phone] * 4)) == pipeline.GPS_THRESHOLD_M
 
 
-def test_synthetic_rtk_site_is_aligned_to_centimetres(tmp_path):
-    """An RTK drone's log (σ 2 cm / 3 cm, stated in its XMP): the cameras land within 0.1 % of
-    the site's extent (0.018 % measured at 36 views of 800×600, ``benchmarks/reconstruct.py``)."""
+def test_rtk_summary_counts_solutions_and_names_far_fixes(tmp_path):
+    fixed = read_photo_meta(_photo(tmp_path / "f.jpg", dji_rtk_xmp(0.02, 0.03)))
+    single = read_photo_meta(_photo(tmp_path / "s.jpg", dji_rtk_xmp(1.5, 3.0, flag=16)))
+    phone = read_photo_meta(_photo(tmp_path / "p.jpg", None))
+    assert (fixed.gps_rtk, single.gps_rtk, phone.gps_rtk) == ("fixed", "single", None)
+    metas = {"a": fixed, "b": fixed, "c": single, "d": phone}
+    res = {"a": 0.03, "b": 2.4, "c": 3.0, "d": 8.0}          # only b is a fixed fix far off
+    r = pipeline.rtk_summary(metas, res, 0.5)
+    assert r["solutions"] == {"fixed": 2, "single": 1}
+    assert [(x["image"], x["solution"], x["distance_m"], x["stated_sigma_m"]) for x in r["suspect_fixes"]] == [
+        ("b", "fixed", 2.4, pytest.approx(0.02))]
+    assert pipeline.rtk_summary(metas, res, None)["suspect_fixes"] == []      # on control points: not checked
+    assert pipeline.rtk_summary({"d": phone}, {"d": 8.0}, 0.5) is None
+    # add-photos: the new photos join the model's summary
+    more = pipeline.rtk_summary({"e": fixed, "f": single}, {"e": 1.1}, 0.5, before=r)
+    assert more["solutions"] == {"fixed": 3, "single": 2}
+    assert [x["image"] for x in more["suspect_fixes"]] == ["b", "e"]
+
+
+def test_rtk_faults_spoil_only_the_photos_they_name():
+    """Lost and false fixes are drawn apart from the site: every other photo's GPS error, and the
+    site itself, stay those of the same seed without faults."""
+    from sitelens.synth.photos import RTK_FALSE_FIX_M, draw_site, rtk_faults
+
+    f = rtk_faults(4, 24, 3, 2)
+    assert len(f.single) == 3 and len(f.false_fix) == 2 and not set(f.single) & set(f.false_fix)
+    assert set(f.noise_m) == set(f.single) | set(f.false_fix)
+    for i in f.false_fix:
+        assert RTK_FALSE_FIX_M[0] <= np.linalg.norm(f.noise_m[i][:2]) <= RTK_FALSE_FIX_M[1]
+    again = rtk_faults(4, 24, 3, 2)
+    assert (again.single, again.false_fix) == (f.single, f.false_fix)
+    assert all(np.array_equal(again.noise_m[i], f.noise_m[i]) for i in f.noise_m)
+    assert rtk_faults(5, 24, 3, 2).single != f.single
+    a, b = draw_site(np.random.default_rng(4), 24, 0.02, 0.03), draw_site(np.random.default_rng(4), 24, 0.02, 0.03)
+    np.testing.assert_array_equal(a.gps_noise_m, b.gps_noise_m)
+    with pytest.raises(InputError, match="--rtk-single/--rtk-false-fix"):
+        rtk_faults(4, 24, 20, 5)
+
+
+def test_synth_faults_need_an_rtk_flight(tmp_path, capsys):
+    from sitelens.cli import main
+
+    assert main(["synth", "photos", str(tmp_path / "s"), "--views", "4", "--rtk-single", "1"]) == 2
+    assert "give --rtk too" in capsys.readouterr().err and not (tmp_path / "s").exists()
+    assert main(["synth", "photos", str(tmp_path / "s"), "--views", "4", "--rtk", "--rtk-false-fix", "5"]) == 2
+    assert "0 to 4 photos" in capsys.readouterr().err and not (tmp_path / "s").exists()
+
+
+def test_synthetic_rtk_site_is_aligned_to_centimetres_and_false_fixes_are_named(tmp_path):
+    """An RTK drone's log (σ 2 cm / 3 cm, stated in its XMP) on which 3 photos lost the fix
+    (single solution, metre noise) and 2 state a fixed solution 1–3 m off: the cameras land
+    within 0.1 % of the site's extent (0.016 % measured at 36 views of 800×600 with 6 lost and
+    2 false, 0.018 % without faults: ``benchmarks/reconstruct.py``), and report.json counts the
+    solutions and names exactly the false fixes as suspect."""
     from sitelens.reconstruct.georegister import EnuOrigin
     from sitelens.synth.photos import write_photo_site
 
     s = write_photo_site(tmp_path / "site", seed=4, n_views=24, width=400, height=300,
-                         gps_sigma_m=0.02, gps_sigma_v_m=0.03, rtk=True)
+                         gps_sigma_m=0.02, gps_sigma_v_m=0.03, rtk=True, rtk_single=3, rtk_false_fix=2)
     truth = json.loads(Path(s["truth"]).read_text())
+    false = {v["image"] for v in truth["views"] if v.get("gps_fault") == "false_fix"}
+    assert len(false) == 2 and sum(v["gps_rtk"] == "single" for v in truth["views"]) == 3
     r = pipeline.reconstruct(Path(s["images"]), tmp_path / "m", sfm.SfmOptions(max_num_features=2000, seed=1))
     g = r.report["georegistration"]
     assert r.report["images_registered"] >= 22 and g["method"] == "gps"
     assert g["gps_sigma_source"] == "rtk" and g["gps_threshold_m"] == pytest.approx(pipeline.RTK_MIN_THRESHOLD_M)
+    rtk = r.report["gps_rtk"]
+    assert rtk["solutions"] == {"fixed": 21, "single": 3}
+    registered = {e["image"] for e in json.loads((tmp_path / "m" / "cameras.json").read_text())["images"]}
+    assert {x["image"] for x in rtk["suspect_fixes"]} == false & registered
+    assert all(x["solution"] == "fixed" and x["distance_m"] > 0.5 for x in rtk["suspect_fixes"])
     cams = json.loads((tmp_path / "m" / "cameras.json").read_text())
     mo, to = EnuOrigin(**cams["origin"]), EnuOrigin(**truth["origin"])
     tc = {v["image"]: np.array(v["center_enu_m"]) for v in truth["views"]}

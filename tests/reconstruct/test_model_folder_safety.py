@@ -83,6 +83,15 @@ def test_control_points_that_cannot_be_used_fail_and_keep_the_model(built, tmp_p
                                "points": [{"name": f"G{k}", "enu_m": [k, 0, 0],
                                            "observations": [{"image": FIRST[k], "px": [100, 100]}]}
                                           for k in range(3)]}))
+    with pytest.raises(InputError, match=r"only 0 control points are seen in 2 or more of the photos \(need 3"):
+        reconstruct(built / "photos", m, OPTS, gcp_path=gcp)      # said before any SfM
+    assert _digest(m) == before
+    # seen twice each, but at pixels whose rays do not meet: known only after mapping
+    gcp.write_text(json.dumps({"crs": "enu", "origin": {"lat_deg": 55.7, "lon_deg": 13.19, "alt_m": 30.0},
+                               "points": [{"name": f"G{k}", "enu_m": [k, 0, 0],
+                                           "observations": [{"image": FIRST[k], "px": [5, 5]},
+                                                            {"image": FIRST[k + 1], "px": [630, 470]}]}
+                                          for k in range(3)]}))
     with pytest.raises(InputError, match=r"only 0 control points could be triangulated.*no model written"):
         reconstruct(built / "photos", m, OPTS, gcp_path=gcp)
     assert _digest(m) == before
@@ -184,8 +193,43 @@ def test_files_that_are_not_photos_are_said_to_be_skipped(tmp_path, caplog):
         scan = scan_photos(d)
     assert scan.names == ("05.jpg", "06.jpg") and "1 entries skipped" in caplog.text and "a.heic" in caplog.text
     (d / "05.jpg").unlink()
-    with pytest.raises(InputError, match=r"found 1; 1 other files skipped as not images \(e.g. a.heic\)"):
+    with pytest.raises(InputError, match=r"found 1; 1 other entries skipped \(e.g. a.heic: not an image file "
+                                         r"\(suffix .heic\)\)"):
         scan_photos(d)
+    (d / ".07.jpg").write_bytes((d / "06.jpg").read_bytes())       # hidden: said so, not "not an image"
+    (d / "a.heic").unlink()
+    with pytest.raises(InputError, match=r"e.g. .07.jpg: hidden"):
+        scan_photos(d)
+
+
+def test_an_unreadable_folder_is_said_to_be_one(tmp_path, monkeypatch):
+    """A subfolder that cannot be searched is listed and the rest used; a photo folder that
+    cannot be read is refused as such (not as a folder without photos, nor a model's). The
+    tests run as root, who reads every folder: a folder named "locked" is made to answer as
+    one without permissions does (scandir, listdir and Path.exists raise EACCES)."""
+    import errno
+    import pathlib
+
+    d = _photos(tmp_path / "p", FIRST[:2])
+    (d / "locked").mkdir()
+    shutil.copy(d / "05.jpg", d / "locked" / "x.jpg")
+
+    def guarded(f):
+        def g(path=".", *a, **k):
+            p = Path(path)
+            if "locked" in p.parts and (p.name == "locked" or f is real_exists):
+                raise PermissionError(errno.EACCES, "Permission denied", str(path))
+            return f(path, *a, **k)
+        return g
+    real_exists = pathlib.Path.exists
+    monkeypatch.setattr(os, "scandir", guarded(os.scandir))
+    monkeypatch.setattr(os, "listdir", guarded(os.listdir))
+    monkeypatch.setattr(pathlib.Path, "exists", guarded(real_exists))
+    scan = scan_photos(d)
+    assert scan.names == ("05.jpg", "06.jpg")
+    assert ("locked/", "a folder that cannot be read (Permission denied): not searched") in scan.ignored
+    with pytest.raises(InputError, match=r"locked: the photo folder cannot be read \(Permission denied\)"):
+        scan_photos(d / "locked")
 
 
 def test_temp_folders_of_killed_runs_are_swept(tmp_path):
