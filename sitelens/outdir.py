@@ -67,7 +67,17 @@ def _through_link(path: Path) -> Path:
 
 def _cannot_write(given: Path, e: OSError) -> InputError:
     """The error for a folder that cannot be made or locked beside ``given``: named as the user
-    gave it, not as the temp folder or a link's target (which the OSError would name)."""
+    gave it, not as the temp folder or a link's target (which the OSError would name); a file
+    where a folder of the path must be is named as such (mkdir says only "File exists")."""
+    for up in Path(given).parents:
+        try:
+            if not up.exists():
+                continue
+            if not up.is_dir():
+                return InputError(f"{given}: cannot write a folder there ({up} is a file, not a folder)")
+        except OSError:                 # a folder above that cannot be searched: the OSError says it
+            pass
+        break
     return InputError(f"{given}: cannot write a folder there ({e.strerror or e})")
 
 

@@ -93,12 +93,16 @@ def _synth_photos(args: argparse.Namespace) -> int:
 
 def add_commands(sub, synth_sub) -> None:
     p = sub.add_parser("reconstruct", help="structure from motion: a folder of photos → geo-registered 3D model")
-    p.add_argument("photos", metavar="PHOTOS_DIR")
+    p.add_argument("photos", metavar="PHOTOS_DIR",
+                   help="folder of photos (searched recursively: several days' folders may be mixed)")
     p.add_argument("--out", required=True, metavar="MODEL", help="model folder (replaced only when the run succeeds)")
-    p.add_argument("--matcher", default="auto", choices=["auto", "exhaustive", "sequential", "spatial"])
+    p.add_argument("--matcher", default="auto", choices=["auto", "exhaustive", "sequential", "spatial"],
+                   help="which photo pairs are matched: auto (default) is exhaustive up to 60 photos, then "
+                        "spatial (nearest by GPS) when the photos carry GPS, else sequential (capture order)")
     p.add_argument("--gcp", metavar="GCP_FILE",
                    help="control points (gcp.json, or OpenDroneMap's gcp_list.txt in any CRS PROJ knows): "
-                        "align to them instead of GPS")
+                        "the model is aligned to them instead of to the GPS (which still steadies the "
+                        "mapping and tells mis-registered photos)")
     p.add_argument("--max-features", type=int, default=8192, help="SIFT features per photo at most")
     p.add_argument("--masks", metavar="DIR",
                    help="masks as COLMAP and OpenSfM read them: DIR/PHOTO.png (e.g. DIR/day1/IMG_1.JPG.png), "
@@ -111,21 +115,23 @@ def add_commands(sub, synth_sub) -> None:
     p.add_argument("--gps-threshold-m", type=float, default=None,
                    help="RANSAC inlier distance for GPS alignment (default 15 m; for an RTK drone's photos "
                         "ten times their stated accuracy, at least 0.5 m)")
-    p.add_argument("--threads", type=int, default=-1)
+    p.add_argument("--threads", type=int, default=-1, help="CPU threads (default -1: all cores)")
     p.add_argument("--json", action="store_true", help="print report.json on stdout")
     p.set_defaults(func=_reconstruct)
 
     a = sub.add_parser("add-photos", help="register new photos into an existing model without rebuilding it")
-    a.add_argument("model", metavar="MODEL")
-    a.add_argument("photos", metavar="NEW_PHOTO", nargs="+")
+    a.add_argument("model", metavar="MODEL", help="model folder written by `sitelens reconstruct`")
+    a.add_argument("photos", metavar="NEW_PHOTO", nargs="+", help="the new photos (files)")
     a.add_argument("--neighbors", type=int, default=6,
                    help="registered photos each new one is matched against at most: the nearest half first, "
-                        "the rest only where all of those overlap")
+                        "the rest only where all of those overlap (a photo without GPS, or one added to a "
+                        "model without a georeference, is matched against all of a model of at most 3× "
+                        "this many photos)")
     a.add_argument("--new-neighbors", type=int, default=3,
                    help="other new photos each new one is matched against (nearest by GPS, and next by name)")
     a.add_argument("--masks", metavar="DIR", help="masks of the new photos: DIR/PHOTO.png (PHOTO its file name); "
                                                   "without it, NAME_mask.EXT beside a photo NAME.EXT")
-    a.add_argument("--json", action="store_true")
+    a.add_argument("--json", action="store_true", help="print the addition's report on stdout")
     a.set_defaults(func=_add_photos)
 
     s = synth_sub.add_parser("photos", help="a textured synthetic site seen from many camera poses (JPEG + EXIF)")

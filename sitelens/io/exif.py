@@ -22,6 +22,9 @@ from PIL import Image, UnidentifiedImageError
 from sitelens.errors import FormatError
 
 logger = logging.getLogger(__name__)
+# exifread logs "PNG file does not have exif data." and the like at WARNING for every such
+# photo; a photo without EXIF is reported once, by name, by the scan (photos_without_exif)
+logging.getLogger("exifread").setLevel(logging.ERROR)
 
 IMAGE_SUFFIXES = frozenset({".jpg", ".jpeg", ".png", ".tif", ".tiff"})
 #: libjpeg's warnings about the picture's data (jerror.h: JWRN_HIT_MARKER, JWRN_MUST_RESYNC,
@@ -352,6 +355,8 @@ def read_photo_meta(path: Path) -> PhotoMeta:
     path = Path(path)
     data = b""
     try:
+        if path.stat().st_size == 0:
+            raise FormatError(f"{path}: an empty file (0 bytes), not a photo")
         with Image.open(path) as im:
             width, height = im.size
             if im.format in ("JPEG", "MPO"):

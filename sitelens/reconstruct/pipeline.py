@@ -209,6 +209,59 @@ def _georegister(rec: pycolmap.Reconstruction, scan: sfm.PhotoScan, gcp: GcpSet 
     return dataclasses.replace(geo, gps_noise_source="rtk" if rtk else "exif" if stated else "assumed")
 
 
+def _free_guessed_focals(work: Path, db: Path, image_dir: Path, outcome: sfm.MappingOutcome, names: list[str],
+                         guessed: set[str], options: pycolmap.IncrementalPipelineOptions) -> sfm.MappingOutcome:
+    """A few photos whose focal is a guess (``guessed``: no EXIF focal, 1.2 × the longer side)
+    in a set mapped with the focal held: one bundle adjustment of the model with the focal and
+    distortion of their cameras free and every other camera's intrinsics constant; then, when
+    photos are left unregistered, the mapper continued from it (``options``) to take them in.
+    A guess in the initial pair was never corrected, and cost neighbours their registration
+    (a PNG without EXIF among 8 phone photos: 768 px held against 622 px, 7/8 registered; freed:
+    619 px, 8/8). The outcome for all ``names``; the first one when this registers fewer."""
+    rec = outcome.reconstruction
+    cams = {rec.images[i].camera_id for i in rec.reg_image_ids() if rec.images[i].name in guessed}
+    if not cams:
+        return outcome
+    before = {c: float(rec.cameras[c].focal_length) for c in cams}
+    cfg = pycolmap.BundleAdjustmentConfig()
+    for i in rec.reg_image_ids():
+        cfg.add_image(i)
+    for c in rec.cameras:
+        if c not in cams:
+            cfg.set_constant_cam_intrinsics(c)
+    cfg.fix_gauge(pycolmap.BundleAdjustmentGauge.THREE_POINTS)
+    bo = pycolmap.BundleAdjustmentOptions()
+    bo.refine_focal_length = True
+    bo.refine_principal_point = False
+    bo.refine_extra_params = True
+    bo.print_summary = False
+    bo.ceres.loss_function_type = pycolmap.LossFunctionType.SOFT_L1
+    pycolmap.create_default_bundle_adjuster(bo, cfg, rec).solve()
+    logger.info("guessed focals freed: %s", ", ".join(f"camera {c} {before[c]:.0f} → "
+                                                    f"{rec.cameras[c].focal_length:.0f} px" for c in sorted(cams)))
+    reg = {rec.images[i].name for i in rec.reg_image_ids()}
+    if reg >= set(names):
+        return dataclasses.replace(outcome, reconstruction=rec)
+    # the guess had its tracks filtered out: triangulated again (the intrinsics as they are now)
+    # before the photos it cost their pose are tried again
+    rec = pycolmap.triangulate_points(rec, db, image_dir, work / "guessed-tri", clear_points=False,
+                                      options=options, refine_intrinsics=False)
+    shutil.rmtree(work / "guessed-tri", ignore_errors=True)
+    src = work / "guessed-in"
+    src.mkdir()
+    rec.write_binary(str(src))
+    options.multiple_models = False
+    options.image_names = sorted(reg) + [n for n in names if n not in reg]
+    recs = sfm.map_incremental(db, image_dir, work / "guessed-out", options, n_images=len(names) - len(reg),
+                               input_path=src)
+    shutil.rmtree(src, ignore_errors=True)
+    shutil.rmtree(work / "guessed-out", ignore_errors=True)
+    got = sfm.keep_largest(db, recs, names) if recs else None
+    if got is None or got.reconstruction is None or got.reconstruction.num_reg_images() < len(reg):
+        return dataclasses.replace(outcome, reconstruction=rec)
+    return got
+
+
 def _recheck_gps(work: Path, db: Path, image_dir: Path, rec: pycolmap.Reconstruction, geo: GeoRegistration,
                  options: sfm.SfmOptions, max_error_m: float = 50.0
                  ) -> tuple[pycolmap.Reconstruction, GeoRegistration, list[tuple[str, str]]]:
@@ -469,6 +522,10 @@ def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm
                 break
             logger.warning("mapping registered %d/%d photos; retrying with a looser initial pair (forward motion "
                            "allowed)", n_reg, len(names))
+        guessed = {n for n in names if scan.meta(n).focal_px is None}
+        if not refine and guessed and outcome.reconstruction is not None and best_reg >= 3:
+            outcome = _free_guessed_focals(work, db, image_dir, outcome, names, guessed,
+                                           sfm.mapper_options(options, False, gps_prior))
         stages.done()
         rec = outcome.reconstruction
         if rec is not None and rec.num_points3D() < MIN_MODEL_POINTS:

@@ -65,6 +65,19 @@ def test_no_exif_and_corrupt(tmp_path):
     txt.write_text("not a photo")
     with pytest.raises(FormatError, match="notes.jpg"):
         read_photo_meta(txt)
+    empty = tmp_path / "upload.jpg"                 # an interrupted copy
+    empty.touch()
+    with pytest.raises(FormatError, match=r"upload.jpg: an empty file \(0 bytes\), not a photo"):
+        read_photo_meta(empty)
+
+
+def test_a_png_without_exif_says_nothing_of_its_own(tmp_path, caplog):
+    """exifread warned "PNG file does not have exif data." for each such photo."""
+    p = tmp_path / "plain.png"
+    Image.new("RGB", (100, 80)).save(p)
+    with caplog.at_level("WARNING"):
+        assert not read_photo_meta(p).has_exif
+    assert "exif data" not in caplog.text
 
 
 def test_focal_prior_table_where_it_agrees_with_the_35mm_tag_else_the_35mm_tag():

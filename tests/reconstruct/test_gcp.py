@@ -172,6 +172,24 @@ def test_odm_gcp_list_photos_resolve_as_odm_does(tmp_path):
     assert same.points[0].observations == ()              # two photos of that name: which one is unknown
 
 
+def test_a_gcp_list_of_photos_not_in_the_folder_is_refused_before_sfm(tmp_path):
+    """ODM's list of another flight: every observation skipped, and reconstruct learnt it only
+    after mapping ("only 0 control points could be triangulated"). Now said at once, naming
+    the file and the photos skipped; a list with 3 points seen twice passes."""
+    from sitelens.reconstruct.gcp import check_enough_seen, resolve_odm_images
+
+    txt = tmp_path / "gcp_list.txt"
+    rows = [f"{375000 + 10 * k} 6174400 55 {10 + k} 20 {img} P{k}" for k in range(3) for img in ("g1.jpg", "g2.jpg")]
+    txt.write_text("EPSG:32633\n" + "\n".join(rows) + "\n")
+    g = resolve_odm_images(load_gcp(txt), ["IMG_1.jpg", "IMG_2.jpg"])
+    assert g.skipped_photos == ("g1.jpg", "g2.jpg")
+    with pytest.raises(InputError, match=r"gcp_list.txt: only 0 control points are seen in 2 or more of the photos "
+                                         r"\(need 3 to align the model; its observations of 2 photos not in the "
+                                         r"folder were skipped: g1.jpg, g2.jpg\)"):
+        check_enough_seen(g)
+    check_enough_seen(resolve_odm_images(load_gcp(txt), ["g1.jpg", "g2.jpg"]))
+
+
 def test_photo_names_spelt_in_another_unicode_form_are_the_folder_photos(tmp_path):
     """"é08.jpg" as one code point in the list, as e + accent on disk (macOS): they print alike,
     and the observations were dropped as naming photos not in the folder."""

@@ -184,3 +184,22 @@ def test_a_mask_that_masks_by_transparency_is_refused(tmp_path):
     Image.fromarray(rgba).save(masks / "05.jpg.png")
     with pytest.raises(InputError, match=r"05\.jpg\.png: the mask has transparent pixels"):
         scan_photos(photos, mask_dir=masks)
+
+
+def test_a_photo_without_exif_gets_its_focal_freed_not_its_neighbour_lost(tmp_path):
+    """One photo of eight without EXIF (saved as PNG): COLMAP held its guessed focal (1.2 × 640
+    = 768 px against the phone's 622 px) from the initial pair on, and the photo after it,
+    linked through it alone, was lost (7/8). Its camera's focal is freed after mapping and the
+    rest mapped again: 8/8, that focal within 10 % of the phone's."""
+    d = photos_folder(tmp_path / "p", FIRST, FIX)
+    Image.open(FIX / "11.jpg").save(d / "eleven.png")          # the same picture, no EXIF
+    (d / "sub").mkdir()
+    shutil.copy(FIX / "12.jpg", d / "sub" / "12.jpg")
+    r = reconstruct(d, tmp_path / "m", one_model_opts()).report
+    assert r["images_registered"] == 8 and not r["unregistered"] and not r["refine_focal"]
+    import pycolmap
+    rec = pycolmap.Reconstruction(str(tmp_path / "m" / "sparse"))
+    cam = {rec.images[i].name: rec.cameras[rec.images[i].camera_id] for i in rec.reg_image_ids()}
+    phone, png = cam["05.jpg"].focal_length, cam["eleven.png"].focal_length
+    assert phone == pytest.approx(622.2, abs=0.5)               # held to its EXIF focal
+    assert png == pytest.approx(phone, rel=0.10) and png != pytest.approx(768.0, abs=1.0)

@@ -1,0 +1,34 @@
+"""Output folders (sitelens.outdir): which existing folders may be replaced, and the message
+for a path that cannot hold one."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from sitelens.errors import InputError
+from sitelens.outdir import check_out_dir, is_os_litter, work_dir
+
+
+def _never_ours(_: Path) -> bool:
+    return False
+
+
+def test_a_folder_holding_only_a_file_browsers_litter_counts_as_empty(tmp_path):
+    out = tmp_path / "mac"
+    out.mkdir()
+    for n in (".DS_Store", "._05.jpg", "Thumbs.db", ".nfs000123"):
+        (out / n).write_bytes(b"\0")
+    check_out_dir(out, _never_ours, "sitelens model")           # looks empty to its owner: replaced
+    (out / "notes.txt").write_text("mine")
+    with pytest.raises(InputError, match=r"mac: exists and is not a sitelens model folder"):
+        check_out_dir(out, _never_ours, "sitelens model")
+    assert is_os_litter(".DS_Store") and not is_os_litter(".git") and not is_os_litter("DS_Store")
+
+
+def test_a_file_in_the_output_path_is_named(tmp_path):
+    (tmp_path / "a.txt").write_text("x")
+    with pytest.raises(InputError, match=r"a.txt/m: cannot write a folder there \(.*a.txt is a file, not a folder\)"):
+        work_dir(tmp_path / "a.txt" / "m")
+    with pytest.raises(InputError, match=r"is a file, not a folder"):
+        work_dir(tmp_path / "a.txt" / "deeper" / "m")
