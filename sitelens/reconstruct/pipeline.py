@@ -217,12 +217,15 @@ def _free_guessed_focals(work: Path, db: Path, image_dir: Path, outcome: sfm.Map
     photos are left unregistered, the mapper continued from it (``options``) to take them in.
     A guess in the initial pair was never corrected, and cost neighbours their registration
     (a PNG without EXIF among 8 phone photos: 768 px held against 622 px, 7/8 registered; freed:
-    619 px, 8/8). The outcome for all ``names``; the first one when this registers fewer."""
+    650 px, 8/8). Intrinsics the adjustment makes implausible (COLMAP's bogus-parameter test)
+    leave the model as it was. The outcome for all ``names``; the adjusted model alone when the
+    mapper registers fewer from it."""
     rec = outcome.reconstruction
     cams = {rec.images[i].camera_id for i in rec.reg_image_ids() if rec.images[i].name in guessed}
     if not cams:
         return outcome
     before = {c: float(rec.cameras[c].focal_length) for c in cams}
+    kept = pycolmap.Reconstruction(rec)
     cfg = pycolmap.BundleAdjustmentConfig()
     for i in rec.reg_image_ids():
         cfg.add_image(i)
@@ -237,6 +240,13 @@ def _free_guessed_focals(work: Path, db: Path, image_dir: Path, outcome: sfm.Map
     bo.print_summary = False
     bo.ceres.loss_function_type = pycolmap.LossFunctionType.SOFT_L1
     pycolmap.create_default_bundle_adjuster(bo, cfg, rec).solve()
+    m = options.mapper
+    bogus = [c for c in cams if rec.cameras[c].has_bogus_params(m.min_focal_length_ratio, m.max_focal_length_ratio,
+                                                                 m.max_extra_param)]
+    if bogus:        # too few observations to tell the focal: the guess stands, as COLMAP would keep it
+        logger.warning("freeing the guessed focal of camera %s gave implausible intrinsics; the guess is kept",
+                       ", ".join(map(str, bogus)))
+        return dataclasses.replace(outcome, reconstruction=kept)
     logger.info("guessed focals freed: %s", ", ".join(f"camera {c} {before[c]:.0f} → "
                                                     f"{rec.cameras[c].focal_length:.0f} px" for c in sorted(cams)))
     reg = {rec.images[i].name for i in rec.reg_image_ids()}

@@ -203,3 +203,17 @@ def test_a_photo_without_exif_gets_its_focal_freed_not_its_neighbour_lost(tmp_pa
     phone, png = cam["05.jpg"].focal_length, cam["eleven.png"].focal_length
     assert phone == pytest.approx(622.2, abs=0.5)               # held to its EXIF focal
     assert png == pytest.approx(phone, rel=0.10) and png != pytest.approx(768.0, abs=1.0)
+
+
+def test_a_freed_focal_that_comes_out_bogus_leaves_the_guess(tmp_path, monkeypatch):
+    """Too few observations to tell a focal: the adjustment's intrinsics, judged implausible
+    by COLMAP's test, are not kept; the model is the one mapped with the guess."""
+    import pycolmap
+    d = photos_folder(tmp_path / "p", FIRST, FIX)
+    Image.open(FIX / "11.jpg").save(d / "eleven.png")
+    monkeypatch.setattr(pycolmap.Camera, "has_bogus_params", lambda self, *a: True)
+    r = reconstruct(d, tmp_path / "m", one_model_opts()).report
+    rec = pycolmap.Reconstruction(str(tmp_path / "m" / "sparse"))
+    cam = {rec.images[i].name: rec.cameras[rec.images[i].camera_id] for i in rec.reg_image_ids()}
+    assert "eleven.png" in cam and cam["eleven.png"].focal_length == pytest.approx(768.0)
+    assert r["images_registered"] == len(cam)
