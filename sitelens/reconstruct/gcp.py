@@ -59,6 +59,7 @@ import pycolmap
 from sitelens.errors import FormatError, InputError
 from sitelens.io.exif import visual_up_camera
 from sitelens.jsonio import read_json
+from sitelens.reconstruct import sfm
 from sitelens.reconstruct.georegister import (EnuOrigin, GeoRegistration, align_similarity, none_registration,
                                               origin_from_fixes)
 
@@ -653,14 +654,7 @@ def bundle_adjust(rec: pycolmap.Reconstruction, constant_point_ids: list[int], *
     for pid in constant_point_ids:
         cfg.add_constant_point(pid)
     cfg.fix_gauge(pycolmap.BundleAdjustmentGauge.UNSPECIFIED)
-    opts = pycolmap.BundleAdjustmentOptions()
-    opts.refine_focal_length = refine_focal
-    opts.refine_principal_point = False
-    opts.refine_extra_params = True
-    opts.print_summary = False
-    opts.ceres.loss_function_type = pycolmap.LossFunctionType.SOFT_L1
-    opts.ceres.loss_function_scale = 1.0
-    return pycolmap.create_default_bundle_adjuster(opts, cfg, rec).solve()
+    return pycolmap.create_default_bundle_adjuster(sfm.ba_options(refine_focal), cfg, rec).solve()
 
 
 def adjust_to_gcps(rec: pycolmap.Reconstruction, gcp: GcpSet, geo: GeoRegistration, *, refine_focal: bool,

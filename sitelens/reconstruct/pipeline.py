@@ -233,13 +233,7 @@ def _free_guessed_focals(work: Path, db: Path, image_dir: Path, outcome: sfm.Map
         if c not in cams:
             cfg.set_constant_cam_intrinsics(c)
     cfg.fix_gauge(pycolmap.BundleAdjustmentGauge.THREE_POINTS)
-    bo = pycolmap.BundleAdjustmentOptions()
-    bo.refine_focal_length = True
-    bo.refine_principal_point = False
-    bo.refine_extra_params = True
-    bo.print_summary = False
-    bo.ceres.loss_function_type = pycolmap.LossFunctionType.SOFT_L1
-    pycolmap.create_default_bundle_adjuster(bo, cfg, rec).solve()
+    pycolmap.create_default_bundle_adjuster(sfm.ba_options(refine_focal=True), cfg, rec).solve()
     m = options.mapper
     bogus = [c for c in cams if rec.cameras[c].has_bogus_params(m.min_focal_length_ratio, m.max_focal_length_ratio,
                                                                  m.max_extra_param)]

@@ -643,6 +643,19 @@ def mapper_options(opts: SfmOptions, refine_focal: bool, gps_prior: bool = False
     return o
 
 
+def ba_options(refine_focal: bool) -> pycolmap.BundleAdjustmentOptions:
+    """sitelens' bundle adjustments outside the mapper (control points, freed focals): focal as
+    asked, distortion refined, principal point held, a soft-L1 loss of 1 px on reprojection."""
+    opts = pycolmap.BundleAdjustmentOptions()
+    opts.refine_focal_length = refine_focal
+    opts.refine_principal_point = False
+    opts.refine_extra_params = True
+    opts.print_summary = False
+    opts.ceres.loss_function_type = pycolmap.LossFunctionType.SOFT_L1
+    opts.ceres.loss_function_scale = 1.0
+    return opts
+
+
 def map_incremental(db_path: Path, image_dir: Path, out_dir: Path, options: pycolmap.IncrementalPipelineOptions,
                     *, n_images: int, input_path: Path | None = None) -> dict[int, pycolmap.Reconstruction]:
     """Incremental mapping; a progress bar counts registered images. Returns pycolmap's models."""
