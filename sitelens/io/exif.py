@@ -11,7 +11,7 @@ import json
 import logging
 import re
 from dataclasses import dataclass
-from datetime import datetime
+from datetime import datetime, timedelta, timezone
 from fractions import Fraction
 from pathlib import Path
 
@@ -151,12 +151,23 @@ def _capture_time(tags: dict) -> str | None:
     desc = _tag(tags, "Image ImageDescription")  # Mapillary app: JSON with MAPCaptureTime
     if desc and str(desc).lstrip().startswith("{"):
         try:
-            t = json.loads(str(desc)).get("MAPCaptureTime")
+            doc = json.loads(str(desc))
+            t = doc.get("MAPCaptureTime")
             if isinstance(t, str) and t:
-                return datetime.strptime(t, "%Y_%m_%d_%H_%M_%S_%f").isoformat(timespec="milliseconds")
+                return _mapillary_local_time(datetime.strptime(t, "%Y_%m_%d_%H_%M_%S_%f"), doc.get("MAPLocalTimeZone"))
         except (ValueError, AttributeError, RecursionError):   # not JSON, no object, nested too deep
             pass
     return None
+
+
+def _mapillary_local_time(utc: datetime, zone) -> str:
+    """Mapillary's MAPCaptureTime is UTC: the local time, as DateTimeOriginal gives it, where
+    MAPLocalTimeZone states the offset ("Europe/Stockholm (GMT+2) offset 7200 (Daylight)"),
+    else the UTC time marked as such (``+00:00``)."""
+    m = re.search(r"offset (-?\d+)", zone) if isinstance(zone, str) else None
+    if m and abs(int(m.group(1))) <= 14 * 3600:
+        return (utc + timedelta(seconds=int(m.group(1)))).isoformat(timespec="milliseconds")
+    return utc.replace(tzinfo=timezone.utc).isoformat(timespec="milliseconds")
 
 
 #: 35 mm-equivalent focal lengths a photo can have (fisheye to long telephoto); an EXIF focal

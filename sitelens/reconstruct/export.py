@@ -16,10 +16,12 @@ from pathlib import Path, PurePosixPath
 from typing import TYPE_CHECKING
 
 import laspy
+import laspy.vlrs.known
 import numpy as np
 import open3d as o3d
 import pycolmap
 from PIL import Image, ImageOps
+from pyproj.enums import WktVersion
 
 from sitelens.io.exif import PhotoMeta
 
@@ -80,9 +82,16 @@ def write_las(path: Path, xyz_enu: np.ndarray, rgb: np.ndarray, origin: "EnuOrig
     header = laspy.LasHeader(point_format=7, version="1.4")
     header.scales = np.array([0.001, 0.001, 0.001])
     header.offsets = np.floor(xyz.min(axis=0)) if len(xyz) else np.zeros(3)
-    header.add_crs(crs)
+    # LAS 1.4's CRS record (LASF_Projection 2112) holds OGC WKT1 (as PDAL and GDAL write it);
+    # laspy's add_crs writes pyproj's default, WKT2, which LAS 1.4 readers need not parse (a CRS
+    # WKT1 cannot express keeps WKT2)
+    wkt = crs.to_wkt(WktVersion.WKT1_GDAL) or crs.to_wkt()
+    header.vlrs.append(laspy.vlrs.known.WktCoordinateSystemVlr(wkt))
+    header.global_encoding.wkt = True
     las = laspy.LasData(header)
     las.x, las.y, las.z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    las.return_number[:] = 1               # one return per point (LAS numbers returns from 1)
+    las.number_of_returns[:] = 1
     rgb16 = rgb.astype(np.uint16) * 257
     las.red, las.green, las.blue = rgb16[:, 0], rgb16[:, 1], rgb16[:, 2]
     las.write(str(path))

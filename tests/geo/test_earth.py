@@ -96,3 +96,11 @@ def test_to_crs_in_us_feet_gives_feet_and_reads_back_in_metres(tmp_path):
     d = pc.xyz_m - pc.xyz_m[0]
     assert np.hypot(d[1, 0], d[1, 1]) == pytest.approx(100.0, rel=2e-4)        # grid scale ≈ 1
     assert d[2, 2] == pytest.approx(10.0, abs=2e-3)                           # 1/1000 ft resolution
+    # LAS 1.4's CRS record is OGC WKT1 (WKT2 only from LAS 1.5), the header flags WKT; each point
+    # is one return (LAS numbers them from 1, and the per-return counts add up to the points)
+    import laspy
+    las = laspy.read(tmp_path / "p.las")
+    wkt = [v for v in las.header.vlrs if v.record_id == 2112]
+    assert len(wkt) == 1 and wkt[0].string.startswith("PROJCS[") and las.header.global_encoding.wkt
+    assert set(las.return_number) == {1} and set(las.number_of_returns) == {1}
+    assert las.header.number_of_points_by_return[0] == 3

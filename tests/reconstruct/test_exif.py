@@ -22,7 +22,9 @@ def test_lund_fixture_exif():
     assert m.focal_mm == pytest.approx(4.3) and m.focal_35mm == 35
     assert m.focal_source == "exif_35mm"
     assert m.focal_px == pytest.approx(35 / 36 * 640)
-    assert m.capture_time is not None and m.capture_time.startswith("2014-06-07")  # Mapillary JSON
+    # Mapillary JSON: MAPCaptureTime 2014_06_07_10_24_29_373 is UTC; MAPLocalTimeZone says
+    # "offset 7200": local time, as DateTimeOriginal would give it
+    assert m.capture_time == "2014-06-07T12:24:29.373"
     assert m.gps_accuracy_m == 5.0                                   # GPSDOP 5, read as metres (OpenSfM)
 
 
@@ -49,6 +51,17 @@ def test_written_exif_round_trip(tmp_path):
     assert m.focal_source == "exif_sensor_table"          # sitelens synthcam, 6.4 mm sensor
     assert m.focal_px == pytest.approx(5.44 / 6.4 * 320)
     assert m.capture_time == "2026-05-04T09:30:00"
+
+
+def test_mapillary_utc_times_become_local_or_say_utc():
+    from datetime import datetime
+
+    from sitelens.io.exif import _mapillary_local_time
+    t = datetime(2014, 6, 7, 23, 30, 0, 500000)
+    assert _mapillary_local_time(t, "Europe/Stockholm (GMT+2) offset 7200 (Daylight)") == "2014-06-08T01:30:00.500"
+    assert _mapillary_local_time(t, "America/Chicago (CDT) offset -18000 (Daylight)") == "2014-06-07T18:30:00.500"
+    for zone in (None, "", "somewhere", "offset 99999999", 7200):
+        assert _mapillary_local_time(t, zone) == "2014-06-07T23:30:00.500+00:00"
 
 
 def test_no_exif_and_corrupt(tmp_path):

@@ -141,7 +141,11 @@ def test_odm_gcp_list_in_a_national_grid_gives_a_las_in_that_grid(model, tmp_pat
     assert g["method"] == "gcp" and g["gcp_crs"] == "SWEREF99 TM" and g["residual_median_m"] < 0.05
     assert r["las_crs"]["epsg"] == 3006
     las = laspy.read(tmp_path / "g" / "points.las")
-    assert las.header.parse_crs().to_epsg() == 3006
+    # WKT1 (LAS 1.4's) names the grid by its EPSG code; its axes are LAS's x easting, y northing
+    # (EPSG:3006 itself is northing first, so pyproj matches it only loosely)
+    crs = las.header.parse_crs()
+    assert crs.name == "SWEREF99 TM" and crs.to_epsg(min_confidence=20) == 3006
+    assert [a.direction for a in crs.axis_info] == ["east", "north"]
     cams = json.loads((tmp_path / "g" / "cameras.json").read_text())
     lon, lat = Transformer.from_crs(3006, 4326, always_xy=True).transform(np.asarray(las.x), np.asarray(las.y))
     o2 = cams["origin"]
