@@ -156,3 +156,12 @@ def test_a_sigterm_soon_after_start_ends_without_a_stack_dump(tmp_path):
         # terminated (143), killed outside the handler (-15), or done before the signal came (2,
         # the model is missing); not 1: the teardown of a half-loaded open3d after "terminated"
         assert p.returncode in (143, -signal.SIGTERM, 2), (delay, p.returncode, err[-300:])
+
+
+@pytest.mark.parametrize("verb", [["synth", "photos"], ["synth", "scan"], ["synth", "facade"]])
+def test_a_negative_seed_is_an_argument_error_not_a_traceback(verb, tmp_path, capsys):
+    """numpy's generators refuse a negative seed with a ValueError traceback."""
+    with pytest.raises(SystemExit) as e:
+        main([*verb, str(tmp_path / "out"), "--seed", "-1"])
+    assert e.value.code == 2 and "--seed: expected a whole number of 0 or more, got '-1'" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()

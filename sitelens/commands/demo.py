@@ -4,6 +4,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from sitelens.commands import seed
+
 
 def cmd_demo(args: argparse.Namespace) -> int:
     from sitelens.cli import sigterm_raises
@@ -21,7 +23,7 @@ def add_commands(sub: argparse._SubParsersAction, synth_sub: argparse._SubParser
     p = sub.add_parser("demo", help="synthesise a scene, register it with every method, write a report")
     p.add_argument("--out", default="demo-output")
     p.add_argument("--frames", type=int, default=120)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=seed, default=0)
     p.add_argument("--no-live", action="store_true", help="skip the live server stage")
     p.add_argument("--no-extras", action="store_true", help="skip reconstruction and volume stages")
     p.set_defaults(func=cmd_demo)

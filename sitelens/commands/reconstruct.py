@@ -6,6 +6,8 @@ import json
 import sys
 from pathlib import Path
 
+from sitelens.commands import seed
+
 
 def _print(report: dict, as_json: bool, lines: list[str]) -> None:
     if as_json:
@@ -136,7 +138,7 @@ def add_commands(sub, synth_sub) -> None:
 
     s = synth_sub.add_parser("photos", help="a textured synthetic site seen from many camera poses (JPEG + EXIF)")
     s.add_argument("out", metavar="OUT")
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--seed", type=seed, default=0)
     s.add_argument("--views", type=int, default=36)
     s.add_argument("--width", type=int, default=1024)
     s.add_argument("--height", type=int, default=768)

@@ -6,6 +6,7 @@ import json
 import re
 from pathlib import Path
 
+from sitelens.commands import seed
 from sitelens.errors import InputError
 
 
@@ -20,7 +21,7 @@ def add_commands(sub: argparse._SubParsersAction, synth_sub: argparse._SubParser
     p = synth_sub.add_parser("facade", help="a facade, its drawing, reference photos, markers and a drone flight with exact truth",
                              description="Write a synthetic facade scene with exact ground truth (layout: docs/SCENE_FORMAT.md).")
     p.add_argument("out", type=Path, help="output folder (must not exist or be empty)")
-    p.add_argument("--seed", type=int, default=0, help="random seed; the same seed writes the same scene (default 0)")
+    p.add_argument("--seed", type=seed, default=0, help="random seed; the same seed writes the same scene (default 0)")
     p.add_argument("--frames", type=int, default=120, help="frames of the flight (default 120)")
     p.add_argument("--size", type=_size, default=(1280, 720), help="frame size WIDTHxHEIGHT (default 1280x720)")
     p.add_argument("--texture", default="default",

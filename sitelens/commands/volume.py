@@ -7,6 +7,7 @@ import logging
 import sys
 from pathlib import Path
 
+from sitelens.commands import seed
 from sitelens.errors import InputError
 
 logger = logging.getLogger(__name__)
@@ -37,7 +38,7 @@ def add_commands(sub, synth_sub) -> None:
 
     s = synth_sub.add_parser("scan", help="synthetic depth scan of piles with exact volumes")
     s.add_argument("out", type=Path)
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--seed", type=seed, default=0)
     s.add_argument("--frames", type=int, default=300)
     s.add_argument("--size", type=_size, default=(848, 480), help="WIDTHxHEIGHT (default 848x480)")
     s.add_argument("--site", type=_size, default=None, help="site size in metres WxH (default 20x14)")

@@ -375,6 +375,8 @@ def rtk_faults(seed: int, n_views: int, n_single: int, n_false: int) -> RtkFault
     the site and every other photo's noise are those of the same seed without faults."""
     if n_single < 0 or n_false < 0 or n_single + n_false > n_views:
         raise InputError(f"--rtk-single/--rtk-false-fix: 0 to {n_views} photos in all, got {n_single} and {n_false}")
+    if n_single == n_false == 0:
+        return RtkFaults()
     rng = np.random.default_rng([seed, 4242])
     pick = rng.permutation(n_views)
     single, false = tuple(sorted(int(i) for i in pick[:n_single])), tuple(sorted(int(i) for i in pick[n_single:n_single + n_false]))
