@@ -486,12 +486,14 @@ def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm
         stages.done()
 
         stages.start("map")
+        guessed = {n for n in names if scan.meta(n).focal_px is None}     # no focal prior: 1.2 × the longer side
         refine = options.refine_focal
         if refine is None:
             # COLMAP refines every camera's focal or none: refined when half or more have no EXIF
             # focal; a few without one (a stray screenshot) keep their guess rather than free
-            # the focal of all (one featureless photo without EXIF broke an 8-photo set so)
-            refine = sum(m.focal_px is None for m in scan.photos) >= 0.5 * len(scan.photos)
+            # the focal of all (one featureless photo without EXIF broke an 8-photo set so), and
+            # have their own cameras' focal freed after mapping (``_free_guessed_focals``)
+            refine = len(guessed) >= 0.5 * len(names)
         # the photos' GPS holds the mapping together with control points too (as in OpenSfM and
         # ODM); without it a photo can register tens of metres off and the control points,
         # aligned afterwards, would not tell
@@ -526,7 +528,6 @@ def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm
                 break
             logger.warning("mapping registered %d/%d photos; retrying with a looser initial pair (forward motion "
                            "allowed)", n_reg, len(names))
-        guessed = {n for n in names if scan.meta(n).focal_px is None}
         if not refine and guessed and outcome.reconstruction is not None and best_reg >= 3:
             outcome = _free_guessed_focals(work, db, image_dir, outcome, names, guessed,
                                            sfm.mapper_options(options, False, gps_prior))

@@ -379,7 +379,8 @@ def rtk_faults(seed: int, n_views: int, n_single: int, n_false: int) -> RtkFault
         return RtkFaults()
     rng = np.random.default_rng([seed, 4242])
     pick = rng.permutation(n_views)
-    single, false = tuple(sorted(int(i) for i in pick[:n_single])), tuple(sorted(int(i) for i in pick[n_single:n_single + n_false]))
+    single = tuple(sorted(int(i) for i in pick[:n_single]))
+    false = tuple(sorted(int(i) for i in pick[n_single:n_single + n_false]))
     noise = {i: np.r_[rng.normal(0, RTK_SINGLE_SIGMA_M, 2), rng.normal(0, 2 * RTK_SINGLE_SIGMA_M)] for i in single}
     for i in false:
         a, r = rng.uniform(0, 2 * np.pi), rng.uniform(*RTK_FALSE_FIX_M)
