@@ -137,11 +137,11 @@ def add_commands(sub, synth_sub) -> None:
     a.set_defaults(func=_add_photos)
 
     s = synth_sub.add_parser("photos", help="a textured synthetic site seen from many camera poses (JPEG + EXIF)")
-    s.add_argument("out", metavar="OUT")
-    s.add_argument("--seed", type=seed, default=0)
-    s.add_argument("--views", type=int, default=36)
-    s.add_argument("--width", type=int, default=1024)
-    s.add_argument("--height", type=int, default=768)
+    s.add_argument("out", metavar="OUT", help="output folder: images/, truth.json, gcp.json, plan.ifc, schedule.csv")
+    s.add_argument("--seed", type=seed, default=0, help="random seed; the same seed writes the same site (default 0)")
+    s.add_argument("--views", type=int, default=36, help="camera poses, one photo each (default 36, at least 3)")
+    s.add_argument("--width", type=int, default=1024, help="photo width in pixels (default 1024)")
+    s.add_argument("--height", type=int, default=768, help="photo height in pixels (default 768)")
     s.add_argument("--gps-sigma-m", type=float, default=None,
                    help="GPS noise σ per horizontal axis (m; vertical 1.5×): default 2 m, 0.02 m with --rtk")
     s.add_argument("--rtk", action="store_true",
@@ -150,5 +150,5 @@ def add_commands(sub, synth_sub) -> None:
                    help="with --rtk: N photos lose the fix (single solution, metre noise, stated so)")
     s.add_argument("--rtk-false-fix", type=int, default=0, metavar="N",
                    help="with --rtk: N photos state a fixed solution but lie 1–3 m off (a wrong fix)")
-    s.add_argument("--json", action="store_true")
+    s.add_argument("--json", action="store_true", help="print the written paths and figures as one JSON document")
     s.set_defaults(func=_synth_photos)
