@@ -116,8 +116,7 @@ def bench_add(work: Path, full_rebuild_s: float | None,
         t = time.perf_counter()
         reconstruct(LUND, work / "lund29-model", SfmOptions())
         full_rebuild_s = time.perf_counter() - t
-    if variants:
-        shutil.copytree(work / "lund19-model", work / "lund19-pristine", symlinks=True)
+    shutil.copytree(work / "lund19-model", work / "lund19-pristine", symlinks=True)
     t = time.perf_counter()
     a = add_photos(work / "lund19-model", new)
     add_s = time.perf_counter() - t
@@ -133,7 +132,8 @@ def bench_add(work: Path, full_rebuild_s: float | None,
                       "add_over_rebuild": round(secs / full_rebuild_s, 3), "pairs_matched": v["pairs_matched"],
                       "points_observed_by_new": sum(x["points_observed"] for x in v["added"])})
         shutil.rmtree(m)
-    return {"base_images": len(base), "new_images": len(new), "added": len(r["added"]),
+    no_gps = _add_without_gps(work, new, full_rebuild_s)
+    return {"base_images": len(base), "new_images": len(new), "added": len(r["added"]), "without_gps": no_gps,
             "points_observed_by_new": sum(x["points_observed"] for x in r["added"]), "variants": tried,
             "registered_fraction": len(r["added"]) / len(new), "not_added": r["not_added"],
             "add_seconds": round(add_s, 1), "add_seconds_per_stage": r["seconds_per_stage"],
@@ -141,6 +141,27 @@ def bench_add(work: Path, full_rebuild_s: float | None,
             "add_over_rebuild": round(add_s / full_rebuild_s, 3),
             "new_extraction_over_rebuild": round(r["seconds_per_stage"]["extract"] / full_rebuild_s, 3),
             "targets": {"registered_fraction": 0.9, "add_over_rebuild": 0.15}}
+
+
+def _add_without_gps(work: Path, new: list[Path], full_rebuild_s: float) -> dict:
+    """The same 10 photos with their EXIF GPS removed, into a fresh copy of the 19-photo model:
+    19 photos are more than 3 × --neighbors, so their neighbours come from image retrieval."""
+    import piexif
+    d = work / "new-without-gps"
+    d.mkdir()
+    for p in new:
+        ex = piexif.load(str(p))
+        ex["GPS"] = {}
+        piexif.insert(piexif.dump(ex), p.read_bytes(), str(d / p.name))
+    m = work / "lund19-nogps"
+    shutil.copytree(work / "lund19-pristine", m, symlinks=True)
+    t = time.perf_counter()
+    v = add_photos(m, sorted(d.glob("*.jpg"))).report
+    secs = time.perf_counter() - t
+    shutil.rmtree(m)
+    return {"added": len(v["added"]), "neighbours_by": sorted({a["neighbours_by"] for a in v["added"]}),
+            "not_added": v["not_added"], "add_seconds": round(secs, 1),
+            "add_over_rebuild": round(secs / full_rebuild_s, 3), "pairs_matched": v["pairs_matched"]}
 
 
 def bench_drone(work: Path) -> dict:
@@ -487,6 +508,9 @@ def main() -> int:
               f"{a['full_rebuild_seconds']:.1f} s; ratio {a['add_over_rebuild']:.2f} (target <= 0.15); SIFT of the "
               f"new photos alone {a['new_extraction_over_rebuild']:.2f} of the rebuild; pairs matched "
               f"{a['pairs_matched']['first']} + {a['pairs_matched']['widened']} widened")
+        g = a["without_gps"]
+        print(f"  the same photos without GPS (neighbours by {', '.join(g['neighbours_by']) or '-'}): "
+              f"{g['added']}/{a['new_images']} added in {g['add_seconds']:.1f} s, ratio {g['add_over_rebuild']:.2f}")
         for v in a.get("variants", []):
             print(f"  with --neighbors {v['neighbors']} --new-neighbors {v['new_neighbors']}: {v['added']}/{a['new_images']} "
                   f"added in {v['add_seconds']:.1f} s, ratio {v['add_over_rebuild']:.2f}; pairs "

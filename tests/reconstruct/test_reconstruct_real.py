@@ -212,6 +212,38 @@ def test_add_photos_without_exif_refines_only_the_new_cameras_focal(model, tmp_p
         assert abs(f - exif_f) / exif_f < 0.1, (f, exif_f)                 # the guess was 23 % too long
 
 
+def test_add_photos_without_gps_finds_neighbours_by_retrieval(model, tmp_path):
+    """New photos without GPS into a model too big to match whole (--neighbors 1: 6 photos > 3):
+    retrieval must rank the photos they overlap first. With the earlier 128-word tf-idf on each
+    photo's first (finest-scale) features, both ranked 06.jpg first and neither was added."""
+    import piexif
+
+    from sitelens.reconstruct.extend import retrieval_neighbours
+
+    root, _ = model
+    m = tmp_path / "model"
+    shutil.copytree(root / "model", m, symlinks=True)
+    bare = []
+    for n in ("11.jpg", "12.jpg"):
+        ex = piexif.load(str(FIX / n))
+        ex["GPS"] = {}
+        piexif.insert(piexif.dump(ex), (FIX / n).read_bytes(), str(tmp_path / n))
+        bare.append(tmp_path / n)
+    r = add_photos(m, bare, neighbors=1, new_neighbors=1).report
+    assert {a["image"]: a["neighbours_by"] for a in r["added"]} == {"11.jpg": "retrieval", "12.jpg": "retrieval"}, r["not_added"]
+    db = pycolmap.Database.open(str(m / "database.db"))
+    ids = {i.name: i.image_id for i in db.read_all_images()}
+    db.close()
+    old = [ids[n] for n in FIRST]
+    nb = retrieval_neighbours(m / "database.db", [ids["11.jpg"], ids["12.jpg"]], old, 2)
+    name = {v: k for k, v in ids.items()}
+    for q in ("11.jpg", "12.jpg"):                            # the street is walked in order: 10 nearest
+        first, second = (name[i] for i in nb[ids[q]])
+        assert first == "10.jpg" and second in ("08.jpg", "09.jpg"), (q, first, second)
+    # a pool without features, or fewer photos than asked for: what there is, in model order
+    assert retrieval_neighbours(m / "database.db", [ids["11.jpg"]], old[:1], 3) == {ids["11.jpg"]: old[:1]}
+
+
 def test_add_photos_keeps_georeference(model):
     root, _ = model
     m = root / "model"
