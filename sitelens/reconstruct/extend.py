@@ -135,10 +135,36 @@ def _unique_name(name: str, taken: set[str], batch: str) -> str:
     return out
 
 
-def _camera_for(meta: PhotoMeta, db: pycolmap.Database) -> int | None:
-    """An existing camera of the same size whose images share make/model/focal prior, else None."""
+def model_device_keys(db: pycolmap.Database, image_dir: Path) -> dict[int, tuple | None]:
+    """Each camera of the database: the device key (``sfm.device_key``) its photos were grouped
+    by, read from the EXIF of the first of its photos that can still be read through image_dir's
+    links; None for a camera none of whose photos can be read (moved or deleted)."""
+    by_cam: dict[int, list[str]] = {}
+    for im in db.read_all_images():
+        by_cam.setdefault(int(im.camera_id), []).append(im.name)
+    keys: dict[int, tuple | None] = {}
     for cam in db.read_all_cameras():
-        if cam.width == meta.width and cam.height == meta.height and cam.has_prior_focal_length == (meta.focal_px is not None):
+        keys[int(cam.camera_id)] = None
+        for name in sorted(by_cam.get(int(cam.camera_id), [])):
+            try:
+                keys[int(cam.camera_id)] = sfm.device_key(read_photo_meta(Path(os.path.realpath(image_dir / name))))
+                break
+            except (FormatError, OSError):
+                continue
+    return keys
+
+
+def _camera_for(meta: PhotoMeta, db: pycolmap.Database, keys: dict[int, tuple | None]) -> int | None:
+    """The model's camera of the new photo's device (same make, model, size and focal prior, as
+    ``reconstruct`` groups photos), else None (the photo gets a camera of its own). A camera whose
+    photos cannot be read any more is matched by size and a focal prior within 15 %."""
+    key = sfm.device_key(meta)
+    for cam in db.read_all_cameras():
+        known = keys.get(int(cam.camera_id))
+        if known is not None:
+            if known == key:
+                return int(cam.camera_id)
+        elif cam.width == meta.width and cam.height == meta.height and cam.has_prior_focal_length == (meta.focal_px is not None):
             if meta.focal_px is None or abs(cam.params[0] - meta.focal_px) / meta.focal_px < 0.15:
                 return int(cam.camera_id)
     return None
@@ -324,7 +350,8 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
             dst.symlink_to(m.path.resolve())
         opts = extraction_options(report, seed=seed)
         db = pycolmap.Database.open(str(db_path))
-        cam_of = {n: _camera_for(m, db) for n, m in metas.items()}
+        keys = model_device_keys(db, image_dir)
+        cam_of = {n: _camera_for(m, db, keys) for n, m in metas.items()}
         db.close()
         # GPS pose priors in the frame the model's own are in; a model without any gets one origin
         # for all new photos (the first group's), kept for the next additions

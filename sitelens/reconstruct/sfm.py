@@ -390,12 +390,15 @@ def capture_order(scan: PhotoScan) -> list[str]:
     return sorted(scan.names, key=lambda n: (scan.meta(n).capture_time is None, scan.meta(n).capture_time or "", n))
 
 
+def device_key(m: PhotoMeta) -> tuple:
+    """What photos share one camera (intrinsics) by: make, model, size, focal prior (px) and its source."""
+    return (m.make, m.model, m.width, m.height, round(m.focal_px_or_default, 1), m.focal_source)
+
+
 def _camera_groups(scan: PhotoScan, names: list[str]) -> dict[tuple, list[str]]:
     groups: dict[tuple, list[str]] = defaultdict(list)
     for n in names:
-        m = scan.meta(n)
-        key = (m.make, m.model, m.width, m.height, round(m.focal_px_or_default, 1), m.focal_source)
-        groups[key].append(n)
+        groups[device_key(scan.meta(n))].append(n)
     return groups
 
 

@@ -244,6 +244,27 @@ def test_add_photos_without_gps_finds_neighbours_by_retrieval(model, tmp_path):
     assert retrieval_neighbours(m / "database.db", [ids["11.jpg"]], old[:1], 3) == {ids["11.jpg"]: old[:1]}
 
 
+def test_add_photos_gives_another_device_a_camera_of_its_own(model, tmp_path):
+    """A photo of the same size from another make/model (or the same phone at another EXIF focal)
+    is not forced onto the model's camera, whose calibration add-photos holds fixed; one from the
+    model's own phone is."""
+    import piexif
+
+    root, _ = model
+    m = tmp_path / "model"
+    shutil.copytree(root / "model", m, symlinks=True)
+    old_cams = set(pycolmap.Reconstruction(str(m / "sparse")).cameras)
+    ex = piexif.load(str(FIX / "11.jpg"))
+    ex["0th"][piexif.ImageIFD.Make] = b"OtherMaker"
+    ex["0th"][piexif.ImageIFD.Model] = b"Cam 2"
+    piexif.insert(piexif.dump(ex), (FIX / "11.jpg").read_bytes(), str(tmp_path / "other_11.jpg"))
+    r = add_photos(m, [tmp_path / "other_11.jpg", FIX / "12.jpg"]).report
+    assert sorted(a["image"] for a in r["added"]) == ["12.jpg", "other_11.jpg"], r["not_added"]
+    rec = pycolmap.Reconstruction(str(m / "sparse"))
+    cam = {rec.images[i].name: rec.images[i].camera_id for i in rec.reg_image_ids()}
+    assert cam["12.jpg"] in old_cams and cam["other_11.jpg"] not in old_cams
+
+
 def test_add_photos_keeps_georeference(model):
     root, _ = model
     m = root / "model"
