@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import itertools
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import pycolmap
@@ -260,6 +260,10 @@ def _upright_cost(T: np.ndarray, src: np.ndarray, dst: np.ndarray, x_axes: np.nd
     return float(np.where(r <= k, r**2, 2 * k * r - k**2).sum())
 
 
+#: the up component (ENU) below which the cameras' mean up counts as upside down (120° from the zenith)
+UPSIDE_DOWN_Z = -0.5
+
+
 def _mean_up_z(T: np.ndarray, up_model: np.ndarray) -> float:
     """Up component (ENU) of the cameras' mean up direction under T."""
     u = T[:3, :3] @ up_model
@@ -294,6 +298,15 @@ def _with_gravity(T: np.ndarray, inl: np.ndarray, src: np.ndarray, dst: np.ndarr
             continue
         inl_up = _residuals(up.enu_from_model, src, dst) < threshold_m
         found.append((int(up.used.sum()) + int(inl_up.sum()), label, up, inl_up))
+    if found and up_model is not None:
+        # the horizon prior holds an upside-down camera's horizon as level as an upright one's:
+        # a start that came out upside down stays so. Photos are taken the right way up, so such
+        # a fit gives way to one that is not (Lund 05–12 with two photos cropped: the 7-DOF
+        # start ended with the cameras' mean up 170° from the zenith and won on the cost)
+        right = [f for f in found if _mean_up_z(f[2].enu_from_model, up_model) >= UPSIDE_DOWN_Z]
+        if right and len(right) < len(found):
+            notes.append("a fit with the cameras upside down was set aside")
+            found = right
     if found:
         # most photos upright and GPS fixes within threshold; between refinements that tie, the
         # one that fits better under common weights (each refinement weighs by its own σ's, so
@@ -386,6 +399,23 @@ def cameras_horizon_model(cam_from_world_rotations: list[np.ndarray], orientatio
     turned), in the model frame: the horizon of an upright photo, for ``refine_upright``."""
     o = orientations or [1] * len(cam_from_world_rotations)
     return np.array([R.T @ np.asarray(visual_right_camera(k), float) for R, k in zip(cam_from_world_rotations, o)])
+
+
+def upside_down_photos(enu_from_model: np.ndarray, cam_from_world_rotations: list[np.ndarray],
+                       orientations: list[int] | None = None, max_view_z: float = 0.8) -> tuple[int, int] | None:
+    """(upside down, considered) when more than half of the photos that look roughly level
+    (viewing direction's ENU up component within ±max_view_z: not nadir drone photos, whose
+    'up' lies in the horizontal) have their up (as shown) over 120° from the zenith, else None.
+    Hand-held photos are taken the right way up: most of them upside down means a broken model."""
+    R = enu_from_model[:3, :3] / np.cbrt(np.linalg.det(enu_from_model[:3, :3]))
+    o = orientations or [1] * len(cam_from_world_rotations)
+    up_z = np.array([(R @ Rc.T @ np.asarray(visual_up_camera(k), float))[2] for Rc, k in zip(cam_from_world_rotations, o)])
+    view_z = np.array([(R @ Rc.T @ np.array([0.0, 0.0, 1.0]))[2] for Rc in cam_from_world_rotations])
+    level = np.abs(view_z) < max_view_z
+    n_down = int((level & (up_z < UPSIDE_DOWN_Z)).sum())
+    if level.sum() >= 3 and n_down > level.sum() / 2:
+        return n_down, int(level.sum())
+    return None
 
 
 @dataclass(frozen=True)
@@ -486,6 +516,12 @@ def register_to_gps(rec: pycolmap.Reconstruction, fixes: dict[str, tuple[float, 
     if a.inliers.sum() < min_pairs:
         return none_registration(f"GPS alignment found only {int(a.inliers.sum())} consistent photos "
                                  f"within {threshold_m} m")
+    down = upside_down_photos(a.enu_from_model, rots, turns)
+    if down is not None:
+        msg = (f"{down[0]} of the {down[1]} photos looking roughly level come out upside down after the GPS fit: "
+               "the model may be folded or mirrored (look at it in the viewer; another --seed may map it right)")
+        logger.warning("%s", msg)
+        a = replace(a, notes=a.notes + (msg,))
     res = {n: float(r) for n, r in zip(have, a.residuals_m)}
     outliers += [n for n, i in zip(have, a.inliers) if not i]
     return GeoRegistration("gps", origin, a, res, tuple(outliers), fixes_enu=dict(zip(have, enu)),

@@ -204,3 +204,43 @@ def test_portrait_photos_stored_sideways_keep_a_collinear_walk_upright(turn):
                              x_axes_model=cameras_horizon_model(rots))
         up_b = b.enu_from_model[:3, :3] @ (M @ [0, 0, 1.0]) / b.scale
         assert np.degrees(np.arccos(np.clip(up_b[2], -1, 1))) > 30.0
+
+
+def _upside_down_case():
+    import json
+    from pathlib import Path
+    doc = json.loads((Path(__file__).parents[1] / "fixtures" / "georegister" / "upside_down_start.json").read_text())
+    rots = [np.array(R) for R in doc["R_cam_from_world"]]
+    return np.array(doc["centres_model"]), np.array(doc["gps_enu_m"]), rots
+
+
+def test_gps_fit_never_keeps_the_cameras_upside_down():
+    """Real poses (Lund, two photos cropped) on which the horizon-refined 7-DOF start ended with
+    the cameras' mean up 170° from the zenith and won the tie on cost: it is set aside for the
+    refined levelled start, which leaves the street's photos upright."""
+    from sitelens.reconstruct.georegister import _mean_up_z, cameras_horizon_model, cameras_up_model, upside_down_photos
+    c, enu, rots = _upside_down_case()
+    up = cameras_up_model(rots)
+    a = align_similarity(c, enu, threshold_m=15.0, up_model=up, x_axes_model=cameras_horizon_model(rots))
+    assert a.method == "sim3_upright" and a.inliers.all()
+    assert _mean_up_z(a.enu_from_model, up) > 0.95
+    assert "a fit with the cameras upside down was set aside" in a.notes
+    assert upside_down_photos(a.enu_from_model, rots) is None
+    assert np.median(a.residuals_m) < 10                                   # Lund's GPS: σ ≈ 5 m
+
+
+def test_upside_down_photos_flags_a_flipped_model_not_nadir_photos():
+    from sitelens.reconstruct.georegister import upside_down_photos
+    _, _, rots = _upside_down_case()
+    flip = np.eye(4)
+    flip[:3, :3] = Rotation.from_euler("x", 180, degrees=True).as_matrix()
+    # the street's photos as fitted are upright; the same turned over about east are not
+    from sitelens.reconstruct.georegister import cameras_horizon_model, cameras_up_model
+    c, enu, _ = _upside_down_case()
+    a = align_similarity(c, enu, threshold_m=15.0, up_model=cameras_up_model(rots), x_axes_model=cameras_horizon_model(rots))
+    assert upside_down_photos(a.enu_from_model, rots) is None
+    assert upside_down_photos(flip @ a.enu_from_model, rots) == (8, 8)
+    # nadir photos (a drone's): their 'up' lies in the horizontal, so they are not judged
+    nadir = [Rotation.from_euler("z", k * 40, degrees=True).as_matrix() @ np.diag([1.0, -1.0, -1.0]) for k in range(8)]
+    assert upside_down_photos(np.eye(4), nadir) is None
+    assert upside_down_photos(flip, nadir) is None
