@@ -276,6 +276,7 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
                 except OSError:               # moved or unreadable: not known by its bytes
                     pass
         sha1_registered = {d: n for n, d in known_sha1.items() if n in registered}
+        relinked: list[str] = []             # model photos whose linked path now holds other bytes
         n_images = 0                          # image files considered (not missing, not duplicates)
         any_mask = False                      # a mask found for some photo (readable or not)
         given_stems = {(Path(q).parent, Path(q).stem) for q in photos}
@@ -300,9 +301,17 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
                 continue
             real = os.path.realpath(p)
             same = in_model.get(real)
+            if same is not None and known_sha1.get(same) not in (None, digest):
+                # other bytes at a modelled photo's path (a memory card re-used: DJI_0001.JPG
+                # again): a new photo, and the model's link to that path now shows it
+                relinked.append(same)
+                logger.warning("%s: not the photo the model holds as %s (other bytes at the same path, a re-used "
+                               "name?): taken as a new photo; the model's images/%s now links to it", p, same, same)
+                same = None
             plain = sfm.model_image_name(p.name)
             for n in dict.fromkeys((p.name, plain)):        # models written before names lost their spaces
-                if same is None and n in registered and (image_dir / n).exists() and filecmp.cmp(p, image_dir / n, shallow=False):
+                if same is None and n in registered and n not in relinked and (image_dir / n).exists() \
+                        and filecmp.cmp(p, image_dir / n, shallow=False):
                     same = n
             if same is None and digest in sha1_registered:        # a copy under another name
                 same = sha1_registered[digest]
@@ -565,6 +574,7 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
                 a["file"] = str(metas[a["image"]].path)
         seconds_total = round(time.perf_counter() - t0, 3)
         add_report = {"added": added, "not_added": not_added, "also_registered_from_before": also,
+                      "relinked_photos": relinked,
                       "masked_photos": sorted(n for n, m in metas.items() if os.path.realpath(m.path) in masks),
                       "pairs_matched": pairs_matched,
                       "extraction": {"max_num_features": opts.max_num_features, "max_image_size": opts.max_image_size,
@@ -572,12 +582,22 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
                       "seconds_per_stage": seconds, "seconds_total": seconds_total,
                       "peak_memory_mb": round(peak_memory_mb(), 1), **export.model_stats(new_rec)}
         report.update(export.model_stats(new_rec))
-        report["images_total"] = int(report.get("images_total", 0)) + n_images
-        report["photo_sha1"] = known_sha1 | {n: d for d, n in given_sha1.items()}
+        # photos that failed to register before and are given again (by their bytes): counted
+        # once, and their earlier entry gives way to this try's (under the name they have now)
+        retried = {n for n, d in known_sha1.items() if n not in registered and d in given_sha1}
+        report["images_total"] = int(report.get("images_total", 0)) + n_images - len(retried)
+        report["photo_sha1"] = {n: d for n, d in known_sha1.items() if n not in retried} | {
+            n: d for d, n in given_sha1.items()}
         # photos of this batch that were tried and not added; files that are no photo, or photos
         # the model already has, stay in this batch's not_added only
-        report["unregistered"] = [u for u in report.get("unregistered", []) if u["image"] not in reg_names] + [
+        report["unregistered"] = [u for u in report.get("unregistered", [])
+                                  if u["image"] not in reg_names and u["image"] not in retried] + [
             {"image": a["image"], "reason": a["reason"]} for a in not_added if not a.get("skipped")]
+        for key, has in (("photos_without_exif", lambda m: m.has_exif), ("photos_without_gps", lambda m: m.has_gps)):
+            report[key] = [n for n in report.get(key, []) if n not in retried] + [n for n, m in metas.items() if not has(m)]
+        report["masked_photos"] = sorted(set(report.get("masked_photos", [])) | set(add_report["masked_photos"]))
+        if relinked:
+            report["relinked_photos"] = sorted(set(report.get("relinked_photos", [])) | set(relinked))
         report.setdefault("additions", []).append({"batch": batch, "added": [a["image"] for a in added],
                                                    "not_added": len(not_added), "seconds_per_stage": dict(seconds),
                                                    "seconds_total": seconds_total})

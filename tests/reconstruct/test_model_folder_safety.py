@@ -382,3 +382,55 @@ def test_the_walk_stays_in_the_photo_folder_and_keeps_the_plain_name_of_copies(t
     assert why["up/"].startswith("a link to a folder holding") and why["masks/"] == "the --masks folder"
     assert why[f"{FIRST[0][:-4]} (1).jpg"] == f"a copy of {FIRST[0]} (the same bytes)"
     assert list(scan.mask_of) == [FIRST[1]]
+
+
+def test_a_new_photo_at_a_reused_path_is_added_not_taken_for_the_old_one(tmp_path):
+    """A memory card re-used: day 2's DJI_0001.JPG sits where day 1's was (which was moved). Its
+    bytes differ from the modelled photo's, so it is a new photo, added under a name of its own;
+    the model's link to that path now shows it, and the report says so."""
+    card = tmp_path / "card"
+    card.mkdir()
+    for k, n in enumerate(FIRST[:5]):
+        shutil.copy(FIX / n, card / f"DJI_{k + 1:04d}.JPG")
+    m = tmp_path / "m"
+    reconstruct(card, m, OPTS)
+    archive = tmp_path / "day1"
+    card.rename(archive)
+    card.mkdir()
+    shutil.copy(FIX / "10.jpg", card / "DJI_0001.JPG")
+    shutil.copy(FIX / "11.jpg", card / "DJI_0002.JPG")
+    r = add_photos(m, sorted(card.glob("*.JPG"))).report
+    assert len(r["added"]) == 2 and all(a["image"].endswith(("DJI_0001.JPG", "DJI_0002.JPG")) for a in r["added"]), r
+    assert {a["image"] for a in r["added"]}.isdisjoint({"DJI_0001.JPG", "DJI_0002.JPG"})
+    assert r["relinked_photos"] == ["DJI_0001.JPG", "DJI_0002.JPG"]
+    rep = json.loads((m / "report.json").read_text())
+    assert rep["images_registered"] == 7 and rep["images_total"] == 7 and rep["relinked_photos"] == r["relinked_photos"]
+    # given again now, they are the model's own
+    with pytest.raises(InputError, match="DJI_0001.JPG: already in the model as added-"):
+        add_photos(m, [card / "DJI_0001.JPG"])
+
+
+def test_a_photo_given_again_after_failing_is_counted_once(built, tmp_path):
+    """A photo that did not register, given again in a later batch: one unregistered entry (the
+    latest try's), counted once in images_total; the model's lists of photos without EXIF or GPS
+    cover the added photos too."""
+    import piexif
+
+    m = _copy_model(built, tmp_path / "m")
+    elsewhere = tmp_path / "markers.jpg"             # ArUco markers on a desk in Spain (its GPS): not this street
+    shutil.copy(Path(FIX).parent / "aruco" / "singlemarkersoriginal.jpg", elsewhere)
+    bare = tmp_path / "11_bare.jpg"
+    piexif.remove(str(FIX / "11.jpg"), str(bare))
+    r1 = add_photos(m, [elsewhere, bare]).report
+    assert [a["image"] for a in r1["added"]] == ["11_bare.jpg"] and [a["image"] for a in r1["not_added"]] == ["markers.jpg"]
+    rep = json.loads((m / "report.json").read_text())
+    assert rep["images_total"] == 8 and [u["image"] for u in rep["unregistered"]] == ["markers.jpg"]
+    assert "11_bare.jpg" in rep["photos_without_exif"] and "11_bare.jpg" in rep["photos_without_gps"]
+    r2 = add_photos(m, [elsewhere, FIX / "12.jpg"]).report
+    assert [a["image"] for a in r2["added"]] == ["12.jpg"]
+    again = r2["not_added"][0]["image"]
+    assert again.startswith("added-") and again.endswith("/markers.jpg")
+    rep = json.loads((m / "report.json").read_text())
+    assert rep["images_total"] == 9 and [u["image"] for u in rep["unregistered"]] == [again]
+    assert rep["photos_without_gps"] == ["11_bare.jpg"] and rep["photos_without_exif"] == ["11_bare.jpg"]
+    assert sorted(rep["photo_sha1"].values()).count(rep["photo_sha1"][again]) == 1
