@@ -42,7 +42,7 @@ from sitelens.progress.status import (STATUSES, StatusOptions, ViewCamera, eleme
                                       plan_scene)
 from sitelens.reconstruct.export import flat_file_name
 from sitelens.reconstruct.georegister import EnuOrigin
-from sitelens.outdir import check_out_dir, replace_dir, work_dir
+from sitelens.outdir import check_out_dir, folder_lock, replace_dir, work_dir
 
 logger = logging.getLogger(__name__)
 
@@ -208,10 +208,21 @@ def _write_mesh(path: Path, meshes: list[IfcElement], colours: np.ndarray) -> li
     return [[int(a), int(b)] for a, b in zip(np.concatenate([[0], ends[:-1]]), ends)]
 
 
-def run_progress(model_dir: Path, ifc_path: Path, *, out_dir: Path | None = None, transform: Path | None = None,
-                 schedule: Path | None = None, as_of: date | None = None, classes: tuple[str, ...] | None = None,
-                 options: StatusOptions = StatusOptions(), overlays: int = 6, refine: bool | None = None,
-                 max_plan_distance_m: float = 1000.0) -> ProgressResult:
+def run_progress(model_dir: Path, ifc_path: Path, *, out_dir: Path | None = None, **kw) -> ProgressResult:
+    """``_run_progress`` (see there) holding the model folder's lock and the output folder's: an
+    ``add-photos`` into the model meanwhile would swap the model (and its progress/) from under
+    it, and two runs into one output folder would each swap in their own."""
+    model_dir = Path(model_dir)
+    out = Path(out_dir) if out_dir is not None else model_dir / "progress"
+    check_out_dir(out, lambda d: (d / "progress.json").is_file(), "sitelens progress")
+    with folder_lock(model_dir), folder_lock(out):
+        return _run_progress(model_dir, ifc_path, out_dir=out, **kw)
+
+
+def _run_progress(model_dir: Path, ifc_path: Path, *, out_dir: Path, transform: Path | None = None,
+                  schedule: Path | None = None, as_of: date | None = None, classes: tuple[str, ...] | None = None,
+                  options: StatusOptions = StatusOptions(), overlays: int = 6, refine: bool | None = None,
+                  max_plan_distance_m: float = 1000.0) -> ProgressResult:
     """Compare the plan at ifc_path with the as-built model at model_dir; see the module doc.
 
     refine: correct the plan's placement by ICP of the as-built points onto its surfaces (None:
@@ -229,9 +240,6 @@ def run_progress(model_dir: Path, ifc_path: Path, *, out_dir: Path | None = None
     then.
     """
     t0 = time.perf_counter()
-    model_dir = Path(model_dir)
-    out_dir = Path(out_dir) if out_dir is not None else model_dir / "progress"
-    check_out_dir(out_dir, lambda d: (d / "progress.json").is_file(), "sitelens progress")
     seconds: dict[str, float] = {}
     t = time.perf_counter()
     model = read_model(model_dir, as_of)

@@ -201,3 +201,22 @@ def test_a_plan_in_national_grid_coordinates_reads_the_same(site, tmp_path, monk
     refined = pp.run_progress(site["model"], site["plan"], out_dir=tmp_path / "c", transform=tmp_path / "far.json",
                               refine=True, overlays=0).report
     assert refined["alignment"]["icp"]["accepted"] and refined["alignment"]["icp"]["shift_m"] < 2
+
+
+def test_progress_holds_the_model_folder_while_it_runs(site, tmp_path):
+    """An add-photos into the model (which swaps the whole folder) and a progress run must not
+    overlap: while one holds the model folder, the other is refused at once, naming it."""
+    from sitelens.errors import InputError
+    from sitelens.outdir import folder_lock
+    from sitelens.progress import pipeline as pp
+
+    with folder_lock(site["model"]):
+        with pytest.raises(InputError, match="another sitelens run is writing this folder now"):
+            pp.run_progress(site["model"], site["plan"], out_dir=tmp_path / "p", overlays=0)
+    assert not (tmp_path / "p").exists()
+    with folder_lock(tmp_path / "q"):
+        with pytest.raises(InputError, match=r"q: another sitelens run"):
+            pp.run_progress(site["model"], site["plan"], out_dir=tmp_path / "q", overlays=0)
+    r = pp.run_progress(site["model"], site["plan"], out_dir=tmp_path / "p", overlays=0)
+    assert (tmp_path / "p" / "progress.json").is_file() and r.report["elements"]
+    assert not list(site["model"].parent.glob(".*.lock")) and not list(tmp_path.glob(".*.lock"))
