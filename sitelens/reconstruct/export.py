@@ -52,6 +52,7 @@ def write_ply(path: Path, xyz: np.ndarray, rgb: np.ndarray) -> None:
 
 GPS_HEIGHT = "the photos' GPS altitude (m) as their EXIF gives it (above sea level by the EXIF standard; many receivers write ellipsoidal height)"
 GCP_HEIGHT = "height in the control points' vertical datum, in their CRS's height unit"
+RELATIVE_HEIGHT = "height (m) relative to the cameras' mean: no GPS fix had an altitude, so no vertical datum"
 
 
 def las_crs_for(origin: "EnuOrigin", survey_srs: str | None = None):

@@ -524,7 +524,8 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         if origin is not None:
             report["las_crs"] = export.write_las(   # in the CRS the model's LAS was first written in
                 work / "points.las", xyz, rgb, origin,
-                export.GCP_HEIGHT if georef.get("method") == "gcp" else export.GPS_HEIGHT,
+                (report.get("las_crs") or {}).get("z")
+                or (export.GCP_HEIGHT if georef.get("method") == "gcp" else export.GPS_HEIGHT),
                 export.las_crs_for(origin, (report.get("las_crs") or {}).get("srs")))
         # old photos keep their entries' file, date, GPS and thumbnail (their files may have
         # moved since); photos of the first run registered only now are read again

@@ -260,6 +260,9 @@ def _upright_cost(T: np.ndarray, src: np.ndarray, dst: np.ndarray, x_axes: np.nd
     return float(np.where(r <= k, r**2, 2 * k * r - k**2).sum())
 
 
+#: fits at most, each taking the heights of fixes without altitude from the one before
+MISSING_ALTITUDE_ROUNDS = 50
+
 #: the up component (ENU) below which the cameras' mean up counts as upside down (120° from the zenith)
 UPSIDE_DOWN_Z = -0.5
 
@@ -487,10 +490,11 @@ def register_to_gps(rec: pycolmap.Reconstruction, fixes: dict[str, tuple[float, 
     if len(have) < min_pairs:
         return none_registration(f"only {len(have)} registered photos carry GPS (need {min_pairs})")
     lla = np.array([[fixes[n][0], fixes[n][1], np.nan if fixes[n][2] is None else fixes[n][2]] for n in have])
-    if np.isnan(lla[:, 2]).all():
+    no_alt = np.isnan(lla[:, 2])
+    if no_alt.all():
         lla[:, 2] = 0.0
     else:
-        lla[np.isnan(lla[:, 2]), 2] = np.nanmedian(lla[:, 2])
+        lla[no_alt, 2] = np.nanmedian(lla[:, 2])
     origin = origin_from_fixes(lla)
     enu = origin.to_enu(lla)
     far = np.linalg.norm(enu[:, :2], axis=1) > 5000.0
@@ -500,6 +504,7 @@ def register_to_gps(rec: pycolmap.Reconstruction, fixes: dict[str, tuple[float, 
     keep = ~far
     have = [n for n, k in zip(have, keep) if k]
     enu = enu[keep]
+    no_alt = no_alt[keep]
     if len(have) < min_pairs:
         return none_registration(f"only {len(have)} registered photos carry usable GPS (need {min_pairs})")
     spread = float(np.linalg.norm(enu[:, :2] - np.median(enu[:, :2], axis=0), axis=1).max())
@@ -511,8 +516,24 @@ def register_to_gps(rec: pycolmap.Reconstruction, fixes: dict[str, tuple[float, 
     rots = [by_name[n].cam_from_world().rotation.matrix() for n in have]
     turns = [(orientations or {}).get(n, 1) for n in have]
     up = cameras_up_model(rots, turns)
-    a = align_similarity(centres, enu, threshold_m=threshold_m, up_model=up,
-                         x_axes_model=cameras_horizon_model(rots, turns) if upright_prior else None, seed=seed)
+    horizon = cameras_horizon_model(rots, turns) if upright_prior else None
+    a = align_similarity(centres, enu, threshold_m=threshold_m, up_model=up, x_axes_model=horizon, seed=seed)
+    if no_alt.any() and not no_alt.all():
+        # a fix without altitude holds its photo horizontally only: its height is taken from the
+        # fit itself and the fit made again, until the heights settle (the median altitude put
+        # in at first would tilt a street that climbs: 5.8° on Lund with 3 of 8 photos without one)
+        for _ in range(MISSING_ALTITUDE_ROUNDS):
+            z = a.apply(centres[no_alt])[:, 2]
+            if np.abs(z - enu[no_alt, 2]).max() < 0.01:
+                break
+            enu[no_alt, 2] = z
+            a = align_similarity(centres, enu, threshold_m=threshold_m, up_model=up, x_axes_model=horizon, seed=seed)
+        enu[no_alt, 2] = a.apply(centres[no_alt])[:, 2]      # their residuals: horizontal
+        a = replace(a, residuals_m=_residuals(a.enu_from_model, centres, enu))
+        a = replace(a, notes=a.notes + (f"{int(no_alt.sum())} GPS fixes without altitude: held horizontally only",))
+    elif no_alt.all():
+        a = replace(a, notes=a.notes + ("no GPS fix has an altitude: heights are relative (the cameras at 0 m "
+                                        "on average), not above sea level",))
     if a.inliers.sum() < min_pairs:
         return none_registration(f"GPS alignment found only {int(a.inliers.sum())} consistent photos "
                                  f"within {threshold_m} m")

@@ -403,8 +403,10 @@ def write_model(work: Path, rec: pycolmap.Reconstruction, scan: sfm.PhotoScan, g
     export.write_ply(work / "points.ply", xyz, rgb)
     if geo.method != "none":
         survey = gcp.survey_srs if gcp is not None and geo.method == "gcp" else None
+        any_alt = any(m.alt_m is not None for m in scan.photos if m.has_gps)
         report["las_crs"] = export.write_las(work / "points.las", xyz, rgb, geo.origin,
-                                             export.GCP_HEIGHT if geo.method == "gcp" else export.GPS_HEIGHT,
+                                             export.GCP_HEIGHT if geo.method == "gcp" else
+                                             export.GPS_HEIGHT if any_alt else export.RELATIVE_HEIGHT,
                                              export.las_crs_for(geo.origin, survey))
     metas = dict(zip(scan.names, scan.photos))
     frame = "enu" if geo.method != "none" else "sfm"

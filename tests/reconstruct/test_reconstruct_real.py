@@ -657,3 +657,44 @@ def test_a_street_walked_along_is_mapped_from_a_forward_moving_pair(tmp_path):
     first, second = r["mapping_attempts"][:2]
     assert first["init_max_forward_motion"] == pytest.approx(0.95) and first["images_registered"] < 4
     assert second["init_max_forward_motion"] == 1.0 and second["images_registered"] == 8
+
+
+def test_a_gps_fix_without_altitude_holds_its_photo_horizontally_only(model):
+    """A fix with latitude and longitude but no altitude says nothing of its height. It used to
+    be given the median altitude of the others, which on this climbing street (40 → 36 m) tilted
+    the fit by 6.2° (05.jpg alone without altitude) and 7.6° (08–10). Its height now comes from
+    the fit, which is then refitted until the heights settle: 1.2° and 3.5° from the fit with
+    every altitude."""
+    from sitelens.io.exif import read_photo_meta
+    from sitelens.reconstruct.georegister import register_to_gps
+    root, _ = model
+    rec = pycolmap.Reconstruction(str(root / "model" / "sparse"))
+    fixes = {n: (m.lat_deg, m.lon_deg, m.alt_m) for n in FIRST for m in [read_photo_meta(FIX / n)]}
+    full = register_to_gps(rec, fixes)
+    R0 = full.alignment.enu_from_model[:3, :3] / full.alignment.scale
+    for drop, most_deg in ((["05.jpg"], 2.5), (["08.jpg", "09.jpg", "10.jpg"], 4.5)):
+        g = register_to_gps(rec, {n: (la, lo, None if n in drop else al) for n, (la, lo, al) in fixes.items()})
+        R = g.alignment.enu_from_model[:3, :3] / g.alignment.scale
+        assert np.degrees(np.arccos(np.clip((np.trace(R0.T @ R) - 1) / 2, -1, 1))) < most_deg, drop
+        assert g.alignment.notes[-1] == f"{len(drop)} GPS fixes without altitude: held horizontally only"
+        c = {rec.images[i].name: g.alignment.apply(rec.images[i].projection_center()[None])[0] for i in rec.reg_image_ids()}
+        for n in drop:                       # no vertical residual: the fix's height is the camera's
+            assert abs(g.fixes_enu[n][2] - c[n][2]) < 0.05
+    none = register_to_gps(rec, {n: (la, lo, None) for n, (la, lo, _) in fixes.items()})
+    assert none.alignment.notes[-1].startswith("no GPS fix has an altitude: heights are relative")
+
+
+def test_photos_without_any_gps_altitude_give_a_las_of_relative_heights(tmp_path):
+    import piexif
+
+    from sitelens.reconstruct.export import RELATIVE_HEIGHT
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    for n in FIRST:
+        ex = piexif.load(str(FIX / n))
+        for tag in (piexif.GPSIFD.GPSAltitude, piexif.GPSIFD.GPSAltitudeRef):
+            ex["GPS"].pop(tag, None)
+        piexif.insert(piexif.dump(ex), (FIX / n).read_bytes(), str(photos / n))
+    r = reconstruct(photos, tmp_path / "m", OPTS).report
+    assert r["georegistration"]["method"] == "gps" and r["las_crs"]["z"] == RELATIVE_HEIGHT
+    assert r["georegistration"]["notes"][-1].startswith("no GPS fix has an altitude")
