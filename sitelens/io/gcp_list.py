@@ -12,7 +12,7 @@ geographic CRS such as EPSG:4326), geo_z the height; im_x, im_y pixels with the 
 top-left pixel's centre (OpenSfM's convention). Lines of one control point share its name, or,
 without names, its coordinates (as ODM groups them). Blank lines and lines starting with ``#``
 are skipped. image_name is the photo's file name; lines naming photos that are not in the
-folder are skipped (``sitelens.reconstruct.gcp.resolve_odm_images``), as ODM does, so one list
+folder are skipped (``sitelens.reconstruct.gcp.resolve_photos``), as ODM does, so one list
 serves a whole flight and any part of it.
 """
 from __future__ import annotations

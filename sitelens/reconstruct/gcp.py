@@ -224,10 +224,12 @@ def with_folder_spelling(gcp: GcpSet, files: list[str]) -> GcpSet:
     return dataclasses.replace(gcp, points=pts)
 
 
-def resolve_odm_images(gcp: GcpSet, files: list[str]) -> GcpSet:
-    """An ODM list's photo names → the folder's files (paths relative to PHOTOS_DIR): the same
-    name, else the one file of that name in a subfolder. Observations of photos the folder does
-    not hold are dropped with a warning, as ODM and OpenSfM do (one list for a whole flight)."""
+def resolve_photos(gcp: GcpSet, files: list[str]) -> GcpSet:
+    """The control points' photo names → the folder's files (paths relative to PHOTOS_DIR): the
+    same name, else the one file of that name in a subfolder. Observations of photos the folder
+    does not hold are dropped with a warning and listed in ``skipped_photos``, as ODM and OpenSfM
+    do: one survey file serves a whole project, each day's photos a part of it (gcp.json and
+    ODM's gcp_list.txt alike)."""
     by_base: dict[str, list[str]] = {}
     for f in files:
         by_base.setdefault(f.rsplit("/", 1)[-1], []).append(f)
@@ -345,16 +347,24 @@ def with_image_names(gcp: GcpSet, name_of_file: dict[str, str]) -> GcpSet:
     return dataclasses.replace(gcp, points=pts)
 
 
+def check_unreadable(gcp: GcpSet, unreadable: dict[str, str]) -> None:
+    """InputError when a control point names a photo of the folder that cannot be read
+    (unreadable: name → why): that photo was meant to be used, so it is not skipped."""
+    for p in gcp.points:
+        for name, _ in p.observations:
+            if name in unreadable:
+                raise InputError(f"{gcp.path}: point {p.name!r} names photo {name!r}, which cannot be read "
+                                 f"({unreadable[name]})")
+
+
 def check_images(gcp: GcpSet, known_images: set[str], unreadable: dict[str, str] | None = None,
                  sizes: dict[str, tuple[int, int]] | None = None) -> None:
     """InputError when a control point names a photo that is not in the set (unreadable: name →
     why, for photos of the folder that could not be read) or, given the photos' sizes (name →
     (width, height) px), an observation that falls outside its photo."""
+    check_unreadable(gcp, unreadable or {})
     for p in gcp.points:
         for name, (u, v) in p.observations:
-            if name in (unreadable or {}):
-                raise InputError(f"{gcp.path}: point {p.name!r} names photo {name!r}, which cannot be read "
-                                 f"({unreadable[name]})")
             if name not in known_images:
                 raise InputError(f"{gcp.path}: point {p.name!r} names photo {name!r}, which is not among the photos")
             if sizes and name in sizes and not (0 <= u <= sizes[name][0] and 0 <= v <= sizes[name][1]):

@@ -36,7 +36,7 @@ from sitelens.jsonio import read_json
 from sitelens.outdir import check_free_space, check_out_dir, is_os_litter, replace_dir, work_dir, writes_folder
 from sitelens.reconstruct import export, sfm
 from sitelens.reconstruct.gcp import (GcpSet, adjust_to_gcps, check_enough_seen, check_images, check_near_photos,
-                                     check_point_residuals, load_gcp, register_to_gcp, resolve_odm_images,
+                                     check_point_residuals, check_unreadable, load_gcp, register_to_gcp, resolve_photos,
                                      with_folder_spelling, with_image_names)
 from sitelens.reconstruct.georegister import GeoRegistration, none_registration, register_to_gps
 
@@ -395,6 +395,7 @@ def write_model(work: Path, rec: pycolmap.Reconstruction, scan: sfm.PhotoScan, g
     rec, geo_doc = _gcp_bundle_adjust(rec, gcp, geo, geo.to_dict(), refine_focal, gcp_in_ba)
     if gcp is not None:
         geo_doc["gcp_crs"] = gcp.crs
+        geo_doc["gcp_skipped_photos"] = list(gcp.skipped_photos)   # named by the file, not in the folder
     report["georegistration"] = geo_doc
     sparse = work / "sparse"
     sparse.mkdir(exist_ok=True)
@@ -463,10 +464,10 @@ def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm
         gcp = None
         if gcp_path is not None:   # checked before the long stages
             gcp = with_folder_spelling(load_gcp(gcp_path), list(scan.files))
-            if gcp.odm:
-                gcp = resolve_odm_images(gcp, list(scan.files))
+            check_unreadable(gcp, dict(scan.rejected))
+            gcp = resolve_photos(gcp, list(scan.files))          # photos of other days: skipped
             check_near_photos(gcp, {f: (m.lat_deg, m.lon_deg) for f, m in zip(scan.files, scan.photos) if m.has_gps})
-            check_images(gcp, set(scan.name_of_file), dict(scan.rejected),
+            check_images(gcp, set(scan.name_of_file), None,
                          {f: (m.width, m.height) for f, m in zip(scan.files, scan.photos)})
             check_enough_seen(gcp)
             gcp = with_image_names(gcp, scan.name_of_file)

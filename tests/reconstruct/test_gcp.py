@@ -160,15 +160,15 @@ def test_odm_gcp_list_photos_resolve_as_odm_does(tmp_path):
     """Names as ODM writes them (file names): a photo in a subfolder is found by its name, one
     not in the folder (the list covers the whole flight) is skipped; "#" starts a comment only
     at the start of a line; the header may be quoted."""
-    from sitelens.reconstruct.gcp import resolve_odm_images
+    from sitelens.reconstruct.gcp import resolve_photos
 
     txt = tmp_path / "gcp_list.txt"
     txt.write_text('"EPSG:32633"\n# a comment\n375012.3 6174436.8 55.1 10 20 IMG_1.jpg CP#1\n'
                    "375012.3 6174436.8 55.1 30 40 IMG_9.jpg CP#1\n375100.0 6174500.0 55.3 5 6 IMG_2.jpg CP#2\n")
-    g = resolve_odm_images(load_gcp(txt), ["day1/IMG_1.jpg", "IMG_2.jpg", "day2/IMG_3.jpg"])
+    g = resolve_photos(load_gcp(txt), ["day1/IMG_1.jpg", "IMG_2.jpg", "day2/IMG_3.jpg"])
     assert [(p.name, p.observations) for p in g.points] == [
         ("CP#1", (("day1/IMG_1.jpg", (10.5, 20.5)),)), ("CP#2", (("IMG_2.jpg", (5.5, 6.5)),))]
-    same = resolve_odm_images(load_gcp(txt), ["day1/IMG_1.jpg", "day2/IMG_1.jpg", "IMG_2.jpg"])
+    same = resolve_photos(load_gcp(txt), ["day1/IMG_1.jpg", "day2/IMG_1.jpg", "IMG_2.jpg"])
     assert same.points[0].observations == ()              # two photos of that name: which one is unknown
 
 
@@ -176,18 +176,18 @@ def test_a_gcp_list_of_photos_not_in_the_folder_is_refused_before_sfm(tmp_path):
     """ODM's list of another flight: every observation skipped, and reconstruct learnt it only
     after mapping ("only 0 control points could be triangulated"). Now said at once, naming
     the file and the photos skipped; a list with 3 points seen twice passes."""
-    from sitelens.reconstruct.gcp import check_enough_seen, resolve_odm_images
+    from sitelens.reconstruct.gcp import check_enough_seen, resolve_photos
 
     txt = tmp_path / "gcp_list.txt"
     rows = [f"{375000 + 10 * k} 6174400 55 {10 + k} 20 {img} P{k}" for k in range(3) for img in ("g1.jpg", "g2.jpg")]
     txt.write_text("EPSG:32633\n" + "\n".join(rows) + "\n")
-    g = resolve_odm_images(load_gcp(txt), ["IMG_1.jpg", "IMG_2.jpg"])
+    g = resolve_photos(load_gcp(txt), ["IMG_1.jpg", "IMG_2.jpg"])
     assert g.skipped_photos == ("g1.jpg", "g2.jpg")
     with pytest.raises(InputError, match=r"gcp_list.txt: only 0 control points are seen in 2 or more of the photos "
                                          r"\(need 3 to align the model; its observations of 2 photos not in the "
                                          r"folder were skipped: g1.jpg, g2.jpg\)"):
         check_enough_seen(g)
-    check_enough_seen(resolve_odm_images(load_gcp(txt), ["g1.jpg", "g2.jpg"]))
+    check_enough_seen(resolve_photos(load_gcp(txt), ["g1.jpg", "g2.jpg"]))
 
 
 def test_photo_names_spelt_in_another_unicode_form_are_the_folder_photos(tmp_path):
@@ -195,13 +195,13 @@ def test_photo_names_spelt_in_another_unicode_form_are_the_folder_photos(tmp_pat
     and the observations were dropped as naming photos not in the folder."""
     import unicodedata
 
-    from sitelens.reconstruct.gcp import resolve_odm_images, with_folder_spelling
+    from sitelens.reconstruct.gcp import resolve_photos, with_folder_spelling
 
     nfc, nfd = unicodedata.normalize("NFC", "é08.jpg"), unicodedata.normalize("NFD", "é08.jpg")
     assert nfc != nfd
     txt = tmp_path / "gcp_list.txt"
     txt.write_text(f"EPSG:32633\n375012.3 6174436.8 55.1 10 20 {nfc} CP1\n", encoding="utf-8")
-    g = resolve_odm_images(with_folder_spelling(load_gcp(txt), [nfd, "09.jpg"]), [nfd, "09.jpg"])
+    g = resolve_photos(with_folder_spelling(load_gcp(txt), [nfd, "09.jpg"]), [nfd, "09.jpg"])
     assert g.points[0].observations == ((nfd, (10.5, 20.5)),)
     check_images(g, {nfd, "09.jpg"})
 
@@ -245,12 +245,8 @@ def site(tmp_path_factory):
     base.mkdir()
     for p in photos[:N_BASE]:
         (base / p.name).symlink_to(p)
-    doc = json.loads((root / "site" / "gcp.json").read_text())
-    keep = {p.name for p in photos[:N_BASE]}
-    for p in doc["points"]:
-        p["observations"] = [o for o in p["observations"] if o["image"] in keep]
-    (root / "gcp.json").write_text(json.dumps(doc))
-    return {"root": root, "base": base, "gcp": root / "gcp.json", "new": photos[N_BASE:],
+    # the survey of the whole site: it also names the photos of later days, not in base/
+    return {"root": root, "base": base, "gcp": root / "site" / "gcp.json", "new": photos[N_BASE:],
             "truth": json.loads((root / "site" / "truth.json").read_text())}
 
 
@@ -277,6 +273,17 @@ def _assert_points2d_match_database(model_dir) -> None:
             assert rec.images[i].num_points2D() == db.num_keypoints_for_image(i), rec.images[i].name
     finally:
         db.close()
+
+
+def test_a_survey_naming_photos_of_other_days_serves_todays(site, gcp_model):
+    """One gcp.json for the whole project: observations in photos this folder does not hold
+    are skipped, as ODM does, and listed in the report (they were an error)."""
+    doc = json.loads(site["gcp"].read_text())
+    named = {o["image"] for p in doc["points"] for o in p["observations"]}
+    later = sorted(named - {p.name for p in site["base"].iterdir()})
+    assert later
+    geo = gcp_model.report["georegistration"]
+    assert geo["method"] == "gcp" and geo["gcp_skipped_photos"] == later
 
 
 def test_gcp_in_bundle_adjustment_places_cameras(site, gcp_model):
