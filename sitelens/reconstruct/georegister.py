@@ -443,6 +443,7 @@ class GeoRegistration:
     fixes_enu: dict[str, np.ndarray] = field(default_factory=dict)   # name → (3,) ENU of its GPS fix
     not_used: dict[str, str] = field(default_factory=dict)           # control point → why it is not in the fit
     threshold_m: float | None = None              # the GPS fit's RANSAC inlier distance (m)
+    upside_down: tuple[int, int] | None = None    # (upside down, level-looking) photos when most are: folded
 
     def to_dict(self) -> dict:
         a = self.alignment
@@ -539,11 +540,10 @@ def register_to_gps(rec: pycolmap.Reconstruction, fixes: dict[str, tuple[float, 
                                  f"within {threshold_m} m")
     down = upside_down_photos(a.enu_from_model, rots, turns)
     if down is not None:
-        msg = (f"{down[0]} of the {down[1]} photos looking roughly level come out upside down after the GPS fit: "
-               "the model may be folded or mirrored (look at it in the viewer; another --seed may map it right)")
-        logger.warning("%s", msg)
-        a = replace(a, notes=a.notes + (msg,))
+        a = replace(a, notes=a.notes + (f"{down[0]} of the {down[1]} photos looking roughly level come out upside "
+                                        "down after the GPS fit: the model may be folded or mirrored (look at it "
+                                        "in the viewer; another --seed may map it right)",))
     res = {n: float(r) for n, r in zip(have, a.residuals_m)}
     outliers += [n for n, i in zip(have, a.inliers) if not i]
-    return GeoRegistration("gps", origin, a, res, tuple(outliers), fixes_enu=dict(zip(have, enu)),
+    return GeoRegistration("gps", origin, a, res, tuple(outliers), fixes_enu=dict(zip(have, enu)), upside_down=down,
                            gps_noise_hint_m=gps_sigma_m, threshold_m=threshold_m)

@@ -422,6 +422,47 @@ def write_model(work: Path, rec: pycolmap.Reconstruction, scan: sfm.PhotoScan, g
     report.update(export.model_stats(rec))
 
 
+def _map_with_retries(work: Path, db: Path, image_dir: Path, names: list[str], guessed: set[str],
+                      options: sfm.SfmOptions, refine: bool, gps_prior: bool) -> tuple[sfm.MappingOutcome, list[dict], int]:
+    """Incremental mapping, retried with looser initial pairs while under half the photos
+    register; then the guessed focals freed (``_free_guessed_focals``). Returns the best
+    outcome, the attempts (for report.json) and the best attempt's registered count."""
+    # forward-moving or low-resolution sets may offer no good initial pair: a street walked
+    # along, photographed ahead, has only pairs that COLMAP's forward-motion limit (0.95)
+    # turns away, and a poor pair it does take registers 2–4 of 12 (Lund 01–12, 3 of 5
+    # seeds). Let such pairs start the model, then relax the initial pair step by step
+    # until (nearly) every photo is in one model
+    outcome, attempts, best_reg = None, [], 0
+    tri0, inl0 = options.init_min_tri_angle_deg, options.init_min_num_inliers
+    tries = dict.fromkeys([(tri0, inl0, options.init_max_forward_motion), (tri0, inl0, 1.0),
+                           (min(2.0, tri0), min(30, inl0), 1.0), (min(1.0, tri0), min(15, inl0), 1.0)])
+    for tri, inl, fwd in tries:
+        o = sfm.mapper_options(dataclasses.replace(options, init_min_tri_angle_deg=tri, init_min_num_inliers=inl,
+                                                   init_max_forward_motion=fwd), refine, gps_prior)
+        if len(names) == 2:     # two photos make a two-view model, of two-view tracks only
+            o.min_model_size = 2
+            o.triangulation.ignore_two_view_tracks = False
+        recs = sfm.map_incremental(db, image_dir, work / "mapper", o, n_images=len(names))
+        shutil.rmtree(work / "mapper", ignore_errors=True)
+        got = sfm.keep_largest(db, recs, names)
+        # a model of a few cameras and a handful of points is a failed start, not a model
+        n_reg = (got.reconstruction.num_reg_images() if got.reconstruction
+                 and got.reconstruction.num_points3D() >= MIN_MODEL_POINTS else 0)
+        attempts.append({"init_min_tri_angle_deg": o.mapper.init_min_tri_angle,
+                         "init_min_num_inliers": o.mapper.init_min_num_inliers,
+                         "init_max_forward_motion": o.mapper.init_max_forward_motion, "images_registered": n_reg})
+        if outcome is None or n_reg > best_reg:
+            outcome, best_reg = got, n_reg
+        if n_reg >= 0.5 * len(names):   # the initial pair was not the problem
+            break
+        logger.warning("mapping registered %d/%d photos; retrying with a looser initial pair (forward motion "
+                       "allowed)", n_reg, len(names))
+    if not refine and guessed and outcome.reconstruction is not None and best_reg >= 3:
+        outcome = _free_guessed_focals(work, db, image_dir, outcome, names, guessed,
+                                       sfm.mapper_options(options, False, gps_prior))
+    return outcome, attempts, best_reg
+
+
 @writes_folder("model_dir")
 def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm.SfmOptions(), *,
                 gcp_path: Path | None = None, gps_threshold_m: float | None = None, gcp_in_ba: bool = True,
@@ -501,39 +542,7 @@ def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm
         # ODM); without it a photo can register tens of metres off and the control points,
         # aligned afterwards, would not tell
         gps_prior = options.use_gps_prior if options.use_gps_prior is not None else sfm.gps_prior_usable(scan)
-        # forward-moving or low-resolution sets may offer no good initial pair: a street walked
-        # along, photographed ahead, has only pairs that COLMAP's forward-motion limit (0.95)
-        # turns away, and a poor pair it does take registers 2–4 of 12 (Lund 01–12, 3 of 5
-        # seeds). Let such pairs start the model, then relax the initial pair step by step
-        # until (nearly) every photo is in one model
-        outcome, attempts, best_reg = None, [], 0
-        tri0, inl0 = options.init_min_tri_angle_deg, options.init_min_num_inliers
-        tries = dict.fromkeys([(tri0, inl0, options.init_max_forward_motion), (tri0, inl0, 1.0),
-                               (min(2.0, tri0), min(30, inl0), 1.0), (min(1.0, tri0), min(15, inl0), 1.0)])
-        for tri, inl, fwd in tries:
-            o = sfm.mapper_options(dataclasses.replace(options, init_min_tri_angle_deg=tri, init_min_num_inliers=inl,
-                                                       init_max_forward_motion=fwd), refine, gps_prior)
-            if len(names) == 2:     # two photos make a two-view model, of two-view tracks only
-                o.min_model_size = 2
-                o.triangulation.ignore_two_view_tracks = False
-            recs = sfm.map_incremental(db, image_dir, work / "mapper", o, n_images=len(names))
-            shutil.rmtree(work / "mapper", ignore_errors=True)
-            got = sfm.keep_largest(db, recs, names)
-            # a model of a few cameras and a handful of points is a failed start, not a model
-            n_reg = (got.reconstruction.num_reg_images() if got.reconstruction
-                     and got.reconstruction.num_points3D() >= MIN_MODEL_POINTS else 0)
-            attempts.append({"init_min_tri_angle_deg": o.mapper.init_min_tri_angle,
-                             "init_min_num_inliers": o.mapper.init_min_num_inliers,
-                             "init_max_forward_motion": o.mapper.init_max_forward_motion, "images_registered": n_reg})
-            if outcome is None or n_reg > best_reg:
-                outcome, best_reg = got, n_reg
-            if n_reg >= 0.5 * len(names):   # the initial pair was not the problem
-                break
-            logger.warning("mapping registered %d/%d photos; retrying with a looser initial pair (forward motion "
-                           "allowed)", n_reg, len(names))
-        if not refine and guessed and outcome.reconstruction is not None and best_reg >= 3:
-            outcome = _free_guessed_focals(work, db, image_dir, outcome, names, guessed,
-                                           sfm.mapper_options(options, False, gps_prior))
+        outcome, attempts, best_reg = _map_with_retries(work, db, image_dir, names, guessed, options, refine, gps_prior)
         stages.done()
         rec = outcome.reconstruction
         if rec is not None and rec.num_points3D() < MIN_MODEL_POINTS:
@@ -546,6 +555,22 @@ def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm
 
         stages.start("georegister")
         geo = _georegister(rec, scan, gcp, gps_threshold_m)
+        if geo.upside_down is not None and not refine:
+            # a folded model: most level-looking photos upside down after the GPS fit (8 Lund
+            # photos, half of them zoomed, with their focals held). Mapped again with every focal
+            # refined, as COLMAP does by default, and kept if it is not folded and registers as
+            # many (this mapping's seconds count to this stage)
+            logger.warning("%d of %d level-looking photos came out upside down: mapping again with the focal "
+                           "lengths refined", *geo.upside_down)
+            again, tries, reg = _map_with_retries(work, db, image_dir, names, guessed, options, True, gps_prior)
+            attempts += [dict(a, refine_focal=True) for a in tries]
+            r2 = again.reconstruction
+            if r2 is not None and r2.num_points3D() >= MIN_MODEL_POINTS and reg >= best_reg:
+                geo2 = _georegister(r2, scan, gcp, gps_threshold_m)
+                if geo2.upside_down is None:
+                    outcome, rec, geo, refine, best_reg = again, r2, geo2, True, reg
+        if geo.upside_down is not None:
+            logger.warning("%s", next(n for n in geo.alignment.notes if "come out upside down" in n))
         stages.done()
 
         stages.start("verify")

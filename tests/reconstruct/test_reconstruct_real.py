@@ -698,3 +698,26 @@ def test_photos_without_any_gps_altitude_give_a_las_of_relative_heights(tmp_path
     r = reconstruct(photos, tmp_path / "m", OPTS).report
     assert r["georegistration"]["method"] == "gps" and r["las_crs"]["z"] == RELATIVE_HEIGHT
     assert r["georegistration"]["notes"][-1].startswith("no GPS fix has an altitude")
+
+
+def test_a_folded_model_is_mapped_again_with_focals_refined(tmp_path, monkeypatch):
+    """When most level-looking photos come out upside down after the GPS fit (a folded model:
+    8 Lund photos, half zoomed, mapped so with their focals held), the photos are mapped again
+    with the focals refined and that model is kept when it is not folded. The fold is simulated
+    here on the first fit (mapping itself is not repeatable enough to fold on cue)."""
+    from sitelens.reconstruct import georegister
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    for n in FIRST:
+        shutil.copy(FIX / n, photos / n)
+    real, calls = georegister.upside_down_photos, []
+
+    def first_folded(*a, **k):
+        calls.append(1)
+        return (5, 6) if len(calls) == 1 else real(*a, **k)
+    monkeypatch.setattr(georegister, "upside_down_photos", first_folded)
+    r = reconstruct(photos, tmp_path / "m", OPTS).report
+    assert len(calls) == 2 and r["refine_focal"] is True
+    assert [a.get("refine_focal", False) for a in r["mapping_attempts"]][-1] is True
+    assert not any("come out upside down" in n for n in r["georegistration"]["notes"])
+    assert r["images_registered"] == 6
