@@ -83,14 +83,17 @@ def _largest_features(db: pycolmap.Database, image_id: int, n: int) -> np.ndarra
 
 
 def retrieval_neighbours(db_path: Path, new_ids: list[int], reg_ids: list[int], k: int,
-                         per_image: int = 300, max_ratio: float = 0.8, block: int = 20000) -> dict[int, list[int]]:
+                         per_image: int = 300, max_ratio: float = 0.8, block: int = 64) -> dict[int, list[int]]:
     """Image retrieval by nearest-neighbour voting: new id → its k most alike registered ids.
 
-    Each registered photo's ``per_image`` largest-scale SIFT descriptors are pooled; each of a
-    new photo's own is matched to its nearest in the pool (Lowe's ratio test at max_ratio, the
-    pool searched in blocks of ``block``), and each match is a vote for the photo it came from.
-    Ties (no votes) keep the registered order. On Lund's 29 photos, leave-one-out, 92.5 % of the
-    top 3 overlap the photo (≥ 50 verified matches) where a 128-word tf-idf vocabulary gave 39 %.
+    Each registered photo's ``per_image`` largest-scale SIFT descriptors stand for it; each of
+    a new photo's own is matched to its nearest in each registered photo, and counts as a vote
+    for that photo where it passes Lowe's ratio test (max_ratio) against the second nearest in
+    the same photo (the photos ``block`` at a time). A ratio test over all photos at once would
+    drop exactly the features that several registered photos share. Ties keep the registered
+    order. On Lund's 29 photos, leave-one-out, 95.4 % of the top 3 overlap the photo (≥ 50
+    verified matches); with one ratio test over all photos 92.5 %, and with a 128-word tf-idf
+    vocabulary on each photo's first (finest) features 39 %.
     """
     db = pycolmap.Database.open(str(db_path))
     try:
@@ -98,31 +101,31 @@ def retrieval_neighbours(db_path: Path, new_ids: list[int], reg_ids: list[int], 
         queries = {q: _largest_features(db, q, per_image) for q in new_ids}
     finally:
         db.close()
-    order = [i for i in reg_ids if len(pool[i])]
+    order = [i for i in reg_ids if len(pool[i]) >= 2]     # a ratio needs two features in the photo
     if not order:
         return {q: list(reg_ids[:k]) for q in new_ids}
-    D = np.concatenate([pool[i] for i in order])
-    owner = np.repeat(np.arange(len(order)), [len(pool[i]) for i in order])
-    dd = (D ** 2).sum(1)
+    P = max(len(pool[i]) for i in order)
+    D = np.zeros((len(order), P, 128), np.float32)
+    pad = np.zeros((len(order), P), bool)                 # padding rows: never a nearest
+    for r, i in enumerate(order):
+        D[r, :len(pool[i])] = pool[i]
+        pad[r, len(pool[i]):] = True
+    dd = np.where(pad, np.inf, (D ** 2).sum(-1))
     rank = {i: r for r, i in enumerate(reg_ids)}
+    rest = [i for i in reg_ids if i not in set(order)]
     out = {}
     for q, Q in queries.items():
         votes = np.zeros(len(order))
-        if len(Q) and len(D) >= 2:
-            best = np.full((len(Q), 2), np.inf)
-            arg = np.zeros(len(Q), dtype=np.int64)
-            qq = (Q ** 2).sum(1)[:, None]
-            for s in range(0, len(D), block):
-                d2 = np.maximum(qq - 2 * Q @ D[s:s + block].T + dd[None, s:s + block], 0)
-                two = np.partition(d2, 1, axis=1)[:, :2] if d2.shape[1] > 1 else np.c_[d2, np.full(len(Q), np.inf)]
-                j = np.argmin(d2, axis=1) + s
-                merged = np.sort(np.c_[best, two], axis=1)[:, :2]
-                arg = np.where(two[:, 0] < best[:, 0], j, arg)
-                best = merged
-            ok = np.sqrt(best[:, 0]) < max_ratio * np.sqrt(best[:, 1])
-            votes = np.bincount(owner[arg[ok]], minlength=len(order)).astype(float)
+        if len(Q):
+            qq = (Q ** 2).sum(1)[:, None, None]
+            for s in range(0, len(order), block):
+                Db = D[s:s + block]
+                d2 = qq - 2 * (Q @ Db.reshape(-1, 128).T).reshape(len(Q), len(Db), P) + dd[None, s:s + block]
+                two = np.maximum(np.partition(d2, 1, axis=2)[:, :, :2], 0)
+                ok = np.sqrt(two[:, :, 0]) < max_ratio * np.sqrt(two[:, :, 1])
+                votes[s:s + block] = ok.sum(0)
         ranked = sorted(range(len(order)), key=lambda r: (-votes[r], rank[order[r]]))
-        out[q] = ([order[r] for r in ranked] + [i for i in reg_ids if i not in set(order)])[:k]
+        out[q] = ([order[r] for r in ranked] + rest)[:k]
     return out
 
 

@@ -240,7 +240,7 @@ def test_add_photos_without_gps_finds_neighbours_by_retrieval(model, tmp_path):
     for q in ("11.jpg", "12.jpg"):                            # the street is walked in order: 10 nearest
         first, second = (name[i] for i in nb[ids[q]])
         assert first == "10.jpg" and second in ("08.jpg", "09.jpg"), (q, first, second)
-    # a pool without features, or fewer photos than asked for: what there is, in model order
+    # fewer photos than asked for: what there is
     assert retrieval_neighbours(m / "database.db", [ids["11.jpg"]], old[:1], 3) == {ids["11.jpg"]: old[:1]}
 
 
