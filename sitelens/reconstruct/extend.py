@@ -138,10 +138,32 @@ def _unique_name(name: str, taken: set[str], batch: str) -> str:
     return out
 
 
-def model_device_keys(db: pycolmap.Database, image_dir: Path) -> dict[int, tuple | None]:
+def _capture_times(model_dir: Path) -> dict[str, str | None]:
+    """Each photo's capture time as the model's cameras.json gives it ({} when it cannot be read)."""
+    try:
+        doc = read_json(model_dir / "cameras.json", "camera list")
+    except FormatError:
+        return {}
+    images = doc.get("images") if isinstance(doc, dict) else None
+    return {e["image"]: e.get("capture_time") for e in images or [] if isinstance(e, dict) and "image" in e}
+
+
+def _taken_at_another_time(path: Path, modelled: str | None) -> bool:
+    """Whether the photo at path was taken at another time than ``modelled`` (a capture time as
+    cameras.json holds it). Unknown on either side (or unreadable): another photo, since its
+    bytes differ."""
+    try:
+        now = read_photo_meta(path.absolute()).capture_time
+    except FormatError:
+        return True
+    return modelled is None or now is None or now != modelled
+
+
+def model_device_keys(db: pycolmap.Database, image_dir: Path, known_sha1: dict[str, str]) -> dict[int, tuple | None]:
     """Each camera of the database: the device key (``sfm.device_key``) its photos were grouped
     by, read from the EXIF of the first of its photos that can still be read through image_dir's
-    links; None for a camera none of whose photos can be read (moved or deleted)."""
+    links with the bytes the model recorded (known_sha1: name → sha1; a link whose path now holds
+    another photo does not speak for the camera); None for a camera none of whose photos can."""
     by_cam: dict[int, list[str]] = {}
     for im in db.read_all_images():
         by_cam.setdefault(int(im.camera_id), []).append(im.name)
@@ -149,8 +171,11 @@ def model_device_keys(db: pycolmap.Database, image_dir: Path) -> dict[int, tuple
     for cam in db.read_all_cameras():
         keys[int(cam.camera_id)] = None
         for name in sorted(by_cam.get(int(cam.camera_id), [])):
+            path = Path(os.path.realpath(image_dir / name))
             try:
-                keys[int(cam.camera_id)] = sfm.device_key(read_photo_meta(Path(os.path.realpath(image_dir / name))))
+                if name in known_sha1 and sfm.file_sha1(path) != known_sha1[name]:
+                    continue
+                keys[int(cam.camera_id)] = sfm.device_key(read_photo_meta(path))
                 break
             except (FormatError, OSError):
                 continue
@@ -159,15 +184,17 @@ def model_device_keys(db: pycolmap.Database, image_dir: Path) -> dict[int, tuple
 
 def _camera_for(meta: PhotoMeta, db: pycolmap.Database, keys: dict[int, tuple | None]) -> int | None:
     """The model's camera of the new photo's device (same make, model, size and focal prior, as
-    ``reconstruct`` groups photos), else None (the photo gets a camera of its own). A camera whose
-    photos cannot be read any more is matched by size and a focal prior within 15 %."""
+    ``reconstruct`` groups photos), else None (the photo gets a camera of its own). Only where no
+    camera is known to be of that device is one whose photos cannot be read any more taken, by
+    size and a focal prior within 15 %."""
     key = sfm.device_key(meta)
-    for cam in db.read_all_cameras():
-        known = keys.get(int(cam.camera_id))
-        if known is not None:
-            if known == key:
-                return int(cam.camera_id)
-        elif cam.width == meta.width and cam.height == meta.height and cam.has_prior_focal_length == (meta.focal_px is not None):
+    cams = db.read_all_cameras()
+    for cam in cams:
+        if keys.get(int(cam.camera_id)) == key:
+            return int(cam.camera_id)
+    for cam in cams:
+        if keys.get(int(cam.camera_id)) is None and cam.width == meta.width and cam.height == meta.height \
+                and cam.has_prior_focal_length == (meta.focal_px is not None):
             if meta.focal_px is None or abs(cam.params[0] - meta.focal_px) / meta.focal_px < 0.15:
                 return int(cam.camera_id)
     return None
@@ -263,7 +290,8 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         if not registered <= taken or same_ids < len(registered):
             raise FormatError(f"{model_dir}/database.db: holds {same_ids} of the model's {len(registered)} "
                               "photos under their ids in sparse/: not this model's database")
-        in_model = {os.path.realpath(image_dir / n): n for n in registered if (image_dir / n).is_symlink()}
+        in_model = {os.path.realpath(image_dir / n): n for n in sorted(registered, reverse=True)
+                    if (image_dir / n).is_symlink()}        # two names at one path: the first in name order
         batch = time.strftime("%Y%m%d-%H%M%S")
         not_added: list[dict] = []
         metas: dict[str, PhotoMeta] = {}
@@ -279,8 +307,10 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
                 except OSError:               # moved or unreadable: not known by its bytes
                     pass
         sha1_registered = {d: n for n, d in known_sha1.items() if n in registered}
-        relinked: list[str] = []             # model photos whose linked path now holds other bytes
+        relinked: list[str] = []             # model photos whose linked path now holds another photo
+        shot_at = _capture_times(model_dir)   # model photo → capture time (cameras.json)
         n_images = 0                          # image files considered (not missing, not duplicates)
+        unreadable: set[str] = set()          # of those, the ones that could not be read (their paths)
         any_mask = False                      # a mask found for some photo (readable or not)
         given_stems = {(Path(q).parent, Path(q).stem) for q in photos}
         for p in photos:
@@ -303,21 +333,21 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
                 not_added.append({"image": str(p), "reason": f"cannot be read ({e.strerror or e})"})
                 continue
             real = os.path.realpath(p)
-            same = in_model.get(real)
-            if same is not None and known_sha1.get(same) not in (None, digest):
-                # other bytes at a modelled photo's path (a memory card re-used: DJI_0001.JPG
-                # again): a new photo, and the model's link to that path now shows it
-                relinked.append(same)
-                logger.warning("%s: not the photo the model holds as %s (other bytes at the same path, a re-used "
-                               "name?): taken as a new photo; the model's images/%s now links to it", p, same, same)
-                same = None
+            relink = None
+            same = sha1_registered.get(digest)               # the model's bytes, under whatever name
+            if same is None:
+                same = in_model.get(real)
+                if same is not None and known_sha1.get(same) not in (None, digest) \
+                        and _taken_at_another_time(p, shot_at.get(same)):
+                    # other bytes at a modelled photo's path, taken at another time: a memory card
+                    # re-used (DJI_0001.JPG again) is a new photo, and the model's link to that
+                    # path now shows it. Same time: the photo edited in place (EXIF written).
+                    relink, same = same, None
             plain = sfm.model_image_name(p.name)
             for n in dict.fromkeys((p.name, plain)):        # models written before names lost their spaces
-                if same is None and n in registered and n not in relinked and (image_dir / n).exists() \
+                if same is None and relink is None and n in registered and (image_dir / n).exists() \
                         and filecmp.cmp(p, image_dir / n, shallow=False):
                     same = n
-            if same is None and digest in sha1_registered:        # a copy under another name
-                same = sha1_registered[digest]
             if same is not None:
                 not_added.append({"image": str(p), "reason": f"already in the model as {same}", "skipped": True})
                 continue
@@ -334,6 +364,7 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
                 m = read_photo_meta(p.absolute())
             except FormatError as e:
                 not_added.append({"image": str(p), "reason": str(e).split(": ", 1)[-1]})
+                unreadable.add(str(p))
                 continue
             mask = sfm.mask_file(p, p.name, mask_dir)
             any_mask |= mask is not None
@@ -344,6 +375,11 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
                     not_added.append({"image": str(p), "reason": str(e)})
                     continue
             name = _unique_name(plain, taken | set(metas), batch)
+            if relink is not None and relink not in relinked:
+                relinked.append(relink)
+                logger.warning("%s: not the photo the model holds as %s (other bytes at its path, taken at another "
+                               "time: a re-used name?): added as %s; the model's images/%s now links to it",
+                               p, relink, name, relink)
             metas[name] = m
             given[real] = name
             given_sha1[digest] = name
@@ -362,7 +398,7 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
             dst.symlink_to(m.path.resolve())
         opts = extraction_options(report, seed=seed)
         db = pycolmap.Database.open(str(db_path))
-        keys = model_device_keys(db, image_dir)
+        keys = model_device_keys(db, image_dir, known_sha1)
         cam_of = {n: _camera_for(m, db, keys) for n, m in metas.items()}
         db.close()
         # GPS pose priors in the frame the model's own are in; a model without any gets one origin
@@ -589,6 +625,9 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         # photos that failed to register before and are given again (by their bytes): counted
         # once, and their earlier entry gives way to this try's (under the name they have now)
         retried = {n for n, d in known_sha1.items() if n not in registered and d in given_sha1}
+        # an unreadable photo has no name in the model: known again by its path
+        before_unreg = {u.get("image") for u in report.get("unregistered", [])}
+        retried |= unreadable & before_unreg
         report["images_total"] = int(report.get("images_total", 0)) + n_images - len(retried)
         report["photo_sha1"] = {n: d for n, d in known_sha1.items() if n not in retried} | {
             n: d for d, n in given_sha1.items()}
@@ -599,7 +638,7 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
             {"image": a["image"], "reason": a["reason"]} for a in not_added if not a.get("skipped")]
         for key, has in (("photos_without_exif", lambda m: m.has_exif), ("photos_without_gps", lambda m: m.has_gps)):
             report[key] = [n for n in report.get(key, []) if n not in retried] + [n for n, m in metas.items() if not has(m)]
-        report["masked_photos"] = sorted(set(report.get("masked_photos", [])) | set(add_report["masked_photos"]))
+        report["masked_photos"] = sorted((set(report.get("masked_photos", [])) - retried) | set(add_report["masked_photos"]))
         if relinked:
             report["relinked_photos"] = sorted(set(report.get("relinked_photos", [])) | set(relinked))
         report.setdefault("additions", []).append({"batch": batch, "added": [a["image"] for a in added],

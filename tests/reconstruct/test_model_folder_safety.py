@@ -394,6 +394,14 @@ def test_a_new_photo_at_a_reused_path_is_added_not_taken_for_the_old_one(tmp_pat
         shutil.copy(FIX / n, card / f"DJI_{k + 1:04d}.JPG")
     m = tmp_path / "m"
     reconstruct(card, m, OPTS)
+    # a modelled photo edited in place (EXIF written by a photo manager): other bytes, the same
+    # capture time: still the model's own
+    import piexif
+    ex = piexif.load(str(card / "DJI_0005.JPG"))
+    ex["0th"][piexif.ImageIFD.Artist] = b"site manager"
+    piexif.insert(piexif.dump(ex), str(card / "DJI_0005.JPG"))
+    with pytest.raises(InputError, match=r"DJI_0005.JPG: already in the model as DJI_0005.JPG"):
+        add_photos(m, [card / "DJI_0005.JPG"])
     archive = tmp_path / "day1"
     card.rename(archive)
     card.mkdir()
@@ -405,15 +413,17 @@ def test_a_new_photo_at_a_reused_path_is_added_not_taken_for_the_old_one(tmp_pat
     assert r["relinked_photos"] == ["DJI_0001.JPG", "DJI_0002.JPG"]
     rep = json.loads((m / "report.json").read_text())
     assert rep["images_registered"] == 7 and rep["images_total"] == 7 and rep["relinked_photos"] == r["relinked_photos"]
-    # given again now, they are the model's own
-    with pytest.raises(InputError, match="DJI_0001.JPG: already in the model as added-"):
-        add_photos(m, [card / "DJI_0001.JPG"])
+    # given again now, they are the model's own (and nothing is taken for relinked again)
+    for _ in range(2):
+        with pytest.raises(InputError, match="DJI_0001.JPG: already in the model as added-"):
+            add_photos(m, [card / "DJI_0001.JPG", card / "DJI_0001.JPG"])
+    assert json.loads((m / "report.json").read_text())["relinked_photos"] == ["DJI_0001.JPG", "DJI_0002.JPG"]
 
 
 def test_a_photo_given_again_after_failing_is_counted_once(built, tmp_path):
-    """A photo that did not register, given again in a later batch: one unregistered entry (the
-    latest try's), counted once in images_total; the model's lists of photos without EXIF or GPS
-    cover the added photos too."""
+    """A photo that did not register (or could not be read), given again in a later batch: one
+    unregistered entry (the latest try's), counted once in images_total; the model's lists of
+    photos without EXIF or GPS cover the added photos too."""
     import piexif
 
     m = _copy_model(built, tmp_path / "m")
@@ -421,16 +431,19 @@ def test_a_photo_given_again_after_failing_is_counted_once(built, tmp_path):
     shutil.copy(Path(FIX).parent / "aruco" / "singlemarkersoriginal.jpg", elsewhere)
     bare = tmp_path / "11_bare.jpg"
     piexif.remove(str(FIX / "11.jpg"), str(bare))
-    r1 = add_photos(m, [elsewhere, bare]).report
-    assert [a["image"] for a in r1["added"]] == ["11_bare.jpg"] and [a["image"] for a in r1["not_added"]] == ["markers.jpg"]
+    broken = tmp_path / "broken.jpg"
+    broken.write_bytes((FIX / "10.jpg").read_bytes()[:3000])
+    r1 = add_photos(m, [elsewhere, bare, broken]).report
+    assert [a["image"] for a in r1["added"]] == ["11_bare.jpg"]
+    assert sorted(a["image"] for a in r1["not_added"]) == sorted(["markers.jpg", str(broken)])
     rep = json.loads((m / "report.json").read_text())
-    assert rep["images_total"] == 8 and [u["image"] for u in rep["unregistered"]] == ["markers.jpg"]
+    assert rep["images_total"] == 9 and sorted(u["image"] for u in rep["unregistered"]) == sorted(["markers.jpg", str(broken)])
     assert "11_bare.jpg" in rep["photos_without_exif"] and "11_bare.jpg" in rep["photos_without_gps"]
-    r2 = add_photos(m, [elsewhere, FIX / "12.jpg"]).report
+    r2 = add_photos(m, [elsewhere, FIX / "12.jpg", broken]).report
     assert [a["image"] for a in r2["added"]] == ["12.jpg"]
-    again = r2["not_added"][0]["image"]
+    again = next(a["image"] for a in r2["not_added"] if a["image"].endswith("markers.jpg"))
     assert again.startswith("added-") and again.endswith("/markers.jpg")
     rep = json.loads((m / "report.json").read_text())
-    assert rep["images_total"] == 9 and [u["image"] for u in rep["unregistered"]] == [again]
+    assert rep["images_total"] == 10 and sorted(u["image"] for u in rep["unregistered"]) == sorted([again, str(broken)])
     assert rep["photos_without_gps"] == ["11_bare.jpg"] and rep["photos_without_exif"] == ["11_bare.jpg"]
     assert sorted(rep["photo_sha1"].values()).count(rep["photo_sha1"][again]) == 1

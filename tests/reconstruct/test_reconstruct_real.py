@@ -721,3 +721,20 @@ def test_a_folded_model_is_mapped_again_with_focals_refined(tmp_path, monkeypatc
     assert [a.get("refine_focal", False) for a in r["mapping_attempts"]][-1] is True
     assert not any("come out upside down" in n for n in r["georegistration"]["notes"])
     assert r["images_registered"] == 6
+
+
+def test_a_camera_of_the_same_device_wins_over_one_only_alike():
+    """_camera_for: the camera known to be of the photo's device is taken even where another,
+    whose photos can no longer be read, would pass the size-and-focal rule first."""
+    from types import SimpleNamespace
+
+    from sitelens.io.exif import read_photo_meta
+    from sitelens.reconstruct.extend import _camera_for
+    from sitelens.reconstruct.sfm import device_key
+    meta = read_photo_meta(FIX / "11.jpg")
+    cam = lambda i: SimpleNamespace(camera_id=i, width=meta.width, height=meta.height, has_prior_focal_length=True,
+                                    params=[meta.focal_px * 1.05, 320, 240, 0])
+    db = SimpleNamespace(read_all_cameras=lambda: [cam(1), cam(2)])
+    assert _camera_for(meta, db, {1: None, 2: device_key(meta)}) == 2
+    assert _camera_for(meta, db, {1: None, 2: ("Other", "cam", 640, 480, 500.0, "exif_35mm")}) == 1
+    assert _camera_for(meta, db, {1: ("Other", "cam", 640, 480, 500.0, "exif_35mm")} | {2: ("x",)}) is None
