@@ -17,6 +17,7 @@ the run succeeds):
 """
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import json
@@ -209,13 +210,16 @@ def _write_mesh(path: Path, meshes: list[IfcElement], colours: np.ndarray) -> li
 
 
 def run_progress(model_dir: Path, ifc_path: Path, *, out_dir: Path | None = None, **kw) -> ProgressResult:
-    """``_run_progress`` (see there) holding the model folder's lock and the output folder's: an
-    ``add-photos`` into the model meanwhile would swap the model (and its progress/) from under
-    it, and two runs into one output folder would each swap in their own."""
+    """``_run_progress`` (see there) holding the output folder's lock (two runs into one folder
+    would each swap in their own) and, when it lies inside the model (the default
+    MODEL/progress), the model folder's: an ``add-photos`` meanwhile would swap the model, and
+    the progress/ in it, from under it. Elsewhere the model is only read (read-only media, and
+    several plans against one model at once, are fine)."""
     model_dir = Path(model_dir)
     out = Path(out_dir) if out_dir is not None else model_dir / "progress"
     check_out_dir(out, lambda d: (d / "progress.json").is_file(), "sitelens progress")
-    with folder_lock(model_dir), folder_lock(out):
+    inside = model_dir.resolve() in out.resolve().parents
+    with folder_lock(model_dir) if inside else contextlib.nullcontext(), folder_lock(out):
         return _run_progress(model_dir, ifc_path, out_dir=out, **kw)
 
 

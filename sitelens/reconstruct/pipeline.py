@@ -130,8 +130,9 @@ def check_replaceable_model(model_dir: Path, inputs: dict[str, Path | None], *, 
         if path is not None and (Path(path).resolve() == real or real in Path(path).resolve().parents):
             raise InputError(f"{flag} {path}: lies inside the model folder {model_dir}, which the new model "
                              "replaces: move it out first")
-    foreign = sorted(e.name for e in model_dir.iterdir()
-                     if e.name not in MODEL_ENTRIES and not is_os_litter(e.name))
+    foreign = sorted(e.name for e in model_dir.iterdir()          # .progress.*: a progress run's lock
+                     if e.name not in MODEL_ENTRIES and not is_os_litter(e.name)   # or temp folder
+                     and not e.name.startswith(".progress."))
     if foreign:
         shown = ", ".join(foreign[:4]) + (f" and {len(foreign) - 4} more" if len(foreign) > 4 else "")
         raise InputError(f"{model_dir}: holds {shown}, which sitelens did not write and the new model would "

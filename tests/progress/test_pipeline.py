@@ -204,19 +204,31 @@ def test_a_plan_in_national_grid_coordinates_reads_the_same(site, tmp_path, monk
 
 
 def test_progress_holds_the_model_folder_while_it_runs(site, tmp_path):
-    """An add-photos into the model (which swaps the whole folder) and a progress run must not
-    overlap: while one holds the model folder, the other is refused at once, naming it."""
+    """An add-photos into the model (which swaps the whole folder, MODEL/progress in it) and a
+    progress run into MODEL/progress must not overlap: while one holds the model folder, the
+    other is refused at once, naming it. A progress run into a folder elsewhere only reads the
+    model; two runs into one output folder refuse each other."""
+    import shutil
+
     from sitelens.errors import InputError
     from sitelens.outdir import folder_lock
     from sitelens.progress import pipeline as pp
+    from sitelens.reconstruct.pipeline import check_replaceable_model
 
-    with folder_lock(site["model"]):
-        with pytest.raises(InputError, match="another sitelens run is writing this folder now"):
-            pp.run_progress(site["model"], site["plan"], out_dir=tmp_path / "p", overlays=0)
-    assert not (tmp_path / "p").exists()
+    m = tmp_path / "model"
+    shutil.copytree(site["model"], m, symlinks=True)
+    with folder_lock(m):
+        with pytest.raises(InputError, match="model: another sitelens run is writing this folder now"):
+            pp.run_progress(m, site["plan"], overlays=0)
+        assert not (m / "progress").exists()
+        r = pp.run_progress(m, site["plan"], out_dir=tmp_path / "p", overlays=0)     # elsewhere: read only
+        assert (tmp_path / "p" / "progress.json").is_file() and r.report["elements"]
     with folder_lock(tmp_path / "q"):
         with pytest.raises(InputError, match=r"q: another sitelens run"):
-            pp.run_progress(site["model"], site["plan"], out_dir=tmp_path / "q", overlays=0)
-    r = pp.run_progress(site["model"], site["plan"], out_dir=tmp_path / "p", overlays=0)
-    assert (tmp_path / "p" / "progress.json").is_file() and r.report["elements"]
-    assert not list(site["model"].parent.glob(".*.lock")) and not list(tmp_path.glob(".*.lock"))
+            pp.run_progress(m, site["plan"], out_dir=tmp_path / "q", overlays=0)
+    pp.run_progress(m, site["plan"], overlays=0)
+    assert (m / "progress" / "progress.json").is_file()
+    assert not list(tmp_path.glob(".*.lock")) and not list(m.glob(".*.lock"))
+    # a progress run killed (SIGKILL) leaves its lock in the model: not the user's, so no bar
+    (m / ".progress.lock").write_text("")
+    check_replaceable_model(m, {}, warn=False)
