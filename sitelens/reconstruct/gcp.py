@@ -224,25 +224,37 @@ def with_folder_spelling(gcp: GcpSet, files: list[str]) -> GcpSet:
     return dataclasses.replace(gcp, points=pts)
 
 
-def resolve_photos(gcp: GcpSet, files: list[str]) -> GcpSet:
+def resolve_photos(gcp: GcpSet, files: list[str], unreadable: dict[str, str] | None = None) -> GcpSet:
     """The control points' photo names → the folder's files (paths relative to PHOTOS_DIR): the
     same name, else the one file of that name in a subfolder. Observations of photos the folder
     does not hold are dropped with a warning and listed in ``skipped_photos``, as ODM and OpenSfM
     do: one survey file serves a whole project, each day's photos a part of it (gcp.json and
-    ODM's gcp_list.txt alike)."""
-    by_base: dict[str, list[str]] = {}
-    for f in files:
-        by_base.setdefault(f.rsplit("/", 1)[-1], []).append(f)
+    ODM's gcp_list.txt alike). InputError for a name that is a photo of the folder that cannot be
+    read (unreadable: relative path → why), found the same way, and for a file name that several
+    subfolders hold (which one is meant cannot be told)."""
+    def by_base(names) -> dict[str, list[str]]:
+        out: dict[str, list[str]] = {}
+        for f in names:
+            out.setdefault(f.rsplit("/", 1)[-1], []).append(f)
+        return out
+    unreadable = unreadable or {}
+    readable, broken = by_base(files), by_base(unreadable)
     known, dropped, pts = set(files), [], []
     for p in gcp.points:
         obs = []
         for name, uv in p.observations:
-            same_name = by_base.get(name, [])
-            hit = name if name in known else (same_name[0] if len(same_name) == 1 else None)
-            if hit is None:
-                dropped.append(name)
-            else:
-                obs.append((hit, uv))
+            same_name = readable.get(name, [])
+            if name in known or len(same_name) == 1:
+                obs.append((name if name in known else same_name[0], uv))
+                continue
+            if len(same_name) > 1:
+                raise InputError(f"{gcp.path}: point {p.name!r} names photo {name!r}, which the folder holds "
+                                 f"{len(same_name)} times ({', '.join(sorted(same_name)[:3])}): give its path")
+            bad = name if name in unreadable else (broken[name][0] if len(broken.get(name, [])) == 1 else None)
+            if bad is not None:
+                raise InputError(f"{gcp.path}: point {p.name!r} names photo {name!r}, which cannot be read "
+                                 f"({unreadable[bad]})")
+            dropped.append(name)
         pts.append(dataclasses.replace(p, observations=tuple(obs)))
     if dropped:
         names = sorted(set(dropped))
@@ -347,24 +359,16 @@ def with_image_names(gcp: GcpSet, name_of_file: dict[str, str]) -> GcpSet:
     return dataclasses.replace(gcp, points=pts)
 
 
-def check_unreadable(gcp: GcpSet, unreadable: dict[str, str]) -> None:
-    """InputError when a control point names a photo of the folder that cannot be read
-    (unreadable: name → why): that photo was meant to be used, so it is not skipped."""
-    for p in gcp.points:
-        for name, _ in p.observations:
-            if name in unreadable:
-                raise InputError(f"{gcp.path}: point {p.name!r} names photo {name!r}, which cannot be read "
-                                 f"({unreadable[name]})")
-
-
 def check_images(gcp: GcpSet, known_images: set[str], unreadable: dict[str, str] | None = None,
                  sizes: dict[str, tuple[int, int]] | None = None) -> None:
     """InputError when a control point names a photo that is not in the set (unreadable: name →
     why, for photos of the folder that could not be read) or, given the photos' sizes (name →
     (width, height) px), an observation that falls outside its photo."""
-    check_unreadable(gcp, unreadable or {})
     for p in gcp.points:
         for name, (u, v) in p.observations:
+            if name in (unreadable or {}):
+                raise InputError(f"{gcp.path}: point {p.name!r} names photo {name!r}, which cannot be read "
+                                 f"({unreadable[name]})")
             if name not in known_images:
                 raise InputError(f"{gcp.path}: point {p.name!r} names photo {name!r}, which is not among the photos")
             if sizes and name in sizes and not (0 <= u <= sizes[name][0] and 0 <= v <= sizes[name][1]):

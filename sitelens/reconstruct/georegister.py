@@ -260,6 +260,9 @@ def _upright_cost(T: np.ndarray, src: np.ndarray, dst: np.ndarray, x_axes: np.nd
     return float(np.where(r <= k, r**2, 2 * k * r - k**2).sum())
 
 
+#: how the fit's note begins when no registered photo's GPS fix has an altitude
+NO_ALTITUDE_NOTE = "no GPS fix has an altitude"
+
 #: fits at most, each taking the heights of fixes without altitude from the one before
 MISSING_ALTITUDE_ROUNDS = 50
 
@@ -280,8 +283,11 @@ def _with_gravity(T: np.ndarray, inl: np.ndarray, src: np.ndarray, dst: np.ndarr
 
     GPS fixes along a street barely fix the rotation about it: the 7-DOF fit can come out
     turned, even upside down, where the photos' horizons cannot be level. The levelled 4-DOF
-    fit (cameras' mean up → ENU up) is then tried as a second start; the refined fit that
-    keeps more photos upright and more GPS fixes within threshold wins (the 7-DOF one on a tie).
+    fit (cameras' mean up → ENU up) is then tried as a second start. A refined fit that leaves
+    the cameras' mean up over 120° from the zenith is set aside when another does not (the
+    horizon prior holds an upside-down horizon as level as an upright one); of the rest, the
+    one that keeps more photos upright and more GPS fixes within threshold wins, and between
+    those that tie, the one with the lower cost under common weights.
     Without an upright cue, a 7-DOF fit that leaves the cameras' mean up pointing down is
     replaced by the levelled fit. Returns (T, inliers, method) and appends to notes.
     """
@@ -349,7 +355,7 @@ def align_similarity(points_model: np.ndarray, points_enu: np.ndarray, *, thresh
     R_cam_from_world for a photo stored upright; ``cameras_horizon_model``), one per point,
     when the points are camera centres: the fit is then refined with the horizon prior
     of upright photos (``refine_upright``), which pins the model's tilt far better than noisy
-    GPS heights can.
+    GPS heights can; a refined fit with the cameras upside down gives way (``_with_gravity``).
     """
     src = np.asarray(points_model, dtype=float)
     dst = np.asarray(points_enu, dtype=float)
@@ -530,11 +536,12 @@ def register_to_gps(rec: pycolmap.Reconstruction, fixes: dict[str, tuple[float, 
             enu[no_alt, 2] = z
             a = align_similarity(centres, enu, threshold_m=threshold_m, up_model=up, x_axes_model=horizon, seed=seed)
         enu[no_alt, 2] = a.apply(centres[no_alt])[:, 2]      # their residuals: horizontal
-        a = replace(a, residuals_m=_residuals(a.enu_from_model, centres, enu))
+        res_now = _residuals(a.enu_from_model, centres, enu)
+        a = replace(a, residuals_m=res_now, inliers=res_now < threshold_m)
         a = replace(a, notes=a.notes + (f"{int(no_alt.sum())} GPS fixes without altitude: held horizontally only",))
     elif no_alt.all():
-        a = replace(a, notes=a.notes + ("no GPS fix has an altitude: heights are relative (the cameras at 0 m "
-                                        "on average), not above sea level",))
+        a = replace(a, notes=a.notes + (NO_ALTITUDE_NOTE + ": heights are relative (the cameras at 0 m on "
+                                        "average), not above sea level",))
     if a.inliers.sum() < min_pairs:
         return none_registration(f"GPS alignment found only {int(a.inliers.sum())} consistent photos "
                                  f"within {threshold_m} m")

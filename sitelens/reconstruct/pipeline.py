@@ -36,9 +36,9 @@ from sitelens.jsonio import read_json
 from sitelens.outdir import check_free_space, check_out_dir, is_os_litter, replace_dir, work_dir, writes_folder
 from sitelens.reconstruct import export, sfm
 from sitelens.reconstruct.gcp import (GcpSet, adjust_to_gcps, check_enough_seen, check_images, check_near_photos,
-                                     check_point_residuals, check_unreadable, load_gcp, register_to_gcp, resolve_photos,
+                                     check_point_residuals, load_gcp, register_to_gcp, resolve_photos,
                                      with_folder_spelling, with_image_names)
-from sitelens.reconstruct.georegister import GeoRegistration, none_registration, register_to_gps
+from sitelens.reconstruct.georegister import NO_ALTITUDE_NOTE, GeoRegistration, none_registration, register_to_gps
 
 logger = logging.getLogger(__name__)
 
@@ -405,10 +405,10 @@ def write_model(work: Path, rec: pycolmap.Reconstruction, scan: sfm.PhotoScan, g
     export.write_ply(work / "points.ply", xyz, rgb)
     if geo.method != "none":
         survey = gcp.survey_srs if gcp is not None and geo.method == "gcp" else None
-        any_alt = any(m.alt_m is not None for m in scan.photos if m.has_gps)
+        relative = geo.alignment is not None and any(n.startswith(NO_ALTITUDE_NOTE) for n in geo.alignment.notes)
         report["las_crs"] = export.write_las(work / "points.las", xyz, rgb, geo.origin,
                                              export.GCP_HEIGHT if geo.method == "gcp" else
-                                             export.GPS_HEIGHT if any_alt else export.RELATIVE_HEIGHT,
+                                             export.RELATIVE_HEIGHT if relative else export.GPS_HEIGHT,
                                              export.las_crs_for(geo.origin, survey))
     metas = dict(zip(scan.names, scan.photos))
     frame = "enu" if geo.method != "none" else "sfm"
@@ -506,8 +506,7 @@ def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm
         gcp = None
         if gcp_path is not None:   # checked before the long stages
             gcp = with_folder_spelling(load_gcp(gcp_path), list(scan.files))
-            check_unreadable(gcp, dict(scan.rejected))
-            gcp = resolve_photos(gcp, list(scan.files))          # photos of other days: skipped
+            gcp = resolve_photos(gcp, list(scan.files), dict(scan.rejected))   # photos of other days: skipped
             check_near_photos(gcp, {f: (m.lat_deg, m.lon_deg) for f, m in zip(scan.files, scan.photos) if m.has_gps})
             check_images(gcp, set(scan.name_of_file), None,
                          {f: (m.width, m.height) for f, m in zip(scan.files, scan.photos)})
@@ -556,7 +555,7 @@ def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm
 
         stages.start("georegister")
         geo = _georegister(rec, scan, gcp, gps_threshold_m)
-        if geo.upside_down is not None and not refine:
+        if geo.upside_down is not None and options.refine_focal is None and not refine:
             # a folded model: most level-looking photos upside down after the GPS fit (8 Lund
             # photos, half of them zoomed, with their focals held). Mapped again with every focal
             # refined, as COLMAP does by default, and kept if it is not folded and registers as

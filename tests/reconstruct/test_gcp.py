@@ -168,8 +168,12 @@ def test_odm_gcp_list_photos_resolve_as_odm_does(tmp_path):
     g = resolve_photos(load_gcp(txt), ["day1/IMG_1.jpg", "IMG_2.jpg", "day2/IMG_3.jpg"])
     assert [(p.name, p.observations) for p in g.points] == [
         ("CP#1", (("day1/IMG_1.jpg", (10.5, 20.5)),)), ("CP#2", (("IMG_2.jpg", (5.5, 6.5)),))]
-    same = resolve_photos(load_gcp(txt), ["day1/IMG_1.jpg", "day2/IMG_1.jpg", "IMG_2.jpg"])
-    assert same.points[0].observations == ()              # two photos of that name: which one is unknown
+    with pytest.raises(InputError, match=r"names photo 'IMG_1.jpg', which the folder holds 2 times "
+                                         r"\(day1/IMG_1.jpg, day2/IMG_1.jpg\): give its path"):
+        resolve_photos(load_gcp(txt), ["day1/IMG_1.jpg", "day2/IMG_1.jpg", "IMG_2.jpg"])
+    # a photo of the folder that cannot be read, named by its file name: said, not skipped
+    with pytest.raises(InputError, match=r"names photo 'IMG_1.jpg', which cannot be read \(truncated\)"):
+        resolve_photos(load_gcp(txt), ["IMG_2.jpg"], {"day1/IMG_1.jpg": "truncated"})
 
 
 def test_a_gcp_list_of_photos_not_in_the_folder_is_refused_before_sfm(tmp_path):
