@@ -112,7 +112,8 @@ def retrieval_neighbours(db_path: Path, new_ids: list[int], reg_ids: list[int], 
         pad[r, len(pool[i]):] = True
     dd = np.where(pad, np.inf, (D ** 2).sum(-1))
     rank = {i: r for r, i in enumerate(reg_ids)}
-    rest = [i for i in reg_ids if i not in set(order)]
+    kept = set(order)
+    rest = [i for i in reg_ids if i not in kept]
     out = {}
     for q, Q in queries.items():
         votes = np.zeros(len(order))
