@@ -216,7 +216,7 @@ def test_progress_holds_the_model_folder_while_it_runs(site, tmp_path):
     from sitelens.reconstruct.pipeline import check_replaceable_model
 
     m = tmp_path / "model"
-    shutil.copytree(site["model"], m, symlinks=True)
+    shutil.copytree(site["model"], m, symlinks=True, ignore=shutil.ignore_patterns("progress"))
     with folder_lock(m):
         with pytest.raises(InputError, match="model: another sitelens run is writing this folder now"):
             pp.run_progress(m, site["plan"], overlays=0)
