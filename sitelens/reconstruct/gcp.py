@@ -57,11 +57,10 @@ import numpy as np
 import pycolmap
 
 from sitelens.errors import FormatError, InputError
-from sitelens.io.exif import visual_up_camera
 from sitelens.jsonio import read_json
 from sitelens.reconstruct import sfm
 from sitelens.reconstruct.georegister import (EnuOrigin, GeoRegistration, align_similarity, none_registration,
-                                              origin_from_fixes)
+                                              origin_from_fixes, upside_down_photos)
 
 logger = logging.getLogger(__name__)
 
@@ -417,17 +416,16 @@ def triangulate(rec: pycolmap.Reconstruction, point: ControlPoint, max_angle_err
 
 def upside_down(rec: pycolmap.Reconstruction, enu_from_model_rotation: np.ndarray,
                 orientations: dict[str, int] | None = None) -> bool:
-    """Whether a rotation into ENU (z up) turns the model over: on average its photos would
-    have their tops towards the ground (mean of top · up below −0.3). Photos taken level or
-    obliquely have their tops up; nadir and zenith photos (a drone survey, a soffit inspection)
-    have them level and are never judged so. A mirrored survey whose points lie at one height
-    (east and north swapped) can fit a similarity only by flipping the model over. A photo's top
-    is as shown (``visual_up_camera`` of its EXIF Orientation in ``orientations``, 1 if absent)."""
-    R = np.asarray(enu_from_model_rotation)
-    o = orientations or {}
-    tops = [(R @ rec.images[i].cam_from_world().rotation.matrix().T
-             @ np.asarray(visual_up_camera(o.get(rec.images[i].name, 1)), float))[2] for i in rec.reg_image_ids()]
-    return bool(tops) and float(np.mean(tops)) < -0.3
+    """Whether a rotation into ENU (z up) turns the model over: most of its photos would have
+    their tops towards the ground (``georegister.upside_down_photos``; nadir and zenith photos,
+    a drone survey or a soffit inspection, are not judged). A mirrored survey whose points lie
+    at one height (east and north swapped) can fit a similarity only by flipping the model over.
+    orientations: image name → EXIF Orientation (1 if absent), for which way each photo's top is."""
+    T = np.eye(4)
+    T[:3, :3] = enu_from_model_rotation
+    ids = sorted(rec.reg_image_ids())
+    return upside_down_photos(T, [rec.images[i].cam_from_world().rotation.matrix() for i in ids],
+                              [(orientations or {}).get(rec.images[i].name, 1) for i in ids], min_photos=1) is not None
 
 
 def register_to_gcp(rec: pycolmap.Reconstruction, gcp: GcpSet, *, threshold_m: float = 0.5,

@@ -260,14 +260,14 @@ def _upright_cost(T: np.ndarray, src: np.ndarray, dst: np.ndarray, x_axes: np.nd
     return float(np.where(r <= k, r**2, 2 * k * r - k**2).sum())
 
 
-#: how the fit's note begins when no registered photo's GPS fix has an altitude
-NO_ALTITUDE_NOTE = "no GPS fix has an altitude"
-
 #: fits at most, each taking the heights of fixes without altitude from the one before
 MISSING_ALTITUDE_ROUNDS = 50
 
 #: the up component (ENU) below which the cameras' mean up counts as upside down (120° from the zenith)
 UPSIDE_DOWN_Z = -0.5
+
+#: the up component (ENU) below which a photo's top counts as towards the ground (107° from the zenith)
+TOP_DOWN_Z = -0.3
 
 
 def _mean_up_z(T: np.ndarray, up_model: np.ndarray) -> float:
@@ -411,20 +411,29 @@ def cameras_horizon_model(cam_from_world_rotations: list[np.ndarray], orientatio
 
 
 def upside_down_photos(enu_from_model: np.ndarray, cam_from_world_rotations: list[np.ndarray],
-                       orientations: list[int] | None = None, max_view_z: float = 0.8) -> tuple[int, int] | None:
-    """(upside down, considered) when more than half of the photos that look roughly level
-    (viewing direction's ENU up component within ±max_view_z: not nadir drone photos, whose
-    'up' lies in the horizontal) have their up (as shown) over 120° from the zenith, else None.
-    Hand-held photos are taken the right way up: most of them upside down means a broken model."""
+                       orientations: list[int] | None = None, max_view_z: float = 0.9,
+                       min_photos: int = 3) -> tuple[int, int] | None:
+    """(upside down, considered) when more than half of the photos that do not look straight
+    down or up (viewing direction's ENU up component within ±max_view_z: not nadir drone photos
+    or soffit shots, whose top lies in the horizontal) have their top (as shown, by their EXIF
+    Orientation) towards the ground (up component below ``TOP_DOWN_Z``), else None. Photos are
+    taken the right way up: most of them upside down means a model folded in mapping, or one
+    turned over by its alignment (a mirrored survey, swapped axes)."""
     R = enu_from_model[:3, :3] / np.cbrt(np.linalg.det(enu_from_model[:3, :3]))
     o = orientations or [1] * len(cam_from_world_rotations)
     up_z = np.array([(R @ Rc.T @ np.asarray(visual_up_camera(k), float))[2] for Rc, k in zip(cam_from_world_rotations, o)])
     view_z = np.array([(R @ Rc.T @ np.array([0.0, 0.0, 1.0]))[2] for Rc in cam_from_world_rotations])
     level = np.abs(view_z) < max_view_z
-    n_down = int((level & (up_z < UPSIDE_DOWN_Z)).sum())
-    if level.sum() >= 3 and n_down > level.sum() / 2:
+    n_down = int((level & (up_z < TOP_DOWN_Z)).sum())
+    if level.sum() >= min_photos and n_down > level.sum() / 2:
         return n_down, int(level.sum())
     return None
+
+
+def folded_note(down: tuple[int, int]) -> str:
+    """The georegistration note (and warning) for ``upside_down_photos``' finding."""
+    return (f"{down[0]} of the {down[1]} photos not looking straight down or up come out upside down after the "
+            "GPS fit: the model may be folded or mirrored (look at it in the viewer; another --seed may map it right)")
 
 
 @dataclass(frozen=True)
@@ -449,7 +458,8 @@ class GeoRegistration:
     fixes_enu: dict[str, np.ndarray] = field(default_factory=dict)   # name → (3,) ENU of its GPS fix
     not_used: dict[str, str] = field(default_factory=dict)           # control point → why it is not in the fit
     threshold_m: float | None = None              # the GPS fit's RANSAC inlier distance (m)
-    upside_down: tuple[int, int] | None = None    # (upside down, level-looking) photos when most are: folded
+    upside_down: tuple[int, int] | None = None    # (upside down, considered) photos when most are: folded
+    heights_relative: bool = False                # no GPS fix had an altitude: no vertical datum
 
     def to_dict(self) -> dict:
         a = self.alignment
@@ -540,17 +550,15 @@ def register_to_gps(rec: pycolmap.Reconstruction, fixes: dict[str, tuple[float, 
         a = replace(a, residuals_m=res_now, inliers=res_now < threshold_m)
         a = replace(a, notes=a.notes + (f"{int(no_alt.sum())} GPS fixes without altitude: held horizontally only",))
     elif no_alt.all():
-        a = replace(a, notes=a.notes + (NO_ALTITUDE_NOTE + ": heights are relative (the cameras at 0 m on "
+        a = replace(a, notes=a.notes + ("no GPS fix has an altitude: heights are relative (the cameras at 0 m on "
                                         "average), not above sea level",))
     if a.inliers.sum() < min_pairs:
         return none_registration(f"GPS alignment found only {int(a.inliers.sum())} consistent photos "
                                  f"within {threshold_m} m")
     down = upside_down_photos(a.enu_from_model, rots, turns)
     if down is not None:
-        a = replace(a, notes=a.notes + (f"{down[0]} of the {down[1]} photos looking roughly level come out upside "
-                                        "down after the GPS fit: the model may be folded or mirrored (look at it "
-                                        "in the viewer; another --seed may map it right)",))
+        a = replace(a, notes=a.notes + (folded_note(down),))
     res = {n: float(r) for n, r in zip(have, a.residuals_m)}
     outliers += [n for n, i in zip(have, a.inliers) if not i]
     return GeoRegistration("gps", origin, a, res, tuple(outliers), fixes_enu=dict(zip(have, enu)), upside_down=down,
-                           gps_noise_hint_m=gps_sigma_m, threshold_m=threshold_m)
+                           heights_relative=bool(no_alt.all()), gps_noise_hint_m=gps_sigma_m, threshold_m=threshold_m)

@@ -38,7 +38,7 @@ from sitelens.reconstruct import export, sfm
 from sitelens.reconstruct.gcp import (GcpSet, adjust_to_gcps, check_enough_seen, check_images, check_near_photos,
                                      check_point_residuals, load_gcp, register_to_gcp, resolve_photos,
                                      with_folder_spelling, with_image_names)
-from sitelens.reconstruct.georegister import NO_ALTITUDE_NOTE, GeoRegistration, none_registration, register_to_gps
+from sitelens.reconstruct.georegister import GeoRegistration, folded_note, none_registration, register_to_gps
 
 logger = logging.getLogger(__name__)
 
@@ -405,10 +405,9 @@ def write_model(work: Path, rec: pycolmap.Reconstruction, scan: sfm.PhotoScan, g
     export.write_ply(work / "points.ply", xyz, rgb)
     if geo.method != "none":
         survey = gcp.survey_srs if gcp is not None and geo.method == "gcp" else None
-        relative = geo.alignment is not None and any(n.startswith(NO_ALTITUDE_NOTE) for n in geo.alignment.notes)
         report["las_crs"] = export.write_las(work / "points.las", xyz, rgb, geo.origin,
                                              export.GCP_HEIGHT if geo.method == "gcp" else
-                                             export.RELATIVE_HEIGHT if relative else export.GPS_HEIGHT,
+                                             export.RELATIVE_HEIGHT if geo.heights_relative else export.GPS_HEIGHT,
                                              export.las_crs_for(geo.origin, survey))
     metas = dict(zip(scan.names, scan.photos))
     frame = "enu" if geo.method != "none" else "sfm"
@@ -556,12 +555,12 @@ def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm
         stages.start("georegister")
         geo = _georegister(rec, scan, gcp, gps_threshold_m)
         if geo.upside_down is not None and options.refine_focal is None and not refine:
-            # a folded model: most level-looking photos upside down after the GPS fit (8 Lund
+            # a folded model: most photos upside down after the GPS fit (8 Lund
             # photos, half of them zoomed, with their focals held). Mapped again with every focal
             # refined, as COLMAP does by default, and kept if it is not folded and registers as
             # many (this mapping's seconds count to this stage)
-            logger.warning("%d of %d level-looking photos came out upside down: mapping again with the focal "
-                           "lengths refined", *geo.upside_down)
+            logger.warning("%d of %d photos came out upside down: mapping again with the focal lengths refined",
+                           *geo.upside_down)
             again, tries, reg = _map_with_retries(work, db, image_dir, names, guessed, options, True, gps_prior)
             attempts += [dict(a, refine_focal=True) for a in tries]
             r2 = again.reconstruction
@@ -570,7 +569,7 @@ def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm
                 if geo2.upside_down is None:
                     outcome, rec, geo, refine, best_reg = again, r2, geo2, True, reg
         if geo.upside_down is not None:
-            logger.warning("%s", next(n for n in geo.alignment.notes if "come out upside down" in n))
+            logger.warning("%s", folded_note(geo.upside_down))
         stages.done()
 
         stages.start("verify")

@@ -701,7 +701,7 @@ def test_photos_without_any_gps_altitude_give_a_las_of_relative_heights(tmp_path
 
 
 def test_a_folded_model_is_mapped_again_with_focals_refined(tmp_path, monkeypatch):
-    """When most level-looking photos come out upside down after the GPS fit (a folded model:
+    """When most photos come out upside down after the GPS fit (a folded model:
     8 Lund photos, half zoomed, mapped so with their focals held), the photos are mapped again
     with the focals refined and that model is kept when it is not folded. The fold is simulated
     here on the first fit (mapping itself is not repeatable enough to fold on cue)."""
