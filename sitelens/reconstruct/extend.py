@@ -139,14 +139,14 @@ def _unique_name(name: str, taken: set[str], batch: str) -> str:
     return out
 
 
-def _capture_times(model_dir: Path) -> dict[str, str | None]:
-    """Each photo's capture time as the model's cameras.json gives it ({} when it cannot be read)."""
+def _camera_list(model_dir: Path) -> dict[str, dict] | None:
+    """The model's cameras.json entries by image name; None when it is missing or unreadable."""
     try:
         doc = read_json(model_dir / "cameras.json", "camera list")
     except FormatError:
-        return {}
+        return None
     images = doc.get("images") if isinstance(doc, dict) else None
-    return {e["image"]: e.get("capture_time") for e in images or [] if isinstance(e, dict) and "image" in e}
+    return {e["image"]: e for e in images or [] if isinstance(e, dict) and "image" in e}
 
 
 def _taken_at_another_time(path: Path, modelled: str | None) -> bool:
@@ -309,7 +309,8 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
                     pass
         sha1_registered = {d: n for n, d in known_sha1.items() if n in registered}
         relinked: list[str] = []             # model photos whose linked path now holds another photo
-        shot_at = _capture_times(model_dir)   # model photo → capture time (cameras.json)
+        listed = _camera_list(model_dir)      # cameras.json: each model photo's entry
+        shot_at = {n: e.get("capture_time") for n, e in (listed or {}).items()}
         n_images = 0                          # image files considered (not missing, not duplicates)
         unreadable: set[str] = set()          # of those, the ones that could not be read (their paths)
         any_mask = False                      # a mask found for some photo (readable or not)
@@ -569,13 +570,9 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
                 export.las_crs_for(origin, (report.get("las_crs") or {}).get("srs")))
         # old photos keep their entries' file, date, GPS and thumbnail (their files may have
         # moved since); photos of the first run registered only now are read again
-        try:
-            doc = read_json(work / "cameras.json", "camera list")
-        except FormatError:           # missing or unreadable: written anew, from the photos alone
+        if listed is None:           # missing or unreadable: written anew, from the photos alone
             logger.warning("%s/cameras.json: missing or unreadable; written anew", model_dir)
-            doc = {}
-        before = {e["image"]: e for e in (doc.get("images") if isinstance(doc, dict) else None) or []
-                  if isinstance(e, dict) and "image" in e}
+        before = listed or {}
         all_metas = {}
         for i in new_rec.reg_image_ids():
             nm = new_rec.images[i].name
