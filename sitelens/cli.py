@@ -6,6 +6,7 @@ A :class:`~sitelens.errors.SitelensError` becomes one line on stderr and exit co
 """
 from __future__ import annotations
 
+import _thread
 import argparse
 import importlib
 import logging
@@ -75,32 +76,75 @@ def main(argv: list[str] | None = None) -> int:
     # with -vv; GLOG_minloglevel set by the user wins
     os.environ.setdefault("GLOG_minloglevel", {0: "3", 1: "1"}.get(args.verbose, "0"))
     logging.basicConfig(level=level, stream=sys.stderr, format="%(levelname)s %(name)s: %(message)s")
+    hook_before = sys.unraisablehook
+    sys.unraisablehook = _redelivering_stops(hook_before)
     try:
         return int(args.func(args) or 0)
-    except SitelensError as e:
-        print(f"sitelens: error: {e}", file=sys.stderr)
-        return 2
-    except OSError as e:  # a file that cannot be read or written: name it, no traceback
-        where = e.filename or ""
-        print(f"sitelens: error: {where}{': ' if where else ''}{e.strerror or e}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, Terminated) as e:
+        return _stopped(e)
+    except Exception as e:
+        # Ctrl-C or SIGTERM while a module loads comes out wrapped: as ImportError from a compiled
+        # module (open3d), as RuntimeError ("Error calling __set_name__", Python 3.11) from a class
+        # being built (narwhals, under plotly)
+        why = _stop_within(e)
+        if why is not None:
+            _stopped_in_import.append(getattr(e, "name", None) or type(e).__name__)
+            return _stopped(why)
+        if isinstance(e, SitelensError):
+            print(f"sitelens: error: {e}", file=sys.stderr)
+            return 2
+        if isinstance(e, OSError):  # a file that cannot be read or written: name it, no traceback
+            where = e.filename or ""
+            print(f"sitelens: error: {where}{': ' if where else ''}{e.strerror or e}", file=sys.stderr)
+            return 2
+        raise
+    finally:
+        sys.unraisablehook = hook_before
+
+
+#: seconds after a lost Ctrl-C or SIGTERM before it is raised again (``_redelivering_stops``)
+REDELIVER_S = 0.01
+
+
+def _redelivering_stops(before):
+    """A ``sys.unraisablehook`` for while a command runs. A Ctrl-C or SIGTERM whose exception came
+    out inside a callback Python cannot raise from (a weakref callback during an import, a
+    ``__del__``) was printed as "Exception ignored in: …" and lost: the run went on. The signal is
+    raised again, from another thread a moment later (raised from the hook it would land in the
+    hook), so that its handler runs once more where Python can raise; anything else goes to
+    ``before``."""
+    def hook(unraisable) -> None:
+        stop = {Terminated: signal.SIGTERM, KeyboardInterrupt: signal.SIGINT}
+        for kind, signum in stop.items():
+            if isinstance(unraisable.exc_value, kind):
+                later = threading.Timer(REDELIVER_S, _thread.interrupt_main, (signum,))
+                later.daemon = True
+                later.start()
+                return
+        before(unraisable)
+    return hook
+
+
+def _stopped(why: BaseException) -> int:
+    """Say the run was stopped; the exit code of Ctrl-C (130) or SIGTERM (143)."""
+    if isinstance(why, KeyboardInterrupt):
         print("sitelens: interrupted", file=sys.stderr)
         return 130
-    except ImportError as e:   # Ctrl-C or SIGTERM while a compiled module loads (open3d) comes out as this
-        why = e.__cause__ or e.__context__
-        if isinstance(why, (KeyboardInterrupt, Terminated)):
-            _stopped_in_import.append(e.name or "?")
-        if isinstance(why, KeyboardInterrupt):
-            print("sitelens: interrupted", file=sys.stderr)
-            return 130
-        if isinstance(why, Terminated):
-            print("sitelens: terminated", file=sys.stderr)
-            return 143
-        raise
-    except Terminated:
-        print("sitelens: terminated", file=sys.stderr)
-        return 143
+    print("sitelens: terminated", file=sys.stderr)
+    return 143
+
+
+def _stop_within(error: BaseException) -> BaseException | None:
+    """The KeyboardInterrupt or Terminated that ``error`` was raised from (its ``__cause__`` or
+    ``__context__``, at any depth), or None."""
+    seen: set[int] = set()
+    e: BaseException | None = error
+    while e is not None and id(e) not in seen:
+        if isinstance(e, (KeyboardInterrupt, Terminated)):
+            return e
+        seen.add(id(e))
+        e = e.__cause__ or e.__context__
+    return None
 
 
 #: modules whose import a Ctrl-C or SIGTERM stopped, in this process (``run``)

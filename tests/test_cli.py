@@ -111,19 +111,29 @@ def test_sigterm_raises_terminated_within_and_puts_the_handler_back():
 
 @pytest.mark.parametrize("signal_name, code, said", [("KeyboardInterrupt", 130, "interrupted"),
                                                       ("Terminated", 143, "terminated")])
+@pytest.mark.parametrize("wrapped_as", ["ImportError", "RuntimeError"])
 def test_ctrl_c_or_sigterm_while_a_module_loads_ends_the_run_not_a_traceback(monkeypatch, capsys, signal_name,
-                                                                             code, said):
+                                                                             code, said, wrapped_as):
     """Ctrl-C in the first half second, while open3d loads, came out as ImportError
     ("initialization failed") and a traceback, exit 1; so does a SIGTERM there, now that the heavy
     imports load inside ``sigterm_raises`` (so that glog's handler, which dumps a stack, is
-    replaced at once)."""
+    replaced at once). A SIGTERM while a class is built at import (narwhals, loaded by plotly)
+    came out as Python 3.11's RuntimeError "Error calling __set_name__" and a traceback, exit 1
+    (CI, stop 17)."""
     import argparse
 
     import sitelens.cli as cli
     from sitelens.errors import Terminated
     raised = {"KeyboardInterrupt": KeyboardInterrupt, "Terminated": Terminated}[signal_name]
 
+    class Descriptor:
+        def __set_name__(self, owner, name):
+            raise raised
+
     def loading(args):
+        if wrapped_as == "RuntimeError":
+            class Frame:                      # Python wraps what __set_name__ raises
+                implementation = Descriptor()
         try:
             raise raised
         except raised:
@@ -133,6 +143,24 @@ def test_ctrl_c_or_sigterm_while_a_module_loads_ends_the_run_not_a_traceback(mon
     monkeypatch.setattr(cli, "build_parser", lambda: parser)
     assert cli.main([]) == code
     assert capsys.readouterr().err.strip() == f"sitelens: {said}"
+
+
+def test_an_error_that_is_no_stop_still_raises(monkeypatch):
+    """Only an exception raised from Ctrl-C or SIGTERM is taken as a stop; any other still shows."""
+    import argparse
+
+    import sitelens.cli as cli
+
+    def failing(args):
+        try:
+            raise ValueError("inner")
+        except ValueError:
+            raise RuntimeError("outer")
+    parser = argparse.ArgumentParser()
+    parser.set_defaults(func=failing, verbose=0)
+    monkeypatch.setattr(cli, "build_parser", lambda: parser)
+    with pytest.raises(RuntimeError, match="outer"):
+        cli.main([])
 
 
 def test_a_sigterm_soon_after_start_ends_without_a_stack_dump(tmp_path):
@@ -165,3 +193,39 @@ def test_a_negative_seed_is_an_argument_error_not_a_traceback(verb, tmp_path, ca
         main([*verb, str(tmp_path / "out"), "--seed", "-1"])
     assert e.value.code == 2 and "--seed: expected a whole number of 0 or more, got '-1'" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("signal_name, code", [("KeyboardInterrupt", 130), ("Terminated", 143)])
+def test_a_stop_raised_where_python_cannot_raise_is_not_lost(monkeypatch, capsys, signal_name, code):
+    """A SIGTERM 0.3 s after start came out in a weakref callback of the import machinery: Python
+    printed "Exception ignored in: … Terminated", and the run went on to its end (exit 2). The
+    signal is now raised again, and ends the run where Python next can raise."""
+    import argparse
+    import gc
+    import time
+    import weakref
+
+    import sitelens.cli as cli
+    from sitelens.errors import Terminated
+    raised = {"KeyboardInterrupt": KeyboardInterrupt, "Terminated": Terminated}[signal_name]
+
+    class Thing:
+        pass
+
+    def callback(ref):
+        raise raised
+
+    def running(args):
+        with cli.sigterm_raises():
+            thing = Thing()
+            ref = weakref.ref(thing, callback)      # noqa: F841 (held, so that the callback runs)
+            del thing
+            gc.collect()
+            time.sleep(1)
+        return 0
+    parser = argparse.ArgumentParser()
+    parser.set_defaults(func=running, verbose=0)
+    monkeypatch.setattr(cli, "build_parser", lambda: parser)
+    assert cli.main([]) == code
+    err = capsys.readouterr().err
+    assert err.strip().splitlines() == [f"sitelens: {'interrupted' if code == 130 else 'terminated'}"], err
