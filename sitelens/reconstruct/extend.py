@@ -284,7 +284,7 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
             db.close()
         taken = set(id_of)
         # a photo already registered is not added again; one that failed to register before may be
-        # given again (it gets a name of its own), with new photos that now bridge to it
+        # given again (tried again under its name in the model), with new photos that now bridge to it
         registered = {rec.images[i].name for i in rec.reg_image_ids()}
         # the mapper continues from sparse/ by image id: the database must number them alike
         same_ids = sum(id_of.get(rec.images[i].name) == i for i in rec.reg_image_ids())
@@ -299,15 +299,20 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         given: dict[str, str] = {}           # real path → name, this batch
         masks: dict[str, Path] = {}          # real path → its mask
         given_sha1: dict[str, str] = {}      # sha1 → name, this batch
-        # the model's registered photos by their bytes
+        # the model's photos by their bytes
         known_sha1 = report.get("photo_sha1") if isinstance(report.get("photo_sha1"), dict) else {}
         if not known_sha1:                    # a model written before they were recorded: its photos read now
-            for n in registered:
+            for n in id_of:
                 try:
                     known_sha1[n] = sfm.file_sha1(Path(os.path.realpath(image_dir / n)))
                 except OSError:               # moved or unreadable: not known by its bytes
                     pass
         sha1_registered = {d: n for n, d in known_sha1.items() if n in registered}
+        # photos of the model that did not register, in its database: one given again is tried again
+        # under its own name and features (under a new name the continued mapper could register it
+        # twice, as both)
+        sha1_unregistered = {d: n for n, d in known_sha1.items() if n not in registered and n in id_of}
+        retry: set[str] = set()              # of this batch, those photos (their names in the model)
         relinked: list[str] = []             # model photos whose linked path now holds another photo
         listed = _camera_list(model_dir)      # cameras.json: each model photo's entry
         shot_at = {n: e.get("capture_time") for n, e in (listed or {}).items()}
@@ -376,7 +381,12 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
                 except InputError as e:          # names the mask file
                     not_added.append({"image": str(p), "reason": str(e)})
                     continue
-            name = _unique_name(plain, taken | set(metas), batch)
+            name = sha1_unregistered.get(digest) or _unique_name(plain, taken | set(metas), batch)
+            if name in id_of:
+                retry.add(name)
+                if mask is not None:
+                    logger.warning("%s: tried again with the features of its first try (as %s): the mask %s "
+                                   "is not applied", p, name, mask)
             if relink is not None and relink not in relinked:
                 relinked.append(relink)
                 logger.warning("%s: not the photo the model holds as %s (other bytes at its path, taken at another "
@@ -401,14 +411,16 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         opts = extraction_options(report, seed=seed)
         db = pycolmap.Database.open(str(db_path))
         keys = model_device_keys(db, image_dir, known_sha1)
-        cam_of = {n: _camera_for(m, db, keys) for n, m in metas.items()}
+        # a photo tried again keeps its camera, features and pose prior from its first try
+        cam_of = {n: db.read_image(id_of[n]).camera_id if n in retry else _camera_for(m, db, keys)
+                  for n, m in metas.items()}
         db.close()
         # GPS pose priors in the frame the model's own are in; a model without any gets one origin
         # for all new photos (the first group's), kept for the next additions
         og = report.get("pose_prior_origin") or georef.get("origin")
         prior_origin = EnuOrigin(**og) if og else None
-        for cam_id in set(cam_of.values()):
-            group = [n for n, c in cam_of.items() if c == cam_id]
+        for cam_id in {c for n, c in cam_of.items() if n not in retry}:
+            group = [n for n, c in cam_of.items() if c == cam_id and n not in retry]
             mask_of = {n: masks[os.path.realpath(metas[n].path)] for n in group
                        if os.path.realpath(metas[n].path) in masks}
             scan = sfm.PhotoScan(image_dir, tuple(metas[n] for n in group), tuple(group), (), (), tuple(group),
@@ -504,12 +516,14 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         stages.done()
 
         stages.start("map")
-        # the model's cameras keep their calibration (focal, distortion) as the model has them; a
-        # new camera without an EXIF focal starts from a guess, and only then is the focal refined
-        # (as ``reconstruct`` does), on the new cameras alone
-        guessed = any(cam_of[n] is None and m.focal_px is None for n, m in metas.items())
+        # the model's cameras (those of its registered photos) keep their calibration (focal,
+        # distortion) as the model has them; a new camera without an EXIF focal starts from a guess,
+        # and only then is the focal refined (as ``reconstruct`` does), on the new cameras alone. A
+        # camera only unregistered photos have is a new one (a photo tried again may be its own).
+        old_cameras = {int(rec.images[i].camera_id) for i in rec.reg_image_ids()}
+        guessed = any((cam_of[n] is None or (n in retry and cam_of[n] not in old_cameras)) and m.focal_px is None
+                      for n, m in metas.items())
         mopts = sfm.mapper_options(opts, refine_focal=guessed)
-        old_cameras = {int(c) for c in rec.cameras}
         mopts.constant_cameras = old_cameras
         mopts.mapper.constant_cameras = old_cameras
         mopts.fix_existing_frames = True
@@ -555,7 +569,7 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
                 not_added.append({"image": n, "reason": r})
         # photos of the original run that the continued mapper registered as well
         old_unreg = {u["image"] for u in report.get("unregistered", [])}
-        also = sorted(old_unreg & set(reg_names))
+        also = sorted((old_unreg - retry) & set(reg_names))
         sparse = work / "sparse"
         shutil.rmtree(sparse)
         sparse.mkdir()
@@ -613,7 +627,8 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         seconds_total = round(time.perf_counter() - t0, 3)
         add_report = {"added": added, "not_added": not_added, "also_registered_from_before": also,
                       "relinked_photos": relinked,
-                      "masked_photos": sorted(n for n, m in metas.items() if os.path.realpath(m.path) in masks),
+                      "masked_photos": sorted(n for n, m in metas.items()
+                                              if n not in retry and os.path.realpath(m.path) in masks),
                       "pairs_matched": pairs_matched,
                       "extraction": {"max_num_features": opts.max_num_features, "max_image_size": opts.max_image_size,
                                      "first_octave": opts.first_octave},
@@ -636,7 +651,9 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
             {"image": a["image"], "reason": a["reason"]} for a in not_added if not a.get("skipped")]
         for key, has in (("photos_without_exif", lambda m: m.has_exif), ("photos_without_gps", lambda m: m.has_gps)):
             report[key] = [n for n in report.get(key, []) if n not in retried] + [n for n, m in metas.items() if not has(m)]
-        report["masked_photos"] = sorted((set(report.get("masked_photos", [])) - retried) | set(add_report["masked_photos"]))
+        # (a photo tried again has the features, so the mask, of its first try)
+        report["masked_photos"] = sorted((set(report.get("masked_photos", [])) - (retried - retry))
+                                         | set(add_report["masked_photos"]))
         if relinked:
             report["relinked_photos"] = sorted(set(report.get("relinked_photos", [])) | set(relinked))
         report.setdefault("additions", []).append({"batch": batch, "added": [a["image"] for a in added],

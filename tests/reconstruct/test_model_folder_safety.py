@@ -12,6 +12,7 @@ import sys
 import time
 from pathlib import Path
 
+import pycolmap
 import pytest
 from PIL import Image
 
@@ -442,8 +443,35 @@ def test_a_photo_given_again_after_failing_is_counted_once(built, tmp_path):
     r2 = add_photos(m, [elsewhere, FIX / "12.jpg", broken]).report
     assert [a["image"] for a in r2["added"]] == ["12.jpg"]
     again = next(a["image"] for a in r2["not_added"] if a["image"].endswith("markers.jpg"))
-    assert again.startswith("added-") and again.endswith("/markers.jpg")
+    assert again == "markers.jpg"                  # tried again under its name in the model
     rep = json.loads((m / "report.json").read_text())
     assert rep["images_total"] == 10 and sorted(u["image"] for u in rep["unregistered"]) == sorted([again, str(broken)])
     assert rep["photos_without_gps"] == ["11_bare.jpg"] and rep["photos_without_exif"] == ["11_bare.jpg"]
     assert sorted(rep["photo_sha1"].values()).count(rep["photo_sha1"][again]) == 1
+
+
+def test_a_photo_tried_again_is_one_photo_of_the_model(tmp_path):
+    """A photo that did not register, given again with photos that bridge to it: it is tried
+    again under its own name, with its first try's features. It was added under a new name
+    (``added-BATCH/NAME``) beside its old database entry, and the continued mapper could register
+    both: on full-size Lund 05–10 + 14, then 11–14 added, 14.jpg and added-…/14.jpg were both
+    in the model, 11 registered photos of 10 (images_registered > images_total)."""
+    photos = _photos(tmp_path / "photos", ["05.jpg", "06.jpg", "07.jpg", "08.jpg", "12.jpg"])
+    m = tmp_path / "m"
+    first = reconstruct(photos, m, OPTS)
+    assert [u["image"] for u in first.report["unregistered"]] == ["12.jpg"], first.report["unregistered"]
+    r = add_photos(m, [FIX / n for n in ("09.jpg", "10.jpg", "11.jpg", "12.jpg")]).report
+    tried = sorted(a["image"] for a in r["added"] + r["not_added"])
+    assert tried == ["09.jpg", "10.jpg", "11.jpg", "12.jpg"], tried
+    rec = pycolmap.Reconstruction(str(m / "sparse"))
+    names = [rec.images[i].name for i in rec.reg_image_ids()]
+    shown = [os.path.realpath(m / "images" / n) for n in names]
+    assert len(set(shown)) == len(shown), names            # no photo twice
+    rep = json.loads((m / "report.json").read_text())
+    assert rep["images_total"] == 8 and rep["images_registered"] == len(names) <= 8
+    assert sorted(e["image"] for e in json.loads((m / "cameras.json").read_text())["images"]) == sorted(names)
+    db = pycolmap.Database.open(str(m / "database.db"))
+    try:
+        assert sorted(i.name for i in db.read_all_images()) == [f"{k:02d}.jpg" for k in range(5, 13)]
+    finally:
+        db.close()
