@@ -42,3 +42,10 @@ def one_model_opts():
     """SfM settings that give the same model of the small photos every run (one thread)."""
     from sitelens.reconstruct.sfm import SfmOptions
     return SfmOptions(max_num_features=2500, max_image_size=640, seed=1, num_threads=1)
+
+
+def add_photos(model_dir, photos, **kw):
+    """``sitelens.reconstruct.extend.add_photos`` on one thread (the same model every run: COLMAP's
+    mapping on several threads is not repeatable), unless the test asks for others."""
+    from sitelens.reconstruct.extend import add_photos as add
+    return add(model_dir, photos, **{"num_threads": 1, **kw})

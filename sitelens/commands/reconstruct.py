@@ -70,8 +70,8 @@ def _add_photos(args: argparse.Namespace) -> int:
         from sitelens.reconstruct.extend import add_photos
 
         res = add_photos(_path_arg("MODEL", args.model), [_path_arg("NEW_PHOTO", p) for p in args.photos],
-                         neighbors=args.neighbors,
-                         new_neighbors=args.new_neighbors, mask_dir=_path_arg("--masks", args.masks))
+                         neighbors=args.neighbors, new_neighbors=args.new_neighbors,
+                         mask_dir=_path_arg("--masks", args.masks), num_threads=args.threads)
     r = res.report
     lines = [f"added {len(r['added'])}/{len(r['added']) + len(r['not_added'])} photos in {r['seconds_total']:.1f} s"]
     lines += [f"added: {a['image']}" for a in r["added"]]
@@ -133,6 +133,7 @@ def add_commands(sub, synth_sub) -> None:
                    help="other new photos each new one is matched against (nearest by GPS, and next by name)")
     a.add_argument("--masks", metavar="DIR", help="masks of the new photos: DIR/PHOTO.png (PHOTO its file name); "
                                                   "without it, NAME_mask.EXT beside a photo NAME.EXT")
+    a.add_argument("--threads", type=int, default=-1, help="CPU threads (default -1: all cores)")
     a.add_argument("--json", action="store_true", help="print the addition's report on stdout")
     a.set_defaults(func=_add_photos)
 

@@ -201,7 +201,7 @@ def _camera_for(meta: PhotoMeta, db: pycolmap.Database, keys: dict[int, tuple | 
     return None
 
 
-def extraction_options(report: dict, *, seed: int) -> sfm.SfmOptions:
+def extraction_options(report: dict, *, seed: int, num_threads: int = -1) -> sfm.SfmOptions:
     """SIFT settings for new photos: the model's own (report.json "extraction"), so that new and
     old keypoints are alike; sitelens' defaults for models written before it was recorded.
 
@@ -216,7 +216,7 @@ def extraction_options(report: dict, *, seed: int) -> sfm.SfmOptions:
     d = sfm.SfmOptions()
     return sfm.SfmOptions(seed=seed, max_num_features=int(ex.get("max_num_features", d.max_num_features)),
                           max_image_size=int(ex.get("max_image_size", d.max_image_size)),
-                          first_octave=int(ex.get("first_octave", d.first_octave)))
+                          first_octave=int(ex.get("first_octave", d.first_octave)), num_threads=num_threads)
 
 
 def _num_inliers(db: pycolmap.Database, a: int, b: int) -> int:
@@ -228,8 +228,8 @@ def _num_inliers(db: pycolmap.Database, a: int, b: int) -> int:
 
 @writes_folder("model_dir")
 def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_neighbors: int = 3, seed: int = 0,
-               gps_check_m: float = 50.0, widen_min_inliers: int = 30, mask_dir: Path | None = None
-               ) -> AddPhotosResult:
+               gps_check_m: float = 50.0, widen_min_inliers: int = 30, mask_dir: Path | None = None,
+               num_threads: int = -1) -> AddPhotosResult:
     """Register ``photos`` into the model at model_dir; the folder is replaced only on success.
 
     neighbors: registered photos each new one is matched against at most (nearest half first,
@@ -242,12 +242,13 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
     reads them: ``mask_dir/PHOTO.png`` (the photo's file name), else OpenDroneMap's
     ``NAME_mask.EXT`` beside it. Raises SiteError for a folder that is not a model and
     InputError when no new photo is readable, or mask_dir is not a folder or holds no mask of any
-    new photo.
+    new photo. num_threads: COLMAP's threads (-1: all cores; 1 gives the same model every run).
     """
     if neighbors < 1 or new_neighbors < 0:
         raise InputError(f"--neighbors must be ≥ 1 and --new-neighbors ≥ 0, got {neighbors} and {new_neighbors}")
     if mask_dir is not None and not Path(mask_dir).is_dir():
         raise InputError(f"--masks {mask_dir}: not a folder")
+    sfm.SfmOptions(num_threads=num_threads)      # --threads checked before anything is written
     t0 = time.perf_counter()
     model_dir = Path(model_dir)
     report, georef = open_model(model_dir)
@@ -408,7 +409,7 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
             if dst.is_symlink() or dst.exists():
                 dst.unlink()
             dst.symlink_to(m.path.resolve())
-        opts = extraction_options(report, seed=seed)
+        opts = extraction_options(report, seed=seed, num_threads=num_threads)
         db = pycolmap.Database.open(str(db_path))
         keys = model_device_keys(db, image_dir, known_sha1)
         # a photo tried again keeps its camera, features and pose prior from its first try
@@ -437,6 +438,7 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
                 eo.max_image_size = opts.max_image_size
                 eo.sift.max_num_features = opts.max_num_features
                 eo.sift.first_octave = opts.first_octave
+                eo.num_threads = opts.num_threads
                 with colmap_progress("extract (photos)", kind="extract", total=len(group), work=work):
                     pycolmap.extract_features(db_path, image_dir, image_names=group,
                                               camera_mode=pycolmap.CameraMode.SINGLE, reader_options=ro,
@@ -503,7 +505,11 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         # walk that leaves the modelled part of the site, farther old photos share nothing and
         # matching them is wasted (Lund 19+10: 84 → 60 pairs, same 10/10 added).
         pairs |= {(n, o) for n, lst in ranked.items() for o in lst[:first[n]]}
-        sfm.match_pairs(db_path, sorted(pairs), work / "pairs-added.txt")
+        mo = pycolmap.FeatureMatchingOptions()
+        mo.num_threads = opts.num_threads
+        vo = pycolmap.TwoViewGeometryOptions()
+        vo.ransac.random_seed = opts.seed
+        sfm.match_pairs(db_path, sorted(pairs), work / "pairs-added.txt", mo, vo)
         db = pycolmap.Database.open(str(db_path))
         try:
             wide = {n for n, lst in ranked.items() if len(lst) > first[n]
@@ -511,7 +517,7 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         finally:
             db.close()
         widened = {(n, o) for n in wide for o in ranked[n][first[n]:]}
-        sfm.match_pairs(db_path, sorted(widened), work / "pairs-added.txt")
+        sfm.match_pairs(db_path, sorted(widened), work / "pairs-added.txt", mo, vo)
         pairs_matched = {"first": len(pairs), "widened": len(widened), "photos_widened": len(wide)}
         stages.done()
 

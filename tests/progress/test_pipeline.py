@@ -20,7 +20,7 @@ def site(tmp_path_factory):
 
     root = tmp_path_factory.mktemp("progress")
     write_photo_site(root / "site", seed=2, n_views=30, width=640, height=480)
-    m = reconstruct(root / "site" / "images", root / "model", SfmOptions(max_num_features=2000, seed=1))
+    m = reconstruct(root / "site" / "images", root / "model", SfmOptions(max_num_features=2000, seed=1, num_threads=1))
     assert m.report["georegistration"]["method"] == "gps"
     return {"root": root, "plan": root / "site" / "plan.ifc", "schedule": root / "site" / "schedule.csv",
             "model": root / "model", "truth": json.loads((root / "site" / "truth.json").read_text())}

@@ -13,7 +13,7 @@ from PIL import Image
 
 from sitelens.errors import FormatError, InputError
 from sitelens.reconstruct import sfm
-from sitelens.reconstruct.extend import add_photos
+from testutil import add_photos   # one thread: the same model every run
 from sitelens.reconstruct.pipeline import reconstruct
 from sitelens.reconstruct.sfm import SfmOptions, scan_photos
 

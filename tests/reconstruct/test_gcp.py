@@ -317,7 +317,7 @@ def test_gcp_in_bundle_adjustment_places_cameras(site, gcp_model):
 def test_gcp_model_keeps_database_keypoints_and_add_photos_runs(site, gcp_model, tmp_path):
     import shutil
 
-    from sitelens.reconstruct.extend import add_photos
+    from testutil import add_photos   # one thread: the same model every run
 
     _assert_points2d_match_database(gcp_model.model_dir)
     m = tmp_path / "model"

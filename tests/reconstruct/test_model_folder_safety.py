@@ -18,13 +18,13 @@ from PIL import Image
 
 from sitelens.cli import main
 from sitelens.errors import FormatError, InputError
-from sitelens.reconstruct.extend import add_photos
+from testutil import add_photos   # one thread: the same model every run
 from sitelens.outdir import work_dir
 from sitelens.reconstruct.pipeline import reconstruct
 from sitelens.reconstruct.sfm import SfmOptions, model_image_name, scan_photos
 
 FIX = Path(__file__).resolve().parents[1] / "fixtures" / "photos_small"
-OPTS = SfmOptions(max_num_features=2500, max_image_size=640, seed=1)
+OPTS = SfmOptions(max_num_features=2500, max_image_size=640, seed=1, num_threads=1)   # one thread: the same model every run
 FIRST = ["05.jpg", "06.jpg", "07.jpg", "08.jpg", "09.jpg", "10.jpg"]
 
 
@@ -263,7 +263,8 @@ def _start_and_signal(built: Path, tmp_path: Path, sig: int) -> tuple[subprocess
     """A reconstruct run signalled inside pycolmap's feature extraction; (process, seconds to exit)."""
     out = tmp_path / "m"
     proc = subprocess.Popen([sys.executable, "-m", "sitelens", "reconstruct", str(built / "photos"), "--out", str(out),
-                             "--max-features", "2500"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+                             "--max-features", "2500", "--max-image-size", "640"], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
     t0 = time.time()
     while not list(tmp_path.glob(".m.tmp-*/database.db")) and time.time() - t0 < 60 and proc.poll() is None:
         time.sleep(0.02)

@@ -15,7 +15,7 @@ from PIL import Image
 from sitelens.errors import InputError
 from sitelens.outdir import folder_lock, replace_dir, work_dir
 from sitelens.reconstruct import sfm
-from sitelens.reconstruct.extend import add_photos
+from testutil import add_photos   # one thread: the same model every run
 from sitelens.reconstruct.pipeline import reconstruct
 from sitelens.reconstruct.sfm import scan_photos
 

@@ -13,13 +13,13 @@ import pytest
 
 from sitelens.cli import main
 from sitelens.errors import InputError
-from sitelens.reconstruct.extend import add_photos
+from testutil import add_photos   # one thread: the same model every run
 from sitelens.reconstruct.georegister import EnuOrigin
 from sitelens.reconstruct.pipeline import reconstruct
 from sitelens.reconstruct.sfm import SfmOptions
 
 FIX = Path(__file__).resolve().parents[1] / "fixtures" / "photos_small"
-OPTS = SfmOptions(max_num_features=2500, max_image_size=640, seed=1)
+OPTS = SfmOptions(max_num_features=2500, max_image_size=640, seed=1, num_threads=1)   # one thread: the same model every run
 FIRST = ["05.jpg", "06.jpg", "07.jpg", "08.jpg", "09.jpg", "10.jpg"]
 
 
@@ -346,7 +346,7 @@ def test_cli_reads_photos_at_the_size_asked(model, tmp_path, capsys):
     root, _ = model
     out = tmp_path / "m"
     assert main(["reconstruct", str(root / "photos"), "--out", str(out), "--max-image-size", "640",
-                 "--max-features", "2500", "--json"]) == 0
+                 "--max-features", "2500", "--threads", "1", "--json"]) == 0
     rep = json.loads(capsys.readouterr().out)
     assert rep["extraction"]["max_image_size"] == 640 and rep["images_registered"] == len(FIRST)
     assert json.loads((out / "report.json").read_text())["extraction"]["max_image_size"] == 640

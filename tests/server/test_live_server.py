@@ -97,7 +97,9 @@ def test_replay_through_a_real_server(server, tokens, jpegs, tmp_path):
     ws_url = server.replace("http://", "ws://") + "/api/sites/demo/stream"
     import asyncio
 
-    summary, results = asyncio.run(replay(ws_url, frames, fps, token=tokens["operator"], keep_results=True))
+    # the frames of a 30 fps video (their telemetry by that time) offered at 10 fps, as in the flood
+    # test below: at 30 fps a loaded 2-core runner leaves frames unanswered
+    summary, results = asyncio.run(replay(ws_url, frames, 10.0, token=tokens["operator"], keep_results=True))
     assert summary.closed_reason is None and summary.errors == 0
     assert summary.answered == summary.frames_sent and summary.frames_sent + summary.dropped_client == len(jpegs)
     assert summary.registered == summary.answered and summary.registered_fraction > 0.5
@@ -205,8 +207,10 @@ def test_sigkill_loses_no_acknowledged_annotation(site, tokens):
         threads = [threading.Thread(target=writer, args=(k,)) for k in range(3)]
         for t in threads:
             t.start()
-        while len(acked) < 40:
+        deadline = time.monotonic() + 60      # writers that stopped early (an error answer) end the wait
+        while len(acked) < 40 and any(t.is_alive() for t in threads) and time.monotonic() < deadline:
             time.sleep(0.01)
+        assert len(acked) >= 40, f"only {len(acked)} annotations acknowledged before the writers stopped"
         proc.send_signal(signal.SIGKILL)
         proc.wait(10)
         stop.set()

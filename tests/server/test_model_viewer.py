@@ -177,7 +177,7 @@ def real_model(tmp_path_factory) -> Path:
     from sitelens.reconstruct.sfm import SfmOptions
 
     out = tmp_path_factory.mktemp("viewer") / "model"
-    reconstruct(FIX, out, SfmOptions(max_num_features=2500, max_image_size=640, seed=1))
+    reconstruct(FIX, out, SfmOptions(max_num_features=2500, max_image_size=640, seed=1, num_threads=1))
     return out
 
 
