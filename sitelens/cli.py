@@ -76,8 +76,8 @@ def main(argv: list[str] | None = None) -> int:
     # with -vv; GLOG_minloglevel set by the user wins
     os.environ.setdefault("GLOG_minloglevel", {0: "3", 1: "1"}.get(args.verbose, "0"))
     logging.basicConfig(level=level, stream=sys.stderr, format="%(levelname)s %(name)s: %(message)s")
-    hook_before = sys.unraisablehook
-    sys.unraisablehook = _redelivering_stops(hook_before)
+    lost = _LostStops(sys.unraisablehook)
+    sys.unraisablehook = lost
     try:
         return int(args.func(args) or 0)
     except (KeyboardInterrupt, Terminated) as e:
@@ -88,41 +88,79 @@ def main(argv: list[str] | None = None) -> int:
         # being built (narwhals, under plotly)
         why = _stop_within(e)
         if why is not None:
-            _stopped_in_import.append(getattr(e, "name", None) or type(e).__name__)
+            if isinstance(e, (SitelensError, OSError)):   # the stop's own clean-up failed: say what
+                _print_error(e)
+            elif isinstance(e, ImportError) or _raised_in_import(e):
+                _stopped_in_import.append(getattr(e, "name", None) or type(e).__name__)
             return _stopped(why)
-        if isinstance(e, SitelensError):
-            print(f"sitelens: error: {e}", file=sys.stderr)
-            return 2
-        if isinstance(e, OSError):  # a file that cannot be read or written: name it, no traceback
-            where = e.filename or ""
-            print(f"sitelens: error: {where}{': ' if where else ''}{e.strerror or e}", file=sys.stderr)
+        if isinstance(e, (SitelensError, OSError)):
+            _print_error(e)
             return 2
         raise
     finally:
-        sys.unraisablehook = hook_before
+        lost.close()
+        sys.unraisablehook = lost.before
 
 
-#: seconds after a lost Ctrl-C or SIGTERM before it is raised again (``_redelivering_stops``)
+def _print_error(e: Exception) -> None:
+    """One line on stderr: a SitelensError's message, or the file an OSError names and why."""
+    if isinstance(e, OSError):  # a file that cannot be read or written: name it, no traceback
+        where = e.filename or ""
+        print(f"sitelens: error: {where}{': ' if where else ''}{e.strerror or e}", file=sys.stderr)
+    else:
+        print(f"sitelens: error: {e}", file=sys.stderr)
+
+
+def _raised_in_import(e: BaseException) -> bool:
+    """Whether e came out of Python's import machinery (a module half loaded)."""
+    tb = e.__traceback__
+    while tb is not None:
+        if tb.tb_frame.f_code.co_filename.startswith("<frozen importlib"):
+            return True
+        tb = tb.tb_next
+    return False
+
+
+#: seconds after a lost Ctrl-C or SIGTERM before it is raised again (``_LostStops``)
 REDELIVER_S = 0.01
 
 
-def _redelivering_stops(before):
-    """A ``sys.unraisablehook`` for while a command runs. A Ctrl-C or SIGTERM whose exception came
+class _LostStops:
+    """The ``sys.unraisablehook`` while a command runs. A Ctrl-C or SIGTERM whose exception came
     out inside a callback Python cannot raise from (a weakref callback during an import, a
     ``__del__``) was printed as "Exception ignored in: …" and lost: the run went on. The signal is
     raised again, from another thread a moment later (raised from the hook it would land in the
     hook), so that its handler runs once more where Python can raise; anything else goes to
-    ``before``."""
-    def hook(unraisable) -> None:
+    ``before``. ``close`` (as the command ends) cancels what is still to come: a stop lost in the
+    command's last moments does not land in its caller."""
+
+    def __init__(self, before) -> None:
+        self.before = before
+        self._lock = threading.Lock()
+        self._open = True
+        self._timers: list[threading.Timer] = []
+
+    def __call__(self, unraisable) -> None:
         stop = {Terminated: signal.SIGTERM, KeyboardInterrupt: signal.SIGINT}
         for kind, signum in stop.items():
             if isinstance(unraisable.exc_value, kind):
-                later = threading.Timer(REDELIVER_S, _thread.interrupt_main, (signum,))
+                later = threading.Timer(REDELIVER_S, self._raise_again, (signum,))
                 later.daemon = True
+                self._timers.append(later)
                 later.start()
                 return
-        before(unraisable)
-    return hook
+        self.before(unraisable)
+
+    def _raise_again(self, signum: int) -> None:
+        with self._lock:
+            if self._open:
+                _thread.interrupt_main(signum)
+
+    def close(self) -> None:
+        with self._lock:
+            self._open = False
+        for t in self._timers:
+            t.cancel()
 
 
 def _stopped(why: BaseException) -> int:
@@ -157,7 +195,10 @@ def run() -> None:
     half-loaded module (open3d) otherwise turned exit 143 or 130 into 1, on about a third of the
     SIGTERMs sent 1.1–1.5 s after start. The run's own clean-up has happened by then."""
     _stopped_in_import.clear()
-    code = main()
+    try:
+        code = main()
+    except (KeyboardInterrupt, Terminated) as e:    # raised again (``_LostStops``) as the command ended
+        code = _stopped(e)
     if _stopped_in_import:
         sys.stdout.flush()
         sys.stderr.flush()

@@ -229,3 +229,56 @@ def test_a_stop_raised_where_python_cannot_raise_is_not_lost(monkeypatch, capsys
     assert cli.main([]) == code
     err = capsys.readouterr().err
     assert err.strip().splitlines() == [f"sitelens: {'interrupted' if code == 130 else 'terminated'}"], err
+
+
+def test_a_stop_lost_as_the_command_ends_does_not_land_in_its_caller(monkeypatch, capsys):
+    """A stop lost in a callback in a command's last moments was raised again 10 ms later in
+    whatever called ``main`` (a KeyboardInterrupt in the caller: a traceback at ``sys.exit``, or
+    the end of a test session). What is still to come is cancelled as the command ends."""
+    import argparse
+    import gc
+    import time
+    import weakref
+
+    import sitelens.cli as cli
+
+    class Thing:
+        pass
+
+    def callback(ref):
+        raise KeyboardInterrupt
+
+    def ending(args):
+        thing = Thing()
+        ref = weakref.ref(thing, callback)      # noqa: F841
+        del thing
+        gc.collect()
+        return 0                                # at once: before the stop is raised again
+    parser = argparse.ArgumentParser()
+    parser.set_defaults(func=ending, verbose=0)
+    monkeypatch.setattr(cli, "build_parser", lambda: parser)
+    assert cli.main([]) == 0
+    time.sleep(20 * cli.REDELIVER_S)            # nothing lands here
+    assert capsys.readouterr().err == ""
+
+
+def test_a_stop_whose_clean_up_fails_says_both(monkeypatch, capsys):
+    """A stop whose clean-up then failed (a folder that could not be put back) was shown only as
+    "terminated": the error that says what was left is printed too."""
+    import argparse
+    import errno
+
+    import sitelens.cli as cli
+    from sitelens.errors import Terminated
+
+    def stopped(args):
+        try:
+            raise Terminated()
+        except Terminated:
+            raise OSError(errno.EACCES, "Permission denied", "/data/.model.old-1")
+    parser = argparse.ArgumentParser()
+    parser.set_defaults(func=stopped, verbose=0)
+    monkeypatch.setattr(cli, "build_parser", lambda: parser)
+    assert cli.main([]) == 143
+    assert capsys.readouterr().err.splitlines() == ["sitelens: error: /data/.model.old-1: Permission denied",
+                                                    "sitelens: terminated"]

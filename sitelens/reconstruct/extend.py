@@ -300,10 +300,12 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         given: dict[str, str] = {}           # real path → name, this batch
         masks: dict[str, Path] = {}          # real path → its mask
         given_sha1: dict[str, str] = {}      # sha1 → name, this batch
-        # the model's photos by their bytes
+        # the model's photos by their bytes (as recorded when they were modelled)
         known_sha1 = report.get("photo_sha1") if isinstance(report.get("photo_sha1"), dict) else {}
-        if not known_sha1:                    # a model written before they were recorded: its photos read now
-            for n in id_of:
+        if not known_sha1:                    # a model written before they were recorded: its registered photos
+            # read now (not the others: a path of one may hold another photo by now, which would be
+            # taken for it and tried again with its features)
+            for n in registered:
                 try:
                     known_sha1[n] = sfm.file_sha1(Path(os.path.realpath(image_dir / n)))
                 except OSError:               # moved or unreadable: not known by its bytes
@@ -314,6 +316,8 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         # twice, as both)
         sha1_unregistered = {d: n for n, d in known_sha1.items() if n not in registered and n in id_of}
         retry: set[str] = set()              # of this batch, those photos (their names in the model)
+        superseded: set[str] = set()         # their old images, where one comes with a mask it had not
+        masked_before = set(report.get("masked_photos") or [])
         relinked: list[str] = []             # model photos whose linked path now holds another photo
         listed = _camera_list(model_dir)      # cameras.json: each model photo's entry
         shot_at = {n: e.get("capture_time") for n, e in (listed or {}).items()}
@@ -382,12 +386,14 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
                 except InputError as e:          # names the mask file
                     not_added.append({"image": str(p), "reason": str(e)})
                     continue
-            name = sha1_unregistered.get(digest) or _unique_name(plain, taken | set(metas), batch)
-            if name in id_of:
-                retry.add(name)
-                if mask is not None:
-                    logger.warning("%s: tried again with the features of its first try (as %s): the mask %s "
-                                   "is not applied", p, name, mask)
+            old = sha1_unregistered.get(digest)
+            if old is not None and (mask is None or old in masked_before):
+                name = old                       # its first try's features serve (masked as they were)
+                retry.add(old)
+            else:                                # a mask it did not have: extracted again, as a new image
+                name = _unique_name(plain, taken | set(metas), batch)
+                if old is not None:
+                    superseded.add(old)
             if relink is not None and relink not in relinked:
                 relinked.append(relink)
                 logger.warning("%s: not the photo the model holds as %s (other bytes at its path, taken at another "
@@ -527,7 +533,7 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         # and only then is the focal refined (as ``reconstruct`` does), on the new cameras alone. A
         # camera only unregistered photos have is a new one (a photo tried again may be its own).
         old_cameras = {int(rec.images[i].camera_id) for i in rec.reg_image_ids()}
-        guessed = any((cam_of[n] is None or (n in retry and cam_of[n] not in old_cameras)) and m.focal_px is None
+        guessed = any((cam_of[n] is None or cam_of[n] not in old_cameras) and m.focal_px is None
                       for n, m in metas.items())
         mopts = sfm.mapper_options(opts, refine_focal=guessed)
         mopts.constant_cameras = old_cameras
@@ -535,6 +541,11 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         mopts.fix_existing_frames = True
         mopts.mapper.fix_existing_frames = True
         mopts.multiple_models = False
+        # the mapper sees the model's photos, this batch, and the unregistered ones the model still
+        # lists; not an old image of a photo tried again as a new one, nor one an earlier version
+        # left behind that way (it could register them as second copies of their photos)
+        listed_unreg = {u.get("image") for u in report.get("unregistered", [])}
+        mopts.image_names = sorted(registered | set(metas) | ((listed_unreg & set(ids)) - superseded))
         # old cameras are fixed: no periodic global BA over the whole model, only the final one
         mopts.ba_global_frames_ratio = 1e6
         mopts.ba_global_points_ratio = 1e6
@@ -551,10 +562,11 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         stages.start("export")
         reg_names = {new_rec.images[i].name: i for i in new_rec.reg_image_ids()}
         added = []
+        misregistered: set[str] = set()      # registered far from their GPS fix, and taken out again
         for n, m in metas.items():
             if n in reg_names and n in turned_away:     # never matched; should it come in anyway, out
                 new_rec.deregister_frame(new_rec.images[reg_names.pop(n)].frame_id)
-            if any(a["image"] == n for a in not_added):
+            if n in turned_away:
                 continue
             if n not in reg_names:
                 continue
@@ -564,12 +576,13 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
                 err = float(np.linalg.norm(img.projection_center()[:2] - e[:2]))
                 if err > gps_check_m:
                     new_rec.deregister_frame(img.frame_id)
+                    misregistered.add(n)
                     not_added.append({"image": n, "reason": f"registered {err:.0f} m from its GPS fix: "
                                                             "taken as a mis-registration and removed"})
                     continue
             added.append({"image": n, "file": str(m.path), "neighbours_by": how.get(n), "points_observed": img.num_points3D})
         added_names = {a["image"] for a in added}
-        left = [n for n in metas if n not in added_names and not any(a["image"] == n for a in not_added)]
+        left = [n for n in metas if n not in added_names and n not in turned_away | misregistered]
         if left:
             for n, r in sfm.explain_unregistered(db_path, new_rec, left, []):
                 not_added.append({"image": n, "reason": r})

@@ -476,3 +476,64 @@ def test_a_photo_tried_again_is_one_photo_of_the_model(tmp_path):
         assert sorted(i.name for i in db.read_all_images()) == [f"{k:02d}.jpg" for k in range(5, 13)]
     finally:
         db.close()
+
+
+def test_a_photo_tried_again_with_a_mask_it_had_not_is_extracted_again(tmp_path, monkeypatch):
+    """A photo that failed (people, sky) and is given again with a mask is described again with
+    the mask, as a new image; its old image is kept out of the mapping, so the photo is still in
+    the model once at most."""
+    import sitelens.reconstruct.extend as extend
+    photos = _photos(tmp_path / "photos", ["05.jpg", "06.jpg", "07.jpg", "08.jpg", "12.jpg"])
+    m = tmp_path / "m"
+    reconstruct(photos, m, OPTS)
+    mapped = []
+    real_map = extend.sfm.map_incremental
+
+    def map_incremental(db, image_dir, out, mopts, **kw):
+        mapped.append(list(mopts.image_names))
+        return real_map(db, image_dir, out, mopts, **kw)
+    monkeypatch.setattr(extend.sfm, "map_incremental", map_incremental)
+    masks = tmp_path / "masks"
+    masks.mkdir()
+    w, h = Image.open(FIX / "12.jpg").size
+    mask = Image.new("L", (w, h), 255)
+    mask.paste(0, (0, 0, w, h // 8))                 # the sky band out
+    mask.save(masks / "12.jpg.png")
+    r = add_photos(m, [FIX / n for n in ("09.jpg", "10.jpg", "11.jpg", "12.jpg")], mask_dir=masks).report
+    twelve = next(a["image"] for a in r["added"] + r["not_added"] if a["image"].endswith("12.jpg"))
+    assert twelve.startswith("added-") and r["masked_photos"] == [twelve]
+    db = pycolmap.Database.open(str(m / "database.db"))
+    try:
+        ids = {i.name: i.image_id for i in db.read_all_images()}
+        kp = db.read_keypoints(ids[twelve])
+    finally:
+        db.close()
+    assert len(kp) and (kp[:, 1] >= h // 8 - 1).all()          # extracted with its mask
+    assert mapped == [sorted(["05.jpg", "06.jpg", "07.jpg", "08.jpg", "09.jpg", "10.jpg", "11.jpg", twelve])]
+    rec = pycolmap.Reconstruction(str(m / "sparse"))
+    names = {rec.images[i].name for i in rec.reg_image_ids()}
+    assert "12.jpg" not in names                                 # the old image is out of the mapping
+    rep = json.loads((m / "report.json").read_text())
+    assert rep["images_total"] == 8 and "12.jpg" not in {u["image"] for u in rep["unregistered"]}
+
+
+def test_another_photo_at_an_unregistered_photos_path_in_an_older_model_is_a_new_photo(tmp_path):
+    """A model written before photo_sha1 was recorded: the bytes of its unregistered photos are
+    not known, and what their paths hold now may be another photo (a memory card re-used). That one
+    is a new photo with features of its own, not the old one tried again with the old features."""
+    photos = _photos(tmp_path / "photos", ["05.jpg", "06.jpg", "07.jpg", "08.jpg", "12.jpg"])
+    m = tmp_path / "m"
+    reconstruct(photos, m, OPTS)
+    rep = json.loads((m / "report.json").read_text())
+    assert [u["image"] for u in rep["unregistered"]] == ["12.jpg"]
+    del rep["photo_sha1"]
+    (m / "report.json").write_text(json.dumps(rep))
+    shutil.copy(FIX / "09.jpg", photos / "12.jpg")
+    r = add_photos(m, [photos / "12.jpg"]).report
+    tried = [a["image"] for a in r["added"] + r["not_added"]]
+    assert len(tried) == 1 and tried[0].startswith("added-"), tried
+    db = pycolmap.Database.open(str(m / "database.db"))
+    try:
+        assert len(db.read_all_images()) == 6
+    finally:
+        db.close()
