@@ -87,6 +87,9 @@ def peak_memory_mb() -> float:
 GPS_THRESHOLD_M = 15.0     # GPS alignment's RANSAC inlier distance for consumer GPS (m)
 RTK_MIN_THRESHOLD_M = 0.5  # ... and the least for an RTK drone's fixes (m): the model's own error stays below it
 MIN_MODEL_POINTS = 10      # fewer 3-D points than this: a degenerate start, not a model
+#: verified matches with a registered photo that make an unregistered one "strongly linked": the
+#: mapping is tried again from a looser initial pair while such a photo stays out
+STRONG_LINK_INLIERS = 100
 
 
 
@@ -453,10 +456,22 @@ def _map_with_retries(work: Path, db: Path, image_dir: Path, names: list[str], g
                          "init_max_forward_motion": o.mapper.init_max_forward_motion, "images_registered": n_reg})
         if outcome is None or n_reg > best_reg:
             outcome, best_reg = got, n_reg
-        if n_reg >= 0.5 * len(names):   # the initial pair was not the problem
+        # photos left out though strongly linked to the model: it too may have started from a
+        # poor pair (Lund 01–08: 5/8 at 1.01 px, 04.jpg out with 665 verified matches to 05.jpg;
+        # with forward motion allowed 8/8 at 0.64 px)
+        linked_out = (sfm.strongly_linked_out(db, got.reconstruction, STRONG_LINK_INLIERS)
+                      if n_reg >= 0.5 * len(names) and n_reg < len(names) else [])
+        if n_reg >= 0.5 * len(names) and not linked_out:   # the initial pair was not the problem
             break
-        logger.warning("mapping registered %d/%d photos; retrying with a looser initial pair (forward motion "
-                       "allowed)", n_reg, len(names))
+        if len(attempts) == len(tries):
+            break
+        if linked_out:
+            logger.warning("mapping registered %d/%d photos, leaving out %s though they have %d or more verified "
+                           "matches with it; retrying with a looser initial pair", n_reg, len(names),
+                           ", ".join(linked_out[:3]) + (" …" if len(linked_out) > 3 else ""), STRONG_LINK_INLIERS)
+        else:
+            logger.warning("mapping registered %d/%d photos; retrying with a looser initial pair (forward motion "
+                           "allowed)", n_reg, len(names))
     if not refine and guessed and outcome.reconstruction is not None and best_reg >= 3:
         outcome = _free_guessed_focals(work, db, image_dir, outcome, names, guessed,
                                        sfm.mapper_options(options, False, gps_prior))

@@ -738,6 +738,26 @@ def explain_unregistered(db_path: Path, rec: pycolmap.Reconstruction | None, nam
     return out
 
 
+def strongly_linked_out(db_path: Path, rec: pycolmap.Reconstruction | None, min_inliers: int) -> list[str]:
+    """Photos of the database that ``rec`` does not hold though they share at least min_inliers
+    verified matches with one it does (a model started from a poor pair can leave such out)."""
+    if rec is None:
+        return []
+    reg = set(rec.reg_image_ids())
+    db = pycolmap.Database.open(str(db_path))
+    try:
+        names = {i.image_id: i.name for i in db.read_all_images()}
+        pair_ids, inliers = db.read_two_view_geometry_num_inliers()
+    finally:
+        db.close()
+    out = set()
+    for pid, k in zip(pair_ids, inliers):
+        a, b = pycolmap.pair_id_to_image_pair(pid)
+        if k >= min_inliers and (a in reg) != (b in reg):
+            out.add(names[b if a in reg else a])
+    return sorted(out)
+
+
 def keep_largest(db_path: Path, recs: dict[int, pycolmap.Reconstruction], names: list[str]) -> MappingOutcome:
     if not recs:
         return MappingOutcome(None, tuple(explain_unregistered(db_path, None, names, [])))

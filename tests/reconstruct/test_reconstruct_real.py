@@ -738,3 +738,45 @@ def test_a_camera_of_the_same_device_wins_over_one_only_alike():
     assert _camera_for(meta, db, {1: None, 2: device_key(meta)}) == 2
     assert _camera_for(meta, db, {1: None, 2: ("Other", "cam", 640, 480, 500.0, "exif_35mm")}) == 1
     assert _camera_for(meta, db, {1: ("Other", "cam", 640, 480, 500.0, "exif_35mm")} | {2: ("x",)}) is None
+
+
+def test_photos_a_model_leaves_out_though_strongly_linked_are_named(model):
+    """``sfm.strongly_linked_out``: the photos the model does not hold that share at least so many
+    verified matches with one it holds."""
+    from sitelens.reconstruct import sfm
+    root, _ = model
+    rec = pycolmap.Reconstruction(str(root / "model" / "sparse"))
+    by_name = {rec.images[i].name: i for i in rec.reg_image_ids()}
+    assert sfm.strongly_linked_out(root / "model" / "database.db", rec, 100) == []
+    rec.deregister_frame(rec.images[by_name["07.jpg"]].frame_id)
+    assert sfm.strongly_linked_out(root / "model" / "database.db", rec, 100) == ["07.jpg"]
+    assert sfm.strongly_linked_out(root / "model" / "database.db", rec, 100_000) == []
+
+
+def test_a_model_that_leaves_out_a_strongly_linked_photo_is_mapped_again(tmp_path, monkeypatch):
+    """Full-size Lund 01–08 first mapped to 5/8 at 1.01 px, leaving out 04.jpg with 665 verified
+    matches to 05.jpg; over half registered, so it was kept. Mapped again from a forward-moving
+    pair: 8/8 at 0.64 px. Here the first model is made to leave out a photo strongly linked to it."""
+    from sitelens.reconstruct import pipeline
+    real_map = pipeline.sfm.map_incremental
+    calls = []
+
+    def poor_first_start(db, image_dir, out, mopts, **kw):
+        recs = real_map(db, image_dir, out, mopts, **kw)
+        if recs and not calls:            # the first model holding 07.jpg leaves it out instead
+            rec = max(recs.values(), key=lambda r: r.num_reg_images())
+            by_name = {rec.images[i].name: i for i in rec.reg_image_ids()}
+            if "07.jpg" in by_name:
+                rec.deregister_frame(rec.images[by_name["07.jpg"]].frame_id)
+                calls.append(1)
+        return recs
+    monkeypatch.setattr(pipeline.sfm, "map_incremental", poor_first_start)
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    for n in FIRST:
+        shutil.copy(FIX / n, photos / n)
+    r = reconstruct(photos, tmp_path / "m", OPTS).report
+    got = [a["images_registered"] for a in r["mapping_attempts"]]
+    assert calls and len(FIRST) - 1 in got, got                # the poor start was made
+    assert got.index(len(FIRST)) > got.index(len(FIRST) - 1), got   # and mapped again
+    assert r["images_registered"] == len(FIRST) and r["unregistered"] == []
