@@ -511,10 +511,7 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         # walk that leaves the modelled part of the site, farther old photos share nothing and
         # matching them is wasted (Lund 19+10: 84 → 60 pairs, same 10/10 added).
         pairs |= {(n, o) for n, lst in ranked.items() for o in lst[:first[n]]}
-        mo = pycolmap.FeatureMatchingOptions()
-        mo.num_threads = opts.num_threads
-        vo = pycolmap.TwoViewGeometryOptions()
-        vo.ransac.random_seed = opts.seed
+        mo, vo = sfm.matching_options(opts)
         sfm.match_pairs(db_path, sorted(pairs), work / "pairs-added.txt", mo, vo)
         db = pycolmap.Database.open(str(db_path))
         try:

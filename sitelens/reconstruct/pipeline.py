@@ -459,9 +459,10 @@ def _map_with_retries(work: Path, db: Path, image_dir: Path, names: list[str], g
         # photos left out though strongly linked to the model: it too may have started from a
         # poor pair (Lund 01–08: 5/8 at 1.01 px, 04.jpg out with 665 verified matches to 05.jpg;
         # with forward motion allowed 8/8 at 0.64 px)
+        enough = n_reg >= 0.5 * len(names)
         linked_out = (sfm.strongly_linked_out(db, got.reconstruction, STRONG_LINK_INLIERS)
-                      if n_reg >= 0.5 * len(names) and n_reg < len(names) else [])
-        if n_reg >= 0.5 * len(names) and not linked_out:   # the initial pair was not the problem
+                      if enough and n_reg < len(names) else [])
+        if enough and not linked_out:   # the initial pair was not the problem
             break
         if len(attempts) == len(tries):
             break

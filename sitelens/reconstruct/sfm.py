@@ -588,14 +588,21 @@ def match_pairs(db_path: Path, pairs, pair_file: Path,
         pair_file.unlink()
 
 
-def match(db_path: Path, scan: PhotoScan, opts: SfmOptions) -> str:
-    """Match and verify pairs; returns the matcher used."""
-    kind = choose_matcher(scan, opts)
+def matching_options(opts: SfmOptions) -> tuple[pycolmap.FeatureMatchingOptions, pycolmap.TwoViewGeometryOptions]:
+    """COLMAP's matching and two-view verification settings for opts (threads, guided matching,
+    the RANSAC seed)."""
     mo = pycolmap.FeatureMatchingOptions()
     mo.num_threads = opts.num_threads
     mo.guided_matching = opts.guided_matching
     vo = pycolmap.TwoViewGeometryOptions()
     vo.ransac.random_seed = opts.seed
+    return mo, vo
+
+
+def match(db_path: Path, scan: PhotoScan, opts: SfmOptions) -> str:
+    """Match and verify pairs; returns the matcher used."""
+    kind = choose_matcher(scan, opts)
+    mo, vo = matching_options(opts)
     if kind == "spatial":
         if gps_spread_m(scan) <= 1.0:
             raise InputError(f"{scan.root}: --matcher spatial needs GPS fixes that differ; "
@@ -690,12 +697,7 @@ def explain_unregistered(db_path: Path, rec: pycolmap.Reconstruction | None, nam
     try:
         images = {i.name: i for i in db.read_all_images()}
         id_to_name = {i.image_id: n for n, i in images.items()}
-        pair_ids, inliers = db.read_two_view_geometry_num_inliers()
-        best: dict[int, list[tuple[int, int]]] = defaultdict(list)
-        for pid, k in zip(pair_ids, inliers):
-            a, b = pycolmap.pair_id_to_image_pair(pid)
-            best[a].append((k, b))
-            best[b].append((k, a))
+        best = verified_links(db)
         nkp = {i.image_id: db.num_keypoints_for_image(i.image_id) for i in images.values()}
     finally:
         db.close()
@@ -738,6 +740,17 @@ def explain_unregistered(db_path: Path, rec: pycolmap.Reconstruction | None, nam
     return out
 
 
+def verified_links(db: pycolmap.Database) -> dict[int, list[tuple[int, int]]]:
+    """Image id → (verified matches, other image id) for each pair of the open database that has any."""
+    pair_ids, inliers = db.read_two_view_geometry_num_inliers()
+    links: dict[int, list[tuple[int, int]]] = defaultdict(list)
+    for pid, k in zip(pair_ids, inliers):
+        a, b = pycolmap.pair_id_to_image_pair(pid)
+        links[a].append((k, b))
+        links[b].append((k, a))
+    return links
+
+
 def strongly_linked_out(db_path: Path, rec: pycolmap.Reconstruction | None, min_inliers: int) -> list[str]:
     """Photos of the database that ``rec`` does not hold though they share at least min_inliers
     verified matches with one it does (a model started from a poor pair can leave such out)."""
@@ -747,15 +760,11 @@ def strongly_linked_out(db_path: Path, rec: pycolmap.Reconstruction | None, min_
     db = pycolmap.Database.open(str(db_path))
     try:
         names = {i.image_id: i.name for i in db.read_all_images()}
-        pair_ids, inliers = db.read_two_view_geometry_num_inliers()
+        links = verified_links(db)
     finally:
         db.close()
-    out = set()
-    for pid, k in zip(pair_ids, inliers):
-        a, b = pycolmap.pair_id_to_image_pair(pid)
-        if k >= min_inliers and (a in reg) != (b in reg):
-            out.add(names[b if a in reg else a])
-    return sorted(out)
+    return sorted(names[a] for a, lst in links.items()
+                  if a not in reg and any(k >= min_inliers and b in reg for k, b in lst))
 
 
 def keep_largest(db_path: Path, recs: dict[int, pycolmap.Reconstruction], names: list[str]) -> MappingOutcome:
