@@ -208,9 +208,33 @@ def run_engine(site_dir: str | Path, port: int, *, method: str = "auto", track: 
     _gabriel()
     from gabriel_server.local_engine import LocalEngine
 
-    LocalEngine(site_engine_factory(site_dir, method, track=track, camera=camera),
-                input_queue_maxsize=input_queue_maxsize, port=port, num_tokens=num_tokens,
-                engine_id=ENGINE_ID, message_max_size=message_max_size).run()
+    check_port_free(port)
+    try:
+        LocalEngine(site_engine_factory(site_dir, method, track=track, camera=camera),
+                    input_queue_maxsize=input_queue_maxsize, port=port, num_tokens=num_tokens,
+                    engine_id=ENGINE_ID, message_max_size=message_max_size).run()
+    except OSError as e:
+        # taken since the check: Gabriel leaves its engine process running, which would keep this
+        # one waiting for it at exit
+        import multiprocessing
+        for child in multiprocessing.active_children():
+            child.terminate()
+            child.join(5)
+        raise InputError(f"--port {port}: cannot serve on localhost ({e.strerror or e})") from e
+
+
+def check_port_free(port: int, host: str = "localhost") -> None:
+    """InputError unless a server can listen on ``host:port`` on every address it resolves to
+    (as Gabriel's websockets server binds it); a port another program holds is refused here."""
+    import socket
+
+    for family, kind, proto, _, addr in socket.getaddrinfo(host, port, type=socket.SOCK_STREAM):
+        with socket.socket(family, kind, proto) as s:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)   # as asyncio's servers bind
+            try:
+                s.bind(addr)
+            except OSError as e:
+                raise InputError(f"--port {port}: already in use on {addr[0]} ({e.strerror or e})") from e
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -24,6 +24,7 @@ from sitelens.site import Site
 
 gabriel_pb2 = pytest.importorskip("gabriel_protocol.v1.gabriel_pb2")
 from websockets.asyncio.client import connect  # noqa: E402
+from websockets.exceptions import ConnectionClosed, InvalidHandshake  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[2]
 PX_PER_M = 60.0
@@ -85,21 +86,28 @@ def _input(frame_id: int, payload: bytes, kind) -> bytes:
     return m.SerializeToString()
 
 
-async def _round_trips(port: int, jpeg: bytes) -> list:
+class _EngineGone(Exception):
+    """The engine ended before it answered: the port picked free was taken before it bound it."""
+
+
+async def _round_trips(port: int, jpeg: bytes, proc: subprocess.Popen) -> list:
     deadline = time.monotonic() + 40
     while True:
+        if proc.poll() is not None:
+            raise _EngineGone(port)
         try:
             ws = await connect(f"ws://localhost:{port}", max_size=None, open_timeout=2)
+            reg = gabriel_pb2.FromClient()
+            reg.registration.client_info.Pack(gabriel_pb2.Status(message="sitelens test client"))
+            await ws.send(reg.SerializeToString())
+            hello = gabriel_pb2.ToClient.FromString(await asyncio.wait_for(ws.recv(), 30))
             break
-        except OSError:
+        except (OSError, EOFError, ValueError, asyncio.TimeoutError, ConnectionClosed, InvalidHandshake):
+            # not listening yet, or another program's server on that port (then the engine ends)
             if time.monotonic() > deadline:
                 raise
             await asyncio.sleep(0.2)
     async with ws:
-        reg = gabriel_pb2.FromClient()
-        reg.registration.client_info.Pack(gabriel_pb2.Status(message="sitelens test client"))
-        await ws.send(reg.SerializeToString())
-        hello = gabriel_pb2.ToClient.FromString(await asyncio.wait_for(ws.recv(), 30))
         assert hello.WhichOneof("message_type") == "registered"
         assert "sitelens-register" in hello.registered.engine_ids
         header = json.dumps({"name": "frames/q.jpg", "telemetry": {"t_s": 1.5, "lat": 40.0, "lon": -79.9}}).encode()
@@ -121,29 +129,44 @@ async def _round_trips(port: int, jpeg: bytes) -> list:
         return results
 
 
+def _stop(proc: subprocess.Popen) -> None:
+    proc.terminate()
+    try:
+        proc.wait(timeout=10)
+    except subprocess.TimeoutExpired:
+        pass
+    try:
+        os.killpg(proc.pid, signal.SIGKILL)  # whatever is left of the group this test started
+    except ProcessLookupError:
+        pass
+    proc.wait(timeout=10)
+
+
+def _engine_round_trips(site_dir: Path, jpeg: bytes, log: Path, tries: int = 5) -> list:
+    """The engine started on a free port and the round trips through it; a port picked free can
+    be taken by another program before the engine binds it, and then another port is tried."""
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    for _ in range(tries):
+        port = _free_port()
+        with open(log, "wb") as logf:
+            # its own process group: Gabriel forks the engine into a second process
+            proc = subprocess.Popen([sys.executable, "-m", "sitelens.server.gabriel_engine", str(site_dir),
+                                     "--port", str(port), "--method", "features"],
+                                    cwd=REPO, env=env, stdout=logf, stderr=subprocess.STDOUT, start_new_session=True)
+        try:
+            return asyncio.run(_round_trips(port, jpeg, proc))
+        except _EngineGone:
+            continue
+        finally:
+            _stop(proc)
+    raise AssertionError(f"the engine ended before answering on {tries} ports: "
+                         + log.read_bytes().decode(errors="replace")[-2000:])
+
+
 def test_gabriel_round_trip(gabriel_site):
     site_dir, jpeg, H_true = gabriel_site
-    port = _free_port()
-    env = {**os.environ, "PYTHONPATH": str(REPO)}
     log = site_dir.parent / "engine.log"
-    with open(log, "wb") as logf:
-        # its own process group: Gabriel forks the engine into a second process
-        proc = subprocess.Popen([sys.executable, "-m", "sitelens.server.gabriel_engine", str(site_dir),
-                                 "--port", str(port), "--method", "features"],
-                                cwd=REPO, env=env, stdout=logf, stderr=subprocess.STDOUT, start_new_session=True)
-    try:
-        results = asyncio.run(_round_trips(port, jpeg))
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            pass
-        try:
-            os.killpg(proc.pid, signal.SIGKILL)  # whatever is left of the group this test started
-        except ProcessLookupError:
-            pass
-        proc.wait(timeout=10)
+    results = _engine_round_trips(site_dir, jpeg, log)
     out = log.read_bytes()
     ok, truncated, with_tel, bad_tel = results
     S = gabriel_pb2.StatusCode
@@ -158,3 +181,20 @@ def test_gabriel_round_trip(gabriel_site):
     assert with_tel.status.code == S.SUCCESS and json.loads(with_tel.string_result)["frame"] == "frames/q.jpg"
     assert bad_tel.status.code == S.WRONG_INPUT_FORMAT and "lat" in bad_tel.status.message
     assert [r.frame_id for r in results] == [1, 2, 3, 4]
+
+
+def test_a_port_in_use_is_one_line_and_an_exit(gabriel_site):
+    """Gabriel's server failing to bind left its engine process running, and the command hung at
+    exit behind a traceback; now the port is checked first."""
+    site_dir, _, _ = gabriel_site
+    with socket.socket() as held:
+        held.bind(("localhost", 0))
+        held.listen()
+        port = held.getsockname()[1]
+        t = time.monotonic()
+        r = subprocess.run([sys.executable, "-m", "sitelens.server.gabriel_engine", str(site_dir), "--port", str(port)],
+                           cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)}, capture_output=True, text=True,
+                           timeout=120)
+    assert r.returncode == 2, r.stderr[-2000:]
+    assert r.stderr.strip() == f"sitelens: error: --port {port}: already in use on 127.0.0.1 (Address already in use)"
+    assert time.monotonic() - t < 60
