@@ -50,6 +50,7 @@ TELEMETRY_RANGES: dict[str, tuple[float, float]] = {
     "gimbal_yaw_deg": (-360.0, 360.0), "gimbal_pitch_deg": (-180.0, 180.0), "gimbal_roll_deg": (-180.0, 180.0),
 }
 HEADER_KEYS = set(TELEMETRY_RANGES) | {"frame", "name"}
+MAX_FRAME_COUNTER = 2**53 - 1    # what a JSON number holds exactly (and SQLite's INTEGER far more)
 
 
 # -- frames in -------------------------------------------------------------------------------
@@ -80,6 +81,10 @@ def parse_message(data: bytes, settings: Settings, received: float) -> Frame:
         header = json.loads(data[4:4 + n].decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as e:
         raise FormatError(f"header: not UTF-8 JSON ({e})") from None
+    except RecursionError:
+        raise FormatError("header: JSON nested too deeply") from None
+    except ValueError as e:            # an integer of over 4300 digits, say
+        raise FormatError(f"header: JSON this server does not read ({e})") from None
     header = check_header(header)
     jpeg = data[4 + n:]
     if not jpeg:
@@ -96,8 +101,8 @@ def check_header(header: Any) -> dict[str, Any]:
     if unknown:
         raise InputError(f"header: unknown key(s) {sorted(unknown)}")
     frame = header.get("frame")
-    if isinstance(frame, bool) or not isinstance(frame, int) or frame < 0:
-        raise InputError(f"header.frame: must be a non-negative integer counter, got {frame!r}")
+    if isinstance(frame, bool) or not isinstance(frame, int) or not 0 <= frame <= MAX_FRAME_COUNTER:
+        raise InputError(f"header.frame: must be an integer counter in 0..{MAX_FRAME_COUNTER}, got {frame!r}")
     out: dict[str, Any] = {"frame": frame}
     name = header.get("name")
     if name is not None:
@@ -220,19 +225,30 @@ class RegistrationWriter:
                 else:
                     batch.append(item)
             if batch:
-                for attempt in (1, 2):      # one retry: SQLite may be busy for a moment
-                    try:
-                        with self.site.store.session() as s:
-                            s.add_all(batch)
-                        self.written += len(batch)
-                        break
-                    except Exception:
-                        if attempt == 2:
-                            self.failed += len(batch)
-                            logger.exception("could not store %d registrations", len(batch))
-                        else:
-                            time.sleep(0.2)
-                            batch = [_copy_row(r) for r in batch]
+                self._store(batch)
+
+    def _store(self, batch: list[RegistrationRow]) -> None:
+        """One transaction for the batch, tried twice (SQLite may be busy for a moment); should
+        it still fail, row by row, so that one row the store refuses costs only itself, not the
+        rows of every other stream of the site written with it."""
+        for attempt in (1, 2):
+            try:
+                with self.site.store.session() as s:
+                    s.add_all(batch)
+                self.written += len(batch)
+                return
+            except Exception:
+                if attempt == 1:
+                    time.sleep(0.2)
+                batch = [_copy_row(r) for r in batch]
+        for row in batch:
+            try:
+                with self.site.store.session() as s:
+                    s.add(row)
+                self.written += 1
+            except Exception:
+                self.failed += 1
+                logger.exception("could not store the registration of frame %s (%s)", row.index, row.frame)
 
     def close(self, timeout: float = 5.0) -> None:
         self._q.put(None)

@@ -143,6 +143,10 @@ def test_annotation_at_frame_pixel_maps_through_its_homography(client, tokens, j
     assert r.status_code == 422
 
 
+def _raw_header(header: bytes, jpeg: bytes) -> bytes:
+    return len(header).to_bytes(4, "big") + header + jpeg
+
+
 def _bad_cases(jpeg):
     big = b"\xff\xd8" + b"\0" * (300_000) + b"\xff\xd9"
     return {
@@ -155,6 +159,9 @@ def _bad_cases(jpeg):
         "lat_out_of_range": (frame_msg(4, jpeg, lat=123.0, lon=8.0), "header.lat"),
         "alt_not_a_number": (pack_frame({"frame": 5, "abs_alt_m": "high"}, jpeg), "header.abs_alt_m"),
         "negative_counter": (pack_frame({"frame": -1}, jpeg), "header.frame"),
+        "counter_past_sqlite": (pack_frame({"frame": 2**70}, jpeg), "header.frame"),
+        "header_nested_deep": (len(b"[" * 15000).to_bytes(4, "big") + b"[" * 15000 + jpeg, "nested too deeply"),
+        "header_huge_integer": (_raw_header(b'{"frame": 1' + b"0" * 5000 + b"}", jpeg), "does not read"),
         "unknown_header_key": (pack_frame({"frame": 6, "speed": 3}, jpeg), "unknown key"),
         "no_image": (pack_frame({"frame": 7}, b""), "no image bytes"),
     }
@@ -281,3 +288,39 @@ def test_non_finite_numbers_in_a_registration_do_not_break_the_stream(site, toke
             c.send_bytes(frame_msg(i, jpegs[i]))
             m = c.next()
             assert m["type"] == "result" and m["registration"]["error_estimate_cm"] is None
+
+
+def test_a_row_the_store_refuses_costs_only_itself(site, tokens, jpegs, flight, monkeypatch):
+    """The site's writer stores rows of all its streams in one transaction; one row SQLite
+    refused (a frame counter past its INTEGER, before the header check) lost every row of that
+    batch, of every stream. Now the batch is stored again row by row."""
+    from fastapi.testclient import TestClient
+
+    from sitelens.server import stream as stream_mod
+    from sitelens.server.app import create_app
+    from sitelens.server.settings import Settings
+    from synthetic import live_factory
+
+    monkeypatch.setattr(stream_mod, "MAX_FRAME_COUNTER", 2**80)   # let the bad counter through
+    settings = Settings(site_dirs=(site.root,), registrar_factory=live_factory(flight))
+    with TestClient(create_app(settings)) as tc:
+        with tc.websocket_connect(stream_url(tokens)) as a, \
+                tc.websocket_connect(f"/api/sites/demo/stream?token={tokens['operator']}&flight=bad") as b:
+            ca, cb = Conn(a), Conn(b)
+            for i in range(3):
+                ca.send_bytes(frame_msg(i, jpegs[i]))
+                assert ca.next()["type"] == "result"
+            cb.send_bytes(pack_frame({"frame": 2**70, "name": "f3"}, jpegs[3]))
+            assert cb.next()["type"] == "result"
+            for i in range(3, 6):
+                ca.send_bytes(frame_msg(i, jpegs[i]))
+                assert ca.next()["type"] == "result"
+        deadline = time.monotonic() + 10
+        while True:
+            st = tc.get(f"/api/sites/demo/streams?token={tokens['viewer']}").json()
+            if st["registrations_stored"] + st["registrations_not_stored"] >= 7 or time.monotonic() > deadline:
+                break
+            time.sleep(0.1)
+        flights = {f["name"]: f for f in tc.get(f"/api/sites/demo/flights?token={tokens['viewer']}").json()}
+    assert st["registrations_stored"] == 6 and st["registrations_not_stored"] == 1, st
+    assert flights["test-flight"]["frames"] == 6 and flights["bad"]["frames"] == 0
