@@ -103,10 +103,15 @@ def to_geojson(records: Iterable[AnnotationRecord], geo: FacadeGeo | None, *,
     feats = []
     for i, r in enumerate(records):
         props = _props(r)
-        if llh is not None:
+        # a point too far off the facade for WGS84 (stored before the server refused those) has
+        # no lat/lon, and in WGS84 no geometry (RFC 7946 allows null), rather than NaN in the file
+        on_earth = llh is not None and bool(np.isfinite(llh[i]).all())
+        if on_earth:
             props.update(lat=float(llh[i, 0]), lon=float(llh[i, 1]), alt_m=float(llh[i, 2]))
-        coords = [float(llh[i, 1]), float(llh[i, 0]), float(llh[i, 2])] if use_wgs else [r.x_m, r.y_m]
-        feats.append({"type": "Feature", "id": r.id, "geometry": {"type": "Point", "coordinates": coords},
+        coords = ([float(llh[i, 1]), float(llh[i, 0]), float(llh[i, 2])] if on_earth else None) if use_wgs \
+            else [r.x_m, r.y_m]
+        feats.append({"type": "Feature", "id": r.id,
+                      "geometry": None if coords is None else {"type": "Point", "coordinates": coords},
                       "properties": props})
     out: dict[str, Any] = {"type": "FeatureCollection", "features": feats,
                            "sitelens:crs": "EPSG:4979 (lon, lat, ellipsoidal height m)" if use_wgs
@@ -125,7 +130,7 @@ def to_csv(records: Iterable[AnnotationRecord], geo: FacadeGeo | None) -> str:
     w.writerow(CSV_COLUMNS)
     for i, r in enumerate(records):
         lat = lon = alt = ""
-        if llh is not None:
+        if llh is not None and np.isfinite(llh[i]).all():
             lat, lon, alt = f"{llh[i, 0]:.9f}", f"{llh[i, 1]:.9f}", f"{llh[i, 2]:.3f}"
         fu, fv = ("", "") if r.frame_px is None else (f"{r.frame_px[0]:.2f}", f"{r.frame_px[1]:.2f}")
         w.writerow([r.id, r.created.isoformat(), r.label, r.note, r.author, f"{r.x_m:.4f}", f"{r.y_m:.4f}",

@@ -25,6 +25,7 @@ from __future__ import annotations
 import io
 import logging
 import math
+import re
 import uuid
 import zipfile
 from dataclasses import dataclass, field
@@ -145,10 +146,15 @@ def _dt(d: datetime) -> str:
     return d.isoformat(timespec="seconds")
 
 
+_NOT_XML = re.compile("[\x00-\x08\x0b\x0c\x0e-\x1f\ud800-\udfff\ufffe\uffff]")
+
+
 def _sub(parent: ET.Element, tag: str, text: str | None = None, **attrib: str) -> ET.Element:
+    """A child element; characters XML 1.0 cannot hold (control characters, lone surrogates)
+    are left out of its text, which ElementTree would otherwise write as a file no reader opens."""
     el = ET.SubElement(parent, tag, attrib)
     if text is not None:
-        el.text = text
+        el.text = _NOT_XML.sub("", text)
     return el
 
 

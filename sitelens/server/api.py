@@ -20,7 +20,7 @@ from typing import Any
 
 import cv2
 import numpy as np
-from fastapi import APIRouter, Depends, HTTPException, Query, Request
+from fastapi import APIRouter, Depends, HTTPException, Path as PathParam, Query, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse, Response
 from sqlalchemy import func, select
@@ -29,7 +29,7 @@ from sitelens.errors import SiteError
 from sitelens.geo.homography import apply_homography
 from sitelens.register.result import Registration
 from sitelens.server.auth import Access, require_operator, require_viewer, token_role, request_token
-from sitelens.server.schemas import (AnnotationIn, AnnotationOut, FlightDetail, FlightOut, FollowupIn,
+from sitelens.server.schemas import (DB_INT_MAX, AnnotationIn, AnnotationOut, FlightDetail, FlightOut, FollowupIn,
                                      FollowupOut, GeoOut, ReferenceOut, RegistrationOut, SiteOut)
 from sitelens.site import Site
 from sitelens.store import AnnotationRow, FlightRow, FollowupRow, ReferenceRow, RegistrationRow
@@ -145,6 +145,7 @@ def create_annotation(request: Request, access: Access, body: AnnotationIn) -> A
         frame_px = [float(body.px[0]), float(body.px[1])]
     else:
         x_m, y_m = body.drawing_m
+    _check_near_drawing(access.site, [(x_m, y_m)], "drawing_m" if body.px is None else f"px {list(body.px)}")
     with access.site.store.session() as s:
         row = AnnotationRow(flight_id=body.flight_id if body.px is not None else None, frame=frame_name,
                             frame_px=frame_px, x_m=float(x_m), y_m=float(y_m), label=body.label, note=body.note,
@@ -239,7 +240,8 @@ def build_router() -> APIRouter:
             return _flight_rows(s)
 
     @router.get("/sites/{site}/flights/{flight_id}", response_model=FlightDetail)
-    def flight(flight_id: int, offset: int = Query(0, ge=0), limit: int = Query(1000, ge=1, le=10000),
+    def flight(flight_id: int = PathParam(ge=0, le=DB_INT_MAX), offset: int = Query(0, ge=0, le=DB_INT_MAX),
+               limit: int = Query(1000, ge=1, le=10000),
                access: Access = Depends(require_viewer)) -> FlightDetail:
         with access.site.store.session() as s:
             found = _flight_rows(s, FlightRow.id == flight_id)
@@ -285,7 +287,7 @@ def build_router() -> APIRouter:
         return out
 
     @router.get("/sites/{site}/annotations/{ann_id}/snapshot", response_class=FileResponse)
-    def snapshot(ann_id: int, access: Access = Depends(require_viewer)) -> FileResponse:
+    def snapshot(ann_id: int = PathParam(ge=0, le=DB_INT_MAX), access: Access = Depends(require_viewer)) -> FileResponse:
         with access.site.store.session() as s:
             row = s.get(AnnotationRow, ann_id)
         if row is None or not row.snapshot:
@@ -311,8 +313,22 @@ def build_router() -> APIRouter:
     return router
 
 
+def _check_near_drawing(site: Site, points_m: list[tuple[float, float]], what: str) -> None:
+    """422 unless every point (drawing metres) lies on the drawing or within one drawing's size
+    of it: a point farther off is no place on this site's plan (and far enough, none that
+    WGS84 or the exports can hold)."""
+    w, h = site.drawing_size_m
+    m = max(w, h)
+    for x, y in points_m:
+        if not (-m <= x <= w + m and -m <= y <= h + m):
+            raise HTTPException(status_code=422, detail=f"{what}: ({x:.6g}, {y:.6g}) m lies far off the "
+                                                        f"{w:.6g} x {h:.6g} m drawing")
+
+
 def _create_followup(request: Request, access: Access, body: FollowupIn) -> FollowupOut:
     plan = None
+    x0, y0, x1, y1 = body.region_drawing_m
+    _check_near_drawing(access.site, [(x0, y0), (x1, y1)], "region_drawing_m")
     fm = followups_module()
     last = request.app.state.runtime[access.site_name].last_registration
     if fm is not None and hasattr(fm, "plan_followup"):

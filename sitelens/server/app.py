@@ -25,11 +25,14 @@ from __future__ import annotations
 
 import importlib
 import logging
+import json
 from contextlib import asynccontextmanager
 from typing import AsyncIterator
 
 from fastapi import FastAPI, Request
-from fastapi.responses import JSONResponse
+from fastapi.encoders import jsonable_encoder
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse, Response
 
 from sitelens import __version__
 from sitelens.errors import InputError, SiteError, SitelensError
@@ -79,6 +82,13 @@ def create_app(settings: Settings) -> FastAPI:
     app.state.require_viewer = require_viewer
     app.state.require_operator = require_operator
     app.state.followup_plans = {}
+
+    @app.exception_handler(RequestValidationError)
+    async def _invalid_request(request: Request, exc: RequestValidationError) -> Response:
+        # FastAPI's own answer echoes the input as UTF-8, and a lone surrogate half in it (JSON's
+        # "\ud800") made that answer a 500; escaped to ASCII, any input can be echoed
+        body = json.dumps({"detail": jsonable_encoder(exc.errors())}, ensure_ascii=True, default=str)
+        return Response(body, status_code=422, media_type="application/json")
 
     @app.exception_handler(SitelensError)
     async def _sitelens_error(request: Request, exc: SitelensError) -> JSONResponse:

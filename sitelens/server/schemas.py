@@ -6,10 +6,28 @@ Drawing coordinates are metres (origin bottom-left, x right, y up); frame pixels
 from __future__ import annotations
 
 import math
+import re
 from datetime import datetime
 from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+
+DB_INT_MAX = 2**63 - 1     # SQLite's INTEGER: ids, counters and offsets beyond it are refused (422)
+_CONTROL = re.compile("[\x00-\x08\x0b\x0c\x0e-\x1f\x7f]")     # C0 controls but tab and line breaks
+
+
+def plain_text(v: str, what: str, *, lines: bool = False) -> str:
+    """``v`` if it is text XML and UTF-8 can carry: no control characters (tab and line breaks
+    only where ``lines``) and no lone surrogate halves; ValueError naming ``what`` otherwise."""
+    bad = _CONTROL.search(v) if lines else re.search("[\x00-\x1f\x7f]", v)
+    if bad:
+        raise ValueError(f"{what}: control character U+{ord(bad.group()):04X} is not allowed")
+    try:
+        v.encode("utf-8")
+    except UnicodeEncodeError:
+        raise ValueError(f"{what}: not valid Unicode text (a lone surrogate)") from None
+    return v
 
 
 def _finite_pair(v: tuple[float, float] | None, what: str) -> tuple[float, float] | None:
@@ -79,10 +97,20 @@ class AnnotationIn(BaseModel):
     note: str = Field(default="", max_length=8000)
     author: str = Field(default="", max_length=128)
     drawing_m: tuple[float, float] | None = None
-    flight_id: int | None = None
-    frame_index: int | None = Field(default=None, ge=0)
+    flight_id: int | None = Field(default=None, ge=0, le=DB_INT_MAX)
+    frame_index: int | None = Field(default=None, ge=0, le=DB_INT_MAX)
     frame: str | None = Field(default=None, max_length=512)
     px: tuple[float, float] | None = None
+
+    @field_validator("label", "author", "frame")
+    @classmethod
+    def _one_line(cls, v, info):
+        return v if v is None else plain_text(v, info.field_name)
+
+    @field_validator("note")
+    @classmethod
+    def _lines(cls, v):
+        return plain_text(v, "note", lines=True)
 
     @field_validator("drawing_m")
     @classmethod
@@ -123,6 +151,11 @@ class FollowupIn(BaseModel):
     region_drawing_m: tuple[float, float, float, float]  # xmin, ymin, xmax, ymax
     gsd_cm_per_px: float = Field(gt=0, le=1000)
     note: str = Field(default="", max_length=8000)
+
+    @field_validator("note")
+    @classmethod
+    def _lines(cls, v):
+        return plain_text(v, "note", lines=True)
 
     @field_validator("region_drawing_m")
     @classmethod

@@ -1,6 +1,8 @@
 """REST API and auth through FastAPI's TestClient."""
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -101,9 +103,30 @@ def test_annotation_at_drawing_point_is_committed_and_listed(client, tokens, sit
     {"label": "x", "px": [3, 4]},
     {"label": "x", "drawing_m": [1, 2], "colour": "red"},
     {"label": "x", "drawing_m": ["a", 2]},
+    {"label": "x", "drawing_m": [1e300, 1e300]},          # no place on the plan (its WGS84 is NaN)
+    {"label": "x\u0000y", "drawing_m": [1, 2]},           # control characters: no XML holds them
+    {"label": "x", "note": "see\u0001here", "drawing_m": [1, 2]},
+    {"label": "\ud800", "drawing_m": [1, 2]},             # a lone surrogate half: FastAPI's echo was a 500
+    {"label": "x", "px": [3, 4], "flight_id": 2**70, "frame_index": 0},      # past SQLite's INTEGER
+    {"label": "x", "px": [3, 4], "flight_id": 1, "frame_index": 2**70},
 ])
 def test_bad_annotation_is_422(client, tokens, body):
-    assert client.post("/api/sites/demo/annotations", headers=H(tokens["operator"]), json=body).status_code == 422
+    r = client.post("/api/sites/demo/annotations", content=json.dumps(body).encode("ascii"),   # \ud800 escaped
+                    headers={**H(tokens["operator"]), "Content-Type": "application/json"})
+    assert r.status_code == 422, r.text
+    json.loads(r.text)
+
+
+def test_a_note_may_have_lines_and_a_point_just_off_the_drawing_is_kept(client, tokens):
+    r = client.post("/api/sites/demo/annotations", headers=H(tokens["operator"]),
+                    json={"label": "crack", "note": "line 1\n\tline 2", "drawing_m": [-2.0, 1.0]})
+    assert r.status_code == 201, r.text
+
+
+@pytest.mark.parametrize("path", ["flights/{big}", "flights/1?offset={big}", "annotations/{big}/snapshot"])
+def test_ids_past_sqlite_are_422_not_500(client, tokens, path):
+    r = client.get("/api/sites/demo/" + path.format(big=2**70), headers=H(tokens["viewer"]))
+    assert r.status_code == 422, r.text
 
 
 def test_annotation_at_unknown_frame_is_404(client, tokens):
@@ -126,6 +149,10 @@ def test_followup_stored_and_pushed_to_viewers(client, tokens):
     bad = client.post("/api/sites/demo/followups", headers=H(tokens["operator"]),
                       json={"region_drawing_m": [4, 3, 2, 5], "gsd_cm_per_px": 0.5})
     assert bad.status_code == 422
+    # far off the drawing: its plan overflowed to inf, and storing it was a 500
+    far = client.post("/api/sites/demo/followups", headers=H(tokens["operator"]),
+                      json={"region_drawing_m": [0, 0, 1e308, 1e308], "gsd_cm_per_px": 0.5})
+    assert far.status_code == 422 and "far off" in far.json()["detail"]
 
 
 def test_viewer_socket_needs_a_token(client):

@@ -105,3 +105,28 @@ def test_http_exports_need_a_token(client):
         names = zipfile.ZipFile(io.BytesIO(r.content)).namelist()
         assert sum(n.endswith("/markup.bcf") for n in names) == 2
     assert c.get("/api/sites/geo/annotations.bcfzip", params={"version": "2.0"}, headers=h).status_code == 422
+
+
+def test_rows_stored_before_the_checks_still_export(tmp_path):
+    """A control character in a note made the BCF markup unreadable XML, and a point far off
+    the facade NaN in GeoJSON (a 500 for the whole site's export); the server refuses both now,
+    and what an older server stored still exports."""
+    from xml.etree import ElementTree as ET
+
+    from sitelens.annotations import to_bcfzip
+
+    site = _site(tmp_path, "old", GEO)
+    with site.store.session() as s:
+        s.add(AnnotationRow(x_m=1e300, y_m=1e300, label="far", created=datetime(2026, 12, 13, 9, 2, tzinfo=timezone.utc)))
+        s.add(AnnotationRow(x_m=1.0, y_m=1.0, label="ctl", note="see\u0001here\u0000",
+                            created=datetime(2026, 12, 13, 9, 3, tzinfo=timezone.utc)))
+    records = load_annotations(site)
+    fc = json.loads(json.dumps(to_geojson(records, GEO), allow_nan=False))
+    far = [f for f in fc["features"] if f["properties"]["label"] == "far"][0]
+    assert far["geometry"] is None and "lat" not in far["properties"]
+    rows = list(csv.reader(io.StringIO(to_csv(records, GEO))))
+    assert "nan" not in "".join(rows[-2]).lower()
+    for version in ("2.1", "3.0"):
+        z = zipfile.ZipFile(io.BytesIO(to_bcfzip(site, records, version)))
+        markups = [ET.fromstring(z.read(n)) for n in z.namelist() if n.endswith(".bcf")]
+        assert any(el.text == "seehere" for m in markups for el in m.iter())
