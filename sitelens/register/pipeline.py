@@ -10,6 +10,7 @@ otherwise; the GPS position (when telemetry is given) narrows the features candi
 from __future__ import annotations
 
 import logging
+import math
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -48,6 +49,7 @@ class Registrar:
         self.site = site
         self.conf = conf
         self.intrinsics = intrinsics
+        self._warned_aspect: set[tuple[int, int]] = set()   # frame sizes told of a stretched camera
         self._db = None
         self._markers = None
         self._markers_loaded = False
@@ -131,6 +133,11 @@ class Registrar:
             return failed(name, "gps", "no_telemetry", "no camera intrinsics given (--camera)", width=w, height=h)
         intr = self.intrinsics
         if (intr.width, intr.height) != (w, h):
+            if abs(math.log((intr.width / intr.height) / (w / h))) > 0.01 and (w, h) not in self._warned_aspect:
+                self._warned_aspect.add((w, h))
+                logger.warning("camera intrinsics are %dx%d but the frames %dx%d, another aspect ratio: they are "
+                               "stretched to fit, which a video mode that crops the sensor is not (give --camera "
+                               "for this video mode)", intr.width, intr.height, w, h)
             intr = intr.scaled(w, h)
         return localize_gps(telemetry, intr, geo, name=name)
 
