@@ -34,8 +34,9 @@ class FrameJob:
     """One frame to register: its position in the input, its path, its telemetry (or None)."""
 
     index: int
-    path: str
+    path: str                               # as given: the frame's name in the results
     telemetry: TelemetryRecord | None = None
+    file: str | None = None                 # absolute path a worker reads (another cwd, say on a remote worker)
 
 
 @dataclass(frozen=True)
@@ -95,7 +96,7 @@ def register_chunk(site_dir: str, method: str, camera: str | None, jobs: list[Fr
     out = []
     for job in jobs:
         try:
-            img = read_image(job.path)
+            img = read_image(job.file or job.path)
         except FormatError as e:
             out.append((job.index, failed(job.path, method, "unreadable", str(e)).to_json(), str(e)))
             continue
@@ -136,7 +137,8 @@ def register_batch(site_dir: str | os.PathLike[str], frames: list[str], *, metho
             raise InputError(f"{f}: frame file does not exist")
     site_dir = str(Path(site_dir).resolve())
     camera = str(Path(camera).resolve()) if camera else None
-    jobs = [FrameJob(i, str(f), telemetry[i] if telemetry else None) for i, f in enumerate(frames)]
+    jobs = [FrameJob(i, str(f), telemetry[i] if telemetry else None, str(Path(f).resolve()))
+            for i, f in enumerate(frames)]
     chunks = [jobs[k:k + chunk] for k in range(0, len(jobs), chunk)]
     done: dict[int, tuple[dict, str | None]] = {}
     bar = tqdm(total=len(jobs), desc=f"register ({scheduler or 'in process'})", unit="frame",

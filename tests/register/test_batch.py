@@ -60,3 +60,30 @@ def test_cli_scheduler_local(flight, tmp_path, capsys):
     assert "2 workers" in err and "frames registered" in err
     assert [json.loads(line)["frame"] for line in out.read_text().splitlines()] == frames[:4]
     assert main(["register", str(site), frames[0], "--workers", "0"]) == 2
+
+
+def test_relative_frame_paths_are_read_from_any_working_folder(flight, tmp_path, monkeypatch):
+    """A worker started elsewhere (a remote Dask worker) has another working folder: frames given
+    relative to the client's were not found there. Their names in the results stay as given."""
+    import os
+
+    from sitelens.register import batch
+
+    site, frames, recs = flight
+    root = os.path.dirname(frames[0])
+    monkeypatch.chdir(root)
+    rel = [os.path.basename(f) for f in frames[:2]]
+    elsewhere = tmp_path / "worker-cwd"
+    elsewhere.mkdir()
+    real = batch.register_chunk
+
+    def on_a_worker_elsewhere(*a, **k):
+        os.chdir(elsewhere)
+        try:
+            return real(*a, **k)
+        finally:
+            os.chdir(root)
+
+    monkeypatch.setattr(batch, "register_chunk", on_a_worker_elsewhere)
+    r = register_batch(site, rel, method="fiducial", progress=False)
+    assert not r.unreadable and [d["frame"] for d in r.results] == rel
