@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from datetime import date
 from pathlib import Path
@@ -19,12 +20,13 @@ def _progress(args: argparse.Namespace) -> int:
     from sitelens.cli import sigterm_raises
     from sitelens.errors import InputError
 
-    if not args.tolerance_m > 0:
-        raise InputError(f"--tolerance-m: must be > 0, got {args.tolerance_m}")
+    # finite too: an infinity would reach progress.json as `Infinity`, which is not JSON
+    if not (args.tolerance_m > 0 and math.isfinite(args.tolerance_m)):
+        raise InputError(f"--tolerance-m: must be a finite number > 0 (metres), got {args.tolerance_m}")
     if args.overlays < 0:
         raise InputError(f"--overlays: must be ≥ 0, got {args.overlays}")
-    if not args.max_range_m > 0:
-        raise InputError(f"--max-range-m: must be > 0, got {args.max_range_m}")
+    if not (args.max_range_m > 0 and math.isfinite(args.max_range_m)):
+        raise InputError(f"--max-range-m: must be a finite number > 0 (metres), got {args.max_range_m}")
     classes = tuple(c.strip() for c in args.classes.split(",") if c.strip()) if args.classes else None
     with sigterm_raises():   # before the heavy imports (see sigterm_raises)
         from sitelens.progress.pipeline import run_progress

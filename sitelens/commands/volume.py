@@ -50,7 +50,7 @@ def add_commands(sub, synth_sub) -> None:
 def cmd_volume(args: argparse.Namespace) -> int:
     from sitelens.volume.pipeline import measure_point_cloud, measure_scan
 
-    if args.grid <= 0 or args.grid > 5:
+    if not (0 < args.grid <= 5):  # NaN fails this too
         raise InputError(f"--grid must be in (0, 5] metres, got {args.grid}")
     src: Path = args.scan
     if src.suffix.lower() in POINT_CLOUD_SUFFIXES:

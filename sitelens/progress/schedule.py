@@ -54,6 +54,7 @@ def read_schedule(path: Path, plan: IfcPlan) -> dict[str, date]:
     out: dict[str, date] = {}
     from_aggregate: dict[str, date] = {}     # a row of the element itself wins over its aggregate's
     seen: dict[str, tuple[int, date]] = {}   # guid → (line, date) of its own row
+    seen_agg: dict[str, tuple[int, date, str]] = {}   # part guid → (line, date, aggregate) of an aggregate's row
 
     def own(g: str, d: date, line: int) -> None:
         if g in seen and seen[g][1] != d:
@@ -72,7 +73,13 @@ def read_schedule(path: Path, plan: IfcPlan) -> dict[str, date]:
         g, n = (row.get("guid") or "").strip(), (row.get("name") or "").strip()
         if g:
             if g in plan.parts:                 # an aggregate (a roof, a stair): its parts
-                from_aggregate.update({p: d for p in plan.parts[g]})
+                for p in plan.parts[g]:
+                    if p in seen_agg and seen_agg[p][1] != d:
+                        ln, d0, a = seen_agg[p]
+                        what = f"{g!r} is also on line {ln}" if a == g else f"its part {p!r} is also in {a!r} on line {ln}"
+                        raise FormatError(f"{path}:{line}: {what} with another date ({d0} against {d})")
+                    seen_agg[p] = (line, d, g)
+                    from_aggregate[p] = d
                 continue
             if g not in guids:
                 if g in plan.left_out:

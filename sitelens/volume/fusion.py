@@ -52,7 +52,9 @@ class FusionConfig:
 
 @dataclass(frozen=True)
 class Fused:
-    """Fusion result: the grid, the corrected poses (N, 4, 4), per-frame ICP statistics, seconds."""
+    """Fusion result: the grid, the corrected poses (N, 4, 4), per-frame ICP statistics, seconds.
+    ``frames_empty``: frames with no depth at all; ``frames_out_of_range``: frames whose depth
+    all lies outside [min_depth_m, max_depth_m] (skipped)."""
 
     grid: HeightGrid
     world_from_cam: np.ndarray
@@ -61,6 +63,15 @@ class Fused:
     icp_accepted: int
     icp_rejected: int
     seconds: dict = field(default_factory=dict)
+    frames_out_of_range: int = 0
+
+
+#: Fusing is refused when less than this share of a scan's valid depth pixels lies in the fused
+#: depth range, and warned of below ``WARN_IN_RANGE_FRACTION``: the rest is dropped, and depth in
+#: other units than ``depth_scale`` says looks like this (an oblique view past the range may too,
+#: hence only a warning in between).
+MIN_IN_RANGE_FRACTION = 0.15
+WARN_IN_RANGE_FRACTION = 0.5
 
 
 def auto_stride(intr: Intrinsics, grid_m: float, typical_depth_m: float) -> int:
@@ -152,19 +163,27 @@ def fuse_frames(scan: Scan, cfg: FusionConfig = FusionConfig()) -> Fused:
     weighted mean heights. Weight z^``weight_power``: 2 (default) weighs each point by the ground
     area its pixel covers, so a cell straddling an edge gets its area-weighted height (the
     sampling density falls as 1/z²); −4 would be inverse-variance (σ ∝ z²) but biases such cells
-    towards the nearer surface."""
+    towards the nearer surface.
+
+    A frame with no depth in [``min_depth_m``, ``max_depth_m``] is skipped (counted in
+    ``frames_out_of_range``, warned). InputError when less than ``MIN_IN_RANGE_FRACTION`` of the
+    scan's valid depth pixels is in that range (it names ``depth_scale``: depth in other units
+    than declared looks like this; a warning below ``WARN_IN_RANGE_FRACTION``), or when no point
+    was accumulated."""
     if scan.world_from_cam is None:
         raise InputError(f"{scan.root}: no poses (give poses.txt or use --fuse)")
     intr = scan.intrinsics
     secs = {"read_s": 0.0, "backproject_s": 0.0, "icp_s": 0.0, "accumulate_s": 0.0}
     idx = list(range(0, scan.frames, max(1, cfg.frame_step)))
-    acc = GridAccumulator(cfg.grid_m)
+    acc = GridAccumulator(cfg.grid_m, label=str(scan.root))
     stride = cfg.stride
     rays = rays_icp = None
     C = np.eye(4)
     target = None
     poses = scan.world_from_cam.copy()
-    used = empty = acc_ok = acc_bad = 0
+    used = empty = far = acc_ok = acc_bad = 0
+    n_px = n_in = 0  # valid (non-zero) and in-range depth pixels (decimated by stride)
+    medians = []     # per-frame median depth, m
     from concurrent.futures import ThreadPoolExecutor
 
     pool = ThreadPoolExecutor(max_workers=2)  # PNG decoding releases the GIL: read ahead
@@ -185,7 +204,8 @@ def fuse_frames(scan: Scan, cfg: FusionConfig = FusionConfig()) -> Fused:
                 empty += 1
                 continue
             if stride is None:
-                stride = auto_stride(intr, cfg.grid_m, float(np.median(d[d > 0])) * intr.depth_scale)
+                med = float(np.median(d[d > 0])) * intr.depth_scale
+                stride = auto_stride(intr, cfg.grid_m, min(max(med, cfg.min_depth_m), cfg.max_depth_m))
                 logger.info("pixel stride %d for grid %.3f m", stride, cfg.grid_m)
             if rays is None:
                 rays = _rays(intr, stride)
@@ -194,6 +214,14 @@ def fuse_frames(scan: Scan, cfg: FusionConfig = FusionConfig()) -> Fused:
             R, t = T[:3, :3], T[:3, 3]
             z = d[::stride, ::stride].astype(np.float64) * intr.depth_scale
             valid = (z > cfg.min_depth_m) & (z < cfg.max_depth_m)
+            has_depth = z > 0
+            n_px += int(np.count_nonzero(has_depth))
+            n_in += int(np.count_nonzero(valid))
+            if has_depth.any():
+                medians.append(float(np.median(z[has_depth])))
+            if not valid.any():  # every pixel too near or too far: nothing to place or to match
+                far += 1
+                continue
             P = rays * z[..., None]
             nz, zs = _normal_z(P, valid, R)
             keep = valid & (nz >= cfg.min_normal_z)
@@ -220,8 +248,8 @@ def fuse_frames(scan: Scan, cfg: FusionConfig = FusionConfig()) -> Fused:
                         acc_ok += 1
                     else:
                         acc_bad += 1
-                if target is None or used % max(1, cfg.icp_every) == 0:
-                    target = _cloud(pi, cfg.icp_voxel_m, normals=True)
+                if (target is None or used % max(1, cfg.icp_every) == 0) and len(pi) >= 50:
+                    target = _cloud(pi, cfg.icp_voxel_m, normals=True)  # too few points: keep the last
                 pts = pts @ C[:3, :3].T + C[:3, 3]
                 poses[i] = C @ T
             t3 = time.perf_counter()
@@ -231,9 +259,24 @@ def fuse_frames(scan: Scan, cfg: FusionConfig = FusionConfig()) -> Fused:
             secs["accumulate_s"] += time.perf_counter() - t3
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
+    rng_txt = f"{cfg.min_depth_m:g}–{cfg.max_depth_m:g} m"
+    if n_px and n_in < WARN_IN_RANGE_FRACTION * n_px:
+        said = (f"{scan.root / 'intrinsics.json'}: field 'depth_scale' = {intr.depth_scale:g} m/unit puts "
+                f"{100 * (1 - n_in / n_px):.0f} % of the valid depth pixels outside the fused range "
+                f"{rng_txt} (median depth {np.median(medians):.3g} m); is the depth in other units?")
+        if n_in < MIN_IN_RANGE_FRACTION * n_px:
+            raise InputError(said)
+        logger.warning("%s (they are left out)", said)
     if used == 0:
         raise InputError(f"{scan.root / 'depth'}: every depth frame is all zero")
+    if far:
+        logger.warning("%s: %d of %d depth frames have no depth in the fused range %s and were skipped",
+                       scan.root, far, len(idx), rng_txt)
     t4 = time.perf_counter()
-    grid = acc.result()
+    try:
+        grid = acc.result()
+    except ValueError:
+        raise InputError(f"{scan.root}: no depth point of {used} frames in the fused range {rng_txt} lies on a "
+                         f"surface flat enough to measure (depth_scale {intr.depth_scale:g} m/unit)") from None
     secs["accumulate_s"] += time.perf_counter() - t4
-    return Fused(grid, poses, used, empty, acc_ok, acc_bad, secs)
+    return Fused(grid, poses, used, empty, acc_ok, acc_bad, secs, far)

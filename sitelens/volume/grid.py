@@ -5,9 +5,16 @@ flipped for display). Heights are world z in metres; NaN where no point fell.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
+
+from sitelens.errors import InputError
+
+#: Most cells a grid may have. Fusion, segmentation and measurement hold about 140 bytes a cell
+#: at their peak (the LiDAR tile at 0.1 m: 6.8 M cells, 1.2 GB), so this is about 3.5 GB.
+MAX_GRID_CELLS = 25_000_000
 
 
 @dataclass(frozen=True)
@@ -33,12 +40,29 @@ class HeightGrid:
         return np.meshgrid(self.x0 + (np.arange(nx) + 0.5) * self.cell, self.y0 + (np.arange(ny) + 0.5) * self.cell)
 
 
-class GridAccumulator:
-    """Streams weighted points into a growing dense grid (origin at a multiple of ``cell``)."""
+def check_grid_cells(ny: int, nx: int, cell: float, label: str = "grid", max_cells: int = MAX_GRID_CELLS) -> None:
+    """InputError naming ``label`` (the scan or file) and suggesting a larger ``--grid`` when a
+    dense (ny, nx) grid of ``cell`` metres would exceed ``max_cells``, before it is allocated."""
+    n = int(ny) * int(nx)
+    if n > max_cells:
+        need = cell * math.sqrt(n / max_cells)
+        e = 10.0 ** (math.floor(math.log10(need)) - 1)
+        need = round(math.ceil(need / e) * e, 10)  # two significant digits, rounded up
+        raise InputError(f"{label}: an area of {nx * cell:.0f} × {ny * cell:.0f} m at --grid {cell:g} m needs "
+                         f"{n / 1e6:.0f} M grid cells, more than the {max_cells / 1e6:.0f} M allowed: use "
+                         f"--grid {need:g} or larger")
 
-    def __init__(self, cell: float, pad_cells: int = 64):
+
+class GridAccumulator:
+    """Streams weighted points into a growing dense grid (origin at a multiple of ``cell``).
+    ``label`` names the input in the InputError of a grid larger than ``max_cells`` (checked
+    before each allocation)."""
+
+    def __init__(self, cell: float, pad_cells: int = 64, label: str = "grid", max_cells: int = MAX_GRID_CELLS):
         self.cell = float(cell)
         self.pad = pad_cells
+        self.label = label
+        self.max_cells = max_cells
         self.ix0 = self.iy0 = 0
         self.sw = self.swz = self.swz2 = None
         self.n = None
@@ -47,6 +71,7 @@ class GridAccumulator:
         if self.sw is None:
             self.ix0, self.iy0 = ixa - self.pad, iya - self.pad
             shape = (iyb - iya + 1 + 2 * self.pad, ixb - ixa + 1 + 2 * self.pad)
+            check_grid_cells(*shape, self.cell, self.label, self.max_cells)
             self.sw, self.swz, self.swz2 = (np.zeros(shape) for _ in range(3))
             self.n = np.zeros(shape, np.int32)
             return
@@ -57,6 +82,7 @@ class GridAccumulator:
         niy0 = min(self.iy0, iya - self.pad)
         nx2 = max(self.ix0 + nx, ixb + 1 + self.pad) - nix0
         ny2 = max(self.iy0 + ny, iyb + 1 + self.pad) - niy0
+        check_grid_cells(ny2, nx2, self.cell, self.label, self.max_cells)
         ox, oy = self.ix0 - nix0, self.iy0 - niy0
         arrs = []
         for a in (self.sw, self.swz, self.swz2, self.n):
@@ -102,9 +128,13 @@ class GridAccumulator:
                           z, var, n.copy(), np.zeros(z.shape, bool))
 
 
-def grid_from_points(xyz: np.ndarray, cell: float) -> HeightGrid:
-    """Mean height per cell of (N, 3) points (a point cloud input)."""
-    acc = GridAccumulator(cell, pad_cells=0)
+def grid_from_points(xyz: np.ndarray, cell: float, label: str = "grid") -> HeightGrid:
+    """Mean height per cell of (N, 3) points (a point cloud input, metres). The grid's size is
+    checked against ``MAX_GRID_CELLS`` from the points' extent before anything is allocated."""
+    lo, hi = xyz[:, :2].min(0), xyz[:, :2].max(0)
+    span = np.floor(hi / cell) - np.floor(lo / cell) + 1
+    check_grid_cells(int(span[1]), int(span[0]), cell, label)
+    acc = GridAccumulator(cell, pad_cells=0, label=label)
     for i in range(0, len(xyz), 2_000_000):
         acc.add(xyz[i:i + 2_000_000])
     return acc.result()

@@ -96,7 +96,8 @@ def measure_scan(scan_dir: Path, *, grid_m: float = 0.10, fuse: bool = False, ic
                                               keep_partial=keep_partial)
     secs.update(s2)
     secs["total_s"] = time.perf_counter() - t0
-    extra.update({"frames_empty": fused.frames_empty, "icp_accepted": fused.icp_accepted,
+    extra.update({"frames_empty": fused.frames_empty, "frames_out_of_range": fused.frames_out_of_range,
+                  "icp_accepted": fused.icp_accepted,
                   "icp_rejected": fused.icp_rejected, "poses": "fused (EKF)" if fuse else "poses.txt"})
     return VolumeResult(tuple(objs), plane, fused.frames_used, secs, grid, seg, str(scan_dir), extra)
 
@@ -117,7 +118,7 @@ def measure_point_cloud(path: Path, *, grid_m: float = 0.10, seg_cfg: SegmentCon
         raise InputError(f"{path}: only {len(cloud.xyz_m)} points; measuring a ground plane and objects "
                          f"needs a surveyed surface of at least {MIN_CLOUD_POINTS} points")
     t1 = time.perf_counter()
-    grid = grid_from_points(cloud.xyz_m - cloud.origin_m, grid_m)
+    grid = grid_from_points(cloud.xyz_m - cloud.origin_m, grid_m, label=str(path))
     t2 = time.perf_counter()
     grid, plane, seg, objs, s2 = measure_grid(grid, seg_cfg or SegmentConfig(), ground_method,
                                               keep_partial=keep_partial)

@@ -61,7 +61,11 @@ def write_height_map_png(result: VolumeResult, path: Path, dpi: int = 110) -> Pa
 
 def write_segmented_ply(result: VolumeResult, path: Path, max_points: int = 2_000_000) -> Path:
     """The fused surface (cell centres, world metres) coloured by object: ground grey, objects
-    in distinct colours; filled cells darker. Decimated to at most ``max_points``."""
+    in distinct colours; filled cells darker. Decimated to at most ``max_points``.
+
+    Coordinates are those of the input, as ``volume.json``'s centroids: a point cloud's grid is
+    in the local frame x − ``origin_m``, so the origin is added back. Open3D writes x, y, z as
+    PLY ``double`` (float64), so UTM-size coordinates keep their millimetres."""
     import open3d as o3d
 
     g, seg = result.grid, result.segmentation
@@ -71,6 +75,9 @@ def write_segmented_ply(result: VolumeResult, path: Path, max_points: int = 2_00
     sl = (slice(None, None, step), slice(None, None, step))
     ok, lab, filled = ok[sl], seg.labels[sl], g.filled[sl]
     pts = np.column_stack([X[sl][ok], Y[sl][ok], g.z[sl][ok]])
+    origin = result.extra.get("origin_m")
+    if origin is not None:  # back to the point cloud's own coordinates (float64)
+        pts = pts + np.asarray(origin, np.float64)
     rng = np.random.default_rng(0)
     palette = np.vstack([[0.6, 0.6, 0.6], rng.uniform(0.15, 1.0, (max(seg.n_objects, 1), 3))])
     col = palette[lab[ok]]

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import logging
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -37,11 +38,40 @@ class Scan:
         return Scan(self.root, self.intrinsics, self.depth_paths, self.timestamps, world_from_cam)
 
 
+def frame_order(paths: list[Path]) -> list[Path]:
+    """Depth files whose names are not timestamps, in the order of the numbers in their names
+    (``frame2.png`` before ``frame10.png``). InputError when the names give no order: a name
+    without digits, names differing in more than their numbers, or two names with the same numbers.
+    A single frame needs no order."""
+    if len(paths) < 2:
+        return list(paths)
+    keys: dict[Path, tuple[tuple[str, ...], tuple[int, ...]]] = {}
+    for p in paths:
+        parts = re.split(r"(\d+)", p.stem)
+        text, nums = tuple(parts[0::2]), tuple(int(n) for n in parts[1::2])
+        if not nums:
+            raise InputError(f"{p}: a depth file name without a frame number (the names must be timestamps, "
+                             "e.g. 000012.345678.png, or number the frames, e.g. frame0001.png)")
+        keys[p] = (text, nums)
+    first = paths[0]
+    for p in paths[1:]:
+        if keys[p][0] != keys[first][0]:
+            raise InputError(f"{p.parent}: depth file names {first.name} and {p.name} differ in more than their "
+                             "numbers, so they give no frame order")
+    seen: dict[tuple[int, ...], Path] = {}
+    for p in paths:
+        if keys[p][1] in seen:
+            raise InputError(f"{p.parent}: depth files {seen[keys[p][1]].name} and {p.name} have the same frame number")
+        seen[keys[p][1]] = p
+    return sorted(paths, key=lambda p: keys[p][1])
+
+
 def open_scan(path: Path, *, need_poses: bool = True, check_frames: int = 3) -> Scan:
     """Open a scan folder: intrinsics, depth frames, poses matched to frames; plausibility checks.
 
     Checks (each an InputError naming the file and field): the folder and ``intrinsics.json``
-    exist; ``depth/`` holds PNGs; poses are finite and in time order and cover every frame;
+    exist; ``depth/`` holds PNGs (named by timestamp, else numbered: see :func:`frame_order`,
+    and paired with the poses in that order); poses are finite and in time order and cover every frame;
     the first ``check_frames`` frames match the intrinsics' size and give a plausible depth
     (an implausible ``depth_scale`` is named); not every checked frame is all zero.
     """
@@ -72,6 +102,7 @@ def open_scan(path: Path, *, need_poses: bool = True, check_frames: int = 3) -> 
                                  f"(poses span {tp[0]:.3f}–{tp[-1]:.3f} s)")
             poses = interpolate_poses(tp, Tp, np.clip(ts, tp[0], tp[-1])) if len(tp) > 1 else np.repeat(Tp, len(ts), 0)
         else:
+            paths = frame_order(paths)
             if len(tp) != len(paths):
                 raise InputError(f"{pfile}: {len(tp)} poses for {len(paths)} depth frames "
                                  "(depth file names are not timestamps, so the counts must match)")

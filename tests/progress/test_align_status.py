@@ -179,6 +179,24 @@ def test_schedule_file_and_states(world, tmp_path):
         "on_schedule", "ahead", "behind", "not_due", "not_observed", "not_built"]
 
 
+def test_schedule_aggregate_listed_twice_with_two_dates_is_refused(world, tmp_path):
+    """As for an element of its own: the last row used to win silently for an aggregate."""
+    from datetime import date
+
+    plan = world["plan"]
+    g = [e.guid for e in plan.elements]
+    plan = dataclasses.replace(plan, parts={"ROOF": (g[0], g[1]), "STAIR": (g[1], g[2])})
+    f = tmp_path / "s.csv"
+    f.write_text("guid,planned_finish\nROOF,2026-05-04\nROOF,2026-05-04\n")   # the same date twice is fine
+    assert read_schedule(f, plan) == {g[0]: date(2026, 5, 4), g[1]: date(2026, 5, 4)}
+    f.write_text(f"guid,planned_finish\nROOF,2026-05-04\n{g[0]},2026-06-01\nROOF,2026-07-01\n")
+    with pytest.raises(FormatError, match=r"s.csv:4: 'ROOF' is also on line 2 with another date \(2026-05-04 against 2026-07-01\)"):
+        read_schedule(f, plan)
+    f.write_text("guid,planned_finish\nROOF,2026-05-04\nSTAIR,2026-07-01\n")   # a part in both, two dates
+    with pytest.raises(FormatError, match=r"s.csv:3: its part .* is also in 'ROOF' on line 2 with another date"):
+        read_schedule(f, plan)
+
+
 def test_site_reference_is_read_in_the_project_frame(world):
     """RefLatitude/RefLongitude sit at the site's placement origin; TrueNorth is a project-frame
     direction, so a rotated site placement must not turn the plan."""

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from sitelens.cli import main
-from sitelens.io.depth import write_depth_png
+from sitelens.io.depth import read_depth_png, write_depth_png
 
 
 @pytest.fixture()
@@ -125,3 +125,114 @@ def test_frames_without_timestamps_or_poses(scan, capsys):
     for i, f in enumerate(sorted((scan / "depth").glob("*.png"))):
         f.rename(f.with_name(f"frame_{i:04d}.png"))
     _fails(capsys, ["volume", str(scan), "--fuse"], "timestamps")
+
+
+def _far(f, depth_units=12000):
+    """Every valid pixel of frame ``f`` at 12 m: plausible to open, beyond fusion's 10 m."""
+    d = read_depth_png(f)
+    d[d > 0] = depth_units
+    write_depth_png(f, d)
+
+
+@pytest.mark.parametrize("icp", [True, False])
+def test_frame_beyond_the_fusion_range_is_skipped(scan, capsys, caplog, icp):
+    _far(sorted((scan / "depth").glob("*.png"))[12])
+    argv = ["volume", str(scan), "--json"] + ([] if icp else ["--no-icp"])
+    assert main(argv) == 0  # was Open3D's "No normals in the PointCloud" from an empty ICP target
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["frames"] == 29 and doc["frames_out_of_range"] == 1 and len(doc["objects"]) == 3
+    assert "1 of 30 depth frames have no depth in the fused range 0.2–10 m" in caplog.text
+
+
+def test_most_frames_beyond_the_fusion_range_is_warned_not_refused(scan, capsys, caplog):
+    """Between refusing (a wrong depth_scale puts nearly all depth out of range) and silence: an
+    oblique flight can see past the range too, so 60 % out of range is said, and measured."""
+    for f in sorted((scan / "depth").glob("*.png"))[:18]:
+        _far(f)
+    assert main(["volume", str(scan), "--json", "--no-icp"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["frames_out_of_range"] == 18
+    assert "field 'depth_scale'" in caplog.text and "60 % of the valid depth pixels" in caplog.text
+
+
+@pytest.mark.parametrize("icp", [True, False])
+def test_every_frame_beyond_the_fusion_range(scan, capsys, icp):
+    for f in (scan / "depth").glob("*.png"):
+        _far(f)
+    _fails(capsys, ["volume", str(scan)] + ([] if icp else ["--no-icp"]),
+           str(scan / "intrinsics.json"), "depth_scale", "0.2–10 m", "100 %")
+
+
+def test_numbered_frames_pair_with_poses_in_number_order(scan):
+    from sitelens.volume.scan import open_scan
+
+    before = open_scan(scan)
+    for i, f in enumerate(before.depth_paths):
+        f.rename(f.with_name(f"frame{i}.png"))  # frame1, frame10, frame11, … frame2 as text
+    after = open_scan(scan)
+    assert [p.name for p in after.depth_paths] == [f"frame{i}.png" for i in range(30)]
+    assert np.allclose(after.world_from_cam, before.world_from_cam, atol=1e-6)  # poses.txt rows, in order
+
+
+@pytest.mark.parametrize("names,needle", [(("a.png", "b.png"), "without a frame number"),
+                                          (("left1.png", "right2.png"), "differ in more than their numbers"),
+                                          (("f1.png", "f01.png"), "the same frame number")])
+def test_frame_names_without_an_order_are_refused(scan, capsys, names, needle):
+    frames = sorted((scan / "depth").glob("*.png"))
+    for f in frames[2:]:
+        f.unlink()
+    for f, n in zip(frames, names):
+        f.rename(f.with_name(n))
+    (scan / "poses.txt").write_text("\n".join((scan / "poses.txt").read_text().splitlines()[:3]) + "\n")
+    _fails(capsys, ["volume", str(scan)], needle)
+
+
+@pytest.mark.parametrize("grid", ["nan", "inf", "-0.1", "6"])
+def test_grid_not_a_finite_size(scan, capsys, grid):
+    _fails(capsys, ["volume", str(scan), "--grid", grid], "--grid", grid)
+
+
+def test_grid_nan_on_a_point_cloud(tmp_path, capsys):
+    from sitelens.io.pointcloud import write_ply
+
+    write_ply(tmp_path / "c.ply", np.random.default_rng(0).uniform(0, 10, (2000, 3)))
+    _fails(capsys, ["volume", str(tmp_path / "c.ply"), "--grid", "nan"], "--grid", "nan")
+
+
+def test_grid_with_too_many_cells_is_refused_before_allocating(tmp_path, capsys):
+    from sitelens.io.pointcloud import write_ply
+
+    xy = np.random.default_rng(0).uniform(0, 20_000, (2000, 2))  # 20 km square at 0.1 m: 40 000 M cells
+    write_ply(tmp_path / "wide.ply", np.column_stack([xy, np.zeros(2000)]))
+    _fails(capsys, ["volume", str(tmp_path / "wide.ply"), "--grid", "0.1"], "wide.ply", "grid cells",
+           "use --grid 4 or larger")
+
+
+def test_growing_fusion_grid_is_refused_past_the_limit():
+    from sitelens.errors import InputError
+    from sitelens.volume.grid import GridAccumulator
+
+    acc = GridAccumulator(0.1, pad_cells=0, label="scanX", max_cells=10_000)
+    acc.add(np.array([[0.0, 0.0, 0.0], [5.0, 5.0, 0.0]]))  # 51 × 51 cells
+    with pytest.raises(InputError, match=r"scanX: .* needs .* grid cells"):
+        acc.add(np.array([[50.0, 50.0, 0.0]]))  # a frame placed far away: 501 × 501
+    assert acc.sw.shape == (51, 51)
+
+
+def test_fuse_with_zero_quaternion_in_tracking(scan, capsys):
+    lines = (scan / "tracking.csv").read_text().splitlines()
+    parts = lines[5].split(",")
+    parts[4:8] = ["0", "0", "0", "0"]
+    lines[5] = ",".join(parts)
+    (scan / "tracking.csv").write_text("\n".join(lines) + "\n")
+    _fails(capsys, ["volume", str(scan), "--fuse"], "tracking.csv", "row 6", "not unit length")
+
+
+def test_no_point_on_a_flat_enough_surface(small_scan):
+    from sitelens.errors import InputError
+    from sitelens.volume.fusion import FusionConfig, fuse_frames
+    from sitelens.volume.scan import open_scan
+
+    # every point fails the wall filter: was ValueError "no points were accumulated" (grid.py)
+    with pytest.raises(InputError, match=r"no depth point of 30 frames in the fused range 0.2–10 m"):
+        fuse_frames(open_scan(small_scan[0]), FusionConfig(icp=False, min_normal_z=1.1))

@@ -87,3 +87,27 @@ def test_too_few_points_is_refused(tmp_path):
     write_ply(tmp_path / "tiny.ply", np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0.0]]))
     with pytest.raises(InputError, match="tiny.ply: only 3 points"):
         measure_point_cloud(tmp_path / "tiny.ply", grid_m=0.1)
+
+
+def test_segmented_ply_is_in_the_clouds_own_coordinates(tmp_path):
+    import open3d as o3d
+
+    from sitelens.volume.report import write_outputs
+
+    xyz, _ = _cone_cloud(np.random.default_rng(2), density=100)
+    write_ply(tmp_path / "c.ply", xyz)
+    r = measure_point_cloud(tmp_path / "c.ply", grid_m=0.25)
+    paths = write_outputs(r, tmp_path / "out")
+    header = paths["ply"].read_bytes().split(b"end_header")[0]
+    assert b"property double x" in header  # float64: UTM coordinates keep their millimetres
+    pts = np.asarray(o3d.io.read_point_cloud(str(paths["ply"])).points)
+    lo, hi = xyz.min(0), xyz.max(0)
+    assert np.all(pts.min(0) >= lo - 0.25) and np.all(pts.max(0) <= hi + 0.25)
+    assert pts[:, 2].min() > 99  # heights too (the local frame starts at 0)
+    # the cells are the grid's centres: the local offset to the origin is exact
+    o = np.array(r.extra["origin_m"])
+    frac = (pts[:, :2] - o[:2] - np.array([r.grid.x0, r.grid.y0])) / r.grid.cell - 0.5
+    assert np.abs(frac - np.round(frac)).max() < 1e-6
+    top = pts[np.argmax(pts[:, 2])]
+    c = r.objects[0].centroid_m
+    assert math.dist(top[:2], c[:2]) < 0.5  # the cone's apex sits over the centroid volume.json gives

@@ -59,3 +59,11 @@ def test_real_frame_fuses_to_a_grid(tmp_path):
 def test_wrong_scale_on_the_real_frame_is_named(tmp_path):
     with pytest.raises(InputError, match="depth_scale"):
         open_scan(_scan(tmp_path, depth_scale=0.01))  # ×50: a median depth of ~100 m
+
+
+def test_millimetre_scale_on_the_tum_frame_is_refused_by_fusion(tmp_path):
+    """×5 (1/1000 for 1/5000): a median of 12 m opens, but 90 % of the pixels lie past fusion's
+    10 m; fusing the rest gave a tilted ground and no objects, silently."""
+    scan = open_scan(_scan(tmp_path, depth_scale=0.001))
+    with pytest.raises(InputError, match=r"depth_scale' = 0.001 .* 90 % of the valid depth pixels outside .* 0.2–10 m"):
+        fuse_frames(scan, FusionConfig(grid_m=0.05, icp=False))
