@@ -42,7 +42,7 @@ def _raise_terminated(signum, frame) -> None:
 
 
 @contextmanager
-def sigterm_raises() -> Iterator[None]:
+def sigterm_raises(preload_pycolmap: bool = True) -> Iterator[None]:
     """Within: SIGTERM raises Terminated, so that a run's temp folder goes as on Ctrl-C. pycolmap
     is loaded first: glog (through pycolmap) puts its own handler in place while it loads, which
     dumps a stack and leaves the temp folder. SIGTERM is held back (blocked in the main thread,
@@ -50,14 +50,16 @@ def sigterm_raises() -> Iterator[None]:
     one that came meanwhile lands then, in ours. The handler Python had before is put back after
     (where that was glog's, Python knows it as the default: SIGTERM then ends the process).
     A command enters it before importing its heavy modules (pycolmap, cv2, open3d), so that a
-    SIGTERM while they load is a termination too, not glog's stack dump."""
+    SIGTERM while they load is a termination too, not glog's stack dump. ``preload_pycolmap``
+    False: for a command that never loads pycolmap (``site init``), which need not pay for it."""
     before = signal.getsignal(signal.SIGTERM)
     hold = threading.current_thread() is threading.main_thread()
     if hold:
         signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM})
     try:
         try:
-            import pycolmap  # noqa: F401  (glog's handler in place before ours)
+            if preload_pycolmap:
+                import pycolmap  # noqa: F401  (glog's handler in place before ours)
             signal.signal(signal.SIGTERM, _raise_terminated)
         finally:
             if hold:

@@ -14,7 +14,6 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import tempfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -54,6 +53,20 @@ class SiteConfig:
     version: int = 1
 
 
+SITE_VERSION = 1          # the site.json layout this version writes and reads
+_NOT_IN_NAME = set("/\\#?%") | {chr(c) for c in range(32)} | {"\x7f"}
+
+
+def site_name_problem(name: str) -> str | None:
+    """Why ``name`` cannot name a site (it is a path segment of the server's URLs), or None."""
+    if not name or name in (".", "..") or len(name) > 128:
+        return "must be 1..128 characters, not '.' or '..'"
+    bad = sorted(set(name) & _NOT_IN_NAME)
+    if bad:
+        return f"must not hold {' '.join(repr(c) for c in bad)} (a URL path segment)"
+    return None
+
+
 def _parse_config(path: Path, d: Any) -> SiteConfig:
     if not isinstance(d, dict):
         raise SiteError(f"{path}: expected a JSON object")
@@ -62,13 +75,25 @@ def _parse_config(path: Path, d: Any) -> SiteConfig:
         raise SiteError(f"{path}: unknown key(s) {sorted(unknown)}")
     try:
         geo = d.get("geo")
-        return SiteConfig(
+        cfg = SiteConfig(
             name=str(d["name"]), drawing=str(d["drawing"]), px_per_m=float(d["px_per_m"]),
             width_px=int(d["width_px"]), height_px=int(d["height_px"]),
             geo=None if geo is None else FacadeGeo(**{k: float(geo[k]) for k in ("lat", "lon", "alt", "azimuth_deg")}),
             store_url=d.get("store_url"), version=int(d.get("version", 1)))
-    except (KeyError, TypeError, ValueError) as e:
+    except (KeyError, TypeError, ValueError, OverflowError) as e:
         raise SiteError(f"{path}: bad or missing field {e}") from None
+    if not (np.isfinite(cfg.px_per_m) and cfg.px_per_m > 0):
+        raise SiteError(f"{path}: field 'px_per_m' must be a positive number, got {cfg.px_per_m}")
+    if cfg.width_px < 1 or cfg.height_px < 1:
+        raise SiteError(f"{path}: fields 'width_px' and 'height_px' must be ≥ 1, got {cfg.width_px} and {cfg.height_px}")
+    if cfg.geo is not None and not all(np.isfinite(v) for v in vars(cfg.geo).values()):
+        raise SiteError(f"{path}: field 'geo' must hold finite numbers")
+    if cfg.store_url is not None and not isinstance(cfg.store_url, str):
+        raise SiteError(f"{path}: field 'store_url' must be a database URL string, got {cfg.store_url!r}")
+    if not 1 <= cfg.version <= SITE_VERSION:
+        raise SiteError(f"{path}: field 'version' is {cfg.version}: a site of a newer sitelens (this one reads "
+                        f"version {SITE_VERSION})")
+    return cfg
 
 
 class Site:
@@ -89,10 +114,15 @@ class Site:
         if not cfg_path.is_file():
             raise SiteError(f"{root}: not a site folder (no {SITE_FILE}); create one with 'sitelens site init'")
         try:
-            d = json.loads(cfg_path.read_text())
-        except (OSError, json.JSONDecodeError) as e:
+            d = json.loads(cfg_path.read_text(encoding="utf-8"))
+        except (OSError, ValueError, RecursionError) as e:    # JSONDecodeError and UnicodeDecodeError too
             raise SiteError(f"{cfg_path}: cannot read site config: {e}") from None
-        return Site(root.resolve(), _parse_config(cfg_path, d))
+        site = Site(root.resolve(), _parse_config(cfg_path, d))
+        try:
+            site.resolve(site.config.drawing)
+        except SiteError:
+            raise SiteError(f"{cfg_path}: field 'drawing' {site.config.drawing!r} lies outside the site folder") from None
+        return site
 
     @staticmethod
     def init(path: str | os.PathLike[str], drawing_image: np.ndarray, px_per_m: float, *,
@@ -105,34 +135,40 @@ class Site:
         """
         import cv2
 
+        from sitelens.outdir import folder_lock, is_os_litter, replace_dir, work_dir
+
         root = Path(path)
-        if root.exists() and any(root.iterdir()):
-            raise SiteError(f"{root}: already exists and is not empty")
         if not (np.isfinite(px_per_m) and px_per_m > 0):
             raise InputError(f"--px-per-m: must be a positive number, got {px_per_m}")
         if drawing_image is None or drawing_image.ndim not in (2, 3) or drawing_image.size == 0:
             raise InputError("drawing: empty image")
-        root.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{root.name}-", dir=root.parent))
-        try:
-            (tmp / "references").mkdir()
-            (tmp / "cache").mkdir()
-            if not cv2.imwrite(str(tmp / "drawing.png"), drawing_image):
-                raise SiteError(f"{root}: could not write drawing.png")
-            h, w = drawing_image.shape[:2]
-            cfg = SiteConfig(name=name or root.name, drawing="drawing.png", px_per_m=float(px_per_m),
-                             width_px=int(w), height_px=int(h), geo=geo)
-            d = asdict(cfg)
-            (tmp / SITE_FILE).write_text(json.dumps(d, indent=2))
-            site = Site(tmp, cfg)
-            site.store.create_all()
-            site.store.dispose()
-            if root.exists():
-                root.rmdir()
-            tmp.rename(root)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
+        site_name = name or Path(os.path.abspath(root)).name
+        why = site_name_problem(site_name)
+        if why:
+            raise InputError(f"--name {site_name!r}: a site name {why}")
+        with folder_lock(root):              # two inits into one folder: the second is refused
+            if root.exists() and not root.is_dir():
+                raise SiteError(f"{root}: exists and is a file, not a folder")
+            if root.is_dir() and any(not is_os_litter(e.name) for e in root.iterdir()):
+                raise SiteError(f"{root}: already exists and is not empty")
+            tmp = work_dir(root, "init")    # and what a killed init left beside it is tidied
+            try:
+                (tmp / "references").mkdir()
+                (tmp / "cache").mkdir()
+                if not cv2.imwrite(str(tmp / "drawing.png"), drawing_image):
+                    raise SiteError(f"{root}: could not write drawing.png")
+                h, w = drawing_image.shape[:2]
+                cfg = SiteConfig(name=site_name, drawing="drawing.png", px_per_m=float(px_per_m),
+                                 width_px=int(w), height_px=int(h), geo=geo)
+                d = asdict(cfg)
+                (tmp / SITE_FILE).write_text(json.dumps(d, indent=2))
+                site = Site(tmp, cfg)
+                site.store.create_all()
+                site.store.dispose()
+                replace_dir(tmp, root)          # the usual permissions, a symlinked root written through
+            except BaseException:
+                shutil.rmtree(tmp, ignore_errors=True)
+                raise
         return Site.open(root)
 
     # -- paths ----------------------------------------------------------------------------
@@ -142,7 +178,13 @@ class Site:
 
         if self._store is None:
             url = self.config.store_url or f"sqlite:///{self.root / 'store.sqlite'}"
-            self._store = Store(url)
+            what = self.root / "store.sqlite" if not self.config.store_url else f"{self.root / SITE_FILE}: store_url"
+            try:
+                store = Store(url)
+            except Exception as e:          # sqlalchemy's ArgumentError, a driver not installed
+                raise SiteError(f"{what}: cannot open the store {url!r} ({e})") from None
+            store.open_checked(str(what))
+            self._store = store
         return self._store
 
     def drawing_path(self) -> Path:

@@ -137,6 +137,27 @@ class Store:
     def create_all(self) -> None:
         Base.metadata.create_all(self.engine)
 
+    def open_checked(self, what: str) -> None:
+        """Create the tables it lacks (a store of an older version gains the new ones), then
+        check the ones it has: SiteError naming ``what`` when the file is not a database, or a
+        table lacks a column this version reads (a store another sitelens version wrote)."""
+        from sqlalchemy import inspect
+        from sqlalchemy.exc import DBAPIError
+
+        from sitelens.errors import SiteError
+
+        try:
+            Base.metadata.create_all(self.engine)
+            insp = inspect(self.engine)
+            for t in Base.metadata.sorted_tables:
+                have = {c["name"] for c in insp.get_columns(t.name)}
+                missing = [c.name for c in t.columns if c.name not in have]
+                if missing:
+                    raise SiteError(f"{what}: its table {t.name} lacks column(s) {', '.join(missing)}: a store "
+                                    "another sitelens version wrote")
+        except DBAPIError as e:
+            raise SiteError(f"{what}: not a store sitelens can read ({e.orig})") from None
+
     @contextmanager
     def session(self) -> Iterator[Session]:
         """A transaction: committed when the block ends, rolled back on any exception."""

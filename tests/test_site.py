@@ -120,3 +120,116 @@ def test_markers_roundtrip(site, tmp_path):
     assert set(mm.corners_drawing_m) == {3, 9}
     np.testing.assert_allclose(mm.corners_drawing_m[9], m["markers"][1]["corners_drawing_m"])
     assert add_markers(site, p) == 2            # replaces, no duplicates
+
+
+def _edited(site, **fields):
+    """site.json of ``site`` with ``fields`` changed; returns the site folder."""
+    p = site.root / "site.json"
+    d = json.loads(p.read_text())
+    d.update(fields)
+    p.write_text(json.dumps(d))
+    return site.root
+
+
+@pytest.mark.parametrize("fields, msg", [
+    ({"px_per_m": 0}, "px_per_m"),                 # a 500 (ZeroDivisionError) in the server's site answer
+    ({"px_per_m": float("nan")}, "px_per_m"),      # NaN drawing sizes
+    ({"width_px": 0}, "width_px"),
+    ({"version": 99}, "newer sitelens"),
+    ({"drawing": "../../../etc/passwd"}, "outside the site folder"),
+    ({"store_url": 5}, "store_url"),               # an AttributeError traceback
+])
+def test_a_bad_site_json_is_one_line(site, fields, msg):
+    site.close()
+    with pytest.raises(SiteError, match=msg):
+        Site.open(_edited(site, **fields)).store
+
+
+def test_site_json_not_utf8_and_a_bogus_store_url(site):
+    site.close()
+    (site.root / "site.json").write_bytes(b"\xff\xfe{}")
+    with pytest.raises(SiteError, match="cannot read site config"):
+        Site.open(site.root)
+
+
+def test_store_url_that_is_no_url(tmp_path, blank_drawing):
+    s = Site.init(tmp_path / "u", blank_drawing, 10.0)
+    s.close()
+    with pytest.raises(SiteError, match="store_url"):
+        Site.open(_edited(s, store_url="bogus")).store
+
+
+def test_a_store_that_is_not_a_database_or_of_another_version(site):
+    """Both were SQLAlchemy tracebacks from any command that touched the store."""
+    import sqlite3
+
+    site.close()
+    db = site.root / "store.sqlite"
+    con = sqlite3.connect(db)
+    con.execute("ALTER TABLE tokens RENAME TO tokens_old")
+    con.execute("CREATE TABLE tokens (id INTEGER PRIMARY KEY, role TEXT)")
+    con.commit()
+    con.close()
+    with pytest.raises(SiteError, match=r"store.sqlite: its table tokens lacks column\(s\) .*another sitelens version"):
+        Site.open(site.root).store
+    for f in site.root.glob("store.sqlite*"):
+        f.unlink()
+    db.write_bytes(b"garbage, not SQLite" * 100)
+    with pytest.raises(SiteError, match="store.sqlite: not a store sitelens can read"):
+        Site.open(site.root).store
+
+
+@pytest.mark.parametrize("name", ["a/b", "lot #7", "what?", "50%", ".."])
+def test_init_refuses_names_no_url_can_carry(tmp_path, blank_drawing, name):
+    """site init took them, then the server refused the site ('a/b') or its live page asked for
+    another one ('lot #7' → /api/sites/lot%20)."""
+    with pytest.raises(InputError, match="--name"):
+        Site.init(tmp_path / "n", blank_drawing, 10.0, name=name)
+    assert not (tmp_path / "n").exists() and not list(tmp_path.glob(".n*"))
+
+
+def test_init_tidies_a_killed_init_and_makes_a_readable_folder(tmp_path, blank_drawing):
+    """A killed init left its hidden temp folder for good, and a site was made mode 0700."""
+    import os
+    import stat
+    import subprocess
+
+    dead = subprocess.Popen(["true"])
+    dead.wait()
+    left = tmp_path / f".s.init-{dead.pid}-abcd1234"
+    left.mkdir()
+    (left / "drawing.png").write_bytes(b"half")
+    mask = os.umask(0o022)
+    try:
+        s = Site.init(tmp_path / "s", blank_drawing, 10.0, name="lot 7")
+    finally:
+        os.umask(mask)
+    assert not left.exists()
+    assert stat.S_IMODE((tmp_path / "s").stat().st_mode) == 0o755
+    assert s.config.name == "lot 7" and not [p for p in tmp_path.iterdir() if p.name != "s"]
+
+
+def test_site_init_stopped_by_sigterm_leaves_nothing(tmp_path, blank_drawing, monkeypatch, capsys):
+    """site init did not turn SIGTERM into a stop: the process died with its temp folder there."""
+    import os
+    import signal
+
+    import cv2
+
+    from sitelens.cli import main
+
+    cv2.imwrite(str(tmp_path / "d.png"), blank_drawing)
+    real = cv2.imwrite
+
+    def slow_disk(path, img, *a):
+        if path.endswith("drawing.png") and "/.s.init-" in path:
+            os.kill(os.getpid(), signal.SIGTERM)     # lands while the drawing is written
+        return real(path, img, *a)
+
+    monkeypatch.setattr(cv2, "imwrite", slow_disk)
+    before = signal.getsignal(signal.SIGTERM)
+    try:
+        assert main(["site", "init", str(tmp_path / "s"), "--drawing", str(tmp_path / "d.png"), "--px-per-m", "10"]) == 143
+    finally:
+        signal.signal(signal.SIGTERM, before)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["d.png"]

@@ -38,8 +38,11 @@ def cmd_site_init(args: argparse.Namespace) -> int:
         from sitelens.geo.camera import Intrinsics
 
         intr = Intrinsics.from_json(args.camera)      # validated before anything is written
-    raster = load_drawing(args.drawing, args.px_per_m)
-    site = Site.init(args.site, raster.image, raster.px_per_m, name=args.name, geo=geo)
+    from sitelens.cli import sigterm_raises
+
+    with sigterm_raises(preload_pycolmap=False):    # SIGTERM: the temp folder goes, one line, 143
+        raster = load_drawing(args.drawing, args.px_per_m)
+        site = Site.init(args.site, raster.image, raster.px_per_m, name=args.name, geo=geo)
     if intr is not None:
         import shutil
 

@@ -39,7 +39,7 @@ from sitelens.errors import InputError, SiteError, SitelensError
 from sitelens.server import api, hub, stream
 from sitelens.server.auth import require_operator, require_viewer
 from sitelens.server.settings import Settings
-from sitelens.site import Site
+from sitelens.site import Site, site_name_problem
 
 logger = logging.getLogger(__name__)
 
@@ -52,8 +52,9 @@ def open_sites(settings: Settings) -> dict[str, Site]:
     for d in settings.site_dirs:
         site = Site.open(d)
         name = site.config.name
-        if not name or "/" in name or name in (".", ".."):
-            raise SiteError(f"{d}: site name {name!r} cannot be used in a URL")
+        why = site_name_problem(name)
+        if why:
+            raise SiteError(f"{d}: site name {name!r} cannot be used in a URL: a site name {why}")
         if name in sites:
             raise InputError(f"{d}: two sites are named {name!r} ({sites[name].root} and {site.root})")
         site.store.create_all()

@@ -32,9 +32,9 @@ def static_path(rel: str, root: Path = WEB_ROOT) -> Path | None:
         return None
     try:
         p = (root / rel).resolve()
+        if not p.is_relative_to(root) or not p.is_file():    # is_file: a name too long is an OSError
+            return None
     except (OSError, RuntimeError, ValueError):
-        return None
-    if not p.is_relative_to(root) or not p.is_file():
         return None
     return p
 

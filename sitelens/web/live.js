@@ -7,6 +7,7 @@
 "use strict";
 
 const SITE = document.body.dataset.site;
+const SITE_URL = encodeURIComponent(SITE);   // a site name with spaces, say, in every URL
 const TOKEN = new URLSearchParams(location.search).get("token");
 const TRAIL_MAX = 40;
 const SVGNS = "http://www.w3.org/2000/svg";
@@ -231,7 +232,7 @@ function mode() { return document.querySelector("input[name=mode]:checked").valu
 
 async function postAnnotation(body) {
   try {
-    const a = await api(`/api/sites/${SITE}/annotations`, { method: "POST", body: JSON.stringify(body) });
+    const a = await api(`/api/sites/${SITE_URL}/annotations`, { method: "POST", body: JSON.stringify(body) });
     state.annotations.set(a.id, a);
     renderAnnotations();
     say(`annotation ${a.id} saved at (${a.x_m.toFixed(2)} m, ${a.y_m.toFixed(2)} m)`);
@@ -266,7 +267,7 @@ function setupInput() {
     const region = [Math.min(a[0], b[0]), Math.min(a[1], b[1]), Math.max(a[0], b[0]), Math.max(a[1], b[1])];
     if (region[2] - region[0] < 0.05 || region[3] - region[1] < 0.05) { say("drag a larger region", true); return; }
     try {
-      const f = await api(`/api/sites/${SITE}/followups`, { method: "POST", body: JSON.stringify({
+      const f = await api(`/api/sites/${SITE_URL}/followups`, { method: "POST", body: JSON.stringify({
         region_drawing_m: region, gsd_cm_per_px: parseFloat($("gsd").value) || 0.5, note: $("note").value }) });
       state.followups.set(f.id, f);
       renderFollowups();
@@ -297,7 +298,7 @@ function setupInput() {
 // -- the live socket ---------------------------------------------------------------------------
 function connect() {
   const proto = location.protocol === "https:" ? "wss" : "ws";
-  const ws = new WebSocket(withToken(`${proto}://${location.host}/api/sites/${SITE}/live`));
+  const ws = new WebSocket(withToken(`${proto}://${location.host}/api/sites/${SITE_URL}/live`));
   const conn = $("conn");
   ws.onopen = () => { conn.className = "pill live"; conn.textContent = "live"; };
   ws.onmessage = (m) => {
@@ -324,7 +325,7 @@ function connect() {
 }
 
 async function loadLists() {
-  const [anns, fus] = await Promise.all([api(`/api/sites/${SITE}/annotations`), api(`/api/sites/${SITE}/followups`)]);
+  const [anns, fus] = await Promise.all([api(`/api/sites/${SITE_URL}/annotations`), api(`/api/sites/${SITE_URL}/followups`)]);
   for (const a of anns) state.annotations.set(a.id, a);
   for (const f of fus) state.followups.set(f.id, f);
   renderAnnotations();
@@ -334,21 +335,21 @@ async function loadLists() {
 async function main() {
   for (const [id, path] of [["exp-bcf21", "annotations.bcfzip?version=2.1"], ["exp-bcf30", "annotations.bcfzip?version=3.0"],
                             ["exp-geojson", "annotations.geojson"], ["exp-csv", "annotations.csv"]]) {
-    $(id).href = withToken(`/api/sites/${SITE}/${path}`);
+    $(id).href = withToken(`/api/sites/${SITE_URL}/${path}`);
   }
   setupInput();
   try {
-    const info = await api(`/api/sites/${SITE}`);
+    const info = await api(`/api/sites/${SITE_URL}`);
     state.info = { px_per_m: info.px_per_m, width_px: info.width_px, height_px: info.height_px };
     $("overlay").setAttribute("viewBox", `0 0 ${info.width_px} ${info.height_px}`);
     const img = $("drawing");
     await new Promise((ok, fail) => { img.onload = ok; img.onerror = () => fail(new Error("drawing not readable")); img.src = withToken(info.drawing_url); });
     await loadLists();
-    const last = await api(`/api/sites/${SITE}/live/latest`);
+    const last = await api(`/api/sites/${SITE_URL}/live/latest`);
     if (last.latest) {
       const l = last.latest;
       onRegistration({ type: "registration", flight_id: l.flight_id, index: l.index, registration: l.registration,
-                       latency_ms: null, frame_url: `/api/sites/${SITE}/flights/${l.flight_id}/frames/${l.index}.jpg` });
+                       latency_ms: null, frame_url: `/api/sites/${SITE_URL}/flights/${l.flight_id}/frames/${l.index}.jpg` });
     }
     document.body.dataset.ready = "1";
   } catch (e) {

@@ -40,7 +40,8 @@ def test_static_files_and_no_path_escapes(web_client):
     assert r.status_code == 200 and r.headers["content-type"].startswith("text/javascript")
     assert c.get("/static/live.css").headers["content-type"].startswith("text/css")
     for bad in ("../server/app.py", "..%2fserver%2fapp.py", "%2e%2e/%2e%2e/pyproject.toml", "/etc/passwd",
-                "..%5c..%5cpyproject.toml", "nope.js", "", "./", "%00live.js"):
+                "..%5c..%5cpyproject.toml", "nope.js", "", "./", "%00live.js",
+                "A" * 5000, "vendor/" + "A" * 5000):   # a name too long for the file system: was a 500
         assert c.get(f"/static/{bad}").status_code == 404, bad
 
 
