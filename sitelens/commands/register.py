@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -13,6 +14,12 @@ def register_frames(args: argparse.Namespace) -> int:
     from sitelens.site import Site
     from sitelens.store import FlightRow, RegistrationRow
 
+    if not (math.isfinite(args.fps) and args.fps > 0):   # NaN/inf would fail deep in the telemetry match
+        raise InputError(f"--fps: must be a positive number of frames per second, got {args.fps}")
+    if args.out and Path(args.out).is_dir():
+        raise InputError(f"--out: {args.out} is a folder; give the name of the JSON lines file to write")
+    if args.out and not Path(args.out).resolve().parent.is_dir():
+        raise InputError(f"--out: folder {Path(args.out).resolve().parent} does not exist")
     site = Site.open(args.site)
     if args.camera:
         from sitelens.geo.camera import Intrinsics
@@ -23,10 +30,6 @@ def register_frames(args: argparse.Namespace) -> int:
         from sitelens.io.telemetry import read_telemetry
 
         telemetry = read_telemetry(args.telemetry)
-    if args.fps <= 0:
-        raise InputError(f"--fps: must be positive, got {args.fps}")
-    if args.out and not Path(args.out).resolve().parent.is_dir():
-        raise InputError(f"--out: folder {Path(args.out).resolve().parent} does not exist")
     from sitelens.register.batch import register_batch   # checks the frames and --workers
 
     recs = [telemetry.for_frame(i, args.fps) for i in range(len(args.frames))] if telemetry is not None else None

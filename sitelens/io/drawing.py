@@ -4,7 +4,8 @@ Every loader returns a :class:`DrawingRaster`: a BGR uint8 image whose pixels re
 metres by ``px_per_m`` (see :func:`sitelens.geo.homography.pixel_to_drawing`: origin bottom-left,
 x right, y up).
 
-* Raster (PNG/JPEG/TIFF/...): read with OpenCV; ``px_per_m`` is the caller's.
+* Raster (PNG/JPEG/TIFF/...): read with OpenCV (grey and 16-bit converted to 8-bit BGR, a
+  transparent background composited onto white); ``px_per_m`` is the caller's.
 * DXF: the modelspace rendered with ezdxf's drawing add-on and its matplotlib backend (no
   PyMuPDF), black lines on white, at exactly ``px_per_m`` pixels per metre. Drawing units come
   from ``$INSUNITS`` (unitless drawings are taken as metres, with a warning). The raster's
@@ -91,10 +92,49 @@ def load_drawing(path: str | os.PathLike[str], px_per_m: float, *, page: int = 0
         return _load_dxf(p, float(px_per_m))
     if kind == "pdf":
         return _load_pdf(p, float(px_per_m), page, dpi)
-    img = cv2.imread(str(p), cv2.IMREAD_COLOR)
+    img = cv2.imread(str(p), cv2.IMREAD_COLOR)  # grey, 16-bit, EXIF orientation: OpenCV's conversion to 8-bit BGR
     if img is None or img.size == 0:
         raise FormatError(f"{p}: not a readable image (PNG, JPEG, TIFF, ...), DXF or PDF drawing")
+    if _may_have_alpha(p):  # IMREAD_COLOR drops alpha: a transparent background would read as black
+        full = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+        if full is not None and full.ndim == 3 and full.shape[2] in (2, 4) and full.shape[:2] == img.shape[:2]:
+            img = _on_white(img, full[:, :, -1])
     return DrawingRaster(image=img, px_per_m=float(px_per_m), source=str(p))
+
+
+def _may_have_alpha(p: Path) -> bool:
+    """Whether the raster file can hold an alpha channel: a PNG says so in its header (colour type
+    4 or 6, or a ``tRNS`` chunk), a JPEG never does; other formats are decoded to find out."""
+    try:
+        with p.open("rb") as f:
+            head = f.read(8)
+            if head[:3] == b"\xff\xd8\xff":
+                return False
+            if head != b"\x89PNG\r\n\x1a\n":
+                return True
+            while len(chunk := f.read(8)) == 8:  # chunks before the image data: IHDR, PLTE, tRNS, ...
+                n, kind = int.from_bytes(chunk[:4], "big"), chunk[4:]
+                if kind == b"IHDR":
+                    if f.read(13)[9:10] in (b"\x04", b"\x06"):  # grey + alpha, RGB + alpha
+                        return True
+                    n -= 13
+                elif kind in (b"tRNS", b"IDAT", b"IEND"):
+                    return kind == b"tRNS"
+                f.seek(n + 4, os.SEEK_CUR)  # the chunk's data and CRC
+    except OSError:
+        return True
+    return True
+
+
+def _on_white(bgr: np.ndarray, alpha: np.ndarray) -> np.ndarray:
+    """Composite ``bgr`` (H, W, 3) uint8 onto white by ``alpha`` (H, W; 0 transparent, dtype's max opaque).
+
+    A CAD export with a transparent background thus reads as lines on white paper, not on black.
+    """
+    full = float(np.iinfo(alpha.dtype).max) if np.issubdtype(alpha.dtype, np.integer) else 1.0
+    a = np.clip(alpha.astype(np.float32) / full, 0.0, 1.0)[:, :, None]
+    out = bgr.astype(np.float32) * a + 255.0 * (1.0 - a)
+    return np.ascontiguousarray(np.rint(out).astype(np.uint8))
 
 
 def _load_dxf(p: Path, px_per_m: float) -> DrawingRaster:

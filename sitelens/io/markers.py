@@ -135,6 +135,16 @@ def _is_number(v: Any) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool)
 
 
+def _as_float(v: Any) -> float | None:
+    """A JSON number as a float; None for a non-number or an integer beyond float range (``10**400``)."""
+    if not _is_number(v):
+        return None
+    try:
+        return float(v)
+    except (OverflowError, TypeError, ValueError):
+        return None
+
+
 def marker_map_from_json(obj: Any, source: str) -> MarkerMap:
     """Validate a parsed marker-map JSON object; ``source`` (a path or name) leads every error message.
 
@@ -160,8 +170,11 @@ def marker_map_from_json(obj: Any, source: str) -> MarkerMap:
         raise InputError(f"{source}: dictionary: {e}") from None
     n_ids = dictionary_size(dictionary)
     size = obj.get("marker_size_m")
-    if size is not None and (not _is_number(size) or not math.isfinite(size) or size <= 0):
-        raise InputError(f"{source}: marker_size_m: must be a positive number of metres, got {size!r}")
+    if size is not None:
+        size_f = _as_float(size)
+        if size_f is None or not math.isfinite(size_f) or size_f <= 0:   # 10**400: beyond float range
+            raise InputError(f"{source}: marker_size_m: must be a positive number of metres, got {size!r:.40}")
+        size = size_f
     markers = obj["markers"]
     if not isinstance(markers, list):
         raise InputError(f"{source}: markers: must be a list of {{'id', 'corners_drawing_m'}} objects")
@@ -188,10 +201,16 @@ def marker_map_from_json(obj: Any, source: str) -> MarkerMap:
         if not isinstance(c, list) or len(c) != 4:
             got = len(c) if isinstance(c, list) else type(c).__name__
             raise InputError(f"{where}.corners_drawing_m: must be 4 corners [[x, y] x4] (TL, TR, BR, BL), got {got}")
+        pts: list[list[float]] = []
         for j, p in enumerate(c):
             if not isinstance(p, list) or len(p) != 2 or not all(_is_number(v) for v in p):
                 raise InputError(f"{where}.corners_drawing_m[{j}]: must be [x, y] numbers in metres, got {p!r}")
-        q = np.array(c, dtype=np.float64)
+            xy = [_as_float(v) for v in p]
+            if None in xy:
+                raise InputError(f"{where}.corners_drawing_m[{j}]: a coordinate is beyond float range "
+                                 f"(|x| > 1.8e308 m)")
+            pts.append(xy)
+        q = np.array(pts, dtype=np.float64)
         if not np.isfinite(q).all():
             raise InputError(f"{where}.corners_drawing_m: NaN or infinite coordinate")
         _check_quad(q, f"{where}.corners_drawing_m")

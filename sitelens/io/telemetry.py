@@ -22,7 +22,9 @@ is read too):
 
 ``N/A`` values, and a 0, 0 position, mean "no fix" and give ``None``. Anything else that does not
 parse is a :class:`FormatError` naming the file, block, line and field. A truncated last block
-(the end of a file cut off while recording) is dropped with a warning.
+(the end of a file cut off while recording: a label without its value, fewer labels than the
+block before, or a file that ends without a newline on a digit or a separator ``.,:/+-``, where
+the last number may be cut short) is dropped with a warning.
 """
 from __future__ import annotations
 
@@ -181,9 +183,14 @@ def read_telemetry(path: str | os.PathLike[str], *, fps: float | None = None) ->
         raw = p.read_bytes()
     except OSError as e:
         raise FormatError(f"{p}: cannot read telemetry: {e.strerror or e}") from None
+    text: str | None = None
     try:
         text = raw.decode("utf-8-sig")
-    except UnicodeDecodeError:
+    except UnicodeDecodeError as e:
+        if e.reason == "unexpected end of data":  # cut inside a multi-byte character (°): drop its first bytes
+            text = raw[:len(raw) - (e.end - e.start)].decode("utf-8-sig", errors="replace")
+            logger.warning("%s: the file ends inside a UTF-8 character (truncated file?)", p)
+    if text is None:
         try:
             text = raw.decode("utf-16")
         except UnicodeDecodeError:
@@ -232,6 +239,7 @@ class _Block:
     t_s: float
     text: str
     last: bool
+    cut_number: bool = False  # the file ends in this block, without a newline, on a digit or separator: a value may be cut
 
 
 class _Ctx:
@@ -264,26 +272,37 @@ class _Ctx:
 
 def _split_blocks(text: str, source: str) -> list[_Block]:
     lines = text.split("\n")
+    open_end = bool(lines[-1].strip())  # the last line has no newline after it: the file may end mid-value
     cues = [(i, m) for i, line in enumerate(lines) if (m := _CUE_RE.match(line))]
     bad = [i for i, line in enumerate(lines) if "-->" in line and not _CUE_RE.match(line)]
     if bad and cues and bad[0] > cues[-1][0]:  # a cue cut off at the end of the file
         logger.warning("%s: line %d: cut-off cue %r; dropped the file's tail from there (truncated file?)",
                        source, bad[0] + 1, lines[bad[0]])
         lines = lines[:bad[0] - 1] if bad[0] > 0 and lines[bad[0] - 1].strip().isdigit() else lines[:bad[0]]
+        open_end = False
     elif bad:
         raise FormatError(f"{source}: line {bad[0] + 1}: field 'cue time': not 'HH:MM:SS,mmm --> HH:MM:SS,mmm': "
                           f"{lines[bad[0]].strip()!r}")
     blocks: list[_Block] = []
     for k, (i, m) in enumerate(cues):
-        end = cues[k + 1][0] if k + 1 < len(cues) else len(lines)
+        last = k + 1 == len(cues)
+        end = cues[k + 1][0] if not last else len(lines)
         body = lines[i + 1:end]
+        if last:  # an index line after a blank line starts a next block, cut off before its cue's '-->'
+            blank = next((j for j, b in enumerate(body) if not b.strip()), len(body))
+            rest = [b.strip() for b in body[blank:] if b.strip()]
+            if rest and rest[0].isdigit():
+                logger.warning("%s: line %d: %r after the last block; dropped it (truncated file?)",
+                               source, i + 2 + blank, "\n".join(body[blank:]).strip())
+                body, open_end = body[:blank], False
         # the next cue's index line (a bare integer) is not part of this block
-        while body and (not body[-1].strip() or (k + 1 < len(cues) and body[-1].strip().isdigit())):
+        while body and (not body[-1].strip() or (not last and body[-1].strip().isdigit())):
             body.pop()
         h, mi, s = (int(x) for x in m.groups()[:3])
         t = h * 3600 + mi * 60 + s + int(m.group(4).ljust(3, "0")) / 1000.0
+        cut_number = last and open_end and bool(body) and bool(re.search(r"[\d.,:/+-]$", body[-1]))
         blocks.append(_Block(number=k + 1, line=i + 1, t_s=t, text=_TAG_RE.sub(" ", "\n".join(body)),
-                             last=k + 1 == len(cues)))
+                             last=last, cut_number=cut_number))
     return blocks
 
 
@@ -405,6 +424,10 @@ def _parse_srt(text: str, source: str) -> list[TelemetryRecord]:
     warned = [False]
     for block in blocks:
         ctx = _Ctx(source, block)
+        if block.cut_number:  # "H 2" of "H 200.90m": would read as a wrong value
+            logger.warning("%s: block %d (line %d) is cut off (the file ends inside its last number); "
+                           "dropped it (truncated file?)", source, block.number, block.line)
+            break
         try:
             out, found = _parse_block(ctx)
             if "GPS()" in found:
@@ -446,6 +469,8 @@ def _parse_srt(text: str, source: str) -> list[TelemetryRecord]:
 
 CSV_COLUMNS = ("frame", "t_s", "lat", "lon", "abs_alt_m", "rel_alt_m", "gimbal_yaw_deg",
                "gimbal_pitch_deg", "gimbal_roll_deg")
+#: what :func:`write_csv` adds after ``CSV_COLUMNS`` (all read back; ``timestamp`` ISO 8601, naive)
+_CSV_EXTRA = ("drone_yaw_deg", "drone_pitch_deg", "drone_roll_deg", "focal_len_mm", "timestamp", "home_lat", "home_lon")
 _CSV_FLOAT = ("t_s", "lat", "lon", "abs_alt_m", "rel_alt_m") + _ANGLE_FIELDS + ("focal_len_mm", "home_lat", "home_lon")
 
 
@@ -468,6 +493,7 @@ def _parse_csv(text: str, source: str, fps: float | None) -> list[TelemetryRecor
             continue
         if None in row:
             raise FormatError(f"{source}: line {line}: more cells than header columns")
+        no_fix = not (row.get("lat") or "").strip() and not (row.get("lon") or "").strip()  # both empty: no fix
         vals: dict[str, Any] = {}
         for col in header:
             if col not in known:
@@ -480,7 +506,10 @@ def _parse_csv(text: str, source: str, fps: float | None) -> list[TelemetryRecor
                     raise FormatError(f"{source}: line {line}: field 'timestamp': not an ISO date-time: {cell!r}") from None
                 continue
             if not cell:
-                if col in ("lat", "lon") or (col == "t_s") or (col == "frame" and "t_s" not in header):
+                if col in ("lat", "lon") and not no_fix:
+                    raise FormatError(f"{source}: line {line}: field '{col}': empty (a row without a GPS fix "
+                                      "leaves both lat and lon empty)")
+                if (col == "t_s") or (col == "frame" and "t_s" not in header):
                     raise FormatError(f"{source}: line {line}: field '{col}': empty")
                 vals[col] = None
                 continue
@@ -496,9 +525,9 @@ def _parse_csv(text: str, source: str, fps: float | None) -> list[TelemetryRecor
                 vals[col] = int(x)
             else:
                 vals[col] = x
-        if abs(vals["lat"]) > 90:
+        if vals["lat"] is not None and abs(vals["lat"]) > 90:
             raise FormatError(f"{source}: line {line}: field 'lat': latitude {vals['lat']} is outside [-90, 90]")
-        if abs(vals["lon"]) > 180:
+        if vals["lon"] is not None and abs(vals["lon"]) > 180:
             raise FormatError(f"{source}: line {line}: field 'lon': longitude {vals['lon']} is outside [-180, 180]")
         if "t_s" not in vals:
             assert fps is not None
@@ -510,15 +539,25 @@ def _parse_csv(text: str, source: str, fps: float | None) -> list[TelemetryRecor
 
 
 def write_csv(telemetry: Telemetry | Sequence[TelemetryRecord], path: str | os.PathLike[str]) -> None:
-    """Write records as the plain telemetry CSV (``CSV_COLUMNS`` plus drone attitude), atomically."""
+    """Write records as the plain telemetry CSV, atomically; :func:`read_telemetry` reads it back whole.
+
+    Columns: ``CSV_COLUMNS``, then drone attitude, focal length, the drone's clock (ISO 8601) and
+    HOME. A value the record lacks is an empty cell; a record without a position (no GPS fix)
+    has both ``lat`` and ``lon`` empty.
+    """
     p = Path(path)
-    cols = list(CSV_COLUMNS) + ["drone_yaw_deg", "drone_pitch_deg", "drone_roll_deg"]
+    cols = list(CSV_COLUMNS) + list(_CSV_EXTRA)
     tmp = p.with_name(f".{p.name}.tmp")
     with tmp.open("w", newline="") as f:
         w = csv.writer(f)
         w.writerow(cols)
         for r in telemetry:
-            w.writerow(["" if getattr(r, c) is None else getattr(r, c) for c in cols])
+            vals = {c: getattr(r, c) for c in cols}
+            if not r.has_position:
+                vals["lat"] = vals["lon"] = None
+            if r.timestamp is not None:
+                vals["timestamp"] = r.timestamp.isoformat()
+            w.writerow(["" if vals[c] is None else vals[c] for c in cols])
     tmp.replace(p)
 
 

@@ -7,6 +7,7 @@ surveyor's pixel↔drawing pairs, copies the photo into the site and stores the 
 from __future__ import annotations
 
 import logging
+import math
 import re
 import shutil
 from dataclasses import dataclass
@@ -44,19 +45,25 @@ def load_pairs(path: str | Path) -> tuple[np.ndarray, np.ndarray, list[dict]]:
     raw = read_json(path, "the pairs file")
     if not isinstance(raw, list):
         raise InputError(f"{path}: expected a JSON list of {{\"px\": [u, v], \"drawing_m\": [x, y]}} objects")
-    px, dm = [], []
+    px: list[list[float]] = []
+    dm: list[list[float]] = []
     for i, item in enumerate(raw):
         if not isinstance(item, dict) or set(item) - {"px", "drawing_m", "label"}:
             raise InputError(f"{path}: pair {i}: expected keys 'px' and 'drawing_m'")
+        xy: dict[str, list[float]] = {}
         for key in ("px", "drawing_m"):
             v = item.get(key)
             if (not isinstance(v, list) or len(v) != 2
                     or not all(isinstance(c, (int, float)) and not isinstance(c, bool) for c in v)):
                 raise InputError(f"{path}: pair {i}: field '{key}' must be a list of two numbers")
-            if not all(np.isfinite(c) for c in v):
+            try:
+                xy[key] = [float(c) for c in v]
+            except (OverflowError, TypeError, ValueError):   # an integer such as 10**400
+                raise InputError(f"{path}: pair {i}: field '{key}' holds a number beyond float range") from None
+            if not all(math.isfinite(c) for c in xy[key]):
                 raise InputError(f"{path}: pair {i}: field '{key}' is NaN or infinite")
-        px.append(item["px"])
-        dm.append(item["drawing_m"])
+        px.append(xy["px"])
+        dm.append(xy["drawing_m"])
     return np.asarray(px, float).reshape(-1, 2), np.asarray(dm, float).reshape(-1, 2), raw
 
 

@@ -116,3 +116,27 @@ def test_load_errors_name_the_file(tmp_path):
     nan.write_text(json.dumps(good()).replace("1.5, 2.0]", "NaN, 2.0]", 1))
     with pytest.raises(InputError, match=r"nan.json: markers\[0\].corners_drawing_m: NaN"):
         load_marker_map(nan)
+
+
+@pytest.mark.parametrize("set_big, msg", [
+    (lambda o: o["markers"][0]["corners_drawing_m"].__setitem__(1, [10 ** 400, 2.0]),
+     r"m\.json: markers\[0\]\.corners_drawing_m\[1\]: a coordinate is beyond float range"),
+    (lambda o: o.update(marker_size_m=10 ** 400), r"m\.json: marker_size_m: must be a positive number"),
+], ids=["corner", "size"])
+def test_integer_beyond_float_range_is_a_named_input_error(set_big, msg):
+    with pytest.raises(InputError, match=msg) as e:
+        marker_map_from_json(_mutate(set_big), "m.json")
+    assert "\n" not in str(e.value)
+
+
+def test_marker_file_with_a_huge_corner_is_refused_by_the_cli(tmp_path, blank_drawing, capsys):
+    from sitelens.cli import main
+    from sitelens.site import Site
+
+    Site.init(tmp_path / "s", blank_drawing, 50.0)
+    obj = good()
+    obj["markers"][1]["corners_drawing_m"][0] = [10 ** 400, 1]
+    (tmp_path / "m.json").write_text(json.dumps(obj))
+    assert main(["markers", "add", str(tmp_path / "s"), str(tmp_path / "m.json")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "m.json: markers[1].corners_drawing_m[0]" in err[0]

@@ -1,0 +1,40 @@
+"""``sitelens register`` refuses a bad --fps or --out up front, in one line, exit 2."""
+import cv2
+import numpy as np
+import pytest
+
+from sitelens.cli import main
+from sitelens.site import Site
+
+
+@pytest.fixture
+def site_and_frame(tmp_path, blank_drawing):
+    Site.init(tmp_path / "s", blank_drawing, 50.0)
+    frame = tmp_path / "f0.jpg"
+    cv2.imwrite(str(frame), np.full((48, 64, 3), 128, np.uint8))
+    tel = tmp_path / "tel.csv"
+    tel.write_text("t_s,lat,lon\n0,55.7,13.19\n1,55.7,13.19\n")
+    return tmp_path / "s", frame, tel
+
+
+@pytest.mark.parametrize("fps", ["nan", "inf", "-inf", "0", "-5"])
+def test_register_refuses_a_non_finite_or_non_positive_fps(site_and_frame, capsys, fps):
+    site, frame, tel = site_and_frame
+    rc = main(["register", str(site), str(frame), "--telemetry", str(tel), f"--fps={fps}"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2
+    assert len(err) == 1 and err[0].startswith("sitelens: error: --fps:") and "Traceback" not in err[0]
+
+
+def test_register_refuses_an_out_that_is_a_folder_before_any_work(site_and_frame, capsys):
+    site, frame, _ = site_and_frame
+    folder = site.parent / "results"
+    folder.mkdir()
+    rc = main(["register", str(site), str(frame), "--out", str(folder)])
+    cap = capsys.readouterr()
+    assert rc == 2
+    assert cap.out == ""  # refused before any frame was registered or printed
+    err = cap.err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("sitelens: error: --out:") and str(folder) in err[0]
+    assert ".tmp" not in err[0]
+    assert list(folder.iterdir()) == []
