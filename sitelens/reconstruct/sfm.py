@@ -44,6 +44,12 @@ RTK_MIN_SIGMA_M = 0.01                        # an RTK fix is taken as no better
 NO_ALTITUDE_SIGMA_M = 1000.0                  # a fix without altitude: held horizontally only
 
 
+# COLMAP holds these in 32-bit ints; past them pycolmap fails with a TypeError, not a message
+MAX_FEATURES = 1_000_000          # per photo (COLMAP's default is 8192)
+MAX_IMAGE_SIZE = 65_536           # pixels on the longest side (a 4 GP photo)
+MAX_THREADS = 1024
+
+
 @dataclass(frozen=True)
 class SfmOptions:
     """Typed settings of the SfM stages; unknown keys are an error (dataclass)."""
@@ -71,12 +77,12 @@ class SfmOptions:
     def __post_init__(self) -> None:
         if self.matcher not in MATCHERS:
             raise InputError(f"--matcher: expected one of {', '.join(MATCHERS)}, got {self.matcher!r}")
-        if self.max_num_features < 64:
-            raise InputError(f"--max-features: at least 64 SIFT features per photo, got {self.max_num_features}")
-        if self.max_image_size < 200:
-            raise InputError(f"--max-image-size: at least 200 pixels, got {self.max_image_size}")
-        if self.num_threads != -1 and self.num_threads < 1:
-            raise InputError(f"--threads: -1 (all cores) or at least 1, got {self.num_threads}")
+        if not 64 <= self.max_num_features <= MAX_FEATURES:
+            raise InputError(f"--max-features: 64 to {MAX_FEATURES} SIFT features per photo, got {self.max_num_features}")
+        if not 200 <= self.max_image_size <= MAX_IMAGE_SIZE:
+            raise InputError(f"--max-image-size: 200 to {MAX_IMAGE_SIZE} pixels, got {self.max_image_size}")
+        if self.num_threads != -1 and not 1 <= self.num_threads <= MAX_THREADS:
+            raise InputError(f"--threads: -1 (all cores) or 1 to {MAX_THREADS}, got {self.num_threads}")
 
 
 @dataclass(frozen=True)

@@ -335,7 +335,10 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
     assert main(["add-photos", str(tmp_path / "nomodel"), str(FIX / "05.jpg"), "--neighbors", "0"]) == 2
     assert "--neighbors must be" in capsys.readouterr().err
     for flag, value in (("--max-image-size", "50"), ("--max-features", "0"), ("--threads", "-7"),
-                        ("--gps-threshold-m", "0"), ("--gps-threshold-m", "nan")):
+                        ("--gps-threshold-m", "0"), ("--gps-threshold-m", "nan"),
+                        # past COLMAP's 32-bit ints: pycolmap's TypeError, or a disk check of petabytes
+                        ("--max-image-size", "999999999999"), ("--max-features", "99999999999"),
+                        ("--threads", "99999999999")):
         assert main(["reconstruct", str(FIX), "--out", str(tmp_path / "m"), flag, value]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith(f"sitelens: error: {flag}: "), err
