@@ -24,8 +24,8 @@ What other modules may use on ``app.state`` (read-only after start):
 from __future__ import annotations
 
 import importlib
-import logging
 import json
+import logging
 from contextlib import asynccontextmanager
 from typing import AsyncIterator
 
