@@ -43,6 +43,34 @@ def _units(crs) -> tuple[float, float]:
     return h, vertical_unit_m(crs)
 
 
+#: EPSG linear units a LAS file's GeoTIFF keys may name, in metres
+_EPSG_UNIT_M = {9001: 1.0, 9002: 0.3048, 9003: 1200.0 / 3937.0, 9030: 1852.0, 9036: 1000.0}
+_PROJ_LINEAR_UNITS, _VERTICAL_UNITS = 3076, 4099      # GeoKeys (GeoTIFF 1.0)
+
+
+def _geokey_units(las, path: Path) -> tuple[float, float] | None:
+    """(horizontal, vertical) metres per unit from the GeoKey directory (ProjLinearUnits,
+    VerticalUnits, the vertical one defaulting to the horizontal) of a file whose CRS laspy
+    cannot build (user-defined projections); None without such keys. InputError for a unit
+    code that is not a known length: guessing metres would scale every coordinate wrongly."""
+    keys = {}
+    for vlr in las.header.vlrs:
+        for k in getattr(vlr, "geo_keys", None) or ():
+            if k.tiff_tag_location == 0:             # the value is held in the key itself
+                keys[int(k.id)] = int(k.value_offset)
+    if _PROJ_LINEAR_UNITS not in keys:
+        return None
+    out = []
+    vertical = _VERTICAL_UNITS if keys.get(_VERTICAL_UNITS) else _PROJ_LINEAR_UNITS
+    for key in (_PROJ_LINEAR_UNITS, vertical):
+        code = keys[key]
+        if code not in _EPSG_UNIT_M:
+            raise InputError(f"{path}: GeoKey {key} names unit EPSG:{code}, which sitelens does not know as a "
+                             "length; reproject the cloud to metres or feet first")
+        out.append(_EPSG_UNIT_M[code])
+    return out[0], out[1]
+
+
 def read_las(path: Path) -> PointCloud:
     import laspy
 
@@ -57,8 +85,14 @@ def read_las(path: Path) -> PointCloud:
         crs = las.header.parse_crs()
     except Exception as e:  # laspy raises several types for odd VLRs; the cloud is still usable
         logger.warning("%s: CRS not readable (%s); assuming metres", path, e)
-    h, v = _units(crs) if crs is not None else (1.0, 1.0)
-    if crs is None:
+    if crs is not None:
+        h, v = _units(crs)
+    elif (keyed := _geokey_units(las, path)) is not None:
+        h, v = keyed
+        logger.warning("%s: a CRS sitelens cannot read whole; its GeoKeys give units of %g m (horizontal) and "
+                       "%g m (vertical)", path, h, v)
+    else:
+        h, v = 1.0, 1.0
         logger.warning("%s: no CRS; assuming metres", path)
     xyz = np.column_stack([np.asarray(las.x) * h, np.asarray(las.y) * h, np.asarray(las.z) * v])
     cls = np.asarray(las.classification) if "classification" in las.point_format.dimension_names else None

@@ -111,3 +111,23 @@ def test_segmented_ply_is_in_the_clouds_own_coordinates(tmp_path):
     top = pts[np.argmax(pts[:, 2])]
     c = r.objects[0].centroid_m
     assert math.dist(top[:2], c[:2]) < 0.5  # the cone's apex sits over the centroid volume.json gives
+
+
+@pytest.mark.skipif(not (DATA / "lidar_autzen" / "autzen_trim.laz").exists(), reason="shared data not present")
+def test_las_whose_crs_only_its_geokeys_tell_keeps_their_units(tmp_path):
+    """A user-defined projection (GeoKey 3072 = 32767) gives laspy no CRS; with feet in
+    ProjLinearUnits (3076 = 9002) the tile was read as metres, 3.28 times too large."""
+    import laspy
+
+    las = laspy.read(str(DATA / "lidar_autzen" / "autzen_trim.laz"))
+    las.header.vlrs = laspy.vlrs.vlrlist.VLRList([v for v in las.header.vlrs if hasattr(v, "geo_keys")
+                                                  or type(v).__name__.startswith("GeoDouble")
+                                                  or type(v).__name__.startswith("GeoAscii")])
+    for k in las.header.vlrs[0].geo_keys:
+        if k.id == 3072:
+            k.value_offset = 32767            # user-defined: no EPSG code laspy could build a CRS from
+    las.write(str(tmp_path / "keys.las"))
+    pc = read_point_cloud(tmp_path / "keys.las")
+    ref = read_point_cloud(DATA / "lidar_autzen" / "autzen_trim.laz")
+    assert pc.crs is None and pc.unit_to_m == pytest.approx((0.3048, 0.3048))
+    assert np.abs(pc.xyz_m - ref.xyz_m).max() < 1e-6
