@@ -85,6 +85,16 @@ def write_json_atomic(path: Path, data: object) -> None:
     os.replace(tmp, path)
 
 
+def _text(path: Path) -> str:
+    """A text file's contents; FormatError naming it when it is not UTF-8 text (a binary file)."""
+    try:
+        return path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as e:
+        raise FormatError(f"{path}: not a text file (byte {e.start} is not UTF-8)") from None
+    except OSError as e:
+        raise FormatError(f"{path}: cannot read it ({e.strerror or e})") from None
+
+
 def read_tum_poses(path: Path) -> tuple[np.ndarray, np.ndarray]:
     """Read a TUM trajectory: returns (timestamps (N,) s, world_from_cam (N, 4, 4)).
 
@@ -96,7 +106,7 @@ def read_tum_poses(path: Path) -> tuple[np.ndarray, np.ndarray]:
     if not path.is_file():
         raise InputError(f"{path}: missing poses file")
     rows = []
-    for lineno, line in enumerate(path.read_text().splitlines(), 1):
+    for lineno, line in enumerate(_text(path).splitlines(), 1):
         s = line.strip()
         if not s or s.startswith("#"):
             continue
@@ -172,7 +182,7 @@ def read_csv_table(path: Path, columns: tuple[str, ...]) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise InputError(f"{path}: missing sensor file")
-    lines = [ln for ln in path.read_text().splitlines() if ln.strip()]
+    lines = [ln for ln in _text(path).splitlines() if ln.strip()]
     if not lines:
         raise FormatError(f"{path}: empty file")
     header = [h.strip() for h in lines[0].split(",")]

@@ -78,6 +78,13 @@ def test_poses_with_nan(scan, capsys):
     _fails(capsys, ["volume", str(scan)], "poses.txt:6", "NaN")
 
 
+@pytest.mark.parametrize("name", ["poses.txt", "imu.csv"])
+def test_a_binary_poses_or_sensor_file(scan, capsys, name):
+    """A file that is not UTF-8 text was a UnicodeDecodeError traceback."""
+    (scan / name).write_bytes(b"\xff\xfe0 0 0 0 0 0 0 1\n")
+    _fails(capsys, ["volume", str(scan)] + (["--fuse"] if name != "poses.txt" else []), name, "not a text file")
+
+
 def test_poses_out_of_order(scan, capsys):
     lines = (scan / "poses.txt").read_text().splitlines()
     lines[4], lines[5] = lines[5], lines[4]
