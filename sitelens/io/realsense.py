@@ -87,7 +87,9 @@ def bag_to_scan(bag: Path, out: Path, max_frames: int | None = None, timeout_ms:
             sensor.start(queue)
             started.append(sensor)
         (tmp / "depth").mkdir()
-        got: dict[int, tuple[float, np.ndarray]] = {}
+        # a frame delivered twice is one frame: keyed by number and time (devices that number every
+        # frame 0, a software device say, still give each of their frames)
+        got: dict[tuple[int, float], tuple[float, np.ndarray]] = {}
         pose_t, pose_T = [], []
         idle = 0
         while max_frames is None or len(got) < max_frames:
@@ -103,9 +105,9 @@ def bag_to_scan(bag: Path, out: Path, max_frames: int | None = None, timeout_ms:
                 pd = f.as_pose_frame().get_pose_data()
                 pose_t.append(f.get_timestamp() / 1000.0)
                 pose_T.append(_pose_matrix(pd.translation, pd.rotation))
-            elif st == rs.stream.depth and f.get_frame_number() not in got:
-                got[f.get_frame_number()] = (f.get_timestamp() / 1000.0,
-                                             np.asanyarray(f.as_depth_frame().get_data()).astype(np.uint16))
+            elif st == rs.stream.depth and (f.get_frame_number(), f.get_timestamp()) not in got:
+                got[(f.get_frame_number(), f.get_timestamp())] = (
+                    f.get_timestamp() / 1000.0, np.asanyarray(f.as_depth_frame().get_data()).astype(np.uint16))
         if not got:
             raise InputError(f"{bag}: the depth stream holds no frames")
         items = sorted(got.values(), key=lambda x: x[0])

@@ -14,7 +14,7 @@ from sitelens.io.depth import read_depth_png, read_intrinsics
 rs = pytest.importorskip("pyrealsense2")
 
 
-def _record(path: Path, depth: bool, frames: int = 5) -> Path:
+def _record(path: Path, depth: bool, frames: int = 5, numbered: bool = True) -> Path:
     dev = rs.software_device()
     s = dev.add_sensor("Depth" if depth else "Color")
     if depth:
@@ -36,7 +36,8 @@ def _record(path: Path, depth: bool, frames: int = 5) -> Path:
         buf = np.full((48, 64), 2000 + 10 * i, np.uint16) if depth else np.zeros((48, 64, 3), np.uint8)
         f = rs.software_video_frame()
         f.pixels, f.bpp, f.stride = buf, vs.bpp, 64 * vs.bpp
-        f.timestamp, f.domain, f.frame_number = 1000.0 + 33.0 * i, rs.timestamp_domain.system_time, i
+        f.timestamp, f.domain = 1000.0 + 33.0 * i, rs.timestamp_domain.system_time
+        f.frame_number = i if numbered else 0
         f.profile = prof.as_video_stream_profile()
         s.on_video_frame(f)
     s.stop()
@@ -71,6 +72,16 @@ def test_db3_depth_recording_becomes_a_scan(tmp_path):
     assert vals == [2000, 2010, 2020, 2030, 2040]  # in time order, values kept exactly
     assert float(files[1].stem) == pytest.approx(0.033, abs=1e-6)
     assert not (scan / "poses.txt").exists()  # no pose stream in this recording
+
+
+def test_frames_that_share_a_frame_number_are_all_kept(tmp_path):
+    """Frames were told apart by frame number alone: a device numbering every frame 0 (a software
+    device, a recorder that does not number) gave a scan of one frame, without a word."""
+    from sitelens.io.realsense import bag_to_scan
+
+    scan = bag_to_scan(_record(tmp_path / "rec.db3", depth=True, numbered=False), tmp_path / "scan")
+    vals = [int(read_depth_png(f)[0, 0]) for f in sorted((scan / "depth").glob("*.png"))]
+    assert vals == [2000, 2010, 2020, 2030, 2040]
 
 
 def test_recording_without_depth_stream(tmp_path):
