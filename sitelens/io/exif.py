@@ -136,8 +136,13 @@ def _tag(tags: dict, name: str):
 
 
 def _dms(values, ref: str | None) -> float:
+    """Degrees, minutes, seconds and the hemisphere (N/S, E/W; padded as some cameras write it,
+    ``"S "``); ValueError for a reference that is none of these."""
     deg = sum(_ratio(v) / 60.0**i for i, v in enumerate(values[:3]))
-    return -deg if (ref or "").upper() in ("S", "W") else deg
+    r = (ref or "").strip().strip("\x00").upper()
+    if r not in ("", "N", "S", "E", "W"):
+        raise ValueError(f"hemisphere reference {ref!r}")
+    return -deg if r in ("S", "W") else deg
 
 
 def _capture_time(tags: dict) -> str | None:
@@ -417,15 +422,15 @@ def read_photo_meta(path: Path) -> PhotoMeta:
             if a:
                 alt = _ratio(a)
                 ref = _tag(tags, "GPS GPSAltitudeRef")
-                if ref and int(ref[0] if isinstance(ref, list) else ref) == 1:
+                # EXIF 3.0: 0 above sea level, 1 below it, 2 above the ellipsoid, 3 below it
+                if ref and int(ref[0] if isinstance(ref, list) else ref) in (1, 3):
                     alt = -alt
             for key in ("GPS GPSHPositioningError", "GPS Tag 0x001F", "GPS GPSDOP"):
                 v = _tag(tags, key)
-                if v:
-                    acc = _ratio(v)
+                a = _ratio(v) if v else None
+                if a is not None and 0 < a < 1e4:    # an unusable one (0, 5/0) leaves the next its say
+                    acc = a
                     break
-            if acc is not None and not (0 < acc < 1e4):
-                acc = None
             if not (-90 <= lat <= 90 and -180 <= lon <= 180) or (lat == 0 and lon == 0):
                 logger.warning("%s: GPS GPSLatitude/GPSLongitude out of range or 0,0; ignored", path)
                 lat = lon = alt = acc = None

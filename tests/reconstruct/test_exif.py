@@ -314,3 +314,28 @@ def test_visual_up_and_right_of_each_exif_orientation(orientation):
 
     assert towards(0) == visual_up_camera(orientation)[:2] and visual_up_camera(orientation)[2] == 0
     assert towards(1) == visual_right_camera(orientation)[:2]
+
+
+def test_padded_hemisphere_altitude_below_the_ellipsoid_and_an_unusable_accuracy(tmp_path, caplog):
+    """Three EXIF readings that were silently wrong: ``b"S "`` (padded, as some cameras write it)
+    was the northern hemisphere; GPSAltitudeRef 3 (EXIF 3.0: below the ellipsoid) was above it;
+    an unusable GPSHPositioningError (0) kept GPSDOP from being read."""
+    import piexif
+    src = FIX / "05.jpg"
+    north = read_photo_meta(src)
+    south = read_photo_meta(_with_exif(src, tmp_path / "s.jpg", lambda e: e["GPS"].__setitem__(
+        piexif.GPSIFD.GPSLatitudeRef, b"S ")))
+    assert south.lat_deg == pytest.approx(-north.lat_deg)
+
+    def below(e):
+        e["GPS"][piexif.GPSIFD.GPSAltitudeRef] = 3
+        e["GPS"][piexif.GPSIFD.GPSAltitude] = (430, 1)
+    assert read_photo_meta(_with_exif(src, tmp_path / "b.jpg", below)).alt_m == pytest.approx(-430.0)
+
+    def dop(e):
+        e["GPS"][piexif.GPSIFD.GPSHPositioningError] = (0, 1)
+        e["GPS"][piexif.GPSIFD.GPSDOP] = (35, 10)
+    assert read_photo_meta(_with_exif(src, tmp_path / "d.jpg", dop)).gps_accuracy_m == pytest.approx(3.5)
+    bad = read_photo_meta(_with_exif(src, tmp_path / "x.jpg", lambda e: e["GPS"].__setitem__(
+        piexif.GPSIFD.GPSLatitudeRef, b"Q")))
+    assert not bad.has_gps and "GPS tags unreadable" in caplog.text
