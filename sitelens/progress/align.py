@@ -75,13 +75,19 @@ def _map_conversion_chain(plan: IfcPlan, origin: EnuOrigin):
 
     mc = plan.map_conversion
     try:
-        to_wgs = Transformer.from_crs(CRS.from_user_input(mc.crs), "EPSG:4326", always_xy=True)
+        crs = CRS.from_user_input(mc.crs)
+        to_wgs = Transformer.from_crs(crs, "EPSG:4326", always_xy=True)
     except CRSError as e:
         raise InputError(f"{plan.path}: IfcMapConversion names a CRS pyproj does not know ({mc.crs!r})") from e
+    if not crs.is_projected:       # Eastings/Northings in degrees: the chain below would be meaningless
+        raise InputError(f"{plan.path}: IfcMapConversion's target CRS {mc.crs!r} is not a projected (map) CRS")
+    if not (np.isfinite(mc.scale) and mc.scale > 0):
+        raise InputError(f"{plan.path}: IfcMapConversion's Scale must be a positive number, got {mc.scale}")
     n = np.hypot(mc.x_axis_abscissa, mc.x_axis_ordinate)
-    c, s = mc.x_axis_abscissa / n, mc.x_axis_ordinate / n
+    # IFC's default axis (1, 0) where the file gives none, or a zero one (as ifcopenshell reads it)
+    c, s = (mc.x_axis_abscissa / n, mc.x_axis_ordinate / n) if n > 0 and np.isfinite(n) else (1.0, 0.0)
     k = mc.scale / plan.length_unit_m      # meshes are in metres, the conversion is in file units
-    axes = CRS.from_user_input(mc.crs).axis_info
+    axes = crs.axis_info
     map_unit_m = float(axes[0].unit_conversion_factor) if axes else 1.0   # e.g. 0.3048006 for US survey feet
 
     def chain(p: np.ndarray) -> np.ndarray:

@@ -256,3 +256,18 @@ def test_a_storey_not_built_reads_not_built_when_the_plan_sits_low(world):
     # the rule off: the same plan reads the storey above as built
     loose = element_status(_meshes(world["plan"], T), world["points"], world["cams"], StatusOptions(min_height_reach=0))
     assert any(e.status == "built" for e in loose.elements if "level 2" in e.name and "wall" in e.name)
+
+
+def test_map_conversion_edge_cases(world):
+    """A zero X axis (IFC's default is (1, 0)) was an SVD that did not converge, a geographic
+    target CRS the same, and Scale 0 a plan collapsed to a point without a word."""
+    plan, o = world["plan"], EnuOrigin(*ORIGIN)
+    mc = plan.map_conversion
+    def with_axis(x, y):
+        return dataclasses.replace(plan, map_conversion=dataclasses.replace(mc, x_axis_abscissa=x, x_axis_ordinate=y))
+    assert np.allclose(align_plan(with_axis(0.0, 0.0), o).enu_from_plan, align_plan(with_axis(1.0, 0.0), o).enu_from_plan,
+                       atol=1e-9)
+    with pytest.raises(InputError, match="not a projected"):
+        align_plan(dataclasses.replace(plan, map_conversion=dataclasses.replace(mc, crs="EPSG:4326")), o)
+    with pytest.raises(InputError, match="Scale must be a positive"):
+        align_plan(dataclasses.replace(plan, map_conversion=dataclasses.replace(mc, scale=0.0)), o)
