@@ -65,11 +65,14 @@ def read_intrinsics(path: Path) -> Intrinsics:
     if unknown:
         raise InputError(f"{path}: unknown field(s) {', '.join(unknown)}")
     for k in ("width", "height"):
-        if int(vals[k]) != vals[k] or vals[k] <= 0:
-            raise InputError(f"{path}: field '{k}' must be a positive integer, got {vals[k]!r}")
+        if int(vals[k]) != vals[k] or not 0 < vals[k] <= 65536:
+            raise InputError(f"{path}: field '{k}' must be a whole number of pixels, 1 to 65536, got {vals[k]!r}")
     for k in ("fx", "fy", "depth_scale"):
         if vals[k] <= 0:
             raise InputError(f"{path}: field '{k}' must be positive, got {vals[k]!r}")
+    for k, n in (("cx", "width"), ("cy", "height")):     # the principal point lies on the picture
+        if not -0.5 <= vals[k] <= vals[n] - 0.5:
+            raise InputError(f"{path}: field '{k}' = {vals[k]!r} px lies off the {vals[n]:g} px {n} of the picture")
     if not (1e-5 <= vals["depth_scale"] <= 0.1):
         raise InputError(f"{path}: field 'depth_scale' = {vals['depth_scale']} m/unit is implausible "
                          "(expected about 0.001 for millimetre depth; 0.0002 for TUM's 1/5000)")

@@ -39,6 +39,15 @@ def test_intrinsics_missing_field(scan, capsys):
     _fails(capsys, ["volume", str(scan)], "intrinsics.json", "'fx'")
 
 
+@pytest.mark.parametrize("field, value", [("cx", -500.0), ("cy", 1e6), ("width", 1e300)])
+def test_intrinsics_off_the_picture(scan, capsys, field, value):
+    """A principal point off the picture, or a width of 1e300 pixels, was taken as given."""
+    d = json.loads((scan / "intrinsics.json").read_text())
+    d[field] = value
+    (scan / "intrinsics.json").write_text(json.dumps(d))
+    _fails(capsys, ["volume", str(scan)], "intrinsics.json", f"'{field}'")
+
+
 def test_depth_in_wrong_units_is_named(scan, capsys):
     d = json.loads((scan / "intrinsics.json").read_text())
     d["depth_scale"] = 0.01  # depth written in mm, declared as cm
