@@ -1,8 +1,9 @@
 """``sitelens stream``: replay a flight to the edge server as a drone would.
 
 Reads an MP4 (OpenCV ``VideoCapture``), a folder of frames, or a synthetic scene folder, pairs
-each frame with its telemetry by time (``Telemetry.for_frame(index, fps)``), and offers the
-frames at ``fps`` in real time. Flow control as Gabriel's clients do it: a frame is sent only
+each frame with its telemetry by time (``Telemetry.for_frame(index, rate)``, at the source's own
+frame rate: the video's, or the scene's; a frame folder has none, ``fps`` gives it), and offers
+the frames at ``fps`` in real time. Flow control as Gabriel's clients do it: a frame is sent only
 while the client holds a token (the server returns one per answered frame); a frame that is
 superseded by a newer one before a token comes is dropped here (freshest wins) and counted.
 
@@ -16,6 +17,7 @@ import logging
 import math
 import sys
 import time
+import urllib.parse
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -66,19 +68,70 @@ def _jpeg(img: np.ndarray, quality: int = 90) -> bytes:
     return buf.tobytes()
 
 
+def _check_rate(fps: float | None) -> None:
+    if fps is not None and not (fps > 0 and math.isfinite(fps)):
+        raise InputError(f"--fps: must be a positive number, got {fps}")
+
+
+def _frame_loader(p: Path) -> Callable[[], bytes]:
+    """The loader of frame file ``p``, checked now (before any connection): a JPEG is sent as its
+    bytes; anything else (a PNG, a misnamed image) is decoded and re-encoded as JPEG here, once."""
+    with open(p, "rb") as fh:
+        head = fh.read(3)
+    if head == b"\xff\xd8\xff" and p.suffix.lower() != ".png":
+        return lambda: p.read_bytes()
+    img = cv2.imdecode(np.frombuffer(p.read_bytes(), np.uint8), cv2.IMREAD_COLOR)
+    if img is None:
+        raise FormatError(f"{p}: not an image OpenCV can read")
+    data = _jpeg(img)
+    return lambda: data
+
+
+def _read_scene(source: Path) -> dict[str, Any]:
+    """``scene.json`` of a scene folder, checked: an object with a non-empty list of frame files
+    and, if given, a positive ``fps`` and a list of telemetry files."""
+    path = source / "scene.json"
+    try:
+        sc = json.loads(path.read_text(encoding="utf-8"))
+    except UnicodeDecodeError as e:
+        raise FormatError(f"{path}: not UTF-8 text ({e.reason})") from None
+    except json.JSONDecodeError as e:
+        raise FormatError(f"{path}: not valid JSON: {e}") from None
+    if not isinstance(sc, dict):
+        raise FormatError(f"{path}: expected a JSON object, got {type(sc).__name__}")
+    frames = sc.get("frames")
+    if not (isinstance(frames, list) and frames and all(isinstance(f, str) and f for f in frames)):
+        raise FormatError(f"{path}: 'frames': expected a non-empty list of frame file names")
+    fps = sc.get("fps", 30.0)
+    if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not (fps > 0 and math.isfinite(fps)):
+        raise FormatError(f"{path}: 'fps': must be a positive number, got {fps!r}")
+    tel = sc.get("telemetry", [])
+    if not (isinstance(tel, list) and all(isinstance(t, str) for t in tel)):
+        raise FormatError(f"{path}: 'telemetry': expected a list of file names")
+    return sc
+
+
 def open_source(source: Path, telemetry: Path | None = None, fps: float | None = None,
                 max_frames: int | None = None) -> tuple[list[SourceFrame], float]:
-    """The frames of ``source`` (video, frame folder, or scene folder) with their telemetry, and the fps.
+    """The frames of ``source`` (video, frame folder, or scene folder) with their telemetry, and the
+    rate to offer them at.
 
-    A scene folder (with ``scene.json``) uses its frame list, fps and ``flight.csv``/``flight.srt``.
+    Each frame's time (and so its telemetry) comes from the source's own frame rate: the video's
+    (its metadata), or ``fps`` of ``scene.json``; ``fps`` only sets the rate they are offered at
+    (default: that same rate). A frame folder, or a video without a rate, has none of its own:
+    ``fps`` (default 30) is then both. A scene folder (with ``scene.json``) uses its frame list
+    and ``flight.csv``/``flight.srt``. Every frame file is checked here, before any connection.
     """
     source = Path(source)
+    _check_rate(fps)
+    if max_frames is not None and max_frames < 1:
+        raise InputError(f"--max-frames: must be at least 1, got {max_frames}")
     if not source.exists():
         raise InputError(f"{source}: no such video, frame folder or scene")
     names: list[tuple[str, Callable[[], bytes]]] = []
     if source.is_dir() and (source / "scene.json").is_file():
-        sc = json.loads((source / "scene.json").read_text())
-        fps = fps or float(sc.get("fps", 30))
+        sc = _read_scene(source)
+        rate = float(sc.get("fps", 30.0))
         if telemetry is None:
             for t in sc.get("telemetry", []):
                 if (source / t).is_file():
@@ -86,22 +139,22 @@ def open_source(source: Path, telemetry: Path | None = None, fps: float | None =
                     break
         for rel in sc["frames"][:max_frames]:
             p = source / rel
-            names.append((rel, lambda p=p: p.read_bytes()))
+            if not p.is_file():
+                raise FormatError(f"{source / 'scene.json'}: frame {rel!r}: {p} does not exist")
+            names.append((rel, _frame_loader(p)))
     elif source.is_dir():
         files = sorted(p for p in source.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
         if not files:
             raise InputError(f"{source}: no .jpg/.jpeg/.png frames in this folder")
-        fps = fps or 30.0
+        rate = fps or 30.0
         for p in files[:max_frames]:
-            if p.suffix.lower() == ".png":
-                names.append((p.name, lambda p=p: _jpeg(cv2.imread(str(p), cv2.IMREAD_COLOR))))
-            else:
-                names.append((p.name, lambda p=p: p.read_bytes()))
+            names.append((p.name, _frame_loader(p)))
     elif source.suffix.lower() in VIDEO_SUFFIXES:
         cap = cv2.VideoCapture(str(source))
         if not cap.isOpened():
             raise FormatError(f"{source}: OpenCV cannot open this video")
-        fps = fps or (cap.get(cv2.CAP_PROP_FPS) or 30.0)
+        meta = cap.get(cv2.CAP_PROP_FPS)
+        rate = meta if meta and meta > 0 and math.isfinite(meta) else (fps or 30.0)
         frames = []
         while max_frames is None or len(frames) < max_frames:
             ok, img = cap.read()
@@ -114,17 +167,16 @@ def open_source(source: Path, telemetry: Path | None = None, fps: float | None =
         names = [(f"{source.stem}_{i:06d}", lambda b=b: b) for i, b in enumerate(frames)]
     else:
         raise InputError(f"{source}: expected a video ({', '.join(sorted(VIDEO_SUFFIXES))}), a frame folder or a scene")
-    if not (fps and fps > 0 and math.isfinite(fps)):
-        raise InputError(f"--fps: must be a positive number, got {fps}")
+    rate = float(rate)
     tel = None
     if telemetry is not None:
         from sitelens.io.telemetry import read_telemetry
 
-        tel = read_telemetry(telemetry, fps=fps)
-    out = [SourceFrame(index=i, name=n, t_s=i / fps, load=load,
-                       telemetry=None if tel is None else tel.for_frame(i, fps))
+        tel = read_telemetry(telemetry, fps=rate)
+    out = [SourceFrame(index=i, name=n, t_s=i / rate, load=load,
+                       telemetry=None if tel is None else tel.for_frame(i, rate))
            for i, (n, load) in enumerate(names)]
-    return out, float(fps)
+    return out, float(fps or rate)
 
 
 def _pct(xs: list[float], q: float) -> float | None:
@@ -154,7 +206,11 @@ class StreamSummary:
     server_latency_ms_p95: float | None
     methods: dict[str, int]
     followups: list[dict[str, Any]] = field(default_factory=list)
+    #: the server's close, when it closed the stream (any code but 1000, or 1000 before the end):
+    #: ``"1012 (service restart)"``, with ``": reason"`` when it gave one
     closed_reason: str | None = None
+    #: the frames of the source; more than ``frames_offered`` when the replay stopped early
+    frames_in_source: int | None = None
 
     def to_json(self) -> dict[str, Any]:
         return asdict(self)
@@ -179,18 +235,89 @@ class _State:
     results: list[dict[str, Any]] = field(default_factory=list)
 
 
+def redact_url(url: str) -> str:
+    """``url`` as it may be shown: no query (it may hold a token), no fragment."""
+    return url.split("?", 1)[0].split("#", 1)[0]
+
+
+def check_url(url: str) -> None:
+    """Raise :class:`InputError` (naming the URL, never its query) unless ``url`` is a usable
+    ``ws://`` or ``wss://`` URL: a host, a port in 1..65535."""
+    from websockets.exceptions import InvalidURI
+    from websockets.uri import parse_uri
+
+    shown = redact_url(url)
+    if not url.startswith(("ws://", "wss://")):
+        raise InputError(f"URL: expected ws://HOST:PORT/api/sites/SITE/stream, got {shown!r}")
+    try:
+        parse_uri(url)
+        port = urllib.parse.urlsplit(url).port
+    except InvalidURI as e:
+        raise InputError(f"URL: {shown!r} is not a valid WebSocket URL: {e.msg}") from None
+    except ValueError as e:
+        raise InputError(f"URL: {shown!r} is not a valid WebSocket URL: {e}") from None
+    if port == 0:
+        raise InputError(f"URL: {shown!r}: port 0 cannot be connected to")
+
+
+def _close_text(code: int, reason: str) -> str:
+    from websockets.frames import CLOSE_CODE_EXPLANATIONS
+
+    why = CLOSE_CODE_EXPLANATIONS.get(code, "unknown")
+    return f"{code} ({why})" + (f": {reason}" if reason else "")
+
+
+def _load_error(f: SourceFrame, e: BaseException) -> FormatError:
+    if isinstance(e, OSError) and e.strerror:
+        why = f"{e.filename}: {e.strerror}" if e.filename else e.strerror
+    else:
+        why = str(e) or type(e).__name__
+    return FormatError(f"frame {f.name}: cannot be read: {why}")
+
+
+async def _connect(url: str, shown: str):
+    """The open connection to ``url``; any failure as one :class:`InputError` naming ``shown``."""
+    from websockets.asyncio.client import connect
+    from websockets.exceptions import InvalidHandshake, InvalidStatus, InvalidURI, WebSocketException
+
+    try:
+        return await connect(url, max_size=2 ** 24, open_timeout=30, ping_interval=None)
+    except InvalidStatus as e:
+        raise InputError(f"{shown}: the server refused the stream (HTTP {e.response.status_code}); "
+                         "check the site name and the --token") from None
+    except InvalidURI as e:      # its text holds the whole URL, with the token: never shown
+        raise InputError(f"URL: {shown!r} is not a valid WebSocket URL: {e.msg}") from None
+    except InvalidHandshake as e:
+        raise InputError(f"{shown}: not a WebSocket stream endpoint (the handshake failed: {e})") from None
+    except WebSocketException as e:
+        raise InputError(f"{shown}: cannot connect: {type(e).__name__}: {e}") from None
+    except TimeoutError:
+        raise InputError(f"{shown}: cannot connect: no answer within 30 s") from None
+    except OSError as e:
+        raise InputError(f"{shown}: cannot connect: {e.strerror or e}") from None
+    except ValueError as e:      # urllib: a port out of range, a broken IPv6 address
+        raise InputError(f"URL: {shown!r} is not a valid WebSocket URL: {e}") from None
+
+
 async def replay(url: str, frames: list[SourceFrame], fps: float, *, token: str | None = None,
                  on_message: Callable[[dict[str, Any]], None] | None = None, keep_results: bool = False,
                  progress: bool = False, drain_timeout_s: float = 15.0) -> tuple[StreamSummary, list[dict[str, Any]]]:
-    """Offer ``frames`` at ``fps`` to the stream WebSocket ``url``; returns the summary (and results)."""
-    from websockets.asyncio.client import connect
+    """Offer ``frames`` at ``fps`` to the stream WebSocket ``url``; returns the summary (and results).
+
+    A connection that cannot be made raises :class:`InputError`; a frame that cannot be read,
+    :class:`FormatError` naming it. A stream the server closes ends the offering at once: the
+    summary says how (``closed_reason``). Whatever ends the replay early (an error, Ctrl-C), both
+    tasks are ended and awaited first, and with ``progress`` the partial summary goes to stderr.
+    """
     from websockets.exceptions import ConnectionClosed
 
+    shown = redact_url(url)
     if token:
-        url = url + ("&" if "?" in url else "?") + f"token={token}"
+        url = url + ("&" if "?" in url else "?") + "token=" + urllib.parse.quote(token, safe="")
     st = _State()
     can_send = asyncio.Event()
     done_offering = asyncio.Event()
+    offered = [0]
     closed_reason: str | None = None
     t_start = time.perf_counter()
     last_print = [t_start]
@@ -205,18 +332,43 @@ async def replay(url: str, frames: list[SourceFrame], fps: float, *, token: str 
               f"{_pct(st.rtt[-60:], 50)} ms p95 {_pct(st.rtt[-60:], 95)} ms, drops {st.dropped_client}+"
               f"{st.dropped_server}, errors {st.errors}", file=sys.stderr, flush=True)
 
-    async with connect(url, max_size=2 ** 24, open_timeout=30, ping_interval=None) as ws:
+    def summarize() -> StreamSummary:
+        dur = time.perf_counter() - t_start
+        n = offered[0]
+        return StreamSummary(
+            url=shown, frames_offered=n, frames_sent=st.sent, answered=st.answered,
+            registered=st.registered, registered_fraction=round(st.registered / max(n, 1), 4),
+            registered_per_s=round(st.registered / dur, 3) if dur > 0 else 0.0, fps_offered=fps,
+            duration_s=round(dur, 3), dropped_client=st.dropped_client, dropped_server=st.dropped_server,
+            errors=st.errors, rtt_latency_ms_p50=_pct(st.rtt, 50), rtt_latency_ms_p95=_pct(st.rtt, 95),
+            server_latency_ms_p50=_pct(st.server, 50), server_latency_ms_p95=_pct(st.server, 95),
+            methods=dict(st.methods), followups=st.followups, closed_reason=closed_reason,
+            frames_in_source=len(frames))
+
+    def say_partial(why: str) -> None:
+        if progress:
+            print(f"the replay stopped early ({why}); so far:\n{format_summary(summarize())}",
+                  file=sys.stderr, flush=True)
+
+    ws = await _connect(url, shown)
+    async with ws:
         async def receive() -> None:
             async for raw in ws:
                 now = time.perf_counter()
-                msg = json.loads(raw)
+                try:
+                    msg = json.loads(raw)
+                except ValueError:
+                    msg = None
+                if not isinstance(msg, dict):
+                    raise FormatError(f"{shown}: the server sent a message that is not a JSON object "
+                                      "(not a sitelens stream endpoint?)")
                 typ = msg.get("type")
                 if typ == "token":
                     st.tokens += int(msg.get("count", 1))
                     can_send.set()
                 elif typ == "result":
                     st.answered += 1
-                    t = st.sent_at.pop(msg["frame"], None)
+                    t = st.sent_at.pop(msg.get("frame"), None)
                     if t is not None:
                         st.rtt.append((now - t) * 1e3)
                     st.server.append(float(msg.get("latency_ms", 0.0)))
@@ -253,7 +405,10 @@ async def replay(url: str, frames: list[SourceFrame], fps: float, *, token: str 
                 while st.tokens > 0 and st.latest is not None:
                     f, st.latest = st.latest, None
                     st.loading = f
-                    data = await asyncio.to_thread(f.load)
+                    try:
+                        data = await asyncio.to_thread(f.load)
+                    except Exception as e:
+                        raise _load_error(f, e) from e
                     header = telemetry_header(f.index, f.name, f.t_s, f.telemetry)
                     st.tokens -= 1
                     st.sent += 1
@@ -261,77 +416,82 @@ async def replay(url: str, frames: list[SourceFrame], fps: float, *, token: str 
                     st.loading = None
                     await ws.send(pack_frame(header, data))
 
+        recv_task = asyncio.create_task(receive())
+        send_task = asyncio.create_task(send())
+        tasks = (recv_task, send_task)
+
         async def offer() -> None:
             t0 = time.perf_counter()
             for i, f in enumerate(frames):
                 delay = t0 + i / fps - time.perf_counter()
-                if delay > 0:
-                    await asyncio.sleep(delay)
+                if delay > 0:      # ends early when the receiver (the stream closed) or the sender ended
+                    await asyncio.wait(tasks, timeout=delay, return_when=asyncio.FIRST_COMPLETED)
+                if recv_task.done() or send_task.done():
+                    break          # nothing more can be sent: offer no more
                 if st.latest is not None:
                     st.dropped_client += 1
                 st.latest = f
+                offered[0] += 1
                 can_send.set()
             done_offering.set()
 
-        recv_task = asyncio.create_task(receive())
-        send_task = asyncio.create_task(send())
-        await offer()
-        # wait for the last offered frame to be sent and every sent frame to be answered (a frame
-        # the sender is still reading counts as waiting: before, the last one could be abandoned)
-        deadline = time.perf_counter() + drain_timeout_s
-        while ((st.latest is not None or st.loading is not None or st.sent_at) and not recv_task.done()
-               and not send_task.done() and time.perf_counter() < deadline):   # done: it failed
-            await asyncio.sleep(0.01)
-        send_task.cancel()
-        if not recv_task.done():
-            recv_task.cancel()
-        for t in (recv_task, send_task):
-            try:
-                await t
-            except (asyncio.CancelledError, ConnectionClosed):
-                pass
-        # a frame never sent (no token came before the drain deadline, or the stream closed) is
-        # dropped here: every offered frame is either sent or dropped
-        st.dropped_client += (st.latest is not None) + (st.loading is not None)
-        st.latest = st.loading = None
-        if ws.close_reason:
-            closed_reason = ws.close_reason
+        finished = False
+        try:
+            await offer()
+            # wait for the last offered frame to be sent and every sent frame to be answered (a
+            # frame the sender is still reading counts as waiting: before, the last one could be
+            # abandoned)
+            deadline = time.perf_counter() + drain_timeout_s
+            while ((st.latest is not None or st.loading is not None or st.sent_at) and not recv_task.done()
+                   and not send_task.done() and time.perf_counter() < deadline):   # done: it ended
+                await asyncio.sleep(0.01)
+            complete = (offered[0] == len(frames) and st.latest is None and st.loading is None
+                        and not st.sent_at)
+            finished = True
+        finally:
+            # both tasks ended and awaited, whatever ended the replay (Ctrl-C included): none is
+            # left with an exception nobody retrieves
+            for t in tasks:
+                t.cancel()
+            outcomes = await asyncio.gather(*tasks, return_exceptions=True)
+            # a frame never sent (no token came before the drain deadline, or the stream closed)
+            # is dropped here: every offered frame is either sent or dropped
+            st.dropped_client += (st.latest is not None) + (st.loading is not None)
+            st.latest = st.loading = None
+            if not finished:
+                say_partial("interrupted")
+        failure = next((o for o in outcomes if isinstance(o, BaseException)
+                        and not isinstance(o, (asyncio.CancelledError, ConnectionClosed))), None)
+        if failure is not None:
+            say_partial("the error below")
+            raise failure
+        # the server's close: the frame it sent, or none at all (the connection dropped: 1006)
+        rcvd = ws.protocol.close_rcvd
+        code, reason = (rcvd.code, rcvd.reason) if rcvd is not None else (ws.close_code, "")
+        if code is not None and (code != 1000 or not complete):
+            closed_reason = _close_text(code, reason)
         report(time.perf_counter(), force=True)
-    dur = time.perf_counter() - t_start
-    summary = StreamSummary(
-        url=url.split("?")[0], frames_offered=len(frames), frames_sent=st.sent, answered=st.answered,
-        registered=st.registered, registered_fraction=round(st.registered / max(len(frames), 1), 4),
-        registered_per_s=round(st.registered / dur, 3) if dur > 0 else 0.0, fps_offered=fps,
-        duration_s=round(dur, 3), dropped_client=st.dropped_client, dropped_server=st.dropped_server,
-        errors=st.errors, rtt_latency_ms_p50=_pct(st.rtt, 50), rtt_latency_ms_p95=_pct(st.rtt, 95),
-        server_latency_ms_p50=_pct(st.server, 50), server_latency_ms_p95=_pct(st.server, 95),
-        methods=dict(st.methods), followups=st.followups, closed_reason=closed_reason)
-    return summary, st.results
+    return summarize(), st.results
 
 
 def stream(url: str, source: Path, *, telemetry: Path | None = None, fps: float | None = None,
            token: str | None = None, progress: bool = True, max_frames: int | None = None) -> StreamSummary:
-    """Replay ``source`` to ``url`` (``ws://host:port/api/sites/SITE/stream``); blocking."""
-    if not url.startswith(("ws://", "wss://")):
-        raise InputError(f"URL: expected ws://HOST:PORT/api/sites/SITE/stream, got {url!r}")
-    frames, fps = open_source(source, telemetry, fps, max_frames)
-    try:
-        summary, _ = asyncio.run(replay(url, frames, fps, token=token, progress=progress))
-    except OSError as e:
-        raise InputError(f"{url}: cannot connect: {e}") from None
-    except Exception as e:
-        from websockets.exceptions import InvalidStatus
+    """Replay ``source`` to ``url`` (``ws://host:port/api/sites/SITE/stream``); blocking.
 
-        if isinstance(e, InvalidStatus):
-            raise InputError(f"{url}: the server refused the stream (HTTP {e.response.status_code}); "
-                             "check the site name and the --token") from None
-        raise
+    The URL and every frame of the source are checked before connecting; bad input, and a
+    connection that cannot be made, raise :class:`InputError` or :class:`FormatError` (one line,
+    never the token)."""
+    check_url(url)
+    frames, fps = open_source(source, telemetry, fps, max_frames)
+    summary, _ = asyncio.run(replay(url, frames, fps, token=token, progress=progress))
     return summary
 
 
 def format_summary(s: StreamSummary) -> str:
     lines = [f"stream to {s.url}",
-             f"  frames offered {s.frames_offered} at {s.fps_offered:g} fps, sent {s.frames_sent}, answered {s.answered}",
+             f"  frames offered {s.frames_offered}"
+             + (f" of {s.frames_in_source}" if (s.frames_in_source or 0) > s.frames_offered else "")
+             + f" at {s.fps_offered:g} fps, sent {s.frames_sent}, answered {s.answered}",
              f"  registered {s.registered} ({s.registered_fraction:.1%} of offered, {s.registered_per_s:.1f} frames/s)",
              f"  methods {', '.join(f'{k}: {v}' for k, v in sorted(s.methods.items())) or '-'}",
              f"  latency (client round trip) p50 {s.rtt_latency_ms_p50} ms, p95 {s.rtt_latency_ms_p95} ms",

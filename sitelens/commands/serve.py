@@ -24,9 +24,13 @@ def add_commands(sub: argparse._SubParsersAction, synth_sub: argparse._SubParser
     p.add_argument("url", metavar="URL", help="ws://HOST:PORT/api/sites/SITE/stream (or http://HOST:PORT/sites/SITE)")
     p.add_argument("source", type=Path, metavar="SOURCE", help="an MP4, a folder of frames, or a synthetic scene folder")
     p.add_argument("--telemetry", type=Path, help="telemetry for the frames (DJI .SRT or CSV), matched by time")
-    p.add_argument("--fps", type=float, help="frames per second to offer (default: the video's, or 30)")
+    p.add_argument("--fps", type=float,
+                   help="frames per second to offer the frames at (default: the source's own rate). Frame times, "
+                        "and so telemetry matching, always come from the source's own rate (a video's, or the "
+                        "fps of scene.json); a frame folder has none, nor has a video without one: there "
+                        "--fps sets both (default 30)")
     p.add_argument("--token", help="an operator token of the site")
-    p.add_argument("--max-frames", type=int, help="replay only the first N frames")
+    p.add_argument("--max-frames", type=int, help="replay only the first N frames (N >= 1)")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON document")
     p.set_defaults(func=_stream)
 
@@ -71,18 +75,36 @@ def stream_url(url: str) -> str:
 
 
 def _stream(args: argparse.Namespace) -> int:
-    from sitelens.errors import InputError
-    from sitelens.stream_client import format_summary, stream
+    import math
 
-    if args.fps is not None and not args.fps > 0:
-        raise InputError(f"--fps: must be positive, got {args.fps}")
-    summary = stream(stream_url(args.url), args.source, telemetry=args.telemetry, fps=args.fps,
+    from sitelens.errors import InputError
+    from sitelens.stream_client import format_summary, redact_url, stream
+
+    if args.fps is not None and not (args.fps > 0 and math.isfinite(args.fps)):
+        raise InputError(f"--fps: must be a positive number, got {args.fps}")
+    if args.max_frames is not None and args.max_frames < 1:
+        raise InputError(f"--max-frames: must be at least 1, got {args.max_frames}")
+    # an http:// URL is turned into the ws:// one without its query: no token in its error either
+    url = args.url if args.url.startswith(("ws://", "wss://")) else stream_url(redact_url(args.url))
+    summary = stream(url, args.source, telemetry=args.telemetry, fps=args.fps,
                      token=args.token, progress=True, max_frames=args.max_frames)
     if args.json:
         print(json.dumps(summary.to_json(), indent=2))
     else:
         print(format_summary(summary))
-    return 0 if summary.answered > 0 and summary.closed_reason is None else 1
+    # a run that did not complete (closed by the server, stopped offering early, nothing answered)
+    # is a failure: exit 1, and say why on stderr
+    why = None
+    if summary.closed_reason is not None:
+        why = f"the server closed the stream: {summary.closed_reason}"
+    elif summary.frames_in_source is not None and summary.frames_offered < summary.frames_in_source:
+        why = f"only {summary.frames_offered} of {summary.frames_in_source} frames were offered"
+    elif summary.answered == 0:
+        why = "no frame was answered"
+    if why is not None:
+        print(f"sitelens: the stream did not complete: {why}", file=sys.stderr)
+        return 1
+    return 0
 
 
 def _token_create(args: argparse.Namespace) -> int:

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import pytest
 
+from sitelens.errors import FormatError
 from sitelens.server.settings import Settings
 from sitelens.server.stream import parse_message
 from sitelens.stream_client import SourceFrame, replay
@@ -91,10 +92,11 @@ def test_a_frame_never_sent_by_the_drain_deadline_is_counted_dropped():
 
 
 def test_a_frame_that_cannot_be_read_fails_the_replay_at_once():
+    # a FormatError naming the frame (an OSError escaping replay was reported as "cannot connect")
     def broken() -> bytes:
         raise OSError("frame file gone")
     frames = [_frame(0, 0.0), SourceFrame(index=1, name="f1.jpg", t_s=0.05, load=broken)]
     t = time.perf_counter()
-    with pytest.raises(OSError, match="frame file gone"):
+    with pytest.raises(FormatError, match="frame f1.jpg: cannot be read: frame file gone"):
         _run(frames, token_first=True, fps=20.0, answer_delay_s=0.2)
     assert time.perf_counter() - t < 5.0        # not after the 10 s drain timeout
