@@ -43,7 +43,7 @@ from sitelens.progress.status import (STATUSES, StatusOptions, ViewCamera, eleme
                                       plan_scene)
 from sitelens.reconstruct.export import flat_file_name
 from sitelens.reconstruct.georegister import EnuOrigin
-from sitelens.outdir import check_out_dir, folder_lock, replace_dir, work_dir
+from sitelens.outdir import check_out_dir, folder_lock, is_os_litter, replace_dir, work_dir
 
 logger = logging.getLogger(__name__)
 
@@ -71,10 +71,43 @@ class AsBuilt:
 
 
 def _day(entry: dict) -> date | None:
+    t = entry.get("capture_time")
+    if not isinstance(t, str) or not t:
+        return None
     try:
-        return datetime.fromisoformat(entry["capture_time"]).date() if entry.get("capture_time") else None
+        return datetime.fromisoformat(t).date()
     except ValueError:
         return None
+
+
+def _read_model_points(ply: Path) -> np.ndarray:
+    """(N, 3) points of a model's points.ply; FormatError when a binary file is shorter than its
+    header says (Open3D reads a cut PLY with a warning, the missing points as (0, 0, 0))."""
+    data = ply.read_bytes()
+    end = data.find(b"end_header")
+    lines = data[:max(end, 0)].decode("ascii", "replace").splitlines()
+    if end < 0 or not lines or lines[0].strip() != "ply":
+        raise FormatError(f"{ply}: not a PLY file")
+    nl = data.find(b"\n", end)
+    body = len(data) - (nl + 1) if nl >= 0 else 0
+    fmt = next((ln.split()[1] for ln in lines if ln.startswith("format ") and len(ln.split()) > 1), "")
+    if fmt.startswith("binary"):
+        n, size, in_vertex = 0, 0, False
+        for w in (ln.split() for ln in lines):
+            if w[:2] == ["element", "vertex"] and len(w) == 3:
+                n, in_vertex = int(w[2]), True
+            elif w[:1] == ["element"]:
+                in_vertex = False
+            elif in_vertex and len(w) == 3 and w[0] == "property":
+                size += _PLY_SIZES.get(w[1], 0)
+        if body < n * size:
+            raise FormatError(f"{ply}: damaged: its header says {n} points ({n * size} bytes), the file holds "
+                              f"{body} bytes of them")
+    return np.asarray(o3d.io.read_point_cloud(str(ply)).points, float)
+
+
+_PLY_SIZES = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2, "int16": 2, "uint16": 2,
+              "int": 4, "uint": 4, "int32": 4, "uint32": 4, "float": 4, "float32": 4, "double": 8, "float64": 8}
 
 
 def _points_seen_by(model_dir: Path, names: set[str], min_views: int = 2) -> np.ndarray:
@@ -107,6 +140,9 @@ def read_model(model_dir: Path, as_of: date | None = None) -> AsBuilt:
         frame = cams["frame"]
     except (ValueError, KeyError, TypeError) as e:
         raise FormatError(f"{cj}: not a sitelens cameras.json ({e})") from None
+    if not isinstance(entries, list) or not all(isinstance(e, dict) and isinstance(e.get("image"), str)
+                                                for e in entries):
+        raise FormatError(f"{cj}: 'images' must be a list of camera entries, each naming its image")
     if not entries:
         raise SiteError(f"{cj}: the model has no registered photo")
     later = [e for e in entries if as_of is not None and _day(e) is not None and _day(e) > as_of]
@@ -117,7 +153,7 @@ def read_model(model_dir: Path, as_of: date | None = None) -> AsBuilt:
             raise SiteError(f"{model_dir}: no photo of the model was taken on or before {as_of}")
         pts = _points_seen_by(model_dir, {e["image"] for e in entries})
     else:
-        pts = np.asarray(o3d.io.read_point_cloud(str(ply)).points, float)
+        pts = _read_model_points(ply)
     if not len(pts):
         raise FormatError(f"{ply}: no points" if not later else
                           f"{model_dir}: the photos up to {as_of} see no point together")
@@ -135,21 +171,41 @@ def read_model(model_dir: Path, as_of: date | None = None) -> AsBuilt:
     method = "none"
     if (model_dir / "georef.json").is_file():
         try:
-            method = str(json.loads((model_dir / "georef.json").read_text()).get("method", "none"))
+            g = json.loads((model_dir / "georef.json").read_text())
         except ValueError:
             raise FormatError(f"{model_dir / 'georef.json'}: not valid JSON") from None
+        if not isinstance(g, dict):
+            raise FormatError(f"{model_dir / 'georef.json'}: expected a JSON object")
+        method = str(g.get("method", "none"))
     return AsBuilt(frame, origin, pts, tuple(out), tuple(entries), max(dates) if dates else None, method,
                    len(later))
 
 
-def _photo(model_dir: Path, entry: dict) -> np.ndarray | None:
+def _photo_sha1(model_dir: Path) -> dict[str, str]:
+    """report.json's ``photo_sha1`` (model name → SHA-1 of the photo reconstructed), {} without."""
+    try:
+        d = json.loads((model_dir / "report.json").read_text()).get("photo_sha1")
+    except (OSError, ValueError, AttributeError):
+        return {}
+    return d if isinstance(d, dict) else {}
+
+
+def _photo(model_dir: Path, entry: dict, sha1: dict[str, str] | None = None) -> tuple[np.ndarray | None, str]:
+    """The photo of a camera entry as stored (its pixels as COLMAP saw them), or None and why:
+    it is gone, or, where ``sha1`` knows it, the file there now holds other bytes than the photo
+    reconstructed (the plan would be drawn over another picture)."""
+    from sitelens.reconstruct.sfm import file_sha1
+
     for p in (model_dir / "images" / entry["image"], Path(entry.get("file") or "")):
         if p.is_file():
+            want = (sha1 or {}).get(entry["image"])
+            if want and file_sha1(p) != want:
+                return None, f"{p} holds another photo than the one reconstructed"
             # COLMAP's cameras are the stored pixels: an EXIF orientation is not applied
             img = cv2.imread(str(p), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
             if img is not None:
-                return img
-    return None
+                return img, ""
+    return None, "photo not found"
 
 
 def _write_points(path: Path, xyz: np.ndarray) -> None:
@@ -209,6 +265,18 @@ def _write_mesh(path: Path, meshes: list[IfcElement], colours: np.ndarray) -> li
     return [[int(a), int(b)] for a, b in zip(np.concatenate([[0], ends[:-1]]), ends)]
 
 
+#: what a progress run writes into its folder; a folder holding anything else is the user's
+PROGRESS_ENTRIES = frozenset({"progress.json", "progress.csv", "plan.ply", "unplanned.ply", "overlays",
+                              "progress.png", "issues.bcfzip"})
+
+
+def _is_progress_dir(d: Path) -> bool:
+    """A folder an earlier ``sitelens progress`` wrote, with nothing of the user's in it (a file
+    browser's litter aside): replacing anything else would delete the user's files."""
+    return (d / "progress.json").is_file() and all(e.name in PROGRESS_ENTRIES or is_os_litter(e.name)
+                                                   for e in d.iterdir())
+
+
 def run_progress(model_dir: Path, ifc_path: Path, *, out_dir: Path | None = None, **kw) -> ProgressResult:
     """``_run_progress`` (see there) holding the output folder's lock (two runs into one folder
     would each swap in their own) and, when it lies inside the model (the default
@@ -217,7 +285,12 @@ def run_progress(model_dir: Path, ifc_path: Path, *, out_dir: Path | None = None
     several plans against one model at once, are fine)."""
     model_dir = Path(model_dir)
     out = Path(out_dir) if out_dir is not None else model_dir / "progress"
-    check_out_dir(out, lambda d: (d / "progress.json").is_file(), "sitelens progress")
+    real = out.resolve()
+    for flag, path in (("PLAN", ifc_path), ("--schedule", kw.get("schedule")), ("--transform", kw.get("transform"))):
+        if path is not None and (Path(path).resolve() == real or real in Path(path).resolve().parents):
+            raise InputError(f"{flag} {path}: lies inside the output folder {out}, which this run replaces: "
+                             "move it out first")
+    check_out_dir(out, _is_progress_dir, "sitelens progress")
     inside = model_dir.resolve() in out.resolve().parents
     with folder_lock(model_dir) if inside else contextlib.nullcontext(), folder_lock(out):
         return _run_progress(model_dir, ifc_path, out_dir=out, **kw)
@@ -251,6 +324,9 @@ def _run_progress(model_dir: Path, ifc_path: Path, *, out_dir: Path, transform: 
     sel = plan.select(classes)
     if not sel.any():
         raise InputError(f"{ifc_path}: no element of class {', '.join(classes or ())}")
+    missing = [c for c in classes or () if not plan.select((c,)).any()]
+    if missing:          # a typo beside a class that matches left its elements out without a word
+        raise InputError(f"--classes: no element of class {', '.join(missing)} in {ifc_path}")
     due = read_schedule(Path(schedule), plan) if schedule is not None else {}
     as_of = as_of or model.captured_on
     if due and as_of is None:
@@ -304,12 +380,13 @@ def _run_progress(model_dir: Path, ifc_path: Path, *, out_dir: Path, transform: 
         shown = sorted({states[i] for i in idx})
         bar_items = [(s.replace("_", " "), COLOURS[s]) for s in shown]
         written, tiles, snapshots = [], [], {}
+        sha1 = _photo_sha1(model_dir)
         (work / "overlays").mkdir()
         for i in picked + sorted(set(best_view.values()) - set(picked)):
             cam, entry = cams[i], model.entries[i]
-            img = _photo(model_dir, entry)
+            img, why = _photo(model_dir, entry, sha1)
             if img is None:
-                logger.warning("%s: photo not found, no overlay", entry["image"])
+                logger.warning("%s: %s, no overlay", entry["image"], why)
                 continue
             if img.shape[:2] != (cam.height, cam.width):
                 if abs(img.shape[1] / img.shape[0] - cam.width / cam.height) > 0.01:

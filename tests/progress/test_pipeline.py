@@ -232,3 +232,86 @@ def test_progress_holds_the_model_folder_while_it_runs(site, tmp_path):
     # a progress run killed (SIGKILL) leaves its lock in the model: not the user's, so no bar
     (m / ".progress.lock").write_text("")
     check_replaceable_model(m, {}, warn=False)
+
+
+def test_a_progress_folder_with_the_users_files_or_the_inputs_is_not_replaced(site, tmp_path, capsys):
+    """A folder holding progress.json and a file of the user's was replaced whole (the file lost),
+    and a plan or schedule inside the output folder was deleted by the run that read it."""
+    import shutil
+
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "progress.json").write_text("{}")
+    (mine / "thesis.docx").write_text("precious")
+    assert main(["progress", str(site["model"]), str(site["plan"]), "--out", str(mine), "--overlays", "0"]) == 2
+    assert "is not a sitelens progress folder" in capsys.readouterr().err
+    assert (mine / "thesis.docx").read_text() == "precious"
+    out = tmp_path / "p"
+    assert main(["progress", str(site["model"]), str(site["plan"]), "--out", str(out), "--overlays", "0"]) == 0
+    shutil.copy(site["plan"], out / "plan.ifc")
+    shutil.copy(site["schedule"], out / "schedule.csv")
+    for args, flag in (([str(out / "plan.ifc")], "PLAN"),
+                       ([str(site["plan"]), "--schedule", str(out / "schedule.csv")], "--schedule")):
+        capsys.readouterr()
+        assert main(["progress", str(site["model"]), *args, "--out", str(out), "--overlays", "0"]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith(f"sitelens: error: {flag} ") and "lies inside the output folder" in err, err
+    assert (out / "plan.ifc").is_file() and (out / "schedule.csv").is_file()
+
+
+def test_a_damaged_model_folder_is_named(site, tmp_path, capsys):
+    """A cut points.ply was read as thousands of points at (0, 0, 0) and a report written;
+    malformed cameras.json entries and georef.json were tracebacks."""
+    import shutil
+
+    def copy(name):
+        m = tmp_path / name
+        shutil.copytree(site["model"], m, symlinks=True, ignore=shutil.ignore_patterns("progress", "database.db"))
+        return m
+
+    cut = copy("cut")
+    data = (cut / "points.ply").read_bytes()
+    (cut / "points.ply").write_bytes(data[:len(data) // 3])
+    notes = {}
+    nul = copy("nul")
+    cams = json.loads((nul / "cameras.json").read_text())
+    cams["images"].append(None)
+    (nul / "cameras.json").write_text(json.dumps(cams))
+    geo = copy("geo")
+    (geo / "georef.json").write_text("[1, 2]")
+    when = copy("when")
+    cams = json.loads((when / "cameras.json").read_text())
+    cams["images"][0]["capture_time"] = 20260504
+    (when / "cameras.json").write_text(json.dumps(cams))
+    for m, needle in ((cut, "points.ply: damaged"), (nul, "cameras.json: 'images' must be a list"),
+                      (geo, "georef.json: expected a JSON object")):
+        capsys.readouterr()
+        rc = main(["progress", str(m), str(site["plan"]), "--out", str(tmp_path / f"o-{m.name}"), "--overlays", "0"])
+        notes[m.name] = capsys.readouterr().err
+        assert rc == 2 and needle in notes[m.name], notes[m.name]
+    # a capture time that is no text is no date: the photo is kept, as one without a date is
+    assert main(["progress", str(when), str(site["plan"]), "--out", str(tmp_path / "o-when"), "--overlays", "0",
+                 "--as-of", "2026-05-04"]) == 0
+
+
+def test_a_class_that_matches_nothing_beside_one_that_does_is_named(site, tmp_path, capsys):
+    assert main(["progress", str(site["model"]), str(site["plan"]), "--out", str(tmp_path / "c"),
+                 "--classes", "IfcWall,IfcSlabb", "--overlays", "0"]) == 2
+    assert "--classes: no element of class IfcSlabb" in capsys.readouterr().err
+
+
+def test_a_photo_replaced_since_the_reconstruction_gets_no_overlay(site, tmp_path, caplog):
+    """The plan was drawn over another picture, without a word, when a photo's file had been
+    replaced (a memory card re-used) since the model was made."""
+    import shutil
+
+    m = tmp_path / "swap"
+    shutil.copytree(site["model"], m, symlinks=False, ignore=shutil.ignore_patterns("progress", "database.db"))
+    names = sorted(p.name for p in (m / "images").iterdir())
+    for n in names:                           # every photo is now another one: no overlay at all
+        shutil.copy(m / "images" / names[(names.index(n) + 1) % len(names)], m / "images" / (n + ".new"))
+    for n in names:
+        (m / "images" / (n + ".new")).replace(m / "images" / n)
+    assert main(["progress", str(m), str(site["plan"]), "--out", str(tmp_path / "o"), "--overlays", "3"]) == 0
+    rep = json.loads((tmp_path / "o" / "progress.json").read_text())
+    assert rep["overlays"] == [] and "holds another photo than the one reconstructed" in caplog.text
