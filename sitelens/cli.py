@@ -14,11 +14,12 @@ import os
 import signal
 import sys
 import threading
-from contextlib import contextmanager
-from typing import Iterator
 
 from sitelens import __version__
 from sitelens.errors import SitelensError, Terminated
+# SIGTERM as an exception within a block lives in outdir (the temp folders it tidies are why), where
+# the library's own writers (synth) reach it too; re-exported here, where the commands look for it
+from sitelens.outdir import sigterm_raises  # noqa: F401
 
 COMMAND_MODULES = ("site", "register", "synth_facade", "reconstruct", "progress", "volume", "serve", "view", "gabriel", "demo")
 
@@ -35,38 +36,6 @@ def build_parser() -> argparse.ArgumentParser:
     for name in COMMAND_MODULES:
         importlib.import_module(f"sitelens.commands.{name}").add_commands(sub, synth_sub)
     return parser
-
-
-def _raise_terminated(signum, frame) -> None:
-    raise Terminated()
-
-
-@contextmanager
-def sigterm_raises(preload_pycolmap: bool = True) -> Iterator[None]:
-    """Within: SIGTERM raises Terminated, so that a run's temp folder goes as on Ctrl-C. pycolmap
-    is loaded first: glog (through pycolmap) puts its own handler in place while it loads, which
-    dumps a stack and leaves the temp folder. SIGTERM is held back (blocked in the main thread,
-    and so in every thread the import starts) from before that import until ours is in place;
-    one that came meanwhile lands then, in ours. The handler Python had before is put back after
-    (where that was glog's, Python knows it as the default: SIGTERM then ends the process).
-    A command enters it before importing its heavy modules (pycolmap, cv2, open3d), so that a
-    SIGTERM while they load is a termination too, not glog's stack dump. ``preload_pycolmap``
-    False: for a command that never loads pycolmap (``site init``), which need not pay for it."""
-    before = signal.getsignal(signal.SIGTERM)
-    hold = threading.current_thread() is threading.main_thread()
-    if hold:
-        signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM})
-    try:
-        try:
-            if preload_pycolmap:
-                import pycolmap  # noqa: F401  (glog's handler in place before ours)
-            signal.signal(signal.SIGTERM, _raise_terminated)
-        finally:
-            if hold:
-                signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGTERM})
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, before)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -2,7 +2,7 @@
 
 ``check_out_dir`` refuses an existing folder (or file) that a command did not write;
 ``work_dir`` makes the temp folder (``.NAME.TAG-PID-XXXX``) after tidying what killed runs
-left; ``replace_dir`` swaps the finished folder in. Ctrl-C and SIGTERM (``cli.sigterm_raises``)
+left; ``replace_dir`` swaps the finished folder in. Ctrl-C and SIGTERM (``sigterm_raises``)
 become exceptions where Python next runs (pycolmap looks for them between photos and pairs:
 within a second or two), so the temp folder goes with them; after SIGKILL or a power loss the
 next run into the same place tidies up. A symlinked output folder is written through: the
@@ -18,13 +18,15 @@ import logging
 import os
 import re
 import shutil
+import signal
 import tempfile
+import threading
 import uuid
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-from sitelens.errors import InputError
+from sitelens.errors import InputError, Terminated
 
 logger = logging.getLogger(__name__)
 
@@ -208,3 +210,35 @@ def replace_dir(tmp: Path, final: Path) -> None:
         if old.exists():           # files in it another user owns, say: the user is told, not left guessing
             logger.warning("%s: the previous folder could not be removed entirely; it is left as %s "
                            "(remove it by hand)", final, old)
+
+
+def _raise_terminated(signum, frame) -> None:
+    raise Terminated()
+
+
+@contextmanager
+def sigterm_raises(preload_pycolmap: bool = True) -> Iterator[None]:
+    """Within: SIGTERM raises Terminated, so that a run's temp folder goes as on Ctrl-C. pycolmap
+    is loaded first: glog (through pycolmap) puts its own handler in place while it loads, which
+    dumps a stack and leaves the temp folder. SIGTERM is held back (blocked in the main thread,
+    and so in every thread the import starts) from before that import until ours is in place;
+    one that came meanwhile lands then, in ours. The handler Python had before is put back after
+    (where that was glog's, Python knows it as the default: SIGTERM then ends the process).
+    A command enters it before importing its heavy modules (pycolmap, cv2, open3d), so that a
+    SIGTERM while they load is a termination too, not glog's stack dump. ``preload_pycolmap``
+    False: for a command that never loads pycolmap (``site init``), which need not pay for it."""
+    before = signal.getsignal(signal.SIGTERM)
+    hold = threading.current_thread() is threading.main_thread()
+    if hold:
+        signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM})
+    try:
+        try:
+            if preload_pycolmap:
+                import pycolmap  # noqa: F401  (glog's handler in place before ours)
+            signal.signal(signal.SIGTERM, _raise_terminated)
+        finally:
+            if hold:
+                signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGTERM})
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, before)

@@ -9,7 +9,9 @@ from sitelens.commands import seed
 
 def cmd_demo(args: argparse.Namespace) -> int:
     from sitelens.cli import sigterm_raises
+    from sitelens.demo import check_args
 
+    check_args(args.frames, args.seed)      # before the heavy imports and anything written
     with sigterm_raises():   # before the heavy imports (see sigterm_raises)
         from sitelens.demo import run_demo
 
@@ -22,7 +24,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
 def add_commands(sub: argparse._SubParsersAction, synth_sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("demo", help="synthesise a scene, register it with every method, write a report")
     p.add_argument("--out", default="demo-output")
-    p.add_argument("--frames", type=int, default=120)
+    p.add_argument("--frames", type=int, default=120, help="frames of the synthetic flight (default 120, 2 to 10000)")
     p.add_argument("--seed", type=seed, default=0)
     p.add_argument("--no-live", action="store_true", help="skip the live server stage")
     p.add_argument("--no-extras", action="store_true", help="skip reconstruction and volume stages")

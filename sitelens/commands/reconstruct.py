@@ -81,12 +81,16 @@ def _add_photos(args: argparse.Namespace) -> int:
 
 
 def _synth_photos(args: argparse.Namespace) -> int:
-    from sitelens.synth.photos import write_photo_site
+    from sitelens.cli import sigterm_raises
 
-    summary = write_photo_site(Path(args.out), seed=args.seed, n_views=args.views, width=args.width,
-                               height=args.height, rtk=args.rtk, rtk_single=args.rtk_single,
-                               rtk_false_fix=args.rtk_false_fix,
-                               gps_sigma_m=args.gps_sigma_m if args.gps_sigma_m is not None else 0.02 if args.rtk else 2.0)
+    with sigterm_raises():   # before the heavy imports (see sigterm_raises)
+        from sitelens.synth.photos import write_photo_site
+
+        summary = write_photo_site(_path_arg("OUT", args.out), seed=args.seed, n_views=args.views, width=args.width,
+                                   height=args.height, rtk=args.rtk, rtk_single=args.rtk_single,
+                                   rtk_false_fix=args.rtk_false_fix,
+                                   gps_sigma_m=args.gps_sigma_m if args.gps_sigma_m is not None
+                                   else 0.02 if args.rtk else 2.0)
     _print(summary, args.json, [f"wrote {summary['views']} photos of a synthetic site to {args.out}",
                                 f"scene extent {summary['scene_extent_m']:.1f} m, truth in {summary['truth']}",
                                 f"as-planned IFC {summary['plan']}, schedule {summary['schedule']}"])
@@ -140,11 +144,11 @@ def add_commands(sub, synth_sub) -> None:
     s = synth_sub.add_parser("photos", help="a textured synthetic site seen from many camera poses (JPEG + EXIF)")
     s.add_argument("out", metavar="OUT", help="output folder: images/, truth.json, gcp.json, plan.ifc, schedule.csv")
     s.add_argument("--seed", type=seed, default=0, help="random seed; the same seed writes the same site (default 0)")
-    s.add_argument("--views", type=int, default=36, help="camera poses, one photo each (default 36, at least 3)")
-    s.add_argument("--width", type=int, default=1024, help="photo width in pixels (default 1024)")
-    s.add_argument("--height", type=int, default=768, help="photo height in pixels (default 768)")
+    s.add_argument("--views", type=int, default=36, help="camera poses, one photo each (default 36, 3 to 5000)")
+    s.add_argument("--width", type=int, default=1024, help="photo width in pixels (default 1024, 64 to 8192)")
+    s.add_argument("--height", type=int, default=768, help="photo height in pixels (default 768, 48 to 8192)")
     s.add_argument("--gps-sigma-m", type=float, default=None,
-                   help="GPS noise σ per horizontal axis (m; vertical 1.5×): default 2 m, 0.02 m with --rtk")
+                   help="GPS noise σ per horizontal axis (m, at most 100; vertical 1.5×): default 2 m, 0.02 m with --rtk")
     s.add_argument("--rtk", action="store_true",
                    help="fixes of an RTK drone: DJI's XMP RtkFlag and RtkStd* written with the σ's")
     s.add_argument("--rtk-single", type=int, default=0, metavar="N",

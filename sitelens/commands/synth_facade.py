@@ -22,8 +22,9 @@ def add_commands(sub: argparse._SubParsersAction, synth_sub: argparse._SubParser
                              description="Write a synthetic facade scene with exact ground truth (layout: docs/SCENE_FORMAT.md).")
     p.add_argument("out", type=Path, help="output folder (must not exist or be empty)")
     p.add_argument("--seed", type=seed, default=0, help="random seed; the same seed writes the same scene (default 0)")
-    p.add_argument("--frames", type=int, default=120, help="frames of the flight (default 120)")
-    p.add_argument("--size", type=_size, default=(1280, 720), help="frame size WIDTHxHEIGHT (default 1280x720)")
+    p.add_argument("--frames", type=int, default=120, help="frames of the flight (default 120, at most 10000)")
+    p.add_argument("--size", type=_size, default=(1280, 720),
+                   help="frame size WIDTHxHEIGHT (default 1280x720; 160x90 to 8192x8192, at least 9/16 as high as wide)")
     p.add_argument("--texture", default="default",
                    help="'default' (photos shipped with sitelens) or a folder of facade photos to texture the wall with")
     p.add_argument("--duration", type=float, default=30.0, help="seconds of flight recorded (default 30 = the whole route; fps = frames / duration; "
@@ -33,12 +34,15 @@ def add_commands(sub: argparse._SubParsersAction, synth_sub: argparse._SubParser
 
 
 def run(args: argparse.Namespace) -> int:
-    from sitelens.synth import synth_facade
+    from sitelens.cli import sigterm_raises
 
     if args.texture != "default" and not Path(args.texture).is_dir():
         raise InputError(f"--texture: {args.texture} is neither 'default' nor a folder of photos")
-    scene = synth_facade(args.out, seed=args.seed, frames=args.frames, size=args.size, texture=args.texture,
-                         duration_s=args.duration)
+    with sigterm_raises():   # before the heavy imports (see sigterm_raises)
+        from sitelens.synth import synth_facade
+
+        scene = synth_facade(args.out, seed=args.seed, frames=args.frames, size=args.size, texture=args.texture,
+                             duration_s=args.duration)
     if args.json:
         print(json.dumps({"root": str(scene.root), "scene": str(scene.scene), "frames": len(scene.frames),
                           "references": len(scene.references), "truth": str(scene.truth)}))

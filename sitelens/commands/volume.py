@@ -92,6 +92,13 @@ def cmd_volume(args: argparse.Namespace) -> int:
 
 
 def cmd_synth_scan(args: argparse.Namespace) -> int:
+    from sitelens.cli import sigterm_raises
+
+    with sigterm_raises():     # before the heavy imports: a SIGTERM while they load ends in one line too
+        return _synth_scan(args)
+
+
+def _synth_scan(args: argparse.Namespace) -> int:
     from sitelens.synth.scan import SynthScanConfig, synth_scan
 
     w, h = args.size

@@ -16,6 +16,7 @@ from __future__ import annotations
 import html
 import json
 import logging
+import os
 import shutil
 import sys
 import time
@@ -24,9 +25,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
-from sitelens.outdir import check_out_dir
+from sitelens.errors import InputError
+from sitelens.outdir import check_out_dir, folder_lock, replace_dir, work_dir
 
 MARKER = ".sitelens-demo"   # marks a demo output folder, which a later run may replace
+REPOINTED = (".json", ".html", ".csv", ".txt")   # files whose paths into the build folder are made OUT's
+MAX_FRAMES = 10_000         # sitelens.synth.facade.MAX_FRAMES (not imported here: cv2 and open3d come with it)
 
 logger = logging.getLogger(__name__)
 
@@ -62,14 +66,67 @@ def _run(stages: list[Stage], name: str, fn: Callable[[], dict[str, Any]]) -> di
     return summary
 
 
-def run_demo(out: Path, *, frames: int = 120, seed: int = 0, live: bool = True, extras: bool = True) -> tuple[Path, bool]:
-    """Run the demo into ``out``; returns (report path, all stages ok)."""
+def _is_demo(d: Path) -> bool:
+    """Whether ``d`` is a folder ``sitelens demo`` wrote (its marker file), which a later run replaces."""
+    return (d / MARKER).is_file()
 
+
+def check_args(frames: int, seed: int) -> None:
+    """InputError naming the option the demo cannot run with (before anything is written)."""
+    if not isinstance(frames, int) or isinstance(frames, bool) or not 2 <= frames <= MAX_FRAMES:
+        raise InputError(f"--frames: a whole number of frames in 2..{MAX_FRAMES}, got {frames}")
+    if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
+        raise InputError(f"--seed: a whole number of 0 or more, got {seed}")
+
+
+def run_demo(out: Path, *, frames: int = 120, seed: int = 0, live: bool = True, extras: bool = True) -> tuple[Path, bool]:
+    """Run the demo into ``out``; returns (report path, all stages ok).
+
+    Built in a temp folder beside ``out`` and swapped in whole at the end (``outdir``): an
+    existing ``out`` is replaced only where an earlier demo wrote it (its ``MARKER``); anything
+    else is an InputError, with nothing written. A symlinked ``out`` is written through."""
     out = Path(out)
-    check_out_dir(out, lambda d: (d / MARKER).is_file() or (d / "report.html").is_file(), "sitelens demo")
-    if out.exists():
-        shutil.rmtree(out)
-    out.mkdir(parents=True)
+    if out.name in ("", ".", ".."):     # name the folder itself
+        out = out.resolve()
+    check_args(frames, seed)
+    check_out_dir(out, _is_demo, "sitelens demo")
+    with folder_lock(out):
+        work = work_dir(out)
+        try:
+            ok = _build(work, frames=frames, seed=seed, live=live, extras=extras)
+            _repoint(work, Path(os.path.realpath(out)) if out.is_symlink() else out)
+            check_out_dir(out, _is_demo, "sitelens demo")      # again: files put there while this ran
+            replace_dir(work, out)
+        except BaseException:
+            shutil.rmtree(work, ignore_errors=True)
+            raise
+    return out / "report.html", ok
+
+
+def _repoint(work: Path, final: Path) -> None:
+    """Paths into the build folder that the stages wrote (results, report, cameras.json, ...)
+    name ``final``, where it is about to be renamed (beside it: only the name differs)."""
+    pairs = {work.name: final.name, json.dumps(work.name)[1:-1]: json.dumps(final.name)[1:-1],
+             html.escape(work.name): html.escape(final.name)}
+    inside = str(work.resolve())
+    for p in work.rglob("*"):
+        if p.is_symlink():       # a model's images/ link to its photos: to where they will be
+            t = os.readlink(p)
+            if t == inside or t.startswith(inside + os.sep):
+                p.unlink()
+                p.symlink_to(str(final.parent.resolve() / final.name) + t[len(inside):])
+            continue
+        if p.suffix.lower() not in REPOINTED or not p.is_file():
+            continue
+        text = p.read_text(errors="surrogateescape")
+        if any(a in text for a in pairs):
+            for a, b in pairs.items():
+                text = text.replace(a, b)
+            p.write_text(text, errors="surrogateescape")
+
+
+def _build(out: Path, *, frames: int, seed: int, live: bool, extras: bool) -> bool:
+    """Every stage into ``out`` (the build folder); whether all went well."""
     (out / MARKER).write_text("written by `sitelens demo`; the next demo run replaces this folder\n")
     scene = out / "scene"
     stages: list[Stage] = []
@@ -82,7 +139,8 @@ def run_demo(out: Path, *, frames: int = 120, seed: int = 0, live: bool = True, 
         return {"scene": str(scene), "frames": frames}
 
     if _run(stages, "synthesise facade scene", synth) is None:
-        return _write_report(out, stages, results), False
+        _write_report(out, stages, results)
+        return False
 
     def setup() -> dict[str, Any]:
         from sitelens.register.scene import scene_site
@@ -147,8 +205,8 @@ def run_demo(out: Path, *, frames: int = 120, seed: int = 0, live: bool = True, 
 
     (out / "results.json").write_text(json.dumps({"stages": [s.__dict__ for s in stages], "results": results},
                                                  indent=1, default=str))
-    report = _write_report(out, stages, results)
-    return report, all(s.ok for s in stages)
+    _write_report(out, stages, results)
+    return all(s.ok for s in stages)
 
 
 def _thin(items: list, n: int) -> list:

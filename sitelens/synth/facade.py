@@ -14,9 +14,7 @@ import contextlib
 import json
 import logging
 import shutil
-import signal
 import sys
-import tempfile
 import threading
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,6 +25,7 @@ import numpy as np
 from tqdm import tqdm
 
 from sitelens.errors import InputError
+from sitelens.outdir import folder_lock, is_os_litter, replace_dir, work_dir
 from sitelens.synth import facade_geometry as fg
 from sitelens.synth.drawing import render_drawing
 from sitelens.synth.flight import (FlightPath, TelemetryRow, attitude_from_R, enu_to_geodetic, format_csv,
@@ -70,21 +69,37 @@ def _camera(size: tuple[int, int]) -> PinholeCamera:
     return PinholeCamera(width=w, height=h, fx=f, fy=f, cx=(w - 1) / 2 + 0.004 * w, cy=(h - 1) / 2 - 0.003 * h)
 
 
-def _check_args(out: Path, frames: int, size: tuple[int, int], duration_s: float) -> None:
-    if not isinstance(frames, (int, np.integer)) or frames < 2:
-        raise InputError(f"--frames: need at least 2 frames, got {frames}")
-    if (not isinstance(size, (tuple, list)) or len(size) != 2 or not all(isinstance(v, (int, np.integer)) for v in size)
-            or size[0] < 64 or size[1] < 64 or size[0] > 8192 or size[1] > 8192):
-        raise InputError(f"--size: width and height must be whole numbers in 64..8192, got {size}")
-    if not (np.isfinite(duration_s) and duration_s > 0):
-        raise InputError(f"--duration: must be a positive number of seconds, got {duration_s}")
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+MAX_SIDE_PX = 8192
+MAX_FRAMES = 10_000                              # truth of a frame ≈ 100 kB in memory until written
+MAX_DURATION_S = 3600.0
+
+
+def check_args(frames: int, size: tuple[int, int], duration_s: float) -> None:
+    """InputError naming the option (``--frames``, ``--size``, ``--duration``) that
+    :func:`synth_facade` cannot write. Frames must be at least 160×90 and 9/16 as high as wide
+    (16:9, 4:3, ...): the reference photos keep an 8 px margin and need 8 pair points each,
+    which smaller or wider frames do not see."""
+    if not isinstance(frames, (int, np.integer)) or isinstance(frames, bool) or not 2 <= frames <= MAX_FRAMES:
+        raise InputError(f"--frames: a whole number of frames in 2..{MAX_FRAMES}, got {frames}")
+    if (not isinstance(size, (tuple, list)) or len(size) != 2
+            or not all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) for v in size)
+            or not (160 <= size[0] <= MAX_SIDE_PX and 90 <= size[1] <= MAX_SIDE_PX) or 16 * size[1] < 9 * size[0]):
+        raise InputError(f"--size: frames of 160x90 to {MAX_SIDE_PX}x{MAX_SIDE_PX} pixels, at least 9/16 as high as "
+                         f"wide (e.g. 1280x720), got {'x'.join(map(str, size)) if isinstance(size, (tuple, list)) else size}")
+    if not (isinstance(duration_s, (int, float, np.number)) and np.isfinite(duration_s)
+            and 0 < duration_s <= MAX_DURATION_S):
+        raise InputError(f"--duration: seconds above 0 and at most {MAX_DURATION_S:.0f}, got {duration_s}")
+
+
+def _check_out(out: Path) -> None:
+    """The folder is new or empty (a file browser's litter aside): a scene never replaces one."""
+    if out.exists() and (not out.is_dir() or any(not is_os_litter(e.name) for e in out.iterdir())):
         raise InputError(f"{out}: already exists and is not an empty folder")
 
 
 def _rng(seed: int, stream: int) -> np.random.Generator:
     """Independent random streams, so that e.g. the texture does not depend on the frame count."""
-    return np.random.default_rng([int(seed) & 0xFFFFFFFF, stream])
+    return np.random.default_rng([int(seed), stream])   # the whole seed: the same as before below 2**32
 
 
 def _write_jpeg(path: Path, img: np.ndarray, quality: int) -> None:
@@ -218,17 +233,20 @@ def synth_facade(out: Path, *, seed: int = 0, frames: int = 120, size: tuple[int
     into place, so a failure leaves nothing half-written.
     """
     out = Path(out)
-    _check_args(out, frames, size, duration_s)
+    if out.name in ("", ".", ".."):     # name the folder itself
+        out = out.resolve()
+    if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or seed < 0:
+        raise InputError(f"--seed: a whole number of 0 or more, got {seed}")
+    check_args(frames, size, duration_s)
     size = (int(size[0]), int(size[1]))
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}-", dir=out.parent))
-    with _sigterm_as_exit():
+    _check_out(out)
+    with sigterm_raises_here(), folder_lock(out):
+        tmp = work_dir(out)
         try:
             _write_scene(tmp, seed=seed, frames=frames, size=size, texture=texture, progress=progress,
                          duration_s=duration_s)
-            if out.exists():
-                out.rmdir()
-            tmp.rename(out)
+            _check_out(out)         # again: files put there while this ran
+            replace_dir(tmp, out)
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
             raise
@@ -242,20 +260,16 @@ def synth_facade(out: Path, *, seed: int = 0, frames: int = 120, size: tuple[int
 
 
 @contextlib.contextmanager
-def _sigterm_as_exit():
-    """While writing (main thread only), SIGTERM raises SystemExit so the temporary folder is removed."""
+def sigterm_raises_here():
+    """``cli.sigterm_raises`` where a handler can be set (the main thread): SIGTERM while a scene
+    is written raises Terminated, so that its temp folder goes (exit 143 from the CLI)."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
+    from sitelens.outdir import sigterm_raises
 
-    def _exit(signum, frame):
-        raise SystemExit(128 + signum)
-
-    previous = signal.signal(signal.SIGTERM, _exit)
-    try:
+    with sigterm_raises():
         yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
 
 
 def _write_scene(root: Path, *, seed: int, frames: int, size: tuple[int, int], texture: str | Path,
@@ -290,7 +304,8 @@ def _write_scene(root: Path, *, seed: int, frames: int, size: tuple[int, int], t
         _write_jpeg(root / f"{name}.jpg", jpg, 95)
         pairs = reference_pairs(world, cam, pose, rrng)
         if len(pairs) < 8:
-            raise RuntimeError(f"reference view {i} sees only {len(pairs)} pair points")
+            raise InputError(f"--size: {size[0]}x{size[1]} frames are too small: reference view {i} sees only "
+                             f"{len(pairs)} of the 8 pair points it needs; give a larger --size")
         _dump(root / f"{name}.pairs.json", pairs)
         refs.append({"image": f"{name}.jpg", "pairs": f"{name}.pairs.json"})
         bar.update(1)

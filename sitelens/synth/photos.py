@@ -18,7 +18,6 @@ import json
 import logging
 import math
 import shutil
-import tempfile
 from dataclasses import dataclass, field
 from datetime import datetime, timedelta
 from fractions import Fraction
@@ -32,7 +31,7 @@ from PIL import Image
 from tqdm import tqdm
 
 from sitelens.errors import InputError
-from sitelens.outdir import check_out_dir
+from sitelens.outdir import check_out_dir, folder_lock, replace_dir, work_dir
 from sitelens.synth.texture_atlas import remap_points
 
 logger = logging.getLogger(__name__)
@@ -44,6 +43,9 @@ FOCAL_OVER_WIDTH = 0.85                            # f_px = 0.85 · width (≈ 6
 ORIGIN = (55.7040, 13.1910, 40.0)                  # a made-up site origin (lat°, lon°, ellipsoidal alt m)
 RTK_SINGLE_SIGMA_M = 1.5       # an RTK drone's fix without corrections (single solution): σ per horizontal axis (m)
 RTK_FALSE_FIX_M = (1.0, 3.0)   # a false fix's horizontal error (m, drawn uniformly in this range)
+MAX_SIDE_PX = 8192             # a photo's width and height at most
+MAX_VIEWS = 5000               # photos of one site at most
+MAX_GPS_SIGMA_M = 100.0        # GPS noise σ at most (more puts a photo off the site's map, and off EXIF's range)
 
 
 @dataclass(frozen=True)
@@ -401,21 +403,43 @@ def write_photo_site(out: Path, *, seed: int = 0, n_views: int = 36, width: int 
     names them per view: "gps_rtk" single, "gps_fault" false_fix).
     Written to a temp folder, renamed at the end.
     """
-    from sitelens.reconstruct.georegister import EnuOrigin
-
-    if n_views < 3:
-        raise InputError(f"--views: need at least 3 views, got {n_views}")
+    if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or seed < 0:
+        raise InputError(f"--seed: a whole number of 0 or more, got {seed}")
+    if not 3 <= n_views <= MAX_VIEWS:
+        raise InputError(f"--views: 3 to {MAX_VIEWS} views, got {n_views}")
     if width < 64 or height < 48:
         raise InputError(f"--width/--height: too small ({width}×{height})")
+    for name, v in (("--width", width), ("--height", height)):
+        if v > MAX_SIDE_PX:
+            raise InputError(f"{name}: at most {MAX_SIDE_PX} pixels, got {v}")
     for name, v in (("--gps-sigma-m", gps_sigma_m), ("gps_sigma_v_m", gps_sigma_v_m)):
-        if v is not None and not (np.isfinite(v) and v >= 0):
-            raise InputError(f"{name}: a GPS noise σ of 0 m or more, got {v}")
+        if v is not None and not (np.isfinite(v) and 0 <= v <= MAX_GPS_SIGMA_M):
+            raise InputError(f"{name}: a GPS noise σ of 0 m or more, at most {MAX_GPS_SIGMA_M:g} m, got {v}")
     sv = 1.5 * gps_sigma_m if gps_sigma_v_m is None else gps_sigma_v_m
     if (rtk_single or rtk_false_fix) and not rtk:
         raise InputError("--rtk-single/--rtk-false-fix: spoil an RTK flight's fixes; give --rtk too")
     faults = rtk_faults(seed, n_views, rtk_single, rtk_false_fix)
     out = Path(out)
-    check_out_dir(out, lambda d: (d / "truth.json").is_file() and (d / "images").is_dir(), "synthetic photo site")
+    if out.name in ("", ".", ".."):     # name the folder itself
+        out = out.resolve()
+    check_out_dir(out, _is_photo_site, "synthetic photo site")
+    from sitelens.synth.facade import sigterm_raises_here
+
+    with sigterm_raises_here(), folder_lock(out):
+        return _write_photo_site(out, seed=seed, n_views=n_views, width=width, height=height,
+                                 gps_sigma_m=gps_sigma_m, sv=sv, gcp_px_sigma=gcp_px_sigma, quality=quality,
+                                 rtk=rtk, faults=faults)
+
+
+def _is_photo_site(d: Path) -> bool:
+    """Whether ``d`` is a folder ``write_photo_site`` wrote (which a later run may replace)."""
+    return (d / "truth.json").is_file() and (d / "images").is_dir()
+
+
+def _write_photo_site(out: Path, *, seed: int, n_views: int, width: int, height: int, gps_sigma_m: float,
+                      sv: float, gcp_px_sigma: float, quality: int, rtk: bool, faults: RtkFaults) -> dict:
+    from sitelens.reconstruct.georegister import EnuOrigin
+
     rng = np.random.default_rng(seed)
     site = draw_site(rng, n_views, gps_sigma_m, sv)
     boxes, quads, poses, noise, extent = site.boxes, site.quads, site.poses, site.gps_noise_m.copy(), site.extent_m
@@ -426,8 +450,7 @@ def write_photo_site(out: Path, *, seed: int = 0, n_views: int = 36, width: int 
     K = np.array([[f_px, 0, width / 2], [0, f_px, height / 2], [0, 0, 1.0]])
     focal_mm = f_px / width * SENSOR_WIDTH_MM
     origin = EnuOrigin(*ORIGIN)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    work = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    work = work_dir(out)
     try:
         (work / "images").mkdir()
         t0 = datetime(2026, 5, 4, 9, 0, 0)
@@ -477,9 +500,8 @@ def write_photo_site(out: Path, *, seed: int = 0, n_views: int = 36, width: int 
         truth["plan"] = {"file": "plan.ifc", "schedule": "schedule.csv", "elements": planned}
         (work / "truth.json").write_text(json.dumps(truth, indent=1))
         (work / "gcp.json").write_text(json.dumps({"crs": "enu", "origin": origin.to_dict(), "points": gcps}, indent=1))
-        if out.exists():
-            shutil.rmtree(out)
-        work.rename(out)
+        check_out_dir(out, _is_photo_site, "synthetic photo site")   # again: files put there while this ran
+        replace_dir(work, out)
     except BaseException:
         shutil.rmtree(work, ignore_errors=True)
         raise

@@ -22,9 +22,7 @@ from __future__ import annotations
 
 import logging
 import math
-import os
 import shutil
-import tempfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -35,6 +33,7 @@ from tqdm import tqdm
 
 from sitelens.errors import InputError
 from sitelens.io.depth import Intrinsics, write_csv_table, write_depth_png, write_json_atomic, write_tum_poses
+from sitelens.outdir import folder_lock, is_os_litter, replace_dir, work_dir
 
 logger = logging.getLogger(__name__)
 
@@ -43,6 +42,9 @@ IMU_COLUMNS = ("t", "ax", "ay", "az", "gx", "gy", "gz")
 GNSS_COLUMNS = ("t", "x", "y", "z")
 TRACKING_COLUMNS = ("t", "x", "y", "z", "qx", "qy", "qz", "qw", "vx", "vy", "vz", "ax", "ay", "az")
 KINDS = ("cone", "gaussian", "irregular", "frustum", "box", "cylinder")
+MAX_SIDE_PX = 8192         # a depth frame's width and height at most
+MAX_FRAMES = 20_000        # depth frames of one scan at most
+MAX_SITE_M = 500.0         # the site's sides at most (its ground is ray-cast on a 0.2 m grid)
 
 
 @dataclass(frozen=True)
@@ -388,11 +390,33 @@ def synth_scan(out: Path, seed: int, config: SynthScanConfig = SynthScanConfig()
     Returns the truth dict (also written as ``truth.json``).
     """
     out = Path(out)
-    if out.exists() and any(out.iterdir()):
-        raise InputError(f"{out}: output folder exists and is not empty")
+    if out.name in ("", ".", ".."):     # name the folder itself
+        out = out.resolve()
+    if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or seed < 0:
+        raise InputError(f"--seed: a whole number of 0 or more, got {seed}")
     if config.frames < 2 or config.width < 16 or config.height < 16:
         raise InputError(f"synth scan: need ≥ 2 frames and ≥ 16×16 pixels, got {config.frames} at "
                          f"{config.width}×{config.height}")
+    if config.frames > MAX_FRAMES:
+        raise InputError(f"--frames: at most {MAX_FRAMES} frames, got {config.frames}")
+    if config.width > MAX_SIDE_PX or config.height > MAX_SIDE_PX:
+        raise InputError(f"--size: at most {MAX_SIDE_PX}x{MAX_SIDE_PX} pixels, got {config.width}x{config.height}")
+    if not all(np.isfinite(v) and 0 < v <= MAX_SITE_M for v in config.site_m):
+        raise InputError(f"--site: sides above 0 and at most {MAX_SITE_M:g} m, got {config.site_m[0]:g}x{config.site_m[1]:g}")
+    _check_out(out)
+    from sitelens.synth.facade import sigterm_raises_here
+
+    with sigterm_raises_here(), folder_lock(out):
+        return _synth_scan(out, seed, config)
+
+
+def _check_out(out: Path) -> None:
+    """The folder is new or empty (a file browser's litter aside): a scan never replaces one."""
+    if out.exists() and (not out.is_dir() or any(not is_os_litter(e.name) for e in out.iterdir())):
+        raise InputError(f"{out}: output folder exists and is not empty")
+
+
+def _synth_scan(out: Path, seed: int, config: SynthScanConfig) -> dict:
     rng = np.random.default_rng(seed + 1000)
     scene = make_scene(seed, config.site_m, config.kinds, scale=config.pile_scale)
     # D435 depth: 87° × 58° field of view
@@ -405,8 +429,7 @@ def synth_scan(out: Path, seed: int, config: SynthScanConfig = SynthScanConfig()
     rs = build_raycasting_scene(scene, pile_res_m=config.pile_res_m)
     rays = camera_rays(intr)
 
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    tmp = work_dir(out)
     try:
         (tmp / "depth").mkdir()
         times = np.linspace(0.0, duration, config.frames)
@@ -431,9 +454,8 @@ def synth_scan(out: Path, seed: int, config: SynthScanConfig = SynthScanConfig()
             **calib,
         }
         write_json_atomic(tmp / "truth.json", truth)
-        if out.exists():
-            out.rmdir()
-        os.replace(tmp, out)
+        _check_out(out)         # again: files put there while this ran
+        replace_dir(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

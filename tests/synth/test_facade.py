@@ -40,7 +40,7 @@ def test_layout_on_disk(scene: FacadeScene):
     assert img.shape == (SIZE[1], SIZE[0], 3) and (cam["width"], cam["height"]) == SIZE
     drawing = cv2.imread(str(scene.drawing))
     assert drawing.shape[:2] == (700, 1200)          # 24 m × 14 m at 50 px/m
-    assert not list(scene.root.parent.glob(".scene-*")), "temporary folder left behind"
+    assert not list(scene.root.parent.glob(".scene.*")), "temporary folder left behind"
 
 
 def test_homography_maps_main_plane_eval_points_exactly(scene: FacadeScene):
@@ -202,7 +202,7 @@ def test_bad_input(tmp_path: Path, capsys):
     empty.mkdir()
     assert main(["synth", "facade", str(tmp_path / "c"), "--frames", "2", "--size", "160x96", "--texture", str(empty)]) == 2
     assert "no .jpg" in capsys.readouterr().err
-    assert not (tmp_path / "c").exists() and not list(tmp_path.glob(".c-*"))
+    assert not (tmp_path / "c").exists() and not list(tmp_path.glob(".c.*"))
 
 
 def test_texture_folder_and_other_seed(scene: FacadeScene, tmp_path: Path):
