@@ -52,6 +52,17 @@ def check_out_dir(out: Path, is_ours: Callable[[Path], bool], kind: str) -> None
                          "choose a new output folder or empty this one")
 
 
+def check_inputs_outside(folder: Path, inputs: dict[str, Path | None], what: str) -> None:
+    """InputError naming the first of ``inputs`` (flag → path) that is ``folder`` or lies inside
+    it: a run that replaces ``folder`` (``what`` names it, e.g. "the model folder") would delete
+    what it reads."""
+    real = Path(folder).resolve()
+    for flag, path in inputs.items():
+        if path is not None and (Path(path).resolve() == real or real in Path(path).resolve().parents):
+            raise InputError(f"{flag} {path}: lies inside {what} {folder}, which this run replaces: "
+                             "move it out first")
+
+
 def check_free_space(folder: Path, need_bytes: float, what: str) -> None:
     """InputError when the disk holding ``folder`` has less than ``need_bytes`` free: COLMAP
     aborts the whole process on a full disk, with no message of its own worth reading."""

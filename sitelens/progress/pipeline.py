@@ -43,7 +43,7 @@ from sitelens.progress.status import (STATUSES, StatusOptions, ViewCamera, eleme
                                       plan_scene)
 from sitelens.reconstruct.export import flat_file_name
 from sitelens.reconstruct.georegister import EnuOrigin
-from sitelens.outdir import check_out_dir, folder_lock, is_os_litter, replace_dir, work_dir
+from sitelens.outdir import check_inputs_outside, check_out_dir, folder_lock, is_os_litter, replace_dir, work_dir
 
 logger = logging.getLogger(__name__)
 
@@ -285,11 +285,8 @@ def run_progress(model_dir: Path, ifc_path: Path, *, out_dir: Path | None = None
     several plans against one model at once, are fine)."""
     model_dir = Path(model_dir)
     out = Path(out_dir) if out_dir is not None else model_dir / "progress"
-    real = out.resolve()
-    for flag, path in (("PLAN", ifc_path), ("--schedule", kw.get("schedule")), ("--transform", kw.get("transform"))):
-        if path is not None and (Path(path).resolve() == real or real in Path(path).resolve().parents):
-            raise InputError(f"{flag} {path}: lies inside the output folder {out}, which this run replaces: "
-                             "move it out first")
+    check_inputs_outside(out, {"PLAN": ifc_path, "--schedule": kw.get("schedule"),
+                               "--transform": kw.get("transform")}, "the output folder")
     check_out_dir(out, _is_progress_dir, "sitelens progress")
     inside = model_dir.resolve() in out.resolve().parents
     with folder_lock(model_dir) if inside else contextlib.nullcontext(), folder_lock(out):

@@ -33,7 +33,7 @@ from tqdm import tqdm
 from sitelens.errors import FormatError, InputError
 from sitelens.io.exif import PhotoMeta
 from sitelens.jsonio import read_json
-from sitelens.outdir import check_free_space, check_out_dir, is_os_litter, replace_dir, work_dir, writes_folder
+from sitelens.outdir import check_free_space, check_inputs_outside, check_out_dir, is_os_litter, replace_dir, work_dir, writes_folder
 from sitelens.reconstruct import export, sfm
 from sitelens.reconstruct.gcp import (GcpSet, adjust_to_gcps, check_enough_seen, check_images, check_near_photos,
                                      check_point_residuals, load_gcp, register_to_gcp, resolve_photos,
@@ -128,11 +128,7 @@ def check_replaceable_model(model_dir: Path, inputs: dict[str, Path | None], *, 
     model_dir = Path(model_dir)
     if not sfm.is_model_dir(model_dir):
         return
-    real = model_dir.resolve()
-    for flag, path in inputs.items():
-        if path is not None and (Path(path).resolve() == real or real in Path(path).resolve().parents):
-            raise InputError(f"{flag} {path}: lies inside the model folder {model_dir}, which the new model "
-                             "replaces: move it out first")
+    check_inputs_outside(model_dir, inputs, "the model folder")
     foreign = sorted(e.name for e in model_dir.iterdir()          # .progress.*: a progress run's lock
                      if e.name not in MODEL_ENTRIES and not is_os_litter(e.name)   # or temp folder
                      and not e.name.startswith(".progress."))

@@ -227,6 +227,8 @@ def test_csv_round_trip_and_extra_columns(tmp_path):
     ("t_s,lat,lon\n0,47,8\n1,97,8\n", "line 3: field 'lat': latitude 97.0 is outside"),
     ("t_s,lat,lon\n0,47,-181\n", "line 2: field 'lon'"),
     ("t_s,lat,lon\n0,,8\n", "line 2: field 'lat': empty"),
+    ("t_s,lat,lon\n0,47,\n", "line 2: field 'lon': empty"),   # one coordinate without the other
+    ("t_s,lat,lon\n0,,\n1,,,\n", "line 3: more cells"),        # a no-fix row, then a bad one
     ("t_s,lat,lon\n", "no telemetry rows"),
 ])
 def test_bad_csv(tmp_path, text, match):

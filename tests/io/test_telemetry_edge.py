@@ -85,19 +85,6 @@ def test_every_field_round_trips_through_csv(tmp_path):
     assert back[3] == TelemetryRecord(t_s=2.0)
 
 
-@pytest.mark.parametrize("text,match", [
-    ("t_s,lat,lon\n0,,8\n", r"line 2: field 'lat': empty"),
-    ("t_s,lat,lon\n0,47,\n", r"line 2: field 'lon': empty"),
-    ("t_s,lat,lon\n0,,\n1,,,\n", r"line 3: more cells"),
-])
-def test_csv_one_empty_coordinate_is_still_an_error(tmp_path, text, match):
-    p = tmp_path / "t.csv"
-    p.write_text(text)
-    with pytest.raises(FormatError, match=match) as e:
-        read_telemetry(p)
-    assert str(p) in str(e.value)
-
-
 def test_csv_no_fix_row_between_fixes(tmp_path):
     p = tmp_path / "t.csv"
     p.write_text("t_s,lat,lon\n0,47.0,8.0\n1,,\n2,47.1,8.0\n")
