@@ -237,19 +237,21 @@ def sigterm_raises(preload_pycolmap: bool = True) -> Iterator[None]:
     (where that was glog's, Python knows it as the default: SIGTERM then ends the process).
     A command enters it before importing its heavy modules (pycolmap, cv2, open3d), so that a
     SIGTERM while they load is a termination too, not glog's stack dump. ``preload_pycolmap``
-    False: for a command that never loads pycolmap (``site init``), which need not pay for it."""
+    False: for a command that never loads pycolmap (``site init``), which need not pay for it.
+    Outside the main thread (a library writer called from a server's worker) it does nothing:
+    only the main thread may set a handler."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
     before = signal.getsignal(signal.SIGTERM)
-    hold = threading.current_thread() is threading.main_thread()
-    if hold:
-        signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM})
+    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM})
     try:
         try:
             if preload_pycolmap:
                 import pycolmap  # noqa: F401  (glog's handler in place before ours)
             signal.signal(signal.SIGTERM, _raise_terminated)
         finally:
-            if hold:
-                signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGTERM})
+            signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGTERM})
         yield
     finally:
         signal.signal(signal.SIGTERM, before)

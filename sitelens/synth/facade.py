@@ -10,12 +10,10 @@ World frame: local ENU metres, origin at the drawing origin; the facade frame F 
 """
 from __future__ import annotations
 
-import contextlib
 import json
 import logging
 import shutil
 import sys
-import threading
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -25,7 +23,7 @@ import numpy as np
 from tqdm import tqdm
 
 from sitelens.errors import InputError
-from sitelens.outdir import folder_lock, is_os_litter, replace_dir, work_dir
+from sitelens.outdir import folder_lock, is_os_litter, replace_dir, sigterm_raises, work_dir
 from sitelens.synth import facade_geometry as fg
 from sitelens.synth.drawing import render_drawing
 from sitelens.synth.flight import (FlightPath, TelemetryRow, attitude_from_R, enu_to_geodetic, format_csv,
@@ -240,7 +238,7 @@ def synth_facade(out: Path, *, seed: int = 0, frames: int = 120, size: tuple[int
     check_args(frames, size, duration_s)
     size = (int(size[0]), int(size[1]))
     _check_out(out)
-    with sigterm_raises_here(), folder_lock(out):
+    with sigterm_raises(), folder_lock(out):
         tmp = work_dir(out)
         try:
             _write_scene(tmp, seed=seed, frames=frames, size=size, texture=texture, progress=progress,
@@ -257,19 +255,6 @@ def synth_facade(out: Path, *, seed: int = 0, frames: int = 120, size: tuple[int
         frames=tuple(root / f for f in scene["frames"]),
         references=tuple((root / r["image"], root / r["pairs"]) for r in scene["references"]),
         markers=root / scene["markers"], srt=root / "flight.srt", csv=root / "flight.csv", truth=root / "truth.json")
-
-
-@contextlib.contextmanager
-def sigterm_raises_here():
-    """``cli.sigterm_raises`` where a handler can be set (the main thread): SIGTERM while a scene
-    is written raises Terminated, so that its temp folder goes (exit 143 from the CLI)."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    from sitelens.outdir import sigterm_raises
-
-    with sigterm_raises():
-        yield
 
 
 def _write_scene(root: Path, *, seed: int, frames: int, size: tuple[int, int], texture: str | Path,

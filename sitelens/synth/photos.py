@@ -31,7 +31,7 @@ from PIL import Image
 from tqdm import tqdm
 
 from sitelens.errors import InputError
-from sitelens.outdir import check_out_dir, folder_lock, replace_dir, work_dir
+from sitelens.outdir import check_out_dir, folder_lock, replace_dir, sigterm_raises, work_dir
 from sitelens.synth.texture_atlas import remap_points
 
 logger = logging.getLogger(__name__)
@@ -423,9 +423,7 @@ def write_photo_site(out: Path, *, seed: int = 0, n_views: int = 36, width: int 
     if out.name in ("", ".", ".."):     # name the folder itself
         out = out.resolve()
     check_out_dir(out, _is_photo_site, "synthetic photo site")
-    from sitelens.synth.facade import sigterm_raises_here
-
-    with sigterm_raises_here(), folder_lock(out):
+    with sigterm_raises(), folder_lock(out):
         return _write_photo_site(out, seed=seed, n_views=n_views, width=width, height=height,
                                  gps_sigma_m=gps_sigma_m, sv=sv, gcp_px_sigma=gcp_px_sigma, quality=quality,
                                  rtk=rtk, faults=faults)

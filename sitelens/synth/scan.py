@@ -33,7 +33,7 @@ from tqdm import tqdm
 
 from sitelens.errors import InputError
 from sitelens.io.depth import Intrinsics, write_csv_table, write_depth_png, write_json_atomic, write_tum_poses
-from sitelens.outdir import folder_lock, is_os_litter, replace_dir, work_dir
+from sitelens.outdir import folder_lock, is_os_litter, replace_dir, sigterm_raises, work_dir
 
 logger = logging.getLogger(__name__)
 
@@ -404,9 +404,7 @@ def synth_scan(out: Path, seed: int, config: SynthScanConfig = SynthScanConfig()
     if not all(np.isfinite(v) and 0 < v <= MAX_SITE_M for v in config.site_m):
         raise InputError(f"--site: sides above 0 and at most {MAX_SITE_M:g} m, got {config.site_m[0]:g}x{config.site_m[1]:g}")
     _check_out(out)
-    from sitelens.synth.facade import sigterm_raises_here
-
-    with sigterm_raises_here(), folder_lock(out):
+    with sigterm_raises(), folder_lock(out):
         return _synth_scan(out, seed, config)
 
 
