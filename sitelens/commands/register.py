@@ -3,11 +3,34 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import math
 import sys
 from pathlib import Path
 
 from sitelens.errors import InputError
+
+logger = logging.getLogger(__name__)
+
+#: Frames matched to telemetry by time ``index / --fps`` that span less than this share of the
+#: telemetry's duration are warned of: frames taken out of a video at another rate than --fps
+#: (1 frame a second, against the default 30) all get the first seconds' positions otherwise.
+MIN_SPAN_SHARE = 0.1
+
+
+def telemetry_span_warnings(n_frames: int, fps: float, telemetry_s: float, unmatched: int, source: str) -> list[str]:
+    """What is suspicious about matching ``n_frames`` frames at ``fps`` to a telemetry log of
+    ``telemetry_s`` seconds, of which ``unmatched`` frames found no record (one line each)."""
+    out = []
+    frames_s = (n_frames - 1) / fps
+    if n_frames >= 10 and telemetry_s > 0 and frames_s < MIN_SPAN_SHARE * telemetry_s:
+        out.append(f"--fps: {n_frames} frames at {fps:g} frames/s span {frames_s:.1f} s of the {telemetry_s:.1f} s "
+                   f"in {source}; they get the positions of its first {frames_s:.1f} s. If the frames were "
+                   "taken from the video at another rate, give that rate with --fps")
+    if unmatched:
+        out.append(f"--telemetry: {unmatched} of {n_frames} frames have no record in {source} within 1 s "
+                   f"(frames at {fps:g} frames/s run to {frames_s:.1f} s, the telemetry to {telemetry_s:.1f} s)")
+    return out
 
 
 def register_frames(args: argparse.Namespace) -> int:
@@ -32,7 +55,12 @@ def register_frames(args: argparse.Namespace) -> int:
         telemetry = read_telemetry(args.telemetry)
     from sitelens.register.batch import register_batch   # checks the frames and --workers
 
-    recs = [telemetry.for_frame(i, args.fps) for i in range(len(args.frames))] if telemetry is not None else None
+    recs = None
+    if telemetry is not None:
+        recs = [telemetry.for_frame(i, args.fps) for i in range(len(args.frames))]
+        for line in telemetry_span_warnings(len(args.frames), args.fps, telemetry.duration_s,
+                                            sum(r is None for r in recs), args.telemetry):
+            logger.warning("%s", line)
     batch = register_batch(args.site, list(args.frames), method=args.method, telemetry=recs, camera=args.camera,
                            scheduler=args.scheduler, workers=args.workers)
     results, bad = batch.results, batch.unreadable

@@ -38,3 +38,26 @@ def test_register_refuses_an_out_that_is_a_folder_before_any_work(site_and_frame
     assert len(err) == 1 and err[0].startswith("sitelens: error: --out:") and str(folder) in err[0]
     assert ".tmp" not in err[0]
     assert list(folder.iterdir()) == []
+
+
+def test_frames_spanning_a_sliver_of_the_telemetry_at_the_default_fps_are_warned_of(tmp_path, blank_drawing, caplog):
+    """Frames taken from a video at 1 a second, registered at the default --fps 30: all of them
+    would get the first second's position without a word."""
+    Site.init(tmp_path / "s", blank_drawing, 50.0)
+    frames = []
+    for i in range(20):
+        f = tmp_path / f"f{i:02d}.jpg"
+        cv2.imwrite(str(f), np.full((48, 64, 3), 128, np.uint8))
+        frames.append(str(f))
+    tel = tmp_path / "tel.csv"
+    tel.write_text("t_s,lat,lon\n" + "".join(f"{t},55.7,{13.19 + 1e-5 * t}\n" for t in range(20)))
+    caplog.set_level("WARNING", logger="sitelens.commands.register")
+    main(["register", str(tmp_path / "s"), *frames, "--telemetry", str(tel), "--method", "gps"])
+    err = caplog.text
+    caplog.clear()
+    assert "--fps: 20 frames at 30 frames/s span 0.6 s of the 19.0 s" in err and str(tel) in err
+    main(["register", str(tmp_path / "s"), *frames, "--telemetry", str(tel), "--method", "gps", "--fps", "1"])
+    assert "--fps:" not in caplog.text and "--telemetry:" not in caplog.text          # the frames' true rate: they span the log
+    main(["register", str(tmp_path / "s"), *frames, "--telemetry", str(tel), "--method", "gps", "--fps", "0.5"])
+    err = caplog.text                                         # 2 s a frame: the last ten run past the log's end
+    assert "--telemetry: 9 of 20 frames have no record" in err and "run to 38.0 s, the telemetry to 19.0 s" in err
