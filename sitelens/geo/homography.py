@@ -24,6 +24,17 @@ def apply_homography(H: np.ndarray, points: np.ndarray) -> np.ndarray:
     return out
 
 
+def image_corners_px(width: int, height: int) -> np.ndarray:
+    """An image's outer corners TL, TR, BR, BL, (4, 2): pixel centres at integers (OpenCV's
+    convention), so its edges lie half a pixel outside the first and last centres."""
+    return np.array([[-0.5, -0.5], [width - 0.5, -0.5], [width - 0.5, height - 0.5], [-0.5, height - 0.5]])
+
+
+def image_centre_px(width: int, height: int) -> np.ndarray:
+    """An image's centre, (2,): ((w − 1) / 2, (h − 1) / 2) with pixel centres at integers."""
+    return np.array([(width - 1) / 2.0, (height - 1) / 2.0])
+
+
 def compose(*Hs: np.ndarray) -> np.ndarray:
     """``compose(H_a_from_b, H_b_from_c) -> H_a_from_c``, normalised so that H[2, 2] = 1."""
     out = np.eye(3)

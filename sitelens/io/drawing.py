@@ -8,8 +8,10 @@ x right, y up).
   transparent background composited onto white); ``px_per_m`` is the caller's.
 * DXF: the modelspace rendered with ezdxf's drawing add-on and its matplotlib backend (no
   PyMuPDF), black lines on white, at exactly ``px_per_m`` pixels per metre. Drawing units come
-  from ``$INSUNITS`` (unitless drawings are taken as metres, with a warning). The raster's
-  bottom-left corner is the drawing extents' minimum corner, reported in ``origin_m``.
+  from ``$INSUNITS`` (unitless drawings are taken as metres, with a warning). The extents'
+  minimum corner lies at the centre of the raster's bottom-left pixel; ``origin_m`` is the
+  drawing point that :func:`~sitelens.geo.homography.pixel_to_drawing` puts at (0, 0), which
+  (y = 0 half a pixel below the bottom row) is one pixel below the extents' minimum.
 * PDF: one page (``page``, default the first) rendered at ``dpi`` (default 150); ``px_per_m`` is
   the caller's statement of how many rendered pixels make one drawing metre (it depends on the
   sheet's scale, which a PDF does not record).
@@ -38,8 +40,9 @@ class DrawingRaster:
     """A drawing as pixels.
 
     ``image``: (H, W, 3) uint8 BGR; ``px_per_m``: pixels per drawing metre; ``source``: the file;
-    ``origin_m``: (x, y) in the source's own coordinates (metres) of the raster's bottom-left
-    corner — the DXF extents' minimum corner, (0, 0) for rasters and PDFs.
+    ``origin_m``: (x, y) in the source's own coordinates (metres) of the point that
+    ``pixel_to_drawing`` maps to (0, 0): for a DXF its extents' minimum x, and its minimum y less
+    one pixel; (0, 0) for rasters and PDFs.
     """
 
     image: np.ndarray
@@ -163,8 +166,11 @@ def _load_dxf(p: Path, px_per_m: float) -> DrawingRaster:
         raise FormatError(f"{p}: the DXF modelspace is empty (no entities with extents)")
     x0, y0 = float(ext.extmin.x), float(ext.extmin.y)
     w_m, h_m = (float(ext.extmax.x) - x0) * to_m, (float(ext.extmax.y) - y0) * to_m
-    # one pixel more than the extents so that lines on the max edges land inside the last pixel
-    W, H = math.floor(w_m * px_per_m + 1e-9) + 1, math.floor(h_m * px_per_m + 1e-9) + 1
+    # the extents' minimum corner at the centre of the bottom-left pixel, and their maximum within
+    # the last column and the top row (half a pixel past its centre at most); pixel_to_drawing puts
+    # y = 0 half a pixel below the bottom row, so the raster's origin (its drawing (0, 0)) lies one
+    # pixel below the extents
+    W, H = math.floor(w_m * px_per_m + 0.5 + 1e-9) + 1, math.floor(h_m * px_per_m + 0.5 + 1e-9) + 1
     if max(W, H) > MAX_SIDE_PX:
         raise InputError(f"{p}: at {px_per_m} px/m the {w_m:.1f} × {h_m:.1f} m drawing would be {W} × {H} px "
                          f"(limit {MAX_SIDE_PX}); lower --px-per-m")
@@ -175,11 +181,11 @@ def _load_dxf(p: Path, px_per_m: float) -> DrawingRaster:
     if img.shape[:2] != (H, W):
         raise FormatError(f"{p}: the DXF renderer produced {img.shape[1]} × {img.shape[0]} px, expected {W} × {H}")
     logger.info("%s: DXF %s, units ×%g m, %.2f × %.2f m → %d × %d px", p, doc.dxfversion, to_m, w_m, h_m, W, H)
-    return DrawingRaster(image=img, px_per_m=px_per_m, source=str(p), origin_m=(x0 * to_m, y0 * to_m))
+    return DrawingRaster(image=img, px_per_m=px_per_m, source=str(p), origin_m=(x0 * to_m, y0 * to_m - 1.0 / px_per_m))
 
 
 def _render_dxf(doc, msp, x0: float, y0: float, W: int, H: int, px_per_unit: float) -> np.ndarray:
-    """Render the modelspace so that pixel column 0 starts at x0 and the bottom row ends at y0 (drawing units)."""
+    """Render the modelspace with (x0, y0) (drawing units) at the centre of the bottom-left pixel."""
     from ezdxf.addons.drawing import Frontend, RenderContext
     from ezdxf.addons.drawing.config import BackgroundPolicy, ColorPolicy, Configuration
     from ezdxf.addons.drawing.matplotlib import MatplotlibBackend
@@ -193,10 +199,12 @@ def _render_dxf(doc, msp, x0: float, y0: float, W: int, H: int, px_per_unit: flo
     cfg = Configuration(background_policy=BackgroundPolicy.WHITE, color_policy=ColorPolicy.BLACK)
     backend = MatplotlibBackend(ax, adjust_figure=False)
     Frontend(RenderContext(doc), backend, config=cfg).draw_layout(msp, finalize=True)
-    # exact scale: W px span W / px_per_m metres of drawing, starting at the extents' min corner
+    # exact scale, W px over W / s drawing units, (x0, y0) at the centre of the bottom-left
+    # pixel: column u's centre at x0 + u / s, row v's at y0 + (H − 1 − v) / s, the image's outer
+    # edges half a pixel beyond (u = −0.5 … W − 0.5, v = −0.5 … H − 0.5)
     ax.set_aspect("auto")
-    ax.set_xlim(x0, x0 + W / px_per_unit)
-    ax.set_ylim(y0, y0 + H / px_per_unit)
+    ax.set_xlim(x0 - 0.5 / px_per_unit, x0 + (W - 0.5) / px_per_unit)
+    ax.set_ylim(y0 - 0.5 / px_per_unit, y0 + (H - 0.5) / px_per_unit)
     ax.set_axis_off()
     fig.set_facecolor("white")
     ax.set_facecolor("white")

@@ -151,11 +151,18 @@ def evaluate_scene(scene_dir: str | Path, method: str, *, conf: RegisterConf | N
     details: list[FrameEval] = []
     regs: list[Registration] = []
     breakdown: dict[str, list[float]] = {}
+    in_protocol = 0   # fiducial: frames the truth shows enough reference markers in, or registered
+    min_markers = reg.fiducial_conf().min_markers if method == "fiducial" else 0
     for i, fr in enumerate(tqdm(frames, desc=f"eval {method}", disable=None if progress else True, file=None)):
         img = read_image(str(scene_dir / fr["frame"]))
         rec = telemetry.for_frame(i, fps) if telemetry is not None else None
         if method == "fiducial":
             r, e = _eval_fiducial(reg, img, fr, ref_ids, test_ids)
+            if "markers_visible" in fr:
+                shown = sum(1 for m in fr["markers_visible"] if not ref_ids or m["id"] in ref_ids)
+                in_protocol += r.ok or shown >= min_markers
+            else:             # a truth without the markers each frame shows: the frames that saw some
+                in_protocol += r.status != "no_markers"
         else:
             r = reg.register(img, name=fr["frame"], telemetry=rec, method=method)
             e = _eval_grid(r, fr)
@@ -172,8 +179,9 @@ def evaluate_scene(scene_dir: str | Path, method: str, *, conf: RegisterConf | N
     tot = np.linalg.norm(xy, axis=1)
     n_reg = sum(r.ok for r in regs)
     lat = np.array([r.latency_ms for r in regs]) if regs else np.zeros(1)
-    # The fiducial protocol counts only frames that see markers; others use every frame.
-    n_frames = len(frames) if method != "fiducial" else sum(1 for d in details if d.status != "no_markers")
+    # The fiducial protocol counts only frames that show markers (by the truth, so that a frame
+    # whose markers were missed counts as unregistered); others use every frame.
+    n_frames = len(frames) if method != "fiducial" else in_protocol
     est = [d.error_estimate_cm if d.error_estimate_cm is not None else np.nan for d in details if d.ok and d.rms_error_cm is not None]
     true_rms = [d.rms_error_cm for d in details if d.ok and d.rms_error_cm is not None]
     return EvalResult(

@@ -42,7 +42,7 @@ import cv2
 import numpy as np
 
 from sitelens.errors import InputError
-from sitelens.geo.homography import apply_homography, compose, polygon_is_convex
+from sitelens.geo.homography import apply_homography, compose, image_centre_px, image_corners_px, polygon_is_convex
 from sitelens.io.images import to_gray
 from sitelens.register.result import Registration, error_estimate_cm, failed
 
@@ -86,7 +86,7 @@ class FeatureConf:
     max_w_ratio: float = 10.0         # largest/smallest homogeneous w over the frame corners ("wildly non-affine")
     eval_grid: int = 8                # eval_grid × eval_grid frame points for error_estimate_cm
     estimate_in_hull: bool = True     # estimate at the grid points inside the inliers' convex hull (the seen facade)
-    reference_error: bool = True      # single-reference fits: add that reference's own registration error (its pairs)
+    reference_error: bool = True      # add the references' own registration error (their pairs), fused or not
     fuse_references: bool = True      # fit one H to the inliers of every accepted reference that agrees with the best
     fuse_max_m: float = 0.25          # agreement: median drawing residual (m) of one reference's inliers under another's H
     ambiguity_ratio: float = 0.8      # a disagreeing group with this share of the best group's inliers: ambiguous
@@ -111,9 +111,11 @@ class FeatureConf:
 
     @property
     def name(self) -> str:
-        """Name of the reference-side settings, used in cache file names (``rootsift-n4000-m1600-c0.02-t4``)."""
+        """Name of the reference-side settings, used in cache file names (``rootsift-n4000-m1600-c0.02-t4-pu``;
+        ``pu``: keypoints from SIFT's precise 2× upscale, at pixel centres; caches written before it,
+        with keypoints a quarter pixel off, are not reused)."""
         return (f"rootsift-n{self.ref_n_features}-m{self.ref_max_px}-c{self.contrast_threshold:g}"
-                f"-t{self.flann_trees}")
+                f"-t{self.flann_trees}-pu")
 
     @property
     def frame_name(self) -> str:
@@ -159,7 +161,10 @@ def _detect(gray: np.ndarray, scale: float, n_features: int, contrast: float) ->
     h, w = gray.shape
     small = gray if scale == 1.0 else cv2.resize(gray, (max(1, round(w * scale)), max(1, round(h * scale))),
                                                   interpolation=cv2.INTER_AREA)
-    sift = cv2.SIFT_create(nfeatures=n_features, contrastThreshold=contrast)
+    # enable_precise_upscale: SIFT's first octave (the image upsampled 2×) otherwise puts every
+    # keypoint a quarter pixel right of and below where it is, at every scale (measured: an image
+    # and its 180° rotation disagree by 0.49 px; 0.00 px with it)
+    sift = cv2.SIFT_create(nfeatures=n_features, contrastThreshold=contrast, enable_precise_upscale=True)
     kps, desc = sift.detectAndCompute(small, None)
     if desc is None or len(kps) == 0:
         return Features(np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32), w, h)
@@ -279,8 +284,8 @@ def _inside_hull(grid_px: np.ndarray, points_px: np.ndarray, min_keep: int = 4) 
 
 
 def _corners(width: int, height: int) -> np.ndarray:
-    """The frame's corners TL, TR, BR, BL in pixels, (4, 2)."""
-    return np.array([[0, 0], [width, 0], [width, height], [0, height]], dtype=np.float64)
+    """The frame's corners TL, TR, BR, BL in pixels, (4, 2) (pixel centres at integers)."""
+    return image_corners_px(width, height)
 
 
 @dataclass(frozen=True)
@@ -444,7 +449,7 @@ def localize_features(image: np.ndarray, db: "ReferenceDB", *, name: str, conf: 
             problems.append(f"{db.ids[r]}: the frame maps to a non-convex drawing quadrilateral")
             continue
         if check_centre:
-            centre = apply_homography(H_drawing_from_frame, np.array([[width / 2, height / 2]]))[0]
+            centre = apply_homography(H_drawing_from_frame, image_centre_px(width, height)[None])[0]
             off = float(np.hypot(centre[0] - near_drawing_m[0], centre[1] - near_drawing_m[1]))
             if off > conf.gps_max_offset_m:
                 conflicts.append(f"{db.ids[r]}: frame centre {off:.1f} m from the GPS position "
@@ -471,7 +476,7 @@ def localize_features(image: np.ndarray, db: "ReferenceDB", *, name: str, conf: 
     groups = _clusters(accepted, conf)
     support = [sum(len(c.src_px) for c in g) for g in groups]
     if len(groups) > 1 and support[1] >= conf.ambiguity_ratio * support[0]:
-        where = [apply_homography(g[0].H_drawing_from_frame, np.array([[width / 2, height / 2]]))[0] for g in groups[:2]]
+        where = [apply_homography(g[0].H_drawing_from_frame, image_centre_px(width, height)[None])[0] for g in groups[:2]]
         return fail("degenerate",
                     f"ambiguous: {db.ids[groups[0][0].ref]} ({support[0]} inliers) and {db.ids[groups[1][0].ref]} "
                     f"({support[1]} inliers) put the frame centre {np.linalg.norm(where[0] - where[1]):.1f} m apart "
@@ -490,7 +495,7 @@ def localize_features(image: np.ndarray, db: "ReferenceDB", *, name: str, conf: 
     if conf.estimate_in_hull:
         grid = _inside_hull(grid, src_px)
     est = error_estimate_cm(H_drawing_from_frame, src_px, dst_m, grid)
-    if conf.reference_error and len(used) == 1:
+    if conf.reference_error:
         est = _with_reference_error(est, db, used, grid)
     refs = tuple(db.ids[c.ref] for c in used)
     refs += tuple(db.ids[o] for o in order if db.ids[o] not in refs)

@@ -30,7 +30,7 @@ import numpy as np
 from tqdm import tqdm
 
 from sitelens.errors import FormatError, InputError, SiteError
-from sitelens.geo.homography import apply_homography
+from sitelens.geo.homography import apply_homography, image_corners_px
 from sitelens.register.features import FeatureConf, Features, extract_reference
 
 if TYPE_CHECKING:
@@ -122,7 +122,7 @@ class ReferenceDB:
         out = np.zeros((self.n_references, 4, 2))
         for r in range(self.n_references):
             w, h = self.ref_size(r)
-            out[r] = apply_homography(self.H_drawing_from_ref[r], np.array([[0, 0], [w, 0], [w, h], [0, h]], float))
+            out[r] = apply_homography(self.H_drawing_from_ref[r], image_corners_px(w, h))
         return out
 
     def references_near(self, point_drawing_m: Sequence[float], radius_m: float) -> np.ndarray:

@@ -10,7 +10,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from sitelens.geo.homography import apply_homography
+from sitelens.geo.homography import apply_homography, image_centre_px, image_corners_px
 
 Method = Literal["gps", "fiducial", "features", "track", "auto"]
 Status = Literal["ok", "too_few_inliers", "no_candidates", "no_markers", "no_telemetry",
@@ -44,17 +44,16 @@ class Registration:
         return self.status == "ok"
 
     def corners_drawing_m(self) -> np.ndarray | None:
-        """The frame's four corners (TL, TR, BR, BL) in drawing metres, (4, 2)."""
+        """The frame's four outer corners (TL, TR, BR, BL) in drawing metres, (4, 2)."""
         if self.H_drawing_from_frame is None:
             return None
-        w, h = self.width, self.height
-        return apply_homography(self.H_drawing_from_frame, np.array([[0, 0], [w, 0], [w, h], [0, h]], float))
+        return apply_homography(self.H_drawing_from_frame, image_corners_px(self.width, self.height))
 
     def center_drawing_m(self) -> np.ndarray | None:
         """The frame centre in drawing metres, (2,)."""
         if self.H_drawing_from_frame is None:
             return None
-        return apply_homography(self.H_drawing_from_frame, np.array([[self.width / 2, self.height / 2]]))[0]
+        return apply_homography(self.H_drawing_from_frame, image_centre_px(self.width, self.height)[None])[0]
 
     def to_json(self) -> dict[str, Any]:
         """The JSON object that ``sitelens register`` prints for this frame."""

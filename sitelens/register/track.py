@@ -28,7 +28,7 @@ from typing import Any, Protocol
 import cv2
 import numpy as np
 
-from sitelens.geo.homography import apply_homography, normalize
+from sitelens.geo.homography import apply_homography, image_centre_px, image_corners_px, normalize
 from sitelens.io.images import to_gray
 from sitelens.register.result import Registration, error_estimate_cm, failed
 
@@ -357,7 +357,7 @@ class LiveRegistrar:
             return False
         # A keyframe that disagrees with the track by more than drift can explain is the outlier.
         w, h = reg.width, reg.height
-        grid = np.array([[0, 0], [w, 0], [w, h], [0, h], [w / 2, h / 2]], float)
+        grid = np.vstack([image_corners_px(w, h), image_centre_px(w, h)])
         moved = np.linalg.norm(apply_homography(reg.H_drawing_from_frame, grid)
                                - apply_homography(self._pending_tracked_H, grid), axis=1)
         if not np.all(np.isfinite(moved)) or moved.max() > self.conf.max_correction_m:

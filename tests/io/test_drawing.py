@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from sitelens.errors import FormatError, InputError
-from sitelens.geo.homography import drawing_to_pixel
+from sitelens.geo.homography import drawing_to_pixel, pixel_to_drawing
 from sitelens.io.drawing import load_drawing
 
 FIXTURES = Path(__file__).resolve().parents[1] / "fixtures" / "dxf"
@@ -45,7 +45,7 @@ def test_dxf_is_rendered_at_the_exact_scale(tmp_path):
     p = tmp_path / "plan.dxf"
     doc.saveas(p)
     d = load_drawing(p, 50.0)  # 4 m × 2 m at 50 px/m
-    assert d.origin_m == pytest.approx((1.0, 2.0))
+    assert d.origin_m == pytest.approx((1.0, 2.0 - 0.02))     # y = 0 lies half a pixel below the bottom row
     assert d.image.shape[:2] == (101, 201)
     img = d.image
     assert tuple(img[5, 150]) == (255, 255, 255)  # white background
@@ -54,7 +54,7 @@ def test_dxf_is_rendered_at_the_exact_scale(tmp_path):
     cols = np.where(m[25])[0]
     assert any(abs(c - 50) <= 1 for c in cols) and cols.min() <= 1 and cols.max() >= 199
     rows = np.where(m[:, 100])[0]
-    assert any(abs(r - (101 - 50)) <= 1 for r in rows) and rows.min() <= 2 and rows.max() >= 99
+    assert any(abs(r - (101 - 51)) <= 1 for r in rows) and rows.min() <= 1 and rows.max() >= 99
     assert img[m].max() < 160 and np.all(img[m][:, 0] == img[m][:, 2])  # black, not red
 
 
@@ -63,8 +63,8 @@ def test_unitless_r12_dxf_warns_and_uses_metres(caplog):
         d = load_drawing(FIXTURES / "POLI-ALL210_12.DXF", 10.0)
     assert any("no units" in m for m in caplog.messages)
     # ezdxf extents of this file: (-6, -11) .. (20.38, 13) drawing units
-    assert d.origin_m == pytest.approx((-6.0, -11.0))
-    assert d.image.shape[:2] == (int(24 * 10) + 1, int(26.38 * 10) + 1)
+    assert d.origin_m == pytest.approx((-6.0, -11.0 - 0.1))
+    assert d.image.shape[:2] == (24 * 10 + 1, 264 + 1)   # 263.8 px wide: its last line within column 264
     assert 0.01 < dark(d.image).mean() < 0.5
 
 
@@ -127,3 +127,28 @@ def test_pdf_page_rendered_at_dpi(tmp_path):
     (tmp_path / "bad.pdf").write_bytes(b"%PDF-1.4 truncated")
     with pytest.raises(FormatError, match="bad.pdf"):
         load_drawing(tmp_path / "bad.pdf", 80.0)
+
+
+def test_dxf_lines_land_where_pixel_to_drawing_puts_them(tmp_path):
+    """A line's ink centroid, through pixel_to_drawing and origin_m, is the line's drawing position
+    to a small fraction of a pixel (it was half a pixel off, 1 cm at 50 px/m, in x and in y)."""
+    doc = ezdxf.new()
+    doc.header["$INSUNITS"] = 6  # metres
+    msp = doc.modelspace()
+    msp.add_lwpolyline([(0, 0), (10, 0), (10, 6), (0, 6)], close=True)
+    msp.add_line((3, 0), (3, 6))
+    msp.add_line((0, 2), (10, 2))
+    p = tmp_path / "t.dxf"
+    doc.saveas(p)
+    d = load_drawing(p, 50.0)
+    ink = 255.0 - d.image[..., 0].astype(float)
+    H = ink.shape[0]
+    cols = np.arange(100, 200)
+    u = float((ink[H // 3, cols] * cols).sum() / ink[H // 3, cols].sum())
+    rows = np.arange(150, 250)
+    v = float((ink[rows, 237] * rows).sum() / ink[rows, 237].sum())
+    x = pixel_to_drawing([[u, 0]], 50.0, H)[0, 0] + d.origin_m[0]
+    y = pixel_to_drawing([[0, v]], 50.0, H)[0, 1] + d.origin_m[1]
+    assert x == pytest.approx(3.0, abs=0.002) and y == pytest.approx(2.0, abs=0.002)
+    # the extents' edges are inside the raster: the bottom line on the last row, the top on the first
+    assert ink[-1, 100:400].mean() > 100 and ink[0, 100:400].mean() > 100

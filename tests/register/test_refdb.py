@@ -125,7 +125,8 @@ def test_footprints_and_references_near() -> None:
     db = ReferenceDB.from_arrays(["a", "b"], [img, img], [np.array(H_LUND), np.array(H_BERLIN)],
                                  FeatureConf(ref_n_features=200))
     fp = db.footprints_drawing_m()
-    np.testing.assert_allclose(fp[0], [[0, 9.6], [12.8, 9.6], [12.8, 0], [0, 0]], atol=1e-9)
+    # the image's outer corners, half a pixel (1 cm here) beyond its corner pixels' centres
+    np.testing.assert_allclose(fp[0], [[-0.01, 9.61], [12.79, 9.61], [12.79, 0.01], [-0.01, 0.01]], atol=1e-9)
     assert db.references_near((5.0, 5.0), 0.5).tolist() == [0]          # inside a
     assert db.references_near((14.0, 5.0), 1.5).tolist() == [0]         # 1.2 m right of a
     assert db.references_near((14.0, 5.0), 1.0).tolist() == []
