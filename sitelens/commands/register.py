@@ -70,8 +70,9 @@ def register_frames(args: argparse.Namespace) -> int:
         for d in results:
             if d["ok"]:
                 c = d["center_drawing_m"]
+                est = d.get("error_estimate_cm")    # None: cannot tell (one marker, say)
                 print(f"{d['frame']}: {d['method']} ok, centre ({c[0]:.2f}, {c[1]:.2f}) m, {d['inliers']} inliers, "
-                      f"est. error {d['error_estimate_cm']:.1f} cm, {d['latency_ms']:.0f} ms")
+                      f"est. error {'n/a' if est is None else f'{est:.1f} cm'}, {d['latency_ms']:.0f} ms")
             else:
                 print(f"{d['frame']}: {d['method']} not registered: {d['reason']}")
     if args.out:   # written whole, then renamed into place: never half-written
@@ -136,23 +137,25 @@ def add_commands(sub: argparse._SubParsersAction, synth_sub: argparse._SubParser
     p = sub.add_parser("register", help="register drone frames onto the site's drawing")
     p.add_argument("site")
     p.add_argument("frames", nargs="+", metavar="FRAME")
-    p.add_argument("--method", default="auto", choices=["gps", "fiducial", "features", "auto"])
+    p.add_argument("--method", default="auto", choices=["gps", "fiducial", "features", "auto"], help="default: auto")
     p.add_argument("--telemetry", help="DJI .SRT or CSV telemetry of the flight")
     p.add_argument("--camera", help='camera intrinsics JSON {"width","height","fx","fy","cx","cy"} (gps method; default SITE/camera.json)')
-    p.add_argument("--fps", type=float, default=30.0, help="frame rate, to match frames to telemetry by time")
+    p.add_argument("--fps", type=float, default=30.0, help="frame rate of the frames (default 30), to match them to telemetry by time "
+                                                               "(frame i at i / fps s); frames taken from a video at 1 a second: --fps 1")
     p.add_argument("--flight", help="flight name in the store")
     p.add_argument("--out", help="write one JSON object per frame (JSON lines) here")
     p.add_argument("--json", action="store_true", help="print one JSON list of the per-frame results")
     p.add_argument("--scheduler", help='register on Dask: "local" (worker processes on this machine) or a '
                                        "scheduler address (tcp://host:8786; workers must see the same files)")
-    p.add_argument("--workers", type=int, default=2, help="worker processes with --scheduler local")
+    p.add_argument("--workers", type=int, default=2, help="worker processes with --scheduler local (default 2)")
     p.set_defaults(func=register_frames)
 
     p = sub.add_parser("eval", help="measure a pipeline against a synthetic scene's ground truth")
     ps = p.add_subparsers(dest="eval_kind", metavar="KIND", required=True)
     q = ps.add_parser("register", help="drawing error of a registration method")
     q.add_argument("scene")
-    q.add_argument("--method", default="features", help="gps|fiducial|features|auto, or several comma-separated")
+    q.add_argument("--method", default="features", help="gps|fiducial|features|auto, or several comma-separated "
+                                                         "(default: features)")
     q.add_argument("--max-frames", type=int)
     q.add_argument("--plot", help="write the error CDF (PNG)")
     q.add_argument("--detail", action="store_true", help="with --json: per-frame detail")

@@ -308,12 +308,13 @@ class StreamSession:
         self.errors = 0
         self.last_index: int | None = None
         self.skipped_by_client = 0      # gaps in the client's frame numbers: frames it never sent
+        self.refused = 0                # frames answered with an error before registration (bad header or JPEG)
 
     def stats(self, ended: str | None = None) -> dict[str, Any]:
         """Counters of this stream (and why it ended, once it has)."""
         return {"flight_id": self.flight_id, "received": self.received, "answered": self.processed,
                 "dropped_total": self.dropped_total, "skipped_by_client": self.skipped_by_client,
-                "errors": self.errors, "queued_out": self.out.qsize(), "ended": ended}
+                "refused": self.refused, "errors": self.errors, "queued_out": self.out.qsize(), "ended": ended}
 
     # messages out
     def send(self, obj: dict[str, Any]) -> None:
@@ -426,7 +427,7 @@ class StreamSession:
             "type": "registration", "site": self.site_name, "flight_id": self.flight_id, "index": frame.index,
             "registration": reg_json, "latency_ms": round(latency_ms, 3), "telemetry": telemetry,
             "stream": {"received": self.received, "answered": self.processed, "dropped_by_server": self.dropped_total,
-                       "skipped_by_client": self.skipped_by_client},
+                       "skipped_by_client": self.skipped_by_client, "refused": self.refused},
             "frame_url": f"/api/sites/{self.site_name}/flights/{self.flight_id}/frames/{frame.index}.jpg"})
         for ev in closed:
             await self.hub.publish(self.site_name, ev)
@@ -447,12 +448,14 @@ class StreamSession:
             frame = parse_message(data, self.settings, received)
         except SitelensError as e:
             self.errors += 1
-            self.send({"type": "error", "frame": _frame_number(data), "reason": str(e)})
+            self.refused += 1
+            number = _frame_number(data)
+            if number is not None and 0 <= number <= MAX_FRAME_COUNTER:
+                self._count_gap(number)    # it was sent: not a frame the client skipped
+            self.send({"type": "error", "frame": number, "reason": str(e)})
             self.give_token()
             return
-        if self.last_index is not None and frame.index > self.last_index + 1:
-            self.skipped_by_client += frame.index - self.last_index - 1
-        self.last_index = frame.index if self.last_index is None else max(self.last_index, frame.index)
+        self._count_gap(frame.index)
         self.waiting.append(frame)
         dropped = []
         while len(self.waiting) > self.settings.max_queued_frames:
@@ -462,6 +465,12 @@ class StreamSession:
             self.send({"type": "dropped", "frames": dropped, "dropped_total": self.dropped_total})
             self.give_token(len(dropped))
         self.wake.set()
+
+    def _count_gap(self, index: int) -> None:
+        """Count the frame numbers the client skipped before ``index`` (gaps, never sent)."""
+        if self.last_index is not None and index > self.last_index + 1:
+            self.skipped_by_client += index - self.last_index - 1
+        self.last_index = index if self.last_index is None else max(self.last_index, index)
 
     async def forward_followups(self) -> None:
         sub = self.hub.subscribe(self.site_name, ("followup",))

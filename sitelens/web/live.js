@@ -205,7 +205,8 @@ function onRegistration(ev) {
   if (ev.stream) {  // frames of this flight the drone side never sent (flow control) or the server dropped
     $("ndropped").textContent = ev.stream.skipped_by_client + ev.stream.dropped_by_server;
     $("ndropped").title = `${ev.stream.skipped_by_client} skipped by the sender (stale, no token) + ` +
-      `${ev.stream.dropped_by_server} dropped by the server; ${ev.stream.received} received`;
+      `${ev.stream.dropped_by_server} dropped by the server; ${ev.stream.received} received` +
+      (ev.stream.refused ? `, ${ev.stream.refused} of them refused (bad header or image)` : "");
   }
   const st = $("status");
   if (reg.ok) {

@@ -61,3 +61,20 @@ def test_frames_spanning_a_sliver_of_the_telemetry_at_the_default_fps_are_warned
     main(["register", str(tmp_path / "s"), *frames, "--telemetry", str(tel), "--method", "gps", "--fps", "0.5"])
     err = caplog.text                                         # 2 s a frame: the last ten run past the log's end
     assert "--telemetry: 9 of 20 frames have no record" in err and "run to 38.0 s, the telemetry to 19.0 s" in err
+
+
+def test_a_registration_without_an_error_estimate_prints_n_a(site_and_frame, capsys, monkeypatch):
+    """A fiducial fit from one marker has no error estimate (None, on purpose): the plain-text
+    line said so with a traceback (format of None), and --out and the store were never written."""
+    import sitelens.register.batch as batch
+
+    site, frame, _ = site_and_frame
+    row = {"frame": str(frame), "method": "fiducial", "ok": True, "status": "ok", "center_drawing_m": [3.0, 2.0],
+           "inliers": 4, "error_estimate_cm": None, "latency_ms": 12.0}
+    monkeypatch.setattr(batch, "register_batch", lambda *a, **k: batch.BatchResult([row], [], 0.1, 1, "in process"))
+    out = site.parent / "r.jsonl"
+    rc = main(["register", str(site), str(frame), "--method", "fiducial", "--out", str(out)])
+    cap = capsys.readouterr()
+    assert rc == 0 and "Traceback" not in cap.err
+    assert "fiducial ok, centre (3.00, 2.00) m, 4 inliers, est. error n/a, 12 ms" in cap.out
+    assert out.read_text().count("\n") == 1

@@ -85,7 +85,7 @@ def test_flight_is_registered_tracked_stored_and_viewers_see_it(client, tokens, 
     assert [e["type"] for e in events] == ["registration"] * len(jpegs)
     assert events[5]["registration"] == results[5]["registration"]
     assert events[-1]["stream"] == {"received": len(jpegs), "answered": len(jpegs), "dropped_by_server": 0,
-                                    "skipped_by_client": 0}
+                                    "skipped_by_client": 0, "refused": 0}
     fid = results[0]["flight_id"]
     # the frame image is served while buffered
     img = client.get(events[-1]["frame_url"], params={"token": tokens["viewer"]})
@@ -115,6 +115,26 @@ def test_frames_the_sender_skipped_are_counted_for_viewers(client, tokens, jpegs
         events = [viewer.receive_json() for _ in range(4)]
     assert [e["stream"]["skipped_by_client"] for e in events] == [0, 2, 2, 6]
     assert events[-1]["stream"]["received"] == 4
+
+
+def test_frames_refused_for_their_header_are_not_counted_as_skipped(client, tokens, jpegs):
+    """Frames 1 and 2 were sent, and refused (an unknown header key, a latitude of 95°): they are
+    counted as refused, not as frames the sender skipped for want of a token."""
+    with client.websocket_connect(f"/api/sites/demo/live?token={tokens['viewer']}") as viewer, \
+            client.websocket_connect(stream_url(tokens)) as ws:
+        assert viewer.receive_json()["type"] == "hello"
+        c = Conn(ws)
+        c.send_bytes(frame_msg(0, jpegs[0]))
+        assert c.next()["type"] == "result"
+        c.send_bytes(frame_msg(1, jpegs[1], colour="red"))
+        assert c.next()["type"] == "error"
+        c.send_bytes(frame_msg(2, jpegs[2], lat=95.0))
+        assert c.next()["type"] == "error"
+        c.send_bytes(frame_msg(3, jpegs[3]))
+        assert c.next()["type"] == "result"
+        events = [viewer.receive_json() for _ in range(2)]
+    assert events[-1]["stream"]["skipped_by_client"] == 0          # was 2
+    assert events[-1]["stream"]["refused"] == 2 and events[-1]["stream"]["received"] == 4
 
 
 def test_annotation_at_frame_pixel_maps_through_its_homography(client, tokens, jpegs, flight):
