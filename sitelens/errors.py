@@ -12,7 +12,7 @@ class SitelensError(Exception):
 
 class Terminated(BaseException):
     """SIGTERM, raised where Python next runs (pycolmap looks for signals between photos and
-    pairs), so that a run's temp folder is removed as on Ctrl-C (``cli.sigterm_raises``)."""
+    pairs), so that a run's temp folder is removed as on Ctrl-C (``outdir.sigterm_raises``)."""
 
 
 class InputError(SitelensError, ValueError):

@@ -22,10 +22,12 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 def add_commands(sub: argparse._SubParsersAction, synth_sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("demo", help="synthesise a scene, register it with every method, write a report")
-    p.add_argument("--out", default="demo-output")
+    p = sub.add_parser("demo", help="the whole job on synthetic sites: register a flight with every method, "
+                                     "live through the server, reconstruct a photo set and add photos to it, progress "
+                                     "against the plan, volumes; write report.html")
+    p.add_argument("--out", default="demo-output", help="folder of the report (default demo-output)")
     p.add_argument("--frames", type=int, default=120, help="frames of the synthetic flight (default 120, 2 to 10000)")
-    p.add_argument("--seed", type=seed, default=0)
+    p.add_argument("--seed", type=seed, default=0, help="random seed of the synthetic sites (default 0)")
     p.add_argument("--no-live", action="store_true", help="skip the live server stage")
-    p.add_argument("--no-extras", action="store_true", help="skip reconstruction and volume stages")
+    p.add_argument("--no-extras", action="store_true", help="skip the reconstruction, progress and volume stages")
     p.set_defaults(func=cmd_demo)

@@ -14,7 +14,7 @@ def cmd_gabriel(args: argparse.Namespace) -> int:
 def add_commands(sub: argparse._SubParsersAction, synth_sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("gabriel", help="serve the site's registration as a Gabriel cognitive engine (localhost)")
     p.add_argument("site")
-    p.add_argument("--port", type=int, default=9099)
+    p.add_argument("--port", type=int, default=9099, help="port (default 9099)")
     p.add_argument("--method", default="auto", choices=["gps", "fiducial", "features", "auto"])
     p.add_argument("--track", action="store_true", help="track frames between keyframes by optical flow")
     p.add_argument("--camera", help="camera intrinsics JSON (gps method)")

@@ -72,10 +72,10 @@ def add_commands(sub: argparse._SubParsersAction, synth_sub: argparse._SubParser
     p.add_argument("--as-of", type=_date, help="the day to report: the schedule is read against it and photos taken "
                                               "after it are left out (default: the photos' latest date)")
     p.add_argument("--classes", help="IFC classes to assess, comma-separated (default: every physical element)")
-    p.add_argument("--tolerance-m", type=float, default=0.2, help="as-built point to plan surface distance (m)")
-    p.add_argument("--overlays", type=int, default=6, help="photos to draw the plan over")
+    p.add_argument("--tolerance-m", type=float, default=0.2, help="as-built point to plan surface distance (m, default 0.2)")
+    p.add_argument("--overlays", type=int, default=6, help="photos to draw the plan over (default 6)")
     p.add_argument("--max-range-m", type=float, default=80.0,
-                   help="farthest a photo counts as seeing a surface (m, plan frame; raise it for drone photos)")
+                   help="farthest a photo counts as seeing a surface (m, plan frame, default 80; raise it for drone photos)")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--refine", dest="refine", action="store_true", default=None,
                    help="correct the plan's placement by ICP (default: unless the model is aligned to control "

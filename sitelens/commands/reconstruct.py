@@ -109,7 +109,7 @@ def add_commands(sub, synth_sub) -> None:
                    help="control points (gcp.json, or OpenDroneMap's gcp_list.txt in any CRS PROJ knows): "
                         "the model is aligned to them instead of to the GPS (which still steadies the "
                         "mapping and tells mis-registered photos)")
-    p.add_argument("--max-features", type=int, default=8192, help="SIFT features per photo at most")
+    p.add_argument("--max-features", type=int, default=8192, help="SIFT features per photo at most (default 8192)")
     p.add_argument("--masks", metavar="DIR",
                    help="masks as COLMAP and OpenSfM read them: DIR/PHOTO.png (e.g. DIR/day1/IMG_1.JPG.png), "
                         "black where no features are to be taken (sky, people, machines); without it, "
@@ -117,7 +117,8 @@ def add_commands(sub, synth_sub) -> None:
     p.add_argument("--max-image-size", type=int, default=3200, metavar="PX",
                    help="photos are read at most this many pixels on their longer side (default 3200, "
                         "COLMAP's); 2000 on 12 MP photos: SIFT about 2.4× faster in under half the memory")
-    p.add_argument("--camera-model", default="SIMPLE_RADIAL", choices=["SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV"])
+    p.add_argument("--camera-model", default="SIMPLE_RADIAL", choices=["SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV"],
+                   help="COLMAP camera model of each device (default SIMPLE_RADIAL)")
     p.add_argument("--gps-threshold-m", type=float, default=None,
                    help="RANSAC inlier distance for GPS alignment (default 15 m; for an RTK drone's photos "
                         "ten times their stated accuracy, at least 0.5 m)")
@@ -129,12 +130,12 @@ def add_commands(sub, synth_sub) -> None:
     a.add_argument("model", metavar="MODEL", help="model folder written by `sitelens reconstruct`")
     a.add_argument("photos", metavar="NEW_PHOTO", nargs="+", help="the new photos (files)")
     a.add_argument("--neighbors", type=int, default=6,
-                   help="registered photos each new one is matched against at most: the nearest half first, "
+                   help="registered photos each new one is matched against at most (default 6): the nearest half first, "
                         "the rest only where all of those overlap (a photo without GPS, or one added to a "
                         "model without a georeference, is matched against all of a model of at most 3× "
                         "this many photos)")
     a.add_argument("--new-neighbors", type=int, default=3,
-                   help="other new photos each new one is matched against (nearest by GPS, and next by name)")
+                   help="other new photos each new one is matched against (default 3; nearest by GPS, and next by name)")
     a.add_argument("--masks", metavar="DIR", help="masks of the new photos: DIR/PHOTO.png (PHOTO its file name); "
                                                   "without it, NAME_mask.EXT beside a photo NAME.EXT")
     a.add_argument("--threads", type=int, default=-1, help="CPU threads (default -1: all cores)")
