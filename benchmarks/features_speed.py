@@ -86,7 +86,12 @@ def scene_db(scene: Path, refs: list, conf: FeatureConf) -> tuple[ReferenceDB, f
 
 
 def run_scene(scene: Path, conf: FeatureConf, *, gps_noise_m: float | None, seed: int,
-              limit: int | None, repeat: int = 1) -> dict[str, Any]:
+              limit: int | None, repeat: int = 1, gps_radius_m: float | None = None) -> dict[str, Any]:
+    """gps_radius_m: the narrowing radius with gps_noise_m (default the pipeline's, RegisterConf().gps_radius_m)."""
+    if gps_radius_m is None:
+        from sitelens.register.pipeline import RegisterConf
+
+        gps_radius_m = RegisterConf().gps_radius_m
     sc, frames, refs = load_scene(scene)
     db, build_s = scene_db(scene, refs, conf)
     rng = np.random.default_rng(seed)
@@ -104,12 +109,14 @@ def run_scene(scene: Path, conf: FeatureConf, *, gps_noise_m: float | None, seed
             c = apply_homography(H_true, np.array([[img.shape[1] / 2, img.shape[0] / 2]]))[0]
             near = tuple(c + rng.normal(0, gps_noise_m, 2))
         c0 = time.process_time()
-        r = localize_features(img, db, name=fr["frame"], conf=conf, near_drawing_m=near)
+        r = localize_features(img, db, name=fr["frame"], conf=conf, near_drawing_m=near,
+                               near_radius_m=gps_radius_m if near is not None else None)
         cpu_ms = (time.process_time() - c0) * 1e3
         timed = r
         for _ in range(repeat - 1):  # best of `repeat` runs: the least disturbed by other work on the machine
             c0 = time.process_time()
-            again = localize_features(img, db, name=fr["frame"], conf=conf, near_drawing_m=near)
+            again = localize_features(img, db, name=fr["frame"], conf=conf, near_drawing_m=near,
+                                      near_radius_m=gps_radius_m if near is not None else None)
             cpu_ms = min(cpu_ms, (time.process_time() - c0) * 1e3)
             if again.latency_ms < timed.latency_ms:
                 timed = again
@@ -142,6 +149,7 @@ def run_scene(scene: Path, conf: FeatureConf, *, gps_noise_m: float | None, seed
     return {
         "scene": str(scene), "frames": n, "references": db.n_references, "db_descriptors": db.n_descriptors,
         "db_build_s": build_s, "statuses": statuses,
+        "gps_noise_m": gps_noise_m, "gps_radius_m": gps_radius_m if gps_noise_m is not None else None,
         "registered_fraction": (statuses.get("ok", 0) / n) if n else 0.0,
         "error_p50_cm": q(e_all, 50), "error_p95_cm": q(e_all, 95), "error_max_cm": q(e_all, 100),
         "frame_p95_error_p95_cm": q(frame_p95, 95),
@@ -161,6 +169,9 @@ def print_summary(label: str, res: dict[str, Any]) -> None:
     print(f"{label}: {res['scene']}  {res['frames']} frames, {res['references']} refs "
           f"({res['db_descriptors']} descriptors, built in {res['db_build_s']:.1f} s)", file=sys.stderr)
     print(f"  registered {100 * res['registered_fraction']:.1f}%  statuses {res['statuses']}", file=sys.stderr)
+    if res.get("gps_noise_m") is not None:
+        print(f"  GPS narrowing: true centre + {res['gps_noise_m']:g} m noise, radius {res['gps_radius_m']:g} m",
+              file=sys.stderr)
     print(f"  error (main plane eval points) p50 {f(res['error_p50_cm'], '.2f')} cm  p95 {f(res['error_p95_cm'], '.2f')} cm"
           f"  max {f(res['error_max_cm'], '.2f')} cm", file=sys.stderr)
     rep = f" (best of {res['timing_repeat']} per frame)" if res.get("timing_repeat", 1) > 1 else ""
@@ -179,7 +190,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", action="store_true", help="print one JSON document on stdout")
     ap.add_argument("--sweep", action="store_true", help="compare several settings (see SWEEP)")
     ap.add_argument("--gps-noise-m", type=float, default=None,
-                    help="narrow candidates with the true frame centre plus this Gaussian noise (m)")
+                    help="narrow candidates with the true frame centre plus this Gaussian noise (m), within "
+                         "--gps-radius-m (default the pipeline's RegisterConf().gps_radius_m)")
     ap.add_argument("--threads", type=int, default=None, help="cv2.setNumThreads before running")
     ap.add_argument("--limit", type=int, default=None, help="only the first N frames of each scene")
     ap.add_argument("--per-frame", action="store_true", help="keep per-frame rows in the JSON")
@@ -204,12 +216,15 @@ def main(argv: list[str] | None = None) -> int:
           "(other work on the machine slows wall-clock latencies)", file=sys.stderr)
     for scene in args.scenes:
         if not (scene / "scene.json").is_file():
-            print(f"{scene}: no scene.json, skipped (make one with 'sitelens synth facade')", file=sys.stderr)
+            why = "no scene.json (make one with 'sitelens synth facade')"
+            print(f"{scene}: skipped ({why})", file=sys.stderr)
+            out["runs"].append({"scene": str(scene), "skipped": why})
             continue
         for label, o in configs:
             conf = FeatureConf(**o)
             res = run_scene(scene, conf, gps_noise_m=args.gps_noise_m, seed=0, limit=args.limit,
-                            repeat=max(1, args.repeat))
+                            repeat=max(1, args.repeat),
+                            gps_radius_m=o.get("gps_radius_m"))   # --gps-radius-m, else the pipeline's
             res["timing_repeat"] = max(1, args.repeat)
             res["label"], res["conf"] = label, dataclasses.asdict(conf)
             print_summary(label, res)

@@ -162,9 +162,11 @@ def evaluate_rendered(n: int, modes: list[str], overrides: dict[str, Any], seed:
         H = cv2.getPerspectiveTransform(np.float32([[0, 2.6], [3.8, 2.6], [3.8, 0], [0, 0]]), f.astype(np.float32)).astype(float)
         frames.append(render(mm, H, rng) + (H,))
     out: dict[str, Any] = {"rendered_frames": n, "width": 1280, "height": 720, "markers_per_frame": len(mm.ids), "modes": {}}
+    # markers wholly inside the frame (all four exact corners), summed over the frames
+    shown = sum(int(np.all((q >= 0) & (q <= [1279, 719]))) for _, truth, _ in frames for q in truth.values())
     for mode in modes:
         conf = FiducialConf(**(overrides | {"refinement": mode}))
-        err_px, err_cm, lat, cpu, t_det, t_ref, t_h, found = [], [], [], [], [], [], [], 0
+        err_px, err_cm, lat, cpu, t_det, t_ref, t_h, found, localized = [], [], [], [], [], [], [], 0, 0
         for img, truth, H_f_d in frames:
             det = detect_markers(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY), mm.dictionary, conf)
             found += len(det)
@@ -176,10 +178,12 @@ def evaluate_rendered(n: int, modes: list[str], overrides: dict[str, Any], seed:
             lat.append(reg.latency_ms)
             t_det.append(reg.timings_ms["detect"]), t_ref.append(reg.timings_ms["refine"]), t_h.append(reg.timings_ms["homography"])
             if reg.ok:
+                localized += 1
                 grid = np.array([[u, v] for u in np.linspace(0, 1279, 9) for v in np.linspace(0, 719, 5)])
                 true_m = apply_homography(np.linalg.inv(H_f_d), grid)
                 err_cm.extend(100 * np.linalg.norm(apply_homography(reg.H_drawing_from_frame, grid) - true_m, axis=1))
-        out["modes"][mode] = {"markers_found": found, "corner_error_px": _q(err_px), "frame_grid_error_cm": _q(err_cm),
+        out["modes"][mode] = {"markers_found": found, "markers_shown": shown, "frames_localized": localized,
+                              "corner_error_px": _q(err_px), "frame_grid_error_cm": _q(err_cm),
                               "latency_ms": {"median": round(float(np.median(lat)), 2), "p90": round(float(np.percentile(lat, 90)), 2)},
                               "cpu_ms": {"median": round(float(np.median(cpu)), 2), "p90": round(float(np.percentile(cpu, 90)), 2)},
                               "timings_ms_median": {"detect": round(float(np.median(t_det)), 2),
@@ -241,12 +245,14 @@ def print_table(res: dict[str, Any]) -> None:
             cm = r["test_corner_error_cm"]
             acc = (f"test corners cm p50 {cm['p50']} p90 {cm['p90']} p95 {cm['p95']} max {cm['max']} "
                    f"<1cm {r['fraction_below_1cm']} (≥2 ref markers: max "
-                   f"{r['test_corner_error_cm_2plus_reference_markers']['max']}) | ")
+                   f"{r['test_corner_error_cm_2plus_reference_markers']['max']}; "
+                   f"{r['frames_without_reference_markers']}/{res['frames']} frames without reference markers) | ")
             ms = (f"{r['ms_per_frame_median']} ms/frame, localize {r['localize_fiducial_latency_ms']['median']} ms "
                   f"(cpu {r['localize_fiducial_cpu_ms']['median']} ms)")
         else:
             cm = r["frame_grid_error_cm"]
-            acc = f"frame grid cm p95 {cm['p95']} max {cm['max']} | "
+            acc = (f"{r['frames_localized']}/{res['rendered_frames']} frames localized, markers found "
+                   f"{r['markers_found']}/{r['markers_shown']}; frame grid cm p95 {cm['p95']} max {cm['max']} | ")
             ms = f"localize {r['latency_ms']['median']} ms (p90 {r['latency_ms']['p90']}, cpu {r['cpu_ms']['median']} ms)"
         print(f"{mode:9s} {acc}corner px p50 {px['p50']} p95 {px['p95']} max {px['max']} | {ms} "
               f"[detect {t['detect']}, refine {t['refine']}, homography {t['homography']}]")

@@ -5,16 +5,20 @@ Runs, each against ``sitelens serve`` started as a subprocess on 127.0.0.1:
 1. one stream, keyframes by the site's registration (``--method``, default ``auto``: fiducial
    markers where seen, else features) + KLT tracking between them (the server's default);
 2. ``--streams`` (4) concurrent streams of the same flight, per-stream p50/p95 latency and drops;
-3. one stream with the features method on every frame (``--every-frame``, the paper's way).
+3. one stream with the same ``--method`` on every frame (``--every-frame``, no tracking), so
+   that the ratio of registered frames/s isolates what tracking buys (``--method features``:
+   the paper's way on every frame).
 
 Drawing error is measured against the scene's ``truth.json`` eval points on the facade's main
 plane (each registered frame's ``H_drawing_from_frame`` applied to the points' pixels, compared
 with their true drawing metres). Prints a table, or one JSON document with ``--json``.
 
-    .venv/bin/python benchmarks/live.py [--scene DIR] [--frames 150] [--fps 30] [--json]
+    .venv/bin/python benchmarks/live.py [--scene DIR] [--frames 120] [--fps 30] [--json]
 
 Targets (issue 3): one stream ≥ 15 registered frames/s, p95 latency ≤ 150 ms, p95 drawing
-error ≤ 10 cm; four streams served fairly with bounded latency.
+error ≤ 10 cm. The issue's "four streams served fairly with bounded latency" states no bound,
+so it is not checked: the concurrent run's worst per-stream p95 server latency and its
+slowest/fastest registered-frames/s ratio are reported (``concurrent_fairness``) to judge it by.
 """
 from __future__ import annotations
 
@@ -136,7 +140,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--keyframe-interval", type=int, default=10)
     ap.add_argument("--method", default="auto", choices=("auto", "features", "fiducial"),
                     help="keyframe method of the tracking runs (default auto: fiducial where markers are seen)")
-    ap.add_argument("--skip-every", action="store_true", help="skip the features-on-every-frame run")
+    ap.add_argument("--skip-every", action="store_true", help="skip the --method-on-every-frame run")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
 
@@ -158,29 +162,37 @@ def main(argv: list[str] | None = None) -> int:
     warm = frames[:8]
     report: dict = {"scene": str(scene), "frames": len(frames), "fps_offered": fps, "cpu_count": os.cpu_count(),
                     "keyframe_interval": args.keyframe_interval, "keyframe_method": args.method,
-                    "every_frame_method": "features",
+                    "every_frame_method": args.method,
                     "size": "{width}x{height}".format(**json.loads((scene / "camera.json").read_text()))}
 
     proc, url = start_server(site_dir, ["--keyframe-interval", str(args.keyframe_interval), "--method", args.method])
     try:
         log("warm-up ...")
         run_streams(url, token, warm, fps, 1, truth)
-        log("one stream, features on keyframes + KLT tracking ...")
+        log(f"one stream, {args.method} on keyframes + KLT tracking ...")
         report["track"] = run_streams(url, token, frames, fps, 1, truth)[0]
         log(f"{args.streams} concurrent streams ...")
         report["concurrent"] = run_streams(url, token, frames, fps, args.streams, truth)
     finally:
         stop_server(proc)
     if not args.skip_every:
-        proc, url = start_server(site_dir, ["--every-frame", "--method", "features"])
+        proc, url = start_server(site_dir, ["--every-frame", "--method", args.method])
         try:
-            log("one stream, features on every frame ...")
+            log(f"one stream, {args.method} on every frame ...")
             run_streams(url, token, warm, fps, 1, truth)
             report["every_frame"] = run_streams(url, token, frames, fps, 1, truth)[0]
         finally:
             stop_server(proc)
         e = report["every_frame"]["registered_per_s"]
         report["ratio_registered_per_s"] = round(report["track"]["registered_per_s"] / e, 2) if e else None
+    conc = report["concurrent"]
+    lat95 = [c["server_latency_ms_p95"] for c in conc if c["server_latency_ms_p95"] is not None]
+    rate = [c["registered_per_s"] for c in conc]
+    report["concurrent_fairness"] = {      # reported, not a target: the issue states no bound
+        "streams": len(conc),
+        "server_latency_ms_p95_max": max(lat95) if lat95 else None,
+        "registered_per_s_min_over_max": round(min(rate) / max(rate), 3) if rate and max(rate) > 0 else None,
+    }
     t = report["track"]
     report["targets"] = {
         "registered_per_s>=15": t["registered_per_s"] >= 15,
@@ -192,18 +204,29 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     rows = [("one stream (track)", t)] + [(f"concurrent #{i}", c) for i, c in enumerate(report["concurrent"])]
     if "every_frame" in report:
-        rows.append(("one stream (features every frame)", report["every_frame"]))
+        rows.append((f"one stream ({args.method} every frame)", report["every_frame"]))
     print(f"live benchmark: {report['frames']} frames {report['size']} offered at {fps:g} fps, "
           f"{report['cpu_count']} CPUs, keyframes by {args.method} every {args.keyframe_interval} frames")
     print(f"{'run':36s} {'reg/s':>6s} {'reg%':>6s} {'lat p50':>8s} {'lat p95':>8s} {'rtt p95':>8s} "
           f"{'err p50':>8s} {'err p95':>8s} {'drop c+s':>9s} methods")
+
+    def num(v, digits: int) -> str:     # a figure, or n/a when there is none (never 0)
+        return f"{'n/a':>8s}" if v is None else f"{v:8.{digits}f}"
+
     for name, r in rows:
         print(f"{name:36s} {r['registered_per_s']:6.1f} {100 * r['registered_fraction']:5.1f}% "
-              f"{r['server_latency_ms_p50'] or 0:8.1f} {r['server_latency_ms_p95'] or 0:8.1f} "
-              f"{r['rtt_latency_ms_p95'] or 0:8.1f} {r['error_cm_p50'] or 0:8.2f} {r['error_cm_p95'] or 0:8.2f} "
+              f"{num(r['server_latency_ms_p50'], 1)} {num(r['server_latency_ms_p95'], 1)} "
+              f"{num(r['rtt_latency_ms_p95'], 1)} {num(r['error_cm_p50'], 2)} {num(r['error_cm_p95'], 2)} "
               f"{r['dropped_client']:5d}+{r['dropped_server']:<3d} {r['methods']}")
     if "ratio_registered_per_s" in report:
-        print(f"tracking vs features on every frame: {report['ratio_registered_per_s']}x the registered frames/s")
+        ratio = report["ratio_registered_per_s"]
+        print(f"tracking vs {args.method} on every frame: "
+              f"{'n/a' if ratio is None else f'{ratio}x'} the registered frames/s")
+    f = report["concurrent_fairness"]
+    worst = "n/a" if f["server_latency_ms_p95_max"] is None else f"{f['server_latency_ms_p95_max']:.1f} ms"
+    spread = "n/a" if f["registered_per_s_min_over_max"] is None else f"{f['registered_per_s_min_over_max']}"
+    print(f"{f['streams']} concurrent streams (reported, no bound checked): worst p95 server latency {worst}, "
+          f"slowest/fastest registered frames/s {spread}")
     print("targets: " + ", ".join(f"{k} {'PASS' if v else 'FAIL'}" for k, v in report["targets"].items()))
     return 0
 

@@ -94,9 +94,20 @@ def bench_duplex() -> dict:
     n: dict[str, int] = {}
     for e in plan.elements:
         n[e.ifc_class] = n.get(e.ifc_class, 0) + 1
-    return {"elements": len(plan.elements), "by_class": n, "skipped": plan.skipped, "read_seconds": round(s, 2),
+    return {"elements": len(plan.elements), "by_class": n, "ifc_classes_left_out": plan.skipped,
+            "read_seconds": round(s, 2),
             "triangles": int(sum(len(e.faces) for e in plan.elements)),
             "site_lat_lon": [plan.site.lat_deg, plan.site.lon_deg] if plan.site else None}
+
+
+def duplex_line(d: dict) -> str:
+    """The text line of bench_duplex's result."""
+    if "skipped" in d:
+        return f"Duplex IFC: skipped ({d['skipped']})"
+    left = d.get("ifc_classes_left_out") or {}
+    return (f"Duplex IFC: {d['elements']} elements, {d['triangles']} triangles read in {d['read_seconds']:.1f} s"
+            + (f"; left out {sum(left.values())} elements of " + ", ".join(f"{k} {v}" for k, v in sorted(left.items()))
+               if left else ""))
 
 
 def main() -> int:
@@ -116,9 +127,7 @@ def main() -> int:
     if args.json:
         print(json.dumps(out, indent=1))
         return 0
-    d = out["duplex"]
-    if "elements" in d:
-        print(f"Duplex IFC: {d['elements']} elements, {d['triangles']} triangles read in {d['read_seconds']:.1f} s")
+    print(duplex_line(out["duplex"]))
     for s in out["synthetic"]:
         for k in ("gps", "gcp"):
             r = s[k]

@@ -85,7 +85,9 @@ def sitelens_summary(rep: dict) -> dict:
             "matcher": rep["matcher"], "other_models_sizes": rep["other_models_sizes"],
             "unregistered": rep["unregistered"], "seconds_per_stage": rep["seconds_per_stage"],
             "seconds_per_image_per_stage": rep["seconds_per_image_per_stage"],
-            "seconds_total": rep["seconds_total"], "peak_memory_mb": rep["peak_memory_mb"]}
+            "seconds_total": rep["seconds_total"],
+            # report.json's peak_memory_mb is this process's high-water mark (MiB) so far, not the run's own
+            "process_peak_memory_mib_so_far": rep["peak_memory_mb"]}
 
 
 def bench_lund(work: Path, with_default: bool) -> dict:
@@ -94,6 +96,9 @@ def bench_lund(work: Path, with_default: bool) -> dict:
         out["pycolmap_defaults"] = pycolmap_defaults(LUND, work)
     res = reconstruct(LUND, work / "lund-model", SfmOptions())
     out["sitelens"] = sitelens_summary(res.report)
+    out["sitelens"]["process_peak_memory_note"] = (
+        "high-water mark of this benchmark process at the end of the run, "
+        + ("including the pycolmap-defaults run before it" if with_default else "the first run in it"))
     out["target_images_registered"] = 28
     return out
 
@@ -492,6 +497,9 @@ def main() -> int:
     if args.json:
         print(json.dumps(out, indent=1, default=str))
         return 0
+    for key, section in (("lund", "lund"), ("add_photos", "add"), ("drone", "drone"), ("berlin", "berlin")):
+        if isinstance(out.get(key), dict) and "skipped" in out[key]:
+            print(f"{section}: skipped ({out[key]['skipped']})")
     if "lund" in out and "sitelens" in out["lund"]:
         d, s = out["lund"].get("pycolmap_defaults"), out["lund"]["sitelens"]
         print("Lund, 29 iPhone photos (1024x768)")
@@ -502,6 +510,8 @@ def main() -> int:
               f"{s['mean_reprojection_error_px']:.2f} px, GPS residual median {s['gps_residual_median_m']:.1f} m "
               f"(GPS sigma {s['gps_sigma_m']} m, {s['gps_sigma_source']}), {s['seconds_total']:.0f} s")
         print("  seconds per image per stage: " + ", ".join(f"{k} {v:.2f}" for k, v in s["seconds_per_image_per_stage"].items()))
+        print(f"  process peak memory so far {s['process_peak_memory_mib_so_far']:.0f} MiB "
+              f"({s['process_peak_memory_note']})")
     if "add_photos" in out and "added" in out["add_photos"]:
         a = out["add_photos"]
         print(f"add-photos: {a['added']}/{a['new_images']} added in {a['add_seconds']:.1f} s; full rebuild "
@@ -577,7 +587,7 @@ def main() -> int:
                   f"{100 * r['sitelens_share_over_1pct']:.0f}%; known-sigma maximum likelihood "
                   f"{r['ml_known_sigma_mean_pct']:.2f}% / {r['ml_known_sigma_p90_pct']:.2f}% / "
                   f"{100 * r['ml_known_sigma_share_over_1pct']:.0f}%")
-    print(f"peak memory {out['peak_memory_mb']:.0f} MiB")
+    print(f"peak memory of the whole benchmark process {out['peak_memory_mb']:.0f} MiB")
     return 0
 
 

@@ -9,8 +9,10 @@ Targets (issue 2):
   fiducial: >= 95% of errors < 1 cm, max < 3 cm, <= 50 ms per frame
   features: >= 95% of frames registered, p95 error < 10 cm, <= 250 ms per frame median
   gps:      reported as the baseline (paper: 1.5 m)
+The fiducial figures pool the registered frames among those whose truth shows enough
+reference markers (or that registered); that subset is printed beside them (X/Y frames).
 The paper's method (SIFT at full resolution on every frame against every reference) is
-timed on the same frames for comparison.
+compared with the features method on the same first min(--frames, 30) frames.
 
     python benchmarks/register.py [--json] [--frames 120] [--quick]
 """
@@ -83,6 +85,17 @@ def targets(res: dict) -> dict:
     return out
 
 
+PAPER_FRAMES = 30   # the paper's method is slow: compared on the first (at most) this many frames
+
+
+def fiducial_subset(r) -> dict:
+    """Which frames the fiducial figures pool: the registered ones among the frames whose truth
+    shows enough reference markers (evaluate_scene's fiducial protocol: those, or registered)."""
+    return {"registered": r.registered, "frames_showing_reference_markers": r.frames,
+            "scene_frames": len(r.frames_detail),
+            "registered_fraction": round(r.registered / r.frames, 4) if r.frames else None}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[1])
     ap.add_argument("--json", action="store_true")
@@ -95,13 +108,19 @@ def main() -> int:
     from sitelens.register.evaluate import evaluate_scene, plot_cdf
 
     scenes = {"synthetic-default": scene("default", args.frames)}
-    if not args.quick:
+    skipped: dict[str, str] = {}
+    if args.quick:
+        skipped["real-photographs"] = "--quick"
+    else:
         tex = real_texture_dir()
         if tex is None:
-            print(f"{DATA}: real data absent; skipping the real-photograph scene", file=sys.stderr)
+            skipped["real-photographs"] = f"real data absent: {DATA / 'opensfm_berlin'} and {DATA / 'opensfm_lund'} needed"
         else:
             scenes["real-photographs"] = scene("realtex", args.frames, texture=tex)
     report: dict = {"machine": {"cpus": os.cpu_count()}, "scenes": {}}
+    for sname, why in skipped.items():
+        report["scenes"][sname] = {"skipped": why}
+        print(f"{sname}: skipped ({why})", file=sys.stderr if args.json else sys.stdout)
     for sname, sdir in scenes.items():
         res, evals = {}, []
         for m in ("gps", "fiducial", "features"):
@@ -112,11 +131,28 @@ def main() -> int:
             res[m]["wall_s"] = round(time.perf_counter() - t0, 1)
             if not args.json:
                 print(f"[{sname}] " + format_eval(r))
-        if not args.quick:
-            r = evaluate_scene(sdir, "features", conf=paper_conf(), max_frames=min(args.frames, 30))
+            if m == "fiducial":
+                sub = res[m]["subset"] = fiducial_subset(r)
+                if not args.json:
+                    frac = "n/a" if sub["registered_fraction"] is None else f"{100 * sub['registered_fraction']:.1f}%"
+                    print(f"[{sname}] fiducial figures pool {sub['registered']}/{sub['frames_showing_reference_markers']} "
+                          f"frames whose truth shows reference markers ({frac} registered; "
+                          f"{sub['scene_frames']} frames in the scene)")
+        if args.quick:
+            res["paper_features"] = {"skipped": "--quick"}
+        else:
+            n = min(len(evals[-1].frames_detail), PAPER_FRAMES)
+            if n < len(evals[-1].frames_detail):      # the features method on the paper's frames
+                same = evaluate_scene(sdir, "features", max_frames=n)
+            else:
+                same = evals[-1]
+            r = evaluate_scene(sdir, "features", conf=paper_conf(), max_frames=n)
             res["paper_features"] = r.to_json()
+            res["paper_features"]["compared_frames"] = n
+            res["features_on_paper_frames"] = same.to_json()
             if not args.json:
-                print(f"[{sname}] paper's method (full-res SIFT vs every reference, 30 frames):\n" + format_eval(r))
+                print(f"[{sname}] paper's method (full-res SIFT vs every reference, first {n} frames):\n" + format_eval(r))
+                print(f"[{sname}] features method on the same {n} frames:\n" + format_eval(same))
         Path(args.plot_dir).mkdir(parents=True, exist_ok=True)
         plot_cdf(evals, Path(args.plot_dir) / f"cdf-{sname}.png", title=f"{sname}: drawing error CDF")
         res["targets"] = targets(res)

@@ -9,7 +9,8 @@ measured in a fresh process per setting (so peak memory is that run's own): pose
 grid size, and with ``--fuse`` (EKF poses from the drifting raw sensors) at the first grid.
 Figures: mean absolute volume error (%), whether every pile was found and separated (each
 pile matched by exactly one object whose centroid lies inside its footprint, no extra
-objects), seconds per stage, peak resident memory (MB). Real point clouds from
+objects; the mean over the piles matched, ``piles_scored`` of them), frames used (of those
+asked for; empty, out of range), seconds per stage, peak resident memory (MiB). Real point clouds from
 ``../shared/data`` (``SITELENS_DATA``) are measured by the same stages when present.
 
 Targets (issue 5): poses given ≤ 2 % mean abs error with every pile found; ``--fuse`` ≤ 3 %;
@@ -22,6 +23,7 @@ import json
 import math
 import multiprocessing as mp
 import os
+import queue
 import resource
 import sys
 import time
@@ -46,7 +48,7 @@ def _child(kind: str, path: str, kw: dict, q) -> None:
         wall = time.perf_counter() - t0
         doc = r.to_json()
         doc["wall_s"] = wall
-        doc["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+        doc["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024   # Linux: KiB
         q.put(doc)
     except Exception as e:  # reported as a failed row, never hidden
         q.put({"error": f"{type(e).__name__}: {e}"})
@@ -57,7 +59,25 @@ def run_isolated(kind: str, path: Path, **kw) -> dict:
     q = ctx.Queue()
     p = ctx.Process(target=_child, args=(kind, str(path), kw, q))
     p.start()
-    doc = q.get()
+    return wait_result(p, q)
+
+
+def wait_result(p, q, poll_s: float = 1.0) -> dict:
+    """The child's one result from ``q``; ``{"error": "exit N"}`` when it died without one (a crash,
+    killed for memory) instead of waiting for ever."""
+    while True:
+        try:
+            doc = q.get(timeout=poll_s)
+            break
+        except queue.Empty:
+            if p.is_alive():
+                continue
+            try:        # it may have put its result just before it exited
+                doc = q.get(timeout=poll_s)
+                break
+            except queue.Empty:
+                p.join()
+                return {"error": f"exit {p.exitcode}"}
     p.join()
     return doc
 
@@ -83,6 +103,7 @@ def score(doc: dict, truth: dict) -> dict:
     errs = [abs(r["error_pct"]) for r in rows if "error_pct" in r]
     hull = [abs(r["hull_error_pct"]) for r in rows if "hull_error_pct" in r]
     return {"piles": rows, "all_found_and_separated": found and extra == 0, "extra_objects": extra,
+            "piles_scored": f"{len(errs)}/{len(rows)}",      # the mean and max are over these
             "mean_abs_error_pct": round(sum(errs) / len(errs), 3) if errs else None,
             "max_abs_error_pct": round(max(errs), 3) if errs else None,
             "mean_abs_hull_error_pct": round(sum(hull) / len(hull), 2) if hull else None}
@@ -123,12 +144,14 @@ def main(argv: list[str] | None = None) -> int:
         for name, grid, fuse in settings:
             print(f"seed {seed}: {name} grid {grid} …", file=sys.stderr)
             doc = run_isolated("scan", scan, grid_m=grid, fuse=fuse)
-            row = {"seed": seed, "setting": name, "grid_m": grid, "frames": args.frames, "size": args.size}
+            row = {"seed": seed, "setting": name, "grid_m": grid, "frames": args.frames, "size": args.size}   # frames asked for
             if "error" in doc:
                 row["error"] = doc["error"]
             else:
                 row.update(score(doc, truth), seconds=doc["seconds"], wall_s=round(doc["wall_s"], 2),
-                           peak_rss_mb=round(doc["peak_rss_mb"], 1), icp_accepted=doc.get("icp_accepted"))
+                           peak_rss_mib=round(doc["peak_rss_mib"], 1), icp_accepted=doc.get("icp_accepted"),
+                           frames_used=doc.get("frames"), frames_empty=doc.get("frames_empty"),
+                           frames_out_of_range=doc.get("frames_out_of_range"))
                 if fuse:
                     row["ekf"] = doc.get("ekf")
             runs.append(row)
@@ -148,7 +171,7 @@ def main(argv: list[str] | None = None) -> int:
             clouds.append({"cloud": name, "grid_m": grid, "points": doc.get("points"), "crs": doc.get("crs"),
                            "unit_to_m": doc.get("unit_to_m"), "objects": len(objs),
                            "largest": objs[:5], "ground_plane": doc["ground_plane"],
-                           "seconds": doc["seconds"], "peak_rss_mb": round(doc["peak_rss_mb"], 1)})
+                           "seconds": doc["seconds"], "peak_rss_mib": round(doc["peak_rss_mib"], 1)})
     report = {"benchmark": "volume", "runs": runs, "clouds": clouds,
               "targets": {"mean_abs_error_pct_poses": 2.0, "mean_abs_error_pct_fuse": 3.0,
                           "seconds_300_frames_848x480_grid_0.10": 20.0}}
@@ -161,18 +184,22 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"seed {r['seed']} {r['setting']} grid {r['grid_m']}: ERROR {r['error']}")
                 continue
             s = r["seconds"]
-            print(f"seed {r['seed']} {r['setting']:5s} grid {r['grid_m']:.2f} m: mean |err| {r['mean_abs_error_pct']}% "
-                  f"(max {r['max_abs_error_pct']}%, hull {r['mean_abs_hull_error_pct']}%), all found+separated "
+            pc = lambda v: "n/a" if v is None else f"{v}%"  # noqa: E731
+            print(f"seed {r['seed']} {r['setting']:5s} grid {r['grid_m']:.2f} m: mean |err| {pc(r['mean_abs_error_pct'])} "
+                  f"over {r['piles_scored']} piles scored (max {pc(r['max_abs_error_pct'])}, hull "
+                  f"{pc(r['mean_abs_hull_error_pct'])}), all found+separated "
                   f"{r['all_found_and_separated']} (extra {r['extra_objects']}), total {s.get('total_s')} s, "
-                  f"peak {r['peak_rss_mb']} MB")
+                  f"peak {r['peak_rss_mib']} MiB")
+            print(f"    frames: {r['frames_used']} used of {r['frames']} asked for ({r['frames_empty']} empty, "
+                  f"{r['frames_out_of_range']} out of range)")
             print("    stages: " + ", ".join(f"{k} {v}" for k, v in s.items()))
             print("    piles: " + ", ".join(f"{p['kind']} {p.get('error_pct')}%" for p in r["piles"]))
         for c in clouds:
             if "skipped" in c or "error" in c:
-                print(f"cloud {c['cloud']}: {c.get('skipped') or c.get('error')}")
+                print(f"cloud {c['cloud']}: " + (f"skipped ({c['skipped']})" if "skipped" in c else f"ERROR {c['error']}"))
                 continue
             print(f"cloud {c['cloud']}: {c['points']} points, unit→m {c['unit_to_m']}, {c['objects']} objects, "
-                  f"total {c['seconds'].get('total_s')} s, peak {c['peak_rss_mb']} MB; largest "
+                  f"total {c['seconds'].get('total_s')} s, peak {c['peak_rss_mib']} MiB; largest "
                   + ", ".join(f"{o['volume_m3']:.1f} m³" for o in c["largest"]))
     return 0
 

@@ -151,6 +151,7 @@ def register_batch(site_dir: str | os.PathLike[str], frames: list[str], *, metho
                 for i, d, err in register_chunk(site_dir, method, camera, c):
                     done[i] = (d, err)
                 bar.update(len(c))
+            seconds = time.perf_counter() - t0
             n_workers = 1
         else:
             from dask.distributed import as_completed
@@ -167,11 +168,11 @@ def register_batch(site_dir: str | os.PathLike[str], frames: list[str], *, metho
                     for i, d, err in part:
                         done[i] = (d, err)
                     bar.update(len(part))
+                seconds = time.perf_counter() - t0      # before the client and cluster shut down
             finally:
                 client.close()
                 if cluster is not None:
                     cluster.close()
-        seconds = time.perf_counter() - t0
     finally:
         bar.close()
     results = [done[i][0] for i in range(len(jobs))]
