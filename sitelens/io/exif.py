@@ -10,6 +10,9 @@ from __future__ import annotations
 import json
 import logging
 import re
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from datetime import datetime, timedelta, timezone
 from fractions import Fraction
@@ -145,14 +148,28 @@ def _dms(values, ref: str | None) -> float:
     return -deg if r in ("S", "W") else deg
 
 
+#: the date-time layouts of EXIF DateTime* tags: the standard's colons, and the dashes and slashes
+#: some apps and editors write ("2026-05-04 09:00:00", "2026/05/04 09:00:00")
+EXIF_DATETIME_FORMATS = ("%Y:%m:%d %H:%M:%S", "%Y-%m-%d %H:%M:%S", "%Y/%m/%d %H:%M:%S")
+
+
+def _exif_datetime(text: str) -> datetime | None:
+    """An EXIF DateTime* value (local time, no zone) in any of ``EXIF_DATETIME_FORMATS``; None
+    when it is in none (blank, "0000:00:00 00:00:00", garbage)."""
+    for fmt in EXIF_DATETIME_FORMATS:
+        try:
+            return datetime.strptime(text.strip().strip("\x00").strip(), fmt)
+        except ValueError:
+            continue
+    return None
+
+
 def _capture_time(tags: dict) -> str | None:
     for name in ("EXIF DateTimeOriginal", "EXIF DateTimeDigitized", "Image DateTime"):
         v = _tag(tags, name)
-        if v:
-            try:
-                return datetime.strptime(str(v).strip(), "%Y:%m:%d %H:%M:%S").isoformat()
-            except ValueError:
-                continue
+        t = _exif_datetime(str(v)) if v else None
+        if t is not None:
+            return t.isoformat()
     desc = _tag(tags, "Image ImageDescription")  # Mapillary app: JSON with MAPCaptureTime
     if desc and str(desc).lstrip().startswith("{"):
         try:
@@ -186,9 +203,28 @@ F35_ROUNDING_MM = 0.6
 #: the smallest side (px) and the longest aspect a photo for SfM may have (COLMAP's resize
 #: crashes on a 20000×10 strip; a thumbnail holds too few features)
 MIN_PHOTO_SIDE_PX, MAX_PHOTO_ASPECT = 64, 20.0
+#: the longest side (px) a photo may have: sfm.MAX_IMAGE_SIZE, the largest --max-image-size.
+#: Pillow's decompression-bomb guard (2 × 89 MP by default) would refuse a 200 MP photo; the
+#: guard is opened to this side squared while a photo's header is read (``_photo_size_limit``)
+MAX_PHOTO_SIDE_PX = 65_536
+_PIL_LIMIT_LOCK = threading.Lock()
 
 
-def _plausible_focal(f_px: float, longest: int) -> bool:
+@contextmanager
+def _photo_size_limit() -> Iterator[None]:
+    """Pillow's ``Image.MAX_IMAGE_PIXELS`` raised to ``MAX_PHOTO_SIDE_PX``² for the block (Pillow
+    checks it as it opens a file, before any pixel is decoded), and put back after it."""
+    with _PIL_LIMIT_LOCK:
+        before = Image.MAX_IMAGE_PIXELS
+        if before is not None:
+            Image.MAX_IMAGE_PIXELS = max(before, MAX_PHOTO_SIDE_PX * MAX_PHOTO_SIDE_PX)
+        try:
+            yield
+        finally:
+            Image.MAX_IMAGE_PIXELS = before
+
+
+def plausible_focal(f_px: float, longest: int) -> bool:
     """Whether a focal (px) on a photo whose longer side is ``longest`` px is a lens's
     (``PLAUSIBLE_FOCAL_35MM`` as 35 mm equivalent), not a broken tag."""
     return PLAUSIBLE_FOCAL_35MM[0] <= 36.0 * f_px / longest <= PLAUSIBLE_FOCAL_35MM[1]
@@ -218,8 +254,8 @@ def focal_prior_px(width: int, height: int, make: str | None, model: str | None,
     f35 = focal_35mm / 36.0 * longest if focal_35mm and focal_35mm > 0 else None
     if table is None and f35 is None:
         return None, "none"
-    table = table if table is not None and _plausible_focal(table, longest) else None
-    if f35 is not None and _plausible_focal(f35, longest):
+    table = table if table is not None and plausible_focal(table, longest) else None
+    if f35 is not None and plausible_focal(f35, longest):
         if table is not None and abs(36.0 * table / longest - focal_35mm) <= F35_ROUNDING_MM:
             return table, "exif_sensor_table"
         return f35, "exif_35mm"
@@ -359,7 +395,7 @@ def xmp_focal_px(xmp: dict[str, str], width: int, height: int, path: Path) -> fl
             return None
         scale = 1.0 if abs(sx - 1) < 0.05 else (sx + sy) / 2
     f *= scale
-    if not _plausible_focal(f, max(width, height)):
+    if not plausible_focal(f, max(width, height)):
         logger.warning("%s: XMP CalibratedFocalLength %s px is implausible; not used", path, xmp["CalibratedFocalLength"])
         return None
     return f
@@ -373,8 +409,13 @@ def read_photo_meta(path: Path) -> PhotoMeta:
     try:
         if path.stat().st_size == 0:
             raise FormatError(f"{path}: an empty file (0 bytes), not a photo")
-        with Image.open(path) as im:
+        with _photo_size_limit():
+            im = Image.open(path)
+        with im:
             width, height = im.size
+            if max(width, height) > MAX_PHOTO_SIDE_PX:
+                raise FormatError(f"{path}: {width}x{height} px is too large a picture to read "
+                                  f"(longest side at most {MAX_PHOTO_SIDE_PX} px)")
             if im.format in ("JPEG", "MPO"):
                 data = path.read_bytes()
             if not data or not check_jpeg_data(path, data):
@@ -448,8 +489,20 @@ def read_photo_meta(path: Path) -> PhotoMeta:
     return PhotoMeta(path=path, width=width, height=height, make=make, model=model,
                      focal_mm=focal_mm, focal_35mm=focal_35, focal_px=focal_px, focal_source=source,
                      lat_deg=lat, lon_deg=lon, alt_m=alt, capture_time=_capture_time(tags),
-                     has_exif=bool(tags), gps_accuracy_m=acc, orientation=_orientation(tags, path),
+                     has_exif=_has_camera_exif(tags), gps_accuracy_m=acc, orientation=_orientation(tags, path),
                      gps_accuracy_v_m=acc_v, gps_rtk=rtk)
+
+
+#: exifread key prefixes (IFD names) of what a camera writes: the EXIF and GPS IFDs; of IFD0
+#: (the TIFF's own structure for a .tif: ImageWidth, StripOffsets, …) only ``CAMERA_IFD0_TAGS``
+CAMERA_TAG_PREFIXES = ("EXIF ", "GPS ")
+CAMERA_IFD0_TAGS = frozenset({"Image Make", "Image Model"})
+
+
+def _has_camera_exif(tags: dict) -> bool:
+    """Whether exifread's tags hold camera metadata (an EXIF or GPS tag, Make or Model), not
+    only the structural tags every TIFF carries."""
+    return any(k.startswith(CAMERA_TAG_PREFIXES) or k in CAMERA_IFD0_TAGS for k in tags)
 
 
 def _orientation(tags: dict, path: Path) -> int:

@@ -31,7 +31,7 @@ import pycolmap
 from tqdm import tqdm
 
 from sitelens.errors import FormatError, InputError
-from sitelens.io.exif import PhotoMeta
+from sitelens.io.exif import PhotoMeta, plausible_focal
 from sitelens.jsonio import read_json
 from sitelens.outdir import check_free_space, check_inputs_outside, check_out_dir, is_os_litter, replace_dir, work_dir, writes_folder
 from sitelens.reconstruct import export, sfm
@@ -86,6 +86,12 @@ def peak_memory_mb() -> float:
 
 GPS_THRESHOLD_M = 15.0     # GPS alignment's RANSAC inlier distance for consumer GPS (m)
 RTK_MIN_THRESHOLD_M = 0.5  # ... and the least for an RTK drone's fixes (m): the model's own error stays below it
+#: mis-registration limits (``misregistration_limits_m``): this many times the GPS fit's inlier
+#: distance, at least this many times the photo's own fix σ; without a GPS fit (control
+#: points) a fixed distance (m)
+MISREG_THRESHOLD_FACTOR, MISREG_SIGMAS, MISREG_GCP_M = 2.0, 6.0, 50.0
+#: a photo registered again this close (m) to where it was first is where its vision puts it
+REREG_AGREE_M = 3.0
 MIN_MODEL_POINTS = 10      # fewer 3-D points than this: a degenerate start, not a model
 #: verified matches with a registered photo that make an unregistered one "strongly linked": the
 #: mapping is tried again from a looser initial pair while such a photo stays out
@@ -217,14 +223,16 @@ def _free_guessed_focals(work: Path, db: Path, image_dir: Path, outcome: sfm.Map
     photos are left unregistered, the mapper continued from it (``options``) to take them in.
     A guess in the initial pair was never corrected, and cost neighbours their registration
     (a PNG without EXIF among 8 phone photos: 768 px held against 622 px, 7/8 registered; freed:
-    650 px, 8/8). Intrinsics the adjustment makes implausible (COLMAP's bogus-parameter test)
-    leave the model as it was. The outcome for all ``names``; the adjusted model alone when the
-    mapper registers fewer from it."""
+    650 px, 8/8). Intrinsics the adjustment makes implausible (COLMAP's bogus-parameter test, or
+    a focal no lens has: ``exif.plausible_focal``, a 35 mm equivalent under 6 mm, as one photo's
+    tracks gave a PNG among five Lund photos: 147 → 165 px on 1024 px, the lens ~900, and the
+    model folded to fit it) leave the model as it was. The outcome for all ``names``; the
+    adjusted model alone when the mapper registers fewer from it."""
     rec = outcome.reconstruction
     cams = {rec.images[i].camera_id for i in rec.reg_image_ids() if rec.images[i].name in guessed}
     if not cams:
         return outcome
-    before = {c: float(rec.cameras[c].focal_length) for c in cams}
+    before = {c: float(rec.cameras[c].mean_focal_length()) for c in cams}
     kept = pycolmap.Reconstruction(rec)
     cfg = pycolmap.BundleAdjustmentConfig()
     for i in rec.reg_image_ids():
@@ -234,15 +242,15 @@ def _free_guessed_focals(work: Path, db: Path, image_dir: Path, outcome: sfm.Map
             cfg.set_constant_cam_intrinsics(c)
     cfg.fix_gauge(pycolmap.BundleAdjustmentGauge.THREE_POINTS)
     pycolmap.create_default_bundle_adjuster(sfm.ba_options(refine_focal=True), cfg, rec).solve()
-    m = options.mapper
-    bogus = [c for c in cams if rec.cameras[c].has_bogus_params(m.min_focal_length_ratio, m.max_focal_length_ratio,
-                                                                 m.max_extra_param)]
+    bogus = [c for c in cams if _implausible_intrinsics(rec.cameras[c], options)]
     if bogus:        # too few observations to tell the focal: the guess stands, as COLMAP would keep it
-        logger.warning("freeing the guessed focal of camera %s gave implausible intrinsics; the guess is kept",
-                       ", ".join(map(str, bogus)))
+        logger.warning("freeing the guessed focal of camera %s gave implausible intrinsics (%s); the guess is kept",
+                       ", ".join(map(str, bogus)),
+                       "; ".join(f"{rec.cameras[c].model.name} " + ", ".join(f"{v:.3g}" for v in rec.cameras[c].params)
+                                 for c in bogus))
         return dataclasses.replace(outcome, reconstruction=kept)
     logger.info("guessed focals freed: %s", ", ".join(f"camera {c} {before[c]:.0f} → "
-                                                    f"{rec.cameras[c].focal_length:.0f} px" for c in sorted(cams)))
+                                                    f"{rec.cameras[c].mean_focal_length():.0f} px" for c in sorted(cams)))
     reg = {rec.images[i].name for i in rec.reg_image_ids()}
     if reg >= set(names):
         return dataclasses.replace(outcome, reconstruction=rec)
@@ -266,32 +274,67 @@ def _free_guessed_focals(work: Path, db: Path, image_dir: Path, outcome: sfm.Map
     return got
 
 
+def _implausible_intrinsics(cam: pycolmap.Camera, options: pycolmap.IncrementalPipelineOptions) -> bool:
+    """COLMAP's bogus-parameter test (focal ratio, distortion) of the mapper's options, or a focal
+    (px) no lens has on a photo of that size (``exif.plausible_focal``: 35 mm equivalent 6–2000 mm)."""
+    m = options.mapper
+    return (cam.has_bogus_params(m.min_focal_length_ratio, m.max_focal_length_ratio, m.max_extra_param)
+            or not plausible_focal(float(cam.mean_focal_length()), max(int(cam.width), int(cam.height))))
+
+
+def misregistration_limits_m(geo: GeoRegistration, sigma_h_m: dict[str, float]) -> dict[str, float]:
+    """How far (m) each photo's aligned camera may lie from its GPS fix before it is taken for a
+    mis-registration (``_recheck_gps``): ``MISREG_THRESHOLD_FACTOR`` × the GPS fit's inlier
+    distance (``geo.threshold_m``: 15 m for consumer GPS → 30 m; an RTK set's 0.5 m → 1 m),
+    and never below ``MISREG_SIGMAS`` × the photo's own fix σ (``sigma_h_m``, name → m: a phone
+    stating 10 m is trusted to 60 m; a consumer fix of an RTK set keeps its 30 m).
+    ``MISREG_GCP_M`` where the fit has no GPS threshold (control points)."""
+    base = MISREG_THRESHOLD_FACTOR * geo.threshold_m if geo.threshold_m is not None else MISREG_GCP_M
+    return {n: max(base, MISREG_SIGMAS * sigma_h_m.get(n, sfm.GPS_SIGMA_H_M)) for n in geo.fixes_enu}
+
+
 def _recheck_gps(work: Path, db: Path, image_dir: Path, rec: pycolmap.Reconstruction, geo: GeoRegistration,
-                 options: sfm.SfmOptions, max_error_m: float = 50.0
+                 options: sfm.SfmOptions, sigma_h_m: dict[str, float] | None = None
                  ) -> tuple[pycolmap.Reconstruction, GeoRegistration, list[tuple[str, str]]]:
-    """Photos whose aligned camera is > max_error_m from their GPS fix are mis-registrations,
-    measured in 3-D where the fix's height agrees with the others' (median, within max_error_m:
-    a nadir photo misplaced along its view is caught), else horizontally (a GPS height is often
-    wrong alone: 0 from a phone without a vertical fix, a sign lost; that photo stays, an outlier
-    of the GPS fit):
-    take them out, let the mapper try them once more with every other camera fixed, and drop
-    them (with that reason) if they land far from their fix again. Model frame is unchanged.
-    With control points (method "gcp") the photos' GPS is checked the same way, in the control
-    points' frame; their residuals (``per_item_residual_m``) stay the control points'."""
+    """Photos whose aligned camera lies farther from their GPS fix than their limit
+    (``misregistration_limits_m``; ``sigma_h_m``: name → the fix's horizontal σ, m) are
+    mis-registrations, measured in 3-D where the fix's height agrees with the others' (median,
+    within the fit's limit: a nadir photo misplaced along its view is caught), else horizontally
+    (a GPS height is often wrong alone: 0 from a phone without a vertical fix, a sign lost; that
+    photo stays, an outlier of the GPS fit):
+    take them out, let the mapper try them once more with every other camera fixed. Then, per
+    photo:
+
+    - registered within its limit of the fix: kept (the first registration was the mistake);
+    - registered again where it was the first time (within ``REREG_AGREE_M``, or half its limit
+      if less: the vision agrees with itself) AND its fix lies farther than its limit from every
+      other registered camera (off the site the others show: a stale or wrong GPS tag, as a fix
+      left 1.1 km away by a phone that had not updated it): kept, its GPS fix an outlier of the
+      fit (not used in it), with a warning and a note in georegistration;
+    - otherwise (placed elsewhere the second time, or a fix among the other cameras that the
+      vision puts the photo far from: a flipped camera 43 m off on a repeated facade): removed,
+      with that reason.
+
+    Model frame is unchanged. With control points (method "gcp") the photos' GPS is checked the
+    same way, in the control points' frame; their residuals (``per_item_residual_m``) stay the
+    control points'."""
     if geo.alignment is None or not geo.fixes_enu:
         return rec, geo, []
+    limit = misregistration_limits_m(geo, sigma_h_m or {})
+    base = min(limit.values())
     by_name = {rec.images[i].name: rec.images[i] for i in rec.reg_image_ids()}
-    flat = _doubtful_heights(geo, max_error_m)
+    flat = _doubtful_heights(geo, base)
     dist = _gps_residuals(rec, geo, [n for n in geo.fixes_enu if n in by_name], horizontal=flat)
-    bad = sorted(n for n, r in dist.items() if r > max_error_m)
+    bad = sorted(n for n, r in dist.items() if r > limit[n])
     if not bad:
         return rec, geo, []
     if geo.method == "gcp" and len(bad) > len(dist) / 2:
         # most photos "far off" is the GPS disagreeing with the survey, not mis-registrations
         logger.warning("%d of %d photos lie more than %.0f m (horizontally) from their GPS fix after alignment "
-                       "to the control points: the GPS is not checked against them", len(bad), len(dist), max_error_m)
+                       "to the control points: the GPS is not checked against them", len(bad), len(dist), base)
         return rec, geo, []
     first = {n: dist[n] for n in bad}
+    first_at = {n: _aligned_centre(geo, by_name[n]) for n in bad}
     logger.warning("%d photos registered far from their GPS fix (%s): trying them again", len(bad),
                    ", ".join(f"{n} {first[n]:.0f} m" for n in bad))
     for n in bad:
@@ -310,7 +353,7 @@ def _recheck_gps(work: Path, db: Path, image_dir: Path, rec: pycolmap.Reconstruc
     shutil.rmtree(src, ignore_errors=True)
     shutil.rmtree(work / "recheck-out", ignore_errors=True)
     res = dict(geo.per_item_residual_m)
-    removed = []
+    removed, wrong_fix = [], []
     by_name = {rec.images[i].name: rec.images[i] for i in rec.reg_image_ids()}
     again = _gps_residuals(rec, geo, [n for n in bad if n in by_name], horizontal=flat)
     for n in bad:
@@ -318,18 +361,52 @@ def _recheck_gps(work: Path, db: Path, image_dir: Path, rec: pycolmap.Reconstruc
             removed.append((n, f"registered {first[n]:.0f} m from its GPS fix (mis-registration), "
                                "and could not be registered again"))
             res.pop(n, None)
-        elif again[n] > max_error_m:
-            rec.deregister_frame(by_name[n].frame_id)
-            removed.append((n, f"registered {first[n]:.0f} m and then {again[n]:.0f} m from its GPS fix "
-                               "(mis-registration): removed"))
-            res.pop(n, None)
-        else:
+            continue
+        if again[n] <= limit[n]:
             res[n] = _gps_residuals(rec, geo, [n])[n]
             logger.info("%s registered again, %.1f m from its GPS fix", n, again[n])
+            continue
+        moved = float(np.linalg.norm(_aligned_centre(geo, by_name[n]) - first_at[n]))
+        dims = 2 if n in flat else 3
+        others = np.array([_aligned_centre(geo, im) for m, im in by_name.items() if m != n]).reshape(-1, 3)
+        gap = float(np.linalg.norm(others[:, :dims] - geo.fixes_enu[n][:dims], axis=1).min()) if len(others) else 0.0
+        if gps_fix_taken_for_wrong(moved, gap, limit[n]):
+            res[n] = _gps_residuals(rec, geo, [n])[n]
+            wrong_fix.append(n)
+            logger.warning("%s: registered twice at the same spot (%.1f m apart), %.0f m from its GPS fix, which "
+                           "lies %.0f m or more from every other camera: its GPS fix is taken for wrong (an outlier, not used "
+                           "in the GPS fit) and the photo kept", n, moved, again[n], gap)
+            continue
+        rec.deregister_frame(by_name[n].frame_id)
+        removed.append((n, f"registered {first[n]:.0f} m and then {again[n]:.0f} m from its GPS fix "
+                           "(mis-registration): removed"))
+        res.pop(n, None)
     if geo.method != "gps":            # per_item_residual_m holds the control points' residuals
         return rec, geo, removed
-    geo = dataclasses.replace(geo, per_item_residual_m=res, outliers=tuple(o for o in geo.outliers if o in res))
+    outliers = tuple(o for o in geo.outliers if o in res)
+    outliers += tuple(n for n in wrong_fix if n not in outliers)
+    alignment = geo.alignment
+    if wrong_fix:
+        alignment = dataclasses.replace(alignment, notes=tuple(alignment.notes) + (
+            f"GPS fix taken for wrong (photo registered twice at the same spot, the fix away from every other "
+            f"camera; an outlier): {', '.join(f'{n} {res[n]:.0f} m' for n in wrong_fix)}",))
+    geo = dataclasses.replace(geo, per_item_residual_m=res, outliers=outliers, alignment=alignment)
     return rec, geo, removed
+
+
+def gps_fix_taken_for_wrong(moved_m: float, fix_gap_m: float, limit_m: float) -> bool:
+    """Whether a photo registered twice far (> ``limit_m``) from its GPS fix keeps its place and
+    loses its fix (``_recheck_gps``): its second registration within ``REREG_AGREE_M`` (or half
+    the limit if less) of the first (``moved_m``), and its fix farther than the limit from
+    every other registered camera (``fix_gap_m``: off the site). A photo the vision places
+    alike twice but whose fix lies among the other cameras is a mis-registration all the same
+    (repeated structure fools the mapper the same way each time)."""
+    return moved_m <= min(REREG_AGREE_M, limit_m / 2) and fix_gap_m > limit_m
+
+
+def _aligned_centre(geo: GeoRegistration, image: pycolmap.Image) -> np.ndarray:
+    """An image's camera centre in the GPS fit's ENU frame (m), (3,)."""
+    return geo.alignment.apply(image.projection_center()[None])[0]
 
 
 def _doubtful_heights(geo: GeoRegistration, tol_m: float) -> set[str]:
@@ -553,6 +630,9 @@ def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm
         # ODM); without it a photo can register tens of metres off and the control points,
         # aligned afterwards, would not tell
         gps_prior = options.use_gps_prior if options.use_gps_prior is not None else sfm.gps_prior_usable(scan)
+        # focals held: the guesses are priors until export (else COLMAP estimates one from the
+        # first photo it registers of such a camera, and holds that: ``sfm.hold_guessed_focals``)
+        sfm.hold_guessed_focals(db, guessed, not refine)
         outcome, attempts, best_reg = _map_with_retries(work, db, image_dir, names, guessed, options, refine, gps_prior)
         stages.done()
         rec = outcome.reconstruction
@@ -573,6 +653,7 @@ def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm
             # many (this mapping's seconds count to this stage)
             logger.warning("%d of %d photos came out upside down: mapping again with the focal lengths refined",
                            *geo.upside_down)
+            sfm.hold_guessed_focals(db, guessed, False)      # every focal refined, as COLMAP does
             again, tries, reg = _map_with_retries(work, db, image_dir, names, guessed, options, True, gps_prior)
             attempts += [dict(a, refine_focal=True) for a in tries]
             r2 = again.reconstruction
@@ -580,18 +661,21 @@ def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm
                 geo2 = _georegister(r2, scan, gcp, gps_threshold_m)
                 if geo2.upside_down is None:
                     outcome, rec, geo, refine, best_reg = again, r2, geo2, True, reg
+            sfm.hold_guessed_focals(db, guessed, not refine)
         if geo.upside_down is not None:
             logger.warning("%s", folded_note(geo.upside_down))
         stages.done()
 
         stages.start("verify")
-        rec, geo, removed = _recheck_gps(work, db, image_dir, rec, geo, options)
+        rec, geo, removed = _recheck_gps(work, db, image_dir, rec, geo, options,
+                                         {n: sfm.gps_sigmas_m(m)[0] for n, m in zip(scan.names, scan.photos) if m.has_gps})
         if removed and (rec.num_reg_images() < 2 or rec.num_points3D() < MIN_MODEL_POINTS):
             raise InputError(f"{photos_dir}: no usable model is left after taking out {len(removed)} photos "
                              f"registered far from their GPS fix ({removed[0][0]}: {removed[0][1]})")
         stages.done()
 
         stages.start("export")
+        sfm.hold_guessed_focals(db, guessed, False)          # the database as extraction wrote it
         unregistered = [{"image": n, "reason": r} for n, r in outcome.unregistered]
         unregistered += [{"image": n, "reason": r} for n, r in removed]
         unregistered += [{"image": n, "reason": r} for n, r in scan.rejected]

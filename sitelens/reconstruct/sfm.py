@@ -113,9 +113,12 @@ class PhotoScan:
 
 def model_image_name(rel: str, taken: set[str] | frozenset[str] = frozenset()) -> str:
     """The name a photo gets in the model (COLMAP's image name, images/NAME): its path relative
-    to the photo folder with whitespace made "_" (COLMAP's pair lists are split at spaces), and
-    "-2", "-3"… before the suffix when that name is taken."""
+    to the photo folder with whitespace made "_" (COLMAP's pair lists are split at spaces), "_"
+    before a name starting with "#" (a pair list's comment: ``match_pairs``), and "-2", "-3"…
+    before the suffix when that name is taken."""
     name = "_".join(rel.split()) if any(c.isspace() for c in rel) else rel
+    if name.startswith("#"):
+        name = "_" + name
     stem, dot, ext = name.rpartition(".")
     k, out = 2, name
     while out in taken:
@@ -321,8 +324,8 @@ def scan_photos(root: Path, *, min_photos: int = 2, mask_dir: Path | None = None
         photos.append(m)
         names.append(rel)
     files = list(names)
-    # names without whitespace keep theirs; the others take the next free space-free name
-    plain = {n for n in files if not any(c.isspace() for c in n)}
+    # names without whitespace (nor a leading "#") keep theirs; the others take the next free such name
+    plain = {n for n in files if not any(c.isspace() for c in n) and not n.startswith("#")}
     taken = set(plain)
     for k, n in enumerate(files):
         if n not in plain:
@@ -510,6 +513,29 @@ def set_priors(db_path: Path, scan: PhotoScan, names: list[str], prior_origin: E
     return origin
 
 
+def hold_guessed_focals(db_path: Path, names: set[str] | list[str], hold: bool) -> None:
+    """Mark the database cameras of ``names`` (photos without an EXIF focal: 1.2 × the longer
+    side, a guess) as having a focal prior (``hold``) or not. COLMAP estimates the focal of a
+    camera without a prior from its first photo's 2-D–3-D matches as it registers it, and then
+    holds it where focals are not refined: one photo's estimate can be far off (a PNG without
+    EXIF among five Lund photos: 147 px where the lens gives ~900). While focals are held the
+    guess is taken as the prior (and freed after mapping, ``pipeline._free_guessed_focals``);
+    set back to no prior afterwards, as extraction wrote it (extend reads the flag as "had an
+    EXIF focal"). Matching is unaffected: it is done by then."""
+    if not names:
+        return
+    db = pycolmap.Database.open(str(db_path))
+    try:
+        wanted = set(names)
+        for cam_id in sorted({i.camera_id for i in db.read_all_images() if i.name in wanted}):
+            cam = db.read_camera(cam_id)
+            if cam.has_prior_focal_length != hold:
+                cam.has_prior_focal_length = hold
+                db.update_camera(cam)
+    finally:
+        db.close()
+
+
 def database_bytes(n_photos: int, n_pairs: int, max_features: int) -> float:
     """About how large COLMAP's database grows (bytes): keypoints (6 floats) and descriptors
     (128 bytes) of every feature, and matches plus verified matches of every pair (≈ 1000
@@ -578,7 +604,18 @@ def match_pairs(db_path: Path, pairs, pair_file: Path,
                 matching_options: pycolmap.FeatureMatchingOptions | None = None,
                 verification_options: pycolmap.TwoViewGeometryOptions | None = None) -> None:
     """SIFT matching + geometric verification (pycolmap) of the named image pairs (model image
-    names) into the database, through a pair list written to pair_file and removed after."""
+    names) into the database, through a pair list written to pair_file and removed after.
+
+    COLMAP's reader skips a line starting with "#" (a comment): a name starting with "#" is
+    written second (``model_image_name`` gives none such; a model of older sitelens may hold
+    them); a pair of two such names cannot be written, and is left out with a warning."""
+    pairs = [(b, a) if a.startswith("#") else (a, b) for a, b in pairs]
+    lost = [(a, b) for a, b in pairs if a.startswith("#")]
+    if lost:
+        logger.warning("%d pairs of photos whose names both start with '#' cannot be matched (COLMAP's pair "
+                       "list takes such a line for a comment): %s", len(lost),
+                       ", ".join(f"{a} {b}" for a, b in lost[:3]) + (" …" if len(lost) > 3 else ""))
+        pairs = [(a, b) for a, b in pairs if not a.startswith("#")]
     if not pairs:
         return
     pair_file.write_text("".join(f"{a} {b}\n" for a, b in pairs))
@@ -723,12 +760,18 @@ def explain_unregistered(db_path: Path, rec: pycolmap.Reconstruction | None, nam
         if nkp.get(img.image_id, 0) < 50:
             out.append((n, f"too few SIFT features ({nkp.get(img.image_id, 0)}): blank, blurred or tiny image"))
             continue
-        if n in other_of:
-            out.append((n, f"registered only in a separate model of {other_of[n]} photos with no verified link "
-                           "to the main model"))
-            continue
         links = sorted(best.get(img.image_id, []), reverse=True)
         links_reg = [(k, b) for k, b in links if id_to_name.get(b) in reg]
+        if n in other_of:
+            if links_reg:      # linked, but the mapper could not join the two models through it
+                k, b = links_reg[0]
+                out.append((n, f"registered only in a separate model of {other_of[n]} photos (best link to the "
+                               f"main model: {k} verified matches with {id_to_name.get(b)}; too few of them triangulated "
+                               "there to register it)"))
+            else:
+                out.append((n, f"registered only in a separate model of {other_of[n]} photos with no verified "
+                               "link to the main model"))
+            continue
         if not links:
             out.append((n, "no verified matches with any other photo (another place, or too little overlap)"))
         elif not reg:

@@ -257,14 +257,18 @@ def test_a_few_bytes_before_the_end_marker_and_a_bad_icc_marker_keep_the_photo(t
 
 
 def test_a_picture_too_large_to_read_is_a_format_error(tmp_path):
-    """Pillow refuses pictures over ~179 MP with DecompressionBombError, which is no OSError:
-    it escaped as a traceback."""
-    data = bytearray((FIX / "12.jpg").read_bytes())
-    sof = data.index(b"\xff\xc0")
-    data[sof + 5:sof + 9] = (14000).to_bytes(2, "big") * 2        # height, width: 196 MP
-    (tmp_path / "huge.jpg").write_bytes(bytes(data))
-    with pytest.raises(FormatError, match=r"huge\.jpg: too large a picture to read"):
-        read_photo_meta(tmp_path / "huge.jpg")
+    """A picture longer than sfm.MAX_IMAGE_SIZE on a side is refused in one line, from its header
+    alone (Pillow's DecompressionBombError, no OSError, escaped as a traceback once). A JPEG
+    cannot be that large (16-bit sides): a PNG header saying 70000 × 70000 px."""
+    import struct
+    import zlib
+
+    ihdr = struct.pack(">IIBBBBB", 70000, 70000, 8, 0, 0, 0, 0)
+    chunk = lambda kind, body: struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body))
+    (tmp_path / "huge.png").write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(b"\0" * 8))
+                                        + chunk(b"IEND", b""))
+    with pytest.raises(FormatError, match=r"huge\.png: 70000x70000 px is too large a picture to read"):
+        read_photo_meta(tmp_path / "huge.png")
 
 
 def test_exif_orientation_is_read_and_a_bad_one_is_taken_as_stored(tmp_path, caplog):
