@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import filecmp
 import logging
+import math
 import os
 import shutil
 import stat
@@ -52,7 +53,115 @@ def open_model(model_dir: Path) -> tuple[dict, dict]:
     report, georef = read_json(model_dir / "report.json", "model report"), read_json(model_dir / "georef.json", "georeference")
     if not isinstance(report, dict) or not isinstance(georef, dict):
         raise FormatError(f"{model_dir}: report.json and georef.json must each hold a JSON object")
+    _check_georef(model_dir, georef)
+    _check_report(model_dir, report, georef)
     return report, georef
+
+
+CAMERA_MODELS = ("SIMPLE_RADIAL", "RADIAL", "SIMPLE_PINHOLE", "OPENCV")   # those ``sfm.extract`` writes
+_EXTRACTION_RANGES = {"max_num_features": (64, sfm.MAX_FEATURES), "max_image_size": (200, sfm.MAX_IMAGE_SIZE),
+                      "first_octave": (-1, 8)}
+
+
+def _bad(path: Path, field: str, want: str, got) -> FormatError:
+    shown = repr(got)
+    return FormatError(f"{path}: {field} must be {want}, got {shown if len(shown) <= 60 else shown[:57] + '...'}")
+
+
+def _is_number(v) -> bool:
+    """A finite JSON number (not a boolean, nor an integer too large for a float)."""
+    if not isinstance(v, (int, float)) or isinstance(v, bool):
+        return False
+    try:
+        return math.isfinite(v)
+    except OverflowError:
+        return False
+
+
+def _check_origin(path: Path, field: str, o) -> None:
+    """An ENU origin as georef.json and report.json hold it: lat_deg, lon_deg, alt_m, all numbers."""
+    if not isinstance(o, dict) or set(o) != {"lat_deg", "lon_deg", "alt_m"}:
+        raise _bad(path, field, "an object of lat_deg, lon_deg and alt_m", o)
+    for k, lim in (("lat_deg", 90.0), ("lon_deg", 180.0), ("alt_m", None)):
+        if not _is_number(o[k]) or (lim is not None and abs(o[k]) > lim):
+            raise _bad(path, f"{field}.{k}", "a number" + (f" within ±{lim:.0f}" if lim else ""), o[k])
+
+
+def _check_georef(model_dir: Path, georef: dict) -> None:
+    """FormatError naming georef.json and the field add-photos could not use: caught before any
+    work, so that no part of the model (a PLY without its LAS) is written from it."""
+    path = model_dir / "georef.json"
+    method = georef.get("method")
+    if method not in ("gps", "gcp", "none"):
+        raise _bad(path, "method", '"gps", "gcp" or "none"', method)
+    if method != "none" or georef.get("origin") is not None:
+        _check_origin(path, "origin", georef.get("origin"))
+    if method == "none" and (model_dir / "points.las").exists():
+        raise FormatError(f"{path}: method is \"none\" but the model has a points.las (georeferenced): "
+                          "georef.json does not belong to this model")
+    t = georef.get("gps_threshold_m")
+    if t is not None and not (_is_number(t) and t >= 0):
+        raise _bad(path, "gps_threshold_m", "a number ≥ 0 or null", t)
+    notes = georef.get("notes")
+    if notes is not None and not (isinstance(notes, list) and all(isinstance(x, str) for x in notes)):
+        raise _bad(path, "notes", "a list of strings", notes)
+
+
+def _check_report(model_dir: Path, report: dict, georef: dict) -> None:
+    """FormatError naming report.json and the field add-photos reads that is not as it writes it."""
+    path = model_dir / "report.json"
+    ex = report.get("extraction")
+    if ex is not None and not isinstance(ex, dict):
+        raise _bad(path, "extraction", "an object", ex)
+    for k, (lo, hi) in _EXTRACTION_RANGES.items():
+        v = (ex or {}).get(k)
+        if v is not None and not (isinstance(v, int) and not isinstance(v, bool) and lo <= v <= hi):
+            raise _bad(path, f"extraction.{k}", f"an integer from {lo} to {hi}", v)
+    cm = report.get("camera_model")
+    if cm is not None and cm not in CAMERA_MODELS:
+        raise _bad(path, "camera_model", "one of " + ", ".join(CAMERA_MODELS), cm)
+    total = report.get("images_total")
+    if total is not None and not (isinstance(total, int) and not isinstance(total, bool) and total >= 0):
+        raise _bad(path, "images_total", "an integer ≥ 0", total)
+    unreg = report.get("unregistered")
+    if unreg is not None:
+        if not isinstance(unreg, list):
+            raise _bad(path, "unregistered", "a list", unreg)
+        for i, u in enumerate(unreg):
+            if not isinstance(u, dict) or not isinstance(u.get("image"), str):
+                raise _bad(path, f"unregistered[{i}]", 'an object with an "image" name', u)
+    for k in ("masked_photos", "photos_without_exif", "photos_without_gps", "relinked_photos"):
+        v = report.get(k)
+        if v is not None and not (isinstance(v, list) and all(isinstance(x, str) for x in v)):
+            raise _bad(path, k, "a list of image names", v)
+    sha = report.get("photo_sha1")
+    if isinstance(sha, dict) and not all(isinstance(d, str) for d in sha.values()):
+        raise _bad(path, "photo_sha1", "an object of image name → sha1 string", next(
+            d for d in sha.values() if not isinstance(d, str)))
+    if report.get("additions") is not None and not isinstance(report["additions"], list):
+        raise _bad(path, "additions", "a list", report["additions"])
+    if report.get("pose_prior_origin") is not None:
+        _check_origin(path, "pose_prior_origin", report["pose_prior_origin"])
+    rtk = report.get("gps_rtk")
+    if rtk is not None and not (isinstance(rtk, dict) and isinstance(rtk.get("solutions") or {}, dict)
+                                and isinstance(rtk.get("suspect_fixes") or [], list)):
+        raise _bad(path, "gps_rtk", "an object of solutions and suspect_fixes", rtk)
+    crs = report.get("las_crs")
+    if crs is not None and not isinstance(crs, dict):
+        raise _bad(path, "las_crs", "an object", crs)
+    for k in ("srs", "z"):
+        v = (crs or {}).get(k)
+        if v is not None and not isinstance(v, str):
+            raise _bad(path, f"las_crs.{k}", "a string", v)
+    srs = (crs or {}).get("srs")
+    if srs and georef.get("method") in ("gps", "gcp"):
+        from pyproj import CRS
+        from pyproj.exceptions import CRSError
+
+        try:
+            CRS.from_user_input(srs)
+        except CRSError:
+            raise _bad(path, "las_crs.srs", "a coordinate reference system pyproj knows", srs) from None
 
 
 def _read_sparse(model_dir: Path, sparse: Path) -> pycolmap.Reconstruction:
@@ -203,7 +312,8 @@ def _camera_for(meta: PhotoMeta, db: pycolmap.Database, keys: dict[int, tuple | 
 
 def extraction_options(report: dict, *, seed: int, num_threads: int = -1) -> sfm.SfmOptions:
     """SIFT settings for new photos: the model's own (report.json "extraction"), so that new and
-    old keypoints are alike; sitelens' defaults for models written before it was recorded.
+    old keypoints are alike; sitelens' defaults for models written before it was recorded. A new
+    device's camera gets the model's camera model (report.json "camera_model", ``--camera-model``).
 
     (Extracting new photos without SIFT's 2×-upsampled first octave was tried to make adding
     cheaper: 3.5× faster extraction, but only 2 of Lund's 10 photos were added, against 10.
@@ -214,9 +324,44 @@ def extraction_options(report: dict, *, seed: int, num_threads: int = -1) -> sfm
     """
     ex = report.get("extraction") or {}
     d = sfm.SfmOptions()
-    return sfm.SfmOptions(seed=seed, max_num_features=int(ex.get("max_num_features", d.max_num_features)),
-                          max_image_size=int(ex.get("max_image_size", d.max_image_size)),
-                          first_octave=int(ex.get("first_octave", d.first_octave)), num_threads=num_threads)
+    got = {k: int(ex[k]) if ex.get(k) is not None else getattr(d, k) for k in _EXTRACTION_RANGES}
+    return sfm.SfmOptions(seed=seed, **got, camera_model=report.get("camera_model") or d.camera_model,
+                          num_threads=num_threads)
+
+
+def heights_relative(report: dict, georef: dict) -> bool:
+    """Whether the model's heights are relative (no GPS fix of its fit had an altitude): its LAS
+    says so (``export.RELATIVE_HEIGHT``), or its georeference's notes do."""
+    if (report.get("las_crs") or {}).get("z") == export.RELATIVE_HEIGHT:
+        return True
+    return any(n.startswith("no GPS fix has an altitude") for n in georef.get("notes") or [])
+
+
+def _gps_off_model(rec: pycolmap.Reconstruction, origin: EnuOrigin, listed: dict[str, dict] | None,
+                   image_dir: Path, max_m: float) -> tuple[int, int]:
+    """(far, checked): of the model's registered photos with a GPS fix (cameras.json's "gps",
+    else the EXIF of the photo its images/ link reaches), how many lie more than max_m
+    horizontally from their fix in the model's ENU frame (around ``origin``)."""
+    far = checked = 0
+    for i in rec.reg_image_ids():
+        im = rec.images[i]
+        g = (listed or {}).get(im.name, {}).get("gps")
+        if isinstance(g, dict) and _is_number(g.get("lat_deg")) and _is_number(g.get("lon_deg")):
+            lat, lon = g["lat_deg"], g["lon_deg"]
+        elif listed is None or im.name not in listed:
+            try:
+                m = read_photo_meta(Path(os.path.realpath(image_dir / im.name)))
+            except (FormatError, OSError):
+                continue
+            if not m.has_gps:
+                continue
+            lat, lon = m.lat_deg, m.lon_deg
+        else:                                   # listed without GPS
+            continue
+        e = origin.to_enu([[lat, lon, origin.alt_m]])[0]
+        checked += 1
+        far += float(np.linalg.norm(im.projection_center()[:2] - e[:2])) > max_m
+    return far, checked
 
 
 def _num_inliers(db: pycolmap.Database, a: int, b: int) -> int:
@@ -238,9 +383,12 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
     ones in name order), which is what triangulates the part of the site only the new photos see.
     New photos are extracted with the model's own SIFT settings (``extraction_options``). A new
     photo whose registered camera lies more than ``gps_check_m`` from its own GPS fix
-    (georeferenced models) is taken out again as a mis-registration. Masks as ``reconstruct``
-    reads them: ``mask_dir/PHOTO.png`` (the photo's file name), else OpenDroneMap's
-    ``NAME_mask.EXT`` beside it. Raises SiteError for a folder that is not a model and
+    (georeferenced models) is taken out again as a mis-registration; where most of the model's own
+    photos lie that far from theirs (control points of a survey the GPS does not agree with), the
+    new photos' GPS neither chooses their neighbours nor is checked (one warning says so). Masks
+    as ``reconstruct`` reads them: ``mask_dir/PHOTO.png`` (the photo's file name), else
+    OpenDroneMap's ``NAME_mask.EXT`` beside it. Raises SiteError for a folder that is not a model,
+    FormatError (naming the file and field) for a model file add-photos cannot use, and
     InputError when no new photo is readable, or mask_dir is not a folder or holds no mask of any
     new photo. num_threads: COLMAP's threads (-1: all cores; 1 gives the same model every run).
     """
@@ -257,7 +405,7 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
     work = work_dir(model_dir, "add")
     try:
         model_bytes = sum(f.stat().st_size for f in model_dir.rglob("*") if f.is_file() and not f.is_symlink())
-        features = int((report.get("extraction") or {}).get("max_num_features", sfm.SfmOptions.max_num_features))
+        features = extraction_options(report, seed=seed).max_num_features
         new_bytes = sfm.database_bytes(len(photos), len(photos) * (neighbors + new_neighbors), features)
         check_free_space(work.parent, model_bytes + new_bytes, f"adding {len(photos)} photos to a copy of {model_dir}")
         stages.start("copy")
@@ -300,6 +448,7 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         given: dict[str, str] = {}           # real path → name, this batch
         masks: dict[str, Path] = {}          # real path → its mask
         given_sha1: dict[str, str] = {}      # sha1 → name, this batch
+        odd_sha1: dict[str, str] = {}        # sha1 → shown path, this batch's photos whose name is not UTF-8
         # the model's photos by their bytes (as recorded when they were modelled)
         known_sha1 = report.get("photo_sha1") if isinstance(report.get("photo_sha1"), dict) else {}
         if not known_sha1:                    # a model written before they were recorded: its registered photos
@@ -335,10 +484,6 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
                 not_added.append({"image": str(p), "reason": f"not an image file (suffix {p.suffix or 'none'})",
                                   "skipped": True})
                 continue
-            if not sfm.is_utf8(p.name):
-                not_added.append({"image": sfm.shown_name(str(p)),
-                                  "reason": "its name is not valid UTF-8, which COLMAP needs: rename it"})
-                continue
             try:
                 digest = sfm.file_sha1(p)
             except OSError as e:
@@ -363,8 +508,8 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
             if same is not None:
                 not_added.append({"image": str(p), "reason": f"already in the model as {same}", "skipped": True})
                 continue
-            if real in given or digest in given_sha1:
-                also = given.get(real) or given_sha1[digest]
+            if real in given or digest in given_sha1 or digest in odd_sha1:
+                also = given.get(real) or given_sha1.get(digest) or odd_sha1[digest]
                 not_added.append({"image": str(p), "reason": f"given twice (also as {also})", "skipped": True})
                 continue
             if sfm.is_odm_mask(p, given_stems):
@@ -372,6 +517,13 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
                                                             "given with it", "skipped": True})
                 continue
             n_images += 1
+            if not sfm.is_utf8(p.name):      # a photo, counted; known again by its (shown) path when retried
+                shown = sfm.shown_name(str(p))
+                not_added.append({"image": shown,
+                                  "reason": "its name is not valid UTF-8, which COLMAP needs: rename it"})
+                unreadable.add(shown)
+                given[real] = odd_sha1[digest] = shown
+                continue
             try:
                 m = read_photo_meta(p.absolute())
             except FormatError as e:
@@ -461,6 +613,16 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         reg_ids = sorted(rec.reg_image_ids())
         centre = {i: rec.images[i].projection_center() for i in reg_ids}
         origin = EnuOrigin(**georef["origin"]) if georef.get("method") in ("gps", "gcp") and georef.get("origin") else None
+        # the new photos' GPS chooses their neighbours and judges where they land only where the
+        # model's own photos lie near their fixes (a survey's frame and the photos' GPS may not agree)
+        gps_origin = origin
+        if origin is not None:
+            far, checked = _gps_off_model(rec, origin, listed, image_dir, gps_check_m)
+            if checked and far > checked / 2:
+                logger.warning("%d of %d registered photos lie more than %.0f m (horizontally) from their GPS fix: "
+                               "the model's frame is not their GPS's, so new photos' GPS neither chooses their "
+                               "neighbours nor is checked against them", far, checked, gps_check_m)
+                gps_origin = None
         need_retrieval = []
         ranked: dict[str, list[str]] = {}    # new photo → registered photos, nearest / most alike first
         how: dict[str, str] = {}
@@ -468,7 +630,7 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         for n, m in metas.items():
             if n not in ids:
                 continue
-            if origin is not None and m.has_gps:
+            if gps_origin is not None and m.has_gps:
                 e = origin.to_enu([[m.lat_deg, m.lon_deg, m.alt_m if m.alt_m is not None else origin.alt_m]])[0]
                 d = sorted(reg_ids, key=lambda i: float(np.linalg.norm(centre[i][:2] - e[:2])))
                 how[n] = "gps"
@@ -499,7 +661,7 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         # cannot take it in behind the report's back
         names_new = [n for n in metas if n in ids and n not in turned_away]
         pos = {n: origin.to_enu([[metas[n].lat_deg, metas[n].lon_deg, origin.alt_m]])[0] for n in names_new
-               if origin is not None and metas[n].has_gps}
+               if gps_origin is not None and metas[n].has_gps}
         pairs: set[tuple[str, str]] = set()
         for i, a in enumerate(names_new):
             if a in pos:
@@ -568,7 +730,7 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
             if n not in reg_names:
                 continue
             img = new_rec.images[reg_names[n]]
-            if origin is not None and m.has_gps:
+            if gps_origin is not None and m.has_gps:
                 e = origin.to_enu([[m.lat_deg, m.lon_deg, m.alt_m if m.alt_m is not None else origin.alt_m]])[0]
                 err = float(np.linalg.norm(img.projection_center()[:2] - e[:2]))
                 if err > gps_check_m:
@@ -615,8 +777,9 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
                     pass
         frame = "enu" if origin is not None else "sfm"
         # each photo's distance from its GPS fix, as reconstruct gives it (horizontal on control
-        # points); the old cameras did not move, so theirs stand
-        horizontal = georef.get("method") == "gcp"
+        # points, and where no fix of the model had an altitude: its heights are relative, so a new
+        # photo's altitude is of another datum); the old cameras did not move, so theirs stand
+        horizontal = georef.get("method") == "gcp" or heights_relative(report, georef)
         gps_res = export.gps_residuals_m(new_rec, all_metas, origin, horizontal=horizontal) if origin else {}
         for a in added:
             a["gps_residual_m"] = gps_res.get(a["image"])

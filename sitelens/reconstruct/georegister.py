@@ -535,10 +535,12 @@ def register_to_gps(rec: pycolmap.Reconstruction, fixes: dict[str, tuple[float, 
     up = cameras_up_model(rots, turns)
     horizon = cameras_horizon_model(rots, turns) if upright_prior else None
     a = align_similarity(centres, enu, threshold_m=threshold_m, up_model=up, x_axes_model=horizon, seed=seed)
-    if no_alt.any() and not no_alt.all():
+    if no_alt.any():
         # a fix without altitude holds its photo horizontally only: its height is taken from the
         # fit itself and the fit made again, until the heights settle (the median altitude put
-        # in at first would tilt a street that climbs: 5.8° on Lund with 3 of 8 photos without one)
+        # in at first would tilt a street that climbs: 5.8° on Lund with 3 of 8 photos without one).
+        # With none of them having one, every height is the fit's: the residuals (reported, and
+        # the inlier test) are horizontal, not distances to the 0 m put in for all
         for _ in range(MISSING_ALTITUDE_ROUNDS):
             z = a.apply(centres[no_alt])[:, 2]
             if np.abs(z - enu[no_alt, 2]).max() < 0.01:
@@ -548,10 +550,10 @@ def register_to_gps(rec: pycolmap.Reconstruction, fixes: dict[str, tuple[float, 
         enu[no_alt, 2] = a.apply(centres[no_alt])[:, 2]      # their residuals: horizontal
         res_now = _residuals(a.enu_from_model, centres, enu)
         a = replace(a, residuals_m=res_now, inliers=res_now < threshold_m)
-        a = replace(a, notes=a.notes + (f"{int(no_alt.sum())} GPS fixes without altitude: held horizontally only",))
-    elif no_alt.all():
-        a = replace(a, notes=a.notes + ("no GPS fix has an altitude: heights are relative (the cameras at 0 m on "
-                                        "average), not above sea level",))
+        a = replace(a, notes=a.notes + ((f"{int(no_alt.sum())} GPS fixes without altitude: held horizontally only",)
+                                        if not no_alt.all() else
+                                        ("no GPS fix has an altitude: heights are relative (the cameras at 0 m on "
+                                         "average), not above sea level; the GPS residuals are horizontal",)))
     if a.inliers.sum() < min_pairs:
         return none_registration(f"GPS alignment found only {int(a.inliers.sum())} consistent photos "
                                  f"within {threshold_m} m")
