@@ -23,6 +23,9 @@ const state = {
   registrations: 0,
   loading: null,         // frame image being loaded, and the one waiting after it
   pendingFrame: null,
+  warpedShown: null,     // {H, width, height} of the frame drawn warped on the drawing (none: hidden)
+  readOnly: false,       // a viewer token: no annotating, no follow-ups
+  retryMs: 1000,         // the next reconnection's wait (doubles while the server is away)
 };
 
 const $ = (id) => document.getElementById(id);
@@ -170,16 +173,19 @@ function showFrame(ev) {
                          name: reg.frame, ok: reg.ok };
     $("frame-info").textContent = `flight ${ev.flight_id} · frame ${ev.index} · ${reg.frame}` +
       (reg.ok ? "" : ` · not registered (${reg.reason || reg.status})`);
-    if (reg.ok && reg.H_drawing_from_frame) {
-      const tf = frameTransform(reg.H_drawing_from_frame, reg.width, reg.height);
-      if (tf) {
-        warped.src = img.src;
-        warped.style.width = reg.width + "px";
-        warped.style.height = reg.height + "px";
-        warped.style.transform = tf;
-        warped.style.visibility = "visible";
-        warped.dataset.index = ev.index;
-      }
+    const tf = reg.ok && reg.H_drawing_from_frame ? frameTransform(reg.H_drawing_from_frame, reg.width, reg.height) : null;
+    if (tf) {
+      warped.src = img.src;
+      warped.style.width = reg.width + "px";
+      warped.style.height = reg.height + "px";
+      warped.style.transform = tf;
+      warped.style.visibility = "visible";
+      warped.dataset.index = ev.index;
+      state.warpedShown = { H: reg.H_drawing_from_frame, width: reg.width, height: reg.height };
+    } else {  // not registered: no earlier frame's picture left on the drawing as if it were this one
+      warped.style.visibility = "hidden";
+      delete warped.dataset.index;
+      state.warpedShown = null;
     }
     if (state.pendingFrame) { const next = state.pendingFrame; state.pendingFrame = null; showFrame(next); }
   };
@@ -190,13 +196,16 @@ function showFrame(ev) {
   img.src = withToken(ev.frame_url);
 }
 
-function onRegistration(ev) {
+function onRegistration(ev, replay = false) {
+  // replay: the site's latest registration, shown on opening the page; not a frame of this session
   const reg = ev.registration;
-  state.registrations += 1;
+  if (!replay) {
+    state.registrations += 1;
+    state.eventTimes.push(performance.now());
+  }
   document.body.dataset.registrations = String(state.registrations);
   $("nregs").textContent = state.registrations;
   const now = performance.now();
-  state.eventTimes.push(now);
   while (state.eventTimes.length && now - state.eventTimes[0] > 3000) state.eventTimes.shift();
   const span = (now - state.eventTimes[0]) / 1000;
   $("rate").textContent = state.eventTimes.length > 1 && span > 0 ? ((state.eventTimes.length - 1) / span).toFixed(1) : "–";
@@ -226,6 +235,13 @@ function onRegistration(ev) {
 }
 
 // -- annotating -------------------------------------------------------------------------------
+function readOnly(on) {
+  // a viewer token may look, not annotate nor send the drone: the form is off, and says why
+  state.readOnly = on;
+  for (const el of $("ann-form").querySelectorAll("input")) el.disabled = on;
+  $("ann-form").classList.toggle("readonly", on);
+  $("ro-note").hidden = !on;
+}
 function formFields() {
   return { label: $("label").value.trim() || "defect", note: $("note").value, author: $("author").value };
 }
@@ -249,7 +265,7 @@ let dragStart = null;
 function setupInput() {
   const ov = $("overlay"), drag = $("drag");
   ov.addEventListener("mousedown", (e) => {
-    if (!state.info || mode() !== "followup") return;
+    if (!state.info || state.readOnly || mode() !== "followup") return;
     dragStart = overlayPoint(e);
     drag.setAttribute("visibility", "visible");
     e.preventDefault();
@@ -260,7 +276,7 @@ function setupInput() {
     drag.setAttribute("x", Math.min(p[0], dragStart[0])); drag.setAttribute("y", Math.min(p[1], dragStart[1]));
     drag.setAttribute("width", Math.abs(p[0] - dragStart[0])); drag.setAttribute("height", Math.abs(p[1] - dragStart[1]));
   });
-  ov.addEventListener("mouseup", async (e) => {
+  window.addEventListener("mouseup", async (e) => {  // released anywhere: a drag never stays stuck
     if (!dragStart) return;
     const a = pxToM(dragStart), b = pxToM(overlayPoint(e));
     dragStart = null;
@@ -276,21 +292,21 @@ function setupInput() {
     } catch (err) { say("follow-up not sent: " + err.message, true); }
   });
   ov.addEventListener("click", (e) => {
-    if (!state.info || mode() !== "point") return;
+    if (!state.info || state.readOnly || mode() !== "point") return;
     const m = pxToM(overlayPoint(e));
     postAnnotation(Object.assign(formFields(), { drawing_m: m }));
   });
   $("frame").addEventListener("click", (e) => {
     const f = state.frameShown;
-    if (!f || mode() !== "point") return;
+    if (!f || state.readOnly || mode() !== "point") return;
     const r = e.currentTarget.getBoundingClientRect();
     const px = [(e.clientX - r.left) / r.width * f.width, (e.clientY - r.top) / r.height * f.height];
     postAnnotation(Object.assign(formFields(), { flight_id: f.flight_id, frame_index: f.index, px }));
   });
-  window.addEventListener("resize", () => {
-    const ev = state.current;
-    if (ev && ev.registration.ok) {
-      const tf = frameTransform(ev.registration.H_drawing_from_frame, ev.registration.width, ev.registration.height);
+  window.addEventListener("resize", () => {  // the frame shown warped, which need not be the latest
+    const w = state.warpedShown;
+    if (w) {
+      const tf = frameTransform(w.H, w.width, w.height);
       if (tf) $("warped").style.transform = tf;
     }
   });
@@ -301,12 +317,14 @@ function connect() {
   const proto = location.protocol === "https:" ? "wss" : "ws";
   const ws = new WebSocket(withToken(`${proto}://${location.host}/api/sites/${SITE_URL}/live`));
   const conn = $("conn");
-  ws.onopen = () => { conn.className = "pill live"; conn.textContent = "live"; };
+  let opened = false;
+  ws.onopen = () => { opened = true; state.retryMs = 1000; conn.className = "pill live"; conn.textContent = "live"; };
   ws.onmessage = (m) => {
     let ev;
     try { ev = JSON.parse(m.data); } catch (e) { return; }
     if (ev.type === "hello") {
       state.info = state.info || { px_per_m: ev.px_per_m, width_px: ev.width_px, height_px: ev.height_px };
+      readOnly(ev.role === "viewer");
     } else if (ev.type === "registration") {
       if (state.info) onRegistration(ev);
     } else if (ev.type === "annotation") {
@@ -318,10 +336,26 @@ function connect() {
       if (state.info) renderFollowups();
     }
   };
-  ws.onclose = (e) => {
+  ws.onclose = async (e) => {
     conn.className = "pill bad";
-    conn.textContent = e.code === 1008 || e.code === 4401 || e.code === 4403 ? "refused: " + (e.reason || e.code) : "reconnecting…";
-    setTimeout(() => { loadLists().catch(() => {}); connect(); }, 1000);
+    if (e.code === 1008 || e.code === 4401 || e.code === 4403) {
+      conn.textContent = "refused: " + (e.reason || e.code);
+      return;
+    }
+    if (!opened) {  // refused at the handshake (an HTTP answer, seen here as 1006): ask why, once
+      try { await api(`/api/sites/${SITE_URL}`); } catch (err) {
+        if (/^40[134]:/.test(err.message)) {
+          conn.textContent = "refused: " + err.message.slice(0, 80);
+          conn.title = err.message;
+          say("the live feed was refused: " + err.message + " (a new token is needed; reload the page with it)", true);
+          return;
+        }
+      }
+    }
+    conn.textContent = "reconnecting…";
+    const wait = state.retryMs || 1000;
+    state.retryMs = Math.min(2 * wait, 15000);  // 1, 2, 4 … 15 s while the server is away
+    setTimeout(() => { loadLists().catch(() => {}); connect(); }, wait);
   };
 }
 
@@ -350,7 +384,7 @@ async function main() {
     if (last.latest) {
       const l = last.latest;
       onRegistration({ type: "registration", flight_id: l.flight_id, index: l.index, registration: l.registration,
-                       latency_ms: null, frame_url: `/api/sites/${SITE_URL}/flights/${l.flight_id}/frames/${l.index}.jpg` });
+                       latency_ms: null, frame_url: `/api/sites/${SITE_URL}/flights/${l.flight_id}/frames/${l.index}.jpg` }, true);
     }
     document.body.dataset.ready = "1";
   } catch (e) {

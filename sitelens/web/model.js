@@ -354,10 +354,14 @@ function select(name, animate) {
 }
 
 function step(delta) {
+  // the next (delta +1) or previous (-1) photo among those shown: a capture day unticked hides its photos
   const n = state.entries.length;
   if (!n) return;
-  const i = viewer.selected ? state.entries.findIndex((en) => en.e.image === viewer.selected) : (delta > 0 ? -1 : 0);
-  select(state.entries[(i + delta + n) % n].e.image, true);
+  let i = viewer.selected ? state.entries.findIndex((en) => en.e.image === viewer.selected) : (delta > 0 ? -1 : 0);
+  for (let k = 0; k < n; k++) {
+    i = (i + delta + n) % n;
+    if (state.entries[i].f.group.visible) { select(state.entries[i].e.image, true); return; }
+  }
 }
 
 function clearSelection() {

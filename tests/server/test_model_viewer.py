@@ -332,6 +332,14 @@ def test_photos_of_several_days_get_a_colour_a_day_and_can_be_hidden(real_model,
         assert page.locator("#photos li:not([hidden])").count() == len(doc["images"]) - 3
         assert page.locator(f"#photos li[data-image='{later[0]}']").is_hidden()
         assert not page.locator("#days input[data-day='2014-06-08']").is_checked()
+        # stepping through the photos (→, ←, prev/next) passes over the hidden day's
+        shown = sorted(set(e["image"] for e in doc["images"]) - set(later))
+        assert page.evaluate("(n) => sitelensViewer.select(n)", shown[0]) is True
+        seen = set()
+        for key in ["ArrowRight"] * len(doc["images"]) + ["ArrowLeft"] * len(doc["images"]):
+            page.keyboard.press(key)
+            seen.add(page.evaluate("sitelensViewer.selected"))
+        assert seen == set(shown), seen - set(shown)
         page.locator("#days input[data-day='2014-06-08']").check()   # the legend's box shows them again
         assert page.locator("#photos li:not([hidden])").count() == len(doc["images"])
 

@@ -98,12 +98,15 @@ def test_two_viewers_see_footprints_annotations_and_followups(site, tokens, flig
             fbox = op.locator("#frame").bounding_box()
             op.mouse.click(fbox["x"] + fbox["width"] * 0.5, fbox["y"] + fbox["height"] * 0.5)
             viewer.wait_for_function("document.body.dataset.annotations === '2'", timeout=10000)
-            # a viewer may not annotate: the page says why
-            viewer.fill("#label", "not allowed")
+            # a viewer may not annotate: its page is read-only and says why (it offered the form,
+            # and every click was a 403)
+            assert viewer.locator("#ro-note").is_visible() and not op.locator("#ro-note").is_visible()
+            assert viewer.locator("#label").is_disabled() and not op.locator("#label").is_disabled()
             vx, vy = _drawing_point(viewer, 8.0, 8.0, info)
             viewer.mouse.click(vx, vy)
-            viewer.wait_for_selector("#message.error", timeout=10000)
-            assert "403" in viewer.locator("#message").inner_text()
+            viewer.wait_for_timeout(500)
+            assert viewer.evaluate("document.body.dataset.annotations") == "2"
+            assert "403" not in viewer.locator("#message").inner_text()
 
             t.join(timeout=60)
             assert not t.is_alive() and "error" not in replay_out, replay_out
@@ -114,8 +117,13 @@ def test_two_viewers_see_footprints_annotations_and_followups(site, tokens, flig
                 pg.wait_for_selector("#followups rect.followup.closed", timeout=10000)
             n_trail = op.evaluate("document.querySelectorAll('#trail polygon').length")
             assert n_trail >= 10
-            assert op.evaluate("getComputedStyle(document.getElementById('warped')).visibility") == "visible"
-            assert op.evaluate("document.getElementById('warped').style.transform").startswith("matrix3d(")
+            # the frame drawn warped is the latest one shown when it registered, else none is
+            op.wait_for_function("!state.loading && !state.pendingFrame", timeout=10000)
+            shown_ok = op.evaluate("state.frameShown.ok")
+            vis = op.evaluate("getComputedStyle(document.getElementById('warped')).visibility")
+            assert vis == ("visible" if shown_ok else "hidden"), (shown_ok, vis)
+            if shown_ok:
+                assert op.evaluate("document.getElementById('warped').style.transform").startswith("matrix3d(")
             assert int(op.evaluate("document.body.dataset.registrations")) >= summary.registered * 0.8
             # frames the sender skipped (stale, no token) or the server dropped: the page counts them
             dropped = summary.dropped_client + summary.dropped_server
@@ -150,3 +158,55 @@ def test_two_viewers_see_footprints_annotations_and_followups(site, tokens, flig
         truth = apply_homography(flight.H_drawing_from_frame[index], np.array([a.frame_px]))[0]
         assert np.hypot(a.x_m - truth[0], a.y_m - truth[1]) < 0.05
         assert a.snapshot  # the frame crop kept as the annotation's snapshot
+
+
+def test_a_failed_frame_leaves_no_picture_warped_and_a_refused_feed_says_so(site, tokens, jpegs, settings):
+    """The latest frame failed: the drawing shows no earlier frame's picture as if it were this
+    one (it stayed, and a resize moved it to where the failed frame has no place). A feed refused
+    at the handshake (an HTTP 403, which the page sees as a close 1006) says "refused" and stops,
+    instead of "reconnecting…" every second for ever."""
+    from playwright.sync_api import sync_playwright
+
+    from sitelens.server.runner import serve_in_background
+
+    url, stop = serve_in_background([site.root], settings=settings)
+    try:
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=ARGS)
+            page = browser.new_page(viewport={"width": 1400, "height": 900})
+            errors: list[str] = []
+            page.on("pageerror", lambda e: errors.append(str(e)))
+            page.route("**/flights/*/frames/*.jpg*", lambda r: r.fulfill(body=jpegs[0], content_type="image/jpeg"))
+            page.goto(f"{url}/sites/demo/live?token={tokens['operator']}")
+            page.wait_for_selector("body[data-ready='1']", timeout=15000)
+            page.wait_for_selector("#conn.live", timeout=15000)
+            h, w = 720, 1280
+            ok = {"ok": True, "status": "ok", "method": "features", "frame": "f0", "width": w, "height": h,
+                  "H_drawing_from_frame": [[0.01, 0, 2.0], [0, -0.01, 9.0], [0, 0, 1]],
+                  "corners_drawing_m": [[2, 9], [14.8, 9], [14.8, 1.8], [2, 1.8]]}
+            bad = {"ok": False, "status": "too_few_inliers", "reason": "12 inliers", "method": "features",
+                   "frame": "f1", "width": w, "height": h, "H_drawing_from_frame": None}
+            for i, reg in enumerate((ok, bad)):
+                page.evaluate("([i, reg]) => onRegistration({type: 'registration', flight_id: 1, index: i, "
+                              "registration: reg, latency_ms: 5, frame_url: `/api/sites/demo/flights/1/frames/${i}.jpg`})",
+                              [i, reg])
+                page.wait_for_function(f"state.frameShown && state.frameShown.index === {i} && !state.loading")
+                vis = page.evaluate("getComputedStyle(document.getElementById('warped')).visibility")
+                assert vis == ("visible" if reg["ok"] else "hidden"), (i, vis)
+            page.set_viewport_size({"width": 900, "height": 900})
+            page.wait_for_timeout(200)
+            assert page.evaluate("getComputedStyle(document.getElementById('warped')).visibility") == "hidden"
+
+            # the feed refused: the socket closes before it opens, and the site answers 403
+            page.route_web_socket("**/live*", lambda ws: ws.close())
+            page.route(f"**/api/sites/demo?*", lambda r: r.fulfill(status=403, content_type="application/json",
+                                                                     body='{"detail": "token revoked"}'))
+            page.route("**/api/sites/demo", lambda r: r.fulfill(status=403, content_type="application/json",
+                                                                body='{"detail": "token revoked"}'))
+            page.evaluate("connect()")
+            page.wait_for_function("document.getElementById('conn').textContent.startsWith('refused')", timeout=10000)
+            assert "token revoked" in page.locator("#conn").inner_text()
+            assert not errors, errors
+            browser.close()
+    finally:
+        stop()
