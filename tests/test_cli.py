@@ -221,12 +221,20 @@ def test_a_stop_raised_where_python_cannot_raise_is_not_lost(monkeypatch, capsys
             ref = weakref.ref(thing, callback)      # noqa: F841 (held, so that the callback runs)
             del thing
             gc.collect()
-            time.sleep(1)
+            for _ in range(50):                     # the stop lands within 10 ms; 5 s for a loaded machine
+                time.sleep(0.1)
         return 0
     parser = argparse.ArgumentParser()
     parser.set_defaults(func=running, verbose=0)
     monkeypatch.setattr(cli, "build_parser", lambda: parser)
-    assert cli.main([]) == code
+    # a new process has Python's own SIGINT handler, which interrupt_main needs (with SIG_DFL or
+    # SIG_IGN it does nothing); a test run's earlier tests may have left another in place
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        got = cli.main([])
+    finally:
+        signal.signal(signal.SIGINT, before)
+    assert got == code, f"SIGINT handler before the test: {before!r}"
     err = capsys.readouterr().err
     assert err.strip().splitlines() == [f"sitelens: {'interrupted' if code == 130 else 'terminated'}"], err
 
