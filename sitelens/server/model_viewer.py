@@ -103,8 +103,10 @@ def create_model_app(model_dir: Path) -> FastAPI:
         if p is None:
             raise HTTPException(status_code=500, detail="the page model.html is missing from the installation")
         has_progress = (root / "progress" / "progress.json").is_file()   # else the page asks for none (no 404)
+        has_report = (root / "report.json").is_file()                    # the same for report.json
         text = (p.read_text(encoding="utf-8").replace("{{MODEL}}", html.escape(root.name, quote=True))
-                .replace("{{PROGRESS}}", "1" if has_progress else "0"))
+                .replace("{{PROGRESS}}", "1" if has_progress else "0")
+                .replace("{{REPORT}}", "1" if has_report else "0"))
         return HTMLResponse(text, headers={"Cache-Control": "no-store"})
 
     @app.get("/static/{path:path}")

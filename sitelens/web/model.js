@@ -612,7 +612,10 @@ async function main() {
   renderer = new THREE.WebGLRenderer({ canvas: $('canvas'), antialias: true });
   renderer.setPixelRatio(window.devicePixelRatio || 1);
   renderer.setClearColor(0x161a23);
-  const [cams, report, geometry] = await Promise.all([getJSON('/model/cameras.json'), getJSON('/model/report.json', true),
+  // report.json only where the page says the model has one (no 404 in the console otherwise)
+  const wantReport = document.body.dataset.report !== '0';
+  const [cams, report, geometry] = await Promise.all([getJSON('/model/cameras.json'),
+                                                      wantReport ? getJSON('/model/report.json', true) : null,
                                                       loadPLY('/model/points.ply')]);
   state.cams = cams; state.report = report; state.frame = cams.frame === 'enu' ? 'enu' : 'sfm';
   state.up = sceneUp(cams);

@@ -148,9 +148,9 @@ def test_vendored_three_is_package_data_and_nothing_is_fetched_from_outside():
 # ---------- a real browser on a model of the 8 Lund photos ----------
 
 @contextmanager
-def open_viewer(model_dir: Path):
+def open_viewer(model_dir: Path, console: list[str] | None = None):
     """The viewer of model_dir served on loopback and open in headless chromium, loaded (ready or
-    failed): yields (page, page errors so far)."""
+    failed): yields (page, page errors so far); ``console``: gets the console's error lines."""
     from playwright.sync_api import sync_playwright
 
     from sitelens.server.model_viewer import serve_model_in_background
@@ -162,6 +162,8 @@ def open_viewer(model_dir: Path):
             page = browser.new_page(viewport={"width": 1200, "height": 760})
             errors: list[str] = []
             page.on("pageerror", lambda e: errors.append(str(e)))
+            if console is not None:
+                page.on("console", lambda m: console.append(m.text) if m.type == "error" else None)
             page.goto(url + "/")
             page.wait_for_function("window.sitelensViewer && (sitelensViewer.ready || sitelensViewer.error)",
                                    timeout=30000)
@@ -311,6 +313,23 @@ def test_cli_screenshot(real_model, tmp_path, capsys):
     assert Image.open(png).size == (800, 500)
     assert main(["view", str(real_model), "--screenshot", str(png), "--select", "nope.jpg"]) == 2
     assert "nope.jpg" in capsys.readouterr().err
+
+
+@pytest.mark.skipif(not CHROMIUM.exists(), reason="Debian's chromium is not installed (make setup)")
+def test_a_model_without_report_json_loads_with_a_clean_console(real_model, tmp_path):
+    """The page asked for report.json whatever the model held: a 404 in the console each load."""
+    m = tmp_path / "model"
+    shutil.copytree(real_model, m, symlinks=True)
+    (m / "report.json").unlink()
+    console: list[str] = []
+    with open_viewer(m, console) as (page, errors):
+        assert page.evaluate("sitelensViewer.error") is None and page.evaluate("sitelensViewer.ready")
+        assert "no report.json" in page.locator("#stats").inner_text()
+        assert errors == [] and console == [], console
+    console.clear()
+    with open_viewer(real_model, console) as (page, errors):       # with one, it is read and shown
+        assert "photos registered" in page.locator("#stats").inner_text()
+        assert errors == [] and console == [], console
 
 
 @pytest.mark.skipif(not CHROMIUM.exists(), reason="Debian's chromium is not installed (make setup)")
