@@ -34,6 +34,23 @@ def read_json(path: str | os.PathLike[str], what: str) -> Any:
         raise FormatError(f"{p}: not valid JSON for {what}: {e}") from None
 
 
+def is_number(v: Any) -> bool:
+    """A JSON number: an int or float, not a boolean (``true`` is no number of metres)."""
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def finite_float(v: Any) -> float | None:
+    """A JSON number as a finite float; None for a non-number, a boolean, NaN or an infinity, and
+    an integer too large for a float (``10**400``, which ``float()`` refuses)."""
+    if not is_number(v):
+        return None
+    try:
+        f = float(v)
+    except OverflowError:
+        return None
+    return f if math.isfinite(f) else None
+
+
 def finite(obj: Any) -> Any:
     """``obj`` with every non-finite float replaced by None, through dicts, lists and tuples
     (JSON has no NaN or infinity; Python writes ``NaN``, which browsers reject)."""

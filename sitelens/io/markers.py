@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 
 from sitelens.errors import InputError
-from sitelens.jsonio import read_json
+from sitelens.jsonio import is_number, read_json
 
 logger = logging.getLogger(__name__)
 
@@ -131,13 +131,9 @@ def _segments_cross(p1: np.ndarray, p2: np.ndarray, p3: np.ndarray, p4: np.ndarr
     return o1 * o2 < 0 and o3 * o4 < 0
 
 
-def _is_number(v: Any) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool)
-
-
 def _as_float(v: Any) -> float | None:
     """A JSON number as a float; None for a non-number or an integer beyond float range (``10**400``)."""
-    if not _is_number(v):
+    if not is_number(v):
         return None
     try:
         return float(v)
@@ -203,7 +199,7 @@ def marker_map_from_json(obj: Any, source: str) -> MarkerMap:
             raise InputError(f"{where}.corners_drawing_m: must be 4 corners [[x, y] x4] (TL, TR, BR, BL), got {got}")
         pts: list[list[float]] = []
         for j, p in enumerate(c):
-            if not isinstance(p, list) or len(p) != 2 or not all(_is_number(v) for v in p):
+            if not isinstance(p, list) or len(p) != 2 or not all(is_number(v) for v in p):
                 raise InputError(f"{where}.corners_drawing_m[{j}]: must be [x, y] numbers in metres, got {p!r}")
             xy = [_as_float(v) for v in p]
             if None in xy:

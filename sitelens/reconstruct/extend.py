@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import filecmp
 import logging
-import math
 import os
 import shutil
 import stat
@@ -25,7 +24,7 @@ import pycolmap
 
 from sitelens.errors import FormatError, InputError, SiteError
 from sitelens.io.exif import IMAGE_SUFFIXES, PhotoMeta, read_photo_meta
-from sitelens.jsonio import read_json
+from sitelens.jsonio import finite_float, read_json
 from sitelens.reconstruct import export, sfm
 from sitelens.reconstruct.colmap_log import colmap_progress
 from sitelens.reconstruct.georegister import EnuOrigin
@@ -70,12 +69,7 @@ def _bad(path: Path, field: str, want: str, got) -> FormatError:
 
 def _is_number(v) -> bool:
     """A finite JSON number (not a boolean, nor an integer too large for a float)."""
-    if not isinstance(v, (int, float)) or isinstance(v, bool):
-        return False
-    try:
-        return math.isfinite(v)
-    except OverflowError:
-        return False
+    return finite_float(v) is not None
 
 
 def _check_origin(path: Path, field: str, o) -> None:

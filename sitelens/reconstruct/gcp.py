@@ -57,7 +57,7 @@ import numpy as np
 import pycolmap
 
 from sitelens.errors import FormatError, InputError
-from sitelens.jsonio import read_json
+from sitelens.jsonio import finite_float, read_json
 from sitelens.reconstruct import sfm
 from sitelens.reconstruct.georegister import (EnuOrigin, GeoRegistration, align_similarity, none_registration,
                                               origin_from_fixes, upside_down_photos)
@@ -100,14 +100,11 @@ class GcpSet:
 
 
 def _num(v, where: str) -> float:
-    try:
-        ok = isinstance(v, (int, float)) and not isinstance(v, bool) and bool(np.isfinite(float(v)))
-    except OverflowError:               # a JSON integer beyond any float (10**400)
-        ok = False
-    if not ok:
+    f = finite_float(v)                 # None too for a JSON integer beyond any float (10**400)
+    if f is None:
         shown = repr(v) if len(repr(v)) <= 40 else repr(v)[:37] + "…"
         raise FormatError(f"{where}: expected a number, got {shown}")
-    return float(v)
+    return f
 
 
 def _lat_lon(lat: float, lon: float, where: str) -> None:

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from sitelens.errors import InputError
-from sitelens.jsonio import read_json
+from sitelens.jsonio import is_number, read_json
 from sitelens.geo.homography import fit_homography
 from sitelens.io.images import read_image
 from sitelens.site import Site
@@ -54,7 +54,7 @@ def load_pairs(path: str | Path) -> tuple[np.ndarray, np.ndarray, list[dict]]:
         for key in ("px", "drawing_m"):
             v = item.get(key)
             if (not isinstance(v, list) or len(v) != 2
-                    or not all(isinstance(c, (int, float)) and not isinstance(c, bool) for c in v)):
+                    or not all(is_number(c) for c in v)):
                 raise InputError(f"{path}: pair {i}: field '{key}' must be a list of two numbers")
             try:
                 xy[key] = [float(c) for c in v]
