@@ -17,7 +17,7 @@ import * as THREE from 'three';
 import { OrbitControls } from 'three/addons/controls/OrbitControls.js';
 import { PLYLoader } from 'three/addons/loaders/PLYLoader.js';
 
-const viewer = { ready: false, error: null, points: 0, frustums: 0, selected: null, animating: false, days: [],
+const viewer = { ready: false, error: null, points: 0, frustums: 0, selected: null, animating: false, days: [], loaded: {},
                  select: (name) => select(name, true), screenOf: (name) => screenOf(name),
                  up: () => state.up.toArray(),
                  showDay: (day, on) => showDay(day, on), plan: null, showPlan: (on) => showPlan(on),
@@ -46,11 +46,23 @@ async function getJSON(url, optional = false) {
   return r.json();
 }
 
+/** Bytes of a download so far, shown in the stats line while the model loads (a dense cloud
+ * can be hundreds of MB) and kept in viewer.loaded[url] = { bytes, total } (total 0: unknown). */
+function showLoading(url, ev) {
+  const total = ev.lengthComputable ? ev.total : 0;
+  viewer.loaded[url] = { bytes: ev.loaded, total };
+  if (viewer.ready || viewer.error) return;
+  const mb = (n) => (n / 1048576).toFixed(n < 10485760 ? 1 : 0);
+  const name = url.split('/').pop();
+  $('stats').textContent = total ? `loading ${name}… ${mb(ev.loaded)} of ${mb(total)} MB (${Math.floor(100 * ev.loaded / total)} %)`
+                                 : `loading ${name}… ${mb(ev.loaded)} MB`;
+}
+
 /** The PLY's geometry; double properties (Open3D writes x, y, z as double) become float32: WebGL has no float64. */
 async function loadPLY(url) {
   let geometry;
   try {
-    geometry = await new PLYLoader().loadAsync(url);
+    geometry = await new PLYLoader().loadAsync(url, (ev) => showLoading(url, ev));
   } catch (e) {
     throw new Error(`${url}: ${e.message || e}`);
   }

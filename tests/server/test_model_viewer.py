@@ -148,9 +148,10 @@ def test_vendored_three_is_package_data_and_nothing_is_fetched_from_outside():
 # ---------- a real browser on a model of the 8 Lund photos ----------
 
 @contextmanager
-def open_viewer(model_dir: Path, console: list[str] | None = None):
+def open_viewer(model_dir: Path, console: list[str] | None = None, init_script: str | None = None):
     """The viewer of model_dir served on loopback and open in headless chromium, loaded (ready or
-    failed): yields (page, page errors so far); ``console``: gets the console's error lines."""
+    failed): yields (page, page errors so far); ``console``: gets the console's error lines;
+    ``init_script``: run in the page before its own scripts."""
     from playwright.sync_api import sync_playwright
 
     from sitelens.server.model_viewer import serve_model_in_background
@@ -164,6 +165,8 @@ def open_viewer(model_dir: Path, console: list[str] | None = None):
             page.on("pageerror", lambda e: errors.append(str(e)))
             if console is not None:
                 page.on("console", lambda m: console.append(m.text) if m.type == "error" else None)
+            if init_script:
+                page.add_init_script(init_script)
             page.goto(url + "/")
             page.wait_for_function("window.sitelensViewer && (sitelensViewer.ready || sitelensViewer.error)",
                                    timeout=30000)
@@ -425,3 +428,26 @@ def test_browser_draws_the_plan_with_its_legend(fake_model):
         assert page.evaluate("sitelensViewer.plan.shown") is False
         assert page.evaluate("sitelensViewer.showPlan(true)") is True
         assert errors == []
+
+
+@pytest.mark.skipif(not CHROMIUM.exists(), reason="Debian's chromium is not installed (make setup)")
+def test_a_large_point_cloud_shows_how_much_of_it_has_loaded(fake_model):
+    """A dense cloud (hundreds of MB from OpenDroneMap) sat behind "loading the model…" with no
+    sign of progress; the stats line now counts the megabytes as they come."""
+    rng = np.random.default_rng(1)
+    n = 200_000
+    write_ply(fake_model / "points.ply", rng.uniform(-5, 5, (n, 3)) + [0, 10, 0], rng.integers(0, 255, (n, 3)))
+    size = (fake_model / "points.ply").stat().st_size
+    watch = """window.__stats = [];
+      document.addEventListener('DOMContentLoaded', () => {
+        const el = document.getElementById('stats');
+        new MutationObserver(() => window.__stats.push(el.textContent)).observe(el, {childList: true, characterData: true, subtree: true});
+      });"""
+    with open_viewer(fake_model, init_script=watch) as (page, errors):
+        assert page.evaluate("sitelensViewer.ready") and errors == []
+        assert page.evaluate("sitelensViewer.points") == n
+        loaded = page.evaluate("sitelensViewer.loaded['/model/points.ply']")
+        assert loaded == {"bytes": size, "total": size}
+        shown = [t for t in page.evaluate("window.__stats") if t.startswith("loading points.ply")]
+        assert shown and re.fullmatch(r"loading points\.ply… [\d.]+ of 5\.\d MB \(\d+ %\)", shown[-1]), shown
+        assert "loading" not in page.locator("#stats").inner_text()      # the figures replace it
