@@ -160,10 +160,12 @@ def fuse_frames(scan: Scan, cfg: FusionConfig = FusionConfig()) -> Fused:
     point-to-plane ICP (every ``icp_every``-th frame onto the previous such frame, corrected; a correction is kept only
     when it improves the overlap RMS, and decays by ``icp_damping`` per frame so that the given
     poses anchor the map and ICP cannot drift), and fuse into a HeightGrid of
-    weighted mean heights. Weight z^``weight_power``: 2 (default) weighs each point by the ground
-    area its pixel covers, so a cell straddling an edge gets its area-weighted height (the
-    sampling density falls as 1/z²); −4 would be inverse-variance (σ ∝ z²) but biases such cells
-    towards the nearer surface.
+    weighted mean heights. Weight z^``weight_power`` (default 0: none): 2 weighs each point by the
+    ground area its pixel covers (the sampling density falls as 1/z²), −4 would be inverse-variance
+    (σ ∝ z²). Both move the height of cells straddling a tall object's edge, towards the farther
+    or the nearer surface: on the synthetic scans of seeds 1 and 2 at 0.1 m, the mean absolute
+    volume error was 0.81 % with 0, 1.22 % with 2 (boxes and cylinders from +0.1 to −5.7 %) and
+    2.63 % with −4 (them up to +8.7 %).
 
     A frame with no depth in [``min_depth_m``, ``max_depth_m``] is skipped (counted in
     ``frames_out_of_range``, warned). InputError when less than ``MIN_IN_RANGE_FRACTION`` of the
