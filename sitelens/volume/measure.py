@@ -27,7 +27,9 @@ logger = logging.getLogger(__name__)
 class VolumeObject:
     """One measured object. Units in the names; ``centroid_m`` [x, y, z] world frame (volume
     centroid); ``volume_error_m3``: 1σ estimate from cell noise, base-surface uncertainty and
-    the grid's edge discretisation; ``filled_fraction``: footprint share that was interpolated;
+    the grid's edge discretisation (not the edge smear of steep-sided objects from depth noise
+    along oblique rays, which left boxes and cylinders 1–4 % off at a 0.02 m grid against an
+    estimate of 0.2–0.7 %; see the README); ``filled_fraction``: footprint share that was interpolated;
     ``complete``: False if the object touches the edge of the scanned area."""
 
     id: int
