@@ -126,7 +126,7 @@ def to_csv(records: Iterable[AnnotationRecord], geo: FacadeGeo | None) -> str:
     records = list(records)
     llh = drawing_to_wgs84(geo, np.array([[r.x_m, r.y_m] for r in records])) if (geo is not None and records) else None
     buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
+    w = csv.writer(buf, lineterminator="\r\n")   # RFC 4180; with "\n" a bare CR in a note went unquoted
     w.writerow(CSV_COLUMNS)
     for i, r in enumerate(records):
         lat = lon = alt = ""

@@ -12,13 +12,33 @@ from contextlib import contextmanager
 from datetime import datetime, timezone
 from typing import Any, Iterator
 
-from sqlalchemy import (JSON, DateTime, Float, ForeignKey, Integer, String, Text, UniqueConstraint,
+from sqlalchemy import (JSON, DateTime, Float, ForeignKey, Integer, String, Text, TypeDecorator, UniqueConstraint,
                         create_engine, event)
 from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, sessionmaker
 
 
 def _now() -> datetime:
     return datetime.now(timezone.utc)
+
+
+class UTCDateTime(TypeDecorator):
+    """A UTC instant that comes back with its offset. SQLite keeps no time zone: a
+    ``DateTime(timezone=True)`` read back was naive, so an annotation's ``created`` lost its
+    ``Z`` between the answer to its POST and the list (and a browser took it for local time).
+    Naive values given are taken as UTC."""
+
+    impl = DateTime(timezone=True)
+    cache_ok = True
+
+    def process_bind_param(self, value: datetime | None, dialect) -> datetime | None:
+        if value is None:
+            return None
+        return value.replace(tzinfo=timezone.utc) if value.tzinfo is None else value.astimezone(timezone.utc)
+
+    def process_result_value(self, value: datetime | None, dialect) -> datetime | None:
+        if value is None:
+            return None
+        return value.replace(tzinfo=timezone.utc) if value.tzinfo is None else value.astimezone(timezone.utc)
 
 
 class Base(DeclarativeBase):
@@ -38,7 +58,7 @@ class ReferenceRow(Base):
     residuals_cm: Mapped[Any] = mapped_column(JSON)
     lat: Mapped[float | None] = mapped_column(Float, nullable=True)
     lon: Mapped[float | None] = mapped_column(Float, nullable=True)
-    created: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=_now)
+    created: Mapped[datetime] = mapped_column(UTCDateTime(), default=_now)
 
 
 class MarkerRow(Base):
@@ -57,7 +77,7 @@ class FlightRow(Base):
     id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
     name: Mapped[str] = mapped_column(String(256))
     source: Mapped[str] = mapped_column(String(32), default="register")   # register | stream
-    created: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=_now)
+    created: Mapped[datetime] = mapped_column(UTCDateTime(), default=_now)
 
 
 class RegistrationRow(Base):
@@ -70,7 +90,7 @@ class RegistrationRow(Base):
     frame: Mapped[str] = mapped_column(String(512))
     ok: Mapped[bool] = mapped_column(Integer)
     result: Mapped[Any] = mapped_column(JSON)
-    created: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=_now)
+    created: Mapped[datetime] = mapped_column(UTCDateTime(), default=_now)
 
 
 class AnnotationRow(Base):
@@ -87,7 +107,7 @@ class AnnotationRow(Base):
     note: Mapped[str] = mapped_column(Text, default="")
     author: Mapped[str] = mapped_column(String(128), default="")
     snapshot: Mapped[str | None] = mapped_column(String(512), nullable=True)  # relative path of a frame crop
-    created: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=_now)
+    created: Mapped[datetime] = mapped_column(UTCDateTime(), default=_now)
 
 
 class TokenRow(Base):
@@ -97,7 +117,7 @@ class TokenRow(Base):
     sha256: Mapped[str] = mapped_column(String(64), primary_key=True)
     role: Mapped[str] = mapped_column(String(16))
     label: Mapped[str] = mapped_column(String(128), default="")
-    created: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=_now)
+    created: Mapped[datetime] = mapped_column(UTCDateTime(), default=_now)
 
 
 class FollowupRow(Base):
@@ -111,8 +131,8 @@ class FollowupRow(Base):
     plan: Mapped[Any] = mapped_column(JSON, nullable=True)    # where the drone would look at it (followups.plan_followup)
     status: Mapped[str] = mapped_column(String(16), default="open")   # open | closed
     closed_by_frame: Mapped[str | None] = mapped_column(String(512), nullable=True)
-    created: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=_now)
-    closed: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
+    created: Mapped[datetime] = mapped_column(UTCDateTime(), default=_now)
+    closed: Mapped[datetime | None] = mapped_column(UTCDateTime(), nullable=True)
 
 
 class Store:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 from typing import Literal
+from urllib.parse import quote
 
 from fastapi import APIRouter, Depends, HTTPException, Query
 from fastapi.responses import Response
@@ -25,7 +26,12 @@ router = APIRouter(tags=["exports"])
 
 
 def _attachment(name: str) -> dict[str, str]:
-    return {"Content-Disposition": f'attachment; filename="{name}"', "Cache-Control": "no-store"}
+    """Headers of a download named ``name`` (RFC 6266): an ASCII ``filename`` for old clients
+    and the name itself as UTF-8 in ``filename*``. Headers are Latin-1, so a site named
+    "Łódź-hall" put raw into them was a 500, and a '"' in a name broke the quoting."""
+    ascii_name = "".join(c if " " <= c <= "~" and c not in '"\\' else "_" for c in name)
+    return {"Content-Disposition": f"attachment; filename=\"{ascii_name}\"; filename*=UTF-8''{quote(name, safe='')}",
+            "Cache-Control": "no-store"}
 
 
 @router.get("/api/sites/{site}/annotations.bcfzip", response_class=Response,

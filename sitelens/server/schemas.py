@@ -19,7 +19,9 @@ _CONTROL = re.compile("[\x00-\x08\x0b\x0c\x0e-\x1f\x7f]")     # C0 controls but 
 
 def plain_text(v: str, what: str, *, lines: bool = False) -> str:
     """``v`` if it is text XML and UTF-8 can carry: no control characters (tab and line breaks
-    only where ``lines``) and no lone surrogate halves; ValueError naming ``what`` otherwise."""
+    only where ``lines``), no lone surrogate halves and neither of the noncharacters U+FFFE and
+    U+FFFF (XML 1.0 has no such character: a BCF title of one came out empty, and invalid);
+    ValueError naming ``what`` otherwise."""
     bad = _CONTROL.search(v) if lines else re.search("[\x00-\x1f\x7f]", v)
     if bad:
         raise ValueError(f"{what}: control character U+{ord(bad.group()):04X} is not allowed")
@@ -27,6 +29,9 @@ def plain_text(v: str, what: str, *, lines: bool = False) -> str:
         v.encode("utf-8")
     except UnicodeEncodeError:
         raise ValueError(f"{what}: not valid Unicode text (a lone surrogate)") from None
+    bad = re.search("[\ufffe\uffff]", v)
+    if bad:
+        raise ValueError(f"{what}: U+{ord(bad.group()):04X} is not a character (XML cannot carry it)")
     return v
 
 
@@ -129,6 +134,11 @@ class AnnotationIn(BaseModel):
             raise ValueError("give either drawing_m, or px with flight_id and frame_index (or frame)")
         if at_frame and (self.flight_id is None or (self.frame_index is None and self.frame is None)):
             raise ValueError("an annotation at a frame pixel needs flight_id and frame_index (or frame)")
+        if not at_frame:         # they were accepted and dropped: the link the user sent was lost unsaid
+            given = [k for k in ("flight_id", "frame_index", "frame") if getattr(self, k) is not None]
+            if given:
+                raise ValueError(f"{', '.join(given)}: only with px (an annotation at a frame pixel); "
+                                 "an annotation at drawing_m is placed on the drawing alone")
         return self
 
 

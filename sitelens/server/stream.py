@@ -38,6 +38,7 @@ from sitelens.jsonio import finite
 from sitelens.register.result import Registration
 from sitelens.server.auth import check_access
 from sitelens.server.hub import Hub, _deny
+from sitelens.server.schemas import plain_text
 from sitelens.server.settings import Settings
 from sitelens.site import Site
 from sitelens.store import FlightRow, RegistrationRow
@@ -108,7 +109,10 @@ def check_header(header: Any) -> dict[str, Any]:
     if name is not None:
         if not isinstance(name, str) or not (0 < len(name) <= 256):
             raise InputError("header.name: must be a string of 1..256 characters")
-        out["name"] = name
+        try:       # stored, sent to every viewer as JSON and exported: a lone surrogate broke all three
+            out["name"] = plain_text(name, "header.name")
+        except ValueError as e:
+            raise InputError(str(e)) from None
     for key, (lo, hi) in TELEMETRY_RANGES.items():
         v = header.get(key)
         if v is None:
