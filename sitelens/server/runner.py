@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import logging
+import re
 import socket
 import threading
 import time
@@ -15,6 +16,30 @@ logger = logging.getLogger(__name__)
 
 WS_IMPL = "websockets-sansio"   # uvicorn's sans-I/O websockets protocol (send() waits while the peer is full)
 
+_TOKEN_IN_URL = re.compile(r"((?:^|[?&])token=)[^&#\s\"]+")
+
+
+class RedactTokens(logging.Filter):
+    """Replaces the value of a ``token=`` query parameter in a log record's message and
+    arguments by ``<redacted>``. uvicorn's access log (and its WebSocket "accepted" lines) wrote
+    each request's full path, and with it the viewer's or drone's token, to the server's log."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if isinstance(record.msg, str) and "token=" in record.msg:
+            record.msg = _TOKEN_IN_URL.sub(r"\1<redacted>", record.msg)
+        if isinstance(record.args, tuple) and any(isinstance(a, str) and "token=" in a for a in record.args):
+            record.args = tuple(_TOKEN_IN_URL.sub(r"\1<redacted>", a) if isinstance(a, str) else a
+                                for a in record.args)
+        return True
+
+
+def redact_uvicorn_logs() -> None:
+    """Puts ``RedactTokens`` on uvicorn's access and error loggers (once)."""
+    for name in ("uvicorn.access", "uvicorn.error"):
+        log = logging.getLogger(name)
+        if not any(isinstance(f, RedactTokens) for f in log.filters):
+            log.addFilter(RedactTokens())
+
 
 def _config(settings: Settings, host: str, port: int, log_level: str):
     import uvicorn
@@ -23,9 +48,11 @@ def _config(settings: Settings, host: str, port: int, log_level: str):
 
     app = create_app(settings)
     # uvicorn's own message limit sits above ours so that an oversized frame gets our error answer.
-    return uvicorn.Config(app, host=host, port=port, ws=WS_IMPL, log_level=log_level, lifespan="on",
-                          ws_max_size=max(settings.max_frame_bytes * 2, 16 * 1024 * 1024),
-                          ws_per_message_deflate=False, timeout_graceful_shutdown=3)
+    config = uvicorn.Config(app, host=host, port=port, ws=WS_IMPL, log_level=log_level, lifespan="on",
+                            ws_max_size=max(settings.max_frame_bytes * 2, 16 * 1024 * 1024),
+                            ws_per_message_deflate=False, timeout_graceful_shutdown=3)
+    redact_uvicorn_logs()       # after the Config, which sets uvicorn's logging up
+    return config
 
 
 def _bind(host: str, port: int) -> socket.socket:

@@ -102,3 +102,24 @@ def test_timestamps_keep_their_utc_offset_when_read_back(client, tokens):
     listed = [a for a in client.get("/api/sites/demo/annotations", headers=H(tokens["viewer"])).json()
               if a["id"] == r.json()["id"]][0]["created"]
     assert listed == posted and datetime.fromisoformat(listed.replace("Z", "+00:00")).utcoffset().total_seconds() == 0
+
+
+def test_tokens_in_logged_urls_are_redacted(settings):
+    """uvicorn's access log wrote every request's path, token and all (the live page's frame
+    images and the drone's stream URL carry it), into the server's log."""
+    import logging
+
+    from sitelens.server.runner import RedactTokens, _config
+
+    access = logging.LogRecord("uvicorn.access", logging.INFO, __file__, 1, '%s - "%s %s HTTP/%s" %d',
+                               ("127.0.0.1:5000", "GET", "/api/sites/demo/annotations.csv?token=slt_SECRET&x=1",
+                                "1.1", 200), None)
+    ws = logging.LogRecord("uvicorn.error", logging.INFO, __file__, 1, '%s - "WebSocket %s" [accepted]',
+                           ("127.0.0.1:5001", "/api/sites/demo/live?token=slt_SECRET2"), None)
+    f = RedactTokens()
+    assert f.filter(access) and f.filter(ws)
+    assert "SECRET" not in access.getMessage() and "?token=<redacted>&x=1" in access.getMessage()
+    assert "SECRET" not in ws.getMessage() and ws.getMessage().endswith('live?token=<redacted>" [accepted]')
+    _config(settings, "127.0.0.1", 0, "info")
+    for name in ("uvicorn.access", "uvicorn.error"):
+        assert sum(isinstance(x, RedactTokens) for x in logging.getLogger(name).filters) == 1
