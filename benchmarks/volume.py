@@ -7,7 +7,8 @@ For each seed: a synthetic scan (piles of every kind with exact volumes, D435-li
 written once into the cache folder (``--cache``, default ``benchmarks/.cache/volume``), then
 measured in a fresh process per setting (so peak memory is that run's own): poses given at each
 grid size, and with ``--fuse`` (EKF poses from the drifting raw sensors) at the first grid.
-Figures: mean absolute volume error (%), whether every pile was found and separated (each
+Figures: mean absolute volume error (%), how many errors lie within the 1σ and 2σ of each
+object's own ``volume_error_m3`` (an honest estimate has about 68 % and 95 %), whether every pile was found and separated (each
 pile matched by exactly one object whose centroid lies inside its footprint, no extra
 objects; the mean over the piles matched, ``piles_scored`` of them), frames used (of those
 asked for; empty, out of range), seconds per stage, peak resident memory (MiB). Real point clouds from
@@ -102,11 +103,14 @@ def score(doc: dict, truth: dict) -> dict:
     extra = len(objs) - len(used)
     errs = [abs(r["error_pct"]) for r in rows if "error_pct" in r]
     hull = [abs(r["hull_error_pct"]) for r in rows if "hull_error_pct" in r]
+    # is volume_error_m3 an honest 1σ? (about 68 % of the errors within it, 95 % within 2σ)
+    z = [abs(r["error_pct"]) / r["est_error_pct"] for r in rows if r.get("est_error_pct")]
     return {"piles": rows, "all_found_and_separated": found and extra == 0, "extra_objects": extra,
             "piles_scored": f"{len(errs)}/{len(rows)}",      # the mean and max are over these
             "mean_abs_error_pct": round(sum(errs) / len(errs), 3) if errs else None,
             "max_abs_error_pct": round(max(errs), 3) if errs else None,
-            "mean_abs_hull_error_pct": round(sum(hull) / len(hull), 2) if hull else None}
+            "mean_abs_hull_error_pct": round(sum(hull) / len(hull), 2) if hull else None,
+            "within_1_sigma": f"{sum(v <= 1 for v in z)}/{len(z)}", "within_2_sigma": f"{sum(v <= 2 for v in z)}/{len(z)}"}
 
 
 def ensure_scan(cache: Path, seed: int, frames: int, size: tuple[int, int]) -> Path:
@@ -193,7 +197,9 @@ def main(argv: list[str] | None = None) -> int:
             print(f"    frames: {r['frames_used']} used of {r['frames']} asked for ({r['frames_empty']} empty, "
                   f"{r['frames_out_of_range']} out of range)")
             print("    stages: " + ", ".join(f"{k} {v}" for k, v in s.items()))
-            print("    piles: " + ", ".join(f"{p['kind']} {p.get('error_pct')}%" for p in r["piles"]))
+            print("    piles (error ± the 1σ estimate): " + ", ".join(
+                f"{p['kind']} {p.get('error_pct')} ± {p.get('est_error_pct')} %" for p in r["piles"])
+                + f"; within 1σ {r['within_1_sigma']}, within 2σ {r['within_2_sigma']}")
         for c in clouds:
             if "skipped" in c or "error" in c:
                 print(f"cloud {c['cloud']}: " + (f"skipped ({c['skipped']})" if "skipped" in c else f"ERROR {c['error']}"))

@@ -9,7 +9,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -184,6 +184,7 @@ def fuse_frames(scan: Scan, cfg: FusionConfig = FusionConfig()) -> Fused:
     target = None
     poses = scan.world_from_cam.copy()
     used = empty = far = acc_ok = acc_bad = 0
+    w_sum = tan2_sum = 0.0  # the accumulated points' weights, and their weighted tan² θ
     n_px = n_in = 0  # valid (non-zero) and in-range depth pixels (decimated by stride)
     medians = []     # per-frame median depth, m
     from concurrent.futures import ThreadPoolExecutor
@@ -230,10 +231,13 @@ def fuse_frames(scan: Scan, cfg: FusionConfig = FusionConfig()) -> Fused:
             pts = P[keep] @ R.T + t
             # weights from the smoothed depth: a weight that depends on each point's own noise biases the mean
             w = np.maximum(zs[keep], 0.3) ** cfg.weight_power
+            dw = rays[keep] @ R.T
+            cos2 = np.maximum(dw[:, 2] ** 2 / np.einsum("ij,ij->i", dw, dw), 1e-6)   # ray from vertical
             if cfg.ray_power:
                 # steep rays spread depth noise sideways least (edges of tall objects stay sharp)
-                dw = rays[keep] @ R.T
-                w = w * (np.abs(dw[:, 2]) / np.linalg.norm(dw, axis=1)) ** cfg.ray_power
+                w = w * cos2 ** (cfg.ray_power / 2)
+            w_sum += float(w.sum())
+            tan2_sum += float((w * (1 - cos2) / cos2).sum())
             t2 = time.perf_counter()
             secs["backproject_s"] += t2 - t1
             if cfg.icp:
@@ -276,7 +280,7 @@ def fuse_frames(scan: Scan, cfg: FusionConfig = FusionConfig()) -> Fused:
                        scan.root, far, len(idx), rng_txt)
     t4 = time.perf_counter()
     try:
-        grid = acc.result()
+        grid = replace(acc.result(), ray_tan2=tan2_sum / w_sum if w_sum > 0 else None)
     except ValueError:
         raise InputError(f"{scan.root}: no depth point of {used} frames in the fused range {rng_txt} lies on a "
                          f"surface flat enough to measure (depth_scale {intr.depth_scale:g} m/unit)") from None

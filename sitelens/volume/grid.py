@@ -20,7 +20,10 @@ MAX_GRID_CELLS = 25_000_000
 @dataclass(frozen=True)
 class HeightGrid:
     """``z``: (ny, nx) metres, NaN = empty; ``var``: (ny, nx) m², variance of the cell mean;
-    ``count``: (ny, nx) points per cell; ``filled``: cells whose z was interpolated."""
+    ``count``: (ny, nx) points per cell; ``filled``: cells whose z was interpolated;
+    ``ray_tan2``: for a grid fused from depth frames, the weighted mean tan² of the points' ray
+    angles from vertical (depth noise along a ray moves a point sideways by tan θ times its
+    vertical scatter); None for a point cloud, whose rays are not known."""
 
     x0: float
     y0: float
@@ -29,6 +32,7 @@ class HeightGrid:
     var: np.ndarray
     count: np.ndarray
     filled: np.ndarray
+    ray_tan2: float | None = None
 
     @property
     def shape(self) -> tuple[int, int]:

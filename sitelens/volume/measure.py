@@ -22,14 +22,29 @@ from sitelens.volume.segment import Segmentation, dilate
 
 logger = logging.getLogger(__name__)
 
+#: Cells finer than this (metres) are not independent samples of the base: depth noise and the
+#: ground's own relief are correlated over about as much, so the base's uncertainty is counted
+#: over the ring's area in such squares, not over its cells (at a 0.02 m grid that is 25× fewer).
+BASE_CORRELATION_M = 0.10
+
+#: Surface slope (rise over run) above which a cell counts as part of a step: piles of loose
+#: material stand at under 45°, a smeared wall of a box or cylinder at far over 60°.
+STEEP_SLOPE = math.tan(math.radians(60))
+
+#: The 1σ volume error of a step, as a share of (sideways smear of the points, m) × (the step's
+#: rise integrated along it, m²). Depth noise along oblique rays smears a tall object's edge
+#: sideways, and which way the smeared cells lean (towards the top or the ground) depends on
+#: how densely each side was seen. On the synthetic scans of seeds 1 and 2 at 0.10, 0.05 and
+#: 0.02 m grids, the boxes' and cylinders' errors were −0.14 to +0.26 of that product (RMS 0.19).
+STEP_ERROR_SHARE = 0.2
+
 
 @dataclass(frozen=True)
 class VolumeObject:
     """One measured object. Units in the names; ``centroid_m`` [x, y, z] world frame (volume
     centroid); ``volume_error_m3``: 1σ estimate from cell noise, base-surface uncertainty and
-    the grid's edge discretisation (not the edge smear of steep-sided objects from depth noise
-    along oblique rays, which left boxes and cylinders 1–4 % off at a 0.02 m grid against an
-    estimate of 0.2–0.7 %; see the README); ``filled_fraction``: footprint share that was interpolated;
+    the grid's edge discretisation and, for a grid fused from depth frames, the smear of steep
+    sides by depth noise along oblique rays (``step_error_m3``); ``filled_fraction``: footprint share that was interpolated;
     ``complete``: False if the object touches the edge of the scanned area."""
 
     id: int
@@ -75,6 +90,28 @@ def fit_base(X: np.ndarray, Y: np.ndarray, Z: np.ndarray, cx: float, cy: float) 
         rms = float(np.sqrt(np.mean(r[keep] ** 2)))
         keep = np.abs(r) < max(3 * rms, 1e-3)
     return coef, rms, int(keep.sum())
+
+
+def step_error_m3(grid: HeightGrid, h: np.ndarray, region: np.ndarray, ring: np.ndarray,
+                  ys: slice, xs: slice) -> float:
+    """1σ volume error (m³) of an object's steps: ``STEP_ERROR_SHARE`` × the points' sideways
+    smear σ_h (m) × the rise of its steep cells (slope over ``STEEP_SLOPE``) integrated over
+    them (m²; a wall of height H and length L gives about H·L). σ_h is the vertical scatter of
+    the points on the ground ring around it (median over its cells) times √(mean tan² θ) of the
+    fused rays; 0 for a grid without rays (a point cloud). ``h``: height above the base over the
+    window (ys, xs) of the grid, 0 outside ``region``; ``ring``: the base's cells there."""
+    if grid.ray_tan2 is None or not ring.any():
+        return 0.0
+    scatter = grid.var[ys, xs][ring] * np.maximum(grid.count[ys, xs][ring], 1)   # per point, m²
+    if not np.isfinite(scatter).any():
+        return 0.0
+    sigma_h = math.sqrt(float(np.nanmedian(scatter)) * grid.ray_tan2)
+    hs = ndimage.gaussian_filter(h, max(0.5, 0.02 / grid.cell))    # a cell's own noise is no slope
+    gy, gx = np.gradient(hs, grid.cell)
+    slope = np.hypot(gx, gy)
+    steep = region & (slope > STEEP_SLOPE)
+    rise_m2 = float(slope[steep].sum()) * grid.cell ** 2
+    return STEP_ERROR_SHARE * sigma_h * rise_m2
 
 
 def measure_objects(grid: HeightGrid, seg: Segmentation, ring_m: float = 1.5, margin_m: float = 0.6,
@@ -136,14 +173,17 @@ def measure_objects(grid: HeightGrid, seg: Segmentation, ring_m: float = 1.5, ma
             hull = float(ConvexHull(np.concatenate([pts_top, pts_bot])).volume) if len(pts_top) >= 4 else 0.0
         except QhullError:
             hull = 0.0
-        # error estimate (1σ): cell noise, base uncertainty over the footprint, edge discretisation
+        # error estimate (1σ): cell noise, base uncertainty over the footprint, edge
+        # discretisation, and the smear of steps (walls) where the points' rays are known
         var = grid.var[ys, xs]
         noise = math.sqrt(float(np.nansum(np.where(region, var, 0.0)))) * cell2
-        base_err = (rms / math.sqrt(max(n_ring / 6.0, 1.0))) * area if math.isfinite(rms) else 0.1 * area
+        n_base = min(n_ring, n_ring * cell2 / BASE_CORRELATION_M ** 2)
+        base_err = (rms / math.sqrt(max(n_base / 6.0, 1.0))) * area if math.isfinite(rms) else 0.1 * area
         perim = float((ndimage.binary_erosion(fp) ^ fp).sum()) * grid.cell if fp.any() else 0.0
         edge_h = float(np.median(h[fp & ~ndimage.binary_erosion(fp)])) if fp.any() else 0.0
         disc = 0.25 * perim * grid.cell * max(edge_h, 0.0)
-        err = math.sqrt(noise ** 2 + base_err ** 2 + disc ** 2)
+        step = step_error_m3(grid, h, region, ring, ys, xs)
+        err = math.sqrt(noise ** 2 + base_err ** 2 + disc ** 2 + step ** 2)
         filled = float((grid.filled[ys, xs] & fp).sum() / max(fp.sum(), 1))
         complete = not bool((dilate(obj, max(2.0, 0.2 / grid.cell)) & edge[ys, xs]).any())
         bbox = (float(Xs[fp].min() - grid.cell / 2), float(Ys[fp].min() - grid.cell / 2),
