@@ -245,6 +245,28 @@ def _check_plan_near_photos(meshes: list[IfcElement], cams: list[ViewCamera], if
                          "nearest photo: give --transform (a 4×4 enu_from_plan, or plan/model point pairs)")
 
 
+def _check_plan_meets_points(meshes: list[IfcElement], points: np.ndarray, statuses: list[str], ifc_path: Path,
+                             method: str, margin_m: float = 2.0) -> None:
+    """InputError when no element was observed and no as-built point lies within ``margin_m`` of
+    the plan's bounding box (one frame, metres): the plan is placed beside the reconstruction,
+    not on it. A Revit plan whose RefElevation is 0 lay 44 m below the photos of its site, and
+    every element came out "not observed" with exit 0. The message gives the offset."""
+    if len(points) == 0 or any(s != "not_observed" for s in statuses):
+        return
+    v = np.concatenate([e.vertices for e in meshes])
+    lo, hi = v.min(0) - margin_m, v.max(0) + margin_m
+    if np.all((points >= lo) & (points <= hi), axis=1).any():
+        return
+    med = np.median(points, 0)
+    off = np.where(med > hi, med - hi, np.where(med < lo, med - lo, 0.0))   # the points' median beyond the box
+    where = ", ".join(f"{abs(d):.1f} m {(more if d > 0 else less)}" for d, (more, less) in
+                      zip(off, (("east of", "west of"), ("north of", "south of"), ("above", "below"))) if d)
+    fix = ("check its matrix or point pairs" if method in ("transform", "pairs") else
+           "check IfcMapConversion's OrthogonalHeight / IfcSite's RefElevation, or give --transform")
+    raise InputError(f"{ifc_path}: the plan ({method}) does not meet the reconstruction: no element was observed "
+                     f"and the points lie {where or 'around'} it (none within {margin_m:g} m); {fix}")
+
+
 def _write_mesh(path: Path, meshes: list[IfcElement], colours: np.ndarray) -> list[list[int]]:
     """plan.ply: the meshes one after the other, coloured; returns each one's [first, end) vertex
     range in it (the viewer tells the elements apart by them)."""
@@ -356,6 +378,7 @@ def _run_progress(model_dir: Path, ifc_path: Path, *, out_dir: Path, transform: 
     t = time.perf_counter()
     st = element_status(meshes, points, cams, options)
     seconds["status"] = round(time.perf_counter() - t, 3)
+    _check_plan_meets_points(meshes, points, [e.status for e in st.elements], ifc_path, al.method)
     states = [progress_state(e.status, due.get(e.guid), as_of) if sel[i] else "not_assessed"
               for i, e in enumerate(st.elements)]
     colours = np.array([COLOURS.get(s, (160, 160, 160)) for s in states], np.uint8)

@@ -315,3 +315,29 @@ def test_a_photo_replaced_since_the_reconstruction_gets_no_overlay(site, tmp_pat
     assert main(["progress", str(m), str(site["plan"]), "--out", str(tmp_path / "o"), "--overlays", "3"]) == 0
     rep = json.loads((tmp_path / "o" / "progress.json").read_text())
     assert rep["overlays"] == [] and "holds another photo than the one reconstructed" in caplog.text
+
+
+def test_a_plan_placed_beside_the_reconstruction_is_refused_with_the_offset(site, tmp_path, capsys):
+    """A Revit plan with RefElevation 0 lay 44 m below its site's photos: every element came out
+    "not observed", exit 0. Placed 45 m down (or 60 m east) by --transform, it is now refused,
+    naming the offset; placed right, it runs."""
+    from sitelens.io.ifc import read_ifc
+    from sitelens.progress.align import align_plan
+    from sitelens.reconstruct.georegister import EnuOrigin
+
+    cams = json.loads((site["model"] / "cameras.json").read_text())
+    T0 = align_plan(read_ifc(site["plan"]), EnuOrigin(**cams["origin"])).enu_from_plan
+    for name, shift, words in (("down.json", [0, 0, -45.0], "above"), ("east.json", [60.0, 0, 0], "west of")):
+        M = np.eye(4)
+        M[:3, 3] = shift
+        (tmp_path / name).write_text(json.dumps({"enu_from_plan": (M @ T0).tolist()}))
+        rc = main(["progress", str(site["model"]), str(site["plan"]), "--transform", str(tmp_path / name),
+                   "--out", str(tmp_path / name.replace(".json", "")), "--overlays", "0"])
+        err = capsys.readouterr().err
+        assert rc == 2 and "does not meet the reconstruction" in err and words in err, err
+        m = re.search(r"points lie ([\d.]+) m", err)
+        assert m and 20 < float(m.group(1)) < 60, err
+        assert not (tmp_path / name.replace(".json", "")).exists()
+    (tmp_path / "right.json").write_text(json.dumps({"enu_from_plan": T0.tolist()}))
+    assert main(["progress", str(site["model"]), str(site["plan"]), "--transform", str(tmp_path / "right.json"),
+                 "--out", str(tmp_path / "right"), "--overlays", "0"]) == 0
