@@ -16,6 +16,9 @@ from sitelens.errors import InputError
 #: at their peak (the LiDAR tile at 0.1 m: 6.8 M cells, 1.2 GB), so this is about 3.5 GB.
 MAX_GRID_CELLS = 25_000_000
 
+#: The coarsest --grid (metres) the volume command takes.
+MAX_GRID_M = 5.0
+
 
 @dataclass(frozen=True)
 class HeightGrid:
@@ -52,6 +55,10 @@ def check_grid_cells(ny: int, nx: int, cell: float, label: str = "grid", max_cel
         need = cell * math.sqrt(n / max_cells)
         e = 10.0 ** (math.floor(math.log10(need)) - 1)
         need = round(math.ceil(need / e) * e, 10)  # two significant digits, rounded up
+        if need > MAX_GRID_M:      # advice the command would refuse: the area itself is the fault
+            raise InputError(f"{label}: an area of {nx * cell:.0f} × {ny * cell:.0f} m is too large to measure at "
+                             f"any --grid up to {MAX_GRID_M:g} m: crop it, or remove the far points (outliers) "
+                             "that stretch it")
         raise InputError(f"{label}: an area of {nx * cell:.0f} × {ny * cell:.0f} m at --grid {cell:g} m needs "
                          f"{n / 1e6:.0f} M grid cells, more than the {max_cells / 1e6:.0f} M allowed: use "
                          f"--grid {need:g} or larger")
