@@ -39,8 +39,8 @@ from sitelens.progress import overlay
 from sitelens.progress.issues import ISSUE_STATES, issues_bcfzip, png_snapshot, progress_topics
 from sitelens.progress.align import PlanAlignment, align_plan, refine_icp
 from sitelens.progress.schedule import COLOURS, progress_state, read_schedule
-from sitelens.progress.status import (STATUSES, StatusOptions, ViewCamera, element_status, observed_surface,
-                                      plan_scene)
+from sitelens.progress.status import (STATUSES, StatusOptions, ViewCamera, element_status, ground_level,
+                                      observed_surface, plan_scene)
 from sitelens.reconstruct.export import flat_file_name
 from sitelens.reconstruct.georegister import EnuOrigin
 from sitelens.outdir import check_inputs_outside, check_out_dir, folder_lock, is_os_litter, replace_dir, work_dir
@@ -368,7 +368,8 @@ def _run_progress(model_dir: Path, ifc_path: Path, *, out_dir: Path, transform: 
         refine = model.georegistration != "gcp" and transform is None
     if refine:
         t = time.perf_counter()
-        icp = refine_icp(*observed_surface(meshes, cams, options), points)
+        icp = refine_icp(*observed_surface(meshes, cams, options, ground_z=ground_level(points, meshes, options)),
+                         points)
         if icp.accepted:
             fixed = al.enu_from_plan @ plan_from_local @ icp.plan_fix @ np.linalg.inv(plan_from_local)
             al = PlanAlignment(fixed, al.method + "+icp", al.residuals_m,

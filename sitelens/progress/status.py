@@ -10,8 +10,9 @@ cameras in one metric, z-up frame (the pipeline uses the plan's, shifted to its 
   ground's own points are;
 - **visible area**: surface samples (one per ``sample_spacing_m``²) seen by at least ``min_views``
   cameras: in front of the camera and inside its image, within ``max_range_m``, facing it at
-  no more than ``max_incidence_deg``, and not hidden behind another planned element (a ray cast
-  from the camera centre). Elements clearly absent (evidence under half the built threshold) are
+  no more than ``max_incidence_deg``, not hidden behind another planned element (a ray cast
+  from the camera centre), and not under the ground (below the lowest as-built points under
+  the plan: ``ground_level``; footings are not seen). Elements clearly absent (evidence under half the built threshold) are
   taken out of the occluders and the visibility is computed once more: what is not there hides
   nothing;
 - **expected points** = the site's own density (median points per visible m² over the
@@ -155,10 +156,38 @@ def surface_samples(m: IfcElement, spacing_m: float, rng: np.random.Generator
     return p, nrm, tri
 
 
+def ground_level(points: np.ndarray, meshes: list[IfcElement], opts: StatusOptions,
+                 min_points: int = 50) -> float | None:
+    """Height (m, the comparison's frame) of the lowest surface the photos saw under the plan: the
+    1st percentile of the as-built points' z within the plan's xy bounding box, less
+    ``tolerance_m``; None with fewer than ``min_points`` points there. Nothing in the plan stands
+    for the ground, so without it a footing 0.3 m below grade counted as seen from every camera
+    (then "not built", and a target of the plan's ICP). An open pit lowers it: what lies in the
+    pit stays visible."""
+    pts = np.asarray(points, float).reshape(-1, 3)
+    if not meshes or len(pts) < min_points:
+        return None
+    v = np.concatenate([m.vertices for m in meshes])
+    lo, hi = v[:, :2].min(0), v[:, :2].max(0)
+    under = pts[np.all((pts[:, :2] >= lo) & (pts[:, :2] <= hi), axis=1), 2]
+    if len(under) < min_points:
+        return None
+    return float(np.percentile(under, 1)) - opts.tolerance_m
+
+
 def views_per_sample(samples: np.ndarray, normals: np.ndarray, cams: list[ViewCamera],
-                      scene: o3d.t.geometry.RaycastingScene, opts: StatusOptions) -> np.ndarray:
-    """(S,) how many cameras see each sample (unoccluded by the scene's surfaces)."""
+                      scene: o3d.t.geometry.RaycastingScene, opts: StatusOptions,
+                      ground_z: float | None = None) -> np.ndarray:
+    """(S,) how many cameras see each sample (unoccluded by the scene's surfaces, and not below
+    ``ground_z``, under the ground: ``ground_level``)."""
     seen = np.zeros(len(samples), np.int32)
+    if ground_z is not None:
+        buried = samples[:, 2] < ground_z
+        if buried.all():
+            return seen
+        if buried.any():
+            seen[~buried] = views_per_sample(samples[~buried], normals[~buried], cams, scene, opts)
+            return seen
     cos_max = math.cos(math.radians(opts.max_incidence_deg))
     for c in cams:
         C = c.centre
@@ -184,9 +213,11 @@ def views_per_sample(samples: np.ndarray, normals: np.ndarray, cams: list[ViewCa
 
 
 def observed_surface(meshes: list[IfcElement], cams: list[ViewCamera], opts: StatusOptions = StatusOptions(), *,
-                     spacing_m: float = 0.15, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+                     spacing_m: float = 0.15, seed: int = 0, ground_z: float | None = None
+                     ) -> tuple[np.ndarray, np.ndarray]:
     """Samples (S, 3) and unit normals (S, 3) of the plan's surfaces that at least ``min_views``
-    cameras see, every ``spacing_m``: what as-built points can lie on (ICP's target).
+    cameras see, every ``spacing_m``, above ``ground_z`` (``ground_level``): what as-built points
+    can lie on (ICP's target).
 
     (A strip of ground round the elements' feet was tried as a height reference: on the
     synthetic site, whose ground yields no SfM points, it only drew the walls' lowest points
@@ -195,7 +226,7 @@ def observed_surface(meshes: list[IfcElement], cams: list[ViewCamera], opts: Sta
     smp = [surface_samples(m, spacing_m, rng) for m in meshes]
     S = np.concatenate([a for a, _, _ in smp])
     N = np.concatenate([b for _, b, _ in smp])
-    keep = views_per_sample(S, N, cams, plan_scene(meshes)[0], opts) >= opts.min_views
+    keep = views_per_sample(S, N, cams, plan_scene(meshes)[0], opts, ground_z) >= opts.min_views
     return S[keep], N[keep]
 
 
@@ -215,6 +246,7 @@ def element_status(meshes: list[IfcElement], points: np.ndarray, cams: list[View
     pts = np.asarray(points, float).reshape(-1, 3)
     rng = np.random.default_rng(seed)
     everything = np.ones(len(meshes), bool)
+    ground_z = ground_level(pts, meshes, opts)
     scene, lut = plan_scene(meshes)
     # points → nearest planned surface (element, and which of its faces)
     point_el = np.full(len(pts), -1, np.int64)
@@ -260,7 +292,7 @@ def element_status(meshes: list[IfcElement], points: np.ndarray, cams: list[View
 
     def classify(occluders: np.ndarray) -> tuple[list[str], np.ndarray, np.ndarray, np.ndarray, float | None]:
         sc = scene if occluders.all() else plan_scene(meshes, occluders)[0]
-        views = views_per_sample(S, N, cams, sc, opts)
+        views = views_per_sample(S, N, cams, sc, opts, ground_z)
         frac = np.bincount(owner, weights=(views >= opts.min_views).astype(float), minlength=len(meshes))
         frac /= np.maximum(np.bincount(owner, minlength=len(meshes)), 1)
         vis_area = frac * areas

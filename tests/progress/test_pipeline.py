@@ -341,3 +341,37 @@ def test_a_plan_placed_beside_the_reconstruction_is_refused_with_the_offset(site
     (tmp_path / "right.json").write_text(json.dumps({"enu_from_plan": T0.tolist()}))
     assert main(["progress", str(site["model"]), str(site["plan"]), "--transform", str(tmp_path / "right.json"),
                  "--out", str(tmp_path / "right"), "--overlays", "0"]) == 0
+
+
+def test_buried_footings_are_not_seen_and_leave_the_rest_alone(site, tmp_path, monkeypatch):
+    """Nothing in the plan stood for the ground: footings 0.3 m below grade counted as seen from
+    every camera, came out "not built", and as ICP targets lifted the plan 0.68 m, which turned
+    built roofs "behind". The ground under the plan (its lowest as-built points) now hides them."""
+    import dataclasses
+
+    import sitelens.progress.pipeline as pp
+
+    base = pp.run_progress(site["model"], site["plan"], out_dir=tmp_path / "a", overlays=0).report
+    real = pp.read_ifc
+
+    def with_footings(p):
+        plan = real(p)
+        extra = []
+        for k, e in enumerate(plan.elements):
+            z = e.vertices[:, 2]
+            if e.is_a("IfcWall") and abs(z.min()) < 0.05 and z.max() - z.min() > 1.0:
+                v = e.vertices.copy()
+                v[:, 2] = -0.8 + 0.5 * (z - z.min()) / (z.max() - z.min())     # 0.3–0.8 m below grade
+                extra.append(dataclasses.replace(e, guid=f"footing{k:04d}", ifc_class="IfcFooting",
+                                                 name=f"{e.name} footing", vertices=v, types=("IfcFooting",)))
+        assert len(extra) >= 4
+        return dataclasses.replace(plan, elements=plan.elements + tuple(extra))
+
+    monkeypatch.setattr(pp, "read_ifc", with_footings)
+    got = pp.run_progress(site["model"], site["plan"], out_dir=tmp_path / "b", overlays=0).report
+    foot = [e for e in got["elements"] if e["guid"].startswith("footing")]
+    assert foot and all(e["status"] == "not_observed" and e["visible_area_m2"] == 0 for e in foot), foot
+    rest = {e["guid"]: e["status"] for e in got["elements"] if not e["guid"].startswith("footing")}
+    assert rest == {e["guid"]: e["status"] for e in base["elements"]}
+    shift = np.array(got["alignment"]["enu_from_plan"])[:3, 3] - np.array(base["alignment"]["enu_from_plan"])[:3, 3]
+    assert np.abs(shift).max() < 0.3, shift
