@@ -101,6 +101,7 @@ class IfcPlan:
     parts: dict[str, tuple[str, ...]] = field(default_factory=dict)   # aggregate GlobalId → its parts' (a roof → its slabs)
     without_geometry: dict[str, str] = field(default_factory=dict)    # GlobalId → class, elements with no body
     left_out: dict[str, str] = field(default_factory=dict)            # GlobalId → class, elements of classes not read
+    aggregate_names: dict[str, tuple[str, ...]] = field(default_factory=dict)  # Name → GlobalIds of aggregates in parts
 
     def select(self, classes: tuple[str, ...] | None) -> np.ndarray:
         """(E,) bool: the elements of any of those IFC classes (subtypes included); all when None."""
@@ -121,13 +122,18 @@ def _dms(v) -> float | None:
     return sign * (a[0] + a[1] / 60.0 + a[2] / 3600.0 + a[3] / 3.6e9)
 
 
-def _site_reference(f, unit_scale: float) -> SiteReference | None:
+def _site_reference(f, unit_scale: float, path: Path) -> SiteReference | None:
+    """The first IfcSite with RefLatitude and RefLongitude (WGS84 degrees); FormatError naming
+    the file, the site and the attribute for an angle outside [-90, 90] / [-180, 180] degrees."""
     import ifcopenshell.util.placement
 
     for site in f.by_type("IfcSite"):
         lat, lon = _dms(site.RefLatitude), _dms(site.RefLongitude)
         if lat is None or lon is None:
             continue
+        for attr, v, lim in (("RefLatitude", lat, 90.0), ("RefLongitude", lon, 180.0)):
+            if not (math.isfinite(v) and abs(v) <= lim):
+                raise FormatError(f"{path}: IfcSite #{site.id()} {attr} {v}° is outside [{-lim:g}, {lim:g}]")
         north = (0.0, 1.0)
         for c in f.by_type("IfcGeometricRepresentationContext"):
             if not c.is_a("IfcGeometricRepresentationSubContext") and getattr(c, "TrueNorth", None) is not None:
@@ -144,7 +150,9 @@ def _site_reference(f, unit_scale: float) -> SiteReference | None:
     return None
 
 
-def _map_conversion(f) -> MapConversion | None:
+def _map_conversion(f, path: Path) -> MapConversion | None:
+    """The first IfcMapConversion whose target CRS has a name; FormatError naming the file, the
+    entity and the attribute where Eastings, Northings or OrthogonalHeight (required) is unset."""
     if f.schema == "IFC2X3":
         return None
     for m in f.by_type("IfcMapConversion"):
@@ -152,11 +160,26 @@ def _map_conversion(f) -> MapConversion | None:
         name = getattr(crs, "Name", None) if crs is not None else None
         if not name:
             continue
-        return MapConversion(str(name), float(m.Eastings), float(m.Northings), float(m.OrthogonalHeight or 0.0),
+        for attr in ("Eastings", "Northings", "OrthogonalHeight"):
+            if getattr(m, attr, None) is None:
+                raise FormatError(f"{path}: IfcMapConversion #{m.id()} has no {attr}")
+        return MapConversion(str(name), float(m.Eastings), float(m.Northings), float(m.OrthogonalHeight),
                              float(m.XAxisAbscissa if m.XAxisAbscissa is not None else 1.0),
                              float(m.XAxisOrdinate if m.XAxisOrdinate is not None else 0.0),
                              float(m.Scale if m.Scale is not None else 1.0))
     return None
+
+
+def _unique_guids(f, path: Path) -> None:
+    """FormatError naming the file, the GlobalId and its entities where two IfcElements share a
+    GlobalId (elements, aggregates and schedule rows are keyed by it)."""
+    by_guid: dict[str, list[int]] = {}
+    for e in f.by_type("IfcElement"):
+        by_guid.setdefault(str(e.GlobalId), []).append(e.id())
+    for g, ids in by_guid.items():
+        if len(ids) > 1:
+            raise FormatError(f"{path}: GlobalId {g!r} is used by {len(ids)} elements "
+                              f"({', '.join(f'#{i}' for i in ids)})")
 
 
 def _storey(e) -> str | None:
@@ -173,7 +196,8 @@ def read_ifc(path: Path, *, classes: tuple[str, ...] | None = None, threads: int
 
     classes: IFC classes to keep (subtypes included), e.g. ``("IfcWall", "IfcSlab")``; default
     every physical element except ``SKIP_CLASSES``. Raises FormatError for a file that is not IFC
-    (or that ifcopenshell cannot read) and InputError when no element has body geometry.
+    (or that ifcopenshell cannot read), for two elements with one GlobalId and for a georeference
+    that is incomplete or out of range, and InputError when no element has body geometry.
     """
     import ifcopenshell
     import ifcopenshell.geom
@@ -194,6 +218,9 @@ def read_ifc(path: Path, *, classes: tuple[str, ...] | None = None, threads: int
         f = ifcopenshell.open(str(path))
     except Exception as e:   # ifcopenshell raises its own error types, or RuntimeError
         raise FormatError(f"{path}: ifcopenshell cannot read it ({e})") from e
+    _unique_guids(f, path)
+    unit = float(ifcopenshell.util.unit.calculate_unit_scale(f))
+    map_conversion, site = _map_conversion(f, path), _site_reference(f, unit, path)   # checked before meshing
     skipped: dict[str, int] = {}
     left_out: dict[str, str] = {}
     wanted = []
@@ -259,6 +286,7 @@ def read_ifc(path: Path, *, classes: tuple[str, ...] | None = None, threads: int
 
     have = {e.guid for e in elements}
     parts: dict[str, tuple[str, ...]] = {}
+    aggregate_names: dict[str, list[str]] = {}
     without: dict[str, str] = {}
     for e in f.by_type("IfcElement"):
         g = str(e.GlobalId)
@@ -267,9 +295,11 @@ def read_ifc(path: Path, *, classes: tuple[str, ...] | None = None, threads: int
         kids = tuple(str(k.GlobalId) for k in ue.get_decomposition(e) if str(k.GlobalId) in have)
         if kids:
             parts[g] = kids
+            if e.Name:
+                aggregate_names.setdefault(str(e.Name), []).append(g)
         else:
             without[g] = e.is_a()
-    unit = float(ifcopenshell.util.unit.calculate_unit_scale(f))
     proj = f.by_type("IfcProject")
-    return IfcPlan(path, f.schema, str(proj[0].Name or "") if proj else "", tuple(elements), _map_conversion(f),
-                   _site_reference(f, unit), skipped, unit, parts, without, left_out)
+    return IfcPlan(path, f.schema, str(proj[0].Name or "") if proj else "", tuple(elements), map_conversion,
+                   site, skipped, unit, parts, without, left_out,
+                   {n: tuple(g) for n, g in aggregate_names.items()})

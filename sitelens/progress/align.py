@@ -7,8 +7,8 @@ Ways, in the order ``align_plan`` tries them when no transform file is given:
 2. ``site_reference``: ``IfcSite`` reference latitude/longitude/elevation with the context's true
    north (what most authoring tools write) → the model's ENU frame.
 3. ``transform``: a file ``{"enu_from_plan": 4×4}`` or ``{"pairs": [{"plan_m": [x, y, z],
-   "enu_m": [e, n, u]}, …]}`` (≥ 3 non-collinear pairs; rigid fit, IFC being metric, unless
-   ``"scale": true``), e.g. surveyed corners of built elements.
+   "enu_m": [e, n, u]}, …]}`` (≥ 3 pairs, finite metres, neither side's points collinear; rigid
+   fit, IFC being metric, unless ``"scale": true``), e.g. surveyed corners of built elements.
 
 Both georeferenced ways are exact chains through pyproj; the result is the rigid
 transform fitted to the chain over the plan's bounding box, whose largest deviation from the
@@ -144,10 +144,27 @@ def _from_file(path: Path) -> PlanAlignment:
         raise FormatError(f"{path}: every pair needs 'plan_m' and 'enu_m' as [x, y, z] metres ({e})") from e
     if src.shape[1:] != (3,) or dst.shape[1:] != (3,):
         raise FormatError(f"{path}: 'plan_m' and 'enu_m' must be [x, y, z]")
-    sv = np.linalg.svd(src - src.mean(0), compute_uv=False)
-    if sv[0] <= 0 or sv[1] / sv[0] < 1e-3:
-        raise InputError(f"{path}: the plan points are collinear; the rotation about their line is not determined")
+    for i in range(len(pairs)):          # Python's json reads NaN and Infinity
+        for key, a in (("plan_m", src), ("enu_m", dst)):
+            if not np.isfinite(a[i]).all():
+                raise InputError(f"{path}: pair {i + 1}: {key} must be finite numbers")
+    for key, a in (("plan_m", src), ("enu_m", dst)):
+        with np.errstate(over="ignore", invalid="ignore"):
+            c = a - a.mean(0)
+        if not np.isfinite(c).all() or np.abs(c).max() > 1e12:
+            raise InputError(f"{path}: the pairs' {key} points lie too far apart to be metres on one site")
+        sv = np.linalg.svd(c, compute_uv=False)
+        if sv[0] <= 1e-9 * max(1.0, float(np.abs(a).max())):
+            raise InputError(f"{path}: the pairs' {key} points are all in one place: they fix no transform")
+        if sv[1] / sv[0] < 1e-3:
+            raise InputError(f"{path}: the pairs' {key} points are collinear (on one line): they fix no transform "
+                             "(the rotation about their line is not determined)")
     T = umeyama(src, dst, with_scale=bool(d.get("scale", False)))
+    with np.errstate(over="ignore", invalid="ignore"):
+        scale = float(np.cbrt(np.linalg.det(T[:3, :3])))
+    if not (np.isfinite(T).all() and np.isfinite(scale) and scale > 0):
+        raise InputError(f"{path}: the pairs fit no transform (scale {scale:g}): check that each plan_m "
+                         "matches its enu_m")
     res = np.linalg.norm(src @ T[:3, :3].T + T[:3, 3] - dst, axis=1)
     return PlanAlignment(T, "pairs", tuple(float(r) for r in res))
 

@@ -2,7 +2,8 @@
 photos were taken, and the D4AR progress states and colours.
 
 Schedule CSV: a header with ``planned_finish`` (ISO date, YYYY-MM-DD) and ``guid`` (the IFC
-GlobalId) or ``name`` (the element's IFC Name; every element of that name); elements not listed
+GlobalId) or ``name`` (the element's IFC Name; every element of that name); a row may name an
+aggregate (an IfcRoof, an IfcStair) either way, and its parts take the date. Elements not listed
 have no date. States:
 
 ==============  ===================================  =========
@@ -63,6 +64,16 @@ def read_schedule(path: Path, plan: IfcPlan) -> dict[str, date]:
         seen[g] = (line, d)
         out[g] = d
 
+    def aggregate(g: str, d: date, line: int) -> None:
+        """The date of aggregate g's row (by GlobalId or by name) to each of its parts."""
+        for p in plan.parts[g]:
+            if p in seen_agg and seen_agg[p][1] != d:
+                ln, d0, a = seen_agg[p]
+                what = f"{g!r} is also on line {ln}" if a == g else f"its part {p!r} is also in {a!r} on line {ln}"
+                raise FormatError(f"{path}:{line}: {what} with another date ({d0} against {d})")
+            seen_agg[p] = (line, d, g)
+            from_aggregate[p] = d
+
     for row in rows:
         line = rows.line_num
         try:
@@ -73,13 +84,7 @@ def read_schedule(path: Path, plan: IfcPlan) -> dict[str, date]:
         g, n = (row.get("guid") or "").strip(), (row.get("name") or "").strip()
         if g:
             if g in plan.parts:                 # an aggregate (a roof, a stair): its parts
-                for p in plan.parts[g]:
-                    if p in seen_agg and seen_agg[p][1] != d:
-                        ln, d0, a = seen_agg[p]
-                        what = f"{g!r} is also on line {ln}" if a == g else f"its part {p!r} is also in {a!r} on line {ln}"
-                        raise FormatError(f"{path}:{line}: {what} with another date ({d0} against {d})")
-                    seen_agg[p] = (line, d, g)
-                    from_aggregate[p] = d
+                aggregate(g, d, line)
                 continue
             if g not in guids:
                 if g in plan.left_out:
@@ -90,11 +95,14 @@ def read_schedule(path: Path, plan: IfcPlan) -> dict[str, date]:
                                       f"geometry and no parts in {plan.path.name}: nothing to compare")
                 raise FormatError(f"{path}:{line}: no element with GlobalId {g!r} in {plan.path.name}")
             own(g, d, line)
-        elif n:
-            if n not in by_name:
+        elif n:                                 # every element and every aggregate of that name
+            aggs = plan.aggregate_names.get(n, ())
+            if n not in by_name and not aggs:
                 raise FormatError(f"{path}:{line}: no element named {n!r} in {plan.path.name}")
-            for g in by_name[n]:
+            for g in by_name.get(n, ()):
                 own(g, d, line)
+            for g in aggs:
+                aggregate(g, d, line)
         else:
             raise FormatError(f"{path}:{line}: the row names no guid and no name")
     out = from_aggregate | out

@@ -1,0 +1,160 @@
+"""Audit s16: aggregates named in a schedule by name, incomplete or out-of-range georeferences,
+degenerate transform pairs and duplicate GlobalIds, each refused with one line naming the file."""
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+from datetime import date
+
+import numpy as np
+import pytest
+
+from sitelens.errors import FormatError, InputError
+from sitelens.io.ifc import read_ifc
+from sitelens.progress.align import align_plan
+from sitelens.progress.schedule import read_schedule
+from sitelens.synth.photos import site_boxes
+from sitelens.synth.plan import write_plan_ifc
+
+ORIGIN = (55.704, 13.191, 40.0)
+
+
+@pytest.fixture(scope="module")
+def plan_file(tmp_path_factory):
+    """The synthetic site's plan (IFC4, IfcMapConversion and IfcSite reference) and what it holds."""
+    p = tmp_path_factory.mktemp("plan") / "plan.ifc"
+    written = write_plan_ifc(p, site_boxes(np.random.default_rng(1)), ORIGIN)
+    return p, written
+
+
+def _variant(plan_file, tmp_path, name: str, pattern: str, repl: str) -> Path:
+    text = plan_file[0].read_text()
+    out, n = re.subn(pattern, repl, text, flags=re.M)
+    assert n == 1, f"{pattern!r} matched {n} times"
+    p = tmp_path / name
+    p.write_text(out)
+    return p
+
+
+# 1. a schedule row naming an aggregate by its name dates its parts, as a row with its GlobalId does
+
+def test_a_schedule_row_naming_an_aggregate_by_name_dates_its_parts(plan_file, tmp_path):
+    import ifcopenshell
+    import ifcopenshell.api as api
+
+    f = ifcopenshell.open(str(plan_file[0]))
+    slabs = {e.Name: e for e in f.by_type("IfcSlab")}
+    roof = api.run("root.create_entity", f, ifc_class="IfcRoof", name="Roofs")
+    api.run("aggregate.assign_object", f, relating_object=roof, products=[slabs["B1 roof"], slabs["B2 roof"]])
+    shared = api.run("root.create_entity", f, ifc_class="IfcRoof", name="B3 roof")   # named as its one part (Revit)
+    api.run("aggregate.assign_object", f, relating_object=shared, products=[slabs["B3 roof"]])
+    p = tmp_path / "roofs.ifc"
+    f.write(str(p))
+    plan = read_ifc(p)
+    assert plan.aggregate_names["Roofs"] == (roof.GlobalId,)
+    parts = {slabs["B1 roof"].GlobalId, slabs["B2 roof"].GlobalId}
+    assert set(plan.parts[roof.GlobalId]) == parts
+
+    sched = tmp_path / "s.csv"
+    sched.write_text("name,planned_finish\nRoofs,2026-03-01\n")
+    assert read_schedule(sched, plan) == {g: date(2026, 3, 1) for g in parts}
+    sched.write_text(f"guid,planned_finish\n{roof.GlobalId},2026-03-01\n")    # the same by GlobalId
+    assert read_schedule(sched, plan) == {g: date(2026, 3, 1) for g in parts}
+    # a row of a part wins over its aggregate's, in any order
+    sched.write_text(f"name,planned_finish\nRoofs,2026-03-01\nB1 roof,2026-05-01\n")
+    due = read_schedule(sched, plan)
+    assert due[slabs["B1 roof"].GlobalId] == date(2026, 5, 1) and due[slabs["B2 roof"].GlobalId] == date(2026, 3, 1)
+    sched.write_text("name,planned_finish\nB3 roof,2026-04-01\n")
+    assert read_schedule(sched, plan) == {slabs["B3 roof"].GlobalId: date(2026, 4, 1)}
+    sched.write_text("name,planned_finish\nRoofs,2026-03-01\nRoofs,2026-04-01\n")
+    with pytest.raises(FormatError, match=r"s.csv:3: .* is also on line 2 with another date"):
+        read_schedule(sched, plan)
+    sched.write_text("name,planned_finish\nNo such roof,2026-03-01\n")
+    with pytest.raises(FormatError, match=r"s.csv:2: no element named 'No such roof' in roofs.ifc"):
+        read_schedule(sched, plan)
+
+
+# 2. IfcMapConversion with a required attribute unset ($)
+
+@pytest.mark.parametrize("position, attr", [(0, "Eastings"), (1, "Northings"), (2, "OrthogonalHeight")])
+def test_a_map_conversion_without_a_required_attribute_is_named(plan_file, tmp_path, position, attr):
+    pattern = r"^(#\d+=IFCMAPCONVERSION\(#\d+,#\d+,)([^,]+),([^,]+),([^,]+),"
+    repl = ["\\2", "\\3", "\\4"]
+    repl[position] = "$"
+    p = _variant(plan_file, tmp_path, "mc_null.ifc", pattern, "\\1" + ",".join(repl) + ",")
+    assert "$" in next(ln for ln in p.read_text().splitlines() if "IFCMAPCONVERSION" in ln)
+    with pytest.raises(FormatError, match=rf"mc_null.ifc: IfcMapConversion #\d+ has no {attr}$"):
+        read_ifc(p)
+
+
+# 3. IfcSite reference angles out of range
+
+@pytest.mark.parametrize("old, new, msg", [
+    (r"\(55,42,14,400000\)", "(95,0,0,0)", r"IfcSite #\d+ RefLatitude 95.0° is outside \[-90, 90\]"),
+    (r"\(13,11,27,600000\)", "(-190,0,0,0)", r"IfcSite #\d+ RefLongitude -190.0° is outside \[-180, 180\]")])
+def test_a_site_reference_out_of_range_names_the_file_and_attribute(plan_file, tmp_path, old, new, msg):
+    p = _variant(plan_file, tmp_path, "site_bad.ifc", old, new)
+    with pytest.raises(FormatError, match=rf"site_bad.ifc: {msg}"):
+        read_ifc(p)
+
+
+# 4. transform pairs: non-finite numbers and point sets that fix no transform
+
+@pytest.fixture(scope="module")
+def plan(plan_file):
+    return read_ifc(plan_file[0])
+
+
+def _pairs(src, dst, **extra) -> dict:
+    return {**extra, "pairs": [{"plan_m": list(a), "enu_m": list(b)} for a, b in zip(src, dst)]}
+
+
+SRC = [[0, 0, 0], [10, 0, 0], [0, 8, 0], [3, 3, 6.0]]
+
+
+@pytest.mark.parametrize("doc, match", [
+    (_pairs(SRC[:3], [[0, 0, 0], [1, 0, 0], [0, 1, float("nan")]]), r"t.json: pair 3: enu_m must be finite numbers"),
+    (_pairs([[0, 0, 0], [float("inf"), 0, 0], [0, 1, 0]], SRC[:3]), r"t.json: pair 2: plan_m must be finite numbers"),
+    (_pairs(SRC[:3], [[5, 5, 0]] * 3, scale=True), r"t.json: the pairs' enu_m points are all in one place: they fix no"),
+    (_pairs(SRC[:3], [[5, 5, 0]] * 3), r"t.json: the pairs' enu_m points are all in one place"),
+    (_pairs(SRC, [[0, 0, 0], [1, 0, 0], [2, 0, 0], [3, 0, 0]], scale=True),
+     r"t.json: the pairs' enu_m points are collinear \(on one line\): they fix no transform"),
+    (_pairs([[i, 0, 0] for i in range(3)], SRC[:3]), r"t.json: the pairs' plan_m points are collinear"),
+    (_pairs(SRC, [[1e300 * x for x in p] for p in SRC], scale=True),
+     r"t.json: the pairs' enu_m points lie too far apart to be metres on one site")])
+def test_transform_pairs_that_fix_no_transform_are_refused(plan, tmp_path, doc, match):
+    f = tmp_path / "t.json"
+    f.write_text(json.dumps(doc))          # NaN and Infinity as Python's json writes (and reads) them
+    with pytest.raises(InputError, match=match):
+        align_plan(plan, None, transform=f)
+
+
+@pytest.mark.parametrize("scale", [0.0, -1.0, float("nan")])
+def test_a_fitted_scale_that_is_not_positive_and_finite_is_refused(plan, tmp_path, monkeypatch, scale):
+    import sitelens.progress.align as align
+
+    monkeypatch.setattr(align, "umeyama", lambda src, dst, with_scale: np.diag([scale, scale, scale, 1.0]))
+    f = tmp_path / "t.json"
+    f.write_text(json.dumps(_pairs(SRC, SRC, scale=True)))
+    with pytest.raises(InputError, match=r"t.json: the pairs fit no transform \(scale"):
+        align_plan(plan, None, transform=f)
+
+
+def test_transform_pairs_with_scale_still_fit(plan, tmp_path):
+    T = np.array([[0, -2.0, 0, 1], [2.0, 0, 0, 2], [0, 0, 2.0, 3], [0, 0, 0, 1]])
+    src = np.array(SRC)
+    f = tmp_path / "t.json"
+    f.write_text(json.dumps(_pairs(src.tolist(), (src @ T[:3, :3].T + T[:3, 3]).tolist(), scale=True)))
+    a = align_plan(plan, None, transform=f)
+    assert np.allclose(a.enu_from_plan, T, atol=1e-9) and max(a.residuals_m) < 1e-9
+
+
+# 5. duplicate GlobalIds, refused when the IFC is read (they were a failure at the very end)
+
+def test_two_elements_with_one_globalid_are_refused_when_read(plan_file, tmp_path):
+    g0, g1 = plan_file[1][0]["guid"], plan_file[1][1]["guid"]
+    p = _variant(plan_file, tmp_path, "dupguid.ifc", "'" + re.escape(g1) + "'", f"'{g0}'")
+    with pytest.raises(FormatError, match=rf"dupguid.ifc: GlobalId '{re.escape(g0)}' is used by 2 elements "
+                                          r"\(#\d+, #\d+\)$"):
+        read_ifc(p)
