@@ -4,11 +4,16 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import re
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from sitelens.commands import seed
-from sitelens.errors import InputError
+from sitelens.errors import InputError, SitelensError
+
+if TYPE_CHECKING:
+    from sitelens.volume.pipeline import VolumeResult
 
 logger = logging.getLogger(__name__)
 
@@ -37,7 +42,7 @@ def add_commands(sub, synth_sub) -> None:
     p.set_defaults(func=cmd_volume)
 
     s = synth_sub.add_parser("scan", help="synthetic depth scan of piles with exact volumes")
-    s.add_argument("out", type=Path, help="folder to write the scan in (a new one, or one this command wrote)")
+    s.add_argument("out", type=Path, help="folder to write the scan in (a new or empty one)")
     s.add_argument("--seed", type=seed, default=0, help="random seed; the same seed writes the same scan (default 0)")
     s.add_argument("--frames", type=int, default=300, help="depth frames of the flight (default 300)")
     s.add_argument("--size", type=_size, default=(848, 480), help="WIDTHxHEIGHT (default 848x480)")
@@ -52,21 +57,15 @@ def cmd_volume(args: argparse.Namespace) -> int:
 
     if not (0 < args.grid <= 5):  # NaN fails this too
         raise InputError(f"--grid must be in (0, 5] metres, got {args.grid}")
+    if args.out:  # before the measuring: a folder in the way of an output file is refused at once
+        from sitelens.volume.report import check_out_targets
+
+        check_out_targets(args.out)
     src: Path = args.scan
     if src.suffix.lower() in POINT_CLOUD_SUFFIXES:
         result = measure_point_cloud(src, grid_m=args.grid, ground_method=args.ground, keep_partial=args.keep_partial)
     elif src.suffix.lower() in BAG_SUFFIXES:
-        import tempfile
-
-        from sitelens.io.realsense import bag_to_scan
-
-        with tempfile.TemporaryDirectory(prefix="sitelens-bag-") as tmp:
-            scan = bag_to_scan(src, Path(tmp) / "scan")
-            if not (scan / "poses.txt").exists():
-                raise InputError(f"{src}: the recording has no pose stream, so its depth frames cannot be placed "
-                                 "(record the tracking camera's pose stream too)")
-            result = measure_scan(scan, grid_m=args.grid, fuse=args.fuse, icp=not args.no_icp,
-                                  ground_method=args.ground, keep_partial=args.keep_partial)
+        result = _measure_recording(src, args)
     else:
         result = measure_scan(src, grid_m=args.grid, fuse=args.fuse, icp=not args.no_icp,
                               ground_method=args.ground, keep_partial=args.keep_partial)
@@ -89,6 +88,47 @@ def cmd_volume(args: argparse.Namespace) -> int:
         if args.out:
             print(f"wrote {', '.join(doc['outputs'].values())}")
     return 0
+
+
+def _naming_recording(e: SitelensError, scan: Path, src: Path) -> SitelensError:
+    """``e`` with the paths into ``scan`` (the temp folder a recording was converted to, gone by
+    the time the message is read) put as the recording ``src``: ``rec.db3 (converted:
+    depth/000000.033000.png): …``. ``e`` itself when it names no such path."""
+    msg = str(e)
+    if str(scan) not in msg:
+        return e
+    msg = re.sub(re.escape(str(scan)) + r"/([^\s:,;()'\"]+)", lambda m: f"{src} (converted: {m.group(1)})", msg)
+    try:
+        return type(e)(msg.replace(str(scan), str(src)))
+    except TypeError:  # pragma: no cover - an error class with other arguments: keep it as it is
+        return e
+
+
+def _measure_recording(src: Path, args: argparse.Namespace) -> VolumeResult:
+    """Measure a RealSense recording: converted to a scan folder in a temp folder, measured there;
+    the result's ``source`` and any error name the recording, not the temp folder."""
+    import tempfile
+
+    from sitelens.io.realsense import bag_to_scan
+    from sitelens.volume.pipeline import measure_scan
+
+    with tempfile.TemporaryDirectory(prefix="sitelens-bag-") as tmp:
+        scan = bag_to_scan(src, Path(tmp) / "scan")
+        if args.fuse:
+            missing = [n for n in ("imu.csv", "tracking.csv") if not (scan / n).exists()]
+            if missing:
+                advice = ("; measure it without --fuse, placed by its pose stream"
+                          if (scan / "poses.txt").exists() else "")
+                raise InputError(f"{src}: --fuse needs the raw sensors imu.csv and tracking.csv, and the recording "
+                                 f"carries no {' or '.join(missing)} (its depth and pose streams are read){advice}")
+        elif not (scan / "poses.txt").exists():
+            raise InputError(f"{src}: the recording has no pose stream, so its depth frames cannot be placed "
+                             "(record the tracking camera's pose stream too)")
+        try:
+            return measure_scan(scan, grid_m=args.grid, fuse=args.fuse, icp=not args.no_icp,
+                                ground_method=args.ground, keep_partial=args.keep_partial, source=str(src))
+        except SitelensError as e:
+            raise _naming_recording(e, scan, src) from None
 
 
 def cmd_synth_scan(args: argparse.Namespace) -> int:

@@ -2,7 +2,10 @@
 
 The scan folder (see ``sitelens synth scan``)::
 
-    depth/<timestamp>.png   16-bit depth, value × depth_scale = metres along the camera z axis
+    depth/<timestamp>.png   16-bit depth, value × depth_scale = metres along the camera z axis;
+                            <timestamp> in seconds with a decimal point (000012.345678), else the
+                            files are numbered (000012.png, frame0012.png) and pair with poses.txt
+                            rows in number order
     color/<timestamp>.jpg   optional
     intrinsics.json         {"width", "height", "fx", "fy", "cx", "cy", "depth_scale"} (pixels; m/unit)
     poses.txt               TUM: "timestamp tx ty tz qx qy qz qw", camera-to-world (world_from_cam),
@@ -17,6 +20,7 @@ import json
 import logging
 import math
 import os
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -169,12 +173,17 @@ def write_depth_png(path: Path, depth_units: np.ndarray) -> None:
         raise FormatError(f"{path}: could not write depth PNG")
 
 
+#: a depth file name that is a timestamp in seconds: digits with a decimal point (000012.345678)
+_TIMESTAMP_NAME = re.compile(r"\d+\.\d+")
+
+
 def frame_timestamp(path: Path) -> float | None:
-    """The timestamp in a depth file's name (``000012.345678.png`` → 12.345678), or None."""
-    try:
-        return float(Path(path).stem)
-    except ValueError:
-        return None
+    """The timestamp in a depth file's name (``000012.345678.png`` → 12.345678), or None.
+
+    Only a decimal number with a point is a timestamp: a name of digits alone (``000012.png``)
+    is a frame number, not 12 s (:func:`sitelens.volume.scan.frame_order` orders those)."""
+    stem = Path(path).stem
+    return float(stem) if _TIMESTAMP_NAME.fullmatch(stem) else None
 
 
 def read_csv_table(path: Path, columns: tuple[str, ...]) -> np.ndarray:

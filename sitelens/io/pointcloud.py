@@ -2,9 +2,10 @@
 
 Coordinates keep their CRS (e.g. UTM, state plane) but are scaled to metres: the horizontal
 unit comes from the file's CRS (``header.parse_crs()``; US survey feet → 1200/3937 m), the
-vertical unit from its vertical CRS when there is one, else the horizontal linear unit
-(metres for a geographic CRS). A file without a CRS is taken to be in metres. ``origin_m`` is
-a round local origin that callers subtract to keep float precision.
+vertical unit from its vertical CRS when there is one, else the horizontal linear unit. A
+geographic CRS (degrees) is refused: it has no linear unit to scale by. A file without a CRS
+is taken to be in metres. ``origin_m`` is a round local origin that callers subtract to keep
+float precision.
 """
 from __future__ import annotations
 
@@ -71,13 +72,37 @@ def _geokey_units(las, path: Path) -> tuple[float, float] | None:
     return out[0], out[1]
 
 
-def read_las(path: Path) -> PointCloud:
+def _las_read_errors() -> tuple[type[BaseException], ...]:
+    """What laspy raises on a damaged file: its own errors, OSError, ValueError, and the LAZ
+    backend's (``lazrs.LazrsError`` on a truncated .laz, a RuntimeError)."""
     import laspy
 
+    errors: tuple[type[BaseException], ...] = (laspy.errors.LaspyException, OSError, ValueError)
+    try:
+        import lazrs
+    except ImportError:  # pragma: no cover - lazrs comes with the laz extra
+        return errors
+    return errors + (lazrs.LazrsError,)
+
+
+def _no_errors(record: logging.LogRecord) -> bool:
+    """A logging filter passing what is below ERROR."""
+    return record.levelno < logging.ERROR
+
+
+def read_las(path: Path) -> PointCloud:
+    """Read a LAS/LAZ cloud in metres (see the module docstring). FormatError for a file laspy
+    cannot read (a truncated .laz included); InputError for an empty one or a geographic CRS."""
+    import laspy
+
+    reader_log = logging.getLogger("laspy.lasreader")
+    reader_log.addFilter(_no_errors)   # laspy logs a damaged .laz's error before raising it: said once, below
     try:
         las = laspy.read(str(path))
-    except (laspy.errors.LaspyException, OSError, ValueError) as e:
+    except _las_read_errors() as e:
         raise FormatError(f"{path}: not a readable LAS/LAZ file ({e})") from None
+    finally:
+        reader_log.removeFilter(_no_errors)
     if len(las.points) == 0:
         raise InputError(f"{path}: the point cloud is empty")
     crs = None
@@ -86,6 +111,11 @@ def read_las(path: Path) -> PointCloud:
     except Exception as e:  # laspy raises several types for odd VLRs; the cloud is still usable
         logger.warning("%s: CRS not readable (%s); assuming metres", path, e)
     if crs is not None:
+        from sitelens.geo.earth import horizontal_crs
+
+        if horizontal_crs(crs).is_geographic:   # degrees: no metres per unit to scale x and y by
+            raise InputError(f"{path}: CRS {horizontal_crs(crs).name} is geographic (degrees); reproject it to a "
+                             "projected CRS in metres or feet")
         h, v = _units(crs)
     elif (keyed := _geokey_units(las, path)) is not None:
         h, v = keyed

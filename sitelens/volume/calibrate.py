@@ -48,18 +48,26 @@ def _smooth(x: np.ndarray, n: int) -> np.ndarray:
     return np.column_stack([np.convolve(x[:, i], k, mode="same") for i in range(x.shape[1])])
 
 
+#: aligned samples (after the smoothing's edges are dropped) below which no rotation is fitted
+MIN_CALIBRATION_SAMPLES = 10
+
+
 def calibrate_imus(t_a: np.ndarray, acc_a: np.ndarray, t_b: np.ndarray, acc_b: np.ndarray,
-                   smooth_s: float = 0.1) -> ImuCalibration:
+                   smooth_s: float = 0.1, names: tuple[str, str] | None = None) -> ImuCalibration:
     """R_b_from_a from accelerations of IMU a (times (N,), (N, 3) m/s²) and IMU b (M,), (M, 3).
 
     Both are low-passed over ``smooth_s``, b is interpolated at a's times in the overlap, and
     the samples are weighted equally. The mean (gravity) is kept: it fixes two axes, the
-    motion's accelerations fix the third.
+    motion's accelerations fix the third. InputError when the overlap leaves fewer than
+    ``MIN_CALIBRATION_SAMPLES`` aligned samples; ``names``: the files of a and b, for its message.
     """
+    what = f"IMU calibration of {names[0]} against {names[1]}" if names else "IMU calibration"
     lo, hi = max(t_a[0], t_b[0]), min(t_a[-1], t_b[-1])
     m = (t_a >= lo) & (t_a <= hi)
-    if m.sum() < 10:
-        raise InputError(f"IMU calibration: the sequences overlap in only {int(m.sum())} samples")
+    span = f"{lo:.2f}–{hi:.2f} s" if hi >= lo else "none"
+    if m.sum() < MIN_CALIBRATION_SAMPLES:
+        raise InputError(f"{what}: the sequences overlap in only {int(m.sum())} samples (overlap {span}); "
+                         f"need at least {MIN_CALIBRATION_SAMPLES}")
     na = max(1, int(round(smooth_s / np.median(np.diff(t_a)))))
     nb = max(1, int(round(smooth_s / np.median(np.diff(t_b)))))
     A = _smooth(acc_a, na)[m]
@@ -67,6 +75,10 @@ def calibrate_imus(t_a: np.ndarray, acc_a: np.ndarray, t_b: np.ndarray, acc_b: n
     B = np.column_stack([np.interp(t_a[m], t_b, Bs[:, i]) for i in range(3)])
     edge = max(na, nb)
     A, B = A[edge:-edge or None], B[edge:-edge or None]
+    if len(A) < MIN_CALIBRATION_SAMPLES:  # the smoothing's edges ate a short overlap
+        raise InputError(f"{what}: the sequences overlap in only {int(m.sum())} samples (overlap {span}), "
+                         f"{len(A)} once the {smooth_s:g} s smoothing's edges are dropped; need at least "
+                         f"{MIN_CALIBRATION_SAMPLES}")
     R = kabsch_rotation(A, B)
     rms = float(np.sqrt(np.mean(np.sum((B - A @ R.T) ** 2, 1))))
     s = np.linalg.svd((A - A.mean(0)).T @ (B - B.mean(0)), compute_uv=False)

@@ -235,12 +235,18 @@ def fuse_scan_poses(scan, cfg: EkfConfig = EkfConfig()) -> tuple[np.ndarray, dic
     if scan.timestamps[0] < imu[0, 0] - 0.05 or scan.timestamps[-1] > imu[-1, 0] + 0.05:
         raise InputError(f"{root / 'imu.csv'}: IMU data ({imu[0, 0]:.2f}–{imu[-1, 0]:.2f} s) does not cover the "
                          f"depth frames ({scan.timestamps[0]:.2f}–{scan.timestamps[-1]:.2f} s)")
+    # as imu.csv: a tracking camera that stopped early would leave the rest of the flight to the IMU alone
+    tol = max(0.05, float(np.median(np.diff(trk[:, 0])))) if len(trk) > 1 else 0.05
+    if scan.timestamps[0] < trk[0, 0] - tol or scan.timestamps[-1] > trk[-1, 0] + tol:
+        raise InputError(f"{root / 'tracking.csv'}: tracking data ({trk[0, 0]:.2f}–{trk[-1, 0]:.2f} s) does not "
+                         f"cover the depth frames ({scan.timestamps[0]:.2f}–{scan.timestamps[-1]:.2f} s)")
     qn = np.linalg.norm(trk[:, 4:8], axis=1)
     if np.any(np.abs(qn - 1) > 1e-2):  # as poses.txt is checked (sitelens.io.depth.read_tum_poses)
         i = int(np.argmax(np.abs(qn - 1)))
         raise InputError(f"{root / 'tracking.csv'}: row {i + 2} quaternion qx, qy, qz, qw is not unit length "
                          f"(|q| = {qn[i]:.4f})")
-    calib = calibrate_imus(trk[:, 0], trk[:, 11:14], imu[:, 0], imu[:, 1:4])  # R_cam_from_trk
+    calib = calibrate_imus(trk[:, 0], trk[:, 11:14], imu[:, 0], imu[:, 1:4],  # R_cam_from_trk
+                           names=(str(root / "tracking.csv"), str(root / "imu.csv")))
     R_cam_from_trk = calib.R_b_from_a
     q = trk[:, 4:8] / qn[:, None]
     R_w_trk = Rotation.from_quat(q).as_matrix()

@@ -74,10 +74,12 @@ def measure_grid(grid: HeightGrid, seg_cfg: SegmentConfig = SegmentConfig(), gro
 
 def measure_scan(scan_dir: Path, *, grid_m: float = 0.10, fuse: bool = False, icp: bool = True,
                  fusion: FusionConfig | None = None, seg_cfg: SegmentConfig | None = None,
-                 ground_method: str = "mlesac", keep_partial: bool = False) -> VolumeResult:
+                 ground_method: str = "mlesac", keep_partial: bool = False,
+                 source: str | None = None) -> VolumeResult:
     """Measure every object in a depth scan folder. ``fuse``: poses from the raw sensors by the
     EKF (:func:`sitelens.volume.ekf.fuse_scan_poses`) instead of ``poses.txt``. ``grid_m`` and
-    ``icp`` override the fields of ``fusion`` (the other fusion settings)."""
+    ``icp`` override the fields of ``fusion`` (the other fusion settings). ``source``: what the
+    result names as its input (a recording the scan folder was converted from), else the folder."""
     t0 = time.perf_counter()
     scan = open_scan(scan_dir, need_poses=not fuse)
     secs = {"open_s": time.perf_counter() - t0}
@@ -99,7 +101,8 @@ def measure_scan(scan_dir: Path, *, grid_m: float = 0.10, fuse: bool = False, ic
     extra.update({"frames_empty": fused.frames_empty, "frames_out_of_range": fused.frames_out_of_range,
                   "icp_accepted": fused.icp_accepted,
                   "icp_rejected": fused.icp_rejected, "poses": "fused (EKF)" if fuse else "poses.txt"})
-    return VolumeResult(tuple(objs), plane, fused.frames_used, secs, grid, seg, str(scan_dir), extra)
+    return VolumeResult(tuple(objs), plane, fused.frames_used, secs, grid, seg,
+                        source if source is not None else str(scan_dir), extra)
 
 
 #: Fewer points than this cannot give a ground plane and objects worth a number.

@@ -92,28 +92,93 @@ def write_segmented_ply(result: VolumeResult, path: Path, max_points: int = 2_00
     return path
 
 
+#: the files ``write_outputs`` writes, by kind
+OUTPUT_NAMES = {"json": "volume.json", "png": "height_map.png", "ply": "segmented.ply"}
+
+
+def check_out_targets(out_dir: Path) -> None:
+    """InputError when one of the output files in ``out_dir`` exists as a folder (or anything else
+    but a file): it is the user's, and a move onto it would fail halfway through the swap."""
+    from sitelens.errors import InputError
+
+    if Path(out_dir).exists() and not Path(out_dir).is_dir():
+        raise InputError(f"--out: {out_dir} exists and is not a folder: choose another output folder")
+    for n in OUTPUT_NAMES.values():
+        dst = Path(out_dir) / n
+        if dst.exists() and not dst.is_file():
+            raise InputError(f"--out: {dst} exists and is not a file: not replacing it; move it or choose "
+                             "another output folder")
+
+
 def write_outputs(result: VolumeResult, out_dir: Path) -> dict[str, Path]:
-    """``volume.json``, ``height_map.png`` and ``segmented.ply`` into ``out_dir``."""
+    """``volume.json``, ``height_map.png`` and ``segmented.ply`` into ``out_dir``, all or none.
+
+    The folder may hold other files (the demo keeps its scan there), so the three files are
+    swapped in, not the folder: each is written into a temp folder inside ``out_dir``, every
+    target is checked to be a file or absent (:func:`check_out_targets`), the old files are moved
+    aside, the new ones moved in; should a move fail, the old files are put back (:func:`_swap_in`).
+    InputError naming ``out_dir`` (or the target in the way), never the temp folder."""
     import shutil
     import tempfile
 
     from sitelens.errors import InputError
 
     out_dir = Path(out_dir)
-    names = {"json": "volume.json", "png": "height_map.png", "ply": "segmented.ply"}
+    targets = {n: out_dir / n for n in OUTPUT_NAMES.values()}
+    check_out_targets(out_dir)
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(prefix=".volume-", dir=out_dir))
     except OSError as e:
         raise InputError(f"--out: cannot write to {out_dir}: {e.strerror or e}") from None
     try:
-        # Everything is written into a temporary folder first, then moved into place, so a
-        # failure midway never leaves a height map beside a stale volume.json.
-        write_height_map_png(result, tmp / names["png"])
-        write_segmented_ply(result, tmp / names["ply"])
-        write_json_atomic(tmp / names["json"], result.to_json())
-        for n in names.values():
-            (tmp / n).replace(out_dir / n)
+        try:
+            write_height_map_png(result, tmp / OUTPUT_NAMES["png"])
+            write_segmented_ply(result, tmp / OUTPUT_NAMES["ply"])
+            write_json_atomic(tmp / OUTPUT_NAMES["json"], result.to_json())
+        except OSError as e:   # named as the user gave it, not as the temp folder
+            why = e.strerror or str(e).replace(str(tmp), str(out_dir))
+            raise InputError(f"--out: cannot write to {out_dir}: {why}") from None
+        _swap_in(tmp, targets)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-    return {k: out_dir / n for k, n in names.items()}
+    return {k: targets[n] for k, n in OUTPUT_NAMES.items()}
+
+
+def _swap_in(tmp: Path, targets: dict[str, Path]) -> None:
+    """Move ``tmp/NAME`` to ``targets[NAME]`` for every name, or none: the files there before
+    are moved aside first (``.NAME.old-PID-XXXX`` beside them, removed after) and put back should
+    any move fail (InputError naming the target)."""
+    import uuid
+
+    from sitelens.errors import InputError
+
+    aside: dict[str, Path] = {}
+    placed: list[str] = []
+    dst = next(iter(targets.values()))
+    try:
+        for n, dst in targets.items():
+            if dst.exists() or dst.is_symlink():
+                old = dst.with_name(f".{dst.name}.old-{os.getpid()}-{uuid.uuid4().hex[:8]}")
+                os.replace(dst, old)
+                aside[n] = old
+            os.replace(tmp / n, dst)
+            placed.append(n)
+    except OSError as e:
+        for n, back in targets.items():  # as it was: the old file where there was one, else none
+            try:
+                if n in aside:
+                    os.replace(aside[n], back)
+                elif n in placed:
+                    back.unlink()
+            except OSError:
+                if n in aside:
+                    logger.warning("%s: could not put the previous file back; it is left as %s", back, aside[n])
+                else:
+                    logger.warning("%s: could not remove the new file beside the previous ones", back)
+        raise InputError(f"--out: cannot write {dst}: {e.strerror or e}; the files there are as they were") from None
+    for old in aside.values():
+        try:
+            old.unlink()
+        except OSError:
+            logger.warning("%s: could not remove the previous file's copy (remove it by hand)", old)

@@ -70,10 +70,11 @@ def open_scan(path: Path, *, need_poses: bool = True, check_frames: int = 3) -> 
     """Open a scan folder: intrinsics, depth frames, poses matched to frames; plausibility checks.
 
     Checks (each an InputError naming the file and field): the folder and ``intrinsics.json``
-    exist; ``depth/`` holds PNGs (named by timestamp, else numbered: see :func:`frame_order`,
-    and paired with the poses in that order); poses are finite and in time order and cover every frame;
-    the first ``check_frames`` frames match the intrinsics' size and give a plausible depth
-    (an implausible ``depth_scale`` is named); not every checked frame is all zero.
+    exist; ``depth/`` holds PNGs (named by timestamp, seconds with a decimal point, else numbered,
+    digits alone included: see :func:`frame_order`, and paired with the poses in that order);
+    poses are finite and in time order and cover every frame; the first ``check_frames`` frames
+    match the intrinsics' size and give a plausible depth (an implausible ``depth_scale`` is
+    named); not every checked frame is all zero.
     """
     root = Path(path)
     if not root.is_dir():
@@ -104,12 +105,15 @@ def open_scan(path: Path, *, need_poses: bool = True, check_frames: int = 3) -> 
         else:
             paths = frame_order(paths)
             if len(tp) != len(paths):
-                raise InputError(f"{pfile}: {len(tp)} poses for {len(paths)} depth frames "
-                                 "(depth file names are not timestamps, so the counts must match)")
+                raise InputError(f"{pfile}: {len(tp)} poses for {len(paths)} depth frames (depth file names "
+                                 f"such as {paths[0].name} are frame numbers, not timestamps: they pair with the "
+                                 "poses in number order, so the counts must match; a timestamp name is seconds "
+                                 "with a decimal point, e.g. 000012.345678.png)")
             poses, ts = Tp, tp
     if poses is None and not named:
         raise InputError(f"{ddir}: without poses.txt the depth file names must be their timestamps "
-                         f"(seconds, e.g. 000012.345678.png), got {paths[0].name}")
+                         f"(seconds with a decimal point, e.g. 000012.345678.png), got {paths[0].name} "
+                         "(a frame number, not a timestamp)")
     n_zero = 0
     for p in paths[:max(1, check_frames)]:
         d = read_depth_png(p)
