@@ -62,7 +62,7 @@ def test_a_schedule_row_naming_an_aggregate_by_name_dates_its_parts(plan_file, t
     sched.write_text(f"guid,planned_finish\n{roof.GlobalId},2026-03-01\n")    # the same by GlobalId
     assert read_schedule(sched, plan) == {g: date(2026, 3, 1) for g in parts}
     # a row of a part wins over its aggregate's, in any order
-    sched.write_text(f"name,planned_finish\nRoofs,2026-03-01\nB1 roof,2026-05-01\n")
+    sched.write_text("name,planned_finish\nRoofs,2026-03-01\nB1 roof,2026-05-01\n")
     due = read_schedule(sched, plan)
     assert due[slabs["B1 roof"].GlobalId] == date(2026, 5, 1) and due[slabs["B2 roof"].GlobalId] == date(2026, 3, 1)
     sched.write_text("name,planned_finish\nB3 roof,2026-04-01\n")
