@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import re
 import sys
 from pathlib import Path
@@ -55,8 +56,10 @@ def add_commands(sub, synth_sub) -> None:
 def cmd_volume(args: argparse.Namespace) -> int:
     from sitelens.volume.pipeline import measure_point_cloud, measure_scan
 
-    if not (0 < args.grid <= 5):  # NaN fails this too
-        raise InputError(f"--grid must be in (0, 5] metres, got {args.grid}")
+    from sitelens.volume.grid import MAX_GRID_M
+
+    if not (0 < args.grid <= MAX_GRID_M):  # NaN fails this too
+        raise InputError(f"--grid must be in (0, {MAX_GRID_M:g}] metres, got {args.grid}")
     if args.out:  # before the measuring: a folder in the way of an output file is refused at once
         from sitelens.volume.report import check_out_targets
 
@@ -113,22 +116,29 @@ def _measure_recording(src: Path, args: argparse.Namespace) -> VolumeResult:
     from sitelens.volume.pipeline import measure_scan
 
     with tempfile.TemporaryDirectory(prefix="sitelens-bag-") as tmp:
-        scan = bag_to_scan(src, Path(tmp) / "scan")
-        if args.fuse:
-            missing = [n for n in ("imu.csv", "tracking.csv") if not (scan / n).exists()]
-            if missing:
-                advice = ("; measure it without --fuse, placed by its pose stream"
-                          if (scan / "poses.txt").exists() else "")
-                raise InputError(f"{src}: --fuse needs the raw sensors imu.csv and tracking.csv, and the recording "
-                                 f"carries no {' or '.join(missing)} (its depth and pose streams are read){advice}")
-        elif not (scan / "poses.txt").exists():
-            raise InputError(f"{src}: the recording has no pose stream, so its depth frames cannot be placed "
-                             "(record the tracking camera's pose stream too)")
-        try:
+        scan = Path(tmp) / "scan"
+        try:    # converting too: a disk filling while depth PNGs are written names the recording
+            scan = bag_to_scan(src, scan)
+            if args.fuse:
+                missing = [n for n in ("imu.csv", "tracking.csv") if not (scan / n).exists()]
+                if missing:
+                    advice = ("; measure it without --fuse, placed by its pose stream"
+                              if (scan / "poses.txt").exists() else "")
+                    raise InputError(f"{src}: --fuse needs the raw sensors imu.csv and tracking.csv, and the recording "
+                                     f"carries no {' or '.join(missing)} (its depth and pose streams are read){advice}")
+            elif not (scan / "poses.txt").exists():
+                raise InputError(f"{src}: the recording has no pose stream, so its depth frames cannot be placed "
+                                 "(record the tracking camera's pose stream too)")
             return measure_scan(scan, grid_m=args.grid, fuse=args.fuse, icp=not args.no_icp,
                                 ground_method=args.ground, keep_partial=args.keep_partial, source=str(src))
         except SitelensError as e:
             raise _naming_recording(e, scan, src) from None
+        except OSError as e:   # a file of the conversion (a full disk): the recording's, by its name there
+            where = str(e.filename or "")
+            if not where.startswith(str(scan)):
+                raise
+            part = os.path.relpath(where, scan)
+            raise OSError(e.errno, e.strerror, f"{src} (converted{': ' + part if part != '.' else ''})") from None
 
 
 def cmd_synth_scan(args: argparse.Namespace) -> int:

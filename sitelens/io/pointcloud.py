@@ -103,6 +103,9 @@ def read_las(path: Path) -> PointCloud:
         raise FormatError(f"{path}: not a readable LAS/LAZ file ({e})") from None
     finally:
         reader_log.removeFilter(_no_errors)
+    if len(las.points) < las.header.point_count:   # laspy logs a short read (filtered above) and goes on
+        raise FormatError(f"{path}: truncated: holds {len(las.points)} of the {las.header.point_count} points "
+                          "its header gives")
     if len(las.points) == 0:
         raise InputError(f"{path}: the point cloud is empty")
     crs = None

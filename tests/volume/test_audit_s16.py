@@ -106,6 +106,22 @@ def test_truncated_laz_is_one_line(tmp_path, capsys, caplog):
     assert not [r for r in caplog.records if r.levelno >= logging.ERROR]  # laspy's own line, before ours
 
 
+def test_truncated_las_is_refused_not_measured_in_part(tmp_path, capsys):
+    """laspy reads a short uncompressed LAS to its end and only logs the shortfall (an ERROR record
+    the .laz filter above hides): the cloud would be measured in part, exit 0."""
+    from sitelens.io.pointcloud import read_point_cloud
+
+    rng = np.random.default_rng(0)
+    xyz = np.column_stack([rng.uniform(0, 30, (1000, 2)) + 500000, rng.uniform(100, 101, 1000)])
+    full = _las(tmp_path / "full.las", xyz, 32633)
+    data = full.read_bytes()
+    (tmp_path / "short.las").write_bytes(data[: len(data) - 100 * 34])   # the last 100 records (format 3: 34 B)
+    with pytest.raises(FormatError, match=r"short.las: truncated: holds 900 of the 1000 points its header gives"):
+        read_point_cloud(tmp_path / "short.las")
+    _fails(capsys, ["volume", str(tmp_path / "short.las")], "short.las: truncated")
+    assert len(read_point_cloud(full).xyz_m) == 1000
+
+
 # 3. a LAS in a geographic CRS (degrees)
 
 def test_geographic_las_is_refused(tmp_path, capsys):
@@ -162,6 +178,23 @@ def test_error_inside_a_recording_names_the_recording(scan, tmp_path, monkeypatc
     assert "sitelens-bag-" not in err
 
 
+def test_conversion_failing_to_write_names_the_recording(tmp_path, monkeypatch, capsys):
+    """A disk filling while the recording's depth frames are written: the error names the
+    recording and the converted file, not the temp folder deleted by then."""
+    import sitelens.io.realsense as rsmod
+
+    def bag_to_scan(bag, out, **kw):
+        (Path(out) / "depth").mkdir(parents=True)
+        raise OSError(28, "No space left on device", str(Path(out) / "depth" / "000000.033000.png"))
+
+    monkeypatch.setattr(rsmod, "bag_to_scan", bag_to_scan)
+    rec = tmp_path / "rec.bag"
+    rec.write_bytes(b"recording")
+    err = _fails(capsys, ["volume", str(rec)],
+                 f"{rec} (converted: depth/000000.033000.png): No space left on device")
+    assert "sitelens-bag-" not in err
+
+
 # 5. --out is all or nothing
 
 def _old_outputs(out: Path) -> dict[str, bytes]:
@@ -180,7 +213,7 @@ def test_out_with_a_folder_in_the_way_is_refused_untouched(scan, tmp_path, capsy
     (out / "segmented.ply" / "x").mkdir(parents=True)
     del old["segmented.ply"]
     assert main(["volume", str(scan), "--no-icp", "--out", str(out)]) == 2
-    assert {n: (out / n).read_bytes() for n in old} == old  # volume.json and height_map.png were replaced
+    assert {n: (out / n).read_bytes() for n in old} == old  # (volume.json and height_map.png were replaced before)
     assert sorted(p.name for p in out.iterdir()) == ["height_map.png", "notes.txt", "segmented.ply", "volume.json"]
     err = capsys.readouterr().err.strip()
     assert err == f"sitelens: error: --out: {out / 'segmented.ply'} exists and is not a file: not replacing it; " \
@@ -201,7 +234,7 @@ def test_out_failing_on_the_last_move_puts_the_old_files_back(scan, tmp_path, mo
 
     monkeypatch.setattr(report.os, "replace", replace)
     assert main(["volume", str(scan), "--no-icp", "--out", str(out)]) == 2
-    assert {n: (out / n).read_bytes() for n in old} == old  # volume.json and height_map.png were replaced
+    assert {n: (out / n).read_bytes() for n in old} == old  # (volume.json and height_map.png were replaced before)
     assert sorted(p.name for p in out.iterdir()) == ["height_map.png", "notes.txt", "segmented.ply", "volume.json"]
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and f"--out: cannot write {out / 'segmented.ply'}: Permission denied" in err, err
