@@ -102,6 +102,10 @@ class IfcPlan:
     without_geometry: dict[str, str] = field(default_factory=dict)    # GlobalId → class, elements with no body
     left_out: dict[str, str] = field(default_factory=dict)            # GlobalId → class, elements of classes not read
     aggregate_names: dict[str, tuple[str, ...]] = field(default_factory=dict)  # Name → GlobalIds of aggregates in parts
+    # what is wrong with the georeference the file states (an IfcMapConversion without
+    # OrthogonalHeight, an IfcSite latitude of 95°): raised only where it would place the plan, so
+    # that a plan placed by --transform is still read (the map conversion and site are then None)
+    georef_error: str | None = None
 
     def select(self, classes: tuple[str, ...] | None) -> np.ndarray:
         """(E,) bool: the elements of any of those IFC classes (subtypes included); all when None."""
@@ -170,11 +174,12 @@ def _map_conversion(f, path: Path) -> MapConversion | None:
     return None
 
 
-def _unique_guids(f, path: Path) -> None:
-    """FormatError naming the file, the GlobalId and its entities where two IfcElements share a
-    GlobalId (elements, aggregates and schedule rows are keyed by it)."""
+def _unique_guids(elements, path: Path) -> None:
+    """FormatError naming the file, the GlobalId and its entities where two of ``elements`` (the
+    IfcElements of the classes read) share a GlobalId (elements, aggregates and schedule rows are
+    keyed by it)."""
     by_guid: dict[str, list[int]] = {}
-    for e in f.by_type("IfcElement"):
+    for e in elements:
         by_guid.setdefault(str(e.GlobalId), []).append(e.id())
     for g, ids in by_guid.items():
         if len(ids) > 1:
@@ -196,8 +201,9 @@ def read_ifc(path: Path, *, classes: tuple[str, ...] | None = None, threads: int
 
     classes: IFC classes to keep (subtypes included), e.g. ``("IfcWall", "IfcSlab")``; default
     every physical element except ``SKIP_CLASSES``. Raises FormatError for a file that is not IFC
-    (or that ifcopenshell cannot read), for two elements with one GlobalId and for a georeference
-    that is incomplete or out of range, and InputError when no element has body geometry.
+    (or that ifcopenshell cannot read) and for two elements with one GlobalId, and InputError when
+    no element has body geometry. A georeference that is incomplete or out of range is kept as
+    ``georef_error`` (``align_plan`` raises it where the plan would be placed by it).
     """
     import ifcopenshell
     import ifcopenshell.geom
@@ -218,12 +224,20 @@ def read_ifc(path: Path, *, classes: tuple[str, ...] | None = None, threads: int
         f = ifcopenshell.open(str(path))
     except Exception as e:   # ifcopenshell raises its own error types, or RuntimeError
         raise FormatError(f"{path}: ifcopenshell cannot read it ({e})") from e
-    _unique_guids(f, path)
     unit = float(ifcopenshell.util.unit.calculate_unit_scale(f))
-    map_conversion, site = _map_conversion(f, path), _site_reference(f, unit, path)   # checked before meshing
+    georef_error = None                   # checked before meshing; raised where the plan is placed by it
+    try:
+        map_conversion = _map_conversion(f, path)
+    except FormatError as e:
+        map_conversion, georef_error = None, str(e)
+    try:
+        site = _site_reference(f, unit, path)
+    except FormatError as e:
+        site, georef_error = None, georef_error or str(e)
     skipped: dict[str, int] = {}
     left_out: dict[str, str] = {}
     wanted = []
+    kept = []                             # of the classes read, with geometry or not (aggregates)
     for e in f.by_type("IfcProduct"):
         if not e.is_a("IfcElement"):
             continue
@@ -231,12 +245,15 @@ def read_ifc(path: Path, *, classes: tuple[str, ...] | None = None, threads: int
             keep = any(e.is_a(c) for c in classes)
         else:
             keep = not any(e.is_a(c) for c in SKIP_CLASSES)
+        if keep:
+            kept.append(e)
         if keep and e.Representation is not None:
             wanted.append(e)
         else:
             skipped[e.is_a()] = skipped.get(e.is_a(), 0) + 1
             if not keep:
                 left_out[str(e.GlobalId)] = e.is_a()
+    _unique_guids(kept, path)
     if not wanted:
         raise InputError(f"{path}: no physical element with geometry"
                          + (f" of class {', '.join(classes)}" if classes else ""))
@@ -302,4 +319,4 @@ def read_ifc(path: Path, *, classes: tuple[str, ...] | None = None, threads: int
     proj = f.by_type("IfcProject")
     return IfcPlan(path, f.schema, str(proj[0].Name or "") if proj else "", tuple(elements), map_conversion,
                    site, skipped, unit, parts, without, left_out,
-                   {n: tuple(g) for n, g in aggregate_names.items()})
+                   {n: tuple(g) for n, g in aggregate_names.items()}, georef_error)

@@ -173,13 +173,17 @@ def align_plan(plan: IfcPlan, origin: EnuOrigin | None, *, transform: Path | Non
     """enu_from_plan for the model whose ENU origin is ``origin`` (None: model not georeferenced).
 
     Raises InputError when neither a transform file nor (with a georeferenced model) the IFC's
-    georeference gives one.
+    georeference gives one, and FormatError (naming the file, entity and attribute) where that
+    georeference is incomplete or out of range (``IfcPlan.georef_error``).
     """
     if transform is not None:
         return _from_file(Path(transform))
     if origin is None:
         raise InputError("the as-built model is not georeferenced: give --transform "
                          "(a 4×4 enu_from_plan, or plan/model point pairs)")
+    if plan.georef_error is not None:
+        raise FormatError(f"{plan.georef_error}: the IFC's georeference cannot place the plan; fix it, or give "
+                          "--transform")
     if plan.map_conversion is not None:
         return _fit_chain(plan, _map_conversion_chain(plan, origin), "map_conversion",
                           f"IfcMapConversion to {plan.map_conversion.crs}")

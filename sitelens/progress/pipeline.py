@@ -246,21 +246,29 @@ def _check_plan_near_photos(meshes: list[IfcElement], cams: list[ViewCamera], if
 
 
 def _check_plan_meets_points(meshes: list[IfcElement], points: np.ndarray, statuses: list[str], ifc_path: Path,
-                             method: str, margin_m: float = 2.0) -> None:
+                             method: str, model_from_plan: np.ndarray | None, margin_m: float = 2.0) -> None:
     """InputError when no element was observed and no as-built point lies within ``margin_m`` of
     the plan's bounding box (one frame, metres): the plan is placed beside the reconstruction,
     not on it. A Revit plan whose RefElevation is 0 lay 44 m below the photos of its site, and
-    every element came out "not observed" with exit 0. The message gives the offset."""
+    every element came out "not observed" with exit 0. The message gives the offset of the
+    points' median from the box: east/north/up where ``model_from_plan`` (the plan's frame to the
+    model's ENU frame, a similarity) is given, else along the plan's own x, y and z."""
     if len(points) == 0 or any(s != "not_observed" for s in statuses):
         return
     v = np.concatenate([e.vertices for e in meshes])
-    lo, hi = v.min(0) - margin_m, v.max(0) + margin_m
-    if np.all((points >= lo) & (points <= hi), axis=1).any():
+    lo, hi = v.min(0), v.max(0)
+    if np.all((points >= lo - margin_m) & (points <= hi + margin_m), axis=1).any():
         return
     med = np.median(points, 0)
     off = np.where(med > hi, med - hi, np.where(med < lo, med - lo, 0.0))   # the points' median beyond the box
+    if model_from_plan is not None:      # the plan's axes turned (IfcMapConversion's rotation) to ENU
+        R = model_from_plan[:3, :3]
+        off = R @ off / float(np.cbrt(np.linalg.det(R)))
+        names = (("east of", "west of"), ("north of", "south of"), ("above", "below"))
+    else:
+        names = (("along +x of", "along -x of"), ("along +y of", "along -y of"), ("above", "below"))
     where = ", ".join(f"{abs(d):.1f} m {(more if d > 0 else less)}" for d, (more, less) in
-                      zip(off, (("east of", "west of"), ("north of", "south of"), ("above", "below"))) if d)
+                      zip(off, names) if abs(d) >= 0.05)
     fix = ("check its matrix or point pairs" if method in ("transform", "pairs") else
            "check IfcMapConversion's OrthogonalHeight / IfcSite's RefElevation, or give --transform")
     raise InputError(f"{ifc_path}: the plan ({method}) does not meet the reconstruction: no element was observed "
@@ -379,7 +387,8 @@ def _run_progress(model_dir: Path, ifc_path: Path, *, out_dir: Path, transform: 
     t = time.perf_counter()
     st = element_status(meshes, points, cams, options)
     seconds["status"] = round(time.perf_counter() - t, 3)
-    _check_plan_meets_points(meshes, points, [e.status for e in st.elements], ifc_path, al.method)
+    _check_plan_meets_points(meshes, points, [e.status for e in st.elements], ifc_path, al.method,
+                             al.enu_from_plan if model.origin is not None else None)
     states = [progress_state(e.status, due.get(e.guid), as_of) if sel[i] else "not_assessed"
               for i, e in enumerate(st.elements)]
     colours = np.array([COLOURS.get(s, (160, 160, 160)) for s in states], np.uint8)

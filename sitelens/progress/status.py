@@ -163,7 +163,9 @@ def ground_level(points: np.ndarray, meshes: list[IfcElement], opts: StatusOptio
     ``tolerance_m``; None with fewer than ``min_points`` points there. Nothing in the plan stands
     for the ground, so without it a footing 0.3 m below grade counted as seen from every camera
     (then "not built", and a target of the plan's ICP). An open pit lowers it: what lies in the
-    pit stays visible."""
+    pit stays visible. It is one level for the whole plan: on a site sloping by more than a
+    footing's depth, footings under its upper side lie above it and still count as seen (as do
+    all, where stray points below grade, a reflection in a puddle, reach the 1st percentile)."""
     pts = np.asarray(points, float).reshape(-1, 3)
     if not meshes or len(pts) < min_points:
         return None

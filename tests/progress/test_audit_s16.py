@@ -62,9 +62,10 @@ def test_a_schedule_row_naming_an_aggregate_by_name_dates_its_parts(plan_file, t
     sched.write_text(f"guid,planned_finish\n{roof.GlobalId},2026-03-01\n")    # the same by GlobalId
     assert read_schedule(sched, plan) == {g: date(2026, 3, 1) for g in parts}
     # a row of a part wins over its aggregate's, in any order
-    sched.write_text("name,planned_finish\nRoofs,2026-03-01\nB1 roof,2026-05-01\n")
-    due = read_schedule(sched, plan)
-    assert due[slabs["B1 roof"].GlobalId] == date(2026, 5, 1) and due[slabs["B2 roof"].GlobalId] == date(2026, 3, 1)
+    for rows in ("Roofs,2026-03-01\nB1 roof,2026-05-01\n", "B1 roof,2026-05-01\nRoofs,2026-03-01\n"):
+        sched.write_text("name,planned_finish\n" + rows)
+        due = read_schedule(sched, plan)
+        assert due[slabs["B1 roof"].GlobalId] == date(2026, 5, 1) and due[slabs["B2 roof"].GlobalId] == date(2026, 3, 1)
     sched.write_text("name,planned_finish\nB3 roof,2026-04-01\n")
     assert read_schedule(sched, plan) == {slabs["B3 roof"].GlobalId: date(2026, 4, 1)}
     sched.write_text("name,planned_finish\nRoofs,2026-03-01\nRoofs,2026-04-01\n")
@@ -77,6 +78,21 @@ def test_a_schedule_row_naming_an_aggregate_by_name_dates_its_parts(plan_file, t
 
 # 2. IfcMapConversion with a required attribute unset ($)
 
+def _placed_by_georef_or_transform(p: Path, msg: str) -> None:
+    """The file is read; placing it by its georeference is refused, naming the file, entity and
+    attribute and pointing to --transform; a --transform places it all the same."""
+    from sitelens.reconstruct.georegister import EnuOrigin
+
+    plan = read_ifc(p)
+    assert plan.map_conversion is None or plan.site is None
+    with pytest.raises(FormatError, match=rf"{p.name}: {msg}: the IFC's georeference cannot place the plan; "
+                                          r"fix it, or give --transform$"):
+        align_plan(plan, EnuOrigin(*ORIGIN))
+    t = p.with_suffix(".json")
+    t.write_text(json.dumps({"enu_from_plan": np.eye(4).tolist()}))
+    assert align_plan(plan, EnuOrigin(*ORIGIN), transform=t).method == "transform"
+
+
 @pytest.mark.parametrize("position, attr", [(0, "Eastings"), (1, "Northings"), (2, "OrthogonalHeight")])
 def test_a_map_conversion_without_a_required_attribute_is_named(plan_file, tmp_path, position, attr):
     pattern = r"^(#\d+=IFCMAPCONVERSION\(#\d+,#\d+,)([^,]+),([^,]+),([^,]+),"
@@ -84,8 +100,7 @@ def test_a_map_conversion_without_a_required_attribute_is_named(plan_file, tmp_p
     repl[position] = "$"
     p = _variant(plan_file, tmp_path, "mc_null.ifc", pattern, "\\1" + ",".join(repl) + ",")
     assert "$" in next(ln for ln in p.read_text().splitlines() if "IFCMAPCONVERSION" in ln)
-    with pytest.raises(FormatError, match=rf"mc_null.ifc: IfcMapConversion #\d+ has no {attr}$"):
-        read_ifc(p)
+    _placed_by_georef_or_transform(p, rf"IfcMapConversion #\d+ has no {attr}")
 
 
 # 3. IfcSite reference angles out of range
@@ -95,8 +110,7 @@ def test_a_map_conversion_without_a_required_attribute_is_named(plan_file, tmp_p
     (r"\(13,11,27,600000\)", "(-190,0,0,0)", r"IfcSite #\d+ RefLongitude -190.0° is outside \[-180, 180\]")])
 def test_a_site_reference_out_of_range_names_the_file_and_attribute(plan_file, tmp_path, old, new, msg):
     p = _variant(plan_file, tmp_path, "site_bad.ifc", old, new)
-    with pytest.raises(FormatError, match=rf"site_bad.ifc: {msg}"):
-        read_ifc(p)
+    _placed_by_georef_or_transform(p, msg)
 
 
 # 4. transform pairs: non-finite numbers and point sets that fix no transform
@@ -158,3 +172,13 @@ def test_two_elements_with_one_globalid_are_refused_when_read(plan_file, tmp_pat
     with pytest.raises(FormatError, match=rf"dupguid.ifc: GlobalId '{re.escape(g0)}' is used by 2 elements "
                                           r"\(#\d+, #\d+\)$"):
         read_ifc(p)
+
+
+def test_a_shared_globalid_among_elements_not_read_does_not_refuse_the_file(plan_file, tmp_path):
+    """Only the elements read (and the aggregates of their parts) are keyed by GlobalId: two
+    walls sharing one do not stop a reading of the slabs alone."""
+    walls = [w["guid"] for w in plan_file[1] if w["ifc_class"] == "IfcWall"]
+    p = _variant(plan_file, tmp_path, "dupwalls.ifc", "'" + re.escape(walls[1]) + "'", f"'{walls[0]}'")
+    assert read_ifc(p, classes=("IfcSlab",)).elements
+    with pytest.raises(FormatError, match="is used by 2 elements"):
+        read_ifc(p, classes=("IfcWall",))

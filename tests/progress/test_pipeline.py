@@ -326,15 +326,25 @@ def test_a_plan_placed_beside_the_reconstruction_is_refused_with_the_offset(site
     from sitelens.reconstruct.georegister import EnuOrigin
 
     cams = json.loads((site["model"] / "cameras.json").read_text())
-    T0 = align_plan(read_ifc(site["plan"]), EnuOrigin(**cams["origin"])).enu_from_plan
-    for name, shift, words in (("down.json", [0, 0, -45.0], "above"), ("east.json", [60.0, 0, 0], "west of")):
+    plan = read_ifc(site["plan"])
+    T0 = align_plan(plan, EnuOrigin(**cams["origin"])).enu_from_plan
+    v = np.concatenate([e.vertices for e in plan.elements])
+    c = (v.min(0) + v.max(0)) / 2
+    turn = np.eye(4)                  # the plan turned 90° about its centre (in its own frame)
+    turn[:2, :2] = [[0, -1], [1, 0]]
+    turn[:3, 3] = c - turn[:3, :3] @ c
+    # turned, the points lie along the plan's own -y: the message still names the compass (west)
+    for name, shift, spin, words in (("down.json", [0, 0, -45.0], np.eye(4), "above"),
+                                     ("east.json", [60.0, 0, 0], np.eye(4), "west of"),
+                                     ("turned.json", [60.0, 0, 0], turn, "west of")):
         M = np.eye(4)
         M[:3, 3] = shift
-        (tmp_path / name).write_text(json.dumps({"enu_from_plan": (M @ T0).tolist()}))
+        (tmp_path / name).write_text(json.dumps({"enu_from_plan": (M @ T0 @ spin).tolist()}))
         rc = main(["progress", str(site["model"]), str(site["plan"]), "--transform", str(tmp_path / name),
                    "--out", str(tmp_path / name.replace(".json", "")), "--overlays", "0"])
         err = capsys.readouterr().err
         assert rc == 2 and "does not meet the reconstruction" in err and words in err, err
+        assert "north" not in err and "south" not in err, err
         m = re.search(r"points lie ([\d.]+) m", err)
         assert m and 20 < float(m.group(1)) < 60, err
         assert not (tmp_path / name.replace(".json", "")).exists()
