@@ -96,7 +96,10 @@ def score(doc: dict, truth: dict) -> dict:
             row.update(measured_m3=o["volume_m3"], error_pct=round(100 * (o["volume_m3"] - p["volume_m3"]) / p["volume_m3"], 2),
                        hull_m3=o["volume_hull_m3"],
                        hull_error_pct=round(100 * (o["volume_hull_m3"] - p["volume_m3"]) / p["volume_m3"], 2),
-                       est_error_pct=o.get("volume_error_pct"))
+                       est_error_pct=o.get("volume_error_pct"),
+                       # |error| / the 1σ it was given, in m³ (not the rounded percentages); no σ at all: outside
+                       sigmas=(round(abs(o["volume_m3"] - p["volume_m3"]) / o["volume_error_m3"], 3)
+                               if o.get("volume_error_m3") else None))
         rows.append(row)
     # an object that is the union of two piles has its centroid between them: it matches none
     found = all(r["matches"] == 1 for r in rows)
@@ -104,7 +107,7 @@ def score(doc: dict, truth: dict) -> dict:
     errs = [abs(r["error_pct"]) for r in rows if "error_pct" in r]
     hull = [abs(r["hull_error_pct"]) for r in rows if "hull_error_pct" in r]
     # is volume_error_m3 an honest 1σ? (about 68 % of the errors within it, 95 % within 2σ)
-    z = [abs(r["error_pct"]) / r["est_error_pct"] for r in rows if r.get("est_error_pct")]
+    z = [math.inf if r["sigmas"] is None else r["sigmas"] for r in rows if "sigmas" in r]
     return {"piles": rows, "all_found_and_separated": found and extra == 0, "extra_objects": extra,
             "piles_scored": f"{len(errs)}/{len(rows)}",      # the mean and max are over these
             "mean_abs_error_pct": round(sum(errs) / len(errs), 3) if errs else None,

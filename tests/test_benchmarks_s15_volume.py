@@ -37,9 +37,12 @@ def test_score_counts_the_piles_scored():
 def test_score_counts_the_errors_within_the_estimates():
     truth = {"piles": [{"kind": "cone", "center_m": [0, 0], "radius_m": 1, "volume_m3": 2.0},
                        {"kind": "box", "center_m": [5, 5], "radius_m": 1, "volume_m3": 1.0},
-                       {"kind": "gaussian", "center_m": [9, 9], "radius_m": 1, "volume_m3": 1.0}]}
-    doc = {"objects": [{"centroid_m": [0.1, 0, 0], "volume_m3": 2.2, "volume_hull_m3": 2.4, "volume_error_pct": 12.0},
-                       {"centroid_m": [5, 5, 0], "volume_m3": 1.03, "volume_hull_m3": 1.1, "volume_error_pct": 2.0},
-                       {"centroid_m": [9, 9, 0], "volume_m3": 0.9, "volume_hull_m3": 1.0, "volume_error_pct": 1.0}]}
-    s = volume.score(doc, truth)       # errors 10 % (0.83σ), 3 % (1.5σ), −10 % (10σ)
-    assert s["within_1_sigma"] == "1/3" and s["within_2_sigma"] == "2/3"
+                       {"kind": "gaussian", "center_m": [9, 9], "radius_m": 1, "volume_m3": 1.0},
+                       {"kind": "frustum", "center_m": [14, 14], "radius_m": 1, "volume_m3": 1.0}]}
+    doc = {"objects": [{"centroid_m": [0.1, 0, 0], "volume_m3": 2.2, "volume_hull_m3": 2.4, "volume_error_m3": 0.264},
+                       {"centroid_m": [5, 5, 0], "volume_m3": 1.03, "volume_hull_m3": 1.1, "volume_error_m3": 0.0206},
+                       {"centroid_m": [9, 9, 0], "volume_m3": 0.9, "volume_hull_m3": 1.0, "volume_error_m3": 0.009},
+                       {"centroid_m": [14, 14, 0], "volume_m3": 1.0001, "volume_hull_m3": 1.0, "volume_error_m3": 0.0}]}
+    s = volume.score(doc, truth)       # 0.76σ, 1.46σ, 11σ, and no σ at all (outside both)
+    assert [r["sigmas"] for r in s["piles"]] == [0.758, 1.456, 11.111, None]
+    assert s["within_1_sigma"] == "1/4" and s["within_2_sigma"] == "2/4"
