@@ -104,7 +104,7 @@ def bench_lund(work: Path, with_default: bool) -> dict:
 
 
 def bench_add(work: Path, full_rebuild_s: float | None,
-              variants: tuple[tuple[int, int], ...] = ()) -> dict:
+              variants: tuple[tuple[int, int], ...] = (), full_stages: dict | None = None) -> dict:
     """add-photos of Lund 20–29 into a model of 01–19, beside a full rebuild; ``variants``:
     (neighbors, new_neighbors) settings also timed, each on a fresh copy of the 19-photo model
     (fewer pairs: how far matching can shrink before photos stop being added)."""
@@ -119,7 +119,7 @@ def bench_add(work: Path, full_rebuild_s: float | None,
     base_s = time.perf_counter() - t
     if full_rebuild_s is None:
         t = time.perf_counter()
-        reconstruct(LUND, work / "lund29-model", SfmOptions())
+        full_stages = reconstruct(LUND, work / "lund29-model", SfmOptions()).report["seconds_per_stage"]
         full_rebuild_s = time.perf_counter() - t
     shutil.copytree(work / "lund19-model", work / "lund19-pristine", symlinks=True)
     t = time.perf_counter()
@@ -142,7 +142,8 @@ def bench_add(work: Path, full_rebuild_s: float | None,
             "points_observed_by_new": sum(x["points_observed"] for x in r["added"]), "variants": tried,
             "registered_fraction": len(r["added"]) / len(new), "not_added": r["not_added"],
             "add_seconds": round(add_s, 1), "add_seconds_per_stage": r["seconds_per_stage"],
-            "pairs_matched": r["pairs_matched"], "full_rebuild_seconds": round(full_rebuild_s, 1), "base_model_seconds": round(base_s, 1),
+            "pairs_matched": r["pairs_matched"], "full_rebuild_seconds": round(full_rebuild_s, 1),
+            "full_rebuild_seconds_per_stage": full_stages, "base_model_seconds": round(base_s, 1),
             "add_over_rebuild": round(add_s / full_rebuild_s, 3),
             "new_extraction_over_rebuild": round(r["seconds_per_stage"]["extract"] / full_rebuild_s, 3),
             "targets": {"registered_fraction": 0.9, "add_over_rebuild": 0.15}}
@@ -476,7 +477,8 @@ def main() -> int:
                 out["lund"] = {"skipped": f"{LUND} not found"}
         if "add" in args.only:
             variants = ((2, 2), (2, 1)) if args.add_variants else ()
-            out["add_photos"] = bench_add(work, full_s, variants) if have_lund else {"skipped": f"{LUND} not found"}
+            out["add_photos"] = (bench_add(work, full_s, variants, (out.get("lund") or {}).get("sitelens", {}).get(
+                "seconds_per_stage")) if have_lund else {"skipped": f"{LUND} not found"})
         if "drone" in args.only:
             have = (BRIGHTON / "model.laz").is_file() and len(list((BRIGHTON / "images").glob("*.JPG"))) >= 12
             out["drone"] = bench_drone(work) if have else {"skipped": f"{BRIGHTON} not found"}
@@ -518,6 +520,11 @@ def main() -> int:
               f"{a['full_rebuild_seconds']:.1f} s; ratio {a['add_over_rebuild']:.2f} (target <= 0.15); SIFT of the "
               f"new photos alone {a['new_extraction_over_rebuild']:.2f} of the rebuild; pairs matched "
               f"{a['pairs_matched']['first']} + {a['pairs_matched']['widened']} widened")
+        stages = ", ".join(f"{k} {v:.1f}" for k, v in a["add_seconds_per_stage"].items())
+        print(f"  add-photos seconds per stage: {stages}")
+        if a.get("full_rebuild_seconds_per_stage"):
+            print("  full rebuild seconds per stage: "
+                  + ", ".join(f"{k} {v:.1f}" for k, v in a["full_rebuild_seconds_per_stage"].items()))
         g = a["without_gps"]
         print(f"  the same photos without GPS (neighbours by {', '.join(g['neighbours_by']) or '-'}): "
               f"{g['added']}/{a['new_images']} added in {g['add_seconds']:.1f} s, ratio {g['add_over_rebuild']:.2f}")
