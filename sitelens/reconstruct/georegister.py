@@ -59,9 +59,15 @@ class EnuOrigin:
 
 
 def origin_from_fixes(lat_lon_alt: np.ndarray) -> EnuOrigin:
-    """Site origin = per-axis median of the GPS fixes (robust to a stray photo)."""
-    m = np.median(np.asarray(lat_lon_alt, dtype=float), axis=0)
-    return EnuOrigin(float(m[0]), float(m[1]), float(m[2]))
+    """Site origin = per-axis median of the GPS fixes (robust to a stray photo). Longitudes are
+    taken as differences from the first fix's, within ±180°: a site on the antimeridian (fixes
+    at 179.9995° and −179.9995°) has its origin there, not at 0°."""
+    x = np.array(lat_lon_alt, dtype=float).reshape(-1, 3)
+    lon0 = x[0, 1]
+    x[:, 1] = (x[:, 1] - lon0 + 180.0) % 360.0 - 180.0
+    m = np.median(x, axis=0)
+    lon = (lon0 + m[1] + 180.0) % 360.0 - 180.0
+    return EnuOrigin(float(m[0]), float(lon), float(m[2]))
 
 
 @dataclass(frozen=True)

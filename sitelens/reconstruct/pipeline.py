@@ -383,15 +383,31 @@ def _recheck_gps(work: Path, db: Path, image_dir: Path, rec: pycolmap.Reconstruc
         res.pop(n, None)
     if geo.method != "gps":            # per_item_residual_m holds the control points' residuals
         return rec, geo, removed
-    outliers = tuple(o for o in geo.outliers if o in res)
-    outliers += tuple(n for n in wrong_fix if n not in outliers)
-    alignment = geo.alignment
+    return rec, after_recheck(geo, res, wrong_fix), removed
+
+
+def after_recheck(geo: GeoRegistration, res: dict[str, float], wrong_fix: list[str]) -> GeoRegistration:
+    """The GPS registration as ``_recheck_gps`` leaves the model: ``res`` (name → m) the GPS
+    residuals of the photos still registered (those registered again where they are now),
+    ``wrong_fix`` the photos whose fix is taken for wrong. The fit's figures (pairs, inliers,
+    residual median and largest inlier) are those photos': a photo removed leaves them, one
+    registered again within the fit's distance is an inlier, one whose fix is wrong an outlier
+    (with a note). Photos of "another place" (more than 5 km off, never a pair) stay outliers.
+    The transform is unchanged."""
+    a = geo.alignment
+    pairs = [n for n in geo.per_item_residual_m if n in res]
+    r = np.array([res[n] for n in pairs], float)
+    inl = np.array([n not in wrong_fix for n in pairs], bool)
+    if geo.threshold_m is not None:
+        inl &= r < geo.threshold_m
+    outliers = tuple(o for o in geo.outliers if o not in geo.per_item_residual_m)
+    outliers += tuple(n for n, i in zip(pairs, inl) if not i)
+    notes = tuple(a.notes)
     if wrong_fix:
-        alignment = dataclasses.replace(alignment, notes=tuple(alignment.notes) + (
-            f"GPS fix taken for wrong (photo registered twice at the same spot, the fix away from every other "
-            f"camera; an outlier): {', '.join(f'{n} {res[n]:.0f} m' for n in wrong_fix)}",))
-    geo = dataclasses.replace(geo, per_item_residual_m=res, outliers=outliers, alignment=alignment)
-    return rec, geo, removed
+        notes += (f"GPS fix taken for wrong (photo registered twice at the same spot, the fix away from every other "
+                  f"camera; an outlier): {', '.join(f'{n} {res[n]:.0f} m' for n in wrong_fix)}",)
+    a = dataclasses.replace(a, residuals_m=r, inliers=inl, notes=notes)
+    return dataclasses.replace(geo, per_item_residual_m={n: res[n] for n in pairs}, outliers=outliers, alignment=a)
 
 
 def gps_fix_taken_for_wrong(moved_m: float, fix_gap_m: float, limit_m: float) -> bool:

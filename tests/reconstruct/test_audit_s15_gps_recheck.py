@@ -64,3 +64,28 @@ def test_stale_gps_tags_keep_their_photos(tmp_path: Path):
     assert set(stale) <= set(geo["outliers"])
     assert all(geo["per_item_residual_m"][n] > 500 for n in stale)
     assert any("GPS fix taken for wrong" in note for note in geo["notes"])
+    # the fit's figures count the stale fixes as its outliers, not its inliers
+    assert geo["pairs"] == 6 and geo["inliers"] == 4, geo
+    assert geo["residual_max_inlier_m"] < geo["gps_threshold_m"]
+
+
+def test_the_fit_figures_after_the_recheck_are_of_the_photos_kept():
+    """A photo removed by the re-check left the fit's pairs and inliers counting it, and filtering
+    outliers by the residuals kept dropped those of "another place" (> 5 km, never a pair)."""
+    from sitelens.reconstruct.georegister import Alignment
+    from sitelens.reconstruct.pipeline import after_recheck
+
+    names = ["a", "b", "c", "d", "e"]
+    r0 = np.array([2.0, 3.0, 40.0, 31.0, 4.0])        # c and d far off their fixes at first
+    a = Alignment(np.eye(4), r0, r0 < 15.0, "sim3_ransac")
+    geo = GeoRegistration("gps", None, a, dict(zip(names, r0.tolist())), outliers=("far", "c", "d"),
+                          threshold_m=15.0, fixes_enu={n: np.zeros(3) for n in names})
+    # c removed (a mis-registration), d registered again 5 m from its fix, e's fix taken for wrong
+    res = {"a": 2.0, "b": 3.0, "d": 5.0, "e": 4.0}
+    out = after_recheck(geo, res, ["e"]).to_dict()
+    assert out["pairs"] == 4 and out["inliers"] == 3
+    assert out["outliers"] == ["far", "e"]
+    assert out["residual_median_m"] == 3.0 and out["residual_max_inlier_m"] == 5.0
+    assert out["per_item_residual_m"] == res
+    assert any(n.startswith("GPS fix taken for wrong") and "e 4 m" in n for n in out["notes"])
+    assert geo.alignment.inliers.sum() == 3 and len(geo.per_item_residual_m) == 5   # the one given is not changed

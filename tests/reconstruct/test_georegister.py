@@ -244,3 +244,18 @@ def test_upside_down_photos_flags_a_flipped_model_not_nadir_photos():
     nadir = [Rotation.from_euler("z", k * 40, degrees=True).as_matrix() @ np.diag([1.0, -1.0, -1.0]) for k in range(8)]
     assert upside_down_photos(np.eye(4), nadir) is None
     assert upside_down_photos(flip, nadir) is None
+
+
+def test_origin_on_the_antimeridian_lies_there():
+    """Fixes either side of 180° (a site in Fiji or the Aleutians): a plain median of the
+    longitudes put the origin at 0°, every fix 20 000 km away, "another place"."""
+    from sitelens.reconstruct.georegister import origin_from_fixes
+
+    lla = np.array([[-16.5, 179.9995, 10.0], [-16.5, -179.9995, 12.0], [-16.5001, 179.9998, 11.0]])
+    o = origin_from_fixes(lla)
+    assert o.lat_deg == -16.5 and o.alt_m == 11.0
+    assert abs(o.lon_deg - 179.9998) < 1e-9
+    enu = o.to_enu(lla)
+    assert np.abs(enu[:, :2]).max() < 150           # metres, not megametres
+    east = origin_from_fixes(np.array([[0.0, 13.19, 0.0], [0.0, 13.20, 0.0], [0.0, 13.21, 0.0]]))
+    assert abs(east.lon_deg - 13.20) < 1e-9
