@@ -91,18 +91,29 @@ def _check_pairs(src: np.ndarray, dst: np.ndarray, what: str) -> tuple[np.ndarra
         raise InputError(f"{what}: point pairs contain NaN or infinite coordinates")
     for pts, name in ((src, "source"), (dst, "target")):
         if is_degenerate(pts):
-            raise InputError(f"{what}: the {name} points are collinear or coincident; a homography needs 4 points with no 3 on a line")
+            raise InputError(f"{what}: the {name} points are collinear or coincident, or all but one on a line; a "
+                             "homography needs 4 points with no 3 on a line")
     return src, dst
 
 
+def _collinear(pts: np.ndarray, rel_tol: float) -> bool:
+    """Whether (N, 2) points are (nearly) on one line: their smaller principal spread is tiny."""
+    s = np.linalg.svd(pts - pts.mean(axis=0), compute_uv=False)
+    return bool(s[0] <= 1e-12 or s[1] / s[0] < rel_tol)
+
+
 def is_degenerate(points: np.ndarray, rel_tol: float = 1e-3) -> bool:
-    """True when ``points: (N, 2)`` are (nearly) collinear: the smaller principal spread is tiny."""
-    pts = np.asarray(points, dtype=np.float64)
-    centred = pts - pts.mean(axis=0)
-    s = np.linalg.svd(centred, compute_uv=False)
-    if s[0] <= 1e-12:
+    """True when ``points: (N, 2)`` do not fix a homography: (nearly) collinear, or all but one
+    of them on a line. Points on a line give a homography 5 constraints however many they are
+    (the line, and a 1-D projective map along it), one more point 2: 7 for its 8 unknowns. Five
+    clicks along a ground line and one on a roof fitted with no residual and put the drawing's
+    points metres off."""
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    if _collinear(pts, rel_tol):
         return True
-    return bool(s[1] / s[0] < rel_tol)
+    if len(pts) < 4:
+        return False
+    return any(_collinear(np.delete(pts, i, axis=0), rel_tol) for i in range(len(pts)))
 
 
 def fit_homography(src: np.ndarray, dst: np.ndarray, *, what: str = "pairs",

@@ -61,3 +61,18 @@ def test_degeneracy_and_convexity():
     assert not is_degenerate(grid(2))
     assert polygon_is_convex(np.array([[0, 0], [1, 0], [1, 1], [0, 1.0]]))
     assert not polygon_is_convex(np.array([[0, 0], [1, 1], [1, 0], [0, 1.0]]))  # bow-tie
+
+
+def test_all_but_one_point_on_a_line_is_degenerate():
+    """Five clicks along a ground line and one on a roof: 7 constraints for 8 unknowns. The fit
+    had no residual and put the drawing's points metres off; now refused."""
+    line = np.column_stack([np.linspace(100, 1200, 5), np.full(5, 650.0)])
+    src = np.vstack([line, [[640, 80]]])
+    assert is_degenerate(src) and is_degenerate(src[[0, 2, 4, 5]])      # 4 points, 3 on a line
+    with pytest.raises(InputError, match="all but one on a line"):
+        fit_homography(src, apply_homography(H_TRUE, src), max_residual=0.25)
+    two_off = np.vstack([src, [[300, 300]]])                             # two off the line: determined
+    assert not is_degenerate(two_off)
+    fit = fit_homography(two_off, apply_homography(H_TRUE, two_off))
+    np.testing.assert_allclose(apply_homography(fit.H, grid(4)), apply_homography(H_TRUE, grid(4)), atol=1e-4)
+
