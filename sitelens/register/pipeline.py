@@ -174,11 +174,17 @@ class Registrar:
                                  near_drawing_m=near, near_radius_m=radius)
 
     def _auto(self, image: np.ndarray, name: str, telemetry: Any) -> Registration:
+        """Markers where they fix the frame, else features. One marker's four corners fit a
+        homography exactly and say nothing of its error (``error_estimate_cm`` infinite): a 30 px
+        marker in a corner of a 720p frame put its centre 0.8 m off and the far corner metres.
+        Such a frame is registered by features where they succeed, by its marker where not."""
+        fid = None
         if self.marker_map is not None:
-            reg = self._fiducial(image, name)
-            if reg.ok:
-                return reg
-        return self._features(image, name, telemetry)
+            fid = self._fiducial(image, name)
+            if fid.ok and fid.error_estimate_cm is not None and math.isfinite(fid.error_estimate_cm):
+                return fid
+        reg = self._features(image, name, telemetry)
+        return fid if fid is not None and fid.ok and not reg.ok else reg
 
 
 def _with(reg: Registration, **changes: Any) -> Registration:

@@ -27,3 +27,34 @@ def test_a_camera_of_another_aspect_ratio_is_said_once(tmp_path, caplog):
     said = [r.getMessage() for r in caplog.records]
     assert len(said) == 1 and "4000x3000" in said[0] and "640x360" in said[0], said
     site.close()
+
+
+def test_auto_prefers_features_to_one_marker():
+    """One marker's corners fit exactly and give no error estimate (infinite): such a frame is
+    registered by features where they succeed, by its marker where they fail; two markers or
+    more (a finite estimate) are taken at once."""
+    import numpy as np
+
+    from sitelens.register.pipeline import Registrar
+    from sitelens.register.result import Registration, failed
+
+    H = np.eye(3)
+    one = Registration("f", "fiducial", "ok", 1280, 720, H, inliers=4, error_estimate_cm=float("inf"))
+    two = Registration("f", "fiducial", "ok", 1280, 720, H, inliers=8, error_estimate_cm=0.4)
+    feat = Registration("f", "features", "ok", 1280, 720, H, inliers=120, error_estimate_cm=6.0)
+    lost = failed("f", "features", "too_few_inliers", "no", width=1280, height=720)
+    calls = []
+
+    def registrar(fid, features):
+        r = object.__new__(Registrar)
+        r._markers, r._markers_loaded = object(), True
+        r._fiducial = lambda image, name: fid
+        r._features = lambda image, name, tel: calls.append(name) or features
+        return r
+
+    assert registrar(one, feat)._auto(None, "f", None) is feat
+    assert registrar(one, lost)._auto(None, "f", None) is one
+    calls.clear()
+    assert registrar(two, feat)._auto(None, "f", None) is two and calls == []
+    no = failed("f", "fiducial", "no_markers", "none", width=1280, height=720)
+    assert registrar(no, lost)._auto(None, "f", None) is lost
