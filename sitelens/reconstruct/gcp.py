@@ -32,8 +32,9 @@ How the control points are used (``register_to_gcp`` then ``adjust_to_gcps``):
    a *constant* 3-D point of the reconstruction at its surveyed ENU position
    (``Reconstruction.add_point3D``), observed by extra 2-D points appended to the images that
    see it. An observation whose reprojection error (surveyed point projected into the aligned
-   camera) exceeds ``max_reproj_px`` is a mis-click or a wrong photo: it is left out, counted
-   and listed. A full bundle adjustment then runs (``pycolmap.BundleAdjustmentConfig`` with all
+   camera) exceeds ``max_reproj_px`` beyond what the point's own residual after the similarity
+   spans at its depth (``observation_limit_px``) is a mis-click or a wrong photo: it is left
+   out, counted and listed. A full bundle adjustment then runs (``pycolmap.BundleAdjustmentConfig`` with all
    registered images, the control points in ``add_constant_point``, gauge
    ``BundleAdjustmentGauge.UNSPECIFIED`` since the constant points fix position, rotation and
    scale; ``create_default_bundle_adjuster(...).solve()``): tie points and poses are variable,
@@ -586,10 +587,24 @@ def _reproj_px(image: pycolmap.Image, xyz: np.ndarray, uv: tuple[float, float]) 
     return float("inf") if q is None else float(np.linalg.norm(np.asarray(q) - uv))
 
 
-def select_observations(rec: pycolmap.Reconstruction, point: ControlPoint, max_reproj_px: float
-                        ) -> tuple[ControlPoint, list[GcpObservation]]:
+def observation_limit_px(image: pycolmap.Image, xyz: np.ndarray, max_reproj_px: float, residual_m: float) -> float:
+    """How far (px) the surveyed point ``xyz`` (ENU, the model aligned) may reproject from a
+    click in ``image`` and the click still be taken: ``max_reproj_px`` for the click itself, plus
+    what the point's own residual after the similarity (``residual_m``, the model's bend there,
+    which the adjustment is to take out) spans at its depth in that photo (focal px × residual
+    / depth). A fixed 10 px turned away every click of a point 0.2 m off the similarity in a
+    5472 px drone photo from 60 m (12 px), so the adjustment never ran where the model bent."""
+    z = float((image.cam_from_world() * np.asarray(xyz, float))[2])
+    if not z > 0:
+        return max_reproj_px
+    return max_reproj_px + float(image.camera.mean_focal_length()) * max(residual_m, 0.0) / z
+
+
+def select_observations(rec: pycolmap.Reconstruction, point: ControlPoint, max_reproj_px: float,
+                        residual_m: float = 0.0) -> tuple[ControlPoint, list[GcpObservation]]:
     """Split a point's observations in registered images of rec (already in ENU) by the
-    reprojection error of its surveyed position: (point with the kept ones, rejected ones).
+    reprojection error of its surveyed position (``observation_limit_px``; residual_m: the
+    point's residual after the similarity, m): (point with the kept ones, rejected ones).
     A photo named twice keeps its observation with the smaller error."""
     by_name = {rec.images[i].name: rec.images[i] for i in rec.reg_image_ids()}
     best: dict[str, tuple[float, tuple[float, float]]] = {}
@@ -598,7 +613,7 @@ def select_observations(rec: pycolmap.Reconstruction, point: ControlPoint, max_r
         if name not in by_name:
             continue
         e = _reproj_px(by_name[name], point.world_enu_m, uv)
-        if not e <= max_reproj_px:
+        if not e <= observation_limit_px(by_name[name], point.world_enu_m, max_reproj_px, residual_m):
             rejected.append(GcpObservation(point.name, name, uv, e))
         elif name not in best or e < best[name][0]:
             best[name] = (e, uv)
@@ -672,7 +687,8 @@ def adjust_to_gcps(rec: pycolmap.Reconstruction, gcp: GcpSet, geo: GeoRegistrati
     inlier control points as constant 3-D points (see the module docstring); rec is not changed.
 
     max_reproj_px: observations whose surveyed point reprojects farther than this (px) in the
-    aligned camera are left out and listed. The copy is used (``used``) only when the solver
+    aligned camera, beyond what the point's residual after the similarity spans there
+    (``observation_limit_px``), are left out and listed. The copy is used (``used``) only when the solver
     gives a usable solution, the median control-point residual does not rise (by more than
     1 % + 1 mm, which a converged model may show from rounding alone) and the tie
     points' mean reprojection error stays within max(2 ×, +1 px) of before; otherwise
@@ -683,19 +699,21 @@ def adjust_to_gcps(rec: pycolmap.Reconstruction, gcp: GcpSet, geo: GeoRegistrati
         raise InputError(f"{gcp.path}: the model is not aligned to the control points (method {geo.method!r})")
     points, rejected, left_out = [], [], {}
     for p in inlier_points(gcp, geo):
-        kept, rej = select_observations(rec, p, max_reproj_px)
+        kept, rej = select_observations(rec, p, max_reproj_px, geo.per_item_residual_m.get(p.name, 0.0))
         rejected += rej
         if len(kept.observations) >= 2:
             points.append(kept)
         elif kept.observations:      # COLMAP's bundle adjustment takes no point seen once, constant or not
             left_out[kept.name] = "seen in one photo only (the bundle adjustment takes no point seen once)"
         else:
-            left_out[kept.name] = f"no observation within {max_reproj_px:.0f} px after the similarity"
+            left_out[kept.name] = (f"no observation within {max_reproj_px:.0f} px (beyond its similarity residual) "
+                                   "after the similarity")
     if left_out:
         logger.info("%s: control points not in the bundle adjustment: %s", gcp.path,
                     "; ".join(f"{n}: {why}" for n, why in left_out.items()))
     if rejected:
-        logger.warning("%s: %d control-point observations reproject > %.0f px after the similarity, left out: %s",
+        logger.warning("%s: %d control-point observations reproject > %.0f px (beyond their point's similarity "
+                       "residual) after the similarity, left out: %s",
                        gcp.path, len(rejected), max_reproj_px,
                        ", ".join(f"{o.point}@{o.image} {o.error_px:.0f} px" for o in rejected))
     work = pycolmap.Reconstruction(rec)
@@ -706,7 +724,8 @@ def adjust_to_gcps(rec: pycolmap.Reconstruction, gcp: GcpSet, geo: GeoRegistrati
                   max_reproj_px=max_reproj_px, tie_reproj_before_px=tie_before, left_out=left_out)
     n_seen = len(points)
     if n_seen < min_points:
-        return _not_used(f"only {n_seen} control points keep 2 observations within {max_reproj_px} px "
+        return _not_used(f"only {n_seen} control points keep 2 observations within {max_reproj_px} px (beyond "
+                         "their similarity residual) "
                          f"(need {min_points})", result, t0)
     n_points2d = {i: work.images[i].num_points2D() for i in work.reg_image_ids()}
     try:

@@ -371,14 +371,45 @@ def test_wrong_observation_is_rejected_not_bending_the_model(site, gcp_model):
     assert np.linalg.norm(_centres(forced.reconstruction)[image] - b[image]) > 0.01
 
 
+def test_a_click_limit_widens_by_what_the_point_residual_spans(site, gcp_model):
+    """A point the similarity leaves r metres off (the model bent there) reprojects up to about
+    f·r/depth px from its clicks: those stay in the adjustment (a fixed 10 px turned away every
+    click of a point 0.2 m off in a 5472 px drone photo from 60 m); a click farther still is a
+    mis-click."""
+    import pycolmap
+
+    from sitelens.reconstruct.gcp import observation_limit_px, select_observations
+
+    rec = pycolmap.Reconstruction(str(gcp_model.model_dir / "sparse"))      # in ENU
+    gcp = load_gcp(site["gcp"])
+    reg = {rec.images[i].name: rec.images[i] for i in rec.reg_image_ids()}
+    p = max(gcp.points, key=lambda q: sum(n in reg for n, _ in q.observations))
+    image = next(n for n, _ in p.observations if n in reg)
+    im = reg[image]
+    z = float((im.cam_from_world() * np.asarray(p.world_enu_m, float))[2])
+    f = float(im.camera.mean_focal_length())
+    assert observation_limit_px(im, p.world_enu_m, 10.0, 0.0) == 10.0
+    lim = observation_limit_px(im, p.world_enu_m, 10.0, 0.5)
+    assert lim == pytest.approx(10.0 + f * 0.5 / z) and lim > 14.0
+    moved = next(q for q in _edited(gcp, p.name, image, 10.0 + (lim - 10.0) * 0.6).points if q.name == p.name)
+    kept, rejected = select_observations(rec, moved, 10.0, residual_m=0.5)
+    assert image in dict(kept.observations) and not rejected
+    kept, rejected = select_observations(rec, moved, 10.0, residual_m=0.0)
+    assert image not in dict(kept.observations) and [o.image for o in rejected] == [image]
+
+
 def test_too_few_observations_keep_the_similarity_model(site, gcp_model):
+    import dataclasses
+
     import pycolmap
 
     from sitelens.reconstruct.gcp import adjust_to_gcps, register_to_gcp
 
     rec = pycolmap.Reconstruction(str(gcp_model.model_dir / "sparse"))
     gcp = load_gcp(site["gcp"])
-    adj = adjust_to_gcps(rec, gcp, register_to_gcp(rec, gcp), refine_focal=False, max_reproj_px=1e-3)
+    geo = register_to_gcp(rec, gcp)
+    exact = dataclasses.replace(geo, per_item_residual_m={n: 0.0 for n in geo.per_item_residual_m})
+    adj = adjust_to_gcps(rec, gcp, exact, refine_focal=False, max_reproj_px=1e-3)
     assert not adj.used and adj.reconstruction is None and "control points keep" in adj.reason
     d = adj.to_dict()
     assert d["used"] is False and d["observations_used"] == 0 and d["observations_rejected"] > 10
