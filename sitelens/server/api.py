@@ -23,7 +23,7 @@ import numpy as np
 from fastapi import APIRouter, Depends, HTTPException, Path as PathParam, Query, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse, Response
-from sqlalchemy import func, select
+from sqlalchemy import func, select, update
 
 from sitelens.errors import SiteError
 from sitelens.geo.homography import apply_homography
@@ -171,12 +171,17 @@ def close_covered_followups(site_name: str, site: Site, reg: Registration, frame
         return []
     events = []
     with site.store.session() as s:
-        for row in s.scalars(select(FollowupRow).where(FollowupRow.status == "open")):
+        for row in s.scalars(select(FollowupRow).where(FollowupRow.status == "open")).all():
             if fm.covers(tuple(row.region_drawing_m), row.gsd_cm_per_px, reg):
-                row.status = "closed"
-                row.closed_by_frame = frame_name
-                row.closed = datetime.now(timezone.utc)
-                events.append(row)
+                # closed only if still open: two streams of the site both read it open, and each
+                # closed it (two 'closed' events, the store keeping whichever frame came last)
+                done = s.execute(update(FollowupRow).where(FollowupRow.id == row.id, FollowupRow.status == "open")
+                                 .values(status="closed", closed_by_frame=frame_name,
+                                         closed=datetime.now(timezone.utc)).execution_options(
+                                             synchronize_session=False))
+                if done.rowcount == 1:
+                    s.refresh(row)
+                    events.append(row)
     return [{"type": "followup", "action": "closed", "site": site_name,
              "followup": _followup_out(r).model_dump(mode="json")} for r in events]
 

@@ -123,3 +123,39 @@ def test_tokens_in_logged_urls_are_redacted(settings):
     _config(settings, "127.0.0.1", 0, "info")
     for name in ("uvicorn.access", "uvicorn.error"):
         assert sum(isinstance(x, RedactTokens) for x in logging.getLogger(name).filters) == 1
+
+
+def test_two_streams_covering_one_followup_close_it_once(site, monkeypatch):
+    """Two streams of a site both read an open follow-up and both closed it: two 'closed'
+    events, the store keeping whichever frame committed last. Now only the first closes it."""
+    import threading
+
+    from sitelens.register.result import Registration
+    from sitelens.server import api, followups
+    from sitelens.store import FollowupRow
+
+    with site.store.session() as s:
+        s.add(FollowupRow(region_drawing_m=[1.0, 1.0, 2.0, 2.0], gsd_cm_per_px=1.0))
+    both_read = threading.Barrier(2, timeout=10)
+
+    def covers(region, gsd, reg):
+        both_read.wait()                      # each stream has read the follow-up open
+        return True
+
+    monkeypatch.setattr(followups, "covers", covers)
+    reg = Registration("f", "features", "ok", 640, 360)
+    out: dict[str, list] = {}
+
+    def stream(frame: str) -> None:
+        out[frame] = api.close_covered_followups("demo", site, reg, frame)
+
+    threads = [threading.Thread(target=stream, args=(f,)) for f in ("a.jpg", "b.jpg")]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(20)
+    events = out["a.jpg"] + out["b.jpg"]
+    assert len(events) == 1, events
+    with site.store.session() as s:
+        row = s.scalars(api.select(FollowupRow)).one()
+        assert row.status == "closed" and row.closed_by_frame == events[0]["followup"]["closed_by_frame"]
