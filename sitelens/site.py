@@ -30,9 +30,13 @@ SITE_KEYS = {"name", "drawing", "px_per_m", "width_px", "height_px", "geo", "sto
 class FacadeGeo:
     """Georeference of the drawing plane (a vertical facade).
 
-    The drawing origin (bottom-left) lies at (``lat``, ``lon``, ``alt`` m above the ellipsoid,
-    WGS84); the drawing +x axis points along compass bearing ``azimuth_deg`` (clockwise from
-    north), +y straight up. The facade faces the side from which x runs to the right.
+    The drawing origin (bottom-left) lies at (``lat``, ``lon`` WGS84, ``alt`` m); the drawing +x
+    axis points along compass bearing ``azimuth_deg`` (clockwise from north), +y straight up.
+    The facade faces the side from which x runs to the right. ``alt`` is in the vertical datum
+    of the drone's telemetry ``abs_alt`` (height above sea level in DJI's logs), since the GPS
+    registration compares the two directly: a survey's ellipsoidal height would put every GPS
+    pose a geoid undulation off (about 47 m in central Europe). The local ENU frame around the
+    origin is not measurably changed by that choice.
     """
 
     lat: float

@@ -90,7 +90,8 @@ def add_commands(sub: argparse._SubParsersAction, synth_sub: argparse._SubParser
     q.add_argument("site", help="site folder to create")
     q.add_argument("--drawing", required=True, help="drawing: PNG/JPEG/TIFF raster, DXF or PDF")
     q.add_argument("--px-per-m", type=float, required=True, help="drawing pixels per metre (DXF: raster scale)")
-    q.add_argument("--geo", metavar="LAT,LON,ALT", help="WGS84 position of the drawing origin (bottom-left), alt in m")
+    q.add_argument("--geo", metavar="LAT,LON,ALT", help="WGS84 position of the drawing origin (bottom-left); ALT in m, in the "
+                   "datum of the drone's abs_alt (above sea level for DJI logs)")
     q.add_argument("--azimuth", type=float, metavar="DEG", help="compass bearing of the drawing's +x axis, degrees")
     q.add_argument("--name", help="site name (default: folder name)")
     q.add_argument("--camera", help='drone camera intrinsics JSON {"width","height","fx","fy","cx","cy"}')

@@ -81,8 +81,7 @@ def gps_pose(record: TelemetryRecord | None, geo: FacadeGeo, *,
     """The camera pose of ``record`` in the drawing-origin ENU frame, or (None, why not).
 
     ``abs_alt_offset_m`` is added to the telemetry's ``abs_alt_m`` to bring it to the vertical
-    datum of ``geo.alt`` (e.g. a geoid undulation when the drone reports height above sea level
-    and the facade is georeferenced in ellipsoidal height).
+    datum of ``geo.alt`` (which ``FacadeGeo`` asks to be the telemetry's own: 0 then).
     """
     if record is None:
         return None, "no telemetry record for this frame"
