@@ -340,6 +340,16 @@ class LiveRegistrar:
         self._pending_tracked_H = np.asarray(H_tracked, float)
         self._pending = self._pool.submit(self._localise, image, name, telemetry)
 
+    def _drop_pending(self) -> None:
+        """Forget the background keyframe (stale: this frame is localised afresh), after it has
+        finished where it already runs: the base registrar serves one thread at a time."""
+        fut, self._pending = self._pending, None
+        if fut is not None and not fut.cancel():
+            try:
+                fut.result()
+            except Exception:       # its failure no longer matters
+                pass
+
     def _adopt(self, wait: bool) -> bool:
         """Correct the track with the background keyframe once it is done (or ``wait``); True when done."""
         fut = self._pending
@@ -415,6 +425,7 @@ class LiveRegistrar:
         if step is not None:
             self.stats["relocalisations"] += 1
         t = time.perf_counter()
+        self._drop_pending()
         reg = self._localise(image, name, telemetry)
         timings["keyframe_ms"] = (time.perf_counter() - t) * 1e3
         if reg.ok:

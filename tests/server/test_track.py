@@ -98,3 +98,36 @@ def test_every_frame_registrar_runs_the_base_on_each_frame(fl):
     every = EveryFrameRegistrar(base)
     regs = [every.register(fl.frames[i], name=f"f{i}") for i in range(4)]
     assert base.calls == ["f0", "f1", "f2", "f3"] and all(r.method == "features" for r in regs)
+
+
+def test_a_lost_track_waits_for_the_background_keyframe_before_relocalising(fl):
+    """Tracking lost while a background keyframe still ran: the frame was localised by the same
+    base registrar at once, from two threads (it serves one at a time)."""
+    import threading
+    import time
+
+    class Slow(KnownKeyframes):
+        def __init__(self, flight):
+            super().__init__(flight)
+            self.active, self.most = 0, 0
+            self.lock = threading.Lock()
+
+        def register(self, image, *, name, telemetry=None):
+            with self.lock:
+                self.active += 1
+                self.most = max(self.most, self.active)
+            try:
+                time.sleep(0.3 if name != "f0" else 0.0)
+                return super().register(image, name=name, telemetry=telemetry)
+            finally:
+                with self.lock:
+                    self.active -= 1
+
+    base = Slow(fl)
+    live = LiveRegistrar(base, TrackConf(keyframe_interval=3, background=True), DRAWING_M)
+    for i in range(4):                        # f3 starts a background keyframe (0.3 s)
+        assert live.register(fl.frames[i], name=f"f{i}").ok
+    reg = live.register(fl.frames[25], name="f25")    # a jump: lost at once, relocalised
+    live.close()
+    assert reg.ok and reg.method == "features" and "f25" in base.calls
+    assert base.most == 1, "the base registrar ran in two threads at once"
