@@ -137,7 +137,8 @@ def add_commands(sub: argparse._SubParsersAction, synth_sub: argparse._SubParser
     p = sub.add_parser("register", help="register drone frames onto the site's drawing")
     p.add_argument("site")
     p.add_argument("frames", nargs="+", metavar="FRAME")
-    p.add_argument("--method", default="auto", choices=["gps", "fiducial", "features", "auto"], help="default: auto")
+    p.add_argument("--method", default="auto", choices=["gps", "fiducial", "features", "auto"], help="default: auto (fiducial where two or more markers are seen, else features; a lone marker "
+                   "where features fail)")
     p.add_argument("--telemetry", help="DJI .SRT or CSV telemetry of the flight")
     p.add_argument("--camera", help='camera intrinsics JSON {"width","height","fx","fy","cx","cy"} (gps method; default SITE/camera.json)')
     p.add_argument("--fps", type=float, default=30.0, help="frame rate of the frames (default 30), to match them to telemetry by time "

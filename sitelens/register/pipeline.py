@@ -5,7 +5,8 @@ reference database (features), the marker map (fiducial), the facade georeferenc
 camera intrinsics (gps). It is not thread-safe: use one per worker thread.
 
 ``auto`` tries the fiducial method where the map's markers are seen and the features method
-otherwise; the GPS position (when telemetry is given) narrows the features candidates.
+otherwise, or where a lone marker fixes the frame without an error estimate (features win there
+when they register it); the GPS position (when telemetry is given) narrows the features candidates.
 """
 from __future__ import annotations
 
