@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import itertools
 import logging
+import math
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -119,12 +120,14 @@ def _rotation_to(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.eye(3) + vx + vx @ vx / (1 + c)
 
 
-def _residuals(T: np.ndarray, src: np.ndarray, dst: np.ndarray) -> np.ndarray:
-    return np.linalg.norm(src @ T[:3, :3].T + T[:3, 3] - dst, axis=1)
+def _residuals(T: np.ndarray, src: np.ndarray, dst: np.ndarray, vertical: bool = True) -> np.ndarray:
+    """|T src − dst| per pair (m); east/north only where ``vertical`` is False (no heights)."""
+    d = src @ T[:3, :3].T + T[:3, 3] - dst
+    return np.linalg.norm(d if vertical else d[:, :2], axis=1)
 
 
 def _levelled_4dof(src: np.ndarray, dst: np.ndarray, up_model: np.ndarray, threshold_m: float,
-                   rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+                   rng: np.random.Generator, vertical: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Level the model (up_model → +z), then RANSAC a 2-D similarity on east/north and a height shift."""
     R_level = _rotation_to(up_model, np.array([0.0, 0.0, 1.0]))
     lev = src @ R_level.T
@@ -152,7 +155,7 @@ def _levelled_4dof(src: np.ndarray, dst: np.ndarray, up_model: np.ndarray, thres
     T[:2, 3] = T2[:2, 2]
     T[2, 3] = float(np.median(dst[best, 2] - s * lev[best, 2]))
     T[:3, :3] = T[:3, :3] @ R_level
-    return T, _residuals(T, src, dst) < threshold_m
+    return T, _residuals(T, src, dst, vertical) < threshold_m
 
 
 @dataclass(frozen=True)
@@ -189,7 +192,7 @@ def _matrix_from(p: np.ndarray) -> np.ndarray:
 
 def refine_upright(T0: np.ndarray, src: np.ndarray, dst: np.ndarray, x_axes_model: np.ndarray, *,
                    max_roll_deg: float = 10.0, min_cameras: int = 5, min_roll_sigma_deg: float = 0.5,
-                   max_roll_sigma_deg: float = 5.0) -> UprightFit | None:
+                   max_roll_sigma_deg: float = 5.0, vertical: bool = True) -> UprightFit | None:
     """Refine a similarity with the gravity cue of upright photos (OpenSfM's "horizontal" prior).
 
     A photo held upright has its horizontal image axis level, whatever its pitch; so each
@@ -207,6 +210,11 @@ def refine_upright(T0: np.ndarray, src: np.ndarray, dst: np.ndarray, x_axes_mode
     without an EXIF Orientation to say so) are left out. Returns None when
     fewer than ``min_cameras`` look upright or their horizons spread more than
     ``max_roll_sigma_deg`` (no usable gravity cue): the 7-DOF fit then stands.
+    vertical=False: the fixes carry no heights (dst's up a placeholder): only their east and
+    north are fitted (σ_v infinite), so the tilt is the horizons' alone (where they fix it:
+    ``horizons_fix_tilt``) and the vertical shift stays T0's. (Fitted as measured, heights all
+    at 0 m levelled a site on a 5 % slope: σ_v came out 0, and the made-up heights outweighed
+    the horizons, 2.9° off.)
     """
     from scipy.optimize import least_squares
 
@@ -221,7 +229,7 @@ def refine_upright(T0: np.ndarray, src: np.ndarray, dst: np.ndarray, x_axes_mode
         r = src @ T[:3, :3].T + T[:3, 3] - dst
         dof = max(len(src) - 7 / 3, 1.0)       # 7 parameters shared by 3 axes
         sh = float(np.sqrt((r[:, :2] ** 2).sum() / (2 * dof)))
-        sv = float(np.sqrt((r[:, 2] ** 2).sum() / dof))
+        sv = float(np.sqrt((r[:, 2] ** 2).sum() / dof)) if vertical else math.inf
         return max(sh, 1e-3), max(sv, 1e-3)
 
     T = T0
@@ -284,7 +292,7 @@ def _mean_up_z(T: np.ndarray, up_model: np.ndarray) -> float:
 
 def _with_gravity(T: np.ndarray, inl: np.ndarray, src: np.ndarray, dst: np.ndarray, x_axes: np.ndarray,
                   up_model: np.ndarray | None, threshold_m: float, rng: np.random.Generator,
-                  notes: list[str]) -> tuple[np.ndarray, np.ndarray, str]:
+                  notes: list[str], vertical: bool = True) -> tuple[np.ndarray, np.ndarray, str]:
     """The 7-DOF GPS fit T, refined by the horizon of upright photos (``refine_upright``).
 
     GPS fixes along a street barely fix the rotation about it: the 7-DOF fit can come out
@@ -300,7 +308,7 @@ def _with_gravity(T: np.ndarray, inl: np.ndarray, src: np.ndarray, dst: np.ndarr
     starts = [("sim3", T, inl)]
     if up_model is not None:
         try:
-            T_l, inl_l = _levelled_4dof(src, dst, up_model, threshold_m, rng)
+            T_l, inl_l = _levelled_4dof(src, dst, up_model, threshold_m, rng, vertical)
             starts.append(("levelled", T_l, inl_l))
         except ValueError:
             pass
@@ -308,10 +316,10 @@ def _with_gravity(T: np.ndarray, inl: np.ndarray, src: np.ndarray, dst: np.ndarr
     for label, T0, inl0 in starts:
         if inl0.sum() < 3:
             continue
-        up = refine_upright(T0, src[inl0], dst[inl0], x_axes[inl0])
+        up = refine_upright(T0, src[inl0], dst[inl0], x_axes[inl0], vertical=vertical)
         if up is None:
             continue
-        inl_up = _residuals(up.enu_from_model, src, dst) < threshold_m
+        inl_up = _residuals(up.enu_from_model, src, dst, vertical) < threshold_m
         found.append((int(up.used.sum()) + int(inl_up.sum()), label, up, inl_up))
     if found and up_model is not None:
         # the horizon prior holds an upside-down camera's horizon as level as an upright one's:
@@ -337,7 +345,8 @@ def _with_gravity(T: np.ndarray, inl: np.ndarray, src: np.ndarray, dst: np.ndarr
         _, label, up, inl_up = tied[0]
         by_score = len(tied) == 1 and len(found) > 1
         notes.append(f"horizon of {int(up.used.sum())} upright photos held level (tilt σ {up.roll_sigma_deg:.2f}°); "
-                     f"GPS weights σ_h {up.sigma_h_m:.2f} m, σ_v {up.sigma_v_m:.2f} m"
+                     f"GPS weights σ_h {up.sigma_h_m:.2f} m, "
+                     + (f"σ_v {up.sigma_v_m:.2f} m" if vertical else "no heights")
                      + (("; started from the levelled fit (the 7-DOF fit left the photos tilted)" if by_score else
                          "; started from the levelled fit (it fits better than from the 7-DOF start)")
                         if label == "levelled" else ""))
@@ -351,7 +360,7 @@ def _with_gravity(T: np.ndarray, inl: np.ndarray, src: np.ndarray, dst: np.ndarr
 
 def align_similarity(points_model: np.ndarray, points_enu: np.ndarray, *, threshold_m: float,
                      up_model: np.ndarray | None = None, x_axes_model: np.ndarray | None = None,
-                     seed: int = 0) -> Alignment:
+                     seed: int = 0, vertical: bool = True) -> Alignment:
     """Robust similarity enu_from_model from (N, 3) model points to (N, 3) ENU metres (N ≥ 3).
 
     threshold_m: inlier distance (≈ 3 × the positions' noise). Uses pycolmap's LO-RANSAC
@@ -362,6 +371,8 @@ def align_similarity(points_model: np.ndarray, points_enu: np.ndarray, *, thresh
     when the points are camera centres: the fit is then refined with the horizon prior
     of upright photos (``refine_upright``), which pins the model's tilt far better than noisy
     GPS heights can; a refined fit with the cameras upside down gives way (``_with_gravity``).
+    vertical=False: points_enu carry no heights (their up a placeholder, e.g. 0): residuals and
+    inliers are east/north only, and the tilt comes from the horizons (``refine_upright``).
     """
     src = np.asarray(points_model, dtype=float)
     dst = np.asarray(points_enu, dtype=float)
@@ -372,7 +383,7 @@ def align_similarity(points_model: np.ndarray, points_enu: np.ndarray, *, thresh
     collinear = sv[0] <= 0 or sv[1] / sv[0] < 0.1
     notes: list[str] = []
     if collinear and up_model is not None:
-        T, inl = _levelled_4dof(src, dst, up_model, threshold_m, rng)
+        T, inl = _levelled_4dof(src, dst, up_model, threshold_m, rng, vertical)
         method = "levelled_4dof"
         notes.append("camera positions nearly collinear: model levelled by the cameras' up direction")
     else:
@@ -387,16 +398,36 @@ def align_similarity(points_model: np.ndarray, points_enu: np.ndarray, *, thresh
         else:
             T = np.eye(4)
             T[:3, :] = sim["tgt_from_src"].matrix()
-        inl = _residuals(T, src, dst) < threshold_m
+        inl = _residuals(T, src, dst, vertical) < threshold_m
         if inl.sum() >= 3:
             T = umeyama(src[inl], dst[inl])
-            inl = _residuals(T, src, dst) < threshold_m
+            inl = _residuals(T, src, dst, vertical) < threshold_m
         method = "sim3_ransac"
         if x_axes_model is not None and inl.sum() >= 3:
             T, inl, method = _with_gravity(T, inl, src, dst, np.asarray(x_axes_model, float), up_model,
-                                           threshold_m, rng, notes)
-    res = _residuals(T, src, dst)
+                                           threshold_m, rng, notes, vertical)
+    res = _residuals(T, src, dst, vertical)
     return Alignment(enu_from_model=T, residuals_m=res, inliers=inl, method=method, notes=tuple(notes))
+
+
+#: the least share (of the photos) of the horizons' weaker horizontal direction for them to fix
+#: the tilt about every horizontal axis (``horizons_fix_tilt``)
+HORIZON_SPREAD_MIN = 0.2
+
+
+def horizons_fix_tilt(x_axes_model: np.ndarray, up_model: np.ndarray, min_share: float = HORIZON_SPREAD_MIN) -> bool:
+    """Whether the photos' horizons (``cameras_horizon_model``, (N, 3) in the model frame), held
+    level, fix the model's tilt about every horizontal axis. Level horizons say nothing of a turn
+    about their own direction: the tilt about an axis at heading α is held by Σ sin²(φ_j − α)
+    over the horizons' headings φ_j, which is the second eigenvalue of Σ x_h x_hᵀ (x_h: each
+    horizon in the plane across ``up_model``). Photos facing every way: about N/2; all facing one
+    way (along a street): about 0. True when it is at least ``min_share`` × N."""
+    x = np.asarray(x_axes_model, float)
+    x = x / np.linalg.norm(x, axis=1, keepdims=True)
+    u = np.asarray(up_model, float) / np.linalg.norm(up_model)
+    xh = x - np.outer(x @ u, u)
+    lam = np.linalg.eigvalsh(xh.T @ xh)          # ascending: ~0 (along up), weaker, stronger
+    return bool(lam[-2] >= min_share * len(x))
 
 
 def cameras_up_model(cam_from_world_rotations: list[np.ndarray], orientations: list[int] | None = None) -> np.ndarray:
@@ -540,19 +571,30 @@ def register_to_gps(rec: pycolmap.Reconstruction, fixes: dict[str, tuple[float, 
     turns = [(orientations or {}).get(n, 1) for n in have]
     up = cameras_up_model(rots, turns)
     horizon = cameras_horizon_model(rots, turns) if upright_prior else None
-    a = align_similarity(centres, enu, threshold_m=threshold_m, up_model=up, x_axes_model=horizon, seed=seed)
-    if no_alt.any():
+    # no heights at all, and the photos' horizons fix the tilt about every horizontal axis: fitted
+    # east/north only, tilted by the horizons (with every fix put at 0 m and fitted as if
+    # measured, a site on a 5 % slope came out level, 2.9° off); the heights are the fit's, its
+    # cameras at 0 m (median). Horizons all alike (photos along a street, facing one way) leave
+    # the pitch about them free: the fixes' common height holds it, as for a partial lack
+    by_horizons = bool(no_alt.all()) and horizon is not None and horizons_fix_tilt(horizon, up)
+    a = align_similarity(centres, enu, threshold_m=threshold_m, up_model=up, x_axes_model=horizon, seed=seed,
+                         vertical=not by_horizons)
+    if by_horizons:
+        T = a.enu_from_model.copy()
+        T[2, 3] -= float(np.median(a.apply(centres)[:, 2]))
+        a = replace(a, enu_from_model=T)
+    elif no_alt.any():
         # a fix without altitude holds its photo horizontally only: its height is taken from the
         # fit itself and the fit made again, until the heights settle (the median altitude put
         # in at first would tilt a street that climbs: 5.8° on Lund with 3 of 8 photos without one).
-        # With none of them having one, every height is the fit's: the residuals (reported, and
-        # the inlier test) are horizontal, not distances to the 0 m put in for all
+        # Their residuals (reported, and the inlier test) are then horizontal
         for _ in range(MISSING_ALTITUDE_ROUNDS):
             z = a.apply(centres[no_alt])[:, 2]
             if np.abs(z - enu[no_alt, 2]).max() < 0.01:
                 break
             enu[no_alt, 2] = z
             a = align_similarity(centres, enu, threshold_m=threshold_m, up_model=up, x_axes_model=horizon, seed=seed)
+    if no_alt.any():
         enu[no_alt, 2] = a.apply(centres[no_alt])[:, 2]      # their residuals: horizontal
         res_now = _residuals(a.enu_from_model, centres, enu)
         a = replace(a, residuals_m=res_now, inliers=res_now < threshold_m)

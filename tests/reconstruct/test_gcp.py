@@ -512,3 +512,32 @@ def test_a_survey_with_east_and_north_swapped_is_refused(site, gcp_model):
                                                               p.observations) for p in gcp.points))
     geo = register_to_gcp(rec, swapped)
     assert geo.method == "none" and "upside down" in geo.reason, geo.reason
+
+
+def test_fixes_without_any_altitude_are_tilted_by_the_horizons_where_they_can(site, gcp_model):
+    """The control-point model is in ENU to centimetres: its photos' GPS fixes, stripped of their
+    altitude, align it again east/north only, tilted by the horizons of photos that face every
+    way round the site (``horizons_fix_tilt``), about as level as with their altitudes (measured
+    0.83° against 0.85°: the photos' GPS and horizons, not the heights, limit it here; a slope,
+    which the made-up heights flattened, is in test_georegister)."""
+    import pycolmap
+
+    from sitelens.io.exif import read_photo_meta
+    from sitelens.reconstruct.georegister import (cameras_horizon_model, cameras_up_model, horizons_fix_tilt,
+                                                  register_to_gps)
+
+    rec = pycolmap.Reconstruction(str(gcp_model.model_dir / "sparse"))      # in ENU
+    ids = sorted(rec.reg_image_ids())
+    rots = [rec.images[i].cam_from_world().rotation.matrix() for i in ids]
+    assert horizons_fix_tilt(cameras_horizon_model(rots), cameras_up_model(rots))
+    fixes = {}
+    for i in ids:
+        m = read_photo_meta(site["base"] / rec.images[i].name)
+        fixes[rec.images[i].name] = (m.lat_deg, m.lon_deg, None)
+    g = register_to_gps(rec, fixes)
+    R = g.alignment.enu_from_model[:3, :3] / g.alignment.scale
+    tilt = float(np.degrees(np.arccos(np.clip(R[2, 2], -1, 1))))     # the model's up against ENU up
+    assert tilt < 1.5, tilt
+    assert "no heights" in " ".join(g.alignment.notes) and g.heights_relative
+    c = np.array([g.alignment.apply(rec.images[i].projection_center()[None])[0] for i in ids])
+    assert abs(float(np.median(c[:, 2]))) < 1e-6                    # heights relative: cameras at 0 m

@@ -259,3 +259,51 @@ def test_origin_on_the_antimeridian_lies_there():
     assert np.abs(enu[:, :2]).max() < 150           # metres, not megametres
     east = origin_from_fixes(np.array([[0.0, 13.19, 0.0], [0.0, 13.20, 0.0], [0.0, 13.21, 0.0]]))
     assert abs(east.lon_deg - 13.20) < 1e-9
+
+
+def _slope_site(n: int = 30, yaw_spread: float = 2 * np.pi, seed: int = 0):
+    """Upright photos 1.6 m over a 5 % slope (up to the east): model-frame centres and horizons,
+    their GPS (3 m horizontal noise) with no heights (0 m), the model's up, the true rotation."""
+    rng = np.random.default_rng(seed)
+    e, nn = rng.uniform(-30, 30, n), rng.uniform(-20, 20, n)
+    C = np.column_stack([e, nn, 0.05 * e + 1.6])
+    yaw = rng.uniform(0, yaw_spread, n)
+    x_enu = np.column_stack([np.cos(yaw), np.sin(yaw), np.zeros(n)])   # level horizons
+    R = Rotation.from_rotvec([0.3, -0.5, 1.1]).as_matrix()
+    src, x_model = ((C - [3.0, -2.0, 5.0]) @ R) / 0.37, x_enu @ R
+    dst = C + np.column_stack([rng.normal(0, 3, (n, 2)), np.zeros(n)])
+    dst[:, 2] = 0.0
+    return src, x_model, dst, np.array([0, 0, 1.0]) @ R, R
+
+
+def test_fixes_without_any_height_leave_the_tilt_to_the_horizons():
+    """Photos whose GPS carries no altitude, on a 5 % slope: fitted with every fix at 0 m as if
+    measured, the site came out level (2.9° off, σ_v 0 m). Without heights the fit is east/north
+    only and the horizons of the upright photos tilt it: the slope comes back."""
+    from sitelens.reconstruct.georegister import horizons_fix_tilt
+
+    src, x_model, dst, up_model, R = _slope_site()
+    kw = dict(threshold_m=15.0, up_model=up_model, x_axes_model=x_model)
+
+    def tilt_deg(a):
+        Rf = a.enu_from_model[:3, :3] / a.scale
+        return float(np.degrees(np.arccos(np.clip((Rf @ R.T @ [0, 0, 1.0])[2], -1, 1))))
+
+    assert horizons_fix_tilt(x_model, up_model)
+    assert tilt_deg(align_similarity(src, dst, **kw)) > 2.0         # the made-up heights level it
+    a = align_similarity(src, dst, vertical=False, **kw)
+    assert tilt_deg(a) < 0.3 and a.inliers.all()
+    h = a.apply(src)
+    assert np.polyfit(h[:, 0], h[:, 2], 1)[0] == pytest.approx(0.05, abs=0.005)
+    assert np.allclose(a.residuals_m, np.linalg.norm(h[:, :2] - dst[:, :2], axis=1))   # east/north only
+    assert "no heights" in a.notes[-1]
+
+
+def test_horizons_facing_one_way_do_not_fix_the_tilt():
+    """Level horizons say nothing of a turn about their own direction: photos all facing one way
+    (along a street) leave the pitch about them free, photos facing every way do not."""
+    from sitelens.reconstruct.georegister import horizons_fix_tilt
+
+    _, x_street, _, up_street, _ = _slope_site(yaw_spread=0.1)
+    _, x_round, _, up_round, _ = _slope_site()
+    assert not horizons_fix_tilt(x_street, up_street) and horizons_fix_tilt(x_round, up_round)
