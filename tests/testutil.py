@@ -49,3 +49,17 @@ def add_photos(model_dir, photos, **kw):
     mapping on several threads is not repeatable), unless the test asks for others."""
     from sitelens.reconstruct.extend import add_photos as add
     return add(model_dir, photos, **{"num_threads": 1, **kw})
+
+
+def cli_fails(capsys, argv, *needles) -> str:
+    """Run ``sitelens ARGV``: exit 2 and one line on stderr, "sitelens: error: …", holding every
+    needle; returns that line."""
+    from sitelens.cli import main
+
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and err.startswith("sitelens: error:"), err
+    for n in needles:
+        assert n in err, err
+    return err
+

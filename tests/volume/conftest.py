@@ -1,6 +1,7 @@
 """Small synthetic scans shared by the volume tests (30 frames at 212×120: ~1 s each)."""
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import pytest
@@ -16,3 +17,12 @@ def small_scan(tmp_path_factory) -> tuple[Path, dict]:
     out = tmp_path_factory.mktemp("scan") / "scan"
     truth = synth_scan(out, 1, SMALL)
     return out, truth
+
+
+@pytest.fixture()
+def scan(small_scan, tmp_path) -> Path:
+    """A copy of the small scan this test may damage."""
+    dst = tmp_path / "scan"
+    shutil.copytree(small_scan[0], dst)
+    return dst
+

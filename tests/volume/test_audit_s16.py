@@ -13,22 +13,7 @@ import pytest
 from sitelens.cli import main
 from sitelens.errors import FormatError, InputError
 from sitelens.io.depth import frame_timestamp, read_tum_poses
-
-
-@pytest.fixture()
-def scan(small_scan, tmp_path):
-    dst = tmp_path / "scan"
-    shutil.copytree(small_scan[0], dst)
-    return dst
-
-
-def _fails(capsys, argv, *needles):
-    assert main(argv) == 2
-    err = capsys.readouterr().err.strip()
-    assert err.count("\n") == 0 and err.startswith("sitelens: error:"), err
-    for n in needles:
-        assert n in err, err
-    return err
+from testutil import cli_fails as _fails
 
 
 # 1. depth files named by plain integers are frame numbers, not seconds

@@ -9,22 +9,7 @@ import pytest
 
 from sitelens.cli import main
 from sitelens.io.depth import read_depth_png, write_depth_png
-
-
-@pytest.fixture()
-def scan(small_scan, tmp_path):
-    dst = tmp_path / "scan"
-    shutil.copytree(small_scan[0], dst)
-    return dst
-
-
-def _fails(capsys, argv, *needles):
-    assert main(argv) == 2
-    err = capsys.readouterr().err.strip()
-    assert err.count("\n") == 0 and err.startswith("sitelens: error:")
-    for n in needles:
-        assert n in err, err
-    return err
+from testutil import cli_fails as _fails
 
 
 def test_missing_intrinsics(scan, capsys):
