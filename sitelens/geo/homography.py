@@ -113,7 +113,17 @@ def is_degenerate(points: np.ndarray, rel_tol: float = 1e-3) -> bool:
         return True
     if len(pts) < 4:
         return False
-    return any(_collinear(np.delete(pts, i, axis=0), rel_tol) for i in range(len(pts)))
+    # each point left out in turn, at once (O(N): per-frame marker corners run through this): the
+    # others' scatter matrix from the sums less that point, its eigenvalues in closed form, and
+    # the same test as ``_collinear`` (singular values ∝ √eigenvalues)
+    p = pts - pts.mean(axis=0)
+    n = len(p) - 1
+    m = (p.sum(axis=0) - p) / n                                   # (N, 2) the others' mean
+    c = ((p.T @ p)[None] - p[:, :, None] * p[:, None, :]) / n - m[:, :, None] * m[:, None, :]
+    half_tr = (c[:, 0, 0] + c[:, 1, 1]) / 2
+    disc = np.sqrt(np.maximum(half_tr ** 2 - (c[:, 0, 0] * c[:, 1, 1] - c[:, 0, 1] ** 2), 0.0))
+    big, small = half_tr + disc, np.maximum(half_tr - disc, 0.0)
+    return bool(np.any((n * big <= 1e-24) | (small < rel_tol ** 2 * big)))
 
 
 def fit_homography(src: np.ndarray, dst: np.ndarray, *, what: str = "pairs",
