@@ -477,8 +477,9 @@ def main() -> int:
                 out["lund"] = {"skipped": f"{LUND} not found"}
         if "add" in args.only:
             variants = ((2, 2), (2, 1)) if args.add_variants else ()
-            out["add_photos"] = (bench_add(work, full_s, variants, (out.get("lund") or {}).get("sitelens", {}).get(
-                "seconds_per_stage")) if have_lund else {"skipped": f"{LUND} not found"})
+            full_stages = out.get("lund", {}).get("sitelens", {}).get("seconds_per_stage")
+            out["add_photos"] = (bench_add(work, full_s, variants, full_stages) if have_lund
+                                 else {"skipped": f"{LUND} not found"})
         if "drone" in args.only:
             have = (BRIGHTON / "model.laz").is_file() and len(list((BRIGHTON / "images").glob("*.JPG"))) >= 12
             out["drone"] = bench_drone(work) if have else {"skipped": f"{BRIGHTON} not found"}
@@ -520,11 +521,9 @@ def main() -> int:
               f"{a['full_rebuild_seconds']:.1f} s; ratio {a['add_over_rebuild']:.2f} (target <= 0.15); SIFT of the "
               f"new photos alone {a['new_extraction_over_rebuild']:.2f} of the rebuild; pairs matched "
               f"{a['pairs_matched']['first']} + {a['pairs_matched']['widened']} widened")
-        stages = ", ".join(f"{k} {v:.1f}" for k, v in a["add_seconds_per_stage"].items())
-        print(f"  add-photos seconds per stage: {stages}")
-        if a.get("full_rebuild_seconds_per_stage"):
-            print("  full rebuild seconds per stage: "
-                  + ", ".join(f"{k} {v:.1f}" for k, v in a["full_rebuild_seconds_per_stage"].items()))
+        for what, key in (("add-photos", "add_seconds_per_stage"), ("full rebuild", "full_rebuild_seconds_per_stage")):
+            if a.get(key):
+                print(f"  {what} seconds per stage: " + ", ".join(f"{k} {v:.1f}" for k, v in a[key].items()))
         g = a["without_gps"]
         print(f"  the same photos without GPS (neighbours by {', '.join(g['neighbours_by']) or '-'}): "
               f"{g['added']}/{a['new_images']} added in {g['add_seconds']:.1f} s, ratio {g['add_over_rebuild']:.2f}")
