@@ -2,7 +2,8 @@
 
 Coordinates keep their CRS (e.g. UTM, state plane) but are scaled to metres: the horizontal
 unit comes from the file's CRS (``header.parse_crs()``; US survey feet → 1200/3937 m), the
-vertical unit from its vertical CRS when there is one, else the horizontal linear unit. A
+vertical unit from its vertical CRS when there is one, else from its GeoKey VerticalUnits
+when it has that key, else the horizontal linear unit. A
 geographic CRS (degrees) is refused: it has no linear unit to scale by. A file without a CRS
 is taken to be in metres. ``origin_m`` is a round local origin that callers subtract to keep
 float precision.
@@ -49,27 +50,36 @@ _EPSG_UNIT_M = {9001: 1.0, 9002: 0.3048, 9003: 1200.0 / 3937.0, 9030: 1852.0, 90
 _PROJ_LINEAR_UNITS, _VERTICAL_UNITS = 3076, 4099      # GeoKeys (GeoTIFF 1.0)
 
 
-def _geokey_units(las, path: Path) -> tuple[float, float] | None:
-    """(horizontal, vertical) metres per unit from the GeoKey directory (ProjLinearUnits,
-    VerticalUnits, the vertical one defaulting to the horizontal) of a file whose CRS laspy
-    cannot build (user-defined projections); None without such keys. InputError for a unit
-    code that is not a known length: guessing metres would scale every coordinate wrongly."""
+def _geo_keys(las) -> dict[int, int]:
+    """The short (in-key) values of the file's GeoKey directory, by key id."""
     keys = {}
     for vlr in las.header.vlrs:
         for k in getattr(vlr, "geo_keys", None) or ():
             if k.tiff_tag_location == 0:             # the value is held in the key itself
                 keys[int(k.id)] = int(k.value_offset)
+    return keys
+
+
+def _unit_of_key(keys: dict[int, int], key: int, path: Path) -> float:
+    """Metres per unit of the GeoKey's EPSG unit code. InputError for a code that is not a
+    known length: guessing metres would scale every coordinate wrongly."""
+    code = keys[key]
+    if code not in _EPSG_UNIT_M:
+        raise InputError(f"{path}: GeoKey {key} names unit EPSG:{code}, which sitelens does not know as a "
+                         "length; reproject the cloud to metres or feet first")
+    return _EPSG_UNIT_M[code]
+
+
+def _geokey_units(las, path: Path) -> tuple[float, float] | None:
+    """(horizontal, vertical) metres per unit from the GeoKey directory (ProjLinearUnits,
+    VerticalUnits, the vertical one defaulting to the horizontal) of a file whose CRS laspy
+    cannot build (user-defined projections); None without such keys; InputError for a unit
+    code that is not a known length (``_unit_of_key``)."""
+    keys = _geo_keys(las)
     if _PROJ_LINEAR_UNITS not in keys:
         return None
-    out = []
     vertical = _VERTICAL_UNITS if keys.get(_VERTICAL_UNITS) else _PROJ_LINEAR_UNITS
-    for key in (_PROJ_LINEAR_UNITS, vertical):
-        code = keys[key]
-        if code not in _EPSG_UNIT_M:
-            raise InputError(f"{path}: GeoKey {key} names unit EPSG:{code}, which sitelens does not know as a "
-                             "length; reproject the cloud to metres or feet first")
-        out.append(_EPSG_UNIT_M[code])
-    return out[0], out[1]
+    return _unit_of_key(keys, _PROJ_LINEAR_UNITS, path), _unit_of_key(keys, vertical, path)
 
 
 def _las_read_errors() -> tuple[type[BaseException], ...]:
@@ -120,6 +130,11 @@ def read_las(path: Path) -> PointCloud:
             raise InputError(f"{path}: CRS {horizontal_crs(crs).name} is geographic (degrees); reproject it to a "
                              "projected CRS in metres or feet")
         h, v = _units(crs)
+        keys = _geo_keys(las)
+        # laspy builds the CRS from the horizontal GeoKeys alone: the heights' unit is then the
+        # VerticalUnits key's where the file gives one (a UTM cloud with heights in feet)
+        if not crs.is_compound and keys.get(_VERTICAL_UNITS):
+            v = _unit_of_key(keys, _VERTICAL_UNITS, path)
     elif (keyed := _geokey_units(las, path)) is not None:
         h, v = keyed
         logger.warning("%s: a CRS sitelens cannot read whole; its GeoKeys give units of %g m (horizontal) and "

@@ -131,3 +131,36 @@ def test_las_whose_crs_only_its_geokeys_tell_keeps_their_units(tmp_path):
     ref = read_point_cloud(DATA / "lidar_autzen" / "autzen_trim.laz")
     assert pc.crs is None and pc.unit_to_m == pytest.approx((0.3048, 0.3048))
     assert np.abs(pc.xyz_m - ref.xyz_m).max() < 1e-6
+
+
+def _las_with_geokeys(path: Path, keys: dict[int, int], z) -> None:
+    """A small LAS 1.2 file whose GeoKey directory holds keys (id → short value)."""
+    import laspy
+    from laspy.vlrs.known import GeoKeyDirectoryVlr, GeoKeyEntryStruct
+
+    h = laspy.LasHeader(point_format=3, version="1.2")
+    h.scales, h.offsets = [0.01] * 3, [500000, 4000000, 0]
+    v = GeoKeyDirectoryVlr()
+    v.geo_keys_header.key_directory_version, v.geo_keys_header.key_revision = 1, 1
+    v.geo_keys_header.number_of_keys = len(keys)
+    v.geo_keys = [GeoKeyEntryStruct(k, 0, 1, val) for k, val in keys.items()]
+    h.vlrs.append(v)
+    las = laspy.LasData(h)
+    las.x, las.y = 500000 + np.arange(len(z)), 4000000 + np.arange(len(z))
+    las.z = np.asarray(z, float)
+    las.write(str(path))
+
+
+def test_las_heights_in_the_unit_its_vertical_geokey_names(tmp_path):
+    """UTM 15N (metres, an EPSG code laspy builds the CRS from) with VerticalUnits = foot
+    (4099 = 9002): the heights were taken in metres, 3.28 times too high."""
+    _las_with_geokeys(tmp_path / "ft.las", {1024: 1, 3072: 32615, 3076: 9001, 4099: 9002}, [500, 510])
+    pc = read_point_cloud(tmp_path / "ft.las")
+    assert "UTM zone 15N" in pc.crs and pc.unit_to_m == pytest.approx((1.0, 0.3048))
+    assert pc.xyz_m[:, 2] == pytest.approx([152.4, 155.448])
+    assert pc.xyz_m[1, 0] - pc.xyz_m[0, 0] == pytest.approx(1.0)        # x stays in metres
+    _las_with_geokeys(tmp_path / "m.las", {1024: 1, 3072: 32615, 3076: 9001}, [500, 510])   # no vertical key
+    assert read_point_cloud(tmp_path / "m.las").xyz_m[:, 2] == pytest.approx([500, 510])
+    _las_with_geokeys(tmp_path / "odd.las", {1024: 1, 3072: 32615, 3076: 9001, 4099: 9122}, [500, 510])
+    with pytest.raises(InputError, match="GeoKey 4099 names unit EPSG:9122"):   # degrees: not a length
+        read_point_cloud(tmp_path / "odd.las")
