@@ -140,6 +140,12 @@ def _on_white(bgr: np.ndarray, alpha: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(np.rint(out).astype(np.uint8))
 
 
+#: metres per drawing unit of the $INSUNITS codes ezdxf names but gives no factor for:
+#: microinches, mils, and the US survey foot, inch, yard and mile (1 US survey foot = 1200/3937 m)
+_INSUNITS_M = {8: 2.54e-8, 9: 2.54e-5, 21: 1200.0 / 3937.0, 22: 100.0 / 3937.0, 23: 3600.0 / 3937.0,
+               24: 6336000.0 / 3937.0}
+
+
 def _load_dxf(p: Path, px_per_m: float) -> DrawingRaster:
     import ezdxf
     import ezdxf.bbox
@@ -147,6 +153,8 @@ def _load_dxf(p: Path, px_per_m: float) -> DrawingRaster:
 
     try:
         doc = ezdxf.readfile(str(p))
+    except StopIteration:      # ezdxf's tag reader ran off the end of a file cut short
+        raise FormatError(f"{p}: not a readable DXF drawing: it ends inside a section (truncated?)") from None
     except (OSError, ezdxf.DXFError, UnicodeDecodeError, ValueError) as e:
         raise FormatError(f"{p}: not a readable DXF drawing: {e}") from None
     msp = doc.modelspace()
@@ -154,6 +162,8 @@ def _load_dxf(p: Path, px_per_m: float) -> DrawingRaster:
     if units == 0:
         logger.warning("%s: the drawing has no units ($INSUNITS unset or 0); taking drawing units as metres", p)
         to_m = 1.0
+    elif units in _INSUNITS_M:
+        to_m = _INSUNITS_M[units]
     else:
         try:
             to_m = float(ezdxf.units.conversion_factor(units, ezdxf.units.M))

@@ -152,3 +152,30 @@ def test_dxf_lines_land_where_pixel_to_drawing_puts_them(tmp_path):
     assert x == pytest.approx(3.0, abs=0.002) and y == pytest.approx(2.0, abs=0.002)
     # the extents' edges are inside the raster: the bottom line on the last row, the top on the first
     assert ink[-1, 100:400].mean() > 100 and ink[0, 100:400].mean() > 100
+
+
+def test_dxf_in_us_survey_feet_is_scaled(tmp_path):
+    """$INSUNITS 21 (US survey feet), which ezdxf names but gives no factor for, was refused as
+    an unknown unit: a 100 ft line is 30.48006 m."""
+    doc = ezdxf.new()
+    doc.header["$INSUNITS"] = 21
+    doc.modelspace().add_line((0, 0), (100, 0))
+    doc.modelspace().add_line((0, 0), (0, 50))
+    p = tmp_path / "survey_ft.dxf"
+    doc.saveas(p)
+    d = load_drawing(p, 10.0)
+    assert d.image.shape[1] == round(100 * 1200 / 3937 * 10) + 1     # 304.8006 m at 10 px/m
+    assert d.image.shape[0] == round(50 * 1200 / 3937 * 10) + 1
+
+
+def test_dxf_cut_short_in_its_header_is_a_format_error(tmp_path):
+    """ezdxf raises StopIteration on a file that ends inside its HEADER section; it escaped as
+    a traceback."""
+    doc = ezdxf.new()
+    doc.modelspace().add_line((0, 0), (10, 5))
+    whole = tmp_path / "whole.dxf"
+    doc.saveas(whole)
+    cut = tmp_path / "cut.dxf"
+    cut.write_bytes(whole.read_bytes()[:3000])
+    with pytest.raises(FormatError, match=r"cut\.dxf: not a readable DXF drawing: it ends inside a section"):
+        load_drawing(cut, 10.0)
