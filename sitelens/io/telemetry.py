@@ -24,7 +24,8 @@ is read too):
 parse is a :class:`FormatError` naming the file, block, line and field. A truncated last block
 (the end of a file cut off while recording: a label without its value, fewer labels than the
 block before, or a file that ends without a newline on a digit or a separator ``.,:/+-``, where
-the last number may be cut short) is dropped with a warning.
+the last number may be cut short) is dropped with a warning; so is a CSV's last row with fewer
+cells than its header (a short row elsewhere is an error).
 """
 from __future__ import annotations
 
@@ -474,6 +475,11 @@ _CSV_EXTRA = ("drone_yaw_deg", "drone_pitch_deg", "drone_roll_deg", "focal_len_m
 _CSV_FLOAT = ("t_s", "lat", "lon", "abs_alt_m", "rel_alt_m") + _ANGLE_FIELDS + ("focal_len_mm", "home_lat", "home_lon")
 
 
+def _cell(cell: str, limit: int = 40) -> str:
+    """A cell as an error message shows it: repr, cut to about ``limit`` characters."""
+    return repr(cell) if len(cell) <= limit else repr(cell[:limit]) + f"… ({len(cell)} characters)"
+
+
 def _parse_csv(text: str, source: str, fps: float | None) -> list[TelemetryRecord]:
     reader = csv.DictReader(io.StringIO(text))
     header = [h.strip() for h in (reader.fieldnames or [])]
@@ -486,13 +492,26 @@ def _parse_csv(text: str, source: str, fps: float | None) -> list[TelemetryRecor
     if "t_s" not in header and not (fps and fps > 0):
         raise FormatError(f"{source}: line 1: no 't_s' column; give the video fps to time the 'frame' column")
     known = set(_CSV_FLOAT) | {"frame", "timestamp"}
+    rows: list[tuple[int, dict]] = []          # (line, row), blank rows left out
+    try:
+        for row in reader:
+            if any((v or "").strip() for v in row.values() if isinstance(v, str)):
+                rows.append((reader.line_num, row))
+    except csv.Error as e:                     # e.g. an unclosed quote running on past the field limit
+        raise FormatError(f"{source}: line {reader.line_num}: not CSV the reader can split ({e}; "
+                          "an unbalanced '\"'?)") from None
     records: list[TelemetryRecord] = []
-    for row in reader:
-        line = reader.line_num
-        if not any((v or "").strip() for v in row.values() if isinstance(v, str)):
-            continue
+    for k, (line, row) in enumerate(rows):
         if None in row:
             raise FormatError(f"{source}: line {line}: more cells than header columns")
+        short = [c for c in header if row.get(c) is None]
+        if short:
+            got = len(header) - len(short)
+            if k == len(rows) - 1 and records:     # the last row cut off as the file was written
+                logger.warning("%s: line %d: %d of the header's %d cells (cut off?); dropped it (truncated file?)",
+                               source, line, got, len(header))
+                break
+            raise FormatError(f"{source}: line {line}: {got} cells, but the header has {len(header)} columns")
         no_fix = not (row.get("lat") or "").strip() and not (row.get("lon") or "").strip()  # both empty: no fix
         vals: dict[str, Any] = {}
         for col in header:
@@ -503,7 +522,7 @@ def _parse_csv(text: str, source: str, fps: float | None) -> list[TelemetryRecor
                 try:
                     vals[col] = datetime.fromisoformat(cell) if cell else None
                 except ValueError:
-                    raise FormatError(f"{source}: line {line}: field 'timestamp': not an ISO date-time: {cell!r}") from None
+                    raise FormatError(f"{source}: line {line}: field 'timestamp': not an ISO date-time: {_cell(cell)}") from None
                 continue
             if not cell:
                 if col in ("lat", "lon") and not no_fix:
@@ -516,12 +535,12 @@ def _parse_csv(text: str, source: str, fps: float | None) -> list[TelemetryRecor
             try:
                 x = float(cell)
             except ValueError:
-                raise FormatError(f"{source}: line {line}: field '{col}': not a number: {cell!r}") from None
+                raise FormatError(f"{source}: line {line}: field '{col}': not a number: {_cell(cell)}") from None
             if not math.isfinite(x):
-                raise FormatError(f"{source}: line {line}: field '{col}': not a finite number: {cell!r}")
+                raise FormatError(f"{source}: line {line}: field '{col}': not a finite number: {_cell(cell)}")
             if col == "frame":
                 if x != int(x):
-                    raise FormatError(f"{source}: line {line}: field 'frame': not an integer: {cell!r}")
+                    raise FormatError(f"{source}: line {line}: field 'frame': not an integer: {_cell(cell)}")
                 vals[col] = int(x)
             else:
                 vals[col] = x

@@ -229,6 +229,9 @@ def test_csv_round_trip_and_extra_columns(tmp_path):
     ("t_s,lat,lon\n0,,8\n", "line 2: field 'lat': empty"),
     ("t_s,lat,lon\n0,47,\n", "line 2: field 'lon': empty"),   # one coordinate without the other
     ("t_s,lat,lon\n0,,\n1,,,\n", "line 3: more cells"),        # a no-fix row, then a bad one
+    ("t_s,lat,lon,abs_alt_m\n0,47,8,400\n0.5,47.1\n1,47.2,8,401\n", "line 3: 2 cells, but the header has 4"),
+    ("t_s,lat,lon\n0.5\n", "line 2: 1 cells, but the header has 3"),   # not taken for a no-fix row
+    ("t_s,lat,lon\n0,47,8\n1,\"47.1,8\n" + "2,47.2,8\n" * 20000, r'line \d+: not CSV the reader can split .*"'),
     ("t_s,lat,lon\n", "no telemetry rows"),
 ])
 def test_bad_csv(tmp_path, text, match):
@@ -236,7 +239,26 @@ def test_bad_csv(tmp_path, text, match):
     p.write_text(text)
     with pytest.raises(FormatError, match=match) as e:
         read_telemetry(p)
-    assert str(p) in str(e.value)
+    assert str(p) in str(e.value) and len(str(e.value)) < 300
+
+
+def test_csv_whose_last_row_is_cut_off_keeps_the_rows_before(tmp_path, caplog):
+    """A file cut while being written ends in a short row: dropped with a warning (as SRT's
+    cut-off last block is), where a short row anywhere else is refused."""
+    p = tmp_path / "t.csv"
+    p.write_text("t_s,lat,lon,abs_alt_m\n0,47,8,400\n1,47.1,8.1,401\n2,47.2\n")
+    with caplog.at_level(logging.WARNING):
+        tel = read_telemetry(p)
+    assert [r.t_s for r in tel] == [0.0, 1.0] and tel[1].abs_alt_m == 401.0
+    assert "line 4: 2 of the header's 4 cells" in caplog.text
+
+
+def test_a_long_bad_cell_is_shortened_in_the_message(tmp_path):
+    p = tmp_path / "t.csv"
+    p.write_text("t_s,lat,lon\n0,47,8\n1,\"" + "x" * 5000 + "\",8\n")
+    with pytest.raises(FormatError, match=r"field 'lat': not a number: 'x+'… \(5000 characters\)") as e:
+        read_telemetry(p)
+    assert len(str(e.value)) < 200
 
 
 @pytest.mark.skipif(not DATA.is_dir(), reason="shared data set dji_srt_telemetry not present")
