@@ -132,7 +132,11 @@ def _site_reference(f, unit_scale: float, path: Path) -> SiteReference | None:
     import ifcopenshell.util.placement
 
     for site in f.by_type("IfcSite"):
-        lat, lon = _dms(site.RefLatitude), _dms(site.RefLongitude)
+        try:
+            lat, lon = _dms(site.RefLatitude), _dms(site.RefLongitude)
+        except (TypeError, ValueError, RuntimeError):    # a string, or a list of non-numbers
+            raise FormatError(f"{path}: IfcSite #{site.id()} RefLatitude/RefLongitude: not a compound plane angle "
+                              "(degrees, minutes, seconds, millionths of a second)") from None
         if lat is None or lon is None:
             continue
         for attr, v, lim in (("RefLatitude", lat, 90.0), ("RefLongitude", lon, 180.0)):
@@ -224,7 +228,10 @@ def read_ifc(path: Path, *, classes: tuple[str, ...] | None = None, threads: int
         f = ifcopenshell.open(str(path))
     except Exception as e:   # ifcopenshell raises its own error types, or RuntimeError
         raise FormatError(f"{path}: ifcopenshell cannot read it ({e})") from e
-    unit = float(ifcopenshell.util.unit.calculate_unit_scale(f))
+    try:       # ifcopenshell reads lazily: a null or dangling mandatory reference shows when it is read
+        unit = float(ifcopenshell.util.unit.calculate_unit_scale(f))
+    except RuntimeError as e:
+        raise FormatError(f"{path}: ifcopenshell cannot read its units ({e})") from None
     georef_error = None                   # checked before meshing; raised where the plan is placed by it
     try:
         map_conversion = _map_conversion(f, path)
@@ -263,17 +270,20 @@ def read_ifc(path: Path, *, classes: tuple[str, ...] | None = None, threads: int
         s.set("context-types", ["Model"])
     except Exception:   # older settings names: every context is iterated
         pass
-    it = ifcopenshell.geom.iterator(s, f, threads or max(1, multiprocessing.cpu_count()), include=wanted)
     meshes: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-    if it.initialize():
-        while True:
-            sh = it.get()
-            v = np.asarray(sh.geometry.verts, float).reshape(-1, 3)
-            fc = np.asarray(sh.geometry.faces, np.int64).reshape(-1, 3)
-            if len(fc):
-                meshes[int(sh.id)] = (v, fc)
-            if not it.next():
-                break
+    try:
+        it = ifcopenshell.geom.iterator(s, f, threads or max(1, multiprocessing.cpu_count()), include=wanted)
+        if it.initialize():
+            while True:
+                sh = it.get()
+                v = np.asarray(sh.geometry.verts, float).reshape(-1, 3)
+                fc = np.asarray(sh.geometry.faces, np.int64).reshape(-1, 3)
+                if len(fc):
+                    meshes[int(sh.id)] = (v, fc)
+                if not it.next():
+                    break
+    except RuntimeError as e:   # e.g. "Requested type <instance> does not match actual type <null>"
+        raise FormatError(f"{path}: ifcopenshell cannot build its geometry ({e})") from None
     import ifcopenshell.ifcopenshell_wrapper as wrapper
 
     decl = wrapper.schema_by_name(f.schema_identifier)   # IFC4X3_ADD2, not IFC4X3

@@ -129,3 +129,32 @@ def test_compound_angles_take_the_sign_of_the_first_part():
     assert _dms((-87, -38, -21)) == pytest.approx(-(87 + 38 / 60 + 21 / 3600))
     assert _dms((-87, 38, 21)) == pytest.approx(-(87 + 38 / 60 + 21 / 3600))    # exporters that sign only the degrees
     assert _dms((0, -30, 0)) == pytest.approx(-0.5) and _dms(None) is None
+
+
+def test_duplex_with_a_null_mandatory_reference_is_a_format_error(tmp_path):
+    """IFC2X3 makes IfcProject.UnitsInContext mandatory; set to $, ifcopenshell (which reads
+    lazily) raised a RuntimeError from its geometry iterator, a traceback."""
+    p = DATA / "ifc_models" / "duplex.ifc"
+    if not p.is_file():
+        pytest.skip(f"{p} not found")
+    text = p.read_text(errors="replace")
+    import re
+
+    m = re.search(r"^(#\d+=IFCPROJECT\(.*),#\d+\);$", text, re.M)
+    assert m, "duplex.ifc's IfcProject line"
+    bad = tmp_path / "nounits.ifc"
+    bad.write_text(text.replace(m.group(0), m.group(1) + ",$);"))
+    with pytest.raises(FormatError, match=r"nounits\.ifc: ifcopenshell cannot (read|build)"):
+        read_ifc(bad)
+
+
+def test_a_site_latitude_that_is_no_angle_is_a_georeference_error(plan_file, tmp_path):
+    """RefLatitude written as a string: a ValueError traceback from the angle's parts; now a
+    georeference error (raised where the plan would be placed by it), the elements still read."""
+    text = plan_file[0].read_text()
+    site = next(line for line in text.splitlines() if "=IFCSITE(" in line)
+    bad = tmp_path / "badlat.ifc"
+    bad.write_text(text.replace(site, site.replace("(55,42,14,400000)", "'abc'")))
+    plan = read_ifc(bad)
+    assert len(plan.elements) == 26 and plan.site is None
+    assert "RefLatitude/RefLongitude: not a compound plane angle" in plan.georef_error
