@@ -45,8 +45,13 @@ class Intrinsics:
     def __post_init__(self) -> None:
         for name in INTRINSICS_KEYS:
             v = getattr(self, name)
-            if isinstance(v, bool) or not (isinstance(v, numbers.Real) and math.isfinite(v)):
-                raise InputError(f"intrinsics: {name} must be a finite number, got {v!r}")
+            try:
+                ok = not isinstance(v, bool) and isinstance(v, numbers.Real) and math.isfinite(v)
+            except OverflowError:             # an int too large for a float (10**400)
+                ok = False
+            if not ok:
+                shown = repr(v) if len(repr(v)) <= 40 else repr(v)[:40] + "…"
+                raise InputError(f"intrinsics: {name} must be a finite number, got {shown}")
         for name in ("width", "height", "fx", "fy"):
             if getattr(self, name) <= 0:
                 raise InputError(f"intrinsics: {name} must be positive, got {getattr(self, name)}")
@@ -62,7 +67,7 @@ class Intrinsics:
 
         Raises :class:`FormatError` naming the file and the missing, unknown or bad field.
         """
-        from sitelens.jsonio import read_json
+        from sitelens.jsonio import finite_float, read_json
 
         p = Path(path)
         d: Any = read_json(p, "camera intrinsics")
@@ -76,8 +81,9 @@ class Intrinsics:
             if k not in d:
                 raise FormatError(f"{p}: missing field '{k}'")
             v = d[k]
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-                raise FormatError(f"{p}: field '{k}' must be a finite number, got {v!r}")
+            if finite_float(v) is None:       # also an integer too large for a float (10**400)
+                shown = repr(v) if len(repr(v)) <= 40 else repr(v)[:40] + "…"
+                raise FormatError(f"{p}: field '{k}' must be a finite number, got {shown}")
             if k in ("width", "height"):
                 if float(v) != int(v) or v <= 0:
                     raise FormatError(f"{p}: field '{k}' must be a positive integer, got {v!r}")

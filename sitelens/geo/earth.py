@@ -44,6 +44,10 @@ class EnuFrame:
 
     def __post_init__(self) -> None:
         _check_origin(self.lat0, self.lon0, self.alt0)
+        # plain floats: numpy 2 writes a numpy scalar's repr as np.float64(55.7), which PROJ would
+        # read as another origin, thousands of km away, without a word
+        for name in ("lat0", "lon0", "alt0"):
+            object.__setattr__(self, name, float(getattr(self, name)))
         pipeline = ("+proj=pipeline +step +proj=cart +ellps=WGS84 "
                     f"+step +proj=topocentric +ellps=WGS84 +lat_0={self.lat0!r} +lon_0={self.lon0!r} +h_0={self.alt0!r}")
         object.__setattr__(self, "_tr", Transformer.from_pipeline(pipeline))

@@ -83,3 +83,14 @@ def test_intrinsics_json_fov_and_scaling(tmp_path):
         Intrinsics.from_json(tmp_path / "missing.json")
     with pytest.raises(InputError, match="fx"):
         Intrinsics(10, 10, -1.0, 1.0, 5, 5)
+
+
+def test_intrinsics_json_with_an_integer_too_large_for_a_float(tmp_path):
+    """math.isfinite(10**400) raises OverflowError: it escaped as a traceback from site init."""
+    p = tmp_path / "camera.json"
+    p.write_text('{"width": 1' + "0" * 400 + ', "height": 720, "fx": 1000, "fy": 1000, "cx": 639.5, "cy": 359.5}')
+    with pytest.raises(FormatError, match=r"field 'width' must be a finite number, got 1000") as e:
+        Intrinsics.from_json(p)
+    assert len(str(e.value)) < len(str(p)) + 100
+    with pytest.raises(InputError, match="fx must be a finite number"):
+        Intrinsics(10, 10, 10 ** 400, 1.0, 5, 5)

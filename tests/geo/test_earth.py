@@ -104,3 +104,14 @@ def test_to_crs_in_us_feet_gives_feet_and_reads_back_in_metres(tmp_path):
     assert len(wkt) == 1 and wkt[0].string.startswith("PROJCS[") and las.header.global_encoding.wkt
     assert set(las.return_number) == {1} and set(las.number_of_returns) == {1}
     assert las.header.number_of_points_by_return[0] == 3
+
+
+def test_origin_given_as_numpy_scalars():
+    """numpy 2 writes repr(np.float64(55.7)) as 'np.float64(55.7)': in the PROJ pipeline that
+    put the origin thousands of km away, silently."""
+    lla = np.array([[55.70583, 13.19321, 60.0]])
+    for origin in (lla[0], lla[0].astype(np.float32), (np.int64(55), np.int64(13), np.int64(60))):
+        f = EnuFrame(*origin)
+        assert type(f.lat0) is float and f.lat0 == pytest.approx(float(origin[0]))
+        assert np.allclose(f.to_enu(*[float(v) for v in origin]), 0.0, atol=1e-6)
+    assert np.allclose(EnuFrame(*lla[0]).to_enu(55.70583, 13.19421, 60.0), [[62.8, 0, -0.0003]], atol=0.1)
