@@ -155,7 +155,7 @@ def _sample(tex: np.ndarray, uu: np.ndarray, vv: np.ndarray) -> np.ndarray:
 
 
 class SiteRenderer:
-    """Ray-casts the quads; ``render(K, R_cam_from_world, t, w, h)`` → (h, w, 3) uint8 RGB and (h, w) depth m."""
+    """Ray-casts the quads; ``render(K, R_cam_from_world, t, w, h)`` → (h, w, 3) uint8 RGB and (h, w) z depth m."""
 
     def __init__(self, quads: list[Quad], seed: int):
         self.quads = quads
@@ -206,6 +206,9 @@ class SiteRenderer:
     def render(self, K: np.ndarray, R_cam_from_world: np.ndarray, t_cam_from_world: np.ndarray,
                width: int, height: int, sky: tuple[float, float, float] = (0.62, 0.75, 0.92)
                ) -> tuple[np.ndarray, np.ndarray]:
+        """The view of a pinhole camera (K, world → camera R, t; OpenCV axes, pixel centres at
+        +0.5): RGB (height, width, 3) uint8 and depth (height, width), the z of each pixel's
+        surface point in the camera frame (metres; inf where a ray hits nothing)."""
         u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
         pix = np.stack([u, v, np.ones_like(u)], -1).reshape(-1, 3)
         d_cam = pix @ np.linalg.inv(K).T
@@ -245,7 +248,8 @@ class SiteRenderer:
                 sel = qidx == qi
                 bright[sel] *= self._plane_noise(int(qi), xw[sel])
         img[idx] = col * (self.shade[qidx] * bright)[:, None]
-        depth = np.where(hit, t_hit * np.linalg.norm(d_cam, axis=1) / np.abs(d_cam[:, 2]), np.inf)
+        # the rays are K⁻¹ (u, v, 1), of camera z 1: the ray parameter of the hit is its z depth
+        depth = np.where(hit, t_hit, np.inf)
         rgb = (np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8).reshape(height, width, 3)
         return rgb, depth.reshape(height, width)
 

@@ -12,7 +12,7 @@ from sitelens.io.exif import read_photo_meta
 from sitelens.reconstruct.georegister import EnuOrigin
 from sitelens.reconstruct.pipeline import reconstruct
 from sitelens.reconstruct.sfm import SfmOptions
-from sitelens.synth.photos import SiteRenderer, look_at, site_quads, write_photo_site
+from sitelens.synth.photos import Quad, SiteRenderer, look_at, site_quads, write_photo_site
 
 
 def test_renderer_depth_matches_projection():
@@ -163,3 +163,15 @@ def test_sequential_matching_goes_by_capture_time_not_name(site, tmp_path):
     matched = {frozenset(name[i] for i in pycolmap.pair_id_to_image_pair(p)) for p in pair_ids}
     assert matched <= {frozenset(p) for p in sequential_pairs(names, 5)} and len(matched) >= len(names)
     assert frozenset(("cam_a_00.jpg", "cam_a_06.jpg")) not in matched       # name neighbours, 6 taken apart
+
+
+def test_renderer_depth_is_camera_z_across_the_image():
+    """A camera square-on to a wall 10 m away sees it at depth 10 m in every pixel; the corner
+    pixels read the ray's length (14.1 m at this field of view) before."""
+    wall = Quad(np.array([[-100, 10, -100], [100, 10, -100], [100, 10, 100], [-100, 10, 100]], float), None,
+                np.zeros((4, 2)))
+    r = SiteRenderer([wall], 0)
+    R = np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0.0]])        # looking north (+y), image up = +z
+    K = np.array([[200.0, 0, 160], [0, 200.0, 120], [0, 0, 1]])
+    _, depth = r.render(K, R, np.zeros(3), 320, 240)
+    assert np.isfinite(depth).all() and np.abs(depth - 10.0).max() < 1e-3
