@@ -6,7 +6,11 @@ of that frame (``snapshot``, a path relative to the site folder).
 
 WGS84: with a facade georeference (:class:`~sitelens.site.FacadeGeo`) the drawing point
 ``(x, y)`` lies at ENU ``x·a + y·up`` around the drawing origin (``a`` along
-``azimuth_deg``), which PROJ turns into latitude, longitude and ellipsoidal height.
+``azimuth_deg``), which PROJ turns into latitude, longitude and a height in the vertical datum
+of the georeference's ``alt`` (the drone telemetry's, above sea level in DJI's logs; see
+:class:`~sitelens.site.FacadeGeo`). GeoJSON geometry is therefore ``[lon, lat]``: RFC 7946
+makes a third coordinate a height above the WGS 84 ellipsoid, which this height is not (a geoid
+undulation apart, about 47 m in central Europe); the height is the ``alt_m`` property.
 """
 from __future__ import annotations
 
@@ -66,7 +70,8 @@ def load_annotations(site: Site) -> list[AnnotationRecord]:
 
 
 def drawing_to_wgs84(geo: FacadeGeo, xy_m: np.ndarray) -> np.ndarray:
-    """Drawing metres ``(N, 2)`` on a georeferenced facade → ``(N, 3)`` lat, lon (degrees), alt (m, ellipsoid)."""
+    """Drawing metres ``(N, 2)`` on a georeferenced facade → ``(N, 3)`` lat, lon (degrees WGS84), alt
+    (m, in the vertical datum of ``geo.alt``: the telemetry's, not the ellipsoid's)."""
     from sitelens.geo.camera import facade_axes
     from sitelens.geo.earth import EnuFrame
 
@@ -88,7 +93,8 @@ def to_geojson(records: Iterable[AnnotationRecord], geo: FacadeGeo | None, *,
     """A GeoJSON FeatureCollection of Points.
 
     ``crs="wgs84"`` (the default ``auto`` when ``geo`` is given): RFC 7946 geometry
-    ``[lon, lat, alt_m]``; ``"drawing"`` (``auto`` without ``geo``): geometry ``[x_m, y_m]`` in
+    ``[lon, lat]`` (its third coordinate would be an ellipsoidal height; ``alt_m`` is in the
+    datum of ``geo.alt``, which the collection's ``sitelens:height`` member says); ``"drawing"`` (``auto`` without ``geo``): geometry ``[x_m, y_m]`` in
     drawing metres, which RFC 7946 does not define, so the collection says so in its
     ``sitelens:crs`` member. Every feature's properties always carry ``x_m``/``y_m`` and, when
     georeferenced, ``lat``/``lon``/``alt_m``.
@@ -108,14 +114,16 @@ def to_geojson(records: Iterable[AnnotationRecord], geo: FacadeGeo | None, *,
         on_earth = llh is not None and bool(np.isfinite(llh[i]).all())
         if on_earth:
             props.update(lat=float(llh[i, 0]), lon=float(llh[i, 1]), alt_m=float(llh[i, 2]))
-        coords = ([float(llh[i, 1]), float(llh[i, 0]), float(llh[i, 2])] if on_earth else None) if use_wgs \
-            else [r.x_m, r.y_m]
+        coords = ([float(llh[i, 1]), float(llh[i, 0])] if on_earth else None) if use_wgs else [r.x_m, r.y_m]
         feats.append({"type": "Feature", "id": r.id,
                       "geometry": None if coords is None else {"type": "Point", "coordinates": coords},
                       "properties": props})
     out: dict[str, Any] = {"type": "FeatureCollection", "features": feats,
-                           "sitelens:crs": "EPSG:4979 (lon, lat, ellipsoidal height m)" if use_wgs
+                           "sitelens:crs": "EPSG:4326 (lon, lat; RFC 7946)" if use_wgs
                            else "drawing metres (origin bottom-left, x right, y up)"}
+    if geo is not None:
+        out["sitelens:height"] = ("alt_m: metres in the vertical datum of the site's georeference alt (the drone "
+                                  "telemetry's abs_alt, above sea level in DJI's logs), not above the ellipsoid")
     if site_name:
         out["name"] = site_name
     return out

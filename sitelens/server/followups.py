@@ -137,7 +137,7 @@ def plan_followup(region_drawing_m: Sequence[float], gsd_cm_per_px: float, regis
     given); ``fits_in_frame`` and ``frames_needed`` (tiles at that distance when the region
     is larger than :data:`FILL` of the view); ``covered_now`` (:func:`covers` on the current
     registration), ``current_gsd_cm_per_px`` and ``offset_drawing_m`` (aim − current frame
-    centre). With ``geo``: ``target`` ``{lat, lon, alt_m}`` (WGS84, ellipsoidal height in the
+    centre). With ``geo``: ``target`` ``{lat, lon, alt_m}`` (WGS84 degrees; the height in the
     datum of ``geo.alt``), ``gimbal_yaw_deg`` (facing the facade), ``gimbal_pitch_deg`` (0:
     level); with telemetry too, ``move_enu_m`` from the drone's reported position and
     ``move_distance_m``. Missing pieces are listed in ``notes`` rather than guessed.

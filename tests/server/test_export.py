@@ -40,13 +40,17 @@ def test_geojson_wgs84_puts_the_point_on_the_facade(tmp_path):
     fc = to_geojson(load_annotations(site), GEO)
     assert fc["type"] == "FeatureCollection" and len(fc["features"]) == 2
     f0, f1 = fc["features"]
-    lon, lat, alt = f0["geometry"]["coordinates"]
+    # RFC 7946: a third coordinate is an ellipsoidal height, which alt_m (the telemetry's datum) is not
+    lon, lat = f0["geometry"]["coordinates"]
+    alt = f0["properties"]["alt_m"]
+    assert fc["sitelens:crs"].startswith("EPSG:4326") and "not above the ellipsoid" in fc["sitelens:height"]
     # back to ENU at the drawing origin: 10 m along bearing 120°, 5 m up
     enu = EnuFrame(GEO.lat, GEO.lon, GEO.alt).to_enu(lat, lon, alt)[0]
     az = math.radians(120.0)
     np.testing.assert_allclose(enu, [10 * math.sin(az), 10 * math.cos(az), 5.0], atol=1e-6)
     assert f0["properties"]["x_m"] == 10.0 and f0["properties"]["label"] == "crack"
-    np.testing.assert_allclose(f1["geometry"]["coordinates"], [GEO.lon, GEO.lat, GEO.alt], atol=1e-9)
+    np.testing.assert_allclose(f1["geometry"]["coordinates"], [GEO.lon, GEO.lat], atol=1e-9)
+    assert f1["properties"]["alt_m"] == pytest.approx(GEO.alt, abs=1e-6)
     drawing = to_geojson(load_annotations(site), GEO, crs="drawing")
     assert drawing["features"][0]["geometry"]["coordinates"] == [10.0, 5.0]
     assert drawing["features"][0]["properties"]["lat"] == pytest.approx(lat)
