@@ -16,6 +16,8 @@ logger = logging.getLogger(__name__)
 #: telemetry's duration are warned of: frames taken out of a video at another rate than --fps
 #: (1 frame a second, against the default 30) all get the first seconds' positions otherwise.
 MIN_SPAN_SHARE = 0.1
+#: the picture formats ``eval register --plot`` writes (by the file name's suffix)
+PLOT_SUFFIXES = (".png", ".jpg", ".jpeg", ".svg", ".pdf")
 
 
 def telemetry_span_warnings(n_frames: int, fps: float, telemetry_s: float, unmatched: int, source: str) -> list[str]:
@@ -33,6 +35,20 @@ def telemetry_span_warnings(n_frames: int, fps: float, telemetry_s: float, unmat
     return out
 
 
+def check_out_apart(out: Path, site: Path, frames: list[str], *, telemetry: str | None, camera: str | None) -> None:
+    """InputError unless the results file ``out`` is apart from what the run reads: not a frame,
+    the telemetry or the camera file, and not in the site folder (its store, drawing and
+    reference images: replacing the store by JSON lines would lose every registration)."""
+    o = out.resolve()
+    given = {Path(f).resolve(): f"frame {f}" for f in frames}
+    given.update({Path(v).resolve(): f"--{k} {v}" for k, v in (("telemetry", telemetry), ("camera", camera)) if v})
+    if o in given:
+        raise InputError(f"--out: {out} is the {given[o]} this run reads; give another file name")
+    s = site.resolve()
+    if o == s or s in o.parents:
+        raise InputError(f"--out: {out} lies in the site folder {site}; write the results outside it")
+
+
 def register_frames(args: argparse.Namespace) -> int:
     from sitelens.site import Site
     from sitelens.store import FlightRow, RegistrationRow
@@ -43,11 +59,18 @@ def register_frames(args: argparse.Namespace) -> int:
         raise InputError(f"--out: {args.out} is a folder; give the name of the JSON lines file to write")
     if args.out and not Path(args.out).resolve().parent.is_dir():
         raise InputError(f"--out: folder {Path(args.out).resolve().parent} does not exist")
+    if args.out:
+        check_out_apart(Path(args.out), Path(args.site), args.frames, telemetry=args.telemetry, camera=args.camera)
     site = Site.open(args.site)
     if args.camera:
         from sitelens.geo.camera import Intrinsics
 
         Intrinsics.from_json(args.camera)          # a bad camera file fails here, before any work
+    if args.method == "gps":   # without either, every frame would fail alike, and the run exit 0
+        if not args.camera and not site.camera_path().is_file():
+            raise InputError(f"--method gps: needs the drone camera's intrinsics: --camera FILE, or {site.camera_path()}")
+        if not args.telemetry:
+            raise InputError("--method gps: needs the flight's telemetry (--telemetry FILE.SRT or .csv)")
     telemetry = None
     if args.telemetry:
         from sitelens.io.telemetry import read_telemetry
@@ -104,10 +127,16 @@ def register_frames(args: argparse.Namespace) -> int:
 def eval_register(args: argparse.Namespace) -> int:
     from sitelens.register.evaluate import evaluate_scene, plot_cdf
 
+    if args.max_frames is not None and args.max_frames < 1:
+        raise InputError(f"--max-frames: must be 1 or more, got {args.max_frames}")
+    if args.plot:     # checked before the evaluation runs: matplotlib decides the format by the suffix
+        if Path(args.plot).is_dir():
+            raise InputError(f"--plot {args.plot}: a folder; give a file name ending {', '.join(PLOT_SUFFIXES)}")
+        if Path(args.plot).suffix.lower() not in PLOT_SUFFIXES:
+            raise InputError(f"--plot {args.plot}: give a file name ending {', '.join(PLOT_SUFFIXES)} (the picture's format)")
     methods = [m.strip() for m in args.method.split(",")]
     results = [evaluate_scene(args.scene, m, max_frames=args.max_frames) for m in methods]
-    if args.plot:
-        plot_cdf(results, args.plot)
+    plot = plot_cdf(results, args.plot) if args.plot else None
     if args.json:
         doc = results[0].to_json(detail=args.detail) if len(results) == 1 else {r.method: r.to_json(detail=args.detail) for r in results}
         json.dump(doc, sys.stdout, indent=1)
@@ -115,8 +144,8 @@ def eval_register(args: argparse.Namespace) -> int:
         return 0
     for r in results:
         print(format_eval(r))
-    if args.plot:
-        print(f"CDF plot: {args.plot}")
+    if plot is not None:
+        print(f"CDF plot: {plot}")
     return 0
 
 

@@ -1,4 +1,6 @@
 """``sitelens register`` refuses a bad --fps or --out up front, in one line, exit 2."""
+import json
+
 import cv2
 import numpy as np
 import pytest
@@ -44,6 +46,8 @@ def test_frames_spanning_a_sliver_of_the_telemetry_at_the_default_fps_are_warned
     """Frames taken from a video at 1 a second, registered at the default --fps 30: all of them
     would get the first second's position without a word."""
     Site.init(tmp_path / "s", blank_drawing, 50.0)
+    (tmp_path / "s" / "camera.json").write_text(json.dumps(        # the gps method needs the intrinsics
+        {"width": 64, "height": 48, "fx": 50.0, "fy": 50.0, "cx": 31.5, "cy": 23.5}))
     frames = []
     for i in range(20):
         f = tmp_path / f"f{i:02d}.jpg"
@@ -78,3 +82,59 @@ def test_a_registration_without_an_error_estimate_prints_n_a(site_and_frame, cap
     assert rc == 0 and "Traceback" not in cap.err
     assert "fiducial ok, centre (3.00, 2.00) m, 4 inliers, est. error n/a, 12 ms" in cap.out
     assert out.read_text().count("\n") == 1
+
+
+def _refused(capsys, argv: list[str], starts: str) -> str:
+    rc = main(argv)
+    cap = capsys.readouterr()
+    err = cap.err.strip().splitlines()
+    assert rc == 2 and cap.out == "", (rc, cap)
+    assert len(err) == 1 and err[0].startswith(f"sitelens: error: {starts}"), err
+    return err[0]
+
+
+def test_register_refuses_an_out_that_would_replace_what_it_reads(site_and_frame, capsys):
+    """--out naming the site's store replaced it by JSON lines (every registration and token
+    lost); naming a frame or the telemetry replaced that input, with exit 0."""
+    site, frame, tel = site_and_frame
+    store = next(p for p in site.iterdir() if p.suffix in (".sqlite", ".db"))
+    kept = {p: p.read_bytes() for p in (store, frame, tel)}
+    _refused(capsys, ["register", str(site), str(frame), "--out", str(store)], "--out:")
+    _refused(capsys, ["register", str(site), str(frame), "--out", str(site / "results.jsonl")], "--out:")
+    msg = _refused(capsys, ["register", str(site), str(frame), "--out", str(frame)], "--out:")
+    assert f"is the frame {frame}" in msg
+    msg = _refused(capsys, ["register", str(site), str(frame), "--telemetry", str(tel), "--out", str(tel)], "--out:")
+    assert "is the --telemetry" in msg
+    assert {p: p.read_bytes() for p in kept} == kept
+    assert not (site / "results.jsonl").exists()
+
+
+def test_gps_method_without_intrinsics_or_telemetry_is_refused(site_and_frame, capsys):
+    """Every frame failed alike ("no camera intrinsics given", "no telemetry record") and the
+    run exited 0."""
+    site, frame, tel = site_and_frame
+    msg = _refused(capsys, ["register", str(site), str(frame), "--method", "gps", "--telemetry", str(tel)],
+                   "--method gps: needs the drone camera's intrinsics")
+    assert str(site / "camera.json") in msg
+    (site / "camera.json").write_text(json.dumps({"width": 64, "height": 48, "fx": 50.0, "fy": 50.0,
+                                                  "cx": 31.5, "cy": 23.5}))
+    _refused(capsys, ["register", str(site), str(frame), "--method", "gps"], "--method gps: needs the flight's telemetry")
+
+
+def test_eval_register_checks_plot_and_max_frames_before_evaluating(small_scene, tmp_path, capsys):
+    """--plot cdf.txt failed in matplotlib after the whole evaluation (a traceback); --plot cdf
+    wrote cdf.png but printed 'CDF plot: cdf'; --max-frames 0 evaluated every frame and -2 all
+    but two (a slice)."""
+    for bad in ("cdf.txt", "cdf"):
+        _refused(capsys, ["eval", "register", str(small_scene), "--method", "gps", "--plot", str(tmp_path / bad)],
+                 f"--plot {tmp_path / bad}: give a file name ending .png")
+    _refused(capsys, ["eval", "register", str(small_scene), "--method", "gps", "--plot", str(tmp_path)],
+             f"--plot {tmp_path}: a folder")
+    for n in ("0", "-2"):
+        _refused(capsys, ["eval", "register", str(small_scene), "--method", "gps", "--max-frames", n], "--max-frames:")
+    assert list(tmp_path.iterdir()) == []
+    plot = tmp_path / "cdf.svg"
+    assert main(["eval", "register", str(small_scene), "--method", "gps", "--max-frames", "2", "--plot", str(plot)]) == 0
+    out = capsys.readouterr().out
+    assert "gps: " in out and "/2 frames registered" in out and f"CDF plot: {plot}" in out
+    assert plot.read_text().lstrip().startswith(("<?xml", "<svg"))
