@@ -115,6 +115,9 @@ def _client(scheduler: str, workers: int):
         return Client(scheduler, timeout="5s"), None
     except (OSError, TimeoutError) as e:
         raise InputError(f"--scheduler: no Dask scheduler answers at {scheduler} ({e})") from None
+    except ValueError as e:      # not an address: "bogus://x", "Local", "http://…"
+        raise InputError(f"--scheduler: \"local\" or a Dask scheduler address (tcp://host:8786), got {scheduler!r} "
+                         f"({e})") from None
 
 
 def register_batch(site_dir: str | os.PathLike[str], frames: list[str], *, method: str = "auto",

@@ -203,6 +203,10 @@ def run_engine(site_dir: str | Path, port: int, *, method: str = "auto", track: 
     from sitelens.site import Site
 
     Site.open(site_dir).close()  # fail here, with one clear line, not in the engine process
+    if camera is not None:       # read there too: a bad file was a traceback in it, the server kept running
+        from sitelens.geo.camera import Intrinsics
+
+        Intrinsics.from_json(camera)
     if not 0 < port < 65536:
         raise InputError(f"--port: must lie in 1..65535, got {port}")
     _gabriel()

@@ -87,3 +87,14 @@ def test_relative_frame_paths_are_read_from_any_working_folder(flight, tmp_path,
     monkeypatch.setattr(batch, "register_chunk", on_a_worker_elsewhere)
     r = register_batch(site, rel, method="fiducial", progress=False)
     assert not r.unreadable and [d["frame"] for d in r.results] == rel
+
+
+@pytest.mark.parametrize("address", ["bogus://x", "Local", "http://127.0.0.1:8786"])
+def test_a_scheduler_that_is_no_address_is_one_line(flight, address, capsys):
+    """distributed raises ValueError for these ("unknown address scheme", "missing port
+    number"): it escaped as a traceback with exit 1."""
+    site, frames, _ = flight
+    assert main(["register", str(site), frames[0], "--method", "fiducial", "--scheduler", address]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"sitelens: error: --scheduler: \"local\" or a Dask scheduler address"), err
+    assert repr(address) in err[0]

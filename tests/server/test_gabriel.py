@@ -198,3 +198,21 @@ def test_a_port_in_use_is_one_line_and_an_exit(gabriel_site):
     assert r.returncode == 2, r.stderr[-2000:]
     assert r.stderr.strip() == f"sitelens: error: --port {port}: already in use on 127.0.0.1 (Address already in use)"
     assert time.monotonic() - t < 60
+
+
+@pytest.mark.parametrize("camera", ["folder", "missing.json", "partial.json"])
+def test_a_bad_camera_file_is_one_line_and_an_exit(gabriel_site, camera):
+    """The camera file was first read inside Gabriel's engine process: a traceback there, and
+    the server went on running without an engine."""
+    site_dir, _, _ = gabriel_site
+    cam = site_dir.parent / camera
+    if camera == "folder":
+        cam.mkdir(exist_ok=True)
+    elif camera == "partial.json":
+        cam.write_text('{"width": 10}')
+    r = subprocess.run([sys.executable, "-m", "sitelens.server.gabriel_engine", str(site_dir), "--port",
+                        str(_free_port()), "--camera", str(cam)],
+                       cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)}, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2, r.stderr[-2000:]
+    err = r.stderr.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"sitelens: error: {cam}"), err
