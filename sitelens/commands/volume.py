@@ -60,11 +60,21 @@ def cmd_volume(args: argparse.Namespace) -> int:
 
     if not (0 < args.grid <= MAX_GRID_M):  # NaN fails this too
         raise InputError(f"--grid must be in (0, {MAX_GRID_M:g}] metres, got {args.grid}")
+    src: Path = args.scan
+    if src.suffix.lower() in POINT_CLOUD_SUFFIXES and (args.fuse or args.no_icp):
+        raise InputError(f"--{'fuse' if args.fuse else 'no-icp'}: only for a depth scan or a recording; "
+                         f"{src} is a point cloud, measured as it is")
     if args.out:  # before the measuring: a folder in the way of an output file is refused at once
-        from sitelens.volume.report import check_out_targets
+        from sitelens.volume.report import OUTPUT_NAMES, check_out_targets
 
         check_out_targets(args.out)
-    src: Path = args.scan
+        out = Path(args.out).resolve()
+        if any(out / n == src.resolve() for n in OUTPUT_NAMES.values()):
+            raise InputError(f"--out: {args.out} would write {src.name} over the input {src}; choose another folder")
+        depth = src.resolve() / "depth"
+        if src.is_dir() and (out == depth or depth in out.parents):
+            # height_map.png there would be read as a depth frame on the next run
+            raise InputError(f"--out: {args.out} lies in the scan's depth frames {src / 'depth'}; choose another folder")
     if src.suffix.lower() in POINT_CLOUD_SUFFIXES:
         result = measure_point_cloud(src, grid_m=args.grid, ground_method=args.ground, keep_partial=args.keep_partial)
     elif src.suffix.lower() in BAG_SUFFIXES:

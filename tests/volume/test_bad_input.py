@@ -237,3 +237,29 @@ def test_no_point_on_a_flat_enough_surface(small_scan):
     # every point fails the wall filter: was ValueError "no points were accumulated" (grid.py)
     with pytest.raises(InputError, match=r"no depth point of 30 frames in the fused range 0.2–10 m"):
         fuse_frames(open_scan(small_scan[0]), FusionConfig(icp=False, min_normal_z=1.1))
+
+
+def test_out_in_the_scans_depth_frames_is_refused(scan, capsys):
+    """--out SCAN/depth wrote height_map.png among the depth frames, and every later run of the
+    scan failed on it ("a depth file name without a frame number")."""
+    before = sorted(p.name for p in (scan / "depth").iterdir())
+    _fails(capsys, ["volume", str(scan), "--out", str(scan / "depth")], "--out:", "depth frames")
+    _fails(capsys, ["volume", str(scan), "--out", str(scan / "depth" / "x")], "--out:", "depth frames")
+    assert sorted(p.name for p in (scan / "depth").iterdir()) == before
+
+
+def test_out_over_the_input_cloud_and_scan_options_on_a_cloud(tmp_path, capsys):
+    """volume pc/segmented.ply --out pc replaced the input cloud with its result; --fuse and
+    --no-icp on a cloud were accepted and did nothing."""
+    from sitelens.io.pointcloud import write_ply
+
+    rng = np.random.default_rng(0)
+    pc = tmp_path / "pc"
+    pc.mkdir()
+    cloud = pc / "segmented.ply"
+    write_ply(cloud, np.column_stack([rng.uniform(0, 5, (2000, 2)), rng.normal(0, 0.01, 2000)]))
+    kept = cloud.read_bytes()
+    _fails(capsys, ["volume", str(cloud), "--out", str(pc)], "--out:", "over the input")
+    assert cloud.read_bytes() == kept and sorted(p.name for p in pc.iterdir()) == ["segmented.ply"]
+    for opt in ("--fuse", "--no-icp"):
+        _fails(capsys, ["volume", str(cloud), opt], f"{opt}: only for a depth scan or a recording")
