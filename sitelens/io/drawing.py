@@ -85,6 +85,8 @@ def load_drawing(path: str | os.PathLike[str], px_per_m: float, *, page: int = 0
     p = Path(path)
     if not (isinstance(px_per_m, (int, float)) and math.isfinite(px_per_m) and px_per_m > 0):
         raise InputError(f"--px-per-m: must be a positive number, got {px_per_m}")
+    if p.is_dir():
+        raise FormatError(f"{p}: a folder, not a drawing file (PNG/JPEG, PDF or DXF)")
     if not p.is_file():
         raise FormatError(f"{p}: drawing file does not exist")
     try:

@@ -77,6 +77,9 @@ def open_scan(path: Path, *, need_poses: bool = True, check_frames: int = 3) -> 
     named); not every checked frame is all zero.
     """
     root = Path(path)
+    if root.is_file():
+        raise InputError(f"{root}: a file, not a scan folder (the folder holding depth/ and intrinsics.json), "
+                         "a point cloud (.las, .laz, .ply) or a recording (.bag, .db3)")
     if not root.is_dir():
         raise InputError(f"{root}: scan folder does not exist")
     intr = read_intrinsics(root / "intrinsics.json")

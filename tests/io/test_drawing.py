@@ -82,6 +82,11 @@ def test_real_georeferenced_dxf_vertices_land_on_dark_pixels():
         assert win.any(), (u, v)
 
 
+def test_a_folder_for_a_drawing(tmp_path):
+    with pytest.raises(FormatError, match="a folder, not a drawing file"):
+        load_drawing(tmp_path, 10.0)
+
+
 def test_bad_dxf(tmp_path):
     p = tmp_path / "x.dxf"
     p.write_text("0\nSECTION\n2\nHEADER\n0\nENDSEC\n0\nSECTION\n2\nENTITIES\n0\nLINE\n8\n0\n10\nabc\n")

@@ -263,3 +263,8 @@ def test_out_over_the_input_cloud_and_scan_options_on_a_cloud(tmp_path, capsys):
     assert cloud.read_bytes() == kept and sorted(p.name for p in pc.iterdir()) == ["segmented.ply"]
     for opt in ("--fuse", "--no-icp"):
         _fails(capsys, ["volume", str(cloud), opt], f"{opt}: only for a depth scan or a recording")
+
+
+def test_a_file_of_the_scan_given_for_the_scan(scan, capsys):
+    """'scan folder does not exist' was said of scan/poses.txt, which exists."""
+    _fails(capsys, ["volume", str(scan / "poses.txt")], "poses.txt: a file, not a scan folder")
