@@ -91,6 +91,10 @@ def split_payload(data: bytes, what: str) -> tuple[dict[str, Any], bytes]:
         header = json.loads(data[:nl].decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as e:
         raise FormatError(f"{what}: the header line is not JSON: {e}") from None
+    except RecursionError:
+        raise FormatError(f"{what}: the header line's JSON is nested too deeply") from None
+    except ValueError as e:            # an integer of over 4300 digits, say
+        raise FormatError(f"{what}: the header line is JSON this server does not read ({e})") from None
     if not isinstance(header, dict):
         raise FormatError(f"{what}: the header line must be a JSON object")
     return header, data[nl + 1:]
@@ -124,6 +128,10 @@ class RegistrationEngine:
         except SitelensError as e:
             logger.info("%s", e)
             return cognitive_engine.Result(status(gabriel_pb2.StatusCode.WRONG_INPUT_FORMAT, str(e)), None)
+        except Exception as e:  # never out of handle: Gabriel's engine loop has no try, its process would end
+            logger.exception("%s: decoding failed", what)
+            return cognitive_engine.Result(status(gabriel_pb2.StatusCode.WRONG_INPUT_FORMAT,
+                                                  f"{what}: not readable ({type(e).__name__}: {e})"), None)
         image, name, telemetry = body
         try:
             reg = self.registrar.register(image, name=name, telemetry=telemetry)
@@ -134,7 +142,12 @@ class RegistrationEngine:
             return cognitive_engine.Result(status(gabriel_pb2.StatusCode.ENGINE_ERROR, f"{type(e).__name__}: {e}"), None)
         out = reg.to_json()
         out["engine_ms"] = round((time.perf_counter() - t0) * 1e3, 3)
-        return cognitive_engine.Result(status(gabriel_pb2.StatusCode.SUCCESS), json.dumps(out, allow_nan=False))
+        try:
+            text = json.dumps(out, allow_nan=False)
+        except ValueError as e:   # a NaN/inf in the result: JSON has none
+            logger.exception("%s: result not JSON", what)
+            return cognitive_engine.Result(status(gabriel_pb2.StatusCode.ENGINE_ERROR, f"result not JSON: {e}"), None)
+        return cognitive_engine.Result(status(gabriel_pb2.StatusCode.SUCCESS), text)
 
     def _decode(self, input_frame: Any, what: str, gabriel_pb2: Any) -> tuple[Any, str, Any]:
         from sitelens.io.images import decode_image

@@ -216,3 +216,19 @@ def test_a_bad_camera_file_is_one_line_and_an_exit(gabriel_site, camera):
     assert r.returncode == 2, r.stderr[-2000:]
     err = r.stderr.strip().splitlines()
     assert len(err) == 1 and err[0].startswith(f"sitelens: error: {cam}"), err
+
+
+def test_a_header_json_cannot_read_is_a_wrong_format_answer_not_the_engines_end():
+    """A deeply nested header (RecursionError) or a 4400-digit number (ValueError) escaped
+    handle(), and Gabriel's engine loop, which has no try, ended its process for every client."""
+    from sitelens.server.gabriel_engine import RegistrationEngine
+
+    class Never:
+        def register(self, image, name, telemetry=None):
+            raise AssertionError("not reached")
+
+    eng = RegistrationEngine(Never())
+    for hdr, says in ((b"[" * 5000, "nested too deeply"), (b'{"name": ' + b"1" * 4400 + b"}", "does not read")):
+        f = gabriel_pb2.InputFrame(payload_type=gabriel_pb2.PayloadType.OTHER, byte_payload=hdr + b"\n\xff\xd8junk")
+        r = eng.handle(f, None)
+        assert r.status.code == gabriel_pb2.StatusCode.WRONG_INPUT_FORMAT and says in r.status.message, r.status
