@@ -165,8 +165,11 @@ def _xyz(parent: ET.Element, tag: str, v: np.ndarray) -> None:
 
 
 def _bytes(root: ET.Element) -> bytes:
+    """The document as UTF-8 XML. A carriage return in text (a note's CRLF) is written as
+    ``&#13;``: ElementTree writes it raw, and XML readers turn a raw CR into LF, so the note read
+    back would not be the note stored (attributes already have it escaped; nothing else writes one)."""
     ET.indent(root, space="  ")
-    return ET.tostring(root, encoding="utf-8", xml_declaration=True)
+    return ET.tostring(root, encoding="utf-8", xml_declaration=True).replace(b"\r", b"&#13;")
 
 
 def _nonblank(s: str, what: str) -> str:

@@ -85,9 +85,17 @@ def _frame_registration(request: Request, access: Access, flight_id: int, index:
                         name: str | None) -> tuple[dict[str, Any], str, int | None, bytes | None]:
     """The stored registration JSON of one frame (+ its name, index, JPEG when still buffered)."""
     rt = request.app.state.runtime[access.site_name]
+
+    def same(found: str) -> str:
+        # given both, they must name one frame: the name was dropped unsaid where they did not
+        if index is not None and name is not None and found != name:
+            raise HTTPException(status_code=422, detail=f"flight {flight_id}: frame_index {index} is frame "
+                                                        f"{found!r}, not frame {name!r}; give one of the two")
+        return found
+
     item = rt.recent.get(flight_id, index=index, name=name if index is None else None)
     if item is not None:
-        return item["registration"], item["name"], item["index"], item["jpeg"]
+        return item["registration"], same(item["name"]), item["index"], item["jpeg"]
     with access.site.store.session() as s:
         q = select(RegistrationRow).where(RegistrationRow.flight_id == flight_id)
         q = q.where(RegistrationRow.index == index) if index is not None else q.where(RegistrationRow.frame == name)
@@ -95,7 +103,7 @@ def _frame_registration(request: Request, access: Access, flight_id: int, index:
         if row is None:
             raise HTTPException(status_code=404, detail=f"flight {flight_id}: no registered frame "
                                                         f"{index if index is not None else name!r}")
-        return row.result, row.frame, row.index, None
+        return row.result, same(row.frame), row.index, None
 
 
 def _write_snapshot(site: Site, jpeg: bytes, px: tuple[float, float], ann_id: int) -> str | None:

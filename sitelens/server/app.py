@@ -38,6 +38,7 @@ from sitelens import __version__
 from sitelens.errors import InputError, SiteError, SitelensError
 from sitelens.server import api, hub, stream
 from sitelens.server.auth import require_operator, require_viewer
+from sitelens.server.body_limit import BodyLimit
 from sitelens.server.settings import Settings
 from sitelens.site import Site, site_name_problem
 
@@ -95,6 +96,7 @@ def create_app(settings: Settings) -> FastAPI:
     async def _sitelens_error(request: Request, exc: SitelensError) -> JSONResponse:
         return JSONResponse({"detail": str(exc)}, status_code=404 if isinstance(exc, SiteError) else 400)
 
+    app.add_middleware(BodyLimit)       # REST bodies are small: a large one is refused before it is read
     app.include_router(api.build_router())
     app.include_router(stream.build_router())
     app.include_router(hub.build_router())

@@ -8,12 +8,18 @@ from __future__ import annotations
 import math
 import re
 from datetime import datetime
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, Strict, field_validator, model_validator
 
 
 DB_INT_MAX = 2**63 - 1     # SQLite's INTEGER: ids, counters and offsets beyond it are refused (422)
+#: JSON numbers as such: pydantic's lax mode would take true for 1 and "2" for 2.0 (a boolean
+#: flight_id linked an annotation to flight 1); an integer is still a number of metres
+Num = Annotated[float, Strict()]
+Int = Annotated[int, Strict()]
+#: the finest follow-up GSD asked for (0.1 mm a pixel): finer rounds the plan's distance to 0 m
+MIN_GSD_CM_PER_PX = 0.01
 _CONTROL = re.compile("[\x00-\x08\x0b\x0c\x0e-\x1f\x7f]")     # C0 controls but tab and line breaks
 
 
@@ -101,11 +107,11 @@ class AnnotationIn(BaseModel):
     label: str = Field(min_length=1, max_length=128)
     note: str = Field(default="", max_length=8000)
     author: str = Field(default="", max_length=128)
-    drawing_m: tuple[float, float] | None = None
-    flight_id: int | None = Field(default=None, ge=0, le=DB_INT_MAX)
-    frame_index: int | None = Field(default=None, ge=0, le=DB_INT_MAX)
+    drawing_m: tuple[Num, Num] | None = None
+    flight_id: Int | None = Field(default=None, ge=0, le=DB_INT_MAX)
+    frame_index: Int | None = Field(default=None, ge=0, le=DB_INT_MAX)
     frame: str | None = Field(default=None, max_length=512)
-    px: tuple[float, float] | None = None
+    px: tuple[Num, Num] | None = None
 
     @field_validator("label", "author", "frame")
     @classmethod
@@ -158,8 +164,8 @@ class AnnotationOut(BaseModel):
 
 class FollowupIn(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    region_drawing_m: tuple[float, float, float, float]  # xmin, ymin, xmax, ymax
-    gsd_cm_per_px: float = Field(gt=0, le=1000)
+    region_drawing_m: tuple[Num, Num, Num, Num]  # xmin, ymin, xmax, ymax
+    gsd_cm_per_px: Num = Field(ge=MIN_GSD_CM_PER_PX, le=1000)
     note: str = Field(default="", max_length=8000)
 
     @field_validator("note")

@@ -578,6 +578,11 @@ def build_router() -> APIRouter:
         settings: Settings = app.state.settings
         runtime: SiteRuntime = app.state.runtime[site]
         name = (flight or time.strftime("stream-%Y%m%d-%H%M%S"))[:256]
+        try:          # stored and shown as every other name is: no control characters
+            plain_text(name, "flight")
+        except ValueError as e:
+            await _deny(websocket, 422, str(e))
+            return
         loop = asyncio.get_running_loop()
         flight_id = await loop.run_in_executor(None, _create_flight, access.site, name)
         if runtime.writer is None and settings.store_registrations:

@@ -344,3 +344,30 @@ def test_a_row_the_store_refuses_costs_only_itself(site, tokens, jpegs, flight, 
         flights = {f["name"]: f for f in tc.get(f"/api/sites/demo/flights?token={tokens['viewer']}").json()}
     assert st["registrations_stored"] == 6 and st["registrations_not_stored"] == 1, st
     assert flights["test-flight"]["frames"] == 6 and flights["bad"]["frames"] == 0
+
+
+def test_frame_index_and_frame_naming_two_frames_is_422(client, tokens, jpegs):
+    """Given both, the annotation went on frame_index's frame and the named frame was dropped
+    without a word."""
+    with client.websocket_connect(stream_url(tokens)) as ws:
+        c = Conn(ws)
+        for i in range(2):
+            c.send_bytes(frame_msg(i, jpegs[i]))
+            res = c.next()
+        fid = res["flight_id"]
+        op = {"Authorization": f"Bearer {tokens['operator']}"}
+        r = client.post("/api/sites/demo/annotations", headers=op,
+                        json={"label": "x", "px": [10, 10], "flight_id": fid, "frame_index": 0, "frame": "f1"})
+        assert r.status_code == 422 and "frame_index 0 is frame 'f0', not frame 'f1'" in r.json()["detail"], r.text
+        r = client.post("/api/sites/demo/annotations", headers=op,
+                        json={"label": "x", "px": [10, 10], "flight_id": fid, "frame_index": 1, "frame": "f1"})
+        assert r.status_code == 201 and r.json()["frame"] == "f1", r.text
+
+
+def test_a_flight_name_with_a_control_character_is_refused(client, tokens):
+    """Every other stored name goes through plain_text; ?flight= was stored with a newline."""
+    with pytest.raises(WebSocketDenialResponse) as e:
+        with client.websocket_connect(f"/api/sites/demo/stream?token={tokens['operator']}&flight=f%0Aone"):
+            pass
+    assert e.value.status_code == 422
+    assert client.get("/api/sites/demo/flights", headers={"Authorization": f"Bearer {tokens['viewer']}"}).json() == []
