@@ -133,6 +133,19 @@ def _ratio(value) -> float:
     return float(value)
 
 
+def _focal_tag(tags: dict, name: str, path: Path) -> float | None:
+    """A focal-length tag as millimetres; None (no prior from it, with a warning) where it is
+    no number: some software writes the ASCII text "4.2mm", which would end the whole run."""
+    v = _tag(tags, name)
+    if not v:
+        return None
+    try:
+        return _ratio(v)
+    except (TypeError, ValueError):
+        logger.warning("%s: %s is %r, not a number; no focal prior from it", path, name.split()[-1], str(v)[:40])
+        return None
+
+
 def _tag(tags: dict, name: str):
     t = tags.get(name)
     return None if t is None else t.values
@@ -437,10 +450,8 @@ def read_photo_meta(path: Path) -> PhotoMeta:
             tags = {}
     make = str(_tag(tags, "Image Make")).strip() if _tag(tags, "Image Make") else None
     model = str(_tag(tags, "Image Model")).strip() if _tag(tags, "Image Model") else None
-    fl = _tag(tags, "EXIF FocalLength")
-    focal_mm = _ratio(fl) if fl else None
-    f35 = _tag(tags, "EXIF FocalLengthIn35mmFilm")
-    focal_35 = _ratio(f35) if f35 else None
+    focal_mm = _focal_tag(tags, "EXIF FocalLength", path)
+    focal_35 = _focal_tag(tags, "EXIF FocalLengthIn35mmFilm", path)
     focal_px, source = focal_prior_px(width, height, make, model, focal_mm, focal_35)
     if not data:                                   # not a JPEG: its first bytes, for the XMP
         with open(path, "rb") as f:

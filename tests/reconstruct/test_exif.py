@@ -343,3 +343,24 @@ def test_padded_hemisphere_altitude_below_the_ellipsoid_and_an_unusable_accuracy
     bad = read_photo_meta(_with_exif(src, tmp_path / "x.jpg", lambda e: e["GPS"].__setitem__(
         piexif.GPSIFD.GPSLatitudeRef, b"Q")))
     assert not bad.has_gps and "GPS tags unreadable" in caplog.text
+
+
+def test_focal_tags_written_as_text_give_no_prior_not_a_traceback(tmp_path, caplog):
+    """FocalLength = "4.2mm" as ASCII (as some software writes it): float() raised ValueError
+    out of read_photo_meta, and reconstruct and add-photos ended with a traceback."""
+    src = sorted(FIX.glob("*.jpg"))[0]
+    im = Image.open(src)
+    exif = im.getexif()
+    ifd = exif.get_ifd(0x8769)                 # the Exif IFD
+    ifd[0x920A] = "4.2mm"                      # FocalLength
+    ifd[0xA405] = "28mm"                       # FocalLengthIn35mmFilm
+    dst = tmp_path / "text_focal.jpg"
+    im.save(dst, exif=exif, quality=92)
+    import exifread
+
+    with open(dst, "rb") as f:
+        assert str(exifread.process_file(f, details=False)["EXIF FocalLength"]) == "4.2mm"
+    with caplog.at_level("WARNING"):
+        m = read_photo_meta(dst)
+    assert m.focal_px is None and m.has_gps == read_photo_meta(src).has_gps
+    assert "FocalLength is '4.2mm', not a number; no focal prior from it" in caplog.text
