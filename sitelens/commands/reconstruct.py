@@ -58,7 +58,8 @@ def _reconstruct(args: argparse.Namespace) -> int:
                         f"RMSE {cp['rmse_m']:.3f} m")
     if r.get("masked_photos"):         # after the control-point lines' inserts: their places hold
         lines.insert(2, f"masks: {len(r['masked_photos'])} photos masked")
-    lines += [f"not registered: {u['image']}: {u['reason']}" for u in r["unregistered"]]
+    lines += [f"not registered: {u['image']}" + (f" (file {u['file']})" if u.get("file", u["image"]) != u["image"] else "")
+              + f": {u['reason']}" for u in r["unregistered"]]
     _print(r, args.json, lines)
     return 0
 

@@ -821,7 +821,8 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         # the model already has, stay in this batch's not_added only
         report["unregistered"] = [u for u in report.get("unregistered", [])
                                   if u["image"] not in reg_names and u["image"] not in retried] + [
-            {"image": a["image"], "reason": a["reason"]} for a in not_added if not a.get("skipped")]
+            {"image": a["image"], "reason": a["reason"], **({"file": a["file"]} if "file" in a else {})}
+            for a in not_added if not a.get("skipped")]
         for key, has in (("photos_without_exif", lambda m: m.has_exif), ("photos_without_gps", lambda m: m.has_gps)):
             report[key] = [n for n in report.get(key, []) if n not in retried] + [n for n, m in metas.items() if not has(m)]
         # (a photo tried again has the features, so the mask, of its first try)

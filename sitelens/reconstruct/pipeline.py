@@ -692,9 +692,12 @@ def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm
 
         stages.start("export")
         sfm.hold_guessed_focals(db, guessed, False)          # the database as extraction wrote it
-        unregistered = [{"image": n, "reason": r} for n, r in outcome.unregistered]
-        unregistered += [{"image": n, "reason": r} for n, r in removed]
-        unregistered += [{"image": n, "reason": r} for n, r in scan.rejected]
+        # each with its file (relative to the photo folder): a name with a space is another name
+        # in the model ("IMG 1.jpg" is IMG_1.jpg), which names no file the user has
+        file_of = dict(zip(scan.names, scan.files))
+        unregistered = [{"image": n, "file": file_of.get(n, n), "reason": r} for n, r in outcome.unregistered]
+        unregistered += [{"image": n, "file": file_of.get(n, n), "reason": r} for n, r in removed]
+        unregistered += [{"image": n, "file": n, "reason": r} for n, r in scan.rejected]
         report = {
             "photos_dir": str(photos_dir.resolve()),
             "images_total": len(names) + len(scan.rejected),

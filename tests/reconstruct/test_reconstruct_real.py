@@ -524,10 +524,12 @@ def test_one_blank_photo_without_exif_does_not_free_every_focal(tmp_path):
     photos.mkdir()
     for n in FIRST:
         shutil.copy(FIX / n, photos / n)
-    Image.new("RGB", (640, 480), (128, 128, 128)).save(photos / "blank.jpg")
+    Image.new("RGB", (640, 480), (128, 128, 128)).save(photos / "blank photo.jpg")
     rep = reconstruct(photos, tmp_path / "model", OPTS).report
     assert rep["refine_focal"] is False and rep["images_registered"] >= 5
-    assert any(u["image"] == "blank.jpg" and "too few SIFT features" in u["reason"] for u in rep["unregistered"])
+    # listed under its model name, and its file (a space in it: the model name is another)
+    assert any(u["image"] == "blank_photo.jpg" and u["file"] == "blank photo.jpg"
+               and "too few SIFT features" in u["reason"] for u in rep["unregistered"])
 
 
 def test_copies_of_a_photo_under_other_names_are_one_photo(tmp_path):
