@@ -475,7 +475,7 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
                 not_added.append({"image": str(p), "reason": why, "skipped": True})
                 continue
             if p.suffix.lower() not in IMAGE_SUFFIXES:
-                not_added.append({"image": str(p), "reason": f"not an image file (suffix {p.suffix or 'none'})",
+                not_added.append({"image": str(p), "reason": sfm.not_an_image_reason(p),
                                   "skipped": True})
                 continue
             try:

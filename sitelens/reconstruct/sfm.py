@@ -127,13 +127,31 @@ def model_image_name(rel: str, taken: set[str] | frozenset[str] = frozenset()) -
     return out
 
 
+#: photo formats sitelens does not read, by suffix: said so, not "not an image file"
+_UNREAD_PHOTO = {".heic": "an HEIC photo", ".heif": "an HEIF photo", ".dng": "a camera raw file",
+                 ".cr2": "a camera raw file", ".cr3": "a camera raw file", ".nef": "a camera raw file",
+                 ".arw": "a camera raw file", ".raf": "a camera raw file", ".orf": "a camera raw file"}
+
+
+def not_an_image_reason(path: Path) -> str:
+    """Why a file with a suffix outside IMAGE_SUFFIXES is not read as a photo."""
+    kind = _UNREAD_PHOTO.get(path.suffix.lower())
+    if kind is not None:
+        return f"{kind} ({path.suffix}), which sitelens does not read: convert it to JPEG"
+    return f"not an image file (suffix {path.suffix or 'none'})"
+
+
 def odm_mask_beside(photo: Path) -> Path | None:
-    """OpenDroneMap's mask of a photo: ``NAME_mask.EXT`` beside ``NAME.EXT`` (any image suffix)."""
-    for suffix in sorted(IMAGE_SUFFIXES) + sorted(x.upper() for x in IMAGE_SUFFIXES):
-        m = photo.with_name(f"{photo.stem}{MASK_TAG}{suffix}")
-        if m.is_file():
-            return m
-    return None
+    """OpenDroneMap's mask of a photo: ``NAME_mask.EXT`` beside ``NAME.EXT`` (any image suffix,
+    in any case: ``.Png`` as well; photos are found so too). The first in name order where
+    several are there."""
+    want = f"{photo.stem}{MASK_TAG}"
+    try:
+        found = sorted(q for q in photo.parent.iterdir()
+                       if q.stem == want and q.suffix.lower() in IMAGE_SUFFIXES and q.is_file())
+    except OSError:
+        return None
+    return found[0] if found else None
 
 
 def is_odm_mask(path: Path, stems: set[tuple[Path, str]]) -> bool:
@@ -300,7 +318,7 @@ def scan_photos(root: Path, *, min_photos: int = 2, mask_dir: Path | None = None
     for p in candidates:
         rel = p.relative_to(root).as_posix()
         if p.suffix.lower() not in IMAGE_SUFFIXES:
-            ignored.append((shown_name(rel), f"not an image file (suffix {p.suffix or 'none'})"))
+            ignored.append((shown_name(rel), not_an_image_reason(p)))
             continue
         if not is_utf8(rel):
             rejected.append((shown_name(rel), "its name is not valid UTF-8, which COLMAP needs: rename it"))

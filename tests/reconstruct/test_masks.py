@@ -135,3 +135,17 @@ def test_add_photos_refuses_a_masks_folder_without_a_mask_of_any_new_photo(odm_m
     with pytest.raises(InputError, match=r"--masks .*masks: no mask of any new photo \(the mask of 11\.jpg is .*11\.jpg\.png\)"):
         add_photos(m, [FIX / "11.jpg"], mask_dir=tmp_path / "masks")
     assert (m / "report.json").read_text() == before and not list(tmp_path.glob(".model.*"))
+
+
+def test_an_odm_mask_with_a_mixed_case_suffix_is_found(tmp_path):
+    """05_mask.Png was neither used (only .png and .PNG were tried) nor listed (it is a mask by
+    its stem, so no photo): it vanished without a word."""
+    from sitelens.reconstruct.sfm import scan_photos
+
+    for n in ("05.jpg", "06.jpg"):
+        shutil.copy(FIX / n, tmp_path / n)
+    w, h = Image.open(FIX / "05.jpg").size
+    _right_half_black(tmp_path / "05_mask.Png", (w, h))
+    scan = scan_photos(tmp_path)
+    assert dict(scan.masks).keys() == {"05.jpg"} and dict(scan.masks)["05.jpg"].name == "05_mask.Png"
+    assert scan.names == ("05.jpg", "06.jpg") and not scan.ignored

@@ -194,11 +194,14 @@ def test_files_that_are_not_photos_are_said_to_be_skipped(tmp_path, caplog):
         scan = scan_photos(d)
     assert scan.names == ("05.jpg", "06.jpg") and "1 entries skipped" in caplog.text and "a.heic" in caplog.text
     (d / "05.jpg").unlink()
-    with pytest.raises(InputError, match=r"found 1; 1 other entries skipped \(e.g. a.heic: not an image file "
-                                         r"\(suffix .heic\)\)"):
+    with pytest.raises(InputError, match=r"found 1; 1 other entries skipped \(e.g. a.heic: an HEIC photo \(.heic\), "
+                                         r"which sitelens does not read: convert it to JPEG\)"):
+        scan_photos(d)
+    (d / "a.heic").rename(d / "notes.txt")
+    with pytest.raises(InputError, match=r"notes.txt: not an image file \(suffix .txt\)"):
         scan_photos(d)
     (d / ".07.jpg").write_bytes((d / "06.jpg").read_bytes())       # hidden: said so, not "not an image"
-    (d / "a.heic").unlink()
+    (d / "notes.txt").unlink()
     with pytest.raises(InputError, match=r"e.g. .07.jpg: hidden"):
         scan_photos(d)
 
