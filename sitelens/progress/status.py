@@ -240,6 +240,33 @@ def _bottom_band(meshes: list[IfcElement], opts: StatusOptions) -> np.ndarray:
     return zmin + np.minimum(opts.tolerance_m, 0.25 * (zmax - zmin))
 
 
+def _on_a_support(contact: np.ndarray, pts: np.ndarray, point_el: np.ndarray, meshes: list[IfcElement],
+                  ground_z: float | None, opts: StatusOptions) -> np.ndarray:
+    """``contact`` (points in their element's bottom band) kept only where something holds
+    them up: the element stands on the ground (its foot within tolerance_m of ``ground_z``, or
+    of the plan's lowest foot without it), or the point lies within tolerance_m of another
+    element (the wall a slab rests on). The underside of a slab seen as a ceiling, a canopy or
+    a beam's soffit stands on nothing there: its points are its own, and were all thrown out
+    (a built ceiling slab came out "not built")."""
+    zmin = np.array([m.vertices[:, 2].min() for m in meshes])
+    floor = ground_z + opts.tolerance_m if ground_z is not None else zmin.min()
+    stands = zmin <= floor + opts.tolerance_m
+    cand = contact & (point_el >= 0)
+    cand[cand] = ~stands[point_el[cand]]
+    out = contact.copy()
+    for i in np.unique(point_el[cand]):
+        idx = np.flatnonzero(cand & (point_el == i))
+        others = np.ones(len(meshes), bool)
+        others[i] = False
+        if not others.any():
+            out[idx] = False
+            continue
+        sc = plan_scene(meshes, others)[0]
+        cp = sc.compute_closest_points(o3d.core.Tensor(pts[idx].astype(np.float32)))
+        out[idx] = np.linalg.norm(cp["points"].numpy() - pts[idx], axis=1) <= opts.tolerance_m
+    return out
+
+
 def element_status(meshes: list[IfcElement], points: np.ndarray, cams: list[ViewCamera],
                    opts: StatusOptions = StatusOptions(), *, seed: int = 0) -> ProgressStatus:
     """Status of every planned element from as-built points (N, 3) and cameras, all in one frame."""
@@ -264,6 +291,7 @@ def element_status(meshes: list[IfcElement], points: np.ndarray, cams: list[View
         # the band where an element stands on the ground or a slab holds the support's points too
         contact = near.copy()
         contact[near] = cp["points"].numpy()[near, 2] <= _bottom_band(meshes, opts)[point_el[near]]
+        contact = _on_a_support(contact, pts, point_el, meshes, ground_z, opts)
         point_face[near] = first_face[point_el[near]] + cp["primitive_ids"].numpy().astype(np.int64)[near]
     samples = [surface_samples(m, opts.sample_spacing_m, rng) for m in meshes]
     S = np.concatenate([s for s, _, _ in samples])
