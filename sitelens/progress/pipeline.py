@@ -22,6 +22,7 @@ import csv
 import dataclasses
 import json
 import logging
+import math
 import shutil
 import time
 from dataclasses import asdict, dataclass
@@ -167,6 +168,8 @@ def read_model(model_dir: Path, as_of: date | None = None) -> AsBuilt:
     except (KeyError, TypeError, ValueError) as e:
         raise FormatError(f"{cj}: a camera entry or the origin lacks a field or holds a wrong value "
                           f"({type(e).__name__}: {e})") from None
+    for e, c in zip(entries, out):
+        _check_camera(cj, e, c)
     dates = [d for d in map(_day, entries) if d is not None]
     method = "none"
     if (model_dir / "georef.json").is_file():
@@ -179,6 +182,32 @@ def read_model(model_dir: Path, as_of: date | None = None) -> AsBuilt:
         method = str(g.get("method", "none"))
     return AsBuilt(frame, origin, pts, tuple(out), tuple(entries), max(dates) if dates else None, method,
                    len(later))
+
+
+#: parameters of the COLMAP camera models the overlay undistorts by (reconstruct writes these)
+_MODEL_PARAMS = {"SIMPLE_PINHOLE": 3, "PINHOLE": 4, "SIMPLE_RADIAL": 4, "RADIAL": 5, "OPENCV": 8}
+
+
+def _check_camera(cj: Path, entry: dict, cam: ViewCamera) -> None:
+    """FormatError naming cameras.json, the image and the field where a camera entry cannot be
+    projected through: a size below 1 px, a K, R or t not finite, a focal not positive, or
+    intrinsics params not of their model's count (the overlay divided by zero or indexed past
+    the end, a traceback)."""
+    where = f"{cj}: image {entry['image']!r}"
+    if cam.width < 1 or cam.height < 1:
+        raise FormatError(f"{where}: intrinsics width and height must be ≥ 1 px, got {cam.width} x {cam.height}")
+    for name, a in (("intrinsics K", cam.K), ("R_cam_from_world", cam.R), ("t_cam_from_world", cam.t)):
+        if not np.isfinite(a).all():
+            raise FormatError(f"{where}: {name} holds a value that is not a finite number")
+    if not (cam.K[0, 0] > 0 and cam.K[1, 1] > 0):
+        raise FormatError(f"{where}: intrinsics K's focal lengths must be positive")
+    intr = entry.get("intrinsics") or {}
+    model, params = intr.get("model"), intr.get("params")
+    if model in _MODEL_PARAMS:
+        if not (isinstance(params, list) and len(params) == _MODEL_PARAMS[model]
+                and all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in params)):
+            raise FormatError(f"{where}: intrinsics params must be {_MODEL_PARAMS[model]} finite numbers for a "
+                              f"{model} camera, got {params!r}"[:300])
 
 
 def _photo_sha1(model_dir: Path) -> dict[str, str]:

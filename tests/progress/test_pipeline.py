@@ -294,6 +294,27 @@ def test_a_damaged_model_folder_is_named(site, tmp_path, capsys):
                  "--as-of", "2026-05-04"]) == 0
 
 
+@pytest.mark.parametrize("field, value, needle", [
+    ("width", 0, "intrinsics width and height must be ≥ 1 px"),
+    ("params", [600, 400, 300], "intrinsics params must be"),
+    ("K", [[0, 0, 1], [0, 0, 1], [0, 0, 1]], "focal lengths must be positive"),
+])
+def test_camera_entries_that_cannot_be_projected_through_are_named(site, tmp_path, capsys, field, value, needle):
+    """A 0 px width divided by zero in the overlay, and SIMPLE_RADIAL params short of k indexed
+    past their end: tracebacks."""
+    import shutil
+
+    m = tmp_path / "m"
+    shutil.copytree(site["model"], m, symlinks=True, ignore=shutil.ignore_patterns("progress", "database.db"))
+    cams = json.loads((m / "cameras.json").read_text())
+    cams["images"][0]["intrinsics"][field] = value
+    (m / "cameras.json").write_text(json.dumps(cams))
+    rc = main(["progress", str(m), str(site["plan"]), "--out", str(tmp_path / "o"), "--overlays", "1"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and needle in err[0] and cams["images"][0]["image"] in err[0], err
+    assert not (tmp_path / "o").exists()
+
+
 def test_a_class_that_matches_nothing_beside_one_that_does_is_named(site, tmp_path, capsys):
     assert main(["progress", str(site["model"]), str(site["plan"]), "--out", str(tmp_path / "c"),
                  "--classes", "IfcWall,IfcSlabb", "--overlays", "0"]) == 2
