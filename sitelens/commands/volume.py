@@ -165,8 +165,10 @@ def _synth_scan(args: argparse.Namespace) -> int:
     kw = {}
     if args.site:
         kw["site_m"] = (float(args.site[0]), float(args.site[1]))
-    if args.kinds:
+    if args.kinds is not None:
         kw["kinds"] = tuple(k.strip() for k in args.kinds.split(",") if k.strip())
+        if not kw["kinds"]:        # a scan with no pile measures nothing
+            raise InputError(f"--kinds: name at least one pile kind, got {args.kinds!r}")
     truth = synth_scan(args.out, args.seed, SynthScanConfig(frames=args.frames, width=w, height=h, **kw))
     print(f"wrote {args.frames} frames ({w}×{h}) and {len(truth['piles'])} piles to {args.out}: "
           + ", ".join(f"{p['kind']} {p['volume_m3']:.3f} m³" for p in truth["piles"]))

@@ -97,3 +97,12 @@ def test_synth_refuses_a_site_too_small(tmp_path):
     with pytest.raises(InputError, match="site"):
         synth_scan(tmp_path / "x", 0, SynthScanConfig(frames=2, width=32, height=24, site_m=(3.0, 3.0)))
     assert not (tmp_path / "x").exists()
+
+
+@pytest.mark.parametrize("kinds", [",", "", " , "])
+def test_synth_scan_with_no_pile_kind_is_refused(tmp_path, capsys, kinds):
+    """--kinds , wrote a scan with 0 piles and exit 0."""
+    from testutil import cli_fails
+
+    cli_fails(capsys, ["synth", "scan", str(tmp_path / "s"), "--frames", "2", "--kinds", kinds], "--kinds:")
+    assert not (tmp_path / "s").exists()
