@@ -28,6 +28,7 @@ import cv2
 import numpy as np
 
 from sitelens.errors import FormatError, InputError
+from sitelens.jsonio import finite_float
 from sitelens.geo.camera import Intrinsics as PinholeIntrinsics
 
 logger = logging.getLogger(__name__)
@@ -55,6 +56,8 @@ def read_intrinsics(path: Path) -> Intrinsics:
         data = json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise FormatError(f"{path}: not valid JSON ({e})") from None
+    except (ValueError, RecursionError) as e:      # a number of over 4300 digits; nesting too deep
+        raise FormatError(f"{path}: JSON sitelens does not read ({str(e)[:80]})") from None
     if not isinstance(data, dict):
         raise FormatError(f"{path}: expected a JSON object")
     vals = {}
@@ -62,8 +65,9 @@ def read_intrinsics(path: Path) -> Intrinsics:
         if k not in data:
             raise InputError(f"{path}: field '{k}' is missing")
         v = data[k]
-        if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
-            raise InputError(f"{path}: field '{k}' must be a finite number, got {v!r}")
+        if finite_float(v) is None:       # also an integer too large for a float (10**400)
+            shown = repr(v) if len(repr(v)) <= 40 else repr(v)[:40] + "…"
+            raise InputError(f"{path}: field '{k}' must be a finite number, got {shown}")
         vals[k] = v
     unknown = sorted(set(data) - set(INTRINSICS_FIELDS))
     if unknown:

@@ -268,3 +268,15 @@ def test_out_over_the_input_cloud_and_scan_options_on_a_cloud(tmp_path, capsys):
 def test_a_file_of_the_scan_given_for_the_scan(scan, capsys):
     """'scan folder does not exist' was said of scan/poses.txt, which exists."""
     _fails(capsys, ["volume", str(scan / "poses.txt")], "poses.txt: a file, not a scan folder")
+
+
+@pytest.mark.parametrize("digits", [401, 5000])
+def test_intrinsics_with_an_integer_too_large_for_a_float(scan, capsys, digits):
+    """math.isfinite(10**400) raised OverflowError, and json.loads a ValueError past 4300 digits:
+    tracebacks."""
+    text = (scan / "intrinsics.json").read_text()
+    d = json.loads(text)
+    (scan / "intrinsics.json").write_text(text.replace(json.dumps(d["fx"]), "1" + "0" * (digits - 1), 1))
+    msg = _fails(capsys, ["volume", str(scan)], "intrinsics.json")
+    assert ("'fx' must be a finite number" in msg if digits < 4300 else "JSON sitelens does not read" in msg), msg
+    assert len(msg) < 400
