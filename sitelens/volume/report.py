@@ -59,9 +59,14 @@ def write_height_map_png(result: VolumeResult, path: Path, dpi: int = 110) -> Pa
     return path
 
 
+#: segmented.ply's colour of a segment that is no object of the result (left out by the measurement)
+NOT_MEASURED_RGB = (0.85, 0.85, 0.85)
+
+
 def write_segmented_ply(result: VolumeResult, path: Path, max_points: int = 2_000_000) -> Path:
-    """The fused surface (cell centres, world metres) coloured by object: ground grey, objects
-    in distinct colours; filled cells darker. Decimated to at most ``max_points``.
+    """The fused surface (cell centres, world metres) coloured by object: ground grey, the
+    result's objects in distinct colours, segments it left out pale grey (``NOT_MEASURED_RGB``);
+    filled cells darker. Decimated to at most ``max_points``.
 
     Coordinates are those of the input, as ``volume.json``'s centroids: a point cloud's grid is
     in the local frame x − ``origin_m``, so the origin is added back. Open3D writes x, y, z as
@@ -80,6 +85,11 @@ def write_segmented_ply(result: VolumeResult, path: Path, max_points: int = 2_00
         pts = pts + np.asarray(origin, np.float64)
     rng = np.random.default_rng(0)
     palette = np.vstack([[0.6, 0.6, 0.6], rng.uniform(0.15, 1.0, (max(seg.n_objects, 1), 3))])
+    # segments the measurement left out (cut by the scan's edge, too low, within their own
+    # noise) are not objects of volume.json or the height map: drawn pale grey, not in a colour
+    measured = np.zeros(len(palette), bool)
+    measured[[o.id for o in result.objects if 0 < o.id < len(palette)]] = True
+    palette[1:][~measured[1:]] = NOT_MEASURED_RGB
     col = palette[lab[ok]]
     col[filled[ok]] *= 0.6
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))

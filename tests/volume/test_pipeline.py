@@ -83,3 +83,29 @@ def test_demo_runs(tmp_path):
     s = run_demo(tmp_path)
     assert s["objects"] == 4 and all(abs(r["error_pct"]) < 8 for r in s["piles"])
     assert (tmp_path / "height_map.png").exists()
+
+
+def test_segmented_ply_colours_only_the_objects_measured(small_scan, tmp_path):
+    """Segments the measurement leaves out (edge-cut, too low, in their noise) were coloured as
+    objects in segmented.ply, though volume.json and the height map do not have them."""
+    import dataclasses
+
+    import open3d as o3d
+
+    from sitelens.volume.report import NOT_MEASURED_RGB, write_segmented_ply
+
+    r = measure_scan(small_scan[0], grid_m=0.10)
+    assert len(r.objects) >= 2
+    gone = r.objects[-1]
+    kept = dataclasses.replace(r, objects=r.objects[:-1])        # as though the measurement had left it out
+    pcd = o3d.io.read_point_cloud(str(write_segmented_ply(kept, tmp_path / "s.ply")))
+    col = np.asarray(pcd.colors)
+    labels = r.segmentation.labels[np.isfinite(r.grid.z)]
+    assert len(labels) == len(col)
+    filled = r.grid.filled[np.isfinite(r.grid.z)]
+    pale = np.asarray(NOT_MEASURED_RGB)
+    on_gone = (labels == gone.id) & ~filled
+    assert on_gone.any() and np.allclose(col[on_gone], pale, atol=1e-3)
+    for o in kept.objects:                                       # each kept object in a colour of its own
+        c = col[(labels == o.id) & ~filled]
+        assert len(c) and not np.allclose(c[0], pale, atol=1e-3) and np.allclose(c, c[0], atol=1e-3)
