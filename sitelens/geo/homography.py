@@ -104,13 +104,21 @@ def _collinear(pts: np.ndarray, rel_tol: float) -> bool:
 
 def is_degenerate(points: np.ndarray, rel_tol: float = 1e-3) -> bool:
     """True when ``points: (N, 2)`` do not fix a homography: (nearly) collinear, or all but one
-    of them on a line. Points on a line give a homography 5 constraints however many they are
+    of them on a line, or fewer than 4 distinct points among more given (repeated points). Points on a line give a homography 5 constraints however many they are
     (the line, and a 1-D projective map along it), one more point 2: 7 for its 8 unknowns. Five
     clicks along a ground line and one on a roof fitted with no residual and put the drawing's
     points metres off."""
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
     if _collinear(pts, rel_tol):
         return True
+    # a point given twice adds no constraint: 3 clicks each entered twice fitted "exactly" and
+    # put the drawing metres off. Coincident points (to 1e-9 of the spread) count once.
+    span = float(np.ptp(pts, axis=0).max())
+    _, first = np.unique(np.round(pts / span * 1e9), axis=0, return_index=True)
+    if len(first) < len(pts):
+        pts = pts[np.sort(first)]
+        if len(pts) < 4:          # fewer than 4 distinct points fix no homography
+            return True
     if len(pts) < 4:
         return False
     # each point left out in turn, at once (O(N): per-frame marker corners run through this): the

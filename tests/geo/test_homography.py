@@ -76,3 +76,16 @@ def test_all_but_one_point_on_a_line_is_degenerate():
     fit = fit_homography(two_off, apply_homography(H_TRUE, two_off))
     np.testing.assert_allclose(apply_homography(fit.H, grid(4)), apply_homography(H_TRUE, grid(4)), atol=1e-4)
 
+
+
+def test_points_given_twice_count_once():
+    """Three clicks each entered twice (a pairs file merged twice): 6 pairs, 6 constraints for 8
+    unknowns, an exact fit metres off; 4 points with 3 on a line, each twice, passed too."""
+    tri = np.repeat([[100.0, 100.0], [900.0, 120.0], [500.0, 650.0]], 2, axis=0)
+    assert is_degenerate(tri)
+    with pytest.raises(InputError, match="collinear or coincident"):
+        fit_homography(tri, apply_homography(H_TRUE, tri))
+    line3 = np.repeat([[100.0, 650.0], [600.0, 650.0], [1100.0, 650.0], [640.0, 80.0]], 2, axis=0)
+    assert is_degenerate(line3)
+    four = np.repeat(grid(2), 2, axis=0)                              # the 4 corners, each twice
+    assert not is_degenerate(four) and not is_degenerate(grid(2))   # 4 distinct in general position stay good
