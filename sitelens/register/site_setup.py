@@ -17,7 +17,7 @@ import numpy as np
 
 from sitelens.errors import InputError
 from sitelens.jsonio import is_number, read_json
-from sitelens.geo.homography import fit_homography
+from sitelens.geo.homography import apply_homography, fit_homography
 from sitelens.io.images import read_image
 from sitelens.site import Site
 from sitelens.store import MarkerRow, ReferenceRow
@@ -74,6 +74,15 @@ def _ref_id(site: Site, image: Path, wanted: str | None) -> str:
     return rid
 
 
+def _flips_y(H: np.ndarray, at_px: np.ndarray) -> bool:
+    """Whether H (image pixels, v down → drawing metres, y up) turns handedness at ``at_px``, as a
+    true image-to-drawing map does: a unit step right then down maps to a clockwise turn."""
+    p = np.asarray(at_px, float)
+    q = apply_homography(H, np.array([p, p + [1.0, 0.0], p + [0.0, 1.0]]))
+    a, b = q[1] - q[0], q[2] - q[0]
+    return float(a[0] * b[1] - a[1] * b[0]) < 0
+
+
 def add_reference(site: Site, image_path: str | Path, pairs_path: str | Path, *, ref_id: str | None = None,
                   lat: float | None = None, lon: float | None = None, extract: bool = True) -> ReferenceResult:
     """Register a reference photo onto the site's drawing from ≥ 4 pixel↔drawing pairs.
@@ -90,6 +99,12 @@ def add_reference(site: Site, image_path: str | Path, pairs_path: str | Path, *,
         bad = int(np.where((px < -0.5).any(1) | (px[:, 0] > w - 0.5) | (px[:, 1] > h - 0.5))[0][0])
         raise InputError(f"{pairs_path}: pair {bad}: px {px[bad].tolist()} lies outside the {w}x{h} image")
     fit = fit_homography(px, dm, what=str(pairs_path), max_residual=MAX_PAIR_RESIDUAL_M)
+    if not _flips_y(fit.H, px.mean(axis=0)):
+        # image v runs down and drawing y up: a fit that keeps the photo's handedness mirrors it
+        # (drawing y measured downwards, as a drawing image's pixels run). It fits as exactly,
+        # and every frame through it registered "ok", upside down, metres off.
+        raise InputError(f"{pairs_path}: the pairs map the photo mirrored: drawing_m y must point up (metres "
+                         "from the drawing's bottom edge), not down as the drawing image's pixel rows run")
     rid = _ref_id(site, image_path, ref_id)
     with site.store.session() as s:
         if s.get(ReferenceRow, rid) is not None:

@@ -38,3 +38,16 @@ def test_reference_add_with_a_huge_pair_prints_one_line(tmp_path, blank_drawing,
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2
     assert len(err) == 1 and err[0].startswith("sitelens: error: ") and "pairs.json: pair 0: field 'px'" in err[0]
+
+
+def test_a_reference_whose_pairs_mirror_the_photo_is_refused(tmp_path, blank_drawing, textured_photo, capsys):
+    """PAIRS measure drawing y downwards (the photo's top row at y = 0): the fit is exact, and
+    every frame through the reference registered "ok", upside down, metres off."""
+    Site.init(tmp_path / "s", blank_drawing, 50.0)
+    (tmp_path / "mirrored.json").write_text(json.dumps(PAIRS))
+    rc = main(["reference", "add", str(tmp_path / "s"), str(textured_photo), "--pairs", str(tmp_path / "mirrored.json")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "mirrored.json: the pairs map the photo mirrored" in err[0], err
+    upright = [{"px": p["px"], "drawing_m": [p["drawing_m"][0], 4.0 - p["drawing_m"][1]]} for p in PAIRS]
+    (tmp_path / "upright.json").write_text(json.dumps(upright))
+    assert main(["reference", "add", str(tmp_path / "s"), str(textured_photo), "--pairs", str(tmp_path / "upright.json")]) == 0
