@@ -158,6 +158,27 @@ def fit_homography(src: np.ndarray, dst: np.ndarray, *, what: str = "pairs",
     return HomographyFit(H=H, residuals=res, inliers=np.ones(len(src), dtype=bool))
 
 
+def drawing_quad_problem(H_drawing_from_frame: np.ndarray, width: int, height: int) -> str | None:
+    """Why a frame → drawing homography cannot be a camera's view of the drawing plane, or None:
+    the frame's horizon line crosses the frame (its corners' w change sign), the frame maps to a
+    non-convex quadrilateral, or to a mirrored one (frame v runs down and drawing y up, so the
+    corners TL, TR, BR, BL must turn clockwise on the drawing)."""
+    H = np.asarray(H_drawing_from_frame, dtype=np.float64)
+    if not np.isfinite(H).all():
+        return "the homography is not finite"
+    corners = image_corners_px(width, height)
+    w = np.column_stack([corners, np.ones(4)]) @ H[2]
+    if not (np.all(w > 0) or np.all(w < 0)):
+        return "the frame's horizon line crosses the frame (points map to infinity)"
+    quad = apply_homography(H, corners)
+    if not (np.isfinite(quad).all() and polygon_is_convex(quad)):
+        return "the frame maps to a non-convex drawing quadrilateral"
+    x, y = quad[:, 0], quad[:, 1]
+    if float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))) >= 0:
+        return "the frame maps to the drawing mirrored (drawing y must point up)"
+    return None
+
+
 def polygon_is_convex(poly: np.ndarray) -> bool:
     """True when the closed polygon ``(N, 2)`` is convex and non-degenerate (no sign change in turns)."""
     p = np.asarray(poly, dtype=np.float64)

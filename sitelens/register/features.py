@@ -42,7 +42,8 @@ import cv2
 import numpy as np
 
 from sitelens.errors import InputError
-from sitelens.geo.homography import apply_homography, compose, image_centre_px, image_corners_px, polygon_is_convex
+from sitelens.geo.homography import (apply_homography, compose, drawing_quad_problem, image_centre_px,
+                                     image_corners_px, polygon_is_convex)
 from sitelens.io.images import to_gray
 from sitelens.register.result import Registration, error_estimate_cm, failed
 
@@ -444,9 +445,9 @@ def localize_features(image: np.ndarray, db: "ReferenceDB", *, name: str, conf: 
             problems.append(f"{db.ids[r]}: {problem}")
             continue
         H_drawing_from_frame = compose(db.H_drawing_from_ref[r], H)
-        quad_m = apply_homography(H_drawing_from_frame, _corners(width, height))
-        if not (np.isfinite(quad_m).all() and polygon_is_convex(quad_m)):
-            problems.append(f"{db.ids[r]}: the frame maps to a non-convex drawing quadrilateral")
+        problem = drawing_quad_problem(H_drawing_from_frame, width, height)   # a mirrored reference, say
+        if problem is not None:
+            problems.append(f"{db.ids[r]}: {problem}")
             continue
         if check_centre:
             centre = apply_homography(H_drawing_from_frame, image_centre_px(width, height)[None])[0]

@@ -34,7 +34,7 @@ import cv2
 import numpy as np
 
 from sitelens.errors import InputError
-from sitelens.geo.homography import apply_homography, is_degenerate, normalize
+from sitelens.geo.homography import apply_homography, drawing_quad_problem, is_degenerate, normalize
 from sitelens.io.images import to_gray
 from sitelens.io.markers import MarkerMap, dictionary_size, get_dictionary
 from sitelens.register.result import Registration, error_estimate_cm, failed
@@ -435,6 +435,11 @@ def localize_fiducial(image_bgr_or_gray: np.ndarray, marker_map: MarkerMap, *, n
         return failed(name, "fiducial", "degenerate", f"the corners of markers {sorted(seen)} admit no homography",
                       width=w, height=h, latency_ms=total(), timings_ms=timings)
     H, src, dst, used = fit
+    problem = drawing_quad_problem(H, w, h)
+    if problem is not None:      # one small marker fits any H exactly: its frame may not be a view at all
+        timings["homography"] = (time.perf_counter() - t1) * 1000
+        return failed(name, "fiducial", "degenerate", f"markers {used}: {problem}",
+                      width=w, height=h, latency_ms=total(), timings_ms=timings)
     err = error_estimate_cm(H, src, dst, frame_grid(w, h, conf.grid))
     timings["homography"] = (time.perf_counter() - t1) * 1000
     return Registration(frame=name, method="fiducial", status="ok", width=w, height=h,

@@ -89,3 +89,22 @@ def test_points_given_twice_count_once():
     assert is_degenerate(line3)
     four = np.repeat(grid(2), 2, axis=0)                              # the 4 corners, each twice
     assert not is_degenerate(four) and not is_degenerate(grid(2))   # 4 distinct in general position stay good
+
+
+def test_drawing_quad_problem_tells_views_from_non_views():
+    """One small marker fits any homography exactly: a frame whose horizon crosses it (7 m off,
+    reported ok by the fiducial method), a mirrored one (a reference with drawing y measured
+    down), a bow-tie; a camera's view of the plane is none of these."""
+    from sitelens.geo.homography import drawing_quad_problem
+
+    view = np.array([[0.01, 0.0, 1.0], [0.0, -0.01, 8.0], [0.0, 0.0, 1.0]])     # 1 cm a pixel, v down → y up
+    assert drawing_quad_problem(view, 640, 360) is None
+    tilted = view.copy()
+    tilted[2] = [0.0, 4e-4, 1.0]                                            # perspective, horizon above the frame
+    assert drawing_quad_problem(tilted, 640, 360) is None
+    mirrored = np.diag([1.0, -1.0, 1.0]) @ view
+    assert "mirrored" in drawing_quad_problem(mirrored, 640, 360)
+    horizon = view.copy()
+    horizon[2] = [0.0, -1 / 180.0, 1.0]                                     # w = 0 on the frame's middle row
+    assert "horizon" in drawing_quad_problem(horizon, 640, 360)
+    assert "not finite" in drawing_quad_problem(np.full((3, 3), np.nan), 640, 360)
