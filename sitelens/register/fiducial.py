@@ -115,7 +115,8 @@ def _coarse(gray: np.ndarray, dictionary: cv2.aruco.Dictionary, conf: FiducialCo
     """Detected markers (id → (4, 2) px, TL TR BR BL); ids seen twice are dropped as ambiguous."""
     det = _detector(dictionary, conf, method)
     s = conf.detect_scale
-    img = gray if s >= 1.0 else cv2.resize(gray, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
+    img = gray if s >= 1.0 else cv2.resize(gray, (max(1, round(gray.shape[1] * s)), max(1, round(gray.shape[0] * s))),
+                                           interpolation=cv2.INTER_AREA)   # at least 1 px: a tiny frame at a small scale
     corners, ids, _ = det.detectMarkers(img)
     out: dict[int, np.ndarray] = {}
     seen: set[int] = set()

@@ -295,3 +295,10 @@ def test_apriltag_corners_sit_half_a_pixel_right_and_down(scene):
     raw = detect_markers(img, DICT, FiducialConf(refinement="apriltag", apriltag_offset_px=0.0))
     mean = np.concatenate([raw[i] - truth[i] for i in raw]).mean(axis=0)
     assert np.all(np.abs(mean - 0.5) < 0.1), mean
+
+
+@pytest.mark.parametrize("shape, s", [((5, 5), 0.1), ((1, 1), 0.5), ((3, 40), 0.1)])
+def test_a_tiny_frame_at_a_small_detect_scale_has_no_markers(scene, shape, s):
+    """cv2.resize to an empty size raised cv2.error."""
+    reg = localize_fiducial(np.zeros(shape, np.uint8), scene[0], name="t", conf=FiducialConf(detect_scale=s))
+    assert reg.status == "no_markers"
