@@ -104,6 +104,23 @@ def register_chunk(site_dir: str, method: str, camera: str | None, jobs: list[Fr
     return out
 
 
+def _check_address(scheduler: str) -> None:
+    """InputError unless ``scheduler`` is an address distributed can connect to: a known
+    scheme (tcp by default) with a host and port where the scheme needs them."""
+    from distributed.comm.addressing import parse_address, parse_host_port
+    from distributed.comm.registry import backends
+
+    try:
+        scheme, loc = parse_address(scheduler)
+        if scheme not in backends:
+            raise ValueError(f"unknown address scheme {scheme!r} (one of {', '.join(sorted(backends))})")
+        if scheme in ("tcp", "tls", "ws", "wss"):
+            parse_host_port(loc)
+    except ValueError as e:      # not an address: "bogus://x", "Local", "http://…"
+        raise InputError(f"--scheduler: \"local\" or a Dask scheduler address (tcp://host:8786), got {scheduler!r} "
+                         f"({e})") from None
+
+
 def _client(scheduler: str, workers: int):
     """(dask.distributed Client, cluster or None) for "local" or a scheduler address."""
     from dask.distributed import Client, LocalCluster
@@ -111,6 +128,7 @@ def _client(scheduler: str, workers: int):
     if scheduler == "local":
         cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None)
         return Client(cluster), cluster
+    _check_address(scheduler)            # before any Client: a bad one is said at once, nothing started
     try:
         return Client(scheduler, timeout="5s"), None
     except (OSError, TimeoutError) as e:
