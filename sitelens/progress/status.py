@@ -248,7 +248,9 @@ def _on_a_support(contact: np.ndarray, pts: np.ndarray, point_el: np.ndarray, me
     element (the wall a slab rests on). The underside of a slab seen as a ceiling, a canopy or
     a beam's soffit stands on nothing there: its points are its own, and were all thrown out
     (a built ceiling slab came out "not built")."""
-    zmin = np.array([m.vertices[:, 2].min() for m in meshes])
+    lo = np.array([m.vertices.min(axis=0) for m in meshes])
+    hi = np.array([m.vertices.max(axis=0) for m in meshes])
+    zmin = lo[:, 2]
     floor = ground_z + opts.tolerance_m if ground_z is not None else zmin.min()
     stands = zmin <= floor + opts.tolerance_m
     cand = contact & (point_el >= 0)
@@ -256,7 +258,9 @@ def _on_a_support(contact: np.ndarray, pts: np.ndarray, point_el: np.ndarray, me
     out = contact.copy()
     for i in np.unique(point_el[cand]):
         idx = np.flatnonzero(cand & (point_el == i))
-        others = np.ones(len(meshes), bool)
+        # the elements whose boxes come within tolerance_m of this one's: the only ones its
+        # points can lie that near (a scene of a few, not of the whole plan, per element)
+        others = np.all((lo <= hi[i] + opts.tolerance_m) & (hi >= lo[i] - opts.tolerance_m), axis=1)
         others[i] = False
         if not others.any():
             out[idx] = False
