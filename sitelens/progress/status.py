@@ -258,9 +258,11 @@ def _on_a_support(contact: np.ndarray, pts: np.ndarray, point_el: np.ndarray, me
     out = contact.copy()
     for i in np.unique(point_el[cand]):
         idx = np.flatnonzero(cand & (point_el == i))
-        # the elements whose boxes come within tolerance_m of this one's: the only ones its
-        # points can lie that near (a scene of a few, not of the whole plan, per element)
-        others = np.all((lo <= hi[i] + opts.tolerance_m) & (hi >= lo[i] - opts.tolerance_m), axis=1)
+        # the elements whose boxes come within 2 tolerance_m of this one's: its points lie within
+        # tolerance_m of it, so only those can lie within tolerance_m of them (a scene of a few
+        # elements per element, not of the whole plan)
+        reach = 2 * opts.tolerance_m
+        others = np.all((lo <= hi[i] + reach) & (hi >= lo[i] - reach), axis=1)
         others[i] = False
         if not others.any():
             out[idx] = False
