@@ -158,23 +158,38 @@ def fit_homography(src: np.ndarray, dst: np.ndarray, *, what: str = "pairs",
     return HomographyFit(H=H, residuals=res, inliers=np.ones(len(src), dtype=bool))
 
 
-def drawing_quad_problem(H_drawing_from_frame: np.ndarray, width: int, height: int) -> str | None:
-    """Why a frame → drawing homography cannot be a camera's view of the drawing plane, or None:
-    the frame's horizon line crosses the frame (its corners' w change sign), the frame maps to a
-    non-convex quadrilateral, or to a mirrored one (frame v runs down and drawing y up, so the
-    corners TL, TR, BR, BL must turn clockwise on the drawing)."""
-    H = np.asarray(H_drawing_from_frame, dtype=np.float64)
+def signed_area(poly: np.ndarray) -> float:
+    """Shoelace area of the closed polygon ``(N, 2)``: positive when it turns counter-clockwise
+    in its own axes (in pixels, v down, that is clockwise on screen)."""
+    x, y = np.asarray(poly, dtype=np.float64).T
+    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
+
+
+def frame_quad(H: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray, str | None]:
+    """The frame's corners TL, TR, BR, BL mapped by ``H`` (4, 2), their homogeneous w (4,), and
+    why H cannot be a view of a plane (None when it can so far): not finite, the frame's horizon
+    line crossing the frame (w changes sign), or a non-convex image of the frame."""
+    H = np.asarray(H, dtype=np.float64)
     if not np.isfinite(H).all():
-        return "the homography is not finite"
+        return np.full((4, 2), np.nan), np.full(4, np.nan), "the homography is not finite"
     corners = image_corners_px(width, height)
     w = np.column_stack([corners, np.ones(4)]) @ H[2]
-    if not (np.all(w > 0) or np.all(w < 0)):
-        return "the frame's horizon line crosses the frame (points map to infinity)"
     quad = apply_homography(H, corners)
+    if not (np.all(w > 0) or np.all(w < 0)):
+        return quad, w, "the frame's horizon line crosses the frame (points map to infinity)"
     if not (np.isfinite(quad).all() and polygon_is_convex(quad)):
-        return "the frame maps to a non-convex drawing quadrilateral"
-    x, y = quad[:, 0], quad[:, 1]
-    if float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))) >= 0:
+        return quad, w, "the frame maps to a non-convex quadrilateral"
+    return quad, w, None
+
+
+def drawing_quad_problem(H_drawing_from_frame: np.ndarray, width: int, height: int) -> str | None:
+    """Why a frame → drawing homography cannot be a camera's view of the drawing plane, or None:
+    ``frame_quad``'s reasons, or a mirrored view (frame v runs down and drawing y up, so the
+    corners TL, TR, BR, BL must turn clockwise on the drawing)."""
+    quad, _, problem = frame_quad(H_drawing_from_frame, width, height)
+    if problem is not None:
+        return problem
+    if signed_area(quad) >= 0:
         return "the frame maps to the drawing mirrored (drawing y must point up)"
     return None
 

@@ -42,8 +42,8 @@ import cv2
 import numpy as np
 
 from sitelens.errors import InputError
-from sitelens.geo.homography import (apply_homography, compose, drawing_quad_problem, image_centre_px,
-                                     image_corners_px, polygon_is_convex)
+from sitelens.geo.homography import (apply_homography, compose, drawing_quad_problem, frame_quad, image_centre_px,
+                                     image_corners_px, polygon_is_convex, signed_area)
 from sitelens.io.images import to_gray
 from sitelens.register.result import Registration, error_estimate_cm, failed
 
@@ -252,20 +252,13 @@ def _shape_problem(H_ref_from_frame: np.ndarray, width: int, height: int, ref_si
                    conf: FeatureConf) -> str | None:
     """Why ``H_ref_from_frame`` is implausible, or None. The frame quad must stay in front (w > 0),
     keep its orientation, be convex, of plausible area in the reference, and not wildly projective."""
-    if not np.isfinite(H_ref_from_frame).all():
-        return "homography is not finite"
-    corners = _corners(width, height)
-    w = np.column_stack([corners, np.ones(4)]) @ H_ref_from_frame[2]
-    if not (np.all(w > 0) or np.all(w < 0)):
-        return "the frame's horizon line crosses the frame (points map to infinity)"
+    quad, w, problem = frame_quad(H_ref_from_frame, width, height)
+    if problem is not None:
+        return problem
     w = np.abs(w)
     if w.max() / w.min() > conf.max_w_ratio:
         return f"wildly non-affine (corner scale ratio {w.max() / w.min():.1f} > {conf.max_w_ratio:g})"
-    quad = apply_homography(H_ref_from_frame, corners)
-    if not polygon_is_convex(quad):
-        return "the frame maps to a non-convex quadrilateral"
-    x, y = quad[:, 0], quad[:, 1]
-    signed = 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
+    signed = signed_area(quad)
     if signed <= 0:  # TL, TR, BR, BL is clockwise on screen = positive area with v down
         return "the homography mirrors the frame"
     ratio = signed / float(ref_size[0] * ref_size[1])
