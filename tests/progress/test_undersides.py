@@ -39,39 +39,40 @@ def _face(lo, hi, axis: int, density: float, rng) -> np.ndarray:
     return p
 
 
-def test_a_ceiling_slab_seen_from_inside_the_room_is_built():
-    rng = np.random.default_rng(0)
+D = 20.0                                                # points a m² on every surface the photos see
+
+
+def _room(seed: int, ceiling_cast: bool):
+    """An 8 × 6 m room of four 3 m walls under a slab at 3.0–3.3 m, 20 photos from inside at
+    1.6 m, and points on the walls' inner faces, the floor and (when cast) the slab's underside."""
+    rng = np.random.default_rng(seed)
     walls = [_box("south", (0, 0, 0), (8, 0.3, 3)), _box("north", (0, 5.7, 0), (8, 6, 3)),
              _box("west", (0, 0.3, 0), (0.3, 5.7, 3)), _box("east", (7.7, 0.3, 0), (8, 5.7, 3))]
     slab = _box("ceiling", (0, 0, 3.0), (8, 6, 3.3), "IfcSlab")
     cams = [_camera((cx, cy, 1.6), t) for cx, cy in ((2, 2), (6, 4), (2, 4), (6, 2))
             for t in ((4, -5, 1.5), (4, 11, 1.5), (-5, 3, 1.5), (13, 3, 1.5), (4.01, 3.01, 10))]
-    d = 20.0                                            # points a m² on every surface the photos see
-    pts = np.vstack([_face((0, 0.3, 0), (8, 0.3, 3), 1, d, rng), _face((0, 5.7, 0), (8, 5.7, 3), 1, d, rng),
-                     _face((0.3, 0.3, 0), (0.3, 5.7, 3), 0, d, rng), _face((7.7, 0.3, 0), (7.7, 5.7, 3), 0, d, rng),
-                     _face((0.3, 0.3, 3.0), (7.7, 5.7, 3.0), 2, d, rng),      # the ceiling: the slab's underside
-                     _face((0.3, 0.3, 0.0), (7.7, 5.7, 0.0), 2, d, rng)])     # the floor
+    faces = [_face((0, 0.3, 0), (8, 0.3, 3), 1, D, rng), _face((0, 5.7, 0), (8, 5.7, 3), 1, D, rng),
+             _face((0.3, 0.3, 0), (0.3, 5.7, 3), 0, D, rng), _face((7.7, 0.3, 0), (7.7, 5.7, 3), 0, D, rng)]
+    if ceiling_cast:
+        faces.append(_face((0.3, 0.3, 3.0), (7.7, 5.7, 3.0), 2, D, rng))     # the slab's underside
+    faces.append(_face((0.3, 0.3, 0.0), (7.7, 5.7, 0.0), 2, D, rng))         # the floor
+    pts = np.vstack(faces)
     pts += rng.normal(0, 0.02, pts.shape)
+    return walls, slab, cams, pts
+
+
+def test_a_ceiling_slab_seen_from_inside_the_room_is_built():
+    walls, slab, cams, pts = _room(0, ceiling_cast=True)
     st = {e.name: e for e in element_status(walls + [slab], pts, cams).elements}
     assert all(st[w.name].status == "built" for w in walls), {k: v.status for k, v in st.items()}
-    assert st["ceiling"].status == "built" and st["ceiling"].points > 0.8 * st["ceiling"].visible_area_m2 * d
+    assert st["ceiling"].status == "built" and st["ceiling"].points > 0.8 * st["ceiling"].visible_area_m2 * D
     # the floor's points by the walls' feet are still the ground's: the walls' counts are their faces'
-    assert all(st[w.name].points < 1.15 * st[w.name].visible_area_m2 * d for w in walls)
+    assert all(st[w.name].points < 1.15 * st[w.name].visible_area_m2 * D for w in walls)
 
 
 def test_a_slab_with_nothing_on_its_underside_is_not_built():
     """The same room, its ceiling not cast: no points at 3 m, and the slab, seen from below, is
     not built (the wall tops' points by it are the walls')."""
-    rng = np.random.default_rng(1)
-    walls = [_box("south", (0, 0, 0), (8, 0.3, 3)), _box("north", (0, 5.7, 0), (8, 6, 3)),
-             _box("west", (0, 0.3, 0), (0.3, 5.7, 3)), _box("east", (7.7, 0.3, 0), (8, 5.7, 3))]
-    slab = _box("ceiling", (0, 0, 3.0), (8, 6, 3.3), "IfcSlab")
-    cams = [_camera((cx, cy, 1.6), t) for cx, cy in ((2, 2), (6, 4), (2, 4), (6, 2))
-            for t in ((4, -5, 1.5), (4, 11, 1.5), (-5, 3, 1.5), (13, 3, 1.5), (4.01, 3.01, 10))]
-    d = 20.0
-    pts = np.vstack([_face((0, 0.3, 0), (8, 0.3, 3), 1, d, rng), _face((0, 5.7, 0), (8, 5.7, 3), 1, d, rng),
-                     _face((0.3, 0.3, 0), (0.3, 5.7, 3), 0, d, rng), _face((7.7, 0.3, 0), (7.7, 5.7, 3), 0, d, rng),
-                     _face((0.3, 0.3, 0.0), (7.7, 5.7, 0.0), 2, d, rng)])
-    pts += rng.normal(0, 0.02, pts.shape)
+    walls, slab, cams, pts = _room(1, ceiling_cast=False)
     st = {e.name: e for e in element_status(walls + [slab], pts, cams).elements}
     assert st["ceiling"].status == "not_built", st["ceiling"]
