@@ -25,7 +25,10 @@ class SegmentConfig:
     dropped; ``margin_m`` around objects is excluded from the ground surface; ``block_m`` is the
     ground surface's smoothing scale; holes larger than ``max_hole_m`` across stay empty; on grids
     finer than ``decide_m`` the thresholds apply to heights averaged over ``decide_m``; seed cells
-    need at least ``seed_min_count_frac`` of the median number of points per cell."""
+    need at least ``seed_min_count_frac`` of the median number of points per cell. A seeded
+    object's flank is left out of the ground surface out to its toe (at most ``flank_m``): where
+    the mean height in rings ``flank_ring_m`` wide around it stops falling by ``flank_slope``
+    (m per m)."""
 
     seed_m: float = 0.3
     grow_m: float = 0.08
@@ -36,6 +39,9 @@ class SegmentConfig:
     max_hole_m: float = 3.0
     decide_m: float = 0.05
     seed_min_count_frac: float = 0.3
+    flank_m: float = 4.0
+    flank_slope: float = 0.05
+    flank_ring_m: float = 0.25
 
 
 def dilate(mask: np.ndarray, radius_cells: float) -> np.ndarray:
@@ -117,6 +123,37 @@ def ground_surface(grid: HeightGrid, ground_mask: np.ndarray, block_m: float) ->
     return ndimage.map_coordinates(coarse, [Y, X], order=1, mode="nearest")
 
 
+def flanks(objects: np.ndarray, h: np.ndarray, sampled: np.ndarray, cell: float, cfg: SegmentConfig) -> np.ndarray:
+    """Cells of the flanks that fall away from ``objects`` down to each one's toe, at most
+    ``cfg.flank_m`` out: a low, wide pile's flank, below the height that starts an object, was
+    taken for ground and raised the ground surface into the pile. Around each object (the cells
+    nearer to it than to any other) the ``sampled`` cells' mean height ``h`` (m) is taken in rings
+    ``cfg.flank_ring_m`` wide; its toe is where the rings stop falling by ``cfg.flank_slope`` (m
+    per m). Flat ground around an object, or a wall's foot, gives no flank."""
+    lab, n = ndimage.label(objects, structure=np.ones((3, 3), int))
+    out = np.zeros_like(objects)
+    if n == 0:
+        return out
+    w = max(cfg.flank_ring_m, cell)
+    nb = int(np.ceil(cfg.flank_m / w)) + 1
+    dist, (iy, ix) = ndimage.distance_transform_edt(~objects, return_indices=True)
+    within = ~objects & (dist * cell <= nb * w)          # the cells that may be a flank, 1-D from here
+    owner = lab[iy[within], ix[within]]
+    del iy, ix
+    d = dist[within] * cell
+    ring = np.minimum((d / w).astype(np.int64), nb - 1)
+    s = sampled[within]
+    key = (owner[s] - 1) * nb + ring[s]
+    cnt = np.bincount(key, minlength=n * nb).reshape(n, nb)
+    mean = np.bincount(key, weights=h[within][s], minlength=n * nb).reshape(n, nb) / np.maximum(cnt, 1)
+    # each ring must lie flank_slope × w below the one inside it (both sampled)
+    falls = (cnt[:, 1:] > 0) & (cnt[:, :-1] > 0) & (mean[:, :-1] - mean[:, 1:] >= cfg.flank_slope * w)
+    toe_rings = np.argmin(np.concatenate([falls, np.zeros((n, 1), bool)], axis=1), axis=1)  # the first that does not
+    toe_m = np.concatenate([[0.0], toe_rings * w])[owner]
+    out[within] = (toe_m > 0) & (d <= toe_m)
+    return out
+
+
 @dataclass(frozen=True)
 class Segmentation:
     """``labels``: (ny, nx) int, 0 = ground/none, k = object k; ``ground_z``: (ny, nx) smooth
@@ -137,7 +174,8 @@ def _masked_mean(a: np.ndarray, valid: np.ndarray, k: int) -> np.ndarray:
 
 def segment_objects(grid: HeightGrid, plane: GroundPlane, cfg: SegmentConfig = SegmentConfig()) -> Segmentation:
     """Label objects standing on the ground (see module docstring). Two rounds: a ground surface
-    from cells away from seed regions, then objects grown above that surface."""
+    from cells away from seed regions, then objects grown above that surface; in the second, the
+    ground surface also leaves out the flanks of the first round's seeded objects (``flanks``)."""
     X, Y = grid.centres()
     valid = np.isfinite(grid.z)
     hp = np.where(valid, plane.height(X, Y, np.where(valid, grid.z, 0)), 0.0)
@@ -149,7 +187,16 @@ def segment_objects(grid: HeightGrid, plane: GroundPlane, cfg: SegmentConfig = S
     objects = valid & (hp > cfg.seed_m)
     gz = None
     for _round in range(2):
-        gmask = valid & ~dilate(objects, margin) & ~grid.filled
+        excluded = dilate(objects, margin)
+        if _round and cfg.flank_m > 0:
+            # only objects with a seed and min_area_m2 have a flank (noise on a raised ground has none)
+            lab0, n0 = ndimage.label(objects, structure=np.ones((3, 3), int))
+            seeded = np.zeros(n0 + 1, bool)
+            seeded[np.unique(lab0[objects & (hp > cfg.seed_m)])] = True
+            seeded[0] = False
+            seeded &= np.bincount(lab0.ravel(), minlength=n0 + 1) * grid.cell ** 2 >= cfg.min_area_m2
+            excluded |= flanks(seeded[lab0], hp, valid & ~grid.filled, grid.cell, cfg)
+        gmask = valid & ~excluded & ~grid.filled
         if gz is not None:
             gmask &= np.abs(grid.z - gz) < max(cfg.seed_m, 3 * cfg.grow_m)
         gz = ground_surface(grid, gmask, cfg.block_m)

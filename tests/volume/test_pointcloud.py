@@ -35,6 +35,34 @@ def test_ply_cloud_cone_volume(tmp_path):
     assert o.centroid_m[0] == pytest.approx(500010.0, abs=0.1) and o.centroid_m[1] == pytest.approx(4000010.0, abs=0.1)
 
 
+@pytest.mark.parametrize("R,H,rel", [(6.0, 1.0, 0.05), (5.0, 0.5, 0.10)])
+def test_low_wide_pile_keeps_its_flanks(tmp_path, R, H, rel):
+    """A spread 1 m high and 12 m across (slope 9.5°), or 0.5 m and 10 m (5.7°): its flank below
+    the seed height was taken for ground, which then rose into the pile (1 m × 6 m: 24.0 m³ of
+    37.7; 0.5 m × 5 m: not found at all). The flatter one is still ~9 % short: the base is fitted
+    on a ring that reaches its toe."""
+    xyz, vol = _cone_cloud(np.random.default_rng(1), R=R, H=H)
+    write_ply(tmp_path / "c.ply", xyz)
+    r = measure_point_cloud(tmp_path / "c.ply", grid_m=0.1)
+    assert len(r.objects) == 1
+    assert r.objects[0].volume_m3 == pytest.approx(vol, rel=rel)
+    # the footprint is where it stands 5 cm above its base
+    assert r.objects[0].footprint_m2 == pytest.approx(math.pi * (R * (1 - 0.05 / H)) ** 2, rel=0.1)
+
+
+def test_a_wall_sided_block_gets_no_flank(tmp_path):
+    """A 4 m × 4 m × 2 m block on flat ground: its foot is no flank, its footprint stays its own."""
+    rng = np.random.default_rng(2)
+    xy = rng.uniform(0, 30, (90_000, 2))
+    inside = (np.abs(xy[:, 0] - 15) < 2) & (np.abs(xy[:, 1] - 15) < 2)
+    z = 50 + 2.0 * inside + rng.normal(0, 0.01, len(xy))
+    write_ply(tmp_path / "b.ply", np.column_stack([xy, z]))
+    r = measure_point_cloud(tmp_path / "b.ply", grid_m=0.1)
+    assert len(r.objects) == 1
+    assert r.objects[0].footprint_m2 == pytest.approx(16.0, rel=0.1)
+    assert r.objects[0].volume_m3 == pytest.approx(32.0, rel=0.05)
+
+
 def _write_las(path: Path, xyz_units: np.ndarray, epsg: int | None) -> None:
     import laspy
     import pyproj
