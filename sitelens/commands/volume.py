@@ -20,6 +20,7 @@ logger = logging.getLogger(__name__)
 
 POINT_CLOUD_SUFFIXES = (".las", ".laz", ".ply")
 BAG_SUFFIXES = (".bag", ".db3")
+SCAN_GRID_M = 0.10          # a depth scan's default --grid (m); a point cloud's follows its density
 
 
 def _size(s: str) -> tuple[int, int]:
@@ -33,7 +34,9 @@ def _size(s: str) -> tuple[int, int]:
 def add_commands(sub, synth_sub) -> None:
     p = sub.add_parser("volume", help="stockpile/object volumes from a depth scan folder, RealSense bag or point cloud")
     p.add_argument("scan", type=Path, help="scan folder, .bag/.db3 recording, or .las/.laz/.ply point cloud")
-    p.add_argument("--grid", type=float, default=0.10, help="grid cell size in metres (default 0.10)")
+    p.add_argument("--grid", type=float, default=None,
+                   help="grid cell size in metres (default: 0.10 for a depth scan; for a point cloud, "
+                        "from its density: about 4 points a cell, 0.10 to 5)")
     p.add_argument("--fuse", action="store_true", help="poses from imu/gnss/tracking by the EKF instead of poses.txt")
     p.add_argument("--no-icp", action="store_true", help="do not refine neighbouring frames by ICP")
     p.add_argument("--ground", choices=("mlesac", "ransac"), default="mlesac", help="ground plane estimator (default mlesac)")
@@ -58,7 +61,7 @@ def cmd_volume(args: argparse.Namespace) -> int:
 
     from sitelens.volume.grid import MAX_GRID_M
 
-    if not (0 < args.grid <= MAX_GRID_M):  # NaN fails this too
+    if args.grid is not None and not (0 < args.grid <= MAX_GRID_M):  # NaN fails this too
         raise InputError(f"--grid must be in (0, {MAX_GRID_M:g}] metres, got {args.grid}")
     src: Path = args.scan
     if src.suffix.lower() in POINT_CLOUD_SUFFIXES and (args.fuse or args.no_icp):
@@ -80,7 +83,7 @@ def cmd_volume(args: argparse.Namespace) -> int:
     elif src.suffix.lower() in BAG_SUFFIXES:
         result = _measure_recording(src, args)
     else:
-        result = measure_scan(src, grid_m=args.grid, fuse=args.fuse, icp=not args.no_icp,
+        result = measure_scan(src, grid_m=args.grid or SCAN_GRID_M, fuse=args.fuse, icp=not args.no_icp,
                               ground_method=args.ground, keep_partial=args.keep_partial)
     doc = result.to_json()
     if args.out:
@@ -93,7 +96,7 @@ def cmd_volume(args: argparse.Namespace) -> int:
         sys.stdout.write("\n")
     else:
         print(f"{len(result.objects)} objects, ground plane {doc['ground_plane']}, {result.frames} frames, "
-              f"{doc['seconds'].get('total_s', 0):.1f} s")
+              f"grid {result.grid.cell:.2f} m, {doc['seconds'].get('total_s', 0):.1f} s")
         for o in result.objects:
             print(f"  #{o.id}: {o.volume_m3:.3f} ± {o.volume_error_m3:.3f} m³ (hull {o.volume_hull_m3:.3f} m³), "
                   f"footprint {o.footprint_m2:.2f} m², height {o.height_m:.2f} m, centroid "
@@ -139,7 +142,7 @@ def _measure_recording(src: Path, args: argparse.Namespace) -> VolumeResult:
             elif not (scan / "poses.txt").exists():
                 raise InputError(f"{src}: the recording has no pose stream, so its depth frames cannot be placed "
                                  "(record the tracking camera's pose stream too)")
-            return measure_scan(scan, grid_m=args.grid, fuse=args.fuse, icp=not args.no_icp,
+            return measure_scan(scan, grid_m=args.grid or SCAN_GRID_M, fuse=args.fuse, icp=not args.no_icp,
                                 ground_method=args.ground, keep_partial=args.keep_partial, source=str(src))
         except SitelensError as e:
             raise _naming_recording(e, scan, src) from None

@@ -20,6 +20,34 @@ MAX_GRID_CELLS = 25_000_000
 MAX_GRID_M = 5.0
 
 
+#: A point cloud's default grid holds about this many points a cell where it was surveyed.
+AUTO_POINTS_PER_CELL = 4.0
+#: The grids (m) a point cloud's default is chosen from: never finer than the 0.10 m of a depth
+#: scan (finer grids cost memory, and dense clouds measure well at 0.10), never coarser than --grid allows.
+AUTO_GRID_STEPS_M = (0.10, 0.20, 0.25, 0.50, 1.0, 2.0, 2.5, 5.0)
+#: Below this many points a cell on average (where surveyed), most cells of a grid are empty.
+SPARSE_POINTS_PER_CELL = 1.0
+
+
+def surveyed_density(xy: np.ndarray, block_m: float = 2.0) -> float:
+    """Points per m² of (N, 2) positions (metres) where the surface was surveyed: the median over
+    the ``block_m`` squares that hold any point (empty ground beyond the survey does not count)."""
+    if len(xy) == 0:
+        return 0.0
+    k = np.floor((xy - xy.min(0)) / block_m).astype(np.int64)
+    _, counts = np.unique(k[:, 0] * (int(k[:, 1].max()) + 1) + k[:, 1], return_counts=True)
+    return float(np.median(counts)) / block_m ** 2
+
+
+def auto_grid_m(density_per_m2: float) -> float:
+    """The grid (m) of ``AUTO_GRID_STEPS_M`` nearest (in ratio) to the cell that holds
+    ``AUTO_POINTS_PER_CELL`` points at this density."""
+    if not density_per_m2 > 0:
+        return AUTO_GRID_STEPS_M[-1]
+    want = math.sqrt(AUTO_POINTS_PER_CELL / density_per_m2)
+    return min(AUTO_GRID_STEPS_M, key=lambda g: abs(math.log(g / want)))
+
+
 @dataclass(frozen=True)
 class HeightGrid:
     """``z``: (ny, nx) metres, NaN = empty; ``var``: (ny, nx) m², variance of the cell mean;

@@ -2,8 +2,9 @@
 
 ``volume_m3``: 2.5D integration of the surface height above a base surface under the object
 (a quadratic fitted to the ground in a ring around it, as survey tools fit a base to a
-stockpile's toe), signed, over the object grown by ``margin_m`` (so thin toes below the
-segmentation threshold count, and noise on the ground around it averages out); holes were filled beforehand by
+stockpile's toe), signed, over the object grown by ``margin_m``, and by a cell at least (so thin
+toes below the segmentation threshold count, the cell across the toe is not taken for ground, and
+noise on the ground around it averages out); holes were filled beforehand by
 interpolation. ``volume_hull_m3``: the convex hull (``scipy.spatial.ConvexHull``) of the object's
 surface points and their base points, as the seed measured. World metres.
 """
@@ -129,7 +130,9 @@ def measure_objects(grid: HeightGrid, seg: Segmentation, ring_m: float = 1.5, ma
     edge = ~coverage
     edge[0, :] = edge[-1, :] = edge[:, 0] = edge[:, -1] = True
     slices = ndimage.find_objects(seg.labels)
-    pad = int(math.ceil((ring_m + margin_m) / grid.cell)) + 3
+    # cells: at least one whole cell, for the cell across an object's toe is part object
+    margin = max(margin_m / grid.cell, 1.0)
+    pad = int(math.ceil(margin + ring_m / grid.cell)) + 3
     for k, sl in enumerate(slices, 1):
         if sl is None:
             continue
@@ -139,8 +142,8 @@ def measure_objects(grid: HeightGrid, seg: Segmentation, ring_m: float = 1.5, ma
         obj = lab == k
         others = (lab > 0) & ~obj
         zz, vv, Xs, Ys = z[ys, xs], valid[ys, xs], X[ys, xs], Y[ys, xs]
-        near = dilate(obj, margin_m / grid.cell)
-        ring = dilate(obj, (margin_m + ring_m) / grid.cell) & ~near & vv & ~dilate(others, margin_m / grid.cell)
+        near = dilate(obj, margin)
+        ring = dilate(obj, margin + ring_m / grid.cell) & ~near & vv & ~dilate(others, margin)
         ring &= ~grid.filled[ys, xs]
         w_obj = obj.sum()
         cx, cy = float(Xs[obj].mean()), float(Ys[obj].mean())

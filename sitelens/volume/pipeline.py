@@ -14,7 +14,7 @@ import numpy as np
 
 from sitelens.errors import InputError
 from sitelens.volume.fusion import FusionConfig, fuse_frames
-from sitelens.volume.grid import HeightGrid, grid_from_points
+from sitelens.volume.grid import SPARSE_POINTS_PER_CELL, HeightGrid, auto_grid_m, grid_from_points, surveyed_density
 from sitelens.volume.ground import GroundPlane, fit_ground_plane
 from sitelens.volume.measure import VolumeObject, measure_objects
 from sitelens.volume.scan import open_scan
@@ -109,10 +109,13 @@ def measure_scan(scan_dir: Path, *, grid_m: float = 0.10, fuse: bool = False, ic
 MIN_CLOUD_POINTS = 1000
 
 
-def measure_point_cloud(path: Path, *, grid_m: float = 0.10, seg_cfg: SegmentConfig | None = None,
+def measure_point_cloud(path: Path, *, grid_m: float | None = None, seg_cfg: SegmentConfig | None = None,
                         ground_method: str = "mlesac", keep_partial: bool = False) -> VolumeResult:
     """Measure objects in a LAS/LAZ/PLY point cloud (converted to metres, local origin kept in
-    ``extra['origin_m']``; centroids are reported in the cloud's own coordinates, metres)."""
+    ``extra['origin_m']``; centroids are reported in the cloud's own coordinates, metres).
+    ``grid_m`` None: chosen from the cloud's density (``auto_grid_m``: a LiDAR tile of 3 points/m²
+    gets 1 m, a photogrammetric cloud of 100 or more 0.10 to 0.20 m); a grid that leaves most cells
+    empty is warned of. ``extra['density_per_m2']`` holds the density."""
     from sitelens.io.pointcloud import read_point_cloud
 
     t0 = time.perf_counter()
@@ -120,6 +123,14 @@ def measure_point_cloud(path: Path, *, grid_m: float = 0.10, seg_cfg: SegmentCon
     if len(cloud.xyz_m) < MIN_CLOUD_POINTS:
         raise InputError(f"{path}: only {len(cloud.xyz_m)} points; measuring a ground plane and objects "
                          f"needs a surveyed surface of at least {MIN_CLOUD_POINTS} points")
+    density = surveyed_density(cloud.xyz_m[:, :2] - cloud.origin_m[:2])
+    if grid_m is None:
+        grid_m = auto_grid_m(density)
+        logger.info("%s: %.1f points/m², measured on a %.2f m grid", path, density, grid_m)
+    elif density * grid_m ** 2 < SPARSE_POINTS_PER_CELL:
+        logger.warning("%s: %.1f points/m² leave %.2f points a %.2f m cell: most cells are empty and objects "
+                       "may be missed; --grid %.2f suits this cloud", path, density, density * grid_m ** 2,
+                       grid_m, auto_grid_m(density))
     t1 = time.perf_counter()
     grid = grid_from_points(cloud.xyz_m - cloud.origin_m, grid_m, label=str(path))
     t2 = time.perf_counter()
@@ -132,7 +143,8 @@ def measure_point_cloud(path: Path, *, grid_m: float = 0.10, seg_cfg: SegmentCon
                          (b.bbox_m[0] + o[0], b.bbox_m[1] + o[1], b.bbox_m[2] + o[0], b.bbox_m[3] + o[1]))
             for b in objs]
     secs = {"read_s": t1 - t0, "accumulate_s": t2 - t1, **s2, "total_s": time.perf_counter() - t0}
-    extra = {"points": int(len(cloud.xyz_m)), "crs": cloud.crs, "unit_to_m": cloud.unit_to_m,
+    extra = {"points": int(len(cloud.xyz_m)), "density_per_m2": round(density, 3), "crs": cloud.crs,
+             "unit_to_m": cloud.unit_to_m,
              "origin_m": [float(v) for v in o],
              "note": "ground_plane is in the local frame x - origin_m"}
     return VolumeResult(tuple(objs), plane, 0, secs, grid, seg, str(path), extra)

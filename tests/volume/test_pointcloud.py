@@ -1,6 +1,8 @@
 """Point-cloud input (LAS/LAZ with CRS units, PLY) through the same ground/segment/volume stages."""
 from __future__ import annotations
 
+import json
+import logging
 import math
 import os
 from pathlib import Path
@@ -11,6 +13,7 @@ import pytest
 from sitelens.cli import main
 from sitelens.errors import FormatError, InputError
 from sitelens.io.pointcloud import read_point_cloud, write_ply
+from sitelens.volume.grid import auto_grid_m, surveyed_density
 from sitelens.volume.pipeline import measure_point_cloud
 
 DATA = Path(os.environ.get("SITELENS_DATA", Path(__file__).resolve().parents[3] / "shared" / "data"))
@@ -50,6 +53,18 @@ def test_low_wide_pile_keeps_its_flanks(tmp_path, R, H, rel):
     assert r.objects[0].footprint_m2 == pytest.approx(math.pi * (R * (1 - 0.05 / H)) ** 2, rel=0.1)
 
 
+@pytest.mark.parametrize("grid", [1.0, 2.0])
+def test_cone_on_a_grid_coarser_than_the_base_margin(tmp_path, grid):
+    """On cells wider than the 0.6 m margin the base's ring began at the cell across the toe; a
+    quadratic fitted to that thin annulus domed up under the object (a cone of 268 m³ measured 193 m³ at 1 m, 166 at 2 m)."""
+    rng = np.random.default_rng(6)
+    xy = rng.uniform(0, 60, (43_200, 2))
+    z = 20 + 4.0 * np.clip(1 - np.hypot(xy[:, 0] - 30, xy[:, 1] - 30) / 8.0, 0, None) + rng.normal(0, 0.02, len(xy))
+    write_ply(tmp_path / "c.ply", np.column_stack([xy, z]))
+    r = measure_point_cloud(tmp_path / "c.ply", grid_m=grid)
+    assert len(r.objects) == 1 and r.objects[0].volume_m3 == pytest.approx(math.pi * 64 * 4 / 3, rel=0.05)
+
+
 def test_a_wall_sided_block_gets_no_flank(tmp_path):
     """A 4 m × 4 m × 2 m block on flat ground: its foot is no flank, its footprint stays its own."""
     rng = np.random.default_rng(2)
@@ -61,6 +76,36 @@ def test_a_wall_sided_block_gets_no_flank(tmp_path):
     assert len(r.objects) == 1
     assert r.objects[0].footprint_m2 == pytest.approx(16.0, rel=0.1)
     assert r.objects[0].volume_m3 == pytest.approx(32.0, rel=0.05)
+
+
+def test_auto_grid_follows_the_clouds_density():
+    assert auto_grid_m(3.0) == 1.0          # a LiDAR tile: about 4 points a 1 m cell
+    assert auto_grid_m(25.0) == 0.5
+    assert auto_grid_m(218.0) == 0.1        # a photogrammetric cloud
+    assert auto_grid_m(1e6) == 0.1 and auto_grid_m(0.01) == 5.0 and auto_grid_m(0.0) == 5.0
+    rng = np.random.default_rng(3)
+    dense = rng.uniform(0, 40, (160_000, 2))                     # 100 points/m² over 40 m × 40 m
+    fringe = rng.uniform(-200, 240, (200, 2))                    # a few strays far out do not count
+    assert surveyed_density(np.concatenate([dense, fringe])) == pytest.approx(100.0, rel=0.1)
+
+
+def test_sparse_cloud_is_measured_on_a_grid_it_fills(tmp_path, capsys, caplog):
+    """3 points/m² (a LiDAR tile's density): the default 0.10 m grid left 97 % of its cells empty and
+    found nothing; the grid now follows the cloud's density, and a --grid that is too fine is warned of."""
+    rng = np.random.default_rng(4)
+    xy = rng.uniform(0, 60, (10_800, 2))
+    r = np.hypot(xy[:, 0] - 30, xy[:, 1] - 30)
+    z = 20 + 4.0 * np.clip(1 - r / 8.0, 0, None) + rng.normal(0, 0.02, len(xy))
+    write_ply(tmp_path / "sparse.ply", np.column_stack([xy, z]))
+    assert main(["volume", str(tmp_path / "sparse.ply"), "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["grid_m"] == 1.0 and doc["density_per_m2"] == pytest.approx(3.0, rel=0.2)
+    assert len(doc["objects"]) == 1 and doc["objects"][0]["volume_m3"] == pytest.approx(math.pi * 64 * 4 / 3, rel=0.1)
+    assert not [r for r in caplog.records if r.levelno >= logging.WARNING]
+    assert main(["volume", str(tmp_path / "sparse.ply"), "--grid", "0.1", "--json"]) == 0
+    said = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    assert len(said) == 1 and "sparse.ply" in said[0] and "most cells are empty" in said[0] \
+        and "--grid 1.00 suits this cloud" in said[0], said
 
 
 def _write_las(path: Path, xyz_units: np.ndarray, epsg: int | None) -> None:
@@ -105,7 +150,8 @@ def test_real_lidar_tile_in_feet():
     assert pc.unit_to_m[0] == pytest.approx(0.3048, rel=1e-5)  # its CRS is in feet
     span = pc.xyz_m.max(0) - pc.xyz_m.min(0)
     assert 300 < span[0] < 400 and 150 < span[1] < 200  # metres, not feet
-    r = measure_point_cloud(DATA / "lidar_autzen" / "autzen_trim.laz", grid_m=1.0)
+    r = measure_point_cloud(DATA / "lidar_autzen" / "autzen_trim.laz")
+    assert r.grid.cell == 1.0 and 2 < r.extra["density_per_m2"] < 4   # the grid follows its ~3 points/m²
     assert r.ground.plane[2] > 0.99 and len(r.objects) >= 3  # houses and trees stand on flat ground
 
 
