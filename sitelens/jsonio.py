@@ -34,6 +34,15 @@ def read_json(path: str | os.PathLike[str], what: str) -> Any:
         raise FormatError(f"{p}: not valid JSON for {what}: {e}") from None
 
 
+def shown(v: Any, limit: int = 40) -> str:
+    """A value as an error message shows it: its repr, cut after ``limit`` characters ("…")."""
+    try:
+        r = repr(v)
+    except ValueError:                 # an int of more digits than Python writes out
+        return f"an integer of {v.bit_length()} bits"
+    return r if len(r) <= limit else r[:limit] + "…"
+
+
 def is_number(v: Any) -> bool:
     """A JSON number: an int or float, not a boolean (``true`` is no number of metres)."""
     return isinstance(v, (int, float)) and not isinstance(v, bool)

@@ -4,7 +4,7 @@ import math
 
 import pytest
 
-from sitelens.jsonio import finite, finite_float, is_number
+from sitelens.jsonio import finite, finite_float, is_number, shown
 
 
 @pytest.mark.parametrize("v, want", [(1, True), (2.5, True), (0, True), (math.nan, True), (10**400, True),
@@ -31,3 +31,9 @@ def test_finite_float_of_parsed_json():
 
 def test_finite_replaces_non_finite_floats_throughout():
     assert finite({"a": [1.0, math.nan, (math.inf, 2)], "b": "x"}) == {"a": [1.0, None, [None, 2]], "b": "x"}
+
+
+def test_shown_cuts_long_values_for_a_one_line_message():
+    assert shown(3.5) == "3.5" and shown("abc") == "'abc'"
+    assert shown("x" * 100) == "'" + "x" * 39 + "…"
+    assert shown(10**5000) == f"an integer of {(10**5000).bit_length()} bits"   # repr refuses it

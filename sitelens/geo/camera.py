@@ -24,6 +24,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from sitelens.errors import FormatError, InputError
+from sitelens.jsonio import shown
 
 if TYPE_CHECKING:  # a type only: sitelens.site is a higher layer than geo
     from sitelens.site import FacadeGeo
@@ -50,8 +51,7 @@ class Intrinsics:
             except OverflowError:             # an int too large for a float (10**400)
                 ok = False
             if not ok:
-                shown = repr(v) if len(repr(v)) <= 40 else repr(v)[:40] + "…"
-                raise InputError(f"intrinsics: {name} must be a finite number, got {shown}")
+                raise InputError(f"intrinsics: {name} must be a finite number, got {shown(v)}")
         for name in ("width", "height", "fx", "fy"):
             if getattr(self, name) <= 0:
                 raise InputError(f"intrinsics: {name} must be positive, got {getattr(self, name)}")
@@ -82,8 +82,7 @@ class Intrinsics:
                 raise FormatError(f"{p}: missing field '{k}'")
             v = d[k]
             if finite_float(v) is None:       # also an integer too large for a float (10**400)
-                shown = repr(v) if len(repr(v)) <= 40 else repr(v)[:40] + "…"
-                raise FormatError(f"{p}: field '{k}' must be a finite number, got {shown}")
+                raise FormatError(f"{p}: field '{k}' must be a finite number, got {shown(v)}")
             if k in ("width", "height"):
                 if float(v) != int(v) or v <= 0:
                     raise FormatError(f"{p}: field '{k}' must be a positive integer, got {v!r}")

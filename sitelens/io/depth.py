@@ -28,7 +28,7 @@ import cv2
 import numpy as np
 
 from sitelens.errors import FormatError, InputError
-from sitelens.jsonio import finite_float
+from sitelens.jsonio import finite_float, shown
 from sitelens.geo.camera import Intrinsics as PinholeIntrinsics
 
 logger = logging.getLogger(__name__)
@@ -66,8 +66,7 @@ def read_intrinsics(path: Path) -> Intrinsics:
             raise InputError(f"{path}: field '{k}' is missing")
         v = data[k]
         if finite_float(v) is None:       # also an integer too large for a float (10**400)
-            shown = repr(v) if len(repr(v)) <= 40 else repr(v)[:40] + "…"
-            raise InputError(f"{path}: field '{k}' must be a finite number, got {shown}")
+            raise InputError(f"{path}: field '{k}' must be a finite number, got {shown(v)}")
         vals[k] = v
     unknown = sorted(set(data) - set(INTRINSICS_FIELDS))
     if unknown:

@@ -58,7 +58,7 @@ import numpy as np
 import pycolmap
 
 from sitelens.errors import FormatError, InputError
-from sitelens.jsonio import finite_float, read_json
+from sitelens.jsonio import finite_float, read_json, shown
 from sitelens.reconstruct import sfm
 from sitelens.reconstruct.georegister import (EnuOrigin, GeoRegistration, align_similarity, none_registration,
                                               origin_from_fixes, upside_down_photos)
@@ -103,8 +103,7 @@ class GcpSet:
 def _num(v, where: str) -> float:
     f = finite_float(v)                 # None too for a JSON integer beyond any float (10**400)
     if f is None:
-        shown = repr(v) if len(repr(v)) <= 40 else repr(v)[:37] + "…"
-        raise FormatError(f"{where}: expected a number, got {shown}")
+        raise FormatError(f"{where}: expected a number, got {shown(v)}")
     return f
 
 
