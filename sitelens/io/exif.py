@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import re
 import threading
 from collections.abc import Iterator
@@ -153,8 +154,18 @@ def _tag(tags: dict, name: str):
 
 def _dms(values, ref: str | None) -> float:
     """Degrees, minutes, seconds and the hemisphere (N/S, E/W; padded as some cameras write it,
-    ``"S "``); ValueError for a reference that is none of these."""
-    deg = sum(_ratio(v) / 60.0**i for i, v in enumerate(values[:3]))
+    ``"S "``); ValueError for a reference that is none of these, or a part that is no number
+    (a zero denominator). Minutes or seconds of 0/0 are 0: cameras that give decimal minutes
+    write the seconds so."""
+    parts = []
+    for i, v in enumerate(values[:3]):
+        if i and getattr(v, "num", None) == 0 and getattr(v, "den", None) == 0:
+            parts.append(0.0)
+        else:
+            parts.append(_ratio(v))
+    if not all(math.isfinite(x) for x in parts):
+        raise ValueError(f"{', '.join(str(v) for v in values[:3])}: a zero denominator")
+    deg = sum(x / 60.0**i for i, x in enumerate(parts))
     r = (ref or "").strip().strip("\x00").upper()
     if r not in ("", "N", "S", "E", "W"):
         raise ValueError(f"hemisphere reference {ref!r}")
@@ -489,8 +500,8 @@ def read_photo_meta(path: Path) -> PhotoMeta:
             elif alt is not None and not PLAUSIBLE_ALTITUDE_M[0] <= alt <= PLAUSIBLE_ALTITUDE_M[1]:  # NaN too
                 logger.warning("%s: GPS GPSAltitude %s m is unreadable or implausible; altitude ignored", path, alt)
                 alt = None
-        except (ValueError, ZeroDivisionError, TypeError, IndexError):
-            logger.warning("%s: GPS tags unreadable; ignored", path)
+        except (ValueError, ZeroDivisionError, TypeError, IndexError) as e:
+            logger.warning("%s: GPS tags unreadable (%s); ignored", path, str(e)[:80])
             lat = lon = alt = acc = None
     rtk, acc_v = None, None
     if lat is not None and xmp:

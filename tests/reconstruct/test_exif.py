@@ -144,6 +144,25 @@ def test_broken_or_implausible_tags_are_dropped_with_a_warning(tmp_path, caplog)
     assert "GPSAltitude 4000000000.0 m" in caplog.text and "implausible; no focal prior" in caplog.text
 
 
+def test_seconds_of_0_over_0_are_0_and_a_zero_degree_denominator_is_said(tmp_path, caplog):
+    """GPSLatitude 55/1, 4213/100, 0/0 (decimal minutes, the seconds left 0/0, as some cameras
+    write it) is 55° 42.13'. Before, the 0/0 made the fix NaN, dropped as "out of range or 0,0"."""
+    import piexif
+    src = FIX / "05.jpg"
+    decimal_minutes = _with_exif(src, tmp_path / "m.jpg", lambda e: e["GPS"].update({
+        piexif.GPSIFD.GPSLatitude: ((55, 1), (4213, 100), (0, 0)),
+        piexif.GPSIFD.GPSLongitude: ((13, 1), (1234, 100), (0, 0))}))
+    m = read_photo_meta(decimal_minutes)
+    assert m.lat_deg == pytest.approx(55 + 42.13 / 60) and m.lon_deg == pytest.approx(13 + 12.34 / 60)
+    assert "GPS" not in caplog.text
+    for bad in (((55, 0), (41, 1), (0, 1)), ((55, 1), (41, 1), (5390, 0))):
+        caplog.clear()
+        m = read_photo_meta(_with_exif(src, tmp_path / "z.jpg", lambda e, bad=bad: e["GPS"].__setitem__(
+            piexif.GPSIFD.GPSLatitude, bad)))
+        assert not m.has_gps and "GPS tags unreadable" in caplog.text and "zero denominator" in caplog.text
+        assert "out of range" not in caplog.text
+
+
 def test_strips_and_thumbnails_are_no_photos(tmp_path):
     for w, h in ((20000, 10), (40, 30), (2100, 100)):
         p = tmp_path / f"s{w}.jpg"
