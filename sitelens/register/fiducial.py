@@ -67,6 +67,10 @@ class FiducialConf:
     (with ``cornerSubPix`` instead, worse still).
     ``apriltag_offset_px``: subtracted from AprilTag corners.
     ``grid``: (columns, rows) of the frame grid on which ``error_estimate_cm`` is evaluated.
+    ``max_rms_px``: two or more markers whose corners fit one homography only this badly (RMS
+    pixels, the map's corners projected into the frame) are refused: misread ids, as a mirrored
+    frame gives (185 px on the synthetic board), or a marker surveyed 15 cm off (8 px); a real
+    lens's uncorrected distortion leaves about 1 px.
     """
 
     refinement: Refinement = "edges"
@@ -83,6 +87,7 @@ class FiducialConf:
     edge_min_px_per_cell: float = 1.5
     apriltag_offset_px: float = 0.5
     grid: tuple[int, int] = (9, 5)
+    max_rms_px: float = 6.0
 
     def __post_init__(self) -> None:
         if self.refinement not in REFINEMENTS:
@@ -93,6 +98,8 @@ class FiducialConf:
             raise InputError(f"fiducial detect_scale must lie in [0.1, 1], got {self.detect_scale}")
         if self.ransac_px <= 0:
             raise InputError(f"fiducial ransac_px must be > 0, got {self.ransac_px}")
+        if not self.max_rms_px > 0:
+            raise InputError(f"fiducial max_rms_px must be > 0, got {self.max_rms_px}")
         if self.edge_passes < 1:
             raise InputError(f"fiducial edge_passes must be ≥ 1, got {self.edge_passes}")
 
@@ -387,6 +394,13 @@ def fit_marker_homography(detected: dict[int, np.ndarray], marker_map: MarkerMap
     return H, src[keep], dst[keep], used
 
 
+def corner_rms_px(H_drawing_from_frame: np.ndarray, src_px: np.ndarray, dst_m: np.ndarray) -> float:
+    """RMS distance (frame pixels) between detected corners ``src_px`` and their drawing positions
+    ``dst_m`` mapped into the frame by the inverse of ``H_drawing_from_frame``."""
+    back = apply_homography(np.linalg.inv(H_drawing_from_frame), dst_m)
+    return float(np.sqrt(np.mean(np.sum((back - src_px) ** 2, axis=1))))
+
+
 def localize_fiducial(image_bgr_or_gray: np.ndarray, marker_map: MarkerMap, *, name: str,
                       conf: FiducialConf = FiducialConf(), use_ids: set[int] | None = None,
                       dictionary: cv2.aruco.Dictionary | None = None) -> Registration:
@@ -399,7 +413,8 @@ def localize_fiducial(image_bgr_or_gray: np.ndarray, marker_map: MarkerMap, *, n
     ``inliers`` = corners used, ``references`` = ``("marker:<id>", …)``, ``error_estimate_cm``
     over a grid of the frame and ``timings_ms`` {detect, refine, homography}; ``no_markers``
     (with a reason) when fewer than ``conf.min_markers`` map markers are seen; ``degenerate``
-    when their corners admit no homography.
+    when their corners admit no homography, one that is no view of the drawing, or one they fit
+    worse than ``conf.max_rms_px``.
     """
     t0 = time.perf_counter()
     gray = to_gray(image_bgr_or_gray, name)
@@ -440,6 +455,13 @@ def localize_fiducial(image_bgr_or_gray: np.ndarray, marker_map: MarkerMap, *, n
     if problem is not None:      # one small marker fits any H exactly: its frame may not be a view at all
         timings["homography"] = (time.perf_counter() - t1) * 1000
         return failed(name, "fiducial", "degenerate", f"markers {used}: {problem}",
+                      width=w, height=h, latency_ms=total(), timings_ms=timings)
+    rms = corner_rms_px(H, src, dst)
+    if len(used) >= 2 and not rms <= conf.max_rms_px:
+        timings["homography"] = (time.perf_counter() - t1) * 1000
+        return failed(name, "fiducial", "degenerate",
+                      f"the corners of markers {used} fit one view of the drawing only to {rms:.1f} px RMS "
+                      f"(limit {conf.max_rms_px:g}): ids misread (a mirrored frame?) or markers placed wrongly in the map",
                       width=w, height=h, latency_ms=total(), timings_ms=timings)
     err = error_estimate_cm(H, src, dst, frame_grid(w, h, conf.grid))
     timings["homography"] = (time.perf_counter() - t1) * 1000

@@ -149,10 +149,24 @@ def test_ransac_drops_a_misplaced_marker(scene):
 def test_two_markers_use_plain_least_squares(scene):
     mm, _, img, truth = scene
     moved = dict(mm.corners_drawing_m)
-    moved[5] = moved[5] + np.array([0.15, -0.05])
+    moved[5] = moved[5] + np.array([0.04, -0.02])
     reg = localize_fiducial(img, MarkerMap(mm.dictionary, moved), name="f", use_ids={4, 5})
     assert reg.ok and reg.inliers == 8  # no RANSAC below 3 markers: the bad marker stays in
-    assert reg.error_estimate_cm > 1.0  # and the residuals show it
+    assert reg.error_estimate_cm > 0.5  # and the residuals show it
+
+
+def test_markers_that_fit_no_one_view_are_refused(scene):
+    """A marker mapped 15 cm off (8 px), and a mirrored frame, whose markers read as other ids
+    (ids 8 and 9, 185 px): before, both were ok, the mirrored one 3 m off."""
+    mm, _, img, truth = scene
+    moved = dict(mm.corners_drawing_m)
+    moved[5] = moved[5] + np.array([0.15, -0.05])
+    reg = localize_fiducial(img, MarkerMap(mm.dictionary, moved), name="f", use_ids={4, 5})
+    assert reg.status == "degenerate" and "markers [4, 5] fit one view of the drawing only to" in reg.reason
+    flipped = localize_fiducial(img[:, ::-1].copy(), mm, name="flipped")
+    assert flipped.status == "degenerate" and "a mirrored frame?" in flipped.reason, flipped.reason
+    with pytest.raises(InputError, match="max_rms_px"):
+        FiducialConf(max_rms_px=float("nan"))
 
 
 def test_single_marker_gives_an_exact_fit(scene):
