@@ -25,8 +25,8 @@ AUTO_POINTS_PER_CELL = 4.0
 #: The grids (m) a point cloud's default is chosen from: never finer than the 0.10 m of a depth
 #: scan (finer grids cost memory, and dense clouds measure well at 0.10), never coarser than --grid allows.
 AUTO_GRID_STEPS_M = (0.10, 0.20, 0.25, 0.50, 1.0, 2.0, 2.5, 5.0)
-#: Below this many points a cell on average (where surveyed), most cells of a grid are empty.
-SPARSE_POINTS_PER_CELL = 1.0
+#: Below this many points a cell on average (where surveyed), most cells of a grid are empty (61 %).
+SPARSE_POINTS_PER_CELL = 0.5
 
 
 def surveyed_density(xy: np.ndarray, block_m: float = 2.0) -> float:
