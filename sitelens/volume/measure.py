@@ -2,11 +2,12 @@
 
 ``volume_m3``: 2.5D integration of the surface height above a base surface under the object
 (a quadratic fitted to the ground in a ring around it, the cells the segmentation took for
-ground, as survey tools fit a base to a stockpile's toe), signed, over the object grown by ``margin_m``, and by a cell at least (so thin
-toes below the segmentation threshold count, the cell across the toe is not taken for ground, and
-noise on the ground around it averages out); holes were filled beforehand by
-interpolation. ``volume_hull_m3``: the convex hull (``scipy.spatial.ConvexHull``) of the object's
-surface points and their base points, as the seed measured. World metres.
+ground, as survey tools fit a base to a stockpile's toe), signed, over the object grown by
+``margin_m`` and by a cell at least (so thin toes below the segmentation threshold count, the
+cell across the toe is not taken for ground, and noise on the ground around it averages out);
+holes were filled beforehand by interpolation. ``volume_hull_m3``: the convex hull
+(``scipy.spatial.ConvexHull``) of the object's surface points and their base points, as the
+seed measured. World metres.
 """
 from __future__ import annotations
 
