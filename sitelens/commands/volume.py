@@ -52,7 +52,8 @@ def add_commands(sub, synth_sub) -> None:
     s.add_argument("--size", type=_size, default=(848, 480), help="WIDTHxHEIGHT (default 848x480)")
     s.add_argument("--site", type=_size, default=None, help="site size in metres WxH (default 20x14)")
     s.add_argument("--kinds", default=None,
-                   help="comma-separated pile kinds (default: cone,gaussian,irregular,frustum,box,cylinder)")
+                   help="comma-separated pile kinds (default: cone,gaussian,irregular,frustum,box,cylinder; "
+                        "also spread, a low wide heap)")
     s.set_defaults(func=cmd_synth_scan)
 
 

@@ -42,6 +42,9 @@ IMU_COLUMNS = ("t", "ax", "ay", "az", "gx", "gy", "gz")
 GNSS_COLUMNS = ("t", "x", "y", "z")
 TRACKING_COLUMNS = ("t", "x", "y", "z", "qx", "qy", "qz", "qw", "vx", "vy", "vz", "ax", "ay", "az")
 KINDS = ("cone", "gaussian", "irregular", "frustum", "box", "cylinder")
+#: kinds a scan may also hold when asked (``--kinds``): ``spread``, a low, wide cone (a graded
+#: heap of topsoil: 0.4–0.7 m high, 3.5–4.5 m in radius, flanks of 5–11°)
+EXTRA_KINDS = ("spread",)
 MAX_SIDE_PX = 8192         # a depth frame's width and height at most
 MAX_FRAMES = 20_000        # depth frames of one scan at most
 MAX_SITE_M = 500.0         # the site's sides at most (its ground is ray-cast on a 0.2 m grid)
@@ -82,7 +85,7 @@ class Pile:
         p = self.params
         dx, dy = x - self.center_m[0], y - self.center_m[1]
         r = np.hypot(dx, dy)
-        if self.kind == "cone":
+        if self.kind in ("cone", "spread"):
             return p["H"] * np.clip(1 - r / p["R"], 0, None)
         if self.kind == "frustum":
             R, rt, H = p["R"], p["r_top"], p["H"]
@@ -133,6 +136,10 @@ def make_pile(rng: np.random.Generator, pid: int, kind: str, c: tuple[float, flo
         R, H = rng.uniform(1.6, 2.6) * s, rng.uniform(0.9, 1.6) * s
         p = {"R": R, "H": H}
         return Pile(pid, kind, c, R, p, math.pi * R * R * H / 3, math.pi * R * R, H)
+    if kind == "spread":
+        R, H = rng.uniform(3.5, 4.5) * s, rng.uniform(0.4, 0.7) * s
+        p = {"R": R, "H": H}
+        return Pile(pid, kind, c, R, p, math.pi * R * R * H / 3, math.pi * R * R, H)
     if kind == "frustum":
         R, H = rng.uniform(1.6, 2.4) * s, rng.uniform(0.6, 1.1) * s
         rt = R * rng.uniform(0.35, 0.55)
@@ -166,7 +173,7 @@ def make_pile(rng: np.random.Generator, pid: int, kind: str, c: tuple[float, flo
         z_top = float(ground.z(c[0], c[1])) + H
         vol = z_top * math.pi * r * r - _int_ground_disc(ground, c, r)
         return Pile(pid, kind, c, r, {"r": r, "H": H, "z_top": z_top}, vol, math.pi * r * r, H)
-    raise InputError(f"unknown pile kind {kind!r} (one of {', '.join(KINDS)})")
+    raise InputError(f"unknown pile kind {kind!r} (one of {', '.join(KINDS + EXTRA_KINDS)})")
 
 
 @dataclass(frozen=True)
@@ -241,7 +248,7 @@ def build_raycasting_scene(scene: ScanScene, margin_m: float = 9.0, ground_res_m
     rs.add_triangles(o3d.core.Tensor(V), o3d.core.Tensor(F))
     for p in scene.piles:
         cx, cy = p.center_m
-        if p.kind in ("cone", "frustum", "gaussian", "irregular"):
+        if p.kind in ("cone", "spread", "frustum", "gaussian", "irregular"):
             n = int(math.ceil(2 * (p.radius_m + 0.1) / pile_res_m)) + 1
             xs = cx - p.radius_m - 0.1 + pile_res_m * np.arange(n)
             ys = cy - p.radius_m - 0.1 + pile_res_m * np.arange(n)

@@ -5,8 +5,10 @@ import json
 import math
 
 import numpy as np
+import pytest
 
 from sitelens.cli import main
+from sitelens.synth.scan import SynthScanConfig, synth_scan
 from sitelens.volume.pipeline import measure_scan
 
 
@@ -109,3 +111,16 @@ def test_segmented_ply_colours_only_the_objects_measured(small_scan, tmp_path):
     for o in kept.objects:                                       # each kept object in a colour of its own
         c = col[(labels == o.id) & ~filled]
         assert len(c) and not np.allclose(c[0], pale, atol=1e-3) and np.allclose(c, c[0], atol=1e-3)
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_a_low_wide_spread_in_a_depth_scan_is_measured_whole(tmp_path, seed):
+    """A spread 0.4–0.7 m high and 7–9 m across (flanks of 5–11°) beside a cone, 60 frames at
+    424×240: before, the flank below the seed height was taken for ground, and seed 1's spread
+    was not found (7.20 m³), seed 2's measured 7.42 of 9.77 m³."""
+    truth = synth_scan(tmp_path / "s", seed, SynthScanConfig(frames=60, width=424, height=240, site_m=(14.0, 10.0),
+                                                             kinds=("spread", "cone")))
+    r = measure_scan(tmp_path / "s", grid_m=0.10)
+    assert len(r.objects) == 2
+    errs = _errors(r, truth)
+    assert np.all(np.abs(errs) < 0.06), errs

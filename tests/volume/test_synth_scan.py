@@ -40,6 +40,13 @@ def test_closed_form_volumes_match_numeric_integration():
         assert abs(num - p.volume_m3) / p.volume_m3 < tol, (p.kind, num, p.volume_m3)
 
 
+def test_a_spread_is_a_low_wide_cone_of_exact_volume():
+    scene = make_scene(3, site_m=(14.0, 10.0), kinds=("spread", "cone"))
+    spread = scene.piles[0]
+    assert spread.kind == "spread" and 0.4 <= spread.height_m <= 0.7 and 3.5 <= spread.radius_m <= 4.5
+    assert abs(_numeric_volume(scene, spread, h=0.004) - spread.volume_m3) / spread.volume_m3 < 1e-5
+
+
 def test_piles_are_separated():
     scene = make_scene(5)
     for i, a in enumerate(scene.piles):
