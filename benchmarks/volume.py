@@ -1,7 +1,7 @@
 """Benchmark of pipeline 3 (issue 5): stockpile volumes from depth frames, and point clouds.
 
     .venv/bin/python benchmarks/volume.py [--seeds 1 2] [--frames 300] [--size 848x480]
-                                          [--grids 0.10 0.01] [--no-fuse] [--no-clouds] [--json]
+                                          [--grids 0.10 0.01] [--no-fuse] [--no-clouds] [--kinds K,…] [--json]
 
 For each seed: a synthetic scan (piles of every kind with exact volumes, D435-like depth) is
 written once into the cache folder (``--cache``, default ``benchmarks/.cache/volume``), then
@@ -116,14 +116,16 @@ def score(doc: dict, truth: dict) -> dict:
             "within_1_sigma": f"{sum(v <= 1 for v in z)}/{len(z)}", "within_2_sigma": f"{sum(v <= 2 for v in z)}/{len(z)}"}
 
 
-def ensure_scan(cache: Path, seed: int, frames: int, size: tuple[int, int]) -> Path:
-    from sitelens.synth.scan import SynthScanConfig, synth_scan
+def ensure_scan(cache: Path, seed: int, frames: int, size: tuple[int, int], kinds: tuple[str, ...] | None = None) -> Path:
+    from sitelens.synth.scan import KINDS, SynthScanConfig, synth_scan
 
-    out = cache / f"scan-s{seed}-f{frames}-{size[0]}x{size[1]}"
+    kinds = kinds or KINDS
+    tag = "" if kinds == KINDS else "-" + "+".join(kinds)
+    out = cache / f"scan-s{seed}-f{frames}-{size[0]}x{size[1]}{tag}"
     if not (out / "truth.json").exists():
         print(f"synthesising {out.name} (once; cached) …", file=sys.stderr)
         t0 = time.perf_counter()
-        synth_scan(out, seed, SynthScanConfig(frames=frames, width=size[0], height=size[1]))
+        synth_scan(out, seed, SynthScanConfig(frames=frames, width=size[0], height=size[1], kinds=kinds))
         print(f"  {time.perf_counter() - t0:.0f} s", file=sys.stderr)
     return out
 
@@ -136,6 +138,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--grids", type=float, nargs="+", default=[0.10, 0.01])
     ap.add_argument("--no-fuse", action="store_true")
     ap.add_argument("--no-clouds", action="store_true")
+    ap.add_argument("--kinds", default=None,
+                    help="comma-separated pile kinds of the synthetic scans (default: the six of synth scan; "
+                         "e.g. spread,cone,frustum,box for low wide heaps)")
     ap.add_argument("--cache", type=Path, default=REPO / "benchmarks" / ".cache" / "volume")
     ap.add_argument("--json", action="store_true", help="print one JSON document on stdout")
     args = ap.parse_args(argv)
@@ -143,7 +148,8 @@ def main(argv: list[str] | None = None) -> int:
     args.cache.mkdir(parents=True, exist_ok=True)
     runs = []
     for seed in args.seeds:
-        scan = ensure_scan(args.cache, seed, args.frames, size)
+        kinds = tuple(k.strip() for k in args.kinds.split(",") if k.strip()) if args.kinds else None
+        scan = ensure_scan(args.cache, seed, args.frames, size, kinds)
         truth = json.loads((scan / "truth.json").read_text())
         settings = [("poses", g, False) for g in args.grids]
         if not args.no_fuse:
@@ -151,7 +157,8 @@ def main(argv: list[str] | None = None) -> int:
         for name, grid, fuse in settings:
             print(f"seed {seed}: {name} grid {grid} …", file=sys.stderr)
             doc = run_isolated("scan", scan, grid_m=grid, fuse=fuse)
-            row = {"seed": seed, "setting": name, "grid_m": grid, "frames": args.frames, "size": args.size}   # frames asked for
+            row = {"seed": seed, "setting": name, "grid_m": grid, "frames": args.frames, "size": args.size,   # frames asked for
+                   "kinds": [p["kind"] for p in truth["piles"]]}
             if "error" in doc:
                 row["error"] = doc["error"]
             else:
