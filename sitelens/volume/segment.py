@@ -28,7 +28,7 @@ class SegmentConfig:
     need at least ``seed_min_count_frac`` of the median number of points per cell. A seeded
     object's flank is left out of the ground surface out to its toe (at most ``flank_m``): where
     the mean height in rings ``flank_ring_m`` wide around it stops falling by ``flank_slope``
-    (m per m)."""
+    (m per m), the ground ``flank_beyond_m`` beyond it no longer falling so."""
 
     seed_m: float = 0.3
     grow_m: float = 0.08
@@ -42,6 +42,8 @@ class SegmentConfig:
     flank_m: float = 4.0
     flank_slope: float = 0.05
     flank_ring_m: float = 0.25
+    flank_beyond_m: float = 1.0
+    flank_max_rim_slope: float = 0.35
 
 
 def dilate(mask: np.ndarray, radius_cells: float) -> np.ndarray:
@@ -129,18 +131,23 @@ def flanks(objects: np.ndarray, h: np.ndarray, sampled: np.ndarray, cell: float,
     taken for ground and raised the ground surface into the pile. Around each object (the cells
     nearer to it than to any other) the ``sampled`` cells' mean height ``h`` (m) is taken in rings
     ``cfg.flank_ring_m`` wide; its toe is where the rings stop falling by ``cfg.flank_slope`` (m
-    per m). Flat ground around an object, or a wall's foot, gives no flank."""
+    per m), and the ground ``cfg.flank_beyond_m`` beyond it must not fall by as much again. Flat
+    ground around an object, a wall's foot, or a slope it stands on gives no flank."""
     lab, n = ndimage.label(objects, structure=np.ones((3, 3), int))
     out = np.zeros_like(objects)
     if n == 0:
         return out
     w = max(cfg.flank_ring_m, cell)
-    nb = int(np.ceil(cfg.flank_m / w)) + 1
+    nf = int(np.ceil(cfg.flank_m / w))                    # rings a flank may span
+    k = max(1, int(np.ceil(cfg.flank_beyond_m / w)))      # rings beyond its toe that must not fall
+    nb = nf + k + 1
     dist, (iy, ix) = ndimage.distance_transform_edt(~objects, return_indices=True)
-    within = ~objects & (dist * cell <= nb * w)          # the cells that may be a flank, 1-D from here
+    # d: metres from the object's outermost cells' outer side (0 for a cell next to it), so that
+    # ring 0 holds the cells next to the object on any grid, not only on cells finer than w
+    within = ~objects & ((dist - 1) * cell < nb * w)     # the cells that may be a flank, 1-D from here
     owner = lab[iy[within], ix[within]]
     del iy, ix
-    d = dist[within] * cell
+    d = (dist[within] - 1) * cell
     ring = np.minimum((d / w).astype(np.int64), nb - 1)
     s = sampled[within]
     key = (owner[s] - 1) * nb + ring[s]
@@ -148,9 +155,14 @@ def flanks(objects: np.ndarray, h: np.ndarray, sampled: np.ndarray, cell: float,
     mean = np.bincount(key, weights=h[within][s], minlength=n * nb).reshape(n, nb) / np.maximum(cnt, 1)
     # each ring must lie flank_slope × w below the one inside it (both sampled)
     falls = (cnt[:, 1:] > 0) & (cnt[:, :-1] > 0) & (mean[:, :-1] - mean[:, 1:] >= cfg.flank_slope * w)
-    toe_rings = np.argmin(np.concatenate([falls, np.zeros((n, 1), bool)], axis=1), axis=1)  # the first that does not
+    toe = np.argmin(np.concatenate([falls, np.zeros((n, 1), bool)], axis=1), axis=1)  # the first that does not
+    # ground that goes on falling beyond the toe is a slope the object stands on, not its flank
+    at, past = np.minimum(toe, nb - 1), np.minimum(toe + k, nb - 1)
+    rows = np.arange(n)
+    flat_beyond = (cnt[rows, past] > 0) & (mean[rows, at] - mean[rows, past] < cfg.flank_slope * k * w)
+    toe_rings = np.where((toe >= 1) & (toe <= nf) & flat_beyond, toe, 0)
     toe_m = np.concatenate([[0.0], toe_rings * w])[owner]
-    out[within] = (toe_m > 0) & (d <= toe_m)
+    out[within] = d < toe_m
     return out
 
 
@@ -195,6 +207,13 @@ def segment_objects(grid: HeightGrid, plane: GroundPlane, cfg: SegmentConfig = S
             seeded[np.unique(lab0[objects & (hp > cfg.seed_m)])] = True
             seeded[0] = False
             seeded &= np.bincount(lab0.ravel(), minlength=n0 + 1) * grid.cell ** 2 >= cfg.min_area_m2
+            # and only heaps: their rim slopes gently (a wall's or a crown's edge is steep, and
+            # what lies below their seed height is no wider than the margin)
+            gy, gx = np.gradient(np.where(valid, hp, 0.0), grid.cell)
+            rim = objects & ~ndimage.binary_erosion(objects, iterations=max(1, int(round(0.5 / grid.cell))))
+            if n0:
+                rim_slope = ndimage.median(np.hypot(gx, gy), np.where(rim, lab0, 0), np.arange(1, n0 + 1))
+                seeded[1:] &= np.asarray(rim_slope) < cfg.flank_max_rim_slope
             excluded |= flanks(seeded[lab0], hp, valid & ~grid.filled, grid.cell, cfg)
         gmask = valid & ~excluded & ~grid.filled
         if gz is not None:
