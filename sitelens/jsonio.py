@@ -38,8 +38,8 @@ def shown(v: Any, limit: int = 40) -> str:
     """A value as an error message shows it: its repr, cut after ``limit`` characters ("…")."""
     try:
         r = repr(v)
-    except ValueError:                 # an int of more digits than Python writes out
-        return f"an integer of {v.bit_length()} bits"
+    except ValueError:                 # an int of more digits than Python writes out (or holds one)
+        return f"an integer of {v.bit_length()} bits" if isinstance(v, int) else f"a {type(v).__name__} too large to show"
     return r if len(r) <= limit else r[:limit] + "…"
 
 

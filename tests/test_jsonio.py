@@ -37,3 +37,4 @@ def test_shown_cuts_long_values_for_a_one_line_message():
     assert shown(3.5) == "3.5" and shown("abc") == "'abc'"
     assert shown("x" * 100) == "'" + "x" * 39 + "…"
     assert shown(10**5000) == f"an integer of {(10**5000).bit_length()} bits"   # repr refuses it
+    assert shown([10**5000]) == "a list too large to show"

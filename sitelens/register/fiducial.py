@@ -362,7 +362,8 @@ def fit_marker_homography(detected: dict[int, np.ndarray], marker_map: MarkerMap
     marker ids with at least one inlier corner), or None when the corners are degenerate.
     With ≥ ``conf.min_ransac_markers`` markers, USAC/MAGSAC++ on ``H_frame_from_drawing`` at
     ``conf.ransac_px`` pixels rejects outlier corners first (when it finds no model, all corners
-    are kept and the residuals show in ``error_estimate_cm``); the final fit is OpenCV's least squares
+    are kept: ``localize_fiducial`` refuses a fit past ``conf.max_rms_px``, and below it the
+    residuals show in ``error_estimate_cm``); the final fit is OpenCV's least squares
     (DLT + Levenberg–Marquardt, error measured in drawing metres) over the inliers.
     """
     ids = sorted(detected)

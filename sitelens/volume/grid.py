@@ -30,13 +30,15 @@ SPARSE_POINTS_PER_CELL = 0.5
 
 
 def surveyed_density(xy: np.ndarray, block_m: float = 2.0) -> float:
-    """Points per m² of (N, 2) positions (metres) where the surface was surveyed: the median over
-    the ``block_m`` squares that hold any point (empty ground beyond the survey does not count)."""
+    """Points per m² of (N, 2) positions (metres) around the typical point: the median, over the
+    points, of the density of the ``block_m`` square each lies in (empty ground beyond the survey
+    does not count, nor does a sparse fringe that spans more squares than the dense core)."""
     if len(xy) == 0:
         return 0.0
     k = np.floor((xy - xy.min(0)) / block_m).astype(np.int64)
-    _, counts = np.unique(k[:, 0] * (int(k[:, 1].max()) + 1) + k[:, 1], return_counts=True)
-    return float(np.median(counts)) / block_m ** 2
+    _, inverse, counts = np.unique(k[:, 0] * (int(k[:, 1].max()) + 1) + k[:, 1], return_inverse=True,
+                                   return_counts=True)
+    return float(np.median(counts[inverse.ravel()])) / block_m ** 2
 
 
 def auto_grid_m(density_per_m2: float) -> float:

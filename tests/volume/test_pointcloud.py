@@ -87,6 +87,11 @@ def test_auto_grid_follows_the_clouds_density():
     dense = rng.uniform(0, 40, (160_000, 2))                     # 100 points/m² over 40 m × 40 m
     fringe = rng.uniform(-200, 240, (200, 2))                    # a few strays far out do not count
     assert surveyed_density(np.concatenate([dense, fringe])) == pytest.approx(100.0, rel=0.1)
+    # a sparse fringe over more squares than the core (the far edge of a drone survey) holds few of
+    # the points, and does not set the density: the median over squares said 0.5 points/m²
+    wide = rng.uniform(-130, 170, (45_000, 2))
+    wide = wide[(np.abs(wide - 20) > 20).any(axis=1)][:18_000]              # 0.2 points/m², 10 % of them
+    assert surveyed_density(np.concatenate([dense, wide])) == pytest.approx(100.0, rel=0.1)
 
 
 def test_sparse_cloud_is_measured_on_a_grid_it_fills(tmp_path, capsys, caplog):
