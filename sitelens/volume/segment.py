@@ -209,8 +209,8 @@ def segment_objects(grid: HeightGrid, plane: GroundPlane, cfg: SegmentConfig = S
             seeded &= np.bincount(lab0.ravel(), minlength=n0 + 1) * grid.cell ** 2 >= cfg.min_area_m2
             # and only heaps: their rim slopes gently (a wall's or a crown's edge is steep, and
             # what lies below their seed height is no wider than the margin)
-            gy, gx = np.gradient(np.where(valid, hp, 0.0), grid.cell)
-            rim = objects & ~ndimage.binary_erosion(objects, iterations=max(1, int(round(0.5 / grid.cell))))
+            gy, gx = np.gradient(np.where(valid, hp, 0.0).astype(np.float32), grid.cell)   # float32: a large grid
+            rim = objects & (ndimage.distance_transform_edt(objects) <= max(1.0, 0.5 / grid.cell))   # 0.5 m in
             if n0:
                 rim_slope = ndimage.median(np.hypot(gx, gy), np.where(rim, lab0, 0), np.arange(1, n0 + 1))
                 seeded[1:] &= np.asarray(rim_slope) < cfg.flank_max_rim_slope
