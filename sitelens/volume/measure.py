@@ -1,8 +1,8 @@
 """Per-object measurements on the fused height grid.
 
 ``volume_m3``: 2.5D integration of the surface height above a base surface under the object
-(a quadratic fitted to the ground in a ring around it, the cells the segmentation took for
-ground, as survey tools fit a base to a stockpile's toe), signed, over the object grown by
+(a quadratic fitted to the ground in a ring around it, beyond any flank the segmentation
+found, as survey tools fit a base to a stockpile's toe), signed, over the object grown by
 ``margin_m`` and by a cell at least (so thin toes below the segmentation threshold count, the
 cell across the toe is not taken for ground, and noise on the ground around it averages out);
 holes were filled beforehand by interpolation. ``volume_hull_m3``: the convex hull
@@ -145,7 +145,10 @@ def measure_objects(grid: HeightGrid, seg: Segmentation, ring_m: float = 1.5, ma
         zz, vv, Xs, Ys = z[ys, xs], valid[ys, xs], X[ys, xs], Y[ys, xs]
         near = dilate(obj, margin)
         ring = dilate(obj, margin + ring_m / grid.cell) & ~near & vv & ~dilate(others, margin)
-        ring &= ~grid.filled[ys, xs] & seg.ground_mask[ys, xs]
+        ring &= ~grid.filled[ys, xs]
+        if seg.flank is not None:
+            # not on a heap's flank; the ground mask itself would cut off the ground's upper noise
+            ring &= ~seg.flank[ys, xs]
         w_obj = obj.sum()
         cx, cy = float(Xs[obj].mean()), float(Ys[obj].mean())
         if ring.sum() >= 6:

@@ -169,12 +169,14 @@ def flanks(objects: np.ndarray, h: np.ndarray, sampled: np.ndarray, cell: float,
 @dataclass(frozen=True)
 class Segmentation:
     """``labels``: (ny, nx) int, 0 = ground/none, k = object k; ``ground_z``: (ny, nx) smooth
-    ground surface (m); ``ground_mask``: cells used as ground."""
+    ground surface (m); ``ground_mask``: cells used as ground; ``flank``: cells of heaps' flanks
+    left out of it (``flanks``), None where none was looked for."""
 
     labels: np.ndarray
     n_objects: int
     ground_z: np.ndarray
     ground_mask: np.ndarray
+    flank: np.ndarray | None = None
 
 
 def _masked_mean(a: np.ndarray, valid: np.ndarray, k: int) -> np.ndarray:
@@ -198,6 +200,7 @@ def segment_objects(grid: HeightGrid, plane: GroundPlane, cfg: SegmentConfig = S
     margin = cfg.margin_m / grid.cell
     objects = valid & (hp > cfg.seed_m)
     gz = None
+    flank = None
     for _round in range(2):
         excluded = dilate(objects, margin)
         if _round and cfg.flank_m > 0:
@@ -214,7 +217,8 @@ def segment_objects(grid: HeightGrid, plane: GroundPlane, cfg: SegmentConfig = S
             if n0:
                 rim_slope = ndimage.median(np.hypot(gx, gy), np.where(rim, lab0, 0), np.arange(1, n0 + 1))
                 seeded[1:] &= np.asarray(rim_slope) < cfg.flank_max_rim_slope
-            excluded |= flanks(seeded[lab0], hp, valid & ~grid.filled, grid.cell, cfg)
+            flank = flanks(seeded[lab0], hp, valid & ~grid.filled, grid.cell, cfg)
+            excluded |= flank
         gmask = valid & ~excluded & ~grid.filled
         if gz is not None:
             gmask &= np.abs(grid.z - gz) < max(cfg.seed_m, 3 * cfg.grow_m)
@@ -233,4 +237,4 @@ def segment_objects(grid: HeightGrid, plane: GroundPlane, cfg: SegmentConfig = S
         keep[1:] = has_seed & (area >= cfg.min_area_m2) & (hmax >= cfg.min_height_m)
     order = np.cumsum(keep) * keep
     labels = order[lab]
-    return Segmentation(labels.astype(np.int32), int(keep.sum()), gz, gmask)
+    return Segmentation(labels.astype(np.int32), int(keep.sum()), gz, gmask, flank)

@@ -38,12 +38,12 @@ def test_ply_cloud_cone_volume(tmp_path):
     assert o.centroid_m[0] == pytest.approx(500010.0, abs=0.1) and o.centroid_m[1] == pytest.approx(4000010.0, abs=0.1)
 
 
-@pytest.mark.parametrize("R,H,rel,grid", [(6.0, 1.0, 0.05, 0.1), (5.0, 0.5, 0.08, 0.1), (6.0, 1.0, 0.05, 0.5)])
+@pytest.mark.parametrize("R,H,rel,grid", [(6.0, 1.0, 0.05, 0.1), (5.0, 0.5, 0.05, 0.1), (6.0, 1.0, 0.05, 0.5)])
 def test_low_wide_pile_keeps_its_flanks(tmp_path, R, H, rel, grid):
     """A spread 1 m high and 12 m across (slope 9.5°), or 0.5 m and 10 m (5.7°): its flank below
     the seed height was taken for ground, which then rose into the pile (1 m × 6 m: 24.0 m³ of
-    37.7; 0.5 m × 5 m: not found at all). The flatter one is still ~6 % short: the base's ring
-    begins at its toe, and the quadratic fitted there domes up a little."""
+    37.7; 0.5 m × 5 m: not found at all). The flatter one is ~3 % short: its toe, where the rings
+    stop falling, lies a little inside the cone's edge."""
     xyz, vol = _cone_cloud(np.random.default_rng(1), R=R, H=H)
     write_ply(tmp_path / "c.ply", xyz)
     r = measure_point_cloud(tmp_path / "c.ply", grid_m=grid)
