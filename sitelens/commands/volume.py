@@ -20,7 +20,6 @@ logger = logging.getLogger(__name__)
 
 POINT_CLOUD_SUFFIXES = (".las", ".laz", ".ply")
 BAG_SUFFIXES = (".bag", ".db3")
-SCAN_GRID_M = 0.10          # a depth scan's default --grid (m); a point cloud's follows its density
 
 
 def _size(s: str) -> tuple[int, int]:
@@ -60,11 +59,13 @@ def add_commands(sub, synth_sub) -> None:
 def cmd_volume(args: argparse.Namespace) -> int:
     from sitelens.volume.pipeline import measure_point_cloud, measure_scan
 
-    from sitelens.volume.grid import MAX_GRID_M
+    from sitelens.volume.grid import MAX_GRID_M, SCAN_GRID_M
 
     if args.grid is not None and not (0 < args.grid <= MAX_GRID_M):  # NaN fails this too
         raise InputError(f"--grid must be in (0, {MAX_GRID_M:g}] metres, got {args.grid}")
     src: Path = args.scan
+    if args.grid is None and src.suffix.lower() not in POINT_CLOUD_SUFFIXES:
+        args.grid = SCAN_GRID_M        # a point cloud's (None) follows its density
     if src.suffix.lower() in POINT_CLOUD_SUFFIXES and (args.fuse or args.no_icp):
         raise InputError(f"--{'fuse' if args.fuse else 'no-icp'}: only for a depth scan or a recording; "
                          f"{src} is a point cloud, measured as it is")
@@ -84,7 +85,7 @@ def cmd_volume(args: argparse.Namespace) -> int:
     elif src.suffix.lower() in BAG_SUFFIXES:
         result = _measure_recording(src, args)
     else:
-        result = measure_scan(src, grid_m=args.grid or SCAN_GRID_M, fuse=args.fuse, icp=not args.no_icp,
+        result = measure_scan(src, grid_m=args.grid, fuse=args.fuse, icp=not args.no_icp,
                               ground_method=args.ground, keep_partial=args.keep_partial)
     doc = result.to_json()
     if args.out:
@@ -143,7 +144,7 @@ def _measure_recording(src: Path, args: argparse.Namespace) -> VolumeResult:
             elif not (scan / "poses.txt").exists():
                 raise InputError(f"{src}: the recording has no pose stream, so its depth frames cannot be placed "
                                  "(record the tracking camera's pose stream too)")
-            return measure_scan(scan, grid_m=args.grid or SCAN_GRID_M, fuse=args.fuse, icp=not args.no_icp,
+            return measure_scan(scan, grid_m=args.grid, fuse=args.fuse, icp=not args.no_icp,
                                 ground_method=args.ground, keep_partial=args.keep_partial, source=str(src))
         except SitelensError as e:
             raise _naming_recording(e, scan, src) from None

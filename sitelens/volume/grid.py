@@ -20,11 +20,13 @@ MAX_GRID_CELLS = 25_000_000
 MAX_GRID_M = 5.0
 
 
+#: A depth scan's default grid (m).
+SCAN_GRID_M = 0.10
 #: A point cloud's default grid holds about this many points a cell where it was surveyed.
 AUTO_POINTS_PER_CELL = 4.0
-#: The grids (m) a point cloud's default is chosen from: never finer than the 0.10 m of a depth
-#: scan (finer grids cost memory, and dense clouds measure well at 0.10), never coarser than --grid allows.
-AUTO_GRID_STEPS_M = (0.10, 0.20, 0.25, 0.50, 1.0, 2.0, 2.5, 5.0)
+#: The grids (m) a point cloud's default is chosen from: never finer than a depth scan's (finer
+#: grids cost memory, and dense clouds measure well at 0.10 m), never coarser than --grid allows.
+AUTO_GRID_STEPS_M = (SCAN_GRID_M, 0.20, 0.25, 0.50, 1.0, 2.0, 2.5, MAX_GRID_M)
 #: Below this many points a cell on average (where surveyed), most cells of a grid are empty (61 %).
 SPARSE_POINTS_PER_CELL = 0.5
 

@@ -14,7 +14,8 @@ import numpy as np
 
 from sitelens.errors import InputError
 from sitelens.volume.fusion import FusionConfig, fuse_frames
-from sitelens.volume.grid import SPARSE_POINTS_PER_CELL, HeightGrid, auto_grid_m, grid_from_points, surveyed_density
+from sitelens.volume.grid import (SCAN_GRID_M, SPARSE_POINTS_PER_CELL, HeightGrid, auto_grid_m, grid_from_points,
+                                  surveyed_density)
 from sitelens.volume.ground import GroundPlane, fit_ground_plane
 from sitelens.volume.measure import VolumeObject, measure_objects
 from sitelens.volume.scan import open_scan
@@ -72,7 +73,7 @@ def measure_grid(grid: HeightGrid, seg_cfg: SegmentConfig = SegmentConfig(), gro
     return grid, plane, seg, objs, secs
 
 
-def measure_scan(scan_dir: Path, *, grid_m: float = 0.10, fuse: bool = False, icp: bool = True,
+def measure_scan(scan_dir: Path, *, grid_m: float = SCAN_GRID_M, fuse: bool = False, icp: bool = True,
                  fusion: FusionConfig | None = None, seg_cfg: SegmentConfig | None = None,
                  ground_method: str = "mlesac", keep_partial: bool = False,
                  source: str | None = None) -> VolumeResult:

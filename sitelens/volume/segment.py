@@ -166,6 +166,25 @@ def flanks(objects: np.ndarray, h: np.ndarray, sampled: np.ndarray, cell: float,
     return out
 
 
+def heaps(objects: np.ndarray, h: np.ndarray, valid: np.ndarray, cell: float, cfg: SegmentConfig) -> np.ndarray:
+    """The ``objects`` (8-connected components) that may have a flank: with a seed (``h`` above
+    ``cfg.seed_m``), ``cfg.min_area_m2`` at least (noise on a raised ground has neither), and a
+    rim 0.5 m wide whose median slope is under ``cfg.flank_max_rim_slope`` (a wall's or a crown's
+    edge is steep, and what lies below their seed height is no wider than the margin)."""
+    lab, n = ndimage.label(objects, structure=np.ones((3, 3), int))
+    keep = np.zeros(n + 1, bool)
+    if n == 0:
+        return keep[lab]
+    keep[np.unique(lab[objects & (h > cfg.seed_m)])] = True
+    keep[0] = False
+    keep &= np.bincount(lab.ravel(), minlength=n + 1) * cell ** 2 >= cfg.min_area_m2
+    gy, gx = np.gradient(np.where(valid, h, 0.0).astype(np.float32), cell)      # float32: a large grid
+    rim = objects & (ndimage.distance_transform_edt(objects) <= max(1.0, 0.5 / cell))
+    rim_slope = ndimage.median(np.hypot(gx, gy), np.where(rim, lab, 0), np.arange(1, n + 1))
+    keep[1:] &= np.asarray(rim_slope) < cfg.flank_max_rim_slope
+    return keep[lab]
+
+
 @dataclass(frozen=True)
 class Segmentation:
     """``labels``: (ny, nx) int, 0 = ground/none, k = object k; ``ground_z``: (ny, nx) smooth
@@ -204,20 +223,7 @@ def segment_objects(grid: HeightGrid, plane: GroundPlane, cfg: SegmentConfig = S
     for _round in range(2):
         excluded = dilate(objects, margin)
         if _round and cfg.flank_m > 0:
-            # only objects with a seed and min_area_m2 have a flank (noise on a raised ground has none)
-            lab0, n0 = ndimage.label(objects, structure=np.ones((3, 3), int))
-            seeded = np.zeros(n0 + 1, bool)
-            seeded[np.unique(lab0[objects & (hp > cfg.seed_m)])] = True
-            seeded[0] = False
-            seeded &= np.bincount(lab0.ravel(), minlength=n0 + 1) * grid.cell ** 2 >= cfg.min_area_m2
-            # and only heaps: their rim slopes gently (a wall's or a crown's edge is steep, and
-            # what lies below their seed height is no wider than the margin)
-            gy, gx = np.gradient(np.where(valid, hp, 0.0).astype(np.float32), grid.cell)   # float32: a large grid
-            rim = objects & (ndimage.distance_transform_edt(objects) <= max(1.0, 0.5 / grid.cell))   # 0.5 m in
-            if n0:
-                rim_slope = ndimage.median(np.hypot(gx, gy), np.where(rim, lab0, 0), np.arange(1, n0 + 1))
-                seeded[1:] &= np.asarray(rim_slope) < cfg.flank_max_rim_slope
-            flank = flanks(seeded[lab0], hp, valid & ~grid.filled, grid.cell, cfg)
+            flank = flanks(heaps(objects, hp, valid, grid.cell, cfg), hp, valid & ~grid.filled, grid.cell, cfg)
             excluded |= flank
         gmask = valid & ~excluded & ~grid.filled
         if gz is not None:
