@@ -78,6 +78,25 @@ def test_a_wall_sided_block_gets_no_flank(tmp_path):
     assert r.objects[0].volume_m3 == pytest.approx(32.0, rel=0.05)
 
 
+def test_a_block_on_a_mound_keeps_the_mound_out(tmp_path):
+    """The same block on a mound's top, whose ground falls 0.25 m over the 2 m around it: the
+    ground falls away from its foot as from a low heap's, but its rim is steep (segment.heaps'
+    rim-slope guard), so the mound is no flank of it and stays ground. Without the guard the
+    mound was its flank and counted in: 41.0–41.2 m³ over 49.5–49.8 m², against 33.7–34.0 m³
+    over 25–26 m² with it (the rest is the mound's top under the block, above the base fitted
+    around it)."""
+    rng = np.random.default_rng(4)
+    xy = rng.uniform(0, 30, (90_000, 2))
+    dx, dy = np.abs(xy[:, 0] - 15), np.abs(xy[:, 1] - 15)
+    out = np.hypot(np.clip(dx - 2, 0, None), np.clip(dy - 2, 0, None))   # metres outside the block
+    z = 50 + 0.25 * np.clip(1 - out / 2, 0, None) + 2.0 * ((dx < 2) & (dy < 2)) + rng.normal(0, 0.01, len(xy))
+    write_ply(tmp_path / "b.ply", np.column_stack([xy, z]))
+    r = measure_point_cloud(tmp_path / "b.ply", grid_m=0.1)
+    assert len(r.objects) == 1 and not r.segmentation.flank.any()
+    assert r.objects[0].volume_m3 == pytest.approx(32.0, rel=0.08)
+    assert r.objects[0].footprint_m2 < 30
+
+
 def test_auto_grid_follows_the_clouds_density():
     assert auto_grid_m(3.0) == 1.0          # a LiDAR tile: about 4 points a 1 m cell
     assert auto_grid_m(25.0) == 0.5
