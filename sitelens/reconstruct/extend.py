@@ -233,6 +233,41 @@ def retrieval_neighbours(db_path: Path, new_ids: list[int], reg_ids: list[int], 
     return out
 
 
+class _Unread:
+    """The model's unregistered photos that have no image in its database (files that could not
+    be read, or whose names COLMAP cannot take), to know one given again: by its file's real path
+    (report.json's ``file``: relative to ``photos_dir`` for reconstruct's entries, absolute for
+    add-photos'), by its bytes (``sha1``, where they could be read), or by the bytes now at the
+    path it was read from (mended there, and given again from a copy elsewhere)."""
+
+    def __init__(self, report: dict, in_database: set[str]):
+        root = report.get("photos_dir")
+        self.entries: list[tuple[str, str | None, str | None]] = []     # (image, real path, sha1)
+        for u in report.get("unregistered") or []:
+            if u["image"] in in_database:
+                continue
+            f = u.get("file") if isinstance(u.get("file"), str) else u["image"]   # older entries: the path given
+            p = Path(f) if Path(f).is_absolute() else Path(root) / f if isinstance(root, str) else None
+            self.entries.append((u["image"], os.path.realpath(p) if p is not None else None,
+                                 u.get("sha1") if isinstance(u.get("sha1"), str) else None))
+        self._now: dict[str, str | None] = {}           # real path → sha1 of the bytes there now
+
+    def _bytes_now(self, real: str) -> str | None:
+        if real not in self._now:
+            try:
+                self._now[real] = sfm.file_sha1(Path(real)) if os.path.isfile(real) else None
+            except OSError:
+                self._now[real] = None
+        return self._now[real]
+
+    def given_again(self, real: str, digest: str | None) -> set[str]:
+        """The entries (their image names) that the photo at real path ``real``, of bytes
+        ``digest`` (None: unreadable), is a new try of."""
+        return {im for im, path, sha in self.entries
+                if path == real or (digest is not None and (sha == digest
+                                                            or (path is not None and self._bytes_now(path) == digest)))}
+
+
 def _unique_name(name: str, taken: set[str], batch: str) -> str:
     """name, else ``added-BATCH/name``, else ``added-BATCH-2/name``… : the first one not taken."""
     out, k = name, 1
@@ -466,6 +501,9 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         shot_at = {n: e.get("capture_time") for n, e in (listed or {}).items()}
         n_images = 0                          # image files considered (not missing, not duplicates)
         unreadable: set[str] = set()          # of those, the ones that could not be read (their paths)
+        unread_sha1: dict[str, str] = {}      # their bytes' sha1, where they could be read
+        unread_before = _Unread(report, set(id_of))
+        tried_again: set[str] = set()         # the model's unreadable photos given again (their entries)
         any_mask = False                      # a mask found for some photo (readable or not)
         given_stems = {(Path(q).parent, Path(q).stem) for q in photos}
         for p in photos:
@@ -478,12 +516,16 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
                 not_added.append({"image": str(p), "reason": sfm.not_an_image_reason(p),
                                   "skipped": True})
                 continue
+            real = os.path.realpath(p)
             try:
                 digest = sfm.file_sha1(p)
-            except OSError as e:
-                not_added.append({"image": str(p), "reason": f"cannot be read ({e.strerror or e})"})
+            except OSError as e:             # a photo, counted: known again by its path
+                n_images += 1
+                not_added.append({"image": str(p), "reason": f"cannot be read ({e.strerror or e})",
+                                  "file": os.path.abspath(p)})
+                unreadable.add(str(p))
+                tried_again |= unread_before.given_again(real, None)
                 continue
-            real = os.path.realpath(p)
             relink = None
             same = sha1_registered.get(digest)               # the model's bytes, under whatever name
             if same is None:
@@ -511,18 +553,21 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
                                                             "given with it", "skipped": True})
                 continue
             n_images += 1
-            if not sfm.is_utf8(p.name):      # a photo, counted; known again by its (shown) path when retried
+            tried_again |= unread_before.given_again(real, digest)
+            if not sfm.is_utf8(p.name):      # a photo, counted; known again by its bytes when retried
                 shown = sfm.shown_name(str(p))
-                not_added.append({"image": shown,
-                                  "reason": "its name is not valid UTF-8, which COLMAP needs: rename it"})
+                not_added.append({"image": shown, "reason": "its name is not valid UTF-8, which COLMAP needs: rename it",
+                                  "file": sfm.shown_name(os.path.abspath(p))})
                 unreadable.add(shown)
+                unread_sha1[shown] = digest
                 given[real] = odd_sha1[digest] = shown
                 continue
             try:
                 m = read_photo_meta(p.absolute())
             except FormatError as e:
-                not_added.append({"image": str(p), "reason": str(e).split(": ", 1)[-1]})
+                not_added.append({"image": str(p), "reason": str(e).split(": ", 1)[-1], "file": os.path.abspath(p)})
                 unreadable.add(str(p))
+                unread_sha1[str(p)] = digest
                 continue
             mask = sfm.mask_file(p, p.name, mask_dir)
             any_mask |= mask is not None
@@ -811,9 +856,10 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         # photos that failed to register before and are given again (by their bytes): counted
         # once, and their earlier entry gives way to this try's (under the name they have now)
         retried = {n for n, d in known_sha1.items() if n not in registered and d in given_sha1}
-        # an unreadable photo has no name in the model: known again by its path
+        # an unreadable photo has no name in the model: known again by its file (``_Unread``),
+        # or, as older versions listed it, by the path given
         before_unreg = {u.get("image") for u in report.get("unregistered", [])}
-        retried |= unreadable & before_unreg
+        retried |= tried_again | (unreadable & before_unreg)
         report["images_total"] = int(report.get("images_total", 0)) + n_images - len(retried)
         report["photo_sha1"] = {n: d for n, d in known_sha1.items() if n not in retried} | {
             n: d for d, n in given_sha1.items()}
@@ -821,7 +867,8 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         # the model already has, stay in this batch's not_added only
         report["unregistered"] = [u for u in report.get("unregistered", [])
                                   if u["image"] not in reg_names and u["image"] not in retried] + [
-            {"image": a["image"], "reason": a["reason"], **({"file": a["file"]} if "file" in a else {})}
+            {"image": a["image"], "reason": a["reason"], **({"file": a["file"]} if "file" in a else {}),
+             **({"sha1": unread_sha1[a["image"]]} if a["image"] in unread_sha1 else {})}
             for a in not_added if not a.get("skipped")]
         for key, has in (("photos_without_exif", lambda m: m.has_exif), ("photos_without_gps", lambda m: m.has_gps)):
             report[key] = [n for n in report.get(key, []) if n not in retried] + [n for n, m in metas.items() if not has(m)]

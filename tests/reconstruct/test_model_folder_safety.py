@@ -540,3 +540,47 @@ def test_another_photo_at_an_unregistered_photos_path_in_an_older_model_is_a_new
         assert len(db.read_all_images()) == 6
     finally:
         db.close()
+
+
+def test_an_unreadable_photo_given_again_is_one_photo(tmp_path, monkeypatch):
+    """A photo that could not be read has no image in the model: it was known again only by the
+    path string as given, so the same file given by another path, a copy of it, or the photo
+    mended and given again was a second photo (images_total one more each time) and its old
+    "corrupt JPEG" entry stayed, even beside the photo registered."""
+    photos = _photos(tmp_path / "photos")
+    (photos / "day1").mkdir()
+    good = (FIX / "11.jpg").read_bytes()
+    (photos / "day1" / "11.jpg").write_bytes(good[:30000])
+    m = tmp_path / "m"
+    reconstruct(photos, m, OPTS)
+
+    def unreadable():
+        r = json.loads((m / "report.json").read_text())
+        assert r["images_total"] == r["images_registered"] + len(r["unregistered"]), r
+        return r["images_total"], sorted(u["image"] for u in r["unregistered"] if u["image"] != "markers.jpg")
+
+    assert unreadable() == (7, ["day1/11.jpg"])
+    # mended where the model first read it, and given from a copy elsewhere: added, its entry gone
+    (photos / "day1" / "11.jpg").write_bytes(good)
+    (tmp_path / "mended").mkdir()
+    shutil.copy(FIX / "11.jpg", tmp_path / "mended" / "11.jpg")
+    res = add_photos(m, [tmp_path / "mended" / "11.jpg"]).report
+    assert [a["image"] for a in res["added"]] == ["11.jpg"]
+    assert unreadable() == (7, [])
+    # a new unreadable photo given by its absolute path, by a relative one, and as a copy: one
+    # photo, listed as its latest try (beside it each time a photo of another place, which is
+    # tried again each time, one photo too)
+    elsewhere = tmp_path / "markers.jpg"
+    shutil.copy(Path(FIX).parent / "aruco" / "singlemarkersoriginal.jpg", elsewhere)
+    (tmp_path / "new").mkdir()
+    bad = tmp_path / "new" / "13.jpg"
+    bad.write_bytes((FIX / "10.jpg").read_bytes()[:3000])
+    add_photos(m, [bad, elsewhere])
+    assert unreadable() == (9, [str(bad)])
+    monkeypatch.chdir(tmp_path)
+    add_photos(m, [Path("new/13.jpg"), elsewhere])
+    assert unreadable() == (9, ["new/13.jpg"])
+    (tmp_path / "copy").mkdir()
+    shutil.copy(bad, tmp_path / "copy" / "13.jpg")
+    add_photos(m, [tmp_path / "copy" / "13.jpg", elsewhere])
+    assert unreadable() == (9, [str(tmp_path / "copy" / "13.jpg")])
