@@ -6,8 +6,8 @@ found, as survey tools fit a base to a stockpile's toe), signed, over the object
 ``margin_m`` and by a cell at least (so thin toes below the segmentation threshold count, the
 cell across the toe is not taken for ground, and noise on the ground around it averages out);
 holes were filled beforehand by interpolation. ``volume_hull_m3``: the convex hull
-(``scipy.spatial.ConvexHull``) of the object's surface points and their base points, as the
-seed measured. World metres.
+(``scipy.spatial.ConvexHull``) of the object's surface points and the base under its footprint
+(``hull_volume_m3``), as the seed measured. World metres.
 """
 from __future__ import annotations
 
@@ -116,6 +116,33 @@ def step_error_m3(grid: HeightGrid, h: np.ndarray, region: np.ndarray, ring: np.
     return STEP_ERROR_SHARE * sigma_h * rise_m2
 
 
+def hull_volume_m3(fp: np.ndarray, z: np.ndarray, base: np.ndarray, x0: float, y0: float, cell: float) -> float:
+    """Volume (m³) of the convex hull of the footprint's surface and base: the surface ``z`` at
+    the centres of the cells of ``fp`` (its samples), the base under the whole of each cell's
+    square (corner at x0, y0; ``cell`` metres; at each corner the lowest ``base`` of the
+    footprint's cells that share it). A hull of the base at the cells' centres lay half a cell
+    inside the footprint on every side: on 1 m cells a third smaller than the volume it is
+    compared with, and 13 % short of a box's at 0.25 m; one of whole columns (the surface at the
+    corners too) is as much too large."""
+    if not fp.any():
+        return 0.0
+    ny, nx = fp.shape
+    bot = np.full((ny + 1, nx + 1), np.inf)
+    zb = np.where(fp, base, np.inf)
+    for dy in (0, 1):
+        for dx in (0, 1):
+            v = (slice(dy, dy + ny), slice(dx, dx + nx))
+            bot[v] = np.minimum(bot[v], zb)
+    iy, ix = np.nonzero(np.isfinite(bot))
+    cy, cx = np.nonzero(fp)
+    pts = np.concatenate([np.column_stack([x0 + (cx + 0.5) * cell, y0 + (cy + 0.5) * cell, z[fp]]),
+                          np.column_stack([x0 + ix * cell, y0 + iy * cell, bot[iy, ix]])])
+    try:
+        return float(ConvexHull(pts).volume)
+    except QhullError:                   # flat or too few points: no volume
+        return 0.0
+
+
 def measure_objects(grid: HeightGrid, seg: Segmentation, ring_m: float = 1.5, margin_m: float = 0.6,
                     footprint_m: float = 0.05) -> list[VolumeObject]:
     """Measure every labelled object (see module docstring). ``footprint_m``: height above the
@@ -173,13 +200,7 @@ def measure_objects(grid: HeightGrid, seg: Segmentation, ring_m: float = 1.5, ma
                    float(((base + hp / 2) * hp).sum() / sw))
         else:
             cen = (cx, cy, float(np.nanmean(zz[obj])))
-        # convex hull of the surface points and their base points
-        pts_top = np.column_stack([Xs[fp], Ys[fp], zz[fp]])
-        pts_bot = np.column_stack([Xs[fp], Ys[fp], base[fp]])
-        try:
-            hull = float(ConvexHull(np.concatenate([pts_top, pts_bot])).volume) if len(pts_top) >= 4 else 0.0
-        except QhullError:
-            hull = 0.0
+        hull = hull_volume_m3(fp, zz, base, float(Xs[0, 0]) - grid.cell / 2, float(Ys[0, 0]) - grid.cell / 2, grid.cell)
         # error estimate (1σ): cell noise, base uncertainty over the footprint, edge
         # discretisation, and the smear of steps (walls) where the points' rays are known
         var = grid.var[ys, xs]

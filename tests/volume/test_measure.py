@@ -62,9 +62,12 @@ def test_25d_volume_is_exact_on_analytic_shapes():
     assert n[2] > 0.99 and abs(n[0] + scene.ground.sx) < 0.02 and abs(n[1] + scene.ground.sy) < 0.02
 
 
-def test_convex_hull_volume_of_convex_and_concave_shapes():
+@pytest.mark.parametrize("cell", [0.05, 0.25])
+def test_convex_hull_volume_of_convex_and_concave_shapes(cell):
+    """The hull's base covers the footprint's whole cells: at the cells' centres it lay half a
+    cell inside, and at 0.25 m the box's and cylinder's hulls were 13 % short of them."""
     scene = make_scene(7)
-    _, _, _, objs, _ = measure_grid(analytic_grid(scene, cell=0.05, ss=3))
+    _, _, _, objs, _ = measure_grid(analytic_grid(scene, cell=cell, ss=3))
     by_kind = {p.kind: o for p, o in _match(objs, scene.piles)}
     truth = {p.kind: p.volume_m3 for p in scene.piles}
     for kind in ("cone", "frustum", "box", "cylinder"):  # convex solids: hull ≈ volume
