@@ -17,7 +17,7 @@ import * as THREE from 'three';
 import { OrbitControls } from 'three/addons/controls/OrbitControls.js';
 import { PLYLoader } from 'three/addons/loaders/PLYLoader.js';
 
-const viewer = { ready: false, error: null, points: 0, frustums: 0, selected: null, animating: false, days: [], loaded: {},
+const viewer = { ready: false, error: null, statsShown: false, points: 0, frustums: 0, selected: null, animating: false, days: [], loaded: {},
                  select: (name) => select(name, true), screenOf: (name) => screenOf(name),
                  up: () => state.up.toArray(),
                  showDay: (day, on) => showDay(day, on), plan: null, showPlan: (on) => showPlan(on),
@@ -51,7 +51,7 @@ async function getJSON(url, optional = false) {
 function showLoading(url, ev) {
   const total = ev.lengthComputable ? ev.total : 0;
   viewer.loaded[url] = { bytes: ev.loaded, total };
-  if (viewer.ready || viewer.error) return;
+  if (viewer.ready || viewer.error || viewer.statsShown) return;   // the plan loads after the figures are up
   const mb = (n) => (n / 1048576).toFixed(n < 10485760 ? 1 : 0);
   const name = url.split('/').pop();
   $('stats').textContent = total ? `loading ${name}… ${mb(ev.loaded)} of ${mb(total)} MB (${Math.floor(100 * ev.loaded / total)} %)`
@@ -466,6 +466,7 @@ function showStats(report, nPoints) {
     parts.push(`${b(state.entries.length)} cameras`, `${b(n(nPoints))} points`, 'no report.json');
   }
   $('stats').innerHTML = parts.join(' · ');
+  viewer.statsShown = true;
   const fr = $('frame');
   fr.textContent = state.frame === 'enu' ? 'ENU metres (z up)' : 'SfM frame (no scale)';
   fr.className = 'pill ' + state.frame;

@@ -416,6 +416,9 @@ def test_browser_draws_the_plan_with_its_legend(fake_model):
         legend = page.locator("#plan-states li")
         assert legend.count() == 2 and "behind 1" in legend.nth(1).inner_text()
         assert "placed by transform" in page.locator("#plan-note").inner_text()
+        # the model's figures, not the plan's download after them (which overwrote them)
+        stats = page.locator("#stats").inner_text()
+        assert "photos registered" in stats and "loading" not in stats, stats
         # a click on an element shows what it is (the frustums hidden, so that they are not hit)
         assert page.evaluate("sitelensViewer.showDay('2024-05-03', false)") is True
         box = page.locator("#canvas").bounding_box()
