@@ -18,6 +18,7 @@ GPS altitude is above sea level, like an IFC's orthometric height).
 """
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 from itertools import product
 from pathlib import Path
@@ -29,6 +30,8 @@ from sitelens.geo.similarity import umeyama
 from sitelens.io.ifc import IfcPlan
 from sitelens.jsonio import read_json
 from sitelens.reconstruct.georegister import EnuOrigin
+
+logger = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -115,10 +118,30 @@ def _site_reference_chain(plan: IfcPlan, origin: EnuOrigin):
     return chain
 
 
+#: Keys of progress.json's "alignment" beside its enu_from_plan, taken (and passed over) in a
+#: --transform file: the alignment of an earlier run places the plan again.
+ALIGNMENT_NOTES = frozenset({"method", "residuals_m", "linearisation_m", "note", "icp", "local_origin_m"})
+
+#: A --transform pair that lies farther than this (m) from the fit is warned of: hand-picked pairs
+#: between a plan and a photo model agree to a few decimetres, surveyed ones to centimetres.
+PAIR_RESIDUAL_WARN_M = 0.5
+
+
 def _from_file(path: Path) -> PlanAlignment:
     d = read_json(path, "a plan transform")
     if not isinstance(d, dict):
         raise FormatError(f"{path}: expected a JSON object with 'enu_from_plan' or 'pairs'")
+    if ("enu_from_plan" in d) == ("pairs" in d):
+        raise FormatError(f"{path}: give one of 'enu_from_plan' (a 4×4 matrix) or 'pairs' (with 'scale'), "
+                          + ("not both" if "enu_from_plan" in d else "got neither"))
+    known = {"enu_from_plan"} if "enu_from_plan" in d else {"pairs", "scale"}
+    # (beside a matrix, what progress.json's "alignment" says of it: that object serves again)
+    unknown = sorted(set(d) - known - (ALIGNMENT_NOTES if "enu_from_plan" in d else set()))
+    if unknown:                          # a misspelt "scale" would fit without one, unsaid
+        raise FormatError(f"{path}: unknown key {unknown[0]!r} beside {sorted(known & set(d))[0]!r} "
+                          f"(it takes {', '.join(repr(k) for k in sorted(known))})")
+    if not isinstance(d.get("scale", False), bool):
+        raise FormatError(f"{path}: 'scale' must be true or false, got {d['scale']!r}")
     if "enu_from_plan" in d:
         try:
             T = np.asarray(d["enu_from_plan"], float)
@@ -159,13 +182,18 @@ def _from_file(path: Path) -> PlanAlignment:
         if sv[1] / sv[0] < 1e-3:
             raise InputError(f"{path}: the pairs' {key} points are collinear (on one line): they fix no transform "
                              "(the rotation about their line is not determined)")
-    T = umeyama(src, dst, with_scale=bool(d.get("scale", False)))
+    T = umeyama(src, dst, with_scale=d.get("scale", False))
     with np.errstate(over="ignore", invalid="ignore"):
         scale = float(np.cbrt(np.linalg.det(T[:3, :3])))
     if not (np.isfinite(T).all() and np.isfinite(scale) and scale > 0):
         raise InputError(f"{path}: the pairs fit no transform (scale {scale:g}): check that each plan_m "
                          "matches its enu_m")
     res = np.linalg.norm(src @ T[:3, :3].T + T[:3, 3] - dst, axis=1)
+    worst = int(np.argmax(res))
+    if res[worst] > PAIR_RESIDUAL_WARN_M:
+        logger.warning("%s: pair %d lies %.2f m from where the fitted transform puts it (median of the pairs "
+                       "%.2f m): check that each plan_m matches its enu_m", path, worst + 1, res[worst],
+                       float(np.median(res)))
     return PlanAlignment(T, "pairs", tuple(float(r) for r in res))
 
 

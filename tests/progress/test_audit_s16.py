@@ -3,6 +3,7 @@ degenerate transform pairs and duplicate GlobalIds, each refused with one line n
 from __future__ import annotations
 
 import json
+import logging
 import re
 from pathlib import Path
 from datetime import date
@@ -162,6 +163,49 @@ def test_transform_pairs_with_scale_still_fit(plan, tmp_path):
     f.write_text(json.dumps(_pairs(src.tolist(), (src @ T[:3, :3].T + T[:3, 3]).tolist(), scale=True)))
     a = align_plan(plan, None, transform=f)
     assert np.allclose(a.enu_from_plan, T, atol=1e-9) and max(a.residuals_m) < 1e-9
+
+
+@pytest.mark.parametrize("doc, match", [
+    (_pairs(SRC, SRC, scale="false"), r"t.json: 'scale' must be true or false, got 'false'"),
+    (_pairs(SRC, SRC, scales=True), r"t.json: unknown key 'scales' beside 'pairs' \(it takes 'pairs', 'scale'\)"),
+    ({"enu_from_plan": np.eye(4).tolist(), "scale": True}, r"t.json: unknown key 'scale' beside 'enu_from_plan'"),
+    ({"enu_from_plan": np.eye(4).tolist(), "metod": "pairs"}, r"t.json: unknown key 'metod' beside 'enu_from_plan'"),
+    (_pairs(SRC, SRC, enu_from_plan=np.eye(4).tolist()), r"t.json: give one of 'enu_from_plan' .* not both"),
+    ({"scale": True}, r"t.json: give one of 'enu_from_plan' .* got neither")])
+def test_a_transform_file_says_what_it_cannot_take(plan, tmp_path, doc, match):
+    """"scale": "false" fitted a scale (a string is truthy), and a misspelt key was passed over:
+    the fit then was rigid, unsaid."""
+    f = tmp_path / "t.json"
+    f.write_text(json.dumps(doc))
+    with pytest.raises(FormatError, match=match):
+        align_plan(plan, None, transform=f)
+
+
+def test_an_earlier_runs_alignment_serves_as_a_transform(plan, tmp_path):
+    T = np.array([[0, -1.0, 0, 1], [1.0, 0, 0, 2], [0, 0, 1.0, 3], [0, 0, 0, 1]])
+    f = tmp_path / "t.json"
+    f.write_text(json.dumps({"method": "pairs+icp", "enu_from_plan": T.tolist(), "residuals_m": [0.01], "note": "",
+                             "linearisation_m": None, "icp": None, "local_origin_m": [0, 0, 0]}))
+    a = align_plan(plan, None, transform=f)
+    assert a.method == "transform" and np.allclose(a.enu_from_plan, T)
+
+
+def test_a_transform_pair_far_from_the_fit_is_warned_of(plan, tmp_path, caplog):
+    """Pairs that disagree by metres (a point matched to the wrong corner) were taken without a
+    word; the residuals were only in progress.json."""
+    dst = [list(p) for p in SRC]
+    dst[3] = [3, 3 + 6.0, 6.0]                # the fourth pair's enu_m 6 m off
+    f = tmp_path / "t.json"
+    f.write_text(json.dumps(_pairs(SRC, dst)))
+    with caplog.at_level(logging.WARNING, logger="sitelens.progress.align"):
+        a = align_plan(plan, None, transform=f)
+    assert max(a.residuals_m) > 2 and re.search(r"t.json: pair \d lies [\d.]+ m from where the fitted transform "
+                                                r"puts it", caplog.text), caplog.text
+    caplog.clear()
+    f.write_text(json.dumps(_pairs(SRC, SRC)))
+    with caplog.at_level(logging.WARNING, logger="sitelens.progress.align"):
+        align_plan(plan, None, transform=f)
+    assert "lies" not in caplog.text
 
 
 # 5. duplicate GlobalIds, refused when the IFC is read (they were a failure at the very end)
