@@ -290,3 +290,9 @@ def test_a_stop_whose_clean_up_fails_says_both(monkeypatch, capsys):
     assert cli.main([]) == 143
     assert capsys.readouterr().err.splitlines() == ["sitelens: error: /data/.model.old-1: Permission denied",
                                                     "sitelens: terminated"]
+
+
+def test_serve_names_the_option_it_cannot_take(tmp_path, capsys):
+    """--keyframe-interval 0 was refused as "settings.keyframe_interval", a name no option has."""
+    assert main(["serve", str(tmp_path), "--keyframe-interval", "0"]) == 2
+    assert "--keyframe-interval: must be at least 1, got 0" in capsys.readouterr().err

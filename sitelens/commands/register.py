@@ -78,6 +78,10 @@ def register_frames(args: argparse.Namespace) -> int:
         telemetry = read_telemetry(args.telemetry)
     from sitelens.register.batch import register_batch   # checks the frames and --workers
 
+    if args.workers is not None and args.scheduler != "local":   # in process, or the cluster's own workers
+        raise InputError("--workers: only with --scheduler local (worker processes on this machine)"
+                         + (f"; the workers of {args.scheduler} are the cluster's" if args.scheduler else ""))
+
     recs = None
     if telemetry is not None:
         recs = [telemetry.for_frame(i, args.fps) for i in range(len(args.frames))]
@@ -85,7 +89,7 @@ def register_frames(args: argparse.Namespace) -> int:
                                             sum(r is None for r in recs), args.telemetry):
             logger.warning("%s", line)
     batch = register_batch(args.site, list(args.frames), method=args.method, telemetry=recs, camera=args.camera,
-                           scheduler=args.scheduler, workers=args.workers)
+                           scheduler=args.scheduler, workers=2 if args.workers is None else args.workers)
     results, bad = batch.results, batch.unreadable
     if args.scheduler:
         print(f"Dask ({batch.scheduler}): {batch.workers} workers, {batch.frames_per_s:.1f} frames/s", file=sys.stderr)
@@ -177,7 +181,7 @@ def add_commands(sub: argparse._SubParsersAction, synth_sub: argparse._SubParser
     p.add_argument("--json", action="store_true", help="print one JSON list of the per-frame results")
     p.add_argument("--scheduler", help='register on Dask: "local" (worker processes on this machine) or a '
                                        "scheduler address (tcp://host:8786; workers must see the same files)")
-    p.add_argument("--workers", type=int, default=2, help="worker processes with --scheduler local (default 2)")
+    p.add_argument("--workers", type=int, default=None, help="worker processes with --scheduler local (default 2)")
     p.set_defaults(func=register_frames)
 
     p = sub.add_parser("eval", help="measure a pipeline against a synthetic scene's ground truth")

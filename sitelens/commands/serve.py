@@ -52,6 +52,8 @@ def _serve(args: argparse.Namespace) -> int:
 
     if not 0 <= args.port <= 65535:
         raise InputError(f"--port: must be 0..65535, got {args.port}")
+    if args.keyframe_interval < 1:           # (Settings would name its own field)
+        raise InputError(f"--keyframe-interval: must be at least 1, got {args.keyframe_interval}")
     settings = Settings(site_dirs=tuple(args.sites), auth=not args.no_auth, registration=args.method,
                         live_mode="every" if args.every_frame else "track",
                         keyframe_interval=args.keyframe_interval)

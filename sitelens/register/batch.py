@@ -149,8 +149,10 @@ def register_batch(site_dir: str | os.PathLike[str], frames: list[str], *, metho
     one database load). Raises InputError for a missing frame file or a scheduler that does
     not answer.
     """
-    if workers < 1 or chunk < 1:
-        raise InputError(f"--workers and chunk must be ≥ 1, got {workers} and {chunk}")
+    if workers < 1:
+        raise InputError(f"--workers: must be at least 1, got {workers}")
+    if chunk < 1:
+        raise InputError(f"chunk (frames per task): must be at least 1, got {chunk}")
     if telemetry is not None and len(telemetry) != len(frames):
         raise InputError(f"telemetry: {len(telemetry)} records for {len(frames)} frames")
     for f in frames:

@@ -59,7 +59,12 @@ def test_cli_scheduler_local(flight, tmp_path, capsys):
     err = capsys.readouterr().err
     assert "2 workers" in err and "frames registered" in err
     assert [json.loads(line)["frame"] for line in out.read_text().splitlines()] == frames[:4]
-    assert main(["register", str(site), frames[0], "--workers", "0"]) == 2
+    capsys.readouterr()
+    assert main(["register", str(site), frames[0], "--scheduler", "local", "--workers", "0"]) == 2
+    assert "--workers: must be at least 1, got 0" in capsys.readouterr().err
+    # without --scheduler local, --workers had no effect and was passed over, unsaid
+    assert main(["register", str(site), frames[0], "--workers", "2"]) == 2
+    assert "--workers: only with --scheduler local" in capsys.readouterr().err
 
 
 def test_relative_frame_paths_are_read_from_any_working_folder(flight, tmp_path, monkeypatch):
