@@ -35,18 +35,36 @@ def telemetry_span_warnings(n_frames: int, fps: float, telemetry_s: float, unmat
     return out
 
 
-def check_out_apart(out: Path, site: Path, frames: list[str], *, telemetry: str | None, camera: str | None) -> None:
-    """InputError unless the results file ``out`` is apart from what the run reads: not a frame,
-    the telemetry or the camera file, and not in the site folder (its store, drawing and
-    reference images: replacing the store by JSON lines would lose every registration)."""
+def check_out_apart(out: Path, site: Path, frames: list[str], *, telemetry: str | None, camera: str | None,
+                    option: str = "--out") -> None:
+    """InputError unless the file ``out`` that ``option`` writes is apart from what the run
+    reads: not a frame, the telemetry or the camera file, and not in the site folder (its store,
+    drawing and reference images: replacing the store by JSON lines would lose every
+    registration)."""
     o = out.resolve()
     given = {Path(f).resolve(): f"frame {f}" for f in frames}
     given.update({Path(v).resolve(): f"--{k} {v}" for k, v in (("telemetry", telemetry), ("camera", camera)) if v})
     if o in given:
-        raise InputError(f"--out: {out} is the {given[o]} this run reads; give another file name")
+        raise InputError(f"{option}: {out} is the {given[o]} this run reads; give another file name")
     s = site.resolve()
     if o == s or s in o.parents:
-        raise InputError(f"--out: {out} lies in the site folder {site}; write the results outside it")
+        raise InputError(f"{option}: {out} lies in the site folder {site}; write it outside")
+
+
+#: What ``register --footprints`` writes (OpenCV chooses the format by the suffix).
+FOOTPRINT_SUFFIXES = (".png", ".jpg", ".jpeg")
+
+
+def _check_picture_file(path: str, option: str, suffixes: tuple[str, ...]) -> None:
+    """InputError naming ``option`` unless ``path`` can be written as a picture: a file name (not
+    a folder) in a folder that exists, ending in one of ``suffixes``."""
+    p = Path(path)
+    if p.is_dir():
+        raise InputError(f"{option} {path}: a folder; give a file name ending {', '.join(suffixes)}")
+    if p.suffix.lower() not in suffixes:
+        raise InputError(f"{option} {path}: give a file name ending {', '.join(suffixes)} (the picture's format)")
+    if not p.resolve().parent.is_dir():
+        raise InputError(f"{option}: folder {p.resolve().parent} does not exist")
 
 
 def register_frames(args: argparse.Namespace) -> int:
@@ -61,6 +79,12 @@ def register_frames(args: argparse.Namespace) -> int:
         raise InputError(f"--out: folder {Path(args.out).resolve().parent} does not exist")
     if args.out:
         check_out_apart(Path(args.out), Path(args.site), args.frames, telemetry=args.telemetry, camera=args.camera)
+    if args.footprints:
+        _check_picture_file(args.footprints, "--footprints", FOOTPRINT_SUFFIXES)
+        check_out_apart(Path(args.footprints), Path(args.site), args.frames, telemetry=args.telemetry,
+                        camera=args.camera, option="--footprints")
+        if args.out and Path(args.out).resolve() == Path(args.footprints).resolve():
+            raise InputError(f"--footprints: {args.footprints} is the --out file; give another file name")
     site = Site.open(args.site)
     if args.camera:
         from sitelens.geo.camera import Intrinsics
@@ -109,6 +133,17 @@ def register_frames(args: argparse.Namespace) -> int:
             out_tmp.replace(args.out)
         finally:
             out_tmp.unlink(missing_ok=True)
+    if args.footprints:      # the drawing with each registered frame's footprint, coloured by method
+        from sitelens.register.footprints import write_footprints
+        from sitelens.register.result import Registration
+
+        fp, fp_tmp = Path(args.footprints), Path(args.footprints).with_suffix(".tmp" + Path(args.footprints).suffix)
+        try:
+            write_footprints(fp_tmp, site.drawing(), site.config.px_per_m,
+                             [Registration.from_json(d) for d in results if d["ok"]])
+            fp_tmp.replace(fp)
+        finally:
+            fp_tmp.unlink(missing_ok=True)
     with site.store.session() as s:
         flight = FlightRow(name=args.flight or Path(args.frames[0]).parent.name or "flight", source="register")
         s.add(flight)
@@ -179,6 +214,8 @@ def add_commands(sub: argparse._SubParsersAction, synth_sub: argparse._SubParser
     p.add_argument("--flight", help="flight name in the store")
     p.add_argument("--out", help="write one JSON object per frame (JSON lines) here")
     p.add_argument("--json", action="store_true", help="print one JSON list of the per-frame results")
+    p.add_argument("--footprints", metavar="PNG", help="draw each registered frame's footprint on the drawing "
+                                                       "(coloured by method) into this picture (.png or .jpg)")
     p.add_argument("--scheduler", help='register on Dask: "local" (worker processes on this machine) or a '
                                        "scheduler address (tcp://host:8786; workers must see the same files)")
     p.add_argument("--workers", type=int, default=None, help="worker processes with --scheduler local (default 2)")

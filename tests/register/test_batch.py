@@ -103,3 +103,27 @@ def test_a_scheduler_that_is_no_address_is_one_line(flight, address, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith(f"sitelens: error: --scheduler: \"local\" or a Dask scheduler address"), err
     assert repr(address) in err[0]
+
+
+def test_cli_draws_the_footprints_on_the_drawing(flight, tmp_path, capsys):
+    """--footprints: the drawing with each registered frame's footprint, coloured by method (the
+    picture was only made by the demo); a bad name is refused before any work."""
+    import cv2
+
+    from sitelens.register.footprints import METHOD_COLOURS
+    from sitelens.site import Site
+
+    site, frames, _ = flight
+    pic = tmp_path / "fp.png"
+    assert main(["register", str(site), *frames[:3], "--method", "fiducial", "--footprints", str(pic)]) == 0
+    drawing = Site.open(site).drawing()
+    img = cv2.imread(str(pic))
+    assert img is not None and img.shape[:2] == drawing.shape[:2]
+    green = np.all(np.abs(img.astype(int) - METHOD_COLOURS["fiducial"]) < 40, axis=2).sum()
+    assert green > 200, green                     # the fiducial footprints' outlines
+    assert not list(tmp_path.glob("*.tmp*"))
+    for bad, says in ((tmp_path / "fp.gif", "give a file name ending .png"), (tmp_path, "a folder"),
+                      (tmp_path / "no" / "fp.png", "does not exist"), (site / "drawing.png", "lies in the site folder")):
+        capsys.readouterr()
+        assert main(["register", str(site), frames[0], "--footprints", str(bad)]) == 2
+        assert says in capsys.readouterr().err
