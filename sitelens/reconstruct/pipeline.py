@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import os
 import resource
 import shutil
 import time
@@ -97,6 +98,28 @@ MIN_MODEL_POINTS = 10      # fewer 3-D points than this: a degenerate start, not
 #: mapping is tried again from a looser initial pair while such a photo stays out
 STRONG_LINK_INLIERS = 100
 
+
+
+def added_elsewhere(model_dir: Path, photos_dir: Path) -> list[str]:
+    """The files of the photos that add-photos added to the model at model_dir (report.json's
+    "additions") that lie outside photos_dir: a new model of photos_dir in its place leaves them
+    out. [] for no model there, or one whose report cannot be read."""
+    if not sfm.is_model_dir(model_dir):
+        return []
+    try:
+        report = read_json(model_dir / "report.json", "model report")
+        names = [n for a in report.get("additions") or [] for n in a.get("added") or []]
+    except (FormatError, AttributeError, TypeError):
+        return []
+    root = Path(os.path.realpath(photos_dir))
+    out = []
+    for n in names:
+        if not isinstance(n, str):
+            continue
+        real = Path(os.path.realpath(model_dir / "images" / n))
+        if real != root and root not in real.parents:
+            out.append(str(real))
+    return out
 
 
 def check_better_than_nothing(report: dict, model_dir: Path, n_photos: int) -> None:
@@ -606,6 +629,13 @@ def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm
                          "which a new model replaces: move the photos out first")
     check_out_dir(model_dir, sfm.is_model_dir, "sitelens model")
     check_replaceable_model(model_dir, {"--gcp": gcp_path, "--masks": mask_dir})
+    elsewhere = added_elsewhere(model_dir, photos_dir)
+    if elsewhere:              # said before the long stages, so that the run can be stopped
+        logger.warning("%s: %s that add-photos added to it %s not in %s (%s%s); the new model leaves "
+                       "%s out: add %s again with add-photos, or put %s in the photo folder", model_dir,
+                       f"{len(elsewhere)} photos" if len(elsewhere) > 1 else "1 photo",
+                       "are" if len(elsewhere) > 1 else "is", photos_dir, elsewhere[0],
+                       " …" if len(elsewhere) > 1 else "", *(("them",) * 3 if len(elsewhere) > 1 else ("it",) * 3))
     stages = Stages(["scan", "extract", "match", "map", "georegister", "verify", "export"])
     work = work_dir(model_dir)
     t_all = time.perf_counter()

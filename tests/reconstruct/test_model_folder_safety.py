@@ -584,3 +584,20 @@ def test_an_unreadable_photo_given_again_is_one_photo(tmp_path, monkeypatch):
     shutil.copy(bad, tmp_path / "copy" / "13.jpg")
     add_photos(m, [tmp_path / "copy" / "13.jpg", elsewhere])
     assert unreadable() == (9, [str(tmp_path / "copy" / "13.jpg")])
+
+
+def test_a_new_model_over_one_that_photos_were_added_to_says_it_leaves_them_out(built, tmp_path, caplog):
+    """A model rebuilt in place (to add --gcp, say) dropped the photos add-photos had brought in
+    from outside the photo folder, without a word."""
+    import logging
+
+    m = _copy_model(built, tmp_path / "m")
+    add_photos(m, [FIX / "11.jpg"])
+    with caplog.at_level(logging.WARNING, logger="sitelens.reconstruct.pipeline"):
+        reconstruct(built / "photos", m, OPTS)
+    said = [r.getMessage() for r in caplog.records if "add-photos added" in r.getMessage()]
+    assert len(said) == 1 and "1 photo that" in said[0] and str(FIX / "11.jpg") in said[0], said
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="sitelens.reconstruct.pipeline"):   # nothing added now
+        reconstruct(built / "photos", m, OPTS)
+    assert "add-photos added" not in caplog.text
