@@ -238,17 +238,23 @@ class _Unread:
     be read, or whose names COLMAP cannot take), to know one given again: by its file's real path
     (report.json's ``file``: relative to ``photos_dir`` for reconstruct's entries, absolute for
     add-photos'), by its bytes (``sha1``, where they could be read), or by the bytes now at the
-    path it was read from (mended there, and given again from a copy elsewhere)."""
+    path it was read from (mended there, and given again from a copy elsewhere). A file that
+    could not be read is known only by where it was and what its bytes were: another photo put
+    at its path (a memory card re-used) is taken for it mended. Entries are known by their index
+    in ``unregistered`` (two may share an image name: ``DJI_0001.JPG`` given from two folders)."""
 
     def __init__(self, report: dict, in_database: set[str]):
         root = report.get("photos_dir")
-        self.entries: list[tuple[str, str | None, str | None]] = []     # (image, real path, sha1)
-        for u in report.get("unregistered") or []:
+        self.entries: list[tuple[int, str | None, str | None]] = []     # (index, real path, sha1)
+        self._legacy: dict[int, str] = {}    # entries older versions wrote without a file: the path given
+        for i, u in enumerate(report.get("unregistered") or []):
             if u["image"] in in_database:
                 continue
-            f = u.get("file") if isinstance(u.get("file"), str) else u["image"]   # older entries: the path given
+            if not isinstance(u.get("file"), str):
+                self._legacy[i] = u["image"]
+            f = u.get("file") if isinstance(u.get("file"), str) else u["image"]
             p = Path(f) if Path(f).is_absolute() else Path(root) / f if isinstance(root, str) else None
-            self.entries.append((u["image"], os.path.realpath(p) if p is not None else None,
+            self.entries.append((i, os.path.realpath(p) if p is not None else None,
                                  u.get("sha1") if isinstance(u.get("sha1"), str) else None))
         self._now: dict[str, str | None] = {}           # real path → sha1 of the bytes there now
 
@@ -260,12 +266,16 @@ class _Unread:
                 self._now[real] = None
         return self._now[real]
 
-    def given_again(self, real: str, digest: str | None) -> set[str]:
-        """The entries (their image names) that the photo at real path ``real``, of bytes
-        ``digest`` (None: unreadable), is a new try of."""
-        return {im for im, path, sha in self.entries
-                if path == real or (digest is not None and (sha == digest
-                                                            or (path is not None and self._bytes_now(path) == digest)))}
+    @property
+    def indices(self) -> set[int]:
+        return {i for i, _, _ in self.entries}
+
+    def given_again(self, real: str, digest: str | None, given_as: str) -> set[int]:
+        """The entries (their indices) that the photo at real path ``real``, of bytes ``digest``
+        (None: unreadable), given as ``given_as`` (the path string), is a new try of."""
+        return {i for i, path, sha in self.entries
+                if path == real or self._legacy.get(i) == given_as
+                or (digest is not None and (sha == digest or (path is not None and self._bytes_now(path) == digest)))}
 
 
 def _unique_name(name: str, taken: set[str], batch: str) -> str:
@@ -477,7 +487,7 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         given: dict[str, str] = {}           # real path → name, this batch
         masks: dict[str, Path] = {}          # real path → its mask
         given_sha1: dict[str, str] = {}      # sha1 → name, this batch
-        odd_sha1: dict[str, str] = {}        # sha1 → shown path, this batch's photos whose name is not UTF-8
+        odd_sha1: dict[str, str] = {}        # sha1 → shown path, this batch's photos not taken (odd name, unreadable)
         # the model's photos by their bytes (as recorded when they were modelled)
         known_sha1 = report.get("photo_sha1") if isinstance(report.get("photo_sha1"), dict) else {}
         if not known_sha1:                    # a model written before they were recorded: its registered photos
@@ -500,10 +510,9 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         listed = _camera_list(model_dir)      # cameras.json: each model photo's entry
         shot_at = {n: e.get("capture_time") for n, e in (listed or {}).items()}
         n_images = 0                          # image files considered (not missing, not duplicates)
-        unreadable: set[str] = set()          # of those, the ones that could not be read (their paths)
         unread_sha1: dict[str, str] = {}      # their bytes' sha1, where they could be read
         unread_before = _Unread(report, set(id_of))
-        tried_again: set[str] = set()         # the model's unreadable photos given again (their entries)
+        tried_again: set[int] = set()         # the model's unreadable photos given again (their entries)
         any_mask = False                      # a mask found for some photo (readable or not)
         given_stems = {(Path(q).parent, Path(q).stem) for q in photos}
         for p in photos:
@@ -520,11 +529,15 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
             try:
                 digest = sfm.file_sha1(p)
             except OSError as e:             # a photo, counted: known again by its path
+                if real in given:
+                    not_added.append({"image": str(p), "reason": f"given twice (also as {given[real]})",
+                                      "skipped": True})
+                    continue
                 n_images += 1
                 not_added.append({"image": str(p), "reason": f"cannot be read ({e.strerror or e})",
                                   "file": os.path.abspath(p)})
-                unreadable.add(str(p))
-                tried_again |= unread_before.given_again(real, None)
+                given[real] = str(p)
+                tried_again |= unread_before.given_again(real, None, str(p))
                 continue
             relink = None
             same = sha1_registered.get(digest)               # the model's bytes, under whatever name
@@ -553,12 +566,11 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
                                                             "given with it", "skipped": True})
                 continue
             n_images += 1
-            tried_again |= unread_before.given_again(real, digest)
+            tried_again |= unread_before.given_again(real, digest, str(p))
             if not sfm.is_utf8(p.name):      # a photo, counted; known again by its bytes when retried
                 shown = sfm.shown_name(str(p))
                 not_added.append({"image": shown, "reason": "its name is not valid UTF-8, which COLMAP needs: rename it",
                                   "file": sfm.shown_name(os.path.abspath(p))})
-                unreadable.add(shown)
                 unread_sha1[shown] = digest
                 given[real] = odd_sha1[digest] = shown
                 continue
@@ -566,8 +578,8 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
                 m = read_photo_meta(p.absolute())
             except FormatError as e:
                 not_added.append({"image": str(p), "reason": str(e).split(": ", 1)[-1], "file": os.path.abspath(p)})
-                unreadable.add(str(p))
                 unread_sha1[str(p)] = digest
+                given[real] = odd_sha1[digest] = str(p)
                 continue
             mask = sfm.mask_file(p, p.name, mask_dir)
             any_mask |= mask is not None
@@ -856,17 +868,17 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         # photos that failed to register before and are given again (by their bytes): counted
         # once, and their earlier entry gives way to this try's (under the name they have now)
         retried = {n for n, d in known_sha1.items() if n not in registered and d in given_sha1}
-        # an unreadable photo has no name in the model: known again by its file (``_Unread``),
-        # or, as older versions listed it, by the path given
-        before_unreg = {u.get("image") for u in report.get("unregistered", [])}
-        retried |= tried_again | (unreadable & before_unreg)
-        report["images_total"] = int(report.get("images_total", 0)) + n_images - len(retried)
+        # an unreadable photo has no name in the model: its entry is known again by its file
+        # (``_Unread``), and gives way to this try's
+        report["images_total"] = int(report.get("images_total", 0)) + n_images - len(retried) - len(tried_again)
         report["photo_sha1"] = {n: d for n, d in known_sha1.items() if n not in retried} | {
             n: d for d, n in given_sha1.items()}
         # photos of this batch that were tried and not added; files that are no photo, or photos
         # the model already has, stay in this batch's not_added only
-        report["unregistered"] = [u for u in report.get("unregistered", [])
-                                  if u["image"] not in reg_names and u["image"] not in retried] + [
+        unread_entries = unread_before.indices
+        report["unregistered"] = [u for i, u in enumerate(report.get("unregistered", []))
+                                  if (i not in tried_again if i in unread_entries
+                                      else u["image"] not in reg_names and u["image"] not in retried)] + [
             {"image": a["image"], "reason": a["reason"], **({"file": a["file"]} if "file" in a else {}),
              **({"sha1": unread_sha1[a["image"]]} if a["image"] in unread_sha1 else {})}
             for a in not_added if not a.get("skipped")]

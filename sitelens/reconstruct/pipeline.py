@@ -591,15 +591,6 @@ def _map_with_retries(work: Path, db: Path, image_dir: Path, names: list[str], g
     return outcome, attempts, best_reg
 
 
-def _sha1_of(path: Path) -> dict:
-    """{"sha1": …} of the file's bytes, for an unreadable photo's report entry (add-photos knows it
-    again by them); {} where they cannot be read either."""
-    try:
-        return {"sha1": sfm.file_sha1(path)} if path.is_file() else {}
-    except (OSError, ValueError):
-        return {}
-
-
 @writes_folder("model_dir")
 def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm.SfmOptions(), *,
                 gcp_path: Path | None = None, gps_threshold_m: float | None = None, gcp_in_ba: bool = True,
@@ -736,7 +727,8 @@ def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm
         file_of = dict(zip(scan.names, scan.files))
         unregistered = [{"image": n, "file": file_of.get(n, n), "reason": r} for n, r in outcome.unregistered]
         unregistered += [{"image": n, "file": file_of.get(n, n), "reason": r} for n, r in removed]
-        unregistered += [{"image": n, "file": n, "reason": r, **_sha1_of(photos_dir / n)} for n, r in scan.rejected]
+        unregistered += [{"image": n, "file": n, "reason": r, **({"sha1": d} if d else {})}
+                         for (n, r), d in zip(scan.rejected, scan.rejected_sha1 or [None] * len(scan.rejected))]
         report = {
             "photos_dir": str(photos_dir.resolve()),
             "images_total": len(names) + len(scan.rejected),

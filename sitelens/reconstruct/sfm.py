@@ -98,6 +98,7 @@ class PhotoScan:
     files: tuple[str, ...]
     masks: tuple[tuple[str, Path], ...] = ()  # (name, mask image): where SIFT looks (black: nowhere)
     sha1: tuple[str, ...] = ()                # of each photo's bytes, as names (copies are left out)
+    rejected_sha1: tuple[str | None, ...] = ()  # of each rejected file's bytes (None: unreadable)
 
     @property
     def name_of_file(self) -> dict[str, str]:
@@ -294,6 +295,7 @@ def scan_photos(root: Path, *, min_photos: int = 2, mask_dir: Path | None = None
     if mask_dir is not None and not Path(mask_dir).is_dir():
         raise InputError(f"--masks {mask_dir}: not a folder")
     photos, names, rejected, ignored = [], [], [], []
+    rejected_sha1: list[str | None] = []
     skip = {Path(mask_dir): "the --masks folder"} if mask_dir is not None else {}
     if out_dir is not None:
         skip[Path(out_dir)] = "the --out model folder (a link to it): not searched"
@@ -322,16 +324,19 @@ def scan_photos(root: Path, *, min_photos: int = 2, mask_dir: Path | None = None
             continue
         if not is_utf8(rel):
             rejected.append((shown_name(rel), "its name is not valid UTF-8, which COLMAP needs: rename it"))
+            rejected_sha1.append(digest_of.get(p))
             continue
         if is_odm_mask(p, stems) or (masks_here and rel.lower().endswith(".png") and rel[:-4] in rels):
             continue                          # a mask, found again below through its photo
         if p in unreadable:
             rejected.append((rel, f"cannot be read ({unreadable[p]})"))
+            rejected_sha1.append(None)
             continue
         try:
             m = read_photo_meta(p.absolute())     # cameras.json names the file whatever the cwd
         except FormatError as e:
             rejected.append((rel, str(e).split(": ", 1)[-1]))
+            rejected_sha1.append(digest_of[p])
             logger.warning("%s", e)
             continue
         digest = digest_of[p]
@@ -373,7 +378,7 @@ def scan_photos(root: Path, *, min_photos: int = 2, mask_dir: Path | None = None
     if masks:
         logger.info("%d of %d photos masked", len(masks), len(files))
     return PhotoScan(root, tuple(photos), tuple(names), tuple(rejected), tuple(ignored), tuple(files), tuple(masks),
-                     tuple(digests))
+                     tuple(digests), tuple(rejected_sha1))
 
 
 def file_sha1(path: Path) -> str:

@@ -601,3 +601,41 @@ def test_a_new_model_over_one_that_photos_were_added_to_says_it_leaves_them_out(
     with caplog.at_level(logging.WARNING, logger="sitelens.reconstruct.pipeline"):   # nothing added now
         reconstruct(built / "photos", m, OPTS)
     assert "add-photos added" not in caplog.text
+
+
+def test_unreadable_photos_apart_are_apart_and_one_given_twice_is_one(tmp_path, monkeypatch):
+    """Two other corrupt files given by one relative name (from two folders) are two photos (the
+    path string as given merged them); one corrupt file given twice in a batch, or with a byte
+    copy, is one; a photo reconstruct refused for its name (not UTF-8), renamed as it was told and
+    added, leaves no entry behind (its entry named no file it could be known again by)."""
+    photos = _photos(tmp_path / "photos")
+    odd = Path(os.fsdecode(os.fsencode(photos) + b"/caf\xe9.jpg"))
+    shutil.copy(FIX / "11.jpg", odd)
+    m = tmp_path / "m"
+    reconstruct(photos, m, OPTS)
+
+    def counts():
+        r = json.loads((m / "report.json").read_text())
+        assert r["images_total"] == r["images_registered"] + len(r["unregistered"]), r
+        return r["images_total"], sorted(u["image"] for u in r["unregistered"] if u["image"] != "markers.jpg")
+
+    assert counts() == (7, ["caf\\xe9.jpg"])
+    renamed = photos / "cafe.jpg"
+    os.rename(odd, renamed)
+    assert [a["image"] for a in add_photos(m, [renamed]).report["added"]] == ["cafe.jpg"]
+    assert counts() == (7, [])
+    elsewhere = tmp_path / "markers.jpg"           # a photo of another place, tried again each time
+    shutil.copy(Path(FIX).parent / "aruco" / "singlemarkersoriginal.jpg", elsewhere)
+    for d, n in (("a", 3000), ("b", 4000)):
+        (tmp_path / d).mkdir()
+        (tmp_path / d / "DJI_0001.JPG").write_bytes((FIX / "10.jpg").read_bytes()[:n])
+    monkeypatch.chdir(tmp_path / "a")
+    add_photos(m, [Path("DJI_0001.JPG"), elsewhere])
+    monkeypatch.chdir(tmp_path / "b")
+    add_photos(m, [Path("DJI_0001.JPG"), elsewhere])
+    assert counts() == (10, ["DJI_0001.JPG", "DJI_0001.JPG"])
+    shutil.copy(tmp_path / "a" / "DJI_0001.JPG", tmp_path / "copy.JPG")
+    r = add_photos(m, [tmp_path / "a" / "DJI_0001.JPG", tmp_path / "a" / "DJI_0001.JPG", tmp_path / "copy.JPG",
+                       elsewhere]).report
+    assert sum("given twice" in a["reason"] for a in r["not_added"]) == 2
+    assert counts() == (10, sorted(["DJI_0001.JPG", str(tmp_path / "a" / "DJI_0001.JPG")]))
