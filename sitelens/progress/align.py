@@ -122,7 +122,7 @@ def _site_reference_chain(plan: IfcPlan, origin: EnuOrigin):
 #: --transform file: the alignment of an earlier run places the plan again.
 ALIGNMENT_NOTES = frozenset({"method", "residuals_m", "linearisation_m", "note", "icp", "local_origin_m"})
 
-#: A --transform pair that lies farther than this (m) from the fit is warned of: hand-picked pairs
+#: A --transform pair that lies farther than this (plan metres) from the fit is warned of: hand-picked pairs
 #: between a plan and a photo model agree to a few decimetres, surveyed ones to centimetres.
 PAIR_RESIDUAL_WARN_M = 0.5
 
@@ -139,7 +139,8 @@ def _from_file(path: Path) -> PlanAlignment:
     unknown = sorted(set(d) - known - (ALIGNMENT_NOTES if "enu_from_plan" in d else set()))
     if unknown:                          # a misspelt "scale" would fit without one, unsaid
         raise FormatError(f"{path}: unknown key {unknown[0]!r} beside {sorted(known & set(d))[0]!r} "
-                          f"(it takes {', '.join(repr(k) for k in sorted(known))})")
+                          f"(it takes {', '.join(repr(k) for k in sorted(known))}"
+                          + (", and the other keys of a progress.json alignment)" if "enu_from_plan" in d else ")"))
     if not isinstance(d.get("scale", False), bool):
         raise FormatError(f"{path}: 'scale' must be true or false, got {d['scale']!r}")
     if "enu_from_plan" in d:
@@ -190,10 +191,10 @@ def _from_file(path: Path) -> PlanAlignment:
                          "matches its enu_m")
     res = np.linalg.norm(src @ T[:3, :3].T + T[:3, 3] - dst, axis=1)
     worst = int(np.argmax(res))
-    if res[worst] > PAIR_RESIDUAL_WARN_M:
-        logger.warning("%s: pair %d lies %.2f m from where the fitted transform puts it (median of the pairs "
-                       "%.2f m): check that each plan_m matches its enu_m", path, worst + 1, res[worst],
-                       float(np.median(res)))
+    if res[worst] / scale > PAIR_RESIDUAL_WARN_M:       # in plan metres (a model in SfM units has its scale)
+        logger.warning("%s: pair %d lies %.2f m (on the plan) from where the fitted transform puts it (median "
+                       "of the pairs %.2f m): check that each plan_m matches its enu_m", path, worst + 1,
+                       res[worst] / scale, float(np.median(res)) / scale)
     return PlanAlignment(T, "pairs", tuple(float(r) for r in res))
 
 

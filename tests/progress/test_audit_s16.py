@@ -199,13 +199,23 @@ def test_a_transform_pair_far_from_the_fit_is_warned_of(plan, tmp_path, caplog):
     f.write_text(json.dumps(_pairs(SRC, dst)))
     with caplog.at_level(logging.WARNING, logger="sitelens.progress.align"):
         a = align_plan(plan, None, transform=f)
-    assert max(a.residuals_m) > 2 and re.search(r"t.json: pair \d lies [\d.]+ m from where the fitted transform "
-                                                r"puts it", caplog.text), caplog.text
+    assert max(a.residuals_m) > 2 and re.search(r"t.json: pair \d lies [\d.]+ m \(on the plan\) from where the "
+                                                r"fitted transform puts it", caplog.text), caplog.text
     caplog.clear()
     f.write_text(json.dumps(_pairs(SRC, SRC)))
     with caplog.at_level(logging.WARNING, logger="sitelens.progress.align"):
         align_plan(plan, None, transform=f)
     assert "lies" not in caplog.text
+    # a model in SfM units (10 to the metre, placed with a scale): judged in plan metres, so a pair
+    # 0.2 m off on the plan (2 units in the model) is no warning, and one 3 m off is
+    for off, warned in ((0.2, False), (3.0, True)):
+        caplog.clear()
+        dst = [[10 * c for c in p] for p in SRC]
+        dst[3] = [dst[3][0], dst[3][1] + 10 * off, dst[3][2]]
+        f.write_text(json.dumps(_pairs(SRC, dst, scale=True)))
+        with caplog.at_level(logging.WARNING, logger="sitelens.progress.align"):
+            align_plan(plan, None, transform=f)
+        assert ("lies" in caplog.text) == warned, (off, caplog.text)
 
 
 # 5. duplicate GlobalIds, refused when the IFC is read (they were a failure at the very end)
