@@ -53,6 +53,8 @@ def add_commands(sub, synth_sub) -> None:
     s.add_argument("--kinds", default=None,
                    help="comma-separated pile kinds (default: cone,gaussian,irregular,frustum,box,cylinder; "
                         "also spread, a low wide heap)")
+    s.add_argument("--json", action="store_true", help="print the scan's folder, frames and exact piles as one JSON "
+                                                       "document on stdout")
     s.set_defaults(func=cmd_synth_scan)
 
 
@@ -175,6 +177,10 @@ def _synth_scan(args: argparse.Namespace) -> int:
         if not kw["kinds"]:        # a scan with no pile measures nothing
             raise InputError(f"--kinds: name at least one pile kind, got {args.kinds!r}")
     truth = synth_scan(args.out, args.seed, SynthScanConfig(frames=args.frames, width=w, height=h, **kw))
+    if args.json:
+        print(json.dumps({"root": str(Path(args.out).resolve()), "truth": str(Path(args.out).resolve() / "truth.json"),
+                          "frames": args.frames, "size_px": [w, h], "piles": truth["piles"]}))
+        return 0
     print(f"wrote {args.frames} frames ({w}×{h}) and {len(truth['piles'])} piles to {args.out}: "
           + ", ".join(f"{p['kind']} {p['volume_m3']:.3f} m³" for p in truth["piles"]))
     return 0

@@ -77,6 +77,11 @@ def test_cli_synth_scan(tmp_path, capsys):
     assert len(list((out / "depth").glob("*.png"))) == 4
     assert "m³" in capsys.readouterr().out
     assert main(["synth", "scan", str(out), "--seed", "2", "--frames", "4", "--size", "64x48"]) == 2  # not empty
+    capsys.readouterr()
+    assert main(["synth", "scan", str(tmp_path / "j"), "--frames", "3", "--size", "64x48", "--kinds", "cone", "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)          # one JSON document, as the other synth verbs print
+    truth = json.loads((tmp_path / "j" / "truth.json").read_text())
+    assert doc["frames"] == 3 and doc["size_px"] == [64, 48] and doc["piles"] == truth["piles"]
 
 
 def test_demo_runs(tmp_path):
