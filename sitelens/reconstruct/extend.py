@@ -586,8 +586,10 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
             if mask is not None:
                 try:
                     masks[real] = sfm.check_mask(mask, m)
-                except InputError as e:          # names the mask file
-                    not_added.append({"image": str(p), "reason": str(e)})
+                except InputError as e:          # names the mask file; the photo is known again as an unreadable one
+                    not_added.append({"image": str(p), "reason": str(e), "file": os.path.abspath(p)})
+                    unread_sha1[str(p)] = digest
+                    given[real] = odd_sha1[digest] = str(p)
                     continue
             old = sha1_unregistered.get(digest)
             if old is not None and (mask is None or old in masked_before):

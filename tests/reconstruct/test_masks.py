@@ -120,6 +120,14 @@ def test_add_photos_uses_the_new_photos_masks(odm_model, tmp_path):
     assert reasons["11_mask.png"].startswith("a mask")
     assert _keypoints_x(m, "11.jpg").max() < w / 2
     assert json.loads((m / "report.json").read_text())["images_total"] == 6 + 2   # the mask is no photo
+    # given again from another folder, with a mask of the right size: the same photo, counted
+    # once, its refusal gone
+    (tmp_path / "again").mkdir()
+    shutil.move(new / "12.jpg", tmp_path / "again" / "12.jpg")   # moved: known by its bytes
+    _right_half_black(tmp_path / "again" / "12_mask.png", (w, h))
+    add_photos(m, [tmp_path / "again" / "12.jpg"])
+    rep = json.loads((m / "report.json").read_text())
+    assert rep["images_total"] == 8 and not any("mask is" in u["reason"] for u in rep["unregistered"])
 
 
 def test_add_photos_refuses_a_masks_folder_without_a_mask_of_any_new_photo(odm_model, tmp_path):
