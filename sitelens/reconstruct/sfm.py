@@ -268,6 +268,33 @@ def shown_name(name: str) -> str:
     return name.encode("utf-8", "surrogateescape").decode("utf-8", "backslashreplace")
 
 
+def _same_pictures(root: Path, files: list[Path], picture: dict[Path, str | None]) -> dict[str, str]:
+    """Of ``files`` (under root; no two of the same bytes), those whose JPEG picture (``picture``:
+    ``picture_sha1`` by file) another one's is too (their metadata differs), each → the file kept for it: the
+    one with a GPS fix, else with EXIF, else the shortest name (a copy re-geotagged keeps its
+    fix, whichever name it has)."""
+    by_picture: dict[str, list[Path]] = {}
+    for p in files:
+        if picture.get(p) is not None:
+            by_picture.setdefault(picture[p], []).append(p)
+    out: dict[str, str] = {}
+    for group in by_picture.values():
+        if len(group) < 2:
+            continue
+        ranked = []
+        for p in group:
+            try:
+                m = read_photo_meta(p.absolute())
+            except FormatError:               # refused below, with its reason
+                continue
+            rel = p.relative_to(root).as_posix()
+            ranked.append((not m.has_gps, not m.has_exif, len(rel), rel))
+        ranked.sort()
+        for *_, rel in ranked[1:]:
+            out[rel] = ranked[0][-1]
+    return out
+
+
 def scan_photos(root: Path, *, min_photos: int = 2, mask_dir: Path | None = None,
                 out_dir: Path | None = None) -> PhotoScan:
     """Every image under root (recursively, so several days' folders may be mixed), with EXIF;
@@ -307,16 +334,19 @@ def scan_photos(root: Path, *, min_photos: int = 2, mask_dir: Path | None = None
     digests: list[str] = []
     # of byte-identical copies the shortest name is the photo ("IMG_1.JPG", not "IMG_1 (1).JPG")
     digest_of: dict[Path, str] = {}
+    picture_of: dict[Path, str | None] = {}  # JPEGs: their picture's sha1, without the metadata
     unreadable: dict[Path, str] = {}         # photo → why it cannot be read (listed below)
     for p in candidates:
         if p.suffix.lower() in IMAGE_SUFFIXES:
             try:
-                digest_of[p] = file_sha1(p)
+                digest_of[p], picture_of[p] = photo_digests(p)
             except OSError as e:
                 unreadable[p] = str(e.strerror or e)
     keeper: dict[str, str] = {}              # sha1 → the file kept with those bytes
     for p in sorted(digest_of, key=lambda q: (len(q.relative_to(root).as_posix()), q.relative_to(root).as_posix())):
         keeper.setdefault(digest_of[p], p.relative_to(root).as_posix())
+    same_picture = _same_pictures(root, [p for p in digest_of if keeper[digest_of[p]] == p.relative_to(root).as_posix()],
+                                  picture_of)
     for p in candidates:
         rel = p.relative_to(root).as_posix()
         if p.suffix.lower() not in IMAGE_SUFFIXES:
@@ -331,6 +361,9 @@ def scan_photos(root: Path, *, min_photos: int = 2, mask_dir: Path | None = None
         if p in unreadable:
             rejected.append((rel, f"cannot be read ({unreadable[p]})"))
             rejected_sha1.append(None)
+            continue
+        if rel in same_picture:      # one picture twice: two cameras at one spot, as a byte copy would be
+            ignored.append((rel, f"the same picture as {same_picture[rel]}, with other metadata (EXIF)"))
             continue
         try:
             m = read_photo_meta(p.absolute())     # cameras.json names the file whatever the cwd
@@ -379,6 +412,39 @@ def scan_photos(root: Path, *, min_photos: int = 2, mask_dir: Path | None = None
         logger.info("%d of %d photos masked", len(masks), len(files))
     return PhotoScan(root, tuple(photos), tuple(names), tuple(rejected), tuple(ignored), tuple(files), tuple(masks),
                      tuple(digests), tuple(rejected_sha1))
+
+
+def picture_sha1(data: bytes) -> str | None:
+    """SHA-1 (hex) of a JPEG's picture without its metadata (``data``: the file's bytes): every
+    segment but APP0–APP15 (EXIF, XMP, ICC…) and comments, then the image data from the first
+    start of scan on, so that a copy with its EXIF edited (re-geotagged, re-dated) is known for
+    one. None for bytes that are not a JPEG whose segments can be followed."""
+    if data[:2] != b"\xff\xd8":
+        return None
+    h, i = hashlib.sha1(), 2
+    while i + 4 <= len(data):
+        if data[i] != 0xFF:
+            return None
+        marker = data[i + 1]
+        if marker == 0xFF:                   # fill byte
+            i += 1
+            continue
+        if marker == 0xDA:                   # start of scan: the rest is the picture
+            h.update(data[i:])
+            return h.hexdigest()
+        n = int.from_bytes(data[i + 2:i + 4], "big")
+        if n < 2:
+            return None
+        if not (0xE0 <= marker <= 0xEF or marker == 0xFE):
+            h.update(data[i:i + 2 + n])
+        i += 2 + n
+    return None
+
+
+def photo_digests(path: Path) -> tuple[str, str | None]:
+    """(``file_sha1``, ``picture_sha1`` for a .jpg/.jpeg, else None) of the file, read once."""
+    data = Path(path).read_bytes()
+    return hashlib.sha1(data).hexdigest(), picture_sha1(data) if Path(path).suffix.lower() in (".jpg", ".jpeg") else None
 
 
 def file_sha1(path: Path) -> str:

@@ -91,13 +91,13 @@ def test_odd_entries_in_the_photo_folder_are_listed(tmp_path):
 
 def test_a_photo_that_cannot_be_read_is_listed_and_the_run_goes_on(tmp_path, monkeypatch):
     photos = _photos(tmp_path / "photos", FIRST[:3])
-    real = sfm.file_sha1
+    real = sfm.photo_digests
 
     def sha1(path):
         if Path(path).name == "06.jpg":
             raise PermissionError(13, "Permission denied", str(path))
         return real(path)
-    monkeypatch.setattr(sfm, "file_sha1", sha1)
+    monkeypatch.setattr(sfm, "photo_digests", sha1)
     scan = scan_photos(photos)
     assert sorted(scan.names) == ["05.jpg", "07.jpg"]
     assert scan.rejected == (("06.jpg", "cannot be read (Permission denied)"),)
@@ -217,3 +217,24 @@ def test_a_freed_focal_that_comes_out_bogus_leaves_the_guess(tmp_path, monkeypat
     cam = {rec.images[i].name: rec.cameras[rec.images[i].camera_id] for i in rec.reg_image_ids()}
     assert "eleven.png" in cam and cam["eleven.png"].focal_length == pytest.approx(768.0)
     assert r["images_registered"] == len(cam)
+
+
+def test_one_picture_with_other_exif_is_one_photo(tmp_path):
+    """A copy whose EXIF was edited (re-geotagged: other bytes, the same picture) was a second
+    photo: two cameras at one spot, whose zero-baseline matches doubled the points (Lund 05–09:
+    193 against 83). It is left out as a copy; of the two, the one with a GPS fix is kept
+    whatever its name. A re-encoded picture (other image data) stays a photo of its own."""
+    import piexif
+
+    photos = _photos(tmp_path / "photos", ["05.jpg", "06.jpg", "07.jpg", "08.jpg"])
+    e = piexif.load(str(FIX / "07.jpg"))
+    e["GPS"] = {}
+    (photos / "7.jpg").write_bytes((FIX / "07.jpg").read_bytes())     # a shorter name, without the fix
+    piexif.insert(piexif.dump(e), str(photos / "7.jpg"))
+    with Image.open(FIX / "06.jpg") as im:
+        im.save(photos / "06_reencoded.jpg", quality=80, exif=im.info["exif"])
+    scan = scan_photos(photos)
+    assert sorted(scan.files) == ["05.jpg", "06.jpg", "06_reencoded.jpg", "07.jpg", "08.jpg"]
+    assert dict(scan.ignored)["7.jpg"] == "the same picture as 07.jpg, with other metadata (EXIF)"
+    assert sfm.picture_sha1((photos / "7.jpg").read_bytes()) == sfm.picture_sha1((FIX / "07.jpg").read_bytes())
+    assert sfm.picture_sha1(b"not a jpeg") is None and sfm.picture_sha1(b"\xff\xd8\xff\xe1\x00") is None
