@@ -639,3 +639,47 @@ def test_unreadable_photos_apart_are_apart_and_one_given_twice_is_one(tmp_path, 
                        elsewhere]).report
     assert sum("given twice" in a["reason"] for a in r["not_added"]) == 2
     assert counts() == (10, sorted(["DJI_0001.JPG", str(tmp_path / "a" / "DJI_0001.JPG")]))
+
+
+def test_a_copy_of_a_model_photo_with_other_exif_is_already_in_the_model(built, tmp_path):
+    """A model photo re-geotagged (other bytes, the same picture) elsewhere was added as a second
+    camera at the photo's own spot; now it is already in the model, and a new photo given with
+    such a copy of itself is given twice (report.json's picture_sha1 records the pictures)."""
+    import piexif
+
+    def retagged(src: Path, dst: Path) -> Path:
+        e = piexif.load(str(src))
+        e["0th"][piexif.ImageIFD.Artist] = b"someone"
+        dst.write_bytes(src.read_bytes())
+        piexif.insert(piexif.dump(e), str(dst))
+        assert dst.read_bytes() != src.read_bytes()
+        return dst
+
+    m = _copy_model(built, tmp_path / "m")
+    assert "07.jpg" in json.loads((m / "report.json").read_text())["picture_sha1"]
+    r = add_photos(m, [retagged(FIX / "07.jpg", tmp_path / "IMG_7.jpg"), FIX / "11.jpg",
+                       retagged(FIX / "11.jpg", tmp_path / "11_tagged.jpg")]).report
+    why = {Path(a["image"]).name: a["reason"] for a in r["not_added"]}
+    assert why["IMG_7.jpg"] == "already in the model as 07.jpg (the same picture, with other metadata)"
+    assert why["11_tagged.jpg"] == "given twice (also as 11.jpg)"
+    rep = json.loads((m / "report.json").read_text())
+    assert rep["images_total"] == 7 and "11.jpg" in rep["picture_sha1"]
+
+
+def test_a_retagged_copy_of_a_photo_that_did_not_register_is_tried_again_as_it(tmp_path):
+    """As a byte copy of it is: under its name in the model, counted once."""
+    import piexif
+
+    photos = _photos(tmp_path / "photos", ["05.jpg", "06.jpg", "07.jpg", "08.jpg", "12.jpg"])
+    m = tmp_path / "m"
+    first = reconstruct(photos, m, OPTS)
+    assert [u["image"] for u in first.report["unregistered"]] == ["12.jpg"], first.report["unregistered"]
+    e = piexif.load(str(FIX / "12.jpg"))
+    e["0th"][piexif.ImageIFD.Artist] = b"someone"
+    copy = tmp_path / "IMG_12.jpg"
+    copy.write_bytes((FIX / "12.jpg").read_bytes())
+    piexif.insert(piexif.dump(e), str(copy))
+    r = add_photos(m, [FIX / "09.jpg", copy]).report
+    assert sorted(a["image"] for a in r["added"] + r["not_added"]) == ["09.jpg", "12.jpg"], r
+    rep = json.loads((m / "report.json").read_text())
+    assert rep["images_total"] == 6 and rep["images_total"] == rep["images_registered"] + len(rep["unregistered"])
