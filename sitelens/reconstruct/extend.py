@@ -128,11 +128,10 @@ def _check_report(model_dir: Path, report: dict, georef: dict) -> None:
         v = report.get(k)
         if v is not None and not (isinstance(v, list) and all(isinstance(x, str) for x in v)):
             raise _bad(path, k, "a list of image names", v)
-    for k in ("photo_sha1", "picture_sha1"):
-        sha = report.get(k)
-        if isinstance(sha, dict) and not all(isinstance(d, str) for d in sha.values()):
-            raise _bad(path, k, "an object of image name → sha1 string", next(
-                d for d in sha.values() if not isinstance(d, str)))
+    sha = report.get("photo_sha1")
+    if isinstance(sha, dict) and not all(isinstance(d, str) for d in sha.values()):
+        raise _bad(path, "photo_sha1", "an object of image name → sha1 string", next(
+            d for d in sha.values() if not isinstance(d, str)))
     if report.get("additions") is not None and not isinstance(report["additions"], list):
         raise _bad(path, "additions", "a list", report["additions"])
     if report.get("pose_prior_origin") is not None:
@@ -500,11 +499,6 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
                 except OSError:               # moved or unreadable: not known by its bytes
                     pass
         sha1_registered = {d: n for n, d in known_sha1.items() if n in registered}
-        # and by their JPEG pictures without the metadata (a copy re-geotagged is the same photo)
-        known_pic = report.get("picture_sha1") if isinstance(report.get("picture_sha1"), dict) else {}
-        pic_registered = {d: n for n, d in known_pic.items() if n in registered}
-        pic_unregistered = {d: n for n, d in known_pic.items() if n not in registered and n in id_of}
-        given_pic: dict[str, str] = {}       # picture sha1 → name, this batch
         # photos of the model that did not register, in its database: one given again is tried again
         # under its own name and features (under a new name the continued mapper could register it
         # twice, as both)
@@ -533,7 +527,7 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
                 continue
             real = os.path.realpath(p)
             try:
-                digest, pic = sfm.photo_digests(p)
+                digest = sfm.file_sha1(p)
             except OSError as e:             # a photo, counted: known again by its path
                 if real in given:
                     not_added.append({"image": str(p), "reason": f"given twice (also as {given[real]})",
@@ -545,10 +539,8 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
                 given[real] = str(p)
                 tried_again |= unread_before.given_again(real, None, str(p))
                 continue
-            relink, how = None, ""
+            relink = None
             same = sha1_registered.get(digest)               # the model's bytes, under whatever name
-            if same is None and pic is not None and pic in pic_registered:
-                same, how = pic_registered[pic], " (the same picture, with other metadata)"
             if same is None:
                 same = in_model.get(real)
                 if same is not None and known_sha1.get(same) not in (None, digest) \
@@ -563,10 +555,10 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
                         and filecmp.cmp(p, image_dir / n, shallow=False):
                     same = n
             if same is not None:
-                not_added.append({"image": str(p), "reason": f"already in the model as {same}{how}", "skipped": True})
+                not_added.append({"image": str(p), "reason": f"already in the model as {same}", "skipped": True})
                 continue
-            if real in given or digest in given_sha1 or digest in odd_sha1 or (pic is not None and pic in given_pic):
-                also = given.get(real) or given_sha1.get(digest) or odd_sha1.get(digest) or given_pic[pic]
+            if real in given or digest in given_sha1 or digest in odd_sha1:
+                also = given.get(real) or given_sha1.get(digest) or odd_sha1[digest]
                 not_added.append({"image": str(p), "reason": f"given twice (also as {also})", "skipped": True})
                 continue
             if sfm.is_odm_mask(p, given_stems):
@@ -599,7 +591,7 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
                     unread_sha1[str(p)] = digest
                     given[real] = odd_sha1[digest] = str(p)
                     continue
-            old = sha1_unregistered.get(digest) or (pic_unregistered.get(pic) if pic is not None else None)
+            old = sha1_unregistered.get(digest)
             if old is not None and (mask is None or old in masked_before):
                 name = old                       # its first try's features serve (masked as they were)
                 retry.add(old)
@@ -615,8 +607,6 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
             metas[name] = m
             given[real] = name
             given_sha1[digest] = name
-            if pic is not None:
-                given_pic[pic] = name
         if not metas:
             raise InputError("add-photos: none of the new photos can be added: "
                              + "; ".join(f"{a['image']}: {a['reason']}" for a in not_added[:3]))
@@ -880,14 +870,11 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         # photos that failed to register before and are given again (by their bytes): counted
         # once, and their earlier entry gives way to this try's (under the name they have now)
         retried = {n for n, d in known_sha1.items() if n not in registered and d in given_sha1}
-        retried |= {n for n, d in known_pic.items() if n not in registered and d in given_pic}
         # an unreadable photo has no name in the model: its entry is known again by its file
         # (``_Unread``), and gives way to this try's
         report["images_total"] = int(report.get("images_total", 0)) + n_images - len(retried) - len(tried_again)
         report["photo_sha1"] = {n: d for n, d in known_sha1.items() if n not in retried} | {
             n: d for d, n in given_sha1.items()}
-        report["picture_sha1"] = {n: d for n, d in known_pic.items() if n not in retried} | {
-            n: d for d, n in given_pic.items()}
         # photos of this batch that were tried and not added; files that are no photo, or photos
         # the model already has, stay in this batch's not_added only
         unread_entries = unread_before.indices

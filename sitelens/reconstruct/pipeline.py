@@ -739,7 +739,6 @@ def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm
                            "first_octave": options.first_octave},
             "masked_photos": sorted(scan.mask_of),
             "photo_sha1": dict(zip(scan.names, scan.sha1)),    # add-photos tells copies of these
-            "picture_sha1": {n: d for n, d in zip(scan.names, scan.picture_sha1) if d},   # and copies re-tagged
             "refine_focal": refine,
             "gps_prior_in_ba": gps_prior,
             "mapping_attempts": attempts,

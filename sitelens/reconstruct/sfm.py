@@ -99,7 +99,6 @@ class PhotoScan:
     masks: tuple[tuple[str, Path], ...] = ()  # (name, mask image): where SIFT looks (black: nowhere)
     sha1: tuple[str, ...] = ()                # of each photo's bytes, as names (copies are left out)
     rejected_sha1: tuple[str | None, ...] = ()  # of each rejected file's bytes (None: unreadable)
-    picture_sha1: tuple[str | None, ...] = ()   # of each photo's JPEG picture (``picture_sha1``), as names
 
     @property
     def name_of_file(self) -> dict[str, str]:
@@ -333,7 +332,6 @@ def scan_photos(root: Path, *, min_photos: int = 2, mask_dir: Path | None = None
     rels = {x.relative_to(root).as_posix() for x in candidates}
     masks_here = mask_dir is not None and os.path.realpath(mask_dir) == os.path.realpath(root)
     digests: list[str] = []
-    pictures: list[str | None] = []
     # of byte-identical copies the shortest name is the photo ("IMG_1.JPG", not "IMG_1 (1).JPG")
     digest_of: dict[Path, str] = {}
     picture_of: dict[Path, str | None] = {}  # JPEGs: their picture's sha1, without the metadata
@@ -379,7 +377,6 @@ def scan_photos(root: Path, *, min_photos: int = 2, mask_dir: Path | None = None
             ignored.append((rel, f"a copy of {keeper[digest]} (the same bytes)"))
             continue
         digests.append(digest)
-        pictures.append(picture_of.get(p))
         photos.append(m)
         names.append(rel)
     files = list(names)
@@ -414,7 +411,7 @@ def scan_photos(root: Path, *, min_photos: int = 2, mask_dir: Path | None = None
     if masks:
         logger.info("%d of %d photos masked", len(masks), len(files))
     return PhotoScan(root, tuple(photos), tuple(names), tuple(rejected), tuple(ignored), tuple(files), tuple(masks),
-                     tuple(digests), tuple(rejected_sha1), tuple(pictures))
+                     tuple(digests), tuple(rejected_sha1))
 
 
 def picture_sha1(data: bytes) -> str | None:
