@@ -513,6 +513,7 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         unread_sha1: dict[str, str] = {}      # their bytes' sha1, where they could be read
         unread_before = _Unread(report, set(id_of))
         tried_again: set[int] = set()         # the model's unreadable photos given again (their entries)
+        refused_again: set[str] = set()       # its unregistered photos given again and refused (a bad mask)
         any_mask = False                      # a mask found for some photo (readable or not)
         given_stems = {(Path(q).parent, Path(q).stem) for q in photos}
         for p in photos:
@@ -590,6 +591,8 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
                     not_added.append({"image": str(p), "reason": str(e), "file": os.path.abspath(p)})
                     unread_sha1[str(p)] = digest
                     given[real] = odd_sha1[digest] = str(p)
+                    if digest in sha1_unregistered:     # a model photo that did not register: this try's entry stands
+                        refused_again.add(sha1_unregistered[digest])
                     continue
             old = sha1_unregistered.get(digest)
             if old is not None and (mask is None or old in masked_before):
@@ -870,17 +873,22 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         # photos that failed to register before and are given again (by their bytes): counted
         # once, and their earlier entry gives way to this try's (under the name they have now)
         retried = {n for n, d in known_sha1.items() if n not in registered and d in given_sha1}
-        # an unreadable photo has no name in the model: its entry is known again by its file
-        # (``_Unread``), and gives way to this try's
-        report["images_total"] = int(report.get("images_total", 0)) + n_images - len(retried) - len(tried_again)
+        # an old entry gives way to this try's where its photo was given again: an unreadable one
+        # known again by its file (``_Unread``), one of the model's by its bytes (also when refused
+        # now for its mask); the count drops by the entries that go, so a photo is counted once
+        # even where an earlier refusal's entry stood for it
+        unread_entries = unread_before.indices
+        again = retried | refused_again
+        old_unreg = report.get("unregistered", [])
+        superseded = {i for i, u in enumerate(old_unreg)
+                      if (i in tried_again if i in unread_entries else u["image"] in again)}
+        report["images_total"] = int(report.get("images_total", 0)) + n_images - len(superseded)
         report["photo_sha1"] = {n: d for n, d in known_sha1.items() if n not in retried} | {
             n: d for d, n in given_sha1.items()}
         # photos of this batch that were tried and not added; files that are no photo, or photos
         # the model already has, stay in this batch's not_added only
-        unread_entries = unread_before.indices
-        report["unregistered"] = [u for i, u in enumerate(report.get("unregistered", []))
-                                  if (i not in tried_again if i in unread_entries
-                                      else u["image"] not in reg_names and u["image"] not in retried)] + [
+        report["unregistered"] = [u for i, u in enumerate(old_unreg) if i not in superseded
+                                  and (i in unread_entries or u["image"] not in reg_names)] + [
             {"image": a["image"], "reason": a["reason"], **({"file": a["file"]} if "file" in a else {}),
              **({"sha1": unread_sha1[a["image"]]} if a["image"] in unread_sha1 else {})}
             for a in not_added if not a.get("skipped")]

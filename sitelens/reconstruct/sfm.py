@@ -272,10 +272,10 @@ def _same_pictures(root: Path, files: list[Path], picture: dict[Path, str | None
     """Of ``files`` (under root; no two of the same bytes), those whose JPEG picture (``picture``:
     ``picture_sha1`` by file) another one's is too (their metadata differs), each → the file kept for it: the
     one with a GPS fix, else with EXIF, else the shortest name (a copy re-geotagged keeps its
-    fix, whichever name it has)."""
+    fix, whichever name it has); never one whose name COLMAP cannot take (it is refused)."""
     by_picture: dict[str, list[Path]] = {}
     for p in files:
-        if picture.get(p) is not None:
+        if picture.get(p) is not None and is_utf8(p.relative_to(root).as_posix()):
             by_picture.setdefault(picture[p], []).append(p)
     out: dict[str, str] = {}
     for group in by_picture.values():
@@ -401,8 +401,15 @@ def scan_photos(root: Path, *, min_photos: int = 2, mask_dir: Path | None = None
     if no_exif:
         logger.warning("%d photos carry no EXIF (no focal prior, no GPS): %s", len(no_exif), ", ".join(no_exif[:5]))
     masks = []
+    copies_of: dict[str, list[str]] = {}     # a photo kept → its copies of other metadata, left out
+    for d, k in sorted(same_picture.items()):
+        copies_of.setdefault(k, []).append(d)
     for f, n, m in zip(files, names, photos):
         mask = mask_file(m.path, f, mask_dir)
+        for d in copies_of.get(f, []) if mask is None else []:   # the picture's mask, whichever copy has it
+            mask = mask_file(root / d, d, mask_dir)
+            if mask is not None:
+                break
         if mask is not None:
             masks.append((n, check_mask(mask, m)))
     if mask_dir is not None and not masks:

@@ -639,3 +639,29 @@ def test_unreadable_photos_apart_are_apart_and_one_given_twice_is_one(tmp_path, 
                        elsewhere]).report
     assert sum("given twice" in a["reason"] for a in r["not_added"]) == 2
     assert counts() == (10, sorted(["DJI_0001.JPG", str(tmp_path / "a" / "DJI_0001.JPG")]))
+
+
+def test_a_photo_that_did_not_register_given_again_with_a_bad_mask_is_one_photo(tmp_path):
+    """Its old entry stayed beside the refusal (12.jpg listed twice, 7 photos counted for 6);
+    given once more with a good mask, it is still one photo."""
+    photos = _photos(tmp_path / "photos", ["05.jpg", "06.jpg", "07.jpg", "08.jpg", "12.jpg"])
+    m = tmp_path / "m"
+    first = reconstruct(photos, m, OPTS)
+    assert [u["image"] for u in first.report["unregistered"]] == ["12.jpg"], first.report["unregistered"]
+    masks = tmp_path / "masks"
+    masks.mkdir()
+    Image.new("L", (320, 240), 255).save(masks / "12.jpg.png")            # not the photo's size
+    Image.new("L", (640, 480), 255).save(masks / "09.jpg.png")
+
+    def listed():
+        r = json.loads((m / "report.json").read_text())
+        assert r["images_total"] == r["images_registered"] + len(r["unregistered"]), r
+        return r["images_total"], [Path(u["image"]).name for u in r["unregistered"]]
+
+    add_photos(m, [FIX / "09.jpg", photos / "12.jpg"], mask_dir=masks)
+    total, names = listed()
+    assert total == 6 and names.count("12.jpg") <= 1, (total, names)
+    Image.new("L", (640, 480), 255).save(masks / "12.jpg.png")
+    add_photos(m, [photos / "12.jpg"], mask_dir=masks)
+    total, names = listed()
+    assert total == 6 and names.count("12.jpg") <= 1, (total, names)

@@ -238,3 +238,30 @@ def test_one_picture_with_other_exif_is_one_photo(tmp_path):
     assert dict(scan.ignored)["7.jpg"] == "the same picture as 07.jpg, with other metadata (EXIF)"
     assert sfm.picture_sha1((photos / "7.jpg").read_bytes()) == sfm.picture_sha1((FIX / "07.jpg").read_bytes())
     assert sfm.picture_sha1(b"not a jpeg") is None and sfm.picture_sha1(b"\xff\xd8\xff\xe1\x00") is None
+
+
+def test_the_copy_kept_of_one_picture_is_one_sitelens_can_take_with_the_pictures_mask(tmp_path):
+    """The copy with the GPS fix was kept even where COLMAP cannot take its name (not UTF-8), and
+    then refused: the picture was lost though a usable copy was there. The copy kept takes the
+    picture's mask where only the copy left out has one (it was lost without a word)."""
+    import piexif
+
+    def without_gps(src: Path, dst: Path) -> Path:
+        e = piexif.load(str(src))
+        e["GPS"] = {}
+        dst.write_bytes(src.read_bytes())
+        piexif.insert(piexif.dump(e), str(dst))
+        return dst
+
+    photos = _photos(tmp_path / "photos", ["06.jpg", "07.jpg"])
+    without_gps(FIX / "05.jpg", photos / "05.jpg")
+    shutil.copy(FIX / "05.jpg", Path(os.fsdecode(os.fsencode(photos) + b"/\xe905.jpg")))   # with the fix
+    scan = scan_photos(photos)
+    assert sorted(scan.files) == ["05.jpg", "06.jpg", "07.jpg"] and len(scan.rejected) == 1, scan
+    # an ODM mask beside the copy without the fix; the copy with it (a longer name) is kept
+    shutil.copy(FIX / "05.jpg", photos / "05_geotagged.jpg")
+    os.unlink(os.fsencode(photos) + b"/\xe905.jpg")
+    Image.new("L", (640, 480), 255).save(photos / "05_mask.png")
+    scan = scan_photos(photos)
+    assert sorted(scan.files) == ["05_geotagged.jpg", "06.jpg", "07.jpg"]
+    assert dict(scan.masks) == {"05_geotagged.jpg": photos / "05_mask.png"}, scan.masks
