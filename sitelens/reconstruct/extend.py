@@ -519,7 +519,8 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         for p in photos:
             p = Path(p)
             if not p.is_file():
-                why = "a folder, not a photo (give its photos: FOLDER/*.jpg)" if p.is_dir() else "no such file"
+                why = ("a folder, not a photo (give its photos: FOLDER/*.jpg)" if p.is_dir()
+                       else "not a regular file (a pipe or device)" if p.exists() else "no such file")
                 not_added.append({"image": str(p), "reason": why, "skipped": True})
                 continue
             if p.suffix.lower() not in IMAGE_SUFFIXES:

@@ -265,3 +265,13 @@ def test_the_copy_kept_of_one_picture_is_one_sitelens_can_take_with_the_pictures
     scan = scan_photos(photos)
     assert sorted(scan.files) == ["05_geotagged.jpg", "06.jpg", "07.jpg"]
     assert dict(scan.masks) == {"05_geotagged.jpg": photos / "05_mask.png"}, scan.masks
+
+
+def test_add_photos_says_a_pipe_is_no_regular_file(model6, tmp_path):
+    """A FIFO given as a photo was reported as "no such file"."""
+    m = _copy(model6, tmp_path / "m")
+    os.mkfifo(tmp_path / "cam.jpg")
+    with pytest.raises(InputError, match=r"cam\.jpg: not a regular file \(a pipe or device\)"):
+        add_photos(m, [tmp_path / "cam.jpg"])
+    with pytest.raises(InputError, match=r"gone\.jpg: no such file"):
+        add_photos(m, [tmp_path / "gone.jpg"])
