@@ -55,15 +55,16 @@ def check_out_apart(out: Path, site: Path, frames: list[str], *, telemetry: str 
 FOOTPRINT_SUFFIXES = (".png", ".jpg", ".jpeg")
 
 
-def _check_picture_file(path: str, option: str, suffixes: tuple[str, ...]) -> None:
+def _check_picture_file(path: str, option: str, suffixes: tuple[str, ...], *, folder_must_exist: bool = True) -> None:
     """InputError naming ``option`` unless ``path`` can be written as a picture: a file name (not
-    a folder) in a folder that exists, ending in one of ``suffixes``."""
+    a folder) ending in one of ``suffixes`` (the writer chooses the format by it), in a folder
+    that exists unless ``folder_must_exist`` is False (the writer makes it)."""
     p = Path(path)
     if p.is_dir():
         raise InputError(f"{option} {path}: a folder; give a file name ending {', '.join(suffixes)}")
     if p.suffix.lower() not in suffixes:
         raise InputError(f"{option} {path}: give a file name ending {', '.join(suffixes)} (the picture's format)")
-    if not p.resolve().parent.is_dir():
+    if folder_must_exist and not p.resolve().parent.is_dir():
         raise InputError(f"{option}: folder {p.resolve().parent} does not exist")
 
 
@@ -79,6 +80,9 @@ def register_frames(args: argparse.Namespace) -> int:
         raise InputError(f"--out: folder {Path(args.out).resolve().parent} does not exist")
     if args.out:
         check_out_apart(Path(args.out), Path(args.site), args.frames, telemetry=args.telemetry, camera=args.camera)
+    if args.workers is not None and args.scheduler != "local":   # in process, or the cluster's own workers
+        raise InputError("--workers: only with --scheduler local (worker processes on this machine)"
+                         + (f"; the workers of {args.scheduler} are the cluster's" if args.scheduler else ""))
     if args.footprints:
         _check_picture_file(args.footprints, "--footprints", FOOTPRINT_SUFFIXES)
         check_out_apart(Path(args.footprints), Path(args.site), args.frames, telemetry=args.telemetry,
@@ -101,10 +105,6 @@ def register_frames(args: argparse.Namespace) -> int:
 
         telemetry = read_telemetry(args.telemetry)
     from sitelens.register.batch import register_batch   # checks the frames and --workers
-
-    if args.workers is not None and args.scheduler != "local":   # in process, or the cluster's own workers
-        raise InputError("--workers: only with --scheduler local (worker processes on this machine)"
-                         + (f"; the workers of {args.scheduler} are the cluster's" if args.scheduler else ""))
 
     recs = None
     if telemetry is not None:
@@ -168,11 +168,8 @@ def eval_register(args: argparse.Namespace) -> int:
 
     if args.max_frames is not None and args.max_frames < 1:
         raise InputError(f"--max-frames: must be 1 or more, got {args.max_frames}")
-    if args.plot:     # checked before the evaluation runs: matplotlib decides the format by the suffix
-        if Path(args.plot).is_dir():
-            raise InputError(f"--plot {args.plot}: a folder; give a file name ending {', '.join(PLOT_SUFFIXES)}")
-        if Path(args.plot).suffix.lower() not in PLOT_SUFFIXES:
-            raise InputError(f"--plot {args.plot}: give a file name ending {', '.join(PLOT_SUFFIXES)} (the picture's format)")
+    if args.plot:     # checked before the evaluation runs (plot_cdf makes the folder)
+        _check_picture_file(args.plot, "--plot", PLOT_SUFFIXES, folder_must_exist=False)
     methods = [m.strip() for m in args.method.split(",")]
     results = [evaluate_scene(args.scene, m, max_frames=args.max_frames) for m in methods]
     plot = plot_cdf(results, args.plot) if args.plot else None

@@ -542,6 +542,14 @@ def test_another_photo_at_an_unregistered_photos_path_in_an_older_model_is_a_new
         db.close()
 
 
+def _counted(m: Path, leave_out: str = "markers.jpg") -> tuple[int, list[str]]:
+    """(images_total, the unregistered photos but ``leave_out``) of the model at m, checking that
+    every photo it counts is registered or listed."""
+    r = json.loads((m / "report.json").read_text())
+    assert r["images_total"] == r["images_registered"] + len(r["unregistered"]), r
+    return r["images_total"], sorted(u["image"] for u in r["unregistered"] if u["image"] != leave_out)
+
+
 def test_an_unreadable_photo_given_again_is_one_photo(tmp_path, monkeypatch):
     """A photo that could not be read has no image in the model: it was known again only by the
     path string as given, so the same file given by another path, a copy of it, or the photo
@@ -554,19 +562,14 @@ def test_an_unreadable_photo_given_again_is_one_photo(tmp_path, monkeypatch):
     m = tmp_path / "m"
     reconstruct(photos, m, OPTS)
 
-    def unreadable():
-        r = json.loads((m / "report.json").read_text())
-        assert r["images_total"] == r["images_registered"] + len(r["unregistered"]), r
-        return r["images_total"], sorted(u["image"] for u in r["unregistered"] if u["image"] != "markers.jpg")
-
-    assert unreadable() == (7, ["day1/11.jpg"])
+    assert _counted(m) == (7, ["day1/11.jpg"])
     # mended where the model first read it, and given from a copy elsewhere: added, its entry gone
     (photos / "day1" / "11.jpg").write_bytes(good)
     (tmp_path / "mended").mkdir()
     shutil.copy(FIX / "11.jpg", tmp_path / "mended" / "11.jpg")
     res = add_photos(m, [tmp_path / "mended" / "11.jpg"]).report
     assert [a["image"] for a in res["added"]] == ["11.jpg"]
-    assert unreadable() == (7, [])
+    assert _counted(m) == (7, [])
     # a new unreadable photo given by its absolute path, by a relative one, and as a copy: one
     # photo, listed as its latest try (beside it each time a photo of another place, which is
     # tried again each time, one photo too)
@@ -576,14 +579,14 @@ def test_an_unreadable_photo_given_again_is_one_photo(tmp_path, monkeypatch):
     bad = tmp_path / "new" / "13.jpg"
     bad.write_bytes((FIX / "10.jpg").read_bytes()[:3000])
     add_photos(m, [bad, elsewhere])
-    assert unreadable() == (9, [str(bad)])
+    assert _counted(m) == (9, [str(bad)])
     monkeypatch.chdir(tmp_path)
     add_photos(m, [Path("new/13.jpg"), elsewhere])
-    assert unreadable() == (9, ["new/13.jpg"])
+    assert _counted(m) == (9, ["new/13.jpg"])
     (tmp_path / "copy").mkdir()
     shutil.copy(bad, tmp_path / "copy" / "13.jpg")
     add_photos(m, [tmp_path / "copy" / "13.jpg", elsewhere])
-    assert unreadable() == (9, [str(tmp_path / "copy" / "13.jpg")])
+    assert _counted(m) == (9, [str(tmp_path / "copy" / "13.jpg")])
 
 
 def test_a_new_model_over_one_that_photos_were_added_to_says_it_leaves_them_out(built, tmp_path, caplog):
@@ -614,16 +617,11 @@ def test_unreadable_photos_apart_are_apart_and_one_given_twice_is_one(tmp_path, 
     m = tmp_path / "m"
     reconstruct(photos, m, OPTS)
 
-    def counts():
-        r = json.loads((m / "report.json").read_text())
-        assert r["images_total"] == r["images_registered"] + len(r["unregistered"]), r
-        return r["images_total"], sorted(u["image"] for u in r["unregistered"] if u["image"] != "markers.jpg")
-
-    assert counts() == (7, ["caf\\xe9.jpg"])
+    assert _counted(m) == (7, ["caf\\xe9.jpg"])
     renamed = photos / "cafe.jpg"
     os.rename(odd, renamed)
     assert [a["image"] for a in add_photos(m, [renamed]).report["added"]] == ["cafe.jpg"]
-    assert counts() == (7, [])
+    assert _counted(m) == (7, [])
     elsewhere = tmp_path / "markers.jpg"           # a photo of another place, tried again each time
     shutil.copy(Path(FIX).parent / "aruco" / "singlemarkersoriginal.jpg", elsewhere)
     for d, n in (("a", 3000), ("b", 4000)):
@@ -633,12 +631,12 @@ def test_unreadable_photos_apart_are_apart_and_one_given_twice_is_one(tmp_path, 
     add_photos(m, [Path("DJI_0001.JPG"), elsewhere])
     monkeypatch.chdir(tmp_path / "b")
     add_photos(m, [Path("DJI_0001.JPG"), elsewhere])
-    assert counts() == (10, ["DJI_0001.JPG", "DJI_0001.JPG"])
+    assert _counted(m) == (10, ["DJI_0001.JPG", "DJI_0001.JPG"])
     shutil.copy(tmp_path / "a" / "DJI_0001.JPG", tmp_path / "copy.JPG")
     r = add_photos(m, [tmp_path / "a" / "DJI_0001.JPG", tmp_path / "a" / "DJI_0001.JPG", tmp_path / "copy.JPG",
                        elsewhere]).report
     assert sum("given twice" in a["reason"] for a in r["not_added"]) == 2
-    assert counts() == (10, sorted(["DJI_0001.JPG", str(tmp_path / "a" / "DJI_0001.JPG")]))
+    assert _counted(m) == (10, sorted(["DJI_0001.JPG", str(tmp_path / "a" / "DJI_0001.JPG")]))
 
 
 def test_a_photo_that_did_not_register_given_again_with_a_bad_mask_is_one_photo(tmp_path):
