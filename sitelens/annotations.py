@@ -129,8 +129,16 @@ def to_geojson(records: Iterable[AnnotationRecord], geo: FacadeGeo | None, *,
     return out
 
 
+def csv_text(text: str) -> str:
+    """A free-text cell a spreadsheet shows as text: one starting with ``= + - @``, a tab or a CR
+    is prefixed with ``'`` (OWASP's advice), else Excel and LibreOffice evaluate it as a formula
+    ("- crack at window 3" shows as #NAME?; "=HYPERLINK(…)" becomes a link)."""
+    return "'" + text if text[:1] in ("=", "+", "-", "@", "\t", "\r") else text
+
+
 def to_csv(records: Iterable[AnnotationRecord], geo: FacadeGeo | None) -> str:
-    """CSV with :data:`CSV_COLUMNS` (lat/lon/alt_m empty without a georeference)."""
+    """CSV with :data:`CSV_COLUMNS` (lat/lon/alt_m empty without a georeference). Free text
+    (label, note, author, frame name) goes through :func:`csv_text`: no cell is run as a formula."""
     records = list(records)
     llh = drawing_to_wgs84(geo, np.array([[r.x_m, r.y_m] for r in records])) if (geo is not None and records) else None
     buf = io.StringIO()
@@ -141,8 +149,10 @@ def to_csv(records: Iterable[AnnotationRecord], geo: FacadeGeo | None) -> str:
         if llh is not None and np.isfinite(llh[i]).all():
             lat, lon, alt = f"{llh[i, 0]:.9f}", f"{llh[i, 1]:.9f}", f"{llh[i, 2]:.3f}"
         fu, fv = ("", "") if r.frame_px is None else (f"{r.frame_px[0]:.2f}", f"{r.frame_px[1]:.2f}")
-        w.writerow([r.id, r.created.isoformat(), r.label, r.note, r.author, f"{r.x_m:.4f}", f"{r.y_m:.4f}",
-                    lat, lon, alt, "" if r.flight_id is None else r.flight_id, r.frame or "", fu, fv, r.snapshot or ""])
+        w.writerow([r.id, r.created.isoformat(), csv_text(r.label), csv_text(r.note), csv_text(r.author),
+                    f"{r.x_m:.4f}", f"{r.y_m:.4f}",
+                    lat, lon, alt, "" if r.flight_id is None else r.flight_id, csv_text(r.frame or ""), fu, fv,
+                    r.snapshot or ""])
     return buf.getvalue()
 
 

@@ -15,7 +15,9 @@ import asyncio
 import json
 import logging
 import math
+import re
 import sys
+import threading
 import time
 import urllib.parse
 from dataclasses import asdict, dataclass, field
@@ -74,17 +76,87 @@ def _check_rate(fps: float | None) -> None:
 
 
 def _frame_loader(p: Path) -> Callable[[], bytes]:
-    """The loader of frame file ``p``, checked now (before any connection): a JPEG is sent as its
-    bytes; anything else (a PNG, a misnamed image) is decoded and re-encoded as JPEG here, once."""
+    """The loader of frame file ``p``, checked now (before any connection) by its header: a JPEG
+    is sent as its bytes; anything else (a PNG, a misnamed image) is decoded and re-encoded as
+    JPEG when it is offered, so a long folder is never held in memory."""
     with open(p, "rb") as fh:
         head = fh.read(3)
     if head == b"\xff\xd8\xff" and p.suffix.lower() != ".png":
         return lambda: p.read_bytes()
-    img = cv2.imdecode(np.frombuffer(p.read_bytes(), np.uint8), cv2.IMREAD_COLOR)
-    if img is None:
-        raise FormatError(f"{p}: not an image OpenCV can read")
-    data = _jpeg(img)
-    return lambda: data
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(p) as im:
+            im.size                      # the header only: the pixels are read when offered
+    except (UnidentifiedImageError, Image.DecompressionBombError, OSError, ValueError, SyntaxError):
+        raise FormatError(f"{p}: not an image OpenCV can read") from None
+
+    def load() -> bytes:
+        img = cv2.imdecode(np.frombuffer(p.read_bytes(), np.uint8), cv2.IMREAD_COLOR)
+        if img is None:
+            raise FormatError(f"{p}: not an image OpenCV can read")
+        return _jpeg(img)
+    return load
+
+
+def frame_folder_order(paths: list[Path]) -> list[Path]:
+    """Frame files in the order of the numbers in their names, as a camera or ffmpeg numbers
+    them (``2.jpg`` before ``10.jpg``: never text order); names without numbers, and ties, by
+    text after them."""
+    def key(p: Path) -> tuple[tuple[int, ...], str]:
+        return tuple(int(n) for n in re.findall(r"\d+", p.stem)), p.name
+    return sorted(paths, key=key)
+
+
+class _VideoReader:
+    """Frames of a video decoded one at a time, when offered, in order (a skipped frame is only
+    grabbed): memory stays one frame whatever the video's length. Asked for an earlier frame
+    (not in a replay), it reopens the video."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self._cap: Any = None
+        self._next = 0
+        self._lock = threading.Lock()
+
+    def jpeg(self, index: int) -> bytes:
+        with self._lock:
+            if self._cap is None or index < self._next:
+                if self._cap is not None:
+                    self._cap.release()
+                self._cap = cv2.VideoCapture(str(self.path))
+                self._next = 0
+            while self._next < index:
+                if not self._cap.grab():
+                    raise FormatError(f"{self.path}: the video ends before frame {index}")
+                self._next += 1
+            ok, img = self._cap.read()
+            if not ok:
+                raise FormatError(f"{self.path}: frame {index} cannot be decoded")
+            self._next += 1
+            return _jpeg(img)
+
+
+def _video_frame_count(path: Path, cap: Any, limit: int | None) -> int:
+    """The frames of an opened video: its metadata's count where a seek confirms it (frame
+    count − 1 decodes, frame count does not), else counted by grabbing (no decoding kept). At
+    most ``limit``. 0 when not even the first frame decodes."""
+    ok, _ = cap.read()
+    if not ok:
+        return 0
+    meta = int(cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0)
+    if limit is not None and 0 < limit <= meta:
+        # only the first ``limit`` are offered: check that frame limit − 1 is there
+        if limit == 1 or (cap.set(cv2.CAP_PROP_POS_FRAMES, limit - 1) and cap.grab()):
+            return limit
+    elif meta > 0 and cap.set(cv2.CAP_PROP_POS_FRAMES, meta - 1) and cap.grab() and not cap.grab():
+        return meta
+    cap.release()
+    cap.open(str(path))
+    n = 0
+    while (limit is None or n < limit) and cap.grab():
+        n += 1
+    return n
 
 
 def _read_scene(source: Path) -> dict[str, Any]:
@@ -120,7 +192,10 @@ def open_source(source: Path, telemetry: Path | None = None, fps: float | None =
     (its metadata), or ``fps`` of ``scene.json``; ``fps`` only sets the rate they are offered at
     (default: that same rate). A frame folder, or a video without a rate, has none of its own:
     ``fps`` (default 30) is then both. A scene folder (with ``scene.json``) uses its frame list
-    and ``flight.csv``/``flight.srt``. Every frame file is checked here, before any connection.
+    and ``flight.csv``/``flight.srt``; a frame folder is in the order of the numbers in its
+    names (:func:`frame_folder_order`). Every frame file is checked here, before any connection,
+    by its header (a video: its first frame and its length); frames are decoded and encoded
+    only when offered, so memory does not grow with the flight's length.
     """
     source = Path(source)
     _check_rate(fps)
@@ -143,7 +218,7 @@ def open_source(source: Path, telemetry: Path | None = None, fps: float | None =
                 raise FormatError(f"{source / 'scene.json'}: frame {rel!r}: {p} does not exist")
             names.append((rel, _frame_loader(p)))
     elif source.is_dir():
-        files = sorted(p for p in source.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+        files = frame_folder_order([p for p in source.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES])
         if not files:
             raise InputError(f"{source}: no .jpg/.jpeg/.png frames in this folder")
         rate = fps or 30.0
@@ -155,16 +230,12 @@ def open_source(source: Path, telemetry: Path | None = None, fps: float | None =
             raise FormatError(f"{source}: OpenCV cannot open this video")
         meta = cap.get(cv2.CAP_PROP_FPS)
         rate = meta if meta and meta > 0 and math.isfinite(meta) else (fps or 30.0)
-        frames = []
-        while max_frames is None or len(frames) < max_frames:
-            ok, img = cap.read()
-            if not ok:
-                break
-            frames.append(_jpeg(img))
+        count = _video_frame_count(source, cap, max_frames)
         cap.release()
-        if not frames:
+        if not count:
             raise FormatError(f"{source}: no frames could be read from this video")
-        names = [(f"{source.stem}_{i:06d}", lambda b=b: b) for i, b in enumerate(frames)]
+        reader = _VideoReader(source)
+        names = [(f"{source.stem}_{i:06d}", lambda i=i: reader.jpeg(i)) for i in range(count)]
     else:
         raise InputError(f"{source}: expected a video ({', '.join(sorted(VIDEO_SUFFIXES))}), a frame folder or a scene")
     rate = float(rate)

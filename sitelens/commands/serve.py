@@ -1,4 +1,4 @@
-"""CLI verbs of the edge server: ``serve``, ``stream``, ``token create``."""
+"""CLI verbs of the edge server: ``serve``, ``stream``, ``token create|list|revoke``."""
 from __future__ import annotations
 
 import argparse
@@ -18,6 +18,13 @@ def add_commands(sub: argparse._SubParsersAction, synth_sub: argparse._SubParser
                    help="run the keyframe method on every frame instead of tracking between keyframes")
     p.add_argument("--keyframe-interval", type=int, default=10, help="re-localise every N frames (default 10)")
     p.add_argument("--no-auth", action="store_true", help="no tokens needed (local experiments only)")
+    p.add_argument("--max-frame-mib", type=float, default=8.0,
+                   help="largest stream message (header + image) in MiB (default 8)")
+    p.add_argument("--max-frame-megapixels", type=float, default=64.0,
+                   help="largest frame decoded, width × height in millions of pixels, read from the image's "
+                        "header before decoding (default 64)")
+    p.add_argument("--tokens-per-stream", type=int, default=2,
+                   help="frames a client may have in flight on one stream (default 2)")
     p.set_defaults(func=_serve)
 
     p = sub.add_parser("stream", help="replay a video or frame folder to a server's stream endpoint, as a drone would")
@@ -43,9 +50,19 @@ def add_commands(sub: argparse._SubParsersAction, synth_sub: argparse._SubParser
     c.add_argument("--label", default="", help="a note on who holds it")
     c.add_argument("--json", action="store_true", help="print {site, role, token} as JSON")
     c.set_defaults(func=_token_create)
+    c = tsub.add_parser("list", help="the site's tokens: id, role, label, created (never the tokens themselves)")
+    c.add_argument("site", type=Path, metavar="SITE", help="the site folder")
+    c.add_argument("--json", action="store_true", help="print them as a JSON list")
+    c.set_defaults(func=_token_list)
+    c = tsub.add_parser("revoke", help="delete a token: requests with it are refused from then on")
+    c.add_argument("site", type=Path, metavar="SITE", help="the site folder")
+    c.add_argument("token", metavar="TOKEN", help="the token, or its id from 'sitelens token list'")
+    c.set_defaults(func=_token_revoke)
 
 
 def _serve(args: argparse.Namespace) -> int:
+    import math
+
     from sitelens.errors import InputError
     from sitelens.server.runner import serve
     from sitelens.server.settings import Settings
@@ -54,9 +71,19 @@ def _serve(args: argparse.Namespace) -> int:
         raise InputError(f"--port: must be 0..65535, got {args.port}")
     if args.keyframe_interval < 1:           # (Settings would name its own field)
         raise InputError(f"--keyframe-interval: must be at least 1, got {args.keyframe_interval}")
+    for opt, v in (("--max-frame-mib", args.max_frame_mib), ("--max-frame-megapixels", args.max_frame_megapixels)):
+        if not (math.isfinite(v) and v > 0):
+            raise InputError(f"{opt}: must be a positive number, got {v}")
+    if args.tokens_per_stream < 1:
+        raise InputError(f"--tokens-per-stream: must be at least 1, got {args.tokens_per_stream}")
+    max_bytes = int(args.max_frame_mib * 1024 * 1024)
+    max_pixels = int(args.max_frame_megapixels * 1e6)
+    if max_bytes < 1024 or max_pixels < 1:
+        raise InputError("--max-frame-mib/--max-frame-megapixels: too small for any frame")
     settings = Settings(site_dirs=tuple(args.sites), auth=not args.no_auth, registration=args.method,
                         live_mode="every" if args.every_frame else "track",
-                        keyframe_interval=args.keyframe_interval)
+                        keyframe_interval=args.keyframe_interval, max_frame_bytes=max_bytes,
+                        max_frame_pixels=max_pixels, tokens_per_stream=args.tokens_per_stream)
     serve(args.sites, args.host, args.port, settings=settings)
     return 0
 
@@ -124,4 +151,39 @@ def _token_create(args: argparse.Namespace) -> int:
         print(token)
         print(f"({args.role} token for site {site.config.name!r}; shown once, only its SHA-256 is stored)",
               file=sys.stderr)
+    return 0
+
+
+def _token_list(args: argparse.Namespace) -> int:
+    from dataclasses import asdict
+
+    from sitelens.server.auth import list_tokens
+    from sitelens.site import Site
+
+    site = Site.open(args.site)
+    try:
+        tokens = list_tokens(site)
+    finally:
+        site.close()
+    if args.json:
+        print(json.dumps([asdict(t) for t in tokens], indent=2))
+        return 0
+    if not tokens:
+        print(f"site {site.config.name!r} has no tokens", file=sys.stderr)
+    for t in tokens:
+        print(f"{t.id}  {t.role:<8}  {t.created}  {t.label}")
+    return 0
+
+
+def _token_revoke(args: argparse.Namespace) -> int:
+    from sitelens.server.auth import revoke_token
+    from sitelens.site import Site
+
+    site = Site.open(args.site)
+    try:
+        info = revoke_token(site, args.token)
+    finally:
+        site.close()
+    print(f"revoked {info.role} token {info.id}" + (f" ({info.label})" if info.label else "")
+          + f" of site {site.config.name!r}; streams already open with it run on until they end", file=sys.stderr)
     return 0

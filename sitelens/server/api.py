@@ -270,7 +270,9 @@ def build_router() -> APIRouter:
         item = request.app.state.runtime[access.site_name].recent.get(flight_id, index=index)
         if item is None:
             raise HTTPException(status_code=404, detail=f"flight {flight_id} frame {index}: not in the recent-frame buffer")
-        return Response(item["jpeg"], media_type="image/jpeg", headers={"Cache-Control": "max-age=60"})
+        data = item["jpeg"]
+        kind = "image/png" if data[:8] == b"\x89PNG\r\n\x1a\n" else "image/jpeg"   # the stream takes both
+        return Response(data, media_type=kind, headers={"Cache-Control": "max-age=60"})
 
     @router.get("/sites/{site}/live/latest", summary="The last registered frame of the site, if any")
     def latest(request: Request, access: Access = Depends(require_viewer)) -> dict[str, Any]:

@@ -49,6 +49,56 @@ def create_token(site: Site, role: str, *, label: str = "") -> str:
     return token
 
 
+@dataclass(frozen=True)
+class TokenInfo:
+    """A stored token as it may be shown: ``id`` is the first 12 hex digits of its SHA-256 (the
+    token itself is never stored), ``created`` in UTC (ISO 8601)."""
+
+    id: str
+    role: str
+    label: str
+    created: str
+
+
+def _info(row: TokenRow) -> TokenInfo:
+    return TokenInfo(id=row.sha256[:12], role=row.role, label=row.label,
+                     created=row.created.isoformat(timespec="seconds") if row.created else "")
+
+
+def list_tokens(site: Site) -> list[TokenInfo]:
+    """The site's tokens, oldest first."""
+    from sqlalchemy import select
+
+    site.store.create_all()
+    with site.store.session() as s:
+        return [_info(r) for r in s.scalars(select(TokenRow).order_by(TokenRow.created, TokenRow.sha256))]
+
+
+def revoke_token(site: Site, key: str) -> TokenInfo:
+    """Delete the token ``key`` names (the token itself, or its id from :func:`list_tokens`: at
+    least 6 of its hex digits); requests with it are refused from then on. InputError when it
+    names none or more than one."""
+    from sqlalchemy import select
+
+    key = key.strip()
+    site.store.create_all()
+    with site.store.session() as s:
+        if key.startswith(TOKEN_PREFIX):
+            rows = [r for r in [s.get(TokenRow, _sha256(key))] if r is not None]
+        elif len(key) >= 6 and all(c in "0123456789abcdef" for c in key.lower()):
+            rows = list(s.scalars(select(TokenRow).where(TokenRow.sha256.startswith(key.lower()))))
+        else:
+            raise InputError(f"TOKEN: expected a token ({TOKEN_PREFIX}…) or a token id (6 or more hex digits, "
+                             f"from 'sitelens token list'), got {key!r}")
+        if not rows:
+            raise InputError(f"TOKEN: no token of site {site.config.name!r} matches {key[:16]!r}")
+        if len(rows) > 1:
+            raise InputError(f"TOKEN: {key!r} matches {len(rows)} tokens; give more of the id")
+        info = _info(rows[0])
+        s.delete(rows[0])
+    return info
+
+
 def token_role(site: Site, token: str | None) -> str | None:
     """The role of ``token`` on ``site``, or None when it is unknown there."""
     if not token:

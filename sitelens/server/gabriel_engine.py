@@ -108,9 +108,11 @@ class RegistrationEngine:
     :class:`~sitelens.register.track.LiveRegistrar` for video-rate tracking).
     """
 
-    def __init__(self, registrar: Any, *, max_frame_bytes: int = 8 * 1024 * 1024) -> None:
+    def __init__(self, registrar: Any, *, max_frame_bytes: int = 8 * 1024 * 1024,
+                 max_frame_pixels: int = 64_000_000) -> None:
         self.registrar = registrar
         self.max_frame_bytes = max_frame_bytes
+        self.max_frame_pixels = max_frame_pixels
         self.frames = 0
 
     def handle(self, input_frame: Any, client_info: Any) -> Any:
@@ -169,7 +171,7 @@ class RegistrationEngine:
             telemetry = parse_telemetry(header.get("telemetry"), what)
         elif input_frame.payload_type != gabriel_pb2.PayloadType.IMAGE:
             raise FormatError(f"{what}: payload_type must be IMAGE or OTHER")
-        return decode_image(data, what=what), name, telemetry
+        return decode_image(data, what=what, max_pixels=self.max_frame_pixels), name, telemetry
 
 
 def engine_class() -> type:

@@ -141,12 +141,17 @@ def create_model_app(model_dir: Path) -> FastAPI:
         if p.suffix != ".json":
             return _file(p)
         doc = _read_json(p, f"progress/{name}")
+        elements = doc.get("elements") if isinstance(doc, dict) else None
+        if not isinstance(doc, dict) or not (elements is None or (isinstance(elements, list)
+                                                                  and all(isinstance(e, dict) for e in elements))):
+            raise HTTPException(status_code=500, detail=f"progress/{name}: not a sitelens progress report "
+                                                        "(expected an object whose 'elements' is a list of objects)")
         # the viewer needs the figures and each element's state, not the file's paths
         keep = ("counts", "states", "as_of", "alignment", "points_unplanned", "elements")
         doc = {k: doc.get(k) for k in keep}
         doc["elements"] = [{k: e.get(k) for k in ("guid", "ifc_class", "name", "storey", "status", "state", "colour",
                                                   "points", "expected_points", "planned_finish", "plan_ply_vertices")}
-                           for e in doc.get("elements") or []]
+                           for e in elements or []]
         return JSONResponse(finite(doc), headers=NO_CACHE)
 
     @app.get("/model/thumbs/{path:path}")

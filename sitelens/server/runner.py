@@ -73,7 +73,7 @@ def serve(site_dirs: Sequence[Path], host: str = "127.0.0.1", port: int = 8000, 
     """Serve ``site_dirs`` on ``host:port`` until interrupted (blocking)."""
     import uvicorn
 
-    settings = settings or Settings.from_env(tuple(Path(p) for p in site_dirs))
+    settings = settings or Settings(site_dirs=tuple(Path(p) for p in site_dirs))
     config = _config(settings, host, port, log_level)
     sock = _bind(host, port)
     print(f"sitelens: serving {len(settings.site_dirs)} site(s) on http://{host}:{sock.getsockname()[1]} "

@@ -116,7 +116,10 @@ class AnnotationIn(BaseModel):
     @field_validator("label", "author", "frame")
     @classmethod
     def _one_line(cls, v, info):
-        return v if v is None else plain_text(v, info.field_name)
+        v = v if v is None else plain_text(v, info.field_name)
+        if info.field_name == "label" and not v.strip():
+            raise ValueError("label: must not be blank")
+        return v
 
     @field_validator("note")
     @classmethod

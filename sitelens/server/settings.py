@@ -7,7 +7,6 @@ feature/fiducial :class:`~sitelens.register.pipeline.Registrar` in a
 """
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Callable
@@ -27,7 +26,8 @@ class Settings:
     ``site.json`` name. ``auth``: False only for local experiments (every request is an
     operator). ``tokens_per_stream``: Gabriel-style flow-control tokens a stream holds;
     ``max_queued_frames``: frames a stream keeps waiting for its worker (older ones are
-    dropped, freshest wins). ``send_queue_max``: server→client messages buffered for a
+    dropped, freshest wins). ``max_frame_pixels``: the largest frame decoded (width × height,
+    read from the image's header first). ``send_queue_max``: server→client messages buffered for a
     stream before it is closed as a slow reader; ``send_timeout_s``: longest one send may
     block. ``registration``: the base registration method on keyframes (``auto``,
     ``features``, ``fiducial``, ``gps``); ``live_mode``: ``track`` (KLT between keyframes) or
@@ -37,6 +37,7 @@ class Settings:
     site_dirs: tuple[Path, ...]
     auth: bool = True
     max_frame_bytes: int = 8 * 1024 * 1024
+    max_frame_pixels: int = 64_000_000
     max_header_bytes: int = 16 * 1024
     tokens_per_stream: int = 2
     max_queued_frames: int = 1
@@ -52,7 +53,7 @@ class Settings:
         object.__setattr__(self, "site_dirs", tuple(Path(p) for p in self.site_dirs))
         if not self.site_dirs:
             raise InputError("serve: give at least one site folder")
-        for name in ("max_frame_bytes", "max_header_bytes", "tokens_per_stream", "max_queued_frames",
+        for name in ("max_frame_bytes", "max_frame_pixels", "max_header_bytes", "tokens_per_stream", "max_queued_frames",
                      "send_queue_max", "keyframe_interval"):
             if int(getattr(self, name)) < 1:
                 raise InputError(f"settings.{name}: must be at least 1, got {getattr(self, name)}")
@@ -62,19 +63,3 @@ class Settings:
             raise InputError(f"settings.live_mode: must be 'track' or 'every', got {self.live_mode!r}")
         if self.registration not in ("auto", "features", "fiducial", "gps"):
             raise InputError(f"settings.registration: unknown method {self.registration!r}")
-
-    @staticmethod
-    def from_env(site_dirs: tuple[Path, ...] | list[Path]) -> "Settings":
-        """Settings for ``site_dirs`` with overrides from ``SITELENS_SERVER_*`` environment variables."""
-        kw: dict[str, object] = {}
-        if os.environ.get("SITELENS_SERVER_NO_AUTH") == "1":
-            kw["auth"] = False
-        for name, typ in (("max_frame_bytes", int), ("keyframe_interval", int), ("tokens_per_stream", int),
-                          ("registration", str), ("live_mode", str)):
-            v = os.environ.get(f"SITELENS_SERVER_{name.upper()}")
-            if v is not None:
-                try:
-                    kw[name] = typ(v)
-                except ValueError:
-                    raise InputError(f"SITELENS_SERVER_{name.upper()}: bad value {v!r}") from None
-        return Settings(site_dirs=tuple(site_dirs), **kw)  # type: ignore[arg-type]

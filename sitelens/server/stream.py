@@ -125,11 +125,12 @@ def check_header(header: Any) -> dict[str, Any]:
     return out
 
 
-def decode_jpeg(data: bytes, *, what: str) -> np.ndarray:
-    """JPEG/PNG bytes → BGR (H, W, 3) uint8; FormatError on corrupt or truncated data."""
+def decode_jpeg(data: bytes, *, what: str, max_pixels: int | None = None) -> np.ndarray:
+    """JPEG/PNG bytes → BGR (H, W, 3) uint8; FormatError on corrupt or truncated data, or on an
+    image whose header says more than ``max_pixels`` (refused before it is decoded)."""
     from sitelens.io.images import decode_image
 
-    return decode_image(data, what=what)
+    return decode_image(data, what=what, max_pixels=max_pixels)
 
 
 def telemetry_record(header: dict[str, Any]) -> Any:
@@ -166,19 +167,29 @@ def default_registrar(site: Site, settings: Settings) -> Any:
 
 # -- per-site state shared by the streams and the API -------------------------------------------
 class RecentFrames:
-    """The last ``maxlen`` frames of a site: JPEG bytes and registration JSON by (flight, index)."""
+    """The last ``maxlen`` frames of a site, and no more than ``max_bytes`` of their image bytes:
+    JPEG (or PNG) bytes and registration JSON by (flight, index). The newest frame is always kept."""
 
-    def __init__(self, maxlen: int = 90) -> None:
+    def __init__(self, maxlen: int = 90, max_bytes: int = 128 * 1024 * 1024) -> None:
         self.maxlen = maxlen
+        self.max_bytes = max_bytes
         self._items: OrderedDict[tuple[int, int], dict[str, Any]] = OrderedDict()
+        self._bytes = 0
         self._lock = threading.Lock()
+
+    @staticmethod
+    def _size(item: dict[str, Any]) -> int:
+        return len(item.get("jpeg") or b"")
 
     def put(self, flight_id: int, index: int, item: dict[str, Any]) -> None:
         with self._lock:
+            old = self._items.pop((flight_id, index), None)
+            if old is not None:
+                self._bytes -= self._size(old)
             self._items[(flight_id, index)] = item
-            self._items.move_to_end((flight_id, index))
-            while len(self._items) > self.maxlen:
-                self._items.popitem(last=False)
+            self._bytes += self._size(item)
+            while len(self._items) > 1 and (len(self._items) > self.maxlen or self._bytes > self.max_bytes):
+                self._bytes -= self._size(self._items.popitem(last=False)[1])
 
     def get(self, flight_id: int, index: int | None = None, name: str | None = None) -> dict[str, Any] | None:
         with self._lock:
@@ -366,7 +377,7 @@ class StreamSession:
         what = f"frame {frame.index}"
         try:
             self._ensure_registrar()
-            image = decode_jpeg(frame.jpeg, what=what)
+            image = decode_jpeg(frame.jpeg, what=what, max_pixels=self.settings.max_frame_pixels)
             if self.registrar is None:
                 return None, [], self.registrar_error or "no registrar"
             reg = self.registrar.register(image, name=frame.name, telemetry=telemetry_record(frame.header))
@@ -497,7 +508,7 @@ class StreamSession:
         s = self.settings
         self.send({"type": "hello", "site": self.site_name, "flight_id": self.flight_id,
                    "tokens": s.tokens_per_stream, "max_frame_bytes": s.max_frame_bytes,
-                   "max_queued_frames": s.max_queued_frames})
+                   "max_frame_pixels": s.max_frame_pixels, "max_queued_frames": s.max_queued_frames})
         self.give_token(s.tokens_per_stream)
         self.pool.submit(self._ensure_registrar)
         outcome: list[BaseException | None] = []

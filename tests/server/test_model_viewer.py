@@ -454,3 +454,12 @@ def test_a_large_point_cloud_shows_how_much_of_it_has_loaded(fake_model):
         shown = [t for t in page.evaluate("window.__stats") if t.startswith("loading points.ply")]
         assert shown and re.fullmatch(r"loading points\.ply… [\d.]+ of 5\.\d MB \(\d+ %\)", shown[-1]), shown
         assert "loading" not in page.locator("#stats").inner_text()      # the figures replace it
+
+
+@pytest.mark.parametrize("doc", ["[1, 2]", '{"elements": [1, "x"]}', '{"elements": 3}', "7"])
+def test_a_progress_json_of_another_shape_is_an_error_naming_it(client, fake_model, doc):
+    """A list, or elements that are not objects, was a 500 with an AttributeError traceback."""
+    (fake_model / "progress").mkdir()
+    (fake_model / "progress" / "progress.json").write_text(doc)
+    r = client.get("/model/progress/progress.json")
+    assert r.status_code == 500 and "progress/progress.json: not a sitelens progress report" in r.json()["detail"]

@@ -190,10 +190,64 @@ def test_an_unreadable_png_is_found_when_the_folder_is_opened(tmp_path):
         open_source(folder)
     r = run_cli("stream", f"ws://127.0.0.1:{free_port()}/api/sites/demo/stream", str(folder), "--token", TOKEN)
     one_line_error(r, "f001.png")
-    # a good PNG is decoded once, when opened, and sent as JPEG
+    # a good PNG is decoded when offered (its header is checked when opened) and sent as JPEG
     (folder / "f001.png").unlink()
     frames, _ = open_source(folder)
     assert [f.load()[:3] for f in frames] == [b"\xff\xd8\xff"] * 2
+
+
+def test_a_png_cut_short_is_named_when_it_is_offered(tmp_path):
+    folder = frame_folder(tmp_path / "frames", 3, ".png")
+    data = (folder / "f001.png").read_bytes()
+    (folder / "f001.png").write_bytes(data[: len(data) // 3])     # the header is whole
+    frames, _ = open_source(folder)
+    assert frames[0].load()[:3] == b"\xff\xd8\xff"
+    with pytest.raises(FormatError, match=r"f001\.png: not an image"):
+        frames[1].load()
+
+
+def test_a_frame_folder_is_in_the_order_of_its_frame_numbers(tmp_path):
+    """ffmpeg's ``%d.jpg`` and many exports do not pad their numbers: 10.jpg comes after 3.jpg, so
+    each frame keeps its own time and telemetry (text order put 10.jpg second)."""
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for i in (1, 2, 3, 10, 11):
+        ok, buf = cv2.imencode(".jpg", np.full((8, 8, 3), i, np.uint8))
+        (folder / f"{i}.jpg").write_bytes(buf.tobytes())
+    frames, _ = open_source(folder, fps=10.0)
+    assert [f.name for f in frames] == ["1.jpg", "2.jpg", "3.jpg", "10.jpg", "11.jpg"]
+    assert frames[3].t_s == pytest.approx(0.3)
+
+
+def _video(path: Path, n: int, fps: float = 10.0) -> Path:
+    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (64, 48))
+    assert vw.isOpened()
+    for i in range(n):
+        vw.write(np.full((48, 64, 3), i * 6, np.uint8))
+    vw.release()
+    return path
+
+
+def test_a_video_is_decoded_frame_by_frame_when_offered_not_held(tmp_path, monkeypatch):
+    """Opening a video reads its length, not its frames: a long flight is never held in memory as
+    JPEGs (it was: a 20-minute 1080p flight needed gigabytes before the first frame went out)."""
+    import sitelens.stream_client as sc
+
+    path = _video(tmp_path / "v.mp4", 37)
+    cap = cv2.VideoCapture(str(path))
+    want = []
+    while (got := cap.read())[0]:
+        want.append(cv2.imencode(".jpg", got[1], [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes())
+    encoded = []
+    real = sc._jpeg
+    monkeypatch.setattr(sc, "_jpeg", lambda img, quality=90: encoded.append(1) or real(img, quality))
+    frames, _ = open_source(path)
+    assert len(frames) == len(want) == 37 and not encoded
+    # in a replay's order (frames skipped are only grabbed), and out of it (the video reopened)
+    for i in (0, 3, 4, 20, 36, 2):
+        assert frames[i].load() == want[i], i
+    assert len(encoded) == 6
+    assert len(open_source(path, max_frames=5)[0]) == 5 and len(open_source(path, max_frames=99)[0]) == 37
 
 
 @pytest.mark.parametrize("text, says", [
