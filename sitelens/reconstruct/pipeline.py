@@ -400,7 +400,7 @@ def _recheck_gps(work: Path, db: Path, image_dir: Path, rec: pycolmap.Reconstruc
                            "lies %.0f m or more from every other camera: its GPS fix is taken for wrong (an outlier, not used "
                            "in the GPS fit) and the photo kept", n, moved, again[n], gap)
             continue
-        rec.deregister_frame(by_name[n].frame_id)
+        rec.deregister_frame(by_name.pop(n).frame_id)      # no pose now: not among the others of the next
         removed.append((n, f"registered {first[n]:.0f} m and then {again[n]:.0f} m from its GPS fix "
                            "(mis-registration): removed"))
         res.pop(n, None)

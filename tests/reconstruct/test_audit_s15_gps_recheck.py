@@ -89,3 +89,22 @@ def test_the_fit_figures_after_the_recheck_are_of_the_photos_kept():
     assert out["per_item_residual_m"] == res
     assert any(n.startswith("GPS fix taken for wrong") and "e 4 m" in n for n in out["notes"])
     assert geo.alignment.inliers.sum() == 3 and len(geo.per_item_residual_m) == 5   # the one given is not changed
+
+
+def test_two_photos_removed_in_the_recheck_leave_no_pose_behind(tmp_path: Path):
+    """A photo removed by the recheck stayed among the "other cameras" of the next photo checked:
+    its centre was asked of a frame with no pose (pycolmap: "Frame does not have a valid pose"),
+    and reconstruct ended in a traceback (synthetic seed 3, 24 views: eight photos registered
+    30–44 m from their fixes, five removed)."""
+    from sitelens.reconstruct.sfm import SfmOptions
+    from sitelens.synth.photos import write_photo_site
+
+    write_photo_site(tmp_path / "site", seed=3, n_views=24, width=640, height=480)
+    r = reconstruct(tmp_path / "site" / "images", tmp_path / "model",
+                    SfmOptions(max_num_features=2000, seed=1, num_threads=1))
+    rep = r.report
+    removed = [u["image"] for u in rep["unregistered"] if "mis-registration): removed" in u["reason"]]
+    assert len(removed) >= 2, rep["unregistered"]          # the path of the defect: more than one removed
+    assert rep["images_total"] == 24 == rep["images_registered"] + len(rep["unregistered"])
+    cams = json.loads((tmp_path / "model" / "cameras.json").read_text())["images"]
+    assert len(cams) == rep["images_registered"] and not set(removed) & {c["image"] for c in cams}
