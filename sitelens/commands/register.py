@@ -68,6 +68,21 @@ def _check_picture_file(path: str, option: str, suffixes: tuple[str, ...], *, fo
         raise InputError(f"{option}: folder {p.resolve().parent} does not exist")
 
 
+def text_problem(text: str) -> str | None:
+    """Why ``text`` (a file or flight name) cannot be stored and exported, or None: it must be
+    valid UTF-8 (a Latin-1 name from a camera card is not) without control characters."""
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError:
+        return "is not valid UTF-8 (rename it)"
+    bad = next((c for c in text if ord(c) < 32 or ord(c) == 127), None)
+    return None if bad is None else f"holds the control character U+{ord(bad):04X}"
+
+
+def _shown(text: str) -> str:
+    return repr(text.encode("utf-8", "surrogateescape").decode("utf-8", "replace"))
+
+
 def register_frames(args: argparse.Namespace) -> int:
     from sitelens.site import Site
     from sitelens.store import FlightRow, RegistrationRow
@@ -89,7 +104,15 @@ def register_frames(args: argparse.Namespace) -> int:
                         camera=args.camera, option="--footprints")
         if args.out and Path(args.out).resolve() == Path(args.footprints).resolve():
             raise InputError(f"--footprints: {args.footprints} is the --out file; give another file name")
+    # names are stored and exported (XML, JSON): checked before any work, not after it
+    for f in args.frames:
+        why = text_problem(f)
+        if why:
+            raise InputError(f"frame {_shown(f)}: its name {why}")
+    if args.flight is not None and (text_problem(args.flight) or not args.flight.strip()):
+        raise InputError(f"--flight {_shown(args.flight)}: {text_problem(args.flight) or 'is blank'}")
     site = Site.open(args.site)
+    site.store                                     # opened and checked: an unreadable store fails here, before any work
     if args.camera:
         from sitelens.geo.camera import Intrinsics
 
@@ -99,11 +122,13 @@ def register_frames(args: argparse.Namespace) -> int:
             raise InputError(f"--method gps: needs the drone camera's intrinsics: --camera FILE, or {site.camera_path()}")
         if not args.telemetry:
             raise InputError("--method gps: needs the flight's telemetry (--telemetry FILE.SRT or .csv)")
+    else:                      # likewise without references (features) or a marker map (fiducial)
+        _check_site_can(site, args.method)
     telemetry = None
     if args.telemetry:
         from sitelens.io.telemetry import read_telemetry
 
-        telemetry = read_telemetry(args.telemetry)
+        telemetry = read_telemetry(args.telemetry, fps=args.fps)
     from sitelens.register.batch import register_batch   # checks the frames and --workers
 
     recs = None
@@ -126,30 +151,40 @@ def register_frames(args: argparse.Namespace) -> int:
                       f"est. error {'n/a' if est is None else f'{est:.1f} cm'}, {d['latency_ms']:.0f} ms")
             else:
                 print(f"{d['frame']}: {d['method']} not registered: {d['reason']}")
-    if args.out:   # written whole, then renamed into place: never half-written
-        out_tmp = Path(args.out + ".tmp")
-        try:
-            out_tmp.write_text("".join(json.dumps(d) + "\n" for d in results))
-            out_tmp.replace(args.out)
-        finally:
-            out_tmp.unlink(missing_ok=True)
-    if args.footprints:      # the drawing with each registered frame's footprint, coloured by method
-        from sitelens.register.footprints import write_footprints
-        from sitelens.register.result import Registration
+    # every output is written whole beside its place first; the flight is stored; only then are
+    # the files renamed into place: a failure anywhere leaves the old files and the store as they were
+    tmps: list[tuple[Path, Path]] = []
+    try:
+        if args.out:
+            out_tmp = Path(args.out + ".tmp")
+            tmps.append((out_tmp, Path(args.out)))
+            try:
+                out_tmp.write_text("".join(json.dumps(d) + "\n" for d in results))
+            except OSError as e:
+                raise InputError(f"--out {args.out}: cannot be written: {e.strerror or e}") from None
+        if args.footprints:      # the drawing with each registered frame's footprint, coloured by method
+            from sitelens.register.footprints import write_footprints
+            from sitelens.register.result import Registration
 
-        fp, fp_tmp = Path(args.footprints), Path(args.footprints).with_suffix(".tmp" + Path(args.footprints).suffix)
-        try:
+            fp = Path(args.footprints)
+            fp_tmp = fp.with_suffix(".tmp" + fp.suffix)
+            tmps.append((fp_tmp, fp))
             write_footprints(fp_tmp, site.drawing(), site.config.px_per_m,
-                             [Registration.from_json(d) for d in results if d["ok"]])
-            fp_tmp.replace(fp)
-        finally:
-            fp_tmp.unlink(missing_ok=True)
-    with site.store.session() as s:
-        flight = FlightRow(name=args.flight or Path(args.frames[0]).parent.name or "flight", source="register")
-        s.add(flight)
-        s.flush()
-        for i, d in enumerate(results):
-            s.add(RegistrationRow(flight_id=flight.id, index=i, frame=d["frame"], ok=d["ok"], result=d))
+                             [Registration.from_json(d) for d in results if d["ok"]], shown_as=fp)
+        flight_name = args.flight or Path(args.frames[0]).parent.name or "flight"
+        if text_problem(flight_name):         # the frames' folder named the flight
+            flight_name = "flight"
+        with site.store.session() as s:
+            flight = FlightRow(name=flight_name, source="register")
+            s.add(flight)
+            s.flush()
+            for i, d in enumerate(results):
+                s.add(RegistrationRow(flight_id=flight.id, index=i, frame=d["frame"], ok=d["ok"], result=d))
+        for tmp, final in tmps:
+            tmp.replace(final)
+    finally:
+        for tmp, _ in tmps:
+            tmp.unlink(missing_ok=True)
     if args.json:
         json.dump(results, sys.stdout)
         print()
@@ -163,6 +198,24 @@ def register_frames(args: argparse.Namespace) -> int:
     return 0
 
 
+def _check_site_can(site, method: str) -> None:
+    """InputError when ``site`` lacks what ``method`` registers with: reference photos
+    (features), a marker map (fiducial), either (auto). Every frame would fail alike otherwise,
+    and the run exit 0."""
+    from sitelens.store import MarkerRow, ReferenceRow
+
+    with site.store.session() as s:
+        refs = s.query(ReferenceRow).count()
+        markers = s.query(MarkerRow).count()
+    if method == "features" and not refs:
+        raise InputError(f"--method features: site {site.root} has no reference photos (sitelens reference add)")
+    if method == "fiducial" and not markers:
+        raise InputError(f"--method fiducial: site {site.root} has no marker map (sitelens markers add)")
+    if method == "auto" and not (refs or markers):
+        raise InputError(f"--method auto: site {site.root} has neither reference photos (sitelens reference add) "
+                         "nor a marker map (sitelens markers add)")
+
+
 def eval_register(args: argparse.Namespace) -> int:
     from sitelens.register.evaluate import evaluate_scene, plot_cdf
 
@@ -171,7 +224,10 @@ def eval_register(args: argparse.Namespace) -> int:
     if args.plot:     # checked before the evaluation runs (plot_cdf makes the folder)
         _check_picture_file(args.plot, "--plot", PLOT_SUFFIXES, folder_must_exist=False)
     methods = [m.strip() for m in args.method.split(",")]
-    results = [evaluate_scene(args.scene, m, max_frames=args.max_frames) for m in methods]
+    from sitelens.outdir import sigterm_raises
+
+    with sigterm_raises(preload_pycolmap=False):    # SIGTERM: the site being built beside the scene goes
+        results = [evaluate_scene(args.scene, m, max_frames=args.max_frames) for m in methods]
     plot = plot_cdf(results, args.plot) if args.plot else None
     if args.json:
         doc = results[0].to_json(detail=args.detail) if len(results) == 1 else {r.method: r.to_json(detail=args.detail) for r in results}

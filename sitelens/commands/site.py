@@ -41,7 +41,7 @@ def cmd_site_init(args: argparse.Namespace) -> int:
     from sitelens.cli import sigterm_raises
 
     with sigterm_raises(preload_pycolmap=False):    # SIGTERM: the temp folder goes, one line, 143
-        raster = load_drawing(args.drawing, args.px_per_m)
+        raster = load_drawing(args.drawing, args.px_per_m, page=args.page, dpi=args.dpi)
         site = Site.init(args.site, raster.image, raster.px_per_m, name=args.name, geo=geo)
     if intr is not None:
         import shutil
@@ -51,6 +51,10 @@ def cmd_site_init(args: argparse.Namespace) -> int:
     print(f"site {site.root}: drawing {site.config.width_px}x{site.config.height_px} px "
           f"= {w_m:.2f} x {h_m:.2f} m at {site.config.px_per_m:g} px/m"
           + (f", facade georeferenced at {geo.lat:.6f}, {geo.lon:.6f}, azimuth {geo.azimuth_deg:g} deg" if geo else ""))
+    if any(raster.origin_m):      # a DXF whose extents do not start at its origin
+        ox, oy = raster.origin_m
+        print(f"  drawing metres count from the drawing's bottom-left corner, the DXF's ({ox:.3f}, {oy:.3f}) m: "
+              "subtract that from the DXF's coordinates for reference pairs and marker maps")
     return 0
 
 
@@ -61,12 +65,13 @@ def cmd_reference_add(args: argparse.Namespace) -> int:
     site = Site.open(args.site)
     res = add_reference(site, args.image, args.pairs, ref_id=args.id)
     if args.json:
-        json.dump({"id": res.id, "H_drawing_from_ref": res.H_drawing_from_ref.tolist(),
+        json.dump({"id": res.id, "keypoints": res.keypoints, "H_drawing_from_ref": res.H_drawing_from_ref.tolist(),
                    "residuals_cm": res.residuals_cm.round(3).tolist(),
                    "residual_max_cm": float(res.residuals_cm.max())}, sys.stdout)
         print()
         return 0
-    print(f"reference {res.id}: {res.width}x{res.height} px, {len(res.residuals_cm)} pairs")
+    print(f"reference {res.id}: {res.width}x{res.height} px, {len(res.residuals_cm)} pairs"
+          + (f", {res.keypoints} SIFT keypoints" if res.keypoints is not None else ""))
     for i, r in enumerate(res.residuals_cm):
         print(f"  pair {i:2d}: residual {r:6.2f} cm")
     print(f"  max {res.residuals_cm.max():.2f} cm, rms {float((res.residuals_cm ** 2).mean() ** 0.5):.2f} cm")
@@ -89,7 +94,11 @@ def add_commands(sub: argparse._SubParsersAction, synth_sub: argparse._SubParser
     q = ps.add_parser("init", help="create a site from a drawing (image, DXF or PDF)")
     q.add_argument("site", help="site folder to create")
     q.add_argument("--drawing", required=True, help="drawing: PNG/JPEG/TIFF raster, DXF or PDF")
-    q.add_argument("--px-per-m", type=float, required=True, help="drawing pixels per metre (DXF: raster scale)")
+    q.add_argument("--px-per-m", type=float, required=True,
+                   help="drawing pixels per metre of the raster (a DXF is rendered at it; a PDF is rendered at "
+                        "--dpi, so px/m = dpi / 0.0254 / the drawing's scale, e.g. 150 dpi at 1:100 → 59.06)")
+    q.add_argument("--page", type=int, default=0, help="PDF: the page, numbered from 0 (default 0)")
+    q.add_argument("--dpi", type=float, default=150.0, help="PDF: the resolution it is rendered at (default 150)")
     q.add_argument("--geo", metavar="LAT,LON,ALT", help="WGS84 position of the drawing origin (bottom-left); ALT in m, in the "
                    "datum of the drone's abs_alt (above sea level for DJI logs)")
     q.add_argument("--azimuth", type=float, metavar="DEG", help="compass bearing of the drawing's +x axis, degrees")

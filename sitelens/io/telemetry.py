@@ -457,6 +457,12 @@ def _parse_srt(text: str, source: str) -> list[TelemetryRecord]:
             out["lat"] = out["lon"] = None  # DJI's "no fix"
         if (out.get("lat") is None) != (out.get("lon") is None):
             out["lat"] = out["lon"] = None
+        if records and block.t_s < records[-1].t_s:
+            # two logs joined, or a recording restarted: sorted by time, each frame would get
+            # either log's position (11 km apart in the case met)
+            raise FormatError(f"{source}: block {block.number} (line {block.line}): its cue starts at {block.t_s:.3f} s, "
+                              f"before the block before it ({records[-1].t_s:.3f} s): two logs joined or a restarted "
+                              "recording; give one flight's log")
         records.append(TelemetryRecord(t_s=block.t_s, **out))
         prev_found = found
     if not records:

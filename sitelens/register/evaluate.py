@@ -116,7 +116,20 @@ def _spearman(a: list[float], b: list[float]) -> float | None:
 
 
 def load_truth(scene_dir: Path) -> dict:
-    return json.loads((Path(scene_dir) / "truth.json").read_text())
+    """``SCENE/truth.json``, checked for what the evaluation reads: an object whose ``frames`` is
+    a list of objects each naming its ``frame`` file. FormatError naming the file and field."""
+    from sitelens.errors import FormatError
+    from sitelens.jsonio import read_json
+
+    p = Path(scene_dir) / "truth.json"
+    truth = read_json(p, "the scene's ground truth")
+    frames = truth.get("frames") if isinstance(truth, dict) else None
+    if not (isinstance(frames, list) and frames):
+        raise FormatError(f"{p}: 'frames': expected a non-empty list of the frames' truths")
+    for i, fr in enumerate(frames):
+        if not (isinstance(fr, dict) and isinstance(fr.get("frame"), str)):
+            raise FormatError(f"{p}: frames[{i}]: expected an object with its 'frame' file name")
+    return truth
 
 
 def _telemetry(scene_dir: Path, sc: dict):
@@ -216,6 +229,10 @@ def _eval_fiducial(reg: Registrar, img: np.ndarray, fr: dict, ref_ids: set[int],
     from sitelens.register.fiducial import detect_markers, localize_fiducial
 
     mm = reg.marker_map
+    if mm is None:
+        from sitelens.errors import InputError
+
+        raise InputError(f"{reg.site.root}: the scene's site has no marker map: the fiducial method cannot be measured")
     conf = reg.fiducial_conf()
     r = localize_fiducial(img, mm, name=fr["frame"], conf=conf, use_ids=ref_ids or None)
     if not r.ok:

@@ -49,8 +49,20 @@ def draw_footprints(drawing_bgr: np.ndarray, px_per_m: float, regs: Iterable[Reg
 
 
 def write_footprints(path: str | Path, drawing_bgr: np.ndarray, px_per_m: float, regs: Iterable[Registration],
-                     **kw) -> Path:
+                     *, shown_as: str | Path | None = None, **kw) -> Path:
+    """Write :func:`draw_footprints` to ``path`` (format by its suffix). InputError naming
+    ``shown_as`` (the file the user asked for, when ``path`` is a temporary beside it) when it
+    cannot be written."""
+    from sitelens.errors import InputError
+
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(path), draw_footprints(drawing_bgr, px_per_m, regs, **kw))
+    shown = shown_as if shown_as is not None else path
+    ok, buf = cv2.imencode(path.suffix or ".png", draw_footprints(drawing_bgr, px_per_m, regs, **kw))
+    if not ok:
+        raise InputError(f"{shown}: OpenCV cannot write a picture ending {path.suffix!r}")
+    try:      # written here, not by cv2.imwrite: its failure is a log line and False, with no reason
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(buf.tobytes())
+    except OSError as e:
+        raise InputError(f"{shown}: the footprints picture cannot be written: {e.strerror or e}") from None
     return path

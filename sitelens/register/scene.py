@@ -4,23 +4,35 @@ The format is written by :mod:`sitelens.synth.facade`; reading it lives here, in
 registration layer, so that evaluation never imports the synthesiser."""
 from __future__ import annotations
 
-import json
 import logging
+import shutil
+import tempfile
 from pathlib import Path
 
 import cv2
 
-from sitelens.errors import InputError, SiteError
+from sitelens.errors import FormatError, InputError, SiteError
 from sitelens.site import FacadeGeo, Site
 
 logger = logging.getLogger(__name__)
 
 
 def read_scene_json(scene_dir: Path) -> dict:
+    """``SCENE/scene.json``, checked for what registration reads: an object with ``drawing``
+    (a file name) and a positive ``px_per_m``. FormatError naming the file and field."""
+    from sitelens.jsonio import is_number, read_json
+
     p = Path(scene_dir) / "scene.json"
     if not p.is_file():
         raise InputError(f"{scene_dir}: not a synthetic scene (no scene.json); make one with 'sitelens synth facade'")
-    return json.loads(p.read_text())
+    sc = read_json(p, "the scene")
+    if not isinstance(sc, dict):
+        raise FormatError(f"{p}: expected a JSON object, got {type(sc).__name__}")
+    if not (isinstance(sc.get("drawing"), str) and sc["drawing"]):
+        raise FormatError(f"{p}: 'drawing': expected the drawing's file name")
+    if not (is_number(sc.get("px_per_m")) and sc["px_per_m"] > 0):
+        raise FormatError(f"{p}: 'px_per_m': expected a positive number, got {sc.get('px_per_m')!r}")
+    return sc
 
 
 def site_from_scene(scene_dir: str | Path, site_dir: str | Path, *, references: bool = True,
@@ -32,30 +44,33 @@ def site_from_scene(scene_dir: str | Path, site_dir: str | Path, *, references: 
     from sitelens.register.site_setup import add_markers, add_reference
 
     scene_dir = Path(scene_dir)
+    site_dir = Path(site_dir)
     sc = read_scene_json(scene_dir)
     img = cv2.imread(str(scene_dir / sc["drawing"]), cv2.IMREAD_COLOR)
     if img is None:
         raise InputError(f"{scene_dir / sc['drawing']}: cannot read the scene's drawing")
     g = sc.get("geo")
     geo = FacadeGeo(lat=g["lat"], lon=g["lon"], alt=g["alt"], azimuth_deg=g["azimuth_deg"]) if g else None
-    site = Site.init(site_dir, img, float(sc["px_per_m"]), name=f"synthetic-{sc.get('seed', 0)}", geo=geo)
+    # built whole in a temporary folder beside its place, then renamed into it: a run stopped
+    # half-way (an error, Ctrl-C, SIGTERM) leaves no half-built site for the next run to take
+    site_dir.parent.mkdir(parents=True, exist_ok=True)
+    build = Path(tempfile.mkdtemp(prefix=f".{site_dir.name}-", dir=site_dir.parent))
     try:
-        if sc.get("camera"):
-            import shutil
-
-            shutil.copyfile(scene_dir / sc["camera"], site.camera_path())
-        if references:
-            for ref in sc.get("references", []):
-                add_reference(site, scene_dir / ref["image"], scene_dir / ref["pairs"])
-        if markers and sc.get("markers"):
-            add_markers(site, scene_dir / sc["markers"])
-    except BaseException:
-        site.close()
-        import shutil
-
-        shutil.rmtree(site.root, ignore_errors=True)
-        raise
-    return site
+        site = Site.init(build / "site", img, float(sc["px_per_m"]), name=f"synthetic-{sc.get('seed', 0)}", geo=geo)
+        try:
+            if sc.get("camera"):
+                shutil.copyfile(scene_dir / sc["camera"], site.camera_path())
+            if references:
+                for ref in sc.get("references", []):
+                    add_reference(site, scene_dir / ref["image"], scene_dir / ref["pairs"])
+            if markers and sc.get("markers"):
+                add_markers(site, scene_dir / sc["markers"])
+        finally:
+            site.close()
+        (build / "site").rename(site_dir)
+    finally:
+        shutil.rmtree(build, ignore_errors=True)
+    return Site.open(site_dir)
 
 
 def scene_site(scene_dir: str | Path) -> Site:
@@ -67,7 +82,5 @@ def scene_site(scene_dir: str | Path) -> Site:
             return Site.open(site_dir)
         except SiteError:
             logger.warning("%s is not a usable site; rebuilding it", site_dir)
-            import shutil
-
             shutil.rmtree(site_dir)
     return site_from_scene(scene_dir, site_dir)

@@ -37,6 +37,24 @@ class ReferenceResult:
     residuals_cm: np.ndarray
     width: int
     height: int
+    #: SIFT keypoints cached for the features method (None: not extracted)
+    keypoints: int | None = None
+
+
+def far_off_drawing(site: Site, points_m: np.ndarray) -> int | None:
+    """The index of the first point (drawing metres, (N, 2)) lying farther off the drawing than
+    one drawing's size (DESIGN: what the store holds must come back out of every export), or None."""
+    w, h = site.drawing_size_m
+    m = max(w, h)
+    pts = np.asarray(points_m, float).reshape(-1, 2)
+    bad = ~((pts[:, 0] >= -m) & (pts[:, 0] <= w + m) & (pts[:, 1] >= -m) & (pts[:, 1] <= h + m))
+    return int(np.flatnonzero(bad)[0]) if bad.any() else None
+
+
+def _far_off_message(site: Site, where: str, xy: np.ndarray) -> str:
+    w, h = site.drawing_size_m
+    return (f"{where}: ({xy[0]:.6g}, {xy[1]:.6g}) m lies far off the {w:.6g} x {h:.6g} m drawing (drawing metres "
+            "count from its bottom-left corner; a DXF's own coordinates start where 'site init' said)")
 
 
 def load_pairs(path: str | Path) -> tuple[np.ndarray, np.ndarray, list[dict]]:
@@ -98,6 +116,9 @@ def add_reference(site: Site, image_path: str | Path, pairs_path: str | Path, *,
     if len(px) and ((px < -0.5).any() or (px[:, 0] > w - 0.5).any() or (px[:, 1] > h - 0.5).any()):
         bad = int(np.where((px < -0.5).any(1) | (px[:, 0] > w - 0.5) | (px[:, 1] > h - 0.5))[0][0])
         raise InputError(f"{pairs_path}: pair {bad}: px {px[bad].tolist()} lies outside the {w}x{h} image")
+    off = far_off_drawing(site, dm)
+    if off is not None:
+        raise InputError(_far_off_message(site, f"{pairs_path}: pair {off}: drawing_m", dm[off]))
     fit = fit_homography(px, dm, what=str(pairs_path), max_residual=MAX_PAIR_RESIDUAL_M)
     if not _flips_y(fit.H, px.mean(axis=0)):
         # image v runs down and drawing y up: a fit that keeps the photo's handedness mirrors it
@@ -109,6 +130,12 @@ def add_reference(site: Site, image_path: str | Path, pairs_path: str | Path, *,
     with site.store.session() as s:
         if s.get(ReferenceRow, rid) is not None:
             raise InputError(f"{image_path}: a reference with id {rid!r} already exists in {site.root}")
+        others = [(r.id, r.image) for r in s.query(ReferenceRow).all()]
+    data = image_path.read_bytes()
+    same = next((oid for oid, rel in others if (site.root / rel).is_file() and (site.root / rel).read_bytes() == data),
+                None)
+    if same is not None:
+        logger.warning("%s: the same photo as reference %r; added again as %r", image_path, same, rid)
     dest_rel = f"references/{rid}{image_path.suffix.lower() or '.jpg'}"
     dest = site.root / dest_rel
     tmp = dest.with_name(dest.name + ".tmp")
@@ -124,14 +151,22 @@ def add_reference(site: Site, image_path: str | Path, pairs_path: str | Path, *,
         tmp.unlink(missing_ok=True)
         dest.unlink(missing_ok=True)
         raise
+    keypoints = None
     if extract:
         try:
             from sitelens.register.features import FeatureConf, extract_reference_features
         except ImportError:
             logger.warning("features module not available: reference features not cached")
         else:
-            extract_reference_features(site, rid, FeatureConf())
-    return ReferenceResult(id=rid, H_drawing_from_ref=fit.H, residuals_cm=fit.residuals * 100, width=w, height=h)
+            conf = FeatureConf()
+            with np.load(extract_reference_features(site, rid, conf), allow_pickle=False) as z:
+                keypoints = int(len(z["keypoints_px"]))
+            if keypoints < 5 * conf.min_inliers:
+                logger.warning("%s: only %d SIFT keypoints (a frame needs %d matching inliers): frames will rarely, "
+                               "if ever, register through this reference; a sharp photo of textured surfaces works",
+                               image_path, keypoints, conf.min_inliers)
+    return ReferenceResult(id=rid, H_drawing_from_ref=fit.H, residuals_cm=fit.residuals * 100, width=w, height=h,
+                           keypoints=keypoints)
 
 
 def add_markers(site: Site, map_path: str | Path) -> int:
@@ -139,6 +174,11 @@ def add_markers(site: Site, map_path: str | Path) -> int:
     from sitelens.io.markers import load_marker_map
 
     mm = load_marker_map(map_path)
+    for mid, corners in sorted(mm.corners_drawing_m.items()):
+        off = far_off_drawing(site, corners)
+        if off is not None:
+            raise InputError(_far_off_message(site, f"{map_path}: marker {mid}: corner {off}",
+                                              np.asarray(corners, float).reshape(-1, 2)[off]))
     with site.store.session() as s:
         s.query(MarkerRow).delete()
         for mid, corners in sorted(mm.corners_drawing_m.items()):

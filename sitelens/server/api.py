@@ -332,12 +332,14 @@ def _check_near_drawing(site: Site, points_m: list[tuple[float, float]], what: s
     """422 unless every point (drawing metres) lies on the drawing or within one drawing's size
     of it: a point farther off is no place on this site's plan (and far enough, none that
     WGS84 or the exports can hold)."""
+    from sitelens.register.site_setup import far_off_drawing
+
     w, h = site.drawing_size_m
-    m = max(w, h)
-    for x, y in points_m:
-        if not (-m <= x <= w + m and -m <= y <= h + m):
-            raise HTTPException(status_code=422, detail=f"{what}: ({x:.6g}, {y:.6g}) m lies far off the "
-                                                        f"{w:.6g} x {h:.6g} m drawing")
+    off = far_off_drawing(site, np.asarray(points_m, float))
+    if off is not None:
+        x, y = points_m[off]
+        raise HTTPException(status_code=422, detail=f"{what}: ({x:.6g}, {y:.6g}) m lies far off the "
+                                                    f"{w:.6g} x {h:.6g} m drawing")
 
 
 def _create_followup(request: Request, access: Access, body: FollowupIn) -> FollowupOut:

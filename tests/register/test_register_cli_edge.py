@@ -11,7 +11,14 @@ from sitelens.site import Site
 
 @pytest.fixture
 def site_and_frame(tmp_path, blank_drawing):
-    Site.init(tmp_path / "s", blank_drawing, 50.0)
+    from sitelens.register.site_setup import add_markers
+
+    site = Site.init(tmp_path / "s", blank_drawing, 50.0)
+    mm = tmp_path / "markers.json"          # a site that can register: `register` refuses one that cannot
+    mm.write_text(json.dumps({"dictionary": "DICT_4X4_50", "markers": [
+        {"id": 1, "corners_drawing_m": [[1, 2], [1.4, 2], [1.4, 1.6], [1, 1.6]]}]}))
+    add_markers(site, mm)
+    site.close()
     frame = tmp_path / "f0.jpg"
     cv2.imwrite(str(frame), np.full((48, 64, 3), 128, np.uint8))
     tel = tmp_path / "tel.csv"
