@@ -40,6 +40,9 @@ def add_commands(sub, synth_sub) -> None:
     p.add_argument("--no-icp", action="store_true", help="do not refine neighbouring frames by ICP")
     p.add_argument("--ground", choices=("mlesac", "ransac"), default="mlesac", help="ground plane estimator (default mlesac)")
     p.add_argument("--keep-partial", action="store_true", help="also report objects cut by the scan's edge")
+    p.add_argument("--max-pose-gap", type=float, default=None, metavar="S",
+                   help="depth frames in a gap of the poses (or, with --fuse, of tracking.csv) longer than S seconds "
+                        "or 3 pose intervals are left out: tracking was lost there (default 0.5)")
     p.add_argument("--out", type=Path, help="write volume.json, height_map.png, segmented.ply here")
     p.add_argument("--json", action="store_true", help="print one JSON document on stdout")
     p.set_defaults(func=cmd_volume)
@@ -59,12 +62,26 @@ def add_commands(sub, synth_sub) -> None:
 
 
 def cmd_volume(args: argparse.Namespace) -> int:
+    from sitelens.cli import sigterm_raises
+
+    with sigterm_raises():     # before the heavy imports: a SIGTERM ends in one line and takes the temp folder
+        return _volume(args)
+
+
+def _volume(args: argparse.Namespace) -> int:
     from sitelens.volume.pipeline import measure_point_cloud, measure_scan
 
-    from sitelens.volume.grid import MAX_GRID_M, SCAN_GRID_M
+    from sitelens.volume.grid import MAX_GRID_M, MIN_GRID_M, SCAN_GRID_M
+    from sitelens.volume.scan import MAX_POSE_GAP_S
 
     if args.grid is not None and not (0 < args.grid <= MAX_GRID_M):  # NaN fails this too
         raise InputError(f"--grid must be in (0, {MAX_GRID_M:g}] metres, got {args.grid}")
+    if args.grid is not None and args.grid < MIN_GRID_M:  # 1e-300 overflowed the cell indices
+        raise InputError(f"--grid must be at least {MIN_GRID_M:g} m (finer than any scan resolves), got {args.grid}")
+    if args.max_pose_gap is None:
+        args.max_pose_gap = MAX_POSE_GAP_S
+    elif not (0 < args.max_pose_gap < float("inf")):
+        raise InputError(f"--max-pose-gap must be a positive number of seconds, got {args.max_pose_gap}")
     src: Path = args.scan
     if args.grid is None and src.suffix.lower() not in POINT_CLOUD_SUFFIXES:
         args.grid = SCAN_GRID_M        # a point cloud's (None) follows its density
@@ -88,7 +105,8 @@ def cmd_volume(args: argparse.Namespace) -> int:
         result = _measure_recording(src, args)
     else:
         result = measure_scan(src, grid_m=args.grid, fuse=args.fuse, icp=not args.no_icp,
-                              ground_method=args.ground, keep_partial=args.keep_partial)
+                              ground_method=args.ground, keep_partial=args.keep_partial,
+                              max_pose_gap_s=args.max_pose_gap)
     doc = result.to_json()
     if args.out:
         from sitelens.volume.report import write_outputs
@@ -99,12 +117,19 @@ def cmd_volume(args: argparse.Namespace) -> int:
         json.dump(doc, sys.stdout, indent=2)
         sys.stdout.write("\n")
     else:
-        print(f"{len(result.objects)} objects, ground plane {doc['ground_plane']}, {result.frames} frames, "
-              f"grid {result.grid.cell:.2f} m, {doc['seconds'].get('total_s', 0):.1f} s")
+        from sitelens.volume.report import object_notes
+
+        print(f"{len(result.objects)} objects, ground plane {[round(v, 6) for v in doc['ground_plane']]}, "
+              f"{result.frames} frames, grid {result.grid.cell:.2f} m, {doc['seconds'].get('total_s', 0):.1f} s")
         for o in result.objects:
+            notes = "".join(f" ({n})" for n in object_notes(o))
             print(f"  #{o.id}: {o.volume_m3:.3f} ± {o.volume_error_m3:.3f} m³ (hull {o.volume_hull_m3:.3f} m³), "
                   f"footprint {o.footprint_m2:.2f} m², height {o.height_m:.2f} m, centroid "
-                  f"[{o.centroid_m[0]:.2f}, {o.centroid_m[1]:.2f}, {o.centroid_m[2]:.2f}] m")
+                  f"[{o.centroid_m[0]:.2f}, {o.centroid_m[1]:.2f}, {o.centroid_m[2]:.2f}] m{notes}")
+        n_cut = int(result.extra.get("objects_partial_left_out", 0))
+        if n_cut:
+            print(f"  {n_cut} object{'s' if n_cut > 1 else ''} cut by the scan's edge left out "
+                  "(--keep-partial keeps them, marked partial)")
         if args.out:
             print(f"wrote {', '.join(doc['outputs'].values())}")
     return 0
@@ -135,7 +160,7 @@ def _measure_recording(src: Path, args: argparse.Namespace) -> VolumeResult:
     with tempfile.TemporaryDirectory(prefix="sitelens-bag-") as tmp:
         scan = Path(tmp) / "scan"
         try:    # converting too: a disk filling while depth PNGs are written names the recording
-            scan = bag_to_scan(src, scan)
+            scan = bag_to_scan(src, scan, max_pose_gap_s=args.max_pose_gap)
             if args.fuse:
                 missing = [n for n in ("imu.csv", "tracking.csv") if not (scan / n).exists()]
                 if missing:
@@ -147,7 +172,8 @@ def _measure_recording(src: Path, args: argparse.Namespace) -> VolumeResult:
                 raise InputError(f"{src}: the recording has no pose stream, so its depth frames cannot be placed "
                                  "(record the tracking camera's pose stream too)")
             return measure_scan(scan, grid_m=args.grid, fuse=args.fuse, icp=not args.no_icp,
-                                ground_method=args.ground, keep_partial=args.keep_partial, source=str(src))
+                                ground_method=args.ground, keep_partial=args.keep_partial, source=str(src),
+                                max_pose_gap_s=args.max_pose_gap)
         except SitelensError as e:
             raise _naming_recording(e, scan, src) from None
         except OSError as e:   # a file of the conversion (a full disk): the recording's, by its name there

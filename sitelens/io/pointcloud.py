@@ -25,13 +25,15 @@ logger = logging.getLogger(__name__)
 class PointCloud:
     """``xyz_m``: (N, 3) metres in the file's CRS axes; ``crs``: its name or None;
     ``unit_to_m``: (horizontal, vertical) metres per file unit; ``origin_m``: (3,) local origin;
-    ``classification``: (N,) LAS classes or None."""
+    ``classification``: (N,) LAS classes or None; ``withheld``: (N,) bool, the LAS withheld
+    flag (a point to be left out of processing), or None."""
 
     xyz_m: np.ndarray
     origin_m: np.ndarray
     crs: str | None
     unit_to_m: tuple[float, float]
     classification: np.ndarray | None = None
+    withheld: np.ndarray | None = None
 
 
 def _units(crs) -> tuple[float, float]:
@@ -143,17 +145,141 @@ def read_las(path: Path) -> PointCloud:
         h, v = 1.0, 1.0
         logger.warning("%s: no CRS; assuming metres", path)
     xyz = np.column_stack([np.asarray(las.x) * h, np.asarray(las.y) * h, np.asarray(las.z) * v])
-    cls = np.asarray(las.classification) if "classification" in las.point_format.dimension_names else None
-    return PointCloud(xyz, np.floor(xyz.min(0)), crs.name if crs is not None else None, (h, v), cls)
+    dims = set(las.point_format.dimension_names)
+    cls = np.asarray(las.classification) if "classification" in dims else None
+    held = np.asarray(las.withheld, bool) if "withheld" in dims else None
+    return PointCloud(xyz, np.floor(xyz.min(0)), crs.name if crs is not None else None, (h, v), cls, held)
+
+
+#: bytes of a PLY property of each type
+_PLY_SIZES = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2, "int16": 2, "uint16": 2,
+              "int": 4, "uint": 4, "float": 4, "int32": 4, "uint32": 4, "float32": 4, "double": 8, "float64": 8}
+#: the longest PLY header read (bytes)
+_PLY_MAX_HEADER = 1 << 20
+
+
+@dataclass(frozen=True)
+class PlyHeader:
+    """A PLY file's header: ``format`` ("ascii", "binary_little_endian", "binary_big_endian");
+    ``elements``: (name, count, [(property, type or None for a list)]) in file order; ``size``:
+    bytes up to and including the ``end_header`` line."""
+
+    format: str
+    elements: tuple[tuple[str, int, tuple[tuple[str, str | None], ...]], ...]
+    size: int
+
+    @property
+    def vertices(self) -> int:
+        return next((n for name, n, _ in self.elements if name == "vertex"), 0)
+
+
+def read_ply_header(path: Path) -> PlyHeader:
+    """The header of a PLY file (ASCII, up to ``end_header``). FormatError naming the file for one
+    that is not a PLY or whose header is broken (no format, a count that is no number)."""
+    with open(path, "rb") as f:
+        head = f.read(_PLY_MAX_HEADER)
+    if not head.startswith(b"ply"):
+        raise FormatError(f"{path}: not a PLY file (it does not begin with 'ply')")
+    end = head.find(b"end_header")
+    if end < 0:
+        raise FormatError(f"{path}: the PLY header has no end_header line")
+    nl = head.find(b"\n", end)
+    size = len(head) if nl < 0 else nl + 1
+    fmt = None
+    elements: list[tuple[str, int, list]] = []
+    for raw in head[:end].decode("ascii", errors="replace").splitlines()[1:]:
+        w = raw.split()
+        if not w or w[0] in ("comment", "obj_info"):
+            continue
+        try:
+            if w[0] == "format":
+                fmt = w[1]
+            elif w[0] == "element":
+                elements.append((w[1], int(w[2]), []))
+            elif w[0] == "property" and elements:
+                elements[-1][2].append((w[-1], None if w[1] == "list" else w[1]))
+        except (IndexError, ValueError):
+            raise FormatError(f"{path}: PLY header line {raw.strip()!r} is not valid") from None
+    if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
+        raise FormatError(f"{path}: PLY header gives no known format (ascii, binary_little_endian or "
+                          f"binary_big_endian), got {fmt!r}")
+    return PlyHeader(fmt, tuple((n, c, tuple(ps)) for n, c, ps in elements), size)
+
+
+def _check_ply_body(path: Path, hdr: PlyHeader) -> None:
+    """FormatError naming the file when its vertices are not all there: a binary file shorter than
+    the header's vertex count needs (where the vertex and earlier elements have fixed-size rows),
+    an ASCII one with fewer vertex lines, a line short of values, or a value that is no finite
+    number."""
+    n = hdr.vertices
+    if hdr.format == "ascii":
+        import itertools
+
+        skip = 0
+        for name, count, _ in hdr.elements:        # one line a row in ASCII
+            if name == "vertex":
+                break
+            skip += count
+        props = dict(hdr.elements[[e[0] for e in hdr.elements].index("vertex")][2])
+        names = list(props)
+        cols = [names.index(c) for c in ("x", "y", "z") if c in names]
+        fixed = all(t is not None for t in props.values())
+        with open(path, "rb") as f:
+            f.seek(hdr.size)
+            lines = list(itertools.islice(f, skip, skip + n))
+        need = max(len(names) if fixed else 0, max(cols, default=-1) + 1)
+        for i, line in enumerate(lines):
+            w = line.split()
+            if len(w) < need:
+                if i == len(lines) - 1 and (len(lines) < n or not line.endswith(b"\n")):   # cut off mid-line
+                    raise FormatError(f"{path}: truncated: header says {n} vertices, read {i}")
+                raise FormatError(f"{path}: vertex {i} has {len(w)} values, the header gives {len(names)}")
+            for c in cols:
+                try:
+                    v = float(w[c])
+                except ValueError:
+                    v = float("nan")
+                if not np.isfinite(v):
+                    raise FormatError(f"{path}: vertex {i}: {names[c]} = {w[c].decode(errors='replace')!r} is not "
+                                      "a finite number")
+        if len(lines) < n:
+            raise FormatError(f"{path}: truncated: header says {n} vertices, read {len(lines)}")
+        return
+    offset = 0
+    for name, count, props in hdr.elements:
+        if any(t is None or t not in _PLY_SIZES for _, t in props):
+            return                                 # rows of varying size: Open3D's count is the check
+        stride = sum(_PLY_SIZES[t] for _, t in props)
+        if name == "vertex":
+            have = max(0, path.stat().st_size - hdr.size - offset)
+            if stride and have < n * stride:
+                raise FormatError(f"{path}: truncated: header says {n} vertices, read {have // stride}")
+            return
+        offset += count * stride
 
 
 def read_ply(path: Path) -> PointCloud:
+    """Read a PLY point cloud's vertices (metres assumed, no CRS). The header is read first
+    (:func:`read_ply_header`): FormatError naming the file for a file that is not a PLY, one
+    truncated ("header says N vertices, read M"; Open3D reads such a file in part, padding it
+    with zeros, and only prints a warning), an ASCII value that is no number, or non-finite
+    coordinates."""
     import open3d as o3d
 
-    pcd = o3d.io.read_point_cloud(str(path))
+    hdr = read_ply_header(path)
+    if hdr.vertices == 0:
+        raise FormatError(f"{path}: no points read (the PLY header gives no vertices: not a point cloud, or empty)")
+    _check_ply_body(path, hdr)
+    pcd = o3d.io.read_point_cloud(str(path), format="ply")
     xyz = np.asarray(pcd.points, float)
     if len(xyz) == 0:
         raise FormatError(f"{path}: no points read (not a PLY point cloud, or empty)")
+    if len(xyz) != hdr.vertices:
+        raise FormatError(f"{path}: truncated: header says {hdr.vertices} vertices, read {len(xyz)}")
+    bad = ~np.all(np.isfinite(xyz), 1)
+    if bad.any():
+        raise FormatError(f"{path}: {int(bad.sum())} of {len(xyz)} vertices have NaN or infinite coordinates "
+                          f"(the first: vertex {int(np.argmax(bad))})")
     return PointCloud(xyz, np.floor(xyz.min(0)), None, (1.0, 1.0))
 
 

@@ -42,8 +42,30 @@ def _pose_matrix(translation, rotation) -> np.ndarray:
     return T
 
 
-def bag_to_scan(bag: Path, out: Path, max_frames: int | None = None, timeout_ms: int = 2000) -> Path:
+def frame_poses(tp: np.ndarray, Tp: np.ndarray, stamps: np.ndarray,
+                max_gap_s: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The pose stream (times ``tp``, seconds, sorted; camera-to-world ``Tp`` (N, 4, 4)) at the
+    depth frames' times ``stamps`` (seconds): (times, (M, 4, 4) poses) for ``poses.txt``. A frame
+    in a gap of the pose stream longer than ``max_gap_s`` (default
+    :data:`sitelens.geo.poses.MAX_POSE_GAP_S`, or 3 pose intervals) gets no pose, so that
+    ``poses.txt`` keeps the gap and the scan leaves the frame out (tracking was lost there)
+    instead of a pose bridged across it (:func:`sitelens.volume.scan.open_scan` warns of it)."""
+    from sitelens.geo.poses import MAX_POSE_GAP_S, frames_in_pose_gaps, interpolate_poses
+
+    keep = np.concatenate([[True], np.diff(tp) > 0])       # one pose a timestamp
+    tp, Tp = tp[keep], Tp[keep]
+    gap, _, _ = frames_in_pose_gaps(tp, stamps, MAX_POSE_GAP_S if max_gap_s is None else max_gap_s)
+    stamps = np.asarray(stamps, float)[~gap]
+    poses = interpolate_poses(tp, Tp, np.clip(stamps, tp[0], tp[-1])) if len(tp) > 1 \
+        else np.repeat(Tp[:1], len(stamps), 0)
+    return stamps, poses
+
+
+def bag_to_scan(bag: Path, out: Path, max_frames: int | None = None, timeout_ms: int = 2000,
+                max_pose_gap_s: float | None = None) -> Path:
     """Convert a RealSense recording to a scan folder at ``out`` (built in a temp folder, renamed).
+    Depth frames in a gap of the pose stream longer than ``max_pose_gap_s`` get no pose in
+    ``poses.txt`` (:func:`frame_poses`).
 
     FormatError if librealsense cannot open the file; InputError if it has no depth stream.
     """
@@ -120,16 +142,15 @@ def bag_to_scan(bag: Path, out: Path, max_frames: int | None = None, timeout_ms:
             stamps.append(ts - t0)
         poses = None
         if has_pose and pose_t:
-            from sitelens.geo.poses import interpolate_poses
-
             order = np.argsort(pose_t)
-            tp, Tp = np.array(pose_t)[order] - t0, np.array(pose_T)[order]
-            keep = np.concatenate([[True], np.diff(tp) > 0])
-            poses = interpolate_poses(tp[keep], Tp[keep], np.clip(stamps, tp[0], tp[-1])) if keep.sum() > 1 \
-                else np.repeat(Tp[:1], len(stamps), 0)
+            pose_stamps, poses = frame_poses(np.array(pose_t)[order] - t0, np.array(pose_T)[order], np.array(stamps),
+                                             max_pose_gap_s)
+            if len(pose_stamps) == 0:
+                raise InputError(f"{bag}: every depth frame falls in a gap of the pose stream (tracking was lost), "
+                                 "so no frame can be placed")
         write_json_atomic(tmp / "intrinsics.json", intr.to_json())
         if poses is not None:
-            write_tum_poses(tmp / "poses.txt", np.array(stamps), poses)
+            write_tum_poses(tmp / "poses.txt", pose_stamps, poses)
         if out.exists():
             if any(out.iterdir()):
                 raise InputError(f"{out}: output folder exists and is not empty")

@@ -25,6 +25,7 @@ from scipy.spatial.transform import Rotation, Slerp
 from sitelens.errors import InputError
 from sitelens.io.depth import read_csv_table
 from sitelens.volume.calibrate import calibrate_imus
+from sitelens.volume.scan import MAX_POSE_GAP_S, Scan, describe_gaps, frames_in_pose_gaps
 
 logger = logging.getLogger(__name__)
 
@@ -222,9 +223,36 @@ def run_ekf(imu: np.ndarray, gnss: np.ndarray | None, vel: np.ndarray | None, at
     return EkfTrack(imu[:, 0].copy(), out_p, out_v, out_R, out_ba, out_bg, out_s, out_sc)
 
 
-def fuse_scan_poses(scan, cfg: EkfConfig = EkfConfig()) -> tuple[np.ndarray, dict]:
+def fuse_scan(scan: Scan, cfg: EkfConfig = EkfConfig(), max_gap_s: float = MAX_POSE_GAP_S) -> tuple[Scan, dict]:
+    """The scan placed by :func:`fuse_scan_poses`, less its depth frames that fall in a gap of
+    ``tracking.csv`` longer than ``max_gap_s`` seconds (or 3 tracking intervals, see
+    :func:`sitelens.volume.scan.pose_gap_limit_s`): across such a gap the EKF has the IMU alone,
+    which drifts metres in seconds. One warning gives how many frames and the gaps; InputError
+    naming ``tracking.csv`` when no frame is left. ``info['frames_in_tracking_gaps']`` counts them."""
+    for name in ("imu.csv", "tracking.csv"):      # as fuse_scan_poses says it
+        if not (scan.root / name).exists():
+            raise InputError(f"{scan.root / name}: --fuse needs the raw sensors imu.csv and tracking.csv "
+                             "(gnss.csv optional)")
+    tfile = scan.root / "tracking.csv"
+    t_trk = np.sort(read_csv_table(tfile, TRACKING_COLUMNS)[:, 0])
+    gap, spans, limit = frames_in_pose_gaps(t_trk, scan.timestamps, max_gap_s)
+    if gap.all():
+        raise InputError(f"{tfile}: every depth frame falls in a gap of the tracking data longer than {limit:.3g} s "
+                         f"({describe_gaps(spans)}): tracking was lost, no frame can be placed")
+    if gap.any():
+        logger.warning("%s: %d of %d depth frames fall in gaps of the tracking data longer than %.3g s (%s): "
+                       "tracking was lost there, so they are left out", tfile, int(gap.sum()), len(gap), limit,
+                       describe_gaps(spans))
+        scan = scan.subset(~gap)
+    poses, info = fuse_scan_poses(scan, cfg)
+    info["frames_in_tracking_gaps"] = int(gap.sum())
+    return scan.with_poses(poses), info
+
+
+def fuse_scan_poses(scan: Scan, cfg: EkfConfig = EkfConfig()) -> tuple[np.ndarray, dict]:
     """Camera-to-world poses (N, 4, 4) at the scan's frame times from imu/gnss/tracking CSVs:
-    calibrate the tracking IMU against the depth camera's IMU (Kabsch), then run the EKF."""
+    calibrate the tracking IMU against the depth camera's IMU (Kabsch), then run the EKF. Frames in
+    gaps of the tracking data are placed too (bridged by the IMU): :func:`fuse_scan` leaves them out."""
     root = scan.root
     for name in ("imu.csv", "tracking.csv"):
         if not (root / name).exists():

@@ -18,6 +18,9 @@ MAX_GRID_CELLS = 25_000_000
 
 #: The coarsest --grid (metres) the volume command takes.
 MAX_GRID_M = 5.0
+#: The finest --grid (metres) it takes: finer than a depth camera or survey resolves (a grid of
+#: 1e-300 m overflowed the cell indices).
+MIN_GRID_M = 0.001
 
 
 #: A depth scan's default grid (m).
@@ -175,7 +178,10 @@ def grid_from_points(xyz: np.ndarray, cell: float, label: str = "grid") -> Heigh
     """Mean height per cell of (N, 3) points (a point cloud input, metres). The grid's size is
     checked against ``MAX_GRID_CELLS`` from the points' extent before anything is allocated."""
     lo, hi = xyz[:, :2].min(0), xyz[:, :2].max(0)
-    span = np.floor(hi / cell) - np.floor(lo / cell) + 1
+    with np.errstate(over="ignore", invalid="ignore"):
+        span = np.floor(hi / cell) - np.floor(lo / cell) + 1
+    if not np.all(np.isfinite(span)) or span.max() > 2.0 ** 62:   # cell indices past int64
+        raise InputError(f"{label}: --grid {cell:g} m is too fine to index this area's cells")
     check_grid_cells(int(span[1]), int(span[0]), cell, label)
     acc = GridAccumulator(cell, pad_cells=0, label=label)
     for i in range(0, len(xyz), 2_000_000):

@@ -11,14 +11,45 @@ from pathlib import Path
 import numpy as np
 
 from sitelens.io.depth import write_json_atomic
+from sitelens.volume.measure import VolumeObject
 from sitelens.volume.pipeline import VolumeResult
 
 logger = logging.getLogger(__name__)
 
+#: Above this share of an object's footprint interpolated (not measured), its volume says so:
+#: ``volume_error_m3`` covers the measured cells' noise, not the filled surface's error.
+FILLED_NOTE_FRACTION = 0.10
+#: Neither side of the height map picture exceeds this many pixels (a 3 × 600 m strip gave
+#: 921 × 122852 px); the map keeps its aspect inside the axes.
+MAX_PICTURE_PX = 4000
+
+
+def object_notes(o: VolumeObject, short: bool = False) -> list[str]:
+    """What a reader of an object's volume must know beside it: cut by the scan's edge (kept by
+    ``--keep-partial``), or more than ``FILLED_NOTE_FRACTION`` of its footprint interpolated.
+    ``short``: the picture's wording."""
+    notes = []
+    if not o.complete:
+        notes.append("partial: cut by the scan's edge")
+    if o.filled_fraction > FILLED_NOTE_FRACTION:
+        pct = 100 * o.filled_fraction
+        notes.append(f"{pct:.0f} % of its area interpolated: the ± covers measured cells only" if not short
+                     else f"{pct:.0f} % interpolated")
+    return notes
+
+
+def _figsize(ny: int, nx: int, dpi: int) -> tuple[float, float]:
+    """Figure (width, height) in inches for a (ny, nx) map: 9 in wide, as tall as the map's aspect
+    asks plus room for the title, each side clamped to ``MAX_PICTURE_PX`` at ``dpi``; the axes
+    keep the map's aspect (imshow's equal aspect) within."""
+    most = MAX_PICTURE_PX / dpi
+    return min(9.0, most), min(9.0 * ny / max(nx, 1) + 0.8, most)
+
 
 def write_height_map_png(result: VolumeResult, path: Path, dpi: int = 110) -> Path:
     """Top view (north up) of the height above ground (m) with each object's outline and the
-    volumes of the ten largest."""
+    volumes of the ten largest (marked where partial or largely interpolated, see
+    :func:`object_notes`); at most ``MAX_PICTURE_PX`` a side."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -28,7 +59,7 @@ def write_height_map_png(result: VolumeResult, path: Path, dpi: int = 110) -> Pa
     h = np.where(np.isfinite(g.z), g.z - seg.ground_z, np.nan)
     ny, nx = h.shape
     ext = (g.x0, g.x0 + nx * g.cell, g.y0, g.y0 + ny * g.cell)
-    fig, ax = plt.subplots(figsize=(9, 9 * ny / max(nx, 1) + 0.8))
+    fig, ax = plt.subplots(figsize=_figsize(ny, nx, dpi))
     vmax = max([0.5] + [o.height_m for o in result.objects])
     im = ax.imshow(h, origin="lower", extent=ext, cmap="terrain", vmin=-0.2, vmax=vmax, interpolation="nearest")
     fig.colorbar(im, ax=ax, shrink=0.8, label="height above ground (m)")
@@ -43,7 +74,8 @@ def write_height_map_png(result: VolumeResult, path: Path, dpi: int = 110) -> Pa
         if k not in labelled:
             continue
         org = result.extra.get("origin_m") or (0.0, 0.0)
-        ax.annotate(f"#{k}\n{o.volume_m3:.2f} m³\n±{o.volume_error_m3:.2f}",
+        notes = "".join(f"\n{n}" for n in object_notes(o, short=True))
+        ax.annotate(f"#{k}\n{o.volume_m3:.2f} m³\n±{o.volume_error_m3:.2f}{notes}",
                     (o.centroid_m[0] - org[0], o.centroid_m[1] - org[1]),
                     ha="center", va="center", fontsize=8, color="black",
                     bbox=dict(boxstyle="round,pad=0.2", fc="white", alpha=0.75, lw=0))

@@ -9,7 +9,8 @@ from pathlib import Path
 import numpy as np
 
 from sitelens.errors import InputError
-from sitelens.geo.poses import interpolate_poses
+from sitelens.geo.poses import (MAX_POSE_GAP_S, POSE_AT_FRAME_S, POSE_GAP_INTERVALS,  # noqa: F401 (re-exported)
+                                describe_gaps, frames_in_pose_gaps, interpolate_poses, pose_gap_limit_s)
 from sitelens.io.depth import Intrinsics, frame_timestamp, read_depth_png, read_intrinsics, read_tum_poses
 
 logger = logging.getLogger(__name__)
@@ -36,6 +37,12 @@ class Scan:
 
     def with_poses(self, world_from_cam: np.ndarray) -> "Scan":
         return Scan(self.root, self.intrinsics, self.depth_paths, self.timestamps, world_from_cam)
+
+    def subset(self, keep: np.ndarray) -> "Scan":
+        """The frames where the (N,) bool ``keep`` is True, with their times and poses."""
+        keep = np.asarray(keep, bool)
+        return Scan(self.root, self.intrinsics, tuple(p for p, k in zip(self.depth_paths, keep) if k),
+                    self.timestamps[keep], None if self.world_from_cam is None else self.world_from_cam[keep])
 
 
 def frame_order(paths: list[Path]) -> list[Path]:
@@ -66,7 +73,8 @@ def frame_order(paths: list[Path]) -> list[Path]:
     return sorted(paths, key=lambda p: keys[p][1])
 
 
-def open_scan(path: Path, *, need_poses: bool = True, check_frames: int = 3) -> Scan:
+def open_scan(path: Path, *, need_poses: bool = True, check_frames: int = 3,
+              max_pose_gap_s: float = MAX_POSE_GAP_S) -> Scan:
     """Open a scan folder: intrinsics, depth frames, poses matched to frames; plausibility checks.
 
     Checks (each an InputError naming the file and field): the folder and ``intrinsics.json``
@@ -75,6 +83,11 @@ def open_scan(path: Path, *, need_poses: bool = True, check_frames: int = 3) -> 
     poses are finite and in time order and cover every frame; the first ``check_frames`` frames
     match the intrinsics' size and give a plausible depth (an implausible ``depth_scale`` is
     named); not every checked frame is all zero.
+
+    With ``need_poses``, a timestamped depth frame that falls in a gap of ``poses.txt`` longer than
+    ``max_pose_gap_s`` seconds (or 3 pose intervals, see :func:`pose_gap_limit_s`) — tracking was
+    lost there — is left out, with one warning giving how many frames and the gaps; InputError
+    naming ``poses.txt`` when that leaves no frame.
     """
     root = Path(path)
     if root.is_file():
@@ -104,6 +117,19 @@ def open_scan(path: Path, *, need_poses: bool = True, check_frames: int = 3) -> 
             if out:
                 raise InputError(f"{pfile}: no pose covers depth frame {out[0][0].name} "
                                  f"(poses span {tp[0]:.3f}–{tp[-1]:.3f} s)")
+            if need_poses:
+                gap, spans, limit = frames_in_pose_gaps(tp, ts, max_pose_gap_s)
+                if gap.all():
+                    raise InputError(f"{pfile}: every depth frame falls in a gap of the poses longer than "
+                                     f"{limit:.3g} s ({describe_gaps(spans)}): tracking was lost, no frame can "
+                                     "be placed")
+                if gap.any():
+                    logger.warning("%s: %d of %d depth frames fall in gaps of the poses longer than %.3g s (%s): "
+                                   "tracking was lost there, so they are left out", pfile, int(gap.sum()),
+                                   len(gap), limit, describe_gaps(spans))
+                    paths = [p for p, g in zip(paths, gap) if not g]
+                    stamps = [s for s, g in zip(stamps, gap) if not g]
+                    ts = ts[~gap]
             poses = interpolate_poses(tp, Tp, np.clip(ts, tp[0], tp[-1])) if len(tp) > 1 else np.repeat(Tp, len(ts), 0)
         else:
             paths = frame_order(paths)
