@@ -10,8 +10,11 @@ from pathlib import Path
 
 
 def _date(text: str) -> date:
+    """--as-of: a calendar date written YYYY-MM-DD (not 20260504, nor an ISO week date)."""
+    from sitelens.progress.schedule import parse_day
+
     try:
-        return date.fromisoformat(text)
+        return parse_day(text.strip())
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a date YYYY-MM-DD, got {text!r}") from None
 

@@ -284,18 +284,40 @@ def markup_xml(topic: BcfTopic, project: BcfProject, version: BcfVersion) -> byt
     return _bytes(root)
 
 
+#: an IFC GlobalId as BCF's ``IfcGuid`` takes it: 22 characters of IFC's base-64 alphabet
+IFC_GUID = re.compile(r"[0-9A-Za-z_$]{22}")
+
+
+def is_ifc_guid(g: str) -> bool:
+    """Whether ``g`` is a 22-character IFC GlobalId (BCF's ``IfcGuid`` pattern)."""
+    return IFC_GUID.fullmatch(g) is not None
+
+
+def _component(parent: ET.Element, g: str) -> None:
+    """One ``Component``: by ``IfcGuid`` where ``g`` is an IFC GlobalId; else (a UUID an exporter
+    wrote as GlobalId) by ``AuthoringToolId`` only, IfcGuid being optional and held to 22 characters
+    of IFC's alphabet by both schemas; a blank one is left out (3.0 takes no blank id)."""
+    if is_ifc_guid(g):
+        _sub(parent, "Component", IfcGuid=g)
+    elif g.strip():
+        _sub(_sub(parent, "Component"), "AuthoringToolId", g)
+
+
 def _components(root: ET.Element, topic: BcfTopic, version: BcfVersion) -> None:
-    """``Components``: the topic's IFC elements selected, everything visible, them coloured."""
+    """``Components``: the topic's IFC elements selected, everything visible, them coloured (see
+    ``_component`` for a GlobalId that is not an IFC one)."""
+    ids = [g for g in topic.components if g.strip()]
     comps = _sub(root, "Components")
-    sel = _sub(comps, "Selection")
-    for g in topic.components:
-        _sub(sel, "Component", IfcGuid=g)
+    if ids:
+        sel = _sub(comps, "Selection")
+        for g in ids:
+            _component(sel, g)
     _sub(comps, "Visibility", DefaultVisibility="true")
-    if topic.colour_hex:
+    if topic.colour_hex and ids:
         col = _sub(_sub(comps, "Coloring"), "Color", Color=topic.colour_hex)
         holder = col if version == "2.1" else _sub(col, "Components")
-        for g in topic.components:
-            _sub(holder, "Component", IfcGuid=g)
+        for g in ids:
+            _component(holder, g)
 
 
 def viewpoint_xml(topic: BcfTopic, project: BcfProject, version: BcfVersion) -> bytes:
@@ -341,6 +363,11 @@ def bcfzip_bytes(topics: Iterable[BcfTopic], project: BcfProject, version: str =
     keys = [t.key for t in topics]
     if len(set(keys)) != len(keys):
         raise InputError("topics: two topics have the same key")
+    odd = list(dict.fromkeys(g for t in topics for g in t.components if not is_ifc_guid(g)))
+    if odd:      # one warning for the archive, not one per topic
+        logger.warning("BCF: %d component GlobalId%s not IFC GlobalIds (22 characters of 0-9, A-Z, a-z, _ and $), "
+                       "e.g. %r: written as AuthoringToolId without IfcGuid; a BIM tool may not find %s in the model",
+                       len(odd), "s are" if len(odd) > 1 else " is", odd[0][:64], "them" if len(odd) > 1 else "it")
     buf = io.BytesIO()
     with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED) as z:
         z.writestr("bcf.version", version_xml(version))  # type: ignore[arg-type]

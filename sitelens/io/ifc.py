@@ -20,6 +20,7 @@ from __future__ import annotations
 import logging
 import math
 import multiprocessing
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -63,7 +64,11 @@ class IfcElement:
 
 @dataclass(frozen=True)
 class MapConversion:
-    """IfcMapConversion: map = (E0, N0, H0) + scale · Rz(x axis) · project (metres)."""
+    """IfcMapConversion: map = (E0, N0, H0) + scale · Rz(x axis) · project, as the file states it:
+    the project coordinates in the file's length unit, the map coordinates (and E0, N0, H0) in
+    map units (``Scale`` takes in a difference between the two units, IFC4). ``map_unit_m``:
+    metres per map unit, from ``IfcProjectedCRS.MapUnit``, or the project's length unit where
+    the file gives none (IFC4: "If MapUnit is not given, the unit of the project applies")."""
 
     crs: str
     eastings: float
@@ -72,6 +77,7 @@ class MapConversion:
     x_axis_abscissa: float
     x_axis_ordinate: float
     scale: float
+    map_unit_m: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -158,9 +164,31 @@ def _site_reference(f, unit_scale: float, path: Path) -> SiteReference | None:
     return None
 
 
-def _map_conversion(f, path: Path) -> MapConversion | None:
+def _map_unit_m(crs, unit_scale: float, path: Path) -> float:
+    """Metres per map unit: the target IfcProjectedCRS's MapUnit (a length unit), else the
+    project's length unit ``unit_scale`` (metres); FormatError naming the file and the CRS for a
+    MapUnit that is not a length unit or has no positive, finite size."""
+    import ifcopenshell.util.unit
+
+    unit = getattr(crs, "MapUnit", None) if crs.is_a("IfcProjectedCRS") else None
+    if unit is None:
+        return unit_scale
+    where = f"{path}: IfcProjectedCRS #{crs.id()} MapUnit #{unit.id()}"
+    if getattr(unit, "UnitType", None) != "LENGTHUNIT":
+        raise FormatError(f"{where} is not a length unit ({getattr(unit, 'UnitType', unit.is_a())})")
+    try:
+        m = float(ifcopenshell.util.unit.get_named_unit_scale(unit))
+    except (AttributeError, TypeError, ValueError, RuntimeError) as e:
+        raise FormatError(f"{where}: cannot read its size ({e})") from None
+    if not (math.isfinite(m) and m > 0):
+        raise FormatError(f"{where}: its size {m} m is not a positive number")
+    return m
+
+
+def _map_conversion(f, path: Path, unit_scale: float = 1.0) -> MapConversion | None:
     """The first IfcMapConversion whose target CRS has a name; FormatError naming the file, the
-    entity and the attribute where Eastings, Northings or OrthogonalHeight (required) is unset."""
+    entity and the attribute where Eastings, Northings or OrthogonalHeight (required) is unset or
+    not a finite number (a map unit of the CRS's MapUnit, else of the project: ``unit_scale``, metres)."""
     if f.schema == "IFC2X3":
         return None
     for m in f.by_type("IfcMapConversion"):
@@ -171,10 +199,17 @@ def _map_conversion(f, path: Path) -> MapConversion | None:
         for attr in ("Eastings", "Northings", "OrthogonalHeight"):
             if getattr(m, attr, None) is None:
                 raise FormatError(f"{path}: IfcMapConversion #{m.id()} has no {attr}")
-        return MapConversion(str(name), float(m.Eastings), float(m.Northings), float(m.OrthogonalHeight),
-                             float(m.XAxisAbscissa if m.XAxisAbscissa is not None else 1.0),
-                             float(m.XAxisOrdinate if m.XAxisOrdinate is not None else 0.0),
-                             float(m.Scale if m.Scale is not None else 1.0))
+        vals = {a: float(v) for a, v in (("Eastings", m.Eastings), ("Northings", m.Northings),
+                                         ("OrthogonalHeight", m.OrthogonalHeight),
+                                         ("XAxisAbscissa", 1.0 if m.XAxisAbscissa is None else m.XAxisAbscissa),
+                                         ("XAxisOrdinate", 0.0 if m.XAxisOrdinate is None else m.XAxisOrdinate),
+                                         ("Scale", 1.0 if m.Scale is None else m.Scale))}
+        for a, v in vals.items():
+            if not math.isfinite(v):
+                raise FormatError(f"{path}: IfcMapConversion #{m.id()} {a} {v} is not a finite number")
+        return MapConversion(str(name), vals["Eastings"], vals["Northings"], vals["OrthogonalHeight"],
+                             vals["XAxisAbscissa"], vals["XAxisOrdinate"], vals["Scale"],
+                             _map_unit_m(crs, unit_scale, path))
     return None
 
 
@@ -191,6 +226,38 @@ def _unique_guids(elements, path: Path) -> None:
                               f"({', '.join(f'#{i}' for i in ids)})")
 
 
+#: how ifcopenshell (0.8, 0.9) logs, while it parses a file, a reference to an entity the file lacks
+#: (which it then reads as unset, ``$``: a wall without its placement, a shape without its solid)
+_DANGLING = re.compile(r"Instance reference #(\d+) used by instance #(\d+)(?: at attribute index (\d+))?")
+
+
+def _check_references(f, path: Path, log: str) -> None:
+    """FormatError naming the file, the first entity that refers to one the file does not hold
+    and that missing #id. ifcopenshell reads such a reference as unset and logs it (``log``, what
+    it logged while opening the file): the element would sit at the project origin, or lose its
+    shape, and every figure be wrong without a word. A logged reference is checked against the
+    file (the log is the process's), so only this file's are reported."""
+    for m in _DANGLING.finditer(log or ""):
+        ref, user = int(m.group(1)), int(m.group(2))
+        try:
+            f.by_id(ref)
+            continue                       # it is there: not this file's message
+        except RuntimeError:
+            pass
+        try:
+            inst = f.by_id(user)
+        except RuntimeError:
+            continue
+        attr = ""
+        if m.group(3) is not None:
+            try:
+                attr = f" ({inst.attribute_name(int(m.group(3)))})"
+            except (IndexError, RuntimeError, TypeError, ValueError):
+                pass
+        raise FormatError(f"{path}: #{user}={inst.is_a().upper()} refers to #{ref}{attr}, which is not in the "
+                          "file (a dangling reference: the file is damaged or was cut)")
+
+
 def _storey(e) -> str | None:
     import ifcopenshell.util.element
 
@@ -205,7 +272,8 @@ def read_ifc(path: Path, *, classes: tuple[str, ...] | None = None, threads: int
 
     classes: IFC classes to keep (subtypes included), e.g. ``("IfcWall", "IfcSlab")``; default
     every physical element except ``SKIP_CLASSES``. Raises FormatError for a file that is not IFC
-    (or that ifcopenshell cannot read) and for two elements with one GlobalId, and InputError when
+    (or that ifcopenshell cannot read), for a reference to an entity the file does not hold
+    (naming the first missing #id) and for two elements with one GlobalId, and InputError when
     no element has body geometry. A georeference that is incomplete or out of range is kept as
     ``georef_error`` (``align_plan`` raises it where the plan would be placed by it).
     """
@@ -224,17 +292,19 @@ def read_ifc(path: Path, *, classes: tuple[str, ...] | None = None, threads: int
         raise FormatError(f"{path}: not an IFC (STEP ISO-10303-21) file")
     if b"END-ISO-10303-21" not in tail:
         raise FormatError(f"{path}: truncated IFC file (no END-ISO-10303-21 at its end)")
+    ifcopenshell.get_log()   # (read and cleared) the log is the process's: what is in it now is not this file's
     try:
         f = ifcopenshell.open(str(path))
     except Exception as e:   # ifcopenshell raises its own error types, or RuntimeError
         raise FormatError(f"{path}: ifcopenshell cannot read it ({e})") from e
+    _check_references(f, path, ifcopenshell.get_log())
     try:       # ifcopenshell reads lazily: a null or dangling mandatory reference shows when it is read
         unit = float(ifcopenshell.util.unit.calculate_unit_scale(f))
     except RuntimeError as e:
         raise FormatError(f"{path}: ifcopenshell cannot read its units ({e})") from None
     georef_error = None                   # checked before meshing; raised where the plan is placed by it
     try:
-        map_conversion = _map_conversion(f, path)
+        map_conversion = _map_conversion(f, path, unit)
     except FormatError as e:
         map_conversion, georef_error = None, str(e)
     try:

@@ -64,11 +64,22 @@ def _bbox_samples(plan: IfcPlan) -> np.ndarray:
     return np.array([lo + (hi - lo) * np.array(t) for t in product((0, 0.5, 1), repeat=3)])
 
 
-def _fit_chain(plan: IfcPlan, chain, method: str, note: str) -> PlanAlignment:
+def _fit_chain(plan: IfcPlan, chain, method: str, note: str, entity: str) -> PlanAlignment:
+    """The rigid 4 × 4 fitted to ``chain`` (plan metres (N, 3) → model ENU metres (N, 3)) over
+    the plan's bounding box. FormatError naming the IFC file and ``entity`` (the georeference
+    that gave the chain) where the chain gives a point that is not finite: pyproj returns
+    infinity for a point outside its CRS's domain (Eastings 3.9e10), an elevation of 1e300 m
+    overflows, and the fit would fail with a traceback or place the plan nowhere."""
     src = _bbox_samples(plan)
-    dst = chain(src)
+    with np.errstate(over="ignore", invalid="ignore"):
+        dst = np.asarray(chain(src), float)
+    if dst.shape != src.shape or not np.isfinite(dst).all():
+        raise FormatError(f"{plan.path}: {entity} puts the plan at no finite place on Earth (a coordinate "
+                          "outside the CRS's area, or a height or position too large): fix it, or give --transform")
     T = umeyama(src, dst, with_scale=False)   # the plan is metric: rigid
     lin = float(np.linalg.norm(src @ T[:3, :3].T + T[:3, 3] - dst, axis=1).max())
+    if not (np.isfinite(T).all() and np.isfinite(lin)):
+        raise FormatError(f"{plan.path}: {entity} gives no usable placement of the plan: fix it, or give --transform")
     return PlanAlignment(T, method, (), lin, note)
 
 
@@ -89,16 +100,20 @@ def _map_conversion_chain(plan: IfcPlan, origin: EnuOrigin):
     n = np.hypot(mc.x_axis_abscissa, mc.x_axis_ordinate)
     # IFC's default axis (1, 0) where the file gives none, or a zero one (as ifcopenshell reads it)
     c, s = (mc.x_axis_abscissa / n, mc.x_axis_ordinate / n) if n > 0 and np.isfinite(n) else (1.0, 0.0)
-    k = mc.scale / plan.length_unit_m      # meshes are in metres, the conversion is in file units
+    # map units = E0 + Scale · R · project (file units); meshes are in metres. Map units are
+    # IfcProjectedCRS.MapUnit, else the project's length unit (a millimetre file's Eastings in
+    # millimetres); pyproj takes the CRS's own axis unit (e.g. 0.3048006 m for US survey feet)
+    k = mc.scale / plan.length_unit_m
     axes = crs.axis_info
-    map_unit_m = float(axes[0].unit_conversion_factor) if axes else 1.0   # e.g. 0.3048006 for US survey feet
+    crs_unit_m = float(axes[0].unit_conversion_factor) if axes else 1.0
+    to_crs = mc.map_unit_m / crs_unit_m
 
     def chain(p: np.ndarray) -> np.ndarray:
-        e = mc.eastings + k * (c * p[:, 0] - s * p[:, 1])
-        nn = mc.northings + k * (s * p[:, 0] + c * p[:, 1])
-        # heights: the orthogonal height is in map units; Scale is left out of z, because a
-        # grid scale factor is horizontal (IFC4X3 gives it its own FactorZ for that reason)
-        h = mc.orthogonal_height * map_unit_m + p[:, 2]
+        e = (mc.eastings + k * (c * p[:, 0] - s * p[:, 1])) * to_crs
+        nn = (mc.northings + k * (s * p[:, 0] + c * p[:, 1])) * to_crs
+        # heights (metres): the orthogonal height is in map units; Scale is left out of z, because
+        # a grid scale factor is horizontal (IFC4X3 gives it its own FactorZ for that reason)
+        h = mc.orthogonal_height * mc.map_unit_m + p[:, 2]
         lon, lat = to_wgs.transform(e, nn)
         return origin.to_enu(np.column_stack([lat, lon, h]))
     return chain
@@ -215,10 +230,11 @@ def align_plan(plan: IfcPlan, origin: EnuOrigin | None, *, transform: Path | Non
                           "--transform")
     if plan.map_conversion is not None:
         return _fit_chain(plan, _map_conversion_chain(plan, origin), "map_conversion",
-                          f"IfcMapConversion to {plan.map_conversion.crs}")
+                          f"IfcMapConversion to {plan.map_conversion.crs}",
+                          f"IfcMapConversion to {plan.map_conversion.crs} (Eastings, Northings, OrthogonalHeight)")
     if plan.site is not None:
         return _fit_chain(plan, _site_reference_chain(plan, origin), "site_reference",
-                          "IfcSite reference point and true north")
+                          "IfcSite reference point and true north", "IfcSite (RefLatitude, RefLongitude, RefElevation)")
     raise InputError(f"{plan.path}: the IFC states no georeference (no IfcMapConversion, no IfcSite "
                      "latitude/longitude): give --transform")
 
@@ -263,10 +279,12 @@ def refine_icp(surface_xyz: np.ndarray, surface_normals: np.ndarray, points: np.
     ``min_samples`` seen surface samples or as-built points, ICP is not tried (not accepted)."""
     import open3d as o3d
 
-    if len(surface_xyz) < min_samples or len(points) < min_samples:
+    short = [f"{n} {what}" for n, what in ((len(surface_xyz), "samples of the plan's surfaces seen by the photos"),
+                                           (len(points), "as-built points")) if n < min_samples]
+    if short:                # name the count that is short (both, where both are)
         return IcpRefinement(np.eye(4), False, float("nan"), float("nan"), 0.0, 0.0, 0.0, 1.0,
-                             f"ICP not tried: the photos see {len(surface_xyz)} samples of the plan's surfaces "
-                             f"(need {min_samples}); the plan is kept where its georeference put it")
+                             "ICP not tried: only " + " and ".join(short)
+                             + f" (need {min_samples}); the plan is kept where its georeference put it")
     src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, float)))
     tgt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(surface_xyz, float)))
     tgt.normals = o3d.utility.Vector3dVector(np.asarray(surface_normals, float))

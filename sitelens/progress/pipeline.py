@@ -82,8 +82,14 @@ def _day(entry: dict) -> date | None:
 
 
 def _read_model_points(ply: Path) -> np.ndarray:
-    """(N, 3) points of a model's points.ply; FormatError when a binary file is shorter than its
-    header says (Open3D reads a cut PLY with a warning, the missing points as (0, 0, 0))."""
+    """(N, 3) points of a model's points.ply (the model's frame, metres for an ENU model).
+
+    FormatError "…points.ply: damaged (…)" where the file does not hold what its header says:
+    a binary body shorter than ``element vertex N`` points, an ASCII body with fewer vertex
+    lines than N, a line with too few or too many values or one that is not a number, a point
+    count from Open3D other than N, or a coordinate that is not finite. (Open3D reads a cut or
+    garbled PLY with only a warning on stdout: the missing points as (0, 0, 0), or memory it
+    never wrote, 5e-308.)"""
     data = ply.read_bytes()
     end = data.find(b"end_header")
     lines = data[:max(end, 0)].decode("ascii", "replace").splitlines()
@@ -92,19 +98,71 @@ def _read_model_points(ply: Path) -> np.ndarray:
     nl = data.find(b"\n", end)
     body = len(data) - (nl + 1) if nl >= 0 else 0
     fmt = next((ln.split()[1] for ln in lines if ln.startswith("format ") and len(ln.split()) > 1), "")
-    if fmt.startswith("binary"):
-        n, size, in_vertex = 0, 0, False
-        for w in (ln.split() for ln in lines):
-            if w[:2] == ["element", "vertex"] and len(w) == 3:
-                n, in_vertex = int(w[2]), True
-            elif w[:1] == ["element"]:
-                in_vertex = False
-            elif in_vertex and len(w) == 3 and w[0] == "property":
+    n, size, in_vertex, first, props, scalar = None, 0, False, None, 0, True
+    for w in (ln.split() for ln in lines):
+        if w[:1] == ["element"]:
+            first = w[1] if first is None and len(w) > 1 else first
+            in_vertex = w[:2] == ["element", "vertex"]
+            if in_vertex:
+                try:
+                    n = int(w[2]) if len(w) == 3 else -1
+                except ValueError:
+                    n = -1
+        elif in_vertex and w[:1] == ["property"]:
+            props += 1
+            if len(w) == 3:
                 size += _PLY_SIZES.get(w[1], 0)
+            else:                      # a list property: no fixed size, no fixed count of values
+                scalar = False
+    if n is None or n < 0:
+        raise FormatError(f"{ply}: damaged (its header gives no 'element vertex N' with a count N ≥ 0)")
+    if fmt.startswith("binary"):
         if body < n * size:
             raise FormatError(f"{ply}: damaged: its header says {n} points ({n * size} bytes), the file holds "
                               f"{body} bytes of them")
-    return np.asarray(o3d.io.read_point_cloud(str(ply)).points, float)
+    elif fmt == "ascii" and first == "vertex" and scalar and n:
+        _check_ascii_vertices(ply, data[nl + 1:] if nl >= 0 else b"", n, props)
+    pts = np.asarray(o3d.io.read_point_cloud(str(ply)).points, float)
+    if len(pts) != n:
+        raise FormatError(f"{ply}: damaged (its header says {n} points, {len(pts)} could be read)")
+    bad = ~np.isfinite(pts).all(axis=1)
+    if bad.any():
+        raise FormatError(f"{ply}: damaged (point {int(np.argmax(bad)) + 1} of {n} has a coordinate that is not a "
+                          f"finite number{f', and {int(bad.sum()) - 1} more' if bad.sum() > 1 else ''})")
+    return pts
+
+
+def _check_ascii_vertices(ply: Path, body: bytes, n: int, props: int) -> None:
+    """FormatError naming the PLY and the line where an ASCII body's first ``n`` lines (the
+    vertex element, ``props`` scalar values each) are not there or do not hold ``props`` numbers."""
+    rows = body.decode("ascii", "replace").splitlines()
+    if len(rows) < n:
+        raise FormatError(f"{ply}: damaged (its header says {n} points, the file holds {len(rows)} lines of them)")
+    counts = np.fromiter((len(r.split()) for r in rows[:n]), int, n)
+    wrong = np.flatnonzero(counts != props)
+    if len(wrong):
+        i = int(wrong[0])
+        raise FormatError(f"{ply}: damaged (point {i + 1} has {counts[i]} values, its header says {props}: "
+                          f"{rows[i].strip()[:60]!r})")
+    try:
+        v = np.array(" ".join(rows[:n]).split(), float).reshape(n, props)
+    except ValueError:
+        i = next(k for k, r in enumerate(rows[:n]) if not _numbers(r))
+        raise FormatError(f"{ply}: damaged (point {i + 1} holds a value that is not a number: "
+                          f"{rows[i].strip()[:60]!r})") from None
+    bad = ~np.isfinite(v).all(axis=1)       # Open3D's reader takes no "inf" (it leaves a 0 there)
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise FormatError(f"{ply}: damaged (point {i + 1} holds a value that is not a finite number: "
+                          f"{rows[i].strip()[:60]!r})")
+
+
+def _numbers(row: str) -> bool:
+    try:
+        [float(x) for x in row.split()]
+        return True
+    except ValueError:
+        return False
 
 
 _PLY_SIZES = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2, "int16": 2, "uint16": 2,
@@ -247,6 +305,20 @@ def _write_points(path: Path, xyz: np.ndarray) -> None:
         raise OSError(f"{path}: could not be written")
 
 
+def _warn_without_geometry(without: dict[str, str], ifc_path: Path, shown: int = 5) -> None:
+    """One warning naming how many elements of the plan (GlobalId → IFC class: no body geometry
+    that triangulates, and no parts that do) are left out of the comparison, and the first few:
+    they were only counted in progress.json's ``elements_skipped``, and a schedule that did
+    not name them would not tell."""
+    if not without:
+        return
+    first = ", ".join(f"{g} ({c})" for g, c in list(without.items())[:shown])
+    more = f" and {len(without) - shown} more" if len(without) > shown else ""
+    logger.warning("%s: %d element%s no triangulable body geometry and %s not assessed: %s%s", ifc_path,
+                   len(without), "s have" if len(without) > 1 else " has", "are" if len(without) > 1 else "is",
+                   first, more)
+
+
 def in_plan_frame(model: AsBuilt, model_from_plan: np.ndarray) -> tuple[np.ndarray, list[ViewCamera]]:
     """The as-built points (N, 3) and cameras mapped into the plan's frame by the inverse of
     the similarity model_from_plan (4, 4; a scale is allowed). A camera keeps its intrinsics:
@@ -377,6 +449,7 @@ def _run_progress(model_dir: Path, ifc_path: Path, *, out_dir: Path, transform: 
     t = time.perf_counter()
     model = read_model(model_dir, as_of)
     plan = read_ifc(Path(ifc_path))        # all of it: what is not assessed still hides and holds points
+    _warn_without_geometry(plan.without_geometry, Path(ifc_path))
     sel = plan.select(classes)
     if not sel.any():
         raise InputError(f"{ifc_path}: no element of class {', '.join(classes or ())}")

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import csv
 import io
+import re
 from datetime import date
 from pathlib import Path
 
@@ -33,17 +34,34 @@ COLOURS: dict[str, tuple[int, int, int]] = {
     "not_due": (150, 150, 150), "not_built": (253, 141, 60), "not_observed": (255, 214, 64)}
 
 
+_ISO_DAY = re.compile(r"[0-9]{4}-[0-9]{2}-[0-9]{2}")
+
+
+def parse_day(text: str) -> date:
+    """A calendar date written YYYY-MM-DD, and only so: ValueError otherwise. (Python 3.11's
+    ``date.fromisoformat`` also takes 20260504, 2026-W19-1 and 2026W191, which a schedule cell or
+    --as-of that means something else would be read as without a word.)"""
+    if not _ISO_DAY.fullmatch(text):
+        raise ValueError(f"not YYYY-MM-DD: {text!r}")
+    return date.fromisoformat(text)
+
+
 def read_schedule(path: Path, plan: IfcPlan) -> dict[str, date]:
     """GlobalId → planned finish date. A row may name an aggregate (an IfcRoof): its parts get
     the date, unless a row of the part itself gives one. FormatError naming the file and line for
-    a bad row, an element the plan does not have or one listed twice with two dates, and for a
-    schedule that lists nothing."""
+    a bad row (a planned_finish not written YYYY-MM-DD), an element the plan does not have or one
+    listed twice with two dates, and naming the file for a header that names a column twice and
+    for a schedule that lists nothing."""
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8-sig")
     except (OSError, UnicodeDecodeError) as e:
         raise FormatError(f"{path}: cannot read the schedule ({e})") from None
     rows = csv.DictReader(io.StringIO(text))
+    names = [(c or "").strip() for c in rows.fieldnames or []]
+    twice = next((c for i, c in enumerate(names) if c and c in names[:i]), None)
+    if twice is not None:            # DictReader keeps the last one's cell, unsaid
+        raise FormatError(f"{path}:{rows.line_num}: the header names column {twice!r} twice")
     cols = set(rows.fieldnames or [])
     if "planned_finish" not in cols or not ({"guid", "name"} & cols):
         raise FormatError(f"{path}: the schedule needs a header with planned_finish and guid or name, "
@@ -77,7 +95,7 @@ def read_schedule(path: Path, plan: IfcPlan) -> dict[str, date]:
     for row in rows:
         line = rows.line_num
         try:
-            d = date.fromisoformat((row.get("planned_finish") or "").strip())
+            d = parse_day((row.get("planned_finish") or "").strip())
         except ValueError:
             raise FormatError(f"{path}:{line}: planned_finish {row.get('planned_finish')!r} is not a date "
                               "(YYYY-MM-DD)") from None
