@@ -18,6 +18,7 @@ import csv
 import io
 import json
 import logging
+import re
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from typing import Any, Iterable, Literal
@@ -129,11 +130,16 @@ def to_geojson(records: Iterable[AnnotationRecord], geo: FacadeGeo | None, *,
     return out
 
 
+_PLAIN_NUMBER = re.compile(r"[+-]?\d+(?:[.,]\d+)?")
+
+
 def csv_text(text: str) -> str:
     """A free-text cell a spreadsheet shows as text: one starting with ``= + - @``, a tab or a CR
     is prefixed with ``'`` (OWASP's advice), else Excel and LibreOffice evaluate it as a formula
     ("- crack at window 3" shows as #NAME?; "=HYPERLINK(…)" becomes a link)."""
-    return "'" + text if text[:1] in ("=", "+", "-", "@", "\t", "\r") else text
+    if text[:1] not in ("=", "+", "-", "@", "\t", "\r") or _PLAIN_NUMBER.fullmatch(text):
+        return text           # a number such as -5 or +0.3 is no formula: left as it is
+    return "'" + text
 
 
 def to_csv(records: Iterable[AnnotationRecord], geo: FacadeGeo | None) -> str:

@@ -77,19 +77,18 @@ def _check_rate(fps: float | None) -> None:
 
 def _frame_loader(p: Path) -> Callable[[], bytes]:
     """The loader of frame file ``p``, checked now (before any connection) by its header: a JPEG
-    is sent as its bytes; anything else (a PNG, a misnamed image) is decoded and re-encoded as
-    JPEG when it is offered, so a long folder is never held in memory."""
+    is sent as its bytes; a PNG (or a JPEG named .png) is decoded and re-encoded as JPEG when it
+    is offered, so a long folder is never held in memory."""
     with open(p, "rb") as fh:
         head = fh.read(3)
     if head == b"\xff\xd8\xff" and p.suffix.lower() != ".png":
         return lambda: p.read_bytes()
-    from PIL import Image, UnidentifiedImageError
+    from sitelens.io.images import image_size
 
-    try:
-        with Image.open(p) as im:
-            im.size                      # the header only: the pixels are read when offered
-    except (UnidentifiedImageError, Image.DecompressionBombError, OSError, ValueError, SyntaxError):
-        raise FormatError(f"{p}: not an image OpenCV can read") from None
+    with open(p, "rb") as fh:
+        size = image_size(fh.read(1 << 16))   # the header only: the pixels are read when offered
+    if size is None or 0 in size:
+        raise FormatError(f"{p}: not a JPEG or PNG image (a frame folder holds .jpg/.jpeg/.png frames)")
 
     def load() -> bytes:
         img = cv2.imdecode(np.frombuffer(p.read_bytes(), np.uint8), cv2.IMREAD_COLOR)
@@ -108,32 +107,54 @@ def frame_folder_order(paths: list[Path]) -> list[Path]:
     return sorted(paths, key=key)
 
 
+class SourceEnded(Exception):
+    """A frame's loader found the source ended before it (a video shorter than its header said):
+    the replay stops offering there, as at the end of the source; ``index``: the frames the
+    source really holds (the first index that is not there)."""
+
+    def __init__(self, index: int, why: str) -> None:
+        super().__init__(why)
+        self.index = index
+
+
 class _VideoReader:
     """Frames of a video decoded one at a time, when offered, in order (a skipped frame is only
     grabbed): memory stays one frame whatever the video's length. Asked for an earlier frame
-    (not in a replay), it reopens the video."""
+    (not in a replay), it reopens the video. The capture is released after frame ``last``, and
+    when the video ends early (:class:`SourceEnded`)."""
 
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, last: int | None = None) -> None:
         self.path = path
+        self.last = last
         self._cap: Any = None
         self._next = 0
         self._lock = threading.Lock()
 
+    def _release(self) -> None:
+        if self._cap is not None:
+            self._cap.release()
+            self._cap = None
+
     def jpeg(self, index: int) -> bytes:
         with self._lock:
             if self._cap is None or index < self._next:
-                if self._cap is not None:
-                    self._cap.release()
+                self._release()
                 self._cap = cv2.VideoCapture(str(self.path))
                 self._next = 0
             while self._next < index:
                 if not self._cap.grab():
-                    raise FormatError(f"{self.path}: the video ends before frame {index}")
+                    end = self._next
+                    self._release()
+                    raise SourceEnded(end, f"{self.path}: the video ends after {end} frames (its header said more)")
                 self._next += 1
             ok, img = self._cap.read()
             if not ok:
-                raise FormatError(f"{self.path}: frame {index} cannot be decoded")
+                self._release()
+                raise SourceEnded(index, f"{self.path}: frame {index} cannot be decoded: the video ends after "
+                                         f"{index} frames")
             self._next += 1
+            if self.last is not None and index >= self.last:
+                self._release()
             return _jpeg(img)
 
 
@@ -234,7 +255,7 @@ def open_source(source: Path, telemetry: Path | None = None, fps: float | None =
         cap.release()
         if not count:
             raise FormatError(f"{source}: no frames could be read from this video")
-        reader = _VideoReader(source)
+        reader = _VideoReader(source, last=count - 1)
         names = [(f"{source.stem}_{i:06d}", lambda i=i: reader.jpeg(i)) for i in range(count)]
     else:
         raise InputError(f"{source}: expected a video ({', '.join(sorted(VIDEO_SUFFIXES))}), a frame folder or a scene")
@@ -389,6 +410,7 @@ async def replay(url: str, frames: list[SourceFrame], fps: float, *, token: str 
     can_send = asyncio.Event()
     done_offering = asyncio.Event()
     offered = [0]
+    source_end: list[int | None] = [None]     # the index where the source turned out to end early
     closed_reason: str | None = None
     t_start = time.perf_counter()
     last_print = [t_start]
@@ -405,7 +427,9 @@ async def replay(url: str, frames: list[SourceFrame], fps: float, *, token: str 
 
     def summarize() -> StreamSummary:
         dur = time.perf_counter() - t_start
-        n = offered[0]
+        n = offered[0] if source_end[0] is None else min(offered[0], source_end[0])
+        if source_end[0] is not None:       # frames past the end were offered, never there: not dropped
+            st.dropped_client = n - st.sent
         return StreamSummary(
             url=shown, frames_offered=n, frames_sent=st.sent, answered=st.answered,
             registered=st.registered, registered_fraction=round(st.registered / max(n, 1), 4),
@@ -414,7 +438,7 @@ async def replay(url: str, frames: list[SourceFrame], fps: float, *, token: str 
             errors=st.errors, rtt_latency_ms_p50=_pct(st.rtt, 50), rtt_latency_ms_p95=_pct(st.rtt, 95),
             server_latency_ms_p50=_pct(st.server, 50), server_latency_ms_p95=_pct(st.server, 95),
             methods=dict(st.methods), followups=st.followups, closed_reason=closed_reason,
-            frames_in_source=len(frames))
+            frames_in_source=len(frames) if source_end[0] is None else source_end[0])
 
     def say_partial(why: str) -> None:
         if progress:
@@ -478,6 +502,13 @@ async def replay(url: str, frames: list[SourceFrame], fps: float, *, token: str 
                     st.loading = f
                     try:
                         data = await asyncio.to_thread(f.load)
+                    except SourceEnded as e:        # a video shorter than it said: the end of the source
+                        logger.warning("%s", e)
+                        source_end[0] = e.index if source_end[0] is None else min(source_end[0], e.index)
+                        st.loading = None
+                        if st.latest is not None and st.latest.index >= source_end[0]:
+                            st.latest = None            # offered before the end was known: not there either
+                        continue
                     except Exception as e:
                         raise _load_error(f, e) from e
                     header = telemetry_header(f.index, f.name, f.t_s, f.telemetry)
@@ -497,8 +528,8 @@ async def replay(url: str, frames: list[SourceFrame], fps: float, *, token: str 
                 delay = t0 + i / fps - time.perf_counter()
                 if delay > 0:      # ends early when the receiver (the stream closed) or the sender ended
                     await asyncio.wait(tasks, timeout=delay, return_when=asyncio.FIRST_COMPLETED)
-                if recv_task.done() or send_task.done():
-                    break          # nothing more can be sent: offer no more
+                if recv_task.done() or send_task.done() or source_end[0] is not None:
+                    break          # nothing more can be sent, or there is no more: offer no more
                 if st.latest is not None:
                     st.dropped_client += 1
                 st.latest = f
@@ -516,7 +547,8 @@ async def replay(url: str, frames: list[SourceFrame], fps: float, *, token: str 
             while ((st.latest is not None or st.loading is not None or st.sent_at) and not recv_task.done()
                    and not send_task.done() and time.perf_counter() < deadline):   # done: it ended
                 await asyncio.sleep(0.01)
-            complete = (offered[0] == len(frames) and st.latest is None and st.loading is None
+            end = len(frames) if source_end[0] is None else source_end[0]
+            complete = (min(offered[0], end) == end and st.latest is None and st.loading is None
                         and not st.sent_at)
             finished = True
         finally:

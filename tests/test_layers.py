@@ -10,7 +10,7 @@ import pytest
 PKG = Path(__file__).resolve().parents[1] / "sitelens"
 
 LAYERS = [
-    {"errors", "jsonio", "outdir", "geo"},
+    {"errors", "jsonio", "text", "outdir", "geo"},
     {"io"},
     {"site", "store", "annotations"},
     {"register", "reconstruct", "progress", "volume"},

@@ -70,13 +70,16 @@ def _check_picture_file(path: str, option: str, suffixes: tuple[str, ...], *, fo
 
 def text_problem(text: str) -> str | None:
     """Why ``text`` (a file or flight name) cannot be stored and exported, or None: it must be
-    valid UTF-8 (a Latin-1 name from a camera card is not) without control characters."""
+    UTF-8 (a Latin-1 name from a camera card is not: Python gives its bytes as lone surrogates)
+    and pass the rule of every stored text (:func:`sitelens.text.plain_text`)."""
+    from sitelens.text import text_problem as problem
+
     try:
         text.encode("utf-8")
     except UnicodeEncodeError:
         return "is not valid UTF-8 (rename it)"
-    bad = next((c for c in text if ord(c) < 32 or ord(c) == 127), None)
-    return None if bad is None else f"holds the control character U+{ord(bad):04X}"
+    why = problem(text, "name")
+    return None if why is None else why.removeprefix("name: ")
 
 
 def _shown(text: str) -> str:
@@ -151,8 +154,8 @@ def register_frames(args: argparse.Namespace) -> int:
                       f"est. error {'n/a' if est is None else f'{est:.1f} cm'}, {d['latency_ms']:.0f} ms")
             else:
                 print(f"{d['frame']}: {d['method']} not registered: {d['reason']}")
-    # every output is written whole beside its place first; the flight is stored; only then are
-    # the files renamed into place: a failure anywhere leaves the old files and the store as they were
+    # every output is written whole beside its place first, then swapped in and the flight
+    # stored together (_install): a failure anywhere leaves the old files and the store as they were
     tmps: list[tuple[Path, Path]] = []
     try:
         if args.out:
@@ -174,14 +177,15 @@ def register_frames(args: argparse.Namespace) -> int:
         flight_name = args.flight or Path(args.frames[0]).parent.name or "flight"
         if text_problem(flight_name):         # the frames' folder named the flight
             flight_name = "flight"
-        with site.store.session() as s:
-            flight = FlightRow(name=flight_name, source="register")
-            s.add(flight)
-            s.flush()
-            for i, d in enumerate(results):
-                s.add(RegistrationRow(flight_id=flight.id, index=i, frame=d["frame"], ok=d["ok"], result=d))
-        for tmp, final in tmps:
-            tmp.replace(final)
+
+        def store() -> None:
+            with site.store.session() as s:
+                flight = FlightRow(name=flight_name, source="register")
+                s.add(flight)
+                s.flush()
+                for i, d in enumerate(results):
+                    s.add(RegistrationRow(flight_id=flight.id, index=i, frame=d["frame"], ok=d["ok"], result=d))
+        _install(tmps, store)
     finally:
         for tmp, _ in tmps:
             tmp.unlink(missing_ok=True)
@@ -196,6 +200,35 @@ def register_frames(args: argparse.Namespace) -> int:
               file=sys.stderr)
         return 2
     return 0
+
+
+def _install(pairs: list[tuple[Path, Path]], commit) -> None:
+    """Rename each finished temp file over its final name and run ``commit`` (the store's write),
+    as one step: each file the run replaces is first moved aside, and on any failure (a rename, the
+    store) the files are put back as they were and nothing new stays; the moved-aside files go
+    only after everything succeeded."""
+    import os
+
+    moved: list[tuple[Path, Path | None]] = []
+    try:
+        for tmp, final in pairs:
+            backup = None
+            if final.exists():
+                backup = final.with_name(f".{final.name}.old-{os.getpid()}")
+                final.replace(backup)
+            moved.append((final, backup))
+            tmp.replace(final)
+        commit()
+    except BaseException:
+        for final, backup in reversed(moved):
+            if backup is not None:
+                backup.replace(final)
+            else:
+                final.unlink(missing_ok=True)
+        raise
+    for _, backup in moved:
+        if backup is not None:
+            backup.unlink(missing_ok=True)
 
 
 def _check_site_can(site, method: str) -> None:

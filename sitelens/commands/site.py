@@ -51,8 +51,8 @@ def cmd_site_init(args: argparse.Namespace) -> int:
     print(f"site {site.root}: drawing {site.config.width_px}x{site.config.height_px} px "
           f"= {w_m:.2f} x {h_m:.2f} m at {site.config.px_per_m:g} px/m"
           + (f", facade georeferenced at {geo.lat:.6f}, {geo.lon:.6f}, azimuth {geo.azimuth_deg:g} deg" if geo else ""))
-    if any(raster.origin_m):      # a DXF whose extents do not start at its origin
-        ox, oy = raster.origin_m
+    ox, oy = raster.origin_m       # a DXF's: its extents' corner, y less one pixel; (0, 0) otherwise
+    if (ox, oy) != (0.0, 0.0) and max(abs(ox), abs(oy + 1.0 / raster.px_per_m)) > 1.0 / raster.px_per_m:
         print(f"  drawing metres count from the drawing's bottom-left corner, the DXF's ({ox:.3f}, {oy:.3f}) m: "
               "subtract that from the DXF's coordinates for reference pairs and marker maps")
     return 0

@@ -7,25 +7,40 @@ import numpy as np
 from sitelens.errors import FormatError, InputError
 
 
+#: JPEG start-of-frame markers (baseline, extended, progressive, lossless, arithmetic): they hold the size
+_JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
+
+
 def image_size(data: bytes) -> tuple[int, int] | None:
-    """(width, height) in pixels from an image's header, without decoding its pixels; None
-    when Pillow does not know the format (OpenCV may still)."""
-    import io
-    import warnings
-
-    from PIL import Image
-
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
-            saved, Image.MAX_IMAGE_PIXELS = Image.MAX_IMAGE_PIXELS, None
-            try:
-                with Image.open(io.BytesIO(data)) as im:
-                    return int(im.width), int(im.height)
-            finally:
-                Image.MAX_IMAGE_PIXELS = saved
-    except Exception:
+    """(width, height) in pixels of a JPEG (its start-of-frame segment) or a PNG (its IHDR), read
+    from the bytes without decoding anything; None for another format or a header that cannot
+    be read."""
+    if data[:8] == b"\x89PNG\r\n\x1a\n":
+        if len(data) >= 24 and data[12:16] == b"IHDR":
+            return int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
         return None
+    if data[:2] != b"\xff\xd8":
+        return None
+    i, n = 2, len(data)
+    while i + 4 <= n:
+        if data[i] != 0xFF:
+            return None
+        marker = data[i + 1]
+        if marker == 0xFF:                      # fill byte
+            i += 1
+            continue
+        if marker in (0x01, *range(0xD0, 0xD8)):  # no length
+            i += 2
+            continue
+        seg = int.from_bytes(data[i + 2:i + 4], "big")
+        if marker in _JPEG_SOF:
+            if i + 9 > n:
+                return None
+            return int.from_bytes(data[i + 7:i + 9], "big"), int.from_bytes(data[i + 5:i + 7], "big")
+        if marker in (0xD9, 0xDA) or seg < 2:     # end of image, or the scan before any frame header
+            return None
+        i += 2 + seg
+    return None
 
 
 def decode_image(data: bytes, *, what: str, max_pixels: int | None = None) -> np.ndarray:
@@ -33,16 +48,19 @@ def decode_image(data: bytes, *, what: str, max_pixels: int | None = None) -> np
 
     A JPEG whose end-of-image marker is missing is truncated: OpenCV would decode its top
     rows and grey the rest, so it is refused here rather than registered half-grey. With
-    ``max_pixels``, an image whose header says it is larger is refused before it is decoded
-    (a small, highly compressed PNG can say 30000 × 30000: 2.7 GB once decoded).
+    ``max_pixels``, only a JPEG or PNG is taken, and one whose header (:func:`image_size`) says
+    it is larger is refused before it is decoded (a small, highly compressed PNG can say
+    30000 × 30000: 2.7 GB once decoded).
     """
     if not data:
         raise FormatError(f"{what}: empty image data")
     if data[:2] == b"\xff\xd8" and b"\xff\xd9" not in data[-64:]:
         raise FormatError(f"{what}: truncated JPEG (no end-of-image marker)")
-    if max_pixels is not None:
+    if max_pixels is not None:       # fail closed: a size that cannot be read is no size within the limit
         size = image_size(data)
-        if size is not None and size[0] * size[1] > max_pixels:
+        if size is None:
+            raise FormatError(f"{what}: not a readable image (no JPEG or PNG header giving its size)")
+        if size[0] * size[1] > max_pixels:
             raise FormatError(f"{what}: {size[0]} × {size[1]} pixels is over the limit of "
                               f"{max_pixels / 1e6:g} megapixels")
     arr = np.frombuffer(data, dtype=np.uint8)

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import logging
 import shutil
-import tempfile
 from pathlib import Path
 
 import cv2
@@ -51,25 +50,32 @@ def site_from_scene(scene_dir: str | Path, site_dir: str | Path, *, references: 
         raise InputError(f"{scene_dir / sc['drawing']}: cannot read the scene's drawing")
     g = sc.get("geo")
     geo = FacadeGeo(lat=g["lat"], lon=g["lon"], alt=g["alt"], azimuth_deg=g["azimuth_deg"]) if g else None
-    # built whole in a temporary folder beside its place, then renamed into it: a run stopped
-    # half-way (an error, Ctrl-C, SIGTERM) leaves no half-built site for the next run to take
-    site_dir.parent.mkdir(parents=True, exist_ok=True)
-    build = Path(tempfile.mkdtemp(prefix=f".{site_dir.name}-", dir=site_dir.parent))
-    try:
-        site = Site.init(build / "site", img, float(sc["px_per_m"]), name=f"synthetic-{sc.get('seed', 0)}", geo=geo)
+    # built whole in a temporary folder beside its place, then swapped into it: a run stopped
+    # half-way (an error, Ctrl-C, SIGTERM, a kill) leaves no half-built site for the next run
+    from sitelens.outdir import folder_lock, is_os_litter, replace_dir, work_dir
+
+    with folder_lock(site_dir):               # two runs on one scene: the second is refused
+        if site_dir.exists() and not site_dir.is_dir():
+            raise SiteError(f"{site_dir}: exists and is a file, not a folder")
+        if site_dir.is_dir() and any(not is_os_litter(e.name) for e in site_dir.iterdir()):
+            raise SiteError(f"{site_dir}: already exists and is not empty")
+        build = work_dir(site_dir, "scene")
         try:
-            if sc.get("camera"):
-                shutil.copyfile(scene_dir / sc["camera"], site.camera_path())
-            if references:
-                for ref in sc.get("references", []):
-                    add_reference(site, scene_dir / ref["image"], scene_dir / ref["pairs"])
-            if markers and sc.get("markers"):
-                add_markers(site, scene_dir / sc["markers"])
+            site = Site.init(build / "site", img, float(sc["px_per_m"]), name=f"synthetic-{sc.get('seed', 0)}",
+                             geo=geo)
+            try:
+                if sc.get("camera"):
+                    shutil.copyfile(scene_dir / sc["camera"], site.camera_path())
+                if references:
+                    for ref in sc.get("references", []):
+                        add_reference(site, scene_dir / ref["image"], scene_dir / ref["pairs"])
+                if markers and sc.get("markers"):
+                    add_markers(site, scene_dir / sc["markers"])
+            finally:
+                site.close()
+            replace_dir(build / "site", site_dir)
         finally:
-            site.close()
-        (build / "site").rename(site_dir)
-    finally:
-        shutil.rmtree(build, ignore_errors=True)
+            shutil.rmtree(build, ignore_errors=True)
     return Site.open(site_dir)
 
 

@@ -131,9 +131,9 @@ def add_reference(site: Site, image_path: str | Path, pairs_path: str | Path, *,
         if s.get(ReferenceRow, rid) is not None:
             raise InputError(f"{image_path}: a reference with id {rid!r} already exists in {site.root}")
         others = [(r.id, r.image) for r in s.query(ReferenceRow).all()]
-    data = image_path.read_bytes()
-    same = next((oid for oid, rel in others if (site.root / rel).is_file() and (site.root / rel).read_bytes() == data),
-                None)
+    size = image_path.stat().st_size           # bytes compared only where the sizes agree
+    same = next((oid for oid, rel in others if (site.root / rel).is_file() and (site.root / rel).stat().st_size == size
+                 and (site.root / rel).read_bytes() == image_path.read_bytes()), None)
     if same is not None:
         logger.warning("%s: the same photo as reference %r; added again as %r", image_path, same, rid)
     dest_rel = f"references/{rid}{image_path.suffix.lower() or '.jpg'}"

@@ -90,8 +90,9 @@ def revoke_token(site: Site, key: str) -> TokenInfo:
         else:
             raise InputError(f"TOKEN: expected a token ({TOKEN_PREFIX}…) or a token id (6 or more hex digits, "
                              f"from 'sitelens token list'), got {key!r}")
-        if not rows:
-            raise InputError(f"TOKEN: no token of site {site.config.name!r} matches {key[:16]!r}")
+        if not rows:          # never any of the token itself: it may be live on another site
+            shown = f"the token given (id {_sha256(key)[:12]})" if key.startswith(TOKEN_PREFIX) else f"id {key!r}"
+            raise InputError(f"TOKEN: no token of site {site.config.name!r} matches {shown}")
         if len(rows) > 1:
             raise InputError(f"TOKEN: {key!r} matches {len(rows)} tokens; give more of the id")
         info = _info(rows[0])

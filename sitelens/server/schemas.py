@@ -6,11 +6,12 @@ Drawing coordinates are metres (origin bottom-left, x right, y up); frame pixels
 from __future__ import annotations
 
 import math
-import re
 from datetime import datetime
 from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, Strict, field_validator, model_validator
+
+from sitelens.text import plain_text  # noqa: F401  (the rule of every stored text; re-exported)
 
 
 DB_INT_MAX = 2**63 - 1     # SQLite's INTEGER: ids, counters and offsets beyond it are refused (422)
@@ -20,27 +21,6 @@ Num = Annotated[float, Strict()]
 Int = Annotated[int, Strict()]
 #: the finest follow-up GSD asked for (0.1 mm a pixel): finer rounds the plan's distance to 0 m
 MIN_GSD_CM_PER_PX = 0.01
-_CONTROL = re.compile("[\x00-\x08\x0b\x0c\x0e-\x1f\x7f]")     # C0 controls but tab and line breaks
-
-
-def plain_text(v: str, what: str, *, lines: bool = False) -> str:
-    """``v`` if it is text XML and UTF-8 can carry: no control characters (tab and line breaks
-    only where ``lines``), no lone surrogate halves and neither of the noncharacters U+FFFE and
-    U+FFFF (XML 1.0 has no such character: a BCF title of one came out empty, and invalid);
-    ValueError naming ``what`` otherwise."""
-    bad = _CONTROL.search(v) if lines else re.search("[\x00-\x1f\x7f]", v)
-    if bad:
-        raise ValueError(f"{what}: control character U+{ord(bad.group()):04X} is not allowed")
-    try:
-        v.encode("utf-8")
-    except UnicodeEncodeError:
-        raise ValueError(f"{what}: not valid Unicode text (a lone surrogate)") from None
-    bad = re.search("[\ufffe\uffff]", v)
-    if bad:
-        raise ValueError(f"{what}: U+{ord(bad.group()):04X} is not a character (XML cannot carry it)")
-    return v
-
-
 def _finite_pair(v: tuple[float, float] | None, what: str) -> tuple[float, float] | None:
     if v is not None and not all(math.isfinite(c) for c in v):
         raise ValueError(f"{what}: coordinates must be finite numbers")

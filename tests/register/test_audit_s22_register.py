@@ -79,7 +79,8 @@ def test_a_name_that_cannot_be_stored_is_refused_before_any_work(marker_site, ca
     assert main(["register", str(site), str(bad), "--method", "fiducial", "--out", str(out)]) == 2
     _one_line(capsys, "is not valid UTF-8 (rename it)")
     assert not out.exists()
-    for flight, says in (("a\x01b", "U+0001"), ("a\udcffb", "not valid UTF-8"), ("  ", "blank")):
+    for flight, says in (("a\x01b", "U+0001"), ("a\udcffb", "not valid UTF-8"), ("  ", "blank"),
+                         ("a\uffffb", "U+FFFF is not a character")):
         assert main(["register", str(site), str(frame), "--method", "fiducial", "--flight", flight]) == 2
         _one_line(capsys, "--flight", says)
     with Site.open(site).store.session() as s:
@@ -126,6 +127,7 @@ def test_a_frame_numbered_telemetry_csv_is_timed_by_fps(marker_site, capsys):
     assert res[0]["method"] == "gps" and "t_s" not in res[0].get("reason", "")
 
 
+@pytest.mark.skipif(not Path("/sys").is_dir(), reason="needs Linux's /sys (a folder nobody may write in)")
 def test_a_failed_footprints_picture_replaces_nothing(marker_site, capsys):
     """--out was replaced, then the picture failed, with a message naming a temp file and an
     OpenCV log line; the flight was not stored."""
@@ -213,3 +215,83 @@ def test_a_reference_too_plain_to_match_is_warned_of(tmp_path, blank_drawing, te
     assert good.keypoints > 1000 and "only" not in caplog.text
     again = add_reference(site, textured_photo, pairs, ref_id="again", extract=False)
     assert again.id == "again" and "the same photo as reference 'ref'" in caplog.text
+
+
+def test_a_store_that_fails_leaves_the_last_runs_outputs(marker_site, capsys, monkeypatch):
+    """The outputs were renamed into place, then the flight's store write failed: the new files
+    stood beside a store without their flight (and a rerun stored it twice)."""
+    import sitelens.store as store
+
+    site, frame = marker_site
+    out, fp = frame.parent / "o.jsonl", frame.parent / "fp.png"
+    out.write_text("the last run's\n")
+    fp.write_bytes(b"the last run's picture")
+
+    class Failing(store.FlightRow):
+        def __init__(self, **kw):
+            raise OSError(28, "No space left on device")
+    monkeypatch.setattr(store, "FlightRow", Failing)
+    rc = main(["register", str(site), str(frame), "--method", "fiducial", "--out", str(out), "--footprints", str(fp)])
+    assert rc != 0 and "No space left on device" in capsys.readouterr().err
+    assert out.read_text() == "the last run's\n" and fp.read_bytes() == b"the last run's picture"
+    assert sorted(p.name for p in frame.parent.iterdir()) == ["f0.jpg", "fp.png", "m.json", "o.jsonl", "s"]
+    monkeypatch.undo()
+    assert main(["register", str(site), str(frame), "--method", "fiducial", "--out", str(out),
+                 "--footprints", str(fp)]) == 0
+    assert out.read_text() != "the last run's\n" and fp.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert sorted(p.name for p in frame.parent.iterdir()) == ["f0.jpg", "fp.png", "m.json", "o.jsonl", "s"]
+
+
+def test_an_output_that_cannot_be_renamed_in_stores_no_flight(marker_site, capsys, monkeypatch):
+    """The flight was stored before the outputs were renamed in: a rename that failed (a viewer
+    holding the picture open) left a stored flight, a new --out and an old picture."""
+    site, frame = marker_site
+    out, fp = frame.parent / "o.jsonl", frame.parent / "fp.png"
+    out.write_text("the last run's\n")
+    fp.write_bytes(b"the last run's picture")
+    real = Path.replace
+
+    def replace(self, target):
+        if Path(target) == fp and ".tmp" in self.name:
+            raise OSError(16, "Device or resource busy", str(target))
+        return real(self, target)
+    monkeypatch.setattr(Path, "replace", replace)
+    rc = main(["register", str(site), str(frame), "--method", "fiducial", "--out", str(out), "--footprints", str(fp)])
+    assert rc != 0 and "busy" in capsys.readouterr().err
+    assert out.read_text() == "the last run's\n" and fp.read_bytes() == b"the last run's picture"
+    monkeypatch.undo()
+    with Site.open(site).store.session() as s:
+        from sitelens.store import FlightRow
+
+        assert s.query(FlightRow).count() == 0
+
+
+def test_site_init_says_a_dxfs_offset_origin_only_when_it_has_one(tmp_path, capsys):
+    import ezdxf
+
+    for name, x0, says in (("at_zero", 0.0, False), ("away", 1000.0, True)):
+        doc = ezdxf.new()
+        doc.header["$INSUNITS"] = 6        # metres
+        doc.modelspace().add_lwpolyline([(x0, 0), (x0 + 10, 0), (x0 + 10, 5), (x0, 5)], close=True)
+        doc.saveas(tmp_path / f"{name}.dxf")
+        assert main(["site", "init", str(tmp_path / name), "--drawing", str(tmp_path / f"{name}.dxf"),
+                     "--px-per-m", "20"]) == 0
+        out = capsys.readouterr().out
+        assert ("drawing metres count from" in out) == says, out
+        if says:
+            assert "the DXF's (1000.000, -0.050) m" in out
+
+
+def test_a_scene_site_over_a_folder_of_the_users_is_refused_before_the_work(small_scene, tmp_path):
+    from sitelens.errors import SiteError
+    from sitelens.register.scene import site_from_scene
+
+    (tmp_path / "site").mkdir()
+    (tmp_path / "site" / ".DS_Store").write_bytes(b"")
+    site_from_scene(small_scene, tmp_path / "site", references=False).close()     # litter: fine
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("mine")
+    with pytest.raises(SiteError, match="already exists and is not empty"):
+        site_from_scene(small_scene, mine, references=False)
+    assert [p.name for p in mine.iterdir()] == ["notes.txt"]

@@ -33,16 +33,16 @@ def H(t):
 def test_csv_cells_are_never_run_as_formulas(client, tokens):
     """A note "- crack at window 3" showed as #NAME? in Excel, and "=HYPERLINK(…)" became a live
     link for everyone who opened the export: quoting a cell does not stop a spreadsheet."""
-    body = {"label": '=HYPERLINK("http://x")', "note": "- crack at window 3", "author": "@eng",
+    body = {"label": '=HYPERLINK("http://x")', "note": "- crack at window 3", "author": "-2+3",
             "drawing_m": [3, 4]}
     assert client.post("/api/sites/demo/annotations", headers=H(tokens["operator"]), json=body).status_code == 201
-    plain = {"label": "crack 2", "note": "a − b, 3 cm", "author": "eng", "drawing_m": [1, 1]}
+    plain = {"label": "crack 2", "note": "a − b, 3 cm", "author": "-5", "drawing_m": [1, 1]}
     assert client.post("/api/sites/demo/annotations", headers=H(tokens["operator"]), json=plain).status_code == 201
     r = client.get("/api/sites/demo/annotations.csv", headers=H(tokens["viewer"]))
     rows = list(csv.DictReader(io.StringIO(r.text)))
     assert [rows[0][k] for k in ("label", "note", "author")] == \
-        ["'=HYPERLINK(\"http://x\")", "'- crack at window 3", "'@eng"]
-    assert [rows[1][k] for k in ("label", "note", "author")] == ["crack 2", "a − b, 3 cm", "eng"]
+        ["'=HYPERLINK(\"http://x\")", "'- crack at window 3", "'-2+3"]
+    assert [rows[1][k] for k in ("label", "note", "author")] == ["crack 2", "a − b, 3 cm", "-5"]   # a number: as is
     # the JSON keeps the text as written
     got = client.get("/api/sites/demo/annotations", headers=H(tokens["viewer"])).json()
     assert got[0]["label"] == body["label"] and got[0]["note"] == body["note"]
@@ -70,6 +70,16 @@ def test_an_image_saying_gigapixels_is_refused_before_it_is_decoded():
     assert image_size(big) == (30000, 30000)
     with pytest.raises(FormatError, match=r"frame 7: 30000 × 30000 pixels is over the limit of 64 megapixels"):
         decode_image(big, what="frame 7", max_pixels=64_000_000)
+    # a size that cannot be read from the header is no size within the limit: a chunk Pillow
+    # refuses to read let the header go unchecked, and formats OpenCV alone decodes (Radiance
+    # HDR: 130 MP of float32 in 8 MiB) had no header read at all
+    ztxt = b"zTXtc\x00\x00" + zlib.compress(b"x" * 2_000_000)
+    bomb = big[:33] + struct.pack(">I", len(ztxt) - 4) + ztxt + struct.pack(">I", zlib.crc32(ztxt)) + big[33:]
+    hdr = cv2.imencode(".hdr", np.ones((4, 4, 3), np.float32))[1].tobytes()
+    for data in (bomb, hdr):
+        with pytest.raises(FormatError, match=r"over the limit|not a readable image \(no JPEG or PNG header giving its size\)"):
+            decode_image(data, what="frame 8", max_pixels=64_000_000)
+    assert decode_image(hdr, what="a photo").shape == (4, 4, 3)          # without a limit: as before
     ok = cv2.imencode(".jpg", np.zeros((48, 64, 3), np.uint8))[1].tobytes()
     assert image_size(ok) == (64, 48) and decode_image(ok, what="f", max_pixels=64 * 48).shape == (48, 64, 3)
     with pytest.raises(FormatError, match="64 × 48 pixels is over"):
@@ -153,8 +163,9 @@ def test_tokens_can_be_listed_and_revoked(site):
     # by the token itself; then it names none
     assert revoke_token(site, a).label == "drone team" and token_role(site, a) is None
     for key, says in ((a, "no token"), ("zz", "expected a token"), ("abc", "expected a token")):
-        with pytest.raises(InputError, match=says):
+        with pytest.raises(InputError, match=says) as e:
             revoke_token(site, key)
+        assert a[4:] not in str(e.value) and a[4:16] not in str(e.value)      # none of the token shown
     r = run_cli("token", "revoke", str(site.root), got[0]["id"])
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "no token" in r.stderr, r.stderr
 

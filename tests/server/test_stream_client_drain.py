@@ -100,3 +100,20 @@ def test_a_frame_that_cannot_be_read_fails_the_replay_at_once():
     with pytest.raises(FormatError, match="frame f1.jpg: cannot be read: frame file gone"):
         _run(frames, token_first=True, fps=20.0, answer_delay_s=0.2)
     assert time.perf_counter() - t < 5.0        # not after the 10 s drain timeout
+
+
+def test_a_video_shorter_than_it_said_ends_the_replay_there():
+    """A video whose header says more frames than it holds (a count from duration × fps): the
+    frame past its end failed the whole replay (exit 2) after every frame had been streamed."""
+    from sitelens.stream_client import SourceEnded
+
+    def ended(i):
+        def load() -> bytes:
+            raise SourceEnded(8, "v.mkv: the video ends after 8 frames (its header said more)")
+        return load
+    frames = [_frame(i, 0.0) for i in range(8)] + [SourceFrame(index=i, name=f"f{i}.jpg", t_s=i / 100, load=ended(i))
+                                                    for i in range(8, 12)]
+    summary, results = _run(frames, token_first=True, fps=50.0)
+    assert summary.frames_in_source == 8 and summary.frames_offered == 8, summary
+    assert summary.frames_sent + summary.dropped_client == 8 and summary.answered == summary.frames_sent
+    assert summary.closed_reason is None

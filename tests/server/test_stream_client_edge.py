@@ -186,7 +186,7 @@ def test_a_frame_gone_during_the_replay_is_a_format_error_naming_it(tmp_path):
 def test_an_unreadable_png_is_found_when_the_folder_is_opened(tmp_path):
     folder = frame_folder(tmp_path / "frames", 3, ".png")
     (folder / "f001.png").write_bytes(b"garbage\n")
-    with pytest.raises(FormatError, match=r"f001\.png: not an image"):
+    with pytest.raises(FormatError, match=r"f001\.png: not a JPEG or PNG image"):
         open_source(folder)
     r = run_cli("stream", f"ws://127.0.0.1:{free_port()}/api/sites/demo/stream", str(folder), "--token", TOKEN)
     one_line_error(r, "f001.png")
@@ -380,3 +380,34 @@ def test_fps_help_says_what_it_sets():
     r = run_cli("stream", "--help")
     text = " ".join(r.stdout.split())
     assert "Frame times, and so telemetry matching, always come from the source's own rate" in text, r.stdout
+
+
+def test_a_video_whose_header_says_a_wrong_length_is_counted_and_ends_where_it_ends(tmp_path, monkeypatch):
+    """The frame count of a video's header (a Matroska file's is duration × fps) is checked by a
+    seek; where it is wrong the frames are counted, and a reader asked past the real end says
+    where the source ends (the replay stops there) instead of failing the replay."""
+    import types
+
+    import sitelens.stream_client as sc
+
+    path = _video(tmp_path / "v.mp4", 37)
+    for said in (50, 0, 36):
+        class Capture:
+            def __init__(self, *a):
+                self._c = cv2.VideoCapture(*a)
+
+            def get(self, prop):
+                return float(said) if prop == cv2.CAP_PROP_FRAME_COUNT else self._c.get(prop)
+
+            def __getattr__(self, name):
+                return getattr(self._c, name)
+        shim = types.SimpleNamespace(**{k: getattr(cv2, k) for k in dir(cv2) if not k.startswith("__")})
+        shim.VideoCapture = Capture
+        monkeypatch.setattr(sc, "cv2", shim)
+        assert len(open_source(path)[0]) == 37, said
+    monkeypatch.undo()
+    reader = sc._VideoReader(path)
+    with pytest.raises(sc.SourceEnded) as e:
+        reader.jpeg(40)
+    assert e.value.index == 37 and "ends after 37 frames" in str(e.value)
+    assert reader.jpeg(36)[:3] == b"\xff\xd8\xff"        # reopened for an earlier frame
