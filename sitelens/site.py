@@ -149,7 +149,9 @@ class Site:
         site_name = name or Path(os.path.abspath(root)).name
         why = site_name_problem(site_name)
         if why:
-            raise InputError(f"--name {site_name!r}: a site name {why}")
+            raise InputError(f"--name {site_name!r}: a site name {why}" if name else
+                             f"{root}: the folder's name {site_name!r} is the site's name, and a site name {why}; "
+                             "give another with --name")
         with folder_lock(root):              # two inits into one folder: the second is refused
             if root.exists() and not root.is_dir():
                 raise SiteError(f"{root}: exists and is a file, not a folder")

@@ -87,6 +87,13 @@ def _shown(text: str) -> str:
 
 
 def register_frames(args: argparse.Namespace) -> int:
+    from sitelens.outdir import sigterm_raises
+
+    with sigterm_raises(preload_pycolmap=False):   # SIGTERM: one line, exit 143, no temp file left
+        return _register_frames(args)
+
+
+def _register_frames(args: argparse.Namespace) -> int:
     from sitelens.site import Site
     from sitelens.store import FlightRow, RegistrationRow
 
@@ -150,7 +157,8 @@ def register_frames(args: argparse.Namespace) -> int:
             if d["ok"]:
                 c = d["center_drawing_m"]
                 est = d.get("error_estimate_cm")    # None: cannot tell (one marker, say)
-                print(f"{d['frame']}: {d['method']} ok, centre ({c[0]:.2f}, {c[1]:.2f}) m, {d['inliers']} inliers, "
+                inl = "" if d["method"] == "gps" else f"{d['inliers']} inliers, "   # gps matches nothing
+                print(f"{d['frame']}: {d['method']} ok, centre ({c[0]:.2f}, {c[1]:.2f}) m, {inl}"
                       f"est. error {'n/a' if est is None else f'{est:.1f} cm'}, {d['latency_ms']:.0f} ms")
             else:
                 print(f"{d['frame']}: {d['method']} not registered: {d['reason']}")

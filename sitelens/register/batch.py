@@ -156,6 +156,8 @@ def register_batch(site_dir: str | os.PathLike[str], frames: list[str], *, metho
     if telemetry is not None and len(telemetry) != len(frames):
         raise InputError(f"telemetry: {len(telemetry)} records for {len(frames)} frames")
     for f in frames:
+        if Path(f).is_dir():
+            raise InputError(f"{f}: a folder, not a frame file (give its frames, e.g. {Path(f) / '*.jpg'})")
         if not Path(f).is_file():
             raise InputError(f"{f}: frame file does not exist")
     site_dir = str(Path(site_dir).resolve())

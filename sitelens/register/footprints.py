@@ -16,11 +16,13 @@ METHOD_COLOURS = {"fiducial": (40, 160, 40), "features": (200, 90, 20), "gps": (
 
 
 def draw_footprints(drawing_bgr: np.ndarray, px_per_m: float, regs: Iterable[Registration], *,
-                    true_corners_m: Iterable[np.ndarray] | None = None, thickness: int = 2) -> np.ndarray:
+                    true_corners_m: Iterable[np.ndarray] | None = None, thickness: int = 2,
+                    legend: bool = True) -> np.ndarray:
     """The drawing with each registered frame's footprint (its 4 corners mapped to drawing metres).
 
     ``true_corners_m``: optional (4, 2) true footprints in metres, drawn thin in grey beneath.
-    Footprints that reach far outside the drawing are clipped by OpenCV's line drawing.
+    Footprints that reach far outside the drawing are clipped by OpenCV's line drawing. With
+    ``legend``, a key in the top-left corner gives each method's colour and count.
     """
     img = drawing_bgr.copy()
     if img.ndim == 2:
@@ -34,6 +36,7 @@ def draw_footprints(drawing_bgr: np.ndarray, px_per_m: float, regs: Iterable[Reg
             px = drawing_to_pixel(np.asarray(c), px_per_m, h)
             if np.isfinite(px).all():
                 cv2.polylines(img, [np.round(px * 4).astype(np.int32)], True, (150, 150, 150), 1, cv2.LINE_AA, shift=2)
+    shown: dict[str, int] = {}
     for r in regs:
         c = r.corners_drawing_m()
         if c is None or not np.isfinite(c).all():
@@ -41,11 +44,31 @@ def draw_footprints(drawing_bgr: np.ndarray, px_per_m: float, regs: Iterable[Reg
         px = drawing_to_pixel(c, px_per_m, h)
         if np.abs(px).max() > 1e5:
             continue
+        shown[r.method] = shown.get(r.method, 0) + 1
         col = METHOD_COLOURS.get(r.method, (0, 0, 0))
         cv2.polylines(img, [np.round(px * 4).astype(np.int32)], True, col, thickness, cv2.LINE_AA, shift=2)
         ctr = drawing_to_pixel(r.center_drawing_m()[None], px_per_m, h)[0]
         cv2.circle(img, (int(round(ctr[0])), int(round(ctr[1]))), 3, col, -1, cv2.LINE_AA)
+    if shown and legend:
+        _legend(img, shown, true_corners_m is not None)
     return img
+
+
+def _legend(img: np.ndarray, shown: dict[str, int], with_truth: bool) -> None:
+    """A key in the top-left corner: each method's colour and its count of footprints drawn."""
+    rows = [(f"{m}: {n} frame{'s' if n != 1 else ''}", METHOD_COLOURS.get(m, (0, 0, 0))) for m, n in sorted(shown.items())]
+    if with_truth:
+        rows.append(("true footprint", (150, 150, 150)))
+    scale = max(0.4, min(1.0, img.shape[1] / 1600))
+    line = int(26 * scale)
+    width = int(max(cv2.getTextSize(t, cv2.FONT_HERSHEY_SIMPLEX, 0.6 * scale, 1)[0][0] for t, _ in rows) + 50 * scale)
+    cv2.rectangle(img, (4, 4), (8 + width, 10 + line * len(rows)), (255, 255, 255), -1)
+    cv2.rectangle(img, (4, 4), (8 + width, 10 + line * len(rows)), (120, 120, 120), 1)
+    for i, (text, col) in enumerate(rows):
+        y = 8 + line * i + line // 2
+        cv2.line(img, (12, y), (int(12 + 28 * scale), y), col, 3, cv2.LINE_AA)
+        cv2.putText(img, text, (int(18 + 30 * scale), y + int(6 * scale)), cv2.FONT_HERSHEY_SIMPLEX, 0.6 * scale,
+                    (20, 20, 20), 1, cv2.LINE_AA)
 
 
 def write_footprints(path: str | Path, drawing_bgr: np.ndarray, px_per_m: float, regs: Iterable[Registration],

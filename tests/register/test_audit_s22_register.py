@@ -295,3 +295,27 @@ def test_a_scene_site_over_a_folder_of_the_users_is_refused_before_the_work(smal
     with pytest.raises(SiteError, match="already exists and is not empty"):
         site_from_scene(small_scene, mine, references=False)
     assert [p.name for p in mine.iterdir()] == ["notes.txt"]
+
+
+def test_small_messages_say_what_is_wrong(marker_site, tmp_path, blank_drawing, capsys):
+    site, frame = marker_site
+    assert main(["register", str(site), str(frame.parent), "--method", "fiducial"]) == 2     # a folder
+    _one_line(capsys, "a folder, not a frame file")
+    assert main(["site", "init", str(tmp_path / "site#2"), "--drawing", str(frame), "--px-per-m", "50"]) == 2
+    err = _one_line(capsys, "the folder's name 'site#2' is the site's name", "give another with --name")
+    assert not err.startswith("sitelens: error: --name")
+
+
+def test_the_footprints_picture_has_a_key(tmp_path, blank_drawing):
+    from sitelens.register.footprints import METHOD_COLOURS, draw_footprints
+    from sitelens.register.result import Registration
+
+    H = [[0.01, 0, 2], [0, -0.01, 8], [0, 0, 1]]       # a 640 × 480 frame onto 6.4 × 4.8 m
+    reg = Registration.from_json({"frame": "f", "method": "fiducial", "ok": True, "status": "ok",
+                                  "H_drawing_from_frame": H, "frame_size": [640, 480]})
+    img = draw_footprints(blank_drawing, 50.0, [reg])
+    bare = draw_footprints(blank_drawing, 50.0, [reg], legend=False)
+    key = img[4:40, 4:200]
+    assert (key != bare[4:40, 4:200]).any()
+    green = np.all(np.abs(key.astype(int) - METHOD_COLOURS["fiducial"]) < 30, axis=2)
+    assert green.sum() > 20            # the method's colour in the key
