@@ -95,3 +95,20 @@ def test_demo_replaces_its_own_folder_through_a_symlink(tmp_path, capsys, monkey
     assert ".tmp-" not in (old / "report.html").read_text()
     # links into the build folder (a model's images/) point where it now is, not dangle
     assert (old / "scene" / "link.jpg").is_symlink() and (old / "scene" / "link.jpg").read_bytes() == b"jpeg"
+
+
+def test_the_report_shows_result_pictures_not_a_stages_inputs(tmp_path):
+    """report.html showed the volume stage's 16-bit depth frames (its input) as black boxes,
+    captioned with their paths."""
+    import cv2
+    import numpy as np
+
+    from sitelens.demo import _find_images, _img
+
+    vol = tmp_path / "volume"
+    (vol / "scan" / "depth").mkdir(parents=True)
+    for name in ("scan/depth/000001.5.png", "scan/depth/000002.5.png", "height_map.png", "extra.png"):
+        cv2.imwrite(str(vol / name), np.zeros((4, 4), np.uint16 if "depth" in name else np.uint8))
+    assert _find_images(tmp_path, "volume") == ["volume/height_map.png", "volume/extra.png"]
+    fig = _img(tmp_path, "volume/height_map.png", "the map")
+    assert '<a href="volume/height_map.png"><img src="volume/height_map.png" alt="the map"' in fig

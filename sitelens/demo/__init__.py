@@ -173,7 +173,7 @@ def _build(out: Path, *, frames: int, seed: int, live: bool, extras: bool) -> bo
                     "ms_per_frame": round(r.ms_per_frame_median, 1)}
         _run(stages, f"register the flight: {method}", ev)
     if evals:
-        plot_cdf([e for e in evals if e.method != "auto"], out / "cdf.png")
+        plot_cdf(evals, out / "cdf.png")
         for e in evals:
             plot_cdf([e], out / f"cdf-{e.method}.png", title=f"{e.method}: drawing error CDF")
 
@@ -222,16 +222,31 @@ def _short(summary: dict[str, Any]) -> str:
 
 
 def _img(out: Path, rel: str | None, alt: str, width: int = 640) -> str:
+    """A figure of the picture ``rel`` (under ``out``), linked to itself at full size; "" when absent."""
     if not rel or not (out / rel).is_file():
         return ""
-    return f'<figure><img src="{html.escape(rel)}" alt="{html.escape(alt)}" width="{width}"><figcaption>{html.escape(alt)}</figcaption></figure>'
+    src = html.escape(rel)
+    return (f'<figure><a href="{src}"><img src="{src}" alt="{html.escape(alt)}" width="{width}"></a>'
+            f'<figcaption>{html.escape(alt)}</figcaption></figure>')
+
+
+#: folders of a stage's inputs (depth frames, photos, thumbnails): their pictures are not results
+INPUT_FOLDERS = {"scan", "depth", "images", "photos", "frames", "thumbs", "masks"}
+#: captions of the stages' result pictures, by file name
+CAPTIONS = {"live.png": "The live page after the stream replay: frames registered onto the drawing",
+            "viewer.png": "The 3D viewer: the sparse points and each photo in its camera frustum",
+            "height_map.png": "Height above the fitted ground (m), each object labelled with its volume",
+            "progress.png": "The plan's elements coloured by progress state"}
 
 
 def _find_images(out: Path, sub: str) -> list[str]:
+    """The result pictures of stage folder ``sub`` (relative to ``out``): PNGs outside its input
+    folders (``INPUT_FOLDERS``), captioned ones first."""
     d = out / sub
     if not d.is_dir():
         return []
-    return sorted(str(p.relative_to(out)) for p in d.rglob("*.png"))
+    found = [p for p in d.rglob("*.png") if not INPUT_FOLDERS & set(p.relative_to(d).parts[:-1])]
+    return [str(p.relative_to(out)) for p in sorted(found, key=lambda p: (p.name not in CAPTIONS, str(p)))]
 
 
 def _write_report(out: Path, stages: list[Stage], results: dict[str, Any]) -> Path:
@@ -250,7 +265,7 @@ def _write_report(out: Path, stages: list[Stage], results: dict[str, Any]) -> Pa
         reg_rows += (f"<tr><td>{m}</td><td>{r['registered']}/{r['frames']}</td><td>{f(t['p50_cm'])}</td><td>{f(t['p90_cm'])}</td>"
                      f"<td>{f(t['p95_cm'])}</td><td>{f(t['max_cm'])}</td><td>{f(r['fraction_below_1cm'], '.1%')}</td>"
                      f"<td>{f(r['ms_per_frame_median'], '.1f')}</td></tr>")
-    figs = _img(out, "cdf.png", "Error CDF of every method (drawing cm, log scale)")
+    figs = _img(out, "cdf.png", "Error CDF of every method (drawing cm, log scale; auto dashed)")
     for m in ("gps", "fiducial", "features", "auto"):
         if results.get(m):
             figs += _img(out, results[m].get("footprints"), f"{m}: frame footprints on the drawing")
@@ -261,7 +276,7 @@ def _write_report(out: Path, stages: list[Stage], results: dict[str, Any]) -> Pa
         summ = results.get(sub)
         if imgs or summ:
             extra += f"<h2>{title}</h2><pre>{html.escape(json.dumps(summ, indent=1, default=str)) if summ else ''}</pre>"
-            extra += "".join(_img(out, p, p, 800) for p in imgs[:6])
+            extra += "".join(_img(out, p, CAPTIONS.get(Path(p).name, p), 800) for p in imgs[:6])
     doc = f"""<!doctype html><html><head><meta charset="utf-8"><title>sitelens demo report</title>
 <style>body{{font-family:sans-serif;max-width:1100px;margin:2em auto}}table{{border-collapse:collapse}}
 td,th{{border:1px solid #ccc;padding:4px 8px}}tr.fail td{{background:#fdd}}figure{{display:inline-block;margin:8px}}
@@ -270,6 +285,9 @@ figcaption{{font-size:90%;color:#555}}</style></head><body>
 <p>A synthetic facade scene with exact ground truth, registered onto its drawing by each method.</p>
 <h2>Registration accuracy (cm on the drawing)</h2>
 <table><tr><th>method</th><th>registered</th><th>p50</th><th>p90</th><th>p95</th><th>max</th><th>&lt;1 cm</th><th>ms/frame</th></tr>{reg_rows}</table>
+<p>Frames registered of the frames each method is measured on: every frame, but for fiducial (the paper's
+protocol) only the frames that show enough of the reference markers. Footprints: each registered frame's
+outline on the drawing (at most about 30 drawn), its centre a dot, coloured by the method that registered it.</p>
 {figs}
 {extra}
 <h2>Stages</h2><table><tr><th>stage</th><th>status</th><th>s</th><th>summary</th></tr>{rows}</table>

@@ -255,16 +255,20 @@ def plot_cdf(results: list[EvalResult], path: str | Path, *, title: str = "Drawi
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from sitelens.register.footprints import METHOD_RGB
+
     fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=110)
     for res in results:
         e = np.sort(res.errors_cm) if res.errors_cm is not None else np.zeros(0)
         if e.size == 0:
             continue
         y = np.arange(1, e.size + 1) / e.size
-        ax.plot(np.maximum(e, 1e-3), y, label=f"{res.method} (p95 {res.total.p95_cm:.2f} cm, "
-                f"{100 * res.registered_fraction:.0f}% reg.)")
-    for x in (1, 10, 150):
+        ax.plot(np.maximum(e, 1e-3), y, color=METHOD_RGB.get(res.method), ls="--" if res.method == "auto" else "-",
+                label=f"{res.method} (p95 {res.total.p95_cm:.2f} cm, {res.registered}/{res.frames} reg.)")
+    # the paper's marks: fiducial < 1 cm, features < 10 cm, GPS's 1.5 m mean error
+    for x, text in ((1, "1 cm"), (10, "10 cm"), (150, "1.5 m")):
         ax.axvline(x, color="0.8", lw=0.8, zorder=0)
+        ax.text(x, 0.02, f" {text}", color="0.45", fontsize=7, rotation=90, va="bottom")
     ax.set_xscale("log")
     ax.set_xlabel("drawing error (cm)")
     ax.set_ylabel("fraction of test points")

@@ -10,9 +10,19 @@ import numpy as np
 from sitelens.geo.homography import drawing_to_pixel
 from sitelens.register.result import Registration
 
-#: BGR colour per method.
-METHOD_COLOURS = {"fiducial": (40, 160, 40), "features": (200, 90, 20), "gps": (30, 30, 220),
-                  "track": (160, 60, 160), "auto": (200, 90, 20)}
+#: One colour per method in every picture and page (the live page's ``--features`` etc. in
+#: sitelens/web/live.css, the CDF, the footprints): RGB hex.
+METHOD_RGB = {"fiducial": "#2c9a3c", "features": "#d9651e", "gps": "#2a4fd8", "track": "#9a3ca8",
+              "auto": "#3b3f4a"}
+
+
+def _bgr(hex_rgb: str) -> tuple[int, int, int]:
+    r, g, b = (int(hex_rgb[i:i + 2], 16) for i in (1, 3, 5))
+    return b, g, r
+
+
+#: the same colours as OpenCV draws them (BGR)
+METHOD_COLOURS = {m: _bgr(c) for m, c in METHOD_RGB.items()}
 
 
 def draw_footprints(drawing_bgr: np.ndarray, px_per_m: float, regs: Iterable[Registration], *,

@@ -196,12 +196,28 @@ function showFrame(ev) {
   img.src = withToken(ev.frame_url);
 }
 
+/** Every second: once no registration came for 3 s the frame rate and latency are stale ("–"),
+ *  and the status says how long ago the last one came. */
+function ageFigures() {
+  const now = performance.now();
+  while (state.eventTimes.length && now - state.eventTimes[0] > 3000) state.eventTimes.shift();
+  if (state.lastEventAt && now - state.lastEventAt > 3000) {
+    $("rate").textContent = "–";
+    $("latency").textContent = "–";
+    const st = $("status");
+    if (!st.classList.contains("idle")) st.className = "pill idle";
+    st.textContent = `no frame for ${Math.round((now - state.lastEventAt) / 1000)} s`;
+  }
+}
+setInterval(ageFigures, 1000);
+
 function onRegistration(ev, replay = false) {
   // replay: the site's latest registration, shown on opening the page; not a frame of this session
   const reg = ev.registration;
   if (!replay) {
     state.registrations += 1;
     state.eventTimes.push(performance.now());
+    state.lastEventAt = performance.now();
   }
   document.body.dataset.registrations = String(state.registrations);
   $("nregs").textContent = state.registrations;

@@ -300,7 +300,9 @@ function lookThrough(en, animate) {
   const ahead = state.centre.clone().sub(en.centre).dot(fwd);
   const dist = Math.max(3 * state.depth, 0.3 * state.radius, ahead);
   const w = en.e.intrinsics.width, h = en.e.intrinsics.height;
-  const tanV = h / (2 * K[1][1]), tanH = w / (2 * K[0][0]);
+  // the view is upright as the photo is shown: one stored turned (EXIF 5–8) is as wide as it is stored high
+  const turned = (en.e.exif_orientation || 1) >= 5;
+  const tanV = turned ? w / (2 * K[0][0]) : h / (2 * K[1][1]), tanH = turned ? h / (2 * K[1][1]) : w / (2 * K[0][0]);
   const fov = THREE.MathUtils.clamp(2 * THREE.MathUtils.radToDeg(Math.atan(Math.max(tanV, tanH / camera.aspect))) * 1.04, 5, 140);
   flyTo(en.centre.clone(), en.centre.clone().addScaledVector(fwd, dist), fov, animate);
 }
@@ -444,7 +446,13 @@ function listEntry(e) {
   time.className = 'time'; time.textContent = e.capture_time || '';
   txt.append(name, time);
   li.append(img, txt);
+  li.tabIndex = 0;                               // reachable by Tab, chosen by Enter or Space
+  li.setAttribute('role', 'button');
+  li.setAttribute('aria-label', `photo ${e.image}`);
   li.addEventListener('click', () => select(e.image, true));
+  li.addEventListener('keydown', (ev) => {
+    if (ev.key === 'Enter' || ev.key === ' ') { ev.preventDefault(); select(e.image, true); }
+  });
   return li;
 }
 

@@ -319,3 +319,46 @@ def test_the_footprints_picture_has_a_key(tmp_path, blank_drawing):
     assert (key != bare[4:40, 4:200]).any()
     green = np.all(np.abs(key.astype(int) - METHOD_COLOURS["fiducial"]) < 30, axis=2)
     assert green.sum() > 20            # the method's colour in the key
+
+
+def test_every_picture_gives_a_method_the_live_pages_colour():
+    """The footprints took the live page's RGB values for BGR: features came out blue and GPS
+    red beside the live page's orange and blue, and the CDF had a third set."""
+    import re
+
+    from sitelens.register.footprints import METHOD_COLOURS, METHOD_RGB
+
+    css = (Path(__file__).resolve().parents[2] / "sitelens" / "web" / "live.css").read_text()
+    for m in ("features", "fiducial", "track", "gps"):
+        hexv = re.search(rf"--{m}:\s*(#[0-9a-fA-F]{{6}})", css).group(1).lower()
+        assert METHOD_RGB[m] == hexv, m
+        r, g, b = (int(hexv[i:i + 2], 16) for i in (1, 3, 5))
+        assert METHOD_COLOURS[m] == (b, g, r), m
+    assert METHOD_COLOURS["features"][2] > METHOD_COLOURS["features"][0]       # orange: red over blue
+
+
+def test_the_cdf_draws_each_method_in_its_colour(tmp_path):
+    import matplotlib.colors as mcolors
+
+    from sitelens.register.evaluate import plot_cdf
+    from sitelens.register.footprints import METHOD_RGB
+
+    drawn = {}
+
+    class Res:
+        def __init__(self, m):
+            self.method, self.errors_cm, self.registered, self.frames = m, np.linspace(0.1, 5, 50), 5, 6
+            self.registered_fraction = 5 / 6
+            self.total = type("T", (), {"p95_cm": 4.8})()
+    import matplotlib.axes
+    real = matplotlib.axes.Axes.plot
+
+    def plot(self, *a, **k):
+        drawn[k.get("label", "").split(" ")[0]] = mcolors.to_hex(k["color"])
+        return real(self, *a, **k)
+    matplotlib.axes.Axes.plot = plot
+    try:
+        plot_cdf([Res(m) for m in ("gps", "fiducial", "features", "auto")], tmp_path / "c.png")
+    finally:
+        matplotlib.axes.Axes.plot = real
+    assert drawn == {m: METHOD_RGB[m] for m in ("gps", "fiducial", "features", "auto")}
