@@ -20,34 +20,76 @@ def interpolate_poses(t_src: np.ndarray, T_src: np.ndarray, t: np.ndarray) -> np
 
 
 # -- gaps in a pose stream ------------------------------------------------------------------
+#
+# A depth frame between two poses is placed by interpolating them. Where the poses stop for a
+# while, that is right if the camera stood still (a keyframe trajectory, ORB-SLAM's
+# KeyFrameTrajectory.txt say, is dense while the camera moves and sparse while it stands) and
+# wrong if tracking was lost (a 10 s loss bridged cut a cone by 71 %). So a gap of the poses is
+# taken for lost tracking, and its frames left out, where it is longer than
+# :func:`pose_gap_limit_s` and the two poses either side of it differ by more than
+# ``STILL_M`` or ``STILL_DEG`` (or no poses are given to tell: times alone). A camera whose
+# tracking was lost and found again where it stood is taken to have stood still: the poses
+# either side are all there is to tell it by.
 
 #: Longest gap (seconds) between two consecutive poses that a depth frame's pose is interpolated
-#: across: tracking at 30–200 Hz that stops for half a second has lost the camera, and a pose
-#: bridged over the gap puts the frame metres off (a 10 s loss cut a cone by 71 %).
+#: across whatever the camera did: tracking at 30–200 Hz that stops for half a second has lost the
+#: camera, and a pose bridged over the gap puts the frame metres off.
 MAX_POSE_GAP_S = 0.5
-#: ...or this many times the median interval of the poses, where they come slower than 1 in
-#: ``MAX_POSE_GAP_S / POSE_GAP_INTERVALS`` s (a scan whose poses are at its depth frames' times).
+#: ...or this many times the median interval of the poses, where that is longer and the poses
+#: come regularly (a scan whose poses are at its depth frames' times, 0.77 s apart say).
 POSE_GAP_INTERVALS = 3.0
+#: A stream is regular where its 90th-percentile interval is under this many times its median
+#: (PX4's vehicle_local_position, a T265, poses at each depth frame: about 1.0–1.5); a keyframe
+#: trajectory is not, and its median interval says nothing of how long a gap may be.
+REGULAR_P90_OVER_MEDIAN = 2.0
+#: Two poses this close (metres of position, degrees of rotation) bracket a camera that stood
+#: still: interpolating them is right to within that, however long the gap between them.
+STILL_M = 0.05
+STILL_DEG = 2.0
 #: A depth frame this close (seconds) to a pose has that pose, whatever the gaps beside it.
 POSE_AT_FRAME_S = 1e-3
 
 
-def pose_gap_limit_s(t_pose: np.ndarray, max_gap_s: float = MAX_POSE_GAP_S) -> float:
-    """The longest gap (s) between consecutive pose times ``t_pose`` (seconds, sorted) that a
-    frame's pose is interpolated across: ``max_gap_s``, or ``POSE_GAP_INTERVALS`` times the median
-    interval of the poses where that is longer (poses that come slowly, at every depth frame)."""
+def pose_stream_regular(t_pose: np.ndarray) -> bool:
+    """Whether the pose times ``t_pose`` (seconds, sorted) come regularly: their 90th-percentile
+    interval is under ``REGULAR_P90_OVER_MEDIAN`` times their median (fewer than 3 intervals:
+    regular)."""
     dt = np.diff(np.asarray(t_pose, float))
     dt = dt[dt > 0]
-    return max(float(max_gap_s), POSE_GAP_INTERVALS * float(np.median(dt))) if dt.size else float(max_gap_s)
+    if dt.size < 3:
+        return True
+    return float(np.percentile(dt, 90)) < REGULAR_P90_OVER_MEDIAN * float(np.median(dt))
 
 
-def frames_in_pose_gaps(t_pose: np.ndarray, t_frame: np.ndarray,
-                        max_gap_s: float = MAX_POSE_GAP_S) -> tuple[np.ndarray, list[tuple[float, float]], float]:
+def pose_gap_limit_s(t_pose: np.ndarray, max_gap_s: float = MAX_POSE_GAP_S) -> float:
+    """The longest gap (s) between consecutive pose times ``t_pose`` (seconds, sorted) that a
+    frame's pose is interpolated across, whatever the poses either side: ``max_gap_s``, or, for a
+    regular stream (:func:`pose_stream_regular`), ``POSE_GAP_INTERVALS`` times its median
+    interval where that is longer (poses that come slowly, at every depth frame)."""
+    dt = np.diff(np.asarray(t_pose, float))
+    dt = dt[dt > 0]
+    if not dt.size or not pose_stream_regular(t_pose):
+        return float(max_gap_s)
+    return max(float(max_gap_s), POSE_GAP_INTERVALS * float(np.median(dt)))
+
+
+def pose_motion(T_a: np.ndarray, T_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(metres, degrees): how far apart the camera-to-world poses ``T_a`` and ``T_b`` (K, 4, 4)
+    are, in position and in rotation angle."""
+    dist = np.linalg.norm(T_b[:, :3, 3] - T_a[:, :3, 3], axis=1)
+    tr = np.einsum("kij,kij->k", T_a[:, :3, :3], T_b[:, :3, :3])      # trace(Ra^T Rb)
+    return dist, np.degrees(np.arccos(np.clip((tr - 1) / 2, -1.0, 1.0)))
+
+
+def frames_in_pose_gaps(t_pose: np.ndarray, t_frame: np.ndarray, max_gap_s: float = MAX_POSE_GAP_S,
+                        T_pose: np.ndarray | None = None) -> tuple[np.ndarray, list[tuple[float, float]], float]:
     """Which frames (times ``t_frame``, seconds) fall in a gap of the pose (or tracking) times
-    ``t_pose`` (seconds, sorted) longer than :func:`pose_gap_limit_s`: their pose would be bridged
-    across the gap. A frame within ``POSE_AT_FRAME_S`` of a pose, or outside the poses' span (that
-    is for the caller's coverage check), is not in a gap. Returns the (M,) bool mask, the gaps
-    (start, end), seconds, that hold such frames, and the limit (s)."""
+    ``t_pose`` (seconds, sorted) where tracking was lost, so that their pose would be bridged
+    across it: a gap longer than :func:`pose_gap_limit_s` whose two poses (``T_pose`` (N, 4, 4),
+    camera-to-world, at ``t_pose``) differ by more than ``STILL_M`` or ``STILL_DEG``; without
+    ``T_pose``, every gap longer than the limit. A frame within ``POSE_AT_FRAME_S`` of a pose, or
+    outside the poses' span (that is for the caller's coverage check), is not in a gap. Returns
+    the (M,) bool mask, the gaps (start, end), seconds, that hold such frames, and the limit (s)."""
     tp = np.asarray(t_pose, float)
     tf = np.asarray(t_frame, float)
     limit = pose_gap_limit_s(tp, max_gap_s)
@@ -56,6 +98,11 @@ def frames_in_pose_gaps(t_pose: np.ndarray, t_frame: np.ndarray,
     i = np.clip(np.searchsorted(tp, tf, side="right"), 1, len(tp) - 1)
     lo, hi = tp[i - 1], tp[i]
     gap = (hi - lo > limit) & (tf - lo > POSE_AT_FRAME_S) & (hi - tf > POSE_AT_FRAME_S)
+    if T_pose is not None and gap.any():
+        T = np.asarray(T_pose, float)
+        k = i[gap]
+        dist, angle = pose_motion(T[k - 1], T[k])
+        gap[np.flatnonzero(gap)] = (dist > STILL_M) | (angle > STILL_DEG)
     spans = sorted({(float(a), float(b)) for a, b in zip(lo[gap], hi[gap])})
     return gap, spans, limit
 

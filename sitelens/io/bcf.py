@@ -363,7 +363,8 @@ def bcfzip_bytes(topics: Iterable[BcfTopic], project: BcfProject, version: str =
     keys = [t.key for t in topics]
     if len(set(keys)) != len(keys):
         raise InputError("topics: two topics have the same key")
-    odd = list(dict.fromkeys(g for t in topics for g in t.components if not is_ifc_guid(g)))
+    # a blank GlobalId is left out of the viewpoint (:func:`_components`): not one written as AuthoringToolId
+    odd = list(dict.fromkeys(g for t in topics for g in t.components if g.strip() and not is_ifc_guid(g)))
     if odd:      # one warning for the archive, not one per topic
         logger.warning("BCF: %d component GlobalId%s not IFC GlobalIds (22 characters of 0-9, A-Z, a-z, _ and $), "
                        "e.g. %r: written as AuthoringToolId without IfcGuid; a BIM tool may not find %s in the model",

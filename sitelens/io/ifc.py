@@ -67,8 +67,9 @@ class MapConversion:
     """IfcMapConversion: map = (E0, N0, H0) + scale · Rz(x axis) · project, as the file states it:
     the project coordinates in the file's length unit, the map coordinates (and E0, N0, H0) in
     map units (``Scale`` takes in a difference between the two units, IFC4). ``map_unit_m``:
-    metres per map unit, from ``IfcProjectedCRS.MapUnit``, or the project's length unit where
-    the file gives none (IFC4: "If MapUnit is not given, the unit of the project applies")."""
+    metres per map unit, from ``IfcProjectedCRS.MapUnit``; where the file gives none, the CRS's
+    axis unit when Scale is the project unit over it (rule GRF005), else the project's length
+    unit (IFC4: "If MapUnit is not given, the unit of the project applies"): :func:`_map_unit_m`."""
 
     crs: str
     eastings: float
@@ -164,14 +165,53 @@ def _site_reference(f, unit_scale: float, path: Path) -> SiteReference | None:
     return None
 
 
-def _map_unit_m(crs, unit_scale: float, path: Path) -> float:
-    """Metres per map unit: the target IfcProjectedCRS's MapUnit (a length unit), else the
-    project's length unit ``unit_scale`` (metres); FormatError naming the file and the CRS for a
-    MapUnit that is not a length unit or has no positive, finite size."""
+#: how near (relative) ``project unit / Scale`` must come to the CRS's axis unit for an
+#: IfcMapConversion without MapUnit to be read in the CRS's unit (:func:`_map_unit_m`). Scale is
+#: then the unit ratio times the grid's (combined) scale factor, which lies within about 0.1 % of
+#: 1 (UTM: 0.9996–1.001; the elevation factor: 1e-4 per 640 m of height): 1 % takes every such
+#: factor, while unit ratios are 2.5 or more apart (inch/cm; foot/m 3.28; mm/m 1000).
+UNIT_RATIO_TOLERANCE = 0.01
+
+
+def _crs_unit_m(name: str) -> float | None:
+    """Metres per unit of the first axis of the CRS ``name`` (pyproj: EPSG:2263 → 0.3048006 m,
+    US survey feet), or None where pyproj does not know it or gives no axis unit."""
+    from pyproj import CRS
+    from pyproj.exceptions import CRSError
+
+    try:
+        axes = CRS.from_user_input(name).axis_info
+    except (CRSError, TypeError, ValueError):
+        return None
+    m = float(axes[0].unit_conversion_factor) if axes else float("nan")
+    return m if math.isfinite(m) and m > 0 else None
+
+
+def _map_unit_m(crs, unit_scale: float, path: Path, scale: float = 1.0) -> float:
+    """Metres per map unit (of Eastings, Northings, OrthogonalHeight): the target
+    IfcProjectedCRS's MapUnit (a length unit) where it has one; FormatError naming the file and
+    the CRS for a MapUnit that is not a length unit or has no positive, finite size.
+
+    Without MapUnit, IFC4 says the project's length unit (``unit_scale``, metres) applies, but
+    buildingSMART's rule GRF005 has ``Scale`` = project unit / CRS unit and files are written so
+    (a millimetre project, Eastings in metres, Scale 0.001 × the grid factor). So where the
+    project's unit differs from the CRS's axis unit and ``unit_scale / scale`` (metres) is that
+    axis unit within ``UNIT_RATIO_TOLERANCE``, Scale holds the unit ratio and the map unit is the
+    CRS's; else the project's. Scale itself is never divided by: a grid factor of 0.9996 is no unit.
+    Where the two units are (nearly) one, the project's is taken (a foot project on a US survey
+    foot CRS: international feet, 2 ppm apart)."""
     import ifcopenshell.util.unit
 
     unit = getattr(crs, "MapUnit", None) if crs.is_a("IfcProjectedCRS") else None
     if unit is None:
+        crs_m = _crs_unit_m(str(crs.Name)) if getattr(crs, "Name", None) else None
+        if crs_m is None or not (math.isfinite(scale) and scale > 0):
+            return unit_scale
+        if abs(unit_scale / crs_m - 1) > UNIT_RATIO_TOLERANCE and \
+                abs(unit_scale / scale / crs_m - 1) <= UNIT_RATIO_TOLERANCE:
+            logger.debug("%s: IfcMapConversion Scale %g is the project unit (%g m) over the CRS's (%g m): "
+                         "Eastings and Northings are read in the CRS's unit", path, scale, unit_scale, crs_m)
+            return crs_m
         return unit_scale
     where = f"{path}: IfcProjectedCRS #{crs.id()} MapUnit #{unit.id()}"
     if getattr(unit, "UnitType", None) != "LENGTHUNIT":
@@ -188,7 +228,8 @@ def _map_unit_m(crs, unit_scale: float, path: Path) -> float:
 def _map_conversion(f, path: Path, unit_scale: float = 1.0) -> MapConversion | None:
     """The first IfcMapConversion whose target CRS has a name; FormatError naming the file, the
     entity and the attribute where Eastings, Northings or OrthogonalHeight (required) is unset or
-    not a finite number (a map unit of the CRS's MapUnit, else of the project: ``unit_scale``, metres)."""
+    not a finite number (a map unit of the CRS's MapUnit, else of the CRS or the project:
+    :func:`_map_unit_m`; ``unit_scale``: the project's length unit, metres)."""
     if f.schema == "IFC2X3":
         return None
     for m in f.by_type("IfcMapConversion"):
@@ -209,7 +250,7 @@ def _map_conversion(f, path: Path, unit_scale: float = 1.0) -> MapConversion | N
                 raise FormatError(f"{path}: IfcMapConversion #{m.id()} {a} {v} is not a finite number")
         return MapConversion(str(name), vals["Eastings"], vals["Northings"], vals["OrthogonalHeight"],
                              vals["XAxisAbscissa"], vals["XAxisOrdinate"], vals["Scale"],
-                             _map_unit_m(crs, unit_scale, path))
+                             _map_unit_m(crs, unit_scale, path, vals["Scale"]))
     return None
 
 
@@ -231,12 +272,69 @@ def _unique_guids(elements, path: Path) -> None:
 _DANGLING = re.compile(r"Instance reference #(\d+) used by instance #(\d+)(?: at attribute index (\d+))?")
 
 
+#: an entity of these classes whose reference is missing makes the file unreadable to sitelens:
+#: what places elements or gives their shape, the units, the georeference, the spatial structure
+#: (an element's storey, an aggregate's parts) and the openings cut from elements
+_REFERENCES_READ = ("IfcProduct", "IfcObjectPlacement", "IfcProductRepresentation", "IfcRepresentation",
+                    "IfcRepresentationItem", "IfcRepresentationContext", "IfcMapConversion",
+                    "IfcCoordinateReferenceSystem", "IfcNamedUnit", "IfcDerivedUnit", "IfcDerivedUnitElement",
+                    "IfcUnitAssignment", "IfcProject", "IfcRelAggregates", "IfcRelContainedInSpatialStructure",
+                    "IfcRelVoidsElement")
+
+
+def _is_any(inst, classes: tuple[str, ...]) -> bool:
+    """Whether ``inst`` is of any of ``classes`` (a class its schema lacks, IfcMapConversion in
+    IFC2X3, is none)."""
+    for c in classes:
+        try:
+            if inst.is_a(c):
+                return True
+        except (RuntimeError, ValueError):
+            pass
+    return False
+
+
+def _reference_read(f, inst, limit: int = 200_000) -> bool:
+    """Whether sitelens reads what ``inst`` refers to: ``inst`` is of a class in
+    ``_REFERENCES_READ``, or is used, through entities of other classes, by one of them (a profile
+    by an extruded solid, a style by a styled item, a unit's dimensions by the unit) or by a
+    product as its ObjectPlacement or Representation. Products (and the relationships) are not
+    followed up through their other attributes: an IfcOwnerHistory or a property set that every
+    wall refers to is not thereby read. A search that has not ended after ``limit`` entities says
+    True (refusing a file is the safe side)."""
+    if _is_any(inst, _REFERENCES_READ):
+        return True
+    seen, todo = {inst.id()}, [inst]
+    while todo:
+        cur = todo.pop()
+        for user in f.get_inverse(cur):
+            if user.id() in seen:
+                continue
+            seen.add(user.id())
+            if user.is_a("IfcProduct"):
+                if cur in (user.ObjectPlacement, user.Representation):
+                    return True
+                continue
+            if _is_any(user, _REFERENCES_READ):
+                if not user.is_a("IfcRelationship") and not user.is_a("IfcProject"):
+                    return True
+                continue                    # a relationship or the project refers to it: its owner history, say
+            if len(seen) > limit:
+                return True
+            todo.append(user)
+    return False
+
+
 def _check_references(f, path: Path, log: str) -> None:
-    """FormatError naming the file, the first entity that refers to one the file does not hold
-    and that missing #id. ifcopenshell reads such a reference as unset and logs it (``log``, what
-    it logged while opening the file): the element would sit at the project origin, or lose its
-    shape, and every figure be wrong without a word. A logged reference is checked against the
-    file (the log is the process's), so only this file's are reported."""
+    """Dangling references: FormatError naming the file, the first entity that refers to one the
+    file does not hold, and that missing #id, where sitelens reads what the entity refers to
+    (:func:`_reference_read`: the element would sit at the project origin, or lose its shape, and
+    every figure be wrong without a word); else (a property set missing one of its properties)
+    one warning naming the file, the first such entity and missing #id, and how many more.
+    ifcopenshell reads such a reference as unset and logs it (``log``, what it logged while
+    opening the file); a logged reference is checked against the file (the log is the
+    process's), so only this file's are reported."""
+    passed: list[str] = []
     for m in _DANGLING.finditer(log or ""):
         ref, user = int(m.group(1)), int(m.group(2))
         try:
@@ -254,8 +352,15 @@ def _check_references(f, path: Path, log: str) -> None:
                 attr = f" ({inst.attribute_name(int(m.group(3)))})"
             except (IndexError, RuntimeError, TypeError, ValueError):
                 pass
-        raise FormatError(f"{path}: #{user}={inst.is_a().upper()} refers to #{ref}{attr}, which is not in the "
-                          "file (a dangling reference: the file is damaged or was cut)")
+        what = f"#{user}={inst.is_a().upper()} refers to #{ref}{attr}, which is not in the file"
+        if _reference_read(f, inst):
+            raise FormatError(f"{path}: {what} (a dangling reference: the file is damaged or was cut)")
+        passed.append(what)
+    if passed:
+        logger.warning("%s: %s%s: a dangling reference in what sitelens does not read, left unset (the file may "
+                       "be damaged or cut)", path, passed[0],
+                       f" (and {len(passed) - 1} more such reference{'s' if len(passed) > 2 else ''})"
+                       if len(passed) > 1 else "")
 
 
 def _storey(e) -> str | None:
@@ -272,8 +377,9 @@ def read_ifc(path: Path, *, classes: tuple[str, ...] | None = None, threads: int
 
     classes: IFC classes to keep (subtypes included), e.g. ``("IfcWall", "IfcSlab")``; default
     every physical element except ``SKIP_CLASSES``. Raises FormatError for a file that is not IFC
-    (or that ifcopenshell cannot read), for a reference to an entity the file does not hold
-    (naming the first missing #id) and for two elements with one GlobalId, and InputError when
+    (or that ifcopenshell cannot read), for a reference to an entity the file does not hold where
+    sitelens reads it (naming the first missing #id; elsewhere it is warned of:
+    :func:`_check_references`) and for two elements with one GlobalId, and InputError when
     no element has body geometry. A georeference that is incomplete or out of range is kept as
     ``georef_error`` (``align_plan`` raises it where the plan would be placed by it).
     """

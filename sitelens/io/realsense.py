@@ -42,19 +42,81 @@ def _pose_matrix(translation, rotation) -> np.ndarray:
     return T
 
 
+#: a depth frame this far (seconds) before the pose stream's first pose or after its last is
+#: still placed by it (as :func:`sitelens.volume.scan.open_scan` allows); farther, it is left out
+POSE_SPAN_TOLERANCE_S = 0.05
+
+
+def outside_pose_span(t_pose: np.ndarray, stamps: np.ndarray) -> np.ndarray:
+    """(M,) bool: the depth frames (times ``stamps``, s) farther than ``POSE_SPAN_TOLERANCE_S``
+    before the first pose time in ``t_pose`` (s, sorted) or after its last: they have no pose."""
+    st = np.asarray(stamps, float)
+    return (st < t_pose[0] - POSE_SPAN_TOLERANCE_S) | (st > t_pose[-1] + POSE_SPAN_TOLERANCE_S)
+
+
+def pose_stream_gaps(tp: np.ndarray, Tp: np.ndarray, stamps: np.ndarray,
+                     max_gap_s: float | None = None) -> tuple[np.ndarray, list[tuple[float, float]], float]:
+    """Which depth frames (times ``stamps``, s) fall in a gap of the pose stream (times ``tp``,
+    seconds, sorted; camera-to-world ``Tp`` (N, 4, 4)) where tracking was lost:
+    :func:`sitelens.geo.poses.frames_in_pose_gaps` (longer than ``max_gap_s``, default
+    :data:`~sitelens.geo.poses.MAX_POSE_GAP_S`, and the camera moved over it) of the stream, one
+    pose a timestamp. Returns the (M,) bool mask, the gaps (start, end), s, and the limit (s)."""
+    from sitelens.geo.poses import MAX_POSE_GAP_S, frames_in_pose_gaps
+
+    keep = np.concatenate([[True], np.diff(tp) > 0])
+    return frames_in_pose_gaps(tp[keep], stamps, MAX_POSE_GAP_S if max_gap_s is None else max_gap_s, Tp[keep])
+
+
+def place_depth_frames(bag: Path, depth_dir: Path, tp: np.ndarray, Tp: np.ndarray, stamps: np.ndarray,
+                       max_gap_s: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The depth frames written to ``depth_dir`` (``{t:013.6f}.png``, times ``stamps``, seconds)
+    that the pose stream (``tp``, s, sorted; ``Tp`` (N, 4, 4)) places, and their poses: (times,
+    (M, 4, 4)) for ``poses.txt``. A frame outside the stream's span (:func:`outside_pose_span`)
+    or in a gap of it where tracking was lost (:func:`pose_stream_gaps`) is left out, its PNG
+    removed: were it kept without a pose, the scan would interpolate its pose from poses.txt,
+    whose poses are at the depth frames' rate, across the gap after all. One warning each, naming
+    the recording ``bag``; InputError naming it when no frame is left."""
+    from sitelens.geo.poses import describe_gaps
+
+    st = np.asarray(stamps, float)
+    outside = outside_pose_span(tp, st)
+    if outside.all():
+        raise InputError(f"{bag}: no depth frame lies within the pose stream's span "
+                         f"({tp[0]:.3f}–{tp[-1]:.3f} s after the first depth frame)")
+    if outside.any():
+        # clipped to the first or last pose, they were placed where the camera was not
+        logger.warning("%s: %d of %d depth frames lie outside the pose stream (%.3f–%.3f s): left out",
+                       bag, int(outside.sum()), len(st), tp[0], tp[-1])
+        for t in st[outside]:
+            (depth_dir / f"{t:013.6f}.png").unlink()
+        st = st[~outside]
+    gap, spans, limit = pose_stream_gaps(tp, Tp, st, max_gap_s)
+    if gap.all():
+        raise InputError(f"{bag}: every depth frame falls in a gap of the pose stream longer than {limit:.3g} s "
+                         f"({describe_gaps(spans)}) over which the camera moved (tracking was lost), so no frame "
+                         "can be placed (--max-pose-gap S bridges gaps up to S seconds)")
+    if gap.any():
+        logger.warning("%s: %d of %d depth frames fall in gaps of the pose stream longer than %.3g s (%s) over which "
+                       "the camera moved: tracking was lost there, so they are left out (--max-pose-gap S bridges "
+                       "gaps up to S seconds)", bag, int(gap.sum()), len(st), limit, describe_gaps(spans))
+        for t in st[gap]:
+            (depth_dir / f"{t:013.6f}.png").unlink()
+        st = st[~gap]
+    return frame_poses(tp, Tp, st, max_gap_s)
+
+
 def frame_poses(tp: np.ndarray, Tp: np.ndarray, stamps: np.ndarray,
                 max_gap_s: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The pose stream (times ``tp``, seconds, sorted; camera-to-world ``Tp`` (N, 4, 4)) at the
     depth frames' times ``stamps`` (seconds): (times, (M, 4, 4) poses) for ``poses.txt``. A frame
-    in a gap of the pose stream longer than ``max_gap_s`` (default
-    :data:`sitelens.geo.poses.MAX_POSE_GAP_S`, or 3 pose intervals) gets no pose, so that
+    in a gap of the pose stream where tracking was lost (:func:`pose_stream_gaps`) gets no pose, so that
     ``poses.txt`` keeps the gap and the scan leaves the frame out (tracking was lost there)
     instead of a pose bridged across it (:func:`sitelens.volume.scan.open_scan` warns of it)."""
-    from sitelens.geo.poses import MAX_POSE_GAP_S, frames_in_pose_gaps, interpolate_poses
+    from sitelens.geo.poses import interpolate_poses
 
+    gap, _, _ = pose_stream_gaps(tp, Tp, stamps, max_gap_s)
     keep = np.concatenate([[True], np.diff(tp) > 0])       # one pose a timestamp
     tp, Tp = tp[keep], Tp[keep]
-    gap, _, _ = frames_in_pose_gaps(tp, stamps, MAX_POSE_GAP_S if max_gap_s is None else max_gap_s)
     stamps = np.asarray(stamps, float)[~gap]
     poses = interpolate_poses(tp, Tp, np.clip(stamps, tp[0], tp[-1])) if len(tp) > 1 \
         else np.repeat(Tp[:1], len(stamps), 0)
@@ -64,8 +126,8 @@ def frame_poses(tp: np.ndarray, Tp: np.ndarray, stamps: np.ndarray,
 def bag_to_scan(bag: Path, out: Path, max_frames: int | None = None, timeout_ms: int = 2000,
                 max_pose_gap_s: float | None = None) -> Path:
     """Convert a RealSense recording to a scan folder at ``out`` (built in a temp folder, renamed).
-    Depth frames in a gap of the pose stream longer than ``max_pose_gap_s`` get no pose in
-    ``poses.txt`` (:func:`frame_poses`).
+    Depth frames outside the pose stream or in a gap of it longer than ``max_pose_gap_s`` over
+    which the camera moved are left out of the scan, PNG and pose (:func:`place_depth_frames`).
 
     FormatError if librealsense cannot open the file; InputError if it has no depth stream.
     """
@@ -143,11 +205,10 @@ def bag_to_scan(bag: Path, out: Path, max_frames: int | None = None, timeout_ms:
         poses = None
         if has_pose and pose_t:
             order = np.argsort(pose_t)
-            pose_stamps, poses = frame_poses(np.array(pose_t)[order] - t0, np.array(pose_T)[order], np.array(stamps),
-                                             max_pose_gap_s)
-            if len(pose_stamps) == 0:
-                raise InputError(f"{bag}: every depth frame falls in a gap of the pose stream (tracking was lost), "
-                                 "so no frame can be placed")
+            tp = np.array(pose_t)[order] - t0
+            pose_stamps, poses = place_depth_frames(bag, tmp / "depth", tp, np.array(pose_T)[order], np.array(stamps),
+                                                    max_pose_gap_s)
+            stamps = [float(t) for t in pose_stamps]
         write_json_atomic(tmp / "intrinsics.json", intr.to_json())
         if poses is not None:
             write_tum_poses(tmp / "poses.txt", pose_stamps, poses)

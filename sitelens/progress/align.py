@@ -101,8 +101,10 @@ def _map_conversion_chain(plan: IfcPlan, origin: EnuOrigin):
     # IFC's default axis (1, 0) where the file gives none, or a zero one (as ifcopenshell reads it)
     c, s = (mc.x_axis_abscissa / n, mc.x_axis_ordinate / n) if n > 0 and np.isfinite(n) else (1.0, 0.0)
     # map units = E0 + Scale · R · project (file units); meshes are in metres. Map units are
-    # IfcProjectedCRS.MapUnit, else the project's length unit (a millimetre file's Eastings in
-    # millimetres); pyproj takes the CRS's own axis unit (e.g. 0.3048006 m for US survey feet)
+    # IfcProjectedCRS.MapUnit, else the CRS's axis unit where Scale is the project unit over it
+    # (GRF005: a millimetre file with Eastings in metres, Scale 0.001 × the grid factor), else the
+    # project's length unit (IFC4: a millimetre file's Eastings in millimetres): see
+    # sitelens.io.ifc._map_unit_m; pyproj takes the CRS's own axis unit (0.3048006 m for US survey feet)
     k = mc.scale / plan.length_unit_m
     axes = crs.axis_info
     crs_unit_m = float(axes[0].unit_conversion_factor) if axes else 1.0

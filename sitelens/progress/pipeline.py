@@ -36,6 +36,7 @@ import open3d as o3d
 from sitelens.errors import FormatError, InputError, SiteError
 from sitelens.io.exif import as_shown
 from sitelens.io.ifc import IfcElement, read_ifc
+from sitelens.io.pointcloud import ply_ascii_rows, ply_header_size
 from sitelens.progress import overlay
 from sitelens.progress.issues import ISSUE_STATES, issues_bcfzip, png_snapshot, progress_topics
 from sitelens.progress.align import PlanAlignment, align_plan, refine_icp
@@ -91,12 +92,12 @@ def _read_model_points(ply: Path) -> np.ndarray:
     garbled PLY with only a warning on stdout: the missing points as (0, 0, 0), or memory it
     never wrote, 5e-308.)"""
     data = ply.read_bytes()
-    end = data.find(b"end_header")
+    found = ply_header_size(data[:1 << 20])     # a line of its own: a comment may hold the word
+    end, hsize = found if found is not None else (-1, len(data))
     lines = data[:max(end, 0)].decode("ascii", "replace").splitlines()
     if end < 0 or not lines or lines[0].strip() != "ply":
         raise FormatError(f"{ply}: not a PLY file")
-    nl = data.find(b"\n", end)
-    body = len(data) - (nl + 1) if nl >= 0 else 0
+    body = len(data) - hsize
     fmt = next((ln.split()[1] for ln in lines if ln.startswith("format ") and len(ln.split()) > 1), "")
     n, size, in_vertex, first, props, scalar = None, 0, False, None, 0, True
     for w in (ln.split() for ln in lines):
@@ -121,7 +122,7 @@ def _read_model_points(ply: Path) -> np.ndarray:
             raise FormatError(f"{ply}: damaged: its header says {n} points ({n * size} bytes), the file holds "
                               f"{body} bytes of them")
     elif fmt == "ascii" and first == "vertex" and scalar and n:
-        _check_ascii_vertices(ply, data[nl + 1:] if nl >= 0 else b"", n, props)
+        _check_ascii_vertices(ply, data, n, props, hsize)
     pts = np.asarray(o3d.io.read_point_cloud(str(ply)).points, float)
     if len(pts) != n:
         raise FormatError(f"{ply}: damaged (its header says {n} points, {len(pts)} could be read)")
@@ -132,37 +133,28 @@ def _read_model_points(ply: Path) -> np.ndarray:
     return pts
 
 
-def _check_ascii_vertices(ply: Path, body: bytes, n: int, props: int) -> None:
-    """FormatError naming the PLY and the line where an ASCII body's first ``n`` lines (the
-    vertex element, ``props`` scalar values each) are not there or do not hold ``props`` numbers."""
-    rows = body.decode("ascii", "replace").splitlines()
-    if len(rows) < n:
-        raise FormatError(f"{ply}: damaged (its header says {n} points, the file holds {len(rows)} lines of them)")
-    counts = np.fromiter((len(r.split()) for r in rows[:n]), int, n)
-    wrong = np.flatnonzero(counts != props)
+def _check_ascii_vertices(ply: Path, data: bytes, n: int, props: int, start: int = 0) -> None:
+    """FormatError naming the PLY and the line where the first ``n`` lines of the ASCII body
+    ``data[start:]`` (the vertex element, ``props`` scalar values each; blank lines are passed
+    over, as Open3D's reader does) are not there or do not hold ``props`` finite numbers
+    (:func:`sitelens.io.pointcloud.ply_ascii_rows`)."""
+    rows = ply_ascii_rows(data, 0, n, start)
+    if len(rows.counts) < n:
+        raise FormatError(f"{ply}: damaged (its header says {n} points, the file holds {len(rows.counts)} lines "
+                          "of them)")
+    wrong = np.flatnonzero(rows.counts != props)
     if len(wrong):
         i = int(wrong[0])
-        raise FormatError(f"{ply}: damaged (point {i + 1} has {counts[i]} values, its header says {props}: "
-                          f"{rows[i].strip()[:60]!r})")
-    try:
-        v = np.array(" ".join(rows[:n]).split(), float).reshape(n, props)
-    except ValueError:
-        i = next(k for k, r in enumerate(rows[:n]) if not _numbers(r))
-        raise FormatError(f"{ply}: damaged (point {i + 1} holds a value that is not a number: "
-                          f"{rows[i].strip()[:60]!r})") from None
-    bad = ~np.isfinite(v).all(axis=1)       # Open3D's reader takes no "inf" (it leaves a 0 there)
-    if bad.any():
-        i = int(np.argmax(bad))
-        raise FormatError(f"{ply}: damaged (point {i + 1} holds a value that is not a finite number: "
-                          f"{rows[i].strip()[:60]!r})")
-
-
-def _numbers(row: str) -> bool:
-    try:
-        [float(x) for x in row.split()]
-        return True
-    except ValueError:
-        return False
+        raise FormatError(f"{ply}: damaged (point {i + 1} has {rows.counts[i]} values, its header says {props}: "
+                          f"{rows.text(i)[:60]!r})")
+    if len(rows.bad_rows):
+        i, col = int(rows.bad_rows[0]), int(rows.bad_columns[0])
+        try:                                       # nan, inf, 1e999; or abc, 1-2
+            what = "a number" if math.isfinite(float(rows.value(i, col))) else "a finite number"
+        except ValueError:
+            what = "a number"
+        raise FormatError(f"{ply}: damaged (point {i + 1} holds a value that is not {what}: "
+                          f"{rows.text(i)[:60]!r})")
 
 
 _PLY_SIZES = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2, "int16": 2, "uint16": 2,

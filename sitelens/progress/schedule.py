@@ -34,6 +34,9 @@ COLOURS: dict[str, tuple[int, int, int]] = {
     "not_due": (150, 150, 150), "not_built": (253, 141, 60), "not_observed": (255, 214, 64)}
 
 
+#: the schedule's columns that sitelens reads (any others, "Notes" say, are passed over)
+READ_COLUMNS = ("guid", "name", "planned_finish")
+
 _ISO_DAY = re.compile(r"[0-9]{4}-[0-9]{2}-[0-9]{2}")
 
 
@@ -50,8 +53,8 @@ def read_schedule(path: Path, plan: IfcPlan) -> dict[str, date]:
     """GlobalId → planned finish date. A row may name an aggregate (an IfcRoof): its parts get
     the date, unless a row of the part itself gives one. FormatError naming the file and line for
     a bad row (a planned_finish not written YYYY-MM-DD), an element the plan does not have or one
-    listed twice with two dates, and naming the file for a header that names a column twice and
-    for a schedule that lists nothing."""
+    listed twice with two dates, and naming the file for a header that names a column it reads
+    (``READ_COLUMNS``) twice and for a schedule that lists nothing."""
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8-sig")
@@ -59,8 +62,9 @@ def read_schedule(path: Path, plan: IfcPlan) -> dict[str, date]:
         raise FormatError(f"{path}: cannot read the schedule ({e})") from None
     rows = csv.DictReader(io.StringIO(text))
     names = [(c or "").strip() for c in rows.fieldnames or []]
-    twice = next((c for i, c in enumerate(names) if c and c in names[:i]), None)
-    if twice is not None:            # DictReader keeps the last one's cell, unsaid
+    # only a column that is read: DictReader keeps the last one's cell, unsaid (two "Notes" are fine)
+    twice = next((c for i, c in enumerate(names) if c in READ_COLUMNS and c in names[:i]), None)
+    if twice is not None:
         raise FormatError(f"{path}:{rows.line_num}: the header names column {twice!r} twice")
     cols = set(rows.fieldnames or [])
     if "planned_finish" not in cols or not ({"guid", "name"} & cols):

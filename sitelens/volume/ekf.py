@@ -225,24 +225,35 @@ def run_ekf(imu: np.ndarray, gnss: np.ndarray | None, vel: np.ndarray | None, at
 
 def fuse_scan(scan: Scan, cfg: EkfConfig = EkfConfig(), max_gap_s: float = MAX_POSE_GAP_S) -> tuple[Scan, dict]:
     """The scan placed by :func:`fuse_scan_poses`, less its depth frames that fall in a gap of
-    ``tracking.csv`` longer than ``max_gap_s`` seconds (or 3 tracking intervals, see
-    :func:`sitelens.volume.scan.pose_gap_limit_s`): across such a gap the EKF has the IMU alone,
-    which drifts metres in seconds. One warning gives how many frames and the gaps; InputError
-    naming ``tracking.csv`` when no frame is left. ``info['frames_in_tracking_gaps']`` counts them."""
+    ``tracking.csv`` longer than ``max_gap_s`` seconds (or, tracking that comes regularly, 3 of its
+    intervals: see :func:`sitelens.volume.scan.pose_gap_limit_s`) over which the tracked pose
+    moved (more than 5 cm or 2°: :func:`sitelens.geo.poses.frames_in_pose_gaps`): across such a
+    gap the EKF has no tracking velocity or attitude, only the IMU and, where ``gnss.csv`` is
+    there, GNSS fixes at their rate (each good to ``gnss_sigma_m``, 1.5 m): metres of error over
+    seconds either way, drift without GNSS and its noise with it. One warning gives how many frames and the gaps; InputError naming
+    ``tracking.csv`` when no frame is left. ``info['frames_in_tracking_gaps']`` counts them."""
     for name in ("imu.csv", "tracking.csv"):      # as fuse_scan_poses says it
         if not (scan.root / name).exists():
             raise InputError(f"{scan.root / name}: --fuse needs the raw sensors imu.csv and tracking.csv "
                              "(gnss.csv optional)")
     tfile = scan.root / "tracking.csv"
-    t_trk = np.sort(read_csv_table(tfile, TRACKING_COLUMNS)[:, 0])
-    gap, spans, limit = frames_in_pose_gaps(t_trk, scan.timestamps, max_gap_s)
+    trk = read_csv_table(tfile, TRACKING_COLUMNS)
+    trk = trk[np.argsort(trk[:, 0], kind="stable")]
+    T_trk = np.tile(np.eye(4), (len(trk), 1, 1))          # the tracked poses, to tell a still camera by
+    T_trk[:, :3, 3] = trk[:, 1:4]
+    q = trk[:, 4:8]
+    qn = np.linalg.norm(q, axis=1)
+    if len(trk) and np.all(qn > 0):
+        T_trk[:, :3, :3] = Rotation.from_quat(q / qn[:, None]).as_matrix()
+    gap, spans, limit = frames_in_pose_gaps(trk[:, 0], scan.timestamps, max_gap_s, T_trk)
     if gap.all():
         raise InputError(f"{tfile}: every depth frame falls in a gap of the tracking data longer than {limit:.3g} s "
-                         f"({describe_gaps(spans)}): tracking was lost, no frame can be placed")
+                         f"({describe_gaps(spans)}) over which the camera moved: tracking was lost, no frame can be "
+                         "placed (--max-pose-gap S bridges gaps up to S seconds)")
     if gap.any():
-        logger.warning("%s: %d of %d depth frames fall in gaps of the tracking data longer than %.3g s (%s): "
-                       "tracking was lost there, so they are left out", tfile, int(gap.sum()), len(gap), limit,
-                       describe_gaps(spans))
+        logger.warning("%s: %d of %d depth frames fall in gaps of the tracking data longer than %.3g s (%s) over "
+                       "which the camera moved: tracking was lost there, so they are left out (--max-pose-gap S "
+                       "bridges gaps up to S seconds)", tfile, int(gap.sum()), len(gap), limit, describe_gaps(spans))
         scan = scan.subset(~gap)
     poses, info = fuse_scan_poses(scan, cfg)
     info["frames_in_tracking_gaps"] = int(gap.sum())

@@ -85,9 +85,12 @@ def open_scan(path: Path, *, need_poses: bool = True, check_frames: int = 3,
     named); not every checked frame is all zero.
 
     With ``need_poses``, a timestamped depth frame that falls in a gap of ``poses.txt`` longer than
-    ``max_pose_gap_s`` seconds (or 3 pose intervals, see :func:`pose_gap_limit_s`) — tracking was
-    lost there — is left out, with one warning giving how many frames and the gaps; InputError
-    naming ``poses.txt`` when that leaves no frame.
+    ``max_pose_gap_s`` seconds (or, poses that come regularly, 3 pose intervals: see
+    :func:`pose_gap_limit_s`) over which the camera moved (the poses either side more than 5 cm
+    or 2° apart: :func:`sitelens.geo.poses.frames_in_pose_gaps`) — tracking was lost there — is
+    left out, with one warning giving how many frames and the gaps; InputError naming
+    ``poses.txt`` when that leaves no frame. A keyframe trajectory's gaps while the camera stood
+    still are bridged.
     """
     root = Path(path)
     if root.is_file():
@@ -118,14 +121,16 @@ def open_scan(path: Path, *, need_poses: bool = True, check_frames: int = 3,
                 raise InputError(f"{pfile}: no pose covers depth frame {out[0][0].name} "
                                  f"(poses span {tp[0]:.3f}–{tp[-1]:.3f} s)")
             if need_poses:
-                gap, spans, limit = frames_in_pose_gaps(tp, ts, max_pose_gap_s)
+                gap, spans, limit = frames_in_pose_gaps(tp, ts, max_pose_gap_s, Tp)
                 if gap.all():
                     raise InputError(f"{pfile}: every depth frame falls in a gap of the poses longer than "
-                                     f"{limit:.3g} s ({describe_gaps(spans)}): tracking was lost, no frame can "
-                                     "be placed")
+                                     f"{limit:.3g} s ({describe_gaps(spans)}) over which the camera moved: "
+                                     "tracking was lost, no frame can be placed (--max-pose-gap S bridges "
+                                     "gaps up to S seconds)")
                 if gap.any():
-                    logger.warning("%s: %d of %d depth frames fall in gaps of the poses longer than %.3g s (%s): "
-                                   "tracking was lost there, so they are left out", pfile, int(gap.sum()),
+                    logger.warning("%s: %d of %d depth frames fall in gaps of the poses longer than %.3g s (%s) "
+                                   "over which the camera moved: tracking was lost there, so they are left out "
+                                   "(--max-pose-gap S bridges gaps up to S seconds)", pfile, int(gap.sum()),
                                    len(gap), limit, describe_gaps(spans))
                     paths = [p for p, g in zip(paths, gap) if not g]
                     stamps = [s for s, g in zip(stamps, gap) if not g]

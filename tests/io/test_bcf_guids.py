@@ -54,3 +54,17 @@ def test_ifc_globalids_alone_give_no_warning(caplog):
     with caplog.at_level(logging.WARNING, logger="sitelens.io.bcf"):
         bcfzip_bytes([_topic(IFC, (IFC,))], BcfProject("site", drawing_name="plan.ifc"))
     assert not [r for r in caplog.records if r.name == "sitelens.io.bcf"]
+
+
+def test_the_warning_counts_only_the_globalids_written_as_authoringtoolid(caplog):
+    """A blank GlobalId is left out of the viewpoint: it was counted among those "written as
+    AuthoringToolId" (3 said for 2 written), and alone it warned of nothing written."""
+    topics = [_topic(UUID, (UUID, "  ")), _topic("other", ("{0F9A1B2C-uuid-like}", "")), _topic(IFC, (IFC,))]
+    with caplog.at_level(logging.WARNING, logger="sitelens.io.bcf"):
+        bcfzip_bytes(topics, BcfProject("site", drawing_name="plan.ifc"))
+    warned = [r.getMessage() for r in caplog.records if r.name == "sitelens.io.bcf"]
+    assert len(warned) == 1 and warned[0].startswith("BCF: 2 component GlobalIds are not IFC GlobalIds"), warned
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="sitelens.io.bcf"):
+        bcfzip_bytes([_topic(IFC, (IFC, " ")), _topic("blank", ("",))], BcfProject("site", drawing_name="plan.ifc"))
+    assert not [r for r in caplog.records if r.name == "sitelens.io.bcf"]

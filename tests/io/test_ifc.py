@@ -158,3 +158,37 @@ def test_a_site_latitude_that_is_no_angle_is_a_georeference_error(plan_file, tmp
     plan = read_ifc(bad)
     assert len(plan.elements) == 26 and plan.site is None
     assert "RefLatitude/RefLongitude: not a compound plane angle" in plan.georef_error
+
+
+def test_a_dangling_reference_in_what_is_not_read_is_warned_of_not_refused(plan_file, tmp_path, caplog):
+    """A property set whose property is missing refused a file whose placements and geometry
+    were whole; a dangling reference in what places an element or gives its shape (here a profile
+    an extruded solid uses, its outline gone) is still refused."""
+    import logging
+    import re
+
+    import ifcopenshell
+    import ifcopenshell.api as api
+
+    path, _, _ = plan_file
+    f = ifcopenshell.open(str(path))
+    wall = f.by_type("IfcWall")[0]
+    pset = api.run("pset.add_pset", f, product=wall, name="Pset_WallCommon")
+    api.run("pset.edit_pset", f, pset=pset, properties={"IsExternal": True, "Reference": "W1"})
+    props = [p.id() for p in pset.HasProperties]
+    f.write(str(tmp_path / "pset.ifc"))
+    text = (tmp_path / "pset.ifc").read_text()
+    cut = re.sub(rf"^#(?:{props[0]}|{props[1]})=IFCPROPERTYSINGLEVALUE\(.*\n", "", text, flags=re.M)
+    assert len(cut) < len(text)
+    (tmp_path / "pset_cut.ifc").write_text(cut)
+    with caplog.at_level(logging.WARNING, logger="sitelens.io.ifc"):
+        plan = read_ifc(tmp_path / "pset_cut.ifc")
+    assert len(plan.elements) == 26
+    said = [r.getMessage() for r in caplog.records if r.name == "sitelens.io.ifc"]
+    assert len(said) == 1 and f"pset_cut.ifc: #{pset.id()}=IFCPROPERTYSET refers to #{props[0]} (HasProperties)" \
+        in said[0] and "and 1 more" in said[0], said
+    outline = re.search(r"^#(\d+)=IFCARBITRARYCLOSEDPROFILEDEF\(\.AREA\.,\$,#(\d+)\);", text, re.M)
+    (tmp_path / "outline.ifc").write_text(re.sub(rf"^#{outline.group(2)}=.*\n", "", text, flags=re.M))
+    with pytest.raises(FormatError, match=rf"outline\.ifc: #{outline.group(1)}=IFCARBITRARYCLOSEDPROFILEDEF refers "
+                                          rf"to #{outline.group(2)} \(OuterCurve\)"):
+        read_ifc(tmp_path / "outline.ifc")

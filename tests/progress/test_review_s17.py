@@ -126,6 +126,59 @@ def test_a_millimetre_plan_is_placed_and_decided_as_the_metre_plan(site, tmp_pat
     (tmp_path / "mapunit_mm.ifc").write_text(text)
     a = align_plan(read_ifc(tmp_path / "mapunit_mm.ifc"), o)
     assert np.allclose(a.enu_from_plan, ref.enu_from_plan, atol=1e-5)
+    # no MapUnit, Eastings in metres and Scale = 0.001 × the grid factor (project unit / CRS unit,
+    # as buildingSMART's GRF005 has it): the CRS's metres, not the project's millimetres (5,934 km off)
+    p = _mm(site["plan"], tmp_path / "plan_mm_grf005.ifc", True)
+    text, n = re.subn(r"^(#\d+=IFCPROJECTEDCRS\('EPSG:32633',\$,\$,\$,\$,\$,)#\d+\);", r"\g<1>$);",
+                      p.read_text(), flags=re.M)
+    assert n == 1
+    p.write_text(text)
+    mm = read_ifc(p)
+    assert mm.map_conversion.scale == pytest.approx(0.001 * mc.scale) and mm.map_conversion.map_unit_m == 1.0
+    a = align_plan(mm, o)
+    assert np.allclose(a.enu_from_plan, ref.enu_from_plan, atol=1e-5)
+
+
+def test_without_mapunit_scale_is_a_unit_ratio_only_where_it_is_the_project_unit_over_the_crs_unit(tmp_path):
+    """IfcMapConversion without MapUnit: the CRS's unit where Scale = project unit / CRS unit
+    (times a grid factor), else the project's (IFC4); a grid factor alone is never a unit."""
+    import ifcopenshell
+
+    from sitelens.io.ifc import _map_unit_m
+
+    f = ifcopenshell.file(schema="IFC4")
+    utm, ftus = f.createIfcProjectedCRS("EPSG:32633"), f.createIfcProjectedCRS("EPSG:2263")
+    us_ft = 1200 / 3937
+    p = tmp_path / "p.ifc"
+    assert _map_unit_m(utm, 0.001, p, 0.001 * 0.99975) == 1.0            # mm project, Eastings in metres
+    assert _map_unit_m(utm, 0.001, p, 0.99975) == 0.001                  # mm project, Eastings in mm
+    assert _map_unit_m(utm, 1.0, p, 0.9996) == 1.0
+    assert _map_unit_m(ftus, 1.0, p, 3.2808333 * 0.99998) == pytest.approx(us_ft, rel=1e-9)   # Eastings in US feet
+    assert _map_unit_m(ftus, 1.0, p, 0.9996) == 1.0                      # Eastings in metres (IFC4)
+    assert _map_unit_m(ftus, 0.3048, p, 1.0) == 0.3048                   # a foot project: its own feet (IFC4)
+    assert _map_unit_m(f.createIfcProjectedCRS("LOCAL:unknown"), 0.001, p, 0.001) == 0.001
+    # and a metre plan on a US-feet CRS, Eastings in feet and Scale 3.2808: placed as its twin
+    # with MapUnit metre (it landed 3.28 × too far)
+    base = ("ISO-10303-21;\nHEADER;FILE_DESCRIPTION((''),'2;1');FILE_NAME('','',(''),(''),'','','');"
+            "FILE_SCHEMA(('IFC4'));ENDSEC;\nDATA;\n")
+    o = EnuOrigin(40.75, -73.98, 10.0)
+    placed = []
+    for e_ft, scale, unit in ((988000.0, 3937 / 1200 * 0.99998, "$"), (988000.0 * us_ft, 0.99998, "#90")):
+        text = (base + "#1=IFCPROJECT('0YvctVUKr0kugbFTf53O9L',$,'p',$,$,$,$,(#11),#2);\n"
+                "#2=IFCUNITASSIGNMENT((#3));\n#3=IFCSIUNIT(*,.LENGTHUNIT.,$,.METRE.);\n"
+                "#11=IFCGEOMETRICREPRESENTATIONCONTEXT($,'Model',3,1.E-05,#12,$);\n"
+                "#12=IFCAXIS2PLACEMENT3D(#13,$,$);\n#13=IFCCARTESIANPOINT((0.,0.,0.));\n"
+                f"#19=IFCPROJECTEDCRS('EPSG:2263',$,$,$,$,$,{unit});\n"
+                f"#20=IFCMAPCONVERSION(#11,#19,{e_ft!r},{200000.0 * e_ft / 988000.0!r},0.,1.,0.,{scale!r});\n"
+                "#90=IFCSIUNIT(*,.LENGTHUNIT.,$,.METRE.);\n"
+                "#30=IFCWALL('2O2Fr$t4X7Zf8NOew3FLOH',$,'w',$,$,#31,#40,$,$);\n"
+                "#31=IFCLOCALPLACEMENT($,#12);\n#40=IFCPRODUCTDEFINITIONSHAPE($,$,(#41));\n"
+                "#41=IFCSHAPEREPRESENTATION(#11,'Body','SweptSolid',(#42));\n"
+                "#42=IFCEXTRUDEDAREASOLID(#43,#12,#45,3.);\n#43=IFCRECTANGLEPROFILEDEF(.AREA.,$,$,20.,10.);\n"
+                "#45=IFCDIRECTION((0.,0.,1.));\nENDSEC;\nEND-ISO-10303-21;\n")
+        (tmp_path / "ft.ifc").write_text(text)
+        placed.append(align_plan(read_ifc(tmp_path / "ft.ifc"), o).enu_from_plan)
+    assert np.allclose(placed[0], placed[1], atol=1e-4), (placed[0][:3, 3], placed[1][:3, 3])
 
 
 def test_the_millimetre_plan_gives_the_metre_plans_decisions_end_to_end(site, tmp_path, capsys):

@@ -100,6 +100,19 @@ def test_recording_pose_stream_gap_leaves_its_frames_without_a_pose():
     np.testing.assert_allclose(T[:, 0, 3], t, atol=1e-9)
 
 
+def test_recording_depth_frames_outside_the_pose_stream_have_no_pose():
+    """Depth frames before the pose stream started (or after it stopped) were clipped to its
+    first (last) pose: placed where the camera was not, with poses.txt written at their times
+    so that no later check could see it."""
+    from sitelens.io.realsense import POSE_SPAN_TOLERANCE_S, outside_pose_span
+
+    tp = np.arange(1.0, 8.0, 0.005)                   # the tracking camera started 1 s late, stopped at 8 s
+    stamps = np.arange(0, 9.9, 1 / 30)
+    out = outside_pose_span(tp, stamps)
+    assert np.array_equal(out, (stamps < 1.0 - POSE_SPAN_TOLERANCE_S) | (stamps > tp[-1] + POSE_SPAN_TOLERANCE_S))
+    assert 25 <= out[:40].sum() <= 30 and out[-10:].all() and not out[40:230].any()
+
+
 # 2. a truncated or damaged PLY is refused, not measured in part
 
 @pytest.mark.parametrize("how, needle", [("binary", "truncated: header says 2000 vertices, read 996"),
