@@ -130,7 +130,7 @@ def to_geojson(records: Iterable[AnnotationRecord], geo: FacadeGeo | None, *,
     return out
 
 
-_PLAIN_NUMBER = re.compile(r"[+-]?\d+(?:[.,]\d+)?")
+_PLAIN_NUMBER = re.compile(r"[+-]?[0-9]+(?:[.,][0-9]+)?")
 
 
 def csv_text(text: str) -> str:

@@ -86,7 +86,10 @@ def _frame_loader(p: Path) -> Callable[[], bytes]:
     from sitelens.io.images import image_size
 
     with open(p, "rb") as fh:
-        size = image_size(fh.read(1 << 16))   # the header only: the pixels are read when offered
+        head = fh.read(1 << 16)                 # the header only: the pixels are read when offered
+        size = image_size(head)
+        if size is None and head[:2] == b"\xff\xd8":   # a JPEG whose EXIF/XMP segments run past it
+            size = image_size(head + fh.read())
     if size is None or 0 in size:
         raise FormatError(f"{p}: not a JPEG or PNG image (a frame folder holds .jpg/.jpeg/.png frames)")
 
@@ -303,6 +306,9 @@ class StreamSummary:
     closed_reason: str | None = None
     #: the frames of the source; more than ``frames_offered`` when the replay stopped early
     frames_in_source: int | None = None
+    #: why the source held fewer frames than it said (a video shorter than its header, or a
+    #: frame that cannot be decoded: the replay ends there), else None
+    source_ended: str | None = None
 
     def to_json(self) -> dict[str, Any]:
         return asdict(self)
@@ -411,6 +417,7 @@ async def replay(url: str, frames: list[SourceFrame], fps: float, *, token: str 
     done_offering = asyncio.Event()
     offered = [0]
     source_end: list[int | None] = [None]     # the index where the source turned out to end early
+    source_why: list[str | None] = [None]
     closed_reason: str | None = None
     t_start = time.perf_counter()
     last_print = [t_start]
@@ -438,7 +445,7 @@ async def replay(url: str, frames: list[SourceFrame], fps: float, *, token: str 
             errors=st.errors, rtt_latency_ms_p50=_pct(st.rtt, 50), rtt_latency_ms_p95=_pct(st.rtt, 95),
             server_latency_ms_p50=_pct(st.server, 50), server_latency_ms_p95=_pct(st.server, 95),
             methods=dict(st.methods), followups=st.followups, closed_reason=closed_reason,
-            frames_in_source=len(frames) if source_end[0] is None else source_end[0])
+            frames_in_source=len(frames) if source_end[0] is None else source_end[0], source_ended=source_why[0])
 
     def say_partial(why: str) -> None:
         if progress:
@@ -505,6 +512,7 @@ async def replay(url: str, frames: list[SourceFrame], fps: float, *, token: str 
                     except SourceEnded as e:        # a video shorter than it said: the end of the source
                         logger.warning("%s", e)
                         source_end[0] = e.index if source_end[0] is None else min(source_end[0], e.index)
+                        source_why[0] = f"{e} (of the {len(frames)} it said)"
                         st.loading = None
                         if st.latest is not None and st.latest.index >= source_end[0]:
                             st.latest = None            # offered before the end was known: not there either
@@ -604,4 +612,6 @@ def format_summary(s: StreamSummary) -> str:
         lines.append(f"  follow-ups received: {len(s.followups)}")
     if s.closed_reason:
         lines.append(f"  closed by the server: {s.closed_reason}")
+    if s.source_ended:
+        lines.append(f"  the source ended early: {s.source_ended}")
     return "\n".join(lines)

@@ -216,13 +216,14 @@ def _install(pairs: list[tuple[Path, Path]], commit) -> None:
     store) the files are put back as they were and nothing new stays; the moved-aside files go
     only after everything succeeded."""
     import os
+    import uuid
 
     moved: list[tuple[Path, Path | None]] = []
     try:
         for tmp, final in pairs:
             backup = None
             if final.exists():
-                backup = final.with_name(f".{final.name}.old-{os.getpid()}")
+                backup = final.with_name(f".{final.name}.old-{os.getpid()}-{uuid.uuid4().hex[:8]}")
                 final.replace(backup)
             moved.append((final, backup))
             tmp.replace(final)

@@ -42,8 +42,8 @@ def add_commands(sub, synth_sub) -> None:
     p.add_argument("--keep-partial", action="store_true", help="also report objects cut by the scan's edge")
     p.add_argument("--max-pose-gap", type=float, default=None, metavar="S",
                    help="depth frames in a gap of the poses (or, with --fuse, of tracking.csv) longer than S seconds "
-                        "(or 3 intervals of poses that come regularly) over which the camera moved more than 5 cm or "
-                        "2° are left out: tracking was lost there (default 0.5)")
+                        "(or 3 median pose intervals) are left out: tracking was lost there; in a keyframe trajectory "
+                        "only where the camera moved over 5 cm or 2° across it (default 0.5)")
     p.add_argument("--out", type=Path, help="write volume.json, height_map.png, segmented.ply here")
     p.add_argument("--json", action="store_true", help="print one JSON document on stdout")
     p.set_defaults(func=cmd_volume)

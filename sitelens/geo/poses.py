@@ -63,14 +63,12 @@ def pose_stream_regular(t_pose: np.ndarray) -> bool:
 
 def pose_gap_limit_s(t_pose: np.ndarray, max_gap_s: float = MAX_POSE_GAP_S) -> float:
     """The longest gap (s) between consecutive pose times ``t_pose`` (seconds, sorted) that a
-    frame's pose is interpolated across, whatever the poses either side: ``max_gap_s``, or, for a
-    regular stream (:func:`pose_stream_regular`), ``POSE_GAP_INTERVALS`` times its median
-    interval where that is longer (poses that come slowly, at every depth frame)."""
+    frame's pose is interpolated across, whatever the poses either side: ``max_gap_s``, or
+    ``POSE_GAP_INTERVALS`` times the median interval where that is longer (poses that come
+    slowly: at every depth frame, or keyframes)."""
     dt = np.diff(np.asarray(t_pose, float))
     dt = dt[dt > 0]
-    if not dt.size or not pose_stream_regular(t_pose):
-        return float(max_gap_s)
-    return max(float(max_gap_s), POSE_GAP_INTERVALS * float(np.median(dt)))
+    return max(float(max_gap_s), POSE_GAP_INTERVALS * float(np.median(dt))) if dt.size else float(max_gap_s)
 
 
 def pose_motion(T_a: np.ndarray, T_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -85,9 +83,10 @@ def frames_in_pose_gaps(t_pose: np.ndarray, t_frame: np.ndarray, max_gap_s: floa
                         T_pose: np.ndarray | None = None) -> tuple[np.ndarray, list[tuple[float, float]], float]:
     """Which frames (times ``t_frame``, seconds) fall in a gap of the pose (or tracking) times
     ``t_pose`` (seconds, sorted) where tracking was lost, so that their pose would be bridged
-    across it: a gap longer than :func:`pose_gap_limit_s` whose two poses (``T_pose`` (N, 4, 4),
-    camera-to-world, at ``t_pose``) differ by more than ``STILL_M`` or ``STILL_DEG``; without
-    ``T_pose``, every gap longer than the limit. A frame within ``POSE_AT_FRAME_S`` of a pose, or
+    across it: a gap longer than :func:`pose_gap_limit_s`, except, in an irregular stream (a
+    keyframe trajectory, :func:`pose_stream_regular`), one whose two poses (``T_pose`` (N, 4, 4),
+    camera-to-world, at ``t_pose``) differ by no more than ``STILL_M`` and ``STILL_DEG`` (the
+    camera stood still); without ``T_pose``, every gap longer than the limit. A frame within ``POSE_AT_FRAME_S`` of a pose, or
     outside the poses' span (that is for the caller's coverage check), is not in a gap. Returns
     the (M,) bool mask, the gaps (start, end), seconds, that hold such frames, and the limit (s)."""
     tp = np.asarray(t_pose, float)
@@ -98,7 +97,10 @@ def frames_in_pose_gaps(t_pose: np.ndarray, t_frame: np.ndarray, max_gap_s: floa
     i = np.clip(np.searchsorted(tp, tf, side="right"), 1, len(tp) - 1)
     lo, hi = tp[i - 1], tp[i]
     gap = (hi - lo > limit) & (tf - lo > POSE_AT_FRAME_S) & (hi - tf > POSE_AT_FRAME_S)
-    if T_pose is not None and gap.any():
+    if T_pose is not None and gap.any() and not pose_stream_regular(tp):
+        # a keyframe trajectory thins out while the camera stands: a gap between two poses at one
+        # spot is a still spell. A regular stream (30–200 Hz) never thins out: a gap in it is lost
+        # tracking even where the camera was found again at the same spot.
         T = np.asarray(T_pose, float)
         k = i[gap]
         dist, angle = pose_motion(T[k - 1], T[k])

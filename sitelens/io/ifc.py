@@ -346,14 +346,15 @@ def _check_references(f, path: Path, log: str) -> None:
             inst = f.by_id(user)
         except RuntimeError:
             continue
-        attr = ""
+        attr, attr_name = "", None
         if m.group(3) is not None:
             try:
-                attr = f" ({inst.attribute_name(int(m.group(3)))})"
+                attr_name = inst.attribute_name(int(m.group(3)))
+                attr = f" ({attr_name})"
             except (IndexError, RuntimeError, TypeError, ValueError):
                 pass
         what = f"#{user}={inst.is_a().upper()} refers to #{ref}{attr}, which is not in the file"
-        if _reference_read(f, inst):
+        if attr_name != "OwnerHistory" and _reference_read(f, inst):     # who edited it when: never read
             raise FormatError(f"{path}: {what} (a dangling reference: the file is damaged or was cut)")
         passed.append(what)
     if passed:

@@ -11,7 +11,6 @@ float precision.
 from __future__ import annotations
 
 import logging
-import mmap
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -172,172 +171,6 @@ def ply_header_size(head: bytes) -> tuple[int, int] | None:
     return m.start(), min(len(head), m.end() + 1)
 
 
-# classes of the bytes of an ASCII PLY body, for what a decimal number may hold
-_WS, _DIGIT, _SIGN, _DOT, _EXP, _OTHER = range(6)
-_BYTE_CLASS = np.full(256, _OTHER, np.uint8)
-_BYTE_CLASS[list(b" \t\n\r\v\f")] = _WS
-_BYTE_CLASS[list(b"0123456789")] = _DIGIT
-_BYTE_CLASS[list(b"+-")] = _SIGN
-_BYTE_CLASS[ord(".")] = _DOT
-_BYTE_CLASS[list(b"eE")] = _EXP
-
-
-def _neighbour_rules() -> np.ndarray:
-    """(6 · 65536,) bool: whether a byte of class k may stand between the bytes p and q, at
-    [k · 65536 + p · 256 + q], in a decimal number (strtod's, less hex, inf and nan): whitespace
-    anywhere; a sign that begins the value (a digit or a dot after it) or its exponent (a digit
-    after it); a dot after a digit (then a digit, an exponent or the value's end), or at the
-    value's start, after its sign or not, with a digit after it; an exponent after the
-    mantissa's digit or dot, with a digit or a sign after it; digits anywhere; nothing else."""
-    p = _BYTE_CLASS[:, None]
-    q = _BYTE_CLASS[None, :]
-    ok = np.zeros((6, 256, 256), bool)
-    ok[_WS] = True
-    ok[_DIGIT] = True
-    ok[_SIGN] = ((p == _WS) & ((q == _DIGIT) | (q == _DOT))) | ((p == _EXP) & (q == _DIGIT))
-    ok[_DOT] = (((p == _DIGIT) & ((q == _DIGIT) | (q == _EXP) | (q == _WS)))
-                | (((p == _WS) | (p == _SIGN)) & (q == _DIGIT)))
-    ok[_EXP] = ((p == _DIGIT) | (p == _DOT)) & ((q == _DIGIT) | (q == _SIGN))
-    return ok.reshape(-1)
-
-
-_NEIGHBOURS_OK = _neighbour_rules()
-
-
-@dataclass(frozen=True)
-class PlyAsciiRows:
-    """Rows of an ASCII PLY body: its first ``n`` lines that hold anything, after ``skip`` such
-    lines (rply, Open3D's reader, reads values, not lines: a blank line is nothing to it).
-
-    ``counts``: (R,) values in each row (R ≤ n); ``bad_rows``, ``bad_columns``: the row and the
-    column of each value (in row order) that is not a finite decimal number (``1``, ``-2.5``,
-    ``.5e-3`` are; ``nan``, ``inf``, ``1e999``, ``abc``, ``1-2`` are not: where rply meets one of
-    the last four it stops, and Open3D returns memory it never wrote); ``cut``: the body ends in
-    the last row, without a newline. ``chunks``: (byte offset, end, rows before it) of each part
-    of ``body`` checked at a time, from which :meth:`text` finds a row again."""
-
-    body: bytes
-    counts: np.ndarray
-    bad_rows: np.ndarray
-    bad_columns: np.ndarray
-    cut: bool
-    chunks: tuple[tuple[int, int, int], ...] = ()
-
-    def text(self, row: int) -> str:
-        """Row ``row`` as text, stripped."""
-        k = max(i for i, (_, _, before) in enumerate(self.chunks) if before <= row)
-        off, stop, before = self.chunks[k]
-        starts, ends, counts, _, _ = _ply_ascii_chunk(np.frombuffer(self.body, np.uint8, stop - off, off), self.body, off)
-        line = np.flatnonzero(counts)[row - before]
-        return bytes(self.body[off + starts[line]:off + ends[line]]).decode("ascii", "replace").strip()
-
-    def value(self, row: int, column: int) -> str:
-        """The value in that row and column, as text."""
-        return self.text(row).split()[column]
-
-
-#: bytes of an ASCII PLY body checked at a time (at line ends): the check holds about 20 times
-#: this, and 4 bytes a vertex, besides the body (mapped, not read); 300,000 points: 3.4 MB, 0.07 s
-_PLY_CHUNK = 1 << 17
-
-
-def ply_ascii_rows(body: bytes, skip: int, n: int, start: int = 0) -> PlyAsciiRows:
-    """The rows of the ASCII PLY body that is ``body[start:]`` (``bytes``, or an ``mmap`` of the
-    file) as :class:`PlyAsciiRows`: found and checked by numpy on the bytes, a part at a time up
-    to the last row, with no list of lines and no number parsed (Open3D's read, after, parses
-    them), so that the check costs a fraction of the read it guards."""
-    counts, bad_rows, bad_cols, chunks = [], [], [], []
-    found, off, cut = 0, start, False               # found: lines that hold values, up to off
-    while off < len(body) and found < skip + n:
-        stop = body.rfind(b"\n", off, off + _PLY_CHUNK) + 1 if off + _PLY_CHUNK < len(body) else len(body)
-        if stop <= off:                             # a line longer than a part: to its end
-            stop = body.find(b"\n", off) + 1 or len(body)
-        _, ends, cnt, bl, bc = _ply_ascii_chunk(np.frombuffer(body, np.uint8, stop - off, off), body, off)
-        full = cnt > 0
-        rank = np.cumsum(full) - 1 + found - skip    # the row each line with values is
-        rows = np.flatnonzero(full & (rank >= 0) & (rank < n))
-        if len(rows):
-            chunks.append((off, stop, found - skip))    # the row its first line with values would be
-            counts.append(cnt[rows].astype(np.int32))
-            cut = stop == len(body) and int(ends[rows[-1]]) == stop - off
-        r = rank[bl]
-        ok = (r >= 0) & (r < n)
-        bad_rows.append(r[ok])
-        bad_cols.append(bc[ok])
-        found += int(np.count_nonzero(full))
-        off = stop
-    z = np.zeros(0, np.int64)
-    cnt = np.concatenate(counts) if counts else np.zeros(0, np.int32)
-    br = np.concatenate(bad_rows) if bad_rows else z
-    bc = np.concatenate(bad_cols) if bad_cols else z
-    order = np.lexsort((bc, br))
-    return PlyAsciiRows(body, cnt, br[order].astype(np.int64), bc[order].astype(np.int64), cut, tuple(chunks))
-
-
-def _ply_ascii_chunk(a: np.ndarray, body: bytes, off: int):
-    """The lines of ``a`` (bytes of an ASCII PLY body from ``off``, whole lines): (starts, ends,
-    counts of values, and the line and column of each value that is not a finite decimal number).
-    Past one pass over the bytes, the work is on those that are not digits (whitespace, signs,
-    dots, exponents)."""
-    ap = np.empty(len(a) + 2, np.uint8)     # the bytes, a space either side: ap[i] is byte i - 1
-    ap[0] = ap[-1] = ord(" ")
-    ap[1:-1] = a
-    nd = np.flatnonzero((ap - np.uint8(48)) > 9)     # where (in ap) the bytes that are not digits are
-    cc = _BYTE_CLASS[ap[nd]]
-    w = nd[cc == _WS]                       # whitespace, the two ends included
-    between = np.flatnonzero(np.diff(w) > 1)
-    vs, ve = w[between], w[between + 1] - 1     # each value's bytes: a[vs:ve]
-    newline = np.zeros(len(w), bool)
-    newline[1:-1] = a[w[1:-1] - 1] == 10
-    line_of = np.cumsum(newline)[between]   # the line each value is on
-    nl = w[newline] - 1
-    counts = np.bincount(line_of, minlength=len(nl) + 1)
-    if len(a) and a[-1] == 10:              # a line ends the chunk: no line after it
-        counts = counts[:-1]
-        line_starts, line_ends = np.concatenate([[0], nl[:-1] + 1]), nl
-    else:
-        line_starts, line_ends = np.concatenate([[0], nl + 1]), np.concatenate([nl, [len(a)]])
-    # each sign, dot and exponent where it may stand (by the bytes either side), and no other byte
-    at = cc.astype(np.uint32) << 16
-    at |= ap[nd - 1].astype(np.uint32) << 8
-    at |= ap[np.minimum(nd + 1, len(ap) - 1)]
-    wrong = [nd[~_NEIGHBOURS_OK[at]]]
-    del at
-    # one dot and one exponent at most in a value, the dot first: of the bytes that are not
-    # digits, no two dots, two exponents, or a dot after an exponent (its sign between) follow
-    # each other with only digits between
-    x, y = cc[:-1], cc[1:]
-    pair = ((x == _DOT) & (y == _DOT)) | ((x == _EXP) & ((y == _EXP) | (y == _DOT)))
-    pair[:-1] |= (x[:-1] == _EXP) & (y[:-1] == _SIGN) & ((y[1:] == _DOT) | (y[1:] == _EXP) | (y[1:] == _SIGN))
-    wrong.append(nd[1:][pair])
-    # too large for a double (strtod's ±HUGE_VAL, which rply refuses): a positive exponent of
-    # 100 or more (or of more than 3 digits), or a value over 100 characters: checked one by one
-    j = np.flatnonzero(cc == _EXP)                  # never the last: that is whitespace
-    signed = cc[j + 1] == _SIGN
-    first_digit = nd[j] + 1 + signed                # in ap
-    ndig = np.where(signed, nd[np.minimum(j + 2, len(nd) - 1)], nd[j + 1]) - first_digit
-    minus = signed & (ap[nd[j + 1]] == ord("-"))
-    lead0 = ap[first_digit] == ord("0")
-    big = nd[j][~minus & ((ndig > 3) | ((ndig == 3) & ~lead0))]
-    flagged = np.unique(np.searchsorted(vs, np.concatenate(wrong) - 1, side="right") - 1)
-    maybe = np.setdiff1d(np.union1d(np.searchsorted(vs, big - 1, side="right") - 1, np.flatnonzero(ve - vs > 100)),
-                         flagged)
-    huge = [k for k in maybe.tolist() if not _finite_number(body[off + vs[k]:off + ve[k]])]
-    bad = np.union1d(flagged, np.array(huge, np.int64)).astype(np.int64)
-    bad = bad[bad >= 0]
-    first = np.cumsum(counts) - counts
-    return line_starts, line_ends, counts, line_of[bad], bad - first[line_of[bad]]
-
-
-def _finite_number(text: bytes) -> bool:
-    """Whether ``text`` reads as a finite number."""
-    try:
-        return bool(np.isfinite(float(text)))
-    except ValueError:
-        return False
-
-
-
 @dataclass(frozen=True)
 class PlyHeader:
     """A PLY file's header: ``format`` ("ascii", "binary_little_endian", "binary_big_endian");
@@ -385,56 +218,102 @@ def read_ply_header(path: Path) -> PlyHeader:
     return PlyHeader(fmt, tuple((n, c, tuple(ps)) for n, c, ps in elements), size)
 
 
-def _check_ascii_rows(path: Path, rows: PlyAsciiRows, names: list[str], cols: list[int], fixed: bool,
-                      n: int) -> None:
-    """FormatError naming the file for the first of the vertex rows (of properties ``names``,
-    coordinates in columns ``cols``; ``fixed``: no list property) that is short of values or
-    holds a value that is no finite number, or for fewer than ``n`` rows (:func:`_check_ply_body`)."""
-    need = max(len(names) if fixed else 0, max(cols, default=-1) + 1)
-    found = len(rows.counts)
-    short = np.flatnonzero(rows.counts < need)
-    # a value that is no finite number: any coordinate; of another property, "nan" passes
-    # (Open3D reads it as NaN, and only the coordinates are used)
-    odd = next(((int(r), int(c)) for r, c in zip(rows.bad_rows, rows.bad_columns)
-                if c in cols or rows.value(int(r), int(c)).lower().lstrip("+-") != "nan"), None)
-    i_short = int(short[0]) if len(short) else found
-    if i_short < found and (odd is None or i_short <= odd[0]):
-        i = i_short
-        if i == found - 1 and (found < n or rows.cut):      # cut off mid-line
-            raise FormatError(f"{path}: truncated: header says {n} vertices, read {i}")
-        raise FormatError(f"{path}: vertex {i} has {int(rows.counts[i])} values, the header gives {len(names)}")
-    if odd is not None:
-        i, col = odd
-        what = names[col] if fixed and col < len(names) else f"value {col + 1}"
-        raise FormatError(f"{path}: vertex {i}: {what} = {rows.value(i, col)!r} is not a finite number")
-    if found < n:
-        raise FormatError(f"{path}: truncated: header says {n} vertices, read {found}")
+#: the range of each integer PLY type; a float PLY property holds at most ``_FLOAT32_MAX``
+_PLY_INT_RANGE = {"char": (-2**7, 2**7 - 1), "int8": (-2**7, 2**7 - 1), "uchar": (0, 2**8 - 1), "uint8": (0, 2**8 - 1),
+                  "short": (-2**15, 2**15 - 1), "int16": (-2**15, 2**15 - 1), "ushort": (0, 2**16 - 1),
+                  "uint16": (0, 2**16 - 1), "int": (-2**31, 2**31 - 1), "int32": (-2**31, 2**31 - 1),
+                  "uint": (0, 2**32 - 1), "uint32": (0, 2**32 - 1)}
+_FLOAT32_MAX = float(np.finfo(np.float32).max)
+_NO_FLOAT = re.compile(r"could not convert string (.+) to float64 at row (\d+), column (\d+)")
+_COLUMNS_CHANGED = re.compile(r"the number of columns changed from (\d+) to (\d+) at row (\d+)")
 
 
-def _check_ply_body(path: Path, hdr: PlyHeader) -> None:
-    """FormatError naming the file when its vertices are not all there: a binary file shorter than
-    the header's vertex count needs (where the vertex and earlier elements have fixed-size rows),
-    an ASCII one with fewer vertex lines (blank lines are passed over, as Open3D's reader does), a
-    line short of values, or a value that is no finite number (a coordinate; of another property,
-    one that is no number: Open3D's reader stops there and returns memory it never wrote)."""
+def _vertex_props(hdr: PlyHeader) -> tuple[int, list[tuple[str, str | None]]]:
+    """(rows of the elements before the vertex element, the vertex element's properties)."""
+    skip = 0
+    for name, count, props in hdr.elements:
+        if name == "vertex":
+            return skip, list(props)
+        skip += count
+    return skip, []
+
+
+def _content_rows(path: Path, start: int, skip: int) -> int:
+    """The lines holding anything after byte ``start`` and the first ``skip`` lines (error path only)."""
+    import itertools
+
+    with open(path, "rb") as f:
+        f.seek(start)
+        return sum(1 for line in itertools.islice(f, skip, None) if line.strip())
+
+
+def read_ascii_vertices(path: Path, hdr: PlyHeader) -> np.ndarray | None:
+    """The vertex table of an ASCII PLY, (N, P) float64 in the header's property order, read by
+    numpy's parser (blank lines passed over, as Open3D's reader does), and checked against the
+    header: FormatError naming the file for fewer than N vertex rows ("truncated: header says
+    N vertices, read M"), a row of another count of values, a value that is no number, a
+    coordinate (x, y, z) that is not finite, or a value its property's type cannot hold (an
+    integer type: a whole number in its range; float: at most 3.4e38 or NaN) — where Open3D's
+    reader stops and returns memory it never wrote. None where the vertex element has a list
+    property (no fixed count of values: Open3D's count is then the check)."""
+    import itertools
+    import warnings
+
+    skip, props = _vertex_props(hdr)
     n = hdr.vertices
-    if hdr.format == "ascii":
-        skip = 0
-        for name, count, _ in hdr.elements:        # one line a row in ASCII
-            if name == "vertex":
-                break
-            skip += count
-        props = dict(hdr.elements[[e[0] for e in hdr.elements].index("vertex")][2])
-        names = list(props)
-        cols = [names.index(c) for c in ("x", "y", "z") if c in names]
-        fixed = all(t is not None for t in props.values())
-        with open(path, "rb") as f:     # mapped, not read: a line list of 300,000 points held 20 MB
-            if path.stat().st_size <= hdr.size:
-                _check_ascii_rows(path, ply_ascii_rows(b"", skip, n), names, cols, fixed, n)
-            else:
-                with mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as mm:
-                    _check_ascii_rows(path, ply_ascii_rows(mm, skip, n, hdr.size), names, cols, fixed, n)
-        return
+    if not props or any(t is None for _, t in props):
+        return None
+    names = [nm for nm, _ in props]
+    with open(path, "rb") as f:
+        f.seek(hdr.size)
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", UserWarning)   # "line … contained no data": a blank line
+                table = np.loadtxt(itertools.islice(f, skip, None), dtype=np.float64, ndmin=2, max_rows=n,
+                                   comments=None, encoding="latin-1")
+        except ValueError as e:
+            msg = str(e)
+            m = _NO_FLOAT.search(msg)
+            if m:
+                row, col = int(m.group(2)), int(m.group(3))
+                what = names[col - 1] if 0 < col <= len(names) else f"value {col}"
+                raise FormatError(f"{path}: vertex {row}: {what} = {m.group(1)} is not a number") from None
+            m = _COLUMNS_CHANGED.search(msg)
+            if m:                              # numpy counts these rows from 1
+                row = int(m.group(3)) - 1
+                if _content_rows(path, hdr.size, skip) == row + 1:      # the short row is the last: cut off
+                    raise FormatError(f"{path}: truncated: header says {n} vertices, read {row}") from None
+                raise FormatError(f"{path}: vertex {row} has {m.group(2)} values, the header gives {len(names)}") from None
+            raise FormatError(f"{path}: the vertex data cannot be read: {msg.split(';')[0]}") from None
+    if table.size == 0:
+        table = table.reshape(0, len(names))
+    if len(table) < n:
+        raise FormatError(f"{path}: truncated: header says {n} vertices, read {len(table)}")
+    if table.shape[1] != len(names):
+        raise FormatError(f"{path}: the vertex rows have {table.shape[1]} values, the header gives {len(names)}")
+    for c, (nm, typ) in enumerate(props):
+        v = table[:, c]
+        checks = []
+        if nm in ("x", "y", "z"):                  # a coordinate: a finite number
+            checks.append((~np.isfinite(v), "is not a finite number"))
+        if typ in _PLY_INT_RANGE:
+            lo, hi = _PLY_INT_RANGE[typ]
+            checks.append((~((v == np.round(v)) & (v >= lo) & (v <= hi)), f"is no {typ} (a whole number in {lo}..{hi})"))
+        elif typ in ("float", "float32"):
+            checks.append((~(np.isnan(v) | (np.abs(v) <= _FLOAT32_MAX)), "is beyond a float's range"))
+        else:
+            checks.append((np.isinf(v), "is not a finite number"))
+        for bad, why in checks:
+            if bad.any():
+                i = int(np.argmax(bad))
+                raise FormatError(f"{path}: vertex {i}: {nm} = {str(float(v[i]))!r} {why}")
+    return table
+
+
+def _check_binary_body(path: Path, hdr: PlyHeader) -> None:
+    """FormatError naming the file when a binary body is shorter than the header's vertex count
+    needs (where the vertex and earlier elements have fixed-size rows)."""
+    n = hdr.vertices
     offset = 0
     for name, count, props in hdr.elements:
         if any(t is None or t not in _PLY_SIZES for _, t in props):
@@ -448,28 +327,42 @@ def _check_ply_body(path: Path, hdr: PlyHeader) -> None:
         offset += count * stride
 
 
-def read_ply(path: Path) -> PointCloud:
-    """Read a PLY point cloud's vertices (metres assumed, no CRS). The header is read first
-    (:func:`read_ply_header`): FormatError naming the file for a file that is not a PLY, one
-    truncated ("header says N vertices, read M"; Open3D reads such a file in part, padding it
-    with zeros, and only prints a warning), an ASCII value that is no number, or non-finite
-    coordinates."""
+def read_ply_xyz(path: Path) -> np.ndarray:
+    """(N, 3) vertex coordinates of a PLY (file units), checked against its header
+    (:func:`read_ply_header`): FormatError naming the file for one that is not a PLY, has no
+    vertices, is truncated ("header says N vertices, read M"; Open3D reads such a file in part,
+    padding it with zeros, and only prints a warning), or holds a value its header's types cannot
+    hold, or non-finite coordinates. An ASCII file is read by :func:`read_ascii_vertices`, a binary
+    one by Open3D."""
     import open3d as o3d
 
     hdr = read_ply_header(path)
     if hdr.vertices == 0:
         raise FormatError(f"{path}: no points read (the PLY header gives no vertices: not a point cloud, or empty)")
-    _check_ply_body(path, hdr)
-    pcd = o3d.io.read_point_cloud(str(path), format="ply")
-    xyz = np.asarray(pcd.points, float)
-    if len(xyz) == 0:
-        raise FormatError(f"{path}: no points read (not a PLY point cloud, or empty)")
-    if len(xyz) != hdr.vertices:
-        raise FormatError(f"{path}: truncated: header says {hdr.vertices} vertices, read {len(xyz)}")
+    table = read_ascii_vertices(path, hdr) if hdr.format == "ascii" else None
+    if table is not None:
+        names = [nm for nm, _ in _vertex_props(hdr)[1]]
+        if not all(c in names for c in ("x", "y", "z")):
+            raise FormatError(f"{path}: the vertices have no x, y and z properties (they have {', '.join(names)})")
+        xyz = table[:, [names.index(c) for c in ("x", "y", "z")]]
+    else:
+        if hdr.format != "ascii":
+            _check_binary_body(path, hdr)
+        xyz = np.asarray(o3d.io.read_point_cloud(str(path), format="ply").points, float)
+        if len(xyz) == 0:
+            raise FormatError(f"{path}: no points read (not a PLY point cloud, or empty)")
+        if len(xyz) != hdr.vertices:
+            raise FormatError(f"{path}: truncated: header says {hdr.vertices} vertices, read {len(xyz)}")
     bad = ~np.all(np.isfinite(xyz), 1)
     if bad.any():
         raise FormatError(f"{path}: {int(bad.sum())} of {len(xyz)} vertices have NaN or infinite coordinates "
                           f"(the first: vertex {int(np.argmax(bad))})")
+    return xyz
+
+
+def read_ply(path: Path) -> PointCloud:
+    """Read a PLY point cloud's vertices (metres assumed, no CRS): :func:`read_ply_xyz`."""
+    xyz = read_ply_xyz(path)
     return PointCloud(xyz, np.floor(xyz.min(0)), None, (1.0, 1.0))
 
 

@@ -88,7 +88,7 @@ def place_depth_frames(bag: Path, depth_dir: Path, tp: np.ndarray, Tp: np.ndarra
         logger.warning("%s: %d of %d depth frames lie outside the pose stream (%.3f–%.3f s): left out",
                        bag, int(outside.sum()), len(st), tp[0], tp[-1])
         for t in st[outside]:
-            (depth_dir / f"{t:013.6f}.png").unlink()
+            (depth_dir / f"{t:013.6f}.png").unlink(missing_ok=True)
         st = st[~outside]
     gap, spans, limit = pose_stream_gaps(tp, Tp, st, max_gap_s)
     if gap.all():
@@ -100,7 +100,7 @@ def place_depth_frames(bag: Path, depth_dir: Path, tp: np.ndarray, Tp: np.ndarra
                        "the camera moved: tracking was lost there, so they are left out (--max-pose-gap S bridges "
                        "gaps up to S seconds)", bag, int(gap.sum()), len(st), limit, describe_gaps(spans))
         for t in st[gap]:
-            (depth_dir / f"{t:013.6f}.png").unlink()
+            (depth_dir / f"{t:013.6f}.png").unlink(missing_ok=True)
         st = st[~gap]
     return frame_poses(tp, Tp, st, max_gap_s)
 

@@ -36,7 +36,7 @@ import open3d as o3d
 from sitelens.errors import FormatError, InputError, SiteError
 from sitelens.io.exif import as_shown
 from sitelens.io.ifc import IfcElement, read_ifc
-from sitelens.io.pointcloud import ply_ascii_rows, ply_header_size
+from sitelens.io.pointcloud import read_ply_xyz
 from sitelens.progress import overlay
 from sitelens.progress.issues import ISSUE_STATES, issues_bcfzip, png_snapshot, progress_topics
 from sitelens.progress.align import PlanAlignment, align_plan, refine_icp
@@ -85,80 +85,16 @@ def _day(entry: dict) -> date | None:
 def _read_model_points(ply: Path) -> np.ndarray:
     """(N, 3) points of a model's points.ply (the model's frame, metres for an ENU model).
 
-    FormatError "…points.ply: damaged (…)" where the file does not hold what its header says:
-    a binary body shorter than ``element vertex N`` points, an ASCII body with fewer vertex
-    lines than N, a line with too few or too many values or one that is not a number, a point
-    count from Open3D other than N, or a coordinate that is not finite. (Open3D reads a cut or
-    garbled PLY with only a warning on stdout: the missing points as (0, 0, 0), or memory it
-    never wrote, 5e-308.)"""
-    data = ply.read_bytes()
-    found = ply_header_size(data[:1 << 20])     # a line of its own: a comment may hold the word
-    end, hsize = found if found is not None else (-1, len(data))
-    lines = data[:max(end, 0)].decode("ascii", "replace").splitlines()
-    if end < 0 or not lines or lines[0].strip() != "ply":
-        raise FormatError(f"{ply}: not a PLY file")
-    body = len(data) - hsize
-    fmt = next((ln.split()[1] for ln in lines if ln.startswith("format ") and len(ln.split()) > 1), "")
-    n, size, in_vertex, first, props, scalar = None, 0, False, None, 0, True
-    for w in (ln.split() for ln in lines):
-        if w[:1] == ["element"]:
-            first = w[1] if first is None and len(w) > 1 else first
-            in_vertex = w[:2] == ["element", "vertex"]
-            if in_vertex:
-                try:
-                    n = int(w[2]) if len(w) == 3 else -1
-                except ValueError:
-                    n = -1
-        elif in_vertex and w[:1] == ["property"]:
-            props += 1
-            if len(w) == 3:
-                size += _PLY_SIZES.get(w[1], 0)
-            else:                      # a list property: no fixed size, no fixed count of values
-                scalar = False
-    if n is None or n < 0:
-        raise FormatError(f"{ply}: damaged (its header gives no 'element vertex N' with a count N ≥ 0)")
-    if fmt.startswith("binary"):
-        if body < n * size:
-            raise FormatError(f"{ply}: damaged: its header says {n} points ({n * size} bytes), the file holds "
-                              f"{body} bytes of them")
-    elif fmt == "ascii" and first == "vertex" and scalar and n:
-        _check_ascii_vertices(ply, data, n, props, hsize)
-    pts = np.asarray(o3d.io.read_point_cloud(str(ply)).points, float)
-    if len(pts) != n:
-        raise FormatError(f"{ply}: damaged (its header says {n} points, {len(pts)} could be read)")
-    bad = ~np.isfinite(pts).all(axis=1)
-    if bad.any():
-        raise FormatError(f"{ply}: damaged (point {int(np.argmax(bad)) + 1} of {n} has a coordinate that is not a "
-                          f"finite number{f', and {int(bad.sum()) - 1} more' if bad.sum() > 1 else ''})")
-    return pts
-
-
-def _check_ascii_vertices(ply: Path, data: bytes, n: int, props: int, start: int = 0) -> None:
-    """FormatError naming the PLY and the line where the first ``n`` lines of the ASCII body
-    ``data[start:]`` (the vertex element, ``props`` scalar values each; blank lines are passed
-    over, as Open3D's reader does) are not there or do not hold ``props`` finite numbers
-    (:func:`sitelens.io.pointcloud.ply_ascii_rows`)."""
-    rows = ply_ascii_rows(data, 0, n, start)
-    if len(rows.counts) < n:
-        raise FormatError(f"{ply}: damaged (its header says {n} points, the file holds {len(rows.counts)} lines "
-                          "of them)")
-    wrong = np.flatnonzero(rows.counts != props)
-    if len(wrong):
-        i = int(wrong[0])
-        raise FormatError(f"{ply}: damaged (point {i + 1} has {rows.counts[i]} values, its header says {props}: "
-                          f"{rows.text(i)[:60]!r})")
-    if len(rows.bad_rows):
-        i, col = int(rows.bad_rows[0]), int(rows.bad_columns[0])
-        try:                                       # nan, inf, 1e999; or abc, 1-2
-            what = "a number" if math.isfinite(float(rows.value(i, col))) else "a finite number"
-        except ValueError:
-            what = "a number"
-        raise FormatError(f"{ply}: damaged (point {i + 1} holds a value that is not {what}: "
-                          f"{rows.text(i)[:60]!r})")
-
-
-_PLY_SIZES = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2, "int16": 2, "uint16": 2,
-              "int": 4, "uint": 4, "int32": 4, "uint32": 4, "float": 4, "float32": 4, "double": 8, "float64": 8}
+    FormatError "…points.ply: damaged (…)" where the file does not hold what its header says
+    (:func:`sitelens.io.pointcloud.read_ply_xyz`: a body shorter than ``element vertex N``
+    points, an ASCII row with too few or too many values or a value its type cannot hold, a
+    coordinate that is not finite). (Open3D reads a cut or garbled PLY with only a warning on
+    stdout: the missing points as (0, 0, 0), or memory it never wrote, 5e-308.)"""
+    try:
+        return read_ply_xyz(ply)
+    except FormatError as e:
+        why = str(e).removeprefix(f"{ply}: ")
+        raise FormatError(f"{ply}: damaged ({why})") from None
 
 
 def _points_seen_by(model_dir: Path, names: set[str], min_views: int = 2) -> np.ndarray:

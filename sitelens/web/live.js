@@ -201,12 +201,11 @@ function showFrame(ev) {
 function ageFigures() {
   const now = performance.now();
   while (state.eventTimes.length && now - state.eventTimes[0] > 3000) state.eventTimes.shift();
-  if (state.lastEventAt && now - state.lastEventAt > 3000) {
+  if (state.lastEventAt && now - state.lastEventAt > 3000) {   // the status keeps what the last frame said
     $("rate").textContent = "–";
     $("latency").textContent = "–";
-    const st = $("status");
-    if (!st.classList.contains("idle")) st.className = "pill idle";
-    st.textContent = `no frame for ${Math.round((now - state.lastEventAt) / 1000)} s`;
+    $("status").title = `last frame ${Math.round((now - state.lastEventAt) / 1000)} s ago`;
+    $("status").style.opacity = "0.6";
   }
 }
 setInterval(ageFigures, 1000);
@@ -218,7 +217,11 @@ function onRegistration(ev, replay = false) {
     state.registrations += 1;
     state.eventTimes.push(performance.now());
     state.lastEventAt = performance.now();
+  } else {
+    state.lastEventAt = null;                 // a frame of an earlier session: nothing to age
   }
+  $("status").style.opacity = "";
+  $("status").title = "";
   document.body.dataset.registrations = String(state.registrations);
   $("nregs").textContent = state.registrations;
   const now = performance.now();

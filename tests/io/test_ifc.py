@@ -192,3 +192,29 @@ def test_a_dangling_reference_in_what_is_not_read_is_warned_of_not_refused(plan_
     with pytest.raises(FormatError, match=rf"outline\.ifc: #{outline.group(1)}=IFCARBITRARYCLOSEDPROFILEDEF refers "
                                           rf"to #{outline.group(2)} \(OuterCurve\)"):
         read_ifc(tmp_path / "outline.ifc")
+
+
+def test_a_missing_owner_history_is_warned_of_not_refused(plan_file, tmp_path, caplog):
+    """Every product refers to its IfcOwnerHistory (who edited it, when), which sitelens never
+    reads: a file cut before it was refused whole because a product held the reference."""
+    import logging
+    import re
+
+    import ifcopenshell
+
+    path, _, _ = plan_file
+    f = ifcopenshell.open(str(path))
+    org = f.createIfcOrganization(Name="sitelens tests")
+    owner = f.createIfcOwnerHistory(f.createIfcPersonAndOrganization(f.createIfcPerson(), org),
+                                    f.createIfcApplication(org, "1", "tests", "tests"), None, "ADDED", None, None,
+                                    None, 0)
+    for e in f.by_type("IfcRoot"):
+        e.OwnerHistory = owner
+    f.write(str(tmp_path / "owned.ifc"))
+    text = (tmp_path / "owned.ifc").read_text()
+    assert len(read_ifc(tmp_path / "owned.ifc").elements) == 26
+    (tmp_path / "no_owner.ifc").write_text(re.sub(rf"^#{owner.id()}=IFCOWNERHISTORY.*\n", "", text, flags=re.M))
+    with caplog.at_level(logging.WARNING, logger="sitelens.io.ifc"):
+        plan = read_ifc(tmp_path / "no_owner.ifc")
+    assert len(plan.elements) == 26
+    assert any("(OwnerHistory)" in r.getMessage() for r in caplog.records if r.name == "sitelens.io.ifc")

@@ -308,11 +308,11 @@ def test_elements_without_geometry_are_warned_of(site, tmp_path, caplog):
 # 7. a damaged points.ply is refused, not read as padding and stale memory
 
 @pytest.mark.parametrize("body, says", [
-    ("1 2 3\n4 5 6\n", "header says 10 points, the file holds 2 lines"),
-    ("1 2 3\n1 2 abc\n" + "4 5 6\n" * 8, "point 2 holds a value that is not a number: '1 2 abc'"),
-    ("1 2 3\n1 2\n" + "4 5 6\n" * 8, "point 2 has 2 values, its header says 3"),
-    ("1 2 3\n1 2 nan\n" + "4 5 6\n" * 8, "point 2 holds a value that is not a finite number"),
-    ("1 2 3\n" * 9 + "4 5 inf\n", "point 10 holds a value that is not a finite number"),
+    ("1 2 3\n4 5 6\n", "truncated: header says 10 vertices, read 2"),
+    ("1 2 3\n1 2 abc\n" + "4 5 6\n" * 8, "vertex 1: z = 'abc' is not a number"),
+    ("1 2 3\n1 2\n" + "4 5 6\n" * 8, "vertex 1 has 2 values, the header gives 3"),
+    ("1 2 3\n1 2 nan\n" + "4 5 6\n" * 8, "vertex 1: z = 'nan' is not a finite number"),
+    ("1 2 3\n" * 9 + "4 5 inf\n", "vertex 9: z = 'inf' is not a finite number"),
 ])
 def test_a_damaged_ascii_points_ply_is_refused(site, tmp_path, capsys, body, says):
     import shutil
@@ -337,7 +337,7 @@ def test_a_binary_points_ply_with_a_nan_is_refused(site, tmp_path):
     pts = site["points"][:100].copy()
     pts[7, 2] = np.nan
     _write_ply(model / "points.ply", pts)
-    with pytest.raises(FormatError, match=r"points\.ply: damaged \(point 8 of 100 has a coordinate that is not a finite"):
+    with pytest.raises(FormatError, match=r"points\.ply: damaged \(1 of 100 vertices have NaN or infinite coordinates \(the first: vertex 7\)"):
         read_model(model)
     _write_ply(model / "points.ply", site["points"][:100])
     assert len(read_model(model).points) == 100

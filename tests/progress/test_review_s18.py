@@ -38,8 +38,8 @@ def test_blank_lines_in_an_ascii_points_ply_are_passed_over(tmp_path):
     np.testing.assert_allclose(_read_model_points(ply), xyz, atol=1e-4)
     ply.write_text(HEAD.format(fmt="ascii", comment="x", n=len(xyz)) + "\n" + "\n".join(rows[:5]) + "\n\n"
                    + "\n".join(rows[6:]) + "\n\n")          # a row missing: blank lines are not rows
-    with pytest.raises(FormatError, match=rf"damaged \(its header says {len(xyz)} points, the file holds "
-                                          rf"{len(xyz) - 1} lines"):
+    with pytest.raises(FormatError, match=rf"damaged \(truncated: header says {len(xyz)} vertices, read "
+                                          rf"{len(xyz) - 1}\)"):
         _read_model_points(ply)
 
 

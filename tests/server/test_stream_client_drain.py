@@ -115,5 +115,6 @@ def test_a_video_shorter_than_it_said_ends_the_replay_there():
                                                     for i in range(8, 12)]
     summary, results = _run(frames, token_first=True, fps=50.0)
     assert summary.frames_in_source == 8 and summary.frames_offered == 8, summary
-    assert summary.frames_sent + summary.dropped_client == 8 and summary.answered == summary.frames_sent
-    assert summary.closed_reason is None
+    assert summary.answered == summary.frames_sent == len(results) > 0          # every frame sent was answered
+    assert max(r["frame"] for r in results) <= 7 and summary.closed_reason is None
+    assert "ends after 8 frames" in summary.source_ended and "of the 12 it said" in summary.source_ended

@@ -117,7 +117,7 @@ def test_recording_depth_frames_outside_the_pose_stream_have_no_pose():
 
 @pytest.mark.parametrize("how, needle", [("binary", "truncated: header says 2000 vertices, read 996"),
                                          ("ascii", "truncated: header says 2000 vertices, read 1000"),
-                                         ("ascii-bad", "vertex 7: y = 'abc' is not a finite number"),
+                                         ("ascii-bad", "vertex 7: y = 'abc' is not a number"),
                                          ("ascii-nan", "vertex 7: y = 'nan' is not a finite number")])
 def test_truncated_or_damaged_ply_is_refused(tmp_path, capsys, how, needle):
     import open3d as o3d

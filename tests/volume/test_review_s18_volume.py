@@ -4,13 +4,13 @@ recording dropped from poses.txt but not from depth/."""
 from __future__ import annotations
 
 import logging
-import tracemalloc
+import re
 
 import numpy as np
 import pytest
 
 from sitelens.errors import FormatError
-from sitelens.io.pointcloud import _check_ply_body, read_ply_header, read_point_cloud
+from sitelens.io.pointcloud import read_ply_header, read_point_cloud
 
 HEAD = "ply\nformat {fmt} 1.0\ncomment {comment}\nelement vertex {n}\nproperty double x\nproperty double y\n" \
        "property double z\nend_header\n"
@@ -42,7 +42,7 @@ def test_blank_lines_in_an_ascii_body_are_passed_over_as_open3d_does(tmp_path):
     f.write_text(HEAD.format(fmt="ascii", comment="x", n=len(xyz)) + body)
     np.testing.assert_allclose(read_point_cloud(f).xyz_m, xyz)
     # still refused: a short row, a value that is no number, and rows missing (blank lines are no rows)
-    for broken, says in ((body.replace(rows[3], rows[3].rsplit(" ", 1)[0]), "vertex 3 has 2 values"),
+    for broken, says in ((body.replace(rows[3], rows[3].rsplit(" ", 1)[0]), "vertex 3 has 2 values, the header gives 3"),
                          (body.replace(rows[12], rows[12] + "x"), "vertex 12: z = "),
                          (body.replace(rows[-1], ""), f"truncated: header says {len(xyz)} vertices, read {len(xyz) - 1}")):
         f.write_text(HEAD.format(fmt="ascii", comment="x", n=len(xyz)) + broken)
@@ -50,25 +50,43 @@ def test_blank_lines_in_an_ascii_body_are_passed_over_as_open3d_does(tmp_path):
             read_point_cloud(f)
 
 
-# 4. the ASCII check costs less than Open3D's read, and holds no list of lines
+# 4. the ASCII body is read by numpy's parser and checked against the header's types
 
-def test_the_ascii_check_holds_no_list_of_the_lines(tmp_path):
-    """300,000 points: the check held a list of every line (2.6 times the body, 20 MB) and took
-    0.97 s where Open3D's read takes about 0.1 s (speed is not asserted here: a loaded machine
-    would make that flaky; the memory bound is what the old check could not meet)."""
-    import open3d as o3d
+COLOURED = ("ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
+            "property float nx\nproperty uchar red\nend_header\n")
 
-    xyz = np.random.default_rng(1).normal(0, 100, (300_000, 3))
-    f = tmp_path / "big.ply"
-    o3d.io.write_point_cloud(str(f), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz)), write_ascii=True)
-    hdr = read_ply_header(f)
-    tracemalloc.start()
-    try:
-        _check_ply_body(f, hdr)
-        peak = tracemalloc.get_traced_memory()[1]
-    finally:
-        tracemalloc.stop()
-    assert peak < f.stat().st_size - hdr.size, peak      # the line list was 2.6 times the body
+
+@pytest.mark.parametrize("row, says", [("1 2 3 0 nan", "red = 'nan' is no uchar"),
+                                       ("1 2 3 0 255.5", "red = '255.5' is no uchar"),
+                                       ("1 2 3 0 300", "red = '300.0' is no uchar"),
+                                       ("1 2 3 0 -1", "red = '-1.0' is no uchar"),
+                                       ("1 2 3 1e39 7", "nx = '1e+39' is beyond a float's range"),
+                                       ("1 2 1e39 0 7", "z = '1e+39' is beyond a float's range")])
+def test_a_value_its_type_cannot_hold_is_refused(tmp_path, row, says):
+    """Open3D's reader (rply) stops at a colour of 'nan' or 300 and returns memory it never
+    wrote for the vertex: finite (6.9e-310), so no later check saw it. A value out of a float's
+    range is the same; a double coordinate of 1e39 is fine, a float one is not."""
+    f = tmp_path / "c.ply"
+    f.write_text(COLOURED + f"0 0 0 0 1\n{row}\n4 5 6 0 2\n")
+    with pytest.raises(FormatError, match=re.escape(says)):
+        read_point_cloud(f)
+    f.write_text(COLOURED + "0 0 0 0 1\n1 2 3 nan 255\n4 5 6 -0.5 2\n")      # a float normal may be NaN
+    np.testing.assert_allclose(read_point_cloud(f).xyz_m, [[0, 0, 0], [1, 2, 3], [4, 5, 6]])
+
+
+def test_nan_normals_are_read_at_once(tmp_path):
+    """A cloud with NaN normals (CloudCompare, PCL) took a re-parse of a whole chunk per NaN: 5,000
+    rows took 103 s."""
+    import time
+
+    xyz = _xyz(20_000)
+    f = tmp_path / "n.ply"
+    head = ("ply\nformat ascii 1.0\nelement vertex 20000\nproperty double x\nproperty double y\n"
+            "property double z\nproperty float nx\nproperty float ny\nproperty float nz\nend_header\n")
+    f.write_text(head + "".join("%.4f %.4f %.4f nan nan nan\n" % tuple(p) for p in xyz))
+    t = time.perf_counter()
+    np.testing.assert_allclose(read_point_cloud(f).xyz_m, xyz)
+    assert time.perf_counter() - t < 30          # not a timing target: the quadratic run took minutes
 
 
 # 5. a gap of a keyframe trajectory while the camera stood still is bridged; one where it moved is not
@@ -154,8 +172,23 @@ def test_a_recordings_frames_in_a_pose_gap_lose_their_png_too(tmp_path, caplog):
     said = [r.getMessage() for r in caplog.records if r.name == "sitelens.io.realsense"]
     assert len(said) == 2 and "rec.bag: 2 of 20 depth frames lie outside" in said[0], said
     assert "rec.bag: 1 of 18 depth frames fall in gaps of the pose stream" in said[1] and "--max-pose-gap" in said[1]
-    # a still camera's gap (a pose stream that pauses while nothing moves) keeps its frame
+    # a 200 Hz stream never thins out while the camera stands: its gap is lost tracking even
+    # where the camera was found again at the same spot (the 10 s loss of the cone, bridged)
     (depth / f"{3.5:013.6f}.png").write_bytes(b"")
     Tp[:, 0, 3] = 1.0
     t, _ = place_depth_frames(tmp_path / "rec.bag", depth, tp, Tp, np.array(want + [3.5]))
-    assert 3.5 in t and (depth / f"{3.5:013.6f}.png").exists()
+    assert 3.5 not in t and not (depth / f"{3.5:013.6f}.png").exists()
+
+
+def test_a_moving_keyframe_trajectory_with_long_steps_keeps_its_frames():
+    """Keyframes up to 1.2 s apart while the camera walks: the limit for an irregular stream had
+    become 0.5 s, and 62 % of the frames were dropped as in gaps (before: none)."""
+    from sitelens.geo.poses import frames_in_pose_gaps
+
+    steps = np.resize([0.2, 0.4, 0.9, 0.3, 1.2, 0.5, 0.25, 0.7], 60)
+    tp = np.concatenate([[0.0], np.cumsum(steps)])
+    T = np.tile(np.eye(4), (len(tp), 1, 1))
+    T[:, 0, 3] = 0.3 * tp                              # walking at 0.3 m/s
+    frames = np.arange(0.0, tp[-1], 1 / 15)
+    gap, _, limit = frames_in_pose_gaps(tp, frames, 0.5, T)
+    assert limit >= 1.2 and not gap.any()
