@@ -212,6 +212,24 @@ def serve_model_in_background(model_dir: Path, host: str = "127.0.0.1", port: in
         time.sleep(0.05)
 
 
+def selected_name(model_dir: Path, select: str) -> str:
+    """The image name of cameras.json that ``select`` names: the name itself, else the one photo
+    whose original file (``file``) is ``select`` or ends in it (``reconstruct`` gives a photo
+    named with spaces or other characters COLMAP does not take another name: "a b.jpg" is
+    "a_b.jpg"). ``select`` as given when none or several match (the page then says so)."""
+    try:
+        images = json.loads((Path(model_dir) / "cameras.json").read_text(encoding="utf-8")).get("images") or []
+    except (OSError, ValueError, AttributeError):
+        return select
+    names = [e.get("image") for e in images if isinstance(e, dict)]
+    if select in names:
+        return select
+    want = select.replace("\\", "/")
+    hits = [e.get("image") for e in images if isinstance(e, dict) and isinstance(e.get("file"), str)
+            and (e["file"].replace("\\", "/") == want or e["file"].replace("\\", "/").endswith("/" + want))]
+    return hits[0] if len(hits) == 1 else select
+
+
 def screenshot(model_dir: Path, png: Path, *, width: int = 1280, height: int = 800, select: str | None = None,
                timeout_s: float = 60.0) -> dict[str, Any]:
     """Render the viewer of model_dir in headless chromium (Playwright) and write png.
@@ -227,6 +245,8 @@ def screenshot(model_dir: Path, png: Path, *, width: int = 1280, height: int = 8
         raise InputError("--screenshot needs Playwright (pip install playwright)") from None
     if not CHROMIUM.exists():
         raise InputError(f"--screenshot needs chromium at {CHROMIUM} (Debian: apt-get install chromium)")
+    if select:
+        select = selected_name(model_dir, select)
     png = Path(png)
     if png.is_dir():
         raise InputError(f"--screenshot {png}: a folder; give a file name ending .png or .jpg")

@@ -36,7 +36,7 @@ from fastapi import APIRouter, HTTPException, WebSocket, WebSocketDisconnect
 from sitelens.errors import FormatError, InputError, SitelensError
 from sitelens.jsonio import finite
 from sitelens.register.result import Registration
-from sitelens.server.auth import check_access
+from sitelens.server.auth import check_access, request_token
 from sitelens.server.hub import Hub, _deny
 from sitelens.server.schemas import plain_text
 from sitelens.server.settings import Settings
@@ -296,15 +296,22 @@ class SiteRuntime:
 
 # -- one stream -------------------------------------------------------------------------------
 class SlowClient(Exception):
-    pass
+    """The stream is closed (1008) for what its client did: not reading, or a revoked token."""
+
+
+#: how often (seconds) an open stream checks that its operator token still holds
+TOKEN_CHECK_S = 5.0
 
 
 class StreamSession:
-    """One connected stream: receiver (the endpoint coroutine), worker, sender."""
+    """One connected stream: receiver (the endpoint coroutine), worker, sender; and, with a
+    ``token``, a watcher that closes the stream once the token is revoked (``sitelens token
+    revoke``), checked every ``TOKEN_CHECK_S``."""
 
     def __init__(self, websocket: WebSocket, site_name: str, runtime: SiteRuntime, settings: Settings,
-                 hub: Hub, flight_id: int) -> None:
+                 hub: Hub, flight_id: int, token: str | None = None) -> None:
         self.ws = websocket
+        self.token = token
         self.site_name = site_name
         self.rt = runtime
         self.settings = settings
@@ -503,6 +510,20 @@ class StreamSession:
             self.on_message(msg)
             await asyncio.sleep(0)   # one message at a time per stream: a flooding client cannot hog the loop
 
+    async def watch_token(self) -> None:
+        """Every ``TOKEN_CHECK_S``: SlowClient once the stream's token no longer gives an operator
+        of the site (revoked); nothing to watch without a token (no auth). Never returns else."""
+        from sitelens.server.auth import token_role
+
+        if self.token is None:
+            await asyncio.Event().wait()
+        loop = asyncio.get_running_loop()
+        while True:
+            await asyncio.sleep(TOKEN_CHECK_S)
+            role = await loop.run_in_executor(None, token_role, self.rt.site, self.token)
+            if role != "operator":
+                raise SlowClient("the stream's operator token was revoked")
+
     async def run(self) -> str:
         """Serve until the client leaves or is closed; returns why it ended."""
         s = self.settings
@@ -526,7 +547,8 @@ class StreamSession:
 
         try:
             async with anyio.create_task_group() as tg:
-                for coro in (self.receiver(), self.worker(), self.sender(), self.forward_followups()):
+                for coro in (self.receiver(), self.worker(), self.sender(), self.forward_followups(),
+                             self.watch_token()):
                     tg.start_soon(run_one, coro)
         finally:
             self.pool.submit(self._close_registrar)
@@ -600,7 +622,8 @@ def build_router() -> APIRouter:
             runtime.writer = RegistrationWriter(access.site, site)
         await websocket.accept()
         runtime.streams += 1
-        session = StreamSession(websocket, site, runtime, settings, app.state.hub, flight_id)
+        session = StreamSession(websocket, site, runtime, settings, app.state.hub, flight_id,
+                                token=request_token(websocket) if settings.auth else None)
         runtime.live[flight_id] = session
         reason = "server shut down"
         try:

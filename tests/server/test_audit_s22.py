@@ -195,3 +195,26 @@ def test_serve_passes_its_limits_to_the_server(site, monkeypatch):
                  "--tokens-per-stream", "3"]) == 0
     s = seen["s"]
     assert (s.max_frame_bytes, s.max_frame_pixels, s.tokens_per_stream) == (20 * 1024 * 1024, 100_000_000, 3)
+
+
+def test_a_revoked_token_closes_its_open_stream(client, site, tokens, jpegs, monkeypatch):
+    """A revoked operator token was refused on new requests, but a stream opened with it ran on."""
+    from starlette.websockets import WebSocketDisconnect
+
+    import sitelens.server.stream as stream
+
+    monkeypatch.setattr(stream, "TOKEN_CHECK_S", 0.1)
+    other = create_token(site, "operator")
+    with client.websocket_connect(f"/api/sites/demo/stream?token={other}&flight=kept") as kept, \
+            client.websocket_connect(f"/api/sites/demo/stream?token={tokens['operator']}&flight=revoked") as ws:
+        _conn(ws)
+        _conn(kept)
+        ws.send_bytes(pack_frame({"frame": 0, "name": "f0"}, jpegs[0]))
+        assert _answer(ws)["type"] == "result"
+        revoke_token(site, tokens["operator"])
+        with pytest.raises(WebSocketDisconnect) as e:
+            for _ in range(50):
+                ws.receive_json()
+        assert e.value.code == 1008 and "revoked" in (e.value.reason or "")
+        kept.send_bytes(pack_frame({"frame": 0, "name": "f0"}, jpegs[0]))      # the other stream goes on
+        assert _answer(kept)["type"] == "result"

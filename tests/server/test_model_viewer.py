@@ -463,3 +463,22 @@ def test_a_progress_json_of_another_shape_is_an_error_naming_it(client, fake_mod
     (fake_model / "progress" / "progress.json").write_text(doc)
     r = client.get("/model/progress/progress.json")
     assert r.status_code == 500 and "progress/progress.json: not a sitelens progress report" in r.json()["detail"]
+
+
+def test_select_takes_a_photos_own_file_name(tmp_path):
+    """reconstruct names "day 1/a b#1.jpg" "day_1/a_b#1.jpg" (COLMAP takes no spaces): --select of
+    the photo's own name found no registered photo."""
+    from sitelens.server.model_viewer import selected_name
+
+    m = tmp_path / "m"
+    m.mkdir()
+    cams = [{"image": "day_1/a_b#1.jpg", "file": "/photos/day 1/a b#1.jpg"},
+            {"image": "x.jpg", "file": "/photos/x.jpg"}, {"image": "y.jpg", "file": "/other/y.jpg"},
+            {"image": "y_2.jpg", "file": "/photos/day 2/y.jpg"}]
+    (m / "cameras.json").write_text(json.dumps({"images": cams}))
+    assert selected_name(m, "day 1/a b#1.jpg") == "day_1/a_b#1.jpg"
+    assert selected_name(m, "/photos/day 1/a b#1.jpg") == "day_1/a_b#1.jpg"
+    assert selected_name(m, "x.jpg") == "x.jpg"                     # a name of cameras.json: as it is
+    assert selected_name(m, "y.jpg") == "y.jpg"
+    assert selected_name(m, "day 2/y.jpg") == "y_2.jpg"
+    assert selected_name(m, "nope.jpg") == "nope.jpg"               # none: the page says so
