@@ -1,8 +1,12 @@
 """Rigid poses: interpolation of a camera trajectory."""
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
+
+from sitelens.errors import InputError
 
 
 def interpolate_poses(t_src: np.ndarray, T_src: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -113,3 +117,18 @@ def describe_gaps(spans: list[tuple[float, float]], most: int = 3) -> str:
     """``12.300–22.300 s`` (gaps as start–end seconds), the first ``most`` and how many more."""
     text = ", ".join(f"{a:.3f}–{b:.3f} s" for a, b in spans[:most])
     return text + (f" and {len(spans) - most} more" if len(spans) > most else "")
+
+
+def check_gap_frames(where: object, what: str, gap: np.ndarray, spans: list[tuple[float, float]],
+                     limit: float, log: logging.Logger) -> None:
+    """Say what :func:`frames_in_pose_gaps` found, for the caller that leaves those frames out:
+    InputError naming ``where`` (the file) when every frame is in a gap of ``what`` ("the poses",
+    "the tracking data"), one warning on the caller's ``log`` when some are."""
+    how = "(--max-pose-gap S bridges gaps up to S seconds)"
+    if gap.all():
+        raise InputError(f"{where}: every depth frame falls in a gap of {what} longer than {limit:.3g} s "
+                         f"({describe_gaps(spans)}): tracking was lost, no frame can be placed {how}")
+    if gap.any():
+        log.warning("%s: %d of %d depth frames fall in gaps of %s longer than %.3g s (%s): tracking was lost "
+                       "there, so they are left out %s", where, int(gap.sum()), len(gap), what, limit,
+                       describe_gaps(spans), how)

@@ -1,6 +1,8 @@
 """Images in: decoding frames and photos, refusing truncated ones, and grey conversion."""
 from __future__ import annotations
 
+from typing import Iterator
+
 import cv2
 import numpy as np
 
@@ -11,6 +13,38 @@ from sitelens.errors import FormatError, InputError
 _JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
 
 
+def jpeg_segments(data: bytes) -> Iterator[tuple[int, int, int]]:
+    """The segments of a JPEG's header in order, each ``(marker, start, end)`` (byte offsets in
+    ``data``; a standalone marker, TEM or RST, is 2 bytes), up to and including the start of scan
+    (0xDA), which runs to the end of ``data``. It ends early, without a start of scan, where
+    ``data`` is not a JPEG or its segments cannot be followed (bytes that are no marker, a length
+    under 2, the end of image, ``data`` cut short)."""
+    if data[:2] != b"\xff\xd8":
+        return
+    i, n = 2, len(data)
+    while i + 4 <= n:
+        if data[i] != 0xFF:
+            return
+        marker = data[i + 1]
+        if marker == 0xFF:                        # fill byte
+            i += 1
+            continue
+        if marker in (0x01, *range(0xD0, 0xD8)):  # no length
+            yield marker, i, i + 2
+            i += 2
+            continue
+        if marker == 0xD9:                        # end of image before any scan
+            return
+        if marker == 0xDA:
+            yield marker, i, n
+            return
+        seg = int.from_bytes(data[i + 2:i + 4], "big")
+        if seg < 2:
+            return
+        yield marker, i, min(i + 2 + seg, n)
+        i += 2 + seg
+
+
 def image_size(data: bytes) -> tuple[int, int] | None:
     """(width, height) in pixels of a JPEG (its start-of-frame segment) or a PNG (its IHDR), read
     from the bytes without decoding anything; None for another format or a header that cannot
@@ -19,27 +53,13 @@ def image_size(data: bytes) -> tuple[int, int] | None:
         if len(data) >= 24 and data[12:16] == b"IHDR":
             return int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
         return None
-    if data[:2] != b"\xff\xd8":
-        return None
-    i, n = 2, len(data)
-    while i + 4 <= n:
-        if data[i] != 0xFF:
-            return None
-        marker = data[i + 1]
-        if marker == 0xFF:                      # fill byte
-            i += 1
-            continue
-        if marker in (0x01, *range(0xD0, 0xD8)):  # no length
-            i += 2
-            continue
-        seg = int.from_bytes(data[i + 2:i + 4], "big")
+    for marker, start, _ in jpeg_segments(data):
         if marker in _JPEG_SOF:
-            if i + 9 > n:
+            if start + 9 > len(data):
                 return None
-            return int.from_bytes(data[i + 7:i + 9], "big"), int.from_bytes(data[i + 5:i + 7], "big")
-        if marker in (0xD9, 0xDA) or seg < 2:     # end of image, or the scan before any frame header
+            return int.from_bytes(data[start + 7:start + 9], "big"), int.from_bytes(data[start + 5:start + 7], "big")
+        if marker == 0xDA:                        # the scan before any frame header
             return None
-        i += 2 + seg
     return None
 
 

@@ -76,7 +76,7 @@ def place_depth_frames(bag: Path, depth_dir: Path, tp: np.ndarray, Tp: np.ndarra
     removed: were it kept without a pose, the scan would interpolate its pose from poses.txt,
     whose poses are at the depth frames' rate, across the gap after all. One warning each, naming
     the recording ``bag``; InputError naming it when no frame is left."""
-    from sitelens.geo.poses import describe_gaps
+    from sitelens.geo.poses import check_gap_frames
 
     st = np.asarray(stamps, float)
     outside = outside_pose_span(tp, st)
@@ -91,14 +91,8 @@ def place_depth_frames(bag: Path, depth_dir: Path, tp: np.ndarray, Tp: np.ndarra
             (depth_dir / f"{t:013.6f}.png").unlink(missing_ok=True)
         st = st[~outside]
     gap, spans, limit = pose_stream_gaps(tp, Tp, st, max_gap_s)
-    if gap.all():
-        raise InputError(f"{bag}: every depth frame falls in a gap of the pose stream longer than {limit:.3g} s "
-                         f"({describe_gaps(spans)}) over which the camera moved (tracking was lost), so no frame "
-                         "can be placed (--max-pose-gap S bridges gaps up to S seconds)")
+    check_gap_frames(bag, "the pose stream", gap, spans, limit, logger)
     if gap.any():
-        logger.warning("%s: %d of %d depth frames fall in gaps of the pose stream longer than %.3g s (%s) over which "
-                       "the camera moved: tracking was lost there, so they are left out (--max-pose-gap S bridges "
-                       "gaps up to S seconds)", bag, int(gap.sum()), len(st), limit, describe_gaps(spans))
         for t in st[gap]:
             (depth_dir / f"{t:013.6f}.png").unlink(missing_ok=True)
         st = st[~gap]

@@ -426,25 +426,15 @@ def picture_sha1(data: bytes) -> str | None:
     segment but APP0–APP15 (EXIF, XMP, ICC…) and comments, then the image data from the first
     start of scan on, so that a copy with its EXIF edited (re-geotagged, re-dated) is known for
     one. None for bytes that are not a JPEG whose segments can be followed."""
-    if data[:2] != b"\xff\xd8":
-        return None
-    h, i = hashlib.sha1(), 2
-    while i + 4 <= len(data):
-        if data[i] != 0xFF:
-            return None
-        marker = data[i + 1]
-        if marker == 0xFF:                   # fill byte
-            i += 1
-            continue
+    from sitelens.io.images import jpeg_segments
+
+    h = hashlib.sha1()
+    for marker, start, end in jpeg_segments(data):
         if marker == 0xDA:                   # start of scan: the rest is the picture
-            h.update(data[i:])
+            h.update(data[start:end])
             return h.hexdigest()
-        n = int.from_bytes(data[i + 2:i + 4], "big")
-        if n < 2:
-            return None
         if not (0xE0 <= marker <= 0xEF or marker == 0xFE):
-            h.update(data[i:i + 2 + n])
-        i += 2 + n
+            h.update(data[start:end])
     return None
 
 

@@ -25,7 +25,8 @@ from scipy.spatial.transform import Rotation, Slerp
 from sitelens.errors import InputError
 from sitelens.io.depth import read_csv_table
 from sitelens.volume.calibrate import calibrate_imus
-from sitelens.volume.scan import MAX_POSE_GAP_S, Scan, describe_gaps, frames_in_pose_gaps
+from sitelens.geo.poses import check_gap_frames
+from sitelens.volume.scan import MAX_POSE_GAP_S, Scan, frames_in_pose_gaps
 
 logger = logging.getLogger(__name__)
 
@@ -246,14 +247,8 @@ def fuse_scan(scan: Scan, cfg: EkfConfig = EkfConfig(), max_gap_s: float = MAX_P
     if len(trk) and np.all(qn > 0):
         T_trk[:, :3, :3] = Rotation.from_quat(q / qn[:, None]).as_matrix()
     gap, spans, limit = frames_in_pose_gaps(trk[:, 0], scan.timestamps, max_gap_s, T_trk)
-    if gap.all():
-        raise InputError(f"{tfile}: every depth frame falls in a gap of the tracking data longer than {limit:.3g} s "
-                         f"({describe_gaps(spans)}) over which the camera moved: tracking was lost, no frame can be "
-                         "placed (--max-pose-gap S bridges gaps up to S seconds)")
+    check_gap_frames(tfile, "the tracking data", gap, spans, limit, logger)
     if gap.any():
-        logger.warning("%s: %d of %d depth frames fall in gaps of the tracking data longer than %.3g s (%s) over "
-                       "which the camera moved: tracking was lost there, so they are left out (--max-pose-gap S "
-                       "bridges gaps up to S seconds)", tfile, int(gap.sum()), len(gap), limit, describe_gaps(spans))
         scan = scan.subset(~gap)
     poses, info = fuse_scan_poses(scan, cfg)
     info["frames_in_tracking_gaps"] = int(gap.sum())

@@ -10,7 +10,8 @@ import numpy as np
 
 from sitelens.errors import InputError
 from sitelens.geo.poses import (MAX_POSE_GAP_S, POSE_AT_FRAME_S, POSE_GAP_INTERVALS,  # noqa: F401 (re-exported)
-                                describe_gaps, frames_in_pose_gaps, interpolate_poses, pose_gap_limit_s)
+                                check_gap_frames, describe_gaps, frames_in_pose_gaps, interpolate_poses,
+                                pose_gap_limit_s)
 from sitelens.io.depth import Intrinsics, frame_timestamp, read_depth_png, read_intrinsics, read_tum_poses
 
 logger = logging.getLogger(__name__)
@@ -122,16 +123,8 @@ def open_scan(path: Path, *, need_poses: bool = True, check_frames: int = 3,
                                  f"(poses span {tp[0]:.3f}–{tp[-1]:.3f} s)")
             if need_poses:
                 gap, spans, limit = frames_in_pose_gaps(tp, ts, max_pose_gap_s, Tp)
-                if gap.all():
-                    raise InputError(f"{pfile}: every depth frame falls in a gap of the poses longer than "
-                                     f"{limit:.3g} s ({describe_gaps(spans)}) over which the camera moved: "
-                                     "tracking was lost, no frame can be placed (--max-pose-gap S bridges "
-                                     "gaps up to S seconds)")
+                check_gap_frames(pfile, "the poses", gap, spans, limit, logger)
                 if gap.any():
-                    logger.warning("%s: %d of %d depth frames fall in gaps of the poses longer than %.3g s (%s) "
-                                   "over which the camera moved: tracking was lost there, so they are left out "
-                                   "(--max-pose-gap S bridges gaps up to S seconds)", pfile, int(gap.sum()),
-                                   len(gap), limit, describe_gaps(spans))
                     paths = [p for p, g in zip(paths, gap) if not g]
                     stamps = [s for s, g in zip(stamps, gap) if not g]
                     ts = ts[~gap]
