@@ -266,7 +266,13 @@ def bench_add_synth(work: Path, base_views: int, new_views: int, seed: int) -> d
     a = add_photos(work / "synth-base-model", new)
     add_s = time.perf_counter() - t
     r = a.report
+    truth = json.loads(Path(s["truth"]).read_text())
+    new_names = [p.name for p in new]
+    # where the added photos landed, against truth, beside where the full rebuild put them
+    placed = {"added": _centre_errors(work / "synth-base-model", truth, only=new_names),
+              "full_rebuild": _centre_errors(work / "synth-full-model", truth, only=new_names)}
     return {"base_images": len(base), "new_images": len(new), "base_registered": b.images_registered,
+            "new_photos_centre_error": placed,
             "full_rebuild_registered": full.images_registered, "full_rebuild_matcher": full.report["matcher"],
             "added": len(r["added"]), "registered_fraction": len(r["added"]) / len(new), "not_added": r["not_added"],
             "add_seconds": round(add_s, 1), "add_seconds_per_stage": r["seconds_per_stage"],
@@ -276,7 +282,10 @@ def bench_add_synth(work: Path, base_views: int, new_views: int, seed: int) -> d
             "targets": {"registered_fraction": 0.9, "add_over_rebuild": 0.15}}
 
 
-def _centre_errors(model: Path, truth: dict) -> dict:
+def _centre_errors(model: Path, truth: dict, only: list[str] | None = None) -> dict:
+    """Camera-centre error of the model's cameras against truth.json's, after the model's own
+    georegistration (metres; and as fractions of the scene extent and of the structures' extent);
+    ``only``: of those photos alone."""
     cams = json.loads((model / "cameras.json").read_text())
     if cams["frame"] != "enu":
         return {"error": "model not geo-registered"}
@@ -286,11 +295,23 @@ def _centre_errors(model: Path, truth: dict) -> dict:
     c = np.array([e["center_m"] for e in cams["images"]])
     c_truth_frame = to.to_enu(mo.to_wgs84(c))
     err = np.linalg.norm(c_truth_frame - np.array([tc[n] for n in names]), axis=1)
+    by_name = dict(zip(names, err))
+    if only is not None:                 # the error of these photos alone (those added to a model)
+        err = np.array([by_name[n] for n in only if n in by_name])
+        if not len(err):
+            return {"images_registered": 0, "images_total": len(only)}
     ext = truth["scene_extent_m"]
-    return {"images_registered": len(names), "images_total": len(truth["views"]),
-            "centre_error_mean_m": float(err.mean()), "centre_error_median_m": float(np.median(err)),
-            "centre_error_max_m": float(err.max()), "centre_error_mean_fraction_of_extent": float(err.mean() / ext),
-            "centre_error_max_fraction_of_extent": float(err.max() / ext)}
+    out = {"images_registered": len(err), "images_total": len(truth["views"]) if only is None else len(only),
+           "centre_error_mean_m": float(err.mean()), "centre_error_median_m": float(np.median(err)),
+           "centre_error_p95_m": float(np.percentile(err, 95)),
+           "centre_error_max_m": float(err.max()), "centre_error_mean_fraction_of_extent": float(err.mean() / ext),
+           "centre_error_p95_fraction_of_extent": float(np.percentile(err, 95) / ext),
+           "centre_error_max_fraction_of_extent": float(err.max() / ext)}
+    if "structures_extent_m" in truth:   # the buildings and scaffold alone (about half the extent)
+        se = truth["structures_extent_m"]
+        out |= {"structures_extent_m": se, "centre_error_mean_fraction_of_structures": float(err.mean() / se),
+                "centre_error_max_fraction_of_structures": float(err.max() / se)}
+    return out
 
 
 def _ml_known_sigma(c: np.ndarray, g: np.ndarray, x: np.ndarray, truth: dict):
@@ -347,6 +368,8 @@ def bench_synth_seeds(work: Path, views: int, width: int, height: int, seeds: li
         if all(f is not None for f in fr):
             out[f"{k}_centre_error_fraction_mean_over_seeds"] = float(np.mean(fr))
             out[f"{k}_centre_error_fraction_worst_seed"] = float(np.max(fr))
+            out[f"{k}_centre_error_max_fraction_worst_seed"] = float(max(r[k]["centre_error_max_fraction_of_extent"]
+                                                                         for r in runs))
     return out
 
 
@@ -361,11 +384,13 @@ def bench_synth(work: Path, views: int, width: int, height: int, seed: int) -> d
     g = reconstruct(Path(s["images"]), work / "synth-gps", opts)
     gps = _centre_errors(work / "synth-gps", truth) | {"gps_residual_median_m": g.report["georegistration"]["residual_median_m"],
                                                      "mean_reprojection_error_px": g.report["mean_reprojection_error_px"],
-                                                     "seconds_total": g.report["seconds_total"]}
+                                                     "seconds_total": g.report["seconds_total"],
+                                                     "seconds_per_image_per_stage": g.report.get("seconds_per_image_per_stage")}
     c = reconstruct(Path(s["images"]), work / "synth-gcp", opts, gcp_path=Path(s["gcp"]))
     gcp = _centre_errors(work / "synth-gcp", truth) | {"gcp_residual_median_m": c.report["georegistration"]["residual_median_m"],
                                                      "control_points": s["control_points"],
-                                                     "seconds_total": c.report["seconds_total"]}
+                                                     "seconds_total": c.report["seconds_total"],
+                                                     "seconds_per_image_per_stage": c.report.get("seconds_per_image_per_stage")}
     gps["exact_sfm_floor"] = exact_sfm_floor(truth)
     return {"views": views, "size_px": [width, height], "seed": seed, "scene_extent_m": s["scene_extent_m"],
             "gps_sigma_m": truth["gps_sigma_m"], "gps_sigma_v_m": truth["gps_sigma_v_m"], "render_seconds": round(render_s, 1),
@@ -463,6 +488,8 @@ def main() -> int:
     ap.add_argument("--gps-limit-seeds", type=int, default=200, help="gps_limit: synthetic sites per view count")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
+    if args.synth_views < 3:
+        ap.error(f"--synth-views: 3 or more, got {args.synth_views}")
     logging.basicConfig(level=logging.WARNING, stream=sys.stderr)
     out: dict = {"machine_cpus": os.cpu_count()}
     work = Path(tempfile.mkdtemp(prefix="sitelens-bench-reconstruct-"))
@@ -552,6 +579,11 @@ def main() -> int:
               f"{a['base_images'] + a['new_images']}, {a['full_rebuild_matcher']}) {a['full_rebuild_seconds']:.1f} s; "
               f"ratio {a['add_over_rebuild']:.2f} (target <= 0.15); SIFT of the new photos alone "
               f"{a['new_extraction_over_rebuild']:.2f} of the rebuild")
+        for how, e in a["new_photos_centre_error"].items():
+            if "centre_error_mean_m" in e:
+                print(f"  the new photos' centres ({how.replace('_', ' ')}): {e['images_registered']}/{e['images_total']}, "
+                      f"error mean {e['centre_error_mean_m']:.3f} m, max {e['centre_error_max_m']:.3f} m = "
+                      f"{100 * e['centre_error_max_fraction_of_extent']:.2f}% of extent")
     if "synth" in out:
         for s in out["synth"]["runs"]:
             for k in ("gps", "gcp"):
@@ -560,7 +592,9 @@ def main() -> int:
                     print(f"synthetic seed {s['seed']} ({s['views']} views, extent {s['scene_extent_m']:.1f} m) {k}: "
                           f"{e['images_registered']}/{e['images_total']} registered, centre error mean "
                           f"{e['centre_error_mean_m']:.3f} m = {100 * e['centre_error_mean_fraction_of_extent']:.2f}% "
-                          f"of extent (max {100 * e['centre_error_max_fraction_of_extent']:.2f}%)"
+                          f"of extent (p95 {100 * e['centre_error_p95_fraction_of_extent']:.2f}%, max "
+                          f"{100 * e['centre_error_max_fraction_of_extent']:.2f}%; of the structures' "
+                          f"{e['structures_extent_m']:.1f} m alone: mean {100 * e['centre_error_mean_fraction_of_structures']:.2f}%)"
                           + (f"; exact SfM would give {100 * e['exact_sfm_floor']['upright_fraction']:.2f}% (mean GPS "
                              f"error alone {100 * e['exact_sfm_floor']['gps_noise_mean_fraction']:.2f}%)"
                              if "exact_sfm_floor" in e else ""))
@@ -570,7 +604,15 @@ def main() -> int:
             m = out["synth"].get(f"{k}_centre_error_fraction_mean_over_seeds")
             if m is not None:
                 print(f"synthetic {k}: mean over seeds {100 * m:.2f}% of extent, worst seed "
-                      f"{100 * out['synth'][f'{k}_centre_error_fraction_worst_seed']:.2f}% (target {target}%)")
+                      f"{100 * out['synth'][f'{k}_centre_error_fraction_worst_seed']:.2f}% (target {target}%, "
+                      f"taken as the mean centre error; the worst camera of the worst seed "
+                      f"{100 * out['synth'][f'{k}_centre_error_max_fraction_worst_seed']:.2f}%)")
+        for k in ("gps", "gcp"):
+            for s in out["synth"]["runs"]:
+                per = s[k].get("seconds_per_image_per_stage")
+                if per:
+                    print(f"synthetic seed {s['seed']} {k}: seconds per image per stage: "
+                          + ", ".join(f"{st} {v:.2f}" for st, v in per.items()))
     if "synth_rtk" in out:
         for r in out["synth_rtk"]["runs"]:
             faults = (f", {r['lost_fixes']} fixes lost and {r['false_fixes']} false ({r.get('false_fixes_named')} "

@@ -148,7 +148,7 @@ def add_commands(sub, synth_sub) -> None:
     s.add_argument("--seed", type=seed, default=0, help="random seed; the same seed writes the same site (default 0)")
     s.add_argument("--views", type=int, default=36, help="camera poses, one photo each (default 36, 3 to 5000)")
     s.add_argument("--width", type=int, default=1024, help="photo width in pixels (default 1024, 64 to 8192)")
-    s.add_argument("--height", type=int, default=768, help="photo height in pixels (default 768, 48 to 8192)")
+    s.add_argument("--height", type=int, default=768, help="photo height in pixels (default 768, 64 to 8192; sides at most 20:1)")
     s.add_argument("--gps-sigma-m", type=float, default=None,
                    help="GPS noise σ per horizontal axis (m, at most 100; vertical 1.5×): default 2 m, 0.02 m with --rtk")
     s.add_argument("--rtk", action="store_true",

@@ -31,6 +31,7 @@ from PIL import Image
 from tqdm import tqdm
 
 from sitelens.errors import InputError
+from sitelens.io.exif import MAX_PHOTO_ASPECT, MIN_PHOTO_SIDE_PX
 from sitelens.outdir import check_out_dir, folder_lock, replace_dir, sigterm_raises, work_dir
 from sitelens.synth.texture_atlas import remap_points
 
@@ -40,7 +41,7 @@ TEXTURE_DIR = Path(__file__).with_name("photo_textures")
 SYNTH_MAKE, SYNTH_MODEL = "sitelens", "synthcam"   # sensor 6.4 mm wide in sitelens.io.exif.SENSOR_WIDTH_MM
 SENSOR_WIDTH_MM = 6.4
 FOCAL_OVER_WIDTH = 0.85                            # f_px = 0.85 · width (≈ 61° horizontal field of view)
-ORIGIN = (55.7040, 13.1910, 40.0)                  # a made-up site origin (lat°, lon°, ellipsoidal alt m)
+ORIGIN = (55.7040, 13.1910, 40.0)                  # a made-up site origin (lat°, lon°, alt m as EXIF GPS gives it)
 RTK_SINGLE_SIGMA_M = 1.5       # an RTK drone's fix without corrections (single solution): σ per horizontal axis (m)
 RTK_FALSE_FIX_M = (1.0, 3.0)   # a false fix's horizontal error (m, drawn uniformly in this range)
 MAX_SIDE_PX = 8192             # a photo's width and height at most
@@ -331,13 +332,16 @@ def control_points(renderer: SiteRenderer, quads: list[Quad]) -> list[np.ndarray
 class SiteDraw:
     """What one seed of ``write_photo_site`` draws before rendering: the site's boxes and quads,
     the camera poses ((centre ENU m, R_cam_from_world) each), the GPS error of each photo (ENU m,
-    (N, 3)) and the scene extent (m: diagonal of the bounding box of the structures and cameras)."""
+    (N, 3)) and the scene extent (m: diagonal of the bounding box of the structures and cameras;
+    ``structures_extent_m``: of the buildings and scaffold alone, about half of it, since the
+    cameras circle the site some 25 m out)."""
 
     boxes: list
     quads: list
     poses: list[tuple[np.ndarray, np.ndarray]]
     gps_noise_m: np.ndarray
     extent_m: float
+    structures_extent_m: float
 
 
 def draw_site(rng: np.random.Generator, n_views: int, gps_sigma_m: float, gps_sigma_v_m: float) -> SiteDraw:
@@ -350,7 +354,8 @@ def draw_site(rng: np.random.Generator, n_views: int, gps_sigma_m: float, gps_si
     noise = np.column_stack([rng.normal(0, gps_sigma_m, (n_views, 2)), rng.normal(0, gps_sigma_v_m, n_views)])
     struct = np.concatenate([qd.corners for qd in quads[1:]])   # quads[0] is the ground
     allp = np.concatenate([struct, np.array([c for c, _ in poses])])
-    return SiteDraw(boxes, quads, poses, noise, float(np.linalg.norm(allp.max(0) - allp.min(0))))
+    return SiteDraw(boxes, quads, poses, noise, float(np.linalg.norm(allp.max(0) - allp.min(0))),
+                    float(np.linalg.norm(struct.max(0) - struct.min(0))))
 
 
 def dji_rtk_xmp(sigma_h_m: float, sigma_v_m: float, flag: int = 50) -> bytes:
@@ -411,8 +416,9 @@ def write_photo_site(out: Path, *, seed: int = 0, n_views: int = 36, width: int 
         raise InputError(f"--seed: a whole number of 0 or more, got {seed}")
     if not 3 <= n_views <= MAX_VIEWS:
         raise InputError(f"--views: 3 to {MAX_VIEWS} views, got {n_views}")
-    if width < 64 or height < 48:
-        raise InputError(f"--width/--height: too small ({width}×{height})")
+    if min(width, height) < MIN_PHOTO_SIDE_PX or max(width, height) > MAX_PHOTO_ASPECT * min(width, height):
+        raise InputError(f"--width/--height: at least {MIN_PHOTO_SIDE_PX} pixels each and at most "
+                         f"{MAX_PHOTO_ASPECT:.0f}:1, got {width}×{height} (what reconstruct reads as a photo)")
     for name, v in (("--width", width), ("--height", height)):
         if v > MAX_SIDE_PX:
             raise InputError(f"{name}: at most {MAX_SIDE_PX} pixels, got {v}")
@@ -450,7 +456,7 @@ def _write_photo_site(out: Path, *, seed: int, n_views: int, width: int, height:
     renderer = SiteRenderer(quads, seed)
     f_px = FOCAL_OVER_WIDTH * width
     K = np.array([[f_px, 0, width / 2], [0, f_px, height / 2], [0, 0, 1.0]])
-    focal_mm = f_px / width * SENSOR_WIDTH_MM
+    focal_mm = f_px / max(width, height) * SENSOR_WIDTH_MM   # the sensor's width lies along the longer side
     origin = EnuOrigin(*ORIGIN)
     work = work_dir(out)
     try:
@@ -495,6 +501,9 @@ def _write_photo_site(out: Path, *, seed: int, n_views: int, width: int, height:
                  "camera": {"model": "PINHOLE", "fx": f_px, "fy": f_px, "cx": width / 2, "cy": height / 2},
                  "scene_extent_m": extent, "scene_extent_definition":
                      "diagonal of the bounding box of the buildings, scaffold and camera centres",
+                 "structures_extent_m": site.structures_extent_m, "structures_extent_definition":
+                     "diagonal of the bounding box of the buildings and scaffold alone",
+                 "pixel_convention": "COLMAP's: the top-left pixel's centre is (0.5, 0.5), so cx = width / 2",
                  "gps_sigma_m": gps_sigma_m, "gps_sigma_v_m": sv, "gps_rtk": rtk, "seed": seed, "views": views}
         from sitelens.synth.plan import write_plan_ifc, write_schedule
         planned = write_plan_ifc(work / "plan.ifc", boxes, ORIGIN)

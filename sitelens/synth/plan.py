@@ -14,6 +14,7 @@ and ``IfcSite`` reference latitude/longitude/elevation with true north along pro
 """
 from __future__ import annotations
 
+import hashlib
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,6 +25,7 @@ from sitelens.synth.photos import Box
 
 WALL_T = 0.3      # wall thickness (m), inward from the facade
 SLAB_T = 0.3      # roof slab thickness (m), below the roof plane
+PLAN_TIME_STAMP = "2026-05-04T09:00:00"   # the header's time: the day the synthetic photos are taken
 
 
 @dataclass(frozen=True)
@@ -54,6 +56,22 @@ def planned_boxes(boxes: list[Box]) -> list[PlannedBox]:
 def _utm_epsg(lat: float, lon: float) -> int:
     zone = int((lon + 180) // 6) + 1
     return (32600 if lat >= 0 else 32700) + zone
+
+
+def _order_sets(f) -> None:
+    """Every SET of entities (IfcUnitAssignment.Units, a relation's RelatedElements, …) in the order
+    of the entities' ids: ifcopenshell.api keeps them in Python sets, whose order varies from run
+    to run; a SET's order means nothing in IFC, so this changes no meaning."""
+    import ifcopenshell
+
+    schema = ifcopenshell.schema_by_name(f.schema)
+    for ent in f:
+        for i, a in enumerate(schema.declaration_by_name(ent.is_a()).all_attributes()):
+            agg = a.type_of_attribute().as_aggregation_type()
+            v = ent[i]
+            if agg is not None and agg.type_of_aggregation_string() == "set" and v \
+                    and all(isinstance(x, ifcopenshell.entity_instance) for x in v):
+                ent[i] = sorted(v, key=lambda e: e.id())
 
 
 def write_plan_ifc(path: Path, boxes: list[Box], origin_lat_lon_alt: tuple[float, float, float]) -> list[dict]:
@@ -108,7 +126,7 @@ def write_plan_ifc(path: Path, boxes: list[Box], origin_lat_lon_alt: tuple[float
                                                "XAxisOrdinate": dy / math.hypot(dx, dy), "Scale": scale},
                          projected_crs={"Name": f"EPSG:{epsg}"})
 
-    out = []
+    made: list = []                    # (element, name, class, built), in the order written
 
     def place(product, origin_xyz, x_axis) -> None:
         x = np.array([x_axis[0], x_axis[1], 0.0]) / math.hypot(*x_axis)
@@ -122,7 +140,7 @@ def write_plan_ifc(path: Path, boxes: list[Box], origin_lat_lon_alt: tuple[float
         place(el, origin_xyz, x_axis)
         ifcopenshell.api.run("geometry.assign_representation", f, product=el, representation=rep)
         ifcopenshell.api.run("spatial.assign_container", f, products=[el], relating_structure=storeys[storey])
-        out.append({"guid": el.GlobalId, "name": name, "ifc_class": ifc_class, "built": built})
+        made.append((el, name, ifc_class, built))
 
     for b in planned_boxes(boxes):
         storey = "Level 0" if b.z0 == 0 else "Level 1"
@@ -143,9 +161,18 @@ def write_plan_ifc(path: Path, boxes: list[Box], origin_lat_lon_alt: tuple[float
     rep = ifcopenshell.api.run("geometry.add_wall_representation", f, context=body, length=10.0, height=2.0,
                                thickness=0.2)
     add("IfcWall", "boundary wall", rep, (-14.0, -3.0, 0.0), (1.0, 0.0), False, "Level 0")
+    # the same site writes the same file: GlobalIds drawn from the plan itself (ifcopenshell draws
+    # random ones), its SETs in one order and the header's time fixed, so that truth.json, schedule.csv and plan.ifc of
+    # one seed are byte for byte the same
+    key = hashlib.sha256(repr(([(b.x0, b.y0, b.w, b.d, b.h) for b in boxes],
+                               tuple(origin_lat_lon_alt))).encode()).digest()
+    for k, ent in enumerate(f.by_type("IfcRoot")):
+        ent.GlobalId = ifcopenshell.guid.compress(hashlib.sha256(key + k.to_bytes(4, "big")).hexdigest()[:32])
+    _order_sets(f)
+    f.header.file_name.time_stamp = PLAN_TIME_STAMP
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     f.write(str(path))
-    return out
+    return [{"guid": el.GlobalId, "name": name, "ifc_class": c, "built": built} for el, name, c, built in made]
 
 
 #: planned finish dates of the synthetic schedule; the photos are taken on 2026-05-04

@@ -43,6 +43,38 @@ def test_bad_arguments(tmp_path):
             write_photo_site(tmp_path / "x", gps_sigma_m=sigma)
 
 
+def test_a_portrait_site_states_its_focal_length_rightly(tmp_path):
+    """The sensor's 6.4 mm lie along the photo's longer side, as the EXIF reader takes them: a
+    portrait site's focal was written a third too long (272 px for 204), and reconstruct held it."""
+    s = write_photo_site(tmp_path / "p", seed=2, n_views=3, width=240, height=320)
+    truth = json.loads(open(s["truth"]).read())
+    m = read_photo_meta(s["images"] + "/" + truth["views"][0]["image"])
+    assert m.focal_px == pytest.approx(truth["camera"]["fx"], rel=1e-3) and m.focal_source == "exif_sensor_table"
+
+
+def test_the_same_seed_writes_the_same_site(tmp_path):
+    """Photos, truth.json (with the plan's GlobalIds), schedule.csv and plan.ifc alike, byte for
+    byte; another seed another plan (ifcopenshell drew random GlobalIds and stamped the time)."""
+    a = write_photo_site(tmp_path / "a", seed=4, n_views=3, width=96, height=64)
+    b = write_photo_site(tmp_path / "b", seed=4, n_views=3, width=96, height=64)
+    c = write_photo_site(tmp_path / "c", seed=5, n_views=3, width=96, height=64)
+    files = sorted(p.relative_to(tmp_path / "a") for p in (tmp_path / "a").rglob("*") if p.is_file())
+    assert {"truth.json", "schedule.csv", "plan.ifc"} <= {str(f) for f in files}
+    for f in files:
+        assert (tmp_path / "a" / f).read_bytes() == (tmp_path / "b" / f).read_bytes(), f
+    ga = [e["guid"] for e in json.loads(open(a["truth"]).read())["plan"]["elements"]]
+    gc = [e["guid"] for e in json.loads(open(c["truth"]).read())["plan"]["elements"]]
+    assert len(set(ga)) == len(ga) and not set(ga) & set(gc)
+    assert b and "2026-05-04T09:00:00" in (tmp_path / "a" / "plan.ifc").read_text()[:2000]
+
+
+@pytest.mark.parametrize("w, h", [(64, 48), (48, 64), (2000, 64)])
+def test_a_size_reconstruct_would_not_read_is_refused(tmp_path, w, h):
+    with pytest.raises(InputError, match=r"--width/--height: at least 64 pixels each and at most 20:1"):
+        write_photo_site(tmp_path / "x", n_views=3, width=w, height=h)
+    assert not (tmp_path / "x").exists()
+
+
 @pytest.fixture(scope="module")
 def site(tmp_path_factory):
     out = tmp_path_factory.mktemp("synth") / "site"
