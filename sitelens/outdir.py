@@ -73,9 +73,11 @@ def check_free_space(folder: Path, need_bytes: float, what: str) -> None:
 
 
 def _through_link(path: Path) -> Path:
-    """The folder a symlinked output path names (the temp folder must lie beside it, on its disk)."""
+    """The folder a symlinked output path names (the temp folder must lie beside it, on its disk);
+    any other path made absolute, so that "." and ".." have a name and a parent to lie beside
+    (``Path('.').name`` is empty, and the parent of ".." is "." inside the folder itself)."""
     path = Path(path)
-    return Path(os.path.realpath(path)) if path.is_symlink() else path
+    return Path(os.path.realpath(path)) if path.is_symlink() else Path(os.path.abspath(path))
 
 
 def _cannot_write(given: Path, e: OSError) -> InputError:

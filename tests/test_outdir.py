@@ -32,3 +32,20 @@ def test_a_file_in_the_output_path_is_named(tmp_path):
         work_dir(tmp_path / "a.txt" / "m")
     with pytest.raises(InputError, match=r"is a file, not a folder"):
         work_dir(tmp_path / "a.txt" / "deeper" / "m")
+
+
+@pytest.mark.parametrize("given, cwd", [(".", "m"), ("..", "m/images")])
+def test_a_folder_given_as_dot_or_dot_dot_is_replaced_beside_itself(tmp_path, monkeypatch, given, cwd):
+    """`add-photos .` ended in a traceback ("has an empty name") after the whole run, and
+    `add-photos ..` from the model's images/ built its copy inside the model, copying itself
+    until the path was too long."""
+    from sitelens.outdir import replace_dir, work_dir
+
+    (tmp_path / "m" / "images").mkdir(parents=True)
+    (tmp_path / "m" / "a.txt").write_text("old")
+    monkeypatch.chdir(tmp_path / cwd)
+    w = work_dir(Path(given), "add")
+    assert w.parent == tmp_path and w.name.startswith(".m.add-")
+    (w / "a.txt").write_text("new")
+    replace_dir(w, Path(given))
+    assert (tmp_path / "m" / "a.txt").read_text() == "new" and sorted(p.name for p in tmp_path.iterdir()) == ["m"]

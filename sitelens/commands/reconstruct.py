@@ -58,6 +58,12 @@ def _reconstruct(args: argparse.Namespace) -> int:
                         f"RMSE {cp['rmse_m']:.3f} m")
     if r.get("masked_photos"):         # after the control-point lines' inserts: their places hold
         lines.insert(2, f"masks: {len(r['masked_photos'])} photos masked")
+    res_m = g.get("per_item_residual_m") or {}
+    what = "control point" if g["method"] == "gcp" else "GPS fix"
+    lines += [f"{what} left out of the georegistration: {n}"
+              + (f" ({res_m[n]:.1f} m off the fit)" if isinstance(res_m.get(n), (int, float)) else "")
+              for n in g.get("outliers") or []]
+    lines += [f"georegistration note: {n}" for n in g.get("notes") or []]
     lines += [f"not registered: {u['image']}" + (f" (file {u['file']})" if u.get("file", u["image"]) != u["image"] else "")
               + f": {u['reason']}" for u in r["unregistered"]]
     _print(r, args.json, lines)

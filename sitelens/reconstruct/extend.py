@@ -62,6 +62,13 @@ _EXTRACTION_RANGES = {"max_num_features": (64, sfm.MAX_FEATURES), "max_image_siz
                       "first_octave": (-1, 8)}
 
 
+#: new photos' fixes all within this of each other (m; three or more): one fix copied onto them
+GPS_ONE_SPOT_M = 1.0
+
+#: photos named, each with its reason, where none of a batch can be added (the rest counted)
+SHOWN_REFUSED = 10
+
+
 def _bad(path: Path, field: str, want: str, got) -> FormatError:
     shown = repr(got)
     return FormatError(f"{path}: {field} must be {want}, got {shown if len(shown) <= 60 else shown[:57] + '...'}")
@@ -128,10 +135,13 @@ def _check_report(model_dir: Path, report: dict, georef: dict) -> None:
         v = report.get(k)
         if v is not None and not (isinstance(v, list) and all(isinstance(x, str) for x in v)):
             raise _bad(path, k, "a list of image names", v)
-    sha = report.get("photo_sha1")
-    if isinstance(sha, dict) and not all(isinstance(d, str) for d in sha.values()):
-        raise _bad(path, "photo_sha1", "an object of image name → sha1 string", next(
-            d for d in sha.values() if not isinstance(d, str)))
+    for k in ("photo_sha1", "photo_picture_sha1"):
+        sha = report.get(k)
+        if k == "photo_picture_sha1" and sha is not None and not isinstance(sha, dict):
+            raise _bad(path, k, "an object of image name → sha1 string", sha)
+        if isinstance(sha, dict) and not all(isinstance(d, str) for d in sha.values()):
+            raise _bad(path, k, "an object of image name → sha1 string", next(
+                d for d in sha.values() if not isinstance(d, str)))
     if report.get("additions") is not None and not isinstance(report["additions"], list):
         raise _bad(path, "additions", "a list", report["additions"])
     if report.get("pose_prior_origin") is not None:
@@ -158,9 +168,71 @@ def _check_report(model_dir: Path, report: dict, georef: dict) -> None:
             raise _bad(path, "las_crs.srs", "a coordinate reference system pyproj knows", srs) from None
 
 
+def _param_count(model_id: int) -> int | None:
+    """Parameters of COLMAP's camera model ``model_id`` (None: no such model)."""
+    try:
+        return len(pycolmap.Camera.create_from_model_id(0, pycolmap.CameraModelId(model_id), 1.0, 1, 1).params)
+    except (ValueError, TypeError, RuntimeError):
+        return None
+
+
+def check_sparse_binary(model_dir: Path, sparse: Path) -> None:
+    """Walk the record headers of sparse/cameras.bin, images.bin and points3D.bin (COLMAP's binary
+    model) against their files' sizes, before pycolmap reads them: a file cut short (a copy
+    interrupted) made pycolmap take a count from the middle of a record and allocate for it (17 GB
+    of memory for two minutes, then a traceback), or read a camera's distortion from the next
+    bytes (k = 384) without a word. FormatError naming the file, as model_dir holds it."""
+    def bad(name: str, why: str) -> FormatError:
+        return FormatError(f"{model_dir}/sparse/{name}: truncated or damaged ({why}): not this model's "
+                           "COLMAP file as written (restore it from a backup, or run reconstruct again)")
+
+    def walk(name: str, record) -> None:
+        f = sparse / name
+        if not f.is_file():
+            return                            # text models, or none: pycolmap says what is missing
+        data = f.read_bytes()
+        if len(data) < 8:
+            raise bad(name, f"{len(data)} bytes")
+        n = int.from_bytes(data[:8], "little")
+        at = 8
+        for k in range(n):
+            if at >= len(data):
+                raise bad(name, f"it says {n} records and ends after {k}, at byte {len(data)}")
+            at = record(data, at, name)
+            if at > len(data):
+                raise bad(name, f"record {k + 1} of {n} runs past its end, at byte {len(data)}")
+        if at != len(data):
+            raise bad(name, f"{len(data) - at} bytes after its {n} records")
+
+    def camera(data: bytes, at: int, name: str) -> int:
+        if at + 24 > len(data):
+            return at + 24
+        model = int.from_bytes(data[at + 4:at + 8], "little", signed=True)
+        n = _param_count(model)
+        if n is None:
+            raise bad(name, f"camera model id {model}, which COLMAP has not")
+        return at + 24 + 8 * n
+
+    def image(data: bytes, at: int, name: str) -> int:
+        end = data.find(b"\0", at + 64)          # id, quaternion, translation, camera id, then the name
+        if at + 64 > len(data) or end < 0:
+            return len(data) + 1
+        return end + 1 + 8 + 24 * int.from_bytes(data[end + 1:end + 9], "little")
+
+    def point(data: bytes, at: int, name: str) -> int:
+        if at + 51 > len(data):
+            return at + 51
+        return at + 51 + 8 * int.from_bytes(data[at + 43:at + 51], "little")
+
+    walk("cameras.bin", camera)
+    walk("images.bin", image)
+    walk("points3D.bin", point)
+
+
 def _read_sparse(model_dir: Path, sparse: Path) -> pycolmap.Reconstruction:
     """The COLMAP model in sparse/ (of model_dir's working copy); FormatError naming model_dir
-    (not a C++ exception, nor the copy) when it cannot be read."""
+    (not a C++ exception, nor the copy) when it cannot be read (``check_sparse_binary`` first)."""
+    check_sparse_binary(model_dir, sparse)
     try:
         rec = pycolmap.Reconstruction(str(sparse))
     except (RuntimeError, ValueError, IndexError) as e:
@@ -294,7 +366,9 @@ def _camera_list(model_dir: Path) -> dict[str, dict] | None:
     except FormatError:
         return None
     images = doc.get("images") if isinstance(doc, dict) else None
-    return {e["image"]: e for e in images or [] if isinstance(e, dict) and "image" in e}
+    if not isinstance(images, list):     # another shape: as unreadable (written anew, with a warning)
+        return None
+    return {e["image"]: e for e in images if isinstance(e, dict) and isinstance(e.get("image"), str)}
 
 
 def _taken_at_another_time(path: Path, modelled: str | None) -> bool:
@@ -499,6 +573,23 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
                 except OSError:               # moved or unreadable: not known by its bytes
                     pass
         sha1_registered = {d: n for n, d in known_sha1.items() if n in registered}
+        # and by their pictures without metadata (a copy re-dated or re-geotagged is the same photo);
+        # for a model written before they were recorded, read from the registered photos' files
+        # where these still hold the bytes modelled (a path may hold another photo by now)
+        known_picture = dict(report.get("photo_picture_sha1") or {})
+        if "photo_picture_sha1" not in report:
+            for n in registered:
+                try:
+                    d, pic = sfm.photo_digests(Path(os.path.realpath(image_dir / n)))
+                except OSError:
+                    continue
+                if pic is not None and known_sha1.get(n) == d:
+                    known_picture[n] = pic
+        picture_registered = {d: n for n, d in known_picture.items() if n in registered}
+        given_picture: dict[str, str] = {}   # picture sha1 → the path given, this batch
+        new_pictures: dict[str, str] = {}    # name → picture sha1, of this batch's photos taken
+        shown_as: dict[str, str] = {}        # real path → the path given, this batch's photos taken
+        shown_sha1: dict[str, str] = {}      # sha1 → the path given, likewise
         # photos of the model that did not register, in its database: one given again is tried again
         # under its own name and features (under a new name the continued mapper could register it
         # twice, as both)
@@ -523,13 +614,23 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
                        else "not a regular file (a pipe or device)" if p.exists() else "no such file")
                 not_added.append({"image": str(p), "reason": why, "skipped": True})
                 continue
-            if p.suffix.lower() not in IMAGE_SUFFIXES:
+            if p.suffix.lower() not in IMAGE_SUFFIXES and not sfm.is_unread_photo(p):
                 not_added.append({"image": str(p), "reason": sfm.not_an_image_reason(p),
                                   "skipped": True})
                 continue
             real = os.path.realpath(p)
+            if p.suffix.lower() not in IMAGE_SUFFIXES:   # a HEIC or raw photo: counted, listed in the model
+                if real in given:
+                    not_added.append({"image": str(p), "reason": f"given twice (also as {given[real]})",
+                                      "skipped": True})
+                    continue
+                n_images += 1
+                not_added.append({"image": str(p), "reason": sfm.not_an_image_reason(p), "file": os.path.abspath(p)})
+                given[real] = str(p)
+                tried_again |= unread_before.given_again(real, None, str(p))
+                continue
             try:
-                digest = sfm.file_sha1(p)
+                digest, picture = sfm.photo_digests(p)
             except OSError as e:             # a photo, counted: known again by its path
                 if real in given:
                     not_added.append({"image": str(p), "reason": f"given twice (also as {given[real]})",
@@ -559,9 +660,17 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
             if same is not None:
                 not_added.append({"image": str(p), "reason": f"already in the model as {same}", "skipped": True})
                 continue
+            if picture is not None and picture in picture_registered:   # a copy with its EXIF edited
+                not_added.append({"image": str(p), "reason": f"already in the model as {picture_registered[picture]} "
+                                                            "(the same picture, with other metadata)", "skipped": True})
+                continue
             if real in given or digest in given_sha1 or digest in odd_sha1:
-                also = given.get(real) or given_sha1.get(digest) or odd_sha1[digest]
+                also = shown_as.get(real) or given.get(real) or shown_sha1.get(digest) or odd_sha1.get(digest)
                 not_added.append({"image": str(p), "reason": f"given twice (also as {also})", "skipped": True})
+                continue
+            if picture is not None and picture in given_picture:
+                not_added.append({"image": str(p), "reason": f"given twice (the same picture as {given_picture[picture]}, "
+                                                            "with other metadata)", "skipped": True})
                 continue
             if sfm.is_odm_mask(p, given_stems):
                 not_added.append({"image": str(p), "reason": "a mask (OpenDroneMap's NAME_mask.EXT) of a photo "
@@ -611,9 +720,15 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
             metas[name] = m
             given[real] = name
             given_sha1[digest] = name
+            shown_as[real] = shown_sha1[digest] = str(p)
+            if picture is not None:
+                given_picture[picture] = str(p)
+                new_pictures[name] = picture
         if not metas:
-            raise InputError("add-photos: none of the new photos can be added: "
-                             + "; ".join(f"{a['image']}: {a['reason']}" for a in not_added[:3]))
+            raise InputError(f"add-photos: none of the {len(not_added)} new photos can be added: "
+                             + "; ".join(f"{a['image']}: {a['reason']}" for a in not_added[:SHOWN_REFUSED])
+                             + (f"; and {len(not_added) - SHOWN_REFUSED} more" if len(not_added) > SHOWN_REFUSED
+                                else ""))
         if mask_dir is not None and not any_mask:
             first = next(iter(metas.values())).path.name
             raise InputError(f"--masks {mask_dir}: no mask of any new photo (the mask of {first} is "
@@ -680,6 +795,17 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
                                "the model's frame is not their GPS's, so new photos' GPS neither chooses their "
                                "neighbours nor is checked against them", far, checked, gps_check_m)
                 gps_origin = None
+        # the new photos' fixes, where they can be used: three or more all at one spot (within
+        # 1 m, as reconstruct judges "identical GPS") are one fix copied onto every photo, not
+        # where each was taken: they neither choose neighbours nor are checked (all 3 photos of a
+        # walk given 05.jpg's fix failed to register; with no GPS at all, by retrieval, 3/3)
+        use_gps = {n for n, m in metas.items() if m.has_gps}
+        fixed = sfm.PhotoScan(image_dir, tuple(metas[n] for n in sorted(use_gps)), tuple(sorted(use_gps)), (), (), ())
+        if len(use_gps) >= 3 and sfm.gps_spread_m(fixed) <= GPS_ONE_SPOT_M:
+            logger.warning("the GPS fixes of all %d new photos lie within %.0f m of each other (one fix copied onto "
+                           "every photo?): not used to choose their neighbours nor checked against where they land",
+                           len(use_gps), GPS_ONE_SPOT_M)
+            use_gps = set()
         need_retrieval = []
         ranked: dict[str, list[str]] = {}    # new photo → registered photos, nearest / most alike first
         how: dict[str, str] = {}
@@ -687,7 +813,7 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         for n, m in metas.items():
             if n not in ids:
                 continue
-            if gps_origin is not None and m.has_gps:
+            if gps_origin is not None and n in use_gps:
                 e = origin.to_enu([[m.lat_deg, m.lon_deg, m.alt_m if m.alt_m is not None else origin.alt_m]])[0]
                 d = sorted(reg_ids, key=lambda i: float(np.linalg.norm(centre[i][:2] - e[:2])))
                 how[n] = "gps"
@@ -718,7 +844,7 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         # cannot take it in behind the report's back
         names_new = [n for n in metas if n in ids and n not in turned_away]
         pos = {n: origin.to_enu([[metas[n].lat_deg, metas[n].lon_deg, origin.alt_m]])[0] for n in names_new
-               if gps_origin is not None and metas[n].has_gps}
+               if gps_origin is not None and n in use_gps}
         pairs: set[tuple[str, str]] = set()
         for i, a in enumerate(names_new):
             if a in pos:
@@ -772,6 +898,9 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         if not recs:
             raise InputError(f"{model_dir}: the mapper could not continue the model")
         new_rec = max(recs.values(), key=lambda r: r.num_reg_images())
+        if new_rec.num_points3D() == 0:      # every point dropped: the model's cameras are not as modelled
+            raise InputError(f"{model_dir}: the continued model holds no points (the model's sparse/ "
+                             "and database.db do not agree: a damaged model?); the model is unchanged")
         shutil.rmtree(work / "mapper", ignore_errors=True)
         stages.done()
 
@@ -787,7 +916,7 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
             if n not in reg_names:
                 continue
             img = new_rec.images[reg_names[n]]
-            if gps_origin is not None and m.has_gps:
+            if gps_origin is not None and n in use_gps:
                 e = origin.to_enu([[m.lat_deg, m.lon_deg, m.alt_m if m.alt_m is not None else origin.alt_m]])[0]
                 err = float(np.linalg.norm(img.projection_center()[:2] - e[:2]))
                 if err > gps_check_m:
@@ -805,13 +934,20 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         # photos of the original run that the continued mapper registered as well
         old_unreg = {u["image"] for u in report.get("unregistered", [])}
         also = sorted((old_unreg - retry) & set(reg_names))
-        sparse = work / "sparse"
-        shutil.rmtree(sparse)
-        sparse.mkdir()
-        new_rec.write_binary(str(sparse))
-        xyz, rgb, _ = export.point_arrays(new_rec)
-        export.write_ply(work / "points.ply", xyz, rgb)
-        if origin is not None:
+        unchanged = not added and not also
+        if unchanged:
+            # nothing new registered: the model's geometry stays as it was, byte for byte (the
+            # copy's sparse/, PLY and LAS; the continued mapper's last adjustment and
+            # retriangulation would still have moved its points)
+            new_rec = rec
+        else:
+            sparse = work / "sparse"
+            shutil.rmtree(sparse)
+            sparse.mkdir()
+            new_rec.write_binary(str(sparse))
+            xyz, rgb, _ = export.point_arrays(new_rec)
+            export.write_ply(work / "points.ply", xyz, rgb)
+        if origin is not None and not unchanged:
             report["las_crs"] = export.write_las(   # in the CRS the model's LAS was first written in
                 work / "points.las", xyz, rgb, origin,
                 (report.get("las_crs") or {}).get("z")
@@ -886,6 +1022,7 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         report["images_total"] = int(report.get("images_total", 0)) + n_images - len(superseded)
         report["photo_sha1"] = {n: d for n, d in known_sha1.items() if n not in retried} | {
             n: d for d, n in given_sha1.items()}
+        report["photo_picture_sha1"] = {n: d for n, d in known_picture.items() if n not in retried} | new_pictures
         # photos of this batch that were tried and not added; files that are no photo, or photos
         # the model already has, stay in this batch's not_added only
         report["unregistered"] = [u for i, u in enumerate(old_unreg) if i not in superseded

@@ -60,7 +60,8 @@ import pycolmap
 from sitelens.errors import FormatError, InputError
 from sitelens.jsonio import finite_float, read_json, shown
 from sitelens.reconstruct import sfm
-from sitelens.reconstruct.georegister import (EnuOrigin, GeoRegistration, align_similarity, none_registration,
+from sitelens.reconstruct.georegister import (EnuOrigin, GeoRegistration, align_similarity, cameras_up_model,
+                                              none_registration,
                                               origin_from_fixes, upside_down_photos)
 
 logger = logging.getLogger(__name__)
@@ -293,6 +294,8 @@ def load_gcp(path: Path) -> GcpSet:
     if not isinstance(crs, str) or not crs.strip():
         raise FormatError(f"{path}: 'crs' must be 'enu', 'wgs84' or a coordinate system PROJ knows, got {crs!r}")
     survey = None
+    if crs.strip().lower() in ("enu", "wgs84"):     # the keywords in any case ("WGS84", "ENU")
+        crs = crs.strip().lower()
     if crs not in ("enu", "wgs84"):
         from sitelens.io.gcp_list import parse_crs
 
@@ -460,7 +463,17 @@ def register_to_gcp(rec: pycolmap.Reconstruction, gcp: GcpSet, *, threshold_m: f
     if spread < 0.01:
         return none_registration(f"{gcp.path}: the control points' surveyed positions coincide (spread "
                                  f"{spread:.3f} m): they fix no scale or orientation", not_used)
-    a = align_similarity(np.array(model), w, threshold_m=threshold_m)
+    # points on (nearly) one line leave the turn about it free: the photos' up direction (upright
+    # photos: the way their tops point) levels the model about it, as GPS along a straight street
+    # is levelled; with all points on a kerb the free fit turned the model 66° (centres 20 m off)
+    ids = sorted(rec.reg_image_ids())
+    up = cameras_up_model([rec.images[i].cam_from_world().rotation.matrix() for i in ids],
+                          [(orientations or {}).get(rec.images[i].name, 1) for i in ids])
+    a = align_similarity(np.array(model), w, threshold_m=threshold_m, up_model=up, points="control points")
+    if a.method == "levelled_4dof":
+        logger.warning("%s: the %d control points lie nearly on one line: the turn of the model about it is "
+                       "taken from the photos' up direction (photos held upright); survey one point off the "
+                       "line to fix it", gcp.path, len(names))
     if not (np.isfinite(a.scale) and a.scale > 0):
         return none_registration(f"{gcp.path}: no similarity fits the control points (scale {a.scale})", not_used)
     if a.inliers.sum() < 3 or a.inliers.sum() < 0.5 * len(names):

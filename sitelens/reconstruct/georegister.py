@@ -360,7 +360,7 @@ def _with_gravity(T: np.ndarray, inl: np.ndarray, src: np.ndarray, dst: np.ndarr
 
 def align_similarity(points_model: np.ndarray, points_enu: np.ndarray, *, threshold_m: float,
                      up_model: np.ndarray | None = None, x_axes_model: np.ndarray | None = None,
-                     seed: int = 0, vertical: bool = True) -> Alignment:
+                     seed: int = 0, vertical: bool = True, points: str = "camera positions") -> Alignment:
     """Robust similarity enu_from_model from (N, 3) model points to (N, 3) ENU metres (N ≥ 3).
 
     threshold_m: inlier distance (≈ 3 × the positions' noise). Uses pycolmap's LO-RANSAC
@@ -373,6 +373,7 @@ def align_similarity(points_model: np.ndarray, points_enu: np.ndarray, *, thresh
     GPS heights can; a refined fit with the cameras upside down gives way (``_with_gravity``).
     vertical=False: points_enu carry no heights (their up a placeholder, e.g. 0): residuals and
     inliers are east/north only, and the tilt comes from the horizons (``refine_upright``).
+    points: what the points are, in the notes ("camera positions", "control points").
     """
     src = np.asarray(points_model, dtype=float)
     dst = np.asarray(points_enu, dtype=float)
@@ -385,10 +386,10 @@ def align_similarity(points_model: np.ndarray, points_enu: np.ndarray, *, thresh
     if collinear and up_model is not None:
         T, inl = _levelled_4dof(src, dst, up_model, threshold_m, rng, vertical)
         method = "levelled_4dof"
-        notes.append("camera positions nearly collinear: model levelled by the cameras' up direction")
+        notes.append(f"{points} nearly collinear: model levelled by the cameras' up direction")
     else:
         if collinear:
-            notes.append("camera positions nearly collinear and no up direction: rotation about the line is weak")
+            notes.append(f"{points} nearly collinear and no up direction: rotation about the line is weak")
         opts = pycolmap.RANSACOptions()
         opts.max_error = float(threshold_m)
         opts.random_seed = seed

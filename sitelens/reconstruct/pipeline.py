@@ -548,13 +548,17 @@ def _map_with_retries(work: Path, db: Path, image_dir: Path, names: list[str], g
     # seeds). Let such pairs start the model, then relax the initial pair step by step
     # until (nearly) every photo is in one model
     outcome, attempts, best_reg = None, [], 0
+    # two photos, or two that overlap among others that overlap nothing (a stray photo of
+    # another place): a two-view model, of two-view tracks only (with min_model_size 3 the
+    # stray photo made the pair fail, said to have "too little parallax")
+    two_view = len(names) == 2 or sfm.largest_linked_group(db, options.abs_pose_min_num_inliers) == 2
     tri0, inl0 = options.init_min_tri_angle_deg, options.init_min_num_inliers
     tries = dict.fromkeys([(tri0, inl0, options.init_max_forward_motion), (tri0, inl0, 1.0),
                            (min(2.0, tri0), min(30, inl0), 1.0), (min(1.0, tri0), min(15, inl0), 1.0)])
     for tri, inl, fwd in tries:
         o = sfm.mapper_options(dataclasses.replace(options, init_min_tri_angle_deg=tri, init_min_num_inliers=inl,
                                                    init_max_forward_motion=fwd), refine, gps_prior)
-        if len(names) == 2:     # two photos make a two-view model, of two-view tracks only
+        if two_view:
             o.min_model_size = 2
             o.triangulation.ignore_two_view_tracks = False
         recs = sfm.map_incremental(db, image_dir, work / "mapper", o, n_images=len(names))
@@ -739,6 +743,8 @@ def reconstruct(photos_dir: Path, model_dir: Path, options: sfm.SfmOptions = sfm
                            "first_octave": options.first_octave},
             "masked_photos": sorted(scan.mask_of),
             "photo_sha1": dict(zip(scan.names, scan.sha1)),    # add-photos tells copies of these
+            # and copies with their EXIF edited (re-dated, re-geotagged), by the picture alone
+            "photo_picture_sha1": {n: d for n, d in zip(scan.names, scan.picture_sha1) if d},
             "refine_focal": refine,
             "gps_prior_in_ba": gps_prior,
             "mapping_attempts": attempts,

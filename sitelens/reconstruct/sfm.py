@@ -99,6 +99,7 @@ class PhotoScan:
     masks: tuple[tuple[str, Path], ...] = ()  # (name, mask image): where SIFT looks (black: nowhere)
     sha1: tuple[str, ...] = ()                # of each photo's bytes, as names (copies are left out)
     rejected_sha1: tuple[str | None, ...] = ()  # of each rejected file's bytes (None: unreadable)
+    picture_sha1: tuple[str | None, ...] = ()   # of each photo's picture, without metadata (``picture_sha1``)
 
     @property
     def name_of_file(self) -> dict[str, str]:
@@ -132,6 +133,12 @@ def model_image_name(rel: str, taken: set[str] | frozenset[str] = frozenset()) -
 _UNREAD_PHOTO = {".heic": "an HEIC photo", ".heif": "an HEIF photo", ".dng": "a camera raw file",
                  ".cr2": "a camera raw file", ".cr3": "a camera raw file", ".nef": "a camera raw file",
                  ".arw": "a camera raw file", ".raf": "a camera raw file", ".orf": "a camera raw file"}
+
+
+def is_unread_photo(path: Path) -> bool:
+    """A photo in a format sitelens does not read (HEIC, camera raw): a photo the user gave, so
+    counted and listed as not registered, where other files are skipped."""
+    return path.suffix.lower() in _UNREAD_PHOTO
 
 
 def not_an_image_reason(path: Path) -> str:
@@ -332,6 +339,7 @@ def scan_photos(root: Path, *, min_photos: int = 2, mask_dir: Path | None = None
     rels = {x.relative_to(root).as_posix() for x in candidates}
     masks_here = mask_dir is not None and os.path.realpath(mask_dir) == os.path.realpath(root)
     digests: list[str] = []
+    pictures: list[str | None] = []
     # of byte-identical copies the shortest name is the photo ("IMG_1.JPG", not "IMG_1 (1).JPG")
     digest_of: dict[Path, str] = {}
     picture_of: dict[Path, str | None] = {}  # JPEGs: their picture's sha1, without the metadata
@@ -350,7 +358,14 @@ def scan_photos(root: Path, *, min_photos: int = 2, mask_dir: Path | None = None
     for p in candidates:
         rel = p.relative_to(root).as_posix()
         if p.suffix.lower() not in IMAGE_SUFFIXES:
-            ignored.append((shown_name(rel), not_an_image_reason(p)))
+            if is_unread_photo(p) and (p.parent, p.stem) in stems:     # IMG_1.HEIC beside its IMG_1.JPG
+                ignored.append((shown_name(rel), f"{not_an_image_reason(p).split(',')[0]}, beside a photo of "
+                                                 "its name that is read"))
+            elif is_unread_photo(p):          # a photo given: counted, and listed as not registered
+                rejected.append((shown_name(rel), not_an_image_reason(p)))
+                rejected_sha1.append(None)
+            else:
+                ignored.append((shown_name(rel), not_an_image_reason(p)))
             continue
         if not is_utf8(rel):
             rejected.append((shown_name(rel), "its name is not valid UTF-8, which COLMAP needs: rename it"))
@@ -377,6 +392,7 @@ def scan_photos(root: Path, *, min_photos: int = 2, mask_dir: Path | None = None
             ignored.append((rel, f"a copy of {keeper[digest]} (the same bytes)"))
             continue
         digests.append(digest)
+        pictures.append(picture_of.get(p))
         photos.append(m)
         names.append(rel)
     files = list(names)
@@ -418,7 +434,7 @@ def scan_photos(root: Path, *, min_photos: int = 2, mask_dir: Path | None = None
     if masks:
         logger.info("%d of %d photos masked", len(masks), len(files))
     return PhotoScan(root, tuple(photos), tuple(names), tuple(rejected), tuple(ignored), tuple(files), tuple(masks),
-                     tuple(digests), tuple(rejected_sha1))
+                     tuple(digests), tuple(rejected_sha1), tuple(pictures))
 
 
 def picture_sha1(data: bytes) -> str | None:
@@ -884,6 +900,30 @@ def verified_links(db: pycolmap.Database) -> dict[int, list[tuple[int, int]]]:
         links[a].append((k, b))
         links[b].append((k, a))
     return links
+
+
+def largest_linked_group(db_path: Path, min_inliers: int = 15) -> int:
+    """Photos in the largest group joined by verified pairs (≥ min_inliers matches each, COLMAP's
+    two-view minimum) of the database at db_path: 2 where only two photos overlap at all."""
+    db = pycolmap.Database.open(str(db_path))
+    try:
+        links = verified_links(db)
+    finally:
+        db.close()
+    seen: set[int] = set()
+    best = 0
+    for start in links:
+        if start in seen:
+            continue
+        group, todo = {start}, [start]
+        while todo:
+            for k, b in links[todo.pop()]:
+                if k >= min_inliers and b not in group:
+                    group.add(b)
+                    todo.append(b)
+        seen |= group
+        best = max(best, len(group))
+    return best
 
 
 def strongly_linked_out(db_path: Path, rec: pycolmap.Reconstruction | None, min_inliers: int) -> list[str]:

@@ -175,3 +175,71 @@ def test_add_s15_a_hand_edited_model_is_refused_in_one_line(built, tmp_path, cap
     assert len(err) == 1 and f"{m / file}: {field}" in err[0], err
     assert _digest(m) == before
     assert not [p for p in tmp_path.iterdir() if ".add-" in p.name]
+
+
+@pytest.mark.parametrize("file, keep", [("points3D.bin", 0.5), ("points3D.bin", -700), ("cameras.bin", -7),
+                                        ("images.bin", -100)])
+def test_a_model_file_cut_short_is_one_line_before_pycolmap_reads_it(built, tmp_path, capsys, file, keep):
+    """points3D.bin without its last 700 bytes (a copy interrupted) made pycolmap allocate 17 GB
+    for two minutes and end in a traceback; cameras.bin 7 bytes short read the distortion from
+    nowhere (k = 384) and the run failed naming a deleted temp folder."""
+    m = copy_model(built, tmp_path / "m")
+    f = m / "sparse" / file
+    data = f.read_bytes()
+    f.write_bytes(data[:int(len(data) * keep)] if keep > 0 else data[:keep])
+    before = _digest(m)
+    assert main(["add-photos", str(m), str(FIX / "11.jpg")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"sitelens: error: {m}/sparse/{file}: truncated or damaged"), err
+    assert _digest(m) == before and not [p for p in tmp_path.iterdir() if ".add-" in p.name]
+
+
+def test_a_whole_model_passes_the_binary_check(built):
+    from sitelens.reconstruct.extend import check_sparse_binary
+
+    check_sparse_binary(built, built / "sparse")      # every record as pycolmap wrote it
+
+
+def test_one_gps_fix_copied_onto_every_new_photo_is_not_used(built, tmp_path, caplog):
+    """Three new photos all carrying one model photo's fix (a stale fix, copied): chosen
+    neighbours by it, a walk's photos failed to register (0/3, 3/3 without GPS); now the fixes
+    are set aside with a warning, neighbours come as without GPS and no photo is judged by them."""
+    from PIL import Image
+
+    m = copy_model(built, tmp_path / "m")
+    gps = piexif.load(str(FIX / "05.jpg"))["GPS"]
+    new = tmp_path / "new"
+    new.mkdir()
+    for n, crop in (("11.jpg", 0), ("12.jpg", 0), ("12.jpg", 4)):
+        out = new / (n if not crop else "12_cropped.jpg")
+        ex = piexif.load(str(FIX / n))
+        ex["GPS"] = gps
+        im = Image.open(FIX / n)
+        if crop:
+            im = im.crop((crop, crop, im.width - crop, im.height - crop))
+        im.save(out, quality=95, exif=piexif.dump(ex))
+    with caplog.at_level("WARNING"):
+        r = add_photos(m, sorted(new.iterdir())).report
+    assert "the GPS fixes of all 3 new photos lie within 1 m of each other" in caplog.text
+    by = {a["image"]: a["neighbours_by"] for a in r["added"]}
+    assert {"11.jpg", "12.jpg"} <= set(by) and "gps" not in by.values(), (by, r["not_added"])
+    assert not any("from its GPS fix" in a["reason"] for a in r["not_added"])
+
+
+def test_a_batch_that_adds_nothing_leaves_the_geometry_as_it_was(built, tmp_path, capsys):
+    """A photo that does not register changed points3D.bin and points.ply all the same (one point
+    moved 2.8 m, two observations dropped) though the CLI says the model is unchanged."""
+    import cv2
+
+    m = copy_model(built, tmp_path / "m")
+    noise = np.random.default_rng(0).integers(0, 255, (480, 640, 3), dtype=np.uint8)
+    bad = tmp_path / "noise.jpg"
+    ok, buf = cv2.imencode(".jpg", noise)
+    piexif.insert(piexif.dump(piexif.load(str(FIX / "11.jpg"))), buf.tobytes(), str(bad))
+    geometry = ("sparse/points3D.bin", "sparse/images.bin", "sparse/cameras.bin", "points.ply", "points.las")
+    before = {k: v for k, v in _digest(m).items() if k in geometry}
+    assert main(["add-photos", str(m), str(bad)]) == 1
+    assert "not added" in capsys.readouterr().out
+    after = _digest(m)
+    assert {k: after[k] for k in before} == before and len(before) == 5
+    assert json.loads((m / "report.json").read_text())["unregistered"][-1]["image"] == "noise.jpg"

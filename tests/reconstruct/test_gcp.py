@@ -27,6 +27,14 @@ def test_enu_and_wgs84_forms(tmp_path):
         {"name": "B", "lat_deg": 55.701, "lon_deg": 13.2, "alt_m": 30, "observations": []}]}))
     d = np.linalg.norm(g.points[0].world_enu_m - g.points[1].world_enu_m)
     assert d == pytest.approx(111.34, abs=0.1)
+    # the keywords in any case: "WGS84" was taken for a PROJ name and failed on 'xyz'
+    up = load_gcp(_write(tmp_path, {"crs": " WGS84", "points": [
+        {"name": "A", "lat_deg": 55.7, "lon_deg": 13.2, "alt_m": 30, "observations": []},
+        {"name": "B", "lat_deg": 55.701, "lon_deg": 13.2, "alt_m": 30, "observations": []}]}))
+    assert up.crs == "wgs84" and np.allclose(up.points[1].world_enu_m, g.points[1].world_enu_m)
+    e = load_gcp(_write(tmp_path, {"crs": "ENU", "origin": {"lat_deg": 55.7, "lon_deg": 13.2, "alt_m": 30},
+                                   "points": [{"name": "A", "enu_m": [1, 2, 3], "observations": []}]}))
+    assert e.crs == "enu" and np.allclose(e.points[0].world_enu_m, [1, 2, 3])
 
 
 @pytest.mark.parametrize("doc, match", [
@@ -541,3 +549,61 @@ def test_fixes_without_any_altitude_are_tilted_by_the_horizons_where_they_can(si
     assert "no heights" in " ".join(g.alignment.notes) and g.heights_relative
     c = np.array([g.alignment.apply(rec.images[i].projection_center()[None])[0] for i in ids])
     assert abs(float(np.median(c[:, 2]))) < 1e-6                    # heights relative: cameras at 0 m
+
+
+def test_control_points_on_one_line_are_levelled_by_the_photos_up(site, gcp_model, caplog):
+    """Control points along one kerb fix no turn about it: the free similarity turned the model
+    66° about the line (camera centres 20 m off, residuals 1 mm, exit 0). The photos' up direction
+    levels it, as a straight GPS walk is levelled, and a warning asks for a point off the line."""
+    import pycolmap
+
+    from sitelens.reconstruct.gcp import ControlPoint, GcpSet, register_to_gcp
+
+    enu = pycolmap.Reconstruction(str(gcp_model.model_dir / "sparse"))     # the model is in ENU
+    truth = _centres(enu)
+    line = [np.array([x, 0.0, 0.0]) for x in (-15.0, -5.0, 5.0, 15.0)]
+    points = []
+    for k, X in enumerate(line):
+        obs = []
+        for i in enu.reg_image_ids():
+            im = enu.images[i]
+            if (im.cam_from_world() * X)[2] <= 0.5:
+                continue
+            uv = enu.cameras[im.camera_id].img_from_cam(im.cam_from_world() * X)
+            if uv is not None and 5 < uv[0] < 395 and 5 < uv[1] < 295:
+                obs.append((im.name, (float(uv[0]), float(uv[1]))))
+        points.append(ControlPoint(f"K{k}", X, tuple(obs)))
+    assert all(len(p.observations) >= 3 for p in points)
+    rec = pycolmap.Reconstruction(str(gcp_model.model_dir / "sparse"))
+    turn = pycolmap.Rotation3d(np.array([0.3, -0.5, 0.7]) / np.linalg.norm([0.3, -0.5, 0.7]) * 0.9)
+    rec.transform(pycolmap.Sim3d(0.37, turn, np.array([4.0, -2.0, 9.0])))   # a model frame that is not ENU
+    gcp = load_gcp(site["gcp"])
+    with caplog.at_level("WARNING"):
+        geo = register_to_gcp(rec, GcpSet(gcp.path, gcp.origin, tuple(points)))
+    assert geo.method == "gcp" and geo.alignment.method == "levelled_4dof"
+    moved = _centres(rec)
+    err = [np.linalg.norm(geo.alignment.apply(moved[n][None])[0] - truth[n]) for n in truth]
+    assert np.mean(err) < 0.5, np.mean(err)         # 20 m with the free fit
+    assert "lie nearly on one line" in caplog.text and "control points nearly collinear" in " ".join(geo.alignment.notes)
+
+
+def test_the_summary_names_fixes_left_out_and_the_fits_notes(tmp_path, monkeypatch, capsys):
+    """A photo whose GPS was 100 km off showed only as '11/11 inliers' of 12 registered; the
+    fit's notes (points on one line) were in report.json alone."""
+    import types
+
+    import sitelens.reconstruct.pipeline as pipeline
+    from sitelens.cli import main
+
+    report = {"images_registered": 12, "images_total": 12, "points": 900, "mean_reprojection_error_px": 0.5,
+              "mean_track_length": 3.0, "seconds_per_stage": {"map": 1.0}, "unregistered": [],
+              "georegistration": {"method": "gps", "residual_median_m": 2.9, "inliers": 11, "pairs": 12,
+                                  "outliers": ["view_003.jpg"], "per_item_residual_m": {"view_003.jpg": 99812.4},
+                                  "notes": ["camera positions nearly collinear: model levelled by the cameras' up direction"]}}
+    monkeypatch.setattr(pipeline, "reconstruct", lambda *a, **k: types.SimpleNamespace(model_dir=tmp_path / "m",
+                                                                                      report=report))
+    (tmp_path / "p").mkdir()
+    assert main(["reconstruct", str(tmp_path / "p"), "--out", str(tmp_path / "m")]) == 0
+    out = capsys.readouterr().out
+    assert "GPS fix left out of the georegistration: view_003.jpg (99812.4 m off the fit)" in out
+    assert "georegistration note: camera positions nearly collinear" in out

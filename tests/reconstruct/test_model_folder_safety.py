@@ -105,14 +105,34 @@ def test_a_photo_already_in_the_model_is_not_added_twice(built, tmp_path):
     copy = tmp_path / "again"
     copy.mkdir()
     shutil.copy(FIX / "06.jpg", copy / "06.jpg")          # same bytes, another folder
-    with pytest.raises(InputError, match="none of the new photos can be added") as e:
+    with pytest.raises(InputError, match="none of the 2 new photos can be added") as e:
         add_photos(m, [built / "photos" / "05.jpg", copy / "06.jpg"])
     assert "already in the model as 05.jpg" in str(e.value) and "already in the model as 06.jpg" in str(e.value)
     assert _digest(m) == before
-    res = add_photos(m, [FIX / "11.jpg", FIX / "11.jpg", built / "photos" / "05.jpg"])
+    # a copy with its EXIF edited (re-dated) is the same photo: it was added as a second camera
+    # 2 mm from the first; within a batch it is the same photo given twice
+    import piexif
+    for n in ("06", "11"):
+        ex = piexif.load(str(FIX / f"{n}.jpg"))
+        ex["Exif"][piexif.ExifIFD.DateTimeOriginal] = b"2020:01:01 10:00:00"
+        piexif.insert(piexif.dump(ex), (FIX / f"{n}.jpg").read_bytes(), str(copy / f"{n}_edited.jpg"))
+    with pytest.raises(InputError, match=r"06_edited.jpg: already in the model as 06.jpg \(the same picture, with "
+                                         r"other metadata\)"):
+        add_photos(m, [copy / "06_edited.jpg"])
+    assert _digest(m) == before
+    notes = [copy / f"note{k:02d}.txt" for k in range(12)]      # each named up to 10, the rest counted
+    for n in notes:
+        n.write_text("x")
+    with pytest.raises(InputError, match=r"none of the 12 new photos can be added: .*note09.txt: not an image "
+                                         r"file \(suffix .txt\); and 2 more$"):
+        add_photos(m, notes)
+    assert _digest(m) == before
+    res = add_photos(m, [FIX / "11.jpg", FIX / "11.jpg", built / "photos" / "05.jpg", copy / "11_edited.jpg"])
     assert [a["image"] for a in res.report["added"]] == ["11.jpg"]
     reasons = sorted(a["reason"] for a in res.report["not_added"])
-    assert reasons[0] == "already in the model as 05.jpg" and reasons[1].startswith("given twice")
+    assert reasons[0] == "already in the model as 05.jpg"
+    assert reasons[1:] == [f"given twice (also as {FIX / '11.jpg'})",        # the path given, not the model's name
+                           f"given twice (the same picture as {FIX / '11.jpg'}, with other metadata)"]
     rep = json.loads((m / "report.json").read_text())
     assert rep["images_total"] == 7 and rep["images_registered"] == 7
     assert rep["unregistered"] == []          # a duplicate is no unregistered photo
@@ -160,7 +180,7 @@ def test_a_corrupt_model_is_a_one_line_error(built, tmp_path, capsys):
     assert len(err) == 1 and "report.json" in err[0] and "not valid JSON" in err[0], err
     m2 = _copy_model(built, tmp_path / "m2")
     (m2 / "sparse" / "images.bin").write_bytes(b"\x07" * 40)
-    with pytest.raises(FormatError, match="sparse: not a readable COLMAP model"):
+    with pytest.raises(FormatError, match="sparse/images.bin: truncated or damaged"):
         add_photos(m2, [FIX / "11.jpg"])
     assert not [p for p in tmp_path.iterdir() if ".add-" in p.name]
     m3 = _copy_model(built, tmp_path / "m3")
@@ -188,15 +208,25 @@ def test_new_model_folders_get_the_usual_permissions(built):
 
 
 def test_files_that_are_not_photos_are_said_to_be_skipped(tmp_path, caplog):
+    """A HEIC or raw photo is a photo the user gave (an iPhone's default): counted and listed
+    with its reason, as a corrupt JPEG is (it was skipped as litter: "registered 12/12" of 14);
+    beside a JPEG of its own name (an export) it is skipped."""
     d = _photos(tmp_path / "p", FIRST[:2])
     (d / "a.heic").write_bytes(b"\x00" * 10)
+    (d / "b.DNG").write_bytes(b"\x00" * 10)
+    (d / "05.heic").write_bytes(b"\x00" * 10)
     with caplog.at_level("WARNING"):
         scan = scan_photos(d)
-    assert scan.names == ("05.jpg", "06.jpg") and "1 entries skipped" in caplog.text and "a.heic" in caplog.text
+    assert scan.names == ("05.jpg", "06.jpg")
+    assert dict(scan.rejected) == {"a.heic": "an HEIC photo (.heic), which sitelens does not read: convert it to JPEG",
+                                   "b.DNG": "a camera raw file (.DNG), which sitelens does not read: convert it to JPEG"}
+    assert [n for n, _ in scan.ignored] == ["05.heic"] and "1 entries skipped" in caplog.text
     (d / "05.jpg").unlink()
-    with pytest.raises(InputError, match=r"found 1; 1 other entries skipped \(e.g. a.heic: an HEIC photo \(.heic\), "
-                                         r"which sitelens does not read: convert it to JPEG\)"):
+    (d / "05.heic").unlink()
+    with pytest.raises(InputError, match=r"found 1 \(a.heic: an HEIC photo \(.heic\), "
+                                         r"which sitelens does not read: convert it to JPEG; b.DNG: a camera raw"):
         scan_photos(d)
+    (d / "b.DNG").unlink()
     (d / "a.heic").rename(d / "notes.txt")
     with pytest.raises(InputError, match=r"notes.txt: not an image file \(suffix .txt\)"):
         scan_photos(d)
@@ -302,7 +332,7 @@ def test_synth_and_demo_never_replace_a_folder_of_the_users(tmp_path):
     mine.mkdir()
     (mine / "keep.txt").write_text("precious")
     with pytest.raises(InputError, match="is not a synthetic photo site folder"):
-        write_photo_site(mine, n_views=3, width=64, height=48)
+        write_photo_site(mine, n_views=3, width=64, height=64)
     with pytest.raises(InputError, match="is not a sitelens demo folder"):
         run_demo(mine)
     assert (mine / "keep.txt").read_text() == "precious" and len(list(mine.iterdir())) == 1

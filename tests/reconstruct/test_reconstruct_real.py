@@ -275,11 +275,16 @@ def test_add_photos_keeps_georeference(model):
     ex = piexif.load(str(FIX / "12.jpg"))
     ex["GPS"] = {}
     piexif.insert(piexif.dump(ex), (FIX / "12.jpg").read_bytes(), str(nogps / "12.jpg"))
-    res = add_photos(m, [FIX / "11.jpg", nogps / "12.jpg", root / "photos" / "README.txt"])
+    total = json.loads((m / "report.json").read_text())["images_total"]
+    heic = nogps / "IMG_0001.HEIC"          # a photo sitelens cannot read: counted and listed, not skipped
+    heic.write_bytes(b"\x00" * 16)
+    res = add_photos(m, [FIX / "11.jpg", nogps / "12.jpg", root / "photos" / "README.txt", heic, heic])
     r = res.report
     assert sorted(a["image"] for a in r["added"]) == ["11.jpg", "12.jpg"]
     assert {a["image"]: a["neighbours_by"] for a in r["added"]} == {"11.jpg": "gps", "12.jpg": "all_registered"}
     assert [a["reason"] for a in r["not_added"]][0].startswith("not an image")
+    assert [a.get("skipped") for a in r["not_added"]] == [True, None, True]       # the HEIC's second time skipped
+    assert r["not_added"][1]["reason"].startswith("an HEIC photo (.HEIC), which sitelens does not read")
     # new photos get the model's own SIFT settings, not the defaults
     assert r["extraction"] == {"max_num_features": OPTS.max_num_features, "max_image_size": OPTS.max_image_size,
                                "first_octave": OPTS.first_octave}
@@ -289,6 +294,7 @@ def test_add_photos_keeps_georeference(model):
     assert moved < 1e-6                                                  # old cameras held fixed
     rep = json.loads((m / "report.json").read_text())
     assert rep["images_registered"] == 8 and rep["additions"][0]["added"] == ["11.jpg", "12.jpg"]
+    assert rep["images_total"] == total + 3 and rep["unregistered"][-1]["file"] == str(heic.absolute())
     assert set(rep["additions"][0]["seconds_per_stage"]) == {"copy", "extract", "match", "map", "export"}
     # the viewer's "GPS residual": each camera's distance from its fix, the new photo's too
     doc = json.loads((m / "cameras.json").read_text())
@@ -552,7 +558,7 @@ def test_copies_of_a_photo_under_other_names_are_one_photo(tmp_path):
     r = add_photos(m, [photos / "IMG_0007 copy.jpg", tmp_path / "a.jpg", tmp_path / "b.jpg"]).report
     why = {Path(a["image"]).name: a["reason"] for a in r["not_added"]}
     assert why["IMG_0007 copy.jpg"] == "already in the model as 07.jpg"
-    assert why["b.jpg"] == "given twice (also as a.jpg)" and [a["image"] for a in r["added"]] == ["a.jpg"]
+    assert why["b.jpg"] == f"given twice (also as {tmp_path / 'a.jpg'})" and [a["image"] for a in r["added"]] == ["a.jpg"]
     sha1 = json.loads((m / "report.json").read_text())["photo_sha1"]
     assert sha1["a.jpg"] == file_sha1(FIX / "11.jpg") and sha1["07.jpg"] == res.report["photo_sha1"]["07.jpg"]
 

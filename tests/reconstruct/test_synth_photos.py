@@ -167,6 +167,14 @@ def test_two_photos_make_a_two_view_model(site, tmp_path):
     r = reconstruct(two, tmp_path / "model", SfmOptions(max_num_features=2000, seed=1)).report
     assert r["images_registered"] == 2 and r["points"] > 30 and r["mean_track_length"] == 2.0
     assert r["georegistration"]["method"] == "none" and "need 3" in r["georegistration"]["reason"]
+    # a photo of another place beside them: the same two-view model, the stray listed (it made
+    # the pair fail, said to have "too little parallax")
+    from testutil import PHOTOS_SMALL
+    (two / "lund05.jpg").symlink_to(PHOTOS_SMALL / "05.jpg")
+    r = reconstruct(two, tmp_path / "model3", SfmOptions(max_num_features=2000, seed=1)).report
+    assert r["images_registered"] == 2 and r["images_total"] == 3 and r["mean_track_length"] == 2.0
+    assert [u["image"] for u in r["unregistered"]] == ["lund05.jpg"]
+    assert r["unregistered"][0]["reason"].startswith("no verified matches"), r["unregistered"]
 
 
 def test_sequential_matching_goes_by_capture_time_not_name(site, tmp_path):
