@@ -487,24 +487,31 @@ def _cell(cell: str, limit: int = 40) -> str:
 
 
 def _parse_csv(text: str, source: str, fps: float | None) -> list[TelemetryRecord]:
-    reader = csv.DictReader(io.StringIO(text))
+    lines = text.splitlines(keepends=True)
+    skip = next((i for i, ln in enumerate(lines) if ln.strip()), len(lines))   # blank lines before the header
+    reader = csv.DictReader(io.StringIO("".join(lines[skip:])))
     header = [h.strip() for h in (reader.fieldnames or [])]
     reader.fieldnames = header
+    at = skip + 1                              # the header's line
+    twice = sorted({h for h in header if header.count(h) > 1})
+    if twice:
+        raise FormatError(f"{source}: line {at}: column {', '.join(repr(h) for h in twice)} given more than once "
+                          f"(header: {','.join(header)})")
     for col in ("lat", "lon"):
         if col not in header:
-            raise FormatError(f"{source}: line 1: missing column '{col}' (header: {','.join(header)})")
+            raise FormatError(f"{source}: line {at}: missing column '{col}' (header: {','.join(header)})")
     if "t_s" not in header and "frame" not in header:
-        raise FormatError(f"{source}: line 1: needs a 't_s' or a 'frame' column (header: {','.join(header)})")
+        raise FormatError(f"{source}: line {at}: needs a 't_s' or a 'frame' column (header: {','.join(header)})")
     if "t_s" not in header and not (fps and fps > 0):
-        raise FormatError(f"{source}: line 1: no 't_s' column; give the video fps to time the 'frame' column")
+        raise FormatError(f"{source}: line {at}: no 't_s' column; give the video fps to time the 'frame' column")
     known = set(_CSV_FLOAT) | {"frame", "timestamp"}
     rows: list[tuple[int, dict]] = []          # (line, row), blank rows left out
     try:
         for row in reader:
             if any((v or "").strip() for v in row.values() if isinstance(v, str)):
-                rows.append((reader.line_num, row))
+                rows.append((reader.line_num + skip, row))
     except csv.Error as e:                     # e.g. an unclosed quote running on past the field limit
-        raise FormatError(f"{source}: line {reader.line_num}: not CSV the reader can split ({e}; "
+        raise FormatError(f"{source}: line {reader.line_num + skip}: not CSV the reader can split ({e}; "
                           "an unbalanced '\"'?)") from None
     records: list[TelemetryRecord] = []
     for k, (line, row) in enumerate(rows):
@@ -557,6 +564,14 @@ def _parse_csv(text: str, source: str, fps: float | None) -> list[TelemetryRecor
         if "t_s" not in vals:
             assert fps is not None
             vals["t_s"] = vals["frame"] / fps
+        if records and vals["t_s"] < records[-1].t_s:
+            # as an SRT's cues are checked: sorting would interleave two logs into a flight never flown
+            raise FormatError(f"{source}: line {line}: time {vals['t_s']:g} s is before the row before it "
+                              f"({records[-1].t_s:g} s): two logs joined, or rows out of order (sort it by time)")
+        if records and vals["t_s"] == records[-1].t_s and (vals["lat"], vals["lon"]) != (records[-1].lat,
+                                                                                           records[-1].lon):
+            raise FormatError(f"{source}: line {line}: the same time as the row before it ({vals['t_s']:g} s) "
+                              "at another position: which is the drone's?")
         records.append(TelemetryRecord(**vals))
     if not records:
         raise FormatError(f"{source}: a CSV header but no telemetry rows")

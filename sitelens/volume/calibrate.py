@@ -20,12 +20,16 @@ from sitelens.errors import InputError
 class ImuCalibration:
     """``R_b_from_a``: (3, 3); ``rms_m_s2``: residual RMS of the aligned accelerations;
     ``samples``: aligned samples used; ``condition``: second/first singular value ratio of the
-    cross-covariance without gravity (near 0: the motion did not excite enough axes)."""
+    cross-covariance without gravity (near 0: the motion did not excite enough axes; noise alone
+    also gives near 1, so it does not tell a still recording); ``about_gravity_sigma_deg``: the
+    turn about gravity's uncertainty, from the motion across gravity against the fit's residual
+    (``about_gravity_sigma_deg``, the function)."""
 
     R_b_from_a: np.ndarray
     rms_m_s2: float
     samples: int
     condition: float
+    about_gravity_sigma_deg: float = 0.0
 
 
 def kabsch_rotation(a: np.ndarray, b: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
@@ -50,6 +54,25 @@ def _smooth(x: np.ndarray, n: int) -> np.ndarray:
 
 #: aligned samples (after the smoothing's edges are dropped) below which no rotation is fitted
 MIN_CALIBRATION_SAMPLES = 10
+#: the most uncertain turn about gravity (degrees, 1σ) a calibration is used with
+MAX_ABOUT_GRAVITY_SIGMA_DEG = 3.0
+
+
+def about_gravity_sigma_deg(A: np.ndarray, rms: float, independent: float) -> tuple[float, float]:
+    """(1σ uncertainty in degrees of the fitted rotation about gravity, the motion's acceleration
+    across gravity in m/s² RMS) for (N, 3) accelerations A of IMU a: gravity (their mean) fixes
+    the two tilts, only the acceleration across it the turn about it. A turn δ moves that part by
+    δ·|h|, so against the residual ``rms`` (m/s²) over ``independent`` independent samples (the
+    span over the smoothing length) δ is known to rms / (|h|_rms · √independent). A recording
+    held still: |h| is smoothed noise, δ tens of degrees (146° off for a σ that looked fine)."""
+    g = A.mean(0)
+    g = g / np.linalg.norm(g) if np.linalg.norm(g) > 0 else np.array([0.0, 0.0, 1.0])
+    c = A - A.mean(0)
+    h = c - np.outer(c @ g, g)
+    h_rms = float(np.sqrt(np.mean(np.sum(h ** 2, 1))))
+    if h_rms <= 0:
+        return 180.0, 0.0
+    return min(180.0, math.degrees(rms / (h_rms * math.sqrt(max(1.0, independent))))), h_rms
 
 
 def calibrate_imus(t_a: np.ndarray, acc_a: np.ndarray, t_b: np.ndarray, acc_b: np.ndarray,
@@ -82,7 +105,14 @@ def calibrate_imus(t_a: np.ndarray, acc_a: np.ndarray, t_b: np.ndarray, acc_b: n
     R = kabsch_rotation(A, B)
     rms = float(np.sqrt(np.mean(np.sum((B - A @ R.T) ** 2, 1))))
     s = np.linalg.svd((A - A.mean(0)).T @ (B - B.mean(0)), compute_uv=False)
-    return ImuCalibration(R, rms, len(A), float(s[1] / s[0]) if s[0] > 0 else 0.0)
+    t_used = t_a[m][edge:-edge or None]
+    sigma, h_rms = about_gravity_sigma_deg(A, rms, (t_used[-1] - t_used[0]) / max(smooth_s, 1e-9))
+    if sigma > MAX_ABOUT_GRAVITY_SIGMA_DEG:
+        raise InputError(f"{what}: the accelerations barely vary across gravity ({h_rms:.3f} m/s² RMS against a "
+                         f"fit residual of {rms:.3f} m/s²), so the turn between the IMUs about gravity is known "
+                         f"only to ±{sigma:.0f}° (at most ±{MAX_ABOUT_GRAVITY_SIGMA_DEG:g}° is used): a recording "
+                         "held still cannot calibrate them; move the rig (tilt, swing) while recording")
+    return ImuCalibration(R, rms, len(A), float(s[1] / s[0]) if s[0] > 0 else 0.0, sigma)
 
 
 def rotation_angle_deg(R: np.ndarray) -> float:

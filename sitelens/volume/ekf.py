@@ -296,6 +296,7 @@ def fuse_scan_poses(scan: Scan, cfg: EkfConfig = EkfConfig()) -> tuple[np.ndarra
             "gnss_fixes": int(len(gnss)) if gnss is not None else 0,
             "calibration_rms_m_s2": round(calib.rms_m_s2, 4),
             "calibration_condition": round(calib.condition, 4),
+            "calibration_about_gravity_sigma_deg": round(calib.about_gravity_sigma_deg, 3),
             "R_cam_from_trk": np.round(R_cam_from_trk, 6).tolist(),
             "position_sigma_m": round(float(np.median(track.sigma_p)), 4),
             "gyro_bias_rad_s": np.round(track.b_g[-1], 5).tolist(),

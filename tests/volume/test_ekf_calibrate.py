@@ -42,6 +42,26 @@ def test_imu_cross_calibration_from_acceleration_sequences():
     assert cal.rms_m_s2 < 0.1 and cal.samples > 5000
 
 
+@pytest.mark.parametrize("motion_m_s2, refused", [(0.0, True), (0.5, False)])
+def test_a_recording_held_still_cannot_calibrate_the_turn_about_gravity(motion_m_s2, refused):
+    """Gravity alone fixes the two tilts, not the turn about it: a still recording was calibrated
+    146° off with a condition (0.57) and residual (0.03 m/s²) that looked healthy, and the fused
+    poses used it; now refused naming the files, while a moving one gives its σ."""
+    rng = np.random.default_rng(0)
+    R_true = Rotation.from_euler("zyx", [70, 10, -5], degrees=True).as_matrix()
+    t = np.arange(0, 20, 1 / 200)
+    acc = [0, 0, 9.81] + motion_m_s2 * np.column_stack([np.sin(1.3 * t), np.sin(0.7 * t + 1), 0.3 * np.sin(2.1 * t)])
+    a = acc + rng.normal(0, 0.05, (len(t), 3))
+    b = acc @ R_true.T + rng.normal(0, 0.05, (len(t), 3))
+    if refused:
+        with pytest.raises(InputError, match=r"IMU calibration of tracking.csv against imu.csv: the accelerations "
+                                             r"barely vary across gravity .* known only to ±\d+°"):
+            calibrate_imus(t, a, t, b, names=("tracking.csv", "imu.csv"))
+    else:
+        cal = calibrate_imus(t, a, t, b)
+        assert rotation_angle_deg(cal.R_b_from_a.T @ R_true) < 3 * cal.about_gravity_sigma_deg < 1.0
+
+
 def test_calibration_refuses_disjoint_sequences():
     t = np.linspace(0, 1, 100)
     with pytest.raises(InputError, match="overlap"):
