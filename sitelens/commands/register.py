@@ -127,13 +127,12 @@ def _register_frames(args: argparse.Namespace) -> int:
         from sitelens.geo.camera import Intrinsics
 
         Intrinsics.from_json(args.camera)          # a bad camera file fails here, before any work
-    if args.method == "gps":   # without either, every frame would fail alike, and the run exit 0
-        if not args.camera and not site.camera_path().is_file():
-            raise InputError(f"--method gps: needs the drone camera's intrinsics: --camera FILE, or {site.camera_path()}")
-        if not args.telemetry:
-            raise InputError("--method gps: needs the flight's telemetry (--telemetry FILE.SRT or .csv)")
-    else:                      # likewise without references (features) or a marker map (fiducial)
-        _check_site_can(site, args.method)
+    from sitelens.register.pipeline import check_site_can
+
+    # without what the method registers with, every frame would fail alike, and the run exit 0
+    check_site_can(site, args.method, camera_given=bool(args.camera))
+    if args.method == "gps" and not args.telemetry:
+        raise InputError("--method gps: needs the flight's telemetry (--telemetry FILE.SRT or .csv)")
     telemetry = None
     if args.telemetry:
         from sitelens.io.telemetry import read_telemetry
@@ -238,24 +237,6 @@ def _install(pairs: list[tuple[Path, Path]], commit) -> None:
     for _, backup in moved:
         if backup is not None:
             backup.unlink(missing_ok=True)
-
-
-def _check_site_can(site, method: str) -> None:
-    """InputError when ``site`` lacks what ``method`` registers with: reference photos
-    (features), a marker map (fiducial), either (auto). Every frame would fail alike otherwise,
-    and the run exit 0."""
-    from sitelens.store import MarkerRow, ReferenceRow
-
-    with site.store.session() as s:
-        refs = s.query(ReferenceRow).count()
-        markers = s.query(MarkerRow).count()
-    if method == "features" and not refs:
-        raise InputError(f"--method features: site {site.root} has no reference photos (sitelens reference add)")
-    if method == "fiducial" and not markers:
-        raise InputError(f"--method fiducial: site {site.root} has no marker map (sitelens markers add)")
-    if method == "auto" and not (refs or markers):
-        raise InputError(f"--method auto: site {site.root} has neither reference photos (sitelens reference add) "
-                         "nor a marker map (sitelens markers add)")
 
 
 def eval_register(args: argparse.Namespace) -> int:

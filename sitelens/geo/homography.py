@@ -143,10 +143,14 @@ def fit_homography(src: np.ndarray, dst: np.ndarray, *, what: str = "pairs",
     pairs inconsistent and raises :class:`InputError` naming the worst pair.
     """
     src, dst = _check_pairs(src, dst, what)
-    H, _ = cv2.findHomography(src, dst, 0)
-    if H is None or not np.isfinite(H).all():
+    # fitted about the points' means and the shifts folded back: coordinates far from zero (a
+    # national grid's metres) lost precision in the fit (0.15 m off at 5e6 m for exact pairs)
+    ms, md = src.mean(0), dst.mean(0)
+    Hc, _ = cv2.findHomography(src - ms, dst - md, 0)
+    if Hc is None or not np.isfinite(Hc).all():
         raise InputError(f"{what}: no homography fits these point pairs")
-    H = normalize(H)
+    H = normalize(np.array([[1.0, 0.0, md[0]], [0.0, 1.0, md[1]], [0.0, 0.0, 1.0]]) @ Hc
+                  @ np.array([[1.0, 0.0, -ms[0]], [0.0, 1.0, -ms[1]], [0.0, 0.0, 1.0]]))
     res = np.linalg.norm(apply_homography(H, src) - dst, axis=1)
     if not np.isfinite(res).all():
         raise InputError(f"{what}: the fitted homography sends a point to infinity; check the pairs")

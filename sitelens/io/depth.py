@@ -98,7 +98,7 @@ def write_json_atomic(path: Path, data: object) -> None:
 def _text(path: Path) -> str:
     """A text file's contents; FormatError naming it when it is not UTF-8 text (a binary file)."""
     try:
-        return path.read_text(encoding="utf-8")
+        return path.read_text(encoding="utf-8-sig")     # a byte-order mark (Excel's) is no text
     except UnicodeDecodeError as e:
         raise FormatError(f"{path}: not a text file (byte {e.start} is not UTF-8)") from None
     except OSError as e:
@@ -192,35 +192,55 @@ def frame_timestamp(path: Path) -> float | None:
 def read_csv_table(path: Path, columns: tuple[str, ...]) -> np.ndarray:
     """Read a numeric CSV with a header naming ``columns`` (in any order) → (N, len(columns)).
 
-    Checks the header names every column, rows are finite, and column ``t`` increases.
+    Checks the header names every column, rows are finite, and column ``t`` increases. A UTF-8
+    byte-order mark (Excel's) and quoted header names are read; blank lines are skipped, and an
+    error names the line as the file numbers it (and the column).
     """
     path = Path(path)
     if not path.is_file():
         raise InputError(f"{path}: missing sensor file")
-    lines = [ln for ln in _text(path).splitlines() if ln.strip()]
-    if not lines:
+    numbered = [(k + 1, ln) for k, ln in enumerate(_text(path).splitlines()) if ln.strip()]
+    if not numbered:
         raise FormatError(f"{path}: empty file")
-    header = [h.strip() for h in lines[0].split(",")]
+    header = [h.strip().strip('"').strip() for h in numbered[0][1].split(",")]
     missing = [c for c in columns if c not in header]
     if missing:
         raise FormatError(f"{path}: header lacks column(s) {', '.join(missing)} (has {', '.join(header)})")
+    twice = sorted({c for c in columns if header.count(c) > 1})
+    if twice:
+        raise FormatError(f"{path}: header names column(s) {', '.join(twice)} more than once")
     idx = [header.index(c) for c in columns]
-    try:
-        a = np.array([[float(x) for x in ln.split(",")] for ln in lines[1:]], dtype=float)
-    except ValueError as e:
-        raise FormatError(f"{path}: a value is not a number ({e})") from None
-    if a.ndim != 2 or a.shape[0] == 0 or a.shape[1] != len(header):
-        raise FormatError(f"{path}: rows must have {len(header)} numbers each")
-    a = a[:, idx]
+    rows, lines = [], []
+    for line, ln in numbered[1:]:
+        cells = ln.split(",")
+        if len(cells) != len(header):
+            raise FormatError(f"{path}: line {line}: {len(cells)} values, but the header has {len(header)} columns")
+        try:
+            rows.append([float(x) for x in cells])
+        except ValueError:
+            j = next(j for j, x in enumerate(cells) if not _is_float(x))
+            raise FormatError(f"{path}: line {line}, column '{header[j]}': not a number: {cells[j].strip()!r}") from None
+        lines.append(line)
+    if not rows:
+        raise FormatError(f"{path}: a header but no rows")
+    a = np.array(rows, dtype=float)[:, idx]
     if not np.all(np.isfinite(a)):
         r = int(np.nonzero(~np.isfinite(a).all(1))[0][0])
-        raise InputError(f"{path}: row {r + 2} contains NaN or infinity")
+        raise InputError(f"{path}: line {lines[r]} contains NaN or infinity")
     if "t" in columns:
         t = a[:, columns.index("t")]
         bad = np.nonzero(np.diff(t) <= 0)[0]
         if bad.size:
-            raise InputError(f"{path}: timestamps out of order at row {int(bad[0]) + 3}")
+            raise InputError(f"{path}: timestamps out of order at line {lines[int(bad[0]) + 1]}")
     return a
+
+
+def _is_float(x: str) -> bool:
+    try:
+        float(x)
+    except ValueError:
+        return False
+    return True
 
 
 def write_csv_table(path: Path, columns: tuple[str, ...], data: np.ndarray, fmt: str = "%.6f") -> None:

@@ -94,9 +94,30 @@ def load_drawing(path: str | os.PathLike[str], px_per_m: float, *, page: int = 0
     except OSError as e:
         raise FormatError(f"{p}: cannot read drawing: {e.strerror or e}") from None
     if kind == "dxf":
-        return _load_dxf(p, float(px_per_m))
+        return _drawn(_load_dxf(p, float(px_per_m)), p, "(entities only on layers switched off or frozen?)")
     if kind == "pdf":
-        return _load_pdf(p, float(px_per_m), page, dpi)
+        return _drawn(_load_pdf(p, float(px_per_m), page, dpi), p, f"(page {page} is empty?)")
+    return _drawn(_load_raster(p, float(px_per_m)), p, "")
+
+
+#: the shortest side (px) a drawing may have: frames are registered onto it
+MIN_DRAWING_SIDE_PX = 16
+
+
+def _drawn(r: DrawingRaster, p: Path, hint: str) -> DrawingRaster:
+    """The raster, unless nothing can be registered onto it: FormatError naming the file for one
+    of one colour (a DXF whose entities are all on a layer switched off, a blank PDF page) or
+    with a side under ``MIN_DRAWING_SIDE_PX`` (a DXF of one line: 501 × 1 px)."""
+    h, w = r.image.shape[:2]
+    if min(h, w) < MIN_DRAWING_SIDE_PX:
+        raise FormatError(f"{p}: the drawing is {w} × {h} px at {r.px_per_m:g} px/m; a drawing needs at least "
+                          f"{MIN_DRAWING_SIDE_PX} px each way (a larger --px-per-m, or a drawing of an area)")
+    if int(r.image.max()) - int(r.image.min()) < 8:
+        raise FormatError(f"{p}: the drawing renders blank (one colour all over) {hint}".rstrip())
+    return r
+
+
+def _load_raster(p: Path, px_per_m: float) -> DrawingRaster:
     img = cv2.imread(str(p), cv2.IMREAD_COLOR)  # grey, 16-bit, EXIF orientation: OpenCV's conversion to 8-bit BGR
     if img is None or img.size == 0:
         raise FormatError(f"{p}: not a readable image (PNG, JPEG, TIFF, ...), DXF or PDF drawing")

@@ -66,16 +66,21 @@ def image_size(data: bytes) -> tuple[int, int] | None:
 def decode_image(data: bytes, *, what: str, max_pixels: int | None = None) -> np.ndarray:
     """JPEG/PNG bytes → BGR uint8 (H, W, 3). Raises :class:`FormatError` naming ``what``.
 
-    A JPEG whose end-of-image marker is missing is truncated: OpenCV would decode its top
-    rows and grey the rest, so it is refused here rather than registered half-grey. With
+    A JPEG whose end-of-image marker is missing after its scan is truncated: OpenCV would decode
+    its top rows and grey the rest, so it is refused here rather than registered half-grey (data
+    after the marker, as motion photos and makers' trailers append, is no truncation). With
     ``max_pixels``, only a JPEG or PNG is taken, and one whose header (:func:`image_size`) says
     it is larger is refused before it is decoded (a small, highly compressed PNG can say
     30000 × 30000: 2.7 GB once decoded).
     """
     if not data:
         raise FormatError(f"{what}: empty image data")
-    if data[:2] == b"\xff\xd8" and b"\xff\xd9" not in data[-64:]:
-        raise FormatError(f"{what}: truncated JPEG (no end-of-image marker)")
+    if data[:2] == b"\xff\xd8":
+        # the end of image after the start of scan (an EXIF thumbnail before it has its own);
+        # anywhere after it, not only at the end: a motion photo or a maker's trailer follows it
+        scan = next((start for marker, start, _ in jpeg_segments(data) if marker == 0xDA), 2)
+        if data.find(b"\xff\xd9", scan) < 0:
+            raise FormatError(f"{what}: truncated JPEG (no end-of-image marker)")
     if max_pixels is not None:       # fail closed: a size that cannot be read is no size within the limit
         size = image_size(data)
         if size is None:

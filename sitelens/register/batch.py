@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import logging
 import os
+import subprocess
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -57,12 +59,31 @@ class BatchResult:
         return len(self.results) / self.seconds if self.seconds > 0 else float("nan")
 
 
-_REGISTRARS: dict[tuple[str, str, str | None], Any] = {}   # per process: (site, method, camera) → Registrar
+# per process: (site, method, camera) → (the site's stamp when loaded, Registrar)
+_REGISTRARS: dict[tuple[str, str, str | None], tuple[tuple, Any]] = {}
 
 
-def _registrar(site_dir: str, method: str, camera: str | None):
+def site_stamp(site_dir: str, camera: str | None) -> tuple:
+    """What the site's files are now, as the client sees them: (name, size, mtime ns) of each
+    file in the site folder (site.json, the store and its journal, the drawing…), each of its
+    folders (references/, cache/: an entry added or removed changes them) and the camera file.
+    A worker that loaded the site under another stamp loads it again: a long-running ``dask
+    worker`` kept the site of its first task, and registered frames against references since
+    replaced (9/16 frames, 8 m off, where the site as it is gave 16/16)."""
+    out = []
+    for p in sorted(Path(site_dir).iterdir()) + ([Path(camera)] if camera else []):
+        try:
+            st = p.stat()
+        except OSError:
+            continue
+        out.append((p.name, st.st_size, st.st_mtime_ns))
+    return tuple(out)
+
+
+def _registrar(site_dir: str, method: str, camera: str | None, stamp: tuple = ()):
     key = (site_dir, method, camera)
-    if key not in _REGISTRARS:
+    have = _REGISTRARS.get(key)
+    if have is None or have[0] != stamp:
         from sitelens.geo.camera import Intrinsics
         from sitelens.register.pipeline import RegisterConf, Registrar
         from sitelens.site import Site
@@ -71,28 +92,29 @@ def _registrar(site_dir: str, method: str, camera: str | None):
         intr = Intrinsics.from_json(camera) if camera else site.intrinsics()
         reg = Registrar(site, RegisterConf(method=method), intrinsics=intr)
         reg.warm_up()
-        _REGISTRARS[key] = reg
-    return _REGISTRARS[key]
+        _REGISTRARS[key] = (stamp, reg)      # the site as it was before gives way
+    return _REGISTRARS[key][1]
 
 
-def _warm(site_dir: str, method: str, camera: str | None, cv_threads: int | None = None) -> bool:
+def _warm(site_dir: str, method: str, camera: str | None, cv_threads: int | None = None, stamp: tuple = ()) -> bool:
     """Load the site in this (worker) process; cv_threads: OpenCV's thread count here (local
     workers share this machine's cores: one each, or they fight over them)."""
     if cv_threads is not None:
         import cv2
 
         cv2.setNumThreads(cv_threads)
-    _registrar(site_dir, method, camera)
+    _registrar(site_dir, method, camera, stamp)
     return True
 
 
-def register_chunk(site_dir: str, method: str, camera: str | None, jobs: list[FrameJob]
+def register_chunk(site_dir: str, method: str, camera: str | None, jobs: list[FrameJob], stamp: tuple = ()
                    ) -> list[tuple[int, dict, str | None]]:
-    """Register jobs in this process: (index, result dict, unreadable-frame error or None) each."""
+    """Register jobs in this process: (index, result dict, unreadable-frame error or None) each;
+    ``stamp``: the site's (``site_stamp``) as the client saw it."""
     from sitelens.io.images import read_image
     from sitelens.register.result import failed
 
-    reg = _registrar(site_dir, method, camera)
+    reg = _registrar(site_dir, method, camera, stamp)
     out = []
     for job in jobs:
         try:
@@ -121,21 +143,46 @@ def _check_address(scheduler: str) -> None:
                          f"({e})") from None
 
 
+#: seconds a scheduler address has to answer as a Dask scheduler (connect and handshake)
+CONNECT_S = 10.0
+#: seconds a remote scheduler has to show a worker
+WORKERS_S = 30.0
+
+
 def _client(scheduler: str, workers: int):
     """(dask.distributed Client, cluster or None) for "local" or a scheduler address."""
     from dask.distributed import Client, LocalCluster
 
     if scheduler == "local":
-        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None)
+        # quiet as the in-process run is (its scheduler logs here: some 30 INFO lines), but with -v;
+        # no dashboard, and its HTTP routes on a free port (8787 taken gave a warning)
+        if logging.getLogger().getEffectiveLevel() > logging.DEBUG:
+            logging.getLogger("distributed").setLevel(logging.WARNING)
+        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
+                               silence_logs=logging.ERROR, scheduler_kwargs={"dashboard_address": "127.0.0.1:0"})
         return Client(cluster), cluster
     _check_address(scheduler)            # before any Client: a bad one is said at once, nothing started
+    # the connect timeout bounds the TCP connect only: something else at that port (the
+    # dashboard's 8787, a web server) answered with a traceback (a 3 EiB allocation), or never.
+    # So the handshake is tried first in a child process with a deadline (killed if it hangs:
+    # a client left hanging in this process would hold distributed's shared event loop)
+    probe = ("import sys\nfrom distributed import Client\n"
+             f"Client(sys.argv[1], timeout='{CONNECT_S:g}s').close()\n")
     try:
-        return Client(scheduler, timeout="5s"), None
+        r = subprocess.run([sys.executable, "-c", probe, scheduler], capture_output=True, text=True,
+                           timeout=CONNECT_S + 10)
+    except subprocess.TimeoutExpired:
+        raise InputError(f"--scheduler: {scheduler} accepts a connection but does not answer as a Dask scheduler "
+                         f"within {CONNECT_S + 10:g} s (the dashboard's port, or another service?)") from None
+    if r.returncode != 0:
+        last = next((ln for ln in reversed(r.stderr.strip().splitlines()) if ln.strip()), "no message")
+        if any(k in last for k in ("OSError", "TimeoutError", "Timed out", "ConnectionRefused")):
+            raise InputError(f"--scheduler: no Dask scheduler answers at {scheduler} ({last[:160]})")
+        raise InputError(f"--scheduler: {scheduler} does not answer as a Dask scheduler ({last[:160]})")
+    try:
+        return Client(scheduler, timeout=f"{CONNECT_S:g}s"), None
     except (OSError, TimeoutError) as e:
         raise InputError(f"--scheduler: no Dask scheduler answers at {scheduler} ({e})") from None
-    except ValueError as e:      # not an address: "bogus://x", "Local", "http://…"
-        raise InputError(f"--scheduler: \"local\" or a Dask scheduler address (tcp://host:8786), got {scheduler!r} "
-                         f"({e})") from None
 
 
 def register_batch(site_dir: str | os.PathLike[str], frames: list[str], *, method: str = "auto",
@@ -170,10 +217,11 @@ def register_batch(site_dir: str | os.PathLike[str], frames: list[str], *, metho
                disable=None if progress else True)
     try:
         if scheduler is None:
-            _registrar(site_dir, method, camera)                    # load before the clock starts
+            stamp = site_stamp(site_dir, camera)
+            _registrar(site_dir, method, camera, stamp)             # load before the clock starts
             t0 = time.perf_counter()
             for c in chunks:
-                for i, d, err in register_chunk(site_dir, method, camera, c):
+                for i, d, err in register_chunk(site_dir, method, camera, c, stamp):
                     done[i] = (d, err)
                 bar.update(len(c))
             seconds = time.perf_counter() - t0
@@ -183,11 +231,18 @@ def register_batch(site_dir: str | os.PathLike[str], frames: list[str], *, metho
 
             client, cluster = _client(scheduler, workers)
             try:
+                try:       # a scheduler without workers would take the tasks and never run them
+                    client.wait_for_workers(1, timeout=WORKERS_S)
+                except (TimeoutError, OSError):
+                    raise InputError(f"--scheduler: {scheduler} has no workers (none joined within "
+                                     f"{WORKERS_S:g} s: start some with `dask worker {scheduler}`)") from None
                 n_workers = max(len(client.scheduler_info().get("workers", {})), 1)
+                stamp = site_stamp(site_dir, camera)
                 # one warm-up task per worker, so the clock measures registration only
-                client.run(_warm, site_dir, method, camera, 1 if scheduler == "local" else None)
+                client.run(_warm, site_dir, method, camera, 1 if scheduler == "local" else None, stamp)
                 t0 = time.perf_counter()
-                futures = [client.submit(register_chunk, site_dir, method, camera, c, pure=False) for c in chunks]
+                futures = [client.submit(register_chunk, site_dir, method, camera, c, stamp, pure=False)
+                           for c in chunks]
                 for fut in as_completed(futures):
                     part = fut.result()
                     for i, d, err in part:

@@ -28,6 +28,34 @@ logger = logging.getLogger(__name__)
 METHODS = ("gps", "fiducial", "features", "auto")
 
 
+
+def check_site_can(site: Site, method: str, *, camera_given: bool = False) -> None:
+    """InputError when ``site`` lacks what ``method`` registers with, before any frame: reference
+    photos (features), a marker map (fiducial), either (auto); for gps the facade georeference
+    (site init --geo/--azimuth) and the camera's intrinsics (``camera_given``: --camera, else the
+    site's camera.json). Every frame would fail alike otherwise (`register` exit 0, a Gabriel
+    engine answering each frame "not ok")."""
+    from sitelens.store import MarkerRow, ReferenceRow
+
+    if method == "gps":
+        if site.config.geo is None:
+            raise InputError(f"--method gps: site {site.root} has no facade georeference "
+                             "(sitelens site init --geo LAT,LON,ALT --azimuth DEG)")
+        if not camera_given and not site.camera_path().is_file():
+            raise InputError(f"--method gps: needs the drone camera's intrinsics: --camera FILE, or {site.camera_path()}")
+        return
+    with site.store.session() as s:
+        refs = s.query(ReferenceRow).count()
+        markers = s.query(MarkerRow).count()
+    if method == "features" and not refs:
+        raise InputError(f"--method features: site {site.root} has no reference photos (sitelens reference add)")
+    if method == "fiducial" and not markers:
+        raise InputError(f"--method fiducial: site {site.root} has no marker map (sitelens markers add)")
+    if method == "auto" and not (refs or markers):
+        raise InputError(f"--method auto: site {site.root} has neither reference photos (sitelens reference add) "
+                         "nor a marker map (sitelens markers add)")
+
+
 @dataclass(frozen=True)
 class RegisterConf:
     """Settings of the registration pipeline. ``features``/``fiducial`` hold the methods' own confs."""

@@ -215,19 +215,41 @@ def run_engine(site_dir: str | Path, port: int, *, method: str = "auto", track: 
                camera: str | Path | None = None, num_tokens: int = 2, input_queue_maxsize: int = 2,
                message_max_size: int = 16 * 1024 * 1024) -> None:
     """Serve ``site_dir``'s registration with Gabriel's ``LocalEngine`` on ``ws://localhost:port`` (blocks)."""
+    from sitelens.register.pipeline import Registrar, RegisterConf, check_site_can
     from sitelens.site import Site
 
-    Site.open(site_dir).close()  # fail here, with one clear line, not in the engine process
-    if camera is not None:       # read there too: a bad file was a traceback in it, the server kept running
-        from sitelens.geo.camera import Intrinsics
-
-        Intrinsics.from_json(camera)
     if not 0 < port < 65536:
         raise InputError(f"--port: must lie in 1..65535, got {port}")
+    # everything the engine process will do, done here first, so that it fails here with one
+    # clear line: in the engine process a missing reference photo was a traceback, and the
+    # server kept serving, never answering a frame; a site without what the method needs
+    # answered every frame "not ok"
+    site = Site.open(site_dir)
+    try:
+        intr = None
+        if camera is not None:
+            from sitelens.geo.camera import Intrinsics
+
+            intr = Intrinsics.from_json(camera)
+        check_site_can(site, method, camera_given=camera is not None)
+        Registrar(site, RegisterConf(method=method), intrinsics=intr).warm_up()
+    finally:
+        site.close()
     _gabriel()
     from gabriel_server.local_engine import LocalEngine
 
     check_port_free(port)
+    main_pid = os.getpid()
+
+    def _stop(signum: int, _frame: Any) -> None:
+        # SIGTERM (systemctl stop, docker stop): the server stops like Ctrl-C, so Gabriel ends its
+        # engine process (`sitelens gabriel` left it running as an orphan); the forked engine
+        # process inherits this handler and, told to stop by Gabriel, just exits
+        if os.getpid() != main_pid:
+            os._exit(128 + signum)
+        raise KeyboardInterrupt
+
+    before = signal.signal(signal.SIGTERM, _stop)
     try:
         LocalEngine(site_engine_factory(site_dir, method, track=track, camera=camera),
                     input_queue_maxsize=input_queue_maxsize, port=port, num_tokens=num_tokens,
@@ -240,6 +262,8 @@ def run_engine(site_dir: str | Path, port: int, *, method: str = "auto", track: 
             child.terminate()
             child.join(5)
         raise InputError(f"--port {port}: cannot serve on localhost ({e.strerror or e})") from e
+    finally:
+        signal.signal(signal.SIGTERM, before)
 
 
 def check_port_free(port: int, host: str = "localhost") -> None:
@@ -269,16 +293,6 @@ def main(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING - 10 * min(a.verbose, 2), stream=sys.stderr,
                         format="%(levelname)s %(name)s: %(message)s")
-    main_pid = os.getpid()
-
-    def _stop(signum: int, _frame: Any) -> None:
-        # SIGTERM: the server process stops like Ctrl-C, so Gabriel ends its engine process; that
-        # forked engine process inherits this handler and, told to stop by Gabriel, just exits.
-        if os.getpid() != main_pid:
-            os._exit(128 + signum)
-        raise KeyboardInterrupt
-
-    signal.signal(signal.SIGTERM, _stop)
     try:
         run_engine(a.site, a.port, method=a.method, track=a.track, camera=a.camera, num_tokens=a.tokens)
     except SitelensError as e:

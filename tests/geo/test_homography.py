@@ -108,3 +108,16 @@ def test_drawing_quad_problem_tells_views_from_non_views():
     horizon[2] = [0.0, -1 / 180.0, 1.0]                                     # w = 0 on the frame's middle row
     assert "horizon" in drawing_quad_problem(horizon, 640, 360)
     assert "not finite" in drawing_quad_problem(np.full((3, 3), np.nan), 640, 360)
+
+
+@pytest.mark.parametrize("offset", [0.0, 1e4, 5e5, 5e6])
+def test_exact_pairs_fit_exactly_wherever_the_coordinates_lie(offset):
+    """Drawing metres in a national grid (millions of metres): exact pairs came out 0.15 m off
+    at 5e6 m, and a max_residual of a few cm refused good pairs."""
+    from sitelens.geo.homography import apply_homography, fit_homography
+
+    H = np.array([[0.02, 0.001, 3.0], [-0.0005, 0.021, 7.0], [1e-6, 2e-6, 1.0]])
+    src = np.array([[10.0, 20.0], [600.0, 40.0], [620.0, 430.0], [30.0, 450.0], [300.0, 240.0], [150.0, 100.0]])
+    dst = apply_homography(H, src) + offset
+    fit = fit_homography(src, dst, max_residual=0.001)
+    assert fit.residuals.max() < 1e-6 * max(1.0, offset / 1e4)

@@ -51,3 +51,27 @@ def test_grey_and_16_bit_without_alpha_read_as_before(tmp_path):
         d = load_drawing(tmp_path / name, 10.0)
         assert d.image.shape == (20, 30, 3) and d.image.dtype == np.uint8
         assert np.array_equal(d.image, cv2.imread(str(tmp_path / name), cv2.IMREAD_COLOR))
+
+
+def test_a_drawing_with_nothing_to_register_onto_is_refused(tmp_path):
+    """A DXF whose only line is on a layer switched off rendered all white; a DXF of one line
+    gave a 501 × 1 px drawing, and a point 1 × 1; a blank page or raster: each was a site."""
+    import ezdxf
+    import pytest
+
+    from sitelens.errors import FormatError
+
+    doc = ezdxf.new()
+    doc.layers.add("OFF").off()
+    doc.modelspace().add_lwpolyline([(0, 0), (10, 0), (10, 5), (0, 5)], close=True, dxfattribs={"layer": "OFF"})
+    doc.saveas(tmp_path / "hidden.dxf")
+    with pytest.raises(FormatError, match=r"hidden.dxf: the drawing renders blank .*switched off or frozen"):
+        load_drawing(tmp_path / "hidden.dxf", 50)
+    doc = ezdxf.new()
+    doc.modelspace().add_line((0, 0), (10, 0))
+    doc.saveas(tmp_path / "line.dxf")
+    with pytest.raises(FormatError, match=r"line.dxf: the drawing is 501 × 1 px at 50 px/m; a drawing needs at least 16"):
+        load_drawing(tmp_path / "line.dxf", 50)
+    cv2.imwrite(str(tmp_path / "white.png"), np.full((200, 300, 3), 255, np.uint8))
+    with pytest.raises(FormatError, match=r"white.png: the drawing renders blank"):
+        load_drawing(tmp_path / "white.png", 50)

@@ -118,6 +118,9 @@ def test_a_frame_numbered_telemetry_csv_is_timed_by_fps(marker_site, capsys):
     refused, asking for the option the user had given."""
     site, frame = marker_site
     (site / "camera.json").write_text(json.dumps(CAMERA))
+    cfg = json.loads((site / "site.json").read_text())     # the gps method needs the facade's georeference
+    cfg["geo"] = {"lat": 55.7, "lon": 13.19, "alt": 20.0, "azimuth_deg": 0.0}
+    (site / "site.json").write_text(json.dumps(cfg))
     tel = frame.parent / "frames.csv"
     tel.write_text("frame,lat,lon,rel_alt_m,gimbal_pitch_deg,gimbal_yaw_deg\n0,55.7,13.19,20,-90,0\n"
                    "1,55.7,13.19,20,-90,0\n")
@@ -301,7 +304,9 @@ def test_small_messages_say_what_is_wrong(marker_site, tmp_path, blank_drawing, 
     site, frame = marker_site
     assert main(["register", str(site), str(frame.parent), "--method", "fiducial"]) == 2     # a folder
     _one_line(capsys, "a folder, not a frame file")
-    assert main(["site", "init", str(tmp_path / "site#2"), "--drawing", str(frame), "--px-per-m", "50"]) == 2
+    drawing = tmp_path / "d.png"
+    cv2.imwrite(str(drawing), np.random.default_rng(0).integers(0, 255, (64, 96, 3), dtype=np.uint8))
+    assert main(["site", "init", str(tmp_path / "site#2"), "--drawing", str(drawing), "--px-per-m", "50"]) == 2
     err = _one_line(capsys, "the folder's name 'site#2' is the site's name", "give another with --name")
     assert not err.startswith("sitelens: error: --name")
 

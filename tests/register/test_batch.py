@@ -127,3 +127,76 @@ def test_cli_draws_the_footprints_on_the_drawing(flight, tmp_path, capsys):
         capsys.readouterr()
         assert main(["register", str(site), frames[0], "--footprints", str(bad)]) == 2
         assert says in capsys.readouterr().err
+
+
+def test_a_worker_loads_the_site_again_once_it_has_changed(flight, tmp_path):
+    """A long-running `dask worker` kept the site of its first task: references added since were
+    never used (9/16 frames registered, 8 m off, where the site as it is gave 16/16)."""
+    import shutil
+
+    from sitelens.register import batch
+
+    site = tmp_path / "site"
+    shutil.copytree(flight[0], site)
+    s1 = batch.site_stamp(str(site), None)
+    r1 = batch._registrar(str(site), "fiducial", None, s1)
+    assert batch._registrar(str(site), "fiducial", None, s1) is r1         # the same site: kept
+    (site / "references" / "ref_new.jpg").write_bytes(b"x")      # `reference add`: a new entry, a new store
+    s2 = batch.site_stamp(str(site), None)
+    assert s2 != s1
+    (site / "references" / "ref_new.jpg").unlink()
+    assert batch._registrar(str(site), "fiducial", None, batch.site_stamp(str(site), None)) is not r1
+
+
+@pytest.mark.parametrize("reply", [b"HTTP/1.1 400 Bad Request\r\n\r\n", None])
+def test_a_port_where_no_dask_scheduler_listens_is_one_line(flight, reply, monkeypatch):
+    """The dashboard's port, or a silent service: a traceback ("Unable to allocate 3.01 EiB")
+    or no end at all; now one line within the deadline."""
+    import socket
+    import threading
+    import time
+
+    from sitelens.register import batch
+
+    monkeypatch.setattr(batch, "CONNECT_S", 1.0)
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(4)
+    held = []
+
+    def serve():
+        while True:
+            try:
+                c, _ = srv.accept()
+            except OSError:
+                return
+            held.append(c)
+            if reply:
+                c.sendall(reply)
+                c.close()
+
+    threading.Thread(target=serve, daemon=True).start()
+    site, frames, _ = flight
+    t0 = time.perf_counter()
+    try:
+        with pytest.raises(InputError, match=r"--scheduler: tcp://127.0.0.1:\d+ (does not answer as a Dask scheduler|"
+                                             r"accepts a connection but does not answer)|no Dask scheduler answers"):
+            register_batch(site, frames[:1], scheduler=f"tcp://127.0.0.1:{srv.getsockname()[1]}", progress=False)
+    finally:
+        srv.close()
+        for c in held:
+            c.close()
+    assert time.perf_counter() - t0 < 25
+
+
+def test_a_scheduler_without_workers_is_one_line(flight, monkeypatch):
+    """Tasks given to a scheduler without workers were waited on for ever, without a word."""
+    from dask.distributed import LocalCluster
+
+    from sitelens.register import batch
+
+    monkeypatch.setattr(batch, "WORKERS_S", 1.0)
+    site, frames, _ = flight
+    with LocalCluster(n_workers=0, processes=False, protocol="tcp", host="127.0.0.1", dashboard_address=None) as cluster:
+        with pytest.raises(InputError, match=r"has no workers \(none joined within 1 s"):
+            register_batch(site, frames[:1], scheduler=cluster.scheduler_address, progress=False)

@@ -25,7 +25,10 @@ class _SlowToClose:
     def run(self, *a, **k):
         return {}
 
-    def submit(self, fn, site_dir, method, camera, jobs, pure=False):
+    def wait_for_workers(self, n, timeout=None):
+        return None
+
+    def submit(self, fn, site_dir, method, camera, jobs, stamp=(), pure=False):
         return _Future([(j.index, {"frame": j.path, "ok": True}, None) for j in jobs])
 
     def close(self):

@@ -6,14 +6,16 @@ import numpy as np
 import pytest
 
 from sitelens.cli import main
-from sitelens.site import Site
+from sitelens.site import FacadeGeo, Site
+
+GEO = FacadeGeo(lat=55.7, lon=13.19, alt=20.0, azimuth_deg=0.0)
 
 
 @pytest.fixture
 def site_and_frame(tmp_path, blank_drawing):
     from sitelens.register.site_setup import add_markers
 
-    site = Site.init(tmp_path / "s", blank_drawing, 50.0)
+    site = Site.init(tmp_path / "s", blank_drawing, 50.0, geo=GEO)
     mm = tmp_path / "markers.json"          # a site that can register: `register` refuses one that cannot
     mm.write_text(json.dumps({"dictionary": "DICT_4X4_50", "markers": [
         {"id": 1, "corners_drawing_m": [[1, 2], [1.4, 2], [1.4, 1.6], [1, 1.6]]}]}))
@@ -52,8 +54,8 @@ def test_register_refuses_an_out_that_is_a_folder_before_any_work(site_and_frame
 def test_frames_spanning_a_sliver_of_the_telemetry_at_the_default_fps_are_warned_of(tmp_path, blank_drawing, caplog):
     """Frames taken from a video at 1 a second, registered at the default --fps 30: all of them
     would get the first second's position without a word."""
-    Site.init(tmp_path / "s", blank_drawing, 50.0)
-    (tmp_path / "s" / "camera.json").write_text(json.dumps(        # the gps method needs the intrinsics
+    Site.init(tmp_path / "s", blank_drawing, 50.0, geo=GEO)   # the gps method needs the facade's georeference
+    (tmp_path / "s" / "camera.json").write_text(json.dumps(        # and the intrinsics
         {"width": 64, "height": 48, "fx": 50.0, "fy": 50.0, "cx": 31.5, "cy": 23.5}))
     frames = []
     for i in range(20):
@@ -145,3 +147,13 @@ def test_eval_register_checks_plot_and_max_frames_before_evaluating(small_scene,
     out = capsys.readouterr().out
     assert "gps: " in out and "/2 frames registered" in out and f"CDF plot: {plot}" in out
     assert plot.read_text().lstrip().startswith(("<?xml", "<svg"))
+
+
+def test_gps_method_on_a_site_without_its_georeference_is_refused(tmp_path, blank_drawing, capsys):
+    """Every frame failed alike ("the site has no facade georeference") and the run exited 0."""
+    Site.init(tmp_path / "s", blank_drawing, 50.0).close()
+    frame = tmp_path / "f0.jpg"
+    cv2.imwrite(str(frame), np.full((48, 64, 3), 128, np.uint8))
+    assert main(["register", str(tmp_path / "s"), str(frame), "--method", "gps"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "has no facade georeference (sitelens site init --geo" in err[0], err

@@ -232,3 +232,65 @@ def test_a_header_json_cannot_read_is_a_wrong_format_answer_not_the_engines_end(
         f = gabriel_pb2.InputFrame(payload_type=gabriel_pb2.PayloadType.OTHER, byte_payload=hdr + b"\n\xff\xd8junk")
         r = eng.handle(f, None)
         assert r.status.code == gabriel_pb2.StatusCode.WRONG_INPUT_FORMAT and says in r.status.message, r.status
+
+
+def _gabriel_cli(site_dir: Path, *extra: str, port: int | None = None) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "sitelens", "gabriel", str(site_dir), "--port",
+                           str(port or _free_port()), *extra],
+                          cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)}, capture_output=True, text=True,
+                          timeout=120)
+
+
+def test_a_site_the_engine_cannot_load_is_one_line_and_an_exit(gabriel_site, tmp_path):
+    """A reference photo gone: the engine process died in a traceback while the server went on
+    accepting clients and never answered a frame; a site without references (features) or geo
+    (gps) answered every frame "not ok"."""
+    import shutil
+
+    site_dir, _, _ = gabriel_site
+    broken = tmp_path / "site"
+    shutil.copytree(site_dir, broken)
+    for f in (broken / "references").iterdir():
+        f.unlink()
+    shutil.rmtree(broken / "cache", ignore_errors=True)
+    r = _gabriel_cli(broken, "--method", "features")
+    err = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(err) == 1 and "reference image is missing" in err[0], r.stderr[-2000:]
+    empty = Site.init(tmp_path / "empty", _texture(320, 180), PX_PER_M, name="empty")
+    empty.close()
+    for method, why in (("features", "has no reference photos"), ("gps", "has no facade georeference")):
+        r = _gabriel_cli(tmp_path / "empty", "--method", method)
+        assert r.returncode == 2 and why in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr[-2000:]
+
+
+def test_sigterm_ends_the_engine_process_too(gabriel_site):
+    """`sitelens gabriel` stopped by SIGTERM (systemctl stop) left Gabriel's forked engine
+    running as an orphan with the site loaded."""
+    site_dir, _, _ = gabriel_site
+    port = _free_port()
+    proc = subprocess.Popen([sys.executable, "-m", "sitelens", "gabriel", str(site_dir), "--port", str(port),
+                             "--method", "features"], cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)},
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline:          # serving: the engine process has been forked
+            with socket.socket() as s:
+                if s.connect_ex(("localhost", port)) == 0:
+                    break
+            time.sleep(0.5)
+        else:
+            raise AssertionError("the engine never listened")
+        time.sleep(2)
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=30)
+        deadline = time.monotonic() + 15
+        while time.monotonic() < deadline:
+            try:
+                os.killpg(proc.pid, 0)              # anything of the group left?
+            except ProcessLookupError:
+                break
+            time.sleep(0.5)
+        else:
+            raise AssertionError("a process of the engine outlived SIGTERM")
+    finally:
+        _stop(proc)

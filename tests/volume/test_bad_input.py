@@ -112,7 +112,7 @@ def test_fuse_with_nan_in_imu(scan, capsys):
     parts[3] = "nan"
     lines[40] = ",".join(parts)
     (scan / "imu.csv").write_text("\n".join(lines) + "\n")
-    _fails(capsys, ["volume", str(scan), "--fuse"], "imu.csv", "row 41", "NaN")
+    _fails(capsys, ["volume", str(scan), "--fuse"], "imu.csv", "line 41", "NaN")
 
 
 def test_fuse_with_imu_not_covering_frames(scan, capsys):
