@@ -74,10 +74,14 @@ def check_free_space(folder: Path, need_bytes: float, what: str) -> None:
 
 def _through_link(path: Path) -> Path:
     """The folder a symlinked output path names (the temp folder must lie beside it, on its disk);
-    any other path made absolute, so that "." and ".." have a name and a parent to lie beside
-    (``Path('.').name`` is empty, and the parent of ".." is "." inside the folder itself)."""
+    any other path with its parent folder resolved, so that "." and ".." have a name and a parent
+    to lie beside (``Path('.').name`` is empty, and the parent of ".." is "." inside the folder
+    itself), and "link/../site" lies where the system puts it (beside the link's target's folder,
+    not beside the link: a textual abspath moved it)."""
     path = Path(path)
-    return Path(os.path.realpath(path)) if path.is_symlink() else Path(os.path.abspath(path))
+    if path.is_symlink() or path.name in ("", ".", ".."):
+        return Path(os.path.realpath(path))
+    return Path(os.path.realpath(path.parent)) / path.name
 
 
 def _cannot_write(given: Path, e: OSError) -> InputError:

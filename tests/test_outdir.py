@@ -49,3 +49,17 @@ def test_a_folder_given_as_dot_or_dot_dot_is_replaced_beside_itself(tmp_path, mo
     (w / "a.txt").write_text("new")
     replace_dir(w, Path(given))
     assert (tmp_path / "m" / "a.txt").read_text() == "new" and sorted(p.name for p in tmp_path.iterdir()) == ["m"]
+
+
+def test_a_path_through_a_link_then_dot_dot_lies_where_the_system_puts_it(tmp_path, monkeypatch):
+    """link/../site is real/site when link points to real/sub; a textual abspath made it ./site."""
+    from sitelens.outdir import replace_dir, work_dir
+
+    (tmp_path / "real" / "sub").mkdir(parents=True)
+    (tmp_path / "cwd").mkdir()
+    (tmp_path / "cwd" / "link").symlink_to(tmp_path / "real" / "sub")
+    monkeypatch.chdir(tmp_path / "cwd")
+    w = work_dir(Path("link/../site"))
+    (w / "a.txt").write_text("x")
+    replace_dir(w, Path("link/../site"))
+    assert (tmp_path / "real" / "site" / "a.txt").is_file() and not (tmp_path / "cwd" / "site").exists()

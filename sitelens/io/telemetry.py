@@ -486,6 +486,16 @@ def _cell(cell: str, limit: int = 40) -> str:
     return repr(cell) if len(cell) <= limit else repr(cell[:limit]) + f"… ({len(cell)} characters)"
 
 
+#: two rows at one time further apart than this (m) are two logs', not one drone's
+SAME_TIME_APART_M = 10.0
+
+
+def _apart_m(lat1: float, lon1: float, lat2: float, lon2: float) -> float:
+    """Horizontal distance (m, equirectangular: ample at the metres it judges)."""
+    k = 111_320.0
+    return math.hypot((lat2 - lat1) * k, _lerp_wrapped(0.0, lon2 - lon1, 1.0) * k * math.cos(math.radians(lat1)))
+
+
 def _parse_csv(text: str, source: str, fps: float | None) -> list[TelemetryRecord]:
     lines = text.splitlines(keepends=True)
     skip = next((i for i, ln in enumerate(lines) if ln.strip()), len(lines))   # blank lines before the header
@@ -568,10 +578,14 @@ def _parse_csv(text: str, source: str, fps: float | None) -> list[TelemetryRecor
             # as an SRT's cues are checked: sorting would interleave two logs into a flight never flown
             raise FormatError(f"{source}: line {line}: time {vals['t_s']:g} s is before the row before it "
                               f"({records[-1].t_s:g} s): two logs joined, or rows out of order (sort it by time)")
-        if records and vals["t_s"] == records[-1].t_s and (vals["lat"], vals["lon"]) != (records[-1].lat,
-                                                                                           records[-1].lon):
+        prev = records[-1] if records else None
+        if prev is not None and vals["t_s"] == prev.t_s and None not in (vals["lat"], prev.lat) \
+                and _apart_m(prev.lat, prev.lon, vals["lat"], vals["lon"]) > SAME_TIME_APART_M:
+            # a time column coarser than the rows (two rows a second, timed to the second) keeps
+            # them; two logs' rows at one time, metres apart, leave the drone nowhere
             raise FormatError(f"{source}: line {line}: the same time as the row before it ({vals['t_s']:g} s) "
-                              "at another position: which is the drone's?")
+                              f"{_apart_m(prev.lat, prev.lon, vals['lat'], vals['lon']):.0f} m from it: "
+                              "which is the drone's?")
         records.append(TelemetryRecord(**vals))
     if not records:
         raise FormatError(f"{source}: a CSV header but no telemetry rows")

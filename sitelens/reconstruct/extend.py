@@ -607,6 +607,7 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         refused_again: set[str] = set()       # its unregistered photos given again and refused (a bad mask)
         any_mask = False                      # a mask found for some photo (readable or not)
         given_stems = {(Path(q).parent, Path(q).stem) for q in photos}
+        read_stems = {(Path(q).parent, Path(q).stem) for q in photos if Path(q).suffix.lower() in IMAGE_SUFFIXES}
         for p in photos:
             p = Path(p)
             if not p.is_file():
@@ -620,6 +621,11 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
                 continue
             real = os.path.realpath(p)
             if p.suffix.lower() not in IMAGE_SUFFIXES:   # a HEIC or raw photo: counted, listed in the model
+                if (p.parent, p.stem) in read_stems:    # IMG_1.HEIC given with its IMG_1.JPG (as reconstruct)
+                    not_added.append({"image": str(p), "reason": f"{sfm.not_an_image_reason(p).split(',')[0]}, "
+                                                                "beside a photo of its name that is read",
+                                      "skipped": True})
+                    continue
                 if real in given:
                     not_added.append({"image": str(p), "reason": f"given twice (also as {given[real]})",
                                       "skipped": True})

@@ -60,6 +60,7 @@ import pycolmap
 from sitelens.errors import FormatError, InputError
 from sitelens.jsonio import finite_float, read_json, shown
 from sitelens.reconstruct import sfm
+from sitelens.io.exif import visual_up_camera
 from sitelens.reconstruct.georegister import (EnuOrigin, GeoRegistration, align_similarity, cameras_up_model,
                                               none_registration,
                                               origin_from_fixes, upside_down_photos)
@@ -428,6 +429,13 @@ def upside_down(rec: pycolmap.Reconstruction, enu_from_model_rotation: np.ndarra
                               [(orientations or {}).get(rec.images[i].name, 1) for i in ids], min_photos=1) is not None
 
 
+#: control points whose spread across their line is under this share of their spread along it
+#: lie on one line (the turn about it is left to the photos' up direction)
+GCP_LINE_RATIO = 0.01
+#: the length of the mean of the photos' top directions (unit vectors) for them to give an up
+TOPS_AGREE = 0.8
+
+
 def register_to_gcp(rec: pycolmap.Reconstruction, gcp: GcpSet, *, threshold_m: float = 0.5,
                     known_images: set[str] | None = None, orientations: dict[str, int] | None = None
                     ) -> GeoRegistration:
@@ -463,17 +471,28 @@ def register_to_gcp(rec: pycolmap.Reconstruction, gcp: GcpSet, *, threshold_m: f
     if spread < 0.01:
         return none_registration(f"{gcp.path}: the control points' surveyed positions coincide (spread "
                                  f"{spread:.3f} m): they fix no scale or orientation", not_used)
-    # points on (nearly) one line leave the turn about it free: the photos' up direction (upright
-    # photos: the way their tops point) levels the model about it, as GPS along a straight street
-    # is levelled; with all points on a kerb the free fit turned the model 66° (centres 20 m off)
+    # points on one line leave the turn about it free: with all points on a kerb the free fit
+    # turned the model 66° (centres 20 m off). Where the photos' tops all point one way (photos
+    # held upright) that way levels the model about the line, as GPS along a straight street is
+    # levelled; nadir photos' tops lie in the horizontal (and cancel in lanes flown both ways),
+    # so they give no up, and points merely along a corridor fix the turn well enough themselves
     ids = sorted(rec.reg_image_ids())
-    up = cameras_up_model([rec.images[i].cam_from_world().rotation.matrix() for i in ids],
-                          [(orientations or {}).get(rec.images[i].name, 1) for i in ids])
+    turns = [(orientations or {}).get(rec.images[i].name, 1) for i in ids]
+    rots = [rec.images[i].cam_from_world().rotation.matrix() for i in ids]
+    tops = np.array([R.T @ np.asarray(visual_up_camera(k), float) for R, k in zip(rots, turns)])
+    sv = np.linalg.svd(w - w.mean(0), compute_uv=False)
+    on_a_line = bool(sv[0] > 0 and sv[1] / sv[0] < GCP_LINE_RATIO)
+    agree = float(np.linalg.norm(tops.sum(0)) / len(tops)) if len(tops) else 0.0
+    up = cameras_up_model(rots, turns) if on_a_line and agree >= TOPS_AGREE else None
     a = align_similarity(np.array(model), w, threshold_m=threshold_m, up_model=up, points="control points")
-    if a.method == "levelled_4dof":
-        logger.warning("%s: the %d control points lie nearly on one line: the turn of the model about it is "
-                       "taken from the photos' up direction (photos held upright); survey one point off the "
-                       "line to fix it", gcp.path, len(names))
+    if on_a_line and up is not None:
+        logger.warning("%s: the %d control points lie on one line: the turn of the model about it is taken "
+                       "from the photos' up direction (photos held upright); survey one point off the line "
+                       "to fix it", gcp.path, len(names))
+    elif on_a_line:
+        logger.warning("%s: the %d control points lie on one line and the photos' tops point no common way "
+                       "(nadir photos?): the turn of the model about the line is barely fixed; survey one "
+                       "point off the line", gcp.path, len(names))
     if not (np.isfinite(a.scale) and a.scale > 0):
         return none_registration(f"{gcp.path}: no similarity fits the control points (scale {a.scale})", not_used)
     if a.inliers.sum() < 3 or a.inliers.sum() < 0.5 * len(names):

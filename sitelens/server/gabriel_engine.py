@@ -37,7 +37,7 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
-from sitelens.errors import FormatError, InputError, SitelensError
+from sitelens.errors import FormatError, InputError, SitelensError, Terminated
 
 logger = logging.getLogger(__name__)
 
@@ -240,6 +240,7 @@ def run_engine(site_dir: str | Path, port: int, *, method: str = "auto", track: 
 
     check_port_free(port)
     main_pid = os.getpid()
+    termed: list[int] = []
 
     def _stop(signum: int, _frame: Any) -> None:
         # SIGTERM (systemctl stop, docker stop): the server stops like Ctrl-C, so Gabriel ends its
@@ -247,6 +248,7 @@ def run_engine(site_dir: str | Path, port: int, *, method: str = "auto", track: 
         # process inherits this handler and, told to stop by Gabriel, just exits
         if os.getpid() != main_pid:
             os._exit(128 + signum)
+        termed.append(signum)
         raise KeyboardInterrupt
 
     before = signal.signal(signal.SIGTERM, _stop)
@@ -254,6 +256,10 @@ def run_engine(site_dir: str | Path, port: int, *, method: str = "auto", track: 
         LocalEngine(site_engine_factory(site_dir, method, track=track, camera=camera),
                     input_queue_maxsize=input_queue_maxsize, port=port, num_tokens=num_tokens,
                     engine_id=ENGINE_ID, message_max_size=message_max_size).run()
+    except KeyboardInterrupt:
+        if termed:                       # said and ended as SIGTERM (143), not as Ctrl-C
+            raise Terminated() from None
+        raise
     except OSError as e:
         # taken since the check: Gabriel leaves its engine process running, which would keep this
         # one waiting for it at exit
@@ -300,6 +306,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except KeyboardInterrupt:
         return 130
+    except Terminated:
+        return 143
     return 0
 
 

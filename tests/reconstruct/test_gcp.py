@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -584,7 +585,7 @@ def test_control_points_on_one_line_are_levelled_by_the_photos_up(site, gcp_mode
     moved = _centres(rec)
     err = [np.linalg.norm(geo.alignment.apply(moved[n][None])[0] - truth[n]) for n in truth]
     assert np.mean(err) < 0.5, np.mean(err)         # 20 m with the free fit
-    assert "lie nearly on one line" in caplog.text and "control points nearly collinear" in " ".join(geo.alignment.notes)
+    assert "lie on one line: the turn" in caplog.text and "control points nearly collinear" in " ".join(geo.alignment.notes)
 
 
 def test_the_summary_names_fixes_left_out_and_the_fits_notes(tmp_path, monkeypatch, capsys):
@@ -607,3 +608,41 @@ def test_the_summary_names_fixes_left_out_and_the_fits_notes(tmp_path, monkeypat
     out = capsys.readouterr().out
     assert "GPS fix left out of the georegistration: view_003.jpg (99812.4 m off the fit)" in out
     assert "georegistration note: camera positions nearly collinear" in out
+
+
+@pytest.mark.parametrize("two_way", [False, True])
+def test_control_points_along_a_corridor_under_nadir_photos_keep_the_free_fit(two_way):
+    """Nadir drone photos' tops lie in the horizontal: taken for 'up', they refused a corridor
+    survey (lanes flown one way: 'control points disagree') or turned it 31 m off (lanes flown
+    both ways); the points themselves fix the turn (the free fit: centres exact)."""
+    import pycolmap
+
+    from sitelens.reconstruct.gcp import ControlPoint, GcpSet, register_to_gcp
+    from sitelens.reconstruct.georegister import EnuOrigin
+
+    rec = pycolmap.Reconstruction()
+    rec.add_camera_with_trivial_rig(pycolmap.Camera.create_from_model_name(1, "PINHOLE", 800.0, 1000, 750))
+    truth, iid = {}, 1
+    for y, heading in ((0.0, 1), (8.0, -1 if two_way else 1)):
+        for x in np.arange(-60, 61, 10.0):
+            zc, yc = np.array([0, 0, -1.0]), np.array([-heading, 0, 0.0])   # looking down, top along the lane
+            R = np.column_stack([np.cross(yc, zc), yc, zc]).T
+            C = np.array([x, y, 40.0])
+            im = pycolmap.Image(name=f"i{iid:03d}.jpg", camera_id=1, image_id=iid)
+            rec.add_image_with_trivial_frame(im, pycolmap.Rigid3d(pycolmap.Rotation3d(R), -R @ C))
+            truth[im.name], iid = C, iid + 1
+    rng = np.random.default_rng(0)
+    line = [np.array([x, 4.0 + rng.uniform(-1.5, 1.5), rng.uniform(-0.5, 0.5)]) for x in (-50, -25, 0, 25, 50)]
+    points = []
+    for k, X in enumerate(line):
+        obs = [(rec.images[i].name, tuple(float(v) for v in uv)) for i in rec.reg_image_ids()
+               if (uv := rec.cameras[1].img_from_cam(rec.images[i].cam_from_world() * X)) is not None
+               and 0 < uv[0] < 1000 and 0 < uv[1] < 750]
+        points.append(ControlPoint(f"G{k}", X, tuple(obs)))
+    rec.transform(pycolmap.Sim3d(0.37, pycolmap.Rotation3d(np.array([0.3, -0.5, 0.7]) * 0.9 / np.linalg.norm([0.3, -0.5, 0.7])),
+                                 np.array([4.0, -2.0, 9.0])))
+    geo = register_to_gcp(rec, GcpSet(Path("g.json"), EnuOrigin(55.7, 13.2, 0.0), tuple(points)))
+    assert geo.method == "gcp", geo.reason
+    err = [np.linalg.norm(geo.alignment.apply(rec.images[i].projection_center()[None])[0] - truth[rec.images[i].name])
+           for i in rec.reg_image_ids()]
+    assert max(err) < 0.01, max(err)

@@ -278,12 +278,15 @@ def test_add_photos_keeps_georeference(model):
     total = json.loads((m / "report.json").read_text())["images_total"]
     heic = nogps / "IMG_0001.HEIC"          # a photo sitelens cannot read: counted and listed, not skipped
     heic.write_bytes(b"\x00" * 16)
-    res = add_photos(m, [FIX / "11.jpg", nogps / "12.jpg", root / "photos" / "README.txt", heic, heic])
+    (nogps / "12.HEIC").write_bytes(b"\x00" * 16)      # an export's HEIC beside its JPEG: skipped, as reconstruct does
+    res = add_photos(m, [FIX / "11.jpg", nogps / "12.jpg", root / "photos" / "README.txt", heic, heic,
+                         nogps / "12.HEIC"])
     r = res.report
     assert sorted(a["image"] for a in r["added"]) == ["11.jpg", "12.jpg"]
     assert {a["image"]: a["neighbours_by"] for a in r["added"]} == {"11.jpg": "gps", "12.jpg": "all_registered"}
     assert [a["reason"] for a in r["not_added"]][0].startswith("not an image")
-    assert [a.get("skipped") for a in r["not_added"]] == [True, None, True]       # the HEIC's second time skipped
+    assert [a.get("skipped") for a in r["not_added"]] == [True, None, True, True]    # the HEIC's second time skipped
+    assert r["not_added"][3]["reason"] == "an HEIC photo (.HEIC), beside a photo of its name that is read"
     assert r["not_added"][1]["reason"].startswith("an HEIC photo (.HEIC), which sitelens does not read")
     # new photos get the model's own SIFT settings, not the defaults
     assert r["extraction"] == {"max_num_features": OPTS.max_num_features, "max_image_size": OPTS.max_image_size,

@@ -270,7 +270,7 @@ def test_sigterm_ends_the_engine_process_too(gabriel_site):
     port = _free_port()
     proc = subprocess.Popen([sys.executable, "-m", "sitelens", "gabriel", str(site_dir), "--port", str(port),
                              "--method", "features"], cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)},
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
     try:
         deadline = time.monotonic() + 90
         while time.monotonic() < deadline:          # serving: the engine process has been forked
@@ -282,7 +282,8 @@ def test_sigterm_ends_the_engine_process_too(gabriel_site):
             raise AssertionError("the engine never listened")
         time.sleep(2)
         proc.send_signal(signal.SIGTERM)
-        proc.wait(timeout=30)
+        _, err = proc.communicate(timeout=30)
+        assert proc.returncode == 143 and err.decode().strip().endswith("sitelens: terminated"), err   # not "interrupted"
         deadline = time.monotonic() + 15
         while time.monotonic() < deadline:
             try:
