@@ -177,8 +177,8 @@ def _param_count(model_id: int) -> int | None:
 
 
 def check_sparse_binary(model_dir: Path, sparse: Path) -> None:
-    """Walk the record headers of sparse/cameras.bin, images.bin and points3D.bin (COLMAP's binary
-    model) against their files' sizes, before pycolmap reads them: a file cut short (a copy
+    """Walk the record headers of sparse/cameras.bin, images.bin, points3D.bin and frames.bin
+    (COLMAP's binary model) against their files' sizes, before pycolmap reads them: a file cut short (a copy
     interrupted) made pycolmap take a count from the middle of a record and allocate for it (17 GB
     of memory for two minutes, then a traceback), or read a camera's distortion from the next
     bytes (k = 384) without a word. FormatError naming the file, as model_dir holds it."""
@@ -224,9 +224,17 @@ def check_sparse_binary(model_dir: Path, sparse: Path) -> None:
             return at + 51
         return at + 51 + 8 * int.from_bytes(data[at + 43:at + 51], "little")
 
+    def frame(data: bytes, at: int, name: str) -> int:
+        # frame id, rig id, rig_from_world (quaternion, translation), then its data ids (sensor
+        # type, sensor id, data id: 16 bytes each)
+        if at + 68 > len(data):
+            return at + 68
+        return at + 68 + 16 * int.from_bytes(data[at + 64:at + 68], "little")
+
     walk("cameras.bin", camera)
     walk("images.bin", image)
     walk("points3D.bin", point)
+    walk("frames.bin", frame)
 
 
 def _read_sparse(model_dir: Path, sparse: Path) -> pycolmap.Reconstruction:

@@ -178,7 +178,7 @@ def test_add_s15_a_hand_edited_model_is_refused_in_one_line(built, tmp_path, cap
 
 
 @pytest.mark.parametrize("file, keep", [("points3D.bin", 0.5), ("points3D.bin", -700), ("cameras.bin", -7),
-                                        ("images.bin", -100)])
+                                        ("images.bin", -100), ("frames.bin", -1)])
 def test_a_model_file_cut_short_is_one_line_before_pycolmap_reads_it(built, tmp_path, capsys, file, keep):
     """points3D.bin without its last 700 bytes (a copy interrupted) made pycolmap allocate 17 GB
     for two minutes and end in a traceback; cameras.bin 7 bytes short read the distortion from
