@@ -130,12 +130,14 @@ class Site:
 
     @staticmethod
     def init(path: str | os.PathLike[str], drawing_image: np.ndarray, px_per_m: float, *,
-             name: str | None = None, geo: FacadeGeo | None = None) -> "Site":
+             name: str | None = None, geo: FacadeGeo | None = None,
+             camera_file: str | os.PathLike[str] | None = None) -> "Site":
         """Create a site folder with its drawing raster and an empty store.
 
-        ``drawing_image``: (H, W[, 3]) uint8 raster at ``px_per_m`` pixels per drawing metre.
-        Writes into a temporary sibling folder and renames it into place, so a failure leaves
-        nothing half-made.
+        ``drawing_image``: (H, W[, 3]) uint8 raster at ``px_per_m`` pixels per drawing metre;
+        ``camera_file``: the drone camera's intrinsics JSON, copied in as camera.json. Writes
+        into a temporary sibling folder and renames it into place, so a failure leaves nothing
+        half-made (the camera file too: it was copied after the rename).
         """
         import cv2
 
@@ -169,6 +171,11 @@ class Site:
                 d = asdict(cfg)
                 (tmp / SITE_FILE).write_text(json.dumps(d, indent=2))
                 site = Site(tmp, cfg)
+                if camera_file is not None:
+                    try:
+                        shutil.copyfile(camera_file, site.camera_path())
+                    except OSError as e:
+                        raise SiteError(f"{camera_file}: cannot copy the camera file ({e.strerror or e})") from None
                 site.store.create_all()
                 site.store.dispose()
                 replace_dir(tmp, root)          # the usual permissions, a symlinked root written through

@@ -233,3 +233,32 @@ def test_site_init_stopped_by_sigterm_leaves_nothing(tmp_path, blank_drawing, mo
     finally:
         signal.signal(signal.SIGTERM, before)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["d.png"]
+
+
+def test_site_init_writes_its_camera_file_inside_the_atomic_step(tmp_path, monkeypatch, capsys):
+    """camera.json was copied after the site folder was renamed into place: a failure there left
+    a site without the camera it was given, with exit 1."""
+    import json
+
+    import cv2
+    import numpy as np
+
+    from sitelens.cli import main
+
+    drawing = tmp_path / "d.png"
+    cv2.imwrite(str(drawing), np.random.default_rng(0).integers(0, 255, (90, 160, 3), dtype=np.uint8))
+    cam = tmp_path / "cam.json"
+    cam.write_text(json.dumps({"width": 64, "height": 48, "fx": 50.0, "fy": 50.0, "cx": 31.5, "cy": 23.5}))
+    assert main(["site", "init", str(tmp_path / "s"), "--drawing", str(drawing), "--px-per-m", "50",
+                 "--camera", str(cam)]) == 0
+    assert json.loads((tmp_path / "s" / "camera.json").read_text())["fx"] == 50.0
+    import shutil
+
+    def broken(*a, **k):
+        raise PermissionError(13, "Permission denied")
+
+    monkeypatch.setattr(shutil, "copyfile", broken)
+    assert main(["site", "init", str(tmp_path / "s2"), "--drawing", str(drawing), "--px-per-m", "50",
+                 "--camera", str(cam)]) == 2
+    assert "cannot copy the camera file (Permission denied)" in capsys.readouterr().err
+    assert not (tmp_path / "s2").exists() and not [p for p in tmp_path.iterdir() if p.name.startswith(".s2")]

@@ -42,11 +42,8 @@ def cmd_site_init(args: argparse.Namespace) -> int:
 
     with sigterm_raises(preload_pycolmap=False):    # SIGTERM: the temp folder goes, one line, 143
         raster = load_drawing(args.drawing, args.px_per_m, page=args.page, dpi=args.dpi)
-        site = Site.init(args.site, raster.image, raster.px_per_m, name=args.name, geo=geo)
-    if intr is not None:
-        import shutil
-
-        shutil.copyfile(args.camera, site.camera_path())
+        site = Site.init(args.site, raster.image, raster.px_per_m, name=args.name, geo=geo,
+                         camera_file=args.camera if intr is not None else None)
     w_m, h_m = site.drawing_size_m
     print(f"site {site.root}: drawing {site.config.width_px}x{site.config.height_px} px "
           f"= {w_m:.2f} x {h_m:.2f} m at {site.config.px_per_m:g} px/m"
