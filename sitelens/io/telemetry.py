@@ -41,7 +41,10 @@ from datetime import datetime, timedelta
 from pathlib import Path
 from typing import Any, Iterator, Sequence
 
+import numpy as np
+
 from sitelens.errors import FormatError
+from sitelens.geo.earth import EnuFrame
 
 logger = logging.getLogger(__name__)
 
@@ -490,12 +493,6 @@ def _cell(cell: str, limit: int = 40) -> str:
 SAME_TIME_APART_M = 10.0
 
 
-def _apart_m(lat1: float, lon1: float, lat2: float, lon2: float) -> float:
-    """Horizontal distance (m, equirectangular: ample at the metres it judges)."""
-    k = 111_320.0
-    return math.hypot((lat2 - lat1) * k, _lerp_wrapped(0.0, lon2 - lon1, 1.0) * k * math.cos(math.radians(lat1)))
-
-
 def _parse_csv(text: str, source: str, fps: float | None) -> list[TelemetryRecord]:
     lines = text.splitlines(keepends=True)
     skip = next((i for i, ln in enumerate(lines) if ln.strip()), len(lines))   # blank lines before the header
@@ -579,13 +576,13 @@ def _parse_csv(text: str, source: str, fps: float | None) -> list[TelemetryRecor
             raise FormatError(f"{source}: line {line}: time {vals['t_s']:g} s is before the row before it "
                               f"({records[-1].t_s:g} s): two logs joined, or rows out of order (sort it by time)")
         prev = records[-1] if records else None
-        if prev is not None and vals["t_s"] == prev.t_s and None not in (vals["lat"], prev.lat) \
-                and _apart_m(prev.lat, prev.lon, vals["lat"], vals["lon"]) > SAME_TIME_APART_M:
+        if prev is not None and vals["t_s"] == prev.t_s and None not in (vals["lat"], prev.lat):
             # a time column coarser than the rows (two rows a second, timed to the second) keeps
             # them; two logs' rows at one time, metres apart, leave the drone nowhere
-            raise FormatError(f"{source}: line {line}: the same time as the row before it ({vals['t_s']:g} s) "
-                              f"{_apart_m(prev.lat, prev.lon, vals['lat'], vals['lon']):.0f} m from it: "
-                              "which is the drone's?")
+            apart = float(np.linalg.norm(EnuFrame(prev.lat, prev.lon, 0.0).to_enu(vals["lat"], vals["lon"], 0.0)[0, :2]))
+            if apart > SAME_TIME_APART_M:
+                raise FormatError(f"{source}: line {line}: the same time as the row before it ({vals['t_s']:g} s) "
+                                  f"{apart:.0f} m from it: which is the drone's?")
         records.append(TelemetryRecord(**vals))
     if not records:
         raise FormatError(f"{source}: a CSV header but no telemetry rows")

@@ -572,27 +572,24 @@ def add_photos(model_dir: Path, photos: list[Path], *, neighbors: int = 6, new_n
         odd_sha1: dict[str, str] = {}        # sha1 → shown path, this batch's photos not taken (odd name, unreadable)
         # the model's photos by their bytes (as recorded when they were modelled)
         known_sha1 = report.get("photo_sha1") if isinstance(report.get("photo_sha1"), dict) else {}
-        if not known_sha1:                    # a model written before they were recorded: its registered photos
-            # read now (not the others: a path of one may hold another photo by now, which would be
-            # taken for it and tried again with its features)
-            for n in registered:
-                try:
-                    known_sha1[n] = sfm.file_sha1(Path(os.path.realpath(image_dir / n)))
-                except OSError:               # moved or unreadable: not known by its bytes
-                    pass
-        sha1_registered = {d: n for n, d in known_sha1.items() if n in registered}
-        # and by their pictures without metadata (a copy re-dated or re-geotagged is the same photo);
-        # for a model written before they were recorded, read from the registered photos' files
-        # where these still hold the bytes modelled (a path may hold another photo by now)
+        # and by their pictures without metadata (a copy re-dated or re-geotagged is the same photo)
         known_picture = dict(report.get("photo_picture_sha1") or {})
-        if "photo_picture_sha1" not in report:
+        if not known_sha1 or "photo_picture_sha1" not in report:
+            # a model written before they were recorded: its registered photos read now, each once
+            # (not the others: a path of one may hold another photo by now, which would be taken
+            # for it and tried again with its features); a picture only where the file still holds
+            # the bytes modelled
+            had_sha1 = bool(known_sha1)
             for n in registered:
                 try:
                     d, pic = sfm.photo_digests(Path(os.path.realpath(image_dir / n)))
-                except OSError:
+                except OSError:               # moved or unreadable: not known by its bytes
                     continue
-                if pic is not None and known_sha1.get(n) == d:
+                if not had_sha1:
+                    known_sha1[n] = d
+                if "photo_picture_sha1" not in report and pic is not None and known_sha1.get(n) == d:
                     known_picture[n] = pic
+        sha1_registered = {d: n for n, d in known_sha1.items() if n in registered}
         picture_registered = {d: n for n, d in known_picture.items() if n in registered}
         given_picture: dict[str, str] = {}   # picture sha1 → the path given, this batch
         new_pictures: dict[str, str] = {}    # name → picture sha1, of this batch's photos taken

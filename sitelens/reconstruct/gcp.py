@@ -60,10 +60,8 @@ import pycolmap
 from sitelens.errors import FormatError, InputError
 from sitelens.jsonio import finite_float, read_json, shown
 from sitelens.reconstruct import sfm
-from sitelens.io.exif import visual_up_camera
-from sitelens.reconstruct.georegister import (EnuOrigin, GeoRegistration, align_similarity, cameras_up_model,
-                                              none_registration,
-                                              origin_from_fixes, upside_down_photos)
+from sitelens.reconstruct.georegister import (EnuOrigin, GeoRegistration, align_similarity, cameras_tops_model,
+                                              none_registration, origin_from_fixes, upside_down_photos)
 
 logger = logging.getLogger(__name__)
 
@@ -479,11 +477,11 @@ def register_to_gcp(rec: pycolmap.Reconstruction, gcp: GcpSet, *, threshold_m: f
     ids = sorted(rec.reg_image_ids())
     turns = [(orientations or {}).get(rec.images[i].name, 1) for i in ids]
     rots = [rec.images[i].cam_from_world().rotation.matrix() for i in ids]
-    tops = np.array([R.T @ np.asarray(visual_up_camera(k), float) for R, k in zip(rots, turns)])
+    tops = cameras_tops_model(rots, turns).sum(0)
     sv = np.linalg.svd(w - w.mean(0), compute_uv=False)
     on_a_line = bool(sv[0] > 0 and sv[1] / sv[0] < GCP_LINE_RATIO)
-    agree = float(np.linalg.norm(tops.sum(0)) / len(tops)) if len(tops) else 0.0
-    up = cameras_up_model(rots, turns) if on_a_line and agree >= TOPS_AGREE else None
+    agree = float(np.linalg.norm(tops)) / len(ids) if ids else 0.0
+    up = tops / np.linalg.norm(tops) if on_a_line and agree >= TOPS_AGREE else None
     a = align_similarity(np.array(model), w, threshold_m=threshold_m, up_model=up, points="control points")
     if on_a_line and up is not None:
         logger.warning("%s: the %d control points lie on one line: the turn of the model about it is taken "

@@ -431,13 +431,18 @@ def horizons_fix_tilt(x_axes_model: np.ndarray, up_model: np.ndarray, min_share:
     return bool(lam[-2] >= min_share * len(x))
 
 
-def cameras_up_model(cam_from_world_rotations: list[np.ndarray], orientations: list[int] | None = None) -> np.ndarray:
-    """Mean 'up' direction of the photos as shown, in the model frame, unit (3,): the −y camera
+def cameras_tops_model(cam_from_world_rotations: list[np.ndarray], orientations: list[int] | None = None) -> np.ndarray:
+    """(N, 3) unit: the way each photo's top points as shown, in the model frame: the −y camera
     axis of a photo stored upright, the −x axis of one stored turned (EXIF Orientation 6)…
     (``visual_up_camera``); orientations: each photo's EXIF Orientation, all 1 when None."""
     o = orientations or [1] * len(cam_from_world_rotations)
-    ups = np.array([R.T @ np.asarray(visual_up_camera(k), float) for R, k in zip(cam_from_world_rotations, o)])
-    u = ups.sum(0)
+    return np.array([R.T @ np.asarray(visual_up_camera(k), float) for R, k in zip(cam_from_world_rotations, o)])
+
+
+def cameras_up_model(cam_from_world_rotations: list[np.ndarray], orientations: list[int] | None = None) -> np.ndarray:
+    """Mean 'up' direction of the photos as shown, in the model frame, unit (3,): the mean of
+    ``cameras_tops_model``."""
+    u = cameras_tops_model(cam_from_world_rotations, orientations).sum(0)
     return u / np.linalg.norm(u)
 
 

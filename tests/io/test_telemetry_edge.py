@@ -96,7 +96,7 @@ def test_csv_no_fix_row_between_fixes(tmp_path):
     # two logs joined: sorted, they made a flight between two sites 11 km apart
     ("t_s,lat,lon\n0,52.5,13.4\n1,52.5,13.4\n2,52.5,13.4\n0.5,52.6,13.5\n1.5,52.6,13.5\n",
      r"line 5: time 0.5 s is before the row before it \(2 s\): two logs joined"),
-    ("t_s,lat,lon\n0,10,8\n1,10,8\n1,50,8\n", r"line 4: the same time as the row before it \(1 s\) 4452800 m from it"),
+    ("t_s,lat,lon\n0,10,8\n1,10,8\n1,10.1,8\n", r"line 4: the same time as the row before it \(1 s\) 11061 m from it"),
     ("t_s,lat,lon,lat\n0,10,8,55\n", r"line 1: column 'lat' given more than once"),
     ("\n\nt_s,lat\n0,10\n", r"line 3: missing column 'lon' \(header: t_s,lat\)"),
 ])
